@@ -1,0 +1,20 @@
+"""inv_core: the ROS-free model of the grid-connected inverter.
+
+One source of truth for the plant parameters, the model matrices, the exact
+zero-order-hold discretisation and the control law, used by the simulator,
+the controller and the certificate alike.
+"""
+
+from .control import (as_gain, closed_loop_matrix, control_input, damping_ratio,
+                      feedforward_offset, is_stabilising, spectral_radius)
+from .model import (Discretisation, discretise, grid_voltage_vector, inverter_voltage,
+                    physical_voltage, plant_step, state_matrices)
+from .params import PARAM_UNITS, PlantParams
+
+__all__ = [
+    'PlantParams', 'PARAM_UNITS',
+    'state_matrices', 'Discretisation', 'discretise', 'plant_step',
+    'grid_voltage_vector', 'physical_voltage', 'inverter_voltage',
+    'as_gain', 'feedforward_offset', 'control_input', 'closed_loop_matrix',
+    'spectral_radius', 'is_stabilising', 'damping_ratio',
+]

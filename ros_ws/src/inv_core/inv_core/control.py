@@ -1,0 +1,106 @@
+"""The static state-feedback law of the paper (eq. 10) and the closed loop.
+
+``u = -K (x - x_ref) - B^-1 A x_ref - B^-1 E d``. Sign convention: the gain
+enters as ``-K e``; the continuous error obeys ``edot = (A - B K) e`` and the
+sampled loop (ZOH, controller using the d of its own sample)
+``e_{k+1} = (phi - gamma B K) e_k`` exactly, whatever V_G does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .model import Discretisation, discretise, state_matrices
+from .params import PlantParams
+
+__all__ = [
+    'as_gain',
+    'feedforward_offset',
+    'control_input',
+    'closed_loop_matrix',
+    'spectral_radius',
+    'is_stabilising',
+    'damping_ratio',
+]
+
+
+def as_gain(gain) -> np.ndarray:
+    """Return ``gain`` as a finite (2, 2) float array.
+
+    Accepts a (2, 2) array-like or a flat sequence of 4 numbers (row-major).
+
+    Raises
+    ------
+    ValueError
+        If the shape is wrong or an entry is not finite.
+    """
+    k = np.asarray(gain, dtype=float)
+    if k.shape == (4,):
+        k = k.reshape(2, 2)
+    if k.shape != (2, 2):
+        raise ValueError(f'gain K must be 2x2 (or 4 numbers row-major), got shape {k.shape}')
+    if not np.all(np.isfinite(k)):
+        raise ValueError(f'gain K must be finite, got {k.tolist()}')
+    return k
+
+
+def feedforward_offset(params: PlantParams, x_ref):
+    """Steady-state offset ``w_inf = -B^-1 A x_ref`` (V^2), vectorised over (..., 2)."""
+    A, B, _ = state_matrices(params)
+    binv_a = (params.l / 1.5) * A
+    return -np.asarray(x_ref, dtype=float) @ binv_a.T
+
+
+def control_input(params: PlantParams, x, x_ref, d, gain):
+    """Control law ``u = -K (x - x_ref) - B^-1 A x_ref + [d, 0]`` (V^2).
+
+    Vectorised: ``x``, ``x_ref`` shape (..., 2) broadcastable, ``d`` = V_G^2 shape (...).
+    ``-B^-1 E = [1, 0]`` exactly, so the measured d enters the first channel.
+    """
+    k = as_gain(gain)
+    x = np.asarray(x, dtype=float)
+    x_ref = np.asarray(x_ref, dtype=float)
+    d = np.asarray(d, dtype=float)
+    u = feedforward_offset(params, x_ref) - (x - x_ref) @ k.T
+    u = np.array(u, dtype=float, copy=True)
+    u[..., 0] = u[..., 0] + d
+    return u
+
+
+def closed_loop_matrix(params: PlantParams, gain, ts: float | None = None,
+                       disc: Discretisation | None = None) -> np.ndarray:
+    """Closed-loop error matrix.
+
+    ``ts is None`` (and no ``disc``): continuous ``A - B K``. Otherwise the
+    sampled ``phi - gamma B K`` for period ``ts``.
+    """
+    k = as_gain(gain)
+    if ts is None and disc is None:
+        A, B, _ = state_matrices(params)
+        return A - B @ k
+    if disc is None:
+        disc = discretise(params, ts)
+    return disc.phi - disc.gamma_b @ k
+
+
+def spectral_radius(m: np.ndarray) -> float:
+    """Largest eigenvalue modulus of a square matrix."""
+    return float(np.max(np.abs(np.linalg.eigvals(m))))
+
+
+def is_stabilising(params: PlantParams, gain, ts: float | None = None) -> bool:
+    """True if the loop is asymptotically stable.
+
+    Continuous (``ts is None``): every eigenvalue of ``A - B K`` has negative
+    real part. Sampled: spectral radius of ``phi - gamma B K`` below 1.
+    """
+    m = closed_loop_matrix(params, gain, ts)
+    if ts is None:
+        return bool(np.max(np.linalg.eigvals(m).real) < 0.0)
+    return spectral_radius(m) < 1.0
+
+
+def damping_ratio(params: PlantParams, gain) -> float:
+    """Smallest damping ratio ``-Re(s)/|s|`` of the continuous closed-loop poles."""
+    s = np.linalg.eigvals(closed_loop_matrix(params, gain))
+    return float(np.min(-s.real / np.abs(s)))
