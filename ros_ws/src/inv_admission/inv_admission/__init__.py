@@ -1,0 +1,1 @@
+"""inv_admission: Setpoint admission: the achievability certificate and its service node."""

@@ -1,0 +1,1 @@
+"""inv_bringup: In-process runner, scenarios, recorder, replay and operator CLI."""

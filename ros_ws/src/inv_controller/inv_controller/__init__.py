@@ -1,0 +1,1 @@
+"""inv_controller: State-feedback controller node."""

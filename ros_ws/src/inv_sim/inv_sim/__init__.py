@@ -1,0 +1,1 @@
+"""inv_sim: Exact-ZOH inverter simulator node."""
