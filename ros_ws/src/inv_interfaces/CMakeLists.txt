@@ -1,0 +1,22 @@
+cmake_minimum_required(VERSION 3.8)
+project(inv_interfaces)
+
+find_package(ament_cmake REQUIRED)
+find_package(rosidl_default_generators REQUIRED)
+find_package(builtin_interfaces REQUIRED)
+find_package(std_msgs REQUIRED)
+
+rosidl_generate_interfaces(${PROJECT_NAME}
+  "msg/PlantParams.msg"
+  "msg/Measurement.msg"
+  "msg/Command.msg"
+  "msg/VoltageTruth.msg"
+  "msg/Certificate.msg"
+  "msg/Setpoint.msg"
+  "msg/Decision.msg"
+  "srv/RequestSetpoint.srv"
+  DEPENDENCIES builtin_interfaces std_msgs
+)
+
+ament_export_dependencies(rosidl_default_runtime)
+ament_package()

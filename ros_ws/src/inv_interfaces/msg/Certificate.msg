@@ -1,0 +1,31 @@
+# Achievability certificate (inv_admission.certificate.Certificate).
+string id                   # unique id; the controller applies setpoints only with one
+bool admitted
+string mode                 # steady | sampled | continuous | paper
+float64[2] x_ref            # requested setpoint [P, Q], W, var
+float64[2] x0               # state the certificate starts from, W, var
+uint64 start_step           # simulator step at which the setpoint takes effect
+float64[4] gain             # K, row-major
+float64 ts                  # control period, s
+PlantParams params
+float64 u_min_worst         # worst-case U over the trajectory and every V_G, V
+float64 u_max_worst
+float64 margin_lower        # u_min_worst - u_min, V (negative: violated)
+float64 margin_upper        # u_max - u_max_worst, V
+int64 binding_step          # step of the binding extreme (-1: steady state)
+float64 binding_time        # s
+float64 binding_vg          # V
+string binding_limit        # lower | upper
+bool has_witness            # true for a rejection with a counterexample
+int64 witness_step
+float64 witness_time
+float64 witness_vg
+float64 witness_u           # U produced with V_G held at witness_vg, V
+string witness_limit        # lower | upper
+string reason               # operator-readable sentence
+int64 horizon_steps
+float64 tail_bound          # V
+float64 compute_time_s
+string[] solver_status      # mode paper: statuses of P1, P2
+float64[] multipliers       # mode paper: lambda_1, lambda_2 (NaN if none)
+string json                 # the full certificate as JSON (to_dict)

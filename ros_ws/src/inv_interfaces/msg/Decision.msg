@@ -1,0 +1,15 @@
+# Every request to the admission node and what it decided.
+std_msgs/Header header
+uint64 request_seq         # per-node request counter
+float64 p_ref_requested    # W (as requested, may be non-finite)
+float64 q_ref_requested    # var
+string mode_requested
+bool dry_run
+bool refused               # the request could not be certified (error says why)
+string error
+bool admitted
+bool applied               # published to the controller
+Certificate certificate    # valid when not refused
+bool has_suggestion
+float64 suggested_p        # W
+float64 suggested_q        # var
