@@ -14,6 +14,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Certificate.msg"
   "msg/Setpoint.msg"
   "msg/Decision.msg"
+  "msg/SetpointAck.msg"
   "srv/RequestSetpoint.srv"
   DEPENDENCIES builtin_interfaces std_msgs
 )

@@ -1,0 +1,10 @@
+# The controller's answer to a Setpoint: applied (re-verified from its own state) or refused.
+std_msgs/Header header
+string certificate_id      # id of the certificate that came with the setpoint
+bool accepted              # applied from applied_step on
+uint64 applied_step        # measurement step at which it took (or would have taken) effect
+uint32 run_id
+float64 p_ref              # W
+float64 q_ref              # var
+string reason              # why refused ("" when accepted)
+Certificate certificate    # the controller's own re-verification from its state at applied_step
