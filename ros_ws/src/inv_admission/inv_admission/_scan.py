@@ -32,18 +32,19 @@ Inter-sample bound (continuous, grid step h, on ``[t_k, t_k + h]``), with
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import expm, solve_continuous_lyapunov, solve_discrete_lyapunov
 
-from inv_core import PlantParams, as_gain, discretise, state_matrices
+from inv_core import PlantParams, as_gain, discretise, feedforward_offset, state_matrices
 
 from ._voltage import worst_case_voltage
 
-__all__ = ['LoopData', 'ScanResult', 'loop_data', 'scan', 'TAIL_TOL', 'MAX_STEPS',
-           'CONTINUOUS_SUBSTEPS']
+__all__ = ['LoopData', 'ScanResult', 'loop_data', 'scan', 'scan_one_sampled', 'decide_sampled',
+           'TAIL_TOL', 'MAX_STEPS', 'CONTINUOUS_SUBSTEPS']
 
 #: Extremes are resolved once the tail bound is below this (V).
 TAIL_TOL = 1e-9
@@ -89,6 +90,9 @@ class LoopData:
         self.u_min = params.u_min
         self.u_max = params.u_max
         self._powers: dict[int, tuple] = {}
+        # w_inf = x_ref @ ff (inv_core's feedforward_offset is linear in x_ref)
+        self.ff = feedforward_offset(params, np.eye(2))
+        self.ff_floats = tuple(self.ff.ravel().tolist())
         if not self.stable:
             return
         eye = np.eye(2)
@@ -131,8 +135,10 @@ class LoopData:
         k_rows = (self.k @ pw).reshape(2 * (c + 1), 2)
         ka_rows = (self.ka @ pw).reshape(2 * (c + 1), 2) if self.kind == 'continuous' else None
         r_end = self.r @ jump
+        # component-major copy for the one-setpoint path: e @ k_split = [w-parts 1, w-parts 2]
+        k_split = np.concatenate([(self.k @ pw)[:, 0, :], (self.k @ pw)[:, 1, :]]).T.copy()
         got = (e_rows.T.copy(), k_rows.T.copy(), None if ka_rows is None else ka_rows.T.copy(),
-               r_end.T.copy(), jump.T.copy())
+               r_end.T.copy(), jump.T.copy(), k_split)
         self._powers[c] = got
         return got
 
@@ -142,12 +148,15 @@ _CACHE: OrderedDict = OrderedDict()
 
 def loop_data(params: PlantParams, gain, kind: str, ts: float) -> LoopData:
     """Cached :class:`LoopData` for (params, gain, kind, ts), LRU of 32."""
-    k = as_gain(gain)
-    key = (params, tuple(k.ravel().tolist()), kind, float(ts))
+    if isinstance(gain, tuple) and len(gain) == 4:     # the fast path: a flat float tuple
+        key = (params, gain, kind, ts)
+    else:
+        key = (params, tuple(np.asarray(gain, dtype=float).ravel().tolist()), kind, ts)
     ld = _CACHE.get(key)
     if ld is not None:
         _CACHE.move_to_end(key)
         return ld
+    k = np.array(key[1], dtype=float).reshape(2, 2)
     ld = LoopData(params, k, kind, float(ts))
     _CACHE[key] = ld
     if len(_CACHE) > _CACHE_SIZE:
@@ -217,7 +226,7 @@ def scan(ld: LoopData, w_inf, e0, s_lo, s_hi, *, extremes: bool,
         else:
             c = next((s for s in reversed(_CHUNKS[1:]) if s * active.size <= _CHUNK_ELEMS),
                      _CHUNKS[1])
-        e_rows, k_rows, ka_rows, r_end, jump = ld.powers(c)
+        e_rows, k_rows, ka_rows, r_end, jump, _ = ld.powers(c)
         m = active.size
         wa = w_inf[active]
         w = (wa[:, None, :] - (e_start @ k_rows).reshape(m, c + 1, 2))
@@ -288,3 +297,104 @@ def scan(ld: LoopData, w_inf, e0, s_lo, s_hi, *, extremes: bool,
         res.hi, res.hi_step, res.hi_vg = res.phi, res.phi_step, res.phi_vg
         res.lo, res.lo_step, res.lo_vg = res.plo, res.plo_step, res.plo_vg
     return res
+
+
+def _u2(d_min, d_max, w1, w2):
+    """Squared extremes of U over d: (hi^2, lo^2), the squared-form closed form.
+
+    ``U(d)^2 = d + 2 w_1 + ||w||^2 / d``; the end point d_max wins iff
+    ``||w||^2 <= d_min d_max``.
+    """
+    nw2 = w1 * w1 + w2 * w2
+    tw1 = w1 + w1
+    hi2 = np.maximum(nw2 * (1.0 / d_max) + d_max, nw2 * (1.0 / d_min) + d_min)
+    hi2 += tw1
+    ds = np.minimum(np.maximum(np.sqrt(nw2), d_min), d_max)
+    lo2 = nw2 / ds
+    lo2 += ds
+    lo2 += tw1
+    return hi2, lo2
+
+
+def _chunk(offset):
+    return 64 if offset == 0 else (512 if offset < 8192 else 4096)
+
+
+def scan_one_sampled(ld: LoopData, w_inf, e0, s_lo: float, s_hi: float,
+                     max_steps: int = MAX_STEPS):
+    """Fast walk of one setpoint in the sampled loop, to exact extremes.
+
+    Same stopping rule as :func:`scan` with ``extremes=True``. Returns
+    ``(w_hi, hi_step, w_lo, lo_step, tail, steps, capped)``: the offsets
+    (V^2, as float pairs) at the steps of the largest and smallest U.
+    """
+    u_min, u_max = ld.u_min, ld.u_max
+    d_min, d_max = ld.d_min, ld.d_max
+    steady_ok = s_lo > u_min and s_hi < u_max
+    hi2, hi_k, lo2, lo_k = -np.inf, -1, np.inf, -1
+    e = np.asarray(e0, dtype=float)
+    w_a, w_b = w_inf
+    offset = 0
+    tail = 0.0
+    g_tail = ld.g_tail
+    while offset < max_steps:
+        c = _chunk(offset)
+        _, _, _, r_end, jump, k_split = ld.powers(c)
+        kw = e @ k_split
+        w1 = w_a - kw[:c + 1]
+        w2 = w_b - kw[c + 1:]
+        h2, l2 = _u2(d_min, d_max, w1, w2)
+        j = int(h2.argmax())
+        if h2[j] > hi2:
+            hi2, hi_k, w_hi = float(h2[j]), offset + j, (float(w1[j]), float(w2[j]))
+        j = int(l2.argmin())
+        if l2[j] < lo2:
+            lo2, lo_k, w_lo = float(l2[j]), offset + j, (float(w1[j]), float(w2[j]))
+        offset += c
+        re = e @ r_end
+        tail = g_tail * math.hypot(re[0], re[1])
+        e = e @ jump
+        hi, lo = math.sqrt(hi2), math.sqrt(lo2)
+        safe = steady_ok and max(hi, s_hi + tail) <= u_max and min(lo, s_lo - tail) >= u_min
+        if ((safe or not steady_ok or hi > u_max or lo < u_min)
+                and (hi >= s_hi + tail or tail <= TAIL_TOL)
+                and (lo <= s_lo - tail or tail <= TAIL_TOL)):
+            return w_hi, hi_k, w_lo, lo_k, tail, offset, False
+    return w_hi, hi_k, w_lo, lo_k, tail, offset, True
+
+
+def decide_sampled(ld: LoopData, w_inf, e0, s_lo, s_hi, max_steps: int = MAX_STEPS):
+    """Decisions (bool array) of the sampled certificate for N setpoints.
+
+    Walks each setpoint only until its decision is settled: a step beyond a
+    limit (reject), or a tail bound inside the steady-state margin (admit).
+    Same decision as :func:`scan_one_sampled` / ``certify``.
+    """
+    n = w_inf.shape[0]
+    u_min, u_max = ld.u_min, ld.u_max
+    steady_ok = (s_lo > u_min) & (s_hi < u_max)
+    room = np.minimum(u_max - s_hi, s_lo - u_min)     # steady margin, V
+    tail = ld.g_tail * np.hypot(*(e0 @ ld.r.T).T)
+    out = steady_ok & (tail <= room)
+    active = np.flatnonzero(steady_ok & ~out)
+    e = e0[active]
+    u_min2, u_max2 = u_min * u_min, u_max * u_max
+    offset = 0
+    while active.size and offset < max_steps:
+        c = 16 if offset == 0 else (64 if offset == 16 else _chunk(offset))
+        while c > 64 and c * active.size > _CHUNK_ELEMS:
+            c //= 8
+        _, k_rows, _, r_end, jump, _ = ld.powers(c)
+        m = active.size
+        w = w_inf[active][:, None, :] - (e @ k_rows).reshape(m, c + 1, 2)
+        h2, l2 = _u2(ld.d_min, ld.d_max, w[..., 0], w[..., 1])
+        bad = (h2.max(axis=1) > u_max2) | (l2.min(axis=1) < u_min2)
+        offset += c
+        re = e @ r_end
+        tail = ld.g_tail * np.hypot(re[:, 0], re[:, 1])
+        good = ~bad & (tail <= room[active])
+        out[active[good]] = True
+        keep = ~(bad | good)
+        active = active[keep]
+        e = (e @ jump)[keep]
+    return out

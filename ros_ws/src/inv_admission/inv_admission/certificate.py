@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, fields
+from dataclasses import MISSING, dataclass, fields
 
 import numpy as np
 
@@ -212,15 +212,37 @@ def _vector(name, v, unit='W, var'):
 
 def _gain(gain):
     try:
-        return as_gain(gain)
+        k = np.asarray(gain, dtype=float)
+        if k.shape == (2, 2):
+            v = tuple(k.ravel().tolist())
+            if all(map(math.isfinite, v)):
+                return k, v
+        k = as_gain(gain)
+        return k, tuple(k.ravel().tolist())
     except (TypeError, ValueError) as exc:
         raise CertificateError(str(exc)) from None
 
 
-def _loop(params, k, mode, ts):
+_CERT_DEFAULTS = {f.name: f.default for f in fields(Certificate) if f.default is not MISSING}
+_CERT_FIELDS = frozenset(f.name for f in fields(Certificate))
+
+
+def _make_certificate(**kw) -> Certificate:
+    """Build a Certificate without the per-field ``object.__setattr__`` of the
+    frozen ``__init__`` (the hot path of a 100 us budget); same object."""
+    if kw.keys() - _CERT_FIELDS:
+        raise TypeError(f'unknown Certificate fields {sorted(kw.keys() - _CERT_FIELDS)}')
+    cert = object.__new__(Certificate)
+    d = cert.__dict__
+    d.update(_CERT_DEFAULTS)
+    d.update(kw)
+    return cert
+
+
+def _loop(params, k, mode, ts, key):
     """Cached loop data; raises CertificateError if the loop is unstable."""
     kind = 'continuous' if mode in ('continuous', 'paper') else 'sampled'
-    ld = _scan.loop_data(params, k, kind, ts)
+    ld = _scan.loop_data(params, key, kind, ts)
     if not ld.stable:
         if kind == 'sampled':
             raise CertificateError(
@@ -252,11 +274,23 @@ def steady_state_voltage(params: PlantParams, x_refs):
     return u_lo, u_hi
 
 
+def _steady_one(params, w1, w2):
+    """Closed-form extremes for one offset, in floats: (u_lo, vg_lo, u_hi, vg_hi)."""
+    d_min, d_max = params.d_min, params.d_max
+    nw = math.hypot(w1, w2)
+    if nw * nw <= d_min * d_max:
+        u_hi, vg_hi = math.hypot(w1 + d_max, w2) / params.vg_max, params.vg_max
+    else:
+        u_hi, vg_hi = math.hypot(w1 + d_min, w2) / params.vg_min, params.vg_min
+    ds = min(max(nw, d_min), d_max)
+    return math.hypot(w1 + ds, w2) / math.sqrt(ds), math.sqrt(ds), u_hi, vg_hi
+
+
 # --------------------------------------------------------------------------- wording
 
 def _ms(t):
     ms = t * 1e3
-    return f'{ms:.1f} ms' if ms >= 1.0 else f'{ms:.3g} ms'
+    return f'{ms:.1f} ms' if ms >= 1.0 or ms == 0.0 else f'{ms:.3g} ms'
 
 
 def _where(step, t, kind):
@@ -310,17 +344,18 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     ts = _check_ts(ts)
     x_ref = _vector('x_ref', x_ref)
     x0 = _vector('x0', x0)
-    k = _gain(gain)
+    k, kkey = _gain(gain)
     if solver is not None and mode != 'paper':
         raise CertificateError(f'solver= only applies to mode "paper", not {mode!r}')
-    ld = _loop(params, k, mode, ts)
-    w_inf = feedforward_offset(params, x_ref)
-    s_lo, s_dlo, s_hi, s_atmax = _worst_case(params.d_min, params.d_max, w_inf)
-    s_lo, s_hi = float(s_lo), float(s_hi)
-    s_vg_lo = math.sqrt(float(s_dlo))
-    s_vg_hi = params.vg_max if bool(s_atmax) else params.vg_min
-    common = dict(mode=mode, gain=tuple(map(tuple, k.tolist())), ts=ts,
-                  x0=(float(x0[0]), float(x0[1])), x_ref=(float(x_ref[0]), float(x_ref[1])),
+    ld = _loop(params, k, mode, ts, kkey)
+    # w_inf = feedforward_offset(params, x_ref), which is linear: x_ref @ ff
+    f00, f01, f10, f11 = ld.ff_floats
+    p_ref, q_ref = float(x_ref[0]), float(x_ref[1])
+    w_inf = (p_ref * f00 + q_ref * f10, p_ref * f01 + q_ref * f11)
+    s_lo, s_vg_lo, s_hi, s_vg_hi = _steady_one(params, w_inf[0], w_inf[1])
+    kl = k.tolist()
+    common = dict(mode=mode, gain=(tuple(kl[0]), tuple(kl[1])), ts=ts,
+                  x0=(float(x0[0]), float(x0[1])), x_ref=(p_ref, q_ref),
                   params=params, steady_u_min=s_lo, steady_u_max=s_hi)
     steady_ok = s_lo > params.u_min and s_hi < params.u_max
 
@@ -364,28 +399,38 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
                 why = ' and its steady state already violates a limit' if witness else ''
                 reason = (f"rejected by the paper's S-lemma test: {st}; both must be "
                           f"'optimal'{why}")
-        return Certificate(admitted=bool(admitted), u_min_worst=s_lo, u_max_worst=s_hi,
+        return _make_certificate(admitted=bool(admitted), u_min_worst=s_lo, u_max_worst=s_hi,
                            margin_lower=m_lo, margin_upper=m_hi, binding=binding,
                            witness=witness if not admitted else None, reason=reason,
                            horizon_steps=0, tail_bound=0.0,
                            compute_time_s=time.perf_counter() - t_start, **common, **extra)
 
     # sampled / continuous: walk the trajectory
-    res = _scan.scan(ld, w_inf[None, :], (x0 - x_ref)[None, :], np.array([s_lo]),
-                     np.array([s_hi]), extremes=True)
+    e0 = x0 - x_ref
     h = ld.h
-    hi, lo, tail = float(res.hi[0]), float(res.lo[0]), float(res.tail[0])
-    capped = bool(res.capped[0])
+    if ld.kind == 'sampled':
+        w_hi, hi_k, w_lo, lo_k, tail, steps, capped = _scan.scan_one_sampled(
+            ld, w_inf, e0, s_lo, s_hi)
+        _, _, hi, hi_vg = _steady_one(params, w_hi[0], w_hi[1])
+        lo, lo_vg, _, _ = _steady_one(params, w_lo[0], w_lo[1])
+        pt = (hi, hi_k, hi_vg, lo, lo_k, lo_vg)
+    else:
+        res = _scan.scan(ld, np.array([w_inf]), e0[None, :], np.array([s_lo]),
+                         np.array([s_hi]), extremes=True)
+        hi, lo, tail = float(res.hi[0]), float(res.lo[0]), float(res.tail[0])
+        hi_k, lo_k = int(res.hi_step[0]), int(res.lo_step[0])
+        hi_vg, lo_vg = float(res.hi_vg[0]), float(res.lo_vg[0])
+        steps, capped = int(res.steps[0]), bool(res.capped[0])
+        pt = (float(res.phi[0]), int(res.phi_step[0]), float(res.phi_vg[0]),
+              float(res.plo[0]), int(res.plo_step[0]), float(res.plo_vg[0]))
     u_max_worst = max(hi, s_hi)
     u_min_worst = min(lo, s_lo)
     if hi >= s_hi - _BIND_TOL:
-        st_hi = int(res.hi_step[0])
-        b_hi = Binding(st_hi, st_hi * h, float(res.hi_vg[0]), 'upper')
+        b_hi = Binding(hi_k, hi_k * h, hi_vg, 'upper')
     else:
         b_hi = Binding(None, None, s_vg_hi, 'upper')
     if lo <= s_lo + _BIND_TOL:
-        st_lo = int(res.lo_step[0])
-        b_lo = Binding(st_lo, st_lo * h, float(res.lo_vg[0]), 'lower')
+        b_lo = Binding(lo_k, lo_k * h, lo_vg, 'lower')
     else:
         b_lo = Binding(None, None, s_vg_lo, 'lower')
     m_lo, m_hi = u_min_worst - params.u_min, params.u_max - u_max_worst
@@ -403,17 +448,16 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
                   f'the whole trajectory (limits [{params.u_min:.2f}, {params.u_max:.2f}] V); '
                   f'closest: {m:.3f} V from the {side} limit {where} with V_G = {binding.vg:.2f} V')
         if capped:
-            reason += (f'; extremes known to within {tail:.2g} V only (the {res.steps[0]}-step '
+            reason += (f'; extremes known to within {tail:.2g} V only (the {steps}-step '
                        f'cap was reached, the decision is proved)')
     else:
-        v_hi = float(res.phi[0]) - params.u_max
-        v_lo = params.u_min - float(res.plo[0])
+        p_hi, p_hi_k, p_hi_vg, p_lo, p_lo_k, p_lo_vg = pt
+        v_hi = p_hi - params.u_max
+        v_lo = params.u_min - p_lo
         if v_hi >= v_lo:
-            st = int(res.phi_step[0])
-            witness = Witness(st, st * h, float(res.phi_vg[0]), float(res.phi[0]), 'upper')
+            witness = Witness(p_hi_k, p_hi_k * h, p_hi_vg, p_hi, 'upper')
         else:
-            st = int(res.plo_step[0])
-            witness = Witness(st, st * h, float(res.plo_vg[0]), float(res.plo[0]), 'lower')
+            witness = Witness(p_lo_k, p_lo_k * h, p_lo_vg, p_lo, 'lower')
         held = 'held at' if kind == 'sampled' else 'at'
         if max(v_hi, v_lo) > 0.0:
             reason = (f'rejected: {_where(witness.step, witness.time, kind)} with V_G {held} '
@@ -427,16 +471,16 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
                       f'{lim} limit ({params.u_max if lim == "upper" else params.u_min:.2f} V)')
         elif capped:
             reason = (f'rejected (conservatively): the error decays too slowly to be certified '
-                      f'within {res.steps[0]} steps; the tail bound is still {tail:.3g} V, '
+                      f'within {steps} steps; the tail bound is still {tail:.3g} V, '
                       f'more than the margin left')
         else:
             reason = (f'rejected (conservatively): no grid point violates a limit, but the '
                       f'inter-sample bound cannot exclude U reaching '
                       f'[{lo:.4f}, {hi:.4f}] V between grid points (limits '
                       f'[{params.u_min:.2f}, {params.u_max:.2f}] V)')
-    return Certificate(admitted=bool(admitted), u_min_worst=u_min_worst, u_max_worst=u_max_worst,
+    return _make_certificate(admitted=bool(admitted), u_min_worst=u_min_worst, u_max_worst=u_max_worst,
                        margin_lower=m_lo, margin_upper=m_hi, binding=binding, witness=witness,
-                       reason=reason, horizon_steps=int(res.steps[0]), tail_bound=tail,
+                       reason=reason, horizon_steps=int(steps), tail_bound=tail,
                        horizon_capped=capped, grid_step=h,
                        compute_time_s=time.perf_counter() - t_start, **common)
 
@@ -467,7 +511,7 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
     _check_params(params)
     _check_mode(mode)
     ts = _check_ts(ts)
-    k = _gain(gain)
+    k, kkey = _gain(gain)
     try:
         xr = np.asarray(x_refs, dtype=float)
         xs = np.asarray(x0, dtype=float)
@@ -481,7 +525,7 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
         raise CertificateError('x_refs and x0 must be finite')
     if solver is not None and mode != 'paper':
         raise CertificateError(f'solver= only applies to mode "paper", not {mode!r}')
-    ld = _loop(params, k, mode, ts)
+    ld = _loop(params, k, mode, ts, kkey)
     w_inf = feedforward_offset(params, xr)
     s_lo, _, s_hi, _ = _worst_case(params.d_min, params.d_max, w_inf)
     steady_ok = (s_lo > params.u_min) & (s_hi < params.u_max)
@@ -494,6 +538,8 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
         except ValueError as exc:
             raise CertificateError(str(exc)) from None
     e0 = np.broadcast_to(xs, xr.shape) - xr
+    if mode == 'sampled':
+        return _scan.decide_sampled(ld, w_inf, e0, s_lo, s_hi)
     res = _scan.scan(ld, w_inf, e0, s_lo, s_hi, extremes=False)
     return (steady_ok & (np.maximum(res.hi, s_hi + res.tail) <= params.u_max)
             & (np.minimum(res.lo, s_lo - res.tail) >= params.u_min))
