@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import differential_evolution
 
-from inv_core import PlantParams, as_gain, closed_loop_matrix
+from inv_core import PlantParams, as_gain, closed_loop_matrix, discretise
 
 __all__ = [
     'LoopPerformance',
@@ -129,6 +129,19 @@ def sampled_damping_ratio(params: PlantParams, gain, *, ts: float = 1e-3) -> flo
     return float(np.min(zeta))
 
 
+_DISC_CACHE: dict = {}
+
+
+def _disc(params: PlantParams, ts: float):
+    key = (params, float(ts))
+    d = _DISC_CACHE.get(key)
+    if d is None:
+        if len(_DISC_CACHE) > 16:
+            _DISC_CACHE.clear()
+        d = _DISC_CACHE[key] = discretise(params, ts)
+    return d
+
+
 def _power_norms(m: np.ndarray, n: int) -> np.ndarray:
     """Spectral norms of ``M^k`` for k = 0..n, vectorised by doubling."""
     powers = np.eye(2)[None]
@@ -152,16 +165,18 @@ def settling_time(params: PlantParams, gain, *, ts: float = 1e-3, tol: float = 0
     Computed from the spectral norms of the powers ``M^k``, k = 0..max_time_s/ts
     (exact for the discrete loop, non-normal transients included).
     """
-    m = closed_loop_matrix(params, gain, ts)
+    m = closed_loop_matrix(params, gain, disc=_disc(params, ts))
     if float(np.max(np.abs(np.linalg.eigvals(m)))) >= 1.0:
         return math.inf
-    n = int(math.ceil(max_time_s / ts))
-    norms = _power_norms(m, n)
+    return _settled(_power_norms(m, int(math.ceil(max_time_s / ts))), tol, ts)
+
+
+def _settled(norms: np.ndarray, tol: float, ts: float) -> float:
     above = np.flatnonzero(norms > tol)
     if len(above) == 0:
         return 0.0
     last = int(above[-1])
-    if last >= n:
+    if last >= len(norms) - 1:
         return math.inf
     return (last + 1) * ts
 
@@ -169,12 +184,17 @@ def settling_time(params: PlantParams, gain, *, ts: float = 1e-3, tol: float = 0
 def loop_performance(params: PlantParams, gain, *, ts: float = 1e-3, tol: float = 0.02,
                      max_time_s: float = 2.0) -> LoopPerformance:
     """Stability, damping ratio and settling time of the sampled loop for ``gain``."""
-    m = closed_loop_matrix(params, gain, ts)
-    rho = float(np.max(np.abs(np.linalg.eigvals(m))))
+    m = closed_loop_matrix(params, gain, disc=_disc(params, ts))
+    z = np.linalg.eigvals(m)
+    rho = float(np.max(np.abs(z)))
     stable = rho < 1.0
-    zeta = sampled_damping_ratio(params, gain, ts=ts)
-    ts_settle = (settling_time(params, gain, ts=ts, tol=tol, max_time_s=max_time_s)
-                 if stable else math.inf)
+    s = np.log(z.astype(complex)) / ts
+    mag = np.abs(s)
+    zeta = float(np.min(np.where(mag > 0, -s.real / np.where(mag > 0, mag, 1.0), 1.0)))
+    ts_settle = math.inf
+    if stable:
+        norms = _power_norms(m, int(math.ceil(max_time_s / ts)))
+        ts_settle = _settled(norms, tol, ts)
     return LoopPerformance(stable=stable, spectral_radius=rho, damping_ratio=zeta,
                            settling_time_s=ts_settle)
 

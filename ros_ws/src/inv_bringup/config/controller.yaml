@@ -1,5 +1,6 @@
 # Default controller gain K (u = -K (x - x_ref) + feedforward), row-major 2x2.
-# Placeholder: the sign-corrected gain reported by the paper. Issue 6 replaces it
-# by a chosen point of the S(K) / settling-time Pareto front (see docs/REPRODUCTION.md).
-gain: [[0.08, 0.06], [-0.02, 0.16]]
+# A point of the S(K) / settling-time Pareto front (issue 6): the largest S(K) with a
+# 2 % settling time <= 40 ms of the sampled loop (zeta 0.30, S = 0.1304 vs 0.1858 for K = 0,
+# which settles in 131 ms with zeta 0.095). Reason and commands: docs/REPRODUCTION.md.
+gain: [[0.0288, 0.0937], [0.0978, 0.3207]]
 ts: 0.001
