@@ -1,0 +1,397 @@
+"""Recorder node: every message of the given topics, raw, into one rosbag2-style ``.mcap``.
+
+The node only wires subscriptions to :class:`inv_bringup.mcap_bag.BagWriter`: raw
+subscriptions (CDR bytes, no deserialisation), ``log_time`` = node clock at the
+callback, ``publish_time`` = the DDS source timestamp. It runs on whatever executor its
+owner adds it to (the demo's single-threaded one); the owner calls :meth:`Recorder.close`
+(or ``destroy_node``). As a process (``recorder_node`` / ``python -m
+inv_bringup.recorder_node``) it finishes the file on SIGINT/SIGTERM after taking every
+message already delivered to its subscriptions.
+
+Parameters (read-only, set at start)
+------------------------------------
+output : str
+    Bag path; ``''`` = ``bags/run_<UTC time>.mcap`` under the working directory.
+topics : string array
+    ``'/topic:pkg/msg/Type'``, or ``'/topic'`` to take the type from the ROS graph once
+    a publisher appears.
+qos_depth : int
+    Subscription history depth (KEEP_LAST), >= 1 (default 1000: depth 10 drops bursts).
+reliability : str
+    ``reliable`` or ``best_effort`` (subscription).
+chunk_size : int
+    Uncompressed bytes per MCAP chunk, 4 KiB .. 64 MiB.
+compression : str
+    ``zstd``, ``lz4`` or ``none``.
+flush_period : float
+    s between forced chunk flushes (bounds what a SIGKILL loses), 0 = never.
+discovery_period : float
+    s between graph look-ups for topics given without a type, > 0.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import importlib
+import json
+import signal
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType)
+
+from inv_bringup.mcap_bag import BagWriter, QosProfile
+
+__all__ = ['DEFAULT_TOPICS', 'Recorder', 'RecorderConfig', 'default_output', 'main',
+           'parse_topic', 'validate_config']
+
+#: The suite's topics.
+DEFAULT_TOPICS = (
+    '/inverter/measurement:inv_interfaces/msg/Measurement',
+    '/inverter/command:inv_interfaces/msg/Command',
+    '/inverter/truth:inv_interfaces/msg/VoltageTruth',
+    '/inverter/setpoint:inv_interfaces/msg/Setpoint',
+    '/inverter/setpoint_ack:inv_interfaces/msg/SetpointAck',
+    '/admission/decisions:inv_interfaces/msg/Decision',
+)
+
+_COMPRESSIONS = ('zstd', 'lz4', 'none')
+_RELIABILITIES = ('reliable', 'best_effort')
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """The recorder's parameters, checked by :func:`validate_config`."""
+
+    output: str
+    topics: tuple[tuple[str, str | None], ...]   # (topic, type or None: from the graph)
+    qos_depth: int = 1000
+    reliability: str = 'reliable'
+    chunk_size: int = 128 * 1024
+    compression: str = 'zstd'
+    flush_period: float = 1.0
+    discovery_period: float = 0.5
+
+
+def parse_topic(spec: str | tuple[str, str | None]) -> tuple[str, str | None]:
+    """``'/t:pkg/msg/T'`` or ``('/t', 'pkg/msg/T')`` or ``'/t'`` -> (topic, type or None)."""
+    if isinstance(spec, tuple):
+        topic, type_name = spec
+    else:
+        topic, _, type_name = str(spec).partition(':')
+    topic = topic.strip()
+    type_name = (type_name or '').strip() or None
+    if type_name is not None and type_name.count('/') == 1:  # pkg/Type -> pkg/msg/Type
+        pkg, name = type_name.split('/')
+        type_name = f'{pkg}/msg/{name}'
+    return topic, type_name
+
+
+def validate_config(cfg: RecorderConfig) -> list[str]:
+    """Reasons the configuration is refused (empty if valid)."""
+    problems = []
+    if not cfg.topics:
+        problems.append('topics is empty: give at least one "/topic[:pkg/msg/Type]"')
+    seen = set()
+    for topic, type_name in cfg.topics:
+        if not topic.startswith('/') or len(topic) < 2:
+            problems.append(f'topic {topic!r} must be an absolute name such as /inverter/command')
+        if topic in seen:
+            problems.append(f'topic {topic} is listed twice')
+        seen.add(topic)
+        if type_name is not None and type_name.count('/') != 2:
+            problems.append(f'type {type_name!r} of {topic} must be pkg/msg/Type')
+    if cfg.qos_depth < 1:
+        problems.append(f'qos_depth must be >= 1, got {cfg.qos_depth}')
+    if cfg.reliability not in _RELIABILITIES:
+        problems.append(f'reliability must be one of {_RELIABILITIES}, got {cfg.reliability!r}')
+    if not 4096 <= cfg.chunk_size <= 64 * 2**20:
+        problems.append(f'chunk_size must be in [4096, 67108864] bytes, got {cfg.chunk_size}')
+    if cfg.compression not in _COMPRESSIONS:
+        problems.append(f'compression must be one of {_COMPRESSIONS}, got {cfg.compression!r}')
+    if not cfg.flush_period >= 0.0:
+        problems.append(f'flush_period must be >= 0 s, got {cfg.flush_period}')
+    if not cfg.discovery_period > 0.0:
+        problems.append(f'discovery_period must be > 0 s, got {cfg.discovery_period}')
+    return problems
+
+
+def default_output(directory: str | Path = 'bags') -> Path:
+    """``bags/run_<UTC time>.mcap`` (a free name) under the working directory."""
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime('%Y%m%dT%H%M%SZ')
+    base = Path(directory) / f'run_{stamp}.mcap'
+    path, i = base, 1
+    while path.exists():
+        path = base.with_name(f'run_{stamp}_{i}.mcap')
+        i += 1
+    return path
+
+
+def _message_class(type_name: str):
+    package, namespace, name = type_name.split('/')
+    module = importlib.import_module(f'{package}.{namespace}')
+    return getattr(module, name)
+
+
+def _duration(d) -> tuple[int, int]:
+    ns = int(d.nanoseconds)
+    return ns // 1_000_000_000, ns % 1_000_000_000
+
+
+def _policy_name(value) -> str:
+    name = getattr(value, 'name', None)
+    return name.lower() if name else 'unknown'
+
+
+def qos_from_rclpy(q) -> QosProfile:
+    """rclpy ``QoSProfile`` (e.g. of a publisher from the graph) -> :class:`QosProfile`."""
+    return QosProfile(
+        history=_policy_name(q.history), depth=int(q.depth),
+        reliability=_policy_name(q.reliability), durability=_policy_name(q.durability),
+        deadline=_duration(q.deadline), lifespan=_duration(q.lifespan),
+        liveliness=_policy_name(q.liveliness),
+        liveliness_lease_duration=_duration(q.liveliness_lease_duration),
+        avoid_ros_namespace_conventions=bool(q.avoid_ros_namespace_conventions))
+
+
+class Recorder(Node):
+    """Record topics, raw, to one ``.mcap`` (see the module docstring).
+
+    Parameters
+    ----------
+    context : rclpy.Context, optional
+        Context of the node (in-process use).
+    topics, output, qos_depth, ... :
+        Defaults of the ROS parameters of the same names (``--ros-args -p`` wins).
+    """
+
+    def __init__(self, *, context=None, topics: Iterable[str | tuple] | None = None,
+                 output: str | Path = '', qos_depth: int = 1000,
+                 reliability: str = 'reliable', chunk_size: int = 128 * 1024,
+                 compression: str = 'zstd', flush_period: float = 1.0,
+                 discovery_period: float = 0.5, node_name: str = 'recorder') -> None:
+        super().__init__(node_name, context=context)
+        topic_specs = [s if isinstance(s, str) else f'{s[0]}:{s[1] or ""}'.rstrip(':')
+                       for s in (DEFAULT_TOPICS if topics is None else topics)]
+
+        def ro(description, **ranges):
+            return ParameterDescriptor(description=description, read_only=True, **ranges)
+
+        p = self.declare_parameter
+        output_p = p('output', str(output), ro(
+            'bag path; empty = bags/run_<UTC time>.mcap under the working directory'))
+        topics_p = p('topics', topic_specs, ro(
+            '"/topic:pkg/msg/Type" or "/topic" (type from the graph)',
+            type=ParameterType.PARAMETER_STRING_ARRAY))
+        depth_p = p('qos_depth', int(qos_depth), ro(
+            'subscription history depth (KEEP_LAST), messages',
+            integer_range=[IntegerRange(from_value=1, to_value=1_000_000)]))
+        rel_p = p('reliability', reliability, ro('reliable | best_effort'))
+        chunk_p = p('chunk_size', int(chunk_size), ro(
+            'uncompressed bytes per MCAP chunk',
+            integer_range=[IntegerRange(from_value=4096, to_value=64 * 2**20)]))
+        comp_p = p('compression', compression, ro('zstd | lz4 | none'))
+        flush_p = p('flush_period', float(flush_period), ro(
+            'forced chunk flush period, s (0 = never); bounds the loss on SIGKILL',
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0)]))
+        disc_p = p('discovery_period', float(discovery_period), ro(
+            'graph look-up period for topics given without a type, s',
+            floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0)]))
+
+        cfg = RecorderConfig(
+            output=output_p.value,
+            topics=tuple(parse_topic(s) for s in topics_p.value),
+            qos_depth=depth_p.value, reliability=rel_p.value, chunk_size=chunk_p.value,
+            compression=comp_p.value, flush_period=flush_p.value,
+            discovery_period=disc_p.value)
+        problems = validate_config(cfg)
+        if problems:
+            raise ValueError('recorder parameters refused: ' + '; '.join(problems))
+        self.config = cfg
+        self.path = Path(cfg.output) if cfg.output else default_output()
+        self._qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=cfg.qos_depth,
+            reliability=(ReliabilityPolicy.RELIABLE if cfg.reliability == 'reliable'
+                         else ReliabilityPolicy.BEST_EFFORT),
+            durability=DurabilityPolicy.VOLATILE)
+        self._bag = BagWriter(self.path, chunk_size=cfg.chunk_size,
+                              compression=cfg.compression)
+        self._types: dict[str, str] = {}         # topic -> type (subscribed)
+        self._pending: list[str] = []            # topics waiting for a type from the graph
+        self._subscriptions_by_topic = {}
+        self._closed = False
+        self._discovery_timer = None
+        self._flush_timer = (self.create_timer(cfg.flush_period, self._bag.flush)
+                             if cfg.flush_period > 0 else None)
+        for topic, type_name in cfg.topics:
+            self.record(topic, type_name)
+        self.get_logger().info(
+            f'recording {len(cfg.topics)} topics to {self.path} (depth {cfg.qos_depth}, '
+            f'{cfg.compression} chunks of {cfg.chunk_size} B)')
+
+    # -- topics ------------------------------------------------------------------------
+    def record(self, topic: str, type_name: str | None = None) -> None:
+        """Record one more topic; without a type it is taken from the graph when seen."""
+        topic, type_name = parse_topic((topic, type_name))
+        if topic in self._types or topic in self._pending:
+            return
+        if type_name is None:
+            self._pending.append(topic)
+            if self._discovery_timer is None:
+                self._discovery_timer = self.create_timer(self.config.discovery_period,
+                                                          self._discover)
+            return
+        msg_class = _message_class(type_name)
+        self._types[topic] = type_name
+        self._subscriptions_by_topic[topic] = self.create_subscription(
+            msg_class, topic, self._make_callback(topic, type_name), self._qos, raw=True)
+
+    def _discover(self) -> None:
+        if not self._pending or self._closed:
+            if self._discovery_timer is not None:
+                self._discovery_timer.cancel()
+            return
+        known = dict(self.get_topic_names_and_types())
+        for topic in list(self._pending):
+            types = known.get(topic)
+            if types:
+                if len(types) > 1:
+                    self.get_logger().warn(f'{topic} has several types {types}: '
+                                           f'recording {types[0]}')
+                self._pending.remove(topic)
+                self.record(topic, types[0])
+
+    def _offered_qos(self, topic: str) -> list[QosProfile]:
+        try:
+            return [qos_from_rclpy(info.qos_profile)
+                    for info in self.get_publishers_info_by_topic(topic)]
+        except Exception:  # noqa: BLE001 graph unavailable (context shut down)
+            return []
+
+    def _make_callback(self, topic: str, type_name: str):
+        bag = self._bag
+        write = bag.write
+        now = self.get_clock().now
+        channel = [None]
+
+        def on_message(data, info) -> None:
+            log_time = now().nanoseconds
+            cid = channel[0]
+            if cid is None:   # first message: the channel carries the publishers' QoS
+                try:
+                    cid = channel[0] = bag.add_topic(
+                        topic, type_name, offered_qos_profiles=self._offered_qos(topic))
+                except ValueError:  # bag already closed
+                    return
+            write(cid, data, log_time, info['source_timestamp'])
+
+        return on_message
+
+    # -- state -------------------------------------------------------------------------
+    def counts(self) -> dict[str, int]:
+        """{topic: messages recorded} for every subscribed topic."""
+        got = self._bag.counts()
+        return {t: got.get(t, 0) for t in self._types} | \
+            {t: 0 for t in self._pending}
+
+    @property
+    def message_count(self) -> int:
+        return self._bag.message_count
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> dict[str, int]:
+        """Finish the bag (summary, footer); idempotent. Returns :meth:`counts`.
+
+        Messages arriving afterwards are dropped (the owner should stop spinning first).
+        """
+        if not self._closed:
+            self._closed = True
+            for timer in (self._flush_timer, self._discovery_timer):
+                if timer is not None:
+                    timer.cancel()
+            for topic, type_name in self._types.items():
+                if self._bag.channel_id(topic) is None:   # nothing received: list it anyway
+                    self._bag.add_topic(topic, type_name,
+                                        offered_qos_profiles=self._offered_qos(topic))
+            self._bag.close()
+            counts = self.counts()
+            self.get_logger().info(
+                f'closed {self.path}: {sum(counts.values())} messages '
+                + ', '.join(f'{t}: {n}' for t, n in counts.items()))
+        return self.counts()
+
+    def destroy_node(self) -> None:
+        self.close()
+        super().destroy_node()
+
+
+def _drain(executor, recorder: Recorder, *, quiet_s: float = 0.1, max_s: float = 2.0) -> None:
+    """Spin until no message arrived for ``quiet_s`` (at most ``max_s``): takes what DDS
+    had already delivered when the signal came."""
+    import time
+    deadline = time.monotonic() + max_s
+    last, quiet_since = recorder.message_count, time.monotonic()
+    while time.monotonic() < deadline and recorder.context.ok():
+        executor.spin_once(timeout_sec=0.02)
+        n = recorder.message_count
+        if n != last:
+            last, quiet_since = n, time.monotonic()
+        elif time.monotonic() - quiet_since >= quiet_s:
+            return
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Console script ``recorder_node``: record until SIGINT/SIGTERM, then finish the file.
+
+    Prints ``RECORDED {"path": ..., "counts": {...}, "signal": ...}`` on stdout at exit.
+    """
+    from rclpy.signals import SignalHandlerOptions
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = {'signal': None}
+
+    def on_signal(signum, _frame):   # only flags: the loop below drains and finishes
+        stop['signal'] = signal.Signals(signum).name
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    recorder = None
+    executor = None
+    status = 0
+    try:
+        recorder = Recorder()
+        executor = SingleThreadedExecutor(context=recorder.context)
+        executor.add_node(recorder)
+        while stop['signal'] is None and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+        if stop['signal'] is not None:
+            _drain(executor, recorder)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as exc:
+        print(f'recorder_node: {exc}', file=sys.stderr)
+        status = 2
+    finally:
+        if recorder is not None:
+            counts = recorder.close()
+            print('RECORDED ' + json.dumps({'path': str(recorder.path), 'counts': counts,
+                                            'signal': stop['signal']}), flush=True)
+            if executor is not None:
+                executor.shutdown(timeout_sec=1.0)
+            recorder.destroy_node()
+        rclpy.try_shutdown()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    return status
+
+
+if __name__ == '__main__':
+    sys.exit(main())
