@@ -7,9 +7,11 @@ the controller and the certificate alike.
 
 from .control import (as_gain, closed_loop_matrix, control_input, damping_ratio,
                       feedforward_offset, is_stabilising, spectral_radius)
+from .fast import ControlLaw, SampledPlant
 from .model import (Discretisation, discretise, grid_voltage_vector, inverter_voltage,
                     physical_voltage, plant_step, state_matrices)
-from .params import PARAM_UNITS, PlantParams
+from .params import PARAM_UNITS, PLANT_PARAM_SPECS, PlantParams, plant_params_from
+from .rosparam import ParamSpec
 
 __all__ = [
     'PlantParams', 'PARAM_UNITS',
@@ -17,4 +19,5 @@ __all__ = [
     'grid_voltage_vector', 'physical_voltage', 'inverter_voltage',
     'as_gain', 'feedforward_offset', 'control_input', 'closed_loop_matrix',
     'spectral_radius', 'is_stabilising', 'damping_ratio',
+    'ControlLaw', 'SampledPlant', 'ParamSpec', 'PLANT_PARAM_SPECS', 'plant_params_from',
 ]

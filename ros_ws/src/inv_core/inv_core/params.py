@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
-__all__ = ['PlantParams', 'PARAM_UNITS']
+__all__ = ['PlantParams', 'PARAM_UNITS', 'PLANT_PARAM_SPECS', 'plant_params_from']
 
 #: Unit of each field, for parameter descriptors and messages.
 PARAM_UNITS = {
@@ -87,3 +87,22 @@ class PlantParams:
     def as_dict(self) -> dict:
         """The fields as a plain dict (for YAML, messages, reports)."""
         return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def _plant_specs():
+    from .rosparam import ParamSpec
+    d = PlantParams()
+    text = {
+        'r': 'filter resistance R', 'l': 'filter inductance L',
+        'omega': 'grid angular frequency', 'vg_min': 'lower bound of the grid voltage V_G',
+        'vg_max': 'upper bound of the grid voltage V_G',
+        'u_min': 'lower limit of the inverter voltage U', 'u_max': 'upper limit of the inverter voltage U',
+    }
+    return tuple(ParamSpec(f'plant.{name}', getattr(d, name), text[name], PARAM_UNITS[name],
+                           read_only=True) for name in PARAM_UNITS)
+
+
+def plant_params_from(values: dict) -> PlantParams:
+    """PlantParams from a ``{'plant.r': ..., ...}`` parameter dict (ValueError if invalid)."""
+    return PlantParams(**{name: values[f'plant.{name}'] for name in PARAM_UNITS})
+PLANT_PARAM_SPECS = _plant_specs()

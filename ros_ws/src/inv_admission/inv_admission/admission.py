@@ -1,0 +1,227 @@
+"""Admission core (ROS-free): answer setpoint requests with certificates.
+
+When does a new setpoint take effect? The admission node plans it for
+``start_step = k + lead_steps``, where k is the step of the latest
+measurement, and the controller applies it to the measurement of that step
+(see :mod:`inv_controller.controller`). The certificate starts from the state
+at ``start_step``, predicted exactly: with the measured d cancelled by the
+law, the error to the setpoint in force obeys ``e_{j+1} = (phi - gamma B K) e_j``
+whatever V_G does, so x at ``start_step`` follows from x_k and the setpoints
+scheduled in between, with no uncertainty. The controller re-verifies from
+its measured state at the switch, so a late delivery is caught, not trusted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from inv_core import PlantParams, as_gain, closed_loop_matrix
+
+from .certificate import MODES, Certificate, CertificateError, achievable_mask, certify
+
+__all__ = ['SOUND_MODES', 'AdmissionConfig', 'Outcome', 'Admission']
+
+#: Modes whose admission is a proof for the loop the nodes run; only these apply setpoints.
+SOUND_MODES = ('sampled', 'continuous')
+
+
+@dataclass(frozen=True)
+class AdmissionConfig:
+    """Configuration of the admission core.
+
+    params, gain, ts : the plant, K and the control period (s) the controller runs.
+    lead_steps : steps between the latest measurement and the switch.
+    max_age_s : a measurement older than this (s, node clock) is stale.
+    default_mode : mode of a request that names none.
+    max_abs_power : |P_ref|, |Q_ref| above this (W, var) are refused as out of range.
+    hold_ref : setpoint in force at the start of a simulator run.
+    """
+
+    params: PlantParams
+    gain: tuple
+    ts: float = 1e-3
+    lead_steps: int = 20
+    max_age_s: float = 0.5
+    default_mode: str = 'sampled'
+    max_abs_power: float = 1e6
+    hold_ref: tuple = (0.0, 0.0)
+    suggestion_points: int = 33
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What the node answers and publishes for one request."""
+
+    refused: bool
+    error: str = ''
+    admitted: bool = False
+    applied: bool = False
+    certificate: Certificate | None = None
+    certificate_id: str = ''
+    start_step: int = 0
+    run_id: int = 0
+    suggestion: tuple | None = None
+
+
+@dataclass
+class _Latest:
+    step: int
+    run_id: int
+    x: tuple
+    vg: float
+    received_s: float
+
+
+@dataclass
+class _Schedule:
+    """Setpoints handed to the controller: [(start_step, (p, q), cert_id)], sorted."""
+
+    entries: list = field(default_factory=list)
+
+
+class Admission:
+    """Decide setpoint requests from the latest measurement.
+
+    Parameters
+    ----------
+    cfg : AdmissionConfig
+    id_prefix : str
+        Prefix of the certificate ids (unique per node instance).
+    """
+
+    def __init__(self, cfg: AdmissionConfig, id_prefix: str = 'cert') -> None:
+        if cfg.default_mode not in MODES:
+            raise ValueError(f'default_mode {cfg.default_mode!r} is unknown (one of {MODES})')
+        self.cfg = cfg
+        self.gain = as_gain(cfg.gain)
+        self.m = closed_loop_matrix(cfg.params, self.gain, cfg.ts)
+        self.latest: _Latest | None = None
+        self.schedule = _Schedule()
+        self.id_prefix = id_prefix
+        self.seq = 0
+
+    # -- inputs ---------------------------------------------------------------
+    def on_measurement(self, step: int, run_id: int, p: float, q: float, vg: float,
+                       now_s: float) -> None:
+        if self.latest is not None and run_id != self.latest.run_id:
+            self.schedule.entries.clear()           # new run: the plant restarted
+        self.latest = _Latest(int(step), int(run_id), (float(p), float(q)), float(vg), now_s)
+        # Forget entries superseded before the latest step (keep the one in force).
+        e = self.schedule.entries
+        while len(e) > 1 and e[1][0] <= step:
+            e.pop(0)
+
+    def on_refused(self, certificate_id: str) -> None:
+        """The controller refused this setpoint: it is not in force."""
+        self.schedule.entries = [e for e in self.schedule.entries if e[2] != certificate_id]
+
+    # -- prediction -------------------------------------------------------------
+    def ref_at(self, step: int) -> tuple:
+        """Setpoint in force at ``step`` according to the schedule."""
+        ref = tuple(self.cfg.hold_ref)
+        for s, r, _ in self.schedule.entries:
+            if s <= step:
+                ref = r
+        return ref
+
+    def predict(self, target_step: int) -> np.ndarray:
+        """State at ``target_step`` from the latest measurement (exact, V_G-independent)."""
+        lt = self.latest
+        x = np.array(lt.x, dtype=float)
+        k = lt.step
+        bounds = [s for s, _, _ in self.schedule.entries if k < s < target_step] + [target_step]
+        for nxt in bounds:
+            r = np.array(self.ref_at(k), dtype=float)
+            x = r + np.linalg.matrix_power(self.m, nxt - k) @ (x - r)
+            k = nxt
+        return x
+
+    # -- requests -----------------------------------------------------------------
+    def _refuse(self, why: str) -> Outcome:
+        return Outcome(refused=True, error=why)
+
+    def check_request(self, p_ref, q_ref, mode: str, now_s: float) -> str | None:
+        """None if the request can be certified now, else why not."""
+        for name, v in (('P_ref', p_ref), ('Q_ref', q_ref)):
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
+                return f'{name} must be a finite number, got {v!r}'
+            if abs(v) > self.cfg.max_abs_power:
+                return (f'{name}={v:g} is outside the range this node certifies '
+                        f'(|value| <= {self.cfg.max_abs_power:g})')
+        if mode not in MODES:
+            return f'mode {mode!r} is unknown (one of: {", ".join(MODES)})'
+        lt = self.latest
+        if lt is None:
+            return 'no measurement received yet: is the simulator running?'
+        age = now_s - lt.received_s
+        if age > self.cfg.max_age_s:
+            return (f'the latest measurement (step {lt.step}) is {age:.3f} s old, more than '
+                    f'max_measurement_age={self.cfg.max_age_s:g} s: the simulator seems stalled')
+        pr = self.cfg.params
+        if not (pr.vg_min <= lt.vg <= pr.vg_max):
+            return (f'measured V_G={lt.vg:.3f} V is outside the certified bounds '
+                    f'[{pr.vg_min:g}, {pr.vg_max:g}] V: no certificate can hold')
+        return None
+
+    def request(self, p_ref, q_ref, mode: str = '', dry_run: bool = False,
+                now_s: float = 0.0) -> Outcome:
+        """Certify ``[p_ref, q_ref]`` from the state at the planned switch; never raises."""
+        mode = mode or self.cfg.default_mode
+        why = self.check_request(p_ref, q_ref, mode, now_s)
+        if why:
+            return self._refuse(why)
+        lt = self.latest
+        start = lt.step + self.cfg.lead_steps
+        last = self.schedule.entries[-1][0] if self.schedule.entries else -1
+        start = max(start, last + 1)
+        x0 = self.predict(start)
+        try:
+            cert = certify(self.cfg.params, (p_ref, q_ref), x0, self.gain, ts=self.cfg.ts,
+                           mode=mode)
+        except CertificateError as exc:
+            return self._refuse(f'cannot certify: {exc}')
+        self.seq += 1
+        cid = f'{self.id_prefix}-{self.seq:06d}'
+        sound = mode in SOUND_MODES
+        applied = bool(cert.admitted and sound and not dry_run)
+        if applied:
+            self.schedule.entries.append((start, (float(p_ref), float(q_ref)), cid))
+        suggestion = None
+        if not cert.admitted and sound:
+            suggestion = self.suggest(x0, (p_ref, q_ref), start, mode)
+        return Outcome(refused=False, admitted=bool(cert.admitted), applied=applied,
+                       certificate=cert, certificate_id=cid, start_step=start,
+                       run_id=lt.run_id, suggestion=suggestion,
+                       error='' if sound or not cert.admitted else
+                       f'mode {mode!r} is not a proof for the sampled loop: certified only, '
+                       'not applied (use sampled or continuous)')
+
+    def suggest(self, x0, target, start_step: int, mode: str):
+        """Furthest admitted point on the segment from the setpoint in force toward ``target``."""
+        r0 = np.array(self.ref_at(start_step), dtype=float)
+        r1 = np.array(target, dtype=float)
+        n = self.cfg.suggestion_points
+        t = np.linspace(0.0, 1.0, n)
+        pts = r0 + t[:, None] * (r1 - r0)
+        try:
+            ok = achievable_mask(self.cfg.params, pts, x0, self.gain, ts=self.cfg.ts, mode=mode)
+        except CertificateError:
+            return None
+        if not ok.any():
+            return None
+        i = int(np.flatnonzero(ok)[-1])
+        lo = t[i]
+        if i + 1 < n:                      # refine between the last admitted and the next point
+            hi = t[i + 1]
+            for _ in range(10):
+                mid = 0.5 * (lo + hi)
+                if certify(self.cfg.params, r0 + mid * (r1 - r0), x0, self.gain,
+                           ts=self.cfg.ts, mode=mode).admitted:
+                    lo = mid
+                else:
+                    hi = mid
+        p = r0 + lo * (r1 - r0)
+        return (float(p[0]), float(p[1]))

@@ -1,0 +1,163 @@
+"""Admission node: the ``request_setpoint`` service and the decisions topic.
+
+Namespace ``/admission``: service ``request_setpoint`` (inv_interfaces/RequestSetpoint),
+publishes ``decisions`` (Decision, every request). Subscribes
+``/inverter/measurement`` and ``/inverter/setpoint_ack``; publishes admitted
+setpoints on ``/inverter/setpoint`` (remap with ``--ros-args -r``).
+"""
+
+from __future__ import annotations
+
+import math
+import uuid
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from inv_core import PLANT_PARAM_SPECS, ParamSpec, as_gain, plant_params_from
+from inv_core.rosparam import declare
+from inv_interfaces.msg import Decision, Measurement, Setpoint, SetpointAck
+from inv_interfaces.srv import RequestSetpoint
+
+from .admission import Admission, AdmissionConfig
+from .certificate import MODES
+from .conversions import certificate_to_msg
+
+SPECS = PLANT_PARAM_SPECS + (
+    ParamSpec('ts', 1e-3, 'control period of the controller', 's', 1e-6, 1.0, read_only=True),
+    ParamSpec('gain', [0.08, 0.06, -0.02, 0.16], 'feedback gain K of the controller, row-major',
+              'V^2/W', read_only=True),
+    ParamSpec('lead_steps', 20, 'steps from the latest measurement to the switch', 'steps',
+              1, 1000000, read_only=True),
+    ParamSpec('max_measurement_age', 0.5, 'refuse requests when the latest measurement is '
+              'older than this', 's', 1e-3, 3600.0),
+    ParamSpec('default_mode', 'sampled', 'certificate mode of requests that name none',
+              choices=MODES, read_only=True),
+    ParamSpec('max_abs_power', 1e6, 'largest |P_ref|, |Q_ref| certified', 'W, var', read_only=True),
+    ParamSpec('hold_ref', [0.0, 0.0], 'setpoint in force at the start of a simulator run',
+              'W, var', read_only=True),
+)
+
+
+class AdmissionNode(Node):
+    """Thin ROS wrapper around :class:`inv_admission.admission.Admission`."""
+
+    def __init__(self, *, context=None, namespace: str = '/admission',
+                 parameter_overrides=None, cli_args=None) -> None:
+        super().__init__('admission', namespace=namespace, context=context,
+                         parameter_overrides=parameter_overrides, cli_args=cli_args)
+        v = declare(self, SPECS)
+        cfg = AdmissionConfig(params=plant_params_from(v), gain=tuple(v['gain']), ts=v['ts'],
+                              lead_steps=v['lead_steps'], max_age_s=v['max_measurement_age'],
+                              default_mode=v['default_mode'], max_abs_power=v['max_abs_power'],
+                              hold_ref=tuple(v['hold_ref']))
+        as_gain(cfg.gain)
+        self.core = Admission(cfg, id_prefix=uuid.uuid4().hex[:8])
+        self.requests = 0
+        self.published = {'/admission/decisions': 0, '/inverter/setpoint': 0}
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                         history=HistoryPolicy.KEEP_LAST)
+        self.create_subscription(Measurement, '/inverter/measurement', self._on_measurement, qos)
+        self.create_subscription(SetpointAck, '/inverter/setpoint_ack', self._on_ack,
+                                 QoSProfile(depth=100))
+        self._pub_setpoint = self.create_publisher(Setpoint, '/inverter/setpoint',
+                                                   QoSProfile(depth=100))
+        self._pub_decision = self.create_publisher(Decision, 'decisions', QoSProfile(depth=1000))
+        self.create_service(RequestSetpoint, 'request_setpoint', self._on_request)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    def _now_s(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _on_set_parameters(self, changes):
+        from rcl_interfaces.msg import SetParametersResult
+        for p in changes:
+            if p.name == 'max_measurement_age':
+                v = p.value
+                if not (isinstance(v, float) and math.isfinite(v) and v > 0):
+                    return SetParametersResult(successful=False,
+                                               reason=f'max_measurement_age must be > 0 s, got {v!r}')
+                self.core.cfg = type(self.core.cfg)(**{**self.core.cfg.__dict__, 'max_age_s': v})
+        return SetParametersResult(successful=True)
+
+    def _on_measurement(self, m: Measurement) -> None:
+        self.core.on_measurement(m.step, m.run_id, m.p, m.q, m.vg, self._now_s())
+
+    def _on_ack(self, ack: SetpointAck) -> None:
+        if not ack.accepted:
+            self.core.on_refused(ack.certificate_id)
+
+    def _on_request(self, request, response):
+        self.requests += 1
+        try:
+            out = self.core.request(request.p_ref, request.q_ref, request.mode,
+                                    request.dry_run, self._now_s())
+        except Exception as exc:     # never let a request take the node down
+            self.get_logger().error(f'request failed: {exc!r}')
+            from .admission import Outcome
+            out = Outcome(refused=True, error=f'internal error: {exc!r}')
+        response.refused = out.refused
+        response.error = out.error
+        response.admitted = out.admitted
+        response.applied = out.applied
+        if out.certificate is not None:
+            certificate_to_msg(out.certificate, response.certificate,
+                               cert_id=out.certificate_id, start_step=out.start_step)
+        response.has_suggestion = out.suggestion is not None
+        if out.suggestion is not None:
+            response.suggested_p, response.suggested_q = out.suggestion
+        self._publish_decision(request, response)
+        if out.applied:
+            sp = Setpoint()
+            sp.header.stamp = self.get_clock().now().to_msg()
+            sp.p_ref = float(request.p_ref)
+            sp.q_ref = float(request.q_ref)
+            sp.start_step = out.start_step
+            sp.run_id = out.run_id
+            sp.certificate = response.certificate
+            self._pub_setpoint.publish(sp)
+            self.published['/inverter/setpoint'] += 1
+        return response
+
+    def _publish_decision(self, request, response) -> None:
+        d = Decision()
+        d.header.stamp = self.get_clock().now().to_msg()
+        d.request_seq = self.requests
+        d.p_ref_requested = float(request.p_ref)
+        d.q_ref_requested = float(request.q_ref)
+        d.mode_requested = request.mode
+        d.dry_run = request.dry_run
+        d.refused = response.refused
+        d.error = response.error
+        d.admitted = response.admitted
+        d.applied = response.applied
+        d.certificate = response.certificate
+        d.has_suggestion = response.has_suggestion
+        d.suggested_p = response.suggested_p
+        d.suggested_q = response.suggested_q
+        self._pub_decision.publish(d)
+        self.published['/admission/decisions'] += 1
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = AdmissionNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as exc:
+        print(f'error: {exc}', flush=True)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

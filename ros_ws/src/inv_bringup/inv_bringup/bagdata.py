@@ -1,0 +1,99 @@
+"""Load a recorded run into arrays, with an independent decoder (mcap_ros2).
+
+The suite writes the bag with its own writer (:mod:`inv_bringup.mcap_bag`);
+reading it back here goes through ``mcap_ros2.decoder``, which parses the
+ros2msg schema texts stored in the file, so the check does not trust our
+writer's view of the types.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ['RunData', 'load_run']
+
+
+@dataclass
+class RunData:
+    """Per-topic arrays of one run (steps as int64, values as float64)."""
+
+    meas: dict = field(default_factory=dict)       # step, run_id, p, q, vg, log_ns
+    cmd: dict = field(default_factory=dict)        # step, run_id, u_p, u_q, u_mag, p_ref, q_ref, cert
+    truth: dict = field(default_factory=dict)      # step, run_id, vg, u_mag, violation, cert
+    decisions: list = field(default_factory=list)  # dicts
+    acks: list = field(default_factory=list)       # dicts
+    setpoints: list = field(default_factory=list)  # dicts
+    counts: dict = field(default_factory=dict)     # topic -> messages
+
+
+def _cert(c) -> dict:
+    return json.loads(c.json) if c.json else {'id': c.id, 'admitted': c.admitted}
+
+
+def load_run(path) -> RunData:
+    """Decode every suite topic of the bag at ``path``."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    cols = {'meas': {k: [] for k in ('step', 'run_id', 'p', 'q', 'vg', 'log_ns')},
+            'cmd': {k: [] for k in ('step', 'run_id', 'u_p', 'u_q', 'u_mag', 'p_ref', 'q_ref',
+                                    'cert', 'log_ns')},
+            'truth': {k: [] for k in ('step', 'run_id', 'vg', 'u_mag', 'u_min', 'u_max',
+                                      'violation', 'cert', 'log_ns')}}
+    run = RunData()
+    with open(path, 'rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, channel, message, m in reader.iter_decoded_messages():
+            t = channel.topic
+            run.counts[t] = run.counts.get(t, 0) + 1
+            if t == '/inverter/measurement':
+                c = cols['meas']
+                for k, v in (('step', m.step), ('run_id', m.run_id), ('p', m.p), ('q', m.q),
+                             ('vg', m.vg), ('log_ns', message.log_time)):
+                    c[k].append(v)
+            elif t == '/inverter/command':
+                c = cols['cmd']
+                for k, v in (('step', m.step), ('run_id', m.run_id), ('u_p', m.u_p),
+                             ('u_q', m.u_q), ('u_mag', m.u_mag), ('p_ref', m.p_ref),
+                             ('q_ref', m.q_ref), ('cert', m.certificate_id),
+                             ('log_ns', message.log_time)):
+                    c[k].append(v)
+            elif t == '/inverter/truth':
+                c = cols['truth']
+                for k, v in (('step', m.step), ('run_id', m.run_id), ('vg', m.vg),
+                             ('u_mag', m.u_mag), ('u_min', m.u_min), ('u_max', m.u_max),
+                             ('violation', m.violation), ('cert', m.certificate_id),
+                             ('log_ns', message.log_time)):
+                    c[k].append(v)
+            elif t == '/admission/decisions':
+                run.decisions.append({
+                    'seq': m.request_seq, 'p': m.p_ref_requested, 'q': m.q_ref_requested,
+                    'mode': m.mode_requested, 'dry_run': m.dry_run, 'refused': m.refused,
+                    'error': m.error, 'admitted': m.admitted, 'applied': m.applied,
+                    'certificate': _cert(m.certificate) if not m.refused else None,
+                    'suggestion': (m.suggested_p, m.suggested_q) if m.has_suggestion else None,
+                    'log_ns': message.log_time})
+            elif t == '/inverter/setpoint_ack':
+                run.acks.append({'id': m.certificate_id, 'accepted': m.accepted,
+                                 'step': m.applied_step, 'run_id': m.run_id, 'reason': m.reason,
+                                 'p': m.p_ref, 'q': m.q_ref,
+                                 'certificate': _cert(m.certificate) if m.certificate.json else None})
+            elif t == '/inverter/setpoint':
+                run.setpoints.append({'p': m.p_ref, 'q': m.q_ref, 'start_step': m.start_step,
+                                      'run_id': m.run_id, 'certificate': _cert(m.certificate)})
+    for name, c in cols.items():
+        arrs = {}
+        for k, v in c.items():
+            if k == 'cert':
+                arrs[k] = np.array(v, dtype=object)
+            elif k in ('step', 'run_id', 'log_ns'):
+                arrs[k] = np.array(v, dtype=np.int64)
+            elif k == 'violation':
+                arrs[k] = np.array(v, dtype=bool)
+            else:
+                arrs[k] = np.array(v, dtype=float)
+        setattr(run, name, arrs)
+    return run

@@ -1,0 +1,113 @@
+"""Demo scenarios: YAML -> validated dataclasses (ROS-free)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from inv_core import PlantParams, as_gain
+
+__all__ = ['Request', 'Scenario', 'load_scenario', 'default_scenario_path', 'config_gain',
+           'share_file']
+
+_PKG_SRC = Path(__file__).resolve().parents[1]
+
+
+def share_file(*parts: str) -> Path:
+    """A file of this package: the installed share/ copy if any, else the source tree."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        p = Path(get_package_share_directory('inv_bringup')).joinpath(*parts)
+        if p.exists():
+            return p
+    except Exception:
+        pass
+    return _PKG_SRC.joinpath(*parts)
+
+
+def default_scenario_path() -> Path:
+    return share_file('scenarios', 'default.yaml')
+
+
+def config_gain() -> tuple[tuple, float]:
+    """(gain row-major 4-tuple, ts) from config/controller.yaml."""
+    data = yaml.safe_load(share_file('config', 'controller.yaml').read_text())
+    k = as_gain(data['gain'])
+    return tuple(float(v) for v in k.ravel()), float(data.get('ts', 1e-3))
+
+
+@dataclass(frozen=True)
+class Request:
+    at_step: int
+    p: float | str          # a number, or 'suggestion' (the previous answer's suggestion)
+    q: float | str
+    mode: str = ''
+    dry_run: bool = False
+    note: str = ''
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    ts: float
+    steps: int
+    gain: tuple
+    lead_steps: int
+    x0: tuple
+    grid: dict
+    requests: tuple
+    params: PlantParams = field(default_factory=PlantParams)
+    source: str = ''
+
+
+def _num(v, what):
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(f'{what} must be a number, got {v!r}')
+    return float(v)
+
+
+def load_scenario(path) -> Scenario:
+    """Read and check a scenario file; ValueError naming the bad entry."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise ValueError(f'cannot read scenario {path}: {exc}') from None
+    if not isinstance(data, dict):
+        raise ValueError(f'scenario {path} must be a mapping')
+    gain = data.get('gain', 'config')
+    cfg_gain, cfg_ts = config_gain()
+    gain = cfg_gain if gain == 'config' else tuple(float(v) for v in as_gain(gain).ravel())
+    ts = _num(data.get('ts', cfg_ts), 'ts')
+    steps = int(data.get('steps', 2000))
+    if steps < 1:
+        raise ValueError(f'steps must be >= 1, got {steps}')
+    params = PlantParams(**data.get('plant', {}))
+    reqs = []
+    for i, r in enumerate(data.get('requests', []) or []):
+        if not isinstance(r, dict) or 'at_step' not in r:
+            raise ValueError(f'requests[{i}] must be a mapping with at_step, p, q')
+        at = int(r['at_step'])
+        if not 0 <= at < steps:
+            raise ValueError(f'requests[{i}].at_step={at} is outside [0, {steps})')
+        pq = []
+        for key in ('p', 'q'):
+            v = r.get(key)
+            if v == 'suggestion':
+                pq.append(v)
+            else:
+                pq.append(_num(v, f'requests[{i}].{key}'))   # NaN passes: it is a test input
+        reqs.append(Request(at, pq[0], pq[1], str(r.get('mode', '')), bool(r.get('dry_run', False)),
+                            str(r.get('note', ''))))
+    if any(b.at_step < a.at_step for a, b in zip(reqs, reqs[1:])):
+        raise ValueError('requests must be in order of at_step')
+    x0 = tuple(_num(v, 'x0') for v in data.get('x0', [0.0, 0.0]))
+    if len(x0) != 2 or not all(math.isfinite(v) for v in x0):
+        raise ValueError(f'x0 must be two finite numbers, got {x0}')
+    return Scenario(name=str(data.get('name', path.stem)), ts=ts, steps=steps, gain=gain,
+                    lead_steps=int(data.get('lead_steps', 20)), x0=x0,
+                    grid=dict(data.get('grid', {}) or {}), requests=tuple(reqs), params=params,
+                    source=str(path))

@@ -1,0 +1,194 @@
+"""The node suite in one process (like a component container), without launch.
+
+:class:`Suite` creates the simulator, controller and admission nodes (and,
+optionally, the recorder) in one rclpy Context with one shared configuration
+(plant, gain, period: one source), spins them on one executor thread, and
+offers the operations a scripted operator or a test needs: advance the
+lockstep simulator to a step and hold it there, call the admission service,
+restart the simulator.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import rclpy
+from rclpy.parameter import Parameter
+
+from inv_core import PlantParams
+
+from .spin import SpinThread
+
+__all__ = ['SuiteConfig', 'Suite', 'make_executor', 'SuiteTimeout']
+
+#: Every topic the suite publishes, with its type (what the recorder records).
+TOPICS = {
+    '/inverter/measurement': 'inv_interfaces/msg/Measurement',
+    '/inverter/command': 'inv_interfaces/msg/Command',
+    '/inverter/truth': 'inv_interfaces/msg/VoltageTruth',
+    '/inverter/setpoint': 'inv_interfaces/msg/Setpoint',
+    '/inverter/setpoint_ack': 'inv_interfaces/msg/SetpointAck',
+    '/admission/decisions': 'inv_interfaces/msg/Decision',
+}
+
+
+class SuiteTimeout(TimeoutError):
+    """A bounded wait of the suite ran out."""
+
+
+@dataclass(frozen=True)
+class SuiteConfig:
+    """One configuration shared by every node of the suite."""
+
+    params: PlantParams = field(default_factory=PlantParams)
+    gain: tuple = (0.08, 0.06, -0.02, 0.16)
+    ts: float = 1e-3
+    mode: str = 'lockstep'
+    x0: tuple = (0.0, 0.0)
+    grid: dict = field(default_factory=dict)     # grid.* parameters of the simulator
+    lead_steps: int = 20
+    max_measurement_age: float = 0.5
+    stop_at_step: int = -1
+    record: str | None = None                    # .mcap path, or None
+    executor: str = 'events'                     # events | single
+
+    def plant_overrides(self) -> list:
+        return [Parameter(f'plant.{k}', value=float(v)) for k, v in self.params.as_dict().items()]
+
+
+def make_executor(kind: str, context):
+    """``events`` (rclpy's experimental EventsExecutor) or ``single`` (SingleThreadedExecutor)."""
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    if kind == 'single':
+        from rclpy.executors import SingleThreadedExecutor
+        return SingleThreadedExecutor(context=context)
+    raise ValueError(f'executor {kind!r} is unknown (events or single)')
+
+
+class Suite:
+    """Simulator, controller, admission (and recorder) in one context and executor.
+
+    Use as a context manager; :meth:`close` stops and destroys everything (bounded).
+    """
+
+    def __init__(self, cfg: SuiteConfig, *, context=None) -> None:
+        from inv_admission.admission_node import AdmissionNode
+        from inv_controller.controller_node import ControllerNode
+        from inv_interfaces.srv import RequestSetpoint
+        from inv_sim.sim_node import SimNode
+
+        self.cfg = cfg
+        self._own_context = context is None
+        if context is None:
+            context = rclpy.Context()
+            rclpy.init(context=context)
+        self.context = context
+        plant = cfg.plant_overrides()
+        gain = [float(v) for v in cfg.gain]
+        self.nodes = []
+        try:
+            self.recorder = None
+            if cfg.record:
+                from .recorder_node import Recorder
+                Path(cfg.record).parent.mkdir(parents=True, exist_ok=True)
+                self.recorder = Recorder(context=context, output=str(cfg.record),
+                                         topics=list(TOPICS.items()))
+                self.nodes.append(self.recorder)
+            self.controller = ControllerNode(context=context, parameter_overrides=plant + [
+                Parameter('ts', value=float(cfg.ts)), Parameter('gain', value=gain)])
+            self.nodes.append(self.controller)
+            self.admission = AdmissionNode(context=context, parameter_overrides=plant + [
+                Parameter('ts', value=float(cfg.ts)), Parameter('gain', value=gain),
+                Parameter('lead_steps', value=int(cfg.lead_steps)),
+                Parameter('max_measurement_age', value=float(cfg.max_measurement_age))])
+            self.nodes.append(self.admission)
+            self.operator = rclpy.create_node('operator', namespace='/admission', context=context)
+            self.nodes.append(self.operator)
+            self.client = self.operator.create_client(RequestSetpoint, '/admission/request_setpoint')
+            grid = [Parameter(f'grid.{k}', value=v) for k, v in cfg.grid.items()]
+            self.sim = SimNode(context=context, parameter_overrides=plant + grid + [
+                Parameter('ts', value=float(cfg.ts)), Parameter('mode', value=cfg.mode),
+                Parameter('x0', value=[float(v) for v in cfg.x0]),
+                Parameter('stop_at_step', value=int(cfg.stop_at_step))])
+            self.nodes.append(self.sim)
+            self.executor = make_executor(cfg.executor, context)
+            for n in self.nodes:
+                self.executor.add_node(n)
+            self.spin = SpinThread(self.executor).start()
+        except BaseException:
+            self._destroy()
+            raise
+
+    # -- operations -----------------------------------------------------------
+    def run_to(self, step: int, timeout: float = 60.0) -> None:
+        """Lockstep: let the simulator publish measurements up to ``step`` and hold there.
+
+        Returns when the admission node has seen measurement ``step`` and the
+        simulator has applied its command (bounded by ``timeout``).
+        """
+        res = self.sim.set_parameters([Parameter('stop_at_step', value=int(step))])[0]
+        if not res.successful:
+            raise ValueError(res.reason)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            lt = self.admission.core.latest
+            if self.sim.paused and self.sim.sim.step == step + 1 and lt is not None \
+                    and lt.step == step and lt.run_id == self.sim.sim.run_id:
+                return
+            if self.spin.error is not None:
+                raise RuntimeError(f'executor thread failed: {self.spin.error!r}')
+            time.sleep(0.001)
+        raise SuiteTimeout(f'simulator did not reach step {step} within {timeout} s '
+                           f'(at step {self.sim.sim.step})')
+
+    def request(self, p_ref: float, q_ref: float, mode: str = '', dry_run: bool = False,
+                timeout: float = 10.0):
+        """Call the admission service (from outside the executor thread); the response."""
+        from inv_interfaces.srv import RequestSetpoint
+        if not self.client.wait_for_service(timeout_sec=timeout):
+            raise SuiteTimeout('admission service not available')
+        req = RequestSetpoint.Request(p_ref=float(p_ref), q_ref=float(q_ref), mode=mode,
+                                      dry_run=bool(dry_run))
+        fut = self.client.call_async(req)
+        done = threading.Event()
+        fut.add_done_callback(lambda _f: done.set())
+        if not done.wait(timeout):
+            self.client.remove_pending_request(fut)
+            raise SuiteTimeout(f'no answer to request [{p_ref}, {q_ref}] within {timeout} s')
+        return fut.result()
+
+    def published(self) -> dict:
+        """Messages published per topic by the suite's nodes."""
+        out = {}
+        for n in (self.sim, self.controller, self.admission):
+            out.update(n.published)
+        return out
+
+    # -- teardown ---------------------------------------------------------------
+    def _destroy(self) -> None:
+        for n in reversed(self.nodes):
+            try:
+                if n is getattr(self, 'recorder', None):
+                    n.close()
+                n.destroy_node()
+            except Exception:
+                pass
+        self.nodes = []
+        if self._own_context:
+            rclpy.try_shutdown(context=self.context)
+
+    def close(self) -> None:
+        if hasattr(self, 'spin'):
+            self.spin.stop()
+        self._destroy()
+
+    def __enter__(self) -> 'Suite':
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

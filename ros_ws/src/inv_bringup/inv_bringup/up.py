@@ -1,0 +1,115 @@
+"""./run up: the suite as separate processes over DDS, in real time.
+
+Starts the simulator (real time, wall timer at ts), the controller and the
+admission node (and with ``--record`` the recorder), each its own process,
+with one shared configuration (plant defaults, gain and ts from
+config/controller.yaml). Ctrl-C (or SIGTERM) stops them all (bounded).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+__all__ = ['main', 'node_commands']
+
+
+def _exe(pkg: str, name: str) -> str:
+    prefix = os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep)
+    for p in prefix:
+        f = Path(p) / 'lib' / pkg / name
+        if f.exists():
+            return str(f)
+    raise FileNotFoundError(f'{pkg}/{name} not found on AMENT_PREFIX_PATH; run ./run setup')
+
+
+def _arr(v) -> str:
+    return '[' + ','.join(repr(float(x)) for x in v) + ']'
+
+
+def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=None) -> dict:
+    """name -> argv of each node process."""
+    py = sys.executable
+    common = ['-p', f'ts:={ts!r}']
+    grid = grid or {}
+    sim = [py, _exe('inv_sim', 'sim_node'), '--ros-args', '-p', f'mode:={mode}', *common]
+    for k, v in grid.items():
+        sim += ['-p', f'grid.{k}:={v}']
+    cmds = {
+        'sim': sim,
+        'controller': [py, _exe('inv_controller', 'controller_node'), '--ros-args', *common,
+                       '-p', f'gain:={_arr(gain)}'],
+        'admission': [py, _exe('inv_admission', 'admission_node'), '--ros-args', *common,
+                      '-p', f'gain:={_arr(gain)}'],
+    }
+    if record:
+        from .suite import TOPICS
+        topics = '[' + ','.join(f'"{t}:{ty}"' for t, ty in TOPICS.items()) + ']'
+        cmds['recorder'] = [py, _exe('inv_bringup', 'recorder_node'), '--ros-args',
+                            '-p', f'output:={record}', '-p', f'topics:={topics}']
+    for name, args in (extra or {}).items():
+        cmds[name] = cmds[name] + list(args)
+    return cmds
+
+
+def start(cmds: dict, env=None) -> dict:
+    return {name: subprocess.Popen(argv, env=env) for name, argv in cmds.items()}
+
+
+def stop(procs: dict, timeout: float = 10.0) -> dict:
+    """SIGINT every process, then SIGKILL what is left after ``timeout``; name -> exit code."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    deadline = time.monotonic() + timeout
+    for p in procs.values():
+        try:
+            p.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+    return {n: p.returncode for n, p in procs.items()}
+
+
+def main(argv=None) -> int:
+    from .scenario import config_gain
+    ap = argparse.ArgumentParser(prog='./run up', description=__doc__.splitlines()[0])
+    ap.add_argument('--record', nargs='?', const='', default=None,
+                    help='also record to this .mcap (default bags/up_<time>.mcap)')
+    ap.add_argument('--grid', default='random_walk', help='simulator grid profile')
+    args = ap.parse_args(argv)
+    gain, ts = config_gain()
+    record = None
+    if args.record is not None:
+        record = args.record or str(Path('bags') / time.strftime('up_%Y%m%dT%H%M%S.mcap'))
+    cmds = node_commands(gain=gain, ts=ts, grid={'kind': args.grid}, record=record)
+    procs = start(cmds)
+    print(f'suite up ({", ".join(procs)}), ROS_DOMAIN_ID={os.environ.get("ROS_DOMAIN_ID", "0")}; '
+          'in another terminal: ./run admit --p 500 --q 0   (Ctrl-C here stops the suite)',
+          flush=True)
+    stopping = {'flag': False}
+
+    def on_signal(signum, _frame):
+        stopping['flag'] = True
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        while not stopping['flag']:
+            dead = {n: p.returncode for n, p in procs.items() if p.poll() is not None}
+            if dead:
+                print(f'error: node process ended: {dead}; stopping the suite', file=sys.stderr)
+                break
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    codes = stop(procs)
+    print(f'suite stopped: {codes}')
+    return 0 if not stopping['flag'] or all(c in (0, -2, 130) for c in codes.values()) else 1
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,175 @@
+"""Controller core (ROS-free): the law of inv_core, setpoint switching, re-verification.
+
+Switching rule (shared with the admission node, see docs/nodes.md): an
+admitted setpoint carries ``start_step``; the controller applies it to the
+first measurement whose step is >= ``start_step`` (normally exactly
+``start_step``). Before applying it, the controller re-verifies the
+certificate itself from its own measured state at that step (mode
+``sampled``, ~100 us): the certificate must claim admission for this
+controller's gain, period and plant parameters and the setpoint it came
+with, and the re-certification from the actual state must admit. Anything
+else is refused with a reason and the setpoint in force stays.
+
+A new simulator run (``run_id`` changed) drops every pending setpoint and
+falls back to the hold setpoint (default: the origin, where the plant restarts).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from inv_core import ControlLaw, PlantParams, as_gain, is_stabilising, spectral_radius
+from inv_core import closed_loop_matrix
+
+__all__ = ['SetpointOrder', 'Ack', 'Controller', 'check_gain']
+
+
+def check_gain(params: PlantParams, gain, ts: float) -> str | None:
+    """None if ``gain`` stabilises the sampled loop, else the reason."""
+    try:
+        k = as_gain(gain)
+    except ValueError as exc:
+        return str(exc)
+    if not is_stabilising(params, k, ts):
+        rho = spectral_radius(closed_loop_matrix(params, k, ts))
+        return (f'gain K={k.tolist()} does not stabilise the sampled loop: spectral radius of '
+                f'phi - gamma B K is {rho:.6f} >= 1 (sign convention u = -K (x - x_ref))')
+    return None
+
+
+@dataclass(frozen=True)
+class SetpointOrder:
+    """An admitted setpoint as the controller receives it."""
+
+    p_ref: float
+    q_ref: float
+    start_step: int
+    run_id: int
+    certificate_id: str
+    admitted: bool            # what the certificate claims
+    gain: tuple               # K the certificate was computed with (row-major, 4)
+    ts: float
+    params: PlantParams | None
+    x_ref: tuple              # the certificate's setpoint
+
+
+@dataclass(frozen=True)
+class Ack:
+    """The controller's verdict on an order."""
+
+    order: SetpointOrder
+    accepted: bool
+    applied_step: int
+    reason: str
+    certificate: object | None     # the controller's re-verification (Certificate) or None
+
+
+class Controller:
+    """The static state-feedback law with certified setpoint switching.
+
+    Parameters
+    ----------
+    params : PlantParams
+    gain : array_like (2, 2)
+    ts : float
+        Control period, s.
+    hold_ref : (float, float)
+        Setpoint in force before any admitted one and after a simulator restart.
+    """
+
+    def __init__(self, params: PlantParams, gain, ts: float, hold_ref=(0.0, 0.0)) -> None:
+        reason = check_gain(params, gain, ts)
+        if reason:
+            raise ValueError(reason)
+        self.params = params
+        self.ts = float(ts)
+        self.gain = as_gain(gain)
+        self.law = ControlLaw(params, self.gain)
+        self.hold_ref = (float(hold_ref[0]), float(hold_ref[1]))
+        self.active = (self.hold_ref[0], self.hold_ref[1], '')
+        self.pending: list[SetpointOrder] = []
+        self.run_id: int | None = None
+
+    def set_gain(self, gain, x_now=None) -> None:
+        """Change K (ValueError with the reason if it does not stabilise, or if the
+        setpoint in force is not certified from ``x_now`` under the new gain)."""
+        reason = check_gain(self.params, gain, self.ts)
+        if reason:
+            raise ValueError(reason)
+        if x_now is not None:
+            from inv_admission.certificate import certify
+            cert = certify(self.params, self.active[:2], x_now, gain, ts=self.ts, mode='sampled')
+            if not cert.admitted:
+                raise ValueError('the setpoint in force is not certified from the current state '
+                                 f'under the new gain: {cert.reason}')
+        self.gain = as_gain(gain)
+        self.law = ControlLaw(self.params, self.gain)
+
+    def offer(self, order: SetpointOrder) -> Ack | None:
+        """Queue an order; returns an immediate refusal Ack if it can never apply."""
+        if not (math.isfinite(order.p_ref) and math.isfinite(order.q_ref)):
+            return Ack(order, False, order.start_step, 'setpoint is not finite', None)
+        if self.run_id is not None and order.run_id != self.run_id:
+            return Ack(order, False, order.start_step,
+                       f'certificate is for simulator run {order.run_id}, the running one is '
+                       f'{self.run_id}', None)
+        self.pending = [o for o in self.pending if o.start_step < order.start_step]
+        self.pending.append(order)
+        return None
+
+    def _verify(self, order: SetpointOrder, step: int, x) -> Ack:
+        from inv_admission.certificate import CertificateError, certify
+
+        def refuse(why: str) -> Ack:
+            return Ack(order, False, step, why, None)
+        if not order.certificate_id:
+            return refuse('setpoint has no certificate id (only the admission node may set it)')
+        if not order.admitted:
+            return refuse('its certificate does not admit the setpoint')
+        if order.run_id != self.run_id:
+            return refuse(f'certificate is for simulator run {order.run_id}, not {self.run_id}')
+        if not np.allclose(np.asarray(order.gain, float).reshape(2, 2), self.gain,
+                           rtol=1e-12, atol=1e-12):
+            return refuse(f'certificate was computed for gain {list(order.gain)}, the controller '
+                          f'runs {self.gain.ravel().tolist()}')
+        if not math.isclose(order.ts, self.ts, rel_tol=1e-12):
+            return refuse(f'certificate period {order.ts} s differs from the controller\'s {self.ts} s')
+        if order.params != self.params:
+            return refuse('certificate was computed for other plant parameters')
+        if not (math.isclose(order.x_ref[0], order.p_ref, rel_tol=1e-12, abs_tol=1e-9)
+                and math.isclose(order.x_ref[1], order.q_ref, rel_tol=1e-12, abs_tol=1e-9)):
+            return refuse(f'certificate is for setpoint {list(order.x_ref)}, not '
+                          f'[{order.p_ref}, {order.q_ref}]')
+        try:
+            cert = certify(self.params, (order.p_ref, order.q_ref), x, self.gain,
+                           ts=self.ts, mode='sampled')
+        except CertificateError as exc:
+            return refuse(f're-verification failed: {exc}')
+        if not cert.admitted:
+            return Ack(order, False, step, 'does not hold from the controller\'s state at step '
+                       f'{step}: {cert.reason}', cert)
+        late = '' if step == order.start_step else \
+            f' (late: planned for step {order.start_step}, re-verified from step {step})'
+        return Ack(order, True, step, late.strip(), cert)
+
+    def on_measurement(self, step: int, run_id: int, p: float, q: float, vg: float):
+        """Command for this measurement: returns ``(u_p, u_q, acks)``."""
+        acks = []
+        if run_id != self.run_id:
+            if self.run_id is not None:
+                for o in self.pending:
+                    acks.append(Ack(o, False, step, f'simulator restarted (run {run_id})', None))
+                self.pending = []
+                self.active = (self.hold_ref[0], self.hold_ref[1], '')
+            self.run_id = run_id
+        while self.pending and self.pending[0].start_step <= step:
+            order = self.pending.pop(0)
+            ack = self._verify(order, step, (p, q))
+            if ack.accepted:
+                self.active = (order.p_ref, order.q_ref, order.certificate_id)
+            acks.append(ack)
+        u_p, u_q = self.law(p, q, self.active[0], self.active[1], vg * vg)
+        return u_p, u_q, acks

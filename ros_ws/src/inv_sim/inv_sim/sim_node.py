@@ -1,0 +1,286 @@
+"""Simulator node: publishes measurements and ground truth, applies commands (ZOH).
+
+Topics (node namespace, default ``/inverter``): publishes ``measurement``
+(inv_interfaces/Measurement) and ``truth`` (VoltageTruth), subscribes
+``command`` (Command). Service ``~/restart`` (std_srvs/Trigger) restarts the
+run from x0 with a new run id.
+
+Modes: ``lockstep`` advances only when the command for the current step
+arrived (deterministic, as fast as possible; ``stop_at_step`` pauses it and
+a larger value resumes it); ``realtime`` steps on a wall timer of period ts and
+applies the latest command (zero-order hold).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy, HistoryPolicy
+from rcl_interfaces.msg import SetParametersResult
+from std_srvs.srv import Trigger
+
+from inv_core import PLANT_PARAM_SPECS, ParamSpec, plant_params_from
+from inv_core.rosparam import declare
+from inv_interfaces.msg import Command, Measurement, VoltageTruth
+
+from .grid import PROFILES, GridProfileConfig, validate_profile
+from .simulator import Simulator
+
+MODES = ('lockstep', 'realtime')
+
+SPECS = PLANT_PARAM_SPECS + (
+    ParamSpec('ts', 1e-3, 'control period = simulation step', 's', 1e-6, 1.0, read_only=True),
+    ParamSpec('mode', 'lockstep', 'stepping mode', choices=MODES, read_only=True),
+    ParamSpec('x0', [0.0, 0.0], 'initial state [P, Q]', 'W, var', read_only=True),
+    ParamSpec('run_id', 0, 'run id of the first run (0: from the clock)', min=0, max=2**31 - 1,
+              read_only=True),
+    ParamSpec('stop_at_step', -1, 'lockstep: publish no measurement after this step '
+              '(-1: never stop); raise it to resume', 'steps', -1, 2**62),
+    ParamSpec('resend_period', 0.05, 'lockstep: republish the measurement when its command '
+              'has not arrived after this long', 's', 1e-3, 10.0),
+    ParamSpec('grid.kind', 'constant', 'grid voltage profile', choices=PROFILES),
+    ParamSpec('grid.vg', 110.0, 'constant / initial / mean grid voltage', 'V'),
+    ParamSpec('grid.vg2', 110.0, 'grid voltage after the step / at the ramp end', 'V'),
+    ParamSpec('grid.at_step', 0, 'step of the step change / ramp start', 'steps', 0, 2**62),
+    ParamSpec('grid.end_step', 1000, 'ramp end', 'steps', 0, 2**62),
+    ParamSpec('grid.amplitude', 3.0, 'sine amplitude', 'V'),
+    ParamSpec('grid.frequency', 5.0, 'sine frequency', 'Hz'),
+    ParamSpec('grid.sigma', 0.05, 'random-walk standard deviation per step', 'V'),
+    ParamSpec('grid.seed', 0, 'random-walk seed', min=0, max=2**31 - 1),
+    ParamSpec('grid.period', 50, 'bang-bang half period', 'steps', 1, 2**31 - 1),
+    ParamSpec('grid.hold', '', 'V_G overrides "step:V_G, step:V_G, ..." (replays a witness)',
+              'steps:V'),
+)
+
+_GRID_KEYS = ('kind', 'vg', 'vg2', 'at_step', 'end_step', 'amplitude', 'frequency', 'sigma',
+              'seed', 'period')
+
+
+def parse_hold(text: str) -> tuple:
+    """``"120:114.4, 130:105.6"`` -> ((120, 114.4), (130, 105.6)); ValueError if malformed."""
+    out = []
+    for item in (t.strip() for t in str(text).split(',')):
+        if not item:
+            continue
+        k, sep, v = item.partition(':')
+        if not sep:
+            raise ValueError(f'grid.hold entry {item!r} is not "step:V_G"')
+        try:
+            out.append((int(k), float(v)))
+        except ValueError:
+            raise ValueError(f'grid.hold entry {item!r} is not "step:V_G"') from None
+    return tuple(out)
+
+
+def grid_config(values: dict) -> GridProfileConfig:
+    cfg = {k: values[f'grid.{k}'] for k in _GRID_KEYS}
+    for k in ('vg', 'vg2', 'amplitude', 'frequency', 'sigma'):
+        cfg[k] = float(cfg[k])
+    return GridProfileConfig(hold=parse_hold(values['grid.hold']), **cfg)
+
+
+def validate(values: dict) -> list[str]:
+    """Pure validator used at start-up and for every parameter change."""
+    errs = []
+    try:
+        params = plant_params_from(values)
+    except ValueError as exc:
+        return [str(exc)]
+    x0 = list(values['x0'])
+    if len(x0) != 2 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in x0):
+        errs.append(f'x0 must be two finite numbers [P, Q], got {x0!r}')
+    ts = values['ts']
+    if not (isinstance(ts, float) and math.isfinite(ts) and ts > 0):
+        errs.append(f'ts must be a positive number of seconds, got {ts!r}')
+    if values['mode'] not in MODES:
+        errs.append(f'mode {values["mode"]!r} is unknown (one of: {", ".join(MODES)})')
+    try:
+        errs += validate_profile(grid_config(values), params.vg_min, params.vg_max)
+    except (TypeError, ValueError) as exc:
+        errs.append(str(exc))
+    return errs
+
+
+class SimNode(Node):
+    """Thin ROS wrapper around :class:`inv_sim.simulator.Simulator`."""
+
+    def __init__(self, *, context=None, namespace: str = '/inverter',
+                 parameter_overrides=None, cli_args=None) -> None:
+        super().__init__('sim', namespace=namespace, context=context,
+                         parameter_overrides=parameter_overrides, cli_args=cli_args)
+        self._values = declare(self, SPECS)
+        errs = validate(self._values)
+        if errs:
+            raise ValueError('inv_sim: invalid parameters: ' + '; '.join(errs))
+        params = plant_params_from(self._values)
+        run_id = self._values['run_id'] or (int(time.time()) & 0x7FFFFFFF)
+        self.sim = Simulator(params, self._values['ts'], self._values['x0'],
+                             grid_config(self._values), run_id=run_id)
+        self._lockstep = self._values['mode'] == 'lockstep'
+        self._stop_at = int(self._values['stop_at_step'])
+        self._resend = float(self._values['resend_period'])
+        self._awaiting = False        # measurement of sim.step published, command pending
+        self._sent_ns = 0
+        self._latest_u = None         # realtime: latest command (u_p, u_q, cert id)
+        self.stale_commands = 0
+        self.invalid_commands = 0
+        self.resends = 0
+        self.published = {'/inverter/measurement': 0, '/inverter/truth': 0}
+
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                         history=HistoryPolicy.KEEP_LAST)
+        self._pub_meas = self.create_publisher(Measurement, 'measurement', qos)
+        self._pub_truth = self.create_publisher(VoltageTruth, 'truth', qos)
+        self.create_subscription(Command, 'command', self._on_command, qos)
+        self.create_service(Trigger, '~/restart', self._on_restart)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        if self._lockstep:
+            self._timer = self.create_timer(self._resend / 2.0, self._watchdog)
+            self._advance()
+        else:
+            self._timer = self.create_timer(self.sim.ts, self._tick)
+            self._publish_measurement()
+        self.get_logger().info(
+            f'simulating {self._values["mode"]} ts={self.sim.ts * 1e3:g} ms run_id={self.sim.run_id} '
+            f'grid={self.sim.grid.cfg.kind}')
+
+    # -- parameters ---------------------------------------------------------
+    def _on_set_parameters(self, changes):
+        values = dict(self._values)
+        for p in changes:
+            values[p.name] = p.value
+        errs = validate(values)
+        if errs:
+            return SetParametersResult(successful=False, reason='; '.join(errs))
+        old = self._values
+        self._values = values
+        self._stop_at = int(values['stop_at_step'])
+        self._resend = float(values['resend_period'])
+        if any(values[k] != old[k] for k in values if k.startswith('grid.')):
+            cfg = grid_config(values)
+            grid = self.sim.grid
+            grid.cfg = cfg
+            grid.set_hold(cfg.hold)
+        return SetParametersResult(successful=True)
+
+    # -- stepping -----------------------------------------------------------
+    def _publish_measurement(self) -> None:
+        m = self.sim.measurement()
+        msg = Measurement()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.header.frame_id = 'inverter'
+        msg.step = m.step
+        msg.run_id = m.run_id
+        msg.ts = self.sim.ts
+        msg.p = m.p
+        msg.q = m.q
+        msg.vg = m.vg
+        msg.v_alpha = m.v_alpha
+        msg.v_beta = m.v_beta
+        msg.theta = m.theta
+        self._pub_meas.publish(msg)
+        self.published['/inverter/measurement'] += 1
+
+    def _publish_truth(self, truth, certificate_id: str) -> None:
+        msg = VoltageTruth()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.header.frame_id = 'inverter'
+        msg.step = truth.step
+        msg.run_id = truth.run_id
+        msg.vg = truth.vg
+        msg.u_mag = truth.u_mag
+        msg.u_min = self.sim.params.u_min
+        msg.u_max = self.sim.params.u_max
+        msg.violation = truth.violation
+        msg.violation_count = truth.violation_count
+        msg.certificate_id = certificate_id
+        self._pub_truth.publish(msg)
+        self.published['/inverter/truth'] += 1
+
+    def _advance(self) -> None:
+        if self._stop_at >= 0 and self.sim.step > self._stop_at:
+            self._awaiting = False
+            return
+        self._publish_measurement()
+        self._awaiting = True
+        self._sent_ns = time.monotonic_ns()
+
+    @property
+    def paused(self) -> bool:
+        """Lockstep run held by ``stop_at_step`` (next measurement not published)."""
+        return self._lockstep and not self._awaiting
+
+    def _watchdog(self) -> None:
+        if not self._awaiting:
+            self._advance()          # resumes once stop_at_step allows it
+        elif time.monotonic_ns() - self._sent_ns > self._resend * 1e9:
+            self.resends += 1
+            self._publish_measurement()
+            self._sent_ns = time.monotonic_ns()
+
+    def _on_command(self, msg: Command) -> None:
+        if not (math.isfinite(msg.u_p) and math.isfinite(msg.u_q)):
+            self.invalid_commands += 1
+            self.get_logger().warning(
+                f'ignored a non-finite command for step {msg.step}: u=({msg.u_p}, {msg.u_q})',
+                throttle_duration_sec=1.0)
+            return
+        if msg.run_id != self.sim.run_id:
+            self.stale_commands += 1
+            return
+        if self._lockstep:
+            if not self._awaiting or msg.step != self.sim.step:
+                self.stale_commands += 1
+                return
+            self._awaiting = False
+            self._publish_truth(self.sim.apply(msg.u_p, msg.u_q), msg.certificate_id)
+            self._advance()
+        else:
+            self._latest_u = (msg.u_p, msg.u_q, msg.certificate_id)
+
+    def _tick(self) -> None:
+        # Until the first command arrives the plant is held (not stepped) and its
+        # measurement repeated, so a controller that starts later can join.
+        if self._latest_u is not None:
+            u_p, u_q, cid = self._latest_u
+            self._publish_truth(self.sim.apply(u_p, u_q), cid)
+        self._publish_measurement()
+
+    def _on_restart(self, request, response):
+        new_id = (self.sim.run_id + 1) & 0x7FFFFFFF or 1
+        self.sim.restart(new_id)
+        self._latest_u = None
+        self.get_logger().warning(f'simulator restarted: run_id={new_id}, state x0={self.sim.x0}')
+        if self._lockstep:
+            self._advance()
+        else:
+            self._publish_measurement()
+        response.success = True
+        response.message = f'restarted, run_id={new_id}'
+        return response
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = SimNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as exc:
+        print(f'error: {exc}', flush=True)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
