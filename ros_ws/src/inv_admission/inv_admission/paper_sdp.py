@@ -103,9 +103,11 @@ class _Compiled:
     fast path against it).
     """
 
-    def __init__(self, params: PlantParams, solver: str):
+    def __init__(self, params: PlantParams, solver: str, scaled: bool):
         import cvxpy as cp
         _, _, s_a = paper_matrices(params, [0.0, 0.0], np.zeros((2, 2)))
+        self.scale = _scaling(params) if scaled else np.ones(4)
+        s_a = s_a * np.outer(self.scale, self.scale)
         self.lam = cp.Variable(name='lambda')
         self.s_b = cp.Parameter((4, 4), symmetric=True, name='S_b')
         self.prob = cp.Problem(cp.Minimize(cp.square(self.lam)),
@@ -140,15 +142,16 @@ class _Compiled:
             self.fast = False
 
     def solve(self, data, *, exact_path: bool = False):
-        """(status, lambda) for P_i with data matrix ``data`` (4x4)."""
+        """(status, lambda) for P_i with data matrix ``data`` (4x4, unscaled)."""
         import cvxpy as cp
         import warnings
+        data = np.asarray(data, dtype=float) * np.outer(self.scale, self.scale)
         with warnings.catch_warnings():
             warnings.simplefilter('ignore', UserWarning)
             if exact_path or not self.fast:
                 return _solve_one(self.prob, self.lam, self.s_b, data, self.solver)
             d = dict(self.data0)
-            d['b'] = self.b0 + self.b_map @ np.asarray(data, dtype=float)[self.iu]
+            d['b'] = self.b0 + self.b_map @ data[self.iu]
             try:
                 raw = self.solver_impl.solve_via_data(d, False, False, {})
             except cp.error.SolverError:
@@ -166,12 +169,23 @@ class _Compiled:
         return status, None
 
 
-def _problem(params: PlantParams, solver: str) -> _Compiled:
-    """The compiled P_i for (solver, d bounds), cached."""
-    key = (solver, params.d_min, params.d_max)
+def _scaling(params: PlantParams) -> np.ndarray:
+    """Diagonal congruence ``D = diag(1, 1, 1, 1/d_max)`` on ``[z; 1]``.
+
+    ``D S D >= 0`` iff ``S >= 0`` and both LMI terms get the same D, so the
+    feasible lambdas (and the optimum) are exactly the paper's; it only brings
+    the entries (up to ~1e8 V^4 unscaled) to order one, without which
+    Clarabel returns ``optimal_inaccurate`` on some K = 0 setpoints.
+    """
+    return np.array([1.0, 1.0, 1.0, 1.0 / params.d_max])
+
+
+def _problem(params: PlantParams, solver: str, scaled: bool = True) -> _Compiled:
+    """The compiled P_i for (solver, d bounds, scaling), cached."""
+    key = (solver, params.d_min, params.d_max, scaled)
     got = _PROBLEMS.get(key)
     if got is None:
-        got = _PROBLEMS[key] = _Compiled(params, solver)
+        got = _PROBLEMS[key] = _Compiled(params, solver, scaled)
     return got
 
 
@@ -197,7 +211,7 @@ def _solve_one(prob, lam, s_b, data, solver):
 
 
 def solve_p1_p2(params: PlantParams, x_ref, gain, *, solver: str | None = None,
-                exact_path: bool = False) -> PaperSolution:
+                exact_path: bool = False, scaled: bool = True) -> PaperSolution:
     """Solve P1 and P2 for one setpoint (compiled problem reused).
 
     Parameters
@@ -205,6 +219,9 @@ def solve_p1_p2(params: PlantParams, x_ref, gain, *, solver: str | None = None,
     exact_path : bool
         Solve through ``cvxpy.Problem.solve`` rather than the cached data map
         (same answers, slower; for checking).
+    scaled : bool
+        Apply the exact congruence scaling of :func:`_scaling` (default). With
+        False the matrices go to the solver exactly as printed.
 
     Raises
     ------
@@ -213,7 +230,7 @@ def solve_p1_p2(params: PlantParams, x_ref, gain, *, solver: str | None = None,
     """
     import cvxpy as cp
     name = _solver_name(solver)
-    comp = _problem(params, name)
+    comp = _problem(params, name, scaled)
     s_b1, s_b2, _ = paper_matrices(params, x_ref, gain)
     st1, l1 = comp.solve(s_b1, exact_path=exact_path)
     st2, l2 = comp.solve(s_b2, exact_path=exact_path)
