@@ -27,6 +27,11 @@ flush_period : float
     s between forced chunk flushes (bounds what a SIGKILL loses), 0 = never.
 discovery_period : float
     s between graph look-ups for topics given without a type, > 0.
+source_timestamps : bool
+    True: callbacks take the message info and ``publish_time`` is the DDS source
+    timestamp. False: ``publish_time`` = ``log_time``; needed on rclpy jazzy's
+    ``EventsExecutor``, whose subscription callbacks with message info fail
+    ("SystemError: null argument to internal routine").
 """
 
 from __future__ import annotations
@@ -78,6 +83,7 @@ class RecorderConfig:
     compression: str = 'zstd'
     flush_period: float = 1.0
     discovery_period: float = 0.5
+    source_timestamps: bool = True
 
 
 def parse_topic(spec: str | tuple[str, str | None]) -> tuple[str, str | None]:
@@ -176,7 +182,8 @@ class Recorder(Node):
                  output: str | Path = '', qos_depth: int = 1000,
                  reliability: str = 'reliable', chunk_size: int = 128 * 1024,
                  compression: str = 'zstd', flush_period: float = 1.0,
-                 discovery_period: float = 0.5, node_name: str = 'recorder') -> None:
+                 discovery_period: float = 0.5, source_timestamps: bool = True,
+                 node_name: str = 'recorder') -> None:
         super().__init__(node_name, context=context)
         topic_specs = [s if isinstance(s, str) else f'{s[0]}:{s[1] or ""}'.rstrip(':')
                        for s in (DEFAULT_TOPICS if topics is None else topics)]
@@ -204,13 +211,16 @@ class Recorder(Node):
         disc_p = p('discovery_period', float(discovery_period), ro(
             'graph look-up period for topics given without a type, s',
             floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0)]))
+        src_p = p('source_timestamps', bool(source_timestamps), ro(
+            'publish_time from the DDS source timestamp (false: = receive time; '
+            'required on rclpy EventsExecutor)'))
 
         cfg = RecorderConfig(
             output=output_p.value,
             topics=tuple(parse_topic(s) for s in topics_p.value),
             qos_depth=depth_p.value, reliability=rel_p.value, chunk_size=chunk_p.value,
             compression=comp_p.value, flush_period=flush_p.value,
-            discovery_period=disc_p.value)
+            discovery_period=disc_p.value, source_timestamps=src_p.value)
         problems = validate_config(cfg)
         if problems:
             raise ValueError('recorder parameters refused: ' + '; '.join(problems))
@@ -281,8 +291,7 @@ class Recorder(Node):
         now = self.get_clock().now
         channel = [None]
 
-        def on_message(data, info) -> None:
-            log_time = now().nanoseconds
+        def store(data, log_time, publish_time) -> None:
             cid = channel[0]
             if cid is None:   # first message: the channel carries the publishers' QoS
                 try:
@@ -290,9 +299,16 @@ class Recorder(Node):
                         topic, type_name, offered_qos_profiles=self._offered_qos(topic))
                 except ValueError:  # bag already closed
                     return
-            write(cid, data, log_time, info['source_timestamp'])
+            write(cid, data, log_time, publish_time)
 
-        return on_message
+        def on_message(data, info) -> None:
+            store(data, now().nanoseconds, info['source_timestamp'])
+
+        def on_message_no_info(data) -> None:
+            t = now().nanoseconds
+            store(data, t, t)
+
+        return on_message if self.config.source_timestamps else on_message_no_info
 
     # -- state -------------------------------------------------------------------------
     def counts(self) -> dict[str, int]:
