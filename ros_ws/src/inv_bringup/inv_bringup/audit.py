@@ -1,0 +1,395 @@
+"""Re-certification and audit of a recorded run (ROS-free, over decoded data).
+
+Input is a :class:`inv_bringup.bagdata.RunData` (decoded with ``mcap_ros2``, see
+:func:`inv_bringup.bagdata.load_run`); nothing here trusts the nodes' code paths
+beyond the shared model and law of ``inv_core`` and the certificate.
+
+* :func:`recertify`: every recorded admission decision (``/admission/decisions``)
+  run through :func:`inv_admission.certificate.certify` again, with the
+  certificate's own x0, x_ref, gain, period, plant parameters and mode; the
+  decision and the worst-case U range must agree (1e-6 V), and the certificate
+  must be for the setpoint that was requested.
+* :func:`audit`: from the recorded measurements, commands, acknowledgements and
+  truth:
+
+  1. no step run under an admitted setpoint saw a violation, by the simulator's
+     truth topic and, independently, by U = |u| / V_G recomputed from the command
+     and the measured V_G (which must also agree with the truth's U);
+  2. every command is the control law ``inv_core.control_input`` with the
+     recorded gain, the setpoint in force (from the controller's accepted
+     acknowledgements, not from the command itself) and the measurement of its
+     step (1e-6 relative);
+  3. every applied setpoint took effect at its certificate's ``start_step``.
+
+  Steps whose measured V_G lies outside the certified bounds [vg_min, vg_max]
+  break the certificate's premise: violations there are reported apart
+  (``outside_bounds``) and do not fail the audit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from inv_core import PlantParams, control_input
+
+__all__ = ['RecertifyItem', 'RecertifyReport', 'recertify', 'Check', 'AuditReport', 'audit']
+
+#: Modes whose admission is applied by the suite (see inv_admission.admission.SOUND_MODES).
+_SOUND = ('sampled', 'continuous')
+
+
+def _same(a, b, tol: float) -> bool:
+    a, b = float(a), float(b)
+    if math.isnan(a) or math.isnan(b):
+        return math.isnan(a) and math.isnan(b)
+    if math.isinf(a) or math.isinf(b):
+        return a == b
+    return abs(a - b) <= tol
+
+
+# --------------------------------------------------------------------------- recertify
+
+@dataclass(frozen=True)
+class RecertifyItem:
+    """One recorded decision and its re-certification."""
+
+    seq: int
+    request: tuple            # (P_ref, Q_ref) requested
+    mode: str
+    cert_id: str
+    recorded_admitted: bool
+    recorded_range: tuple     # (u_min_worst, u_max_worst), V
+    admitted: bool | None     # re-certification (None: it raised)
+    u_range: tuple | None
+    problems: tuple           # sentences; empty = match
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+@dataclass
+class RecertifyReport:
+    items: list = field(default_factory=list)
+    refused: list = field(default_factory=list)     # (seq, request, error): no certificate
+    tol: float = 1e-6
+
+    @property
+    def mismatches(self) -> list:
+        return [i for i in self.items if not i.ok]
+
+    @property
+    def ok(self) -> bool:
+        return not self.mismatches
+
+    def lines(self) -> list[str]:
+        out = [f'recertify: {len(self.items)} certified decisions re-run, '
+               f'{len(self.mismatches)} mismatches (tolerance {self.tol:g} V); '
+               f'{len(self.refused)} refused requests carry no certificate']
+        for i in self.items:
+            rec = f'[{i.recorded_range[0]:.6f}, {i.recorded_range[1]:.6f}]'
+            new = '-' if i.u_range is None else f'[{i.u_range[0]:.6f}, {i.u_range[1]:.6f}]'
+            word = {True: 'admitted', False: 'rejected', None: 'error'}
+            out.append(f'  #{i.seq:<4d} [{i.request[0]:9.2f}, {i.request[1]:9.2f}] {i.mode:10s} '
+                       f'recorded {word[i.recorded_admitted]:8s} {rec}  re-run '
+                       f'{word[i.admitted]:8s} {new}  {"OK" if i.ok else "MISMATCH"}')
+            for p in i.problems:
+                out.append(f'          {p}')
+        for seq, req, err in self.refused:
+            out.append(f'  #{seq:<4d} [{req[0]:9.2f}, {req[1]:9.2f}] refused: {err}')
+        out.append(f'recertify: {"PASSED" if self.ok else "FAILED"}')
+        return out
+
+    def __str__(self) -> str:
+        return '\n'.join(self.lines())
+
+
+def recertify(decisions, *, tol: float = 1e-6) -> RecertifyReport:
+    """Re-run every recorded decision's certificate (see the module docstring).
+
+    Parameters
+    ----------
+    decisions : list of dict
+        ``RunData.decisions`` (each with ``certificate`` = the certificate JSON dict).
+    tol : float
+        Tolerance on the worst-case U bounds, V.
+    """
+    from inv_admission.certificate import CertificateError, certify
+
+    rep = RecertifyReport(tol=tol)
+    for d in decisions:
+        req = (float(d['p']), float(d['q']))
+        c = d.get('certificate')
+        if d.get('refused') or not c:
+            rep.refused.append((int(d['seq']), req, d.get('error', '')))
+            continue
+        problems = []
+        rec_adm = bool(c.get('admitted'))
+        rec_rng = (float(c.get('u_min_worst', math.nan)), float(c.get('u_max_worst', math.nan)))
+        if bool(d.get('admitted')) != rec_adm:
+            problems.append(f'the decision says admitted={bool(d.get("admitted"))} but its '
+                            f'certificate says {rec_adm}')
+        x_ref = c.get('x_ref') or [math.nan, math.nan]
+        if not all(_same(a, b, 1e-9 * max(1.0, abs(b))) for a, b in zip(x_ref, req)):
+            problems.append(f'the certificate is for setpoint {list(x_ref)}, the request was '
+                            f'{list(req)}')
+        if d.get('applied') and not (rec_adm and c.get('mode') in _SOUND and not d.get('dry_run')):
+            problems.append('applied although its certificate is no admission proof '
+                            f'(admitted={rec_adm}, mode={c.get("mode")!r}, '
+                            f'dry_run={d.get("dry_run")})')
+        adm, rng = None, None
+        try:
+            params = PlantParams(**c['params'])
+            cert = certify(params, x_ref, c['x0'], c['gain'], ts=float(c['ts']), mode=c['mode'])
+            adm, rng = bool(cert.admitted), (float(cert.u_min_worst), float(cert.u_max_worst))
+        except (CertificateError, ValueError, KeyError, TypeError) as exc:
+            problems.append(f're-certification failed: {exc}')
+        if adm is not None:
+            if adm != rec_adm:
+                problems.append(f'decision differs: recorded {"admitted" if rec_adm else "rejected"}, '
+                                f're-certified {"admitted" if adm else "rejected"}')
+            for name, a, b in (('u_min_worst', rec_rng[0], rng[0]),
+                               ('u_max_worst', rec_rng[1], rng[1])):
+                if not _same(a, b, tol):
+                    problems.append(f'{name} differs: recorded {a:.9f} V, re-certified {b:.9f} V '
+                                    f'(|diff| {abs(a - b):.3g} V > {tol:g} V)')
+        rep.items.append(RecertifyItem(int(d['seq']), req, str(c.get('mode', '')),
+                                       str(c.get('id', '')), rec_adm, rec_rng, adm, rng,
+                                       tuple(problems)))
+    return rep
+
+
+# --------------------------------------------------------------------------- audit
+
+@dataclass
+class Check:
+    """One audit check: how many items it covered and what failed (sentences)."""
+
+    name: str
+    checked: int = 0
+    failures: list = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.failures
+
+
+@dataclass
+class AuditReport:
+    checks: dict = field(default_factory=dict)      # name -> Check
+    notes: list = field(default_factory=list)       # informative, do not fail
+    outside_bounds: int = 0                         # admitted steps with V_G outside bounds
+    outside_bounds_violations: int = 0
+    max_failures_shown: int = 10
+
+    @property
+    def ok(self) -> bool:
+        return all(c.ok for c in self.checks.values())
+
+    def check(self, name: str) -> Check:
+        return self.checks.setdefault(name, Check(name))
+
+    def lines(self) -> list[str]:
+        out = ['audit:']
+        for c in self.checks.values():
+            out.append(f'  {c.name}: {c.checked} checked, {len(c.failures)} failures '
+                       f'{"OK" if c.ok else "FAIL"}')
+            for f in c.failures[:self.max_failures_shown]:
+                out.append(f'      {f}')
+            if len(c.failures) > self.max_failures_shown:
+                out.append(f'      ... and {len(c.failures) - self.max_failures_shown} more')
+        if self.outside_bounds:
+            out.append(f'  warning: {self.outside_bounds} steps under admitted setpoints had the '
+                       f'measured V_G outside the certified bounds ({self.outside_bounds_violations} '
+                       'of them violated the limits): the certificates do not cover them')
+        for n in self.notes:
+            out.append(f'  note: {n}')
+        out.append(f'audit: {"PASSED" if self.ok else "FAILED"}')
+        return out
+
+    def __str__(self) -> str:
+        return '\n'.join(self.lines())
+
+
+def _index(cols: dict) -> dict:
+    """(run_id, step) -> row index (the last row wins: lockstep resends are identical)."""
+    return {(int(r), int(s)): i for i, (r, s) in enumerate(zip(cols.get('run_id', ()),
+                                                                   cols.get('step', ())))}
+
+
+def _recorded_setup(run, params, gain):
+    """Plant parameters and gain from the recorded certificates (unless given)."""
+    certs = [d['certificate'] for d in run.decisions if d.get('certificate')]
+    certs += [a['certificate'] for a in run.acks if a.get('certificate')]
+    if params is None and certs:
+        params = PlantParams(**certs[0]['params'])
+    if gain is None and certs:
+        gain = np.asarray(certs[0]['gain'], dtype=float).reshape(2, 2)
+    return params, gain
+
+
+def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams | None = None,
+          gain=None) -> AuditReport:
+    """Audit a decoded run (see the module docstring).
+
+    Parameters
+    ----------
+    run : RunData
+    rtol : float
+        Relative tolerance of the law and U comparisons.
+    hold_ref : (float, float)
+        Setpoint in force before any accepted one and after a simulator restart
+        (the controller's ``hold_ref``; W, var).
+    params, gain : optional
+        Plant parameters and K; default: those of the recorded certificates.
+    """
+    rep = AuditReport()
+    params, gain = _recorded_setup(run, params, gain)
+    m, c, t = run.meas, run.cmd, run.truth
+    mi = _index(m)
+    ti = _index(t)
+    ci = _index(c)
+    if params is None:
+        rep.notes.append('no certificate in the bag: plant parameters and gain unknown, the '
+                         'law check used the truth topic\'s limits only')
+
+    # -- setpoint in force, from the controller's accepted acknowledgements
+    in_force: dict = {}     # run_id -> sorted [(applied_step, p, q, cert_id, gain)]
+    for a in run.acks:
+        if a['accepted']:
+            g = a['certificate']['gain'] if a.get('certificate') else gain
+            in_force.setdefault(int(a['run_id']), []).append(
+                (int(a['step']), float(a['p']), float(a['q']), str(a['id']), g))
+    for v in in_force.values():
+        v.sort(key=lambda e: e[0])
+
+    def setpoint_at(run_id: int, step: int):
+        ref = (float(hold_ref[0]), float(hold_ref[1]), '', gain)
+        for s, p, q, cid, g in in_force.get(run_id, ()):
+            if s <= step:
+                ref = (p, q, cid, g)
+        return ref
+
+    # -- 1. truth: no violation under an admitted setpoint
+    chk = rep.check('truth topic: no violation under admitted setpoints')
+    for i in range(len(t.get('step', ()))):
+        if t['cert'][i] == '':
+            continue
+        chk.checked += 1
+        viol = bool(t['violation'][i]) or not (t['u_min'][i] <= t['u_mag'][i] <= t['u_max'][i])
+        vg = float(t['vg'][i])
+        outside = params is not None and not (params.vg_min <= vg <= params.vg_max)
+        if outside:
+            rep.outside_bounds += 1
+            rep.outside_bounds_violations += int(viol)
+        elif viol:
+            chk.failures.append(f'run {t["run_id"][i]} step {t["step"][i]}: U = {t["u_mag"][i]:.6f} V '
+                                f'outside [{t["u_min"][i]:g}, {t["u_max"][i]:g}] V with V_G = '
+                                f'{vg:.4f} V under {t["cert"][i]}')
+
+    # -- 1b/2. independent U and the control law, per command
+    chk_u = rep.check('independent U = |u|/V_G from command and measurement')
+    chk_law = rep.check('commands match the control law')
+    u_lo = params.u_min if params is not None else None
+    u_hi = params.u_max if params is not None else None
+    missing = 0
+    for i in range(len(c.get('step', ()))):
+        key = (int(c['run_id'][i]), int(c['step'][i]))
+        j = mi.get(key)
+        if j is None:
+            missing += 1
+            continue
+        vg = float(m['vg'][j])
+        u_p, u_q = float(c['u_p'][i]), float(c['u_q'][i])
+        where = f'run {key[0]} step {key[1]}'
+        # independent U
+        chk_u.checked += 1
+        u_mag = math.hypot(u_p, u_q) / vg if vg > 0 else math.inf
+        k = ti.get(key)
+        if k is not None and not math.isclose(u_mag, float(t['u_mag'][k]), rel_tol=rtol):
+            chk_u.failures.append(f'{where}: |u|/V_G = {u_mag:.9f} V from the command, the '
+                                  f'simulator recorded U = {float(t["u_mag"][k]):.9f} V')
+        if not math.isclose(u_mag, float(c['u_mag'][i]), rel_tol=rtol):
+            chk_u.failures.append(f'{where}: |u|/V_G = {u_mag:.9f} V, the command says '
+                                  f'{float(c["u_mag"][i]):.9f} V')
+        p_ref, q_ref, cid, g = setpoint_at(*key)
+        lo = u_lo if u_lo is not None else (float(t['u_min'][k]) if k is not None else -math.inf)
+        hi = u_hi if u_hi is not None else (float(t['u_max'][k]) if k is not None else math.inf)
+        admitted_here = cid != '' or c['cert'][i] != ''
+        in_bounds = params is None or params.vg_min <= vg <= params.vg_max
+        if admitted_here and in_bounds and not (lo <= u_mag <= hi):
+            chk_u.failures.append(f'{where}: U = {u_mag:.6f} V outside [{lo:g}, {hi:g}] V '
+                                  f'with V_G = {vg:.4f} V under {cid or c["cert"][i]}')
+        # the law
+        if c['cert'][i] != cid or not (math.isclose(c['p_ref'][i], p_ref, rel_tol=1e-12, abs_tol=1e-9)
+                                       and math.isclose(c['q_ref'][i], q_ref, rel_tol=1e-12,
+                                                        abs_tol=1e-9)):
+            chk_law.checked += 1
+            chk_law.failures.append(
+                f'{where}: the command serves [{c["p_ref"][i]:g}, {c["q_ref"][i]:g}] '
+                f'({c["cert"][i] or "hold"}), the setpoint in force is [{p_ref:g}, {q_ref:g}] '
+                f'({cid or "hold"})')
+            continue
+        if params is None or g is None:
+            continue
+        chk_law.checked += 1
+        u = control_input(params, (float(m['p'][j]), float(m['q'][j])), (p_ref, q_ref),
+                          vg * vg, g)
+        err = math.hypot(u_p - u[0], u_q - u[1])
+        if err > rtol * math.hypot(u[0], u[1]):
+            chk_law.failures.append(f'{where}: command u = ({u_p:.6f}, {u_q:.6f}) V^2, the law '
+                                    f'gives ({u[0]:.6f}, {u[1]:.6f}) V^2 (|diff| {err:.3g})')
+    if missing:
+        rep.notes.append(f'{missing} commands have no recorded measurement of their step '
+                         '(not checked)')
+
+    # -- 3. applied setpoints took effect at their start_step
+    chk_s = rep.check('applied setpoints took effect at their start_step')
+    acks = {}
+    for a in run.acks:
+        acks.setdefault(a['id'], a)
+    sp_run = {sp['certificate'].get('id'): sp['run_id'] for sp in run.setpoints
+              if sp.get('certificate')}
+    last_step = {}
+    for r, s in zip(m.get('run_id', ()), m.get('step', ())):
+        last_step[int(r)] = max(last_step.get(int(r), -1), int(s))
+    for d in run.decisions:
+        if not d.get('applied') or not d.get('certificate'):
+            continue
+        cert = d['certificate']
+        cid, start = cert.get('id', ''), int(cert.get('start_step', -1))
+        chk_s.checked += 1
+        a = acks.get(cid)
+        if a is None:
+            rid = sp_run.get(cid)
+            if rid is not None and last_step.get(int(rid), -1) < start:
+                rep.notes.append(f'{cid}: the recording ends before its start_step {start}')
+            else:
+                chk_s.failures.append(f'{cid} (start_step {start}): no acknowledgement from the '
+                                      'controller recorded')
+            continue
+        if not a['accepted']:
+            rep.notes.append(f'{cid} (start_step {start}) was refused by the controller: '
+                             f'{a["reason"]}')
+            continue
+        if int(a['step']) != start:
+            chk_s.failures.append(f'{cid}: planned for step {start}, applied at step {a["step"]} '
+                                  f'{a["reason"]}')
+            continue
+        rid = int(a['run_id'])
+        for step, want in ((start - 1, False), (start, True)):
+            i = ci.get((rid, step))
+            if i is not None and (c['cert'][i] == cid) != want:
+                chk_s.failures.append(f'{cid}: the command of step {step} '
+                                      f'{"does not carry" if want else "already carries"} it')
+    known = {d['certificate'].get('id') for d in run.decisions if d.get('certificate')}
+    foreign = [sp for sp in run.setpoints if sp['certificate'].get('id') not in known]
+    if foreign:
+        acc = [sp for sp in foreign if acks.get(sp['certificate'].get('id'), {}).get('accepted')]
+        rep.notes.append(f'{len(foreign)} setpoints on /inverter/setpoint match no recorded '
+                         f'decision; the controller accepted {len(acc)} of them after '
+                         're-verifying them itself')
+    return rep

@@ -1,0 +1,228 @@
+"""./run replay BAG: republish a recorded run, or re-check it.
+
+Modes (see docs/replay.md):
+
+* ``./run replay BAG [--rate X | --fast]``: republish every recorded topic as
+  raw CDR with its original type and a QoS compatible with the recorded
+  publishers (reliability, durability, history depth from the channel's
+  ``offered_qos_profiles``), paced by the recorded ``log_time`` (``--rate X``:
+  X times faster; ``--fast``: as fast as possible). Prints progress and the
+  counts per topic.
+* ``--recertify``: every recorded admission decision re-run through the
+  certificate (:func:`inv_bringup.audit.recertify`); ``--audit``: also the
+  violation, control-law and switching checks (:func:`inv_bringup.audit.audit`).
+  Exit 1 on any mismatch. Nothing is published in these modes.
+* ``--recover OUT``: write a valid bag of every readable message of a
+  (truncated) bag to OUT (:func:`inv_bringup.mcap_bag.recover`).
+
+Exit status: 0 success, 1 a check failed, 2 usage or I/O error, 3 truncated bag.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import threading
+import time
+from pathlib import Path
+
+import yaml
+
+__all__ = ['main', 'qos_from_metadata', 'replay']
+
+EXIT_OK, EXIT_MISMATCH, EXIT_ERROR, EXIT_TRUNCATED = 0, 1, 2, 3
+
+
+def qos_from_metadata(text: str):
+    """An rclpy QoSProfile compatible with every recorded publisher of a channel.
+
+    ``text`` is the channel's ``offered_qos_profiles`` YAML. Reliable only if every
+    recorded publisher was reliable; transient-local only if every one was; depth the
+    largest recorded (at least 1000, so a burst is not cut). No profile: reliable,
+    volatile, depth 1000 (what the suite's subscribers ask for).
+    """
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    try:
+        profiles = yaml.safe_load(text or '[]') or []
+    except yaml.YAMLError:
+        profiles = []
+    profiles = [p for p in profiles if isinstance(p, dict)]
+    rel = ReliabilityPolicy.RELIABLE
+    dur = DurabilityPolicy.VOLATILE
+    depth = 1000
+    if profiles:
+        if any(str(p.get('reliability')) == 'best_effort' for p in profiles):
+            rel = ReliabilityPolicy.BEST_EFFORT
+        if all(str(p.get('durability')) == 'transient_local' for p in profiles):
+            dur = DurabilityPolicy.TRANSIENT_LOCAL
+        depth = max([depth] + [int(p.get('depth') or 0) for p in profiles])
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=rel,
+                      durability=dur)
+
+
+def _message_class(type_name: str):
+    pkg, ns, name = type_name.split('/')
+    return getattr(importlib.import_module(f'{pkg}.{ns}'), name)
+
+
+def replay(path, *, rate: float | None = 1.0, topics=None, wait_s: float = 1.0,
+           context=None, log=print, progress_s: float = 1.0, stop: threading.Event | None = None
+           ) -> dict:
+    """Republish the complete bag at ``path``; returns {topic: messages published}.
+
+    Parameters
+    ----------
+    rate : float or None
+        Speed factor on the recorded log_time (None: as fast as possible).
+    topics : iterable of str, optional
+        Only these topics (default: all).
+    wait_s : float
+        Wait up to this long (s) for every topic to have a subscriber before starting.
+    context : rclpy.Context, optional
+        Use this (initialised) context; default: a new one, shut down at the end.
+    stop : threading.Event, optional
+        Set it to stop early.
+
+    Raises
+    ------
+    TruncatedBagError, FileNotFoundError, ValueError
+        From :func:`inv_bringup.mcap_bag.open_bag`.
+    """
+    import rclpy
+
+    from .mcap_bag import open_bag
+
+    own = context is None
+    bag = open_bag(path)
+    try:
+        if own:
+            context = rclpy.Context()
+            rclpy.init(context=context)
+        node = rclpy.create_node('replay', context=context)
+        try:
+            chans = {c.topic: c for c in bag.summary.channels.values()}
+            types = bag.topics()
+            want = [t for t in sorted(chans) if topics is None or t in set(topics)]
+            pubs = {}
+            for t in want:
+                try:
+                    cls = _message_class(types[t])
+                except (ImportError, AttributeError, ValueError):
+                    log(f'replay: skipping {t}: type {types[t]!r} is not importable here')
+                    continue
+                pubs[t] = node.create_publisher(
+                    cls, t, qos_from_metadata(chans[t].metadata.get('offered_qos_profiles', '')))
+            counts = bag.counts()
+            total = sum(counts.get(t, 0) for t in pubs)
+            deadline = time.monotonic() + max(0.0, wait_s)
+            while time.monotonic() < deadline and \
+                    not all(p.get_subscription_count() > 0 for p in pubs.values()):
+                time.sleep(0.01)
+            unmatched = [t for t, p in pubs.items() if p.get_subscription_count() == 0]
+            speed = 'as fast as possible' if rate is None else f'at {rate:g}x the recorded timing'
+            log(f'replay: {path}: {total} messages on {len(pubs)} topics, {speed}'
+                + (f' (no subscriber yet on {", ".join(unmatched)})' if unmatched else ''))
+            sent = {t: 0 for t in pubs}
+            t0_wall = time.monotonic()
+            t0_log = None
+            next_report = t0_wall + progress_s
+            n = 0
+            for topic, _type, log_ns, _pub_ns, data in bag.messages(list(pubs)):
+                if stop is not None and stop.is_set():
+                    log('replay: stopped early')
+                    break
+                if rate is not None:
+                    if t0_log is None:
+                        t0_log = log_ns
+                    due = t0_wall + (log_ns - t0_log) * 1e-9 / rate
+                    delay = due - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                pubs[topic].publish(data)
+                sent[topic] += 1
+                n += 1
+                now = time.monotonic()
+                if progress_s > 0 and now >= next_report:
+                    log(f'replay: {n}/{total} messages ({100.0 * n / max(total, 1):.0f} %), '
+                        f'{now - t0_wall:.1f} s')
+                    next_report = now + progress_s
+            dt = time.monotonic() - t0_wall
+            log(f'replay: published {n} of {total} messages in {dt:.2f} s')
+            for t in sorted(sent):
+                log(f'  {t:28s} {sent[t]:8d} / {counts.get(t, 0)}')
+            return sent
+        finally:
+            node.destroy_node()
+    finally:
+        bag.close()
+        if own and context is not None:
+            rclpy.try_shutdown(context=context)
+
+
+def _check(path, *, do_audit: bool, tol: float, out) -> int:
+    from .audit import audit, recertify
+    from .bagdata import load_run
+    from .mcap_bag import open_bag
+    with open_bag(path) as bag:          # says clearly if the file is truncated
+        counts = bag.counts()
+    print(f'{path}: ' + ', '.join(f'{t} {n}' for t, n in sorted(counts.items())), file=out)
+    run = load_run(path)
+    rc = recertify(run.decisions, tol=tol)
+    print(rc, file=out)
+    ok = rc.ok
+    if do_audit:
+        au = audit(run)
+        print(au, file=out)
+        ok &= au.ok
+    return EXIT_OK if ok else EXIT_MISMATCH
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog='./run replay', description=__doc__.splitlines()[0])
+    ap.add_argument('bag', help='recorded .mcap')
+    speed = ap.add_mutually_exclusive_group()
+    speed.add_argument('--rate', type=float, default=1.0,
+                       help='speed factor on the recorded timing (default 1)')
+    speed.add_argument('--fast', action='store_true', help='publish as fast as possible')
+    ap.add_argument('--topics', nargs='+', metavar='TOPIC', help='republish only these topics')
+    ap.add_argument('--wait', type=float, default=1.0, metavar='S',
+                    help='wait up to S s for a subscriber on every topic before starting')
+    ap.add_argument('--recertify', action='store_true',
+                    help='re-run every recorded admission decision through the certificate')
+    ap.add_argument('--audit', action='store_true',
+                    help='--recertify, and check violations, the control law and switching')
+    ap.add_argument('--tol', type=float, default=1e-6, help='recertify tolerance on U, V')
+    ap.add_argument('--recover', metavar='OUT',
+                    help='write a valid bag of every readable message to OUT')
+    args = ap.parse_args(argv)
+    if not (args.rate > 0):
+        ap.error(f'--rate must be > 0, got {args.rate}')
+
+    from .mcap_bag import TruncatedBagError, recover
+    path = Path(args.bag)
+    try:
+        if args.recover:
+            rep = recover(path, args.recover)
+            print(rep)
+            if rep.message_count == 0:
+                print('error: nothing readable to recover', file=sys.stderr)
+                return EXIT_ERROR
+            print(f'recovered bag written: {args.recover}')
+            return EXIT_OK
+        if args.recertify or args.audit:
+            return _check(path, do_audit=args.audit, tol=args.tol, out=sys.stdout)
+        replay(path, rate=None if args.fast else args.rate, topics=args.topics, wait_s=args.wait)
+        return EXIT_OK
+    except TruncatedBagError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return EXIT_TRUNCATED
+    except (FileNotFoundError, ValueError, OSError) as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        return EXIT_ERROR
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
