@@ -12,11 +12,11 @@ import math
 import uuid
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from inv_core import PLANT_PARAM_SPECS, ParamSpec, as_gain, plant_params_from
+from inv_core.nodemain import run_node
 from inv_core.rosparam import declare
 from inv_interfaces.msg import Decision, Measurement, Setpoint, SetpointAck
 from inv_interfaces.srv import RequestSetpoint
@@ -142,21 +142,7 @@ class AdmissionNode(Node):
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = AdmissionNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as exc:
-        print(f'error: {exc}', flush=True)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(AdmissionNode, args)
 
 
 if __name__ == '__main__':

@@ -105,7 +105,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='./run demo', description=__doc__.splitlines()[0])
     ap.add_argument('scenario', nargs='?', help='scenario YAML (default: the shipped default)')
     ap.add_argument('--bag', help='output .mcap (default: bags/demo_<UTC time>.mcap)')
-    ap.add_argument('--executor', default='events', choices=('events', 'single'))
+    ap.add_argument('--executor', default='events', choices=('events', 'single'),
+                    help='events: rclpy EventsExecutor (fast); single: SingleThreadedExecutor')
     args = ap.parse_args(argv)
 
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')

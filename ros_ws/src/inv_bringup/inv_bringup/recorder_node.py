@@ -29,9 +29,12 @@ discovery_period : float
     s between graph look-ups for topics given without a type, > 0.
 source_timestamps : bool
     True: callbacks take the message info and ``publish_time`` is the DDS source
-    timestamp. False: ``publish_time`` = ``log_time``; needed on rclpy jazzy's
-    ``EventsExecutor``, whose subscription callbacks with message info fail
-    ("SystemError: null argument to internal routine").
+    timestamp. False (needed on rclpy jazzy's ``EventsExecutor``, whose
+    subscription callbacks with message info fail: "SystemError: null argument
+    to internal routine"): ``publish_time`` is the message's own
+    ``header.stamp`` (the publisher's node clock at publication) for types whose
+    first field is a ``std_msgs/Header``, read straight from the CDR bytes, and
+    the receive time otherwise.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ import datetime as _dt
 import importlib
 import json
 import signal
+import struct
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -84,6 +88,27 @@ class RecorderConfig:
     flush_period: float = 1.0
     discovery_period: float = 0.5
     source_timestamps: bool = True
+
+
+def _starts_with_header(type_name: str) -> bool:
+    """True if the type's first field is a std_msgs/Header (its stamp leads the CDR)."""
+    try:
+        fields = _message_class(type_name).get_fields_and_field_types()
+    except Exception:
+        return False
+    first = next(iter(fields.values()), '')
+    return first == 'std_msgs/Header'
+
+
+def _header_stamp_ns(data: bytes) -> int:
+    """``header.stamp`` (ns) of a CDR message whose first field is a std_msgs/Header.
+
+    CDR: a 4-byte encapsulation header (byte 1: 0x01 little endian, 0x00 big),
+    then ``int32 sec``, ``uint32 nanosec``.
+    """
+    order = '<' if data[1] & 1 else '>'
+    sec, nsec = struct.unpack_from(order + 'iI', data, 4)
+    return sec * 1_000_000_000 + nsec
 
 
 def parse_topic(spec: str | tuple[str, str | None]) -> tuple[str, str | None]:
@@ -304,9 +329,11 @@ class Recorder(Node):
         def on_message(data, info) -> None:
             store(data, now().nanoseconds, info['source_timestamp'])
 
+        stamped = _starts_with_header(type_name)
+
         def on_message_no_info(data) -> None:
             t = now().nanoseconds
-            store(data, t, t)
+            store(data, t, _header_stamp_ns(data) if stamped else t)
 
         return on_message if self.config.source_timestamps else on_message_no_info
 

@@ -96,8 +96,11 @@ class Suite:
             if cfg.record:
                 from .recorder_node import Recorder
                 Path(cfg.record).parent.mkdir(parents=True, exist_ok=True)
+                # rclpy jazzy's EventsExecutor cannot deliver message info: take
+                # publish_time from the header stamps instead (see recorder_node).
                 self.recorder = Recorder(context=context, output=str(cfg.record),
-                                         topics=list(TOPICS.items()))
+                                         topics=list(TOPICS.items()),
+                                         source_timestamps=cfg.executor != 'events')
                 self.nodes.append(self.recorder)
             self.controller = ControllerNode(context=context, parameter_overrides=plant + [
                 Parameter('ts', value=float(cfg.ts)), Parameter('gain', value=gain)])

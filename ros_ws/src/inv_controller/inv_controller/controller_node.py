@@ -10,12 +10,12 @@ from __future__ import annotations
 import math
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rcl_interfaces.msg import SetParametersResult
 
 from inv_core import PLANT_PARAM_SPECS, ControlLaw, ParamSpec, plant_params_from
+from inv_core.nodemain import run_node
 from inv_core.rosparam import declare
 from inv_admission.conversions import certificate_to_msg, params_from_msg
 from inv_interfaces.msg import Command, Measurement, Setpoint, SetpointAck
@@ -133,21 +133,7 @@ class ControllerNode(Node):
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = ControllerNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as exc:
-        print(f'error: {exc}', flush=True)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(ControllerNode, args)
 
 
 if __name__ == '__main__':

@@ -13,9 +13,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ['PROFILES', 'GridProfileConfig', 'GridProfile', 'validate_profile']
+__all__ = ['PLAUSIBLE_FACTOR', 'PROFILES', 'GridProfileConfig', 'GridProfile', 'validate_profile']
 
 PROFILES = ('constant', 'step', 'ramp', 'sine', 'random_walk', 'bang_bang')
+
+#: Grid voltages above this multiple of vg_max are refused as implausible.
+PLAUSIBLE_FACTOR = 10.0
 
 
 @dataclass(frozen=True)
@@ -65,10 +68,21 @@ def validate_profile(cfg: GridProfileConfig, vg_min: float, vg_max: float) -> li
         errs.append(f'grid.end_step ({cfg.end_step}) must exceed grid.at_step ({cfg.at_step})')
     if cfg.kind == 'bang_bang' and cfg.period < 1:
         errs.append(f'grid.period must be >= 1 step, got {cfg.period}')
-    if cfg.kind == 'sine' and isinstance(cfg.amplitude, (int, float)) and cfg.amplitude < 0:
-        errs.append(f'grid.amplitude must be >= 0 V, got {cfg.amplitude}')
-    if cfg.kind == 'random_walk' and isinstance(cfg.sigma, (int, float)) and cfg.sigma < 0:
-        errs.append(f'grid.sigma must be >= 0 V, got {cfg.sigma}')
+    for name, unit in (('amplitude', 'V'), ('frequency', 'Hz'), ('sigma', 'V')):
+        v = getattr(cfg, name)
+        if isinstance(v, (int, float)) and math.isfinite(v) and v < 0:
+            errs.append(f'grid.{name} must be >= 0 {unit}, got {v!r}')
+    # V_G may leave [vg_min, vg_max] (that is how faults are simulated), but not by
+    # orders of magnitude: such a value is a typo, not a grid.
+    cap = PLAUSIBLE_FACTOR * vg_max
+    reach = {'vg': cfg.vg, 'vg2': cfg.vg2}
+    if cfg.kind == 'sine' and isinstance(cfg.amplitude, (int, float)):
+        reach['vg + amplitude'] = cfg.vg + cfg.amplitude
+    for name, v in reach.items():
+        if isinstance(v, (int, float)) and math.isfinite(v) and v > cap:
+            errs.append(f'grid.{name} = {v:g} V is implausible: more than {PLAUSIBLE_FACTOR:g} x '
+                        f'vg_max = {cap:g} V (values outside [{vg_min:g}, {vg_max:g}] V are '
+                        'allowed, to simulate faults)')
     for item in cfg.hold:
         try:
             k, v = item
@@ -77,6 +91,9 @@ def validate_profile(cfg: GridProfileConfig, vg_min: float, vg_max: float) -> li
             ok = False
         if not ok:
             errs.append(f'grid.hold entry {item!r} must be (step >= 0, V_G > 0 V)')
+        elif float(v) > cap:
+            errs.append(f'grid.hold entry {item!r}: V_G = {float(v):g} V is implausible (more '
+                        f'than {PLAUSIBLE_FACTOR:g} x vg_max = {cap:g} V)')
     return errs
 
 

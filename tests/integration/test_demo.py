@@ -1,0 +1,101 @@
+"""./run demo end to end on a short scenario; the bag read by independent readers."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+SCENARIO = textwrap.dedent('''
+    name: short
+    steps: 900
+    gain: [[0.08, 0.06], [-0.02, 0.16]]
+    grid: {kind: bang_bang, period: 7}
+    requests:
+      - {at_step: 100, p: 500.0, q: 0.0}
+      - {at_step: 300, p: 900.0, q: 100.0}
+      - {at_step: 300, p: suggestion, q: suggestion}
+      - {at_step: 500, p: .nan, q: 0.0}
+      - {at_step: 600, p: 3000.0, q: -611.0}
+''')
+
+TYPES = {
+    '/inverter/measurement': 'inv_interfaces/msg/Measurement',
+    '/inverter/command': 'inv_interfaces/msg/Command',
+    '/inverter/truth': 'inv_interfaces/msg/VoltageTruth',
+    '/inverter/setpoint': 'inv_interfaces/msg/Setpoint',
+    '/inverter/setpoint_ack': 'inv_interfaces/msg/SetpointAck',
+    '/admission/decisions': 'inv_interfaces/msg/Decision',
+}
+
+
+@pytest.fixture(scope='module')
+def demo_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp('demo')
+    (d / 'short.yaml').write_text(SCENARIO)
+    bag = d / 'short.mcap'
+    r = subprocess.run([sys.executable, '-m', 'inv_bringup.demo', str(d / 'short.yaml'),
+                        '--bag', str(bag)], capture_output=True, text=True, timeout=300)
+    return r, bag
+
+
+def test_demo_passes_its_verification(demo_run):
+    r, bag = demo_run
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    out = r.stdout
+    assert 'verification: PASSED' in out
+    assert re.search(r'steps under admitted setpoints: \d+, violations: 0 OK', out)
+    assert 'REFUSED' in out and 'finite' in out
+    assert out.count('crossed: OK') >= 2            # [900, 100] and [3000, -611] from the origin
+    for png in ('short_region.png', 'short_timeseries.png'):
+        f = bag.parent / png
+        assert f.exists() and f.stat().st_size > 10_000
+
+
+def _published(out: str) -> dict:
+    return {m.group(1): (int(m.group(2)), int(m.group(3)))
+            for m in re.finditer(r'^(/\S+)\s+(\d+)\s+(\d+)', out, re.M)}
+
+
+def test_bag_read_by_rosbags(demo_run):
+    from rosbags.highlevel import AnyReader
+    r, bag = demo_run
+    counts = _published(r.stdout)
+    assert set(counts) == set(TYPES)
+    assert all(pub == rec for pub, rec in counts.values()), counts
+    with AnyReader([bag]) as reader:
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        assert topics == TYPES
+        n = {}
+        steps = []
+        for conn, _t, raw in reader.messages():
+            n[conn.topic] = n.get(conn.topic, 0) + 1
+            if conn.topic == '/inverter/truth':
+                msg = reader.deserialize(raw, conn.msgtype)
+                steps.append(msg.step)
+                assert not (msg.violation and msg.certificate_id)
+        assert {t: c for t, c in n.items()} == {t: c[1] for t, c in counts.items()}
+        assert steps == list(range(len(steps)))      # one truth per step, in order, no gap
+
+
+def test_bag_schemas_and_channels(demo_run):
+    from mcap.reader import make_reader
+    _r, bag = demo_run
+    with open(bag, 'rb') as f:
+        reader = make_reader(f)
+        header = reader.get_header()
+        summary = reader.get_summary()
+    assert header.profile == 'ros2'
+    assert summary is not None and summary.statistics.message_count > 0
+    names = {s.name: s for s in summary.schemas.values()}
+    assert set(names) == set(TYPES.values())
+    for s in names.values():
+        assert s.encoding == 'ros2msg'
+        assert b'MSG: std_msgs/Header' in s.data or s.name.endswith('PlantParams')
+    for ch in summary.channels.values():
+        assert ch.message_encoding == 'cdr'
+        assert 'offered_qos_profiles' in ch.metadata and 'topic_type_hash' in ch.metadata
+        assert summary.schemas[ch.schema_id].name == TYPES[ch.topic]

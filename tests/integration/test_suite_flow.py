@@ -1,0 +1,145 @@
+"""The whole flow in one process (no launch): simulator, controller, admission,
+operator client, on one executor thread, in a fresh Context per test."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip('rclpy')
+
+from inv_admission.certificate import certify  # noqa: E402
+from inv_bringup.suite import Suite, SuiteConfig  # noqa: E402
+from inv_core import PlantParams  # noqa: E402
+from inv_interfaces.msg import Decision, Setpoint, SetpointAck, VoltageTruth  # noqa: E402
+
+K = (0.08, 0.06, -0.02, 0.16)
+P = PlantParams()
+
+
+def _collect(node, msg_type, topic):
+    got, lock = [], threading.Lock()
+
+    def cb(m):
+        with lock:
+            got.append(m)
+    node.create_subscription(msg_type, topic, cb, 1000)
+    return got
+
+
+def _wait(pred, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.005)
+    return False
+
+
+@pytest.fixture(params=['events', 'single'])
+def suite(request, ros_context):
+    cfg = SuiteConfig(gain=K, stop_at_step=0, executor=request.param,
+                      grid={'kind': 'random_walk', 'sigma': 0.5, 'seed': 11},
+                      max_measurement_age=3600.0)
+    s = Suite(cfg, context=ros_context)
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+def test_admitted_setpoint_switches_exactly_and_never_violates(suite):
+    truths = _collect(suite.operator, VoltageTruth, '/inverter/truth')
+    acks = _collect(suite.operator, SetpointAck, '/inverter/setpoint_ack')
+    decisions = _collect(suite.operator, Decision, '/admission/decisions')
+    suite.run_to(50)
+    r = suite.request(500.0, 0.0)
+    assert not r.refused and r.admitted and r.applied, r.error or r.certificate.reason
+    start = r.certificate.start_step
+    assert start == 50 + suite.cfg.lead_steps
+    states = {}
+    orig = suite.controller.core.on_measurement
+
+    def spy(step, run_id, p, q, vg):
+        states[step] = (p, q)
+        return orig(step, run_id, p, q, vg)
+    suite.controller.core.on_measurement = spy
+    suite.run_to(400)
+    # the certificate started from the exact state at the switch (prediction is exact)
+    np.testing.assert_allclose(r.certificate.x0, states[start], rtol=1e-9, atol=1e-6)
+    assert _wait(lambda: len(acks) >= 1 and len(decisions) >= 1)
+    assert acks[0].accepted and acks[0].applied_step == start
+    assert acks[0].certificate_id == r.certificate.id
+    assert decisions[0].admitted and decisions[0].applied
+    assert suite.controller.core.active[:2] == (500.0, 0.0)
+    assert _wait(lambda: len(truths) >= 400)
+    assert suite.sim.sim.violation_count == 0
+    assert all(not t.violation for t in truths)
+    # the worst case the certificate promised bounds what the simulator saw after the switch
+    u = np.array([t.u_mag for t in truths if t.step >= start])
+    assert u.min() >= r.certificate.u_min_worst - 1e-9
+    assert u.max() <= r.certificate.u_max_worst + 1e-9
+
+
+def test_rejection_has_witness_and_the_node_stays_up(suite):
+    suite.run_to(10)
+    r = suite.request(900.0, 100.0)
+    assert not r.refused and not r.admitted and not r.applied
+    c = r.certificate
+    assert c.has_witness and c.witness_limit == 'upper' and c.witness_u > P.u_max
+    assert c.margin_upper < 0 and 'rejected' in c.reason
+    assert r.has_suggestion
+    assert certify(P, (r.suggested_p, r.suggested_q), tuple(c.x0), np.reshape(K, (2, 2))).admitted
+    for p, q, mode, needle in [(math.nan, 0.0, '', 'finite'), (math.inf, 1.0, '', 'finite'),
+                               (1e12, 0.0, '', 'outside'), (1.0, 1.0, 'bogus', 'unknown')]:
+        bad = suite.request(p, q, mode)
+        assert bad.refused and needle in bad.error
+    suite.run_to(60)                       # still stepping, still answering
+    assert suite.request(500.0, 0.0, dry_run=True).admitted
+    assert suite.controller.core.active[:2] == (0.0, 0.0)   # rejected / dry runs not applied
+
+
+def test_setpoint_without_valid_certificate_is_refused_by_controller(suite):
+    acks = _collect(suite.operator, SetpointAck, '/inverter/setpoint_ack')
+    pub = suite.operator.create_publisher(Setpoint, '/inverter/setpoint', 10)
+    suite.run_to(20)
+    # a genuine certificate, tampered to a setpoint it does not cover
+    r = suite.request(500.0, 0.0, dry_run=True)
+    forged = Setpoint(p_ref=900.0, q_ref=100.0, start_step=40,
+                      run_id=suite.sim.sim.run_id, certificate=r.certificate)
+    assert _wait(lambda: pub.get_subscription_count() >= 1)
+    pub.publish(forged)
+    assert _wait(lambda: suite.controller.core.pending != [])
+    suite.run_to(60)
+    assert _wait(lambda: len(acks) >= 1)
+    assert not acks[0].accepted and 'is for setpoint' in acks[0].reason
+    assert suite.controller.core.active[:2] == (0.0, 0.0)
+    assert suite.sim.sim.violation_count == 0
+
+
+def test_simulator_restart_is_noticed(suite):
+    suite.run_to(30)
+    assert suite.request(500.0, 0.0).applied
+    suite.run_to(100)
+    assert suite.controller.core.active[:2] == (500.0, 0.0)
+    old = suite.sim.sim.run_id
+    from rclpy.parameter import Parameter
+    from std_srvs.srv import Trigger
+    # hold the restarted run at its first step, so the test decides when it goes on
+    assert suite.sim.set_parameters([Parameter('stop_at_step', value=0)])[0].successful
+    cli = suite.operator.create_client(Trigger, '/inverter/sim/restart')
+    assert cli.wait_for_service(timeout_sec=10.0)
+    done = threading.Event()
+    fut = cli.call_async(Trigger.Request())
+    fut.add_done_callback(lambda _f: done.set())
+    assert done.wait(10.0) and fut.result().success
+    assert suite.sim.sim.run_id != old
+    suite.run_to(20)
+    assert suite.controller.core.active == (0.0, 0.0, '')     # back to the hold setpoint
+    assert suite.admission.core.latest.run_id == suite.sim.sim.run_id
+    r = suite.request(500.0, 0.0)
+    assert r.applied and r.certificate.start_step == 20 + suite.cfg.lead_steps
