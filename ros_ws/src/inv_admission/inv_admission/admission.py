@@ -18,11 +18,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from inv_core import PlantParams, as_gain, closed_loop_matrix
+from inv_core import PlantParams, as_gain, closed_loop_matrix, spectral_radius
 
 from .certificate import MODES, Certificate, CertificateError, achievable_mask, certify
 
-__all__ = ['SOUND_MODES', 'AdmissionConfig', 'Outcome', 'Admission']
+__all__ = ['SOUND_MODES', 'AdmissionConfig', 'validate_config', 'Outcome', 'Admission']
 
 #: Modes whose admission is a proof for the loop the nodes run; only these apply setpoints.
 SOUND_MODES = ('sampled', 'continuous')
@@ -49,6 +49,45 @@ class AdmissionConfig:
     max_abs_power: float = 1e6
     hold_ref: tuple = (0.0, 0.0)
     suggestion_points: int = 33
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def validate_config(cfg: AdmissionConfig) -> list[str]:
+    """Every problem with ``cfg``, as sentences (empty: valid); used at start-up."""
+    errs = []
+    if not isinstance(cfg.params, PlantParams):
+        errs.append(f'params must be a PlantParams, got {type(cfg.params).__name__}')
+    if not (_finite(cfg.ts) and cfg.ts > 0):
+        errs.append(f'ts must be a positive number of seconds, got {cfg.ts!r}')
+    try:
+        k = as_gain(cfg.gain)
+    except ValueError as exc:
+        errs.append(str(exc))
+    else:
+        if not errs:
+            rho = spectral_radius(closed_loop_matrix(cfg.params, k, cfg.ts))
+            if not rho < 1.0:
+                errs.append(f'gain K={k.tolist()} does not stabilise the sampled loop: spectral '
+                            f'radius of phi - gamma B K is {rho:.6f} >= 1 (sign convention '
+                            'u = -K (x - x_ref)); no certificate can be given for it')
+    if isinstance(cfg.lead_steps, bool) or not isinstance(cfg.lead_steps, int) or cfg.lead_steps < 1:
+        errs.append(f'lead_steps must be an integer >= 1, got {cfg.lead_steps!r}')
+    if not (_finite(cfg.max_age_s) and cfg.max_age_s > 0):
+        errs.append(f'max_measurement_age must be a positive number of seconds, got {cfg.max_age_s!r}')
+    if cfg.default_mode not in MODES:
+        errs.append(f'default_mode {cfg.default_mode!r} is unknown (one of: {", ".join(MODES)})')
+    if not (_finite(cfg.max_abs_power) and cfg.max_abs_power > 0):
+        errs.append(f'max_abs_power must be a positive number (W, var), got {cfg.max_abs_power!r}')
+    hold = tuple(cfg.hold_ref)
+    if len(hold) != 2 or not all(_finite(v) for v in hold):
+        errs.append(f'hold_ref must be two finite numbers [P, Q], got {list(hold)!r}')
+    if isinstance(cfg.suggestion_points, bool) or not isinstance(cfg.suggestion_points, int) \
+            or cfg.suggestion_points < 2:
+        errs.append(f'suggestion_points must be an integer >= 2, got {cfg.suggestion_points!r}')
+    return errs
 
 
 @dataclass(frozen=True)
@@ -93,8 +132,9 @@ class Admission:
     """
 
     def __init__(self, cfg: AdmissionConfig, id_prefix: str = 'cert') -> None:
-        if cfg.default_mode not in MODES:
-            raise ValueError(f'default_mode {cfg.default_mode!r} is unknown (one of {MODES})')
+        errs = validate_config(cfg)
+        if errs:
+            raise ValueError('inv_admission: invalid configuration: ' + '; '.join(errs))
         self.cfg = cfg
         self.gain = as_gain(cfg.gain)
         self.m = closed_loop_matrix(cfg.params, self.gain, cfg.ts)

@@ -24,7 +24,7 @@ import numpy as np
 from inv_core import ControlLaw, PlantParams, as_gain, is_stabilising, spectral_radius
 from inv_core import closed_loop_matrix
 
-__all__ = ['SetpointOrder', 'Ack', 'Controller', 'check_gain']
+__all__ = ['SetpointOrder', 'Ack', 'Controller', 'check_gain', 'malformed']
 
 
 def check_gain(params: PlantParams, gain, ts: float) -> str | None:
@@ -54,6 +54,34 @@ class SetpointOrder:
     ts: float
     params: PlantParams | None
     x_ref: tuple              # the certificate's setpoint
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def malformed(order: SetpointOrder) -> str | None:
+    """None if the order is well-formed (sizes, finite numbers), else why not.
+
+    A setpoint may come from anyone on the topic: a malformed one must be refused
+    with a reason, never raise inside the measurement callback.
+    """
+    if not (_finite(order.p_ref) and _finite(order.q_ref)):
+        return f'setpoint is not finite: [{order.p_ref!r}, {order.q_ref!r}]'
+    gain = tuple(order.gain)
+    if len(gain) != 4:
+        return (f'certificate gain has {len(gain)} entries, expected 4 (K 2x2 row-major)')
+    if not all(_finite(v) for v in gain):
+        return f'certificate gain is not finite: {list(gain)!r}'
+    x_ref = tuple(order.x_ref)
+    if len(x_ref) != 2 or not all(_finite(v) for v in x_ref):
+        return f'certificate setpoint x_ref must be two finite numbers, got {list(x_ref)!r}'
+    if not (_finite(order.ts) and order.ts > 0):
+        return f'certificate period ts must be a positive number of seconds, got {order.ts!r}'
+    if isinstance(order.start_step, bool) or not isinstance(order.start_step, int) \
+            or order.start_step < 0:
+        return f'start_step must be an integer >= 0, got {order.start_step!r}'
+    return None
 
 
 @dataclass(frozen=True)
@@ -110,8 +138,9 @@ class Controller:
 
     def offer(self, order: SetpointOrder) -> Ack | None:
         """Queue an order; returns an immediate refusal Ack if it can never apply."""
-        if not (math.isfinite(order.p_ref) and math.isfinite(order.q_ref)):
-            return Ack(order, False, order.start_step, 'setpoint is not finite', None)
+        why = malformed(order)
+        if why:
+            return Ack(order, False, order.start_step, why, None)
         if self.run_id is not None and order.run_id != self.run_id:
             return Ack(order, False, order.start_step,
                        f'certificate is for simulator run {order.run_id}, the running one is '
@@ -167,7 +196,10 @@ class Controller:
             self.run_id = run_id
         while self.pending and self.pending[0].start_step <= step:
             order = self.pending.pop(0)
-            ack = self._verify(order, step, (p, q))
+            try:
+                ack = self._verify(order, step, (p, q))
+            except (ValueError, TypeError, IndexError) as exc:   # never take the loop down
+                ack = Ack(order, False, step, f'malformed setpoint: {exc}', None)
             if ack.accepted:
                 self.active = (order.p_ref, order.q_ref, order.certificate_id)
             acks.append(ack)
