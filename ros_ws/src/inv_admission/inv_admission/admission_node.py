@@ -65,7 +65,11 @@ class AdmissionNode(Node):
         self._pub_setpoint = self.create_publisher(Setpoint, '/inverter/setpoint',
                                                    QoSProfile(depth=100))
         self._pub_decision = self.create_publisher(Decision, 'decisions', QoSProfile(depth=1000))
-        self.create_service(RequestSetpoint, 'request_setpoint', self._on_request)
+        # KEEP_LAST 10 (the services default) loses a request or response whose first
+        # transmission is dropped once 10 more follow before the repair (seen under load).
+        self.create_service(RequestSetpoint, 'request_setpoint', self._on_request,
+                            qos_profile=QoSProfile(depth=1000,
+                                                   reliability=ReliabilityPolicy.RELIABLE))
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
     def _now_s(self) -> float:
