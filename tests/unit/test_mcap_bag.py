@@ -305,3 +305,29 @@ def test_not_an_mcap_file_is_refused(tmp_path):
         mb.check_bag(p)
     with pytest.raises(FileNotFoundError):
         mb.open_bag(tmp_path / 'missing.mcap')
+
+
+@pytest.mark.parametrize('compression', ['zstd', 'none'])
+def test_fast_add_message_writes_the_same_file_as_the_library(tmp_path, compression):
+    """mcap_bag._FastWriter.add_message must be byte-identical to mcap's own path."""
+    import random
+
+    from mcap.writer import CompressionType, Writer
+
+    from inv_bringup.mcap_bag import _FastWriter
+
+    def write(cls, path):
+        rng = random.Random(5)
+        with open(path, 'wb') as f:
+            w = cls(f, chunk_size=4096, compression=getattr(CompressionType, compression.upper()))
+            w.start(profile='ros2', library='t')
+            s = w.register_schema('a/msg/B', 'ros2msg', b'int32 x')
+            chans = [w.register_channel(f'/t{i}', 'cdr', s, {}) for i in range(3)]
+            for i in range(3000):
+                t = 1_000_000 + rng.randrange(10**6)      # out-of-order times too
+                w.add_message(chans[i % 3], t, bytes(rng.randrange(256) for _ in range(i % 40)),
+                              t - 5, i)
+            w.finish()
+        return path.read_bytes()
+
+    assert write(_FastWriter, tmp_path / 'fast.mcap') == write(Writer, tmp_path / 'lib.mcap')

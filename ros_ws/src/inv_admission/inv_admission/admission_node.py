@@ -16,6 +16,7 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from inv_core import PLANT_PARAM_SPECS, ParamSpec, as_gain, plant_params_from
+from inv_core.cdr import MEASUREMENT
 from inv_core.nodemain import run_node
 from inv_core.rosparam import declare
 from inv_interfaces.msg import Decision, Measurement, Setpoint, SetpointAck
@@ -59,7 +60,8 @@ class AdmissionNode(Node):
         self.published = {'/admission/decisions': 0, '/inverter/setpoint': 0}
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
-        self.create_subscription(Measurement, '/inverter/measurement', self._on_measurement, qos)
+        self.create_subscription(Measurement, '/inverter/measurement', self._on_measurement, qos,
+                                 raw=True)
         self.create_subscription(SetpointAck, '/inverter/setpoint_ack', self._on_ack,
                                  QoSProfile(depth=100))
         self._pub_setpoint = self.create_publisher(Setpoint, '/inverter/setpoint',
@@ -86,8 +88,14 @@ class AdmissionNode(Node):
                 self.core.cfg = type(self.core.cfg)(**{**self.core.cfg.__dict__, 'max_age_s': v})
         return SetParametersResult(successful=True)
 
-    def _on_measurement(self, m: Measurement) -> None:
-        self.core.on_measurement(m.step, m.run_id, m.p, m.q, m.vg, self._now_s())
+    def _on_measurement(self, data: bytes) -> None:
+        try:                                   # CDR bytes: see inv_core.cdr
+            _stamp, _frame, v, _ = MEASUREMENT.decode(data)
+        except ValueError as exc:
+            self.get_logger().error(f'ignored a measurement: {exc}', throttle_duration_sec=1.0)
+            return
+        step, run_id, _ts, p, q, vg = v[:6]
+        self.core.on_measurement(step, run_id, p, q, vg, self._now_s())
 
     def _on_ack(self, ack: SetpointAck) -> None:
         if not ack.accepted:

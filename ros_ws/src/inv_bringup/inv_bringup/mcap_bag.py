@@ -38,7 +38,8 @@ import yaml
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, Footer, Header, Message, Metadata, Schema
+from mcap.records import (Channel, Chunk, Footer, Header, Message, MessageIndex, Metadata,
+                          Schema)
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
@@ -314,6 +315,53 @@ class _Topic:
     type_hash: str
 
 
+_MESSAGE_RECORD = struct.Struct('<BQHIQQ')   # opcode, length, channel, sequence, log, publish
+
+
+class _FastWriter(Writer):
+    """``mcap.writer.Writer`` with a one-``pack`` ``add_message`` for chunked files.
+
+    The library builds a ``Message`` object and makes five small writes per
+    message (~15 us); this appends the same record bytes with one
+    ``struct.pack`` and does the same bookkeeping (statistics, chunk message
+    index). It relies on the private state of mcap 1.6.0 (pinned in
+    requirements.txt); the tests check the file is byte-identical to the
+    library's own path.
+    """
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int,
+                    sequence: int = 0):
+        cb = self._Writer__chunk_builder
+        if cb is None:
+            return super().add_message(channel_id, log_time, data, publish_time, sequence)
+        st = self._Writer__statistics
+        if st.message_count == 0:
+            st.message_start_time = log_time
+        elif log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        st.channel_message_counts[channel_id] += 1
+        st.message_count += 1
+        if cb.num_messages == 0:
+            cb.message_start_time = log_time
+        elif log_time < cb.message_start_time:
+            cb.message_start_time = log_time
+        if log_time > cb.message_end_time:
+            cb.message_end_time = log_time
+        index = cb.message_indices.get(channel_id)
+        if not index:
+            index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id,
+                                                                   records=[])
+        buf = cb.record_writer._buffer
+        index.records.append((log_time, buf.tell()))
+        cb.num_messages += 1
+        buf.write(_MESSAGE_RECORD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence,
+                                       log_time, publish_time))
+        buf.write(data)
+        self._Writer__maybe_finalize_chunk()
+
+
 class BagWriter:
     """Write one self-contained rosbag2-style ``.mcap`` (see the module docstring).
 
@@ -346,8 +394,8 @@ class BagWriter:
         self._prefixes = _prefixes(prefixes)
         self._lock = threading.Lock()
         self._sink = _Sink(self.path)
-        self._writer = Writer(self._sink, chunk_size=int(chunk_size),
-                              compression=kinds[compression])
+        self._writer = _FastWriter(self._sink, chunk_size=int(chunk_size),
+                                   compression=kinds[compression])
         self._writer.start(profile=PROFILE, library=library)
         self._schemas: dict[str, int] = {}
         self._topics: dict[str, _Topic] = {}

@@ -15,6 +15,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rcl_interfaces.msg import SetParametersResult
 
 from inv_core import PLANT_PARAM_SPECS, ControlLaw, ParamSpec, plant_params_from
+from inv_core.cdr import COMMAND, MEASUREMENT
 from inv_core.nodemain import run_node
 from inv_core.rosparam import declare
 from inv_admission.conversions import certificate_to_msg, params_from_msg
@@ -58,7 +59,8 @@ class ControllerNode(Node):
                          history=HistoryPolicy.KEEP_LAST)
         self._pub_cmd = self.create_publisher(Command, 'command', qos)
         self._pub_ack = self.create_publisher(SetpointAck, 'setpoint_ack', QoSProfile(depth=100))
-        self.create_subscription(Measurement, 'measurement', self._on_measurement, qos)
+        self._clock = self.get_clock()
+        self.create_subscription(Measurement, 'measurement', self._on_measurement, qos, raw=True)
         self.create_subscription(Setpoint, 'setpoint', self._on_setpoint, QoSProfile(depth=100))
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.get_logger().info(f'controller K={self.core.gain.ravel().tolist()} '
@@ -106,29 +108,29 @@ class ControllerNode(Node):
             self.get_logger().warning(f'refused setpoint [{o.p_ref:g}, {o.q_ref:g}] '
                                       f'({o.certificate_id or "no certificate"}): {ack.reason}')
 
-    def _on_measurement(self, m: Measurement) -> None:
-        if not (math.isfinite(m.p) and math.isfinite(m.q) and math.isfinite(m.vg) and m.vg > 0):
-            self.get_logger().error(f'ignored a non-finite measurement at step {m.step}',
+    def _on_measurement(self, data: bytes) -> None:
+        # Per-step path on CDR bytes (inv_core.cdr): rclpy's own (de)serialisation
+        # would cost more than the whole control step.
+        try:
+            _stamp, _frame, v, _ = MEASUREMENT.decode(data)
+        except ValueError as exc:
+            self.get_logger().error(f'ignored a measurement: {exc}', throttle_duration_sec=1.0)
+            return
+        step, run_id, _ts, p, q, vg, v_alpha, v_beta, _theta = v
+        if not (math.isfinite(p) and math.isfinite(q) and math.isfinite(vg) and vg > 0):
+            self.get_logger().error(f'ignored a non-finite measurement at step {step}',
                                     throttle_duration_sec=1.0)
             return
-        self._last_x = (m.p, m.q)
-        u_p, u_q, acks = self.core.on_measurement(m.step, m.run_id, m.p, m.q, m.vg)
+        self._last_x = (p, q)
+        u_p, u_q, acks = self.core.on_measurement(step, run_id, p, q, vg)
         for ack in acks:
-            self._publish_ack(ack, m.run_id)
+            self._publish_ack(ack, run_id)
         p_ref, q_ref, cid = self.core.active
-        cmd = Command()
-        cmd.header.stamp = self.get_clock().now().to_msg()
-        cmd.header.frame_id = 'inverter'
-        cmd.step = m.step
-        cmd.run_id = m.run_id
-        cmd.u_p = u_p
-        cmd.u_q = u_q
-        cmd.u_alpha, cmd.u_beta = ControlLaw.physical(u_p, u_q, m.v_alpha, m.v_beta)
-        cmd.u_mag = math.hypot(u_p, u_q) / m.vg
-        cmd.p_ref = p_ref
-        cmd.q_ref = q_ref
-        cmd.certificate_id = cid
-        self._pub_cmd.publish(cmd)
+        u_alpha, u_beta = ControlLaw.physical(u_p, u_q, v_alpha, v_beta)
+        self._pub_cmd.publish(COMMAND.encode(
+            self._clock.now().nanoseconds, b'inverter',
+            (step, run_id, u_p, u_q, u_alpha, u_beta, math.hypot(u_p, u_q) / vg, p_ref, q_ref),
+            cid))
         self.published['/inverter/command'] += 1
 
 

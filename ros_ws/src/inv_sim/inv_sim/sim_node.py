@@ -23,14 +23,16 @@ from rcl_interfaces.msg import SetParametersResult
 from std_srvs.srv import Trigger
 
 from inv_core import PLANT_PARAM_SPECS, ParamSpec, plant_params_from
+from inv_core.cdr import COMMAND, MEASUREMENT, VOLTAGE_TRUTH
 from inv_core.nodemain import run_node
 from inv_core.rosparam import declare
-from inv_interfaces.msg import Command, Measurement, VoltageTruth
+from inv_interfaces.msg import Command, Measurement, VoltageTruth  # types of the topics
 
 from .grid import PROFILES, GridProfileConfig, validate_profile
 from .simulator import Simulator
 
 MODES = ('lockstep', 'realtime')
+_FRAME = b'inverter'
 
 SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('ts', 1e-3, 'control period = simulation step', 's', 1e-6, 1.0, read_only=True),
@@ -135,7 +137,8 @@ class SimNode(Node):
                          history=HistoryPolicy.KEEP_LAST)
         self._pub_meas = self.create_publisher(Measurement, 'measurement', qos)
         self._pub_truth = self.create_publisher(VoltageTruth, 'truth', qos)
-        self.create_subscription(Command, 'command', self._on_command, qos)
+        self._clock = self.get_clock()
+        self.create_subscription(Command, 'command', self._on_command, qos, raw=True)
         self.create_service(Trigger, '~/restart', self._on_restart)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         if self._lockstep:
@@ -168,37 +171,21 @@ class SimNode(Node):
         return SetParametersResult(successful=True)
 
     # -- stepping -----------------------------------------------------------
+    # Per-step messages go out as CDR bytes (inv_core.cdr): rclpy's own
+    # serialisation would cost more than the whole step.
     def _publish_measurement(self) -> None:
         m = self.sim.measurement()
-        msg = Measurement()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.header.frame_id = 'inverter'
-        msg.step = m.step
-        msg.run_id = m.run_id
-        msg.ts = self.sim.ts
-        msg.p = m.p
-        msg.q = m.q
-        msg.vg = m.vg
-        msg.v_alpha = m.v_alpha
-        msg.v_beta = m.v_beta
-        msg.theta = m.theta
-        self._pub_meas.publish(msg)
+        self._pub_meas.publish(MEASUREMENT.encode(
+            self._clock.now().nanoseconds, _FRAME,
+            (m.step, m.run_id, self.sim.ts, m.p, m.q, m.vg, m.v_alpha, m.v_beta, m.theta)))
         self.published['/inverter/measurement'] += 1
 
     def _publish_truth(self, truth, certificate_id: str) -> None:
-        msg = VoltageTruth()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.header.frame_id = 'inverter'
-        msg.step = truth.step
-        msg.run_id = truth.run_id
-        msg.vg = truth.vg
-        msg.u_mag = truth.u_mag
-        msg.u_min = self.sim.params.u_min
-        msg.u_max = self.sim.params.u_max
-        msg.violation = truth.violation
-        msg.violation_count = truth.violation_count
-        msg.certificate_id = certificate_id
-        self._pub_truth.publish(msg)
+        pr = self.sim.params
+        self._pub_truth.publish(VOLTAGE_TRUTH.encode(
+            self._clock.now().nanoseconds, _FRAME,
+            (truth.step, truth.run_id, truth.vg, truth.u_mag, pr.u_min, pr.u_max,
+             truth.violation, truth.violation_count), certificate_id))
         self.published['/inverter/truth'] += 1
 
     def _advance(self) -> None:
@@ -222,25 +209,32 @@ class SimNode(Node):
             self._publish_measurement()
             self._sent_ns = time.monotonic_ns()
 
-    def _on_command(self, msg: Command) -> None:
-        if not (math.isfinite(msg.u_p) and math.isfinite(msg.u_q)):
+    def _on_command(self, data: bytes) -> None:
+        try:
+            _stamp, _frame, v, certificate_id = COMMAND.decode(data)
+        except ValueError as exc:
+            self.invalid_commands += 1
+            self.get_logger().warning(f'ignored a command: {exc}', throttle_duration_sec=1.0)
+            return
+        step, run_id, u_p, u_q = v[0], v[1], v[2], v[3]
+        if not (math.isfinite(u_p) and math.isfinite(u_q)):
             self.invalid_commands += 1
             self.get_logger().warning(
-                f'ignored a non-finite command for step {msg.step}: u=({msg.u_p}, {msg.u_q})',
+                f'ignored a non-finite command for step {step}: u=({u_p}, {u_q})',
                 throttle_duration_sec=1.0)
             return
-        if msg.run_id != self.sim.run_id:
+        if run_id != self.sim.run_id:
             self.stale_commands += 1
             return
         if self._lockstep:
-            if not self._awaiting or msg.step != self.sim.step:
+            if not self._awaiting or step != self.sim.step:
                 self.stale_commands += 1
                 return
             self._awaiting = False
-            self._publish_truth(self.sim.apply(msg.u_p, msg.u_q), msg.certificate_id)
+            self._publish_truth(self.sim.apply(u_p, u_q), certificate_id)
             self._advance()
         else:
-            self._latest_u = (msg.u_p, msg.u_q, msg.certificate_id)
+            self._latest_u = (u_p, u_q, certificate_id)
 
     def _tick(self) -> None:
         # Until the first command arrives the plant is held (not stepped) and its
