@@ -34,7 +34,7 @@ class AdmissionConfig:
 
     params, gain, ts : the plant, K and the control period (s) the controller runs.
     lead_steps : steps between the latest measurement and the switch.
-    max_age_s : a measurement older than this (s, node clock) is stale.
+    max_age_s : a measurement whose stamp is older than this (s, node clock) is stale.
     default_mode : mode of a request that names none.
     max_abs_power : |P_ref|, |Q_ref| above this (W, var) are refused as out of range.
     hold_ref : setpoint in force at the start of a simulator run.
@@ -111,7 +111,7 @@ class _Latest:
     run_id: int
     x: tuple
     vg: float
-    received_s: float
+    stamp_s: float
 
 
 @dataclass
@@ -196,7 +196,7 @@ class Admission:
         lt = self.latest
         if lt is None:
             return 'no measurement received yet: is the simulator running?'
-        age = now_s - lt.received_s
+        age = now_s - lt.stamp_s
         if age > self.cfg.max_age_s:
             return (f'the latest measurement (step {lt.step}) is {age:.3f} s old, more than '
                     f'max_measurement_age={self.cfg.max_age_s:g} s: the simulator seems stalled')

@@ -90,12 +90,13 @@ class AdmissionNode(Node):
 
     def _on_measurement(self, data: bytes) -> None:
         try:                                   # CDR bytes: see inv_core.cdr
-            _stamp, _frame, v, _ = MEASUREMENT.decode(data)
+            stamp_ns, _frame, v, _ = MEASUREMENT.decode(data)
         except ValueError as exc:
             self.get_logger().error(f'ignored a measurement: {exc}', throttle_duration_sec=1.0)
             return
         step, run_id, _ts, p, q, vg = v[:6]
-        self.core.on_measurement(step, run_id, p, q, vg, self._now_s())
+        # age is judged from the measurement's own stamp (the simulator's node clock)
+        self.core.on_measurement(step, run_id, p, q, vg, stamp_ns * 1e-9)
 
     def _on_ack(self, ack: SetpointAck) -> None:
         if not ack.accepted:
