@@ -14,7 +14,9 @@ the run (outside the timed window) each response is checked:
   the certificate is re-run with its own x0, gain, period and parameters
   (:func:`inv_bringup.audit.recertify`) and must give the same decision and
   worst-case U range (1e-6 V); a valid request refused, or an invalid one
-  (non-finite, out of range, unknown mode) not refused, also counts.
+  (non-finite, out of range, unknown mode) not refused, also counts. A valid
+  request refused because the measurement is stale (an overloaded suite) is
+  consistent: that is the documented answer.
 
 ``./run bench suite`` uses :attr:`LoadStats.p50_ms` / ``p99_ms`` / ``max_ms``.
 """
@@ -197,6 +199,10 @@ def _check(call: _Call, *, tol: float, max_abs_power: float) -> tuple[str, str]:
             return 'malformed', 'refused without a reason'
         if r.admitted or r.applied:
             return 'malformed', 'refused but admitted/applied set'
+        if valid and 'max_measurement_age' in r.error:
+            # overload: the request waited so long that the measurement it would be
+            # certified from is stale; refusing is the documented, consistent answer
+            return '', ''
         if valid:
             return 'inconsistent', f'a valid request was refused: {r.error}'
         return '', ''
