@@ -17,6 +17,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from inv_core import PLANT_PARAM_SPECS, ParamSpec, as_gain, plant_params_from
 from inv_core.cdr import MEASUREMENT
+from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 from inv_core.nodemain import run_node
 from inv_core.rosparam import declare
 from inv_interfaces.msg import Decision, Measurement, Setpoint, SetpointAck
@@ -27,8 +28,8 @@ from .certificate import MODES
 from .conversions import certificate_to_msg
 
 SPECS = PLANT_PARAM_SPECS + (
-    ParamSpec('ts', 1e-3, 'control period of the controller', 's', 1e-6, 1.0, read_only=True),
-    ParamSpec('gain', [0.08, 0.06, -0.02, 0.16], 'feedback gain K of the controller, row-major',
+    ParamSpec('ts', DEFAULT_TS, 'control period of the controller', 's', 1e-6, 1.0, read_only=True),
+    ParamSpec('gain', list(DEFAULT_GAIN), 'feedback gain K of the controller, row-major',
               'V^2/W', read_only=True),
     ParamSpec('lead_steps', 20, 'steps from the latest measurement to the switch', 'steps',
               1, 1000000, read_only=True),

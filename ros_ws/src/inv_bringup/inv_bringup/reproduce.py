@@ -36,25 +36,10 @@ def _log(msg: str) -> None:
 
 
 def load_default_gain():
-    """The shipped controller gain and period from ``config/controller.yaml``.
-
-    Looks in the source tree next to this package, then in the installed
-    share directory.
-    """
-    import yaml
-    here = Path(__file__).resolve().parent
-    candidates = [here.parent / 'config' / 'controller.yaml']
-    try:
-        from ament_index_python.packages import get_package_share_directory
-        candidates.append(Path(get_package_share_directory('inv_bringup')) / 'config'
-                          / 'controller.yaml')
-    except Exception:   # not installed / no ament index: the source tree must do
-        pass
-    for path in candidates:
-        if path.is_file():
-            data = yaml.safe_load(path.read_text())
-            return np.array(data['gain'], dtype=float), float(data.get('ts', 1e-3)), path
-    raise FileNotFoundError(f'controller.yaml not found in {[str(c) for c in candidates]}')
+    """The shipped controller gain (2x2), period and file (``inv_core.defaults``)."""
+    from inv_core.defaults import CONFIG_FILE, load_controller_config
+    gain, ts = load_controller_config(CONFIG_FILE)
+    return np.reshape(gain, (2, 2)), ts, CONFIG_FILE
 
 
 def simulate_law(params, gain, x_ref, x0, vg, *, ts=1e-3):

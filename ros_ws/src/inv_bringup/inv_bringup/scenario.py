@@ -9,6 +9,7 @@ from pathlib import Path
 import yaml
 
 from inv_core import PlantParams, as_gain
+from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 
 __all__ = ['Request', 'Scenario', 'load_scenario', 'default_scenario_path', 'config_gain',
            'share_file']
@@ -33,10 +34,8 @@ def default_scenario_path() -> Path:
 
 
 def config_gain() -> tuple[tuple, float]:
-    """(gain row-major 4-tuple, ts) from config/controller.yaml."""
-    data = yaml.safe_load(share_file('config', 'controller.yaml').read_text())
-    k = as_gain(data['gain'])
-    return tuple(float(v) for v in k.ravel()), float(data.get('ts', 1e-3))
+    """(gain row-major 4-tuple, ts) of the shipped configuration (inv_core.defaults)."""
+    return DEFAULT_GAIN, DEFAULT_TS
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ import rclpy
 from rclpy.parameter import Parameter
 
 from inv_core import PlantParams
+from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 
 from .spin import SpinThread
 
@@ -44,8 +45,8 @@ class SuiteConfig:
     """One configuration shared by every node of the suite."""
 
     params: PlantParams = field(default_factory=PlantParams)
-    gain: tuple = (0.08, 0.06, -0.02, 0.16)
-    ts: float = 1e-3
+    gain: tuple = DEFAULT_GAIN                   # the shipped configuration (inv_core.defaults)
+    ts: float = DEFAULT_TS
     mode: str = 'lockstep'
     x0: tuple = (0.0, 0.0)
     grid: dict = field(default_factory=dict)     # grid.* parameters of the simulator

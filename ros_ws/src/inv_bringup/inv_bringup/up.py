@@ -3,7 +3,7 @@
 Starts the simulator (real time, wall timer at ts), the controller and the
 admission node (and with ``--record`` the recorder), each its own process,
 with one shared configuration (plant defaults, gain and ts from
-config/controller.yaml). Ctrl-C (or SIGTERM) stops them all (bounded).
+inv_core/controller.yaml). Ctrl-C (or SIGTERM) stops them all (bounded).
 """
 
 from __future__ import annotations

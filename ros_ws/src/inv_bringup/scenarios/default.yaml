@@ -5,7 +5,7 @@
 name: default
 ts: 0.001               # s, control period = simulation step
 steps: 4000             # total simulated steps
-gain: config            # 'config' = ros_ws/src/inv_bringup/config/controller.yaml, or [[a, b], [c, d]]
+gain: config            # 'config' = ros_ws/src/inv_core/inv_core/controller.yaml, or [[a, b], [c, d]]
 lead_steps: 20          # steps from the latest measurement to the switch
 x0: [0.0, 0.0]          # W, var
 grid:                   # simulator grid.* parameters

@@ -16,6 +16,7 @@ from rcl_interfaces.msg import SetParametersResult
 
 from inv_core import PLANT_PARAM_SPECS, ControlLaw, ParamSpec, plant_params_from
 from inv_core.cdr import COMMAND, MEASUREMENT
+from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 from inv_core.nodemain import run_node
 from inv_core.rosparam import declare
 from inv_admission.conversions import certificate_to_msg, params_from_msg
@@ -24,8 +25,8 @@ from inv_interfaces.msg import Command, Measurement, Setpoint, SetpointAck
 from .controller import Controller, SetpointOrder, check_gain
 
 SPECS = PLANT_PARAM_SPECS + (
-    ParamSpec('ts', 1e-3, 'control period', 's', 1e-6, 1.0, read_only=True),
-    ParamSpec('gain', [0.08, 0.06, -0.02, 0.16], 'feedback gain K, row-major 2x2 '
+    ParamSpec('ts', DEFAULT_TS, 'control period', 's', 1e-6, 1.0, read_only=True),
+    ParamSpec('gain', list(DEFAULT_GAIN), 'feedback gain K, row-major 2x2 '
               '(u = -K (x - x_ref) + feedforward); must stabilise the sampled loop', 'V^2/W'),
     ParamSpec('hold_ref', [0.0, 0.0], 'setpoint before any admitted one and after a simulator '
               'restart [P, Q]', 'W, var', read_only=True),

@@ -24,6 +24,7 @@ from std_srvs.srv import Trigger
 
 from inv_core import PLANT_PARAM_SPECS, ParamSpec, plant_params_from
 from inv_core.cdr import COMMAND, MEASUREMENT, VOLTAGE_TRUTH
+from inv_core.defaults import DEFAULT_TS
 from inv_core.nodemain import run_node
 from inv_core.rosparam import declare
 from inv_interfaces.msg import Command, Measurement, VoltageTruth  # types of the topics
@@ -35,7 +36,7 @@ MODES = ('lockstep', 'realtime')
 _FRAME = b'inverter'
 
 SPECS = PLANT_PARAM_SPECS + (
-    ParamSpec('ts', 1e-3, 'control period = simulation step', 's', 1e-6, 1.0, read_only=True),
+    ParamSpec('ts', DEFAULT_TS, 'control period = simulation step', 's', 1e-6, 1.0, read_only=True),
     ParamSpec('mode', 'lockstep', 'stepping mode', choices=MODES, read_only=True),
     ParamSpec('x0', [0.0, 0.0], 'initial state [P, Q]', 'W, var', read_only=True),
     ParamSpec('run_id', 0, 'run id of the first run (0: from the clock)', min=0, max=2**31 - 1,
