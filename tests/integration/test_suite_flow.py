@@ -143,3 +143,18 @@ def test_simulator_restart_is_noticed(suite):
     assert suite.admission.core.latest.run_id == suite.sim.sim.run_id
     r = suite.request(500.0, 0.0)
     assert r.applied and r.certificate.start_step == 20 + suite.cfg.lead_steps
+
+
+def test_gain_change_is_followed_by_the_admission_node(suite):
+    from rclpy.parameter import Parameter
+    new = [0.04, 0.03, -0.01, 0.08]
+    suite.run_to(10)
+    bad = suite.controller.set_parameters([Parameter('gain', value=[-0.08, -0.06, 0.02, -0.16])])
+    assert not bad[0].successful and 'spectral radius' in bad[0].reason
+    assert suite.controller.set_parameters([Parameter('gain', value=new)])[0].successful
+    assert _wait(lambda: np.allclose(suite.admission.core.gain.ravel(), new))
+    r = suite.request(500.0, 0.0)
+    assert r.applied and list(r.certificate.gain) == pytest.approx(new)
+    suite.run_to(200)
+    assert suite.controller.core.active[:2] == (500.0, 0.0)
+    assert suite.sim.sim.violation_count == 0

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from inv_core import PlantParams, as_gain, closed_loop_matrix, spectral_radius
+from inv_core import PlantParams, as_gain, check_gain, closed_loop_matrix
 
 from .certificate import MODES, Certificate, CertificateError, achievable_mask, certify
 
@@ -63,16 +63,13 @@ def validate_config(cfg: AdmissionConfig) -> list[str]:
     if not (_finite(cfg.ts) and cfg.ts > 0):
         errs.append(f'ts must be a positive number of seconds, got {cfg.ts!r}')
     try:
-        k = as_gain(cfg.gain)
+        as_gain(cfg.gain)
     except ValueError as exc:
         errs.append(str(exc))
     else:
-        if not errs:
-            rho = spectral_radius(closed_loop_matrix(cfg.params, k, cfg.ts))
-            if not rho < 1.0:
-                errs.append(f'gain K={k.tolist()} does not stabilise the sampled loop: spectral '
-                            f'radius of phi - gamma B K is {rho:.6f} >= 1 (sign convention '
-                            'u = -K (x - x_ref)); no certificate can be given for it')
+        reason = None if errs else check_gain(cfg.params, cfg.gain, cfg.ts)
+        if reason:
+            errs.append(reason + '; no certificate can be given for it')
     if isinstance(cfg.lead_steps, bool) or not isinstance(cfg.lead_steps, int) or cfg.lead_steps < 1:
         errs.append(f'lead_steps must be an integer >= 1, got {cfg.lead_steps!r}')
     if not (_finite(cfg.max_age_s) and cfg.max_age_s > 0):
@@ -142,6 +139,20 @@ class Admission:
         self.schedule = _Schedule()
         self.id_prefix = id_prefix
         self.seq = 0
+
+    def set_gain(self, gain) -> None:
+        """Follow a new controller gain (ValueError if it does not stabilise the loop).
+
+        Setpoints already scheduled stay: the controller re-verifies each under
+        the gain it runs when it switches, and refuses one certified for another.
+        """
+        reason = check_gain(self.cfg.params, gain, self.cfg.ts)
+        if reason:
+            raise ValueError(reason)
+        self.gain = as_gain(gain)
+        self.cfg = type(self.cfg)(**{**self.cfg.__dict__,
+                                     'gain': tuple(float(v) for v in self.gain.ravel())})
+        self.m = closed_loop_matrix(self.cfg.params, self.gain, self.cfg.ts)
 
     # -- inputs ---------------------------------------------------------------
     def on_measurement(self, step: int, run_id: int, p: float, q: float, vg: float,

@@ -21,6 +21,7 @@ from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 from inv_core.nodemain import run_node
 from inv_core.rosparam import declare
 from inv_interfaces.msg import Decision, Measurement, Setpoint, SetpointAck
+from rcl_interfaces.msg import ParameterEvent
 from inv_interfaces.srv import RequestSetpoint
 
 from .admission import Admission, AdmissionConfig
@@ -40,6 +41,8 @@ SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('max_abs_power', 1e6, 'largest |P_ref|, |Q_ref| certified', 'W, var', read_only=True),
     ParamSpec('hold_ref', [0.0, 0.0], 'setpoint in force at the start of a simulator run',
               'W, var', read_only=True),
+    ParamSpec('controller_node', '/inverter/controller', 'node whose gain parameter this node '
+              'follows (through /parameter_events)', read_only=True),
 )
 
 
@@ -74,6 +77,9 @@ class AdmissionNode(Node):
                             qos_profile=QoSProfile(depth=1000,
                                                    reliability=ReliabilityPolicy.RELIABLE))
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._controller_node = v['controller_node']
+        self.create_subscription(ParameterEvent, '/parameter_events', self._on_parameter_event,
+                                 QoSProfile(depth=100))
 
     def _now_s(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
@@ -88,6 +94,20 @@ class AdmissionNode(Node):
                                                reason=f'max_measurement_age must be > 0 s, got {v!r}')
                 self.core.cfg = type(self.core.cfg)(**{**self.core.cfg.__dict__, 'max_age_s': v})
         return SetParametersResult(successful=True)
+
+    def _on_parameter_event(self, event: ParameterEvent) -> None:
+        """Follow the controller's gain when it changes (so certificates keep matching)."""
+        if event.node != self._controller_node:
+            return
+        for p in event.changed_parameters:
+            if p.name == 'gain':
+                gain = list(p.value.double_array_value)
+                try:
+                    self.core.set_gain(gain)
+                except ValueError as exc:
+                    self.get_logger().error(f'controller gain {gain} not followed: {exc}')
+                    return
+                self.get_logger().info(f'following the controller gain K={gain}')
 
     def _on_measurement(self, data: bytes) -> None:
         try:                                   # CDR bytes: see inv_core.cdr

@@ -21,23 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inv_core import ControlLaw, PlantParams, as_gain, is_stabilising, spectral_radius
-from inv_core import closed_loop_matrix
+from inv_core import ControlLaw, PlantParams, as_gain, check_gain
 
 __all__ = ['SetpointOrder', 'Ack', 'Controller', 'check_gain', 'malformed']
-
-
-def check_gain(params: PlantParams, gain, ts: float) -> str | None:
-    """None if ``gain`` stabilises the sampled loop, else the reason."""
-    try:
-        k = as_gain(gain)
-    except ValueError as exc:
-        return str(exc)
-    if not is_stabilising(params, k, ts):
-        rho = spectral_radius(closed_loop_matrix(params, k, ts))
-        return (f'gain K={k.tolist()} does not stabilise the sampled loop: spectral radius of '
-                f'phi - gamma B K is {rho:.6f} >= 1 (sign convention u = -K (x - x_ref))')
-    return None
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,7 @@ zero-order-hold discretisation and the control law, used by the simulator,
 the controller and the certificate alike.
 """
 
-from .control import (as_gain, closed_loop_matrix, control_input, damping_ratio,
+from .control import (as_gain, check_gain, closed_loop_matrix, control_input, damping_ratio,
                       feedforward_offset, is_stabilising, spectral_radius)
 from .fast import ControlLaw, SampledPlant
 from .model import (Discretisation, discretise, grid_voltage_vector, inverter_voltage,
@@ -18,6 +18,6 @@ __all__ = [
     'state_matrices', 'Discretisation', 'discretise', 'plant_step',
     'grid_voltage_vector', 'physical_voltage', 'inverter_voltage',
     'as_gain', 'feedforward_offset', 'control_input', 'closed_loop_matrix',
-    'spectral_radius', 'is_stabilising', 'damping_ratio',
+    'spectral_radius', 'is_stabilising', 'damping_ratio', 'check_gain',
     'ControlLaw', 'SampledPlant', 'ParamSpec', 'PLANT_PARAM_SPECS', 'plant_params_from',
 ]

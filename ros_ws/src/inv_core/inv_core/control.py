@@ -21,6 +21,7 @@ __all__ = [
     'spectral_radius',
     'is_stabilising',
     'damping_ratio',
+    'check_gain',
 ]
 
 
@@ -104,3 +105,16 @@ def damping_ratio(params: PlantParams, gain) -> float:
     """Smallest damping ratio ``-Re(s)/|s|`` of the continuous closed-loop poles."""
     s = np.linalg.eigvals(closed_loop_matrix(params, gain))
     return float(np.min(-s.real / np.abs(s)))
+
+
+def check_gain(params: PlantParams, gain, ts: float) -> str | None:
+    """None if ``gain`` stabilises the sampled loop, else the reason."""
+    try:
+        k = as_gain(gain)
+    except ValueError as exc:
+        return str(exc)
+    if not is_stabilising(params, k, ts):
+        rho = spectral_radius(closed_loop_matrix(params, k, ts))
+        return (f'gain K={k.tolist()} does not stabilise the sampled loop: spectral radius of '
+                f'phi - gamma B K is {rho:.6f} >= 1 (sign convention u = -K (x - x_ref))')
+    return None
