@@ -289,10 +289,13 @@ def test_admission_rejection_gives_admitted_suggestion_on_the_segment():
     # on the segment from the setpoint in force (origin) toward the request
     assert sq == pytest.approx(sp * 100.0 / 900.0, rel=1e-9, abs=1e-9)
     assert 0.0 <= sp < 900.0
-    assert certify(P, (sp, sq), out.certificate.x0, K, ts=TS).admitted
-    # and slightly further is rejected (furthest, to the refinement's resolution)
+    c = certify(P, (sp, sq), out.certificate.x0, K, ts=TS)
+    m = a.cfg.suggestion_margin
+    assert c.admitted and min(c.margin_lower, c.margin_upper) >= m - 1e-9
+    # and slightly further loses that margin (furthest, to the refinement's resolution)
     t = sp / 900.0 + 2.0 / 32 / 1024 + 1e-3
-    assert not certify(P, (900.0 * t, 100.0 * t), out.certificate.x0, K, ts=TS).admitted
+    c = certify(P, (900.0 * t, 100.0 * t), out.certificate.x0, K, ts=TS)
+    assert min(c.margin_lower, c.margin_upper) < m
 
 
 def test_admission_non_sound_modes_are_never_applied():

@@ -13,6 +13,7 @@ its measured state at the switch, so a late delivery is caught, not trusted.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -38,6 +39,8 @@ class AdmissionConfig:
     default_mode : mode of a request that names none.
     max_abs_power : |P_ref|, |Q_ref| above this (W, var) are refused as out of range.
     hold_ref : setpoint in force at the start of a simulator run.
+    suggestion_points : points of the vectorised map along the suggestion segment.
+    suggestion_margin : a suggestion is admitted with at least this margin to both limits, V.
     """
 
     params: PlantParams
@@ -49,6 +52,7 @@ class AdmissionConfig:
     max_abs_power: float = 1e6
     hold_ref: tuple = (0.0, 0.0)
     suggestion_points: int = 33
+    suggestion_margin: float = 0.05          # V: a suggestion keeps this much from both limits
 
 
 def _finite(v) -> bool:
@@ -84,6 +88,8 @@ def validate_config(cfg: AdmissionConfig) -> list[str]:
     if isinstance(cfg.suggestion_points, bool) or not isinstance(cfg.suggestion_points, int) \
             or cfg.suggestion_points < 2:
         errs.append(f'suggestion_points must be an integer >= 2, got {cfg.suggestion_points!r}')
+    if not (_finite(cfg.suggestion_margin) and cfg.suggestion_margin >= 0):
+        errs.append(f'suggestion_margin must be a number of volts >= 0, got {cfg.suggestion_margin!r}')
     return errs
 
 
@@ -251,14 +257,24 @@ class Admission:
                        'not applied (use sampled or continuous)')
 
     def suggest(self, x0, target, start_step: int, mode: str):
-        """Furthest admitted point on the segment from the setpoint in force toward ``target``."""
+        """Furthest admitted point on the segment from the setpoint in force toward ``target``.
+
+        "Admitted" with a margin: certified under limits tightened by
+        ``suggestion_margin`` volts on both sides, so the suggestion is not a
+        point on the boundary that the next grid-voltage bound change would break.
+        """
+        m = self.cfg.suggestion_margin
+        p = self.cfg.params
+        if p.u_max - p.u_min <= 2 * m:
+            return None
+        tight = dataclasses.replace(p, u_min=p.u_min + m, u_max=p.u_max - m)
         r0 = np.array(self.ref_at(start_step), dtype=float)
         r1 = np.array(target, dtype=float)
         n = self.cfg.suggestion_points
         t = np.linspace(0.0, 1.0, n)
         pts = r0 + t[:, None] * (r1 - r0)
         try:
-            ok = achievable_mask(self.cfg.params, pts, x0, self.gain, ts=self.cfg.ts, mode=mode)
+            ok = achievable_mask(tight, pts, x0, self.gain, ts=self.cfg.ts, mode=mode)
         except CertificateError:
             return None
         if not ok.any():
@@ -269,10 +285,10 @@ class Admission:
             hi = t[i + 1]
             for _ in range(10):
                 mid = 0.5 * (lo + hi)
-                if certify(self.cfg.params, r0 + mid * (r1 - r0), x0, self.gain,
+                if certify(tight, r0 + mid * (r1 - r0), x0, self.gain,
                            ts=self.cfg.ts, mode=mode).admitted:
                     lo = mid
                 else:
                     hi = mid
-        p = r0 + lo * (r1 - r0)
-        return (float(p[0]), float(p[1]))
+        s = r0 + lo * (r1 - r0)
+        return (float(s[0]), float(s[1]))

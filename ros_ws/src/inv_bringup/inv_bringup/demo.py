@@ -88,7 +88,7 @@ def print_table(rows, out=sys.stdout) -> None:
                 d = json.loads(c.json)
                 lo, hi = d['steady_u_min'], d['steady_u_max']
                 ok = lo >= c.params.u_min and hi <= c.params.u_max
-                why += f' (steady state [{lo:.2f}, {hi:.2f}] V: {"admissible" if ok else "violates"})'
+                why += f' (steady state [{lo:.3f}, {hi:.3f}] V: {"admissible" if ok else "violates"})'
             if resp.error:
                 why += f' [{resp.error}]'
             if resp.has_suggestion:
@@ -188,7 +188,7 @@ def report(scn, bag: Path, rows, published, recorded, steps_per_s) -> int:
              in enumerate(rows, 1)]
     n_ok, n_all = plot_region(region_png, scn.params, np.reshape(scn.gain, (2, 2)), scn.ts, x0,
                               marks, title=f'Achievable setpoints from x0=[{x0[0]:.0f}, {x0[1]:.0f}] '
-                              '(sampled certificate), requests numbered as in the table')
+                              '(sampled certificate)\nrequests numbered as in the table')
     plot_timeseries(ts_png, run, scn.params, scn.ts,
                     events=[(r.at_step, str(i)) for i, (r, *_rest) in enumerate(rows, 1)])
     print(f'\nfigures: {region_png} ({n_ok} of {n_all} paper-domain setpoints admitted from x0), '

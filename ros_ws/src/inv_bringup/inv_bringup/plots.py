@@ -38,8 +38,11 @@ def plot_region(path, params, gain, ts, x0, requests, *, title=''):
     ax.plot(*x0, marker='*', ms=12, color='k', ls='none', label=f'x0 = [{x0[0]:.0f}, {x0[1]:.0f}]')
     ax.set_xlabel('P_ref (W)')
     ax.set_ylabel('Q_ref (var)')
-    ax.set_title(title or 'Achievable setpoints from the current state')
-    ax.legend(loc='lower left', fontsize=8, markerscale=3)
+    ax.set_title(title or 'Achievable setpoints from the current state', fontsize=10)
+    leg = ax.legend(loc='lower left', fontsize=8)
+    for h in leg.legend_handles:
+        if hasattr(h, 'set_sizes'):
+            h.set_sizes([30])
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
