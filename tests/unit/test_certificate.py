@@ -18,25 +18,23 @@ from inv_core import PlantParams
 P = PlantParams()
 K0 = np.zeros((2, 2))
 K_FIXED = np.array([[0.08, 0.06], [-0.02, 0.16]])
-CASES_PATH = Path(__file__).resolve().parents[2].parent / 'shared/reference/cases.json'
+# The reference cases ship with the repository (a copy of ../shared/reference/cases.json),
+# so they always run; where the shared copy sits beside the clone, the two must agree.
+CASES_PATH = Path(__file__).resolve().parents[1] / 'data' / 'reference_cases.json'
+SHARED_CASES_PATH = Path(__file__).resolve().parents[2].parent / 'shared/reference/cases.json'
+_REF = json.loads(CASES_PATH.read_text())
 
 
-def _cases():
-    if not CASES_PATH.exists():
-        return None
-    return json.loads(CASES_PATH.read_text())
-
-
-_REF = _cases()
-_NEED_REF = pytest.mark.skipif(_REF is None, reason=f'reference cases absent: {CASES_PATH}')
+@pytest.mark.skipif(not SHARED_CASES_PATH.exists(), reason=f'no shared copy at {SHARED_CASES_PATH}')
+def test_shipped_reference_cases_equal_the_shared_ones():
+    assert json.loads(SHARED_CASES_PATH.read_text()) == _REF
 
 
 def _ids(kind):
-    return [f'{kind}-{i}' for i in range(len(_REF[kind]))] if _REF else []
+    return [f'{kind}-{i}' for i in range(len(_REF[kind]))]
 
 
-@_NEED_REF
-@pytest.mark.parametrize('case', _REF['sampled'] if _REF else [], ids=_ids('sampled'))
+@pytest.mark.parametrize('case', _REF['sampled'], ids=_ids('sampled'))
 def test_reference_sampled_cases(case):
     params = PlantParams(**_REF['params'])
     c = certify(params, case['x_ref'], case['x0'], case['gain'], ts=case['ts'], mode=case['mode'])
@@ -46,8 +44,7 @@ def test_reference_sampled_cases(case):
     assert (c.witness is None) is case['admitted']
 
 
-@_NEED_REF
-@pytest.mark.parametrize('case', _REF['steady'] if _REF else [], ids=_ids('steady'))
+@pytest.mark.parametrize('case', _REF['steady'], ids=_ids('steady'))
 def test_reference_steady_cases(case):
     params = PlantParams(**_REF['params'])
     c = certify(params, case['x_ref'], [0.0, 0.0], K0, mode='steady')
@@ -56,7 +53,6 @@ def test_reference_steady_cases(case):
     assert c.u_max_worst == pytest.approx(case['u_max_worst'], abs=1e-6)
 
 
-@_NEED_REF
 def test_reference_paper_domain_fraction():
     ref = _REF['paper_domain']
     x = paper_domain()
