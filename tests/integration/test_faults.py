@@ -9,6 +9,7 @@ import threading
 import time
 
 import pytest
+from waiting import wait_until
 
 rclpy = pytest.importorskip('rclpy')
 from rclpy.parameter import Parameter  # noqa: E402
@@ -24,14 +25,6 @@ K = (0.08, 0.06, -0.02, 0.16)
 NAN, INF = math.nan, math.inf
 UNSTABLE = [-0.08, -0.06, 0.02, -0.16]     # the paper's K under u = -K e
 
-
-def _wait(pred, timeout=15.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return pred()
 
 
 def _collect(node, msg_type, topic):
@@ -49,7 +42,7 @@ def _suite(ros_context, tmp_path=None, **kw):
 
 def _all_recorded(s) -> bool:
     pub = s.published()
-    return _wait(lambda: all(s.recorder.counts().get(t, 0) >= n for t, n in pub.items())) \
+    return wait_until(lambda: all(s.recorder.counts().get(t, 0) >= n for t, n in pub.items())) \
         and all(s.recorder.counts().get(t, 0) == n for t, n in pub.items())
 
 
@@ -220,25 +213,18 @@ def test_vg_outside_its_bounds_refuses_then_recovers(ros_context):
 
 
 def test_restart_mid_run_drops_the_pending_setpoint_and_the_audit_passes(ros_context, tmp_path):
-    from std_srvs.srv import Trigger
     s = _suite(ros_context, tmp_path)
     acks = _collect(s.operator, SetpointAck, '/inverter/setpoint_ack')
     try:
         s.run_to(30)
         r = s.request(500.0, 0.0)                      # planned for step 50: still pending
         assert r.applied and r.certificate.start_step == 50
-        assert _wait(lambda: s.controller.core.pending != [])
+        assert wait_until(lambda: s.controller.core.pending != [])
         old = s.sim.sim.run_id
-        assert s.sim.set_parameters([Parameter('stop_at_step', value=0)])[0].successful
-        cli = s.operator.create_client(Trigger, '/inverter/sim/restart')
-        assert cli.wait_for_service(timeout_sec=10.0)
-        done = threading.Event()
-        fut = cli.call_async(Trigger.Request())
-        fut.add_done_callback(lambda _f: done.set())
-        assert done.wait(10.0) and fut.result().success
+        s.restart_sim(hold_at=0)
         s.run_to(60)
         assert s.sim.sim.run_id != old
-        assert _wait(lambda: len(acks) >= 1)
+        assert wait_until(lambda: len(acks) >= 1)
         assert not acks[0].accepted and 'restarted' in acks[0].reason
         assert s.controller.core.active == (0.0, 0.0, '')
         assert s.admission.core.schedule.entries == []
@@ -292,11 +278,11 @@ def test_foreign_and_tampered_setpoints_are_refused_and_reported(ros_context):
         rej = s.request(900.0, 100.0, dry_run=True)
         assert ok.admitted and not rej.admitted
         forged = _forgeries(ok.certificate, rej.certificate, s.sim.sim.run_id)
-        assert _wait(lambda: pub.get_subscription_count() >= 1)
+        assert wait_until(lambda: pub.get_subscription_count() >= 1)
         for m, _ in forged:
             pub.publish(m)
         s.run_to(70)
-        assert _wait(lambda: len(acks) >= len(forged))
+        assert wait_until(lambda: len(acks) >= len(forged))
         assert len(acks) == len(forged)
         for ack, (m, needle) in zip(sorted(acks, key=lambda a: a.applied_step), forged):
             assert not ack.accepted and needle in ack.reason, (needle, ack.reason)

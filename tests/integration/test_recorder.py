@@ -9,10 +9,10 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
+from waiting import wait_until
 
 rclpy = pytest.importorskip('rclpy')
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
@@ -44,12 +44,7 @@ def _executors():
 
 
 def _wait(predicate, timeout=WAIT_S, period=0.01) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(period)
-    return predicate()
+    return wait_until(predicate, timeout, period)
 
 
 def _steps(path, topic, msg_class):

@@ -7,9 +7,9 @@ from __future__ import annotations
 import json
 import math
 import threading
-import time
 
 import pytest
+from waiting import wait_until
 
 rclpy = pytest.importorskip('rclpy')
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
@@ -31,14 +31,6 @@ REQUESTS = [(50, 500.0, 0.0, '', False),        # admitted, applied at step 70
             (350, 300.0, -200.0, '', False)]
 
 
-def _wait(pred, timeout=15.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
-
 
 @pytest.fixture(scope='module')
 def reference_bag(tmp_path_factory):
@@ -52,7 +44,7 @@ def reference_bag(tmp_path_factory):
             s.request(p, q, mode, dry)
         s.run_to(STEPS - 1)
         published = s.published()
-        assert _wait(lambda: all(s.recorder.counts().get(t, 0) >= n
+        assert wait_until(lambda: all(s.recorder.counts().get(t, 0) >= n
                                  for t, n in published.items()))
     with mb.open_bag(bag) as b:
         assert b.counts() == published
@@ -187,7 +179,7 @@ def test_replay_republishes_every_recorded_message(reference_bag, ros_context, c
         th.start()
         th.join(timeout=60.0)
         assert not th.is_alive() and result.get('rc') == 0
-        assert _wait(lambda: got == published), (got, published)
+        assert wait_until(lambda: got == published), (got, published)
     finally:
         spin.stop()
         node.destroy_node()

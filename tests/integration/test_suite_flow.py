@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 
 import numpy as np
 import pytest
+from waiting import wait_until
 
 rclpy = pytest.importorskip('rclpy')
 
@@ -30,14 +30,6 @@ def _collect(node, msg_type, topic):
     node.create_subscription(msg_type, topic, cb, 1000)
     return got
 
-
-def _wait(pred, timeout=10.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return False
 
 
 @pytest.fixture(params=['events', 'single'])
@@ -71,12 +63,12 @@ def test_admitted_setpoint_switches_exactly_and_never_violates(suite):
     suite.run_to(400)
     # the certificate started from the exact state at the switch (prediction is exact)
     np.testing.assert_allclose(r.certificate.x0, states[start], rtol=1e-9, atol=1e-6)
-    assert _wait(lambda: len(acks) >= 1 and len(decisions) >= 1)
+    assert wait_until(lambda: len(acks) >= 1 and len(decisions) >= 1)
     assert acks[0].accepted and acks[0].applied_step == start
     assert acks[0].certificate_id == r.certificate.id
     assert decisions[0].admitted and decisions[0].applied
     assert suite.controller.core.active[:2] == (500.0, 0.0)
-    assert _wait(lambda: len(truths) >= 400)
+    assert wait_until(lambda: len(truths) >= 400)
     assert suite.sim.sim.violation_count == 0
     assert all(not t.violation for t in truths)
     # the worst case the certificate promised bounds what the simulator saw after the switch
@@ -111,11 +103,11 @@ def test_setpoint_without_valid_certificate_is_refused_by_controller(suite):
     r = suite.request(500.0, 0.0, dry_run=True)
     forged = Setpoint(p_ref=900.0, q_ref=100.0, start_step=40,
                       run_id=suite.sim.sim.run_id, certificate=r.certificate)
-    assert _wait(lambda: pub.get_subscription_count() >= 1)
+    assert wait_until(lambda: pub.get_subscription_count() >= 1)
     pub.publish(forged)
-    assert _wait(lambda: suite.controller.core.pending != [])
+    assert wait_until(lambda: suite.controller.core.pending != [])
     suite.run_to(60)
-    assert _wait(lambda: len(acks) >= 1)
+    assert wait_until(lambda: len(acks) >= 1)
     assert not acks[0].accepted and 'is for setpoint' in acks[0].reason
     assert suite.controller.core.active[:2] == (0.0, 0.0)
     assert suite.sim.sim.violation_count == 0
@@ -127,17 +119,8 @@ def test_simulator_restart_is_noticed(suite):
     suite.run_to(100)
     assert suite.controller.core.active[:2] == (500.0, 0.0)
     old = suite.sim.sim.run_id
-    from rclpy.parameter import Parameter
-    from std_srvs.srv import Trigger
-    # hold the restarted run at its first step, so the test decides when it goes on
-    assert suite.sim.set_parameters([Parameter('stop_at_step', value=0)])[0].successful
-    cli = suite.operator.create_client(Trigger, '/inverter/sim/restart')
-    assert cli.wait_for_service(timeout_sec=10.0)
-    done = threading.Event()
-    fut = cli.call_async(Trigger.Request())
-    fut.add_done_callback(lambda _f: done.set())
-    assert done.wait(10.0) and fut.result().success
-    assert suite.sim.sim.run_id != old
+    # the restarted run is held at its first step, so the test decides when it goes on
+    assert suite.restart_sim(hold_at=0) != old
     suite.run_to(20)
     assert suite.controller.core.active == (0.0, 0.0, '')     # back to the hold setpoint
     assert suite.admission.core.latest.run_id == suite.sim.sim.run_id
@@ -152,7 +135,7 @@ def test_gain_change_is_followed_by_the_admission_node(suite):
     bad = suite.controller.set_parameters([Parameter('gain', value=[-0.08, -0.06, 0.02, -0.16])])
     assert not bad[0].successful and 'spectral radius' in bad[0].reason
     assert suite.controller.set_parameters([Parameter('gain', value=new)])[0].successful
-    assert _wait(lambda: np.allclose(suite.admission.core.gain.ravel(), new))
+    assert wait_until(lambda: np.allclose(suite.admission.core.gain.ravel(), new))
     r = suite.request(500.0, 0.0)
     assert r.applied and list(r.certificate.gain) == pytest.approx(new)
     suite.run_to(200)

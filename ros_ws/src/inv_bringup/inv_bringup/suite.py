@@ -173,6 +173,30 @@ class Suite:
             out.update(n.published)
         return out
 
+    def restart_sim(self, *, hold_at: int | None = 0, timeout: float = 10.0) -> int:
+        """Restart the simulator through its ``~/restart`` service; the new run id.
+
+        ``hold_at``: the lockstep step the new run stops at (so the caller decides
+        when it goes on); None keeps ``stop_at_step`` as it is.
+        """
+        from std_srvs.srv import Trigger
+        if hold_at is not None:
+            res = self.sim.set_parameters([Parameter('stop_at_step', value=int(hold_at))])[0]
+            if not res.successful:
+                raise ValueError(res.reason)
+        cli = self.operator.create_client(Trigger, '/inverter/sim/restart')
+        try:
+            if not cli.wait_for_service(timeout_sec=timeout):
+                raise SuiteTimeout('simulator restart service not available')
+            done = threading.Event()
+            fut = cli.call_async(Trigger.Request())
+            fut.add_done_callback(lambda _f: done.set())
+            if not done.wait(timeout) or not fut.result().success:
+                raise SuiteTimeout(f'simulator did not restart within {timeout} s')
+        finally:
+            self.operator.destroy_client(cli)
+        return self.sim.sim.run_id
+
     # -- teardown ---------------------------------------------------------------
     def _destroy(self) -> None:
         for n in reversed(self.nodes):
