@@ -216,7 +216,14 @@ def ensure_workspace(venv_changed: bool) -> None:
     SETUP_DIR.mkdir(exist_ok=True)
     log(f'colcon build (full output: {log_file.relative_to(ROOT)})')
     with open(log_file, 'w') as out:
-        r = subprocess.run(cmd, env=env, cwd=str(WS), stdout=out, stderr=subprocess.STDOUT)
+        # everything to the log; the per-package start/finish lines to the terminal too
+        proc = subprocess.Popen(cmd, env=env, cwd=str(WS), stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True, errors='replace')
+        for line in proc.stdout:
+            out.write(line)
+            if line.startswith(('Starting >>>', 'Finished <<<', 'Failed ')):
+                log('  ' + line.rstrip())
+        r = subprocess.CompletedProcess(cmd, proc.wait())
     if r.returncode != 0:
         tail = log_file.read_text(errors='replace').splitlines()[-60:]
         print('\n'.join(tail), file=sys.stderr)
