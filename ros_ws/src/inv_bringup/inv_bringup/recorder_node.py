@@ -410,8 +410,19 @@ def main(args: Sequence[str] | None = None) -> int:
     executor = None
     status = 0
     try:
-        recorder = Recorder()
-        executor = SingleThreadedExecutor(context=recorder.context)
+        # rclpy's EventsExecutor takes ~3x the message rate of the SingleThreadedExecutor
+        # (a 1 kHz suite sends 3k msg/s); it cannot deliver message info, so publish_time
+        # comes from the header stamps there. source_timestamps:=true forces the
+        # SingleThreadedExecutor and the DDS source timestamps.
+        try:
+            from rclpy.experimental import EventsExecutor
+        except ImportError:          # pragma: no cover - older rclpy
+            EventsExecutor = None
+        recorder = Recorder(source_timestamps=EventsExecutor is None)
+        if recorder.config.source_timestamps or EventsExecutor is None:
+            executor = SingleThreadedExecutor(context=recorder.context)
+        else:
+            executor = EventsExecutor(context=recorder.context)
         executor.add_node(recorder)
         while stop['signal'] is None and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)

@@ -57,8 +57,24 @@ def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=No
     return cmds
 
 
-def start(cmds: dict, env=None) -> dict:
-    return {name: subprocess.Popen(argv, env=env) for name, argv in cmds.items()}
+def start(cmds: dict, env=None, *, record_path=None, timeout: float = 20.0) -> dict:
+    """Start every node process. With a recorder, it goes first and the others only once
+    its bag exists (it is subscribed), so that discovery does not cost the run's first
+    seconds of recording."""
+    procs = {}
+    if 'recorder' in cmds:
+        procs['recorder'] = subprocess.Popen(cmds['recorder'], env=env)
+        deadline = time.monotonic() + timeout
+        while record_path and not Path(record_path).exists():
+            if procs['recorder'].poll() is not None or time.monotonic() > deadline:
+                stop(procs)
+                raise RuntimeError(f'the recorder did not start recording {record_path}')
+            time.sleep(0.05)
+        time.sleep(0.5)          # let its subscriptions be announced
+    for name, argv in cmds.items():
+        if name != 'recorder':
+            procs[name] = subprocess.Popen(argv, env=env)
+    return procs
 
 
 def stop(procs: dict, timeout: float = 10.0) -> dict:
@@ -88,7 +104,11 @@ def main(argv=None) -> int:
     if args.record is not None:
         record = args.record or str(Path('bags') / time.strftime('up_%Y%m%dT%H%M%S.mcap'))
     cmds = node_commands(gain=gain, ts=ts, grid={'kind': args.grid}, record=record)
-    procs = start(cmds)
+    try:
+        procs = start(cmds, record_path=record)
+    except RuntimeError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
     print(f'suite up ({", ".join(procs)}), ROS_DOMAIN_ID={os.environ.get("ROS_DOMAIN_ID", "0")}; '
           'in another terminal: ./run admit --p 500 --q 0   (Ctrl-C here stops the suite)',
           flush=True)
