@@ -25,8 +25,10 @@ def test_cli_without_suite_is_an_error():
     assert 'no admission service' in r.stderr
 
 
-def test_separate_processes_admit_reject_refuse():
-    procs = start(node_commands(gain=GAIN, ts=1e-3, mode='realtime', grid={'kind': 'sine'}))
+def test_separate_processes_admit_reject_refuse(tmp_path):
+    bag = tmp_path / 'up.mcap'
+    procs = start(node_commands(gain=GAIN, ts=1e-3, mode='realtime', grid={'kind': 'sine'},
+                                record=str(bag)), record_path=str(bag))
     try:
         # wait (bounded) until the admission node has measurements
         deadline = time.monotonic() + 30.0
@@ -48,4 +50,16 @@ def test_separate_processes_admit_reject_refuse():
         assert all(p.poll() is None for p in procs.values()), 'a node process died'
     finally:
         codes = stop(procs)
-    assert codes == {'sim': 0, 'controller': 0, 'admission': 0}
+    assert codes == {'sim': 0, 'controller': 0, 'admission': 0, 'recorder': 0}
+    # the recording has the whole run: every step from 0, a command for each, in real time
+    import numpy as np
+    from inv_bringup.bagdata import load_run
+    run = load_run(bag)
+    steps = np.unique(run.meas['step'])
+    missing = np.setdiff1d(np.arange(steps[-1] + 1), steps)
+    assert steps[0] == 0 and missing.size == 0, (steps[0], steps[-1], missing[:20], missing.size)
+    assert steps[-1] > 1000
+    applied = np.unique(run.truth['step'])            # a truth per applied command
+    assert np.array_equal(applied, np.arange(applied[-1] + 1)) and applied[-1] >= steps[-1] - 1
+    assert np.isin(applied, run.cmd['step']).all()
+    assert len(run.decisions) == 4 and len(run.setpoints) == 1

@@ -37,7 +37,17 @@ def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=No
     py = sys.executable
     common = ['-p', f'ts:={ts!r}']
     grid = grid or {}
-    sim = [py, _exe('inv_sim', 'sim_node'), '--ros-args', '-p', f'mode:={mode}', *common]
+    # the simulator holds until every node that takes its measurements (and the recorder,
+    # which also takes the truth) is matched: no run step goes unrecorded or uncontrolled
+    from .suite import TOPICS
+    wait = {'/inverter/measurement': 2, '/inverter/command': 1}      # controller, admission; sim
+    if record:
+        wait = {t: wait.get(t, 0) + 1 for t in TOPICS if t != '/inverter/setpoint'}
+    # A subscription in the graph is not yet matched by every writer (FastDDS may take up to
+    # its 3 s participant-announcement period): with a recorder, hold one period more.
+    sim = [py, _exe('inv_sim', 'sim_node'), '--ros-args', '-p', f'mode:={mode}', *common,
+           '-p', 'wait_for:=' + ', '.join(f'{t}:{n}' for t, n in wait.items()),
+           '-p', f'start_grace:={3.0 if record else 1.0}']
     for k, v in grid.items():
         sim += ['-p', f'grid.{k}:={v}']
     cmds = {
@@ -48,7 +58,6 @@ def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=No
                       '-p', f'gain:={_arr(gain)}'],
     }
     if record:
-        from .suite import TOPICS
         topics = '[' + ','.join(f'"{t}:{ty}"' for t, ty in TOPICS.items()) + ']'
         cmds['recorder'] = [py, _exe('inv_bringup', 'recorder_node'), '--ros-args',
                             '-p', f'output:={record}', '-p', f'topics:={topics}']
@@ -74,22 +83,51 @@ def start(cmds: dict, env=None, *, record_path=None, timeout: float = 20.0) -> d
     for name, argv in cmds.items():
         if name != 'recorder':
             procs[name] = subprocess.Popen(argv, env=env)
+    if 'recorder' in cmds:
+        try:
+            wait_for_graph(timeout=timeout)
+        except TimeoutError:
+            stop(procs)
+            raise RuntimeError('the recorder did not see every topic of the suite') from None
     return procs
 
 
+def wait_for_graph(*, timeout: float = 20.0) -> None:
+    """Until every suite topic has a publisher and a subscriber (the recorder) in the
+    ROS graph: nothing the operator does afterwards goes unrecorded."""
+    import rclpy
+    from .suite import TOPICS
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node(f'up_probe_{os.getpid()}', context=ctx)
+    try:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if all(node.count_publishers(t) >= 1 and node.count_subscribers(t) >= 1
+                   for t in TOPICS if t != '/inverter/setpoint'):
+                time.sleep(3.0)     # matching is asymmetric: let every writer match the readers
+                return
+            time.sleep(0.1)
+        raise TimeoutError('suite topics not all matched')
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
 def stop(procs: dict, timeout: float = 10.0) -> dict:
-    """SIGINT every process, then SIGKILL what is left after ``timeout``; name -> exit code."""
-    for p in procs.values():
+    """SIGINT the processes in order, the simulator first and the recorder last (so it takes
+    everything the others sent), each given up to ``timeout`` before SIGKILL; name -> code."""
+    order = sorted(procs, key=lambda n: {'sim': 0, 'recorder': 2}.get(n, 1))
+    for name in order:
+        p = procs[name]
         if p.poll() is None:
             p.send_signal(signal.SIGINT)
-    deadline = time.monotonic() + timeout
-    for p in procs.values():
         try:
-            p.wait(max(0.1, deadline - time.monotonic()))
+            p.wait(timeout)
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait(5)
-    return {n: p.returncode for n, p in procs.items()}
+    return {n: procs[n].returncode for n in procs}
 
 
 def main(argv=None) -> int:

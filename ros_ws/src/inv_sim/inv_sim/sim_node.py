@@ -45,6 +45,13 @@ SPECS = PLANT_PARAM_SPECS + (
               '(-1: never stop); raise it to resume', 'steps', -1, 2**62),
     ParamSpec('resend_period', 0.05, 'lockstep: republish the measurement when its command '
               'has not arrived after this long', 's', 1e-3, 10.0),
+    ParamSpec('wait_for', '', 'realtime: hold the plant at x0 (measurement repeated, commands '
+              'ignored) until the ROS graph shows these subscriber counts, '
+              '"topic:count, topic:count" (e.g. a recorder on every topic); "" = do not wait',
+              read_only=True),
+    ParamSpec('start_grace', 1.0, 'realtime: after those subscribers appeared, hold this much '
+              'longer (DDS matching is asymmetric: a writer counts a reader before the reader '
+              'takes its samples)', 's', 0.0, 60.0, read_only=True),
     ParamSpec('grid.kind', 'constant', 'grid voltage profile', choices=PROFILES),
     ParamSpec('grid.vg', 110.0, 'constant / initial / mean grid voltage', 'V'),
     ParamSpec('grid.vg2', 110.0, 'grid voltage after the step / at the ramp end', 'V'),
@@ -79,6 +86,23 @@ def parse_hold(text: str) -> tuple:
     return tuple(out)
 
 
+def parse_wait_for(text: str) -> tuple:
+    """``"/a:2, /b:1"`` -> (('/a', 2), ('/b', 1)); ValueError if malformed."""
+    out = []
+    for item in (t.strip() for t in str(text).split(',')):
+        if not item:
+            continue
+        topic, sep, n = item.rpartition(':')
+        try:
+            count = int(n)
+        except ValueError:
+            count = -1
+        if not sep or not topic.startswith('/') or count < 0:
+            raise ValueError(f'wait_for entry {item!r} is not "/topic:count"')
+        out.append((topic, count))
+    return tuple(out)
+
+
 def grid_config(values: dict) -> GridProfileConfig:
     cfg = {k: values[f'grid.{k}'] for k in _GRID_KEYS}
     for k in ('vg', 'vg2', 'amplitude', 'frequency', 'sigma'):
@@ -101,6 +125,10 @@ def validate(values: dict) -> list[str]:
         errs.append(f'ts must be a positive number of seconds, got {ts!r}')
     if values['mode'] not in MODES:
         errs.append(f'mode {values["mode"]!r} is unknown (one of: {", ".join(MODES)})')
+    try:
+        parse_wait_for(values['wait_for'])
+    except ValueError as exc:
+        errs.append(str(exc))
     try:
         errs += validate_profile(grid_config(values), params.vg_min, params.vg_max)
     except (TypeError, ValueError) as exc:
@@ -129,6 +157,9 @@ class SimNode(Node):
         self._awaiting = False        # measurement of sim.step published, command pending
         self._sent_ns = 0
         self._latest_u = None         # realtime: latest command (u_p, u_q, cert id)
+        self._wait_for = parse_wait_for(self._values['wait_for'])
+        self._started = not self._wait_for
+        self._matched_at = None
         self.stale_commands = 0
         self.invalid_commands = 0
         self.resends = 0
@@ -238,8 +269,23 @@ class SimNode(Node):
             self._latest_u = (u_p, u_q, certificate_id)
 
     def _tick(self) -> None:
-        # Until the first command arrives the plant is held (not stepped) and its
-        # measurement repeated, so a controller that starts later can join.
+        # Until the expected subscribers are matched and the first command arrived, the
+        # plant is held (not stepped) and its measurement repeated, so nodes that start
+        # later (and a recorder) join before the run begins.
+        if not self._started:
+            if any(self.count_subscribers(t) < n for t, n in self._wait_for):
+                self._latest_u = None
+                self._publish_measurement()
+                return
+            now = time.monotonic()
+            if self._matched_at is None:
+                self._matched_at = now
+            if now - self._matched_at < self._values['start_grace']:
+                self._latest_u = None
+                self._publish_measurement()
+                return
+            self._started = True
+            self.get_logger().info(f'subscribers present ({self._values["wait_for"]}): running')
         if self._latest_u is not None:
             u_p, u_q, cid = self._latest_u
             self._publish_truth(self.sim.apply(u_p, u_q), cid)
