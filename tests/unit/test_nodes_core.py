@@ -330,3 +330,17 @@ def test_prediction_uses_the_sampled_closed_loop():
     a.on_measurement(0, 1, 100.0, -20.0, 110.0, 0.0)
     m = closed_loop_matrix(P, K, TS)
     np.testing.assert_allclose(a.predict(5), np.linalg.matrix_power(m, 5) @ [100.0, -20.0])
+
+
+def test_docs_parameter_tables_match_the_node_specs():
+    """docs/nodes.md lists every parameter of every node as the specs declare it."""
+    from pathlib import Path
+
+    from inv_admission.admission_node import SPECS as ADMISSION
+    from inv_controller.controller_node import SPECS as CONTROLLER
+    from inv_core.rosparam import describe
+    from inv_sim.sim_node import SPECS as SIM
+    doc = (Path(__file__).resolve().parents[2] / 'docs' / 'nodes.md').read_text()
+    for specs in (SIM, CONTROLLER, ADMISSION):
+        for row in describe(specs).splitlines()[2:]:
+            assert row in doc, f'docs/nodes.md is out of date: missing {row}'

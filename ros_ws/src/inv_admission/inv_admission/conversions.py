@@ -6,7 +6,7 @@ import json
 
 from inv_core import PlantParams
 
-__all__ = ['certificate_to_msg', 'params_to_msg', 'params_from_msg', 'certificate_dict_from_msg']
+__all__ = ['certificate_to_msg', 'params_to_msg', 'params_from_msg']
 
 _NAN = float('nan')
 
@@ -69,23 +69,3 @@ def certificate_to_msg(cert, msg, *, cert_id: str, start_step: int = 0):
     d['start_step'] = int(start_step)
     msg.json = json.dumps(d, allow_nan=True, sort_keys=True)
     return msg
-
-
-def certificate_dict_from_msg(msg) -> dict:
-    """The certificate as a dict: the JSON field if present, else the typed fields."""
-    if msg.json:
-        return json.loads(msg.json)
-    return {
-        'id': msg.id, 'admitted': msg.admitted, 'mode': msg.mode,
-        'x_ref': list(msg.x_ref), 'x0': list(msg.x0), 'start_step': msg.start_step,
-        'gain': [list(msg.gain[:2]), list(msg.gain[2:])], 'ts': msg.ts,
-        'params': params_from_msg(msg.params).as_dict(),
-        'u_min_worst': msg.u_min_worst, 'u_max_worst': msg.u_max_worst,
-        'margin_lower': msg.margin_lower, 'margin_upper': msg.margin_upper,
-        'reason': msg.reason, 'horizon_steps': msg.horizon_steps,
-        'tail_bound': msg.tail_bound,
-        'witness': None if not msg.has_witness else {
-            'step': msg.witness_step, 'time': msg.witness_time, 'vg': msg.witness_vg,
-            'u': msg.witness_u, 'limit': msg.witness_limit},
-        'compute_time_s': msg.compute_time_s,
-    }
