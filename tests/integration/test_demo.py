@@ -99,3 +99,52 @@ def test_bag_schemas_and_channels(demo_run):
         assert ch.message_encoding == 'cdr'
         assert 'offered_qos_profiles' in ch.metadata and 'topic_type_hash' in ch.metadata
         assert summary.schemas[ch.schema_id].name == TYPES[ch.topic]
+
+
+JS_PACKAGES = ['@mcap/core@2.2.2', 'fzstd@0.1.1', '@foxglove/rosmsg@5.0.5',
+               '@foxglove/rosmsg2-serialization@3.1.0']
+
+
+def _js_stack():
+    """node_modules with the pinned JS readers (cached in .setup/js), or a skip reason."""
+    import shutil
+    from pathlib import Path
+    if not shutil.which('node') or not shutil.which('npm'):
+        return None, 'node/npm not installed'
+    root = Path(__file__).resolve().parents[2] / '.setup' / 'js'
+    stamp = root / ('installed-' + '-'.join(p.replace('/', '_') for p in JS_PACKAGES))
+    if not stamp.exists():
+        root.mkdir(parents=True, exist_ok=True)
+        r = subprocess.run(['npm', 'install', '--no-audit', '--no-fund', '--silent',
+                            '--prefix', str(root), *JS_PACKAGES],
+                           capture_output=True, text=True, timeout=240)
+        if r.returncode != 0:
+            return None, f'npm install failed: {r.stderr.strip()[-300:]}'
+        stamp.touch()
+    return root / 'node_modules', None
+
+
+def test_bag_decoded_by_the_javascript_stack(demo_run):
+    """@mcap/core + @foxglove/rosmsg2-serialization (what Foxglove uses) decode every message."""
+    import json
+    import os
+    from pathlib import Path
+    r, bag = demo_run
+    modules, why = _js_stack()
+    if modules is None:
+        pytest.skip(why)
+    script = Path(__file__).resolve().parents[2] / 'tools' / 'decode_bag_js.mjs'
+    out = subprocess.run(['node', str(script), str(bag)], capture_output=True, text=True,
+                         timeout=120, env={**os.environ, 'NODE_PATH': str(modules)})
+    assert out.returncode == 0, out.stderr[-2000:]
+    got = json.loads(out.stdout)
+    assert got['profile'] == 'ros2'
+    assert got['counts'] == {t: rec for t, (_pub, rec) in _published(r.stdout).items()}
+    m = got['first']['/inverter/measurement']
+    assert m['header']['frame_id'] == 'inverter' and m['step'] == '0' and m['ts'] == 0.001
+    d = got['first']['/admission/decisions']
+    assert (d['p_ref_requested'], d['q_ref_requested']) == (500.0, 0.0)
+    assert d['admitted'] is True and d['certificate']['mode'] == 'sampled'
+    assert d['certificate']['gain'] == [0.08, 0.06, -0.02, 0.16]
+    assert d['certificate']['params']['u_max'] == 115.5
+    assert json.loads(d['certificate']['json'])['id'] == d['certificate']['id']
