@@ -1,7 +1,8 @@
 // Decode every message of a bag with the JavaScript stack Foxglove uses:
 // @mcap/core (indexed reader) + @foxglove/rosmsg (parses the ros2msg schema text)
-// + @foxglove/rosmsg2-serialization (CDR). Prints one JSON line: counts per topic and the
-// first message of each topic (bigints as strings).
+// + @foxglove/rosmsg2-serialization (CDR). Prints one JSON line: the header, schemas,
+// channels and summary statistics, counts per topic, and the first message of each topic
+// (bigints as strings).
 // Usage: NODE_PATH=<dir>/node_modules node tools/decode_bag_js.mjs BAG.mcap
 import { createRequire } from 'node:module';
 import { open } from 'node:fs/promises';
@@ -40,5 +41,14 @@ for await (const msg of reader.readMessages()) {
   if (!(channel.topic in first)) first[channel.topic] = decoded;
 }
 await file.close();
-console.log(JSON.stringify({ profile: reader.header.profile, counts, first },
+console.log(JSON.stringify({
+  profile: reader.header.profile,
+  library: reader.header.library,
+  schemas: [...reader.schemasById.values()].map((s) => [s.name, s.encoding, s.data.length]),
+  channels: [...reader.channelsById.values()].map((c) => [c.topic, c.messageEncoding,
+    Object.fromEntries(c.metadata)['topic_type_hash'] !== undefined]),
+  statistics_message_count: Number(reader.statistics.messageCount),
+  counts,
+  first,
+},
   (k, v) => (typeof v === 'bigint' ? v.toString() : ArrayBuffer.isView(v) ? Array.from(v) : v)));

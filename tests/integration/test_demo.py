@@ -140,6 +140,9 @@ def test_bag_decoded_by_the_javascript_stack(demo_run):
     got = json.loads(out.stdout)
     assert got['profile'] == 'ros2'
     assert got['counts'] == {t: rec for t, (_pub, rec) in _published(r.stdout).items()}
+    assert got['statistics_message_count'] == sum(got['counts'].values())
+    assert {name for name, enc, _n in got['schemas'] if enc == 'ros2msg'} == set(TYPES.values())
+    assert all(enc == 'cdr' and has_hash for _t, enc, has_hash in got['channels'])
     m = got['first']['/inverter/measurement']
     assert m['header']['frame_id'] == 'inverter' and m['step'] == '0' and m['ts'] == 0.001
     d = got['first']['/admission/decisions']
