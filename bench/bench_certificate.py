@@ -13,8 +13,8 @@ import time
 
 import numpy as np
 
-from inv_admission.certificate import achievable_mask, certify
-from inv_admission.domain import paper_domain
+from inv_certificate.certificate import achievable_mask, certify
+from inv_certificate.domain import paper_domain
 from inv_core import PlantParams
 
 K = np.array([[0.08, 0.06], [-0.02, 0.16]])

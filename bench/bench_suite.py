@@ -54,7 +54,7 @@ def _pingpong_rate(executor: str, n: int) -> float:
     import rclpy
     from std_msgs.msg import UInt64
 
-    from inv_bringup.spin import SpinThread
+    from inv_ros.spin import SpinThread
     from inv_bringup.suite import make_executor
     ctx = rclpy.Context()
     rclpy.init(context=ctx)

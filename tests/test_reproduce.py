@@ -2,7 +2,7 @@
 
 import json
 
-from inv_bringup import reproduce
+from inv_analysis import reproduce
 
 FIGURES = ('fig1_input_constraint.png', 'fig4_s_vs_k11.png', 'fig_pareto.png',
            'fig5_regions.png', 'fig6_step_response.png', 'fig7_control_limits.png')

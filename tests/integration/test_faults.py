@@ -15,8 +15,8 @@ rclpy = pytest.importorskip('rclpy')
 from rclpy.parameter import Parameter  # noqa: E402
 
 from inv_admission.admission import AdmissionConfig, validate_config  # noqa: E402
-from inv_bringup.audit import audit  # noqa: E402
-from inv_bringup.bagdata import load_run  # noqa: E402
+from inv_bag.audit import audit  # noqa: E402
+from inv_bag.bagdata import load_run  # noqa: E402
 from inv_bringup.suite import Suite, SuiteConfig  # noqa: E402
 from inv_core import PlantParams  # noqa: E402
 from inv_interfaces.msg import Setpoint, SetpointAck  # noqa: E402
@@ -164,7 +164,7 @@ def test_no_measurement_then_stale_then_fresh(ros_context):
     from inv_interfaces.srv import RequestSetpoint
     from rclpy.executors import SingleThreadedExecutor
 
-    from inv_bringup.spin import SpinThread
+    from inv_ros.spin import SpinThread
     alone = AdmissionNode(context=ros_context, namespace='/alone')
     node = rclpy.create_node('asker', context=ros_context)
     ex = SingleThreadedExecutor(context=ros_context)

@@ -53,7 +53,7 @@ def test_separate_processes_admit_reject_refuse(tmp_path):
     assert codes == {'sim': 0, 'controller': 0, 'admission': 0, 'recorder': 0}
     # the recording has the whole run: every step from 0, a command for each, in real time
     import numpy as np
-    from inv_bringup.bagdata import load_run
+    from inv_bag.bagdata import load_run
     run = load_run(bag)
     steps = np.unique(run.meas['step'])
     missing = np.setdiff1d(np.arange(steps[-1] + 1), steps)

@@ -19,9 +19,9 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from rclpy.serialization import deserialize_message  # noqa: E402
 
-from inv_bringup import mcap_bag as mb  # noqa: E402
-from inv_bringup.recorder_node import Recorder  # noqa: E402
-from inv_bringup.spin import SpinThread  # noqa: E402
+from inv_bag import mcap_bag as mb  # noqa: E402
+from inv_bag.recorder_node import Recorder  # noqa: E402
+from inv_ros.spin import SpinThread  # noqa: E402
 from inv_interfaces.msg import Command, Measurement, VoltageTruth  # noqa: E402
 
 WAIT_S = 15.0
@@ -173,7 +173,7 @@ SUB_TOPIC = '/rec_proc/measurement'
 
 
 def _start_recorder(out):
-    cmd = [sys.executable, '-m', 'inv_bringup.recorder_node', '--ros-args',
+    cmd = [sys.executable, '-m', 'inv_bag.recorder_node', '--ros-args',
            '-p', f'output:={out}', '-p', f'topics:=["{SUB_TOPIC}:inv_interfaces/msg/Measurement"]',
            '-p', 'flush_period:=0.2']
     env = dict(os.environ, PYTHONUNBUFFERED='1')

@@ -16,11 +16,11 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 
-from inv_bringup import mcap_bag as mb  # noqa: E402
-from inv_bringup.bagdata import load_run  # noqa: E402
-from inv_bringup.replay import main as replay_main  # noqa: E402
+from inv_bag import mcap_bag as mb  # noqa: E402
+from inv_bag.bagdata import load_run  # noqa: E402
+from inv_bag.replay import main as replay_main  # noqa: E402
 from inv_bringup.suite import TOPICS, Suite, SuiteConfig  # noqa: E402
-from inv_bringup.spin import SpinThread  # noqa: E402
+from inv_ros.spin import SpinThread  # noqa: E402
 from inv_interfaces.msg import Command, Decision, VoltageTruth  # noqa: E402
 
 STEPS = 600

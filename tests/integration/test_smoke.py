@@ -9,7 +9,7 @@ import pytest
 rclpy = pytest.importorskip('rclpy')
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 
-from inv_bringup.spin import SpinThread  # noqa: E402
+from inv_ros.spin import SpinThread  # noqa: E402
 from inv_interfaces.msg import Measurement  # noqa: E402
 from inv_interfaces.srv import RequestSetpoint  # noqa: E402
 

@@ -12,7 +12,7 @@ from waiting import wait_until
 
 rclpy = pytest.importorskip('rclpy')
 
-from inv_admission.certificate import certify  # noqa: E402
+from inv_certificate.certificate import certify  # noqa: E402
 from inv_bringup.suite import Suite, SuiteConfig  # noqa: E402
 from inv_core import PlantParams  # noqa: E402
 from inv_interfaces.msg import Decision, Setpoint, SetpointAck, VoltageTruth  # noqa: E402

@@ -7,7 +7,7 @@ import pytest
 pytest.importorskip('rclpy')
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 
-from inv_core.cdr import COMMAND, MEASUREMENT, VOLTAGE_TRUTH  # noqa: E402
+from inv_ros.cdr import COMMAND, MEASUREMENT, VOLTAGE_TRUTH  # noqa: E402
 from inv_interfaces.msg import Command, Measurement, VoltageTruth  # noqa: E402
 
 CASES = [

@@ -1,4 +1,4 @@
-"""inv_admission.certificate: reference cases, closed form, modes, errors, maps."""
+"""inv_certificate.certificate: reference cases, closed form, modes, errors, maps."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from inv_admission.certificate import (MODES, Certificate, CertificateError, achievable_mask,
+from inv_certificate.certificate import (MODES, Certificate, CertificateError, achievable_mask,
                                        certify, steady_state_voltage, worst_case_voltage)
-from inv_admission.domain import paper_domain
+from inv_certificate.domain import paper_domain
 from inv_core import PlantParams
 
 P = PlantParams()
@@ -136,13 +136,13 @@ def test_paper_zero_gain_optimal_and_scs_inaccurate_not_admitted():
     inaccurate = [c for c in certs if cp.OPTIMAL_INACCURATE in c.solver_status]
     assert inaccurate and 'optimal_inaccurate' in inaccurate[0].reason
     # the matrices exactly as printed (no congruence scaling): SCS inaccurate even for K_FIXED
-    from inv_admission import paper_sdp
+    from inv_certificate import paper_sdp
     raw = paper_sdp.solve_p1_p2(P, [500.0, 0.0], K_FIXED, solver='SCS', scaled=False)
     assert cp.OPTIMAL_INACCURATE in raw.status and not raw.admitted
 
 
 def test_paper_fast_path_matches_problem_solve():
-    from inv_admission import paper_sdp
+    from inv_certificate import paper_sdp
     for solver in ('CLARABEL', 'SCS'):
         for x_ref, gain in [([500.0, 0.0], K0), ([900.0, 100.0], K0), ([500.0, 0.0], K_FIXED)]:
             a = paper_sdp.solve_p1_p2(P, x_ref, gain, solver=solver)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from inv_admission.certificate import CertificateError, achievable_mask, certify
+from inv_certificate.certificate import CertificateError, achievable_mask, certify
 from inv_core import PlantParams
 
 P = PlantParams()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from inv_admission.certificate import certify
+from inv_certificate.certificate import certify
 from inv_core import (PlantParams, closed_loop_matrix, control_input, discretise,
                       inverter_voltage, is_stabilising, plant_step)
 

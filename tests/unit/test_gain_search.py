@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from inv_core import PlantParams, damping_ratio, discretise, plant_step
-from inv_admission.certificate import achievable_mask
-from inv_admission.domain import paper_domain
-from inv_admission.gain_search import (loop_performance, make_score, monte_carlo, optimise,
+from inv_certificate.certificate import achievable_mask
+from inv_certificate.domain import paper_domain
+from inv_analysis.gain_search import (loop_performance, make_score, monte_carlo, optimise,
                                        pareto_front, settling_time)
-from inv_admission.mpc_baseline import (MpcAchievability, mpc_region, ring_bounds,
+from inv_analysis.mpc_baseline import (MpcAchievability, mpc_region, ring_bounds,
                                         simulate_mpc, steady_ring_mask)
 
 PARAMS = PlantParams()

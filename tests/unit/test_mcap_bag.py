@@ -1,4 +1,4 @@
-"""inv_bringup.mcap_bag: the file format, read back by two independent readers.
+"""inv_bag.mcap_bag: the file format, read back by two independent readers.
 
 Readers: ``rosbags`` (AnyReader: parses the ros2msg schema text, decodes CDR itself)
 and ``mcap_ros2.decoder`` (DecoderFactory). Plus recovery and check_bag on files cut
@@ -15,7 +15,7 @@ import yaml
 pytest.importorskip('rclpy')
 from rclpy.serialization import serialize_message  # noqa: E402
 
-from inv_bringup import mcap_bag as mb  # noqa: E402
+from inv_bag import mcap_bag as mb  # noqa: E402
 from inv_interfaces.msg import Command, Decision, Measurement  # noqa: E402
 
 N_MEAS = 400
@@ -314,7 +314,7 @@ def test_fast_add_message_writes_the_same_file_as_the_library(tmp_path, compress
 
     from mcap.writer import CompressionType, Writer
 
-    from inv_bringup.mcap_bag import _FastWriter
+    from inv_bag.mcap_bag import _FastWriter
 
     def write(cls, path):
         rng = random.Random(5)

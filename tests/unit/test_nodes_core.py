@@ -11,7 +11,7 @@ import pytest
 from inv_core import (ControlLaw, PlantParams, SampledPlant, closed_loop_matrix, control_input,
                       discretise, physical_voltage, plant_step)
 from inv_admission.admission import Admission, AdmissionConfig
-from inv_admission.certificate import certify
+from inv_certificate.certificate import certify
 from inv_controller.controller import Controller, SetpointOrder, check_gain
 from inv_sim.grid import GridProfile, GridProfileConfig, validate_profile
 from inv_sim.sim_node import parse_hold
@@ -338,7 +338,7 @@ def test_docs_parameter_tables_match_the_node_specs():
 
     from inv_admission.admission_node import SPECS as ADMISSION
     from inv_controller.controller_node import SPECS as CONTROLLER
-    from inv_core.rosparam import describe
+    from inv_ros.rosparam import describe
     from inv_sim.sim_node import SPECS as SIM
     doc = (Path(__file__).resolve().parents[2] / 'docs' / 'nodes.md').read_text()
     for specs in (SIM, CONTROLLER, ADMISSION):

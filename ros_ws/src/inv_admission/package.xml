@@ -3,7 +3,7 @@
 <package format="3">
   <name>inv_admission</name>
   <version>0.1.0</version>
-  <description>Setpoint admission: the achievability certificate and its service node.</description>
+  <description>Setpoint admission: the admission core (request -> certificate -> scheduled setpoint) and its service node. The certificate itself is inv_certificate.</description>
   <maintainer email="dev@example.com">inv suite developers</maintainer>
   <license>Apache-2.0</license>
   <exec_depend>inv_core</exec_depend>
@@ -11,6 +11,8 @@
   <exec_depend>rclpy</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>inv_certificate</exec_depend>
+  <exec_depend>inv_ros</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>
     <build_type>ament_python</build_type>

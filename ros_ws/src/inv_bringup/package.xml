@@ -14,6 +14,10 @@
   <exec_depend>rclpy</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>inv_certificate</exec_depend>
+  <exec_depend>inv_ros</exec_depend>
+  <exec_depend>inv_bag</exec_depend>
+  <exec_depend>inv_analysis</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>
     <build_type>ament_python</build_type>

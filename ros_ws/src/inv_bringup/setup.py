@@ -16,15 +16,11 @@ setup(
     zip_safe=True,
     maintainer='inv suite developers',
     maintainer_email='dev@example.com',
-    description='Runner, scenarios, recorder, replay, operator CLI.',
+    description='Suite, demo, scenarios, up, operator CLI, load client.',
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'recorder_node = inv_bringup.recorder_node:main',
-            'runner = inv_bringup.runner:main',
             'admit = inv_bringup.admit:main',
-            'replay = inv_bringup.replay:main',
-            'reproduce = inv_bringup.reproduce:main',
         ],
     },
 )

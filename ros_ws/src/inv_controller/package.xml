@@ -8,10 +8,11 @@
   <license>Apache-2.0</license>
   <exec_depend>inv_core</exec_depend>
   <exec_depend>inv_interfaces</exec_depend>
-  <exec_depend>inv_admission</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>inv_certificate</exec_depend>
+  <exec_depend>inv_ros</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>
     <build_type>ament_python</build_type>

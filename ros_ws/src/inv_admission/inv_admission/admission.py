@@ -21,7 +21,7 @@ import numpy as np
 
 from inv_core import PlantParams, as_gain, check_gain, closed_loop_matrix
 
-from .certificate import MODES, Certificate, CertificateError, achievable_mask, certify
+from inv_certificate.certificate import MODES, Certificate, CertificateError, achievable_mask, certify
 
 __all__ = ['SOUND_MODES', 'AdmissionConfig', 'validate_config', 'Outcome', 'Admission']
 

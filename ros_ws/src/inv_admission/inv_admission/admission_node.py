@@ -16,17 +16,17 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from inv_core import PLANT_PARAM_SPECS, ParamSpec, as_gain, plant_params_from
-from inv_core.cdr import MEASUREMENT
+from inv_ros.cdr import MEASUREMENT
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
-from inv_core.nodemain import run_node
-from inv_core.rosparam import declare
+from inv_ros.nodemain import run_node
+from inv_ros.rosparam import declare
 from inv_interfaces.msg import Decision, Measurement, Setpoint, SetpointAck
 from rcl_interfaces.msg import ParameterEvent
 from inv_interfaces.srv import RequestSetpoint
 
-from .admission import Admission, AdmissionConfig
-from .certificate import MODES
-from .conversions import certificate_to_msg
+from inv_admission.admission import Admission, AdmissionConfig
+from inv_certificate.certificate import MODES
+from inv_ros.conversions import certificate_to_msg
 
 SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('ts', DEFAULT_TS, 'control period of the controller', 's', 1e-6, 1.0, read_only=True),
@@ -110,7 +110,7 @@ class AdmissionNode(Node):
                 self.get_logger().info(f'following the controller gain K={gain}')
 
     def _on_measurement(self, data: bytes) -> None:
-        try:                                   # CDR bytes: see inv_core.cdr
+        try:                                   # CDR bytes: see inv_ros.cdr
             stamp_ns, _frame, v, _ = MEASUREMENT.decode(data)
         except ValueError as exc:
             self.get_logger().error(f'ignored a measurement: {exc}', throttle_duration_sec=1.0)
@@ -130,7 +130,7 @@ class AdmissionNode(Node):
                                     request.dry_run, self._now_s())
         except Exception as exc:     # never let a request take the node down
             self.get_logger().error(f'request failed: {exc!r}')
-            from .admission import Outcome
+            from inv_admission.admission import Outcome
             out = Outcome(refused=True, error=f'internal error: {exc!r}')
         response.refused = out.refused
         response.error = out.error

@@ -130,8 +130,8 @@ def main(argv=None) -> int:
 def report(scn, bag: Path, rows, published, recorded, steps_per_s) -> int:
     import numpy as np
 
-    from inv_bringup.bagdata import load_run
-    from inv_bringup.plots import plot_region, plot_timeseries
+    from inv_bag.bagdata import load_run
+    from inv_analysis.plots import plot_region, plot_timeseries
     from inv_bringup.verify import replay_witness, violation_summary
 
     ok = True

@@ -12,7 +12,7 @@ the run (outside the timed window) each response is checked:
   do not agree; a dry run that was applied; ...);
 * inconsistent: the decision does not follow from the state the service used:
   the certificate is re-run with its own x0, gain, period and parameters
-  (:func:`inv_bringup.audit.recertify`) and must give the same decision and
+  (:func:`inv_bag.audit.recertify`) and must give the same decision and
   worst-case U range (1e-6 V); a valid request refused, or an invalid one
   (non-finite, out of range, unknown mode) not refused, also counts. A valid
   request refused because the measurement is stale (an overloaded suite) is
@@ -184,14 +184,14 @@ class _Client:
 
 
 def _valid(req: LoadRequest, max_abs_power: float) -> bool:
-    from inv_admission.certificate import MODES
+    from inv_certificate.certificate import MODES
     return (math.isfinite(req.p) and math.isfinite(req.q) and abs(req.p) <= max_abs_power
             and abs(req.q) <= max_abs_power and (req.mode == '' or req.mode in MODES))
 
 
 def _check(call: _Call, *, tol: float, max_abs_power: float) -> tuple[str, str]:
     """('malformed' | 'inconsistent' | '', why) for one answered call."""
-    from .audit import recertify
+    from inv_bag.audit import recertify
     r, req = call.response, call.request
     valid = _valid(req, max_abs_power)
     if r.refused:

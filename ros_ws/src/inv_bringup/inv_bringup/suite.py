@@ -21,7 +21,7 @@ from rclpy.parameter import Parameter
 from inv_core import PlantParams
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 
-from .spin import SpinThread
+from inv_ros.spin import SpinThread
 
 __all__ = ['SuiteConfig', 'Suite', 'make_executor', 'SuiteTimeout']
 
@@ -95,7 +95,7 @@ class Suite:
         try:
             self.recorder = None
             if cfg.record:
-                from .recorder_node import Recorder
+                from inv_bag.recorder_node import Recorder
                 Path(cfg.record).parent.mkdir(parents=True, exist_ok=True)
                 # rclpy jazzy's EventsExecutor cannot deliver message info: take
                 # publish_time from the header stamps instead (see recorder_node).

@@ -39,7 +39,7 @@ def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=No
     grid = grid or {}
     # the simulator holds until every node that takes its measurements (and the recorder,
     # which also takes the truth) is matched: no run step goes unrecorded or uncontrolled
-    from .suite import TOPICS
+    from inv_bringup.suite import TOPICS
     wait = {'/inverter/measurement': 2, '/inverter/command': 1}      # controller, admission; sim
     if record:
         wait = {t: wait.get(t, 0) + 1 for t in TOPICS if t != '/inverter/setpoint'}
@@ -59,7 +59,7 @@ def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=No
     }
     if record:
         topics = '[' + ','.join(f'"{t}:{ty}"' for t, ty in TOPICS.items()) + ']'
-        cmds['recorder'] = [py, _exe('inv_bringup', 'recorder_node'), '--ros-args',
+        cmds['recorder'] = [py, _exe('inv_bag', 'recorder_node'), '--ros-args',
                             '-p', f'output:={record}', '-p', f'topics:={topics}']
     for name, args in (extra or {}).items():
         cmds[name] = cmds[name] + list(args)
@@ -96,7 +96,7 @@ def wait_for_graph(*, timeout: float = 20.0) -> None:
     """Until every suite topic has a publisher and a subscriber (the recorder) in the
     ROS graph: nothing the operator does afterwards goes unrecorded."""
     import rclpy
-    from .suite import TOPICS
+    from inv_bringup.suite import TOPICS
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node(f'up_probe_{os.getpid()}', context=ctx)
@@ -131,7 +131,7 @@ def stop(procs: dict, timeout: float = 10.0) -> dict:
 
 
 def main(argv=None) -> int:
-    from .scenario import config_gain
+    from inv_bringup.scenario import config_gain
     ap = argparse.ArgumentParser(prog='./run up', description=__doc__.splitlines()[0])
     ap.add_argument('--record', nargs='?', const='', default=None,
                     help='also record to this .mcap (default bags/up_<time>.mcap)')

@@ -114,7 +114,7 @@ class Controller:
         if reason:
             raise ValueError(reason)
         if x_now is not None:
-            from inv_admission.certificate import certify
+            from inv_certificate.certificate import certify
             cert = certify(self.params, self.active[:2], x_now, gain, ts=self.ts, mode='sampled')
             if not cert.admitted:
                 raise ValueError('the setpoint in force is not certified from the current state '
@@ -136,7 +136,7 @@ class Controller:
         return None
 
     def _verify(self, order: SetpointOrder, step: int, x) -> Ack:
-        from inv_admission.certificate import CertificateError, certify
+        from inv_certificate.certificate import CertificateError, certify
 
         def refuse(why: str) -> Ack:
             return Ack(order, False, step, why, None)

@@ -15,14 +15,14 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rcl_interfaces.msg import SetParametersResult
 
 from inv_core import PLANT_PARAM_SPECS, ControlLaw, ParamSpec, plant_params_from
-from inv_core.cdr import COMMAND, MEASUREMENT
+from inv_ros.cdr import COMMAND, MEASUREMENT
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
-from inv_core.nodemain import run_node
-from inv_core.rosparam import declare
-from inv_admission.conversions import certificate_to_msg, params_from_msg
+from inv_ros.nodemain import run_node
+from inv_ros.rosparam import declare
+from inv_ros.conversions import certificate_to_msg, params_from_msg
 from inv_interfaces.msg import Command, Measurement, Setpoint, SetpointAck
 
-from .controller import Controller, SetpointOrder, check_gain
+from inv_controller.controller import Controller, SetpointOrder, check_gain
 
 SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('ts', DEFAULT_TS, 'control period', 's', 1e-6, 1.0, read_only=True),
@@ -110,7 +110,7 @@ class ControllerNode(Node):
                                       f'({o.certificate_id or "no certificate"}): {ack.reason}')
 
     def _on_measurement(self, data: bytes) -> None:
-        # Per-step path on CDR bytes (inv_core.cdr): rclpy's own (de)serialisation
+        # Per-step path on CDR bytes (inv_ros.cdr): rclpy's own (de)serialisation
         # would cost more than the whole control step.
         try:
             _stamp, _frame, v, _ = MEASUREMENT.decode(data)

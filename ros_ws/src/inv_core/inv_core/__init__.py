@@ -5,13 +5,13 @@ zero-order-hold discretisation and the control law, used by the simulator,
 the controller and the certificate alike.
 """
 
-from .control import (as_gain, check_gain, closed_loop_matrix, control_input, damping_ratio,
+from inv_core.control import (as_gain, check_gain, closed_loop_matrix, control_input, damping_ratio,
                       feedforward_offset, is_stabilising, spectral_radius)
-from .fast import ControlLaw, SampledPlant
-from .model import (Discretisation, discretise, grid_voltage_vector, inverter_voltage,
+from inv_core.fast import ControlLaw, SampledPlant
+from inv_core.model import (Discretisation, discretise, grid_voltage_vector, inverter_voltage,
                     physical_voltage, plant_step, state_matrices)
-from .params import PARAM_UNITS, PLANT_PARAM_SPECS, PlantParams, plant_params_from
-from .rosparam import ParamSpec
+from inv_core.params import PARAM_UNITS, PLANT_PARAM_SPECS, PlantParams, plant_params_from
+from inv_core.paramspec import ParamSpec
 
 __all__ = [
     'PlantParams', 'PARAM_UNITS',

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .model import Discretisation, discretise, state_matrices
-from .params import PlantParams
+from inv_core.model import Discretisation, discretise, state_matrices
+from inv_core.params import PlantParams
 
 __all__ = [
     'as_gain',

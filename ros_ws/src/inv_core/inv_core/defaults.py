@@ -11,7 +11,7 @@ from pathlib import Path
 
 import yaml
 
-from .control import as_gain
+from inv_core.control import as_gain
 
 __all__ = ['CONFIG_FILE', 'load_controller_config', 'DEFAULT_GAIN', 'DEFAULT_TS']
 

@@ -13,9 +13,9 @@ import math
 
 import numpy as np
 
-from .control import as_gain, feedforward_offset
-from .model import discretise
-from .params import PlantParams
+from inv_core.control import as_gain, feedforward_offset
+from inv_core.model import discretise
+from inv_core.params import PlantParams
 
 __all__ = ['ControlLaw', 'SampledPlant']
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
-from .params import PlantParams
+from inv_core.params import PlantParams
 
 __all__ = [
     'state_matrices',

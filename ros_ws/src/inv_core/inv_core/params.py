@@ -90,7 +90,7 @@ class PlantParams:
 
 
 def _plant_specs():
-    from .rosparam import ParamSpec
+    from inv_core.paramspec import ParamSpec
     d = PlantParams()
     text = {
         'r': 'filter resistance R', 'l': 'filter inductance L',

@@ -23,14 +23,14 @@ from rcl_interfaces.msg import SetParametersResult
 from std_srvs.srv import Trigger
 
 from inv_core import PLANT_PARAM_SPECS, ParamSpec, plant_params_from
-from inv_core.cdr import COMMAND, MEASUREMENT, VOLTAGE_TRUTH
+from inv_ros.cdr import COMMAND, MEASUREMENT, VOLTAGE_TRUTH
 from inv_core.defaults import DEFAULT_TS
-from inv_core.nodemain import run_node
-from inv_core.rosparam import declare
+from inv_ros.nodemain import run_node
+from inv_ros.rosparam import declare
 from inv_interfaces.msg import Command, Measurement, VoltageTruth  # types of the topics
 
-from .grid import PROFILES, GridProfileConfig, validate_profile
-from .simulator import Simulator
+from inv_sim.grid import PROFILES, GridProfileConfig, validate_profile
+from inv_sim.simulator import Simulator
 
 MODES = ('lockstep', 'realtime')
 _FRAME = b'inverter'
@@ -203,7 +203,7 @@ class SimNode(Node):
         return SetParametersResult(successful=True)
 
     # -- stepping -----------------------------------------------------------
-    # Per-step messages go out as CDR bytes (inv_core.cdr): rclpy's own
+    # Per-step messages go out as CDR bytes (inv_ros.cdr): rclpy's own
     # serialisation would cost more than the whole step.
     def _publish_measurement(self) -> None:
         m = self.sim.measurement()

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from inv_core import PlantParams, SampledPlant
 
-from .grid import GridProfile, GridProfileConfig
+from inv_sim.grid import GridProfile, GridProfileConfig
 
 __all__ = ['MeasurementData', 'TruthData', 'Simulator']
 

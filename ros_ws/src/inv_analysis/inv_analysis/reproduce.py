@@ -93,7 +93,7 @@ def _region_ax(ax, dom, mask, title, marks=True):
 
 
 def _fig_input_constraint(out, params, plt):
-    from inv_admission.mpc_baseline import ring_bounds
+    from inv_analysis.mpc_baseline import ring_bounds
     r_in, r_out = ring_bounds(params)
     fig, axes = plt.subplots(1, 2, figsize=(9, 4.2))
     th = np.linspace(-0.6, 0.6, 400)
@@ -130,11 +130,11 @@ def main(argv=None) -> int:
     import matplotlib.pyplot as plt
 
     from inv_core import PlantParams
-    from inv_admission.certificate import CertificateError, achievable_mask, certify
-    from inv_admission.domain import paper_domain
-    from inv_admission.gain_search import (loop_performance, make_score, monte_carlo,
+    from inv_certificate.certificate import CertificateError, achievable_mask, certify
+    from inv_certificate.domain import paper_domain
+    from inv_analysis.gain_search import (loop_performance, make_score, monte_carlo,
                                            pareto_front, pareto_sweep)
-    from inv_admission.mpc_baseline import mpc_region, simulate_mpc, steady_ring_mask
+    from inv_analysis.mpc_baseline import mpc_region, simulate_mpc, steady_ring_mask
 
     t_start = time.perf_counter()
     out = Path(args.out)
@@ -336,7 +336,7 @@ def main(argv=None) -> int:
         'U_min': float(Ur.min()), 'U_max': float(Ur.max())}
 
     # --- paper mode (P1/P2) and the solver statuses ---------------------------------------
-    from inv_admission.paper_sdp import solve_p1_p2
+    from inv_certificate.paper_sdp import solve_p1_p2
     import cvxpy as cp
     rng = np.random.default_rng(seed)
     paper = {}

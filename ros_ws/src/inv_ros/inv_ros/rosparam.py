@@ -1,46 +1,15 @@
 """Declarative ROS parameter specs shared by the nodes.
 
-The specs are plain data (importable without ROS); :func:`declare` is the
-only function here that touches rclpy, imported lazily, so ``inv_core`` stays
-usable without a ROS installation.
+The specs are plain data in ``inv_core.paramspec``; :func:`declare` turns them
+into declared ROS parameters with descriptors.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
 
 __all__ = ['ParamSpec', 'declare', 'describe']
 
-
-@dataclass(frozen=True)
-class ParamSpec:
-    """One node parameter: default, description with unit, range, read-only."""
-
-    name: str
-    default: Any
-    description: str
-    unit: str = ''
-    min: float | None = None
-    max: float | None = None
-    read_only: bool = False
-    choices: tuple = ()
-
-    def text(self) -> str:
-        parts = [self.description]
-        if self.unit:
-            parts.append(f'[{self.unit}]')
-        if self.choices:
-            parts.append('one of: ' + ', '.join(map(str, self.choices)))
-        return ' '.join(parts)
-
-
-def describe(specs) -> str:
-    """Markdown table of the specs (for docs and --help)."""
-    rows = ['| parameter | default | unit | description |', '|---|---|---|---|']
-    for s in specs:
-        rows.append(f'| `{s.name}` | `{s.default!r}` | {s.unit} | {s.text()} |')
-    return '\n'.join(rows)
+from inv_core.paramspec import ParamSpec, describe  # noqa: E402  (re-exported)
 
 
 def declare(node, specs) -> dict:

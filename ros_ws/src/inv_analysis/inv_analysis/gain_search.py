@@ -6,7 +6,7 @@ neighbourhood of zero and keeps the gain with the largest achievability rate
     S(K) = (number of admitted x_ref) / (number of sampled x_ref)
 
 on its domain, from the origin. Here S(K) is evaluated with the certificate's
-vectorised :func:`inv_admission.certificate.achievable_mask` in any of its
+vectorised :func:`inv_certificate.certificate.achievable_mask` in any of its
 modes (``sampled`` by default: exact for the ZOH loop the nodes run).
 
 With exact transients S is maximised by K = 0 (feedforward only: the input
@@ -203,11 +203,11 @@ def make_score(params: PlantParams, x_refs, x0=(0.0, 0.0), *, ts: float = 1e-3,
                mode: str = 'sampled') -> ScoreFunction:
     """S(K) on the setpoints ``x_refs`` (N, 2) from ``x0`` with the certificate's mode.
 
-    Calls :func:`inv_admission.certificate.achievable_mask` once per gain
+    Calls :func:`inv_certificate.certificate.achievable_mask` once per gain
     (vectorised over the setpoints). A gain that does not stabilise the loop
     scores 0 (the certificate refuses it: no setpoint is achievable).
     """
-    from .certificate import CertificateError, achievable_mask
+    from inv_certificate.certificate import CertificateError, achievable_mask
 
     x_refs = np.atleast_2d(np.asarray(x_refs, dtype=float))
     x0 = np.asarray(x0, dtype=float)

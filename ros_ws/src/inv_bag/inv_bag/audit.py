@@ -1,11 +1,11 @@
 """Re-certification and audit of a recorded run (ROS-free, over decoded data).
 
-Input is a :class:`inv_bringup.bagdata.RunData` (decoded with ``mcap_ros2``, see
-:func:`inv_bringup.bagdata.load_run`); nothing here trusts the nodes' code paths
+Input is a :class:`inv_bag.bagdata.RunData` (decoded with ``mcap_ros2``, see
+:func:`inv_bag.bagdata.load_run`); nothing here trusts the nodes' code paths
 beyond the shared model and law of ``inv_core`` and the certificate.
 
 * :func:`recertify`: every recorded admission decision (``/admission/decisions``)
-  run through :func:`inv_admission.certificate.certify` again, with the
+  run through :func:`inv_certificate.certificate.certify` again, with the
   certificate's own x0, x_ref, gain, period, plant parameters and mode; the
   decision and the worst-case U range must agree (1e-6 V), and the certificate
   must be for the setpoint that was requested.
@@ -117,7 +117,7 @@ def recertify(decisions, *, tol: float = 1e-6) -> RecertifyReport:
     tol : float
         Tolerance on the worst-case U bounds, V.
     """
-    from inv_admission.certificate import CertificateError, certify
+    from inv_certificate.certificate import CertificateError, certify
 
     rep = RecertifyReport(tol=tol)
     for d in decisions:

@@ -9,11 +9,11 @@ Modes (see docs/replay.md):
   X times faster; ``--fast``: as fast as possible). Prints progress and the
   counts per topic.
 * ``--recertify``: every recorded admission decision re-run through the
-  certificate (:func:`inv_bringup.audit.recertify`); ``--audit``: also the
-  violation, control-law and switching checks (:func:`inv_bringup.audit.audit`).
+  certificate (:func:`inv_bag.audit.recertify`); ``--audit``: also the
+  violation, control-law and switching checks (:func:`inv_bag.audit.audit`).
   Exit 1 on any mismatch. Nothing is published in these modes.
 * ``--recover OUT``: write a valid bag of every readable message of a
-  (truncated) bag to OUT (:func:`inv_bringup.mcap_bag.recover`).
+  (truncated) bag to OUT (:func:`inv_bag.mcap_bag.recover`).
 
 Exit status: 0 success, 1 a check failed, 2 usage or I/O error, 3 truncated bag.
 """
@@ -87,11 +87,11 @@ def replay(path, *, rate: float | None = 1.0, topics=None, wait_s: float = 1.0,
     Raises
     ------
     TruncatedBagError, FileNotFoundError, ValueError
-        From :func:`inv_bringup.mcap_bag.open_bag`.
+        From :func:`inv_bag.mcap_bag.open_bag`.
     """
     import rclpy
 
-    from .mcap_bag import open_bag
+    from inv_bag.mcap_bag import open_bag
 
     own = context is None
     bag = open_bag(path)
@@ -161,9 +161,9 @@ def replay(path, *, rate: float | None = 1.0, topics=None, wait_s: float = 1.0,
 
 
 def _check(path, *, do_audit: bool, tol: float, out) -> int:
-    from .audit import audit, recertify
-    from .bagdata import load_run
-    from .mcap_bag import open_bag
+    from inv_bag.audit import audit, recertify
+    from inv_bag.bagdata import load_run
+    from inv_bag.mcap_bag import open_bag
     with open_bag(path) as bag:          # says clearly if the file is truncated
         counts = bag.counts()
     print(f'{path}: ' + ', '.join(f'{t} {n}' for t, n in sorted(counts.items())), file=out)
@@ -199,7 +199,7 @@ def main(argv=None) -> int:
     if not (args.rate > 0):
         ap.error(f'--rate must be > 0, got {args.rate}')
 
-    from .mcap_bag import TruncatedBagError, recover
+    from inv_bag.mcap_bag import TruncatedBagError, recover
     path = Path(args.bag)
     try:
         if args.recover:

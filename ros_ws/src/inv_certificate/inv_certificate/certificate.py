@@ -34,8 +34,8 @@ import numpy as np
 
 from inv_core import PlantParams, as_gain, feedforward_offset
 
-from . import _scan
-from ._voltage import worst_case_voltage as _worst_case
+from inv_certificate import _scan
+from inv_certificate._voltage import worst_case_voltage as _worst_case
 
 __all__ = [
     'MODES',
@@ -383,7 +383,7 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
                 reason = (f'rejected: in steady state with V_G at {witness.vg:.2f} V the '
                           f'inverter voltage would {_limit_words(witness.limit, witness.u, params)}')
         else:
-            from . import paper_sdp
+            from inv_certificate import paper_sdp
             try:
                 sol = paper_sdp.solve_p1_p2(params, x_ref, k, solver=solver)
             except ValueError as exc:
@@ -532,7 +532,7 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
     if mode == 'steady' or xr.shape[0] == 0:
         return steady_ok
     if mode == 'paper':
-        from . import paper_sdp
+        from inv_certificate import paper_sdp
         try:
             return paper_sdp.admitted_many(params, xr, k, solver=solver)
         except ValueError as exc:

@@ -1,11 +1,11 @@
 """Recorder node: every message of the given topics, raw, into one rosbag2-style ``.mcap``.
 
-The node only wires subscriptions to :class:`inv_bringup.mcap_bag.BagWriter`: raw
+The node only wires subscriptions to :class:`inv_bag.mcap_bag.BagWriter`: raw
 subscriptions (CDR bytes, no deserialisation), ``log_time`` = node clock at the
 callback, ``publish_time`` = the DDS source timestamp. It runs on whatever executor its
 owner adds it to (the demo's single-threaded one); the owner calls :meth:`Recorder.close`
 (or ``destroy_node``). As a process (``recorder_node`` / ``python -m
-inv_bringup.recorder_node``) it finishes the file on SIGINT/SIGTERM after taking every
+inv_bag.recorder_node``) it finishes the file on SIGINT/SIGTERM after taking every
 message already delivered to its subscriptions.
 
 Parameters (read-only, set at start)
@@ -56,7 +56,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType)
 
-from inv_bringup.mcap_bag import BagWriter, QosProfile
+from inv_bag.mcap_bag import BagWriter, QosProfile
 
 __all__ = ['DEFAULT_TOPICS', 'Recorder', 'RecorderConfig', 'default_output', 'main',
            'parse_topic', 'validate_config']

@@ -41,7 +41,7 @@ from scipy.linalg import expm, solve_continuous_lyapunov, solve_discrete_lyapuno
 
 from inv_core import PlantParams, as_gain, discretise, feedforward_offset, state_matrices
 
-from ._voltage import worst_case_voltage
+from inv_certificate._voltage import worst_case_voltage
 
 __all__ = ['LoopData', 'ScanResult', 'loop_data', 'scan', 'scan_one_sampled', 'decide_sampled',
            'TAIL_TOL', 'MAX_STEPS', 'CONTINUOUS_SUBSTEPS']

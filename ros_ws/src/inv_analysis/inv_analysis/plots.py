@@ -19,8 +19,8 @@ def plot_region(path, params, gain, ts, x0, requests, *, title=''):
 
     ``requests``: [(p, q, admitted, label)].
     """
-    from inv_admission.certificate import achievable_mask
-    from inv_admission.domain import paper_domain
+    from inv_certificate.certificate import achievable_mask
+    from inv_certificate.domain import paper_domain
     plt = _plt()
     pts = paper_domain()
     ok = achievable_mask(params, pts, x0, gain, ts=ts, mode='sampled')

@@ -1,6 +1,6 @@
 """Load a recorded run into arrays, with an independent decoder (mcap_ros2).
 
-The suite writes the bag with its own writer (:mod:`inv_bringup.mcap_bag`);
+The suite writes the bag with its own writer (:mod:`inv_bag.mcap_bag`);
 reading it back here goes through ``mcap_ros2.decoder``, which parses the
 ros2msg schema texts stored in the file, so the check does not trust our
 writer's view of the types.

@@ -69,7 +69,7 @@ _FOOTER_RECORD_SIZE = 1 + 8 + 8 + 8 + 4    # opcode, length, two offsets, crc
 DEFAULT_CHUNK_SIZE = 128 * 1024            # bytes of uncompressed records per chunk
 PROFILE = 'ros2'
 MESSAGE_ENCODING = 'cdr'
-LIBRARY = f'inv_bringup.mcap_bag/{__version__}; {LIBRARY_IDENTIFIER}'
+LIBRARY = f'inv_bag.mcap_bag/{__version__}; {LIBRARY_IDENTIFIER}'
 ROS_DISTRO = 'jazzy'
 BAG_METADATA_VERSION = 9                   # rosbag2 jazzy
 

@@ -1,0 +1,18 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>inv_analysis</name>
+  <version>0.1.0</version>
+  <description>Research and figures: the paper reproduction, the gain search, the MPC baseline, plots.</description>
+  <maintainer email="dev@example.com">inv suite developers</maintainer>
+  <license>Apache-2.0</license>
+  <exec_depend>inv_core</exec_depend>
+  <exec_depend>inv_certificate</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>inv_bag</exec_depend>
+  <test_depend>python3-pytest</test_depend>
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

@@ -1,0 +1,9 @@
+"""inv_bag: recording and reading runs.
+
+Owns the MCAP bag format as rosbag2 writes it (``mcap_bag``: writer, reader,
+schemas, recovery of truncated files), the recorder node (``recorder_node``),
+replay of a bag onto topics (``replay``), loading a run into arrays
+(``bagdata``) and the re-certification/audit of a recorded run (``audit``).
+It may import ``inv_core``, ``inv_certificate``, ``inv_ros``, the interfaces,
+rclpy, mcap and mcap-ros2-support; no node package.
+"""

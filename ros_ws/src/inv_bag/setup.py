@@ -1,0 +1,25 @@
+from setuptools import find_packages, setup
+
+package_name = 'inv_bag'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='inv suite developers',
+    maintainer_email='dev@example.com',
+    description='Recording and bags: the MCAP writer/reader, schemas, recovery, the recorder node, replay and the audit.',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'recorder_node = inv_bag.recorder_node:main',
+            'replay = inv_bag.replay:main',
+        ],
+    },
+)

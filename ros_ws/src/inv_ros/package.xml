@@ -1,0 +1,17 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>inv_ros</name>
+  <version>0.1.0</version>
+  <description>The suite's small ROS helper package: node main, parameter declaration, message conversions, per-step CDR codec, topic names, executor choice.</description>
+  <maintainer email="dev@example.com">inv suite developers</maintainer>
+  <license>Apache-2.0</license>
+  <exec_depend>inv_core</exec_depend>
+  <exec_depend>inv_certificate</exec_depend>
+  <exec_depend>inv_interfaces</exec_depend>
+  <exec_depend>rclpy</exec_depend>
+  <test_depend>python3-pytest</test_depend>
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>
