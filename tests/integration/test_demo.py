@@ -150,4 +150,4 @@ def test_bag_decoded_by_the_javascript_stack(demo_run):
     assert d['admitted'] is True and d['certificate']['mode'] == 'sampled'
     assert d['certificate']['gain'] == [0.08, 0.06, -0.02, 0.16]
     assert d['certificate']['params']['u_max'] == 115.5
-    assert json.loads(d['certificate']['json'])['id'] == d['certificate']['id']
+    assert 'json' not in d['certificate'] and d['certificate']['steady_u_max'] > 0

@@ -98,14 +98,14 @@ def test_bad_parameters_and_requests_are_refused_and_nothing_is_lost(ros_context
         assert not wrong
         for p, q, mode, needle in BAD_REQUESTS:
             r = s.request(p, q, mode)
-            assert r.refused and not r.applied and needle in r.error, (p, q, mode, r.error)
+            assert r.refused and not r.scheduled and needle in r.error, (p, q, mode, r.error)
         # nothing changed, every node still works
         assert before == {n: {p: n.get_parameter(p).value for p in ('plant.vg_min', 'plant.u_max')}
                           for n in (s.sim, s.controller, s.admission)}
         assert list(s.controller.core.gain.ravel()) == list(K)
         s.run_to(40)
         r = s.request(500.0, 0.0)
-        assert r.applied, r.certificate.reason
+        assert r.scheduled, r.certificate.reason
         s.run_to(120)
         assert s.controller.core.active[:2] == (500.0, 0.0)
         assert s.sim.sim.violation_count == 0
@@ -192,7 +192,7 @@ def test_no_measurement_then_stale_then_fresh(ros_context):
         r = s.request(500.0, 0.0)
         assert r.refused and 'old' in r.error and 'stalled' in r.error, r.error
         s.run_to(20)                                   # fresh again: answered
-        assert s.request(500.0, 0.0).applied
+        assert s.request(500.0, 0.0).scheduled
     finally:
         s.close()
 
@@ -207,7 +207,7 @@ def test_vg_outside_its_bounds_refuses_then_recovers(ros_context):
         assert r.refused and 'outside the certified bounds' in r.error, r.error
         assert s.sim.set_parameters([Parameter('grid.vg', value=110.0)])[0].successful
         s.run_to(30)
-        assert s.request(500.0, 0.0).applied
+        assert s.request(500.0, 0.0).scheduled
     finally:
         s.close()
 
@@ -218,7 +218,7 @@ def test_restart_mid_run_drops_the_pending_setpoint_and_the_audit_passes(ros_con
     try:
         s.run_to(30)
         r = s.request(500.0, 0.0)                      # planned for step 50: still pending
-        assert r.applied and r.certificate.start_step == 50
+        assert r.scheduled and r.certificate.start_step == 50
         assert wait_until(lambda: s.controller.core.pending != [])
         old = s.sim.sim.run_id
         s.restart_sim(hold_at=0)
@@ -229,7 +229,7 @@ def test_restart_mid_run_drops_the_pending_setpoint_and_the_audit_passes(ros_con
         assert s.controller.core.active == (0.0, 0.0, '')
         assert s.admission.core.schedule.entries == []
         r2 = s.request(400.0, 0.0)
-        assert r2.applied and r2.certificate.start_step == 80
+        assert r2.scheduled and r2.certificate.start_step == 80
         s.run_to(150)
         assert s.controller.core.active[:2] == (400.0, 0.0)
         assert _all_recorded(s)
@@ -243,7 +243,9 @@ def test_restart_mid_run_drops_the_pending_setpoint_and_the_audit_passes(ros_con
 def _forgeries(genuine_ok, genuine_rejected, run_id):
     """(setpoint, words the controller's refusal must contain)."""
     def sp(p, q, cert, start, **edit):
-        m = Setpoint(p_ref=p, q_ref=q, start_step=start, run_id=run_id, certificate=cert)
+        cert = copy.deepcopy(cert)
+        cert.x_ref = [p, q]                 # the setpoint is the certificate's x_ref
+        m = Setpoint(start_step=start, run_id=run_id, certificate=cert)
         for k, v in edit.items():
             setattr(m, k, v)
         return m
@@ -263,7 +265,7 @@ def _forgeries(genuine_ok, genuine_rejected, run_id):
         (sp(*x_ref, bad_gain, 44), 'gain is not finite'),
         (sp(*x_ref, other_gain, 46), 'computed for gain'),
         (sp(*x_ref, genuine_ok, 48, run_id=run_id + 7), 'simulator run'),
-        (sp(900.0, 100.0, genuine_ok, 50), 'is for setpoint'),
+        (sp(900.0, 100.0, genuine_ok, 50), 'does not hold from the controller'),   # tampered
         (sp(NAN, 0.0, genuine_ok, 52), 'not finite'),
     ]
 
@@ -289,6 +291,6 @@ def test_foreign_and_tampered_setpoints_are_refused_and_reported(ros_context):
         assert s.controller.core.active == (0.0, 0.0, '')
         assert s.sim.sim.violation_count == 0
         s.run_to(80)                                   # the controller is still running
-        assert s.request(500.0, 0.0).applied
+        assert s.request(500.0, 0.0).scheduled
     finally:
         s.close()

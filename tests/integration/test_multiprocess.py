@@ -41,7 +41,7 @@ def test_separate_processes_admit_reject_refuse(tmp_path):
         assert r.returncode == 0, r.stdout + r.stderr
         assert 'ADMITTED' in r.stdout and 'worst-case U' in r.stdout
         r = _admit('--p', '500', '--q', '0')
-        assert r.returncode == 0 and 'applied' in r.stdout, r.stdout + r.stderr
+        assert r.returncode == 0 and 'scheduled' in r.stdout, r.stdout + r.stderr
         r = _admit('--p', '900', '--q', '100')
         assert r.returncode == 1, r.stdout + r.stderr
         assert 'REJECTED' in r.stdout and 'witness' in r.stdout and 'suggestion' in r.stdout

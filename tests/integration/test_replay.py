@@ -4,7 +4,6 @@ altered copies that the checks must flag, a truncated file, --recover."""
 
 from __future__ import annotations
 
-import json
 import math
 import threading
 
@@ -79,7 +78,7 @@ def test_recertify_and_audit_pass_on_the_reference(reference_bag, capsys):
     assert 'recertify: PASSED' in out and 'audit: PASSED' in out
     n_cmd = published['/inverter/command']
     assert f'commands match the control law: {n_cmd} checked, 0 failures' in out
-    applied = sum(d['applied'] for d in load_run(bag).decisions)
+    applied = sum(d['scheduled'] for d in load_run(bag).decisions)
     assert applied >= 1
     assert f'applied setpoints took effect at their start_step: {applied} checked, 0 failures' in out
 
@@ -91,20 +90,16 @@ def _alter_decision(seq, change):
         m = deserialize_message(data, Decision)
         if m.request_seq != seq:
             return data
-        d = json.loads(m.certificate.json)
-        change(m, d)
-        m.certificate.json = json.dumps(d)
+        change(m)
         return serialize_message(m)
     return alter
 
 
-def _bump_u_max(m, d):
-    d['u_max_worst'] += 1e-3
-    m.certificate.u_max_worst = d['u_max_worst']
+def _bump_u_max(m):
+    m.certificate.u_max_worst += 1e-3
 
 
-def _flip_admitted(m, d):
-    d['admitted'] = True
+def _flip_admitted(m):
     m.certificate.admitted = True
     m.admitted = True
 

@@ -50,7 +50,7 @@ def test_admitted_setpoint_switches_exactly_and_never_violates(suite):
     decisions = _collect(suite.operator, Decision, '/admission/decisions')
     suite.run_to(50)
     r = suite.request(500.0, 0.0)
-    assert not r.refused and r.admitted and r.applied, r.error or r.certificate.reason
+    assert not r.refused and r.admitted and r.scheduled, r.error or r.certificate.reason
     start = r.certificate.start_step
     assert start == 50 + suite.cfg.lead_steps
     states = {}
@@ -66,7 +66,7 @@ def test_admitted_setpoint_switches_exactly_and_never_violates(suite):
     assert wait_until(lambda: len(acks) >= 1 and len(decisions) >= 1)
     assert acks[0].accepted and acks[0].applied_step == start
     assert acks[0].certificate_id == r.certificate.id
-    assert decisions[0].admitted and decisions[0].applied
+    assert decisions[0].admitted and decisions[0].scheduled
     assert suite.controller.core.active[:2] == (500.0, 0.0)
     assert wait_until(lambda: len(truths) >= 400)
     assert suite.sim.sim.violation_count == 0
@@ -80,7 +80,7 @@ def test_admitted_setpoint_switches_exactly_and_never_violates(suite):
 def test_rejection_has_witness_and_the_node_stays_up(suite):
     suite.run_to(10)
     r = suite.request(900.0, 100.0)
-    assert not r.refused and not r.admitted and not r.applied
+    assert not r.refused and not r.admitted and not r.scheduled
     c = r.certificate
     assert c.has_witness and c.witness_limit == 'upper' and c.witness_u > P.u_max
     assert c.margin_upper < 0 and 'rejected' in c.reason
@@ -92,7 +92,7 @@ def test_rejection_has_witness_and_the_node_stays_up(suite):
         assert bad.refused and needle in bad.error
     suite.run_to(60)                       # still stepping, still answering
     assert suite.request(500.0, 0.0, dry_run=True).admitted
-    assert suite.controller.core.active[:2] == (0.0, 0.0)   # rejected / dry runs not applied
+    assert suite.controller.core.active[:2] == (0.0, 0.0)   # rejected / dry runs not scheduled
 
 
 def test_setpoint_without_valid_certificate_is_refused_by_controller(suite):
@@ -101,21 +101,21 @@ def test_setpoint_without_valid_certificate_is_refused_by_controller(suite):
     suite.run_to(20)
     # a genuine certificate, tampered to a setpoint it does not cover
     r = suite.request(500.0, 0.0, dry_run=True)
-    forged = Setpoint(p_ref=900.0, q_ref=100.0, start_step=40,
-                      run_id=suite.sim.sim.run_id, certificate=r.certificate)
+    r.certificate.x_ref = [900.0, 100.0]
+    forged = Setpoint(start_step=40, run_id=suite.sim.sim.run_id, certificate=r.certificate)
     assert wait_until(lambda: pub.get_subscription_count() >= 1)
     pub.publish(forged)
     assert wait_until(lambda: suite.controller.core.pending != [])
     suite.run_to(60)
     assert wait_until(lambda: len(acks) >= 1)
-    assert not acks[0].accepted and 'is for setpoint' in acks[0].reason
+    assert not acks[0].accepted and 'does not hold from the controller' in acks[0].reason
     assert suite.controller.core.active[:2] == (0.0, 0.0)
     assert suite.sim.sim.violation_count == 0
 
 
 def test_simulator_restart_is_noticed(suite):
     suite.run_to(30)
-    assert suite.request(500.0, 0.0).applied
+    assert suite.request(500.0, 0.0).scheduled
     suite.run_to(100)
     assert suite.controller.core.active[:2] == (500.0, 0.0)
     old = suite.sim.sim.run_id
@@ -125,7 +125,7 @@ def test_simulator_restart_is_noticed(suite):
     assert suite.controller.core.active == (0.0, 0.0, '')     # back to the hold setpoint
     assert suite.admission.core.latest.run_id == suite.sim.sim.run_id
     r = suite.request(500.0, 0.0)
-    assert r.applied and r.certificate.start_step == 20 + suite.cfg.lead_steps
+    assert r.scheduled and r.certificate.start_step == 20 + suite.cfg.lead_steps
 
 
 def test_gain_change_is_followed_by_the_admission_node(suite):
@@ -137,7 +137,7 @@ def test_gain_change_is_followed_by_the_admission_node(suite):
     assert suite.controller.set_parameters([Parameter('gain', value=new)])[0].successful
     assert wait_until(lambda: np.allclose(suite.admission.core.gain.ravel(), new))
     r = suite.request(500.0, 0.0)
-    assert r.applied and list(r.certificate.gain) == pytest.approx(new)
+    assert r.scheduled and list(r.certificate.gain) == pytest.approx(new)
     suite.run_to(200)
     assert suite.controller.core.active[:2] == (500.0, 0.0)
     assert suite.sim.sim.violation_count == 0

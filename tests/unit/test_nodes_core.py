@@ -147,10 +147,8 @@ def test_simulator_grid_angle():
 
 # --------------------------------------------------------------------------- controller
 
-def _order(p, q, start, *, run_id=1, cid='c-1', admitted=True, gain=K, ts=TS, params=P,
-           x_ref=None):
-    return SetpointOrder(p, q, start, run_id, cid, admitted, tuple(np.ravel(gain)), ts, params,
-                         (p, q) if x_ref is None else x_ref)
+def _order(p, q, start, *, run_id=1, cid='c-1', admitted=True, gain=K, ts=TS, params=P):
+    return SetpointOrder(p, q, start, run_id, cid, admitted, tuple(np.ravel(gain)), ts, params)
 
 
 def test_check_gain():
@@ -181,7 +179,6 @@ def test_controller_switches_at_start_step_after_reverification():
     (_order(500.0, 0.0, 1, gain=K * 0.5), 'gain'),
     (_order(500.0, 0.0, 1, ts=1e-4), 'period'),
     (_order(500.0, 0.0, 1, params=PlantParams(u_max=130.0)), 'plant parameters'),
-    (_order(900.0, 100.0, 1, x_ref=(500.0, 0.0)), 'is for setpoint'),       # tampered
     (_order(900.0, 100.0, 1), 'does not hold'),                              # not admissible
 ])
 def test_controller_refuses_bad_orders(order, needle):
@@ -259,7 +256,7 @@ def test_admission_certifies_from_the_exact_state_at_the_switch():
     ctrl = Controller(P, K, TS)
     a.on_measurement(0, 1, 0.0, 0.0, sim.vg, 0.0)
     out = a.request(500.0, 0.0, now_s=0.0)
-    assert out.admitted and out.applied and out.start_step == 7
+    assert out.admitted and out.scheduled and out.start_step == 7
     ctrl.on_measurement(0, 1, sim.p, sim.q, sim.vg)
     ctrl.offer(_order(500.0, 0.0, out.start_step, cid=out.certificate_id))
     # run the loop to step 3, then ask for a second setpoint scheduled after the first
@@ -283,7 +280,7 @@ def test_admission_rejection_gives_admitted_suggestion_on_the_segment():
     a = _admission()
     a.on_measurement(0, 1, 0.0, 0.0, 110.0, 0.0)
     out = a.request(900.0, 100.0, now_s=0.0)
-    assert not out.refused and not out.admitted and not out.applied
+    assert not out.refused and not out.admitted and not out.scheduled
     assert out.certificate.witness is not None
     sp, sq = out.suggestion
     # on the segment from the setpoint in force (origin) toward the request
@@ -302,7 +299,7 @@ def test_admission_non_sound_modes_are_never_applied():
     a = _admission()
     a.on_measurement(0, 1, 0.0, 0.0, 110.0, 0.0)
     out = a.request(3000.0, -611.0, 'steady', now_s=0.0)
-    assert out.admitted and not out.applied and 'not a proof' in out.error
+    assert out.admitted and not out.scheduled and 'not a proof' in out.error
     assert a.schedule.entries == []
 
 
@@ -310,7 +307,7 @@ def test_admission_dry_run_does_not_schedule():
     a = _admission()
     a.on_measurement(0, 1, 0.0, 0.0, 110.0, 0.0)
     out = a.request(500.0, 0.0, dry_run=True, now_s=0.0)
-    assert out.admitted and not out.applied and a.schedule.entries == []
+    assert out.admitted and not out.scheduled and a.schedule.entries == []
 
 
 def test_admission_forgets_refused_and_restarted():

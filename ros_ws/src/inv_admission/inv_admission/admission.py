@@ -100,7 +100,7 @@ class Outcome:
     refused: bool
     error: str = ''
     admitted: bool = False
-    applied: bool = False
+    scheduled: bool = False           # published to the controller for start_step
     certificate: Certificate | None = None
     certificate_id: str = ''
     start_step: int = 0
@@ -243,18 +243,18 @@ class Admission:
         self.seq += 1
         cid = f'{self.id_prefix}-{self.seq:06d}'
         sound = mode in SOUND_MODES
-        applied = bool(cert.admitted and sound and not dry_run)
-        if applied:
+        scheduled = bool(cert.admitted and sound and not dry_run)
+        if scheduled:
             self.schedule.entries.append((start, (float(p_ref), float(q_ref)), cid))
         suggestion = None
         if not cert.admitted and sound:
             suggestion = self.suggest(x0, (p_ref, q_ref), start, mode)
-        return Outcome(refused=False, admitted=bool(cert.admitted), applied=applied,
+        return Outcome(refused=False, admitted=bool(cert.admitted), scheduled=scheduled,
                        certificate=cert, certificate_id=cid, start_step=start,
                        run_id=lt.run_id, suggestion=suggestion,
                        error='' if sound or not cert.admitted else
                        f'mode {mode!r} is not a proof for the sampled loop: certified only, '
-                       'not applied (use sampled or continuous)')
+                       'not scheduled (use sampled or continuous)')
 
     def suggest(self, x0, target, start_step: int, mode: str):
         """Furthest admitted point on the segment from the setpoint in force toward ``target``.

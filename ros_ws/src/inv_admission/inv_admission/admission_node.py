@@ -135,7 +135,7 @@ class AdmissionNode(Node):
         response.refused = out.refused
         response.error = out.error
         response.admitted = out.admitted
-        response.applied = out.applied
+        response.scheduled = out.scheduled
         if out.certificate is not None:
             certificate_to_msg(out.certificate, response.certificate,
                                cert_id=out.certificate_id, start_step=out.start_step)
@@ -143,11 +143,9 @@ class AdmissionNode(Node):
         if out.suggestion is not None:
             response.suggested_p, response.suggested_q = out.suggestion
         self._publish_decision(request, response)
-        if out.applied:
+        if out.scheduled:
             sp = Setpoint()
             sp.header.stamp = self.get_clock().now().to_msg()
-            sp.p_ref = float(request.p_ref)
-            sp.q_ref = float(request.q_ref)
             sp.start_step = out.start_step
             sp.run_id = out.run_id
             sp.certificate = response.certificate
@@ -166,7 +164,7 @@ class AdmissionNode(Node):
         d.refused = response.refused
         d.error = response.error
         d.admitted = response.admitted
-        d.applied = response.applied
+        d.scheduled = response.scheduled
         d.certificate = response.certificate
         d.has_suggestion = response.has_suggestion
         d.suggested_p = response.suggested_p

@@ -113,7 +113,7 @@ def recertify(decisions, *, tol: float = 1e-6) -> RecertifyReport:
     Parameters
     ----------
     decisions : list of dict
-        ``RunData.decisions`` (each with ``certificate`` = the certificate JSON dict).
+        ``RunData.decisions`` (each with ``certificate``, an inv_certificate.Certificate).
     tol : float
         Tolerance on the worst-case U bounds, V.
     """
@@ -127,23 +127,22 @@ def recertify(decisions, *, tol: float = 1e-6) -> RecertifyReport:
             rep.refused.append((int(d['seq']), req, d.get('error', '')))
             continue
         problems = []
-        rec_adm = bool(c.get('admitted'))
-        rec_rng = (float(c.get('u_min_worst', math.nan)), float(c.get('u_max_worst', math.nan)))
+        rec_adm = bool(c.admitted)
+        rec_rng = (float(c.u_min_worst), float(c.u_max_worst))
         if bool(d.get('admitted')) != rec_adm:
             problems.append(f'the decision says admitted={bool(d.get("admitted"))} but its '
                             f'certificate says {rec_adm}')
-        x_ref = c.get('x_ref') or [math.nan, math.nan]
+        x_ref = list(c.x_ref) if len(c.x_ref) == 2 else [math.nan, math.nan]
         if not all(_same(a, b, 1e-9 * max(1.0, abs(b))) for a, b in zip(x_ref, req)):
             problems.append(f'the certificate is for setpoint {list(x_ref)}, the request was '
                             f'{list(req)}')
-        if d.get('applied') and not (rec_adm and c.get('mode') in _SOUND and not d.get('dry_run')):
-            problems.append('applied although its certificate is no admission proof '
-                            f'(admitted={rec_adm}, mode={c.get("mode")!r}, '
+        if d.get('scheduled') and not (rec_adm and c.mode in _SOUND and not d.get('dry_run')):
+            problems.append('scheduled although its certificate is no admission proof '
+                            f'(admitted={rec_adm}, mode={c.mode!r}, '
                             f'dry_run={d.get("dry_run")})')
         adm, rng = None, None
         try:
-            params = PlantParams(**c['params'])
-            cert = certify(params, x_ref, c['x0'], c['gain'], ts=float(c['ts']), mode=c['mode'])
+            cert = certify(c.params, x_ref, c.x0, c.gain, ts=float(c.ts), mode=c.mode)
             adm, rng = bool(cert.admitted), (float(cert.u_min_worst), float(cert.u_max_worst))
         except (CertificateError, ValueError, KeyError, TypeError) as exc:
             problems.append(f're-certification failed: {exc}')
@@ -156,8 +155,8 @@ def recertify(decisions, *, tol: float = 1e-6) -> RecertifyReport:
                 if not _same(a, b, tol):
                     problems.append(f'{name} differs: recorded {a:.9f} V, re-certified {b:.9f} V '
                                     f'(|diff| {abs(a - b):.3g} V > {tol:g} V)')
-        rep.items.append(RecertifyItem(int(d['seq']), req, str(c.get('mode', '')),
-                                       str(c.get('id', '')), rec_adm, rec_rng, adm, rng,
+        rep.items.append(RecertifyItem(int(d['seq']), req, str(c.mode),
+                                       str(d.get('cert_id', '')), rec_adm, rec_rng, adm, rng,
                                        tuple(problems)))
     return rep
 
@@ -225,9 +224,9 @@ def _recorded_setup(run, params, gain):
     certs = [d['certificate'] for d in run.decisions if d.get('certificate')]
     certs += [a['certificate'] for a in run.acks if a.get('certificate')]
     if params is None and certs:
-        params = PlantParams(**certs[0]['params'])
+        params = certs[0].params
     if gain is None and certs:
-        gain = np.asarray(certs[0]['gain'], dtype=float).reshape(2, 2)
+        gain = np.asarray(certs[0].gain, dtype=float).reshape(2, 2)
     return params, gain
 
 
@@ -260,7 +259,7 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
     in_force: dict = {}     # run_id -> sorted [(applied_step, p, q, cert_id, gain)]
     for a in run.acks:
         if a['accepted']:
-            g = a['certificate']['gain'] if a.get('certificate') else gain
+            g = a['certificate'].gain if a.get('certificate') else gain
             in_force.setdefault(int(a['run_id']), []).append(
                 (int(a['step']), float(a['p']), float(a['q']), str(a['id']), g))
     for v in in_force.values():
@@ -351,16 +350,14 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
     acks = {}
     for a in run.acks:
         acks.setdefault(a['id'], a)
-    sp_run = {sp['certificate'].get('id'): sp['run_id'] for sp in run.setpoints
-              if sp.get('certificate')}
+    sp_run = {sp['cert_id']: sp['run_id'] for sp in run.setpoints if sp.get('certificate')}
     last_step = {}
     for r, s in zip(m.get('run_id', ()), m.get('step', ())):
         last_step[int(r)] = max(last_step.get(int(r), -1), int(s))
     for d in run.decisions:
-        if not d.get('applied') or not d.get('certificate'):
+        if not d.get('scheduled') or not d.get('certificate'):
             continue
-        cert = d['certificate']
-        cid, start = cert.get('id', ''), int(cert.get('start_step', -1))
+        cid, start = d.get('cert_id', ''), int(d.get('start_step', -1))
         chk_s.checked += 1
         a = acks.get(cid)
         if a is None:
@@ -385,10 +382,10 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
             if i is not None and (c['cert'][i] == cid) != want:
                 chk_s.failures.append(f'{cid}: the command of step {step} '
                                       f'{"does not carry" if want else "already carries"} it')
-    known = {d['certificate'].get('id') for d in run.decisions if d.get('certificate')}
-    foreign = [sp for sp in run.setpoints if sp['certificate'].get('id') not in known]
+    known = {d['cert_id'] for d in run.decisions if d.get('certificate')}
+    foreign = [sp for sp in run.setpoints if sp['cert_id'] not in known]
     if foreign:
-        acc = [sp for sp in foreign if acks.get(sp['certificate'].get('id'), {}).get('accepted')]
+        acc = [sp for sp in foreign if acks.get(sp['cert_id'], {}).get('accepted')]
         rep.notes.append(f'{len(foreign)} setpoints on /inverter/setpoint match no recorded '
                          f'decision; the controller accepted {len(acc)} of them after '
                          're-verifying them itself')

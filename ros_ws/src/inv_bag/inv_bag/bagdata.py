@@ -8,7 +8,6 @@ writer's view of the types.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,14 +22,23 @@ class RunData:
     meas: dict = field(default_factory=dict)       # step, run_id, p, q, vg, log_ns
     cmd: dict = field(default_factory=dict)        # step, run_id, u_p, u_q, u_mag, p_ref, q_ref, cert
     truth: dict = field(default_factory=dict)      # step, run_id, vg, u_mag, violation, cert
-    decisions: list = field(default_factory=list)  # dicts
-    acks: list = field(default_factory=list)       # dicts
-    setpoints: list = field(default_factory=list)  # dicts
+    # dicts; 'certificate' is an inv_certificate.Certificate (or None), its message-level
+    # id and start_step are 'cert_id' and 'start_step'
+    decisions: list = field(default_factory=list)
+    acks: list = field(default_factory=list)       # 'certificate': the controller's re-verification
+    setpoints: list = field(default_factory=list)
     counts: dict = field(default_factory=dict)     # topic -> messages
 
 
-def _cert(c) -> dict:
-    return json.loads(c.json) if c.json else {'id': c.id, 'admitted': c.admitted}
+def _cert(c):
+    """The typed Certificate of a decoded Certificate message (None if it holds none)."""
+    from inv_ros.conversions import certificate_from_msg
+    if not c.mode:
+        return None
+    try:
+        return certificate_from_msg(c)
+    except ValueError:
+        return None
 
 
 def load_run(path) -> RunData:
@@ -72,18 +80,22 @@ def load_run(path) -> RunData:
                 run.decisions.append({
                     'seq': m.request_seq, 'p': m.p_ref_requested, 'q': m.q_ref_requested,
                     'mode': m.mode_requested, 'dry_run': m.dry_run, 'refused': m.refused,
-                    'error': m.error, 'admitted': m.admitted, 'applied': m.applied,
+                    'error': m.error, 'admitted': m.admitted, 'scheduled': m.scheduled,
                     'certificate': _cert(m.certificate) if not m.refused else None,
+                    'cert_id': m.certificate.id, 'start_step': int(m.certificate.start_step),
                     'suggestion': (m.suggested_p, m.suggested_q) if m.has_suggestion else None,
                     'log_ns': message.log_time})
             elif t == '/inverter/setpoint_ack':
                 run.acks.append({'id': m.certificate_id, 'accepted': m.accepted,
                                  'step': m.applied_step, 'run_id': m.run_id, 'reason': m.reason,
                                  'p': m.p_ref, 'q': m.q_ref,
-                                 'certificate': _cert(m.certificate) if m.certificate.json else None})
+                                 'certificate': _cert(m.certificate)})
             elif t == '/inverter/setpoint':
-                run.setpoints.append({'p': m.p_ref, 'q': m.q_ref, 'start_step': m.start_step,
-                                      'run_id': m.run_id, 'certificate': _cert(m.certificate)})
+                run.setpoints.append({'p': float(m.certificate.x_ref[0]),
+                                      'q': float(m.certificate.x_ref[1]),
+                                      'start_step': m.start_step, 'run_id': m.run_id,
+                                      'cert_id': m.certificate.id,
+                                      'certificate': _cert(m.certificate)})
     for name, c in cols.items():
         arrs = {}
         for k, v in c.items():

@@ -25,7 +25,7 @@ def format_response(p: float, q: float, resp) -> str:
         return '\n'.join(lines)
     c = resp.certificate
     verdict = 'ADMITTED' if resp.admitted else 'REJECTED'
-    lines.append(f'{verdict}{" and applied" if resp.applied else ""} '
+    lines.append(f'{verdict}{" and scheduled" if resp.scheduled else ""} '
                  f'(certificate {c.id}, mode {c.mode})')
     lines.append(f'  {c.reason}')
     if resp.error:
@@ -94,8 +94,11 @@ def main(argv=None) -> int:
             return EXIT_ERROR
         resp = fut.result()
         print(format_response(args.p, args.q, resp))
-        if args.json and resp.certificate.json:
-            print(json.dumps(json.loads(resp.certificate.json), indent=1))
+        if args.json and not resp.refused:
+            from inv_ros.conversions import certificate_from_msg
+            d = certificate_from_msg(resp.certificate).to_dict()
+            d['id'], d['start_step'] = resp.certificate.id, int(resp.certificate.start_step)
+            print(json.dumps(d, indent=1))
         if resp.refused:
             return EXIT_ERROR
         return EXIT_ADMITTED if resp.admitted else EXIT_REJECTED

@@ -12,7 +12,6 @@ named limit). Exit status 0 only if the verification passes.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -31,7 +30,7 @@ def _decision(resp) -> str:
     if resp.refused:
         return 'REFUSED'
     if resp.admitted:
-        return 'ADMITTED' + (' (applied)' if resp.applied else ' (not applied)')
+        return 'ADMITTED' + (' (scheduled)' if resp.scheduled else ' (not scheduled)')
     return 'REJECTED'
 
 
@@ -85,8 +84,7 @@ def print_table(rows, out=sys.stdout) -> None:
             rng = _fmt_range(c)
             why = c.reason
             if not resp.admitted and c.mode in ('sampled', 'continuous'):
-                d = json.loads(c.json)
-                lo, hi = d['steady_u_min'], d['steady_u_max']
+                lo, hi = c.steady_u_min, c.steady_u_max
                 ok = lo >= c.params.u_min and hi <= c.params.u_max
                 why += f' (steady state [{lo:.3f}, {hi:.3f}] V: {"admissible" if ok else "violates"})'
             if resp.error:
@@ -133,6 +131,7 @@ def report(scn, bag: Path, rows, published, recorded, steps_per_s) -> int:
     from inv_bag.bagdata import load_run
     from inv_analysis.plots import plot_region, plot_timeseries
     from inv_bringup.verify import replay_witness, violation_summary
+    from inv_ros.conversions import certificate_from_msg
 
     ok = True
     print(f'\nrecording: {bag} ({bag.stat().st_size / 1e6:.2f} MB), lockstep '
@@ -157,7 +156,7 @@ def report(scn, bag: Path, rows, published, recorded, steps_per_s) -> int:
     for r, p, q, resp in rows:
         if resp.refused or resp.admitted:
             continue
-        cert = json.loads(resp.certificate.json)
+        cert = certificate_from_msg(resp.certificate).to_dict()
         rep = replay_witness(cert)
         if rep is None:
             print(f'  [{p:.1f}, {q:.1f}] ({cert["mode"]}): no step witness to replay '
@@ -169,7 +168,7 @@ def report(scn, bag: Path, rows, published, recorded, steps_per_s) -> int:
         print(f'  witness of [{p:.1f}, {q:.1f}]: step {rep.step}, V_G held at {rep.vg:.2f} V -> '
               f'simulated U = {rep.u_simulated:.4f} V (certificate {rep.u_certificate:.4f} V), '
               f'{rep.limit} limit {"crossed: OK" if rep.violated else "NOT crossed: FAIL"}')
-    kinds = {'admitted': any(not r[3].refused and r[3].applied for r in rows),
+    kinds = {'admitted': any(not r[3].refused and r[3].scheduled for r in rows),
              'rejected with witness': n_rej > 0,
              'refused (invalid)': any(r[3].refused for r in rows)}
     for kname, present in kinds.items():

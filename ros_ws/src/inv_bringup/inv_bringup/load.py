@@ -9,7 +9,7 @@ the run (outside the timed window) each response is checked:
 * lost: no response within ``timeout_s`` after the last send;
 * malformed: fields that contradict each other or the request (a refusal
   without a reason; a certificate whose id, JSON, setpoint, decision or U range
-  do not agree; a dry run that was applied; ...);
+  do not agree; a dry run that was scheduled; ...);
 * inconsistent: the decision does not follow from the state the service used:
   the certificate is re-run with its own x0, gain, period and parameters
   (:func:`inv_bag.audit.recertify`) and must give the same decision and
@@ -23,7 +23,6 @@ the run (outside the timed window) each response is checked:
 
 from __future__ import annotations
 
-import json
 import math
 import threading
 import time
@@ -192,13 +191,14 @@ def _valid(req: LoadRequest, max_abs_power: float) -> bool:
 def _check(call: _Call, *, tol: float, max_abs_power: float) -> tuple[str, str]:
     """('malformed' | 'inconsistent' | '', why) for one answered call."""
     from inv_bag.audit import recertify
+    from inv_ros.conversions import certificate_from_msg
     r, req = call.response, call.request
     valid = _valid(req, max_abs_power)
     if r.refused:
         if not r.error:
             return 'malformed', 'refused without a reason'
-        if r.admitted or r.applied:
-            return 'malformed', 'refused but admitted/applied set'
+        if r.admitted or r.scheduled:
+            return 'malformed', 'refused but admitted/scheduled set'
         if valid and 'max_measurement_age' in r.error:
             # overload: the request waited so long that the measurement it would be
             # certified from is stale; refusing is the documented, consistent answer
@@ -210,27 +210,24 @@ def _check(call: _Call, *, tol: float, max_abs_power: float) -> tuple[str, str]:
         return 'inconsistent', f'invalid request [{req.p}, {req.q}, {req.mode!r}] was not refused'
     c = r.certificate
     try:
-        d = json.loads(c.json)
+        d = certificate_from_msg(c)
     except (TypeError, ValueError) as exc:
-        return 'malformed', f'certificate JSON does not parse: {exc}'
-    if not c.id or d.get('id') != c.id:
-        return 'malformed', f'certificate id {c.id!r} / JSON id {d.get("id")!r}'
-    if bool(d.get('admitted')) != bool(c.admitted) or bool(r.admitted) != bool(c.admitted):
-        return 'malformed', 'response, certificate and JSON disagree on the decision'
-    if req.dry_run and r.applied:
-        return 'malformed', 'a dry run was applied'
+        return 'malformed', f'certificate does not decode: {exc}'
+    if not c.id:
+        return 'malformed', 'certificate has no id'
+    if bool(r.admitted) != bool(c.admitted):
+        return 'malformed', 'response and certificate disagree on the decision'
+    if req.dry_run and r.scheduled:
+        return 'malformed', 'a dry run was scheduled'
     if not (c.u_min_worst <= c.u_max_worst):
         return 'malformed', f'worst-case U range [{c.u_min_worst}, {c.u_max_worst}] is empty'
     if not _same_pair(c.x_ref, (req.p, req.q)):
         return 'malformed', f'certificate is for {list(c.x_ref)}, the request was [{req.p}, {req.q}]'
     if req.mode and c.mode != req.mode:
         return 'malformed', f'certificate mode {c.mode!r}, requested {req.mode!r}'
-    if not all(math.isclose(a, b, abs_tol=1e-12) for a, b in
-               ((c.u_min_worst, d['u_min_worst']), (c.u_max_worst, d['u_max_worst']))):
-        return 'malformed', 'certificate fields and JSON disagree on the U range'
     rep = recertify([{'seq': 0, 'p': req.p, 'q': req.q, 'refused': False,
-                      'admitted': bool(r.admitted), 'applied': bool(r.applied),
-                      'dry_run': req.dry_run, 'certificate': d}], tol=tol)
+                      'admitted': bool(r.admitted), 'scheduled': bool(r.scheduled),
+                      'dry_run': req.dry_run, 'certificate': d, 'cert_id': c.id}], tol=tol)
     if not rep.ok:
         return 'inconsistent', '; '.join(rep.items[0].problems)
     return '', ''

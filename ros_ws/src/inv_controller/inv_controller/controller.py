@@ -6,8 +6,8 @@ first measurement whose step is >= ``start_step`` (normally exactly
 ``start_step``). Before applying it, the controller re-verifies the
 certificate itself from its own measured state at that step (mode
 ``sampled``, ~100 us): the certificate must claim admission for this
-controller's gain, period and plant parameters and the setpoint it came
-with, and the re-certification from the actual state must admit. Anything
+controller's gain, period and plant parameters, and the re-certification of
+its setpoint (x_ref) from the actual state must admit. Anything
 else is refused with a reason and the setpoint in force stays.
 
 A new simulator run (``run_id`` changed) drops every pending setpoint and
@@ -28,7 +28,8 @@ __all__ = ['SetpointOrder', 'Ack', 'Controller', 'check_gain', 'malformed']
 
 @dataclass(frozen=True)
 class SetpointOrder:
-    """An admitted setpoint as the controller receives it."""
+    """An admitted setpoint as the controller receives it (``p_ref``, ``q_ref``: the
+    certificate's x_ref, W and var; the Setpoint message carries it once)."""
 
     p_ref: float
     q_ref: float
@@ -39,7 +40,6 @@ class SetpointOrder:
     gain: tuple               # K the certificate was computed with (row-major, 4)
     ts: float
     params: PlantParams | None
-    x_ref: tuple              # the certificate's setpoint
 
 
 def _finite(v) -> bool:
@@ -59,9 +59,6 @@ def malformed(order: SetpointOrder) -> str | None:
         return (f'certificate gain has {len(gain)} entries, expected 4 (K 2x2 row-major)')
     if not all(_finite(v) for v in gain):
         return f'certificate gain is not finite: {list(gain)!r}'
-    x_ref = tuple(order.x_ref)
-    if len(x_ref) != 2 or not all(_finite(v) for v in x_ref):
-        return f'certificate setpoint x_ref must be two finite numbers, got {list(x_ref)!r}'
     if not (_finite(order.ts) and order.ts > 0):
         return f'certificate period ts must be a positive number of seconds, got {order.ts!r}'
     if isinstance(order.start_step, bool) or not isinstance(order.start_step, int) \
@@ -154,10 +151,6 @@ class Controller:
             return refuse(f'certificate period {order.ts} s differs from the controller\'s {self.ts} s')
         if order.params != self.params:
             return refuse('certificate was computed for other plant parameters')
-        if not (math.isclose(order.x_ref[0], order.p_ref, rel_tol=1e-12, abs_tol=1e-9)
-                and math.isclose(order.x_ref[1], order.q_ref, rel_tol=1e-12, abs_tol=1e-9)):
-            return refuse(f'certificate is for setpoint {list(order.x_ref)}, not '
-                          f'[{order.p_ref}, {order.q_ref}]')
         try:
             cert = certify(self.params, (order.p_ref, order.q_ref), x, self.gain,
                            ts=self.ts, mode='sampled')

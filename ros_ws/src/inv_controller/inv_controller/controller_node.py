@@ -39,9 +39,10 @@ def order_from_msg(msg: Setpoint) -> SetpointOrder:
         params = params_from_msg(c.params)
     except ValueError:
         params = None
-    return SetpointOrder(p_ref=msg.p_ref, q_ref=msg.q_ref, start_step=msg.start_step,
+    x_ref = tuple(c.x_ref)
+    return SetpointOrder(p_ref=x_ref[0], q_ref=x_ref[1], start_step=msg.start_step,
                          run_id=msg.run_id, certificate_id=c.id, admitted=c.admitted,
-                         gain=tuple(c.gain), ts=c.ts, params=params, x_ref=tuple(c.x_ref))
+                         gain=tuple(c.gain), ts=c.ts, params=params)
 
 
 class ControllerNode(Node):

@@ -1,4 +1,6 @@
-# Achievability certificate (inv_admission.certificate.Certificate).
+# Achievability certificate (inv_certificate.Certificate), typed fields only (the one encoding).
+# Convert with inv_ros.conversions.certificate_to_msg / certificate_from_msg.
+# Message-level (not part of the Certificate dataclass): id, start_step.
 string id                   # unique id; the controller applies setpoints only with one
 bool admitted
 string mode                 # steady | sampled | continuous | paper
@@ -13,12 +15,12 @@ float64 u_max_worst
 float64 margin_lower        # u_min_worst - u_min, V (negative: violated)
 float64 margin_upper        # u_max - u_max_worst, V
 int64 binding_step          # step of the binding extreme (-1: steady state)
-float64 binding_time        # s
+float64 binding_time        # s (NaN: steady state)
 float64 binding_vg          # V
 string binding_limit        # lower | upper
 bool has_witness            # true for a rejection with a counterexample
-int64 witness_step
-float64 witness_time
+int64 witness_step          # -1: steady-state witness (or none)
+float64 witness_time        # s (NaN: steady state or none)
 float64 witness_vg
 float64 witness_u           # U produced with V_G held at witness_vg, V
 string witness_limit        # lower | upper
@@ -26,6 +28,10 @@ string reason               # operator-readable sentence
 int64 horizon_steps
 float64 tail_bound          # V
 float64 compute_time_s
-string[] solver_status      # mode paper: statuses of P1, P2
-float64[] multipliers       # mode paper: lambda_1, lambda_2 (NaN if none)
-string json                 # the full certificate as JSON (to_dict)
+string[] solver_status      # mode paper: statuses of P1, P2 (empty: none)
+float64[] multipliers       # mode paper: lambda_1, lambda_2 (NaN if not solved; empty: none)
+float64 steady_u_min        # steady-state extremes of U over V_G, V
+float64 steady_u_max
+bool horizon_capped         # the step cap ended the walk before the extremes were resolved
+float64 grid_step           # step of the walk, s (NaN: none, modes steady and paper)
+string solver               # mode paper: solver name ("": none)

@@ -8,7 +8,8 @@ bool dry_run
 bool refused               # the request could not be certified (error says why)
 string error
 bool admitted
-bool applied               # published to the controller
+bool scheduled             # published to the controller for certificate.start_step;
+                           # the controller's SetpointAck is the final word
 Certificate certificate    # valid when not refused
 bool has_suggestion
 float64 suggested_p        # W

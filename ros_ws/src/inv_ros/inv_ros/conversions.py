@@ -1,17 +1,35 @@
-"""Certificates <-> inv_interfaces messages (the only module that knows both)."""
+"""Certificates <-> inv_interfaces messages (the only module that knows both).
+
+One encoding of a certificate in messages: the typed fields of
+``inv_interfaces/Certificate``, written by :func:`certificate_to_msg` and read
+back by :func:`certificate_from_msg` (duck-typed on attribute names, so it reads
+rclpy messages and the objects ``mcap_ros2.decoder`` returns from a bag alike).
+
+The certificate id and its ``start_step`` are message-level: they belong to
+the setpoint the certificate was sent with, not to the
+:class:`inv_certificate.Certificate` dataclass. They live in ``msg.id`` and
+``msg.start_step``; :func:`certificate_ref` reads both.
+
+Encoding of the dataclass's optional values: ``Binding.step``/``Witness.step``
+None <-> -1, ``time``/``grid_step`` None <-> NaN, ``witness`` None <->
+``has_witness = False``, ``solver`` None <-> ``''``, ``solver_status`` /
+``multipliers`` None <-> empty arrays.
+"""
 
 from __future__ import annotations
 
-import json
+import math
 
 from inv_core import PlantParams
 
-__all__ = ['certificate_to_msg', 'params_to_msg', 'params_from_msg']
+__all__ = ['certificate_to_msg', 'certificate_from_msg', 'certificate_ref',
+           'params_to_msg', 'params_from_msg']
 
 _NAN = float('nan')
 
 
 def params_to_msg(params: PlantParams, msg) -> None:
+    """Fill a ``PlantParams`` message from :class:`inv_core.PlantParams`."""
     for name, value in params.as_dict().items():
         setattr(msg, name, float(value))
 
@@ -26,9 +44,30 @@ def _f(v) -> float:
     return _NAN if v is None else float(v)
 
 
+def _opt_f(v) -> float | None:
+    v = float(v)
+    return None if math.isnan(v) else v
+
+
+def _opt_step(v) -> int | None:
+    v = int(v)
+    return None if v < 0 else v
+
+
 def certificate_to_msg(cert, msg, *, cert_id: str, start_step: int = 0):
-    """Fill an ``inv_interfaces/Certificate`` message from a Certificate; returns msg."""
-    msg.id = cert_id
+    """Fill an ``inv_interfaces/Certificate`` message from a Certificate; returns msg.
+
+    Parameters
+    ----------
+    cert : inv_certificate.Certificate
+    msg : inv_interfaces.msg.Certificate
+        Filled in place.
+    cert_id : str
+        Id of the certificate (message-level, see the module docstring).
+    start_step : int
+        Simulator step at which the setpoint takes effect (message-level).
+    """
+    msg.id = str(cert_id)
     msg.admitted = bool(cert.admitted)
     msg.mode = cert.mode
     msg.x_ref = [float(v) for v in cert.x_ref]
@@ -62,10 +101,57 @@ def certificate_to_msg(cert, msg, *, cert_id: str, start_step: int = 0):
     msg.horizon_steps = int(cert.horizon_steps)
     msg.tail_bound = float(cert.tail_bound)
     msg.compute_time_s = float(cert.compute_time_s)
+    msg.steady_u_min = float(cert.steady_u_min)
+    msg.steady_u_max = float(cert.steady_u_max)
+    msg.horizon_capped = bool(cert.horizon_capped)
+    msg.grid_step = _f(cert.grid_step)
+    msg.solver = '' if cert.solver is None else str(cert.solver)
     msg.solver_status = [str(s) for s in (cert.solver_status or ())]
     msg.multipliers = [_f(v) for v in (cert.multipliers or ())]
-    d = cert.to_dict()
-    d['id'] = cert_id
-    d['start_step'] = int(start_step)
-    msg.json = json.dumps(d, allow_nan=True, sort_keys=True)
     return msg
+
+
+def certificate_from_msg(msg):
+    """The :class:`inv_certificate.Certificate` a Certificate message encodes.
+
+    Works on any object with the message's attribute names (rclpy messages,
+    ``mcap_ros2.decoder`` objects). The message-level ``id`` and ``start_step``
+    are not part of the result: read them with :func:`certificate_ref`.
+
+    Raises
+    ------
+    ValueError
+        If a field does not hold a value of its type (e.g. invalid plant parameters).
+    """
+    from inv_certificate.certificate import Binding, Certificate, Witness
+
+    g = [float(v) for v in msg.gain]
+    if len(g) != 4:
+        raise ValueError(f'certificate gain has {len(g)} entries, expected 4 (K 2x2 row-major)')
+    binding = Binding(step=_opt_step(msg.binding_step), time=_opt_f(msg.binding_time),
+                      vg=float(msg.binding_vg), limit=str(msg.binding_limit))
+    witness = None
+    if msg.has_witness:
+        witness = Witness(step=_opt_step(msg.witness_step), time=_opt_f(msg.witness_time),
+                          vg=float(msg.witness_vg), u=float(msg.witness_u),
+                          limit=str(msg.witness_limit))
+    status = tuple(str(s) for s in msg.solver_status)
+    mult = tuple(_opt_f(v) for v in msg.multipliers)
+    return Certificate(
+        admitted=bool(msg.admitted), mode=str(msg.mode),
+        u_min_worst=float(msg.u_min_worst), u_max_worst=float(msg.u_max_worst),
+        margin_lower=float(msg.margin_lower), margin_upper=float(msg.margin_upper),
+        binding=binding, witness=witness, reason=str(msg.reason),
+        horizon_steps=int(msg.horizon_steps), tail_bound=float(msg.tail_bound),
+        gain=((g[0], g[1]), (g[2], g[3])), ts=float(msg.ts),
+        x0=tuple(float(v) for v in msg.x0), x_ref=tuple(float(v) for v in msg.x_ref),
+        compute_time_s=float(msg.compute_time_s), params=params_from_msg(msg.params),
+        steady_u_min=float(msg.steady_u_min), steady_u_max=float(msg.steady_u_max),
+        horizon_capped=bool(msg.horizon_capped), grid_step=_opt_f(msg.grid_step),
+        solver=str(msg.solver) or None, solver_status=status or None,
+        multipliers=mult or None)
+
+
+def certificate_ref(msg) -> tuple:
+    """``(id, start_step)`` of a Certificate message (the message-level fields)."""
+    return str(msg.id), int(msg.start_step)

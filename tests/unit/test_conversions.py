@@ -1,0 +1,91 @@
+"""One encoding of a certificate in messages: typed fields, one converter each way.
+
+Round trips Certificate -> inv_interfaces/Certificate -> Certificate through an
+rclpy message and through the CDR bytes decoded by ``mcap_ros2``'s own dynamic
+decoder (what bag readers get), for every mode and for admitted and rejected
+certificates (witness or none, paper's solver fields).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from inv_core import PlantParams
+from inv_certificate.certificate import Certificate, certify
+
+pytest.importorskip('rclpy')
+from rclpy.serialization import serialize_message  # noqa: E402
+from inv_interfaces.msg import Certificate as CertificateMsg  # noqa: E402
+from inv_ros.conversions import (certificate_from_msg, certificate_ref,  # noqa: E402
+                                 certificate_to_msg)
+
+P = PlantParams()
+K = ((0.08, 0.06), (-0.02, 0.16))
+
+CASES = [
+    ((500.0, 0.0), (0.0, 0.0), 'sampled'),         # admitted
+    ((900.0, 100.0), (0.0, 0.0), 'sampled'),       # rejected with a step witness
+    ((3000.0, -611.0), (100.0, 5.0), 'sampled'),
+    ((500.0, 0.0), (0.0, 0.0), 'steady'),          # steady-state binding (step None)
+    ((50000.0, 0.0), (0.0, 0.0), 'steady'),        # steady-state witness
+    ((500.0, 0.0), (0.0, 0.0), 'continuous'),      # grid_step ts/100
+    ((500.0, 0.0), (0.0, 0.0), 'paper'),           # solver, statuses, multipliers
+]
+
+
+def _same(a, b) -> bool:
+    """Equal plain values (NaN equals NaN; floats bit-for-bit otherwise)."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        return isinstance(b, list) and len(a) == len(b) and all(map(_same, a, b))
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a):
+        return math.isnan(b)
+    return type(a) is type(b) and a == b
+
+
+def _mcap_decode(msg):
+    """Decode the CDR bytes of ``msg`` with mcap_ros2's dynamic decoder (schema text)."""
+    from mcap_ros2._dynamic import generate_dynamic
+    from inv_bag.mcap_bag import schema_text
+    name = 'inv_interfaces/msg/Certificate'
+    decoders = generate_dynamic(name, schema_text(name))
+    return decoders[name](serialize_message(msg))
+
+
+@pytest.fixture(scope='module', params=CASES, ids=lambda c: f'{c[2]}-{c[0]}')
+def cert(request):
+    x_ref, x0, mode = request.param
+    return certify(P, x_ref, x0, np.array(K), ts=1e-3, mode=mode)
+
+
+@pytest.mark.parametrize('decode', ['rclpy', 'mcap_ros2'])
+def test_round_trip(cert, decode):
+    msg = certificate_to_msg(cert, CertificateMsg(), cert_id='abc-000001', start_step=42)
+    src = msg if decode == 'rclpy' else _mcap_decode(msg)
+    back = certificate_from_msg(src)
+    assert isinstance(back, Certificate)
+    assert _same(back.to_dict(), cert.to_dict()), (back.to_dict(), cert.to_dict())
+    assert certificate_ref(src) == ('abc-000001', 42)
+
+
+def test_every_dataclass_field_has_a_typed_field():
+    from dataclasses import fields
+    names = set(CertificateMsg.get_fields_and_field_types())
+    assert 'json' not in names
+    flat = {'binding': ('binding_step', 'binding_time', 'binding_vg', 'binding_limit'),
+            'witness': ('has_witness', 'witness_step', 'witness_time', 'witness_vg',
+                        'witness_u', 'witness_limit')}
+    for f in fields(Certificate):
+        assert set(flat.get(f.name, (f.name,))) <= names, f.name
+
+
+def test_a_bad_field_is_a_value_error():
+    cert = certify(P, (500.0, 0.0), (0.0, 0.0), np.array(K), ts=1e-3)
+    msg = certificate_to_msg(cert, CertificateMsg(), cert_id='x')
+    msg.params.l = -1.0
+    with pytest.raises(ValueError):
+        certificate_from_msg(msg)
