@@ -16,17 +16,21 @@ import numpy as np
 from inv_certificate.certificate import achievable_mask, certify
 from inv_certificate.domain import paper_domain
 from inv_core import PlantParams
+from inv_core.defaults import DEFAULT_GAIN
 
-K = np.array([[0.08, 0.06], [-0.02, 0.16]])
+#: The shipped gain (inv_core/controller.yaml): the speed targets are stated for it.
+K = np.array(DEFAULT_GAIN, dtype=float)
+#: The gain of the earlier benchmark, kept for comparison.
+K_FIXED = np.array([[0.08, 0.06], [-0.02, 0.16]])
 ORIGIN = np.zeros(2)
 
 
-def _median_certify(params, n=2000):
-    certify(params, [500.0, 0.0], ORIGIN, K)                       # warm the cache
+def _median_certify(params, gain=K, n=2000):
+    certify(params, [500.0, 0.0], ORIGIN, gain)                    # warm the cache
     times = []
     for _ in range(n):
         t = time.perf_counter()
-        certify(params, [500.0, 0.0], ORIGIN, K)
+        certify(params, [500.0, 0.0], ORIGIN, gain)
         times.append(time.perf_counter() - t)
     return statistics.median(times)
 
@@ -40,6 +44,9 @@ def main() -> int:
     ok &= t_one <= 100e-6
     print(f'certify (sampled, K={K.tolist()}, from the origin): median {t_one * 1e6:.1f} us '
           f'(target <= 100 us) {"PASS" if t_one <= 100e-6 else "FAIL"}')
+    t_fixed = _median_certify(params, K_FIXED)
+    print(f'certify (sampled, K={K_FIXED.tolist()}, from the origin): median '
+          f'{t_fixed * 1e6:.1f} us (for comparison)')
 
     achievable_mask(params, dom[:10], ORIGIN, K)                    # warm
     t_map = min(_timed(lambda: achievable_mask(params, dom, ORIGIN, K)) for _ in range(5))
@@ -58,7 +65,7 @@ def main() -> int:
     rng = np.random.default_rng(0)
     pts = dom[rng.choice(len(dom), 200, replace=False)]
     certify(params, pts[0], ORIGIN, np.zeros((2, 2)), mode='paper')          # compile
-    for name, gain in (('K = 0', np.zeros((2, 2))), ('K = K_fixed', K)):
+    for name, gain in (('K = 0', np.zeros((2, 2))), ('K = K_shipped', K)):
         t0 = time.perf_counter()
         for x in pts:
             certify(params, x, ORIGIN, gain, mode='paper')

@@ -1,17 +1,19 @@
 """inv_certificate: the achievability certificate of a power setpoint (ROS-free).
 
 Owns the closed-form worst case of the inverter voltage over the grid voltage
-(``_voltage``), the trajectory walk of the sampled and continuous loops
-(``_scan``), the certificate modes and their decision rule (``certificate``),
+(``_voltage``, one formula), the one trajectory walk of the sampled and continuous loops
+(``_walk``: schedules, grid envelopes, additive offset terms), the certificate modes and their decision rule (``certificate``),
 the paper's S-lemma SDPs P1/P2 (``paper_sdp``, mode ``paper``) and the paper's
 setpoint domain (``domain``). It may import ``inv_core``, numpy, scipy and
 cvxpy only: never rclpy, message types or another package of the suite. The
 controller and the admission node both use it.
 """
 
-from inv_certificate.certificate import (MODES, Binding, Certificate, CertificateError, Witness,
-                                         achievable_mask, certify, steady_state_voltage,
+from inv_certificate.certificate import (EPS, LOOP_MODES, MODES, Binding, Certificate,
+                                         CertificateError, Witness, achievable_mask, certify,
+                                         proves_running_loop, steady_state_voltage,
                                          worst_case_voltage)
 
-__all__ = ['MODES', 'Binding', 'Certificate', 'CertificateError', 'Witness', 'achievable_mask',
-           'certify', 'steady_state_voltage', 'worst_case_voltage']
+__all__ = ['EPS', 'LOOP_MODES', 'MODES', 'Binding', 'Certificate', 'CertificateError', 'Witness',
+           'achievable_mask', 'certify', 'proves_running_loop', 'steady_state_voltage',
+           'worst_case_voltage']

@@ -1,22 +1,37 @@
-"""Closed-form worst case of the inverter voltage over the grid voltage.
+"""The one closed-form worst case of the inverter voltage over the grid voltage.
 
-For a fixed offset ``w`` (V^2), the command is ``u = w + [d, 0]`` and the
-inverter voltage ``U(d) = ||w + [d, 0]|| / sqrt(d)`` (V) with ``d = V_G^2``.
-``U(d)^2 = d + 2 w_1 + ||w||^2 / d`` is convex in ``d > 0``, so over
-``d in [d_min, d_max]``:
+For an offset ``w`` (V^2) the command is ``u = w + [d, 0]`` with ``d = V_G^2``
+and the inverter voltage ``U(w, d) = ||w + [d, 0]|| / sqrt(d)`` (V).
+``U^2 = d + 2 w_1 + ||w||^2 / d`` is convex in ``d > 0``, so over an interval
+``d in [d_lo, d_hi]`` (per step, any broadcastable shape: the box, or a grid
+envelope's band at each step):
 
-* the largest U is at an end point of the interval;
-* the smallest U is at ``d* = clamp(||w||, d_min, d_max)``.
+* the largest U is at an end point (``d_hi`` iff ``||w||^2 <= d_lo d_hi``);
+* the smallest U is at ``d* = clamp(||w||, d_lo, d_hi)``.
 
-Both extremes are ``1/vg_min``-Lipschitz in ``w`` (each ``U(., d)`` is
-``1/sqrt(d)``-Lipschitz), and the largest one is convex in ``w``.
+Both extremes are ``1/sqrt(d_lo)``-Lipschitz in ``w`` and the largest is
+convex in ``w``.
+
+Additive term (bounded offset disturbance, e.g. sensor noise): if the offset
+really applied is ``w + n`` with ``||n|| <= r`` (V^2, Euclidean), then
+``U(w + n, d) in [U(w, d) - r/sqrt(d), U(w, d) + r/sqrt(d)]`` (triangle
+inequality, tight in the direction of ``w + [d, 0]``). Hence
+
+* upper: ``max_d max_n U = max(U(w, d_lo) + r/sqrt(d_lo), U(w, d_hi) + r/sqrt(d_hi))``
+  (exact: for every n the max over d is at an end point);
+* lower: ``>= max(0, U(w, d*) - r/sqrt(d_lo))`` (sound, conservative by at most
+  ``r (1/sqrt(d_lo) - 1/sqrt(d*))``).
+
+:func:`_ends_sq` is the formula; :func:`extremes_sq` (squared, no radius: the
+fast path of the walk) and :func:`extremes` (volts, optional radius) are the
+only two views of it. Everything else in the package calls one of them.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ['voltage_at', 'worst_case_voltage']
+__all__ = ['voltage_at', 'extremes_sq', 'extremes']
 
 
 def voltage_at(w, d):
@@ -34,34 +49,79 @@ def voltage_at(w, d):
     return np.hypot(w[..., 0] + d, w[..., 1]) / np.sqrt(d)
 
 
-def worst_case_voltage(d_min: float, d_max: float, w):
-    """Extremes of U over ``d in [d_min, d_max]`` for offsets ``w``.
+def _ends_sq(w1, w2, d_lo, d_hi):
+    """THE closed form: ``(U^2(d_lo) - 2 w1, U^2(d_hi) - 2 w1, 2 w1, d*, U^2(d*))``.
+
+    Elementwise only (no reductions, no matrix products), so a value never
+    depends on how many offsets are evaluated together.
+    """
+    nw2 = w1 * w1 + w2 * w2
+    tw1 = w1 + w1
+    a = nw2 / d_lo + d_lo
+    b = nw2 / d_hi + d_hi
+    ds = np.minimum(np.maximum(np.sqrt(nw2), d_lo), d_hi)
+    lo2 = np.maximum(nw2 / ds + ds + tw1, 0.0)
+    return a, b, tw1, ds, lo2
+
+
+def extremes_sq(w1, w2, d_lo, d_hi):
+    """Squared extremes of U over ``d in [d_lo, d_hi]`` (all broadcastable).
 
     Parameters
     ----------
-    d_min, d_max : float
-        Bounds of ``d = V_G^2``, V^2.
-    w : array_like, shape (..., 2)
-        Offsets, V^2.
+    w1, w2 : ndarray
+        Offset components (V^2).
+    d_lo, d_hi : float or ndarray
+        Bounds of ``d = V_G^2`` (V^2), ``0 < d_lo <= d_hi``.
 
     Returns
     -------
-    u_lo : ndarray, shape (...)
-        Smallest U (V), reached at ``d* = clamp(||w||, d_min, d_max)``.
-    d_lo : ndarray, shape (...)
-        That ``d*`` (V^2).
-    u_hi : ndarray, shape (...)
-        Largest U (V), reached at an end point.
-    hi_at_max : ndarray of bool, shape (...)
-        True where the largest U is at ``d_max`` (else at ``d_min``).
+    hi2 : ndarray
+        Largest ``U^2`` (V^2).
+    at_hi : ndarray of bool
+        True where it is reached at ``d_hi`` (else at ``d_lo``).
+    lo2 : ndarray
+        Smallest ``U^2`` (V^2), at ``d_star``.
+    d_star : ndarray
+        ``clamp(||w||, d_lo, d_hi)`` (V^2).
     """
-    w = np.asarray(w, dtype=float)
-    w1 = w[..., 0]
-    w2 = w[..., 1]
-    u_a = np.hypot(w1 + d_min, w2) * (1.0 / np.sqrt(d_min))
-    u_b = np.hypot(w1 + d_max, w2) * (1.0 / np.sqrt(d_max))
-    hi_at_max = u_b >= u_a
-    u_hi = np.maximum(u_a, u_b)
-    d_lo = np.clip(np.hypot(w1, w2), d_min, d_max)
-    u_lo = np.hypot(w1 + d_lo, w2) / np.sqrt(d_lo)
-    return u_lo, d_lo, u_hi, hi_at_max
+    a, b, tw1, ds, lo2 = _ends_sq(w1, w2, d_lo, d_hi)
+    at_hi = b >= a
+    hi2 = np.maximum(np.maximum(a, b) + tw1, 0.0)
+    return hi2, at_hi, lo2, ds
+
+
+def extremes(w1, w2, d_lo, d_hi, radius=None):
+    """Extremes of U (V) over ``d in [d_lo, d_hi]`` and ``||n|| <= radius``.
+
+    Parameters
+    ----------
+    w1, w2 : ndarray
+        Offset components (V^2).
+    d_lo, d_hi : float or ndarray
+        Bounds of ``d = V_G^2`` (V^2), broadcastable with ``w1``.
+    radius : float or ndarray, optional
+        Bound ``r >= 0`` (V^2) on an additive offset disturbance ``n``
+        (module docstring). None or 0: none.
+
+    Returns
+    -------
+    hi : ndarray
+        Largest U (V) (exact).
+    at_hi : ndarray of bool
+        True where it is reached at ``d_hi``.
+    lo : ndarray
+        Smallest U (V) (exact without radius, a sound lower bound with one).
+    d_star : ndarray
+        The d (V^2) of the smallest U without the disturbance.
+    """
+    a, b, tw1, ds, lo2 = _ends_sq(w1, w2, d_lo, d_hi)
+    if radius is None:
+        at_hi = b >= a
+        hi = np.sqrt(np.maximum(np.maximum(a, b) + tw1, 0.0))
+        return hi, at_hi, np.sqrt(lo2), ds
+    u_a = np.sqrt(np.maximum(a + tw1, 0.0)) + radius / np.sqrt(d_lo)
+    u_b = np.sqrt(np.maximum(b + tw1, 0.0)) + radius / np.sqrt(d_hi)
+    at_hi = u_b >= u_a
+    lo = np.maximum(np.sqrt(lo2) - radius / np.sqrt(d_lo), 0.0)
+    return np.maximum(u_a, u_b), at_hi, lo, ds

@@ -34,11 +34,15 @@ import numpy as np
 
 from inv_core import PlantParams, as_gain, feedforward_offset
 
-from inv_certificate import _scan
-from inv_certificate._voltage import worst_case_voltage as _worst_case
+from inv_certificate import _walk
+from inv_certificate._voltage import extremes as _extremes
+from inv_certificate._walk import EPS
 
 __all__ = [
     'MODES',
+    'LOOP_MODES',
+    'EPS',
+    'proves_running_loop',
     'CertificateError',
     'Binding',
     'Witness',
@@ -51,6 +55,11 @@ __all__ = [
 
 #: The certificate modes, in order of strength of the model.
 MODES = ('steady', 'sampled', 'continuous', 'paper')
+#: The modes whose decision proves the loop the nodes run (the ZOH loop with
+#: V_G held per step). ``continuous`` proves the continuous-time loop only,
+#: ``steady`` the steady state only, ``paper`` the paper's SDPs: nothing may
+#: be applied on a decision of those (:func:`proves_running_loop`).
+LOOP_MODES = ('sampled',)
 
 _BIND_TOL = 1e-12
 
@@ -178,49 +187,115 @@ def _plain(v):
 
 # --------------------------------------------------------------------------- checks
 
+#: Largest |P|, |Q| (W, var) of a setpoint or state the certificate accepts.
+X_MAX = 1e9
+#: Largest |K_ij| (V^2 per W) of a gain the certificate accepts.
+K_MAX = 1e6
+#: Accepted sample periods (s).
+TS_MIN, TS_MAX = 1e-6, 1.0
+#: Largest number of setpoints ``achievable_mask`` takes in one call.
+MASK_MAX = 1 << 20
+
+
 def _check_params(params):
     if not isinstance(params, PlantParams):
         raise CertificateError(f'params must be an inv_core.PlantParams, got {type(params).__name__}')
 
 
 def _check_mode(mode):
-    if mode not in MODES:
+    if not isinstance(mode, str) or mode not in MODES:
         raise CertificateError(f'unknown certificate mode {mode!r}; expected one of {MODES}')
 
 
+def _check_solver(solver, mode):
+    if solver is not None and not isinstance(solver, str):
+        raise CertificateError(f'solver must be a name (str) or None, got {type(solver).__name__}')
+    if solver is not None and mode != 'paper':
+        raise CertificateError(f'solver= only applies to mode "paper", not {mode!r}')
+
+
+def _is_number(v) -> bool:
+    return (isinstance(v, (int, float, np.integer, np.floating))
+            and not isinstance(v, (bool, np.bool_)))
+
+
 def _check_ts(ts):
-    try:
-        ts = float(ts)
-    except (TypeError, ValueError):
-        raise CertificateError(f'sample period ts must be a number, got {ts!r}') from None
-    if not math.isfinite(ts) or ts <= 0.0 or ts > 1.0:
-        raise CertificateError(f'sample period ts must be finite, > 0 and <= 1 s, got {ts!r} s')
+    if not _is_number(ts):
+        raise CertificateError(f'sample period ts must be a number (s), got {ts!r}')
+    ts = float(ts)
+    if not math.isfinite(ts) or ts < TS_MIN or ts > TS_MAX:
+        raise CertificateError(f'sample period ts must be finite and in [{TS_MIN:g}, {TS_MAX:g}] s, '
+                               f'got {ts!r} s')
     return ts
 
 
-def _vector(name, v, unit='W, var'):
+def _numeric(name, v, what):
+    """``v`` as a float array; strings, booleans, complex and ragged input refused."""
+    if isinstance(v, (str, bytes, bool, np.bool_, dict, set)):
+        raise CertificateError(f'{name} must be {what}, got {type(v).__name__} {v!r:.80}')
     try:
-        a = np.asarray(v, dtype=float)
-    except (TypeError, ValueError):
-        raise CertificateError(f'{name} must be 2 numbers [P, Q] ({unit}), got {v!r}') from None
+        a = np.asarray(v)
+    except (TypeError, ValueError, OverflowError):
+        raise CertificateError(f'{name} must be {what}, got {v!r:.80}') from None
+    if a.dtype.kind == 'O':
+        flat = a.ravel().tolist()
+        if not all(_is_number(x) for x in flat):
+            raise CertificateError(f'{name} must be {what} (numbers only, no strings, booleans '
+                                   f'or None), got {v!r:.80}')
+        try:
+            a = np.array(flat, dtype=float).reshape(a.shape)
+        except (TypeError, ValueError, OverflowError):
+            raise CertificateError(f'{name} must be {what}, got {v!r:.80}') from None
+    elif a.dtype.kind in 'iuf':
+        a = a.astype(float)
+    else:
+        raise CertificateError(f'{name} must be {what} (numbers only, no strings, booleans or '
+                               f'complex), got dtype {a.dtype}')
+    return a
+
+
+def _vector(name, v, unit='W, var'):
+    a = _numeric(name, v, f'2 numbers [P, Q] ({unit})')
     if a.shape != (2,):
         raise CertificateError(f'{name} must have shape (2,) = [P, Q] ({unit}), got shape {a.shape}')
     if not (math.isfinite(a[0]) and math.isfinite(a[1])):
         raise CertificateError(f'{name} must be finite, got {a.tolist()}')
+    if abs(a[0]) > X_MAX or abs(a[1]) > X_MAX:
+        raise CertificateError(f'{name} = {a.tolist()} is out of range: |P|, |Q| must be '
+                               f'<= {X_MAX:g} ({unit})')
     return a
 
 
 def _gain(gain):
-    try:
-        k = np.asarray(gain, dtype=float)
-        if k.shape == (2, 2):
-            v = tuple(k.ravel().tolist())
-            if all(map(math.isfinite, v)):
-                return k, v
-        k = as_gain(gain)
-        return k, tuple(k.ravel().tolist())
-    except (TypeError, ValueError) as exc:
-        raise CertificateError(str(exc)) from None
+    k = _numeric('gain K', gain, 'a 2x2 matrix (or 4 numbers row-major, V^2 per W)')
+    if k.shape == (4,):
+        k = k.reshape(2, 2)
+    if k.shape != (2, 2):
+        raise CertificateError(f'gain K must be 2x2 (or 4 numbers row-major), got shape {k.shape}')
+    if not np.all(np.isfinite(k)):
+        raise CertificateError(f'gain K must be finite, got {k.tolist()}')
+    if np.max(np.abs(k)) > K_MAX:
+        raise CertificateError(f'gain K={k.tolist()} is out of range: |K_ij| must be <= {K_MAX:g} '
+                               f'V^2 per W')
+    return k, tuple(k.ravel().tolist())
+
+
+def _guarded(fn):
+    """Last resort: anything but a CertificateError becomes one (never a traceback)."""
+    import functools
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except CertificateError:
+            raise
+        except (KeyboardInterrupt, SystemExit, GeneratorExit):
+            raise
+        except BaseException as exc:          # noqa: BLE001 (e.g. a solver panic)
+            raise CertificateError(f'the certificate could not be computed for this input '
+                                   f'({type(exc).__name__}: {exc}); refused') from None
+    return run
 
 
 _CERT_DEFAULTS = {f.name: f.default for f in fields(Certificate) if f.default is not MISSING}
@@ -242,8 +317,8 @@ def _make_certificate(**kw) -> Certificate:
 def _loop(params, k, mode, ts, key):
     """Cached loop data; raises CertificateError if the loop is unstable."""
     kind = 'continuous' if mode in ('continuous', 'paper') else 'sampled'
-    ld = _scan.loop_data(params, key, kind, ts)
-    if not ld.stable:
+    ld = _walk.loop_data(params, key, kind, ts)
+    if ld.unstable:
         if kind == 'sampled':
             raise CertificateError(
                 f'gain K={k.tolist()} does not stabilise the sampled loop (ts = {ts:g} s): '
@@ -251,6 +326,13 @@ def _loop(params, k, mode, ts, key):
         raise CertificateError(
             f'gain K={k.tolist()} does not stabilise the loop: the largest real part of the '
             f'eigenvalues of A - B K is {ld.max_real:+.6g} 1/s (must be < 0)')
+    if not ld.stable:
+        loop = 'sampled' if kind == 'sampled' else 'continuous'
+        raise CertificateError(
+            f'gain K={k.tolist()} stabilises the {loop} loop (spectral radius '
+            f'{ld.spectral_radius:.6g}, largest real part {ld.max_real:+.6g} 1/s), but the '
+            f'Lyapunov tail bound cannot be built numerically: {ld.lyapunov_problem}; refused '
+            f'(the loop is too close to the stability limit or badly conditioned)')
     return ld
 
 
@@ -261,29 +343,33 @@ def worst_case_voltage(params: PlantParams, w):
 
     Returns ``(u_lo, vg_lo, u_hi, vg_hi)``, each of shape (...): the smallest U
     and the V_G reaching it (``sqrt(clamp(||w||, d_min, d_max))``), the largest
-    U and its V_G (``vg_min`` or ``vg_max``).
+    U and its V_G (``vg_min`` or ``vg_max``). The one closed form
+    (:func:`inv_certificate._voltage.extremes`) over the box.
     """
-    u_lo, d_lo, u_hi, at_max = _worst_case(params.d_min, params.d_max, w)
-    return u_lo, np.sqrt(d_lo), u_hi, np.where(at_max, params.vg_max, params.vg_min)
+    w = np.asarray(w, dtype=float)
+    u_hi, at_hi, u_lo, d_lo = _extremes(w[..., 0], w[..., 1], params.d_min, params.d_max)
+    return u_lo, np.sqrt(d_lo), u_hi, np.where(at_hi, params.vg_max, params.vg_min)
 
 
 def steady_state_voltage(params: PlantParams, x_refs):
     """Steady-state extremes ``(u_lo, u_hi)`` (V) for setpoints (..., 2)."""
-    u_lo, _, u_hi, _ = _worst_case(params.d_min, params.d_max,
-                                   feedforward_offset(params, x_refs))
+    u_lo, _, u_hi, _ = worst_case_voltage(params, feedforward_offset(params, x_refs))
     return u_lo, u_hi
 
 
-def _steady_one(params, w1, w2):
-    """Closed-form extremes for one offset, in floats: (u_lo, vg_lo, u_hi, vg_hi)."""
-    d_min, d_max = params.d_min, params.d_max
-    nw = math.hypot(w1, w2)
-    if nw * nw <= d_min * d_max:
-        u_hi, vg_hi = math.hypot(w1 + d_max, w2) / params.vg_max, params.vg_max
-    else:
-        u_hi, vg_hi = math.hypot(w1 + d_min, w2) / params.vg_min, params.vg_min
-    ds = min(max(nw, d_min), d_max)
-    return math.hypot(w1 + ds, w2) / math.sqrt(ds), math.sqrt(ds), u_hi, vg_hi
+def proves_running_loop(mode_or_certificate) -> bool:
+    """True iff a decision of this mode (or this Certificate's mode) proves the
+    loop the nodes run (the ZOH loop): only the modes in :data:`LOOP_MODES`.
+
+    Nothing may be applied on a decision for which this is False.
+    """
+    mode = getattr(mode_or_certificate, 'mode', mode_or_certificate)
+    return isinstance(mode, str) and mode in LOOP_MODES
+
+
+def _steady_ok(params, s_lo, s_hi):
+    """The one decision rule on steady-state margins (elementwise)."""
+    return (params.u_max - s_hi >= EPS) & (s_lo - params.u_min >= EPS)
 
 
 # --------------------------------------------------------------------------- wording
@@ -309,6 +395,7 @@ def _limit_words(limit, u, p):
 
 # --------------------------------------------------------------------------- certify
 
+@_guarded
 def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
             mode: str = 'sampled', solver: str | None = None) -> Certificate:
     """Certify the setpoint ``x_ref`` reached from ``x0`` under ``gain``.
@@ -317,26 +404,29 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     ----------
     params : PlantParams
     x_ref, x0 : array_like, shape (2,)
-        Setpoint and initial state [P, Q] (W, var).
+        Setpoint and initial state [P, Q] (W, var), finite, ``|.| <= X_MAX``.
     gain : array_like, shape (2, 2) (or 4 numbers row-major)
-        K of ``u = -K (x - x_ref) + ...`` (V^2 per W).
+        K of ``u = -K (x - x_ref) + ...`` (V^2 per W), ``|K_ij| <= K_MAX``.
     ts : float
-        Sample period (s) of the ZOH loop; mode continuous uses a grid of
-        ``ts / 100``.
+        Sample period (s) of the ZOH loop, in ``[TS_MIN, TS_MAX]``; mode
+        continuous uses a grid of ``ts / 100``.
     mode : str
-        One of :data:`MODES`.
+        One of :data:`MODES`. Only :data:`LOOP_MODES` prove the loop the
+        nodes run (:func:`proves_running_loop`).
     solver : str, optional
         Mode paper only: ``'CLARABEL'`` (default) or ``'SCS'``.
 
     Returns
     -------
     Certificate
+        Admitted iff both margins are ``>= EPS`` (1e-9 V), see the docs.
 
     Raises
     ------
     CertificateError
-        Misshaped or non-finite input, unknown mode or solver, bad ts, or a
-        gain that does not stabilise the loop.
+        For any input it cannot decide on (bad type, shape, non-finite or
+        out-of-range numbers, unknown mode or solver, bad ts, a gain that does
+        not stabilise the loop), and never any other exception.
     """
     t_start = time.perf_counter()
     _check_params(params)
@@ -345,84 +435,36 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     x_ref = _vector('x_ref', x_ref)
     x0 = _vector('x0', x0)
     k, kkey = _gain(gain)
-    if solver is not None and mode != 'paper':
-        raise CertificateError(f'solver= only applies to mode "paper", not {mode!r}')
+    _check_solver(solver, mode)
     ld = _loop(params, k, mode, ts, kkey)
-    # w_inf = feedforward_offset(params, x_ref), which is linear: x_ref @ ff
-    f00, f01, f10, f11 = ld.ff_floats
     p_ref, q_ref = float(x_ref[0]), float(x_ref[1])
-    w_inf = (p_ref * f00 + q_ref * f10, p_ref * f01 + q_ref * f11)
-    s_lo, s_vg_lo, s_hi, s_vg_hi = _steady_one(params, w_inf[0], w_inf[1])
+    steady = _walk.steady_one(ld, p_ref, q_ref)
+    s_lo, s_vg_lo, s_hi, s_vg_hi = steady
     kl = k.tolist()
     common = dict(mode=mode, gain=(tuple(kl[0]), tuple(kl[1])), ts=ts,
                   x0=(float(x0[0]), float(x0[1])), x_ref=(p_ref, q_ref),
                   params=params, steady_u_min=s_lo, steady_u_max=s_hi)
-    steady_ok = s_lo > params.u_min and s_hi < params.u_max
-
+    steady_ok = (params.u_max - s_hi >= EPS) and (s_lo - params.u_min >= EPS)
+    m_lo, m_hi = s_lo - params.u_min, params.u_max - s_hi
     if mode in ('steady', 'paper'):
-        b_lo = Binding(None, None, s_vg_lo, 'lower')
-        b_hi = Binding(None, None, s_vg_hi, 'upper')
-        m_lo, m_hi = s_lo - params.u_min, params.u_max - s_hi
-        binding = b_lo if m_lo < m_hi else b_hi
-        witness = None
-        if not steady_ok:
-            if m_lo < m_hi:
-                witness = Witness(None, None, s_vg_lo, s_lo, 'lower')
-            else:
-                witness = Witness(None, None, s_vg_hi, s_hi, 'upper')
-        extra = {}
-        if mode == 'steady':
-            admitted = steady_ok
-            if admitted:
-                reason = (f'admitted (steady state only): for every V_G in '
-                          f'[{params.vg_min:.2f}, {params.vg_max:.2f}] V the steady-state '
-                          f'inverter voltage lies in [{s_lo:.2f}, {s_hi:.2f}] V, inside the '
-                          f'limits [{params.u_min:.2f}, {params.u_max:.2f}] V; the transient '
-                          f'is not checked in this mode')
-            else:
-                reason = (f'rejected: in steady state with V_G at {witness.vg:.2f} V the '
-                          f'inverter voltage would {_limit_words(witness.limit, witness.u, params)}')
-        else:
-            from inv_certificate import paper_sdp
-            try:
-                sol = paper_sdp.solve_p1_p2(params, x_ref, k, solver=solver)
-            except ValueError as exc:
-                raise CertificateError(str(exc)) from None
-            admitted = sol.admitted
-            extra = dict(solver=sol.solver, solver_status=sol.status, multipliers=sol.multipliers)
-            st = f'P1 {sol.status[0]}, P2 {sol.status[1]} ({sol.solver})'
-            lam = ', '.join('n/a' if v is None else f'{v:.6g}' for v in sol.multipliers)
-            if admitted:
-                reason = (f"admitted by the paper's S-lemma test: {st}, multipliers {lam}; "
-                          f'this test is exact only for K = 0 (see docs/certificate.md)')
-            else:
-                why = ' and its steady state already violates a limit' if witness else ''
-                reason = (f"rejected by the paper's S-lemma test: {st}; both must be "
-                          f"'optimal'{why}")
-        return _make_certificate(admitted=bool(admitted), u_min_worst=s_lo, u_max_worst=s_hi,
-                           margin_lower=m_lo, margin_upper=m_hi, binding=binding,
-                           witness=witness if not admitted else None, reason=reason,
-                           horizon_steps=0, tail_bound=0.0,
-                           compute_time_s=time.perf_counter() - t_start, **common, **extra)
+        return _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi,
+                               steady_ok, m_lo, m_hi, common, t_start)
 
-    # sampled / continuous: walk the trajectory
-    e0 = x0 - x_ref
-    h = ld.h
+    # sampled / continuous: the one walk
     if ld.kind == 'sampled':
-        w_hi, hi_k, w_lo, lo_k, tail, steps, capped = _scan.scan_one_sampled(
-            ld, w_inf, e0, s_lo, s_hi)
-        _, _, hi, hi_vg = _steady_one(params, w_hi[0], w_hi[1])
-        lo, lo_vg, _, _ = _steady_one(params, w_lo[0], w_lo[1])
-        pt = (hi, hi_k, hi_vg, lo, lo_k, lo_vg)
+        res = _walk.walk_one(ld, float(x0[0]), float(x0[1]), p_ref, q_ref, extremes=True,
+                             steady=steady)
     else:
-        res = _scan.scan(ld, np.array([w_inf]), e0[None, :], np.array([s_lo]),
-                         np.array([s_hi]), extremes=True)
-        hi, lo, tail = float(res.hi[0]), float(res.lo[0]), float(res.tail[0])
-        hi_k, lo_k = int(res.hi_step[0]), int(res.lo_step[0])
-        hi_vg, lo_vg = float(res.hi_vg[0]), float(res.lo_vg[0])
-        steps, capped = int(res.steps[0]), bool(res.capped[0])
-        pt = (float(res.phi[0]), int(res.phi_step[0]), float(res.phi_vg[0]),
-              float(res.plo[0]), int(res.plo_step[0]), float(res.plo_vg[0]))
+        res = _walk.walk(ld, x0[None, :], x_ref[None, :], extremes=True)
+    h = ld.h
+    hi, lo, tail = float(res.hi[0]), float(res.lo[0]), float(res.tail[0])
+    hi_k, lo_k = int(res.hi_step[0]), int(res.lo_step[0])
+    hi_vg, lo_vg = float(res.hi_vg[0]), float(res.lo_vg[0])
+    steps, capped = int(res.steps[0]), bool(res.capped[0])
+    why = int(res.why[0])
+    admitted = bool(res.admitted[0])
+    if not (math.isfinite(hi) and math.isfinite(lo) and math.isfinite(tail)):
+        raise CertificateError('the walk produced non-finite voltages for this input; refused')
     u_max_worst = max(hi, s_hi)
     u_min_worst = min(lo, s_lo)
     if hi >= s_hi - _BIND_TOL:
@@ -435,8 +477,6 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
         b_lo = Binding(None, None, s_vg_lo, 'lower')
     m_lo, m_hi = u_min_worst - params.u_min, params.u_max - u_max_worst
     binding = b_lo if m_lo < m_hi else b_hi
-    admitted = (steady_ok and max(hi, s_hi + tail) <= params.u_max
-                and min(lo, s_lo - tail) >= params.u_min)
     witness = None
     kind = ld.kind
     if admitted:
@@ -451,42 +491,129 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
             reason += (f'; extremes known to within {tail:.2g} V only (the {steps}-step '
                        f'cap was reached, the decision is proved)')
     else:
-        p_hi, p_hi_k, p_hi_vg, p_lo, p_lo_k, p_lo_vg = pt
-        v_hi = p_hi - params.u_max
-        v_lo = params.u_min - p_lo
-        if v_hi >= v_lo:
-            witness = Witness(p_hi_k, p_hi_k * h, p_hi_vg, p_hi, 'upper')
-        else:
-            witness = Witness(p_lo_k, p_lo_k * h, p_lo_vg, p_lo, 'lower')
+        witness = _witness(params, res, h, s_lo, s_vg_lo, s_hi, s_vg_hi)
+        reason = _reject_reason(params, kind, why, witness, res, s_lo, s_vg_lo, s_hi, s_vg_hi,
+                                hi, lo, tail, steps, h)
+    return _make_certificate(admitted=admitted, u_min_worst=u_min_worst, u_max_worst=u_max_worst,
+                             margin_lower=m_lo, margin_upper=m_hi, binding=binding,
+                             witness=witness, reason=reason, horizon_steps=steps, tail_bound=tail,
+                             horizon_capped=capped, grid_step=h,
+                             compute_time_s=time.perf_counter() - t_start, **common)
+
+
+def _witness(params, res, h, s_lo, s_vg_lo, s_hi, s_vg_hi):
+    """A counterexample only where U exceeds a limit by more than EPS, else None."""
+    ex_hi = float(res.phi[0]) - params.u_max
+    ex_lo = params.u_min - float(res.plo[0])
+    if max(ex_hi, ex_lo) > EPS:
+        if ex_hi >= ex_lo:
+            k = int(res.phi_step[0])
+            return Witness(k, k * h, float(res.phi_vg[0]), float(res.phi[0]), 'upper')
+        k = int(res.plo_step[0])
+        return Witness(k, k * h, float(res.plo_vg[0]), float(res.plo[0]), 'lower')
+    return _steady_witness(params, s_lo, s_vg_lo, s_hi, s_vg_hi)
+
+
+def _steady_witness(params, s_lo, s_vg_lo, s_hi, s_vg_hi):
+    ex_hi, ex_lo = s_hi - params.u_max, params.u_min - s_lo
+    if max(ex_hi, ex_lo) <= EPS:
+        return None
+    if ex_hi >= ex_lo:
+        return Witness(None, None, s_vg_hi, s_hi, 'upper')
+    return Witness(None, None, s_vg_lo, s_lo, 'lower')
+
+
+def _no_margin(params, u, limit, where):
+    lim = params.u_max if limit == 'upper' else params.u_min
+    return (f'rejected: no margin: {where} the inverter voltage reaches {u:.10g} V, within '
+            f'{EPS:g} V of the {limit} limit {lim:.2f} V (admission needs a margin >= {EPS:g} V); '
+            f'no witness is claimed')
+
+
+def _reject_reason(params, kind, why, witness, res, s_lo, s_vg_lo, s_hi, s_vg_hi, hi, lo,
+                   tail, steps, h):
+    if witness is not None:
         held = 'held at' if kind == 'sampled' else 'at'
-        if max(v_hi, v_lo) > 0.0:
-            reason = (f'rejected: {_where(witness.step, witness.time, kind)} with V_G {held} '
-                      f'{witness.vg:.2f} V the inverter voltage would '
-                      f'{_limit_words(witness.limit, witness.u, params)}')
-        elif not steady_ok:
-            lim = 'upper' if params.u_max - s_hi <= s_lo - params.u_min else 'lower'
-            u_s, vg_s = (s_hi, s_vg_hi) if lim == 'upper' else (s_lo, s_vg_lo)
-            reason = (f'rejected: in steady state with V_G at {vg_s:.2f} V the inverter voltage '
-                      f'would be {u_s:.4f} V, no strictly positive margin to the '
-                      f'{lim} limit ({params.u_max if lim == "upper" else params.u_min:.2f} V)')
-        elif capped:
-            reason = (f'rejected (conservatively): the error decays too slowly to be certified '
-                      f'within {steps} steps; the tail bound is still {tail:.3g} V, '
-                      f'more than the margin left')
+        return (f'rejected: {_where(witness.step, witness.time, kind)} with V_G {held} '
+                f'{witness.vg:.2f} V the inverter voltage would '
+                f'{_limit_words(witness.limit, witness.u, params)}')
+    if why == _walk.WHY_STEADY:
+        upper = params.u_max - s_hi <= s_lo - params.u_min
+        u, vg = (s_hi, s_vg_hi) if upper else (s_lo, s_vg_lo)
+        return _no_margin(params, u, 'upper' if upper else 'lower',
+                          f'in steady state with V_G at {vg:.2f} V')
+    if why == _walk.WHY_STEP:
+        p_hi, p_lo = float(res.phi[0]), float(res.plo[0])
+        upper = params.u_max - p_hi <= p_lo - params.u_min
+        margin = params.u_max - p_hi if upper else p_lo - params.u_min
+        if kind == 'continuous' and margin >= EPS:
+            return (f'rejected (conservatively): no grid point comes within {EPS:g} V of a '
+                    f'limit, but the inter-sample bound cannot exclude U reaching '
+                    f'[{lo:.4f}, {hi:.4f}] V between grid points (limits '
+                    f'[{params.u_min:.2f}, {params.u_max:.2f}] V)')
+        k = int(res.phi_step[0] if upper else res.plo_step[0])
+        return _no_margin(params, p_hi if upper else p_lo, 'upper' if upper else 'lower',
+                          _where(k, k * h, kind))
+    return (f'rejected (conservatively): the error decays too slowly to be certified '
+            f'within {steps} steps; the tail bound is still {tail:.3g} V, '
+            f'more than the margin left; no witness is claimed')
+
+
+def _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi, steady_ok,
+                    m_lo, m_hi, common, t_start):
+    b_lo = Binding(None, None, s_vg_lo, 'lower')
+    b_hi = Binding(None, None, s_vg_hi, 'upper')
+    binding = b_lo if m_lo < m_hi else b_hi
+    witness = None if steady_ok else _steady_witness(params, s_lo, s_vg_lo, s_hi, s_vg_hi)
+    extra = {}
+    box = f'[{params.vg_min:.2f}, {params.vg_max:.2f}] V'
+    if mode == 'steady':
+        admitted = steady_ok
+        if admitted:
+            reason = (f'admitted (steady state only): for every V_G in {box} the steady-state '
+                      f'inverter voltage lies in [{s_lo:.2f}, {s_hi:.2f}] V, inside the '
+                      f'limits [{params.u_min:.2f}, {params.u_max:.2f}] V; the transient '
+                      f'is not checked in this mode')
+        elif witness is not None:
+            reason = (f'rejected: in steady state with V_G at {witness.vg:.2f} V the '
+                      f'inverter voltage would {_limit_words(witness.limit, witness.u, params)}')
         else:
-            reason = (f'rejected (conservatively): no grid point violates a limit, but the '
-                      f'inter-sample bound cannot exclude U reaching '
-                      f'[{lo:.4f}, {hi:.4f}] V between grid points (limits '
-                      f'[{params.u_min:.2f}, {params.u_max:.2f}] V)')
-    return _make_certificate(admitted=bool(admitted), u_min_worst=u_min_worst, u_max_worst=u_max_worst,
-                       margin_lower=m_lo, margin_upper=m_hi, binding=binding, witness=witness,
-                       reason=reason, horizon_steps=int(steps), tail_bound=tail,
-                       horizon_capped=capped, grid_step=h,
-                       compute_time_s=time.perf_counter() - t_start, **common)
+            upper = m_hi <= m_lo
+            reason = _no_margin(params, s_hi if upper else s_lo, 'upper' if upper else 'lower',
+                                f'in steady state with V_G at '
+                                f'{(s_vg_hi if upper else s_vg_lo):.2f} V')
+    else:
+        from inv_certificate import paper_sdp
+        try:
+            sol = paper_sdp.solve_p1_p2(params, x_ref, k, solver=solver)
+        except ValueError as exc:
+            raise CertificateError(str(exc)) from None
+        admitted = sol.admitted and steady_ok
+        extra = dict(solver=sol.solver, solver_status=sol.status, multipliers=sol.multipliers)
+        st = f'P1 {sol.status[0]}, P2 {sol.status[1]} ({sol.solver})'
+        lam = ', '.join('n/a' if v is None else f'{v:.6g}' for v in sol.multipliers)
+        figures = (f'the figures are the steady state only (U in [{s_lo:.4f}, {s_hi:.4f}] V for '
+                   f'V_G in {box}); x0 is ignored by this mode and the transient is not checked')
+        if admitted:
+            reason = (f"admitted by the paper's S-lemma test: {st}, multipliers {lam}; "
+                      f'this test is exact only for K = 0 (see docs/certificate.md); {figures}')
+        else:
+            why = ''
+            if not steady_ok:
+                why = (' and its steady state already violates a limit' if witness else
+                       f' and its steady state has no margin >= {EPS:g} V')
+            reason = (f"rejected by the paper's S-lemma test: {st}; both must be "
+                      f"'optimal'{why}; {figures}")
+    return _make_certificate(admitted=bool(admitted), u_min_worst=s_lo, u_max_worst=s_hi,
+                             margin_lower=m_lo, margin_upper=m_hi, binding=binding,
+                             witness=witness if not admitted else None, reason=reason,
+                             horizon_steps=0, tail_bound=0.0,
+                             compute_time_s=time.perf_counter() - t_start, **common, **extra)
 
 
 # --------------------------------------------------------------------------- maps
 
+@_guarded
 def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
                     mode: str = 'sampled', solver: str | None = None) -> np.ndarray:
     """Decision of :func:`certify` for many setpoints at once.
@@ -495,7 +622,7 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
     ----------
     params : PlantParams
     x_refs : array_like, shape (N, 2)
-        Setpoints [P, Q] (W, var).
+        Setpoints [P, Q] (W, var), ``N <= MASK_MAX``.
     x0 : array_like, shape (2,) or (N, 2)
         Initial state(s).
     gain, ts, mode, solver
@@ -504,42 +631,44 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
     Returns
     -------
     ndarray of bool, shape (N,)
-        True where :func:`certify` would admit. Vectorised over setpoints for
-        modes steady, sampled and continuous (each setpoint walks only as far
-        as its decision needs); mode paper loops over the compiled SDPs.
+        Exactly the decision :func:`certify` gives at each point (the same
+        walk, bit-identical per-row arithmetic, the same EPS rule).
+
+    Raises
+    ------
+    CertificateError
+        As :func:`certify`, and never any other exception.
     """
     _check_params(params)
     _check_mode(mode)
     ts = _check_ts(ts)
     k, kkey = _gain(gain)
-    try:
-        xr = np.asarray(x_refs, dtype=float)
-        xs = np.asarray(x0, dtype=float)
-    except (TypeError, ValueError):
-        raise CertificateError('x_refs and x0 must be numeric arrays') from None
+    xr = _numeric('x_refs', x_refs, 'an (N, 2) array of setpoints [P, Q] (W, var)')
+    xs = _numeric('x0', x0, 'a state [P, Q] or an (N, 2) array of states (W, var)')
     if xr.ndim != 2 or xr.shape[1] != 2:
         raise CertificateError(f'x_refs must have shape (N, 2), got {xr.shape}')
+    if xr.shape[0] > MASK_MAX:
+        raise CertificateError(f'x_refs has {xr.shape[0]} setpoints, more than the {MASK_MAX} '
+                               f'one call accepts; split it')
     if xs.shape not in ((2,), xr.shape):
         raise CertificateError(f'x0 must have shape (2,) or {xr.shape}, got {xs.shape}')
     if not (np.all(np.isfinite(xr)) and np.all(np.isfinite(xs))):
         raise CertificateError('x_refs and x0 must be finite')
-    if solver is not None and mode != 'paper':
-        raise CertificateError(f'solver= only applies to mode "paper", not {mode!r}')
+    if (xr.size and np.max(np.abs(xr)) > X_MAX) or np.max(np.abs(xs)) > X_MAX:
+        raise CertificateError(f'x_refs and x0 must satisfy |P|, |Q| <= {X_MAX:g} (W, var)')
+    _check_solver(solver, mode)
     ld = _loop(params, k, mode, ts, kkey)
-    w_inf = feedforward_offset(params, xr)
-    s_lo, _, s_hi, _ = _worst_case(params.d_min, params.d_max, w_inf)
-    steady_ok = (s_lo > params.u_min) & (s_hi < params.u_max)
+    f00, f01, f10, f11 = ld.ff_floats
+    w = np.column_stack([xr[:, 0] * f00 + xr[:, 1] * f10, xr[:, 0] * f01 + xr[:, 1] * f11])
+    s_lo, _, s_hi, _ = worst_case_voltage(params, w)
+    steady_ok = _steady_ok(params, s_lo, s_hi)
     if mode == 'steady' or xr.shape[0] == 0:
         return steady_ok
     if mode == 'paper':
         from inv_certificate import paper_sdp
         try:
-            return paper_sdp.admitted_many(params, xr, k, solver=solver)
+            return paper_sdp.admitted_many(params, xr, k, solver=solver) & steady_ok
         except ValueError as exc:
             raise CertificateError(str(exc)) from None
-    e0 = np.broadcast_to(xs, xr.shape) - xr
-    if mode == 'sampled':
-        return _scan.decide_sampled(ld, w_inf, e0, s_lo, s_hi)
-    res = _scan.scan(ld, w_inf, e0, s_lo, s_hi, extremes=False)
-    return (steady_ok & (np.maximum(res.hi, s_hi + res.tail) <= params.u_max)
-            & (np.minimum(res.lo, s_lo - res.tail) >= params.u_min))
+    x0s = np.array(np.broadcast_to(xs, xr.shape))
+    return _walk.walk(ld, x0s, xr[:, None, :]).admitted

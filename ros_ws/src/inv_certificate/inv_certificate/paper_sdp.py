@@ -156,6 +156,10 @@ class _Compiled:
                 raw = self.solver_impl.solve_via_data(d, False, False, {})
             except cp.error.SolverError:
                 return cp.SOLVER_ERROR, None
+            except (KeyboardInterrupt, SystemExit):
+                raise
+            except BaseException:         # noqa: BLE001 Clarabel panics (pyo3 PanicException)
+                return cp.SOLVER_ERROR, None
         if self.solver == 'CLARABEL':
             status = self.solver_impl.STATUS_MAP.get(str(raw.status), cp.SOLVER_ERROR)
             x = raw.x
@@ -203,6 +207,10 @@ def _solve_one(prob, lam, s_b, data, solver):
         prob.solve(solver=solver, warm_start=False)
         status = prob.status
     except cp.error.SolverError:
+        return cp.SOLVER_ERROR, None
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except BaseException:                 # noqa: BLE001 Clarabel panics (pyo3 PanicException)
         return cp.SOLVER_ERROR, None
     value = lam.value
     if status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and value is not None:

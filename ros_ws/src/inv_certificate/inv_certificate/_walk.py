@@ -1,0 +1,622 @@
+"""The one trajectory walk behind every certificate that follows a trajectory.
+
+Use :func:`loop_data` once per (params, gain, kind, ts) (cached, LRU of 32),
+then :func:`walk` for any number of trajectories at once. ``certify``,
+``achievable_mask`` (modes ``sampled`` and ``continuous``) and every later
+feature (transition plans, grid envelopes, sensor noise) call :func:`walk`;
+none may re-implement it. The worst case over V_G at each step is the one
+closed form of :mod:`inv_certificate._voltage`.
+
+Model (sampled, ``kind='sampled'``; steps are relative to the walk's start)
+--------------------------------------------------------------------------
+The command of step ``k`` is inv_core's law with the state ``x_k`` and the
+reference ``v_k`` in force at step ``k``: ``u_k = w_k + [d_k, 0]``,
+``w_k = w_inf(v_k) - K e_k``, ``e_k = x_k - v_k``, ``w_inf(v) = -B^-1 A v``.
+The error obeys ``e_{k+1} = (phi - gamma B K) e_k`` while the reference is
+unchanged; V_G never enters (the measured d cancels exactly).
+
+Parameters of :func:`walk`
+--------------------------
+ld : LoopData
+    From :func:`loop_data` (``kind`` 'sampled' or 'continuous').
+x0 : ndarray, shape (N, 2)
+    State at step 0 (W, var), one row per trajectory.
+refs : ndarray, shape (J, 2) or (N, J, 2)
+    A schedule of references (W, var): ``refs[..., j, :]`` is in force for
+    the commands of steps ``starts[j] <= k < starts[j+1]`` (the last one
+    forever). At a switch the state is continuous and only the reference
+    jumps, so ``e`` jumps by ``v_j - v_{j+1}``.
+starts : sequence of int, shape (J,)
+    Switch steps, ``starts[0] == 0``, strictly increasing; shared by the N
+    rows. Default ``(0,)``: one reference.
+vg_lo, vg_hi : ndarray, shape (M,) or (N, M), optional (V)
+    A grid envelope: at step ``k < M`` V_G lies in ``[vg_lo[k], vg_hi[k]]``
+    (intersected with ``[vg_min, vg_max]``); at every step ``k >= M`` in the
+    whole box. Both or neither. V_G is sampled at the start of a step and
+    held over it (sampled kind only).
+radius : ndarray, shape (R,) or (N, R), optional (V^2)
+    An additive term on the offsets: the offset applied at step ``k`` is
+    ``w_k + n_k`` with ``||n_k|| <= radius[k]`` (Euclidean, V^2), and
+    ``radius[R-1]`` for every ``k >= R``. ``n_k`` does not feed back into
+    the error recursion (a caller modelling noise through the loop inflates
+    the radius accordingly). It enters the per-step worst case as in
+    :func:`inv_certificate._voltage.extremes` (upper exact, lower sound) and
+    the tail as ``radius[R-1] / vg_min``. Sampled kind only.
+extremes : bool
+    False (maps): stop each row once its decision is settled. True
+    (certificates): also walk until both extremes are exact to the tail
+    bound (or the tail is below :data:`TAIL_TOL`). The decision is the same
+    either way: it is fixed at the step it is settled.
+max_steps : int
+    Step cap (grid points in continuous).
+eps : float
+    Decision margin (V), :data:`EPS`.
+
+Decision rule (one rule, :data:`EPS` = 1e-9 V)
+----------------------------------------------
+A row is admitted iff every walked step has margin ``>= eps`` to both limits
+and, after the last switch, the tail closes it:
+``u_max - max(hi, s_hi + r_inf/vg_min + tail) >= eps`` and
+``min(lo, s_lo - r_inf/vg_min - tail) - u_min >= eps``, where ``s_lo, s_hi``
+are the box extremes of the last reference's steady state and
+``tail = ||K R^-1|| sqrt(e^T P e) / vg_min`` (``P`` the Lyapunov matrix of the
+loop, ``V = e^T P e`` never increases, U is ``1/vg_min``-Lipschitz in w). It
+is rejected as soon as a walked step's margin is ``< eps`` (``why = 1``), if
+the steady state's margin (with ``r_inf/vg_min``) is ``< eps`` (``why = 2``),
+or when the cap ends the walk undecided (``why = 3``, conservative). Each
+value is computed elementwise in an order that depends only on the step and
+the schedule (fixed chunk schedule, no matrix product across rows), so a row
+gets bit-identical numbers, hence the same decision, whether it is walked
+alone (``certify``) or with thousands of others (``achievable_mask``).
+
+Returns (:class:`Walk`, arrays of shape (N,))
+---------------------------------------------
+``admitted``, ``why`` (0 admitted, 1 step, 2 steady, 3 cap), ``hi``/``lo``:
+running max/min over the walked steps of the per-step worst case (V) with
+``hi_step``/``lo_step`` (-1: none walked) and ``hi_vg``/``lo_vg`` (V_G there,
+V); continuous kind: these are the rigorous inter-sample bounds and
+``phi``/``plo`` (+ step, vg) the values at the grid points (sampled: the
+same arrays). ``s_lo``/``s_hi`` (V), ``noise_tail = r_inf/vg_min`` (V),
+``tail`` (V, after the last step walked), ``steps`` walked, ``capped`` (the
+cap ended the walk with the extremes unresolved).
+
+Continuous kind (``e(t) = expm((A - B K) t) e_0`` on a grid ``h = ts/100``):
+one reference, the box and no radius only (a ValueError otherwise). The
+inter-sample bound on ``[t_k, t_k + h]``, with
+``mu = lambda_max((Acl + Acl^T)/2)`` and ``c2 = ||K Acl^2|| e^{max(mu,0) h}``:
+upper ``<= max(U_max(w_k), U_max(w_{k+1})) + h^2 c2 ||e_k|| / (8 vg_min)``;
+lower ``>= (U_min(w_k) + U_min(w_{k+1}))/2 - h (||K Acl e_k|| + h c2 ||e_k||) / (2 vg_min)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm, solve_continuous_lyapunov, solve_discrete_lyapunov
+
+from inv_core import PlantParams, discretise, feedforward_offset, state_matrices
+
+from inv_certificate._voltage import extremes as _extremes
+from inv_certificate._voltage import extremes_sq
+
+__all__ = ['LoopData', 'Walk', 'loop_data', 'walk', 'walk_one', 'chunk_schedule', 'EPS', 'TAIL_TOL',
+           'MAX_STEPS', 'CONTINUOUS_SUBSTEPS', 'WHY_ADMITTED', 'WHY_STEP', 'WHY_STEADY',
+           'WHY_CAP']
+
+#: The decision margin (V): admitted only with margin >= EPS to both limits.
+EPS = 1e-9
+#: Extremes are resolved once the tail bound is below this (V).
+TAIL_TOL = 1e-9
+#: Cap on the number of steps (grid points) a walk may take.
+MAX_STEPS = 1 << 20
+#: Continuous kind: grid step h = ts / CONTINUOUS_SUBSTEPS.
+CONTINUOUS_SUBSTEPS = 100
+WHY_ADMITTED, WHY_STEP, WHY_STEADY, WHY_CAP = 0, 1, 2, 3
+_MAX_CHUNK = 4096
+_CHUNK_ELEMS = 1 << 20
+_CACHE_SIZE = 32
+
+
+def chunk_schedule(offset: int) -> int:
+    """Chunk length at step ``offset`` (before cutting at the next switch)."""
+    if offset < 16:
+        return 16
+    if offset < 80:
+        return 64
+    return 512 if offset < 8192 else _MAX_CHUNK
+
+
+class LoopData:
+    """Cached quantities of one closed loop (params, gain, kind, step).
+
+    ``stable`` is False when the loop is unstable (``spectral_radius``,
+    ``max_real``) or when the numerical Lyapunov matrix is not a certificate
+    (``lyapunov_problem`` says which test failed).
+    """
+
+    def __init__(self, params: PlantParams, gain: np.ndarray, kind: str, ts: float):
+        self.params = params
+        self.kind = kind
+        self.ts = ts
+        self.k = gain
+        self.lyapunov_problem = None
+        A, B, _ = state_matrices(params)
+        acl_c = A - B @ gain
+        self.acl_c = acl_c
+        if kind == 'sampled':
+            disc = discretise(params, ts)
+            self.h = ts
+            self.step = disc.phi - disc.gamma_b @ gain
+            eig = np.linalg.eigvals(self.step)
+            self.spectral_radius = float(np.max(np.abs(eig)))
+            with np.errstate(divide='ignore'):
+                self.max_real = float(np.max(np.log(np.abs(eig)) / ts))
+            self.stable = bool(self.spectral_radius < 1.0)
+        else:
+            self.h = ts / CONTINUOUS_SUBSTEPS
+            eig = np.linalg.eigvals(acl_c)
+            self.max_real = float(np.max(eig.real))
+            self.stable = bool(self.max_real < 0.0)
+            self.step = expm(acl_c * self.h)
+            self.spectral_radius = float(np.max(np.abs(np.linalg.eigvals(self.step))))
+        self.d_min, self.d_max = params.d_min, params.d_max
+        self.vg_min, self.vg_max = params.vg_min, params.vg_max
+        self.u_min, self.u_max = params.u_min, params.u_max
+        # w_inf = x_ref @ ff (inv_core's feedforward_offset is linear in x_ref)
+        self.ff = feedforward_offset(params, np.eye(2))
+        self.ff_floats = tuple(self.ff.ravel().tolist())
+        self.unstable = not self.stable
+        if not self.stable:
+            return
+        eye = np.eye(2)
+        if kind == 'sampled':
+            p = solve_discrete_lyapunov(self.step.T, eye)
+            decay = self.step.T @ p @ self.step - p
+        else:
+            p = solve_continuous_lyapunov(acl_c.T, -eye)
+            decay = acl_c.T @ p + p @ acl_c
+        p = 0.5 * (p + p.T)
+        # the numerical P must really be a Lyapunov matrix for the bound to hold
+        if not np.all(np.isfinite(p)):
+            self.lyapunov_problem = 'the numerical Lyapunov matrix P is not finite'
+        elif not np.all(np.linalg.eigvalsh(p) > 0.0):
+            self.lyapunov_problem = (f'the numerical Lyapunov matrix P is not positive definite '
+                                     f'(eigenvalues {np.linalg.eigvalsh(p).tolist()})')
+        elif not np.all(np.linalg.eigvalsh(0.5 * (decay + decay.T)) < 0.0):
+            self.lyapunov_problem = ('the numerical Lyapunov matrix P does not make e^T P e '
+                                     'decrease (its decrease matrix is not negative definite)')
+        if self.lyapunov_problem is not None:
+            self.stable = False
+            return
+        self.p = p
+        self.r = np.linalg.cholesky(p).T          # P = R^T R
+        self.r_floats = tuple(self.r.ravel().tolist())
+        self.g_tail = float(np.linalg.norm(gain @ np.linalg.inv(self.r), 2)) / self.vg_min
+        self.cond_p = float(np.linalg.cond(p))
+        # stacked powers step^m, m = 0.._MAX_CHUNK, computed once (fixed rounding)
+        pw = np.empty((_MAX_CHUNK + 1, 2, 2))
+        pw[0] = eye
+        n = 1
+        while n < _MAX_CHUNK + 1:
+            m = min(n, _MAX_CHUNK + 1 - n)
+            pw[n:n + m] = np.linalg.matrix_power(self.step, n) @ pw[:m]
+            n += m
+        kp = gain @ pw
+        self.pw = tuple(np.ascontiguousarray(pw[:, i, j]) for i in range(2) for j in range(2))
+        self.kp = tuple(np.ascontiguousarray(kp[:, i, j]) for i in range(2) for j in range(2))
+        if kind == 'continuous':
+            mu = float(np.max(np.linalg.eigvalsh(0.5 * (acl_c + acl_c.T))))
+            self.c2 = float(np.linalg.norm(gain @ acl_c @ acl_c, 2)) * np.exp(max(mu, 0.0) * self.h)
+            kap = gain @ acl_c @ pw
+            self.kap = tuple(np.ascontiguousarray(kap[:, i, j]) for i in range(2) for j in range(2))
+
+
+_CACHE: OrderedDict = OrderedDict()
+
+
+def loop_data(params: PlantParams, gain, kind: str, ts: float) -> LoopData:
+    """Cached :class:`LoopData` for (params, gain, kind, ts), LRU of 32.
+
+    ``gain`` is a (2, 2) array or its flat row-major float tuple (V^2/W).
+    """
+    if isinstance(gain, tuple) and len(gain) == 4:     # the fast path: a flat float tuple
+        key = (params, gain, kind, ts)
+    else:
+        key = (params, tuple(np.asarray(gain, dtype=float).ravel().tolist()), kind, ts)
+    ld = _CACHE.get(key)
+    if ld is not None:
+        _CACHE.move_to_end(key)
+        return ld
+    k = np.array(key[1], dtype=float).reshape(2, 2)
+    ld = LoopData(params, k, kind, float(ts))
+    _CACHE[key] = ld
+    if len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return ld
+
+
+@dataclass
+class Walk:
+    """Per-row outcome of :func:`walk` (arrays of shape (N,)); see the module docstring."""
+
+    admitted: np.ndarray
+    why: np.ndarray
+    hi: np.ndarray
+    hi_step: np.ndarray
+    hi_vg: np.ndarray
+    lo: np.ndarray
+    lo_step: np.ndarray
+    lo_vg: np.ndarray
+    phi: np.ndarray
+    phi_step: np.ndarray
+    phi_vg: np.ndarray
+    plo: np.ndarray
+    plo_step: np.ndarray
+    plo_vg: np.ndarray
+    s_lo: np.ndarray
+    s_hi: np.ndarray
+    noise_tail: np.ndarray
+    tail: np.ndarray
+    steps: np.ndarray
+    capped: np.ndarray
+
+
+def _per_step(a, n, name, lo=None, hi=None):
+    """(N or 1, M) float array of a per-step argument, or None."""
+    if a is None:
+        return None
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 1:
+        a = a[None, :]
+    if a.ndim != 2 or a.shape[0] not in (1, n) or a.shape[1] == 0:
+        raise ValueError(f'{name} must have shape (M,) or ({n}, M) with M >= 1, got {a.shape}')
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f'{name} must be finite')
+    if lo is not None:
+        a = np.clip(a, lo, hi)
+    return a
+
+
+def _slice(a, rows, o, npts, pad):
+    """Columns o..o+npts-1 of a per-step array (rows selected), padded with ``pad``."""
+    m = a.shape[1]
+    sel = a if a.shape[0] == 1 else a[rows]
+    if o + npts <= m:
+        return sel[:, o:o + npts]
+    out = np.empty((sel.shape[0], npts))
+    k = max(0, m - o)
+    if k:
+        out[:, :k] = sel[:, o:]
+    out[:, k:] = pad if np.ndim(pad) == 0 else pad[:, None]
+    return out
+
+
+def walk(ld: LoopData, x0, refs, starts=(0,), *, vg_lo=None, vg_hi=None, radius=None,
+         extremes: bool = False, max_steps: int = MAX_STEPS, eps: float = EPS) -> Walk:
+    """Walk N trajectories of the closed loop; decisions and worst-case extremes.
+
+    See the module docstring for the arguments, the model, the decision rule
+    and the result (:class:`Walk`).
+    """
+    if not ld.stable:
+        raise ValueError('walk needs a stable loop with a Lyapunov certificate')
+    x0 = np.asarray(x0, dtype=float)
+    if x0.ndim != 2 or x0.shape[1] != 2:
+        raise ValueError(f'x0 must have shape (N, 2), got {x0.shape}')
+    n = x0.shape[0]
+    refs = np.asarray(refs, dtype=float)
+    if refs.ndim == 2:
+        refs = refs[None]
+    if refs.ndim != 3 or refs.shape[0] not in (1, n) or refs.shape[2] != 2:
+        raise ValueError(f'refs must have shape (J, 2) or ({n}, J, 2), got {refs.shape}')
+    starts = [int(s) for s in starts]
+    if len(starts) != refs.shape[1] or starts[0] != 0 or any(
+            b <= a for a, b in zip(starts, starts[1:])):
+        raise ValueError(f'starts must be strictly increasing from 0, one per reference; '
+                         f'got {starts} for {refs.shape[1]} references')
+    refs = np.broadcast_to(refs, (n,) + refs.shape[1:])
+    cont = ld.kind == 'continuous'
+    if (vg_lo is None) != (vg_hi is None):
+        raise ValueError('give both vg_lo and vg_hi, or neither')
+    d_lo = _per_step(vg_lo, n, 'vg_lo', ld.vg_min, ld.vg_max)
+    d_hi = _per_step(vg_hi, n, 'vg_hi', ld.vg_min, ld.vg_max)
+    if d_lo is not None:
+        if d_lo.shape[1] != d_hi.shape[1]:
+            raise ValueError(f'vg_lo and vg_hi must cover the same steps, got {d_lo.shape} '
+                             f'and {d_hi.shape}')
+        if np.any(d_lo > d_hi):
+            raise ValueError('vg_lo must be <= vg_hi at every step')
+        d_lo, d_hi = d_lo * d_lo, d_hi * d_hi
+    rad = _per_step(radius, n, 'radius')
+    if rad is not None:
+        if np.any(rad < 0.0):
+            raise ValueError('radius must be >= 0')
+        if not np.any(rad):
+            rad = None
+    if cont and (len(starts) > 1 or d_lo is not None or rad is not None):
+        raise ValueError('the continuous walk takes one reference, the box and no radius')
+    if n == 1 and not cont and len(starts) == 1 and d_lo is None and rad is None:
+        one = walk_one(ld, float(x0[0, 0]), float(x0[0, 1]), float(refs[0, 0, 0]),
+                       float(refs[0, 0, 1]), extremes=extremes, max_steps=max_steps, eps=eps)
+        return Walk(**{k: np.asarray(v) for k, v in one.__dict__.items()})
+    u_min, u_max = ld.u_min, ld.u_max
+    f00, f01, f10, f11 = ld.ff_floats
+    r00, r01, r10, r11 = ld.r_floats
+    g_tail = ld.g_tail
+    d_min, d_max = ld.d_min, ld.d_max
+    vg_min, vg_max = ld.vg_min, ld.vg_max
+    last = refs[:, -1]
+    wl1 = last[:, 0] * f00 + last[:, 1] * f10
+    wl2 = last[:, 0] * f01 + last[:, 1] * f11
+    s_hi, _, s_lo, _ = _extremes(wl1, wl2, d_min, d_max)
+    r_inf = np.zeros(n) if rad is None else np.broadcast_to(rad[:, -1], (n,)).copy()
+    r_pad = None if rad is None else rad[:, -1]
+    noise_tail = r_inf / vg_min
+    sh_eff, sl_eff = s_hi + noise_tail, s_lo - noise_tail
+    nan = np.full(n, np.nan)
+    res = Walk(admitted=np.zeros(n, dtype=bool), why=np.full(n, WHY_CAP, dtype=np.int8),
+               hi=np.full(n, -np.inf), hi_step=np.full(n, -1), hi_vg=nan.copy(),
+               lo=np.full(n, np.inf), lo_step=np.full(n, -1), lo_vg=nan.copy(),
+               phi=np.full(n, -np.inf), phi_step=np.full(n, -1), phi_vg=nan.copy(),
+               plo=np.full(n, np.inf), plo_step=np.full(n, -1), plo_vg=nan.copy(),
+               s_lo=s_lo, s_hi=s_hi, noise_tail=noise_tail, tail=np.zeros(n),
+               steps=np.zeros(n, dtype=np.int64), capped=np.zeros(n, dtype=bool))
+    decided = np.zeros(n, dtype=bool)
+    steady_bad = ~((u_max - sh_eff >= eps) & (sl_eff - u_min >= eps))
+    res.why[steady_bad] = WHY_STEADY
+    decided |= steady_bad
+    e = x0 - refs[:, 0]
+    e1, e2 = e[:, 0].copy(), e[:, 1].copy()
+    t_sw = starts[-1]
+    if t_sw == 0:
+        tail = g_tail * np.hypot(r00 * e1 + r01 * e2, r10 * e1 + r11 * e2)
+        res.tail = tail
+        good = ~decided & (u_max - (sh_eff + tail) >= eps) & ((sl_eff - tail) - u_min >= eps)
+        res.admitted |= good
+        res.why[good] = WHY_ADMITTED
+        decided |= good
+    active = np.arange(n) if extremes else np.flatnonzero(~decided)
+    h = ld.h
+    offset = 0
+    seg = 0
+    while active.size and offset < max_steps:
+        while seg + 1 < len(starts) and starts[seg + 1] <= offset:
+            seg += 1
+        nxt = starts[seg + 1] if seg + 1 < len(starts) else None
+        c = chunk_schedule(offset)
+        if nxt is not None:
+            c = min(c, nxt - offset)
+        npts = c + 1 if cont else c
+        batch = max(1, _CHUNK_ELEMS // npts)
+        new_e1 = np.empty(active.size)
+        new_e2 = np.empty(active.size)
+        for b0 in range(0, active.size, batch):
+            rows = active[b0:b0 + batch]
+            ea, eb = e1[rows], e2[rows]
+            v = refs[rows, seg]
+            wi1 = v[:, 0] * f00 + v[:, 1] * f10
+            wi2 = v[:, 0] * f01 + v[:, 1] * f11
+            k00, k01, k10, k11 = (a[:npts] for a in ld.kp)
+            ea_, eb_ = ea[:, None], eb[:, None]
+            w1 = wi1[:, None] - (ea_ * k00 + eb_ * k01)
+            w2 = wi2[:, None] - (ea_ * k10 + eb_ * k11)
+            if d_lo is None:
+                dl, dh = d_min, d_max
+            else:
+                dl = _slice(d_lo, rows, offset, npts, d_min)
+                dh = _slice(d_hi, rows, offset, npts, d_max)
+            m = rows.size
+            ri = np.arange(m)
+            if cont:
+                _continuous_chunk(ld, res, rows, ri, w1, w2, ea_, eb_, offset, c, h,
+                                  extremes)
+            else:
+                if rad is None:
+                    hi_, at_hi, lo_, ds = extremes_sq(w1, w2, dl, dh)
+                else:
+                    rr = _slice(rad, rows, offset, npts, r_pad if rad.shape[0] == 1 else
+                                r_pad[rows])
+                    hi_, at_hi, lo_, ds = _extremes(w1, w2, dl, dh, rr)
+                if extremes:
+                    jh = np.argmax(hi_, axis=1)
+                    jl = np.argmin(lo_, axis=1)
+                    vh = hi_[ri, jh]
+                    vl = lo_[ri, jl]
+                else:                 # the same values (first extreme), without the index
+                    jh = jl = 0
+                    vh = hi_.max(axis=1)
+                    vl = lo_.min(axis=1)
+                if rad is None:       # squared form: sqrt is monotone, so sqrt(max) = max(sqrt)
+                    vh = np.sqrt(vh)
+                    vl = np.sqrt(vl)
+                better = vh > res.hi[rows]
+                if np.any(better):
+                    idx = rows[better]
+                    res.hi[idx] = vh[better]
+                    res.hi_step[idx] = offset + jh[better] if extremes else offset
+                    if extremes:
+                        dlb = np.broadcast_to(dl, w1.shape)
+                        dhb = np.broadcast_to(dh, w1.shape)
+                        rb, jb = ri[better], jh[better]
+                        res.hi_vg[idx] = np.sqrt(np.where(at_hi[rb, jb], dhb[rb, jb], dlb[rb, jb]))
+                better = vl < res.lo[rows]
+                if np.any(better):
+                    idx = rows[better]
+                    res.lo[idx] = vl[better]
+                    res.lo_step[idx] = offset + jl[better] if extremes else offset
+                    if extremes:
+                        res.lo_vg[idx] = np.sqrt(ds[ri[better], jl[better]] if np.ndim(ds) == 2
+                                                 else ds)
+            p00, p01, p10, p11 = (a[c] for a in ld.pw)
+            ne1 = p00 * ea + p01 * eb
+            ne2 = p10 * ea + p11 * eb
+            if nxt is not None and offset + c == nxt:
+                vn = refs[rows, seg + 1]
+                ne1 = ne1 + (v[:, 0] - vn[:, 0])
+                ne2 = ne2 + (v[:, 1] - vn[:, 1])
+            new_e1[b0:b0 + m] = ne1
+            new_e2[b0:b0 + m] = ne2
+        offset += c
+        e1[active] = new_e1
+        e2[active] = new_e2
+        res.steps[active] = offset
+        hi, lo = res.hi[active], res.lo[active]
+        und = ~decided[active]
+        bad = und & ~((u_max - hi >= eps) & (lo - u_min >= eps))
+        res.why[active[bad]] = WHY_STEP
+        decided[active[bad]] = True
+        if offset >= t_sw:
+            tail = g_tail * np.hypot(r00 * new_e1 + r01 * new_e2, r10 * new_e1 + r11 * new_e2)
+            res.tail[active] = tail
+            sh, sl = sh_eff[active], sl_eff[active]
+            good = (und & ~bad & (u_max - np.maximum(hi, sh + tail) >= eps)
+                    & (np.minimum(lo, sl - tail) - u_min >= eps))
+            idx = active[good]
+            res.admitted[idx] = True
+            res.why[idx] = WHY_ADMITTED
+            decided[idx] = True
+            done = decided[active]
+            if extremes:
+                done &= (((hi >= sh + tail) | (tail <= TAIL_TOL))
+                         & ((lo <= sl - tail) | (tail <= TAIL_TOL)))
+        else:
+            done = np.zeros(active.size, dtype=bool)
+        active = active[~done]
+    res.capped[active] = True
+    if not cont:
+        res.phi, res.phi_step, res.phi_vg = res.hi, res.hi_step, res.hi_vg
+        res.plo, res.plo_step, res.plo_vg = res.lo, res.lo_step, res.lo_vg
+    return res
+
+
+def _continuous_chunk(ld, res, rows, ri, w1, w2, ea_, eb_, offset, c, h, extremes_):
+    """Grid-point values and inter-sample bounds of one chunk (continuous kind)."""
+    u_hi, at_hi, u_lo, d_lo = _extremes(w1, w2, ld.d_min, ld.d_max)
+    sqrt_dmin, sqrt_dmax = np.sqrt(ld.d_min), np.sqrt(ld.d_max)
+    j = np.argmax(u_hi, axis=1)
+    v = u_hi[ri, j]
+    better = v > res.phi[rows]
+    idx = rows[better]
+    res.phi[idx] = v[better]
+    res.phi_step[idx] = offset + j[better]
+    res.phi_vg[idx] = np.where(at_hi[ri, j][better], sqrt_dmax, sqrt_dmin)
+    j = np.argmin(u_lo, axis=1)
+    v = u_lo[ri, j]
+    better = v < res.plo[rows]
+    idx = rows[better]
+    res.plo[idx] = v[better]
+    res.plo_step[idx] = offset + j[better]
+    res.plo_vg[idx] = np.sqrt(d_lo[ri, j][better])
+    p00, p01, p10, p11 = (a[:c + 1] for a in ld.pw)
+    en = np.hypot(ea_ * p00 + eb_ * p01, ea_ * p10 + eb_ * p11)[:, :-1]
+    a00, a01, a10, a11 = (a[:c + 1] for a in ld.kap)
+    kan = np.hypot(ea_ * a00 + eb_ * a01, ea_ * a10 + eb_ * a11)[:, :-1]
+    up = np.maximum(u_hi[:, :-1], u_hi[:, 1:]) + (h * h * ld.c2 / (8.0 * ld.vg_min)) * en
+    lw = (0.5 * (u_lo[:, :-1] + u_lo[:, 1:]) - (0.5 * h / ld.vg_min) * (kan + (h * ld.c2) * en))
+    j = np.argmax(up, axis=1)
+    v = up[ri, j]
+    better = v > res.hi[rows]
+    idx = rows[better]
+    jb, rb = j[better], ri[better]
+    res.hi[idx] = v[better]
+    res.hi_step[idx] = offset + jb
+    second = u_hi[rb, jb + 1] > u_hi[rb, jb]
+    at_max = np.where(second, at_hi[rb, jb + 1], at_hi[rb, jb])
+    res.hi_vg[idx] = np.where(at_max, sqrt_dmax, sqrt_dmin)
+    j = np.argmin(lw, axis=1)
+    v = lw[ri, j]
+    better = v < res.lo[rows]
+    idx = rows[better]
+    jb, rb = j[better], ri[better]
+    res.lo[idx] = v[better]
+    res.lo_step[idx] = offset + jb
+    second = u_lo[rb, jb + 1] < u_lo[rb, jb]
+    res.lo_vg[idx] = np.sqrt(np.where(second, d_lo[rb, jb + 1], d_lo[rb, jb]))
+
+
+def steady_one(ld: LoopData, p_ref: float, q_ref: float):
+    """Box extremes of one reference's steady state: ``(s_lo, vg_lo, s_hi, vg_hi)`` floats (V)."""
+    f00, f01, f10, f11 = ld.ff_floats
+    hi, at_hi, lo, ds = _extremes(np.array([p_ref * f00 + q_ref * f10]),
+                                  np.array([p_ref * f01 + q_ref * f11]), ld.d_min, ld.d_max)
+    return (float(lo[0]), math.sqrt(ds[0]), float(hi[0]),
+            ld.vg_max if at_hi[0] else ld.vg_min)
+
+
+def walk_one(ld: LoopData, x0_p: float, x0_q: float, p_ref: float, q_ref: float, *,
+             extremes: bool = False, max_steps: int = MAX_STEPS, eps: float = EPS,
+             steady=None) -> Walk:
+    """The fast path of :func:`walk` for one trajectory, one reference, the box, no radius.
+
+    The same operations in the same order as :func:`walk` (the one formula
+    :func:`inv_certificate._voltage.extremes_sq` per chunk, the same chunk
+    schedule and tests), without the bookkeeping of N rows: bit-identical
+    results. Returns a :class:`Walk` whose fields are 1-element lists.
+    ``steady``: :func:`steady_one` of the reference, if the caller has it.
+    """
+    u_min, u_max = ld.u_min, ld.u_max
+    f00, f01, f10, f11 = ld.ff_floats
+    r00, r01, r10, r11 = ld.r_floats
+    g_tail = ld.g_tail
+    d_min, d_max = ld.d_min, ld.d_max
+    sqrt_dmin, sqrt_dmax = math.sqrt(d_min), math.sqrt(d_max)
+    wi1 = p_ref * f00 + q_ref * f10
+    wi2 = p_ref * f01 + q_ref * f11
+    if steady is None:
+        steady = steady_one(ld, p_ref, q_ref)
+    s_lo, s_hi = steady[0], steady[2]
+    e1, e2 = x0_p - p_ref, x0_q - q_ref
+    decided = not ((u_max - s_hi >= eps) and (s_lo - u_min >= eps))
+    why = WHY_STEADY if decided else WHY_CAP
+    admitted = False
+    tail = g_tail * float(np.hypot(r00 * e1 + r01 * e2, r10 * e1 + r11 * e2))
+    if not decided and (u_max - (s_hi + tail) >= eps) and ((s_lo - tail) - u_min >= eps):
+        admitted, why, decided = True, WHY_ADMITTED, True
+    hi, hi_k, hi_vg = -math.inf, -1, math.nan
+    lo, lo_k, lo_vg = math.inf, -1, math.nan
+    offset = 0
+    capped = False
+    kp00, kp01, kp10, kp11 = ld.kp
+    pw = ld.pw
+    if not decided or extremes:
+        while True:
+            if offset >= max_steps:
+                capped = True
+                break
+            c = chunk_schedule(offset)
+            w1 = wi1 - (e1 * kp00[:c] + e2 * kp01[:c])
+            w2 = wi2 - (e1 * kp10[:c] + e2 * kp11[:c])
+            hi2, at_hi, lo2, ds = extremes_sq(w1, w2, d_min, d_max)
+            jh = int(hi2.argmax())
+            jl = int(lo2.argmin())
+            vh = math.sqrt(hi2[jh])
+            vl = math.sqrt(lo2[jl])
+            if vh > hi:
+                hi, hi_k = vh, offset + jh
+                if extremes:
+                    hi_vg = sqrt_dmax if at_hi[jh] else sqrt_dmin
+            if vl < lo:
+                lo, lo_k = vl, offset + jl
+                if extremes:
+                    lo_vg = math.sqrt(ds[jl])
+            ne1 = pw[0][c] * e1 + pw[1][c] * e2
+            e2 = pw[2][c] * e1 + pw[3][c] * e2
+            e1 = ne1
+            offset += c
+            bad = False
+            if not decided and not ((u_max - hi >= eps) and (lo - u_min >= eps)):
+                why, decided, bad = WHY_STEP, True, True
+            tail = g_tail * float(np.hypot(r00 * e1 + r01 * e2, r10 * e1 + r11 * e2))
+            if (not decided and not bad and (u_max - max(hi, s_hi + tail) >= eps)
+                    and (min(lo, s_lo - tail) - u_min >= eps)):
+                admitted, why, decided = True, WHY_ADMITTED, True
+            if decided and (not extremes or (((hi >= s_hi + tail) or (tail <= TAIL_TOL))
+                                             and ((lo <= s_lo - tail) or (tail <= TAIL_TOL)))):
+                break
+    return Walk(admitted=[admitted], why=[why], hi=[hi], hi_step=[hi_k], hi_vg=[hi_vg],
+                lo=[lo], lo_step=[lo_k], lo_vg=[lo_vg], phi=[hi], phi_step=[hi_k],
+                phi_vg=[hi_vg], plo=[lo], plo_step=[lo_k], plo_vg=[lo_vg], s_lo=[s_lo],
+                s_hi=[s_hi], noise_tail=[0.0], tail=[tail], steps=[offset], capped=[capped])
