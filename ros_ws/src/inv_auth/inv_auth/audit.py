@@ -1,0 +1,235 @@
+"""Signature audit of a recorded run, with public keys given out of band.
+
+Input: decoded records as plain mappings (or :class:`SetpointRecord` /
+:class:`RequestRecord`), independent of any bag library; keys: the admission
+public key(s) and the requesters' public keys, from files the auditor trusts,
+never from the bag itself.
+
+:func:`verify_bag_signatures` checks
+
+1. every setpoint: the signature over :func:`inv_auth.setpoint_auth.setpoint_bytes`
+   verifies with an admission key; sequences of one key strictly increase in
+   recording order (a repeat is a replay);
+2. every recorded request that carries a signature: it verifies with a
+   requester key; no nonce appears twice; when the record has the time it was
+   received (``received_ns``), the stamp lies within the window of it;
+3. when requests are given: every applied setpoint names (``request_key_id``,
+   ``request_nonce``) a signed request that verified.
+
+The audit passes (``ok``) when every *applied* setpoint passes all of that.
+Setpoints or requests that fail but were not applied are reported (they are
+what an attacker sent, and the nodes refused them), and fail nothing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, fields as dc_fields
+
+from cryptography.exceptions import InvalidSignature
+
+from inv_auth.request_auth import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED,
+                                   SIGNATURE_LEN, UNKNOWN_KEY, UNSIGNED, RequestFields, _blank,
+                                   request_bytes, trusted_key_map)
+from inv_auth.setpoint_auth import SetpointFields, setpoint_bytes
+from inv_auth.wire import EncodingError, as_bytes
+
+__all__ = ['UNAUTHORISED', 'AuditItem', 'SignatureAudit', 'verify_bag_signatures']
+
+#: An applied setpoint that answers no verified signed request.
+UNAUTHORISED = 'unauthorised'
+
+
+@dataclass(frozen=True)
+class AuditItem:
+    """The verdict on one recorded record.
+
+    kind : 'setpoint' or 'request'; index : its position in the input;
+    applied : whether the record was applied (setpoints) or led to a setpoint;
+    verified : True if it passed; code, reason : why not ('' when verified);
+    key_id, signer : the key that signed it and its name (when trusted).
+    """
+
+    kind: str
+    index: int
+    applied: bool
+    verified: bool
+    code: str = ''
+    reason: str = ''
+    key_id: str = ''
+    signer: str = ''
+
+
+@dataclass(frozen=True)
+class SignatureAudit:
+    """All verdicts; ``ok`` when every applied setpoint verified (and was authorised)."""
+
+    items: tuple
+
+    @property
+    def ok(self) -> bool:
+        return all(i.verified for i in self.items if i.kind == 'setpoint' and i.applied)
+
+    @property
+    def failures(self) -> tuple:
+        """Applied setpoints that did not verify (what makes the audit fail)."""
+        return tuple(i for i in self.items if i.kind == 'setpoint' and i.applied and not i.verified)
+
+    def summary(self) -> str:
+        sp = [i for i in self.items if i.kind == 'setpoint']
+        rq = [i for i in self.items if i.kind == 'request']
+        applied = [i for i in sp if i.applied]
+        lines = [f'signatures: {sum(i.verified for i in applied)} of {len(applied)} applied '
+                 f'setpoints verify; {sum(not i.verified for i in sp if not i.applied)} unapplied '
+                 f'setpoints and {sum(not i.verified for i in rq)} of {len(rq)} requests do not '
+                 f'verify: {"PASS" if self.ok else "FAIL"}']
+        for i in self.failures:
+            lines.append(f'  applied setpoint #{i.index}: {i.code}: {i.reason}')
+        return '\n'.join(lines)
+
+
+def _get(rec, name, default=None):
+    if isinstance(rec, Mapping):
+        return rec.get(name, default)
+    return getattr(rec, name, default)
+
+
+def _fields_of(cls, rec):
+    if isinstance(rec, cls):
+        return rec
+    if isinstance(rec, Mapping):
+        d = rec
+    else:
+        d = {f.name: getattr(rec, f.name) for f in dc_fields(cls) if hasattr(rec, f.name)}
+        for extra in ('p_ref', 'q_ref'):
+            if hasattr(rec, extra):
+                d[extra] = getattr(rec, extra)
+    if cls is SetpointFields:
+        return SetpointFields.from_mapping(d)
+    names = {f.name for f in dc_fields(cls)}
+    return cls(**{k: v for k, v in d.items() if k in names})
+
+
+def _check_sig(pub, sig, data):
+    sig = as_bytes(sig, 'signature')
+    if len(sig) != SIGNATURE_LEN:
+        return f'signature is {len(sig)} bytes, not {SIGNATURE_LEN}'
+    try:
+        pub.verify(sig, data)
+    except InvalidSignature:
+        return 'signature does not verify (forged or changed after signing)'
+    return None
+
+
+def verify_bag_signatures(setpoints, requests=(), *, admission_keys, requester_keys=(),
+                          window_s: float | None = None) -> SignatureAudit:
+    """Verify the signatures of recorded setpoints (and requests) with out-of-band keys.
+
+    Parameters
+    ----------
+    setpoints : iterable of mapping
+        In recording order. Each: the :class:`~inv_auth.setpoint_auth.SetpointFields`
+        names (``p_ref``/``q_ref`` may replace ``segments``), ``key_id``,
+        ``signature`` (bytes) and ``applied`` (bool: the controller accepted it).
+    requests : iterable of mapping
+        Each: the :class:`~inv_auth.request_auth.RequestFields` names, ``key_id``,
+        ``signature``, optional ``received_ns`` (node clock at receipt, ns) and
+        ``applied`` (it led to a setpoint). Empty: requests are not audited and
+        setpoints are not tied to requests.
+    admission_keys : public key or iterable/mapping of public keys
+        Keys whose setpoint signatures are accepted.
+    requester_keys : iterable/mapping of public keys
+        Operators and the dispatcher.
+    window_s : float or None
+        Request window for the ``received_ns`` check (None: not checked).
+
+    Returns
+    -------
+    SignatureAudit
+    """
+    if not isinstance(admission_keys, (list, tuple, set, Mapping)):
+        admission_keys = [admission_keys]
+    adm = trusted_key_map(admission_keys)
+    req_keys = trusted_key_map(requester_keys)
+    items = []
+    verified_requests = set()
+    seen_nonces = set()
+    requests = list(requests)
+    for idx, rec in enumerate(requests):
+        applied = bool(_get(rec, 'applied', False))
+        kid, sig = _get(rec, 'key_id', ''), _get(rec, 'signature', b'')
+
+        def item(code='', reason='', signer=''):
+            return AuditItem('request', idx, applied, not code, code, reason,
+                             kid if isinstance(kid, str) else '', signer)
+        if _blank(sig) or _blank(kid) or not isinstance(kid, str):
+            items.append(item(UNSIGNED, 'request is not signed'))
+            continue
+        entry = req_keys.get(kid)
+        if entry is None:
+            items.append(item(UNKNOWN_KEY, f'key {kid[:64]!r} is not among the requester keys'))
+            continue
+        try:
+            f = _fields_of(RequestFields, rec)
+            why = _check_sig(entry[1], sig, request_bytes(f, kid))
+        except (EncodingError, TypeError, ValueError) as exc:
+            items.append(item(MALFORMED, str(exc), entry[0]))
+            continue
+        if why:
+            items.append(item(BAD_SIGNATURE, why, entry[0]))
+            continue
+        nonce = as_bytes(f.nonce, 'nonce')
+        if nonce in seen_nonces:
+            items.append(item(REPLAYED, f'nonce {nonce.hex()} appears again (a replayed request)',
+                              entry[0]))
+            continue
+        seen_nonces.add(nonce)
+        received = _get(rec, 'received_ns')
+        if window_s is not None and received is not None:
+            age = int(received) - f.stamp_ns
+            if age > window_s * 1e9:
+                items.append(item(EXPIRED, f'received {age * 1e-9:.3f} s after signing', entry[0]))
+                continue
+            if -age > window_s * 1e9:
+                items.append(item(FUTURE, f'received {-age * 1e-9:.3f} s before its stamp',
+                                  entry[0]))
+                continue
+        verified_requests.add((kid, nonce))
+        items.append(item(signer=entry[0]))
+
+    last_seq: dict[str, int] = {}
+    for idx, rec in enumerate(setpoints):
+        applied = bool(_get(rec, 'applied', False))
+        kid, sig = _get(rec, 'key_id', ''), _get(rec, 'signature', b'')
+
+        def item(code='', reason='', signer=''):
+            return AuditItem('setpoint', idx, applied, not code, code, reason,
+                             kid if isinstance(kid, str) else '', signer)
+        if _blank(sig) or _blank(kid) or not isinstance(kid, str):
+            items.append(item(UNSIGNED, 'setpoint is not signed'))
+            continue
+        entry = adm.get(kid)
+        if entry is None:
+            items.append(item(UNKNOWN_KEY, f'key {kid[:64]!r} is not an admission key'))
+            continue
+        try:
+            f = _fields_of(SetpointFields, rec)
+            why = _check_sig(entry[1], sig, setpoint_bytes(f, kid))
+        except (EncodingError, TypeError, ValueError, KeyError) as exc:
+            items.append(item(MALFORMED, str(exc), entry[0]))
+            continue
+        if why:
+            items.append(item(BAD_SIGNATURE, why, entry[0]))
+            continue
+        if f.sequence <= last_seq.get(kid, -1):
+            items.append(item(REPLAYED, f'sequence {f.sequence} is not newer than '
+                              f'{last_seq[kid]} (a replayed setpoint)', entry[0]))
+            continue
+        last_seq[kid] = f.sequence
+        if requests and (f.request_key_id, as_bytes(f.request_nonce)) not in verified_requests:
+            items.append(item(UNAUTHORISED, 'no verified signed request with key '
+                              f'{f.request_key_id!r} and nonce {as_bytes(f.request_nonce).hex()} '
+                              'was recorded', entry[0]))
+            continue
+        items.append(item(signer=entry[0]))
+    return SignatureAudit(tuple(items))
