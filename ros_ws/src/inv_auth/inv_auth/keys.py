@@ -234,7 +234,7 @@ def load_private_key(path, *, what: str = 'private key') -> ed25519.Ed25519Priva
     except (ValueError, UnsupportedAlgorithm):
         raise KeyFileError(f'{what} {p} is not a PEM private key') from None
     if not isinstance(key, ed25519.Ed25519PrivateKey):
-        raise KeyFileError(f'{what} {p} is a {_kind(key)} key, not Ed25519')
+        raise KeyFileError(f'{what} {p} is an {_kind(key)} key, not Ed25519')
     return key
 
 
@@ -257,16 +257,22 @@ def load_public_key(path, *, what: str = 'public key') -> ed25519.Ed25519PublicK
     except (ValueError, UnsupportedAlgorithm):
         raise KeyFileError(f'{what} {p} is not a PEM public key') from None
     if not isinstance(key, ed25519.Ed25519PublicKey):
-        raise KeyFileError(f'{what} {p} is a {_kind(key)} key, not Ed25519')
+        raise KeyFileError(f'{what} {p} is an {_kind(key)} key, not Ed25519')
     return key
 
 
 def _kind(key) -> str:
-    name = type(key).__name__
-    for suffix in ('PrivateKey', 'PublicKey'):
-        if name.endswith(suffix):
-            name = name[:-len(suffix)]
-    return name.lstrip('_') or 'unknown'
+    from cryptography.hazmat.primitives.asymmetric import dsa, ec, ed448, rsa, x448, x25519
+    for kind, classes in (('RSA', (rsa.RSAPrivateKey, rsa.RSAPublicKey)),
+                          ('elliptic-curve (ECDSA)', (ec.EllipticCurvePrivateKey,
+                                                      ec.EllipticCurvePublicKey)),
+                          ('DSA', (dsa.DSAPrivateKey, dsa.DSAPublicKey)),
+                          ('X25519', (x25519.X25519PrivateKey, x25519.X25519PublicKey)),
+                          ('Ed448', (ed448.Ed448PrivateKey, ed448.Ed448PublicKey)),
+                          ('X448', (x448.X448PrivateKey, x448.X448PublicKey))):
+        if isinstance(key, classes):
+            return kind
+    return type(key).__name__
 
 
 def load_trusted_keys(directory) -> dict:
