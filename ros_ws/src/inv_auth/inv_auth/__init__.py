@@ -17,6 +17,7 @@ from inv_auth.keys import (ENV_ADMISSION_KEY, ENV_ADMISSION_PUB, ENV_KEYS_DIR, E
                            ENV_TRUSTED_DIR, KeyFileError, KeyPaths, KeySet, default_keys_dir,
                            ephemeral_keyset, init_keys, key_id, load_private_key, load_public_key,
                            load_trusted_keys)
+from inv_auth.node_auth import AdmissionAuth, ControllerAuth, request_fields_from, sign_operator_request
 from inv_auth.noncestore import NonceStore
 from inv_auth.request_auth import (REFUSAL_CODES, Refusal, RequestFields, RequestVerifier,
                                    SignedRequest, request_bytes, sign_request)
@@ -31,5 +32,6 @@ __all__ = [
     'EncodingError', 'Refusal', 'REFUSAL_CODES', 'NonceStore',
     'RequestFields', 'SignedRequest', 'request_bytes', 'sign_request', 'RequestVerifier',
     'SetpointFields', 'SignedSetpoint', 'setpoint_bytes', 'sign_setpoint', 'SequenceCounter',
-    'SetpointVerifier', 'AuditItem', 'SignatureAudit', 'verify_bag_signatures',
+    'SetpointVerifier', 'AdmissionAuth', 'ControllerAuth', 'request_fields_from',
+    'sign_operator_request', 'AuditItem', 'SignatureAudit', 'verify_bag_signatures',
 ]

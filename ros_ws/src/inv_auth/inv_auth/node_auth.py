@@ -1,0 +1,158 @@
+"""What each node holds: the admission's and the controller's authorization, from paths.
+
+ROS-free facades so that wiring a node is a few lines (docs/security.md §9):
+
+* :class:`AdmissionAuth`: trusted requesters, the request verifier with its
+  nonce store, the admission signing key and its sequence counter;
+* :class:`ControllerAuth`: the setpoint verifier for the one admission key;
+* :func:`request_fields_from`: :class:`~inv_auth.request_auth.RequestFields` from
+  any object with the request's attribute names (a RequestSetpoint request).
+
+Constructors raise :class:`~inv_auth.keys.KeyFileError` (or ValueError for a
+corrupt state file) with a one-line message: the node's start-up error.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from inv_auth.keys import KeyPaths, load_private_key, load_public_key, load_trusted_keys
+from inv_auth.noncestore import NonceStore
+from inv_auth.request_auth import (Refusal, RequestFields, RequestVerifier, SignedRequest,
+                                   normalise_namespace, sign_request)
+from inv_auth.setpoint_auth import (SequenceCounter, SetpointFields, SetpointVerifier,
+                                    SignedSetpoint, sign_setpoint)
+from inv_auth.wire import as_bytes
+
+__all__ = ['state_dir', 'state_file', 'request_fields_from', 'AdmissionAuth', 'ControllerAuth',
+           'sign_operator_request']
+
+
+def state_dir(keys_dir) -> Path:
+    """``DIR/state``: where the nodes keep nonce stores and sequence files (mode 0700)."""
+    return Path(keys_dir).expanduser() / 'state'
+
+
+def state_file(keys_dir, namespace: str, suffix: str) -> Path:
+    """``DIR/state/<namespace, '/' -> '_'>.<suffix>`` (``root`` for the root namespace)."""
+    ns = normalise_namespace(namespace).strip('/').replace('/', '_') or 'root'
+    return state_dir(keys_dir) / f'{ns}.{suffix}'
+
+
+def request_fields_from(req) -> RequestFields:
+    """The signed fields of a request-like object (attributes ``p_ref, q_ref, mode, plan,
+    dry_run, namespace, nonce, stamp_ns``; ``plan`` and ``namespace`` may be absent).
+
+    Raises
+    ------
+    EncodingError
+        If the nonce is not a byte array.
+    """
+    nonce = getattr(req, 'nonce', b'')
+    return RequestFields(p_ref=getattr(req, 'p_ref'), q_ref=getattr(req, 'q_ref'),
+                         mode=getattr(req, 'mode', ''), plan=getattr(req, 'plan', False),
+                         dry_run=getattr(req, 'dry_run', False),
+                         namespace=getattr(req, 'namespace', ''),
+                         nonce=as_bytes(nonce, 'nonce'), stamp_ns=getattr(req, 'stamp_ns', 0))
+
+
+class AdmissionAuth:
+    """The admission node's authorization state.
+
+    Parameters
+    ----------
+    paths : KeyPaths
+        Where the keys are (:meth:`KeyPaths.resolve`).
+    namespace : str
+        The node's namespace (requests for another are refused; setpoints are signed for it).
+    pairing_token : str
+        Signed into every setpoint.
+    window_s, max_future_s, require_signed_dry_run :
+        See :class:`~inv_auth.request_auth.RequestVerifier`.
+    nonce_store_path, sequence_path : path or None
+        Defaults: :func:`state_file` ``(..., 'nonces')`` and ``(..., 'seq')`` in the key directory.
+    fsync : bool
+        ``fsync`` the nonce store per accepted request.
+    """
+
+    def __init__(self, paths: KeyPaths, *, namespace: str, pairing_token: str = '',
+                 window_s: float = 10.0, max_future_s: float = 2.0,
+                 require_signed_dry_run: bool = False, nonce_store_path=None, sequence_path=None,
+                 fsync: bool = False) -> None:
+        self.namespace = normalise_namespace(namespace)
+        self.pairing_token = pairing_token
+        self.trusted = load_trusted_keys(paths.trusted_dir)
+        self.key = load_private_key(paths.admission_key, what='admission signing key')
+        sd = state_dir(paths.keys_dir)
+        if nonce_store_path is None or sequence_path is None:
+            sd.mkdir(mode=0o700, parents=True, exist_ok=True)
+        self.nonces = NonceStore(nonce_store_path or state_file(paths.keys_dir, namespace, 'nonces'),
+                                 fsync=fsync)
+        self.counter = SequenceCounter(sequence_path or state_file(paths.keys_dir, namespace, 'seq'))
+        self.verifier = RequestVerifier(self.trusted, window_s, self.nonces,
+                                        max_future_s=max_future_s, namespace=self.namespace,
+                                        require_signed_dry_run=require_signed_dry_run)
+
+    def check_request(self, fields: RequestFields, key_id, signature,
+                      now_ns: int | None = None) -> Refusal | None:
+        """None if the request may proceed, else why not (never raises)."""
+        return self.verifier.verify(fields, key_id, signature,
+                                    time.time_ns() if now_ns is None else now_ns)
+
+    def signer(self, key_id) -> str:
+        """Name of the principal with ``key_id`` ('' if unknown or unsigned)."""
+        return self.verifier.principal(key_id) or ''
+
+    def sign_setpoint(self, fields: SetpointFields) -> SignedSetpoint:
+        """Sign with the admission key, the next sequence, now, this namespace and token.
+
+        ``fields.namespace`` and ``fields.pairing_token`` are overwritten with the node's.
+        """
+        from dataclasses import replace
+        f = replace(fields, namespace=self.namespace, pairing_token=self.pairing_token,
+                    sequence=None, stamp_ns=None)
+        return sign_setpoint(self.key, f, counter=self.counter)
+
+    def close(self) -> None:
+        self.nonces.close()
+
+
+class ControllerAuth:
+    """The controller node's setpoint verifier for the configured admission key.
+
+    ``not_before_ns`` defaults to the construction time (setpoints signed before
+    the controller started are refused); see :class:`SetpointVerifier`.
+    """
+
+    def __init__(self, paths: KeyPaths, *, namespace: str, pairing_token: str | None,
+                 max_lateness_s: float = 1.0, max_future_s: float = 2.0,
+                 max_late_steps: int | None = None, state_path=None,
+                 not_before_ns: int | None = None) -> None:
+        pub = load_public_key(paths.admission_pub, what='admission public key')
+        self.verifier = SetpointVerifier(
+            pub, max_lateness_s, max_future_s=max_future_s, namespace=namespace,
+            pairing_token=pairing_token,
+            not_before_ns=time.time_ns() if not_before_ns is None else not_before_ns,
+            max_late_steps=max_late_steps, state_path=state_path)
+
+    def check_setpoint(self, fields: SetpointFields, key_id, signature,
+                       now_ns: int | None = None, *, step: int | None = None) -> Refusal | None:
+        """None if the setpoint may go on to re-verification, else why not (never raises)."""
+        return self.verifier.verify(fields, key_id, signature,
+                                    time.time_ns() if now_ns is None else now_ns, step=step)
+
+
+def sign_operator_request(paths: KeyPaths, fields: RequestFields) -> SignedRequest:
+    """The operator CLI's signing: load ``paths.operator_key`` and sign ``fields``.
+
+    Raises
+    ------
+    KeyFileError
+        One line naming the key file and how to create one.
+    EncodingError
+        A field cannot be encoded (NaN target).
+    """
+    key = load_private_key(paths.operator_key, what='operator key')
+    return sign_request(key, fields)
+
