@@ -304,3 +304,15 @@ def test_nonce_store_refuses_a_corrupt_file(tmp_path):
     path.write_text('5 6161\nnot a record\n7 6262\n')
     with pytest.raises(ValueError, match='line 2 is corrupt'):
         NonceStore(path)
+
+
+def test_an_accepted_nonce_is_on_disk_before_check_and_add_returns(tmp_path):
+    """A crash (no close, no flush at exit) right after acceptance must not forget it."""
+    path = tmp_path / 'nonces'
+    st = NonceStore(path)
+    assert st.check_and_add(b'z' * 16, 42)
+    assert path.read_text() == f'42 {(b"z" * 16).hex()}\n'      # still open: not closed yet
+    crashed_restart = NonceStore(path)                           # a new process, same file
+    assert not crashed_restart.check_and_add(b'z' * 16, 43)
+    st.close()
+    crashed_restart.close()
