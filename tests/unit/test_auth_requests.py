@@ -280,3 +280,53 @@ def test_verifier_rejects_bad_configuration(op):
                dict(max_future_s=-1.0), dict(window_s=True)):
         with pytest.raises(ValueError):
             _verifier(op, **kw)
+
+
+def _random_fields(rng):
+    import math
+    import random as _r
+
+    def num():
+        k = rng.integers(5)
+        if k == 0:
+            return float(rng.choice([0.0, -0.0, 1e-308, -1e308, 5e-324, float('inf')]))
+        v = float(rng.normal() * 10.0 ** int(rng.integers(-5, 300)))
+        return v if math.isfinite(v) else 1.0
+    alphabet = 'abcXYZ/_-ü€\u2603 ' + ''.join(chr(c) for c in range(0x20, 0x7f, 7))
+    rnd = _r.Random(int(rng.integers(2 ** 31)))
+
+    def text(n):
+        return ''.join(rnd.choice(alphabet) for _ in range(n))
+    return RequestFields(num(), num(), text(int(rng.integers(0, 12))), bool(rng.integers(2)),
+                         bool(rng.integers(2)), '/' + text(int(rng.integers(1, 10))).strip('/'),
+                         bytes(rng.integers(0, 256, int(rng.integers(16, 65)), dtype='u1')),
+                         int(rng.integers(-2 ** 62, 2 ** 62)))
+
+
+def test_random_requests_encode_as_documented_and_any_change_is_caught(op):
+    import numpy as np
+    rng = np.random.default_rng(14)
+    v = RequestVerifier([op.public_key()], 1e9, max_future_s=1e9)    # window wide open
+    names = [f.name for f in dataclasses.fields(RequestFields)]
+    for _ in range(300):
+        f = _random_fields(rng)
+        sr = sign_request(op, f)
+        kid = sr.key_id
+        g = sr.fields
+        assert request_bytes(g, kid) == _independent_bytes(
+            kid, g.namespace, g.p_ref, g.q_ref, g.mode, g.plan, g.dry_run, g.nonce, g.stamp_ns)
+        name = names[int(rng.integers(len(names)))]
+        old = getattr(g, name)
+        if isinstance(old, bool):
+            new = not old
+        elif isinstance(old, float):
+            new = float(np.nextafter(old, np.inf)) if np.isfinite(old) else -old   # one ulp
+        elif isinstance(old, int):
+            new = old + 1
+        elif isinstance(old, bytes):
+            new = bytes([old[0] ^ 1]) + old[1:]
+        else:
+            new = old + 'x'
+        assert v.verify(dataclasses.replace(g, **{name: new}), kid, sr.signature,
+                        g.stamp_ns).code == BAD_SIGNATURE, name
+        assert v.verify(g, kid, sr.signature, g.stamp_ns) is None
