@@ -2,7 +2,8 @@
 
 Owns the closed-form worst case of the inverter voltage over the grid voltage
 (``_voltage``, one formula), the one trajectory walk of the sampled and continuous loops
-(``_walk``: schedules, grid envelopes, additive offset terms), the certificate modes and their decision rule (``certificate``),
+(``_walk``: schedules, grid envelopes, additive offset terms), the grid envelope and
+sensor-noise models (``envelope``), the certificate modes and their decision rule (``certificate``),
 the paper's S-lemma SDPs P1/P2 (``paper_sdp``, mode ``paper``) and the paper's
 setpoint domain (``domain``). It may import ``inv_core``, numpy, scipy and
 cvxpy only: never rclpy, message types or another package of the suite. The
@@ -13,7 +14,9 @@ from inv_certificate.certificate import (EPS, LOOP_MODES, MODES, Binding, Certif
                                          CertificateError, Witness, achievable_mask, certify,
                                          proves_running_loop, steady_state_voltage,
                                          worst_case_voltage)
+from inv_certificate.envelope import GridEnvelope, SensorNoise
 
 __all__ = ['EPS', 'LOOP_MODES', 'MODES', 'Binding', 'Certificate', 'CertificateError', 'Witness',
+           'GridEnvelope', 'SensorNoise',
            'achievable_mask', 'certify', 'proves_running_loop', 'steady_state_voltage',
            'worst_case_voltage']

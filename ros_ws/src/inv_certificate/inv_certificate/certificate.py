@@ -134,6 +134,16 @@ class Certificate:
     solver, solver_status, multipliers
         Mode paper: the solver name, the statuses of (P1, P2) as cvxpy's
         status strings, and (lambda_1, lambda_2) (None if not solved).
+    envelope : tuple or None
+        The grid envelope assumed, ``(vg_measured V, rate V/s,
+        steps_since_measurement, measurement_error V)``; None: the box
+        (V_G anywhere in bounds at every step).
+    noise : tuple or None
+        The sensor-noise bounds assumed ``(p W, q var, vg V)`` per step;
+        None: exact measurements.
+    x0_box : tuple or None
+        Half widths ``(W, var)`` of the box around ``x0`` the true initial
+        state was assumed in; None: ``x0`` exact.
     """
 
     admitted: bool
@@ -160,6 +170,9 @@ class Certificate:
     solver: str | None = None
     solver_status: tuple | None = None
     multipliers: tuple | None = None
+    envelope: tuple | None = None
+    noise: tuple | None = None
+    x0_box: tuple | None = None
 
     def to_dict(self) -> dict:
         """Plain JSON-serialisable dict (lists, floats, str, bool, None)."""
@@ -397,7 +410,8 @@ def _limit_words(limit, u, p):
 
 @_guarded
 def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
-            mode: str = 'sampled', solver: str | None = None) -> Certificate:
+            mode: str = 'sampled', solver: str | None = None, envelope=None, noise=None,
+            x0_box=None) -> Certificate:
     """Certify the setpoint ``x_ref`` reached from ``x0`` under ``gain``.
 
     Parameters
@@ -415,11 +429,23 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
         nodes run (:func:`proves_running_loop`).
     solver : str, optional
         Mode paper only: ``'CLARABEL'`` (default) or ``'SCS'``.
+    envelope : GridEnvelope, optional
+        What V_G can do during the trajectory (:mod:`inv_certificate.envelope`);
+        None or ``rate = inf``: the box. Mode sampled only (others refuse a
+        finite rate).
+    noise : SensorNoise, optional
+        Per-step bounds on the controller's measurement errors; None or zero:
+        exact measurements. Mode sampled only.
+    x0_box : (float, float), optional
+        Half widths (W, var) of a box around ``x0`` the true initial state
+        lies in (``x0`` is a measurement). Mode sampled only.
 
     Returns
     -------
     Certificate
         Admitted iff both margins are ``>= EPS`` (1e-9 V), see the docs.
+        With no envelope (or the box), no noise and no box around ``x0`` the
+        walk is exactly the one without these arguments (bit-identical).
 
     Raises
     ------
@@ -436,6 +462,9 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     x0 = _vector('x0', x0)
     k, kkey = _gain(gain)
     _check_solver(solver, mode)
+    grid = None
+    if envelope is not None or noise is not None or x0_box is not None:
+        grid = _grid_model(envelope, noise, x0_box, mode)
     ld = _loop(params, k, mode, ts, kkey)
     p_ref, q_ref = float(x_ref[0]), float(x_ref[1])
     steady = _walk.steady_one(ld, p_ref, q_ref)
@@ -444,6 +473,10 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     common = dict(mode=mode, gain=(tuple(kl[0]), tuple(kl[1])), ts=ts,
                   x0=(float(x0[0]), float(x0[1])), x_ref=(p_ref, q_ref),
                   params=params, steady_u_min=s_lo, steady_u_max=s_hi)
+    vg_lo = vg_hi = rad = None
+    if grid is not None:
+        vg_lo, vg_hi, rad = _grid_arrays(grid, ld, params, ts)
+        common.update(grid[3])
     steady_ok = (params.u_max - s_hi >= EPS) and (s_lo - params.u_min >= EPS)
     m_lo, m_hi = s_lo - params.u_min, params.u_max - s_hi
     if mode in ('steady', 'paper'):
@@ -451,11 +484,16 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
                                steady_ok, m_lo, m_hi, common, t_start)
 
     # sampled / continuous: the one walk
-    if ld.kind == 'sampled':
+    narrowed = vg_lo is not None or rad is not None
+    if ld.kind == 'sampled' and not narrowed:
         res = _walk.walk_one(ld, float(x0[0]), float(x0[1]), p_ref, q_ref, extremes=True,
                              steady=steady)
     else:
-        res = _walk.walk(ld, x0[None, :], x_ref[None, :], extremes=True)
+        res = _walk.walk(ld, x0[None, :], x_ref[None, :], vg_lo=vg_lo, vg_hi=vg_hi,
+                         radius=rad, extremes=True)
+    if rad is not None:         # the steady state as the walk judged it (noise tail)
+        nt = float(res.noise_tail[0])
+        s_lo, s_hi = s_lo - nt, s_hi + nt
     h = ld.h
     hi, lo, tail = float(res.hi[0]), float(res.lo[0]), float(res.tail[0])
     hi_k, lo_k = int(res.hi_step[0]), int(res.lo_step[0])
@@ -483,17 +521,29 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
         where = _where(binding.step, binding.time, kind)
         side = 'lower' if binding is b_lo else 'upper'
         m = m_lo if binding is b_lo else m_hi
-        reason = (f'admitted: for every V_G in [{params.vg_min:.2f}, {params.vg_max:.2f}] V the '
+        if narrowed:
+            reason = (f'admitted: for every V_G {_grid_words(grid, params, ts)} the inverter '
+                      f'voltage stays within [{u_min_worst:.2f}, {u_max_worst:.2f}] V over '
+                      f'the whole trajectory (limits [{params.u_min:.2f}, {params.u_max:.2f}] V); '
+                      f'closest: {m:.3f} V from the {side} limit {where}')
+        else:
+            reason = (f'admitted: for every V_G in [{params.vg_min:.2f}, {params.vg_max:.2f}] V the '
                   f'inverter voltage stays within [{u_min_worst:.2f}, {u_max_worst:.2f}] V over '
                   f'the whole trajectory (limits [{params.u_min:.2f}, {params.u_max:.2f}] V); '
-                  f'closest: {m:.3f} V from the {side} limit {where} with V_G = {binding.vg:.2f} V')
+                      f'closest: {m:.3f} V from the {side} limit {where} with V_G = '
+                      f'{binding.vg:.2f} V')
         if capped:
             reason += (f'; extremes known to within {tail:.2g} V only (the {steps}-step '
                        f'cap was reached, the decision is proved)')
+    elif rad is not None:
+        witness, reason = _noisy_rejection(params, ld, x0, x_ref, steady, vg_lo, vg_hi, grid,
+                                           ts, hi, lo, s_lo, s_hi, tail, steps)
     else:
         witness = _witness(params, res, h, s_lo, s_vg_lo, s_hi, s_vg_hi)
         reason = _reject_reason(params, kind, why, witness, res, s_lo, s_vg_lo, s_hi, s_vg_hi,
                                 hi, lo, tail, steps, h)
+        if narrowed:
+            reason += f' (assuming V_G {_grid_words(grid, params, ts)})'
     return _make_certificate(admitted=admitted, u_min_worst=u_min_worst, u_max_worst=u_max_worst,
                              margin_lower=m_lo, margin_upper=m_hi, binding=binding,
                              witness=witness, reason=reason, horizon_steps=steps, tail_bound=tail,
@@ -611,11 +661,95 @@ def _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi
                              compute_time_s=time.perf_counter() - t_start, **common, **extra)
 
 
+# --------------------------------------------------------------------------- grid model
+
+def _grid_model(envelope, noise, x0_box, mode):
+    """Checked (envelope, noise, x0_box, certificate fields); refuses modes that cannot use them.
+
+    A box envelope (``rate = inf``), zero noise and a zero box are the plain
+    certificate and are accepted by every mode.
+    """
+    from inv_certificate.envelope import check_envelope, check_noise
+    envelope = check_envelope(envelope)
+    noise = check_noise(noise)
+    if x0_box is not None:
+        b = _numeric('x0_box', x0_box, 'two half widths (dP W, dQ var)')
+        if b.shape != (2,) or not np.all(np.isfinite(b)) or np.any(b < 0) or np.any(b > X_MAX):
+            raise CertificateError(f'x0_box must be two finite half widths in [0, {X_MAX:g}] '
+                                   f'(W, var), got {x0_box!r:.80}')
+        x0_box = (float(b[0]), float(b[1]))
+        if x0_box == (0.0, 0.0):
+            x0_box = None
+    if envelope is not None and envelope.is_box:
+        envelope = None
+    if noise is not None and noise.is_zero:
+        noise = None
+    if mode not in LOOP_MODES and (envelope is not None or noise is not None
+                                   or x0_box is not None):
+        what = ', '.join(n for n, v in (('a grid envelope with a finite rate', envelope),
+                                        ('sensor noise', noise), ('a box around x0', x0_box))
+                         if v is not None)
+        raise CertificateError(f'mode {mode!r} cannot use {what}: only the sampled walk '
+                               f'(mode "sampled") bounds the trajectory per step; refused')
+    fields_ = dict(envelope=None if envelope is None else envelope.as_tuple(),
+                   noise=None if noise is None else noise.as_tuple(), x0_box=x0_box)
+    return envelope, noise, x0_box, fields_
+
+
+def _grid_arrays(grid, ld, params, ts):
+    """``(vg_lo, vg_hi, radius)`` for the walk (None where not needed)."""
+    from inv_certificate.envelope import band_arrays, noise_radius
+    envelope, noise, x0_box, _ = grid
+    vg_lo, vg_hi = band_arrays(envelope, params, ts)
+    rad = noise_radius(ld, noise, vg_hi, x0_box)
+    return vg_lo, vg_hi, rad
+
+
+def _grid_words(grid, params, ts):
+    envelope, noise, x0_box, _ = grid
+    parts = []
+    if envelope is not None:
+        parts.append(f'within the envelope ({envelope.describe(params, ts)})')
+    else:
+        parts.append(f'in [{params.vg_min:.2f}, {params.vg_max:.2f}] V')
+    if noise is not None:
+        parts.append(f'with {noise.describe()}')
+    if x0_box is not None:
+        parts.append(f'from any state within +-({x0_box[0]:g} W, {x0_box[1]:g} var) of x0')
+    return ' and '.join(parts)
+
+
+def _noisy_rejection(params, ld, x0, x_ref, steady, vg_lo, vg_hi, grid, ts, hi, lo, s_lo,
+                     s_hi, tail, steps):
+    """Witness and reason of a rejection under a noise bound.
+
+    The noise bound is an outer set: a witness is claimed only if the noise-free
+    loop (same envelope) already violates a limit; otherwise the rejection is
+    conservative and says so.
+    """
+    res0 = _walk.walk(ld, x0[None, :], x_ref[None, :], vg_lo=vg_lo, vg_hi=vg_hi,
+                      extremes=True)
+    s = steady
+    witness = _witness(params, res0, ld.h, s[0], s[1], s[2], s[3])
+    words = _grid_words(grid, params, ts)
+    if witness is not None:
+        reason = _reject_reason(params, 'sampled', int(res0.why[0]), witness, res0, s[0], s[1],
+                                s[2], s[3], float(res0.hi[0]), float(res0.lo[0]),
+                                float(res0.tail[0]), int(res0.steps[0]), ld.h)
+        return witness, reason + f' even without sensor noise (assuming V_G {words})'
+    u_hi, u_lo = max(hi, s_hi), min(lo, s_lo)
+    return None, (f'rejected (conservatively): for V_G {words} the inverter voltage is only '
+                  f'known to stay within [{u_lo:.4f}, {u_hi:.4f}] V (limits '
+                  f'[{params.u_min:.2f}, {params.u_max:.2f}] V, margin >= {EPS:g} V needed); '
+                  f'the noise-free loop keeps the limits, so no witness is claimed')
+
+
 # --------------------------------------------------------------------------- maps
 
 @_guarded
 def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
-                    mode: str = 'sampled', solver: str | None = None) -> np.ndarray:
+                    mode: str = 'sampled', solver: str | None = None, envelope=None,
+                    noise=None, x0_box=None) -> np.ndarray:
     """Decision of :func:`certify` for many setpoints at once.
 
     Parameters
@@ -625,8 +759,8 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
         Setpoints [P, Q] (W, var), ``N <= MASK_MAX``.
     x0 : array_like, shape (2,) or (N, 2)
         Initial state(s).
-    gain, ts, mode, solver
-        As for :func:`certify`.
+    gain, ts, mode, solver, envelope, noise, x0_box
+        As for :func:`certify` (one envelope, noise and box for every point).
 
     Returns
     -------
@@ -657,6 +791,9 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
     if (xr.size and np.max(np.abs(xr)) > X_MAX) or np.max(np.abs(xs)) > X_MAX:
         raise CertificateError(f'x_refs and x0 must satisfy |P|, |Q| <= {X_MAX:g} (W, var)')
     _check_solver(solver, mode)
+    grid = None
+    if envelope is not None or noise is not None or x0_box is not None:
+        grid = _grid_model(envelope, noise, x0_box, mode)
     ld = _loop(params, k, mode, ts, kkey)
     f00, f01, f10, f11 = ld.ff_floats
     w = np.column_stack([xr[:, 0] * f00 + xr[:, 1] * f10, xr[:, 0] * f01 + xr[:, 1] * f11])
@@ -671,4 +808,8 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
         except ValueError as exc:
             raise CertificateError(str(exc)) from None
     x0s = np.array(np.broadcast_to(xs, xr.shape))
+    if grid is not None:
+        vg_lo, vg_hi, rad = _grid_arrays(grid, ld, params, ts)
+        return _walk.walk(ld, x0s, xr[:, None, :], vg_lo=vg_lo, vg_hi=vg_hi,
+                          radius=rad).admitted
     return _walk.walk(ld, x0s, xr[:, None, :]).admitted

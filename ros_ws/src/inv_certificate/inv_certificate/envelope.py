@@ -1,0 +1,368 @@
+"""The grid the inverter really sees: a grid envelope and bounded sensor noise (ROS-free).
+
+Grid envelope (:class:`GridEnvelope`)
+-------------------------------------
+If ``|V_G(t) - V_G(t')| <= rate |t - t'|`` and V_G was measured with an error
+``<= e`` (V) ``j = steps_since_measurement`` steps before the first command,
+then at command step ``k`` (``k = 0`` is the first command, from ``x0``) V_G
+lies in the band
+
+    ``[vg_measured - e - rate (j + k) ts, vg_measured + e + rate (j + k) ts]``
+
+intersected with ``[vg_min, vg_max]``. V_G is sampled at the start of a step
+and held over it (as the simulator does). U at step ``k`` depends on V_G at
+step ``k`` only (the error dynamics do not depend on V_G: the measured d
+cancels exactly), so the one closed form of
+:mod:`inv_certificate._voltage` applies per step on the band instead of the
+box. ``rate = inf`` (the default) is the box, exactly today's certificate.
+The band is handed to the one walk (:func:`inv_certificate._walk.walk`) as
+``vg_lo``/``vg_hi`` for the steps ``k < M``, ``M`` the first step at which the
+band covers the whole box (capped at :data:`BAND_MAX`: using the box earlier
+is conservative, hence sound).
+
+Sensor noise (:class:`SensorNoise`)
+-----------------------------------
+The controller measures ``x_k + n_k`` and ``V_G,k + m_k`` with
+``|n_k,P| <= p`` (W), ``|n_k,Q| <= q`` (var), ``|m_k| <= vg`` (V), any sequence
+within the bounds (possibly adversarial). The plant's state is not affected
+by measurement noise; the command is. With inv_core's law, reference ``v`` in
+force, ``e = x - v`` (true state), ``d = V_G^2`` (true):
+
+    ``u_k = w_inf(v) - K (e_k + n_k) + [(V_G,k + m_k)^2, 0]``
+    ``    = (w_k + z_k) + [d_k, 0]``,  ``w_k = w_inf(v) - K e_k``,
+    ``z_k = -K n_k + [delta_k, 0]``,  ``delta_k = (V_G,k + m_k)^2 - V_G,k^2``.
+
+So the offset really applied is the noise-free law's offset plus ``z_k``,
+and since ``B u + E d = B (u - [d, 0])`` (``B^-1 E = [-1, 0]``) the plant sees
+``z_k`` too: ``e_{k+1} = M e_k + Gamma B z_k`` with ``M = phi - Gamma B K``.
+Writing ``e_k = e_k^0 + sum_{j<k} M^{k-1-j} Gamma B z_j`` (``e^0`` the
+noise-free error), the applied offset is
+
+    ``w_k^0 + z_k - sum_{j<k} K M^{k-1-j} Gamma B z_j``.
+
+Bounds used (all Euclidean balls in the offset plane, V^2; the walk's
+``radius``):
+
+* ``||z_k|| <= rho_k = max_{corners c of [-p,p]x[-q,q]} ||K c|| + 2 vg_hi_k vg + vg^2``
+  (triangle inequality; the first term is exact: ``||K n||`` is convex in
+  ``n`` so its maximum over the box is at a corner; ``|delta| <= 2 V_G |m| + m^2``
+  with ``V_G <= vg_hi_k``, the top of step k's band). The V_G term moves U
+  by about ``rho / V_G ~ 2 vg``: 0.1 V of V_G error costs about 0.2 V of
+  margin, at every step including the steady state.
+* through the loop, exactly summed for the first :data:`NOISE_STEPS` steps:
+  ``r_k = rho_k + sum_{j<k} g_{k-1-j} rho_j`` with ``g_i = ||K M^i Gamma B||_2``;
+  for every later step the supremum ``rho_max (1 + sum_{i<L} g_i + tail)``
+  with ``tail = ||K M^L R^-1|| ||R Gamma B|| / (1 - gamma)``, ``P = R^T R`` the
+  loop's Lyapunov matrix, ``gamma = ||R M R^-1||_2 < 1`` (``||M^i y||_P <=
+  gamma^i ||y||_P``), ``L = 4096``.
+* optionally an initial-state box (the state the certificate starts from is
+  a measurement): the true ``x_0`` lies in ``x0 +- (p0, q0)``; its effect on
+  the offset at step ``k`` is ``-K M^k c``, bounded by the exact corner maximum
+  for ``k < NOISE_STEPS`` and by ``||K R^-1|| max_c ||R M^k c||`` after.
+
+How tight: the per-step offset set is replaced by a ball (outer bound); the
+loop term is the triangle inequality over steps (each term exact in norm,
+the alignment of all of them at once is the only slack). The upper U bound
+with a ball is exact for the ball (:func:`inv_certificate._voltage.extremes`),
+the lower sound. The noise terms do not feed back into the decision of the
+noise-free walk: the walk follows ``e^0`` and adds the radius per step and
+``r_inf / vg_min`` in its tail. Zero noise gives no radius at all: the walk
+takes exactly the noise-free path (bit-identical decisions).
+
+Where V_G noise also widens the envelope: the band is centred on one
+measurement whose error is ``measurement_error``; if that measurement is
+itself noisy, the caller includes the noise in ``measurement_error`` (the
+admission node uses ``measurement_error + noise.vg``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from inv_core import discretise
+
+from inv_certificate.certificate import CertificateError
+
+__all__ = ['GridEnvelope', 'SensorNoise', 'BAND_MAX', 'NOISE_STEPS', 'band_arrays',
+           'noise_radius', 'check_envelope', 'check_noise']
+
+#: Longest band handed to the walk (steps); later steps use the box (sound).
+BAND_MAX = 1 << 16
+#: Steps of the noise radius summed exactly; every later step uses the supremum.
+NOISE_STEPS = 1024
+#: Relative inflation of computed matrix norms (rounding of the SVD), sound side.
+_NORM_SLACK = 1e-12
+
+
+def _real(v) -> bool:
+    return (isinstance(v, (int, float, np.integer, np.floating))
+            and not isinstance(v, (bool, np.bool_)))
+
+
+@dataclass(frozen=True)
+class GridEnvelope:
+    """What V_G can do during a certificate's trajectory (see the module docstring).
+
+    Parameters
+    ----------
+    vg_measured : float
+        The V_G measurement the band is centred on (V), finite, > 0.
+    rate : float
+        Bound on ``|dV_G/dt|`` (V/s), ``>= 0``; ``inf`` (default) is the box.
+    steps_since_measurement : int
+        The switch step (the first command) minus the measurement's step,
+        ``>= 0``.
+    measurement_error : float
+        Bound on the error of that one measurement (V), finite, ``>= 0``.
+
+    Raises
+    ------
+    CertificateError
+        On a bad value, with the reason.
+    """
+
+    vg_measured: float
+    rate: float = math.inf
+    steps_since_measurement: int = 0
+    measurement_error: float = 0.0
+
+    def __post_init__(self):
+        v, r, j, e = (self.vg_measured, self.rate, self.steps_since_measurement,
+                      self.measurement_error)
+        if not _real(v) or not math.isfinite(v) or v <= 0.0:
+            raise CertificateError(f'envelope: vg_measured must be a finite positive voltage (V), '
+                                   f'got {v!r}')
+        if not _real(r) or math.isnan(r) or r < 0.0:
+            raise CertificateError(f'envelope: rate must be a number >= 0 V/s (inf: the box), '
+                                   f'got {r!r}')
+        if not isinstance(j, (int, np.integer)) or isinstance(j, (bool, np.bool_)) or j < 0:
+            raise CertificateError(f'envelope: steps_since_measurement must be an integer >= 0, '
+                                   f'got {j!r}')
+        if j > 1 << 40:
+            raise CertificateError(f'envelope: steps_since_measurement = {j} is out of range '
+                                   f'(<= 2^40)')
+        if not _real(e) or not math.isfinite(e) or e < 0.0:
+            raise CertificateError(f'envelope: measurement_error must be a finite voltage >= 0 V, '
+                                   f'got {e!r}')
+        object.__setattr__(self, 'vg_measured', float(v))
+        object.__setattr__(self, 'rate', float(r))
+        object.__setattr__(self, 'steps_since_measurement', int(j))
+        object.__setattr__(self, 'measurement_error', float(e))
+
+    @property
+    def is_box(self) -> bool:
+        """True iff the envelope is the whole box at every step (``rate = inf``)."""
+        return math.isinf(self.rate)
+
+    def half_width(self, k, ts: float):
+        """Half width ``e + rate (j + k) ts`` (V) of the band at command step(s) ``k``."""
+        k = np.asarray(k, dtype=float)
+        return self.measurement_error + self.rate * ((self.steps_since_measurement + k) * ts)
+
+    def band(self, params, ts: float, steps: int):
+        """``(vg_lo, vg_hi)`` (V) at command steps ``0..steps-1``, intersected with the bounds."""
+        hw = self.half_width(np.arange(int(steps)), ts)
+        lo = np.maximum(self.vg_measured - hw, params.vg_min)
+        hi = np.minimum(self.vg_measured + hw, params.vg_max)
+        return lo, hi
+
+    def box_step(self, params, ts: float) -> int:
+        """First command step at which the band covers the whole box (capped at BAND_MAX)."""
+        if self.is_box:
+            return 0
+        need = max(self.vg_measured - params.vg_min, params.vg_max - self.vg_measured)
+        if self.rate == 0.0:
+            k = 0 if self.measurement_error >= need else BAND_MAX
+        else:
+            kf = (need - self.measurement_error) / (self.rate * ts) - self.steps_since_measurement
+            k = 0 if kf <= 0 else int(min(math.ceil(kf), BAND_MAX))
+        # the same formula as band(): move k to the exact first covering step
+        while k > 0 and self._covers(params, ts, k - 1):
+            k -= 1
+        while k < BAND_MAX and not self._covers(params, ts, k):
+            k += 1
+        return k
+
+    def _covers(self, params, ts, k):
+        lo, hi = self.band(params, ts, k + 1)
+        return lo[k] <= params.vg_min and hi[k] >= params.vg_max
+
+    def describe(self, params=None, ts: float | None = None) -> str:
+        """One phrase for reasons: what the certificate assumed about V_G."""
+        if self.is_box:
+            return 'V_G anywhere in its bounds at every step (no rate bound)'
+        s = (f'V_G within {self.vg_measured:.2f} V +- ({self.measurement_error:g} V + '
+             f'{self.rate:g} V/s x time since the measurement {self.steps_since_measurement} '
+             f'steps before the switch)')
+        if params is not None and ts is not None:
+            s += f', the whole box from step {self.box_step(params, ts)}'
+        return s
+
+    def as_tuple(self) -> tuple:
+        """``(vg_measured, rate, steps_since_measurement, measurement_error)``."""
+        return (self.vg_measured, self.rate, self.steps_since_measurement,
+                self.measurement_error)
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Per-step bounds on the controller's measurement errors (see the module docstring).
+
+    Parameters
+    ----------
+    p : float
+        ``|n_P| <= p`` (W), finite, ``>= 0``.
+    q : float
+        ``|n_Q| <= q`` (var), finite, ``>= 0``.
+    vg : float
+        ``|n_VG| <= vg`` (V), finite, ``>= 0``.
+    """
+
+    p: float = 0.0
+    q: float = 0.0
+    vg: float = 0.0
+
+    def __post_init__(self):
+        for name, unit in (('p', 'W'), ('q', 'var'), ('vg', 'V')):
+            v = getattr(self, name)
+            if not _real(v) or not math.isfinite(v) or v < 0.0:
+                raise CertificateError(f'noise: {name} must be a finite bound >= 0 {unit}, '
+                                       f'got {v!r}')
+            if v > 1e6:
+                raise CertificateError(f'noise: {name} = {v!r} {unit} is out of range (<= 1e6)')
+            object.__setattr__(self, name, float(v))
+
+    @property
+    def is_zero(self) -> bool:
+        return self.p == 0.0 and self.q == 0.0 and self.vg == 0.0
+
+    def describe(self) -> str:
+        return (f'sensor noise |n_P| <= {self.p:g} W, |n_Q| <= {self.q:g} var, '
+                f'|n_VG| <= {self.vg:g} V per step')
+
+    def as_tuple(self) -> tuple:
+        return (self.p, self.q, self.vg)
+
+
+def check_envelope(envelope):
+    """None or a GridEnvelope, else CertificateError."""
+    if envelope is not None and not isinstance(envelope, GridEnvelope):
+        raise CertificateError(f'envelope must be an inv_certificate.GridEnvelope or None, got '
+                               f'{type(envelope).__name__}')
+    return envelope
+
+
+def check_noise(noise):
+    """None or a SensorNoise, else CertificateError."""
+    if noise is not None and not isinstance(noise, SensorNoise):
+        raise CertificateError(f'noise must be an inv_certificate.SensorNoise or None, got '
+                               f'{type(noise).__name__}')
+    return noise
+
+
+def band_arrays(envelope, params, ts):
+    """``(vg_lo, vg_hi)`` for the walk, or ``(None, None)`` for the box."""
+    if envelope is None or envelope.is_box:
+        return None, None
+    m = envelope.box_step(params, ts)
+    if m == 0:
+        return None, None
+    return envelope.band(params, ts, m)
+
+
+def _corner_max(mats, p, q):
+    """``max_{c in {(p, q), (p, -q)}} ||mats @ c||`` for stacked (L, 2, 2) matrices."""
+    a = np.hypot(mats[:, 0, 0] * p + mats[:, 0, 1] * q, mats[:, 1, 0] * p + mats[:, 1, 1] * q)
+    b = np.hypot(mats[:, 0, 0] * p - mats[:, 0, 1] * q, mats[:, 1, 0] * p - mats[:, 1, 1] * q)
+    return np.maximum(a, b)
+
+
+class _NoiseGains:
+    """Per-loop constants of the noise bound (cached on the LoopData)."""
+
+    def __init__(self, ld):
+        disc = discretise(ld.params, ld.ts)
+        gb = disc.gamma_b
+        kp = np.stack([np.stack([ld.kp[0], ld.kp[1]], -1), np.stack([ld.kp[2], ld.kp[3]], -1)],
+                      -2)                                   # (L+1, 2, 2): K M^i
+        pw = np.stack([np.stack([ld.pw[0], ld.pw[1]], -1), np.stack([ld.pw[2], ld.pw[3]], -1)],
+                      -2)                                   # M^i
+        self.kp = kp
+        self.pw = pw
+        lmax = kp.shape[0] - 1                              # L = 4096
+        g = np.linalg.norm(kp[:lmax] @ gb, 2, axis=(1, 2)) * (1.0 + _NORM_SLACK)
+        r = ld.r
+        rinv = np.linalg.inv(r)
+        gamma = float(np.linalg.norm(r @ ld.step @ rinv, 2)) * (1.0 + _NORM_SLACK)
+        if not gamma < 1.0:
+            raise CertificateError(f'the noise bound needs a contraction of the loop in its '
+                                   f'Lyapunov norm; got {gamma!r} >= 1; refused')
+        tail = (float(np.linalg.norm(kp[lmax] @ rinv, 2)) * float(np.linalg.norm(r @ gb, 2))
+                / (1.0 - gamma) * (1.0 + _NORM_SLACK))
+        self.g = g
+        self.g_sum = float(np.sum(g)) * (1.0 + _NORM_SLACK) + tail
+        self.k_rinv = float(np.linalg.norm(ld.k @ rinv, 2)) * (1.0 + _NORM_SLACK)
+        self.r = r
+
+
+def _gains(ld) -> _NoiseGains:
+    ng = getattr(ld, '_noise_gains', None)
+    if ng is None:
+        ng = _NoiseGains(ld)
+        ld._noise_gains = ng
+    return ng
+
+
+def noise_radius(ld, noise, vg_hi=None, x0_box=None):
+    """Per-step offset radius (V^2) of the walk for ``noise`` (module docstring).
+
+    Parameters
+    ----------
+    ld : LoopData
+        Sampled kind.
+    noise : SensorNoise or None
+    vg_hi : ndarray, shape (M,), optional
+        Top of the band at steps ``0..M-1`` (V); ``vg_max`` after (and
+        without a band).
+    x0_box : (float, float), optional
+        Half widths (W, var) of the box around ``x0`` the true initial state
+        lies in.
+
+    Returns
+    -------
+    ndarray, shape (NOISE_STEPS + 1,), or None
+        ``radius[k]`` for ``k < NOISE_STEPS``; the last entry bounds every
+        later step. None when there is nothing to bound (no noise, no box).
+    """
+    has_noise = noise is not None and not noise.is_zero
+    p0, q0 = (0.0, 0.0) if x0_box is None else (float(x0_box[0]), float(x0_box[1]))
+    if not has_noise and p0 == 0.0 and q0 == 0.0:
+        return None
+    ng = _gains(ld)
+    n = NOISE_STEPS
+    rad = np.zeros(n + 1)
+    if has_noise:
+        vh = np.full(n, ld.vg_max)
+        if vg_hi is not None:
+            m = min(n, len(vg_hi))
+            vh[:m] = np.minimum(np.asarray(vg_hi, dtype=float)[:m], ld.vg_max)
+        kn = float(_corner_max(ng.kp[:1], noise.p, noise.q)[0]) * (1.0 + _NORM_SLACK)
+        rho = kn + (2.0 * noise.vg) * vh + noise.vg * noise.vg
+        rho_max = kn + (2.0 * noise.vg) * ld.vg_max + noise.vg * noise.vg
+        # r_k = rho_k + sum_{j<k} g_{k-1-j} rho_j
+        conv = np.convolve(ng.g[:n], rho)[:n]
+        rad[1:n] += conv[:n - 1]
+        rad[:n] += rho
+        rad[n] = rho_max * (1.0 + ng.g_sum)
+        rad[:n] = np.minimum(rad[:n], rad[n])   # both are bounds; keep the smaller
+        rad *= (1.0 + _NORM_SLACK)
+    if p0 or q0:
+        r0 = _corner_max(ng.kp[:n], p0, q0) * (1.0 + _NORM_SLACK)
+        rm = _corner_max(ng.r[None] @ ng.pw[n:n + 1], p0, q0)[0]
+        r0_inf = ng.k_rinv * float(rm) * (1.0 + _NORM_SLACK)
+        rad[:n] += r0
+        rad[n] += r0_inf
+    return rad
