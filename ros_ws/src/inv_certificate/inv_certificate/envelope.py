@@ -43,26 +43,30 @@ noise-free error), the applied offset is
 Bounds used (all Euclidean balls in the offset plane, V^2; the walk's
 ``radius``):
 
-* ``||z_k|| <= rho_k = max_{corners c of [-p,p]x[-q,q]} ||K c|| + 2 vg_hi_k vg + vg^2``
-  (triangle inequality; the first term is exact: ``||K n||`` is convex in
-  ``n`` so its maximum over the box is at a corner; ``|delta| <= 2 V_G |m| + m^2``
-  with ``V_G <= vg_hi_k``, the top of step k's band). The V_G term moves U
-  by about ``rho / V_G ~ 2 vg``: 0.1 V of V_G error costs about 0.2 V of
-  margin, at every step including the steady state.
-* through the loop, exactly summed for the first :data:`NOISE_STEPS` steps:
-  ``r_k = rho_k + sum_{j<k} g_{k-1-j} rho_j`` with ``g_i = ||K M^i Gamma B||_2``;
-  for every later step the supremum ``rho_max (1 + sum_{i<L} g_i + tail)``
-  with ``tail = ||K M^L R^-1|| ||R Gamma B|| / (1 - gamma)``, ``P = R^T R`` the
-  loop's Lyapunov matrix, ``gamma = ||R M R^-1||_2 < 1`` (``||M^i y||_P <=
-  gamma^i ||y||_P``), ``L = 4096``.
+* the applied offset's deviation is ``D_k = sum_{i=0..k} h_i z_{k-i}`` with
+  ``h_0 = I``, ``h_i = -K M^(i-1) Gamma B``. Each term is bounded exactly in
+  norm: ``||h_i z|| <= max_{corners c of [-p,p]x[-q,q]} ||h_i K c|| +
+  |delta| ||h_i e1||`` (``||h_i K n||`` is convex in ``n``: its maximum over
+  the box is at a corner), with ``|delta_j| <= 2 vg_hi_j vg + vg^2``
+  (``V_G <= vg_hi_j``, the top of step j's band). So
+  ``r_k = sum_{i<=k} (gx_i + gv_i delta_max_{k-i})``, summed exactly for the
+  first :data:`NOISE_STEPS` steps; every later step uses the supremum (the
+  sums to ``L = 4096`` plus a tail ``||K M^L R^-1|| ||R Gamma B y|| / (1 - gamma)``,
+  ``P = R^T R`` the loop's Lyapunov matrix, ``gamma = ||R M R^-1||_2 < 1``).
+  The direct V_G term moves U by about ``2 vg V_G / V_G = 2 vg``: 0.1 V of V_G
+  error costs 0.2 V of margin; the loop's response to the wrong feedforward
+  adds to it (0.41 V in all at the shipped gain: the ball and triangle inequality).
 * optionally an initial-state box (the state the certificate starts from is
   a measurement): the true ``x_0`` lies in ``x0 +- (p0, q0)``; its effect on
   the offset at step ``k`` is ``-K M^k c``, bounded by the exact corner maximum
   for ``k < NOISE_STEPS`` and by ``||K R^-1|| max_c ||R M^k c||`` after.
 
-How tight: the per-step offset set is replaced by a ball (outer bound); the
-loop term is the triangle inequality over steps (each term exact in norm,
-the alignment of all of them at once is the only slack). The upper U bound
+How tight: the offset deviation is bounded by a ball (outer bound); the loop
+term is the triangle inequality over steps (each term exact in norm; the only
+slack is that the terms' worst directions need not align, and that the ball
+ignores the direction of ``u``: U moves by the deviation's component along
+``u``, so the ball can overstate U's change when the deviation is mostly
+across ``u``, e.g. Q noise through ``K``). The upper U bound
 with a ball is exact for the ball (:func:`inv_certificate._voltage.extremes`),
 the lower sound. The noise terms do not feed back into the decision of the
 noise-free walk: the walk follows ``e^0`` and adds the radius per step and
@@ -267,6 +271,13 @@ def band_arrays(envelope, params, ts):
     """``(vg_lo, vg_hi)`` for the walk, or ``(None, None)`` for the box."""
     if envelope is None or envelope.is_box:
         return None, None
+    lo0, hi0 = envelope.band(params, ts, 1)
+    if lo0[0] > hi0[0]:
+        raise CertificateError(
+            f'envelope: the measured V_G {envelope.vg_measured:.3f} V +- '
+            f'{float(envelope.half_width(0, ts)):.3g} V at the first command lies outside the '
+            f'grid bounds [{params.vg_min:.2f}, {params.vg_max:.2f}] V: the grid breaks the '
+            f'model; refused')
     m = envelope.box_step(params, ts)
     if m == 0:
         return None, None
@@ -281,7 +292,11 @@ def _corner_max(mats, p, q):
 
 
 class _NoiseGains:
-    """Per-loop constants of the noise bound (cached on the LoopData)."""
+    """Per-loop constants of the noise bound (cached on the LoopData).
+
+    ``h[i]`` is the response of the applied offset to an offset disturbance ``i`` steps
+    earlier: ``h[0] = I``, ``h[i] = -K M^(i-1) Gamma B`` (i = 1..L).
+    """
 
     def __init__(self, ld):
         disc = discretise(ld.params, ld.ts)
@@ -293,19 +308,23 @@ class _NoiseGains:
         self.kp = kp
         self.pw = pw
         lmax = kp.shape[0] - 1                              # L = 4096
-        g = np.linalg.norm(kp[:lmax] @ gb, 2, axis=(1, 2)) * (1.0 + _NORM_SLACK)
+        self.h = np.concatenate([np.eye(2)[None], -(kp[:lmax] @ gb)])   # (L+1, 2, 2)
         r = ld.r
         rinv = np.linalg.inv(r)
         gamma = float(np.linalg.norm(r @ ld.step @ rinv, 2)) * (1.0 + _NORM_SLACK)
         if not gamma < 1.0:
             raise CertificateError(f'the noise bound needs a contraction of the loop in its '
                                    f'Lyapunov norm; got {gamma!r} >= 1; refused')
-        tail = (float(np.linalg.norm(kp[lmax] @ rinv, 2)) * float(np.linalg.norm(r @ gb, 2))
-                / (1.0 - gamma) * (1.0 + _NORM_SLACK))
-        self.g = g
-        self.g_sum = float(np.sum(g)) * (1.0 + _NORM_SLACK) + tail
+        # for i > L: ||h[i] y|| <= ||K M^L R^-1|| gamma^(i-1-L) ||R Gamma B y||
+        self.tail_gain = (float(np.linalg.norm(kp[lmax] @ rinv, 2)) / (1.0 - gamma)
+                          * (1.0 + _NORM_SLACK))
+        self.r_gb = r @ gb
+        self.gb = gb
+        self.k = ld.k
         self.k_rinv = float(np.linalg.norm(ld.k @ rinv, 2)) * (1.0 + _NORM_SLACK)
         self.r = r
+        self.gv = np.hypot(self.h[:, 0, 0], self.h[:, 1, 0])   # ||h[i] e1||
+        self.gv_tail = self.tail_gain * float(np.hypot(*self.r_gb[:, 0]))
 
 
 def _gains(ld) -> _NoiseGains:
@@ -345,20 +364,23 @@ def noise_radius(ld, noise, vg_hi=None, x0_box=None):
     n = NOISE_STEPS
     rad = np.zeros(n + 1)
     if has_noise:
+        # z_j = -K n_j + delta_j e1, ||h[i] z_j|| <= max_c ||h[i] K c|| + |delta_j| ||h[i] e1||
+        # (corner maximum exact: convex in n), |delta_j| <= 2 vg_hi_j vg + vg^2
         vh = np.full(n, ld.vg_max)
         if vg_hi is not None:
             m = min(n, len(vg_hi))
             vh[:m] = np.minimum(np.asarray(vg_hi, dtype=float)[:m], ld.vg_max)
-        kn = float(_corner_max(ng.kp[:1], noise.p, noise.q)[0]) * (1.0 + _NORM_SLACK)
-        rho = kn + (2.0 * noise.vg) * vh + noise.vg * noise.vg
-        rho_max = kn + (2.0 * noise.vg) * ld.vg_max + noise.vg * noise.vg
-        # r_k = rho_k + sum_{j<k} g_{k-1-j} rho_j
-        conv = np.convolve(ng.g[:n], rho)[:n]
-        rad[1:n] += conv[:n - 1]
-        rad[:n] += rho
-        rad[n] = rho_max * (1.0 + ng.g_sum)
+        dmax = (2.0 * noise.vg) * vh + noise.vg * noise.vg
+        dmax_inf = (2.0 * noise.vg) * ld.vg_max + noise.vg * noise.vg
+        gx = _corner_max(ng.h @ ng.k, noise.p, noise.q)              # (L+1,)
+        gx_tail = ng.tail_gain * float(_corner_max((ng.r_gb @ ng.k)[None], noise.p,
+                                                   noise.q)[0])
+        # r_k = sum_{i<=k} (gx_i + gv_i dmax_{k-i})
+        rad[:n] = np.cumsum(gx[:n]) + np.convolve(ng.gv[:n], dmax)[:n]
+        rad[n] = (float(np.sum(gx)) + gx_tail
+                  + dmax_inf * (float(np.sum(ng.gv)) + ng.gv_tail))
         rad[:n] = np.minimum(rad[:n], rad[n])   # both are bounds; keep the smaller
-        rad *= (1.0 + _NORM_SLACK)
+        rad *= (1.0 + 1e-9)                     # rounding of the sums, sound side
     if p0 or q0:
         r0 = _corner_max(ng.kp[:n], p0, q0) * (1.0 + _NORM_SLACK)
         rm = _corner_max(ng.r[None] @ ng.pw[n:n + 1], p0, q0)[0]
