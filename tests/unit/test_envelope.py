@@ -278,16 +278,29 @@ def _radius_reference(k, noise, vg_hi, n):
     for _ in range(1, n):
         h.append(-k @ mp @ disc.gamma_b)
         mp = mcl @ mp
+    gx = np.array([max(np.linalg.norm(hi @ k @ c) for c in corners) for hi in h])
+    gv = np.array([np.linalg.norm(hi[:, 0]) for hi in h])
+    tops = np.array([vg_hi[j] if j < len(vg_hi) else P.vg_max for j in range(n)])
+    dmax = 2 * tops * noise.vg + noise.vg ** 2
     out = np.zeros(n)
-    for kk in range(n):
-        tot = 0.0
-        for i in range(kk + 1):
-            vg_top = vg_hi[kk - i] if kk - i < len(vg_hi) else P.vg_max
-            dmax = 2 * vg_top * noise.vg + noise.vg ** 2
-            tot += max(np.linalg.norm(h[i] @ k @ c) for c in corners) + dmax * np.linalg.norm(
-                h[i][:, 0])
-        out[kk] = tot
+    for kk in range(n):      # r_k = sum_{i<=k} gx_i + gv_i dmax_{k-i}
+        out[kk] = sum(gx[i] + gv[i] * dmax[kk - i] for i in range(kk + 1))
     return out
+
+
+def _radius_sup_reference(k, noise, n):
+    """The same sum with V_G at the top at every step, for k = n - 1 (grows with k)."""
+    disc = discretise(P, TS)
+    mcl = disc.phi - disc.gamma_b @ k
+    corners = [np.array([noise.p, noise.q]), np.array([noise.p, -noise.q])]
+    dmax = 2 * P.vg_max * noise.vg + noise.vg ** 2
+    tot = max(np.linalg.norm(k @ c) for c in corners) + dmax
+    mp = np.eye(2)
+    for _ in range(1, n):
+        hi = -k @ mp @ disc.gamma_b
+        tot += max(np.linalg.norm(hi @ k @ c) for c in corners) + dmax * np.linalg.norm(hi[:, 0])
+        mp = mcl @ mp
+    return tot
 
 
 @pytest.mark.parametrize('seed', range(3))
@@ -305,9 +318,9 @@ def test_noise_radius_equals_an_independent_sum(seed):
     assert np.allclose(rad[:60], ref, rtol=1e-8, atol=0)
     assert np.all(rad[:60] >= ref)
     # the last entry bounds every later step: the sum to 3000 terms with V_G at the top
-    long = _radius_reference(k, noise, [], 3000)
-    assert rad[NOISE_STEPS] >= long[-1]
-    assert rad[NOISE_STEPS] <= long[-1] * 1.01 + 1e-9
+    long = _radius_sup_reference(k, noise, 3000)
+    assert rad[NOISE_STEPS] >= long
+    assert rad[NOISE_STEPS] <= long * 1.01 + 1e-9
 
 
 def test_the_loop_term_is_real_the_adversary_beats_the_direct_term():
