@@ -15,6 +15,10 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Setpoint.msg"
   "msg/Decision.msg"
   "msg/SetpointAck.msg"
+  "msg/VoltageEnvelope.msg"
+  "msg/AchievableRegion.msg"
+  "msg/DecisionRow.msg"
+  "msg/DecisionTable.msg"
   "srv/RequestSetpoint.srv"
   DEPENDENCIES builtin_interfaces std_msgs
 )

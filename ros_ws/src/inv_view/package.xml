@@ -1,0 +1,20 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>inv_view</name>
+  <version>0.1.0</version>
+  <description>Live view of a running suite: a node serving its topics and derived topics (U envelope, achievable region, decisions table) through the Foxglove WebSocket server (read-only), the Foxglove layout, the predicted-envelope text plot.</description>
+  <maintainer email="dev@example.com">inv suite developers</maintainer>
+  <license>Apache-2.0</license>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>inv_interfaces</exec_depend>
+  <exec_depend>inv_core</exec_depend>
+  <exec_depend>inv_certificate</exec_depend>
+  <exec_depend>inv_ros</exec_depend>
+  <exec_depend>inv_bag</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <test_depend>python3-pytest</test_depend>
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>
