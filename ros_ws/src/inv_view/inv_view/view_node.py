@@ -146,7 +146,7 @@ class ViewNode(Node):
         where = (f'ws://{self.server.host}:{self.server.port}' if self.server is not None
                  else 'no server')
         self.get_logger().info(f'live view of {self.get_namespace()} on {where} (read-only), '
-                               f'{len(self.served)} topics + {len(self._pubs)} derived')
+                               f'{len(self.served)} topics ({len(self._pubs)} derived)')
 
     # -- serving -------------------------------------------------------------------------
     def _advertise(self, full: str, type_name: str) -> None:
