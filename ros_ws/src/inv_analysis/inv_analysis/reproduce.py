@@ -7,7 +7,7 @@ Writes into ``--out`` (default ``out/reproduce``):
 * ``fig_pareto.png``             S against settling time (the front), K = 0, paper K, shipped K
 * ``fig5_regions.png``           achievable regions: feedforward only, feedback, MPC
 * ``fig6_step_response.png``     P, Q for an admitted setpoint (shipped gain)
-* ``fig7_control_limits.png``    ||u|| against u_min V_G(t), u_max V_G(t), admitted and rejected
+* ``fig7_control_limits.png``    U = ||u|| / V_G (V) against u_min, u_max, admitted and rejected
 * ``timing.md``                  computation times (ours and MPC) beside the paper's 26 s / 21712 s
 * ``results.json``               every measured figure quoted in docs/REPRODUCTION.md
 
@@ -307,24 +307,30 @@ def main(argv=None) -> int:
     res['step_response'] = {'x_ref': x_adm.tolist(), 'U_min': float(U.min()),
                             'U_max': float(U.max())}
 
-    # Figure 7: ||u|| against u_min V_G(t) .. u_max V_G(t).
+    # Figure 7: U = ||u|| / V_G (V) against the limits u_min, u_max (the paper's constraint
+    # u_min V_G <= ||u|| <= u_max V_G divided by V_G), legend outside the traces.
     vg_rej = np.full(n_steps, c_rej.witness.vg) if c_rej.witness else vg_prof
     tr, xr_, ur, Ur = simulate_law(params, k_ship, x_rej, origin, vg_rej, ts=ts)
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for ax, tt, uu, vv, lab in ((axes[0], t, u, vg_prof, f'(a) admitted {x_adm.tolist()}, '
-                                 'V_G random'),
-                                (axes[1], tr, ur, vg_rej, f'(b) rejected {x_rej.tolist()}, '
-                                 f'V_G held at witness {vg_rej[0]:.1f} V')):
-        n = np.hypot(uu[:, 0], uu[:, 1])
-        ok = (n >= params.u_min * vv - 1e-9) & (n <= params.u_max * vv + 1e-9)
-        ax.plot(tt * 1e3, params.u_min * vv, 'k:', label='u_min V_G(t), u_max V_G(t)')
-        ax.plot(tt * 1e3, params.u_max * vv, 'k:')
-        ax.plot(tt * 1e3, n, color='tab:red' if ok.all() else 'tab:blue', lw=1,
-                label='||u||' + ('' if ok.all() else f' ({(~ok).sum()} steps outside)'))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.4), sharey=True)
+    for ax, tt, UU, lab in ((axes[0], t, U, f'(a) admitted {x_adm.tolist()}, V_G random'),
+                            (axes[1], tr, Ur, f'(b) rejected {x_rej.tolist()}, '
+                             f'V_G held at witness {vg_rej[0]:.1f} V')):
+        ok = (UU >= params.u_min - 1e-9) & (UU <= params.u_max + 1e-9)
+        ax.axhline(params.u_max, color='k', ls=':', lw=1, label='limits u_min, u_max')
+        ax.axhline(params.u_min, color='k', ls=':', lw=1)
+        ax.plot(tt * 1e3, UU, color='tab:blue' if ok.all() else 'tab:red', lw=1,
+                label='U = ||u|| / V_G' + ('' if ok.all() else f' ({(~ok).sum()} steps outside)'))
+        if not ok.all():
+            ax.plot(tt[~ok] * 1e3, UU[~ok], 'rx', ms=3, label='outside the limits')
         ax.set_title(lab, fontsize=8)
         ax.set_xlabel('t (ms)')
-        ax.set_ylabel('||u|| (V^2)')
-        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc='upper center', bbox_to_anchor=(0.5, -0.16), ncol=3,
+                  frameon=False)
+    axes[0].set_ylabel('U (V)')
+    lo = min(params.u_min, float(U.min()), float(Ur.min()))
+    hi = max(params.u_max, float(U.max()), float(Ur.max()))
+    axes[0].set_ylim(lo - 0.5, hi + 0.5)
     fig.tight_layout()
     fig.savefig(out / 'fig7_control_limits.png', dpi=110)
     plt.close(fig)

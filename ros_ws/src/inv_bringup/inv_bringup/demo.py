@@ -127,11 +127,45 @@ def main(argv=None) -> int:
     return report(scn, bag, rows, published, recorded, sps)
 
 
+def _figures(scn, bag: Path, rows, run):
+    """The two PNGs beside the bag; (region path, time-series path, region panels)."""
+    import numpy as np
+
+    from inv_analysis.plots import RegionRequest, plot_region, plot_timeseries, zoom_for
+    from inv_ros.conversions import params_from_msg
+    from inv_view.derive import verdict
+
+    stem = bag.with_suffix('')
+    region_png, ts_png = Path(f'{stem}_region.png'), Path(f'{stem}_timeseries.png')
+    marks, zooms = [], []
+    for i, (r, p, q, resp) in enumerate(rows, 1):
+        c = resp.certificate
+        v = verdict(refused=resp.refused, admitted=resp.admitted,
+                    applied=bool(getattr(resp, 'scheduled', getattr(resp, 'applied', False))),
+                    dry_run=r.dry_run)
+        marks.append(RegionRequest(i, p, q, None if resp.refused else tuple(c.x0), v,
+                                   c.mode or 'sampled'))
+        if resp.refused or c.mode not in ('sampled', 'continuous'):
+            continue
+        args = (params_from_msg(c.params), tuple(c.x0), tuple(c.x_ref), tuple(c.gain), c.ts,
+                c.start_step)
+        if v == 'applied':
+            zooms.append(zoom_for(i, 'switch', *args, c.binding_limit))
+        elif v == 'rejected' and c.has_witness and c.witness_step >= 0:
+            zooms.append(zoom_for(i, 'witness', *args, c.witness_limit,
+                                  (c.witness_time, c.witness_u, c.witness_limit),
+                                  steps=max(int(c.witness_step) + 12, 20)))
+    panels = plot_region(region_png, scn.params, np.reshape(scn.gain, (2, 2)), scn.ts, marks)
+    plot_timeseries(ts_png, run, scn.params, scn.ts,
+                    events=[(r.at_step, str(i)) for i, (r, *_rest) in enumerate(rows, 1)],
+                    zooms=zooms)
+    return region_png, ts_png, len(panels)
+
+
 def report(scn, bag: Path, rows, published, recorded, steps_per_s) -> int:
     import numpy as np
 
     from inv_bag.bagdata import load_run
-    from inv_analysis.plots import plot_region, plot_timeseries
     from inv_bringup.verify import replay_witness, violation_summary
 
     ok = True
@@ -176,23 +210,9 @@ def report(scn, bag: Path, rows, published, recorded, steps_per_s) -> int:
         if not present:
             print(f'  note: the scenario produced no {kname} request')
 
-    # figures
-    stem = bag.with_suffix('')
-    region_png = Path(f'{stem}_region.png')
-    ts_png = Path(f'{stem}_timeseries.png')
-    transient = next((row for row in rows if not row[3].refused and not row[3].admitted
-                      and row[3].certificate.mode == 'sampled'
-                      and row[3].certificate.margin_upper > -1e9), None)
-    x0 = tuple(transient[3].certificate.x0) if transient else scn.x0
-    marks = [(p, q, (not resp.refused) and resp.admitted, f'{i}') for i, (_, p, q, resp)
-             in enumerate(rows, 1)]
-    n_ok, n_all = plot_region(region_png, scn.params, np.reshape(scn.gain, (2, 2)), scn.ts, x0,
-                              marks, title=f'Achievable setpoints from x0=[{x0[0]:.0f}, {x0[1]:.0f}] '
-                              '(sampled certificate)\nrequests numbered as in the table')
-    plot_timeseries(ts_png, run, scn.params, scn.ts,
-                    events=[(r.at_step, str(i)) for i, (r, *_rest) in enumerate(rows, 1)])
-    print(f'\nfigures: {region_png} ({n_ok} of {n_all} paper-domain setpoints admitted from x0), '
-          f'{ts_png}')
+    # figures (inv_analysis.plots): each request against the region from its own state
+    region_png, ts_png, n_panels = _figures(scn, bag, rows, run)
+    print(f'\nfigures: {region_png} (one panel per certifying state: {n_panels}), {ts_png}')
     print(f'\nverification: {"PASSED" if ok else "FAILED"}')
     return 0 if ok else 1
 
