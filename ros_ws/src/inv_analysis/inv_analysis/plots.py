@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ['VERDICT_STYLE', 'RegionRequest', 'Zoom', 'plot_region', 'plot_timeseries',
+           'region_figure', 'timeseries_figure',
            'zoom_for', 'text_overlaps', 'SUGGESTION_MARGIN']
 
 #: Margin (V) the admission node's suggestions keep to both limits (drawn in the zooms).
@@ -125,6 +126,15 @@ def plot_region(path, params, gain, ts, requests, *, title=''):
     -------
     list of (x0, admitted count, domain size), one per panel.
     """
+    plt = _plt()
+    fig, out = region_figure(params, gain, ts, requests, title=title)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def region_figure(params, gain, ts, requests, *, title=''):
+    """The figure of :func:`plot_region` (not saved); (figure, panels)."""
     from inv_certificate import achievable_mask
     from inv_certificate.domain import paper_domain
     plt = _plt()
@@ -185,9 +195,7 @@ def plot_region(path, params, gain, ts, requests, *, title=''):
             f'#{r.number} [{r.p:g}, {r.q:g}]' for r in refused)
     fig.suptitle(head, fontsize=10)
     fig.tight_layout(rect=(0, 0.12 if nrow == 1 else 0.07, 1, 1))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return out
+    return fig, out
 
 
 @dataclass(frozen=True)
@@ -235,6 +243,14 @@ def plot_timeseries(path, run, params, ts, events=(), zooms=()):
         every V_G (band), the U applied in the run, the limit and the 0.05 V suggestion
         margin, the witness.
     """
+    plt = _plt()
+    fig = timeseries_figure(run, params, ts, events, zooms)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def timeseries_figure(run, params, ts, events=(), zooms=()):
+    """The figure of :func:`plot_timeseries` (not saved)."""
     plt = _plt()
     m, t = run.meas, run.truth
     idx = _dedupe_steps(m)
@@ -295,8 +311,7 @@ def plot_timeseries(path, run, params, ts, events=(), zooms=()):
                    loc='lower center', ncol=len(handles), fontsize=7, frameon=False)
         bottom = 0.035 * 7.5 / (7.5 + 2.9 * zrows)
     fig.tight_layout(rect=(0, bottom, 1, 1))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return fig
 
 
 def _zoom_panel(ax, z, run, params, ts):

@@ -64,6 +64,8 @@ def main(argv=None) -> int:
     ap.add_argument('--timeout', type=float, default=5.0, help='seconds to wait for the suite')
     ap.add_argument('--service', default='/admission/request_setpoint')
     ap.add_argument('--json', action='store_true', help='print the certificate as JSON too')
+    ap.add_argument('--no-plot', action='store_true',
+                    help='no text plot of the predicted worst-case U envelope')
     try:
         args = ap.parse_args(argv)
     except SystemExit as exc:
@@ -94,6 +96,9 @@ def main(argv=None) -> int:
             return EXIT_ERROR
         resp = fut.result()
         print(format_response(args.p, args.q, resp))
+        if resp.admitted and not resp.refused and not args.no_plot:
+            from inv_view.textplot import certificate_plot   # the view's text plot
+            print(certificate_plot(resp.certificate))
         if args.json and resp.certificate.json:
             print(json.dumps(json.loads(resp.certificate.json), indent=1))
         if resp.refused:

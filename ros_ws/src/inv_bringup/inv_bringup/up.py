@@ -32,8 +32,9 @@ def _arr(v) -> str:
     return '[' + ','.join(repr(float(x)) for x in v) + ']'
 
 
-def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=None) -> dict:
-    """name -> argv of each node process."""
+def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=None,
+                  view=None) -> dict:
+    """name -> argv of each node process; ``view``: Foxglove port of the live view (inv_view)."""
     py = sys.executable
     common = ['-p', f'ts:={ts!r}']
     grid = grid or {}
@@ -57,8 +58,16 @@ def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=No
         'admission': [py, _exe('inv_admission', 'admission_node'), '--ros-args', *common,
                       '-p', f'gain:={_arr(gain)}'],
     }
+    rec_topics = dict(TOPICS)
+    if view is not None:
+        from inv_view.names import view_topics
+        decisions = next(t for t, ty in TOPICS.items() if ty.endswith('/Decision'))
+        cmds['view'] = [py, _exe('inv_view', 'view_node'), '--ros-args', *common,
+                        '-p', f'gain:={_arr(gain)}', '-p', f'port:={int(view)}',
+                        '-p', f'decisions_topic:={decisions}']
+        rec_topics.update(view_topics())
     if record:
-        topics = '[' + ','.join(f'"{t}:{ty}"' for t, ty in TOPICS.items()) + ']'
+        topics = '[' + ','.join(f'"{t}:{ty}"' for t, ty in rec_topics.items()) + ']'
         cmds['recorder'] = [py, _exe('inv_bag', 'recorder_node'), '--ros-args',
                             '-p', f'output:={record}', '-p', f'topics:={topics}']
     for name, args in (extra or {}).items():
@@ -136,12 +145,16 @@ def main(argv=None) -> int:
     ap.add_argument('--record', nargs='?', const='', default=None,
                     help='also record to this .mcap (default bags/up_<time>.mcap)')
     ap.add_argument('--grid', default='random_walk', help='simulator grid profile')
+    ap.add_argument('--view', nargs='?', type=int, const=8765, default=None, metavar='PORT',
+                    help='also serve the live view (Foxglove, ws://127.0.0.1:PORT, read-only; '
+                    'default 8765; docs/view.md)')
     args = ap.parse_args(argv)
     gain, ts = config_gain()
     record = None
     if args.record is not None:
         record = args.record or str(Path('bags') / time.strftime('up_%Y%m%dT%H%M%S.mcap'))
-    cmds = node_commands(gain=gain, ts=ts, grid={'kind': args.grid}, record=record)
+    cmds = node_commands(gain=gain, ts=ts, grid={'kind': args.grid}, record=record,
+                         view=args.view)
     try:
         procs = start(cmds, record_path=record)
     except RuntimeError as exc:

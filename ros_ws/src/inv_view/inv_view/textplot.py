@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-__all__ = ['text_plot']
+__all__ = ['text_plot', 'certificate_plot']
 
 
 def text_plot(env, *, width: int = 64, height: int = 11, title: str = '') -> str:
@@ -66,3 +66,32 @@ def text_plot(env, *, width: int = 64, height: int = 11, title: str = '') -> str
                  f'steady state [{env.steady_lo:.3f}, {env.steady_hi:.3f}] V; '
                  f'margin {m:+.3f} V' + ('' if math.isfinite(m) and m >= 0 else '  LIMIT CROSSED'))
     return '\n'.join(lines)
+
+
+def certificate_plot(cert, *, segments=None, width: int = 64, height: int = 11) -> str:
+    """The text plot of the predicted worst-case U envelope of an admitted trajectory.
+
+    ``cert``: an ``inv_certificate.Certificate`` or an ``inv_interfaces/Certificate``
+    message (``params``, ``x0``, ``x_ref``, ``gain``, ``ts``). ``segments``: a plan's
+    ``[(start_step, [P, Q]), ...]`` (default: the one setpoint ``x_ref`` from step 0).
+    Never raises on bad certificate values: the reason replaces the plot.
+    """
+    from inv_core import PlantParams
+    from inv_view.envelope import predicted_envelope
+    params = cert.params
+    if not isinstance(params, PlantParams):
+        from inv_ros.conversions import params_from_msg
+        params = params_from_msg(params)
+    x_ref = (float(cert.x_ref[0]), float(cert.x_ref[1]))
+    segs = segments if segments is not None else [(0, x_ref)]
+    try:
+        env = predicted_envelope(params, tuple(float(v) for v in cert.x0), segs,
+                                 np.reshape(np.asarray(cert.gain, dtype=float), (2, 2)),
+                                 float(cert.ts))
+    except ValueError as exc:
+        return f'(no envelope plot: {exc})'
+    what = (f'setpoint [{x_ref[0]:g} W, {x_ref[1]:g} var]' if segments is None
+            else f'plan of {len(segs)} segments')
+    return text_plot(env, width=width, height=height,
+                     title=f'predicted worst-case U (V) over every V_G, {what}, from x0 = '
+                           f'[{float(cert.x0[0]):.1f}, {float(cert.x0[1]):.1f}]:')

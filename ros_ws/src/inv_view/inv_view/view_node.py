@@ -55,6 +55,9 @@ SPECS = PLANT_PARAM_SPECS + (
               'acknowledgement names the one in force, row-major', 'V^2/W', read_only=True),
     ParamSpec('envelope_steps', 20, 'truth steps per view/u_envelope message', 'steps', 1,
               100000, read_only=True),
+    ParamSpec('forward_every', 1, 'serve every n-th message of the 1 kHz topics (measurement, '
+              'command, truth) to the WebSocket clients; the recorder and view/u_envelope '
+              'see all of them', 'messages', 1, 10000, read_only=True),
     ParamSpec('region_rate', 2.0, 'rate of view/region', 'Hz', 0.1, 20.0, read_only=True),
     ParamSpec('region_grid', [81, 55], 'grid of the paper domain for view/region: points '
               'in P, in Q', read_only=True),
@@ -81,6 +84,9 @@ def validate(values: dict) -> list:
     if len(g) != 2 or any(int(n) < 2 or int(n) > 1000 for n in g):
         errs.append(f'region_grid must be two counts in [2, 1000], got {list(g)}')
     return errs
+
+
+_HIGH_RATE = (topics.MEASUREMENT, topics.COMMAND, topics.TRUTH)
 
 
 def _import_type(type_name: str):
@@ -161,11 +167,12 @@ class ViewNode(Node):
         clock = self._clock
         counts = self.counts
         counts[full] = 0
+        every = int(self._v['forward_every']) if name in _HIGH_RATE else 1
 
         def callback(data, full=full):
             try:
                 counts[full] += 1
-                if server is not None:
+                if server is not None and (every == 1 or counts[full] % every == 1):
                     server.log(full, data, clock.now().nanoseconds)
                 if hook is not None:
                     hook(data)
