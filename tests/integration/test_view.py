@@ -321,3 +321,59 @@ def _panels(o):
     elif isinstance(o, list):
         for v in o:
             yield from _panels(v)
+
+
+def _free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
+
+
+def test_up_with_view_serves_every_topic_at_its_rate():
+    """./run up --view's processes: a protocol client sees every topic the view advertises
+    and decodes them; every measurement is forwarded (contiguous steps) and the envelope
+    comes once per 20 truth steps, windows back to back."""
+    from inv_bringup.up import node_commands, start, stop
+    port = _free_port()
+    procs = start(node_commands(gain=GAIN, ts=1e-3, mode='realtime', grid={'kind': 'sine'},
+                                view=port))
+    c = None
+    try:
+        deadline = time.monotonic() + 30
+        while c is None:
+            try:
+                c = Client(port)
+            except OSError:
+                assert time.monotonic() < deadline, 'the view never listened'
+                assert procs['view'].poll() is None, 'the view process died'
+                time.sleep(0.3)
+        assert wait_until(lambda: (c.pump(0.1), len(c.channels) >= 9)[1], timeout=20)
+        assert not set(c.info.get('capabilities', [])) & FORBIDDEN
+        subs = c.subscribe_all()
+        chans = c.by_topic()
+        need = [f'{NS}/measurement', f'{NS}/command', f'{NS}/truth', f'{NS}/view/u_envelope',
+                f'{NS}/view/region']
+        assert wait_until(lambda: (c.pump(0.2), all(len(c.data.get(subs[t], [])) >= 5
+                                                    for t in need))[1], timeout=30)
+        c.pump(2.0)
+        assert all(p.poll() is None for p in procs.values()), 'a node process died'
+    finally:
+        if c is not None:
+            c.close()
+        codes = stop(procs)
+    assert codes['view'] == 0, codes
+    dec = {t: _decoder(chans[t]) for t in need}
+    meas = [dec[need[0]](p).step for _, p in c.data[subs[need[0]]]]
+    # (the simulator repeats step 0 until its subscribers are there, then steps)
+    assert meas == sorted(meas) and meas[-1] > 500
+    assert sorted(set(meas)) == list(range(meas[0], meas[-1] + 1)), 'a measurement was lost'
+    envs = [dec[need[3]](p) for _, p in c.data[subs[need[3]]]]
+    assert all(e.samples == 20 and e.last_step - e.first_step == 19 for e in envs[:-1])
+    assert all(b.first_step == a.last_step + 1 for a, b in zip(envs, envs[1:]))
+    assert all(104.5 <= e.u_lo <= e.u <= e.u_hi <= 115.5 for e in envs)
+    for _, p in c.data[subs[need[2]]]:
+        t = dec[need[2]](p)
+        assert t.u_min == 104.5 and t.u_max == 115.5
+    regs = [dec[need[4]](p) for _, p in c.data[subs[need[4]]]]
+    assert regs and all(0 < r.one_step_count <= r.steady_count for r in regs)
