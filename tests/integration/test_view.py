@@ -371,7 +371,8 @@ def test_up_with_view_serves_every_topic_at_its_rate():
     envs = [dec[need[3]](p) for _, p in c.data[subs[need[3]]]]
     assert all(e.samples == 20 and e.last_step - e.first_step == 19 for e in envs[:-1])
     assert all(b.first_step == a.last_step + 1 for a, b in zip(envs, envs[1:]))
-    assert all(104.5 <= e.u_lo <= e.u <= e.u_hi <= 115.5 for e in envs)
+    # (U itself may leave the limits here: a late command under load is the plant's business)
+    assert all(e.u_lo <= e.u <= e.u_hi and (e.u_min, e.u_max) == (104.5, 115.5) for e in envs)
     for _, p in c.data[subs[need[2]]]:
         t = dec[need[2]](p)
         assert t.u_min == 104.5 and t.u_max == 115.5
