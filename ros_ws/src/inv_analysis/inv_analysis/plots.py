@@ -357,11 +357,11 @@ def _zoom_panel(ax, z, run, params, ts):
         y0, y1 = ax.get_ylim()
         if applied.max() < y0 or applied.min() > y1:
             where = 'below' if applied.max() < y0 else 'above'
-            ax.text(0.03, 0.04 if where == 'below' else 0.96,
-                    f'U applied {applied.min():.1f}-{applied.max():.1f} V\n({where} view: V_G\n'
-                    f'not at its worst)', transform=ax.transAxes, fontsize=6,
-                    va='bottom' if where == 'below' else 'top',
-                    bbox=dict(fc='white', ec='0.7', alpha=0.9))
+            # beyond the limit the zoom is empty for an admitted switch: put the note there
+            ax.text(0.97, 0.96 if upper else 0.04,
+                    f'U applied {applied.min():.1f}-{applied.max():.1f} V ({where} view:'
+                    f'\nV_G not at its worst)', transform=ax.transAxes, fontsize=6, ha='right',
+                    va='top' if upper else 'bottom', bbox=dict(fc='white', ec='0.7', alpha=0.9))
     what = 'switch' if z.kind == 'switch' else 'witness'
     ax.set_title(f'#{z.number} {what}, {z.side} limit\nworst-case margin {env.margin:+.3f} V',
                  fontsize=8)
