@@ -378,3 +378,15 @@ def test_up_with_view_serves_every_topic_at_its_rate():
         assert t.u_min == 104.5 and t.u_max == 115.5
     regs = [dec[need[4]](p) for _, p in c.data[subs[need[4]]]]
     assert regs and all(0 < r.one_step_count <= r.steady_count for r in regs)
+
+
+def test_a_taken_port_is_a_clear_error(ros_context):
+    import socket
+    from rclpy.parameter import Parameter
+    from inv_view.view_node import ViewNode
+    with socket.socket() as s:
+        s.bind(('127.0.0.1', 0))
+        s.listen(1)
+        port = s.getsockname()[1]
+        with pytest.raises(ValueError, match=f'cannot serve the live view on 127.0.0.1:{port}'):
+            ViewNode(context=ros_context, parameter_overrides=[Parameter('port', value=port)])

@@ -127,8 +127,12 @@ class ViewNode(Node):
         self.server = None
         if v['serve']:
             from inv_view.server import ViewServer
-            self.server = ViewServer(host=v['host'], port=v['port'],
-                                     name=f'inv_view {self.get_namespace()}')
+            try:
+                self.server = ViewServer(host=v['host'], port=v['port'],
+                                         name=f'inv_view {self.get_namespace()}')
+            except RuntimeError as exc:      # e.g. the port is taken: exit 2 with the reason
+                raise ValueError(f'{exc} (choose another with -p port:=N, or ./run up '
+                                 '--view N)') from None
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
         self._qos = qos
