@@ -353,18 +353,15 @@ def _zoom_panel(ax, z, run, params, ts):
     else:
         ax.set_ylim(span_lo - pad, max(span_hi, lim + 0.6) + pad)
     ax.set_xlim(-3.0 * ts * 1e3, t_end)
+    note = ''
     if applied is not None:
         y0, y1 = ax.get_ylim()
-        if applied.max() < y0 or applied.min() > y1:
-            where = 'below' if applied.max() < y0 else 'above'
-            # beyond the limit the zoom is empty for an admitted switch: put the note there
-            ax.text(0.97, 0.96 if upper else 0.04,
-                    f'U applied {applied.min():.1f}-{applied.max():.1f} V ({where} view:'
-                    f'\nV_G not at its worst)', transform=ax.transAxes, fontsize=6, ha='right',
-                    va='top' if upper else 'bottom', bbox=dict(fc='white', ec='0.7', alpha=0.9))
+        if applied.max() < y0 or applied.min() > y1:      # V_G was far from its worst
+            note = (f'\nU applied {applied.min():.1f}-{applied.max():.1f} V '
+                    f'({"below" if applied.max() < y0 else "above"} this view)')
     what = 'switch' if z.kind == 'switch' else 'witness'
-    ax.set_title(f'#{z.number} {what}, {z.side} limit\nworst-case margin {env.margin:+.3f} V',
-                 fontsize=8)
+    ax.set_title(f'#{z.number} {what}, {z.side} limit\nworst-case margin {env.margin:+.3f} V'
+                 f'{note}', fontsize=8)
     ax.set_xlabel('time from its first command (ms)', fontsize=8)
     ax.set_ylabel('U (V)', fontsize=8)
     ax.tick_params(labelsize=7)
