@@ -390,3 +390,20 @@ def test_a_taken_port_is_a_clear_error(ros_context):
         port = s.getsockname()[1]
         with pytest.raises(ValueError, match=f'cannot serve the live view on 127.0.0.1:{port}'):
             ViewNode(context=ros_context, parameter_overrides=[Parameter('port', value=port)])
+
+
+def test_up_view_and_record_commands():
+    """./run up --view N --record: the view process on port N, reading the admission node's
+    decisions topic, and the recorder taking the view's derived topics too."""
+    from inv_bringup.suite import TOPICS
+    from inv_bringup.up import node_commands
+    from inv_view.names import view_topics
+    cmds = node_commands(gain=GAIN, ts=1e-3, view=9123, record='/tmp/x.mcap')
+    view = cmds['view']
+    assert view[1].endswith('inv_view/view_node') and 'port:=9123' in view
+    decisions = next(t for t, ty in TOPICS.items() if ty.endswith('/Decision'))
+    assert f'decisions_topic:={decisions}' in view
+    rec = next(a for a in cmds['recorder'] if a.startswith('topics:='))
+    for t, ty in {**TOPICS, **view_topics()}.items():
+        assert f'"{t}:{ty}"' in rec
+    assert 'view' not in node_commands(gain=GAIN, ts=1e-3)
