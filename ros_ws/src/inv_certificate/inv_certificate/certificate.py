@@ -494,6 +494,9 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
         witness = _witness(params, res, h, s_lo, s_vg_lo, s_hi, s_vg_hi)
         reason = _reject_reason(params, kind, why, witness, res, s_lo, s_vg_lo, s_hi, s_vg_hi,
                                 hi, lo, tail, steps, h)
+        if witness is None and abs(min(m_lo, m_hi)) <= EPS and 'no margin' not in reason:
+            reason = (f'rejected: no margin (the worst case is within {EPS:g} V of a limit, '
+                      f'no witness is claimed): ' + reason)
     return _make_certificate(admitted=admitted, u_min_worst=u_min_worst, u_max_worst=u_max_worst,
                              margin_lower=m_lo, margin_upper=m_hi, binding=binding,
                              witness=witness, reason=reason, horizon_steps=steps, tail_bound=tail,
