@@ -219,10 +219,27 @@ def _is_number(v) -> bool:
             and not isinstance(v, (bool, np.bool_)))
 
 
+def _all_numbers(seq, depth=0) -> bool:
+    """Every leaf of a nested list/tuple is a real number (not bool, str, None)."""
+    for x in seq:
+        if isinstance(x, (list, tuple)):
+            if depth > 2 or not _all_numbers(x, depth + 1):
+                return False
+        elif isinstance(x, np.ndarray):
+            if x.dtype.kind not in 'iuf':
+                return False
+        elif not _is_number(x):
+            return False
+    return True
+
+
 def _check_ts(ts):
     if not _is_number(ts):
-        raise CertificateError(f'sample period ts must be a number (s), got {ts!r}')
-    ts = float(ts)
+        raise CertificateError(f'sample period ts must be a number (s), got {ts!r:.80}')
+    try:
+        ts = float(ts)
+    except OverflowError:
+        raise CertificateError(f'sample period ts is out of range, got {ts!r:.80}') from None
     if not math.isfinite(ts) or ts < TS_MIN or ts > TS_MAX:
         raise CertificateError(f'sample period ts must be finite and in [{TS_MIN:g}, {TS_MAX:g}] s, '
                                f'got {ts!r} s')
@@ -233,6 +250,9 @@ def _numeric(name, v, what):
     """``v`` as a float array; strings, booleans, complex and ragged input refused."""
     if isinstance(v, (str, bytes, bool, np.bool_, dict, set)):
         raise CertificateError(f'{name} must be {what}, got {type(v).__name__} {v!r:.80}')
+    if isinstance(v, (list, tuple)) and not _all_numbers(v):
+        raise CertificateError(f'{name} must be {what} (numbers only, no strings, booleans or '
+                               f'None), got {v!r:.80}')
     try:
         a = np.asarray(v)
     except (TypeError, ValueError, OverflowError):
