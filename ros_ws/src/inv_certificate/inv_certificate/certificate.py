@@ -409,8 +409,8 @@ def _where(step, t, kind):
 
 def _limit_words(limit, u, p):
     if limit == 'upper':
-        return f'reach {u:.2f} V, above the {p.u_max:.2f} V upper limit'
-    return f'fall to {u:.2f} V, below the {p.u_min:.2f} V lower limit'
+        return f'reach {u:.4f} V, above the {p.u_max:.2f} V upper limit'
+    return f'fall to {u:.4f} V, below the {p.u_min:.2f} V lower limit'
 
 
 # --------------------------------------------------------------------------- certify
