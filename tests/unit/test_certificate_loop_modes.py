@@ -71,3 +71,33 @@ def test_every_point_continuous_admits_but_sampled_rejects_violates_in_simulatio
             assert hi > P.u_max + 1e-9 and hi == pytest.approx(c.witness.u, abs=1e-9)
         else:
             assert lo < P.u_min - 1e-9 and lo == pytest.approx(c.witness.u, abs=1e-9)
+
+
+def test_paper_reason_says_figures_are_steady_state_and_x0_is_ignored():
+    for x0 in ([0.0, 0.0], [3000.0, -600.0]):
+        c = certify(P, [500.0, 0.0], x0, np.zeros((2, 2)), mode='paper')
+        assert 'steady state only' in c.reason and 'x0 is ignored' in c.reason
+        s = certify(P, [500.0, 0.0], [0.0, 0.0], np.zeros((2, 2)), mode='steady')
+        assert (c.u_min_worst, c.u_max_worst) == (s.u_min_worst, s.u_max_worst)
+        assert f'[{s.u_min_worst:.4f}, {s.u_max_worst:.4f}] V' in c.reason
+
+
+@pytest.mark.parametrize('kind, broken, words', [
+    ('sampled', lambda p: -p, 'not positive definite'),
+    ('sampled', lambda p: np.full_like(p, np.nan), 'not finite'),
+    ('continuous', lambda p: -p, 'not positive definite'),
+])
+def test_lyapunov_error_names_the_real_cause(monkeypatch, kind, broken, words):
+    """A stabilising gain whose numerical Lyapunov matrix is unusable: the error says that
+    (not "does not stabilise"); an unstable gain says "does not stabilise"."""
+    from inv_certificate import CertificateError, _walk
+    name = 'solve_discrete_lyapunov' if kind == 'sampled' else 'solve_continuous_lyapunov'
+    real = getattr(_walk, name)
+    monkeypatch.setattr(_walk, name, lambda *a: broken(real(*a)))
+    monkeypatch.setattr(_walk, '_CACHE', type(_walk._CACHE)())
+    mode = 'sampled' if kind == 'sampled' else 'continuous'
+    with pytest.raises(CertificateError, match=words) as err:
+        certify(P, [500.0, 0.0], [0.0, 0.0], SHIPPED, mode=mode)
+    assert 'stabilises' in str(err.value) and 'does not stabilise' not in str(err.value)
+    with pytest.raises(CertificateError, match='does not stabilise'):
+        certify(P, [500.0, 0.0], [0.0, 0.0], -np.array([[0.08, 0.06], [-0.02, 0.16]]), mode=mode)
