@@ -112,3 +112,45 @@ def test_rule_at_margins_within_eps_of_the_limit():
                                     mode='steady')[0]) is c.admitted
         seen.add((c.admitted, c.witness is None))
     assert (True, True) in seen and (False, True) in seen and (False, False) in seen
+
+
+def _limit_at(value, margin, side):
+    """The float limit L closest to ``value`` with a margin (L - value for 'upper', value - L
+    for 'lower') >= ``margin``; one float closer, the margin is < ``margin``. (A margin of
+    exactly 1e-9 V is not representable near 115 V: differences are multiples of the ulp.)"""
+    toward = -np.inf if side == 'upper' else np.inf
+
+    def gap(lim):
+        return lim - value if side == 'upper' else value - lim
+    lim = value + margin if side == 'upper' else value - margin
+    while gap(lim) < margin:
+        lim = np.nextafter(lim, -toward)
+    while gap(np.nextafter(lim, toward)) >= margin:
+        lim = np.nextafter(lim, toward)
+    return lim
+
+
+@pytest.mark.parametrize('mode', ['sampled', 'steady'])
+@pytest.mark.parametrize('side', ['upper', 'lower'])
+def test_margin_exactly_eps_is_admitted_and_one_ulp_less_is_not(mode, side):
+    """The rule is 'margin >= EPS': move the limit to the closest float with margin >= EPS
+    (the walk does not depend on the limits): admitted; one float closer: rejected."""
+    cases = {'upper': ([3000.0, -611.0], [0.0, 0.0], K_FIXED),
+             'lower': ([7000.0, -2460.0], [6000.0, -2000.0], SHIPPED)}
+    x_ref, x0, gain = cases[side]
+    wide = PlantParams(u_min=90.0, u_max=130.0)
+    c0 = certify(wide, x_ref, x0, gain, mode=mode)
+    assert c0.admitted
+    worst = c0.u_max_worst if side == 'upper' else c0.u_min_worst
+    lim = _limit_at(worst, EPS, side)
+    for at, expect in ((lim, True), (np.nextafter(lim, -np.inf if side == 'upper' else np.inf),
+                                     False)):
+        params = (PlantParams(u_min=90.0, u_max=float(at)) if side == 'upper'
+                  else PlantParams(u_min=float(at), u_max=130.0))
+        c = certify(params, x_ref, x0, gain, mode=mode)
+        assert c.admitted is expect, (side, mode, c.reason)
+        assert bool(achievable_mask(params, [x_ref], x0, gain, mode=mode)[0]) is expect
+        m = c.margin_upper if side == 'upper' else c.margin_lower
+        assert (m >= EPS) if expect else (m < EPS)
+        if not expect:
+            assert c.witness is None and 'no margin' in c.reason

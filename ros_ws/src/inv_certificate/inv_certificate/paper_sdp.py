@@ -31,6 +31,8 @@ import numpy as np
 
 from inv_core import PlantParams, as_gain, state_matrices
 
+from inv_certificate import _cvxpy_adapter
+
 __all__ = ['PaperSolution', 'paper_matrices', 'solve_p1_p2', 'admitted_many', 'SOLVERS']
 
 #: Solvers accepted by mode ``paper`` (cvxpy names).
@@ -97,8 +99,10 @@ class _Compiled:
     Parameter to a cone program whose data is affine in ``S_b``. The map is
     read off cvxpy's own compiled program at ``S_b = 0`` and at the 10
     symmetric basis matrices, so a solve only sets ``b`` and calls the
-    solver's ``solve_via_data`` (cvxpy's documented low-level path), skipping
-    cvxpy's per-call re-application of the reduction chain. ``exact_path``
+    solver's ``solve_via_data``, skipping cvxpy's per-call re-application of
+    the reduction chain. Every cvxpy internal this needs is in
+    :mod:`inv_certificate._cvxpy_adapter` (pinned version; otherwise the public
+    ``Problem.solve`` path is used). ``exact_path``
     solves through ``Problem.solve`` instead (used by the tests to check the
     fast path against it).
     """
@@ -116,14 +120,13 @@ class _Compiled:
             raise RuntimeError('paper SDP is not DPP')          # pragma: no cover
         self.solver = solver
         self.s_b.value = np.zeros((4, 4))
-        data0, chain, inv = self.prob.get_problem_data(solver)
-        self.solver_impl = chain.reductions[-1]
+        data0, self.solver_impl, inv = _cvxpy_adapter.compile_problem(self.prob, solver)
         self.data0 = {k: v for k, v in data0.items()}
         b0 = np.asarray(data0['b'], dtype=float)
         iu = np.triu_indices(4)
         self.iu = iu
         cols = []
-        self.fast = True
+        self.fast = _cvxpy_adapter.usable()
         for i, j in zip(*iu):
             e = np.zeros((4, 4))
             e[i, j] = e[j, i] = 1.0
@@ -135,9 +138,7 @@ class _Compiled:
         self.b0 = b0
         self.b_map = np.column_stack(cols)
         # position of lambda in the solver's x
-        offsets = next((getattr(r, 'var_offsets') for r in inv
-                        if hasattr(r, 'var_offsets')), None)
-        self.x_index = offsets[self.lam.id] if offsets and self.lam.id in offsets else None
+        self.x_index = _cvxpy_adapter.variable_offset(inv, self.lam)
         if self.x_index is None:
             self.fast = False
 
@@ -152,23 +153,8 @@ class _Compiled:
                 return _solve_one(self.prob, self.lam, self.s_b, data, self.solver)
             d = dict(self.data0)
             d['b'] = self.b0 + self.b_map @ data[self.iu]
-            try:
-                raw = self.solver_impl.solve_via_data(d, False, False, {})
-            except cp.error.SolverError:
-                return cp.SOLVER_ERROR, None
-            except (KeyboardInterrupt, SystemExit):
-                raise
-            except BaseException:         # noqa: BLE001 Clarabel panics (pyo3 PanicException)
-                return cp.SOLVER_ERROR, None
-        if self.solver == 'CLARABEL':
-            status = self.solver_impl.STATUS_MAP.get(str(raw.status), cp.SOLVER_ERROR)
-            x = raw.x
-        else:
-            info = raw['info']
-            status = self.solver_impl.STATUS_MAP.get(
-                info.get('status_val', info.get('statusVal')), cp.SOLVER_ERROR)
-            x = raw['x']
-        if status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and x is not None and len(x):
+            status, x = _cvxpy_adapter.solve_data(self.solver_impl, self.solver, d)
+        if status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and x is not None:
             return status, float(x[self.x_index])
         return status, None
 
