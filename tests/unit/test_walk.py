@@ -211,3 +211,29 @@ def test_walk_refuses_bad_arguments():
     cont = _walk.loop_data(P, SHIPPED, 'continuous', TS)
     with pytest.raises(ValueError, match='continuous'):
         _walk.walk(cont, x0, np.zeros((1, 2)), radius=[1.0])
+
+
+def test_closed_form_with_intervals_and_radius_against_a_dense_grid():
+    """The one formula on per-step intervals and radii: upper exact, lower sound (and exact
+    without a radius), against a dense V_G grid with the end points."""
+    from inv_certificate._voltage import extremes, extremes_sq
+    rng = np.random.default_rng(12)
+    n = 300
+    w = rng.uniform(-30000, 30000, (n, 2)) * rng.choice([0.01, 0.3, 1.0], (n, 1))
+    a = rng.uniform(P.vg_min, P.vg_max, n)
+    b = np.minimum(a + rng.uniform(0, 6, n), P.vg_max)
+    r = rng.uniform(0, 200, n) * rng.integers(0, 2, n)
+    vg = a[:, None] + (b - a)[:, None] * np.linspace(0, 1, 2001)[None, :]
+    norm = np.hypot(w[:, 0, None] + vg ** 2, w[:, 1, None])
+    ref_hi = ((norm + r[:, None]) / vg).max(axis=1)
+    ref_lo = (np.maximum(norm - r[:, None], 0.0) / vg).min(axis=1)
+    hi, at_hi, lo, _ = extremes(w[:, 0], w[:, 1], a ** 2, b ** 2, r)
+    np.testing.assert_allclose(hi, ref_hi, atol=1e-9)
+    assert np.all(lo <= ref_lo + 1e-9)
+    at_lo_end = ~at_hi
+    assert at_lo_end.sum() >= 20 and at_hi.sum() >= 20           # both end points occur
+    h2, at2, l2, _ = extremes_sq(w[:, 0], w[:, 1], a ** 2, b ** 2)
+    ref_lo0 = (norm / vg).min(axis=1)
+    np.testing.assert_allclose(np.sqrt(h2), (norm / vg).max(axis=1), atol=1e-9)
+    np.testing.assert_allclose(np.sqrt(l2), ref_lo0, atol=1e-6)
+    assert np.all(np.sqrt(l2) <= ref_lo0 + 1e-9)
