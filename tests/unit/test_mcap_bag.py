@@ -257,6 +257,11 @@ def test_check_and_recover_a_cut_file(tmp_path, unfinished, fraction):
 
     report = mb.recover(src, tmp_path / 'fixed.mcap')
     assert not report.source_complete and report.readable_until == check.readable_until
+    if report.message_count == 0:     # nothing readable: no output file at all
+        assert report.output is None and not (tmp_path / 'fixed.mcap').exists()
+        assert not list(tmp_path.glob('fixed.mcap*'))
+        assert 'no file was written' in str(report)
+        return
     fixed = mb.check_bag(tmp_path / 'fixed.mcap')
     assert fixed.complete and fixed.message_count == report.message_count
     # what was recovered is a prefix, per topic, of what was written, times intact
@@ -309,12 +314,12 @@ def test_not_an_mcap_file_is_refused(tmp_path):
 
 @pytest.mark.parametrize('compression', ['zstd', 'none'])
 def test_fast_add_message_writes_the_same_file_as_the_library(tmp_path, compression):
-    """mcap_bag._FastWriter.add_message must be byte-identical to mcap's own path."""
+    """The adapter's add_message must be byte-identical to mcap's own public path."""
     import random
 
     from mcap.writer import CompressionType, Writer
 
-    from inv_bag.mcap_bag import _FastWriter
+    from inv_bag._mcap_fast import FastWriter
 
     def write(cls, path):
         rng = random.Random(5)
@@ -330,4 +335,72 @@ def test_fast_add_message_writes_the_same_file_as_the_library(tmp_path, compress
             w.finish()
         return path.read_bytes()
 
-    assert write(_FastWriter, tmp_path / 'fast.mcap') == write(Writer, tmp_path / 'lib.mcap')
+    assert write(FastWriter, tmp_path / 'fast.mcap') == write(Writer, tmp_path / 'lib.mcap')
+
+
+def test_fast_path_adapter_refuses_another_mcap(monkeypatch, tmp_path):
+    """The private-state adapter names the pinned mcap and fails loudly on any other."""
+    import io
+
+    from mcap.writer import CompressionType, Writer
+
+    from inv_bag import _mcap_fast
+
+    assert _mcap_fast._version() == _mcap_fast.PINNED_VERSION, (
+        f'mcap {_mcap_fast._version()} is installed, the adapter is for '
+        f'{_mcap_fast.PINNED_VERSION}: re-check FastWriter.add_message')
+    w = Writer(io.BytesIO(), chunk_size=4096, compression=CompressionType.NONE)
+    w.start(profile='ros2', library='t')
+    _mcap_fast.check_library(w)                   # every private name it uses exists
+    monkeypatch.setattr(_mcap_fast, '_version', lambda: '9.9.9')
+    with pytest.raises(RuntimeError, match='9.9.9'):
+        _mcap_fast.check_library()
+    with pytest.raises(RuntimeError, match='9.9.9'):
+        mb.BagWriter(tmp_path / 'x.mcap')
+    monkeypatch.setattr(_mcap_fast, '_version', lambda: _mcap_fast.PINNED_VERSION)
+
+    class Renamed:          # a writer whose private layout changed
+        _Writer__statistics = None
+        _Writer__maybe_finalize_chunk = None
+    with pytest.raises(RuntimeError, match='_Writer__chunk_builder'):
+        _mcap_fast.check_library(Renamed())
+
+
+def test_empty_file_is_called_empty_and_recover_writes_nothing(tmp_path, capsys):
+    src = tmp_path / 'zero.mcap'
+    src.write_bytes(b'')
+    check = mb.check_bag(src)
+    assert not check.complete and 'empty' in check.reason and 'truncated' not in check.reason
+    assert str(src) in check.reason
+    with pytest.raises(mb.EmptyBagError, match='empty'):
+        mb.open_bag(src)
+    report = mb.recover(src, tmp_path / 'out.mcap')
+    assert report.message_count == 0 and report.output is None
+    assert not list(tmp_path.glob('out.mcap*'))
+    assert 'empty' in str(report) and str(src) in str(report)
+    from inv_bag.replay import EXIT_ERROR, main
+    assert main([str(src), '--recover', str(tmp_path / 'out.mcap')]) == EXIT_ERROR
+    err = capsys.readouterr().err
+    assert str(src) in err and 'not written' in err and not (tmp_path / 'out.mcap').exists()
+
+
+@pytest.mark.parametrize('content', [b'not a bag at all', b'\x89MCAP0\r\n' + b'\x01' * 3])
+def test_errors_name_the_path(tmp_path, content):
+    src = tmp_path / 'odd.mcap'
+    src.write_bytes(content)
+    if content.startswith(mb.MAGIC):
+        report = mb.recover(src, tmp_path / 'out.mcap')
+        assert str(src) in str(report) and report.output is None
+    else:
+        with pytest.raises(ValueError, match=str(src)):
+            mb.check_bag(src)
+        with pytest.raises(ValueError, match=str(src)):
+            mb.recover(src, tmp_path / 'out.mcap')
+    with pytest.raises(FileNotFoundError, match='missing.mcap'):
+        mb.recover(tmp_path / 'missing.mcap', tmp_path / 'out.mcap')
+
+
+def test_decoding_stopped_early_gives_a_reason():
+    from mcap.exceptions import McapError
+    assert mb._why(McapError()) == 'McapError (no detail given)'
+    assert mb._why(ValueError('bad crc')) == 'ValueError: bad crc'

@@ -38,15 +38,17 @@ import yaml
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import (Channel, Chunk, Footer, Header, Message, MessageIndex, Metadata,
-                          Schema)
+from mcap.records import Channel, Chunk, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType
+
+from inv_bag._mcap_fast import FastWriter
 
 __all__ = [
     'BagCheck',
     'BagWriter',
     'DefinitionNotFoundError',
+    'EmptyBagError',
     'INFINITE_DURATION',
     'OpenBag',
     'QosProfile',
@@ -315,53 +317,6 @@ class _Topic:
     type_hash: str
 
 
-_MESSAGE_RECORD = struct.Struct('<BQHIQQ')   # opcode, length, channel, sequence, log, publish
-
-
-class _FastWriter(Writer):
-    """``mcap.writer.Writer`` with a one-``pack`` ``add_message`` for chunked files.
-
-    The library builds a ``Message`` object and makes five small writes per
-    message (~15 us); this appends the same record bytes with one
-    ``struct.pack`` and does the same bookkeeping (statistics, chunk message
-    index). It relies on the private state of mcap 1.6.0 (pinned in
-    requirements.txt); the tests check the file is byte-identical to the
-    library's own path.
-    """
-
-    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int,
-                    sequence: int = 0):
-        cb = self._Writer__chunk_builder
-        if cb is None:
-            return super().add_message(channel_id, log_time, data, publish_time, sequence)
-        st = self._Writer__statistics
-        if st.message_count == 0:
-            st.message_start_time = log_time
-        elif log_time < st.message_start_time:
-            st.message_start_time = log_time
-        if log_time > st.message_end_time:
-            st.message_end_time = log_time
-        st.channel_message_counts[channel_id] += 1
-        st.message_count += 1
-        if cb.num_messages == 0:
-            cb.message_start_time = log_time
-        elif log_time < cb.message_start_time:
-            cb.message_start_time = log_time
-        if log_time > cb.message_end_time:
-            cb.message_end_time = log_time
-        index = cb.message_indices.get(channel_id)
-        if not index:
-            index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id,
-                                                                   records=[])
-        buf = cb.record_writer._buffer
-        index.records.append((log_time, buf.tell()))
-        cb.num_messages += 1
-        buf.write(_MESSAGE_RECORD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence,
-                                       log_time, publish_time))
-        buf.write(data)
-        self._Writer__maybe_finalize_chunk()
-
-
 class BagWriter:
     """Write one self-contained rosbag2-style ``.mcap`` (see the module docstring).
 
@@ -394,7 +349,7 @@ class BagWriter:
         self._prefixes = _prefixes(prefixes)
         self._lock = threading.Lock()
         self._sink = _Sink(self.path)
-        self._writer = _FastWriter(self._sink, chunk_size=int(chunk_size),
+        self._writer = FastWriter(self._sink, chunk_size=int(chunk_size),
                                    compression=kinds[compression])
         self._writer.start(profile=PROFILE, library=library)
         self._schemas: dict[str, int] = {}
@@ -594,6 +549,10 @@ class BagWriter:
 
 # --- checking and opening ---------------------------------------------------------------
 
+class EmptyBagError(ValueError):
+    """A 0-byte file: its writer never wrote even the header (nothing to recover)."""
+
+
 class TruncatedBagError(ValueError):
     """A ``.mcap`` without footer/summary: its writer never finished it (killed, crashed,
     disk full). ``readable_until`` is the byte offset where its last complete record ends."""
@@ -631,6 +590,8 @@ def _scan(data: bytes) -> tuple[int, bool, str]:
 
     Returns (end of the last complete record, footer seen, why the walk stopped).
     """
+    if not data:
+        return 0, False, 'the file is empty (0 bytes): nothing was ever written to it'
     if len(data) < len(MAGIC):
         if MAGIC.startswith(data):
             return 0, False, 'file ends inside the leading magic'
@@ -653,14 +614,35 @@ def _scan(data: bytes) -> tuple[int, bool, str]:
             return pos, True, 'footer'
 
 
+def _read(path: Path) -> bytes:
+    """The file's bytes; errors name the path."""
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise FileNotFoundError(f'no bag at {path}') from None
+    except IsADirectoryError:
+        raise IsADirectoryError(f'{path} is a directory, not an .mcap file') from None
+    except OSError as exc:
+        raise OSError(f'cannot read {path}: {exc.strerror or exc}') from None
+
+
+def _why(exc: BaseException) -> str:
+    """A non-empty reason for an exception (some mcap errors carry no message)."""
+    text = str(exc).strip()
+    return f'{type(exc).__name__}: {text}' if text else f'{type(exc).__name__} (no detail given)'
+
+
 def check_bag(path: str | os.PathLike) -> BagCheck:
     """Say whether an ``.mcap`` is complete (summary and footer) or truncated.
 
     Raises ``ValueError`` if it is not an MCAP file at all.
     """
     path = Path(path)
-    data = path.read_bytes()
+    data = _read(path)
     size = len(data)
+    if size == 0:
+        return BagCheck(path, 0, False, 0, None,
+                        f'{path} is empty (0 bytes): it is not a bag and has nothing to recover')
     complete_tail = (size >= 2 * len(MAGIC) + _FOOTER_RECORD_SIZE
                      and data.endswith(MAGIC)
                      and data[size - len(MAGIC) - _FOOTER_RECORD_SIZE] == Opcode.FOOTER)
@@ -679,7 +661,10 @@ def check_bag(path: str | os.PathLike) -> BagCheck:
                             f'{path} is complete: {n} messages on '
                             f'{len(summary.channels)} topics, summary and footer present')
         return BagCheck(path, size, False, size, None, f'{path} is not usable: {why}')
-    readable, _footer, why = _scan(data)
+    try:
+        readable, _footer, why = _scan(data)
+    except ValueError as exc:
+        raise ValueError(f'{path}: {exc}') from None
     return BagCheck(path, size, False, readable, None,
                     str(TruncatedBagError(path, size, readable, why)))
 
@@ -748,6 +733,8 @@ def open_bag(path: str | os.PathLike) -> OpenBag:
     if not path.is_file():
         raise FileNotFoundError(f'no bag at {path}')
     check = check_bag(path)
+    if check.size == 0:
+        raise EmptyBagError(check.reason)
     if not check.complete:
         raise TruncatedBagError(path, check.size, check.readable_until,
                                 '' if check.readable_until < check.size or
@@ -762,7 +749,7 @@ class RecoveryReport:
     """What :func:`recover` salvaged."""
 
     source: Path
-    output: Path
+    output: Path | None              # None: nothing readable, no file written
     source_size: int
     source_complete: bool            # the source already had its footer
     readable_until: int              # end of the last complete record in the source
@@ -783,10 +770,14 @@ class RecoveryReport:
     def __str__(self) -> str:
         per = ', '.join(f'{t}: {n}' for t, n in sorted(self.counts.items())) or 'none'
         state = 'complete' if self.source_complete else 'truncated'
+        if self.source_size == 0:
+            return f'{self.source} is empty (0 bytes): nothing to recover, no file written'
+        into = (f'into {self.output}' if self.output is not None
+                else 'so no file was written')
         return (f'recovered {self.message_count} messages from {self.source} ({state}, '
                 f'{self.source_size} bytes; readable up to byte {self.readable_until}, '
                 f'{self.bytes_lost} bytes lost: {self.stopped}; {self.chunks_read} chunks '
-                f'read, {self.chunks_damaged} damaged) into {self.output}. Per topic: {per}')
+                f'read, {self.chunks_damaged} damaged) {into}. Per topic: {per}')
 
 
 def recover(src: str | os.PathLike, dst: str | os.PathLike, *,
@@ -796,13 +787,25 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike, *,
     Reads the source with a non-strict streaming pass (record framing first, then
     :class:`mcap.stream_reader.StreamReader` over the complete records; a chunk that does
     not decode is skipped and counted); writes schemas, channels (with their metadata)
-    and messages (log/publish time, sequence) unchanged, then a summary.
+    and messages (log/publish time, sequence) unchanged, then a summary. The output is
+    written as ``dst.part`` and renamed to ``dst`` only if at least one message was
+    recovered; otherwise no file is left and ``report.output`` is None.
+
+    Raises
+    ------
+    FileNotFoundError, OSError, ValueError
+        The source is missing, unreadable or not an MCAP file (the message names it).
     """
     src, dst = Path(src), Path(dst)
     if dst.exists() and src.resolve() == dst.resolve():
-        raise ValueError('recover writes a new file: dst must differ from src')
-    data = src.read_bytes()
-    readable, footer, stopped = _scan(data)
+        raise ValueError(f'recover writes a new file: the output {dst} must differ from the '
+                         f'source {src}')
+    data = _read(src)
+    try:
+        readable, footer, stopped = _scan(data)
+    except ValueError as exc:
+        raise ValueError(f'{src}: {exc}') from None
+    part = dst.with_name(dst.name + '.part')
     if footer:
         stopped = 'source is complete'
     report = RecoveryReport(src, dst, len(data), footer, readable, stopped)
@@ -817,7 +820,7 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike, *,
     def writer(library: str = LIBRARY) -> BagWriter:
         nonlocal out
         if out is None:
-            out = BagWriter(dst, chunk_size=chunk_size, library=library)
+            out = BagWriter(part, chunk_size=chunk_size, library=library)
         return out
 
     def handle(record) -> None:
@@ -865,11 +868,16 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike, *,
                 elif isinstance(record, Footer):
                     break
         except (McapError, struct.error, ValueError, EOFError) as exc:
-            report.stopped = f'{report.stopped}; decoding stopped early: {exc}'
-        w = writer()
-        for m in metadata:
-            w._add_metadata(m.name, dict(m.metadata))
+            report.stopped = f'{report.stopped}; decoding stopped early: {_why(exc)}'
+        if report.message_count and out is not None:
+            for m in metadata:
+                out._add_metadata(m.name, dict(m.metadata))
     finally:
         if out is not None:
             out.close()
+    if report.message_count:     # only a bag with something in it replaces dst
+        os.replace(part, dst)
+    else:
+        part.unlink(missing_ok=True)
+        report.output = None
     return report

@@ -206,7 +206,8 @@ def main(argv=None) -> int:
             rep = recover(path, args.recover)
             print(rep)
             if rep.message_count == 0:
-                print('error: nothing readable to recover', file=sys.stderr)
+                print(f'error: nothing readable to recover in {path} ({rep.stopped}); '
+                      f'{args.recover} was not written', file=sys.stderr)
                 return EXIT_ERROR
             print(f'recovered bag written: {args.recover}')
             return EXIT_OK
