@@ -45,6 +45,9 @@ import json
 import signal
 import struct
 import sys
+import threading
+import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -56,7 +59,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType)
 
-from inv_bag.mcap_bag import BagWriter, QosProfile
+from inv_bag.mcap_bag import BagWriter, QosProfile, SplitBagWriter
 
 __all__ = ['DEFAULT_TOPICS', 'Recorder', 'RecorderConfig', 'default_output', 'main',
            'parse_topic', 'validate_config']
@@ -88,6 +91,9 @@ class RecorderConfig:
     flush_period: float = 1.0
     discovery_period: float = 0.5
     source_timestamps: bool = True
+    max_bag_size: int = 0            # bytes per file, 0 = no split by size
+    max_bag_duration: float = 0.0    # s per file, 0 = no split by duration
+    batch: int = 256                 # messages queued per write to the file (1 = at once)
 
 
 def _starts_with_header(type_name: str) -> bool:
@@ -151,6 +157,14 @@ def validate_config(cfg: RecorderConfig) -> list[str]:
         problems.append(f'flush_period must be >= 0 s, got {cfg.flush_period}')
     if not cfg.discovery_period > 0.0:
         problems.append(f'discovery_period must be > 0 s, got {cfg.discovery_period}')
+    if cfg.max_bag_size != 0 and cfg.max_bag_size < cfg.chunk_size:
+        problems.append(f'max_bag_size must be 0 (no limit) or >= chunk_size '
+                        f'({cfg.chunk_size} B), got {cfg.max_bag_size}')
+    if not cfg.max_bag_duration >= 0.0:
+        problems.append(f'max_bag_duration must be >= 0 s (0 = no limit), '
+                        f'got {cfg.max_bag_duration}')
+    if not 1 <= cfg.batch <= 100_000:
+        problems.append(f'batch must be in [1, 100000] messages, got {cfg.batch}')
     return problems
 
 
@@ -208,6 +222,8 @@ class Recorder(Node):
                  reliability: str = 'reliable', chunk_size: int = 128 * 1024,
                  compression: str = 'zstd', flush_period: float = 1.0,
                  discovery_period: float = 0.5, source_timestamps: bool = True,
+                 max_bag_size: int = 0, max_bag_duration: float = 0.0,
+                 batch: int = 256,
                  node_name: str = 'recorder') -> None:
         super().__init__(node_name, context=context)
         topic_specs = [s if isinstance(s, str) else f'{s[0]}:{s[1] or ""}'.rstrip(':')
@@ -240,36 +256,91 @@ class Recorder(Node):
             'publish_time from the DDS source timestamp (false: = receive time; '
             'required on rclpy EventsExecutor)'))
 
+        size_p = p('max_bag_size', int(max_bag_size), ro(
+            'split: bytes per file (rosbag2 max_bag_size), 0 = no limit',
+            integer_range=[IntegerRange(from_value=0, to_value=2**62)]))
+        dur_p = p('max_bag_duration', float(max_bag_duration), ro(
+            'split: seconds of recording per file (rosbag2 max_bag_duration), 0 = no limit',
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e9)]))
+        batch_p = p('batch', int(batch), ro(
+            'messages queued before one batched write to the file (1 = each at once); the '
+            'queue is also written by every flush, counts() and close()',
+            integer_range=[IntegerRange(from_value=1, to_value=100_000)]))
+
         cfg = RecorderConfig(
             output=output_p.value,
             topics=tuple(parse_topic(s) for s in topics_p.value),
             qos_depth=depth_p.value, reliability=rel_p.value, chunk_size=chunk_p.value,
             compression=comp_p.value, flush_period=flush_p.value,
-            discovery_period=disc_p.value, source_timestamps=src_p.value)
+            discovery_period=disc_p.value, source_timestamps=src_p.value,
+            max_bag_size=size_p.value, max_bag_duration=dur_p.value,
+            batch=batch_p.value)
         problems = validate_config(cfg)
         if problems:
             raise ValueError('recorder parameters refused: ' + '; '.join(problems))
         self.config = cfg
         self.path = Path(cfg.output) if cfg.output else default_output()
+        self._split = cfg.max_bag_size > 0 or cfg.max_bag_duration > 0
+        if self._split and self.path.suffix == '.mcap':   # rosbag2: a directory of files
+            self.path = self.path.with_suffix('')
         self._qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=cfg.qos_depth,
             reliability=(ReliabilityPolicy.RELIABLE if cfg.reliability == 'reliable'
                          else ReliabilityPolicy.BEST_EFFORT),
             durability=DurabilityPolicy.VOLATILE)
-        self._bag = BagWriter(self.path, chunk_size=cfg.chunk_size,
-                              compression=cfg.compression)
+        if self._split:
+            self._bag = SplitBagWriter(
+                self.path, max_bag_size=cfg.max_bag_size,
+                max_bag_duration=cfg.max_bag_duration, chunk_size=cfg.chunk_size,
+                compression=cfg.compression, on_split=self._on_split)
+        else:
+            self._bag = BagWriter(self.path, chunk_size=cfg.chunk_size,
+                                  compression=cfg.compression)
         self._types: dict[str, str] = {}         # topic -> type (subscribed)
         self._pending: list[str] = []            # topics waiting for a type from the graph
         self._subscriptions_by_topic = {}
         self._closed = False
         self._discovery_timer = None
-        self._flush_timer = (self.create_timer(cfg.flush_period, self._bag.flush)
+        self._queue: deque = deque()             # (channel, data, log ns, publish ns)
+        self._drain_lock = threading.Lock()
+        self._flush_timer = (self.create_timer(cfg.flush_period, self._flush)
                              if cfg.flush_period > 0 else None)
+        # The node clock is the system clock unless use_sim_time is set: time.time_ns()
+        # reads it for a twentieth of the cost of Clock.now() (0.12 us against 3.1 us).
+        sim_time = self.get_parameter('use_sim_time').value
+        now = self.get_clock().now
+        self._now_ns = (lambda: now().nanoseconds) if sim_time else time.time_ns
         for topic, type_name in cfg.topics:
             self.record(topic, type_name)
+        limits = [f'{cfg.max_bag_size / 1e6:g} MB' if cfg.max_bag_size else '',
+                  f'{cfg.max_bag_duration:g} s' if cfg.max_bag_duration else '']
+        split = (f'; split into {self.path}/{self.path.name}_<n>.mcap at '
+                 + ' or '.join(x for x in limits if x) + ' per file') if self._split else ''
         self.get_logger().info(
-            f'recording {len(cfg.topics)} topics to {self.path} (depth {cfg.qos_depth}, '
-            f'{cfg.compression} chunks of {cfg.chunk_size} B)')
+            f'recording {len(cfg.topics)} topics to {self._bag.path} (depth {cfg.qos_depth}, '
+            f'{cfg.compression} chunks of {cfg.chunk_size} B{split})')
+
+    def _on_split(self, closed: Path, messages: int, size: int, nxt: Path) -> None:
+        self.get_logger().info(f'split: closed {closed} ({messages} messages, '
+                               f'{size / 1e6:.2f} MB); now writing {nxt}')
+
+    # -- writing -----------------------------------------------------------------------
+    def _drain_queue(self) -> int:
+        """Write every queued message in one batch (any thread; order kept)."""
+        with self._drain_lock:
+            q = self._queue
+            n = len(q)
+            if n:
+                pop = q.popleft
+                self._bag.write_many([pop() for _ in range(n)])
+            return n
+
+    def _flush(self) -> None:
+        try:
+            self._drain_queue()
+            self._bag.flush()
+        except Exception as exc:  # noqa: BLE001 nothing raises out of a timer callback
+            self.get_logger().error(f'flush failed: {exc!r}', throttle_duration_sec=5.0)
 
     # -- topics ------------------------------------------------------------------------
     def record(self, topic: str, type_name: str | None = None) -> None:
@@ -311,10 +382,18 @@ class Recorder(Node):
             return []
 
     def _make_callback(self, topic: str, type_name: str):
+        """The subscription callback: as little as possible per message (docs/recording.md).
+
+        It appends (channel, bytes, log ns, publish ns) to a queue (a deque: thread-safe)
+        and writes the queue to the bag in one batch when it holds ``batch`` messages.
+        """
         bag = self._bag
-        write = bag.write
-        now = self.get_clock().now
+        now = self._now_ns
         channel = [None]
+        queue = self._queue
+        append = queue.append
+        batch = self.config.batch
+        drain = self._drain_queue
 
         def store(data, log_time, publish_time) -> None:
             cid = channel[0]
@@ -324,29 +403,55 @@ class Recorder(Node):
                         topic, type_name, offered_qos_profiles=self._offered_qos(topic))
                 except ValueError:  # bag already closed
                     return
-            write(cid, data, log_time, publish_time)
+            if self._closed:
+                return
+            append((cid, data, log_time, publish_time))
+            if len(queue) >= batch:
+                drain()
 
         def on_message(data, info) -> None:
-            store(data, now().nanoseconds, info['source_timestamp'])
+            store(data, now(), info['source_timestamp'])
 
-        stamped = _starts_with_header(type_name)
-
-        def on_message_no_info(data) -> None:
-            t = now().nanoseconds
-            store(data, t, _header_stamp_ns(data) if stamped else t)
+        if not _starts_with_header(type_name):
+            def on_message_no_info(data) -> None:
+                t = now()
+                store(data, t, t)
+        else:
+            def on_message_no_info(data) -> None:   # the hot path
+                cid = channel[0]
+                if cid is None or self._closed:
+                    store(data, now(), _header_stamp_ns(data))
+                    return
+                append((cid, data, now(), _header_stamp_ns(data)))
+                if len(queue) >= batch:
+                    drain()
 
         return on_message if self.config.source_timestamps else on_message_no_info
 
     # -- state -------------------------------------------------------------------------
+    @property
+    def files(self) -> list[Path]:
+        """The files written so far (one, or the split files in order)."""
+        return list(self._bag.files)
+
     def counts(self) -> dict[str, int]:
-        """{topic: messages recorded} for every subscribed topic."""
+        """{topic: messages recorded} for every subscribed topic (the queue is written
+        first, so every message taken from DDS is counted)."""
+        if not self._closed:
+            self._drain_queue()
         got = self._bag.counts()
         return {t: got.get(t, 0) for t in self._types} | \
             {t: 0 for t in self._pending}
 
     @property
     def message_count(self) -> int:
-        return self._bag.message_count
+        """Messages taken from DDS so far (written or queued)."""
+        return self._bag.message_count + len(self._queue)
+
+    @property
+    def bytes_written(self) -> int:
+        """Bytes written to the file(s) so far (finished chunks)."""
+        return self._bag.bytes_written
 
     @property
     def closed(self) -> bool:
@@ -362,14 +467,18 @@ class Recorder(Node):
             for timer in (self._flush_timer, self._discovery_timer):
                 if timer is not None:
                     timer.cancel()
+            self._drain_queue()              # every message taken so far
             for topic, type_name in self._types.items():
                 if self._bag.channel_id(topic) is None:   # nothing received: list it anyway
                     self._bag.add_topic(topic, type_name,
                                         offered_qos_profiles=self._offered_qos(topic))
             self._bag.close()
             counts = self.counts()
+            files = self._bag.files
+            where = (f'{len(files)} files in {self.path}' if self._split else str(self.path))
             self.get_logger().info(
-                f'closed {self.path}: {sum(counts.values())} messages '
+                f'closed {where}: {sum(counts.values())} messages, '
+                f'{self._bag.bytes_written / 1e6:.2f} MB; '
                 + ', '.join(f'{t}: {n}' for t, n in counts.items()))
         return self.counts()
 
@@ -437,6 +546,8 @@ def main(args: Sequence[str] | None = None) -> int:
         if recorder is not None:
             counts = recorder.close()
             print('RECORDED ' + json.dumps({'path': str(recorder.path), 'counts': counts,
+                                            'files': [str(f) for f in recorder.files],
+                                            'bytes': recorder.bytes_written,
                                             'signal': stop['signal']}), flush=True)
             if executor is not None:
                 executor.shutdown(timeout_sec=1.0)
