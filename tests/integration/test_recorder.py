@@ -53,15 +53,19 @@ def _steps(path, topic, msg_class):
                 for _t, _ty, _lt, _pt, data in bag.messages([topic])]
 
 
+@pytest.mark.parametrize('split', [{}, {'max_bag_size': 16_384, 'chunk_size': 4096},
+                                   {'max_bag_duration': 0.05}],
+                         ids=['one-file', 'split-by-size', 'split-by-duration'])
 @pytest.mark.parametrize('executor_class', _executors())
-def test_in_process_burst_is_recorded_completely(ros_context, tmp_path, executor_class):
+def test_in_process_burst_is_recorded_completely(ros_context, tmp_path, executor_class, split):
     """A lockstep-like source (measurement, command, truth per step) bursting on the
-    recorder's executor: recorded == published on every topic, in order, no duplicates."""
+    recorder's executor: recorded == published on every topic, in order, no duplicates,
+    also across the files of a split recording (each a complete bag)."""
     out = tmp_path / 'burst.mcap'
     events = executor_class is not SingleThreadedExecutor
     recorder = Recorder(context=ros_context, output=str(out), flush_period=0.2,
                         source_timestamps=not events,  # rclpy jazzy EventsExecutor bug
-                        topics=[(t, ty) for t, (ty, _c) in TOPICS.items()])
+                        topics=[(t, ty) for t, (ty, _c) in TOPICS.items()], **split)
     source = rclpy.create_node('burst_source', context=ros_context)
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                      reliability=ReliabilityPolicy.RELIABLE)
@@ -121,13 +125,31 @@ def test_in_process_burst_is_recorded_completely(ros_context, tmp_path, executor
     print(f'\n[{executor_class.__name__}] recorded {sum(counts.values())} / published '
           f'{total} messages in {elapsed:.2f} s: {rate:.0f} msg/s')
     assert counts == {t: N_STEPS for t in TOPICS}
-    check = mb.check_bag(out)
-    assert check.complete and check.message_count == total
-    for topic, (_ty, cls) in TOPICS.items():
-        assert _steps(out, topic, cls) == list(range(N_STEPS))
-    with mb.open_bag(out) as bag:   # log_time (node clock) >= publish_time (source stamp)
-        for _t, _ty, log, pub, _d in bag.messages(['/inverter/command']):
-            assert 0 < pub <= log
+    files = recorder.files
+    if split:     # rosbag2 layout: <output without .mcap>/<name>_<n>.mcap
+        assert recorder.path == tmp_path / 'burst' and len(files) >= 2
+        assert files == mb.bag_files(tmp_path / 'burst')
+        assert [f.name for f in files] == [f'burst_{i}.mcap' for i in range(len(files))]
+    else:
+        assert files == [out]
+    from rosbags.highlevel import AnyReader
+    steps = {t: [] for t in TOPICS}
+    n_checked = 0
+    for f in files:
+        check = mb.check_bag(f)
+        assert check.complete, check.reason
+        n_checked += check.message_count
+        for topic, (_ty, cls) in TOPICS.items():
+            steps[topic] += _steps(f, topic, cls)
+        with AnyReader([f]) as reader:          # an independent reader opens each file
+            assert {c.topic for c in reader.connections} == set(TOPICS)
+            assert sum(c.msgcount for c in reader.connections) == check.message_count
+        with mb.open_bag(f) as bag:   # log_time (node clock) >= publish_time (source stamp)
+            for _t, _ty, log, pub, _d in bag.messages(['/inverter/command']):
+                assert 0 < pub <= log
+    assert n_checked == total
+    for topic in TOPICS:
+        assert steps[topic] == list(range(N_STEPS)), f'{topic}: lost or doubled at a split'
 
 
 def test_recorder_refuses_bad_parameters(ros_context, tmp_path):
@@ -139,6 +161,13 @@ def test_recorder_refuses_bad_parameters(ros_context, tmp_path):
     with pytest.raises(ValueError, match='absolute'):
         Recorder(context=ros_context, output=str(tmp_path / 'y.mcap'),
                  topics=['relative:std_msgs/msg/String'], node_name='recorder2')
+    with pytest.raises(ValueError, match='max_bag_size'):
+        Recorder(context=ros_context, output=str(tmp_path / 'z.mcap'), max_bag_size=100,
+                 topics=['/a:std_msgs/msg/String'], node_name='recorder3')
+    with pytest.raises((ValueError, InvalidParameterValueException), match='max_bag_duration'):
+        Recorder(context=ros_context, output=str(tmp_path / 'w.mcap'), max_bag_duration=-1.0,
+                 topics=['/a:std_msgs/msg/String'], node_name='recorder4')
+    assert not list(tmp_path.iterdir()), 'a refused recorder must not create files'
 
 
 def test_topic_without_type_is_discovered_from_the_graph(ros_context, tmp_path):
@@ -242,7 +271,16 @@ def test_process_killed_leaves_a_truncated_recoverable_file(ros_context, tmp_pat
     node = None
     try:
         node = _publish_burst(ros_context, proc)
-        time.sleep(1.0)                  # > flush_period: finished chunks are on disk
+        # observable, bounded: every message is in a finished chunk on disk (flush_period
+        # 0.2 s closes the open chunk), i.e. a recovery of the file as it is now has them all
+        probe = tmp_path / 'probe.mcap'
+
+        def all_on_disk() -> bool:
+            try:
+                return mb.recover(out, probe).counts.get(SUB_TOPIC, 0) == N_SUB
+            except (OSError, ValueError):
+                return False
+        assert _wait(all_on_disk, period=0.05), 'the recorder never wrote every message'
         proc.kill()
         proc.wait(WAIT_S)
     finally:

@@ -33,10 +33,28 @@ def _cert(c) -> dict:
     return json.loads(c.json) if c.json else {'id': c.id, 'admitted': c.admitted}
 
 
-def load_run(path) -> RunData:
-    """Decode every suite topic of the bag at ``path``."""
+def _decoded(path):
+    """(channel, message, decoded) of every message of one recording, file after file."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
+
+    from inv_bag.mcap_bag import bag_files
+    for f_path in bag_files(path):
+        with open(f_path, 'rb') as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _schema, channel, message, m in reader.iter_decoded_messages():
+                yield channel, message, m
+
+
+def load_run(path) -> RunData:
+    """Decode every suite topic of a recording.
+
+    Parameters
+    ----------
+    path : path or sequence of paths
+        One ``.mcap``, the directory of a split recording, or its files in order
+        (see :func:`inv_bag.mcap_bag.bag_files`).
+    """
 
     cols = {'meas': {k: [] for k in ('step', 'run_id', 'p', 'q', 'vg', 'log_ns')},
             'cmd': {k: [] for k in ('step', 'run_id', 'u_p', 'u_q', 'u_mag', 'p_ref', 'q_ref',
@@ -44,46 +62,44 @@ def load_run(path) -> RunData:
             'truth': {k: [] for k in ('step', 'run_id', 'vg', 'u_mag', 'u_min', 'u_max',
                                       'violation', 'cert', 'log_ns')}}
     run = RunData()
-    with open(path, 'rb') as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for schema, channel, message, m in reader.iter_decoded_messages():
-            t = channel.topic
-            run.counts[t] = run.counts.get(t, 0) + 1
-            if t == '/inverter/measurement':
-                c = cols['meas']
-                for k, v in (('step', m.step), ('run_id', m.run_id), ('p', m.p), ('q', m.q),
-                             ('vg', m.vg), ('log_ns', message.log_time)):
-                    c[k].append(v)
-            elif t == '/inverter/command':
-                c = cols['cmd']
-                for k, v in (('step', m.step), ('run_id', m.run_id), ('u_p', m.u_p),
-                             ('u_q', m.u_q), ('u_mag', m.u_mag), ('p_ref', m.p_ref),
-                             ('q_ref', m.q_ref), ('cert', m.certificate_id),
-                             ('log_ns', message.log_time)):
-                    c[k].append(v)
-            elif t == '/inverter/truth':
-                c = cols['truth']
-                for k, v in (('step', m.step), ('run_id', m.run_id), ('vg', m.vg),
-                             ('u_mag', m.u_mag), ('u_min', m.u_min), ('u_max', m.u_max),
-                             ('violation', m.violation), ('cert', m.certificate_id),
-                             ('log_ns', message.log_time)):
-                    c[k].append(v)
-            elif t == '/admission/decisions':
-                run.decisions.append({
-                    'seq': m.request_seq, 'p': m.p_ref_requested, 'q': m.q_ref_requested,
-                    'mode': m.mode_requested, 'dry_run': m.dry_run, 'refused': m.refused,
-                    'error': m.error, 'admitted': m.admitted, 'applied': m.applied,
-                    'certificate': _cert(m.certificate) if not m.refused else None,
-                    'suggestion': (m.suggested_p, m.suggested_q) if m.has_suggestion else None,
-                    'log_ns': message.log_time})
-            elif t == '/inverter/setpoint_ack':
-                run.acks.append({'id': m.certificate_id, 'accepted': m.accepted,
-                                 'step': m.applied_step, 'run_id': m.run_id, 'reason': m.reason,
-                                 'p': m.p_ref, 'q': m.q_ref,
-                                 'certificate': _cert(m.certificate) if m.certificate.json else None})
-            elif t == '/inverter/setpoint':
-                run.setpoints.append({'p': m.p_ref, 'q': m.q_ref, 'start_step': m.start_step,
-                                      'run_id': m.run_id, 'certificate': _cert(m.certificate)})
+    for channel, message, m in _decoded(path):
+        t = channel.topic
+        run.counts[t] = run.counts.get(t, 0) + 1
+        if t == '/inverter/measurement':
+            c = cols['meas']
+            for k, v in (('step', m.step), ('run_id', m.run_id), ('p', m.p), ('q', m.q),
+                         ('vg', m.vg), ('log_ns', message.log_time)):
+                c[k].append(v)
+        elif t == '/inverter/command':
+            c = cols['cmd']
+            for k, v in (('step', m.step), ('run_id', m.run_id), ('u_p', m.u_p),
+                         ('u_q', m.u_q), ('u_mag', m.u_mag), ('p_ref', m.p_ref),
+                         ('q_ref', m.q_ref), ('cert', m.certificate_id),
+                         ('log_ns', message.log_time)):
+                c[k].append(v)
+        elif t == '/inverter/truth':
+            c = cols['truth']
+            for k, v in (('step', m.step), ('run_id', m.run_id), ('vg', m.vg),
+                         ('u_mag', m.u_mag), ('u_min', m.u_min), ('u_max', m.u_max),
+                         ('violation', m.violation), ('cert', m.certificate_id),
+                         ('log_ns', message.log_time)):
+                c[k].append(v)
+        elif t == '/admission/decisions':
+            run.decisions.append({
+                'seq': m.request_seq, 'p': m.p_ref_requested, 'q': m.q_ref_requested,
+                'mode': m.mode_requested, 'dry_run': m.dry_run, 'refused': m.refused,
+                'error': m.error, 'admitted': m.admitted, 'applied': m.applied,
+                'certificate': _cert(m.certificate) if not m.refused else None,
+                'suggestion': (m.suggested_p, m.suggested_q) if m.has_suggestion else None,
+                'log_ns': message.log_time})
+        elif t == '/inverter/setpoint_ack':
+            run.acks.append({'id': m.certificate_id, 'accepted': m.accepted,
+                             'step': m.applied_step, 'run_id': m.run_id, 'reason': m.reason,
+                             'p': m.p_ref, 'q': m.q_ref,
+                             'certificate': _cert(m.certificate) if m.certificate.json else None})
+        elif t == '/inverter/setpoint':
+            run.setpoints.append({'p': m.p_ref, 'q': m.q_ref, 'start_step': m.start_step,
+                                  'run_id': m.run_id, 'certificate': _cert(m.certificate)})
     for name, c in cols.items():
         arrs = {}
         for k, v in c.items():

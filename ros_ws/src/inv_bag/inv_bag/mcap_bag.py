@@ -596,10 +596,10 @@ class SplitBagWriter:
     Writes ``<directory>/<name>_0.mcap``, ``<name>_1.mcap``, ... (rosbag2's layout for
     ``ros2 bag record -o <directory>``); each file is a complete bag of its own (schemas,
     channels, summary, rosbag2 metadata record), so any one opens with ``mcap`` or
-    ``rosbags``. A new file starts when the current one holds at least ``max_bag_size``
-    bytes of finished chunks (checked after each write, so a file exceeds the limit by
-    at most one chunk plus its summary) or when the next message's ``log_time`` is
-    ``max_bag_duration`` or more after the file's first one. Channel ids given out by
+    ``rosbags``. A new file starts when the next message comes and the current one
+    holds at least ``max_bag_size`` bytes of finished chunks (so a file exceeds the
+    limit by at most what one batch of messages adds plus its summary), or when the next
+    message's ``log_time`` is ``max_bag_duration`` or more after the file's first one. Channel ids given out by
     :meth:`add_topic` stay valid across files (every file lists every topic).
 
     Parameters
@@ -705,6 +705,9 @@ class SplitBagWriter:
             dur = self.max_bag_duration_ns
             done = 0
             while done < len(items):
+                # split lazily, when the next message comes: no file is left empty
+                if self.max_bag_size and self._bag.bytes_written >= self.max_bag_size:
+                    self._roll()
                 end = len(items)
                 if dur:
                     if self._first is None:
@@ -717,18 +720,14 @@ class SplitBagWriter:
                     ids = self._ids
                     done += self._bag.write_many([(ids[c - 1], d, lt, pt)
                                                   for c, d, lt, pt in items[done:end]])
-                if end < len(items) or (self.max_bag_size
-                                        and self._bag.bytes_written >= self.max_bag_size):
+                if end < len(items):
                     self._roll()
-                    if end < len(items):
-                        self._first = items[end][2]
+                    self._first = items[end][2]
             return done
 
     def flush(self, *, fsync: bool = False) -> None:
         with self._lock:
             self._bag.flush(fsync=fsync)
-            if self.max_bag_size and self._bag.bytes_written >= self.max_bag_size:
-                self._roll()
 
     def counts(self) -> dict[str, int]:
         """Messages written per topic over every file."""

@@ -69,10 +69,13 @@ def _message_class(type_name: str):
 def replay(path, *, rate: float | None = 1.0, topics=None, wait_s: float = 1.0,
            context=None, log=print, progress_s: float = 1.0, stop: threading.Event | None = None
            ) -> dict:
-    """Republish the complete bag at ``path``; returns {topic: messages published}.
+    """Republish a complete recording; returns {topic: messages published}.
 
     Parameters
     ----------
+    path : path or sequence of paths
+        One ``.mcap``, the directory of a split recording, or its files in order;
+        the files are published one after the other on one timeline.
     rate : float or None
         Speed factor on the recorded log_time (None: as fast as possible).
     topics : iterable of str, optional
@@ -91,18 +94,33 @@ def replay(path, *, rate: float | None = 1.0, topics=None, wait_s: float = 1.0,
     """
     import rclpy
 
-    from inv_bag.mcap_bag import open_bag
+    from inv_bag.mcap_bag import bag_files, open_bag
 
     own = context is None
-    bag = open_bag(path)
+    files = bag_files(path)
+    bags = []
+    try:
+        for f in files:                  # every file is checked before anything is sent
+            bags.append(open_bag(f))
+    except BaseException:
+        for b in bags:
+            b.close()
+        raise
+    bag = bags[0]
     try:
         if own:
             context = rclpy.Context()
             rclpy.init(context=context)
         node = rclpy.create_node('replay', context=context)
         try:
-            chans = {c.topic: c for c in bag.summary.channels.values()}
-            types = bag.topics()
+            chans, types, counts = {}, {}, {}
+            for b in bags:
+                for c in b.summary.channels.values():
+                    chans.setdefault(c.topic, c)
+                for t, ty in b.topics().items():
+                    types.setdefault(t, ty)
+                for t, n in b.counts().items():
+                    counts[t] = counts.get(t, 0) + n
             want = [t for t in sorted(chans) if topics is None or t in set(topics)]
             pubs = {}
             for t in want:
@@ -113,7 +131,6 @@ def replay(path, *, rate: float | None = 1.0, topics=None, wait_s: float = 1.0,
                     continue
                 pubs[t] = node.create_publisher(
                     cls, t, qos_from_metadata(chans[t].metadata.get('offered_qos_profiles', '')))
-            counts = bag.counts()
             total = sum(counts.get(t, 0) for t in pubs)
             deadline = time.monotonic() + max(0.0, wait_s)
             while time.monotonic() < deadline and \
@@ -128,7 +145,7 @@ def replay(path, *, rate: float | None = 1.0, topics=None, wait_s: float = 1.0,
             t0_log = None
             next_report = t0_wall + progress_s
             n = 0
-            for topic, _type, log_ns, _pub_ns, data in bag.messages(list(pubs)):
+            for topic, _type, log_ns, _pub_ns, data in _messages(bags, list(pubs)):
                 if stop is not None and stop.is_set():
                     log('replay: stopped early')
                     break
@@ -155,18 +172,30 @@ def replay(path, *, rate: float | None = 1.0, topics=None, wait_s: float = 1.0,
         finally:
             node.destroy_node()
     finally:
-        bag.close()
+        for b in bags:
+            b.close()
         if own and context is not None:
             rclpy.try_shutdown(context=context)
+
+
+def _messages(bags, topics):
+    """Messages of every file in turn (each file in log-time order)."""
+    for b in bags:
+        yield from b.messages(topics)
 
 
 def _check(path, *, do_audit: bool, tol: float, out) -> int:
     from inv_bag.audit import audit, recertify
     from inv_bag.bagdata import load_run
-    from inv_bag.mcap_bag import open_bag
-    with open_bag(path) as bag:          # says clearly if the file is truncated
-        counts = bag.counts()
-    print(f'{path}: ' + ', '.join(f'{t} {n}' for t, n in sorted(counts.items())), file=out)
+    from inv_bag.mcap_bag import bag_files, open_bag
+    files = bag_files(path)
+    counts: dict = {}
+    for f in files:
+        with open_bag(f) as bag:         # says clearly if a file is truncated
+            for t, n in bag.counts().items():
+                counts[t] = counts.get(t, 0) + n
+    where = str(path) if len(files) == 1 else f'{path} ({len(files)} files)'
+    print(f'{where}: ' + ', '.join(f'{t} {n}' for t, n in sorted(counts.items())), file=out)
     run = load_run(path)
     rc = recertify(run.decisions, tol=tol)
     print(rc, file=out)
@@ -180,7 +209,8 @@ def _check(path, *, do_audit: bool, tol: float, out) -> int:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='./run replay', description=__doc__.splitlines()[0])
-    ap.add_argument('bag', help='recorded .mcap')
+    ap.add_argument('bag', nargs='+',
+                    help='recorded .mcap, the directory of a split recording, or its files')
     speed = ap.add_mutually_exclusive_group()
     speed.add_argument('--rate', type=float, default=1.0,
                        help='speed factor on the recorded timing (default 1)')
@@ -200,9 +230,15 @@ def main(argv=None) -> int:
         ap.error(f'--rate must be > 0, got {args.rate}')
 
     from inv_bag.mcap_bag import TruncatedBagError, recover
-    path = Path(args.bag)
+    path = [Path(b) for b in args.bag]
+    if len(path) == 1:
+        path = path[0]
     try:
         if args.recover:
+            if not isinstance(path, Path) or path.is_dir():
+                print(f'error: --recover takes one .mcap file, got {args.bag}: recover each '
+                      'file of a split recording on its own', file=sys.stderr)
+                return EXIT_ERROR
             rep = recover(path, args.recover)
             print(rep)
             if rep.message_count == 0:
