@@ -13,8 +13,13 @@ beyond the shared model and law of ``inv_core`` and the certificate.
   truth:
 
   1. no step run under an admitted setpoint saw a violation, by the simulator's
-     truth topic and, independently, by U = |u| / V_G recomputed from the command
-     and the measured V_G (which must also agree with the truth's U);
+     truth topic and, independently, by the true U of the command each step really
+     applied: U = |u_j| / V_G(k) from the recorded command j and the measured V_G of
+     step k, where j is the command the simulator held at step k (j = k on time; in
+     real time a late command leaves an older j in force: those steps are counted
+     apart as outside the proof, since no certificate mode models a late command, and
+     their true U is still checked against the limits). A failure names the step, the
+     limit crossed, the command applied and the certificate;
   2. every command is the control law ``inv_core.control_input`` with the
      recorded gain, the setpoint in force (from the controller's accepted
      acknowledgements, not from the command itself) and the measurement of its
@@ -28,6 +33,7 @@ beyond the shared model and law of ``inv_core`` and the certificate.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -183,6 +189,9 @@ class AuditReport:
     notes: list = field(default_factory=list)       # informative, do not fail
     outside_bounds: int = 0                         # admitted steps with V_G outside bounds
     outside_bounds_violations: int = 0
+    applied_on_time: int = 0                        # truth steps that applied their own command
+    late_steps: int = 0                             # ... an older one (outside the proof)
+    late_max: int = 0                               # the latest, steps
     max_failures_shown: int = 10
 
     @property
@@ -201,6 +210,11 @@ class AuditReport:
                 out.append(f'      {f}')
             if len(c.failures) > self.max_failures_shown:
                 out.append(f'      ... and {len(c.failures) - self.max_failures_shown} more')
+        if self.applied_on_time or self.late_steps:
+            out.append(f'  applied commands: {self.applied_on_time} steps on time (inside the '
+                       f'proof), {self.late_steps} late (an older command held; outside the '
+                       f'proof{f", late by up to {self.late_max} steps" if self.late_steps else ""}'
+                       '); every one checked against the limits above')
         if self.outside_bounds:
             out.append(f'  warning: {self.outside_bounds} steps under admitted setpoints had the '
                        f'measured V_G outside the certified bounds ({self.outside_bounds_violations} '
@@ -229,6 +243,90 @@ def _recorded_setup(run, params, gain):
     if gain is None and certs:
         gain = np.asarray(certs[0]['gain'], dtype=float).reshape(2, 2)
     return params, gain
+
+
+def _applied_commands(rep, m, c, t, mi, params, u_lo, u_hi, rtol) -> None:
+    """Per truth step: which recorded command the simulator applied, and its true U.
+
+    In lockstep the simulator applies the command of the step's own measurement; in
+    real time it applies, at each tick, the latest command it has received (zero-order
+    hold), which is an older one when the command of the step arrived late. The applied
+    command of truth step k is the newest recorded command j <= k of the same run whose
+    ``|u_j| / V_G(k)`` (V_G(k) from the recorded measurement of step k) reproduces the
+    truth's U within ``rtol`` and whose certificate id matches. j = k: on time, inside
+    the proof. j < k: late by k - j steps, a loop no certificate mode models, counted
+    apart as outside the proof. Either way the true U must lie within the limits under an
+    admitted setpoint (failures name the step, the limit, the command and the
+    certificate); a truth step that no recorded command reproduces is a failure.
+    """
+    chk = rep.check('true U of every applied command (from truth, commands, measurements)')
+    by_run: dict = {}           # run_id -> (sorted steps, row indexes)
+    for i, (r, s_) in enumerate(zip(c.get('run_id', ()), c.get('step', ()))):
+        by_run.setdefault(int(r), []).append((int(s_), i))
+    for r in by_run:
+        rows = sorted(by_run[r])
+        by_run[r] = ([s_ for s_, _ in rows], [i for _, i in rows])
+    late_steps = 0
+    late_max = 0
+    late_violations = 0
+    on_time = 0
+    for i in range(len(t.get('step', ()))):
+        run_id, step = int(t['run_id'][i]), int(t['step'][i])
+        where = f'run {run_id} step {step}'
+        jm = mi.get((run_id, step))
+        vg = float(m['vg'][jm]) if jm is not None else float(t['vg'][i])
+        u_true = float(t['u_mag'][i])
+        cert = t['cert'][i]
+        steps, rows = by_run.get(run_id, ([], []))
+        pos = bisect.bisect_right(steps, step) - 1
+        found = None
+        while pos >= 0:
+            ci = rows[pos]
+            u = math.hypot(float(c['u_p'][ci]), float(c['u_q'][ci])) / vg if vg > 0 \
+                else math.inf
+            if c['cert'][ci] == cert and math.isclose(u, u_true, rel_tol=rtol):
+                found = (steps[pos], u)
+                break
+            pos -= 1
+        chk.checked += 1
+        if found is None:
+            chk.failures.append(
+                f'{where}: the simulator applied U = {u_true:.6f} V (V_G = {vg:.4f} V, '
+                f'certificate {cert or "none"}) but no recorded command of this run up to '
+                'this step gives that U: the command it applied is not in the recording')
+            continue
+        j, u = found
+        late = step - j
+        if late:
+            late_steps += 1
+            late_max = max(late_max, late)
+        else:
+            on_time += 1
+        if cert == '':
+            continue                     # hold before any certificate: no promise made
+        lo = u_lo if u_lo is not None else float(t['u_min'][i])
+        hi = u_hi if u_hi is not None else float(t['u_max'][i])
+        if params is not None and not (params.vg_min <= vg <= params.vg_max):
+            continue                     # premise broken: counted by the truth check
+        if not lo <= u <= hi:
+            late_violations += int(late > 0)
+            which = (f'upper limit u_max = {hi:g} V' if u > hi
+                     else f'lower limit u_min = {lo:g} V')
+            how = (f'the command of step {j}, late by {late} steps (outside the proof)'
+                   if late else 'its own command (on time)')
+            chk.failures.append(
+                f'{where}: true U = {u:.6f} V crosses the {which} (by {abs(u - (hi if u > hi else lo)):.6f} V) '
+                f'with V_G = {vg:.4f} V; applied {how}; certificate {cert}')
+    rep.applied_on_time = on_time
+    rep.late_steps = late_steps
+    rep.late_max = late_max
+    if late_steps:
+        rep.notes.append(
+            f'{late_steps} of {late_steps + on_time} steps applied an older command (the '
+            f"step's own command arrived after the simulator's tick; late by up to "
+            f'{late_max} steps): outside the proof, since no certificate mode models a late '
+            f'command; their true U was checked against the limits: {late_violations} '
+            'violations')
 
 
 def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams | None = None,
@@ -290,11 +388,14 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
                                 f'outside [{t["u_min"][i]:g}, {t["u_max"][i]:g}] V with V_G = '
                                 f'{vg:.4f} V under {t["cert"][i]}')
 
-    # -- 1b/2. independent U and the control law, per command
-    chk_u = rep.check('independent U = |u|/V_G from command and measurement')
-    chk_law = rep.check('commands match the control law')
+    # -- 1b. what really happened: the command each truth step applied, its true U
     u_lo = params.u_min if params is not None else None
     u_hi = params.u_max if params is not None else None
+    _applied_commands(rep, m, c, t, mi, params, u_lo, u_hi, rtol)
+
+    # -- 2. the control law, per command
+    chk_law = rep.check('commands match the control law')
+    chk_claim = rep.check("each command's own U field = |u|/V_G of its measurement")
     missing = 0
     for i in range(len(c.get('step', ()))):
         key = (int(c['run_id'][i]), int(c['step'][i]))
@@ -305,24 +406,12 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
         vg = float(m['vg'][j])
         u_p, u_q = float(c['u_p'][i]), float(c['u_q'][i])
         where = f'run {key[0]} step {key[1]}'
-        # independent U
-        chk_u.checked += 1
+        chk_claim.checked += 1
         u_mag = math.hypot(u_p, u_q) / vg if vg > 0 else math.inf
-        k = ti.get(key)
-        if k is not None and not math.isclose(u_mag, float(t['u_mag'][k]), rel_tol=rtol):
-            chk_u.failures.append(f'{where}: |u|/V_G = {u_mag:.9f} V from the command, the '
-                                  f'simulator recorded U = {float(t["u_mag"][k]):.9f} V')
         if not math.isclose(u_mag, float(c['u_mag'][i]), rel_tol=rtol):
-            chk_u.failures.append(f'{where}: |u|/V_G = {u_mag:.9f} V, the command says '
-                                  f'{float(c["u_mag"][i]):.9f} V')
+            chk_claim.failures.append(f'{where}: |u|/V_G = {u_mag:.9f} V, the command says '
+                                      f'{float(c["u_mag"][i]):.9f} V')
         p_ref, q_ref, cid, g = setpoint_at(*key)
-        lo = u_lo if u_lo is not None else (float(t['u_min'][k]) if k is not None else -math.inf)
-        hi = u_hi if u_hi is not None else (float(t['u_max'][k]) if k is not None else math.inf)
-        admitted_here = cid != '' or c['cert'][i] != ''
-        in_bounds = params is None or params.vg_min <= vg <= params.vg_max
-        if admitted_here and in_bounds and not (lo <= u_mag <= hi):
-            chk_u.failures.append(f'{where}: U = {u_mag:.6f} V outside [{lo:g}, {hi:g}] V '
-                                  f'with V_G = {vg:.4f} V under {cid or c["cert"][i]}')
         # the law
         if c['cert'][i] != cid or not (math.isclose(c['p_ref'][i], p_ref, rel_tol=1e-12, abs_tol=1e-9)
                                        and math.isclose(c['q_ref'][i], q_ref, rel_tol=1e-12,
