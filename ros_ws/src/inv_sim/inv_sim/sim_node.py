@@ -156,7 +156,8 @@ class SimNode(Node):
         self._resend = float(self._values['resend_period'])
         self._awaiting = False        # measurement of sim.step published, command pending
         self._sent_ns = 0
-        self._latest_u = None         # realtime: latest command (u_p, u_q, cert id)
+        self._latest_u = None         # realtime: latest command (u_p, u_q, cert id, step)
+        self._measured_ns = 0         # realtime: when the current measurement went out
         self._wait_for = parse_wait_for(self._values['wait_for'])
         self._started = not self._wait_for
         self._matched_at = None
@@ -266,7 +267,7 @@ class SimNode(Node):
             self._publish_truth(self.sim.apply(u_p, u_q), certificate_id)
             self._advance()
         else:
-            self._latest_u = (u_p, u_q, certificate_id)
+            self._latest_u = (u_p, u_q, certificate_id, step)
 
     def _tick(self) -> None:
         # Until the expected subscribers are matched and the first command arrived, the
@@ -287,9 +288,17 @@ class SimNode(Node):
             self._started = True
             self.get_logger().info(f'subscribers present ({self._values["wait_for"]}): running')
         if self._latest_u is not None:
-            u_p, u_q, cid = self._latest_u
+            u_p, u_q, cid, step = self._latest_u
+            # The step's own command is not here yet and the controller has not had one
+            # full period since its measurement went out (this tick came early: the timer
+            # keeps its phase after a delayed tick). Skip the tick, as a missed period, so
+            # late commands are the controller's own, never our timer's jitter.
+            if step != self.sim.step and \
+                    time.monotonic_ns() - self._measured_ns < self.sim.ts * 1e9:
+                return
             self._publish_truth(self.sim.apply(u_p, u_q), cid)
         self._publish_measurement()
+        self._measured_ns = time.monotonic_ns()
 
     def _on_restart(self, request, response):
         new_id = (self.sim.run_id + 1) & 0x7FFFFFFF or 1
