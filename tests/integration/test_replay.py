@@ -209,3 +209,24 @@ def test_truncated_bag_is_named_and_recovered(reference_bag, tmp_path, capsys):
     assert run.counts['/inverter/measurement'] > STEPS // 3
     rc, out = _run(capsys, rec, '--audit')
     assert rc == 0, out
+
+
+def test_a_real_time_recorded_run_audits_clean(tmp_path, capfd):
+    """The operator session of issue 9 item 7 in small: the suite in real time with
+    recording, one admitted setpoint; --audit must pass, counting any late step apart."""
+    bag = tmp_path / 'rt.mcap'
+    cfg = SuiteConfig(mode='realtime', executor='events', record=str(bag),
+                      grid={'kind': 'random_walk', 'sigma': 0.05, 'seed': 2})
+    with Suite(cfg) as s:
+        assert wait_until(lambda: s.admission.core.latest is not None, 15.0)
+        resp = s.request(500.0, 0.0)
+        assert resp.admitted, resp
+        start = s.admission.core.latest.step
+        # bounded, observable: the run goes on well past the switch
+        assert wait_until(lambda: s.sim.sim.step > start + 800, 30.0)
+    run = load_run(bag)
+    assert len(run.truth['step']) > 800
+    rc, out = _run(capfd, bag, '--audit')   # capfd: EventsExecutor needs a real stderr
+    assert rc == 0, out
+    assert 'audit: PASSED' in out and 'applied commands:' in out
+    assert 'true U of every applied command' in out
