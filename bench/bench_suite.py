@@ -112,14 +112,21 @@ def main(argv=None) -> int:
           f'{os.cpu_count()} cores)', flush=True)
 
     print('\n1. lockstep throughput (1 kHz control: real-time factor = steps/s / 1000)')
+    # the baseline first, then with the recorder, then both again: the best of two each
+    # (the machine is shared; the ratio of the best runs is the recorder's own cost)
+    rate_ev_norec, _, _ = _lockstep_rate('events', args.steps, record=False)
     rate_ev, pub, rec = _lockstep_rate('events', args.steps, record=True)
+    rate_ev_norec = max(rate_ev_norec, _lockstep_rate('events', args.steps, record=False)[0])
+    rate2, pub2, rec2 = _lockstep_rate('events', args.steps, record=True)
     lost = {t: pub[t] - rec.get(t, 0) for t in pub if pub[t] != rec.get(t, 0)}
+    lost.update({t: pub2[t] - rec2.get(t, 0) for t in pub2 if pub2[t] != rec2.get(t, 0)})
+    rate_ev = max(rate_ev, rate2)
+    print(f'   suite without recorder, EventsExecutor:  {rate_ev_norec:8.0f} steps/s  (baseline)')
     print(f'   suite + recorder, EventsExecutor:        {rate_ev:8.0f} steps/s  '
           f'RTF {rate_ev / 1000:5.1f}  (target >= 10)  recorded == published: '
           f'{"yes" if not lost else lost}')
-    rate_ev_norec, _, _ = _lockstep_rate('events', args.steps, record=False)
-    print(f'   suite without recorder, EventsExecutor:  {rate_ev_norec:8.0f} steps/s  '
-          f'(recording costs {100 * (1 - rate_ev / rate_ev_norec):.0f} %)')
+    print(f'   recording costs {100 * (1 - rate_ev / rate_ev_norec):.0f} % of lockstep '
+          'throughput (target <= 25 %; best of two runs each)')
     rate_st, _, _ = _lockstep_rate('single', max(2000, args.steps // 4), record=True)
     print(f'   suite + recorder, SingleThreadedExecutor:{rate_st:8.0f} steps/s  '
           f'-> EventsExecutor is {rate_ev / rate_st:.1f}x faster')

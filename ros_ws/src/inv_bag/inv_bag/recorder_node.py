@@ -1,8 +1,10 @@
-"""Recorder node: every message of the given topics, raw, into one rosbag2-style ``.mcap``.
+"""Recorder node: every message of the given topics, raw, into rosbag2-style ``.mcap`` files.
 
-The node only wires subscriptions to :class:`inv_bag.mcap_bag.BagWriter`: raw
-subscriptions (CDR bytes, no deserialisation), ``log_time`` = node clock at the
-callback, ``publish_time`` = the DDS source timestamp. It runs on whatever executor its
+The node only wires subscriptions to :class:`inv_bag.mcap_bag.BagWriter` (or
+:class:`~inv_bag.mcap_bag.SplitBagWriter` when ``max_bag_size`` / ``max_bag_duration``
+split the recording): raw subscriptions (CDR bytes, no deserialisation), queued per
+message and written in batches, ``log_time`` = node clock at the callback,
+``publish_time`` = the DDS source timestamp. It runs on whatever executor its
 owner adds it to (the demo's single-threaded one); the owner calls :meth:`Recorder.close`
 (or ``destroy_node``). As a process (``recorder_node`` / ``python -m
 inv_bag.recorder_node``) it finishes the file on SIGINT/SIGTERM after taking every
@@ -27,6 +29,14 @@ flush_period : float
     s between forced chunk flushes (bounds what a SIGKILL loses), 0 = never.
 discovery_period : float
     s between graph look-ups for topics given without a type, > 0.
+max_bag_size : int
+    Split: bytes per file (rosbag2's ``max_bag_size``), 0 = no limit, else >= chunk_size.
+    With a split the output (without ``.mcap``) is a directory of ``<name>_<n>.mcap``.
+max_bag_duration : float
+    Split: seconds of log_time per file (rosbag2's ``max_bag_duration``), 0 = no limit.
+batch : int
+    Messages queued before one batched write (1 = each at once); flushes, ``counts()``
+    and ``close()`` write the queue too.
 source_timestamps : bool
     True: callbacks take the message info and ``publish_time`` is the DDS source
     timestamp. False (needed on rclpy jazzy's ``EventsExecutor``, whose
