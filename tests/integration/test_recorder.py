@@ -256,6 +256,7 @@ def test_process_stopped_by_signal_keeps_every_message(ros_context, tmp_path, si
             node.destroy_node()
     assert proc.returncode == 0, stderr[-2000:]
     assert report is not None and report['signal'] == sig.name, stderr[-2000:]
+    assert report['files'] == [str(out)] and report['bytes'] == out.stat().st_size
     check = mb.check_bag(out)
     assert check.complete, check.reason
     steps = _steps(out, SUB_TOPIC, Measurement)
