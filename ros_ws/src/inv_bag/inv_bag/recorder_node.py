@@ -34,6 +34,8 @@ max_bag_size : int
     With a split the output (without ``.mcap``) is a directory of ``<name>_<n>.mcap``.
 max_bag_duration : float
     Split: seconds of log_time per file (rosbag2's ``max_bag_duration``), 0 = no limit.
+status_period : float
+    s between log lines saying where and how much has been written (0 = none).
 batch : int
     Messages queued before one batched write (1 = each at once); flushes, ``counts()``
     and ``close()`` write the queue too.
@@ -104,6 +106,7 @@ class RecorderConfig:
     max_bag_size: int = 0            # bytes per file, 0 = no split by size
     max_bag_duration: float = 0.0    # s per file, 0 = no split by duration
     batch: int = 256                 # messages queued per write to the file (1 = at once)
+    status_period: float = 60.0      # s between "recording: ..." log lines, 0 = none
 
 
 def _starts_with_header(type_name: str) -> bool:
@@ -173,6 +176,8 @@ def validate_config(cfg: RecorderConfig) -> list[str]:
     if not cfg.max_bag_duration >= 0.0:
         problems.append(f'max_bag_duration must be >= 0 s (0 = no limit), '
                         f'got {cfg.max_bag_duration}')
+    if not cfg.status_period >= 0.0:
+        problems.append(f'status_period must be >= 0 s (0 = none), got {cfg.status_period}')
     if not 1 <= cfg.batch <= 100_000:
         problems.append(f'batch must be in [1, 100000] messages, got {cfg.batch}')
     return problems
@@ -233,7 +238,7 @@ class Recorder(Node):
                  compression: str = 'zstd', flush_period: float = 1.0,
                  discovery_period: float = 0.5, source_timestamps: bool = True,
                  max_bag_size: int = 0, max_bag_duration: float = 0.0,
-                 batch: int = 256,
+                 batch: int = 256, status_period: float = 60.0,
                  node_name: str = 'recorder') -> None:
         super().__init__(node_name, context=context)
         topic_specs = [s if isinstance(s, str) else f'{s[0]}:{s[1] or ""}'.rstrip(':')
@@ -276,6 +281,9 @@ class Recorder(Node):
             'messages queued before one batched write to the file (1 = each at once); the '
             'queue is also written by every flush, counts() and close()',
             integer_range=[IntegerRange(from_value=1, to_value=100_000)]))
+        status_p = p('status_period', float(status_period), ro(
+            's between log lines saying where and how much the recorder has written (0 = none)',
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=86400.0)]))
 
         cfg = RecorderConfig(
             output=output_p.value,
@@ -284,7 +292,7 @@ class Recorder(Node):
             compression=comp_p.value, flush_period=flush_p.value,
             discovery_period=disc_p.value, source_timestamps=src_p.value,
             max_bag_size=size_p.value, max_bag_duration=dur_p.value,
-            batch=batch_p.value)
+            batch=batch_p.value, status_period=status_p.value)
         problems = validate_config(cfg)
         if problems:
             raise ValueError('recorder parameters refused: ' + '; '.join(problems))
@@ -315,6 +323,8 @@ class Recorder(Node):
         self._drain_lock = threading.Lock()
         self._flush_timer = (self.create_timer(cfg.flush_period, self._flush)
                              if cfg.flush_period > 0 else None)
+        self._status_timer = (self.create_timer(cfg.status_period, self._status)
+                              if cfg.status_period > 0 else None)
         # The node clock is the system clock unless use_sim_time is set: time.time_ns()
         # reads it for a twentieth of the cost of Clock.now() (0.12 us against 3.1 us).
         sim_time = self.get_parameter('use_sim_time').value
@@ -344,6 +354,17 @@ class Recorder(Node):
                 pop = q.popleft
                 self._bag.write_many([pop() for _ in range(n)])
             return n
+
+    def _status(self) -> None:
+        try:
+            n = self.message_count
+            files = self._bag.files
+            self.get_logger().info(
+                f'recording: {n} messages, {self._bag.bytes_written / 1e6:.2f} MB so far'
+                + (f' in {len(files)} files, now {files[-1]}' if self._split else
+                   f' to {self.path}'))
+        except Exception as exc:  # noqa: BLE001 nothing raises out of a timer callback
+            self.get_logger().error(f'status failed: {exc!r}', throttle_duration_sec=60.0)
 
     def _flush(self) -> None:
         try:
@@ -474,7 +495,7 @@ class Recorder(Node):
         """
         if not self._closed:
             self._closed = True
-            for timer in (self._flush_timer, self._discovery_timer):
+            for timer in (self._flush_timer, self._discovery_timer, self._status_timer):
                 if timer is not None:
                     timer.cancel()
             self._drain_queue()              # every message taken so far
