@@ -8,10 +8,12 @@ writer's view of the types.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from inv_bag.compat import (OldLayoutError, canonical_topic, certificate_view,
+                            decision_scheduled, layout_note, setpoint_x_ref)
 
 __all__ = ['RunData', 'load_run']
 
@@ -23,14 +25,31 @@ class RunData:
     meas: dict = field(default_factory=dict)       # step, run_id, p, q, vg, log_ns
     cmd: dict = field(default_factory=dict)        # step, run_id, u_p, u_q, u_mag, p_ref, q_ref, cert
     truth: dict = field(default_factory=dict)      # step, run_id, vg, u_mag, violation, cert
-    decisions: list = field(default_factory=list)  # dicts
-    acks: list = field(default_factory=list)       # dicts
-    setpoints: list = field(default_factory=list)  # dicts
-    counts: dict = field(default_factory=dict)     # topic -> messages
+    # dicts; 'certificate' is an inv_certificate.Certificate (or None), its message-level
+    # id and start_step are 'cert_id' and 'start_step'
+    decisions: list = field(default_factory=list)
+    acks: list = field(default_factory=list)       # 'certificate': the controller's re-verification
+    setpoints: list = field(default_factory=list)
+    counts: dict = field(default_factory=dict)     # topic (as recorded) -> messages
+    notes: list = field(default_factory=list)      # how the recording was read (old layout)
 
 
-def _cert(c) -> dict:
-    return json.loads(c.json) if c.json else {'id': c.id, 'admitted': c.admitted}
+def _cert(c):
+    """The typed Certificate of a decoded Certificate message (None if it holds none).
+
+    Old-layout messages are read through :func:`inv_bag.compat.certificate_view`; one
+    that cannot be translated raises :class:`inv_bag.compat.OldLayoutError`.
+    """
+    from inv_ros.conversions import certificate_from_msg
+    if not c.mode:
+        return None
+    view = certificate_view(c)
+    try:
+        return certificate_from_msg(view)
+    except OldLayoutError:
+        raise
+    except ValueError:
+        return None
 
 
 def _decoded(path):
@@ -47,24 +66,39 @@ def _decoded(path):
 
 
 def load_run(path) -> RunData:
-    """Decode every suite topic of a recording.
+    """Decode every suite topic of a recording (new or old layout, see inv_bag.compat).
 
     Parameters
     ----------
     path : path or sequence of paths
         One ``.mcap``, the directory of a split recording, or its files in order
         (see :func:`inv_bag.mcap_bag.bag_files`).
-    """
 
+    Raises
+    ------
+    inv_bag.compat.OldLayoutError
+        An old-layout message the compatibility reader cannot translate (names the file).
+    """
+    try:
+        return _load_run(path)
+    except OldLayoutError as exc:
+        raise OldLayoutError(f'{path}: {exc}') from None
+
+
+def _load_run(path) -> RunData:
     cols = {'meas': {k: [] for k in ('step', 'run_id', 'p', 'q', 'vg', 'log_ns')},
             'cmd': {k: [] for k in ('step', 'run_id', 'u_p', 'u_q', 'u_mag', 'p_ref', 'q_ref',
                                     'cert', 'log_ns')},
             'truth': {k: [] for k in ('step', 'run_id', 'vg', 'u_mag', 'u_min', 'u_max',
                                       'violation', 'cert', 'log_ns')}}
     run = RunData()
+    old_json = False
+    with_json = ('/inverter/decisions', '/inverter/setpoint', '/inverter/setpoint_ack')
     for channel, message, m in _decoded(path):
-        t = channel.topic
-        run.counts[t] = run.counts.get(t, 0) + 1
+        run.counts[channel.topic] = run.counts.get(channel.topic, 0) + 1
+        t = canonical_topic(channel.topic)
+        if t in with_json and not old_json:
+            old_json = hasattr(m.certificate, 'json')
         if t == '/inverter/measurement':
             c = cols['meas']
             for k, v in (('step', m.step), ('run_id', m.run_id), ('p', m.p), ('q', m.q),
@@ -84,22 +118,30 @@ def load_run(path) -> RunData:
                          ('violation', m.violation), ('cert', m.certificate_id),
                          ('log_ns', message.log_time)):
                 c[k].append(v)
-        elif t == '/admission/decisions':
+        elif t == '/inverter/decisions':
             run.decisions.append({
                 'seq': m.request_seq, 'p': m.p_ref_requested, 'q': m.q_ref_requested,
                 'mode': m.mode_requested, 'dry_run': m.dry_run, 'refused': m.refused,
-                'error': m.error, 'admitted': m.admitted, 'applied': m.applied,
+                'error': m.error, 'admitted': m.admitted,
+                'scheduled': decision_scheduled(m),
                 'certificate': _cert(m.certificate) if not m.refused else None,
+                'cert_id': m.certificate.id, 'start_step': int(m.certificate.start_step),
                 'suggestion': (m.suggested_p, m.suggested_q) if m.has_suggestion else None,
                 'log_ns': message.log_time})
         elif t == '/inverter/setpoint_ack':
             run.acks.append({'id': m.certificate_id, 'accepted': m.accepted,
                              'step': m.applied_step, 'run_id': m.run_id, 'reason': m.reason,
                              'p': m.p_ref, 'q': m.q_ref,
-                             'certificate': _cert(m.certificate) if m.certificate.json else None})
+                             'certificate': _cert(m.certificate)})
         elif t == '/inverter/setpoint':
-            run.setpoints.append({'p': m.p_ref, 'q': m.q_ref, 'start_step': m.start_step,
-                                  'run_id': m.run_id, 'certificate': _cert(m.certificate)})
+            p, q = setpoint_x_ref(m)
+            run.setpoints.append({'p': p, 'q': q,
+                                  'start_step': m.start_step, 'run_id': m.run_id,
+                                  'cert_id': m.certificate.id,
+                                  'certificate': _cert(m.certificate)})
+    note = layout_note(run.counts, old_json)
+    if note is not None:
+        run.notes.append(note)
     for name, c in cols.items():
         arrs = {}
         for k, v in c.items():

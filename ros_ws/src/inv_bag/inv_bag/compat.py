@@ -112,15 +112,12 @@ def layout_note(topics, certificate_has_json: bool) -> str | None:
     certificate_has_json : bool
         The recording's Certificate schema has the old ``json`` field.
     """
-    old = sorted(t for t in set(topics) if t in OLD_TOPICS)
-    if not old and not certificate_has_json:
+    if not certificate_has_json:     # the one sure sign of the old message layout
         return None
-    what = []
-    if old:
-        what.append(', '.join(f'{t} (now {OLD_TOPICS[t]})' for t in old))
-    if certificate_has_json:
-        what.append('Certificate with a json copy (fields the old message lacked were taken '
-                    'from it), Decision.applied (now scheduled), Setpoint.p_ref/q_ref (now '
-                    'certificate.x_ref)')
+    old = sorted(t for t in set(topics) if t in OLD_TOPICS)
+    what = [', '.join(f'{t} (read as {OLD_TOPICS[t]})' for t in old)] if old else []
+    what.append('Certificate with a json copy (fields the old message lacked were taken '
+                'from it), Decision.applied (now scheduled), Setpoint.p_ref/q_ref (now '
+                'certificate.x_ref)')
     return ('recorded in the layout before "One encoding": ' + '; '.join(what)
             + ': read with the compatibility reader (inv_bag.compat)')

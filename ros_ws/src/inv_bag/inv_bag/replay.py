@@ -197,6 +197,8 @@ def _check(path, *, do_audit: bool, tol: float, out) -> int:
     where = str(path) if len(files) == 1 else f'{path} ({len(files)} files)'
     print(f'{where}: ' + ', '.join(f'{t} {n}' for t, n in sorted(counts.items())), file=out)
     run = load_run(path)
+    for note in run.notes:
+        print(f'{where}: {note}', file=out)
     rc = recertify(run.decisions, tol=tol)
     print(rc, file=out)
     ok = rc.ok
