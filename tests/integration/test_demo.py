@@ -28,7 +28,7 @@ TYPES = {
     '/inverter/truth': 'inv_interfaces/msg/VoltageTruth',
     '/inverter/setpoint': 'inv_interfaces/msg/Setpoint',
     '/inverter/setpoint_ack': 'inv_interfaces/msg/SetpointAck',
-    '/admission/decisions': 'inv_interfaces/msg/Decision',
+    '/inverter/decisions': 'inv_interfaces/msg/Decision',
 }
 
 
@@ -145,7 +145,7 @@ def test_bag_decoded_by_the_javascript_stack(demo_run):
     assert all(enc == 'cdr' and has_hash for _t, enc, has_hash in got['channels'])
     m = got['first']['/inverter/measurement']
     assert m['header']['frame_id'] == 'inverter' and m['step'] == '0' and m['ts'] == 0.001
-    d = got['first']['/admission/decisions']
+    d = got['first']['/inverter/decisions']
     assert (d['p_ref_requested'], d['q_ref_requested']) == (500.0, 0.0)
     assert d['admitted'] is True and d['certificate']['mode'] == 'sampled'
     assert d['certificate']['gain'] == [0.08, 0.06, -0.02, 0.16]

@@ -85,7 +85,7 @@ def test_recertify_and_audit_pass_on_the_reference(reference_bag, capsys):
 
 def _alter_decision(seq, change):
     def alter(topic, data):
-        if topic != '/admission/decisions':
+        if topic != '/inverter/decisions':
             return data
         m = deserialize_message(data, Decision)
         if m.request_seq != seq:

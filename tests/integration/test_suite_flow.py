@@ -47,7 +47,7 @@ def suite(request, ros_context):
 def test_admitted_setpoint_switches_exactly_and_never_violates(suite):
     truths = _collect(suite.operator, VoltageTruth, '/inverter/truth')
     acks = _collect(suite.operator, SetpointAck, '/inverter/setpoint_ack')
-    decisions = _collect(suite.operator, Decision, '/admission/decisions')
+    decisions = _collect(suite.operator, Decision, '/inverter/decisions')
     suite.run_to(50)
     r = suite.request(500.0, 0.0)
     assert not r.refused and r.admitted and r.scheduled, r.error or r.certificate.reason
@@ -135,7 +135,14 @@ def test_gain_change_is_followed_by_the_admission_node(suite):
     bad = suite.controller.set_parameters([Parameter('gain', value=[-0.08, -0.06, 0.02, -0.16])])
     assert not bad[0].successful and 'spectral radius' in bad[0].reason
     assert suite.controller.set_parameters([Parameter('gain', value=new)])[0].successful
+    # pending until its switch step (10 + gain_lead_steps): requests are refused meanwhile
+    assert wait_until(lambda: suite.admission.core.gain_pending is not None)
+    r = suite.request(500.0, 0.0)
+    assert r.refused and 'gain change' in r.error and 'pending' in r.error
+    switch = 10 + suite.controller.core.gain_lead_steps
+    suite.run_to(switch + 1)
     assert wait_until(lambda: np.allclose(suite.admission.core.gain.ravel(), new))
+    assert suite.admission.core.gain_from_step == switch
     r = suite.request(500.0, 0.0)
     assert r.scheduled and list(r.certificate.gain) == pytest.approx(new)
     suite.run_to(200)

@@ -213,10 +213,16 @@ def test_controller_restart_drops_pending_and_holds():
 
 
 def test_controller_gain_change_validated():
-    c = Controller(P, K, TS)
+    c = Controller(P, K, TS, gain_lead_steps=3)
     with pytest.raises(ValueError, match='spectral radius'):
-        c.set_gain(-K)
-    c.set_gain(K * 0.5, (0.0, 0.0))
+        c.schedule_gain(-K)
+    c.on_measurement(0, 1, 0.0, 0.0, 110.0)
+    assert c.schedule_gain(K * 0.5).switch_step == 3
+    for step in (1, 2):
+        assert c.on_measurement(step, 1, 0.0, 0.0, 110.0)[2] == []
+        np.testing.assert_allclose(c.gain, K)           # not before its switch step
+    (ack,) = c.on_measurement(3, 1, 0.0, 0.0, 110.0)[2]
+    assert ack.accepted and ack.applied_step == 3
     np.testing.assert_allclose(c.gain, K * 0.5)
 
 

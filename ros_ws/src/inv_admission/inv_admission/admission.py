@@ -25,8 +25,15 @@ from inv_certificate.certificate import MODES, Certificate, CertificateError, ac
 
 __all__ = ['SOUND_MODES', 'AdmissionConfig', 'validate_config', 'Outcome', 'Admission']
 
-#: Modes whose admission is a proof for the loop the nodes run; only these apply setpoints.
-SOUND_MODES = ('sampled', 'continuous')
+try:   # the one list of modes that prove the loop the nodes run (inv_certificate, wave 2)
+    from inv_certificate import LOOP_MODES as _LOOP_MODES
+except ImportError:          # not on this branch yet: the rule, defined here once
+    _LOOP_MODES = ('sampled',)
+
+#: Modes whose admission is a proof for the loop the nodes run (the sampled ZOH loop);
+#: only these schedule setpoints. ``continuous`` proves the continuous-time loop,
+#: ``steady`` a necessary condition, ``paper`` the paper's SDPs: never scheduled.
+SOUND_MODES = tuple(_LOOP_MODES)
 
 
 @dataclass(frozen=True)
@@ -145,13 +152,13 @@ class Admission:
         self.schedule = _Schedule()
         self.id_prefix = id_prefix
         self.seq = 0
+        self.gain_pending: tuple | None = None    # controller gain requested, not yet acked
+        self.gain_from_step = 0                   # the gain in force applies from this step
 
-    def set_gain(self, gain) -> None:
-        """Follow a new controller gain (ValueError if it does not stabilise the loop).
-
-        Setpoints already scheduled stay: the controller re-verifies each under
-        the gain it runs when it switches, and refuses one certified for another.
-        """
+    def set_gain(self, gain, from_step: int = 0) -> None:
+        """Use ``gain`` for the commands from step ``from_step`` on (ValueError if it does
+        not stabilise the loop). Requests are refused until a measurement of
+        ``from_step`` or later came (the prediction would cross the switch)."""
         reason = check_gain(self.cfg.params, gain, self.cfg.ts)
         if reason:
             raise ValueError(reason)
@@ -159,6 +166,23 @@ class Admission:
         self.cfg = type(self.cfg)(**{**self.cfg.__dict__,
                                      'gain': tuple(float(v) for v in self.gain.ravel())})
         self.m = closed_loop_matrix(self.cfg.params, self.gain, self.cfg.ts)
+        self.gain_from_step = int(from_step)
+
+    def on_gain_requested(self, gain) -> None:
+        """The controller's gain parameter changed to ``gain``: a change is pending
+        until its acknowledgement (:meth:`on_gain_ack`); requests are refused meanwhile
+        (docs/nodes.md, gain changes). Back to the gain in force: nothing pending."""
+        g = tuple(float(v) for v in gain)
+        if len(g) == 4 and np.allclose(np.reshape(g, (2, 2)), self.gain, rtol=0, atol=0):
+            self.gain_pending = None
+        else:
+            self.gain_pending = g
+
+    def on_gain_ack(self, accepted: bool, step: int, gain) -> None:
+        """The controller's final word on a gain change: in force from ``step``, or refused."""
+        self.gain_pending = None
+        if accepted:
+            self.set_gain(gain, from_step=step)
 
     # -- inputs ---------------------------------------------------------------
     def on_measurement(self, step: int, run_id: int, p: float, q: float, vg: float,
@@ -208,11 +232,17 @@ class Admission:
             if abs(v) > self.cfg.max_abs_power:
                 return (f'{name}={v:g} is outside the range this node certifies '
                         f'(|value| <= {self.cfg.max_abs_power:g})')
-        if mode not in MODES:
+        if not isinstance(mode, str) or mode not in MODES:
             return f'mode {mode!r} is unknown (one of: {", ".join(MODES)})'
         lt = self.latest
         if lt is None:
             return 'no measurement received yet: is the simulator running?'
+        if self.gain_pending is not None:
+            return (f'a controller gain change to K={list(self.gain_pending)} is pending: the '
+                    'gain at the switch is not known yet; retry after its setpoint_ack')
+        if lt.step < self.gain_from_step:
+            return (f'the controller gain changed at step {self.gain_from_step}; waiting for '
+                    f'its measurement (latest is step {lt.step}); retry')
         age = now_s - lt.stamp_s
         if age > self.cfg.max_age_s:
             return (f'the latest measurement (step {lt.step}) is {age:.3f} s old, more than '
@@ -253,8 +283,8 @@ class Admission:
                        certificate=cert, certificate_id=cid, start_step=start,
                        run_id=lt.run_id, suggestion=suggestion,
                        error='' if sound or not cert.admitted else
-                       f'mode {mode!r} is not a proof for the sampled loop: certified only, '
-                       'not scheduled (use sampled or continuous)')
+                       f'mode {mode!r} is not a proof for the loop that runs (the sampled '
+                       f'loop): certified only, not scheduled (use {" or ".join(SOUND_MODES)})')
 
     def suggest(self, x0, target, start_step: int, mode: str):
         """Furthest admitted point on the segment from the setpoint in force toward ``target``.

@@ -1,9 +1,11 @@
-"""Admission node: the ``request_setpoint`` service and the decisions topic.
+"""Admission node: the ``request_setpoint`` service and the ``decisions`` topic.
 
-Namespace ``/admission``: service ``request_setpoint`` (inv_interfaces/RequestSetpoint),
-publishes ``decisions`` (Decision, every request). Subscribes
-``/inverter/measurement`` and ``/inverter/setpoint_ack``; publishes admitted
-setpoints on ``/inverter/setpoint`` (remap with ``--ros-args -r``).
+Every name is relative, in the suite's namespace (default ``/inverter``; see
+:mod:`inv_ros.topics`; ``--ros-args -r __ns:=/inv2`` moves all of them):
+service ``request_setpoint`` (inv_interfaces/RequestSetpoint), publishes
+``decisions`` (Decision, every request) and ``setpoint`` (scheduled setpoints
+with their certificate and the ``pairing_token``); subscribes ``measurement``
+and ``setpoint_ack`` (the controller's final word on setpoints and gain changes).
 """
 
 from __future__ import annotations
@@ -11,22 +13,26 @@ from __future__ import annotations
 import math
 import uuid
 
-import rclpy
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rcl_interfaces.msg import ParameterEvent, ParameterType, SetParametersResult
 
-from inv_core import PLANT_PARAM_SPECS, ParamSpec, as_gain, plant_params_from
+from inv_core import PLANT_PARAM_SPECS, ParamSpec, plant_params_from
+from inv_ros import topics
 from inv_ros.cdr import MEASUREMENT
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
+from inv_ros.guard import guarded
 from inv_ros.nodemain import run_node
 from inv_ros.rosparam import declare
 from inv_interfaces.msg import Decision, Measurement, Setpoint, SetpointAck
-from rcl_interfaces.msg import ParameterEvent
 from inv_interfaces.srv import RequestSetpoint
 
-from inv_admission.admission import Admission, AdmissionConfig
+from inv_admission.admission import Admission, AdmissionConfig, Outcome
 from inv_certificate.certificate import MODES
-from inv_ros.conversions import certificate_to_msg
+from inv_ros.conversions import certificate_from_msg, certificate_to_msg
+
+#: Certificate ids of the controller's gain-change acknowledgements start with this.
+GAIN_CHANGE_PREFIX = 'gain-change-'
 
 SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('ts', DEFAULT_TS, 'control period of the controller', 's', 1e-6, 1.0, read_only=True),
@@ -41,15 +47,19 @@ SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('max_abs_power', 1e6, 'largest |P_ref|, |Q_ref| certified', 'W, var', read_only=True),
     ParamSpec('hold_ref', [0.0, 0.0], 'setpoint in force at the start of a simulator run',
               'W, var', read_only=True),
-    ParamSpec('controller_node', '/inverter/controller', 'node whose gain parameter this node '
-              'follows (through /parameter_events)', read_only=True),
+    ParamSpec('controller_node', 'controller', 'node whose gain parameter this node follows '
+              '(through /parameter_events and its setpoint_ack); relative to this node\'s '
+              'namespace unless it starts with /', read_only=True),
+    ParamSpec('pairing_token', '', 'token put in every Setpoint; the controller applies only '
+              'setpoints with its own (the launcher gives both the same); "" pairs only with ""',
+              read_only=True),
 )
 
 
 class AdmissionNode(Node):
     """Thin ROS wrapper around :class:`inv_admission.admission.Admission`."""
 
-    def __init__(self, *, context=None, namespace: str = '/admission',
+    def __init__(self, *, context=None, namespace: str = topics.DEFAULT_NAMESPACE,
                  parameter_overrides=None, cli_args=None) -> None:
         super().__init__('admission', namespace=namespace, context=context,
                          parameter_overrides=parameter_overrides, cli_args=cli_args)
@@ -58,38 +68,47 @@ class AdmissionNode(Node):
                               lead_steps=v['lead_steps'], max_age_s=v['max_measurement_age'],
                               default_mode=v['default_mode'], max_abs_power=v['max_abs_power'],
                               hold_ref=tuple(v['hold_ref']))
-        as_gain(cfg.gain)
         self.core = Admission(cfg, id_prefix=uuid.uuid4().hex[:8])
+        self.pairing_token = str(v['pairing_token'])
         self.requests = 0
-        self.published = {'/admission/decisions': 0, '/inverter/setpoint': 0}
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
-        self.create_subscription(Measurement, '/inverter/measurement', self._on_measurement, qos,
+        self.create_subscription(Measurement, topics.MEASUREMENT,
+                                 guarded(self, 'measurement', self._on_measurement), qos,
                                  raw=True)
-        self.create_subscription(SetpointAck, '/inverter/setpoint_ack', self._on_ack,
+        self.create_subscription(SetpointAck, topics.SETPOINT_ACK,
+                                 guarded(self, 'setpoint ack', self._on_ack),
                                  QoSProfile(depth=100))
-        self._pub_setpoint = self.create_publisher(Setpoint, '/inverter/setpoint',
+        self._pub_setpoint = self.create_publisher(Setpoint, topics.SETPOINT,
                                                    QoSProfile(depth=100))
-        self._pub_decision = self.create_publisher(Decision, 'decisions', QoSProfile(depth=1000))
+        self._pub_decision = self.create_publisher(Decision, topics.DECISIONS,
+                                                   QoSProfile(depth=1000))
+        self.published = {self._pub_decision.topic_name: 0, self._pub_setpoint.topic_name: 0}
         # KEEP_LAST 10 (the services default) loses a request or response whose first
         # transmission is dropped once 10 more follow before the repair (seen under load).
-        self.create_service(RequestSetpoint, 'request_setpoint', self._on_request,
+        self.create_service(RequestSetpoint, topics.REQUEST_SETPOINT,
+                            guarded(self, 'request', self._on_request, self._refuse_request),
                             qos_profile=QoSProfile(depth=1000,
                                                    reliability=ReliabilityPolicy.RELIABLE))
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        self._controller_node = v['controller_node']
-        self.create_subscription(ParameterEvent, '/parameter_events', self._on_parameter_event,
+        self.add_on_set_parameters_callback(guarded(
+            self, 'parameter change', self._on_set_parameters,
+            lambda reason, _changes: SetParametersResult(successful=False, reason=reason)))
+        name = v['controller_node']
+        self._controller_node = name if name.startswith('/') else \
+            topics.qualified(self.get_namespace(), name)
+        self.create_subscription(ParameterEvent, '/parameter_events',
+                                 guarded(self, 'parameter event', self._on_parameter_event),
                                  QoSProfile(depth=100))
 
     def _now_s(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
     def _on_set_parameters(self, changes):
-        from rcl_interfaces.msg import SetParametersResult
         for p in changes:
             if p.name == 'max_measurement_age':
                 v = p.value
-                if not (isinstance(v, float) and math.isfinite(v) and v > 0):
+                if not (isinstance(v, float) and not isinstance(v, bool)
+                        and math.isfinite(v) and v > 0):
                     return SetParametersResult(successful=False,
                                                reason=f'max_measurement_age must be > 0 s, got {v!r}')
                 self.core.cfg = type(self.core.cfg)(**{**self.core.cfg.__dict__, 'max_age_s': v})
@@ -100,14 +119,12 @@ class AdmissionNode(Node):
         if event.node != self._controller_node:
             return
         for p in event.changed_parameters:
-            if p.name == 'gain':
-                gain = list(p.value.double_array_value)
-                try:
-                    self.core.set_gain(gain)
-                except ValueError as exc:
-                    self.get_logger().error(f'controller gain {gain} not followed: {exc}')
-                    return
-                self.get_logger().info(f'following the controller gain K={gain}')
+            if p.name == 'gain' and p.value.type == ParameterType.PARAMETER_DOUBLE_ARRAY:
+                gain = [float(x) for x in p.value.double_array_value]
+                self.core.on_gain_requested(gain)
+                if self.core.gain_pending is not None:
+                    self.get_logger().info(f'controller gain change to K={gain} pending: '
+                                           'requests are refused until its setpoint_ack')
 
     def _on_measurement(self, data: bytes) -> None:
         try:                                   # CDR bytes: see inv_ros.cdr
@@ -120,18 +137,34 @@ class AdmissionNode(Node):
         self.core.on_measurement(step, run_id, p, q, vg, stamp_ns * 1e-9)
 
     def _on_ack(self, ack: SetpointAck) -> None:
+        if ack.certificate_id.startswith(GAIN_CHANGE_PREFIX):
+            gain = None
+            if ack.accepted:
+                gain = certificate_from_msg(ack.certificate).gain
+            self.core.on_gain_ack(bool(ack.accepted), int(ack.applied_step), gain)
+            if ack.accepted:
+                self.get_logger().info(f'following the controller gain K={list(gain)} from '
+                                       f'step {ack.applied_step}')
+            return
         if not ack.accepted:
             self.core.on_refused(ack.certificate_id)
+
+    def _refuse_request(self, reason: str, request, response):
+        """Fallback after an internal error on a request: refused, with the reason."""
+        response.refused = True
+        response.error = reason
+        response.admitted = False
+        response.scheduled = False
+        return response
 
     def _on_request(self, request, response):
         self.requests += 1
         try:
             out = self.core.request(request.p_ref, request.q_ref, request.mode,
                                     request.dry_run, self._now_s())
-        except Exception as exc:     # never let a request take the node down
+        except Exception as exc:  # noqa: BLE001  never let a request take the node down
             self.get_logger().error(f'request failed: {exc!r}')
-            from inv_admission.admission import Outcome
-            out = Outcome(refused=True, error=f'internal error: {exc!r}')
+            out = Outcome(refused=True, error=f'internal error: {type(exc).__name__}: {exc}')
         response.refused = out.refused
         response.error = out.error
         response.admitted = out.admitted
@@ -149,8 +182,9 @@ class AdmissionNode(Node):
             sp.start_step = out.start_step
             sp.run_id = out.run_id
             sp.certificate = response.certificate
+            sp.pairing_token = self.pairing_token
             self._pub_setpoint.publish(sp)
-            self.published['/inverter/setpoint'] += 1
+            self.published[self._pub_setpoint.topic_name] += 1
         return response
 
     def _publish_decision(self, request, response) -> None:
@@ -170,11 +204,11 @@ class AdmissionNode(Node):
         d.suggested_p = response.suggested_p
         d.suggested_q = response.suggested_q
         self._pub_decision.publish(d)
-        self.published['/admission/decisions'] += 1
+        self.published[self._pub_decision.topic_name] += 1
 
 
 def main(args=None) -> int:
-    return run_node(AdmissionNode, args)
+    return run_node(AdmissionNode, args, specs=SPECS, name='admission')
 
 
 if __name__ == '__main__':

@@ -4,7 +4,7 @@ Input is a :class:`inv_bag.bagdata.RunData` (decoded with ``mcap_ros2``, see
 :func:`inv_bag.bagdata.load_run`); nothing here trusts the nodes' code paths
 beyond the shared model and law of ``inv_core`` and the certificate.
 
-* :func:`recertify`: every recorded admission decision (``/admission/decisions``)
+* :func:`recertify`: every recorded admission decision (``/inverter/decisions``)
   run through :func:`inv_certificate.certificate.certify` again, with the
   certificate's own x0, x_ref, gain, period, plant parameters and mode; the
   decision and the worst-case U range must agree (1e-6 V), and the certificate

@@ -57,26 +57,28 @@ def load_run(path) -> RunData:
         for schema, channel, message, m in reader.iter_decoded_messages():
             t = channel.topic
             run.counts[t] = run.counts.get(t, 0) + 1
-            if t == '/inverter/measurement':
+            # by relative name, whatever the suite's namespace (old bags: /admission/decisions)
+            t = t.rsplit('/', 1)[-1]
+            if t == 'measurement':
                 c = cols['meas']
                 for k, v in (('step', m.step), ('run_id', m.run_id), ('p', m.p), ('q', m.q),
                              ('vg', m.vg), ('log_ns', message.log_time)):
                     c[k].append(v)
-            elif t == '/inverter/command':
+            elif t == 'command':
                 c = cols['cmd']
                 for k, v in (('step', m.step), ('run_id', m.run_id), ('u_p', m.u_p),
                              ('u_q', m.u_q), ('u_mag', m.u_mag), ('p_ref', m.p_ref),
                              ('q_ref', m.q_ref), ('cert', m.certificate_id),
                              ('log_ns', message.log_time)):
                     c[k].append(v)
-            elif t == '/inverter/truth':
+            elif t == 'truth':
                 c = cols['truth']
                 for k, v in (('step', m.step), ('run_id', m.run_id), ('vg', m.vg),
                              ('u_mag', m.u_mag), ('u_min', m.u_min), ('u_max', m.u_max),
                              ('violation', m.violation), ('cert', m.certificate_id),
                              ('log_ns', message.log_time)):
                     c[k].append(v)
-            elif t == '/admission/decisions':
+            elif t == 'decisions':
                 run.decisions.append({
                     'seq': m.request_seq, 'p': m.p_ref_requested, 'q': m.q_ref_requested,
                     'mode': m.mode_requested, 'dry_run': m.dry_run, 'refused': m.refused,
@@ -85,12 +87,12 @@ def load_run(path) -> RunData:
                     'cert_id': m.certificate.id, 'start_step': int(m.certificate.start_step),
                     'suggestion': (m.suggested_p, m.suggested_q) if m.has_suggestion else None,
                     'log_ns': message.log_time})
-            elif t == '/inverter/setpoint_ack':
+            elif t == 'setpoint_ack':
                 run.acks.append({'id': m.certificate_id, 'accepted': m.accepted,
                                  'step': m.applied_step, 'run_id': m.run_id, 'reason': m.reason,
                                  'p': m.p_ref, 'q': m.q_ref,
                                  'certificate': _cert(m.certificate)})
-            elif t == '/inverter/setpoint':
+            elif t == 'setpoint':
                 run.setpoints.append({'p': float(m.certificate.x_ref[0]),
                                       'q': float(m.certificate.x_ref[1]),
                                       'start_step': m.start_step, 'run_id': m.run_id,

@@ -68,7 +68,7 @@ DEFAULT_TOPICS = (
     '/inverter/truth:inv_interfaces/msg/VoltageTruth',
     '/inverter/setpoint:inv_interfaces/msg/Setpoint',
     '/inverter/setpoint_ack:inv_interfaces/msg/SetpointAck',
-    '/admission/decisions:inv_interfaces/msg/Decision',
+    '/inverter/decisions:inv_interfaces/msg/Decision',
 )
 
 _COMPRESSIONS = ('zstd', 'lz4', 'none')

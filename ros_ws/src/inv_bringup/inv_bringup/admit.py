@@ -62,7 +62,7 @@ def main(argv=None) -> int:
                     '(default: the node\'s)')
     ap.add_argument('--dry-run', action='store_true', help='certify only, do not apply')
     ap.add_argument('--timeout', type=float, default=5.0, help='seconds to wait for the suite')
-    ap.add_argument('--service', default='/admission/request_setpoint')
+    ap.add_argument('--service', default='/inverter/request_setpoint')
     ap.add_argument('--json', action='store_true', help='print the certificate as JSON too')
     try:
         args = ap.parse_args(argv)

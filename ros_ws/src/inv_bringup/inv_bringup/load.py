@@ -238,7 +238,7 @@ def _same_pair(a, b) -> bool:
 
 
 def run_load(*, clients: int, rate_hz: float, duration_s: float,
-             service: str = '/admission/request_setpoint', requests=DEFAULT_REQUESTS,
+             service: str = '/inverter/request_setpoint', requests=DEFAULT_REQUESTS,
              context=None, timeout_s: float = 5.0, discovery_timeout_s: float = 10.0,
              check: bool = True, tol: float = 1e-6, max_abs_power: float = 1e6,
              max_problems: int = 5) -> LoadStats:

@@ -32,7 +32,7 @@ TOPICS = {
     '/inverter/truth': 'inv_interfaces/msg/VoltageTruth',
     '/inverter/setpoint': 'inv_interfaces/msg/Setpoint',
     '/inverter/setpoint_ack': 'inv_interfaces/msg/SetpointAck',
-    '/admission/decisions': 'inv_interfaces/msg/Decision',
+    '/inverter/decisions': 'inv_interfaces/msg/Decision',
 }
 
 
@@ -113,7 +113,7 @@ class Suite:
             self.nodes.append(self.admission)
             self.operator = rclpy.create_node('operator', namespace='/admission', context=context)
             self.nodes.append(self.operator)
-            self.client = self.operator.create_client(RequestSetpoint, '/admission/request_setpoint')
+            self.client = self.operator.create_client(RequestSetpoint, '/inverter/request_setpoint')
             grid = [Parameter(f'grid.{k}', value=v) for k, v in cfg.grid.items()]
             self.sim = SimNode(context=context, parameter_overrides=plant + grid + [
                 Parameter('ts', value=float(cfg.ts)), Parameter('mode', value=cfg.mode),

@@ -21,9 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inv_core import ControlLaw, PlantParams, as_gain, check_gain
+from inv_core import ControlLaw, PlantParams, as_gain, check_gain, closed_loop_matrix
 
-__all__ = ['SetpointOrder', 'Ack', 'Controller', 'check_gain', 'malformed']
+__all__ = ['SetpointOrder', 'Ack', 'GainChange', 'GainAck', 'Controller', 'check_gain',
+           'malformed']
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,7 @@ class SetpointOrder:
     gain: tuple               # K the certificate was computed with (row-major, 4)
     ts: float
     params: PlantParams | None
+    pairing_token: str = ''   # the admission node's token (must equal the controller's)
 
 
 def _finite(v) -> bool:
@@ -78,8 +80,41 @@ class Ack:
     certificate: object | None     # the controller's re-verification (Certificate) or None
 
 
+@dataclass(frozen=True)
+class GainChange:
+    """A scheduled change of K: in force for the commands from ``switch_step`` on.
+
+    ``gain`` row-major (4,), V^2/W; ``previous`` the gain it replaces.
+    """
+
+    change_id: str
+    gain: tuple
+    previous: tuple
+    switch_step: int
+    run_id: int | None
+
+
+@dataclass(frozen=True)
+class GainAck:
+    """The controller's verdict on a gain change at its switch step.
+
+    ``certificate`` is the certification of the setpoint in force from the
+    measured state at ``applied_step`` under the new gain (None if none ran).
+    """
+
+    change: GainChange
+    accepted: bool
+    applied_step: int
+    reason: str
+    certificate: object | None
+
+
+def _flat(gain) -> tuple:
+    return tuple(float(v) for v in as_gain(gain).ravel())
+
+
 class Controller:
-    """The static state-feedback law with certified setpoint switching.
+    """The static state-feedback law with certified setpoint and gain switching.
 
     Parameters
     ----------
@@ -89,12 +124,21 @@ class Controller:
         Control period, s.
     hold_ref : (float, float)
         Setpoint in force before any admitted one and after a simulator restart.
+    gain_lead_steps : int
+        A gain change requested after measurement k takes effect at the first
+        measurement with step >= k + gain_lead_steps (its switch step).
+    pairing_token : str
+        Only setpoints carrying this token are applied (see docs/nodes.md).
     """
 
-    def __init__(self, params: PlantParams, gain, ts: float, hold_ref=(0.0, 0.0)) -> None:
+    def __init__(self, params: PlantParams, gain, ts: float, hold_ref=(0.0, 0.0), *,
+                 gain_lead_steps: int = 20, pairing_token: str = '') -> None:
         reason = check_gain(params, gain, ts)
         if reason:
             raise ValueError(reason)
+        if isinstance(gain_lead_steps, bool) or not isinstance(gain_lead_steps, int) \
+                or gain_lead_steps < 1:
+            raise ValueError(f'gain_lead_steps must be an integer >= 1, got {gain_lead_steps!r}')
         self.params = params
         self.ts = float(ts)
         self.gain = as_gain(gain)
@@ -103,27 +147,91 @@ class Controller:
         self.active = (self.hold_ref[0], self.hold_ref[1], '')
         self.pending: list[SetpointOrder] = []
         self.run_id: int | None = None
+        self.gain_lead_steps = int(gain_lead_steps)
+        self.pairing_token = str(pairing_token)
+        self.pending_gain: GainChange | None = None
+        self.last: tuple | None = None          # (step, (p, q)) of the latest measurement
+        self._gain_seq = 0
 
-    def set_gain(self, gain, x_now=None) -> None:
-        """Change K (ValueError with the reason if it does not stabilise, or if the
-        setpoint in force is not certified from ``x_now`` under the new gain)."""
+    # -- gain changes -------------------------------------------------------------
+    def schedule_gain(self, gain) -> GainChange:
+        """Schedule a change of K at a switch step; ValueError with the reason if refused.
+
+        Rule (docs/nodes.md, "gain changes"): the change takes effect at the first
+        measurement with step >= ``k + gain_lead_steps`` (k: the latest measured
+        step; the first measurement if none came yet). It is refused now if K
+        does not stabilise the loop, if another gain change or a setpoint is
+        pending (their certificates name the gain in force at their switch), or
+        if the setpoint in force is not certified (mode ``sampled``) under the
+        new K from the state predicted exactly at the switch step. At the switch
+        the controller certifies again from the measured state, before computing
+        that step's command, and keeps the old K if that fails (a refused GainAck).
+        """
+        from inv_certificate.certificate import CertificateError, certify
         reason = check_gain(self.params, gain, self.ts)
         if reason:
             raise ValueError(reason)
-        if x_now is not None:
-            from inv_certificate.certificate import certify
-            cert = certify(self.params, self.active[:2], x_now, gain, ts=self.ts, mode='sampled')
+        new = _flat(gain)
+        if self.pending_gain is not None:
+            raise ValueError(f'gain change {self.pending_gain.change_id} is already pending '
+                             f'(switch at step {self.pending_gain.switch_step})')
+        if self.pending:
+            raise ValueError('a setpoint is pending (start_step '
+                             f'{self.pending[0].start_step}, {self.pending[0].certificate_id}): '
+                             'its certificate names the gain in force; retry after its switch')
+        if self.last is None:
+            switch = 0
+        else:
+            k, x = self.last
+            switch = k + self.gain_lead_steps
+            ref = np.asarray(self.active[:2], dtype=float)
+            m = closed_loop_matrix(self.params, self.gain, self.ts)
+            x_sw = ref + np.linalg.matrix_power(m, switch - k) @ (np.asarray(x, float) - ref)
+            try:
+                cert = certify(self.params, self.active[:2], x_sw, as_gain(gain), ts=self.ts,
+                               mode='sampled')
+            except CertificateError as exc:
+                raise ValueError(f'the gain change cannot be certified: {exc}') from None
             if not cert.admitted:
-                raise ValueError('the setpoint in force is not certified from the current state '
-                                 f'under the new gain: {cert.reason}')
-        self.gain = as_gain(gain)
-        self.law = ControlLaw(self.params, self.gain)
+                raise ValueError(f'the setpoint in force [{self.active[0]:g}, {self.active[1]:g}] '
+                                 f'is not certified under the new gain from the state at its '
+                                 f'switch step {switch}: {cert.reason}')
+        self._gain_seq += 1
+        self.pending_gain = GainChange(f'gain-change-{self._gain_seq}', new,
+                                       _flat(self.gain), int(switch), self.run_id)
+        return self.pending_gain
 
+    def _switch_gain(self, step: int, x) -> GainAck:
+        from inv_certificate.certificate import CertificateError, certify
+        ch = self.pending_gain
+        self.pending_gain = None
+        try:
+            cert = certify(self.params, self.active[:2], x, as_gain(ch.gain), ts=self.ts,
+                           mode='sampled')
+        except CertificateError as exc:
+            return GainAck(ch, False, step, f'kept the old gain: re-verification failed: {exc}',
+                           None)
+        if not cert.admitted:
+            return GainAck(ch, False, step, 'kept the old gain: the setpoint in force is not '
+                           f'certified under the new gain from the measured state at step {step}: '
+                           f'{cert.reason}', cert)
+        self.gain = as_gain(ch.gain)
+        self.law = ControlLaw(self.params, self.gain)
+        late = '' if step == ch.switch_step else \
+            f'late: planned for step {ch.switch_step}, re-verified from step {step}'
+        return GainAck(ch, True, step, late, cert)
+
+    # -- setpoints ----------------------------------------------------------------
     def offer(self, order: SetpointOrder) -> Ack | None:
         """Queue an order; returns an immediate refusal Ack if it can never apply."""
         why = malformed(order)
         if why:
             return Ack(order, False, order.start_step, why, None)
+        if order.pairing_token != self.pairing_token:
+            return Ack(order, False, order.start_step,
+                       f'not from the paired admission node: pairing token '
+                       f'{_token(order.pairing_token)} is not this controller\'s '
+                       f'{_token(self.pairing_token)}', None)
         if self.run_id is not None and order.run_id != self.run_id:
             return Ack(order, False, order.start_step,
                        f'certificate is for simulator run {order.run_id}, the running one is '
@@ -145,8 +253,8 @@ class Controller:
             return refuse(f'certificate is for simulator run {order.run_id}, not {self.run_id}')
         if not np.allclose(np.asarray(order.gain, float).reshape(2, 2), self.gain,
                            rtol=1e-12, atol=1e-12):
-            return refuse(f'certificate was computed for gain {list(order.gain)}, the controller '
-                          f'runs {self.gain.ravel().tolist()}')
+            return refuse(f'certificate was computed for gain {list(order.gain)}, the gain in '
+                          f'force at step {step} is {self.gain.ravel().tolist()}')
         if not math.isclose(order.ts, self.ts, rel_tol=1e-12):
             return refuse(f'certificate period {order.ts} s differs from the controller\'s {self.ts} s')
         if order.params != self.params:
@@ -164,7 +272,12 @@ class Controller:
         return Ack(order, True, step, late.strip(), cert)
 
     def on_measurement(self, step: int, run_id: int, p: float, q: float, vg: float):
-        """Command for this measurement: returns ``(u_p, u_q, acks)``."""
+        """Command for this measurement: returns ``(u_p, u_q, acks)``.
+
+        ``acks`` holds an :class:`Ack` per setpoint decided at this step and a
+        :class:`GainAck` for a gain change decided at this step (decided first:
+        setpoints switching at the same step are checked against the new gain).
+        """
         acks = []
         if run_id != self.run_id:
             if self.run_id is not None:
@@ -172,15 +285,32 @@ class Controller:
                     acks.append(Ack(o, False, step, f'simulator restarted (run {run_id})', None))
                 self.pending = []
                 self.active = (self.hold_ref[0], self.hold_ref[1], '')
+                if self.pending_gain is not None and self.pending_gain.run_id is not None:
+                    acks.append(GainAck(self.pending_gain, False, step, 'kept the old gain: '
+                                        f'simulator restarted (run {run_id})', None))
+                    self.pending_gain = None
             self.run_id = run_id
+        self.last = (int(step), (float(p), float(q)))
+        if self.pending_gain is not None and step >= self.pending_gain.switch_step:
+            try:
+                acks.append(self._switch_gain(step, (p, q)))
+            except Exception as exc:      # noqa: BLE001  last resort: keep the old gain
+                acks.append(GainAck(self.pending_gain or GainChange('?', (), (), step, None),
+                                    False, step, f'kept the old gain: internal error: {exc!r}',
+                                    None))
+                self.pending_gain = None
         while self.pending and self.pending[0].start_step <= step:
             order = self.pending.pop(0)
             try:
                 ack = self._verify(order, step, (p, q))
-            except (ValueError, TypeError, IndexError) as exc:   # never take the loop down
-                ack = Ack(order, False, step, f'malformed setpoint: {exc}', None)
+            except Exception as exc:   # noqa: BLE001  last resort: never take the loop down
+                ack = Ack(order, False, step, f'refused: could not be verified: {exc!r}', None)
             if ack.accepted:
                 self.active = (order.p_ref, order.q_ref, order.certificate_id)
             acks.append(ack)
         u_p, u_q = self.law(p, q, self.active[0], self.active[1], vg * vg)
         return u_p, u_q, acks
+
+
+def _token(t: str) -> str:
+    return repr(t[:8] + '...' if len(t) > 8 else t)

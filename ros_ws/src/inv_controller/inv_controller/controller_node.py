@@ -1,115 +1,192 @@
 """Controller node: the law of inv_core on every measurement; certified setpoints only.
 
-Topics (namespace ``/inverter``): subscribes ``measurement`` and ``setpoint``;
-publishes ``command`` (one per measurement) and ``setpoint_ack`` (accepted or
-refused, with the controller's own re-verification).
+Topics (relative, in the suite's namespace, default ``/inverter``; see
+:mod:`inv_ros.topics`): subscribes ``measurement`` and ``setpoint``;
+publishes ``command`` (one per measurement) and ``setpoint_ack`` (the final
+word on every setpoint and every gain change: accepted or refused, with the
+controller's own re-verification).
 """
 
 from __future__ import annotations
 
 import math
 
-import rclpy
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rcl_interfaces.msg import SetParametersResult
 
 from inv_core import PLANT_PARAM_SPECS, ControlLaw, ParamSpec, plant_params_from
+from inv_ros import topics
 from inv_ros.cdr import COMMAND, MEASUREMENT
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
+from inv_ros.guard import guarded
 from inv_ros.nodemain import run_node
 from inv_ros.rosparam import declare
 from inv_ros.conversions import certificate_to_msg, params_from_msg
 from inv_interfaces.msg import Command, Measurement, Setpoint, SetpointAck
 
-from inv_controller.controller import Controller, SetpointOrder, check_gain
+from inv_controller.controller import Ack, Controller, GainAck, SetpointOrder
 
 SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('ts', DEFAULT_TS, 'control period', 's', 1e-6, 1.0, read_only=True),
     ParamSpec('gain', list(DEFAULT_GAIN), 'feedback gain K, row-major 2x2 '
-              '(u = -K (x - x_ref) + feedforward); must stabilise the sampled loop', 'V^2/W'),
+              '(u = -K (x - x_ref) + feedforward); must stabilise the sampled loop; a change '
+              'takes effect at its switch step (gain_lead_steps after the latest measurement) '
+              'if the setpoint in force is certified under it from the state there', 'V^2/W'),
+    ParamSpec('gain_lead_steps', 20, 'steps from the latest measurement to the switch step of '
+              'a gain change', 'steps', 1, 1000000, read_only=True),
     ParamSpec('hold_ref', [0.0, 0.0], 'setpoint before any admitted one and after a simulator '
               'restart [P, Q]', 'W, var', read_only=True),
+    ParamSpec('pairing_token', '', 'apply only setpoints carrying this token (the launcher '
+              'gives the same one to the admission node); "" pairs only with ""',
+              read_only=True),
 )
+
+#: Orders more than this many steps ahead of the latest measurement are refused.
+MAX_START_AHEAD = 10_000_000
 
 
 def order_from_msg(msg: Setpoint) -> SetpointOrder:
+    """The controller's view of a Setpoint message (no validation: see ``malformed``)."""
     c = msg.certificate
     try:
         params = params_from_msg(c.params)
     except ValueError:
         params = None
     x_ref = tuple(c.x_ref)
-    return SetpointOrder(p_ref=x_ref[0], q_ref=x_ref[1], start_step=msg.start_step,
-                         run_id=msg.run_id, certificate_id=c.id, admitted=c.admitted,
-                         gain=tuple(c.gain), ts=c.ts, params=params)
+    return SetpointOrder(p_ref=float(x_ref[0]), q_ref=float(x_ref[1]),
+                         start_step=int(msg.start_step), run_id=int(msg.run_id),
+                         certificate_id=str(c.id), admitted=bool(c.admitted),
+                         gain=tuple(c.gain), ts=float(c.ts), params=params,
+                         pairing_token=str(msg.pairing_token))
 
 
 class ControllerNode(Node):
     """Thin ROS wrapper around :class:`inv_controller.controller.Controller`."""
 
-    def __init__(self, *, context=None, namespace: str = '/inverter',
+    def __init__(self, *, context=None, namespace: str = topics.DEFAULT_NAMESPACE,
                  parameter_overrides=None, cli_args=None) -> None:
         super().__init__('controller', namespace=namespace, context=context,
                          parameter_overrides=parameter_overrides, cli_args=cli_args)
         values = declare(self, SPECS)
         params = plant_params_from(values)
-        self.core = Controller(params, values['gain'], values['ts'], values['hold_ref'])
-        self._last_x = None
-        self.published = {'/inverter/command': 0, '/inverter/setpoint_ack': 0}
+        self.core = Controller(params, values['gain'], values['ts'], values['hold_ref'],
+                               gain_lead_steps=values['gain_lead_steps'],
+                               pairing_token=values['pairing_token'])
+        self._reverting = False
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
-        self._pub_cmd = self.create_publisher(Command, 'command', qos)
-        self._pub_ack = self.create_publisher(SetpointAck, 'setpoint_ack', QoSProfile(depth=100))
+        self._pub_cmd = self.create_publisher(Command, topics.COMMAND, qos)
+        self._pub_ack = self.create_publisher(SetpointAck, topics.SETPOINT_ACK,
+                                              QoSProfile(depth=100))
+        self.published = {self._pub_cmd.topic_name: 0, self._pub_ack.topic_name: 0}
         self._clock = self.get_clock()
-        self.create_subscription(Measurement, 'measurement', self._on_measurement, qos, raw=True)
-        self.create_subscription(Setpoint, 'setpoint', self._on_setpoint, QoSProfile(depth=100))
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.create_subscription(Measurement, topics.MEASUREMENT,
+                                 guarded(self, 'measurement', self._on_measurement), qos,
+                                 raw=True)
+        self.create_subscription(Setpoint, topics.SETPOINT,
+                                 guarded(self, 'setpoint', self._on_setpoint,
+                                         self._refuse_setpoint),
+                                 QoSProfile(depth=100))
+        self.add_on_set_parameters_callback(guarded(
+            self, 'parameter change', self._on_set_parameters,
+            lambda reason, _changes: SetParametersResult(successful=False, reason=reason)))
         self.get_logger().info(f'controller K={self.core.gain.ravel().tolist()} '
                                f'ts={self.core.ts * 1e3:g} ms')
 
+    # -- parameters -------------------------------------------------------------
     def _on_set_parameters(self, changes):
         for p in changes:
-            if p.name == 'gain':
-                try:
-                    self.core.set_gain(list(p.value), self._last_x)
-                except ValueError as exc:
-                    return SetParametersResult(successful=False, reason=str(exc))
+            if p.name != 'gain':
+                continue
+            if self._reverting:           # our own revert after a refused switch
+                continue
+            if p.type_ != Parameter.Type.DOUBLE_ARRAY:
+                return SetParametersResult(successful=False,
+                                           reason=f'gain must be 4 numbers, got {p.value!r}')
+            try:
+                ch = self.core.schedule_gain(list(p.value))
+            except ValueError as exc:
+                self.get_logger().warning(f'refused gain change to {list(p.value)}: {exc}')
+                return SetParametersResult(successful=False, reason=str(exc))
+            self.get_logger().info(f'gain change {ch.change_id} to K={list(ch.gain)} scheduled '
+                                   f'for step {ch.switch_step}')
         return SetParametersResult(successful=True)
 
-    def _on_setpoint(self, msg: Setpoint) -> None:
+    def _revert_gain(self, previous) -> None:
+        self._reverting = True
         try:
-            order = order_from_msg(msg)
+            self.set_parameters([Parameter('gain', value=[float(v) for v in previous])])
+        finally:
+            self._reverting = False
+
+    # -- setpoints ------------------------------------------------------------------
+    def _on_setpoint(self, msg: Setpoint) -> None:
+        order = order_from_msg(msg)
+        last = self.core.last
+        if last is not None and order.start_step > last[0] + MAX_START_AHEAD:
+            ack = Ack(order, False, order.start_step, f'start_step {order.start_step} is more '
+                      f'than {MAX_START_AHEAD} steps ahead of the latest measurement '
+                      f'(step {last[0]})', None)
+        else:
             ack = self.core.offer(order)
-        except (ValueError, TypeError) as exc:
-            self.get_logger().error(f'refused a malformed setpoint: {exc}')
-            return
         if ack is not None:
             self._publish_ack(ack, msg.run_id)
 
+    def _refuse_setpoint(self, reason: str, msg) -> None:
+        """Fallback after an internal error on a setpoint: a refusal ack with the reason."""
+        out = SetpointAck()
+        out.header.stamp = self.get_clock().now().to_msg()
+        try:
+            out.certificate_id = str(msg.certificate.id)
+            out.run_id = int(msg.run_id)
+        except Exception:  # noqa: BLE001
+            pass
+        out.accepted = False
+        out.reason = reason
+        self._pub_ack.publish(out)
+        self.published[self._pub_ack.topic_name] += 1
+
     def _publish_ack(self, ack, run_id: int) -> None:
-        o = ack.order
         msg = SetpointAck()
         msg.header.stamp = self.get_clock().now().to_msg()
-        msg.certificate_id = o.certificate_id
-        msg.accepted = ack.accepted
-        msg.applied_step = int(ack.applied_step)
-        msg.run_id = int(run_id)
-        msg.p_ref = float(o.p_ref)
-        msg.q_ref = float(o.q_ref)
+        msg.accepted = bool(ack.accepted)
+        msg.applied_step = max(0, int(ack.applied_step))
+        msg.run_id = int(run_id) & 0xFFFFFFFF
         msg.reason = ack.reason
+        if isinstance(ack, GainAck):
+            ch = ack.change
+            msg.certificate_id = ch.change_id
+            msg.p_ref, msg.q_ref = (float(v) for v in self.core.active[:2])
+            cid = ch.change_id
+        else:
+            o = ack.order
+            msg.certificate_id = o.certificate_id
+            msg.p_ref, msg.q_ref = float(o.p_ref), float(o.q_ref)
+            cid = o.certificate_id
         if ack.certificate is not None:
             certificate_to_msg(ack.certificate, msg.certificate,
-                               cert_id=o.certificate_id + '/verified', start_step=ack.applied_step)
+                               cert_id=cid + '/verified', start_step=msg.applied_step)
         self._pub_ack.publish(msg)
-        self.published['/inverter/setpoint_ack'] += 1
-        if ack.accepted:
-            self.get_logger().info(f'applied setpoint [{o.p_ref:g}, {o.q_ref:g}] '
-                                   f'({o.certificate_id}) at step {ack.applied_step} {ack.reason}')
+        self.published[self._pub_ack.topic_name] += 1
+        log = self.get_logger()
+        if isinstance(ack, GainAck):
+            if ack.accepted:
+                log.info(f'gain change {cid}: K={list(ack.change.gain)} in force from step '
+                         f'{ack.applied_step} {ack.reason}')
+            else:
+                log.warning(f'gain change {cid} to K={list(ack.change.gain)} refused at step '
+                            f'{ack.applied_step}: {ack.reason}')
+                self._revert_gain(ack.change.previous)
+        elif ack.accepted:
+            log.info(f'applied setpoint [{msg.p_ref:g}, {msg.q_ref:g}] ({cid}) at step '
+                     f'{ack.applied_step} {ack.reason}')
         else:
-            self.get_logger().warning(f'refused setpoint [{o.p_ref:g}, {o.q_ref:g}] '
-                                      f'({o.certificate_id or "no certificate"}): {ack.reason}')
+            log.warning(f'refused setpoint [{msg.p_ref:g}, {msg.q_ref:g}] '
+                        f'({cid or "no certificate"}): {ack.reason}')
 
+    # -- the loop ---------------------------------------------------------------------
     def _on_measurement(self, data: bytes) -> None:
         # Per-step path on CDR bytes (inv_ros.cdr): rclpy's own (de)serialisation
         # would cost more than the whole control step.
@@ -119,11 +196,11 @@ class ControllerNode(Node):
             self.get_logger().error(f'ignored a measurement: {exc}', throttle_duration_sec=1.0)
             return
         step, run_id, _ts, p, q, vg, v_alpha, v_beta, _theta = v
-        if not (math.isfinite(p) and math.isfinite(q) and math.isfinite(vg) and vg > 0):
-            self.get_logger().error(f'ignored a non-finite measurement at step {step}',
-                                    throttle_duration_sec=1.0)
+        if not all(math.isfinite(x) and abs(x) < 1e12 for x in (p, q, vg, v_alpha, v_beta)) \
+                or vg <= 0:
+            self.get_logger().error(f'ignored a non-finite or out-of-range measurement at step '
+                                    f'{step}', throttle_duration_sec=1.0)
             return
-        self._last_x = (p, q)
         u_p, u_q, acks = self.core.on_measurement(step, run_id, p, q, vg)
         for ack in acks:
             self._publish_ack(ack, run_id)
@@ -133,11 +210,11 @@ class ControllerNode(Node):
             self._clock.now().nanoseconds, b'inverter',
             (step, run_id, u_p, u_q, u_alpha, u_beta, math.hypot(u_p, u_q) / vg, p_ref, q_ref),
             cid))
-        self.published['/inverter/command'] += 1
+        self.published[self._pub_cmd.topic_name] += 1
 
 
 def main(args=None) -> int:
-    return run_node(ControllerNode, args)
+    return run_node(ControllerNode, args, specs=SPECS, name='controller')
 
 
 if __name__ == '__main__':

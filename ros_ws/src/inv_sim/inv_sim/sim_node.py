@@ -25,6 +25,8 @@ from std_srvs.srv import Trigger
 from inv_core import PLANT_PARAM_SPECS, ParamSpec, plant_params_from
 from inv_ros.cdr import COMMAND, MEASUREMENT, VOLTAGE_TRUTH
 from inv_core.defaults import DEFAULT_TS
+from inv_ros import topics
+from inv_ros.guard import guarded
 from inv_ros.nodemain import run_node
 from inv_ros.rosparam import declare
 from inv_interfaces.msg import Command, Measurement, VoltageTruth  # types of the topics
@@ -34,6 +36,8 @@ from inv_sim.simulator import Simulator
 
 MODES = ('lockstep', 'realtime')
 _FRAME = b'inverter'
+#: |u_P|, |u_Q| above this (V^2) are no inverter command (U would exceed 1e6 V).
+_MAX_ABS_U2 = 1e12
 
 SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('ts', DEFAULT_TS, 'control period = simulation step', 's', 1e-6, 1.0, read_only=True),
@@ -139,7 +143,7 @@ def validate(values: dict) -> list[str]:
 class SimNode(Node):
     """Thin ROS wrapper around :class:`inv_sim.simulator.Simulator`."""
 
-    def __init__(self, *, context=None, namespace: str = '/inverter',
+    def __init__(self, *, context=None, namespace: str = topics.DEFAULT_NAMESPACE,
                  parameter_overrides=None, cli_args=None) -> None:
         super().__init__('sim', namespace=namespace, context=context,
                          parameter_overrides=parameter_overrides, cli_args=cli_args)
@@ -163,21 +167,27 @@ class SimNode(Node):
         self.stale_commands = 0
         self.invalid_commands = 0
         self.resends = 0
-        self.published = {'/inverter/measurement': 0, '/inverter/truth': 0}
 
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
-        self._pub_meas = self.create_publisher(Measurement, 'measurement', qos)
-        self._pub_truth = self.create_publisher(VoltageTruth, 'truth', qos)
+        self._pub_meas = self.create_publisher(Measurement, topics.MEASUREMENT, qos)
+        self._pub_truth = self.create_publisher(VoltageTruth, topics.TRUTH, qos)
+        self._k_meas, self._k_truth = self._pub_meas.topic_name, self._pub_truth.topic_name
+        self.published = {self._k_meas: 0, self._k_truth: 0}
         self._clock = self.get_clock()
-        self.create_subscription(Command, 'command', self._on_command, qos, raw=True)
-        self.create_service(Trigger, '~/restart', self._on_restart)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.create_subscription(Command, topics.COMMAND,
+                                 guarded(self, 'command', self._on_command), qos, raw=True)
+        self.create_service(Trigger, '~/restart', guarded(self, 'restart', self._on_restart,
+                                                          self._refuse_restart))
+        self.add_on_set_parameters_callback(guarded(
+            self, 'parameter change', self._on_set_parameters,
+            lambda reason, _changes: SetParametersResult(successful=False, reason=reason)))
         if self._lockstep:
-            self._timer = self.create_timer(self._resend / 2.0, self._watchdog)
+            self._timer = self.create_timer(self._resend / 2.0,
+                                            guarded(self, 'timer', self._watchdog))
             self._advance()
         else:
-            self._timer = self.create_timer(self.sim.ts, self._tick)
+            self._timer = self.create_timer(self.sim.ts, guarded(self, 'timer', self._tick))
             self._publish_measurement()
         self.get_logger().info(
             f'simulating {self._values["mode"]} ts={self.sim.ts * 1e3:g} ms run_id={self.sim.run_id} '
@@ -210,7 +220,7 @@ class SimNode(Node):
         self._pub_meas.publish(MEASUREMENT.encode(
             self._clock.now().nanoseconds, _FRAME,
             (m.step, m.run_id, self.sim.ts, m.p, m.q, m.vg, m.v_alpha, m.v_beta, m.theta)))
-        self.published['/inverter/measurement'] += 1
+        self.published[self._k_meas] += 1
 
     def _publish_truth(self, truth, certificate_id: str) -> None:
         pr = self.sim.params
@@ -218,7 +228,7 @@ class SimNode(Node):
             self._clock.now().nanoseconds, _FRAME,
             (truth.step, truth.run_id, truth.vg, truth.u_mag, pr.u_min, pr.u_max,
              truth.violation, truth.violation_count), certificate_id))
-        self.published['/inverter/truth'] += 1
+        self.published[self._k_truth] += 1
 
     def _advance(self) -> None:
         if self._stop_at >= 0 and self.sim.step > self._stop_at:
@@ -249,10 +259,12 @@ class SimNode(Node):
             self.get_logger().warning(f'ignored a command: {exc}', throttle_duration_sec=1.0)
             return
         step, run_id, u_p, u_q = v[0], v[1], v[2], v[3]
-        if not (math.isfinite(u_p) and math.isfinite(u_q)):
+        if not (math.isfinite(u_p) and math.isfinite(u_q)
+                and abs(u_p) <= _MAX_ABS_U2 and abs(u_q) <= _MAX_ABS_U2):
             self.invalid_commands += 1
             self.get_logger().warning(
-                f'ignored a non-finite command for step {step}: u=({u_p}, {u_q})',
+                f'ignored a non-finite or out-of-range command for step {step}: '
+                f'u=({u_p}, {u_q})',
                 throttle_duration_sec=1.0)
             return
         if run_id != self.sim.run_id:
@@ -291,6 +303,12 @@ class SimNode(Node):
             self._publish_truth(self.sim.apply(u_p, u_q), cid)
         self._publish_measurement()
 
+    @staticmethod
+    def _refuse_restart(reason: str, _request, response):
+        response.success = False
+        response.message = reason
+        return response
+
     def _on_restart(self, request, response):
         new_id = (self.sim.run_id + 1) & 0x7FFFFFFF or 1
         self.sim.restart(new_id)
@@ -306,7 +324,7 @@ class SimNode(Node):
 
 
 def main(args=None) -> int:
-    return run_node(SimNode, args)
+    return run_node(SimNode, args, specs=SPECS, name='sim')
 
 
 if __name__ == '__main__':
