@@ -23,7 +23,10 @@ from inv_core import PlantParams, as_gain, check_gain, closed_loop_matrix
 
 from inv_certificate.certificate import MODES, Certificate, CertificateError, achievable_mask, certify
 
-__all__ = ['SOUND_MODES', 'AdmissionConfig', 'validate_config', 'Outcome', 'Admission']
+#: A measurement more than this many steps after the latest one is not of the running loop.
+MAX_STEP_GAP = 100_000
+
+__all__ = ['SOUND_MODES', 'MAX_STEP_GAP', 'AdmissionConfig', 'validate_config', 'Outcome', 'Admission']
 
 try:   # the one list of modes that prove the loop the nodes run (inv_certificate, wave 2)
     from inv_certificate import LOOP_MODES as _LOOP_MODES
@@ -186,7 +189,21 @@ class Admission:
 
     # -- inputs ---------------------------------------------------------------
     def on_measurement(self, step: int, run_id: int, p: float, q: float, vg: float,
-                       now_s: float) -> None:
+                       now_s: float) -> bool:
+        """Take a measurement; False (ignored) if it is not one of the running loop.
+
+        Ignored: non-finite values; a new run that does not start at step 0 (a
+        restart starts there); a step before the latest one or more than
+        ``MAX_STEP_GAP`` after it.
+        """
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (p, q, vg, now_s)):
+            return False
+        lt = self.latest
+        if lt is not None:
+            if run_id != lt.run_id and step != 0:
+                return False
+            if run_id == lt.run_id and not (lt.step <= step <= lt.step + MAX_STEP_GAP):
+                return False
         if self.latest is not None and run_id != self.latest.run_id:
             self.schedule.entries.clear()           # new run: the plant restarted
         self.latest = _Latest(int(step), int(run_id), (float(p), float(q)), float(vg), now_s)
@@ -194,6 +211,7 @@ class Admission:
         e = self.schedule.entries
         while len(e) > 1 and e[1][0] <= step:
             e.pop(0)
+        return True
 
     def on_refused(self, certificate_id: str) -> None:
         """The controller refused this setpoint: it is not in force."""
@@ -270,6 +288,12 @@ class Admission:
                            mode=mode)
         except CertificateError as exc:
             return self._refuse(f'cannot certify: {exc}')
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except BaseException as exc:  # noqa: BLE001  a solver failure (a Rust panic is a
+            # BaseException) is no certificate: refuse, with what failed
+            return self._refuse(f'cannot certify: mode {mode!r} failed '
+                                f'({type(exc).__name__}: {exc})')
         self.seq += 1
         cid = f'{self.id_prefix}-{self.seq:06d}'
         sound = mode in SOUND_MODES

@@ -162,7 +162,10 @@ class AdmissionNode(Node):
         try:
             out = self.core.request(request.p_ref, request.q_ref, request.mode,
                                     request.dry_run, self._now_s())
-        except Exception as exc:  # noqa: BLE001  never let a request take the node down
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except BaseException as exc:  # noqa: BLE001  never let a request take the node down
+            # (BaseException: a solver's Rust panic is pyo3's PanicException)
             self.get_logger().error(f'request failed: {exc!r}')
             out = Outcome(refused=True, error=f'internal error: {type(exc).__name__}: {exc}')
         response.refused = out.refused

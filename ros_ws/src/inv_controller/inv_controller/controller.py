@@ -271,6 +271,33 @@ class Controller:
             f' (late: planned for step {order.start_step}, re-verified from step {step})'
         return Ack(order, True, step, late.strip(), cert)
 
+    def implausible(self, step: int, run_id: int, p: float, q: float, vg: float) -> str | None:
+        """Why a measurement is not one of the running simulation (None: plausible).
+
+        Not finite; abs(P), abs(Q) > MAX_ABS_STATE; V_G outside
+        [vg_min / 2, 2 vg_max] (the law would cancel a d the plant does not
+        have); a new run that does not start at step 0 (a restart starts there);
+        a step before the latest one or more than MAX_STEP_GAP after it. Such a
+        measurement gets no command and changes nothing.
+        """
+        vals = (p, q, vg)
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals):
+            return f'not finite: P={p!r}, Q={q!r}, V_G={vg!r}'
+        if abs(p) > MAX_ABS_STATE or abs(q) > MAX_ABS_STATE:
+            return f'state [{p:g}, {q:g}] beyond {MAX_ABS_STATE:g} W/var'
+        if not (0.5 * self.params.vg_min <= vg <= 2.0 * self.params.vg_max):
+            return (f'V_G={vg:g} V outside [{0.5 * self.params.vg_min:g}, '
+                    f'{2.0 * self.params.vg_max:g}] V')
+        if self.run_id is None:
+            return None
+        if run_id != self.run_id:
+            return None if step == 0 else \
+                f'run {run_id} at step {step}: a new run starts at step 0 (running: {self.run_id})'
+        last = self.last[0] if self.last is not None else None
+        if last is not None and not (last <= step <= last + MAX_STEP_GAP):
+            return f'step {step} is not within [{last}, {last + MAX_STEP_GAP}] of run {run_id}'
+        return None
+
     def on_measurement(self, step: int, run_id: int, p: float, q: float, vg: float):
         """Command for this measurement: returns ``(u_p, u_q, acks)``.
 
@@ -294,7 +321,9 @@ class Controller:
         if self.pending_gain is not None and step >= self.pending_gain.switch_step:
             try:
                 acks.append(self._switch_gain(step, (p, q)))
-            except Exception as exc:      # noqa: BLE001  last resort: keep the old gain
+            except (KeyboardInterrupt, SystemExit):
+                raise
+            except BaseException as exc:  # noqa: BLE001  last resort: keep the old gain
                 acks.append(GainAck(self.pending_gain or GainChange('?', (), (), step, None),
                                     False, step, f'kept the old gain: internal error: {exc!r}',
                                     None))
@@ -303,13 +332,21 @@ class Controller:
             order = self.pending.pop(0)
             try:
                 ack = self._verify(order, step, (p, q))
-            except Exception as exc:   # noqa: BLE001  last resort: never take the loop down
+            except (KeyboardInterrupt, SystemExit):
+                raise
+            except BaseException as exc:  # noqa: BLE001  last resort: never take the loop down
                 ack = Ack(order, False, step, f'refused: could not be verified: {exc!r}', None)
             if ack.accepted:
                 self.active = (order.p_ref, order.q_ref, order.certificate_id)
             acks.append(ack)
         u_p, u_q = self.law(p, q, self.active[0], self.active[1], vg * vg)
         return u_p, u_q, acks
+
+
+#: Measurements with |P| or |Q| above this (W, var) are not of this inverter.
+MAX_ABS_STATE = 1e7
+#: A measurement more than this many steps after the latest one is not of the running loop.
+MAX_STEP_GAP = 100_000
 
 
 def _token(t: str) -> str:

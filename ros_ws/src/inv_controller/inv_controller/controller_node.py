@@ -196,10 +196,12 @@ class ControllerNode(Node):
             self.get_logger().error(f'ignored a measurement: {exc}', throttle_duration_sec=1.0)
             return
         step, run_id, _ts, p, q, vg, v_alpha, v_beta, _theta = v
-        if not all(math.isfinite(x) and abs(x) < 1e12 for x in (p, q, vg, v_alpha, v_beta)) \
-                or vg <= 0:
-            self.get_logger().error(f'ignored a non-finite or out-of-range measurement at step '
-                                    f'{step}', throttle_duration_sec=1.0)
+        why = self.core.implausible(step, run_id, p, q, vg)
+        if why is None and not (math.isfinite(v_alpha) and math.isfinite(v_beta)):
+            why = 'grid voltage vector not finite'
+        if why is not None:
+            self.get_logger().error(f'ignored a measurement (no command): {why}',
+                                    throttle_duration_sec=1.0)
             return
         u_p, u_q, acks = self.core.on_measurement(step, run_id, p, q, vg)
         for ack in acks:

@@ -4,7 +4,8 @@ A ROS callback that raises takes the executor thread, and with it the node,
 down. :func:`guarded` wraps a callback so that an unexpected exception is
 logged (throttled) and answered by ``fallback`` (a refusal with the reason:
 a refused SetParametersResult, a refused service response, a refusal ack),
-never propagated. Expected domain errors are still handled by the callbacks
+never propagated (anything but KeyboardInterrupt/SystemExit: a Rust panic in a
+solver surfaces as pyo3's PanicException, a BaseException). Expected domain errors are still handled by the callbacks
 themselves, with their own messages; this is the net under them.
 """
 
@@ -33,7 +34,10 @@ def guarded(node, what: str, callback, fallback=None):
     def wrapper(*args):
         try:
             return callback(*args)
-        except Exception as exc:  # noqa: BLE001  the last resort, by design
+        except (KeyboardInterrupt, SystemExit, GeneratorExit):
+            raise
+        except BaseException as exc:  # noqa: BLE001  the last resort, by design: this
+            # includes pyo3's PanicException (a BaseException), e.g. a Clarabel panic
             reason = f'internal error while handling a {what}: {type(exc).__name__}: {exc}'
             try:
                 node.get_logger().error(f'{reason} (refused; the node stays up)',
