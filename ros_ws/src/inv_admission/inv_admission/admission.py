@@ -301,14 +301,69 @@ class Admission:
         if scheduled:
             self.schedule.entries.append((start, (float(p_ref), float(q_ref)), cid))
         suggestion = None
+        note = '' if sound or not cert.admitted else \
+            (f'mode {mode!r} is not a proof for the loop that runs (the sampled '
+             f'loop): certified only, not scheduled (use {" or ".join(SOUND_MODES)})')
+        pr = self.cfg.params
         if not cert.admitted and sound:
-            suggestion = self.suggest(x0, (p_ref, q_ref), start, mode)
+            if cert.steady_u_min < pr.u_min or cert.steady_u_max > pr.u_max:
+                suggestion = self.nearest_steady((p_ref, q_ref), start)
+                note = (f'the steady state of [{p_ref:g}, {q_ref:g}] itself is inadmissible '
+                        f'(steady U over V_G in [{cert.steady_u_min:.3f}, '
+                        f'{cert.steady_u_max:.3f}] V, limits [{pr.u_min:g}, {pr.u_max:g}] V): '
+                        'no plan reaches it; '
+                        + ('the suggestion is the nearest steady-admissible point'
+                           if suggestion is not None else 'no steady-admissible point found'))
+            else:
+                suggestion = self.suggest(x0, (p_ref, q_ref), start, mode)
         return Outcome(refused=False, admitted=bool(cert.admitted), scheduled=scheduled,
                        certificate=cert, certificate_id=cid, start_step=start,
-                       run_id=lt.run_id, suggestion=suggestion,
-                       error='' if sound or not cert.admitted else
-                       f'mode {mode!r} is not a proof for the loop that runs (the sampled '
-                       f'loop): certified only, not scheduled (use {" or ".join(SOUND_MODES)})')
+                       run_id=lt.run_id, suggestion=suggestion, error=note)
+
+    def nearest_steady(self, target, start_step: int, *, spacing: float = 10.0,
+                       iterations: int = 40):
+        """The nearest point to ``target`` (Euclidean in the P-Q plane, W and var) whose
+        steady state is admissible with ``suggestion_margin`` to both limits; None if none.
+
+        The set of steady-admissible points is connected here and the setpoint in force
+        is in it (its certificate held), so a ring of radius r around the target meets it
+        exactly for r between its nearest and furthest distance: bisection on r over
+        rings of points ``spacing`` (W, var) apart (vectorised steady map).
+        """
+        m = self.cfg.suggestion_margin
+        p = self.cfg.params
+        if p.u_max - p.u_min <= 2 * m:
+            return None
+        tight = dataclasses.replace(p, u_min=p.u_min + m, u_max=p.u_max - m)
+        t = np.asarray(target, dtype=float)
+        ref = np.asarray(self.ref_at(start_step), dtype=float)
+
+        def ring(r, n=None):
+            n = n or int(np.clip(2 * np.pi * r / spacing, 90, 200000))
+            a = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+            pts = t + r * np.column_stack([np.cos(a), np.sin(a)])
+            ok = achievable_mask(tight, pts, (0.0, 0.0), self.gain, ts=self.cfg.ts,
+                                 mode='steady')
+            return pts[ok]
+        try:
+            hi = float(np.hypot(*(t - ref)))
+            if not achievable_mask(tight, ref[None, :], (0.0, 0.0), self.gain, ts=self.cfg.ts,
+                                   mode='steady')[0]:
+                hi = float(np.hypot(*t)) + 1e5
+            if len(ring(hi)) == 0 and hi > 0:
+                return None
+            lo = 0.0
+            for _ in range(iterations):
+                mid = 0.5 * (lo + hi)
+                if len(ring(mid)):
+                    hi = mid
+                else:
+                    lo = mid
+            pts = ring(hi)
+        except CertificateError:
+            return None
+        best = pts[int(np.argmin(np.hypot(*(pts - t).T)))]
+        return (float(best[0]), float(best[1]))
 
     def suggest(self, x0, target, start_step: int, mode: str):
         """Furthest admitted point on the segment from the setpoint in force toward ``target``.
