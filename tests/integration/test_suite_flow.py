@@ -84,8 +84,9 @@ def test_rejection_has_witness_and_the_node_stays_up(suite):
     c = r.certificate
     assert c.has_witness and c.witness_limit == 'upper' and c.witness_u > P.u_max
     assert c.margin_upper < 0 and 'rejected' in c.reason
-    assert r.has_suggestion
-    assert certify(P, (r.suggested_p, r.suggested_q), tuple(c.x0), np.reshape(K, (2, 2))).admitted
+    assert r.has_suggestion and 'itself is inadmissible' in r.error    # [900, 100]: steady too
+    assert certify(P, (r.suggested_p, r.suggested_q), tuple(c.x0), np.reshape(K, (2, 2)),
+                   mode='steady').admitted
     for p, q, mode, needle in [(math.nan, 0.0, '', 'finite'), (math.inf, 1.0, '', 'finite'),
                                (1e12, 0.0, '', 'outside'), (1.0, 1.0, 'bogus', 'unknown')]:
         bad = suite.request(p, q, mode)

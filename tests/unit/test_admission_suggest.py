@@ -67,3 +67,23 @@ def test_transient_only_rejection_keeps_the_segment_suggestion():
     cross = s[0] * target[1] - s[1] * target[0]
     assert abs(cross) <= 1e-6 * np.hypot(*target) * np.hypot(*s) + 1e-6
     assert certify(P, s, a.predict(out.start_step), K).admitted
+
+
+@pytest.mark.parametrize('mode', ['continuous', 'steady', 'paper'])
+def test_only_a_proof_of_the_loop_that_runs_is_scheduled(mode):
+    """Issue 9 item 3: [1150, -75] is admitted by mode continuous but the sampled loop
+    (independent simulation, worst V_G per step) crosses 115.5 V: never scheduled."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from test_gain_change import _worst_excursion
+    target = (1150.0, -75.0)
+    a = _admission()
+    out = a.request(*target, mode=mode)
+    if mode == 'continuous':
+        assert out.admitted and _worst_excursion((0.0, 0.0), target, K) > 1e-3
+    assert not out.scheduled and a.schedule.entries == []
+    if out.admitted:
+        assert 'not a proof for the loop that runs' in out.error and 'not scheduled' in out.error
+    sampled = _admission().request(*target)
+    assert not sampled.admitted and not sampled.scheduled

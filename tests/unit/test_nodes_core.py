@@ -285,19 +285,20 @@ def test_admission_certifies_from_the_exact_state_at_the_switch():
 def test_admission_rejection_gives_admitted_suggestion_on_the_segment():
     a = _admission()
     a.on_measurement(0, 1, 0.0, 0.0, 110.0, 0.0)
-    out = a.request(900.0, 100.0, now_s=0.0)
+    out = a.request(500.0, 50.0, now_s=0.0)
     assert not out.refused and not out.admitted and not out.scheduled
     assert out.certificate.witness is not None
+    assert 'itself is inadmissible' not in out.error        # a transient-only rejection
     sp, sq = out.suggestion
     # on the segment from the setpoint in force (origin) toward the request
-    assert sq == pytest.approx(sp * 100.0 / 900.0, rel=1e-9, abs=1e-9)
-    assert 0.0 <= sp < 900.0
+    assert sq == pytest.approx(sp * 50.0 / 500.0, rel=1e-9, abs=1e-9)
+    assert 0.0 <= sp < 500.0
     c = certify(P, (sp, sq), out.certificate.x0, K, ts=TS)
     m = a.cfg.suggestion_margin
     assert c.admitted and min(c.margin_lower, c.margin_upper) >= m - 1e-9
     # and slightly further loses that margin (furthest, to the refinement's resolution)
-    t = sp / 900.0 + 2.0 / 32 / 1024 + 1e-3
-    c = certify(P, (900.0 * t, 100.0 * t), out.certificate.x0, K, ts=TS)
+    t = sp / 500.0 + 2.0 / 32 / 1024 + 1e-3
+    c = certify(P, (500.0 * t, 50.0 * t), out.certificate.x0, K, ts=TS)
     assert min(c.margin_lower, c.margin_upper) < m
 
 

@@ -38,7 +38,7 @@ from inv_core import PlantParams, control_input
 __all__ = ['RecertifyItem', 'RecertifyReport', 'recertify', 'Check', 'AuditReport', 'audit']
 
 #: Modes whose admission is applied by the suite (see inv_admission.admission.SOUND_MODES).
-_SOUND = ('sampled', 'continuous')
+_SOUND = ('sampled',)
 
 
 def _same(a, b, tol: float) -> bool:
@@ -269,7 +269,9 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
         ref = (float(hold_ref[0]), float(hold_ref[1]), '', gain)
         for s, p, q, cid, g in in_force.get(run_id, ()):
             if s <= step:
-                ref = (p, q, cid, g)
+                # a controller gain change (its ack id 'gain-change-N') changes K only
+                ref = (ref[0], ref[1], ref[2], g) if cid.startswith('gain-change-') \
+                    else (p, q, cid, g)
         return ref
 
     # -- 1. truth: no violation under an admitted setpoint
