@@ -47,7 +47,7 @@ def suite(request, ros_context):
 def test_admitted_setpoint_switches_exactly_and_never_violates(suite):
     truths = _collect(suite.operator, VoltageTruth, '/inverter/truth')
     acks = _collect(suite.operator, SetpointAck, '/inverter/setpoint_ack')
-    decisions = _collect(suite.operator, Decision, '/admission/decisions')
+    decisions = _collect(suite.operator, Decision, '/inverter/decisions')
     suite.run_to(50)
     r = suite.request(500.0, 0.0)
     assert not r.refused and r.admitted and r.scheduled, r.error or r.certificate.reason
@@ -84,8 +84,9 @@ def test_rejection_has_witness_and_the_node_stays_up(suite):
     c = r.certificate
     assert c.has_witness and c.witness_limit == 'upper' and c.witness_u > P.u_max
     assert c.margin_upper < 0 and 'rejected' in c.reason
-    assert r.has_suggestion
-    assert certify(P, (r.suggested_p, r.suggested_q), tuple(c.x0), np.reshape(K, (2, 2))).admitted
+    assert r.has_suggestion and 'itself is inadmissible' in r.error    # [900, 100]: steady too
+    assert certify(P, (r.suggested_p, r.suggested_q), tuple(c.x0), np.reshape(K, (2, 2)),
+                   mode='steady').admitted
     for p, q, mode, needle in [(math.nan, 0.0, '', 'finite'), (math.inf, 1.0, '', 'finite'),
                                (1e12, 0.0, '', 'outside'), (1.0, 1.0, 'bogus', 'unknown')]:
         bad = suite.request(p, q, mode)
@@ -135,7 +136,14 @@ def test_gain_change_is_followed_by_the_admission_node(suite):
     bad = suite.controller.set_parameters([Parameter('gain', value=[-0.08, -0.06, 0.02, -0.16])])
     assert not bad[0].successful and 'spectral radius' in bad[0].reason
     assert suite.controller.set_parameters([Parameter('gain', value=new)])[0].successful
+    # pending until its switch step (10 + gain_lead_steps): requests are refused meanwhile
+    assert wait_until(lambda: suite.admission.core.gain_pending is not None)
+    r = suite.request(500.0, 0.0)
+    assert r.refused and 'gain change' in r.error and 'pending' in r.error
+    switch = 10 + suite.controller.core.gain_lead_steps
+    suite.run_to(switch + 1)
     assert wait_until(lambda: np.allclose(suite.admission.core.gain.ravel(), new))
+    assert suite.admission.core.gain_from_step == switch
     r = suite.request(500.0, 0.0)
     assert r.scheduled and list(r.certificate.gain) == pytest.approx(new)
     suite.run_to(200)
