@@ -23,10 +23,20 @@ from inv_core import PlantParams, as_gain, check_gain, closed_loop_matrix
 
 from inv_certificate.certificate import MODES, Certificate, CertificateError, achievable_mask, certify
 
-__all__ = ['SOUND_MODES', 'AdmissionConfig', 'validate_config', 'Outcome', 'Admission']
+#: A measurement more than this many steps after the latest one is not of the running loop.
+MAX_STEP_GAP = 100_000
 
-#: Modes whose admission is a proof for the loop the nodes run; only these apply setpoints.
-SOUND_MODES = ('sampled', 'continuous')
+__all__ = ['SOUND_MODES', 'MAX_STEP_GAP', 'AdmissionConfig', 'validate_config', 'Outcome', 'Admission']
+
+try:   # the one list of modes that prove the loop the nodes run (inv_certificate, wave 2)
+    from inv_certificate import LOOP_MODES as _LOOP_MODES
+except ImportError:          # not on this branch yet: the rule, defined here once
+    _LOOP_MODES = ('sampled',)
+
+#: Modes whose admission is a proof for the loop the nodes run (the sampled ZOH loop);
+#: only these schedule setpoints. ``continuous`` proves the continuous-time loop,
+#: ``steady`` a necessary condition, ``paper`` the paper's SDPs: never scheduled.
+SOUND_MODES = tuple(_LOOP_MODES)
 
 
 @dataclass(frozen=True)
@@ -145,13 +155,13 @@ class Admission:
         self.schedule = _Schedule()
         self.id_prefix = id_prefix
         self.seq = 0
+        self.gain_pending: tuple | None = None    # controller gain requested, not yet acked
+        self.gain_from_step = 0                   # the gain in force applies from this step
 
-    def set_gain(self, gain) -> None:
-        """Follow a new controller gain (ValueError if it does not stabilise the loop).
-
-        Setpoints already scheduled stay: the controller re-verifies each under
-        the gain it runs when it switches, and refuses one certified for another.
-        """
+    def set_gain(self, gain, from_step: int = 0) -> None:
+        """Use ``gain`` for the commands from step ``from_step`` on (ValueError if it does
+        not stabilise the loop). Requests are refused until a measurement of
+        ``from_step`` or later came (the prediction would cross the switch)."""
         reason = check_gain(self.cfg.params, gain, self.cfg.ts)
         if reason:
             raise ValueError(reason)
@@ -159,10 +169,41 @@ class Admission:
         self.cfg = type(self.cfg)(**{**self.cfg.__dict__,
                                      'gain': tuple(float(v) for v in self.gain.ravel())})
         self.m = closed_loop_matrix(self.cfg.params, self.gain, self.cfg.ts)
+        self.gain_from_step = int(from_step)
+
+    def on_gain_requested(self, gain) -> None:
+        """The controller's gain parameter changed to ``gain``: a change is pending
+        until its acknowledgement (:meth:`on_gain_ack`); requests are refused meanwhile
+        (docs/nodes.md, gain changes). Back to the gain in force: nothing pending."""
+        g = tuple(float(v) for v in gain)
+        if len(g) == 4 and np.allclose(np.reshape(g, (2, 2)), self.gain, rtol=0, atol=0):
+            self.gain_pending = None
+        else:
+            self.gain_pending = g
+
+    def on_gain_ack(self, accepted: bool, step: int, gain) -> None:
+        """The controller's final word on a gain change: in force from ``step``, or refused."""
+        self.gain_pending = None
+        if accepted:
+            self.set_gain(gain, from_step=step)
 
     # -- inputs ---------------------------------------------------------------
     def on_measurement(self, step: int, run_id: int, p: float, q: float, vg: float,
-                       now_s: float) -> None:
+                       now_s: float) -> bool:
+        """Take a measurement; False (ignored) if it is not one of the running loop.
+
+        Ignored: non-finite values; a new run that does not start at step 0 (a
+        restart starts there); a step before the latest one or more than
+        ``MAX_STEP_GAP`` after it.
+        """
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (p, q, vg, now_s)):
+            return False
+        lt = self.latest
+        if lt is not None:
+            if run_id != lt.run_id and step != 0:
+                return False
+            if run_id == lt.run_id and not (lt.step <= step <= lt.step + MAX_STEP_GAP):
+                return False
         if self.latest is not None and run_id != self.latest.run_id:
             self.schedule.entries.clear()           # new run: the plant restarted
         self.latest = _Latest(int(step), int(run_id), (float(p), float(q)), float(vg), now_s)
@@ -170,6 +211,7 @@ class Admission:
         e = self.schedule.entries
         while len(e) > 1 and e[1][0] <= step:
             e.pop(0)
+        return True
 
     def on_refused(self, certificate_id: str) -> None:
         """The controller refused this setpoint: it is not in force."""
@@ -208,11 +250,17 @@ class Admission:
             if abs(v) > self.cfg.max_abs_power:
                 return (f'{name}={v:g} is outside the range this node certifies '
                         f'(|value| <= {self.cfg.max_abs_power:g})')
-        if mode not in MODES:
+        if not isinstance(mode, str) or mode not in MODES:
             return f'mode {mode!r} is unknown (one of: {", ".join(MODES)})'
         lt = self.latest
         if lt is None:
             return 'no measurement received yet: is the simulator running?'
+        if self.gain_pending is not None:
+            return (f'a controller gain change to K={list(self.gain_pending)} is pending: the '
+                    'gain at the switch is not known yet; retry after its setpoint_ack')
+        if lt.step < self.gain_from_step:
+            return (f'the controller gain changed at step {self.gain_from_step}; waiting for '
+                    f'its measurement (latest is step {lt.step}); retry')
         age = now_s - lt.stamp_s
         if age > self.cfg.max_age_s:
             return (f'the latest measurement (step {lt.step}) is {age:.3f} s old, more than '
@@ -240,6 +288,12 @@ class Admission:
                            mode=mode)
         except CertificateError as exc:
             return self._refuse(f'cannot certify: {exc}')
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except BaseException as exc:  # noqa: BLE001  a solver failure (a Rust panic is a
+            # BaseException) is no certificate: refuse, with what failed
+            return self._refuse(f'cannot certify: mode {mode!r} failed '
+                                f'({type(exc).__name__}: {exc})')
         self.seq += 1
         cid = f'{self.id_prefix}-{self.seq:06d}'
         sound = mode in SOUND_MODES
@@ -247,14 +301,69 @@ class Admission:
         if scheduled:
             self.schedule.entries.append((start, (float(p_ref), float(q_ref)), cid))
         suggestion = None
+        note = '' if sound or not cert.admitted else \
+            (f'mode {mode!r} is not a proof for the loop that runs (the sampled '
+             f'loop): certified only, not scheduled (use {" or ".join(SOUND_MODES)})')
+        pr = self.cfg.params
         if not cert.admitted and sound:
-            suggestion = self.suggest(x0, (p_ref, q_ref), start, mode)
+            if cert.steady_u_min < pr.u_min or cert.steady_u_max > pr.u_max:
+                suggestion = self.nearest_steady((p_ref, q_ref), start)
+                note = (f'the steady state of [{p_ref:g}, {q_ref:g}] itself is inadmissible '
+                        f'(steady U over V_G in [{cert.steady_u_min:.3f}, '
+                        f'{cert.steady_u_max:.3f}] V, limits [{pr.u_min:g}, {pr.u_max:g}] V): '
+                        'no plan reaches it; '
+                        + ('the suggestion is the nearest steady-admissible point'
+                           if suggestion is not None else 'no steady-admissible point found'))
+            else:
+                suggestion = self.suggest(x0, (p_ref, q_ref), start, mode)
         return Outcome(refused=False, admitted=bool(cert.admitted), scheduled=scheduled,
                        certificate=cert, certificate_id=cid, start_step=start,
-                       run_id=lt.run_id, suggestion=suggestion,
-                       error='' if sound or not cert.admitted else
-                       f'mode {mode!r} is not a proof for the sampled loop: certified only, '
-                       'not scheduled (use sampled or continuous)')
+                       run_id=lt.run_id, suggestion=suggestion, error=note)
+
+    def nearest_steady(self, target, start_step: int, *, spacing: float = 10.0,
+                       iterations: int = 40):
+        """The nearest point to ``target`` (Euclidean in the P-Q plane, W and var) whose
+        steady state is admissible with ``suggestion_margin`` to both limits; None if none.
+
+        The set of steady-admissible points is connected here and the setpoint in force
+        is in it (its certificate held), so a ring of radius r around the target meets it
+        exactly for r between its nearest and furthest distance: bisection on r over
+        rings of points ``spacing`` (W, var) apart (vectorised steady map).
+        """
+        m = self.cfg.suggestion_margin
+        p = self.cfg.params
+        if p.u_max - p.u_min <= 2 * m:
+            return None
+        tight = dataclasses.replace(p, u_min=p.u_min + m, u_max=p.u_max - m)
+        t = np.asarray(target, dtype=float)
+        ref = np.asarray(self.ref_at(start_step), dtype=float)
+
+        def ring(r, n=None):
+            n = n or int(np.clip(2 * np.pi * r / spacing, 90, 200000))
+            a = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+            pts = t + r * np.column_stack([np.cos(a), np.sin(a)])
+            ok = achievable_mask(tight, pts, (0.0, 0.0), self.gain, ts=self.cfg.ts,
+                                 mode='steady')
+            return pts[ok]
+        try:
+            hi = float(np.hypot(*(t - ref)))
+            if not achievable_mask(tight, ref[None, :], (0.0, 0.0), self.gain, ts=self.cfg.ts,
+                                   mode='steady')[0]:
+                hi = float(np.hypot(*t)) + 1e5
+            if len(ring(hi)) == 0 and hi > 0:
+                return None
+            lo = 0.0
+            for _ in range(iterations):
+                mid = 0.5 * (lo + hi)
+                if len(ring(mid)):
+                    hi = mid
+                else:
+                    lo = mid
+            pts = ring(hi)
+        except CertificateError:
+            return None
+        best = pts[int(np.argmin(np.hypot(*(pts - t).T)))]
+        return (float(best[0]), float(best[1]))
 
     def suggest(self, x0, target, start_step: int, mode: str):
         """Furthest admitted point on the segment from the setpoint in force toward ``target``.
