@@ -31,7 +31,7 @@ from inv_ros.nodemain import run_node
 from inv_ros.rosparam import declare
 from inv_interfaces.msg import Command, Measurement, VoltageTruth  # types of the topics
 
-from inv_sim.grid import PROFILES, GridProfileConfig, validate_profile
+from inv_sim.grid import PROFILES, GridProfileConfig, MeasurementNoise, validate_profile
 from inv_sim.simulator import Simulator
 
 MODES = ('lockstep', 'realtime')
@@ -68,10 +68,20 @@ SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('grid.period', 50, 'bang-bang half period', 'steps', 1, 2**31 - 1),
     ParamSpec('grid.hold', '', 'V_G overrides "step:V_G, step:V_G, ..." (replays a witness)',
               'steps:V'),
+    ParamSpec('grid.rate', math.inf, 'slew bound of every profile but fault (.inf: none)', 'V/s'),
+    ParamSpec('noise.p', 0.0, 'bound of the error added to the published P (0: off)', 'W',
+              0.0, 1e6, read_only=True),
+    ParamSpec('noise.q', 0.0, 'bound of the error added to the published Q (0: off)', 'var',
+              0.0, 1e6, read_only=True),
+    ParamSpec('noise.vg', 0.0, 'bound of the error added to the published V_G (0: off)', 'V',
+              0.0, 1e3, read_only=True),
+    ParamSpec('noise.seed', 0, 'measurement-noise seed', min=0, max=2**31 - 1, read_only=True),
+    ParamSpec('noise.adversarial', False, 'noise at its bounds (V_G +, P/Q corners alternating) '
+              'instead of uniform', read_only=True),
 )
 
 _GRID_KEYS = ('kind', 'vg', 'vg2', 'at_step', 'end_step', 'amplitude', 'frequency', 'sigma',
-              'seed', 'period')
+              'seed', 'period', 'rate')
 
 
 def parse_hold(text: str) -> tuple:
@@ -109,7 +119,7 @@ def parse_wait_for(text: str) -> tuple:
 
 def grid_config(values: dict) -> GridProfileConfig:
     cfg = {k: values[f'grid.{k}'] for k in _GRID_KEYS}
-    for k in ('vg', 'vg2', 'amplitude', 'frequency', 'sigma'):
+    for k in ('vg', 'vg2', 'amplitude', 'frequency', 'sigma', 'rate'):
         cfg[k] = float(cfg[k])
     return GridProfileConfig(hold=parse_hold(values['grid.hold']), **cfg)
 
@@ -153,8 +163,11 @@ class SimNode(Node):
             raise ValueError('inv_sim: invalid parameters: ' + '; '.join(errs))
         params = plant_params_from(self._values)
         run_id = self._values['run_id'] or (int(time.time()) & 0x7FFFFFFF)
+        noise = MeasurementNoise(self._values['noise.p'], self._values['noise.q'],
+                                 self._values['noise.vg'], self._values['noise.seed'],
+                                 self._values['noise.adversarial'])
         self.sim = Simulator(params, self._values['ts'], self._values['x0'],
-                             grid_config(self._values), run_id=run_id)
+                             grid_config(self._values), run_id=run_id, noise=noise)
         self._lockstep = self._values['mode'] == 'lockstep'
         self._stop_at = int(self._values['stop_at_step'])
         self._resend = float(self._values['resend_period'])

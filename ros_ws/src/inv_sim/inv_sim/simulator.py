@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from inv_core import PlantParams, SampledPlant
 
-from inv_sim.grid import GridProfile, GridProfileConfig
+from inv_sim.grid import GridProfile, GridProfileConfig, MeasurementNoise
 
 __all__ = ['MeasurementData', 'TruthData', 'Simulator']
 
@@ -54,10 +54,12 @@ class Simulator:
     profile : GridProfileConfig
     run_id : int
         Identifies this run; :meth:`restart` takes a new one.
+    noise : MeasurementNoise, optional
+        Errors added to the published measurement (the plant is not affected).
     """
 
     def __init__(self, params: PlantParams, ts: float, x0, profile: GridProfileConfig,
-                 run_id: int = 1) -> None:
+                 run_id: int = 1, noise: MeasurementNoise | None = None) -> None:
         self.params = params
         self.plant = SampledPlant(params, ts)
         self.ts = self.plant.ts
@@ -65,6 +67,7 @@ class Simulator:
         if not all(math.isfinite(v) for v in self.x0):
             raise ValueError(f'initial state x0 must be finite, got {x0!r}')
         self.grid = GridProfile(profile, params.vg_min, params.vg_max, self.ts)
+        self.noise = noise if noise is not None else MeasurementNoise()
         self.restart(run_id)
 
     def restart(self, run_id: int) -> None:
@@ -74,13 +77,17 @@ class Simulator:
         self.p, self.q = self.x0
         self.violation_count = 0
         self.grid.reset()
+        self.grid.limits = (self.params.u_min, self.params.u_max)
+        self.noise.reset()
         self.vg = self.grid(0)
 
     def measurement(self) -> MeasurementData:
         """The measurement of the current step (state, V_G, grid angle)."""
         theta = math.fmod(self.params.omega * self.step * self.ts, 2.0 * math.pi)
-        return MeasurementData(self.step, self.run_id, self.p, self.q, self.vg,
-                               self.vg * math.cos(theta), self.vg * math.sin(theta), theta)
+        n_p, n_q, n_v = self.noise(self.step)
+        vg = self.vg + n_v
+        return MeasurementData(self.step, self.run_id, self.p + n_p, self.q + n_q, vg,
+                               vg * math.cos(theta), vg * math.sin(theta), theta)
 
     def apply(self, u_p: float, u_q: float) -> TruthData:
         """Apply the command of the current step, record the truth, advance one step."""
@@ -90,6 +97,7 @@ class Simulator:
             self.violation_count += 1
         truth = TruthData(self.step, self.run_id, self.vg, u_mag, violation, self.violation_count)
         self.p, self.q = self.plant.step(self.p, self.q, u_p, u_q, self.vg * self.vg)
+        self.grid.observe_offset(u_p - self.vg * self.vg, u_q)
         self.step += 1
         self.vg = self.grid(self.step)
         return truth
