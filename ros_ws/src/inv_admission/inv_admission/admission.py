@@ -22,6 +22,9 @@ import numpy as np
 from inv_core import PlantParams, as_gain, check_gain, closed_loop_matrix
 
 from inv_certificate.certificate import MODES, Certificate, CertificateError, achievable_mask, certify
+from inv_certificate.envelope import GridEnvelope, SensorNoise
+
+from inv_admission.grid_monitor import GridMonitor, validate_monitor
 
 #: A measurement more than this many steps after the latest one is not of the running loop.
 MAX_STEP_GAP = 100_000
@@ -51,6 +54,10 @@ class AdmissionConfig:
     hold_ref : setpoint in force at the start of a simulator run.
     suggestion_points : points of the vectorised map along the suggestion segment.
     suggestion_margin : a suggestion is admitted with at least this margin to both limits, V.
+    grid_rate : declared bound on |dV_G/dt| (V/s); inf: the box (certificates as before).
+    grid_measurement_error : error bound of one V_G measurement (V).
+    grid_recovery_s : time (s) within the envelope before admissions resume after a break.
+    noise : per-step sensor-noise bounds (P W, Q var, V_G V); zeros: exact measurements.
     """
 
     params: PlantParams
@@ -63,6 +70,10 @@ class AdmissionConfig:
     hold_ref: tuple = (0.0, 0.0)
     suggestion_points: int = 33
     suggestion_margin: float = 0.05          # V: a suggestion keeps this much from both limits
+    grid_rate: float = math.inf
+    grid_measurement_error: float = 0.0
+    grid_recovery_s: float = 0.5
+    noise: tuple = (0.0, 0.0, 0.0)
 
 
 def _finite(v) -> bool:
@@ -100,6 +111,11 @@ def validate_config(cfg: AdmissionConfig) -> list[str]:
         errs.append(f'suggestion_points must be an integer >= 2, got {cfg.suggestion_points!r}')
     if not (_finite(cfg.suggestion_margin) and cfg.suggestion_margin >= 0):
         errs.append(f'suggestion_margin must be a number of volts >= 0, got {cfg.suggestion_margin!r}')
+    errs += validate_monitor(cfg.grid_rate, cfg.grid_measurement_error, cfg.grid_recovery_s)
+    try:
+        SensorNoise(*tuple(cfg.noise))
+    except (CertificateError, TypeError) as exc:
+        errs.append(f'noise bounds [P W, Q var, V_G V]: {exc}')
     return errs
 
 
@@ -157,6 +173,10 @@ class Admission:
         self.seq = 0
         self.gain_pending: tuple | None = None    # controller gain requested, not yet acked
         self.gain_from_step = 0                   # the gain in force applies from this step
+        self.noise = SensorNoise(*tuple(cfg.noise))
+        self.monitor = GridMonitor(cfg.params, cfg.ts, cfg.grid_rate,
+                                   cfg.grid_measurement_error + self.noise.vg,
+                                   cfg.grid_recovery_s)
 
     def set_gain(self, gain, from_step: int = 0) -> None:
         """Use ``gain`` for the commands from step ``from_step`` on (ValueError if it does
@@ -206,6 +226,9 @@ class Admission:
                 return False
         if self.latest is not None and run_id != self.latest.run_id:
             self.schedule.entries.clear()           # new run: the plant restarted
+            self.monitor.reset()
+        if self.latest is None or step > self.latest.step or run_id != self.latest.run_id:
+            self.monitor.observe(int(step), float(vg))
         self.latest = _Latest(int(step), int(run_id), (float(p), float(q)), float(vg), now_s)
         # Forget entries superseded before the latest step (keep the one in force).
         e = self.schedule.entries
@@ -269,7 +292,50 @@ class Admission:
         if not (pr.vg_min <= lt.vg <= pr.vg_max):
             return (f'measured V_G={lt.vg:.3f} V is outside the certified bounds '
                     f'[{pr.vg_min:g}, {pr.vg_max:g}] V: no certificate can hold')
+        blocked = self.monitor.blocked()
+        if blocked:
+            return 'refused: ' + blocked
         return None
+
+    def assumptions(self, start: int) -> dict:
+        """``envelope``, ``noise`` and ``x0_box`` for a certificate switching at ``start``,
+        built from the latest measurement (the one the prediction starts from).
+
+        Envelope: centred on the measured V_G, ``steps_since_measurement = start - step``,
+        error ``grid_measurement_error + noise.vg`` (the measurement is itself noisy).
+        With noise, the predicted state at the switch is a set: a box around the
+        prediction bounding the measurement error propagated by the loop and every noisy
+        command in between (interval arithmetic, :meth:`prediction_box`).
+        """
+        lt = self.latest
+        out = {}
+        if not math.isinf(self.cfg.grid_rate):
+            out['envelope'] = GridEnvelope(lt.vg, self.cfg.grid_rate, int(start - lt.step),
+                                           self.cfg.grid_measurement_error + self.noise.vg)
+        if not self.noise.is_zero:
+            out['noise'] = self.noise
+            out['x0_box'] = self.prediction_box(int(start - lt.step))
+        return out
+
+    def prediction_box(self, j: int) -> tuple:
+        """Half widths (W, var) of the true state at ``j`` steps after a noisy measurement
+        around the noise-free prediction: ``|M^j| [p, q] + sum_{i<j} |M^(j-1-i) Gamma B| b_z``
+        with ``b_z = |K| [p, q] + [2 vg_max n_vg + n_vg^2, 0]`` (elementwise absolute values:
+        a sound box; ``e_{i+1} = M e_i + Gamma B z_i``, see inv_certificate.envelope)."""
+        from inv_core import discretise
+        nz = self.noise
+        pr = self.cfg.params
+        gb = discretise(pr, self.cfg.ts).gamma_b
+        n = np.array([nz.p, nz.q])
+        bz = np.abs(self.gain) @ n + np.array([2.0 * pr.vg_max * nz.vg + nz.vg * nz.vg, 0.0])
+        box = np.zeros(2)
+        mp = np.eye(2)
+        for _ in range(j):
+            box += np.abs(mp @ gb) @ bz
+            mp = self.m @ mp
+        box += np.abs(mp) @ n
+        box *= 1.0 + 1e-9
+        return (float(box[0]), float(box[1]))
 
     def request(self, p_ref, q_ref, mode: str = '', dry_run: bool = False,
                 now_s: float = 0.0) -> Outcome:
@@ -283,9 +349,10 @@ class Admission:
         last = self.schedule.entries[-1][0] if self.schedule.entries else -1
         start = max(start, last + 1)
         x0 = self.predict(start)
+        grid = self.assumptions(start) if mode in SOUND_MODES else {}
         try:
             cert = certify(self.cfg.params, (p_ref, q_ref), x0, self.gain, ts=self.cfg.ts,
-                           mode=mode)
+                           mode=mode, **grid)
         except CertificateError as exc:
             return self._refuse(f'cannot certify: {exc}')
         except (KeyboardInterrupt, SystemExit):
@@ -300,6 +367,8 @@ class Admission:
         scheduled = bool(cert.admitted and sound and not dry_run)
         if scheduled:
             self.schedule.entries.append((start, (float(p_ref), float(q_ref)), cid))
+            if 'envelope' in grid:
+                self.monitor.track(cid, grid['envelope'], start)
         suggestion = None
         note = '' if sound or not cert.admitted else \
             (f'mode {mode!r} is not a proof for the loop that runs (the sampled '
@@ -315,7 +384,7 @@ class Admission:
                         + ('the suggestion is the nearest steady-admissible point'
                            if suggestion is not None else 'no steady-admissible point found'))
             else:
-                suggestion = self.suggest(x0, (p_ref, q_ref), start, mode)
+                suggestion = self.suggest(x0, (p_ref, q_ref), start, mode, grid)
         return Outcome(refused=False, admitted=bool(cert.admitted), scheduled=scheduled,
                        certificate=cert, certificate_id=cid, start_step=start,
                        run_id=lt.run_id, suggestion=suggestion, error=note)
@@ -365,7 +434,7 @@ class Admission:
         best = pts[int(np.argmin(np.hypot(*(pts - t).T)))]
         return (float(best[0]), float(best[1]))
 
-    def suggest(self, x0, target, start_step: int, mode: str):
+    def suggest(self, x0, target, start_step: int, mode: str, grid=None):
         """Furthest admitted point on the segment from the setpoint in force toward ``target``.
 
         "Admitted" with a margin: certified under limits tightened by
@@ -383,7 +452,8 @@ class Admission:
         t = np.linspace(0.0, 1.0, n)
         pts = r0 + t[:, None] * (r1 - r0)
         try:
-            ok = achievable_mask(tight, pts, x0, self.gain, ts=self.cfg.ts, mode=mode)
+            ok = achievable_mask(tight, pts, x0, self.gain, ts=self.cfg.ts, mode=mode,
+                                 **(grid or {}))
         except CertificateError:
             return None
         if not ok.any():
@@ -395,7 +465,7 @@ class Admission:
             for _ in range(10):
                 mid = 0.5 * (lo + hi)
                 if certify(tight, r0 + mid * (r1 - r0), x0, self.gain,
-                           ts=self.cfg.ts, mode=mode).admitted:
+                           ts=self.cfg.ts, mode=mode, **(grid or {})).admitted:
                     lo = mid
                 else:
                     hi = mid

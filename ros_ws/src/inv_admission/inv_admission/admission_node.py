@@ -16,6 +16,7 @@ import uuid
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rcl_interfaces.msg import ParameterEvent, ParameterType, SetParametersResult
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
 from inv_core import PLANT_PARAM_SPECS, ParamSpec, plant_params_from
 from inv_ros import topics
@@ -53,6 +54,19 @@ SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('pairing_token', '', 'token put in every Setpoint; the controller applies only '
               'setpoints with its own (the launcher gives both the same); "" pairs only with ""',
               read_only=True),
+    ParamSpec('grid.rate', math.inf, 'declared bound on |dV_G/dt|: certificates assume V_G within '
+              'a band around the measurement that widens at this rate (.inf: the whole box, as '
+              'without it)', 'V/s', read_only=True),
+    ParamSpec('grid.measurement_error', 0.0, 'error bound of one V_G measurement', 'V', 0.0,
+              100.0, read_only=True),
+    ParamSpec('grid.recovery', 0.5, 'after the grid broke its envelope, refuse admissions until '
+              'it has been within it this long', 's', 0.0, 3600.0, read_only=True),
+    ParamSpec('noise.p', 0.0, 'per-step bound of the P measurement error', 'W', 0.0, 1e6,
+              read_only=True),
+    ParamSpec('noise.q', 0.0, 'per-step bound of the Q measurement error', 'var', 0.0, 1e6,
+              read_only=True),
+    ParamSpec('noise.vg', 0.0, 'per-step bound of the V_G measurement error', 'V', 0.0, 100.0,
+              read_only=True),
 )
 
 
@@ -67,7 +81,11 @@ class AdmissionNode(Node):
         cfg = AdmissionConfig(params=plant_params_from(v), gain=tuple(v['gain']), ts=v['ts'],
                               lead_steps=v['lead_steps'], max_age_s=v['max_measurement_age'],
                               default_mode=v['default_mode'], max_abs_power=v['max_abs_power'],
-                              hold_ref=tuple(v['hold_ref']))
+                              hold_ref=tuple(v['hold_ref']), grid_rate=float(v['grid.rate']),
+                              grid_measurement_error=float(v['grid.measurement_error']),
+                              grid_recovery_s=float(v['grid.recovery']),
+                              noise=(float(v['noise.p']), float(v['noise.q']),
+                                     float(v['noise.vg'])))
         self.core = Admission(cfg, id_prefix=uuid.uuid4().hex[:8])
         self.pairing_token = str(v['pairing_token'])
         self.requests = 0
@@ -83,7 +101,12 @@ class AdmissionNode(Node):
                                                    QoSProfile(depth=100))
         self._pub_decision = self.create_publisher(Decision, topics.DECISIONS,
                                                    QoSProfile(depth=1000))
-        self.published = {self._pub_decision.topic_name: 0, self._pub_setpoint.topic_name: 0}
+        self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics',
+                                               QoSProfile(depth=100))
+        self._diag_sent = None                  # (level, flagged count) last published
+        self.create_timer(1.0, guarded(self, 'diagnostics', self._publish_diagnostics))
+        self.published = {self._pub_decision.topic_name: 0, self._pub_setpoint.topic_name: 0,
+                          self._pub_diag.topic_name: 0}
         # KEEP_LAST 10 (the services default) loses a request or response whose first
         # transmission is dropped once 10 more follow before the repair (seen under load).
         self.create_service(RequestSetpoint, topics.REQUEST_SETPOINT,
@@ -135,6 +158,35 @@ class AdmissionNode(Node):
         step, run_id, _ts, p, q, vg = v[:6]
         # age is judged from the measurement's own stamp (the simulator's node clock)
         self.core.on_measurement(step, run_id, p, q, vg, stamp_ns * 1e-9)
+        st = self.core.monitor.status
+        if (st.level, len(st.flagged)) != self._diag_sent:
+            self._publish_diagnostics()
+
+    def _publish_diagnostics(self) -> None:
+        """The grid-envelope assumption on /diagnostics (OK / WARN / ERROR, observed rate)."""
+        st = self.core.monitor.status
+        mon = self.core.monitor
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        ds = DiagnosticStatus()
+        ds.level = (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR)[st.level]
+        ds.name = f'{self.get_fully_qualified_name()}: grid envelope'
+        ds.hardware_id = self.get_namespace()
+        ds.message = st.message
+        values = (('declared_rate_V_per_s', f'{mon.rate:g}'),
+                  ('measurement_error_V', f'{mon.e:g}'),
+                  ('observed_rate_V_per_s', f'{st.observed_rate:.6g}'),
+                  ('max_observed_rate_V_per_s', f'{st.max_rate:.6g}'),
+                  ('violations', str(st.violations)),
+                  ('last_violation_step', '' if st.last_violation_step is None
+                   else str(st.last_violation_step)),
+                  ('certificates_in_transient', str(st.tracked)),
+                  ('envelope_broken', ','.join(st.flagged)))
+        ds.values = [KeyValue(key=k, value=val) for k, val in values]
+        arr.status = [ds]
+        self._pub_diag.publish(arr)
+        self.published[self._pub_diag.topic_name] += 1
+        self._diag_sent = (st.level, len(st.flagged))
 
     def _on_ack(self, ack: SetpointAck) -> None:
         if ack.certificate_id.startswith(GAIN_CHANGE_PREFIX):
@@ -206,6 +258,7 @@ class AdmissionNode(Node):
         d.has_suggestion = response.has_suggestion
         d.suggested_p = response.suggested_p
         d.suggested_q = response.suggested_q
+        d.envelope_broken = list(self.core.monitor.status.flagged)
         self._pub_decision.publish(d)
         self.published[self._pub_decision.topic_name] += 1
 

@@ -129,10 +129,28 @@ class Controller:
         measurement with step >= k + gain_lead_steps (its switch step).
     pairing_token : str
         Only setpoints carrying this token are applied (see docs/nodes.md).
+    grid_rate, grid_measurement_error : float
+        The declared grid envelope (V/s, V; inf: the box): re-verification assumes V_G
+        within ``grid_measurement_error + noise[2]`` of this controller's own V_G
+        measurement at the switch, widening at ``grid_rate``.
+    noise : (float, float, float)
+        Per-step bounds of the measurement errors (P W, Q var, V_G V): re-verification
+        then starts from the box ``+-(noise[0], noise[1])`` around the measured state.
     """
 
     def __init__(self, params: PlantParams, gain, ts: float, hold_ref=(0.0, 0.0), *,
-                 gain_lead_steps: int = 20, pairing_token: str = '') -> None:
+                 gain_lead_steps: int = 20, pairing_token: str = '',
+                 grid_rate: float = math.inf, grid_measurement_error: float = 0.0,
+                 noise=(0.0, 0.0, 0.0)) -> None:
+        from inv_certificate.certificate import CertificateError
+        from inv_certificate.envelope import GridEnvelope, SensorNoise
+        try:
+            self.noise = SensorNoise(*tuple(noise))
+            GridEnvelope(110.0, grid_rate, 0, grid_measurement_error)
+        except (CertificateError, TypeError) as exc:
+            raise ValueError(f'grid envelope / noise: {exc}') from None
+        self.grid_rate = float(grid_rate)
+        self.grid_error = float(grid_measurement_error)
         reason = check_gain(params, gain, ts)
         if reason:
             raise ValueError(reason)
@@ -201,13 +219,26 @@ class Controller:
                                        _flat(self.gain), int(switch), self.run_id)
         return self.pending_gain
 
-    def _switch_gain(self, step: int, x) -> GainAck:
+    def assumptions(self, vg: float) -> dict:
+        """``envelope``/``noise``/``x0_box`` of a re-verification from this controller's own
+        measurement at the switch (V_G ``vg``, V)."""
+        from inv_certificate.envelope import GridEnvelope
+        out = {}
+        if not math.isinf(self.grid_rate):
+            out['envelope'] = GridEnvelope(float(vg), self.grid_rate, 0,
+                                           self.grid_error + self.noise.vg)
+        if not self.noise.is_zero:
+            out['noise'] = self.noise
+            out['x0_box'] = (self.noise.p, self.noise.q)
+        return out
+
+    def _switch_gain(self, step: int, x, vg: float = math.nan) -> GainAck:
         from inv_certificate.certificate import CertificateError, certify
         ch = self.pending_gain
         self.pending_gain = None
         try:
             cert = certify(self.params, self.active[:2], x, as_gain(ch.gain), ts=self.ts,
-                           mode='sampled')
+                           mode='sampled', **self.assumptions(vg))
         except CertificateError as exc:
             return GainAck(ch, False, step, f'kept the old gain: re-verification failed: {exc}',
                            None)
@@ -240,7 +271,7 @@ class Controller:
         self.pending.append(order)
         return None
 
-    def _verify(self, order: SetpointOrder, step: int, x) -> Ack:
+    def _verify(self, order: SetpointOrder, step: int, x, vg: float = math.nan) -> Ack:
         from inv_certificate.certificate import CertificateError, certify
 
         def refuse(why: str) -> Ack:
@@ -261,7 +292,7 @@ class Controller:
             return refuse('certificate was computed for other plant parameters')
         try:
             cert = certify(self.params, (order.p_ref, order.q_ref), x, self.gain,
-                           ts=self.ts, mode='sampled')
+                           ts=self.ts, mode='sampled', **self.assumptions(vg))
         except CertificateError as exc:
             return refuse(f're-verification failed: {exc}')
         if not cert.admitted:
@@ -320,7 +351,7 @@ class Controller:
         self.last = (int(step), (float(p), float(q)))
         if self.pending_gain is not None and step >= self.pending_gain.switch_step:
             try:
-                acks.append(self._switch_gain(step, (p, q)))
+                acks.append(self._switch_gain(step, (p, q), vg))
             except (KeyboardInterrupt, SystemExit):
                 raise
             except BaseException as exc:  # noqa: BLE001  last resort: keep the old gain
@@ -331,7 +362,7 @@ class Controller:
         while self.pending and self.pending[0].start_step <= step:
             order = self.pending.pop(0)
             try:
-                ack = self._verify(order, step, (p, q))
+                ack = self._verify(order, step, (p, q), vg)
             except (KeyboardInterrupt, SystemExit):
                 raise
             except BaseException as exc:  # noqa: BLE001  last resort: never take the loop down

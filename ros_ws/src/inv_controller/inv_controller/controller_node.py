@@ -41,6 +41,17 @@ SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('pairing_token', '', 'apply only setpoints carrying this token (the launcher '
               'gives the same one to the admission node); "" pairs only with ""',
               read_only=True),
+    ParamSpec('grid.rate', math.inf, 'declared bound on |dV_G/dt|: re-verification assumes V_G '
+              'within a band around this controller\'s own measurement at the switch (.inf: '
+              'the whole box)', 'V/s', read_only=True),
+    ParamSpec('grid.measurement_error', 0.0, 'error bound of one V_G measurement', 'V', 0.0,
+              100.0, read_only=True),
+    ParamSpec('noise.p', 0.0, 'per-step bound of the P measurement error', 'W', 0.0, 1e6,
+              read_only=True),
+    ParamSpec('noise.q', 0.0, 'per-step bound of the Q measurement error', 'var', 0.0, 1e6,
+              read_only=True),
+    ParamSpec('noise.vg', 0.0, 'per-step bound of the V_G measurement error', 'V', 0.0, 100.0,
+              read_only=True),
 )
 
 #: Orders more than this many steps ahead of the latest measurement are refused.
@@ -73,7 +84,11 @@ class ControllerNode(Node):
         params = plant_params_from(values)
         self.core = Controller(params, values['gain'], values['ts'], values['hold_ref'],
                                gain_lead_steps=values['gain_lead_steps'],
-                               pairing_token=values['pairing_token'])
+                               pairing_token=values['pairing_token'],
+                               grid_rate=float(values['grid.rate']),
+                               grid_measurement_error=float(values['grid.measurement_error']),
+                               noise=(float(values['noise.p']), float(values['noise.q']),
+                                      float(values['noise.vg'])))
         self._reverting = False
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)

@@ -14,3 +14,5 @@ Certificate certificate    # valid when not refused
 bool has_suggestion
 float64 suggested_p        # W
 float64 suggested_q        # var
+string[] envelope_broken   # ids of this node's certificates whose grid envelope the measured
+                           # V_G broke while in their transient (cumulative, this run)

@@ -108,6 +108,9 @@ def certificate_to_msg(cert, msg, *, cert_id: str, start_step: int = 0):
     msg.solver = '' if cert.solver is None else str(cert.solver)
     msg.solver_status = [str(s) for s in (cert.solver_status or ())]
     msg.multipliers = [_f(v) for v in (cert.multipliers or ())]
+    msg.envelope = [float(v) for v in (getattr(cert, 'envelope', None) or ())]
+    msg.noise = [float(v) for v in (getattr(cert, 'noise', None) or ())]
+    msg.x0_box = [float(v) for v in (getattr(cert, 'x0_box', None) or ())]
     return msg
 
 
@@ -149,7 +152,20 @@ def certificate_from_msg(msg):
         steady_u_min=float(msg.steady_u_min), steady_u_max=float(msg.steady_u_max),
         horizon_capped=bool(msg.horizon_capped), grid_step=_opt_f(msg.grid_step),
         solver=str(msg.solver) or None, solver_status=status or None,
-        multipliers=mult or None)
+        multipliers=mult or None, **_assumptions(msg))
+
+
+def _assumptions(msg) -> dict:
+    """The grid envelope, noise and x0 box fields (empty or absent: None)."""
+    out = {}
+    for name, n in (('envelope', 4), ('noise', 3), ('x0_box', 2)):
+        v = [float(x) for x in getattr(msg, name, ())]
+        if v and len(v) != n:
+            raise ValueError(f'certificate {name} has {len(v)} entries, expected {n} or none')
+        if name == 'envelope' and v:
+            v[2] = int(v[2])
+        out[name] = tuple(v) if v else None
+    return out
 
 
 def certificate_ref(msg) -> tuple:
