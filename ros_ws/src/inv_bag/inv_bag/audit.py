@@ -41,7 +41,8 @@ import numpy as np
 
 from inv_core import PlantParams, control_input
 
-__all__ = ['RecertifyItem', 'RecertifyReport', 'recertify', 'Check', 'AuditReport', 'audit']
+__all__ = ['RecertifyItem', 'RecertifyReport', 'recertify', 'Check', 'AuditReport', 'audit',
+           'envelope_flags']
 
 #: Modes whose admission is applied by the suite (see inv_admission.admission.SOUND_MODES).
 _SOUND = ('sampled',)
@@ -124,6 +125,7 @@ def recertify(decisions, *, tol: float = 1e-6) -> RecertifyReport:
         Tolerance on the worst-case U bounds, V.
     """
     from inv_certificate.certificate import CertificateError, certify
+    from inv_certificate.envelope import assumptions_of
 
     rep = RecertifyReport(tol=tol)
     for d in decisions:
@@ -148,7 +150,8 @@ def recertify(decisions, *, tol: float = 1e-6) -> RecertifyReport:
                             f'dry_run={d.get("dry_run")})')
         adm, rng = None, None
         try:
-            cert = certify(c.params, x_ref, c.x0, c.gain, ts=float(c.ts), mode=c.mode)
+            cert = certify(c.params, x_ref, c.x0, c.gain, ts=float(c.ts), mode=c.mode,
+                           **assumptions_of(c))   # the grid envelope / noise it states
             adm, rng = bool(cert.admitted), (float(cert.u_min_worst), float(cert.u_max_worst))
         except (CertificateError, ValueError, KeyError, TypeError) as exc:
             problems.append(f're-certification failed: {exc}')
@@ -481,3 +484,35 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
                          f'decision; the controller accepted {len(acc)} of them after '
                          're-verifying them itself')
     return rep
+
+
+# --------------------------------------------------------------------------- grid envelope
+
+def envelope_flags(run, *, tol: float = 1e-9) -> list:
+    """Ids of the scheduled certificates whose grid envelope the recorded V_G broke.
+
+    Recomputed from the bag alone, as the admission node's grid monitor does it
+    (``inv_admission.grid_monitor``): for each scheduled decision whose certificate
+    states an envelope ``(vg_measured, rate, j, e)`` and switches at ``start_step``, every
+    recorded measurement of step ``s`` in ``[start_step - j, start_step + box_step)`` must
+    satisfy ``|V_G - vg_measured| <= e + rate (s - start_step + j) ts + e + tol`` (the
+    second ``e``: the error of that measurement itself). In order of decision.
+    """
+    from inv_certificate.envelope import assumptions_of
+    meas = run.meas
+    steps = np.asarray(meas.get('step', []), dtype=np.int64)
+    vgs = np.asarray(meas.get('vg', []), dtype=float)
+    flagged = []
+    for d in run.decisions:
+        c = d.get('certificate')
+        if not d.get('scheduled') or c is None or not getattr(c, 'envelope', None):
+            continue
+        env = assumptions_of(c)['envelope']
+        start = int(d['start_step'])
+        measured = start - env.steps_since_measurement
+        box = start + env.box_step(c.params, float(c.ts))
+        sel = (steps >= measured) & (steps < box)
+        hw = env.measurement_error + env.rate * ((steps[sel] - measured) * float(c.ts))
+        if np.any(np.abs(vgs[sel] - env.vg_measured) > hw + env.measurement_error + tol):
+            flagged.append(str(d.get('cert_id', '')))
+    return flagged

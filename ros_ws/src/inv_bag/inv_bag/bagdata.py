@@ -30,6 +30,8 @@ class RunData:
     decisions: list = field(default_factory=list)
     acks: list = field(default_factory=list)       # 'certificate': the controller's re-verification
     setpoints: list = field(default_factory=list)
+    # /diagnostics: dicts with 'level' (0 OK, 1 WARN, 2 ERROR), 'name', 'message', 'values'
+    diagnostics: list = field(default_factory=list)
     counts: dict = field(default_factory=dict)     # topic (as recorded) -> messages
     notes: list = field(default_factory=list)      # how the recording was read (old layout)
 
@@ -128,7 +130,16 @@ def _load_run(path) -> RunData:
                 'certificate': _cert(m.certificate) if not m.refused else None,
                 'cert_id': m.certificate.id, 'start_step': int(m.certificate.start_step),
                 'suggestion': (m.suggested_p, m.suggested_q) if m.has_suggestion else None,
+                'envelope_broken': [str(x) for x in getattr(m, 'envelope_broken', ())],
                 'log_ns': message.log_time})
+        elif channel.topic == '/diagnostics':
+            for ds in m.status:
+                lv = ds.level
+                run.diagnostics.append({
+                    'level': lv[0] if isinstance(lv, (bytes, bytearray)) else int(lv),
+                    'name': ds.name, 'message': ds.message,
+                    'values': {kv.key: kv.value for kv in ds.values},
+                    'log_ns': message.log_time})
         elif t == 'setpoint_ack':
             run.acks.append({'id': m.certificate_id, 'accepted': m.accepted,
                              'step': m.applied_step, 'run_id': m.run_id, 'reason': m.reason,

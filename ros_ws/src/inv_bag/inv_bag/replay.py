@@ -202,11 +202,30 @@ def _check(path, *, do_audit: bool, tol: float, out) -> int:
     rc = recertify(run.decisions, tol=tol)
     print(rc, file=out)
     ok = rc.ok
+    ok &= _check_envelopes(run, out)
     if do_audit:
         au = audit(run)
         print(au, file=out)
         ok &= au.ok
     return EXIT_OK if ok else EXIT_MISMATCH
+
+
+def _check_envelopes(run, out) -> bool:
+    """The grid-envelope flags recomputed from the bag equal the recorded ones."""
+    from inv_bag.audit import envelope_flags
+    if not any(getattr(d.get('certificate'), 'envelope', None) for d in run.decisions):
+        return True
+    mine = envelope_flags(run)
+    recorded = run.decisions[-1].get('envelope_broken', []) if run.decisions else []
+    # the recorded list is cumulative up to the last decision: later breaks are not in it
+    errors = sum(1 for d in run.diagnostics if d['level'] == 2)
+    print(f'grid envelope: recorded flags {recorded or "none"}, recomputed from the bag '
+          f'{mine or "none"}; /diagnostics ERROR messages: {errors}', file=out)
+    ok = set(recorded) <= set(mine)
+    if not ok:
+        print(f'grid envelope: FAILED: recorded flags {sorted(set(recorded) - set(mine))} are '
+              f'not reproduced from the recorded V_G', file=out)
+    return ok
 
 
 def main(argv=None) -> int:

@@ -60,6 +60,8 @@ class Scenario:
     requests: tuple
     params: PlantParams = field(default_factory=PlantParams)
     source: str = ''
+    envelope: dict = field(default_factory=dict)   # declared grid envelope (SuiteConfig)
+    noise: dict = field(default_factory=dict)      # sensor noise (SuiteConfig)
 
 
 def _num(v, what):
@@ -109,4 +111,21 @@ def load_scenario(path) -> Scenario:
     return Scenario(name=str(data.get('name', path.stem)), ts=ts, steps=steps, gain=gain,
                     lead_steps=int(data.get('lead_steps', 20)), x0=x0,
                     grid=dict(data.get('grid', {}) or {}), requests=tuple(reqs), params=params,
-                    source=str(path))
+                    source=str(path), envelope=_mapping(data, 'envelope',
+                                                        ('rate', 'measurement_error', 'recovery')),
+                    noise=_mapping(data, 'noise', ('p', 'q', 'vg', 'seed', 'adversarial')))
+
+
+def _mapping(data, key, allowed) -> dict:
+    v = data.get(key, {}) or {}
+    if not isinstance(v, dict) or set(v) - set(allowed):
+        raise ValueError(f'{key} must be a mapping with keys among {", ".join(allowed)}, got {v!r}')
+    out = {}
+    for k, x in v.items():
+        if k == 'adversarial':
+            out[k] = bool(x)
+        elif k == 'seed':
+            out[k] = int(x)
+        else:
+            out[k] = _num(x, f'{key}.{k}')
+    return out

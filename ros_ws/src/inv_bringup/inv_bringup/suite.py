@@ -33,6 +33,7 @@ TOPICS = {
     '/inverter/setpoint': 'inv_interfaces/msg/Setpoint',
     '/inverter/setpoint_ack': 'inv_interfaces/msg/SetpointAck',
     '/inverter/decisions': 'inv_interfaces/msg/Decision',
+    '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
 }
 
 
@@ -50,6 +51,12 @@ class SuiteConfig:
     mode: str = 'lockstep'
     x0: tuple = (0.0, 0.0)
     grid: dict = field(default_factory=dict)     # grid.* parameters of the simulator
+    # declared grid envelope {rate V/s, measurement_error V, recovery s} (admission and
+    # controller; the simulator's profile honours the rate unless its grid sets one)
+    envelope: dict = field(default_factory=dict)
+    # sensor noise {p W, q var, vg V, seed, adversarial}: the simulator adds it, the
+    # admission node and the controller assume its bounds
+    noise: dict = field(default_factory=dict)
     lead_steps: int = 20
     max_measurement_age: float = 0.5
     stop_at_step: int = -1
@@ -103,18 +110,34 @@ class Suite:
                                          topics=list(TOPICS.items()),
                                          source_timestamps=cfg.executor != 'events')
                 self.nodes.append(self.recorder)
+            env = dict(cfg.envelope or {})
+            nz = dict(cfg.noise or {})
+            assumed = [Parameter(f'noise.{k}', value=float(nz[k])) for k in ('p', 'q', 'vg')
+                       if k in nz]
+            ctl_env = [Parameter(f'grid.{k}', value=float(env[k]))
+                       for k in ('rate', 'measurement_error') if k in env]
+            adm_env = ctl_env + ([Parameter('grid.recovery', value=float(env['recovery']))]
+                                 if 'recovery' in env else [])
             self.controller = ControllerNode(context=context, parameter_overrides=plant + [
-                Parameter('ts', value=float(cfg.ts)), Parameter('gain', value=gain)])
+                Parameter('ts', value=float(cfg.ts)), Parameter('gain', value=gain)]
+                + ctl_env + assumed)
             self.nodes.append(self.controller)
             self.admission = AdmissionNode(context=context, parameter_overrides=plant + [
                 Parameter('ts', value=float(cfg.ts)), Parameter('gain', value=gain),
                 Parameter('lead_steps', value=int(cfg.lead_steps)),
-                Parameter('max_measurement_age', value=float(cfg.max_measurement_age))])
+                Parameter('max_measurement_age', value=float(cfg.max_measurement_age))]
+                + adm_env + assumed)
             self.nodes.append(self.admission)
             self.operator = rclpy.create_node('operator', namespace='/admission', context=context)
             self.nodes.append(self.operator)
             self.client = self.operator.create_client(RequestSetpoint, '/inverter/request_setpoint')
-            grid = [Parameter(f'grid.{k}', value=v) for k, v in cfg.grid.items()]
+            grid_cfg = dict(cfg.grid)
+            if 'rate' in env and 'rate' not in grid_cfg:
+                grid_cfg['rate'] = float(env['rate'])     # the grid honours the declared rate
+            grid = [Parameter(f'grid.{k}', value=v) for k, v in grid_cfg.items()]
+            grid += [Parameter(f'noise.{k}', value=(bool(v) if k == 'adversarial' else
+                                                    int(v) if k == 'seed' else float(v)))
+                     for k, v in nz.items()]
             self.sim = SimNode(context=context, parameter_overrides=plant + grid + [
                 Parameter('ts', value=float(cfg.ts)), Parameter('mode', value=cfg.mode),
                 Parameter('x0', value=[float(v) for v in cfg.x0]),

@@ -91,7 +91,7 @@ from inv_core import discretise
 from inv_certificate.certificate import CertificateError
 
 __all__ = ['GridEnvelope', 'SensorNoise', 'BAND_MAX', 'NOISE_STEPS', 'band_arrays',
-           'noise_radius', 'check_envelope', 'check_noise']
+           'noise_radius', 'check_envelope', 'check_noise', 'assumptions_of']
 
 #: Longest band handed to the walk (steps); later steps use the box (sound).
 BAND_MAX = 1 << 16
@@ -249,6 +249,22 @@ class SensorNoise:
 
     def as_tuple(self) -> tuple:
         return (self.p, self.q, self.vg)
+
+
+def assumptions_of(cert) -> dict:
+    """``envelope``/``noise``/``x0_box`` keyword arguments that re-certify ``cert``
+    under the assumptions it states (empty for a box certificate)."""
+    out = {}
+    env = getattr(cert, 'envelope', None)
+    if env:
+        out['envelope'] = GridEnvelope(float(env[0]), float(env[1]), int(env[2]), float(env[3]))
+    nz = getattr(cert, 'noise', None)
+    if nz:
+        out['noise'] = SensorNoise(*(float(v) for v in nz))
+    box = getattr(cert, 'x0_box', None)
+    if box:
+        out['x0_box'] = (float(box[0]), float(box[1]))
+    return out
 
 
 def check_envelope(envelope):
