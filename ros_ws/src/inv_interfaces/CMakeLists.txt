@@ -12,6 +12,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Command.msg"
   "msg/VoltageTruth.msg"
   "msg/Certificate.msg"
+  "msg/PlanSegment.msg"
   "msg/Setpoint.msg"
   "msg/Decision.msg"
   "msg/SetpointAck.msg"

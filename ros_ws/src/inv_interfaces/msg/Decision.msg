@@ -14,3 +14,16 @@ Certificate certificate    # valid when not refused
 bool has_suggestion
 float64 suggested_p        # W
 float64 suggested_q        # var
+# plan (see RequestSetpoint.srv)
+bool plan_requested
+string plan_status
+PlanSegment[] segments
+uint64 plan_duration_steps
+# the request's signature and its verdict (recorded for the audit)
+string namespace
+string key_id
+uint8[] nonce
+int64 stamp_ns
+uint8[] signature
+string auth_code
+string signer              # principal name of key_id ("" unsigned/unknown)

@@ -8,3 +8,4 @@ float64 p_ref              # W
 float64 q_ref              # var
 string reason              # why refused ("" when accepted)
 Certificate certificate    # the controller's own re-verification from its state at applied_step
+string auth_code           # "" when the setpoint's signature verified (or none required)
