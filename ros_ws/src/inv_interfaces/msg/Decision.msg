@@ -20,7 +20,7 @@ string plan_status
 PlanSegment[] segments
 uint64 plan_duration_steps
 # the request's signature and its verdict (recorded for the audit)
-string namespace
+string target_namespace   # the suite this setpoint is for (signed)
 string key_id
 uint8[] nonce
 int64 stamp_ns

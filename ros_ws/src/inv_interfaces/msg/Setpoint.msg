@@ -8,7 +8,7 @@ string pairing_token       # the controller applies only setpoints with its own 
 PlanSegment[] segments     # a certified plan (empty: the single reference certificate.x_ref);
                            # the last segment's reference equals certificate.x_ref
 # admission signature (docs/security.md)
-string namespace
+string target_namespace   # the suite this setpoint is for (signed)
 uint64 sequence            # grows strictly per admission key
 int64 stamp_ns
 string key_id
