@@ -12,6 +12,8 @@ controller and the admission node both use it.
 from inv_certificate.certificate import (MODES, Binding, Certificate, CertificateError, Witness,
                                          achievable_mask, certify, steady_state_voltage,
                                          worst_case_voltage)
+from inv_certificate.plan import Plan, PlanCertificate, fallback_plan, plan_certificate, plan_transition
 
 __all__ = ['MODES', 'Binding', 'Certificate', 'CertificateError', 'Witness', 'achievable_mask',
-           'certify', 'steady_state_voltage', 'worst_case_voltage']
+           'certify', 'steady_state_voltage', 'worst_case_voltage',
+           'Plan', 'PlanCertificate', 'fallback_plan', 'plan_certificate', 'plan_transition']
