@@ -67,6 +67,10 @@ MAX_PLAN_STEPS = 1000
 #: Fallback: zero-offset steps tried before giving up.
 MAX_FALLBACK_STEPS = 4000
 _SUGGEST_MARGIN = 0.05        # V, like the admission node's suggestions
+# The governor picks the furthest certified candidate, i.e. one at the edge of the
+# certified set: it searches with this much more margin (V) so that the exact walk's
+# rounding (a different summation order) cannot put the chosen plan below ADMIT_MARGIN.
+_PLAN_SLACK = 1e-7
 
 # fractions of the remaining route tried at each step (0 = stay is implicit)
 _ALPHAS = np.unique(np.concatenate([np.arange(1, 17) / 16.0, 1.0 - 0.5 ** np.arange(1, 45),
@@ -453,13 +457,13 @@ def hold_certificates(params: PlantParams, segments, x0, gain, ts: float = 1e-3)
 class _Ctx:
     """Per-call loop data: the true loop and the one tightened by ADMIT_MARGIN."""
 
-    def __init__(self, params, k, key, ts):
+    def __init__(self, params, k, key, ts, slack=None):
         self.params = params
         self.k = k
         self.key = key
         self.ts = ts
         self.ld = _loop(params, k, 'sampled', ts, key)
-        self.tight = _tight(params)
+        self.tight = _tight(params, _PLAN_SLACK if slack is None else slack)
         self.ldt = _loop(self.tight, k, 'sampled', ts, key)
         self.ff = self.ld.ff
         self.m = self.ld.step
@@ -486,13 +490,14 @@ class _Ctx:
 _TIGHT: dict = {}
 
 
-def _tight(params):
-    t = _TIGHT.get(params)
+def _tight(params, slack):
+    t = _TIGHT.get((params, slack))
     if t is None:
-        t = replace(params, u_min=params.u_min + ADMIT_MARGIN, u_max=params.u_max - ADMIT_MARGIN)
+        m = ADMIT_MARGIN + slack
+        t = replace(params, u_min=params.u_min + m, u_max=params.u_max - m)
         if len(_TIGHT) > 16:
             _TIGHT.clear()
-        _TIGHT[params] = t
+        _TIGHT[(params, slack)] = t
     return t
 
 
@@ -833,7 +838,10 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
     x0 = _vector('x0', x0)
     r0 = x0.copy() if reference is None else _vector('reference', reference)
     k, key = _gain(gain)
-    ctx = _Ctx(params, k, key, ts)
+    t_margin = float(steady_margin(params, tgt[None, :])[0])
+    slack = _PLAN_SLACK if t_margin >= ADMIT_MARGIN + 4 * _PLAN_SLACK else \
+        max(0.25 * (t_margin - ADMIT_MARGIN), 0.0)
+    ctx = _Ctx(params, k, key, ts, slack)
     kt = tuple(map(tuple, k.tolist()))
     common = dict(target=(float(tgt[0]), float(tgt[1])), x0=(float(x0[0]), float(x0[1])),
                   gain=kt, ts=ts, params=params)
@@ -843,7 +851,7 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
                     reason=reason, compute_time_s=time.perf_counter() - t0, certificate=cert,
                     suggestion=suggestion, **common)
 
-    if steady_margin(params, tgt[None, :])[0] < ADMIT_MARGIN:
+    if t_margin < ADMIT_MARGIN:
         sc = certify(params, tgt, x0, k, ts=ts, mode='steady')
         if sc.witness is None:     # margin in (0, ADMIT_MARGIN): the steady extreme is the witness
             lim = 'lower' if sc.margin_lower < sc.margin_upper else 'upper'

@@ -1,0 +1,257 @@
+"""Benchmark of certified transition plans (issue 11, item 5). Not a test.
+
+Run: ``./run bench plan [--quick]`` (``python bench/bench_plan.py`` inside the project
+environment). Prints, each against its target:
+
+1. coverage on the paper domain (targets steady-admissible with margin >= 1e-9 V) from
+   the origin with the shipped gain, from rest at a sample of those targets, and from the
+   origin with other stabilising gains;
+2. plan compute time (median, p99) and plan duration (last switch);
+3. duration against a convex relaxation's lower bound: drop the lower-voltage limit; the
+   upper one is second-order-cone in the references for each V_G end point; minimum last
+   switch N by bisection over SOCP feasibility (cvxpy + Clarabel), finite tail of 200
+   steps (a relaxation too, so still a lower bound);
+4. the full plan map of the domain (seconds);
+5. S_plan(K) against the one-step S(K) for the gains of the gain search's Pareto front
+   (``inv_analysis.gain_search.pareto_sweep``, short DE runs: see --help).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from inv_core import PlantParams, discretise, feedforward_offset, is_stabilising
+from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
+from inv_certificate.certificate import achievable_mask
+from inv_certificate.domain import paper_domain
+from inv_certificate.plan import ADMIT_MARGIN, plan_transition, steady_margin, warm_up
+
+ORIGIN = np.zeros(2)
+
+
+def _plan_all(params, targets, x0, k, ts, reference=None):
+    rows = []
+    for t in targets:
+        pl = plan_transition(params, t, x0, k, ts=ts, reference=reference, suggest=False)
+        rows.append((pl.status, pl.compute_time_s, pl.duration_steps, pl))
+    return rows
+
+
+def _summary(rows):
+    st = {s: sum(r[0] == s for r in rows) for s in ('direct', 'planned', 'unreachable', 'not_found')}
+    ok = st['direct'] + st['planned']
+    return st, ok / max(len(rows), 1)
+
+
+# --------------------------------------------------------------------------- relaxation
+
+class _Relaxation:
+    """Lower bound on the last switch: SOCP feasibility of the upper limit only."""
+
+    def __init__(self, params, k, ts, tail=200):
+        self.p = params
+        self.k = np.asarray(k, dtype=float).reshape(2, 2)
+        d = discretise(params, ts)
+        self.m = d.phi - d.gamma_b @ self.k
+        self.f = feedforward_offset(params, np.eye(2)).T          # w_inf = F v
+        self.tail = tail
+        self.ds = (params.d_min, params.d_max)
+
+    def _affine(self, n, x0, target):
+        """Offsets w_k (k < n + tail) as A z + b, z = vec(v_0..v_{n-1})."""
+        eye = np.eye(2)
+        gx = np.zeros((2, 2 * n))
+        hx = np.asarray(x0, dtype=float).copy()
+        rows_a, rows_b = [], []
+        for j in range(n):
+            sel = np.zeros((2, 2 * n))
+            sel[:, 2 * j:2 * j + 2] = eye
+            rows_a.append((self.f + self.k) @ sel - self.k @ gx)
+            rows_b.append(-self.k @ hx)
+            gx = (eye - self.m) @ sel + self.m @ gx
+            hx = self.m @ hx
+        t = np.asarray(target, dtype=float)
+        ge, he = gx, hx - t
+        for _ in range(self.tail):
+            rows_a.append(-self.k @ ge)
+            rows_b.append(self.f @ t - self.k @ he)
+            ge, he = self.m @ ge, self.m @ he
+        return np.vstack(rows_a), np.concatenate(rows_b)
+
+    def feasible(self, n, x0, target):
+        import cvxpy as cp
+        a, b = self._affine(n, x0, target)
+        if n == 0:
+            w = b.reshape(-1, 2)
+            return all(np.all(np.hypot(w[:, 0] + d, w[:, 1]) <= self.p.u_max * np.sqrt(d))
+                       for d in self.ds)
+        z = cp.Variable(2 * n)
+        w = cp.reshape(a @ z + b, (a.shape[0] // 2, 2), order='C')
+        cons = []
+        for d in self.ds:
+            cons.append(cp.norm(w + np.array([d, 0.0])[None, :], 2, axis=1)
+                        <= self.p.u_max * np.sqrt(d))
+        prob = cp.Problem(cp.Minimize(0), cons)
+        try:
+            prob.solve(solver=cp.CLARABEL)
+        except cp.SolverError:
+            return None
+        if prob.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+            return True
+        if prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+            return False
+        return None
+
+    def bound(self, x0, target, hi):
+        """Smallest n in [0, hi] feasible (hi is feasible: a real plan of that length)."""
+        if self.feasible(0, x0, target):
+            return 0
+        lo = 0                      # infeasible
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            f = self.feasible(mid, x0, target)
+            if f is None:
+                return None
+            if f:
+                hi = mid
+            else:
+                lo = mid
+        return hi
+
+
+# --------------------------------------------------------------------------- main
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog='bench plan', description=__doc__.splitlines()[0])
+    ap.add_argument('--quick', action='store_true', help='sub-samples and a shorter gain search')
+    ap.add_argument('--seed', type=int, default=0)
+    args = ap.parse_args(argv)
+    rng = np.random.default_rng(args.seed)
+    params = PlantParams()
+    k_ship = np.array(DEFAULT_GAIN).reshape(2, 2)
+    ts = DEFAULT_TS
+    dom = paper_domain()
+    margin = steady_margin(params, dom)
+    steady = dom[margin >= ADMIT_MARGIN]
+    print(f'paper domain: {len(dom)} setpoints, {len(steady)} steady-admissible with margin '
+          f'>= {ADMIT_MARGIN:g} V (S_steady = {len(steady) / len(dom):.4f})')
+    t0 = time.perf_counter()
+    warm_up(params)
+    t_graph = time.perf_counter() - t0
+    print(f'route graph (once per plant parameters): {t_graph:.2f} s')
+    ok_all = True
+
+    # 1-2. coverage, compute, duration from the origin, shipped gain ----------------------
+    rows = _plan_all(params, steady, ORIGIN, k_ship, ts)
+    st, cov = _summary(rows)
+    ct = np.array([r[1] for r in rows])
+    need = np.array([r[0] == 'planned' for r in rows])
+    dur = np.array([r[2] for r in rows if r[0] in ('direct', 'planned')])
+    dur_p = np.array([r[2] for r in rows if r[0] == 'planned'])
+    med, p99 = np.median(ct) * 1e3, np.percentile(ct, 99) * 1e3
+    print(f'\nfrom the origin, shipped K = {k_ship.tolist()}: {st}')
+    print(f'  coverage {cov:.4f} (target 1.0) {"PASS" if cov == 1.0 else "FAIL"}')
+    print(f'  compute per plan, all targets: median {med:.2f} ms (target <= 5) p99 {p99:.2f} ms '
+          f'(target <= 20) {"PASS" if med <= 5 and p99 <= 20 else "FAIL"}')
+    ctp = ct[need]
+    print(f'  compute, targets that need a plan ({need.sum()}): median {np.median(ctp) * 1e3:.2f} '
+          f'ms, p99 {np.percentile(ctp, 99) * 1e3:.2f} ms, max {ctp.max() * 1e3:.2f} ms')
+    print(f'  duration (last switch): median {np.median(dur) * ts * 1e3:.1f} ms over all, '
+          f'{np.median(dur_p) * ts * 1e3:.1f} ms over planned (target <= 10 ms); '
+          f'p90 {np.percentile(dur_p, 90) * ts * 1e3:.1f} ms, max {dur_p.max() * ts * 1e3:.1f} ms')
+    ok_all &= cov == 1.0 and med <= 5 and p99 <= 20
+    ok_all &= bool(np.median(dur) * ts <= 0.010)
+
+    # from rest at a sample of steady points ------------------------------------------------
+    n_start = 8 if args.quick else 20
+    n_tgt = 40 if args.quick else 100
+    starts = steady[rng.choice(len(steady), n_start, replace=False)]
+    rest_rows = []
+    for s in starts:
+        tg = steady[rng.choice(len(steady), n_tgt, replace=False)]
+        rest_rows += _plan_all(params, tg, s, k_ship, ts)
+    st_r, cov_r = _summary(rest_rows)
+    ct_r = np.array([r[1] for r in rest_rows])
+    dur_r = np.array([r[2] for r in rest_rows if r[0] == 'planned'])
+    print(f'\nfrom rest at {n_start} steady points x {n_tgt} targets, shipped K: {st_r}')
+    print(f'  coverage {cov_r:.4f} {"PASS" if cov_r == 1.0 else "FAIL"}; compute median '
+          f'{np.median(ct_r) * 1e3:.2f} ms p99 {np.percentile(ct_r, 99) * 1e3:.2f} ms; '
+          f'duration over planned median {np.median(dur_r) * ts * 1e3:.1f} ms')
+    ok_all &= cov_r == 1.0
+
+    # 3. against the relaxation ---------------------------------------------------------------
+    relax = _Relaxation(params, k_ship, ts)
+    planned = [r for r in rows if r[0] == 'planned']
+    n_rel = 40 if args.quick else 120
+    pick = [planned[i] for i in rng.choice(len(planned), min(n_rel, len(planned)), replace=False)]
+    ratios, zero, unknown = [], 0, 0
+    t0 = time.perf_counter()
+    for r in pick:
+        pl = r[3]
+        b = relax.bound(ORIGIN, pl.target, pl.duration_steps)
+        if b is None:
+            unknown += 1
+        elif b == 0:
+            zero += 1
+        else:
+            ratios.append(pl.duration_steps / b)
+    t_rel = time.perf_counter() - t0
+    ratios = np.array(ratios)
+    print(f'\nduration / relaxation lower bound ({len(pick)} planned targets from the origin, '
+          f'{t_rel:.1f} s of SOCPs): bound 0 for {zero}, solver undecided for {unknown}; over the '
+          f'{len(ratios)} with bound >= 1 step: median {np.median(ratios):.2f}x (target <= 1.5) '
+          f'worst {ratios.max():.2f}x {"PASS" if np.median(ratios) <= 1.5 else "FAIL"}'
+          if len(ratios) else '\nrelaxation: no target with a bound >= 1 step')
+    if len(ratios):
+        ok_all &= bool(np.median(ratios) <= 1.5)
+
+    # 4. full plan map of the domain ------------------------------------------------------------
+    t0 = time.perf_counter()
+    full = _plan_all(params, dom, ORIGIN, k_ship, ts)
+    t_map = time.perf_counter() - t0
+    st_f, _ = _summary(full)
+    print(f'\nfull plan map of the domain ({len(dom)} points, from the origin, suggestions off): '
+          f'{t_map:.1f} s {st_f}')
+
+    # 5. S_plan(K) beside S(K) for the gains of the gain search -----------------------------------
+    from inv_analysis.gain_search import loop_performance, make_score, pareto_sweep
+    score = make_score(params, dom, ORIGIN, ts=ts)
+    caps = [0.02, 0.04, 0.08] if args.quick else [0.015, 0.02, 0.03, 0.04, 0.05, 0.06, 0.08,
+                                                  0.1, 0.12]
+    t0 = time.perf_counter()
+    _, front = pareto_sweep(score, params, caps, bounds=1.0, seed=args.seed,
+                            maxiter=3 if args.quick else 8, popsize=5, ts=ts, progress=False)
+    t_front = time.perf_counter() - t0
+    gains = [('shipped', k_ship), ('K = 0', np.zeros((2, 2)))]
+    gains += [(f'front {i}', g) for i, g in enumerate(front['gains'])]
+    print(f'\nS_plan(K) and S(K) from the origin ({len(dom)} points; front of a short DE sweep, '
+          f'{len(front["gains"])} gains, {t_front:.0f} s)')
+    print('| gain | K (row-major) | settling (ms) | S(K) one step | S_plan(K) | plans needed '
+          '| plan duration median / max (ms) | compute median / p99 (ms) |')
+    print('|---|---|---|---|---|---|---|---|')
+    for name, g in gains:
+        if not is_stabilising(params, g, ts):
+            continue
+        s1 = achievable_mask(params, dom, ORIGIN, g, ts=ts)
+        perf = loop_performance(params, g, ts=ts)
+        tg = dom[(margin >= ADMIT_MARGIN) & ~s1]
+        rr = _plan_all(params, tg, ORIGIN, g, ts)
+        okp = sum(r[0] in ('direct', 'planned') for r in rr)
+        s_plan = (s1.sum() + okp) / len(dom)
+        d = np.array([r[2] for r in rr if r[0] == 'planned'] or [0])
+        c = np.array([r[1] for r in rr] or [0.0])
+        print(f'| {name} | {np.round(g.ravel(), 4).tolist()} | {perf.settling_time_s * 1e3:.0f} | '
+              f'{s1.mean():.4f} | {s_plan:.4f} | {len(tg)} ({okp} planned) | '
+              f'{np.median(d) * ts * 1e3:.0f} / {d.max() * ts * 1e3:.0f} | '
+              f'{np.median(c) * 1e3:.1f} / {np.percentile(c, 99) * 1e3:.1f} |')
+        if okp != len(tg):
+            ok_all = False
+    print(f'\n{"ALL TARGETS MET" if ok_all else "SOME TARGETS MISSED"}')
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
