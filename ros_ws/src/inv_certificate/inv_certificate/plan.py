@@ -49,10 +49,10 @@ import numpy as np
 
 from inv_core import PlantParams, feedforward_offset
 
-from inv_certificate import _scan
-from inv_certificate._voltage import worst_case_voltage as _worst_case
-from inv_certificate.certificate import (Binding, Certificate, CertificateError, Witness, _check_params,
-                                         _check_ts, _gain, _loop, _plain, _vector, certify)
+from inv_certificate import _walk
+from inv_certificate.certificate import (EPS, Binding, Certificate, CertificateError, Witness,
+                                         _check_params, _check_ts, _gain, _loop, _plain, _vector,
+                                         certify, steady_state_voltage)
 
 __all__ = ['PLAN_STATUSES', 'ADMIT_MARGIN', 'Plan', 'PlanCertificate', 'plan_transition',
            'plan_certificate', 'fallback_plan', 'hold_certificates', 'predict_states',
@@ -60,8 +60,9 @@ __all__ = ['PLAN_STATUSES', 'ADMIT_MARGIN', 'Plan', 'PlanCertificate', 'plan_tra
 
 #: The statuses of a :class:`Plan`.
 PLAN_STATUSES = ('direct', 'planned', 'unreachable', 'not_found')
-#: A proof admits only with a margin of at least this much to both limits (V).
-ADMIT_MARGIN = 1e-9
+#: A proof admits only with a margin of at least this much to both limits (V): the
+#: certificate's one decision margin.
+ADMIT_MARGIN = EPS
 #: Planner: give up (``not_found``) after this many steps of plan.
 MAX_PLAN_STEPS = 1000
 #: Fallback: zero-offset steps tried before giving up.
@@ -199,8 +200,7 @@ def _hold_ok(c: Certificate) -> bool:
 
 def steady_margin(params: PlantParams, refs) -> np.ndarray:
     """Steady-state margin ``min(U_lo - u_min, u_max - U_hi)`` (V) of references (..., 2)."""
-    w = feedforward_offset(params, refs)
-    lo, _, hi, _ = _worst_case(params.d_min, params.d_max, w)
+    lo, hi = steady_state_voltage(params, np.asarray(refs, dtype=float))
     return np.minimum(lo - params.u_min, params.u_max - hi)
 
 
@@ -248,9 +248,9 @@ def _split(segments):
         raise CertificateError(f'segment start steps must increase strictly, got {starts.tolist()}')
     if not np.all(np.isfinite(refs)):
         raise CertificateError('segment references must be finite')
-    if starts[-1] > _scan.MAX_STEPS:
+    if starts[-1] > _walk.MAX_STEPS:
         raise CertificateError(f'last switch at step {int(starts[-1])} is beyond the cap '
-                               f'{_scan.MAX_STEPS}')
+                               f'{_walk.MAX_STEPS}')
     return starts, refs
 
 
@@ -278,49 +278,24 @@ def _states(m, x0, step_refs):
 
 # --------------------------------------------------------------------------- the walk
 
-def _schedule_walk(ld, x0, step_refs, tail_ref):
-    """Extremes of U over a schedule: explicit steps, then the sampled walk with its tail.
+def _schedule_walk(ld, x0, starts, refs):
+    """The certificate's one walk (:func:`inv_certificate._walk.walk`) over a schedule.
 
-    The one walk of the certificate with a per-step reference: steps
-    ``0..n-1`` under ``step_refs`` (n, 2), then ``tail_ref`` held from
-    ``x_n`` (``_scan.scan_one_sampled``: exact steps to resolution plus the
-    Lyapunov tail). Returns a dict of the extremes at the samples (V), their
-    steps and V_G, the tail bound, steps walked and whether the cap was hit.
+    Every step of every segment with the closed-form worst case over V_G, then the
+    tail after the last switch; extremes exact (``extremes=True``). Also returns the
+    predicted states up to the last switch (for the hold certificates).
     """
-    params = ld.params
-    n = len(step_refs)
-    xs = _states(ld.step, x0, step_refs)
-    f = ld.ff
-    out = {}
-    hi, hi_k, hi_vg, lo, lo_k, lo_vg = -math.inf, -1, math.nan, math.inf, -1, math.nan
-    if n:
-        w = step_refs @ f - (xs[:n] - step_refs) @ ld.k.T
-        u_lo, d_lo, u_hi, at_max = _worst_case(ld.d_min, ld.d_max, w)
-        j = int(np.argmax(u_hi))
-        hi, hi_k = float(u_hi[j]), j
-        hi_vg = params.vg_max if at_max[j] else params.vg_min
-        j = int(np.argmin(u_lo))
-        lo, lo_k, lo_vg = float(u_lo[j]), j, float(np.sqrt(d_lo[j]))
-    tref = np.asarray(tail_ref, dtype=float)
-    w_inf = tref @ f
-    s_lo, s_vg_lo, s_hi, s_vg_hi = _steady_one(params, float(w_inf[0]), float(w_inf[1]))
-    w_hi, t_hi_k, w_lo, t_lo_k, tail, steps, capped = _scan.scan_one_sampled(
-        ld, (float(w_inf[0]), float(w_inf[1])), xs[n] - tref, s_lo, s_hi)
-    t_lo, t_lo_vg, _, _ = _steady_one(params, *w_lo)
-    _, _, t_hi, t_hi_vg = _steady_one(params, *w_hi)
-    if t_hi > hi:
-        hi, hi_k, hi_vg = t_hi, n + t_hi_k, t_hi_vg
-    if t_lo < lo:
-        lo, lo_k, lo_vg = t_lo, n + t_lo_k, t_lo_vg
-    out.update(hi=hi, hi_k=hi_k, hi_vg=hi_vg, lo=lo, lo_k=lo_k, lo_vg=lo_vg, tail=tail,
-               steps=n + steps, capped=capped, s_lo=s_lo, s_hi=s_hi, s_vg_lo=s_vg_lo,
-               s_vg_hi=s_vg_hi, states=xs)
-    return out
-
-
-def _steady_one(params, w1, w2):
-    from inv_certificate.certificate import _steady_one as one
-    return one(params, w1, w2)
+    res = _walk.walk(ld, np.asarray(x0, dtype=float)[None, :], refs, tuple(int(v) for v in starts),
+                     extremes=True)
+    n = int(starts[-1])
+    xs = _states(ld.step, x0, _step_refs(starts, refs, n))
+    s_lo, s_vg_lo, s_hi, s_vg_hi = _walk.steady_one(ld, float(refs[-1][0]), float(refs[-1][1]))
+    g = lambda a: a[0].item() if hasattr(a[0], 'item') else a[0]      # noqa: E731
+    return dict(admitted=bool(g(res.admitted)), why=int(g(res.why)), hi=float(g(res.hi)),
+                hi_k=int(g(res.hi_step)), hi_vg=float(g(res.hi_vg)), lo=float(g(res.lo)),
+                lo_k=int(g(res.lo_step)), lo_vg=float(g(res.lo_vg)), tail=float(g(res.tail)),
+                steps=int(g(res.steps)), capped=bool(g(res.capped)), s_lo=s_lo, s_hi=s_hi,
+                s_vg_lo=s_vg_lo, s_vg_hi=s_vg_hi, states=xs)
 
 
 # --------------------------------------------------------------------------- plan_certificate
@@ -371,9 +346,7 @@ def plan_certificate(params: PlantParams, segments, x0, gain, ts: float = 1e-3, 
     fb = int(fallback_steps)
     if not 0 <= fb <= len(starts) - 1:
         raise CertificateError(f'fallback_steps must be in [0, {len(starts) - 1}], got {fb}')
-    n = int(starts[-1])
-    step_refs = _step_refs(starts, refs, n)
-    r = _schedule_walk(ld, x0, step_refs, refs[-1])
+    r = _schedule_walk(ld, x0, starts, refs)
     cert = _assemble(params, ld, r, k, ts, x0, refs[-1], starts, refs, t_start)
     hold_certs = ()
     if holds:
@@ -398,10 +371,7 @@ def _assemble(params, ld, r, k, ts, x0, last_ref, starts, refs, t_start) -> Plan
             else Binding(None, None, r['s_vg_lo'], 'lower'))
     m_lo, m_hi = u_min_worst - params.u_min, params.u_max - u_max_worst
     binding = b_lo if m_lo < m_hi else b_hi
-    # proved margins include the tail bound after the walked steps
-    pm_hi = params.u_max - max(hi, s_hi + tail)
-    pm_lo = min(lo, s_lo - tail) - params.u_min
-    admitted = pm_hi >= ADMIT_MARGIN and pm_lo >= ADMIT_MARGIN
+    admitted = r['admitted']           # the walk's one decision rule (EPS, tail included)
     witness = None
     n_sw = len(starts) - 1
     if admitted:
@@ -455,7 +425,7 @@ def hold_certificates(params: PlantParams, segments, x0, gain, ts: float = 1e-3)
 # --------------------------------------------------------------------------- batched holds
 
 class _Ctx:
-    """Per-call loop data: the true loop and the one tightened by ADMIT_MARGIN."""
+    """Per-call loop data and the batched hold decision of the one walk."""
 
     def __init__(self, params, k, key, ts, slack=None):
         self.params = params
@@ -463,42 +433,21 @@ class _Ctx:
         self.key = key
         self.ts = ts
         self.ld = _loop(params, k, 'sampled', ts, key)
-        self.tight = _tight(params, _PLAN_SLACK if slack is None else slack)
-        self.ldt = _loop(self.tight, k, 'sampled', ts, key)
-        self.ff = self.ld.ff
+        self.eps = ADMIT_MARGIN + (_PLAN_SLACK if slack is None else slack)
         self.m = self.ld.step
 
     def holds_ok(self, x, cands):
-        """Bool (N,): hold of each candidate reference (N, 2) from state x certified
-        with margin >= ADMIT_MARGIN (the batch decision of the sampled walk on the
-        tightened limits)."""
-        w_inf = cands @ self.ff
-        t = self.tight
-        s_lo, _, s_hi, _ = _worst_case(t.d_min, t.d_max, w_inf)
-        e0 = np.asarray(x, dtype=float)[None, :] - cands
-        return _scan.decide_sampled(self.ldt, w_inf, e0, s_lo, s_hi)
+        """Bool (N,): each candidate reference (N, 2) held forever from state x certified
+        with margin >= ADMIT_MARGIN + slack (one batched walk)."""
+        cands = np.asarray(cands, dtype=float)
+        x0 = np.broadcast_to(np.asarray(x, dtype=float), cands.shape)
+        return _walk.walk(self.ld, x0, cands[:, None, :], (0,), eps=self.eps).admitted
 
     def holds_ok_many(self, xs, ref):
-        """Bool (N,): hold of one reference from each of the states (N, 2)."""
+        """Bool (N,): one reference held forever from each of the states (N, 2)."""
         ref = np.asarray(ref, dtype=float)
-        w_inf = np.broadcast_to(ref @ self.ff, xs.shape).copy()
-        t = self.tight
-        s_lo, _, s_hi, _ = _worst_case(t.d_min, t.d_max, w_inf)
-        return _scan.decide_sampled(self.ldt, w_inf, xs - ref[None, :], s_lo, s_hi)
-
-
-_TIGHT: dict = {}
-
-
-def _tight(params, slack):
-    t = _TIGHT.get((params, slack))
-    if t is None:
-        m = ADMIT_MARGIN + slack
-        t = replace(params, u_min=params.u_min + m, u_max=params.u_max - m)
-        if len(_TIGHT) > 16:
-            _TIGHT.clear()
-        _TIGHT[(params, slack)] = t
-    return t
+        return _walk.walk(self.ld, np.asarray(xs, dtype=float), ref[None, :], (0,),
+                          eps=self.eps).admitted
 
 
 # --------------------------------------------------------------------------- route graph
