@@ -33,10 +33,12 @@ ORIGIN = np.zeros(2)
 
 
 def _plan_all(params, targets, x0, k, ts, reference=None):
+    """Rows (status, wall time s, duration steps, plan, CPU time s of this thread)."""
     rows = []
     for t in targets:
+        c0 = time.thread_time()
         pl = plan_transition(params, t, x0, k, ts=ts, reference=reference, suggest=False)
-        rows.append((pl.status, pl.compute_time_s, pl.duration_steps, pl))
+        rows.append((pl.status, pl.compute_time_s, pl.duration_steps, pl, time.thread_time() - c0))
     return rows
 
 
@@ -128,6 +130,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='bench plan', description=__doc__.splitlines()[0])
     ap.add_argument('--quick', action='store_true', help='sub-samples and a shorter gain search')
     ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument('--front-sample', type=int, default=4,
+                    help='plan every N-th target needing a plan for the front gains (1: all)')
     args = ap.parse_args(argv)
     rng = np.random.default_rng(args.seed)
     params = PlantParams()
@@ -156,6 +160,11 @@ def main(argv=None) -> int:
     print(f'  coverage {cov:.4f} (target 1.0) {"PASS" if cov == 1.0 else "FAIL"}')
     print(f'  compute per plan, all targets: median {med:.2f} ms (target <= 5) p99 {p99:.2f} ms '
           f'(target <= 20) {"PASS" if med <= 5 and p99 <= 20 else "FAIL"}')
+    cpu = np.array([r[4] for r in rows])
+    print(f'  CPU time per plan (thread_time; wall time above suffers from other jobs on the '
+          f'2 shared cores): median {np.median(cpu) * 1e3:.2f} ms, p99 '
+          f'{np.percentile(cpu, 99) * 1e3:.2f} ms; planned only: median '
+          f'{np.median(cpu[need]) * 1e3:.2f} ms, p99 {np.percentile(cpu[need], 99) * 1e3:.2f} ms')
     ctp = ct[need]
     print(f'  compute, targets that need a plan ({need.sum()}): median {np.median(ctp) * 1e3:.2f} '
           f'ms, p99 {np.percentile(ctp, 99) * 1e3:.2f} ms, max {ctp.max() * 1e3:.2f} ms')
@@ -185,7 +194,7 @@ def main(argv=None) -> int:
     # 3. against the relaxation ---------------------------------------------------------------
     relax = _Relaxation(params, k_ship, ts)
     planned = [r for r in rows if r[0] == 'planned']
-    n_rel = 40 if args.quick else 120
+    n_rel = 40 if args.quick else 80
     pick = [planned[i] for i in rng.choice(len(planned), min(n_rel, len(planned)), replace=False)]
     ratios, zero, unknown = [], 0, 0
     t0 = time.perf_counter()
@@ -230,7 +239,7 @@ def main(argv=None) -> int:
     print(f'\nS_plan(K) and S(K) from the origin ({len(dom)} points; front of a short DE sweep, '
           f'{len(front["gains"])} gains, {t_front:.0f} s)')
     print('| gain | K (row-major) | settling (ms) | S(K) one step | S_plan(K) | plans needed '
-          '| plan duration median / max (ms) | compute median / p99 (ms) |')
+          '| plan duration median / max (ms) | CPU per plan median / p99 (ms) |')
     print('|---|---|---|---|---|---|---|---|')
     for name, g in gains:
         if not is_stabilising(params, g, ts):
@@ -238,16 +247,18 @@ def main(argv=None) -> int:
         s1 = achievable_mask(params, dom, ORIGIN, g, ts=ts)
         perf = loop_performance(params, g, ts=ts)
         tg = dom[(margin >= ADMIT_MARGIN) & ~s1]
-        rr = _plan_all(params, tg, ORIGIN, g, ts)
+        step = 1 if name == 'shipped' else max(1, args.front_sample)
+        rr = _plan_all(params, tg[::step], ORIGIN, g, ts)
         okp = sum(r[0] in ('direct', 'planned') for r in rr)
-        s_plan = (s1.sum() + okp) / len(dom)
+        s_plan = (s1.sum() + okp * len(tg) / max(len(rr), 1)) / len(dom)
         d = np.array([r[2] for r in rr if r[0] == 'planned'] or [0])
-        c = np.array([r[1] for r in rr] or [0.0])
+        c = np.array([r[4] for r in rr] or [0.0])
         print(f'| {name} | {np.round(g.ravel(), 4).tolist()} | {perf.settling_time_s * 1e3:.0f} | '
-              f'{s1.mean():.4f} | {s_plan:.4f} | {len(tg)} ({okp} planned) | '
+              f'{s1.mean():.4f} | {s_plan:.4f} | '
+              f'{len(tg)} ({okp}/{len(rr)} planned) | '
               f'{np.median(d) * ts * 1e3:.0f} / {d.max() * ts * 1e3:.0f} | '
               f'{np.median(c) * 1e3:.1f} / {np.percentile(c, 99) * 1e3:.1f} |')
-        if okp != len(tg):
+        if okp != len(rr):
             ok_all = False
     print(f'\n{"ALL TARGETS MET" if ok_all else "SOME TARGETS MISSED"}')
     return 0

@@ -305,3 +305,39 @@ def test_no_fallback_when_the_grid_band_is_outside_the_limits():
     p = PlantParams(u_min=106.0)                          # V_G = 105.6 V gives U < u_min
     fb = fallback_plan(p, (3000.0, 2500.0), K_SHIP, ts=TS)
     assert fb.status == 'not_found' and not fb.admitted
+
+
+def test_plan_ready_before_its_start_step():
+    """Plan from the state predicted `lead` steps ahead; the whole executed schedule is safe."""
+    from inv_certificate.plan import predict_states
+    v_now = np.array([3000.0, -611.0])
+    disc = discretise(P, TS)
+    x = np.zeros(2)
+    for _ in range(5):                                    # mid-transient towards v_now
+        x = plant_step(disc, x, control_input(P, x, v_now, P.d_min, K_SHIP), P.d_min)
+    lead = 20
+    pred = predict_states(P, ((0, tuple(v_now)),), x, K_SHIP, ts=TS, steps=lead)
+    xb = x.copy()
+    for j in range(lead):                                 # plain loop, V_G varying
+        d = (P.d_min, P.d_max)[j % 2]
+        xb = plant_step(disc, xb, control_input(P, xb, v_now, d, K_SHIP), d)
+    assert np.allclose(pred[-1], xb, atol=1e-6)
+    plan = plan_transition(P, (6000.0, -1700.0), pred[-1], K_SHIP, ts=TS, reference=v_now)
+    assert plan.status == 'planned'
+    executed = ((0, tuple(v_now)),) + tuple((lead + s, v) for s, v in plan.segments)
+    lo, hi, _, _ = _brute(P, executed, x, K_SHIP)
+    assert lo >= P.u_min and hi <= P.u_max
+    assert plan_certificate(P, executed, x, K_SHIP, TS).verified
+
+
+def test_verified_needs_every_hold():
+    """A safe trajectory whose first reference could not be held forever is not verified:
+    stopping the plan at that switch would violate (the governor's invariant)."""
+    segs = ((0, (5000.0, -1200.0)), (5, (3500.0, -750.0)))
+    lo, hi, _, _ = _brute(P, segs, (0.0, 0.0), K_SHIP)
+    assert lo >= P.u_min and hi <= P.u_max                 # the trajectory itself is safe
+    held = _brute(P, segs[:1], (0.0, 0.0), K_SHIP)         # stopped at step 0: held forever
+    assert held[1] > P.u_max
+    c = plan_certificate(P, segs, (0.0, 0.0), K_SHIP, TS)
+    assert c.admitted and not c.holds[0].admitted and c.holds[1].admitted
+    assert not c.verified and not c.holds_admitted
