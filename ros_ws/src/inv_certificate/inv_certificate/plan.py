@@ -33,7 +33,7 @@ target through the steady-admissible set (the straight line when it stays in
 the set with margin, else the shortest path on a cached graph of
 steady-admissible grid points with margin, shortened by line of sight), then a
 scalar governor along the route: at each step the furthest candidate
-reference (a vector of ~100 fractions of the remaining route) whose hold is
+reference (a vector of ~50 fractions of the remaining route) whose hold is
 certified from the current predicted state (one batched certificate walk per
 step, no loop per candidate).
 """
@@ -74,8 +74,8 @@ _SUGGEST_MARGIN = 0.05        # V, like the admission node's suggestions
 _PLAN_SLACK = 1e-7
 
 # fractions of the remaining route tried at each step (0 = stay is implicit)
-_ALPHAS = np.unique(np.concatenate([np.arange(1, 17) / 16.0, 1.0 - 0.5 ** np.arange(1, 45),
-                                    0.5 ** np.arange(5, 45)]))[::-1]
+_ALPHAS = np.unique(np.concatenate([np.arange(1, 9) / 8.0, 1.0 - 0.5 ** np.arange(1, 45, 2),
+                                    0.5 ** np.arange(4, 45, 2)]))[::-1]
 
 
 # --------------------------------------------------------------------------- data
