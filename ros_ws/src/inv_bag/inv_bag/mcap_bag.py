@@ -38,19 +38,23 @@ import yaml
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import (Channel, Chunk, Footer, Header, Message, MessageIndex, Metadata,
-                          Schema)
+from mcap.records import Channel, Chunk, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType
+
+from inv_bag._mcap_fast import FastWriter
 
 __all__ = [
     'BagCheck',
     'BagWriter',
     'DefinitionNotFoundError',
+    'EmptyBagError',
     'INFINITE_DURATION',
     'OpenBag',
     'QosProfile',
     'RecoveryReport',
+    'SplitBagWriter',
+    'bag_files',
     'TruncatedBagError',
     'check_bag',
     'message_definition',
@@ -315,53 +319,6 @@ class _Topic:
     type_hash: str
 
 
-_MESSAGE_RECORD = struct.Struct('<BQHIQQ')   # opcode, length, channel, sequence, log, publish
-
-
-class _FastWriter(Writer):
-    """``mcap.writer.Writer`` with a one-``pack`` ``add_message`` for chunked files.
-
-    The library builds a ``Message`` object and makes five small writes per
-    message (~15 us); this appends the same record bytes with one
-    ``struct.pack`` and does the same bookkeeping (statistics, chunk message
-    index). It relies on the private state of mcap 1.6.0 (pinned in
-    requirements.txt); the tests check the file is byte-identical to the
-    library's own path.
-    """
-
-    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int,
-                    sequence: int = 0):
-        cb = self._Writer__chunk_builder
-        if cb is None:
-            return super().add_message(channel_id, log_time, data, publish_time, sequence)
-        st = self._Writer__statistics
-        if st.message_count == 0:
-            st.message_start_time = log_time
-        elif log_time < st.message_start_time:
-            st.message_start_time = log_time
-        if log_time > st.message_end_time:
-            st.message_end_time = log_time
-        st.channel_message_counts[channel_id] += 1
-        st.message_count += 1
-        if cb.num_messages == 0:
-            cb.message_start_time = log_time
-        elif log_time < cb.message_start_time:
-            cb.message_start_time = log_time
-        if log_time > cb.message_end_time:
-            cb.message_end_time = log_time
-        index = cb.message_indices.get(channel_id)
-        if not index:
-            index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id,
-                                                                   records=[])
-        buf = cb.record_writer._buffer
-        index.records.append((log_time, buf.tell()))
-        cb.num_messages += 1
-        buf.write(_MESSAGE_RECORD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence,
-                                       log_time, publish_time))
-        buf.write(data)
-        self._Writer__maybe_finalize_chunk()
-
-
 class BagWriter:
     """Write one self-contained rosbag2-style ``.mcap`` (see the module docstring).
 
@@ -394,7 +351,7 @@ class BagWriter:
         self._prefixes = _prefixes(prefixes)
         self._lock = threading.Lock()
         self._sink = _Sink(self.path)
-        self._writer = _FastWriter(self._sink, chunk_size=int(chunk_size),
+        self._writer = FastWriter(self._sink, chunk_size=int(chunk_size),
                                    compression=kinds[compression])
         self._writer.start(profile=PROFILE, library=library)
         self._schemas: dict[str, int] = {}
@@ -506,7 +463,47 @@ class BagWriter:
                 self._last_log = log_time
             return True
 
+    def write_many(self, items: Sequence[tuple[int, bytes, int, int]]) -> int:
+        """Append a batch of (channel id, data, log_time ns, publish_time ns) under one lock.
+
+        Sequences are counted per channel as in :meth:`write`. Returns how many were
+        written (0 once closed: the batch is counted in :attr:`dropped_after_close`).
+        """
+        with self._lock:
+            if self._closed:
+                self._dropped_after_close += len(items)
+                return 0
+            add = self._writer.add_message
+            seq, counts = self._seq, self._counts
+            first, last = self._first_log, self._last_log
+            for channel_id, data, log_time, publish_time in items:
+                n = seq[channel_id] + 1
+                seq[channel_id] = n
+                add(channel_id, log_time, data, publish_time, n & 0xFFFFFFFF)
+                counts[channel_id] += 1
+                if first is None or log_time < first:
+                    first = log_time
+                if log_time > last:
+                    last = log_time
+            self._first_log, self._last_log = first, last
+            return len(items)
+
     # -- state -------------------------------------------------------------------------
+    @property
+    def files(self) -> list[Path]:
+        """The one file written (the interface of :class:`SplitBagWriter`)."""
+        return [self.path]
+
+    @property
+    def bytes_written(self) -> int:
+        """Bytes handed to the OS so far (finished chunks; the open chunk is not counted)."""
+        return self._sink.tell()
+
+    @property
+    def log_time_span(self) -> tuple[int | None, int]:
+        """(first, last) log_time written, ns (first None before any message)."""
+        return self._first_log, self._last_log
+
     def counts(self) -> dict[str, int]:
         """Messages written per topic (every registered topic, zeros included)."""
         with self._lock:
@@ -592,7 +589,222 @@ class BagWriter:
         self.close()
 
 
+class SplitBagWriter:
+    """A recording split into several complete bags, as rosbag2 splits (``max_bag_size``,
+    ``max_bag_duration``).
+
+    Writes ``<directory>/<name>_0.mcap``, ``<name>_1.mcap``, ... (rosbag2's layout for
+    ``ros2 bag record -o <directory>``); each file is a complete bag of its own (schemas,
+    channels, summary, rosbag2 metadata record), so any one opens with ``mcap`` or
+    ``rosbags``. A new file starts when the next message comes and the current one
+    holds at least ``max_bag_size`` bytes of finished chunks (so a file exceeds the
+    limit by at most what one batch of messages adds plus its summary), or when the next
+    message's ``log_time`` is ``max_bag_duration`` or more after the file's first one. Channel ids given out by
+    :meth:`add_topic` stay valid across files (every file lists every topic).
+
+    Parameters
+    ----------
+    directory : path
+        Created if missing; must not already hold ``<name>_*.mcap`` files.
+    name : str
+        File stem, default the directory's name.
+    max_bag_size : int
+        Bytes per file, 0 = no size limit (else >= the chunk size).
+    max_bag_duration : float
+        Seconds of log_time per file, 0 = no duration limit.
+    on_split : callable, optional
+        Called ``on_split(closed_path, messages, bytes, next_path)`` at each split.
+    chunk_size, compression, prefixes :
+        As :class:`BagWriter`.
+    """
+
+    def __init__(self, directory: str | os.PathLike, *, name: str | None = None,
+                 max_bag_size: int = 0, max_bag_duration: float = 0.0,
+                 chunk_size: int = DEFAULT_CHUNK_SIZE, compression: str = 'zstd',
+                 prefixes: Sequence[str | os.PathLike] | None = None, on_split=None) -> None:
+        if int(max_bag_size) < 0 or not float(max_bag_duration) >= 0.0:
+            raise ValueError(f'max_bag_size must be >= 0 bytes and max_bag_duration >= 0 s, '
+                             f'got {max_bag_size!r} and {max_bag_duration!r}')
+        self.directory = Path(directory)
+        self.name = name or self.directory.name
+        self.directory.mkdir(parents=True, exist_ok=True)
+        if list(self.directory.glob(f'{self.name}_*.mcap')):
+            raise ValueError(f'{self.directory} already holds {self.name}_*.mcap files: '
+                             'choose another output')
+        self.max_bag_size = int(max_bag_size)
+        self.max_bag_duration_ns = int(float(max_bag_duration) * 1e9)
+        self._kw = dict(chunk_size=chunk_size, compression=compression, prefixes=prefixes)
+        self._on_split = on_split
+        self._lock = threading.RLock()
+        self._topics: list[tuple[str, str, tuple, str | None]] = []   # logical id - 1
+        self._ids: list[int] = []          # logical id - 1 -> id in the current file
+        self.files: list[Path] = []
+        self._done_counts: dict[str, int] = {}
+        self._done_bytes = 0
+        self._closed = False
+        self._bag = self._open_next()
+
+    def _open_next(self) -> BagWriter:
+        path = self.directory / f'{self.name}_{len(self.files)}.mcap'
+        bag = BagWriter(path, **self._kw)
+        self.files.append(path)
+        self._ids = [bag.add_topic(t, ty, offered_qos_profiles=q, topic_type_hash=h)
+                     for t, ty, q, h in self._topics]
+        self._first = None
+        return bag
+
+    def _roll(self) -> None:
+        old = self._bag
+        old.close()
+        for t, n in old.counts().items():
+            self._done_counts[t] = self._done_counts.get(t, 0) + n
+        size = old.path.stat().st_size
+        self._done_bytes += size
+        self._bag = self._open_next()
+        if self._on_split is not None:
+            self._on_split(old.path, old.message_count, size, self._bag.path)
+
+    @property
+    def path(self) -> Path:
+        """The file being written."""
+        return self._bag.path
+
+    def add_topic(self, topic: str, type_name: str, *,
+                  offered_qos_profiles: Iterable[QosProfile] = (),
+                  topic_type_hash: str | None = None) -> int:
+        """As :meth:`BagWriter.add_topic`; the id is valid in every file."""
+        with self._lock:
+            if self._closed:
+                raise ValueError(f'recording {self.directory} is already closed')
+            for i, (t, ty, _q, _h) in enumerate(self._topics):
+                if t == topic:
+                    self._bag.add_topic(topic, type_name)   # ValueError on another type
+                    return i + 1
+            qos = tuple(offered_qos_profiles)
+            cid = self._bag.add_topic(topic, type_name, offered_qos_profiles=qos,
+                                      topic_type_hash=topic_type_hash)
+            self._topics.append((topic, type_name, qos, topic_type_hash))
+            self._ids.append(cid)
+            return len(self._topics)
+
+    def channel_id(self, topic: str) -> int | None:
+        for i, (t, *_rest) in enumerate(self._topics):
+            if t == topic:
+                return i + 1
+        return None
+
+    def write(self, channel_id: int, data: bytes, log_time: int, publish_time: int,
+              sequence: int | None = None) -> bool:
+        return self.write_many([(channel_id, data, log_time, publish_time)]) == 1
+
+    def write_many(self, items: Sequence[tuple[int, bytes, int, int]]) -> int:
+        """As :meth:`BagWriter.write_many` (logical channel ids), splitting where due."""
+        with self._lock:
+            if self._closed:
+                return self._bag.write_many(items)        # counted as dropped
+            dur = self.max_bag_duration_ns
+            done = 0
+            while done < len(items):
+                # split lazily, when the next message comes: no file is left empty
+                if self.max_bag_size and self._bag.bytes_written >= self.max_bag_size:
+                    self._roll()
+                end = len(items)
+                if dur:
+                    if self._first is None:
+                        self._first = items[done][2]
+                    for k in range(done, len(items)):
+                        if items[k][2] - self._first >= dur:
+                            end = k
+                            break
+                if end > done:
+                    ids = self._ids
+                    done += self._bag.write_many([(ids[c - 1], d, lt, pt)
+                                                  for c, d, lt, pt in items[done:end]])
+                if end < len(items):
+                    self._roll()
+                    self._first = items[end][2]
+            return done
+
+    def flush(self, *, fsync: bool = False) -> None:
+        with self._lock:
+            self._bag.flush(fsync=fsync)
+
+    def counts(self) -> dict[str, int]:
+        """Messages written per topic over every file."""
+        with self._lock:
+            cur = self._bag.counts()
+            return {t: self._done_counts.get(t, 0) + cur.get(t, 0) for t, *_ in self._topics}
+
+    @property
+    def message_count(self) -> int:
+        return sum(self.counts().values())
+
+    @property
+    def bytes_written(self) -> int:
+        """Bytes of every finished file plus the finished chunks of the current one."""
+        with self._lock:
+            if self._closed:
+                return self._done_bytes + self._bag.path.stat().st_size
+            return self._done_bytes + self._bag.bytes_written
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def dropped_after_close(self) -> int:
+        return self._bag.dropped_after_close
+
+    def close(self) -> None:
+        with self._lock:
+            if not self._closed:
+                self._closed = True
+                self._bag.close()
+
+    finish = close
+
+    def __enter__(self) -> 'SplitBagWriter':
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def bag_files(source) -> list[Path]:
+    """The files of a recording: one ``.mcap``, a directory of a split recording
+    (``<name>_0.mcap``, ``<name>_1.mcap``, ... in index order), or a list of files.
+
+    Raises
+    ------
+    FileNotFoundError
+        A path does not exist, or a directory holds no ``.mcap``.
+    """
+    if isinstance(source, (str, os.PathLike)):
+        source = [source]
+    out: list[Path] = []
+    for item in source:
+        p = Path(item)
+        if p.is_dir():
+            found = list(p.glob('*.mcap'))
+            if not found:
+                raise FileNotFoundError(f'{p} is a directory without .mcap files')
+
+            def key(f: Path):
+                m = re.search(r'_(\d+)$', f.stem)
+                return (0, int(m.group(1)), f.name) if m else (1, 0, f.name)
+            out.extend(sorted(found, key=key))
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise FileNotFoundError(f'no bag at {p}')
+    return out
+
+
 # --- checking and opening ---------------------------------------------------------------
+
+class EmptyBagError(ValueError):
+    """A 0-byte file: its writer never wrote even the header (nothing to recover)."""
+
 
 class TruncatedBagError(ValueError):
     """A ``.mcap`` without footer/summary: its writer never finished it (killed, crashed,
@@ -631,6 +843,8 @@ def _scan(data: bytes) -> tuple[int, bool, str]:
 
     Returns (end of the last complete record, footer seen, why the walk stopped).
     """
+    if not data:
+        return 0, False, 'the file is empty (0 bytes): nothing was ever written to it'
     if len(data) < len(MAGIC):
         if MAGIC.startswith(data):
             return 0, False, 'file ends inside the leading magic'
@@ -653,14 +867,35 @@ def _scan(data: bytes) -> tuple[int, bool, str]:
             return pos, True, 'footer'
 
 
+def _read(path: Path) -> bytes:
+    """The file's bytes; errors name the path."""
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise FileNotFoundError(f'no bag at {path}') from None
+    except IsADirectoryError:
+        raise IsADirectoryError(f'{path} is a directory, not an .mcap file') from None
+    except OSError as exc:
+        raise OSError(f'cannot read {path}: {exc.strerror or exc}') from None
+
+
+def _why(exc: BaseException) -> str:
+    """A non-empty reason for an exception (some mcap errors carry no message)."""
+    text = str(exc).strip()
+    return f'{type(exc).__name__}: {text}' if text else f'{type(exc).__name__} (no detail given)'
+
+
 def check_bag(path: str | os.PathLike) -> BagCheck:
     """Say whether an ``.mcap`` is complete (summary and footer) or truncated.
 
     Raises ``ValueError`` if it is not an MCAP file at all.
     """
     path = Path(path)
-    data = path.read_bytes()
+    data = _read(path)
     size = len(data)
+    if size == 0:
+        return BagCheck(path, 0, False, 0, None,
+                        f'{path} is empty (0 bytes): it is not a bag and has nothing to recover')
     complete_tail = (size >= 2 * len(MAGIC) + _FOOTER_RECORD_SIZE
                      and data.endswith(MAGIC)
                      and data[size - len(MAGIC) - _FOOTER_RECORD_SIZE] == Opcode.FOOTER)
@@ -679,7 +914,10 @@ def check_bag(path: str | os.PathLike) -> BagCheck:
                             f'{path} is complete: {n} messages on '
                             f'{len(summary.channels)} topics, summary and footer present')
         return BagCheck(path, size, False, size, None, f'{path} is not usable: {why}')
-    readable, _footer, why = _scan(data)
+    try:
+        readable, _footer, why = _scan(data)
+    except ValueError as exc:
+        raise ValueError(f'{path}: {exc}') from None
     return BagCheck(path, size, False, readable, None,
                     str(TruncatedBagError(path, size, readable, why)))
 
@@ -748,6 +986,8 @@ def open_bag(path: str | os.PathLike) -> OpenBag:
     if not path.is_file():
         raise FileNotFoundError(f'no bag at {path}')
     check = check_bag(path)
+    if check.size == 0:
+        raise EmptyBagError(check.reason)
     if not check.complete:
         raise TruncatedBagError(path, check.size, check.readable_until,
                                 '' if check.readable_until < check.size or
@@ -762,7 +1002,7 @@ class RecoveryReport:
     """What :func:`recover` salvaged."""
 
     source: Path
-    output: Path
+    output: Path | None              # None: nothing readable, no file written
     source_size: int
     source_complete: bool            # the source already had its footer
     readable_until: int              # end of the last complete record in the source
@@ -783,10 +1023,14 @@ class RecoveryReport:
     def __str__(self) -> str:
         per = ', '.join(f'{t}: {n}' for t, n in sorted(self.counts.items())) or 'none'
         state = 'complete' if self.source_complete else 'truncated'
+        if self.source_size == 0:
+            return f'{self.source} is empty (0 bytes): nothing to recover, no file written'
+        into = (f'into {self.output}' if self.output is not None
+                else 'so no file was written')
         return (f'recovered {self.message_count} messages from {self.source} ({state}, '
                 f'{self.source_size} bytes; readable up to byte {self.readable_until}, '
                 f'{self.bytes_lost} bytes lost: {self.stopped}; {self.chunks_read} chunks '
-                f'read, {self.chunks_damaged} damaged) into {self.output}. Per topic: {per}')
+                f'read, {self.chunks_damaged} damaged) {into}. Per topic: {per}')
 
 
 def recover(src: str | os.PathLike, dst: str | os.PathLike, *,
@@ -796,13 +1040,25 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike, *,
     Reads the source with a non-strict streaming pass (record framing first, then
     :class:`mcap.stream_reader.StreamReader` over the complete records; a chunk that does
     not decode is skipped and counted); writes schemas, channels (with their metadata)
-    and messages (log/publish time, sequence) unchanged, then a summary.
+    and messages (log/publish time, sequence) unchanged, then a summary. The output is
+    written as ``dst.part`` and renamed to ``dst`` only if at least one message was
+    recovered; otherwise no file is left and ``report.output`` is None.
+
+    Raises
+    ------
+    FileNotFoundError, OSError, ValueError
+        The source is missing, unreadable or not an MCAP file (the message names it).
     """
     src, dst = Path(src), Path(dst)
     if dst.exists() and src.resolve() == dst.resolve():
-        raise ValueError('recover writes a new file: dst must differ from src')
-    data = src.read_bytes()
-    readable, footer, stopped = _scan(data)
+        raise ValueError(f'recover writes a new file: the output {dst} must differ from the '
+                         f'source {src}')
+    data = _read(src)
+    try:
+        readable, footer, stopped = _scan(data)
+    except ValueError as exc:
+        raise ValueError(f'{src}: {exc}') from None
+    part = dst.with_name(dst.name + '.part')
     if footer:
         stopped = 'source is complete'
     report = RecoveryReport(src, dst, len(data), footer, readable, stopped)
@@ -817,7 +1073,7 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike, *,
     def writer(library: str = LIBRARY) -> BagWriter:
         nonlocal out
         if out is None:
-            out = BagWriter(dst, chunk_size=chunk_size, library=library)
+            out = BagWriter(part, chunk_size=chunk_size, library=library)
         return out
 
     def handle(record) -> None:
@@ -865,11 +1121,16 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike, *,
                 elif isinstance(record, Footer):
                     break
         except (McapError, struct.error, ValueError, EOFError) as exc:
-            report.stopped = f'{report.stopped}; decoding stopped early: {exc}'
-        w = writer()
-        for m in metadata:
-            w._add_metadata(m.name, dict(m.metadata))
+            report.stopped = f'{report.stopped}; decoding stopped early: {_why(exc)}'
+        if report.message_count and out is not None:
+            for m in metadata:
+                out._add_metadata(m.name, dict(m.metadata))
     finally:
         if out is not None:
             out.close()
+    if report.message_count:     # only a bag with something in it replaces dst
+        os.replace(part, dst)
+    else:
+        part.unlink(missing_ok=True)
+        report.output = None
     return report

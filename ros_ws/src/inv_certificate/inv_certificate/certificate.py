@@ -219,10 +219,27 @@ def _is_number(v) -> bool:
             and not isinstance(v, (bool, np.bool_)))
 
 
+def _all_numbers(seq, depth=0) -> bool:
+    """Every leaf of a nested list/tuple is a real number (not bool, str, None)."""
+    for x in seq:
+        if isinstance(x, (list, tuple)):
+            if depth > 2 or not _all_numbers(x, depth + 1):
+                return False
+        elif isinstance(x, np.ndarray):
+            if x.dtype.kind not in 'iuf':
+                return False
+        elif not _is_number(x):
+            return False
+    return True
+
+
 def _check_ts(ts):
     if not _is_number(ts):
-        raise CertificateError(f'sample period ts must be a number (s), got {ts!r}')
-    ts = float(ts)
+        raise CertificateError(f'sample period ts must be a number (s), got {ts!r:.80}')
+    try:
+        ts = float(ts)
+    except OverflowError:
+        raise CertificateError(f'sample period ts is out of range, got {ts!r:.80}') from None
     if not math.isfinite(ts) or ts < TS_MIN or ts > TS_MAX:
         raise CertificateError(f'sample period ts must be finite and in [{TS_MIN:g}, {TS_MAX:g}] s, '
                                f'got {ts!r} s')
@@ -233,6 +250,9 @@ def _numeric(name, v, what):
     """``v`` as a float array; strings, booleans, complex and ragged input refused."""
     if isinstance(v, (str, bytes, bool, np.bool_, dict, set)):
         raise CertificateError(f'{name} must be {what}, got {type(v).__name__} {v!r:.80}')
+    if isinstance(v, (list, tuple)) and not _all_numbers(v):
+        raise CertificateError(f'{name} must be {what} (numbers only, no strings, booleans or '
+                               f'None), got {v!r:.80}')
     try:
         a = np.asarray(v)
     except (TypeError, ValueError, OverflowError):
@@ -389,8 +409,8 @@ def _where(step, t, kind):
 
 def _limit_words(limit, u, p):
     if limit == 'upper':
-        return f'reach {u:.2f} V, above the {p.u_max:.2f} V upper limit'
-    return f'fall to {u:.2f} V, below the {p.u_min:.2f} V lower limit'
+        return f'reach {u:.4f} V, above the {p.u_max:.2f} V upper limit'
+    return f'fall to {u:.4f} V, below the {p.u_min:.2f} V lower limit'
 
 
 # --------------------------------------------------------------------------- certify
@@ -494,6 +514,9 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
         witness = _witness(params, res, h, s_lo, s_vg_lo, s_hi, s_vg_hi)
         reason = _reject_reason(params, kind, why, witness, res, s_lo, s_vg_lo, s_hi, s_vg_hi,
                                 hi, lo, tail, steps, h)
+        if witness is None and abs(min(m_lo, m_hi)) <= EPS and 'no margin' not in reason:
+            reason = (f'rejected: no margin (the worst case is within {EPS:g} V of a limit, '
+                      f'no witness is claimed): ' + reason)
     return _make_certificate(admitted=admitted, u_min_worst=u_min_worst, u_max_worst=u_max_worst,
                              margin_lower=m_lo, margin_upper=m_hi, binding=binding,
                              witness=witness, reason=reason, horizon_steps=steps, tail_bound=tail,
