@@ -13,7 +13,9 @@ from inv_certificate.certificate import (EPS, LOOP_MODES, MODES, Binding, Certif
                                          CertificateError, Witness, achievable_mask, certify,
                                          proves_running_loop, steady_state_voltage,
                                          worst_case_voltage)
+from inv_certificate.plan import Plan, PlanCertificate, fallback_plan, plan_certificate, plan_transition
 
 __all__ = ['EPS', 'LOOP_MODES', 'MODES', 'Binding', 'Certificate', 'CertificateError', 'Witness',
            'achievable_mask', 'certify', 'proves_running_loop', 'steady_state_voltage',
-           'worst_case_voltage']
+           'worst_case_voltage',
+           'Plan', 'PlanCertificate', 'fallback_plan', 'plan_certificate', 'plan_transition']
