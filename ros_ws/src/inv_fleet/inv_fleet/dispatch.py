@@ -1,0 +1,555 @@
+"""Split a fleet total (P, Q) into certified shares (ROS-free).
+
+Problem. Inverter ``i`` (plant ``params_i``, gain ``K_i``, period ``ts``) is at
+state ``x0_i``. Find shares ``x_i`` with ``sum_i x_i = T`` such that every
+share is certified in mode ``sampled`` from that inverter's own state, and the
+smallest margin ``min_i m_i(x_i)`` is as large as possible, where ``m_i`` is the
+certificate's margin ``min(margin_lower, margin_upper)`` (V) of share ``x_i``
+from ``x0_i``.
+
+Objective used by the search (a sound lower bound of ``m_i``). With the
+sampled loop ``e_{k+1} = M e_k``, ``w_k = w_inf(x) - K M^k (x0 - x)`` and the
+closed-form worst case over V_G at every step ``k <= H``; after ``H`` the
+Lyapunov tail ``||K e_j|| <= ||K R^-1|| ||R M^(H+1) e_0||`` for ``j > H``
+(``P = R^T R`` solves ``M^T P M - P = -I``), so::
+
+    m_lb = min(min_{k<=H} (U_lo(w_k) - u_min), min_{k<=H} (u_max - U_hi(w_k)),
+               U_lo(w_inf) - u_min - tail, u_max - U_hi(w_inf) - tail)  <=  m
+
+The worst case is :func:`inv_certificate._voltage.worst_case_voltage` (the one
+definition), broadcast over inverters. Every share reported is re-certified
+by :func:`inv_certificate.certify`; the reported margins are those certificates'.
+
+Search (non-convex: ``U_lo`` is not concave). (1) A batch of full splits
+(equal, each inverter moving by the same amount from its state, random
+mixtures of those) evaluated in one vectorised call; (2) local search by
+pairwise transfers: move ``delta`` (8 directions x 2 step lengths) from the
+worst inverter to every other one, all ``N x 16`` candidates in one call,
+accept the best improvement of a soft-min (so ties at the minimum do not
+stall), halve the step on failure.
+
+Bound. Dropping the lower voltage limit, the upper one is a second-order cone
+in the shares at every step ``k`` and V_G end point (``U_hi`` is convex in
+``w``, ``w_k`` is affine in ``x``), so ``max t s.t. u_max_i - U_hi(w_k,i) >= t``
+over a subset of steps plus the steady state, ``sum x_i = T``, is an upper
+bound on the achievable max-min margin (cvxpy + Clarabel). It is loose when
+the lower limit binds; the gap says so.
+
+Not achievable. Bisection over ``alpha`` in [0, 1] on the segment
+``T0 + alpha (T - T0)`` from the fleet's current total ``T0 = sum x0_i``, with
+the split search at every trial point; the largest certified ``alpha`` and the
+inverters whose margins are closest to zero there (the binding ones).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import solve_discrete_lyapunov
+
+from inv_core import PlantParams, as_gain, closed_loop_matrix, feedforward_offset
+from inv_certificate import CertificateError, certify
+from inv_certificate._voltage import worst_case_voltage
+
+__all__ = ['Unit', 'FleetModel', 'Split', 'Dispatch', 'DispatchError', 'split_total',
+           'dispatch', 'margin_upper_bound', 'MARGIN_EPS']
+
+#: A share counts as certified by the search only with a margin above this (V).
+MARGIN_EPS = 1e-6
+_HORIZONS = (48, 64, 96, 128, 192, 256, 512)
+_TAIL_TARGET = 1e-3          # V of tail after H steps for a 10 kW error
+_DIRS = np.array([[math.cos(a), math.sin(a)] for a in np.arange(8) * (math.pi / 4)])
+_STEPS = (1.0,)
+_SOFT_TAU = 1e-3             # V
+_STAGE1 = 24                 # steps of the first evaluation stage
+_STAGE_TOL = 1e-4            # V of margin the stage-1 tail may cost
+_BOUND_STEPS = (0, 1, 2, 3, 5, 8, 13, 21, 34)
+
+
+class DispatchError(ValueError):
+    """Input the dispatch cannot work with (shapes, non-finite values, empty fleet)."""
+
+
+@dataclass(frozen=True)
+class Unit:
+    """What the dispatch needs of one inverter: plant, gain (4-tuple row-major), ts (s)."""
+
+    params: PlantParams
+    gain: tuple
+    ts: float
+
+
+class FleetModel:
+    """Per-inverter loop data stacked for vectorised margin evaluation.
+
+    Parameters
+    ----------
+    units : sequence of Unit
+    horizon : int, optional
+        Steps walked explicitly; default: the smallest of 64, 128, 256, 512 whose
+        tail bound for a 10 kW error is below 1e-4 V at every inverter.
+    """
+
+    def __init__(self, units, horizon: int | None = None) -> None:
+        units = tuple(units)
+        if not units:
+            raise DispatchError('a fleet needs at least one inverter')
+        self.units = units
+        n = len(units)
+        self.n = n
+        mats, ks, rs, gs = [], [], [], []
+        for i, u in enumerate(units):
+            if not isinstance(u.params, PlantParams):
+                raise DispatchError(f'inverter {i}: params must be an inv_core.PlantParams')
+            k = as_gain(u.gain)
+            m = closed_loop_matrix(u.params, k, u.ts)
+            if not np.max(np.abs(np.linalg.eigvals(m))) < 1.0:
+                raise DispatchError(f'inverter {i}: gain {k.ravel().tolist()} does not '
+                                    f'stabilise its sampled loop')
+            p = solve_discrete_lyapunov(m.T, np.eye(2))
+            p = 0.5 * (p + p.T)
+            r = np.linalg.cholesky(p).T
+            mats.append(m)
+            ks.append(k)
+            rs.append(r)
+            gs.append(float(np.linalg.norm(k @ np.linalg.inv(r), 2)) / u.params.vg_min)
+        if horizon is None:
+            horizon = _HORIZONS[-1]
+            for h in _HORIZONS:
+                if all(g * np.linalg.norm(r @ np.linalg.matrix_power(m, h + 1), 2) * 1e4
+                       <= _TAIL_TARGET for g, r, m in zip(gs, rs, mats)):
+                    horizon = h
+                    break
+        self.horizon = int(horizon)
+        h = self.horizon
+        # K M^k for k = 0..H, per inverter: (N, H+1, 2, 2)
+        km = np.empty((n, h + 1, 2, 2))
+        rmh = np.empty((n, 2, 2))
+        h1 = min(_STAGE1, h)
+        rm1 = np.empty((n, 2, 2))
+        for i in range(n):
+            pw = np.eye(2)
+            for j in range(h + 1):
+                km[i, j] = ks[i] @ pw
+                pw = mats[i] @ pw
+                if j == h1:
+                    rm1[i] = rs[i] @ pw              # R M^(H1+1)
+            rmh[i] = rs[i] @ pw                      # R M^(H+1)
+        self.km = km
+        self.km1 = np.ascontiguousarray(km[:, :h1 + 1])
+        self.rmh = rmh
+        self.rm1 = rm1
+        self.g_tail = np.array(gs)
+        self.ff = np.stack([feedforward_offset(u.params, np.eye(2)) for u in units])
+        self.d_min = np.array([u.params.d_min for u in units])
+        self.d_max = np.array([u.params.d_max for u in units])
+        self.u_min = np.array([u.params.u_min for u in units])
+        self.u_max = np.array([u.params.u_max for u in units])
+        self.evaluations = 0
+
+    def margins(self, idx, x_ref, x0) -> np.ndarray:
+        """Lower bounds ``m_lb`` (V) of the sampled margin of setpoints at inverters.
+
+        Parameters
+        ----------
+        idx : array_like of int, shape (P,)
+            Inverter of each row.
+        x_ref, x0 : array_like, shape (P, 2)
+            Setpoint and state [P, Q] (W, var).
+        """
+        idx = np.asarray(idx, dtype=np.intp)
+        x_ref = np.asarray(x_ref, dtype=float)
+        x0 = np.asarray(x0, dtype=float)
+        self.evaluations += idx.size
+        w_inf = np.einsum('pj,pjk->pk', x_ref, self.ff[idx])
+        e0 = x0 - x_ref
+        dmin = self.d_min[idx]
+        dmax = self.d_max[idx]
+        umin = self.u_min[idx]
+        umax = self.u_max[idx]
+        s_lo, _, s_hi, _ = worst_case_voltage(dmin, dmax, w_inf)
+        steady = np.minimum(s_lo - umin, umax - s_hi)
+        # stage 1: the first H1 steps and the tail after them
+        traj, tail = self._walk(self.km1, self.rm1, idx, w_inf, e0, dmin, dmax, umin, umax)
+        out = np.minimum(traj, steady - tail)
+        # stage 2 where that tail still costs more than _STAGE_TOL of margin
+        redo = np.flatnonzero(out < np.minimum(traj, steady) - _STAGE_TOL)
+        if redo.size and self.km.shape[1] > self.km1.shape[1]:
+            r = redo
+            traj2, tail2 = self._walk(self.km, self.rmh, idx[r], w_inf[r], e0[r], dmin[r],
+                                      dmax[r], umin[r], umax[r])
+            out[r] = np.minimum(traj2, steady[r] - tail2)
+        return out
+
+    def _walk(self, km, rm, idx, w_inf, e0, dmin, dmax, umin, umax):
+        """(trajectory margin over the stacked steps, tail bound after them), V."""
+        w = w_inf[:, None, :] - np.einsum('phij,pj->phi', km[idx], e0)
+        u_lo, _, u_hi, _ = worst_case_voltage(dmin[:, None], dmax[:, None], w)
+        re = np.einsum('pij,pj->pi', rm[idx], e0)
+        tail = self.g_tail[idx] * np.hypot(re[:, 0], re[:, 1])
+        return np.minimum(u_lo.min(axis=1) - umin, umax - u_hi.max(axis=1)), tail
+
+
+@dataclass(frozen=True)
+class Split:
+    """A split of a total found by the search.
+
+    shares : ndarray (N, 2), W, var (sums to the total to rounding)
+    margins : ndarray (N,), the search's margin lower bounds (V)
+    min_margin : float, V
+    iterations, evaluations : int
+    """
+
+    shares: np.ndarray
+    margins: np.ndarray
+    min_margin: float
+    iterations: int
+    evaluations: int
+
+
+def _softmin(m, axis=-1):
+    lo = np.min(m, axis=axis, keepdims=True)
+    return (lo - _SOFT_TAU * np.log(np.sum(np.exp(-(m - lo) / _SOFT_TAU), axis=axis,
+                                           keepdims=True))).squeeze(axis)
+
+
+def _initial(model, x0s, total, rng, n_random):
+    n = model.n
+    eq = np.broadcast_to(total / n, (n, 2))
+    anchored = x0s + (total - x0s.sum(axis=0)) / n
+    cands = [eq, anchored]
+    for _ in range(n_random):
+        wp = rng.dirichlet(np.ones(n))
+        wq = rng.dirichlet(np.ones(n))
+        a = rng.uniform()
+        base = a * eq + (1.0 - a) * anchored
+        mix = np.column_stack([wp * total[0], wq * total[1]])
+        b = rng.uniform(0.0, 0.6)
+        cands.append((1.0 - b) * base + b * mix)
+    return np.stack(cands)
+
+
+def split_total(model: FleetModel, x0s, total, *, max_iter: int = 60, n_random: int = 14,
+                min_step: float = 0.5, seed: int = 0) -> Split:
+    """Search a split of ``total`` maximising the smallest margin lower bound.
+
+    Parameters
+    ----------
+    model : FleetModel
+    x0s : array_like, shape (N, 2)
+        Each inverter's current state [P, Q] (W, var).
+    total : array_like, shape (2,)
+        [P_total, Q_total] (W, var).
+    max_iter : int
+        Local-search iterations (pairwise-transfer rounds).
+    n_random : int
+        Random initial splits besides the equal and the state-anchored one.
+    min_step : float
+        Stop when the transfer step is below this (W / var).
+    seed : int
+        Seed of the random initial splits (deterministic).
+    """
+    x0s = np.asarray(x0s, dtype=float)
+    total = np.asarray(total, dtype=float)
+    n = model.n
+    if x0s.shape != (n, 2) or total.shape != (2,):
+        raise DispatchError(f'states must have shape ({n}, 2) and the total (2,), got '
+                            f'{x0s.shape} and {total.shape}')
+    if not (np.all(np.isfinite(x0s)) and np.all(np.isfinite(total))):
+        raise DispatchError('states and total must be finite')
+    ev0 = model.evaluations
+    rng = np.random.default_rng(seed)
+    cands = _initial(model, x0s, total, rng, n_random)            # (C, N, 2)
+    c = cands.shape[0]
+    idx = np.tile(np.arange(n), c)
+    m = model.margins(idx, cands.reshape(-1, 2), np.tile(x0s, (c, 1))).reshape(c, n)
+    best = int(np.argmax(_softmin(m)))
+    x = cands[best].copy()
+    mx = m[best].copy()
+    if n == 1:
+        return Split(x, mx, float(mx.min()), 0, model.evaluations - ev0)
+    scale = max(float(np.hypot(*total)) / n, 50.0)
+    rho = 0.25 * scale
+    deltas_unit = np.concatenate([_DIRS * s for s in _STEPS])   # (S*D, 2)
+    nd = deltas_unit.shape[0]
+    others_all = np.arange(n)
+    it = 0
+    for it in range(1, max_iter + 1):
+        if rho < min_step:
+            break
+        i = int(np.argmin(mx))
+        others = others_all[others_all != i]
+        deltas = deltas_unit * rho
+        # inverter i gets +delta, inverter j gives delta
+        xi = x[i] + deltas                                            # (D, 2)
+        xj = x[others][:, None, :] - deltas[None, :, :]               # (N-1, D, 2)
+        rows_idx = np.concatenate([np.full(nd, i), np.repeat(others, nd)])
+        rows_x = np.concatenate([xi, xj.reshape(-1, 2)])
+        rows_x0 = np.concatenate([np.repeat(x0s[i][None], nd, 0),
+                                  np.repeat(x0s[others], nd, 0)])
+        mm = model.margins(rows_idx, rows_x, rows_x0)
+        mi = mm[:nd]                                                   # (D,)
+        mj = mm[nd:].reshape(n - 1, nd)                                # (N-1, D)
+        # candidate margin vectors: base mx with i and j replaced
+        cand = np.broadcast_to(mx, (n - 1, nd, n)).copy()
+        cand[:, :, i] = mi[None, :]
+        cand[np.arange(n - 1)[:, None], np.arange(nd)[None, :], others[:, None]] = mj
+        score = _softmin(cand)                                         # (N-1, D)
+        jbest, dbest = np.unravel_index(int(np.argmax(score)), score.shape)
+        if score[jbest, dbest] > _softmin(mx) + 1e-12:
+            j = others[jbest]
+            x[i] = xi[dbest]
+            x[j] = xj[jbest, dbest]
+            mx = cand[jbest, dbest]
+        else:
+            rho *= 0.5
+    # re-close the sum exactly (transfers conserve it up to rounding)
+    x[-1] = total - x[:-1].sum(axis=0)
+    mx[-1] = model.margins([n - 1], x[-1:], x0s[-1:])[0]
+    return Split(x, mx, float(mx.min()), it, model.evaluations - ev0)
+
+
+def _bound_problem(model: FleetModel, steps):
+    """The cached parametrised (DPP) relaxation of :func:`margin_upper_bound`."""
+    import cvxpy as cp
+    n = model.n
+    x = cp.Variable((n, 2))
+    t = cp.Variable()
+    x0p = cp.Parameter((n, 2), name='x0')
+    tp = cp.Parameter(2, name='total')
+    cons = [cp.sum(x, axis=0) == tp]
+    ks = [k for k in steps if k <= model.horizon]
+    for i in range(n):
+        ff = model.ff[i]
+        for k in ks + [None]:
+            if k is None:
+                w = x[i] @ ff
+            else:
+                kmk = model.km[i, k]
+                if not np.any(kmk):          # K = 0: every step is the steady state
+                    continue
+                # w_k = x ff - K M^k (x0 - x) = x (ff + (K M^k)^T) - x0 (K M^k)^T
+                w = x[i] @ (ff + kmk.T) - x0p[i] @ kmk.T
+            for d in (model.d_min[i], model.d_max[i]):
+                cons.append(cp.norm(cp.hstack([w[0] + d, w[1]])) <= math.sqrt(d)
+                            * (model.u_max[i] - t))
+    return cp.Problem(cp.Maximize(t), cons), x0p, tp, t
+
+
+def margin_upper_bound(model: FleetModel, x0s, total, *, steps=_BOUND_STEPS):
+    """Upper bound (V) on the achievable max-min margin, and the solver status.
+
+    The upper-voltage-limit relaxation (see the module docstring): maximise
+    ``t`` s.t. ``||w_k,i(x_i) + [d, 0]|| <= sqrt(d) (u_max_i - t)`` for ``k`` in
+    ``steps`` and the steady state, ``d`` in ``{d_min, d_max}``, ``sum x_i = T``.
+    The problem is built once per model and steps (cvxpy parameters for the
+    states and the total). Returns ``(bound, status)``; bound is None unless
+    cvxpy reports ``OPTIMAL`` (an inaccurate answer is no bound).
+    """
+    import cvxpy as cp
+    key = tuple(steps)
+    cache = model.__dict__.setdefault('_bound_cache', {})
+    if key not in cache:
+        cache[key] = _bound_problem(model, key)
+    prob, x0p, tp, t = cache[key]
+    x0p.value = np.asarray(x0s, dtype=float)
+    tp.value = np.asarray(total, dtype=float)
+    try:
+        with warnings.catch_warnings():          # the status says it; no stderr noise
+            warnings.simplefilter('ignore')
+            prob.solve(solver=cp.CLARABEL)
+    except cp.error.SolverError as exc:
+        return None, f'solver error: {exc}'
+    if prob.status == cp.OPTIMAL:
+        return float(t.value), prob.status
+    return None, str(prob.status)
+
+
+@dataclass(frozen=True)
+class Dispatch:
+    """Answer of :func:`dispatch`.
+
+    Attributes
+    ----------
+    achievable : bool
+        Every share of the requested total is certified.
+    total : tuple
+        The total the shares sum to (requested one, or the largest achievable
+        one on the segment when not achievable), W, var.
+    requested, current : tuple
+        Requested total and the fleet's current total ``sum x0_i`` (W, var).
+    alpha : float
+        Fraction of the segment current -> requested that ``total`` reaches.
+    shares : ndarray (N, 2) or None
+        Certified shares of ``total`` (None if even the current total has none).
+    certificates : tuple of Certificate or ()
+        ``certify`` of every share from its inverter's state (mode sampled).
+    min_margin : float
+        Smallest certified margin (V); nan without shares.
+    bound : float or None
+        Upper bound on the max-min margin at ``total`` (V), None if not computed.
+    bound_status : str
+    binding : tuple of int
+        Inverters whose margin is within ``tol`` of the smallest (when not
+        achievable: what stops the fleet going further).
+    reason : str
+    compute_time_s : float
+    iterations, evaluations : int
+        Search effort (pairwise-transfer rounds, margin evaluations).
+    request_bound : float or None
+        When not achievable: the bound at the requested total itself (< 0
+        proves that no split of it is certified).
+    """
+
+    achievable: bool
+    total: tuple
+    requested: tuple
+    current: tuple
+    alpha: float
+    shares: np.ndarray | None
+    certificates: tuple
+    min_margin: float
+    bound: float | None
+    bound_status: str
+    binding: tuple
+    reason: str
+    compute_time_s: float
+    iterations: int = 0
+    evaluations: int = 0
+    request_bound: float | None = None
+
+    @property
+    def gap(self) -> float | None:
+        """``bound - min_margin`` (V): how far the found split may be from the optimum."""
+        if self.bound is None or self.shares is None:
+            return None
+        return self.bound - self.min_margin
+
+
+def _certify_all(model, shares, x0s):
+    certs = []
+    for u, s, x0 in zip(model.units, shares, x0s):
+        certs.append(certify(u.params, s, x0, u.gain, ts=u.ts, mode='sampled'))
+    return tuple(certs)
+
+
+def _cert_margin(c) -> float:
+    return min(c.margin_lower, c.margin_upper)
+
+
+def dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: int = 60,
+             bisect_steps: int = 10, binding_tol: float = 0.05, seed: int = 0,
+             names=None) -> Dispatch:
+    """Certified split of ``total`` (or the largest achievable total toward it).
+
+    Parameters
+    ----------
+    model : FleetModel
+    x0s : array_like (N, 2)
+        Current states (W, var), e.g. the latest measurements.
+    total : array_like (2,)
+        [P_total, Q_total] requested (W, var).
+    bound : bool
+        Also compute :func:`margin_upper_bound` (cvxpy; about 10-100 ms).
+    max_iter, seed
+        Passed to :func:`split_total`.
+    bisect_steps : int
+        Bisection steps on the segment when the total is not achievable
+        (the achievable fraction is known to ``2**-bisect_steps``).
+    binding_tol : float
+        Inverters with a margin within this (V) of the smallest are binding.
+    names : sequence of str, optional
+        Inverter names for the reason text.
+
+    Raises
+    ------
+    DispatchError
+        Bad shapes or non-finite input.
+    """
+    t0 = time.perf_counter()
+    x0s = np.asarray(x0s, dtype=float)
+    total = np.asarray(total, dtype=float)
+    n = model.n
+    if x0s.shape != (n, 2) or total.shape != (2,):
+        raise DispatchError(f'states must have shape ({n}, 2) and the total (2,), got '
+                            f'{x0s.shape} and {total.shape}')
+    if not (np.all(np.isfinite(x0s)) and np.all(np.isfinite(total))):
+        raise DispatchError('the total and every state must be finite numbers')
+    names = list(names) if names is not None else [f'#{i}' for i in range(n)]
+    current = x0s.sum(axis=0)
+    ev0 = model.evaluations
+    iters = 0
+
+    def attempt(tot):
+        nonlocal iters
+        sp = split_total(model, x0s, tot, max_iter=max_iter, seed=seed)
+        iters += sp.iterations
+        if sp.min_margin <= MARGIN_EPS:
+            return sp, None
+        certs = _certify_all(model, sp.shares, x0s)
+        if all(c.admitted for c in certs):
+            return sp, certs
+        return sp, None
+
+    sp, certs = attempt(total)
+    alpha = 1.0
+    target = total
+    if certs is None:
+        # bisection on the segment current -> requested
+        lo, lo_sp, lo_certs = 0.0, None, None
+        sp0, c0 = attempt(current)
+        if c0 is not None:
+            lo_sp, lo_certs = sp0, c0
+            hi = 1.0
+            for _ in range(bisect_steps):
+                mid = 0.5 * (lo + hi)
+                s_mid, c_mid = attempt(current + mid * (total - current))
+                if c_mid is not None:
+                    lo, lo_sp, lo_certs = mid, s_mid, c_mid
+                else:
+                    hi = mid
+        alpha = lo if lo_certs is not None else 0.0
+        target = current + alpha * (total - current)
+        sp, certs = lo_sp, lo_certs
+    bnd, status = (None, 'not computed')
+    req_bound = None
+    if bound and certs is not None:
+        bnd, status = margin_upper_bound(model, x0s, target)
+    if bound and alpha < 1.0:
+        req_bound, _ = margin_upper_bound(model, x0s, total)
+    req = (float(total[0]), float(total[1]))
+    cur = (float(current[0]), float(current[1]))
+    dt = time.perf_counter() - t0
+    if certs is None:
+        return Dispatch(False, cur, req, cur, 0.0, None, (), math.nan, None, 'not computed',
+                        (), 'not achievable: no certified split found even for the fleet\'s '
+                        f'current total [{cur[0]:.1f} W, {cur[1]:.1f} var]', dt, iters,
+                        model.evaluations - ev0, req_bound)
+    margins = np.array([_cert_margin(c) for c in certs])
+    mmin = float(margins.min())
+    binding = tuple(int(i) for i in np.flatnonzero(margins <= mmin + binding_tol))
+    tot = (float(sp.shares[:, 0].sum()), float(sp.shares[:, 1].sum()))
+    if alpha == 1.0:
+        reason = (f'achievable: every share certified from its inverter\'s state; smallest '
+                  f'margin {mmin:.3f} V at {", ".join(names[i] for i in binding)}')
+        if bnd is not None:
+            reason += f' (bound {bnd:.3f} V, gap {bnd - mmin:.3f} V)'
+    else:
+        sides = []
+        for i in binding:
+            c = certs[i]
+            sides.append(f'{names[i]} ({c.binding.limit} limit)')
+        reason = (f'not achievable: the largest certified total on the segment from the '
+                  f'current total [{cur[0]:.1f}, {cur[1]:.1f}] toward the request '
+                  f'[{req[0]:.1f}, {req[1]:.1f}] is [{tot[0]:.1f} W, {tot[1]:.1f} var] '
+                  f'({100 * alpha:.1f} %); binding: {", ".join(sides)}')
+        if req_bound is not None and req_bound < 0.0:
+            reason += (f' (the bound at the request, {req_bound:.3f} V < 0, proves that no '
+                       f'split of it is certified)')
+    return Dispatch(alpha == 1.0, tot, req, cur, alpha, sp.shares, certs, mmin, bnd, status,
+                    binding, reason, time.perf_counter() - t0, iters, model.evaluations - ev0,
+                    req_bound)
