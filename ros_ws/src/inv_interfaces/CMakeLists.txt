@@ -15,7 +15,10 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Setpoint.msg"
   "msg/Decision.msg"
   "msg/SetpointAck.msg"
+  "msg/Share.msg"
   "srv/RequestSetpoint.srv"
+  "srv/RequestFleet.srv"
+  "srv/ReserveSetpoint.srv"
   DEPENDENCIES builtin_interfaces std_msgs
 )
 

@@ -1,0 +1,283 @@
+"""Dispatcher node: the ``request_fleet`` service of a fleet of inverters.
+
+Namespace ``/fleet``, node ``dispatcher``; service ``request_fleet``
+(inv_interfaces/srv/RequestFleet). The fleet file (parameter ``fleet_file``),
+not DDS discovery, says who is in the fleet: for every inverter ``<name>`` it
+subscribes ``/<name>/measurement`` (raw CDR, latest kept) and calls
+``/<name>/request_setpoint``.
+
+A dry run: read every inverter's latest measurement (refused, naming the
+inverter, if one is missing or older than ``max_measurement_age``), split the
+total with :func:`inv_fleet.dispatch.dispatch` (every share certified from
+that inverter's measured state), then ask each inverter's own admission to
+certify its share (``dry_run=True``), all at once, each answer bounded by
+``call_timeout``; the response carries every share, the dispatcher's margin
+and the inverter's own certificate (or why there is none). Commit (not a dry
+run) needs the admission's ``reserve_setpoint`` (next wave) and is refused
+with that reason; so are plans.
+
+The admission calls go out on a private client node with its own executor
+thread, so the service callback can wait for them (bounded) whatever executor
+spins this node. Nothing raises out of a callback.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from inv_core import ParamSpec
+from inv_interfaces.msg import Measurement, Share
+from inv_interfaces.srv import RequestFleet, RequestSetpoint
+from inv_ros import topics
+from inv_ros.cdr import MEASUREMENT
+from inv_ros.nodemain import run_node
+from inv_ros.rosparam import declare
+from inv_ros.spin import SpinThread
+
+from inv_fleet.dispatch import DispatchError, FleetModel, Unit, dispatch
+from inv_fleet.fleet import FleetError, load_fleet
+
+__all__ = ['DispatcherNode', 'SPECS', 'NAMESPACE', 'SERVICE', 'main']
+
+#: The dispatcher's namespace and service (relative to it).
+NAMESPACE = '/fleet'
+SERVICE = 'request_fleet'
+#: |P_total|, |Q_total| above this are refused (W, var).
+MAX_TOTAL = 1e8
+
+SPECS = (
+    ParamSpec('fleet_file', '', 'fleet description (YAML, docs/fleet.md)', read_only=True),
+    ParamSpec('call_timeout', 2.0, "bound on each inverter admission's answer", 's', 1e-3,
+              600.0),
+    ParamSpec('max_measurement_age', 0.5, 'refuse when an inverter\'s latest measurement is '
+              'older than this (node clock vs its stamp)', 's', 1e-3, 1e6),
+    ParamSpec('bound', True, 'compute the upper bound of the max-min margin (cvxpy)'),
+)
+
+
+class DispatcherNode(Node):
+    """Thin ROS wrapper around :mod:`inv_fleet.dispatch` for the fleet of ``fleet_file``."""
+
+    def __init__(self, *, context=None, namespace: str = NAMESPACE,
+                 parameter_overrides=None, cli_args=None) -> None:
+        super().__init__('dispatcher', namespace=namespace, context=context,
+                         parameter_overrides=parameter_overrides, cli_args=cli_args)
+        v = declare(self, SPECS)
+        if not v['fleet_file']:
+            raise ValueError('inv_fleet: parameter fleet_file (the fleet YAML) is required')
+        try:
+            self.fleet = load_fleet(v['fleet_file'])
+        except FleetError as exc:
+            raise ValueError(f'inv_fleet: {exc}') from None
+        self._values = v
+        self.model = FleetModel([Unit(s.params, s.gain, self.fleet.ts)
+                                 for s in self.fleet.inverters])
+        self._latest = {s.name: None for s in self.fleet.inverters}
+        self.requests = 0
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                         history=HistoryPolicy.KEEP_LAST)
+        for s in self.fleet.inverters:
+            self.create_subscription(
+                Measurement, topics.qualified(s.namespace, topics.MEASUREMENT),
+                lambda data, name=s.name: self._on_measurement(name, data), qos, raw=True)
+        # the admission calls: a private node on its own executor thread
+        from rclpy.executors import SingleThreadedExecutor
+        self._client_node = rclpy.create_node('dispatcher_clients', namespace=namespace,
+                                              context=self.context)
+        self._clients = {
+            s.name: self._client_node.create_client(
+                RequestSetpoint, topics.qualified(s.namespace, topics.REQUEST_SETPOINT),
+                qos_profile=QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+            for s in self.fleet.inverters}
+        self._client_exec = SingleThreadedExecutor(context=self.context)
+        self._client_exec.add_node(self._client_node)
+        self._client_spin = SpinThread(self._client_exec, name='dispatcher-clients').start()
+        self._lock = threading.Lock()
+        self.create_service(RequestFleet, SERVICE, self._on_request,
+                            qos_profile=QoSProfile(depth=100,
+                                                   reliability=ReliabilityPolicy.RELIABLE))
+        self._warm = self.create_timer(0.01, self._warm_up)
+
+    # ---------------------------------------------------------------- callbacks
+    def _warm_up(self) -> None:
+        """Build the bound's cvxpy problem once, off the first request's path."""
+        self._warm.cancel()
+        if not self._values['bound']:
+            return
+        try:
+            from inv_fleet.dispatch import margin_upper_bound
+            margin_upper_bound(self.model, np.zeros((self.model.n, 2)), np.zeros(2))
+        except Exception as exc:      # the bound is optional; never take the node down
+            self.get_logger().warning(f'margin bound unavailable: {exc!r}')
+
+    def _on_measurement(self, name: str, data: bytes) -> None:
+        self._latest[name] = data           # decoded only when a request needs it
+
+    def _now_ns(self) -> int:
+        return self.get_clock().now().nanoseconds
+
+    def _states(self):
+        """(x0s (N, 2), [(step, run_id)], problems) from the latest measurements."""
+        max_age = float(self.get_parameter('max_measurement_age').value)
+        now = self._now_ns()
+        x0s = np.zeros((len(self.fleet), 2))
+        meta, problems = [], []
+        for i, s in enumerate(self.fleet.inverters):
+            data = self._latest[s.name]
+            if data is None:
+                problems.append(f'{s.name}: no measurement received on '
+                                f'{topics.qualified(s.namespace, topics.MEASUREMENT)}')
+                meta.append((0, 0))
+                continue
+            try:
+                stamp_ns, _f, vals, _t = MEASUREMENT.decode(data)
+            except ValueError as exc:
+                problems.append(f'{s.name}: unreadable measurement ({exc})')
+                meta.append((0, 0))
+                continue
+            step, run_id, _ts, p, q = vals[:5]
+            age = (now - stamp_ns) * 1e-9
+            if not (math.isfinite(p) and math.isfinite(q)):
+                problems.append(f'{s.name}: measurement with non-finite state')
+            elif age > max_age:
+                problems.append(f'{s.name}: latest measurement is {age:.3f} s old '
+                                f'(max_measurement_age {max_age:g} s)')
+            x0s[i] = (p, q)
+            meta.append((int(step), int(run_id)))
+        return x0s, meta, problems
+
+    def _on_request(self, request, response):
+        self.requests += 1
+        try:
+            with self._lock:                   # one fleet request at a time
+                self._handle(request, response)
+        except Exception as exc:               # last resort: never let a request take us down
+            self.get_logger().error(f'fleet request failed: {exc!r}')
+            response.refused = True
+            response.error = f'internal error: {exc!r}'
+        return response
+
+    def _handle(self, request, response) -> None:
+        p, q = request.p_total, request.q_total
+        if not (math.isfinite(p) and math.isfinite(q)):
+            response.refused, response.error = True, f'P_total and Q_total must be finite, ' \
+                                                     f'got [{p!r}, {q!r}]'
+            return
+        if abs(p) > MAX_TOTAL or abs(q) > MAX_TOTAL:
+            response.refused, response.error = True, (f'|P_total|, |Q_total| must be at most '
+                                                      f'{MAX_TOTAL:g} W / var')
+            return
+        if request.mode not in ('', 'sampled'):
+            response.refused, response.error = True, (f'mode {request.mode!r}: a fleet split '
+                                                      f'is certified in mode sampled only')
+            return
+        if request.plan:
+            response.refused, response.error = True, 'plans are not available for fleet ' \
+                                                     'shares yet (request without plan)'
+            return
+        if not request.dry_run:
+            response.refused, response.error = True, (
+                'committing a fleet split needs the admissions\' reserve_setpoint service '
+                '(two-phase commit, docs/fleet.md), not available yet: use dry_run')
+            return
+        x0s, meta, problems = self._states()
+        if problems:
+            response.refused = True
+            response.error = 'cannot split: ' + '; '.join(problems)
+            return
+        try:
+            d = dispatch(self.model, x0s, [p, q], bound=bool(self._values['bound']),
+                         names=self.fleet.names)
+        except DispatchError as exc:
+            response.refused, response.error = True, str(exc)
+            return
+        response.achievable = d.achievable
+        response.applied = False
+        response.p_total, response.q_total = d.total
+        response.alpha = float(d.alpha)
+        response.current_p, response.current_q = d.current
+        response.min_margin = float(d.min_margin)
+        response.has_bound = d.bound is not None
+        response.bound = float(d.bound) if d.bound is not None else math.nan
+        response.gap = float(d.gap) if d.gap is not None else math.nan
+        response.bound_status = d.bound_status
+        response.binding = [self.fleet.names[i] for i in d.binding]
+        response.compute_time_s = float(d.compute_time_s)
+        reason = d.reason
+        if d.shares is not None:
+            shares = self._ask_admissions(d, x0s, meta)
+            response.shares = shares
+            bad = [f'{s.name}: {s.error}' for s in shares if not s.admitted]
+            if bad:
+                response.achievable = False
+                reason += '; not confirmed by every inverter\'s admission: ' + '; '.join(bad)
+        response.reason = reason
+
+    def _ask_admissions(self, d, x0s, meta) -> list:
+        """Dry-run every share at its inverter's admission, in parallel, bounded."""
+        timeout = float(self.get_parameter('call_timeout').value)
+        deadline = time.monotonic() + timeout
+        out, futs = [], []
+        for i, s in enumerate(self.fleet.inverters):
+            sh = Share()
+            sh.name = s.name
+            sh.p_ref, sh.q_ref = (float(v) for v in d.shares[i])
+            sh.x0_p, sh.x0_q = (float(v) for v in x0s[i])
+            sh.measurement_step, sh.run_id = meta[i]
+            c = d.certificates[i]
+            sh.margin = float(min(c.margin_lower, c.margin_upper))
+            out.append(sh)
+            cli = self._clients[s.name]
+            if not cli.service_is_ready() and not cli.wait_for_service(
+                    timeout_sec=max(0.0, deadline - time.monotonic())):
+                sh.error = (f'timeout: {topics.qualified(s.namespace, topics.REQUEST_SETPOINT)} '
+                            f'not available within {timeout:g} s')
+                futs.append(None)
+                continue
+            req = RequestSetpoint.Request(p_ref=sh.p_ref, q_ref=sh.q_ref, mode='sampled',
+                                          dry_run=True)
+            ev = threading.Event()
+            fut = cli.call_async(req)
+            fut.add_done_callback(lambda _f, ev=ev: ev.set())
+            futs.append((fut, ev))
+        for i, (sh, f) in enumerate(zip(out, futs)):
+            if f is None:
+                continue
+            fut, ev = f
+            if not ev.wait(max(0.0, deadline - time.monotonic())):
+                self._clients[sh.name].remove_pending_request(fut)
+                sh.error = f'timeout: no answer from {sh.name}\'s admission within {timeout:g} s'
+                continue
+            r = fut.result()
+            sh.answered = True
+            if r.refused:
+                sh.error = f'refused by its admission: {r.error}'
+                continue
+            sh.certificate = r.certificate
+            sh.admitted = bool(r.admitted)
+            if not r.admitted:
+                sh.error = f'rejected by its admission: {r.certificate.reason}'
+        return out
+
+    def destroy_node(self):
+        try:
+            self._client_spin.stop(timeout=2.0)
+            self._client_node.destroy_node()
+        except Exception:         # the context may be shutting down
+            pass
+        return super().destroy_node()
+
+
+def main(args=None) -> int:
+    return run_node(DispatcherNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
