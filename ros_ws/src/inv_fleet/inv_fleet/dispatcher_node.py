@@ -91,7 +91,7 @@ class DispatcherNode(Node):
         from rclpy.executors import SingleThreadedExecutor
         self._client_node = rclpy.create_node('dispatcher_clients', namespace=namespace,
                                               context=self.context)
-        self._clients = {
+        self._adm_clients = {
             s.name: self._client_node.create_client(
                 RequestSetpoint, topics.qualified(s.namespace, topics.REQUEST_SETPOINT),
                 qos_profile=QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
@@ -234,7 +234,7 @@ class DispatcherNode(Node):
             c = d.certificates[i]
             sh.margin = float(min(c.margin_lower, c.margin_upper))
             out.append(sh)
-            cli = self._clients[s.name]
+            cli = self._adm_clients[s.name]
             if not cli.service_is_ready() and not cli.wait_for_service(
                     timeout_sec=max(0.0, deadline - time.monotonic())):
                 sh.error = (f'timeout: {topics.qualified(s.namespace, topics.REQUEST_SETPOINT)} '
@@ -252,7 +252,7 @@ class DispatcherNode(Node):
                 continue
             fut, ev = f
             if not ev.wait(max(0.0, deadline - time.monotonic())):
-                self._clients[sh.name].remove_pending_request(fut)
+                self._adm_clients[sh.name].remove_pending_request(fut)
                 sh.error = f'timeout: no answer from {sh.name}\'s admission within {timeout:g} s'
                 continue
             r = fut.result()

@@ -1,0 +1,259 @@
+"""The dispatcher against three in-process suites in three namespaces (no launch).
+
+Each suite (simulator in lockstep, controller, admission) lives in ``/<name>``
+of ``scenarios/fleet3.yaml`` (three different plants); the dispatcher spins on
+its own executor (its service waits for the admissions, which must keep
+spinning). Every share the dispatcher reports is re-certified here with
+``certify`` from the measured state, and the inverters' own admissions must
+have admitted it.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from waiting import wait_until
+
+rclpy = pytest.importorskip('rclpy')
+
+from rclpy.parameter import Parameter  # noqa: E402
+
+from inv_certificate import certify  # noqa: E402
+from inv_fleet import load_fleet  # noqa: E402
+from inv_interfaces.srv import RequestFleet  # noqa: E402
+from inv_ros.cdr import MEASUREMENT  # noqa: E402
+from inv_ros.spin import SpinThread  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+FLEET3 = ROOT / 'ros_ws/src/inv_bringup/scenarios/fleet3.yaml'
+HOLD_STEP = 40
+
+
+def _plant(spec):
+    return [Parameter(f'plant.{k}', value=float(v)) for k, v in spec.params.as_dict().items()]
+
+
+class FleetHarness:
+    """Simulator, controller, admission per inverter of a fleet, one executor; the
+    dispatcher (optional) on a second executor; an operator node to call it."""
+
+    def __init__(self, context, fleet_file, *, skip=(), dispatcher_params=()):
+        from inv_admission.admission_node import AdmissionNode
+        from inv_controller.controller_node import ControllerNode
+        from inv_fleet.dispatcher_node import DispatcherNode
+        from inv_sim.sim_node import SimNode
+        from rclpy.experimental import EventsExecutor
+
+        self.fleet = load_fleet(fleet_file)
+        self.context = context
+        self.nodes, self.suites = [], {}
+        self.spins = []
+        try:
+            for s in self.fleet.inverters:
+                if s.name in skip:
+                    continue
+                ns = s.namespace
+                plant = _plant(s)
+                common = plant + [Parameter('ts', value=self.fleet.ts),
+                                  Parameter('gain', value=list(s.gain))]
+                ctl = ControllerNode(context=context, namespace=ns, parameter_overrides=common + [
+                    Parameter('hold_ref', value=list(s.hold))])
+                # today's admission node uses absolute /inverter/... names: remap them
+                adm = AdmissionNode(
+                    context=context, namespace=ns,
+                    cli_args=['--ros-args',
+                              '-r', f'/inverter/measurement:={ns}/measurement',
+                              '-r', f'/inverter/setpoint_ack:={ns}/setpoint_ack',
+                              '-r', f'/inverter/setpoint:={ns}/setpoint'],
+                    parameter_overrides=common + [
+                        Parameter('hold_ref', value=list(s.hold)),
+                        Parameter('max_measurement_age', value=3600.0),
+                        Parameter('controller_node', value=f'{ns}/controller')])
+                grid = [Parameter(f'grid.{k}', value=v) for k, v in s.grid.items()]
+                sim = SimNode(context=context, namespace=ns, parameter_overrides=plant + grid + [
+                    Parameter('ts', value=self.fleet.ts), Parameter('mode', value='lockstep'),
+                    Parameter('x0', value=list(s.x0)),
+                    Parameter('stop_at_step', value=0)])
+                self.nodes += [ctl, adm, sim]
+                self.suites[s.name] = (sim, ctl, adm)
+            self.operator = rclpy.create_node('operator', namespace='/fleet_test', context=context)
+            self.nodes.append(self.operator)
+            self.dispatcher = DispatcherNode(context=context, parameter_overrides=[
+                Parameter('fleet_file', value=str(fleet_file)),
+                Parameter('max_measurement_age', value=3600.0)] + list(dispatcher_params))
+            ex = EventsExecutor(context=context)
+            for n in self.nodes:
+                ex.add_node(n)
+            self.spins.append(SpinThread(ex, name='fleet-suites').start())
+            from rclpy.executors import SingleThreadedExecutor
+            ex2 = SingleThreadedExecutor(context=context)
+            ex2.add_node(self.dispatcher)
+            self.spins.append(SpinThread(ex2, name='fleet-dispatcher').start())
+            self.client = self.operator.create_client(RequestFleet, '/fleet/request_fleet')
+            # every measurement publisher matched (controller, admission, dispatcher), then go
+            sims = [v[0] for v in self.suites.values()]
+            if not wait_until(lambda: all(sm._pub_meas.get_subscription_count() >= 3
+                                          for sm in sims), timeout=30.0):
+                raise TimeoutError('the fleet graph did not match within 30 s')
+            for sm in sims:
+                res = sm.set_parameters([Parameter('stop_at_step', value=HOLD_STEP)])[0]
+                if not res.successful:
+                    raise ValueError(res.reason)
+        except BaseException:
+            self.close()
+            raise
+
+    def held(self) -> bool:
+        """Every simulator paused at HOLD_STEP, its admission and the dispatcher saw it."""
+        for name, (sim, _c, adm) in self.suites.items():
+            lt = adm.core.latest
+            if not (sim.paused and lt is not None and lt.step == HOLD_STEP):
+                return False
+            data = self.dispatcher._latest.get(name)
+            if data is None or MEASUREMENT.decode(data)[2][0] != HOLD_STEP:
+                return False
+        return True
+
+    def request(self, p, q, *, mode='', dry_run=True, plan=False, timeout=30.0):
+        assert self.client.wait_for_service(timeout_sec=timeout)
+        fut = self.client.call_async(RequestFleet.Request(
+            p_total=float(p), q_total=float(q), mode=mode, dry_run=dry_run, plan=plan))
+        done = threading.Event()
+        fut.add_done_callback(lambda _f: done.set())
+        assert done.wait(timeout), 'no answer from the dispatcher'
+        return fut.result()
+
+    def close(self):
+        for sp in reversed(self.spins):
+            sp.stop(timeout=5.0)
+        d = getattr(self, 'dispatcher', None)
+        if d is not None:
+            d.destroy_node()
+        for n in self.nodes:
+            n.destroy_node()
+
+
+@pytest.fixture
+def harness(ros_context):
+    h = FleetHarness(ros_context, FLEET3)
+    try:
+        assert wait_until(h.held, timeout=60.0), 'the suites did not reach the hold step'
+        yield h
+    finally:
+        h.close()
+
+
+def _check_shares_independently(h, r):
+    """Every share re-certified here from the state the dispatcher says it used."""
+    assert [s.name for s in r.shares] == list(h.fleet.names)
+    for s in r.shares:
+        spec = h.fleet.get(s.name)
+        adm = h.suites[s.name][2]
+        # the state used is the held measurement (what that inverter's admission saw too)
+        assert s.measurement_step == HOLD_STEP
+        np.testing.assert_allclose([s.x0_p, s.x0_q], adm.core.latest.x, rtol=0, atol=1e-9)
+        c = certify(spec.params, [s.p_ref, s.q_ref], [s.x0_p, s.x0_q], spec.gain,
+                    ts=h.fleet.ts, mode='sampled')
+        assert c.admitted, (s.name, c.reason)
+        assert math.isclose(s.margin, min(c.margin_lower, c.margin_upper), abs_tol=1e-9)
+        assert s.answered and s.admitted, (s.name, s.error)
+        assert s.certificate.admitted and s.certificate.mode == 'sampled'
+        np.testing.assert_allclose(s.certificate.x_ref, [s.p_ref, s.q_ref])
+
+
+def test_dry_run_split_is_certified_by_every_admission(harness):
+    h = harness
+    r = h.request(2400.0, -150.0)
+    assert not r.refused, r.error
+    assert r.achievable and not r.applied, r.reason
+    assert len(r.shares) == 3
+    total = np.sum([[s.p_ref, s.q_ref] for s in r.shares], axis=0)
+    np.testing.assert_allclose(total, [2400.0, -150.0], atol=1e-6)
+    _check_shares_independently(h, r)
+    assert math.isclose(r.min_margin, min(s.margin for s in r.shares), abs_tol=1e-12)
+    assert r.has_bound and r.bound >= r.min_margin - 1e-6
+    # different plants get different shares (the split is not the equal split)
+    assert np.ptp([s.p_ref for s in r.shares]) > 1.0
+    # the current total is the sum of the held states
+    x0 = np.sum([[s.x0_p, s.x0_q] for s in r.shares], axis=0)
+    np.testing.assert_allclose([r.current_p, r.current_q], x0, atol=1e-9)
+
+
+def test_unachievable_total_reports_the_largest_on_the_segment(harness):
+    h = harness
+    r = h.request(30000.0, 0.0)
+    assert not r.refused, r.error
+    assert not r.achievable
+    assert 0.0 < r.alpha < 1.0
+    cur = np.array([r.current_p, r.current_q])
+    got = np.array([r.p_total, r.q_total])
+    np.testing.assert_allclose(got, cur + r.alpha * (np.array([30000.0, 0.0]) - cur), atol=1e-6)
+    total = np.sum([[s.p_ref, s.q_ref] for s in r.shares], axis=0)
+    np.testing.assert_allclose(total, got, atol=1e-6)
+    assert r.binding and set(r.binding) <= set(h.fleet.names)
+    assert 'not achievable' in r.reason
+    _check_shares_independently(h, r)
+    # a little further along the segment, the dispatcher's own search finds nothing certified
+    r2 = h.request(*(cur + min(1.0, r.alpha * 1.2 + 0.02) * (np.array([30000.0, 0.0]) - cur)))
+    assert not r2.achievable
+
+
+@pytest.mark.parametrize('kwargs, words', [
+    (dict(p=float('nan'), q=0.0), 'finite'),
+    (dict(p=1e12, q=0.0), 'at most'),
+    (dict(p=1000.0, q=0.0, mode='paper'), 'sampled only'),
+    (dict(p=1000.0, q=0.0, plan=True), 'plans'),
+    (dict(p=1000.0, q=0.0, dry_run=False), 'reserve_setpoint'),
+])
+def test_bad_requests_are_refused_and_the_node_stays_up(harness, kwargs, words):
+    h = harness
+    p, q = kwargs.pop('p'), kwargs.pop('q')
+    r = h.request(p, q, **kwargs)
+    assert r.refused and words in r.error, r.error
+    assert not r.shares
+    ok = h.request(1500.0, 0.0)
+    assert not ok.refused and ok.achievable, ok.error or ok.reason
+
+
+def test_missing_inverter_is_named(ros_context, tmp_path):
+    """The fleet file names an inverter whose suite never started: refused, named."""
+    data = yaml.safe_load(FLEET3.read_text())
+    data['fleet']['inverters'].append({'name': 'inv9'})
+    f = tmp_path / 'fleet_missing.yaml'
+    f.write_text(yaml.safe_dump(data))
+    h = FleetHarness(ros_context, f, skip=('inv9',))
+    try:
+        assert wait_until(h.held, timeout=60.0)
+        r = h.request(1500.0, 0.0)
+        assert r.refused and 'inv9' in r.error and 'no measurement' in r.error, r.error
+        for name in ('inv1', 'inv2', 'inv3'):
+            assert name not in r.error
+    finally:
+        h.close()
+
+
+def test_admission_gone_is_a_timeout_with_the_reason(ros_context):
+    h = FleetHarness(ros_context, FLEET3, dispatcher_params=[
+        Parameter('call_timeout', value=1.0)])
+    try:
+        assert wait_until(h.held, timeout=60.0)
+        # inv3's admission disappears (its measurement is still there)
+        adm = h.suites['inv3'][2]
+        h.spins[0].executor.remove_node(adm)
+        adm.destroy_node()
+        h.nodes.remove(adm)
+        assert wait_until(lambda: not h.dispatcher._adm_clients['inv3'].service_is_ready(), 10.0)
+        r = h.request(1500.0, 0.0)
+        assert not r.refused, r.error
+        assert not r.achievable
+        bad = {s.name: s for s in r.shares}
+        assert not bad['inv3'].answered and 'timeout' in bad['inv3'].error
+        assert bad['inv1'].admitted and bad['inv2'].admitted
+        assert 'inv3' in r.reason
+    finally:
+        h.close()
