@@ -62,9 +62,10 @@ __all__ = ['Unit', 'FleetModel', 'Split', 'Dispatch', 'DispatchError', 'split_to
 MARGIN_EPS = 1e-6
 _HORIZONS = (48, 64, 96, 128, 192, 256, 512)
 _TAIL_TARGET = 1e-3          # V of tail after H steps for a 10 kW error
-_DIRS = np.array([[math.cos(a), math.sin(a)] for a in np.arange(8) * (math.pi / 4)])
+_DIRS = np.array([[math.cos(a), math.sin(a)] for a in np.arange(12) * (math.pi / 6)])
 _STEPS = (1.0,)
-_SOFT_TAU = 1e-3             # V
+_SOFT_TAU = 1e-3             # V, final sharpness of the soft-min
+_TAU0 = 0.05                 # V, its start (continuation)
 _STAGE1 = 24                 # steps of the first evaluation stage
 _STAGE_TOL = 1e-4            # V of margin the stage-1 tail may cost
 _BOUND_STEPS = (0, 1, 2, 3, 5, 8, 13, 21, 34)
@@ -211,75 +212,45 @@ class Split:
     evaluations: int
 
 
-def _softmin(m, axis=-1):
+def _softmin(m, tau=_SOFT_TAU, axis=-1):
+    """``-tau log sum exp(-m / tau)`` (V): within ``tau log N`` below ``min m``."""
     lo = np.min(m, axis=axis, keepdims=True)
-    return (lo - _SOFT_TAU * np.log(np.sum(np.exp(-(m - lo) / _SOFT_TAU), axis=axis,
-                                           keepdims=True))).squeeze(axis)
+    return (lo - tau * np.log(np.sum(np.exp(-(m - lo) / tau), axis=axis,
+                                     keepdims=True))).squeeze(axis)
 
 
 def _initial(model, x0s, total, rng, n_random):
+    """Candidate splits (C, N, 2): equal, state-anchored, and zero-sum perturbations of
+    mixtures of the two at three scales (so far-away basins are sampled too)."""
     n = model.n
     eq = np.broadcast_to(total / n, (n, 2))
     anchored = x0s + (total - x0s.sum(axis=0)) / n
     cands = [eq, anchored]
-    for _ in range(n_random):
-        wp = rng.dirichlet(np.ones(n))
-        wq = rng.dirichlet(np.ones(n))
+    unit = float(np.hypot(*total)) / n + 500.0
+    scales = (0.25, 0.75, 1.5)
+    for r in range(n_random):
         a = rng.uniform()
         base = a * eq + (1.0 - a) * anchored
-        mix = np.column_stack([wp * total[0], wq * total[1]])
-        b = rng.uniform(0.0, 0.6)
-        cands.append((1.0 - b) * base + b * mix)
+        pert = rng.normal(size=(n, 2)) * (scales[r % 3] * unit)
+        pert -= pert.mean(axis=0)
+        cands.append(base + pert)
     return np.stack(cands)
 
 
-def split_total(model: FleetModel, x0s, total, *, max_iter: int = 60, n_random: int = 14,
-                min_step: float = 0.5, seed: int = 0) -> Split:
-    """Search a split of ``total`` maximising the smallest margin lower bound.
-
-    Parameters
-    ----------
-    model : FleetModel
-    x0s : array_like, shape (N, 2)
-        Each inverter's current state [P, Q] (W, var).
-    total : array_like, shape (2,)
-        [P_total, Q_total] (W, var).
-    max_iter : int
-        Local-search iterations (pairwise-transfer rounds).
-    n_random : int
-        Random initial splits besides the equal and the state-anchored one.
-    min_step : float
-        Stop when the transfer step is below this (W / var).
-    seed : int
-        Seed of the random initial splits (deterministic).
-    """
-    x0s = np.asarray(x0s, dtype=float)
-    total = np.asarray(total, dtype=float)
+def _local(model, x0s, total, x, mx, max_iter, min_step, stop_at=None):
+    """Pairwise-transfer pattern search from split ``x`` (margins ``mx``); stops at
+    ``max_iter``, a step below ``min_step`` or the perf_counter time ``stop_at``."""
     n = model.n
-    if x0s.shape != (n, 2) or total.shape != (2,):
-        raise DispatchError(f'states must have shape ({n}, 2) and the total (2,), got '
-                            f'{x0s.shape} and {total.shape}')
-    if not (np.all(np.isfinite(x0s)) and np.all(np.isfinite(total))):
-        raise DispatchError('states and total must be finite')
-    ev0 = model.evaluations
-    rng = np.random.default_rng(seed)
-    cands = _initial(model, x0s, total, rng, n_random)            # (C, N, 2)
-    c = cands.shape[0]
-    idx = np.tile(np.arange(n), c)
-    m = model.margins(idx, cands.reshape(-1, 2), np.tile(x0s, (c, 1))).reshape(c, n)
-    best = int(np.argmax(_softmin(m)))
-    x = cands[best].copy()
-    mx = m[best].copy()
-    if n == 1:
-        return Split(x, mx, float(mx.min()), 0, model.evaluations - ev0)
     scale = max(float(np.hypot(*total)) / n, 50.0)
     rho = 0.25 * scale
     deltas_unit = np.concatenate([_DIRS * s for s in _STEPS])   # (S*D, 2)
     nd = deltas_unit.shape[0]
     others_all = np.arange(n)
+    tau = _TAU0
+    best_x, best_m = x.copy(), mx.copy()
     it = 0
     for it in range(1, max_iter + 1):
-        if rho < min_step:
+        if rho < min_step or (stop_at is not None and time.perf_counter() > stop_at):
             break
         i = int(np.argmin(mx))
         others = others_all[others_all != i]
@@ -298,19 +269,82 @@ def split_total(model: FleetModel, x0s, total, *, max_iter: int = 60, n_random: 
         cand = np.broadcast_to(mx, (n - 1, nd, n)).copy()
         cand[:, :, i] = mi[None, :]
         cand[np.arange(n - 1)[:, None], np.arange(nd)[None, :], others[:, None]] = mj
-        score = _softmin(cand)                                         # (N-1, D)
+        score = _softmin(cand, tau)                                    # (N-1, D)
         jbest, dbest = np.unravel_index(int(np.argmax(score)), score.shape)
-        if score[jbest, dbest] > _softmin(mx) + 1e-12:
+        if score[jbest, dbest] > _softmin(mx, tau) + 1e-12:
             j = others[jbest]
+            x = x.copy()
             x[i] = xi[dbest]
             x[j] = xj[jbest, dbest]
             mx = cand[jbest, dbest]
+            if mx.min() > best_m.min():
+                best_x, best_m = x.copy(), mx.copy()
+            rho = min(2.0 * scale, 1.5 * rho)    # expand on success
         else:
             rho *= 0.5
+            tau = max(_SOFT_TAU, 0.5 * tau)      # continuation: smooth first, then sharp
+    return best_x, best_m, it
+
+
+def split_total(model: FleetModel, x0s, total, *, max_iter: int = 60, n_random: int = 150,
+                starts: int = 2, min_step: float = 0.5, seed: int = 0,
+                budget_s: float | None = None) -> Split:
+    """Search a split of ``total`` maximising the smallest margin lower bound.
+
+    Parameters
+    ----------
+    model : FleetModel
+    x0s : array_like, shape (N, 2)
+        Each inverter's current state [P, Q] (W, var).
+    total : array_like, shape (2,)
+        [P_total, Q_total] (W, var).
+    max_iter : int
+        Local-search iterations (pairwise-transfer rounds) per start.
+    n_random : int
+        Random initial splits besides the equal and the state-anchored one.
+    starts : int
+        Local searches, from the best initial splits.
+    min_step : float
+        Stop when the transfer step is below this (W / var).
+    seed : int
+        Seed of the random initial splits (deterministic).
+    budget_s : float, optional
+        Wall-time budget of the local searches (s); None: none (deterministic).
+        With a budget the result depends on the machine's speed: the best found
+        so far is returned, and the bound's gap says how far it may be.
+    """
+    t_start = time.perf_counter()
+    x0s = np.asarray(x0s, dtype=float)
+    total = np.asarray(total, dtype=float)
+    n = model.n
+    if x0s.shape != (n, 2) or total.shape != (2,):
+        raise DispatchError(f'states must have shape ({n}, 2) and the total (2,), got '
+                            f'{x0s.shape} and {total.shape}')
+    if not (np.all(np.isfinite(x0s)) and np.all(np.isfinite(total))):
+        raise DispatchError('states and total must be finite')
+    stop_at = None if budget_s is None else t_start + float(budget_s)
+    ev0 = model.evaluations
+    rng = np.random.default_rng(seed)
+    cands = _initial(model, x0s, total, rng, n_random)            # (C, N, 2)
+    c = cands.shape[0]
+    idx = np.tile(np.arange(n), c)
+    m = model.margins(idx, cands.reshape(-1, 2), np.tile(x0s, (c, 1))).reshape(c, n)
+    order = np.argsort(-_softmin(m, _TAU0))
+    if n == 1:
+        x, mx = cands[0].copy(), m[0].copy()
+        return Split(x, mx, float(mx.min()), 0, model.evaluations - ev0)
+    best_x, best_m, iters = None, None, 0
+    for k in order[:max(1, starts)]:
+        x, mx, it = _local(model, x0s, total, cands[k].copy(), m[k].copy(), max_iter,
+                           min_step, stop_at)
+        iters += it
+        if best_m is None or mx.min() > best_m.min():
+            best_x, best_m = x, mx
+    x, mx = best_x.copy(), best_m.copy()
     # re-close the sum exactly (transfers conserve it up to rounding)
     x[-1] = total - x[:-1].sum(axis=0)
     mx[-1] = model.margins([n - 1], x[-1:], x0s[-1:])[0]
-    return Split(x, mx, float(mx.min()), it, model.evaluations - ev0)
+    return Split(x, mx, float(mx.min()), iters, model.evaluations - ev0)
 
 
 def _bound_problem(model: FleetModel, steps):
@@ -443,7 +477,7 @@ def _cert_margin(c) -> float:
 
 def dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: int = 60,
              bisect_steps: int = 10, binding_tol: float = 0.05, seed: int = 0,
-             names=None) -> Dispatch:
+             names=None, budget_s: float | None = None) -> Dispatch:
     """Certified split of ``total`` (or the largest achievable total toward it).
 
     Parameters
@@ -464,6 +498,8 @@ def dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: int
         Inverters with a margin within this (V) of the smallest are binding.
     names : sequence of str, optional
         Inverter names for the reason text.
+    budget_s : float, optional
+        Wall-time budget of each split search (s), see :func:`split_total`.
 
     Raises
     ------
@@ -486,7 +522,7 @@ def dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: int
 
     def attempt(tot):
         nonlocal iters
-        sp = split_total(model, x0s, tot, max_iter=max_iter, seed=seed)
+        sp = split_total(model, x0s, tot, max_iter=max_iter, seed=seed, budget_s=budget_s)
         iters += sp.iterations
         if sp.min_margin <= MARGIN_EPS:
             return sp, None

@@ -59,6 +59,8 @@ SPECS = (
     ParamSpec('max_measurement_age', 0.5, 'refuse when an inverter\'s latest measurement is '
               'older than this (node clock vs its stamp)', 's', 1e-3, 1e6),
     ParamSpec('bound', True, 'compute the upper bound of the max-min margin (cvxpy)'),
+    ParamSpec('search_budget', 0.03, 'wall-time budget of each split search (0: none)', 's',
+              0.0, 60.0),
 )
 
 
@@ -193,8 +195,9 @@ class DispatcherNode(Node):
             response.error = 'cannot split: ' + '; '.join(problems)
             return
         try:
+            budget = float(self.get_parameter('search_budget').value)
             d = dispatch(self.model, x0s, [p, q], bound=bool(self._values['bound']),
-                         names=self.fleet.names)
+                         names=self.fleet.names, budget_s=budget if budget > 0 else None)
         except DispatchError as exc:
             response.refused, response.error = True, str(exc)
             return
