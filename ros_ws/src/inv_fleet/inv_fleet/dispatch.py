@@ -16,8 +16,8 @@ Lyapunov tail ``||K e_j|| <= ||K R^-1|| ||R M^(H+1) e_0||`` for ``j > H``
     m_lb = min(min_{k<=H} (U_lo(w_k) - u_min), min_{k<=H} (u_max - U_hi(w_k)),
                U_lo(w_inf) - u_min - tail, u_max - U_hi(w_inf) - tail)  <=  m
 
-The worst case is :func:`inv_certificate._voltage.worst_case_voltage` (the one
-definition), broadcast over inverters. Every share reported is re-certified
+The worst case is :func:`inv_certificate._voltage.extremes` (the one closed
+form), broadcast over inverters. Every share reported is re-certified
 by :func:`inv_certificate.certify`; the reported margins are those certificates'.
 
 Search (non-convex: ``U_lo`` is not concave). (1) A batch of full splits
@@ -53,7 +53,7 @@ from scipy.linalg import solve_discrete_lyapunov
 
 from inv_core import PlantParams, as_gain, closed_loop_matrix, feedforward_offset
 from inv_certificate import CertificateError, certify
-from inv_certificate._voltage import worst_case_voltage
+from inv_certificate._voltage import extremes as _extremes
 
 __all__ = ['Unit', 'FleetModel', 'Split', 'Dispatch', 'DispatchError', 'split_total',
            'dispatch', 'margin_upper_bound', 'MARGIN_EPS']
@@ -172,7 +172,7 @@ class FleetModel:
         dmax = self.d_max[idx]
         umin = self.u_min[idx]
         umax = self.u_max[idx]
-        s_lo, _, s_hi, _ = worst_case_voltage(dmin, dmax, w_inf)
+        s_hi, _, s_lo, _ = _extremes(w_inf[:, 0], w_inf[:, 1], dmin, dmax)
         steady = np.minimum(s_lo - umin, umax - s_hi)
         # stage 1: the first H1 steps and the tail after them
         traj, tail = self._walk(self.km1, self.rm1, idx, w_inf, e0, dmin, dmax, umin, umax)
@@ -189,7 +189,7 @@ class FleetModel:
     def _walk(self, km, rm, idx, w_inf, e0, dmin, dmax, umin, umax):
         """(trajectory margin over the stacked steps, tail bound after them), V."""
         w = w_inf[:, None, :] - np.einsum('phij,pj->phi', km[idx], e0)
-        u_lo, _, u_hi, _ = worst_case_voltage(dmin[:, None], dmax[:, None], w)
+        u_hi, _, u_lo, _ = _extremes(w[..., 0], w[..., 1], dmin[:, None], dmax[:, None])
         re = np.einsum('pij,pj->pi', rm[idx], e0)
         tail = self.g_tail[idx] * np.hypot(re[:, 0], re[:, 1])
         return np.minimum(u_lo.min(axis=1) - umin, umax - u_hi.max(axis=1)), tail
