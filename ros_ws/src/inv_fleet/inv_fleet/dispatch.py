@@ -66,7 +66,7 @@ _DIRS = np.array([[math.cos(a), math.sin(a)] for a in np.arange(12) * (math.pi /
 _STEPS = (1.0,)
 _SOFT_TAU = 1e-3             # V, final sharpness of the soft-min
 _TAU0 = 0.05                 # V, its start (continuation)
-_STAGE1 = 24                 # steps of the first evaluation stage
+_STAGE1 = 16                 # steps of the first evaluation stage
 _STAGE_TOL = 1e-4            # V of margin the stage-1 tail may cost
 _BOUND_STEPS = (0, 1, 2, 3, 5, 8, 13, 21, 34)
 
@@ -152,7 +152,7 @@ class FleetModel:
         self.u_max = np.array([u.params.u_max for u in units])
         self.evaluations = 0
 
-    def margins(self, idx, x_ref, x0) -> np.ndarray:
+    def margins(self, idx, x_ref, x0, refine: bool = True) -> np.ndarray:
         """Lower bounds ``m_lb`` (V) of the sampled margin of setpoints at inverters.
 
         Parameters
@@ -161,6 +161,9 @@ class FleetModel:
             Inverter of each row.
         x_ref, x0 : array_like, shape (P, 2)
             Setpoint and state [P, Q] (W, var).
+        refine : bool
+            Walk the full horizon where the short walk's tail costs margin
+            (False: the short walk only, still a lower bound, looser).
         """
         idx = np.asarray(idx, dtype=np.intp)
         x_ref = np.asarray(x_ref, dtype=float)
@@ -179,7 +182,7 @@ class FleetModel:
         out = np.minimum(traj, steady - tail)
         # stage 2 where that tail still costs more than _STAGE_TOL of margin
         redo = np.flatnonzero(out < np.minimum(traj, steady) - _STAGE_TOL)
-        if redo.size and self.km.shape[1] > self.km1.shape[1]:
+        if refine and redo.size and self.km.shape[1] > self.km1.shape[1]:
             r = redo
             traj2, tail2 = self._walk(self.km, self.rmh, idx[r], w_inf[r], e0[r], dmin[r],
                                       dmax[r], umin[r], umax[r])
@@ -309,11 +312,11 @@ def split_total(model: FleetModel, x0s, total, *, max_iter: int = 60, n_random: 
     seed : int
         Seed of the random initial splits (deterministic).
     budget_s : float, optional
-        Wall-time budget of the local searches (s); None: none (deterministic).
+        Wall-time budget of the local searches, counted after the initial batch
+        (s); None: none (deterministic).
         With a budget the result depends on the machine's speed: the best found
         so far is returned, and the bound's gap says how far it may be.
     """
-    t_start = time.perf_counter()
     x0s = np.asarray(x0s, dtype=float)
     total = np.asarray(total, dtype=float)
     n = model.n
@@ -322,7 +325,6 @@ def split_total(model: FleetModel, x0s, total, *, max_iter: int = 60, n_random: 
                             f'{x0s.shape} and {total.shape}')
     if not (np.all(np.isfinite(x0s)) and np.all(np.isfinite(total))):
         raise DispatchError('states and total must be finite')
-    stop_at = None if budget_s is None else t_start + float(budget_s)
     ev0 = model.evaluations
     rng = np.random.default_rng(seed)
     cands = _initial(model, x0s, total, rng, n_random)            # (C, N, 2)
@@ -333,6 +335,7 @@ def split_total(model: FleetModel, x0s, total, *, max_iter: int = 60, n_random: 
     if n == 1:
         x, mx = cands[0].copy(), m[0].copy()
         return Split(x, mx, float(mx.min()), 0, model.evaluations - ev0)
+    stop_at = None if budget_s is None else time.perf_counter() + float(budget_s)
     best_x, best_m, iters = None, None, 0
     for k in order[:max(1, starts)]:
         x, mx, it = _local(model, x0s, total, cands[k].copy(), m[k].copy(), max_iter,
