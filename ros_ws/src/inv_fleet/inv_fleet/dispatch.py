@@ -21,12 +21,14 @@ form), broadcast over inverters. Every share reported is re-certified
 by :func:`inv_certificate.certify`; the reported margins are those certificates'.
 
 Search (non-convex: ``U_lo`` is not concave). (1) A batch of full splits
-(equal, each inverter moving by the same amount from its state, random
-mixtures of those) evaluated in one vectorised call; (2) local search by
-pairwise transfers: move ``delta`` (8 directions x 2 step lengths) from the
-worst inverter to every other one, all ``N x 16`` candidates in one call,
+(equal, each inverter moving by the same amount from its state, and zero-sum
+random perturbations of mixtures of those at three scales, so that far basins
+are sampled) evaluated in one vectorised call; (2) from the two best, a
+pattern search by pairwise transfers: move ``delta`` (12 directions) from the
+worst inverter to every other one, all ``N x 12`` candidates in one call,
 accept the best improvement of a soft-min (so ties at the minimum do not
-stall), halve the step on failure.
+stall; smooth first, sharp at the end), expand the step on success, halve it
+on failure.
 
 Bound. Dropping the lower voltage limit, the upper one is a second-order cone
 in the shares at every step ``k`` and V_G end point (``U_hi`` is convex in
