@@ -20,7 +20,10 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/AchievableRegion.msg"
   "msg/DecisionRow.msg"
   "msg/DecisionTable.msg"
+  "msg/Share.msg"
   "srv/RequestSetpoint.srv"
+  "srv/RequestFleet.srv"
+  "srv/ReserveSetpoint.srv"
   DEPENDENCIES builtin_interfaces std_msgs
 )
 
