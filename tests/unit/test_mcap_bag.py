@@ -76,9 +76,9 @@ def test_schema_text_is_msg_text_then_each_dependency_once_depth_first():
     sep = '\n' + '=' * 80 + '\nMSG: '
     parts = text.split(sep)
     names = [p.split('\n', 1)[0] for p in parts[1:]]
-    # Decision -> Certificate -> PlantParams (sorted), then std_msgs/Header -> Time
+    # Decision -> Certificate -> PlantParams, PlanSegment (sorted), then std_msgs/Header -> Time
     assert names == ['inv_interfaces/Certificate', 'inv_interfaces/PlantParams',
-                     'std_msgs/Header', 'builtin_interfaces/Time']
+                     'inv_interfaces/PlanSegment', 'std_msgs/Header', 'builtin_interfaces/Time']
     share = Path(mb._share_file('inv_interfaces', 'msg/Decision.msg', mb._prefixes(None)))
     assert parts[0] == share.read_text()          # nothing stripped
     assert text.count('MSG: std_msgs/Header') == 1
