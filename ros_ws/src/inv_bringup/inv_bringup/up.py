@@ -3,7 +3,11 @@
 Starts the simulator (real time, wall timer at ts), the controller and the
 admission node (and with ``--record`` the recorder), each its own process,
 with one shared configuration (plant defaults, gain and ts from
-inv_core/controller.yaml). Ctrl-C (or SIGTERM) stops them all (bounded).
+inv_core/controller.yaml). Ctrl-C, SIGINT or SIGTERM stops them all, in order
+(simulator first, recorder last; bounded). It runs on a reserved ROS domain
+(``--domain``, else ``$ROS_DOMAIN_ID``, else a free one) and writes where it runs
+to a state file that ``./run admit`` and ``./run node`` read
+(:mod:`inv_bringup.isolation`).
 """
 
 from __future__ import annotations
@@ -16,7 +20,11 @@ import sys
 import time
 from pathlib import Path
 
-__all__ = ['main', 'node_commands']
+from inv_ros.topics import (COMMAND, DECISIONS, DEFAULT_NAMESPACE, MEASUREMENT,
+                            REQUEST_SETPOINT, SETPOINT, SETPOINT_ACK, TRUTH, qualified,
+                            suite_topics)
+
+__all__ = ['main', 'node_commands', 'start', 'stop', 'wait_for_graph', 'new_pairing_token']
 
 
 def _exe(pkg: str, name: str) -> str:
@@ -32,83 +40,154 @@ def _arr(v) -> str:
     return '[' + ','.join(repr(float(x)) for x in v) + ']'
 
 
-def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=None) -> dict:
-    """name -> argv of each node process."""
+def node_has_param(node: str, name: str) -> bool:
+    """Whether node ``node`` (sim, controller, admission) declares parameter ``name``."""
+    import importlib
+    mod = {'sim': 'inv_sim.sim_node', 'controller': 'inv_controller.controller_node',
+           'admission': 'inv_admission.admission_node'}[node]
+    return any(s.name == name for s in importlib.import_module(mod).SPECS)
+
+
+def new_pairing_token() -> str:
+    """A random token that pairs one controller with one admission node (not a secret:
+    it prevents accidents between suites, not attacks)."""
+    import secrets
+    return 'pair-' + secrets.token_hex(8)
+
+
+def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=None,
+                  namespace=DEFAULT_NAMESPACE, pairing_token=None) -> dict:
+    """name -> argv of each node process, all in ``namespace``.
+
+    ``pairing_token`` (default: a new random one) goes to the controller and the
+    admission node, so that the controller applies only this admission node's setpoints.
+    """
     py = sys.executable
+    ns = ['-r', f'__ns:={qualified(namespace, "").rstrip("/") or "/"}']
     common = ['-p', f'ts:={ts!r}']
     grid = grid or {}
+    topics = suite_topics(namespace)
     # the simulator holds until every node that takes its measurements (and the recorder,
     # which also takes the truth) is matched: no run step goes unrecorded or uncontrolled
-    from inv_bringup.suite import TOPICS
-    wait = {'/inverter/measurement': 2, '/inverter/command': 1}      # controller, admission; sim
+    wait = {qualified(namespace, MEASUREMENT): 2, qualified(namespace, COMMAND): 1}
     if record:
-        wait = {t: wait.get(t, 0) + 1 for t in TOPICS if t != '/inverter/setpoint'}
+        wait = {t: wait.get(t, 0) + 1 for t in topics if t != qualified(namespace, SETPOINT)}
     # A subscription in the graph is not yet matched by every writer (FastDDS may take up to
     # its 3 s participant-announcement period): with a recorder, hold one period more.
-    sim = [py, _exe('inv_sim', 'sim_node'), '--ros-args', '-p', f'mode:={mode}', *common,
+    sim = [py, _exe('inv_sim', 'sim_node'), '--ros-args', *ns, '-p', f'mode:={mode}', *common,
            '-p', 'wait_for:=' + ', '.join(f'{t}:{n}' for t, n in wait.items()),
            '-p', f'start_grace:={3.0 if record else 1.0}']
     for k, v in grid.items():
         sim += ['-p', f'grid.{k}:={v}']
+    token = pairing_token if pairing_token is not None else new_pairing_token()
+    pair = {}
+    for n in ('controller', 'admission'):
+        # the parameter is the nodes' (issue 9); a node without it would refuse it
+        pair[n] = ['-p', f'pairing_token:={token}'] if node_has_param(n, 'pairing_token') else []
+    adm_extra = []
+    if node_has_param('admission', 'controller_node'):
+        adm_extra = ['-p', f'controller_node:={qualified(namespace, "controller")}']
     cmds = {
         'sim': sim,
-        'controller': [py, _exe('inv_controller', 'controller_node'), '--ros-args', *common,
-                       '-p', f'gain:={_arr(gain)}'],
-        'admission': [py, _exe('inv_admission', 'admission_node'), '--ros-args', *common,
-                      '-p', f'gain:={_arr(gain)}'],
+        'controller': [py, _exe('inv_controller', 'controller_node'), '--ros-args', *ns,
+                       *common, '-p', f'gain:={_arr(gain)}', *pair['controller']],
+        'admission': [py, _exe('inv_admission', 'admission_node'), '--ros-args', *ns, *common,
+                      '-p', f'gain:={_arr(gain)}', *adm_extra, *pair['admission']],
     }
     if record:
-        topics = '[' + ','.join(f'"{t}:{ty}"' for t, ty in TOPICS.items()) + ']'
-        cmds['recorder'] = [py, _exe('inv_bag', 'recorder_node'), '--ros-args',
-                            '-p', f'output:={record}', '-p', f'topics:={topics}']
+        tl = '[' + ','.join(f'"{t}:{ty}"' for t, ty in topics.items()) + ']'
+        cmds['recorder'] = [py, _exe('inv_bag', 'recorder_node'), '--ros-args', *ns,
+                            '-p', f'output:={record}', '-p', f'topics:={tl}']
     for name, args in (extra or {}).items():
         cmds[name] = cmds[name] + list(args)
     return cmds
 
 
-def start(cmds: dict, env=None, *, record_path=None, timeout: float = 20.0) -> dict:
-    """Start every node process. With a recorder, it goes first and the others only once
+def _popen(argv, env):
+    # Own session: a Ctrl-C in the terminal reaches ./run up only, which stops the nodes
+    # in order. SIGINT is reset to its default in the child (a background job of a
+    # non-interactive shell inherits it ignored).
+    def pre():
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+    return subprocess.Popen(argv, env=env, start_new_session=True, preexec_fn=pre)
+
+
+def start(cmds: dict, env=None, *, record_path=None, timeout: float = 20.0,
+          namespace=DEFAULT_NAMESPACE) -> dict:
+    """Start every node process and return once every node is ready (see
+    :func:`wait_for_graph`). With a recorder, it goes first and the others only once
     its bag exists (it is subscribed), so that discovery does not cost the run's first
     seconds of recording."""
     procs = {}
-    if 'recorder' in cmds:
-        procs['recorder'] = subprocess.Popen(cmds['recorder'], env=env)
-        deadline = time.monotonic() + timeout
-        while record_path and not Path(record_path).exists():
-            if procs['recorder'].poll() is not None or time.monotonic() > deadline:
-                stop(procs)
-                raise RuntimeError(f'the recorder did not start recording {record_path}')
-            time.sleep(0.05)
-        time.sleep(0.5)          # let its subscriptions be announced
-    for name, argv in cmds.items():
-        if name != 'recorder':
-            procs[name] = subprocess.Popen(argv, env=env)
-    if 'recorder' in cmds:
+    try:
+        if 'recorder' in cmds:
+            procs['recorder'] = _popen(cmds['recorder'], env)
+            deadline = time.monotonic() + timeout
+            while record_path and not Path(record_path).exists():
+                if procs['recorder'].poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f'the recorder did not start recording {record_path}')
+                time.sleep(0.05)
+            time.sleep(0.5)          # let its subscriptions be announced
+        for name, argv in cmds.items():
+            if name != 'recorder':
+                procs[name] = _popen(argv, env)
         try:
-            wait_for_graph(timeout=timeout)
-        except TimeoutError:
-            stop(procs)
-            raise RuntimeError('the recorder did not see every topic of the suite') from None
+            wait_for_graph(namespace=namespace, nodes=list(procs), procs=procs,
+                           recorder='recorder' in procs, timeout=timeout)
+        except TimeoutError as exc:
+            raise RuntimeError(str(exc)) from None
+    except BaseException:
+        stop(procs)
+        raise
     return procs
 
 
-def wait_for_graph(*, timeout: float = 20.0) -> None:
-    """Until every suite topic has a publisher and a subscriber (the recorder) in the
-    ROS graph: nothing the operator does afterwards goes unrecorded."""
+def wait_for_graph(*, namespace=DEFAULT_NAMESPACE, nodes=('sim', 'controller', 'admission'),
+                   procs=None, recorder=False, timeout: float = 20.0) -> None:
+    """Until every node of the suite is ready in the ROS graph: each node is there, the
+    admission service is offered, every topic has its publisher and its subscribers (and,
+    with ``recorder``, the recorder's: nothing the operator does afterwards goes
+    unrecorded). Raises TimeoutError naming what is missing, RuntimeError if a process of
+    ``procs`` ended."""
     import rclpy
-    from inv_bringup.suite import TOPICS
     ctx = rclpy.Context()
-    rclpy.init(context=ctx)
+    rclpy.init(context=ctx, domain_id=int(os.environ.get('ROS_DOMAIN_ID', '0') or 0))
     node = rclpy.create_node(f'up_probe_{os.getpid()}', context=ctx)
+    q = lambda n: qualified(namespace, n)                              # noqa: E731
+    names = {'sim': 'sim', 'controller': 'controller', 'admission': 'admission',
+             'recorder': None}
+    # topic -> (publishers, subscribers) needed (without the recorder's)
+    need = {q(MEASUREMENT): (1, 2), q(COMMAND): (1, 1), q(SETPOINT_ACK): (1, 0),
+            q(SETPOINT): (1, 1), q(TRUTH): (1, 0), q(DECISIONS): (1, 0)}
+    if recorder:
+        need = {t: (p, s + (t != q(SETPOINT))) for t, (p, s) in need.items()}
     try:
         deadline = time.monotonic() + timeout
+        missing = ['the graph']
         while time.monotonic() < deadline:
-            if all(node.count_publishers(t) >= 1 and node.count_subscribers(t) >= 1
-                   for t in TOPICS if t != '/inverter/setpoint'):
-                time.sleep(3.0)     # matching is asymmetric: let every writer match the readers
+            for n, p in (procs or {}).items():
+                if p.poll() is not None:
+                    raise RuntimeError(f'node process {n} ended (exit {p.returncode}) '
+                                       'during start-up')
+            present = {(ns.rstrip('/') or '/', nm)
+                       for nm, ns in node.get_node_names_and_namespaces()}
+            ns_q = qualified(namespace, '').rstrip('/') or '/'
+            missing = [f'node {ns_q}/{names[n]}' for n in nodes
+                       if names.get(n) and (ns_q, names[n]) not in present]
+            if 'admission' in nodes:
+                svc = {n for n, _t in node.get_service_names_and_types()}
+                if q(REQUEST_SETPOINT) not in svc:
+                    missing.append(f'service {q(REQUEST_SETPOINT)}')
+            for t, (np_, ns_) in need.items():
+                if node.count_publishers(t) < np_ or node.count_subscribers(t) < ns_:
+                    missing.append(f'topic {t}')
+            if not missing:
+                if recorder:
+                    time.sleep(3.0)  # matching is asymmetric: let every writer match the readers
                 return
             time.sleep(0.1)
-        raise TimeoutError('suite topics not all matched')
+        raise TimeoutError(f'the suite was not ready within {timeout:g} s: missing '
+                           + ', '.join(missing))
     finally:
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
@@ -130,43 +209,115 @@ def stop(procs: dict, timeout: float = 10.0) -> dict:
     return {n: procs[n].returncode for n in procs}
 
 
+def _domain_arg(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not an integer') from None
+    if not 0 <= v <= 232:
+        raise argparse.ArgumentTypeError(f'{v} is not a ROS domain id (0..232)')
+    return v
+
+
 def main(argv=None) -> int:
+    from inv_bringup.isolation import (DomainBusy, DomainReservation, isolate_env, read_state,
+                                       remove_state, state_path, write_state)
     from inv_bringup.scenario import config_gain
     ap = argparse.ArgumentParser(prog='./run up', description=__doc__.splitlines()[0])
-    ap.add_argument('--record', nargs='?', const='', default=None,
+    ap.add_argument('--record', nargs='?', const='', default=None, metavar='BAG',
                     help='also record to this .mcap (default bags/up_<time>.mcap)')
     ap.add_argument('--grid', default='random_walk', help='simulator grid profile')
+    ap.add_argument('--domain', type=_domain_arg, default=None, metavar='N',
+                    help='ROS domain id (default: $ROS_DOMAIN_ID, else a free one); held '
+                         'reserved while the suite runs')
+    ap.add_argument('--namespace', default=DEFAULT_NAMESPACE, metavar='NS',
+                    help=f'namespace of the suite (default {DEFAULT_NAMESPACE})')
+    ap.add_argument('--state', default=None, metavar='FILE',
+                    help='state file read by ./run admit and ./run node (default '
+                         '.setup/up/<namespace>.json)')
+    ap.add_argument('--timeout', type=float, default=30.0, metavar='S',
+                    help='seconds to wait for every node to be ready')
     args = ap.parse_args(argv)
-    gain, ts = config_gain()
-    record = None
-    if args.record is not None:
-        record = args.record or str(Path('bags') / time.strftime('up_%Y%m%dT%H%M%S.mcap'))
-    cmds = node_commands(gain=gain, ts=ts, grid={'kind': args.grid}, record=record)
-    try:
-        procs = start(cmds, record_path=record)
-    except RuntimeError as exc:
-        print(f'error: {exc}', file=sys.stderr)
+    ns = '/' + args.namespace.strip('/')
+    if ns == '/' or any(not part or not (part[0].isalpha() or part[0] == '_') or
+                        not all(c.isalnum() or c == '_' for c in part)
+                        for part in ns[1:].split('/')):
+        print(f'error: --namespace {args.namespace!r} is not a ROS namespace like /inverter',
+              file=sys.stderr)
         return 2
-    print(f'suite up ({", ".join(procs)}), ROS_DOMAIN_ID={os.environ.get("ROS_DOMAIN_ID", "0")}; '
-          'in another terminal: ./run admit --p 500 --q 0   (Ctrl-C here stops the suite)',
-          flush=True)
+    domain = args.domain
+    if domain is None and os.environ.get('ROS_DOMAIN_ID', '').strip():
+        try:
+            domain = _domain_arg(os.environ['ROS_DOMAIN_ID'].strip())
+        except argparse.ArgumentTypeError as exc:
+            print(f'error: ROS_DOMAIN_ID: {exc}', file=sys.stderr)
+            return 2
+    state_file = Path(args.state) if args.state else state_path(ns)
+    try:
+        other = read_state(state_file)
+    except ValueError:
+        other = None            # not ours: overwritten below
+    if other is not None:
+        print(f'error: another ./run up (pid {other["pid"]}, ROS domain {other["domain"]}, '
+              f'namespace {other["namespace"]}) owns {state_file}; stop it, or start this one '
+              'with --namespace NS (or --state FILE)', file=sys.stderr)
+        return 2
+
+    # SIGINT and SIGTERM stop the suite, in order, also when SIGINT was inherited ignored
+    # (./run up & from a non-interactive shell)
     stopping = {'flag': False}
 
     def on_signal(signum, _frame):
         stopping['flag'] = True
     signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+    reservation = DomainReservation(domain)
     try:
-        while not stopping['flag']:
-            dead = {n: p.returncode for n, p in procs.items() if p.poll() is not None}
-            if dead:
-                print(f'error: node process ended: {dead}; stopping the suite', file=sys.stderr)
-                break
-            time.sleep(0.2)
-    except KeyboardInterrupt:
-        pass
-    codes = stop(procs)
-    print(f'suite stopped: {codes}')
-    return 0 if not stopping['flag'] or all(c in (0, -2, 130) for c in codes.values()) else 1
+        domain = reservation.acquire()
+    except (DomainBusy, RuntimeError, ValueError) as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+    try:
+        isolate_env(domain)
+        print(f'ROS domain {domain} (reserved), namespace {ns}: starting the suite', flush=True)
+        gain, ts = config_gain()
+        record = None
+        if args.record is not None:
+            record = args.record or str(Path('bags') / time.strftime('up_%Y%m%dT%H%M%S.mcap'))
+        cmds = node_commands(gain=gain, ts=ts, grid={'kind': args.grid}, record=record,
+                             namespace=ns)
+        try:
+            procs = start(cmds, record_path=record, timeout=args.timeout, namespace=ns)
+        except RuntimeError as exc:
+            print(f'error: {exc}', file=sys.stderr)
+            return 2
+        write_state(state_file, {'domain': domain, 'namespace': ns, 'pid': os.getpid(),
+                                 'pids': {n: p.pid for n, p in procs.items()},
+                                 'record': record})
+        try:
+            ns_opt = '' if ns == DEFAULT_NAMESPACE else f' --namespace {ns}'
+            print(f'suite up on ROS domain {domain}, namespace {ns} ({", ".join(procs)} '
+                  f'ready){f", recording to {record}" if record else ""}; state in '
+                  f'{state_file}\n  in another terminal: ./run admit --p 500 --q 0{ns_opt}   '
+                  '(Ctrl-C here stops the suite)', flush=True)
+            failed = False
+            while not stopping['flag']:
+                dead = {n: p.returncode for n, p in procs.items() if p.poll() is not None}
+                if dead:
+                    print(f'error: node process ended: {dead}; stopping the suite',
+                          file=sys.stderr)
+                    failed = True
+                    break
+                time.sleep(0.2)
+            print('stopping the suite (simulator first, recorder last)', flush=True)
+            codes = stop(procs)
+        finally:
+            remove_state(state_file, os.getpid())
+        print(f'suite stopped: {codes}', flush=True)
+        return 1 if failed or not all(c in (0, -2, 130) for c in codes.values()) else 0
+    finally:
+        reservation.release()
 
 
 if __name__ == '__main__':
