@@ -106,10 +106,22 @@ def main(argv=None) -> int:
     ap.add_argument('--load-clients', type=int, default=4)
     ap.add_argument('--load-rate', type=float, default=240.0, help='requests/s in total')
     ap.add_argument('--load-s', type=float, default=10.0)
+    ap.add_argument('--domain', type=int, default=None, metavar='N',
+                    help='ROS domain id (default: a free one, reserved while it runs)')
     args = ap.parse_args(argv)
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    print(f'bench suite (ROS_DOMAIN_ID={os.environ.get("ROS_DOMAIN_ID", "0")}, '
-          f'{os.cpu_count()} cores)', flush=True)
+    from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
+    try:
+        with DomainReservation(args.domain) as domain:
+            isolate_env(domain)
+            print(f'bench suite (ROS domain {domain}, reserved for this run; localhost '
+                  f'discovery; {os.cpu_count()} cores)', flush=True)
+            return _bench(args)
+    except (DomainBusy, RuntimeError, ValueError) as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+
+
+def _bench(args) -> int:
 
     print('\n1. lockstep throughput (1 kHz control: real-time factor = steps/s / 1000)')
     rate_ev, pub, rec = _lockstep_rate('events', args.steps, record=True)

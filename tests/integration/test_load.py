@@ -21,7 +21,8 @@ def test_concurrent_clients_lose_nothing_and_decide_consistently(ros_context):
                       grid={'kind': 'random_walk', 'sigma': 0.3, 'seed': 4})
     with Suite(cfg, context=ros_context) as s:
         step0 = s.sim.sim.step
-        st = run_load(clients=CLIENTS, rate_hz=RATE_HZ, duration_s=DURATION_S)
+        st = run_load(clients=CLIENTS, rate_hz=RATE_HZ, duration_s=DURATION_S,
+                      service=s.names["request_setpoint"])
         stepped = s.sim.sim.step - step0
         assert s.spin.error is None
     print(st.summary())

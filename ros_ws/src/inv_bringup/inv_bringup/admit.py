@@ -1,7 +1,14 @@
 """./run admit --p W --q VAR [--mode M] [--dry-run]: ask a running suite for a setpoint.
 
-Exit status: 0 admitted, 1 rejected, 2 error (no suite answering within the
-timeout, a refused request, bad arguments).
+It joins the suite of ``./run up`` (ROS domain and namespace from its state
+file; ``--domain``/``--namespace``/``--state`` override), asks the admission
+service, and for a scheduled setpoint waits (``--ack-timeout``) for the
+controller's SetpointAck of the certificate: the controller re-verifies from
+its own state at the switch step and has the final word.
+
+Exit status: 0 applied by the controller (or admitted, for a dry run); 1
+rejected, admitted but not applied, or refused by the controller; 2 error (no
+suite answering, no ack within the timeout, an invalid request, bad arguments).
 """
 
 from __future__ import annotations
@@ -11,22 +18,31 @@ import json
 import math
 import os
 import sys
+import time
 
 __all__ = ['main', 'format_response']
 
 EXIT_ADMITTED, EXIT_REJECTED, EXIT_ERROR = 0, 1, 2
 
 
-def format_response(p: float, q: float, resp) -> str:
-    """Readable multi-line report of a RequestSetpoint response."""
+def format_response(p: float, q: float, resp, *, dry_run: bool = False) -> str:
+    """Readable multi-line report of a RequestSetpoint response (the final outcome, with
+    the controller's ack, is :func:`format_outcome`)."""
     lines = [f'request: P_ref = {p:g} W, Q_ref = {q:g} var']
     if resp.refused:
         lines.append(f'REFUSED: {resp.error}')
         return '\n'.join(lines)
     c = resp.certificate
     verdict = 'ADMITTED' if resp.admitted else 'REJECTED'
-    lines.append(f'{verdict}{" and applied" if resp.applied else ""} '
-                 f'(certificate {c.id}, mode {c.mode})')
+    if not resp.admitted:
+        state = ''
+    elif dry_run:
+        state = ' (dry run: not applied)'
+    elif scheduled(resp):
+        state = f' and scheduled for step {c.start_step} (the controller has the final word)'
+    else:
+        state = ' but not applied'
+    lines.append(f'{verdict}{state} (certificate {c.id}, mode {c.mode})')
     lines.append(f'  {c.reason}')
     if resp.error:
         lines.append(f'  note: {resp.error}')
@@ -48,39 +64,137 @@ def format_response(p: float, q: float, resp) -> str:
     if len(c.solver_status):
         lines.append(f'  solver statuses (P1, P2): {", ".join(c.solver_status)}; multipliers '
                      f'{", ".join(f"{v:.4g}" for v in c.multipliers)}')
+    steady = _steady_range(c)
+    steady_bad = steady is not None and not resp.admitted and \
+        not (steady[0] >= c.params.u_min and steady[1] <= c.params.u_max)
+    if steady_bad:
+        lines.append(f'  the steady state of [{p:g}, {q:g}] itself is outside the limits '
+                     f'(U in [{steady[0]:.3f}, {steady[1]:.3f}] V over V_G): it is '
+                     'inadmissible from every state')
     if resp.has_suggestion:
-        lines.append(f'  suggestion: [{resp.suggested_p:.1f}, {resp.suggested_q:.1f}] is admitted '
-                     '(furthest point toward the request)')
+        if steady_bad:
+            lines.append(f'  SUGGESTION: [{resp.suggested_p:.1f}, {resp.suggested_q:.1f}] '
+                         '(nearest steady-admissible point, admitted from this state)')
+        else:
+            lines.append(f'  SUGGESTION: [{resp.suggested_p:.1f}, {resp.suggested_q:.1f}] is '
+                         'admitted (furthest point toward the request)')
     return '\n'.join(lines)
 
 
+def scheduled(resp) -> bool:
+    """Whether the response sent the setpoint to the controller (field ``scheduled``;
+    ``applied`` in older interfaces)."""
+    v = getattr(resp, 'scheduled', None)
+    return bool(resp.applied if v is None else v)
+
+
+def _steady_range(c):
+    """(lo, hi) steady-state U of the certificate, V, or None."""
+    lo, hi = getattr(c, 'steady_u_min', None), getattr(c, 'steady_u_max', None)
+    if lo is None and getattr(c, 'json', ''):
+        try:
+            d = json.loads(c.json)
+            lo, hi = d.get('steady_u_min'), d.get('steady_u_max')
+        except ValueError:
+            return None
+    if lo is None or hi is None or not (math.isfinite(lo) and math.isfinite(hi)):
+        return None
+    return float(lo), float(hi)
+
+
+def format_outcome(resp, dry_run: bool, ack, ack_timeout: float) -> tuple[str, int]:
+    """(final line, exit status) from the response and the controller's ack (or None)."""
+    if resp.refused:
+        return f'outcome: REFUSED by the admission node: {resp.error}', EXIT_ERROR
+    if not resp.admitted:
+        return 'outcome: REJECTED: not applied', EXIT_REJECTED
+    if dry_run:
+        return 'outcome: ADMITTED (dry run): not applied', EXIT_ADMITTED
+    if not scheduled(resp):
+        why = f': {resp.error}' if resp.error else ''
+        return f'outcome: admitted but NOT APPLIED (not sent to the controller){why}', \
+            EXIT_REJECTED
+    if ack is None:
+        return (f'outcome: UNKNOWN: no ack from the controller within {ack_timeout:g} s '
+                f'(scheduled for step {resp.certificate.start_step}; see setpoint_ack)'), \
+            EXIT_ERROR
+    if ack.accepted:
+        return f'outcome: APPLIED by the controller at step {ack.applied_step}', EXIT_ADMITTED
+    return f'outcome: REFUSED by the controller: {ack.reason}', EXIT_REJECTED
+
+
 def main(argv=None) -> int:
+    from inv_bringup.isolation import isolate_env, resolve_join
+    from inv_bringup.names import check_namespace, suite_names
     ap = argparse.ArgumentParser(prog='./run admit', description=__doc__.splitlines()[0])
     ap.add_argument('--p', type=float, required=True, help='P_ref, W')
     ap.add_argument('--q', type=float, required=True, help='Q_ref, var')
     ap.add_argument('--mode', default='', help='steady | sampled | continuous | paper '
                     '(default: the node\'s)')
     ap.add_argument('--dry-run', action='store_true', help='certify only, do not apply')
-    ap.add_argument('--timeout', type=float, default=5.0, help='seconds to wait for the suite')
-    ap.add_argument('--service', default='/admission/request_setpoint')
+    ap.add_argument('--timeout', type=float, default=5.0, metavar='S',
+                    help='seconds to wait for the admission service and its answer')
+    ap.add_argument('--ack-timeout', type=float, default=5.0, metavar='S',
+                    help='seconds to wait for the controller\'s ack of a scheduled setpoint')
+    ap.add_argument('--namespace', default='/inverter', metavar='NS',
+                    help='namespace of the suite (default /inverter; read from the state '
+                         'file of ./run up)')
+    ap.add_argument('--domain', type=int, default=None, metavar='N',
+                    help='ROS domain id (default: from the state file of ./run up, else '
+                         '$ROS_DOMAIN_ID, else 0)')
+    ap.add_argument('--state', default=None, metavar='FILE',
+                    help='state file of ./run up (default .setup/up/<namespace>.json)')
+    ap.add_argument('--service', default=None, metavar='NAME',
+                    help='admission service (default: the suite\'s in its namespace)')
     ap.add_argument('--json', action='store_true', help='print the certificate as JSON too')
     try:
         args = ap.parse_args(argv)
     except SystemExit as exc:
         return EXIT_ERROR if exc.code else 0
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    for name in ('timeout', 'ack_timeout'):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and 0 < v <= 3600):
+            print(f'error: --{name.replace("_", "-")} must be in (0, 3600] s, got {v:g}',
+                  file=sys.stderr)
+            return EXIT_ERROR
+    try:
+        domain, ns, source = resolve_join(args.domain, check_namespace(args.namespace),
+                                          args.state)
+        names = suite_names(ns)
+    except ValueError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return EXIT_ERROR
+    service = args.service or names['request_setpoint']
+    isolate_env(domain)
+    print(f'ROS domain {domain} ({source}), namespace {ns}', flush=True)
+
+    import threading
 
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile
+    from inv_interfaces.msg import SetpointAck
     from inv_interfaces.srv import RequestSetpoint
     ctx = rclpy.Context()
-    rclpy.init(context=ctx)
+    rclpy.init(context=ctx, domain_id=domain)
     node = rclpy.create_node(f'admit_cli_{os.getpid()}', context=ctx)
     try:
-        client = node.create_client(RequestSetpoint, args.service)
+        acks = {}
+        got_ack = threading.Event()
+        want = {'id': None}
+
+        def on_ack(msg):
+            acks.setdefault(msg.certificate_id, msg)
+            if want['id'] is not None and msg.certificate_id == want['id']:
+                got_ack.set()
+        # subscribed before the request: the ack cannot come before the subscription
+        node.create_subscription(SetpointAck, names['setpoint_ack'], on_ack,
+                                 QoSProfile(depth=100))
+        client = node.create_client(RequestSetpoint, service)
         if not client.wait_for_service(timeout_sec=args.timeout):
-            print(f'error: no admission service at {args.service} within {args.timeout:g} s: '
-                  'is the suite running (./run up)? Same ROS_DOMAIN_ID?', file=sys.stderr)
+            print(f'error: no admission service at {service} on ROS domain {domain} within '
+                  f'{args.timeout:g} s: is the suite running (./run up)? Same domain and '
+                  'namespace?', file=sys.stderr)
             return EXIT_ERROR
         req = RequestSetpoint.Request(p_ref=args.p, q_ref=args.q, mode=args.mode,
                                       dry_run=args.dry_run)
@@ -93,12 +207,23 @@ def main(argv=None) -> int:
             print(f'error: no answer within {args.timeout:g} s', file=sys.stderr)
             return EXIT_ERROR
         resp = fut.result()
-        print(format_response(args.p, args.q, resp))
-        if args.json and resp.certificate.json:
+        print(format_response(args.p, args.q, resp, dry_run=args.dry_run))
+        if args.json and getattr(resp.certificate, 'json', ''):
             print(json.dumps(json.loads(resp.certificate.json), indent=1))
-        if resp.refused:
-            return EXIT_ERROR
-        return EXIT_ADMITTED if resp.admitted else EXIT_REJECTED
+        ack = None
+        if not resp.refused and resp.admitted and scheduled(resp) and not args.dry_run:
+            want['id'] = resp.certificate.id
+            if want['id'] in acks:
+                got_ack.set()
+            print(f'waiting up to {args.ack_timeout:g} s for the controller\'s ack '
+                  f'(scheduled for step {resp.certificate.start_step})', flush=True)
+            deadline = time.monotonic() + args.ack_timeout
+            while not got_ack.is_set() and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=min(0.05, max(0.0, deadline - time.monotonic())))
+            ack = acks.get(want['id'])
+        line, code = format_outcome(resp, args.dry_run, ack, args.ack_timeout)
+        print(line)
+        return code
     except Exception as exc:      # exit 2 with the reason, never a traceback
         print(f'error: {exc!r}', file=sys.stderr)
         return EXIT_ERROR

@@ -35,7 +35,8 @@ def _decision(resp) -> str:
     return 'REJECTED'
 
 
-def run_scenario(scn, bag_path: Path, *, executor: str = 'events', log=print):
+def run_scenario(scn, bag_path: Path, *, executor: str = 'events', log=print,
+                 namespace: str = '/inverter'):
     """Run ``scn`` with recording to ``bag_path``; returns (rows, published, recorded)."""
     from inv_bringup.suite import Suite, SuiteConfig
     cfg = SuiteConfig(params=scn.params, gain=scn.gain, ts=scn.ts, mode='lockstep', x0=scn.x0,
@@ -45,7 +46,7 @@ def run_scenario(scn, bag_path: Path, *, executor: str = 'events', log=print):
     rows = []
     last = None
     t0 = time.monotonic()
-    with Suite(cfg) as suite:
+    with Suite(cfg, namespace=namespace) as suite:
         suite.run_to(0)
         for i, r in enumerate(scn.requests):
             suite.run_to(r.at_step)
@@ -107,22 +108,46 @@ def main(argv=None) -> int:
     ap.add_argument('--bag', help='output .mcap (default: bags/demo_<UTC time>.mcap)')
     ap.add_argument('--executor', default='events', choices=('events', 'single'),
                     help='events: rclpy EventsExecutor (fast); single: SingleThreadedExecutor')
+    ap.add_argument('--domain', type=int, default=None, metavar='N',
+                    help='ROS domain id to run on (default: a free one, reserved while the '
+                         'demo runs)')
+    ap.add_argument('--namespace', default='/inverter', metavar='NS',
+                    help='namespace of the suite (default /inverter)')
     args = ap.parse_args(argv)
 
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
     try:
         scn = load_scenario(args.scenario or default_scenario_path())
-    except ValueError as exc:
+        reservation = DomainReservation(args.domain)
+        domain = reservation.acquire()
+    except (ValueError, DomainBusy, RuntimeError) as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2
+    try:
+        isolate_env(domain)
+        return _run(args, scn, domain)
+    finally:
+        reservation.release()
+
+
+def _run(args, scn, domain: int) -> int:
+    from inv_bringup.suite import SuiteTimeout
     stamp = datetime.now(timezone.utc).strftime('%Y%m%dT%H%M%SZ')
-    bag = Path(args.bag or Path('bags') / f'demo_{stamp}.mcap')
+    bag = Path(args.bag or Path('bags') / f'demo_{stamp}_{os.getpid()}.mcap')
     bag.parent.mkdir(parents=True, exist_ok=True)
     k = scn.gain
     print(f'scenario {scn.name!r} ({scn.source}): {scn.steps} steps at {scn.ts * 1e3:g} ms, '
           f'K=[[{k[0]:g}, {k[1]:g}], [{k[2]:g}, {k[3]:g}]], grid {scn.grid.get("kind", "constant")}, '
           f'{len(scn.requests)} requests')
-    rows, published, recorded, sps = run_scenario(scn, bag, executor=args.executor)
+    print(f'ROS domain {domain} (reserved for this demo), namespace {args.namespace}, '
+          'discovery localhost only')
+    try:
+        rows, published, recorded, sps = run_scenario(scn, bag, executor=args.executor,
+                                                      namespace=args.namespace)
+    except (SuiteTimeout, RuntimeError, ValueError) as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        print('\nverification: FAILED (the run did not complete)')
+        return 1
     print_table(rows)
     return report(scn, bag, rows, published, recorded, sps)
 
@@ -132,43 +157,19 @@ def report(scn, bag: Path, rows, published, recorded, steps_per_s) -> int:
 
     from inv_bag.bagdata import load_run
     from inv_analysis.plots import plot_region, plot_timeseries
-    from inv_bringup.verify import replay_witness, violation_summary
+    from inv_bringup.verify import replay_witness, verify_run
 
-    ok = True
     print(f'\nrecording: {bag} ({bag.stat().st_size / 1e6:.2f} MB), lockstep '
           f'{steps_per_s:.0f} steps/s wall (real-time factor {steps_per_s * scn.ts:.1f})')
-    print(f'{"topic":26} {"published":>10} {"recorded":>10}')
-    for t in sorted(published):
-        n_rec = recorded.get(t, 0)
-        flag = '' if n_rec == published[t] else '   <-- LOST'
-        ok &= n_rec == published[t]
-        print(f'{t:26} {published[t]:10d} {n_rec:10d}{flag}')
-
     run = load_run(bag)
-    print('\nverification (from the recorded bag, decoded with mcap_ros2):')
-    vs = violation_summary(run)
-    good = vs.violations_admitted == 0
-    ok &= good
-    print(f'  steps under admitted setpoints: {vs.steps_admitted}, violations: '
-          f'{vs.violations_admitted} {"OK" if good else "FAIL (first at step %s)" % vs.first_violation_step}')
-    print(f'  steps under the hold setpoint (before any admission): {vs.steps_hold}, '
-          f'violations: {vs.violations_hold}')
-    n_rej = 0
+    rejections = []
     for r, p, q, resp in rows:
         if resp.refused or resp.admitted:
             continue
         cert = json.loads(resp.certificate.json)
-        rep = replay_witness(cert)
-        if rep is None:
-            print(f'  [{p:.1f}, {q:.1f}] ({cert["mode"]}): no step witness to replay '
-                  f'({cert["reason"][:60]}...)')
-            continue
-        n_rej += 1
-        match = rep.violated and math.isclose(rep.u_simulated, rep.u_certificate, abs_tol=1e-6)
-        ok &= match
-        print(f'  witness of [{p:.1f}, {q:.1f}]: step {rep.step}, V_G held at {rep.vg:.2f} V -> '
-              f'simulated U = {rep.u_simulated:.4f} V (certificate {rep.u_certificate:.4f} V), '
-              f'{rep.limit} limit {"crossed: OK" if rep.violated else "NOT crossed: FAIL"}')
+        rejections.append((p, q, cert))
+    ok = verify_run(run, rejections, published, recorded)
+    n_rej = sum(replay_witness(c) is not None for _p, _q, c in rejections)
     kinds = {'admitted': any(not r[3].refused and r[3].applied for r in rows),
              'rejected with witness': n_rej > 0,
              'refused (invalid)': any(r[3].refused for r in rows)}

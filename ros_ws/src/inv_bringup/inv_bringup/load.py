@@ -241,7 +241,7 @@ def _same_pair(a, b) -> bool:
 
 
 def run_load(*, clients: int, rate_hz: float, duration_s: float,
-             service: str = '/admission/request_setpoint', requests=DEFAULT_REQUESTS,
+             service: str | None = None, requests=DEFAULT_REQUESTS,
              context=None, timeout_s: float = 5.0, discovery_timeout_s: float = 10.0,
              check: bool = True, tol: float = 1e-6, max_abs_power: float = 1e6,
              max_problems: int = 5) -> LoadStats:
@@ -255,8 +255,8 @@ def run_load(*, clients: int, rate_hz: float, duration_s: float,
         Requests per second in total (> 0), spread evenly over the clients.
     duration_s : float
         Sending time, s (> 0).
-    service : str
-        The RequestSetpoint service.
+    service : str, optional
+        The RequestSetpoint service (default: the suite's in namespace /inverter).
     requests : sequence of LoadRequest
         Cycled by every client (client i starts at entry i).
     context : rclpy.Context, optional
@@ -276,6 +276,9 @@ def run_load(*, clients: int, rate_hz: float, duration_s: float,
         raise ValueError(f'rate_hz must be > 0, got {rate_hz!r}')
     if not (duration_s > 0 and math.isfinite(duration_s)):
         raise ValueError(f'duration_s must be > 0, got {duration_s!r}')
+    if service is None:
+        from inv_bringup.names import suite_names
+        service = suite_names()['request_setpoint']
     requests = tuple(requests)
     if not requests:
         raise ValueError('requests must not be empty')

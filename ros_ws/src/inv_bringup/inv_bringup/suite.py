@@ -22,18 +22,15 @@ from inv_core import PlantParams
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 
 from inv_ros.spin import SpinThread
+from inv_ros.topics import DEFAULT_NAMESPACE, REQUEST_SETPOINT, TOPIC_TYPES
+
+from inv_bringup.names import admission_namespace, check_namespace, recorded_topics, suite_names
 
 __all__ = ['SuiteConfig', 'Suite', 'make_executor', 'SuiteTimeout']
 
-#: Every topic the suite publishes, with its type (what the recorder records).
-TOPICS = {
-    '/inverter/measurement': 'inv_interfaces/msg/Measurement',
-    '/inverter/command': 'inv_interfaces/msg/Command',
-    '/inverter/truth': 'inv_interfaces/msg/VoltageTruth',
-    '/inverter/setpoint': 'inv_interfaces/msg/Setpoint',
-    '/inverter/setpoint_ack': 'inv_interfaces/msg/SetpointAck',
-    '/admission/decisions': 'inv_interfaces/msg/Decision',
-}
+#: Every topic the suite in the default namespace publishes, with its type (what the
+#: recorder records); :attr:`Suite.topics` for a suite's own namespace.
+TOPICS = recorded_topics(DEFAULT_NAMESPACE)
 
 
 class SuiteTimeout(TimeoutError):
@@ -75,15 +72,36 @@ class Suite:
     """Simulator, controller, admission (and recorder) in one context and executor.
 
     Use as a context manager; :meth:`close` stops and destroys everything (bounded).
+
+    Parameters
+    ----------
+    cfg : SuiteConfig
+        The shared configuration.
+    context : rclpy.Context, optional
+        Context to create the nodes in (default: a new one, shut down by :meth:`close`).
+    namespace : str
+        Namespace of every node and name of the suite (default ``/inverter``): suites in
+        different namespaces run side by side on one domain.
+    pairing_token : str, optional
+        Token given to the controller and the admission node (parameter
+        ``pairing_token``): the controller applies only setpoints carrying it. Default:
+        a new random token per suite.
     """
 
-    def __init__(self, cfg: SuiteConfig, *, context=None) -> None:
+    def __init__(self, cfg: SuiteConfig, *, context=None, namespace: str = DEFAULT_NAMESPACE,
+                 pairing_token: str | None = None) -> None:
         from inv_admission.admission_node import AdmissionNode
         from inv_controller.controller_node import ControllerNode
         from inv_interfaces.srv import RequestSetpoint
         from inv_sim.sim_node import SimNode
 
+        from inv_bringup.up import new_pairing_token, node_has_param
         self.cfg = cfg
+        self.namespace = check_namespace(namespace)
+        self.names = suite_names(self.namespace)
+        self.topics = recorded_topics(self.namespace)
+        self.pairing_token = new_pairing_token() if pairing_token is None else str(pairing_token)
+        pair = [Parameter('pairing_token', value=self.pairing_token)]
         self._own_context = context is None
         if context is None:
             context = rclpy.Context()
@@ -100,22 +118,34 @@ class Suite:
                 # rclpy jazzy's EventsExecutor cannot deliver message info: take
                 # publish_time from the header stamps instead (see recorder_node).
                 self.recorder = Recorder(context=context, output=str(cfg.record),
-                                         topics=list(TOPICS.items()),
+                                         topics=list(self.topics.items()),
                                          source_timestamps=cfg.executor != 'events')
                 self.nodes.append(self.recorder)
-            self.controller = ControllerNode(context=context, parameter_overrides=plant + [
-                Parameter('ts', value=float(cfg.ts)), Parameter('gain', value=gain)])
+            # pairing_token is the nodes' parameter (issue 9): passed where it is declared
+            self.controller = ControllerNode(
+                context=context, namespace=self.namespace, parameter_overrides=plant + [
+                    Parameter('ts', value=float(cfg.ts)), Parameter('gain', value=gain)]
+                + (pair if node_has_param('controller', 'pairing_token') else []))
             self.nodes.append(self.controller)
-            self.admission = AdmissionNode(context=context, parameter_overrides=plant + [
-                Parameter('ts', value=float(cfg.ts)), Parameter('gain', value=gain),
-                Parameter('lead_steps', value=int(cfg.lead_steps)),
-                Parameter('max_measurement_age', value=float(cfg.max_measurement_age))])
+            adm = [Parameter('ts', value=float(cfg.ts)), Parameter('gain', value=gain),
+                   Parameter('lead_steps', value=int(cfg.lead_steps)),
+                   Parameter('max_measurement_age', value=float(cfg.max_measurement_age))]
+            if node_has_param('admission', 'pairing_token'):
+                adm += pair
+            if node_has_param('admission', 'controller_node'):
+                adm.append(Parameter('controller_node', value=self.names['controller']))
+            self.admission = AdmissionNode(context=context,
+                                           namespace=admission_namespace(self.namespace),
+                                           parameter_overrides=plant + adm)
             self.nodes.append(self.admission)
-            self.operator = rclpy.create_node('operator', namespace='/admission', context=context)
+            self.operator = rclpy.create_node('operator', namespace=self.namespace,
+                                              context=context)
             self.nodes.append(self.operator)
-            self.client = self.operator.create_client(RequestSetpoint, '/admission/request_setpoint')
+            self.client = self.operator.create_client(RequestSetpoint,
+                                                      self.names[REQUEST_SETPOINT])
             grid = [Parameter(f'grid.{k}', value=v) for k, v in cfg.grid.items()]
-            self.sim = SimNode(context=context, parameter_overrides=plant + grid + [
+            self.sim = SimNode(context=context, namespace=self.namespace,
+                               parameter_overrides=plant + grid + [
                 Parameter('ts', value=float(cfg.ts)), Parameter('mode', value=cfg.mode),
                 Parameter('x0', value=[float(v) for v in cfg.x0]),
                 Parameter('stop_at_step', value=int(cfg.stop_at_step))])
@@ -167,10 +197,13 @@ class Suite:
         return fut.result()
 
     def published(self) -> dict:
-        """Messages published per topic by the suite's nodes."""
+        """Messages published per (fully qualified) topic by the suite's nodes."""
         out = {}
         for n in (self.sim, self.controller, self.admission):
-            out.update(n.published)
+            for topic, count in n.published.items():
+                # a node counts under its topic's name; the key is the name in this suite
+                rel = topic.rstrip('/').rsplit('/', 1)[-1]
+                out[self.names[rel] if rel in TOPIC_TYPES else topic] = count
         return out
 
     def restart_sim(self, *, hold_at: int | None = 0, timeout: float = 10.0) -> int:
@@ -184,7 +217,7 @@ class Suite:
             res = self.sim.set_parameters([Parameter('stop_at_step', value=int(hold_at))])[0]
             if not res.successful:
                 raise ValueError(res.reason)
-        cli = self.operator.create_client(Trigger, '/inverter/sim/restart')
+        cli = self.operator.create_client(Trigger, self.names['sim'] + '/restart')
         try:
             if not cli.wait_for_service(timeout_sec=timeout):
                 raise SuiteTimeout('simulator restart service not available')

@@ -20,9 +20,9 @@ import sys
 import time
 from pathlib import Path
 
+from inv_bringup.names import suite_names
 from inv_ros.topics import (COMMAND, DECISIONS, DEFAULT_NAMESPACE, MEASUREMENT,
-                            REQUEST_SETPOINT, SETPOINT, SETPOINT_ACK, TRUTH, qualified,
-                            suite_topics)
+                            REQUEST_SETPOINT, SETPOINT, SETPOINT_ACK, TRUTH, qualified)
 
 __all__ = ['main', 'node_commands', 'start', 'stop', 'wait_for_graph', 'new_pairing_token']
 
@@ -62,16 +62,19 @@ def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=No
     ``pairing_token`` (default: a new random one) goes to the controller and the
     admission node, so that the controller applies only this admission node's setpoints.
     """
+    from inv_bringup.names import admission_namespace, check_namespace, recorded_topics
     py = sys.executable
-    ns = ['-r', f'__ns:={qualified(namespace, "").rstrip("/") or "/"}']
+    namespace = check_namespace(namespace)
+    names = suite_names(namespace)
+    ns = ['-r', f'__ns:={namespace}']
     common = ['-p', f'ts:={ts!r}']
     grid = grid or {}
-    topics = suite_topics(namespace)
+    topics = recorded_topics(namespace)
     # the simulator holds until every node that takes its measurements (and the recorder,
     # which also takes the truth) is matched: no run step goes unrecorded or uncontrolled
-    wait = {qualified(namespace, MEASUREMENT): 2, qualified(namespace, COMMAND): 1}
+    wait = {names[MEASUREMENT]: 2, names[COMMAND]: 1}
     if record:
-        wait = {t: wait.get(t, 0) + 1 for t in topics if t != qualified(namespace, SETPOINT)}
+        wait = {t: wait.get(t, 0) + 1 for t in topics if t != names[SETPOINT]}
     # A subscription in the graph is not yet matched by every writer (FastDDS may take up to
     # its 3 s participant-announcement period): with a recorder, hold one period more.
     sim = [py, _exe('inv_sim', 'sim_node'), '--ros-args', *ns, '-p', f'mode:={mode}', *common,
@@ -86,12 +89,13 @@ def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=No
         pair[n] = ['-p', f'pairing_token:={token}'] if node_has_param(n, 'pairing_token') else []
     adm_extra = []
     if node_has_param('admission', 'controller_node'):
-        adm_extra = ['-p', f'controller_node:={qualified(namespace, "controller")}']
+        adm_extra = ['-p', f'controller_node:={names["controller"]}']
     cmds = {
         'sim': sim,
         'controller': [py, _exe('inv_controller', 'controller_node'), '--ros-args', *ns,
                        *common, '-p', f'gain:={_arr(gain)}', *pair['controller']],
-        'admission': [py, _exe('inv_admission', 'admission_node'), '--ros-args', *ns, *common,
+        'admission': [py, _exe('inv_admission', 'admission_node'), '--ros-args',
+                      '-r', f'__ns:={admission_namespace(namespace)}', *common,
                       '-p', f'gain:={_arr(gain)}', *adm_extra, *pair['admission']],
     }
     if record:
@@ -153,9 +157,8 @@ def wait_for_graph(*, namespace=DEFAULT_NAMESPACE, nodes=('sim', 'controller', '
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=int(os.environ.get('ROS_DOMAIN_ID', '0') or 0))
     node = rclpy.create_node(f'up_probe_{os.getpid()}', context=ctx)
-    q = lambda n: qualified(namespace, n)                              # noqa: E731
-    names = {'sim': 'sim', 'controller': 'controller', 'admission': 'admission',
-             'recorder': None}
+    sn = suite_names(namespace)
+    q = sn.__getitem__
     # topic -> (publishers, subscribers) needed (without the recorder's)
     need = {q(MEASUREMENT): (1, 2), q(COMMAND): (1, 1), q(SETPOINT_ACK): (1, 0),
             q(SETPOINT): (1, 1), q(TRUTH): (1, 0), q(DECISIONS): (1, 0)}
@@ -169,11 +172,9 @@ def wait_for_graph(*, namespace=DEFAULT_NAMESPACE, nodes=('sim', 'controller', '
                 if p.poll() is not None:
                     raise RuntimeError(f'node process {n} ended (exit {p.returncode}) '
                                        'during start-up')
-            present = {(ns.rstrip('/') or '/', nm)
-                       for nm, ns in node.get_node_names_and_namespaces()}
-            ns_q = qualified(namespace, '').rstrip('/') or '/'
-            missing = [f'node {ns_q}/{names[n]}' for n in nodes
-                       if names.get(n) and (ns_q, names[n]) not in present]
+            present = {qualified(ns, nm) for nm, ns in node.get_node_names_and_namespaces()}
+            missing = [f'node {sn[n]}' for n in nodes
+                       if n in ('sim', 'controller', 'admission') and sn[n] not in present]
             if 'admission' in nodes:
                 svc = {n for n, _t in node.get_service_names_and_types()}
                 if q(REQUEST_SETPOINT) not in svc:
@@ -238,12 +239,12 @@ def main(argv=None) -> int:
     ap.add_argument('--timeout', type=float, default=30.0, metavar='S',
                     help='seconds to wait for every node to be ready')
     args = ap.parse_args(argv)
-    ns = '/' + args.namespace.strip('/')
-    if ns == '/' or any(not part or not (part[0].isalpha() or part[0] == '_') or
-                        not all(c.isalnum() or c == '_' for c in part)
-                        for part in ns[1:].split('/')):
-        print(f'error: --namespace {args.namespace!r} is not a ROS namespace like /inverter',
-              file=sys.stderr)
+    from inv_bringup.names import check_namespace
+    try:
+        ns = check_namespace(args.namespace)
+        suite_names(ns)
+    except ValueError as exc:
+        print(f'error: --namespace: {exc}', file=sys.stderr)
         return 2
     domain = args.domain
     if domain is None and os.environ.get('ROS_DOMAIN_ID', '').strip():

@@ -6,17 +6,24 @@
   (:class:`inv_sim.simulator.Simulator`, the plant the node runs) with V_G held
   at the witness value, under the law of inv_core: the named limit must be
   crossed at the witness step, with the U the certificate predicted.
+* :func:`verify_run`: the demo's verification (both of the above, plus every
+  published message recorded and nothing recorded that the suite did not
+  publish); PASSED only if every check holds.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+from typing import Callable
+
 import numpy as np
 
 from inv_core import ControlLaw, PlantParams
 
-__all__ = ['ViolationSummary', 'violation_summary', 'WitnessReplay', 'replay_witness']
+__all__ = ['ViolationSummary', 'violation_summary', 'WitnessReplay', 'replay_witness',
+           'count_lines', 'verify_run']
 
 
 @dataclass(frozen=True)
@@ -71,3 +78,121 @@ def replay_witness(cert: dict) -> WitnessReplay | None:
         truth = sim.apply(u_p, u_q)
     crossed = truth.u_mag > params.u_max if w['limit'] == 'upper' else truth.u_mag < params.u_min
     return WitnessReplay(step, vg, w['limit'], float(w['u']), float(truth.u_mag), bool(crossed))
+
+
+def count_lines(published: dict, recorded: dict) -> tuple[bool, list]:
+    """(all equal, table lines) comparing messages published and recorded per topic.
+
+    Fewer recorded than published is a loss; more recorded than published means the
+    recorder took messages from a publisher outside this suite (another suite on the
+    same ROS domain): both fail.
+    """
+    ok = True
+    lines = [f'{"topic":26} {"published":>10} {"recorded":>10}']
+    for t in sorted(set(published) | set(recorded)):
+        n_pub, n_rec = published.get(t, 0), recorded.get(t, 0)
+        if n_rec < n_pub:
+            flag = f'   <-- LOST {n_pub - n_rec}'
+        elif n_rec > n_pub:
+            flag = (f'   <-- {n_rec - n_pub} EXTRA: recorded from a publisher outside this '
+                    'suite (another suite on this ROS domain?)')
+        else:
+            flag = ''
+        ok &= n_rec == n_pub
+        lines.append(f'{t:26} {n_pub:10d} {n_rec:10d}{flag}')
+    return ok, lines
+
+
+def verify_run(run, rejections, published: dict | None = None, recorded: dict | None = None,
+               *, log: Callable[[str], None] = print) -> bool:
+    """The demo's verification of a recorded run; True when it PASSED.
+
+    Parameters
+    ----------
+    run : inv_bag.bagdata.RunData
+        The recorded run (its ``truth`` columns are used).
+    rejections : iterable of (p, q, cert)
+        Every rejected request: P_ref (W), Q_ref (var) and its certificate as a dict
+        (:meth:`inv_certificate.Certificate.to_dict` layout).
+    published, recorded : dict, optional
+        Messages per topic published by the suite and recorded in the bag; when given,
+        they must be equal.
+    log : callable
+        Where the report lines go.
+
+    Fails on: a lost or foreign message, any violation under an admitted setpoint, a
+    truth topic without steps, a witness that does not cross its limit in the simulator
+    core or crosses it with another U than the certificate's (1e-6 V).
+    """
+    ok = True
+    if published is not None and recorded is not None:
+        good, lines = count_lines(published, recorded)
+        ok &= good
+        for line in lines:
+            log(line)
+    log('\nverification (from the recorded bag, decoded with mcap_ros2):')
+    vs = violation_summary(run)
+    if vs.steps_admitted + vs.steps_hold == 0:
+        ok = False
+        log('  no truth recorded: nothing to verify: FAIL')
+    good = vs.violations_admitted == 0
+    ok &= good
+    log(f'  steps under admitted setpoints: {vs.steps_admitted}, violations: '
+        f'{vs.violations_admitted} '
+        f'{"OK" if good else "FAIL (first at step %s)" % vs.first_violation_step}')
+    log(f'  steps under the hold setpoint (before any admission): {vs.steps_hold}, '
+        f'violations: {vs.violations_hold}')
+    for p, q, cert in rejections:
+        try:
+            rep = replay_witness(cert)
+        except (KeyError, TypeError, ValueError) as exc:
+            ok = False
+            log(f'  witness of [{p:.1f}, {q:.1f}]: cannot be replayed ({exc!r}): FAIL')
+            continue
+        if rep is None:
+            log(f'  [{p:.1f}, {q:.1f}] ({cert.get("mode")}): no step witness to replay '
+                f'({str(cert.get("reason", ""))[:60]}...)')
+            continue
+        match = rep.violated and math.isclose(rep.u_simulated, rep.u_certificate, abs_tol=1e-6)
+        ok &= match
+        if match:
+            verdict = 'crossed: OK'
+        elif rep.violated:
+            verdict = 'crossed, but not with the certificate\'s U: FAIL'
+        else:
+            verdict = 'NOT crossed: FAIL'
+        log(f'  witness of [{p:.1f}, {q:.1f}]: step {rep.step}, V_G held at {rep.vg:.2f} V -> '
+            f'simulated U = {rep.u_simulated:.4f} V (certificate {rep.u_certificate:.4f} V), '
+            f'{rep.limit} limit {verdict}')
+    return bool(ok)
+
+
+def verify_bag(path, *, log: Callable[[str], None] = print) -> bool:
+    """:func:`verify_run` on a recorded bag: its truth and its rejections' certificates
+    (from the decisions topic). True when it PASSED."""
+    from inv_bag.bagdata import load_run
+    run = load_run(path)
+    rejections = [(d['p'], d['q'], d['certificate']) for d in run.decisions
+                  if not d['refused'] and not d['admitted'] and d['certificate']]
+    return verify_run(run, rejections, log=log)
+
+
+def main(argv=None) -> int:
+    """``python -m inv_bringup.verify BAG``: exit 0 PASSED, 1 FAILED, 2 unreadable bag."""
+    import argparse
+    import sys
+    ap = argparse.ArgumentParser(prog='python -m inv_bringup.verify',
+                                 description='verify a recorded demo run (the demo\'s checks)')
+    ap.add_argument('bag')
+    args = ap.parse_args(argv)
+    try:
+        ok = verify_bag(args.bag)
+    except Exception as exc:      # an unreadable bag: one line, never a traceback
+        print(f'error: {args.bag}: {exc}', file=sys.stderr)
+        return 2
+    print(f'\nverification: {"PASSED" if ok else "FAILED"}')
+    return 0 if ok else 1
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
