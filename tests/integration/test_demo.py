@@ -22,24 +22,54 @@ SCENARIO = textwrap.dedent('''
       - {at_step: 600, p: 3000.0, q: -611.0}
 ''')
 
-TYPES = {
-    '/inverter/measurement': 'inv_interfaces/msg/Measurement',
-    '/inverter/command': 'inv_interfaces/msg/Command',
-    '/inverter/truth': 'inv_interfaces/msg/VoltageTruth',
-    '/inverter/setpoint': 'inv_interfaces/msg/Setpoint',
-    '/inverter/setpoint_ack': 'inv_interfaces/msg/SetpointAck',
-    '/admission/decisions': 'inv_interfaces/msg/Decision',
-}
+from inv_bringup.names import recorded_topics  # noqa: E402
+
+TYPES = recorded_topics('/inverter')
+DECISIONS = next(t for t in TYPES if t.endswith('/decisions'))
 
 
 @pytest.fixture(scope='module')
-def demo_run(tmp_path_factory):
+def demo_pair(tmp_path_factory):
+    """Two ./run demo processes at once on this host (issue 9: each on its own domain)."""
     d = tmp_path_factory.mktemp('demo')
     (d / 'short.yaml').write_text(SCENARIO)
-    bag = d / 'short.mcap'
-    r = subprocess.run([sys.executable, '-m', 'inv_bringup.demo', str(d / 'short.yaml'),
-                        '--bag', str(bag)], capture_output=True, text=True, timeout=300)
-    return r, bag
+    procs = []
+    for name in ('short', 'other'):
+        bag = d / f'{name}.mcap'
+        procs.append((subprocess.Popen([sys.executable, '-m', 'inv_bringup.demo',
+                                        str(d / 'short.yaml'), '--bag', str(bag)],
+                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                       text=True), bag))
+    out = []
+    for p, bag in procs:
+        try:
+            so, se = p.communicate(timeout=400)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            so, se = p.communicate()
+        out.append((subprocess.CompletedProcess(p.args, p.returncode, so, se), bag))
+    return out
+
+
+@pytest.fixture(scope='module')
+def demo_run(demo_pair):
+    return demo_pair[0]
+
+
+def test_two_demos_at_once_both_pass(demo_pair):
+    domains = []
+    for r, bag in demo_pair:
+        assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+        assert 'verification: PASSED' in r.stdout
+        m = re.search(r'ROS domain (\d+) \(reserved for this demo\)', r.stdout)
+        assert m, r.stdout[:2000]
+        domains.append(int(m.group(1)))
+        # one simulator run in each bag: nothing from the other suite
+        from inv_bag.bagdata import load_run
+        run = load_run(bag)
+        assert len(set(run.truth['run_id'].tolist())) == 1
+        assert 'EXTRA' not in r.stdout and 'LOST' not in r.stdout
+    assert domains[0] != domains[1]
 
 
 def test_demo_passes_its_verification(demo_run):
@@ -145,9 +175,51 @@ def test_bag_decoded_by_the_javascript_stack(demo_run):
     assert all(enc == 'cdr' and has_hash for _t, enc, has_hash in got['channels'])
     m = got['first']['/inverter/measurement']
     assert m['header']['frame_id'] == 'inverter' and m['step'] == '0' and m['ts'] == 0.001
-    d = got['first']['/admission/decisions']
+    d = got['first'][DECISIONS]
     assert (d['p_ref_requested'], d['q_ref_requested']) == (500.0, 0.0)
     assert d['admitted'] is True and d['certificate']['mode'] == 'sampled'
     assert d['certificate']['gain'] == [0.08, 0.06, -0.02, 0.16]
     assert d['certificate']['params']['u_max'] == 115.5
     assert json.loads(d['certificate']['json'])['id'] == d['certificate']['id']
+
+
+def test_verification_of_a_doctored_bag_says_failed(demo_run, tmp_path):
+    """The demo's checks on the recorded bag: the genuine one PASSES, a copy with one
+    violation recorded under an admitted setpoint FAILS with exit 1."""
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from inv_bag import mcap_bag as mb
+    from inv_interfaces.msg import VoltageTruth
+    _r, bag = demo_run
+    done = {'step': None}
+
+    def doctor(topic, data):
+        if not topic.endswith('/truth') or done['step'] is not None:
+            return data
+        m = deserialize_message(data, VoltageTruth)
+        if not m.certificate_id:
+            return data
+        m.u_mag = m.u_max + 0.01
+        done['step'] = m.step
+        return serialize_message(m)
+
+    def copy(dst, alter=None):
+        with mb.open_bag(bag) as b, mb.BagWriter(dst) as w:
+            ids = {t: w.add_topic(t, ty) for t, ty in b.topics().items()}
+            for topic, _ty, log_ns, pub_ns, data in b.messages():
+                w.write(ids[topic], alter(topic, data) if alter else data, log_ns, pub_ns)
+        return dst
+
+    def verify(path):
+        return subprocess.run([sys.executable, '-m', 'inv_bringup.verify', str(path)],
+                              capture_output=True, text=True, timeout=120)
+    good = verify(copy(tmp_path / 'same.mcap'))
+    assert good.returncode == 0 and 'verification: PASSED' in good.stdout, good.stdout
+    assert good.stdout.count('crossed: OK') >= 2
+    r = verify(copy(tmp_path / 'doctored.mcap', doctor))
+    assert done['step'] is not None
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert 'verification: FAILED' in r.stdout
+    assert f'violations: 1 FAIL (first at step {done["step"]})' in r.stdout
+    bad = verify(tmp_path / 'missing.mcap')
+    assert bad.returncode == 2 and 'missing.mcap' in bad.stderr
