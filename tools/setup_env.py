@@ -11,6 +11,11 @@ Steps, each skipped when its inputs did not change:
 3. ``.setup/env.sh``: the environment script (PATH, PYTHONPATH,
    LD_LIBRARY_PATH, AMENT_PREFIX_PATH, CMAKE_PREFIX_PATH).
 
+Progress: one line per step and per package built, each with its time; the
+tools' own output goes to ``.setup/pip-install.log`` and
+``.setup/colcon-build.log`` (its tail and the path are printed on failure);
+a long silent stretch gets one "still ..." line every 15 s.
+
 A step's stamp is written only after the step succeeded, so a failed or
 interrupted run is redone next time. Uses only the standard library: it runs
 before the venv exists.
@@ -38,6 +43,7 @@ REQUIREMENTS = ROOT / 'requirements.txt'
 VENV_STAMP = VENV / '.inv-requirements.sha256'
 BUILD_STAMP = WS / 'install' / '.inv-build.json'
 ENV_SCRIPT = SETUP_DIR / 'env.sh'
+PIP_LOG = SETUP_DIR / 'pip-install.log'
 
 # The wheels were built in a manylinux image with this interpreter prefix.
 _WHEEL_PY_PREFIX = re.compile(r'/opt/python/cp3\d+-cp3\d+')
@@ -77,10 +83,41 @@ def _venv_works() -> bool:
 
 
 def _run(cmd: list[str], what: str, **kw) -> None:
-    log(f'{what}: {" ".join(cmd)}')
-    r = subprocess.run(cmd, **kw)
+    r = subprocess.run(cmd, capture_output=True, text=True, errors='replace', **kw)
     if r.returncode != 0:
-        raise SetupError(f'{what} failed (exit {r.returncode}); see its output above')
+        print((r.stdout + r.stderr)[-3000:], file=sys.stderr)
+        raise SetupError(f'{what} failed (exit {r.returncode}): {" ".join(cmd)}')
+
+
+def _stream(cmd: list[str], log_file: Path, on_line, *, busy, env=None, cwd=None,
+            every: float = 15.0) -> int:
+    """Run ``cmd`` with all of its output to ``log_file``; ``on_line(line)`` sees each
+    line; when nothing was reported for ``every`` s, one line ``busy()`` says what is
+    still going on. The exit status."""
+    import threading
+    log_file.parent.mkdir(parents=True, exist_ok=True)
+    state = {'last': time.monotonic(), 'done': False}
+    t0 = time.monotonic()
+
+    def heartbeat():
+        while not state['done']:
+            time.sleep(1.0)
+            if not state['done'] and time.monotonic() - state['last'] >= every:
+                log(f'  ... {busy()} ({time.monotonic() - t0:.0f} s)')
+                state['last'] = time.monotonic()
+    with open(log_file, 'w') as out:
+        proc = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True, errors='replace')
+        th = threading.Thread(target=heartbeat, daemon=True)
+        th.start()
+        try:
+            for line in proc.stdout:
+                out.write(line)
+                if on_line(line):
+                    state['last'] = time.monotonic()
+            return proc.wait()
+        finally:
+            state['done'] = True
 
 
 def ensure_venv() -> bool:
@@ -94,13 +131,34 @@ def ensure_venv() -> bool:
             log(f'removing unusable {VENV}')
             shutil.rmtree(VENV)
         _run([sys.executable, '-m', 'venv', str(VENV)], 'create virtualenv')
+        log(f'1/3 virtualenv created ({time.monotonic() - t0:.0f} s)')
     VENV_STAMP.unlink(missing_ok=True)
-    _run([str(venv_python()), '-m', 'pip', 'install', '--disable-pip-version-check',
-          '--no-input', '-r', str(REQUIREMENTS)], 'pip install -r requirements.txt')
+    t1 = time.monotonic()
+    n_req = sum(1 for ln in REQUIREMENTS.read_text().splitlines()
+                if ln.strip() and not ln.lstrip().startswith(('#', '-')) and '==' in ln)
+    log(f'1/3 pip install of {n_req} pinned packages (requirements.txt; full output: '
+        f'{PIP_LOG.relative_to(ROOT)})')
+    seen = {'n': 0, 'installed': ''}
+
+    def on_pip(line: str) -> bool:
+        if line.startswith('Collecting ') or line.startswith('Requirement already satisfied'):
+            seen['n'] += 1
+        if line.startswith('Successfully installed'):
+            seen['installed'] = line
+        return False
+    rc = _stream([str(venv_python()), '-m', 'pip', 'install', '--disable-pip-version-check',
+                  '--no-input', '--progress-bar', 'off', '-r', str(REQUIREMENTS)], PIP_LOG,
+                 on_pip, busy=lambda: f'pip: {seen["n"]} of about {n_req} packages resolved')
+    if rc != 0:
+        tail = PIP_LOG.read_text(errors='replace').splitlines()[-25:]
+        print('\n'.join(tail), file=sys.stderr)
+        raise SetupError(f'pip install -r requirements.txt failed (exit {rc}); its full '
+                         f'output is in {PIP_LOG}')
+    n_inst = len(seen['installed'].split()) - 2 if seen['installed'] else 0
     n = rewrite_wheel_paths()
-    log(f'rewrote interpreter paths in {n} CMake file(s)')
     VENV_STAMP.write_text(want + '\n')
-    log(f'virtualenv ready in {time.monotonic() - t0:.0f} s')
+    log(f'1/3 virtualenv ready: {n_inst} package(s) installed, interpreter paths rewritten '
+        f'in {n} CMake file(s) ({time.monotonic() - t1:.0f} s)')
     return True
 
 
@@ -199,7 +257,8 @@ def ensure_workspace(venv_changed: bool) -> None:
     if not todo:
         return
     t0 = time.monotonic()
-    log(f'building {len(todo)} package(s): {" ".join(todo)}')
+    log(f'2/3 colcon build of {len(todo)} package(s): {" ".join(todo)} (full output: '
+        f'{(SETUP_DIR / "colcon-build.log").relative_to(ROOT)})')
     # Drop the stamps of what we rebuild first: an interrupted build is redone.
     keep = {n: h for n, h in have.items() if n in pkgs and n not in todo}
     BUILD_STAMP.parent.mkdir(parents=True, exist_ok=True)
@@ -213,17 +272,23 @@ def ensure_workspace(venv_changed: bool) -> None:
            '--cmake-args', f'-DPython3_EXECUTABLE={venv_python()}', '-DBUILD_TESTING=OFF',
            '--packages-select', *todo]
     log_file = SETUP_DIR / 'colcon-build.log'
-    SETUP_DIR.mkdir(exist_ok=True)
-    log(f'colcon build (full output: {log_file.relative_to(ROOT)})')
-    with open(log_file, 'w') as out:
-        # everything to the log; the per-package start/finish lines to the terminal too
-        proc = subprocess.Popen(cmd, env=env, cwd=str(WS), stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, text=True, errors='replace')
-        for line in proc.stdout:
-            out.write(line)
-            if line.startswith(('Starting >>>', 'Finished <<<', 'Failed ')):
-                log('  ' + line.rstrip())
-        r = subprocess.CompletedProcess(cmd, proc.wait())
+    building: dict = {}
+
+    def on_colcon(line: str) -> bool:
+        # everything to the log; one line per package finished (with its time) to the terminal
+        if line.startswith('Starting >>> '):
+            building[line.split()[2]] = time.monotonic()
+        elif line.startswith(('Finished <<< ', 'Failed ')):
+            name = line.split()[2]
+            building.pop(name, None)
+            log('  ' + line.rstrip())
+            return True
+        return False
+    rc = _stream(cmd, log_file, on_colcon, env=env, cwd=str(WS),
+                 busy=lambda: 'still building ' + (', '.join(
+                     f'{n} ({time.monotonic() - t:.0f} s)' for n, t in building.items())
+                     or 'the workspace'))
+    r = subprocess.CompletedProcess(cmd, rc)
     if r.returncode != 0:
         tail = log_file.read_text(errors='replace').splitlines()[-60:]
         print('\n'.join(tail), file=sys.stderr)
@@ -231,7 +296,7 @@ def ensure_workspace(venv_changed: bool) -> None:
                          f'output is in {WS / "log" / "latest_build"}')
     keep.update({n: want[n] for n in todo})
     BUILD_STAMP.write_text(json.dumps(keep, indent=1, sort_keys=True))
-    log(f'workspace built in {time.monotonic() - t0:.0f} s')
+    log(f'2/3 workspace built ({time.monotonic() - t0:.0f} s)')
 
 
 def write_env_script() -> None:
@@ -251,6 +316,7 @@ def write_env_script() -> None:
     SETUP_DIR.mkdir(exist_ok=True)
     if not ENV_SCRIPT.exists() or ENV_SCRIPT.read_text() != text:
         ENV_SCRIPT.write_text(text)
+        log(f'3/3 environment script written: {ENV_SCRIPT.relative_to(ROOT)}')
 
 
 def main(argv: list[str] | None = None) -> int:

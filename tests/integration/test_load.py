@@ -17,7 +17,9 @@ CLIENTS, RATE_HZ, DURATION_S = 4, 250.0, 10.0
 
 
 def test_concurrent_clients_lose_nothing_and_decide_consistently(ros_context):
-    cfg = SuiteConfig(stop_at_step=-1,            # lockstep, free-running
+    # lockstep, free-running; the measurement age is wall time, which an overloaded machine
+    # stretches: out of the test (its refusal is a unit test of the admission core)
+    cfg = SuiteConfig(stop_at_step=-1, max_measurement_age=3600.0,
                       grid={'kind': 'random_walk', 'sigma': 0.3, 'seed': 4})
     with Suite(cfg, context=ros_context) as s:
         step0 = s.sim.sim.step
@@ -34,7 +36,6 @@ def test_concurrent_clients_lose_nothing_and_decide_consistently(ros_context):
     nan = 'P_ref must be a finite number, got nan'
     assert st.refusals[nan] == st.sent * n_invalid // len(DEFAULT_REQUESTS)
     assert st.admitted > 0 and st.rejected > 0
-    # any other refusal is the stale-measurement one (an overloaded machine), never a bug
-    assert all('max_measurement_age' in why for why in st.refusals if why != nan), st.summary()
+    assert set(st.refusals) == {nan}, st.summary()   # no valid request refused
     assert stepped > 0                              # the plant kept stepping under the load
     assert st.latencies_ms.size == st.sent and math.isfinite(st.p99_ms)
