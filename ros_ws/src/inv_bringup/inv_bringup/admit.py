@@ -82,24 +82,16 @@ def format_response(p: float, q: float, resp, *, dry_run: bool = False) -> str:
 
 
 def scheduled(resp) -> bool:
-    """Whether the response sent the setpoint to the controller (field ``scheduled``;
-    ``applied`` in older interfaces)."""
-    v = getattr(resp, 'scheduled', None)
-    return bool(resp.applied if v is None else v)
+    """Whether the response sent the setpoint to the controller for its switch step."""
+    return bool(resp.scheduled)
 
 
 def _steady_range(c):
-    """(lo, hi) steady-state U of the certificate, V, or None."""
-    lo, hi = getattr(c, 'steady_u_min', None), getattr(c, 'steady_u_max', None)
-    if lo is None and getattr(c, 'json', ''):
-        try:
-            d = json.loads(c.json)
-            lo, hi = d.get('steady_u_min'), d.get('steady_u_max')
-        except ValueError:
-            return None
-    if lo is None or hi is None or not (math.isfinite(lo) and math.isfinite(hi)):
+    """(lo, hi) steady-state U of the certificate message, V, or None."""
+    lo, hi = float(c.steady_u_min), float(c.steady_u_max)
+    if not (math.isfinite(lo) and math.isfinite(hi)):
         return None
-    return float(lo), float(hi)
+    return lo, hi
 
 
 def format_outcome(resp, dry_run: bool, ack, ack_timeout: float) -> tuple[str, int]:
@@ -208,8 +200,11 @@ def main(argv=None) -> int:
             return EXIT_ERROR
         resp = fut.result()
         print(format_response(args.p, args.q, resp, dry_run=args.dry_run))
-        if args.json and getattr(resp.certificate, 'json', ''):
-            print(json.dumps(json.loads(resp.certificate.json), indent=1))
+        if args.json and not resp.refused:
+            from inv_ros.conversions import certificate_from_msg
+            d = certificate_from_msg(resp.certificate).to_dict()
+            d['id'], d['start_step'] = resp.certificate.id, int(resp.certificate.start_step)
+            print(json.dumps(d, indent=1))
         ack = None
         if not resp.refused and resp.admitted and scheduled(resp) and not args.dry_run:
             want['id'] = resp.certificate.id

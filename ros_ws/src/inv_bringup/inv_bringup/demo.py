@@ -12,7 +12,6 @@ named limit). Exit status 0 only if the verification passes.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -27,11 +26,13 @@ def _fmt_range(c) -> str:
     return f'[{c.u_min_worst:7.2f}, {c.u_max_worst:7.2f}] V'
 
 
-def _decision(resp) -> str:
+def _decision(resp, dry_run: bool = False) -> str:
     if resp.refused:
         return 'REFUSED'
     if resp.admitted:
-        return 'ADMITTED' + (' (applied)' if resp.applied else ' (not applied)')
+        if dry_run:
+            return 'ADMITTED (dry run)'
+        return 'ADMITTED (scheduled)' if resp.scheduled else 'ADMITTED (not applied)'
     return 'REJECTED'
 
 
@@ -60,7 +61,7 @@ def run_scenario(scn, bag_path: Path, *, executor: str = 'events', log=print,
             last = resp
             rows.append((r, float(p), float(q), resp))
             log(f'  step {r.at_step:5d}: [{p:8.1f}, {q:8.1f}] {r.mode or "sampled":10s} '
-                f'-> {_decision(resp)}')
+                f'-> {_decision(resp, r.dry_run)}')
         suite.run_to(scn.steps - 1)
         # let the last messages reach the recorder before it closes (bounded)
         published = suite.published()
@@ -86,8 +87,7 @@ def print_table(rows, out=sys.stdout) -> None:
             rng = _fmt_range(c)
             why = c.reason
             if not resp.admitted and c.mode in ('sampled', 'continuous'):
-                d = json.loads(c.json)
-                lo, hi = d['steady_u_min'], d['steady_u_max']
+                lo, hi = c.steady_u_min, c.steady_u_max
                 ok = lo >= c.params.u_min and hi <= c.params.u_max
                 why += f' (steady state [{lo:.3f}, {hi:.3f}] V: {"admissible" if ok else "violates"})'
             if resp.error:
@@ -95,7 +95,7 @@ def print_table(rows, out=sys.stdout) -> None:
             if resp.has_suggestion:
                 why += f' | suggestion: [{resp.suggested_p:.1f}, {resp.suggested_q:.1f}]'
         req = f'[{p:9.1f}, {q:9.1f}]'
-        print(f'{i:2d} {r.at_step:5d} {req:>22} {(r.mode or "sampled"):10} {_decision(resp):22} '
+        print(f'{i:2d} {r.at_step:5d} {req:>22} {(r.mode or "sampled"):10} {_decision(resp, r.dry_run):22} '
               f'{rng:24} {why}', file=out)
         if r.note:
             print(f'{"":32}({r.note})', file=out)
@@ -158,6 +158,7 @@ def report(scn, bag: Path, rows, published, recorded, steps_per_s) -> int:
     from inv_bag.bagdata import load_run
     from inv_analysis.plots import plot_region, plot_timeseries
     from inv_bringup.verify import replay_witness, verify_run
+    from inv_ros.conversions import certificate_from_msg
 
     print(f'\nrecording: {bag} ({bag.stat().st_size / 1e6:.2f} MB), lockstep '
           f'{steps_per_s:.0f} steps/s wall (real-time factor {steps_per_s * scn.ts:.1f})')
@@ -166,11 +167,26 @@ def report(scn, bag: Path, rows, published, recorded, steps_per_s) -> int:
     for r, p, q, resp in rows:
         if resp.refused or resp.admitted:
             continue
-        cert = json.loads(resp.certificate.json)
+        cert = certificate_from_msg(resp.certificate).to_dict()
         rejections.append((p, q, cert))
     ok = verify_run(run, rejections, published, recorded)
+    # the controller's final word on every scheduled setpoint (its SetpointAck)
+    acks = {a['id']: a for a in run.acks}
+    for i, (r, p, q, resp) in enumerate(rows, 1):
+        if resp.refused or not resp.scheduled:
+            continue
+        a = acks.get(resp.certificate.id)
+        if a is None:
+            ok = False
+            print(f'  request {i} [{p:.1f}, {q:.1f}]: scheduled, but no ack from the '
+                  'controller in the bag: FAIL')
+        elif a['accepted']:
+            print(f'  request {i} [{p:.1f}, {q:.1f}]: applied by the controller at step '
+                  f'{a["step"]} (scheduled for {resp.certificate.start_step})')
+        else:
+            print(f'  request {i} [{p:.1f}, {q:.1f}]: refused by the controller: {a["reason"]}')
     n_rej = sum(replay_witness(c) is not None for _p, _q, c in rejections)
-    kinds = {'admitted': any(not r[3].refused and r[3].applied for r in rows),
+    kinds = {'admitted': any(not r[3].refused and r[3].scheduled for r in rows),
              'rejected with witness': n_rej > 0,
              'refused (invalid)': any(r[3].refused for r in rows)}
     for kname, present in kinds.items():
