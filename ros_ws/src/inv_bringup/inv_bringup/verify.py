@@ -172,8 +172,11 @@ def verify_bag(path, *, log: Callable[[str], None] = print) -> bool:
     (from the decisions topic). True when it PASSED."""
     from inv_bag.bagdata import load_run
     run = load_run(path)
-    rejections = [(d['p'], d['q'], d['certificate']) for d in run.decisions
-                  if not d['refused'] and not d['admitted'] and d['certificate']]
+    rejections = []
+    for d in run.decisions:
+        c = d['certificate']
+        if not d['refused'] and not d['admitted'] and c is not None:
+            rejections.append((d['p'], d['q'], c.to_dict() if hasattr(c, 'to_dict') else c))
     return verify_run(run, rejections, log=log)
 
 
