@@ -117,11 +117,12 @@ def _popen(argv, env):
 
 
 def start(cmds: dict, env=None, *, record_path=None, timeout: float = 20.0,
-          namespace=DEFAULT_NAMESPACE) -> dict:
+          namespace=DEFAULT_NAMESPACE, should_stop=None) -> dict:
     """Start every node process and return once every node is ready (see
     :func:`wait_for_graph`). With a recorder, it goes first and the others only once
     its bag exists (it is subscribed), so that discovery does not cost the run's first
-    seconds of recording."""
+    seconds of recording. ``should_stop()`` true (a signal) stops everything started and
+    raises :class:`Interrupted`."""
     procs = {}
     try:
         if 'recorder' in cmds:
@@ -137,7 +138,8 @@ def start(cmds: dict, env=None, *, record_path=None, timeout: float = 20.0,
                 procs[name] = _popen(argv, env)
         try:
             wait_for_graph(namespace=namespace, nodes=list(procs), procs=procs,
-                           recorder='recorder' in procs, timeout=timeout)
+                           recorder='recorder' in procs, timeout=timeout,
+                           should_stop=should_stop)
         except TimeoutError as exc:
             raise RuntimeError(str(exc)) from None
     except BaseException:
@@ -146,8 +148,12 @@ def start(cmds: dict, env=None, *, record_path=None, timeout: float = 20.0,
     return procs
 
 
+class Interrupted(RuntimeError):
+    """A signal arrived while the suite was starting."""
+
+
 def wait_for_graph(*, namespace=DEFAULT_NAMESPACE, nodes=('sim', 'controller', 'admission'),
-                   procs=None, recorder=False, timeout: float = 20.0) -> None:
+                   procs=None, recorder=False, timeout: float = 20.0, should_stop=None) -> None:
     """Until every node of the suite is ready in the ROS graph: each node is there, the
     admission service is offered, every topic has its publisher and its subscribers (and,
     with ``recorder``, the recorder's: nothing the operator does afterwards goes
@@ -168,6 +174,8 @@ def wait_for_graph(*, namespace=DEFAULT_NAMESPACE, nodes=('sim', 'controller', '
         deadline = time.monotonic() + timeout
         missing = ['the graph']
         while time.monotonic() < deadline:
+            if should_stop is not None and should_stop():
+                raise Interrupted('interrupted while the suite was starting')
             for n, p in (procs or {}).items():
                 if p.poll() is not None:
                     raise RuntimeError(f'node process {n} ended (exit {p.returncode}) '
@@ -289,7 +297,11 @@ def main(argv=None) -> int:
         cmds = node_commands(gain=gain, ts=ts, grid={'kind': args.grid}, record=record,
                              namespace=ns)
         try:
-            procs = start(cmds, record_path=record, timeout=args.timeout, namespace=ns)
+            procs = start(cmds, record_path=record, timeout=args.timeout, namespace=ns,
+                          should_stop=lambda: stopping['flag'])
+        except Interrupted as exc:
+            print(f'{exc}: every node started is stopped', file=sys.stderr)
+            return 130
         except RuntimeError as exc:
             print(f'error: {exc}', file=sys.stderr)
             return 2
