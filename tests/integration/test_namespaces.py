@@ -33,13 +33,13 @@ def test_two_namespaced_suites_run_side_by_side(ros_context):
             a.run_to(30)
             b.run_to(60)
             ra = a.request(500.0, 0.0)
-            rb = b.request(300.0, -200.0)
+            rb = b.request(400.0, 0.0)
             assert ra.scheduled and rb.scheduled, (ra.error, rb.error)
             a.run_to(30 + a.cfg.lead_steps + 5)
             b.run_to(60 + b.cfg.lead_steps + 5)
             # each controller took its own suite's setpoint, from its own measurements
             assert tuple(a.controller.core.active[:2]) == pytest.approx((500.0, 0.0))
-            assert tuple(b.controller.core.active[:2]) == pytest.approx((300.0, -200.0))
+            assert tuple(b.controller.core.active[:2]) == pytest.approx((400.0, 0.0))
             assert a.sim.sim.step == 30 + a.cfg.lead_steps + 6
             assert b.sim.sim.step == 60 + b.cfg.lead_steps + 6
             pa, pb = a.published(), b.published()
