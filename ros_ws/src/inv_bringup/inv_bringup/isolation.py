@@ -77,6 +77,11 @@ class DomainReservation:
                              'another with --domain N, or none to get a free one')
         raise RuntimeError('no free ROS domain id in 1..100 on this host')
 
+    def keep_across_exec(self) -> None:
+        """Let a program this process execs (os.exec*) hold the reservation for its life."""
+        if self._sock is not None:
+            self._sock.set_inheritable(True)
+
     def release(self) -> None:
         if self._sock is not None:
             self._sock.close()

@@ -104,7 +104,7 @@ def _replay(argv: list) -> int:
             print(f'error: {exc}', file=sys.stderr)
             return 2
         # the reservation is held by the replay process itself, for its lifetime
-        res._sock.set_inheritable(True)
+        res.keep_across_exec()
         isolate_env(domain)
         print(f'replay: publishing on ROS domain {domain} (reserved; listen with '
               f'ROS_DOMAIN_ID={domain} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST)',
