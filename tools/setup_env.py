@@ -103,7 +103,7 @@ def _stream(cmd: list[str], log_file: Path, on_line, *, busy, env=None, cwd=None
         while not state['done']:
             time.sleep(1.0)
             if not state['done'] and time.monotonic() - state['last'] >= every:
-                log(f'  ... {busy()} ({time.monotonic() - t0:.0f} s)')
+                log(f'  ... {time.monotonic() - t0:.0f} s: {busy()}')
                 state['last'] = time.monotonic()
     with open(log_file, 'w') as out:
         proc = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=subprocess.PIPE,
