@@ -18,6 +18,7 @@ COMMANDS = {
     'replay': [sys.executable, '-m', 'inv_bag.replay'],
     'reproduce': [sys.executable, '-m', 'inv_analysis.reproduce'],
     'bench suite': [sys.executable, str(ROOT / 'bench' / 'bench_suite.py')],
+    'bench auth': [sys.executable, str(ROOT / 'bench' / 'bench_auth.py')],
 }
 
 
