@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 
 import pytest
+from waiting import wait_until
 
 rclpy = pytest.importorskip('rclpy')
 
@@ -22,6 +23,9 @@ def test_concurrent_clients_lose_nothing_and_decide_consistently(ros_context):
     cfg = SuiteConfig(stop_at_step=-1, max_measurement_age=3600.0,
                       grid={'kind': 'random_walk', 'sigma': 0.3, 'seed': 4})
     with Suite(cfg, context=ros_context) as s:
+        # the load starts once the admission node has a measurement (else: 'no measurement
+        # received yet', a start-up race on a loaded machine, not the load's subject)
+        assert wait_until(lambda: s.admission.core.latest is not None, timeout=30.0)
         step0 = s.sim.sim.step
         st = run_load(clients=CLIENTS, rate_hz=RATE_HZ, duration_s=DURATION_S,
                       service=s.names["request_setpoint"])
