@@ -12,6 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from inv_bag.compat import (OldLayoutError, canonical_topic, certificate_view,
+                            decision_scheduled, layout_note, setpoint_x_ref)
+
 __all__ = ['RunData', 'load_run']
 
 
@@ -27,75 +30,118 @@ class RunData:
     decisions: list = field(default_factory=list)
     acks: list = field(default_factory=list)       # 'certificate': the controller's re-verification
     setpoints: list = field(default_factory=list)
-    counts: dict = field(default_factory=dict)     # topic -> messages
+    counts: dict = field(default_factory=dict)     # topic (as recorded) -> messages
+    notes: list = field(default_factory=list)      # how the recording was read (old layout)
 
 
 def _cert(c):
-    """The typed Certificate of a decoded Certificate message (None if it holds none)."""
+    """The typed Certificate of a decoded Certificate message (None if it holds none).
+
+    Old-layout messages are read through :func:`inv_bag.compat.certificate_view`; one
+    that cannot be translated raises :class:`inv_bag.compat.OldLayoutError`.
+    """
     from inv_ros.conversions import certificate_from_msg
     if not c.mode:
         return None
+    view = certificate_view(c)
     try:
-        return certificate_from_msg(c)
+        return certificate_from_msg(view)
+    except OldLayoutError:
+        raise
     except ValueError:
         return None
 
 
-def load_run(path) -> RunData:
-    """Decode every suite topic of the bag at ``path``."""
+def _decoded(path):
+    """(channel, message, decoded) of every message of one recording, file after file."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
+    from inv_bag.mcap_bag import bag_files
+    for f_path in bag_files(path):
+        with open(f_path, 'rb') as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _schema, channel, message, m in reader.iter_decoded_messages():
+                yield channel, message, m
+
+
+def load_run(path) -> RunData:
+    """Decode every suite topic of a recording (new or old layout, see inv_bag.compat).
+
+    Parameters
+    ----------
+    path : path or sequence of paths
+        One ``.mcap``, the directory of a split recording, or its files in order
+        (see :func:`inv_bag.mcap_bag.bag_files`).
+
+    Raises
+    ------
+    inv_bag.compat.OldLayoutError
+        An old-layout message the compatibility reader cannot translate (names the file).
+    """
+    try:
+        return _load_run(path)
+    except OldLayoutError as exc:
+        raise OldLayoutError(f'{path}: {exc}') from None
+
+
+def _load_run(path) -> RunData:
     cols = {'meas': {k: [] for k in ('step', 'run_id', 'p', 'q', 'vg', 'log_ns')},
             'cmd': {k: [] for k in ('step', 'run_id', 'u_p', 'u_q', 'u_mag', 'p_ref', 'q_ref',
                                     'cert', 'log_ns')},
             'truth': {k: [] for k in ('step', 'run_id', 'vg', 'u_mag', 'u_min', 'u_max',
                                       'violation', 'cert', 'log_ns')}}
     run = RunData()
-    with open(path, 'rb') as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for schema, channel, message, m in reader.iter_decoded_messages():
-            t = channel.topic
-            run.counts[t] = run.counts.get(t, 0) + 1
-            if t == '/inverter/measurement':
-                c = cols['meas']
-                for k, v in (('step', m.step), ('run_id', m.run_id), ('p', m.p), ('q', m.q),
-                             ('vg', m.vg), ('log_ns', message.log_time)):
-                    c[k].append(v)
-            elif t == '/inverter/command':
-                c = cols['cmd']
-                for k, v in (('step', m.step), ('run_id', m.run_id), ('u_p', m.u_p),
-                             ('u_q', m.u_q), ('u_mag', m.u_mag), ('p_ref', m.p_ref),
-                             ('q_ref', m.q_ref), ('cert', m.certificate_id),
-                             ('log_ns', message.log_time)):
-                    c[k].append(v)
-            elif t == '/inverter/truth':
-                c = cols['truth']
-                for k, v in (('step', m.step), ('run_id', m.run_id), ('vg', m.vg),
-                             ('u_mag', m.u_mag), ('u_min', m.u_min), ('u_max', m.u_max),
-                             ('violation', m.violation), ('cert', m.certificate_id),
-                             ('log_ns', message.log_time)):
-                    c[k].append(v)
-            elif t == '/admission/decisions':
-                run.decisions.append({
-                    'seq': m.request_seq, 'p': m.p_ref_requested, 'q': m.q_ref_requested,
-                    'mode': m.mode_requested, 'dry_run': m.dry_run, 'refused': m.refused,
-                    'error': m.error, 'admitted': m.admitted, 'scheduled': m.scheduled,
-                    'certificate': _cert(m.certificate) if not m.refused else None,
-                    'cert_id': m.certificate.id, 'start_step': int(m.certificate.start_step),
-                    'suggestion': (m.suggested_p, m.suggested_q) if m.has_suggestion else None,
-                    'log_ns': message.log_time})
-            elif t == '/inverter/setpoint_ack':
-                run.acks.append({'id': m.certificate_id, 'accepted': m.accepted,
-                                 'step': m.applied_step, 'run_id': m.run_id, 'reason': m.reason,
-                                 'p': m.p_ref, 'q': m.q_ref,
-                                 'certificate': _cert(m.certificate)})
-            elif t == '/inverter/setpoint':
-                run.setpoints.append({'p': float(m.certificate.x_ref[0]),
-                                      'q': float(m.certificate.x_ref[1]),
-                                      'start_step': m.start_step, 'run_id': m.run_id,
-                                      'cert_id': m.certificate.id,
-                                      'certificate': _cert(m.certificate)})
+    old_json = False
+    with_json = ('/inverter/decisions', '/inverter/setpoint', '/inverter/setpoint_ack')
+    for channel, message, m in _decoded(path):
+        run.counts[channel.topic] = run.counts.get(channel.topic, 0) + 1
+        t = canonical_topic(channel.topic)
+        if t in with_json and not old_json:
+            old_json = hasattr(m.certificate, 'json')
+        if t == '/inverter/measurement':
+            c = cols['meas']
+            for k, v in (('step', m.step), ('run_id', m.run_id), ('p', m.p), ('q', m.q),
+                         ('vg', m.vg), ('log_ns', message.log_time)):
+                c[k].append(v)
+        elif t == '/inverter/command':
+            c = cols['cmd']
+            for k, v in (('step', m.step), ('run_id', m.run_id), ('u_p', m.u_p),
+                         ('u_q', m.u_q), ('u_mag', m.u_mag), ('p_ref', m.p_ref),
+                         ('q_ref', m.q_ref), ('cert', m.certificate_id),
+                         ('log_ns', message.log_time)):
+                c[k].append(v)
+        elif t == '/inverter/truth':
+            c = cols['truth']
+            for k, v in (('step', m.step), ('run_id', m.run_id), ('vg', m.vg),
+                         ('u_mag', m.u_mag), ('u_min', m.u_min), ('u_max', m.u_max),
+                         ('violation', m.violation), ('cert', m.certificate_id),
+                         ('log_ns', message.log_time)):
+                c[k].append(v)
+        elif t == '/inverter/decisions':
+            run.decisions.append({
+                'seq': m.request_seq, 'p': m.p_ref_requested, 'q': m.q_ref_requested,
+                'mode': m.mode_requested, 'dry_run': m.dry_run, 'refused': m.refused,
+                'error': m.error, 'admitted': m.admitted,
+                'scheduled': decision_scheduled(m),
+                'certificate': _cert(m.certificate) if not m.refused else None,
+                'cert_id': m.certificate.id, 'start_step': int(m.certificate.start_step),
+                'suggestion': (m.suggested_p, m.suggested_q) if m.has_suggestion else None,
+                'log_ns': message.log_time})
+        elif t == '/inverter/setpoint_ack':
+            run.acks.append({'id': m.certificate_id, 'accepted': m.accepted,
+                             'step': m.applied_step, 'run_id': m.run_id, 'reason': m.reason,
+                             'p': m.p_ref, 'q': m.q_ref,
+                             'certificate': _cert(m.certificate)})
+        elif t == '/inverter/setpoint':
+            p, q = setpoint_x_ref(m)
+            run.setpoints.append({'p': p, 'q': q,
+                                  'start_step': m.start_step, 'run_id': m.run_id,
+                                  'cert_id': m.certificate.id,
+                                  'certificate': _cert(m.certificate)})
+    note = layout_note(run.counts, old_json)
+    if note is not None:
+        run.notes.append(note)
     for name, c in cols.items():
         arrs = {}
         for k, v in c.items():

@@ -139,6 +139,8 @@ def main(argv=None) -> int:
     ap.add_argument('--service', default=None, metavar='NAME',
                     help='admission service (default: the suite\'s in its namespace)')
     ap.add_argument('--json', action='store_true', help='print the certificate as JSON too')
+    ap.add_argument('--no-plot', action='store_true',
+                    help='no text plot of the predicted worst-case U envelope')
     try:
         args = ap.parse_args(argv)
     except SystemExit as exc:
@@ -200,6 +202,9 @@ def main(argv=None) -> int:
             return EXIT_ERROR
         resp = fut.result()
         print(format_response(args.p, args.q, resp, dry_run=args.dry_run))
+        if resp.admitted and not resp.refused and not args.no_plot:
+            from inv_view.textplot import certificate_plot   # the view's text plot
+            print(certificate_plot(resp.certificate))
         if args.json and not resp.refused:
             from inv_ros.conversions import certificate_from_msg
             d = certificate_from_msg(resp.certificate).to_dict()

@@ -56,11 +56,12 @@ def new_pairing_token() -> str:
 
 
 def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=None,
-                  namespace=DEFAULT_NAMESPACE, pairing_token=None) -> dict:
+                  namespace=DEFAULT_NAMESPACE, pairing_token=None, view=None) -> dict:
     """name -> argv of each node process, all in ``namespace``.
 
     ``pairing_token`` (default: a new random one) goes to the controller and the
     admission node, so that the controller applies only this admission node's setpoints.
+    ``view``: Foxglove port of the live view (inv_view).
     """
     from inv_bringup.names import admission_namespace, check_namespace, recorded_topics
     py = sys.executable
@@ -98,8 +99,16 @@ def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=No
                       '-r', f'__ns:={admission_namespace(namespace)}', *common,
                       '-p', f'gain:={_arr(gain)}', *adm_extra, *pair['admission']],
     }
+    rec_topics = dict(topics)
+    if view is not None:
+        from inv_view.names import view_topics
+        decisions = names[DECISIONS]
+        cmds['view'] = [py, _exe('inv_view', 'view_node'), '--ros-args', *common,
+                        '-p', f'gain:={_arr(gain)}', '-p', f'port:={int(view)}',
+                        '-p', f'decisions_topic:={decisions}']
+        rec_topics.update(view_topics())
     if record:
-        tl = '[' + ','.join(f'"{t}:{ty}"' for t, ty in topics.items()) + ']'
+        tl = '[' + ','.join(f'"{t}:{ty}"' for t, ty in rec_topics.items()) + ']'
         cmds['recorder'] = [py, _exe('inv_bag', 'recorder_node'), '--ros-args', *ns,
                             '-p', f'output:={record}', '-p', f'topics:={tl}']
     for name, args in (extra or {}).items():
@@ -246,6 +255,9 @@ def main(argv=None) -> int:
                          '.setup/up/<namespace>.json)')
     ap.add_argument('--timeout', type=float, default=30.0, metavar='S',
                     help='seconds to wait for every node to be ready')
+    ap.add_argument('--view', nargs='?', type=int, const=8765, default=None, metavar='PORT',
+                    help='also serve the live view (Foxglove, ws://127.0.0.1:PORT, read-only; '
+                    'default 8765; docs/view.md)')
     args = ap.parse_args(argv)
     from inv_bringup.names import check_namespace
     try:
@@ -295,7 +307,7 @@ def main(argv=None) -> int:
         if args.record is not None:
             record = args.record or str(Path('bags') / time.strftime('up_%Y%m%dT%H%M%S.mcap'))
         cmds = node_commands(gain=gain, ts=ts, grid={'kind': args.grid}, record=record,
-                             namespace=ns)
+                             namespace=ns, view=args.view)
         try:
             procs = start(cmds, record_path=record, timeout=args.timeout, namespace=ns,
                           should_stop=lambda: stopping['flag'])
