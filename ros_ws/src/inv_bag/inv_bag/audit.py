@@ -4,7 +4,7 @@ Input is a :class:`inv_bag.bagdata.RunData` (decoded with ``mcap_ros2``, see
 :func:`inv_bag.bagdata.load_run`); nothing here trusts the nodes' code paths
 beyond the shared model and law of ``inv_core`` and the certificate.
 
-* :func:`recertify`: every recorded admission decision (``/admission/decisions``)
+* :func:`recertify`: every recorded admission decision (``/inverter/decisions``)
   run through :func:`inv_certificate.certificate.certify` again, with the
   certificate's own x0, x_ref, gain, period, plant parameters and mode; the
   decision and the worst-case U range must agree (1e-6 V), and the certificate
@@ -44,7 +44,7 @@ from inv_core import PlantParams, control_input
 __all__ = ['RecertifyItem', 'RecertifyReport', 'recertify', 'Check', 'AuditReport', 'audit']
 
 #: Modes whose admission is applied by the suite (see inv_admission.admission.SOUND_MODES).
-_SOUND = ('sampled', 'continuous')
+_SOUND = ('sampled',)
 
 
 def _same(a, b, tol: float) -> bool:
@@ -367,7 +367,9 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
         ref = (float(hold_ref[0]), float(hold_ref[1]), '', gain)
         for s, p, q, cid, g in in_force.get(run_id, ()):
             if s <= step:
-                ref = (p, q, cid, g)
+                # a controller gain change (its ack id 'gain-change-N') changes K only
+                ref = (ref[0], ref[1], ref[2], g) if cid.startswith('gain-change-') \
+                    else (p, q, cid, g)
         return ref
 
     # -- 1. truth: no violation under an admitted setpoint
