@@ -240,12 +240,12 @@ def test_restart_mid_run_drops_the_pending_setpoint_and_the_audit_passes(ros_con
     assert any('refused by the controller' in n and 'restarted' in n for n in rep.notes)
 
 
-def _forgeries(genuine_ok, genuine_rejected, run_id):
+def _forgeries(genuine_ok, genuine_rejected, run_id, token=''):
     """(setpoint, words the controller's refusal must contain)."""
     def sp(p, q, cert, start, **edit):
         cert = copy.deepcopy(cert)
         cert.x_ref = [p, q]                 # the setpoint is the certificate's x_ref
-        m = Setpoint(start_step=start, run_id=run_id, certificate=cert)
+        m = Setpoint(start_step=start, run_id=run_id, certificate=cert, pairing_token=token)
         for k, v in edit.items():
             setattr(m, k, v)
         return m
@@ -279,7 +279,7 @@ def test_foreign_and_tampered_setpoints_are_refused_and_reported(ros_context):
         ok = s.request(500.0, 0.0, dry_run=True)
         rej = s.request(900.0, 100.0, dry_run=True)
         assert ok.admitted and not rej.admitted
-        forged = _forgeries(ok.certificate, rej.certificate, s.sim.sim.run_id)
+        forged = _forgeries(ok.certificate, rej.certificate, s.sim.sim.run_id, s.pairing_token)
         assert wait_until(lambda: pub.get_subscription_count() >= 1)
         for m, _ in forged:
             pub.publish(m)

@@ -103,7 +103,8 @@ def test_setpoint_without_valid_certificate_is_refused_by_controller(suite):
     # a genuine certificate, tampered to a setpoint it does not cover
     r = suite.request(500.0, 0.0, dry_run=True)
     r.certificate.x_ref = [900.0, 100.0]
-    forged = Setpoint(start_step=40, run_id=suite.sim.sim.run_id, certificate=r.certificate)
+    forged = Setpoint(start_step=40, run_id=suite.sim.sim.run_id, certificate=r.certificate,
+                      pairing_token=suite.pairing_token)   # its own token: the certificate is wrong
     assert wait_until(lambda: pub.get_subscription_count() >= 1)
     pub.publish(forged)
     assert wait_until(lambda: suite.controller.core.pending != [])
