@@ -15,8 +15,10 @@ from inv_certificate.certificate import (EPS, LOOP_MODES, MODES, Binding, Certif
                                          proves_running_loop, steady_state_voltage,
                                          worst_case_voltage)
 from inv_certificate.envelope import GridEnvelope, SensorNoise
+from inv_certificate.plan import Plan, PlanCertificate, fallback_plan, plan_certificate, plan_transition
 
 __all__ = ['EPS', 'LOOP_MODES', 'MODES', 'Binding', 'Certificate', 'CertificateError', 'Witness',
            'GridEnvelope', 'SensorNoise',
            'achievable_mask', 'certify', 'proves_running_loop', 'steady_state_voltage',
-           'worst_case_voltage']
+           'worst_case_voltage',
+           'Plan', 'PlanCertificate', 'fallback_plan', 'plan_certificate', 'plan_transition']

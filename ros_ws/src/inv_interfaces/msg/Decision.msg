@@ -14,5 +14,18 @@ Certificate certificate    # valid when not refused
 bool has_suggestion
 float64 suggested_p        # W
 float64 suggested_q        # var
+# plan (see RequestSetpoint.srv)
+bool plan_requested
+string plan_status
+PlanSegment[] segments
+uint64 plan_duration_steps
+# the request's signature and its verdict (recorded for the audit)
+string target_namespace   # the suite this setpoint is for (signed)
+string key_id
+uint8[] nonce
+int64 stamp_ns
+uint8[] signature
+string auth_code
+string signer              # principal name of key_id ("" unsigned/unknown)
 string[] envelope_broken   # ids of this node's certificates whose grid envelope the measured
                            # V_G broke while in their transient (cumulative, this run)
