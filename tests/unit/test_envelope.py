@@ -445,3 +445,32 @@ def test_envelope_witness_is_reproduced_by_a_ramp_inside_the_envelope():
             x = plant_step(disc, x, u, vg[t] ** 2)
         found += 1
     assert found >= 10
+
+
+@pytest.mark.parametrize('seed', range(3))
+def test_plans_accept_the_same_grid_model(seed):
+    from inv_certificate import plan_certificate, plan_transition
+    rng = np.random.default_rng(400 + seed)
+    env = GridEnvelope(float(rng.uniform(107, 113)), float(rng.choice([20.0, 100.0])), 20)
+    noise = SensorNoise(2.0, 2.0, 0.02) if seed == 2 else None
+    x_ref = paper_domain()[rng.integers(9755)]
+    # a one-segment plan is the certificate of its reference
+    one = plan_certificate(P, [(0, tuple(x_ref))], [0.0, 0.0], SHIPPED, envelope=env,
+                           noise=noise)
+    c = certify(P, x_ref, [0.0, 0.0], SHIPPED, envelope=env, noise=noise)
+    assert one.admitted == c.admitted and one.u_max_worst == c.u_max_worst
+    assert one.envelope == env.as_tuple()
+    # two segments: the walk under the envelope equals a walk with the band per step
+    segs = [(0, (1000.0, -200.0)), (15, tuple(x_ref))]
+    pc = plan_certificate(P, segs, [0.0, 0.0], SHIPPED, envelope=env)
+    box = plan_certificate(P, segs, [0.0, 0.0], SHIPPED)
+    assert pc.u_max_worst <= box.u_max_worst + 1e-12 and pc.u_min_worst >= box.u_min_worst - 1e-12
+    assert pc.admitted or not box.admitted
+    # each hold under the envelope seen from its switch
+    assert pc.holds[1].envelope == (env.vg_measured, env.rate, 35, 0.0)
+    plan = plan_transition(P, (3000.0, -500.0), [0.0, 0.0], SHIPPED, envelope=env)
+    if plan.status in ('direct', 'planned'):
+        assert plan.certificate.envelope == env.as_tuple() and plan.certificate.verified
+    with pytest.raises(CertificateError, match='vg_measured|outside'):
+        plan_transition(P, (3000.0, -500.0), [0.0, 0.0], SHIPPED,
+                        envelope=GridEnvelope(120.0, 1.0, 0))

@@ -322,20 +322,8 @@ class Admission:
         around the noise-free prediction: ``|M^j| [p, q] + sum_{i<j} |M^(j-1-i) Gamma B| b_z``
         with ``b_z = |K| [p, q] + [2 vg_max n_vg + n_vg^2, 0]`` (elementwise absolute values:
         a sound box; ``e_{i+1} = M e_i + Gamma B z_i``, see inv_certificate.envelope)."""
-        from inv_core import discretise
-        nz = self.noise
-        pr = self.cfg.params
-        gb = discretise(pr, self.cfg.ts).gamma_b
-        n = np.array([nz.p, nz.q])
-        bz = np.abs(self.gain) @ n + np.array([2.0 * pr.vg_max * nz.vg + nz.vg * nz.vg, 0.0])
-        box = np.zeros(2)
-        mp = np.eye(2)
-        for _ in range(j):
-            box += np.abs(mp @ gb) @ bz
-            mp = self.m @ mp
-        box += np.abs(mp) @ n
-        box *= 1.0 + 1e-9
-        return (float(box[0]), float(box[1]))
+        from inv_certificate.envelope import state_box
+        return state_box(self.cfg.params, self.cfg.ts, self.gain, self.noise, j)
 
     def request(self, p_ref, q_ref, mode: str = '', dry_run: bool = False,
                 now_s: float = 0.0) -> Outcome:

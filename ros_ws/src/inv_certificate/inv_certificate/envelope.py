@@ -91,7 +91,8 @@ from inv_core import discretise
 from inv_certificate.certificate import CertificateError
 
 __all__ = ['GridEnvelope', 'SensorNoise', 'BAND_MAX', 'NOISE_STEPS', 'band_arrays',
-           'noise_radius', 'check_envelope', 'check_noise', 'assumptions_of']
+           'noise_radius', 'check_envelope', 'check_noise', 'assumptions_of', 'state_box',
+           'shifted']
 
 #: Longest band handed to the walk (steps); later steps use the box (sound).
 BAND_MAX = 1 << 16
@@ -404,3 +405,36 @@ def noise_radius(ld, noise, vg_hi=None, x0_box=None):
         rad[:n] += r0
         rad[n] += r0_inf
     return rad
+
+
+def shifted(envelope, steps: int):
+    """The same envelope seen from ``steps`` commands later (its step 0 at that switch)."""
+    if envelope is None or envelope.is_box:
+        return envelope
+    return GridEnvelope(envelope.vg_measured, envelope.rate,
+                        envelope.steps_since_measurement + int(steps),
+                        envelope.measurement_error)
+
+
+def state_box(params, ts, gain, noise, j: int, x0_box=None):
+    """Half widths (W, var) of a box holding the true state ``j`` steps after a state known
+    within ``x0_box`` (default: the noise bounds ``(p, q)``, a measurement), with noisy
+    commands in between: ``|M^j| b_0 + sum_{i<j} |M^(j-1-i) Gamma B| b_z``, ``b_z = |K| [p, q]
+    + [2 vg_max n_vg + n_vg^2, 0]`` (elementwise absolute values: sound interval
+    arithmetic on ``e_{i+1} = M e_i + Gamma B z_i``)."""
+    from inv_core import closed_loop_matrix
+    k = np.asarray(gain, dtype=float).reshape(2, 2)
+    gb = discretise(params, ts).gamma_b
+    m = closed_loop_matrix(params, k, ts)
+    nz = noise if noise is not None else SensorNoise()
+    n = np.array([nz.p, nz.q])
+    b0 = n if x0_box is None else np.asarray(x0_box, dtype=float)
+    bz = np.abs(k) @ n + np.array([2.0 * params.vg_max * nz.vg + nz.vg * nz.vg, 0.0])
+    box = np.zeros(2)
+    mp = np.eye(2)
+    for _ in range(int(j)):
+        box += np.abs(mp @ gb) @ bz
+        mp = m @ mp
+    box += np.abs(mp) @ b0
+    box *= 1.0 + 1e-9
+    return (float(box[0]), float(box[1]))

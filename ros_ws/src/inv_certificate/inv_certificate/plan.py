@@ -278,18 +278,25 @@ def _states(m, x0, step_refs):
 
 # --------------------------------------------------------------------------- the walk
 
-def _schedule_walk(ld, x0, starts, refs):
+def _schedule_walk(ld, x0, starts, refs, grid=None):
     """The certificate's one walk (:func:`inv_certificate._walk.walk`) over a schedule.
 
     Every step of every segment with the closed-form worst case over V_G, then the
     tail after the last switch; extremes exact (``extremes=True``). Also returns the
     predicted states up to the last switch (for the hold certificates).
     """
+    vg_lo = vg_hi = rad = None
+    if grid is not None:       # the grid envelope / sensor noise (inv_certificate.envelope)
+        from inv_certificate.certificate import _grid_arrays
+        vg_lo, vg_hi, rad = _grid_arrays(grid, ld, ld.params, ld.ts)
     res = _walk.walk(ld, np.asarray(x0, dtype=float)[None, :], refs, tuple(int(v) for v in starts),
-                     extremes=True)
+                     vg_lo=vg_lo, vg_hi=vg_hi, radius=rad, extremes=True)
     n = int(starts[-1])
     xs = _states(ld.step, x0, _step_refs(starts, refs, n))
     s_lo, s_vg_lo, s_hi, s_vg_hi = _walk.steady_one(ld, float(refs[-1][0]), float(refs[-1][1]))
+    if rad is not None:         # the steady state as the walk judged it (noise tail)
+        nt = float(res.noise_tail[0])
+        s_lo, s_hi = s_lo - nt, s_hi + nt
     g = lambda a: a[0].item() if hasattr(a[0], 'item') else a[0]      # noqa: E731
     return dict(admitted=bool(g(res.admitted)), why=int(g(res.why)), hi=float(g(res.hi)),
                 hi_k=int(g(res.hi_step)), hi_vg=float(g(res.hi_vg)), lo=float(g(res.lo)),
@@ -301,7 +308,8 @@ def _schedule_walk(ld, x0, starts, refs):
 # --------------------------------------------------------------------------- plan_certificate
 
 def plan_certificate(params: PlantParams, segments, x0, gain, ts: float = 1e-3, *,
-                     holds: bool = True, fallback_steps: int = 0) -> PlanCertificate:
+                     holds: bool = True, fallback_steps: int = 0, envelope=None, noise=None,
+                     x0_box=None) -> PlanCertificate:
     """The exact sampled-mode proof of a given plan.
 
     Parameters
@@ -323,6 +331,11 @@ def plan_certificate(params: PlantParams, segments, x0, gain, ts: float = 1e-3, 
     fallback_steps : int
         Leading one-step zero-offset segments (see :func:`fallback_plan`):
         their holds are not required by :attr:`PlanCertificate.verified`.
+    envelope, noise, x0_box
+        As for :func:`inv_certificate.certify` (step 0 of the envelope is the
+        plan's step 0). Each hold is certified under the same envelope seen from
+        its switch, the same noise, and a box around its predicted switch state
+        bounding the noise's effect (:func:`inv_certificate.envelope.state_box`).
 
     Returns
     -------
@@ -346,18 +359,43 @@ def plan_certificate(params: PlantParams, segments, x0, gain, ts: float = 1e-3, 
     fb = int(fallback_steps)
     if not 0 <= fb <= len(starts) - 1:
         raise CertificateError(f'fallback_steps must be in [0, {len(starts) - 1}], got {fb}')
-    r = _schedule_walk(ld, x0, starts, refs)
+    grid = None
+    if envelope is not None or noise is not None or x0_box is not None:
+        from inv_certificate.certificate import _grid_model
+        grid = _grid_model(envelope, noise, x0_box, 'sampled')
+        if grid[0] is None and grid[1] is None and grid[2] is None:
+            grid = None
+    r = _schedule_walk(ld, x0, starts, refs, grid)
     cert = _assemble(params, ld, r, k, ts, x0, refs[-1], starts, refs, t_start)
+    if grid is not None:
+        cert = replace(cert, **grid[3])
     hold_certs = ()
     if holds:
         xs = r['states']
-        hold_certs = tuple(certify(params, refs[j], xs[starts[j]], k, ts=ts)
+        hold_certs = tuple(certify(params, refs[j], xs[starts[j]], k, ts=ts,
+                                   **_hold_assumptions(grid, params, ts, k, starts[j]))
                            for j in range(len(starts)))
     segs = tuple((int(s), (float(v[0]), float(v[1]))) for s, v in zip(starts, refs))
     sw = tuple((float(r['states'][s][0]), float(r['states'][s][1])) for s in starts)
     return replace(cert, segments=segs, switch_states=sw, holds=hold_certs,
                    holds_admitted=bool(hold_certs) and all(_hold_ok(h) for h in hold_certs),
                    fallback_steps=fb, compute_time_s=time.perf_counter() - t_start)
+
+
+def _hold_assumptions(grid, params, ts, k, step) -> dict:
+    """The grid model of a hold certified from the switch state at ``step``."""
+    if grid is None:
+        return {}
+    from inv_certificate.envelope import shifted, state_box
+    envelope, noise, x0_box, _ = grid
+    out = {}
+    if envelope is not None:
+        out['envelope'] = shifted(envelope, step)
+    if noise is not None or x0_box is not None:
+        if noise is not None:
+            out['noise'] = noise
+        out['x0_box'] = state_box(params, ts, k, noise, step, x0_box or (0.0, 0.0))
+    return out
 
 
 def _assemble(params, ld, r, k, ts, x0, last_ref, starts, refs, t_start) -> PlanCertificate:
@@ -746,7 +784,7 @@ def _nearest_admissible(params, target, margin):
 
 def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
                     reference=None, max_steps: int = MAX_PLAN_STEPS,
-                    suggest: bool = True) -> Plan:
+                    suggest: bool = True, envelope=None, noise=None, x0_box=None) -> Plan:
     """Plan a certified transition to ``target`` from state ``x0``.
 
     Parameters
@@ -770,6 +808,12 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
     suggest : bool
         For an unreachable target, also plan to the nearest steady-admissible
         point (``Plan.suggestion``).
+    envelope, noise, x0_box
+        The grid model (as for :func:`inv_certificate.certify`). The search runs
+        on the box without noise; the plan found is then proved exactly under
+        these assumptions by :func:`plan_certificate` (a plan that does not hold
+        under them is ``not_found``, with the reason). A narrower envelope can
+        only help the proof; it does not shorten the search's plans.
 
     Returns
     -------
@@ -787,6 +831,10 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
     x0 = _vector('x0', x0)
     r0 = x0.copy() if reference is None else _vector('reference', reference)
     k, key = _gain(gain)
+    gkw = dict(envelope=envelope, noise=noise, x0_box=x0_box)
+    if envelope is not None or noise is not None or x0_box is not None:
+        from inv_certificate.certificate import _grid_model
+        _grid_model(envelope, noise, x0_box, 'sampled')           # refuse bad input now
     t_margin = float(steady_margin(params, tgt[None, :])[0])
     slack = _PLAN_SLACK if t_margin >= ADMIT_MARGIN + 4 * _PLAN_SLACK else \
         max(0.25 * (t_margin - ADMIT_MARGIN), 0.0)
@@ -811,7 +859,7 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
             near = _nearest_admissible(params, tgt, _SUGGEST_MARGIN)
             if near is not None:
                 sug = plan_transition(params, near, x0, k, ts=ts, reference=reference,
-                                      max_steps=max_steps, suggest=False)
+                                      max_steps=max_steps, suggest=False, **gkw)
                 if sug.status not in ('direct', 'planned'):
                     sug = None
         w = sc.witness
@@ -843,10 +891,10 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
                     segments = psegs + [(n + s, v) for s, v in got[0]]
                     fb = n
     if segments is None:
-        one = certify(params, tgt, x0, k, ts=ts)
+        one = certify(params, tgt, x0, k, ts=ts, **gkw)
         return done('not_found', (), f'no plan found within {max_steps} steps (the target '
                     f'is steady-admissible); one step: {one.reason}', one)
-    cert = plan_certificate(params, segments, x0, k, ts, fallback_steps=fb)
+    cert = plan_certificate(params, segments, x0, k, ts, fallback_steps=fb, **gkw)
     if not cert.verified:          # the search's proof and the exact proof disagree: refuse
         return done('not_found', (), 'planner result did not verify: ' + cert.reason, cert)
     status = 'direct' if len(segments) == 1 else 'planned'
