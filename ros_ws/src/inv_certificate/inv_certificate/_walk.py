@@ -338,9 +338,11 @@ def walk(ld: LoopData, x0, refs, starts=(0,), *, vg_lo=None, vg_hi=None, radius=
             rad = None
     if cont and (len(starts) > 1 or d_lo is not None or rad is not None):
         raise ValueError('the continuous walk takes one reference, the box and no radius')
-    if n == 1 and not cont and len(starts) == 1 and d_lo is None and rad is None:
+    if n == 1 and not cont and len(starts) == 1 and rad is None:
         one = walk_one(ld, float(x0[0, 0]), float(x0[0, 1]), float(refs[0, 0, 0]),
-                       float(refs[0, 0, 1]), extremes=extremes, max_steps=max_steps, eps=eps)
+                       float(refs[0, 0, 1]), extremes=extremes, max_steps=max_steps, eps=eps,
+                       d_lo=None if d_lo is None else d_lo[0],
+                       d_hi=None if d_hi is None else d_hi[0])
         return Walk(**{k: np.asarray(v) for k, v in one.__dict__.items()})
     u_min, u_max = ld.u_min, ld.u_max
     f00, f01, f10, f11 = ld.ff_floats
@@ -548,8 +550,12 @@ def steady_one(ld: LoopData, p_ref: float, q_ref: float):
 
 def walk_one(ld: LoopData, x0_p: float, x0_q: float, p_ref: float, q_ref: float, *,
              extremes: bool = False, max_steps: int = MAX_STEPS, eps: float = EPS,
-             steady=None) -> Walk:
-    """The fast path of :func:`walk` for one trajectory, one reference, the box, no radius.
+             steady=None, d_lo=None, d_hi=None) -> Walk:
+    """The fast path of :func:`walk` for one trajectory, one reference, no radius.
+
+    ``d_lo``/``d_hi``: optional grid envelope as squared per-step bounds (V^2,
+    1-D, already intersected with the box; the box after them), as :func:`walk`
+    slices them.
 
     The same operations in the same order as :func:`walk` (the one formula
     :func:`inv_certificate._voltage.extremes_sq` per chunk, the same chunk
@@ -589,7 +595,12 @@ def walk_one(ld: LoopData, x0_p: float, x0_q: float, p_ref: float, q_ref: float,
             c = chunk_schedule(offset)
             w1 = wi1 - (e1 * kp00[:c] + e2 * kp01[:c])
             w2 = wi2 - (e1 * kp10[:c] + e2 * kp11[:c])
-            hi2, at_hi, lo2, ds = extremes_sq(w1, w2, d_min, d_max)
+            if d_lo is None or offset >= d_lo.shape[0]:
+                dl, dh = d_min, d_max
+            else:
+                dl = _slice(d_lo[None], None, offset, c, d_min)[0]
+                dh = _slice(d_hi[None], None, offset, c, d_max)[0]
+            hi2, at_hi, lo2, ds = extremes_sq(w1, w2, dl, dh)
             jh = int(hi2.argmax())
             jl = int(lo2.argmin())
             vh = math.sqrt(hi2[jh])
@@ -597,7 +608,10 @@ def walk_one(ld: LoopData, x0_p: float, x0_q: float, p_ref: float, q_ref: float,
             if vh > hi:
                 hi, hi_k = vh, offset + jh
                 if extremes:
-                    hi_vg = sqrt_dmax if at_hi[jh] else sqrt_dmin
+                    if dl.__class__ is np.ndarray:
+                        hi_vg = math.sqrt(float(dh[jh] if at_hi[jh] else dl[jh]))
+                    else:
+                        hi_vg = sqrt_dmax if at_hi[jh] else sqrt_dmin
             if vl < lo:
                 lo, lo_k = vl, offset + jl
                 if extremes:

@@ -508,6 +508,11 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     if ld.kind == 'sampled' and not narrowed:
         res = _walk.walk_one(ld, float(x0[0]), float(x0[1]), p_ref, q_ref, extremes=True,
                              steady=steady)
+    elif ld.kind == 'sampled' and rad is None:      # a band only: the fast path with it
+        from inv_certificate.envelope import band_sq
+        d_lo, d_hi = band_sq(grid[0], params, ts)
+        res = _walk.walk_one(ld, float(x0[0]), float(x0[1]), p_ref, q_ref, extremes=True,
+                             steady=steady, d_lo=d_lo, d_hi=d_hi)
     else:
         res = _walk.walk(ld, x0[None, :], x_ref[None, :], vg_lo=vg_lo, vg_hi=vg_hi,
                          radius=rad, extremes=True)

@@ -203,7 +203,8 @@ class GridEnvelope:
              f'{self.rate:g} V/s x time since the measurement {self.steps_since_measurement} '
              f'steps before the switch)')
         if params is not None and ts is not None:
-            s += f', the whole box from step {self.box_step(params, ts)}'
+            lo = _cached(self, params, ts)[0]
+            s += f', the whole box from step {0 if lo is None else len(lo)}'
         return s
 
     def as_tuple(self) -> tuple:
@@ -284,10 +285,44 @@ def check_noise(noise):
     return noise
 
 
+_BANDS: dict = {}
+
+
 def band_arrays(envelope, params, ts):
-    """``(vg_lo, vg_hi)`` for the walk, or ``(None, None)`` for the box."""
+    """``(vg_lo, vg_hi)`` for the walk, or ``(None, None)`` for the box (cached, read-only)."""
     if envelope is None or envelope.is_box:
         return None, None
+    return _cached(envelope, params, ts)[:2]
+
+
+def band_sq(envelope, params, ts):
+    """``(d_lo, d_hi)``: the band as squared bounds (V^2) intersected with the box, as the
+    walk uses it (cached, read-only); ``(None, None)`` for the box."""
+    if envelope is None or envelope.is_box:
+        return None, None
+    return _cached(envelope, params, ts)[2:]
+
+
+def _cached(envelope, params, ts):
+    key = (envelope, params, float(ts))
+    got = _BANDS.get(key)
+    if got is None:
+        lo, hi = _band_arrays(envelope, params, ts)
+        if lo is None:
+            got = (None, None, None, None)
+        else:
+            dl = np.clip(lo, params.vg_min, params.vg_max)
+            dh = np.clip(hi, params.vg_min, params.vg_max)
+            got = (lo, hi, dl * dl, dh * dh)
+            for a in got:
+                a.setflags(write=False)
+        if len(_BANDS) >= 256:
+            _BANDS.clear()
+        _BANDS[key] = got
+    return got
+
+
+def _band_arrays(envelope, params, ts):
     lo0, hi0 = envelope.band(params, ts, 1)
     if lo0[0] > hi0[0]:
         raise CertificateError(

@@ -35,7 +35,7 @@ float64 steady_u_max
 bool horizon_capped         # the step cap ended the walk before the extremes were resolved
 float64 grid_step           # step of the walk, s (NaN: none, modes steady and paper)
 string solver               # mode paper: solver name ("": none)
-float64[] envelope          # grid envelope assumed [vg_measured V, rate V/s, steps_since_measurement,
-                            # measurement_error V]; empty: the box (V_G anywhere in bounds every step)
-float64[] noise             # sensor-noise bounds assumed per step [P W, Q var, V_G V]; empty: none
-float64[] x0_box            # half widths [W, var] of the box around x0 the true state was in; empty: exact
+float64[4] envelope         # grid envelope assumed [vg_measured V, rate V/s, steps_since_measurement,
+                            # measurement_error V]; all NaN: the box (V_G anywhere in bounds every step)
+float64[3] noise            # sensor-noise bounds assumed per step [P W, Q var, V_G V]; zeros: none
+float64[2] x0_box           # half widths [W, var] of the box around x0 the true state was in; zeros: exact

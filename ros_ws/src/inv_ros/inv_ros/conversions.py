@@ -108,9 +108,10 @@ def certificate_to_msg(cert, msg, *, cert_id: str, start_step: int = 0):
     msg.solver = '' if cert.solver is None else str(cert.solver)
     msg.solver_status = [str(s) for s in (cert.solver_status or ())]
     msg.multipliers = [_f(v) for v in (cert.multipliers or ())]
-    msg.envelope = [float(v) for v in (getattr(cert, 'envelope', None) or ())]
-    msg.noise = [float(v) for v in (getattr(cert, 'noise', None) or ())]
-    msg.x0_box = [float(v) for v in (getattr(cert, 'x0_box', None) or ())]
+    env = getattr(cert, 'envelope', None)
+    msg.envelope = [float(v) for v in env] if env else [_NAN] * 4
+    msg.noise = [float(v) for v in (getattr(cert, 'noise', None) or (0.0, 0.0, 0.0))]
+    msg.x0_box = [float(v) for v in (getattr(cert, 'x0_box', None) or (0.0, 0.0))]
     return msg
 
 
@@ -156,14 +157,22 @@ def certificate_from_msg(msg):
 
 
 def _assumptions(msg) -> dict:
-    """The grid envelope, noise and x0 box fields (empty or absent: None)."""
+    """The grid envelope (all NaN: None), noise and x0 box (zeros: None) fields; absent
+    (an older message): None."""
     out = {}
     for name, n in (('envelope', 4), ('noise', 3), ('x0_box', 2)):
         v = [float(x) for x in getattr(msg, name, ())]
         if v and len(v) != n:
-            raise ValueError(f'certificate {name} has {len(v)} entries, expected {n} or none')
-        if name == 'envelope' and v:
-            v[2] = int(v[2])
+            raise ValueError(f'certificate {name} has {len(v)} entries, expected {n}')
+        if name == 'envelope':
+            if v and all(math.isnan(x) for x in v):
+                v = []
+            elif v:
+                if not all(math.isfinite(x) for x in v):
+                    raise ValueError(f'certificate envelope {v} must be finite or all NaN')
+                v[2] = int(v[2])
+        elif v and not any(v):
+            v = []
         out[name] = tuple(v) if v else None
     return out
 
