@@ -28,8 +28,11 @@ def test_two_namespaced_suites_run_side_by_side(ros_context):
     try:
         b = Suite(_cfg(2), context=ros_context, namespace='/inv_b')
         try:
-            assert set(a.topics).isdisjoint(b.topics)
-            assert all(t.startswith('/inv_a/') for t in a.topics)
+            # /diagnostics is shared by ROS convention (the grid-envelope state, each status
+            # named by its node); everything else is the suite's own
+            own_a = set(a.topics) - {'/diagnostics'}
+            assert own_a.isdisjoint(b.topics)
+            assert all(t.startswith('/inv_a/') for t in own_a)
             a.run_to(30)
             b.run_to(60)
             ra = a.request(500.0, 0.0)

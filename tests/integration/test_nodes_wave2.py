@@ -152,7 +152,8 @@ def test_two_suites_side_by_side_do_not_see_each_other(ros_context):
                               and m.admission.core.latest.step == 50)
         assert set(a.sim.published) == {'/inv_a/measurement', '/inv_a/truth'}
         assert set(a.controller.published) == {'/inv_a/command', '/inv_a/setpoint_ack'}
-        assert set(a.admission.published) == {'/inv_a/decisions', '/inv_a/setpoint'}
+        assert set(a.admission.published) == {'/inv_a/decisions', '/inv_a/setpoint',
+                                              '/diagnostics'}   # shared by ROS convention
         # each admission node saw its own simulator only (V_G tells them apart)
         assert a.admission.core.latest.vg == pytest.approx(110.0)
         assert b.admission.core.latest.vg == pytest.approx(108.0)

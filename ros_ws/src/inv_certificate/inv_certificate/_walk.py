@@ -597,6 +597,8 @@ def walk_one(ld: LoopData, x0_p: float, x0_q: float, p_ref: float, q_ref: float,
             w2 = wi2 - (e1 * kp10[:c] + e2 * kp11[:c])
             if d_lo is None or offset >= d_lo.shape[0]:
                 dl, dh = d_min, d_max
+            elif offset + c <= d_lo.shape[0]:
+                dl, dh = d_lo[offset:offset + c], d_hi[offset:offset + c]
             else:
                 dl = _slice(d_lo[None], None, offset, c, d_min)[0]
                 dh = _slice(d_hi[None], None, offset, c, d_max)[0]
