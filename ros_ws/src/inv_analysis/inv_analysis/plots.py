@@ -202,7 +202,7 @@ def region_figure(params, gain, ts, requests, *, title=''):
 class Zoom:
     """One zoom panel: around a switch (an applied setpoint) or a witness (a rejection).
 
-    ``envelope`` is the predicted worst case (``inv_view.envelope.Envelope``) from the
+    ``envelope`` is the predicted worst case (``inv_certificate.trajectory.Envelope``) from the
     certificate; ``start_step`` the simulator step of its first command; ``witness``
     ``(time s, U V, limit)`` or None; ``side`` the limit to zoom on ('upper'/'lower').
     Requests certified in another mode than sampled carry it in ``RegionRequest.mode`` and
@@ -220,8 +220,8 @@ class Zoom:
 def zoom_for(number, kind, params, x0, x_ref, gain, ts, start_step, side, witness=None,
              *, steps=None) -> Zoom:
     """A :class:`Zoom` with the envelope predicted from the certificate's x0, x_ref, K, ts."""
-    from inv_view.envelope import predicted_envelope
-    env = predicted_envelope(params, x0, [(0, x_ref)], gain, ts, steps=steps)
+    from inv_certificate.trajectory import voltage_envelope
+    env = voltage_envelope(params, [(0, (x_ref[0], x_ref[1]))], x0, gain, ts=ts, steps=steps)
     return Zoom(int(number), kind, int(start_step), env, side, witness)
 
 

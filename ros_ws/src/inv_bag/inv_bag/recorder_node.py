@@ -71,20 +71,14 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType)
 
+from inv_ros.topics import suite_topics
 from inv_bag.mcap_bag import BagWriter, QosProfile, SplitBagWriter
 
 __all__ = ['DEFAULT_TOPICS', 'Recorder', 'RecorderConfig', 'default_output', 'main',
            'parse_topic', 'validate_config']
 
-#: The suite's topics.
-DEFAULT_TOPICS = (
-    '/inverter/measurement:inv_interfaces/msg/Measurement',
-    '/inverter/command:inv_interfaces/msg/Command',
-    '/inverter/truth:inv_interfaces/msg/VoltageTruth',
-    '/inverter/setpoint:inv_interfaces/msg/Setpoint',
-    '/inverter/setpoint_ack:inv_interfaces/msg/SetpointAck',
-    '/inverter/decisions:inv_interfaces/msg/Decision',
-)
+#: The suite's topics in its default namespace (names from inv_ros.topics).
+DEFAULT_TOPICS = tuple(f'{name}:{type_}' for name, type_ in suite_topics().items())
 
 _COMPRESSIONS = ('zstd', 'lz4', 'none')
 _RELIABILITIES = ('reliable', 'best_effort')

@@ -233,9 +233,14 @@ def zero_offset_reference(params: PlantParams, x, gain) -> np.ndarray:
     return np.linalg.solve(a, k @ np.asarray(x, dtype=float).T).T
 
 
+def _not_a_pair(v):
+    raise ValueError(f'a reference is (P_ref, Q_ref), got {v!r}')
+
+
 def _split(segments):
     try:
-        segs = tuple((int(s), (float(v[0]), float(v[1]))) for s, v in segments)
+        segs = tuple((int(s), (float(v[0]), float(v[1]))) for s, v in segments
+                     if len(v) == 2 or _not_a_pair(v))
     except (TypeError, ValueError, IndexError):
         raise CertificateError('segments must be ((start_step, (P_ref, Q_ref)), ...)') from None
     if not segs:

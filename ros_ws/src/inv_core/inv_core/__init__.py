@@ -2,7 +2,9 @@
 
 One source of truth for the plant parameters, the model matrices, the exact
 zero-order-hold discretisation and the control law, used by the simulator,
-the controller and the certificate alike.
+the controller and the certificate alike, plus the node-parameter specs as plain
+data (``paramspec``) and the shipped gain (``defaults``). It may import numpy, scipy and
+PyYAML only: no rclpy, no message types, no other package of the suite.
 """
 
 from inv_core.control import (as_gain, check_gain, closed_loop_matrix, control_input, damping_ratio,
