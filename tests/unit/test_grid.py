@@ -139,3 +139,35 @@ def test_simulator_noise_is_in_the_measurement_not_in_the_plant():
         clean.apply(12000.0, 50.0)
         noisy.apply(12000.0, 50.0)
         assert (noisy.p, noisy.q) == (clean.p, clean.q)
+
+
+def test_adversarial_grid_inside_the_envelope_never_breaks_an_admitted_certificate():
+    """The simulator's adversarial profile (V_G at the full rate toward the worst V_G for the
+    applied command) cannot make an envelope certificate wrong; the box-rejected points it
+    admits are the envelope's gain, and the adversary does push U to within 0.1 V of the
+    worst case (it is a real adversary)."""
+    from inv_certificate import GridEnvelope, achievable_mask, certify
+    from inv_certificate.domain import paper_domain
+    from inv_core import ControlLaw
+    k = (0.0288, 0.0937, 0.0978, 0.3207)
+    env = GridEnvelope(110.0, 100.0, 0)
+    pts = paper_domain()
+    adm = achievable_mask(P, pts, (0.0, 0.0), k, envelope=env)
+    box = achievable_mask(P, pts, (0.0, 0.0), k)
+    rng = np.random.default_rng(1)
+    gained = np.flatnonzero(adm & ~box)
+    assert gained.size > 100
+    law = ControlLaw(P, k)
+    closest = np.inf
+    for i in rng.choice(gained, 25, replace=False):
+        cert = certify(P, pts[i], (0.0, 0.0), k, envelope=env)
+        sim = Simulator(P, TS, (0.0, 0.0), GridProfileConfig(kind='adversarial', vg=110.0,
+                                                              rate=100.0))
+        for _ in range(200):
+            m = sim.measurement()
+            u_p, u_q = law(m.p, m.q, pts[i][0], pts[i][1], m.vg * m.vg)
+            t = sim.apply(u_p, u_q)
+            assert not t.violation
+            assert cert.u_min_worst - 1e-9 <= t.u_mag <= cert.u_max_worst + 1e-9
+            closest = min(closest, cert.u_max_worst - t.u_mag, t.u_mag - cert.u_min_worst)
+    assert closest < 0.1
