@@ -25,9 +25,10 @@ from inv_ros.guard import guarded
 from inv_ros.nodemain import run_node
 from inv_ros.rosparam import declare
 from inv_interfaces.msg import Decision, Measurement, Setpoint, SetpointAck
-from inv_interfaces.srv import RequestSetpoint
+from inv_interfaces.srv import RequestSetpoint, ReserveSetpoint
 
 from inv_admission.admission import Admission, AdmissionConfig, Outcome
+from inv_admission.reservation import Reservations
 from inv_certificate.certificate import MODES
 from inv_ros.conversions import certificate_from_msg, certificate_to_msg
 
@@ -90,6 +91,7 @@ class AdmissionNode(Node):
                             guarded(self, 'request', self._on_request, self._refuse_request),
                             qos_profile=QoSProfile(depth=1000,
                                                    reliability=ReliabilityPolicy.RELIABLE))
+        self._init_reservations(qos)
         self.add_on_set_parameters_callback(guarded(
             self, 'parameter change', self._on_set_parameters,
             lambda reason, _changes: SetParametersResult(successful=False, reason=reason)))
@@ -148,6 +150,62 @@ class AdmissionNode(Node):
             return
         if not ack.accepted:
             self.core.on_refused(ack.certificate_id)
+            self.reservations.on_refused(ack.certificate_id)
+
+    # -- the fleet's two-phase commit (inv_admission.reservation, docs/fleet.md) --------
+    def _init_reservations(self, qos) -> None:
+        """Serve ``reserve_setpoint``; expire a reservation at its deadline by itself."""
+        self.reservations = Reservations(self.core)
+        self.create_service(ReserveSetpoint, topics.RESERVE_SETPOINT,
+                            guarded(self, 'reservation', self._on_reserve,
+                                    self._refuse_reserve), qos_profile=qos)
+        self.create_timer(0.05, guarded(self, 'reservation expiry', self._expire_reservation))
+
+    def _expire_reservation(self) -> None:
+        h = self.reservations.held
+        if self.reservations.tick(self._wall_s()):
+            self.get_logger().warning(f'reservation of transaction {h.txn_id} expired at its '
+                                      'deadline without COMMIT: released')
+
+    @staticmethod
+    def _wall_s() -> float:
+        """Host clock (s since the epoch): switch times and deadlines are on it."""
+        import time
+        return time.time()
+
+    def _refuse_reserve(self, reason: str, request, response):
+        response.ok = False
+        response.reason = reason
+        return response
+
+    def _on_reserve(self, request, response):
+        r = self.reservations.handle(int(request.op), request.txn_id, request.p_ref,
+                                     request.q_ref, request.mode, request.switch_time,
+                                     request.deadline, int(request.switch_step),
+                                     self._wall_s())
+        response.ok = r.ok
+        response.reason = r.reason
+        response.state = r.state
+        response.txn_id = r.txn_id
+        response.switch_step = int(r.switch_step)
+        response.run_id = int(r.run_id)
+        response.previous_p, response.previous_q = (float(v) for v in r.previous)
+        if r.certificate is not None:
+            certificate_to_msg(r.certificate, response.certificate,
+                               cert_id=r.certificate_id, start_step=int(r.switch_step))
+        if r.schedule:
+            sp = Setpoint()
+            sp.header.stamp = self.get_clock().now().to_msg()
+            sp.start_step = int(r.switch_step)
+            sp.run_id = int(r.run_id)
+            sp.certificate = response.certificate
+            sp.pairing_token = self.pairing_token
+            self._pub_setpoint.publish(sp)
+            self.published[self._pub_setpoint.topic_name] += 1
+            self.get_logger().info(f'transaction {r.txn_id}: share [{r.certificate.x_ref[0]:g}, '
+                                   f'{r.certificate.x_ref[1]:g}] scheduled for step '
+                                   f'{r.switch_step}')
+        return response
 
     def _refuse_request(self, reason: str, request, response):
         """Fallback after an internal error on a request: refused, with the reason."""

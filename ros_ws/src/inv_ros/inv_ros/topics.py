@@ -10,7 +10,7 @@ one namespace (recorder, replay, tests).
 from __future__ import annotations
 
 __all__ = ['DEFAULT_NAMESPACE', 'MEASUREMENT', 'COMMAND', 'TRUTH', 'SETPOINT', 'SETPOINT_ACK',
-           'DECISIONS', 'REQUEST_SETPOINT', 'TOPIC_TYPES', 'qualified', 'suite_topics']
+           'DECISIONS', 'REQUEST_SETPOINT', 'RESERVE_SETPOINT', 'TOPIC_TYPES', 'qualified', 'suite_topics']
 
 #: Namespace of the single-inverter suite.
 DEFAULT_NAMESPACE = '/inverter'
@@ -22,6 +22,7 @@ SETPOINT = 'setpoint'             # admission -> controller              (Setpoi
 SETPOINT_ACK = 'setpoint_ack'     # controller: the final word on a setpoint (SetpointAck)
 DECISIONS = 'decisions'           # admission: every request and its certificate (Decision)
 REQUEST_SETPOINT = 'request_setpoint'   # admission's service           (RequestSetpoint)
+RESERVE_SETPOINT = 'reserve_setpoint'   # admission: fleet two-phase commit (ReserveSetpoint)
 
 #: Relative topic name -> message type, in recording order.
 TOPIC_TYPES = {

@@ -1,0 +1,316 @@
+"""Admission side of the fleet's two-phase commit (ROS-free): ``reserve_setpoint``.
+
+One :class:`Reservations` sits beside an :class:`inv_admission.admission.Admission`
+core and answers the four operations of ``inv_interfaces/srv/ReserveSetpoint``:
+
+``PREPARE``
+    map the switch to this inverter's own step (the common ``switch_step`` of a
+    lockstep barrier, or the host-clock ``switch_time`` mapped through the
+    latest measurement's stamp: the first step whose stamp, extrapolated at one
+    step per ``ts``, is at or after it), certify the share from the state
+    predicted at that step (exact, V_G-independent: see
+    :mod:`inv_admission.admission`), and hold it until ``deadline``. At most
+    one reservation is held; after the deadline it is ``expired`` by itself
+    (nothing was applied: this covers a dispatcher that died).
+``COMMIT``
+    schedule the reserved share for the switch step, as an ordinary admitted
+    setpoint (the node publishes it; the controller re-verifies it). Refused
+    when the reservation expired or is another transaction's, the simulator
+    run changed, the gain changed or a change is pending, the switch step was
+    reached already, or the state predicted at the switch moved off the one
+    certified at PREPARE (another setpoint was scheduled meanwhile, a new
+    measurement disagrees); the share is also re-certified from the prediction
+    now and refused if that fails.
+``ABORT``
+    release the reservation (idempotent; refused once committed).
+``STATUS``
+    the reservation, or the transaction of the committed setpoint, and the
+    setpoint that was in force before it.
+
+Nothing here raises on bad input: every refusal is a :class:`Reply` with a
+reason.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from inv_certificate.certificate import Certificate, CertificateError, certify
+
+from inv_admission.admission import MAX_STEP_GAP, SOUND_MODES, Admission
+
+__all__ = ['PREPARE', 'COMMIT', 'ABORT', 'STATUS', 'OPS', 'Reply', 'Reservations',
+           'STATE_TOLERANCE', 'MAX_HOLD_S', 'MIN_LEAD_STEPS']
+
+PREPARE, COMMIT, ABORT, STATUS = 1, 2, 3, 4
+OPS = {PREPARE: 'prepare', COMMIT: 'commit', ABORT: 'abort', STATUS: 'status'}
+
+#: The state predicted at the switch may differ from the one certified at PREPARE by
+#: at most this (W, var) at COMMIT (floating-point noise of the exact prediction).
+STATE_TOLERANCE = 1e-3
+#: A reservation is held at most this long (s of host clock).
+MAX_HOLD_S = 60.0
+#: The switch step must be at least this many steps after the latest measurement
+#: (the setpoint must reach the controller before the measurement of that step).
+MIN_LEAD_STEPS = 2
+#: Longest transaction id accepted (characters).
+MAX_TXN_ID = 128
+
+
+@dataclass(frozen=True)
+class Reply:
+    """The answer to one operation (fields as in ReserveSetpoint's response).
+
+    When ``schedule`` is True (a COMMIT that succeeded now) the caller publishes
+    the setpoint: ``certificate``, ``certificate_id``, ``switch_step``, ``run_id``.
+    """
+
+    ok: bool
+    reason: str = ''
+    state: str = 'idle'
+    txn_id: str = ''
+    switch_step: int = 0
+    run_id: int = 0
+    previous: tuple = (0.0, 0.0)
+    certificate: Certificate | None = None
+    certificate_id: str = ''
+    schedule: bool = False
+
+
+@dataclass
+class _Held:
+    txn_id: str
+    share: tuple
+    mode: str
+    switch_step: int
+    deadline: float
+    run_id: int
+    gain: tuple
+    x_pred: tuple
+    previous: tuple
+    certificate: Certificate
+    state: str = 'reserved'           # reserved | committed | aborted | expired
+    certificate_id: str = ''
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+class Reservations:
+    """At most one held reservation of an :class:`Admission` core, and its fate.
+
+    Parameters
+    ----------
+    core : Admission
+        The node's admission core (its latest measurement, schedule, gain).
+    max_hold_s : float
+        Longest ``deadline - now`` accepted at PREPARE, s.
+    """
+
+    def __init__(self, core: Admission, max_hold_s: float = MAX_HOLD_S) -> None:
+        self.core = core
+        self.max_hold_s = float(max_hold_s)
+        self.held: _Held | None = None
+
+    # ------------------------------------------------------------------ helpers
+    def _reply(self, ok: bool, reason: str = '', **kw) -> Reply:
+        h = self.held
+        base = dict(state='idle', txn_id='', switch_step=0, run_id=0, previous=(0.0, 0.0),
+                    certificate=None, certificate_id='')
+        if h is not None:
+            base.update(state=h.state, txn_id=h.txn_id, switch_step=h.switch_step,
+                        run_id=h.run_id, previous=h.previous, certificate=h.certificate,
+                        certificate_id=h.certificate_id)
+        base.update(kw)
+        return Reply(ok=ok, reason=reason, **base)
+
+    def tick(self, now_s: float) -> bool:
+        """Expire a reservation whose deadline passed; True if one expired now."""
+        h = self.held
+        if h is not None and h.state == 'reserved' and _finite(now_s) and now_s > h.deadline:
+            h.state = 'expired'
+            return True
+        return False
+
+    def switch_step(self, switch_time: float, switch_step: int) -> tuple:
+        """(step, None) the switch maps to, or (None, why not)."""
+        lt = self.core.latest
+        if lt is None:
+            return None, 'no measurement received yet: is the simulator running?'
+        if switch_step:
+            step = int(switch_step)
+        else:
+            if not _finite(switch_time):
+                return None, f'switch_time must be a finite host time (s), got {switch_time!r}'
+            # first step whose stamp (one step per ts after the latest one) is >= switch_time
+            ahead = (float(switch_time) - lt.stamp_s) / self.core.cfg.ts
+            if ahead > MAX_STEP_GAP:
+                return None, (f'switch_time is {switch_time - lt.stamp_s:.3f} s after the '
+                              f'latest measurement: more than {MAX_STEP_GAP} steps ahead')
+            step = lt.step + max(0, math.ceil(ahead - 1e-9))
+        if step < lt.step + MIN_LEAD_STEPS:
+            return None, (f'too late: the switch maps to step {step}, but the latest '
+                          f'measurement is step {lt.step} (at least {MIN_LEAD_STEPS} steps '
+                          'of lead are needed)')
+        if step > lt.step + MAX_STEP_GAP:
+            return None, f'switch step {step} is more than {MAX_STEP_GAP} steps ahead'
+        last = self.core.schedule.entries[-1][0] if self.core.schedule.entries else -1
+        if step <= last:
+            return None, (f'a setpoint is already scheduled for step {last}, at or after the '
+                          f'switch step {step}')
+        return step, None
+
+    def _certify(self, share, x0, mode) -> tuple:
+        """(certificate, None) or (None, why it failed)."""
+        c = self.core
+        try:
+            return certify(c.cfg.params, share, x0, c.gain, ts=c.cfg.ts, mode=mode), None
+        except CertificateError as exc:
+            return None, f'cannot certify: {exc}'
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except BaseException as exc:  # noqa: BLE001  a solver failure is no certificate
+            return None, f'cannot certify: {type(exc).__name__}: {exc}'
+
+    # --------------------------------------------------------------- operations
+    def handle(self, op, txn_id, p_ref, q_ref, mode, switch_time, deadline, switch_step,
+               now_s) -> Reply:
+        """Dispatch one request; never raises on bad input."""
+        if not isinstance(txn_id, str) or len(txn_id) > MAX_TXN_ID or \
+                not txn_id.isprintable():
+            return self._reply(False, f'txn_id must be printable text of at most '
+                                      f'{MAX_TXN_ID} characters')
+        self.tick(now_s)
+        if op == PREPARE:
+            return self.prepare(txn_id, p_ref, q_ref, mode, switch_time, deadline,
+                                switch_step, now_s)
+        if op == COMMIT:
+            return self.commit(txn_id, now_s)
+        if op == ABORT:
+            return self.abort(txn_id)
+        if op == STATUS:
+            return self._reply(True)
+        return self._reply(False, f'op {op!r} is unknown (1 PREPARE, 2 COMMIT, 3 ABORT, '
+                                  '4 STATUS)')
+
+    def prepare(self, txn_id, p_ref, q_ref, mode, switch_time, deadline, switch_step,
+                now_s) -> Reply:
+        """Certify and hold ``[p_ref, q_ref]`` for the switch step until ``deadline``."""
+        c = self.core
+        self.tick(now_s)
+        if not txn_id:
+            return self._reply(False, 'txn_id must not be empty')
+        h = self.held
+        if h is not None and h.state == 'reserved':
+            if h.txn_id == txn_id:
+                return self._reply(False, f'transaction {txn_id} is reserved already')
+            return self._reply(False, f'busy: transaction {h.txn_id} holds a reservation '
+                                      f'until {h.deadline:.3f}')
+        mode = mode or c.cfg.default_mode
+        why = c.check_request(p_ref, q_ref, mode, now_s)
+        if why:
+            return self._reply(False, why)
+        if mode not in SOUND_MODES:
+            return self._reply(False, f'mode {mode!r} is not a proof for the loop that runs: '
+                                      f'a share is reserved in {" or ".join(SOUND_MODES)} only')
+        if not _finite(deadline) or not deadline > now_s:
+            return self._reply(False, f'deadline {deadline!r} is not after the host time now '
+                                      f'({now_s:.3f} s)')
+        if deadline - now_s > self.max_hold_s:
+            return self._reply(False, f'deadline is {deadline - now_s:.3f} s away: a '
+                                      f'reservation is held at most {self.max_hold_s:g} s')
+        if not isinstance(switch_step, int) or isinstance(switch_step, bool) or switch_step < 0:
+            return self._reply(False, f'switch_step must be an integer >= 0, got '
+                                      f'{switch_step!r}')
+        if not switch_step and _finite(switch_time) and deadline > switch_time:
+            return self._reply(False, f'deadline {deadline:.3f} is after the switch time '
+                                      f'{switch_time:.3f}: a commit could arrive too late')
+        step, why = self.switch_step(switch_time, switch_step)
+        if why:
+            return self._reply(False, why)
+        x0 = c.predict(step)
+        share = (float(p_ref), float(q_ref))
+        cert, why = self._certify(share, x0, mode)
+        if why:
+            return self._reply(False, why)
+        if not cert.admitted:
+            return self._reply(False, f'share [{share[0]:g}, {share[1]:g}] not certified from '
+                                      f'the state predicted at step {step}: {cert.reason}',
+                               certificate=cert, switch_step=step, state='idle', txn_id='')
+        self.held = _Held(txn_id, share, mode, step, float(deadline), c.latest.run_id,
+                          tuple(float(v) for v in c.gain.ravel()),
+                          (float(x0[0]), float(x0[1])),
+                          tuple(float(v) for v in c.ref_at(step)), cert)
+        return self._reply(True)
+
+    def commit(self, txn_id, now_s) -> Reply:
+        """Schedule the reserved share of ``txn_id`` (``Reply.schedule``) or say why not."""
+        c = self.core
+        self.tick(now_s)
+        h = self.held
+        if h is None or h.txn_id != txn_id or not txn_id:
+            return self._reply(False, f'no reservation of transaction {txn_id!r}')
+        if h.state == 'committed':
+            return self._reply(True, 'committed already')
+        if h.state != 'reserved':
+            return self._reply(False, f'the reservation of {txn_id} is {h.state}')
+
+        def fail(why):
+            h.state = 'aborted'
+            return self._reply(False, why)
+        lt = c.latest
+        if lt is None or lt.run_id != h.run_id:
+            return fail(f'the simulator run changed (reserved for run {h.run_id}, now '
+                        f'{None if lt is None else lt.run_id})')
+        if c.gain_pending is not None or \
+                tuple(float(v) for v in c.gain.ravel()) != h.gain:
+            return fail('the controller gain changed since PREPARE')
+        if lt.step + MIN_LEAD_STEPS > h.switch_step:
+            return fail(f'too late: the latest measurement is step {lt.step}, the switch '
+                        f'step {h.switch_step}')
+        last = c.schedule.entries[-1][0] if c.schedule.entries else -1
+        if last >= h.switch_step:
+            return fail(f'a setpoint was scheduled for step {last} since PREPARE')
+        why = c.check_request(h.share[0], h.share[1], h.mode, now_s)
+        if why:
+            return fail(why)
+        x0 = c.predict(h.switch_step)
+        moved = float(np.max(np.abs(x0 - np.asarray(h.x_pred))))
+        if moved > STATE_TOLERANCE:
+            return fail(f'the state moved: predicted at step {h.switch_step} is '
+                        f'[{x0[0]:.3f}, {x0[1]:.3f}], certified from [{h.x_pred[0]:.3f}, '
+                        f'{h.x_pred[1]:.3f}] (W, var)')
+        cert, why = self._certify(h.share, x0, h.mode)
+        if why:
+            return fail(why)
+        if not cert.admitted:
+            return fail(f'the share is no longer certified: {cert.reason}')
+        c.seq += 1
+        h.certificate_id = f'{c.id_prefix}-{c.seq:06d}'
+        h.certificate = cert
+        h.state = 'committed'
+        c.schedule.entries.append((h.switch_step, h.share, h.certificate_id))
+        return self._reply(True, schedule=True)
+
+    def abort(self, txn_id) -> Reply:
+        """Release the reservation of ``txn_id`` (idempotent; refused once committed)."""
+        h = self.held
+        if h is None or h.txn_id != txn_id:
+            return self._reply(True, f'no reservation of transaction {txn_id!r}: nothing '
+                                     'to release')
+        if h.state == 'committed':
+            return self._reply(False, f'transaction {txn_id} is committed: restore the '
+                                      'previous setpoint with request_setpoint instead')
+        if h.state == 'reserved':
+            h.state = 'aborted'
+        return self._reply(True)
+
+    def on_refused(self, certificate_id: str) -> None:
+        """The controller refused a setpoint; if it was the committed share, say so."""
+        h = self.held
+        if h is not None and h.state == 'committed' and h.certificate_id == certificate_id:
+            h.state = 'aborted'
