@@ -208,7 +208,6 @@ def test_unachievable_total_reports_the_largest_on_the_segment(harness):
     (dict(p=1e12, q=0.0), 'at most'),
     (dict(p=1000.0, q=0.0, mode='paper'), 'sampled only'),
     (dict(p=1000.0, q=0.0, plan=True), 'plans'),
-    (dict(p=1000.0, q=0.0, dry_run=False), 'reserve_setpoint'),
 ])
 def test_bad_requests_are_refused_and_the_node_stays_up(harness, kwargs, words):
     h = harness
@@ -257,3 +256,156 @@ def test_admission_gone_is_a_timeout_with_the_reason(ros_context):
         assert 'inv3' in r.reason
     finally:
         h.close()
+
+
+# ---------------------------------------------------------------- two-phase commit
+SWITCH_STEPS = 30          # lockstep barrier: switch at HOLD_STEP + 30, one common step
+
+
+class CommandLog:
+    """Every command of every inverter (raw CDR, decoded here): step, p_ref, q_ref, id."""
+
+    def __init__(self, h):
+        from inv_interfaces.msg import Command
+        from inv_ros.cdr import COMMAND
+        self.by = {n: [] for n in h.fleet.names}
+        self._lock = threading.Lock()
+        for s in h.fleet.inverters:
+            def cb(data, name=s.name):
+                stamp, _f, v, cid = COMMAND.decode(data)
+                with self._lock:
+                    self.by[name].append((int(v[0]), int(v[1]), float(v[7]), float(v[8]), cid,
+                                          stamp))
+            h.operator.create_subscription(Command, f'{s.namespace}/command', cb, 1000,
+                                           raw=True)
+
+    def at(self, name, step, run_id=None):
+        with self._lock:
+            rows = [r for r in self.by[name] if r[0] == step and
+                    (run_id is None or r[1] == run_id)]
+        return rows[-1] if rows else None
+
+
+def _run_all_to(h, step):
+    for sim, _c, adm in h.suites.values():
+        res = sim.set_parameters([Parameter('stop_at_step', value=int(step))])[0]
+        assert res.successful, res.reason
+    assert wait_until(lambda: all(sim.paused and adm.core.latest.step == step
+                                  for sim, _c, adm in h.suites.values()), timeout=60.0)
+
+
+@pytest.fixture
+def commit_harness(ros_context):
+    h = FleetHarness(ros_context, FLEET3, dispatcher_params=[
+        Parameter('switch_steps', value=SWITCH_STEPS)])
+    try:
+        log = CommandLog(h)
+        assert wait_until(h.held, timeout=60.0), 'the suites did not reach the hold step'
+        yield h, log
+    finally:
+        h.close()
+
+
+def test_commit_applies_every_share_at_one_common_step(commit_harness):
+    h, log = commit_harness
+    r = h.request(2400.0, -150.0, dry_run=False)
+    assert not r.refused, r.error
+    assert r.applied and r.achievable, r.reason
+    assert 'committed' in r.reason
+    _check_shares_independently(h, r)
+    switch = HOLD_STEP + SWITCH_STEPS
+    for s in r.shares:
+        adm = h.suites[s.name][2]
+        # the admission's reservation certified the share from its prediction at the switch
+        assert s.certificate.start_step == switch
+        assert adm.reservations.held.state == 'committed'
+        assert adm.core.ref_at(switch) == (s.p_ref, s.q_ref)
+        assert adm.core.ref_at(switch - 1) == tuple(h.fleet.get(s.name).hold)
+    _run_all_to(h, switch + 10)
+    # the first command under the new share is the switch step's, at every inverter: the
+    # skew of the applied shares is 0 steps behind the lockstep barrier
+    for s in r.shares:
+        before, first = log.at(s.name, switch - 1), log.at(s.name, switch)
+        assert before is not None and first is not None
+        assert (before[2], before[3]) == tuple(h.fleet.get(s.name).hold)
+        assert (first[2], first[3]) == (s.p_ref, s.q_ref), s.name
+        assert first[4] == s.certificate.id                    # the reservation's certificate
+    # the simulators' truth (U from the plant itself): no violation under the shares
+    for name, (sim, _c, _a) in h.suites.items():
+        assert sim.sim.step == switch + 11 and sim.sim.violation_count == 0, name
+
+
+def test_refusal_at_commit_rolls_every_other_inverter_back(commit_harness):
+    from inv_admission.reservation import Reply
+    h, log = commit_harness
+    adm2 = h.suites['inv2'][2]
+    adm2.reservations.commit = lambda txn, now: Reply(False, 'injected refusal at commit',
+                                                      state='aborted', txn_id=txn)
+    r = h.request(2400.0, -150.0, dry_run=False)
+    assert not r.refused, r.error
+    assert not r.applied and not r.achievable
+    assert 'compensated' in r.reason, r.reason
+    sh = {s.name: s for s in r.shares}
+    assert 'injected refusal' in sh['inv2'].error and not sh['inv2'].admitted
+    switch = HOLD_STEP + SWITCH_STEPS
+    # inv2 never got its share; inv1 and inv3 are asked back to their previous setpoints,
+    # each return certified and scheduled after the switch step (the share's entry)
+    assert adm2.core.ref_at(switch + 50) == tuple(h.fleet.get('inv2').hold)
+    restore = {}
+    for name in ('inv1', 'inv3'):
+        adm = h.suites[name][2]
+        entries = adm.core.schedule.entries
+        assert [e[1] for e in entries][-2:] == [(sh[name].p_ref, sh[name].q_ref),
+                                                tuple(h.fleet.get(name).hold)]
+        restore[name] = entries[-1][0]
+        assert restore[name] > switch
+    _run_all_to(h, max(restore.values()) + 5)
+    for name in ('inv1', 'inv3'):
+        hold = tuple(h.fleet.get(name).hold)
+        first = log.at(name, switch)
+        assert (first[2], first[3]) == (sh[name].p_ref, sh[name].q_ref)
+        back = log.at(name, restore[name])
+        assert (back[2], back[3]) == hold and back[4] != '', name
+    for step in range(switch - 1, max(restore.values()) + 5):
+        row = log.at('inv2', step)
+        assert (row[2], row[3]) == tuple(h.fleet.get('inv2').hold)
+
+
+def test_refusal_at_prepare_aborts_and_applies_nothing(commit_harness):
+    h, log = commit_harness
+    # inv3's admission has a controller gain change pending: it refuses to reserve
+    h.suites['inv3'][2].core.on_gain_requested([0.02, 0.09, 0.09, 0.3])
+    r = h.request(2400.0, -150.0, dry_run=False)
+    assert not r.refused and not r.applied, r.reason
+    assert 'aborted' in r.reason
+    sh = {s.name: s for s in r.shares}
+    assert 'gain change' in sh['inv3'].error
+    for name, (_s, _c, adm) in h.suites.items():
+        assert not adm.core.schedule.entries, name
+        assert adm.reservations.held is None or adm.reservations.held.state != 'committed'
+
+
+def test_commit_after_a_simulator_restart_uses_the_new_run(commit_harness):
+    from std_srvs.srv import Trigger
+    h, log = commit_harness
+    sim2, _c, adm2 = h.suites['inv2']
+    old_run = sim2.sim.run_id
+    res = sim2.set_parameters([Parameter('stop_at_step', value=HOLD_STEP)])[0]
+    assert res.successful
+    cli = h.operator.create_client(Trigger, '/inv2/sim/restart')
+    assert cli.wait_for_service(timeout_sec=10.0)
+    done = threading.Event()
+    fut = cli.call_async(Trigger.Request())
+    fut.add_done_callback(lambda _f: done.set())
+    assert done.wait(10.0) and fut.result().success
+    new_run = sim2.sim.run_id
+    assert new_run != old_run
+    assert wait_until(lambda: adm2.core.latest.run_id == new_run and h.held(), timeout=60.0)
+    r = h.request(2400.0, -150.0, dry_run=False)
+    assert r.applied, r.reason
+    sh = {s.name: s for s in r.shares}
+    assert sh['inv2'].run_id == new_run
+    switch = HOLD_STEP + SWITCH_STEPS
+    _run_all_to(h, switch + 2)
+    first = log.at('inv2', switch, run_id=new_run)
+    assert (first[2], first[3]) == (sh['inv2'].p_ref, sh['inv2'].q_ref)

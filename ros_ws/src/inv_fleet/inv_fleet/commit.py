@@ -156,8 +156,12 @@ class Transaction:
                              f'{self.switch_time:.3f}, deadline {self.deadline:.3f}')
         return [self._act(n, PREPARE) for n in self.inv]
 
-    def on_reply(self, name: str, op: str, ok: bool, reason: str, now: float) -> list:
+    def on_reply(self, name: str, op: str, ok: bool, reason: str, now: float,
+                 previous=None) -> list:
         """An inverter answered ``op``; the actions that follow.
+
+        ``previous`` (P, Q), with a PREPARE that succeeded: the setpoint the
+        inverter reports in force at its switch step (what a RESTORE returns it to).
 
         Replies to another phase's message, from an unknown inverter, or after
         the end are logged and ignored (late or forged replies change nothing).
@@ -177,6 +181,8 @@ class Transaction:
             return []
         if op == PREPARE:
             v.state, v.reason = ('reserved', '') if ok else ('refused', reason)
+            if ok and previous is not None:
+                v.previous = (float(previous[0]), float(previous[1]))
         elif op == COMMIT:
             v.state, v.reason = ('committed', '') if ok else ('commit_failed', reason)
         else:

@@ -13,8 +13,11 @@ that inverter's measured state), then ask each inverter's own admission to
 certify its share (``dry_run=True``), all at once, each answer bounded by
 ``call_timeout``; the response carries every share, the dispatcher's margin
 and the inverter's own certificate (or why there is none). Commit (not a dry
-run) needs the admission's ``reserve_setpoint`` (next wave) and is refused
-with that reason; so are plans.
+run) goes through every admission's ``reserve_setpoint`` in two phases
+(:class:`inv_fleet.commit.Transaction`, docs/fleet.md section 5): PREPARE at
+every inverter, COMMIT when all reserved, compensation (ABORT, or RESTORE of
+the previous setpoint through ``request_setpoint``) on any refusal or timeout,
+final within the sum of the phase timeouts. Plans are refused.
 
 The admission calls go out on a private client node with its own executor
 thread, so the service callback can wait for them (bounded) whatever executor
@@ -34,13 +37,14 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from inv_core import ParamSpec
 from inv_interfaces.msg import Measurement, Share
-from inv_interfaces.srv import RequestFleet, RequestSetpoint
+from inv_interfaces.srv import RequestFleet, RequestSetpoint, ReserveSetpoint
 from inv_ros import topics
 from inv_ros.cdr import MEASUREMENT
 from inv_ros.nodemain import run_node
 from inv_ros.rosparam import declare
 from inv_ros.spin import SpinThread
 
+from inv_fleet import commit as tpc
 from inv_fleet.dispatch import DispatchError, FleetModel, Unit, dispatch
 from inv_fleet.fleet import FleetError, load_fleet
 
@@ -61,6 +65,15 @@ SPECS = (
     ParamSpec('bound', True, 'compute the upper bound of the max-min margin (cvxpy)'),
     ParamSpec('search_budget', 0.03, 'wall-time budget of each split search (0: none)', 's',
               0.0, 60.0),
+    ParamSpec('prepare_timeout', 0.5, 'commit: bound on every PREPARE answer', 's', 1e-3, 60.0),
+    ParamSpec('commit_timeout', 0.5, 'commit: bound on every COMMIT answer', 's', 1e-3, 60.0),
+    ParamSpec('restore_timeout', 1.0, 'commit: bound on every compensating RESTORE', 's', 1e-3,
+              60.0),
+    ParamSpec('commit_lead', 1.5, 'commit: switch time = start + this (host clock); must '
+              'cover prepare_timeout + commit_timeout', 's', 1e-3, 60.0),
+    ParamSpec('switch_steps', 0, 'lockstep barrier: switch at the common step (largest '
+              'measured step + this) instead of mapping the switch time (0: map the time)',
+              'steps', 0, 1000000),
 )
 
 
@@ -98,6 +111,12 @@ class DispatcherNode(Node):
                 RequestSetpoint, topics.qualified(s.namespace, topics.REQUEST_SETPOINT),
                 qos_profile=QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
             for s in self.fleet.inverters}
+        self._reserve_clients = {
+            s.name: self._client_node.create_client(
+                ReserveSetpoint, topics.qualified(s.namespace, topics.RESERVE_SETPOINT),
+                qos_profile=QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+            for s in self.fleet.inverters}
+        self.transactions = []          # finished Transactions, newest last (kept: 20)
         self._client_exec = SingleThreadedExecutor(context=self.context)
         self._client_exec.add_node(self._client_node)
         self._client_spin = SpinThread(self._client_exec, name='dispatcher-clients').start()
@@ -184,11 +203,6 @@ class DispatcherNode(Node):
             response.refused, response.error = True, 'plans are not available for fleet ' \
                                                      'shares yet (request without plan)'
             return
-        if not request.dry_run:
-            response.refused, response.error = True, (
-                'committing a fleet split needs the admissions\' reserve_setpoint service '
-                '(two-phase commit, docs/fleet.md), not available yet: use dry_run')
-            return
         x0s, meta, problems = self._states()
         if problems:
             response.refused = True
@@ -214,6 +228,19 @@ class DispatcherNode(Node):
         response.binding = [self.fleet.names[i] for i in d.binding]
         response.compute_time_s = float(d.compute_time_s)
         reason = d.reason
+        if d.shares is not None and not request.dry_run and not d.achievable:
+            response.shares = self._share_msgs(d, x0s, meta)
+            response.reason = reason + '; nothing applied (the request is not achievable)'
+            return
+        if d.shares is not None and not request.dry_run:
+            shares, txn = self._commit(d, x0s, meta)
+            response.shares = shares
+            response.applied = txn.phase == 'committed'
+            response.achievable = response.applied
+            why = '; '.join(f'{n}: {st} ({r})' for n, (st, r) in txn.states().items() if r)
+            response.reason = (f'{reason}; transaction {txn.txn_id}: {txn.phase}'
+                               + (f' ({why})' if why and not response.applied else ''))
+            return
         if d.shares is not None:
             shares = self._ask_admissions(d, x0s, meta)
             response.shares = shares
@@ -223,11 +250,9 @@ class DispatcherNode(Node):
                 reason += '; not confirmed by every inverter\'s admission: ' + '; '.join(bad)
         response.reason = reason
 
-    def _ask_admissions(self, d, x0s, meta) -> list:
-        """Dry-run every share at its inverter's admission, in parallel, bounded."""
-        timeout = float(self.get_parameter('call_timeout').value)
-        deadline = time.monotonic() + timeout
-        out, futs = [], []
+    def _share_msgs(self, d, x0s, meta) -> list:
+        """One Share per inverter from the dispatch (no admission's word yet)."""
+        out = []
         for i, s in enumerate(self.fleet.inverters):
             sh = Share()
             sh.name = s.name
@@ -237,6 +262,93 @@ class DispatcherNode(Node):
             c = d.certificates[i]
             sh.margin = float(min(c.margin_lower, c.margin_upper))
             out.append(sh)
+        return out
+
+    def _commit(self, d, x0s, meta):
+        """Two-phase commit of the split ``d``: (Share list, the finished Transaction).
+
+        Bounded: the transaction is final by ``prepare + commit + restore timeouts``
+        after its start (the loop also stops a little after that bound).
+        """
+        import queue
+        import uuid
+        out = self._share_msgs(d, x0s, meta)
+        by_name = {sh.name: sh for sh in out}
+        g = self.get_parameter
+        shares = {sh.name: (sh.p_ref, sh.q_ref) for sh in out}
+        txn = tpc.Transaction(f'txn-{uuid.uuid4().hex[:12]}', shares, dict(shares),
+                              now=time.time(), lead=float(g('commit_lead').value),
+                              prepare_timeout=float(g('prepare_timeout').value),
+                              commit_timeout=float(g('commit_timeout').value),
+                              restore_timeout=float(g('restore_timeout').value))
+        steps = int(g('switch_steps').value)
+        switch_step = (max(m[0] for m in meta) + steps) if steps > 0 else 0
+        replies: queue.Queue = queue.Queue()
+        ops = {tpc.PREPARE: ReserveSetpoint.Request.PREPARE,
+               tpc.COMMIT: ReserveSetpoint.Request.COMMIT,
+               tpc.ABORT: ReserveSetpoint.Request.ABORT}
+
+        def send(actions):
+            for a in actions:
+                if a.op == tpc.RESTORE:
+                    cli = self._adm_clients[a.inverter]
+                    req = RequestSetpoint.Request(p_ref=a.p, q_ref=a.q, mode='sampled',
+                                                  dry_run=False)
+                else:
+                    cli = self._reserve_clients[a.inverter]
+                    req = ReserveSetpoint.Request(op=ops[a.op], txn_id=a.txn_id, p_ref=a.p,
+                                                  q_ref=a.q, mode='sampled',
+                                                  switch_time=a.switch_time,
+                                                  deadline=a.deadline, switch_step=switch_step)
+                if not cli.service_is_ready():
+                    continue                   # silent: the phase timeout handles it
+                fut = cli.call_async(req)
+                fut.add_done_callback(lambda f, a=a: replies.put((a, f)))
+
+        send(txn.start())
+        hard_end = txn.end_bound + 0.5
+        while not txn.done and time.time() < hard_end:
+            try:
+                a, f = replies.get(timeout=0.005)
+            except queue.Empty:
+                send(txn.on_tick(time.time()))
+                continue
+            r = f.result()
+            if r is None:
+                continue
+            if a.op == tpc.RESTORE:
+                ok = bool(r.scheduled) and not r.refused
+                why = r.error or ('' if ok else f'restore not certified: {r.certificate.reason}')
+            else:
+                ok, why = bool(r.ok), r.reason
+                if a.op == tpc.PREPARE:
+                    sh = by_name[a.inverter]
+                    sh.answered = True
+                    if ok:
+                        sh.certificate = r.certificate
+                elif a.op == tpc.COMMIT and ok:
+                    # re-certified at COMMIT; carries the id the controller applies
+                    by_name[a.inverter].certificate = r.certificate
+            prev = (r.previous_p, r.previous_q) if a.op == tpc.PREPARE and ok else None
+            send(txn.on_reply(a.inverter, a.op, ok, why, time.time(), previous=prev))
+            send(txn.on_tick(time.time()))
+        for name, (state, why) in txn.states().items():
+            sh = by_name[name]
+            sh.admitted = state == 'committed' and txn.phase == 'committed'
+            if not sh.admitted:
+                sh.error = f'{state}: {why}' if why else state
+        for t, text in txn.log:
+            self.get_logger().info(f'{txn.txn_id}: {text}')
+        self.transactions = (self.transactions + [txn])[-20:]
+        return out, txn
+
+    def _ask_admissions(self, d, x0s, meta) -> list:
+        """Dry-run every share at its inverter's admission, in parallel, bounded."""
+        timeout = float(self.get_parameter('call_timeout').value)
+        deadline = time.monotonic() + timeout
+        out, futs = self._share_msgs(d, x0s, meta), []
+        for i, s in enumerate(self.fleet.inverters):
+            sh = out[i]
             cli = self._adm_clients[s.name]
             if not cli.service_is_ready() and not cli.wait_for_service(
                     timeout_sec=max(0.0, deadline - time.monotonic())):
