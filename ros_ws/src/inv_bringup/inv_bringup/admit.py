@@ -116,6 +116,9 @@ def format_outcome(resp, dry_run: bool, ack, ack_timeout: float) -> tuple[str, i
 
 
 def main(argv=None) -> int:
+    if '--fleet' in (sys.argv[1:] if argv is None else argv):   # inv_bringup.admit_fleet
+        from inv_bringup.admit_fleet import main as fleet_main
+        return fleet_main(argv)
     from inv_bringup.isolation import isolate_env, resolve_join
     from inv_bringup.names import check_namespace, suite_names
     ap = argparse.ArgumentParser(prog='./run admit', description=__doc__.splitlines()[0])

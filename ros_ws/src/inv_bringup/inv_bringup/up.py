@@ -238,6 +238,9 @@ def _domain_arg(text: str) -> int:
 
 
 def main(argv=None) -> int:
+    if '--fleet' in (sys.argv[1:] if argv is None else argv):   # a fleet: inv_bringup.fleet_up
+        from inv_bringup.fleet_up import main as fleet_main
+        return fleet_main(argv)
     from inv_bringup.isolation import (DomainBusy, DomainReservation, isolate_env, read_state,
                                        remove_state, state_path, write_state)
     from inv_bringup.scenario import config_gain

@@ -200,7 +200,9 @@ class Transaction:
             if v.state == pending:
                 v.state = {'preparing': 'refused', 'committing': 'unknown',
                            'restoring': 'restore_refused'}[pending]
-                v.reason = f'no answer to {self.phase[:-3]}e within the timeout'
+                v.reason = (f'no answer to '
+                            f'{ {"preparing": "PREPARE", "committing": "COMMIT"}.get(self.phase, "RESTORE")} '
+                            'within the timeout')
                 self._note(now, f'{n}: {v.reason}')
             elif v.state == 'aborting':
                 v.state, v.reason = 'aborted', 'no answer to abort: the reservation expires ' \

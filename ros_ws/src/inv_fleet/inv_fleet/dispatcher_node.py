@@ -65,11 +65,11 @@ SPECS = (
     ParamSpec('bound', True, 'compute the upper bound of the max-min margin (cvxpy)'),
     ParamSpec('search_budget', 0.03, 'wall-time budget of each split search (0: none)', 's',
               0.0, 60.0),
-    ParamSpec('prepare_timeout', 0.5, 'commit: bound on every PREPARE answer', 's', 1e-3, 60.0),
-    ParamSpec('commit_timeout', 0.5, 'commit: bound on every COMMIT answer', 's', 1e-3, 60.0),
-    ParamSpec('restore_timeout', 1.0, 'commit: bound on every compensating RESTORE', 's', 1e-3,
+    ParamSpec('prepare_timeout', 1.5, 'commit: bound on every PREPARE answer', 's', 1e-3, 60.0),
+    ParamSpec('commit_timeout', 1.5, 'commit: bound on every COMMIT answer', 's', 1e-3, 60.0),
+    ParamSpec('restore_timeout', 3.0, 'commit: bound on every compensating RESTORE', 's', 1e-3,
               60.0),
-    ParamSpec('commit_lead', 1.5, 'commit: switch time = start + this (host clock); must '
+    ParamSpec('commit_lead', 3.5, 'commit: switch time = start + this (host clock); must '
               'cover prepare_timeout + commit_timeout', 's', 1e-3, 60.0),
     ParamSpec('switch_steps', 0, 'lockstep barrier: switch at the common step (largest '
               'measured step + this) instead of mapping the switch time (0: map the time)',

@@ -1,0 +1,137 @@
+"""./run admit --fleet --p W --q VAR [--dry-run] [--plan]: ask the fleet's dispatcher.
+
+Joins the fleet of ``./run up --fleet`` (ROS domain from its state file
+``.setup/up/fleet.json``; ``--domain``/``--state`` override), calls
+``/fleet/request_fleet`` and prints the split: every inverter's share, the
+state it was certified from, the dispatcher's margin and the inverter's own
+certificate (admission's), the bound and gap, and for a commit the outcome of
+the two-phase commit.
+
+Exit status (as for one inverter): 0 committed at every inverter (or, for a
+dry run, every share certified by its admission); 1 not achievable, or not
+applied (aborted or compensated: see the reason); 2 error (no dispatcher
+answering, a refused request, bad arguments).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+
+__all__ = ['main', 'format_fleet_response']
+
+EXIT_ADMITTED, EXIT_REJECTED, EXIT_ERROR = 0, 1, 2
+
+
+def format_fleet_response(p: float, q: float, r, *, dry_run: bool) -> str:
+    """Readable report of a RequestFleet response."""
+    lines = [f'fleet request: P_total = {p:g} W, Q_total = {q:g} var'
+             f'{" (dry run)" if dry_run else ""}']
+    if r.refused:
+        lines.append(f'REFUSED: {r.error}')
+        return '\n'.join(lines)
+    if r.applied:
+        verdict = 'COMMITTED at every inverter'
+    elif r.achievable:
+        verdict = 'ACHIEVABLE (dry run: not applied)'
+    else:
+        verdict = 'NOT ACHIEVABLE' if not r.shares or r.alpha < 1.0 else 'NOT APPLIED'
+    lines.append(f'{verdict}: {r.reason}')
+    lines.append(f'  current total [{r.current_p:.1f}, {r.current_q:.1f}]; shares total '
+                 f'[{r.p_total:.1f}, {r.q_total:.1f}] (alpha {r.alpha:.4f} of the segment)')
+    bound = (f'bound {r.bound:+.3f} V, gap {r.gap:.3f} V ({r.bound_status})' if r.has_bound
+             else f'no bound ({r.bound_status or "off"})')
+    lines.append(f'  smallest margin {r.min_margin:+.3f} V; {bound}; computed in '
+                 f'{r.compute_time_s * 1e3:.0f} ms')
+    if r.binding:
+        lines.append(f'  binding: {", ".join(r.binding)}')
+    lines.append(f'  {"inverter":<10} {"P share":>10} {"Q share":>10} {"x0 P":>9} {"x0 Q":>9} '
+                 f'{"margin":>8}  its admission')
+    for s in r.shares:
+        c = s.certificate
+        if s.admitted:
+            word = (f'{"committed" if r.applied else "certified"} ({c.id or "dry run"}, '
+                    f'step {c.start_step}, U in [{c.u_min_worst:.3f}, {c.u_max_worst:.3f}] V)')
+        else:
+            word = s.error or 'not admitted'
+        lines.append(f'  {s.name:<10} {s.p_ref:>10.1f} {s.q_ref:>10.1f} {s.x0_p:>9.1f} '
+                     f'{s.x0_q:>9.1f} {s.margin:>+8.3f}  {word}')
+    return '\n'.join(lines)
+
+
+def exit_code(r) -> int:
+    if r.refused:
+        return EXIT_ERROR
+    if r.applied or (r.achievable and r.shares and all(s.admitted for s in r.shares)):
+        return EXIT_ADMITTED
+    return EXIT_REJECTED
+
+
+def main(argv=None) -> int:
+    from inv_bringup.fleet_up import FLEET_NAMESPACE
+    from inv_bringup.isolation import isolate_env, resolve_join
+    ap = argparse.ArgumentParser(prog='./run admit --fleet', description=__doc__.splitlines()[0])
+    ap.add_argument('--fleet', action='store_true', required=True)
+    ap.add_argument('--p', type=float, required=True, help='P_total, W')
+    ap.add_argument('--q', type=float, required=True, help='Q_total, var')
+    ap.add_argument('--dry-run', action='store_true', help='certify every share, apply nothing')
+    ap.add_argument('--plan', action='store_true', help='shares as plans (the dispatcher '
+                    'refuses this while plans are not wired for fleets)')
+    ap.add_argument('--timeout', type=float, default=30.0, metavar='S',
+                    help='seconds to wait for the dispatcher and its answer')
+    ap.add_argument('--domain', type=int, default=None, metavar='N')
+    ap.add_argument('--state', default=None, metavar='FILE',
+                    help='state file of ./run up --fleet (default .setup/up/fleet.json)')
+    try:
+        args = ap.parse_args(argv)
+    except SystemExit as exc:
+        return EXIT_ERROR if exc.code else 0
+    if not (math.isfinite(args.timeout) and 0 < args.timeout <= 3600):
+        print(f'error: --timeout must be in (0, 3600] s, got {args.timeout:g}', file=sys.stderr)
+        return EXIT_ERROR
+    try:
+        domain, _ns, source = resolve_join(args.domain, FLEET_NAMESPACE, args.state)
+    except ValueError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return EXIT_ERROR
+    isolate_env(domain)
+    print(f'ROS domain {domain} ({source})', flush=True)
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from inv_interfaces.srv import RequestFleet
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = rclpy.create_node(f'admit_fleet_cli_{os.getpid()}', context=ctx)
+    service = f'{FLEET_NAMESPACE}/request_fleet'
+    try:
+        client = node.create_client(RequestFleet, service)
+        if not client.wait_for_service(timeout_sec=args.timeout):
+            print(f'error: no dispatcher at {service} on ROS domain {domain} within '
+                  f'{args.timeout:g} s: is the fleet running (./run up --fleet FLEET.yaml)?',
+                  file=sys.stderr)
+            return EXIT_ERROR
+        fut = client.call_async(RequestFleet.Request(p_total=args.p, q_total=args.q, mode='',
+                                                     dry_run=args.dry_run, plan=args.plan))
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        ex.spin_until_future_complete(fut, timeout_sec=args.timeout)
+        if not fut.done():
+            client.remove_pending_request(fut)
+            print(f'error: no answer from the dispatcher within {args.timeout:g} s',
+                  file=sys.stderr)
+            return EXIT_ERROR
+        r = fut.result()
+        print(format_fleet_response(args.p, args.q, r, dry_run=args.dry_run))
+        return exit_code(r)
+    except Exception as exc:      # exit 2 with the reason, never a traceback
+        print(f'error: {exc!r}', file=sys.stderr)
+        return EXIT_ERROR
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,282 @@
+"""./run up --fleet FLEET.yaml: a fleet of suites as separate processes over DDS.
+
+Every inverter ``<name>`` of the fleet file gets its own simulator (real time),
+controller and admission node in ``/<name>`` (its plant, gain, hold setpoint,
+initial state and grid profile from the file), each its own process; plus the
+dispatcher (``/fleet/dispatcher``) and, with ``--record``, ONE recorder for the
+whole fleet (the union of every inverter's topics). The fleet runs on a
+reserved ROS domain of its own with localhost discovery, like ``./run up``,
+and writes its state file (``.setup/up/fleet.json``) that ``./run admit
+--fleet`` reads. Ctrl-C, SIGINT or SIGTERM stops everything in order: every
+simulator first, then controllers, admissions, the dispatcher, the recorder
+last (bounded).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+from inv_bringup.up import Interrupted, _exe, _popen, node_commands, wait_for_graph
+from inv_ros import topics as T
+
+__all__ = ['FLEET_NAMESPACE', 'fleet_commands', 'fleet_topics', 'start_fleet', 'stop_fleet',
+           'main']
+
+#: The dispatcher's namespace; also the name of the fleet's state file.
+FLEET_NAMESPACE = '/fleet'
+
+
+def _val(v) -> str:
+    if isinstance(v, bool):
+        return 'true' if v else 'false'
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+def _arr(v) -> str:
+    return '[' + ','.join(repr(float(x)) for x in v) + ']'
+
+
+def fleet_topics(fleet) -> dict:
+    """Topic -> type of the whole fleet (what the one recorder records)."""
+    out = {}
+    for s in fleet.inverters:
+        out.update(T.suite_topics(s.namespace))
+    return out
+
+
+def fleet_commands(fleet, fleet_file, *, record=None, dispatcher_params=(),
+                   mode='realtime') -> dict:
+    """Process key -> argv: ``<name>/sim``, ``<name>/controller``, ``<name>/admission``
+    for every inverter, ``dispatcher``, and with ``record`` the one ``recorder``."""
+    cmds = {}
+    for s in fleet.inverters:
+        plant = []
+        for k, v in s.params.as_dict().items():
+            plant += ['-p', f'plant.{k}:={float(v)!r}']
+        grid = {k: _val(v) for k, v in s.grid.items()}
+        one = node_commands(gain=list(s.gain), ts=fleet.ts, mode=mode, grid=grid,
+                            namespace=s.namespace, extra={
+                                'sim': plant + ['-p', f'x0:={_arr(s.x0)}'],
+                                'controller': plant + ['-p', f'hold_ref:={_arr(s.hold)}'],
+                                'admission': plant + ['-p', f'hold_ref:={_arr(s.hold)}']})
+        # the simulator holds until every reader of its run is matched: controller,
+        # admission and the dispatcher on measurement, and the one fleet recorder
+        rec = 1 if record else 0
+        wait = {T.qualified(s.namespace, T.MEASUREMENT): 3 + rec,
+                T.qualified(s.namespace, T.COMMAND): 1 + rec}
+        if record:
+            for qn in T.suite_topics(s.namespace):
+                if not qn.endswith('/' + T.SETPOINT):
+                    wait.setdefault(qn, 1)
+        for j, a in enumerate(one['sim']):
+            if a.startswith('wait_for:='):
+                one['sim'][j] = 'wait_for:=' + ', '.join(f'{t}:{n}' for t, n in wait.items())
+            elif a.startswith('start_grace:=') and record:
+                one['sim'][j] = 'start_grace:=3.0'
+        for k, argv in one.items():
+            cmds[f'{s.name}/{k}'] = argv
+    py = sys.executable
+    cmds['dispatcher'] = [py, _exe('inv_fleet', 'dispatcher_node'), '--ros-args',
+                          '-p', f'fleet_file:={Path(fleet_file).resolve()}',
+                          *[x for k, v in dispatcher_params for x in ('-p', f'{k}:={_val(v)}')]]
+    if record:
+        tl = '[' + ','.join(f'"{t}:{ty}"' for t, ty in fleet_topics(fleet).items()) + ']'
+        cmds['recorder'] = [py, _exe('inv_bag', 'recorder_node'), '--ros-args',
+                            '-r', f'__ns:={FLEET_NAMESPACE}',
+                            '-p', f'output:={record}', '-p', f'topics:={tl}']
+    return cmds
+
+
+def _order(key: str) -> int:
+    """Stop order: simulators, controllers, admissions, dispatcher, recorder."""
+    if key == 'recorder':
+        return 5
+    if key == 'dispatcher':
+        return 4
+    return {'sim': 0, 'controller': 1, 'admission': 2}.get(key.rsplit('/', 1)[-1], 3)
+
+
+def stop_fleet(procs: dict, timeout: float = 10.0) -> dict:
+    """SIGINT every process in :func:`_order` (each group at once, then waited for, up
+    to ``timeout`` each before SIGKILL); key -> exit code."""
+    groups: dict = {}
+    for k in procs:
+        groups.setdefault(_order(k), []).append(k)
+    for g in sorted(groups):
+        for k in groups[g]:
+            if procs[k].poll() is None:
+                procs[k].send_signal(signal.SIGINT)
+        for k in groups[g]:
+            try:
+                procs[k].wait(timeout)
+            except Exception:
+                procs[k].kill()
+                procs[k].wait(5)
+    return {k: procs[k].returncode for k in procs}
+
+
+def _wait_dispatcher(timeout, procs, should_stop) -> None:
+    import rclpy
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=int(os.environ.get('ROS_DOMAIN_ID', '0') or 0))
+    node = rclpy.create_node(f'fleet_probe_{os.getpid()}', context=ctx)
+    want = T.qualified(FLEET_NAMESPACE, 'request_fleet')
+    try:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if should_stop is not None and should_stop():
+                raise Interrupted('interrupted while the fleet was starting')
+            for n, p in procs.items():
+                if p.poll() is not None:
+                    raise RuntimeError(f'process {n} ended (exit {p.returncode}) during '
+                                       'start-up')
+            if want in {n for n, _t in node.get_service_names_and_types()}:
+                return
+            time.sleep(0.1)
+        raise TimeoutError(f'the dispatcher service {want} did not appear within {timeout:g} s')
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
+def start_fleet(fleet, cmds: dict, env=None, *, record_path=None, timeout: float = 60.0,
+                should_stop=None) -> dict:
+    """Start every process (the recorder first, once its bag exists the others) and
+    return when every suite is ready and the dispatcher serves; stops everything and
+    raises on failure (RuntimeError) or a signal (:class:`Interrupted`)."""
+    procs = {}
+    try:
+        if 'recorder' in cmds:
+            procs['recorder'] = _popen(cmds['recorder'], env)
+            deadline = time.monotonic() + timeout
+            while record_path and not Path(record_path).exists():
+                if procs['recorder'].poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f'the recorder did not start recording {record_path}')
+                time.sleep(0.05)
+            time.sleep(0.5)
+        for k, argv in cmds.items():
+            if k != 'recorder':
+                procs[k] = _popen(argv, env)
+        t0 = time.monotonic()
+        try:
+            for s in fleet.inverters:
+                left = max(1.0, timeout - (time.monotonic() - t0))
+                wait_for_graph(namespace=s.namespace, procs=procs,
+                               recorder='recorder' in procs, timeout=left,
+                               should_stop=should_stop)
+            _wait_dispatcher(max(1.0, timeout - (time.monotonic() - t0)), procs, should_stop)
+        except TimeoutError as exc:
+            raise RuntimeError(str(exc)) from None
+    except BaseException:
+        stop_fleet(procs)
+        raise
+    return procs
+
+
+def main(argv=None) -> int:
+    from inv_bringup.isolation import (DomainBusy, DomainReservation, isolate_env, read_state,
+                                       remove_state, state_path, write_state)
+    from inv_bringup.up import _domain_arg
+    from inv_fleet import FleetError, load_fleet
+    ap = argparse.ArgumentParser(prog='./run up --fleet', description=__doc__.splitlines()[0])
+    ap.add_argument('--fleet', required=True, metavar='FLEET.yaml', help='the fleet file')
+    ap.add_argument('--record', nargs='?', const='', default=None, metavar='BAG',
+                    help='record the whole fleet to this .mcap (default bags/fleet_<time>.mcap)')
+    ap.add_argument('--domain', type=_domain_arg, default=None, metavar='N')
+    ap.add_argument('--state', default=None, metavar='FILE',
+                    help='state file read by ./run admit --fleet (default .setup/up/fleet.json)')
+    ap.add_argument('--timeout', type=float, default=90.0, metavar='S',
+                    help='seconds to wait for every node to be ready')
+    ap.add_argument('--view', nargs='?', type=int, const=8765, default=None, metavar='PORT',
+                    help='not available for a fleet yet (refused)')
+    args = ap.parse_args(argv)
+    if args.view is not None:
+        print('error: --view with --fleet is not available yet (the live view serves one '
+              'suite: run ./run up --view for one inverter)', file=sys.stderr)
+        return 2
+    try:
+        fleet = load_fleet(args.fleet)
+    except FleetError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+    domain = args.domain
+    if domain is None and os.environ.get('ROS_DOMAIN_ID', '').strip():
+        try:
+            domain = _domain_arg(os.environ['ROS_DOMAIN_ID'].strip())
+        except argparse.ArgumentTypeError as exc:
+            print(f'error: ROS_DOMAIN_ID: {exc}', file=sys.stderr)
+            return 2
+    state_file = Path(args.state) if args.state else state_path(FLEET_NAMESPACE)
+    try:
+        other = read_state(state_file)
+    except ValueError:
+        other = None
+    if other is not None:
+        print(f'error: another fleet (pid {other["pid"]}, ROS domain {other["domain"]}) owns '
+              f'{state_file}; stop it or use --state FILE', file=sys.stderr)
+        return 2
+    stopping = {'flag': False}
+
+    def on_signal(_signum, _frame):
+        stopping['flag'] = True
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    reservation = DomainReservation(domain)
+    try:
+        domain = reservation.acquire()
+    except (DomainBusy, RuntimeError, ValueError) as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+    try:
+        isolate_env(domain)
+        record = None
+        if args.record is not None:
+            record = args.record or str(Path('bags') / time.strftime('fleet_%Y%m%dT%H%M%S.mcap'))
+        cmds = fleet_commands(fleet, args.fleet, record=record)
+        print(f'ROS domain {domain} (reserved): starting fleet {fleet.name} '
+              f'({len(fleet)} inverters, {len(cmds)} processes)', flush=True)
+        try:
+            procs = start_fleet(fleet, cmds, record_path=record, timeout=args.timeout,
+                                should_stop=lambda: stopping['flag'])
+        except Interrupted as exc:
+            print(f'{exc}: every process started is stopped', file=sys.stderr)
+            return 130
+        except RuntimeError as exc:
+            print(f'error: {exc}', file=sys.stderr)
+            return 2
+        write_state(state_file, {'domain': domain, 'namespace': FLEET_NAMESPACE,
+                                 'pid': os.getpid(), 'fleet': str(Path(args.fleet).resolve()),
+                                 'pids': {n: p.pid for n, p in procs.items()},
+                                 'record': record})
+        failed = False
+        try:
+            print(f'fleet up on ROS domain {domain}: {", ".join(fleet.names)} and the '
+                  f'dispatcher{f", recording to {record}" if record else ""}\n  in another '
+                  'terminal: ./run admit --fleet --p 1500 --q 0 --dry-run   (Ctrl-C here '
+                  'stops the fleet)', flush=True)
+            while not stopping['flag']:
+                dead = {n: p.returncode for n, p in procs.items() if p.poll() is not None}
+                if dead:
+                    print(f'error: process ended: {dead}; stopping the fleet', file=sys.stderr)
+                    failed = True
+                    break
+                time.sleep(0.2)
+            print('stopping the fleet (simulators first, recorder last)', flush=True)
+            codes = stop_fleet(procs)
+        finally:
+            remove_state(state_file, os.getpid())
+        print(f'fleet stopped: {codes}', flush=True)
+        return 1 if failed or not all(c in (0, -2, 130) for c in codes.values()) else 0
+    finally:
+        reservation.release()
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
