@@ -154,18 +154,13 @@ class AdmissionNode(Node):
 
     # -- the fleet's two-phase commit (inv_admission.reservation, docs/fleet.md) --------
     def _init_reservations(self, qos) -> None:
-        """Serve ``reserve_setpoint``; expire a reservation at its deadline by itself."""
+        """Serve ``reserve_setpoint``. A reservation expires at its deadline by itself:
+        every call checks the deadline first (host clock), so a COMMIT after it is refused
+        and the next PREPARE is free; nothing is applied without COMMIT meanwhile."""
         self.reservations = Reservations(self.core)
         self.create_service(ReserveSetpoint, topics.RESERVE_SETPOINT,
                             guarded(self, 'reservation', self._on_reserve,
                                     self._refuse_reserve), qos_profile=qos)
-        self.create_timer(0.05, guarded(self, 'reservation expiry', self._expire_reservation))
-
-    def _expire_reservation(self) -> None:
-        h = self.reservations.held
-        if self.reservations.tick(self._wall_s()):
-            self.get_logger().warning(f'reservation of transaction {h.txn_id} expired at its '
-                                      'deadline without COMMIT: released')
 
     @staticmethod
     def _wall_s() -> float:
