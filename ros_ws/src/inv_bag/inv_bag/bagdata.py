@@ -52,8 +52,9 @@ def _cert(c):
         return None
 
 
-def _decoded(path):
-    """(channel, message, decoded) of every message of one recording, file after file."""
+def _decoded(path, topics=None):
+    """(channel, message, decoded) of every message of one recording, file after file
+    (only ``topics``, if given)."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
@@ -61,11 +62,11 @@ def _decoded(path):
     for f_path in bag_files(path):
         with open(f_path, 'rb') as f:
             reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            for _schema, channel, message, m in reader.iter_decoded_messages():
+            for _schema, channel, message, m in reader.iter_decoded_messages(topics=topics):
                 yield channel, message, m
 
 
-def load_run(path) -> RunData:
+def load_run(path, namespace=None) -> RunData:
     """Decode every suite topic of a recording (new or old layout, see inv_bag.compat).
 
     Parameters
@@ -73,6 +74,8 @@ def load_run(path) -> RunData:
     path : path or sequence of paths
         One ``.mcap``, the directory of a split recording, or its files in order
         (see :func:`inv_bag.mcap_bag.bag_files`).
+    namespace : str, optional
+        Only the suite in this namespace (a fleet bag holds one suite per inverter).
 
     Raises
     ------
@@ -80,12 +83,12 @@ def load_run(path) -> RunData:
         An old-layout message the compatibility reader cannot translate (names the file).
     """
     try:
-        return _load_run(path)
+        return _load_run(path, namespace)
     except OldLayoutError as exc:
         raise OldLayoutError(f'{path}: {exc}') from None
 
 
-def _load_run(path) -> RunData:
+def _load_run(path, namespace=None) -> RunData:
     cols = {'meas': {k: [] for k in ('step', 'run_id', 'p', 'q', 'vg', 'log_ns')},
             'cmd': {k: [] for k in ('step', 'run_id', 'u_p', 'u_q', 'u_mag', 'p_ref', 'q_ref',
                                     'cert', 'log_ns')},
@@ -94,7 +97,11 @@ def _load_run(path) -> RunData:
     run = RunData()
     old_json = False
     with_json = ('decisions', 'setpoint', 'setpoint_ack')
-    for channel, message, m in _decoded(path):
+    topics = None
+    if namespace is not None:
+        from inv_ros.topics import suite_topics
+        topics = list(suite_topics(namespace))
+    for channel, message, m in _decoded(path, topics):
         run.counts[channel.topic] = run.counts.get(channel.topic, 0) + 1
         # by relative name, whatever the suite's namespace (old names mapped first)
         t = canonical_topic(channel.topic).rsplit('/', 1)[-1]

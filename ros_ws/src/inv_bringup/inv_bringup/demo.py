@@ -102,6 +102,11 @@ def print_table(rows, out=sys.stdout) -> None:
 
 
 def main(argv=None) -> int:
+    from inv_bringup.fleet_suite import is_fleet_scenario
+    args_ = sys.argv[1:] if argv is None else list(argv)
+    if args_ and not args_[0].startswith('-') and is_fleet_scenario(args_[0]):
+        from inv_bringup.fleet_suite import main as fleet_main    # a fleet scenario
+        return fleet_main(args_)
     from inv_bringup.scenario import default_scenario_path, load_scenario
     ap = argparse.ArgumentParser(prog='./run demo', description=__doc__.splitlines()[0])
     ap.add_argument('scenario', nargs='?', help='scenario YAML (default: the shipped default)')

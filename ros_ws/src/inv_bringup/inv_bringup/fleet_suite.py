@@ -1,0 +1,445 @@
+"""A fleet in one process (lockstep), and ``./run demo scenarios/fleet.yaml``.
+
+:class:`FleetSuite` creates, for every inverter of a fleet file, the simulator
+(lockstep), controller and admission node in ``/<name>`` (its plant, gain,
+hold setpoint, initial state, grid profile), the dispatcher on an executor of
+its own (its service waits for the admissions), and ONE recorder for the whole
+fleet. :meth:`FleetSuite.run_to` is the lockstep barrier: every simulator is
+let run to one common step and held there. The dispatcher's ``switch_steps``
+makes a commit switch every inverter at one common step behind that barrier.
+
+A fleet scenario (``scenarios/fleet.yaml``)::
+
+    fleet_demo:
+      name: fleet-demo
+      fleet: fleet3.yaml          # relative to this file
+      steps: 400                  # the run ends when every simulator held at this step
+      switch_steps: 30            # commit: switch at the largest measured step + this
+      requests:                   # in order; each at a lockstep step of the whole fleet
+        - {at_step: 50, p: 2400, q: -150, dry_run: true, note: ...}
+
+:func:`main` runs it, prints a fleet table (one row per request) and a table
+per inverter, and verifies from the bag, per namespace (:mod:`inv_bringup.verify`):
+0 violations under admitted setpoints on every inverter, every published message
+recorded; exit 0 PASSED, 1 FAILED, 2 error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import yaml
+
+__all__ = ['FleetSuite', 'FleetScenario', 'load_fleet_scenario', 'run_fleet_scenario', 'main']
+
+
+@dataclass(frozen=True)
+class FleetRequest:
+    at_step: int
+    p: float
+    q: float
+    dry_run: bool = False
+    note: str = ''
+
+
+@dataclass(frozen=True)
+class FleetScenario:
+    name: str
+    fleet_file: Path
+    steps: int
+    switch_steps: int
+    requests: tuple
+    source: str = ''
+
+
+def is_fleet_scenario(path) -> bool:
+    """Whether ``path`` is a fleet scenario (top-level key ``fleet_demo``)."""
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError):
+        return False
+    return isinstance(data, dict) and 'fleet_demo' in data
+
+
+def load_fleet_scenario(path) -> FleetScenario:
+    """Validate a fleet scenario; ValueError with one line naming the file and key."""
+    path = Path(path)
+    where = f'{path}: fleet_demo'
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise ValueError(f'{path}: cannot read: {exc}') from None
+    d = data.get('fleet_demo') if isinstance(data, dict) else None
+    if not isinstance(d, dict):
+        raise ValueError(f'{where}: missing (a mapping)')
+    unknown = set(d) - {'name', 'fleet', 'steps', 'switch_steps', 'requests'}
+    if unknown:
+        raise ValueError(f'{where}: unknown keys {sorted(unknown)}')
+
+    def integer(v, what, lo):
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise ValueError(f'{where}.{what} must be an integer >= {lo}, got {v!r}')
+        return v
+    if not isinstance(d.get('fleet'), str):
+        raise ValueError(f'{where}.fleet must be the fleet file (a path)')
+    ff = (path.parent / d['fleet']).resolve()
+    steps = integer(d.get('steps'), 'steps', 1)
+    switch = integer(d.get('switch_steps', 30), 'switch_steps', 2)
+    reqs = []
+    last = -1
+    for i, r in enumerate(d.get('requests') or []):
+        w = f'requests[{i}]'
+        if not isinstance(r, dict) or set(r) - {'at_step', 'p', 'q', 'dry_run', 'note'}:
+            raise ValueError(f'{where}.{w} must be a mapping of at_step, p, q, dry_run, note')
+        at = integer(r.get('at_step'), f'{w}.at_step', 0)
+        if at < last or at > steps:
+            raise ValueError(f'{where}.{w}.at_step {at} must be in order and <= steps')
+        last = at
+        for k in ('p', 'q'):
+            v = r.get(k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f'{where}.{w}.{k} must be a finite number, got {v!r}')
+        if not isinstance(r.get('dry_run', False), bool):
+            raise ValueError(f'{where}.{w}.dry_run must be true or false')
+        reqs.append(FleetRequest(at, float(r['p']), float(r['q']), bool(r.get('dry_run', False)),
+                                 str(r.get('note', ''))))
+    return FleetScenario(str(d.get('name', path.stem)), ff, steps, switch, tuple(reqs),
+                         str(path))
+
+
+class FleetSuite:
+    """Every inverter's suite, the dispatcher and one recorder in one context (lockstep).
+
+    Parameters
+    ----------
+    fleet_file : path
+    record : path, optional
+        The fleet's one bag.
+    switch_steps : int
+        The dispatcher's lockstep switch (common step = largest measured step + this).
+    executor : ``events`` | ``single``
+    """
+
+    def __init__(self, fleet_file, *, record=None, switch_steps: int = 30,
+                 executor: str = 'events', context=None, timeout: float = 60.0) -> None:
+        import rclpy
+        from rclpy.parameter import Parameter
+
+        from inv_admission.admission_node import AdmissionNode
+        from inv_controller.controller_node import ControllerNode
+        from inv_fleet import load_fleet
+        from inv_fleet.dispatcher_node import DispatcherNode
+        from inv_interfaces.srv import RequestFleet
+        from inv_ros.spin import SpinThread
+        from inv_sim.sim_node import SimNode
+
+        from inv_bringup.fleet_up import fleet_topics
+        from inv_bringup.suite import make_executor
+        from inv_bringup.up import new_pairing_token
+        self.fleet = load_fleet(fleet_file)
+        self._own_context = context is None
+        if context is None:
+            context = rclpy.Context()
+            rclpy.init(context=context)
+        self.context = context
+        self.nodes, self.suites, self.spins = [], {}, []
+        self.recorder = None
+        try:
+            if record:
+                from inv_bag.recorder_node import Recorder
+                Path(record).parent.mkdir(parents=True, exist_ok=True)
+                self.recorder = Recorder(context=context, output=str(record),
+                                         topics=list(fleet_topics(self.fleet).items()),
+                                         source_timestamps=executor != 'events')
+                self.nodes.append(self.recorder)
+            for s in self.fleet.inverters:
+                ns = s.namespace
+                plant = [Parameter(f'plant.{k}', value=float(v))
+                         for k, v in s.params.as_dict().items()]
+                common = plant + [Parameter('ts', value=float(self.fleet.ts)),
+                                  Parameter('gain', value=[float(v) for v in s.gain])]
+                token = [Parameter('pairing_token', value=new_pairing_token())]
+                hold = [Parameter('hold_ref', value=[float(v) for v in s.hold])]
+                ctl = ControllerNode(context=context, namespace=ns,
+                                     parameter_overrides=common + hold + token)
+                adm = AdmissionNode(context=context, namespace=ns, parameter_overrides=(
+                    common + hold + token + [
+                        Parameter('max_measurement_age', value=3600.0),
+                        Parameter('controller_node', value=f'{ns}/controller')]))
+                grid = [Parameter(f'grid.{k}', value=v) for k, v in s.grid.items()]
+                sim = SimNode(context=context, namespace=ns, parameter_overrides=plant + grid + [
+                    Parameter('ts', value=float(self.fleet.ts)),
+                    Parameter('mode', value='lockstep'),
+                    Parameter('x0', value=[float(v) for v in s.x0]),
+                    Parameter('stop_at_step', value=0)])
+                self.nodes += [ctl, adm, sim]
+                self.suites[s.name] = (sim, ctl, adm)
+            self.operator = rclpy.create_node('fleet_operator', namespace='/fleet',
+                                              context=context)
+            self.nodes.append(self.operator)
+            self.dispatcher = DispatcherNode(context=context, parameter_overrides=[
+                Parameter('fleet_file', value=str(fleet_file)),
+                Parameter('max_measurement_age', value=3600.0),
+                Parameter('switch_steps', value=int(switch_steps))])
+            ex = make_executor(executor, context)
+            for n in self.nodes:
+                ex.add_node(n)
+            self.spins.append(SpinThread(ex, name='fleet-suites').start())
+            from rclpy.executors import SingleThreadedExecutor
+            ex2 = SingleThreadedExecutor(context=context)
+            ex2.add_node(self.dispatcher)
+            self.spins.append(SpinThread(ex2, name='fleet-dispatcher').start())
+            self.client = self.operator.create_client(RequestFleet, '/fleet/request_fleet')
+            need = 3 + (1 if self.recorder is not None else 0)
+            self._wait(lambda: all(sm._pub_meas.get_subscription_count() >= need
+                                   for sm, _c, _a in self.suites.values()), timeout,
+                       'the fleet graph did not match')
+            if self.recorder is not None:
+                time.sleep(0.5)          # matching is asymmetric: let every writer match
+        except BaseException:
+            self.close()
+            raise
+
+    def _wait(self, cond, timeout, what) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if cond():
+                return
+            for sp in self.spins:
+                if sp.error is not None:
+                    raise RuntimeError(f'executor thread failed: {sp.error!r}')
+            time.sleep(0.002)
+        raise TimeoutError(f'{what} within {timeout:g} s')
+
+    def held_at(self, step: int) -> bool:
+        """Every simulator paused at ``step``; its admission and the dispatcher saw it."""
+        from inv_ros.cdr import MEASUREMENT
+        for name, (sim, _c, adm) in self.suites.items():
+            lt = adm.core.latest
+            if not (sim.paused and sim.sim.step == step + 1 and lt is not None
+                    and lt.step == step and lt.run_id == sim.sim.run_id):
+                return False
+            data = self.dispatcher._latest.get(name)
+            if data is None or MEASUREMENT.decode(data)[2][0] != step:
+                return False
+        return True
+
+    def run_to(self, step: int, timeout: float = 120.0) -> None:
+        """The lockstep barrier: every simulator runs to ``step`` and is held there."""
+        from rclpy.parameter import Parameter
+        for sim, _c, _a in self.suites.values():
+            res = sim.set_parameters([Parameter('stop_at_step', value=int(step))])[0]
+            if not res.successful:
+                raise ValueError(res.reason)
+        self._wait(lambda: self.held_at(step), timeout,
+                   f'the fleet did not reach step {step}')
+
+    def request(self, p: float, q: float, *, dry_run: bool = False, plan: bool = False,
+                timeout: float = 60.0):
+        """Call the dispatcher (from outside the executor threads); its response."""
+        from inv_interfaces.srv import RequestFleet
+        if not self.client.wait_for_service(timeout_sec=timeout):
+            raise TimeoutError('the dispatcher service is not available')
+        done = threading.Event()
+        fut = self.client.call_async(RequestFleet.Request(
+            p_total=float(p), q_total=float(q), mode='', dry_run=bool(dry_run), plan=plan))
+        fut.add_done_callback(lambda _f: done.set())
+        if not done.wait(timeout):
+            self.client.remove_pending_request(fut)
+            raise TimeoutError(f'no answer from the dispatcher within {timeout:g} s')
+        return fut.result()
+
+    def restart_sim(self, name: str, *, hold_at: int = 0, timeout: float = 10.0) -> int:
+        """Restart inverter ``name``'s simulator (its ~/restart); the new run id."""
+        from rclpy.parameter import Parameter
+        from std_srvs.srv import Trigger
+        sim = self.suites[name][0]
+        sim.set_parameters([Parameter('stop_at_step', value=int(hold_at))])
+        cli = self.operator.create_client(Trigger, f'/{name}/sim/restart')
+        try:
+            if not cli.wait_for_service(timeout_sec=timeout):
+                raise TimeoutError(f'{name}: simulator restart service not available')
+            done = threading.Event()
+            fut = cli.call_async(Trigger.Request())
+            fut.add_done_callback(lambda _f: done.set())
+            if not done.wait(timeout) or not fut.result().success:
+                raise TimeoutError(f'{name}: simulator did not restart within {timeout:g} s')
+        finally:
+            self.operator.destroy_client(cli)
+        return sim.sim.run_id
+
+    def published(self) -> dict:
+        """Messages published per fully qualified topic by every inverter's nodes."""
+        out = {}
+        for sim, ctl, adm in self.suites.values():
+            for n in (sim, ctl, adm):
+                for topic, count in n.published.items():
+                    out[topic] = out.get(topic, 0) + count
+        return out
+
+    def close(self) -> None:
+        for sp in reversed(self.spins):
+            sp.stop(timeout=5.0)
+        d = getattr(self, 'dispatcher', None)
+        if d is not None:
+            d.destroy_node()
+        for n in self.nodes:
+            try:
+                if n is self.recorder:
+                    n.close()
+                n.destroy_node()
+            except Exception:
+                pass
+        self.nodes = []
+        if self._own_context:
+            import rclpy
+            rclpy.try_shutdown(context=self.context)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def run_fleet_scenario(scn: FleetScenario, bag: Path, *, executor='events', log=print):
+    """Run ``scn``; (rows, published, recorded counts, inverter-steps/s)."""
+    rows = []
+    with FleetSuite(scn.fleet_file, record=bag, switch_steps=scn.switch_steps,
+                    executor=executor) as fs:
+        t0 = time.perf_counter()
+        for rq in scn.requests:
+            fs.run_to(rq.at_step)
+            r = fs.request(rq.p, rq.q, dry_run=rq.dry_run)
+            rows.append((rq, r))
+            log(f'  step {rq.at_step}: [{rq.p:g}, {rq.q:g}]{" dry run" if rq.dry_run else ""}'
+                f': {_outcome(r)}')
+        fs.run_to(scn.steps)
+        dt = time.perf_counter() - t0
+        published = fs.published()
+        rate = len(fs.fleet) * scn.steps / dt if dt > 0 else float('nan')
+        fleet = fs.fleet
+    recorded = fs.recorder.counts() if hasattr(fs.recorder, 'counts') else None
+    return fleet, rows, published, recorded, rate
+
+
+def _outcome(r) -> str:
+    if r.refused:
+        return f'REFUSED ({r.error})'
+    if r.applied:
+        return 'COMMITTED'
+    if r.achievable:
+        return 'ACHIEVABLE (dry run)'
+    return 'NOT APPLIED' if r.alpha >= 1.0 else f'NOT ACHIEVABLE (alpha {r.alpha:.3f})'
+
+
+def skew(run, cert_ids: dict) -> tuple:
+    """(steps, wall spread s) of the first commands under the committed shares.
+
+    ``run``: name -> RunData of that namespace; ``cert_ids``: name -> certificate id.
+    None entries when a share's command is not in the bag.
+    """
+    import numpy as np
+    steps, stamps = [], []
+    for name, cid in cert_ids.items():
+        c = run[name].cmd
+        idx = np.flatnonzero(c['cert'] == cid) if len(c.get('cert', ())) else []
+        if len(idx) == 0:
+            return None, None
+        steps.append(int(c['step'][idx[0]]))
+        stamps.append(int(c['log_ns'][idx[0]]))
+    return max(steps) - min(steps), (max(stamps) - min(stamps)) * 1e-9
+
+
+def report(scn, fleet, bag, rows, published, recorded, rate, *, out=sys.stdout) -> int:
+    """Print the fleet and per-inverter tables and verify from the bag; exit code."""
+    from inv_bag.bagdata import load_run
+    from inv_bringup.verify import count_lines, violation_summary
+    p = lambda *a: print(*a, file=out)          # noqa: E731
+    p('\nfleet requests:')
+    p(f'  {"step":>5} {"request [W, var]":>20} {"outcome":<26} {"shares total":>18} '
+      f'{"min margin":>10} {"gap":>7} {"skew":>14}')
+    runs = {s.name: load_run(bag, s.namespace) for s in fleet.inverters}
+    for rq, r in rows:
+        sk = ''
+        if r.applied:
+            st, wall = skew(runs, {s.name: s.certificate.id for s in r.shares})
+            sk = 'not in bag' if st is None else f'{st} steps, {wall * 1e3:.1f} ms'
+        gap = f'{r.gap:.3f}' if r.has_bound and math.isfinite(r.gap) else '-'
+        p(f'  {rq.at_step:>5} {f"[{rq.p:g}, {rq.q:g}]":>20} {_outcome(r)[:26]:<26} '
+          f'{f"[{r.p_total:.0f}, {r.q_total:.0f}]":>18} {r.min_margin:>+10.3f} {gap:>7} {sk:>14}')
+    p('\nper inverter (from the bag):')
+    p(f'  {"inverter":<9} {"truth steps":>11} {"admitted":>9} {"violations":>10} '
+      f'{"setpoints applied":>17}')
+    ok = True
+    for s in fleet.inverters:
+        vs = violation_summary(runs[s.name])
+        applied = sum(1 for a in runs[s.name].acks if a['accepted'])
+        p(f'  {s.name:<9} {len(runs[s.name].truth.get("step", ())):>11} {vs.steps_admitted:>9} '
+          f'{vs.violations_admitted:>10} {applied:>17}')
+        ok &= vs.violations_admitted == 0 and vs.steps_admitted + vs.steps_hold > 0
+    rec = {}
+    for run in runs.values():
+        rec.update(run.counts)
+    good, lines = count_lines({t: n for t, n in published.items()}, rec)
+    p('\nmessages published / recorded:')
+    for line in lines:
+        p('  ' + line)
+    ok &= good
+    p(f'\nlockstep fleet throughput: {rate:,.0f} inverter-steps/s')
+    p(f'verification: {"PASSED" if ok else "FAILED"} (0 violations under admitted setpoints '
+      'on every inverter, every published message recorded)')
+    return 0 if ok else 1
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog='./run demo FLEET_SCENARIO.yaml',
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument('scenario')
+    ap.add_argument('--bag', help='output .mcap (default bags/fleet_demo_<UTC time>.mcap)')
+    ap.add_argument('--executor', default='events', choices=('events', 'single'))
+    ap.add_argument('--domain', type=int, default=None, metavar='N')
+    args = ap.parse_args(argv)
+    from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
+    try:
+        scn = load_fleet_scenario(args.scenario)
+        from inv_fleet import FleetError, load_fleet
+        try:
+            load_fleet(scn.fleet_file)
+        except FleetError as exc:
+            raise ValueError(str(exc)) from None
+        reservation = DomainReservation(args.domain)
+        domain = reservation.acquire()
+    except (ValueError, DomainBusy, RuntimeError) as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+    try:
+        isolate_env(domain)
+        stamp = datetime.now(timezone.utc).strftime('%Y%m%dT%H%M%SZ')
+        bag = Path(args.bag or Path('bags') / f'fleet_demo_{stamp}_{os.getpid()}.mcap')
+        print(f'fleet scenario {scn.name!r} ({scn.source}): fleet {scn.fleet_file.name}, '
+              f'{scn.steps} lockstep steps, {len(scn.requests)} requests; ROS domain {domain} '
+              '(reserved), discovery localhost only')
+        try:
+            fleet, rows, published, recorded, rate = run_fleet_scenario(
+                scn, bag, executor=args.executor)
+        except (TimeoutError, RuntimeError, ValueError) as exc:
+            print(f'error: {exc}', file=sys.stderr)
+            print('\nverification: FAILED (the run did not complete)')
+            return 1
+        print(f'bag: {bag}')
+        return report(scn, fleet, bag, rows, published, recorded, rate)
+    finally:
+        reservation.release()
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
