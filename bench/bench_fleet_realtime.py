@@ -85,7 +85,7 @@ def realtime(n, seconds, requests, ts, directory) -> dict:
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     spin = SpinThread(ex).start()
-    lat = []
+    lat, reasons = [], []
     try:
         hz = os.sysconf('SC_CLK_TCK')
         pids = [p.pid for p in procs.values()]
@@ -100,7 +100,11 @@ def realtime(n, seconds, requests, ts, directory) -> dict:
             fut = cli.call_async(RequestFleet.Request(p_total=400.0 * n, q_total=-30.0 * n,
                                                       dry_run=True))
             fut.add_done_callback(lambda _f: done.set())
-            if done.wait(30.0) and not fut.result().refused:
+            if not done.wait(30.0):
+                reasons.append('no answer within 30 s')
+            elif fut.result().refused:
+                reasons.append(fut.result().error)
+            else:
                 lat.append(time.perf_counter() - t)
             time.sleep(max(0.0, gap - (time.perf_counter() - t)))
         rest = seconds - (time.monotonic() - w0)
@@ -130,7 +134,7 @@ def realtime(n, seconds, requests, ts, directory) -> dict:
             'missed_per_s': missed, 'lost_meas': lost,
             'p50_ms': float(np.percentile(lat, 50)) * 1e3 if lat else float('nan'),
             'p99_ms': float(np.percentile(lat, 99)) * 1e3 if lat else float('nan'),
-            'answered': len(lat), 'requests': requests}
+            'answered': len(lat), 'requests': requests, 'refusals': reasons}
 
 
 def lockstep(n, steps, directory) -> float:
@@ -175,6 +179,9 @@ def main(argv=None) -> int:
                           f'{r["p50_ms"]:>9.0f}/{r["p99_ms"]:<9.0f} '
                           f'{sum(r["lost_meas"]):>9} {_load():>14}'
                           + ('' if r['alive'] else '  (a process died)'), flush=True)
+                    if r['refusals']:
+                        print(f'    {len(r["refusals"])} dispatch(es) not answered or refused, '
+                              f'first: {r["refusals"][0]}', flush=True)
             if args.lockstep or args.lockstep_only:
                 for n in args.n:
                     print(f'lockstep N={n}: {lockstep(n, 2000, d):,.0f} inverter-steps/s '
