@@ -116,6 +116,8 @@ class Outcome:
     start_step: int = 0
     run_id: int = 0
     suggestion: tuple | None = None
+    plan: object | None = None        # inv_certificate.plan.Plan when a plan was asked for
+    plan_status: str = ''             # '' (none asked) | direct | planned | unreachable | not_found
 
 
 @dataclass
@@ -155,6 +157,7 @@ class Admission:
         self.schedule = _Schedule()
         self.id_prefix = id_prefix
         self.seq = 0
+        self.plans: dict = {}                     # plan certificate id -> its start step
         self.gain_pending: tuple | None = None    # controller gain requested, not yet acked
         self.gain_from_step = 0                   # the gain in force applies from this step
 
@@ -206,6 +209,7 @@ class Admission:
                 return False
         if self.latest is not None and run_id != self.latest.run_id:
             self.schedule.entries.clear()           # new run: the plant restarted
+            self.plans.clear()
         self.latest = _Latest(int(step), int(run_id), (float(p), float(q)), float(vg), now_s)
         # Forget entries superseded before the latest step (keep the one in force).
         e = self.schedule.entries
@@ -213,9 +217,32 @@ class Admission:
             e.pop(0)
         return True
 
-    def on_refused(self, certificate_id: str) -> None:
-        """The controller refused this setpoint: it is not in force."""
-        self.schedule.entries = [e for e in self.schedule.entries if e[2] != certificate_id]
+    def on_refused(self, certificate_id: str, step: int | None = None) -> None:
+        """The controller refused this setpoint: it is not in force (a plan: its
+        segments from ``step`` on, where the controller stopped it, are not)."""
+        if step is None or certificate_id not in self.plans:
+            self.schedule.entries = [e for e in self.schedule.entries if e[2] != certificate_id]
+        else:
+            self.schedule.entries = [e for e in self.schedule.entries
+                                     if e[2] != certificate_id or e[0] < step]
+
+    def next_start(self) -> int:
+        """Start step of a new request: the lead after the latest measurement, after any
+        pending single setpoint or pending plan start (a plan's later switches do not
+        delay it: a new request cancels them, see :mod:`inv_admission.planning`)."""
+        start = self.latest.step + self.cfg.lead_steps
+        firsts = [s for s, _, cid in self.schedule.entries
+                  if cid not in self.plans or s == self.plans[cid]]
+        last = max(firsts) if firsts else -1
+        return max(start, last + 1)
+
+    def cancel_plans_from(self, step: int) -> None:
+        """Drop the switches of plans in progress at ``step`` or later (a new setpoint
+        starts there; the plan's reference in force until then is held)."""
+        self.schedule.entries = [e for e in self.schedule.entries
+                                 if e[2] not in self.plans or e[0] < step]
+        live = {e[2] for e in self.schedule.entries}
+        self.plans = {cid: s for cid, s in self.plans.items() if cid in live}
 
     # -- prediction -------------------------------------------------------------
     def ref_at(self, step: int) -> tuple:
@@ -272,16 +299,21 @@ class Admission:
         return None
 
     def request(self, p_ref, q_ref, mode: str = '', dry_run: bool = False,
-                now_s: float = 0.0) -> Outcome:
-        """Certify ``[p_ref, q_ref]`` from the state at the planned switch; never raises."""
+                now_s: float = 0.0, plan: bool = False) -> Outcome:
+        """Certify ``[p_ref, q_ref]`` from the state at the planned switch; never raises.
+
+        ``plan``: when the one step is not admitted, answer with a certified
+        transition plan (:mod:`inv_admission.planning`, docs/nodes.md "Plans").
+        """
         mode = mode or self.cfg.default_mode
         why = self.check_request(p_ref, q_ref, mode, now_s)
         if why:
             return self._refuse(why)
+        if plan:
+            from inv_admission.planning import request_plan
+            return request_plan(self, p_ref, q_ref, mode, dry_run, now_s)
         lt = self.latest
-        start = lt.step + self.cfg.lead_steps
-        last = self.schedule.entries[-1][0] if self.schedule.entries else -1
-        start = max(start, last + 1)
+        start = self.next_start()
         x0 = self.predict(start)
         try:
             cert = certify(self.cfg.params, (p_ref, q_ref), x0, self.gain, ts=self.cfg.ts,
@@ -299,6 +331,7 @@ class Admission:
         sound = mode in SOUND_MODES
         scheduled = bool(cert.admitted and sound and not dry_run)
         if scheduled:
+            self.cancel_plans_from(start)
             self.schedule.entries.append((start, (float(p_ref), float(q_ref)), cid))
         suggestion = None
         note = '' if sound or not cert.admitted else \

@@ -56,6 +56,30 @@ SPECS = PLANT_PARAM_SPECS + (
 )
 
 
+def plan_to_response(out: Outcome, response) -> None:
+    """Fill the plan fields of a RequestSetpoint response from the outcome.
+
+    ``planned``: the plan's segments; ``unreachable``: the segments of the plan to the
+    suggestion (the nearest steady-admissible point); ``direct``: one segment.
+    """
+    from inv_interfaces.msg import PlanSegment
+    response.plan_status = out.plan_status
+    plan = out.plan
+    if out.plan_status == 'unreachable' and plan is not None:
+        plan = plan.suggestion
+    if out.plan_status == 'direct' and out.certificate is not None:
+        segs = ((0, tuple(out.certificate.x_ref)),)
+    else:
+        segs = plan.segments if plan is not None and plan.status in ('direct', 'planned') else ()
+    response.segments = [PlanSegment(start_step=int(s), p_ref=float(v[0]), q_ref=float(v[1]))
+                         for s, v in segs]
+    response.plan_duration_steps = int(segs[-1][0]) if segs else 0
+    holds = plan.holds if plan is not None else ()
+    response.plan_holds_admitted = bool(
+        getattr(plan.certificate, 'holds_admitted', False)) if holds else \
+        out.plan_status == 'direct'
+
+
 class AdmissionNode(Node):
     """Thin ROS wrapper around :class:`inv_admission.admission.Admission`."""
 
@@ -147,7 +171,7 @@ class AdmissionNode(Node):
                                        f'step {ack.applied_step}')
             return
         if not ack.accepted:
-            self.core.on_refused(ack.certificate_id)
+            self.core.on_refused(ack.certificate_id, int(ack.applied_step))
 
     def _refuse_request(self, reason: str, request, response):
         """Fallback after an internal error on a request: refused, with the reason."""
@@ -161,7 +185,7 @@ class AdmissionNode(Node):
         self.requests += 1
         try:
             out = self.core.request(request.p_ref, request.q_ref, request.mode,
-                                    request.dry_run, self._now_s())
+                                    request.dry_run, self._now_s(), plan=bool(request.plan))
         except (KeyboardInterrupt, SystemExit):
             raise
         except BaseException as exc:  # noqa: BLE001  never let a request take the node down
@@ -178,6 +202,7 @@ class AdmissionNode(Node):
         response.has_suggestion = out.suggestion is not None
         if out.suggestion is not None:
             response.suggested_p, response.suggested_q = out.suggestion
+        plan_to_response(out, response)
         self._publish_decision(request, response)
         if out.scheduled:
             sp = Setpoint()
@@ -186,6 +211,8 @@ class AdmissionNode(Node):
             sp.run_id = out.run_id
             sp.certificate = response.certificate
             sp.pairing_token = self.pairing_token
+            if out.plan_status == 'planned':
+                sp.segments = list(response.segments)
             self._pub_setpoint.publish(sp)
             self.published[self._pub_setpoint.topic_name] += 1
         return response
@@ -206,6 +233,10 @@ class AdmissionNode(Node):
         d.has_suggestion = response.has_suggestion
         d.suggested_p = response.suggested_p
         d.suggested_q = response.suggested_q
+        d.plan_requested = bool(request.plan)
+        d.plan_status = response.plan_status
+        d.segments = list(response.segments)
+        d.plan_duration_steps = response.plan_duration_steps
         self._pub_decision.publish(d)
         self.published[self._pub_decision.topic_name] += 1
 

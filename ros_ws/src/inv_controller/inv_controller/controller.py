@@ -42,6 +42,8 @@ class SetpointOrder:
     ts: float
     params: PlantParams | None
     pairing_token: str = ''   # the admission node's token (must equal the controller's)
+    segments: tuple = ()      # a certified plan ((start_step, (p, q)), ...), relative to
+                              # start_step; () = the single reference (see planexec)
 
 
 def _finite(v) -> bool:
@@ -66,7 +68,8 @@ def malformed(order: SetpointOrder) -> str | None:
     if isinstance(order.start_step, bool) or not isinstance(order.start_step, int) \
             or order.start_step < 0:
         return f'start_step must be an integer >= 0, got {order.start_step!r}'
-    return None
+    from inv_controller.planexec import malformed_segments
+    return malformed_segments(order)
 
 
 @dataclass(frozen=True)
@@ -78,6 +81,8 @@ class Ack:
     applied_step: int
     reason: str
     certificate: object | None     # the controller's re-verification (Certificate) or None
+    phase: str = ''                # plans: started | completed | stopped ('' single setpoint)
+    segment: int = 0               # plans: index of the segment the ack is about
 
 
 @dataclass(frozen=True)
@@ -152,6 +157,9 @@ class Controller:
         self.pending_gain: GainChange | None = None
         self.last: tuple | None = None          # (step, (p, q)) of the latest measurement
         self._gain_seq = 0
+        self.plan = None                        # planexec.RunningPlan in progress, or None
+        self._restarted = False                 # a restart: certify the hold at the next step
+        self.active_order: SetpointOrder | None = None   # the order whose reference is in force
 
     # -- gain changes -------------------------------------------------------------
     def schedule_gain(self, gain) -> GainChange:
@@ -175,6 +183,9 @@ class Controller:
         if self.pending_gain is not None:
             raise ValueError(f'gain change {self.pending_gain.change_id} is already pending '
                              f'(switch at step {self.pending_gain.switch_step})')
+        if self.plan is not None:
+            raise ValueError(f'a plan ({self.plan.order.certificate_id}) is in progress: its '
+                             'certificate names the gain in force; retry after its final ack')
         if self.pending:
             raise ValueError('a setpoint is pending (start_step '
                              f'{self.pending[0].start_step}, {self.pending[0].certificate_id}): '
@@ -259,6 +270,17 @@ class Controller:
             return refuse(f'certificate period {order.ts} s differs from the controller\'s {self.ts} s')
         if order.params != self.params:
             return refuse('certificate was computed for other plant parameters')
+        if order.segments:
+            from inv_controller.planexec import verify_plan
+            ok, cert, why = verify_plan(self, order.segments, x)
+            if not ok:
+                return Ack(order, False, step, 'plan refused: it does not verify from the '
+                           f'controller\'s state at step {step}: {why}', cert, 'started', 0)
+            late = '' if step == order.start_step else \
+                f' (late: planned for step {order.start_step}, re-verified from step {step})'
+            return Ack(order, True, step, f'plan started: {len(order.segments)} segments, '
+                       f'last switch {order.segments[-1][0]} steps later{late}', cert,
+                       'started', 0)
         try:
             cert = certify(self.params, (order.p_ref, order.q_ref), x, self.gain,
                            ts=self.ts, mode='sampled')
@@ -270,6 +292,50 @@ class Controller:
         late = '' if step == order.start_step else \
             f' (late: planned for step {order.start_step}, re-verified from step {step})'
         return Ack(order, True, step, late.strip(), cert)
+
+    # -- plans (inv_controller.planexec) ----------------------------------------------
+    def _plan_guard(self, fn, step, x, *args) -> list:
+        """Run a plan step; an internal error stops the plan (keeping the reference in force)."""
+        try:
+            return fn(step, x, *args)
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except BaseException as exc:  # noqa: BLE001  last resort: never take the loop down
+            run, self.plan = self.plan, None
+            if run is None:
+                return []
+            return [Ack(run.order, False, step, f'plan stopped: internal error {exc!r}; '
+                        'keeping the reference in force', None, 'stopped', run.index)]
+
+    def _advance(self, step, x) -> list:
+        from inv_controller.planexec import advance
+        run = self.plan
+        got = advance(self, step, x)
+        if got is None:
+            return []
+        phase, accepted, reason, cert, seg = got
+        return [Ack(run.order, accepted, step, reason, cert, phase, seg)]
+
+    def _cancel(self, step, x, run, order, ack) -> list:
+        """The plan ``run`` is cancelled by ``order`` at ``step`` (``ack``: its verdict)."""
+        from inv_controller.planexec import stop
+        why = f'plan cancelled at step {step} by setpoint {order.certificate_id or "?"}'
+        if ack.accepted:
+            return [Ack(run.order, False, step, why + ' (accepted: its reference is in force)',
+                        ack.certificate, 'stopped', run.index)]
+        reason, cert = stop(self, step, x, why + f' (refused: {ack.reason})')
+        return [Ack(run.order, False, step, reason, cert, 'stopped', run.index)]
+
+    def _hold_after_restart(self, step, x) -> list:
+        """After a restart: the hold setpoint is in force only if certified from the
+        measured state; else the proved fallback (acked as ``hold/fallback``)."""
+        from inv_controller.planexec import hold_or_fallback, start_run
+        reason, cert, run = hold_or_fallback(self, step, x, f'simulator restarted (run '
+                                             f'{self.run_id})')
+        if run is None:
+            return []
+        start_run(self, run)
+        return [Ack(run.order, True, step, reason, cert, 'started', 0)]
 
     def implausible(self, step: int, run_id: int, p: float, q: float, vg: float) -> str | None:
         """Why a measurement is not one of the running simulation (None: plausible).
@@ -311,7 +377,14 @@ class Controller:
                 for o in self.pending:
                     acks.append(Ack(o, False, step, f'simulator restarted (run {run_id})', None))
                 self.pending = []
+                if self.plan is not None:
+                    acks.append(Ack(self.plan.order, False, step, f'plan stopped: simulator '
+                                    f'restarted (run {run_id})', None, 'stopped',
+                                    self.plan.index))
+                    self.plan = None
                 self.active = (self.hold_ref[0], self.hold_ref[1], '')
+                self.active_order = None
+                self._restarted = True
                 if self.pending_gain is not None and self.pending_gain.run_id is not None:
                     acks.append(GainAck(self.pending_gain, False, step, 'kept the old gain: '
                                         f'simulator restarted (run {run_id})', None))
@@ -328,17 +401,30 @@ class Controller:
                                     False, step, f'kept the old gain: internal error: {exc!r}',
                                     None))
                 self.pending_gain = None
+        if self._restarted:
+            self._restarted = False
+            acks += self._plan_guard(self._hold_after_restart, step, (p, q))
         while self.pending and self.pending[0].start_step <= step:
             order = self.pending.pop(0)
+            cancelled = self.plan
+            self.plan = None               # a new setpoint cancels the plan in progress
             try:
                 ack = self._verify(order, step, (p, q))
             except (KeyboardInterrupt, SystemExit):
                 raise
             except BaseException as exc:  # noqa: BLE001  last resort: never take the loop down
                 ack = Ack(order, False, step, f'refused: could not be verified: {exc!r}', None)
+            if cancelled is not None:
+                acks += self._plan_guard(self._cancel, step, (p, q), cancelled, order, ack)
             if ack.accepted:
                 self.active = (order.p_ref, order.q_ref, order.certificate_id)
+                self.active_order = order
+                if order.segments:
+                    from inv_controller.planexec import RunningPlan, start_run
+                    start_run(self, RunningPlan(order, step, order.segments))
             acks.append(ack)
+        if self.plan is not None:
+            acks += self._plan_guard(self._advance, step, (p, q))
         u_p, u_q = self.law(p, q, self.active[0], self.active[1], vg * vg)
         return u_p, u_q, acks
 

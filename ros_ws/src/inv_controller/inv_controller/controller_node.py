@@ -59,7 +59,9 @@ def order_from_msg(msg: Setpoint) -> SetpointOrder:
                          start_step=int(msg.start_step), run_id=int(msg.run_id),
                          certificate_id=str(c.id), admitted=bool(c.admitted),
                          gain=tuple(c.gain), ts=float(c.ts), params=params,
-                         pairing_token=str(msg.pairing_token))
+                         pairing_token=str(msg.pairing_token),
+                         segments=tuple((int(s.start_step), (float(s.p_ref), float(s.q_ref)))
+                                        for s in msg.segments))
 
 
 class ControllerNode(Node):
@@ -165,6 +167,8 @@ class ControllerNode(Node):
             msg.certificate_id = o.certificate_id
             msg.p_ref, msg.q_ref = float(o.p_ref), float(o.q_ref)
             cid = o.certificate_id
+            msg.plan_phase = ack.phase
+            msg.plan_segment = int(ack.segment) & 0xFFFFFFFF
         if ack.certificate is not None:
             certificate_to_msg(ack.certificate, msg.certificate,
                                cert_id=cid + '/verified', start_step=msg.applied_step)

@@ -1,0 +1,116 @@
+"""Plan requests of the admission core (ROS-free): ``RequestSetpoint.plan = true``.
+
+When one step to the target is admitted, the answer is the ordinary one-step
+setpoint (``plan_status = 'direct'``). When it is not, the core plans with
+:func:`inv_certificate.plan.plan_transition` from the state predicted exactly at
+the start step (``x_start``, with the reference in force there as the route's
+start), and answers with the plan and its certificate (the
+:class:`~inv_certificate.plan.PlanCertificate`). The plan's step 0 is the start
+step; its switches are scheduled like setpoints (one schedule entry per
+segment, all under the plan's certificate id), so the next request predicts
+through them.
+
+Ready before the start step: planning is given half the lead (wall time). If
+it takes longer (the simulator runs in real time and keeps going while the
+admission plans), the start moves later by twice the planning time (in steps)
+and the plan is made again from the state predicted there; if that one is late
+too, the request is refused. (In lockstep the simulator waits for the command,
+so a late plan only moves the start.)
+
+A new scheduled request cancels the switches of a plan in progress from its own
+start step on (:meth:`inv_admission.admission.Admission.cancel_plans_from`): its
+certificate starts from the state predicted with the plan's reference in force
+until then, and the controller does the same (docs/nodes.md, "Plans").
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from inv_certificate.certificate import CertificateError, certify
+
+__all__ = ['request_plan', 'PLAN_LEAD_FRACTION']
+
+#: Planning may take at most this fraction of the lead (wall time) before the start moves.
+PLAN_LEAD_FRACTION = 0.5
+
+
+def _plan_from(adm, target, start):
+    from inv_certificate.plan import plan_transition
+    cfg = adm.cfg
+    x0 = adm.predict(start)
+    ref = adm.ref_at(start - 1)
+    plan = plan_transition(cfg.params, target, x0, adm.gain, ts=cfg.ts, reference=ref)
+    return plan, x0
+
+
+def request_plan(adm, p_ref, q_ref, mode: str, dry_run: bool, now_s: float):
+    """The answer to a plan request (an :class:`inv_admission.admission.Outcome`).
+
+    ``adm`` is the :class:`~inv_admission.admission.Admission` (``check_request``
+    already passed). Never raises: a failure of the planner is a refusal with
+    what failed.
+    """
+    from inv_admission.admission import SOUND_MODES, Outcome
+    if mode not in SOUND_MODES:
+        return adm._refuse(f'plans are proved for the loop that runs (mode '
+                           f'{" or ".join(SOUND_MODES)}), not in mode {mode!r}')
+    cfg = adm.cfg
+    lt = adm.latest
+    target = (float(p_ref), float(q_ref))
+    start = adm.next_start()
+    x0 = adm.predict(start)
+    try:
+        one = certify(cfg.params, target, x0, adm.gain, ts=cfg.ts, mode=mode)
+    except CertificateError as exc:
+        return adm._refuse(f'cannot certify: {exc}')
+    if one.admitted:                   # one step: the ordinary setpoint
+        out = adm.request(p_ref, q_ref, mode, dry_run, now_s, plan=False)
+        return _with(out, plan_status='direct' if out.admitted else '')
+    t0 = time.perf_counter()
+    budget = PLAN_LEAD_FRACTION * cfg.lead_steps * cfg.ts
+    try:
+        plan, x0 = _plan_from(adm, target, start)
+        spent = time.perf_counter() - t0
+        if spent > budget:             # not ready in time: start later, plan again
+            start = max(start, lt.step + cfg.lead_steps + 2 * math.ceil(spent / cfg.ts))
+            t1 = time.perf_counter()
+            plan, x0 = _plan_from(adm, target, start)
+            again = time.perf_counter() - t1
+            if again > budget + (start - lt.step - cfg.lead_steps) * cfg.ts:
+                return adm._refuse(f'planning took {again * 1e3:.1f} ms, longer than the '
+                                   f'lead allows twice; retry')
+    except CertificateError as exc:
+        return adm._refuse(f'cannot plan: {exc}')
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except BaseException as exc:  # noqa: BLE001  a planner failure is no plan: refuse, with what
+        return adm._refuse(f'cannot plan: {type(exc).__name__}: {exc}')
+    adm.seq += 1
+    cid = f'{adm.id_prefix}-{adm.seq:06d}'
+    common = dict(refused=False, certificate_id=cid, start_step=start, run_id=lt.run_id,
+                  plan=plan, plan_status=plan.status)
+    if plan.status in ('direct', 'planned') and plan.admitted:
+        scheduled = not dry_run
+        if scheduled:
+            adm.cancel_plans_from(start)
+            for s, v in plan.segments:
+                adm.schedule.entries.append((start + int(s), (float(v[0]), float(v[1])), cid))
+            adm.plans[cid] = start
+        note = (f'one step is not admitted ({one.reason}); {plan.reason}')
+        return Outcome(admitted=True, scheduled=scheduled, certificate=plan.certificate,
+                       error=note, **common)
+    if plan.status == 'unreachable':
+        sug = plan.suggestion
+        return Outcome(admitted=False, scheduled=False, certificate=plan.certificate,
+                       error=plan.reason, suggestion=None if sug is None else tuple(sug.target),
+                       **common)
+    # not_found (or a planned result that did not verify): the one-step certificate
+    return Outcome(admitted=False, scheduled=False, certificate=plan.certificate or one,
+                   error=plan.reason, **common)
+
+
+def _with(out, **changes):
+    from dataclasses import replace
+    return replace(out, **changes)
