@@ -123,6 +123,20 @@ class AdmissionNode(Node):
         self.create_subscription(ParameterEvent, '/parameter_events',
                                  guarded(self, 'parameter event', self._on_parameter_event),
                                  QoSProfile(depth=100))
+        self._warm_up_plans(cfg.params)
+
+    def _warm_up_plans(self, params) -> None:
+        """Build the planner's route graph in the background (once per plant parameters,
+        ~0.6 s), so that the first plan request is not late (docs/plans.md)."""
+        import threading
+
+        def run():
+            try:
+                from inv_certificate.plan import warm_up
+                warm_up(params)
+            except Exception as exc:  # noqa: BLE001  the first plan request builds it then
+                self.get_logger().warning(f'planner warm-up failed: {exc}')
+        threading.Thread(target=run, name='plan-warm-up', daemon=True).start()
 
     def _now_s(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
