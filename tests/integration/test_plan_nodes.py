@@ -64,10 +64,10 @@ def _adversary(segments, start, x_start, steps):
     return ', '.join(hold), np.array(extremes)
 
 
-def _suite(ros_context):
+def _suite(ros_context, record=None):
     from inv_certificate.plan import warm_up
     warm_up(P)
-    return Suite(SuiteConfig(stop_at_step=0, max_measurement_age=3600.0,
+    return Suite(SuiteConfig(stop_at_step=0, max_measurement_age=3600.0, record=record,
                              grid={'kind': 'constant', 'vg': 110.0}), context=ros_context)
 
 
@@ -75,8 +75,9 @@ def _plan_ack_phases(acks, cid):
     return [(a.plan_phase, a.accepted) for a in acks if a.certificate_id == cid]
 
 
-def test_plan_executed_under_an_adversarial_grid_and_forged_plan_refused(ros_context):
-    s = _suite(ros_context)
+def test_plan_executed_under_an_adversarial_grid_and_forged_plan_refused(ros_context, tmp_path):
+    bag = tmp_path / 'plan.mcap'
+    s = _suite(ros_context, record=str(bag))
     acks = _collect(s.operator, SetpointAck, '/inverter/setpoint_ack')
     truth = _collect(s.operator, VoltageTruth, '/inverter/truth')
     sent = _collect(s.operator, Setpoint, '/inverter/setpoint')
@@ -128,6 +129,19 @@ def test_plan_executed_under_an_adversarial_grid_and_forged_plan_refused(ros_con
         assert tuple(s.controller.core.active[:2]) == LONG
     finally:
         s.close()
+    # recorded, re-certified (the plan as a plan) and audited like single setpoints
+    from inv_bag.audit import audit, recertify
+    from inv_bag.bagdata import load_run
+    run = load_run(bag)
+    (d,) = [d for d in run.decisions if d['plan_status'] == 'planned']
+    assert d['segments'] == segs
+    rc = recertify(run.decisions)
+    assert rc.ok, rc.lines()
+    rep = audit(run)
+    assert rep.ok, rep.lines()
+    # a tampered plan in the record is caught: one switch earlier breaks the proof
+    bad = dict(d, segments=((0, segs[0][1]), (1, segs[-1][1])))
+    assert not recertify([bad]).ok
 
 
 def test_plan_cancelled_by_a_new_request_and_by_a_restart(ros_context):

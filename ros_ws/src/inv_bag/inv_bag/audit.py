@@ -147,9 +147,20 @@ def recertify(decisions, *, tol: float = 1e-6) -> RecertifyReport:
                             f'(admitted={rec_adm}, mode={c.mode!r}, '
                             f'dry_run={d.get("dry_run")})')
         adm, rng = None, None
+        segs = tuple(d.get('segments') or ())
         try:
-            cert = certify(c.params, x_ref, c.x0, c.gain, ts=float(c.ts), mode=c.mode)
-            adm, rng = bool(cert.admitted), (float(cert.u_min_worst), float(cert.u_max_worst))
+            if d.get('plan_status') == 'planned' and segs:
+                # a plan's certificate is re-checked as a plan: trajectory, tail and holds
+                from inv_certificate.plan import plan_certificate
+                cert = plan_certificate(c.params, segs, c.x0, c.gain, float(c.ts))
+                if tuple(segs[-1][1]) != tuple(x_ref):
+                    problems.append(f'the plan ends at {list(segs[-1][1])}, its certificate is '
+                                    f'for {list(x_ref)}')
+                adm = bool(cert.verified)
+            else:
+                cert = certify(c.params, x_ref, c.x0, c.gain, ts=float(c.ts), mode=c.mode)
+                adm = bool(cert.admitted)
+            rng = (float(cert.u_min_worst), float(cert.u_max_worst))
         except (CertificateError, ValueError, KeyError, TypeError) as exc:
             problems.append(f're-certification failed: {exc}')
         if adm is not None:
@@ -355,11 +366,27 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
 
     # -- setpoint in force, from the controller's accepted acknowledgements
     in_force: dict = {}     # run_id -> sorted [(applied_step, p, q, cert_id, gain)]
+    plan_segs = {sp['cert_id']: tuple(sp.get('segments') or ()) for sp in run.setpoints}
+    stopped = {(int(a['run_id']), str(a['id'])): int(a['step']) for a in run.acks
+               if a.get('plan_phase') == 'stopped'}
     for a in run.acks:
         if a['accepted']:
             g = a['certificate'].gain if a.get('certificate') else gain
-            in_force.setdefault(int(a['run_id']), []).append(
-                (int(a['step']), float(a['p']), float(a['q']), str(a['id']), g))
+            rid, cid = int(a['run_id']), str(a['id'])
+            segs = plan_segs.get(cid, ())
+            if a.get('plan_phase') == 'started' and segs:
+                # a plan: each segment from its switch (the controller re-bases the rest on
+                # a late switch; those steps then differ and are reported), up to its stop
+                end = stopped.get((rid, cid))
+                for s, (p, q) in segs:
+                    k = int(a['step']) + int(s)
+                    if end is None or k < end:
+                        in_force.setdefault(rid, []).append((k, float(p), float(q), cid, g))
+                continue
+            if a.get('plan_phase') == 'completed':
+                continue                  # the last segment, already in force from the plan
+            in_force.setdefault(rid, []).append(
+                (int(a['step']), float(a['p']), float(a['q']), cid, g))
     for v in in_force.values():
         v.sort(key=lambda e: e[0])
 

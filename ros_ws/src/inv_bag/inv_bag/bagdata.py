@@ -52,6 +52,12 @@ def _cert(c):
         return None
 
 
+def _segments(m) -> tuple:
+    """A message's plan segments ((start_step, (p, q)), ...); () for none or older bags."""
+    return tuple((int(g.start_step), (float(g.p_ref), float(g.q_ref)))
+                 for g in (getattr(m, 'segments', None) or ()))
+
+
 def _decoded(path):
     """(channel, message, decoded) of every message of one recording, file after file."""
     from mcap.reader import make_reader
@@ -128,18 +134,22 @@ def _load_run(path) -> RunData:
                 'certificate': _cert(m.certificate) if not m.refused else None,
                 'cert_id': m.certificate.id, 'start_step': int(m.certificate.start_step),
                 'suggestion': (m.suggested_p, m.suggested_q) if m.has_suggestion else None,
+                'plan_status': str(getattr(m, 'plan_status', '')),
+                'segments': _segments(m),
                 'log_ns': message.log_time})
         elif t == 'setpoint_ack':
             run.acks.append({'id': m.certificate_id, 'accepted': m.accepted,
                              'step': m.applied_step, 'run_id': m.run_id, 'reason': m.reason,
                              'p': m.p_ref, 'q': m.q_ref,
-                             'certificate': _cert(m.certificate)})
+                             'certificate': _cert(m.certificate),
+                             'plan_phase': str(getattr(m, 'plan_phase', ''))})
         elif t == 'setpoint':
             p, q = setpoint_x_ref(m)
             run.setpoints.append({'p': p, 'q': q,
                                   'start_step': m.start_step, 'run_id': m.run_id,
                                   'cert_id': m.certificate.id,
-                                  'certificate': _cert(m.certificate)})
+                                  'certificate': _cert(m.certificate),
+                                  'segments': _segments(m)})
     note = layout_note(run.counts, old_json)
     if note is not None:
         run.notes.append(note)

@@ -1,10 +1,14 @@
-"""./run admit --p W --q VAR [--mode M] [--dry-run]: ask a running suite for a setpoint.
+"""./run admit --p W --q VAR [--mode M] [--dry-run] [--plan]: ask a running suite for a setpoint.
 
 It joins the suite of ``./run up`` (ROS domain and namespace from its state
 file; ``--domain``/``--namespace``/``--state`` override), asks the admission
 service, and for a scheduled setpoint waits (``--ack-timeout``) for the
 controller's SetpointAck of the certificate: the controller re-verifies from
-its own state at the switch step and has the final word.
+its own state at the switch step and has the final word. With ``--plan``, a
+setpoint rejected as one step is answered with a certified transition plan
+(printed: segments, duration, proof summary); the controller acks when the plan
+starts and once more at its end (completed, or stopped with the reason), and
+the command waits for that final ack.
 
 Exit status: 0 applied by the controller (or admitted, for a dry run); 1
 rejected, admitted but not applied, or refused by the controller; 2 error (no
@@ -115,6 +119,59 @@ def format_outcome(resp, dry_run: bool, ack, ack_timeout: float) -> tuple[str, i
     return f'outcome: REFUSED by the controller: {ack.reason}', EXIT_REJECTED
 
 
+def format_plan(resp, ts: float) -> str:
+    """The plan part of a response (``--plan``): status, segments, duration, proof summary."""
+    st = resp.plan_status or 'none'
+    lines = [f'plan: {st}']
+    segs = list(resp.segments)
+    if resp.plan_status == 'unreachable':
+        lines.append('  the target is not steady-admissible: no plan reaches it'
+                     + ('; plan to the suggestion:' if segs else ''))
+    elif resp.plan_status == 'not_found':
+        lines.append('  the target is steady-admissible but no plan was found (see the reason)')
+    if segs:
+        dur = int(resp.plan_duration_steps)
+        lines.append(f'  {len(segs)} segment(s), last switch {dur} step(s) '
+                     f'({dur * ts * 1e3:.1f} ms) after the plan start; every hold certified: '
+                     f'{"yes" if resp.plan_holds_admitted else "no"}')
+        show = segs if len(segs) <= 12 else segs[:6] + [None] + segs[-5:]
+        for g in show:
+            if g is None:
+                lines.append(f'    ... ({len(segs) - 11} more)')
+            else:
+                lines.append(f'    step {int(g.start_step):4d}: [{g.p_ref:9.1f}, {g.q_ref:8.1f}]')
+    if resp.plan_status == 'planned':
+        c = resp.certificate
+        lines.append(f'  proof: every step of every segment and the tail, every V_G in '
+                     f'[{c.params.vg_min:g}, {c.params.vg_max:g}] V held per step: U in '
+                     f'[{c.u_min_worst:.3f}, {c.u_max_worst:.3f}] V (limits '
+                     f'[{c.params.u_min:g}, {c.params.u_max:g}] V), computed in '
+                     f'{c.compute_time_s * 1e3:.1f} ms')
+    return '\n'.join(lines)
+
+
+def format_plan_outcome(resp, started, final, timeout: float) -> tuple[str, int]:
+    """(final lines, exit status) of a plan from the controller's start and final acks."""
+    lines = []
+    if started is not None:
+        lines.append(f'plan {"STARTED" if started.accepted else "REFUSED"} by the controller at '
+                     f'step {started.applied_step}' + ('' if started.accepted else
+                                                      f': {started.reason}'))
+        if not started.accepted:
+            return '\n'.join(lines + ['outcome: REFUSED by the controller']), EXIT_REJECTED
+    if final is None:
+        lines.append(f'outcome: UNKNOWN: no final ack of the plan within {timeout:g} s '
+                     '(see setpoint_ack)')
+        return '\n'.join(lines), EXIT_ERROR
+    if final.accepted:
+        lines.append(f'outcome: PLAN COMPLETED by the controller: the target is in force from '
+                     f'step {final.applied_step}')
+        return '\n'.join(lines), EXIT_ADMITTED
+    lines.append(f'outcome: PLAN STOPPED by the controller at step {final.applied_step}: '
+                 f'{final.reason}')
+    return '\n'.join(lines), EXIT_REJECTED
+
+
 def main(argv=None) -> int:
     from inv_bringup.isolation import isolate_env, resolve_join
     from inv_bringup.names import check_namespace, suite_names
@@ -124,6 +181,8 @@ def main(argv=None) -> int:
     ap.add_argument('--mode', default='', help='steady | sampled | continuous | paper '
                     '(default: the node\'s)')
     ap.add_argument('--dry-run', action='store_true', help='certify only, do not apply')
+    ap.add_argument('--plan', action='store_true', help='when one step is not admitted, ask '
+                    'for a certified transition plan (and wait for its final ack)')
     ap.add_argument('--timeout', type=float, default=5.0, metavar='S',
                     help='seconds to wait for the admission service and its answer')
     ap.add_argument('--ack-timeout', type=float, default=5.0, metavar='S',
@@ -177,9 +236,23 @@ def main(argv=None) -> int:
         got_ack = threading.Event()
         want = {'id': None}
 
+        plan_acks = {}
+
+        def final_for(cid) -> bool:
+            """The ack that ends the wait for ``cid`` came (a plan: its final one)."""
+            if cid not in acks:
+                return False
+            if not want.get('plan'):
+                return True
+            st = plan_acks.get((cid, 'started'))
+            return (st is not None and not st.accepted) or (cid, 'completed') in plan_acks \
+                or (cid, 'stopped') in plan_acks
+
         def on_ack(msg):
             acks.setdefault(msg.certificate_id, msg)
-            if want['id'] is not None and msg.certificate_id == want['id']:
+            if msg.plan_phase:
+                plan_acks.setdefault((msg.certificate_id, msg.plan_phase), msg)
+            if want['id'] is not None and final_for(want['id']):
                 got_ack.set()
         # subscribed before the request: the ack cannot come before the subscription
         node.create_subscription(SetpointAck, names['setpoint_ack'], on_ack,
@@ -191,7 +264,7 @@ def main(argv=None) -> int:
                   'namespace?', file=sys.stderr)
             return EXIT_ERROR
         req = RequestSetpoint.Request(p_ref=args.p, q_ref=args.q, mode=args.mode,
-                                      dry_run=args.dry_run)
+                                      dry_run=args.dry_run, plan=args.plan)
         fut = client.call_async(req)
         executor = SingleThreadedExecutor(context=ctx)
         executor.add_node(node)
@@ -202,6 +275,9 @@ def main(argv=None) -> int:
             return EXIT_ERROR
         resp = fut.result()
         print(format_response(args.p, args.q, resp, dry_run=args.dry_run))
+        if args.plan and not resp.refused:
+            print(format_plan(resp, float(resp.certificate.ts) or 1e-3))
+        is_plan = resp.plan_status == 'planned' and len(resp.segments) > 1
         if resp.admitted and not resp.refused and not args.no_plot:
             from inv_view.textplot import certificate_plot   # the view's text plot
             print(certificate_plot(resp.certificate))
@@ -212,15 +288,26 @@ def main(argv=None) -> int:
             print(json.dumps(d, indent=1))
         ack = None
         if not resp.refused and resp.admitted and scheduled(resp) and not args.dry_run:
+            want['plan'] = is_plan
             want['id'] = resp.certificate.id
-            if want['id'] in acks:
+            cid = want['id']
+            if final_for(cid):
                 got_ack.set()
-            print(f'waiting up to {args.ack_timeout:g} s for the controller\'s ack '
+            wait = args.ack_timeout + (int(resp.plan_duration_steps) * float(resp.certificate.ts)
+                                       if is_plan else 0.0)
+            print(f'waiting up to {wait:g} s for the controller\'s '
+                  f'{"final " if is_plan else ""}ack '
                   f'(scheduled for step {resp.certificate.start_step})', flush=True)
-            deadline = time.monotonic() + args.ack_timeout
+            deadline = time.monotonic() + wait
             while not got_ack.is_set() and time.monotonic() < deadline:
                 executor.spin_once(timeout_sec=min(0.05, max(0.0, deadline - time.monotonic())))
             ack = acks.get(want['id'])
+            if is_plan:
+                final = plan_acks.get((cid, 'completed')) or plan_acks.get((cid, 'stopped'))
+                line, code = format_plan_outcome(resp, plan_acks.get((cid, 'started')), final,
+                                                 wait)
+                print(line)
+                return code
         line, code = format_outcome(resp, args.dry_run, ack, args.ack_timeout)
         print(line)
         return code
