@@ -98,7 +98,7 @@ def request_plan(adm, p_ref, q_ref, mode: str, dry_run: bool, now_s: float):
             for s, v in plan.segments:
                 adm.schedule.entries.append((start + int(s), (float(v[0]), float(v[1])), cid))
             adm.plans[cid] = start
-        note = (f'one step is not admitted ({one.reason}); {plan.reason}')
+        note = f'one step is not admitted ({one.reason}); {plan.reason.split("; ")[0]}'
         return Outcome(admitted=True, scheduled=scheduled, certificate=plan.certificate,
                        error=note, **common)
     if plan.status == 'unreachable':

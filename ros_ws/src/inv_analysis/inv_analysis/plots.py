@@ -42,6 +42,7 @@ class RegionRequest:
     x0: tuple | None
     verdict: str
     mode: str = 'sampled'
+    plan: bool = False        # a plan request: its panel also shows the region with a plan
 
 
 def _plt():
@@ -133,6 +134,19 @@ def plot_region(path, params, gain, ts, requests, *, title=''):
     return out
 
 
+#: The region "with a plan" is computed on every PLAN_STRIDE-th point (a plan costs ms).
+PLAN_STRIDE = 6
+
+
+def _planned_points(params, pts, x0, gain, ts):
+    """The points of ``pts`` (every :data:`PLAN_STRIDE`-th) that ``plan_transition``
+    reaches from ``x0`` at rest with a verified plan, shape (n, 2)."""
+    from inv_certificate.plan import plan_transition
+    got = [p for p in pts[::PLAN_STRIDE]
+           if plan_transition(params, p, x0, gain, ts=ts, suggest=False).admitted]
+    return np.array(got, dtype=float).reshape(-1, 2)
+
+
 def region_figure(params, gain, ts, requests, *, title=''):
     """The figure of :func:`plot_region` (not saved); (figure, panels)."""
     from inv_certificate import achievable_mask
@@ -157,6 +171,10 @@ def region_figure(params, gain, ts, requests, *, title=''):
         out.append((tuple(x0), int(ok.sum()), int(pts.shape[0])))
         ax.scatter(pts[steady & ~ok, 0], pts[steady & ~ok, 1], s=3, c='#f4c17a', lw=0)
         ax.scatter(pts[ok, 0], pts[ok, 1], s=3, c='#93b4e8', lw=0)
+        planned = None
+        if any(r.plan for r in reqs):
+            planned = _planned_points(params, pts[steady & ~ok], x0, gain, ts)
+            ax.scatter(planned[:, 0], planned[:, 1], s=7, c='#5fae6e', lw=0)
         ax.plot(*x0, marker='*', ms=13, color='k', ls='none', zorder=5)
         items = []
         for r in reqs:
@@ -165,8 +183,11 @@ def region_figure(params, gain, ts, requests, *, title=''):
                     ms=9, ls='none', zorder=6)
             items.append((r.p, r.q, str(r.number) + ('' if r.mode == 'sampled' else f' ({r.mode})')))
         nums = ', '.join(str(r.number) for r in reqs)
+        extra = '' if planned is None else \
+            f'; + {len(planned)} with a plan (1/{PLAN_STRIDE} sampled)'
         ax.set_title(f'from x0 = [{x0[0]:.0f} W, {x0[1]:.0f} var]: request{"s" if len(reqs) > 1 else ""} '
-                     f'{nums}\n{ok.sum()} of {pts.shape[0]} domain points admitted', fontsize=9)
+                     f'{nums}\n{ok.sum()} of {pts.shape[0]} domain points admitted{extra}',
+                     fontsize=9)
         ax.grid(alpha=0.3)
         ys = [r.q for r in requests if math.isfinite(r.q)] + [200.0, -2500.0]
         xs = [r.p for r in requests if math.isfinite(r.p)] + [0.0, 8000.0]
@@ -183,6 +204,8 @@ def region_figure(params, gain, ts, requests, *, title=''):
     from matplotlib.patches import Patch
     handles = [Patch(color='#93b4e8', label='admitted from x0 (mode sampled: whole transient)'),
                Patch(color='#f4c17a', label='steady state admissible only (transient from x0 is not)'),
+               Patch(color='#5fae6e', label='reached with a certified plan from x0 (plan '
+                     f'requests\' panels; every {PLAN_STRIDE}th point)'),
                Line2D([], [], marker='*', color='k', ls='none', ms=12,
                       label='x0: the state the certificates start from')]
     for v, st in VERDICT_STYLE.items():

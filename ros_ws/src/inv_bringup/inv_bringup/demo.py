@@ -57,7 +57,7 @@ def run_scenario(scn, bag_path: Path, *, executor: str = 'events', log=print,
                     log(f'  request {i + 1}: no suggestion to follow, skipped')
                     continue
                 p, q = last.suggested_p, last.suggested_q
-            resp = suite.request(p, q, r.mode, r.dry_run)
+            resp = suite.request(p, q, r.mode, r.dry_run, plan=getattr(r, 'plan', False))
             last = resp
             rows.append((r, float(p), float(q), resp))
             log(f'  step {r.at_step:5d}: [{p:8.1f}, {q:8.1f}] {r.mode or "sampled":10s} '
@@ -169,7 +169,7 @@ def _figures(scn, bag: Path, rows, run):
                     applied=bool(getattr(resp, 'scheduled', getattr(resp, 'applied', False))),
                     dry_run=r.dry_run)
         marks.append(RegionRequest(i, p, q, None if resp.refused else tuple(c.x0), v,
-                                   c.mode or 'sampled'))
+                                   c.mode or 'sampled', plan=bool(getattr(r, 'plan', False))))
         if resp.refused or c.mode not in ('sampled', 'continuous'):
             continue
         args = (params_from_msg(c.params), tuple(c.x0), tuple(c.x_ref), tuple(c.gain), c.ts,
@@ -214,6 +214,10 @@ def report(scn, bag: Path, rows, published, recorded, steps_per_s) -> int:
             ok = False
             print(f'  request {i} [{p:.1f}, {q:.1f}]: scheduled, but no ack from the '
                   'controller in the bag: FAIL')
+        elif a['accepted'] and a.get('plan_phase') == 'completed':
+            print(f'  request {i} [{p:.1f}, {q:.1f}]: plan of {len(resp.segments)} segments '
+                  f'started at step {resp.certificate.start_step}, completed by the controller '
+                  f'at step {a["step"]} (the target in force from there)')
         elif a['accepted']:
             print(f'  request {i} [{p:.1f}, {q:.1f}]: applied by the controller at step '
                   f'{a["step"]} (scheduled for {resp.certificate.start_step})')

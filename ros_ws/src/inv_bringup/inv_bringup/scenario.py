@@ -46,6 +46,7 @@ class Request:
     mode: str = ''
     dry_run: bool = False
     note: str = ''
+    plan: bool = False      # ask for a certified transition plan (RequestSetpoint.plan)
 
 
 @dataclass(frozen=True)
@@ -100,7 +101,7 @@ def load_scenario(path) -> Scenario:
             else:
                 pq.append(_num(v, f'requests[{i}].{key}'))   # NaN passes: it is a test input
         reqs.append(Request(at, pq[0], pq[1], str(r.get('mode', '')), bool(r.get('dry_run', False)),
-                            str(r.get('note', ''))))
+                            str(r.get('note', '')), bool(r.get('plan', False))))
     if any(b.at_step < a.at_step for a, b in zip(reqs, reqs[1:])):
         raise ValueError('requests must be in order of at_step')
     x0 = tuple(_num(v, 'x0') for v in data.get('x0', [0.0, 0.0]))

@@ -181,13 +181,13 @@ class Suite:
                            f'(at step {self.sim.sim.step})')
 
     def request(self, p_ref: float, q_ref: float, mode: str = '', dry_run: bool = False,
-                timeout: float = 10.0):
+                timeout: float = 10.0, plan: bool = False):
         """Call the admission service (from outside the executor thread); the response."""
         from inv_interfaces.srv import RequestSetpoint
         if not self.client.wait_for_service(timeout_sec=timeout):
             raise SuiteTimeout('admission service not available')
         req = RequestSetpoint.Request(p_ref=float(p_ref), q_ref=float(q_ref), mode=mode,
-                                      dry_run=bool(dry_run))
+                                      dry_run=bool(dry_run), plan=bool(plan))
         fut = self.client.call_async(req)
         done = threading.Event()
         fut.add_done_callback(lambda _f: done.set())

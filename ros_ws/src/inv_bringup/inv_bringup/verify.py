@@ -164,6 +164,62 @@ def verify_run(run, rejections, published: dict | None = None, recorded: dict | 
         log(f'  witness of [{p:.1f}, {q:.1f}]: step {rep.step}, V_G held at {rep.vg:.2f} V -> '
             f'simulated U = {rep.u_simulated:.4f} V (certificate {rep.u_certificate:.4f} V), '
             f'{rep.limit} limit {verdict}')
+    ok &= verify_plans(run, log=log)
+    return bool(ok)
+
+
+def verify_plans(run, *, log: Callable[[str], None] = print, after: int = 50) -> bool:
+    """Every scheduled plan of the run was executed as planned; True when it PASSED.
+
+    For each decision with ``plan_status == 'planned'`` that was scheduled: the
+    controller's ``started`` ack accepted it and its final ack says ``completed``;
+    every recorded command from the start to ``after`` steps past the last switch
+    was computed for the segment in force at its step (the segments shifted to the
+    applied start step); no truth step of that span violates. A plan stopped by
+    the controller is reported (its reason), not failed: stopping is a safe outcome.
+    """
+    ok = True
+    cmd, truth = run.cmd, run.truth
+    for d in run.decisions:
+        segs = tuple(d.get('segments') or ())
+        if d.get('plan_status') != 'planned' or not d.get('scheduled') or not segs:
+            continue
+        cid = d.get('cert_id', '')
+        phases = {a.get('plan_phase'): a for a in run.acks if a['id'] == cid}
+        st, done, stop = phases.get('started'), phases.get('completed'), phases.get('stopped')
+        where = f'  plan {cid} to [{d["p"]:.1f}, {d["q"]:.1f}] ({len(segs)} segments)'
+        if st is None or not st['accepted']:
+            ok = False
+            log(f'{where}: not started by the controller'
+                f'{": " + st["reason"] if st else " (no ack)"}: FAIL')
+            continue
+        if done is None:
+            log(f'{where}: stopped by the controller: '
+                f'{stop["reason"] if stop else "no final ack in the bag"}')
+            ok &= stop is not None
+            continue
+        rid, k0 = int(st['run_id']), int(st['step'])
+        end = k0 + segs[-1][0] + after
+        starts = [s for s, _ in segs]
+        wrong = checked = 0
+        for i in range(len(cmd.get('step', ()))):
+            k = int(cmd['step'][i])
+            if int(cmd['run_id'][i]) != rid or not k0 <= k < end:
+                continue
+            j = max(0, sum(1 for s in starts if k0 + s <= k) - 1)
+            v = segs[j][1]
+            checked += 1
+            wrong += int(not (math.isclose(cmd['p_ref'][i], v[0], abs_tol=1e-9)
+                              and math.isclose(cmd['q_ref'][i], v[1], abs_tol=1e-9)))
+        viol = sum(1 for i in range(len(truth.get('step', ())))
+                   if int(truth['run_id'][i]) == rid and k0 <= int(truth['step'][i]) < end
+                   and bool(truth['violation'][i]))
+        good = checked == end - k0 and wrong == 0 and viol == 0 and int(done['step']) == \
+            k0 + segs[-1][0]
+        ok &= good
+        log(f'{where}: started at step {k0}, completed at step {done["step"]}; '
+            f'{checked} commands checked against the segment in force, {wrong} differ; '
+            f'{viol} violations {"OK" if good else "FAIL"}')
     return bool(ok)
 
 

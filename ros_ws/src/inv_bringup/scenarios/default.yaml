@@ -22,3 +22,5 @@ requests:
   - {at_step: 2400, p: 3000.0, q: -611.0, mode: steady, dry_run: true, note: "steady mode: necessary only, dry run"}
   - {at_step: 2600, p: 500.0, q: 0.0, mode: paper, dry_run: true, note: "the paper's S-lemma test"}
   - {at_step: 2800, p: 1200.0, q: 300.0, note: "the paper's [1200, 300]"}
+  - {at_step: 3000, p: 8000.0, q: -3000.0, note: "steady state admissible, rejected as one step"}
+  - {at_step: 3000, p: 8000.0, q: -3000.0, plan: true, note: "the same target reached with a certified plan"}
