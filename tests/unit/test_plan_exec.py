@@ -285,3 +285,25 @@ def test_late_switch_is_reverified_from_the_step_it_is_seen():
     assert lp.violations == 0
     acks = _acks(lp, out.certificate_id)
     assert acks[-1].phase in ('completed', 'stopped')
+
+
+def test_slow_planning_moves_the_start_and_plans_from_there(monkeypatch):
+    """Planning longer than half the lead (wall time): the start moves later and the plan
+    is made again from the state predicted there; a planner that keeps getting slower is
+    refused (never a plan that starts before it is ready)."""
+    import types
+
+    import inv_admission.planning as planning
+    lp = Loop()
+    lp.step(9)
+    k = lp.k - 1
+    clock = iter(np.arange(0.0, 10.0, 0.05))            # every reading 50 ms later
+    monkeypatch.setattr(planning, 'time', types.SimpleNamespace(perf_counter=lambda: next(clock)))
+    out = lp.request(*TARGET)
+    assert out.scheduled and out.plan_status == 'planned', out.error
+    assert out.start_step == k + 20 + 4 * 50               # lead + 4 x the 50 ms spent
+    np.testing.assert_allclose(out.certificate.x0, lp.adm.predict(out.start_step), atol=1e-9)
+    grow = iter(0.05 * 10.0 ** np.arange(0, 12))            # each reading 10x later
+    monkeypatch.setattr(planning, 'time', types.SimpleNamespace(perf_counter=lambda: next(grow)))
+    late = Loop().request(*TARGET)
+    assert late.refused and 'longer than the lead' in late.error

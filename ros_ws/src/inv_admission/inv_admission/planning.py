@@ -12,10 +12,11 @@ through them.
 
 Ready before the start step: planning is given half the lead (wall time). If
 it takes longer (the simulator runs in real time and keeps going while the
-admission plans), the start moves later by twice the planning time (in steps)
-and the plan is made again from the state predicted there; if that one is late
-too, the request is refused. (In lockstep the simulator waits for the command,
-so a late plan only moves the start.)
+admission plans), the start moves later to the lead plus four times the time
+spent so far (in steps) and the plan is made again from the state predicted
+there, up to :data:`PLAN_RETRIES` times; then the request is refused. (In
+lockstep the simulator waits for the command, so a late plan only moves the
+start.)
 
 A new scheduled request cancels the switches of a plan in progress from its own
 start step on (:meth:`inv_admission.admission.Admission.cancel_plans_from`): its
@@ -30,10 +31,12 @@ import time
 
 from inv_certificate.certificate import CertificateError, certify
 
-__all__ = ['request_plan', 'PLAN_LEAD_FRACTION']
+__all__ = ['request_plan', 'PLAN_LEAD_FRACTION', 'PLAN_RETRIES']
 
 #: Planning may take at most this fraction of the lead (wall time) before the start moves.
 PLAN_LEAD_FRACTION = 0.5
+#: Times the start moves later (and the plan is made again) before the request is refused.
+PLAN_RETRIES = 4
 
 
 def _plan_from(adm, target, start):
@@ -69,18 +72,21 @@ def request_plan(adm, p_ref, q_ref, mode: str, dry_run: bool, now_s: float):
         out = adm.request(p_ref, q_ref, mode, dry_run, now_s, plan=False)
         return _with(out, plan_status='direct' if out.admitted else '')
     t0 = time.perf_counter()
-    budget = PLAN_LEAD_FRACTION * cfg.lead_steps * cfg.ts
     try:
         plan, x0 = _plan_from(adm, target, start)
-        spent = time.perf_counter() - t0
-        if spent > budget:             # not ready in time: start later, plan again
-            start = max(start, lt.step + cfg.lead_steps + 2 * math.ceil(spent / cfg.ts))
-            t1 = time.perf_counter()
+        for _ in range(PLAN_RETRIES):
+            spent = time.perf_counter() - t0          # wall time since the request came
+            if spent <= PLAN_LEAD_FRACTION * (start - lt.step) * cfg.ts:
+                break
+            # not ready in time: start later (the lead plus four times the time spent so
+            # far, so that half of it covers a new plan as long as all before), plan again
+            start = max(start, lt.step + cfg.lead_steps + 4 * math.ceil(spent / cfg.ts))
             plan, x0 = _plan_from(adm, target, start)
-            again = time.perf_counter() - t1
-            if again > budget + (start - lt.step - cfg.lead_steps) * cfg.ts:
-                return adm._refuse(f'planning took {again * 1e3:.1f} ms, longer than the '
-                                   f'lead allows twice; retry')
+        else:
+            spent = time.perf_counter() - t0
+            if spent > PLAN_LEAD_FRACTION * (start - lt.step) * cfg.ts:
+                return adm._refuse(f'planning took {spent * 1e3:.1f} ms in all, longer than '
+                                   f'the lead allows after {PLAN_RETRIES} later starts; retry')
     except CertificateError as exc:
         return adm._refuse(f'cannot plan: {exc}')
     except (KeyboardInterrupt, SystemExit):
