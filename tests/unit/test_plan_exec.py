@@ -246,7 +246,10 @@ def test_forged_plans_are_refused():
     assert lp.ctl.active[:2] == (0.0, 0.0) and lp.violations == 0
     for segs, needle in ((((1, TARGET),), 'step 0'), (((0, (0.0, 0.0)), (0, TARGET)), 'increasing'),
                          (((0, (0.0, 0.0)), (5, (1.0, 1.0))), 'is not the certificate'),
-                         (((0, (float('nan'), 0.0)), (5, TARGET)), 'not finite')):
+                         (((0, (float('nan'), 0.0)), (5, TARGET)), 'not finite'),
+                         (((0, (0.0, 0.0)), (6000, TARGET)), 'beyond'),
+                         (tuple((i, (float(i), 0.0)) for i in range(2000)) + ((2000, TARGET),),
+                          'more than')):
         ack = lp.ctl.offer(_forged(segs, TARGET, lp.k + 2, None))
         assert ack is not None and not ack.accepted and needle in ack.reason, (segs, ack)
 

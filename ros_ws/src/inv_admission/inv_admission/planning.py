@@ -97,6 +97,18 @@ def request_plan(adm, p_ref, q_ref, mode: str, dry_run: bool, now_s: float):
     cid = f'{adm.id_prefix}-{adm.seq:06d}'
     common = dict(refused=False, certificate_id=cid, start_step=start, run_id=lt.run_id,
                   plan=plan, plan_status=plan.status)
+    if plan.status == 'direct' and plan.admitted:
+        # one step from the (moved) start: the ordinary one-step certificate, one entry
+        try:
+            c1 = certify(cfg.params, target, x0, adm.gain, ts=cfg.ts, mode=mode)
+        except CertificateError as exc:
+            return adm._refuse(f'cannot certify: {exc}')
+        if c1.admitted:
+            scheduled = not dry_run
+            if scheduled:
+                adm.cancel_plans_from(start)
+                adm.schedule.entries.append((start, target, cid))
+            return Outcome(admitted=True, scheduled=scheduled, certificate=c1, **common)
     if plan.status in ('direct', 'planned') and plan.admitted:
         scheduled = not dry_run
         if scheduled:

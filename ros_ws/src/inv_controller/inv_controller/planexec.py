@@ -38,10 +38,12 @@ import numpy as np
 __all__ = ['MAX_PLAN_SEGMENTS', 'RunningPlan', 'malformed_segments', 'verify_plan',
            'switch_due', 'stop', 'hold_or_fallback']
 
-#: Plans with more segments than this are refused as malformed.
-MAX_PLAN_SEGMENTS = 10_000
-#: The last switch of a plan must come within this many steps of its start.
-MAX_PLAN_SPAN = 1_000_000
+#: Plans with more segments than this are refused as malformed (the planner's plans have
+#: at most inv_certificate.plan.MAX_PLAN_STEPS + 1; each segment costs a hold certificate).
+MAX_PLAN_SEGMENTS = 2_000
+#: The last switch of a plan must come within this many steps of its start (the walk of
+#: a re-verification is explicit up to the last switch).
+MAX_PLAN_SPAN = 5_000
 
 
 @dataclass
