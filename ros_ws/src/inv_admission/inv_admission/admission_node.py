@@ -132,8 +132,13 @@ class AdmissionNode(Node):
 
         def run():
             try:
+                import dataclasses
+
+                from inv_admission.planning import PLAN_MARGIN
                 from inv_certificate.plan import warm_up
                 warm_up(params)
+                warm_up(dataclasses.replace(params, u_min=params.u_min + PLAN_MARGIN,
+                                            u_max=params.u_max - PLAN_MARGIN))
             except Exception as exc:  # noqa: BLE001  the first plan request builds it then
                 self.get_logger().warning(f'planner warm-up failed: {exc}')
         threading.Thread(target=run, name='plan-warm-up', daemon=True).start()

@@ -26,25 +26,50 @@ until then, and the controller does the same (docs/nodes.md, "Plans").
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
+import numpy as np
+
 from inv_certificate.certificate import CertificateError, certify
 
-__all__ = ['request_plan', 'PLAN_LEAD_FRACTION', 'PLAN_RETRIES']
+__all__ = ['request_plan', 'PLAN_LEAD_FRACTION', 'PLAN_RETRIES', 'PLAN_MARGIN']
 
 #: Planning may take at most this fraction of the lead (wall time) before the start moves.
 PLAN_LEAD_FRACTION = 0.5
+#: Plans are searched under limits tightened by this much (V), then proved under the true
+#: limits: the controller's re-verification then tolerates small deviations of the state.
+PLAN_MARGIN = 0.02
 #: Times the start moves later (and the plan is made again) before the request is refused.
 PLAN_RETRIES = 4
 
 
 def _plan_from(adm, target, start):
-    from inv_certificate.plan import plan_transition
+    """Plan from the state predicted at ``start``: first under limits tightened by
+    :data:`PLAN_MARGIN` (so that a measured state a little off the prediction, e.g. after
+    a late command in real time, still verifies at the controller), proved again under
+    the true limits; else (a target too close to the steady boundary, or no plan) under
+    the true limits."""
+    from inv_certificate.plan import plan_certificate, plan_transition, steady_margin
     cfg = adm.cfg
+    p = cfg.params
     x0 = adm.predict(start)
     ref = adm.ref_at(start - 1)
-    plan = plan_transition(cfg.params, target, x0, adm.gain, ts=cfg.ts, reference=ref)
+    if p.u_max - p.u_min > 4 * PLAN_MARGIN and \
+            steady_margin(p, np.asarray([target]))[0] > 2 * PLAN_MARGIN:
+        tight = dataclasses.replace(p, u_min=p.u_min + PLAN_MARGIN, u_max=p.u_max - PLAN_MARGIN)
+        plan = plan_transition(tight, target, x0, adm.gain, ts=cfg.ts, reference=ref,
+                               suggest=False)
+        if plan.status in ('direct', 'planned'):
+            cert = plan_certificate(p, plan.segments, x0, adm.gain, cfg.ts,
+                                    fallback_steps=plan.certificate.fallback_steps)
+            if cert.verified:
+                return dataclasses.replace(
+                    plan, certificate=cert, params=p,
+                    reason=plan.reason.split('; ')[0] + f' (planned with a {PLAN_MARGIN:g} V '
+                    f'margin to both limits); {cert.reason}'), x0
+    plan = plan_transition(p, target, x0, adm.gain, ts=cfg.ts, reference=ref)
     return plan, x0
 
 
