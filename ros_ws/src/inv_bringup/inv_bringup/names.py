@@ -61,4 +61,7 @@ def suite_names(namespace: str = T.DEFAULT_NAMESPACE) -> dict:
 def recorded_topics(namespace: str = T.DEFAULT_NAMESPACE) -> dict:
     """Fully qualified topic -> message type of every topic the suite publishes."""
     names = suite_names(namespace)
-    return {names[n]: ty for n, ty in T.TOPIC_TYPES.items()}
+    out = {names[n]: ty for n, ty in T.TOPIC_TYPES.items()}
+    # the admission node's grid-envelope state (ROS convention: absolute /diagnostics)
+    out['/diagnostics'] = 'diagnostic_msgs/msg/DiagnosticArray'
+    return out
