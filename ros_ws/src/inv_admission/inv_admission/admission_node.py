@@ -71,6 +71,30 @@ SPECS = PLANT_PARAM_SPECS + (
 )
 
 
+def plan_to_response(out: Outcome, response) -> None:
+    """Fill the plan fields of a RequestSetpoint response from the outcome.
+
+    ``planned``: the plan's segments; ``unreachable``: the segments of the plan to the
+    suggestion (the nearest steady-admissible point); ``direct``: one segment.
+    """
+    from inv_interfaces.msg import PlanSegment
+    response.plan_status = out.plan_status
+    plan = out.plan
+    if out.plan_status == 'unreachable' and plan is not None:
+        plan = plan.suggestion
+    if out.plan_status == 'direct' and out.certificate is not None:
+        segs = ((0, tuple(out.certificate.x_ref)),)
+    else:
+        segs = plan.segments if plan is not None and plan.status in ('direct', 'planned') else ()
+    response.segments = [PlanSegment(start_step=int(s), p_ref=float(v[0]), q_ref=float(v[1]))
+                         for s, v in segs]
+    response.plan_duration_steps = int(segs[-1][0]) if segs else 0
+    holds = plan.holds if plan is not None else ()
+    response.plan_holds_admitted = bool(
+        getattr(plan.certificate, 'holds_admitted', False)) if holds else \
+        out.plan_status == 'direct'
+
+
 class AdmissionNode(Node):
     """Thin ROS wrapper around :class:`inv_admission.admission.Admission`."""
 
@@ -124,6 +148,25 @@ class AdmissionNode(Node):
         self.create_subscription(ParameterEvent, '/parameter_events',
                                  guarded(self, 'parameter event', self._on_parameter_event),
                                  QoSProfile(depth=100))
+        self._warm_up_plans(cfg.params)
+
+    def _warm_up_plans(self, params) -> None:
+        """Build the planner's route graph in the background (once per plant parameters,
+        ~0.6 s), so that the first plan request is not late (docs/plans.md)."""
+        import threading
+
+        def run():
+            try:
+                import dataclasses
+
+                from inv_admission.planning import PLAN_MARGIN
+                from inv_certificate.plan import warm_up
+                warm_up(params)
+                warm_up(dataclasses.replace(params, u_min=params.u_min + PLAN_MARGIN,
+                                            u_max=params.u_max - PLAN_MARGIN))
+            except Exception as exc:  # noqa: BLE001  the first plan request builds it then
+                self.get_logger().warning(f'planner warm-up failed: {exc}')
+        threading.Thread(target=run, name='plan-warm-up', daemon=True).start()
 
     def _now_s(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
@@ -201,7 +244,7 @@ class AdmissionNode(Node):
                                        f'step {ack.applied_step}')
             return
         if not ack.accepted:
-            self.core.on_refused(ack.certificate_id)
+            self.core.on_refused(ack.certificate_id, int(ack.applied_step))
             self.reservations.on_refused(ack.certificate_id)
 
     # -- the fleet's two-phase commit (inv_admission.reservation, docs/fleet.md) --------
@@ -266,7 +309,7 @@ class AdmissionNode(Node):
         self.requests += 1
         try:
             out = self.core.request(request.p_ref, request.q_ref, request.mode,
-                                    request.dry_run, self._now_s())
+                                    request.dry_run, self._now_s(), plan=bool(request.plan))
         except (KeyboardInterrupt, SystemExit):
             raise
         except BaseException as exc:  # noqa: BLE001  never let a request take the node down
@@ -283,6 +326,7 @@ class AdmissionNode(Node):
         response.has_suggestion = out.suggestion is not None
         if out.suggestion is not None:
             response.suggested_p, response.suggested_q = out.suggestion
+        plan_to_response(out, response)
         self._publish_decision(request, response)
         if out.scheduled:
             sp = Setpoint()
@@ -291,6 +335,8 @@ class AdmissionNode(Node):
             sp.run_id = out.run_id
             sp.certificate = response.certificate
             sp.pairing_token = self.pairing_token
+            if out.plan_status == 'planned':
+                sp.segments = list(response.segments)
             self._pub_setpoint.publish(sp)
             self.published[self._pub_setpoint.topic_name] += 1
         return response
@@ -311,6 +357,10 @@ class AdmissionNode(Node):
         d.has_suggestion = response.has_suggestion
         d.suggested_p = response.suggested_p
         d.suggested_q = response.suggested_q
+        d.plan_requested = bool(request.plan)
+        d.plan_status = response.plan_status
+        d.segments = list(response.segments)
+        d.plan_duration_steps = response.plan_duration_steps
         d.envelope_broken = list(self.core.monitor.status.flagged)
         self._pub_decision.publish(d)
         self.published[self._pub_decision.topic_name] += 1
