@@ -36,9 +36,25 @@ def pytest_configure(config):
     os.environ.pop('ROS_LOCALHOST_ONLY', None)
     _domain = domain_id(selector=_selector())
     os.environ['ROS_DOMAIN_ID'] = str(_domain.__enter__())
+    # a throw-away key set per test process (docs/security.md): every node started by a
+    # test, in-process or as a subprocess, finds its keys here; tests sign with it
+    global _keys_tmp
+    import tempfile
+    from inv_auth.keys import ENV_KEYS_DIR, ephemeral_keyset
+    for var in ('INV_OPERATOR_KEY', 'INV_ADMISSION_KEY', 'INV_ADMISSION_PUB', 'INV_TRUSTED_DIR'):
+        os.environ.pop(var, None)
+    _keys_tmp = tempfile.mkdtemp(prefix='inv-test-keys-')
+    ephemeral_keyset(_keys_tmp)
+    os.environ[ENV_KEYS_DIR] = _keys_tmp
+
+
+_keys_tmp = None
 
 
 def pytest_unconfigure(config):
+    if _keys_tmp is not None:
+        import shutil
+        shutil.rmtree(_keys_tmp, ignore_errors=True)
     if _domain is not None:
         _domain.__exit__(None, None, None)
 
@@ -58,3 +74,10 @@ def ros_context():
         yield ctx
     finally:
         rclpy.try_shutdown(context=ctx)
+
+
+@pytest.fixture
+def test_keys():
+    """The test process's key set (``$INV_KEYS_DIR``): operator, dispatcher, admission keys."""
+    from inv_bringup.suite import _keyset
+    return _keyset(os.environ['INV_KEYS_DIR'])[0]

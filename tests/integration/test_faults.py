@@ -9,6 +9,7 @@ import threading
 import time
 
 import pytest
+from signing import sign_setpoint_msg
 from waiting import wait_until
 
 rclpy = pytest.importorskip('rclpy')
@@ -84,7 +85,7 @@ BAD_REQUESTS = [(NAN, 0.0, '', 'finite'), (0.0, NAN, '', 'finite'), (INF, 0.0, '
 
 
 def test_bad_parameters_and_requests_are_refused_and_nothing_is_lost(ros_context, tmp_path):
-    s = _suite(ros_context, tmp_path)
+    s = _suite(ros_context, tmp_path, allow_gain_parameter=True)   # bad gains refused by value
     try:
         s.run_to(10)
         before = {n: {p: n.get_parameter(p).value for p in ('plant.vg_min', 'plant.u_max')}
@@ -116,7 +117,7 @@ def test_bad_parameters_and_requests_are_refused_and_nothing_is_lost(ros_context
 
 def test_bad_parameters_over_the_parameter_service(ros_context):
     from rclpy.parameter_client import AsyncParameterClient
-    s = _suite(ros_context)
+    s = _suite(ros_context, allow_gain_parameter=True)   # bad gains refused by value
     try:
         s.run_to(5)
         for node, name, value, needle in [('/inverter/sim', 'grid.vg', NAN, 'finite'),
@@ -159,7 +160,7 @@ def test_bad_start_up_configuration_is_refused_with_the_reason(ros_context):
             cls(context=ros_context, parameter_overrides=overrides)
 
 
-def test_no_measurement_then_stale_then_fresh(ros_context):
+def test_no_measurement_then_stale_then_fresh(ros_context, test_keys):
     from inv_admission.admission_node import AdmissionNode
     from inv_interfaces.srv import RequestSetpoint
     from rclpy.executors import SingleThreadedExecutor
@@ -176,7 +177,9 @@ def test_no_measurement_then_stale_then_fresh(ros_context):
         cli = node.create_client(RequestSetpoint, '/alone/request_setpoint')
         assert cli.wait_for_service(timeout_sec=10.0)
         done = threading.Event()
-        fut = cli.call_async(RequestSetpoint.Request(p_ref=500.0, q_ref=0.0))
+        from inv_auth.node_auth import sign_request_msg
+        fut = cli.call_async(sign_request_msg(RequestSetpoint.Request(p_ref=500.0, q_ref=0.0),
+                                              test_keys.operator, '/alone'))
         fut.add_done_callback(lambda _f: done.set())
         assert done.wait(10.0)
         r = fut.result()
@@ -280,6 +283,17 @@ def test_foreign_and_tampered_setpoints_are_refused_and_reported(ros_context):
         rej = s.request(900.0, 100.0, dry_run=True)
         assert ok.admitted and not rej.admitted
         forged = _forgeries(ok.certificate, rej.certificate, s.sim.sim.run_id, s.pairing_token)
+        # signed with the suite's own admission key (a faulty admission): the controller's
+        # re-verification must refuse them; a NaN has no signed encoding, so those stay
+        # unsigned and are refused before (their refusals come first, at applied_step 0)
+        signed, unsigned = [], []
+        for m, needle in forged:
+            try:
+                signed.append((sign_setpoint_msg(m, s.keys.admission), needle))
+            except ValueError:
+                unsigned.append((m, 'not authorized: unsigned'))
+        assert len(unsigned) == 2
+        forged = unsigned + signed
         assert wait_until(lambda: pub.get_subscription_count() >= 1)
         for m, _ in forged:
             pub.publish(m)

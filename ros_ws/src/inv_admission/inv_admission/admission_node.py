@@ -29,7 +29,9 @@ from inv_interfaces.srv import RequestSetpoint
 
 from inv_admission.admission import Admission, AdmissionConfig, Outcome
 from inv_certificate.certificate import MODES
-from inv_ros.conversions import certificate_from_msg, certificate_to_msg
+from inv_ros.conversions import certificate_from_msg, certificate_to_msg, params_from_msg
+
+from inv_admission import auth_glue
 
 #: Certificate ids of the controller's gain-change acknowledgements start with this.
 GAIN_CHANGE_PREFIX = 'gain-change-'
@@ -53,7 +55,7 @@ SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('pairing_token', '', 'token put in every Setpoint; the controller applies only '
               'setpoints with its own (the launcher gives both the same); "" pairs only with ""',
               read_only=True),
-)
+) + auth_glue.AUTH_SPECS
 
 
 class AdmissionNode(Node):
@@ -70,6 +72,10 @@ class AdmissionNode(Node):
                               hold_ref=tuple(v['hold_ref']))
         self.core = Admission(cfg, id_prefix=uuid.uuid4().hex[:8])
         self.pairing_token = str(v['pairing_token'])
+        # requests to apply must be signed by a trusted key; every setpoint is signed
+        # (docs/security.md): a missing key is the node's one-line start-up error
+        self.auth = auth_glue.make_auth(v, namespace=self.get_namespace(),
+                                        pairing_token=self.pairing_token)
         self.requests = 0
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
@@ -159,6 +165,17 @@ class AdmissionNode(Node):
 
     def _on_request(self, request, response):
         self.requests += 1
+        refusal = auth_glue.check_request(self.auth, request)
+        response.auth_code = refusal.code if refusal is not None else ''
+        if refusal is not None:
+            response.refused = True
+            response.error = f'not authorized: {refusal}'
+            response.admitted = False
+            response.scheduled = False
+            self.get_logger().warning(f'refused a request: {response.error}',
+                                      throttle_duration_sec=1.0)
+            self._publish_decision(request, response)
+            return response
         try:
             out = self.core.request(request.p_ref, request.q_ref, request.mode,
                                     request.dry_run, self._now_s())
@@ -186,9 +203,31 @@ class AdmissionNode(Node):
             sp.run_id = out.run_id
             sp.certificate = response.certificate
             sp.pairing_token = self.pairing_token
+            if not self._sign(sp, request, response):
+                return response
             self._pub_setpoint.publish(sp)
             self.published[self._pub_setpoint.topic_name] += 1
         return response
+
+    def _sign(self, sp, request, response) -> bool:
+        """Sign ``sp``; on failure the response says refused (nothing is published)."""
+        try:
+            auth_glue.sign_into(self.auth, sp, request,
+                                params=params_from_msg(sp.certificate.params))
+            return True
+        except (ValueError, TypeError, OSError) as exc:
+            self.get_logger().error(f'could not sign a setpoint, not published: {exc}')
+            response.refused = True
+            response.scheduled = False
+            response.error = f'internal error: setpoint not signed: {exc}'
+            self.core.on_refused(response.certificate.id)
+            return False
+
+    def destroy_node(self):
+        auth = getattr(self, 'auth', None)
+        if auth is not None:
+            auth.close()
+        return super().destroy_node()
 
     def _publish_decision(self, request, response) -> None:
         d = Decision()
@@ -206,6 +245,8 @@ class AdmissionNode(Node):
         d.has_suggestion = response.has_suggestion
         d.suggested_p = response.suggested_p
         d.suggested_q = response.suggested_q
+        auth_glue.record_request(d, request, response.auth_code,
+                                 self.auth.signer(request.key_id) if request.key_id else '')
         self._pub_decision.publish(d)
         self.published[self._pub_decision.topic_name] += 1
 

@@ -26,7 +26,7 @@ from inv_auth.setpoint_auth import (SequenceCounter, SetpointFields, SetpointVer
 from inv_auth.wire import as_bytes
 
 __all__ = ['state_dir', 'state_file', 'request_fields_from', 'AdmissionAuth', 'ControllerAuth',
-           'sign_operator_request']
+           'sign_operator_request', 'sign_request_msg']
 
 
 def state_dir(keys_dir) -> Path:
@@ -156,3 +156,23 @@ def sign_operator_request(paths: KeyPaths, fields: RequestFields) -> SignedReque
     key = load_private_key(paths.operator_key, what='operator key')
     return sign_request(key, fields)
 
+
+def sign_request_msg(req, key, namespace: str):
+    """Sign a RequestSetpoint request in place with ``key`` for suite ``namespace``; ``req``.
+
+    What every requester calls (the operator CLI, the in-process suite, the fleet
+    dispatcher with its ``dispatcher.key``): ``req`` is any object with the request's
+    attributes (``p_ref, q_ref, mode, plan, dry_run``; ROS message or not).
+
+    Sets ``target_namespace``, ``key_id``, ``nonce``, ``stamp_ns`` and ``signature``
+    (inv_auth.request_auth.request_bytes over the request's fields).
+    """
+    s = sign_request(key, RequestFields(p_ref=req.p_ref, q_ref=req.q_ref, mode=req.mode,
+                                        plan=bool(req.plan), dry_run=bool(req.dry_run),
+                                        namespace=namespace))
+    req.target_namespace = s.fields.namespace
+    req.key_id = s.key_id
+    req.nonce = bytes(s.fields.nonce)
+    req.stamp_ns = int(s.fields.stamp_ns)
+    req.signature = bytes(s.signature)
+    return req

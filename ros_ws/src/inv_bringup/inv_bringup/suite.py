@@ -52,6 +52,8 @@ class SuiteConfig:
     stop_at_step: int = -1
     record: str | None = None                    # .mcap path, or None
     executor: str = 'events'                     # events | single
+    allow_gain_parameter: bool = False           # controller gain settable at run time
+    allow_restart: bool = True                   # simulator ~/restart served (tests, demo)
 
     def plant_overrides(self) -> list:
         return [Parameter(f'plant.{k}', value=float(v)) for k, v in self.params.as_dict().items()]
@@ -86,10 +88,15 @@ class Suite:
         Token given to the controller and the admission node (parameter
         ``pairing_token``): the controller applies only setpoints carrying it. Default:
         a new random token per suite.
+    auth : KeySet or path or None
+        The key set the nodes use (paths passed as ``keys_dir`` parameters) and that
+        :meth:`request` signs with (its operator key). None (default): a throw-away
+        key set (:func:`inv_auth.keys.ephemeral_keyset`) in a temporary directory,
+        removed by :meth:`close`. A path: an existing key directory.
     """
 
     def __init__(self, cfg: SuiteConfig, *, context=None, namespace: str = DEFAULT_NAMESPACE,
-                 pairing_token: str | None = None) -> None:
+                 pairing_token: str | None = None, auth=None) -> None:
         from inv_admission.admission_node import AdmissionNode
         from inv_controller.controller_node import ControllerNode
         from inv_interfaces.srv import RequestSetpoint
@@ -101,6 +108,8 @@ class Suite:
         self.names = suite_names(self.namespace)
         self.topics = recorded_topics(self.namespace)
         self.pairing_token = new_pairing_token() if pairing_token is None else str(pairing_token)
+        self.keys, self._keys_tmp = _keyset(auth)
+        kdir = [Parameter('keys_dir', value=str(self.keys.paths.keys_dir))]
         pair = [Parameter('pairing_token', value=self.pairing_token)]
         self._own_context = context is None
         if context is None:
@@ -124,14 +133,16 @@ class Suite:
             # pairing_token is the nodes' parameter (issue 9): passed where it is declared
             self.controller = ControllerNode(
                 context=context, namespace=self.namespace, parameter_overrides=plant + [
-                    Parameter('ts', value=float(cfg.ts)), Parameter('gain', value=gain)]
-                + (pair if node_has_param('controller', 'pairing_token') else []))
+                    Parameter('ts', value=float(cfg.ts)), Parameter('gain', value=gain),
+                    Parameter('allow_gain_parameter', value=bool(cfg.allow_gain_parameter))]
+                + kdir + (pair if node_has_param('controller', 'pairing_token') else []))
             self.nodes.append(self.controller)
             adm = [Parameter('ts', value=float(cfg.ts)), Parameter('gain', value=gain),
                    Parameter('lead_steps', value=int(cfg.lead_steps)),
                    Parameter('max_measurement_age', value=float(cfg.max_measurement_age))]
             if node_has_param('admission', 'pairing_token'):
                 adm += pair
+            adm += kdir
             if node_has_param('admission', 'controller_node'):
                 adm.append(Parameter('controller_node', value=self.names['controller']))
             self.admission = AdmissionNode(context=context,
@@ -148,7 +159,8 @@ class Suite:
                                parameter_overrides=plant + grid + [
                 Parameter('ts', value=float(cfg.ts)), Parameter('mode', value=cfg.mode),
                 Parameter('x0', value=[float(v) for v in cfg.x0]),
-                Parameter('stop_at_step', value=int(cfg.stop_at_step))])
+                Parameter('stop_at_step', value=int(cfg.stop_at_step)),
+                Parameter('allow_restart', value=bool(cfg.allow_restart))])
             self.nodes.append(self.sim)
             self.executor = make_executor(cfg.executor, context)
             for n in self.nodes:
@@ -180,14 +192,35 @@ class Suite:
         raise SuiteTimeout(f'simulator did not reach step {step} within {timeout} s '
                            f'(at step {self.sim.sim.step})')
 
+    def signed_request(self, p_ref: float, q_ref: float, mode: str = '', dry_run: bool = False,
+                       *, plan: bool = False, key=None, namespace: str | None = None):
+        """A RequestSetpoint request signed with ``key`` (default: the operator key) for
+        this suite (or ``namespace``)."""
+        from inv_auth.node_auth import sign_request_msg
+        from inv_interfaces.srv import RequestSetpoint
+        return sign_request_msg(RequestSetpoint.Request(
+            p_ref=float(p_ref), q_ref=float(q_ref), mode=mode, dry_run=bool(dry_run),
+            plan=bool(plan)), self.keys.operator if key is None else key,
+            self.namespace if namespace is None else namespace)
+
     def request(self, p_ref: float, q_ref: float, mode: str = '', dry_run: bool = False,
-                timeout: float = 10.0):
-        """Call the admission service (from outside the executor thread); the response."""
+                timeout: float = 10.0, *, sign: bool = True, req=None):
+        """Call the admission service (from outside the executor thread); the response.
+
+        The request is signed with the suite's operator key unless ``sign`` is false;
+        ``req``: send this RequestSetpoint request as it is instead.
+        """
         from inv_interfaces.srv import RequestSetpoint
         if not self.client.wait_for_service(timeout_sec=timeout):
             raise SuiteTimeout('admission service not available')
-        req = RequestSetpoint.Request(p_ref=float(p_ref), q_ref=float(q_ref), mode=mode,
-                                      dry_run=bool(dry_run))
+        if req is None and sign:
+            try:
+                req = self.signed_request(p_ref, q_ref, mode, dry_run)
+            except ValueError:          # EncodingError: a NaN target cannot be signed
+                req = None
+        if req is None:
+            req = RequestSetpoint.Request(p_ref=float(p_ref), q_ref=float(q_ref), mode=mode,
+                                          dry_run=bool(dry_run))
         fut = self.client.call_async(req)
         done = threading.Event()
         fut.add_done_callback(lambda _f: done.set())
@@ -242,6 +275,10 @@ class Suite:
         self.nodes = []
         if self._own_context:
             rclpy.try_shutdown(context=self.context)
+        if getattr(self, '_keys_tmp', None) is not None:
+            import shutil
+            shutil.rmtree(self._keys_tmp, ignore_errors=True)
+            self._keys_tmp = None
 
     def close(self) -> None:
         if hasattr(self, 'spin'):
@@ -253,3 +290,20 @@ class Suite:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _keyset(auth):
+    """``(KeySet, temporary directory or None)`` for :class:`Suite`'s ``auth`` option."""
+    from inv_auth.keys import KeySet, ephemeral_keyset, KeyPaths, load_private_key
+    if isinstance(auth, KeySet):
+        return auth, None
+    if auth is None:
+        import tempfile
+        tmp = tempfile.mkdtemp(prefix='inv-keys-')
+        return ephemeral_keyset(tmp), tmp
+    paths = KeyPaths.resolve(auth, env={})
+    d = paths.keys_dir
+    return KeySet(paths=paths, operator=load_private_key(paths.operator_key, what='operator key'),
+                  dispatcher=load_private_key(d / 'dispatcher.key', what='dispatcher key'),
+                  admission=load_private_key(paths.admission_key, what='admission key')), None
+

@@ -27,6 +27,7 @@ from inv_ros.conversions import certificate_to_msg, params_from_msg
 from inv_interfaces.msg import Command, Measurement, Setpoint, SetpointAck
 
 from inv_controller.controller import Ack, Controller, GainAck, SetpointOrder
+from inv_controller import auth_glue
 
 SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('ts', DEFAULT_TS, 'control period', 's', 1e-6, 1.0, read_only=True),
@@ -41,7 +42,11 @@ SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('pairing_token', '', 'apply only setpoints carrying this token (the launcher '
               'gives the same one to the admission node); "" pairs only with ""',
               read_only=True),
-)
+    ParamSpec('allow_gain_parameter', False, 'let the gain parameter change at run time (a '
+              'certified change at its switch step); false: gain is read-only at run time, '
+              'since anyone on the DDS domain can set a parameter (docs/security.md §7)',
+              read_only=True),
+) + auth_glue.AUTH_SPECS
 
 #: Orders more than this many steps ahead of the latest measurement are refused.
 MAX_START_AHEAD = 10_000_000
@@ -75,6 +80,11 @@ class ControllerNode(Node):
                                gain_lead_steps=values['gain_lead_steps'],
                                pairing_token=values['pairing_token'])
         self._reverting = False
+        self.allow_gain_parameter = bool(values['allow_gain_parameter'])
+        # only setpoints signed by the configured admission key (docs/security.md);
+        # a missing key is the node's one-line start-up error
+        self.auth = auth_glue.make_auth(values, namespace=self.get_namespace(),
+                                        pairing_token=str(values['pairing_token']))
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
         self._pub_cmd = self.create_publisher(Command, topics.COMMAND, qos)
@@ -102,6 +112,11 @@ class ControllerNode(Node):
                 continue
             if self._reverting:           # our own revert after a refused switch
                 continue
+            if not self.allow_gain_parameter:
+                return SetParametersResult(
+                    successful=False, reason='gain is read-only at run time on this '
+                    'controller (allow_gain_parameter is false: anyone on the DDS domain can '
+                    'set parameters); restart it with the new gain')
             if p.type_ != Parameter.Type.DOUBLE_ARRAY:
                 return SetParametersResult(successful=False,
                                            reason=f'gain must be 4 numbers, got {p.value!r}')
@@ -123,7 +138,11 @@ class ControllerNode(Node):
 
     # -- setpoints ------------------------------------------------------------------
     def _on_setpoint(self, msg: Setpoint) -> None:
-        order = order_from_msg(msg)
+        fields, refusal = auth_glue.check_setpoint(self.auth, msg)
+        if refusal is not None:
+            self._refuse_setpoint(f'not authorized: {refusal}', msg, auth_code=refusal.code)
+            return
+        order = auth_glue.order_from_fields(fields)   # the verified values, not the message
         last = self.core.last
         if last is not None and order.start_step > last[0] + MAX_START_AHEAD:
             ack = Ack(order, False, order.start_step, f'start_step {order.start_step} is more '
@@ -134,17 +153,22 @@ class ControllerNode(Node):
         if ack is not None:
             self._publish_ack(ack, msg.run_id)
 
-    def _refuse_setpoint(self, reason: str, msg) -> None:
-        """Fallback after an internal error on a setpoint: a refusal ack with the reason."""
+    def _refuse_setpoint(self, reason: str, msg, auth_code: str = '') -> None:
+        """A refusal ack with the reason (after an internal error, or not authorized)."""
         out = SetpointAck()
         out.header.stamp = self.get_clock().now().to_msg()
         try:
             out.certificate_id = str(msg.certificate.id)
             out.run_id = int(msg.run_id)
+            out.p_ref, out.q_ref = (float(v) for v in tuple(msg.certificate.x_ref)[:2])
         except Exception:  # noqa: BLE001
             pass
         out.accepted = False
         out.reason = reason
+        out.auth_code = auth_code
+        if auth_code:
+            self.get_logger().warning(f'refused setpoint ({out.certificate_id!r}): {reason}',
+                                      throttle_duration_sec=1.0)
         self._pub_ack.publish(out)
         self.published[self._pub_ack.topic_name] += 1
 

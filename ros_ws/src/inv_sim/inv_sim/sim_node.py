@@ -56,6 +56,9 @@ SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('start_grace', 1.0, 'realtime: after those subscribers appeared, hold this much '
               'longer (DDS matching is asymmetric: a writer counts a reader before the reader '
               'takes its samples)', 's', 0.0, 60.0, read_only=True),
+    ParamSpec('allow_restart', False, 'serve ~/restart (a plant disturbance: anyone on the DDS '
+              'domain can call a service, so it is off unless a test or demo turns it on; '
+              'docs/security.md §7)', read_only=True),
     ParamSpec('grid.kind', 'constant', 'grid voltage profile', choices=PROFILES),
     ParamSpec('grid.vg', 110.0, 'constant / initial / mean grid voltage', 'V'),
     ParamSpec('grid.vg2', 110.0, 'grid voltage after the step / at the ramp end', 'V'),
@@ -319,6 +322,12 @@ class SimNode(Node):
         return response
 
     def _on_restart(self, request, response):
+        if not self.get_parameter('allow_restart').value:
+            response.success = False
+            response.message = ('restart refused: allow_restart is false on this simulator '
+                                '(docs/security.md §7)')
+            self.get_logger().warning(response.message, throttle_duration_sec=1.0)
+            return response
         new_id = (self.sim.run_id + 1) & 0x7FFFFFFF or 1
         self.sim.restart(new_id)
         self._latest_u = None

@@ -1,0 +1,126 @@
+"""Request verification and setpoint signing for the admission node (docs/security.md §9).
+
+ROS-light glue between :class:`inv_auth.node_auth.AdmissionAuth` and the node's
+messages: the node's path/policy parameters (:data:`AUTH_SPECS`, all read-only:
+they decide who is trusted), the request check, the Decision's signature
+fields and the setpoint signature.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from inv_core import ParamSpec
+
+from inv_auth.keys import KeyPaths
+from inv_auth.node_auth import AdmissionAuth, request_fields_from
+from inv_auth.request_auth import MALFORMED, Refusal
+from inv_auth.setpoint_auth import SetpointFields, param_values
+from inv_auth.wire import EncodingError
+
+__all__ = ['AUTH_SPECS', 'make_auth', 'check_request', 'sign_into']
+
+AUTH_SPECS = (
+    ParamSpec('keys_dir', '', 'key directory (a path, never key material; "" = $INV_KEYS_DIR, '
+              'else ~/.config/inv-suite/keys)', read_only=True),
+    ParamSpec('trusted_keys_dir', '', 'directory of trusted requester public keys NAME.pub '
+              '("" = $INV_TRUSTED_DIR, else KEYS_DIR/trusted)', read_only=True),
+    ParamSpec('signing_key_file', '', 'admission private key that signs every setpoint '
+              '("" = $INV_ADMISSION_KEY, else KEYS_DIR/admission.key)', read_only=True),
+    ParamSpec('nonce_store_file', '', 'file of seen request nonces, survives a restart '
+              '("" = KEYS_DIR/state/<namespace>.nonces)', read_only=True),
+    ParamSpec('request_window', 10.0, 'a signed request older than this is refused (expired)',
+              's', 0.1, 3600.0, read_only=True),
+    ParamSpec('max_clock_skew', 2.0, 'a signed request stamped further in the future is '
+              'refused', 's', 0.0, 60.0, read_only=True),
+    ParamSpec('require_signed_dry_run', False, 'refuse unsigned dry runs too', read_only=True),
+)
+
+
+def make_auth(v: dict, *, namespace: str, pairing_token: str) -> AdmissionAuth:
+    """The node's AdmissionAuth from its declared parameter values ``v``.
+
+    Raises
+    ------
+    KeyFileError, ValueError
+        One line naming the missing or bad key/state file (the node's start-up error).
+    """
+    paths = KeyPaths.resolve(v['keys_dir'] or None, admission_key=v['signing_key_file'] or None,
+                             trusted_dir=v['trusted_keys_dir'] or None)
+    return AdmissionAuth(paths, namespace=namespace, pairing_token=pairing_token,
+                         window_s=float(v['request_window']),
+                         max_future_s=float(v['max_clock_skew']),
+                         require_signed_dry_run=bool(v['require_signed_dry_run']),
+                         nonce_store_path=v['nonce_store_file'] or None)
+
+
+def check_request(auth: AdmissionAuth, request) -> Refusal | None:
+    """None if ``request`` (a RequestSetpoint request) may go on, else why not; never raises.
+
+    A NaN target has no signed encoding: it is refused here (``malformed``, "not finite"),
+    before any signature check, whatever it carries.
+    """
+    for name in ('p_ref', 'q_ref'):
+        v = getattr(request, name, None)
+        if isinstance(v, float) and math.isnan(v):
+            return Refusal(MALFORMED, f'{name} is not finite (NaN): no signed encoding')
+    try:
+        fields = request_fields_from(_Req(request))
+    except (EncodingError, TypeError, ValueError) as exc:
+        return Refusal(MALFORMED, f'request cannot be checked: {exc}')
+    return auth.check_request(fields, request.key_id, bytes(request.signature), time.time_ns())
+
+
+class _Req:
+    """A request's fields under the names inv_auth expects (``namespace``)."""
+
+    def __init__(self, req) -> None:
+        self._r = req
+        self.namespace = req.target_namespace
+
+    def __getattr__(self, name):
+        return getattr(self._r, name)
+
+
+def record_request(decision, request, auth_code: str, signer: str) -> None:
+    """Copy the request's signature fields and the verdict into a Decision message."""
+    decision.target_namespace = request.target_namespace
+    decision.key_id = request.key_id
+    decision.nonce = bytes(request.nonce)
+    decision.stamp_ns = int(request.stamp_ns)
+    decision.signature = bytes(request.signature)
+    decision.auth_code = auth_code
+    decision.signer = signer
+
+
+def sign_into(auth: AdmissionAuth, sp, request, *, params) -> None:
+    """Sign the Setpoint message ``sp`` (filled but for its signature) in place.
+
+    Signs what the controller will verify and apply: the certificate id, admitted
+    flag, run id, start step, the segments (``sp.segments``; none = one segment
+    ``(0, x_ref)``), gain, ts and plant parameters of ``sp.certificate``, and the
+    request's key id and nonce. Raises EncodingError if a field cannot be encoded
+    (the caller then publishes nothing).
+    """
+    c = sp.certificate
+    segs = tuple((int(s.start_step), float(s.p_ref), float(s.q_ref)) for s in sp.segments)
+    plan = bool(segs)
+    if not segs:
+        segs = ((0, float(c.x_ref[0]), float(c.x_ref[1])),)
+    f = SetpointFields(namespace=auth.namespace, pairing_token=auth.pairing_token,
+                       certificate_id=str(c.id), admitted=bool(c.admitted),
+                       run_id=int(sp.run_id), start_step=int(sp.start_step), segments=segs,
+                       gain=tuple(float(g) for g in c.gain), ts=float(c.ts),
+                       params=param_values(params), plan=plan,
+                       request_key_id=str(request.key_id),
+                       request_nonce=bytes(request.nonce))
+    s = auth.sign_setpoint(f)
+    sp.target_namespace = s.fields.namespace
+    sp.pairing_token = s.fields.pairing_token
+    sp.sequence = int(s.fields.sequence)
+    sp.stamp_ns = int(s.fields.stamp_ns)
+    sp.key_id = s.key_id
+    sp.signature = bytes(s.signature)
+    sp.request_key_id = s.fields.request_key_id
+    sp.request_nonce = bytes(s.fields.request_nonce)
