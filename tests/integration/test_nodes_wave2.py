@@ -22,6 +22,8 @@ from inv_core.defaults import DEFAULT_GAIN  # noqa: E402
 from inv_interfaces.msg import Command, Measurement, Setpoint, SetpointAck  # noqa: E402
 from inv_interfaces.srv import RequestSetpoint  # noqa: E402
 from inv_ros.spin import SpinThread  # noqa: E402
+from inv_auth.node_auth import sign_request_msg  # noqa: E402
+from signing import sign_setpoint_msg  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'unit'))
 from test_gain_change import K1, TARGET, TOL, _worst_excursion  # noqa: E402
@@ -55,7 +57,8 @@ def test_gain_change_mid_transient_through_the_nodes(ros_context):
     V_G constant at 114.4 V: no violation, and the controller's decision at the switch
     agrees with an independent simulation from the state it measured there."""
     s = Suite(SuiteConfig(gain=DEFAULT_GAIN, stop_at_step=0, max_measurement_age=3600.0,
-                          grid={'kind': 'constant', 'vg': 114.4}), context=ros_context)
+                          grid={'kind': 'constant', 'vg': 114.4}, allow_gain_parameter=True),
+              context=ros_context)
     acks = _collect(s.operator, SetpointAck, '/inverter/setpoint_ack')
     try:
         r = s.request(*TARGET)
@@ -102,10 +105,12 @@ def test_setpoint_from_another_admission_is_refused_with_the_reason(ros_context)
         assert r.admitted and not r.scheduled
         sp = Setpoint(start_step=40, run_id=s.sim.sim.run_id, certificate=r.certificate,
                       pairing_token=mine + 'other')
+        sign_setpoint_msg(sp, s.keys.admission)    # authentic, but for another pairing
         assert wait_until(lambda: pub.get_subscription_count() >= 1)
         pub.publish(sp)
         assert wait_until(lambda: len(acks) >= 1)
-        assert not acks[0].accepted and 'not from the paired admission node' in acks[0].reason
+        assert not acks[0].accepted and acks[0].auth_code == 'wrong_pairing' \
+            and 'another controller pairing' in acks[0].reason
         s.run_to(60)
         assert s.controller.core.active[:2] == (0.0, 0.0)
         r = s.request(500.0, 0.0)                 # the paired one is applied
@@ -136,7 +141,7 @@ class _MiniSuite:
         self.nodes = [self.controller, self.admission, self.sim]
 
 
-def test_two_suites_side_by_side_do_not_see_each_other(ros_context):
+def test_two_suites_side_by_side_do_not_see_each_other(ros_context, test_keys):
     from rclpy.experimental import EventsExecutor
     a = _MiniSuite(ros_context, '/inv_a', 'aaaa', 110.0)
     b = _MiniSuite(ros_context, '/inv_b', 'bbbb', 108.0)
@@ -157,7 +162,8 @@ def test_two_suites_side_by_side_do_not_see_each_other(ros_context):
         assert a.admission.core.latest.vg == pytest.approx(110.0)
         assert b.admission.core.latest.vg == pytest.approx(108.0)
         r = _call(op, RequestSetpoint, '/inv_a/request_setpoint',
-                  RequestSetpoint.Request(p_ref=500.0, q_ref=0.0))
+                  sign_request_msg(RequestSetpoint.Request(p_ref=500.0, q_ref=0.0),
+                                   test_keys.operator, '/inv_a'))
         assert r.scheduled, r.error
         a.sim.set_parameters([Parameter('stop_at_step', value=200)])
         b.sim.set_parameters([Parameter('stop_at_step', value=200)])

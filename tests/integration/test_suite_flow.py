@@ -14,6 +14,7 @@ rclpy = pytest.importorskip('rclpy')
 
 from inv_certificate.certificate import certify  # noqa: E402
 from inv_bringup.suite import Suite, SuiteConfig  # noqa: E402
+from signing import sign_setpoint_msg  # noqa: E402
 from inv_core import PlantParams  # noqa: E402
 from inv_interfaces.msg import Decision, Setpoint, SetpointAck, VoltageTruth  # noqa: E402
 
@@ -34,7 +35,7 @@ def _collect(node, msg_type, topic):
 
 @pytest.fixture(params=['events', 'single'])
 def suite(request, ros_context):
-    cfg = SuiteConfig(gain=K, stop_at_step=0, executor=request.param,
+    cfg = SuiteConfig(gain=K, stop_at_step=0, executor=request.param, allow_gain_parameter=True,
                       grid={'kind': 'random_walk', 'sigma': 0.5, 'seed': 11},
                       max_measurement_age=3600.0)
     s = Suite(cfg, context=ros_context)
@@ -105,6 +106,7 @@ def test_setpoint_without_valid_certificate_is_refused_by_controller(suite):
     r.certificate.x_ref = [900.0, 100.0]
     forged = Setpoint(start_step=40, run_id=suite.sim.sim.run_id, certificate=r.certificate,
                       pairing_token=suite.pairing_token)   # its own token: the certificate is wrong
+    sign_setpoint_msg(forged, suite.keys.admission)       # and authentic: a faulty admission
     assert wait_until(lambda: pub.get_subscription_count() >= 1)
     pub.publish(forged)
     assert wait_until(lambda: suite.controller.core.pending != [])
