@@ -158,13 +158,20 @@ def _bench(args) -> int:
 
     print(f'\n3. load: {args.load_clients} clients, {args.load_rate:g} requests/s in total, '
           f'{args.load_s:g} s')
+    # unsigned (the baseline), then every request signed with the operator key and
+    # verified by the admission (signature, window, nonce store), in the same suite
     with _realtime_suite() as suite:
         time.sleep(1.0)
         ld = run_load(clients=args.load_clients, rate_hz=args.load_rate, duration_s=args.load_s)
-    print(f'   {ld.summary()}')
-    print(f'   p50 {ld.p50_ms:.2f} ms, p99 {ld.p99_ms:.2f} ms, max {ld.max_ms:.2f} ms, '
-          f'achieved {ld.achieved_rate_hz:.0f} requests/s')
-    ok = not lost and st.ok and ld.ok
+        ls = run_load(clients=args.load_clients, rate_hz=args.load_rate, duration_s=args.load_s,
+                      sign_key=suite.keys.operator, namespace=suite.namespace)
+    for name, x in (('unsigned (baseline)', ld), ('signed (operator key)', ls)):
+        print(f'   {name}: {x.summary()}')
+        print(f'   {name}: p50 {x.p50_ms:.2f} ms, p99 {x.p99_ms:.2f} ms, max {x.max_ms:.2f} ms, '
+              f'achieved {x.achieved_rate_hz:.0f} requests/s')
+    print(f'   signing: p99 {ls.p99_ms:.2f} ms vs {ld.p99_ms:.2f} ms unsigned '
+          f'({ls.p99_ms / max(ld.p99_ms, 1e-9):.2f}x; target p99 <= 10 ms)')
+    ok = not lost and st.ok and ld.ok and ls.ok
     print(f'\nall responses well-formed and consistent, nothing lost: {"yes" if ok else "NO"}')
     return 0 if ok else 1
 

@@ -7,6 +7,7 @@
   <maintainer email="dev@example.com">inv suite developers</maintainer>
   <license>Apache-2.0</license>
   <exec_depend>inv_core</exec_depend>
+  <exec_depend>inv_auth</exec_depend>
   <exec_depend>inv_certificate</exec_depend>
   <exec_depend>inv_interfaces</exec_depend>
   <exec_depend>inv_ros</exec_depend>

@@ -16,10 +16,13 @@ from inv_core import ParamSpec
 from inv_auth.keys import KeyPaths
 from inv_auth.node_auth import AdmissionAuth, request_fields_from
 from inv_auth.request_auth import MALFORMED, Refusal
-from inv_auth.setpoint_auth import SetpointFields, param_values
+from inv_auth.setpoint_auth import SequenceCounter, SetpointFields, param_values
 from inv_auth.wire import EncodingError
 
-__all__ = ['AUTH_SPECS', 'make_auth', 'check_request', 'sign_into']
+__all__ = ['AUTH_SPECS', 'make_auth', 'check_request', 'record_request', 'sign_into']
+
+#: How far ahead the setpoint sequence file reserves (ns of clock): one fsync per hour.
+SEQUENCE_RESERVE_NS = 3600 * 10**9
 
 AUTH_SPECS = (
     ParamSpec('keys_dir', '', 'key directory (a path, never key material; "" = $INV_KEYS_DIR, '
@@ -48,23 +51,32 @@ def make_auth(v: dict, *, namespace: str, pairing_token: str) -> AdmissionAuth:
     """
     paths = KeyPaths.resolve(v['keys_dir'] or None, admission_key=v['signing_key_file'] or None,
                              trusted_dir=v['trusted_keys_dir'] or None)
-    return AdmissionAuth(paths, namespace=namespace, pairing_token=pairing_token,
+    auth = AdmissionAuth(paths, namespace=namespace, pairing_token=pairing_token,
                          window_s=float(v['request_window']),
                          max_future_s=float(v['max_clock_skew']),
                          require_signed_dry_run=bool(v['require_signed_dry_run']),
                          nonce_store_path=v['nonce_store_file'] or None)
+    # the sequence file's high-water mark (written with fsync) reserved an hour ahead and
+    # written once now: no fsync on the request path that could make a setpoint late
+    auth.counter = SequenceCounter(auth.counter.path, reserve_ns=SEQUENCE_RESERVE_NS)
+    auth.counter.next()
+    return auth
 
 
 def check_request(auth: AdmissionAuth, request) -> Refusal | None:
     """None if ``request`` (a RequestSetpoint request) may go on, else why not; never raises.
 
-    A NaN target has no signed encoding: it is refused here (``malformed``, "not finite"),
-    before any signature check, whatever it carries.
+    A NaN target has no signed encoding: a request with one that would need a signature
+    is refused here (``malformed``, "must be a finite number"), whatever it carries; an
+    unsigned dry run with one goes on (open) and certification refuses it.
     """
-    for name in ('p_ref', 'q_ref'):
+    open_dry_run = bool(request.dry_run) and not bool(auth.verifier.require_signed_dry_run) \
+        and len(request.signature) == 0 and not request.key_id
+    for name, label in (('p_ref', 'P_ref'), ('q_ref', 'Q_ref')):
         v = getattr(request, name, None)
-        if isinstance(v, float) and math.isnan(v):
-            return Refusal(MALFORMED, f'{name} is not finite (NaN): no signed encoding')
+        if isinstance(v, float) and math.isnan(v) and not open_dry_run:
+            return Refusal(MALFORMED, f'{label} must be a finite number, got nan (a NaN has no '
+                           'signed encoding)')
     try:
         fields = request_fields_from(_Req(request))
     except (EncodingError, TypeError, ValueError) as exc:

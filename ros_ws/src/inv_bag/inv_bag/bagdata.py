@@ -52,6 +52,37 @@ def _cert(c):
         return None
 
 
+def _request_auth(m, log_ns):
+    """The request's signed fields and signature as a Decision recorded them (or None for
+    a recording made before requests were signed)."""
+    if not hasattr(m, 'signature'):
+        return None
+    return {'p_ref': m.p_ref_requested, 'q_ref': m.q_ref_requested, 'mode': m.mode_requested,
+            'plan': bool(getattr(m, 'plan_requested', False)), 'dry_run': m.dry_run,
+            'namespace': m.target_namespace, 'nonce': bytes(m.nonce), 'stamp_ns': m.stamp_ns,
+            'key_id': m.key_id, 'signature': bytes(m.signature), 'auth_code': m.auth_code,
+            'signer': m.signer, 'received_ns': int(log_ns)}
+
+
+def _setpoint_auth(m):
+    """A Setpoint's signed fields (inv_auth.setpoint_auth.SetpointFields names), key id and
+    signature (or None for a recording made before setpoints were signed)."""
+    if not hasattr(m, 'signature'):
+        return None
+    c = m.certificate
+    segs = tuple((int(s.start_step), float(s.p_ref), float(s.q_ref)) for s in m.segments)
+    return {'namespace': m.target_namespace, 'pairing_token': m.pairing_token,
+            'certificate_id': c.id, 'admitted': bool(c.admitted), 'run_id': int(m.run_id),
+            'start_step': int(m.start_step),
+            'segments': segs or ((0, float(c.x_ref[0]), float(c.x_ref[1])),),
+            'plan': bool(segs), 'gain': tuple(c.gain), 'ts': float(c.ts),
+            'params': tuple(float(getattr(c.params, n)) for n in
+                            ('r', 'l', 'omega', 'vg_min', 'vg_max', 'u_min', 'u_max')),
+            'request_key_id': m.request_key_id, 'request_nonce': bytes(m.request_nonce),
+            'sequence': int(m.sequence), 'stamp_ns': int(m.stamp_ns), 'key_id': m.key_id,
+            'signature': bytes(m.signature)}
+
+
 def _decoded(path):
     """(channel, message, decoded) of every message of one recording, file after file."""
     from mcap.reader import make_reader
@@ -128,7 +159,7 @@ def _load_run(path) -> RunData:
                 'certificate': _cert(m.certificate) if not m.refused else None,
                 'cert_id': m.certificate.id, 'start_step': int(m.certificate.start_step),
                 'suggestion': (m.suggested_p, m.suggested_q) if m.has_suggestion else None,
-                'log_ns': message.log_time})
+                'log_ns': message.log_time, 'auth': _request_auth(m, message.log_time)})
         elif t == 'setpoint_ack':
             run.acks.append({'id': m.certificate_id, 'accepted': m.accepted,
                              'step': m.applied_step, 'run_id': m.run_id, 'reason': m.reason,
@@ -139,7 +170,8 @@ def _load_run(path) -> RunData:
             run.setpoints.append({'p': p, 'q': q,
                                   'start_step': m.start_step, 'run_id': m.run_id,
                                   'cert_id': m.certificate.id,
-                                  'certificate': _cert(m.certificate)})
+                                  'certificate': _cert(m.certificate),
+                                  'auth': _setpoint_auth(m)})
     note = layout_note(run.counts, old_json)
     if note is not None:
         run.notes.append(note)

@@ -184,7 +184,7 @@ def _messages(bags, topics):
         yield from b.messages(topics)
 
 
-def _check(path, *, do_audit: bool, tol: float, out) -> int:
+def _check(path, *, do_audit: bool, tol: float, out, keys=None) -> int:
     from inv_bag.audit import audit, recertify
     from inv_bag.bagdata import load_run
     from inv_bag.mcap_bag import bag_files, open_bag
@@ -206,6 +206,11 @@ def _check(path, *, do_audit: bool, tol: float, out) -> int:
         au = audit(run)
         print(au, file=out)
         ok &= au.ok
+    if keys is not None:                 # signatures, with keys given out of band
+        from inv_bag.signatures import audit_signatures
+        sa = audit_signatures(run, keys[0], keys[1])
+        print(sa.summary(), file=out)
+        ok &= sa.ok
     return EXIT_OK if ok else EXIT_MISMATCH
 
 
@@ -225,6 +230,14 @@ def main(argv=None) -> int:
     ap.add_argument('--audit', action='store_true',
                     help='--recertify, and check violations, the control law and switching')
     ap.add_argument('--tol', type=float, default=1e-6, help='recertify tolerance on U, V')
+    ap.add_argument('--keys', metavar='DIR', default=None,
+                    help='with --audit: verify the signature of every applied setpoint (and '
+                         'the requests) with DIR/admission.pub and DIR/trusted/*.pub')
+    ap.add_argument('--admission-pub', metavar='FILE', action='append', default=[],
+                    help='with --audit: an admission public key (repeatable)')
+    ap.add_argument('--operator-pub', metavar='FILE', action='append', default=[],
+                    help='with --audit: a requester (operator, dispatcher) public key '
+                         '(repeatable)')
     ap.add_argument('--recover', metavar='OUT',
                     help='write a valid bag of every readable message to OUT')
     args = ap.parse_args(argv)
@@ -249,8 +262,16 @@ def main(argv=None) -> int:
                 return EXIT_ERROR
             print(f'recovered bag written: {args.recover}')
             return EXIT_OK
+        keys = None
+        if args.keys or args.admission_pub or args.operator_pub:
+            if not args.audit:
+                print('error: --keys/--admission-pub/--operator-pub go with --audit',
+                      file=sys.stderr)
+                return EXIT_ERROR
+            from inv_bag.signatures import audit_keys
+            keys = audit_keys(args.keys, args.admission_pub, args.operator_pub)
         if args.recertify or args.audit:
-            return _check(path, do_audit=args.audit, tol=args.tol, out=sys.stdout)
+            return _check(path, do_audit=args.audit, tol=args.tol, out=sys.stdout, keys=keys)
         replay(path, rate=None if args.fast else args.rate, topics=args.topics, wait_s=args.wait)
         return EXIT_OK
     except TruncatedBagError as exc:

@@ -115,6 +115,24 @@ def format_outcome(resp, dry_run: bool, ack, ack_timeout: float) -> tuple[str, i
     return f'outcome: REFUSED by the controller: {ack.reason}', EXIT_REJECTED
 
 
+def _operator_key(args):
+    """The operator's private key (None for an unsigned dry run without a key).
+
+    Raises
+    ------
+    KeyFileError
+        One line: which file is missing and how to create one.
+    """
+    from inv_auth.keys import KeyFileError, KeyPaths, load_private_key
+    paths = KeyPaths.resolve(args.keys, operator_key=args.key)
+    if not paths.operator_key.exists():
+        if args.dry_run:
+            return None                    # dry runs are open unless the node requires a key
+        raise KeyFileError(f'no operator key at {paths.operator_key}: create one with '
+                           './run keys init (or set INV_KEYS_DIR, or pass --keys DIR)')
+    return load_private_key(paths.operator_key, what='operator key')
+
+
 def main(argv=None) -> int:
     from inv_bringup.isolation import isolate_env, resolve_join
     from inv_bringup.names import check_namespace, suite_names
@@ -138,6 +156,12 @@ def main(argv=None) -> int:
                     help='state file of ./run up (default .setup/up/<namespace>.json)')
     ap.add_argument('--service', default=None, metavar='NAME',
                     help='admission service (default: the suite\'s in its namespace)')
+    ap.add_argument('--keys', default=None, metavar='DIR',
+                    help='key directory whose operator.key signs the request (default '
+                         '$INV_KEYS_DIR, else ~/.config/inv-suite/keys; see ./run keys)')
+    ap.add_argument('--key', default=None, metavar='FILE',
+                    help='operator private key file (default $INV_OPERATOR_KEY, else '
+                         'DIR/operator.key)')
     ap.add_argument('--json', action='store_true', help='print the certificate as JSON too')
     ap.add_argument('--no-plot', action='store_true',
                     help='no text plot of the predicted worst-case U envelope')
@@ -159,6 +183,11 @@ def main(argv=None) -> int:
         print(f'error: {exc}', file=sys.stderr)
         return EXIT_ERROR
     service = args.service or names['request_setpoint']
+    try:
+        key = _operator_key(args)
+    except ValueError as exc:              # KeyFileError: one line naming the file
+        print(f'error: {exc}', file=sys.stderr)
+        return EXIT_ERROR
     isolate_env(domain)
     print(f'ROS domain {domain} ({source}), namespace {ns}', flush=True)
 
@@ -192,6 +221,9 @@ def main(argv=None) -> int:
             return EXIT_ERROR
         req = RequestSetpoint.Request(p_ref=args.p, q_ref=args.q, mode=args.mode,
                                       dry_run=args.dry_run)
+        if key is not None and not math.isnan(args.p) and not math.isnan(args.q):
+            from inv_auth.node_auth import sign_request_msg
+            sign_request_msg(req, key, ns)     # a NaN has no signed encoding: sent unsigned
         fut = client.call_async(req)
         executor = SingleThreadedExecutor(context=ctx)
         executor.add_node(node)

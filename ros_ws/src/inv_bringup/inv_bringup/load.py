@@ -127,12 +127,14 @@ def _service_qos():
 
 
 class _Client:
-    def __init__(self, index: int, service: str, context) -> None:
+    def __init__(self, index: int, service: str, context, sign_key=None,
+                 namespace: str = '/inverter') -> None:
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
 
         from inv_interfaces.srv import RequestSetpoint
         self.own = context is None
+        self.sign_key, self.namespace = sign_key, namespace
         if context is None:
             context = rclpy.Context()
             rclpy.init(context=context)
@@ -159,7 +161,11 @@ class _Client:
         from inv_interfaces.srv import RequestSetpoint
         msg = RequestSetpoint.Request(p_ref=float(req.p), q_ref=float(req.q), mode=req.mode,
                                       dry_run=bool(req.dry_run))
-        call = _Call(req, time.perf_counter())
+        t_send = time.perf_counter()
+        if self.sign_key is not None and not (math.isnan(req.p) or math.isnan(req.q)):
+            from inv_auth.node_auth import sign_request_msg
+            sign_request_msg(msg, self.sign_key, self.namespace)  # NaN: no signed encoding
+        call = _Call(req, t_send)
         fut = self.client.call_async(msg)
 
         def done(f, call=call) -> None:
@@ -241,7 +247,7 @@ def run_load(*, clients: int, rate_hz: float, duration_s: float,
              service: str | None = None, requests=DEFAULT_REQUESTS,
              context=None, timeout_s: float = 5.0, discovery_timeout_s: float = 10.0,
              check: bool = True, tol: float = 1e-6, max_abs_power: float = 1e6,
-             max_problems: int = 5) -> LoadStats:
+             max_problems: int = 5, sign_key=None, namespace: str = '/inverter') -> LoadStats:
     """Send paced requests from ``clients`` concurrent clients; see the module docstring.
 
     Parameters
@@ -266,6 +272,9 @@ def run_load(*, clients: int, rate_hz: float, duration_s: float,
         Check every response (malformed / inconsistent); False: latency only.
     max_abs_power : float
         The admission node's ``max_abs_power`` (which requests must be refused).
+    sign_key : Ed25519PrivateKey, optional
+        Sign every request with this key (for suite ``namespace``; the latency then
+        includes signing and the admission's verification); None: unsigned.
     """
     if int(clients) < 1:
         raise ValueError(f'clients must be >= 1, got {clients!r}')
@@ -284,7 +293,7 @@ def run_load(*, clients: int, rate_hz: float, duration_s: float,
     cs: list[_Client] = []
     try:
         for i in range(clients):
-            cs.append(_Client(i, service, context))
+            cs.append(_Client(i, service, context, sign_key, namespace))
         deadline = time.monotonic() + discovery_timeout_s
         for c in cs:
             if not c.client.wait_for_service(timeout_sec=max(0.0, deadline - time.monotonic())):

@@ -237,6 +237,43 @@ def _domain_arg(text: str) -> int:
     return v
 
 
+def prepare_keys(keys_dir=None, *, create: bool = True) -> str:
+    """Point the nodes at the key set (``$INV_KEYS_DIR``); one line telling the operator.
+
+    A key directory that does not exist yet is created with ``keys init`` (new
+    operator, dispatcher and admission keys of this user, owner-only: nothing is
+    trusted that this user did not just create); ``create=False`` stops instead.
+    One that exists but lacks the admission key, its public key or the trust
+    directory is an error naming the file (never silently replaced).
+
+    Raises
+    ------
+    KeyFileError
+        One line with the ``./run keys init`` command.
+    """
+    from inv_auth.keys import ENV_KEYS_DIR, KeyFileError, KeyPaths, init_keys
+    paths = KeyPaths.resolve(keys_dir)
+    created = ''
+    if not paths.keys_dir.exists():
+        if not create:
+            raise KeyFileError(f'no key set at {paths.keys_dir}: create one with ./run keys init '
+                               f'{paths.keys_dir} (or set INV_KEYS_DIR, or pass --keys DIR)')
+        init_keys(paths.keys_dir)
+        created = 'created a new key set: '
+    for f, what in ((paths.admission_key, 'admission signing key'),
+                    (paths.admission_pub, 'admission public key'),
+                    (paths.trusted_dir, 'trusted-keys directory')):
+        if not f.exists():
+            raise KeyFileError(f'no {what} at {f}: create the key set with ./run keys init '
+                               f'{paths.keys_dir} (or set INV_KEYS_DIR, or pass --keys DIR)')
+    os.environ[ENV_KEYS_DIR] = str(paths.keys_dir)
+    trusted = sorted(p.stem for p in paths.trusted_dir.glob('*.pub'))
+    return (f'keys: {created}{paths.keys_dir}; sign requests with {paths.operator_key} '
+            f'(./run admit; another operator: ./run keys add-operator NAME PUB); the admission '
+            f'trusts {paths.trusted_dir}/*.pub ({", ".join(trusted) or "none"}), the controller '
+            f'applies setpoints signed by {paths.admission_pub}')
+
+
 def main(argv=None) -> int:
     from inv_bringup.isolation import (DomainBusy, DomainReservation, isolate_env, read_state,
                                        remove_state, state_path, write_state)
@@ -258,6 +295,11 @@ def main(argv=None) -> int:
     ap.add_argument('--view', nargs='?', type=int, const=8765, default=None, metavar='PORT',
                     help='also serve the live view (Foxglove, ws://127.0.0.1:PORT, read-only; '
                     'default 8765; docs/view.md)')
+    ap.add_argument('--keys', default=None, metavar='DIR',
+                    help='key directory (default $INV_KEYS_DIR, else ~/.config/inv-suite/keys); '
+                         'created with ./run keys init when it does not exist')
+    ap.add_argument('--no-keys-init', action='store_true',
+                    help='stop instead of creating a key set when there is none')
     args = ap.parse_args(argv)
     from inv_bringup.names import check_namespace
     try:
@@ -273,6 +315,12 @@ def main(argv=None) -> int:
         except argparse.ArgumentTypeError as exc:
             print(f'error: ROS_DOMAIN_ID: {exc}', file=sys.stderr)
             return 2
+    try:
+        keys_line = prepare_keys(args.keys, create=not args.no_keys_init)
+    except ValueError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+    print(keys_line, flush=True)
     state_file = Path(args.state) if args.state else state_path(ns)
     try:
         other = read_state(state_file)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import rclpy
@@ -61,7 +62,26 @@ SPECS = (
     ParamSpec('bound', True, 'compute the upper bound of the max-min margin (cvxpy)'),
     ParamSpec('search_budget', 0.03, 'wall-time budget of each split search (0: none)', 's',
               0.0, 60.0),
+    ParamSpec('keys_dir', '', 'key directory (a path; "" = $INV_KEYS_DIR, else '
+              '~/.config/inv-suite/keys)', read_only=True),
+    ParamSpec('dispatcher_key_file', '', 'the dispatcher principal\'s private key that signs '
+              'every request to an inverter ("" = KEYS_DIR/dispatcher.key)', read_only=True),
 )
+
+
+def _dispatcher_key(v):
+    """The dispatcher's private key from the path parameters, None if there is no file.
+
+    Raises ValueError (KeyFileError) with one line for a file that exists but is not a
+    usable private key (group/world readable, not Ed25519).
+    """
+    from inv_auth.keys import KeyPaths, load_private_key
+    paths = KeyPaths.resolve(v['keys_dir'] or None)
+    f = Path(v['dispatcher_key_file']).expanduser() if v['dispatcher_key_file'] else \
+        paths.keys_dir / 'dispatcher.key'
+    if not f.exists():
+        return None
+    return load_private_key(f, what='dispatcher key')
 
 
 class DispatcherNode(Node):
@@ -79,6 +99,7 @@ class DispatcherNode(Node):
         except FleetError as exc:
             raise ValueError(f'inv_fleet: {exc}') from None
         self._values = v
+        self.sign_key = _dispatcher_key(v)
         self.model = FleetModel([Unit(s.params, s.gain, self.fleet.ts)
                                  for s in self.fleet.inverters])
         self._latest = {s.name: None for s in self.fleet.inverters}
@@ -106,6 +127,15 @@ class DispatcherNode(Node):
                             qos_profile=QoSProfile(depth=100,
                                                    reliability=ReliabilityPolicy.RELIABLE))
         self._warm = self.create_timer(0.01, self._warm_up)
+
+    def signed(self, req, namespace: str):
+        """``req`` (a RequestSetpoint request) signed with the dispatcher key for the inverter
+        suite ``namespace`` (docs/security.md); unsigned when the node has no dispatcher key
+        (dry runs only: the admission refuses an unsigned request to apply)."""
+        if self.sign_key is None:
+            return req
+        from inv_auth.node_auth import sign_request_msg
+        return sign_request_msg(req, self.sign_key, namespace)
 
     # ---------------------------------------------------------------- callbacks
     def _warm_up(self) -> None:
@@ -244,8 +274,8 @@ class DispatcherNode(Node):
                             f'not available within {timeout:g} s')
                 futs.append(None)
                 continue
-            req = RequestSetpoint.Request(p_ref=sh.p_ref, q_ref=sh.q_ref, mode='sampled',
-                                          dry_run=True)
+            req = self.signed(RequestSetpoint.Request(p_ref=sh.p_ref, q_ref=sh.q_ref,
+                                                      mode='sampled', dry_run=True), s.namespace)
             ev = threading.Event()
             fut = cli.call_async(req)
             fut.add_done_callback(lambda _f, ev=ev: ev.set())
