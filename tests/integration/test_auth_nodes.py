@@ -316,6 +316,8 @@ def test_safety_parameters_and_restart_are_closed_by_default(ros_context):
                                   (s.controller, 'setpoint_max_lateness', 100.0),
                                   (s.admission, 'keys_dir', '/tmp'),
                                   (s.admission, 'request_window', 1000.0),
+                                  (s.controller, 'use_sim_time', True),
+                                  (s.admission, 'use_sim_time', True),
                                   (s.sim, 'allow_restart', True)):
             res = node.set_parameters([Parameter(name, value=value)])[0]
             assert not res.successful, name

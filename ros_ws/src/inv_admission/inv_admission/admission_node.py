@@ -111,6 +111,9 @@ class AdmissionNode(Node):
 
     def _on_set_parameters(self, changes):
         for p in changes:
+            if p.name == 'use_sim_time':     # a /clock from anyone would move the node clock
+                return SetParametersResult(successful=False, reason='use_sim_time is read-only '
+                                           'at run time (docs/security.md §7)')
             if p.name == 'max_measurement_age':
                 v = p.value
                 if not (isinstance(v, float) and not isinstance(v, bool)

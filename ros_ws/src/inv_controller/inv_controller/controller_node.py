@@ -108,6 +108,9 @@ class ControllerNode(Node):
     # -- parameters -------------------------------------------------------------
     def _on_set_parameters(self, changes):
         for p in changes:
+            if p.name == 'use_sim_time':     # a /clock from anyone would move the node clock
+                return SetParametersResult(successful=False, reason='use_sim_time is read-only '
+                                           'at run time (docs/security.md §7)')
             if p.name != 'gain':
                 continue
             if self._reverting:           # our own revert after a refused switch
