@@ -48,6 +48,8 @@ def run_scenario(scn, bag_path: Path, *, executor: str = 'events', log=print,
     last = None
     t0 = time.monotonic()
     with Suite(cfg, namespace=namespace) as suite:
+        log(f'  scripted operator signs with a throw-away key set ({suite.keys.paths.keys_dir}, '
+            'removed at the end; docs/security.md)')
         suite.run_to(0)
         for i, r in enumerate(scn.requests):
             suite.run_to(r.at_step)
