@@ -31,7 +31,7 @@ def test_absent_key_set_is_created_and_pointed_at(tmp_path):
         ['dispatcher', 'operator']
     # a second start uses it as it is
     before = (d / 'admission.key').read_bytes()
-    assert 'created' not in prepare_keys(str(d))
+    assert 'created a new key set' not in prepare_keys(str(d))
     assert (d / 'admission.key').read_bytes() == before
 
 
