@@ -27,3 +27,5 @@ int64 stamp_ns
 uint8[] signature
 string auth_code
 string signer              # principal name of key_id ("" unsigned/unknown)
+string[] envelope_broken   # ids of this node's certificates whose grid envelope the measured
+                           # V_G broke while in their transient (cumulative, this run)
