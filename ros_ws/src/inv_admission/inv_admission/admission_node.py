@@ -31,7 +31,9 @@ from inv_interfaces.srv import RequestSetpoint, ReserveSetpoint
 from inv_admission.admission import Admission, AdmissionConfig, Outcome
 from inv_admission.reservation import Reservations
 from inv_certificate.certificate import MODES
-from inv_ros.conversions import certificate_from_msg, certificate_to_msg
+from inv_ros.conversions import certificate_from_msg, certificate_to_msg, params_from_msg
+
+from inv_admission import auth_glue
 
 #: Certificate ids of the controller's gain-change acknowledgements start with this.
 GAIN_CHANGE_PREFIX = 'gain-change-'
@@ -68,7 +70,7 @@ SPECS = PLANT_PARAM_SPECS + (
               read_only=True),
     ParamSpec('noise.vg', 0.0, 'per-step bound of the V_G measurement error', 'V', 0.0, 100.0,
               read_only=True),
-)
+) + auth_glue.AUTH_SPECS
 
 
 def plan_to_response(out: Outcome, response) -> None:
@@ -113,6 +115,10 @@ class AdmissionNode(Node):
                                      float(v['noise.vg'])))
         self.core = Admission(cfg, id_prefix=uuid.uuid4().hex[:8])
         self.pairing_token = str(v['pairing_token'])
+        # requests to apply must be signed by a trusted key; every setpoint is signed
+        # (docs/security.md): a missing key is the node's one-line start-up error
+        self.auth = auth_glue.make_auth(v, namespace=self.get_namespace(),
+                                        pairing_token=self.pairing_token)
         self.requests = 0
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
@@ -173,6 +179,9 @@ class AdmissionNode(Node):
 
     def _on_set_parameters(self, changes):
         for p in changes:
+            if p.name == 'use_sim_time':     # a /clock from anyone would move the node clock
+                return SetParametersResult(successful=False, reason='use_sim_time is read-only '
+                                           'at run time (docs/security.md §7)')
             if p.name == 'max_measurement_age':
                 v = p.value
                 if not (isinstance(v, float) and not isinstance(v, bool)
@@ -307,6 +316,17 @@ class AdmissionNode(Node):
 
     def _on_request(self, request, response):
         self.requests += 1
+        refusal = auth_glue.check_request(self.auth, request)
+        response.auth_code = refusal.code if refusal is not None else ''
+        if refusal is not None:
+            response.refused = True
+            response.error = f'not authorized: {refusal}'
+            response.admitted = False
+            response.scheduled = False
+            self.get_logger().warning(f'refused a request: {response.error}',
+                                      throttle_duration_sec=1.0)
+            self._publish_decision(request, response)
+            return response
         try:
             out = self.core.request(request.p_ref, request.q_ref, request.mode,
                                     request.dry_run, self._now_s(), plan=bool(request.plan))
@@ -337,9 +357,31 @@ class AdmissionNode(Node):
             sp.pairing_token = self.pairing_token
             if out.plan_status == 'planned':
                 sp.segments = list(response.segments)
+            if not self._sign(sp, request, response):
+                return response
             self._pub_setpoint.publish(sp)
             self.published[self._pub_setpoint.topic_name] += 1
         return response
+
+    def _sign(self, sp, request, response) -> bool:
+        """Sign ``sp``; on failure the response says refused (nothing is published)."""
+        try:
+            auth_glue.sign_into(self.auth, sp, request,
+                                params=params_from_msg(sp.certificate.params))
+            return True
+        except (ValueError, TypeError, OSError) as exc:
+            self.get_logger().error(f'could not sign a setpoint, not published: {exc}')
+            response.refused = True
+            response.scheduled = False
+            response.error = f'internal error: setpoint not signed: {exc}'
+            self.core.on_refused(response.certificate.id)
+            return False
+
+    def destroy_node(self):
+        auth = getattr(self, 'auth', None)
+        if auth is not None:
+            auth.close()
+        return super().destroy_node()
 
     def _publish_decision(self, request, response) -> None:
         d = Decision()
@@ -361,6 +403,8 @@ class AdmissionNode(Node):
         d.plan_status = response.plan_status
         d.segments = list(response.segments)
         d.plan_duration_steps = response.plan_duration_steps
+        auth_glue.record_request(d, request, response.auth_code,
+                                 self.auth.signer(request.key_id) if request.key_id else '')
         d.envelope_broken = list(self.core.monitor.status.flagged)
         self._pub_decision.publish(d)
         self.published[self._pub_decision.topic_name] += 1

@@ -60,6 +60,37 @@ def _segments(m) -> tuple:
                  for g in (getattr(m, 'segments', None) or ()))
 
 
+def _request_auth(m, log_ns):
+    """The request's signed fields and signature as a Decision recorded them (or None for
+    a recording made before requests were signed)."""
+    if not hasattr(m, 'signature'):
+        return None
+    return {'p_ref': m.p_ref_requested, 'q_ref': m.q_ref_requested, 'mode': m.mode_requested,
+            'plan': bool(getattr(m, 'plan_requested', False)), 'dry_run': m.dry_run,
+            'namespace': m.target_namespace, 'nonce': bytes(m.nonce), 'stamp_ns': m.stamp_ns,
+            'key_id': m.key_id, 'signature': bytes(m.signature), 'auth_code': m.auth_code,
+            'signer': m.signer, 'received_ns': int(log_ns)}
+
+
+def _setpoint_auth(m):
+    """A Setpoint's signed fields (inv_auth.setpoint_auth.SetpointFields names), key id and
+    signature (or None for a recording made before setpoints were signed)."""
+    if not hasattr(m, 'signature'):
+        return None
+    c = m.certificate
+    segs = tuple((int(s.start_step), float(s.p_ref), float(s.q_ref)) for s in m.segments)
+    return {'namespace': m.target_namespace, 'pairing_token': m.pairing_token,
+            'certificate_id': c.id, 'admitted': bool(c.admitted), 'run_id': int(m.run_id),
+            'start_step': int(m.start_step),
+            'segments': segs or ((0, float(c.x_ref[0]), float(c.x_ref[1])),),
+            'plan': bool(segs), 'gain': tuple(c.gain), 'ts': float(c.ts),
+            'params': tuple(float(getattr(c.params, n)) for n in
+                            ('r', 'l', 'omega', 'vg_min', 'vg_max', 'u_min', 'u_max')),
+            'request_key_id': m.request_key_id, 'request_nonce': bytes(m.request_nonce),
+            'sequence': int(m.sequence), 'stamp_ns': int(m.stamp_ns), 'key_id': m.key_id,
+            'signature': bytes(m.signature)}
+
+
 def _decoded(path, topics=None):
     """(channel, message, decoded) of every message of one recording, file after file
     (only ``topics``, if given)."""
@@ -146,7 +177,7 @@ def _load_run(path, namespace=None) -> RunData:
                 'plan_status': str(getattr(m, 'plan_status', '')),
                 'segments': _segments(m),
                 'envelope_broken': [str(x) for x in getattr(m, 'envelope_broken', ())],
-                'log_ns': message.log_time})
+                'log_ns': message.log_time, 'auth': _request_auth(m, message.log_time)})
         elif channel.topic == '/diagnostics':
             for ds in m.status:
                 lv = ds.level
@@ -167,7 +198,8 @@ def _load_run(path, namespace=None) -> RunData:
                                   'start_step': m.start_step, 'run_id': m.run_id,
                                   'cert_id': m.certificate.id,
                                   'certificate': _cert(m.certificate),
-                                  'segments': _segments(m)})
+                                  'segments': _segments(m),
+                                  'auth': _setpoint_auth(m)})
     note = layout_note(run.counts, old_json)
     if note is not None:
         run.notes.append(note)
