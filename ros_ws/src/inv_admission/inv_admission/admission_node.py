@@ -299,6 +299,17 @@ class AdmissionNode(Node):
             sp.run_id = int(r.run_id)
             sp.certificate = response.certificate
             sp.pairing_token = self.pairing_token
+            # signed like every setpoint (the controller applies nothing else); the reserve
+            # request itself carries no operator signature (docs/security.md, fleet)
+            from types import SimpleNamespace
+            try:
+                auth_glue.sign_into(self.auth, sp, SimpleNamespace(key_id='', nonce=b''),
+                                    params=params_from_msg(sp.certificate.params))
+            except (ValueError, TypeError, OSError) as exc:
+                self.get_logger().error(f'could not sign the committed share: {exc}')
+                response.ok = False
+                response.reason = f'internal error: setpoint not signed: {exc}'
+                return response
             self._pub_setpoint.publish(sp)
             self.published[self._pub_setpoint.topic_name] += 1
             self.get_logger().info(f'transaction {r.txn_id}: share [{r.certificate.x_ref[0]:g}, '

@@ -257,7 +257,7 @@ def main(argv=None) -> int:
 
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import QoSProfile
+    from rclpy.qos import DurabilityPolicy, QoSProfile
     from inv_interfaces.msg import SetpointAck
     from inv_interfaces.srv import RequestSetpoint
     ctx = rclpy.Context()
@@ -286,9 +286,10 @@ def main(argv=None) -> int:
                 plan_acks.setdefault((msg.certificate_id, msg.plan_phase), msg)
             if want['id'] is not None and final_for(want['id']):
                 got_ack.set()
-        # subscribed before the request: the ack cannot come before the subscription
-        node.create_subscription(SetpointAck, names['setpoint_ack'], on_ack,
-                                 QoSProfile(depth=100))
+        # transient local (as the controller offers it): an ack published before DDS matched
+        # this subscription is still delivered once it matches (a loaded host)
+        node.create_subscription(SetpointAck, names['setpoint_ack'], on_ack, QoSProfile(
+            depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL))
         client = node.create_client(RequestSetpoint, service)
         if not client.wait_for_service(timeout_sec=args.timeout):
             print(f'error: no admission service at {service} on ROS domain {domain} within '

@@ -84,8 +84,8 @@ def check_setpoint(auth: ControllerAuth, msg) -> tuple:
 
 def order_from_fields(f: SetpointFields) -> SetpointOrder:
     """The order to re-verify, from verified fields: the reference in force at the end (the
-    last segment's, which the certificate admits), start step, run, certificate id, gain,
-    ts, plant parameters and pairing token exactly as signed."""
+    last segment's, which the certificate admits), a plan's segments, start step, run,
+    certificate id, gain, ts, plant parameters and pairing token exactly as signed."""
     _step, p, q = f.segments[-1]
     vals = dict(zip(PARAM_ORDER, f.params))
     try:
@@ -95,4 +95,6 @@ def order_from_fields(f: SetpointFields) -> SetpointOrder:
     return SetpointOrder(p_ref=float(p), q_ref=float(q), start_step=int(f.start_step),
                          run_id=int(f.run_id), certificate_id=str(f.certificate_id),
                          admitted=bool(f.admitted), gain=tuple(f.gain), ts=float(f.ts),
-                         params=params, pairing_token=str(f.pairing_token))
+                         params=params, pairing_token=str(f.pairing_token),
+                         segments=(tuple((int(s), (float(sp), float(sq)))
+                                         for s, sp, sq in f.segments) if f.plan else ()))

@@ -13,7 +13,7 @@ import math
 
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rcl_interfaces.msg import SetParametersResult
 
 from inv_core import PLANT_PARAM_SPECS, ControlLaw, ParamSpec, plant_params_from
@@ -105,8 +105,10 @@ class ControllerNode(Node):
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
         self._pub_cmd = self.create_publisher(Command, topics.COMMAND, qos)
-        self._pub_ack = self.create_publisher(SetpointAck, topics.SETPOINT_ACK,
-                                              QoSProfile(depth=100))
+        # transient local: an operator CLI that subscribes just before its request still gets
+        # the ack when DDS matching takes longer than the lead (a loaded host)
+        self._pub_ack = self.create_publisher(SetpointAck, topics.SETPOINT_ACK, QoSProfile(
+            depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self.published = {self._pub_cmd.topic_name: 0, self._pub_ack.topic_name: 0}
         self._clock = self.get_clock()
         self.create_subscription(Measurement, topics.MEASUREMENT,
