@@ -73,11 +73,13 @@ class FleetHarness:
                     parameter_overrides=common + [
                         Parameter('hold_ref', value=list(s.hold)),
                         Parameter('max_measurement_age', value=3600.0),
+                        Parameter('fleet_reservations', value=True),
                         Parameter('controller_node', value=f'{ns}/controller')])
                 grid = [Parameter(f'grid.{k}', value=v) for k, v in s.grid.items()]
                 sim = SimNode(context=context, namespace=ns, parameter_overrides=plant + grid + [
                     Parameter('ts', value=self.fleet.ts), Parameter('mode', value='lockstep'),
                     Parameter('x0', value=list(s.x0)),
+                    Parameter('allow_restart', value=True),
                     Parameter('stop_at_step', value=0)])
                 self.nodes += [ctl, adm, sim]
                 self.suites[s.name] = (sim, ctl, adm)

@@ -21,6 +21,7 @@ from inv_core import PlantParams, control_input, discretise, plant_step  # noqa:
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS  # noqa: E402
 from inv_interfaces.msg import PlanSegment, Setpoint, SetpointAck, VoltageTruth  # noqa: E402
 from inv_interfaces.srv import RequestSetpoint  # noqa: E402
+from signing import sign_setpoint_msg  # noqa: E402
 
 P = PlantParams()
 K = np.reshape(DEFAULT_GAIN, (2, 2))
@@ -38,7 +39,7 @@ def _collect(node, msg_type, topic):
 
 def _request(s, p, q, plan=True, timeout=30.0):
     assert s.client.wait_for_service(timeout_sec=timeout)
-    fut = s.client.call_async(RequestSetpoint.Request(p_ref=float(p), q_ref=float(q), plan=plan))
+    fut = s.client.call_async(s.signed_request(float(p), float(q), plan=plan))
     done = threading.Event()
     fut.add_done_callback(lambda _f: done.set())
     assert done.wait(timeout), 'no answer from the admission node'
@@ -119,6 +120,9 @@ def test_plan_executed_under_an_adversarial_grid_and_forged_plan_refused(ros_con
         forged.pairing_token = s.pairing_token
         forged.segments = [PlanSegment(start_step=0, p_ref=LONG[0], q_ref=LONG[1]),
                            PlanSegment(start_step=1, p_ref=5000.0, q_ref=-1200.0)]
+        # authentic (signed with the admission key, as tests/signing.py does): the
+        # controller's plan re-verification, not the signature check, must refuse it
+        sign_setpoint_msg(forged, s.keys.admission, '/inverter')
         pub = s.operator.create_publisher(Setpoint, '/inverter/setpoint', RELIABLE)
         assert wait_until(lambda: pub.get_subscription_count() >= 1)
         pub.publish(forged)

@@ -48,6 +48,9 @@ SPECS = PLANT_PARAM_SPECS + (
               'older than this', 's', 1e-3, 3600.0),
     ParamSpec('default_mode', 'sampled', 'certificate mode of requests that name none',
               choices=MODES, read_only=True),
+    ParamSpec('fleet_reservations', False, 'serve reserve_setpoint, the two-phase commit of a '
+              'fleet dispatcher (its requests carry no signature yet: enable only in a fleet, '
+              'docs/security.md)', read_only=True),
     ParamSpec('max_abs_power', 1e6, 'largest |P_ref|, |Q_ref| certified', 'W, var', read_only=True),
     ParamSpec('hold_ref', [0.0, 0.0], 'setpoint in force at the start of a simulator run',
               'W, var', read_only=True),
@@ -144,7 +147,7 @@ class AdmissionNode(Node):
                             guarded(self, 'request', self._on_request, self._refuse_request),
                             qos_profile=QoSProfile(depth=1000,
                                                    reliability=ReliabilityPolicy.RELIABLE))
-        self._init_reservations(qos)
+        self._init_reservations(qos, serve=bool(v['fleet_reservations']))
         self.add_on_set_parameters_callback(guarded(
             self, 'parameter change', self._on_set_parameters,
             lambda reason, _changes: SetParametersResult(successful=False, reason=reason)))
@@ -257,11 +260,15 @@ class AdmissionNode(Node):
             self.reservations.on_refused(ack.certificate_id)
 
     # -- the fleet's two-phase commit (inv_admission.reservation, docs/fleet.md) --------
-    def _init_reservations(self, qos) -> None:
-        """Serve ``reserve_setpoint``. A reservation expires at its deadline by itself:
-        every call checks the deadline first (host clock), so a COMMIT after it is refused
-        and the next PREPARE is free; nothing is applied without COMMIT meanwhile."""
+    def _init_reservations(self, qos, *, serve: bool) -> None:
+        """Serve ``reserve_setpoint`` (only with ``fleet_reservations``: a COMMIT applies a
+        share and the reserve requests are not signed). A reservation expires at its
+        deadline by itself: every call checks the deadline first (host clock), so a COMMIT
+        after it is refused and the next PREPARE is free; nothing is applied without COMMIT
+        meanwhile."""
         self.reservations = Reservations(self.core)
+        if not serve:
+            return
         self.create_service(ReserveSetpoint, topics.RESERVE_SETPOINT,
                             guarded(self, 'reservation', self._on_reserve,
                                     self._refuse_reserve), qos_profile=qos)

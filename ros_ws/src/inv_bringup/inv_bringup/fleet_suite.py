@@ -129,9 +129,16 @@ class FleetSuite:
     """
 
     def __init__(self, fleet_file, *, record=None, switch_steps: int = 30,
-                 executor: str = 'events', context=None, timeout: float = 60.0) -> None:
+                 executor: str = 'events', context=None, timeout: float = 60.0,
+                 auth=None) -> None:
         import rclpy
         from rclpy.parameter import Parameter
+
+        from inv_bringup.suite import _keyset
+        # as Suite: the nodes' key set (default: a throw-away one, removed at close); the
+        # dispatcher signs with its dispatcher key, every admission trusts it
+        self.keys, self._keys_tmp = _keyset(auth)
+        kdir = [Parameter('keys_dir', value=str(self.keys.paths.keys_dir))]
 
         from inv_admission.admission_node import AdmissionNode
         from inv_controller.controller_node import ControllerNode
@@ -169,15 +176,17 @@ class FleetSuite:
                 token = [Parameter('pairing_token', value=new_pairing_token())]
                 hold = [Parameter('hold_ref', value=[float(v) for v in s.hold])]
                 ctl = ControllerNode(context=context, namespace=ns,
-                                     parameter_overrides=common + hold + token)
+                                     parameter_overrides=common + hold + token + kdir)
                 adm = AdmissionNode(context=context, namespace=ns, parameter_overrides=(
-                    common + hold + token + [
+                    common + hold + token + kdir + [
                         Parameter('max_measurement_age', value=3600.0),
+                        Parameter('fleet_reservations', value=True),
                         Parameter('controller_node', value=f'{ns}/controller')]))
                 grid = [Parameter(f'grid.{k}', value=v) for k, v in s.grid.items()]
                 sim = SimNode(context=context, namespace=ns, parameter_overrides=plant + grid + [
                     Parameter('ts', value=float(self.fleet.ts)),
                     Parameter('mode', value='lockstep'),
+                    Parameter('allow_restart', value=True),     # tests restart simulators
                     Parameter('x0', value=[float(v) for v in s.x0]),
                     Parameter('stop_at_step', value=0)])
                 self.nodes += [ctl, adm, sim]
@@ -188,7 +197,7 @@ class FleetSuite:
             self.dispatcher = DispatcherNode(context=context, parameter_overrides=[
                 Parameter('fleet_file', value=str(fleet_file)),
                 Parameter('max_measurement_age', value=3600.0),
-                Parameter('switch_steps', value=int(switch_steps))])
+                Parameter('switch_steps', value=int(switch_steps))] + kdir)
             ex = make_executor(executor, context)
             for n in self.nodes:
                 ex.add_node(n)
@@ -277,12 +286,17 @@ class FleetSuite:
         return sim.sim.run_id
 
     def published(self) -> dict:
-        """Messages published per fully qualified topic by every inverter's nodes."""
+        """Messages published per fully qualified topic by every inverter's nodes, on the
+        topics the fleet recorder records (``fleet_topics``: each suite's own topics; the
+        shared absolute ``/diagnostics`` is not recorded by the fleet recorder yet)."""
+        from inv_bringup.fleet_up import fleet_topics
+        recorded = fleet_topics(self.fleet)
         out = {}
         for sim, ctl, adm in self.suites.values():
             for n in (sim, ctl, adm):
                 for topic, count in n.published.items():
-                    out[topic] = out.get(topic, 0) + count
+                    if topic in recorded:
+                        out[topic] = out.get(topic, 0) + count
         return out
 
     def close(self) -> None:
@@ -302,6 +316,10 @@ class FleetSuite:
         if self._own_context:
             import rclpy
             rclpy.try_shutdown(context=self.context)
+        if getattr(self, '_keys_tmp', None) is not None:
+            import shutil
+            shutil.rmtree(self._keys_tmp, ignore_errors=True)
+            self._keys_tmp = None
 
     def __enter__(self):
         return self

@@ -65,7 +65,8 @@ def fleet_commands(fleet, fleet_file, *, record=None, dispatcher_params=(),
                             namespace=s.namespace, extra={
                                 'sim': plant + ['-p', f'x0:={_arr(s.x0)}'],
                                 'controller': plant + ['-p', f'hold_ref:={_arr(s.hold)}'],
-                                'admission': plant + ['-p', f'hold_ref:={_arr(s.hold)}']})
+                                'admission': plant + ['-p', f'hold_ref:={_arr(s.hold)}',
+                                                      '-p', 'fleet_reservations:=true']})
         # the simulator holds until every reader of its run is matched: controller,
         # admission and the dispatcher on measurement, and the one fleet recorder
         rec = 1 if record else 0

@@ -322,8 +322,9 @@ class DispatcherNode(Node):
             for a in actions:
                 if a.op == tpc.RESTORE:
                     cli = self._adm_clients[a.inverter]
-                    req = RequestSetpoint.Request(p_ref=a.p, q_ref=a.q, mode='sampled',
-                                                  dry_run=False)
+                    ns = next(s.namespace for s in self.fleet.inverters if s.name == a.inverter)
+                    req = self.signed(RequestSetpoint.Request(p_ref=a.p, q_ref=a.q,
+                                                              mode='sampled', dry_run=False), ns)
                 else:
                     cli = self._reserve_clients[a.inverter]
                     req = ReserveSetpoint.Request(op=ops[a.op], txn_id=a.txn_id, p_ref=a.p,
