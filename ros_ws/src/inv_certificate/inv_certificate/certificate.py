@@ -287,7 +287,19 @@ def _numeric(name, v, what):
     return a
 
 
+def _plain_floats(v, n):
+    """``v`` as n Python floats when it is a tuple/list of exactly n finite floats (the hot
+    path: no numpy round trip), else None (then the general checks below decide)."""
+    if type(v) in (tuple, list) and len(v) == n and all(type(x) is float for x in v):
+        if all(math.isfinite(x) for x in v):
+            return v
+    return None
+
+
 def _vector(name, v, unit='W, var'):
+    f = _plain_floats(v, 2)
+    if f is not None and abs(f[0]) <= X_MAX and abs(f[1]) <= X_MAX:
+        return np.array(f)
     a = _numeric(name, v, f'2 numbers [P, Q] ({unit})')
     if a.shape != (2,):
         raise CertificateError(f'{name} must have shape (2,) = [P, Q] ({unit}), got shape {a.shape}')
@@ -300,6 +312,15 @@ def _vector(name, v, unit='W, var'):
 
 
 def _gain(gain):
+    flat = None
+    if type(gain) in (tuple, list) and len(gain) == 2:
+        rows = [_plain_floats(r, 2) for r in gain]
+        if rows[0] is not None and rows[1] is not None:
+            flat = (*rows[0], *rows[1])
+    elif type(gain) in (tuple, list):
+        flat = _plain_floats(gain, 4)
+    if flat is not None and max(abs(x) for x in flat) <= K_MAX:
+        return np.array(flat).reshape(2, 2), tuple(flat)
     k = _numeric('gain K', gain, 'a 2x2 matrix (or 4 numbers row-major, V^2 per W)')
     if k.shape == (4,):
         k = k.reshape(2, 2)
