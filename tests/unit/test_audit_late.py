@@ -161,3 +161,32 @@ def test_late_step_count_matches_the_generator(late_p):
     run, params, gain, late = _generate(late_p=late_p, seed=7)
     rep = _audit(run, params, gain)
     assert rep.ok and rep.late_steps == late, str(rep)
+
+
+def _late_setpoint(run, params, gain, x_ref):
+    """The run's setpoint planned for START - 1 but applied (acknowledged) at START, its
+    certificate the controller's re-verification for ``x_ref``."""
+    from inv_certificate import certify
+    i = int(np.flatnonzero(run.meas['step'] == START)[0])
+    x = (float(run.meas['p'][i]), float(run.meas['q'][i]))
+    cert = certify(params, x_ref, x, gain, ts=DEFAULT_TS, mode='sampled')
+    run.decisions = [{'scheduled': True, 'certificate': cert, 'cert_id': CERT,
+                      'start_step': START - 1}]
+    run.acks[0]['certificate'] = cert
+    return cert
+
+
+def test_a_setpoint_applied_late_is_recertified_from_the_recorded_state():
+    run, params, gain, _ = _generate(late_p=0.0)
+    assert _late_setpoint(run, params, gain, REF).admitted
+    rep = _audit(run, params, gain)
+    assert rep.ok, str(rep)
+    assert 'applied late at step' in str(rep)
+
+
+def test_a_late_application_the_recorded_state_does_not_certify_fails():
+    run, params, gain, _ = _generate(late_p=0.0)
+    assert not _late_setpoint(run, params, gain, (900.0, 100.0)).admitted  # steady-inadmissible
+    rep = _audit(run, params, gain)
+    assert not rep.ok
+    assert f'applied at step {START}: not certified from the state of step {START}' in str(rep)

@@ -495,8 +495,18 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
                              f'{a["reason"]}')
             continue
         if int(a['step']) != start:
-            chk_s.failures.append(f'{cid}: planned for step {start}, applied at step {a["step"]} '
-                                  f'{a["reason"]}')
+            # applied late (the setpoint reached the controller after its start step): the
+            # controller re-verified it from its measured state at the step it applied it;
+            # that is inside the proof if an independent re-certification from the recorded
+            # measurement of that step admits it too
+            why = _late_application(a, int(a['step']), mi, m, params, gain)
+            if why:
+                chk_s.failures.append(f'{cid}: planned for step {start}, applied at step '
+                                      f'{a["step"]}: {why}')
+            else:
+                rep.notes.append(f'{cid}: planned for step {start}, applied late at step '
+                                 f'{a["step"]}; re-certified here from the recorded '
+                                 'measurement of that step: admitted')
             continue
         rid = int(a['run_id'])
         for step, want in ((start - 1, False), (start, True)):
@@ -512,6 +522,29 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
                          f'decision; the controller accepted {len(acc)} of them after '
                          're-verifying them itself')
     return rep
+
+
+def _late_application(ack, step, mi, m, params, gain) -> str:
+    """'' if a setpoint applied at ``step`` (later than planned) is certified from the recorded
+    measurement of that step (mode sampled, the recorded certificate's assumptions), else why
+    not."""
+    from inv_certificate.certificate import CertificateError, certify
+    from inv_certificate.envelope import assumptions_of
+    cert = ack.get('certificate')
+    if cert is None or params is None or gain is None:
+        return 'no re-verification certificate recorded with the acknowledgement'
+    if ack.get('plan_phase'):
+        return 'a plan applied late is not re-checked by the audit'
+    i = mi.get((int(ack['run_id']), int(step)))
+    if i is None:
+        return f'no recorded measurement of step {step} to re-certify from'
+    x = (float(m['p'][i]), float(m['q'][i]))
+    try:
+        c = certify(params, tuple(cert.x_ref), x, gain, ts=cert.ts, mode='sampled',
+                    **assumptions_of(cert))
+    except CertificateError as exc:
+        return f'cannot be re-certified from the state of step {step}: {exc}'
+    return '' if c.admitted else f'not certified from the state of step {step}: {c.reason}'
 
 
 # --------------------------------------------------------------------------- grid envelope
