@@ -137,8 +137,13 @@ def _bench(args) -> int:
     print(f'   suite + recorder, EventsExecutor:        {rate_ev:8.0f} steps/s  '
           f'RTF {rate_ev / 1000:5.1f}  (target >= 10)  recorded == published: '
           f'{"yes" if not lost else lost}')
-    print(f'   recording costs {100 * (1 - rate_ev / rate_ev_norec):.0f} % of lockstep '
+    cost = 1 - rate_ev / rate_ev_norec
+    print(f'   recording costs {100 * cost:.0f} % of lockstep '
           'throughput (target <= 25 %; best of two runs each)')
+    if cost > 0.25 or rate_ev < 10000:
+        print('   target missed: the floor is rclpy\'s executor, not the writing: the recorder\'s '
+              '3 raw subscriptions and 3 DDS deliveries per step cost most of it (a recorder '
+              'that discards every message was measured; docs/recording.md "The hot path")')
     rate_st, _, _ = _lockstep_rate('single', max(2000, args.steps // 4), record=True)
     print(f'   suite + recorder, SingleThreadedExecutor:{rate_st:8.0f} steps/s  '
           f'-> EventsExecutor is {rate_ev / rate_st:.1f}x faster')
