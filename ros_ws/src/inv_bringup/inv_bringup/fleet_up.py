@@ -21,7 +21,8 @@ import sys
 import time
 from pathlib import Path
 
-from inv_bringup.up import Interrupted, _exe, _popen, node_commands, wait_for_graph
+from inv_bringup.up import (Interrupted, _exe, _popen, domain_from_env, node_commands,
+                             stop_on_signals, wait_for_graph, watch)
 from inv_ros import topics as T
 
 __all__ = ['FLEET_NAMESPACE', 'fleet_commands', 'fleet_topics', 'start_fleet', 'stop_fleet',
@@ -207,13 +208,11 @@ def main(argv=None) -> int:
     except FleetError as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2
-    domain = args.domain
-    if domain is None and os.environ.get('ROS_DOMAIN_ID', '').strip():
-        try:
-            domain = _domain_arg(os.environ['ROS_DOMAIN_ID'].strip())
-        except argparse.ArgumentTypeError as exc:
-            print(f'error: ROS_DOMAIN_ID: {exc}', file=sys.stderr)
-            return 2
+    try:
+        domain = domain_from_env(args.domain)
+    except argparse.ArgumentTypeError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
     state_file = Path(args.state) if args.state else state_path(FLEET_NAMESPACE)
     try:
         other = read_state(state_file)
@@ -223,12 +222,7 @@ def main(argv=None) -> int:
         print(f'error: another fleet (pid {other["pid"]}, ROS domain {other["domain"]}) owns '
               f'{state_file}; stop it or use --state FILE', file=sys.stderr)
         return 2
-    stopping = {'flag': False}
-
-    def on_signal(_signum, _frame):
-        stopping['flag'] = True
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    stopping = stop_on_signals()
     reservation = DomainReservation(domain)
     try:
         domain = reservation.acquire()
@@ -262,13 +256,7 @@ def main(argv=None) -> int:
                   f'dispatcher{f", recording to {record}" if record else ""}\n  in another '
                   'terminal: ./run admit --fleet --p 1500 --q 0 --dry-run   (Ctrl-C here '
                   'stops the fleet)', flush=True)
-            while not stopping['flag']:
-                dead = {n: p.returncode for n, p in procs.items() if p.poll() is not None}
-                if dead:
-                    print(f'error: process ended: {dead}; stopping the fleet', file=sys.stderr)
-                    failed = True
-                    break
-                time.sleep(0.2)
+            failed = watch(procs, stopping, 'process')
             print('stopping the fleet (simulators first, recorder last)', flush=True)
             codes = stop_fleet(procs)
         finally:

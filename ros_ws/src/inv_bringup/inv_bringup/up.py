@@ -274,6 +274,42 @@ def prepare_keys(keys_dir=None, *, create: bool = True) -> str:
             f'applies setpoints signed by {paths.admission_pub}')
 
 
+def domain_from_env(domain):
+    """``domain`` (from --domain), else ``ROS_DOMAIN_ID``, else None (reserve a free one).
+
+    Raises argparse.ArgumentTypeError (prefixed ``ROS_DOMAIN_ID:``) for a bad variable.
+    """
+    if domain is None and os.environ.get('ROS_DOMAIN_ID', '').strip():
+        try:
+            return _domain_arg(os.environ['ROS_DOMAIN_ID'].strip())
+        except argparse.ArgumentTypeError as exc:
+            raise argparse.ArgumentTypeError(f'ROS_DOMAIN_ID: {exc}') from None
+    return domain
+
+
+def stop_on_signals() -> dict:
+    """SIGINT and SIGTERM set ``flag`` of the returned dict, also when SIGINT was inherited
+    ignored (``./run up &`` from a non-interactive shell)."""
+    stopping = {'flag': False}
+
+    def on_signal(_signum, _frame):
+        stopping['flag'] = True
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    return stopping
+
+
+def watch(procs: dict, stopping: dict, what: str) -> bool:
+    """Wait until a signal or until a process ends; True if a process ended by itself."""
+    while not stopping['flag']:
+        dead = {n: p.returncode for n, p in procs.items() if p.poll() is not None}
+        if dead:
+            print(f'error: {what} ended: {dead}; stopping', file=sys.stderr)
+            return True
+        time.sleep(0.2)
+    return False
+
+
 def main(argv=None) -> int:
     if '--fleet' in (sys.argv[1:] if argv is None else argv):   # a fleet: inv_bringup.fleet_up
         from inv_bringup.fleet_up import main as fleet_main
@@ -311,13 +347,11 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f'error: --namespace: {exc}', file=sys.stderr)
         return 2
-    domain = args.domain
-    if domain is None and os.environ.get('ROS_DOMAIN_ID', '').strip():
-        try:
-            domain = _domain_arg(os.environ['ROS_DOMAIN_ID'].strip())
-        except argparse.ArgumentTypeError as exc:
-            print(f'error: ROS_DOMAIN_ID: {exc}', file=sys.stderr)
-            return 2
+    try:
+        domain = domain_from_env(args.domain)
+    except argparse.ArgumentTypeError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
     try:
         keys_line = prepare_keys(args.keys, create=not args.no_keys_init)
     except ValueError as exc:
@@ -335,14 +369,8 @@ def main(argv=None) -> int:
               'with --namespace NS (or --state FILE)', file=sys.stderr)
         return 2
 
-    # SIGINT and SIGTERM stop the suite, in order, also when SIGINT was inherited ignored
-    # (./run up & from a non-interactive shell)
-    stopping = {'flag': False}
-
-    def on_signal(signum, _frame):
-        stopping['flag'] = True
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    # SIGINT and SIGTERM stop the suite, in order (also a background ./run up &)
+    stopping = stop_on_signals()
 
     reservation = DomainReservation(domain)
     try:
@@ -377,15 +405,7 @@ def main(argv=None) -> int:
                   f'ready){f", recording to {record}" if record else ""}; state in '
                   f'{state_file}\n  in another terminal: ./run admit --p 500 --q 0{ns_opt}   '
                   '(Ctrl-C here stops the suite)', flush=True)
-            failed = False
-            while not stopping['flag']:
-                dead = {n: p.returncode for n, p in procs.items() if p.poll() is not None}
-                if dead:
-                    print(f'error: node process ended: {dead}; stopping the suite',
-                          file=sys.stderr)
-                    failed = True
-                    break
-                time.sleep(0.2)
+            failed = watch(procs, stopping, 'node process')
             print('stopping the suite (simulator first, recorder last)', flush=True)
             codes = stop(procs)
         finally:
