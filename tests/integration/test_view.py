@@ -247,7 +247,7 @@ def test_protocol_client_sees_channels_schemas_live_values_and_no_write_access(v
         ack.certificate.gain = list(GAIN)
         ack.certificate.u_min_worst, ack.certificate.u_max_worst = 106.25, 114.75
         pubs['setpoint_ack'].publish(ack)
-        assert wait_until(lambda: (c.pump(0.05), node._in_force is not None)[1], timeout=10)
+        assert wait_until(lambda: (c.pump(0.05), node.units[0].in_force is not None)[1], timeout=10)
         n_env = len(c.data[env_sub])
         for k in range(20, 25):
             pubs['truth'].publish(VoltageTruth(step=k, run_id=3, vg=110.0, u_mag=110.0,

@@ -26,7 +26,7 @@ from inv_bringup.up import (Interrupted, _exe, _popen, domain_from_env, node_com
 from inv_ros import topics as T
 
 __all__ = ['FLEET_NAMESPACE', 'fleet_commands', 'fleet_topics', 'start_fleet', 'stop_fleet',
-           'main']
+           'fleet_view_command', 'fleet_view_topics', 'main']
 
 #: The dispatcher's namespace; also the name of the fleet's state file.
 FLEET_NAMESPACE = '/fleet'
@@ -52,8 +52,34 @@ def fleet_topics(fleet) -> dict:
     return out
 
 
+def fleet_view_topics(fleet) -> dict:
+    """Topic -> type of the fleet view's derived topics (every inverter's ``view/...``)."""
+    from inv_view.names import view_topics
+    out = {}
+    for s in fleet.inverters:
+        out.update(view_topics(s.namespace))
+    return out
+
+
+def fleet_view_command(fleet, port: int) -> list:
+    """argv of the fleet's one view node (``--view``, in ``/fleet``): every inverter's
+    namespace, plant, gain and decisions topic from the fleet file (not discovery)."""
+    from inv_bringup.names import suite_names
+    argv = [sys.executable, _exe('inv_view', 'view_node'), '--ros-args',
+            '-r', f'__ns:={FLEET_NAMESPACE}', '-p', f'ts:={fleet.ts!r}',
+            '-p', f'port:={int(port)}',
+            '-p', 'namespaces:=' + ','.join(s.namespace for s in fleet.inverters)]
+    for s in fleet.inverters:
+        k = f'ns.{s.name}.'
+        for key, val in s.params.as_dict().items():
+            argv += ['-p', f'{k}plant.{key}:={float(val)!r}']
+        argv += ['-p', f'{k}gain:={_arr(s.gain)}',
+                 '-p', f'{k}decisions_topic:={suite_names(s.namespace)[T.DECISIONS]}']
+    return argv
+
+
 def fleet_commands(fleet, fleet_file, *, record=None, dispatcher_params=(),
-                   mode='realtime') -> dict:
+                   mode='realtime', view=None) -> dict:
     """Process key -> argv: ``<name>/sim``, ``<name>/controller``, ``<name>/admission``
     for every inverter, ``dispatcher``, and with ``record`` the one ``recorder``."""
     cmds = {}
@@ -88,8 +114,12 @@ def fleet_commands(fleet, fleet_file, *, record=None, dispatcher_params=(),
     cmds['dispatcher'] = [py, _exe('inv_fleet', 'dispatcher_node'), '--ros-args',
                           '-p', f'fleet_file:={Path(fleet_file).resolve()}',
                           *[x for k, v in dispatcher_params for x in ('-p', f'{k}:={_val(v)}')]]
+    if view is not None:       # --view PORT: one view node for the whole fleet
+        cmds['view'] = fleet_view_command(fleet, view)
     if record:
-        tl = '[' + ','.join(f'"{t}:{ty}"' for t, ty in fleet_topics(fleet).items()) + ']'
+        rec_topics = {**fleet_topics(fleet), **(fleet_view_topics(fleet) if view is not None
+                                                 else {})}
+        tl = '[' + ','.join(f'"{t}:{ty}"' for t, ty in rec_topics.items()) + ']'
         cmds['recorder'] = [py, _exe('inv_bag', 'recorder_node'), '--ros-args',
                             '-r', f'__ns:={FLEET_NAMESPACE}',
                             '-p', f'output:={record}', '-p', f'topics:={tl}']
@@ -197,12 +227,9 @@ def main(argv=None) -> int:
     ap.add_argument('--timeout', type=float, default=90.0, metavar='S',
                     help='seconds to wait for every node to be ready')
     ap.add_argument('--view', nargs='?', type=int, const=8765, default=None, metavar='PORT',
-                    help='not available for a fleet yet (refused)')
+                    help='also serve the live view of every inverter (Foxglove, '
+                    'ws://127.0.0.1:PORT, read-only; default 8765; docs/view.md)')
     args = ap.parse_args(argv)
-    if args.view is not None:
-        print('error: --view with --fleet is not available yet (the live view serves one '
-              'suite: run ./run up --view for one inverter)', file=sys.stderr)
-        return 2
     try:
         fleet = load_fleet(args.fleet)
     except FleetError as exc:
@@ -234,7 +261,13 @@ def main(argv=None) -> int:
         record = None
         if args.record is not None:
             record = args.record or str(Path('bags') / time.strftime('fleet_%Y%m%dT%H%M%S.mcap'))
-        cmds = fleet_commands(fleet, args.fleet, record=record)
+        cmds = fleet_commands(fleet, args.fleet, record=record, view=args.view)
+        if args.view is not None:      # the layout of this fleet: one tab per inverter
+            from inv_view.layout import layout_json
+            layout = state_file.with_name(state_file.stem + '_layout.json')
+            layout.parent.mkdir(parents=True, exist_ok=True)
+            layout.write_text(layout_json([s.namespace for s in fleet.inverters]))
+            print(f'live view: ws://127.0.0.1:{args.view}, layout {layout}', flush=True)
         print(f'ROS domain {domain} (reserved): starting fleet {fleet.name} '
               f'({len(fleet)} inverters, {len(cmds)} processes)', flush=True)
         try:

@@ -4,6 +4,8 @@
   (a 2 ms transient survives a 50 Hz topic);
 * :func:`region_grid`, :func:`achievable_region`, :func:`column_outline`: the achievable
   region (mode sampled from x0, and the steady state) on a coarse grid of the paper domain;
+* :func:`plan_map`, :func:`subgrid_mask`: the planned region (one step, or a certified plan
+  by :func:`inv_certificate.plan.plan_transition`) from one state on a sub-grid;
 * :func:`verdict`: the one classification of a decision (admitted / applied / rejected /
   refused / dry-run) that the view and the figures share.
 """
@@ -17,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ['VERDICTS', 'verdict', 'WindowExtremes', 'Window', 'region_grid', 'Region',
-           'achievable_region', 'column_outline']
+           'achievable_region', 'column_outline', 'PlanMap', 'plan_map', 'subgrid_mask']
 
 #: Every verdict, in legend order.
 VERDICTS = ('applied', 'admitted', 'dry-run', 'rejected', 'refused')
@@ -159,3 +161,94 @@ def column_outline(points, mask):
     lo[~np.isfinite(lo)] = np.nan
     hi[~np.isfinite(hi)] = np.nan
     return col_p, lo, hi
+
+
+def subgrid_mask(points, stride: int) -> np.ndarray:
+    """Points of ``points`` on every ``stride``-th distinct P and every ``stride``-th distinct Q.
+
+    The distinct values are taken increasing from the first; ``stride`` 1 selects every
+    point. Returns a bool mask of shape (N,).
+    """
+    s = int(stride)
+    if s < 1:
+        raise ValueError(f'plan grid stride must be >= 1, got {stride!r}')
+    pts = np.asarray(points, dtype=float)
+    ps, qs = np.unique(pts[:, 0]), np.unique(pts[:, 1])
+    return np.isin(pts[:, 0], ps[::s]) & np.isin(pts[:, 1], qs[::s])
+
+
+@dataclass(frozen=True)
+class PlanMap:
+    """The planned region from one state (see :func:`plan_map`); masks over ``points``."""
+
+    points: np.ndarray        # (N, 2) [P, Q], W, var
+    evaluated: np.ndarray     # (N,) bool: decided by this map
+    one_step: np.ndarray      # (N,) bool: admitted in one step from x0 (mode sampled)
+    steady: np.ndarray        # (N,) bool: steady state admissible
+    planned: np.ndarray       # (N,) bool: evaluated and (one step, or a plan admitted)
+    x0: tuple                 # W, var
+    reference: tuple | None   # reference in force the plans start from (None: at rest)
+    plans_run: int            # plan_transition calls (the steady-only evaluated points)
+    compute_time_s: float     # CPU time of this thread, s
+
+
+def plan_map(params, points, x0, gain, ts: float, *, reference=None, evaluate=None,
+             max_steps: int = 1000, should_stop=None) -> PlanMap | None:
+    """Which setpoints of ``points`` are reachable from ``x0`` with a certified plan.
+
+    A point admitted in one step (``achievable_mask`` mode ``sampled``) is planned
+    trivially (a direct switch); a point that is not steady-state admissible has no plan
+    (no controller converging to it can hold it); only the steady-only points of
+    ``evaluate`` need :func:`inv_certificate.plan.plan_transition` (one call each, no
+    suggestion), planned when the plan it returns is admitted (verified). Both masks are
+    one batched call each.
+
+    Parameters
+    ----------
+    params : PlantParams
+    points : array_like, shape (N, 2)
+        [P_ref, Q_ref] candidates, W, var.
+    x0 : (float, float)
+        State the plans start from, W, var.
+    gain : array_like, 4 or (2, 2)
+        Feedback gain K, V^2/W.
+    ts : float
+        Control period, s.
+    reference : (float, float), optional
+        Reference in force at ``x0`` (default: at rest, ``x0``), W, var.
+    evaluate : array_like of bool, shape (N,), optional
+        The points to decide (default all); the others are not planned.
+    max_steps : int
+        Longest plan accepted (steps to the last switch).
+    should_stop : callable, optional
+        Checked between plans: if it returns true, the map is abandoned (None).
+
+    Returns
+    -------
+    PlanMap or None
+        None only when ``should_stop`` stopped it.
+    """
+    from inv_certificate import achievable_mask
+    from inv_certificate.plan import plan_transition
+    t0 = time.thread_time()
+    pts = np.asarray(points, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ValueError(f'points must be an (N, 2) array, got shape {pts.shape}')
+    ev = np.ones(len(pts), bool) if evaluate is None else np.asarray(evaluate, bool)
+    if ev.shape != (len(pts),):
+        raise ValueError(f'evaluate must have one flag per point ({len(pts)}), got {ev.shape}')
+    x0 = (float(x0[0]), float(x0[1]))
+    ref = None if reference is None else (float(reference[0]), float(reference[1]))
+    if not all(map(math.isfinite, x0 + (ref or ()))):
+        raise ValueError(f'plan map needs a finite state and reference, got {x0}, {ref}')
+    one = achievable_mask(params, pts, x0, gain, ts=ts, mode='sampled')
+    st = achievable_mask(params, pts, x0, gain, ts=ts, mode='steady')
+    planned = one & ev
+    todo = np.flatnonzero(ev & st & ~one)
+    for i in todo:
+        if should_stop is not None and should_stop():
+            return None
+        pl = plan_transition(params, pts[i], x0, gain, ts=ts, reference=ref,
+                             max_steps=int(max_steps), suggest=False)
+        planned[i] = pl.admitted
+    return PlanMap(pts, ev, one, st, planned, x0, ref, len(todo), time.thread_time() - t0)

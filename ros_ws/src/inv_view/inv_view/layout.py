@@ -67,6 +67,10 @@ def _page(ns: str):
                           config=fl.PlotConfig(
         paths=[s(f'{reg}.steady_q_hi[:]', 'steady state, top', '#f4a261', x=f'{reg}.column_p[:]'),
                s(f'{reg}.steady_q_lo[:]', 'steady state, bottom', '#f4a261', x=f'{reg}.column_p[:]'),
+               s(f'{reg}.planned_q_hi[:]', 'with a plan (from plan_x0), top', '#5fae6e',
+                 'dashed', x=f'{reg}.column_p[:]'),
+               s(f'{reg}.planned_q_lo[:]', 'with a plan (from plan_x0), bottom', '#5fae6e',
+                 'dashed', x=f'{reg}.column_p[:]'),
                s(f'{reg}.one_step_q_hi[:]', 'one step (sampled), top', '#1d4ed8',
                  x=f'{reg}.column_p[:]'),
                s(f'{reg}.one_step_q_lo[:]', 'one step (sampled), bottom', '#1d4ed8',
