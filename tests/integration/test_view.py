@@ -407,3 +407,76 @@ def test_up_view_and_record_commands():
     for t, ty in {**TOPICS, **view_topics()}.items():
         assert f'"{t}:{ty}"' in rec
     assert 'view' not in node_commands(gain=GAIN, ts=1e-3)
+
+
+def test_region_carries_the_planned_region_from_its_own_state(ros_context):
+    """view/region's plan map (background worker): from the measured state it names,
+    one step <= planned <= steady on the evaluated points, each steady-only point planned
+    exactly when plan_transition (called here) finds a plan within plan_max_steps, and the
+    planned outline is the brute-force one; decoded by a protocol client."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from inv_certificate.plan import plan_transition
+    from inv_core import PlantParams
+    from inv_interfaces.msg import Measurement
+    from inv_ros.spin import SpinThread
+    from inv_view.derive import region_grid
+    from inv_view.view_node import ViewNode
+
+    node = ViewNode(context=ros_context, parameter_overrides=[
+        Parameter('port', value=0), Parameter('gain', value=list(GAIN)),
+        Parameter('region_rate', value=10.0), Parameter('region_grid', value=[21, 15]),
+        Parameter('plan_rate', value=10.0), Parameter('plan_duty', value=1.0),
+        Parameter('plan_stride', value=1), Parameter('plan_max_steps', value=10)])
+    pub = rclpy.create_node('suite_stub', namespace=NS, context=ros_context)
+    ex = SingleThreadedExecutor(context=ros_context)
+    for n in (node, pub):
+        ex.add_node(n)
+    spin = SpinThread(ex).start()
+    c = Client(node.server.port)
+    x0 = (1234.5, -321.0)
+    try:
+        mp = pub.create_publisher(Measurement, 'measurement',
+                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+        assert wait_until(lambda: (c.pump(0.1), len(c.channels) >= 9)[1], timeout=10)
+        subs = c.subscribe_all()
+        assert wait_until(lambda: mp.get_subscription_count() >= 1, timeout=10)
+        mp.publish(Measurement(step=7, run_id=1, ts=1e-3, p=x0[0], q=x0[1], vg=110.0))
+        chan = c.by_topic()[f'{NS}/view/region']
+        dec = _decoder(chan)
+        found = []
+
+        def planned():
+            c.pump(0.1)
+            found[:] = [r for r in (dec(p) for _, p in c.data.get(subs[chan['topic']], []))
+                        if len(r.plan_evaluated) and r.plan_step == 7]
+            return bool(found)
+        assert wait_until(planned, timeout=30)
+    finally:
+        c.close()
+        spin.stop()
+        pub.destroy_node()
+        node.destroy_node()
+    r = found[-1]
+    assert tuple(r.plan_x0) == x0 and tuple(r.x0) == x0
+    assert all(math.isnan(v) for v in r.plan_reference)      # no setpoint in force: at rest
+    pts = region_grid(21, 15)
+    assert np.allclose(np.column_stack([r.p, r.q]), pts)
+    ev, pl = np.array(r.plan_evaluated), np.array(r.planned)
+    one, st = np.array(r.one_step), np.array(r.steady)
+    assert ev.all()                                           # stride 1: every point
+    assert np.all(pl[one]) and not np.any(pl & ~st)           # one step <= planned <= steady
+    assert r.plan_one_step_count == one.sum() < r.planned_count == pl.sum() < st.sum()
+    assert r.plan_evaluated_count == len(pts) and r.plan_compute_time_s > 0
+    params = PlantParams()
+    for i in np.flatnonzero(st & ~one):
+        p = plan_transition(params, pts[i], x0, GAIN, ts=1e-3, max_steps=10, suggest=False)
+        assert bool(pl[i]) == (p.admitted and p.duration_steps <= 10), (pts[i], p.status)
+    for j, pc in enumerate(r.column_p):
+        qs = [q for (pp, q), ok in zip(pts, pl) if ok and pp == pc]
+        if qs:
+            assert (r.planned_q_lo[j], r.planned_q_hi[j]) == (min(qs), max(qs))
+        else:
+            assert math.isnan(r.planned_q_lo[j]) and math.isnan(r.planned_q_hi[j])

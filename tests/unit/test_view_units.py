@@ -253,3 +253,71 @@ def test_timeseries_zooms_units_and_margin():
         assert text_overlaps(fig) == []
     finally:
         plt.close(fig)
+
+
+# ---------------------------------------------------------------- planned region (plan map)
+
+GAIN_T = (0.08, 0.06, -0.02, 0.16)
+
+
+def test_subgrid_mask_takes_every_nth_distinct_p_and_q():
+    from inv_view.derive import region_grid, subgrid_mask
+    pts = region_grid(21, 15)
+    ps, qs = sorted(set(pts[:, 0])), sorted(set(pts[:, 1]))
+    for stride in (1, 2, 3):
+        want = [(p in ps[::stride]) and (q in qs[::stride]) for p, q in pts]
+        assert subgrid_mask(pts, stride).tolist() == want
+    with pytest.raises(ValueError):
+        subgrid_mask(pts, 0)
+
+
+def test_plan_map_is_the_one_step_region_plus_the_points_a_plan_reaches():
+    """one step <= planned <= steady on the evaluated points; each steady-only point is
+    planned exactly when plan_transition (called here, point by point) finds a verified
+    plan within max_steps; and a planned point's schedule, simulated here over V_G, keeps
+    U in the limits."""
+    from inv_certificate import certify
+    from inv_certificate.plan import plan_transition
+    from inv_view.derive import plan_map, region_grid, subgrid_mask
+    pts = region_grid(21, 15)
+    x0 = (1234.5, -321.0)
+    ev = subgrid_mask(pts, 2)
+    pm = plan_map(P, pts, x0, GAIN_T, DEFAULT_TS, evaluate=ev, max_steps=10)
+    one = np.array([certify(P, x, x0, GAIN_T, ts=DEFAULT_TS).admitted for x in pts])
+    st = np.array([certify(P, x, x0, GAIN_T, ts=DEFAULT_TS, mode='steady').admitted
+                   for x in pts])
+    assert pm.evaluated.tolist() == ev.tolist()
+    assert pm.one_step.tolist() == one.tolist() and pm.steady.tolist() == st.tolist()
+    assert not np.any(pm.planned & ~ev)
+    assert np.all(pm.planned[one & ev]) and not np.any(pm.planned & ~st)
+    steady_only = np.flatnonzero(ev & st & ~one)
+    assert pm.plans_run == len(steady_only)
+    want = {}
+    for i in steady_only:
+        pl = plan_transition(P, pts[i], x0, GAIN_T, ts=DEFAULT_TS, max_steps=10, suggest=False)
+        want[i] = pl.admitted and pl.duration_steps <= 10
+    assert {i: bool(pm.planned[i]) for i in steady_only} == want
+    # the map is not trivial: more than one step, less than steady
+    n_one, n_pl, n_st = (int((m & ev).sum()) for m in (one, pm.planned, st))
+    assert 0 < n_one < n_pl < n_st
+    # a longer plan horizon can only add points
+    pm2 = plan_map(P, pts, x0, GAIN_T, DEFAULT_TS, evaluate=ev, max_steps=1000)
+    assert np.all(pm2.planned >= pm.planned) and pm2.planned.sum() > pm.planned.sum()
+    # independent check of two planned points: their schedule simulated over V_G
+    k = np.reshape(GAIN_T, (2, 2))
+    vgs = np.linspace(P.vg_min, P.vg_max, 9)
+    for i in [j for j in steady_only if pm.planned[j]][:2]:
+        pl = plan_transition(P, pts[i], x0, GAIN_T, ts=DEFAULT_TS, max_steps=10, suggest=False)
+        segs = [(s, tuple(r)) for s, r in pl.segments]
+        u = np.array([_simulate(P, x0, segs, k, DEFAULT_TS, vg, 400) for vg in vgs])
+        assert u.min() >= P.u_min and u.max() <= P.u_max, (pts[i], u.min(), u.max())
+
+
+def test_plan_map_stops_and_refuses_bad_input():
+    from inv_view.derive import plan_map, region_grid
+    pts = region_grid(21, 15)
+    assert plan_map(P, pts, (0.0, 0.0), GAIN_T, DEFAULT_TS, should_stop=lambda: True) is None
+    with pytest.raises(ValueError, match='finite'):
+        plan_map(P, pts, (math.nan, 0.0), GAIN_T, DEFAULT_TS)
+    with pytest.raises(ValueError, match='one flag per point'):
+        plan_map(P, pts, (0.0, 0.0), GAIN_T, DEFAULT_TS, evaluate=[True])
