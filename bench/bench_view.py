@@ -1,15 +1,22 @@
-"""./run bench view: late commands of the real-time suite with and without the live view.
+"""./run bench view: the live view's cost: its CPU per message, and late commands of the
+real-time suite with and without it, interleaved.
 
-Runs ``./run up``'s processes (simulator in real time at 1 kHz, controller, admission)
-in a domain of their own: alone, with the view node and a Foxglove protocol client
-subscribed to every channel it advertises (so the view forwards every message), with the
-view forwarding every n-th 1 kHz message (``forward_every``), and alone again. A probe node here takes the measurements and commands (raw) and counts a
-command *late* when it arrived after the next measurement (the simulator then applies the
-previous command for one more step). Reported: late fraction and command latency
-(p50/p99, measurement received -> its command received) per condition, and the ratio of
-late fractions (view / baseline), both measured in the same run.
+1. In-process (CPU time, ``time.thread_time``; valid on a loaded machine): the view's
+   callbacks on the 1 kHz topics (decode, decimation, forwarding to the server), the
+   region (two batched masks), the plan map (planned region).
+2. Real time: ``./run up``'s processes (simulator at 1 kHz, controller, admission) in a
+   domain of their own, under conditions run *interleaved* (every repeat runs each
+   condition once, the order rotated), several repeats: no view; the view with a
+   Foxglove protocol client subscribed to every channel (so it forwards every message);
+   the same with the planned region off (``plan_rate 0``); the view forwarding every n-th
+   1 kHz message (``forward_every``). A probe node counts a command *late* when it arrived
+   after the next measurement (the simulator then applies the previous command one more
+   step). Reported per run: late fraction, latency p50/p99, the CPU (utime + stime from
+   /proc, % of one core) of the view, simulator and controller processes; then per
+   condition the ratio of late fractions against no view, pooled over the repeats and as
+   the median of the per-repeat ratios.
 
-  ./run bench view [--seconds 10]
+  ./run bench view [--seconds 10] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -20,9 +27,9 @@ import os
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
-
 
 def _probe(ctx, stop, out):
     import rclpy
@@ -86,15 +93,24 @@ def _client(port, stop, counts):
                 counts[channels.get(sub, sub)] = counts.get(channels.get(sub, sub), 0) + 1
 
 
-def _run(view: bool, seconds: float, port: int, every: int = 1) -> dict:
+def _cpu(pid) -> float:
+    """utime + stime of process ``pid`` so far, s (NaN if it is gone)."""
+    try:
+        f = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+        return (int(f[11]) + int(f[12])) / os.sysconf('SC_CLK_TCK')
+    except (OSError, IndexError, ValueError):
+        return float('nan')
+
+
+def _run(view: bool, seconds: float, port: int, extra=()) -> dict:
     import rclpy
     from inv_bringup.scenario import config_gain
     from inv_bringup.up import node_commands, start, stop
     gain, ts = config_gain()
     cmds = node_commands(gain=gain, ts=ts, grid={'kind': 'random_walk'},
                          view=port if view else None)
-    if view and every > 1:
-        cmds['view'] += ['-p', f'forward_every:={every}']
+    if view:
+        cmds['view'] += [x for kv in extra for x in ('-p', kv)]
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     out = {'meas': {}, 'cmd': {}}
@@ -108,12 +124,17 @@ def _run(view: bool, seconds: float, port: int, every: int = 1) -> dict:
         if view:
             client = threading.Thread(target=_client, args=(port, halt, counts), daemon=True)
             client.start()
-        # warm-up: until commands flow, then measure for `seconds`
+        # warm-up: until commands flow (and the client subscribed), then measure
         deadline = time.monotonic() + 60
         while len(out['cmd']) < 500 and time.monotonic() < deadline:
             time.sleep(0.1)
+        if view:
+            time.sleep(3.5)          # the client's advertise window before it subscribes
         first = max(out['meas']) if out['meas'] else 0
+        c0 = {k: _cpu(p.pid) for k, p in procs.items()}
+        w0 = time.monotonic()
         time.sleep(seconds)
+        cpu = {k: (_cpu(p.pid) - c0[k]) / (time.monotonic() - w0) for k, p in procs.items()}
         last = max(out['meas'])
     finally:
         halt.set()
@@ -136,41 +157,120 @@ def _run(view: bool, seconds: float, port: int, every: int = 1) -> dict:
     return {'steps': len(steps), 'late': late, 'late_fraction': late / max(1, len(steps)),
             'missing': len(steps) - lat, 'p50_ms': float(np.percentile(lats, 50)) if lat else None,
             'p99_ms': float(np.percentile(lats, 99)) if lat else None, 'codes': codes,
-            'client_messages': sum(counts.values()), 'client_topics': len(counts)}
+            'client_messages': sum(counts.values()), 'client_topics': len(counts), 'cpu': cpu}
+
+
+def in_process(n: int = 5000) -> dict:
+    """CPU time (this thread) of the view's own work, without ROS transport: per message of
+    each 1 kHz topic through the node's subscription callback (decode, decimation,
+    forwarding to a running server), one region message, one plan map."""
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.serialization import serialize_message
+    from inv_interfaces.msg import Command, Measurement, VoltageTruth
+    from inv_view.view_node import ViewNode
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = ViewNode(context=ctx, parameter_overrides=[Parameter('port', value=0),
+                                                      Parameter('plan_rate', value=0.0)])
+    try:
+        cbs = {sub.topic_name.rsplit('/', 1)[-1]: sub.callback for sub in node.subscriptions}
+        make = {'measurement': lambda k: Measurement(step=k, run_id=1, ts=1e-3, p=2400.0 + k % 7,
+                                                     q=-350.0, vg=110.0),
+                'command': lambda k: Command(step=k, run_id=1, u_p=12100.0, u_q=-40.0),
+                'truth': lambda k: VoltageTruth(step=k, run_id=1, vg=110.0, u_mag=110.0 + k % 3,
+                                                u_min=104.5, u_max=115.5)}
+        out = {}
+        for topic, f in make.items():
+            data = [serialize_message(f(k)) for k in range(n)]
+            cb = cbs[topic]
+            t0 = time.thread_time()
+            for d in data:
+                cb(d)
+            out[topic] = (time.thread_time() - t0) / n
+        u = node.units[0]
+        t0 = time.thread_time()
+        for _ in range(10):
+            node._publish_region(u)
+        out['region'] = (time.thread_time() - t0) / 10
+        from inv_view import derive
+        pm = derive.plan_map(u.params, u.grid, (u.x[2], u.x[3]), u.gain, node._ts,
+                             evaluate=u.plan_eval, max_steps=int(node._v['plan_max_steps']))
+        out['plan_map'] = pm.compute_time_s
+        out['plan_points'] = (int(pm.evaluated.sum()), pm.plans_run, int(pm.planned.sum()))
+        out['region_rate'] = float(node._v['region_rate'])
+        out['plan_rate'] = float(node._v['plan_rate']) or 0.5
+        out['plan_duty'] = float(node._v['plan_duty'])
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    return out
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='./run bench view', description=__doc__.splitlines()[0])
-    ap.add_argument('--seconds', type=float, default=10.0, help='measured seconds per condition')
-    ap.add_argument('--port', type=int, default=18765, help='Foxglove port of the view run')
-    ap.add_argument('--every', type=int, default=10, help='forward_every of the third run')
+    ap.add_argument('--seconds', type=float, default=10.0, help='measured seconds per run')
+    ap.add_argument('--repeats', type=int, default=3, help='runs of every condition')
+    ap.add_argument('--port', type=int, default=18765, help='Foxglove port of the view runs')
+    ap.add_argument('--every', type=int, default=10, help='forward_every of the last condition')
     args = ap.parse_args(argv)
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     from domain_coordinator import domain_id
     with domain_id() as dom:
         os.environ['ROS_DOMAIN_ID'] = str(dom)
-        print(f'ROS_DOMAIN_ID={dom}, {args.seconds:g} s per condition, simulator real time 1 kHz',
-              flush=True)
-        res = {}
-        for name, view, every in (('baseline (no view)', False, 1),
-                                  ('with view + 1 client', True, 1),
-                                  (f'view, forward_every {args.every}', True, args.every),
-                                  ('baseline again', False, 1)):
-            r = _run(view, args.seconds, args.port, every)
-            res[name] = r
-            extra = (f', client received {r["client_messages"]} messages on '
-                     f'{r["client_topics"]} topics' if view else '')
-            print(f'{name:26s}: {r["steps"]} steps, late {r["late"]} '
-                  f'({100 * r["late_fraction"]:.2f} %), no command {r["missing"]}, latency p50 '
-                  f'{r["p50_ms"]:.3f} ms p99 {r["p99_ms"]:.3f} ms{extra}', flush=True)
-    base = (res['baseline (no view)']['late_fraction'] + res['baseline again']['late_fraction']) / 2
-    v = res['with view + 1 client']['late_fraction']
-    ratio = v / base if base > 0 else float('inf') if v > 0 else 1.0
-    print(f'late fraction with the view / without: {ratio:.2f} '
-          f'({100 * v:.2f} % vs {100 * base:.2f} %, mean of the two baselines)')
-    v2 = res[f'view, forward_every {args.every}']['late_fraction']
-    print(f'late fraction with the view forwarding every {args.every}th 1 kHz message / '
-          f'without: {v2 / base if base > 0 else float("nan"):.2f}')
+        ip = in_process()
+        per_step = ip['measurement'] + ip['command'] + ip['truth']
+        plan_def = min(ip['plan_map'] * ip['plan_rate'], ip['plan_duty'])
+        print(f'ROS_DOMAIN_ID={dom}\n1. the view\'s own CPU (thread_time, in-process, no ROS '
+              'transport):')
+        for t in ('measurement', 'command', 'truth'):
+            print(f'   {t:12s} callback: {1e6 * ip[t]:7.2f} us/message')
+        print(f'   1 kHz topics together: {1e6 * per_step:.1f} us per step = '
+              f'{100 * per_step * 1000:.2f} % of one core at 1 kHz')
+        print(f'   view/region: {1e3 * ip["region"]:.2f} ms per message = '
+              f'{100 * ip["region"] * ip["region_rate"]:.2f} % of one core at '
+              f'{ip["region_rate"]:g} Hz')
+        ev, runs, npl = ip['plan_points']
+        print(f'   plan map: {ip["plan_map"]:.3f} s CPU ({ev} points decided, {runs} '
+              f'plan_transition calls, {npl} planned) -> at most {100 * plan_def:.1f} % of '
+              f'one core (plan_rate {ip["plan_rate"]:g} Hz, plan_duty {ip["plan_duty"]:g}; one '
+              f'map every {max(1 / ip["plan_rate"], ip["plan_map"] / ip["plan_duty"]):.1f} s)')
+        conds = [('no view', False, ()),
+                 ('view + client', True, ()),
+                 ('view + client, no plans', True, ('plan_rate:=0.0',)),
+                 (f'view + client, forward_every {args.every}', True,
+                  (f'forward_every:={args.every}',))]
+        print(f'2. real time (1 kHz), {args.seconds:g} s per run, {args.repeats} repeat(s), '
+              'conditions interleaved (loaded machine: wall-clock figures)', flush=True)
+        res = {c[0]: [] for c in conds}
+        for i in range(args.repeats):
+            for j in range(len(conds)):
+                name, view, extra = conds[(i + j) % len(conds)]
+                r = _run(view, args.seconds, args.port, extra)
+                res[name].append(r)
+                cpu = r['cpu']
+                extra_txt = (f', view CPU {100 * cpu["view"]:.1f} %, client got '
+                             f'{r["client_messages"]} msgs' if view else '')
+                print(f'   [{i + 1}] {name:34s}: {r["steps"]:6d} steps, late '
+                      f'{100 * r["late_fraction"]:5.2f} %, p50 {r["p50_ms"]:.3f} ms p99 '
+                      f'{r["p99_ms"]:.2f} ms, CPU sim {100 * cpu["sim"]:.0f} % controller '
+                      f'{100 * cpu["controller"]:.0f} %{extra_txt}', flush=True)
+    base = res['no view']
+    b_pool = sum(r['late'] for r in base) / max(1, sum(r['steps'] for r in base))
+    print('3. late commands against no view (pooled over the repeats; median of the '
+          'per-repeat ratios). No stated target: the view must not be what makes commands '
+          'late; a quiet machine is the reference measurement')
+    print(f'   {"no view":34s}: {100 * b_pool:.2f} % late')
+    for name, _v, _e in conds[1:]:
+        rs = res[name]
+        pool = sum(r['late'] for r in rs) / max(1, sum(r['steps'] for r in rs))
+        pairs = [a['late_fraction'] / b['late_fraction'] for a, b in zip(rs, base)
+                 if b['late_fraction'] > 0]
+        med = float(np.median(pairs)) if pairs else float('nan')
+        vcpu = float(np.mean([r['cpu']['view'] for r in rs]))
+        print(f'   {name:34s}: {100 * pool:.2f} % late, ratio {pool / b_pool if b_pool else float("nan"):.2f} '
+              f'pooled, {med:.2f} median of {len(pairs)} paired; view process CPU '
+              f'{100 * vcpu:.1f} % of one core')
     return 0
 
 
