@@ -301,6 +301,22 @@ def test_layout_refers_only_to_served_topics_and_matches_its_builder():
     assert text == layout_json([NS]), 'layouts/inverter.json is stale: python -m inv_view.layout'
     used = layout_topics(json.loads(text))
     assert used and used <= set(served_topics(NS)), used - set(served_topics(NS))
+    # every message path names a field of its topic's type (first field after the topic)
+    import importlib
+    import re
+    served = served_topics(NS)
+    paths = set(re.findall(r'"(?:value|xValuePath|topicPath)": "(/[^"]+)"', text))
+    assert paths
+    for path in paths:
+        topic = next(t for t in sorted(served, key=len, reverse=True) if path.startswith(t))
+        rest = path[len(topic):]
+        if not rest:
+            continue
+        field = re.match(r'\.([a-z_0-9]+)', rest).group(1)
+        pkg, kind, name = served[topic].split('/')
+        cls = getattr(importlib.import_module(f'{pkg}.{kind}'), name)
+        assert field in cls.get_fields_and_field_types(), (path, served[topic])
+    assert any('planned_q_hi' in p for p in paths)
     # each panel kind the issue asks for is there
     kinds = [p['panelType'] for p in _panels(json.loads(text))]
     assert kinds.count('Plot') >= 4 and 'Table' in kinds and 'RawMessages' in kinds

@@ -3,12 +3,14 @@
 Owns
   * ``view_node``: a node in a suite's namespace that serves the suite's topics and
     three derived topics (``names.VIEW_TOPICS``: the decimated U/V_G envelope with its
-    limits, the achievable region from the latest measured state, a decisions table)
+    limits, the achievable region from the latest measured state with the planned region
+    of a background plan map, a decisions table), or the same for every namespace of a
+    fleet (``namespaces``) in one node,
     through the Foxglove WebSocket server, read-only, and publishes the derived topics on
     ROS so that the recorder records them;
   * ``server``: the one wrapper around the ``foxglove`` SDK (channels with ``ros2msg``
     schemas and ``cdr`` messages, no client capability);
-  * ``derive``: the ROS-free computations behind the derived topics;
+  * ``derive``: the ROS-free computations behind the derived topics (the plan map too);
   * ``envelope`` and ``textplot``: the predicted worst-case U of a trajectory (one setpoint
     or a schedule of segments) and its compact text plot for the operator CLI;
   * ``layout``: the Foxglove layout (``layouts/inverter.json``) built for one or more
