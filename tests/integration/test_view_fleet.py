@@ -102,6 +102,14 @@ def test_one_view_serves_every_inverter_of_the_fleet(ros_context):
                     for _, p in c.data.get(subs[f'{s.namespace}/view/region'], []))
                 for s in fleet.inverters)
         assert wait_until(enough, timeout=60)
+        # a dry-run fleet dispatch: every inverter's admission decides its share
+        resp = fs.request(1500.0, 0.0, dry_run=True)
+        assert not resp.refused, resp.error
+        shares = {sh.name: sh for sh in resp.shares}
+        assert set(shares) == set(fleet.names) and all(sh.answered for sh in shares.values())
+        assert wait_until(lambda: (c.pump(0.1), all(
+            c.data.get(subs[f'{s.namespace}/{t}']) for s in fleet.inverters
+            for t in ('decisions', 'view/decisions_table')))[1], timeout=30)
         # the fleet's layout (one tab per inverter) names only advertised topics
         lay = json.loads(layout_json([s.namespace for s in fleet.inverters]))
         assert layout_topics(lay) <= set(c.by_topic())
@@ -141,6 +149,15 @@ def test_one_view_serves_every_inverter_of_the_fleet(ros_context):
         ref = achievable_mask(s.params, pts, tuple(r.x0), s.gain, ts=fleet.ts, mode='sampled')
         ref_st = achievable_mask(s.params, pts, tuple(r.x0), s.gain, ts=fleet.ts, mode='steady')
         assert list(r.one_step) == ref.tolist() and list(r.steady) == ref_st.tolist()
+        d = _decoder(chans[f'{ns}/decisions'])(c.data[subs[f'{ns}/decisions']][-1][1])
+        assert (d.p_ref_requested, d.q_ref_requested) == (shares[s.name].p_ref,
+                                                          shares[s.name].q_ref)
+        assert d.dry_run and d.admitted == shares[s.name].admitted
+        tab = _decoder(chans[f'{ns}/view/decisions_table'])(
+            c.data[subs[f'{ns}/view/decisions_table']][-1][1])
+        row = tab.rows[0]
+        assert (row.p_ref, row.q_ref) == (shares[s.name].p_ref, shares[s.name].q_ref)
+        assert row.verdict == ('dry-run' if shares[s.name].admitted else 'rejected')
     # the three inverters' regions differ (different plants): a shared plant would not
     counts = {s.name: next(dec_r.steady_count for dec_r in (
         _decoder(chans[f'{s.namespace}/view/region'])(p)
