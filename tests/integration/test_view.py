@@ -28,6 +28,7 @@ from websockets.sync.client import connect  # noqa: E402
 NS = '/inverter'
 GAIN = (0.08, 0.06, -0.02, 0.16)
 LAYOUT = Path(__file__).resolve().parents[2] / 'ros_ws/src/inv_view/layouts/inverter.json'
+DIAG, DIAG_TYPE = '/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray'
 FORBIDDEN = {'clientPublish', 'services', 'parameters', 'parametersSubscribe',
              'connectionGraph', 'assets'}
 
@@ -112,7 +113,8 @@ def view(ros_context, tmp_path):
         Parameter('region_grid', value=[21, 15]), Parameter('table_rows', value=3)])
     bag = tmp_path / 'view.mcap'
     rec = Recorder(context=ros_context, output=str(bag),
-                       topics=[f'{t}:{ty}' for t, ty in served_topics(NS).items()])
+                   topics=[f'{t}:{ty}' for t, ty in served_topics(NS).items()]
+                   + [f'{DIAG}:{DIAG_TYPE}'])
     pub = rclpy.create_node('suite_stub', namespace=NS, context=ros_context)
     ex = SingleThreadedExecutor(context=ros_context)
     for n in (node, rec, pub):
@@ -256,6 +258,31 @@ def test_protocol_client_sees_channels_schemas_live_values_and_no_write_access(v
         e = _decoder(chans[f'{NS}/view/u_envelope'])(c.data[env_sub][-1][1])
         assert (e.u_pred_lo, e.u_pred_hi, e.certificate_id) == (106.25, 114.75, 'c2')
 
+        # --- the grid diagnostics: served once a publisher appears, decoded
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+        dpub = pub.create_publisher(DiagnosticArray, DIAG, 10)
+        sent = DiagnosticArray(status=[DiagnosticStatus(level=DiagnosticStatus.WARN,
+                                                        name='adm: grid envelope',
+                                                        hardware_id=NS, message='rate high')])
+
+        def diag_seen():
+            dpub.publish(sent)
+            c.pump(0.1)
+            ch = c.by_topic().get(DIAG)
+            if ch is None:
+                return False
+            if 1000 not in c.data and not getattr(c, '_diag_sub', False):
+                c.ws.send(json.dumps({'op': 'subscribe', 'subscriptions': [
+                    {'id': 1000, 'channelId': ch['id']}]}))
+                c._diag_sub = True
+            return bool(c.data.get(1000))
+        assert wait_until(diag_seen, timeout=20)
+        ch = c.by_topic()[DIAG]
+        assert ch['schemaName'] == DIAG_TYPE and ch['encoding'] == 'cdr'
+        got_d = _decoder(ch)(c.data[1000][-1][1])
+        assert [(x.level, x.hardware_id, x.message) for x in got_d.status] == [
+            (1, NS, "rate high")]
+
         # --- a client that tries to write: advertise a channel on the setpoint topic and
         # publish on it, call a service, set a parameter. Nothing reaches ROS.
         got = []
@@ -300,11 +327,13 @@ def test_layout_refers_only_to_served_topics_and_matches_its_builder():
     text = LAYOUT.read_text()
     assert text == layout_json([NS]), 'layouts/inverter.json is stale: python -m inv_view.layout'
     used = layout_topics(json.loads(text))
-    assert used and used <= set(served_topics(NS)), used - set(served_topics(NS))
+    allowed = {**served_topics(NS), DIAG: DIAG_TYPE}      # /diagnostics once it appears
+    assert used and used <= set(allowed), used - set(allowed)
+    assert DIAG in used
     # every message path names a field of its topic's type (first field after the topic)
     import importlib
     import re
-    served = served_topics(NS)
+    served = allowed
     paths = set(re.findall(r'"(?:value|xValuePath|topicPath)": "(/[^"]+)"', text))
     assert paths
     for path in paths:
@@ -325,7 +354,7 @@ def test_layout_refers_only_to_served_topics_and_matches_its_builder():
     assert [t['title'] for t in fleet['content']['tabs']] == ['/inv1', '/inv2']
     for tab in fleet['content']['tabs']:
         ns = tab['title']
-        assert layout_topics(tab) <= set(served_topics(ns))
+        assert layout_topics(tab) <= set(served_topics(ns)) | {DIAG}
 
 
 def _panels(o):

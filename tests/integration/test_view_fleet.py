@@ -43,7 +43,7 @@ def test_fleet_commands_with_view_serve_and_record_every_inverter():
         assert f'ns.{s.name}.plant.l:={s.params.l!r}' in view
         assert f'ns.{s.name}.decisions_topic:={suite_names(s.namespace)["decisions"]}' in view
     rec = next(a for a in cmds['recorder'] if a.startswith('topics:='))
-    want = {}
+    want = {'/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
     for s in fleet.inverters:
         want.update(view_topics(s.namespace))
     assert want == fleet_view_topics(fleet)
@@ -110,12 +110,12 @@ def test_one_view_serves_every_inverter_of_the_fleet(ros_context):
         assert wait_until(lambda: (c.pump(0.1), all(
             c.data.get(subs[f'{s.namespace}/{t}']) for s in fleet.inverters
             for t in ('decisions', 'view/decisions_table')))[1], timeout=30)
+        # /diagnostics (every admission publishes it) is served once, when it appears
+        assert wait_until(lambda: (c.pump(0.1), '/diagnostics' in c.by_topic())[1], timeout=20)
         # the fleet's layout (one tab per inverter) names only advertised topics
         lay = json.loads(layout_json([s.namespace for s in fleet.inverters]))
         assert layout_topics(lay) <= set(c.by_topic())
         assert [t['title'] for t in lay['content']['tabs']] == ['/inv1', '/inv2', '/inv3']
-        # /diagnostics (every admission publishes it) is served once, when it appears
-        assert wait_until(lambda: (c.pump(0.1), '/diagnostics' in c.by_topic())[1], timeout=20)
     finally:
         if c is not None:
             c.close()

@@ -2,7 +2,7 @@
 
 Built with the SDK's layout classes (``foxglove.layouts``, plain data, no server). Every
 panel refers to a topic that the view serves live *and* the recorder records (the suite's
-topics and the view's derived ones), so the same layout opens a running suite and a bag.
+topics, ``/diagnostics`` and the view's derived ones), so the same layout opens a running suite and a bag.
 One namespace: one page; several (a fleet): one tab per namespace.
 
 ``python -m inv_view.layout [NS ...] > file.json`` writes it; the shipped file is
@@ -83,6 +83,10 @@ def _page(ns: str):
                           config=fl.TableConfig(topic_path=f'{t(names.DECISIONS_TABLE)}.rows'))
     raw = fl.RawMessagesPanel(title='Latest decision and its certificate',
                               config=fl.RawMessagesConfig(topic_path=t(topics.DECISIONS)))
+    # the admission node's grid-envelope status (absolute /diagnostics, hardware_id = ns)
+    diag = fl.DiagnosticsSummaryPanel(
+        title='Grid envelope (admission diagnostics)', config=fl.DiagnosticsSummaryConfig(
+            topic_to_render=names.DIAGNOSTICS, hardware_id_filter=ns, sort_by_level=True))
 
     def col(*items):
         return fl.SplitContainer(direction='column',
@@ -90,7 +94,8 @@ def _page(ns: str):
     return fl.SplitContainer(direction='row', items=[
         fl.SplitItem(proportion=3, content=col((2, u_plot), (1, vg_plot), (1, pq_plot),
                                                (1, u_cmd))),
-        fl.SplitItem(proportion=2, content=col((2, region), (1, table), (1, raw))),
+        fl.SplitItem(proportion=2, content=col((2, region), (1, table), (1, raw),
+                                               (0.5, diag))),
     ])
 
 
