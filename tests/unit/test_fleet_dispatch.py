@@ -187,3 +187,44 @@ def test_bad_input_is_a_dispatch_error(x0s, total):
 def test_unstable_gain_is_refused():
     with pytest.raises(DispatchError, match='stabilise'):
         FleetModel([Unit(PlantParams(), (-1.0, 0.0, 0.0, -1.0), TS)])
+
+
+@pytest.mark.parametrize('seed', range(4))
+def test_transfer_margins_are_tight_lower_bounds_of_certify(seed):
+    """The search's fast evaluation of pairwise transfers (the per-fleet direction
+    response) against ``certify`` of every moved share, receiver and givers."""
+    from inv_fleet.dispatch import _DIRS
+    rng = np.random.default_rng(200 + seed)
+    n = 4
+    units = _units(60 + seed, n)
+    model = FleetModel(units)
+    x = np.column_stack([rng.uniform(0, 2500, n), rng.uniform(-500, 300, n)])
+    x0s = np.column_stack([rng.uniform(0, 2500, n), rng.uniform(-500, 300, n)])
+    i = int(rng.integers(n))
+    rho = float(rng.uniform(20.0, 900.0))
+    mi, mg = model.transfer_margins(x, x0s, i, rho)
+    assert mi.shape == (len(_DIRS),) and mg.shape == (n, len(_DIRS))
+    for d, direction in enumerate(_DIRS):
+        rows = [(i, x[i] + rho * direction, mi[d])]
+        rows += [(j, x[j] - rho * direction, mg[j, d]) for j in range(n) if j != i]
+        for j, share, lb in rows:
+            ref, ok = _margin(units[j], share, x0s[j])
+            assert lb <= ref + 1e-9, (j, d, lb, ref)
+            assert lb >= ref - 2e-3, (j, d, lb, ref)
+            if lb > 1e-6:
+                assert ok
+
+
+def test_with_bound_is_the_bound_of_the_split_found():
+    units = _units(70, 3)
+    model = FleetModel(units)
+    x0s = np.array([[300.0, 0.0], [800.0, -50.0], [100.0, 20.0]])
+    d = dispatch(model, x0s, [2400.0, -90.0], bound=False)
+    assert d.bound is None and d.bound_status == 'not computed'
+    b = dispatch(model, x0s, [2400.0, -90.0], bound=True)
+    bnd, status = margin_upper_bound(model, x0s, d.total)
+    from inv_fleet.dispatch import with_bound
+    w = with_bound(model, x0s, d)
+    assert w.bound == pytest.approx(bnd) and w.bound_status == status == 'optimal'
+    assert w.bound == pytest.approx(b.bound) and w.reason == b.reason
+    assert 'gap' in w.reason and w.bound_time_s > 0.0

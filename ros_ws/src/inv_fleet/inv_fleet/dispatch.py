@@ -48,7 +48,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.linalg import solve_discrete_lyapunov
@@ -56,20 +56,22 @@ from scipy.linalg import solve_discrete_lyapunov
 from inv_core import PlantParams, as_gain, closed_loop_matrix, feedforward_offset
 from inv_certificate import CertificateError, certify
 from inv_certificate._voltage import extremes as _extremes
+from inv_certificate._voltage import extremes_sq as _extremes_sq
 
 __all__ = ['Unit', 'FleetModel', 'Split', 'Dispatch', 'DispatchError', 'split_total',
-           'dispatch', 'margin_upper_bound', 'MARGIN_EPS']
+           'dispatch', 'with_bound', 'margin_upper_bound', 'MARGIN_EPS']
 
 #: A share counts as certified by the search only with a margin above this (V).
 MARGIN_EPS = 1e-6
 _HORIZONS = (48, 64, 96, 128, 192, 256, 512)
 _TAIL_TARGET = 1e-3          # V of tail after H steps for a 10 kW error
 _DIRS = np.array([[math.cos(a), math.sin(a)] for a in np.arange(12) * (math.pi / 6)])
-_STEPS = (1.0,)
 _SOFT_TAU = 1e-3             # V, final sharpness of the soft-min
 _TAU0 = 0.05                 # V, its start (continuation)
 _STAGE1 = 16                 # steps of the first evaluation stage
 _STAGE_TOL = 1e-4            # V of margin the stage-1 tail may cost
+_FEASIBLE = 0.01             # V: a bisection trial stops at a split this certified
+_STAGE_T = 48                # steps of the first stage of the transfers' walk
 _BOUND_STEPS = (0, 1, 2, 3, 5, 8, 13, 21, 34)
 
 
@@ -152,9 +154,22 @@ class FleetModel:
         self.d_max = np.array([u.params.d_max for u in units])
         self.u_min = np.array([u.params.u_min for u in units])
         self.u_max = np.array([u.params.u_max for u in units])
+        # static data of the pairwise transfers (one per direction of _DIRS): moving the
+        # share by delta = rho * dir changes w_k by rho * (dir ff + K M^k dir), the steady
+        # offset by rho * dir ff and R M^(H+1) e_0 by -rho * R M^(H+1) dir
+        self.dir_ff = np.einsum('dj,njk->ndk', _DIRS, self.ff)            # (N, D, 2)
+        self.dir_w = (self.dir_ff[:, None, :, :]
+                      + np.einsum('nhij,dj->nhdi', km, _DIRS))            # (N, H+1, D, 2)
+        self.dir_tail = np.einsum('nij,dj->ndi', rmh, _DIRS)              # (N, D, 2)
+        # first stage of the transfers: _STAGE_T steps, the tail after them
+        self.ht = min(_STAGE_T, h)
+        self.rmt = np.stack([rs[i] @ np.linalg.matrix_power(mats[i], self.ht + 1)
+                             for i in range(n)])                          # R M^(HT+1)
+        self.dir_tail_t = np.einsum('nij,dj->ndi', self.rmt, _DIRS)
         self.evaluations = 0
 
-    def margins(self, idx, x_ref, x0, refine: bool = True) -> np.ndarray:
+    def margins(self, idx, x_ref, x0, refine: bool = True,
+                long_first: bool = False) -> np.ndarray:
         """Lower bounds ``m_lb`` (V) of the sampled margin of setpoints at inverters.
 
         Parameters
@@ -166,6 +181,9 @@ class FleetModel:
         refine : bool
             Walk the full horizon where the short walk's tail costs margin
             (False: the short walk only, still a lower bound, looser).
+        long_first : bool
+            First stage of ``_STAGE_T`` (48) steps instead of 16 (with ``refine=False``:
+            a cheap ranking bound whose tail is a few mV for kW errors).
         """
         idx = np.asarray(idx, dtype=np.intp)
         x_ref = np.asarray(x_ref, dtype=float)
@@ -180,11 +198,12 @@ class FleetModel:
         s_hi, _, s_lo, _ = _extremes(w_inf[:, 0], w_inf[:, 1], dmin, dmax)
         steady = np.minimum(s_lo - umin, umax - s_hi)
         # stage 1: the first H1 steps and the tail after them
-        traj, tail = self._walk(self.km1, self.rm1, idx, w_inf, e0, dmin, dmax, umin, umax)
+        km1, rm1 = (self.km[:, :self.ht + 1], self.rmt) if long_first else (self.km1, self.rm1)
+        traj, tail = self._walk(km1, rm1, idx, w_inf, e0, dmin, dmax, umin, umax)
         out = np.minimum(traj, steady - tail)
         # stage 2 where that tail still costs more than _STAGE_TOL of margin
         redo = np.flatnonzero(out < np.minimum(traj, steady) - _STAGE_TOL)
-        if refine and redo.size and self.km.shape[1] > self.km1.shape[1]:
+        if refine and redo.size and self.km.shape[1] > km1.shape[1]:
             r = redo
             traj2, tail2 = self._walk(self.km, self.rmh, idx[r], w_inf[r], e0[r], dmin[r],
                                       dmax[r], umin[r], umax[r])
@@ -193,11 +212,87 @@ class FleetModel:
 
     def _walk(self, km, rm, idx, w_inf, e0, dmin, dmax, umin, umax):
         """(trajectory margin over the stacked steps, tail bound after them), V."""
-        w = w_inf[:, None, :] - np.einsum('phij,pj->phi', km[idx], e0)
-        u_hi, _, u_lo, _ = _extremes(w[..., 0], w[..., 1], dmin[:, None], dmax[:, None])
-        re = np.einsum('pij,pj->pi', rm[idx], e0)
-        tail = self.g_tail[idx] * np.hypot(re[:, 0], re[:, 1])
-        return np.minimum(u_lo.min(axis=1) - umin, umax - u_hi.max(axis=1)), tail
+        # K M^k e0 for every row, grouped by inverter: one (rows, 2) @ (2, 2 (H+1)) product
+        # each (no per-row copy of the matrices)
+        steps = km.shape[1]
+        kme = np.empty((idx.size, steps, 2))
+        flat = km.transpose(0, 3, 1, 2).reshape(km.shape[0], 2, steps * 2)
+        if idx.size:
+            order = np.argsort(idx, kind='stable')
+            cuts = np.flatnonzero(np.diff(idx[order])) + 1
+            for grp in np.split(order, cuts):
+                kme[grp] = (e0[grp] @ flat[idx[grp[0]]]).reshape(-1, steps, 2)
+        w = w_inf[:, None, :] - kme
+        return (self._traj(w, dmin[:, None], dmax[:, None], umin, umax),
+                self._tail(np.einsum('pij,pj->pi', rm[idx], e0), self.g_tail[idx]))
+
+    @staticmethod
+    def _traj(w, dmin, dmax, umin, umax, axis=1):
+        """Smallest margin (V) over the steps on ``axis`` of the offsets ``w`` (..., 2).
+
+        Reduced in the squared domain, one square root per row (sqrt is monotone, so
+        this is exactly the minimum of the per-step margins in volts).
+        """
+        hi2, _, lo2, _ = _extremes_sq(w[..., 0], w[..., 1], dmin, dmax)
+        return np.minimum(np.sqrt(lo2.min(axis=axis)) - umin,
+                          umax - np.sqrt(hi2.max(axis=axis)))
+
+    @staticmethod
+    def _tail(re, g):
+        """Lyapunov tail bound (V) from ``R M^(H+1) e_0`` (..., 2) and ``||K R^-1|| / vg_min``."""
+        return g * np.hypot(re[..., 0], re[..., 1])
+
+    def transfer_margins(self, x, x0s, i: int, rho: float):
+        """Margin lower bounds (V) of every pairwise transfer of ``rho`` from split ``x``.
+
+        Inverter ``i`` receives ``delta = rho * d`` for every direction ``d`` of the 12
+        of the search and every other inverter ``j`` gives it (``x_j - delta``): the
+        margins of ``x_i + delta`` (shape (D,)) and of ``x_n - delta`` for every ``n``
+        (shape (N, D); row ``i`` is meaningless). The same bound as :meth:`margins`
+        (``w_k`` is affine in the share, so the walk of every candidate is the base
+        walk plus ``rho`` times a per-inverter direction response computed once per
+        fleet: no gather of matrices, no matrix product per candidate), in the same
+        two stages: the first ``_STAGE_T`` steps and their tail, then the rest of the
+        horizon for the inverters where that tail costs more than ``_STAGE_TOL``.
+        """
+        x = np.asarray(x, dtype=float)
+        x0s = np.asarray(x0s, dtype=float)
+        n, nd = self.n, _DIRS.shape[0]
+        self.evaluations += n * nd
+        e = x0s - x                                                       # (N, 2)
+        w_inf = np.einsum('nj,njk->nk', x, self.ff)                       # (N, 2)
+        rows = np.append(np.arange(n), i)            # givers (x_n - delta), receiver i
+        sgn = np.ones((n + 1, 1, 1))
+        sgn[-1] = -1.0
+        rs = rho * sgn                                                    # (R, 1, 1)
+        d_lo, d_hi = self.d_min[rows][:, None], self.d_max[rows][:, None]
+        u_lo, u_hi = self.u_min[rows][:, None], self.u_max[rows][:, None]
+        g = self.g_tail[rows][:, None]
+        # steady state: w_inf(x -+ delta) = w_inf(x) -+ rho dir ff
+        sw = w_inf[rows][:, None, :] - rs * self.dir_ff[rows]              # (R, D, 2)
+        s_hi, _, s_lo, _ = _extremes(sw[..., 0], sw[..., 1], d_lo, d_hi)
+        steady = np.minimum(s_lo - u_lo, u_hi - s_hi)                    # (R, D)
+        # stage 1: steps 0.._STAGE_T
+        h1 = self.ht
+        base = w_inf[:, None, :] - np.einsum('nhij,nj->nhi', self.km[:, :h1 + 1], e)
+        w = base[rows][:, :, None, :] - rs[:, :, :, None] * self.dir_w[rows, :h1 + 1]
+        traj = self._traj(w, d_lo[:, None], d_hi[:, None], u_lo, u_hi)  # (R, D)
+        re = np.einsum('nij,nj->ni', self.rmt, e)[rows][:, None, :] + rs * self.dir_tail_t[rows]
+        out = np.minimum(traj, steady - self._tail(re, g))
+        redo = np.flatnonzero(np.any(out < np.minimum(traj, steady) - _STAGE_TOL, axis=1))
+        if redo.size and self.horizon > h1:
+            r = rows[redo]
+            e_r = e[r]
+            base2 = (w_inf[r][:, None, :]
+                     - np.einsum('nhij,nj->nhi', self.km[r, h1 + 1:], e_r))
+            w2 = base2[:, :, None, :] - rs[redo][:, :, :, None] * self.dir_w[r, h1 + 1:]
+            traj2 = self._traj(w2, d_lo[redo][:, None], d_hi[redo][:, None], u_lo[redo],
+                               u_hi[redo])
+            re2 = (np.einsum('nij,nj->ni', self.rmh[r], e_r)[:, None, :]
+                   + rs[redo] * self.dir_tail[r])
+            out[redo] = np.minimum(np.minimum(traj[redo], traj2),
+                                   steady[redo] - self._tail(re2, g[redo]))
+        return out[-1], out[:-1]
 
 
 @dataclass(frozen=True)
@@ -242,13 +337,14 @@ def _initial(model, x0s, total, rng, n_random):
     return np.stack(cands)
 
 
-def _local(model, x0s, total, x, mx, max_iter, min_step, stop_at=None):
+def _local(model, x0s, total, x, mx, max_iter, min_step, stop_at=None, stop_above=None):
     """Pairwise-transfer pattern search from split ``x`` (margins ``mx``); stops at
-    ``max_iter``, a step below ``min_step`` or the perf_counter time ``stop_at``."""
+    ``max_iter``, a step below ``min_step``, the perf_counter time ``stop_at`` or
+    (feasibility search) once the smallest margin exceeds ``stop_above`` (V)."""
     n = model.n
     scale = max(float(np.hypot(*total)) / n, 50.0)
     rho = 0.25 * scale
-    deltas_unit = np.concatenate([_DIRS * s for s in _STEPS])   # (S*D, 2)
+    deltas_unit = _DIRS                                          # (D, 2)
     nd = deltas_unit.shape[0]
     others_all = np.arange(n)
     tau = _TAU0
@@ -257,19 +353,16 @@ def _local(model, x0s, total, x, mx, max_iter, min_step, stop_at=None):
     for it in range(1, max_iter + 1):
         if rho < min_step or (stop_at is not None and time.perf_counter() > stop_at):
             break
+        if stop_above is not None and best_m.min() > stop_above:
+            break
         i = int(np.argmin(mx))
         others = others_all[others_all != i]
         deltas = deltas_unit * rho
         # inverter i gets +delta, inverter j gives delta
         xi = x[i] + deltas                                            # (D, 2)
         xj = x[others][:, None, :] - deltas[None, :, :]               # (N-1, D, 2)
-        rows_idx = np.concatenate([np.full(nd, i), np.repeat(others, nd)])
-        rows_x = np.concatenate([xi, xj.reshape(-1, 2)])
-        rows_x0 = np.concatenate([np.repeat(x0s[i][None], nd, 0),
-                                  np.repeat(x0s[others], nd, 0)])
-        mm = model.margins(rows_idx, rows_x, rows_x0)
-        mi = mm[:nd]                                                   # (D,)
-        mj = mm[nd:].reshape(n - 1, nd)                                # (N-1, D)
+        mi, mg = model.transfer_margins(x, x0s, i, rho)                # (D,), (N, D)
+        mj = mg[others]                                                # (N-1, D)
         # candidate margin vectors: base mx with i and j replaced
         cand = np.broadcast_to(mx, (n - 1, nd, n)).copy()
         cand[:, :, i] = mi[None, :]
@@ -293,7 +386,7 @@ def _local(model, x0s, total, x, mx, max_iter, min_step, stop_at=None):
 
 def split_total(model: FleetModel, x0s, total, *, max_iter: int = 60, n_random: int = 150,
                 starts: int = 2, min_step: float = 0.5, seed: int = 0,
-                budget_s: float | None = None) -> Split:
+                budget_s: float | None = None, stop_above: float | None = None) -> Split:
     """Search a split of ``total`` maximising the smallest margin lower bound.
 
     Parameters
@@ -318,6 +411,9 @@ def split_total(model: FleetModel, x0s, total, *, max_iter: int = 60, n_random: 
         (s); None: none (deterministic).
         With a budget the result depends on the machine's speed: the best found
         so far is returned, and the bound's gap says how far it may be.
+    stop_above : float, optional
+        Feasibility search: stop as soon as the smallest margin bound exceeds this
+        (V); the split is then certified but not the best found (bisection trials).
     """
     x0s = np.asarray(x0s, dtype=float)
     total = np.asarray(total, dtype=float)
@@ -332,16 +428,23 @@ def split_total(model: FleetModel, x0s, total, *, max_iter: int = 60, n_random: 
     cands = _initial(model, x0s, total, rng, n_random)            # (C, N, 2)
     c = cands.shape[0]
     idx = np.tile(np.arange(n), c)
-    m = model.margins(idx, cands.reshape(-1, 2), np.tile(x0s, (c, 1))).reshape(c, n)
-    order = np.argsort(-_softmin(m, _TAU0))
     if n == 1:
-        x, mx = cands[0].copy(), m[0].copy()
+        x = cands[0].copy()
+        mx = model.margins([0], x, x0s)
         return Split(x, mx, float(mx.min()), 0, model.evaluations - ev0)
+    # rank the batch with the cheap 48-step bound, then the full bound for the starts
+    m = model.margins(idx, cands.reshape(-1, 2), np.tile(x0s, (c, 1)), refine=False,
+                      long_first=True).reshape(c, n)
+    order = np.argsort(-_softmin(m, _TAU0))[:max(1, starts)]
+    for k in order:
+        m[k] = model.margins(np.arange(n), cands[k], x0s)
     stop_at = None if budget_s is None else time.perf_counter() + float(budget_s)
     best_x, best_m, iters = None, None, 0
-    for k in order[:max(1, starts)]:
+    for k in order:
+        if stop_above is not None and best_m is not None and best_m.min() > stop_above:
+            break
         x, mx, it = _local(model, x0s, total, cands[k].copy(), m[k].copy(), max_iter,
-                           min_step, stop_at)
+                           min_step, stop_at, stop_above)
         iters += it
         if best_m is None or mx.min() > best_m.min():
             best_x, best_m = x, mx
@@ -442,6 +545,8 @@ class Dispatch:
     request_bound : float or None
         When not achievable: the bound at the requested total itself (< 0
         proves that no split of it is certified).
+    bound_time_s : float
+        Time spent on the bounds (s; part of ``compute_time_s``).
     """
 
     achievable: bool
@@ -460,6 +565,7 @@ class Dispatch:
     iterations: int = 0
     evaluations: int = 0
     request_bound: float | None = None
+    bound_time_s: float = 0.0
 
     @property
     def gap(self) -> float | None:
@@ -525,9 +631,10 @@ def dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: int
     ev0 = model.evaluations
     iters = 0
 
-    def attempt(tot):
+    def attempt(tot, feasibility=False):
         nonlocal iters
-        sp = split_total(model, x0s, tot, max_iter=max_iter, seed=seed, budget_s=budget_s)
+        sp = split_total(model, x0s, tot, max_iter=max_iter, seed=seed, budget_s=budget_s,
+                         stop_above=(_FEASIBLE if feasibility else None))
         iters += sp.iterations
         if sp.min_margin <= MARGIN_EPS:
             return sp, None
@@ -538,38 +645,36 @@ def dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: int
 
     sp, certs = attempt(total)
     alpha = 1.0
-    target = total
     if certs is None:
         # bisection on the segment current -> requested
         lo, lo_sp, lo_certs = 0.0, None, None
-        sp0, c0 = attempt(current)
+        sp0, c0 = attempt(current, True)
         if c0 is not None:
             lo_sp, lo_certs = sp0, c0
             hi = 1.0
             for _ in range(bisect_steps):
                 mid = 0.5 * (lo + hi)
-                s_mid, c_mid = attempt(current + mid * (total - current))
+                s_mid, c_mid = attempt(current + mid * (total - current), True)
                 if c_mid is not None:
                     lo, lo_sp, lo_certs = mid, s_mid, c_mid
                 else:
                     hi = mid
         alpha = lo if lo_certs is not None else 0.0
-        target = current + alpha * (total - current)
         sp, certs = lo_sp, lo_certs
-    bnd, status = (None, 'not computed')
-    req_bound = None
-    if bound and certs is not None:
-        bnd, status = margin_upper_bound(model, x0s, target)
-    if bound and alpha < 1.0:
-        req_bound, _ = margin_upper_bound(model, x0s, total)
+        if certs is not None:
+            # the trials were feasibility searches: the max-min split at the total found
+            s_fin, c_fin = attempt(current + lo * (total - current))
+            if c_fin is not None and s_fin.min_margin > sp.min_margin:
+                sp, certs = s_fin, c_fin
     req = (float(total[0]), float(total[1]))
     cur = (float(current[0]), float(current[1]))
     dt = time.perf_counter() - t0
     if certs is None:
-        return Dispatch(False, cur, req, cur, 0.0, None, (), math.nan, None, 'not computed',
+        d = Dispatch(False, cur, req, cur, 0.0, None, (), math.nan, None, 'not computed',
                         (), 'not achievable: no certified split found even for the fleet\'s '
                         f'current total [{cur[0]:.1f} W, {cur[1]:.1f} var]', dt, iters,
-                        model.evaluations - ev0, req_bound)
+                        model.evaluations - ev0)
+        return with_bound(model, x0s, d) if bound else d
     margins = np.array([_cert_margin(c) for c in certs])
     mmin = float(margins.min())
     binding = tuple(int(i) for i in np.flatnonzero(margins <= mmin + binding_tol))
@@ -577,8 +682,6 @@ def dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: int
     if alpha == 1.0:
         reason = (f'achievable: every share certified from its inverter\'s state; smallest '
                   f'margin {mmin:.3f} V at {", ".join(names[i] for i in binding)}')
-        if bnd is not None:
-            reason += f' (bound {bnd:.3f} V, gap {bnd - mmin:.3f} V)'
     else:
         sides = []
         for i in binding:
@@ -588,9 +691,32 @@ def dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: int
                   f'current total [{cur[0]:.1f}, {cur[1]:.1f}] toward the request '
                   f'[{req[0]:.1f}, {req[1]:.1f}] is [{tot[0]:.1f} W, {tot[1]:.1f} var] '
                   f'({100 * alpha:.1f} %); binding: {", ".join(sides)}')
-        if req_bound is not None and req_bound < 0.0:
+    d = Dispatch(alpha == 1.0, tot, req, cur, alpha, sp.shares, certs, mmin, None,
+                 'not computed', binding, reason, time.perf_counter() - t0, iters,
+                 model.evaluations - ev0)
+    return with_bound(model, x0s, d) if bound else d
+
+
+def with_bound(model: FleetModel, x0s, d: Dispatch) -> Dispatch:
+    """``d`` with the upper bound of the max-min margin at its total (and, when not
+    achievable, at the request) and the reason sentence that states them.
+
+    Separate from the search so that a caller can compute it off the latency path
+    (the dispatcher node computes it while the admissions' answers are on the way).
+    Its cost is in ``bound_time_s`` (and added to ``compute_time_s``).
+    """
+    t0 = time.perf_counter()
+    bnd, status, req_bound = None, 'not computed', None
+    reason = d.reason
+    if d.shares is not None:
+        bnd, status = margin_upper_bound(model, x0s, d.total)
+        if bnd is not None and d.achievable:
+            reason += f' (bound {bnd:.3f} V, gap {bnd - d.min_margin:.3f} V)'
+    if d.alpha < 1.0 or d.shares is None:
+        req_bound, _ = margin_upper_bound(model, x0s, d.requested)
+        if req_bound is not None and req_bound < 0.0 and d.shares is not None:
             reason += (f' (the bound at the request, {req_bound:.3f} V < 0, proves that no '
                        f'split of it is certified)')
-    return Dispatch(alpha == 1.0, tot, req, cur, alpha, sp.shares, certs, mmin, bnd, status,
-                    binding, reason, time.perf_counter() - t0, iters, model.evaluations - ev0,
-                    req_bound)
+    dt = time.perf_counter() - t0
+    return replace(d, bound=bnd, bound_status=status, request_bound=req_bound, reason=reason,
+                   bound_time_s=dt, compute_time_s=d.compute_time_s + dt)
