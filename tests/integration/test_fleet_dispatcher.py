@@ -411,3 +411,78 @@ def test_commit_after_a_simulator_restart_uses_the_new_run(commit_harness):
     _run_all_to(h, switch + 2)
     first = log.at('inv2', switch, run_id=new_run)
     assert (first[2], first[3]) == (sh['inv2'].p_ref, sh['inv2'].q_ref)
+
+
+def test_dispatcher_killed_between_prepare_and_commit_then_restarted(ros_context, monkeypatch):
+    """The dispatcher dies with every inverter reserved and no COMMIT sent; nothing is
+    applied; a new dispatcher finds the dead transaction's reservations by STATUS and
+    aborts them (long before their deadline), and its own commit then succeeds."""
+    from inv_fleet import commit as tpc
+    from inv_fleet.dispatcher_node import DispatcherNode
+    from rclpy.executors import SingleThreadedExecutor
+
+    h = FleetHarness(ros_context, FLEET3, dispatcher_params=[
+        Parameter('switch_steps', value=SWITCH_STEPS),
+        Parameter('commit_timeout', value=40.0), Parameter('commit_lead', value=45.0)])
+    try:
+        log = CommandLog(h)
+        assert wait_until(h.held, timeout=60.0)
+        prepared = threading.Event()
+        real = tpc.Transaction.on_reply
+
+        def no_commit(self, *a, **kw):         # the dispatcher "dies" before its COMMITs
+            acts = real(self, *a, **kw)
+            if any(x.op == tpc.COMMIT for x in acts):
+                prepared.set()
+                return []
+            return acts
+        monkeypatch.setattr(tpc.Transaction, 'on_reply', no_commit)
+        result = {}
+        th = threading.Thread(target=lambda: result.setdefault(
+            'r', h.request(2400.0, -150.0, dry_run=False, timeout=120.0)), daemon=True)
+        th.start()
+        assert prepared.wait(60.0), 'the reservations were not all made'
+        dead = {name: adm.reservations.held for name, (_s, _c, adm) in h.suites.items()}
+        assert all(r is not None and r.state == 'reserved' for r in dead.values())
+        txn_dead = {r.txn_id for r in dead.values()}
+        assert len(txn_dead) == 1
+        txn_dead = txn_dead.pop()
+        # kill: stop its executor and destroy it (its in-flight transaction is abandoned)
+        h.dispatcher._stopping.set()
+        h.spins[1].stop(timeout=10.0)
+        h.dispatcher.destroy_node()
+        th.join(10.0)
+        monkeypatch.setattr(tpc.Transaction, 'on_reply', real)
+        for name, (_s, _c, adm) in h.suites.items():
+            assert not adm.core.schedule.entries, name        # nothing was applied
+            assert adm.reservations.held.state == 'reserved'  # still held: deadline far
+        # restart
+        d2 = DispatcherNode(context=ros_context, parameter_overrides=[
+            Parameter('fleet_file', value=str(FLEET3)),
+            Parameter('max_measurement_age', value=3600.0),
+            Parameter('switch_steps', value=SWITCH_STEPS), Parameter('recovery_delay', value=0.2)])
+        h.dispatcher = d2
+        ex = SingleThreadedExecutor(context=ros_context)
+        ex.add_node(d2)
+        h.spins[1] = SpinThread(ex, name='fleet-dispatcher-2').start()
+        assert wait_until(lambda: d2.recovery['done'], timeout=30.0), d2.recovery
+        assert d2.recovery['unknown'] == [txn_dead]
+        for name, (_s, _c, adm) in h.suites.items():
+            assert adm.reservations.held.state == 'aborted', name
+            assert d2.recovery['results'][f'{name}:abort:{txn_dead}'] == 'ok'
+            assert not adm.core.schedule.entries, name
+        # the inverters stayed on their certified hold setpoints through all of this
+        _run_all_to(h, HOLD_STEP + 5)
+        for name in h.fleet.names:
+            for step in range(HOLD_STEP, HOLD_STEP + 5):
+                row = log.at(name, step)
+                assert (row[2], row[3]) == tuple(h.fleet.get(name).hold), (name, step)
+        # a new dispatch through the restarted dispatcher succeeds
+        r = h.request(2400.0, -150.0, dry_run=False)
+        assert r.applied, r.reason
+        for s in r.shares:
+            adm = h.suites[s.name][2]
+            assert adm.reservations.held.state == 'committed'
+            assert adm.reservations.held.txn_id != txn_dead
+    finally:
+        h.close()

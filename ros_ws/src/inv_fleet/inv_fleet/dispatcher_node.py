@@ -46,7 +46,7 @@ from inv_ros.rosparam import declare
 from inv_ros.spin import SpinThread
 
 from inv_fleet import commit as tpc
-from inv_fleet.dispatch import DispatchError, FleetModel, Unit, dispatch
+from inv_fleet.dispatch import DispatchError, FleetModel, Unit, dispatch, with_bound
 from inv_fleet.fleet import FleetError, load_fleet
 
 __all__ = ['DispatcherNode', 'SPECS', 'NAMESPACE', 'SERVICE', 'main']
@@ -75,6 +75,14 @@ SPECS = (
     ParamSpec('switch_steps', 0, 'lockstep barrier: switch at the common step (largest '
               'measured step + this) instead of mapping the switch time (0: map the time)',
               'steps', 0, 1000000),
+    ParamSpec('recovery', 'abort', 'on start (and before the first request): ask every inverter '
+              'for STATUS and ABORT the reservations of transactions this dispatcher does not '
+              'know (abort); also RESTORE inverters where an unknown transaction committed '
+              'but not everywhere (restore); or nothing (off)', choices=('abort', 'restore',
+                                                                          'off'),
+              read_only=True),
+    ParamSpec('recovery_delay', 1.0, 'seconds after start of the first recovery attempt', 's',
+              0.0, 600.0, read_only=True),
     ParamSpec('keys_dir', '', 'key directory (a path; "" = $INV_KEYS_DIR, else '
               '~/.config/inv-suite/keys)', read_only=True),
     ParamSpec('dispatcher_key_file', '', 'the dispatcher principal\'s private key that signs '
@@ -117,6 +125,9 @@ class DispatcherNode(Node):
                                  for s in self.fleet.inverters])
         self._latest = {s.name: None for s in self.fleet.inverters}
         self.requests = 0
+        #: wall times (s) of the last request's parts: search_s (split search + certify),
+        #: bound_s (the cvxpy bound), admissions_s (send to the last admission's answer)
+        self.last_timing = {}
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
         for s in self.fleet.inverters:
@@ -146,6 +157,14 @@ class DispatcherNode(Node):
                             qos_profile=QoSProfile(depth=100,
                                                    reliability=ReliabilityPolicy.RELIABLE))
         self._warm = self.create_timer(0.01, self._warm_up)
+        self._stopping = threading.Event()
+        #: recovery after a restart: statuses (name -> dict or None), actions sent, results
+        self.recovery = {'done': self._values['recovery'] == 'off', 'statuses': {},
+                         'unknown': [], 'actions': [], 'results': {}, 'half_applied': []}
+        self._recover_timer = None
+        if not self.recovery['done']:
+            self._recover_timer = self.create_timer(
+                max(1e-3, float(v['recovery_delay'])), self._on_recover_timer)
 
     def signed(self, req, namespace: str):
         """``req`` (a RequestSetpoint request) signed with the dispatcher key for the inverter
@@ -167,6 +186,106 @@ class DispatcherNode(Node):
             margin_upper_bound(self.model, np.zeros((self.model.n, 2)), np.zeros(2))
         except Exception as exc:      # the bound is optional; never take the node down
             self.get_logger().warning(f'margin bound unavailable: {exc!r}')
+
+    def _on_recover_timer(self) -> None:
+        try:
+            with self._lock:
+                self._recover()
+            if self.recovery['done'] and self._recover_timer is not None:
+                self._recover_timer.cancel()
+        except Exception as exc:       # noqa: BLE001  never out of a callback
+            self.get_logger().error(f'recovery failed: {exc!r}')
+
+    def _recover(self) -> None:
+        """Recovery after a restart (docs/fleet.md section 5), under the request lock.
+
+        STATUS to every inverter that has not answered one yet (bounded by
+        ``call_timeout``); once every inverter answered, the actions of
+        :func:`inv_fleet.commit.recovery_actions` for the transactions this process does
+        not know: ABORT of their reservations (``recovery`` abort or restore) and, with
+        ``recovery`` restore, the RESTORE of inverters where one committed but not
+        everywhere (with abort these are only reported: a later admit at one inverter is
+        indistinguishable from a transaction that died half-way). Reported in
+        ``self.recovery`` and the log.
+        """
+        rec = self.recovery
+        if rec['done']:
+            return
+        timeout = float(self.get_parameter('call_timeout').value)
+        deadline = time.monotonic() + timeout
+        pending = []
+        for s in self.fleet.inverters:
+            if rec['statuses'].get(s.name) is not None:
+                continue
+            cli = self._reserve_clients[s.name]
+            if not cli.service_is_ready():
+                continue
+            ev = threading.Event()
+            fut = cli.call_async(ReserveSetpoint.Request(op=ReserveSetpoint.Request.STATUS,
+                                                         txn_id=''))
+            fut.add_done_callback(lambda _f, ev=ev: ev.set())
+            pending.append((s.name, fut, ev))
+        for name, fut, ev in pending:
+            if not ev.wait(max(0.0, deadline - time.monotonic())):
+                self._reserve_clients[name].remove_pending_request(fut)
+                continue
+            r = fut.result()
+            if r is not None:
+                rec['statuses'][name] = {'state': r.state, 'txn_id': r.txn_id,
+                                         'previous': (r.previous_p, r.previous_q)}
+        if any(rec['statuses'].get(n) is None for n in self.fleet.names):
+            return                         # again at the next attempt / request
+        known = {t.txn_id for t in self.transactions}
+        statuses = {n: (st if st['txn_id'] not in known else None)
+                    for n, st in rec['statuses'].items()}
+        acts = tpc.recovery_actions(rec['statuses'])
+        acts = [a for a in acts if a.txn_id not in known]
+        rec['unknown'] = sorted({st['txn_id'] for st in statuses.values()
+                                 if st is not None and st['state'] in ('reserved', 'committed')
+                                 and st['txn_id']})
+        rec['half_applied'] = sorted({a.txn_id for a in acts if a.op == tpc.RESTORE})
+        if self._values['recovery'] != 'restore':
+            acts = [a for a in acts if a.op != tpc.RESTORE]
+        rec['actions'] = acts
+        deadline = time.monotonic() + timeout
+        sent = []
+        for a in acts:
+            if a.op == tpc.RESTORE:
+                cli = self._adm_clients[a.inverter]
+                ns = self.fleet.get(a.inverter).namespace
+                req = self.signed(RequestSetpoint.Request(p_ref=a.p, q_ref=a.q, mode='sampled',
+                                                          dry_run=False), ns)
+            else:
+                cli = self._reserve_clients[a.inverter]
+                req = ReserveSetpoint.Request(op=ReserveSetpoint.Request.ABORT, txn_id=a.txn_id)
+            ev = threading.Event()
+            fut = cli.call_async(req)
+            fut.add_done_callback(lambda _f, ev=ev: ev.set())
+            sent.append((a, fut, ev))
+        for a, fut, ev in sent:
+            key = f'{a.inverter}:{a.op}:{a.txn_id}'
+            if not ev.wait(max(0.0, deadline - time.monotonic())):
+                rec['results'][key] = 'no answer'
+                continue
+            r = fut.result()
+            if a.op == tpc.RESTORE:
+                ok = bool(r.scheduled) and not r.refused
+                rec['results'][key] = 'ok' if ok else f'refused: {r.error or r.certificate.reason}'
+            else:
+                rec['results'][key] = 'ok' if r.ok else f'refused: {r.reason}'
+        rec['done'] = True
+        log = self.get_logger()
+        if rec['unknown']:
+            log.warning(f'recovery: transactions not known to this dispatcher: '
+                        f'{", ".join(rec["unknown"])}; sent: '
+                        + (', '.join(f'{k} -> {v}' for k, v in rec['results'].items())
+                           or 'nothing')
+                        + (f'; half-applied (restore not enabled, every inverter is on a '
+                           f'certified setpoint): {", ".join(rec["half_applied"])}'
+                           if rec['half_applied'] and self._values['recovery'] != 'restore'
+                           else ''))
+        else:
+            log.info('recovery: no unknown transaction at any inverter')
 
     def _on_measurement(self, name: str, data: bytes) -> None:
         self._latest[name] = data           # decoded only when a request needs it
@@ -208,6 +327,8 @@ class DispatcherNode(Node):
         self.requests += 1
         try:
             with self._lock:                   # one fleet request at a time
+                if not self.recovery['done']:
+                    self._recover()            # a restart's leftovers first (bounded)
                 self._handle(request, response)
         except Exception as exc:               # last resort: never let a request take us down
             self.get_logger().error(f'fleet request failed: {exc!r}')
@@ -240,23 +361,32 @@ class DispatcherNode(Node):
             return
         try:
             budget = float(self.get_parameter('search_budget').value)
-            d = dispatch(self.model, x0s, [p, q], bound=bool(self._values['bound']),
-                         names=self.fleet.names, budget_s=budget if budget > 0 else None)
+            # the bound (cvxpy) is computed off the search's path: while the admissions'
+            # answers are on the way (dry run), or after the search (commit, unachievable)
+            d = dispatch(self.model, x0s, [p, q], bound=False, names=self.fleet.names,
+                         budget_s=budget if budget > 0 else None)
         except DispatchError as exc:
             response.refused, response.error = True, str(exc)
             return
-        response.achievable = d.achievable
-        response.applied = False
-        response.p_total, response.q_total = d.total
-        response.alpha = float(d.alpha)
-        response.current_p, response.current_q = d.current
-        response.min_margin = float(d.min_margin)
-        response.has_bound = d.bound is not None
-        response.bound = float(d.bound) if d.bound is not None else math.nan
-        response.gap = float(d.gap) if d.gap is not None else math.nan
-        response.bound_status = d.bound_status
-        response.binding = [self.fleet.names[i] for i in d.binding]
-        response.compute_time_s = float(d.compute_time_s)
+        want_bound = bool(self._values['bound'])
+        self.last_timing = {'search_s': d.compute_time_s}
+        if d.shares is not None and request.dry_run:
+            pending = self._send_dry_runs(d, x0s, meta)
+            if want_bound:
+                d = self._bounded(d, x0s)
+            shares = self._collect_dry_runs(pending)
+            self._fill(response, d)
+            response.shares = shares
+            reason = d.reason
+            bad = [f'{s.name}: {s.error}' for s in shares if not s.admitted]
+            if bad:
+                response.achievable = False
+                reason += '; not confirmed by every inverter\'s admission: ' + '; '.join(bad)
+            response.reason = reason
+            return
+        if want_bound:
+            d = self._bounded(d, x0s)
+        self._fill(response, d)
         reason = d.reason
         if d.shares is not None and not request.dry_run and not d.achievable:
             response.shares = self._share_msgs(d, x0s, meta)
@@ -271,14 +401,31 @@ class DispatcherNode(Node):
             response.reason = (f'{reason}; transaction {txn.txn_id}: {txn.phase}'
                                + (f' ({why})' if why and not response.applied else ''))
             return
-        if d.shares is not None:
-            shares = self._ask_admissions(d, x0s, meta)
-            response.shares = shares
-            bad = [f'{s.name}: {s.error}' for s in shares if not s.admitted]
-            if bad:
-                response.achievable = False
-                reason += '; not confirmed by every inverter\'s admission: ' + '; '.join(bad)
         response.reason = reason
+
+    def _bounded(self, d, x0s):
+        """``d`` with the margin bound (a failure of the optional bound is logged, not fatal)."""
+        try:
+            d = with_bound(self.model, x0s, d)
+        except Exception as exc:     # noqa: BLE001  the bound is optional
+            self.get_logger().warning(f'margin bound failed: {exc!r}')
+        self.last_timing['bound_s'] = d.bound_time_s
+        return d
+
+    def _fill(self, response, d) -> None:
+        """The dispatch's fields of a RequestFleet response (not the shares)."""
+        response.achievable = d.achievable
+        response.applied = False
+        response.p_total, response.q_total = d.total
+        response.alpha = float(d.alpha)
+        response.current_p, response.current_q = d.current
+        response.min_margin = float(d.min_margin)
+        response.has_bound = d.bound is not None
+        response.bound = float(d.bound) if d.bound is not None else math.nan
+        response.gap = float(d.gap) if d.gap is not None else math.nan
+        response.bound_status = d.bound_status
+        response.binding = [self.fleet.names[i] for i in d.binding]
+        response.compute_time_s = float(d.compute_time_s)
 
     def _share_msgs(self, d, x0s, meta) -> list:
         """One Share per inverter from the dispatch (no admission's word yet)."""
@@ -338,7 +485,7 @@ class DispatcherNode(Node):
 
         send(txn.start())
         hard_end = txn.end_bound + 0.5
-        while not txn.done and time.time() < hard_end:
+        while not txn.done and time.time() < hard_end and not self._stopping.is_set():
             try:
                 a, f = replies.get(timeout=0.005)
             except queue.Empty:
@@ -363,6 +510,10 @@ class DispatcherNode(Node):
             prev = (r.previous_p, r.previous_q) if a.op == tpc.PREPARE and ok else None
             send(txn.on_reply(a.inverter, a.op, ok, why, time.time(), previous=prev))
             send(txn.on_tick(time.time()))
+        if self._stopping.is_set() and not txn.done:
+            self.get_logger().warning(f'{txn.txn_id}: abandoned in phase {txn.phase} (the '
+                                      'node is stopping): reservations expire at their '
+                                      'deadline, the next start recovers the rest')
         for name, (state, why) in txn.states().items():
             sh = by_name[name]
             sh.admitted = state == 'committed' and txn.phase == 'committed'
@@ -375,7 +526,13 @@ class DispatcherNode(Node):
 
     def _ask_admissions(self, d, x0s, meta) -> list:
         """Dry-run every share at its inverter's admission, in parallel, bounded."""
+        return self._collect_dry_runs(self._send_dry_runs(d, x0s, meta))
+
+    def _send_dry_runs(self, d, x0s, meta):
+        """Send every share's dry run (asynchronous): the pending state for
+        :meth:`_collect_dry_runs`."""
         timeout = float(self.get_parameter('call_timeout').value)
+        t_send = time.perf_counter()
         deadline = time.monotonic() + timeout
         out, futs = self._share_msgs(d, x0s, meta), []
         for i, s in enumerate(self.fleet.inverters):
@@ -393,6 +550,11 @@ class DispatcherNode(Node):
             fut = cli.call_async(req)
             fut.add_done_callback(lambda _f, ev=ev: ev.set())
             futs.append((fut, ev))
+        return out, futs, deadline, timeout, t_send
+
+    def _collect_dry_runs(self, pending) -> list:
+        """Wait (bounded by ``call_timeout`` from the send) for the dry runs' answers."""
+        out, futs, deadline, timeout, t_send = pending
         for i, (sh, f) in enumerate(zip(out, futs)):
             if f is None:
                 continue
@@ -410,9 +572,11 @@ class DispatcherNode(Node):
             sh.admitted = bool(r.admitted)
             if not r.admitted:
                 sh.error = f'rejected by its admission: {r.certificate.reason}'
+        self.last_timing['admissions_s'] = time.perf_counter() - t_send
         return out
 
     def destroy_node(self):
+        self._stopping.set()          # an in-flight commit is abandoned, as by a kill
         try:
             self._client_spin.stop(timeout=2.0)
             self._client_node.destroy_node()
