@@ -27,11 +27,18 @@ def test_fleet_demo_passes_and_its_bag_reads_independently(tmp_path):
     skews = re.findall(r'COMMITTED .* (\d+) steps, [\d.]+ ms', out)
     assert skews == ['0', '0'], out
     assert 'NOT ACHIEVABLE' in out and 'ACHIEVABLE (dry run)' in out
+    # the shared /diagnostics is checked too: published by the three admissions, all recorded
+    diag = re.search(r'^\s*/diagnostics\s+(\d+)\s+(\d+)\s*$', out, re.M)
+    assert diag and int(diag.group(1)) >= 3 and diag.group(1) == diag.group(2), out
     # rosbags (its own CDR decoder): one truth per step per inverter, none violating
     from rosbags.highlevel import AnyReader
     steps = {}
+    diag_ns = set()
     with AnyReader([bag]) as reader:
         for conn, _t, raw in reader.messages():
+            if conn.topic == '/diagnostics':
+                m = reader.deserialize(raw, conn.msgtype)
+                diag_ns |= {ds.hardware_id for ds in m.status}
             if conn.topic.endswith('/truth'):
                 m = reader.deserialize(raw, conn.msgtype)
                 steps.setdefault(conn.topic, []).append(m.step)
@@ -39,6 +46,7 @@ def test_fleet_demo_passes_and_its_bag_reads_independently(tmp_path):
     assert set(steps) == {'/inv1/truth', '/inv2/truth', '/inv3/truth'}
     for t, s in steps.items():
         assert s == list(range(601)), t
+    assert diag_ns == {'/inv1', '/inv2', '/inv3'}, diag_ns
 
 
 def test_bad_fleet_scenarios_are_one_line_errors(tmp_path):

@@ -109,8 +109,13 @@ def test_fleet_of_four_over_dds_commit_and_the_bag(tmp_path, ros_context):
         for name in fleet.names:
             for rel in ('measurement', 'command', 'truth'):
                 assert f'/{name}/{rel}' in topics
+        diag_ns = set()
         for conn, _t, raw in reader.messages():
             n[conn.topic] = n.get(conn.topic, 0) + 1
+            if conn.topic == '/diagnostics':
+                m = reader.deserialize(raw, conn.msgtype)
+                diag_ns |= {ds.hardware_id for ds in m.status}
+                continue
             name, rel = conn.topic.strip('/').split('/')
             if rel == 'measurement':
                 meas[name].append(reader.deserialize(raw, conn.msgtype).step)
@@ -121,6 +126,8 @@ def test_fleet_of_four_over_dds_commit_and_the_bag(tmp_path, ros_context):
                 m = reader.deserialize(raw, conn.msgtype)
                 if m.certificate_id == committed[name][2] and name not in cmd_first:
                     cmd_first[name] = (m.step, m.p_ref, m.q_ref, m.header.stamp)
+    # every admission's grid-envelope diagnostics are in the one bag (at least the first)
+    assert diag_ns == {s.namespace for s in fleet.inverters}, diag_ns
     for name, steps in meas.items():
         # the simulator publishes every step's measurement (step 0 again while it waits
         # for its readers): every step is in the bag, in order

@@ -52,6 +52,8 @@ def test_every_inverter_gets_its_own_configuration_and_one_recorder_takes_all(tm
     want = {}
     for s in fleet.inverters:
         want.update(suite_topics(s.namespace))
+    # the admissions' shared /diagnostics too (the fleet recorder once recorded none of it)
+    want['/diagnostics'] = 'diagnostic_msgs/msg/DiagnosticArray'
     assert fleet_topics(fleet) == want
     rec = _param(cmds['recorder'], 'topics')
     assert all(f'"{t}:{ty}"' in rec for t, ty in want.items())

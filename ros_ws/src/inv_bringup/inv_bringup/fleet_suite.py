@@ -286,18 +286,40 @@ class FleetSuite:
         return sim.sim.run_id
 
     def published(self) -> dict:
-        """Messages published per fully qualified topic by every inverter's nodes, on the
-        topics the fleet recorder records (``fleet_topics``: each suite's own topics; the
-        shared absolute ``/diagnostics`` is not recorded by the fleet recorder yet)."""
+        """Messages published per fully qualified topic by every inverter's nodes, on every
+        topic the fleet recorder records (``fleet_topics``: each suite's own topics and the
+        shared absolute ``/diagnostics``, summed over the admissions)."""
         from inv_bringup.fleet_up import fleet_topics
         recorded = fleet_topics(self.fleet)
-        out = {}
+        out = {t: 0 for t in recorded}
         for sim, ctl, adm in self.suites.values():
             for n in (sim, ctl, adm):
                 for topic, count in n.published.items():
                     if topic in recorded:
-                        out[topic] = out.get(topic, 0) + count
+                        out[topic] += count
         return out
+
+    def quiesce(self, timeout: float = 10.0) -> dict:
+        """Stop everything that still publishes by itself (the admissions' 1 Hz diagnostics
+        timers; the simulators are held by the lockstep barrier), then wait (bounded) until
+        the recorder has every message published: the published counts, final.
+
+        Without this, a diagnostics message published between reading the counts and
+        closing the recorder is recorded but not counted (or the reverse).
+        """
+        for _sim, _ctl, adm in self.suites.values():
+            for t in list(adm.timers):
+                t.cancel()
+        time.sleep(0.05)                # a callback already running finishes
+        published = self.published()
+        if self.recorder is not None:
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline:
+                rec = self.recorder.counts()
+                if all(rec.get(t, 0) >= n for t, n in published.items()):
+                    break
+                time.sleep(0.01)
+        return published
 
     def close(self) -> None:
         for sp in reversed(self.spins):
@@ -342,7 +364,7 @@ def run_fleet_scenario(scn: FleetScenario, bag: Path, *, executor='events', log=
                 f': {_outcome(r)}')
         fs.run_to(scn.steps)
         dt = time.perf_counter() - t0
-        published = fs.published()
+        published = fs.quiesce()
         rate = len(fs.fleet) * scn.steps / dt if dt > 0 else float('nan')
         fleet = fs.fleet
     recorded = fs.recorder.counts() if hasattr(fs.recorder, 'counts') else None
@@ -377,6 +399,21 @@ def skew(run, cert_ids: dict) -> tuple:
     return max(steps) - min(steps), (max(stamps) - min(stamps)) * 1e-9
 
 
+def _bag_counts(bag, topics) -> dict:
+    """Messages per topic in the bag, counted by the mcap reader (no decoding)."""
+    from mcap.reader import make_reader
+
+    from inv_bag.mcap_bag import bag_files
+    out = {t: 0 for t in topics}
+    if not topics:
+        return out
+    for f_path in bag_files(bag):
+        with open(f_path, 'rb') as f:
+            for _schema, channel, _msg in make_reader(f).iter_messages(topics=list(topics)):
+                out[channel.topic] += 1
+    return out
+
+
 def report(scn, fleet, bag, rows, published, recorded, rate, *, out=sys.stdout) -> int:
     """Print the fleet and per-inverter tables and verify from the bag; exit code."""
     from inv_bag.bagdata import load_run
@@ -407,6 +444,7 @@ def report(scn, fleet, bag, rows, published, recorded, rate, *, out=sys.stdout) 
     rec = {}
     for run in runs.values():
         rec.update(run.counts)
+    rec.update(_bag_counts(bag, [t for t in published if t not in rec]))
     good, lines = count_lines({t: n for t, n in published.items()}, rec)
     p('\nmessages published / recorded:')
     for line in lines:

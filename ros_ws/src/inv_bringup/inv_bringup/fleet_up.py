@@ -44,11 +44,18 @@ def _arr(v) -> str:
     return '[' + ','.join(repr(float(x)) for x in v) + ']'
 
 
+#: The shared absolute topic every admission publishes its grid-envelope state on (ROS
+#: convention); one topic for the whole fleet, each status names its node and namespace.
+DIAGNOSTICS = ('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray')
+
+
 def fleet_topics(fleet) -> dict:
-    """Topic -> type of the whole fleet (what the one recorder records)."""
+    """Topic -> type of the whole fleet (what the one recorder records): every suite's
+    own topics and the shared ``/diagnostics``."""
     out = {}
     for s in fleet.inverters:
         out.update(T.suite_topics(s.namespace))
+    out[DIAGNOSTICS[0]] = DIAGNOSTICS[1]
     return out
 
 
