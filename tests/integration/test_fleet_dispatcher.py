@@ -209,7 +209,7 @@ def test_unachievable_total_reports_the_largest_on_the_segment(harness):
     (dict(p=float('nan'), q=0.0), 'finite'),
     (dict(p=1e12, q=0.0), 'at most'),
     (dict(p=1000.0, q=0.0, mode='paper'), 'sampled only'),
-    (dict(p=1000.0, q=0.0, plan=True), 'plans'),
+    (dict(p=float('inf'), q=0.0, plan=True), 'finite'),
 ])
 def test_bad_requests_are_refused_and_the_node_stays_up(harness, kwargs, words):
     h = harness
@@ -486,3 +486,67 @@ def test_dispatcher_killed_between_prepare_and_commit_then_restarted(ros_context
             assert adm.reservations.held.txn_id != txn_dead
     finally:
         h.close()
+
+
+def _plan_total(h):
+    """A total P whose one-step split the dispatch core does not find but whose steady
+    split it plans (scanned from the held states, so the test does not depend on them)."""
+    from inv_fleet.dispatch import dispatch
+    x0s = np.array([h.suites[n][2].core.latest.x for n in h.fleet.names])
+    for p in np.arange(3000.0, 12000.0, 250.0):
+        one = dispatch(h.dispatcher.model, x0s, [p, 0.0], bound=False)
+        if one.achievable:
+            continue
+        d = dispatch(h.dispatcher.model, x0s, [p, 0.0], bound=False, plan=True)
+        if d.achievable and 'planned' in d.plan_status:
+            return float(p), x0s
+    pytest.fail('no total that needs plans found in the scan')
+
+
+def test_dry_run_with_plans_every_share_direct_or_planned(harness):
+    """plan=true: a total no one-step split reaches, split by steady margins; every share
+    is certified in one step or planned, by the dispatcher and by its own admission."""
+    h = harness
+    p, x0s = _plan_total(h)
+    no_plan = h.request(p, 0.0)
+    assert not no_plan.refused and not no_plan.achievable, no_plan.reason
+    r = h.request(p, 0.0, plan=True)
+    assert not r.refused, r.error
+    assert r.achievable and not r.applied, r.reason
+    assert 'with plans' in r.reason
+    np.testing.assert_allclose(np.sum([[s.p_ref, s.q_ref] for s in r.shares], axis=0),
+                               [p, 0.0], atol=1e-6)
+    statuses = {s.name: s.plan_status for s in r.shares}
+    assert set(statuses.values()) <= {'direct', 'planned'} and 'planned' in statuses.values()
+    for s, x0 in zip(r.shares, x0s):
+        spec = h.fleet.get(s.name)
+        np.testing.assert_allclose([s.x0_p, s.x0_q], x0, atol=1e-9)
+        one = certify(spec.params, [s.p_ref, s.q_ref], x0, spec.gain, ts=h.fleet.ts,
+                      mode='sampled')
+        # held forever at the share, the inverter is admissible (independent certify)
+        held = certify(spec.params, [s.p_ref, s.q_ref], [s.p_ref, s.q_ref], spec.gain,
+                       ts=h.fleet.ts, mode='sampled')
+        assert held.admitted, (s.name, held.reason)
+        assert s.answered and s.admitted, (s.name, s.error)
+        if s.plan_status == 'direct':
+            # one step: the admission's plan is the share itself from step 0
+            assert one.admitted and s.plan_duration_steps == 0
+            assert [(g.start_step, g.p_ref, g.q_ref) for g in s.segments] in (
+                [], [(0, s.p_ref, s.q_ref)])
+        else:
+            # one step is not certified (that is why it is planned); the admission's plan
+            # ends at the share, its switches in order, its duration the last switch
+            assert not one.admitted
+            assert s.plan_duration_steps > 0 and len(s.segments) >= 2
+            starts = [g.start_step for g in s.segments]
+            assert starts[0] == 0 and starts == sorted(set(starts))
+            assert starts[-1] == s.plan_duration_steps
+            assert (s.segments[-1].p_ref, s.segments[-1].q_ref) == pytest.approx(
+                (s.p_ref, s.q_ref))
+    # a commit of planned shares is refused: nothing reserved, nothing applied
+    c = h.request(p, 0.0, plan=True, dry_run=False)
+    assert not c.refused and not c.applied and not c.achievable
+    assert 'nothing applied' in c.reason and 'plan' in c.reason, c.reason
+    for name, (_s, _c, adm) in h.suites.items():
+        assert not adm.core.schedule.entries, name
+        assert adm.reservations.held is None, name

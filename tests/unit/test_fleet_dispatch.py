@@ -228,3 +228,62 @@ def test_with_bound_is_the_bound_of_the_split_found():
     assert w.bound == pytest.approx(bnd) and w.bound_status == status == 'optimal'
     assert w.bound == pytest.approx(b.bound) and w.reason == b.reason
     assert 'gap' in w.reason and w.bound_time_s > 0.0
+
+
+def _walk_plan(unit, segments, x0, steps_after=300):
+    """Worst-case U (V) at every step of a plan, walked here step by step: the sampled
+    loop x_{k+1} = v + M (x_k - v) (inv_core's matrix) and the closed form over V_G."""
+    from inv_core import as_gain, closed_loop_matrix, feedforward_offset
+    from inv_certificate._voltage import extremes
+    p = unit.params
+    k = as_gain(unit.gain)
+    m = closed_loop_matrix(p, k, unit.ts)
+    ff = feedforward_offset(p, np.eye(2))
+    x = np.asarray(x0, dtype=float)
+    lo, hi = np.inf, -np.inf
+    end = segments[-1][0] + steps_after
+    seg = 0
+    for step in range(end):
+        while seg + 1 < len(segments) and segments[seg + 1][0] <= step:
+            seg += 1
+        v = np.asarray(segments[seg][1], dtype=float)
+        w = v @ ff - k @ (x - v)
+        u_hi, _, u_lo, _ = extremes(w[0], w[1], p.d_min, p.d_max)
+        lo, hi = min(lo, float(u_lo)), max(hi, float(u_hi))
+        x = v + m @ (x - v)
+    return lo, hi
+
+
+def test_plans_for_shares_one_step_cannot_reach():
+    units = _units(40, 3)
+    model = FleetModel(units)
+    x0s = np.zeros((3, 2))
+    total = np.array([5600.0, 0.0])
+    assert not dispatch(model, x0s, total, bound=False).achievable
+    d = dispatch(model, x0s, total, bound=False, plan=True)
+    assert d.achievable, d.reason
+    np.testing.assert_allclose(d.shares.sum(axis=0), total, atol=1e-6)
+    assert len(d.plan_status) == 3 and 'planned' in d.plan_status
+    for u, s, x0, st, pl in zip(units, d.shares, x0s, d.plan_status, d.plans):
+        one, ok = _margin(u, s, x0)
+        assert certify(u.params, s, s, u.gain, ts=u.ts, mode='sampled').admitted
+        if st == 'direct':
+            assert ok and pl is None
+            continue
+        assert not ok and pl.status == 'planned' and pl.admitted
+        assert tuple(pl.segments[-1][1]) == pytest.approx(tuple(s))
+        assert pl.duration_steps == pl.segments[-1][0] > 0
+        # the plan walked here keeps U within the limits at every step (and the tail:
+        # the last reference is held, certified above)
+        lo, hi = _walk_plan(u, pl.segments, x0)
+        assert lo >= u.params.u_min - 1e-9 and hi <= u.params.u_max + 1e-9, (lo, hi)
+
+
+def test_plans_do_not_reach_a_total_no_share_can_hold():
+    units = _units(40, 3)
+    model = FleetModel(units)
+    d = dispatch(model, np.zeros((3, 2)), [9000.0, 0.0], bound=False, plan=True)
+    assert not d.achievable and d.alpha < 1.0
+    assert 'with plans: no split found' in d.reason
+    for u, s in zip(units, d.shares):        # the fallback: the one-step answer
+        assert _margin(u, s, np.zeros(2))[1]

@@ -56,6 +56,10 @@ def format_fleet_response(p: float, q: float, r, *, dry_run: bool) -> str:
                     f'step {c.start_step}, U in [{c.u_min_worst:.3f}, {c.u_max_worst:.3f}] V)')
         else:
             word = s.error or 'not admitted'
+        if s.plan_status:
+            word += (f'; plan: {s.plan_status}' + (f', {s.plan_duration_steps} steps, '
+                                                   f'{len(s.segments)} segments'
+                                                   if s.plan_status == 'planned' else ''))
         lines.append(f'  {s.name:<10} {s.p_ref:>10.1f} {s.q_ref:>10.1f} {s.x0_p:>9.1f} '
                      f'{s.x0_q:>9.1f} {s.margin:>+8.3f}  {word}')
     return '\n'.join(lines)
@@ -77,8 +81,8 @@ def main(argv=None) -> int:
     ap.add_argument('--p', type=float, required=True, help='P_total, W')
     ap.add_argument('--q', type=float, required=True, help='Q_total, var')
     ap.add_argument('--dry-run', action='store_true', help='certify every share, apply nothing')
-    ap.add_argument('--plan', action='store_true', help='shares as plans (the dispatcher '
-                    'refuses this while plans are not wired for fleets)')
+    ap.add_argument('--plan', action='store_true', help='shares may be plans where one step '
+                    'is not certified (dry run; a commit of planned shares is refused)')
     ap.add_argument('--timeout', type=float, default=30.0, metavar='S',
                     help='seconds to wait for the dispatcher and its answer')
     ap.add_argument('--domain', type=int, default=None, metavar='N')

@@ -59,7 +59,7 @@ from inv_certificate._voltage import extremes as _extremes
 from inv_certificate._voltage import extremes_sq as _extremes_sq
 
 __all__ = ['Unit', 'FleetModel', 'Split', 'Dispatch', 'DispatchError', 'split_total',
-           'dispatch', 'with_bound', 'margin_upper_bound', 'MARGIN_EPS']
+           'split_steady', 'dispatch', 'with_bound', 'margin_upper_bound', 'MARGIN_EPS']
 
 #: A share counts as certified by the search only with a margin above this (V).
 MARGIN_EPS = 1e-6
@@ -242,6 +242,30 @@ class FleetModel:
         """Lyapunov tail bound (V) from ``R M^(H+1) e_0`` (..., 2) and ``||K R^-1|| / vg_min``."""
         return g * np.hypot(re[..., 0], re[..., 1])
 
+    def steady_margins(self, idx, x_ref) -> np.ndarray:
+        """Steady-state margins (V) of setpoints held forever (no transient): what a plan
+        to the setpoint needs (``min(U_lo(w_inf) - u_min, u_max - U_hi(w_inf))``)."""
+        idx = np.asarray(idx, dtype=np.intp)
+        x_ref = np.asarray(x_ref, dtype=float)
+        self.evaluations += idx.size
+        w = np.einsum('pj,pjk->pk', x_ref, self.ff[idx])
+        s_hi, _, s_lo, _ = _extremes(w[:, 0], w[:, 1], self.d_min[idx], self.d_max[idx])
+        return np.minimum(s_lo - self.u_min[idx], self.u_max[idx] - s_hi)
+
+    def steady_transfer_margins(self, x, i: int, rho: float):
+        """As :meth:`transfer_margins`, for the steady-state margins only."""
+        n = self.n
+        rows = np.append(np.arange(n), i)
+        sgn = np.ones((n + 1, 1, 1))
+        sgn[-1] = -1.0
+        w_inf = np.einsum('nj,njk->nk', np.asarray(x, dtype=float), self.ff)
+        sw = w_inf[rows][:, None, :] - rho * sgn * self.dir_ff[rows]      # (R, D, 2)
+        d_lo, d_hi = self.d_min[rows][:, None], self.d_max[rows][:, None]
+        s_hi, _, s_lo, _ = _extremes(sw[..., 0], sw[..., 1], d_lo, d_hi)
+        out = np.minimum(s_lo - self.u_min[rows][:, None], self.u_max[rows][:, None] - s_hi)
+        self.evaluations += n * _DIRS.shape[0]
+        return out[-1], out[:-1]
+
     def transfer_margins(self, x, x0s, i: int, rho: float):
         """Margin lower bounds (V) of every pairwise transfer of ``rho`` from split ``x``.
 
@@ -337,7 +361,8 @@ def _initial(model, x0s, total, rng, n_random):
     return np.stack(cands)
 
 
-def _local(model, x0s, total, x, mx, max_iter, min_step, stop_at=None, stop_above=None):
+def _local(model, x0s, total, x, mx, max_iter, min_step, stop_at=None, stop_above=None,
+           evaluate=None):
     """Pairwise-transfer pattern search from split ``x`` (margins ``mx``); stops at
     ``max_iter``, a step below ``min_step``, the perf_counter time ``stop_at`` or
     (feasibility search) once the smallest margin exceeds ``stop_above`` (V)."""
@@ -361,7 +386,8 @@ def _local(model, x0s, total, x, mx, max_iter, min_step, stop_at=None, stop_abov
         # inverter i gets +delta, inverter j gives delta
         xi = x[i] + deltas                                            # (D, 2)
         xj = x[others][:, None, :] - deltas[None, :, :]               # (N-1, D, 2)
-        mi, mg = model.transfer_margins(x, x0s, i, rho)                # (D,), (N, D)
+        mi, mg = (model.transfer_margins(x, x0s, i, rho) if evaluate is None
+                  else evaluate(x, i, rho))                            # (D,), (N, D)
         mj = mg[others]                                                # (N-1, D)
         # candidate margin vectors: base mx with i and j replaced
         cand = np.broadcast_to(mx, (n - 1, nd, n)).copy()
@@ -453,6 +479,34 @@ def split_total(model: FleetModel, x0s, total, *, max_iter: int = 60, n_random: 
     x[-1] = total - x[:-1].sum(axis=0)
     mx[-1] = model.margins([n - 1], x[-1:], x0s[-1:])[0]
     return Split(x, mx, float(mx.min()), iters, model.evaluations - ev0)
+
+
+def split_steady(model: FleetModel, x0s, total, *, max_iter: int = 60, n_random: int = 150,
+                 seed: int = 0, min_step: float = 0.5) -> Split:
+    """Split ``total`` maximising the smallest *steady-state* margin (V): the split of a
+    fleet whose shares are reached by plans (each share held forever must be admissible;
+    the transient is the plan's business). Same search as :func:`split_total` with the
+    steady margins as the objective (``x0s`` only anchors the initial candidates)."""
+    x0s = np.asarray(x0s, dtype=float)
+    total = np.asarray(total, dtype=float)
+    n = model.n
+    if x0s.shape != (n, 2) or total.shape != (2,):
+        raise DispatchError(f'states must have shape ({n}, 2) and the total (2,), got '
+                            f'{x0s.shape} and {total.shape}')
+    ev0 = model.evaluations
+    cands = _initial(model, x0s, total, np.random.default_rng(seed), n_random)
+    c = cands.shape[0]
+    m = model.steady_margins(np.tile(np.arange(n), c), cands.reshape(-1, 2)).reshape(c, n)
+    k = int(np.argmax(_softmin(m, _TAU0)))
+    if n == 1:
+        return Split(cands[0].copy(), m[0].copy(), float(m[0].min()), 0,
+                     model.evaluations - ev0)
+    x, mx, it = _local(model, x0s, total, cands[k].copy(), m[k].copy(), max_iter, min_step,
+                       evaluate=lambda xx, i, rho: model.steady_transfer_margins(xx, i, rho))
+    x = x.copy()
+    x[-1] = total - x[:-1].sum(axis=0)
+    mx = model.steady_margins(np.arange(n), x)
+    return Split(x, mx, float(mx.min()), it, model.evaluations - ev0)
 
 
 def _bound_problem(model: FleetModel, steps):
@@ -547,6 +601,12 @@ class Dispatch:
         proves that no split of it is certified).
     bound_time_s : float
         Time spent on the bounds (s; part of ``compute_time_s``).
+    plans : tuple
+        With ``plan=True`` and a split that needs plans: per share the
+        :class:`inv_certificate.plan.Plan` from its inverter's state, None for a share
+        certified in one step (empty when no plan was needed).
+    plan_status : tuple of str
+        Per share ``direct`` | ``planned`` (empty when no plan was needed).
     """
 
     achievable: bool
@@ -566,6 +626,8 @@ class Dispatch:
     evaluations: int = 0
     request_bound: float | None = None
     bound_time_s: float = 0.0
+    plans: tuple = ()
+    plan_status: tuple = ()
 
     @property
     def gap(self) -> float | None:
@@ -588,8 +650,91 @@ def _cert_margin(c) -> float:
 
 def dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: int = 60,
              bisect_steps: int = 10, binding_tol: float = 0.05, seed: int = 0,
-             names=None, budget_s: float | None = None) -> Dispatch:
+             names=None, budget_s: float | None = None, plan: bool = False,
+             plan_budget_s: float | None = None) -> Dispatch:
     """Certified split of ``total`` (or the largest achievable total toward it).
+
+    With ``plan``: when no one-step split of ``total`` is found, the split that maximises
+    the smallest steady-state margin (:func:`split_steady`), every share certified in one
+    step where it can be and planned (:func:`inv_certificate.plan.plan_transition` from
+    its inverter's state) where it cannot; if a share has no plan, the one-step answer
+    (the largest one-step total on the segment) with the reason. See :func:`_dispatch`
+    for the other parameters.
+    """
+    d = _dispatch(model, x0s, total, bound=bound, max_iter=max_iter,
+                  bisect_steps=bisect_steps, binding_tol=binding_tol, seed=seed, names=names,
+                  budget_s=budget_s)
+    if not plan or d.achievable:
+        if plan and d.shares is not None:
+            d = replace(d, plan_status=tuple('direct' for _ in range(model.n)))
+        return d
+    return _with_plans(model, np.asarray(x0s, dtype=float), np.asarray(total, dtype=float), d,
+                       names=list(names) if names is not None else
+                       [f'#{i}' for i in range(model.n)], binding_tol=binding_tol,
+                       seed=seed, plan_budget_s=plan_budget_s)
+
+
+def _with_plans(model, x0s, total, d, *, names, binding_tol, seed, plan_budget_s):
+    """The plan answer of :func:`dispatch` (``d``: the one-step answer, the fallback)."""
+    from inv_certificate.plan import plan_transition
+    t0 = time.perf_counter()
+    sp = split_steady(model, x0s, total, seed=seed)
+    if sp.min_margin <= MARGIN_EPS:
+        return replace(d, reason=d.reason + f'; with plans: no split found whose every share is '
+                       f'admissible held forever (smallest steady margin '
+                       f'{sp.min_margin:.3f} V)', compute_time_s=d.compute_time_s
+                       + time.perf_counter() - t0)
+    certs = _certify_all(model, sp.shares, x0s)
+    plans, status, margins, failed = [], [], [], []
+    for i, (u, share, x0, c) in enumerate(zip(model.units, sp.shares, x0s, certs)):
+        if c.admitted:
+            plans.append(None)
+            status.append('direct')
+            margins.append(_cert_margin(c))
+            continue
+        if plan_budget_s is not None and time.perf_counter() - t0 > plan_budget_s:
+            failed.append(f'{names[i]}: not planned (plan budget {plan_budget_s:g} s spent)')
+            plans.append(None)
+            status.append('')
+            continue
+        try:
+            pl = plan_transition(u.params, share, x0, u.gain, ts=u.ts, suggest=False)
+        except CertificateError as exc:
+            failed.append(f'{names[i]}: cannot plan: {exc}')
+            plans.append(None)
+            status.append('')
+            continue
+        plans.append(pl)
+        status.append(pl.status)
+        if pl.status in ('direct', 'planned') and pl.admitted:
+            margins.append(_cert_margin(pl.certificate))
+        else:
+            failed.append(f'{names[i]}: {pl.status} ({pl.reason})')
+    dt = time.perf_counter() - t0
+    if failed:
+        return replace(d, reason=d.reason + '; with plans: the steady split has shares '
+                       'without a plan: ' + '; '.join(failed),
+                       compute_time_s=d.compute_time_s + dt)
+    margins = np.array(margins)
+    mmin = float(margins.min())
+    binding = tuple(int(i) for i in np.flatnonzero(margins <= mmin + binding_tol))
+    planned = [f'{names[i]} ({p.duration_steps} steps)' for i, p in enumerate(plans)
+               if p is not None and p.status == 'planned']
+    reason = (f'achievable with plans: no one-step split was found; every share is certified '
+              f'in one step or by a plan from its inverter\'s state (planned: '
+              f'{", ".join(planned) or "none"}); smallest margin {mmin:.3f} V at '
+              f'{", ".join(names[i] for i in binding)}')
+    tot = (float(sp.shares[:, 0].sum()), float(sp.shares[:, 1].sum()))
+    return Dispatch(True, tot, d.requested, d.current, 1.0, sp.shares, certs, mmin, None,
+                    'not computed: the bound is for one-step shares', binding, reason,
+                    d.compute_time_s + dt, d.iterations + sp.iterations,
+                    d.evaluations + sp.evaluations, None, 0.0, tuple(plans), tuple(status))
+
+
+def _dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: int = 60,
+              bisect_steps: int = 10, binding_tol: float = 0.05, seed: int = 0,
+              names=None, budget_s: float | None = None) -> Dispatch:
+    """The one-step answer of :func:`dispatch` (certified split or the largest toward it).
 
     Parameters
     ----------
@@ -705,6 +850,8 @@ def with_bound(model: FleetModel, x0s, d: Dispatch) -> Dispatch:
     (the dispatcher node computes it while the admissions' answers are on the way).
     Its cost is in ``bound_time_s`` (and added to ``compute_time_s``).
     """
+    if any(p is not None for p in d.plans):
+        return d                   # the bound is of one-step shares; not of planned ones
     t0 = time.perf_counter()
     bnd, status, req_bound = None, 'not computed', None
     reason = d.reason

@@ -17,7 +17,10 @@ run) goes through every admission's ``reserve_setpoint`` in two phases
 (:class:`inv_fleet.commit.Transaction`, docs/fleet.md section 5): PREPARE at
 every inverter, COMMIT when all reserved, compensation (ABORT, or RESTORE of
 the previous setpoint through ``request_setpoint``) on any refusal or timeout,
-final within the sum of the phase timeouts. Plans are refused.
+final within the sum of the phase timeouts. With ``plan`` (dry run), shares that are
+admissible held forever but not in one step are planned (by the dispatcher from the
+measured state, and by each admission from its own prediction); a commit of planned
+shares is refused (a reservation holds one setpoint).
 
 The admission calls go out on a private client node with its own executor
 thread, so the service callback can wait for them (bounded) whatever executor
@@ -177,8 +180,18 @@ class DispatcherNode(Node):
 
     # ---------------------------------------------------------------- callbacks
     def _warm_up(self) -> None:
-        """Build the bound's cvxpy problem once, off the first request's path."""
+        """Build the bound's cvxpy problem once, off the first request's path, and the
+        planner's route graph of every plant (background thread)."""
         self._warm.cancel()
+
+        def plans():
+            try:
+                from inv_certificate.plan import warm_up
+                for params in {s.params for s in self.fleet.inverters}:
+                    warm_up(params)
+            except Exception as exc:  # noqa: BLE001  the first plan request builds it then
+                self.get_logger().warning(f'planner warm-up failed: {exc!r}')
+        threading.Thread(target=plans, name='dispatcher-plan-warm-up', daemon=True).start()
         if not self._values['bound']:
             return
         try:
@@ -350,10 +363,6 @@ class DispatcherNode(Node):
             response.refused, response.error = True, (f'mode {request.mode!r}: a fleet split '
                                                       f'is certified in mode sampled only')
             return
-        if request.plan:
-            response.refused, response.error = True, 'plans are not available for fleet ' \
-                                                     'shares yet (request without plan)'
-            return
         x0s, meta, problems = self._states()
         if problems:
             response.refused = True
@@ -364,14 +373,14 @@ class DispatcherNode(Node):
             # the bound (cvxpy) is computed off the search's path: while the admissions'
             # answers are on the way (dry run), or after the search (commit, unachievable)
             d = dispatch(self.model, x0s, [p, q], bound=False, names=self.fleet.names,
-                         budget_s=budget if budget > 0 else None)
+                         budget_s=budget if budget > 0 else None, plan=bool(request.plan))
         except DispatchError as exc:
             response.refused, response.error = True, str(exc)
             return
         want_bound = bool(self._values['bound'])
         self.last_timing = {'search_s': d.compute_time_s}
         if d.shares is not None and request.dry_run:
-            pending = self._send_dry_runs(d, x0s, meta)
+            pending = self._send_dry_runs(d, x0s, meta, plan=bool(request.plan))
             if want_bound:
                 d = self._bounded(d, x0s)
             shares = self._collect_dry_runs(pending)
@@ -391,6 +400,15 @@ class DispatcherNode(Node):
         if d.shares is not None and not request.dry_run and not d.achievable:
             response.shares = self._share_msgs(d, x0s, meta)
             response.reason = reason + '; nothing applied (the request is not achievable)'
+            return
+        planned = [self.fleet.names[i] for i, st in enumerate(d.plan_status)
+                   if st == 'planned']
+        if d.shares is not None and not request.dry_run and planned:
+            response.shares = self._share_msgs(d, x0s, meta)
+            response.achievable = False
+            response.reason = (reason + f'; nothing applied: {", ".join(planned)} need a plan, '
+                               'and a reservation holds one setpoint (planned shares are '
+                               'certified in a dry run; committing them is not built)')
             return
         if d.shares is not None and not request.dry_run:
             shares, txn = self._commit(d, x0s, meta)
@@ -437,7 +455,12 @@ class DispatcherNode(Node):
             sh.x0_p, sh.x0_q = (float(v) for v in x0s[i])
             sh.measurement_step, sh.run_id = meta[i]
             c = d.certificates[i]
+            pl = d.plans[i] if d.plans else None
+            if pl is not None:           # planned: the plan's proof, not the one step's
+                c = pl.certificate
+                sh.plan_duration_steps = int(pl.duration_steps)
             sh.margin = float(min(c.margin_lower, c.margin_upper))
+            sh.plan_status = d.plan_status[i] if d.plan_status else ''
             out.append(sh)
         return out
 
@@ -528,7 +551,7 @@ class DispatcherNode(Node):
         """Dry-run every share at its inverter's admission, in parallel, bounded."""
         return self._collect_dry_runs(self._send_dry_runs(d, x0s, meta))
 
-    def _send_dry_runs(self, d, x0s, meta):
+    def _send_dry_runs(self, d, x0s, meta, plan: bool = False):
         """Send every share's dry run (asynchronous): the pending state for
         :meth:`_collect_dry_runs`."""
         timeout = float(self.get_parameter('call_timeout').value)
@@ -545,7 +568,8 @@ class DispatcherNode(Node):
                 futs.append(None)
                 continue
             req = self.signed(RequestSetpoint.Request(p_ref=sh.p_ref, q_ref=sh.q_ref,
-                                                      mode='sampled', dry_run=True), s.namespace)
+                                                      mode='sampled', dry_run=True, plan=plan),
+                              s.namespace)
             ev = threading.Event()
             fut = cli.call_async(req)
             fut.add_done_callback(lambda _f, ev=ev: ev.set())
@@ -570,8 +594,13 @@ class DispatcherNode(Node):
                 continue
             sh.certificate = r.certificate
             sh.admitted = bool(r.admitted)
+            if r.plan_status:            # the admission's own plan, from its prediction
+                sh.plan_status = r.plan_status
+                sh.plan_duration_steps = int(r.plan_duration_steps)
+                sh.segments = list(r.segments)
             if not r.admitted:
-                sh.error = f'rejected by its admission: {r.certificate.reason}'
+                sh.error = (f'rejected by its admission: {r.certificate.reason}'
+                            + (f' ({r.error})' if r.error else ''))
         self.last_timing['admissions_s'] = time.perf_counter() - t_send
         return out
 

@@ -11,3 +11,6 @@ bool answered               # the inverter's admission answered within the bound
 bool admitted               # ... and admitted the share (dry run: certified, not applied)
 string error                # why not ("" when admitted): timeout, no measurement, refusal
 Certificate certificate     # the inverter's own admission's certificate (valid if answered)
+string plan_status          # plan requested: direct | planned | unreachable | not_found ("" none)
+uint64 plan_duration_steps  # planned: the last switch, steps after the plan's start
+PlanSegment[] segments      # the admission's plan of the share (empty: one step)
