@@ -61,7 +61,25 @@ def _load() -> str:
     return '/'.join(f'{v:.1f}' for v in os.getloadavg())
 
 
-def realtime(n, seconds, requests, ts, directory) -> dict:
+def _kind(key: str) -> str:
+    """Process key of fleet_commands -> kind (sim, controller, admission, dispatcher, ...)."""
+    return key.rsplit('/', 1)[-1]
+
+
+def _call(cli, req, timeout):
+    """(response or None, wall seconds) of one service call."""
+    done = threading.Event()
+    t = time.perf_counter()
+    fut = cli.call_async(req)
+    fut.add_done_callback(lambda _f: done.set())
+    if not done.wait(timeout):
+        cli.remove_pending_request(fut)
+        return None, time.perf_counter() - t
+    return fut.result(), time.perf_counter() - t
+
+
+def realtime(n, seconds, requests, ts, directory, commit=True) -> dict:
+    """One real-time fleet of ``n`` at period ``ts``: the figures of the module docstring."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from inv_bringup.fleet_up import fleet_commands, start_fleet, stop_fleet
@@ -85,32 +103,55 @@ def realtime(n, seconds, requests, ts, directory) -> dict:
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     spin = SpinThread(ex).start()
-    lat, reasons = [], []
+    lat, core, reasons = [], [], []
+    from inv_interfaces.msg import SetpointAck
+    acked = set()
+    for s in fleet.inverters:
+        node.create_subscription(SetpointAck, f'{s.namespace}/setpoint_ack',
+                                 lambda m: m.accepted and acked.add(m.certificate_id), 100)
+    committed, commit_note = None, ''
     try:
         hz = os.sysconf('SC_CLK_TCK')
-        pids = [p.pid for p in procs.values()]
-        c0, w0 = _cpu_ticks(pids), time.monotonic()
+        pids = {k: p.pid for k, p in procs.items()}
+        c0 = {k: _cpu_ticks([pid]) for k, pid in pids.items()}
+        w0 = time.monotonic()
         w0_ns = time.time_ns()
         cli = node.create_client(RequestFleet, '/fleet/request_fleet')
         cli.wait_for_service(timeout_sec=30.0)
-        gap = seconds / max(1, requests)
+        gap = seconds / max(1, requests + (1 if commit else 0))
         for _ in range(requests):
-            done = threading.Event()
             t = time.perf_counter()
-            fut = cli.call_async(RequestFleet.Request(p_total=400.0 * n, q_total=-30.0 * n,
-                                                      dry_run=True))
-            fut.add_done_callback(lambda _f: done.set())
-            if not done.wait(30.0):
+            r, dt = _call(cli, RequestFleet.Request(p_total=400.0 * n, q_total=-30.0 * n,
+                                                    dry_run=True), 30.0)
+            if r is None:
                 reasons.append('no answer within 30 s')
-            elif fut.result().refused:
-                reasons.append(fut.result().error)
+            elif r.refused:
+                reasons.append(r.error)
             else:
-                lat.append(time.perf_counter() - t)
+                lat.append(dt)
+                core.append(r.compute_time_s)
             time.sleep(max(0.0, gap - (time.perf_counter() - t)))
+        if commit:
+            r, _dt = _call(cli, RequestFleet.Request(p_total=500.0 * n, q_total=-40.0 * n,
+                                                     dry_run=False), 60.0)
+            if r is None:
+                commit_note = 'commit: no answer within 60 s'
+            elif not r.applied:
+                commit_note = f'commit not applied: {r.error or r.reason}'
+            else:
+                committed = {s.name: s.certificate.id for s in r.shares}
+                # until every controller applied its share (the switch is commit_lead,
+                # 3.5 s, after the start; a loaded simulator may lag real time), bounded
+                deadline = time.monotonic() + 30.0
+                while not set(committed.values()) <= acked and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                if not set(committed.values()) <= acked:
+                    commit_note = 'committed, but not every controller acknowledged in 30 s'
         rest = seconds - (time.monotonic() - w0)
         if rest > 0:
             time.sleep(rest)
-        cpu = (_cpu_ticks(pids) - c0) / hz / (time.monotonic() - w0) * 100.0
+        span = time.monotonic() - w0
+        cpu_by = {k: (_cpu_ticks([pid]) - c0[k]) / hz / span * 100.0 for k, pid in pids.items()}
         w1_ns = time.time_ns()
         alive = all(p.poll() is None for p in procs.values())
     finally:
@@ -119,7 +160,7 @@ def realtime(n, seconds, requests, ts, directory) -> dict:
         rclpy.try_shutdown(context=ctx)
         stop_fleet(procs)
     from inv_bag.bagdata import load_run
-    missed, lost = [], []
+    missed, late_pct, lost, first = [], [], [], {}
     for s in fleet.inverters:
         run = load_run(bag, s.namespace)
         ms, ml = run.meas['step'], run.meas['log_ns']
@@ -128,13 +169,30 @@ def realtime(n, seconds, requests, ts, directory) -> dict:
         truth = set(run.truth['step'].tolist())
         miss = sum(1 for k in steps.tolist() if k not in truth)
         missed.append(miss / ((w1_ns - w0_ns) * 1e-9))
+        late_pct.append(100.0 * miss / max(1, len(steps)))
         allsteps = np.unique(ms)
         lost.append(int(allsteps[-1] - allsteps[0] + 1 - len(allsteps)) if len(allsteps) else -1)
-    return {'n': n, 'discovery_s': discovery, 'cpu_pct': cpu, 'alive': alive,
-            'missed_per_s': missed, 'lost_meas': lost,
-            'p50_ms': float(np.percentile(lat, 50)) * 1e3 if lat else float('nan'),
-            'p99_ms': float(np.percentile(lat, 99)) * 1e3 if lat else float('nan'),
-            'answered': len(lat), 'requests': requests, 'refusals': reasons}
+        if committed is not None:
+            cmd = run.cmd
+            hit = np.flatnonzero(np.asarray(cmd['cert']) == committed[s.name])
+            if hit.size:
+                first[s.name] = (int(cmd['step'][hit[0]]), int(cmd['log_ns'][hit[0]]))
+    skew = None
+    if committed is not None and len(first) == len(fleet):
+        walls = [w for _s, w in first.values()]
+        skew = (max(walls) - min(walls)) * 1e-9 / ts          # periods (recorded times)
+    by_kind: dict = {}
+    for k, v in cpu_by.items():
+        by_kind.setdefault(_kind(k), []).append(v)
+    pct = lambda xs, q: float(np.percentile(xs, q)) * 1e3 if xs else float('nan')  # noqa: E731
+    return {'n': n, 'discovery_s': discovery, 'cpu_pct': sum(cpu_by.values()),
+            'cpu_by_kind': {k: (float(np.mean(v)), len(v)) for k, v in by_kind.items()},
+            'alive': alive, 'missed_per_s': missed, 'late_pct': late_pct, 'lost_meas': lost,
+            'p50_ms': pct(lat, 50), 'p99_ms': pct(lat, 99),
+            'core_p50_ms': pct(core, 50), 'core_p99_ms': pct(core, 99),
+            'answered': len(lat), 'requests': requests, 'refusals': reasons,
+            'skew_periods': skew, 'commit_note': commit_note,
+            'first_steps': {k: v[0] for k, v in first.items()}}
 
 
 def lockstep(n, steps, directory) -> float:
@@ -147,6 +205,87 @@ def lockstep(n, steps, directory) -> float:
         return n * steps / (time.perf_counter() - t)
 
 
+#: Targets of issue 13 (printed against every row).
+TARGET_LATE_PCT = 0.1            # % of steps with a late/missed command, per inverter
+TARGET_P99_MS = 50.0             # dispatch dry run, p99
+TARGET_SKEW_PERIODS = 2.0        # spread of the first commands under the new shares
+
+
+def _mark(ok) -> str:
+    return 'ok' if ok else 'MISSED'
+
+
+def print_row(r, ts, out=sys.stdout) -> bool:
+    """Print one N's figures against the targets; True when all are met."""
+    p = lambda *a: print(*a, file=out, flush=True)      # noqa: E731
+    n = r['n']
+    if 'error' in r:
+        p(f'N={n}: {r["error"]} (load {_load()})')
+        return False
+    late = max(r['late_pct'])
+    ok_late = late < TARGET_LATE_PCT
+    ok_p99 = r['p99_ms'] <= TARGET_P99_MS
+    sk = r['skew_periods']
+    ok_skew = sk is not None and sk <= TARGET_SKEW_PERIODS
+    rec_ok = sum(r['lost_meas']) == 0
+    p(f'N={n}: {3 * n + 2} processes, discovery {r["discovery_s"]:.1f} s, CPU '
+      f'{r["cpu_pct"]:.0f} % of one core, load {_load()}' + ('' if r['alive'] else
+                                                               ', A PROCESS DIED'))
+    p(f'  late/missed commands per inverter: max {late:.3f} % ({max(r["missed_per_s"]):.1f}/s),'
+      f' mean {np.mean(r["late_pct"]):.3f} %   target < {TARGET_LATE_PCT:g} %: '
+      f'{_mark(ok_late)}')
+    p(f'  dispatch dry run (service round trip) p50 / p99: {r["p50_ms"]:.1f} / '
+      f'{r["p99_ms"]:.1f} ms ({r["answered"]}/{r["requests"]} answered)   target p99 <= '
+      f'{TARGET_P99_MS:g} ms: {_mark(ok_p99)}')
+    p(f'    of which the dispatcher\'s own compute (search + certify + bound) p50 / p99: '
+      f'{r["core_p50_ms"]:.1f} / {r["core_p99_ms"]:.1f} ms; the rest is the round trips '
+      'to the admissions and the operator')
+    p(f'  skew of the applied shares (recorded times of the first commands): '
+      + (f'{sk:.2f} periods, switch steps {sorted(set(r["first_steps"].values()))}'
+         if sk is not None else f'not measured ({r["commit_note"] or "no commit"})')
+      + f'   target <= {TARGET_SKEW_PERIODS:g} periods: {_mark(ok_skew)}')
+    p('  recorded == published (every measurement step in the bag): '
+      + ('yes' if rec_ok else f'NO, {sum(r["lost_meas"])} lost'))
+    kinds = ', '.join(f'{k} {v:.0f} %' + (f' (x{c})' if c > 1 else '')
+                      for k, (v, c) in sorted(r['cpu_by_kind'].items()))
+    p(f'  CPU per process (mean of each kind, % of one core): {kinds}')
+    if r['refusals']:
+        p(f'  {len(r["refusals"])} dispatch(es) not answered or refused, first: '
+          f'{r["refusals"][0]}')
+    return ok_late and ok_p99 and ok_skew and rec_ok
+
+
+def run(ns, seconds, requests, ts, lockstep_steps=2000, do_realtime=True,
+        do_lockstep=True) -> int:
+    """The real-time table for every N in ``ns`` (and lockstep throughput)."""
+    from inv_bringup.isolation import DomainReservation, isolate_env
+    res = DomainReservation(None)
+    domain = res.acquire()
+    best = None
+    try:
+        isolate_env(domain)
+        print(f'ROS domain {domain}; {os.cpu_count()} cores; load average {_load()} '
+              f'(the machine is shared: compare rows of one run only); {seconds:g} s per N '
+              f'at {1 / ts:g} Hz')
+        with tempfile.TemporaryDirectory(prefix='bench_fleet_') as d:
+            if do_realtime:
+                for n in ns:
+                    r = realtime(n, seconds, requests, ts, d)
+                    if print_row(r, ts) and (best is None or n > best):
+                        best = n
+                print(f'largest N meeting every target in this run: '
+                      f'{best if best is not None else "none"} (of {list(ns)}); '
+                      'what bounds it: see the CPU per process (each inverter is 3 Python '
+                      'processes waking at 1 kHz) and the load average', flush=True)
+            if do_lockstep:
+                for n in ns:
+                    print(f'lockstep N={n}: {lockstep(n, lockstep_steps, d):,.0f} '
+                          f'inverter-steps/s (one process, load {_load()})', flush=True)
+    finally:
+        res.release()
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--n', type=int, nargs='+', default=[1, 2, 4, 8, 16])
@@ -156,39 +295,9 @@ def main(argv=None) -> int:
     ap.add_argument('--lockstep', action='store_true', help='also lockstep throughput')
     ap.add_argument('--lockstep-only', action='store_true')
     args = ap.parse_args(argv)
-    from inv_bringup.isolation import DomainReservation, isolate_env
-    res = DomainReservation(None)
-    domain = res.acquire()
-    try:
-        isolate_env(domain)
-        print(f'ROS domain {domain}; {os.cpu_count()} cores; load average {_load()} '
-              '(the machine is shared: compare rows of one run only)')
-        with tempfile.TemporaryDirectory(prefix='bench_fleet_') as d:
-            if not args.lockstep_only:
-                print(f'{"N":>3} {"procs":>5} {"discovery s":>11} {"CPU %":>7} '
-                      f'{"missed/s per inverter (max, mean)":>34} {"dispatch p50/p99 ms":>20} '
-                      f'{"meas lost":>9} {"load":>14}')
-                for n in args.n:
-                    r = realtime(n, args.seconds, args.requests, args.ts, d)
-                    if 'error' in r:
-                        print(f'{n:>3}  {r["error"]}  (load {_load()})')
-                        continue
-                    m = r['missed_per_s']
-                    print(f'{n:>3} {3 * n + 2:>5} {r["discovery_s"]:>11.1f} {r["cpu_pct"]:>7.0f} '
-                          f'{max(m):>17.1f} {np.mean(m):>16.1f} '
-                          f'{r["p50_ms"]:>9.0f}/{r["p99_ms"]:<9.0f} '
-                          f'{sum(r["lost_meas"]):>9} {_load():>14}'
-                          + ('' if r['alive'] else '  (a process died)'), flush=True)
-                    if r['refusals']:
-                        print(f'    {len(r["refusals"])} dispatch(es) not answered or refused, '
-                              f'first: {r["refusals"][0]}', flush=True)
-            if args.lockstep or args.lockstep_only:
-                for n in args.n:
-                    print(f'lockstep N={n}: {lockstep(n, 2000, d):,.0f} inverter-steps/s '
-                          f'(load {_load()})', flush=True)
-    finally:
-        res.release()
-    return 0
+    return run(args.n, args.seconds, args.requests, args.ts,
+               do_realtime=not args.lockstep_only, do_lockstep=args.lockstep or
+               args.lockstep_only)
 
 
 if __name__ == '__main__':
