@@ -78,6 +78,23 @@ def _call(cli, req, timeout):
     return fut.result(), time.perf_counter() - t
 
 
+def _command_stamp(bag, namespace, cert_id, log_ns):
+    """Header stamp (ns) of the first command under ``cert_id`` recorded at ``log_ns``
+    (decoded with mcap_ros2, only the second of commands before it)."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from inv_bag.mcap_bag import bag_files
+    for f_path in bag_files(bag):
+        with open(f_path, 'rb') as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _sc, _ch, _msg, m in reader.iter_decoded_messages(
+                    topics=[f'{namespace}/command'], start_time=int(log_ns) - 1_000_000_000,
+                    end_time=int(log_ns) + 1):
+                if m.certificate_id == cert_id:
+                    return m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+    return None
+
+
 def realtime(n, seconds, requests, ts, directory, commit=True) -> dict:
     """One real-time fleet of ``n`` at period ``ts``: the figures of the module docstring."""
     import rclpy
@@ -179,8 +196,11 @@ def realtime(n, seconds, requests, ts, directory, commit=True) -> dict:
                 first[s.name] = (int(cmd['step'][hit[0]]), int(cmd['log_ns'][hit[0]]))
     skew = None
     if committed is not None and len(first) == len(fleet):
-        walls = [w for _s, w in first.values()]
-        skew = (max(walls) - min(walls)) * 1e-9 / ts          # periods (recorded times)
+        # the controllers' wall stamps (header) of the first commands under the new shares
+        walls = [_command_stamp(bag, fleet.get(name).namespace, committed[name], log_ns)
+                 for name, (_step, log_ns) in first.items()]
+        if all(w is not None for w in walls):
+            skew = (max(walls) - min(walls)) * 1e-9 / ts          # periods
     by_kind: dict = {}
     for k, v in cpu_by.items():
         by_kind.setdefault(_kind(k), []).append(v)
@@ -188,7 +208,7 @@ def realtime(n, seconds, requests, ts, directory, commit=True) -> dict:
     return {'n': n, 'discovery_s': discovery, 'cpu_pct': sum(cpu_by.values()),
             'cpu_by_kind': {k: (float(np.mean(v)), len(v)) for k, v in by_kind.items()},
             'alive': alive, 'missed_per_s': missed, 'late_pct': late_pct, 'lost_meas': lost,
-            'p50_ms': pct(lat, 50), 'p99_ms': pct(lat, 99),
+            'p50_ms': pct(lat, 50), 'p99_ms': pct(lat, 99), 'lat_ms': [v * 1e3 for v in lat],
             'core_p50_ms': pct(core, 50), 'core_p99_ms': pct(core, 99),
             'answered': len(lat), 'requests': requests, 'refusals': reasons,
             'skew_periods': skew, 'commit_note': commit_note,
@@ -237,10 +257,11 @@ def print_row(r, ts, out=sys.stdout) -> bool:
     p(f'  dispatch dry run (service round trip) p50 / p99: {r["p50_ms"]:.1f} / '
       f'{r["p99_ms"]:.1f} ms ({r["answered"]}/{r["requests"]} answered)   target p99 <= '
       f'{TARGET_P99_MS:g} ms: {_mark(ok_p99)}')
+    p(f'    each (ms): {", ".join(f"{v:.0f}" for v in r["lat_ms"])}')
     p(f'    of which the dispatcher\'s own compute (search + certify + bound) p50 / p99: '
       f'{r["core_p50_ms"]:.1f} / {r["core_p99_ms"]:.1f} ms; the rest is the round trips '
       'to the admissions and the operator')
-    p(f'  skew of the applied shares (recorded times of the first commands): '
+    p(f'  skew of the applied shares (controllers\' stamps of the first commands): '
       + (f'{sk:.2f} periods, switch steps {sorted(set(r["first_steps"].values()))}'
          if sk is not None else f'not measured ({r["commit_note"] or "no commit"})')
       + f'   target <= {TARGET_SKEW_PERIODS:g} periods: {_mark(ok_skew)}')

@@ -131,12 +131,21 @@ class DispatcherNode(Node):
         #: wall times (s) of the last request's parts: search_s (split search + certify),
         #: bound_s (the cvxpy bound), admissions_s (send to the last admission's answer)
         self.last_timing = {}
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+        # Every inverter's latest measurement, without a callback per sample: the readers
+        # keep the last sample (KEEP_LAST 1) on a private node no executor spins, and are
+        # polled (take) at 20 Hz and on every request. A callback per sample cost this
+        # process ~10 % of a core per inverter at 1 kHz (N kHz of Python wake-ups).
+        qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
-        for s in self.fleet.inverters:
-            self.create_subscription(
+        self._state_node = rclpy.create_node('dispatcher_states', namespace=namespace,
+                                             context=self.context)
+        self._meas_subs = {
+            s.name: self._state_node.create_subscription(
                 Measurement, topics.qualified(s.namespace, topics.MEASUREMENT),
-                lambda data, name=s.name: self._on_measurement(name, data), qos, raw=True)
+                lambda _d: None, qos, raw=True)
+            for s in self.fleet.inverters}
+        self._poll_lock = threading.Lock()
+        self.create_timer(0.05, self._poll_measurements)
         # the admission calls: a private node on its own executor thread
         from rclpy.executors import SingleThreadedExecutor
         self._client_node = rclpy.create_node('dispatcher_clients', namespace=namespace,
@@ -303,11 +312,27 @@ class DispatcherNode(Node):
     def _on_measurement(self, name: str, data: bytes) -> None:
         self._latest[name] = data           # decoded only when a request needs it
 
+    def _poll_measurements(self) -> None:
+        """Take the newest sample of every measurement reader (raw CDR; never raises)."""
+        try:
+            with self._poll_lock:
+                for name, sub in self._meas_subs.items():
+                    while True:
+                        with sub.handle:
+                            got = sub.handle.take_message(sub.msg_type, sub.raw)
+                        if got is None:
+                            break
+                        self._on_measurement(name, got[0])
+        except Exception as exc:       # noqa: BLE001  (destroyed at shutdown, ...)
+            self.get_logger().warning(f'measurement poll failed: {exc!r}',
+                                      throttle_duration_sec=5.0)
+
     def _now_ns(self) -> int:
         return self.get_clock().now().nanoseconds
 
     def _states(self):
         """(x0s (N, 2), [(step, run_id)], problems) from the latest measurements."""
+        self._poll_measurements()
         max_age = float(self.get_parameter('max_measurement_age').value)
         now = self._now_ns()
         x0s = np.zeros((len(self.fleet), 2))
@@ -609,6 +634,7 @@ class DispatcherNode(Node):
         try:
             self._client_spin.stop(timeout=2.0)
             self._client_node.destroy_node()
+            self._state_node.destroy_node()
         except Exception:         # the context may be shutting down
             pass
         return super().destroy_node()
