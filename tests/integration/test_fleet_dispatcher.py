@@ -209,7 +209,7 @@ def test_unachievable_total_reports_the_largest_on_the_segment(harness):
     (dict(p=float('nan'), q=0.0), 'finite'),
     (dict(p=1e12, q=0.0), 'at most'),
     (dict(p=1000.0, q=0.0, mode='paper'), 'sampled only'),
-    (dict(p=1000.0, q=0.0, plan=True), 'plans'),
+    (dict(p=float('inf'), q=0.0, plan=True), 'finite'),
 ])
 def test_bad_requests_are_refused_and_the_node_stays_up(harness, kwargs, words):
     h = harness
@@ -411,3 +411,142 @@ def test_commit_after_a_simulator_restart_uses_the_new_run(commit_harness):
     _run_all_to(h, switch + 2)
     first = log.at('inv2', switch, run_id=new_run)
     assert (first[2], first[3]) == (sh['inv2'].p_ref, sh['inv2'].q_ref)
+
+
+def test_dispatcher_killed_between_prepare_and_commit_then_restarted(ros_context, monkeypatch):
+    """The dispatcher dies with every inverter reserved and no COMMIT sent; nothing is
+    applied; a new dispatcher finds the dead transaction's reservations by STATUS and
+    aborts them (long before their deadline), and its own commit then succeeds."""
+    from inv_fleet import commit as tpc
+    from inv_fleet.dispatcher_node import DispatcherNode
+    from rclpy.executors import SingleThreadedExecutor
+
+    h = FleetHarness(ros_context, FLEET3, dispatcher_params=[
+        Parameter('switch_steps', value=SWITCH_STEPS),
+        Parameter('commit_timeout', value=40.0), Parameter('commit_lead', value=45.0)])
+    try:
+        log = CommandLog(h)
+        assert wait_until(h.held, timeout=60.0)
+        prepared = threading.Event()
+        real = tpc.Transaction.on_reply
+
+        def no_commit(self, *a, **kw):         # the dispatcher "dies" before its COMMITs
+            acts = real(self, *a, **kw)
+            if any(x.op == tpc.COMMIT for x in acts):
+                prepared.set()
+                return []
+            return acts
+        monkeypatch.setattr(tpc.Transaction, 'on_reply', no_commit)
+        result = {}
+        th = threading.Thread(target=lambda: result.setdefault(
+            'r', h.request(2400.0, -150.0, dry_run=False, timeout=120.0)), daemon=True)
+        th.start()
+        assert prepared.wait(60.0), 'the reservations were not all made'
+        dead = {name: adm.reservations.held for name, (_s, _c, adm) in h.suites.items()}
+        assert all(r is not None and r.state == 'reserved' for r in dead.values())
+        txn_dead = {r.txn_id for r in dead.values()}
+        assert len(txn_dead) == 1
+        txn_dead = txn_dead.pop()
+        # kill: stop its executor and destroy it (its in-flight transaction is abandoned)
+        h.dispatcher._stopping.set()
+        h.spins[1].stop(timeout=10.0)
+        h.dispatcher.destroy_node()
+        th.join(10.0)
+        monkeypatch.setattr(tpc.Transaction, 'on_reply', real)
+        for name, (_s, _c, adm) in h.suites.items():
+            assert not adm.core.schedule.entries, name        # nothing was applied
+            assert adm.reservations.held.state == 'reserved'  # still held: deadline far
+        # restart
+        d2 = DispatcherNode(context=ros_context, parameter_overrides=[
+            Parameter('fleet_file', value=str(FLEET3)),
+            Parameter('max_measurement_age', value=3600.0),
+            Parameter('switch_steps', value=SWITCH_STEPS), Parameter('recovery_delay', value=0.2)])
+        h.dispatcher = d2
+        ex = SingleThreadedExecutor(context=ros_context)
+        ex.add_node(d2)
+        h.spins[1] = SpinThread(ex, name='fleet-dispatcher-2').start()
+        assert wait_until(lambda: d2.recovery['done'], timeout=30.0), d2.recovery
+        assert d2.recovery['unknown'] == [txn_dead]
+        for name, (_s, _c, adm) in h.suites.items():
+            assert adm.reservations.held.state == 'aborted', name
+            assert d2.recovery['results'][f'{name}:abort:{txn_dead}'] == 'ok'
+            assert not adm.core.schedule.entries, name
+        # the inverters stayed on their certified hold setpoints through all of this
+        _run_all_to(h, HOLD_STEP + 5)
+        for name in h.fleet.names:
+            for step in range(HOLD_STEP, HOLD_STEP + 5):
+                row = log.at(name, step)
+                assert (row[2], row[3]) == tuple(h.fleet.get(name).hold), (name, step)
+        # a new dispatch through the restarted dispatcher succeeds
+        r = h.request(2400.0, -150.0, dry_run=False)
+        assert r.applied, r.reason
+        for s in r.shares:
+            adm = h.suites[s.name][2]
+            assert adm.reservations.held.state == 'committed'
+            assert adm.reservations.held.txn_id != txn_dead
+    finally:
+        h.close()
+
+
+def _plan_total(h):
+    """A total P whose one-step split the dispatch core does not find but whose steady
+    split it plans (scanned from the held states, so the test does not depend on them)."""
+    from inv_fleet.dispatch import dispatch
+    x0s = np.array([h.suites[n][2].core.latest.x for n in h.fleet.names])
+    for p in np.arange(3000.0, 12000.0, 250.0):
+        one = dispatch(h.dispatcher.model, x0s, [p, 0.0], bound=False)
+        if one.achievable:
+            continue
+        d = dispatch(h.dispatcher.model, x0s, [p, 0.0], bound=False, plan=True)
+        if d.achievable and 'planned' in d.plan_status:
+            return float(p), x0s
+    pytest.fail('no total that needs plans found in the scan')
+
+
+def test_dry_run_with_plans_every_share_direct_or_planned(harness):
+    """plan=true: a total no one-step split reaches, split by steady margins; every share
+    is certified in one step or planned, by the dispatcher and by its own admission."""
+    h = harness
+    p, x0s = _plan_total(h)
+    no_plan = h.request(p, 0.0)
+    assert not no_plan.refused and not no_plan.achievable, no_plan.reason
+    r = h.request(p, 0.0, plan=True)
+    assert not r.refused, r.error
+    assert r.achievable and not r.applied, r.reason
+    assert 'with plans' in r.reason
+    np.testing.assert_allclose(np.sum([[s.p_ref, s.q_ref] for s in r.shares], axis=0),
+                               [p, 0.0], atol=1e-6)
+    statuses = {s.name: s.plan_status for s in r.shares}
+    assert set(statuses.values()) <= {'direct', 'planned'} and 'planned' in statuses.values()
+    for s, x0 in zip(r.shares, x0s):
+        spec = h.fleet.get(s.name)
+        np.testing.assert_allclose([s.x0_p, s.x0_q], x0, atol=1e-9)
+        one = certify(spec.params, [s.p_ref, s.q_ref], x0, spec.gain, ts=h.fleet.ts,
+                      mode='sampled')
+        # held forever at the share, the inverter is admissible (independent certify)
+        held = certify(spec.params, [s.p_ref, s.q_ref], [s.p_ref, s.q_ref], spec.gain,
+                       ts=h.fleet.ts, mode='sampled')
+        assert held.admitted, (s.name, held.reason)
+        assert s.answered and s.admitted, (s.name, s.error)
+        if s.plan_status == 'direct':
+            # one step: the admission's plan is the share itself from step 0
+            assert one.admitted and s.plan_duration_steps == 0
+            assert [(g.start_step, g.p_ref, g.q_ref) for g in s.segments] in (
+                [], [(0, s.p_ref, s.q_ref)])
+        else:
+            # one step is not certified (that is why it is planned); the admission's plan
+            # ends at the share, its switches in order, its duration the last switch
+            assert not one.admitted
+            assert s.plan_duration_steps > 0 and len(s.segments) >= 2
+            starts = [g.start_step for g in s.segments]
+            assert starts[0] == 0 and starts == sorted(set(starts))
+            assert starts[-1] == s.plan_duration_steps
+            assert (s.segments[-1].p_ref, s.segments[-1].q_ref) == pytest.approx(
+                (s.p_ref, s.q_ref))
+    # a commit of planned shares is refused: nothing reserved, nothing applied
+    c = h.request(p, 0.0, plan=True, dry_run=False)
+    assert not c.refused and not c.applied and not c.achievable
+    assert 'nothing applied' in c.reason and 'plan' in c.reason, c.reason
+    for name, (_s, _c, adm) in h.suites.items():
+        assert not adm.core.schedule.entries, name
+        assert adm.reservations.held is None, name

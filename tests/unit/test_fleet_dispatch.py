@@ -187,3 +187,103 @@ def test_bad_input_is_a_dispatch_error(x0s, total):
 def test_unstable_gain_is_refused():
     with pytest.raises(DispatchError, match='stabilise'):
         FleetModel([Unit(PlantParams(), (-1.0, 0.0, 0.0, -1.0), TS)])
+
+
+@pytest.mark.parametrize('seed', range(4))
+def test_transfer_margins_are_tight_lower_bounds_of_certify(seed):
+    """The search's fast evaluation of pairwise transfers (the per-fleet direction
+    response) against ``certify`` of every moved share, receiver and givers."""
+    from inv_fleet.dispatch import _DIRS
+    rng = np.random.default_rng(200 + seed)
+    n = 4
+    units = _units(60 + seed, n)
+    model = FleetModel(units)
+    x = np.column_stack([rng.uniform(0, 2500, n), rng.uniform(-500, 300, n)])
+    x0s = np.column_stack([rng.uniform(0, 2500, n), rng.uniform(-500, 300, n)])
+    i = int(rng.integers(n))
+    rho = float(rng.uniform(20.0, 900.0))
+    mi, mg = model.transfer_margins(x, x0s, i, rho)
+    assert mi.shape == (len(_DIRS),) and mg.shape == (n, len(_DIRS))
+    for d, direction in enumerate(_DIRS):
+        rows = [(i, x[i] + rho * direction, mi[d])]
+        rows += [(j, x[j] - rho * direction, mg[j, d]) for j in range(n) if j != i]
+        for j, share, lb in rows:
+            ref, ok = _margin(units[j], share, x0s[j])
+            assert lb <= ref + 1e-9, (j, d, lb, ref)
+            assert lb >= ref - 2e-3, (j, d, lb, ref)
+            if lb > 1e-6:
+                assert ok
+
+
+def test_with_bound_is_the_bound_of_the_split_found():
+    units = _units(70, 3)
+    model = FleetModel(units)
+    x0s = np.array([[300.0, 0.0], [800.0, -50.0], [100.0, 20.0]])
+    d = dispatch(model, x0s, [2400.0, -90.0], bound=False)
+    assert d.bound is None and d.bound_status == 'not computed'
+    b = dispatch(model, x0s, [2400.0, -90.0], bound=True)
+    bnd, status = margin_upper_bound(model, x0s, d.total)
+    from inv_fleet.dispatch import with_bound
+    w = with_bound(model, x0s, d)
+    assert w.bound == pytest.approx(bnd) and w.bound_status == status == 'optimal'
+    assert w.bound == pytest.approx(b.bound) and w.reason == b.reason
+    assert 'gap' in w.reason and w.bound_time_s > 0.0
+
+
+def _walk_plan(unit, segments, x0, steps_after=300):
+    """Worst-case U (V) at every step of a plan, walked here step by step: the sampled
+    loop x_{k+1} = v + M (x_k - v) (inv_core's matrix) and the closed form over V_G."""
+    from inv_core import as_gain, closed_loop_matrix, feedforward_offset
+    from inv_certificate._voltage import extremes
+    p = unit.params
+    k = as_gain(unit.gain)
+    m = closed_loop_matrix(p, k, unit.ts)
+    ff = feedforward_offset(p, np.eye(2))
+    x = np.asarray(x0, dtype=float)
+    lo, hi = np.inf, -np.inf
+    end = segments[-1][0] + steps_after
+    seg = 0
+    for step in range(end):
+        while seg + 1 < len(segments) and segments[seg + 1][0] <= step:
+            seg += 1
+        v = np.asarray(segments[seg][1], dtype=float)
+        w = v @ ff - k @ (x - v)
+        u_hi, _, u_lo, _ = extremes(w[0], w[1], p.d_min, p.d_max)
+        lo, hi = min(lo, float(u_lo)), max(hi, float(u_hi))
+        x = v + m @ (x - v)
+    return lo, hi
+
+
+def test_plans_for_shares_one_step_cannot_reach():
+    units = _units(40, 3)
+    model = FleetModel(units)
+    x0s = np.zeros((3, 2))
+    total = np.array([5600.0, 0.0])
+    assert not dispatch(model, x0s, total, bound=False).achievable
+    d = dispatch(model, x0s, total, bound=False, plan=True)
+    assert d.achievable, d.reason
+    np.testing.assert_allclose(d.shares.sum(axis=0), total, atol=1e-6)
+    assert len(d.plan_status) == 3 and 'planned' in d.plan_status
+    for u, s, x0, st, pl in zip(units, d.shares, x0s, d.plan_status, d.plans):
+        one, ok = _margin(u, s, x0)
+        assert certify(u.params, s, s, u.gain, ts=u.ts, mode='sampled').admitted
+        if st == 'direct':
+            assert ok and pl is None
+            continue
+        assert not ok and pl.status == 'planned' and pl.admitted
+        assert tuple(pl.segments[-1][1]) == pytest.approx(tuple(s))
+        assert pl.duration_steps == pl.segments[-1][0] > 0
+        # the plan walked here keeps U within the limits at every step (and the tail:
+        # the last reference is held, certified above)
+        lo, hi = _walk_plan(u, pl.segments, x0)
+        assert lo >= u.params.u_min - 1e-9 and hi <= u.params.u_max + 1e-9, (lo, hi)
+
+
+def test_plans_do_not_reach_a_total_no_share_can_hold():
+    units = _units(40, 3)
+    model = FleetModel(units)
+    d = dispatch(model, np.zeros((3, 2)), [9000.0, 0.0], bound=False, plan=True)
+    assert not d.achievable and d.alpha < 1.0
+    assert 'with plans: no split found' in d.reason
+    for u, s in zip(units, d.shares):        # the fallback: the one-step answer
+        assert _margin(u, s, np.zeros(2))[1]

@@ -17,7 +17,10 @@ run) goes through every admission's ``reserve_setpoint`` in two phases
 (:class:`inv_fleet.commit.Transaction`, docs/fleet.md section 5): PREPARE at
 every inverter, COMMIT when all reserved, compensation (ABORT, or RESTORE of
 the previous setpoint through ``request_setpoint``) on any refusal or timeout,
-final within the sum of the phase timeouts. Plans are refused.
+final within the sum of the phase timeouts. With ``plan`` (dry run), shares that are
+admissible held forever but not in one step are planned (by the dispatcher from the
+measured state, and by each admission from its own prediction); a commit of planned
+shares is refused (a reservation holds one setpoint).
 
 The admission calls go out on a private client node with its own executor
 thread, so the service callback can wait for them (bounded) whatever executor
@@ -46,7 +49,7 @@ from inv_ros.rosparam import declare
 from inv_ros.spin import SpinThread
 
 from inv_fleet import commit as tpc
-from inv_fleet.dispatch import DispatchError, FleetModel, Unit, dispatch
+from inv_fleet.dispatch import DispatchError, FleetModel, Unit, dispatch, with_bound
 from inv_fleet.fleet import FleetError, load_fleet
 
 __all__ = ['DispatcherNode', 'SPECS', 'NAMESPACE', 'SERVICE', 'main']
@@ -75,6 +78,14 @@ SPECS = (
     ParamSpec('switch_steps', 0, 'lockstep barrier: switch at the common step (largest '
               'measured step + this) instead of mapping the switch time (0: map the time)',
               'steps', 0, 1000000),
+    ParamSpec('recovery', 'abort', 'on start (and before the first request): ask every inverter '
+              'for STATUS and ABORT the reservations of transactions this dispatcher does not '
+              'know (abort); also RESTORE inverters where an unknown transaction committed '
+              'but not everywhere (restore); or nothing (off)', choices=('abort', 'restore',
+                                                                          'off'),
+              read_only=True),
+    ParamSpec('recovery_delay', 1.0, 'seconds after start of the first recovery attempt', 's',
+              0.0, 600.0, read_only=True),
     ParamSpec('keys_dir', '', 'key directory (a path; "" = $INV_KEYS_DIR, else '
               '~/.config/inv-suite/keys)', read_only=True),
     ParamSpec('dispatcher_key_file', '', 'the dispatcher principal\'s private key that signs '
@@ -117,12 +128,24 @@ class DispatcherNode(Node):
                                  for s in self.fleet.inverters])
         self._latest = {s.name: None for s in self.fleet.inverters}
         self.requests = 0
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+        #: wall times (s) of the last request's parts: search_s (split search + certify),
+        #: bound_s (the cvxpy bound), admissions_s (send to the last admission's answer)
+        self.last_timing = {}
+        # Every inverter's latest measurement, without a callback per sample: the readers
+        # keep the last sample (KEEP_LAST 1) on a private node no executor spins, and are
+        # polled (take) at 20 Hz and on every request. A callback per sample cost this
+        # process ~10 % of a core per inverter at 1 kHz (N kHz of Python wake-ups).
+        qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
-        for s in self.fleet.inverters:
-            self.create_subscription(
+        self._state_node = rclpy.create_node('dispatcher_states', namespace=namespace,
+                                             context=self.context)
+        self._meas_subs = {
+            s.name: self._state_node.create_subscription(
                 Measurement, topics.qualified(s.namespace, topics.MEASUREMENT),
-                lambda data, name=s.name: self._on_measurement(name, data), qos, raw=True)
+                lambda _d: None, qos, raw=True)
+            for s in self.fleet.inverters}
+        self._poll_lock = threading.Lock()
+        self.create_timer(0.05, self._poll_measurements)
         # the admission calls: a private node on its own executor thread
         from rclpy.executors import SingleThreadedExecutor
         self._client_node = rclpy.create_node('dispatcher_clients', namespace=namespace,
@@ -146,6 +169,14 @@ class DispatcherNode(Node):
                             qos_profile=QoSProfile(depth=100,
                                                    reliability=ReliabilityPolicy.RELIABLE))
         self._warm = self.create_timer(0.01, self._warm_up)
+        self._stopping = threading.Event()
+        #: recovery after a restart: statuses (name -> dict or None), actions sent, results
+        self.recovery = {'done': self._values['recovery'] == 'off', 'statuses': {},
+                         'unknown': [], 'actions': [], 'results': {}, 'half_applied': []}
+        self._recover_timer = None
+        if not self.recovery['done']:
+            self._recover_timer = self.create_timer(
+                max(1e-3, float(v['recovery_delay'])), self._on_recover_timer)
 
     def signed(self, req, namespace: str):
         """``req`` (a RequestSetpoint request) signed with the dispatcher key for the inverter
@@ -158,8 +189,18 @@ class DispatcherNode(Node):
 
     # ---------------------------------------------------------------- callbacks
     def _warm_up(self) -> None:
-        """Build the bound's cvxpy problem once, off the first request's path."""
+        """Build the bound's cvxpy problem once, off the first request's path, and the
+        planner's route graph of every plant (background thread)."""
         self._warm.cancel()
+
+        def plans():
+            try:
+                from inv_certificate.plan import warm_up
+                for params in {s.params for s in self.fleet.inverters}:
+                    warm_up(params)
+            except Exception as exc:  # noqa: BLE001  the first plan request builds it then
+                self.get_logger().warning(f'planner warm-up failed: {exc!r}')
+        threading.Thread(target=plans, name='dispatcher-plan-warm-up', daemon=True).start()
         if not self._values['bound']:
             return
         try:
@@ -168,14 +209,130 @@ class DispatcherNode(Node):
         except Exception as exc:      # the bound is optional; never take the node down
             self.get_logger().warning(f'margin bound unavailable: {exc!r}')
 
+    def _on_recover_timer(self) -> None:
+        try:
+            with self._lock:
+                self._recover()
+            if self.recovery['done'] and self._recover_timer is not None:
+                self._recover_timer.cancel()
+        except Exception as exc:       # noqa: BLE001  never out of a callback
+            self.get_logger().error(f'recovery failed: {exc!r}')
+
+    def _recover(self) -> None:
+        """Recovery after a restart (docs/fleet.md section 5), under the request lock.
+
+        STATUS to every inverter that has not answered one yet (bounded by
+        ``call_timeout``); once every inverter answered, the actions of
+        :func:`inv_fleet.commit.recovery_actions` for the transactions this process does
+        not know: ABORT of their reservations (``recovery`` abort or restore) and, with
+        ``recovery`` restore, the RESTORE of inverters where one committed but not
+        everywhere (with abort these are only reported: a later admit at one inverter is
+        indistinguishable from a transaction that died half-way). Reported in
+        ``self.recovery`` and the log.
+        """
+        rec = self.recovery
+        if rec['done']:
+            return
+        timeout = float(self.get_parameter('call_timeout').value)
+        deadline = time.monotonic() + timeout
+        pending = []
+        for s in self.fleet.inverters:
+            if rec['statuses'].get(s.name) is not None:
+                continue
+            cli = self._reserve_clients[s.name]
+            if not cli.service_is_ready():
+                continue
+            ev = threading.Event()
+            fut = cli.call_async(ReserveSetpoint.Request(op=ReserveSetpoint.Request.STATUS,
+                                                         txn_id=''))
+            fut.add_done_callback(lambda _f, ev=ev: ev.set())
+            pending.append((s.name, fut, ev))
+        for name, fut, ev in pending:
+            if not ev.wait(max(0.0, deadline - time.monotonic())):
+                self._reserve_clients[name].remove_pending_request(fut)
+                continue
+            r = fut.result()
+            if r is not None:
+                rec['statuses'][name] = {'state': r.state, 'txn_id': r.txn_id,
+                                         'previous': (r.previous_p, r.previous_q)}
+        if any(rec['statuses'].get(n) is None for n in self.fleet.names):
+            return                         # again at the next attempt / request
+        known = {t.txn_id for t in self.transactions}
+        statuses = {n: (st if st['txn_id'] not in known else None)
+                    for n, st in rec['statuses'].items()}
+        acts = tpc.recovery_actions(rec['statuses'])
+        acts = [a for a in acts if a.txn_id not in known]
+        rec['unknown'] = sorted({st['txn_id'] for st in statuses.values()
+                                 if st is not None and st['state'] in ('reserved', 'committed')
+                                 and st['txn_id']})
+        rec['half_applied'] = sorted({a.txn_id for a in acts if a.op == tpc.RESTORE})
+        if self._values['recovery'] != 'restore':
+            acts = [a for a in acts if a.op != tpc.RESTORE]
+        rec['actions'] = acts
+        deadline = time.monotonic() + timeout
+        sent = []
+        for a in acts:
+            if a.op == tpc.RESTORE:
+                cli = self._adm_clients[a.inverter]
+                ns = self.fleet.get(a.inverter).namespace
+                req = self.signed(RequestSetpoint.Request(p_ref=a.p, q_ref=a.q, mode='sampled',
+                                                          dry_run=False), ns)
+            else:
+                cli = self._reserve_clients[a.inverter]
+                req = ReserveSetpoint.Request(op=ReserveSetpoint.Request.ABORT, txn_id=a.txn_id)
+            ev = threading.Event()
+            fut = cli.call_async(req)
+            fut.add_done_callback(lambda _f, ev=ev: ev.set())
+            sent.append((a, fut, ev))
+        for a, fut, ev in sent:
+            key = f'{a.inverter}:{a.op}:{a.txn_id}'
+            if not ev.wait(max(0.0, deadline - time.monotonic())):
+                rec['results'][key] = 'no answer'
+                continue
+            r = fut.result()
+            if a.op == tpc.RESTORE:
+                ok = bool(r.scheduled) and not r.refused
+                rec['results'][key] = 'ok' if ok else f'refused: {r.error or r.certificate.reason}'
+            else:
+                rec['results'][key] = 'ok' if r.ok else f'refused: {r.reason}'
+        rec['done'] = True
+        log = self.get_logger()
+        if rec['unknown']:
+            log.warning(f'recovery: transactions not known to this dispatcher: '
+                        f'{", ".join(rec["unknown"])}; sent: '
+                        + (', '.join(f'{k} -> {v}' for k, v in rec['results'].items())
+                           or 'nothing')
+                        + (f'; half-applied (restore not enabled, every inverter is on a '
+                           f'certified setpoint): {", ".join(rec["half_applied"])}'
+                           if rec['half_applied'] and self._values['recovery'] != 'restore'
+                           else ''))
+        else:
+            log.info('recovery: no unknown transaction at any inverter')
+
     def _on_measurement(self, name: str, data: bytes) -> None:
         self._latest[name] = data           # decoded only when a request needs it
+
+    def _poll_measurements(self) -> None:
+        """Take the newest sample of every measurement reader (raw CDR; never raises)."""
+        try:
+            with self._poll_lock:
+                for name, sub in self._meas_subs.items():
+                    while True:
+                        with sub.handle:
+                            got = sub.handle.take_message(sub.msg_type, sub.raw)
+                        if got is None:
+                            break
+                        self._on_measurement(name, got[0])
+        except Exception as exc:       # noqa: BLE001  (destroyed at shutdown, ...)
+            self.get_logger().warning(f'measurement poll failed: {exc!r}',
+                                      throttle_duration_sec=5.0)
 
     def _now_ns(self) -> int:
         return self.get_clock().now().nanoseconds
 
     def _states(self):
         """(x0s (N, 2), [(step, run_id)], problems) from the latest measurements."""
+        self._poll_measurements()
         max_age = float(self.get_parameter('max_measurement_age').value)
         now = self._now_ns()
         x0s = np.zeros((len(self.fleet), 2))
@@ -208,6 +365,8 @@ class DispatcherNode(Node):
         self.requests += 1
         try:
             with self._lock:                   # one fleet request at a time
+                if not self.recovery['done']:
+                    self._recover()            # a restart's leftovers first (bounded)
                 self._handle(request, response)
         except Exception as exc:               # last resort: never let a request take us down
             self.get_logger().error(f'fleet request failed: {exc!r}')
@@ -229,10 +388,6 @@ class DispatcherNode(Node):
             response.refused, response.error = True, (f'mode {request.mode!r}: a fleet split '
                                                       f'is certified in mode sampled only')
             return
-        if request.plan:
-            response.refused, response.error = True, 'plans are not available for fleet ' \
-                                                     'shares yet (request without plan)'
-            return
         x0s, meta, problems = self._states()
         if problems:
             response.refused = True
@@ -240,11 +395,68 @@ class DispatcherNode(Node):
             return
         try:
             budget = float(self.get_parameter('search_budget').value)
-            d = dispatch(self.model, x0s, [p, q], bound=bool(self._values['bound']),
-                         names=self.fleet.names, budget_s=budget if budget > 0 else None)
+            # the bound (cvxpy) is computed off the search's path: while the admissions'
+            # answers are on the way (dry run), or after the search (commit, unachievable)
+            d = dispatch(self.model, x0s, [p, q], bound=False, names=self.fleet.names,
+                         budget_s=budget if budget > 0 else None, plan=bool(request.plan))
         except DispatchError as exc:
             response.refused, response.error = True, str(exc)
             return
+        want_bound = bool(self._values['bound'])
+        self.last_timing = {'search_s': d.compute_time_s}
+        if d.shares is not None and request.dry_run:
+            pending = self._send_dry_runs(d, x0s, meta, plan=bool(request.plan))
+            if want_bound:
+                d = self._bounded(d, x0s)
+            shares = self._collect_dry_runs(pending)
+            self._fill(response, d)
+            response.shares = shares
+            reason = d.reason
+            bad = [f'{s.name}: {s.error}' for s in shares if not s.admitted]
+            if bad:
+                response.achievable = False
+                reason += '; not confirmed by every inverter\'s admission: ' + '; '.join(bad)
+            response.reason = reason
+            return
+        if want_bound:
+            d = self._bounded(d, x0s)
+        self._fill(response, d)
+        reason = d.reason
+        if d.shares is not None and not request.dry_run and not d.achievable:
+            response.shares = self._share_msgs(d, x0s, meta)
+            response.reason = reason + '; nothing applied (the request is not achievable)'
+            return
+        planned = [self.fleet.names[i] for i, st in enumerate(d.plan_status)
+                   if st == 'planned']
+        if d.shares is not None and not request.dry_run and planned:
+            response.shares = self._share_msgs(d, x0s, meta)
+            response.achievable = False
+            response.reason = (reason + f'; nothing applied: {", ".join(planned)} need a plan, '
+                               'and a reservation holds one setpoint (planned shares are '
+                               'certified in a dry run; committing them is not built)')
+            return
+        if d.shares is not None and not request.dry_run:
+            shares, txn = self._commit(d, x0s, meta)
+            response.shares = shares
+            response.applied = txn.phase == 'committed'
+            response.achievable = response.applied
+            why = '; '.join(f'{n}: {st} ({r})' for n, (st, r) in txn.states().items() if r)
+            response.reason = (f'{reason}; transaction {txn.txn_id}: {txn.phase}'
+                               + (f' ({why})' if why and not response.applied else ''))
+            return
+        response.reason = reason
+
+    def _bounded(self, d, x0s):
+        """``d`` with the margin bound (a failure of the optional bound is logged, not fatal)."""
+        try:
+            d = with_bound(self.model, x0s, d)
+        except Exception as exc:     # noqa: BLE001  the bound is optional
+            self.get_logger().warning(f'margin bound failed: {exc!r}')
+        self.last_timing['bound_s'] = d.bound_time_s
+        return d
+
+    def _fill(self, response, d) -> None:
+        """The dispatch's fields of a RequestFleet response (not the shares)."""
         response.achievable = d.achievable
         response.applied = False
         response.p_total, response.q_total = d.total
@@ -257,28 +469,6 @@ class DispatcherNode(Node):
         response.bound_status = d.bound_status
         response.binding = [self.fleet.names[i] for i in d.binding]
         response.compute_time_s = float(d.compute_time_s)
-        reason = d.reason
-        if d.shares is not None and not request.dry_run and not d.achievable:
-            response.shares = self._share_msgs(d, x0s, meta)
-            response.reason = reason + '; nothing applied (the request is not achievable)'
-            return
-        if d.shares is not None and not request.dry_run:
-            shares, txn = self._commit(d, x0s, meta)
-            response.shares = shares
-            response.applied = txn.phase == 'committed'
-            response.achievable = response.applied
-            why = '; '.join(f'{n}: {st} ({r})' for n, (st, r) in txn.states().items() if r)
-            response.reason = (f'{reason}; transaction {txn.txn_id}: {txn.phase}'
-                               + (f' ({why})' if why and not response.applied else ''))
-            return
-        if d.shares is not None:
-            shares = self._ask_admissions(d, x0s, meta)
-            response.shares = shares
-            bad = [f'{s.name}: {s.error}' for s in shares if not s.admitted]
-            if bad:
-                response.achievable = False
-                reason += '; not confirmed by every inverter\'s admission: ' + '; '.join(bad)
-        response.reason = reason
 
     def _share_msgs(self, d, x0s, meta) -> list:
         """One Share per inverter from the dispatch (no admission's word yet)."""
@@ -290,7 +480,12 @@ class DispatcherNode(Node):
             sh.x0_p, sh.x0_q = (float(v) for v in x0s[i])
             sh.measurement_step, sh.run_id = meta[i]
             c = d.certificates[i]
+            pl = d.plans[i] if d.plans else None
+            if pl is not None:           # planned: the plan's proof, not the one step's
+                c = pl.certificate
+                sh.plan_duration_steps = int(pl.duration_steps)
             sh.margin = float(min(c.margin_lower, c.margin_upper))
+            sh.plan_status = d.plan_status[i] if d.plan_status else ''
             out.append(sh)
         return out
 
@@ -338,7 +533,7 @@ class DispatcherNode(Node):
 
         send(txn.start())
         hard_end = txn.end_bound + 0.5
-        while not txn.done and time.time() < hard_end:
+        while not txn.done and time.time() < hard_end and not self._stopping.is_set():
             try:
                 a, f = replies.get(timeout=0.005)
             except queue.Empty:
@@ -363,6 +558,10 @@ class DispatcherNode(Node):
             prev = (r.previous_p, r.previous_q) if a.op == tpc.PREPARE and ok else None
             send(txn.on_reply(a.inverter, a.op, ok, why, time.time(), previous=prev))
             send(txn.on_tick(time.time()))
+        if self._stopping.is_set() and not txn.done:
+            self.get_logger().warning(f'{txn.txn_id}: abandoned in phase {txn.phase} (the '
+                                      'node is stopping): reservations expire at their '
+                                      'deadline, the next start recovers the rest')
         for name, (state, why) in txn.states().items():
             sh = by_name[name]
             sh.admitted = state == 'committed' and txn.phase == 'committed'
@@ -375,7 +574,13 @@ class DispatcherNode(Node):
 
     def _ask_admissions(self, d, x0s, meta) -> list:
         """Dry-run every share at its inverter's admission, in parallel, bounded."""
+        return self._collect_dry_runs(self._send_dry_runs(d, x0s, meta))
+
+    def _send_dry_runs(self, d, x0s, meta, plan: bool = False):
+        """Send every share's dry run (asynchronous): the pending state for
+        :meth:`_collect_dry_runs`."""
         timeout = float(self.get_parameter('call_timeout').value)
+        t_send = time.perf_counter()
         deadline = time.monotonic() + timeout
         out, futs = self._share_msgs(d, x0s, meta), []
         for i, s in enumerate(self.fleet.inverters):
@@ -388,11 +593,17 @@ class DispatcherNode(Node):
                 futs.append(None)
                 continue
             req = self.signed(RequestSetpoint.Request(p_ref=sh.p_ref, q_ref=sh.q_ref,
-                                                      mode='sampled', dry_run=True), s.namespace)
+                                                      mode='sampled', dry_run=True, plan=plan),
+                              s.namespace)
             ev = threading.Event()
             fut = cli.call_async(req)
             fut.add_done_callback(lambda _f, ev=ev: ev.set())
             futs.append((fut, ev))
+        return out, futs, deadline, timeout, t_send
+
+    def _collect_dry_runs(self, pending) -> list:
+        """Wait (bounded by ``call_timeout`` from the send) for the dry runs' answers."""
+        out, futs, deadline, timeout, t_send = pending
         for i, (sh, f) in enumerate(zip(out, futs)):
             if f is None:
                 continue
@@ -408,14 +619,22 @@ class DispatcherNode(Node):
                 continue
             sh.certificate = r.certificate
             sh.admitted = bool(r.admitted)
+            if r.plan_status:            # the admission's own plan, from its prediction
+                sh.plan_status = r.plan_status
+                sh.plan_duration_steps = int(r.plan_duration_steps)
+                sh.segments = list(r.segments)
             if not r.admitted:
-                sh.error = f'rejected by its admission: {r.certificate.reason}'
+                sh.error = (f'rejected by its admission: {r.certificate.reason}'
+                            + (f' ({r.error})' if r.error else ''))
+        self.last_timing['admissions_s'] = time.perf_counter() - t_send
         return out
 
     def destroy_node(self):
+        self._stopping.set()          # an in-flight commit is abandoned, as by a kill
         try:
             self._client_spin.stop(timeout=2.0)
             self._client_node.destroy_node()
+            self._state_node.destroy_node()
         except Exception:         # the context may be shutting down
             pass
         return super().destroy_node()
