@@ -11,6 +11,7 @@ have admitted it.
 from __future__ import annotations
 
 import math
+import os
 import threading
 from pathlib import Path
 
@@ -123,8 +124,13 @@ class FleetHarness:
 
     def request(self, p, q, *, mode='', dry_run=True, plan=False, timeout=30.0):
         assert self.client.wait_for_service(timeout_sec=timeout)
-        fut = self.client.call_async(RequestFleet.Request(
-            p_total=float(p), q_total=float(q), mode=mode, dry_run=dry_run, plan=plan))
+        req = RequestFleet.Request(p_total=float(p), q_total=float(q), mode=mode,
+                                   dry_run=dry_run, plan=plan)
+        if not dry_run:                  # applied: signed by the test's operator key
+            from inv_auth.fleet_auth import sign_fleet_request_msg
+            from inv_bringup.suite import _keyset
+            sign_fleet_request_msg(req, _keyset(os.environ['INV_KEYS_DIR'])[0].operator)
+        fut = self.client.call_async(req)
         done = threading.Event()
         fut.add_done_callback(lambda _f: done.set())
         assert done.wait(timeout), 'no answer from the dispatcher'

@@ -199,10 +199,38 @@ def test_cli_init_new_add_list(tmp_path, capsys):
     capsys.readouterr()
     assert keys_main(['list', str(d)]) == 0
     out = capsys.readouterr().out
-    assert out.count('key id') == 4 + 4
+    assert out.count('key id') == 4 + 4 + 1      # keys, trusted requesters, dispatchers
     os.chmod(d / 'operator.key', 0o644)
     assert keys_main(['list', str(d)]) == 2
     assert 'chmod 600' in capsys.readouterr().out
+
+
+def test_init_authorizes_only_the_dispatcher_for_reservations(tmp_path):
+    d = tmp_path / 'k'
+    ids = init_keys(d)
+    disp = load_trusted_keys(d / 'dispatchers', what='authorized-dispatchers')
+    assert {n: kid for kid, (n, _) in disp.items()} == {'dispatcher': ids['dispatcher']}
+    assert _mode(d / 'dispatchers') == 0o700
+    assert KeyPaths.resolve(d, env={}).dispatchers_dir == d / 'dispatchers'
+    assert KeyPaths.resolve(d, env={'INV_DISPATCHERS_DIR': str(tmp_path / 'x')}) \
+        .dispatchers_dir == tmp_path / 'x'
+
+
+def test_cli_add_dispatcher(tmp_path, capsys):
+    d = tmp_path / 'k'
+    assert keys_main(['init', str(d)]) == 0
+    assert keys_main(['new', 'disp2', '--dir', str(tmp_path / 'o')]) == 0
+    assert keys_main(['add-dispatcher', 'disp2', str(tmp_path / 'o' / 'disp2.pub'),
+                      '--dir', str(d)]) == 0
+    names = {n for n, _ in load_trusted_keys(d / 'dispatchers').values()}
+    assert names == {'dispatcher', 'disp2'}
+    # not a requester: authorizing a dispatcher does not let it ask for setpoints
+    assert 'disp2' not in {n for n, _ in load_trusted_keys(d / 'trusted').values()}
+    capsys.readouterr()
+    # a private key is refused (one line, exit 2)
+    assert keys_main(['add-dispatcher', 'bad', str(tmp_path / 'o' / 'disp2.key'),
+                      '--dir', str(d)]) == 2
+    assert 'private key' in capsys.readouterr().err
 
 
 def test_cli_errors_are_one_line_without_traceback(tmp_path):

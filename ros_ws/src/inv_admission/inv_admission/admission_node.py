@@ -49,8 +49,8 @@ SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('default_mode', 'sampled', 'certificate mode of requests that name none',
               choices=MODES, read_only=True),
     ParamSpec('fleet_reservations', False, 'serve reserve_setpoint, the two-phase commit of a '
-              'fleet dispatcher (its requests carry no signature yet: enable only in a fleet, '
-              'docs/security.md)', read_only=True),
+              'fleet dispatcher: every PREPARE/COMMIT/ABORT must be signed by a key in '
+              'dispatchers_dir (docs/security.md)', read_only=True),
     ParamSpec('max_abs_power', 1e6, 'largest |P_ref|, |Q_ref| certified', 'W, var', read_only=True),
     ParamSpec('hold_ref', [0.0, 0.0], 'setpoint in force at the start of a simulator run',
               'W, var', read_only=True),
@@ -261,8 +261,8 @@ class AdmissionNode(Node):
 
     # -- the fleet's two-phase commit (inv_admission.reservation, docs/fleet.md) --------
     def _init_reservations(self, qos, *, serve: bool) -> None:
-        """Serve ``reserve_setpoint`` (only with ``fleet_reservations``: a COMMIT applies a
-        share and the reserve requests are not signed). A reservation expires at its
+        """Serve ``reserve_setpoint`` (only with ``fleet_reservations``; PREPARE, COMMIT and
+        ABORT must be signed by an authorized dispatcher, STATUS is open). A reservation expires at its
         deadline by itself: every call checks the deadline first (host clock), so a COMMIT
         after it is refused and the next PREPARE is free; nothing is applied without COMMIT
         meanwhile."""
@@ -285,10 +285,24 @@ class AdmissionNode(Node):
         return response
 
     def _on_reserve(self, request, response):
-        r = self.reservations.handle(int(request.op), request.txn_id, request.p_ref,
+        from inv_admission.reservation import OPS, STATUS
+        op = int(request.op)
+        signer = ''
+        if op != STATUS:          # PREPARE/COMMIT/ABORT (and unknown ops) must be signed
+            refusal = auth_glue.check_reservation(self.auth, request)
+            response.auth_code = refusal.code if refusal is not None else ''
+            if refusal is not None:
+                response.ok = False
+                response.reason = f'not authorized: {refusal}'
+                self.get_logger().warning(f'refused a reservation: {response.reason}',
+                                          throttle_duration_sec=1.0)
+                self._publish_reservation(request, response, OPS.get(op, f'op {op}'))
+                return response
+            signer = str(request.key_id)
+        r = self.reservations.handle(op, request.txn_id, request.p_ref,
                                      request.q_ref, request.mode, request.switch_time,
                                      request.deadline, int(request.switch_step),
-                                     self._wall_s())
+                                     self._wall_s(), signer=signer, check_match=True)
         response.ok = r.ok
         response.reason = r.reason
         response.state = r.state
@@ -306,23 +320,49 @@ class AdmissionNode(Node):
             sp.run_id = int(r.run_id)
             sp.certificate = response.certificate
             sp.pairing_token = self.pairing_token
-            # signed like every setpoint (the controller applies nothing else); the reserve
-            # request itself carries no operator signature (docs/security.md, fleet)
-            from types import SimpleNamespace
+            # signed like every setpoint (the controller applies nothing else), naming the
+            # dispatcher-signed COMMIT (key id, nonce) it answers, for the audit
             try:
-                auth_glue.sign_into(self.auth, sp, SimpleNamespace(key_id='', nonce=b''),
+                auth_glue.sign_into(self.auth, sp, request,
                                     params=params_from_msg(sp.certificate.params))
             except (ValueError, TypeError, OSError) as exc:
                 self.get_logger().error(f'could not sign the committed share: {exc}')
                 response.ok = False
                 response.reason = f'internal error: setpoint not signed: {exc}'
+                self._publish_reservation(request, response, OPS[op], scheduled=False)
                 return response
+            self._publish_reservation(request, response, OPS[op], scheduled=True)
             self._pub_setpoint.publish(sp)
             self.published[self._pub_setpoint.topic_name] += 1
             self.get_logger().info(f'transaction {r.txn_id}: share [{r.certificate.x_ref[0]:g}, '
                                    f'{r.certificate.x_ref[1]:g}] scheduled for step '
                                    f'{r.switch_step}')
+        else:
+            self._publish_reservation(request, response, OPS.get(op, f'op {op}'))
         return response
+
+    def _publish_reservation(self, request, response, op_name: str, *,
+                             scheduled: bool = False) -> None:
+        """Record a reservation op and its verdict in ``decisions`` (docs/security.md §4b)."""
+        if op_name == 'status':
+            return
+        self.requests += 1
+        d = Decision()
+        d.header.stamp = self.get_clock().now().to_msg()
+        d.request_seq = self.requests
+        d.refused = not response.ok
+        d.error = response.reason
+        d.admitted = bool(response.ok and response.certificate.admitted
+                          and op_name in ('prepare', 'commit'))
+        d.scheduled = scheduled
+        if d.admitted:
+            d.certificate = response.certificate
+        key_id = request.key_id if isinstance(request.key_id, str) else ''
+        auth_glue.record_reservation(d, request, op_name, response.auth_code,
+                                     self.auth.dispatcher(key_id) if key_id else '')
+        d.envelope_broken = list(self.core.monitor.status.flagged)
+        self._pub_decision.publish(d)
+        self.published[self._pub_decision.topic_name] += 1
 
     def _refuse_request(self, reason: str, request, response):
         """Fallback after an internal error on a request: refused, with the reason."""

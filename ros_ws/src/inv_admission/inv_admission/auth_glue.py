@@ -19,7 +19,8 @@ from inv_auth.request_auth import MALFORMED, Refusal
 from inv_auth.setpoint_auth import SequenceCounter, SetpointFields, param_values
 from inv_auth.wire import EncodingError
 
-__all__ = ['AUTH_SPECS', 'make_auth', 'check_request', 'record_request', 'sign_into']
+__all__ = ['AUTH_SPECS', 'make_auth', 'check_request', 'record_request', 'sign_into',
+           'check_reservation', 'record_reservation']
 
 #: How far ahead the setpoint sequence file reserves (ns of clock): one fsync per hour.
 SEQUENCE_RESERVE_NS = 3600 * 10**9
@@ -38,6 +39,10 @@ AUTH_SPECS = (
     ParamSpec('max_clock_skew', 2.0, 'a signed request stamped further in the future is '
               'refused', 's', 0.0, 60.0, read_only=True),
     ParamSpec('require_signed_dry_run', False, 'refuse unsigned dry runs too', read_only=True),
+    ParamSpec('dispatchers_dir', '', 'directory of authorized fleet dispatcher public keys '
+              'NAME.pub whose signed reservations (reserve_setpoint) are accepted ("" = '
+              '$INV_DISPATCHERS_DIR, else KEYS_DIR/dispatchers); read only with '
+              'fleet_reservations', read_only=True),
 )
 
 
@@ -50,12 +55,16 @@ def make_auth(v: dict, *, namespace: str, pairing_token: str) -> AdmissionAuth:
         One line naming the missing or bad key/state file (the node's start-up error).
     """
     paths = KeyPaths.resolve(v['keys_dir'] or None, admission_key=v['signing_key_file'] or None,
-                             trusted_dir=v['trusted_keys_dir'] or None)
+                             trusted_dir=v['trusted_keys_dir'] or None,
+                             dispatchers_dir=v.get('dispatchers_dir') or None)
+    # with fleet_reservations the authorized dispatchers are loaded too (missing: start-up
+    # error); every PREPARE/COMMIT/ABORT must then be signed by one of them
     auth = AdmissionAuth(paths, namespace=namespace, pairing_token=pairing_token,
                          window_s=float(v['request_window']),
                          max_future_s=float(v['max_clock_skew']),
                          require_signed_dry_run=bool(v['require_signed_dry_run']),
-                         nonce_store_path=v['nonce_store_file'] or None)
+                         nonce_store_path=v['nonce_store_file'] or None,
+                         reservations=bool(v.get('fleet_reservations', False)))
     # the sequence file's high-water mark (written with fsync) reserved an hour ahead and
     # written once now: no fsync on the request path that could make a setpoint late
     auth.counter = SequenceCounter(auth.counter.path, reserve_ns=SEQUENCE_RESERVE_NS)
@@ -82,6 +91,37 @@ def check_request(auth: AdmissionAuth, request) -> Refusal | None:
     except (EncodingError, TypeError, ValueError) as exc:
         return Refusal(MALFORMED, f'request cannot be checked: {exc}')
     return auth.check_request(fields, request.key_id, bytes(request.signature), time.time_ns())
+
+
+def check_reservation(auth: AdmissionAuth, request) -> Refusal | None:
+    """None if the ReserveSetpoint ``request`` (PREPARE, COMMIT or ABORT) is signed by an
+    authorized dispatcher, for this inverter, fresh and never seen; else why not.
+
+    Checked before the op touches the reservation: a refused op changes nothing.
+    Never raises.
+    """
+    from inv_auth.fleet_auth import reservation_fields_from
+    try:
+        fields = reservation_fields_from(request)
+    except (EncodingError, TypeError, ValueError, OverflowError) as exc:
+        return Refusal(MALFORMED, f'reservation cannot be checked: {exc}')
+    return auth.check_reservation(fields, request.key_id, bytes(request.signature),
+                                  time.time_ns())
+
+
+def record_reservation(decision, request, op_name: str, auth_code: str, signer: str) -> None:
+    """Copy a reservation op's signed fields and the verdict into a Decision message
+    (``reservation_op`` names the op; p/q/mode are the share's)."""
+    decision.p_ref_requested = float(request.p_ref)
+    decision.q_ref_requested = float(request.q_ref)
+    decision.mode_requested = request.mode
+    decision.dry_run = False
+    decision.reservation_op = op_name
+    decision.txn_id = request.txn_id
+    decision.switch_time = float(request.switch_time)
+    decision.deadline = float(request.deadline)
+    decision.switch_step = int(request.switch_step)
+    record_request(decision, request, auth_code, signer)
 
 
 class _Req:

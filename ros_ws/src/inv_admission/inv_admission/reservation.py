@@ -27,6 +27,13 @@ core and answers the four operations of ``inv_interfaces/srv/ReserveSetpoint``:
     the reservation, or the transaction of the committed setpoint, and the
     setpoint that was in force before it.
 
+Who may ask: the node verifies the dispatcher's signature of every PREPARE,
+COMMIT and ABORT first (:mod:`inv_admission.auth_glue`, docs/security.md §4b)
+and passes the signer's key id here: a reservation is bound to the key that
+prepared it (a COMMIT or ABORT signed by another key is refused and changes
+nothing), and with ``check_match`` a COMMIT must repeat exactly the signed
+share, mode, switch time, deadline and switch step of its PREPARE.
+
 Nothing here raises on bad input: every refusal is a :class:`Reply` with a
 reason.
 """
@@ -94,6 +101,8 @@ class _Held:
     certificate: Certificate
     state: str = 'reserved'           # reserved | committed | aborted | expired
     certificate_id: str = ''
+    signer: str = ''                  # key id of the dispatcher that prepared it
+    asked: tuple = ()                 # (p, q, mode, switch_time, deadline, switch_step) asked
 
 
 def _finite(v) -> bool:
@@ -178,20 +187,30 @@ class Reservations:
 
     # --------------------------------------------------------------- operations
     def handle(self, op, txn_id, p_ref, q_ref, mode, switch_time, deadline, switch_step,
-               now_s) -> Reply:
-        """Dispatch one request; never raises on bad input."""
+               now_s, *, signer: str = '', check_match: bool = False) -> Reply:
+        """Dispatch one request; never raises on bad input.
+
+        ``signer``: key id of the (verified) dispatcher signature; the reservation is
+        bound to it. ``check_match``: a COMMIT must carry exactly the fields of its PREPARE.
+        """
         if not isinstance(txn_id, str) or len(txn_id) > MAX_TXN_ID or \
                 not txn_id.isprintable():
             return self._reply(False, f'txn_id must be printable text of at most '
                                       f'{MAX_TXN_ID} characters')
         self.tick(now_s)
         if op == PREPARE:
-            return self.prepare(txn_id, p_ref, q_ref, mode, switch_time, deadline,
-                                switch_step, now_s)
+            r = self.prepare(txn_id, p_ref, q_ref, mode, switch_time, deadline,
+                             switch_step, now_s)
+            if r.ok and self.held is not None:
+                self.held.signer = signer
+                self.held.asked = (p_ref, q_ref, mode, switch_time, deadline, switch_step)
+            return r
         if op == COMMIT:
-            return self.commit(txn_id, now_s)
+            return self.commit(txn_id, now_s, signer=signer,
+                               asked=(p_ref, q_ref, mode, switch_time, deadline, switch_step)
+                               if check_match else None)
         if op == ABORT:
-            return self.abort(txn_id)
+            return self.abort(txn_id, signer=signer)
         if op == STATUS:
             return self._reply(True)
         return self._reply(False, f'op {op!r} is unknown (1 PREPARE, 2 COMMIT, 3 ABORT, '
@@ -247,13 +266,32 @@ class Reservations:
                           tuple(float(v) for v in c.ref_at(step)), cert)
         return self._reply(True)
 
-    def commit(self, txn_id, now_s) -> Reply:
-        """Schedule the reserved share of ``txn_id`` (``Reply.schedule``) or say why not."""
+    def _other_signer(self, h, signer) -> str:
+        """Why ``signer`` may not act on ``h`` ('' if it may)."""
+        if h.signer and signer != h.signer:
+            return (f'transaction {h.txn_id} was prepared by dispatcher key {h.signer}, this '
+                    f'request is signed by {str(signer)[:64]!r}: refused, nothing changed')
+        return ''
+
+    def commit(self, txn_id, now_s, *, signer: str = '', asked=None) -> Reply:
+        """Schedule the reserved share of ``txn_id`` (``Reply.schedule``) or say why not.
+
+        ``signer``: must be the key that prepared it. ``asked``: when given, the
+        COMMIT's (p, q, mode, switch_time, deadline, switch_step) must equal the
+        PREPARE's (else refused, the reservation kept).
+        """
         c = self.core
         self.tick(now_s)
         h = self.held
         if h is None or h.txn_id != txn_id or not txn_id:
             return self._reply(False, f'no reservation of transaction {txn_id!r}')
+        why = self._other_signer(h, signer)
+        if why:
+            return self._reply(False, why)
+        if asked is not None and tuple(asked) != tuple(h.asked):
+            return self._reply(False, f'the COMMIT of {txn_id} does not repeat its PREPARE '
+                                      f'(share, mode, switch time, deadline, switch step): '
+                                      f'refused, the reservation is kept')
         if h.state == 'committed':
             return self._reply(True, 'committed already')
         if h.state != 'reserved':
@@ -296,12 +334,16 @@ class Reservations:
         c.schedule.entries.append((h.switch_step, h.share, h.certificate_id))
         return self._reply(True, schedule=True)
 
-    def abort(self, txn_id) -> Reply:
-        """Release the reservation of ``txn_id`` (idempotent; refused once committed)."""
+    def abort(self, txn_id, *, signer: str = '') -> Reply:
+        """Release the reservation of ``txn_id`` (idempotent; refused once committed, and
+        when ``signer`` is not the key that prepared it)."""
         h = self.held
         if h is None or h.txn_id != txn_id:
             return self._reply(True, f'no reservation of transaction {txn_id!r}: nothing '
                                      'to release')
+        why = self._other_signer(h, signer)
+        if why:
+            return self._reply(False, why)
         if h.state == 'committed':
             return self._reply(False, f'transaction {txn_id} is committed: restore the '
                                       'previous setpoint with request_setpoint instead')

@@ -1,8 +1,8 @@
 """inv_auth: application-layer authorization of the suite (ROS-free).
 
 Owns: the principals' Ed25519 keys (files, permissions, key ids, trust lists,
-the ``keys`` command), the exact signed bytes of setpoint requests and of
-setpoints, the admission's request verifier (window, nonces that survive a
+the ``keys`` command), the exact signed bytes of setpoint requests, of
+setpoints, of the fleet's reservations and fleet requests, the admission's request verifier (window, nonces that survive a
 restart), the controller's setpoint verifier (admission key, pairing,
 lateness, sequence), and the signature audit of recorded runs.
 
@@ -23,6 +23,9 @@ from inv_auth.request_auth import (REFUSAL_CODES, Refusal, RequestFields, Reques
                                    SignedRequest, request_bytes, sign_request)
 from inv_auth.setpoint_auth import (SequenceCounter, SetpointFields, SetpointVerifier,
                                     SignedSetpoint, setpoint_bytes, sign_setpoint)
+from inv_auth.fleet_auth import (FleetRequestFields, FleetRequestVerifier, ReservationFields,
+                                 ReservationVerifier, fleet_request_bytes, reservation_bytes,
+                                 sign_fleet_request, sign_reservation)
 from inv_auth.wire import EncodingError
 
 __all__ = [
@@ -34,4 +37,6 @@ __all__ = [
     'SetpointFields', 'SignedSetpoint', 'setpoint_bytes', 'sign_setpoint', 'SequenceCounter',
     'SetpointVerifier', 'AdmissionAuth', 'ControllerAuth', 'request_fields_from',
     'sign_operator_request', 'AuditItem', 'SignatureAudit', 'verify_bag_signatures',
+    'ReservationFields', 'reservation_bytes', 'sign_reservation', 'ReservationVerifier',
+    'FleetRequestFields', 'fleet_request_bytes', 'sign_fleet_request', 'FleetRequestVerifier',
 ]

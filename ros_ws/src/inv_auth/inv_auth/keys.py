@@ -17,6 +17,8 @@ Key directory layout (``keys init``; default :func:`default_keys_dir`)::
       trusted/                mode 0700: public keys the admission node accepts requests from
         operator.pub          one file per principal, NAME.pub; NAME is the principal's name
         dispatcher.pub
+      dispatchers/            mode 0700: dispatchers an admission accepts fleet reservations
+        dispatcher.pub        (PREPARE/COMMIT/ABORT of reserve_setpoint) from
 
 A private key file must be readable by its owner only: a group- or
 world-accessible one is refused (as ssh does), with the ``chmod`` that fixes it.
@@ -42,7 +44,8 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import ed25519
 
 __all__ = ['KeyFileError', 'ENV_KEYS_DIR', 'ENV_OPERATOR_KEY', 'ENV_ADMISSION_KEY',
-           'ENV_ADMISSION_PUB', 'ENV_TRUSTED_DIR', 'PRINCIPALS', 'TRUSTED_SUBDIR',
+           'ENV_ADMISSION_PUB', 'ENV_TRUSTED_DIR', 'ENV_DISPATCHERS_DIR', 'PRINCIPALS',
+           'TRUSTED_SUBDIR', 'DISPATCHERS_SUBDIR', 'DISPATCHER_PRINCIPALS',
            'default_keys_dir', 'KeyPaths', 'key_id', 'public_raw', 'generate_key',
            'write_key_pair', 'load_private_key', 'load_public_key', 'load_trusted_keys',
            'add_trusted', 'init_keys', 'KeySet', 'ephemeral_keyset', 'check_name']
@@ -57,10 +60,15 @@ ENV_ADMISSION_KEY = 'INV_ADMISSION_KEY'
 ENV_ADMISSION_PUB = 'INV_ADMISSION_PUB'
 #: Directory of trusted requester public keys (default ``DIR/trusted``).
 ENV_TRUSTED_DIR = 'INV_TRUSTED_DIR'
+#: Directory of authorized dispatcher public keys (default ``DIR/dispatchers``).
+ENV_DISPATCHERS_DIR = 'INV_DISPATCHERS_DIR'
 
 #: Principals ``keys init`` creates, and whether the admission trusts them as requesters.
 PRINCIPALS = {'operator': True, 'dispatcher': True, 'admission': False}
 TRUSTED_SUBDIR = 'trusted'
+#: Principals ``keys init`` authorizes as fleet dispatchers (signers of reservations).
+DISPATCHER_PRINCIPALS = ('dispatcher',)
+DISPATCHERS_SUBDIR = 'dispatchers'
 
 _NAME = re.compile(r'^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$')
 
@@ -102,10 +110,12 @@ class KeyPaths:
     admission_key: Path
     admission_pub: Path
     trusted_dir: Path
+    dispatchers_dir: Path | None = None
 
     @classmethod
     def resolve(cls, keys_dir=None, *, operator_key=None, admission_key=None,
-                admission_pub=None, trusted_dir=None, env=None) -> 'KeyPaths':
+                admission_pub=None, trusted_dir=None, dispatchers_dir=None,
+                env=None) -> 'KeyPaths':
         env = os.environ if env is None else env
         d = Path(keys_dir).expanduser() if keys_dir else default_keys_dir(env)
 
@@ -119,7 +129,9 @@ class KeyPaths:
                    operator_key=pick(operator_key, ENV_OPERATOR_KEY, d / 'operator.key'),
                    admission_key=pick(admission_key, ENV_ADMISSION_KEY, d / 'admission.key'),
                    admission_pub=pick(admission_pub, ENV_ADMISSION_PUB, d / 'admission.pub'),
-                   trusted_dir=pick(trusted_dir, ENV_TRUSTED_DIR, d / TRUSTED_SUBDIR))
+                   trusted_dir=pick(trusted_dir, ENV_TRUSTED_DIR, d / TRUSTED_SUBDIR),
+                   dispatchers_dir=pick(dispatchers_dir, ENV_DISPATCHERS_DIR,
+                                        d / DISPATCHERS_SUBDIR))
 
 
 def public_raw(key) -> bytes:
@@ -275,7 +287,7 @@ def _kind(key) -> str:
     return type(key).__name__
 
 
-def load_trusted_keys(directory) -> dict:
+def load_trusted_keys(directory, *, what: str = 'trusted-keys') -> dict:
     """``{key_id: (name, public_key)}`` from every ``NAME.pub`` in ``directory``.
 
     Raises
@@ -286,8 +298,9 @@ def load_trusted_keys(directory) -> dict:
     """
     d = Path(directory).expanduser()
     if not d.is_dir():
-        raise KeyFileError(f'trusted-keys directory {d} does not exist (create it with: '
-                           './run keys init, or ./run keys add-operator NAME PUB)')
+        fix = ('./run keys init, or ./run keys add-dispatcher NAME PUB' if what != 'trusted-keys'
+               else './run keys init, or ./run keys add-operator NAME PUB')
+        raise KeyFileError(f'{what} directory {d} does not exist (create it with: {fix})')
     out = {}
     for f in sorted(d.glob('*.pub')):
         pub = load_public_key(f, what='trusted key')
@@ -326,7 +339,7 @@ def init_keys(directory=None, *, force: bool = False, principals=None) -> dict:
 
     Creates a key pair per principal of :data:`PRINCIPALS` (or of ``principals``,
     a mapping name -> trusted as a requester), and trusts the requesters' public
-    keys in ``DIR/trusted``. Refuses to overwrite any existing key file unless
+    keys in ``DIR/trusted`` and the dispatcher's in ``DIR/dispatchers``. Refuses to overwrite any existing key file unless
     ``force``. Returns ``{name: key_id}``.
     """
     d = Path(directory).expanduser() if directory else default_keys_dir()
@@ -340,6 +353,8 @@ def init_keys(directory=None, *, force: bool = False, principals=None) -> dict:
     _ensure_dir(d)
     trusted = d / TRUSTED_SUBDIR
     _ensure_dir(trusted)
+    dispatchers = d / DISPATCHERS_SUBDIR
+    _ensure_dir(dispatchers)
     ids = {}
     for name, requester in principals.items():
         _, pub = write_key_pair(d, name, force=True)
@@ -347,6 +362,8 @@ def init_keys(directory=None, *, force: bool = False, principals=None) -> dict:
         ids[name] = key_id(key)
         if requester:
             _write_file(trusted / f'{name}.pub', _public_pem(key), 0o644, True)
+        if name in DISPATCHER_PRINCIPALS:
+            _write_file(dispatchers / f'{name}.pub', _public_pem(key), 0o644, True)
     return ids
 
 
@@ -366,6 +383,10 @@ class KeySet:
     def trusted(self) -> dict:
         """``{key_id: (name, public_key)}`` of the trusted requesters."""
         return load_trusted_keys(self.paths.trusted_dir)
+
+    def dispatchers(self) -> dict:
+        """``{key_id: (name, public_key)}`` of the authorized fleet dispatchers."""
+        return load_trusted_keys(self.paths.dispatchers_dir, what='authorized-dispatchers')
 
 
 def ephemeral_keyset(directory) -> KeySet:

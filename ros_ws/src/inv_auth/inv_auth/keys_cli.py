@@ -3,11 +3,15 @@
 Usage::
 
     ./run keys init [DIR] [--force]           operator, dispatcher and admission key pairs;
-                                              trusts the operator and the dispatcher
+                                              trusts the operator and the dispatcher, and
+                                              authorizes the dispatcher for reservations
     ./run keys new NAME [--dir DIR] [--trust] [--force]
                                               one more principal (e.g. a second operator)
     ./run keys add-operator NAME PUB [--dir DIR] [--force]
                                               trust the public key file PUB as NAME
+    ./run keys add-dispatcher NAME PUB [--dir DIR] [--force]
+                                              authorize PUB as a fleet dispatcher (signs
+                                              the reservations of reserve_setpoint)
     ./run keys list [DIR]                     the key set, its key ids and any problem
 
 DIR defaults to ``$INV_KEYS_DIR``, else ``~/.config/inv-suite/keys``
@@ -23,7 +27,7 @@ import stat
 import sys
 from pathlib import Path
 
-from inv_auth.keys import (ENV_KEYS_DIR, PRINCIPALS, KeyFileError, KeyPaths, add_trusted,
+from inv_auth.keys import (DISPATCHERS_SUBDIR, ENV_KEYS_DIR, PRINCIPALS, KeyFileError, KeyPaths, add_trusted,
                            init_keys, key_id, load_private_key, load_public_key,
                            load_trusted_keys, write_key_pair)
 
@@ -42,6 +46,7 @@ def _cmd_init(a) -> int:
         role = 'trusted requester' if PRINCIPALS.get(name) else 'signs setpoints'
         print(f'  {name:<10} {d / (name + ".key")}  key id {kid}  ({role})')
     print(f'  trusted requesters: {d / "trusted"}')
+    print(f'  authorized fleet dispatchers: {d / DISPATCHERS_SUBDIR}')
     if a.dir:
         print(f'point the suite at it: export {ENV_KEYS_DIR}={d}')
     return 0
@@ -62,6 +67,14 @@ def _cmd_add(a) -> int:
     trusted = KeyPaths.resolve(a.dir).trusted_dir
     dest = add_trusted(trusted, a.name, a.pub, force=a.force)
     print(f'trusted {a.name!r} (key id {key_id(load_public_key(dest))}): {dest}')
+    return 0
+
+
+def _cmd_add_dispatcher(a) -> int:
+    d = KeyPaths.resolve(a.dir).dispatchers_dir
+    dest = add_trusted(d, a.name, a.pub, force=a.force)
+    print(f'authorized {a.name!r} as a fleet dispatcher (key id '
+          f'{key_id(load_public_key(dest))}): {dest}; restart the admissions to take it up')
     return 0
 
 
@@ -88,6 +101,18 @@ def _cmd_list(a) -> int:
         print(f'  trusted requesters ({paths.trusted_dir}):')
         for kid, (name, _) in trusted.items():
             print(f'    {name:<10} key id {kid}')
+    if paths.dispatchers_dir.is_dir():
+        try:
+            disp = load_trusted_keys(paths.dispatchers_dir, what='authorized-dispatchers')
+        except KeyFileError as exc:
+            problems += 1
+            print(f'  authorized fleet dispatchers: PROBLEM: {exc}')
+        else:
+            print(f'  authorized fleet dispatchers ({paths.dispatchers_dir}):')
+            for kid, (name, _) in disp.items():
+                print(f'    {name:<10} key id {kid}')
+    else:
+        print(f'  authorized fleet dispatchers: none ({paths.dispatchers_dir} does not exist)')
     return 0 if not problems else 2
 
 
@@ -113,6 +138,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument('--dir', help='key directory (its trusted/ is written; or $INV_TRUSTED_DIR)')
     p.add_argument('--force', action='store_true', help='replace a key already trusted as NAME')
     p.set_defaults(fn=_cmd_add)
+    p = sub.add_parser('add-dispatcher', help='authorize a fleet dispatcher public key (PEM)')
+    p.add_argument('name')
+    p.add_argument('pub', help='the Ed25519 public key file (.pub)')
+    p.add_argument('--dir', help='key directory (its dispatchers/ is written; or '
+                   '$INV_DISPATCHERS_DIR)')
+    p.add_argument('--force', action='store_true', help='replace a key already authorized as NAME')
+    p.set_defaults(fn=_cmd_add_dispatcher)
     p = sub.add_parser('list', help='show the key set and any problem')
     p.add_argument('dir', nargs='?')
     p.set_defaults(fn=_cmd_list)

@@ -74,12 +74,16 @@ class AdmissionAuth:
         Defaults: :func:`state_file` ``(..., 'nonces')`` and ``(..., 'seq')`` in the key directory.
     fsync : bool
         ``fsync`` the nonce store per accepted request.
+    reservations : bool
+        Also verify the fleet's signed reservations (``reserve_setpoint``): loads the
+        authorized dispatchers (``paths.dispatchers_dir``; missing: a start-up error)
+        into :attr:`reservation_verifier` (same window, clock skew and nonce store).
     """
 
     def __init__(self, paths: KeyPaths, *, namespace: str, pairing_token: str = '',
                  window_s: float = 10.0, max_future_s: float = 2.0,
                  require_signed_dry_run: bool = False, nonce_store_path=None, sequence_path=None,
-                 fsync: bool = False) -> None:
+                 fsync: bool = False, reservations: bool = False) -> None:
         self.namespace = normalise_namespace(namespace)
         self.pairing_token = pairing_token
         self.trusted = load_trusted_keys(paths.trusted_dir)
@@ -93,6 +97,31 @@ class AdmissionAuth:
         self.verifier = RequestVerifier(self.trusted, window_s, self.nonces,
                                         max_future_s=max_future_s, namespace=self.namespace,
                                         require_signed_dry_run=require_signed_dry_run)
+        self.dispatchers = {}
+        self.reservation_verifier = None
+        if reservations:
+            from inv_auth.fleet_auth import ReservationVerifier
+            self.dispatchers = load_trusted_keys(paths.dispatchers_dir or
+                                                 Path(paths.keys_dir) / 'dispatchers',
+                                                 what='authorized-dispatchers')
+            # one nonce store for both kinds: a nonce is never accepted twice, whatever it signed
+            self.reservation_verifier = ReservationVerifier(
+                self.dispatchers, window_s, self.nonces, max_future_s=max_future_s,
+                namespace=self.namespace)
+
+    def check_reservation(self, fields, key_id, signature,
+                          now_ns: int | None = None) -> Refusal | None:
+        """None if the signed reservation op may proceed, else why not (never raises)."""
+        from inv_auth.request_auth import UNKNOWN_KEY
+        if self.reservation_verifier is None:
+            return Refusal(UNKNOWN_KEY, 'this admission serves no reservations')
+        return self.reservation_verifier.verify(fields, key_id, signature,
+                                                time.time_ns() if now_ns is None else now_ns)
+
+    def dispatcher(self, key_id) -> str:
+        """Name of the authorized dispatcher with ``key_id`` ('' if none)."""
+        v = self.reservation_verifier
+        return (v.principal(key_id) or '') if v is not None else ''
 
     def check_request(self, fields: RequestFields, key_id, signature,
                       now_ns: int | None = None) -> Refusal | None:

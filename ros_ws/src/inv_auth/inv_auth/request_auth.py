@@ -36,7 +36,8 @@ __all__ = ['REQUEST_TAG', 'REQUEST_VERSION', 'NONCE_MIN', 'NONCE_MAX', 'SIGNATUR
            'UNSIGNED', 'UNKNOWN_KEY', 'BAD_SIGNATURE', 'WRONG_NAMESPACE', 'WRONG_PAIRING',
            'EXPIRED', 'FUTURE', 'REPLAYED', 'MALFORMED', 'REFUSAL_CODES', 'Refusal',
            'normalise_namespace', 'RequestFields', 'request_bytes', 'SignedRequest',
-           'sign_request', 'RequestVerifier', 'trusted_key_map']
+           'sign_request', 'RequestVerifier', 'trusted_key_map', 'check_signature',
+           'SignedVerifier']
 
 REQUEST_TAG = b'INV-SUITE/REQUEST-SETPOINT'
 REQUEST_VERSION = 1
@@ -186,7 +187,132 @@ def _blank(v) -> bool:
         return False
 
 
-class RequestVerifier:
+def check_signature(pub, name: str, key_id: str, signature, data: bytes,
+                    what: str = 'request') -> Refusal | None:
+    """None if ``signature`` is a valid Ed25519 signature of ``data`` by ``pub``, else
+    the ``bad_signature`` Refusal (wrong length, forged, or ``data`` changed).
+
+    The one signature check of every verifier (requests, reservations, fleet
+    requests, setpoints)."""
+    sig = as_bytes(signature, 'signature')
+    if len(sig) != SIGNATURE_LEN:
+        return Refusal(BAD_SIGNATURE, f'signature is {len(sig)} bytes, an Ed25519 signature is '
+                       f'{SIGNATURE_LEN}')
+    try:
+        pub.verify(sig, data)
+    except InvalidSignature:
+        return Refusal(BAD_SIGNATURE, f'signature does not verify with {name}\'s key '
+                       f'{key_id} (forged, or the {what} was changed after signing)')
+    return None
+
+
+class SignedVerifier:
+    """The common core of every nonce-based verifier: key, signature, suite, window, nonce.
+
+    One instance checks one kind of signed message: ``to_bytes(fields, key_id)``
+    gives its exact signed bytes (with its own domain tag, so a signature over one
+    kind is never valid for another) and ``fields`` carries ``namespace``,
+    ``nonce`` and ``stamp_ns``. Used by :class:`RequestVerifier` (setpoint
+    requests), :class:`inv_auth.fleet_auth.ReservationVerifier` (the fleet's
+    two-phase commit) and :class:`inv_auth.fleet_auth.FleetRequestVerifier`.
+
+    Parameters
+    ----------
+    trusted_keys : mapping or iterable
+        The principals whose signatures are accepted (:func:`trusted_key_map`).
+    window_s : float
+        A message stamped more than this before ``now`` is expired, s (> 0).
+    nonce_store : NonceStore or None
+        Nonces seen (None: in memory). Verifiers of different kinds may share one.
+    to_bytes : callable
+        ``(fields, key_id) -> bytes``; raises EncodingError for unencodable fields.
+    fields_type : type
+        The dataclass ``fields`` must be.
+    what : str
+        The message kind in refusal sentences ('request', 'reservation', ...).
+    max_future_s : float
+        Allowed clock skew for a message stamped after ``now``, s.
+    namespace : str or None
+        This receiver's namespace; a message signed for another is refused.
+    is_open : callable or None
+        ``fields -> bool``: an *unsigned* message for which this is true passes
+        (unsigned dry runs); None: every message must be signed.
+    """
+
+    def __init__(self, trusted_keys, window_s: float = 10.0, nonce_store: NonceStore | None = None,
+                 *, to_bytes, fields_type, what: str = 'request', max_future_s: float = 2.0,
+                 namespace: str | None = None, is_open=None) -> None:
+        for name, v in (('window_s', window_s), ('max_future_s', max_future_s)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                    or v < 0 or (name == 'window_s' and v == 0):
+                raise ValueError(f'{name} must be a finite number of seconds '
+                                 f'{"> 0" if name == "window_s" else ">= 0"}, got {v!r}')
+        self.trusted = trusted_key_map(trusted_keys)
+        self.window_ns = int(window_s * 1e9)
+        self.future_ns = int(max_future_s * 1e9)
+        self.nonces = NonceStore() if nonce_store is None else nonce_store
+        self.namespace = None if namespace is None else normalise_namespace(namespace)
+        self._to_bytes = to_bytes
+        self._fields_type = fields_type
+        self.what = what
+        self._is_open = is_open
+
+    def principal(self, key_id: str) -> str | None:
+        """Name of the trusted principal with ``key_id`` (None if not trusted)."""
+        entry = self.trusted.get(key_id) if isinstance(key_id, str) else None
+        return None if entry is None else entry[0]
+
+    def verify(self, fields, key_id, signature, now_ns: int) -> Refusal | None:
+        """None if the message may proceed, else the :class:`Refusal`.
+
+        An accepted signed message's nonce is recorded (a second identical
+        message is then ``replayed``). ``now_ns``: the verifier's clock, ns
+        since the Unix epoch. Never raises for any field values.
+        """
+        try:
+            return self._verify(fields, key_id, signature, int(now_ns))
+        except EncodingError as exc:
+            return Refusal(MALFORMED, str(exc))
+        except (TypeError, ValueError, OverflowError) as exc:
+            return Refusal(MALFORMED, f'{self.what} cannot be checked: {exc}')
+
+    def _verify(self, fields, key_id, signature, now_ns):
+        what = self.what
+        if not isinstance(fields, self._fields_type):
+            raise TypeError(f'expected {self._fields_type.__name__}, got {type(fields).__name__}')
+        unsigned = _blank(signature) and _blank(key_id)
+        if unsigned and self._is_open is not None and self._is_open(fields):
+            return None
+        if _blank(signature):
+            return Refusal(UNSIGNED, f'the {what} is not signed (only signed {what}s are '
+                           'applied; keys: ./run keys init)')
+        if _blank(key_id) or not isinstance(key_id, str):
+            return Refusal(UNSIGNED, f'the {what} carries a signature but no key id')
+        entry = self.trusted.get(key_id)
+        if entry is None:
+            return Refusal(UNKNOWN_KEY, f'key {key_id[:64]!r} is not trusted for a {what} here')
+        name, pub = entry
+        why = check_signature(pub, name, key_id, signature, self._to_bytes(fields, key_id), what)
+        if why is not None:
+            return why
+        if self.namespace is not None and normalise_namespace(fields.namespace) != self.namespace:
+            return Refusal(WRONG_NAMESPACE, f'{what} was signed for {fields.namespace!r}, '
+                           f'this is {self.namespace!r}')
+        age = now_ns - fields.stamp_ns
+        if age > self.window_ns:
+            return Refusal(EXPIRED, f'{what} was signed {age * 1e-9:.3f} s ago, more than the '
+                           f'{self.window_ns * 1e-9:g} s window')
+        if -age > self.future_ns:
+            return Refusal(FUTURE, f'{what} is stamped {-age * 1e-9:.3f} s in the future (allowed '
+                           f'clock skew {self.future_ns * 1e-9:g} s)')
+        nonce = as_bytes(fields.nonce, 'nonce')
+        if not self.nonces.check_and_add(nonce, fields.stamp_ns,
+                                         prune_before_ns=now_ns - self.window_ns):
+            return Refusal(REPLAYED, f'nonce {nonce.hex()} was already used (a replayed {what})')
+        return None
+
+
+class RequestVerifier(SignedVerifier):
     """The admission's check of a request's signature, freshness and uniqueness.
 
     Parameters
@@ -210,75 +336,10 @@ class RequestVerifier:
     def __init__(self, trusted_keys, window_s: float = 10.0, nonce_store: NonceStore | None = None,
                  *, max_future_s: float = 2.0, namespace: str | None = None,
                  require_signed_dry_run: bool = False) -> None:
-        for name, v in (('window_s', window_s), ('max_future_s', max_future_s)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-                    or v < 0 or (name == 'window_s' and v == 0):
-                raise ValueError(f'{name} must be a finite number of seconds '
-                                 f'{"> 0" if name == "window_s" else ">= 0"}, got {v!r}')
-        self.trusted = trusted_key_map(trusted_keys)
-        self.window_ns = int(window_s * 1e9)
-        self.future_ns = int(max_future_s * 1e9)
-        self.nonces = NonceStore() if nonce_store is None else nonce_store
-        self.namespace = None if namespace is None else normalise_namespace(namespace)
         self.require_signed_dry_run = bool(require_signed_dry_run)
+        super().__init__(trusted_keys, window_s, nonce_store, to_bytes=request_bytes,
+                         fields_type=RequestFields, what='request', max_future_s=max_future_s,
+                         namespace=namespace, is_open=self._open)
 
-    def principal(self, key_id: str) -> str | None:
-        """Name of the trusted principal with ``key_id`` (None if not trusted)."""
-        entry = self.trusted.get(key_id) if isinstance(key_id, str) else None
-        return None if entry is None else entry[0]
-
-    def verify(self, fields: RequestFields, key_id, signature, now_ns: int) -> Refusal | None:
-        """None if the request may proceed, else the :class:`Refusal`.
-
-        An accepted signed request's nonce is recorded (a second identical
-        request is then ``replayed``). ``now_ns``: the verifier's clock, ns
-        since the Unix epoch. Never raises for any field values.
-        """
-        try:
-            return self._verify(fields, key_id, signature, int(now_ns))
-        except EncodingError as exc:
-            return Refusal(MALFORMED, str(exc))
-        except (TypeError, ValueError, OverflowError) as exc:
-            return Refusal(MALFORMED, f'request cannot be checked: {exc}')
-
-    def _verify(self, fields, key_id, signature, now_ns):
-        if not isinstance(fields, RequestFields):
-            raise TypeError(f'expected RequestFields, got {type(fields).__name__}')
-        unsigned = _blank(signature) and _blank(key_id)
-        if unsigned and fields.dry_run is True and not self.require_signed_dry_run:
-            return None
-        if _blank(signature):
-            return Refusal(UNSIGNED, 'the request is not signed (only signed requests are applied; '
-                           'get an operator key: ./run keys init)')
-        if _blank(key_id) or not isinstance(key_id, str):
-            return Refusal(UNSIGNED, 'the request carries a signature but no key id')
-        entry = self.trusted.get(key_id)
-        if entry is None:
-            return Refusal(UNKNOWN_KEY, f'key {key_id[:64]!r} is not trusted by this admission node')
-        name, pub = entry
-        data = request_bytes(fields, key_id)          # EncodingError -> malformed
-        sig = as_bytes(signature, 'signature')
-        if len(sig) != SIGNATURE_LEN:
-            return Refusal(BAD_SIGNATURE, f'signature is {len(sig)} bytes, an Ed25519 signature is '
-                           f'{SIGNATURE_LEN}')
-        try:
-            pub.verify(sig, data)
-        except InvalidSignature:
-            return Refusal(BAD_SIGNATURE, f'signature does not verify with {name}\'s key '
-                           f'{key_id} (forged, or the request was changed after signing)')
-        if self.namespace is not None and normalise_namespace(fields.namespace) != self.namespace:
-            return Refusal(WRONG_NAMESPACE, f'request was signed for suite {fields.namespace!r}, '
-                           f'this is {self.namespace!r}')
-        age = now_ns - fields.stamp_ns
-        if age > self.window_ns:
-            return Refusal(EXPIRED, f'request was signed {age * 1e-9:.3f} s ago, more than the '
-                           f'{self.window_ns * 1e-9:g} s window')
-        if -age > self.future_ns:
-            return Refusal(FUTURE, f'request is stamped {-age * 1e-9:.3f} s in the future (allowed '
-                           f'clock skew {self.future_ns * 1e-9:g} s)')
-        nonce = as_bytes(fields.nonce, 'nonce')
-        if not self.nonces.check_and_add(nonce, fields.stamp_ns,
-                                         prune_before_ns=now_ns - self.window_ns):
-            return Refusal(REPLAYED, f'nonce {nonce.hex()} was already used '
-                           '(a replayed request)')
-        return None
+    def _open(self, fields) -> bool:
+        return fields.dry_run is True and not self.require_signed_dry_run

@@ -38,13 +38,12 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields as dc_fields, replace
 from pathlib import Path
 
-from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives.asymmetric import ed25519
 
 from inv_auth.keys import key_id as _key_id
-from inv_auth.request_auth import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED,
-                                   SIGNATURE_LEN, UNKNOWN_KEY, UNSIGNED, WRONG_NAMESPACE,
-                                   WRONG_PAIRING, Refusal, _blank, normalise_namespace)
+from inv_auth.request_auth import (EXPIRED, FUTURE, MALFORMED, REPLAYED, UNKNOWN_KEY, UNSIGNED,
+                                   WRONG_NAMESPACE, WRONG_PAIRING, Refusal, _blank,
+                                   check_signature, normalise_namespace)
 from inv_auth.wire import Encoder, EncodingError, as_bytes
 
 __all__ = ['SETPOINT_TAG', 'SETPOINT_VERSION', 'PARAM_ORDER', 'SetpointFields', 'setpoint_bytes',
@@ -377,16 +376,10 @@ class SetpointVerifier:
         if key_id != self.key_id:
             return Refusal(UNKNOWN_KEY, f'setpoint is signed by key {key_id[:64]!r}, this '
                            f'controller accepts only the admission key {self.key_id}')
-        data = setpoint_bytes(f, key_id)
-        sig = as_bytes(signature, 'signature')
-        if len(sig) != SIGNATURE_LEN:
-            return Refusal(BAD_SIGNATURE, f'signature is {len(sig)} bytes, an Ed25519 signature is '
-                           f'{SIGNATURE_LEN}')
-        try:
-            self.public_key.verify(sig, data)
-        except InvalidSignature:
-            return Refusal(BAD_SIGNATURE, 'signature does not verify with the admission key '
-                           '(forged, or the setpoint was changed after signing)')
+        why = check_signature(self.public_key, 'the admission', key_id, signature,
+                              setpoint_bytes(f, key_id), 'setpoint')
+        if why is not None:
+            return why
         if self.namespace is not None and normalise_namespace(f.namespace) != self.namespace:
             return Refusal(WRONG_NAMESPACE, f'setpoint was signed for suite {f.namespace!r}, this '
                            f'is {self.namespace!r}')

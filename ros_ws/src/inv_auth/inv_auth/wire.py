@@ -5,7 +5,7 @@ compute the same bytes from the same fields. The layout of each signed
 message is in ``docs/security.md``; the primitives are:
 
 =========  ==========================================================================
-``u8``     one byte; booleans are exactly 0x00 or 0x01
+``u8``     one byte (0..255); booleans are exactly 0x00 or 0x01
 ``u16``    ``struct`` ``'>H'``: unsigned 16-bit, big-endian
 ``u32``    ``'>I'``: unsigned 32-bit, big-endian
 ``u64``    ``'>Q'``: unsigned 64-bit, big-endian
@@ -112,6 +112,10 @@ class Encoder:
         if not isinstance(value, bool):
             raise EncodingError(f'{name} must be a boolean, got {value!r}')
         self._parts.append(b'\x01' if value else b'\x00')
+        return self
+
+    def u8(self, name: str, value) -> 'Encoder':
+        self._parts.append(bytes((_int(name, value, 0, 0xFF),)))
         return self
 
     def u32(self, name: str, value) -> 'Encoder':

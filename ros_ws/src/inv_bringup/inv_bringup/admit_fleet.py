@@ -84,6 +84,12 @@ def main(argv=None) -> int:
     ap.add_argument('--domain', type=int, default=None, metavar='N')
     ap.add_argument('--state', default=None, metavar='FILE',
                     help='state file of ./run up --fleet (default .setup/up/fleet.json)')
+    ap.add_argument('--keys', default=None, metavar='DIR',
+                    help='key directory whose operator.key signs the fleet request (default '
+                         '$INV_KEYS_DIR, else ~/.config/inv-suite/keys; see ./run keys)')
+    ap.add_argument('--key', default=None, metavar='FILE',
+                    help='operator private key file (default $INV_OPERATOR_KEY, else '
+                         'DIR/operator.key)')
     try:
         args = ap.parse_args(argv)
     except SystemExit as exc:
@@ -94,6 +100,12 @@ def main(argv=None) -> int:
     try:
         domain, _ns, source = resolve_join(args.domain, FLEET_NAMESPACE, args.state)
     except ValueError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return EXIT_ERROR
+    try:                                  # the operator signs (unsigned: dry runs only)
+        from inv_bringup.admit import _operator_key
+        key = _operator_key(args)
+    except ValueError as exc:             # KeyFileError: one line naming the file
         print(f'error: {exc}', file=sys.stderr)
         return EXIT_ERROR
     isolate_env(domain)
@@ -112,8 +124,12 @@ def main(argv=None) -> int:
                   f'{args.timeout:g} s: is the fleet running (./run up --fleet FLEET.yaml)?',
                   file=sys.stderr)
             return EXIT_ERROR
-        fut = client.call_async(RequestFleet.Request(p_total=args.p, q_total=args.q, mode='',
-                                                     dry_run=args.dry_run, plan=args.plan))
+        req = RequestFleet.Request(p_total=args.p, q_total=args.q, mode='',
+                                   dry_run=args.dry_run, plan=args.plan)
+        if key is not None:
+            from inv_auth.fleet_auth import sign_fleet_request_msg
+            sign_fleet_request_msg(req, key)
+        fut = client.call_async(req)
         ex = SingleThreadedExecutor(context=ctx)
         ex.add_node(node)
         ex.spin_until_future_complete(fut, timeout_sec=args.timeout)

@@ -258,8 +258,11 @@ class FleetSuite:
         if not self.client.wait_for_service(timeout_sec=timeout):
             raise TimeoutError('the dispatcher service is not available')
         done = threading.Event()
-        fut = self.client.call_async(RequestFleet.Request(
-            p_total=float(p), q_total=float(q), mode='', dry_run=bool(dry_run), plan=plan))
+        from inv_auth.fleet_auth import sign_fleet_request_msg
+        req = RequestFleet.Request(p_total=float(p), q_total=float(q), mode='',
+                                   dry_run=bool(dry_run), plan=plan)
+        fut = self.client.call_async(req if dry_run else     # applied: signed by the operator
+                                     sign_fleet_request_msg(req, self.keys.operator))
         fut.add_done_callback(lambda _f: done.set())
         if not done.wait(timeout):
             self.client.remove_pending_request(fut)

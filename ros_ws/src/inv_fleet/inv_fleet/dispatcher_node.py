@@ -78,7 +78,16 @@ SPECS = (
     ParamSpec('keys_dir', '', 'key directory (a path; "" = $INV_KEYS_DIR, else '
               '~/.config/inv-suite/keys)', read_only=True),
     ParamSpec('dispatcher_key_file', '', 'the dispatcher principal\'s private key that signs '
-              'every request to an inverter ("" = KEYS_DIR/dispatcher.key)', read_only=True),
+              'every request and reservation to an inverter ("" = KEYS_DIR/dispatcher.key)',
+              read_only=True),
+    ParamSpec('trusted_keys_dir', '', 'operators whose signed fleet requests are accepted '
+              '("" = $INV_TRUSTED_DIR, else KEYS_DIR/trusted)', read_only=True),
+    ParamSpec('nonce_store_file', '', 'seen fleet-request nonces, survives a restart '
+              '("" = KEYS_DIR/state/fleet.nonces)', read_only=True),
+    ParamSpec('request_window', 10.0, 'a signed fleet request older than this is refused', 's',
+              0.1, 3600.0, read_only=True),
+    ParamSpec('max_clock_skew', 2.0, 'a signed fleet request stamped further in the future is '
+              'refused', 's', 0.0, 60.0, read_only=True),
 )
 
 
@@ -97,6 +106,25 @@ def _dispatcher_key(v):
     return load_private_key(f, what='dispatcher key')
 
 
+def _fleet_verifier(v, own_key, namespace):
+    """The check of operator-signed fleet requests (docs/security.md §4b): trusted operators
+    from ``trusted_keys_dir`` (none if it does not exist: then only unsigned dry runs pass),
+    never the dispatcher's own key; nonces in ``KEYS_DIR/state/fleet.nonces`` when the key
+    directory exists (else in memory)."""
+    from inv_auth.fleet_auth import FleetRequestVerifier
+    from inv_auth.keys import KeyPaths, key_id, load_trusted_keys
+    from inv_auth.node_auth import state_file
+    from inv_auth.noncestore import NonceStore
+    paths = KeyPaths.resolve(v['keys_dir'] or None, trusted_dir=v['trusted_keys_dir'] or None)
+    trusted = load_trusted_keys(paths.trusted_dir) if paths.trusted_dir.is_dir() else {}
+    if own_key is not None:
+        trusted.pop(key_id(own_key), None)
+    path = v['nonce_store_file'] or (state_file(paths.keys_dir, namespace, 'nonces')
+                                     if paths.keys_dir.is_dir() else None)
+    return FleetRequestVerifier(trusted, float(v['request_window']), NonceStore(path),
+                                max_future_s=float(v['max_clock_skew']), namespace=namespace)
+
+
 class DispatcherNode(Node):
     """Thin ROS wrapper around :mod:`inv_fleet.dispatch` for the fleet of ``fleet_file``."""
 
@@ -113,6 +141,7 @@ class DispatcherNode(Node):
             raise ValueError(f'inv_fleet: {exc}') from None
         self._values = v
         self.sign_key = _dispatcher_key(v)
+        self.fleet_auth = _fleet_verifier(v, self.sign_key, self.get_namespace())
         self.model = FleetModel([Unit(s.params, s.gain, self.fleet.ts)
                                  for s in self.fleet.inverters])
         self._latest = {s.name: None for s in self.fleet.inverters}
@@ -146,6 +175,36 @@ class DispatcherNode(Node):
                             qos_profile=QoSProfile(depth=100,
                                                    reliability=ReliabilityPolicy.RELIABLE))
         self._warm = self.create_timer(0.01, self._warm_up)
+
+    def signed_reservation(self, req, namespace: str):
+        """``req`` (a ReserveSetpoint request) signed with the dispatcher key for the inverter
+        suite ``namespace`` (unsigned without a key: every admission refuses it then)."""
+        if self.sign_key is None:
+            return req
+        from inv_auth.fleet_auth import sign_reservation_msg
+        return sign_reservation_msg(req, self.sign_key, namespace)
+
+    def _authorize(self, request, response) -> bool:
+        """Check the operator's signature of a fleet request (unsigned dry runs are open);
+        on a refusal fill the response (refused, auth_code, error) and return False."""
+        import time as _time
+        from inv_auth.fleet_auth import fleet_request_fields_from
+        from inv_auth.request_auth import MALFORMED, Refusal
+        try:
+            fields = fleet_request_fields_from(request)
+        except (TypeError, ValueError, OverflowError) as exc:
+            refusal = Refusal(MALFORMED, f'fleet request cannot be checked: {exc}')
+        else:
+            refusal = self.fleet_auth.verify(fields, request.key_id, bytes(request.signature),
+                                             _time.time_ns())
+        if refusal is None:
+            return True
+        response.refused = True
+        response.auth_code = refusal.code
+        response.error = f'not authorized: {refusal}'
+        self.get_logger().warning(f'refused a fleet request: {response.error}',
+                                  throttle_duration_sec=1.0)
+        return False
 
     def signed(self, req, namespace: str):
         """``req`` (a RequestSetpoint request) signed with the dispatcher key for the inverter
@@ -216,6 +275,8 @@ class DispatcherNode(Node):
         return response
 
     def _handle(self, request, response) -> None:
+        if not self._authorize(request, response):
+            return
         p, q = request.p_total, request.q_total
         if not (math.isfinite(p) and math.isfinite(q)):
             response.refused, response.error = True, f'P_total and Q_total must be finite, ' \
@@ -320,17 +381,17 @@ class DispatcherNode(Node):
 
         def send(actions):
             for a in actions:
+                ns = next(s.namespace for s in self.fleet.inverters if s.name == a.inverter)
                 if a.op == tpc.RESTORE:
                     cli = self._adm_clients[a.inverter]
-                    ns = next(s.namespace for s in self.fleet.inverters if s.name == a.inverter)
                     req = self.signed(RequestSetpoint.Request(p_ref=a.p, q_ref=a.q,
                                                               mode='sampled', dry_run=False), ns)
                 else:
                     cli = self._reserve_clients[a.inverter]
-                    req = ReserveSetpoint.Request(op=ops[a.op], txn_id=a.txn_id, p_ref=a.p,
-                                                  q_ref=a.q, mode='sampled',
-                                                  switch_time=a.switch_time,
-                                                  deadline=a.deadline, switch_step=switch_step)
+                    req = self.signed_reservation(ReserveSetpoint.Request(
+                        op=ops[a.op], txn_id=a.txn_id, p_ref=a.p, q_ref=a.q, mode='sampled',
+                        switch_time=a.switch_time, deadline=a.deadline,
+                        switch_step=switch_step), ns)
                 if not cli.service_is_ready():
                     continue                   # silent: the phase timeout handles it
                 fut = cli.call_async(req)
@@ -414,6 +475,7 @@ class DispatcherNode(Node):
 
     def destroy_node(self):
         try:
+            self.fleet_auth.nonces.close()
             self._client_spin.stop(timeout=2.0)
             self._client_node.destroy_node()
         except Exception:         # the context may be shutting down

@@ -27,5 +27,12 @@ int64 stamp_ns
 uint8[] signature
 string auth_code
 string signer              # principal name of key_id ("" unsigned/unknown)
+# a fleet reservation op (reserve_setpoint) instead of a request_setpoint: its signed
+# fields (inv_auth.fleet_auth.reservation_bytes; p/q/mode above are the share's)
+string reservation_op      # "" = request_setpoint; prepare | commit | abort
+string txn_id
+float64 switch_time        # host clock, s
+float64 deadline           # host clock, s
+uint64 switch_step
 string[] envelope_broken   # ids of this node's certificates whose grid envelope the measured
                            # V_G broke while in their transient (cumulative, this run)
