@@ -206,11 +206,12 @@ class Reservations:
                 self.held.asked = (p_ref, q_ref, mode, switch_time, deadline, switch_step)
             return r
         if op == COMMIT:
-            return self.commit(txn_id, now_s, signer=signer,
-                               asked=(p_ref, q_ref, mode, switch_time, deadline, switch_step)
-                               if check_match else None)
+            why = self.bound_to(txn_id, signer, (p_ref, q_ref, mode, switch_time, deadline,
+                                                 switch_step) if check_match else None)
+            return self._reply(False, why) if why else self.commit(txn_id, now_s)
         if op == ABORT:
-            return self.abort(txn_id, signer=signer)
+            why = self.bound_to(txn_id, signer)
+            return self._reply(False, why) if why else self.abort(txn_id)
         if op == STATUS:
             return self._reply(True)
         return self._reply(False, f'op {op!r} is unknown (1 PREPARE, 2 COMMIT, 3 ABORT, '
@@ -266,32 +267,32 @@ class Reservations:
                           tuple(float(v) for v in c.ref_at(step)), cert)
         return self._reply(True)
 
-    def _other_signer(self, h, signer) -> str:
-        """Why ``signer`` may not act on ``h`` ('' if it may)."""
+    def bound_to(self, txn_id, signer, asked=None) -> str:
+        """Why a COMMIT/ABORT of ``txn_id`` signed by ``signer`` may not act on the held
+        reservation ('' if it may, or if ``txn_id`` is not the held one).
+
+        The reservation is bound to the key that prepared it; ``asked`` (a COMMIT's
+        p, q, mode, switch_time, deadline, switch_step), when given, must repeat the
+        PREPARE's. A refusal changes nothing (the reservation stays as it is).
+        """
+        h = self.held
+        if h is None or h.txn_id != txn_id or not txn_id:
+            return ''
         if h.signer and signer != h.signer:
             return (f'transaction {h.txn_id} was prepared by dispatcher key {h.signer}, this '
                     f'request is signed by {str(signer)[:64]!r}: refused, nothing changed')
+        if asked is not None and h.state == 'reserved' and tuple(asked) != tuple(h.asked):
+            return (f'the COMMIT of {txn_id} does not repeat its PREPARE (share, mode, switch '
+                    'time, deadline, switch step): refused, the reservation is kept')
         return ''
 
-    def commit(self, txn_id, now_s, *, signer: str = '', asked=None) -> Reply:
-        """Schedule the reserved share of ``txn_id`` (``Reply.schedule``) or say why not.
-
-        ``signer``: must be the key that prepared it. ``asked``: when given, the
-        COMMIT's (p, q, mode, switch_time, deadline, switch_step) must equal the
-        PREPARE's (else refused, the reservation kept).
-        """
+    def commit(self, txn_id, now_s) -> Reply:
+        """Schedule the reserved share of ``txn_id`` (``Reply.schedule``) or say why not."""
         c = self.core
         self.tick(now_s)
         h = self.held
         if h is None or h.txn_id != txn_id or not txn_id:
             return self._reply(False, f'no reservation of transaction {txn_id!r}')
-        why = self._other_signer(h, signer)
-        if why:
-            return self._reply(False, why)
-        if asked is not None and tuple(asked) != tuple(h.asked):
-            return self._reply(False, f'the COMMIT of {txn_id} does not repeat its PREPARE '
-                                      f'(share, mode, switch time, deadline, switch step): '
-                                      f'refused, the reservation is kept')
         if h.state == 'committed':
             return self._reply(True, 'committed already')
         if h.state != 'reserved':
@@ -334,16 +335,12 @@ class Reservations:
         c.schedule.entries.append((h.switch_step, h.share, h.certificate_id))
         return self._reply(True, schedule=True)
 
-    def abort(self, txn_id, *, signer: str = '') -> Reply:
-        """Release the reservation of ``txn_id`` (idempotent; refused once committed, and
-        when ``signer`` is not the key that prepared it)."""
+    def abort(self, txn_id) -> Reply:
+        """Release the reservation of ``txn_id`` (idempotent; refused once committed)."""
         h = self.held
         if h is None or h.txn_id != txn_id:
             return self._reply(True, f'no reservation of transaction {txn_id!r}: nothing '
                                      'to release')
-        why = self._other_signer(h, signer)
-        if why:
-            return self._reply(False, why)
         if h.state == 'committed':
             return self._reply(False, f'transaction {txn_id} is committed: restore the '
                                       'previous setpoint with request_setpoint instead')

@@ -16,6 +16,12 @@ never from the bag itself.
 3. when requests are given: every applied setpoint names (``request_key_id``,
    ``request_nonce``) a signed request that verified.
 
+A request record with ``reservation_op`` (``prepare``/``commit``/``abort``: a fleet
+reservation op the admission recorded, docs/security.md §4b) is checked over
+:func:`inv_auth.fleet_auth.reservation_bytes` instead (its fields ``txn_id``,
+``switch_time``, ``deadline``, ``switch_step``; the requester keys then include the
+dispatchers'): a share applied through the two-phase commit names its COMMIT.
+
 The audit passes (``ok``) when every *applied* setpoint passes all of that.
 Setpoints or requests that fail but were not applied are reported (they are
 what an attacker sent, and the nodes refused them), and fail nothing.
@@ -31,6 +37,7 @@ from cryptography.exceptions import InvalidSignature
 from inv_auth.request_auth import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED,
                                    SIGNATURE_LEN, UNKNOWN_KEY, UNSIGNED, RequestFields, _blank,
                                    request_bytes, trusted_key_map)
+from inv_auth.fleet_auth import ReservationFields, reservation_bytes
 from inv_auth.setpoint_auth import SetpointFields, setpoint_bytes
 from inv_auth.wire import EncodingError, as_bytes
 
@@ -110,6 +117,20 @@ def _fields_of(cls, rec):
     return cls(**{k: v for k, v in d.items() if k in names})
 
 
+_RESERVATION_OPS = {'prepare': 1, 'commit': 2, 'abort': 3}
+
+
+def _reservation_fields(rec, op):
+    if op not in _RESERVATION_OPS:
+        raise ValueError(f'reservation_op {op!r} is not prepare, commit or abort')
+    return ReservationFields(
+        op=_RESERVATION_OPS[op], txn_id=_get(rec, 'txn_id', ''), p_ref=_get(rec, 'p_ref'),
+        q_ref=_get(rec, 'q_ref'), mode=_get(rec, 'mode', ''),
+        switch_time=_get(rec, 'switch_time', 0.0), deadline=_get(rec, 'deadline', 0.0),
+        switch_step=int(_get(rec, 'switch_step', 0)), namespace=_get(rec, 'namespace', ''),
+        nonce=_get(rec, 'nonce'), stamp_ns=_get(rec, 'stamp_ns'))
+
+
 def _check_sig(pub, sig, data):
     sig = as_bytes(sig, 'signature')
     if len(sig) != SIGNATURE_LEN:
@@ -170,8 +191,13 @@ def verify_bag_signatures(setpoints, requests=(), *, admission_keys, requester_k
             items.append(item(UNKNOWN_KEY, f'key {kid[:64]!r} is not among the requester keys'))
             continue
         try:
-            f = _fields_of(RequestFields, rec)
-            why = _check_sig(entry[1], sig, request_bytes(f, kid))
+            op = _get(rec, 'reservation_op', '')
+            if op:
+                f = _reservation_fields(rec, op)
+                why = _check_sig(entry[1], sig, reservation_bytes(f, kid))
+            else:
+                f = _fields_of(RequestFields, rec)
+                why = _check_sig(entry[1], sig, request_bytes(f, kid))
         except (EncodingError, TypeError, ValueError) as exc:
             items.append(item(MALFORMED, str(exc), entry[0]))
             continue

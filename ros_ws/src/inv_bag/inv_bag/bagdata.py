@@ -69,7 +69,11 @@ def _request_auth(m, log_ns):
             'plan': bool(getattr(m, 'plan_requested', False)), 'dry_run': m.dry_run,
             'namespace': m.target_namespace, 'nonce': bytes(m.nonce), 'stamp_ns': m.stamp_ns,
             'key_id': m.key_id, 'signature': bytes(m.signature), 'auth_code': m.auth_code,
-            'signer': m.signer, 'received_ns': int(log_ns)}
+            'signer': m.signer, 'received_ns': int(log_ns),
+            # a fleet reservation op (docs/security.md §4b); '' / absent: a request
+            'reservation_op': str(getattr(m, 'reservation_op', '')),
+            'txn_id': str(getattr(m, 'txn_id', '')), 'switch_time': getattr(m, 'switch_time', 0.0),
+            'deadline': getattr(m, 'deadline', 0.0), 'switch_step': getattr(m, 'switch_step', 0)}
 
 
 def _setpoint_auth(m):

@@ -27,6 +27,9 @@ def audit_keys(keys_dir=None, admission_pub=(), requester_pubs=()) -> tuple:
         adm.append(load_public_key(d / 'admission.pub', what='admission public key'))
         for kid, (name, pub) in load_trusted_keys(d / 'trusted').items():
             req[kid] = (name, pub)
+        if (d / 'dispatchers').is_dir():      # fleet: signers of the reservation ops
+            for kid, (name, pub) in load_trusted_keys(d / 'dispatchers').items():
+                req.setdefault(kid, (name, pub))
     for f in admission_pub or ():
         adm.append(load_public_key(f, what='admission public key'))
     from inv_auth.keys import key_id
