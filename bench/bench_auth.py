@@ -1,6 +1,8 @@
 """Benchmark of request and setpoint signing (issue 14). Not a test.
 
-Run: ``./run bench auth [--n N]``. Measures, per operation, the median and p99
+Run: ``./run bench auth [--n N] [--load-s S] [--no-load]``.
+
+Part 1 (signing cost, no ROS). Measures, per operation, the median and p99
 of: signing a request (operator CLI), verifying it with a file-backed nonce
 store (admission; also with ``fsync`` per request), signing a setpoint with a
 file-backed sequence counter (admission), verifying a setpoint (controller).
@@ -9,6 +11,14 @@ work every request already costs. The figure for the load target (p99 <= 10 ms
 at 240 requests/s with signing on) is the added cost of one applied request,
 all four operations in a row: its p99 against the 10 ms budget, and the
 request rate one core could sustain on signing alone against 240/s.
+
+Part 2 (through the nodes, the issue 14 target): a real-time suite, 4 load
+clients at 240 requests/s in total, alternately unsigned and with every request
+signed by the operator key (verified by the admission: signature, window,
+nonce store), two rounds each in the same suite and run: request latency p50
+and p99 of each against the 10 ms target, the signed/unsigned ratio, and the
+process CPU time per request of each (signing and verification included; CPU
+time is what a loaded machine does not distort).
 """
 
 from __future__ import annotations
@@ -48,6 +58,13 @@ def _fmt(name, times, base=None):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='./run bench auth', description=__doc__.splitlines()[0])
     ap.add_argument('--n', type=int, default=3000, help='operations per figure (default 3000)')
+    ap.add_argument('--load-s', type=float, default=10.0,
+                    help='seconds per load run in part 2 (default 10)')
+    ap.add_argument('--rate', type=float, default=RATE, help='requests/s in part 2 (default 240)')
+    ap.add_argument('--clients', type=int, default=4, help='load clients in part 2 (default 4)')
+    ap.add_argument('--no-load', action='store_true', help='part 1 only (no ROS)')
+    ap.add_argument('--domain', type=int, default=None, metavar='N',
+                    help='ROS domain id for part 2 (default: a free one, reserved)')
     a = ap.parse_args(argv)
     n = max(100, a.n)
     params = PlantParams()
@@ -71,7 +88,9 @@ def main(argv=None) -> int:
 
         t_sign, t_verify, t_verify_sync, t_ssign, t_sverify, t_total = [], [], [], [], [], []
         refused = 0
+        t_cpu = []
         for i in range(n):
+            c0 = time.thread_time()
             t0 = time.perf_counter()
             sr = sign_request(ks.operator, RequestFields(3000.0 + i, -600.0, 'sampled'))
             t1 = time.perf_counter()
@@ -86,6 +105,7 @@ def main(argv=None) -> int:
             t3 = time.perf_counter()
             s = sv.verify(ss.fields, ss.key_id, ss.signature, time.time_ns())
             t4 = time.perf_counter()
+            t_cpu.append(time.thread_time() - c0)
             refused += (r is not None) + (s is not None)
             t_sign.append(t1 - t0)
             t_verify.append(t2 - t1)
@@ -113,13 +133,119 @@ def main(argv=None) -> int:
     ok_p99 = p99 <= 0.1 * BUDGET_S
     ok_rate = capacity >= 10 * RATE
     print(_fmt('one applied request, all four', t_total, base))
+    print(_fmt('  same, CPU time of the thread (load-robust)', t_cpu, base))
     print(f'  p99 {p99 * 1e3:.3f} ms of the {BUDGET_S * 1e3:g} ms budget ({p99 / BUDGET_S:.1%}; '
           f'target <= 10 %) {"PASS" if ok_p99 else "FAIL"}')
     print(f'  one core signs and verifies {capacity:.0f} applied requests/s = '
           f'{capacity / RATE:.0f}x the {RATE:g}/s load (target >= 10x) '
           f'{"PASS" if ok_rate else "FAIL"}')
     print(f'  refused during the run: {refused} (expected 0) {"PASS" if not refused else "FAIL"}')
-    return 0 if ok_p99 and ok_rate and not refused else 1
+    ok1 = ok_p99 and ok_rate and not refused
+    if a.no_load:
+        return 0 if ok1 else 1
+    return 0 if _load_part(a) and ok1 else 1
+
+
+def _load_part(a) -> bool:
+    """Part 2: request latency through the nodes, signed vs unsigned, same suite and run."""
+    from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
+    try:
+        with DomainReservation(a.domain) as domain:
+            isolate_env(domain)
+            return _load_runs(a, domain)
+    except (DomainBusy, RuntimeError, ValueError) as exc:
+        print(f'error: part 2: {exc}', file=sys.stderr)
+        return False
+
+
+def _load_runs(a, domain) -> bool:
+    import os
+
+    from inv_bringup.load import run_load
+    from inv_bringup.suite import Suite, SuiteConfig
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = float('nan')
+    print(f'\n2. through the nodes: real-time suite, {a.clients} clients, {a.rate:g} requests/s '
+          f'in total, {a.load_s:g} s per run, unsigned and signed alternately (ROS domain '
+          f'{domain}; load average {load:.1f} on {os.cpu_count()} cores'
+          f'{": LOADED, wall-clock figures are not the quiet-machine target" if load > 1.0 else ""})',
+          flush=True)
+    runs = {False: [], True: []}
+    # where the time goes: the admission's request callback and its signature check, in
+    # CPU time of the executor thread (what a loaded machine does not inflate much)
+    from inv_admission import auth_glue
+    cb_cpu, auth_cpu = {False: [], True: []}, {False: [], True: []}
+    mode = [False]
+    check = auth_glue.check_request
+
+    def timed_check(auth, request):
+        t = time.thread_time()
+        try:
+            return check(auth, request)
+        finally:
+            auth_cpu[mode[0]].append(time.thread_time() - t)
+    with Suite(SuiteConfig(mode='realtime', executor='events',
+                           grid={'kind': 'random_walk', 'sigma': 0.05, 'seed': 2})) as suite:
+        srv = next(x for x in suite.admission.services
+                   if x.srv_name.endswith('request_setpoint'))
+        callback = srv.callback
+
+        def timed_callback(req, resp):
+            t = time.thread_time()
+            try:
+                return callback(req, resp)
+            finally:
+                cb_cpu[mode[0]].append(time.thread_time() - t)
+        srv.callback = timed_callback
+        auth_glue.check_request = timed_check
+        time.sleep(1.0)
+        try:
+            for signed in (False, True, False, True):
+                mode[0] = signed
+                c0 = time.process_time()
+                st = run_load(clients=a.clients, rate_hz=a.rate, duration_s=a.load_s,
+                              sign_key=suite.keys.operator if signed else None,
+                              namespace=suite.namespace)
+                cpu = time.process_time() - c0
+                runs[signed].append((st, cpu))
+                print(f'   {"signed  " if signed else "unsigned"} run: {st.summary()}',
+                      flush=True)
+        finally:
+            auth_glue.check_request = check
+            srv.callback = callback
+    ok_all = True
+    p99s = {}
+    for signed in (False, True):
+        lat = np.concatenate([st.latencies_ms for st, _ in runs[signed]])
+        answered = sum(st.answered for st, _ in runs[signed])
+        cpu_ms = 1e3 * sum(c for _, c in runs[signed]) / max(1, answered)
+        ok_runs = all(st.ok for st, _ in runs[signed])
+        ok_all = ok_all and ok_runs
+        p50, p99 = (float(np.percentile(lat, q)) if lat.size else float('nan') for q in (50, 99))
+        p99s[signed] = p99
+        verdict = 'PASS' if p99 <= BUDGET_S * 1e3 else 'FAIL'
+        print(f'   {"signed   (operator key)" if signed else "unsigned (baseline)    "}: '
+              f'p50 {p50:7.2f} ms (target <= 10 ms {"PASS" if p50 <= 10 else "FAIL"}), '
+              f'p99 {p99:7.2f} ms (target <= 10 ms {verdict}), {lat.size} answered, '
+              f'process CPU {cpu_ms:.3f} ms/request')
+    print(f'   signed / unsigned p99: {p99s[True] / max(p99s[False], 1e-9):.2f}x; responses '
+          f'well-formed, consistent, none lost: {"yes" if ok_all else "NO"}')
+    print('   where the time goes (CPU time of the admission\'s executor thread per request):')
+    for signed in (False, True):
+        cb = np.asarray(cb_cpu[signed]) * 1e3
+        au = np.asarray(auth_cpu[signed]) * 1e3
+        if cb.size and au.size:
+            print(f'     {"signed  " if signed else "unsigned"}: request callback p50 '
+                  f'{np.median(cb):.3f} ms, p99 {np.percentile(cb, 99):.3f} ms, mean '
+                  f'{cb.mean():.3f} ms; of it the signature check p50 {np.median(au):.3f} ms, '
+                  f'p99 {np.percentile(au, 99):.3f} ms ({au.sum() / cb.sum():.0%} of the '
+                  'callback CPU)')
+    print('     the rest of the callback is certification (a rejected request\'s suggestion '
+          'search is the largest part) and the Decision message; the executor thread also '
+          'runs the 1 kHz simulator and controller (one process, one GIL)')
+    return ok_all
 
 
 if __name__ == '__main__':
