@@ -45,3 +45,26 @@ def test_no_init_and_partial_key_sets_are_one_line_errors(tmp_path):
     with pytest.raises(KeyFileError, match='admission public key'):
         prepare_keys(str(d))
     assert not (d / 'admission.pub').exists()          # never silently replaced
+
+
+def test_fleet_up_creates_or_checks_the_dispatcher_keys(tmp_path, capsys):
+    """``./run up --fleet`` prepares keys like ``./run up`` and stops with one line when the
+    dispatcher cannot sign or the admissions would authorize no dispatcher."""
+    import shutil
+    from pathlib import Path
+
+    from inv_auth.keys import init_keys
+    from inv_bringup.fleet_up import main as fleet_main
+    fleet = Path(__file__).resolve().parents[2] / 'ros_ws/src/inv_bringup/scenarios/fleet3.yaml'
+    d = tmp_path / 'k'
+    assert fleet_main(['--fleet', str(fleet), '--keys', str(d), '--no-keys-init']) == 2
+    assert 'keys init' in capsys.readouterr().err and not d.exists()
+    init_keys(d)
+    shutil.rmtree(d / 'dispatchers')              # a key set from before reservations were signed
+    assert fleet_main(['--fleet', str(fleet), '--keys', str(d)]) == 2
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and 'add-dispatcher' in err and 'dispatchers' in err
+    init_keys(d, force=True)
+    (d / 'dispatcher.key').unlink()
+    assert fleet_main(['--fleet', str(fleet), '--keys', str(d)]) == 2
+    assert 'dispatcher key' in capsys.readouterr().err

@@ -198,6 +198,12 @@ def main(argv=None) -> int:
                     help='seconds to wait for every node to be ready')
     ap.add_argument('--view', nargs='?', type=int, const=8765, default=None, metavar='PORT',
                     help='not available for a fleet yet (refused)')
+    ap.add_argument('--keys', default=None, metavar='DIR',
+                    help='key directory (as ./run up; created with ./run keys init when it does '
+                         'not exist): the dispatcher signs with DIR/dispatcher.key, the '
+                         'admissions accept reservations from DIR/dispatchers')
+    ap.add_argument('--no-keys-init', action='store_true',
+                    help='stop instead of creating a key set when there is none')
     args = ap.parse_args(argv)
     if args.view is not None:
         print('error: --view with --fleet is not available yet (the live view serves one '
@@ -213,6 +219,21 @@ def main(argv=None) -> int:
     except argparse.ArgumentTypeError as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2
+    try:                     # keys as ./run up, plus the dispatcher's (docs/security.md §4b)
+        from inv_bringup.up import prepare_keys
+        from inv_auth.keys import KeyPaths
+        keys_line = prepare_keys(args.keys, create=not args.no_keys_init)
+        kp = KeyPaths.resolve(args.keys)
+        for f, what in ((kp.keys_dir / 'dispatcher.key', 'dispatcher key'),
+                        (kp.dispatchers_dir, 'authorized-dispatchers directory')):
+            if not f.exists():
+                raise ValueError(f'no {what} at {f}: ./run keys add-dispatcher dispatcher '
+                                 f'{kp.keys_dir}/dispatcher.pub (or ./run keys init a new set)')
+    except ValueError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+    print(keys_line + f'; the dispatcher signs with {kp.keys_dir / "dispatcher.key"}',
+          flush=True)
     state_file = Path(args.state) if args.state else state_path(FLEET_NAMESPACE)
     try:
         other = read_state(state_file)
