@@ -121,6 +121,8 @@ def _fleet_verifier(v, own_key, namespace):
         trusted.pop(key_id(own_key), None)
     path = v['nonce_store_file'] or (state_file(paths.keys_dir, namespace, 'nonces')
                                      if paths.keys_dir.is_dir() else None)
+    if path is not None and not v['nonce_store_file']:
+        Path(path).parent.mkdir(mode=0o700, exist_ok=True)     # DIR/state, owner only
     return FleetRequestVerifier(trusted, float(v['request_window']), NonceStore(path),
                                 max_future_s=float(v['max_clock_skew']), namespace=namespace)
 
