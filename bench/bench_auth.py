@@ -13,9 +13,10 @@ all four operations in a row: its p99 against the 10 ms budget, and the
 request rate one core could sustain on signing alone against 240/s.
 
 Part 2 (through the nodes, the issue 14 target): a real-time suite, 4 load
-clients at 240 requests/s in total, alternately unsigned and with every request
-signed by the operator key (verified by the admission: signature, window,
-nonce store), two rounds each in the same suite and run: request latency p50
+clients at 240 requests/s in total, unsigned and with every request signed
+by the operator key (verified by the admission: signature, window, nonce
+store), in the order unsigned, signed, signed, unsigned (each kind once early
+and once late) in the same suite and run: request latency p50
 and p99 of each against the 10 ms target, the signed/unsigned ratio, and the
 process CPU time per request of each (signing and verification included; CPU
 time is what a loaded machine does not distort).
@@ -136,6 +137,10 @@ def main(argv=None) -> int:
     print(_fmt('  same, CPU time of the thread (load-robust)', t_cpu, base))
     print(f'  p99 {p99 * 1e3:.3f} ms of the {BUDGET_S * 1e3:g} ms budget ({p99 / BUDGET_S:.1%}; '
           f'target <= 10 %) {"PASS" if ok_p99 else "FAIL"}')
+    cmed, cp99 = _stats(t_cpu)
+    print(f'  CPU time (load-robust): p99 {cp99 * 1e3:.3f} ms of the budget ({cp99 / BUDGET_S:.1%}; '
+          f'target <= 10 %) {"PASS" if cp99 <= 0.1 * BUDGET_S else "FAIL"}; one core at this CPU '
+          f'cost: {1.0 / float(np.mean(t_cpu)):.0f} applied requests/s')
     print(f'  one core signs and verifies {capacity:.0f} applied requests/s = '
           f'{capacity / RATE:.0f}x the {RATE:g}/s load (target >= 10x) '
           f'{"PASS" if ok_rate else "FAIL"}')
@@ -168,7 +173,7 @@ def _load_runs(a, domain) -> bool:
     except OSError:
         load = float('nan')
     print(f'\n2. through the nodes: real-time suite, {a.clients} clients, {a.rate:g} requests/s '
-          f'in total, {a.load_s:g} s per run, unsigned and signed alternately (ROS domain '
+          f'in total, {a.load_s:g} s per run, unsigned, signed, signed, unsigned (ROS domain '
           f'{domain}; load average {load:.1f} on {os.cpu_count()} cores'
           f'{": LOADED, wall-clock figures are not the quiet-machine target" if load > 1.0 else ""})',
           flush=True)
@@ -202,7 +207,8 @@ def _load_runs(a, domain) -> bool:
         auth_glue.check_request = timed_check
         time.sleep(1.0)
         try:
-            for signed in (False, True, False, True):
+            # U S S U: each kind runs once early and once late in the same suite
+            for signed in (False, True, True, False):
                 mode[0] = signed
                 c0 = time.process_time()
                 st = run_load(clients=a.clients, rate_hz=a.rate, duration_s=a.load_s,
