@@ -108,9 +108,15 @@ def realtime(n, seconds, requests, ts, directory, commit=True) -> dict:
     bag = Path(directory) / f'fleet{n}.mcap'
     cmds = fleet_commands(fleet, ff, record=str(bag),
                           dispatcher_params=[('max_measurement_age', 5.0)])
+    from inv_auth.fleet_auth import sign_fleet_request_msg
+    from inv_auth.keys import ephemeral_keyset
+    # a throw-away key set: the admissions accept the dispatcher's signed reservations and
+    # the commit below is signed by the operator key (docs/security.md 4b)
+    keyset = ephemeral_keyset(Path(directory) / f'keys{n}')
+    env = {**os.environ, **keyset.env()}
     t0 = time.monotonic()
     try:
-        procs = start_fleet(fleet, cmds, record_path=str(bag), timeout=300.0)
+        procs = start_fleet(fleet, cmds, env, record_path=str(bag), timeout=300.0)
     except RuntimeError as exc:
         return {'n': n, 'error': f'did not start: {exc}'}
     discovery = time.monotonic() - t0
@@ -149,8 +155,9 @@ def realtime(n, seconds, requests, ts, directory, commit=True) -> dict:
                 core.append(r.compute_time_s)
             time.sleep(max(0.0, gap - (time.perf_counter() - t)))
         if commit:
-            r, _dt = _call(cli, RequestFleet.Request(p_total=500.0 * n, q_total=-40.0 * n,
-                                                     dry_run=False), 60.0)
+            r, _dt = _call(cli, sign_fleet_request_msg(
+                RequestFleet.Request(p_total=500.0 * n, q_total=-40.0 * n, dry_run=False),
+                keyset.operator), 60.0)
             if r is None:
                 commit_note = 'commit: no answer within 60 s'
             elif not r.applied:

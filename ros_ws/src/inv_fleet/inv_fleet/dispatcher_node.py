@@ -340,7 +340,9 @@ class DispatcherNode(Node):
                                                           dry_run=False), ns)
             else:
                 cli = self._reserve_clients[a.inverter]
-                req = ReserveSetpoint.Request(op=ReserveSetpoint.Request.ABORT, txn_id=a.txn_id)
+                req = self.signed_reservation(      # unsigned ABORTs are refused
+                    ReserveSetpoint.Request(op=ReserveSetpoint.Request.ABORT, txn_id=a.txn_id),
+                    self.fleet.get(a.inverter).namespace)
             ev = threading.Event()
             fut = cli.call_async(req)
             fut.add_done_callback(lambda _f, ev=ev: ev.set())
