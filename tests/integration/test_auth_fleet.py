@@ -106,6 +106,10 @@ def test_only_dispatcher_signed_reservations_apply(ros_context, keyset, tmp_path
                                  qos_profile=RELIABLE)
         adm = fs.suites['inv1'][2]
         fs.run_to(HOLD)
+        # the dispatcher's start-up recovery ABORTs (signed) every reservation it does not
+        # know: let it finish first, or it would abort this test's own txn-a
+        assert wait_until(lambda: fs.dispatcher.recovery['done'], timeout=30.0), \
+            fs.dispatcher.recovery
         before = list(adm.core.schedule.entries)
 
         # ---- PREPARE: unsigned / forged / wrong-namespace ones reserve nothing
