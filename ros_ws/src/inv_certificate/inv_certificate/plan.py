@@ -47,7 +47,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from inv_core import PlantParams, feedforward_offset
+from inv_core import PlantParams, discretise, feedforward_offset
 
 from inv_certificate import _walk
 from inv_certificate.certificate import (EPS, Binding, Certificate, CertificateError, Witness,
@@ -76,6 +76,12 @@ _PLAN_SLACK = 1e-7
 # fractions of the remaining route tried at each step (0 = stay is implicit)
 _ALPHAS = np.unique(np.concatenate([np.arange(1, 9) / 8.0, 1.0 - 0.5 ** np.arange(1, 45, 2),
                                     0.5 ** np.arange(4, 45, 2)]))[::-1]
+# the fan off the route: candidate c + beta (c - x) beside each route point c
+_BETAS = np.array([0.5, 1.0, 2.0, 4.0])
+# governor walks: candidates other than the target are walked at most this many steps
+_GOVERN_CAP = int(__import__('os').environ.get('PLANQ_CAP', 256))
+# a move shorter than this fraction of the remaining route is not worth a segment
+_STAY_FRACTION = 1e-3
 
 
 # --------------------------------------------------------------------------- data
@@ -468,9 +474,21 @@ def hold_certificates(params: PlantParams, segments, x0, gain, ts: float = 1e-3)
 # --------------------------------------------------------------------------- batched holds
 
 class _Ctx:
-    """Per-call loop data and the batched hold decision of the one walk."""
+    """Per-call loop data and the batched hold decision of the one walk.
 
-    def __init__(self, params, k, key, ts, slack=None):
+    ``grid`` is the checked grid model of :func:`inv_certificate.certificate._grid_model`
+    (or None: the box, no noise). Under a grid model a candidate reference at plan step
+    ``k`` is accepted iff (1) its hold from the predicted state ``x_k`` certifies under the
+    hold's own model (:func:`_hold_assumptions`: the envelope seen from step ``k``, the
+    noise, the state box at ``k``), exactly the hold certificate the Plan will carry, and,
+    with noise or a state box, (2) the plan's own trajectory model from step ``k`` on (the
+    band and the noise radius of the whole plan, from its step 0, sliced at ``k``) admits
+    the candidate held forever from ``x_k``: the piece of the plan's trajectory walk that
+    the candidate adds. With an envelope only, (2) is (1) (the band seen from ``k`` is the
+    plan's band from ``k``), so one walk.
+    """
+
+    def __init__(self, params, k, key, ts, slack=None, grid=None):
         self.params = params
         self.k = k
         self.key = key
@@ -478,19 +496,116 @@ class _Ctx:
         self.ld = _loop(params, k, 'sampled', ts, key)
         self.eps = ADMIT_MARGIN + (_PLAN_SLACK if slack is None else slack)
         self.m = self.ld.step
+        self.grid = grid
+        self._hold_cache = {}
+        self._traj = None
+        self._box = None            # running state_box sums (see _state_box)
+        if grid is not None:
+            from inv_certificate.certificate import _grid_arrays
+            vg_lo, vg_hi, rad = _grid_arrays(grid, self.ld, params, ts)
+            if rad is not None:
+                self._traj = (vg_lo, vg_hi, rad)
 
-    def holds_ok(self, x, cands):
-        """Bool (N,): each candidate reference (N, 2) held forever from state x certified
-        with margin >= ADMIT_MARGIN + slack (one batched walk)."""
+    def _state_box(self, step):
+        """``inv_certificate.envelope.state_box(params, ts, K, noise, step, x0_box or 0)``,
+        the same floating-point operations in the same order, kept running over steps."""
+        from inv_core import closed_loop_matrix
+        from inv_certificate.envelope import SensorNoise
+        _, noise, x0_box, _ = self.grid
+        if self._box is None or self._box[0] > step:
+            nz = noise if noise is not None else SensorNoise()
+            n = np.array([nz.p, nz.q])
+            gb = discretise(self.params, self.ts).gamma_b
+            m = closed_loop_matrix(self.params, self.k, self.ts)
+            b0 = np.asarray(x0_box or (0.0, 0.0), dtype=float)
+            bz = np.abs(self.k) @ n + np.array([2.0 * self.params.vg_max * nz.vg
+                                                + nz.vg * nz.vg, 0.0])
+            self._box = [0, np.zeros(2), np.eye(2), m, gb, bz, b0]
+        st = self._box
+        j, box, mp, m, gb, bz, b0 = st
+        while j < step:
+            box = box + np.abs(mp @ gb) @ bz
+            mp = m @ mp
+            j += 1
+        st[0], st[1], st[2] = j, box, mp
+        out = (box + np.abs(mp) @ b0) * (1.0 + 1e-9)
+        return (float(out[0]), float(out[1]))
+
+    def hold_model(self, step):
+        """``(vg_lo, vg_hi, radius)`` of the hold certified at plan step ``step``."""
+        got = self._hold_cache.get(step)
+        if got is None:
+            from inv_certificate.certificate import _grid_arrays, _grid_model
+            from inv_certificate.envelope import shifted
+            envelope, noise, x0_box, _ = self.grid
+            box = self._state_box(step) if (noise is not None or x0_box is not None) else None
+            g = _grid_model(shifted(envelope, step), noise, box, 'sampled')
+            got = _grid_arrays(g, self.ld, self.params, self.ts)
+            if len(self._hold_cache) > 4096:
+                self._hold_cache.clear()
+            self._hold_cache[step] = got
+        return got
+
+    def traj_model(self, step):
+        """The plan's trajectory model from plan step ``step`` on (None: same as the hold's)."""
+        if self._traj is None:
+            return None
+        vg_lo, vg_hi, rad = self._traj
+        if vg_lo is not None:
+            if step < len(vg_lo):
+                vg_lo, vg_hi = vg_lo[step:], vg_hi[step:]
+            else:
+                vg_lo = vg_hi = None
+        rad = rad[min(step, len(rad) - 1):]
+        return vg_lo, vg_hi, rad
+
+    def _walk_ok(self, x0, refs, model, max_steps=_walk.MAX_STEPS):
+        kw = {} if model is None else dict(zip(('vg_lo', 'vg_hi', 'radius'), model))
+        res = _walk.walk(self.ld, x0, refs, (0,), eps=self.eps, max_steps=max_steps, **kw)
+        return res.admitted, res.why
+
+    def _ok(self, x0, cands, model, first_uncapped):
+        """Certified rows; every row but (optionally) the first is walked at most
+        :data:`_GOVERN_CAP` steps (undecided there: refused, which is sound)."""
+        ok, why = self._walk_ok(x0, cands[:, None, :], model, _GOVERN_CAP)
+        if first_uncapped and why[0] == _walk.WHY_CAP:
+            ok = ok.copy()
+            ok[0] = self._walk_ok(x0[:1], cands[:1, None, :], model)[0][0]
+        return ok
+
+    def holds_ok(self, x, cands, step=0, first_uncapped=True):
+        """Bool (N,): each candidate reference (N, 2) held forever from state x (plan step
+        ``step``) certified with margin >= ADMIT_MARGIN + slack (one batched walk; two
+        under noise, see the class docstring). Rows after the first are walked at most
+        :data:`_GOVERN_CAP` steps (a refusal if undecided: sound)."""
         cands = np.asarray(cands, dtype=float)
         x0 = np.broadcast_to(np.asarray(x, dtype=float), cands.shape)
-        return _walk.walk(self.ld, x0, cands[:, None, :], (0,), eps=self.eps).admitted
+        if self.grid is None:
+            return self._ok(x0, cands, None, first_uncapped)
+        ok = self._ok(x0, cands, self.hold_model(step), first_uncapped)
+        tm = self.traj_model(step)
+        if tm is not None and np.any(ok):
+            idx = np.flatnonzero(ok)
+            ok = ok.copy()
+            ok[idx] = self._ok(x0[idx], cands[idx], tm, first_uncapped and idx[0] == 0)
+        return ok
 
-    def holds_ok_many(self, xs, ref):
-        """Bool (N,): one reference held forever from each of the states (N, 2)."""
+    def holds_ok_many(self, xs, ref, step0=0):
+        """Bool (N,): one reference held forever from each of the states (N, 2), row j at
+        plan step ``step0 + j``. Under a grid model only a subset of rows is tried (every
+        row up to 24, then about 8 % apart): False elsewhere."""
         ref = np.asarray(ref, dtype=float)
-        return _walk.walk(self.ld, np.asarray(xs, dtype=float), ref[None, :], (0,),
-                          eps=self.eps).admitted
+        xs = np.asarray(xs, dtype=float)
+        if self.grid is None:
+            return _walk.walk(self.ld, xs, ref[None, :], (0,), eps=self.eps).admitted
+        out = np.zeros(len(xs), dtype=bool)
+        j = 0
+        while j < len(xs):
+            if self.holds_ok(xs[j], ref[None, :], step0 + j)[0]:
+                out[j] = True
+                break
+            j = j + 1 if j < 24 else int(j * 1.08) + 1
+        return out
 
 
 # --------------------------------------------------------------------------- route graph
@@ -651,8 +766,22 @@ def _visible_many(params, a, bs, needs):
 
 # --------------------------------------------------------------------------- governor
 
-def _govern(ctx, x0, r0, path, max_steps):
-    """Scalar governor along a polyline. Returns (segments, x_end) or None."""
+def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
+    """Reference governor along a polyline, with a fan of candidates off it.
+
+    At each step the candidates are ~49 points of the remaining route (fractions
+    :data:`_ALPHAS`, the target first) and, for each, the points pushed beyond it away
+    from the predicted state, ``c + beta (c - x)`` for ``beta`` in :data:`_BETAS` (a
+    reference past the route point drives the state there faster). All are certified
+    *held forever* from the predicted state in one batched walk (:meth:`_Ctx.holds_ok`);
+    among the certified ones the target if it is one, else the one whose next state is
+    nearest the target. A move shorter than :data:`_STAY_FRACTION` of the remaining
+    route is not taken (the reference in force stays: already proved, and one hold
+    certificate fewer). Returns (segments, x_end) or None.
+
+    ``k0`` is the plan step of ``x0`` (after a fallback prefix); segment steps are
+    relative to it. ``fan=False``: route points only (the planner's second try).
+    """
     seg_len = np.hypot(*np.diff(path, axis=0).T)
     cum = np.concatenate([[0.0], np.cumsum(seg_len)])
     total = float(cum[-1])
@@ -662,22 +791,35 @@ def _govern(ctx, x0, r0, path, max_steps):
     cur = np.asarray(r0, dtype=float)
     segments = []
     m = ctx.m
+    na = len(_ALPHAS)
     for k in range(max_steps + 1):
         s_c = sigma + (total - sigma) * _ALPHAS
-        cands = np.column_stack([np.interp(s_c, cum, path[:, 0]), np.interp(s_c, cum, path[:, 1])])
-        cands[0] = target                      # alpha = 1 exactly
+        route = np.column_stack([np.interp(s_c, cum, path[:, 0]),
+                                 np.interp(s_c, cum, path[:, 1])])
+        route[0] = target                      # alpha = 1 exactly
+        if fan:
+            cands = np.vstack([route, (route[None, :, :] + _BETAS[:, None, None]
+                                       * (route - x)[None]).reshape(-1, 2)])
+        else:
+            cands = route
         if k == 0:                             # at step 0 staying on r0 is a candidate too
             cands = np.vstack([cands, cur[None, :]])
-            s_c = np.append(s_c, sigma)
-        ok = ctx.holds_ok(x, cands)
+        ok = ctx.holds_ok(x, cands, k0 + k)
         hit = np.flatnonzero(ok)
         if hit.size:
-            j = int(hit[0])                    # alphas descend: the furthest certified
-            cur = cands[j]
-            sigma = float(s_c[j])
-            segments.append((k, (float(cur[0]), float(cur[1]))))
-            if j == 0:
-                return segments, x
+            if ok[0]:
+                j = 0
+            else:
+                xn = cands[hit] + (x - cands[hit]) @ m.T
+                j = int(hit[np.argmin(np.hypot(*(xn - target).T))])
+            small = float(np.hypot(*(cands[j] - cur))) < _STAY_FRACTION * max(total - sigma, 1.0)
+            if j == 0 or not segments or not small:
+                cur = cands[j]
+                if j < na:                     # a route point: progress along the route
+                    sigma = max(sigma, float(s_c[j]))
+                segments.append((k, (float(cur[0]), float(cur[1]))))
+                if j == 0:
+                    return segments, x
         elif not segments:
             return None                        # nothing certified from x0 (not even r0)
         x = cur + m @ (x - cur)
@@ -837,13 +979,16 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
     r0 = x0.copy() if reference is None else _vector('reference', reference)
     k, key = _gain(gain)
     gkw = dict(envelope=envelope, noise=noise, x0_box=x0_box)
+    grid = None
     if envelope is not None or noise is not None or x0_box is not None:
         from inv_certificate.certificate import _grid_model
-        _grid_model(envelope, noise, x0_box, 'sampled')           # refuse bad input now
+        grid = _grid_model(envelope, noise, x0_box, 'sampled')    # refuse bad input now
+        if grid[0] is None and grid[1] is None and grid[2] is None:
+            grid = None
     t_margin = float(steady_margin(params, tgt[None, :])[0])
     slack = _PLAN_SLACK if t_margin >= ADMIT_MARGIN + 4 * _PLAN_SLACK else \
         max(0.25 * (t_margin - ADMIT_MARGIN), 0.0)
-    ctx = _Ctx(params, k, key, ts, slack)
+    ctx = _Ctx(params, k, key, ts, slack, grid)
     kt = tuple(map(tuple, k.tolist()))
     common = dict(target=(float(tgt[0]), float(tgt[1])), x0=(float(x0[0]), float(x0[1])),
                   gain=kt, ts=ts, params=params)
@@ -882,6 +1027,8 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
     path = _route(params, r0, tgt)
     if path is not None:
         got = _govern(ctx, x0, r0, path, max_steps)
+        if got is None:
+            got = _govern(ctx, x0, r0, path, max_steps, fan=False)
         if got is not None:
             segments = got[0]
     if segments is None:
@@ -891,7 +1038,7 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
             psegs, n, xn, ref = pre
             path = _route(params, ref, tgt)
             if path is not None and n <= max_steps:
-                got = _govern(ctx, xn, ref, path, max_steps - n)
+                got = _govern(ctx, xn, ref, path, max_steps - n, n)
                 if got is not None:
                     segments = psegs + [(n + s, v) for s, v in got[0]]
                     fb = n
