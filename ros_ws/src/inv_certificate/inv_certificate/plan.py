@@ -78,10 +78,12 @@ _ALPHAS = np.unique(np.concatenate([np.arange(1, 9) / 8.0, 1.0 - 0.5 ** np.arang
                                     0.5 ** np.arange(4, 45, 2)]))[::-1]
 # the fan off the route: candidate c + beta (c - x) beside each route point c
 _BETAS = np.array([0.5, 1.0, 2.0, 4.0])
-# governor walks: candidates other than the target are walked at most this many steps
-_GOVERN_CAP = int(__import__('os').environ.get('PLANQ_CAP', 256))
+# the fan's try is given up after this many steps (then route points only)
+_FAN_STEPS = 200
 # a move shorter than this fraction of the remaining route is not worth a segment
 _STAY_FRACTION = 1e-3
+# ... but at most this many steps in a row (a run of small moves is progress)
+_MAX_STAYS = 4
 
 
 # --------------------------------------------------------------------------- data
@@ -500,11 +502,13 @@ class _Ctx:
         self._hold_cache = {}
         self._traj = None
         self._box = None            # running state_box sums (see _state_box)
+        self.noise_tail = None      # V: what the noise costs the steady state (walk's r_inf/vg_min)
         if grid is not None:
             from inv_certificate.certificate import _grid_arrays
             vg_lo, vg_hi, rad = _grid_arrays(grid, self.ld, params, ts)
             if rad is not None:
                 self._traj = (vg_lo, vg_hi, rad)
+                self.noise_tail = float(rad[-1]) / params.vg_min
 
     def _state_box(self, step):
         """``inv_certificate.envelope.state_box(params, ts, K, noise, step, x0_box or 0)``,
@@ -559,35 +563,24 @@ class _Ctx:
         rad = rad[min(step, len(rad) - 1):]
         return vg_lo, vg_hi, rad
 
-    def _walk_ok(self, x0, refs, model, max_steps=_walk.MAX_STEPS):
+    def _ok(self, x0, cands, model):
         kw = {} if model is None else dict(zip(('vg_lo', 'vg_hi', 'radius'), model))
-        res = _walk.walk(self.ld, x0, refs, (0,), eps=self.eps, max_steps=max_steps, **kw)
-        return res.admitted, res.why
+        return _walk.walk(self.ld, x0, cands[:, None, :], (0,), eps=self.eps, **kw).admitted
 
-    def _ok(self, x0, cands, model, first_uncapped):
-        """Certified rows; every row but (optionally) the first is walked at most
-        :data:`_GOVERN_CAP` steps (undecided there: refused, which is sound)."""
-        ok, why = self._walk_ok(x0, cands[:, None, :], model, _GOVERN_CAP)
-        if first_uncapped and why[0] == _walk.WHY_CAP:
-            ok = ok.copy()
-            ok[0] = self._walk_ok(x0[:1], cands[:1, None, :], model)[0][0]
-        return ok
-
-    def holds_ok(self, x, cands, step=0, first_uncapped=True):
+    def holds_ok(self, x, cands, step=0):
         """Bool (N,): each candidate reference (N, 2) held forever from state x (plan step
         ``step``) certified with margin >= ADMIT_MARGIN + slack (one batched walk; two
-        under noise, see the class docstring). Rows after the first are walked at most
-        :data:`_GOVERN_CAP` steps (a refusal if undecided: sound)."""
+        under noise, see the class docstring)."""
         cands = np.asarray(cands, dtype=float)
         x0 = np.broadcast_to(np.asarray(x, dtype=float), cands.shape)
         if self.grid is None:
-            return self._ok(x0, cands, None, first_uncapped)
-        ok = self._ok(x0, cands, self.hold_model(step), first_uncapped)
+            return self._ok(x0, cands, None)
+        ok = self._ok(x0, cands, self.hold_model(step))
         tm = self.traj_model(step)
         if tm is not None and np.any(ok):
             idx = np.flatnonzero(ok)
             ok = ok.copy()
-            ok[idx] = self._ok(x0[idx], cands[idx], tm, first_uncapped and idx[0] == 0)
+            ok[idx] = self._ok(x0[idx], cands[idx], tm)
         return ok
 
     def holds_ok_many(self, xs, ref, step0=0):
@@ -775,9 +768,10 @@ def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
     reference past the route point drives the state there faster). All are certified
     *held forever* from the predicted state in one batched walk (:meth:`_Ctx.holds_ok`);
     among the certified ones the target if it is one, else the one whose next state is
-    nearest the target. A move shorter than :data:`_STAY_FRACTION` of the remaining
+    nearest the target. ``fan=False``: route points only, the furthest certified one
+    (the planner's second try when the greedy distance leads nowhere). A move shorter than :data:`_STAY_FRACTION` of the remaining
     route is not taken (the reference in force stays: already proved, and one hold
-    certificate fewer). Returns (segments, x_end) or None.
+    certificate fewer), at most :data:`_MAX_STAYS` steps in a row. Returns (segments, x_end) or None.
 
     ``k0`` is the plan step of ``x0`` (after a fallback prefix); segment steps are
     relative to it. ``fan=False``: route points only (the planner's second try).
@@ -792,6 +786,7 @@ def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
     segments = []
     m = ctx.m
     na = len(_ALPHAS)
+    stays = 0
     for k in range(max_steps + 1):
         s_c = sigma + (total - sigma) * _ALPHAS
         route = np.column_stack([np.interp(s_c, cum, path[:, 0]),
@@ -807,12 +802,14 @@ def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
         ok = ctx.holds_ok(x, cands, k0 + k)
         hit = np.flatnonzero(ok)
         if hit.size:
-            if ok[0]:
-                j = 0
+            if ok[0] or not fan:
+                j = int(hit[0])                # alphas descend: the furthest certified
             else:
                 xn = cands[hit] + (x - cands[hit]) @ m.T
                 j = int(hit[np.argmin(np.hypot(*(xn - target).T))])
-            small = float(np.hypot(*(cands[j] - cur))) < _STAY_FRACTION * max(total - sigma, 1.0)
+            small = (float(np.hypot(*(cands[j] - cur))) < _STAY_FRACTION * max(total - sigma, 1.0)
+                     and stays < _MAX_STAYS)
+            stays = stays + 1 if small else 0
             if j == 0 or not segments or not small:
                 cur = cands[j]
                 if j < na:                     # a route point: progress along the route
@@ -1022,11 +1019,17 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
                        f'{sug.duration_steps} step(s)')
         return done('unreachable', (), reason, sc, sug)
 
+    if ctx.noise_tail is not None and t_margin - ctx.noise_tail < ADMIT_MARGIN:
+        one = certify(params, tgt, x0, k, ts=ts, **gkw)
+        return done('not_found', (), f'no plan: under the sensor-noise bound the target\'s '
+                    f'steady state keeps only {t_margin - ctx.noise_tail:.3g} V of margin '
+                    f'(noise costs {ctx.noise_tail:.3g} V in steady state; the target is '
+                    f'steady-admissible without noise); one step: {one.reason}', one)
     segments = None
     fb = 0
     path = _route(params, r0, tgt)
     if path is not None:
-        got = _govern(ctx, x0, r0, path, max_steps)
+        got = _govern(ctx, x0, r0, path, min(max_steps, _FAN_STEPS))
         if got is None:
             got = _govern(ctx, x0, r0, path, max_steps, fan=False)
         if got is not None:
@@ -1038,7 +1041,9 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
             psegs, n, xn, ref = pre
             path = _route(params, ref, tgt)
             if path is not None and n <= max_steps:
-                got = _govern(ctx, xn, ref, path, max_steps - n, n)
+                got = _govern(ctx, xn, ref, path, min(max_steps - n, _FAN_STEPS), n)
+                if got is None:
+                    got = _govern(ctx, xn, ref, path, max_steps - n, n, fan=False)
                 if got is not None:
                     segments = psegs + [(n + s, v) for s, v in got[0]]
                     fb = n
