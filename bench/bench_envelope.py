@@ -5,8 +5,10 @@ Run: ``./run bench envelope [--png PATH] [--quick]``. Prints
 * S, the admitted fraction of the paper domain (161 x 109 grid, power factor >= 0.95,
   9755 points) from the origin with the shipped gain, for rates inf, 200, 50, 10, 1 V/s
   and measured V_G 106, 110, 114 V, 20 steps between measurement and switch (the table of
-  docs/certificate.md, "Grid envelope"); the same with plans (the fraction of a sample of
-  targets that ``plan_transition`` reaches with a plan proved under the envelope);
+  docs/certificate.md, "Grid envelope"); the same with plans: over a seeded sample of 300
+  steady-admissible targets (``--plans N``), the fractions admitted directly and planned by
+  ``plan_transition`` (searched and proved under the envelope) and the median / p90
+  duration of the plans;
 * the cost: ``achievable_mask`` and ``certify`` with an envelope (110 V, 100 V/s) against
   the box in the same run (target <= 1.2x);
 
@@ -42,18 +44,32 @@ def s_table(params, pts, k, ts):
 
 
 def plan_table(params, pts, k, ts, n):
+    """Plans under each envelope: per (measured V_G, rate), over a fixed seeded sample of
+    ``n`` steady-admissible domain targets (margin >= 1e-9 V; the steady set does not
+    depend on the envelope: the tail needs the whole box), from the origin:
+    ``(fraction direct, fraction planned, median and p90 duration of the planned ones (ms),
+    fraction not found, S_steady)``. Every plan is searched and proved under the envelope."""
     from inv_certificate import plan_transition
+    from inv_certificate.plan import ADMIT_MARGIN, steady_margin
+    steady = pts[steady_margin(params, pts) >= ADMIT_MARGIN]
+    s_steady = steady.shape[0] / pts.shape[0]
     rng = np.random.default_rng(0)
-    sample = pts[rng.choice(pts.shape[0], n, replace=False)]
+    sample = steady[rng.choice(steady.shape[0], min(n, steady.shape[0]), replace=False)]
     out = {}
     for vm in VGS:
         for r in RATES:
             env = GridEnvelope(vm, r, J)
-            ok = 0
+            st, dur = [], []
             for x in sample:
                 p = plan_transition(params, x, (0.0, 0.0), k, ts=ts, envelope=env, suggest=False)
-                ok += p.status in ('direct', 'planned')
-            out[(vm, r)] = ok / n
+                st.append(p.status)
+                if p.status == 'planned':
+                    dur.append(p.duration_steps * ts * 1e3)
+            m = len(sample)
+            d = np.array(dur) if dur else np.zeros(1)
+            out[(vm, r)] = (st.count('direct') / m, st.count('planned') / m,
+                            float(np.median(d)), float(np.percentile(d, 90)),
+                            st.count('not_found') / m, s_steady)
     return out
 
 
@@ -71,7 +87,7 @@ def main(argv=None) -> int:
     ap.add_argument('--png', default='docs/figures/envelope_S.png', help='figure path')
     ap.add_argument('--quick', action='store_true', help='fewer repetitions and plan targets')
     ap.add_argument('--plans', type=int, default=None,
-                    help='plan targets sampled per cell (default 60, --quick 12; 0: skip)')
+                    help='steady-admissible plan targets sampled (default 300, --quick 60; 0: skip)')
     a = ap.parse_args(argv)
     params = PlantParams()
     k, ts = load_controller_config()
@@ -85,16 +101,22 @@ def main(argv=None) -> int:
     print('|' + '---|' * (len(RATES) + 1))
     for vm in VGS:
         print(f'| {vm:g} V | ' + ' | '.join(f'{table[(vm, r)]:.4f}' for r in RATES) + ' |')
-    n_plans = a.plans if a.plans is not None else (12 if a.quick else 60)
+    n_plans = a.plans if a.plans is not None else (60 if a.quick else 300)
     ptab = None
     if n_plans > 0:
         ptab = plan_table(params, pts, k, ts, n_plans)
-        print(f'\nwith plans (fraction of {n_plans} sampled domain targets reached by '
-              f'plan_transition, proved under the envelope):')
+        print(f'\nwith plans, over a seeded sample of {n_plans} steady-admissible domain targets '
+              f'(S_steady = {next(iter(ptab.values()))[5]:.4f}), from the origin, searched and '
+              f'proved under the envelope; each cell: direct / planned (fractions of the '
+              f'sample), median / p90 duration of the planned ones (ms):')
         print('| ' + head + ' |')
         print('|' + '---|' * (len(RATES) + 1))
         for vm in VGS:
-            print(f'| {vm:g} V | ' + ' | '.join(f'{ptab[(vm, r)]:.3f}' for r in RATES) + ' |')
+            print(f'| {vm:g} V | ' + ' | '.join(
+                f'{ptab[(vm, r)][0]:.3f} / {ptab[(vm, r)][1]:.3f}, {ptab[(vm, r)][2]:.0f} / '
+                f'{ptab[(vm, r)][3]:.0f} ms' + (f' ({ptab[(vm, r)][4]:.3f} not found)'
+                                                if ptab[(vm, r)][4] else '')
+                for r in RATES) + ' |')
 
     reps = 5 if a.quick else 15
     env = GridEnvelope(110.0, 100.0, J)
@@ -129,8 +151,8 @@ def main(argv=None) -> int:
     for vm in VGS:
         ax.plot(xs, [table[(vm, r)] for r in RATES], 'o-', label=f'certify, V_G = {vm:g} V')
         if ptab is not None:
-            ax.plot(xs, [ptab[(vm, r)] for r in RATES], 's--', alpha=0.6,
-                    label=f'plans, V_G = {vm:g} V')
+            ax.plot(xs, [(ptab[(vm, r)][0] + ptab[(vm, r)][1]) * ptab[(vm, r)][5] for r in RATES],
+                    's--', alpha=0.6, label=f'plans, V_G = {vm:g} V')
     ax.set_xscale('log')
     ax.set_xticks(xs)
     ax.set_xticklabels(['box' if math.isinf(r) else f'{r:g}' for r in RATES])
