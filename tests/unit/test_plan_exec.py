@@ -136,7 +136,7 @@ def test_direct_and_unreachable_plan_requests():
     assert lp2.adm.schedule.entries == []
 
 
-LONG = (8000.0, -3000.0)            # a plan of ~37 steps from the origin
+LONG = (6000.0, -1675.0)            # a plan of ~44 steps from the origin (longer than the lead)
 
 
 def _running_plan(lp, target=TARGET):

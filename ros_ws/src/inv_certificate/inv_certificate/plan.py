@@ -77,7 +77,9 @@ _PLAN_SLACK = 1e-7
 _ALPHAS = np.unique(np.concatenate([np.arange(1, 9) / 8.0, 1.0 - 0.5 ** np.arange(1, 45, 2),
                                     0.5 ** np.arange(4, 45, 2)]))[::-1]
 # the fan off the route: candidate c + beta (c - x) beside each route point c
-_BETAS = np.array([0.5, 1.0, 2.0, 4.0])
+_BETAS = np.array([0.25, 0.5, 1.0, 2.0])
+# ... scored by the distance to the target of the state this many steps later under it
+_LOOK = 3
 # the fan's try is given up after this many steps (then route points only)
 _FAN_STEPS = 200
 # a move shorter than this fraction of the remaining route is not worth a segment
@@ -480,14 +482,17 @@ class _Ctx:
 
     ``grid`` is the checked grid model of :func:`inv_certificate.certificate._grid_model`
     (or None: the box, no noise). Under a grid model a candidate reference at plan step
-    ``k`` is accepted iff (1) its hold from the predicted state ``x_k`` certifies under the
+    ``k`` is accepted iff its hold from the predicted state ``x_k`` certifies under the
     hold's own model (:func:`_hold_assumptions`: the envelope seen from step ``k``, the
-    noise, the state box at ``k``), exactly the hold certificate the Plan will carry, and,
-    with noise or a state box, (2) the plan's own trajectory model from step ``k`` on (the
-    band and the noise radius of the whole plan, from its step 0, sliced at ``k``) admits
-    the candidate held forever from ``x_k``: the piece of the plan's trajectory walk that
-    the candidate adds. With an envelope only, (2) is (1) (the band seen from ``k`` is the
-    plan's band from ``k``), so one walk.
+    noise, the state box at ``k``): exactly the hold certificate the Plan will carry. With
+    an envelope only, the hold walk from ``x_k`` is also the piece of the plan's trajectory
+    walk that the candidate adds (the band seen from ``k`` is the plan's band from ``k``).
+    With noise the plan's own walk bounds the noise from step 0 (a radius summed through
+    the loop) while the hold bounds it by the propagated state box; the exact proof of the
+    plan checks the former, and should it refuse a plan the search accepted, the answer is
+    ``not_found`` (never an unproved plan). Measured: on 150 noisy plans (five noise / box
+    models, 30 targets) also requiring the plan's own model in the search changed no
+    outcome, so the search does not pay a second walk for it.
     """
 
     def __init__(self, params, k, key, ts, slack=None, grid=None):
@@ -500,14 +505,12 @@ class _Ctx:
         self.m = self.ld.step
         self.grid = grid
         self._hold_cache = {}
-        self._traj = None
         self._box = None            # running state_box sums (see _state_box)
         self.noise_tail = None      # V: what the noise costs the steady state (walk's r_inf/vg_min)
         if grid is not None:
             from inv_certificate.certificate import _grid_arrays
             vg_lo, vg_hi, rad = _grid_arrays(grid, self.ld, params, ts)
             if rad is not None:
-                self._traj = (vg_lo, vg_hi, rad)
                 self.noise_tail = float(rad[-1]) / params.vg_min
 
     def _state_box(self, step):
@@ -550,38 +553,19 @@ class _Ctx:
             self._hold_cache[step] = got
         return got
 
-    def traj_model(self, step):
-        """The plan's trajectory model from plan step ``step`` on (None: same as the hold's)."""
-        if self._traj is None:
-            return None
-        vg_lo, vg_hi, rad = self._traj
-        if vg_lo is not None:
-            if step < len(vg_lo):
-                vg_lo, vg_hi = vg_lo[step:], vg_hi[step:]
-            else:
-                vg_lo = vg_hi = None
-        rad = rad[min(step, len(rad) - 1):]
-        return vg_lo, vg_hi, rad
-
     def _ok(self, x0, cands, model):
         kw = {} if model is None else dict(zip(('vg_lo', 'vg_hi', 'radius'), model))
         return _walk.walk(self.ld, x0, cands[:, None, :], (0,), eps=self.eps, **kw).admitted
 
     def holds_ok(self, x, cands, step=0):
         """Bool (N,): each candidate reference (N, 2) held forever from state x (plan step
-        ``step``) certified with margin >= ADMIT_MARGIN + slack (one batched walk; two
-        under noise, see the class docstring)."""
+        ``step``) certified with margin >= ADMIT_MARGIN + slack under the hold's grid
+        model at that step (one batched walk)."""
         cands = np.asarray(cands, dtype=float)
         x0 = np.broadcast_to(np.asarray(x, dtype=float), cands.shape)
         if self.grid is None:
             return self._ok(x0, cands, None)
-        ok = self._ok(x0, cands, self.hold_model(step))
-        tm = self.traj_model(step)
-        if tm is not None and np.any(ok):
-            idx = np.flatnonzero(ok)
-            ok = ok.copy()
-            ok[idx] = self._ok(x0[idx], cands[idx], tm)
-        return ok
+        return self._ok(x0, cands, self.hold_model(step))
 
     def holds_ok_many(self, xs, ref, step0=0):
         """Bool (N,): one reference held forever from each of the states (N, 2), row j at
@@ -767,8 +751,8 @@ def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
     from the predicted state, ``c + beta (c - x)`` for ``beta`` in :data:`_BETAS` (a
     reference past the route point drives the state there faster). All are certified
     *held forever* from the predicted state in one batched walk (:meth:`_Ctx.holds_ok`);
-    among the certified ones the target if it is one, else the one whose next state is
-    nearest the target. ``fan=False``: route points only, the furthest certified one
+    among the certified ones the target if it is one, else the one under which the state
+    :data:`_LOOK` steps later (``v + M^3 (x - v)``, held) is nearest the target. ``fan=False``: route points only, the furthest certified one
     (the planner's second try when the greedy distance leads nowhere). A move shorter than :data:`_STAY_FRACTION` of the remaining
     route is not taken (the reference in force stays: already proved, and one hold
     certificate fewer), at most :data:`_MAX_STAYS` steps in a row. Returns (segments, x_end) or None.
@@ -787,6 +771,7 @@ def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
     m = ctx.m
     na = len(_ALPHAS)
     stays = 0
+    m_look = np.linalg.matrix_power(m, _LOOK)
     for k in range(max_steps + 1):
         s_c = sigma + (total - sigma) * _ALPHAS
         route = np.column_stack([np.interp(s_c, cum, path[:, 0]),
@@ -805,7 +790,7 @@ def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
             if ok[0] or not fan:
                 j = int(hit[0])                # alphas descend: the furthest certified
             else:
-                xn = cands[hit] + (x - cands[hit]) @ m.T
+                xn = cands[hit] + (x - cands[hit]) @ m_look.T
                 j = int(hit[np.argmin(np.hypot(*(xn - target).T))])
             small = (float(np.hypot(*(cands[j] - cur))) < _STAY_FRACTION * max(total - sigma, 1.0)
                      and stays < _MAX_STAYS)
