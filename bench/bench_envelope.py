@@ -111,12 +111,12 @@ def main(argv=None) -> int:
               f'sample), median / p90 duration of the planned ones (ms):')
         print('| ' + head + ' |')
         print('|' + '---|' * (len(RATES) + 1))
+        def cell(c):
+            dur = f'{c[2]:.0f} / {c[3]:.0f} ms' if c[1] > 0 else '- (none planned)'
+            return (f'{c[0]:.3f} / {c[1]:.3f}, {dur}'
+                    + (f' ({c[4]:.3f} not found)' if c[4] else ''))
         for vm in VGS:
-            print(f'| {vm:g} V | ' + ' | '.join(
-                f'{ptab[(vm, r)][0]:.3f} / {ptab[(vm, r)][1]:.3f}, {ptab[(vm, r)][2]:.0f} / '
-                f'{ptab[(vm, r)][3]:.0f} ms' + (f' ({ptab[(vm, r)][4]:.3f} not found)'
-                                                if ptab[(vm, r)][4] else '')
-                for r in RATES) + ' |')
+            print(f'| {vm:g} V | ' + ' | '.join(cell(ptab[(vm, r)]) for r in RATES) + ' |')
 
     reps = 5 if a.quick else 15
     env = GridEnvelope(110.0, 100.0, J)

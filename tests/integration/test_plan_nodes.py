@@ -27,7 +27,8 @@ P = PlantParams()
 K = np.reshape(DEFAULT_GAIN, (2, 2))
 DISC = discretise(P, DEFAULT_TS)
 VGS = np.linspace(P.vg_min, P.vg_max, 201)
-LONG = (8000.0, -3000.0)           # one step rejected from the origin; a plan of ~37 steps
+LONG = (8000.0, -3000.0)           # one step rejected from the origin; a plan of ~13 steps
+LONGER = (6000.0, -1675.0)         # a plan of ~44 steps: still running after the lead
 RELIABLE = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
 
 
@@ -153,7 +154,7 @@ def test_plan_cancelled_by_a_new_request_and_by_a_restart(ros_context):
     acks = _collect(s.operator, SetpointAck, '/inverter/setpoint_ack')
     try:
         s.run_to(5)
-        r = _request(s, *LONG)
+        r = _request(s, *LONGER)
         assert r.scheduled and r.plan_status == 'planned', r.error
         start, cid = int(r.certificate.start_step), r.certificate.id
         s.run_to(start + 1)
@@ -169,7 +170,7 @@ def test_plan_cancelled_by_a_new_request_and_by_a_restart(ros_context):
                                       for a in acks))
         assert tuple(s.controller.core.active[:2]) == (3350.0, -650.0)
         # a second plan, stopped by a simulator restart
-        r2 = _request(s, *LONG)
+        r2 = _request(s, *LONGER)
         assert r2.scheduled and r2.plan_status == 'planned', r2.error
         s.run_to(int(r2.certificate.start_step) + 3)
         s.restart_sim(hold_at=100)
