@@ -32,10 +32,15 @@ Planner (:func:`plan_transition`): route from the reference in force to the
 target through the steady-admissible set (the straight line when it stays in
 the set with margin, else the shortest path on a cached graph of
 steady-admissible grid points with margin, shortened by line of sight), then a
-scalar governor along the route: at each step the furthest candidate
-reference (a vector of ~50 fractions of the remaining route) whose hold is
-certified from the current predicted state (one batched certificate walk per
-step, no loop per candidate).
+reference governor: at each step ~49 candidate references along the remaining
+route and a fan of 4 beside each (pushed beyond the route point away from the
+state), all certified *held forever* from the current predicted state in one
+batched certificate walk (no loop per candidate); the certified one under which
+the state three steps later is nearest the target becomes the reference (see
+:func:`_govern`). Under a grid model (envelope, noise, state box) every
+candidate is certified under the hold model of its step (the envelope seen from
+that step, the noise, the propagated state box), so the search and the proof
+assume the same grid.
 """
 
 from __future__ import annotations
@@ -939,10 +944,14 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
         point (``Plan.suggestion``).
     envelope, noise, x0_box
         The grid model (as for :func:`inv_certificate.certify`). The search runs
-        on the box without noise; the plan found is then proved exactly under
-        these assumptions by :func:`plan_certificate` (a plan that does not hold
-        under them is ``not_found``, with the reason). A narrower envelope can
-        only help the proof; it does not shorten the search's plans.
+        under it: each candidate reference at plan step k is certified under the
+        model of the hold the Plan will carry from step k (the envelope seen from
+        step k, the noise, the state box propagated to k), so a narrower envelope
+        gives shorter plans and more ``'direct'`` answers, and noise is planned
+        for, not only proved. The plan found is then proved exactly under these
+        assumptions by :func:`plan_certificate` (should that proof refuse it:
+        ``not_found``, with the reason). A target whose steady state has less
+        margin than the noise costs there is ``not_found`` at once.
 
     Returns
     -------
