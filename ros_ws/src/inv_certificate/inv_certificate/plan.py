@@ -32,10 +32,15 @@ Planner (:func:`plan_transition`): route from the reference in force to the
 target through the steady-admissible set (the straight line when it stays in
 the set with margin, else the shortest path on a cached graph of
 steady-admissible grid points with margin, shortened by line of sight), then a
-scalar governor along the route: at each step the furthest candidate
-reference (a vector of ~50 fractions of the remaining route) whose hold is
-certified from the current predicted state (one batched certificate walk per
-step, no loop per candidate).
+reference governor: at each step ~49 candidate references along the remaining
+route and a fan of 4 beside each (pushed beyond the route point away from the
+state), all certified *held forever* from the current predicted state in one
+batched certificate walk (no loop per candidate); the certified one under which
+the state three steps later is nearest the target becomes the reference (see
+:func:`_govern`). Under a grid model (envelope, noise, state box) every
+candidate is certified under the hold model of its step (the envelope seen from
+that step, the noise, the propagated state box), so the search and the proof
+assume the same grid.
 """
 
 from __future__ import annotations
@@ -47,7 +52,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from inv_core import PlantParams, feedforward_offset
+from inv_core import PlantParams, discretise, feedforward_offset
 
 from inv_certificate import _walk
 from inv_certificate.certificate import (EPS, Binding, Certificate, CertificateError, Witness,
@@ -76,6 +81,16 @@ _PLAN_SLACK = 1e-7
 # fractions of the remaining route tried at each step (0 = stay is implicit)
 _ALPHAS = np.unique(np.concatenate([np.arange(1, 9) / 8.0, 1.0 - 0.5 ** np.arange(1, 45, 2),
                                     0.5 ** np.arange(4, 45, 2)]))[::-1]
+# the fan off the route: candidate c + beta (c - x) beside each route point c
+_BETAS = np.array([0.25, 0.5, 1.0, 2.0])
+# ... scored by the distance to the target of the state this many steps later under it
+_LOOK = 3
+# the fan's try is given up after this many steps (then route points only)
+_FAN_STEPS = 200
+# a move shorter than this fraction of the remaining route is not worth a segment
+_STAY_FRACTION = 1e-3
+# ... but at most this many steps in a row (a run of small moves is progress)
+_MAX_STAYS = 4
 
 
 # --------------------------------------------------------------------------- data
@@ -468,9 +483,24 @@ def hold_certificates(params: PlantParams, segments, x0, gain, ts: float = 1e-3)
 # --------------------------------------------------------------------------- batched holds
 
 class _Ctx:
-    """Per-call loop data and the batched hold decision of the one walk."""
+    """Per-call loop data and the batched hold decision of the one walk.
 
-    def __init__(self, params, k, key, ts, slack=None):
+    ``grid`` is the checked grid model of :func:`inv_certificate.certificate._grid_model`
+    (or None: the box, no noise). Under a grid model a candidate reference at plan step
+    ``k`` is accepted iff its hold from the predicted state ``x_k`` certifies under the
+    hold's own model (:func:`_hold_assumptions`: the envelope seen from step ``k``, the
+    noise, the state box at ``k``): exactly the hold certificate the Plan will carry. With
+    an envelope only, the hold walk from ``x_k`` is also the piece of the plan's trajectory
+    walk that the candidate adds (the band seen from ``k`` is the plan's band from ``k``).
+    With noise the plan's own walk bounds the noise from step 0 (a radius summed through
+    the loop) while the hold bounds it by the propagated state box; the exact proof of the
+    plan checks the former, and should it refuse a plan the search accepted, the answer is
+    ``not_found`` (never an unproved plan). Measured: on 150 noisy plans (five noise / box
+    models, 30 targets) also requiring the plan's own model in the search changed no
+    outcome, so the search does not pay a second walk for it.
+    """
+
+    def __init__(self, params, k, key, ts, slack=None, grid=None):
         self.params = params
         self.k = k
         self.key = key
@@ -478,19 +508,86 @@ class _Ctx:
         self.ld = _loop(params, k, 'sampled', ts, key)
         self.eps = ADMIT_MARGIN + (_PLAN_SLACK if slack is None else slack)
         self.m = self.ld.step
+        self.grid = grid
+        self._hold_cache = {}
+        self._box = None            # running state_box sums (see _state_box)
+        self.noise_tail = None      # V: what the noise costs the steady state (walk's r_inf/vg_min)
+        if grid is not None:
+            from inv_certificate.certificate import _grid_arrays
+            vg_lo, vg_hi, rad = _grid_arrays(grid, self.ld, params, ts)
+            if rad is not None:
+                self.noise_tail = float(rad[-1]) / params.vg_min
 
-    def holds_ok(self, x, cands):
-        """Bool (N,): each candidate reference (N, 2) held forever from state x certified
-        with margin >= ADMIT_MARGIN + slack (one batched walk)."""
+    def _state_box(self, step):
+        """``inv_certificate.envelope.state_box(params, ts, K, noise, step, x0_box or 0)``,
+        the same floating-point operations in the same order, kept running over steps."""
+        from inv_core import closed_loop_matrix
+        from inv_certificate.envelope import SensorNoise
+        _, noise, x0_box, _ = self.grid
+        if self._box is None or self._box[0] > step:
+            nz = noise if noise is not None else SensorNoise()
+            n = np.array([nz.p, nz.q])
+            gb = discretise(self.params, self.ts).gamma_b
+            m = closed_loop_matrix(self.params, self.k, self.ts)
+            b0 = np.asarray(x0_box or (0.0, 0.0), dtype=float)
+            bz = np.abs(self.k) @ n + np.array([2.0 * self.params.vg_max * nz.vg
+                                                + nz.vg * nz.vg, 0.0])
+            self._box = [0, np.zeros(2), np.eye(2), m, gb, bz, b0]
+        st = self._box
+        j, box, mp, m, gb, bz, b0 = st
+        while j < step:
+            box = box + np.abs(mp @ gb) @ bz
+            mp = m @ mp
+            j += 1
+        st[0], st[1], st[2] = j, box, mp
+        out = (box + np.abs(mp) @ b0) * (1.0 + 1e-9)
+        return (float(out[0]), float(out[1]))
+
+    def hold_model(self, step):
+        """``(vg_lo, vg_hi, radius)`` of the hold certified at plan step ``step``."""
+        got = self._hold_cache.get(step)
+        if got is None:
+            from inv_certificate.certificate import _grid_arrays, _grid_model
+            from inv_certificate.envelope import shifted
+            envelope, noise, x0_box, _ = self.grid
+            box = self._state_box(step) if (noise is not None or x0_box is not None) else None
+            g = _grid_model(shifted(envelope, step), noise, box, 'sampled')
+            got = _grid_arrays(g, self.ld, self.params, self.ts)
+            if len(self._hold_cache) > 4096:
+                self._hold_cache.clear()
+            self._hold_cache[step] = got
+        return got
+
+    def _ok(self, x0, cands, model):
+        kw = {} if model is None else dict(zip(('vg_lo', 'vg_hi', 'radius'), model))
+        return _walk.walk(self.ld, x0, cands[:, None, :], (0,), eps=self.eps, **kw).admitted
+
+    def holds_ok(self, x, cands, step=0):
+        """Bool (N,): each candidate reference (N, 2) held forever from state x (plan step
+        ``step``) certified with margin >= ADMIT_MARGIN + slack under the hold's grid
+        model at that step (one batched walk)."""
         cands = np.asarray(cands, dtype=float)
         x0 = np.broadcast_to(np.asarray(x, dtype=float), cands.shape)
-        return _walk.walk(self.ld, x0, cands[:, None, :], (0,), eps=self.eps).admitted
+        if self.grid is None:
+            return self._ok(x0, cands, None)
+        return self._ok(x0, cands, self.hold_model(step))
 
-    def holds_ok_many(self, xs, ref):
-        """Bool (N,): one reference held forever from each of the states (N, 2)."""
+    def holds_ok_many(self, xs, ref, step0=0):
+        """Bool (N,): one reference held forever from each of the states (N, 2), row j at
+        plan step ``step0 + j``. Under a grid model only a subset of rows is tried (every
+        row up to 24, then about 8 % apart): False elsewhere."""
         ref = np.asarray(ref, dtype=float)
-        return _walk.walk(self.ld, np.asarray(xs, dtype=float), ref[None, :], (0,),
-                          eps=self.eps).admitted
+        xs = np.asarray(xs, dtype=float)
+        if self.grid is None:
+            return _walk.walk(self.ld, xs, ref[None, :], (0,), eps=self.eps).admitted
+        out = np.zeros(len(xs), dtype=bool)
+        j = 0
+        while j < len(xs):
+            if self.holds_ok(xs[j], ref[None, :], step0 + j)[0]:
+                out[j] = True
+                break
+            j = j + 1 if j < 24 else int(j * 1.08) + 1
+        return out
 
 
 # --------------------------------------------------------------------------- route graph
@@ -651,8 +748,23 @@ def _visible_many(params, a, bs, needs):
 
 # --------------------------------------------------------------------------- governor
 
-def _govern(ctx, x0, r0, path, max_steps):
-    """Scalar governor along a polyline. Returns (segments, x_end) or None."""
+def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
+    """Reference governor along a polyline, with a fan of candidates off it.
+
+    At each step the candidates are ~49 points of the remaining route (fractions
+    :data:`_ALPHAS`, the target first) and, for each, the points pushed beyond it away
+    from the predicted state, ``c + beta (c - x)`` for ``beta`` in :data:`_BETAS` (a
+    reference past the route point drives the state there faster). All are certified
+    *held forever* from the predicted state in one batched walk (:meth:`_Ctx.holds_ok`);
+    among the certified ones the target if it is one, else the one under which the state
+    :data:`_LOOK` steps later (``v + M^3 (x - v)``, held) is nearest the target. ``fan=False``: route points only, the furthest certified one
+    (the planner's second try when the greedy distance leads nowhere). A move shorter than :data:`_STAY_FRACTION` of the remaining
+    route is not taken (the reference in force stays: already proved, and one hold
+    certificate fewer), at most :data:`_MAX_STAYS` steps in a row. Returns (segments, x_end) or None.
+
+    ``k0`` is the plan step of ``x0`` (after a fallback prefix); segment steps are
+    relative to it. ``fan=False``: route points only (the planner's second try).
+    """
     seg_len = np.hypot(*np.diff(path, axis=0).T)
     cum = np.concatenate([[0.0], np.cumsum(seg_len)])
     total = float(cum[-1])
@@ -662,22 +774,39 @@ def _govern(ctx, x0, r0, path, max_steps):
     cur = np.asarray(r0, dtype=float)
     segments = []
     m = ctx.m
+    na = len(_ALPHAS)
+    stays = 0
+    m_look = np.linalg.matrix_power(m, _LOOK)
     for k in range(max_steps + 1):
         s_c = sigma + (total - sigma) * _ALPHAS
-        cands = np.column_stack([np.interp(s_c, cum, path[:, 0]), np.interp(s_c, cum, path[:, 1])])
-        cands[0] = target                      # alpha = 1 exactly
+        route = np.column_stack([np.interp(s_c, cum, path[:, 0]),
+                                 np.interp(s_c, cum, path[:, 1])])
+        route[0] = target                      # alpha = 1 exactly
+        if fan:
+            cands = np.vstack([route, (route[None, :, :] + _BETAS[:, None, None]
+                                       * (route - x)[None]).reshape(-1, 2)])
+        else:
+            cands = route
         if k == 0:                             # at step 0 staying on r0 is a candidate too
             cands = np.vstack([cands, cur[None, :]])
-            s_c = np.append(s_c, sigma)
-        ok = ctx.holds_ok(x, cands)
+        ok = ctx.holds_ok(x, cands, k0 + k)
         hit = np.flatnonzero(ok)
         if hit.size:
-            j = int(hit[0])                    # alphas descend: the furthest certified
-            cur = cands[j]
-            sigma = float(s_c[j])
-            segments.append((k, (float(cur[0]), float(cur[1]))))
-            if j == 0:
-                return segments, x
+            if ok[0] or not fan:
+                j = int(hit[0])                # alphas descend: the furthest certified
+            else:
+                xn = cands[hit] + (x - cands[hit]) @ m_look.T
+                j = int(hit[np.argmin(np.hypot(*(xn - target).T))])
+            small = (float(np.hypot(*(cands[j] - cur))) < _STAY_FRACTION * max(total - sigma, 1.0)
+                     and stays < _MAX_STAYS)
+            stays = stays + 1 if small else 0
+            if j == 0 or not segments or not small:
+                cur = cands[j]
+                if j < na:                     # a route point: progress along the route
+                    sigma = max(sigma, float(s_c[j]))
+                segments.append((k, (float(cur[0]), float(cur[1]))))
+                if j == 0:
+                    return segments, x
         elif not segments:
             return None                        # nothing certified from x0 (not even r0)
         x = cur + m @ (x - cur)
@@ -815,10 +944,14 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
         point (``Plan.suggestion``).
     envelope, noise, x0_box
         The grid model (as for :func:`inv_certificate.certify`). The search runs
-        on the box without noise; the plan found is then proved exactly under
-        these assumptions by :func:`plan_certificate` (a plan that does not hold
-        under them is ``not_found``, with the reason). A narrower envelope can
-        only help the proof; it does not shorten the search's plans.
+        under it: each candidate reference at plan step k is certified under the
+        model of the hold the Plan will carry from step k (the envelope seen from
+        step k, the noise, the state box propagated to k), so a narrower envelope
+        gives shorter plans and more ``'direct'`` answers, and noise is planned
+        for, not only proved. The plan found is then proved exactly under these
+        assumptions by :func:`plan_certificate` (should that proof refuse it:
+        ``not_found``, with the reason). A target whose steady state has less
+        margin than the noise costs there is ``not_found`` at once.
 
     Returns
     -------
@@ -837,13 +970,16 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
     r0 = x0.copy() if reference is None else _vector('reference', reference)
     k, key = _gain(gain)
     gkw = dict(envelope=envelope, noise=noise, x0_box=x0_box)
+    grid = None
     if envelope is not None or noise is not None or x0_box is not None:
         from inv_certificate.certificate import _grid_model
-        _grid_model(envelope, noise, x0_box, 'sampled')           # refuse bad input now
+        grid = _grid_model(envelope, noise, x0_box, 'sampled')    # refuse bad input now
+        if grid[0] is None and grid[1] is None and grid[2] is None:
+            grid = None
     t_margin = float(steady_margin(params, tgt[None, :])[0])
     slack = _PLAN_SLACK if t_margin >= ADMIT_MARGIN + 4 * _PLAN_SLACK else \
         max(0.25 * (t_margin - ADMIT_MARGIN), 0.0)
-    ctx = _Ctx(params, k, key, ts, slack)
+    ctx = _Ctx(params, k, key, ts, slack, grid)
     kt = tuple(map(tuple, k.tolist()))
     common = dict(target=(float(tgt[0]), float(tgt[1])), x0=(float(x0[0]), float(x0[1])),
                   gain=kt, ts=ts, params=params)
@@ -877,11 +1013,19 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
                        f'{sug.duration_steps} step(s)')
         return done('unreachable', (), reason, sc, sug)
 
+    if ctx.noise_tail is not None and t_margin - ctx.noise_tail < ADMIT_MARGIN:
+        one = certify(params, tgt, x0, k, ts=ts, **gkw)
+        return done('not_found', (), f'no plan: under the sensor-noise bound the target\'s '
+                    f'steady state keeps only {t_margin - ctx.noise_tail:.3g} V of margin '
+                    f'(noise costs {ctx.noise_tail:.3g} V in steady state; the target is '
+                    f'steady-admissible without noise); one step: {one.reason}', one)
     segments = None
     fb = 0
     path = _route(params, r0, tgt)
     if path is not None:
-        got = _govern(ctx, x0, r0, path, max_steps)
+        got = _govern(ctx, x0, r0, path, min(max_steps, _FAN_STEPS))
+        if got is None:
+            got = _govern(ctx, x0, r0, path, max_steps, fan=False)
         if got is not None:
             segments = got[0]
     if segments is None:
@@ -891,7 +1035,9 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
             psegs, n, xn, ref = pre
             path = _route(params, ref, tgt)
             if path is not None and n <= max_steps:
-                got = _govern(ctx, xn, ref, path, max_steps - n)
+                got = _govern(ctx, xn, ref, path, min(max_steps - n, _FAN_STEPS), n)
+                if got is None:
+                    got = _govern(ctx, xn, ref, path, max_steps - n, n, fan=False)
                 if got is not None:
                     segments = psegs + [(n + s, v) for s, v in got[0]]
                     fb = n
