@@ -57,13 +57,87 @@ def plan_table(params, pts, k, ts, n):
     return out
 
 
-def _time(fn, reps):
-    ts_ = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts_.append(time.perf_counter() - t)
-    return statistics.median(ts_)
+TARGET = 1.2
+
+
+def _paired(box, env, reps):
+    """Interleaved timing of ``box()`` and ``env()`` in this process: ``reps`` pairs, the
+    order alternating, each call's CPU time (time.thread_time: robust to other processes)
+    and wall time. Returns dict of medians (s) and the median of the per-pair ratios."""
+    cpu = {'box': [], 'env': []}
+    wall = {'box': [], 'env': []}
+    for i in range(reps):
+        for name in (('box', 'env') if i % 2 == 0 else ('env', 'box')):
+            fn = box if name == 'box' else env
+            w, c = time.perf_counter(), time.thread_time()
+            fn()
+            cpu[name].append(time.thread_time() - c)
+            wall[name].append(time.perf_counter() - w)
+    out = {f'{k}_cpu': statistics.median(v) for k, v in cpu.items()}
+    out.update({f'{k}_wall': statistics.median(v) for k, v in wall.items()})
+    out['ratio'] = statistics.median(e / b for b, e in zip(cpu['box'], cpu['env']))
+    out['ratio_of_medians'] = out['env_cpu'] / out['box_cpu']
+    out['ratio_of_best'] = min(cpu['env']) / min(cpu['box'])
+    return out
+
+
+def cost(params, pts, k, ts, reps, sample_every=25):
+    """The cost of the envelope (110 V, 100 V/s, j = J) in ``achievable_mask`` (the whole
+    domain) and ``certify`` (every ``sample_every``-th point, per point), against the box."""
+    env = GridEnvelope(110.0, 100.0, J)
+    x0 = (0.0, 0.0)
+    sample = [(float(x[0]), float(x[1])) for x in pts[::sample_every]]
+
+    def mask_box():
+        achievable_mask(params, pts, x0, k, ts=ts)
+
+    def mask_env():
+        achievable_mask(params, pts, x0, k, ts=ts, envelope=env)
+
+    def cert_box():
+        for x in sample:
+            certify(params, x, x0, k, ts=ts)
+
+    def cert_env():
+        for x in sample:
+            certify(params, x, x0, k, ts=ts, envelope=env)
+    for f in (mask_box, mask_env, cert_box, cert_env):     # warm the caches
+        f()
+    mask = _paired(mask_box, mask_env, reps)
+    cert = _paired(cert_box, cert_env, reps)
+    for key in ('box_cpu', 'env_cpu', 'box_wall', 'env_wall'):
+        cert[key] /= len(sample)
+    return mask, cert, len(sample)
+
+
+def _load() -> str:
+    try:
+        with open('/proc/loadavg') as f:
+            return f.read().split()[0]
+    except OSError:
+        return 'unknown'
+
+
+def _cost_report(params, pts, k, ts, reps) -> int:
+    """Print the cost of the envelope against its target; 0 (the figures are the report)."""
+    load = _load()
+    mask, cert, n_cert = cost(params, pts, k, ts, reps)
+    print(f'\ncost of the envelope (110 V, 100 V/s, j = {J}) against the box, same process, '
+          f'{reps} interleaved pairs, CPU time per call (thread_time), median; ratio = median '
+          f'of the per-pair ratios (load average {load}: wall-clock figures are loaded if it '
+          f'is above ~1)')
+    ok = True
+    for name, r, unit, scale in ((f'achievable_mask ({pts.shape[0]} points)', mask, 'ms', 1e3),
+                                 (f'certify (per point, {n_cert} points)', cert, 'us', 1e6)):
+        verdict = 'PASS' if r['ratio'] <= TARGET else 'FAIL'
+        ok &= verdict == 'PASS'
+        print(f'  {name}: box {r["box_cpu"] * scale:.3g} {unit}, envelope '
+              f'{r["env_cpu"] * scale:.3g} {unit} (wall {r["box_wall"] * scale:.3g} / '
+              f'{r["env_wall"] * scale:.3g} {unit}): {r["ratio"]:.3f}x (ratio of the medians '
+              f'{r["ratio_of_medians"]:.3f}x, of the best {r["ratio_of_best"]:.3f}x), '
+              f'target <= {TARGET}x: {verdict}')
+    print(f'  cost target: {"PASS" if ok else "FAIL"}')
+    return 0
 
 
 def main(argv=None) -> int:
@@ -72,10 +146,14 @@ def main(argv=None) -> int:
     ap.add_argument('--quick', action='store_true', help='fewer repetitions and plan targets')
     ap.add_argument('--plans', type=int, default=None,
                     help='plan targets sampled per cell (default 60, --quick 12; 0: skip)')
+    ap.add_argument('--cost-only', action='store_true',
+                    help='only the cost of the envelope (no S tables, no figure)')
     a = ap.parse_args(argv)
     params = PlantParams()
     k, ts = load_controller_config()
     pts = paper_domain()
+    if a.cost_only:
+        return _cost_report(params, pts, k, ts, 11 if a.quick else 41)
     table = s_table(params, pts, k, ts)
     head = 'V_G measured \\ rate | ' + ' | '.join('inf (box)' if math.isinf(r) else f'{r:g} V/s'
                                                   for r in RATES)
@@ -96,26 +174,7 @@ def main(argv=None) -> int:
         for vm in VGS:
             print(f'| {vm:g} V | ' + ' | '.join(f'{ptab[(vm, r)]:.3f}' for r in RATES) + ' |')
 
-    reps = 5 if a.quick else 15
-    env = GridEnvelope(110.0, 100.0, J)
-    achievable_mask(params, pts, (0.0, 0.0), k, ts=ts)
-    achievable_mask(params, pts, (0.0, 0.0), k, ts=ts, envelope=env)
-    t_box = _time(lambda: achievable_mask(params, pts, (0.0, 0.0), k, ts=ts), reps)
-    t_env = _time(lambda: achievable_mask(params, pts, (0.0, 0.0), k, ts=ts, envelope=env), reps)
-    sample = pts[::25]
-
-    def cert(**kw):
-        for x in sample:
-            certify(params, x, (0.0, 0.0), k, ts=ts, **kw)
-    cert()
-    cert(envelope=env)
-    c_box = _time(cert, reps) / sample.shape[0]
-    c_env = _time(lambda: cert(envelope=env), reps) / sample.shape[0]
-    print(f'\ncost of the envelope (110 V, 100 V/s, j = {J}), median of {reps}:')
-    print(f'  achievable_mask ({pts.shape[0]} points): box {t_box * 1e3:.1f} ms, envelope '
-          f'{t_env * 1e3:.1f} ms: {t_env / t_box:.2f}x (target <= 1.2x)')
-    print(f'  certify (per point, {sample.shape[0]} points): box {c_box * 1e6:.0f} us, '
-          f'envelope {c_env * 1e6:.0f} us: {c_env / c_box:.2f}x (target <= 1.2x)')
+    _cost_report(params, pts, k, ts, 11 if a.quick else 41)
 
     try:
         import matplotlib

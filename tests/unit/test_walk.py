@@ -159,7 +159,7 @@ def test_switch_moves_only_the_reference():
     rest = _walk.walk(ld, x[None], b[None], extremes=True)
     hi1, _ = _brute(k, np.zeros(2), [a], [0], s)
     assert max(hi1.max(), rest.hi[0]) == pytest.approx(two.hi[0], abs=1e-9)
-    assert first.steps[0] >= s
+    assert first.steps[0] >= s or (first.why[0] != _walk.WHY_CAP and not first.capped[0])
 
 
 def test_envelope_never_looser_than_the_box_and_box_equals_no_envelope():

@@ -24,14 +24,17 @@ inequality, tight in the direction of ``w + [d, 0]``). Hence
 
 :func:`_ends_sq` is the formula; :func:`extremes_sq` (squared, no radius: the
 fast path of the walk) and :func:`extremes` (volts, optional radius) are the
-only two views of it. Everything else in the package calls one of them.
+views of it, and :func:`row_extremes_sq` (the maps' per-row reduction) is the
+same operations in place (bit-identical to :func:`extremes_sq` reduced per
+row; tests/unit/test_envelope_cost.py checks it). Everything else in the
+package calls one of them.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ['voltage_at', 'extremes_sq', 'extremes']
+__all__ = ['voltage_at', 'extremes_sq', 'row_extremes_sq', 'extremes']
 
 
 def voltage_at(w, d):
@@ -89,6 +92,37 @@ def extremes_sq(w1, w2, d_lo, d_hi):
     at_hi = b >= a
     hi2 = np.maximum(np.maximum(a, b) + tw1, 0.0)
     return hi2, at_hi, lo2, ds
+
+
+def row_extremes_sq(w1, w2, d_lo, d_hi, axis=0, lower=True):
+    """Along ``axis`` (the steps): the largest ``U^2`` and the smallest ``U^2`` (V^2).
+
+    Exactly ``extremes_sq(w1, w2, d_lo, d_hi)[0].max(axis)`` and ``[2].min(axis)``:
+    the same elementwise operations of :func:`_ends_sq` in the same order
+    (in place), and the clamp at 0 applied after the reduction (``max`` and
+    ``min`` commute with it, exactly). For maps, which need no end point or
+    ``d_star``. ``lower=False``: the largest only (the smallest is None).
+    """
+    nw2 = w1 * w1
+    nw2 += w2 * w2
+    tw1 = w1 + w1
+    a = nw2 / d_lo
+    a += d_lo
+    b = nw2 / d_hi
+    b += d_hi
+    np.maximum(a, b, out=a)
+    a += tw1
+    hi2 = a.max(axis=axis)
+    if not lower:
+        return np.maximum(hi2, 0.0), None
+    ds = np.sqrt(nw2, out=b)
+    np.maximum(ds, d_lo, out=ds)
+    np.minimum(ds, d_hi, out=ds)
+    np.divide(nw2, ds, out=nw2)
+    nw2 += ds
+    nw2 += tw1
+    lo2 = nw2.min(axis=axis)
+    return np.maximum(hi2, 0.0), np.maximum(lo2, 0.0)
 
 
 def extremes(w1, w2, d_lo, d_hi, radius=None):

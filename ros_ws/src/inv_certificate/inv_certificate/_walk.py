@@ -100,9 +100,10 @@ from scipy.linalg import expm, solve_continuous_lyapunov, solve_discrete_lyapuno
 from inv_core import PlantParams, discretise, feedforward_offset, state_matrices
 
 from inv_certificate._voltage import extremes as _extremes
-from inv_certificate._voltage import extremes_sq
+from inv_certificate._voltage import extremes_sq, row_extremes_sq
 
-__all__ = ['LoopData', 'Walk', 'loop_data', 'walk', 'walk_one', 'chunk_schedule', 'EPS', 'TAIL_TOL',
+__all__ = ['LoopData', 'Walk', 'loop_data', 'walk', 'walk_one', 'chunk_schedule', 'block_end',
+           'FINE_STEPS', 'BLOCK', 'EPS', 'TAIL_TOL',
            'MAX_STEPS', 'CONTINUOUS_SUBSTEPS', 'WHY_ADMITTED', 'WHY_STEP', 'WHY_STEADY',
            'WHY_CAP']
 
@@ -116,16 +117,26 @@ MAX_STEPS = 1 << 20
 CONTINUOUS_SUBSTEPS = 100
 WHY_ADMITTED, WHY_STEP, WHY_STEADY, WHY_CAP = 0, 1, 2, 3
 _MAX_CHUNK = 4096
-_CHUNK_ELEMS = 1 << 20
+_CHUNK_ELEMS = 1 << 13      # per array pass: 64 KB temporaries stay in cache (and off mmap)
 _CACHE_SIZE = 32
 
 
+#: Steps below this are walked in blocks of :data:`BLOCK` (decisions settle there).
+FINE_STEPS = 80
+#: Block length (steps) below :data:`FINE_STEPS`.
+BLOCK = 16
+
+
 def chunk_schedule(offset: int) -> int:
-    """Chunk length at step ``offset`` (before cutting at the next switch)."""
-    if offset < 16:
-        return 16
-    if offset < 80:
-        return 64
+    """Block length at step ``offset`` (before cutting at the next switch).
+
+    The decision rule is applied at the end of every block, and a block's
+    values are computed from the error at its start: the schedule fixes every
+    number (a caller may evaluate several blocks in one array pass, as
+    :func:`walk_one` does below :data:`FINE_STEPS`, and gets the same bits).
+    """
+    if offset < FINE_STEPS:
+        return BLOCK
     return 512 if offset < 8192 else _MAX_CHUNK
 
 
@@ -264,6 +275,69 @@ class Walk:
     capped: np.ndarray
 
 
+def _offsets(wi, ea, eb, ka, kb):
+    """``wi - (ka * ea + kb * eb)`` (V^2) in the (steps, rows) layout: ``ka``, ``kb``
+    columns (steps, 1), ``wi``, ``ea``, ``eb`` rows (rows,); in place, the walk's
+    operations (``ea * ka + eb * kb``, products commute exactly)."""
+    t = ka * ea
+    t += kb * eb
+    return np.subtract(wi, t, out=t)
+
+
+def _sampled_block(res, rows, ri, w1, w2, dl, dh, offset, npts, extremes, rr):
+    """Running extremes of one block (sampled kind, (steps, rows) layout), with the step
+    and V_G of each extreme when ``extremes``; ``rr`` the radius (steps, rows) or None."""
+    if rr is None:
+        hi_, at_hi, lo_, ds = extremes_sq(w1, w2, dl, dh)
+    else:
+        hi_, at_hi, lo_, ds = _extremes(w1, w2, dl, dh, rr)
+    if extremes:
+        jh = np.argmax(hi_, axis=0)
+        jl = np.argmin(lo_, axis=0)
+        vh = hi_[jh, ri]
+        vl = lo_[jl, ri]
+    else:                 # the same values (first extreme), without the index
+        jh = jl = 0
+        vh = hi_.max(axis=0)
+        vl = lo_.min(axis=0)
+    if rr is None:        # squared form: sqrt is monotone, so sqrt(max) = max(sqrt)
+        vh = np.sqrt(vh)
+        vl = np.sqrt(vl)
+    better = vh > res.hi[rows]
+    if np.any(better):
+        idx = rows[better]
+        res.hi[idx] = vh[better]
+        res.hi_step[idx] = offset + jh[better] if extremes else offset
+        if extremes:
+            dlb = np.broadcast_to(dl, w1.shape)
+            dhb = np.broadcast_to(dh, w1.shape)
+            rb, jb = ri[better], jh[better]
+            res.hi_vg[idx] = np.sqrt(np.where(at_hi[jb, rb], dhb[jb, rb], dlb[jb, rb]))
+    better = vl < res.lo[rows]
+    if np.any(better):
+        idx = rows[better]
+        res.lo[idx] = vl[better]
+        res.lo_step[idx] = offset + jl[better] if extremes else offset
+        if extremes:
+            res.lo_vg[idx] = np.sqrt(ds[jl[better], ri[better]])
+
+
+def _better(res, rows, vh, vl, offset):
+    """Running max/min of the maps' walk (no step index or V_G: ``hi_step`` is the block)."""
+    better = vh > res.hi[rows]
+    if np.any(better):
+        idx = rows[better]
+        res.hi[idx] = vh[better]
+        res.hi_step[idx] = offset
+    if vl is None:
+        return
+    better = vl < res.lo[rows]
+    if np.any(better):
+        idx = rows[better]
+        res.lo[idx] = vl[better]
+        res.lo_step[idx] = offset
+
+
 def _per_step(a, n, name, lo=None, hi=None):
     """(N or 1, M) float array of a per-step argument, or None."""
     if a is None:
@@ -381,6 +455,7 @@ def walk(ld: LoopData, x0, refs, starts=(0,), *, vg_lo=None, vg_hi=None, radius=
         res.why[good] = WHY_ADMITTED
         decided |= good
     active = np.arange(n) if extremes else np.flatnonzero(~decided)
+    maps = not cont and rad is None and not extremes
     h = ld.h
     offset = 0
     seg = 0
@@ -395,63 +470,52 @@ def walk(ld: LoopData, x0, refs, starts=(0,), *, vg_lo=None, vg_hi=None, radius=
         batch = max(1, _CHUNK_ELEMS // npts)
         new_e1 = np.empty(active.size)
         new_e2 = np.empty(active.size)
-        for b0 in range(0, active.size, batch):
-            rows = active[b0:b0 + batch]
+        spans = [(0, active.size, True)]
+        if maps and offset >= t_sw:
+            # rows whose lower side is settled for good (the tail bound keeps every later
+            # step >= s_lo - tail >= u_min + eps): their lower extreme cannot decide
+            # anything, so maps skip it (their decision is unchanged); those rows last
+            settled = (sl_eff[active] - res.tail[active]) - u_min >= eps
+            n_need = active.size - int(np.count_nonzero(settled))
+            if 0 < n_need < active.size:
+                active = np.concatenate([active[~settled], active[settled]])
+            spans = [(0, n_need, True), (n_need, active.size, False)]
+        for b0, rows, with_lo in ((b0, active[b0:min(b0 + batch, b1)], with_lo)
+                                  for s0, b1, with_lo in spans
+                                  for b0 in range(s0, b1, batch)):
             ea, eb = e1[rows], e2[rows]
             v = refs[rows, seg]
             wi1 = v[:, 0] * f00 + v[:, 1] * f10
             wi2 = v[:, 0] * f01 + v[:, 1] * f11
-            k00, k01, k10, k11 = (a[:npts] for a in ld.kp)
-            ea_, eb_ = ea[:, None], eb[:, None]
-            w1 = wi1[:, None] - (ea_ * k00 + eb_ * k01)
-            w2 = wi2[:, None] - (ea_ * k10 + eb_ * k11)
-            if d_lo is None:
-                dl, dh = d_min, d_max
-            else:
-                dl = _slice(d_lo, rows, offset, npts, d_min)
-                dh = _slice(d_hi, rows, offset, npts, d_max)
             m = rows.size
             ri = np.arange(m)
             if cont:
+                k00, k01, k10, k11 = (a[:npts] for a in ld.kp)
+                ea_, eb_ = ea[:, None], eb[:, None]
+                w1 = wi1[:, None] - (ea_ * k00 + eb_ * k01)
+                w2 = wi2[:, None] - (ea_ * k10 + eb_ * k11)
                 _continuous_chunk(ld, res, rows, ri, w1, w2, ea_, eb_, offset, c, h,
                                   extremes)
             else:
-                if rad is None:
-                    hi_, at_hi, lo_, ds = extremes_sq(w1, w2, dl, dh)
+                # sampled: (steps, rows) layout, so the reductions over a block's steps run
+                # along contiguous rows (the same elementwise operations, the same bits)
+                k00, k01, k10, k11 = (a[:npts, None] for a in ld.kp)
+                w1 = _offsets(wi1, ea, eb, k00, k01)
+                w2 = _offsets(wi2, ea, eb, k10, k11)
+                if d_lo is None:
+                    dl, dh = d_min, d_max
                 else:
-                    rr = _slice(rad, rows, offset, npts, r_pad if rad.shape[0] == 1 else
-                                r_pad[rows])
-                    hi_, at_hi, lo_, ds = _extremes(w1, w2, dl, dh, rr)
-                if extremes:
-                    jh = np.argmax(hi_, axis=1)
-                    jl = np.argmin(lo_, axis=1)
-                    vh = hi_[ri, jh]
-                    vl = lo_[ri, jl]
-                else:                 # the same values (first extreme), without the index
-                    jh = jl = 0
-                    vh = hi_.max(axis=1)
-                    vl = lo_.min(axis=1)
-                if rad is None:       # squared form: sqrt is monotone, so sqrt(max) = max(sqrt)
-                    vh = np.sqrt(vh)
-                    vl = np.sqrt(vl)
-                better = vh > res.hi[rows]
-                if np.any(better):
-                    idx = rows[better]
-                    res.hi[idx] = vh[better]
-                    res.hi_step[idx] = offset + jh[better] if extremes else offset
-                    if extremes:
-                        dlb = np.broadcast_to(dl, w1.shape)
-                        dhb = np.broadcast_to(dh, w1.shape)
-                        rb, jb = ri[better], jh[better]
-                        res.hi_vg[idx] = np.sqrt(np.where(at_hi[rb, jb], dhb[rb, jb], dlb[rb, jb]))
-                better = vl < res.lo[rows]
-                if np.any(better):
-                    idx = rows[better]
-                    res.lo[idx] = vl[better]
-                    res.lo_step[idx] = offset + jl[better] if extremes else offset
-                    if extremes:
-                        res.lo_vg[idx] = np.sqrt(ds[ri[better], jl[better]] if np.ndim(ds) == 2
-                                                 else ds)
+                    dl = _slice(d_lo, rows, offset, npts, d_min).T
+                    dh = _slice(d_hi, rows, offset, npts, d_max).T
+                if maps:              # the row extremes only (the same bits)
+                    vh, vl = row_extremes_sq(w1, w2, dl, dh, lower=with_lo)
+                    _better(res, rows, np.sqrt(vh), None if vl is None else np.sqrt(vl),
+                            offset)
+                else:
+                    _sampled_block(res, rows, ri, w1, w2, dl, dh, offset, npts, extremes,
+                                   None if rad is None else
+                                   _slice(rad, rows, offset, npts,
+                                          r_pad if rad.shape[0] == 1 else r_pad[rows]).T)
             p00, p01, p10, p11 = (a[c] for a in ld.pw)
             ne1 = p00 * ea + p01 * eb
             ne2 = p10 * ea + p11 * eb
@@ -558,10 +622,13 @@ def walk_one(ld: LoopData, x0_p: float, x0_q: float, p_ref: float, q_ref: float,
     slices them.
 
     The same operations in the same order as :func:`walk` (the one formula
-    :func:`inv_certificate._voltage.extremes_sq` per chunk, the same chunk
+    :func:`inv_certificate._voltage.extremes_sq` per block, the same block
     schedule and tests), without the bookkeeping of N rows: bit-identical
-    results. Returns a :class:`Walk` whose fields are 1-element lists.
-    ``steady``: :func:`steady_one` of the reference, if the caller has it.
+    results. The blocks below :data:`FINE_STEPS` are evaluated in one array
+    pass (one row per block, each from the error at its start, computed as
+    the walk computes it) and then judged block by block, in order. Returns a
+    :class:`Walk` whose fields are 1-element lists. ``steady``:
+    :func:`steady_one` of the reference, if the caller has it.
     """
     u_min, u_max = ld.u_min, ld.u_max
     f00, f01, f10, f11 = ld.ff_floats
@@ -586,53 +653,102 @@ def walk_one(ld: LoopData, x0_p: float, x0_q: float, p_ref: float, q_ref: float,
     offset = 0
     capped = False
     kp00, kp01, kp10, kp11 = ld.kp
-    pw = ld.pw
-    if not decided or extremes:
-        while True:
-            if offset >= max_steps:
-                capped = True
-                break
-            c = chunk_schedule(offset)
-            w1 = wi1 - (e1 * kp00[:c] + e2 * kp01[:c])
-            w2 = wi2 - (e1 * kp10[:c] + e2 * kp11[:c])
-            if d_lo is None or offset >= d_lo.shape[0]:
-                dl, dh = d_min, d_max
-            elif offset + c <= d_lo.shape[0]:
-                dl, dh = d_lo[offset:offset + c], d_hi[offset:offset + c]
-            else:
-                dl = _slice(d_lo[None], None, offset, c, d_min)[0]
-                dh = _slice(d_hi[None], None, offset, c, d_max)[0]
-            hi2, at_hi, lo2, ds = extremes_sq(w1, w2, dl, dh)
-            jh = int(hi2.argmax())
-            jl = int(lo2.argmin())
-            vh = math.sqrt(hi2[jh])
-            vl = math.sqrt(lo2[jl])
+    pw0, pw1, pw2, pw3 = ld.pw
+    n_band = 0 if d_lo is None else d_lo.shape[0]
+    done = decided and not extremes
+    while not done:
+        if offset >= max_steps:
+            capped = True
+            break
+        c = chunk_schedule(offset)
+        nb = 1
+        if offset < FINE_STEPS:     # every block up to FINE_STEPS (and max_steps) at once
+            nb = min((FINE_STEPS - offset) // c, -(-(max_steps - offset) // c))
+        # the error at each block's start, as walk() computes it (pw[c] per block)
+        p00, p01, p10, p11 = pw0[c], pw1[c], pw2[c], pw3[c]
+        es1 = [e1]
+        es2 = [e2]
+        for _ in range(nb):
+            ne1 = p00 * e1 + p01 * e2
+            e2 = p10 * e1 + p11 * e2
+            e1 = ne1
+            es1.append(e1)
+            es2.append(e2)
+        end = offset + nb * c
+        # one row per block, (blocks, steps): the walk's elementwise operations
+        ea1 = np.array(es1)
+        ea2 = np.array(es2)
+        ea = ea1[:nb, None]
+        eb = ea2[:nb, None]
+        w1 = ea * kp00[:c]
+        w1 += eb * kp01[:c]
+        np.subtract(wi1, w1, out=w1)
+        w2 = ea * kp10[:c]
+        w2 += eb * kp11[:c]
+        np.subtract(wi2, w2, out=w2)
+        if offset >= n_band:
+            dl, dh = d_min, d_max
+        else:
+            dl = _band_slice(d_lo, offset, end, d_min).reshape(nb, c)
+            dh = _band_slice(d_hi, offset, end, d_max).reshape(nb, c)
+        hi2, at_hi, lo2, ds = extremes_sq(w1, w2, dl, dh)
+        jh_a = hi2.argmax(axis=1)
+        jl_a = lo2.argmin(axis=1)
+        bi = np.arange(nb)
+        vhs = np.sqrt(hi2[bi, jh_a]).tolist()
+        vls = np.sqrt(lo2[bi, jl_a]).tolist()
+        e1n, e2n = ea1[1:], ea2[1:]
+        tails = (g_tail * np.hypot(r00 * e1n + r01 * e2n, r10 * e1n + r11 * e2n)).tolist()
+        jhs = jh_a.tolist()
+        jls = jl_a.tolist()
+        for b in range(nb):
+            vh, vl = vhs[b], vls[b]
             if vh > hi:
+                jh = jhs[b]
                 hi, hi_k = vh, offset + jh
                 if extremes:
                     if dl.__class__ is np.ndarray:
-                        hi_vg = math.sqrt(float(dh[jh] if at_hi[jh] else dl[jh]))
+                        hi_vg = math.sqrt(float(dh[b, jh] if at_hi[b, jh] else dl[b, jh]))
                     else:
-                        hi_vg = sqrt_dmax if at_hi[jh] else sqrt_dmin
+                        hi_vg = sqrt_dmax if at_hi[b, jh] else sqrt_dmin
             if vl < lo:
+                jl = jls[b]
                 lo, lo_k = vl, offset + jl
                 if extremes:
-                    lo_vg = math.sqrt(ds[jl])
-            ne1 = pw[0][c] * e1 + pw[1][c] * e2
-            e2 = pw[2][c] * e1 + pw[3][c] * e2
-            e1 = ne1
+                    lo_vg = math.sqrt(ds[b, jl])
             offset += c
+            tail = tails[b]
             bad = False
             if not decided and not ((u_max - hi >= eps) and (lo - u_min >= eps)):
                 why, decided, bad = WHY_STEP, True, True
-            tail = g_tail * float(np.hypot(r00 * e1 + r01 * e2, r10 * e1 + r11 * e2))
             if (not decided and not bad and (u_max - max(hi, s_hi + tail) >= eps)
                     and (min(lo, s_lo - tail) - u_min >= eps)):
                 admitted, why, decided = True, WHY_ADMITTED, True
             if decided and (not extremes or (((hi >= s_hi + tail) or (tail <= TAIL_TOL))
                                              and ((lo <= s_lo - tail) or (tail <= TAIL_TOL)))):
+                done = True
                 break
+        e1, e2 = es1[b + 1], es2[b + 1]
     return Walk(admitted=[admitted], why=[why], hi=[hi], hi_step=[hi_k], hi_vg=[hi_vg],
                 lo=[lo], lo_step=[lo_k], lo_vg=[lo_vg], phi=[hi], phi_step=[hi_k],
                 phi_vg=[hi_vg], plo=[lo], plo_step=[lo_k], plo_vg=[lo_vg], s_lo=[s_lo],
                 s_hi=[s_hi], noise_tail=[0.0], tail=[tail], steps=[offset], capped=[capped])
+
+
+def block_end(m: int) -> int:
+    """The first block boundary of :func:`chunk_schedule` at or after step ``m``."""
+    o = 0
+    while o < m:
+        o += chunk_schedule(o)
+    return o
+
+
+def _band_slice(d, start, end, pad):
+    """``d[start:end]`` of a 1-D per-step array, padded with ``pad`` past its end."""
+    if end <= d.shape[0]:
+        return d[start:end]
+    out = np.full(end - start, pad)
+    m = d.shape[0] - start
+    if m > 0:
+        out[:m] = d[start:]
+    return out

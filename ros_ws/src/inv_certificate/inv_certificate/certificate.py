@@ -503,8 +503,12 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     x0 = _vector('x0', x0)
     k, kkey = _gain(gain)
     _check_solver(solver, mode)
-    grid = None
-    if envelope is not None or noise is not None or x0_box is not None:
+    grid = prep = None
+    if (envelope is not None and noise is None and x0_box is None and mode == 'sampled'
+            and envelope.__class__ is _env().GridEnvelope):
+        # an envelope alone: everything it needs, computed once per (envelope, params, ts)
+        prep = _env().prepared(envelope, params, ts)
+    elif envelope is not None or noise is not None or x0_box is not None:
         grid = _grid_model(envelope, noise, x0_box, mode)
     ld = _loop(params, k, mode, ts, kkey)
     p_ref, q_ref = float(x_ref[0]), float(x_ref[1])
@@ -515,7 +519,10 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
                   x0=(float(x0[0]), float(x0[1])), x_ref=(p_ref, q_ref),
                   params=params, steady_u_min=s_lo, steady_u_max=s_hi)
     vg_lo = vg_hi = rad = None
-    if grid is not None:
+    if prep is not None:
+        vg_lo, vg_hi = prep.vg_lo, prep.vg_hi
+        common.update(prep.fields)
+    elif grid is not None:
         vg_lo, vg_hi, rad = _grid_arrays(grid, ld, params, ts)
         common.update(grid[3])
     steady_ok = (params.u_max - s_hi >= EPS) and (s_lo - params.u_min >= EPS)
@@ -530,10 +537,10 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
         res = _walk.walk_one(ld, float(x0[0]), float(x0[1]), p_ref, q_ref, extremes=True,
                              steady=steady)
     elif ld.kind == 'sampled' and rad is None:      # a band only: the fast path with it
-        from inv_certificate.envelope import band_sq
-        d_lo, d_hi = band_sq(grid[0], params, ts)
+        if prep is None:
+            prep = _env().prepared(grid[0], params, ts)
         res = _walk.walk_one(ld, float(x0[0]), float(x0[1]), p_ref, q_ref, extremes=True,
-                             steady=steady, d_lo=d_lo, d_hi=d_hi)
+                             steady=steady, d_lo=prep.d_lo, d_hi=prep.d_hi)
     else:
         res = _walk.walk(ld, x0[None, :], x_ref[None, :], vg_lo=vg_lo, vg_hi=vg_hi,
                          radius=rad, extremes=True)
@@ -568,7 +575,8 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
         side = 'lower' if binding is b_lo else 'upper'
         m = m_lo if binding is b_lo else m_hi
         if narrowed:
-            reason = (f'admitted: for every V_G {_grid_words(grid, params, ts)} the inverter '
+            words = prep.words if grid is None else _grid_words(grid, params, ts)
+            reason = (f'admitted: for every V_G {words} the inverter '
                       f'voltage stays within [{u_min_worst:.2f}, {u_max_worst:.2f}] V over '
                       f'the whole trajectory (limits [{params.u_min:.2f}, {params.u_max:.2f}] V); '
                       f'closest: {m:.3f} V from the {side} limit {where}')
@@ -592,7 +600,8 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
             reason = (f'rejected: no margin (the worst case is within {EPS:g} V of a limit, '
                       f'no witness is claimed): ' + reason)
         if narrowed:
-            reason += f' (assuming V_G {_grid_words(grid, params, ts)})'
+            words = prep.words if grid is None else _grid_words(grid, params, ts)
+            reason += f' (assuming V_G {words})'
     return _make_certificate(admitted=admitted, u_min_worst=u_min_worst, u_max_worst=u_max_worst,
                              margin_lower=m_lo, margin_upper=m_hi, binding=binding,
                              witness=witness, reason=reason, horizon_steps=steps, tail_bound=tail,
@@ -711,6 +720,17 @@ def _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi
 
 
 # --------------------------------------------------------------------------- grid model
+
+_ENV = []
+
+
+def _env():
+    """The module inv_certificate.envelope (it imports this one: imported on first use)."""
+    if not _ENV:
+        from inv_certificate import envelope
+        _ENV.append(envelope)
+    return _ENV[0]
+
 
 def _grid_model(envelope, noise, x0_box, mode):
     """Checked (envelope, noise, x0_box, certificate fields); refuses modes that cannot use them.

@@ -88,11 +88,12 @@ import numpy as np
 
 from inv_core import discretise
 
+from inv_certificate._walk import block_end
 from inv_certificate.certificate import CertificateError
 
 __all__ = ['GridEnvelope', 'SensorNoise', 'BAND_MAX', 'NOISE_STEPS', 'band_arrays',
            'noise_radius', 'check_envelope', 'check_noise', 'assumptions_of', 'state_box',
-           'shifted']
+           'shifted', 'Prepared', 'prepared']
 
 #: Longest band handed to the walk (steps); later steps use the box (sound).
 BAND_MAX = 1 << 16
@@ -297,10 +298,57 @@ def band_arrays(envelope, params, ts):
 
 def band_sq(envelope, params, ts):
     """``(d_lo, d_hi)``: the band as squared bounds (V^2) intersected with the box, as the
-    walk uses it (cached, read-only); ``(None, None)`` for the box."""
+    walk uses it, padded with the box (``d_min``, ``d_max``) to the end of the walk's block
+    that holds the band's last step (:func:`inv_certificate._walk.block_end`), so the walk
+    takes views of it (cached, read-only); ``(None, None)`` for the box."""
     if envelope is None or envelope.is_box:
         return None, None
     return _cached(envelope, params, ts)[2:]
+
+
+class Prepared:
+    """What ``certify`` needs of one (envelope, params, ts), computed once (cached).
+
+    ``envelope`` is None for the box (then every other field is None too);
+    ``fields`` the certificate fields (``envelope`` tuple, ``noise``,
+    ``x0_box`` None); ``vg_lo``/``vg_hi`` (V, :func:`band_arrays`),
+    ``d_lo``/``d_hi`` (V^2, :func:`band_sq`), ``words`` the reason phrase.
+    """
+
+    __slots__ = ('envelope', 'fields', 'vg_lo', 'vg_hi', 'd_lo', 'd_hi', 'words')
+
+
+_LAST: tuple = (None, None, None, None)     # (envelope, params, ts, Prepared): identity hit
+_PREPARED: dict = {}
+
+
+def prepared(envelope, params, ts) -> Prepared:
+    """:class:`Prepared` for a checked GridEnvelope (cached by value; the last one by
+    identity: both are frozen, and the cache holds them, so an identity hit is the
+    same value)."""
+    global _LAST
+    last = _LAST                              # one read: threads may replace it meanwhile
+    if last[0] is envelope and last[1] is params and last[2] == ts:
+        return last[3]
+    key = (envelope, params, float(ts))
+    got = _PREPARED.get(key)
+    if got is None:
+        got = Prepared()
+        if envelope.is_box:
+            got.envelope = got.vg_lo = got.vg_hi = got.d_lo = got.d_hi = None
+            got.fields = dict(envelope=None, noise=None, x0_box=None)
+            got.words = f'in [{params.vg_min:.2f}, {params.vg_max:.2f}] V'
+        else:
+            lo, hi, dl, dh = _cached(envelope, params, ts)
+            got.envelope = envelope
+            got.vg_lo, got.vg_hi, got.d_lo, got.d_hi = lo, hi, dl, dh
+            got.fields = dict(envelope=envelope.as_tuple(), noise=None, x0_box=None)
+            got.words = f'within the envelope ({envelope.describe(params, ts)})'
+        if len(_PREPARED) >= 256:
+            _PREPARED.clear()
+        _PREPARED[key] = got
+    _LAST = (envelope, params, ts, got)
+    return got
 
 
 def _cached(envelope, params, ts):
@@ -313,7 +361,12 @@ def _cached(envelope, params, ts):
         else:
             dl = np.clip(lo, params.vg_min, params.vg_max)
             dh = np.clip(hi, params.vg_min, params.vg_max)
-            got = (lo, hi, dl * dl, dh * dh)
+            n = block_end(lo.shape[0])
+            d_lo = np.full(n, params.d_min)
+            d_hi = np.full(n, params.d_max)
+            d_lo[:lo.shape[0]] = dl * dl
+            d_hi[:lo.shape[0]] = dh * dh
+            got = (lo, hi, d_lo, d_hi)
             for a in got:
                 a.setflags(write=False)
         if len(_BANDS) >= 256:
