@@ -43,8 +43,11 @@ radius : ndarray, shape (R,) or (N, R), optional (V^2)
     :func:`inv_certificate._voltage.extremes` (upper exact, lower sound) and
     the tail as ``radius[R-1] / vg_min``. Sampled kind only.
 extremes : bool
-    False (maps): stop each row once its decision is settled. True
-    (certificates): also walk until both extremes are exact to the tail
+    False (maps): stop each row once its decision is settled, and skip a
+    row's lower side in the blocks after the tail settled it for good
+    (``s_lo - r_inf/vg_min - tail - u_min >= eps``: no later step can
+    decide on it; ``lo`` is then the minimum over the blocks walked before).
+    True (certificates): also walk until both extremes are exact to the tail
     bound (or the tail is below :data:`TAIL_TOL`). The decision is the same
     either way: it is fixed at the step it is settled.
 max_steps : int
@@ -63,11 +66,15 @@ are the box extremes of the last reference's steady state and
 loop, ``V = e^T P e`` never increases, U is ``1/vg_min``-Lipschitz in w). It
 is rejected as soon as a walked step's margin is ``< eps`` (``why = 1``), if
 the steady state's margin (with ``r_inf/vg_min``) is ``< eps`` (``why = 2``),
-or when the cap ends the walk undecided (``why = 3``, conservative). Each
-value is computed elementwise in an order that depends only on the step and
-the schedule (fixed chunk schedule, no matrix product across rows), so a row
+or when the cap ends the walk undecided (``why = 3``, conservative). The rule
+is applied at the end of every block of :func:`chunk_schedule` (16 steps up
+to :data:`FINE_STEPS` = 80, then 512, then 4096). Each value is computed
+elementwise in an order that depends only on the step and the schedule (each
+block from the error at its start, no matrix product across rows), so a row
 gets bit-identical numbers, hence the same decision, whether it is walked
-alone (``certify``) or with thousands of others (``achievable_mask``).
+alone (``certify``) or with thousands of others (``achievable_mask``; rows
+are batched in any grouping and laid out (steps, rows) for speed, which does
+not change a value).
 
 Returns (:class:`Walk`, arrays of shape (N,))
 ---------------------------------------------

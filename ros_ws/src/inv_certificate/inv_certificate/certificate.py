@@ -504,13 +504,14 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     k, kkey = _gain(gain)
     _check_solver(solver, mode)
     grid = prep = None
-    if (envelope is not None and noise is None and x0_box is None and mode == 'sampled'
-            and envelope.__class__ is _env().GridEnvelope):
-        # an envelope alone: everything it needs, computed once per (envelope, params, ts)
-        prep = _env().prepared(envelope, params, ts)
-    elif envelope is not None or noise is not None or x0_box is not None:
+    # an envelope alone: everything it needs is computed once per (envelope, params, ts)
+    env_only = (envelope is not None and noise is None and x0_box is None
+                and mode == 'sampled' and envelope.__class__ is _env().GridEnvelope)
+    if not env_only and (envelope is not None or noise is not None or x0_box is not None):
         grid = _grid_model(envelope, noise, x0_box, mode)
     ld = _loop(params, k, mode, ts, kkey)
+    if env_only:
+        prep = _env().prepared(envelope, params, ts)
     p_ref, q_ref = float(x_ref[0]), float(x_ref[1])
     steady = _walk.steady_one(ld, p_ref, q_ref)
     s_lo, s_vg_lo, s_hi, s_vg_hi = steady
