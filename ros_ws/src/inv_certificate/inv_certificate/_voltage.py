@@ -32,6 +32,8 @@ package calls one of them.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = ['voltage_at', 'extremes_sq', 'row_extremes_sq', 'extremes']
@@ -110,6 +112,15 @@ def row_extremes_sq(w1, w2, d_lo, d_hi, axis=0, lower=True):
     a += d_lo
     b = nw2 / d_hi
     b += d_hi
+    if lower and math.sqrt(float(nw2.max())) <= float(np.min(d_lo)):
+        # every d* = clamp(||w||, d_lo, d_hi) is d_lo (sqrt is monotone), so the smallest
+        # U^2 is U^2(d_lo) = (nw2/d_lo + d_lo) + 2 w1: the same operations as a + tw1; and
+        # max(a, b) + tw1 = max(a + tw1, b + tw1) exactly (rounding is monotone)
+        a += tw1
+        b += tw1
+        lo2 = a.min(axis=axis)
+        hi2 = np.maximum(a, b, out=b).max(axis=axis)
+        return np.maximum(hi2, 0.0), np.maximum(lo2, 0.0)
     np.maximum(a, b, out=a)
     a += tw1
     hi2 = a.max(axis=axis)
