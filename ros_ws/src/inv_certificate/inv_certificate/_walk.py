@@ -509,7 +509,7 @@ def walk(ld: LoopData, x0, refs, starts=(0,), *, vg_lo=None, vg_hi=None, radius=
                 k00, k01, k10, k11 = (a[:npts, None] for a in ld.kp)
                 w1 = _offsets(wi1, ea, eb, k00, k01)
                 w2 = _offsets(wi2, ea, eb, k10, k11)
-                if d_lo is None:
+                if d_lo is None or offset >= d_lo.shape[1]:     # the box (after the band)
                     dl, dh = d_min, d_max
                 else:
                     dl = _slice(d_lo, rows, offset, npts, d_min).T
