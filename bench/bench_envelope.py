@@ -1,14 +1,18 @@
 """Grid envelope (issue 12): the admitted fraction S and the cost of the envelope. Not a test.
 
-Run: ``./run bench envelope [--png PATH] [--quick]``. Prints
+Run: ``./run bench envelope [--png PATH] [--quick] [--plans N] [--cost-only]``. Prints
 
 * S, the admitted fraction of the paper domain (161 x 109 grid, power factor >= 0.95,
   9755 points) from the origin with the shipped gain, for rates inf, 200, 50, 10, 1 V/s
   and measured V_G 106, 110, 114 V, 20 steps between measurement and switch (the table of
   docs/certificate.md, "Grid envelope"); the same with plans (the fraction of a sample of
   targets that ``plan_transition`` reaches with a plan proved under the envelope);
-* the cost: ``achievable_mask`` and ``certify`` with an envelope (110 V, 100 V/s) against
-  the box in the same run (target <= 1.2x);
+* the cost: ``achievable_mask`` (the whole domain) and ``certify`` (every 25th point, per
+  point) with an envelope (110 V, 100 V/s, j = 20) against the box, in the same process:
+  interleaved pairs (41, ``--quick`` 11), CPU time per call (``time.thread_time``, robust to
+  other processes), the median of the per-pair ratios against the target (<= 1.2x) with
+  PASS/FAIL (also the ratio of the medians and of the best; wall clock is loaded when the
+  printed load average is above about 1); ``--cost-only`` prints only this;
 
 and writes the figure (S against rate, one line per measured V_G) to ``--png``
 (default ``docs/figures/envelope_S.png``).
