@@ -45,10 +45,12 @@ def test_separate_processes_admit_reject_refuse(tmp_path):
         assert 'outcome: ADMITTED (dry run): not applied' in r.stdout
         r = _admit('--p', '500', '--q', '0', '--ack-timeout', '10')
         assert r.returncode == 0, r.stdout + r.stderr
-        # the final word is the controller's ack, at the step the service scheduled
+        # the final word is the controller's ack: at the step the service scheduled, or (in
+        # real time, when that step's measurement came late) at a later step, re-verified
+        # from the state measured there (the controller's rule, docs/nodes.md): never earlier
         sched = re.search(r'scheduled for step (\d+)', r.stdout)
         done = re.search(r'outcome: APPLIED by the controller at step (\d+)', r.stdout)
-        assert sched and done and sched.group(1) == done.group(1), r.stdout
+        assert sched and done and int(done.group(1)) >= int(sched.group(1)), r.stdout
         r = _admit('--p', '900', '--q', '100')
         assert r.returncode == 1, r.stdout + r.stderr
         assert 'REJECTED' in r.stdout and 'witness' in r.stdout and 'SUGGESTION' in r.stdout
