@@ -17,6 +17,8 @@ falls back to the hold setpoint (default: the origin, where the plant restarts).
 from __future__ import annotations
 
 import math
+import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -141,12 +143,25 @@ class Controller:
     noise : (float, float, float)
         Per-step bounds of the measurement errors (P W, Q var, V_G V): re-verification
         then starts from the box ``+-(noise[0], noise[1])`` around the measured state.
+    switch_tolerance : (float, float)
+        Plans (fast switches, docs/plans.md): half widths (W, var) of the box around a
+        predicted switch state that a proof computed ahead of time covers (plus the
+        noise bound); a measured state whose back-map leaves it takes the exact path.
+    anchor_ahead_steps : int
+        Plans: after a switch proved by the exact path, the next proof ahead of time is
+        for the first switch at least this many steps later.
+    max_start_delay_steps : int
+        Plans: when the proof ahead of time of a plan's start is not ready at its start
+        step, the start waits (the reference in force is held, as before the start) for
+        a proof from a later predicted start, at most this many steps; then the exact
+        re-verification runs on the measurement path. 0: never wait.
     """
 
     def __init__(self, params: PlantParams, gain, ts: float, hold_ref=(0.0, 0.0), *,
                  gain_lead_steps: int = 20, pairing_token: str = '',
                  grid_rate: float = math.inf, grid_measurement_error: float = 0.0,
-                 noise=(0.0, 0.0, 0.0)) -> None:
+                 noise=(0.0, 0.0, 0.0), switch_tolerance=(0.01, 0.01),
+                 anchor_ahead_steps: int = 10, max_start_delay_steps: int = 1000) -> None:
         from inv_certificate.certificate import CertificateError
         from inv_certificate.envelope import GridEnvelope, SensorNoise
         try:
@@ -156,6 +171,37 @@ class Controller:
             raise ValueError(f'grid envelope / noise: {exc}') from None
         self.grid_rate = float(grid_rate)
         self.grid_error = float(grid_measurement_error)
+        try:
+            tol = tuple(float(v) for v in switch_tolerance)
+        except (TypeError, ValueError):
+            tol = ()
+        if len(tol) != 2 or not all(math.isfinite(v) and 0.0 <= v <= 1e6 for v in tol):
+            raise ValueError(f'switch_tolerance must be two half widths in [0, 1e6] (W, var), '
+                             f'got {switch_tolerance!r}')
+        if isinstance(anchor_ahead_steps, bool) or not isinstance(anchor_ahead_steps, int) \
+                or not 1 <= anchor_ahead_steps <= 100_000:
+            raise ValueError(f'anchor_ahead_steps must be an integer in [1, 100000], got '
+                             f'{anchor_ahead_steps!r}')
+        if isinstance(max_start_delay_steps, bool) or not isinstance(max_start_delay_steps, int) \
+                or not 0 <= max_start_delay_steps <= 1_000_000:
+            raise ValueError(f'max_start_delay_steps must be an integer in [0, 1000000], got '
+                             f'{max_start_delay_steps!r}')
+        self.max_start_delay_steps = int(max_start_delay_steps)
+        self._start_target: dict = {}           # id(order) -> start step of its latest job
+        self.anchor_cost_s = 0.0                # wall time of the latest proof ahead of time
+        self.switch_tolerance = tol
+        self.anchor_ahead_steps = int(anchor_ahead_steps)
+        # proofs computed ahead of time (planexec.Anchor), by id of the order they prove;
+        # jobs are queued here and computed by compute_anchors (the node's worker thread)
+        self.anchors: dict = {}
+        self.anchor_requested: dict = {}
+        self._jobs: list = []
+        self._anchor_lock = threading.Lock()
+        self.on_job = None                      # called (no argument) when a job is queued
+        self.stats = {'fast': 0, 'exact': 0, 'box_used': 0.0, 'anchors': 0,
+                      'anchors_failed': 0, 'anchor_why': ''}
+        self.last_vg = math.nan
+        self._fast_start = False
         reason = check_gain(params, gain, ts)
         if reason:
             raise ValueError(reason)
@@ -280,7 +326,123 @@ class Controller:
                        f'{self.run_id}', None)
         self.pending = [o for o in self.pending if o.start_step < order.start_step]
         self.pending.append(order)
+        if order.segments:
+            self._request_start_anchor(order)
         return None
+
+    # -- plans: proofs ahead of time (planexec.Anchor) ------------------------------------
+    def _request_start_anchor(self, order: SetpointOrder) -> None:
+        """Queue the proof of ``order``'s plan from the state predicted at its start step
+        (exact under the reference in force, when nothing else switches before it)."""
+        from inv_controller.planexec import AnchorJob, controller_key
+        if self.last is None or self.plan is not None or len(self.pending) != 1 \
+                or order.params != self.params:
+            return
+        k, x = self.last
+        if k >= order.start_step:
+            return
+        try:
+            m = closed_loop_matrix(self.params, self.gain, self.ts)
+            ref = np.asarray(self.active[:2], dtype=float)
+            x_sw = ref + np.linalg.matrix_power(m, order.start_step - k) @ \
+                (np.asarray(x, float) - ref)
+        except (ValueError, np.linalg.LinAlgError):
+            return
+        if not np.all(np.isfinite(x_sw)):
+            return
+        self.submit_anchor(AnchorJob(order, 0, int(order.start_step),
+                                     (float(x_sw[0]), float(x_sw[1])), float(self.last_vg),
+                                     int(k), controller_key(self)))
+
+    def submit_anchor(self, job) -> None:
+        """Queue a :class:`inv_controller.planexec.AnchorJob` (computed by compute_anchors)."""
+        with self._anchor_lock:
+            self._jobs.append(job)
+            self.anchor_requested[id(job.order)] = max(
+                self.anchor_requested.get(id(job.order), -1), int(job.index))
+        cb = self.on_job
+        if cb is not None:
+            cb()
+
+    def compute_anchors(self, max_jobs: int | None = None) -> int:
+        """Compute queued proofs (expensive: call off the measurement path, e.g. from a
+        worker thread; thread-safe with on_measurement). Returns how many were computed."""
+        from inv_controller.planexec import compute_anchor
+        done = 0
+        while max_jobs is None or done < max_jobs:
+            with self._anchor_lock:
+                if not self._jobs:
+                    break
+                job = self._jobs.pop(0)
+                live = (any(o is job.order for o in self.pending)
+                        or (self.plan is not None and self.plan.order is job.order))
+            if not live:
+                continue
+            t0 = time.perf_counter()
+            try:
+                anchor, why = compute_anchor(self, job)
+            except (KeyboardInterrupt, SystemExit):
+                raise
+            except BaseException as exc:  # noqa: BLE001  a failed precomputation: exact path
+                anchor, why = None, f'internal error {exc!r}'
+            done += 1
+            self.anchor_cost_s = time.perf_counter() - t0
+            with self._anchor_lock:
+                if anchor is None:
+                    self.stats['anchors_failed'] += 1
+                    self.stats['anchor_why'] = why
+                else:
+                    self.stats['anchors'] += 1
+                    self.anchors.setdefault(id(job.order), []).append(anchor)
+        return done
+
+    def _defer_plan(self, order: SetpointOrder, step: int, x, vg: float) -> bool:
+        """True: the plan ``order``, due at ``step``, waits for its proof ahead of time.
+
+        It waits when proofs are computed ahead of time (a worker: ``on_job`` set), no
+        proof of its start at this very step is ready, nothing else
+        is due or running, and it is not later than ``max_start_delay_steps``; a proof
+        from the state predicted a little later (exact under the reference in force,
+        held meanwhile) is then queued. Its start is then late, re-proved for the step it
+        takes effect (the acks say so), like any late application.
+        """
+        from inv_controller.planexec import AnchorJob, controller_key, find_anchor
+        if self.on_job is None or self.max_start_delay_steps == 0 or self.plan is not None \
+                or step - order.start_step >= self.max_start_delay_steps \
+                or any(o.start_step <= step for o in self.pending[1:]) \
+                or order.params != self.params or not order.admitted:
+            return False
+        if find_anchor(self, order, 0, step, x) is not None:
+            return False
+        target = self._start_target.get(id(order), order.start_step)
+        if target <= step:
+            ahead = max(self.anchor_ahead_steps,
+                        int(math.ceil(2.0 * self.anchor_cost_s / self.ts)) + 1)
+            ahead = min(ahead, max(1, order.start_step + self.max_start_delay_steps - step))
+            m = closed_loop_matrix(self.params, self.gain, self.ts)
+            ref = np.asarray(self.active[:2], dtype=float)
+            x_sw = ref + np.linalg.matrix_power(m, ahead) @ (np.asarray(x, float) - ref)
+            if not np.all(np.isfinite(x_sw)):
+                return False
+            self._start_target[id(order)] = step + ahead
+            self.submit_anchor(AnchorJob(order, 0, int(step + ahead),
+                                         (float(x_sw[0]), float(x_sw[1])), float(vg), int(step),
+                                         controller_key(self)))
+        return True
+
+    def _prune_anchors(self) -> None:
+        """Forget proofs of orders that are neither pending nor running (O(kept))."""
+        live = {id(o) for o in self.pending}
+        if self.plan is not None:
+            live.add(id(self.plan.order))
+        with self._anchor_lock:
+            for key in [k for k in self.anchors if k not in live]:
+                del self.anchors[key]
+            for key in [k for k in self.anchor_requested if k not in live]:
+                del self.anchor_requested[key]
+            for key in [k for k in self._start_target if k not in live]:
+                del self._start_target[key]
+            self._jobs = [j for j in self._jobs if id(j.order) in live]
 
     def _verify(self, order: SetpointOrder, step: int, x, vg: float = math.nan) -> Ack:
         from inv_certificate.certificate import CertificateError, certify
@@ -302,8 +464,16 @@ class Controller:
         if order.params != self.params:
             return refuse('certificate was computed for other plant parameters')
         if order.segments:
-            from inv_controller.planexec import verify_plan
-            ok, cert, why = verify_plan(self, order.segments, x)
+            from inv_controller.planexec import find_anchor, fast_words, verify_plan
+            fast = find_anchor(self, order, 0, step, x)
+            self._fast_start = fast is not None
+            if fast is not None:
+                self.stats['fast'] += 1
+                return Ack(order, True, step, f'plan started: {len(order.segments)} segments, '
+                           f'last switch {order.segments[-1][0]} steps later; '
+                           f'{fast_words(fast)}', fast.cert, 'started', 0)
+            self.stats['exact'] += 1
+            ok, cert, why = verify_plan(self, order.segments, x, 0, vg)
             if not ok:
                 return Ack(order, False, step, 'plan refused: it does not verify from the '
                            f'controller\'s state at step {step}: {why}', cert, 'started', 0)
@@ -338,10 +508,10 @@ class Controller:
             return [Ack(run.order, False, step, f'plan stopped: internal error {exc!r}; '
                         'keeping the reference in force', None, 'stopped', run.index)]
 
-    def _advance(self, step, x) -> list:
+    def _advance(self, step, x, vg=math.nan) -> list:
         from inv_controller.planexec import advance
         run = self.plan
-        got = advance(self, step, x)
+        got = advance(self, step, x, vg)
         if got is None:
             return []
         phase, accepted, reason, cert, seg = got
@@ -422,6 +592,8 @@ class Controller:
                     self.pending_gain = None
             self.run_id = run_id
         self.last = (int(step), (float(p), float(q)))
+        self.last_vg = float(vg)
+        had_plan = self.plan is not None or bool(self.anchors)
         if self.pending_gain is not None and step >= self.pending_gain.switch_step:
             try:
                 acks.append(self._switch_gain(step, (p, q), vg))
@@ -436,7 +608,10 @@ class Controller:
             self._restarted = False
             acks += self._plan_guard(self._hold_after_restart, step, (p, q))
         while self.pending and self.pending[0].start_step <= step:
-            order = self.pending.pop(0)
+            order = self.pending[0]
+            if order.segments and self._defer_plan(order, step, (p, q), vg):
+                break                      # its proof ahead of time is not ready: wait
+            self.pending.pop(0)
             cancelled = self.plan
             self.plan = None               # a new setpoint cancels the plan in progress
             try:
@@ -451,11 +626,15 @@ class Controller:
                 self.active = (order.p_ref, order.q_ref, order.certificate_id)
                 self.active_order = order
                 if order.segments:
-                    from inv_controller.planexec import RunningPlan, start_run
+                    from inv_controller.planexec import RunningPlan, request_anchor, start_run
                     start_run(self, RunningPlan(order, step, order.segments))
+                    if self.plan is not None and not self._fast_start:
+                        request_anchor(self, self.plan, step, (p, q), vg)
             acks.append(ack)
         if self.plan is not None:
-            acks += self._plan_guard(self._advance, step, (p, q))
+            acks += self._plan_guard(self._advance, step, (p, q), vg)
+        if had_plan and self.plan is None:
+            self._prune_anchors()
         u_p, u_q = self.law(p, q, self.active[0], self.active[1], vg * vg)
         return u_p, u_q, acks
 

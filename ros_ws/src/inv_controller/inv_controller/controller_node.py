@@ -53,6 +53,20 @@ SPECS = PLANT_PARAM_SPECS + (
               read_only=True),
     ParamSpec('noise.vg', 0.0, 'per-step bound of the V_G measurement error', 'V', 0.0, 100.0,
               read_only=True),
+    ParamSpec('plan.switch_tolerance', [0.01, 0.01], 'plans: half widths of the box around a '
+              'predicted switch state that a proof computed ahead of time covers (plus '
+              'noise.p/q); a measured state outside it takes the exact re-verification '
+              '(docs/plans.md, execution in real time)', 'W, var', read_only=True),
+    ParamSpec('plan.precompute', True, 'plans: prove the remaining plan ahead of time in a '
+              'worker thread (false: every switch is re-verified exactly on the measurement '
+              'path, several control periods for a long plan)', read_only=True),
+    ParamSpec('plan.anchor_ahead_steps', 10, 'plans: after a switch proved on the exact path, '
+              'the next proof ahead of time is for the first switch at least this many steps '
+              'later', 'steps', 1, 100000, read_only=True),
+    ParamSpec('plan.max_start_delay_steps', 1000, 'plans: when the proof ahead of time of a '
+              'plan\'s start is not ready at its start step, wait (holding the reference in '
+              'force) for one from a later predicted start, at most this many steps; then the '
+              'exact re-verification; 0: never wait', 'steps', 0, 1000000, read_only=True),
     ParamSpec('allow_gain_parameter', False, 'let the gain parameter change at run time (a '
               'certified change at its switch step); false: gain is read-only at run time, '
               'since anyone on the DDS domain can set a parameter (docs/security.md §7)',
@@ -95,7 +109,14 @@ class ControllerNode(Node):
                                grid_rate=float(values['grid.rate']),
                                grid_measurement_error=float(values['grid.measurement_error']),
                                noise=(float(values['noise.p']), float(values['noise.q']),
-                                      float(values['noise.vg'])))
+                                      float(values['noise.vg'])),
+                               switch_tolerance=tuple(values['plan.switch_tolerance']),
+                               anchor_ahead_steps=int(values['plan.anchor_ahead_steps']),
+                               max_start_delay_steps=int(values['plan.max_start_delay_steps']))
+        self._worker = None
+        if bool(values['plan.precompute']):
+            self._worker = AnchorWorker(self.core, self.get_logger())
+            self.core.on_job = self._worker.wake
         self._reverting = False
         self.allow_gain_parameter = bool(values['allow_gain_parameter'])
         # only setpoints signed by the configured admission key (docs/security.md);
@@ -123,6 +144,11 @@ class ControllerNode(Node):
             lambda reason, _changes: SetParametersResult(successful=False, reason=reason)))
         self.get_logger().info(f'controller K={self.core.gain.ravel().tolist()} '
                                f'ts={self.core.ts * 1e3:g} ms')
+
+    def destroy_node(self):
+        if self._worker is not None:
+            self._worker.close()
+        return super().destroy_node()
 
     # -- parameters -------------------------------------------------------------
     def _on_set_parameters(self, changes):
@@ -252,8 +278,6 @@ class ControllerNode(Node):
                                     throttle_duration_sec=1.0)
             return
         u_p, u_q, acks = self.core.on_measurement(step, run_id, p, q, vg)
-        for ack in acks:
-            self._publish_ack(ack, run_id)
         p_ref, q_ref, cid = self.core.active
         u_alpha, u_beta = ControlLaw.physical(u_p, u_q, v_alpha, v_beta)
         self._pub_cmd.publish(COMMAND.encode(
@@ -261,6 +285,52 @@ class ControllerNode(Node):
             (step, run_id, u_p, u_q, u_alpha, u_beta, math.hypot(u_p, u_q) / vg, p_ref, q_ref),
             cid))
         self.published[self._pub_cmd.topic_name] += 1
+        # the acks after the command: encoding a plan's certificate (one hold per segment)
+        # takes longer than the rest of the step, and the command is due within the period
+        for ack in acks:
+            self._publish_ack(ack, run_id)
+
+
+class AnchorWorker:
+    """The thread that computes plan proofs ahead of time (``Controller.compute_anchors``).
+
+    It never blocks the measurement callback: jobs are queued by the core and the
+    results handed back under the core's lock. The interpreter's switch interval is
+    lowered (to at most 0.2 ms) so that the callback thread gets the GIL back within a
+    fraction of a control period while a proof is being computed.
+    """
+
+    SWITCH_INTERVAL_S = 2e-4
+
+    def __init__(self, core, logger) -> None:
+        import sys
+        import threading
+        self._core = core
+        self._log = logger
+        self._event = threading.Event()
+        self._stop = False
+        sys.setswitchinterval(min(sys.getswitchinterval(), self.SWITCH_INTERVAL_S))
+        self._thread = threading.Thread(target=self._loop, name='plan-precompute', daemon=True)
+        self._thread.start()
+
+    def wake(self) -> None:
+        self._event.set()
+
+    def _loop(self) -> None:
+        while not self._stop:
+            self._event.wait(0.5)
+            self._event.clear()
+            if self._stop:
+                break
+            try:
+                self._core.compute_anchors()
+            except Exception as exc:  # noqa: BLE001  never take the thread down
+                self._log.error(f'plan precomputation failed: {exc!r}', throttle_duration_sec=1.0)
+
+    def close(self) -> None:
+        self._stop = True
+        self._event.set()
+        self._thread.join(timeout=5.0)
 
 
 def main(args=None) -> int:
