@@ -24,7 +24,13 @@ beyond the shared model and law of ``inv_core`` and the certificate.
      recorded gain, the setpoint in force (from the controller's accepted
      acknowledgements, not from the command itself) and the measurement of its
      step (1e-6 relative);
-  3. every applied setpoint took effect at its certificate's ``start_step``.
+  3. every applied setpoint took effect at its certificate's ``start_step``, or, applied
+     later, is certified from the recorded measurement of the step it took effect (a
+     plan: ``plan_certificate`` of the whole plan from there), the controller's rule;
+  4. every started plan: the remaining plan re-proved (``plan_certificate``, exact,
+     holds included) from the recorded measurement at its start and at every switch,
+     the switches placed by the controller's rule (:func:`plan_schedule`: a switch due
+     at a step the controller did not compute takes effect at the next one it did).
 
   Steps whose measured V_G lies outside the certified bounds [vg_min, vg_max]
   break the certificate's premise: violations there are reported apart
@@ -42,7 +48,7 @@ import numpy as np
 from inv_core import PlantParams, control_input
 
 __all__ = ['RecertifyItem', 'RecertifyReport', 'recertify', 'Check', 'AuditReport', 'audit',
-           'envelope_flags']
+           'envelope_flags', 'plan_schedule']
 
 #: Modes whose admission is applied by the suite (see inv_admission.admission.SOUND_MODES).
 _SOUND = ('sampled',)
@@ -373,19 +379,27 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
     plan_segs = {sp['cert_id']: tuple(sp.get('segments') or ()) for sp in run.setpoints}
     stopped = {(int(a['run_id']), str(a['id'])): int(a['step']) for a in run.acks
                if a.get('plan_phase') == 'stopped'}
+    seen: dict = {}         # run_id -> sorted steps the controller computed a command for
+    for r, k in zip(c.get('run_id', ()), c.get('step', ())):
+        seen.setdefault(int(r), []).append(int(k))
+    for v in seen.values():
+        v.sort()
+    schedules = {}          # (run_id, cert_id) -> [(segment, step it took effect)]
     for a in run.acks:
         if a['accepted']:
             g = a['certificate'].gain if a.get('certificate') else gain
             rid, cid = int(a['run_id']), str(a['id'])
             segs = plan_segs.get(cid, ())
             if a.get('plan_phase') == 'started' and segs:
-                # a plan: each segment from its switch (the controller re-bases the rest on
-                # a late switch; those steps then differ and are reported), up to its stop
+                # a plan: each segment from its switch by the controller's rule (a switch
+                # takes effect at the first step >= its due step the controller computed a
+                # command for; the rest of the plan is then re-based there), up to its stop
                 end = stopped.get((rid, cid))
-                for s, (p, q) in segs:
-                    k = int(a['step']) + int(s)
-                    if end is None or k < end:
-                        in_force.setdefault(rid, []).append((k, float(p), float(q), cid, g))
+                sched = plan_schedule(int(a['step']), segs, seen.get(rid, ()), end)
+                schedules[(rid, cid)] = sched
+                for i, k in sched:
+                    p, q = segs[i][1]
+                    in_force.setdefault(rid, []).append((k, float(p), float(q), cid, g))
                 continue
             if a.get('plan_phase') == 'completed':
                 continue                  # the last segment, already in force from the plan
@@ -494,6 +508,18 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
             rep.notes.append(f'{cid} (start_step {start}) was refused by the controller: '
                              f'{a["reason"]}')
             continue
+        if a.get('plan_phase') and int(a['step']) != start:
+            why = _plan_recertify(a, plan_segs.get(cid, ()), schedules.get((int(a['run_id']),
+                                                                               cid), ()),
+                                  mi, m, params, gain, only_start=True)
+            if why:
+                chk_s.failures.append(f'{cid}: plan planned for step {start}, started at step '
+                                      f'{a["step"]}: {why}')
+            else:
+                rep.notes.append(f'{cid}: plan planned for step {start}, started late at step '
+                                 f'{a["step"]}; re-certified here from the recorded '
+                                 'measurement of that step: verified')
+            continue
         if int(a['step']) != start:
             # applied late (the setpoint reached the controller after its start step): the
             # controller re-verified it from its measured state at the step it applied it;
@@ -514,6 +540,19 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
             if i is not None and (c['cert'][i] == cid) != want:
                 chk_s.failures.append(f'{cid}: the command of step {step} '
                                       f'{"does not carry" if want else "already carries"} it')
+    # -- 4. plans: the remaining plan re-proved from the recorded state at every switch
+    if schedules:
+        chk_p = rep.check('plans re-certified from the recorded state at their start and '
+                          'every switch')
+        for a in run.acks:
+            if not (a['accepted'] and a.get('plan_phase') == 'started'):
+                continue
+            key = (int(a['run_id']), str(a['id']))
+            sched = schedules.get(key, ())
+            chk_p.checked += len(sched)
+            why = _plan_recertify(a, plan_segs.get(key[1], ()), sched, mi, m, params, gain)
+            if why:
+                chk_p.failures.append(f'{key[1]}: {why}')
     known = {d['cert_id'] for d in run.decisions if d.get('certificate')}
     foreign = [sp for sp in run.setpoints if sp['cert_id'] not in known]
     if foreign:
@@ -522,6 +561,60 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
                          f'decision; the controller accepted {len(acc)} of them after '
                          're-verifying them itself')
     return rep
+
+
+def plan_schedule(start: int, segments, steps_seen, end=None) -> list:
+    """The switches of a plan as the controller takes them: ``[(segment, step)]``.
+
+    Segment 0 at ``start``; segment j is due ``s_j - s_{j-1}`` steps after the previous
+    switch and takes effect at the first step >= its due step in ``steps_seen`` (sorted:
+    the steps the controller computed a command for); a switch at or after ``end`` (the
+    step of the plan's stop) never happens.
+    """
+    out = [(0, int(start))]
+    at = int(start)
+    for j in range(1, len(segments)):
+        due = at + int(segments[j][0]) - int(segments[j - 1][0])
+        i = bisect.bisect_left(steps_seen, due)
+        if i >= len(steps_seen):
+            break
+        k = int(steps_seen[i])
+        if end is not None and k >= end:
+            break
+        out.append((j, k))
+        at = k
+    return out
+
+
+def _plan_recertify(ack, segments, sched, mi, m, params, gain, only_start=False) -> str:
+    """'' if the plan of ``ack`` verifies (``plan_certificate``, exact, trajectory, tail and
+    holds) from the recorded measurement at its start and at every switch of ``sched``
+    (the remaining segments re-based there, the controller's rule), else why not."""
+    from inv_certificate.certificate import CertificateError
+    from inv_certificate.envelope import assumptions_of
+    from inv_certificate.plan import plan_certificate
+    cert = ack.get('certificate')
+    if cert is None or params is None or gain is None or not segments:
+        return 'no re-verification certificate (or plan) recorded with the acknowledgement'
+    kw = assumptions_of(cert)
+    kw.pop('x0_box', None)
+    if kw.get('noise') is not None:
+        kw['x0_box'] = (kw['noise'].p, kw['noise'].q)
+    for j, k in (sched[:1] if only_start else sched):
+        i = mi.get((int(ack['run_id']), int(k)))
+        if i is None:
+            return f'no recorded measurement of step {k} (segment {j}) to re-certify from'
+        x = (float(m['p'][i]), float(m['q'][i]))
+        s0 = int(segments[j][0])
+        rest = tuple((int(s) - s0, (float(v[0]), float(v[1]))) for s, v in segments[j:])
+        try:
+            c = plan_certificate(params, rest, x, gain, float(cert.ts), **kw)
+        except CertificateError as exc:
+            return f'segment {j} at step {k}: cannot be re-certified: {exc}'
+        if not c.verified:
+            return (f'segment {j} at step {k}: the remaining plan does not verify from the '
+                    f'recorded state [{x[0]:.3f}, {x[1]:.3f}]: {c.reason}')
+    return ''
 
 
 def _late_application(ack, step, mi, m, params, gain) -> str:

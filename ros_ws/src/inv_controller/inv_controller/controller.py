@@ -376,7 +376,12 @@ class Controller:
                 job = self._jobs.pop(0)
                 live = (any(o is job.order for o in self.pending)
                         or (self.plan is not None and self.plan.order is job.order))
-            if not live:
+                # a start proof is used only at its own step: skip one already passed or
+                # superseded by a later start (see _defer_plan)
+                stale = job.index == 0 and self.plan is None and (
+                    (self.last is not None and job.step <= self.last[0])
+                    or self._start_target.get(id(job.order), job.step) != job.step)
+            if not live or stale:
                 continue
             t0 = time.perf_counter()
             try:
@@ -416,8 +421,8 @@ class Controller:
             return False
         target = self._start_target.get(id(order), order.start_step)
         if target <= step:
-            ahead = max(self.anchor_ahead_steps,
-                        int(math.ceil(2.0 * self.anchor_cost_s / self.ts)) + 1)
+            cost = max(self.anchor_cost_s, ANCHOR_COST_PRIOR_S)
+            ahead = max(self.anchor_ahead_steps, int(math.ceil(2.0 * cost / self.ts)) + 1)
             ahead = min(ahead, max(1, order.start_step + self.max_start_delay_steps - step))
             m = closed_loop_matrix(self.params, self.gain, self.ts)
             ref = np.asarray(self.active[:2], dtype=float)
@@ -639,6 +644,8 @@ class Controller:
         return u_p, u_q, acks
 
 
+#: Wall time assumed for a proof ahead of time before one was measured (s).
+ANCHOR_COST_PRIOR_S = 0.03
 #: Measurements with |P| or |Q| above this (W, var) are not of this inverter.
 MAX_ABS_STATE = 1e7
 #: A measurement more than this many steps after the latest one is not of the running loop.
