@@ -319,10 +319,22 @@ def controller_key(ctl) -> tuple:
             float(ctl.grid_rate), float(ctl.grid_error), ctl.noise.as_tuple())
 
 
-def anchor_box(ctl) -> tuple:
-    """``x0_box`` (W, var) of an anchor: the switch tolerance plus the P/Q noise bound."""
-    return (float(ctl.switch_tolerance[0]) + float(ctl.noise.p),
-            float(ctl.switch_tolerance[1]) + float(ctl.noise.q))
+#: The smallest switch tolerance tried (W, var) when the configured one does not verify (a
+#: plan with almost no margin): still far above the rounding between the plant and the
+#: prediction (~1e-10 W for the demo's plans).
+MIN_SWITCH_TOLERANCE = 1e-6
+
+
+def anchor_boxes(ctl) -> list:
+    """``x0_box`` candidates (W, var) of an anchor: the switch tolerance plus the P/Q noise
+    bound; then :data:`MIN_SWITCH_TOLERANCE` plus the noise bound if that is smaller."""
+    out = []
+    for tol in (ctl.switch_tolerance, (MIN_SWITCH_TOLERANCE, MIN_SWITCH_TOLERANCE)):
+        box = (min(float(tol[0]), float(ctl.switch_tolerance[0])) + float(ctl.noise.p),
+               min(float(tol[1]), float(ctl.switch_tolerance[1])) + float(ctl.noise.q))
+        if box not in out:
+            out.append(box)
+    return out
 
 
 def compute_anchor(ctl, job: AnchorJob):
@@ -338,8 +350,7 @@ def compute_anchor(ctl, job: AnchorJob):
     if job.key != controller_key(ctl):
         return None, 'the controller\'s gain, period, plant or assumptions changed'
     segs = rebase(job.order.segments, job.index)
-    box = anchor_box(ctl)
-    kw = {'x0_box': box}
+    kw = {}
     if not ctl.noise.is_zero:
         kw['noise'] = ctl.noise
     if not math.isinf(ctl.grid_rate):
@@ -347,12 +358,17 @@ def compute_anchor(ctl, job: AnchorJob):
             return None, 'no V_G measurement to centre the envelope on'
         kw['envelope'] = GridEnvelope(float(job.vg), ctl.grid_rate, int(job.step - job.vg_step),
                                       ctl.grid_error + ctl.noise.vg)
-    try:
-        cert = plan_certificate(ctl.params, segs, job.x_pred, ctl.gain, ctl.ts, **kw)
-    except CertificateError as exc:
-        return None, f'the plan cannot be verified over the box: {exc}'
-    if not cert.verified:
-        return None, cert.reason
+    cert = None
+    for box in anchor_boxes(ctl):      # the configured box; a tight plan: a minimal one
+        try:
+            cert = plan_certificate(ctl.params, segs, job.x_pred, ctl.gain, ctl.ts,
+                                    x0_box=box, **kw)
+        except CertificateError as exc:
+            return None, f'the plan cannot be verified over the box: {exc}'
+        if cert.verified:
+            break
+    if cert is None or not cert.verified:
+        return None, cert.reason if cert is not None else 'no box to prove the plan from'
     m = closed_loop_matrix(ctl.params, ctl.gain, ctl.ts)
     if abs(np.linalg.det(m)) < 1e-12:
         return None, 'the closed loop M is singular: no inverse map'
