@@ -188,6 +188,7 @@ class Controller:
                              f'{max_start_delay_steps!r}')
         self.max_start_delay_steps = int(max_start_delay_steps)
         self._start_target: dict = {}           # id(order) -> start step of its latest job
+        self._anchor_failed: set = set()        # id(order) of plans a proof ahead refused
         self.anchor_cost_s = 0.0                # wall time of the latest proof ahead of time
         self.switch_tolerance = tol
         self.anchor_ahead_steps = int(anchor_ahead_steps)
@@ -394,6 +395,7 @@ class Controller:
             self.anchor_cost_s = time.perf_counter() - t0
             with self._anchor_lock:
                 if anchor is None:
+                    self._anchor_failed.add(id(job.order))
                     self.stats['anchors_failed'] += 1
                     self.stats['anchor_why'] = why
                 else:
@@ -415,8 +417,9 @@ class Controller:
         if self.on_job is None or self.max_start_delay_steps == 0 or self.plan is not None \
                 or step - order.start_step >= self.max_start_delay_steps \
                 or any(o.start_step <= step for o in self.pending[1:]) \
-                or order.params != self.params or not order.admitted:
-            return False
+                or order.params != self.params or not order.admitted \
+                or id(order) in self._anchor_failed:
+            return False                   # (a refused proof: the exact path says why, now)
         if find_anchor(self, order, 0, step, x) is not None:
             return False
         target = self._start_target.get(id(order), order.start_step)
@@ -447,6 +450,7 @@ class Controller:
                 del self.anchor_requested[key]
             for key in [k for k in self._start_target if k not in live]:
                 del self._start_target[key]
+            self._anchor_failed &= live
             self._jobs = [j for j in self._jobs if id(j.order) in live]
 
     def _verify(self, order: SetpointOrder, step: int, x, vg: float = math.nan) -> Ack:
