@@ -131,6 +131,10 @@ class ControllerNode(Node):
         self._pub_ack = self.create_publisher(SetpointAck, topics.SETPOINT_ACK, QoSProfile(
             depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self.published = {self._pub_cmd.topic_name: 0, self._pub_ack.topic_name: 0}
+        # the first serialisation of an ack (its type support, nested certificate types)
+        # costs ~17 ms: pay it now, not in the step that starts the first plan
+        from rclpy.serialization import serialize_message
+        serialize_message(SetpointAck())
         self._clock = self.get_clock()
         self.create_subscription(Measurement, topics.MEASUREMENT,
                                  guarded(self, 'measurement', self._on_measurement), qos,
