@@ -234,3 +234,37 @@ def test_a_worker_thread_computes_the_proofs_while_the_loop_runs(plan):
         worker.close()
     assert r.phases() == [('started', True), ('completed', True)], [a.reason for a in r.acks]
     assert r.violations == 0
+
+
+def test_the_noise_box_around_the_measurement_must_fit_too(plan):
+    """With measurement noise every true state within the noise of the measured one must map
+    back into the box: a measured state whose centre fits but whose noise box does not is
+    refused."""
+    ctl = Controller(P, K, TS, switch_tolerance=(0.01, 0.01))
+    order, an = _anchor(ctl, plan)
+    j = 4
+    m = np.linalg.inv(an.inv_pow[j])
+    # centre mapped back to 90 % of the box in P: inside without noise
+    x = an.switch_pred[j] + m @ np.array([0.9 * an.box[0], 0.0])
+    assert planexec.anchor_accepts(an, j, x, (0.0, 0.0))[0]
+    # a noise bound that (mapped back) adds more than the remaining 10 % in P
+    n = np.abs(an.inv_pow[j]).sum(axis=1)          # |M^-s| [1, 1]: growth of a unit box
+    grow = 0.2 * an.box[0] / n[0]
+    assert not planexec.anchor_accepts(an, j, x, (grow, grow))[0]
+
+
+def test_a_plan_whose_proof_ahead_is_refused_is_refused_at_its_start_by_the_exact_path(plan):
+    """A plan that does not verify from the predicted start: no anchor is kept (a fast path
+    that kept refused proofs would start it), and the exact path refuses it with the reason."""
+    segs = ((0, plan.segments[-1][1]),)                    # the target in one step: refused
+    assert not plan_certificate(P, segs, (0.0, 0.0), K, TS).verified
+    bad = SetpointOrder(TARGET[0], TARGET[1], START, 1, 'bad', True, tuple(np.ravel(K)), TS, P,
+                        segments=((0, plan.segments[0][1]), (1, plan.segments[-1][1])))
+    assert not plan_certificate(P, bad.segments, (0.0, 0.0), K, TS).verified
+    ctl = Controller(P, K, TS)
+    ctl.on_job = lambda: None
+    r = Rig(ctl=ctl)
+    r.run(START + 5, offer_at=5, order=bad)
+    assert ctl.stats['anchors'] == 0 and ctl.stats['anchors_failed'] >= 1
+    assert r.phases() == [('started', False)]
+    assert r.acks[0].applied_step == START and 'does not verify' in r.acks[0].reason
