@@ -31,10 +31,21 @@ CID = 'plan-A'
 
 
 @pytest.fixture(scope='module')
-def recorded():
+def tight_plan():
     tight = dataclasses.replace(P, u_min=P.u_min + 0.02, u_max=P.u_max - 0.02)
     pl = plan_transition(tight, TARGET, (0.0, 0.0), K, ts=DEFAULT_TS, suggest=False)
     assert pl.status == 'planned'
+    return pl
+
+
+@pytest.fixture(scope='module')
+def recorded(tight_plan):
+    return _record(tight_plan)
+
+
+def _record(pl, disturb=None):
+    """A lockstep run of the controller core and the simulator core; ``disturb(k, sim)`` may
+    move the plant's state before the measurement of step k (a disturbance)."""
     ctl = Controller(P, K, DEFAULT_TS)
     sim = Simulator(P, DEFAULT_TS, (0.0, 0.0),
                     GridProfileConfig(kind='random_walk', vg=110.0, sigma=0.2, seed=2), run_id=RUN)
@@ -49,6 +60,8 @@ def recorded():
     for k in range(START + LATE + 120):
         if k == START + LATE:
             assert ctl.offer(order) is None
+        if disturb is not None:
+            disturb(k, sim)
         md = sim.measurement()
         for key, v in zip(meas, (k, RUN, md.p, md.q, md.vg, k)):
             meas[key].append(v)
@@ -155,3 +168,31 @@ def test_plan_schedule_follows_the_controller_rule():
     # segment 1 due at 12 -> 13 (late by 1); segment 2 due at 14; segment 3 due at 17
     assert plan_schedule(10, segs, seen) == [(0, 10), (1, 13), (2, 14), (3, 17)]
     assert plan_schedule(10, segs, seen, end=14) == [(0, 10), (1, 13)]
+
+
+def test_a_plan_stopped_into_the_controllers_fallback_audits_clean(tight_plan):
+    """A disturbance at a switch: the controller refuses the rest of the plan, the reference
+    in force is not certified from the disturbed state, its proved fallback runs. The
+    fallback is on no topic but the commands: the audit re-derives it from the recorded
+    state (fallback_plan, the controller's rule) and the commands match the law under it."""
+    pl = tight_plan
+    j = 3
+    at = START + LATE + pl.segments[j][0]
+    for dx in ((3000.0, 3000.0), (-3000.0, -3000.0), (5000.0, 0.0), (0.0, 5000.0),
+               (-6000.0, 2000.0)):
+        def disturb(k, sim, dx=dx):
+            if k == at:
+                sim.p += dx[0]
+                sim.q += dx[1]
+        run, _ = _record(pl, disturb)
+        stops = [a for a in run.acks if a['plan_phase'] == 'stopped']
+        if stops and 'fallback plan of' in stops[0]['reason']:
+            break
+    else:
+        pytest.fail('no disturbance led to the fallback (the premise of this test)')
+    assert stops[0]['step'] == at
+    cmds = set(run.cmd['cert'][run.cmd['step'] >= at])
+    assert f'{CID}/fallback' in cmds                 # the fallback's references were served
+    rep = audit(run, params=P, gain=K)
+    assert rep.checks['commands match the control law'].ok, str(rep)
+    assert rep.ok, str(rep)

@@ -403,10 +403,29 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
                 continue
             if a.get('plan_phase') == 'completed':
                 continue                  # the last segment, already in force from the plan
+            if _fallback_id(a):
+                continue                  # the controller's own fallback plan: below
             in_force.setdefault(rid, []).append(
                 (int(a['step']), float(a['p']), float(a['q']), cid, g))
     for v in in_force.values():
         v.sort(key=lambda e: e[0])
+    # the controller's proved fallback (its stop rule, docs/plans.md): not on the setpoint
+    # topic, so re-derived here from the recorded state at the step it started and the
+    # reference in force then, as the controller derives it (fallback_plan is deterministic)
+    for a in run.acks:
+        fid = _fallback_id(a)
+        if not fid:
+            continue
+        rid, k = int(a['run_id']), int(a['step'])
+        got = _rederive_fallback(run, a, fid, rid, k, mi, m, params, gain, hold_ref,
+                                 in_force.get(rid, ()), seen.get(rid, ()))
+        if isinstance(got, str):
+            rep.notes.append(got)
+            continue
+        g = gain if gain is not None else None
+        for step_, p_, q_ in got:
+            in_force.setdefault(rid, []).append((step_, p_, q_, fid, g))
+        in_force[rid].sort(key=lambda e: e[0])
 
     def setpoint_at(run_id: int, step: int):
         ref = (float(hold_ref[0]), float(hold_ref[1]), '', gain)
@@ -561,6 +580,55 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
                          f'decision; the controller accepted {len(acc)} of them after '
                          're-verifying them itself')
     return rep
+
+
+def _fallback_id(ack) -> str:
+    """The id of the controller's fallback plan this ack starts ('' if none): a plan stopped
+    (or a restart) whose reason says a fallback plan runs."""
+    reason = str(ack.get('reason', ''))
+    if 'fallback plan of' not in reason:
+        return ''
+    cid = str(ack['id'])
+    if ack.get('plan_phase') == 'stopped':
+        return cid.split('/')[0] + '/fallback'
+    if ack.get('plan_phase') == 'started' and ack.get('accepted') and cid.endswith('/fallback'):
+        return cid
+    return ''
+
+
+def _rederive_fallback(run, ack, fid, rid, k, mi, m, params, gain, hold_ref, entries, seen):
+    """``[(step, P_ref, Q_ref)]`` of the fallback ``fid`` started at step ``k``, or a note why
+    it could not be re-derived."""
+    from inv_certificate.certificate import CertificateError
+    from inv_certificate.plan import fallback_plan
+    cert = ack.get('certificate')
+    ts = float(cert.ts) if cert is not None else None
+    if ts is None:
+        ts = next((float(d['certificate'].ts) for d in run.decisions if d.get('certificate')),
+                  None)
+    i = mi.get((rid, k))
+    if params is None or gain is None or ts is None or i is None:
+        return (f'{fid}: the fallback plan started at step {k} could not be re-derived (no '
+                'plant parameters, gain, period or recorded measurement of that step)')
+    if ack.get('plan_phase') == 'started':          # after a restart: to the hold setpoint
+        ref = (float(hold_ref[0]), float(hold_ref[1]))
+    else:                                            # the reference in force before the stop
+        ref = (float(hold_ref[0]), float(hold_ref[1]))
+        for s_, p_, q_, cid_, _g in entries:
+            if s_ < k and not cid_.startswith('gain-change-'):
+                ref = (p_, q_)
+    x = (float(m['p'][i]), float(m['q'][i]))
+    try:
+        fb = fallback_plan(params, x, gain, ts=ts, hold=ref)
+    except CertificateError as exc:
+        return f'{fid}: the fallback plan started at step {k} could not be re-derived: {exc}'
+    if fb.status not in ('direct', 'planned'):
+        return (f'{fid}: the fallback plan started at step {k} could not be re-derived: '
+                f'{fb.reason}')
+    end = next((int(b['step']) for b in run.acks if str(b['id']) == fid and int(b['run_id'])
+                == rid and b.get('plan_phase') == 'stopped' and int(b['step']) > k), None)
+    sched = plan_schedule(k, fb.segments, seen, end)
+    return [(s_, float(fb.segments[j][1][0]), float(fb.segments[j][1][1])) for j, s_ in sched]
 
 
 def plan_schedule(start: int, segments, steps_seen, end=None) -> list:
