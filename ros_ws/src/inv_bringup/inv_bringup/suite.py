@@ -148,7 +148,10 @@ class Suite:
             self.controller = ControllerNode(
                 context=context, namespace=self.namespace, parameter_overrides=plant + [
                     Parameter('ts', value=float(cfg.ts)), Parameter('gain', value=gain),
-                    Parameter('allow_gain_parameter', value=bool(cfg.allow_gain_parameter))]
+                    Parameter('allow_gain_parameter', value=bool(cfg.allow_gain_parameter)),
+                    # lockstep: a plan's start never waits for its proof ahead of time
+                    Parameter('plan.max_start_delay_steps',
+                              value=0 if cfg.mode == 'lockstep' else 1000)]
                 + kdir + (pair if node_has_param('controller', 'pairing_token') else [])
                 + ctl_env + assumed)
             self.nodes.append(self.controller)
