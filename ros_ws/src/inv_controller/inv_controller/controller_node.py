@@ -299,9 +299,9 @@ class AnchorWorker:
     """The thread that computes plan proofs ahead of time (``Controller.compute_anchors``).
 
     It never blocks the measurement callback: jobs are queued by the core and the
-    results handed back under the core's lock. The interpreter's switch interval is
-    lowered (to at most 0.2 ms) so that the callback thread gets the GIL back within a
-    fraction of a control period while a proof is being computed.
+    results handed back under the core's lock. While it computes, the interpreter's
+    switch interval is lowered (to at most 0.2 ms; restored after) so that the callback
+    thread gets the GIL back within a fraction of a control period.
     """
 
     SWITCH_INTERVAL_S = 2e-4
@@ -313,7 +313,7 @@ class AnchorWorker:
         self._log = logger
         self._event = threading.Event()
         self._stop = False
-        sys.setswitchinterval(min(sys.getswitchinterval(), self.SWITCH_INTERVAL_S))
+        self._sys = sys
         self._thread = threading.Thread(target=self._loop, name='plan-precompute', daemon=True)
         self._thread.start()
 
@@ -326,10 +326,14 @@ class AnchorWorker:
             self._event.clear()
             if self._stop:
                 break
+            before = self._sys.getswitchinterval()
+            self._sys.setswitchinterval(min(before, self.SWITCH_INTERVAL_S))
             try:
                 self._core.compute_anchors()
             except Exception as exc:  # noqa: BLE001  never take the thread down
                 self._log.error(f'plan precomputation failed: {exc!r}', throttle_duration_sec=1.0)
+            finally:
+                self._sys.setswitchinterval(before)
 
     def close(self) -> None:
         self._stop = True
