@@ -13,6 +13,7 @@ step (independent truth: U = ||u|| / V_G from the command the controller compute
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 
 import numpy as np
@@ -268,3 +269,24 @@ def test_a_plan_whose_proof_ahead_is_refused_is_refused_at_its_start_by_the_exac
     assert ctl.stats['anchors'] == 0 and ctl.stats['anchors_failed'] >= 1
     assert r.phases() == [('started', False)]
     assert r.acks[0].applied_step == START and 'does not verify' in r.acks[0].reason
+
+
+def test_no_proof_is_computed_for_a_start_already_taken(plan):
+    """Jobs left in the queue when a plan starts are dropped, not computed (a worker that
+    computed them would take the GIL from the measurement callback during the plan)."""
+    ctl = Controller(P, K, TS)
+    r = Rig(ctl=ctl, precompute=False)
+    r.run(6, offer_at=5, order=_order(plan))
+    order = ctl.pending[0]
+    first = list(ctl._jobs)
+    assert len(first) == 1 and first[0].index == 0
+    assert ctl.compute_anchors() == 1                     # the start proof: computed
+    # a second start proof for the same order queued (as a deferral would), then the start
+    ctl.submit_anchor(dataclasses.replace(first[0], step=START + 50))
+    ctl._start_target[id(order)] = START + 50
+    r.run(START - 6 + 1)                                   # the plan starts at START (fast)
+    assert r.phases() == [('started', True)] and ctl.plan is not None
+    assert ctl.compute_anchors() == 0                      # the stale start job: dropped
+    r.precompute = True
+    r.run(100)
+    assert r.phases() == [('started', True), ('completed', True)]

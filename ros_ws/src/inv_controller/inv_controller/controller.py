@@ -375,15 +375,8 @@ class Controller:
                 if not self._jobs:
                     break
                 job = self._jobs.pop(0)
-                live = (any(o is job.order for o in self.pending)
-                        or (self.plan is not None and self.plan.order is job.order))
-                # a start proof is used only at its own step: skip one already passed or
-                # superseded by a later start (see _defer_plan)
-                stale = job.index == 0 and self.plan is None and (
-                    (self.last is not None and job.step <= self.last[0])
-                    or self._start_target.get(id(job.order), job.step) != job.step)
-            if not live or stale:
-                continue
+                if not self._job_useful(job):
+                    continue
             t0 = time.perf_counter()
             try:
                 anchor, why = compute_anchor(self, job)
@@ -437,6 +430,20 @@ class Controller:
                                          (float(x_sw[0]), float(x_sw[1])), float(vg), int(step),
                                          controller_key(self)))
         return True
+
+    def _job_useful(self, job) -> bool:
+        """Is the proof ``job`` still of use (no CPU, hence no GIL, spent on one that is not)?
+
+        A start proof (index 0) only while its order is pending, its step not passed and
+        not superseded by a later start (:meth:`_defer_plan`); a switch proof only while
+        its order's plan runs and the switch is still ahead of the segment in force.
+        """
+        run = self.plan
+        if job.index == 0:
+            return (any(o is job.order for o in self.pending)
+                    and (self.last is None or job.step > self.last[0])
+                    and self._start_target.get(id(job.order), job.step) == job.step)
+        return run is not None and run.order is job.order and job.index > run.index
 
     def _prune_anchors(self) -> None:
         """Forget proofs of orders that are neither pending nor running (O(kept))."""
