@@ -1,5 +1,5 @@
 """Plan execution by the controller core: CPU per ``on_measurement`` call over a planned run
-(the 38-segment plan to [8000, -3000] from the origin, shipped gain), exact re-verification
+(the plan to [8000, -3000] from the origin, shipped gain), exact re-verification
 at every switch (the reference path, before) against switches proved ahead of time (after),
 and the CPU of one proof ahead of time (off the measurement path).
 
