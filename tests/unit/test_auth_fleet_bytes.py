@@ -35,10 +35,11 @@ def _s(x: str) -> bytes:
     return struct.pack('>I', len(b)) + b
 
 
-def _independent_reservation(kid, ns, op, txn, p, q, mode, t_sw, dl, step, nonce, stamp):
-    """docs/security.md §4b, reservation layout v1, written out with struct only."""
-    return (b'INV-SUITE/RESERVE-SETPOINT\x00' + struct.pack('>H', 1) + _s(kid) + _s(ns)
-            + bytes([op]) + _s(txn) + struct.pack('>dd', p, q) + _s(mode)
+def _independent_reservation(kid, ns, op, txn, p, q, mode, plan, t_sw, dl, step, nonce,
+                             stamp):
+    """docs/security.md §4b, reservation layout v2, written out with struct only."""
+    return (b'INV-SUITE/RESERVE-SETPOINT\x00' + struct.pack('>H', 2) + _s(kid) + _s(ns)
+            + bytes([op]) + _s(txn) + struct.pack('>dd', p, q) + _s(mode) + bytes([plan])
             + struct.pack('>ddQ', t_sw, dl, step) + struct.pack('>I', len(nonce)) + nonce
             + struct.pack('>q', stamp))
 
@@ -75,17 +76,24 @@ def _rv(disp, **kw):
 
 def test_reservation_bytes_match_the_documented_layout(disp):
     nonce = bytes(range(16))
-    f = ReservationFields(op=1, txn_id='txn-ä', p_ref=-0.0, q_ref=1e300, mode='',
-                          switch_time=1.25, deadline=-3.5, switch_step=2**64 - 1,
-                          namespace='/inv1', nonce=nonce, stamp_ns=-7)
     kid = _kid(disp)
-    assert reservation_bytes(f, kid) == _independent_reservation(
-        kid, '/inv1', 1, 'txn-ä', -0.0, 1e300, '', 1.25, -3.5, 2**64 - 1, nonce, -7)
+    for plan in (False, True):
+        f = ReservationFields(op=1, txn_id='txn-ä', p_ref=-0.0, q_ref=1e300, mode='',
+                              plan=plan, switch_time=1.25, deadline=-3.5,
+                              switch_step=2**64 - 1, namespace='/inv1', nonce=nonce,
+                              stamp_ns=-7)
+        assert reservation_bytes(f, kid) == _independent_reservation(
+            kid, '/inv1', 1, 'txn-ä', -0.0, 1e300, '', int(plan), 1.25, -3.5, 2**64 - 1,
+            nonce, -7)
     s = _res(disp)
     # the signature verifies with the public key over the independently built bytes
     disp.public_key().verify(s.signature, _independent_reservation(
-        _kid(disp), '/inv1', 2, 'txn-1', 500.0, -20.0, 'sampled', 1765000003.5, 1765000003.0,
-        0, s.fields.nonce, NOW))
+        _kid(disp), '/inv1', 2, 'txn-1', 500.0, -20.0, 'sampled', 0, 1765000003.5,
+        1765000003.0, 0, s.fields.nonce, NOW))
+    p = _res(disp, plan=True)
+    disp.public_key().verify(p.signature, _independent_reservation(
+        _kid(disp), '/inv1', 2, 'txn-1', 500.0, -20.0, 'sampled', 1, 1765000003.5,
+        1765000003.0, 0, p.fields.nonce, NOW))
 
 
 def test_fleet_request_bytes_match_the_documented_layout(disp):
@@ -107,7 +115,7 @@ def test_genuine_reservation_is_accepted_once(disp):
 
 @pytest.mark.parametrize('field,value', [
     ('op', 3), ('txn_id', 'txn-2'), ('p_ref', 500.0000001), ('q_ref', 20.0), ('mode', ''),
-    ('switch_time', 1765000004.5), ('deadline', 1765000003.25), ('switch_step', 7),
+    ('plan', True), ('switch_time', 1765000004.5), ('deadline', 1765000003.25), ('switch_step', 7),
     ('namespace', '/inv2'), ('nonce', bytes(16)), ('stamp_ns', NOW + 1)])
 def test_every_signed_field_is_covered(disp, field, value):
     s = _res(disp)
@@ -138,6 +146,8 @@ def test_reservation_refusals(disp, other):
     bad = dataclasses.replace(f, p_ref=float('nan'))
     assert v.verify(bad, s.key_id, s.signature, NOW).code == MALFORMED
     bad = dataclasses.replace(f, op=256)
+    assert v.verify(bad, s.key_id, s.signature, NOW).code == MALFORMED
+    bad = dataclasses.replace(f, plan=1)                # not a bool: no encoding
     assert v.verify(bad, s.key_id, s.signature, NOW).code == MALFORMED
     # none of the refusals burnt the genuine nonce
     assert v.verify(f, s.key_id, s.signature, NOW) is None

@@ -302,7 +302,8 @@ class AdmissionNode(Node):
         r = self.reservations.handle(op, request.txn_id, request.p_ref,
                                      request.q_ref, request.mode, request.switch_time,
                                      request.deadline, int(request.switch_step),
-                                     self._wall_s(), signer=signer, check_match=True)
+                                     self._wall_s(), signer=signer, check_match=True,
+                                     plan=bool(request.plan))
         response.ok = r.ok
         response.reason = r.reason
         response.state = r.state
@@ -313,6 +314,11 @@ class AdmissionNode(Node):
         if r.certificate is not None:
             certificate_to_msg(r.certificate, response.certificate,
                                cert_id=r.certificate_id, start_step=int(r.switch_step))
+        from inv_interfaces.msg import PlanSegment
+        response.plan_status = r.plan_status
+        response.segments = [PlanSegment(start_step=int(st), p_ref=float(v[0]),
+                                         q_ref=float(v[1])) for st, v in r.segments]
+        response.plan_duration_steps = int(r.duration_steps)
         if r.schedule:
             sp = Setpoint()
             sp.header.stamp = self.get_clock().now().to_msg()
@@ -320,6 +326,8 @@ class AdmissionNode(Node):
             sp.run_id = int(r.run_id)
             sp.certificate = response.certificate
             sp.pairing_token = self.pairing_token
+            if r.plan_status == 'planned':          # the reserved plan, signed as one
+                sp.segments = list(response.segments)
             # signed like every setpoint (the controller applies nothing else), naming the
             # dispatcher-signed COMMIT (key id, nonce) it answers, for the audit
             try:

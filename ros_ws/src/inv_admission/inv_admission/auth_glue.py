@@ -121,6 +121,7 @@ def record_reservation(decision, request, op_name: str, auth_code: str, signer: 
     decision.switch_time = float(request.switch_time)
     decision.deadline = float(request.deadline)
     decision.switch_step = int(request.switch_step)
+    decision.plan_requested = bool(getattr(request, 'plan', False))
     record_request(decision, request, auth_code, signer)
 
 

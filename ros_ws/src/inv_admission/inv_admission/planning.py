@@ -34,7 +34,8 @@ import numpy as np
 
 from inv_certificate.certificate import CertificateError, certify
 
-__all__ = ['request_plan', 'PLAN_LEAD_FRACTION', 'PLAN_RETRIES', 'PLAN_MARGIN']
+__all__ = ['request_plan', 'share_at', 'ShareProof', 'recheck_plan', 'PLAN_LEAD_FRACTION',
+           'PLAN_RETRIES', 'PLAN_MARGIN']
 
 #: Planning may take at most this fraction of the lead (wall time) before the start moves.
 PLAN_LEAD_FRACTION = 0.5
@@ -152,6 +153,99 @@ def request_plan(adm, p_ref, q_ref, mode: str, dry_run: bool, now_s: float):
     # not_found (or a planned result that did not verify): the one-step certificate
     return Outcome(admitted=False, scheduled=False, certificate=plan.certificate or one,
                    error=plan.reason, **common)
+
+
+@dataclasses.dataclass(frozen=True)
+class ShareProof:
+    """A fleet share proved from the state predicted at a fixed switch step
+    (:func:`share_at`).
+
+    ``status``: ``'direct'`` (``certificate`` the one-step Certificate, ``plan`` None),
+    ``'planned'`` (``plan`` the Plan, ``certificate`` its verified PlanCertificate), else
+    the planner's status (``'unreachable'``, ``'not_found'``) or ``''`` with ``reason``
+    saying why there is no proof. ``x0``: the predicted state at the switch (W, var).
+    """
+
+    status: str
+    certificate: object = None
+    plan: object = None
+    x0: tuple = (0.0, 0.0)
+    reason: str = ''
+
+    @property
+    def ok(self) -> bool:
+        return self.status in ('direct', 'planned')
+
+
+def share_at(adm, p_ref, q_ref, mode: str, start: int, *, plan: bool) -> ShareProof:
+    """Prove ``[p_ref, q_ref]`` from the state predicted at the given ``start`` step (a
+    fleet reservation's switch step; :mod:`inv_admission.reservation`); never raises.
+
+    One step first (mode ``mode``); when that is not admitted and ``plan`` is asked,
+    the same planner path as a ``request_setpoint`` with ``plan = true``
+    (:func:`_plan_from`: the plan from the state predicted at ``start``, with the
+    reference in force at ``start - 1`` as the route's start). The start does not move
+    (the dispatcher chose the switch for every inverter): a plan that is not ready
+    before the switch is caught at COMMIT (too late).
+    """
+    cfg = adm.cfg
+    target = (float(p_ref), float(q_ref))
+    x0 = adm.predict(start)
+    xt = (float(x0[0]), float(x0[1]))
+    try:
+        one = certify(cfg.params, target, x0, adm.gain, ts=cfg.ts, mode=mode)
+    except CertificateError as exc:
+        return ShareProof('', x0=xt, reason=f'cannot certify: {exc}')
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except BaseException as exc:  # noqa: BLE001  a solver failure is no certificate
+        return ShareProof('', x0=xt, reason=f'cannot certify: {type(exc).__name__}: {exc}')
+    if one.admitted:
+        return ShareProof('direct', certificate=one, x0=xt)
+    if not plan:
+        return ShareProof('', certificate=one, x0=xt, reason=one.reason)
+    from inv_admission.admission import SOUND_MODES
+    if mode not in SOUND_MODES:
+        return ShareProof('', certificate=one, x0=xt, reason=(
+            f'plans are proved for the loop that runs (mode {" or ".join(SOUND_MODES)}), '
+            f'not in mode {mode!r}'))
+    try:
+        pl, _x = _plan_from(adm, target, int(start))
+    except CertificateError as exc:
+        return ShareProof('', certificate=one, x0=xt, reason=f'cannot plan: {exc}')
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except BaseException as exc:  # noqa: BLE001  a planner failure is no plan
+        return ShareProof('', certificate=one, x0=xt,
+                          reason=f'cannot plan: {type(exc).__name__}: {exc}')
+    if pl.status == 'planned' and pl.admitted:
+        return ShareProof('planned', certificate=pl.certificate, plan=pl, x0=xt,
+                          reason=f'one step is not admitted ({one.reason}); '
+                                 f'{pl.reason.split("; ")[0]}')
+    return ShareProof(pl.status if pl.status != 'direct' else '',
+                      certificate=pl.certificate or one, x0=xt,
+                      reason=f'one step is not admitted ({one.reason}); no plan: {pl.reason}')
+
+
+def recheck_plan(adm, plan, x0):
+    """The exact proof of ``plan``'s segments from ``x0`` (the state predicted now at its
+    start) with the admission's plant, gain and ``ts``
+    (:func:`inv_certificate.plan.plan_certificate`); (certificate, None) when it verifies,
+    else (certificate or None, why not). Never raises."""
+    from inv_certificate.plan import plan_certificate
+    cfg = adm.cfg
+    try:
+        cert = plan_certificate(cfg.params, plan.segments, x0, adm.gain, cfg.ts,
+                                fallback_steps=getattr(plan.certificate, 'fallback_steps', 0))
+    except CertificateError as exc:
+        return None, f'cannot re-verify the plan: {exc}'
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except BaseException as exc:  # noqa: BLE001
+        return None, f'cannot re-verify the plan: {type(exc).__name__}: {exc}'
+    if not cert.verified:
+        return cert, f'the plan no longer verifies: {cert.reason}'
+    return cert, None
 
 
 def _with(out, **changes):

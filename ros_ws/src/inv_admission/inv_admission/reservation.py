@@ -9,18 +9,26 @@ core and answers the four operations of ``inv_interfaces/srv/ReserveSetpoint``:
     latest measurement's stamp: the first step whose stamp, extrapolated at one
     step per ``ts``, is at or after it), certify the share from the state
     predicted at that step (exact, V_G-independent: see
-    :mod:`inv_admission.admission`), and hold it until ``deadline``. At most
-    one reservation is held; after the deadline it is ``expired`` by itself
-    (nothing was applied: this covers a dispatcher that died).
+    :mod:`inv_admission.admission`), and hold it until ``deadline``. With
+    ``plan`` a share that one step does not reach is planned there, from the
+    same prediction, by the planner path of ``request_setpoint`` with
+    ``plan = true`` (:func:`inv_admission.planning.share_at`): the reservation
+    then holds the plan and its certificate (the dispatcher sends no segments;
+    the admission proves its own). At most one reservation is held; after the
+    deadline it is ``expired`` by itself (nothing was applied: this covers a
+    dispatcher that died).
 ``COMMIT``
     schedule the reserved share for the switch step, as an ordinary admitted
-    setpoint (the node publishes it; the controller re-verifies it). Refused
+    setpoint, or the reserved plan (every segment scheduled under one
+    certificate id from the switch step, published as one Setpoint with
+    ``segments``; the controller executes and re-verifies it). Refused
     when the reservation expired or is another transaction's, the simulator
     run changed, the gain changed or a change is pending, the switch step was
     reached already, or the state predicted at the switch moved off the one
     certified at PREPARE (another setpoint was scheduled meanwhile, a new
-    measurement disagrees); the share is also re-certified from the prediction
-    now and refused if that fails.
+    measurement disagrees); the share (or its plan, with
+    :func:`inv_certificate.plan.plan_certificate`) is also re-certified from the
+    prediction now and refused if that fails.
 ``ABORT``
     release the reservation (idempotent; refused once committed).
 ``STATUS``
@@ -32,7 +40,7 @@ COMMIT and ABORT first (:mod:`inv_admission.auth_glue`, docs/security.md §4b)
 and passes the signer's key id here: a reservation is bound to the key that
 prepared it (a COMMIT or ABORT signed by another key is refused and changes
 nothing), and with ``check_match`` a COMMIT must repeat exactly the signed
-share, mode, switch time, deadline and switch step of its PREPARE.
+share, mode, plan flag, switch time, deadline and switch step of its PREPARE.
 
 Nothing here raises on bad input: every refusal is a :class:`Reply` with a
 reason.
@@ -48,6 +56,7 @@ import numpy as np
 from inv_certificate.certificate import Certificate, CertificateError, certify
 
 from inv_admission.admission import MAX_STEP_GAP, SOUND_MODES, Admission
+from inv_admission.planning import recheck_plan, share_at
 
 __all__ = ['PREPARE', 'COMMIT', 'ABORT', 'STATUS', 'OPS', 'Reply', 'Reservations',
            'STATE_TOLERANCE', 'MAX_HOLD_S', 'MIN_LEAD_STEPS']
@@ -72,7 +81,9 @@ class Reply:
     """The answer to one operation (fields as in ReserveSetpoint's response).
 
     When ``schedule`` is True (a COMMIT that succeeded now) the caller publishes
-    the setpoint: ``certificate``, ``certificate_id``, ``switch_step``, ``run_id``.
+    the setpoint: ``certificate``, ``certificate_id``, ``switch_step``, ``run_id``,
+    and, for a plan (``plan_status == 'planned'``), its ``segments``
+    ((start_step relative to the switch, (P, Q)), ...).
     """
 
     ok: bool
@@ -85,6 +96,9 @@ class Reply:
     certificate: Certificate | None = None
     certificate_id: str = ''
     schedule: bool = False
+    plan_status: str = ''             # '' (no plan asked) | direct | planned | ... (refused)
+    segments: tuple = ()              # planned: ((start_step, (P, Q)), ...), relative
+    duration_steps: int = 0           # planned: the last switch, steps after switch_step
 
 
 @dataclass
@@ -102,7 +116,9 @@ class _Held:
     state: str = 'reserved'           # reserved | committed | aborted | expired
     certificate_id: str = ''
     signer: str = ''                  # key id of the dispatcher that prepared it
-    asked: tuple = ()                 # (p, q, mode, switch_time, deadline, switch_step) asked
+    asked: tuple = ()                 # (p, q, mode, plan, switch_time, deadline, switch_step)
+    plan: object | None = None        # inv_certificate.plan.Plan when the share is planned
+    plan_status: str = ''             # '' (no plan asked) | direct | planned
 
 
 def _finite(v) -> bool:
@@ -129,11 +145,15 @@ class Reservations:
     def _reply(self, ok: bool, reason: str = '', **kw) -> Reply:
         h = self.held
         base = dict(state='idle', txn_id='', switch_step=0, run_id=0, previous=(0.0, 0.0),
-                    certificate=None, certificate_id='')
+                    certificate=None, certificate_id='', plan_status='', segments=(),
+                    duration_steps=0)
         if h is not None:
             base.update(state=h.state, txn_id=h.txn_id, switch_step=h.switch_step,
                         run_id=h.run_id, previous=h.previous, certificate=h.certificate,
-                        certificate_id=h.certificate_id)
+                        certificate_id=h.certificate_id, plan_status=h.plan_status,
+                        segments=tuple(h.plan.segments) if h.plan is not None else (),
+                        duration_steps=int(h.plan.duration_steps) if h.plan is not None
+                        else 0)
         base.update(kw)
         return Reply(ok=ok, reason=reason, **base)
 
@@ -167,11 +187,20 @@ class Reservations:
                           'of lead are needed)')
         if step > lt.step + MAX_STEP_GAP:
             return None, f'switch step {step} is more than {MAX_STEP_GAP} steps ahead'
-        last = self.core.schedule.entries[-1][0] if self.core.schedule.entries else -1
+        last = self._last_start()
         if step <= last:
             return None, (f'a setpoint is already scheduled for step {last}, at or after the '
                           f'switch step {step}')
         return step, None
+
+    def _last_start(self) -> int:
+        """Latest scheduled start of a single setpoint or of a plan (-1: none). The later
+        switches of a plan in progress do not count: a committed share cancels them from
+        its switch step on, as a new request does (``Admission.cancel_plans_from``)."""
+        c = self.core
+        firsts = [s for s, _, cid in c.schedule.entries
+                  if cid not in c.plans or s == c.plans[cid]]
+        return max(firsts) if firsts else -1
 
     def _certify(self, share, x0, mode) -> tuple:
         """(certificate, None) or (None, why it failed)."""
@@ -187,12 +216,16 @@ class Reservations:
 
     # --------------------------------------------------------------- operations
     def handle(self, op, txn_id, p_ref, q_ref, mode, switch_time, deadline, switch_step,
-               now_s, *, signer: str = '', check_match: bool = False) -> Reply:
+               now_s, *, signer: str = '', check_match: bool = False,
+               plan: bool = False) -> Reply:
         """Dispatch one request; never raises on bad input.
 
         ``signer``: key id of the (verified) dispatcher signature; the reservation is
-        bound to it. ``check_match``: a COMMIT must carry exactly the fields of its PREPARE.
+        bound to it. ``check_match``: a COMMIT must carry exactly the fields of its PREPARE
+        (``plan`` included). ``plan``: PREPARE may plan a share one step does not reach.
         """
+        if not isinstance(plan, bool):
+            return self._reply(False, f'plan must be a bool, got {plan!r}')
         if not isinstance(txn_id, str) or len(txn_id) > MAX_TXN_ID or \
                 not txn_id.isprintable():
             return self._reply(False, f'txn_id must be printable text of at most '
@@ -200,14 +233,16 @@ class Reservations:
         self.tick(now_s)
         if op == PREPARE:
             r = self.prepare(txn_id, p_ref, q_ref, mode, switch_time, deadline,
-                             switch_step, now_s)
+                             switch_step, now_s, plan=plan)
             if r.ok and self.held is not None:
                 self.held.signer = signer
-                self.held.asked = (p_ref, q_ref, mode, switch_time, deadline, switch_step)
+                self.held.asked = (p_ref, q_ref, mode, plan, switch_time, deadline,
+                                   switch_step)
             return r
         if op == COMMIT:
-            why = self.bound_to(txn_id, signer, (p_ref, q_ref, mode, switch_time, deadline,
-                                                 switch_step) if check_match else None)
+            why = self.bound_to(txn_id, signer, (p_ref, q_ref, mode, plan, switch_time,
+                                                 deadline, switch_step)
+                                if check_match else None)
             return self._reply(False, why) if why else self.commit(txn_id, now_s)
         if op == ABORT:
             why = self.bound_to(txn_id, signer)
@@ -218,8 +253,9 @@ class Reservations:
                                   '4 STATUS)')
 
     def prepare(self, txn_id, p_ref, q_ref, mode, switch_time, deadline, switch_step,
-                now_s) -> Reply:
-        """Certify and hold ``[p_ref, q_ref]`` for the switch step until ``deadline``."""
+                now_s, *, plan: bool = False) -> Reply:
+        """Certify and hold ``[p_ref, q_ref]`` for the switch step until ``deadline``
+        (with ``plan``: one step, else a plan from the state predicted there)."""
         c = self.core
         self.tick(now_s)
         if not txn_id:
@@ -252,20 +288,23 @@ class Reservations:
         step, why = self.switch_step(switch_time, switch_step)
         if why:
             return self._reply(False, why)
-        x0 = c.predict(step)
         share = (float(p_ref), float(q_ref))
-        cert, why = self._certify(share, x0, mode)
-        if why:
-            return self._reply(False, why)
-        if not cert.admitted:
+        proof = share_at(c, share[0], share[1], mode, step, plan=plan)
+        if proof.certificate is None:
+            return self._reply(False, proof.reason, plan_status=proof.status if plan else '')
+        if not proof.ok:
+            why = proof.reason if plan else proof.certificate.reason
             return self._reply(False, f'share [{share[0]:g}, {share[1]:g}] not certified from '
-                                      f'the state predicted at step {step}: {cert.reason}',
-                               certificate=cert, switch_step=step, state='idle', txn_id='')
+                                      f'the state predicted at step {step}: {why}',
+                               certificate=proof.certificate, switch_step=step, state='idle',
+                               txn_id='', plan_status=proof.status if plan else '',
+                               previous=(0.0, 0.0), certificate_id='', segments=(),
+                               duration_steps=0)
         self.held = _Held(txn_id, share, mode, step, float(deadline), c.latest.run_id,
-                          tuple(float(v) for v in c.gain.ravel()),
-                          (float(x0[0]), float(x0[1])),
-                          tuple(float(v) for v in c.ref_at(step)), cert)
-        return self._reply(True)
+                          tuple(float(v) for v in c.gain.ravel()), proof.x0,
+                          tuple(float(v) for v in c.ref_at(step)), proof.certificate,
+                          plan=proof.plan, plan_status=proof.status if plan else '')
+        return self._reply(True, proof.reason if proof.status == 'planned' else '')
 
     def bound_to(self, txn_id, signer, asked=None) -> str:
         """Why a COMMIT/ABORT of ``txn_id`` signed by ``signer`` may not act on the held
@@ -282,8 +321,8 @@ class Reservations:
             return (f'transaction {h.txn_id} was prepared by dispatcher key {h.signer}, this '
                     f'request is signed by {str(signer)[:64]!r}: refused, nothing changed')
         if asked is not None and h.state == 'reserved' and tuple(asked) != tuple(h.asked):
-            return (f'the COMMIT of {txn_id} does not repeat its PREPARE (share, mode, switch '
-                    'time, deadline, switch step): refused, the reservation is kept')
+            return (f'the COMMIT of {txn_id} does not repeat its PREPARE (share, mode, plan, '
+                    'switch time, deadline, switch step): refused, the reservation is kept')
         return ''
 
     def commit(self, txn_id, now_s) -> Reply:
@@ -311,7 +350,7 @@ class Reservations:
         if lt.step + MIN_LEAD_STEPS > h.switch_step:
             return fail(f'too late: the latest measurement is step {lt.step}, the switch '
                         f'step {h.switch_step}')
-        last = c.schedule.entries[-1][0] if c.schedule.entries else -1
+        last = self._last_start()
         if last >= h.switch_step:
             return fail(f'a setpoint was scheduled for step {last} since PREPARE')
         why = c.check_request(h.share[0], h.share[1], h.mode, now_s)
@@ -323,16 +362,28 @@ class Reservations:
             return fail(f'the state moved: predicted at step {h.switch_step} is '
                         f'[{x0[0]:.3f}, {x0[1]:.3f}], certified from [{h.x_pred[0]:.3f}, '
                         f'{h.x_pred[1]:.3f}] (W, var)')
-        cert, why = self._certify(h.share, x0, h.mode)
-        if why:
-            return fail(why)
-        if not cert.admitted:
-            return fail(f'the share is no longer certified: {cert.reason}')
+        if h.plan is not None:
+            cert, why = recheck_plan(c, h.plan, x0)
+            if why:
+                return fail(why)
+        else:
+            cert, why = self._certify(h.share, x0, h.mode)
+            if why:
+                return fail(why)
+            if not cert.admitted:
+                return fail(f'the share is no longer certified: {cert.reason}')
         c.seq += 1
         h.certificate_id = f'{c.id_prefix}-{c.seq:06d}'
         h.certificate = cert
         h.state = 'committed'
-        c.schedule.entries.append((h.switch_step, h.share, h.certificate_id))
+        c.cancel_plans_from(h.switch_step)       # a plan in progress stops at the switch
+        if h.plan is not None:
+            for s, v in h.plan.segments:
+                c.schedule.entries.append((h.switch_step + int(s), (float(v[0]), float(v[1])),
+                                           h.certificate_id))
+            c.plans[h.certificate_id] = h.switch_step
+        else:
+            c.schedule.entries.append((h.switch_step, h.share, h.certificate_id))
         return self._reply(True, schedule=True)
 
     def abort(self, txn_id) -> Reply:

@@ -125,7 +125,7 @@ def _reservation_fields(rec, op):
         raise ValueError(f'reservation_op {op!r} is not prepare, commit or abort')
     return ReservationFields(
         op=_RESERVATION_OPS[op], txn_id=_get(rec, 'txn_id', ''), p_ref=_get(rec, 'p_ref'),
-        q_ref=_get(rec, 'q_ref'), mode=_get(rec, 'mode', ''),
+        q_ref=_get(rec, 'q_ref'), mode=_get(rec, 'mode', ''), plan=bool(_get(rec, 'plan', False)),
         switch_time=_get(rec, 'switch_time', 0.0), deadline=_get(rec, 'deadline', 0.0),
         switch_step=int(_get(rec, 'switch_step', 0)), namespace=_get(rec, 'namespace', ''),
         nonce=_get(rec, 'nonce'), stamp_ns=_get(rec, 'stamp_ns'))

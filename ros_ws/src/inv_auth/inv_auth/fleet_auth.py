@@ -8,10 +8,13 @@ signature, namespace, window, nonce store surviving a restart).
 **Reservation** (``<ns>/reserve_setpoint``; the dispatcher signs, every
 inverter's admission verifies, docs/security.md §4b), :func:`reservation_bytes`::
 
-    "INV-SUITE/RESERVE-SETPOINT" NUL, u16 version = 1,
+    "INV-SUITE/RESERVE-SETPOINT" NUL, u16 version = 2,
     str key_id, str namespace (the target inverter's suite), u8 op (1 PREPARE,
-    2 COMMIT, 3 ABORT), str txn_id, f64 p_ref, f64 q_ref, str mode,
+    2 COMMIT, 3 ABORT), str txn_id, f64 p_ref, f64 q_ref, str mode, u8 plan (0/1),
     f64 switch_time, f64 deadline, u64 switch_step, bytes nonce (16..64), i64 stamp_ns
+
+(Version 1 had no ``plan``; it is not accepted any more: a reservation could then
+not say whether its share may be planned.)
 
 STATUS (op 4) is read-only and stays unsigned.
 
@@ -47,7 +50,7 @@ __all__ = ['RESERVE_TAG', 'RESERVE_VERSION', 'FLEET_TAG', 'FLEET_VERSION', 'SIGN
            'reservation_fields_from', 'fleet_request_fields_from']
 
 RESERVE_TAG = b'INV-SUITE/RESERVE-SETPOINT'
-RESERVE_VERSION = 1
+RESERVE_VERSION = 2
 FLEET_TAG = b'INV-SUITE/REQUEST-FLEET'
 FLEET_VERSION = 1
 #: The reservation ops that change state and must be signed (PREPARE, COMMIT, ABORT).
@@ -77,6 +80,8 @@ class ReservationFields:
         The share, W and var.
     mode : str
         Certificate mode ('' = node default).
+    plan : bool
+        PREPARE may plan a share one step does not reach (u8 0/1; a COMMIT repeats it).
     switch_time, deadline : float
         Host clock, s since the epoch.
     switch_step : int
@@ -92,6 +97,7 @@ class ReservationFields:
     p_ref: float
     q_ref: float
     mode: str = ''
+    plan: bool = False
     switch_time: float = 0.0
     deadline: float = 0.0
     switch_step: int = 0
@@ -111,6 +117,7 @@ def reservation_bytes(f: ReservationFields, key_id: str) -> bytes:
             .f64('p_ref', f.p_ref)
             .f64('q_ref', f.q_ref)
             .str('mode', f.mode)
+            .bool('plan', f.plan)
             .f64('switch_time', f.switch_time)
             .f64('deadline', f.deadline)
             .u64('switch_step', f.switch_step)
@@ -223,7 +230,7 @@ def reservation_fields_from(req, namespace=None) -> ReservationFields:
     names; ``namespace`` defaults to ``req.target_namespace``)."""
     return ReservationFields(
         op=int(req.op), txn_id=req.txn_id, p_ref=req.p_ref, q_ref=req.q_ref, mode=req.mode,
-        switch_time=req.switch_time, deadline=req.deadline, switch_step=int(req.switch_step),
+        plan=getattr(req, 'plan', False), switch_time=req.switch_time, deadline=req.deadline, switch_step=int(req.switch_step),
         namespace=req.target_namespace if namespace is None else namespace,
         nonce=as_bytes(getattr(req, 'nonce', b''), 'nonce'), stamp_ns=int(req.stamp_ns))
 
@@ -250,7 +257,7 @@ def sign_reservation_msg(req, key, namespace: str):
     inverter suite ``namespace``; returns ``req``. Sets ``target_namespace``,
     ``key_id``, ``nonce``, ``stamp_ns``, ``signature`` over every other field."""
     f = ReservationFields(op=int(req.op), txn_id=req.txn_id, p_ref=float(req.p_ref),
-                          q_ref=float(req.q_ref), mode=req.mode,
+                          q_ref=float(req.q_ref), mode=req.mode, plan=bool(req.plan),
                           switch_time=float(req.switch_time), deadline=float(req.deadline),
                           switch_step=int(req.switch_step), namespace=namespace)
     return _into(req, sign_reservation(key, f))

@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     ap.add_argument('--q', type=float, required=True, help='Q_total, var')
     ap.add_argument('--dry-run', action='store_true', help='certify every share, apply nothing')
     ap.add_argument('--plan', action='store_true', help='shares may be plans where one step '
-                    'is not certified (dry run; a commit of planned shares is refused)')
+                    'is not certified (each admission plans its own share)')
     ap.add_argument('--timeout', type=float, default=30.0, metavar='S',
                     help='seconds to wait for the dispatcher and its answer')
     ap.add_argument('--domain', type=int, default=None, metavar='N')

@@ -17,10 +17,14 @@ run) goes through every admission's ``reserve_setpoint`` in two phases
 (:class:`inv_fleet.commit.Transaction`, docs/fleet.md section 5): PREPARE at
 every inverter, COMMIT when all reserved, compensation (ABORT, or RESTORE of
 the previous setpoint through ``request_setpoint``) on any refusal or timeout,
-final within the sum of the phase timeouts. With ``plan`` (dry run), shares that are
+final within the sum of the phase timeouts. With ``plan``, shares that are
 admissible held forever but not in one step are planned (by the dispatcher from the
-measured state, and by each admission from its own prediction); a commit of planned
-shares is refused (a reservation holds one setpoint).
+measured state, to choose the split, and by each admission from its own prediction):
+a dry run asks ``request_setpoint`` with ``plan``; a commit PREPAREs every share with
+``plan`` (the admission plans the share from its prediction at the switch step and
+holds the plan and its certificate; COMMIT publishes the plan, signed, which the
+controller executes and re-verifies), and a compensating RESTORE asks with ``plan``
+too (the previous setpoint may not be one step away from a planned share).
 
 The admission calls go out on a private client node with its own executor
 thread, so the service callback can wait for them (bounded) whatever executor
@@ -491,17 +495,8 @@ class DispatcherNode(Node):
             response.shares = self._share_msgs(d, x0s, meta)
             response.reason = reason + '; nothing applied (the request is not achievable)'
             return
-        planned = [self.fleet.names[i] for i, st in enumerate(d.plan_status)
-                   if st == 'planned']
-        if d.shares is not None and not request.dry_run and planned:
-            response.shares = self._share_msgs(d, x0s, meta)
-            response.achievable = False
-            response.reason = (reason + f'; nothing applied: {", ".join(planned)} need a plan, '
-                               'and a reservation holds one setpoint (planned shares are '
-                               'certified in a dry run; committing them is not built)')
-            return
         if d.shares is not None and not request.dry_run:
-            shares, txn = self._commit(d, x0s, meta)
+            shares, txn = self._commit(d, x0s, meta, plan=bool(request.plan))
             response.shares = shares
             response.applied = txn.phase == 'committed'
             response.achievable = response.applied
@@ -554,9 +549,12 @@ class DispatcherNode(Node):
             out.append(sh)
         return out
 
-    def _commit(self, d, x0s, meta):
+    def _commit(self, d, x0s, meta, *, plan: bool = False):
         """Two-phase commit of the split ``d``: (Share list, the finished Transaction).
 
+        ``plan``: every reservation op carries ``plan`` (each admission plans a share that
+        one step does not reach from its own prediction at the switch; the share then
+        reports the admission's plan), and a compensating RESTORE asks with ``plan``.
         Bounded: the transaction is final by ``prepare + commit + restore timeouts``
         after its start (the loop also stops a little after that bound).
         """
@@ -584,12 +582,13 @@ class DispatcherNode(Node):
                 if a.op == tpc.RESTORE:
                     cli = self._adm_clients[a.inverter]
                     req = self.signed(RequestSetpoint.Request(p_ref=a.p, q_ref=a.q,
-                                                              mode='sampled', dry_run=False), ns)
+                                                              mode='sampled', dry_run=False,
+                                                              plan=plan), ns)
                 else:
                     cli = self._reserve_clients[a.inverter]
                     req = self.signed_reservation(ReserveSetpoint.Request(
                         op=ops[a.op], txn_id=a.txn_id, p_ref=a.p, q_ref=a.q, mode='sampled',
-                        switch_time=a.switch_time, deadline=a.deadline,
+                        plan=plan, switch_time=a.switch_time, deadline=a.deadline,
                         switch_step=switch_step), ns)
                 if not cli.service_is_ready():
                     continue                   # silent: the phase timeout handles it
@@ -617,9 +616,13 @@ class DispatcherNode(Node):
                     sh.answered = True
                     if ok:
                         sh.certificate = r.certificate
+                        self._plan_of_reply(sh, r, plan)
+                    elif plan and r.plan_status:
+                        sh.plan_status = r.plan_status
                 elif a.op == tpc.COMMIT and ok:
                     # re-certified at COMMIT; carries the id the controller applies
                     by_name[a.inverter].certificate = r.certificate
+                    self._plan_of_reply(by_name[a.inverter], r, plan)
             prev = (r.previous_p, r.previous_q) if a.op == tpc.PREPARE and ok else None
             send(txn.on_reply(a.inverter, a.op, ok, why, time.time(), previous=prev))
             send(txn.on_tick(time.time()))
@@ -636,6 +639,16 @@ class DispatcherNode(Node):
             self.get_logger().info(f'{txn.txn_id}: {text}')
         self.transactions = (self.transactions + [txn])[-20:]
         return out, txn
+
+    @staticmethod
+    def _plan_of_reply(sh, r, plan: bool) -> None:
+        """The admission's own plan of the share (a PREPARE's or COMMIT's reply) into
+        the Share: its status, duration and segments (direct: none)."""
+        if not plan:
+            return
+        sh.plan_status = r.plan_status
+        sh.plan_duration_steps = int(r.plan_duration_steps)
+        sh.segments = list(r.segments)
 
     def _ask_admissions(self, d, x0s, meta) -> list:
         """Dry-run every share at its inverter's admission, in parallel, bounded."""
