@@ -549,10 +549,188 @@ def test_dry_run_with_plans_every_share_direct_or_planned(harness):
             assert starts[-1] == s.plan_duration_steps
             assert (s.segments[-1].p_ref, s.segments[-1].q_ref) == pytest.approx(
                 (s.p_ref, s.q_ref))
-    # a commit of planned shares is refused: nothing reserved, nothing applied
-    c = h.request(p, 0.0, plan=True, dry_run=False)
-    assert not c.refused and not c.applied and not c.achievable
-    assert 'nothing applied' in c.reason and 'plan' in c.reason, c.reason
+    # a dry run applies nothing, reserves nothing
     for name, (_s, _c, adm) in h.suites.items():
         assert not adm.core.schedule.entries, name
         assert adm.reservations.held is None, name
+
+
+# ------------------------------------------------------- commit of planned shares (issue 13)
+class PlantLog:
+    """Every inverter's acks (certificate id, accepted, plan phase, segment), measured
+    states and truth (step -> (p, q) and step -> U) from its own topics."""
+
+    def __init__(self, h):
+        from inv_interfaces.msg import Measurement, SetpointAck, VoltageTruth
+        from inv_ros.cdr import VOLTAGE_TRUTH
+        self.acks = {n: [] for n in h.fleet.names}
+        self.x = {n: {} for n in h.fleet.names}
+        self.u = {n: {} for n in h.fleet.names}
+        self._lock = threading.Lock()
+        for s in h.fleet.inverters:
+            def ack(m, name=s.name):
+                with self._lock:
+                    self.acks[name].append((m.certificate_id, bool(m.accepted), m.plan_phase,
+                                            int(m.plan_segment), int(m.applied_step)))
+
+            def meas(data, name=s.name):
+                _st, _f, v, _ = MEASUREMENT.decode(data)
+                with self._lock:
+                    self.x[name][int(v[0])] = (float(v[3]), float(v[4]))
+
+            def truth(data, name=s.name):
+                _st, _f, v, _ = VOLTAGE_TRUTH.decode(data)
+                with self._lock:
+                    self.u[name][int(v[0])] = float(v[3])
+            h.operator.create_subscription(SetpointAck, f'{s.namespace}/setpoint_ack', ack, 1000)
+            h.operator.create_subscription(Measurement, f'{s.namespace}/measurement', meas,
+                                           1000, raw=True)
+            h.operator.create_subscription(VoltageTruth, f'{s.namespace}/truth', truth, 1000,
+                                           raw=True)
+
+    def phases(self, name, cid):
+        with self._lock:
+            return [(a[2], a[1]) for a in self.acks[name] if a[0] == cid]
+
+    def violations(self, h, name, first, last):
+        """Steps in [first, last] whose recorded U left the fleet file's limits (the
+        limits from the fleet file, not from the message); raises if a step is missing."""
+        p = h.fleet.get(name).params
+        with self._lock:
+            u = dict(self.u[name])
+        missing = [k for k in range(first, last + 1) if k not in u]
+        assert not missing, f'{name}: no truth for steps {missing[:5]}...'
+        return [k for k in range(first, last + 1) if not p.u_min <= u[k] <= p.u_max]
+
+
+@pytest.fixture
+def plan_harness(ros_context):
+    h = FleetHarness(ros_context, FLEET3, dispatcher_params=[
+        Parameter('switch_steps', value=SWITCH_STEPS)])
+    try:
+        log, plant = CommandLog(h), PlantLog(h)
+        assert wait_until(h.held, timeout=60.0), 'the suites did not reach the hold step'
+        yield h, log, plant
+    finally:
+        h.close()
+
+
+def test_commit_with_plans_every_planned_inverter_executes_its_plan(plan_harness):
+    """A total no one-step split reaches, committed with plan=true: each admission plans
+    its share from its own prediction at the switch, the controllers execute the plans
+    (acks started, completed), every command follows the plan, no violation in the truth."""
+    from inv_certificate.plan import plan_certificate
+    h, log, plant = plan_harness
+    p, _x0s = _plan_total(h)
+    r = h.request(p, 0.0, plan=True, dry_run=False)
+    assert not r.refused, r.error
+    assert r.applied and r.achievable, r.reason
+    assert 'committed' in r.reason
+    np.testing.assert_allclose(np.sum([[s.p_ref, s.q_ref] for s in r.shares], axis=0),
+                               [p, 0.0], atol=1e-6)
+    switch = HOLD_STEP + SWITCH_STEPS
+    planned = [s for s in r.shares if s.plan_status == 'planned']
+    assert planned, [s.plan_status for s in r.shares]
+    assert {s.plan_status for s in r.shares} <= {'direct', 'planned'}
+    end = switch + max(s.plan_duration_steps for s in r.shares) + 20
+    _run_all_to(h, end)
+    for s in r.shares:
+        spec = h.fleet.get(s.name)
+        adm = h.suites[s.name][2]
+        assert s.admitted and adm.reservations.held.state == 'committed', (s.name, s.error)
+        cid = s.certificate.id
+        assert s.certificate.start_step == switch
+        x_sw = plant.x[s.name][switch]                  # the plant's state at the switch
+        if s.plan_status == 'planned':
+            segs = tuple((int(g.start_step), (g.p_ref, g.q_ref)) for g in s.segments)
+            assert segs[0][0] == 0 and segs[-1][1] == pytest.approx((s.p_ref, s.q_ref))
+            assert s.plan_duration_steps == segs[-1][0] > 0
+            # independent: not one step from the plant's state at the switch, and the
+            # plan verifies from it (the proof the controller re-runs)
+            assert not certify(spec.params, [s.p_ref, s.q_ref], x_sw, spec.gain,
+                               ts=h.fleet.ts, mode='sampled').admitted
+            assert plan_certificate(spec.params, segs, x_sw, spec.gain, h.fleet.ts).verified
+            ph = plant.phases(s.name, cid)
+            assert ('started', True) in ph and ('completed', True) in ph, ph
+            assert ph.index(('started', True)) < ph.index(('completed', True))
+            assert not [a for a in ph if not a[1] or a[0] == 'stopped'], ph
+            # every command from the switch on follows the plan's reference in force
+            for k in range(switch, end):
+                ref = [v for st, v in segs if switch + st <= k][-1]
+                row = log.at(s.name, k)
+                assert (row[2], row[3]) == pytest.approx(ref), (s.name, k)
+                assert row[4] == cid
+        else:
+            assert certify(spec.params, [s.p_ref, s.q_ref], x_sw, spec.gain,
+                           ts=h.fleet.ts, mode='sampled').admitted
+            row = log.at(s.name, switch)
+            assert (row[2], row[3]) == (s.p_ref, s.q_ref) and row[4] == cid
+        assert (log.at(s.name, switch - 1)[2], log.at(s.name, switch - 1)[3]) == \
+            tuple(spec.hold)
+        assert plant.violations(h, s.name, HOLD_STEP, end) == [], s.name
+    for name, (sim, _c, _a) in h.suites.items():
+        assert sim.sim.violation_count == 0, name
+
+
+def test_a_refused_plan_at_prepare_aborts_every_reservation(plan_harness, monkeypatch):
+    import inv_admission.reservation as resmod
+    from inv_admission.planning import ShareProof
+    h, log, plant = plan_harness
+    p, _x0s = _plan_total(h)
+    dry = h.request(p, 0.0, plan=True)
+    victim = next(s.name for s in dry.shares if s.plan_status == 'planned')
+    core = h.suites[victim][2].core
+    real = resmod.share_at
+
+    def refusing(adm, *a, **kw):
+        out = real(adm, *a, **kw)
+        if adm is core and out.status == 'planned':
+            return ShareProof('not_found', certificate=out.certificate, x0=out.x0,
+                              reason='injected: no plan found')
+        return out
+    monkeypatch.setattr(resmod, 'share_at', refusing)
+    r = h.request(p, 0.0, plan=True, dry_run=False)
+    assert not r.refused and not r.applied, r.reason
+    assert 'aborted' in r.reason, r.reason
+    sh = {s.name: s for s in r.shares}
+    assert 'injected: no plan found' in sh[victim].error and not sh[victim].admitted
+    for name, (_s, _c, adm) in h.suites.items():
+        assert not adm.core.schedule.entries, name
+        held = adm.reservations.held
+        assert held is None or held.state in ('aborted', 'expired'), (name, held.state)
+    _run_all_to(h, HOLD_STEP + SWITCH_STEPS + 10)
+    for name in h.fleet.names:
+        for k in range(HOLD_STEP, HOLD_STEP + SWITCH_STEPS + 10):
+            row = log.at(name, k)
+            assert (row[2], row[3]) == tuple(h.fleet.get(name).hold), (name, k)
+
+
+def test_a_refusal_at_commit_of_plans_restores_the_others(plan_harness):
+    """One inverter refuses its COMMIT: every inverter that applied its (planned) share is
+    returned to its previous setpoint by a certified request (planned where needed)."""
+    from inv_admission.reservation import Reply
+    h, log, plant = plan_harness
+    p, _x0s = _plan_total(h)
+    dry = h.request(p, 0.0, plan=True)
+    planned = [s.name for s in dry.shares if s.plan_status == 'planned']
+    victim = next(n for n in h.fleet.names if n not in planned[:1])
+    adm_v = h.suites[victim][2]
+    adm_v.reservations.commit = lambda txn, now: Reply(False, 'injected refusal at commit',
+                                                       state='aborted', txn_id=txn)
+    r = h.request(p, 0.0, plan=True, dry_run=False)
+    assert not r.refused and not r.applied, r.reason
+    assert 'compensated' in r.reason, r.reason
+    sh = {s.name: s for s in r.shares}
+    assert 'injected refusal' in sh[victim].error
+    far = HOLD_STEP + SWITCH_STEPS + 400
+    for name in h.fleet.names:
+        assert h.suites[name][2].core.ref_at(far) == tuple(h.fleet.get(name).hold), name
+    assert sh[planned[0]].plan_status == 'planned' and sh[planned[0]].segments
+    last = max(e[0] for n in h.fleet.names for e in h.suites[n][2].core.schedule.entries)
+    end = last + 30
+    _run_all_to(h, end)
+    for name in h.fleet.names:
+        row = log.at(name, end - 1)
+        assert (row[2], row[3]) == tuple(h.fleet.get(name).hold), name
+        assert plant.violations(h, name, HOLD_STEP, end - 1) == [], name
+    assert all(sim.sim.violation_count == 0 for sim, _c, _a in h.suites.values())

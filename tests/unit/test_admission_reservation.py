@@ -197,3 +197,94 @@ def test_a_refused_committed_setpoint_is_no_longer_reported_committed():
     r = res.handle(COMMIT, 't1', 0, 0, '', 0, 0, 0, T0 + 0.01)
     res.on_refused(r.certificate_id)
     assert res.held.state == 'aborted'
+
+
+# ------------------------------------------------------------------ plans (issue 13)
+PLANNED = (1000.0, 0.0)      # from rest at the origin: not one step, planned (Table I)
+
+
+def prepare_plan(res, plan=True, txn='tp', **kw):
+    base = dict(switch_time=T0 + 0.0505, deadline=T0 + 0.03, switch_step=0, now=T0 + 0.001)
+    base.update(kw)
+    return res.handle(PREPARE, txn, PLANNED[0], PLANNED[1], 'sampled', base['switch_time'],
+                      base['deadline'], base['switch_step'], base['now'], plan=plan,
+                      signer='d', check_match=True)
+
+
+def test_a_share_one_step_does_not_reach_is_reserved_as_a_plan_and_committed():
+    from inv_certificate.plan import plan_certificate
+    c = core()
+    res = Reservations(c)
+    switch = 151
+    x_sw = simulate((0.0, 0.0), [], 100, switch)      # the held origin, step by step
+    # independent: one step from the switch state is not certified (why a plan is needed)
+    assert not certify(P, PLANNED, x_sw, K, ts=TS, mode='sampled').admitted
+    refused = prepare_plan(res, plan=False, txn='no-plan')
+    assert not refused.ok and 'not certified' in refused.reason and res.held is None
+    r = prepare_plan(res)
+    assert r.ok, r.reason
+    assert r.plan_status == 'planned' and r.switch_step == switch
+    segs = r.segments
+    assert segs[0][0] == 0 and len(segs) >= 2 and tuple(segs[-1][1]) == PLANNED
+    assert r.duration_steps == segs[-1][0] > 0
+    # the held proof is the plan's, and the plan verifies from the independently
+    # simulated switch state (plan_certificate: the proof the controller re-runs)
+    assert r.certificate.segments == segs
+    ind = plan_certificate(P, segs, x_sw, K, TS)
+    assert ind.verified, ind.reason
+    st = res.handle(STATUS, '', 0, 0, '', 0, 0, 0, T0 + 0.002)
+    assert st.state == 'reserved' and st.plan_status == 'planned' and st.segments == segs
+    com = res.handle(COMMIT, 'tp', PLANNED[0], PLANNED[1], 'sampled', T0 + 0.0505,
+                     T0 + 0.03, 0, T0 + 0.01, plan=True, signer='d', check_match=True)
+    assert com.ok and com.schedule, com.reason
+    assert com.segments == segs and com.plan_status == 'planned'
+    # every switch of the plan is scheduled from the switch step under one id
+    assert c.schedule.entries[-len(segs):] == [(switch + s, tuple(v), com.certificate_id)
+                                              for s, v in segs]
+    assert c.plans[com.certificate_id] == switch
+    assert c.ref_at(switch + segs[-1][0]) == PLANNED and c.ref_at(switch - 1) == (0.0, 0.0)
+
+
+def test_commit_must_repeat_the_plan_flag_of_its_prepare():
+    c = core()
+    res = Reservations(c)
+    assert prepare_plan(res).ok
+    for plan in (False,):
+        bad = res.handle(COMMIT, 'tp', PLANNED[0], PLANNED[1], 'sampled', T0 + 0.0505,
+                         T0 + 0.03, 0, T0 + 0.01, plan=plan, signer='d', check_match=True)
+        assert not bad.ok and 'does not repeat' in bad.reason and not bad.schedule
+        assert res.held.state == 'reserved' and not c.schedule.entries
+    # a direct share prepared without plan: a COMMIT that adds plan is refused too
+    c2 = core()
+    res2 = Reservations(c2)
+    assert res2.handle(PREPARE, 'td', 500.0, -100.0, 'sampled', T0 + 0.0505, T0 + 0.03, 0,
+                       T0 + 0.001, signer='d', check_match=True).ok
+    bad = res2.handle(COMMIT, 'td', 500.0, -100.0, 'sampled', T0 + 0.0505, T0 + 0.03, 0,
+                      T0 + 0.01, plan=True, signer='d', check_match=True)
+    assert not bad.ok and 'does not repeat' in bad.reason and not c2.schedule.entries
+    ok = res.handle(COMMIT, 'tp', PLANNED[0], PLANNED[1], 'sampled', T0 + 0.0505, T0 + 0.03,
+                    0, T0 + 0.01, plan=True, signer='d', check_match=True)
+    assert ok.ok and ok.schedule
+
+
+def test_a_plan_that_no_longer_verifies_at_commit_is_refused():
+    c = core()
+    res = Reservations(c)
+    assert prepare_plan(res).ok
+    # the state moved off the prediction (a measurement that disagrees): refused
+    c.on_measurement(110, 7, 300.0, 50.0, 110.0, T0 + 0.005)
+    bad = res.handle(COMMIT, 'tp', PLANNED[0], PLANNED[1], 'sampled', T0 + 0.0505, T0 + 0.03,
+                     0, T0 + 0.01, plan=True, signer='d', check_match=True)
+    assert not bad.ok and not bad.schedule and 'moved' in bad.reason
+    assert not c.schedule.entries and not c.plans
+
+
+def test_unreachable_share_with_plan_is_refused_with_the_planners_verdict():
+    c = core()
+    res = Reservations(c)
+    r = res.handle(PREPARE, 'tu', 1500.0, 0.0, 'sampled', T0 + 0.0505, T0 + 0.03, 0,
+                   T0 + 0.001, plan=True)
+    assert not r.ok and r.plan_status == 'unreachable' and res.held is None
+    bad = res.handle(PREPARE, 'tx', 500.0, 0.0, 'sampled', T0 + 0.0505, T0 + 0.03, 0,
+                     T0 + 0.001, plan=1)
+    assert not bad.ok and 'plan must be a bool' in bad.reason
