@@ -73,7 +73,7 @@ def _op(op, txn, *, p=SHARE[0], q=SHARE[1], deadline=None):
 def _same_op(req, **changes):
     """An unsigned copy of ``req`` (same fields) with ``changes``."""
     r = ReserveSetpoint.Request(op=req.op, txn_id=req.txn_id, p_ref=req.p_ref, q_ref=req.q_ref,
-                                mode=req.mode, switch_time=req.switch_time,
+                                mode=req.mode, plan=req.plan, switch_time=req.switch_time,
                                 deadline=req.deadline, switch_step=req.switch_step)
     for k, v in changes.items():
         setattr(r, k, v)
@@ -84,7 +84,7 @@ def _signed_at(key, req, namespace, stamp_ns):
     """``req`` signed with an explicit stamp (sign_reservation_msg stamps now)."""
     s = sign_reservation(key, ReservationFields(
         op=int(req.op), txn_id=req.txn_id, p_ref=req.p_ref, q_ref=req.q_ref, mode=req.mode,
-        switch_time=req.switch_time, deadline=req.deadline, switch_step=int(req.switch_step),
+        plan=bool(req.plan), switch_time=req.switch_time, deadline=req.deadline, switch_step=int(req.switch_step),
         namespace=namespace), now_ns=stamp_ns)
     req.target_namespace, req.key_id = s.fields.namespace, s.key_id
     req.nonce, req.stamp_ns, req.signature = bytes(s.fields.nonce), s.fields.stamp_ns, \
@@ -137,6 +137,8 @@ def test_only_dispatcher_signed_reservations_apply(ros_context, keyset, tmp_path
         genuine = sign_reservation_msg(genuine, disp, '/inv1')     # same fields as PREPARE
         tampered = sign_reservation_msg(_same_op(genuine), disp, '/inv1')
         tampered.p_ref = 700.0                                     # certifiable, not signed
+        flipped = sign_reservation_msg(_same_op(genuine), disp, '/inv1')
+        flipped.plan = True                                        # the plan flag, not signed
         forged = sign_reservation_msg(_same_op(genuine), stranger, '/inv1')
         forged.key_id = key_id(disp)                               # claims to be the dispatcher
         now_ns = time.time_ns()
@@ -146,6 +148,7 @@ def test_only_dispatcher_signed_reservations_apply(ros_context, keyset, tmp_path
             (sign_reservation_msg(_same_op(genuine), operator, '/inv1'), 'unknown_key'),
             (forged, 'bad_signature'),
             (tampered, 'bad_signature'),
+            (flipped, 'bad_signature'),
             (_signed_at(disp, _same_op(genuine), '/inv1', now_ns - 60 * 10**9), 'expired'),
             (_signed_at(disp, _same_op(genuine), '/inv1', now_ns + 60 * 10**9), 'future'),
             (sign_reservation_msg(_same_op(genuine), disp, '/inv2'), 'wrong_namespace'),
@@ -154,6 +157,8 @@ def test_only_dispatcher_signed_reservations_apply(ros_context, keyset, tmp_path
             (sign_reservation_msg(_same_op(genuine), disp2, '/inv1'), ''),
             # authentic, same dispatcher, but not the prepared share
             (sign_reservation_msg(_same_op(genuine, p_ref=700.0), disp, '/inv1'), ''),
+            # authentic, same dispatcher and share, but a plan the PREPARE did not ask for
+            (sign_reservation_msg(_same_op(genuine, plan=True), disp, '/inv1'), ''),
             # an unsigned / foreign ABORT must not release the reservation either
             (_same_op(genuine, op=ABORT), 'unsigned'),
             (sign_reservation_msg(_same_op(genuine, op=ABORT), disp2, '/inv1'), ''),
