@@ -23,9 +23,12 @@ def test_fleet_demo_passes_and_its_bag_reads_independently(tmp_path):
     out = r.stdout
     assert r.returncode == 0, out[-3000:] + r.stderr[-3000:]
     assert 'verification: PASSED' in out
-    # both commits switched every inverter at one step (the lockstep barrier)
+    # the three commits switched every inverter at one step (the lockstep barrier)
     skews = re.findall(r'COMMITTED .* (\d+) steps, [\d.]+ ms', out)
-    assert skews == ['0', '0'], out
+    assert skews == ['0', '0', '0'], out
+    # the last one needs plans: committed with them (each admission planned its own share)
+    line = re.search(r'step 420: \[3500, 0\] plan: COMMITTED \((.*)\)', out)
+    assert line and 'planned' in line.group(1), out
     assert 'NOT ACHIEVABLE' in out and 'ACHIEVABLE (dry run)' in out
     # the shared /diagnostics is checked too: published by the three admissions, all recorded
     diag = re.search(r'^\s*/diagnostics\s+(\d+)\s+(\d+)\s*$', out, re.M)

@@ -48,6 +48,7 @@ class FleetRequest:
     q: float
     dry_run: bool = False
     note: str = ''
+    plan: bool = False
 
 
 @dataclass(frozen=True)
@@ -97,8 +98,9 @@ def load_fleet_scenario(path) -> FleetScenario:
     last = -1
     for i, r in enumerate(d.get('requests') or []):
         w = f'requests[{i}]'
-        if not isinstance(r, dict) or set(r) - {'at_step', 'p', 'q', 'dry_run', 'note'}:
-            raise ValueError(f'{where}.{w} must be a mapping of at_step, p, q, dry_run, note')
+        if not isinstance(r, dict) or set(r) - {'at_step', 'p', 'q', 'dry_run', 'note', 'plan'}:
+            raise ValueError(f'{where}.{w} must be a mapping of at_step, p, q, dry_run, plan, '
+                             'note')
         at = integer(r.get('at_step'), f'{w}.at_step', 0)
         if at < last or at > steps:
             raise ValueError(f'{where}.{w}.at_step {at} must be in order and <= steps')
@@ -107,10 +109,11 @@ def load_fleet_scenario(path) -> FleetScenario:
             v = r.get(k)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f'{where}.{w}.{k} must be a finite number, got {v!r}')
-        if not isinstance(r.get('dry_run', False), bool):
-            raise ValueError(f'{where}.{w}.dry_run must be true or false')
+        for k in ('dry_run', 'plan'):
+            if not isinstance(r.get(k, False), bool):
+                raise ValueError(f'{where}.{w}.{k} must be true or false')
         reqs.append(FleetRequest(at, float(r['p']), float(r['q']), bool(r.get('dry_run', False)),
-                                 str(r.get('note', ''))))
+                                 str(r.get('note', '')), bool(r.get('plan', False))))
     return FleetScenario(str(d.get('name', path.stem)), ff, steps, switch, tuple(reqs),
                          str(path))
 
@@ -361,10 +364,12 @@ def run_fleet_scenario(scn: FleetScenario, bag: Path, *, executor='events', log=
         t0 = time.perf_counter()
         for rq in scn.requests:
             fs.run_to(rq.at_step)
-            r = fs.request(rq.p, rq.q, dry_run=rq.dry_run)
+            r = fs.request(rq.p, rq.q, dry_run=rq.dry_run, plan=rq.plan)
             rows.append((rq, r))
+            plans = ', '.join(f'{s.name} {s.plan_status} {s.plan_duration_steps} steps'
+                              for s in r.shares if s.plan_status) if rq.plan else ''
             log(f'  step {rq.at_step}: [{rq.p:g}, {rq.q:g}]{" dry run" if rq.dry_run else ""}'
-                f': {_outcome(r)}')
+                f'{" plan" if rq.plan else ""}: {_outcome(r)}' + (f' ({plans})' if plans else ''))
         fs.run_to(scn.steps)
         dt = time.perf_counter() - t0
         published = fs.quiesce()

@@ -10,3 +10,5 @@ fleet_demo:
     - {at_step: 100, p: 2400, q: -150, note: "commit it (two phases)"}
     - {at_step: 250, p: 30000, q: 0, note: "not achievable: the largest total on the segment"}
     - {at_step: 300, p: 1200, q: 50, note: "commit a smaller total"}
+    - {at_step: 420, p: 3500, q: 0, plan: true,
+       note: "no one-step split reaches it: committed with plans (each admission plans its share)"}
