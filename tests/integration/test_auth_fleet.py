@@ -263,3 +263,57 @@ def test_dispatcher_not_authorized_at_the_admissions_applies_nothing(ros_context
         assert 'unknown_key' in r.reason
         assert {n: list(a.core.schedule.entries) for n, (_s, _c, a) in fs.suites.items()} \
             == before
+
+
+def test_fleet_commit_with_plans_is_recorded_audited_and_verified_from_the_bag(
+        ros_context, keyset, tmp_path):
+    """A commit of planned shares (reservations signed with plan = 1): the fleet bag's
+    signature audit verifies every PREPARE/COMMIT over the v2 bytes (the plan flag from the
+    record), each planned share's execution is verified from the bag, and the audit fails
+    when the recorded plan flag is dropped (it is part of the signed bytes)."""
+    import dataclasses
+
+    import numpy as np
+    from inv_bag.bagdata import load_run
+    from inv_bag.signatures import audit_keys, audit_signatures
+    from inv_bringup.fleet_suite import FleetSuite
+    from inv_bringup.verify import verify_plans
+    from inv_fleet.dispatch import dispatch
+    ks, _disp2 = keyset
+    bag = tmp_path / 'plans.mcap'
+    with FleetSuite(FLEET, context=ros_context, auth=ks, record=bag) as fs:
+        fs.run_to(HOLD)
+        assert wait_until(lambda: fs.dispatcher.recovery['done'], timeout=30.0)
+        x0s = np.array([fs.suites[n][2].core.latest.x for n in fs.fleet.names])
+        total = None
+        for p in np.arange(3000.0, 12000.0, 250.0):
+            if dispatch(fs.dispatcher.model, x0s, [p, 0.0], bound=False).achievable:
+                continue
+            d = dispatch(fs.dispatcher.model, x0s, [p, 0.0], bound=False, plan=True)
+            if d.achievable and 'planned' in d.plan_status:
+                total = float(p)
+                break
+        assert total is not None, 'no total that needs plans found in the scan'
+        r = fs.request(total, 0.0, plan=True)
+        assert r.applied, r.reason
+        planned = {s.name for s in r.shares if s.plan_status == 'planned'}
+        assert planned
+        fs.run_to(HOLD + 30 + max(s.plan_duration_steps for s in r.shares) + 60)
+    adm_keys, req_keys = audit_keys(ks.paths.keys_dir)
+    for s in fs.fleet.inverters:
+        run = load_run(bag, namespace=s.namespace)
+        ops = [d['auth'] for d in run.decisions
+               if (d.get('auth') or {}).get('reservation_op') in ('prepare', 'commit')]
+        assert len(ops) == 2 and all(o['plan'] is True for o in ops), (s.name, ops)
+        audit = audit_signatures(run, adm_keys, req_keys)
+        assert audit.ok, (s.name, audit.summary())
+        lines = []
+        assert verify_plans(run, log=lines.append), (s.name, lines)
+        if s.name in planned:
+            assert len(lines) == 1 and 'completed' in lines[0], (s.name, lines)
+        # the plan flag is signed: the same records with it dropped fail the audit
+        forged = dataclasses.replace(run, decisions=[
+            {**d, 'auth': {**d['auth'], 'plan': False}}
+            if (d.get('auth') or {}).get('reservation_op') else d for d in run.decisions])
+        bad = audit_signatures(forged, adm_keys, req_keys)
+        assert not bad.ok, s.name

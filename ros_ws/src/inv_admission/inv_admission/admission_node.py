@@ -365,6 +365,11 @@ class AdmissionNode(Node):
         d.scheduled = scheduled
         if d.admitted:
             d.certificate = response.certificate
+            # a planned share: its plan, as a plan request's decision records it (the bag's
+            # plan verification, inv_bringup.verify.verify_plans, reads these)
+            d.plan_status = response.plan_status
+            d.segments = list(response.segments)
+            d.plan_duration_steps = int(response.plan_duration_steps)
         key_id = request.key_id if isinstance(request.key_id, str) else ''
         auth_glue.record_reservation(d, request, op_name, response.auth_code,
                                      self.auth.dispatcher(key_id) if key_id else '')
