@@ -249,11 +249,10 @@ def test_commit_must_repeat_the_plan_flag_of_its_prepare():
     c = core()
     res = Reservations(c)
     assert prepare_plan(res).ok
-    for plan in (False,):
-        bad = res.handle(COMMIT, 'tp', PLANNED[0], PLANNED[1], 'sampled', T0 + 0.0505,
-                         T0 + 0.03, 0, T0 + 0.01, plan=plan, signer='d', check_match=True)
-        assert not bad.ok and 'does not repeat' in bad.reason and not bad.schedule
-        assert res.held.state == 'reserved' and not c.schedule.entries
+    bad = res.handle(COMMIT, 'tp', PLANNED[0], PLANNED[1], 'sampled', T0 + 0.0505,
+                     T0 + 0.03, 0, T0 + 0.01, plan=False, signer='d', check_match=True)
+    assert not bad.ok and 'does not repeat' in bad.reason and not bad.schedule
+    assert res.held.state == 'reserved' and not c.schedule.entries
     # a direct share prepared without plan: a COMMIT that adds plan is refused too
     c2 = core()
     res2 = Reservations(c2)
@@ -288,3 +287,27 @@ def test_unreachable_share_with_plan_is_refused_with_the_planners_verdict():
     bad = res.handle(PREPARE, 'tx', 500.0, 0.0, 'sampled', T0 + 0.0505, T0 + 0.03, 0,
                      T0 + 0.001, plan=1)
     assert not bad.ok and 'plan must be a bool' in bad.reason
+
+
+def test_a_share_committed_during_a_plan_cancels_its_later_switches():
+    c = core()
+    res = Reservations(c)
+    assert prepare_plan(res).ok
+    com = res.handle(COMMIT, 'tp', PLANNED[0], PLANNED[1], 'sampled', T0 + 0.0505, T0 + 0.03,
+                     0, T0 + 0.01, plan=True, signer='d', check_match=True)
+    assert com.ok
+    segs, switch = com.segments, com.switch_step
+    mid = switch + segs[1][0]                       # the plan's second switch
+    # the next reservation may switch before the plan's last switch (not blocked by it)
+    r = res.handle(PREPARE, 't2', 0.0, 0.0, 'sampled', 0.0, T0 + 0.03, mid, T0 + 0.011,
+                   plan=True, signer='d', check_match=True)
+    assert r.ok, r.reason
+    # predicted through the plan's switches before it (independent simulation)
+    x_mid = simulate((0.0, 0.0), [(switch + s, v) for s, v in segs], 100, mid)
+    np.testing.assert_allclose(res.held.x_pred, x_mid, atol=1e-6)
+    ok = res.handle(COMMIT, 't2', 0.0, 0.0, 'sampled', 0.0, T0 + 0.03, mid, T0 + 0.012,
+                    plan=True, signer='d', check_match=True)
+    assert ok.ok, ok.reason
+    # the first plan's switches from ``mid`` on are gone; the new share holds from there
+    assert [e for e in c.schedule.entries if e[2] == com.certificate_id and e[0] >= mid] == []
+    assert c.ref_at(mid) == (0.0, 0.0) and c.ref_at(switch + segs[-1][0] + 5) == (0.0, 0.0)
