@@ -73,7 +73,7 @@ def _op(op, txn, *, p=SHARE[0], q=SHARE[1], deadline=None):
 def _same_op(req, **changes):
     """An unsigned copy of ``req`` (same fields) with ``changes``."""
     r = ReserveSetpoint.Request(op=req.op, txn_id=req.txn_id, p_ref=req.p_ref, q_ref=req.q_ref,
-                                mode=req.mode, switch_time=req.switch_time,
+                                mode=req.mode, plan=req.plan, switch_time=req.switch_time,
                                 deadline=req.deadline, switch_step=req.switch_step)
     for k, v in changes.items():
         setattr(r, k, v)
@@ -84,7 +84,7 @@ def _signed_at(key, req, namespace, stamp_ns):
     """``req`` signed with an explicit stamp (sign_reservation_msg stamps now)."""
     s = sign_reservation(key, ReservationFields(
         op=int(req.op), txn_id=req.txn_id, p_ref=req.p_ref, q_ref=req.q_ref, mode=req.mode,
-        switch_time=req.switch_time, deadline=req.deadline, switch_step=int(req.switch_step),
+        plan=bool(req.plan), switch_time=req.switch_time, deadline=req.deadline, switch_step=int(req.switch_step),
         namespace=namespace), now_ns=stamp_ns)
     req.target_namespace, req.key_id = s.fields.namespace, s.key_id
     req.nonce, req.stamp_ns, req.signature = bytes(s.fields.nonce), s.fields.stamp_ns, \
@@ -137,6 +137,8 @@ def test_only_dispatcher_signed_reservations_apply(ros_context, keyset, tmp_path
         genuine = sign_reservation_msg(genuine, disp, '/inv1')     # same fields as PREPARE
         tampered = sign_reservation_msg(_same_op(genuine), disp, '/inv1')
         tampered.p_ref = 700.0                                     # certifiable, not signed
+        flipped = sign_reservation_msg(_same_op(genuine), disp, '/inv1')
+        flipped.plan = True                                        # the plan flag, not signed
         forged = sign_reservation_msg(_same_op(genuine), stranger, '/inv1')
         forged.key_id = key_id(disp)                               # claims to be the dispatcher
         now_ns = time.time_ns()
@@ -146,6 +148,7 @@ def test_only_dispatcher_signed_reservations_apply(ros_context, keyset, tmp_path
             (sign_reservation_msg(_same_op(genuine), operator, '/inv1'), 'unknown_key'),
             (forged, 'bad_signature'),
             (tampered, 'bad_signature'),
+            (flipped, 'bad_signature'),
             (_signed_at(disp, _same_op(genuine), '/inv1', now_ns - 60 * 10**9), 'expired'),
             (_signed_at(disp, _same_op(genuine), '/inv1', now_ns + 60 * 10**9), 'future'),
             (sign_reservation_msg(_same_op(genuine), disp, '/inv2'), 'wrong_namespace'),
@@ -154,6 +157,8 @@ def test_only_dispatcher_signed_reservations_apply(ros_context, keyset, tmp_path
             (sign_reservation_msg(_same_op(genuine), disp2, '/inv1'), ''),
             # authentic, same dispatcher, but not the prepared share
             (sign_reservation_msg(_same_op(genuine, p_ref=700.0), disp, '/inv1'), ''),
+            # authentic, same dispatcher and share, but a plan the PREPARE did not ask for
+            (sign_reservation_msg(_same_op(genuine, plan=True), disp, '/inv1'), ''),
             # an unsigned / foreign ABORT must not release the reservation either
             (_same_op(genuine, op=ABORT), 'unsigned'),
             (sign_reservation_msg(_same_op(genuine, op=ABORT), disp2, '/inv1'), ''),
@@ -258,3 +263,57 @@ def test_dispatcher_not_authorized_at_the_admissions_applies_nothing(ros_context
         assert 'unknown_key' in r.reason
         assert {n: list(a.core.schedule.entries) for n, (_s, _c, a) in fs.suites.items()} \
             == before
+
+
+def test_fleet_commit_with_plans_is_recorded_audited_and_verified_from_the_bag(
+        ros_context, keyset, tmp_path):
+    """A commit of planned shares (reservations signed with plan = 1): the fleet bag's
+    signature audit verifies every PREPARE/COMMIT over the v2 bytes (the plan flag from the
+    record), each planned share's execution is verified from the bag, and the audit fails
+    when the recorded plan flag is dropped (it is part of the signed bytes)."""
+    import dataclasses
+
+    import numpy as np
+    from inv_bag.bagdata import load_run
+    from inv_bag.signatures import audit_keys, audit_signatures
+    from inv_bringup.fleet_suite import FleetSuite
+    from inv_bringup.verify import verify_plans
+    from inv_fleet.dispatch import dispatch
+    ks, _disp2 = keyset
+    bag = tmp_path / 'plans.mcap'
+    with FleetSuite(FLEET, context=ros_context, auth=ks, record=bag) as fs:
+        fs.run_to(HOLD)
+        assert wait_until(lambda: fs.dispatcher.recovery['done'], timeout=30.0)
+        x0s = np.array([fs.suites[n][2].core.latest.x for n in fs.fleet.names])
+        total = None
+        for p in np.arange(3000.0, 12000.0, 250.0):
+            if dispatch(fs.dispatcher.model, x0s, [p, 0.0], bound=False).achievable:
+                continue
+            d = dispatch(fs.dispatcher.model, x0s, [p, 0.0], bound=False, plan=True)
+            if d.achievable and 'planned' in d.plan_status:
+                total = float(p)
+                break
+        assert total is not None, 'no total that needs plans found in the scan'
+        r = fs.request(total, 0.0, plan=True)
+        assert r.applied, r.reason
+        planned = {s.name for s in r.shares if s.plan_status == 'planned'}
+        assert planned
+        fs.run_to(HOLD + 30 + max(s.plan_duration_steps for s in r.shares) + 60)
+    adm_keys, req_keys = audit_keys(ks.paths.keys_dir)
+    for s in fs.fleet.inverters:
+        run = load_run(bag, namespace=s.namespace)
+        ops = [d['auth'] for d in run.decisions
+               if (d.get('auth') or {}).get('reservation_op') in ('prepare', 'commit')]
+        assert len(ops) == 2 and all(o['plan'] is True for o in ops), (s.name, ops)
+        audit = audit_signatures(run, adm_keys, req_keys)
+        assert audit.ok, (s.name, audit.summary())
+        lines = []
+        assert verify_plans(run, log=lines.append), (s.name, lines)
+        if s.name in planned:
+            assert len(lines) == 1 and 'completed' in lines[0], (s.name, lines)
+        # the plan flag is signed: the same records with it dropped fail the audit
+        forged = dataclasses.replace(run, decisions=[
+            {**d, 'auth': {**d['auth'], 'plan': False}}
+            if (d.get('auth') or {}).get('reservation_op') else d for d in run.decisions])
+        bad = audit_signatures(forged, adm_keys, req_keys)
+        assert not bad.ok, s.name
