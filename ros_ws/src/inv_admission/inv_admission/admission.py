@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,6 +29,10 @@ from inv_admission.grid_monitor import GridMonitor, validate_monitor
 
 #: A measurement more than this many steps after the latest one is not of the running loop.
 MAX_STEP_GAP = 100_000
+
+#: Suggestions remembered per node (:class:`_SuggestionCache`): the result of the
+#: deterministic search for one exact key (every input of the search, floats by value).
+SUGGESTION_CACHE_SIZE = 256
 
 __all__ = ['SOUND_MODES', 'MAX_STEP_GAP', 'AdmissionConfig', 'validate_config', 'Outcome', 'Admission']
 
@@ -152,6 +157,46 @@ class _Schedule:
     entries: list = field(default_factory=list)
 
 
+class _SuggestionCache:
+    """Least-recently-used memo of suggestion searches (bounded, ``SUGGESTION_CACHE_SIZE``).
+
+    The searches (:meth:`Admission.nearest_steady`, :meth:`Admission.suggest`) are pure
+    functions of their inputs: the plant parameters, the margin, the gain and period, the
+    target, the setpoint in force and (``suggest``) the predicted state, mode and grid
+    assumptions. The key is every one of them by exact float value (``float.hex``), so a hit
+    returns bit for bit what the search would compute again; anything else is a miss. At
+    240 requests/s most rejected requests repeat a target from the same state.
+    """
+
+    def __init__(self, size: int = SUGGESTION_CACHE_SIZE) -> None:
+        self.size = int(size)
+        self._d: OrderedDict = OrderedDict()
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, key, compute):
+        """The value for ``key``, computed by ``compute()`` on a miss (then remembered)."""
+        if key in self._d:
+            self._d.move_to_end(key)
+            self.hits += 1
+            return self._d[key]
+        self.misses += 1
+        value = compute()
+        self._d[key] = value
+        if len(self._d) > self.size:
+            self._d.popitem(last=False)
+        return value
+
+
+def _fkey(values) -> tuple:
+    """Exact key of a sequence of numbers (``float.hex``: -0.0 and 0.0 differ, NaN is one)."""
+    return tuple(float(v).hex() for v in np.ravel(np.asarray(values, dtype=float)))
+
+
+def _params_key(p) -> tuple:
+    return tuple((f.name, float(getattr(p, f.name)).hex()) for f in dataclasses.fields(p))
+
+
 class Admission:
     """Decide setpoint requests from the latest measurement.
 
@@ -180,6 +225,7 @@ class Admission:
         self.monitor = GridMonitor(cfg.params, cfg.ts, cfg.grid_rate,
                                    cfg.grid_measurement_error + self.noise.vg,
                                    cfg.grid_recovery_s)
+        self.suggestions = _SuggestionCache()
 
     def set_gain(self, gain, from_step: int = 0) -> None:
         """Use ``gain`` for the commands from step ``from_step`` on (ValueError if it does
@@ -410,8 +456,22 @@ class Admission:
                        certificate=cert, certificate_id=cid, start_step=start,
                        run_id=lt.run_id, suggestion=suggestion, error=note)
 
+    def _search_key(self, kind: str, target, ref, *extra) -> tuple:
+        cfg = self.cfg
+        return (kind, _params_key(cfg.params), float(cfg.suggestion_margin).hex(),
+                float(cfg.ts).hex(), _fkey(self.gain), _fkey(target), _fkey(ref)) + extra
+
     def nearest_steady(self, target, start_step: int, *, spacing: float = 10.0,
                        iterations: int = 40):
+        """The nearest point to ``target`` whose steady state is admissible with margin
+        (:meth:`nearest_steady_search`), remembered per exact input (:class:`_SuggestionCache`)."""
+        ref = self.ref_at(start_step)
+        key = self._search_key('steady', target, ref, float(spacing).hex(), int(iterations))
+        return self.suggestions.get(key, lambda: self.nearest_steady_search(
+            target, ref, spacing=spacing, iterations=iterations))
+
+    def nearest_steady_search(self, target, ref, *, spacing: float = 10.0,
+                              iterations: int = 40):
         """The nearest point to ``target`` (Euclidean in the P-Q plane, W and var) whose
         steady state is admissible with ``suggestion_margin`` to both limits; None if none.
 
@@ -426,7 +486,7 @@ class Admission:
             return None
         tight = dataclasses.replace(p, u_min=p.u_min + m, u_max=p.u_max - m)
         t = np.asarray(target, dtype=float)
-        ref = np.asarray(self.ref_at(start_step), dtype=float)
+        ref = np.asarray(ref, dtype=float)
 
         def ring(r, n=None):
             n = n or int(np.clip(2 * np.pi * r / spacing, 90, 200000))
@@ -456,7 +516,19 @@ class Admission:
         return (float(best[0]), float(best[1]))
 
     def suggest(self, x0, target, start_step: int, mode: str, grid=None):
-        """Furthest admitted point on the segment from the setpoint in force toward ``target``.
+        """Furthest admitted point on the segment from the setpoint in force toward ``target``
+        (:meth:`suggest_search`), remembered per exact input when no grid assumption is
+        given (:class:`_SuggestionCache`; with an envelope or noise it is computed each time)."""
+        r0 = self.ref_at(start_step)
+        if grid:
+            return self.suggest_search(x0, target, r0, mode, grid)
+        key = self._search_key('segment', target, r0, _fkey(x0), str(mode),
+                               int(self.cfg.suggestion_points))
+        return self.suggestions.get(key, lambda: self.suggest_search(x0, target, r0, mode))
+
+    def suggest_search(self, x0, target, r0, mode: str, grid=None):
+        """Furthest admitted point on the segment from ``r0`` (the setpoint in force) toward
+        ``target``, certified from ``x0``.
 
         "Admitted" with a margin: certified under limits tightened by
         ``suggestion_margin`` volts on both sides, so the suggestion is not a
@@ -467,7 +539,7 @@ class Admission:
         if p.u_max - p.u_min <= 2 * m:
             return None
         tight = dataclasses.replace(p, u_min=p.u_min + m, u_max=p.u_max - m)
-        r0 = np.array(self.ref_at(start_step), dtype=float)
+        r0 = np.array(r0, dtype=float)
         r1 = np.array(target, dtype=float)
         n = self.cfg.suggestion_points
         t = np.linspace(0.0, 1.0, n)
