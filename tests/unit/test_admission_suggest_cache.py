@@ -44,7 +44,7 @@ def test_remembered_nearest_steady_is_the_fresh_search_on_random_targets():
     for t in _targets(rng, 12) + [(900.0, 100.0), (300.0, -200.0)]:
         first = a.nearest_steady(t, a.next_start())
         again = a.nearest_steady(t, a.next_start())
-        fresh = _admission().nearest_steady_search(t, (0.0, 0.0))
+        fresh = _admission().nearest_steady(t, 20)
         assert first == fresh and again == fresh        # bit for bit, None included
         seen += fresh is not None
     assert seen >= 10
@@ -57,7 +57,7 @@ def test_a_request_repeated_is_answered_from_the_memo_with_the_same_suggestion()
     assert a.suggestions.misses == 1 and a.suggestions.hits == 2
     assert outs[0].suggestion is not None
     assert all(o.suggestion == outs[0].suggestion and o.error == outs[0].error for o in outs)
-    assert outs[0].suggestion == _admission().nearest_steady_search((900.0, 100.0), (0.0, 0.0))
+    assert outs[0].suggestion == _admission().nearest_steady((900.0, 100.0), 20)
 
 
 def test_the_memo_never_answers_for_other_inputs():
@@ -69,9 +69,15 @@ def test_the_memo_never_answers_for_other_inputs():
     ref = (3000.0, -600.0)
     out = a.request(*ref)
     assert out.scheduled
+    a.suggestions.size = 1000
     s1 = a.nearest_steady(t, a.next_start())
-    assert s1 == _admission().nearest_steady_search(t, ref)
+    assert s1 == s0 == _admission().nearest_steady(t, 20)    # the map does not use the ref
     assert a.suggestions.misses == 2
+    # the slow search does: with the polar map unavailable, the other ref's answer
+    a2 = _admission()
+    a2.nearest_steady_fast = lambda target: None
+    a2.request(*ref)
+    assert a2.nearest_steady(t, a2.next_start()) == _admission().nearest_steady_search(t, ref)
     # the segment search: a different predicted state or gain gives its own answer
     target = (3350.0, -650.0)
     b = _admission(x=(-2000.0, 1500.0))
@@ -93,6 +99,7 @@ def test_the_memo_never_answers_for_other_inputs():
 def test_memo_is_bounded():
     a = _admission()
     a.suggestions.size = 4
+    a.nearest_steady_fast = lambda target: None          # the slow search: misses cost
     for i in range(10):
         a.nearest_steady((900.0 + i, 100.0), a.next_start())
     assert len(a.suggestions._d) == 4
@@ -129,3 +136,45 @@ def test_segment_suggestion_is_certified_from_the_predicted_state(seed):
         if checked >= 6:
             break
     assert checked >= 3
+
+
+def _independent_steady_ok(pts, margin):
+    """Steady U over a dense V_G grid and its ends, from w = -B^-1 A x_ref (not the code's
+    closed form), within the limits tightened by ``margin`` (1e-6 V slack)."""
+    from inv_core import state_matrices
+    A, B, _E = state_matrices(P)
+    vg = np.linspace(P.vg_min, P.vg_max, 401)
+    w = -np.linalg.solve(B, A @ np.asarray(pts, float).T).T
+    U = np.hypot(w[:, :1] + vg[None, :] ** 2, w[:, 1:2]) / vg[None, :]
+    return (U.min(axis=1) >= P.u_min + margin - 1e-6) & (U.max(axis=1) <= P.u_max - margin + 1e-6)
+
+
+def test_fast_nearest_steady_agrees_with_the_slow_search_on_random_targets():
+    """The polar map (bounded work) gives the slow ring bisection's suggestion: as near to
+    the target (within 0.5 W; nearer where the rings' 10 W spacing missed), on the same
+    part of the boundary, steady-admissible with the margin in an independent check."""
+    rng = np.random.default_rng(9)
+    a = _admission()
+    targets = [(900.0, 100.0), (300.0, -200.0), (1e5, 0.0), (-1e6, 1e6)] + \
+        [tuple(rng.uniform(-20000.0, 20000.0, 2)) for _ in range(16)]
+    for t in targets:
+        fast = a.nearest_steady_fast(t)
+        slow = a.nearest_steady_search(t, (0.0, 0.0))
+        assert fast is not None and slow is not None
+        d_fast, d_slow = (float(np.hypot(*(np.subtract(s, t)))) for s in (fast, slow))
+        assert d_fast <= d_slow + 0.5, (t, fast, slow)
+        assert d_fast >= d_slow - max(50.0, 0.01 * d_slow), (t, fast, slow)
+        assert _independent_steady_ok([fast, slow], MARGIN).all(), (t, fast, slow)
+        assert a.nearest_steady(t, a.next_start()) == fast
+
+
+def test_an_uncertified_fast_point_is_never_the_suggestion():
+    """The fast point must pass its own certificate: a wrong one (here the target
+    itself) is discarded and the slow search answers."""
+    a = _admission()
+    t = (900.0, 100.0)
+    assert not _independent_steady_ok([t], 0.0)[0]
+    a.nearest_steady_fast = lambda target: tuple(target)
+    s = a.nearest_steady(t, a.next_start())
+    assert s is not None and s != t and _independent_steady_ok([s], MARGIN)[0]
+    assert s == _admission().nearest_steady_search(t, (0.0, 0.0))

@@ -22,7 +22,8 @@ import numpy as np
 
 from inv_core import PlantParams, as_gain, check_gain, closed_loop_matrix
 
-from inv_certificate.certificate import MODES, Certificate, CertificateError, achievable_mask, certify
+from inv_certificate.certificate import (EPS, MODES, Certificate, CertificateError, achievable_mask,
+                                        certify, steady_state_voltage)
 from inv_certificate.envelope import GridEnvelope, SensorNoise
 
 from inv_admission.grid_monitor import GridMonitor, validate_monitor
@@ -195,6 +196,85 @@ def _fkey(values) -> tuple:
 
 def _params_key(p) -> tuple:
     return tuple((f.name, float(getattr(p, f.name)).hex()) for f in dataclasses.fields(p))
+
+
+#: Rays of the polar map of the steady-admissible set (:func:`steady_polar`): the fast
+#: nearest search costs O(rays) per request (~0.5 ms); the map ~0.1 s once per key.
+STEADY_RAYS = 16384
+_STEADY_ITERATIONS = 48
+_steady_maps: OrderedDict = OrderedDict()      # (params, margin) key -> _SteadyPolar | None
+
+
+@dataclass(frozen=True)
+class _SteadyPolar:
+    """The steady-admissible set in polar form around ``centre`` (W, var): on the ray of
+    unit direction ``u[i]`` it is the radii ``[r_in[i], r_out[i]]`` (empty where
+    ``r_in > r_out``); both ends lie on the admissible side of their boundary."""
+
+    centre: np.ndarray
+    u: np.ndarray
+    r_in: np.ndarray
+    r_out: np.ndarray
+
+
+def steady_polar(params: PlantParams, margin: float):
+    """Polar map of the points whose steady state is admissible with ``margin`` (V) to both
+    limits (:class:`_SteadyPolar`), or None where its structure does not hold.
+
+    Why it is polar: the steady offset is ``w = -B^-1 A x_ref``, a rotation and scaling, and
+    (inv_certificate._voltage) ``U(w, d) = ||w + [d, 0]|| / sqrt(d)``, so the upper limit
+    holds inside two discs (centres ``(-d, 0)``, ``d`` = the ends of the V_G^2 box) and the
+    lower one outside the union of the discs ``||w + [d, 0]|| < c_lo sqrt(d)`` over the box.
+    When every one of these discs contains ``c = (-d_mid, 0)`` (checked here:
+    ``c_lo sqrt(d_lo) > (d_hi - d_lo) / 2``), the intersection and the union are both
+    star-shaped around it, so along every ray from it the admissible radii are one
+    interval: its two ends are found by bisection for all rays at once with the steady
+    rule of :func:`inv_certificate.certificate.certify` (``steady_state_voltage``, ``EPS``).
+    Memoised per exact (params, margin).
+    """
+    key = (_params_key(params), float(margin).hex())
+    if key in _steady_maps:
+        return _steady_maps[key]
+    out = _build_steady_polar(params, float(margin))
+    _steady_maps[key] = out
+    while len(_steady_maps) > 16:
+        _steady_maps.popitem(last=False)
+    return out
+
+
+def _build_steady_polar(p: PlantParams, margin: float):
+    from inv_core.control import feedforward_offset
+    lo_lim, hi_lim = p.u_min + margin, p.u_max - margin
+    d_lo, d_hi = p.vg_min ** 2, p.vg_max ** 2
+    if not (lo_lim > 0 and hi_lim > lo_lim and lo_lim * p.vg_min > 0.5 * (d_hi - d_lo)):
+        return None
+    f = feedforward_offset(p, np.eye(2))              # w = x @ f
+    try:
+        finv = np.linalg.inv(f)
+    except np.linalg.LinAlgError:
+        return None
+    centre = np.array([-0.5 * (d_lo + d_hi), 0.0]) @ finv
+    th = np.linspace(0.0, 2 * np.pi, STEADY_RAYS, endpoint=False)
+    u = np.column_stack([np.cos(th), np.sin(th)])
+    big = 4.0 * p.vg_max * hi_lim * float(np.linalg.norm(finv, 2)) + 1.0   # beyond the discs
+
+    def ok(r):
+        s_lo, s_hi = steady_state_voltage(p, centre + r[:, None] * u)
+        return hi_lim - s_hi >= EPS, s_lo - lo_lim >= EPS
+    z, far = np.zeros(STEADY_RAYS), np.full(STEADY_RAYS, big)
+    up0, low0 = ok(z)
+    up1, low1 = ok(far)
+    if not (up0.all() and not low0.any() and not up1.any() and low1.all()):
+        return None
+    a_up, b_up = z.copy(), far.copy()        # upper limit holds at a_up, not at b_up
+    a_lo, b_lo = z.copy(), far.copy()        # lower limit fails at a_lo, holds at b_lo
+    for _ in range(_STEADY_ITERATIONS):
+        m_up, m_lo = 0.5 * (a_up + b_up), 0.5 * (a_lo + b_lo)
+        up, _ = ok(m_up)
+        _, low = ok(m_lo)
+        a_up, b_up = np.where(up, m_up, a_up), np.where(up, b_up, m_up)
+        a_lo, b_lo = np.where(low, a_lo, m_lo), np.where(low, m_lo, b_lo)
+    return _SteadyPolar(centre, u, b_lo, a_up)
 
 
 class Admission:
@@ -463,16 +543,65 @@ class Admission:
 
     def nearest_steady(self, target, start_step: int, *, spacing: float = 10.0,
                        iterations: int = 40):
-        """The nearest point to ``target`` whose steady state is admissible with margin
-        (:meth:`nearest_steady_search`), remembered per exact input (:class:`_SuggestionCache`)."""
+        """The nearest point to ``target`` (W, var) whose steady state is admissible with
+        ``suggestion_margin`` to both limits; None if none.
+
+        The polar map (:meth:`nearest_steady_fast`, bounded work) answers when it is
+        available and its point is certified (:meth:`_steady_certified`); else the ring
+        bisection (:meth:`nearest_steady_search`). Remembered per exact input
+        (:class:`_SuggestionCache`).
+        """
         ref = self.ref_at(start_step)
         key = self._search_key('steady', target, ref, float(spacing).hex(), int(iterations))
-        return self.suggestions.get(key, lambda: self.nearest_steady_search(
-            target, ref, spacing=spacing, iterations=iterations))
+
+        def compute():
+            fast = self.nearest_steady_fast(target)
+            if fast is not None and self._steady_certified(fast):
+                return fast
+            return self.nearest_steady_search(target, ref, spacing=spacing,
+                                              iterations=iterations)
+        return self.suggestions.get(key, compute)
+
+    def _steady_certified(self, point) -> bool:
+        """The suggestion's own certificate: steady-admissible with ``suggestion_margin``
+        by :func:`achievable_mask` (mode steady), the rule every decision uses."""
+        m = self.cfg.suggestion_margin
+        p = self.cfg.params
+        tight = dataclasses.replace(p, u_min=p.u_min + m, u_max=p.u_max - m)
+        try:
+            return bool(achievable_mask(tight, np.asarray([point], dtype=float), (0.0, 0.0),
+                                        self.gain, ts=self.cfg.ts, mode='steady')[0])
+        except CertificateError:
+            return False
+
+    def nearest_steady_fast(self, target):
+        """Nearest point to ``target`` of the polar map of the steady-admissible set
+        (:func:`steady_polar`): per ray, the nearest point of its admissible interval; the
+        best of ``STEADY_RAYS`` rays (bounded work, O(rays), whatever the target). None when
+        the map is not available (then :meth:`nearest_steady_search` answers). Not yet
+        certified: :meth:`nearest_steady` checks it (:meth:`_steady_certified`)."""
+        m = self.cfg.suggestion_margin
+        p = self.cfg.params
+        if p.u_max - p.u_min <= 2 * m:
+            return None
+        sp = steady_polar(p, m)
+        if sp is None:
+            return None
+        t = np.asarray(target, dtype=float)
+        tau = np.clip(sp.u @ (t - sp.centre), sp.r_in, sp.r_out)
+        pts = sp.centre + tau[:, None] * sp.u
+        dist = np.hypot(pts[:, 0] - t[0], pts[:, 1] - t[1])
+        dist[sp.r_in > sp.r_out] = np.inf
+        i = int(np.argmin(dist))
+        if not np.isfinite(dist[i]):
+            return None
+        return (float(pts[i, 0]), float(pts[i, 1]))
 
     def nearest_steady_search(self, target, ref, *, spacing: float = 10.0,
                               iterations: int = 40):
-        """The nearest point to ``target`` (Euclidean in the P-Q plane, W and var) whose
+        """The slow search (the reference of :meth:`nearest_steady_fast`, and its fallback).
+
+        The nearest point to ``target`` (Euclidean in the P-Q plane, W and var) whose
         steady state is admissible with ``suggestion_margin`` to both limits; None if none.
 
         The set of steady-admissible points is connected here and the setpoint in force

@@ -168,8 +168,10 @@ class AdmissionNode(Node):
             try:
                 import dataclasses
 
+                from inv_admission.admission import steady_polar
                 from inv_admission.planning import PLAN_MARGIN
                 from inv_certificate.plan import warm_up
+                steady_polar(params, self.core.cfg.suggestion_margin)   # suggestions' map
                 warm_up(params)
                 warm_up(dataclasses.replace(params, u_min=params.u_min + PLAN_MARGIN,
                                             u_max=params.u_max - PLAN_MARGIN))
