@@ -1,6 +1,6 @@
 """Benchmark of request and setpoint signing (issue 14). Not a test.
 
-Run: ``./run bench auth [--n N] [--load-s S] [--no-load]``.
+Run: ``./run bench auth [--n N] [--load-s S] [--no-load] [--no-processes]``.
 
 Part 1 (signing cost, no ROS). Measures, per operation, the median and p99
 of: signing a request (operator CLI), verifying it with a file-backed nonce
@@ -12,14 +12,20 @@ at 240 requests/s with signing on) is the added cost of one applied request,
 all four operations in a row: its p99 against the 10 ms budget, and the
 request rate one core could sustain on signing alone against 240/s.
 
-Part 2 (through the nodes, the issue 14 target): a real-time suite, 4 load
+Part 2 (through the nodes, the issue 14 target): a real-time in-process suite, 4 load
 clients at 240 requests/s in total, unsigned and with every request signed
 by the operator key (verified by the admission: signature, window, nonce
 store), in the order unsigned, signed, signed, unsigned (each kind once early
 and once late) in the same suite and run: request latency p50
 and p99 of each against the 10 ms target, the signed/unsigned ratio, and the
 process CPU time per request of each (signing and verification included; CPU
-time is what a loaded machine does not distort).
+time is what a loaded machine does not distort), and the request callback's CPU time by
+kind of answer. In-process, ONE executor thread runs the 1 kHz simulator and controller
+and the admission: a request waits behind the loop's callbacks.
+
+Part 3 (the deployment, ``./run up``): the same load against simulator, controller and
+admission as separate processes (``inv_bringup.up``), with a throw-away key set: p50/p99
+signed vs unsigned and the admission process's CPU time per request (/proc).
 """
 
 from __future__ import annotations
@@ -64,6 +70,8 @@ def main(argv=None) -> int:
     ap.add_argument('--rate', type=float, default=RATE, help='requests/s in part 2 (default 240)')
     ap.add_argument('--clients', type=int, default=4, help='load clients in part 2 (default 4)')
     ap.add_argument('--no-load', action='store_true', help='part 1 only (no ROS)')
+    ap.add_argument('--no-processes', action='store_true',
+                    help='skip part 3 (the suite as separate processes, as ./run up)')
     ap.add_argument('--domain', type=int, default=None, metavar='N',
                     help='ROS domain id for part 2 (default: a free one, reserved)')
     a = ap.parse_args(argv)
@@ -148,7 +156,9 @@ def main(argv=None) -> int:
     ok1 = ok_p99 and ok_rate and not refused
     if a.no_load:
         return 0 if ok1 else 1
-    return 0 if _load_part(a) and ok1 else 1
+    ok2 = _load_part(a)
+    ok3 = True if a.no_processes else _process_part(a)
+    return 0 if ok1 and ok2 and ok3 else 1
 
 
 def _load_part(a) -> bool:
@@ -182,6 +192,7 @@ def _load_runs(a, domain) -> bool:
     # CPU time of the executor thread (what a loaded machine does not inflate much)
     from inv_admission import auth_glue
     cb_cpu, auth_cpu = {False: [], True: []}, {False: [], True: []}
+    kind_cpu = {}             # (signed, kind of answer) -> CPU times of the callback
     mode = [False]
     check = auth_glue.check_request
 
@@ -202,7 +213,9 @@ def _load_runs(a, domain) -> bool:
             try:
                 return callback(req, resp)
             finally:
-                cb_cpu[mode[0]].append(time.thread_time() - t)
+                dt = time.thread_time() - t
+                cb_cpu[mode[0]].append(dt)
+                kind_cpu.setdefault((mode[0], _kind(req, resp)), []).append(dt)
         srv.callback = timed_callback
         auth_glue.check_request = timed_check
         time.sleep(1.0)
@@ -248,9 +261,93 @@ def _load_runs(a, domain) -> bool:
                   f'{cb.mean():.3f} ms; of it the signature check p50 {np.median(au):.3f} ms, '
                   f'p99 {np.percentile(au, 99):.3f} ms ({au.sum() / cb.sum():.0%} of the '
                   'callback CPU)')
-    print('     the rest of the callback is certification (a rejected request\'s suggestion '
-          'search is the largest part) and the Decision message; the executor thread also '
-          'runs the 1 kHz simulator and controller (one process, one GIL)')
+    print('     by kind of request (all dry runs; CPU time of the callback, ms):')
+    for (signed, kind), ts_ in sorted(kind_cpu.items()):
+        v = np.asarray(ts_) * 1e3
+        print(f'       {"signed  " if signed else "unsigned"} {kind:<24} n {v.size:5d}: p50 '
+              f'{np.median(v):.3f}, p99 {np.percentile(v, 99):.3f}, mean {v.mean():.3f}')
+    print('     the in-process suite is not the deployment: its ONE executor thread runs the '
+          'simulator and controller at 1 kHz and the admission (one process, one GIL), so a '
+          'request waits behind up to ~2000 loop callbacks/s; part 3 measures separate '
+          'processes (./run up)')
+    return ok_all
+
+
+def _kind(req, resp) -> str:
+    """What the admission did with one request (for the CPU breakdown)."""
+    if resp.refused:
+        return 'refused' if not resp.auth_code else 'refused (auth)'
+    if resp.admitted:
+        return 'admitted' + (' dry run' if req.dry_run else '')
+    return 'rejected + suggestion' if resp.has_suggestion else 'rejected'
+
+
+def _proc_cpu_s(pid: int) -> float:
+    """User + system CPU time (s) of process ``pid`` so far (Linux /proc), NaN if unknown."""
+    import os
+    try:
+        fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+    except (OSError, ValueError, IndexError):
+        return float('nan')
+
+
+def _process_part(a) -> bool:
+    """Part 3: the same load against the suite as separate processes (as ``./run up``)."""
+    import os
+
+    from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
+    from inv_bringup.load import run_load
+    from inv_bringup.scenario import config_gain
+    from inv_bringup.up import node_commands, start, stop
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = float('nan')
+    print(f'\n3. separate processes (as ./run up: simulator, controller, admission each its own '
+          f'process and executor), {a.clients} clients, {a.rate:g} requests/s, {a.load_s:g} s per '
+          f'run, unsigned, signed, signed, unsigned (load average {load:.1f}'
+          f'{": LOADED" if load > 1.0 else ""})', flush=True)
+    runs = {False: [], True: []}
+    try:
+        with DomainReservation(a.domain) as domain, \
+                tempfile.TemporaryDirectory(prefix='inv-bench-auth-up-') as tmp:
+            isolate_env(domain)
+            ks = ephemeral_keyset(Path(tmp) / 'keys')
+            env = {**os.environ, **ks.env()}
+            gain, ts = config_gain()
+            cmds = node_commands(gain=gain, ts=ts, grid={'kind': 'random_walk'})
+            procs = start(cmds, env=env, timeout=90.0)
+            try:
+                time.sleep(1.0)
+                for signed in (False, True, True, False):
+                    c0 = _proc_cpu_s(procs['admission'].pid)
+                    st = run_load(clients=a.clients, rate_hz=a.rate, duration_s=a.load_s,
+                                  sign_key=ks.operator if signed else None)
+                    cpu = _proc_cpu_s(procs['admission'].pid) - c0
+                    runs[signed].append((st, cpu))
+                    print(f'   {"signed  " if signed else "unsigned"} run: {st.summary()}',
+                          flush=True)
+            finally:
+                codes = stop(procs)
+                if any(c not in (0, -2, 130) for c in codes.values()):
+                    print(f'   node exit codes: {codes}')
+    except (DomainBusy, RuntimeError, ValueError) as exc:
+        print(f'error: part 3: {exc}', file=sys.stderr)
+        return False
+    ok_all = True
+    for signed in (False, True):
+        lat = np.concatenate([st.latencies_ms for st, _ in runs[signed]])
+        answered = sum(st.answered for st, _ in runs[signed])
+        cpu_ms = 1e3 * sum(c for _, c in runs[signed]) / max(1, answered)
+        ok_all = ok_all and all(st.ok for st, _ in runs[signed])
+        p50, p99 = (float(np.percentile(lat, q)) if lat.size else float('nan') for q in (50, 99))
+        print(f'   {"signed   (operator key)" if signed else "unsigned (baseline)    "}: '
+              f'p50 {p50:7.2f} ms (target <= 10 ms {"PASS" if p50 <= 10 else "FAIL"}), '
+              f'p99 {p99:7.2f} ms (target <= 10 ms {"PASS" if p99 <= BUDGET_S * 1e3 else "FAIL"}), '
+              f'{lat.size} answered, admission process CPU {cpu_ms:.3f} ms/request '
+              '(its 1 kHz measurement subscription included)')
+    print(f'   responses well-formed, consistent, none lost: {"yes" if ok_all else "NO"}')
     return ok_all
 
 
