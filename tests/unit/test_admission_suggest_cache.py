@@ -75,7 +75,7 @@ def test_the_memo_never_answers_for_other_inputs():
     assert a.suggestions.misses == 2
     # the slow search does: with the polar map unavailable, the other ref's answer
     a2 = _admission()
-    a2.nearest_steady_fast = lambda target: None
+    a2.nearest_steady_fast = lambda target: []
     a2.request(*ref)
     assert a2.nearest_steady(t, a2.next_start()) == _admission().nearest_steady_search(t, ref)
     # the segment search: a different predicted state or gain gives its own answer
@@ -99,7 +99,7 @@ def test_the_memo_never_answers_for_other_inputs():
 def test_memo_is_bounded():
     a = _admission()
     a.suggestions.size = 4
-    a.nearest_steady_fast = lambda target: None          # the slow search: misses cost
+    a.nearest_steady_fast = lambda target: []          # the slow search: misses cost
     for i in range(10):
         a.nearest_steady((900.0 + i, 100.0), a.next_start())
     assert len(a.suggestions._d) == 4
@@ -151,21 +151,33 @@ def _independent_steady_ok(pts, margin):
 
 def test_fast_nearest_steady_agrees_with_the_slow_search_on_random_targets():
     """The polar map (bounded work) gives the slow ring bisection's suggestion: as near to
-    the target (within 0.5 W; nearer where the rings' 10 W spacing missed), on the same
-    part of the boundary, steady-admissible with the margin in an independent check."""
+    the target (within 0.05 W; nearer where the rings' 10 W spacing missed), steady-
+    admissible with the margin in an independent check; random targets far and near
+    (just outside the set, where the rays' spacing matters most) and one inside it."""
     rng = np.random.default_rng(9)
     a = _admission()
     targets = [(900.0, 100.0), (300.0, -200.0), (1e5, 0.0), (-1e6, 1e6)] + \
-        [tuple(rng.uniform(-20000.0, 20000.0, 2)) for _ in range(16)]
-    for t in targets:
-        fast = a.nearest_steady_fast(t)
+        [tuple(rng.uniform(-20000.0, 20000.0, 2)) for _ in range(12)]
+    near = []
+    for t in targets[4:8]:           # 0.2-5 W outside the set, beside a boundary point
+        s = np.array(a.nearest_steady_search(t, (0.0, 0.0)))
+        out = (np.array(t) - s) / np.hypot(*(np.array(t) - s))
+        near.append(tuple(s + rng.uniform(0.2, 5.0) * out))
+    for t in targets + near:
+        cands = a.nearest_steady_fast(t)
+        fast = next(c for c in cands if a._steady_certified(c))
         slow = a.nearest_steady_search(t, (0.0, 0.0))
         assert fast is not None and slow is not None
         d_fast, d_slow = (float(np.hypot(*(np.subtract(s, t)))) for s in (fast, slow))
-        assert d_fast <= d_slow + 0.5, (t, fast, slow)
+        assert d_fast <= d_slow + 0.05, (t, fast, slow)
         assert d_fast >= d_slow - max(50.0, 0.01 * d_slow), (t, fast, slow)
         assert _independent_steady_ok([fast, slow], MARGIN).all(), (t, fast, slow)
         assert a.nearest_steady(t, a.next_start()) == fast
+    inside = near[0]
+    s_in = a.nearest_steady_search(inside, (0.0, 0.0))
+    inside = tuple(np.array(s_in) + 0.5 * (np.array(s_in) - np.array(inside)))   # into the set
+    if _independent_steady_ok([inside], MARGIN + 1e-3)[0]:
+        assert a.nearest_steady(inside, a.next_start()) == inside
 
 
 def test_an_uncertified_fast_point_is_never_the_suggestion():
@@ -174,7 +186,7 @@ def test_an_uncertified_fast_point_is_never_the_suggestion():
     a = _admission()
     t = (900.0, 100.0)
     assert not _independent_steady_ok([t], 0.0)[0]
-    a.nearest_steady_fast = lambda target: tuple(target)
+    a.nearest_steady_fast = lambda target: [tuple(target)]
     s = a.nearest_steady(t, a.next_start())
     assert s is not None and s != t and _independent_steady_ok([s], MARGIN)[0]
     assert s == _admission().nearest_steady_search(t, (0.0, 0.0))

@@ -555,9 +555,13 @@ class Admission:
         key = self._search_key('steady', target, ref, float(spacing).hex(), int(iterations))
 
         def compute():
-            fast = self.nearest_steady_fast(target)
-            if fast is not None and self._steady_certified(fast):
-                return fast
+            try:
+                cands = self.nearest_steady_fast(target)
+            except (ValueError, ArithmeticError, CertificateError):   # the map failed
+                cands = []
+            for c in cands or ():
+                if self._steady_certified(c):
+                    return c
             return self.nearest_steady_search(target, ref, spacing=spacing,
                                               iterations=iterations)
         return self.suggestions.get(key, compute)
@@ -575,27 +579,82 @@ class Admission:
             return False
 
     def nearest_steady_fast(self, target):
-        """Nearest point to ``target`` of the polar map of the steady-admissible set
-        (:func:`steady_polar`): per ray, the nearest point of its admissible interval; the
-        best of ``STEADY_RAYS`` rays (bounded work, O(rays), whatever the target). None when
-        the map is not available (then :meth:`nearest_steady_search` answers). Not yet
-        certified: :meth:`nearest_steady` checks it (:meth:`_steady_certified`)."""
+        """Candidates, best first, for the nearest point to ``target`` of the steady-admissible
+        set, from its polar map (:func:`steady_polar`); empty when the map is not available
+        (then :meth:`nearest_steady_search` answers). Bounded work, O(``STEADY_RAYS``)
+        whatever the target. Not certified: :meth:`nearest_steady` takes the first
+        candidate that passes :meth:`_steady_certified`.
+
+        The target itself (when admissible); the nearest point of the boundary polyline
+        between neighbouring rays, moved onto the true boundary along its own ray (a short
+        bisection with the steady rule); the nearest point of the rays' admissible intervals.
+        """
         m = self.cfg.suggestion_margin
         p = self.cfg.params
         if p.u_max - p.u_min <= 2 * m:
-            return None
+            return []
         sp = steady_polar(p, m)
         if sp is None:
-            return None
+            return []
         t = np.asarray(target, dtype=float)
+        valid = sp.r_in <= sp.r_out
+        if not valid.any():
+            return []
+        cands = [(float(t[0]), float(t[1]))]
         tau = np.clip(sp.u @ (t - sp.centre), sp.r_in, sp.r_out)
         pts = sp.centre + tau[:, None] * sp.u
-        dist = np.hypot(pts[:, 0] - t[0], pts[:, 1] - t[1])
-        dist[sp.r_in > sp.r_out] = np.inf
+        dist = np.where(valid, np.hypot(pts[:, 0] - t[0], pts[:, 1] - t[1]), np.inf)
         i = int(np.argmin(dist))
-        if not np.isfinite(dist[i]):
+        best = (float(dist[i]), None, (float(pts[i, 0]), float(pts[i, 1])))
+        pair = valid & np.roll(valid, -1)
+        for side, r in (('in', sp.r_in), ('out', sp.r_out)):
+            a = sp.centre + r[:, None] * sp.u
+            seg = np.roll(a, -1, axis=0) - a
+            n2 = np.einsum('ij,ij->i', seg, seg)
+            lam = np.clip(np.einsum('ij,ij->i', t - a, seg) / np.where(n2 > 0, n2, 1.0), 0, 1)
+            q = a + lam[:, None] * seg
+            dq = np.where(pair, np.hypot(q[:, 0] - t[0], q[:, 1] - t[1]), np.inf)
+            j = int(np.argmin(dq))
+            if dq[j] < best[0]:
+                best = (float(dq[j]), side, (q[j], float(np.sqrt(n2[j]))))
+        if best[1] is not None:
+            snapped = self._snap(sp, best[1], *best[2])
+            if snapped is not None:
+                cands.append(snapped)
+        cands.append((float(pts[i, 0]), float(pts[i, 1])))
+        return cands
+
+    def _snap(self, sp: _SteadyPolar, side: str, q, h: float):
+        """Point ``q`` of a boundary chord (length ``h``) moved along its ray from the
+        centre onto the admissible side of the ``side`` ('in': lower, 'out': upper limit)
+        boundary: bisection in ``[|q - c| - h, |q - c| + h]``; None if not bracketed."""
+        p, m = self.cfg.params, self.cfg.suggestion_margin
+        lo_lim, hi_lim = p.u_min + m, p.u_max - m
+        v = np.asarray(q, dtype=float) - sp.centre
+        rho = float(np.hypot(*v))
+        if not rho > 0:
             return None
-        return (float(pts[i, 0]), float(pts[i, 1]))
+        u = v / rho
+
+        def ok(r):
+            s_lo, s_hi = steady_state_voltage(p, sp.centre + r * u)
+            return bool(hi_lim - s_hi >= EPS) if side == 'out' else bool(s_lo - lo_lim >= EPS)
+        a, b = max(rho - 2 * h, 0.0), rho + 2 * h
+        if side == 'out':                         # holds at a, fails at b
+            if not ok(a) or ok(b):
+                return None
+            for _ in range(40):
+                mid = 0.5 * (a + b)
+                a, b = (mid, b) if ok(mid) else (a, mid)
+            x = sp.centre + a * u
+        else:                                     # fails at a, holds at b
+            if ok(a) or not ok(b):
+                return None
+            for _ in range(40):
+                mid = 0.5 * (a + b)
+                a, b = (a, mid) if ok(mid) else (mid, b)
+            x = sp.centre + b * u
+        return (float(x[0]), float(x[1]))
 
     def nearest_steady_search(self, target, ref, *, spacing: float = 10.0,
                               iterations: int = 40):
