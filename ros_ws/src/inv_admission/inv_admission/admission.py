@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
@@ -203,6 +204,7 @@ def _params_key(p) -> tuple:
 STEADY_RAYS = 16384
 _STEADY_ITERATIONS = 48
 _steady_maps: OrderedDict = OrderedDict()      # (params, margin) key -> _SteadyPolar | None
+_steady_lock = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -233,12 +235,14 @@ def steady_polar(params: PlantParams, margin: float):
     Memoised per exact (params, margin).
     """
     key = (_params_key(params), float(margin).hex())
-    if key in _steady_maps:
-        return _steady_maps[key]
-    out = _build_steady_polar(params, float(margin))
-    _steady_maps[key] = out
-    while len(_steady_maps) > 16:
-        _steady_maps.popitem(last=False)
+    with _steady_lock:
+        if key in _steady_maps:
+            return _steady_maps[key]
+    out = _build_steady_polar(params, float(margin))   # outside the lock: ~0.1 s
+    with _steady_lock:                                  # (the node's warm-up thread too)
+        _steady_maps[key] = out
+        while len(_steady_maps) > 16:
+            _steady_maps.popitem(last=False)
     return out
 
 
