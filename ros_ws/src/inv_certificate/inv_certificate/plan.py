@@ -91,6 +91,11 @@ _FAN_STEPS = 200
 _STAY_FRACTION = 1e-3
 # ... but at most this many steps in a row (a run of small moves is progress)
 _MAX_STAYS = 4
+# finish look-ahead: the _FINISH_TOP certified candidates nearest the target (3-step look)
+# are each tried held 1.._FINISH steps then the target (the target held forever from the
+# state reached, one batched walk); the earliest certified finish wins
+_FINISH = 8
+_FINISH_TOP = 16
 
 
 # --------------------------------------------------------------------------- data
@@ -756,14 +761,27 @@ def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
     from the predicted state, ``c + beta (c - x)`` for ``beta`` in :data:`_BETAS` (a
     reference past the route point drives the state there faster). All are certified
     *held forever* from the predicted state in one batched walk (:meth:`_Ctx.holds_ok`);
-    among the certified ones the target if it is one, else the one under which the state
-    :data:`_LOOK` steps later (``v + M^3 (x - v)``, held) is nearest the target. ``fan=False``: route points only, the furthest certified one
-    (the planner's second try when the greedy distance leads nowhere). A move shorter than :data:`_STAY_FRACTION` of the remaining
-    route is not taken (the reference in force stays: already proved, and one hold
-    certificate fewer), at most :data:`_MAX_STAYS` steps in a row. Returns (segments, x_end) or None.
+    among the certified ones the target if it is one; else (finish look-ahead) the
+    :data:`_FINISH_TOP` certified ones whose state :data:`_LOOK` steps later (held) is
+    nearest the target are each tried held ``L = 1..``:data:`_FINISH` steps then switched
+    to the target: the target *held forever* from ``v + M^L (x - v)``, all in one batched
+    walk (:func:`_finish_ok`); the candidate with the earliest certified finish becomes the
+    reference (a tie: the one nearest the target three steps later). Once a finish at step
+    ``F`` is known the reference in force is itself a candidate, later steps only look for
+    a finish before ``F`` (else the reference stays), and a finish at ``k + 1`` or ``k + 2``
+    is taken at once (nothing can beat it). Without any finish in reach: the candidate
+    under which the state :data:`_LOOK` steps later (``v + M^3 (x - v)``, held) is nearest
+    the target. A move shorter than :data:`_STAY_FRACTION` of the remaining route is not
+    taken (the reference in force stays: already proved, and one hold certificate fewer),
+    at most :data:`_MAX_STAYS` steps in a row. ``fan=False``: route points only, the
+    furthest certified one, no finish look-ahead (the planner's second try when the greedy
+    distance leads nowhere). Returns (segments, x_end) or None.
+
+    The finish look-ahead is search only: the plan found is proved by
+    :func:`plan_certificate` (trajectory and every hold) before it is returned.
 
     ``k0`` is the plan step of ``x0`` (after a fallback prefix); segment steps are
-    relative to it. ``fan=False``: route points only (the planner's second try).
+    relative to it.
     """
     seg_len = np.hypot(*np.diff(path, axis=0).T)
     cum = np.concatenate([[0.0], np.cumsum(seg_len)])
@@ -777,6 +795,9 @@ def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
     na = len(_ALPHAS)
     stays = 0
     m_look = np.linalg.matrix_power(m, _LOOK)
+    lf = _FINISH if fan else 0
+    m_fin_t = np.array([np.linalg.matrix_power(m, j).T for j in range(1, lf + 1)]) if lf else None
+    fin_at = None                              # a finish step known from an earlier step
     for k in range(max_steps + 1):
         s_c = sigma + (total - sigma) * _ALPHAS
         route = np.column_stack([np.interp(s_c, cum, path[:, 0]),
@@ -787,10 +808,45 @@ def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
                                        * (route - x)[None]).reshape(-1, 2)])
         else:
             cands = route
-        if k == 0:                             # at step 0 staying on r0 is a candidate too
+        if k == 0 or fin_at is not None:       # staying on the reference in force
             cands = np.vstack([cands, cur[None, :]])
         ok = ctx.holds_ok(x, cands, k0 + k)
         hit = np.flatnonzero(ok)
+        if hit.size and lf and not ok[0]:
+            lf_k = lf if fin_at is None else min(lf, fin_at - k - 1)
+            ch = cands[hit]
+            xn = ch + (x - ch) @ m_look.T
+            dist = np.hypot(*(xn - target).T)
+            if len(hit) > _FINISH_TOP:
+                sub = np.argsort(dist, kind='stable')[:_FINISH_TOP]
+            else:
+                sub = np.arange(len(hit))
+            if lf_k >= 1:
+                xs = ch[sub, None, :] + ((x - ch[sub]) @ m_fin_t[:lf_k]).swapaxes(0, 1)
+                fin = _finish_ok(ctx, xs, target, k0 + k)          # (n_sub, lf_k)
+                anyf = fin.any(axis=1)
+            else:
+                anyf = np.zeros(len(sub), dtype=bool)
+            if anyf.any():
+                lstar = np.where(anyf, fin.argmax(axis=1) + 1, lf + 1)
+                best = int(lstar.min())
+                tie = sub[lstar == best]
+                jj = tie[np.argmin(dist[tie])]
+                c = ch[jj]
+                fin_at = k + best
+            elif fin_at is not None:           # nothing finishes earlier: keep the reference
+                c, best = cur, fin_at - k
+            else:
+                c = None
+            if c is not None:
+                if not (segments and np.array_equal(c, cur)):
+                    segments.append((k, (float(c[0]), float(c[1]))))
+                    cur = c
+                if best <= 2:          # nothing can finish earlier than k + 2 now
+                    segments.append((fin_at, (float(target[0]), float(target[1]))))
+                    return segments, x
+                x = cur + m @ (x - cur)
+                continue
         if hit.size:
             if ok[0] or not fan:
                 j = int(hit[0])                # alphas descend: the furthest certified
@@ -811,6 +867,17 @@ def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
             return None                        # nothing certified from x0 (not even r0)
         x = cur + m @ (x - cur)
     return None
+
+
+def _finish_ok(ctx, xs, target, step):
+    """Bool (N, L): the target held forever from state xs[i, l] (plan step step + l + 1)."""
+    n, lf, _ = xs.shape
+    if ctx.grid is None:
+        return ctx.holds_ok_many(xs.reshape(-1, 2), target).reshape(n, lf)
+    out = np.zeros((n, lf), dtype=bool)
+    for l in range(lf):
+        out[:, l] = ctx.holds_ok(xs[:, l], np.broadcast_to(target, (n, 2)), step + l + 1)
+    return out
 
 
 def _fallback_prefix(ctx, x0, hold_refs):
