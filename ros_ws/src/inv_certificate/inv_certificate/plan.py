@@ -94,7 +94,7 @@ _MAX_STAYS = 4
 # finish look-ahead: the _FINISH_TOP certified candidates nearest the target (3-step look)
 # are each tried held 1.._FINISH steps then the target (the target held forever from the
 # state reached, one batched walk); the earliest certified finish wins
-_FINISH = 8
+_FINISH = 12
 _FINISH_TOP = 16
 
 
@@ -763,7 +763,7 @@ def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
     *held forever* from the predicted state in one batched walk (:meth:`_Ctx.holds_ok`);
     among the certified ones the target if it is one; else (finish look-ahead) the
     :data:`_FINISH_TOP` certified ones whose state :data:`_LOOK` steps later (held) is
-    nearest the target are each tried held ``L = 1..``:data:`_FINISH` steps then switched
+    nearest the target are each tried held ``L = 1..``:data:`_FINISH` (12) steps then switched
     to the target: the target *held forever* from ``v + M^L (x - v)``, all in one batched
     walk (:func:`_finish_ok`); the candidate with the earliest certified finish becomes the
     reference (a tie: the one nearest the target three steps later). Once a finish at step
