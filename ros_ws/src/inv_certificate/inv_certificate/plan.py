@@ -35,8 +35,11 @@ steady-admissible grid points with margin, shortened by line of sight), then a
 reference governor: at each step ~49 candidate references along the remaining
 route and a fan of 4 beside each (pushed beyond the route point away from the
 state), all certified *held forever* from the current predicted state in one
-batched certificate walk (no loop per candidate); the certified one under which
-the state three steps later is nearest the target becomes the reference (see
+batched certificate walk (no loop per candidate); then a finish look-ahead: the 16
+certified ones nearest the target three steps later are each tried held 1..12 steps
+and then switched to the target (the target held forever from the state reached, one
+more batched walk); the earliest certified finish wins, else the one under which the
+state three steps later is nearest the target becomes the reference (see
 :func:`_govern`). Under a grid model (envelope, noise, state box) every
 candidate is certified under the hold model of its step (the envelope seen from
 that step, the noise, the propagated state box), so the search and the proof
