@@ -93,3 +93,19 @@ def test_a_false_finish_violates_by_brute_force_and_is_not_verified():
     lo, hi, _, _ = _brute(P, early, (0.0, 0.0), K_SHIP)
     assert hi > P.u_max or lo < P.u_min
     assert not plan_certificate(P, early, (0.0, 0.0), K_SHIP, TS).verified
+
+
+@pytest.mark.parametrize('cap', [2, 4, 6])
+def test_the_look_ahead_keeps_the_last_switch_within_max_steps(cap):
+    """A finish found by the look-ahead beyond ``max_steps`` is not taken: every plan
+    returned ends by ``max_steps`` (else not_found, never unreachable)."""
+    longer = 0
+    for t in _needs_plan(K_SHIP, 10, 6):
+        free = plan_transition(P, t, (0.0, 0.0), K_SHIP, ts=TS, suggest=False)
+        longer += free.duration_steps > cap
+        capped = plan_transition(P, t, (0.0, 0.0), K_SHIP, ts=TS, suggest=False, max_steps=cap)
+        if capped.status == 'planned':
+            assert capped.duration_steps <= cap and capped.admitted
+        else:
+            assert capped.status == 'not_found' and not capped.admitted
+    assert longer > 0               # the cap binds on this sample

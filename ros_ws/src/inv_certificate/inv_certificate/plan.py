@@ -817,6 +817,7 @@ def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
         hit = np.flatnonzero(ok)
         if hit.size and lf and not ok[0]:
             lf_k = lf if fin_at is None else min(lf, fin_at - k - 1)
+            lf_k = min(lf_k, max_steps - k)    # the last switch stays <= max_steps
             ch = cands[hit]
             xn = ch + (x - ch) @ m_look.T
             dist = np.hypot(*(xn - target).T)
