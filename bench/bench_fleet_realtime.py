@@ -184,7 +184,7 @@ def realtime(n, seconds, requests, ts, directory, commit=True) -> dict:
         rclpy.try_shutdown(context=ctx)
         stop_fleet(procs)
     from inv_bag.bagdata import load_run
-    missed, late_pct, lost, first = [], [], [], {}
+    missed, late_pct, lost, first, rtf = [], [], [], {}, []
     for s in fleet.inverters:
         run = load_run(bag, s.namespace)
         ms, ml = run.meas['step'], run.meas['log_ns']
@@ -194,6 +194,10 @@ def realtime(n, seconds, requests, ts, directory, commit=True) -> dict:
         miss = sum(1 for k in steps.tolist() if k not in truth)
         missed.append(miss / ((w1_ns - w0_ns) * 1e-9))
         late_pct.append(100.0 * miss / max(1, len(steps)))
+        # steps the simulator took in the window against the periods of wall time: a
+        # simulator timer that cannot keep 1 kHz skips ticks, which the late count above
+        # (commands missing for the steps that were taken) does not see
+        rtf.append(len(steps) / max(1e-9, (w1_ns - w0_ns) * 1e-9 / ts))
         allsteps = np.unique(ms)
         lost.append(int(allsteps[-1] - allsteps[0] + 1 - len(allsteps)) if len(allsteps) else -1)
         if committed is not None:
@@ -215,6 +219,7 @@ def realtime(n, seconds, requests, ts, directory, commit=True) -> dict:
     return {'n': n, 'discovery_s': discovery, 'cpu_pct': sum(cpu_by.values()),
             'cpu_by_kind': {k: (float(np.mean(v)), len(v)) for k, v in by_kind.items()},
             'alive': alive, 'missed_per_s': missed, 'late_pct': late_pct, 'lost_meas': lost,
+            'realtime_factor': rtf,
             'p50_ms': pct(lat, 50), 'p99_ms': pct(lat, 99), 'lat_ms': [v * 1e3 for v in lat],
             'core_p50_ms': pct(core, 50), 'core_p99_ms': pct(core, 99),
             'answered': len(lat), 'requests': requests, 'refusals': reasons,
@@ -255,12 +260,17 @@ def print_row(r, ts, out=sys.stdout) -> bool:
     sk = r['skew_periods']
     ok_skew = sk is not None and sk <= TARGET_SKEW_PERIODS
     rec_ok = sum(r['lost_meas']) == 0
+    rtf = min(r['realtime_factor'])
+    ok_rtf = rtf >= 1.0 - TARGET_LATE_PCT / 100.0
     p(f'N={n}: {3 * n + 2} processes, discovery {r["discovery_s"]:.1f} s, CPU '
       f'{r["cpu_pct"]:.0f} % of one core, load {_load()}' + ('' if r['alive'] else
                                                                ', A PROCESS DIED'))
     p(f'  late/missed commands per inverter: max {late:.3f} % ({max(r["missed_per_s"]):.1f}/s),'
       f' mean {np.mean(r["late_pct"]):.3f} %   target < {TARGET_LATE_PCT:g} %: '
       f'{_mark(ok_late)}')
+    p(f'  simulator steps per period of wall time (real-time factor), per inverter: min '
+      f'{rtf:.4f}, each {", ".join(f"{v:.4f}" for v in r["realtime_factor"])}   target >= '
+      f'{1.0 - TARGET_LATE_PCT / 100.0:g} (skipped ticks are missed periods): {_mark(ok_rtf)}')
     p(f'  dispatch dry run (service round trip) p50 / p99: {r["p50_ms"]:.1f} / '
       f'{r["p99_ms"]:.1f} ms ({r["answered"]}/{r["requests"]} answered)   target p99 <= '
       f'{TARGET_P99_MS:g} ms: {_mark(ok_p99)}')
@@ -280,7 +290,7 @@ def print_row(r, ts, out=sys.stdout) -> bool:
     if r['refusals']:
         p(f'  {len(r["refusals"])} dispatch(es) not answered or refused, first: '
           f'{r["refusals"][0]}')
-    return ok_late and ok_p99 and ok_skew and rec_ok
+    return ok_late and ok_rtf and ok_p99 and ok_skew and rec_ok
 
 
 def run(ns, seconds, requests, ts, lockstep_steps=2000, do_realtime=True,

@@ -26,7 +26,7 @@ K = np.reshape(DEFAULT_GAIN, (2, 2))
 RUN = 5
 START = 20            # the plan's certificate start step
 LATE = 4              # the controller gets it LATE steps after that
-TARGET = (8000.0, -3000.0)
+TARGET = (2050.0, -500.0)   # a plan of ~20 segments (the tests pick switches 3 and 5)
 CID = 'plan-A'
 
 

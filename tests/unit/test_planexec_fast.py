@@ -30,7 +30,7 @@ K = np.reshape(DEFAULT_GAIN, (2, 2))
 TS = 1e-3
 DISC = discretise(P, TS)
 VGS = np.linspace(P.vg_min, P.vg_max, 201)
-TARGET = (2050.0, -500.0)             # one step refused from the origin; a plan of ~49 steps, 39 segments (under the 0.02 V tightening below)
+TARGET = (2050.0, -500.0)             # one step refused from the origin; a plan of ~20 segments (under the 0.02 V tightening below)
 START = 30
 
 
