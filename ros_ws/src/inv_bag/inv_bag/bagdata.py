@@ -118,7 +118,8 @@ def load_run(path, namespace=None) -> RunData:
         One ``.mcap``, the directory of a split recording, or its files in order
         (see :func:`inv_bag.mcap_bag.bag_files`).
     namespace : str, optional
-        Only the suite in this namespace (a fleet bag holds one suite per inverter).
+        Only the suite in this namespace (a fleet bag holds one suite per inverter), and
+        of ``/diagnostics`` only its statuses (``hardware_id`` = the namespace).
 
     Raises
     ------
@@ -143,7 +144,8 @@ def _load_run(path, namespace=None) -> RunData:
     topics = None
     if namespace is not None:
         from inv_ros.topics import suite_topics
-        topics = list(suite_topics(namespace))
+        # and the shared /diagnostics, of which only this suite's statuses are kept
+        topics = list(suite_topics(namespace)) + ['/diagnostics']
     for channel, message, m in _decoded(path, topics):
         run.counts[channel.topic] = run.counts.get(channel.topic, 0) + 1
         # by relative name, whatever the suite's namespace (old names mapped first)
@@ -184,6 +186,8 @@ def _load_run(path, namespace=None) -> RunData:
                 'log_ns': message.log_time, 'auth': _request_auth(m, message.log_time)})
         elif channel.topic == '/diagnostics':
             for ds in m.status:
+                if namespace is not None and ds.hardware_id != namespace:
+                    continue
                 lv = ds.level
                 run.diagnostics.append({
                     'level': lv[0] if isinstance(lv, (bytes, bytearray)) else int(lv),

@@ -9,6 +9,19 @@ Modes: ``lockstep`` advances only when the command for the current step
 arrived (deterministic, as fast as possible; ``stop_at_step`` pauses it and
 a larger value resumes it); ``realtime`` steps on a wall timer of period ts and
 applies the latest command (zero-order hold).
+
+Real time: step k+1 is due at T0 + (k+1) ts on the host's monotonic clock and is taken at
+a tick of the ts timer or the moment the command for step k arrives, as
+:class:`inv_sim.schedule.RealtimeSchedule` decides: *on time*, *waited* (the command came
+after the tick; also how a delayed simulator catches up, each step with its own
+command) or *late* (the controller had a full period and its command is not here: the
+latest command is held); more than ``max_lag`` behind, the backlog is dropped as
+*missed periods*.
+
+Once a second (realtime) the node publishes these counts on ``/diagnostics``
+(``<namespace>/sim: real time``, hardware_id the namespace; WARN when a command was late
+or a period was missed since the last one), with the largest lag behind the schedule in
+that second.
 """
 
 from __future__ import annotations
@@ -21,6 +34,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, HistoryPolicy
 from rcl_interfaces.msg import SetParametersResult
 from std_srvs.srv import Trigger
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
 from inv_core import PLANT_PARAM_SPECS, ParamSpec, plant_params_from
 from inv_ros.cdr import COMMAND, MEASUREMENT, VOLTAGE_TRUTH
@@ -32,6 +46,7 @@ from inv_ros.rosparam import declare
 from inv_interfaces.msg import Command, Measurement, VoltageTruth  # types of the topics
 
 from inv_sim.grid import PROFILES, GridProfileConfig, MeasurementNoise, validate_profile
+from inv_sim.schedule import LATE, NOT_DUE, WAIT, RealtimeSchedule
 from inv_sim.simulator import Simulator
 
 MODES = ('lockstep', 'realtime')
@@ -56,6 +71,9 @@ SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('start_grace', 1.0, 'realtime: after those subscribers appeared, hold this much '
               'longer (DDS matching is asymmetric: a writer counts a reader before the reader '
               'takes its samples)', 's', 0.0, 60.0, read_only=True),
+    ParamSpec('max_lag', 0.1, 'realtime: further behind its schedule than this, the simulator '
+              'drops the backlog (counted as missed periods) instead of catching up', 's',
+              1e-3, 10.0, read_only=True),
     ParamSpec('allow_restart', False, 'serve ~/restart (a plant disturbance: anyone on the DDS '
               'domain can call a service, so it is off unless a test or demo turns it on; '
               'docs/security.md §7)', read_only=True),
@@ -184,6 +202,11 @@ class SimNode(Node):
         self.stale_commands = 0
         self.invalid_commands = 0
         self.resends = 0
+        # realtime: see the module docstring
+        self.schedule = RealtimeSchedule(int(round(self.sim.ts * 1e9)),
+                                         int(self._values['max_lag'] * 1e9))
+        self._run_k0 = 0
+        self._diag_last = None        # (late, missed) at the last diagnostics
 
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
@@ -205,6 +228,9 @@ class SimNode(Node):
             self._advance()
         else:
             self._timer = self.create_timer(self.sim.ts, guarded(self, 'timer', self._tick))
+            self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics',
+                                                   QoSProfile(depth=100))
+            self.create_timer(1.0, guarded(self, 'diagnostics', self._publish_diagnostics))
             self._publish_measurement()
         self.get_logger().info(
             f'simulating {self._values["mode"]} ts={self.sim.ts * 1e3:g} ms run_id={self.sim.run_id} '
@@ -296,6 +322,39 @@ class SimNode(Node):
             self._advance()
         else:
             self._latest_u = (u_p, u_q, certificate_id, step)
+            if self.schedule.running and step == self.sim.step:
+                self._service(from_command=True)
+
+    @property
+    def timing(self) -> dict:
+        """Realtime counts: on_time, waited, late, missed_periods (module docstring)."""
+        return dict(self.schedule.counts)
+
+    def _publish_diagnostics(self) -> None:
+        """Real-time counts on /diagnostics (see the module docstring)."""
+        if not self.schedule.running:
+            return
+        tm = self.schedule.counts
+        now = (tm['late'], tm['missed_periods'])
+        worse = self._diag_last is not None and now != self._diag_last
+        self._diag_last = now
+        lag = self.schedule.reset_max_lag()
+        ds = DiagnosticStatus()
+        ds.level = DiagnosticStatus.WARN if worse else DiagnosticStatus.OK
+        ds.name = f'{self.get_namespace().rstrip("/")}/sim: real time'
+        ds.hardware_id = self.get_namespace()
+        ds.message = ('a command was late or a period missed in the last second' if worse
+                      else 'every step with its own command')
+        values = (('run_id', self.sim.run_id), ('step', self.sim.step),
+                  ('steps', self.sim.step - self._run_k0), ('on_time', tm['on_time']),
+                  ('waited', tm['waited']), ('late', tm['late']),
+                  ('missed_periods', tm['missed_periods']),
+                  ('max_lag_s', f'{lag * 1e-9:.6f}'), ('period_s', f'{self.sim.ts:g}'))
+        ds.values = [KeyValue(key=k, value=str(v)) for k, v in values]
+        arr = DiagnosticArray()
+        arr.header.stamp = self._clock.now().to_msg()
+        arr.status = [ds]
+        self._pub_diag.publish(arr)
 
     def _tick(self) -> None:
         # Until the expected subscribers are matched and the first command arrived, the
@@ -315,18 +374,35 @@ class SimNode(Node):
                 return
             self._started = True
             self.get_logger().info(f'subscribers present ({self._values["wait_for"]}): running')
-        if self._latest_u is not None:
-            u_p, u_q, cid, step = self._latest_u
-            # The step's own command is not here yet and the controller has not had one
-            # full period since its measurement went out (this tick came early: the timer
-            # keeps its phase after a delayed tick). Skip the tick, as a missed period, so
-            # late commands are the controller's own, never our timer's jitter.
-            if step != self.sim.step and \
-                    time.monotonic_ns() - self._measured_ns < self.sim.ts * 1e9:
-                return
-            self._publish_truth(self.sim.apply(u_p, u_q), cid)
+        if not self.schedule.running:
+            self.schedule.start(time.monotonic_ns())
+            self._run_k0 = self.sim.step
+        self._service(from_command=False)
+
+    def _service(self, *, from_command: bool) -> None:
+        """Take the next step if the schedule says so (realtime; module docstring)."""
+        now = time.monotonic_ns()
+        if self._latest_u is None:
+            # no command yet in this run (the controller has not answered its first
+            # measurement): repeat the measurement at the tick, nothing to apply
+            if not from_command and now >= self.schedule.next_ns - self.schedule.ts_ns // 2:
+                self._publish_measurement()
+                self._measured_ns = now
+                self.schedule.hold(now)
+            return
+        u_p, u_q, cid, step = self._latest_u
+        kind = self.schedule.decide(now, own_command=step == self.sim.step,
+                                    measured_ns=self._measured_ns, from_command=from_command)
+        if kind in (NOT_DUE, WAIT):
+            return
+        if kind == LATE:
+            self.get_logger().warning(
+                f'step {self.sim.step}: no command within a period of its measurement; the '
+                f'command of step {step} is held', throttle_duration_sec=5.0)
+        self._publish_truth(self.sim.apply(u_p, u_q), cid)
         self._publish_measurement()
         self._measured_ns = time.monotonic_ns()
+        self.schedule.stepped(now)
 
     @staticmethod
     def _refuse_restart(reason: str, _request, response):
@@ -344,6 +420,9 @@ class SimNode(Node):
         new_id = (self.sim.run_id + 1) & 0x7FFFFFFF or 1
         self.sim.restart(new_id)
         self._latest_u = None
+        if self.schedule.running:
+            self.schedule.start(time.monotonic_ns())
+            self._run_k0 = 0
         self.get_logger().warning(f'simulator restarted: run_id={new_id}, state x0={self.sim.x0}')
         if self._lockstep:
             self._advance()
