@@ -116,13 +116,15 @@ def main(argv=None) -> int:
     g.add_argument('--core-only', action='store_true')
     g.add_argument('--realtime-only', action='store_true')
     ap.add_argument('--no-lockstep', action='store_true')
+    ap.add_argument('--processes', choices=('inverter', 'node'), default='inverter',
+                    help='as ./run up --fleet --processes (default: one per inverter)')
     args = ap.parse_args(argv)
     if not args.realtime_only:
         core(args.requests or 30, args.n)
     if not args.core_only:
         import bench_fleet_realtime as rt
         rt.run(args.n, args.seconds, args.requests or 10, args.ts,
-               do_lockstep=not args.no_lockstep)
+               do_lockstep=not args.no_lockstep, processes=args.processes)
     return 0
 
 

@@ -1,7 +1,8 @@
 """A fleet of four suites as separate processes over DDS (``./run up --fleet`` style).
 
-Every inverter's simulator, controller and admission, the dispatcher and one
-recorder are processes on this test's reserved domain (real time, 1 kHz). The
+Every inverter (its simulator, controller and admission composed in one process, or
+each node its own process), the dispatcher and one recorder are processes on this
+test's reserved domain (real time). The
 test asks the dispatcher for a dry run and a commit, stops the fleet in order,
 and reads the one fleet bag with the independent readers (rosbags decodes CDR
 from the schema text itself; mcap_ros2 for the setpoints).
@@ -35,7 +36,8 @@ def _call(node, client, req, timeout):
     return fut.result()
 
 
-def test_fleet_of_four_over_dds_commit_and_the_bag(tmp_path, ros_context):
+@pytest.mark.parametrize('processes', ['inverter', 'node'])
+def test_fleet_of_four_over_dds_commit_and_the_bag(tmp_path, ros_context, processes):
     from inv_interfaces.srv import RequestFleet
     from inv_ros.spin import SpinThread
     from rclpy.executors import SingleThreadedExecutor
@@ -48,9 +50,10 @@ def test_fleet_of_four_over_dds_commit_and_the_bag(tmp_path, ros_context):
     ffile.write_text(yaml.safe_dump(data))
     fleet = load_fleet(ffile)
     bag = tmp_path / 'fleet4.mcap'
-    cmds = fleet_commands(fleet, ffile, record=str(bag),
+    # one process per inverter (./run up --fleet's default, its nodes composed) or per node
+    cmds = fleet_commands(fleet, ffile, record=str(bag), processes=processes,
                           dispatcher_params=[('max_measurement_age', 5.0)])
-    assert len(cmds) == 3 * 4 + 2
+    assert len(cmds) == (1 if processes == 'inverter' else 3) * 4 + 2
     procs = start_fleet(fleet, cmds, record_path=str(bag), timeout=180.0)
     node = rclpy.create_node('fleet_mp_test', context=ros_context)
     ex = SingleThreadedExecutor(context=ros_context)

@@ -86,10 +86,21 @@ def fleet_view_command(fleet, port: int) -> list:
     return argv
 
 
+#: ``processes``: one process per inverter (its nodes composed, inv_bringup.compose) or
+#: one per node.
+PROCESS_LAYOUTS = ('inverter', 'node')
+
+
 def fleet_commands(fleet, fleet_file, *, record=None, dispatcher_params=(),
-                   mode='realtime', view=None) -> dict:
-    """Process key -> argv: ``<name>/sim``, ``<name>/controller``, ``<name>/admission``
-    for every inverter, ``dispatcher``, and with ``record`` the one ``recorder``."""
+                   mode='realtime', view=None, processes='node') -> dict:
+    """Process key -> argv: per inverter ``<name>`` (``processes='inverter'``: its
+    simulator, controller and admission composed in one process) or ``<name>/sim``,
+    ``<name>/controller``, ``<name>/admission`` (``'node'``), then ``dispatcher``, and
+    with ``record`` the one ``recorder``."""
+    if processes not in PROCESS_LAYOUTS:
+        raise ValueError(f'processes must be one of {", ".join(PROCESS_LAYOUTS)}, '
+                         f'got {processes!r}')
+    from inv_bringup.compose import compose_argv
     cmds = {}
     for s in fleet.inverters:
         plant = []
@@ -116,8 +127,11 @@ def fleet_commands(fleet, fleet_file, *, record=None, dispatcher_params=(),
                 one['sim'][j] = 'wait_for:=' + ', '.join(f'{t}:{n}' for t, n in wait.items())
             elif a.startswith('start_grace:=') and record:
                 one['sim'][j] = 'start_grace:=3.0'
-        for k, argv in one.items():
-            cmds[f'{s.name}/{k}'] = argv
+        if processes == 'inverter':
+            cmds[s.name] = compose_argv(s.name, one)
+        else:
+            for k, argv in one.items():
+                cmds[f'{s.name}/{k}'] = argv
     py = sys.executable
     cmds['dispatcher'] = [py, _exe('inv_fleet', 'dispatcher_node'), '--ros-args',
                           '-p', f'fleet_file:={Path(fleet_file).resolve()}',
@@ -135,7 +149,8 @@ def fleet_commands(fleet, fleet_file, *, record=None, dispatcher_params=(),
 
 
 def _order(key: str) -> int:
-    """Stop order: simulators, controllers, admissions, dispatcher, recorder."""
+    """Stop order: simulators, controllers, admissions (composed inverters: their own
+    order, simulator first), dispatcher, recorder."""
     if key == 'recorder':
         return 5
     if key == 'dispatcher':
@@ -243,6 +258,10 @@ def main(argv=None) -> int:
                          'admissions accept reservations from DIR/dispatchers')
     ap.add_argument('--no-keys-init', action='store_true',
                     help='stop instead of creating a key set when there is none')
+    ap.add_argument('--processes', choices=PROCESS_LAYOUTS, default='inverter',
+                    help='one process per inverter, its simulator, controller and admission '
+                         'composed (default: a third of the CPU at 1 kHz, docs/fleet.md), or '
+                         'one per node')
     args = ap.parse_args(argv)
     try:
         fleet = load_fleet(args.fleet)
@@ -290,7 +309,8 @@ def main(argv=None) -> int:
         record = None
         if args.record is not None:
             record = args.record or str(Path('bags') / time.strftime('fleet_%Y%m%dT%H%M%S.mcap'))
-        cmds = fleet_commands(fleet, args.fleet, record=record, view=args.view)
+        cmds = fleet_commands(fleet, args.fleet, record=record, view=args.view,
+                              processes=args.processes)
         if args.view is not None:      # the layout of this fleet: one tab per inverter
             from inv_view.layout import layout_json
             layout = state_file.with_name(state_file.stem + '_layout.json')

@@ -1,0 +1,104 @@
+"""One process per inverter (inv_bringup.compose): its arguments, the fleet's process
+layouts, one-line start-up errors, and a clean stop on SIGINT."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from inv_bringup.compose import compose_argv, parse_args
+
+
+def test_parse_args_splits_the_nodes_and_their_own_arguments():
+    name, nodes = parse_args(['--name', 'inv1', '--node', 'sim', '--ros-args', '-p', 'a:=1',
+                              '--node', 'admission', '--ros-args', '-r', '__ns:=/inv1'])
+    assert name == 'inv1'
+    assert nodes == [('sim', ['--ros-args', '-p', 'a:=1']),
+                     ('admission', ['--ros-args', '-r', '__ns:=/inv1'])]
+
+
+@pytest.mark.parametrize('argv, needle', [
+    ([], 'no --node'),
+    (['--node'], 'needs a kind'),
+    (['--node', 'toaster'], 'unknown node kind'),
+    (['--node', 'sim', '--node', 'sim'], 'given twice'),
+    (['-p', 'x:=1', '--node', 'sim'], 'before the first --node'),
+    (['--name'], '--name needs a value'),
+])
+def test_parse_args_refuses_with_the_reason(argv, needle):
+    with pytest.raises(ValueError, match=needle):
+        parse_args(argv)
+
+
+def test_compose_argv_keeps_each_nodes_arguments_in_the_simulator_first_order():
+    argv = compose_argv('inv2', {'admission': ['py', 'adm', '--ros-args', '-p', 'b:=2'],
+                                 'sim': ['py', 'sim', '--ros-args', '-p', 'a:=1']})
+    assert argv[1:5] == ['-m', 'inv_bringup.compose', '--name', 'inv2']
+    assert argv[5:] == ['--node', 'sim', '--ros-args', '-p', 'a:=1',
+                        '--node', 'admission', '--ros-args', '-p', 'b:=2']
+
+
+def test_fleet_commands_one_process_per_inverter_or_per_node(tmp_path):
+    from inv_bringup.fleet_up import _order, fleet_commands
+    from inv_fleet import load_fleet
+    f = tmp_path / 'f.yaml'
+    f.write_text('fleet:\n  name: t\n  inverters:\n    - name: a\n    - name: b\n')
+    fleet = load_fleet(f)
+    per_node = fleet_commands(fleet, f, record=str(tmp_path / 'x.mcap'))
+    per_inv = fleet_commands(fleet, f, record=str(tmp_path / 'x.mcap'), processes='inverter')
+    assert set(per_inv) == {'a', 'b', 'dispatcher', 'recorder'}
+    assert {'a/sim', 'a/controller', 'a/admission'} <= set(per_node)
+    for name in ('a', 'b'):
+        _, nodes = parse_args(per_inv[name][per_inv[name].index('--name'):])
+        assert [k for k, _ in nodes] == ['sim', 'controller', 'admission']
+        for kind, args in nodes:          # the same node arguments as the separate process
+            strip = lambda a: [x for x in a if not x.startswith('pairing_token:=')]  # noqa: E731
+            assert strip(args) == strip(per_node[f'{name}/{kind}'][2:])
+        tokens = {x for _, a in nodes for x in a if x.startswith('pairing_token:=')}
+        assert len(tokens) == 1           # the controller and admission of one inverter pair
+    # composed inverters stop before the dispatcher and the recorder
+    assert _order('a') < _order('dispatcher') < _order('recorder')
+    with pytest.raises(ValueError, match='processes'):
+        fleet_commands(fleet, f, processes='thread')
+
+
+def _compose(args, **kw):
+    return subprocess.Popen([sys.executable, '-m', 'inv_bringup.compose', *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def test_a_bad_parameter_is_one_line_naming_the_node_and_exit_2():
+    p = _compose(['--name', 'invx', '--node', 'sim', '--ros-args', '-p', 'ts:=-1.0'])
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 2, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith('error: invx/sim: '), err
+    assert 'ts' in lines[0] and 'Traceback' not in err
+
+
+def test_sigint_stops_a_composed_suite_cleanly():
+    ns = f'/compose_{os.getpid()}'
+    common = ['--ros-args', '-r', f'__ns:={ns}', '-p', 'ts:=0.001']
+    p = _compose(['--name', 'invc', '--node', 'sim', *common, '-p', 'mode:=realtime',
+                  '--node', 'controller', *common, '--node', 'admission', *common])
+    try:
+        deadline = time.monotonic() + 60
+        line = ''
+        while time.monotonic() < deadline and 'simulating realtime' not in line:
+            line = p.stderr.readline()
+            assert line or p.poll() is None, 'the composed process ended during start-up'
+        assert 'simulating realtime' in line
+        time.sleep(1.0)                     # running: callbacks in flight at the signal
+        p.send_signal(signal.SIGINT)
+        _out, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(5)
+    assert p.returncode == 0, err
+    assert 'Traceback' not in err and 'FATAL' not in err, err
