@@ -348,3 +348,17 @@ def test_docs_parameter_tables_match_the_node_specs():
     for specs in (SIM, CONTROLLER, ADMISSION):
         for row in describe(specs).splitlines()[2:]:
             assert row in doc, f'docs/nodes.md is out of date: missing {row}'
+
+
+def test_admission_takes_a_new_run_seen_a_few_steps_in_but_not_far_in():
+    # the node keeps only the newest measurements: a loaded admission may first see a
+    # restarted run at step 5; a measurement of another run far in is not a restart
+    from inv_admission.admission import NEW_RUN_STEPS
+    a = _admission()
+    a.on_measurement(0, 1, 0.0, 0.0, 110.0, 0.0)
+    a.request(500.0, 0.0, now_s=0.0)
+    assert a.schedule.entries
+    assert not a.on_measurement(NEW_RUN_STEPS, 2, 0.0, 0.0, 110.0, 0.0)
+    assert a.latest.run_id == 1 and a.schedule.entries
+    assert a.on_measurement(5, 2, 0.0, 0.0, 110.0, 0.0)
+    assert a.latest.run_id == 2 and a.latest.step == 5 and a.schedule.entries == []

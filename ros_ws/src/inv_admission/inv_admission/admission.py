@@ -31,6 +31,9 @@ from inv_admission.grid_monitor import GridMonitor, validate_monitor
 
 #: A measurement more than this many steps after the latest one is not of the running loop.
 MAX_STEP_GAP = 100_000
+#: A new run (a simulator restart) is taken when first seen below this step: the node's
+#: measurement reader keeps only the newest ``MEASUREMENT_DEPTH`` samples (admission_node).
+NEW_RUN_STEPS = 1000
 
 #: Suggestions remembered per node (:class:`_SuggestionCache`): the result of the
 #: deterministic search for one exact key (every input of the search, floats by value).
@@ -345,15 +348,16 @@ class Admission:
                        now_s: float) -> bool:
         """Take a measurement; False (ignored) if it is not one of the running loop.
 
-        Ignored: non-finite values; a new run that does not start at step 0 (a
-        restart starts there); a step before the latest one or more than
-        ``MAX_STEP_GAP`` after it.
+        Ignored: non-finite values; a new run first seen at a step of
+        ``NEW_RUN_STEPS`` or more (a restart starts at step 0; the node keeps only the
+        newest measurements, so a loaded node may see a new run a few steps in); a step
+        before the latest one or more than ``MAX_STEP_GAP`` after it.
         """
         if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (p, q, vg, now_s)):
             return False
         lt = self.latest
         if lt is not None:
-            if run_id != lt.run_id and step != 0:
+            if run_id != lt.run_id and not 0 <= step < NEW_RUN_STEPS:
                 return False
             if run_id == lt.run_id and not (lt.step <= step <= lt.step + MAX_STEP_GAP):
                 return False

@@ -100,6 +100,10 @@ def plan_to_response(out: Outcome, response) -> None:
         out.plan_status == 'direct'
 
 
+#: Depth of the admission's measurement reader (KEEP_LAST); see AdmissionNode.__init__.
+MEASUREMENT_DEPTH = 20
+
+
 class AdmissionNode(Node):
     """Thin ROS wrapper around :class:`inv_admission.admission.Admission`."""
 
@@ -123,7 +127,12 @@ class AdmissionNode(Node):
         self.auth = auth_glue.make_auth(v, namespace=self.get_namespace(),
                                         pairing_token=self.pairing_token)
         self.requests = 0
-        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+        # Only the newest measurements are kept: a certificate is computed from the latest
+        # state, and a node that fell behind (a stall, a burst of requests) skips to it
+        # instead of working through a backlog while requests wait and their measurement
+        # grows stale (seen: 0.9 s behind with KEEP_LAST 1000). The grid monitor judges a
+        # gap between two samples by its length (grid_monitor.observe).
+        qos = QoSProfile(depth=MEASUREMENT_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
         self.create_subscription(Measurement, topics.MEASUREMENT,
                                  guarded(self, 'measurement', self._on_measurement), qos,
