@@ -12,6 +12,12 @@ at 240 requests/s with signing on) is the added cost of one applied request,
 all four operations in a row: its p99 against the 10 ms budget, and the
 request rate one core could sustain on signing alone against 240/s.
 
+Part 0 (the baseline of parts 2 and 3, same run): the machine's floor
+(``bench/_floor.py``): gaps in a busy loop (the CPU taken from a runnable thread), and
+the same load against a trivial service in its own process that refuses every request
+at once: no suite can answer faster than that; parts 2 and 3 give their p99 as a ratio
+to it.
+
 Part 2 (through the nodes, the issue 14 target): a real-time in-process suite, 4 load
 clients at 240 requests/s in total, unsigned and with every request signed
 by the operator key (verified by the admission: signature, window, nonce
@@ -167,10 +173,36 @@ def _load_part(a) -> bool:
     try:
         with DomainReservation(a.domain) as domain:
             isolate_env(domain)
+            _floor_part(a)
             return _load_runs(a, domain)
     except (DomainBusy, RuntimeError, ValueError) as exc:
         print(f'error: part 2: {exc}', file=sys.stderr)
         return False
+
+
+#: The machine's floor measured in this run (``_floor_part``): echo p99 (ms), CPU gaps.
+FLOOR: dict = {}
+
+
+def _floor_part(a) -> None:
+    """The baseline of parts 2 and 3, in the same run: what this machine allows at all."""
+    from _floor import cpu_gaps, echo_load, format_gaps
+    gaps = cpu_gaps(3.0)
+    sts = echo_load(clients=a.clients, rate_hz=a.rate, duration_s=a.load_s, runs=2)
+    lat = np.concatenate([st.latencies_ms for st in sts])
+    FLOOR['echo_p50'] = float(np.percentile(lat, 50)) if lat.size else float('nan')
+    FLOOR['echo_p99'] = float(np.percentile(lat, 99)) if lat.size else float('nan')
+    print(f'\n0. the machine\'s floor (the baseline of parts 2 and 3): {format_gaps(gaps)}; '
+          f'a trivial RequestSetpoint service in its own process that refuses every request '
+          f'at once (bench/_floor.py), the same load ({a.clients} clients, {a.rate:g}/s, '
+          f'{a.load_s:g} s, twice): p50 {FLOOR["echo_p50"]:.2f} ms, p99 {FLOOR["echo_p99"]:.2f} '
+          f'ms ({sum(st.lost for st in sts)} lost); a suite cannot answer faster than this',
+          flush=True)
+
+
+def _vs_floor(p99: float) -> str:
+    e = FLOOR.get('echo_p99')
+    return f', {p99 / e:.2f}x the echo floor' if e and e == e else ''
 
 
 def _load_runs(a, domain) -> bool:
@@ -247,8 +279,8 @@ def _load_runs(a, domain) -> bool:
         verdict = 'PASS' if p99 <= BUDGET_S * 1e3 else 'FAIL'
         print(f'   {"signed   (operator key)" if signed else "unsigned (baseline)    "}: '
               f'p50 {p50:7.2f} ms (target <= 10 ms {"PASS" if p50 <= 10 else "FAIL"}), '
-              f'p99 {p99:7.2f} ms (target <= 10 ms {verdict}), {lat.size} answered, '
-              f'process CPU {cpu_ms:.3f} ms/request')
+              f'p99 {p99:7.2f} ms (target <= 10 ms {verdict}{_vs_floor(p99)}), {lat.size} '
+              f'answered, process CPU {cpu_ms:.3f} ms/request')
     print(f'   signed / unsigned p99: {p99s[True] / max(p99s[False], 1e-9):.2f}x; responses '
           f'well-formed, consistent, none lost: {"yes" if ok_all else "NO"}')
     print('   where the time goes (CPU time of the admission\'s executor thread per request):')
@@ -344,7 +376,8 @@ def _process_part(a) -> bool:
         p50, p99 = (float(np.percentile(lat, q)) if lat.size else float('nan') for q in (50, 99))
         print(f'   {"signed   (operator key)" if signed else "unsigned (baseline)    "}: '
               f'p50 {p50:7.2f} ms (target <= 10 ms {"PASS" if p50 <= 10 else "FAIL"}), '
-              f'p99 {p99:7.2f} ms (target <= 10 ms {"PASS" if p99 <= BUDGET_S * 1e3 else "FAIL"}), '
+              f'p99 {p99:7.2f} ms (target <= 10 ms {"PASS" if p99 <= BUDGET_S * 1e3 else "FAIL"}'
+              f'{_vs_floor(p99)}), '
               f'{lat.size} answered, admission process CPU {cpu_ms:.3f} ms/request '
               '(its 1 kHz measurement subscription included)')
     print(f'   responses well-formed, consistent, none lost: {"yes" if ok_all else "NO"}')

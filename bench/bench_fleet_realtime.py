@@ -3,15 +3,19 @@
 Run: ``./run bench fleet --realtime [--n 1 2 4 8 16] [--seconds S] [--requests R]``
 (``./run exec python bench/bench_fleet_realtime.py ...``). For every N: a fleet of
 N inverters at 1 kHz (default plants, different grid seeds) started as
-``./run up --fleet --record`` does (3N node processes, the dispatcher, one
-recorder) on a reserved domain; measured:
+``./run up --fleet --record`` does (one process per inverter, its nodes composed, or
+with ``--processes node`` 3N node processes; the dispatcher, one recorder) on a
+reserved domain; measured:
 
 * discovery: from the first process start to every suite ready and the
   dispatcher serving (:func:`inv_bringup.fleet_up.start_fleet`);
 * over a window of S seconds of the running fleet: CPU use of all fleet
   processes (utime + stime from /proc, % of one core), and per inverter per
-  second the steps whose command was missed (a measurement step with no truth:
-  the simulator applies a command only if it came in time) -- from the bag;
+  second the steps whose command was late or missed -- from the bag: the
+  simulator's own counts on ``/diagnostics`` (a stale command held, a period
+  dropped from its schedule; ``inv_sim.sim_node``) plus measurement steps with no
+  truth (nothing applied); and the real-time factor (steps per period of wall
+  time);
 * dispatch latency p50 / p99 of R dry runs (``/fleet/request_fleet``, wall
   time of the service call);
 * recorded == published: every measurement step the simulator published is
@@ -62,8 +66,11 @@ def _load() -> str:
 
 
 def _kind(key: str) -> str:
-    """Process key of fleet_commands -> kind (sim, controller, admission, dispatcher, ...)."""
-    return key.rsplit('/', 1)[-1]
+    """Process key of fleet_commands -> kind (sim, controller, admission, dispatcher, ...;
+    ``inverter`` for a composed inverter process)."""
+    if key in ('dispatcher', 'recorder', 'view'):
+        return key
+    return key.rsplit('/', 1)[-1] if '/' in key else 'inverter'
 
 
 def _call(cli, req, timeout):
@@ -95,7 +102,7 @@ def _command_stamp(bag, namespace, cert_id, log_ns):
     return None
 
 
-def realtime(n, seconds, requests, ts, directory, commit=True) -> dict:
+def realtime(n, seconds, requests, ts, directory, commit=True, processes='inverter') -> dict:
     """One real-time fleet of ``n`` at period ``ts``: the figures of the module docstring."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -103,10 +110,12 @@ def realtime(n, seconds, requests, ts, directory, commit=True) -> dict:
     from inv_fleet import load_fleet
     from inv_interfaces.srv import RequestFleet
     from inv_ros.spin import SpinThread
+    from _floor import cpu_gaps
+    gaps = cpu_gaps(2.0)            # the machine itself, before this fleet starts
     ff = _fleet_file(n, ts, directory)
     fleet = load_fleet(ff)
     bag = Path(directory) / f'fleet{n}.mcap'
-    cmds = fleet_commands(fleet, ff, record=str(bag),
+    cmds = fleet_commands(fleet, ff, record=str(bag), processes=processes,
                           dispatcher_params=[('max_measurement_age', 5.0)])
     from inv_auth.fleet_auth import sign_fleet_request_msg
     from inv_auth.keys import ephemeral_keyset
@@ -184,14 +193,21 @@ def realtime(n, seconds, requests, ts, directory, commit=True) -> dict:
         rclpy.try_shutdown(context=ctx)
         stop_fleet(procs)
     from inv_bag.bagdata import load_run
-    missed, late_pct, lost, first, rtf = [], [], [], {}, []
+    missed, late_pct, lost, first, rtf, timing = [], [], [], {}, [], []
     for s in fleet.inverters:
         run = load_run(bag, s.namespace)
         ms, ml = run.meas['step'], run.meas['log_ns']
         win = (ml >= w0_ns) & (ml <= w1_ns)
         steps = np.unique(ms[win])
         truth = set(run.truth['step'].tolist())
+        # a step without truth: a measurement the simulator repeated without applying
+        # anything (it had no command at all)
         miss = sum(1 for k in steps.tolist() if k not in truth)
+        tm = _sim_timing(run.diagnostics, s.namespace, w0_ns, w1_ns)
+        timing.append(tm)
+        if tm is not None:
+            # the simulator's own counts: a stale command held (late) or a period dropped
+            miss += tm['late'] + tm['missed_periods']
         missed.append(miss / ((w1_ns - w0_ns) * 1e-9))
         late_pct.append(100.0 * miss / max(1, len(steps)))
         # steps the simulator took in the window against the periods of wall time: a
@@ -219,12 +235,34 @@ def realtime(n, seconds, requests, ts, directory, commit=True) -> dict:
     return {'n': n, 'discovery_s': discovery, 'cpu_pct': sum(cpu_by.values()),
             'cpu_by_kind': {k: (float(np.mean(v)), len(v)) for k, v in by_kind.items()},
             'alive': alive, 'missed_per_s': missed, 'late_pct': late_pct, 'lost_meas': lost,
-            'realtime_factor': rtf,
+            'realtime_factor': rtf, 'timing': timing,
             'p50_ms': pct(lat, 50), 'p99_ms': pct(lat, 99), 'lat_ms': [v * 1e3 for v in lat],
             'core_p50_ms': pct(core, 50), 'core_p99_ms': pct(core, 99),
             'answered': len(lat), 'requests': requests, 'refusals': reasons,
             'skew_periods': skew, 'commit_note': commit_note,
-            'first_steps': {k: v[0] for k, v in first.items()}}
+            'first_steps': {k: v[0] for k, v in first.items()}, 'processes': len(procs),
+            'layout': processes, 'gaps': gaps}
+
+
+_TIMING_KEYS = ('steps', 'on_time', 'waited', 'late', 'missed_periods')
+
+
+def _sim_timing(diagnostics, namespace, w0_ns, w1_ns):
+    """The simulator's real-time counts over [w0, w1] from its 1 Hz ``/diagnostics``
+    (``<ns>/sim: real time``): differences of its counters between the last status at or
+    before each end, and the largest lag behind its schedule in between; None if absent."""
+    name = f'{namespace.rstrip("/")}/sim: real time'
+    rows = [d for d in diagnostics if d['name'] == name]
+    before = [d for d in rows if d['log_ns'] <= w0_ns]
+    upto = [d for d in rows if d['log_ns'] <= w1_ns]
+    if not before or not upto or before[-1]['values'].get('run_id') != \
+            upto[-1]['values'].get('run_id'):
+        return None
+    a, b = before[-1]['values'], upto[-1]['values']
+    out = {k: int(b[k]) - int(a[k]) for k in _TIMING_KEYS}
+    inside = [float(d['values']['max_lag_s']) for d in rows if w0_ns < d['log_ns'] <= w1_ns]
+    out['max_lag_s'] = max(inside, default=float('nan'))
+    return out
 
 
 def lockstep(n, steps, directory) -> float:
@@ -262,7 +300,7 @@ def print_row(r, ts, out=sys.stdout) -> bool:
     rec_ok = sum(r['lost_meas']) == 0
     rtf = min(r['realtime_factor'])
     ok_rtf = rtf >= 1.0 - TARGET_LATE_PCT / 100.0
-    p(f'N={n}: {3 * n + 2} processes, discovery {r["discovery_s"]:.1f} s, CPU '
+    p(f'N={n}: {r["processes"]} processes (one per {r["layout"]}), discovery {r["discovery_s"]:.1f} s, CPU '
       f'{r["cpu_pct"]:.0f} % of one core, load {_load()}' + ('' if r['alive'] else
                                                                ', A PROCESS DIED'))
     p(f'  late/missed commands per inverter: max {late:.3f} % ({max(r["missed_per_s"]):.1f}/s),'
@@ -271,6 +309,17 @@ def print_row(r, ts, out=sys.stdout) -> bool:
     p(f'  simulator steps per period of wall time (real-time factor), per inverter: min '
       f'{rtf:.4f}, each {", ".join(f"{v:.4f}" for v in r["realtime_factor"])}   target >= '
       f'{1.0 - TARGET_LATE_PCT / 100.0:g} (skipped ticks are missed periods): {_mark(ok_rtf)}')
+    tms = [t for t in r.get('timing', ()) if t is not None]
+    if tms:
+        tot = {k: sum(t[k] for t in tms) for k in _TIMING_KEYS}
+        lag = max(t['max_lag_s'] for t in tms)
+        p(f'  simulator steps (its /diagnostics, all inverters): {tot["steps"]} = '
+          f'{tot["on_time"]} on time + {tot["waited"]} waited for their command (the tick '
+          f'came first, or catching up after a stall) + {tot["late"]} late (stale command '
+          f'held); {tot["missed_periods"]} periods dropped; largest lag behind the 1 kHz '
+          f'schedule {lag * 1e3:.1f} ms')
+    else:
+        p('  simulator timing diagnostics: not in the bag')
     p(f'  dispatch dry run (service round trip) p50 / p99: {r["p50_ms"]:.1f} / '
       f'{r["p99_ms"]:.1f} ms ({r["answered"]}/{r["requests"]} answered)   target p99 <= '
       f'{TARGET_P99_MS:g} ms: {_mark(ok_p99)}')
@@ -284,6 +333,9 @@ def print_row(r, ts, out=sys.stdout) -> bool:
       + f'   target <= {TARGET_SKEW_PERIODS:g} periods: {_mark(ok_skew)}')
     p('  recorded == published (every measurement step in the bag): '
       + ('yes' if rec_ok else f'NO, {sum(r["lost_meas"])} lost'))
+    if r.get('gaps'):
+        from _floor import format_gaps
+        p(f'  the machine before this N (bench/_floor.py): {format_gaps(r["gaps"])}')
     kinds = ', '.join(f'{k} {v:.0f} %' + (f' (x{c})' if c > 1 else '')
                       for k, (v, c) in sorted(r['cpu_by_kind'].items()))
     p(f'  CPU per process (mean of each kind, % of one core): {kinds}')
@@ -294,7 +346,7 @@ def print_row(r, ts, out=sys.stdout) -> bool:
 
 
 def run(ns, seconds, requests, ts, lockstep_steps=2000, do_realtime=True,
-        do_lockstep=True) -> int:
+        do_lockstep=True, processes='inverter') -> int:
     """The real-time table for every N in ``ns`` (and lockstep throughput)."""
     from inv_bringup.isolation import DomainReservation, isolate_env
     res = DomainReservation(None)
@@ -308,13 +360,13 @@ def run(ns, seconds, requests, ts, lockstep_steps=2000, do_realtime=True,
         with tempfile.TemporaryDirectory(prefix='bench_fleet_') as d:
             if do_realtime:
                 for n in ns:
-                    r = realtime(n, seconds, requests, ts, d)
+                    r = realtime(n, seconds, requests, ts, d, processes=processes)
                     if print_row(r, ts) and (best is None or n > best):
                         best = n
                 print(f'largest N meeting every target in this run: '
                       f'{best if best is not None else "none"} (of {list(ns)}); '
-                      'what bounds it: see the CPU per process (each inverter is 3 Python '
-                      'processes waking at 1 kHz) and the load average', flush=True)
+                      'what bounds it: see the CPU per process (every node is Python woken '
+                      'at 1 kHz per inverter) and the load average', flush=True)
             if do_lockstep:
                 for n in ns:
                     print(f'lockstep N={n}: {lockstep(n, lockstep_steps, d):,.0f} '
@@ -332,8 +384,10 @@ def main(argv=None) -> int:
     ap.add_argument('--ts', type=float, default=0.001)
     ap.add_argument('--lockstep', action='store_true', help='also lockstep throughput')
     ap.add_argument('--lockstep-only', action='store_true')
+    ap.add_argument('--processes', choices=('inverter', 'node'), default='inverter',
+                    help='as ./run up --fleet --processes (default: one per inverter)')
     args = ap.parse_args(argv)
-    return run(args.n, args.seconds, args.requests, args.ts,
+    return run(args.n, args.seconds, args.requests, args.ts, processes=args.processes,
                do_realtime=not args.lockstep_only, do_lockstep=args.lockstep or
                args.lockstep_only)
 

@@ -3,8 +3,10 @@
 :func:`run_load` starts ``clients`` client nodes, each in its own rclpy Context
 with its own executor thread and its own paced sender thread, which together
 send ``rate_hz`` requests per second for ``duration_s`` seconds. Every request
-is timed from ``call_async`` to the response (ms, ``time.perf_counter``). After
-the run (outside the timed window) each response is checked:
+is timed from ``call_async`` to the response (ms, ``time.perf_counter``). Each client
+spins rclpy's EventsExecutor (where available), so that the harness adds as little of
+its own latency as it can. After the run (outside the timed window) each response is
+checked:
 
 * lost: no response within ``timeout_s`` after the last send;
 * malformed: fields that contradict each other or the request (a refusal
@@ -130,9 +132,8 @@ class _Client:
     def __init__(self, index: int, service: str, context, sign_key=None,
                  namespace: str = '/inverter') -> None:
         import rclpy
-        from rclpy.executors import SingleThreadedExecutor
-
         from inv_interfaces.srv import RequestSetpoint
+        from inv_ros.nodemain import _executor
         self.own = context is None
         self.sign_key, self.namespace = sign_key, namespace
         if context is None:
@@ -145,7 +146,10 @@ class _Client:
         # reliable repair, and is lost.
         self.client = self.node.create_client(RequestSetpoint, service,
                                               qos_profile=_service_qos())
-        self.executor = SingleThreadedExecutor(context=context)
+        # rclpy's EventsExecutor where available: the SingleThreadedExecutor's Python
+        # wait-set loop added its own tens of ms to the p99 of the load (measured against
+        # a trivial echo service: bench/_floor.py)
+        self.executor = _executor(context)
         self.executor.add_node(self.node)
         self.calls: list[_Call] = []
         self.futures = []
