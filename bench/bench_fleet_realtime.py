@@ -143,6 +143,23 @@ def realtime(n, seconds, requests, ts, directory, commit=True, processes='invert
                                  lambda m: m.accepted and acked.add(m.certificate_id), 100)
     committed, commit_note = None, ''
     try:
+        # the window starts when every simulator runs (they hold the plant at x0 until
+        # their readers are matched, then start_grace longer): a held plant is not a
+        # missed period
+        from inv_interfaces.msg import Measurement
+        from inv_ros.cdr import MEASUREMENT
+        steps = {}
+        subs = [node.create_subscription(
+            Measurement, f'{s.namespace}/measurement',
+            lambda d, name=s.name: steps.__setitem__(name, MEASUREMENT.decode(d)[2][0]), 10,
+            raw=True) for s in fleet.inverters]
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and not (
+                len(steps) == len(fleet) and all(k > 0 for k in steps.values())):
+            time.sleep(0.05)
+        for sub in subs:
+            node.destroy_subscription(sub)
+        time.sleep(1.5)          # one more diagnostics period of every simulator
         hz = os.sysconf('SC_CLK_TCK')
         pids = {k: p.pid for k, p in procs.items()}
         c0 = {k: _cpu_ticks([pid]) for k, pid in pids.items()}
@@ -255,10 +272,15 @@ def _sim_timing(diagnostics, namespace, w0_ns, w1_ns):
     rows = [d for d in diagnostics if d['name'] == name]
     before = [d for d in rows if d['log_ns'] <= w0_ns]
     upto = [d for d in rows if d['log_ns'] <= w1_ns]
-    if not before or not upto or before[-1]['values'].get('run_id') != \
-            upto[-1]['values'].get('run_id'):
+    if not upto:
         return None
-    a, b = before[-1]['values'], upto[-1]['values']
+    b = upto[-1]['values']
+    if before and before[-1]['values'].get('run_id') == b.get('run_id'):
+        a = before[-1]['values']
+    elif not before:
+        a = {k: 0 for k in _TIMING_KEYS}      # the simulator started within the window
+    else:
+        return None                           # restarted within the window
     out = {k: int(b[k]) - int(a[k]) for k in _TIMING_KEYS}
     inside = [float(d['values']['max_lag_s']) for d in rows if w0_ns < d['log_ns'] <= w1_ns]
     out['max_lag_s'] = max(inside, default=float('nan'))
