@@ -117,7 +117,7 @@ def main(argv=None) -> int:
     g.add_argument('--realtime-only', action='store_true')
     ap.add_argument('--no-lockstep', action='store_true')
     ap.add_argument('--processes', choices=('inverter', 'node'), default='inverter',
-                    help='as ./run up --fleet --processes (default: one per inverter)')
+                    help='one process per inverter, its nodes composed (default), or one per node')
     args = ap.parse_args(argv)
     if not args.realtime_only:
         core(args.requests or 30, args.n)

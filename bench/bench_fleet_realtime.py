@@ -407,7 +407,7 @@ def main(argv=None) -> int:
     ap.add_argument('--lockstep', action='store_true', help='also lockstep throughput')
     ap.add_argument('--lockstep-only', action='store_true')
     ap.add_argument('--processes', choices=('inverter', 'node'), default='inverter',
-                    help='as ./run up --fleet --processes (default: one per inverter)')
+                    help='one process per inverter, its nodes composed (default), or one per node')
     args = ap.parse_args(argv)
     return run(args.n, args.seconds, args.requests, args.ts, processes=args.processes,
                do_realtime=not args.lockstep_only, do_lockstep=args.lockstep or

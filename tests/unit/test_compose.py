@@ -81,11 +81,19 @@ def test_a_bad_parameter_is_one_line_naming_the_node_and_exit_2():
     assert 'ts' in lines[0] and 'Traceback' not in err
 
 
-def test_sigint_stops_a_composed_suite_cleanly():
-    ns = f'/compose_{os.getpid()}'
+@pytest.mark.parametrize('layout', ['composed', 'one node'])
+def test_sigint_stops_cleanly_without_a_traceback(layout):
+    # Ctrl-C lands while callbacks run at 1 kHz: no KeyboardInterrupt traceback, no FATAL
+    # (inv_ros.nodemain.quiet_interrupts), exit 0
+    ns = f'/compose_{os.getpid()}_{layout[0]}'
     common = ['--ros-args', '-r', f'__ns:={ns}', '-p', 'ts:=0.001']
-    p = _compose(['--name', 'invc', '--node', 'sim', *common, '-p', 'mode:=realtime',
-                  '--node', 'controller', *common, '--node', 'admission', *common])
+    if layout == 'composed':
+        p = _compose(['--name', 'invc', '--node', 'sim', *common, '-p', 'mode:=realtime',
+                      '--node', 'controller', *common, '--node', 'admission', *common])
+    else:
+        p = subprocess.Popen([sys.executable, '-m', 'inv_sim.sim_node', *common,
+                              '-p', 'mode:=realtime'], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
         line = ''

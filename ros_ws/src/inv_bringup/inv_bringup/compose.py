@@ -93,11 +93,6 @@ def compose_argv(name: str, node_argvs: dict) -> list:
     return argv
 
 
-def _one_line(exc: BaseException) -> str:
-    text = ' '.join(str(exc).split()) or type(exc).__name__
-    return text if isinstance(exc, ValueError) else f'{type(exc).__name__}: {text}'
-
-
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] in (['--help'], ['-h']):
@@ -109,60 +104,18 @@ def main(argv=None) -> int:
         print(f'error: compose: {exc}', file=sys.stderr, flush=True)
         return EXIT_CONFIG
     import rclpy
-    from rclpy.executors import ExternalShutdownException
 
-    from inv_ros.nodemain import _executor
-    from inv_ros.spin import SpinThread
+    from inv_ros.nodemain import quiet_interrupts, serve
 
     sys.setswitchinterval(SWITCH_INTERVAL_S)
+    stop = quiet_interrupts()
     rclpy.init(args=['compose'])
-    made: list = []                      # (kind, node), in creation order
-    spin = None
-    loop = None
-    try:
-        for kind, args in nodes:
-            module, cls = KINDS[kind]
-            try:
-                factory = getattr(importlib.import_module(module), cls)
-                made.append((kind, factory(cli_args=args)))
-            except (KeyboardInterrupt, ExternalShutdownException):
-                return EXIT_OK
-            except Exception as exc:  # noqa: BLE001  start-up error: one line, no traceback
-                print(f'error: {name}/{kind}: {_one_line(exc)}', file=sys.stderr, flush=True)
-                return EXIT_CONFIG
-        ctx = made[0][1].context
-        groups = [[n for k, n in made if k in LOOP_KINDS], [n for k, n in made
-                                                             if k not in LOOP_KINDS]]
-        groups = [g for g in groups if g]     # an executor with no node would spin idle
-        loop = _executor(ctx)
-        for node in groups[0]:
-            loop.add_node(node)
-        if len(groups) > 1:
-            service = _executor(ctx)
-            for node in groups[1]:
-                service.add_node(node)
-            spin = SpinThread(service, period=0.1, name=f'{name}-service').start()
-        while rclpy.ok(context=ctx):
-            loop.spin_once(timeout_sec=0.1)
-            if spin is not None and spin.error is not None:
-                raise spin.error
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RuntimeError:
-        if rclpy.ok():
-            raise
-    finally:
-        if spin is not None:
-            spin.stop(timeout=2.0)
-        if loop is not None:
-            loop.shutdown(timeout_sec=1.0)
-        for _kind, node in made:            # the simulator first
-            try:
-                node.destroy_node()
-            except Exception:  # noqa: BLE001  tearing down after a shutdown
-                pass
-        rclpy.try_shutdown()
-    return EXIT_OK
+
+    def factory(kind, args):
+        module, cls = KINDS[kind]
+        return lambda: getattr(importlib.import_module(module), cls)(cli_args=args)
+    return serve([(f'{name}/{kind}', factory(kind, args), 0 if kind in LOOP_KINDS else 1)
+                  for kind, args in nodes], stop)
 
 
 if __name__ == '__main__':

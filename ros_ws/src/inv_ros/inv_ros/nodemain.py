@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import sys
 
-__all__ = ['run_node', 'help_text']
+__all__ = ['run_node', 'serve', 'help_text']
 
 EXIT_OK, EXIT_CONFIG = 0, 2
 
@@ -67,36 +67,91 @@ def run_node(factory, args=None, *, specs=None, name: str = 'node') -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
+    stop = quiet_interrupts()
     try:
         rclpy.init(args=args)
     except Exception as exc:  # noqa: BLE001  bad --ros-args: one line, no traceback
         print(f'error: {name}: invalid ROS arguments: {_one_line(exc)}', file=sys.stderr,
               flush=True)
         return EXIT_CONFIG
-    node = None
-    executor = None
+    return serve([(name, factory, 0)], stop)
+
+
+def quiet_interrupts() -> dict:
+    """Ctrl-C / SIGINT without a KeyboardInterrupt; call before ``rclpy.init``.
+
+    Python's own SIGINT handler raises KeyboardInterrupt in the main thread at whatever
+    bytecode it is running, also inside a callback (even at its first line, before any
+    ``try`` there can catch it), where rclpy's executor logs it as a FATAL traceback.
+    This handler only sets ``['stop']``; rclpy's handler, installed by ``rclpy.init``
+    over it, still shuts the context down first and then calls it. :func:`serve` ends its
+    loop on either.
+    """
+    import signal
+    state = {'stop': False}
+
+    def handler(_signum, _frame) -> None:
+        state['stop'] = True
+    signal.signal(signal.SIGINT, handler)
+    return state
+
+
+def serve(entries, stop=None) -> int:
+    """Build the nodes of ``entries`` and spin them until shutdown; the exit status.
+
+    Called after ``rclpy.init``; ends with ``rclpy.try_shutdown``. ``entries`` are
+    ``(label, factory, thread)``: ``factory()`` builds the node (a failure is one line
+    ``error: LABEL: ...`` on stderr and exit status 2, the nodes built so far destroyed);
+    the nodes of thread 0 are spun by an EventsExecutor in the calling thread, those of
+    thread 1 by another in a second thread (:class:`inv_ros.spin.SpinThread`). Ctrl-C,
+    SIGINT or SIGTERM end it (exit 0), as does ``stop['stop']`` becoming true (see
+    :func:`quiet_interrupts`); the nodes are destroyed in the order of ``entries``.
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    from inv_ros.spin import SpinThread
+    made: list = []                      # (thread, node) in creation order
+    loop = spin = None
     try:
-        try:
-            node = factory()
-        except (KeyboardInterrupt, ExternalShutdownException):
-            return EXIT_OK
-        except Exception as exc:  # noqa: BLE001  start-up error: one line, no traceback
-            print(f'error: {name}: {_one_line(exc)}', file=sys.stderr, flush=True)
-            return EXIT_CONFIG
-        executor = _executor(node.context)
-        executor.add_node(node)
-        while rclpy.ok(context=node.context):
-            executor.spin_once(timeout_sec=0.1)
+        for label, factory, thread in entries:
+            try:
+                made.append((int(thread), factory()))
+            except (KeyboardInterrupt, ExternalShutdownException):
+                return EXIT_OK
+            except Exception as exc:  # noqa: BLE001  start-up error: one line, no traceback
+                print(f'error: {label}: {_one_line(exc)}', file=sys.stderr, flush=True)
+                return EXIT_CONFIG
+        ctx = made[0][1].context
+        groups = [[n for t, n in made if t == g] for g in (0, 1)]
+        groups = [g for g in groups if g]     # an executor with no node would spin idle
+        loop = _executor(ctx)
+        for node in groups[0]:
+            loop.add_node(node)
+        if len(groups) > 1:
+            service = _executor(ctx)
+            for node in groups[1]:
+                service.add_node(node)
+            spin = SpinThread(service, period=0.1, name='inv-service').start()
+        while rclpy.ok(context=ctx) and not (stop or {}).get('stop'):
+            loop.spin_once(timeout_sec=0.1)
+            if spin is not None and spin.error is not None:
+                raise spin.error
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RuntimeError:
         if rclpy.ok():
             raise
     finally:
-        if executor is not None:
-            executor.shutdown(timeout_sec=1.0)
-        if node is not None:
-            node.destroy_node()
+        if spin is not None:
+            spin.stop(timeout=2.0)
+        if loop is not None:
+            loop.shutdown(timeout_sec=1.0)
+        for _thread, node in made:
+            try:
+                node.destroy_node()
+            except Exception:  # noqa: BLE001  tearing down after a shutdown
+                pass
         rclpy.try_shutdown()
     return EXIT_OK
 
