@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from inv_bringup.up import (Interrupted, _exe, _popen, domain_from_env, node_commands,
-                             stop_on_signals, wait_for_graph, watch)
+                             run_until_stopped, stop_on_signals, wait_for_graph)
 from inv_ros import topics as T
 
 __all__ = ['FLEET_NAMESPACE', 'fleet_commands', 'fleet_topics', 'start_fleet', 'stop_fleet',
@@ -237,7 +237,7 @@ def start_fleet(fleet, cmds: dict, env=None, *, record_path=None, timeout: float
 
 def main(argv=None) -> int:
     from inv_bringup.isolation import (DomainBusy, DomainReservation, isolate_env, read_state,
-                                       remove_state, state_path, write_state)
+                                       state_path)
     from inv_bringup.up import _domain_arg
     from inv_fleet import FleetError, load_fleet
     ap = argparse.ArgumentParser(prog='./run up --fleet', description=__doc__.splitlines()[0])
@@ -328,23 +328,16 @@ def main(argv=None) -> int:
         except RuntimeError as exc:
             print(f'error: {exc}', file=sys.stderr)
             return 2
-        write_state(state_file, {'domain': domain, 'namespace': FLEET_NAMESPACE,
-                                 'pid': os.getpid(), 'fleet': str(Path(args.fleet).resolve()),
-                                 'pids': {n: p.pid for n, p in procs.items()},
-                                 'record': record})
-        failed = False
-        try:
-            print(f'fleet up on ROS domain {domain}: {", ".join(fleet.names)} and the '
-                  f'dispatcher{f", recording to {record}" if record else ""}\n  in another '
-                  'terminal: ./run admit --fleet --p 1500 --q 0 --dry-run   (Ctrl-C here '
-                  'stops the fleet)', flush=True)
-            failed = watch(procs, stopping, 'process')
-            print('stopping the fleet (simulators first, recorder last)', flush=True)
-            codes = stop_fleet(procs)
-        finally:
-            remove_state(state_file, os.getpid())
-        print(f'fleet stopped: {codes}', flush=True)
-        return 1 if failed or not all(c in (0, -2, 130) for c in codes.values()) else 0
+        return run_until_stopped(
+            procs, stopping, state_file=state_file,
+            state={'domain': domain, 'namespace': FLEET_NAMESPACE,
+                   'fleet': str(Path(args.fleet).resolve()), 'record': record},
+            banner=f'fleet up on ROS domain {domain}: {", ".join(fleet.names)} and the '
+                   f'dispatcher{f", recording to {record}" if record else ""}\n  in another '
+                   'terminal: ./run admit --fleet --p 1500 --q 0 --dry-run   (Ctrl-C here '
+                   'stops the fleet)',
+            what='process', stopping_line='stopping the fleet (simulators first, recorder '
+            'last)', stop_fn=stop_fleet, name='fleet')
     finally:
         reservation.release()
 

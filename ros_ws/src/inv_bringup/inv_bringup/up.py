@@ -310,12 +310,33 @@ def watch(procs: dict, stopping: dict, what: str) -> bool:
     return False
 
 
+def run_until_stopped(procs: dict, stopping: dict, *, state_file, state: dict, banner: str,
+                      what: str, stopping_line: str, stop_fn, name: str) -> int:
+    """The running part of ``./run up`` and ``./run up --fleet``: write the state file
+    (``state`` plus this pid and the processes' pids), print ``banner``, :func:`watch` until a
+    signal or a process ends, print ``stopping_line``, ``stop_fn(procs)`` (the stop order),
+    remove the state file; exit status 0, or 1 if a process ended by itself or did not
+    stop cleanly."""
+    from inv_bringup.isolation import remove_state, write_state
+    write_state(state_file, {**state, 'pid': os.getpid(),
+                             'pids': {n: p.pid for n, p in procs.items()}})
+    try:
+        print(banner, flush=True)
+        failed = watch(procs, stopping, what)
+        print(stopping_line, flush=True)
+        codes = stop_fn(procs)
+    finally:
+        remove_state(state_file, os.getpid())
+    print(f'{name} stopped: {codes}', flush=True)
+    return 1 if failed or not all(c in (0, -2, 130) for c in codes.values()) else 0
+
+
 def main(argv=None) -> int:
     if '--fleet' in (sys.argv[1:] if argv is None else argv):   # a fleet: inv_bringup.fleet_up
         from inv_bringup.fleet_up import main as fleet_main
         return fleet_main(argv)
     from inv_bringup.isolation import (DomainBusy, DomainReservation, isolate_env, read_state,
-                                       remove_state, state_path, write_state)
+                                       state_path)
     from inv_bringup.scenario import config_gain
     ap = argparse.ArgumentParser(prog='./run up', description=__doc__.splitlines()[0])
     ap.add_argument('--record', nargs='?', const='', default=None, metavar='BAG',
@@ -396,22 +417,16 @@ def main(argv=None) -> int:
         except RuntimeError as exc:
             print(f'error: {exc}', file=sys.stderr)
             return 2
-        write_state(state_file, {'domain': domain, 'namespace': ns, 'pid': os.getpid(),
-                                 'pids': {n: p.pid for n, p in procs.items()},
-                                 'record': record})
-        try:
-            ns_opt = '' if ns == DEFAULT_NAMESPACE else f' --namespace {ns}'
-            print(f'suite up on ROS domain {domain}, namespace {ns} ({", ".join(procs)} '
-                  f'ready){f", recording to {record}" if record else ""}; state in '
-                  f'{state_file}\n  in another terminal: ./run admit --p 500 --q 0{ns_opt}   '
-                  '(Ctrl-C here stops the suite)', flush=True)
-            failed = watch(procs, stopping, 'node process')
-            print('stopping the suite (simulator first, recorder last)', flush=True)
-            codes = stop(procs)
-        finally:
-            remove_state(state_file, os.getpid())
-        print(f'suite stopped: {codes}', flush=True)
-        return 1 if failed or not all(c in (0, -2, 130) for c in codes.values()) else 0
+        ns_opt = '' if ns == DEFAULT_NAMESPACE else f' --namespace {ns}'
+        return run_until_stopped(
+            procs, stopping, state_file=state_file,
+            state={'domain': domain, 'namespace': ns, 'record': record},
+            banner=f'suite up on ROS domain {domain}, namespace {ns} ({", ".join(procs)} '
+                   f'ready){f", recording to {record}" if record else ""}; state in '
+                   f'{state_file}\n  in another terminal: ./run admit --p 500 --q 0{ns_opt}   '
+                   '(Ctrl-C here stops the suite)',
+            what='node process', stopping_line='stopping the suite (simulator first, recorder '
+            'last)', stop_fn=stop, name='suite')
     finally:
         reservation.release()
 
