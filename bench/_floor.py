@@ -58,7 +58,7 @@ def _serve_echo() -> int:
 
     from inv_bringup.load import _service_qos
     from inv_interfaces.srv import RequestSetpoint
-    from inv_ros.nodemain import _executor
+    from inv_ros.nodemain import default_executor
     rclpy.init()
     node = rclpy.create_node('echo', namespace=os.environ.get('ECHO_NS', '/inverter'))
 
@@ -67,7 +67,7 @@ def _serve_echo() -> int:
         resp.error = 'echo'
         return resp
     node.create_service(RequestSetpoint, 'request_setpoint', answer, qos_profile=_service_qos())
-    ex = _executor(node.context)
+    ex = default_executor(node.context)
     ex.add_node(node)
     try:
         while rclpy.ok():

@@ -133,7 +133,7 @@ class _Client:
                  namespace: str = '/inverter') -> None:
         import rclpy
         from inv_interfaces.srv import RequestSetpoint
-        from inv_ros.nodemain import _executor
+        from inv_ros.nodemain import default_executor
         self.own = context is None
         self.sign_key, self.namespace = sign_key, namespace
         if context is None:
@@ -149,7 +149,7 @@ class _Client:
         # rclpy's EventsExecutor where available: the SingleThreadedExecutor's Python
         # wait-set loop added its own tens of ms to the p99 of the load (measured against
         # a trivial echo service: bench/_floor.py)
-        self.executor = _executor(context)
+        self.executor = default_executor(context)
         self.executor.add_node(self.node)
         self.calls: list[_Call] = []
         self.futures = []

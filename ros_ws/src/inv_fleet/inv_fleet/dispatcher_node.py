@@ -181,8 +181,10 @@ class DispatcherNode(Node):
             for s in self.fleet.inverters}
         self._poll_lock = threading.Lock()
         self.create_timer(0.05, self._poll_measurements)
-        # the admission calls: a private node on its own executor thread
-        from rclpy.executors import SingleThreadedExecutor
+        # the admission calls: a private node on its own executor thread (rclpy's
+        # EventsExecutor: the SingleThreadedExecutor's Python wait-set loop adds its own
+        # milliseconds to every answer, measured on the load clients, bench/_floor.py)
+        from inv_ros.nodemain import default_executor
         self._client_node = rclpy.create_node('dispatcher_clients', namespace=namespace,
                                               context=self.context)
         self._adm_clients = {
@@ -196,7 +198,7 @@ class DispatcherNode(Node):
                 qos_profile=QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
             for s in self.fleet.inverters}
         self.transactions = []          # finished Transactions, newest last (kept: 20)
-        self._client_exec = SingleThreadedExecutor(context=self.context)
+        self._client_exec = default_executor(self.context)
         self._client_exec.add_node(self._client_node)
         self._client_spin = SpinThread(self._client_exec, name='dispatcher-clients').start()
         self._lock = threading.Lock()

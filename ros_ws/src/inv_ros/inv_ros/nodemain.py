@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import sys
 
-__all__ = ['run_node', 'serve', 'help_text']
+__all__ = ['run_node', 'serve', 'quiet_interrupts', 'default_executor', 'help_text']
 
 EXIT_OK, EXIT_CONFIG = 0, 2
 
@@ -125,11 +125,11 @@ def serve(entries, stop=None) -> int:
         ctx = made[0][1].context
         groups = [[n for t, n in made if t == g] for g in (0, 1)]
         groups = [g for g in groups if g]     # an executor with no node would spin idle
-        loop = _executor(ctx)
+        loop = default_executor(ctx)
         for node in groups[0]:
             loop.add_node(node)
         if len(groups) > 1:
-            service = _executor(ctx)
+            service = default_executor(ctx)
             for node in groups[1]:
                 service.add_node(node)
             spin = SpinThread(service, period=0.1, name='inv-service').start()
@@ -156,7 +156,7 @@ def serve(entries, stop=None) -> int:
     return EXIT_OK
 
 
-def _executor(context):
+def default_executor(context):
     """rclpy's EventsExecutor where available: it handles ~3x the message rate of the
     SingleThreadedExecutor, which cannot keep a node up with a 1 kHz loop here."""
     try:
