@@ -110,3 +110,26 @@ def test_sigint_stops_cleanly_without_a_traceback(layout):
             p.wait(5)
     assert p.returncode == 0, err
     assert 'Traceback' not in err and 'FATAL' not in err, err
+
+
+def test_sigint_while_the_nodes_are_being_built_is_a_clean_stop():
+    # the signal lands after the controller is built, while the admission is: exit 0, no
+    # "error:" line (a node built on a context that went away is not a start-up error)
+    ns = f'/compose_{os.getpid()}_start'
+    common = ['--ros-args', '-r', f'__ns:={ns}', '-p', 'ts:=0.001']
+    p = _compose(['--name', 'invs', '--node', 'sim', *common, '-p', 'mode:=realtime',
+                  '--node', 'controller', *common, '--node', 'admission', *common])
+    try:
+        deadline = time.monotonic() + 60
+        line = ''
+        while time.monotonic() < deadline and 'controller K=' not in line:
+            line = p.stderr.readline()
+            assert line or p.poll() is None, 'the composed process ended during start-up'
+        p.send_signal(signal.SIGINT)
+        _out, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(5)
+    assert p.returncode == 0, err
+    assert 'error:' not in err and 'Traceback' not in err, err

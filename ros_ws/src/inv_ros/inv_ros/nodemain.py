@@ -65,7 +65,6 @@ def run_node(factory, args=None, *, specs=None, name: str = 'node') -> int:
         print(help_text(name, specs))
         return EXIT_OK
     import rclpy
-    from rclpy.executors import ExternalShutdownException
 
     stop = quiet_interrupts()
     try:
@@ -120,6 +119,8 @@ def serve(entries, stop=None) -> int:
             except (KeyboardInterrupt, ExternalShutdownException):
                 return EXIT_OK
             except Exception as exc:  # noqa: BLE001  start-up error: one line, no traceback
+                if (stop or {}).get('stop') or not rclpy.ok():
+                    return EXIT_OK     # Ctrl-C while starting: the context went away
                 print(f'error: {label}: {_one_line(exc)}', file=sys.stderr, flush=True)
                 return EXIT_CONFIG
         ctx = made[0][1].context
