@@ -6,15 +6,16 @@ as ``./run node sim|controller|admission`` starts, each with its own ROS argumen
 over DDS topics and services (everyone on the domain sees and can record them; Fast
 DDS delivers between a writer and a reader of the same process without the transport).
 Why: at 1 kHz each message between *processes* costs a wake-up of the receiving
-process and its DDS threads; the three nodes of one inverter as three processes cost
-about 1.2 cores per inverter here, composed about a third of that (``./run bench fleet``,
-docs/fleet.md).
+process and its DDS threads. Measured here at 1 kHz (docs/fleet.md section 8): one
+inverter's three nodes as three processes 97 % of one core, composed 53 %; with the
+recorder and the dispatcher reading them, 91-100 % against 72-83 %.
 
 Two executor threads (rclpy's EventsExecutor): the control loop (simulator,
 controller) in the main thread, the admission (requests, certificates, its 1 kHz
 measurement subscription) in a second one, so that a request being certified does
 not hold the loop's callbacks in one queue; the interpreter's thread switch interval
-is lowered so that the loop waits at most ``SWITCH_INTERVAL_S`` for the GIL.
+is lowered so that the loop waits about ``SWITCH_INTERVAL_S``, not Python's 5 ms, for
+the GIL.
 
 Usage (what ``./run up --fleet`` starts per inverter)::
 
