@@ -260,8 +260,8 @@ def main(argv=None) -> int:
                     help='stop instead of creating a key set when there is none')
     ap.add_argument('--processes', choices=PROCESS_LAYOUTS, default='inverter',
                     help='one process per inverter, its simulator, controller and admission '
-                         'composed (default: 53 % of a core at 1 kHz against 97 % as node processes, docs/fleet.md), or '
-                         'one per node')
+                         'composed (default; about half the CPU of node processes at 1 kHz, '
+                         'docs/fleet.md), or one per node')
     args = ap.parse_args(argv)
     try:
         fleet = load_fleet(args.fleet)
