@@ -3,7 +3,9 @@
 :func:`run_load` starts ``clients`` client nodes, each in its own rclpy Context
 with its own executor thread and its own paced sender thread, which together
 send ``rate_hz`` requests per second for ``duration_s`` seconds. Every request
-is timed from ``call_async`` to the response (ms, ``time.perf_counter``). Each client
+is timed from ``call_async`` to the response (ms, ``time.perf_counter``), after one
+untimed warm-up request per client (the server matches a new client's response reader
+some time after the client sees the service). Each client
 spins rclpy's EventsExecutor (where available), so that the harness adds as little of
 its own latency as it can. After the run (outside the timed window) each response is
 checked:
@@ -179,6 +181,19 @@ class _Client:
         self.calls.append(call)
         self.futures.append(fut)
 
+    def warm_up(self, timeout_s: float) -> bool:
+        """Send one request (refused at once: P is NaN) and wait for its answer, bounded;
+        True if it came. Not recorded."""
+        from inv_interfaces.srv import RequestSetpoint
+        done = threading.Event()
+        fut = self.client.call_async(RequestSetpoint.Request(p_ref=math.nan, q_ref=0.0,
+                                                             dry_run=True))
+        fut.add_done_callback(lambda _f: done.set())
+        if done.wait(timeout_s):
+            return True
+        self.client.remove_pending_request(fut)
+        return False
+
     def close(self) -> None:
         import rclpy
         for f in self.futures:
@@ -303,6 +318,12 @@ def run_load(*, clients: int, rate_hz: float, duration_s: float,
             if not c.client.wait_for_service(timeout_sec=max(0.0, deadline - time.monotonic())):
                 raise RuntimeError(f'service {service} not available within '
                                    f'{discovery_timeout_s} s')
+        # Warm-up, not timed: one answered request per client. That the client sees the
+        # service does not mean the server has matched the client's response reader yet;
+        # a request sent before that waits for discovery (seconds, or is lost), which is
+        # not the latency under load this measures.
+        for c in cs:
+            c.warm_up(max(0.0, deadline - time.monotonic()))
         period = clients / float(rate_hz)
         n_each = max(1, int(round(duration_s * rate_hz / clients)))
         t0 = time.perf_counter() + 0.05
