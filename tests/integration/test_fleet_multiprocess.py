@@ -62,12 +62,18 @@ def test_fleet_of_four_over_dds_commit_and_the_bag(tmp_path, ros_context, proces
     committed = None
     try:
         cli = node.create_client(RequestFleet, '/fleet/request_fleet')
-        from inv_interfaces.msg import SetpointAck
+        from inv_interfaces.msg import Command, SetpointAck
+        from inv_ros.cdr import COMMAND
         acks = {s.name: set() for s in fleet.inverters}
+        commanded = {s.name: set() for s in fleet.inverters}   # certificate ids seen
         for s in fleet.inverters:
             node.create_subscription(
                 SetpointAck, f'{s.namespace}/setpoint_ack',
                 lambda m, name=s.name: m.accepted and acks[name].add(m.certificate_id), 100)
+            node.create_subscription(
+                Command, f'{s.namespace}/command',
+                lambda d, name=s.name: commanded[name].add(COMMAND.decode(d)[3]), 1000,
+                raw=True)
         r = _call(node, cli, RequestFleet.Request(p_total=1600.0, q_total=-100.0,
                                                   dry_run=True), 60.0)
         assert not r.refused, r.error
@@ -95,7 +101,12 @@ def test_fleet_of_four_over_dds_commit_and_the_bag(tmp_path, ros_context, proces
         assert all(p.poll() is None for p in procs.values()), 'a process died'
         if r.applied:       # until every controller acknowledged its share (bounded)
             from waiting import wait_until
-            assert wait_until(lambda: all(committed[n][2] in acks[n] for n in committed),
+            # and until this node has seen a command under every share: the recorder,
+            # subscribed like it and stopped last, must then hold it too (a bag without it
+            # lost the tail of the run: seen once with a 2 s drain, recorder_node._drain)
+            assert wait_until(lambda: all(committed[n][2] in acks[n]
+                                          and committed[n][2] in commanded[n]
+                                          for n in committed),
                               timeout=60.0), acks
     finally:
         spin.stop()

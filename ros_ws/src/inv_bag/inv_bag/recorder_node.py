@@ -512,9 +512,11 @@ class Recorder(Node):
         super().destroy_node()
 
 
-def _drain(executor, recorder: Recorder, *, quiet_s: float = 0.1, max_s: float = 2.0) -> None:
+def _drain(executor, recorder: Recorder, *, quiet_s: float = 0.1, max_s: float = 8.0) -> None:
     """Spin until no message arrived for ``quiet_s`` (at most ``max_s``): takes what DDS
-    had already delivered when the signal came."""
+    had already delivered when the signal came. ``max_s`` is long (``./run up`` stops the
+    recorder last and waits 10 s before SIGKILL): a recorder behind by 1.5 s of a 4-inverter
+    fleet at 200 Hz (about 3600 messages) on a loaded machine lost that tail with 2 s."""
     import time
     deadline = time.monotonic() + max_s
     last, quiet_since = recorder.message_count, time.monotonic()
