@@ -67,6 +67,26 @@ def test_fleet_commands_one_process_per_inverter_or_per_node(tmp_path):
         fleet_commands(fleet, f, processes='thread')
 
 
+def _interrupt_after(p, needle: str, settle_s: float = 0.0) -> str:
+    """SIGINT ``p`` once ``needle`` appears on its stderr (then ``settle_s`` later); its
+    stderr. Bounded; the process is killed if it does not end."""
+    try:
+        deadline = time.monotonic() + 60
+        line = ''
+        while time.monotonic() < deadline and needle not in line:
+            line = p.stderr.readline()
+            assert line or p.poll() is None, f'the process ended before {needle!r}'
+        assert needle in line, f'no {needle!r} within 60 s'
+        time.sleep(settle_s)
+        p.send_signal(signal.SIGINT)
+        _out, err = p.communicate(timeout=30)
+        return err
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(5)
+
+
 def _compose(args, **kw):
     return subprocess.Popen([sys.executable, '-m', 'inv_bringup.compose', *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
@@ -94,20 +114,7 @@ def test_sigint_stops_cleanly_without_a_traceback(layout):
         p = subprocess.Popen([sys.executable, '-m', 'inv_sim.sim_node', *common,
                               '-p', 'mode:=realtime'], stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 60
-        line = ''
-        while time.monotonic() < deadline and 'simulating realtime' not in line:
-            line = p.stderr.readline()
-            assert line or p.poll() is None, 'the composed process ended during start-up'
-        assert 'simulating realtime' in line
-        time.sleep(1.0)                     # running: callbacks in flight at the signal
-        p.send_signal(signal.SIGINT)
-        _out, err = p.communicate(timeout=30)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait(5)
+    err = _interrupt_after(p, 'simulating realtime', settle_s=1.0)  # callbacks in flight
     assert p.returncode == 0, err
     assert 'Traceback' not in err and 'FATAL' not in err, err
 
@@ -119,17 +126,6 @@ def test_sigint_while_the_nodes_are_being_built_is_a_clean_stop():
     common = ['--ros-args', '-r', f'__ns:={ns}', '-p', 'ts:=0.001']
     p = _compose(['--name', 'invs', '--node', 'sim', *common, '-p', 'mode:=realtime',
                   '--node', 'controller', *common, '--node', 'admission', *common])
-    try:
-        deadline = time.monotonic() + 60
-        line = ''
-        while time.monotonic() < deadline and 'controller K=' not in line:
-            line = p.stderr.readline()
-            assert line or p.poll() is None, 'the composed process ended during start-up'
-        p.send_signal(signal.SIGINT)
-        _out, err = p.communicate(timeout=30)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait(5)
+    err = _interrupt_after(p, 'controller K=')
     assert p.returncode == 0, err
     assert 'error:' not in err and 'Traceback' not in err, err
