@@ -32,6 +32,8 @@ class RunData:
     setpoints: list = field(default_factory=list)
     # /diagnostics: dicts with 'level' (0 OK, 1 WARN, 2 ERROR), 'name', 'message', 'values'
     diagnostics: list = field(default_factory=list)
+    # messages their schema does not decode (malformed on the wire), per topic: skipped
+    undecodable: dict = field(default_factory=dict)
     counts: dict = field(default_factory=dict)     # topic (as recorded) -> messages
     notes: list = field(default_factory=list)      # how the recording was read (old layout)
 
@@ -95,17 +97,30 @@ def _setpoint_auth(m):
             'signature': bytes(m.signature)}
 
 
-def _decoded(path, topics=None):
+def _decoded(path, topics=None, undecodable=None):
     """(channel, message, decoded) of every message of one recording, file after file
-    (only ``topics``, if given)."""
+    (only ``topics``, if given). A message its own schema does not decode (a malformed
+    one the recorder took as it came off the wire) is skipped and counted per topic in
+    ``undecodable``."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
     from inv_bag.mcap_bag import bag_files
+    factory = DecoderFactory()
     for f_path in bag_files(path):
         with open(f_path, 'rb') as f:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            for _schema, channel, message, m in reader.iter_decoded_messages(topics=topics):
+            reader = make_reader(f)
+            decoders = {}                      # schema id -> decode function
+            for schema, channel, message in reader.iter_messages(topics=topics):
+                key = schema.id if schema is not None else None
+                if key not in decoders:
+                    decoders[key] = factory.decoder_for(channel.message_encoding, schema)
+                try:
+                    m = decoders[key](message.data)
+                except Exception:  # noqa: BLE001  any decoder failure: not this run's data
+                    if undecodable is not None:
+                        undecodable[channel.topic] = undecodable.get(channel.topic, 0) + 1
+                    continue
                 yield channel, message, m
 
 
@@ -146,7 +161,7 @@ def _load_run(path, namespace=None) -> RunData:
         from inv_ros.topics import suite_topics
         # and the shared /diagnostics, of which only this suite's statuses are kept
         topics = list(suite_topics(namespace)) + ['/diagnostics']
-    for channel, message, m in _decoded(path, topics):
+    for channel, message, m in _decoded(path, topics, run.undecodable):
         run.counts[channel.topic] = run.counts.get(channel.topic, 0) + 1
         # by relative name, whatever the suite's namespace (old names mapped first)
         t = canonical_topic(channel.topic).rsplit('/', 1)[-1]

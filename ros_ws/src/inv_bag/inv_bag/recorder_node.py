@@ -113,12 +113,16 @@ def _starts_with_header(type_name: str) -> bool:
     return first == 'std_msgs/Header'
 
 
-def _header_stamp_ns(data: bytes) -> int:
-    """``header.stamp`` (ns) of a CDR message whose first field is a std_msgs/Header.
+def _header_stamp_ns(data: bytes, default: int) -> int:
+    """``header.stamp`` (ns) of a CDR message whose first field is a std_msgs/Header;
+    ``default`` when ``data`` is too short to hold one (a malformed message is recorded as
+    it came, with its receive time as publish time).
 
     CDR: a 4-byte encapsulation header (byte 1: 0x01 little endian, 0x00 big),
     then ``int32 sec``, ``uint32 nanosec``.
     """
+    if len(data) < 12:
+        return default
     order = '<' if data[1] & 1 else '>'
     sec, nsec = struct.unpack_from(order + 'iI', data, 4)
     return sec * 1_000_000_000 + nsec
@@ -444,10 +448,11 @@ class Recorder(Node):
         else:
             def on_message_no_info(data) -> None:   # the hot path
                 cid = channel[0]
+                t = now()
                 if cid is None or self._closed:
-                    store(data, now(), _header_stamp_ns(data))
+                    store(data, t, _header_stamp_ns(data, t))
                     return
-                append((cid, data, now(), _header_stamp_ns(data)))
+                append((cid, data, t, _header_stamp_ns(data, t)))
                 if len(queue) >= batch:
                     drain()
 

@@ -199,6 +199,9 @@ def _check(path, *, do_audit: bool, tol: float, out, keys=None) -> int:
     run = load_run(path)
     for note in run.notes:
         print(f'{where}: {note}', file=out)
+    if run.undecodable:                  # malformed messages that were on the wire
+        print(f'{where}: messages their own schema does not decode (malformed, skipped): '
+              + ', '.join(f'{t} {n}' for t, n in sorted(run.undecodable.items())), file=out)
     rc = recertify(run.decisions, tol=tol)
     print(rc, file=out)
     ok = rc.ok
