@@ -40,7 +40,8 @@ from cryptography.hazmat.primitives.asymmetric import ed25519
 
 from inv_auth.keys import key_id as _key_id
 from inv_auth.noncestore import NonceStore
-from inv_auth.request_auth import (NONCE_MAX, NONCE_MIN, SignedVerifier, normalise_namespace)
+from inv_auth.request_auth import (NONCE_MAX, NONCE_MIN, SignedVerifier, fill_signed_fields,
+                                   normalise_namespace)
 from inv_auth.wire import Encoder, EncodingError, as_bytes
 
 __all__ = ['RESERVE_TAG', 'RESERVE_VERSION', 'FLEET_TAG', 'FLEET_VERSION', 'SIGNED_OPS',
@@ -243,15 +244,6 @@ def fleet_request_fields_from(req) -> FleetRequestFields:
         nonce=as_bytes(getattr(req, 'nonce', b''), 'nonce'), stamp_ns=int(req.stamp_ns))
 
 
-def _into(req, s: Signed):
-    req.target_namespace = s.fields.namespace
-    req.key_id = s.key_id
-    req.nonce = bytes(s.fields.nonce)
-    req.stamp_ns = int(s.fields.stamp_ns)
-    req.signature = bytes(s.signature)
-    return req
-
-
 def sign_reservation_msg(req, key, namespace: str):
     """Sign a ReserveSetpoint request in place with the dispatcher ``key`` for the
     inverter suite ``namespace``; returns ``req``. Sets ``target_namespace``,
@@ -260,7 +252,7 @@ def sign_reservation_msg(req, key, namespace: str):
                           q_ref=float(req.q_ref), mode=req.mode, plan=bool(req.plan),
                           switch_time=float(req.switch_time), deadline=float(req.deadline),
                           switch_step=int(req.switch_step), namespace=namespace)
-    return _into(req, sign_reservation(key, f))
+    return fill_signed_fields(req, sign_reservation(key, f))
 
 
 def sign_fleet_request_msg(req, key, namespace: str = '/fleet'):
@@ -268,4 +260,4 @@ def sign_fleet_request_msg(req, key, namespace: str = '/fleet'):
     f = FleetRequestFields(p_total=float(req.p_total), q_total=float(req.q_total),
                            mode=req.mode, plan=bool(req.plan), dry_run=bool(req.dry_run),
                            namespace=namespace)
-    return _into(req, sign_fleet_request(key, f))
+    return fill_signed_fields(req, sign_fleet_request(key, f))

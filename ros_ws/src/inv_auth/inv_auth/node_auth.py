@@ -20,7 +20,7 @@ from pathlib import Path
 from inv_auth.keys import KeyPaths, load_private_key, load_public_key, load_trusted_keys
 from inv_auth.noncestore import NonceStore
 from inv_auth.request_auth import (Refusal, RequestFields, RequestVerifier, SignedRequest,
-                                   normalise_namespace, sign_request)
+                                   fill_signed_fields, normalise_namespace, sign_request)
 from inv_auth.setpoint_auth import (SequenceCounter, SetpointFields, SetpointVerifier,
                                     SignedSetpoint, sign_setpoint)
 from inv_auth.wire import as_bytes
@@ -199,9 +199,4 @@ def sign_request_msg(req, key, namespace: str):
     s = sign_request(key, RequestFields(p_ref=req.p_ref, q_ref=req.q_ref, mode=req.mode,
                                         plan=bool(req.plan), dry_run=bool(req.dry_run),
                                         namespace=namespace))
-    req.target_namespace = s.fields.namespace
-    req.key_id = s.key_id
-    req.nonce = bytes(s.fields.nonce)
-    req.stamp_ns = int(s.fields.stamp_ns)
-    req.signature = bytes(s.signature)
-    return req
+    return fill_signed_fields(req, s)

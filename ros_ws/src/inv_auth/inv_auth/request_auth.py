@@ -36,6 +36,7 @@ __all__ = ['REQUEST_TAG', 'REQUEST_VERSION', 'NONCE_MIN', 'NONCE_MAX', 'SIGNATUR
            'UNSIGNED', 'UNKNOWN_KEY', 'BAD_SIGNATURE', 'WRONG_NAMESPACE', 'WRONG_PAIRING',
            'EXPIRED', 'FUTURE', 'REPLAYED', 'MALFORMED', 'REFUSAL_CODES', 'Refusal',
            'normalise_namespace', 'RequestFields', 'request_bytes', 'SignedRequest',
+           'fill_signed_fields',
            'sign_request', 'RequestVerifier', 'trusted_key_map', 'check_signature',
            'SignedVerifier']
 
@@ -67,6 +68,18 @@ class Refusal:
 
     def __str__(self) -> str:
         return f'{self.code}: {self.message}'
+
+
+def fill_signed_fields(req, signed):
+    """Write a signature's envelope into a request message in place and return it:
+    ``target_namespace``, ``key_id``, ``nonce``, ``stamp_ns``, ``signature`` from
+    ``signed`` (a SignedRequest, or the fleet's Signed: the same five fields)."""
+    req.target_namespace = signed.fields.namespace
+    req.key_id = signed.key_id
+    req.nonce = bytes(signed.fields.nonce)
+    req.stamp_ns = int(signed.fields.stamp_ns)
+    req.signature = bytes(signed.signature)
+    return req
 
 
 def normalise_namespace(ns: str) -> str:
