@@ -57,6 +57,15 @@ BUDGET_S = 10e-3
 RATE = 240.0
 
 
+def _load1() -> float:
+    """The 1-minute load average (NaN where the OS has none)."""
+    import os
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return float('nan')
+
+
 def _stats(times):
     a = np.asarray(times)
     return float(np.median(a)), float(np.percentile(a, 99))
@@ -210,10 +219,7 @@ def _load_runs(a, domain) -> bool:
 
     from inv_bringup.load import run_load
     from inv_bringup.suite import Suite, SuiteConfig
-    try:
-        load = os.getloadavg()[0]
-    except OSError:
-        load = float('nan')
+    load = _load1()
     print(f'\n2. through the nodes: real-time suite, {a.clients} clients, {a.rate:g} requests/s '
           f'in total, {a.load_s:g} s per run, unsigned, signed, signed, unsigned (ROS domain '
           f'{domain}; load average {load:.1f} on {os.cpu_count()} cores'
@@ -332,10 +338,7 @@ def _process_part(a) -> bool:
     from inv_bringup.load import run_load
     from inv_bringup.scenario import config_gain
     from inv_bringup.up import node_commands, start, stop
-    try:
-        load = os.getloadavg()[0]
-    except OSError:
-        load = float('nan')
+    load = _load1()
     print(f'\n3. separate processes (as ./run up: simulator, controller, admission each its own '
           f'process and executor), {a.clients} clients, {a.rate:g} requests/s, {a.load_s:g} s per '
           f'run, unsigned, signed, signed, unsigned (load average {load:.1f}'
