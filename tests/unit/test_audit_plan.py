@@ -121,23 +121,29 @@ def _refusing_offset(segments, x):
     raise AssertionError('no refusing offset found')
 
 
+def _audit_with_state_moved(run, meas, step, segments):
+    """The audit of ``run`` with ``meas`` (a copy of its measurements) in which the state
+    recorded at ``step`` is moved to where ``segments`` do not verify."""
+    i = int(np.flatnonzero(meas['step'] == step)[0])
+    dx = _refusing_offset(segments, (meas['p'][i], meas['q'][i]))
+    meas['p'][i] += dx[0]
+    meas['q'][i] += dx[1]
+    saved = run.meas
+    run.meas = meas
+    try:
+        return audit(run, params=P, gain=K)
+    finally:
+        run.meas = saved
+
+
 def test_a_tampered_state_at_a_switch_fails_the_plan_audit(recorded):
     run, pl = recorded
     run = dataclasses.replace(run) if dataclasses.is_dataclass(run) else run
     meas = {k: v.copy() for k, v in run.meas.items()}
     j = 5
     k = START + LATE + pl.segments[j][0]
-    i = int(np.flatnonzero(meas['step'] == k)[0])
     rest = tuple((s - pl.segments[j][0], v) for s, v in pl.segments[j:])
-    dx = _refusing_offset(rest, (meas['p'][i], meas['q'][i]))
-    meas['p'][i] += dx[0]
-    meas['q'][i] += dx[1]
-    saved = run.meas
-    run.meas = meas
-    try:
-        rep = audit(run, params=P, gain=K)
-    finally:
-        run.meas = saved
+    rep = _audit_with_state_moved(run, meas, k, rest)
     chk = rep.checks['plans re-certified from the recorded state at their start and every switch']
     assert not rep.ok and not chk.ok
     assert f'segment {j} at step {k}: the remaining plan does not verify' in chk.failures[0]
@@ -146,16 +152,7 @@ def test_a_tampered_state_at_a_switch_fails_the_plan_audit(recorded):
 def test_a_tampered_start_state_fails_the_late_start(recorded):
     run, pl = recorded
     meas = {k: v.copy() for k, v in run.meas.items()}
-    i = int(np.flatnonzero(meas['step'] == START + LATE)[0])
-    dx = _refusing_offset(pl.segments, (meas['p'][i], meas['q'][i]))
-    meas['p'][i] += dx[0]
-    meas['q'][i] += dx[1]
-    saved = run.meas
-    run.meas = meas
-    try:
-        rep = audit(run, params=P, gain=K)
-    finally:
-        run.meas = saved
+    rep = _audit_with_state_moved(run, meas, START + LATE, pl.segments)
     chk = rep.checks['applied setpoints took effect at their start_step']
     assert not chk.ok
     assert f'{CID}: plan planned for step {START}, started at step {START + LATE}' in \
