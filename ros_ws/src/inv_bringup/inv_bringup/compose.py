@@ -47,7 +47,6 @@ LOOP_KINDS = ('sim', 'controller')
 #: sys.setswitchinterval in a composed process (Python's default is 5 ms).
 SWITCH_INTERVAL_S = 2e-4
 
-EXIT_OK, EXIT_CONFIG = 0, 2
 
 
 def parse_args(argv) -> tuple[str, list]:
@@ -95,6 +94,7 @@ def compose_argv(name: str, node_argvs: dict) -> list:
 
 
 def main(argv=None) -> int:
+    from inv_ros.nodemain import EXIT_CONFIG, EXIT_OK
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] in (['--help'], ['-h']):
         print(__doc__)

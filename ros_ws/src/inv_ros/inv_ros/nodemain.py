@@ -110,6 +110,7 @@ def serve(entries, stop=None) -> int:
     from rclpy.executors import ExternalShutdownException
 
     from inv_ros.spin import SpinThread
+    stop = stop if stop is not None else {}
     made: list = []                      # (thread, node) in creation order
     loop = spin = None
     try:
@@ -119,7 +120,7 @@ def serve(entries, stop=None) -> int:
             except (KeyboardInterrupt, ExternalShutdownException):
                 return EXIT_OK
             except Exception as exc:  # noqa: BLE001  start-up error: one line, no traceback
-                if (stop or {}).get('stop') or not rclpy.ok():
+                if stop.get('stop') or not rclpy.ok():
                     return EXIT_OK     # Ctrl-C while starting: the context went away
                 print(f'error: {label}: {_one_line(exc)}', file=sys.stderr, flush=True)
                 return EXIT_CONFIG
@@ -134,7 +135,7 @@ def serve(entries, stop=None) -> int:
             for node in groups[1]:
                 service.add_node(node)
             spin = SpinThread(service, period=0.1, name='inv-service').start()
-        while rclpy.ok(context=ctx) and not (stop or {}).get('stop'):
+        while rclpy.ok(context=ctx) and not stop.get('stop'):
             loop.spin_once(timeout_sec=0.1)
             if spin is not None and spin.error is not None:
                 raise spin.error

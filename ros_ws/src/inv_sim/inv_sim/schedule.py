@@ -68,6 +68,10 @@ class RealtimeSchedule:
         """Nothing was applied (no command in the run yet): the next step is one period on."""
         self.next_ns = int(now_ns) + self.ts_ns
 
+    def due(self, now_ns: int) -> bool:
+        """The next step's time has come (from half a period before it)."""
+        return self.next_ns is not None and now_ns >= self.next_ns - self.ts_ns // 2
+
     def decide(self, now_ns: int, *, own_command: bool, measured_ns: int,
                from_command: bool) -> str:
         """What to do at ``now_ns``: NOT_DUE, WAIT, or take the step as ON_TIME, WAITED or
@@ -82,7 +86,7 @@ class RealtimeSchedule:
         from_command : bool
             Asked because a command arrived (not at a tick).
         """
-        if self.next_ns is None or now_ns < self.next_ns - self.ts_ns // 2:
+        if not self.due(now_ns):
             return NOT_DUE
         if own_command:
             kind = WAITED if from_command else ON_TIME

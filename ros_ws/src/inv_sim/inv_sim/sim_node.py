@@ -385,7 +385,7 @@ class SimNode(Node):
         if self._latest_u is None:
             # no command yet in this run (the controller has not answered its first
             # measurement): repeat the measurement at the tick, nothing to apply
-            if not from_command and now >= self.schedule.next_ns - self.schedule.ts_ns // 2:
+            if not from_command and self.schedule.due(now):
                 self._publish_measurement()
                 self._measured_ns = now
                 self.schedule.hold(now)
