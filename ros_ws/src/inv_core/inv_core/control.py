@@ -4,12 +4,19 @@
 enters as ``-K e``; the continuous error obeys ``edot = (A - B K) e`` and the
 sampled loop (ZOH, controller using the d of its own sample)
 ``e_{k+1} = (phi - gamma B K) e_k`` exactly, whatever V_G does.
+
+Exceptions (every function here): ``ValueError`` for a gain, state or period that is
+not real numbers of the right shape (:mod:`inv_core.checks`), ``TypeError`` for a
+``params`` of another type; never any other (a gain so large that the closed-loop
+matrix is not finite is a ``ValueError``). ``check_gain`` never raises for a valid ``params``:
+it returns the reason.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from inv_core.checks import pairs, real_array
 from inv_core.model import Discretisation, discretise, state_matrices
 from inv_core.params import PlantParams
 
@@ -33,9 +40,10 @@ def as_gain(gain) -> np.ndarray:
     Raises
     ------
     ValueError
-        If the shape is wrong or an entry is not finite.
+        If an entry is not a real number (:mod:`inv_core.checks`), the shape is
+        wrong or an entry is not finite; never any other exception.
     """
-    k = np.asarray(gain, dtype=float)
+    k = real_array('gain K', gain, 'a 2x2 matrix (or 4 numbers row-major)')
     if k.shape == (4,):
         k = k.reshape(2, 2)
     if k.shape != (2, 2):
@@ -49,7 +57,7 @@ def feedforward_offset(params: PlantParams, x_ref):
     """Steady-state offset ``w_inf = -B^-1 A x_ref`` (V^2), vectorised over (..., 2)."""
     A, B, _ = state_matrices(params)
     binv_a = (params.l / 1.5) * A
-    return -np.asarray(x_ref, dtype=float) @ binv_a.T
+    return -pairs('x_ref', x_ref) @ binv_a.T
 
 
 def control_input(params: PlantParams, x, x_ref, d, gain):
@@ -59,9 +67,9 @@ def control_input(params: PlantParams, x, x_ref, d, gain):
     ``-B^-1 E = [1, 0]`` exactly, so the measured d enters the first channel.
     """
     k = as_gain(gain)
-    x = np.asarray(x, dtype=float)
-    x_ref = np.asarray(x_ref, dtype=float)
-    d = np.asarray(d, dtype=float)
+    x = pairs('x', x)
+    x_ref = pairs('x_ref', x_ref)
+    d = real_array('d', d)
     u = feedforward_offset(params, x_ref) - (x - x_ref) @ k.T
     u = np.array(u, dtype=float, copy=True)
     u[..., 0] = u[..., 0] + d
@@ -85,7 +93,11 @@ def closed_loop_matrix(params: PlantParams, gain, ts: float | None = None,
 
 
 def spectral_radius(m: np.ndarray) -> float:
-    """Largest eigenvalue modulus of a square matrix."""
+    """Largest eigenvalue modulus of a square matrix (ValueError if it is not a finite
+    real square matrix)."""
+    m = real_array('matrix', m, finite=True)
+    if m.ndim != 2 or m.shape[0] != m.shape[1] or m.shape[0] == 0:
+        raise ValueError(f'matrix must be square, got shape {m.shape}')
     return float(np.max(np.abs(np.linalg.eigvals(m))))
 
 
@@ -97,13 +109,18 @@ def is_stabilising(params: PlantParams, gain, ts: float | None = None) -> bool:
     """
     m = closed_loop_matrix(params, gain, ts)
     if ts is None:
+        if not np.all(np.isfinite(m)):
+            raise ValueError(f'the closed-loop matrix is not finite for K={as_gain(gain).tolist()}')
         return bool(np.max(np.linalg.eigvals(m).real) < 0.0)
     return spectral_radius(m) < 1.0
 
 
 def damping_ratio(params: PlantParams, gain) -> float:
     """Smallest damping ratio ``-Re(s)/|s|`` of the continuous closed-loop poles."""
-    s = np.linalg.eigvals(closed_loop_matrix(params, gain))
+    m = closed_loop_matrix(params, gain)
+    if not np.all(np.isfinite(m)):
+        raise ValueError(f'the closed-loop matrix is not finite for K={as_gain(gain).tolist()}')
+    s = np.linalg.eigvals(m)
     return float(np.min(-s.real / np.abs(s)))
 
 
@@ -113,7 +130,11 @@ def check_gain(params: PlantParams, gain, ts: float) -> str | None:
         k = as_gain(gain)
     except ValueError as exc:
         return str(exc)
-    if not is_stabilising(params, k, ts):
+    try:
+        stable = is_stabilising(params, k, ts)
+    except ValueError as exc:
+        return str(exc)
+    if not stable:
         rho = spectral_radius(closed_loop_matrix(params, k, ts))
         return (f'gain K={k.tolist()} does not stabilise the sampled loop: spectral radius of '
                 f'phi - gamma B K is {rho:.6f} >= 1 (sign convention u = -K (x - x_ref))')

@@ -5,6 +5,11 @@ u = [u_P, u_Q] (V^2), disturbance d = V_G^2 (V^2)::
 
     xdot = A x + B u + E d
     A = [[-R/L, -w], [w, -R/L]],  B = 1.5/L * I,  E = [-1.5/L, 0]
+
+Exceptions (every function here): ``ValueError`` for an argument that is not real
+numbers (:mod:`inv_core.checks`: strings, booleans, complex, None, ``10**400``), of
+the wrong shape, or shapes that do not broadcast; ``TypeError`` for a ``params`` or
+``disc`` of another type; never any other. NaN and inf inside arrays propagate (IEEE).
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
+from inv_core.checks import instance, pairs, real, real_array
 from inv_core.params import PlantParams
 
 __all__ = [
@@ -35,7 +41,13 @@ def state_matrices(params: PlantParams) -> tuple[np.ndarray, np.ndarray, np.ndar
     A : ndarray, shape (2, 2), 1/s
     B : ndarray, shape (2, 2), W/(V^2 s)
     E : ndarray, shape (2,), W/(V^2 s)
+
+    Raises
+    ------
+    TypeError
+        If ``params`` is not a PlantParams.
     """
+    instance('params', params, PlantParams)
     a = params.r / params.l
     w = params.omega
     A = np.array([[-a, -w], [w, -a]])
@@ -68,11 +80,12 @@ def discretise(params: PlantParams, ts: float) -> Discretisation:
     Raises
     ------
     ValueError
-        If ``ts`` is not a finite positive number.
+        If ``ts`` is not a finite positive real number (:mod:`inv_core.checks`).
+    TypeError
+        If ``params`` is not a PlantParams. Never any other exception.
     """
-    ts = float(ts)
-    if not np.isfinite(ts) or ts <= 0.0:
-        raise ValueError(f'sample period ts must be finite and positive, got {ts!r} s')
+    instance('params', params, PlantParams)
+    ts = real('sample period ts', ts, unit='s', lo=0.0, lo_open=True)
     A, B, E = state_matrices(params)
     block = np.zeros((4, 4))
     block[:2, :2] = A
@@ -88,16 +101,17 @@ def plant_step(disc: Discretisation, x, u, d):
 
     Vectorised: ``x`` and ``u`` have shape (..., 2), ``d`` shape (...).
     """
-    x = np.asarray(x, dtype=float)
-    u = np.asarray(u, dtype=float)
-    d = np.asarray(d, dtype=float)
+    instance('disc', disc, Discretisation)
+    x = pairs('x', x)
+    u = pairs('u', u)
+    d = real_array('d', d)
     return x @ disc.phi.T + u @ disc.gamma_b.T + d[..., None] * disc.gamma_e
 
 
 def grid_voltage_vector(vg, theta):
     """Grid voltage in alpha-beta: ``V_G [cos theta, sin theta]``, volts, shape (..., 2)."""
-    vg = np.asarray(vg, dtype=float)
-    theta = np.asarray(theta, dtype=float)
+    vg = real_array('vg', vg)
+    theta = real_array('theta', theta)
     return np.stack([vg * np.cos(theta), vg * np.sin(theta)], axis=-1)
 
 
@@ -108,10 +122,10 @@ def physical_voltage(u, vg, theta):
     ``M = [[v_a, v_b], [v_b, -v_a]]`` satisfies ``M^2 = V_G^2 I``, so
     ``[u_a, u_b] = M u / V_G^2``.
     """
-    u = np.asarray(u, dtype=float)
+    u = pairs('u', u)
     v = grid_voltage_vector(vg, theta)
     va, vb = v[..., 0], v[..., 1]
-    vg2 = np.asarray(vg, dtype=float) ** 2
+    vg2 = real_array('vg', vg) ** 2
     ua = (va * u[..., 0] + vb * u[..., 1]) / vg2
     ub = (vb * u[..., 0] - va * u[..., 1]) / vg2
     return np.stack([ua, ub], axis=-1)
@@ -119,5 +133,5 @@ def physical_voltage(u, vg, theta):
 
 def inverter_voltage(u, vg):
     """Output voltage magnitude ``U = ||u|| / V_G`` (V), vectorised."""
-    u = np.asarray(u, dtype=float)
-    return np.hypot(u[..., 0], u[..., 1]) / np.asarray(vg, dtype=float)
+    u = pairs('u', u)
+    return np.hypot(u[..., 0], u[..., 1]) / real_array('vg', vg)

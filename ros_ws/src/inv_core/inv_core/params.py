@@ -7,6 +7,10 @@ from dataclasses import dataclass, fields
 
 __all__ = ['PlantParams', 'PARAM_UNITS', 'PLANT_PARAM_SPECS', 'plant_params_from']
 
+#: Range of every field (in its unit): positive, and far from the float limits so that
+#: squares and ratios (``d = V_G^2``, ``R/L``, ``1.5/L``) stay finite.
+PARAM_MIN, PARAM_MAX = 1e-12, 1e12
+
 #: Unit of each field, for parameter descriptors and messages.
 PARAM_UNITS = {
     'r': 'ohm',
@@ -39,8 +43,10 @@ class PlantParams:
     Raises
     ------
     ValueError
-        If a field is not a finite positive number, or a pair of bounds is not
-        strictly ordered. The message names the field.
+        If a field is not a real number (:mod:`inv_core.checks`: bool, complex,
+        str, None, Decimal, ``10**400`` refused) in ``[PARAM_MIN, PARAM_MAX]``, or a
+        pair of bounds is not strictly ordered. The message names the field. Never
+        any other exception.
     """
 
     r: float = 0.12
@@ -52,19 +58,11 @@ class PlantParams:
     u_max: float = 115.5
 
     def __post_init__(self) -> None:
+        from inv_core.checks import real
         for f in fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(
-                    f'PlantParams.{f.name} must be a number, got {value!r}')
-            if not math.isfinite(value):
-                raise ValueError(
-                    f'PlantParams.{f.name} must be finite, got {value!r}')
-            if value <= 0.0:
-                raise ValueError(
-                    f'PlantParams.{f.name} must be positive '
-                    f'({PARAM_UNITS[f.name]}), got {value!r}')
-            object.__setattr__(self, f.name, float(value))
+            value = real(f'PlantParams.{f.name}', getattr(self, f.name),
+                         unit=f'({PARAM_UNITS[f.name]})', lo=PARAM_MIN, hi=PARAM_MAX)
+            object.__setattr__(self, f.name, value)
         if not self.vg_min < self.vg_max:
             raise ValueError(
                 f'PlantParams.vg_min ({self.vg_min} V) must be below '
@@ -103,6 +101,12 @@ def _plant_specs():
 
 
 def plant_params_from(values: dict) -> PlantParams:
-    """PlantParams from a ``{'plant.r': ..., ...}`` parameter dict (ValueError if invalid)."""
+    """PlantParams from a ``{'plant.r': ..., ...}`` parameter dict (ValueError if it is
+    not a dict, misses a key or a value is invalid; never any other exception)."""
+    if not isinstance(values, dict):
+        raise ValueError(f'plant parameters must be a dict, got {type(values).__name__}')
+    missing = [f'plant.{n}' for n in PARAM_UNITS if f'plant.{n}' not in values]
+    if missing:
+        raise ValueError(f'plant parameters miss {", ".join(missing)}')
     return PlantParams(**{name: values[f'plant.{name}'] for name in PARAM_UNITS})
 PLANT_PARAM_SPECS = _plant_specs()
