@@ -10,14 +10,14 @@ cvxpy only: never rclpy, message types or another package of the suite. The
 controller and the admission node both use it.
 """
 
-from inv_certificate.certificate import (EPS, LOOP_MODES, MODES, Binding, Certificate,
+from inv_certificate.certificate import (EPS, LEGACY_EPS, LOOP_MODES, MODES, Binding, Certificate,
                                          CertificateError, Witness, achievable_mask, certify,
                                          proves_running_loop, steady_state_voltage,
                                          worst_case_voltage)
 from inv_certificate.envelope import GridEnvelope, SensorNoise
 from inv_certificate.plan import Plan, PlanCertificate, fallback_plan, plan_certificate, plan_transition
 
-__all__ = ['EPS', 'LOOP_MODES', 'MODES', 'Binding', 'Certificate', 'CertificateError', 'Witness',
+__all__ = ['EPS', 'LEGACY_EPS', 'LOOP_MODES', 'MODES', 'Binding', 'Certificate', 'CertificateError', 'Witness',
            'GridEnvelope', 'SensorNoise',
            'achievable_mask', 'certify', 'proves_running_loop', 'steady_state_voltage',
            'worst_case_voltage',

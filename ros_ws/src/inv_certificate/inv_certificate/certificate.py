@@ -32,16 +32,17 @@ from dataclasses import MISSING, dataclass, fields
 
 import numpy as np
 
-from inv_core import PlantParams, as_gain, feedforward_offset
+from inv_core import PlantParams, as_gain, checks, feedforward_offset
 
 from inv_certificate import _walk
 from inv_certificate._voltage import extremes as _extremes
-from inv_certificate._walk import EPS
+from inv_certificate._walk import EPS, LEGACY_EPS
 
 __all__ = [
     'MODES',
     'LOOP_MODES',
     'EPS',
+    'LEGACY_EPS',
     'proves_running_loop',
     'CertificateError',
     'Binding',
@@ -144,6 +145,10 @@ class Certificate:
     x0_box : tuple or None
         Half widths ``(W, var)`` of the box around ``x0`` the true initial
         state was assumed in; None: ``x0`` exact.
+    margin : float
+        The decision margin (V) the certificate was decided with: admitted
+        only with margins ``>= margin`` to both limits (:data:`EPS` today;
+        :data:`LEGACY_EPS` for one recorded before the field existed).
     """
 
     admitted: bool
@@ -173,6 +178,7 @@ class Certificate:
     envelope: tuple | None = None
     noise: tuple | None = None
     x0_box: tuple | None = None
+    margin: float = EPS
 
     def to_dict(self) -> dict:
         """Plain JSON-serialisable dict (lists, floats, str, bool, None)."""
@@ -206,6 +212,9 @@ X_MAX = 1e9
 K_MAX = 1e6
 #: Accepted sample periods (s).
 TS_MIN, TS_MAX = 1e-6, 1.0
+#: Accepted decision margins (V): down to the 1e-9 V of certificates recorded before the
+#: margin was (:data:`LEGACY_EPS`), up to a volt.
+MARGIN_MIN, MARGIN_MAX = 1e-12, 1.0
 #: Largest number of setpoints ``achievable_mask`` takes in one call.
 MASK_MAX = 1 << 20
 
@@ -228,63 +237,25 @@ def _check_solver(solver, mode):
 
 
 def _is_number(v) -> bool:
-    return (isinstance(v, (int, float, np.integer, np.floating))
-            and not isinstance(v, (bool, np.bool_)))
-
-
-def _all_numbers(seq, depth=0) -> bool:
-    """Every leaf of a nested list/tuple is a real number (not bool, str, None)."""
-    for x in seq:
-        if isinstance(x, (list, tuple)):
-            if depth > 2 or not _all_numbers(x, depth + 1):
-                return False
-        elif isinstance(x, np.ndarray):
-            if x.dtype.kind not in 'iuf':
-                return False
-        elif not _is_number(x):
-            return False
-    return True
+    return checks.is_real(v)
 
 
 def _check_ts(ts):
-    if not _is_number(ts):
-        raise CertificateError(f'sample period ts must be a number (s), got {ts!r:.80}')
-    try:
-        ts = float(ts)
-    except OverflowError:
-        raise CertificateError(f'sample period ts is out of range, got {ts!r:.80}') from None
-    if not math.isfinite(ts) or ts < TS_MIN or ts > TS_MAX:
-        raise CertificateError(f'sample period ts must be finite and in [{TS_MIN:g}, {TS_MAX:g}] s, '
-                               f'got {ts!r} s')
-    return ts
+    return checks.real('sample period ts', ts, error=CertificateError, unit='s', lo=TS_MIN,
+                       hi=TS_MAX)
+
+
+def _check_margin(margin):
+    if margin is None:
+        return EPS
+    return checks.real('margin', margin, error=CertificateError, unit='V', lo=MARGIN_MIN,
+                       hi=MARGIN_MAX)
 
 
 def _numeric(name, v, what):
-    """``v`` as a float array; strings, booleans, complex and ragged input refused."""
-    if isinstance(v, (str, bytes, bool, np.bool_, dict, set)):
-        raise CertificateError(f'{name} must be {what}, got {type(v).__name__} {v!r:.80}')
-    if isinstance(v, (list, tuple)) and not _all_numbers(v):
-        raise CertificateError(f'{name} must be {what} (numbers only, no strings, booleans or '
-                               f'None), got {v!r:.80}')
-    try:
-        a = np.asarray(v)
-    except (TypeError, ValueError, OverflowError):
-        raise CertificateError(f'{name} must be {what}, got {v!r:.80}') from None
-    if a.dtype.kind == 'O':
-        flat = a.ravel().tolist()
-        if not all(_is_number(x) for x in flat):
-            raise CertificateError(f'{name} must be {what} (numbers only, no strings, booleans '
-                                   f'or None), got {v!r:.80}')
-        try:
-            a = np.array(flat, dtype=float).reshape(a.shape)
-        except (TypeError, ValueError, OverflowError):
-            raise CertificateError(f'{name} must be {what}, got {v!r:.80}') from None
-    elif a.dtype.kind in 'iuf':
-        a = a.astype(float)
-    else:
-        raise CertificateError(f'{name} must be {what} (numbers only, no strings, booleans or '
-                               f'complex), got dtype {a.dtype}')
-    return a
+    """``v`` as a float array; strings, booleans, complex, None and ragged input refused
+    (:func:`inv_core.checks.real_array`)."""
+    return checks.real_array(name, v, what, error=CertificateError)
 
 
 def _plain_floats(v, n):
@@ -387,6 +358,13 @@ def _loop(params, k, mode, ts, key):
             f'{ld.spectral_radius:.6g}, largest real part {ld.max_real:+.6g} 1/s), but the '
             f'Lyapunov tail bound cannot be built numerically: {ld.lyapunov_problem}; refused '
             f'(the loop is too close to the stability limit or badly conditioned)')
+    if kind == 'sampled':
+        eb = _walk.error_bound(ld)
+        if not eb.bound <= EPS:
+            raise CertificateError(
+                f'gain K={k.tolist()}: the numerical error bound of the walk for this loop is '
+                f'{eb.bound:.3g} V, more than the decision margin {EPS:g} V '
+                f'(docs/certificate.md, "Numerical error of the walk"); refused')
     return ld
 
 
@@ -399,14 +377,25 @@ def worst_case_voltage(params: PlantParams, w):
     and the V_G reaching it (``sqrt(clamp(||w||, d_min, d_max))``), the largest
     U and its V_G (``vg_min`` or ``vg_max``). The one closed form
     (:func:`inv_certificate._voltage.extremes`) over the box.
+
+    Raises
+    ------
+    CertificateError
+        If ``params`` is not a PlantParams or ``w`` is not real numbers of shape
+        (..., 2) (:mod:`inv_core.checks`); never any other exception. NaN/inf
+        entries propagate.
     """
-    w = np.asarray(w, dtype=float)
+    _check_params(params)
+    w = checks.pairs('w', w, error=CertificateError)
     u_hi, at_hi, u_lo, d_lo = _extremes(w[..., 0], w[..., 1], params.d_min, params.d_max)
     return u_lo, np.sqrt(d_lo), u_hi, np.where(at_hi, params.vg_max, params.vg_min)
 
 
 def steady_state_voltage(params: PlantParams, x_refs):
-    """Steady-state extremes ``(u_lo, u_hi)`` (V) for setpoints (..., 2)."""
+    """Steady-state extremes ``(u_lo, u_hi)`` (V) for setpoints (..., 2); raises
+    CertificateError as :func:`worst_case_voltage` (never any other exception)."""
+    _check_params(params)
+    x_refs = checks.pairs('x_refs', x_refs, error=CertificateError)
     u_lo, _, u_hi, _ = worst_case_voltage(params, feedforward_offset(params, x_refs))
     return u_lo, u_hi
 
@@ -421,9 +410,9 @@ def proves_running_loop(mode_or_certificate) -> bool:
     return isinstance(mode, str) and mode in LOOP_MODES
 
 
-def _steady_ok(params, s_lo, s_hi):
+def _steady_ok(params, s_lo, s_hi, eps=EPS):
     """The one decision rule on steady-state margins (elementwise)."""
-    return (params.u_max - s_hi >= EPS) & (s_lo - params.u_min >= EPS)
+    return (params.u_max - s_hi >= eps) & (s_lo - params.u_min >= eps)
 
 
 # --------------------------------------------------------------------------- wording
@@ -452,7 +441,7 @@ def _limit_words(limit, u, p):
 @_guarded
 def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
             mode: str = 'sampled', solver: str | None = None, envelope=None, noise=None,
-            x0_box=None) -> Certificate:
+            x0_box=None, margin=None) -> Certificate:
     """Certify the setpoint ``x_ref`` reached from ``x0`` under ``gain``.
 
     Parameters
@@ -480,11 +469,18 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     x0_box : (float, float), optional
         Half widths (W, var) of a box around ``x0`` the true initial state
         lies in (``x0`` is a measurement). Mode sampled only.
+    margin : float, optional
+        The decision margin (V), in ``[MARGIN_MIN, MARGIN_MAX]``; default
+        :data:`EPS`, which covers the walk's numerical error bound
+        (docs/certificate.md). A smaller one is for re-deciding a recorded
+        certificate with the margin it was decided with
+        (:data:`LEGACY_EPS` for certificates recorded before the margin was).
 
     Returns
     -------
     Certificate
-        Admitted iff both margins are ``>= EPS`` (1e-9 V), see the docs.
+        Admitted iff both margins are ``>= margin`` (default :data:`EPS`,
+        1e-6 V), see the docs; ``Certificate.margin`` records it.
         With no envelope (or the box), no noise and no box around ``x0`` the
         walk is exactly the one without these arguments (bit-identical).
 
@@ -499,6 +495,7 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     _check_params(params)
     _check_mode(mode)
     ts = _check_ts(ts)
+    eps = _check_margin(margin)
     x_ref = _vector('x_ref', x_ref)
     x0 = _vector('x0', x0)
     k, kkey = _gain(gain)
@@ -518,7 +515,7 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     kl = k.tolist()
     common = dict(mode=mode, gain=(tuple(kl[0]), tuple(kl[1])), ts=ts,
                   x0=(float(x0[0]), float(x0[1])), x_ref=(p_ref, q_ref),
-                  params=params, steady_u_min=s_lo, steady_u_max=s_hi)
+                  params=params, steady_u_min=s_lo, steady_u_max=s_hi, margin=eps)
     vg_lo = vg_hi = rad = None
     if prep is not None:
         vg_lo, vg_hi = prep.vg_lo, prep.vg_hi
@@ -526,25 +523,25 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     elif grid is not None:
         vg_lo, vg_hi, rad = _grid_arrays(grid, ld, params, ts)
         common.update(grid[3])
-    steady_ok = (params.u_max - s_hi >= EPS) and (s_lo - params.u_min >= EPS)
+    steady_ok = (params.u_max - s_hi >= eps) and (s_lo - params.u_min >= eps)
     m_lo, m_hi = s_lo - params.u_min, params.u_max - s_hi
     if mode in ('steady', 'paper'):
         return _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi,
-                               steady_ok, m_lo, m_hi, common, t_start)
+                               steady_ok, m_lo, m_hi, common, t_start, eps)
 
     # sampled / continuous: the one walk
     narrowed = vg_lo is not None or rad is not None
     if ld.kind == 'sampled' and not narrowed:
         res = _walk.walk_one(ld, float(x0[0]), float(x0[1]), p_ref, q_ref, extremes=True,
-                             steady=steady)
+                             steady=steady, eps=eps)
     elif ld.kind == 'sampled' and rad is None:      # a band only: the fast path with it
         if prep is None:
             prep = _env().prepared(grid[0], params, ts)
         res = _walk.walk_one(ld, float(x0[0]), float(x0[1]), p_ref, q_ref, extremes=True,
-                             steady=steady, d_lo=prep.d_lo, d_hi=prep.d_hi)
+                             steady=steady, d_lo=prep.d_lo, d_hi=prep.d_hi, eps=eps)
     else:
         res = _walk.walk(ld, x0[None, :], x_ref[None, :], vg_lo=vg_lo, vg_hi=vg_hi,
-                         radius=rad, extremes=True)
+                         radius=rad, extremes=True, eps=eps)
     if rad is not None:         # the steady state as the walk judged it (noise tail)
         nt = float(res.noise_tail[0])
         s_lo, s_hi = s_lo - nt, s_hi + nt
@@ -592,13 +589,13 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
                        f'cap was reached, the decision is proved)')
     elif rad is not None:
         witness, reason = _noisy_rejection(params, ld, x0, x_ref, steady, vg_lo, vg_hi, grid,
-                                           ts, hi, lo, s_lo, s_hi, tail, steps)
+                                           ts, hi, lo, s_lo, s_hi, tail, steps, eps)
     else:
-        witness = _witness(params, res, h, s_lo, s_vg_lo, s_hi, s_vg_hi)
+        witness = _witness(params, res, h, s_lo, s_vg_lo, s_hi, s_vg_hi, eps)
         reason = _reject_reason(params, kind, why, witness, res, s_lo, s_vg_lo, s_hi, s_vg_hi,
-                                hi, lo, tail, steps, h)
-        if witness is None and abs(min(m_lo, m_hi)) <= EPS and 'no margin' not in reason:
-            reason = (f'rejected: no margin (the worst case is within {EPS:g} V of a limit, '
+                                hi, lo, tail, steps, h, eps)
+        if witness is None and abs(min(m_lo, m_hi)) <= eps and 'no margin' not in reason:
+            reason = (f'rejected: no margin (the worst case is within {eps:g} V of a limit, '
                       f'no witness is claimed): ' + reason)
         if narrowed:
             words = prep.words if grid is None else _grid_words(grid, params, ts)
@@ -610,37 +607,37 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
                              compute_time_s=time.perf_counter() - t_start, **common)
 
 
-def _witness(params, res, h, s_lo, s_vg_lo, s_hi, s_vg_hi):
-    """A counterexample only where U exceeds a limit by more than EPS, else None."""
+def _witness(params, res, h, s_lo, s_vg_lo, s_hi, s_vg_hi, eps=EPS):
+    """A counterexample only where U exceeds a limit by more than the margin, else None."""
     ex_hi = float(res.phi[0]) - params.u_max
     ex_lo = params.u_min - float(res.plo[0])
-    if max(ex_hi, ex_lo) > EPS:
+    if max(ex_hi, ex_lo) > eps:
         if ex_hi >= ex_lo:
             k = int(res.phi_step[0])
             return Witness(k, k * h, float(res.phi_vg[0]), float(res.phi[0]), 'upper')
         k = int(res.plo_step[0])
         return Witness(k, k * h, float(res.plo_vg[0]), float(res.plo[0]), 'lower')
-    return _steady_witness(params, s_lo, s_vg_lo, s_hi, s_vg_hi)
+    return _steady_witness(params, s_lo, s_vg_lo, s_hi, s_vg_hi, eps)
 
 
-def _steady_witness(params, s_lo, s_vg_lo, s_hi, s_vg_hi):
+def _steady_witness(params, s_lo, s_vg_lo, s_hi, s_vg_hi, eps=EPS):
     ex_hi, ex_lo = s_hi - params.u_max, params.u_min - s_lo
-    if max(ex_hi, ex_lo) <= EPS:
+    if max(ex_hi, ex_lo) <= eps:
         return None
     if ex_hi >= ex_lo:
         return Witness(None, None, s_vg_hi, s_hi, 'upper')
     return Witness(None, None, s_vg_lo, s_lo, 'lower')
 
 
-def _no_margin(params, u, limit, where):
+def _no_margin(params, u, limit, where, eps=EPS):
     lim = params.u_max if limit == 'upper' else params.u_min
     return (f'rejected: no margin: {where} the inverter voltage reaches {u:.10g} V, within '
-            f'{EPS:g} V of the {limit} limit {lim:.2f} V (admission needs a margin >= {EPS:g} V); '
+            f'{eps:g} V of the {limit} limit {lim:.2f} V (admission needs a margin >= {eps:g} V); '
             f'no witness is claimed')
 
 
 def _reject_reason(params, kind, why, witness, res, s_lo, s_vg_lo, s_hi, s_vg_hi, hi, lo,
-                   tail, steps, h):
+                   tail, steps, h, eps=EPS):
     if witness is not None:
         held = 'held at' if kind == 'sampled' else 'at'
         return (f'rejected: {_where(witness.step, witness.time, kind)} with V_G {held} '
@@ -650,30 +647,30 @@ def _reject_reason(params, kind, why, witness, res, s_lo, s_vg_lo, s_hi, s_vg_hi
         upper = params.u_max - s_hi <= s_lo - params.u_min
         u, vg = (s_hi, s_vg_hi) if upper else (s_lo, s_vg_lo)
         return _no_margin(params, u, 'upper' if upper else 'lower',
-                          f'in steady state with V_G at {vg:.2f} V')
+                          f'in steady state with V_G at {vg:.2f} V', eps)
     if why == _walk.WHY_STEP:
         p_hi, p_lo = float(res.phi[0]), float(res.plo[0])
         upper = params.u_max - p_hi <= p_lo - params.u_min
         margin = params.u_max - p_hi if upper else p_lo - params.u_min
-        if kind == 'continuous' and margin >= EPS:
-            return (f'rejected (conservatively): no grid point comes within {EPS:g} V of a '
+        if kind == 'continuous' and margin >= eps:
+            return (f'rejected (conservatively): no grid point comes within {eps:g} V of a '
                     f'limit, but the inter-sample bound cannot exclude U reaching '
                     f'[{lo:.4f}, {hi:.4f}] V between grid points (limits '
                     f'[{params.u_min:.2f}, {params.u_max:.2f}] V)')
         k = int(res.phi_step[0] if upper else res.plo_step[0])
         return _no_margin(params, p_hi if upper else p_lo, 'upper' if upper else 'lower',
-                          _where(k, k * h, kind))
+                          _where(k, k * h, kind), eps)
     return (f'rejected (conservatively): the error decays too slowly to be certified '
             f'within {steps} steps; the tail bound is still {tail:.3g} V, '
             f'more than the margin left; no witness is claimed')
 
 
 def _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi, steady_ok,
-                    m_lo, m_hi, common, t_start):
+                    m_lo, m_hi, common, t_start, eps=EPS):
     b_lo = Binding(None, None, s_vg_lo, 'lower')
     b_hi = Binding(None, None, s_vg_hi, 'upper')
     binding = b_lo if m_lo < m_hi else b_hi
-    witness = None if steady_ok else _steady_witness(params, s_lo, s_vg_lo, s_hi, s_vg_hi)
+    witness = None if steady_ok else _steady_witness(params, s_lo, s_vg_lo, s_hi, s_vg_hi, eps)
     extra = {}
     box = f'[{params.vg_min:.2f}, {params.vg_max:.2f}] V'
     if mode == 'steady':
@@ -690,7 +687,7 @@ def _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi
             upper = m_hi <= m_lo
             reason = _no_margin(params, s_hi if upper else s_lo, 'upper' if upper else 'lower',
                                 f'in steady state with V_G at '
-                                f'{(s_vg_hi if upper else s_vg_lo):.2f} V')
+                                f'{(s_vg_hi if upper else s_vg_lo):.2f} V', eps)
     else:
         from inv_certificate import paper_sdp
         try:
@@ -710,7 +707,7 @@ def _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi
             why = ''
             if not steady_ok:
                 why = (' and its steady state already violates a limit' if witness else
-                       f' and its steady state has no margin >= {EPS:g} V')
+                       f' and its steady state has no margin >= {eps:g} V')
             reason = (f"rejected by the paper's S-lemma test: {st}; both must be "
                       f"'optimal'{why}; {figures}")
     return _make_certificate(admitted=bool(admitted), u_min_worst=s_lo, u_max_worst=s_hi,
@@ -790,7 +787,7 @@ def _grid_words(grid, params, ts):
 
 
 def _noisy_rejection(params, ld, x0, x_ref, steady, vg_lo, vg_hi, grid, ts, hi, lo, s_lo,
-                     s_hi, tail, steps):
+                     s_hi, tail, steps, eps=EPS):
     """Witness and reason of a rejection under a noise bound.
 
     The noise bound is an outer set: a witness is claimed only if the noise-free
@@ -798,19 +795,19 @@ def _noisy_rejection(params, ld, x0, x_ref, steady, vg_lo, vg_hi, grid, ts, hi, 
     conservative and says so.
     """
     res0 = _walk.walk(ld, x0[None, :], x_ref[None, :], vg_lo=vg_lo, vg_hi=vg_hi,
-                      extremes=True)
+                      extremes=True, eps=eps)
     s = steady
-    witness = _witness(params, res0, ld.h, s[0], s[1], s[2], s[3])
+    witness = _witness(params, res0, ld.h, s[0], s[1], s[2], s[3], eps)
     words = _grid_words(grid, params, ts)
     if witness is not None:
         reason = _reject_reason(params, 'sampled', int(res0.why[0]), witness, res0, s[0], s[1],
                                 s[2], s[3], float(res0.hi[0]), float(res0.lo[0]),
-                                float(res0.tail[0]), int(res0.steps[0]), ld.h)
+                                float(res0.tail[0]), int(res0.steps[0]), ld.h, eps)
         return witness, reason + f' even without sensor noise (assuming V_G {words})'
     u_hi, u_lo = max(hi, s_hi), min(lo, s_lo)
     return None, (f'rejected (conservatively): for V_G {words} the inverter voltage is only '
                   f'known to stay within [{u_lo:.4f}, {u_hi:.4f}] V (limits '
-                  f'[{params.u_min:.2f}, {params.u_max:.2f}] V, margin >= {EPS:g} V needed); '
+                  f'[{params.u_min:.2f}, {params.u_max:.2f}] V, margin >= {eps:g} V needed); '
                   f'the noise-free loop keeps the limits, so no witness is claimed')
 
 
@@ -819,7 +816,7 @@ def _noisy_rejection(params, ld, x0, x_ref, steady, vg_lo, vg_hi, grid, ts, hi, 
 @_guarded
 def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
                     mode: str = 'sampled', solver: str | None = None, envelope=None,
-                    noise=None, x0_box=None) -> np.ndarray:
+                    noise=None, x0_box=None, margin=None) -> np.ndarray:
     """Decision of :func:`certify` for many setpoints at once.
 
     Parameters
@@ -829,14 +826,14 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
         Setpoints [P, Q] (W, var), ``N <= MASK_MAX``.
     x0 : array_like, shape (2,) or (N, 2)
         Initial state(s).
-    gain, ts, mode, solver, envelope, noise, x0_box
-        As for :func:`certify` (one envelope, noise and box for every point).
+    gain, ts, mode, solver, envelope, noise, x0_box, margin
+        As for :func:`certify` (one envelope, noise, box and margin for every point).
 
     Returns
     -------
     ndarray of bool, shape (N,)
         Exactly the decision :func:`certify` gives at each point (the same
-        walk, bit-identical per-row arithmetic, the same EPS rule).
+        walk, bit-identical per-row arithmetic, the same margin rule).
 
     Raises
     ------
@@ -846,6 +843,7 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
     _check_params(params)
     _check_mode(mode)
     ts = _check_ts(ts)
+    eps = _check_margin(margin)
     k, kkey = _gain(gain)
     xr = _numeric('x_refs', x_refs, 'an (N, 2) array of setpoints [P, Q] (W, var)')
     xs = _numeric('x0', x0, 'a state [P, Q] or an (N, 2) array of states (W, var)')
@@ -868,7 +866,7 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
     f00, f01, f10, f11 = ld.ff_floats
     w = np.column_stack([xr[:, 0] * f00 + xr[:, 1] * f10, xr[:, 0] * f01 + xr[:, 1] * f11])
     s_lo, _, s_hi, _ = worst_case_voltage(params, w)
-    steady_ok = _steady_ok(params, s_lo, s_hi)
+    steady_ok = _steady_ok(params, s_lo, s_hi, eps)
     if mode == 'steady' or xr.shape[0] == 0:
         return steady_ok
     if mode == 'paper':
@@ -881,5 +879,5 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
     if grid is not None:
         vg_lo, vg_hi, rad = _grid_arrays(grid, ld, params, ts)
         return _walk.walk(ld, x0s, xr[:, None, :], vg_lo=vg_lo, vg_hi=vg_hi,
-                          radius=rad).admitted
-    return _walk.walk(ld, x0s, xr[:, None, :]).admitted
+                          radius=rad, eps=eps).admitted
+    return _walk.walk(ld, x0s, xr[:, None, :], eps=eps).admitted

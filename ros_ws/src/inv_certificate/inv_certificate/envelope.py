@@ -86,7 +86,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inv_core import discretise
+from inv_core import checks, discretise
 
 from inv_certificate._walk import block_end
 from inv_certificate.certificate import CertificateError
@@ -99,13 +99,10 @@ __all__ = ['GridEnvelope', 'SensorNoise', 'BAND_MAX', 'NOISE_STEPS', 'band_array
 BAND_MAX = 1 << 16
 #: Steps of the noise radius summed exactly; every later step uses the supremum.
 NOISE_STEPS = 1024
+#: Largest vg_measured and measurement_error accepted (V).
+ENVELOPE_MAX = 1e6
 #: Relative inflation of computed matrix norms (rounding of the SVD), sound side.
 _NORM_SLACK = 1e-12
-
-
-def _real(v) -> bool:
-    return (isinstance(v, (int, float, np.integer, np.floating))
-            and not isinstance(v, (bool, np.bool_)))
 
 
 @dataclass(frozen=True)
@@ -136,23 +133,15 @@ class GridEnvelope:
     measurement_error: float = 0.0
 
     def __post_init__(self):
-        v, r, j, e = (self.vg_measured, self.rate, self.steps_since_measurement,
-                      self.measurement_error)
-        if not _real(v) or not math.isfinite(v) or v <= 0.0:
-            raise CertificateError(f'envelope: vg_measured must be a finite positive voltage (V), '
-                                   f'got {v!r}')
-        if not _real(r) or math.isnan(r) or r < 0.0:
-            raise CertificateError(f'envelope: rate must be a number >= 0 V/s (inf: the box), '
-                                   f'got {r!r}')
-        if not isinstance(j, (int, np.integer)) or isinstance(j, (bool, np.bool_)) or j < 0:
-            raise CertificateError(f'envelope: steps_since_measurement must be an integer >= 0, '
-                                   f'got {j!r}')
-        if j > 1 << 40:
-            raise CertificateError(f'envelope: steps_since_measurement = {j} is out of range '
-                                   f'(<= 2^40)')
-        if not _real(e) or not math.isfinite(e) or e < 0.0:
-            raise CertificateError(f'envelope: measurement_error must be a finite voltage >= 0 V, '
-                                   f'got {e!r}')
+        err = CertificateError
+        v = checks.real('envelope: vg_measured', self.vg_measured, error=err, unit='V',
+                        lo=0.0, lo_open=True, hi=ENVELOPE_MAX)
+        r = checks.real('envelope: rate', self.rate, error=err, unit='V/s (inf: the box)',
+                        allow_inf=True, lo=0.0)
+        j = checks.integer('envelope: steps_since_measurement', self.steps_since_measurement,
+                           error=err, lo=0, hi=1 << 40)
+        e = checks.real('envelope: measurement_error', self.measurement_error, error=err,
+                        unit='V', lo=0.0, hi=ENVELOPE_MAX)
         object.__setattr__(self, 'vg_measured', float(v))
         object.__setattr__(self, 'rate', float(r))
         object.__setattr__(self, 'steps_since_measurement', int(j))
@@ -180,10 +169,14 @@ class GridEnvelope:
         if self.is_box:
             return 0
         need = max(self.vg_measured - params.vg_min, params.vg_max - self.vg_measured)
-        if self.rate == 0.0:
-            k = 0 if self.measurement_error >= need else BAND_MAX
+        per_step = self.rate * ts           # V per step; 0.0 when a subnormal rate underflows
+        gap = need - self.measurement_error
+        if gap <= 0.0:
+            k = 0
+        elif per_step == 0.0 or gap / per_step - self.steps_since_measurement >= BAND_MAX:
+            k = BAND_MAX                    # (gap / per_step may be inf: no ceil of it)
         else:
-            kf = (need - self.measurement_error) / (self.rate * ts) - self.steps_since_measurement
+            kf = gap / per_step - self.steps_since_measurement
             k = 0 if kf <= 0 else int(min(math.ceil(kf), BAND_MAX))
         # the same formula as band(): move k to the exact first covering step
         while k > 0 and self._covers(params, ts, k - 1):
@@ -234,13 +227,9 @@ class SensorNoise:
 
     def __post_init__(self):
         for name, unit in (('p', 'W'), ('q', 'var'), ('vg', 'V')):
-            v = getattr(self, name)
-            if not _real(v) or not math.isfinite(v) or v < 0.0:
-                raise CertificateError(f'noise: {name} must be a finite bound >= 0 {unit}, '
-                                       f'got {v!r}')
-            if v > 1e6:
-                raise CertificateError(f'noise: {name} = {v!r} {unit} is out of range (<= 1e6)')
-            object.__setattr__(self, name, float(v))
+            v = checks.real(f'noise: {name}', getattr(self, name), error=CertificateError,
+                            unit=unit, lo=0.0, hi=1e6)
+            object.__setattr__(self, name, v)
 
     @property
     def is_zero(self) -> bool:
@@ -255,9 +244,16 @@ class SensorNoise:
 
 
 def assumptions_of(cert) -> dict:
-    """``envelope``/``noise``/``x0_box`` keyword arguments that re-certify ``cert``
-    under the assumptions it states (empty for a box certificate)."""
+    """``envelope``/``noise``/``x0_box``/``margin`` keyword arguments that re-certify
+    ``cert`` under the assumptions it states and with the decision margin it was decided
+    with (``margin`` only when it is not today's :data:`inv_certificate.EPS`, e.g. the
+    1e-9 V of a recorded older certificate; empty for a box certificate with today's
+    margin)."""
+    from inv_certificate.certificate import EPS
     out = {}
+    m = getattr(cert, 'margin', None)
+    if m is not None and float(m) != EPS:
+        out['margin'] = float(m)
     env = getattr(cert, 'envelope', None)
     if env:
         out['envelope'] = GridEnvelope(float(env[0]), float(env[1]), int(env[2]), float(env[3]))

@@ -55,12 +55,13 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from inv_core import PlantParams, discretise, feedforward_offset
+from inv_core import PlantParams, checks, discretise, feedforward_offset
 
 from inv_certificate import _walk
 from inv_certificate.certificate import (EPS, Binding, Certificate, CertificateError, Witness,
-                                         _check_params, _check_ts, _gain, _loop, _plain, _vector,
-                                         certify, steady_state_voltage)
+                                         X_MAX, _check_margin, _check_params, _check_ts, _gain,
+                                         _guarded, _loop,
+                                         _plain, _vector, certify, steady_state_voltage)
 
 __all__ = ['PLAN_STATUSES', 'ADMIT_MARGIN', 'Plan', 'PlanCertificate', 'plan_transition',
            'plan_certificate', 'fallback_plan', 'hold_certificates', 'predict_states',
@@ -73,6 +74,9 @@ PLAN_STATUSES = ('direct', 'planned', 'unreachable', 'not_found')
 ADMIT_MARGIN = EPS
 #: Planner: give up (``not_found``) after this many steps of plan.
 MAX_PLAN_STEPS = 1000
+#: Largest ``max_steps`` :func:`plan_transition` accepts (the governor does a batched
+#: certificate walk per plan step: 10^4 steps is seconds of work).
+PLAN_STEPS_LIMIT = 10 * MAX_PLAN_STEPS
 #: Fallback: zero-offset steps tried before giving up.
 MAX_FALLBACK_STEPS = 4000
 _SUGGEST_MARGIN = 0.05        # V, like the admission node's suggestions
@@ -121,7 +125,7 @@ class PlanCertificate(Certificate):
         Each segment's reference held forever from its switch state (mode
         sampled); empty if not computed.
     holds_admitted : bool
-        Every hold certificate admits with margin >= :data:`ADMIT_MARGIN`.
+        Every hold certificate admits with margins >= its ``margin``.
     fallback_steps : int
         Leading one-step segments that are zero-offset fallback references
         (their safety rule is the fallback's, not a hold).
@@ -216,7 +220,8 @@ class Plan:
 
 
 def _hold_ok(c: Certificate) -> bool:
-    return bool(c.admitted and c.margin_lower >= ADMIT_MARGIN and c.margin_upper >= ADMIT_MARGIN)
+    m = c.margin
+    return bool(c.admitted and c.margin_lower >= m and c.margin_upper >= m)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -227,6 +232,7 @@ def steady_margin(params: PlantParams, refs) -> np.ndarray:
     return np.minimum(lo - params.u_min, params.u_max - hi)
 
 
+@_guarded
 def predict_states(params: PlantParams, segments, x0, gain, *, ts: float = 1e-3, steps=None):
     """Predicted states (n+1, 2) of a schedule: ``x_{k+1} = v + M (x_k - v)``.
 
@@ -239,7 +245,8 @@ def predict_states(params: PlantParams, segments, x0, gain, *, ts: float = 1e-3,
     k, key = _gain(gain)
     ld = _loop(params, k, 'sampled', ts, key)
     starts, refs = _split(segments)
-    n = int(starts[-1]) if steps is None else int(steps)
+    n = int(starts[-1]) if steps is None else checks.integer(
+        'steps', steps, error=CertificateError, lo=0, hi=_walk.MAX_STEPS)
     return _states(ld.step, _vector('x0', x0), _step_refs(starts, refs, n))
 
 
@@ -256,16 +263,31 @@ def zero_offset_reference(params: PlantParams, x, gain) -> np.ndarray:
     return np.linalg.solve(a, k @ np.asarray(x, dtype=float).T).T
 
 
-def _not_a_pair(v):
-    raise ValueError(f'a reference is (P_ref, Q_ref), got {v!r}')
+#: Most segments a plan may have (a segment per step of the longest plan is far less).
+MAX_SEGMENTS = 1 << 16
 
 
 def _split(segments):
-    try:
-        segs = tuple((int(s), (float(v[0]), float(v[1]))) for s, v in segments
-                     if len(v) == 2 or _not_a_pair(v))
-    except (TypeError, ValueError, IndexError):
-        raise CertificateError('segments must be ((start_step, (P_ref, Q_ref)), ...)') from None
+    err = CertificateError
+    form = 'segments must be ((start_step, (P_ref, Q_ref)), ...)'
+    if isinstance(segments, (str, bytes, dict, set)) or not hasattr(segments, '__len__'):
+        raise err(f'{form}, got {type(segments).__name__}')
+    if len(segments) > MAX_SEGMENTS:
+        raise err(f'a plan has at most {MAX_SEGMENTS} segments, got {len(segments)}')
+    segs = []
+    for i, seg in enumerate(segments):
+        try:
+            s, v = seg
+            if isinstance(v, (str, bytes)) or len(v) != 2:
+                raise ValueError
+            p, q = v
+        except (TypeError, ValueError):
+            raise err(f'{form}; segment {i} is {seg!r:.60}') from None
+        s = checks.integer(f'segment {i} start step', s, error=err, lo=0,
+                           hi=_walk.MAX_STEPS)
+        p = checks.real(f'segment {i} P_ref', p, error=err, unit='W', lo=-X_MAX, hi=X_MAX)
+        q = checks.real(f'segment {i} Q_ref', q, error=err, unit='var', lo=-X_MAX, hi=X_MAX)
+        segs.append((s, (p, q)))
     if not segs:
         raise CertificateError('a plan needs at least one segment')
     starts = np.array([s for s, _ in segs], dtype=np.int64)
@@ -274,11 +296,6 @@ def _split(segments):
         raise CertificateError(f'the first segment must start at step 0, got {int(starts[0])}')
     if np.any(np.diff(starts) <= 0):
         raise CertificateError(f'segment start steps must increase strictly, got {starts.tolist()}')
-    if not np.all(np.isfinite(refs)):
-        raise CertificateError('segment references must be finite')
-    if starts[-1] > _walk.MAX_STEPS:
-        raise CertificateError(f'last switch at step {int(starts[-1])} is beyond the cap '
-                               f'{_walk.MAX_STEPS}')
     return starts, refs
 
 
@@ -306,7 +323,7 @@ def _states(m, x0, step_refs):
 
 # --------------------------------------------------------------------------- the walk
 
-def _schedule_walk(ld, x0, starts, refs, grid=None):
+def _schedule_walk(ld, x0, starts, refs, grid=None, eps=EPS):
     """The certificate's one walk (:func:`inv_certificate._walk.walk`) over a schedule.
 
     Every step of every segment with the closed-form worst case over V_G, then the
@@ -318,7 +335,7 @@ def _schedule_walk(ld, x0, starts, refs, grid=None):
         from inv_certificate.certificate import _grid_arrays
         vg_lo, vg_hi, rad = _grid_arrays(grid, ld, ld.params, ld.ts)
     res = _walk.walk(ld, np.asarray(x0, dtype=float)[None, :], refs, tuple(int(v) for v in starts),
-                     vg_lo=vg_lo, vg_hi=vg_hi, radius=rad, extremes=True)
+                     vg_lo=vg_lo, vg_hi=vg_hi, radius=rad, extremes=True, eps=eps)
     n = int(starts[-1])
     xs = _states(ld.step, x0, _step_refs(starts, refs, n))
     s_lo, s_vg_lo, s_hi, s_vg_hi = _walk.steady_one(ld, float(refs[-1][0]), float(refs[-1][1]))
@@ -335,9 +352,10 @@ def _schedule_walk(ld, x0, starts, refs, grid=None):
 
 # --------------------------------------------------------------------------- plan_certificate
 
+@_guarded
 def plan_certificate(params: PlantParams, segments, x0, gain, ts: float = 1e-3, *,
                      holds: bool = True, fallback_steps: int = 0, envelope=None, noise=None,
-                     x0_box=None) -> PlanCertificate:
+                     x0_box=None, margin=None) -> PlanCertificate:
     """The exact sampled-mode proof of a given plan.
 
     Parameters
@@ -364,13 +382,16 @@ def plan_certificate(params: PlantParams, segments, x0, gain, ts: float = 1e-3, 
         plan's step 0). Each hold is certified under the same envelope seen from
         its switch, the same noise, and a box around its predicted switch state
         bounding the noise's effect (:func:`inv_certificate.envelope.state_box`).
+    margin : float, optional
+        The decision margin (V), as for :func:`inv_certificate.certify`
+        (default :data:`ADMIT_MARGIN`); the holds use the same.
 
     Returns
     -------
     PlanCertificate
         ``admitted`` iff every step of every segment and the tail keeps U in
         the limits for every V_G in bounds, with a margin of at least
-        :data:`ADMIT_MARGIN` (V) to both limits.
+        ``margin`` (default :data:`ADMIT_MARGIN`, V) to both limits.
 
     Raises
     ------
@@ -380,27 +401,27 @@ def plan_certificate(params: PlantParams, segments, x0, gain, ts: float = 1e-3, 
     t_start = time.perf_counter()
     _check_params(params)
     ts = _check_ts(ts)
+    eps = _check_margin(margin)
     x0 = _vector('x0', x0)
     k, key = _gain(gain)
     ld = _loop(params, k, 'sampled', ts, key)
     starts, refs = _split(segments)
-    fb = int(fallback_steps)
-    if not 0 <= fb <= len(starts) - 1:
-        raise CertificateError(f'fallback_steps must be in [0, {len(starts) - 1}], got {fb}')
+    fb = checks.integer('fallback_steps', fallback_steps, error=CertificateError, lo=0,
+                        hi=len(starts) - 1)
     grid = None
     if envelope is not None or noise is not None or x0_box is not None:
         from inv_certificate.certificate import _grid_model
         grid = _grid_model(envelope, noise, x0_box, 'sampled')
         if grid[0] is None and grid[1] is None and grid[2] is None:
             grid = None
-    r = _schedule_walk(ld, x0, starts, refs, grid)
-    cert = _assemble(params, ld, r, k, ts, x0, refs[-1], starts, refs, t_start)
+    r = _schedule_walk(ld, x0, starts, refs, grid, eps)
+    cert = _assemble(params, ld, r, k, ts, x0, refs[-1], starts, refs, t_start, eps)
     if grid is not None:
         cert = replace(cert, **grid[3])
     hold_certs = ()
     if holds:
         xs = r['states']
-        hold_certs = tuple(certify(params, refs[j], xs[starts[j]], k, ts=ts,
+        hold_certs = tuple(certify(params, refs[j], xs[starts[j]], k, ts=ts, margin=eps,
                                    **_hold_assumptions(grid, params, ts, k, starts[j]))
                            for j in range(len(starts)))
     segs = tuple((int(s), (float(v[0]), float(v[1]))) for s, v in zip(starts, refs))
@@ -426,7 +447,8 @@ def _hold_assumptions(grid, params, ts, k, step) -> dict:
     return out
 
 
-def _assemble(params, ld, r, k, ts, x0, last_ref, starts, refs, t_start) -> PlanCertificate:
+def _assemble(params, ld, r, k, ts, x0, last_ref, starts, refs, t_start,
+              eps=EPS) -> PlanCertificate:
     hi, lo, tail = r['hi'], r['lo'], r['tail']
     s_lo, s_hi = r['s_lo'], r['s_hi']
     u_max_worst = max(hi, s_hi)
@@ -451,7 +473,7 @@ def _assemble(params, ld, r, k, ts, x0, last_ref, starts, refs, t_start) -> Plan
                   f'the {side} limit {where} with V_G = {binding.vg:.2f} V')
     else:
         v_hi, v_lo = hi - params.u_max, params.u_min - lo
-        if max(v_hi, v_lo) > -ADMIT_MARGIN:
+        if max(v_hi, v_lo) > -eps:
             if v_hi >= v_lo:
                 witness = Witness(r['hi_k'], r['hi_k'] * ts, r['hi_vg'], hi, 'upper')
                 words = f'reach {hi:.4f} V, above the {params.u_max:.2f} V upper limit'
@@ -461,13 +483,13 @@ def _assemble(params, ld, r, k, ts, x0, last_ref, starts, refs, t_start) -> Plan
             reason = (f'plan rejected: at plan step {witness.step} ({witness.time * 1e3:.1f} ms) '
                       f'with V_G held at {witness.vg:.2f} V the inverter voltage would {words}')
             if max(v_hi, v_lo) <= 0.0:
-                reason += f' (within the {ADMIT_MARGIN:g} V admission margin)'
-        elif min(params.u_max - s_hi, s_lo - params.u_min) < ADMIT_MARGIN:
+                reason += f' (within the {eps:g} V admission margin)'
+        elif min(params.u_max - s_hi, s_lo - params.u_min) < eps:
             lim = 'upper' if params.u_max - s_hi <= s_lo - params.u_min else 'lower'
             u_s, vg_s = (s_hi, r['s_vg_hi']) if lim == 'upper' else (s_lo, r['s_vg_lo'])
             witness = Witness(None, None, vg_s, u_s, lim)
             reason = (f'plan rejected: the last reference {tuple(map(float, last_ref))} has no '
-                      f'margin of {ADMIT_MARGIN:g} V in steady state (U = {u_s:.6f} V at '
+                      f'margin of {eps:g} V in steady state (U = {u_s:.6f} V at '
                       f'V_G = {vg_s:.2f} V)')
         else:
             reason = (f'plan rejected (conservatively): the tail bound {tail:.3g} V after '
@@ -480,7 +502,7 @@ def _assemble(params, ld, r, k, ts, x0, last_ref, starts, refs, t_start) -> Plan
         gain=(tuple(kl[0]), tuple(kl[1])), ts=ts, x0=(float(x0[0]), float(x0[1])),
         x_ref=(float(last_ref[0]), float(last_ref[1])),
         compute_time_s=time.perf_counter() - t_start, params=params, steady_u_min=s_lo,
-        steady_u_max=s_hi, horizon_capped=bool(r['capped']), grid_step=ts)
+        steady_u_max=s_hi, horizon_capped=bool(r['capped']), grid_step=ts, margin=eps)
 
 
 def hold_certificates(params: PlantParams, segments, x0, gain, ts: float = 1e-3) -> tuple:
@@ -918,6 +940,7 @@ def _phi(params, ts):
     return discretise(params, ts).phi
 
 
+@_guarded
 def fallback_plan(params: PlantParams, x0, gain, *, ts: float = 1e-3, hold=None) -> Plan:
     """The proved fallback from a state where nothing else verifies.
 
@@ -966,6 +989,12 @@ def fallback_plan(params: PlantParams, x0, gain, *, ts: float = 1e-3, hold=None)
 
 # --------------------------------------------------------------------------- plan_transition
 
+def _flag(name, v):
+    if not isinstance(v, (bool, np.bool_)):
+        raise CertificateError(f'{name} must be True or False, got {type(v).__name__} {v!r:.40}')
+    return bool(v)
+
+
 def _nearest_admissible(params, target, margin):
     """Nearest point with steady margin >= margin (approximately: grid, then bisection)."""
     g = _graph(params)
@@ -987,6 +1016,7 @@ def _nearest_admissible(params, target, margin):
     return a + hi * (b - a)
 
 
+@_guarded
 def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
                     reference=None, max_steps: int = MAX_PLAN_STEPS,
                     suggest: bool = True, envelope=None, noise=None, x0_box=None) -> Plan:
@@ -1036,6 +1066,9 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
     t0 = time.perf_counter()
     _check_params(params)
     ts = _check_ts(ts)
+    max_steps = checks.integer('max_steps', max_steps, error=CertificateError, lo=0,
+                               hi=PLAN_STEPS_LIMIT)
+    suggest = _flag('suggest', suggest)
     tgt = _vector('target', target)
     x0 = _vector('x0', x0)
     r0 = x0.copy() if reference is None else _vector('reference', reference)

@@ -39,3 +39,5 @@ float64[4] envelope         # grid envelope assumed [vg_measured V, rate V/s, st
                             # measurement_error V]; all NaN: the box (V_G anywhere in bounds every step)
 float64[3] noise            # sensor-noise bounds assumed per step [P W, Q var, V_G V]; zeros: none
 float64[2] x0_box           # half widths [W, var] of the box around x0 the true state was in; zeros: exact
+float64 margin              # decision margin it was decided with, V: admitted only with margins
+                            # >= margin; 0 or absent (recorded before the field): 1e-9 V

@@ -112,6 +112,7 @@ def certificate_to_msg(cert, msg, *, cert_id: str, start_step: int = 0):
     msg.envelope = [float(v) for v in env] if env else [_NAN] * 4
     msg.noise = [float(v) for v in (getattr(cert, 'noise', None) or (0.0, 0.0, 0.0))]
     msg.x0_box = [float(v) for v in (getattr(cert, 'x0_box', None) or (0.0, 0.0))]
+    msg.margin = float(cert.margin)
     return msg
 
 
@@ -153,7 +154,19 @@ def certificate_from_msg(msg):
         steady_u_min=float(msg.steady_u_min), steady_u_max=float(msg.steady_u_max),
         horizon_capped=bool(msg.horizon_capped), grid_step=_opt_f(msg.grid_step),
         solver=str(msg.solver) or None, solver_status=status or None,
-        multipliers=mult or None, **_assumptions(msg))
+        multipliers=mult or None, margin=_margin(msg), **_assumptions(msg))
+
+
+def _margin(msg) -> float:
+    """The decision margin (V); absent or 0 (a message recorded before the field):
+    :data:`inv_certificate.LEGACY_EPS`, the 1e-9 V those certificates were decided with."""
+    from inv_certificate.certificate import LEGACY_EPS
+    m = float(getattr(msg, 'margin', 0.0))
+    if m == 0.0:
+        return LEGACY_EPS
+    if not (math.isfinite(m) and m > 0.0):
+        raise ValueError(f'certificate margin must be a positive number of volts, got {m!r}')
+    return m
 
 
 def _assumptions(msg) -> dict:
