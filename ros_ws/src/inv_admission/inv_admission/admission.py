@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from inv_core import PlantParams, as_gain, check_gain, closed_loop_matrix
+from inv_core import PlantParams, as_gain, check_gain, checks, closed_loop_matrix
 
 from inv_certificate.certificate import (EPS, MODES, Certificate, CertificateError, achievable_mask,
                                         certify, steady_state_voltage)
@@ -87,7 +87,7 @@ class AdmissionConfig:
 
 
 def _finite(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    return checks.is_finite_real(v)
 
 
 def validate_config(cfg: AdmissionConfig) -> list[str]:
@@ -315,12 +315,21 @@ class Admission:
         self.suggestions = _SuggestionCache()
 
     def set_gain(self, gain, from_step: int = 0) -> None:
-        """Use ``gain`` for the commands from step ``from_step`` on (ValueError if it does
-        not stabilise the loop). Requests are refused until a measurement of
-        ``from_step`` or later came (the prediction would cross the switch)."""
+        """Use ``gain`` for the commands from step ``from_step`` on. Requests are refused
+        until a measurement of ``from_step`` or later came (the prediction would cross the
+        switch).
+
+        Raises
+        ------
+        ValueError
+            If ``gain`` is not a finite real 2x2 (or 4 numbers) or does not stabilise the
+            loop, or ``from_step`` is not an integer ``>= 0`` (:mod:`inv_core.checks`);
+            never any other exception. Nothing changes then.
+        """
         reason = check_gain(self.cfg.params, gain, self.cfg.ts)
         if reason:
             raise ValueError(reason)
+        from_step = checks.integer('from_step', from_step, lo=0, hi=1 << 62)
         self.gain = as_gain(gain)
         self.cfg = type(self.cfg)(**{**self.cfg.__dict__,
                                      'gain': tuple(float(v) for v in self.gain.ravel())})
@@ -348,13 +357,20 @@ class Admission:
                        now_s: float) -> bool:
         """Take a measurement; False (ignored) if it is not one of the running loop.
 
-        Ignored: non-finite values; a new run first seen at a step of
+        Ignored: a step or run id that is not an integer, values that are not finite
+        real numbers (:mod:`inv_core.checks`); a new run first seen at a step of
         ``NEW_RUN_STEPS`` or more (a restart starts at step 0; the node keeps only the
         newest measurements, so a loaded node may see a new run a few steps in); a step
         before the latest one or more than ``MAX_STEP_GAP`` after it.
         """
-        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (p, q, vg, now_s)):
+        if not all(checks.is_finite_real(v) for v in (p, q, vg, now_s)):
             return False
+        try:
+            step = checks.integer('step', step, lo=0, hi=1 << 62)
+            run_id = checks.integer('run_id', run_id, lo=-(1 << 63), hi=(1 << 64) - 1)
+        except ValueError:
+            return False
+        now_s = float(now_s)
         lt = self.latest
         if lt is not None:
             if run_id != lt.run_id and not 0 <= step < NEW_RUN_STEPS:
@@ -427,15 +443,17 @@ class Admission:
         return Outcome(refused=True, error=why)
 
     def check_request(self, p_ref, q_ref, mode: str, now_s: float) -> str | None:
-        """None if the request can be certified now, else why not."""
+        """None if the request can be certified now, else why not (never raises)."""
+        for name, v in (('P_ref', p_ref), ('Q_ref', q_ref), ('now_s', now_s)):
+            if not checks.is_finite_real(v):
+                return f'{name} must be a finite real number, got {checks.show(v)}'
         for name, v in (('P_ref', p_ref), ('Q_ref', q_ref)):
-            if not isinstance(v, (int, float)) or not math.isfinite(v):
-                return f'{name} must be a finite number, got {v!r}'
+            v = float(v)
             if abs(v) > self.cfg.max_abs_power:
                 return (f'{name}={v:g} is outside the range this node certifies '
                         f'(|value| <= {self.cfg.max_abs_power:g})')
         if not isinstance(mode, str) or mode not in MODES:
-            return f'mode {mode!r} is unknown (one of: {", ".join(MODES)})'
+            return f'mode {checks.show(mode)} is unknown (one of: {", ".join(MODES)})'
         lt = self.latest
         if lt is None:
             return 'no measurement received yet: is the simulator running?'
@@ -492,14 +510,25 @@ class Admission:
 
         ``plan``: when the one step is not admitted, answer with a certified
         transition plan (:mod:`inv_admission.planning`, docs/nodes.md "Plans").
+        A bad argument (a ``p_ref``/``q_ref``/``now_s`` that is not a finite real
+        number, e.g. ``10**400``, complex, ``'nan'``, None, Decimal; a ``mode`` not in
+        MODES; ``dry_run``/``plan`` not bool) is a refusal (``Outcome.refused``) naming it.
         """
-        mode = mode or self.cfg.default_mode
+        if mode is None or (isinstance(mode, str) and mode == ''):
+            mode = self.cfg.default_mode
+        for name, v in (('dry_run', dry_run), ('plan', plan)):
+            if not isinstance(v, (bool, np.bool_)):
+                return self._refuse(f'{name} must be True or False, got {checks.show(v, 40)}')
         why = self.check_request(p_ref, q_ref, mode, now_s)
         if why:
             return self._refuse(why)
+        p_ref, q_ref, now_s = float(p_ref), float(q_ref), float(now_s)
         if plan:
             from inv_admission.planning import request_plan
-            return request_plan(self, p_ref, q_ref, mode, dry_run, now_s)
+            try:
+                return request_plan(self, p_ref, q_ref, mode, bool(dry_run), now_s)
+            except CertificateError as exc:
+                return self._refuse(f'cannot plan: {exc}')
         lt = self.latest
         start = self.next_start()
         x0 = self.predict(start)

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inv_core import ControlLaw, PlantParams, as_gain, check_gain, closed_loop_matrix
+from inv_core import ControlLaw, PlantParams, as_gain, check_gain, checks, closed_loop_matrix
 
 __all__ = ['SetpointOrder', 'Ack', 'GainChange', 'GainAck', 'Controller', 'check_gain',
            'malformed']
@@ -49,7 +49,7 @@ class SetpointOrder:
 
 
 def _finite(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    return checks.is_finite_real(v)
 
 
 def malformed(order: SetpointOrder) -> str | None:
@@ -59,17 +59,29 @@ def malformed(order: SetpointOrder) -> str | None:
     with a reason, never raise inside the measurement callback.
     """
     if not (_finite(order.p_ref) and _finite(order.q_ref)):
-        return f'setpoint is not finite: [{order.p_ref!r}, {order.q_ref!r}]'
+        return (f'setpoint is not two finite real numbers: [{checks.show(order.p_ref)}, '
+                f'{checks.show(order.q_ref)}]')
+    if not isinstance(order.gain, (tuple, list, np.ndarray)):
+        return f'certificate gain must be 4 numbers (K 2x2 row-major), got {checks.show(order.gain)}'
     gain = tuple(order.gain)
     if len(gain) != 4:
         return (f'certificate gain has {len(gain)} entries, expected 4 (K 2x2 row-major)')
     if not all(_finite(v) for v in gain):
-        return f'certificate gain is not finite: {list(gain)!r}'
+        return f'certificate gain is not finite real numbers: {[checks.show(v, 30) for v in gain]}'
     if not (_finite(order.ts) and order.ts > 0):
-        return f'certificate period ts must be a positive number of seconds, got {order.ts!r}'
+        return (f'certificate period ts must be a positive number of seconds, got '
+                f'{checks.show(order.ts)}')
     if isinstance(order.start_step, bool) or not isinstance(order.start_step, int) \
             or order.start_step < 0:
-        return f'start_step must be an integer >= 0, got {order.start_step!r}'
+        return f'start_step must be an integer >= 0, got {checks.show(order.start_step)}'
+    if isinstance(order.run_id, bool) or not isinstance(order.run_id, int):
+        return f'run_id must be an integer, got {checks.show(order.run_id)}'
+    if not isinstance(order.certificate_id, str) or not isinstance(order.pairing_token, str):
+        return 'certificate_id and pairing_token must be strings'
+    if order.params is not None and not isinstance(order.params, PlantParams):
+        return f'params must be a PlantParams or None, got {checks.show(order.params)}'
+    if not isinstance(order.segments, tuple):
+        return f'segments must be a tuple, got {checks.show(order.segments)}'
     from inv_controller.planexec import malformed_segments
     return malformed_segments(order)
 
@@ -228,7 +240,9 @@ class Controller:
 
     # -- gain changes -------------------------------------------------------------
     def schedule_gain(self, gain) -> GainChange:
-        """Schedule a change of K at a switch step; ValueError with the reason if refused.
+        """Schedule a change of K at a switch step; ValueError with the reason if refused
+        (also for a ``gain`` that is not a finite real 2x2 or 4 numbers: ``10**400``,
+        complex, ``'nan'``, None, Decimal; never any other exception).
 
         Rule (docs/nodes.md, "gain changes"): the change takes effect at the first
         measurement with step >= ``k + gain_lead_steps`` (k: the latest measured
@@ -312,7 +326,14 @@ class Controller:
 
     # -- setpoints ----------------------------------------------------------------
     def offer(self, order: SetpointOrder) -> Ack | None:
-        """Queue an order; returns an immediate refusal Ack if it can never apply."""
+        """Queue an order; returns an immediate refusal Ack if it can never apply.
+
+        A malformed order (:func:`malformed`: a field that is not a finite real number,
+        an integer step, ...) is such a refusal, never an exception. Raises
+        ``TypeError`` only if ``order`` is not a :class:`SetpointOrder`.
+        """
+        if not isinstance(order, SetpointOrder):
+            raise TypeError(f'offer takes a SetpointOrder, got {type(order).__name__}')
         why = malformed(order)
         if why:
             return Ack(order, False, order.start_step, why, None)
@@ -564,8 +585,15 @@ class Controller:
         measurement gets no command and changes nothing.
         """
         vals = (p, q, vg)
-        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals):
-            return f'not finite: P={p!r}, Q={q!r}, V_G={vg!r}'
+        if not all(_finite(v) for v in vals):
+            return (f'not finite real numbers: P={checks.show(p, 30)}, Q={checks.show(q, 30)}, '
+                    f'V_G={checks.show(vg, 30)}')
+        try:
+            step = checks.integer('step', step, lo=0, hi=1 << 62)
+            run_id = checks.integer('run_id', run_id, lo=-(1 << 63), hi=(1 << 64) - 1)
+        except ValueError as exc:
+            return str(exc)
+        p, q, vg = float(p), float(q), float(vg)
         if abs(p) > MAX_ABS_STATE or abs(q) > MAX_ABS_STATE:
             return f'state [{p:g}, {q:g}] beyond {MAX_ABS_STATE:g} W/var'
         if not (0.5 * self.params.vg_min <= vg <= 2.0 * self.params.vg_max):
@@ -587,7 +615,21 @@ class Controller:
         ``acks`` holds an :class:`Ack` per setpoint decided at this step and a
         :class:`GainAck` for a gain change decided at this step (decided first:
         setpoints switching at the same step are checked against the new gain).
+
+        Raises
+        ------
+        ValueError
+            If ``step`` is not an integer in ``[0, 2^62]``, ``run_id`` not an integer,
+            or ``p``, ``q``, ``vg`` not finite real numbers (:mod:`inv_core.checks`:
+            ``10**400``, complex, ``'nan'``, None, Decimal, bool are refused); nothing
+            changes then. Never any other exception. Plausibility (range, step gaps)
+            is :meth:`implausible`'s, which the node asks first.
         """
+        step = checks.integer('step', step, lo=0, hi=1 << 62)
+        run_id = checks.integer('run_id', run_id, lo=-(1 << 63), hi=(1 << 64) - 1)
+        p = checks.real('P', p, unit='W')
+        q = checks.real('Q', q, unit='var')
+        vg = checks.real('V_G', vg, unit='V')
         acks = []
         if run_id != self.run_id:
             if self.run_id is not None:
