@@ -73,6 +73,21 @@ def test_the_bound_is_below_the_margin(k):
     assert eb.beta0 > 0.0 and eb.beta1 >= 0.0 and eb.e_star > 0.0
 
 
+#: A stabilising gain near the stability limit (spectral radius 0.994) whose bound is 2e-5 V.
+NEAR_MARGINAL = np.array([[1.191577271390824, 0.6681510275884744],
+                          [0.24822638419435844, -0.7660616997767863]])
+
+
+def test_a_loop_whose_bound_exceeds_the_margin_is_refused():
+    ld = _walk.loop_data(P, NEAR_MARGINAL, 'sampled', DEFAULT_TS)
+    assert ld.stable and 0.99 < ld.spectral_radius < 1.0
+    assert _walk.error_bound(ld).bound > EPS
+    with pytest.raises(CertificateError, match='numerical error bound'):
+        certify(P, (1000.0, -100.0), (0.0, 0.0), NEAR_MARGINAL)
+    with pytest.raises(CertificateError, match='numerical error bound'):
+        plan_certificate(P, ((0, (1000.0, -100.0)),), (0.0, 0.0), NEAR_MARGINAL)
+
+
 def test_the_shipped_gains_bound_exceeds_the_old_margin():
     # why the margin changed: the old 1e-9 V did not cover the bound for the shipped gain
     eb = _walk.error_bound(_walk.loop_data(P, K0, 'sampled', DEFAULT_TS))

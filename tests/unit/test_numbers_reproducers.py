@@ -18,15 +18,18 @@ import pytest
 from inv_admission.admission import Admission, AdmissionConfig
 from inv_certificate import (CertificateError, GridEnvelope, SensorNoise, certify,
                              plan_certificate, plan_transition)
-from inv_certificate.plan import PLAN_STEPS_LIMIT, predict_states
+from inv_certificate import plan as _plan
+from inv_certificate.plan import predict_states
 from inv_controller.controller import Controller, SetpointOrder
-from inv_core import PlantParams, checks, closed_loop_matrix
+from inv_core import PlantParams, closed_loop_matrix
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 
 P = PlantParams()
 K0 = np.array(DEFAULT_GAIN).reshape(2, 2)
 G = (1000.0, -100.0)
 HUGE = 10 ** 400
+PLAN_STEPS_LIMIT = getattr(_plan, 'PLAN_STEPS_LIMIT', 10_000)
+MAX_STEPS = 1 << 20          # inv_core.checks.MAX_STEPS
 
 
 # --------------------------------------------------------------------------- plan_certificate
@@ -99,7 +102,7 @@ def test_plan_transition_integral_float_max_steps_is_the_int():
 def test_predict_states_steps_capped():
     # before: steps=1e9 + 1 allocated a (1e9 + 2, 2) array and looped over it
     t0 = time.perf_counter()
-    with pytest.raises(CertificateError, match=f'steps must be in \\[0, {checks.MAX_STEPS}\\]'):
+    with pytest.raises(CertificateError, match=f'steps must be in \\[0, {MAX_STEPS}\\]'):
         predict_states(P, ((0, G),), (0.0, 0.0), K0, steps=1e9 + 1)
     assert time.perf_counter() - t0 < 5.0
     for bad in (2.5, -1, math.nan, HUGE, 'x', 1j):

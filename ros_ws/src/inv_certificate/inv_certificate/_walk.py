@@ -104,7 +104,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm, solve_continuous_lyapunov, solve_discrete_lyapunov
 
-from inv_core import PlantParams, discretise, feedforward_offset, state_matrices
+from inv_core import PlantParams, checks, discretise, feedforward_offset, state_matrices
 
 from inv_certificate._voltage import extremes as _extremes
 from inv_certificate._voltage import extremes_sq, row_extremes_sq
@@ -122,8 +122,9 @@ EPS = 1e-6
 LEGACY_EPS = 1e-9
 #: Extremes are resolved once the tail bound is below this (V).
 TAIL_TOL = 1e-9
-#: Cap on the number of steps (grid points) a walk may take.
-MAX_STEPS = 1 << 20
+#: Cap on the number of steps (grid points) a walk may take (the cap on every count a
+#: public entry point accepts, :data:`inv_core.checks.MAX_STEPS`).
+MAX_STEPS = checks.MAX_STEPS
 #: Continuous kind: grid step h = ts / CONTINUOUS_SUBSTEPS.
 CONTINUOUS_SUBSTEPS = 100
 WHY_ADMITTED, WHY_STEP, WHY_STEADY, WHY_CAP = 0, 1, 2, 3

@@ -124,7 +124,11 @@ class GridEnvelope:
     Raises
     ------
     CertificateError
-        On a bad value, with the reason.
+        On a bad value, with the reason (:mod:`inv_core.checks`: ``10**400``, complex,
+        ``'nan'``, None, Decimal, bool refused; ``steps_since_measurement`` an integer,
+        integral floats accepted); never any other exception. A subnormal ``rate``
+        (``5e-324``) is a tiny rate: the band covers the box only after
+        :data:`BAND_MAX` steps, as for ``rate = 0``.
     """
 
     vg_measured: float
@@ -136,7 +140,7 @@ class GridEnvelope:
         err = CertificateError
         v = checks.real('envelope: vg_measured', self.vg_measured, error=err, unit='V',
                         lo=0.0, lo_open=True, hi=ENVELOPE_MAX)
-        r = checks.real('envelope: rate', self.rate, error=err, unit='V/s (inf: the box)',
+        r = checks.real('envelope: rate', self.rate, error=err, unit='V/s; inf: the box',
                         allow_inf=True, lo=0.0)
         j = checks.integer('envelope: steps_since_measurement', self.steps_since_measurement,
                            error=err, lo=0, hi=1 << 40)
@@ -219,6 +223,11 @@ class SensorNoise:
         ``|n_Q| <= q`` (var), finite, ``>= 0``.
     vg : float
         ``|n_VG| <= vg`` (V), finite, ``>= 0``.
+
+    Raises
+    ------
+    CertificateError
+        A bound that is not a real number in ``[0, 1e6]``; never any other exception.
     """
 
     p: float = 0.0

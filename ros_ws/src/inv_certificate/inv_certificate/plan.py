@@ -239,6 +239,13 @@ def predict_states(params: PlantParams, segments, x0, gain, *, ts: float = 1e-3,
     ``steps`` defaults to the last switch (so the last row is the state at the
     last switch). Use it to certify a plan from the state at a later start
     step: ``predict_states(params, ((0, v_now),), x_now, K, steps=lead)[-1]``.
+
+    Raises
+    ------
+    CertificateError
+        Bad segments, state, gain or ts (as :func:`plan_certificate`), ``steps`` not an
+        integer in ``[0, 2^20]`` (an integral float is accepted, ``1e9 + 1`` and ``2.5``
+        are not); never any other exception.
     """
     _check_params(params)
     ts = _check_ts(ts)
@@ -396,7 +403,10 @@ def plan_certificate(params: PlantParams, segments, x0, gain, ts: float = 1e-3, 
     Raises
     ------
     CertificateError
-        Bad segments, state, ts or a gain that does not stabilise the loop.
+        Bad segments (start steps not integers in ``[0, 2^20]``, e.g. ``2.7``, ``inf``,
+        ``1e200``, never truncated; not strictly increasing from 0; references not finite
+        real numbers within ``X_MAX``), state, ts, margin, ``fallback_steps`` or a gain
+        that does not stabilise the loop; never any other exception.
     """
     t_start = time.perf_counter()
     _check_params(params)
@@ -956,6 +966,11 @@ def fallback_plan(params: PlantParams, x0, gain, *, ts: float = 1e-3, hold=None)
         ``'not_found'`` when the fallback is not available (the grid-voltage
         band is not inside the voltage limits with margin, or F + K is
         singular) or the hold never certifies.
+
+    Raises
+    ------
+    CertificateError
+        Bad state, hold, gain or ts; never any other exception.
     """
     t0 = time.perf_counter()
     _check_params(params)
@@ -1061,7 +1076,9 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
     Raises
     ------
     CertificateError
-        Bad input or a gain that does not stabilise the sampled loop.
+        Bad input (``max_steps`` not an integer in ``[0, PLAN_STEPS_LIMIT]``, ``suggest``
+        not a bool, a bad target, state, reference, ts or grid model) or a gain that does
+        not stabilise the sampled loop; never any other exception.
     """
     t0 = time.perf_counter()
     _check_params(params)

@@ -86,7 +86,7 @@ def real(name: str, v, *, error=ValueError, unit: str = '', allow_inf: bool = Fa
     lo, hi : float, optional
         Bounds (``lo <= v <= hi``; ``lo < v`` when ``lo_open``).
     """
-    u = f' {unit}' if unit else ''
+    u = f' ({unit})' if unit else ''
     if not is_real(v):
         raise error(f'{name} must be a real number{u}, got {_show(v)}')
     try:

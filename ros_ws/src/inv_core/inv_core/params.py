@@ -61,7 +61,7 @@ class PlantParams:
         from inv_core.checks import real
         for f in fields(self):
             value = real(f'PlantParams.{f.name}', getattr(self, f.name),
-                         unit=f'({PARAM_UNITS[f.name]})', lo=PARAM_MIN, hi=PARAM_MAX)
+                         unit=PARAM_UNITS[f.name], lo=PARAM_MIN, hi=PARAM_MAX)
             object.__setattr__(self, f.name, value)
         if not self.vg_min < self.vg_max:
             raise ValueError(
