@@ -1,0 +1,214 @@
+"""Mutation check of the safety code: each unsafe mutant must fail its test (issue 20, item 2).
+
+Run by hand, not by pytest: ``./run exec python tests/mutants.py [NAME ...] [--list]``.
+
+For each mutant below (a text patch: one exact, unique snippet of a source file replaced by
+another) it copies the installed package that holds the file (``ros_ws/install/.../<pkg>``,
+checked equal to ``ros_ws/src`` first: run ``./run setup`` if it is not) into a temporary
+directory, applies the patch there, puts that directory first on ``PYTHONPATH`` (so the
+mutated package is the one imported, in-process and by any node a test starts) and runs the
+mutant's tests with pytest. A mutant is killed when its tests fail (pytest exit status 1).
+The unmutated tests are run first and must pass. Nothing in the worktree is modified.
+
+Exit status: 0 every mutant killed, 1 a mutant survived (or the unmutated tests fail),
+2 error (a patch no longer applies: the code moved; update the snippet).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SRC = ROOT / 'ros_ws' / 'src'
+SITE = next((ROOT / 'ros_ws' / 'install' / 'lib').glob('python3*/site-packages'), None)
+
+
+@dataclass(frozen=True)
+class Mutant:
+    name: str
+    ros_package: str          # ros_ws/src/<ros_package>
+    module: str               # path inside the Python package, e.g. inv_controller/controller.py
+    old: str
+    new: str
+    tests: tuple              # pytest node ids
+    what: str
+
+
+SAFETY = 'tests/unit/test_safety_mutants.py'
+WALK = 'tests/unit/test_walk_mutants.py'
+
+MUTANTS = (
+    Mutant('controller-skip-reverify', 'inv_controller', 'inv_controller/controller.py',
+           "        try:\n            cert = certify(self.params, (order.p_ref, order.q_ref), x, "
+           "self.gain,\n",
+           "        if (order.p_ref, order.q_ref) == tuple(self.active[:2]):\n"
+           "            return Ack(order, True, step, '', None)\n"
+           "        try:\n            cert = certify(self.params, (order.p_ref, order.q_ref), x, "
+           "self.gain,\n",
+           (f'{SAFETY}::test_offered_reference_in_force_is_reverified_and_refused_with_its_'
+            'certificate',),
+           'the controller skips re-verification of the reference in force'),
+    Mutant('schedule-gain-skip-certify', 'inv_controller', 'inv_controller/controller.py',
+           "            if not cert.admitted:\n                raise ValueError(f'the setpoint "
+           "in force",
+           "            if False:\n                raise ValueError(f'the setpoint in force",
+           (f'{SAFETY}::test_gain_change_that_does_not_certify_is_refused_at_scheduling',),
+           'schedule_gain ignores its certify check'),
+    Mutant('walk-step-upper', 'inv_certificate', 'inv_certificate/_walk.py',
+           "        bad = und & ~((u_max - hi >= eps) & (lo - u_min >= eps))",
+           "        bad = und & ~((u_max - hi > 0) & (lo - u_min >= eps))",
+           (f'{WALK}::test_zero_margin_rejection_is_decided_at_its_step',),
+           "walk: per-step test u_max - hi >= eps weakened to > 0"),
+    Mutant('walk-one-step-upper', 'inv_certificate', 'inv_certificate/_walk.py',
+           "            if not decided and not ((u_max - hi >= eps) and (lo - u_min >= eps)):",
+           "            if not decided and not ((u_max - hi > 0) and (lo - u_min >= eps)):",
+           (f'{WALK}::test_zero_margin_rejection_is_decided_at_its_step',),
+           "walk_one: per-step test u_max - hi >= eps weakened to > 0"),
+    Mutant('walk-step-lower', 'inv_certificate', 'inv_certificate/_walk.py',
+           "        bad = und & ~((u_max - hi >= eps) & (lo - u_min >= eps))",
+           "        bad = und & ~((u_max - hi >= eps) & (lo - u_min > 0))",
+           (f'{WALK}::test_zero_margin_rejection_is_decided_at_its_step',),
+           "walk: per-step test lo - u_min >= eps weakened to > 0"),
+    Mutant('walk-one-step-lower', 'inv_certificate', 'inv_certificate/_walk.py',
+           "            if not decided and not ((u_max - hi >= eps) and (lo - u_min >= eps)):",
+           "            if not decided and not ((u_max - hi >= eps) and (lo - u_min > 0)):",
+           (f'{WALK}::test_zero_margin_rejection_is_decided_at_its_step',),
+           "walk_one: per-step test lo - u_min >= eps weakened to > 0"),
+    Mutant('walk-admit', 'inv_certificate', 'inv_certificate/_walk.py',
+           "            good = (und & ~bad & (u_max - np.maximum(hi, sh + tail) >= eps)\n"
+           "                    & (np.minimum(lo, sl - tail) - u_min >= eps))",
+           "            good = (und & ~bad & (u_max - np.maximum(hi, sh + tail) > 0)\n"
+           "                    & (np.minimum(lo, sl - tail) - u_min > 0))",
+           (f'{WALK}::test_large_eps_decisions_agree_with_the_simulation',),
+           "walk: admit rule >= eps weakened to > 0"),
+    Mutant('walk-one-admit', 'inv_certificate', 'inv_certificate/_walk.py',
+           "            if (not decided and not bad and (u_max - max(hi, s_hi + tail) >= eps)\n"
+           "                    and (min(lo, s_lo - tail) - u_min >= eps)):",
+           "            if (not decided and not bad and (u_max - max(hi, s_hi + tail) > 0)\n"
+           "                    and (min(lo, s_lo - tail) - u_min > 0)):",
+           (f'{WALK}::test_large_eps_decisions_agree_with_the_simulation',),
+           "walk_one: admit rule >= eps weakened to > 0"),
+    Mutant('walk-admit-at-start', 'inv_certificate', 'inv_certificate/_walk.py',
+           "        good = ~decided & (u_max - (sh_eff + tail) >= eps) & ((sl_eff - tail) - u_min "
+           ">= eps)",
+           "        good = ~decided & (u_max - (sh_eff + tail) > 0) & ((sl_eff - tail) - u_min "
+           "> 0)",
+           (f'{WALK}::test_large_eps_decisions_agree_with_the_simulation',),
+           "walk: admit rule before the first step >= eps weakened to > 0"),
+    Mutant('walk-one-admit-at-start', 'inv_certificate', 'inv_certificate/_walk.py',
+           "    if not decided and (u_max - (s_hi + tail) >= eps) and ((s_lo - tail) - u_min >= "
+           "eps):",
+           "    if not decided and (u_max - (s_hi + tail) > 0) and ((s_lo - tail) - u_min > 0):",
+           (f'{WALK}::test_large_eps_decisions_agree_with_the_simulation',),
+           "walk_one: admit rule before the first step >= eps weakened to > 0"),
+    Mutant('dispatch-any-share', 'inv_fleet', 'inv_fleet/dispatch.py',
+           "        if all(c.admitted for c in certs):\n            return sp, certs",
+           "        if any(c.admitted for c in certs):\n            return sp, certs",
+           (f'{SAFETY}::test_dispatch_refuses_a_split_with_one_refused_share',),
+           'the dispatcher accepts a split when any share is certified'),
+    Mutant('admission-set-gain-unchecked', 'inv_admission', 'inv_admission/admission.py',
+           "        reason = check_gain(self.cfg.params, gain, self.cfg.ts)\n        if reason:\n"
+           "            raise ValueError(reason)\n        self.gain = as_gain(gain)",
+           "        self.gain = as_gain(gain)",
+           (f'{SAFETY}::test_admission_set_gain_refuses_an_unstable_gain_and_keeps_its_gain',),
+           'Admission.set_gain skips check_gain'),
+    Mutant('fallback-ignores-proof', 'inv_certificate', 'inv_certificate/plan.py',
+           "    if not cert.verified:\n        status = 'not_found'",
+           "    if False:\n        status = 'not_found'",
+           (f'{SAFETY}::test_fallback_plan_whose_proof_fails_is_not_found',),
+           'fallback_plan ignores its own failed proof'),
+)
+
+
+class PatchError(RuntimeError):
+    pass
+
+
+def _pytest(tests, pythonpath: str | None, timeout_s: float) -> tuple[int, float, str]:
+    env = dict(os.environ, PYTHONDONTWRITEBYTECODE='1')
+    if pythonpath:
+        env['PYTHONPATH'] = pythonpath + os.pathsep + env.get('PYTHONPATH', '')
+    t0 = time.monotonic()
+    try:
+        r = subprocess.run([sys.executable, '-m', 'pytest', '-p', 'no:cacheprovider', '-q',
+                            '-x', '--tb=line', *tests], cwd=ROOT, env=env, capture_output=True, text=True,
+                           timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return -1, time.monotonic() - t0, f'timed out after {timeout_s:g} s'
+    lines = [ln for ln in r.stdout.splitlines() if ln.strip()]
+    where = [ln.split(str(ROOT) + '/')[-1] for ln in lines if '.py:' in ln and ': ' in ln][:1]
+    tail = lines[-1:] or ['']
+    return r.returncode, time.monotonic() - t0, ' | '.join(tail + where)[:300]
+
+
+def _mutated_copy(m: Mutant, tmp: Path) -> Path:
+    pkg = m.module.split('/')[0]
+    installed = SITE / pkg
+    src_file = SRC / m.ros_package / m.module
+    if not installed.is_dir():
+        raise PatchError(f'{installed} is missing: run ./run setup')
+    text = src_file.read_text()
+    if (installed.parent / m.module).read_text() != text:
+        raise PatchError(f'{m.module}: the installed copy differs from ros_ws/src: run '
+                         './run setup first')
+    count = text.count(m.old)
+    if count != 1:
+        raise PatchError(f'{m.name}: the snippet occurs {count} times in {src_file} '
+                         '(expected once): the code moved, update the mutant')
+    shutil.copytree(installed, tmp / pkg, ignore=shutil.ignore_patterns('__pycache__'))
+    (tmp / m.module).write_text(text.replace(m.old, m.new))
+    return tmp
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('names', nargs='*', help='mutants to run (default: all)')
+    ap.add_argument('--list', action='store_true', help='list the mutants and exit')
+    ap.add_argument('--timeout', type=float, default=600.0,
+                    help='per pytest run (s); a timeout counts as killed (default 600)')
+    args = ap.parse_args(argv)
+    if args.list:
+        for m in MUTANTS:
+            print(f'{m.name:32s} {m.what}')
+        return 0
+    chosen = [m for m in MUTANTS if not args.names or m.name in args.names]
+    unknown = set(args.names) - {m.name for m in MUTANTS}
+    if unknown or SITE is None:
+        print(f'error: unknown mutant(s) {sorted(unknown)} (see --list)' if unknown else
+              'error: no ros_ws/install: run ./run setup', file=sys.stderr)
+        return 2
+    tests = sorted({t for m in chosen for t in m.tests})
+    rc, dt, tail = _pytest(tests, None, args.timeout)
+    print(f'unmutated: {"pass" if rc == 0 else "FAIL"} ({dt:.1f} s) {tail}')
+    if rc != 0:
+        print('the unmutated tests must pass first', file=sys.stderr)
+        return 1
+    survived = []
+    for m in chosen:
+        with tempfile.TemporaryDirectory(prefix=f'mutant-{m.name}-') as d:
+            try:
+                path = _mutated_copy(m, Path(d))
+            except PatchError as exc:
+                print(f'error: {exc}', file=sys.stderr)
+                return 2
+            rc, dt, tail = _pytest(m.tests, str(path), args.timeout)
+        killed = rc in (1, -1)
+        if not killed:
+            survived.append(m.name)
+        verdict = 'killed' if killed else ('SURVIVED' if rc == 0 else f'ERROR (pytest {rc})')
+        print(f'{m.name:32s} {verdict} ({dt:.1f} s) {tail}')
+    print(f'{len(chosen) - len(survived)} of {len(chosen)} mutants killed'
+          + (f'; survived: {", ".join(survived)}' if survived else ''))
+    return 1 if survived else 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
