@@ -700,6 +700,8 @@ def _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi
         admitted = sol.admitted and steady_ok
         extra = dict(solver=sol.solver, solver_status=sol.status, multipliers=sol.multipliers)
         st = f'P1 {sol.status[0]}, P2 {sol.status[1]} ({sol.solver})'
+        if sol.note:
+            st += f' [{sol.note}]'
         lam = ', '.join('n/a' if v is None else f'{v:.6g}' for v in sol.multipliers)
         figures = (f'the figures are the steady state only (U in [{s_lo:.4f}, {s_hi:.4f}] V for '
                    f'V_G in {box}); x0 is ignored by this mode and the transient is not checked')

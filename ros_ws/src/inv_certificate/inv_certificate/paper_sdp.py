@@ -21,10 +21,25 @@ is infeasible; for an invertible K, P1 is infeasible too (a state with
 
 The problem is a cvxpy DPP problem: the data matrix is a Parameter, so it is
 compiled once per (solver, d bounds) and reused for every setpoint.
+
+Solver failures. Clarabel panics on some of these problems (``psdtrianglecone.rs``:
+``Eigval error``, seen with the shipped gain). The panic becomes an exception that is caught,
+but Rust's panic hook has already written its message and backtrace to the process's stderr
+(file descriptor 2), which no ``except`` can take back. Every solve therefore runs with fd 2
+redirected to a temporary file (:func:`_fd2_captured`): a panic's text becomes the reason of
+a ``cvxpy.SOLVER_ERROR`` status, anything else written there is passed on to stderr
+unchanged. When the requested solver fails on P1 or P2 (``SOLVER_ERROR``), both problems are
+solved again with the other solver of :data:`SOLVERS`; :class:`PaperSolution` names the solver
+whose statuses it reports and, in ``note``, why the first one did not answer. Whatever the
+solver, only ``cvxpy.OPTIMAL`` for both problems admits: an inaccurate answer never does.
 """
 
 from __future__ import annotations
 
+import os
+import tempfile
+import threading
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,15 +60,19 @@ _PROBLEMS: dict = {}
 class PaperSolution:
     """Outcome of P1 and P2 for one setpoint.
 
-    ``status`` holds cvxpy's status strings (``cvxpy.OPTIMAL``, ...) of
-    (P1, P2); ``multipliers`` the optimal (lambda_1, lambda_2), None where
-    the solver gave no point. ``admitted`` iff both are ``cvxpy.OPTIMAL``.
+    ``solver`` is the solver whose answer this is; ``status`` holds cvxpy's
+    status strings (``cvxpy.OPTIMAL``, ...) of (P1, P2); ``multipliers`` the
+    optimal (lambda_1, lambda_2), None where the solver gave no point.
+    ``admitted`` iff both are ``cvxpy.OPTIMAL``. ``note``: '' when the requested
+    solver answered, else one sentence saying why it did not (e.g. its panic
+    message) and which solver answered instead.
     """
 
     solver: str
     status: tuple
     multipliers: tuple
     admitted: bool
+    note: str = ''
 
 
 def paper_matrices(params: PlantParams, x_ref, gain):
@@ -143,20 +162,99 @@ class _Compiled:
             self.fast = False
 
     def solve(self, data, *, exact_path: bool = False):
-        """(status, lambda) for P_i with data matrix ``data`` (4x4, unscaled)."""
+        """(status, lambda, why) for P_i with data matrix ``data`` (4x4, unscaled).
+
+        ``why`` is '' unless the solver panicked: then its panic message (the status is
+        ``cvxpy.SOLVER_ERROR``). Nothing the solver writes to fd 2 reaches stderr when it
+        panics (see the module docstring).
+        """
         import cvxpy as cp
         import warnings
         data = np.asarray(data, dtype=float) * np.outer(self.scale, self.scale)
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), _fd2_captured() as err:
             warnings.simplefilter('ignore', UserWarning)
             if exact_path or not self.fast:
-                return _solve_one(self.prob, self.lam, self.s_b, data, self.solver)
-            d = dict(self.data0)
-            d['b'] = self.b0 + self.b_map @ data[self.iu]
-            status, x = _cvxpy_adapter.solve_data(self.solver_impl, self.solver, d)
-        if status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and x is not None:
-            return status, float(x[self.x_index])
-        return status, None
+                status, lam = _solve_one(self.prob, self.lam, self.s_b, data, self.solver)
+            else:
+                d = dict(self.data0)
+                d['b'] = self.b0 + self.b_map @ data[self.iu]
+                status, x = _cvxpy_adapter.solve_data(self.solver_impl, self.solver, d)
+                lam = None
+                if status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and x is not None:
+                    lam = float(x[self.x_index])
+        why = _panic_message(err.text)
+        if why:
+            status, lam = cp.SOLVER_ERROR, None
+        elif err.text:
+            _pass_on(err.text)
+        return status, lam, why
+
+
+class _Captured:
+    text = ''
+
+
+_FD2_LOCK = threading.Lock()
+_FD2_FILE: dict = {}
+
+
+@contextmanager
+def _fd2_captured():
+    """Redirect file descriptor 2 to a temporary file for the block; ``.text`` after it.
+
+    A process-wide redirect (fd 2 is shared by every thread), so one at a time (a lock);
+    the temporary file is reused (one per process).
+    """
+    import sys
+    got = _Captured()
+    with _FD2_LOCK:
+        f = _FD2_FILE.get(os.getpid())
+        if f is None:
+            f = _FD2_FILE[os.getpid()] = tempfile.TemporaryFile()
+        f.seek(0)
+        f.truncate()
+        try:
+            sys.stderr.flush()
+        except (AttributeError, OSError, ValueError):
+            pass
+        saved = os.dup(2)
+        try:
+            os.dup2(f.fileno(), 2)
+            try:
+                yield got
+            finally:
+                try:
+                    sys.stderr.flush()
+                except (AttributeError, OSError, ValueError):
+                    pass
+                os.dup2(saved, 2)
+        finally:
+            os.close(saved)
+        f.seek(0)
+        got.text = f.read().decode('utf-8', 'replace')
+
+
+def _panic_message(text: str) -> str:
+    """The panic of a Rust solver in captured stderr ``text``, one line; '' if none.
+
+    Rust's hook writes ``thread '<name>' panicked at FILE:LINE:COL:`` then the message
+    (then, with RUST_BACKTRACE, the backtrace): the message and where it was raised.
+    """
+    lines = text.splitlines()
+    for i, line in enumerate(lines):
+        if "panicked at " in line:
+            where = line.split('panicked at ', 1)[1].rstrip(':').strip()
+            msg = lines[i + 1].strip() if i + 1 < len(lines) else ''
+            return f'{msg} ({where})' if msg else where
+    return ''
+
+
+def _pass_on(text: str) -> None:
+    """Write what a solver printed (no panic) to the real stderr, as it would have been."""
+    try:
+        os.write(2, text.encode('utf-8', 'replace'))
+    except OSError:
+        pass
 
 
 def _scaling(params: PlantParams) -> np.ndarray:
@@ -205,11 +303,18 @@ def _solve_one(prob, lam, s_b, data, solver):
 
 
 def solve_p1_p2(params: PlantParams, x_ref, gain, *, solver: str | None = None,
-                exact_path: bool = False, scaled: bool = True) -> PaperSolution:
+                exact_path: bool = False, scaled: bool = True,
+                fallback: bool = True) -> PaperSolution:
     """Solve P1 and P2 for one setpoint (compiled problem reused).
 
     Parameters
     ----------
+    solver : str, optional
+        ``'CLARABEL'`` (default) or ``'SCS'``: the solver asked first.
+    fallback : bool
+        When the solver asked first fails on P1 or P2 (``cvxpy.SOLVER_ERROR``, a
+        panic included), solve both again with the other solver of :data:`SOLVERS`
+        and report its answer (default). False: report the first answer as it is.
     exact_path : bool
         Solve through ``cvxpy.Problem.solve`` rather than the cached data map
         (same answers, slower; for checking).
@@ -224,12 +329,27 @@ def solve_p1_p2(params: PlantParams, x_ref, gain, *, solver: str | None = None,
     """
     import cvxpy as cp
     name = _solver_name(solver)
-    comp = _problem(params, name, scaled)
     s_b1, s_b2, _ = paper_matrices(params, x_ref, gain)
-    st1, l1 = comp.solve(s_b1, exact_path=exact_path)
-    st2, l2 = comp.solve(s_b2, exact_path=exact_path)
-    return PaperSolution(solver=name, status=(st1, st2), multipliers=(l1, l2),
-                         admitted=(st1 == cp.OPTIMAL and st2 == cp.OPTIMAL))
+
+    def with_solver(which):
+        comp = _problem(params, which, scaled)
+        answers = [comp.solve(s_b, exact_path=exact_path) for s_b in (s_b1, s_b2)]
+        return tuple(a[0] for a in answers), tuple(a[1] for a in answers), \
+            [f'P{i + 1}: {a[2]}' if a[2] else f'P{i + 1}: {a[0]}'
+             for i, a in enumerate(answers) if a[0] == cp.SOLVER_ERROR]
+
+    status, lam, failed = with_solver(name)
+    note = ''
+    if failed and fallback:
+        other = next(s for s in SOLVERS if s != name)
+        status2, lam2, failed2 = with_solver(other)
+        note = f'{name} failed ({"; ".join(failed)}); answered by {other}'
+        if failed2:
+            note += f', which failed too ({"; ".join(failed2)})'
+        name, status, lam = other, status2, lam2
+    return PaperSolution(solver=name, status=status, multipliers=lam,
+                         admitted=(status[0] == cp.OPTIMAL and status[1] == cp.OPTIMAL),
+                         note=note)
 
 
 def admitted_many(params: PlantParams, x_refs, gain, *, solver: str | None = None) -> np.ndarray:
