@@ -44,7 +44,9 @@ def test_clarabel_panic_stays_off_stderr_and_scs_answers(capfd, exact_path):
     assert sol.solver == 'SCS', sol
     assert set(sol.status) <= STATUSES - {cp.SOLVER_ERROR}, sol.status
     assert sol.note.startswith('CLARABEL failed (P1: Eigval error'), sol.note
-    assert 'psdtrianglecone.rs' in sol.note and sol.note.endswith('answered by SCS')
+    assert 'psdtrianglecone.rs' in sol.note
+    assert sol.note.endswith(f'answered by SCS (at most {paper_sdp.FALLBACK_SCS_MAX_ITERS} '
+                             'iterations)'), sol.note
     assert not sol.admitted                      # P2 is infeasible for K != 0
 
 
@@ -75,10 +77,10 @@ def test_other_solver_output_is_passed_on(capfd, monkeypatch):
     """Only a panic is kept from stderr: anything else a solver writes there still shows."""
     real = _cvxpy_adapter.solve_data
 
-    def chatty(impl, solver, data):
+    def chatty(impl, solver, data, opts=None):
         import os
         os.write(2, b'solver: a warning of its own\n')
-        return real(impl, solver, data)
+        return real(impl, solver, data, opts)
     monkeypatch.setattr(_cvxpy_adapter, 'solve_data', chatty)
     sol = paper_sdp.solve_p1_p2(P, (500.0, 0.0), np.zeros((2, 2)))
     err = capfd.readouterr().err
@@ -90,7 +92,7 @@ class _Fake:
     def __init__(self, answer):
         self.answer = answer
 
-    def solve(self, data, *, exact_path=False):
+    def solve(self, data, *, exact_path=False, opts=None):
         return self.answer
 
 
@@ -106,5 +108,6 @@ def test_fallback_answer_admits_only_when_optimal(monkeypatch, second, admitted)
     assert sol.admitted is admitted
     assert sol.note.startswith('CLARABEL failed (P1: boom (x.rs:1:2); P2: boom (x.rs:1:2))')
     if second[0] == cp.SOLVER_ERROR:
-        assert sol.note.endswith('answered by SCS, which failed too (P1: solver_error; '
-                                 'P2: solver_error)'), sol.note
+        assert sol.note.endswith('answered by SCS (at most '
+                                 f'{paper_sdp.FALLBACK_SCS_MAX_ITERS} iterations), which '
+                                 'failed too (P1: solver_error; P2: solver_error)'), sol.note

@@ -39,15 +39,16 @@ def compile_problem(prob, solver: str):
     return data, chain.reductions[-1], inverse
 
 
-def solve_data(solver_impl, solver: str, data):
+def solve_data(solver_impl, solver: str, data, opts=None):
     """Solve compiled data directly: ``(cvxpy status string, x or None)``.
 
+    ``opts``: the solver's own options (cvxpy's ``solver_opts``, e.g. SCS ``max_iters``).
     Solver failures, including a Clarabel panic (a pyo3 ``PanicException``, a
     ``BaseException``), give ``(cvxpy.SOLVER_ERROR, None)``.
     """
     import cvxpy as cp
     try:
-        raw = solver_impl.solve_via_data(data, False, False, {})
+        raw = solver_impl.solve_via_data(data, False, False, dict(opts or {}))
     except cp.error.SolverError:
         return cp.SOLVER_ERROR, None
     except (KeyboardInterrupt, SystemExit):

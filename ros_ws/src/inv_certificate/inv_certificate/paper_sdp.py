@@ -30,8 +30,11 @@ redirected to a temporary file (:func:`_fd2_captured`): a panic's text becomes t
 a ``cvxpy.SOLVER_ERROR`` status, anything else written there is passed on to stderr
 unchanged. When the requested solver fails on P1 or P2 (``SOLVER_ERROR``), both problems are
 solved again with the other solver of :data:`SOLVERS`; :class:`PaperSolution` names the solver
-whose statuses it reports and, in ``note``, why the first one did not answer. Whatever the
-solver, only ``cvxpy.OPTIMAL`` for both problems admits: an inaccurate answer never does.
+whose statuses it reports and, in ``note``, why the first one did not answer. SCS as the
+second solver runs at most :data:`FALLBACK_SCS_MAX_ITERS` iterations (on the problems where
+Clarabel panics it does not converge even at 20000: without a cap each costs about 2 s for an
+``optimal_inaccurate``); asked first, it runs with its defaults. Whatever the solver, only
+``cvxpy.OPTIMAL`` for both problems admits: an inaccurate answer never does.
 """
 
 from __future__ import annotations
@@ -48,10 +51,13 @@ from inv_core import PlantParams, as_gain, state_matrices
 
 from inv_certificate import _cvxpy_adapter
 
-__all__ = ['PaperSolution', 'paper_matrices', 'solve_p1_p2', 'admitted_many', 'SOLVERS']
+__all__ = ['PaperSolution', 'paper_matrices', 'solve_p1_p2', 'admitted_many', 'SOLVERS',
+           'FALLBACK_SCS_MAX_ITERS']
 
 #: Solvers accepted by mode ``paper`` (cvxpy names).
 SOLVERS = ('CLARABEL', 'SCS')
+#: Iteration cap of SCS when it is the second solver (after a failure of the first).
+FALLBACK_SCS_MAX_ITERS = 5000
 
 _PROBLEMS: dict = {}
 
@@ -161,8 +167,9 @@ class _Compiled:
         if self.x_index is None:
             self.fast = False
 
-    def solve(self, data, *, exact_path: bool = False):
-        """(status, lambda, why) for P_i with data matrix ``data`` (4x4, unscaled).
+    def solve(self, data, *, exact_path: bool = False, opts=None):
+        """(status, lambda, why) for P_i with data matrix ``data`` (4x4, unscaled);
+        ``opts`` the solver's own options (None: its defaults).
 
         ``why`` is '' unless the solver panicked: then its panic message (the status is
         ``cvxpy.SOLVER_ERROR``). Nothing the solver writes to fd 2 reaches stderr when it
@@ -174,11 +181,12 @@ class _Compiled:
         with warnings.catch_warnings(), _fd2_captured() as err:
             warnings.simplefilter('ignore', UserWarning)
             if exact_path or not self.fast:
-                status, lam = _solve_one(self.prob, self.lam, self.s_b, data, self.solver)
+                status, lam = _solve_one(self.prob, self.lam, self.s_b, data, self.solver,
+                                         opts)
             else:
                 d = dict(self.data0)
                 d['b'] = self.b0 + self.b_map @ data[self.iu]
-                status, x = _cvxpy_adapter.solve_data(self.solver_impl, self.solver, d)
+                status, x = _cvxpy_adapter.solve_data(self.solver_impl, self.solver, d, opts)
                 lam = None
                 if status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and x is not None:
                     lam = float(x[self.x_index])
@@ -284,11 +292,11 @@ def _solver_name(solver):
     return name
 
 
-def _solve_one(prob, lam, s_b, data, solver):
+def _solve_one(prob, lam, s_b, data, solver, opts=None):
     import cvxpy as cp
     s_b.value = 0.5 * (data + data.T)
     try:
-        prob.solve(solver=solver, warm_start=False)
+        prob.solve(solver=solver, warm_start=False, **dict(opts or {}))
         status = prob.status
     except cp.error.SolverError:
         return cp.SOLVER_ERROR, None
@@ -314,7 +322,9 @@ def solve_p1_p2(params: PlantParams, x_ref, gain, *, solver: str | None = None,
     fallback : bool
         When the solver asked first fails on P1 or P2 (``cvxpy.SOLVER_ERROR``, a
         panic included), solve both again with the other solver of :data:`SOLVERS`
-        and report its answer (default). False: report the first answer as it is.
+        and report its answer (default; SCS then runs at most
+        :data:`FALLBACK_SCS_MAX_ITERS` iterations). False: report the first answer as
+        it is.
     exact_path : bool
         Solve through ``cvxpy.Problem.solve`` rather than the cached data map
         (same answers, slower; for checking).
@@ -331,9 +341,9 @@ def solve_p1_p2(params: PlantParams, x_ref, gain, *, solver: str | None = None,
     name = _solver_name(solver)
     s_b1, s_b2, _ = paper_matrices(params, x_ref, gain)
 
-    def with_solver(which):
+    def with_solver(which, opts=None):
         comp = _problem(params, which, scaled)
-        answers = [comp.solve(s_b, exact_path=exact_path) for s_b in (s_b1, s_b2)]
+        answers = [comp.solve(s_b, exact_path=exact_path, opts=opts) for s_b in (s_b1, s_b2)]
         return tuple(a[0] for a in answers), tuple(a[1] for a in answers), \
             [f'P{i + 1}: {a[2]}' if a[2] else f'P{i + 1}: {a[0]}'
              for i, a in enumerate(answers) if a[0] == cp.SOLVER_ERROR]
@@ -342,8 +352,11 @@ def solve_p1_p2(params: PlantParams, x_ref, gain, *, solver: str | None = None,
     note = ''
     if failed and fallback:
         other = next(s for s in SOLVERS if s != name)
-        status2, lam2, failed2 = with_solver(other)
+        opts = {'max_iters': FALLBACK_SCS_MAX_ITERS} if other == 'SCS' else None
+        status2, lam2, failed2 = with_solver(other, opts)
         note = f'{name} failed ({"; ".join(failed)}); answered by {other}'
+        if opts:
+            note += f' (at most {FALLBACK_SCS_MAX_ITERS} iterations)'
         if failed2:
             note += f', which failed too ({"; ".join(failed2)})'
         name, status, lam = other, status2, lam2
