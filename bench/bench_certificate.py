@@ -1,15 +1,22 @@
 """Benchmark of the achievability certificate (issue 3, item 4). Not a test.
 
 Run: ``python bench/bench_certificate.py`` inside the project environment
-(``./run bench certificate``). Prints each figure against its target; the
-baseline of the map is a per-setpoint loop of ``certify`` in the same run.
+(``./run bench certificate``). Prints each figure against its target (``ok``, or
+``MISSED`` with the figure and the target); the baseline of the map is a per-setpoint
+loop of ``certify`` in the same run.
+
+Exit status, as the other benches: 0 when it ran (targets met or MISSED: a speed figure
+depends on the machine and its load), 1 on an error of the code measured (the map and the
+loop disagree on a decision), 2 on a usage error.
 """
 
 from __future__ import annotations
 
+import argparse
 import statistics
 import sys
 import time
+from collections import Counter
 
 import numpy as np
 
@@ -24,6 +31,13 @@ K = np.array(DEFAULT_GAIN, dtype=float)
 K_FIXED = np.array([[0.08, 0.06], [-0.02, 0.16]])
 ORIGIN = np.zeros(2)
 
+#: Targets: one certify (s), the map's speed-up over the loop (x), mode paper per setpoint (s).
+CERTIFY_TARGET_S = 100e-6
+MAP_RATIO_TARGET = 100.0
+PAPER_TARGET_S = 4e-3
+#: Setpoints of the paper domain (seeded sample) timed in mode paper.
+PAPER_POINTS = 200
+
 
 def _median_certify(params, gain=K, n=2000):
     certify(params, [500.0, 0.0], ORIGIN, gain)                    # warm the cache
@@ -35,18 +49,43 @@ def _median_certify(params, gain=K, n=2000):
     return statistics.median(times)
 
 
-def main() -> int:
+def verdict(name: str, figure: float, target: float, unit: str, *, at_most: bool,
+            scale: float = 1.0) -> tuple[bool, str]:
+    """``(met, words)``: ``ok`` or ``MISSED (NAME: FIGURE UNIT, target <= / >= TARGET UNIT)``."""
+    met = figure <= target if at_most else figure >= target
+    if met:
+        return True, 'ok'
+    op = '<=' if at_most else '>='
+    return False, (f'MISSED ({name}: {figure * scale:.3g} {unit}, target {op} '
+                   f'{target * scale:.3g} {unit})')
+
+
+def main(argv=None, *, out=None) -> int:
+    out = out or sys.stdout
+    ap = argparse.ArgumentParser(prog='./run bench certificate',
+                                 description='certificate benchmarks (ratios against a '
+                                             'baseline in the same run)')
+    ap.parse_args(argv)
     params = PlantParams()
     dom = paper_domain()
-    ok = True
+    missed = []
+
+    def say(line):
+        print(line, file=out, flush=True)
+
+    def judge(name, figure, target, unit, *, at_most, scale=1.0):
+        met, words = verdict(name, figure, target, unit, at_most=at_most, scale=scale)
+        if not met:
+            missed.append(words[len('MISSED ('):-1])
+        return words
 
     t_one = _median_certify(params)
-    ok &= t_one <= 100e-6
-    print(f'certify (sampled, K={K.tolist()}, from the origin): median {t_one * 1e6:.1f} us '
-          f'(target <= 100 us) {"PASS" if t_one <= 100e-6 else "FAIL"}')
+    say(f'certify (sampled, K={K.tolist()}, from the origin): median {t_one * 1e6:.1f} us '
+        f'(target <= {CERTIFY_TARGET_S * 1e6:g} us) '
+        + judge('certify median', t_one, CERTIFY_TARGET_S, 'us', at_most=True, scale=1e6))
     t_fixed = _median_certify(params, K_FIXED)
-    print(f'certify (sampled, K={K_FIXED.tolist()}, from the origin): median '
-          f'{t_fixed * 1e6:.1f} us (for comparison)')
+    say(f'certify (sampled, K={K_FIXED.tolist()}, from the origin): median '
+        f'{t_fixed * 1e6:.1f} us (for comparison)')
 
     achievable_mask(params, dom[:10], ORIGIN, K)                    # warm
     t_map = min(_timed(lambda: achievable_mask(params, dom, ORIGIN, K)) for _ in range(5))
@@ -56,24 +95,37 @@ def main() -> int:
     mask = achievable_mask(params, dom, ORIGIN, K)
     same = bool(np.array_equal(mask, loop))
     ratio = t_loop / t_map
-    ok &= ratio >= 100 and same
-    print(f'achievable_mask on the paper domain ({len(dom)} points, sampled): {t_map * 1e3:.2f} ms; '
-          f'per-setpoint certify loop: {t_loop * 1e3:.0f} ms; ratio {ratio:.0f}x '
-          f'(target >= 100x) {"PASS" if ratio >= 100 else "FAIL"}; same decisions: {same}; '
-          f'admitted {mask.sum()} ({mask.mean():.4f})')
+    say(f'achievable_mask on the paper domain ({len(dom)} points, sampled): {t_map * 1e3:.2f} ms; '
+        f'per-setpoint certify loop: {t_loop * 1e3:.0f} ms; ratio {ratio:.0f}x '
+        f'(target >= {MAP_RATIO_TARGET:g}x) '
+        + judge('map speed-up', ratio, MAP_RATIO_TARGET, 'x', at_most=False)
+        + f'; same decisions: {same}; admitted {mask.sum()} ({mask.mean():.4f})')
 
     rng = np.random.default_rng(0)
-    pts = dom[rng.choice(len(dom), 200, replace=False)]
+    pts = dom[rng.choice(len(dom), PAPER_POINTS, replace=False)]
     certify(params, pts[0], ORIGIN, np.zeros((2, 2)), mode='paper')          # compile
     for name, gain in (('K = 0', np.zeros((2, 2))), ('K = K_shipped', K)):
         t0 = time.perf_counter()
-        for x in pts:
-            certify(params, x, ORIGIN, gain, mode='paper')
+        certs = [certify(params, x, ORIGIN, gain, mode='paper') for x in pts]
         per = (time.perf_counter() - t0) / len(pts)
-        ok &= per <= 4e-3
-        print(f'mode paper (P1 + P2, Clarabel), {name}: {per * 1e3:.2f} ms per setpoint '
-              f'(target <= 4 ms) {"PASS" if per <= 4e-3 else "FAIL"}')
-    return 0 if ok else 1
+        say(f'mode paper (P1 + P2), {name}: {per * 1e3:.2f} ms per setpoint '
+            f'(target <= {PAPER_TARGET_S * 1e3:g} ms) '
+            + judge(f'mode paper, {name}', per, PAPER_TARGET_S, 'ms', at_most=True, scale=1e3))
+        solvers = Counter(c.solver for c in certs)
+        answered = ', '.join(f'{s} {n}' for s, n in sorted(solvers.items()))
+        say(f'  answered by: {answered} of {len(pts)} setpoints'
+            + ('' if len(solvers) == 1 else
+               ' (Clarabel failed on the others: the reason is in each certificate)'))
+
+    if not same:
+        diff = np.flatnonzero(mask != loop)
+        say(f'ERROR: achievable_mask and the certify loop disagree on {diff.size} setpoints, '
+            f'e.g. {dom[diff[0]].tolist()} (mask {bool(mask[diff[0]])}, certify '
+            f'{bool(loop[diff[0]])})')
+        return 1
+    say('all targets met' if not missed else
+        f'{len(missed)} target(s) MISSED: ' + '; '.join(missed))
+    return 0
 
 
 def _timed(fn):
