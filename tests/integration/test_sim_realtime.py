@@ -27,24 +27,43 @@ def _command(step, run_id, u=(12100.0, 0.0)):
                           'cert-x')
 
 
-@pytest.fixture
-def sim_node(ros_context, monkeypatch):
+def _make_sim(ros_context, monkeypatch, **params):
     from inv_sim import sim_node as mod
     clock = _Clock()
     monkeypatch.setattr(mod.time, 'monotonic_ns', clock)
-    node = mod.SimNode(context=ros_context, namespace='/simrt',
-                       parameter_overrides=[rclpy.parameter.Parameter('mode', value='realtime')])
-    truths = []
+    node = mod.SimNode(context=ros_context, namespace='/simrt', parameter_overrides=[
+        rclpy.parameter.Parameter(k, value=v) for k, v in dict(mode='realtime', **params).items()])
+    truths, diags = [], []
     orig = node._publish_truth
     node._publish_truth = lambda truth, cid: (truths.append((truth.step, cid)), orig(truth, cid))
+    pub = node._pub_diag.publish
+    node._pub_diag.publish = lambda arr: (diags.append(arr.status[0]), pub(arr))
+    return node, clock, truths, diags
+
+
+@pytest.fixture
+def sim_node(ros_context, monkeypatch):
+    """A real-time simulator of the default timing policy (wait) on a synthetic clock."""
+    node, clock, truths, _diags = _make_sim(ros_context, monkeypatch)
     try:
         yield node, clock, truths
     finally:
         node.destroy_node()
 
 
-def test_the_node_steps_on_time_waits_for_a_late_tick_and_holds_a_late_command(sim_node):
-    node, clock, truths = sim_node
+@pytest.fixture
+def hold_node(ros_context, monkeypatch):
+    """The same with ``timing: hold`` (a late command's step takes the latest one)."""
+    node, clock, truths, _diags = _make_sim(ros_context, monkeypatch, timing='hold')
+    try:
+        yield node, clock, truths
+    finally:
+        node.destroy_node()
+
+
+def test_timing_hold_steps_on_time_waits_for_a_late_tick_and_holds_a_late_command(hold_node):
+    assert hold_node[0].get_parameter('timing').value == "hold"
+    node, clock, truths = hold_node
     rid = node.sim.run_id
     node._tick()                                  # starts the schedule; no command yet
     assert node.sim.step == 0 and not truths
@@ -72,6 +91,58 @@ def test_the_node_steps_on_time_waits_for_a_late_tick_and_holds_a_late_command(s
     node._on_command(_command(3, rid + 5))
     node._on_command(_command(1, rid))
     assert node.sim.step == 3
+
+
+def test_timing_wait_is_the_default_and_every_step_applies_its_own_command(ros_context,
+                                                                           monkeypatch):
+    node, clock, truths, diags = _make_sim(ros_context, monkeypatch, command_timeout=0.5)
+    try:
+        assert node.get_parameter('timing').value == 'wait'
+        rid = node.sim.run_id
+        node._tick()                              # starts the run: the policy published
+        assert diags and [kv.value for kv in diags[0].values if kv.key == 'timing'] == ['wait']
+        node._on_command(_command(0, rid))
+        clock.t += TS_NS
+        node._tick()
+        assert node.sim.step == 1 and truths == [(0, 'cert-x')]
+        # the command of step 1 does not come: ten periods pass, no step is taken
+        # (timing hold would take step 1 with the command of step 0)
+        for _ in range(10):
+            clock.t += TS_NS
+            node._tick()
+        assert node.sim.step == 1 and node.timing['late'] == 0 and len(truths) == 1
+        assert node.schedule.lag_ns(clock.t) == 9 * TS_NS    # step 1 was due at +2 ms
+        # it comes: the step is taken with it
+        node._on_command(_command(1, rid))
+        assert node.sim.step == 2 and truths[-1] == (1, 'cert-x')
+        assert node.timing['waited'] == 1
+        # no command at all: no step, and past command_timeout an ERROR on /diagnostics at once
+        n = len(diags)
+        clock.t += 400_000_000
+        node._tick()
+        assert len(diags) == n, [d.message for d in diags[n:]]
+        clock.t += 200_000_000
+        node._tick()
+        assert node.sim.step == 2 and len(diags) == n + 1, (node.sim.step, len(diags) - n)
+        err = diags[-1]
+        assert _level(err) == 2, (_level(err), err.message)
+        assert 'no command for' in err.message and 'no step taken' in err.message, err.message
+        node._tick()
+        assert len(diags) == n + 1, 'the ERROR is published once, not at every tick'
+        # a command clears it (WARN: the 0.6 s stall was more than max_lag, real time lost),
+        # then OK again
+        node._on_command(_command(2, rid))
+        node._publish_diagnostics()
+        assert _level(diags[-1]) == 1 and 'max_lag' in diags[-1].message, diags[-1].message
+        node._publish_diagnostics()
+        assert _level(diags[-1]) == 0, diags[-1].message
+    finally:
+        node.destroy_node()
+
+
+def _level(ds) -> int:
+    lv = ds.level
+    return lv[0] if isinstance(lv, (bytes, bytearray)) else int(lv)
 
 
 def test_a_stalled_node_catches_up_each_step_with_its_own_command(sim_node):
@@ -115,5 +186,6 @@ def test_sim_diagnostics_are_recorded_and_load_run_keeps_each_namespaces_own(tmp
     v = mine[-1]['values']
     assert int(v['on_time']) + int(v['waited']) + int(v['late']) == int(v['steps'])
     assert float(v['period_s']) == pytest.approx(0.001)
+    assert v['timing'] == 'wait' and float(v['lag_s']) >= 0.0, v     # the policy is in the bag
     # another namespace's statuses are not this suite's
     assert not [d for d in load_run(bag, '/other').diagnostics]

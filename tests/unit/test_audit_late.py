@@ -190,3 +190,32 @@ def test_a_late_application_the_recorded_state_does_not_certify_fails():
     rep = _audit(run, params, gain)
     assert not rep.ok
     assert f'applied at step {START}: not certified from the state of step {START}' in str(rep)
+
+
+def _with_policy(run, timing):
+    """The run as a recorder keeps it with the simulator's /diagnostics of ``timing``."""
+    run.diagnostics = [{'level': 0, 'name': '/inverter/sim: real time', 'message': '',
+                        'values': {'timing': timing, 'steps': '0'}, 'log_ns': 0}]
+    return run
+
+
+def test_the_audit_labels_a_hold_session_and_its_late_steps_pass_as_outside_the_proof():
+    run, params, gain, late = _generate()
+    rep = _audit(_with_policy(run, 'hold'), params, gain)
+    text = str(rep)
+    assert rep.ok and rep.timing == 'hold' and rep.late_steps == late, text
+    assert 'simulator timing: hold' in text and 'studying late controllers' in text, text
+
+
+def test_timing_wait_with_a_step_that_applied_an_older_command_fails():
+    run, params, gain, late = _generate()
+    rep = _audit(_with_policy(run, 'wait'), params, gain)
+    text = str(rep)
+    assert not rep.ok, text
+    chk = rep.checks['timing wait: every step applied its own command']
+    assert chk.failures == [f'{late} steps applied an older command although the simulator '
+                            'recorded timing: wait'], chk.failures
+    # the same without late steps: clean, and labelled
+    run, params, gain, _ = _generate(late_p=0.0)
+    rep = _audit(_with_policy(run, 'wait'), params, gain)
+    assert rep.ok and 'simulator timing: wait' in str(rep), str(rep)

@@ -11,8 +11,8 @@ from inv_sim.schedule import LATE, NOT_DUE, ON_TIME, WAIT, WAITED, RealtimeSched
 TS = 1_000_000           # 1 ms
 
 
-def _sched(max_lag=100 * TS):
-    s = RealtimeSchedule(TS, max_lag)
+def _sched(max_lag=100 * TS, timing='wait'):
+    s = RealtimeSchedule(TS, max_lag, timing)
     s.start(0)
     return s
 
@@ -41,8 +41,8 @@ def test_an_early_tick_waits_for_the_command_and_the_step_is_taken_on_its_arriva
     assert s.counts[WAITED] == 1
 
 
-def test_no_command_within_a_full_period_of_the_measurement_is_late():
-    s = _sched()
+def test_timing_hold_no_command_within_a_full_period_of_the_measurement_is_late():
+    s = _sched(timing='hold')
     s.decide(0, own_command=True, measured_ns=-TS, from_command=False)
     s.stepped(0)
     assert s.decide(TS, own_command=False, measured_ns=10, from_command=False) == WAIT
@@ -83,6 +83,25 @@ def test_a_backlog_beyond_max_lag_is_dropped_and_counted_as_missed_periods():
     assert s.counts['missed_periods'] == 24
     assert now < s.next_ns <= now + TS  # the schedule is back in step with the clock
     assert s.decide(now + 1, own_command=True, measured_ns=now, from_command=False) == NOT_DUE
+
+
+def test_timing_wait_never_takes_a_step_without_its_own_command_and_reports_the_lag():
+    s = _sched()
+    s.decide(0, own_command=True, measured_ns=-TS, from_command=False)
+    s.stepped(0)
+    # a full period, then 50 periods after the measurement: still waiting, nothing counted
+    for now in (TS, TS + 10, 51 * TS):
+        assert s.decide(now, own_command=False, measured_ns=10, from_command=False) == WAIT
+        assert s.lag_ns(now) == now - TS
+    assert s.counts == {ON_TIME: 1, WAITED: 0, LATE: 0, 'missed_periods': 0}
+    # the command comes: the step is taken with it (waited)
+    assert s.decide(51 * TS, own_command=True, measured_ns=10, from_command=True) == WAITED
+    assert s.reset_max_lag() == 50 * TS
+
+
+def test_an_unknown_timing_policy_is_refused():
+    with pytest.raises(ValueError, match='timing must be one of wait, hold'):
+        RealtimeSchedule(TS, TS, 'late')
 
 
 def test_hold_and_not_running():

@@ -212,6 +212,7 @@ class AuditReport:
     applied_on_time: int = 0                        # truth steps that applied their own command
     late_steps: int = 0                             # ... an older one (outside the proof)
     late_max: int = 0                               # the latest, steps
+    timing: str = ''                                # the simulator's timing policy ('' unknown)
     max_failures_shown: int = 10
 
     @property
@@ -235,6 +236,12 @@ class AuditReport:
                        f'proof), {self.late_steps} late (an older command held; outside the '
                        f'proof{f", late by up to {self.late_max} steps" if self.late_steps else ""}'
                        '); every one checked against the limits above')
+        if self.timing:
+            out.append(f'  simulator timing: {self.timing} ' + (
+                '(each step waits for its own command: the loop the certificates prove)'
+                if self.timing == 'wait' else
+                '(a command a period late is held: a loop for studying late controllers; its '
+                'late steps are outside the proof by choice)'))
         if self.outside_bounds:
             out.append(f'  warning: {self.outside_bounds} steps under admitted setpoints had the '
                        f'measured V_G outside the certified bounds ({self.outside_bounds_violations} '
@@ -349,6 +356,20 @@ def _applied_commands(rep, m, c, t, mi, params, u_lo, u_hi, rtol) -> None:
             'violations')
 
 
+def _timing_policy(rep, run) -> None:
+    """The simulator's timing policy from its recorded ``/diagnostics`` (``timing``); with
+    ``wait`` no step may have applied an older command."""
+    policies = {d['values'].get('timing') for d in getattr(run, 'diagnostics', ())
+                if d['name'].endswith('/sim: real time')} - {None}
+    rep.timing = ', '.join(sorted(policies))
+    if policies == {'wait'}:
+        chk = rep.check('timing wait: every step applied its own command')
+        chk.checked = rep.applied_on_time + rep.late_steps
+        if rep.late_steps:
+            chk.failures.append(f'{rep.late_steps} steps applied an older command although the '
+                                'simulator recorded timing: wait')
+
+
 def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams | None = None,
           gain=None) -> AuditReport:
     """Audit a decoded run (see the module docstring).
@@ -457,6 +478,7 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
     u_lo = params.u_min if params is not None else None
     u_hi = params.u_max if params is not None else None
     _applied_commands(rep, m, c, t, mi, params, u_lo, u_hi, rtol)
+    _timing_policy(rep, run)
 
     # -- 2. the control law, per command
     chk_law = rep.check('commands match the control law')

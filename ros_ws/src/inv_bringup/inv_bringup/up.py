@@ -56,8 +56,12 @@ def new_pairing_token() -> str:
 
 
 def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=None,
-                  namespace=DEFAULT_NAMESPACE, pairing_token=None, view=None) -> dict:
+                  namespace=DEFAULT_NAMESPACE, pairing_token=None, view=None,
+                  timing='wait') -> dict:
     """name -> argv of each node process, all in ``namespace``.
+
+    ``timing``: the simulator's timing policy (``wait``: each step waits for its own
+    command; ``hold``: a late command's step holds the latest one; docs/nodes.md).
 
     ``pairing_token`` (default: a new random one) goes to the controller and the
     admission node, so that the controller applies only this admission node's setpoints.
@@ -80,7 +84,7 @@ def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=No
     # its 3 s participant-announcement period): with a recorder, hold one period more.
     sim = [py, _exe('inv_sim', 'sim_node'), '--ros-args', *ns, '-p', f'mode:={mode}', *common,
            '-p', 'wait_for:=' + ', '.join(f'{t}:{n}' for t, n in wait.items()),
-           '-p', f'start_grace:={3.0 if record else 1.0}']
+           '-p', f'start_grace:={3.0 if record else 1.0}', '-p', f'timing:={timing}']
     for k, v in grid.items():
         sim += ['-p', f'grid.{k}:={v}']
     token = pairing_token if pairing_token is not None else new_pairing_token()
@@ -342,6 +346,11 @@ def main(argv=None) -> int:
     ap.add_argument('--record', nargs='?', const='', default=None, metavar='BAG',
                     help='also record to this .mcap (default bags/up_<time>.mcap)')
     ap.add_argument('--grid', default='random_walk', help='simulator grid profile')
+    ap.add_argument('--timing', choices=('wait', 'hold'), default='wait',
+                    help='simulator timing policy: wait (default; each step waits for its own '
+                    'command, the loop the certificates prove) or hold (a command a period '
+                    'late: the latest one is held; for studying late controllers, labelled in '
+                    'the bag and the audit)')
     ap.add_argument('--domain', type=_domain_arg, default=None, metavar='N',
                     help='ROS domain id (default: $ROS_DOMAIN_ID, else a free one); held '
                          'reserved while the suite runs')
@@ -407,6 +416,7 @@ def main(argv=None) -> int:
         if args.record is not None:
             record = args.record or str(Path('bags') / time.strftime('up_%Y%m%dT%H%M%S.mcap'))
         cmds = node_commands(gain=gain, ts=ts, grid={'kind': args.grid}, record=record,
+                             timing=args.timing,
                              namespace=ns, view=args.view)
         try:
             procs = start(cmds, record_path=record, timeout=args.timeout, namespace=ns,

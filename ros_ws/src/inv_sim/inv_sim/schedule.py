@@ -14,9 +14,15 @@ whether to take the step now, and how it counts:
     catches up with its schedule this way: the steps behind it are taken as fast as
     the controller answers, each with its own command, so no period is lost;
 ``LATE``
-    the controller had a full period since the measurement and its command is not
-    here: the step is taken with the latest command held (zero-order hold of a stale
-    command), which is not the loop the certificates model.
+    (timing ``hold`` only) the controller had a full period since the measurement and
+    its command is not here: the step is taken with the latest command held (zero-order
+    hold of a stale command), which is not the loop the certificates model.
+
+The timing policy says what a step whose command is missing does. ``wait`` (the
+default): it waits for that command, however long; real time is the pace kept when
+the controller answers in time, and the schedule falls behind otherwise (its lag is
+reported). ``hold``: after a full period it is taken ``LATE``, for studying late
+controllers.
 
 A step is due from half a period before its time (a tick that comes a little early
 is not a lost period). After a step the simulator more than ``max_lag`` behind its
@@ -27,13 +33,16 @@ periods*.
 
 from __future__ import annotations
 
-__all__ = ['NOT_DUE', 'WAIT', 'ON_TIME', 'WAITED', 'LATE', 'RealtimeSchedule']
+__all__ = ['NOT_DUE', 'WAIT', 'ON_TIME', 'WAITED', 'LATE', 'TIMINGS', 'RealtimeSchedule']
 
 NOT_DUE = 'not due'      # the next step's time has not come
 WAIT = 'wait'            # due, but the controller's period is not over: wait for its command
 ON_TIME = 'on_time'
 WAITED = 'waited'
 LATE = 'late'
+
+#: timing policies: a step waits for its own command, or holds the latest one when late
+TIMINGS = ('wait', 'hold')
 
 
 class RealtimeSchedule:
@@ -45,11 +54,16 @@ class RealtimeSchedule:
         Control period, ns (> 0).
     max_lag_ns : int
         Further behind the schedule than this after a step, the backlog is dropped.
+    timing : ``'wait'`` | ``'hold'``
+        The timing policy (module docstring).
     """
 
-    def __init__(self, ts_ns: int, max_lag_ns: int) -> None:
+    def __init__(self, ts_ns: int, max_lag_ns: int, timing: str = 'wait') -> None:
         if int(ts_ns) <= 0:
             raise ValueError(f'ts_ns must be > 0, got {ts_ns!r}')
+        if timing not in TIMINGS:
+            raise ValueError(f'timing must be one of {", ".join(TIMINGS)}, got {timing!r}')
+        self.timing = timing
         self.ts_ns = int(ts_ns)
         self.max_lag_ns = max(0, int(max_lag_ns))
         self.next_ns: int | None = None
@@ -90,7 +104,7 @@ class RealtimeSchedule:
             return NOT_DUE
         if own_command:
             kind = WAITED if from_command else ON_TIME
-        elif now_ns - measured_ns < self.ts_ns:
+        elif self.timing == 'wait' or now_ns - measured_ns < self.ts_ns:
             return WAIT
         else:
             kind = LATE
@@ -109,6 +123,10 @@ class RealtimeSchedule:
         self.next_ns += dropped * self.ts_ns
         self.counts['missed_periods'] += int(dropped)
         return int(dropped)
+
+    def lag_ns(self, now_ns: int) -> int:
+        """How far the next step is behind its time at ``now_ns`` (ns, 0 when not due)."""
+        return 0 if self.next_ns is None else max(0, int(now_ns) - self.next_ns)
 
     def reset_max_lag(self) -> int:
         """The largest lag since the last call (ns), and start a new interval."""

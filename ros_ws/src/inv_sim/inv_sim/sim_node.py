@@ -12,16 +12,33 @@ applies the latest command (zero-order hold).
 
 Real time: step k+1 is due at T0 + (k+1) ts on the host's monotonic clock and is taken at
 a tick of the ts timer or the moment the command for step k arrives, as
-:class:`inv_sim.schedule.RealtimeSchedule` decides: *on time*, *waited* (the command came
-after the tick; also how a delayed simulator catches up, each step with its own
-command) or *late* (the controller had a full period and its command is not here: the
-latest command is held); more than ``max_lag`` behind, the backlog is dropped as
-*missed periods*.
+:class:`inv_sim.schedule.RealtimeSchedule` decides. The read-only parameter ``timing``
+says what a step whose command is missing does:
 
-Once a second (realtime) the node publishes these counts on ``/diagnostics``
-(``<namespace>/sim: real time``, hardware_id the namespace; WARN when a command was late
-or a period was missed since the last one), with the largest lag behind the schedule in
-that second.
+``wait`` (default)
+    it waits for its own command: every step applies the law's command for that step's
+    measurement, the loop the certificates prove. Real time is the pace the simulator
+    keeps when the controller answers in time; otherwise it falls behind (a step taken
+    when its command arrives is *waited*; a delayed simulator catches up this way, each
+    step with its own command). More than ``max_lag`` behind, it gives up catching up:
+    the backlog is counted as *missed periods* (real time lost, no step skipped).
+``hold``
+    the present-day behaviour, for studying late controllers: a step whose controller had
+    a full period and did not answer is taken *late*, with the latest command held (a
+    loop no certificate models); more than ``max_lag`` behind, the backlog is dropped.
+
+No command at all: with ``timing: wait`` no step is taken (the measurement of the
+current step stays the latest); in both policies, ``command_timeout`` seconds after the
+last command (or the start of the run) without one, the simulator publishes an ERROR on
+``/diagnostics`` at once (and logs it once), and every diagnostics message says so until
+a command comes.
+
+Once a second (realtime), and at the start of the run, the node publishes on
+``/diagnostics`` (``<namespace>/sim: real time``, hardware_id the namespace; a recorder
+that records ``/diagnostics`` keeps it in the bag) its timing policy (``timing``), the
+counts, its lag behind real time now (``lag_s``) and the largest in that second
+(``max_lag_s``): OK, WARN when a command was late or a period was missed since the last
+one, ERROR when no command came for ``command_timeout``.
 """
 
 from __future__ import annotations
@@ -46,7 +63,7 @@ from inv_ros.rosparam import declare
 from inv_interfaces.msg import Command, Measurement, VoltageTruth  # types of the topics
 
 from inv_sim.grid import PROFILES, GridProfileConfig, MeasurementNoise, validate_profile
-from inv_sim.schedule import LATE, NOT_DUE, WAIT, RealtimeSchedule
+from inv_sim.schedule import LATE, NOT_DUE, TIMINGS, WAIT, RealtimeSchedule
 from inv_sim.simulator import Simulator
 
 MODES = ('lockstep', 'realtime')
@@ -74,6 +91,14 @@ SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('max_lag', 0.1, 'realtime: further behind its schedule than this, the simulator '
               'drops the backlog (counted as missed periods) instead of catching up', 's',
               1e-3, 10.0, read_only=True),
+    ParamSpec('timing', 'wait', 'realtime: a step whose command is missing waits for it '
+              '("wait": every step applies its own command, the loop the certificates prove; '
+              'the lag behind real time is on /diagnostics) or, a period late, holds the latest '
+              'command ("hold": for studying late controllers; outside the proof, labelled so '
+              'in the bag and the audit)', choices=TIMINGS, read_only=True),
+    ParamSpec('command_timeout', 2.0, 'realtime: this long without a command (since the last '
+              'one or the start of the run), ERROR on /diagnostics; with timing "wait" no step '
+              'is taken meanwhile', 's', 1e-3, 3600.0, read_only=True),
     ParamSpec('allow_restart', False, 'serve ~/restart (a plant disturbance: anyone on the DDS '
               'domain can call a service, so it is off unless a test or demo turns it on; '
               'docs/security.md §7)', read_only=True),
@@ -160,6 +185,8 @@ def validate(values: dict) -> list[str]:
         errs.append(f'ts must be a positive number of seconds, got {ts!r}')
     if values['mode'] not in MODES:
         errs.append(f'mode {values["mode"]!r} is unknown (one of: {", ".join(MODES)})')
+    if values['timing'] not in TIMINGS:
+        errs.append(f'timing {values["timing"]!r} is unknown (one of: {", ".join(TIMINGS)})')
     try:
         parse_wait_for(values['wait_for'])
     except ValueError as exc:
@@ -203,8 +230,13 @@ class SimNode(Node):
         self.invalid_commands = 0
         self.resends = 0
         # realtime: see the module docstring
+        self.timing_policy = self._values['timing']
         self.schedule = RealtimeSchedule(int(round(self.sim.ts * 1e9)),
-                                         int(self._values['max_lag'] * 1e9))
+                                         int(self._values['max_lag'] * 1e9),
+                                         self.timing_policy)
+        self._command_timeout_ns = int(self._values['command_timeout'] * 1e9)
+        self._last_command_ns = 0     # realtime: when the last command of this run arrived
+        self._silent = False          # realtime: command_timeout passed without a command
         self._run_k0 = 0
         self._diag_last = None        # (late, missed) at the last diagnostics
 
@@ -232,9 +264,10 @@ class SimNode(Node):
                                                    QoSProfile(depth=100))
             self.create_timer(1.0, guarded(self, 'diagnostics', self._publish_diagnostics))
             self._publish_measurement()
+        timing = '' if self._lockstep else f' timing={self.timing_policy}'
         self.get_logger().info(
-            f'simulating {self._values["mode"]} ts={self.sim.ts * 1e3:g} ms run_id={self.sim.run_id} '
-            f'grid={self.sim.grid.cfg.kind}')
+            f'simulating {self._values["mode"]}{timing} ts={self.sim.ts * 1e3:g} ms '
+            f'run_id={self.sim.run_id} grid={self.sim.grid.cfg.kind}')
 
     # -- parameters ---------------------------------------------------------
     def _on_set_parameters(self, changes):
@@ -322,6 +355,8 @@ class SimNode(Node):
             self._advance()
         else:
             self._latest_u = (u_p, u_q, certificate_id, step)
+            self._last_command_ns = time.monotonic_ns()
+            self._silent = False
             if self.schedule.running and step == self.sim.step:
                 self._service(from_command=True)
 
@@ -330,31 +365,65 @@ class SimNode(Node):
         """Realtime counts: on_time, waited, late, missed_periods (module docstring)."""
         return dict(self.schedule.counts)
 
+    def silent_ns(self, now_ns: int) -> int:
+        """Realtime: ns since the last command of this run (or the start of the run)."""
+        return max(0, now_ns - self._last_command_ns) if self.schedule.running else 0
+
     def _publish_diagnostics(self) -> None:
-        """Real-time counts on /diagnostics (see the module docstring)."""
+        """Real-time counts, policy and lag on /diagnostics (see the module docstring)."""
         if not self.schedule.running:
             return
+        now_ns = time.monotonic_ns()
         tm = self.schedule.counts
         now = (tm['late'], tm['missed_periods'])
         worse = self._diag_last is not None and now != self._diag_last
         self._diag_last = now
         lag = self.schedule.reset_max_lag()
+        silent = self.silent_ns(now_ns)
         ds = DiagnosticStatus()
-        ds.level = DiagnosticStatus.WARN if worse else DiagnosticStatus.OK
         ds.name = f'{self.get_namespace().rstrip("/")}/sim: real time'
         ds.hardware_id = self.get_namespace()
-        ds.message = ('a command was late or a period missed in the last second' if worse
-                      else 'every step with its own command')
-        values = (('run_id', self.sim.run_id), ('step', self.sim.step),
+        if silent > self._command_timeout_ns:
+            ds.level = DiagnosticStatus.ERROR
+            ds.message = (f'no command for {silent * 1e-9:.3f} s (command_timeout '
+                          f'{self._command_timeout_ns * 1e-9:g} s): '
+                          + ('no step taken, waiting at step ' if self.timing_policy == 'wait'
+                             else 'the latest command held since step ') + str(self.sim.step))
+        elif worse:
+            ds.level = DiagnosticStatus.WARN
+            ds.message = ('a command was late or a period missed in the last second'
+                          if self.timing_policy == 'hold' else
+                          f'more than max_lag behind real time: {tm["missed_periods"]} '
+                          'periods not caught up so far (every step with its own command)')
+        else:
+            ds.level = DiagnosticStatus.OK
+            ds.message = 'every step with its own command' if tm['late'] == 0 else \
+                'no late command in the last second'
+        values = (('timing', self.timing_policy), ('run_id', self.sim.run_id),
+                  ('step', self.sim.step),
                   ('steps', self.sim.step - self._run_k0), ('on_time', tm['on_time']),
                   ('waited', tm['waited']), ('late', tm['late']),
                   ('missed_periods', tm['missed_periods']),
-                  ('max_lag_s', f'{lag * 1e-9:.6f}'), ('period_s', f'{self.sim.ts:g}'))
+                  ('lag_s', f'{self.schedule.lag_ns(now_ns) * 1e-9:.6f}'),
+                  ('max_lag_s', f'{lag * 1e-9:.6f}'), ('period_s', f'{self.sim.ts:g}'),
+                  ('command_timeout_s', f'{self._command_timeout_ns * 1e-9:g}'),
+                  ('silent_s', f'{silent * 1e-9:.3f}'))
         ds.values = [KeyValue(key=k, value=str(v)) for k, v in values]
         arr = DiagnosticArray()
         arr.header.stamp = self._clock.now().to_msg()
         arr.status = [ds]
         self._pub_diag.publish(arr)
+
+    def _check_silence(self, now_ns: int) -> None:
+        """ERROR on /diagnostics at once when command_timeout passed without a command."""
+        if self._silent or self.silent_ns(now_ns) <= self._command_timeout_ns:
+            return
+        self._silent = True
+        self.get_logger().error(
+            f'no command for {self._command_timeout_ns * 1e-9:g} s (command_timeout): '
+            + ('no step is taken until one comes (timing wait)' if self.timing_policy == 'wait'
+               else 'the latest command is held (timing hold)'))
+        self._publish_diagnostics()
 
     def _tick(self) -> None:
         # Until the expected subscribers are matched and the first command arrived, the
@@ -376,8 +445,11 @@ class SimNode(Node):
             self.get_logger().info(f'subscribers present ({self._values["wait_for"]}): running')
         if not self.schedule.running:
             self.schedule.start(time.monotonic_ns())
+            self._last_command_ns = self.schedule.next_ns
             self._run_k0 = self.sim.step
+            self._publish_diagnostics()        # the policy is in the bag from the start
         self._service(from_command=False)
+        self._check_silence(time.monotonic_ns())
 
     def _service(self, *, from_command: bool) -> None:
         """Take the next step if the schedule says so (realtime; module docstring)."""
@@ -398,7 +470,7 @@ class SimNode(Node):
         if kind == LATE:
             self.get_logger().warning(
                 f'step {self.sim.step}: no command within a period of its measurement; the '
-                f'command of step {step} is held', throttle_duration_sec=5.0)
+                f'command of step {step} is held (timing hold)', throttle_duration_sec=5.0)
         self._publish_truth(self.sim.apply(u_p, u_q), cid)
         self._publish_measurement()
         self._measured_ns = time.monotonic_ns()
@@ -422,6 +494,8 @@ class SimNode(Node):
         self._latest_u = None
         if self.schedule.running:
             self.schedule.start(time.monotonic_ns())
+            self._last_command_ns = self.schedule.next_ns
+            self._silent = False
             self._run_k0 = 0
         self.get_logger().warning(f'simulator restarted: run_id={new_id}, state x0={self.sim.x0}')
         if self._lockstep:
