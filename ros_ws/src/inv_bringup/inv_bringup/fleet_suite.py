@@ -129,11 +129,15 @@ class FleetSuite:
     switch_steps : int
         The dispatcher's lockstep switch (common step = largest measured step + this).
     executor : ``events`` | ``single``
+    setpoint_max_lateness : float, optional
+        The controllers' window for a setpoint's signature (s; default theirs, 1 s). In
+        lockstep the time from signing to arrival is the machine's, not the loop's: a test
+        that holds a signed setpoint while it does other work sets the window it needs.
     """
 
     def __init__(self, fleet_file, *, record=None, switch_steps: int = 30,
                  executor: str = 'events', context=None, timeout: float = 60.0,
-                 auth=None) -> None:
+                 auth=None, setpoint_max_lateness: float | None = None) -> None:
         import rclpy
         from rclpy.parameter import Parameter
 
@@ -178,8 +182,15 @@ class FleetSuite:
                                   Parameter('gain', value=[float(v) for v in s.gain])]
                 token = [Parameter('pairing_token', value=new_pairing_token())]
                 hold = [Parameter('hold_ref', value=[float(v) for v in s.hold])]
+                # lockstep: a plan's start never waits for its proof ahead of time (that
+                # wait is counted in steps, which lockstep takes at the machine's speed)
+                ctl_extra = [Parameter('plan.max_start_delay_steps', value=0)]
+                if setpoint_max_lateness is not None:
+                    ctl_extra.append(Parameter('setpoint_max_lateness',
+                                               value=float(setpoint_max_lateness)))
                 ctl = ControllerNode(context=context, namespace=ns,
-                                     parameter_overrides=common + hold + token + kdir)
+                                     parameter_overrides=common + hold + token + kdir
+                                     + ctl_extra)
                 adm = AdmissionNode(context=context, namespace=ns, parameter_overrides=(
                     common + hold + token + kdir + [
                         Parameter('max_measurement_age', value=3600.0),
@@ -229,7 +240,7 @@ class FleetSuite:
                 if sp.error is not None:
                     raise RuntimeError(f'executor thread failed: {sp.error!r}')
             time.sleep(0.002)
-        raise TimeoutError(f'{what} within {timeout:g} s')
+        raise TimeoutError(f'{what() if callable(what) else what} within {timeout:g} s')
 
     def held_at(self, step: int) -> bool:
         """Every simulator paused at ``step``; its admission and the dispatcher saw it."""
@@ -254,9 +265,27 @@ class FleetSuite:
         self._wait(lambda: self.held_at(step), timeout,
                    f'the fleet did not reach step {step}')
 
+    def landed(self) -> dict:
+        """name -> the committed setpoint of its admission's latest reservation has reached
+        its controller (queued or in force), or there is none to wait for."""
+        out = {}
+        for name, (_sim, ctl, adm) in self.suites.items():
+            h = adm.reservations.held
+            if h is None or h.state != 'committed' or not h.certificate_id:
+                out[name] = True
+                continue
+            core, cid = ctl.core, h.certificate_id
+            out[name] = (any(o.certificate_id == cid for o in list(core.pending))
+                         or core.active[2] == cid)
+        return out
+
     def request(self, p: float, q: float, *, dry_run: bool = False, plan: bool = False,
                 timeout: float = 60.0):
-        """Call the dispatcher (from outside the executor threads); its response."""
+        """Call the dispatcher (from outside the executor threads); its response.
+
+        A committed request returns once every committed share has reached its controller
+        (:meth:`landed`): the lockstep barrier released afterwards cannot pass a switch
+        step before the setpoint for it arrived."""
         from inv_interfaces.srv import RequestFleet
         if not self.client.wait_for_service(timeout_sec=timeout):
             raise TimeoutError('the dispatcher service is not available')
@@ -270,7 +299,12 @@ class FleetSuite:
         if not done.wait(timeout):
             self.client.remove_pending_request(fut)
             raise TimeoutError(f'no answer from the dispatcher within {timeout:g} s')
-        return fut.result()
+        r = fut.result()
+        if r is not None and r.applied:
+            self._wait(lambda: all(self.landed().values()), timeout,
+                       lambda: 'the committed setpoint did not reach the controller of '
+                       + ', '.join(n for n, ok in self.landed().items() if not ok))
+        return r
 
     def restart_sim(self, name: str, *, hold_at: int = 0, timeout: float = 10.0) -> int:
         """Restart inverter ``name``'s simulator (its ~/restart); the new run id."""
