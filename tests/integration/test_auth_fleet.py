@@ -36,6 +36,7 @@ HOLD = 20                 # every simulator held at this step while the attacks 
 SWITCH = 40               # the lockstep switch step of the reservation under attack
 SHARE = (800.0, -50.0)    # inv1's share (certified from its state: asserted below)
 PREPARE, COMMIT, ABORT, STATUS = 1, 2, 3, 4
+LATENESS = 600.0          # the controllers' setpoint window here, s (the test's bound)
 
 
 @pytest.fixture
@@ -97,7 +98,11 @@ def test_only_dispatcher_signed_reservations_apply(ros_context, keyset, tmp_path
     ks, disp2 = keyset
     disp, operator, stranger = ks.dispatcher, ks.operator, generate_key()
     bag = tmp_path / 'fleet.mcap'
-    with FleetSuite(FLEET, context=ros_context, auth=ks, record=bag) as fs:
+    # the genuine COMMIT's setpoint is signed while the attacks run: on a loaded machine
+    # more than the controllers' default 1 s passes before it arrives (their window is not
+    # what this test checks; the admissions' signature windows are, with explicit stamps)
+    with FleetSuite(FLEET, context=ros_context, auth=ks, record=bag,
+                    setpoint_max_lateness=LATENESS) as fs:
         node = fs.operator
         sps = _collect(node, Setpoint, '/inv1/setpoint')
         acks = _collect(node, SetpointAck, '/inv1/setpoint_ack')
@@ -182,7 +187,8 @@ def test_only_dispatcher_signed_reservations_apply(ros_context, keyset, tmp_path
         fs.run_to(SWITCH + 10)
         assert wait_until(lambda: any(a.certificate_id == cid for a in acks), timeout=30.0)
         applied = [a for a in acks if a.accepted]
-        assert [a.certificate_id for a in applied] == [cid]            # one applied: genuine
+        assert [a.certificate_id for a in applied] == [cid], \
+            [(a.certificate_id, a.accepted, a.reason) for a in acks]   # one applied: genuine
         assert len(sps) == 1 and sps[0].request_key_id == key_id(disp)
         assert bytes(sps[0].request_nonce) == bytes(genuine.nonce)
 
