@@ -49,8 +49,9 @@ def test_attacks_over_dds_are_refused_and_the_operator_is_applied(tmp_path, test
     node = rclpy.create_node('attacker', context=ctx)
     acks = []
     sps = []
-    node.create_subscription(SetpointAck, '/inverter/setpoint_ack', acks.append, RELIABLE)
-    node.create_subscription(Setpoint, '/inverter/setpoint', sps.append, RELIABLE)
+    ack_sub = node.create_subscription(SetpointAck, '/inverter/setpoint_ack', acks.append,
+                                       RELIABLE)
+    sp_sub = node.create_subscription(Setpoint, '/inverter/setpoint', sps.append, RELIABLE)
     pub = node.create_publisher(Setpoint, '/inverter/setpoint', RELIABLE)
     cli = node.create_client(RequestSetpoint, '/inverter/request_setpoint',
                              qos_profile=QoSProfile(depth=100,
@@ -65,6 +66,12 @@ def test_attacks_over_dds_are_refused_and_the_operator_is_applied(tmp_path, test
         return fut.result()
     try:
         assert cli.wait_for_service(timeout_sec=30.0)
+        # the setpoint is published once: this node's subscriptions must have matched the
+        # admission's and the controller's writers before it is (a service that answers
+        # says nothing of the topics; on a loaded machine discovery takes seconds)
+        assert wait_until(lambda: sp_sub.get_publisher_count() >= 2      # admission + own
+                          and ack_sub.get_publisher_count() >= 1, timeout=60.0), \
+            ('not matched', sp_sub.get_publisher_count(), ack_sub.get_publisher_count())
         # the admission has measurements once an open dry run is certified
         assert wait_until(lambda: call(_req(500.0, 0.0, dry_run=True)).admitted, timeout=30.0)
         op, stranger = test_keys.operator, generate_key()
@@ -89,7 +96,8 @@ def test_attacks_over_dds_are_refused_and_the_operator_is_applied(tmp_path, test
         r = _admit('--p', '500', '--q', '0', '--ack-timeout', '15')
         assert r.returncode == 0, r.stdout + r.stderr
         assert re.search(r'outcome: APPLIED by the controller at step \d+', r.stdout), r.stdout
-        assert wait_until(lambda: len(sps) == 1 and any(a.accepted for a in acks))
+        assert wait_until(lambda: len(sps) == 1 and any(a.accepted for a in acks)), \
+            (len(sps), [(a.certificate_id, a.accepted, a.reason) for a in acks])
         genuine = sps[0]
         # setpoints from the attacker: unsigned, foreign key, tampered, replayed
         base = copy.deepcopy(genuine)
