@@ -109,4 +109,6 @@ def test_forged_reservations_over_dds_are_refused(tmp_path, ros_context):
         spin.stop()
         node.destroy_node()
         codes = stop_fleet(procs)
-    assert all(c in (0, -2, 130) for c in codes.values()), codes
+    bad = {k: c for k, c in codes.items() if c not in (0, -2, 130)}
+    assert not bad, (f'{len(bad)} of {len(codes)} processes ended badly (exit status; -9: '
+                     f'killed after the grace period): {bad}')

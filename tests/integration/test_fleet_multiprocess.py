@@ -112,7 +112,9 @@ def test_fleet_of_four_over_dds_commit_and_the_bag(tmp_path, ros_context, proces
         spin.stop()
         node.destroy_node()
         codes = stop_fleet(procs)
-    assert all(c in (0, -2, 130) for c in codes.values()), codes
+    bad = {k: c for k, c in codes.items() if c not in (0, -2, 130)}
+    assert not bad, (f'{len(bad)} of {len(codes)} processes ended badly (exit status; -9: '
+                     f'killed after the grace period): {bad}')
 
     # ---- the one fleet bag, read by rosbags (its own CDR decoder)
     from rosbags.highlevel import AnyReader
