@@ -283,6 +283,23 @@ class AdmissionNode(Node):
         self.create_service(ReserveSetpoint, topics.RESERVE_SETPOINT,
                             guarded(self, 'reservation', self._on_reserve,
                                     self._refuse_reserve), qos_profile=qos)
+        # the simulator's lag behind real time (its /diagnostics): a switch mapped from a
+        # host time is refused as too late when the lag exceeds the lead (reservation.py)
+        from diagnostic_msgs.msg import DiagnosticArray
+        self.create_subscription(DiagnosticArray, '/diagnostics',
+                                 guarded(self, 'diagnostics', self._on_diagnostics), 100)
+
+    def _on_diagnostics(self, msg) -> None:
+        ns = self.get_namespace()
+        for st in msg.status:
+            if st.hardware_id != ns or not st.name.endswith('/sim: real time'):
+                continue
+            v = {kv.key: kv.value for kv in st.values}
+            try:
+                lag = max(float(v.get('lag_s', 0.0)), float(v.get('max_lag_s', 0.0)))
+            except ValueError:
+                continue
+            self.reservations.report_sim_lag(lag, self._wall_s())
 
     @staticmethod
     def _wall_s() -> float:

@@ -7,7 +7,8 @@ core and answers the four operations of ``inv_interfaces/srv/ReserveSetpoint``:
     map the switch to this inverter's own step (the common ``switch_step`` of a
     lockstep barrier, or the host-clock ``switch_time`` mapped through the
     latest measurement's stamp: the first step whose stamp, extrapolated at one
-    step per ``ts``, is at or after it), certify the share from the state
+    step per ``ts``, is at or after it; *too late* when the simulator may reach that
+    step before the setpoint does: see :meth:`Reservations.too_late`), certify the share from the state
     predicted at that step (exact, V_G-independent: see
     :mod:`inv_admission.admission`), and hold it until ``deadline``. With
     ``plan`` a share that one step does not reach is planned there, from the
@@ -22,8 +23,9 @@ core and answers the four operations of ``inv_interfaces/srv/ReserveSetpoint``:
     setpoint, or the reserved plan (every segment scheduled under one
     certificate id from the switch step, published as one Setpoint with
     ``segments``; the controller executes and re-verifies it). Refused
-    when the reservation expired or is another transaction's, the simulator
-    run changed, the gain changed or a change is pending, the switch step was
+    when the reservation expired or is another transaction's, a switch mapped from a
+    host time is now too late (:meth:`Reservations.too_late`: the simulator's lag
+    behind real time exceeds the lead left), the simulator run changed, the gain changed or a change is pending, the switch step was
     reached already, or the state predicted at the switch moved off the one
     certified at PREPARE (another setpoint was scheduled meanwhile, a new
     measurement disagrees); the share (or its plan, with
@@ -59,7 +61,7 @@ from inv_admission.admission import MAX_STEP_GAP, SOUND_MODES, Admission
 from inv_admission.planning import recheck_plan, share_at
 
 __all__ = ['PREPARE', 'COMMIT', 'ABORT', 'STATUS', 'OPS', 'Reply', 'Reservations',
-           'STATE_TOLERANCE', 'MAX_HOLD_S', 'MIN_LEAD_STEPS']
+           'STATE_TOLERANCE', 'MAX_HOLD_S', 'MIN_LEAD_STEPS', 'LAG_VALID_S']
 
 PREPARE, COMMIT, ABORT, STATUS = 1, 2, 3, 4
 OPS = {PREPARE: 'prepare', COMMIT: 'commit', ABORT: 'abort', STATUS: 'status'}
@@ -72,6 +74,9 @@ MAX_HOLD_S = 60.0
 #: The switch step must be at least this many steps after the latest measurement
 #: (the setpoint must reach the controller before the measurement of that step).
 MIN_LEAD_STEPS = 2
+#: A lag reported by the simulator counts this long after it was received (s of host
+#: clock); its /diagnostics come once a second.
+LAG_VALID_S = 3.0
 #: Longest transaction id accepted (characters).
 MAX_TXN_ID = 128
 
@@ -119,6 +124,7 @@ class _Held:
     asked: tuple = ()                 # (p, q, mode, plan, switch_time, deadline, switch_step)
     plan: object | None = None        # inv_certificate.plan.Plan when the share is planned
     plan_status: str = ''             # '' (no plan asked) | direct | planned
+    by_time: bool = False             # the switch step was mapped from a host time
 
 
 def _finite(v) -> bool:
@@ -140,6 +146,41 @@ class Reservations:
         self.core = core
         self.max_hold_s = float(max_hold_s)
         self.held: _Held | None = None
+        self.sim_lag: tuple | None = None     # (lag s, host time s it was reported)
+
+    def report_sim_lag(self, lag_s: float, now_s: float) -> None:
+        """The simulator's lag behind real time as it reports it (its ``/diagnostics``,
+        the larger of ``lag_s`` and ``max_lag_s``), received at host time ``now_s``."""
+        if _finite(lag_s) and lag_s >= 0 and _finite(now_s):
+            self.sim_lag = (float(lag_s), float(now_s))
+
+    def too_late(self, step: int, now_s: float) -> str:
+        """Why a switch at ``step``, mapped from a host time, is too late at ``now_s``
+        ('' if it is not).
+
+        The simulator may be past its latest measurement here by the time since that
+        measurement's stamp (a step per ``ts``) and, when it lags real time, by its
+        backlog as well, which it takes as fast as its commands come (timing ``wait``
+        catches up so; see :mod:`inv_sim.sim_node`). With ``MIN_LEAD_STEPS`` more for
+        the setpoint to reach the controller, a switch step not beyond that could be
+        reached by the plant before the setpoint is, and applied later than proved:
+        refused. Equivalently, for a step mapped from a switch time: the lag exceeds the
+        lead (switch time - now) less ``MIN_LEAD_STEPS`` periods.
+        """
+        lt = self.core.latest
+        ts = self.core.cfg.ts
+        stale = max(0.0, float(now_s) - lt.stamp_s)
+        lag = 0.0
+        if self.sim_lag is not None and 0.0 <= now_s - self.sim_lag[1] <= LAG_VALID_S:
+            lag = self.sim_lag[0]
+        reach = lt.step + math.ceil((stale + lag) / ts - 1e-6)     # 1e-6 steps: float noise
+        if reach + MIN_LEAD_STEPS <= step:
+            return ''
+        return (f'too late: the simulator may be at step {reach} already (its latest '
+                f'measurement, step {lt.step}, is {stale:.3f} s old, and it lags real time '
+                f'by {lag:.3f} s, a backlog it takes as fast as its commands come), the '
+                f'switch step is {step}: a lead of more than the lag plus {MIN_LEAD_STEPS} '
+                'steps is needed')
 
     # ------------------------------------------------------------------ helpers
     def _reply(self, ok: bool, reason: str = '', **kw) -> Reply:
@@ -288,6 +329,10 @@ class Reservations:
         step, why = self.switch_step(switch_time, switch_step)
         if why:
             return self._reply(False, why)
+        if not switch_step:
+            why = self.too_late(step, now_s)
+            if why:
+                return self._reply(False, why)
         share = (float(p_ref), float(q_ref))
         proof = share_at(c, share[0], share[1], mode, step, plan=plan)
         if proof.certificate is None:
@@ -303,7 +348,8 @@ class Reservations:
         self.held = _Held(txn_id, share, mode, step, float(deadline), c.latest.run_id,
                           tuple(float(v) for v in c.gain.ravel()), proof.x0,
                           tuple(float(v) for v in c.ref_at(step)), proof.certificate,
-                          plan=proof.plan, plan_status=proof.status if plan else '')
+                          plan=proof.plan, plan_status=proof.status if plan else '',
+                          by_time=not switch_step)
         return self._reply(True, proof.reason if proof.status == 'planned' else '')
 
     def bound_to(self, txn_id, signer, asked=None) -> str:
@@ -350,6 +396,10 @@ class Reservations:
         if lt.step + MIN_LEAD_STEPS > h.switch_step:
             return fail(f'too late: the latest measurement is step {lt.step}, the switch '
                         f'step {h.switch_step}')
+        if h.by_time:
+            why = self.too_late(h.switch_step, now_s)
+            if why:
+                return fail(why)
         last = self._last_start()
         if last >= h.switch_step:
             return fail(f'a setpoint was scheduled for step {last} since PREPARE')
