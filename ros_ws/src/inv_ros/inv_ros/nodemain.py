@@ -9,15 +9,25 @@ stabilise, ...) and any other error while the node is built. An error raised
 while the context is already shutting down (rclpy's SIGINT handler can shut it
 down while a message is being taken) is part of the shutdown, not a failure.
 ``--help`` (before ``--ros-args``) prints the node's parameters and exits 0.
+
+A node stops within ``STOP_GRACE_S`` of its stop signal, inside the launchers' grace
+period (``up.stop``, ``fleet_up.stop_fleet``: 10 s before SIGKILL): from the moment the
+spin loop ends, a watchdog (``faulthandler``, a C thread that needs no GIL, armed through
+the interpreter's own finalization) writes every thread's traceback to stderr and exits
+with status 1 if the process is still there. A SIGKILL says nothing; this names the place
+that held the process.
 """
 
 from __future__ import annotations
 
 import sys
 
-__all__ = ['run_node', 'serve', 'quiet_interrupts', 'default_executor', 'help_text']
+__all__ = ['run_node', 'serve', 'quiet_interrupts', 'default_executor', 'help_text',
+           'STOP_GRACE_S']
 
 EXIT_OK, EXIT_CONFIG = 0, 2
+#: Seconds from the end of the spin loop to a forced exit (status 1, tracebacks on stderr).
+STOP_GRACE_S = 5.0
 
 
 def help_text(name: str, specs) -> str:
@@ -145,6 +155,7 @@ def serve(entries, stop=None) -> int:
         if rclpy.ok():
             raise
     finally:
+        _arm_stop_watchdog()
         if spin is not None:
             spin.stop(timeout=2.0)
         if loop is not None:
@@ -156,6 +167,16 @@ def serve(entries, stop=None) -> int:
                 pass
         rclpy.try_shutdown()
     return EXIT_OK
+
+
+def _arm_stop_watchdog() -> None:
+    """Exit (status 1, every thread's traceback on stderr) ``STOP_GRACE_S`` from now unless
+    the process is gone by then (module docstring)."""
+    import faulthandler
+    try:
+        faulthandler.dump_traceback_later(STOP_GRACE_S, exit=True, file=sys.stderr)
+    except (ValueError, OSError, AttributeError):   # no usable stderr: nothing to arm
+        pass
 
 
 def default_executor(context):
