@@ -107,9 +107,10 @@ def test_in_process_burst_is_recorded_completely(ros_context, tmp_path, executor
     executor.add_node(source)
     spin = SpinThread(executor).start()
     try:
-        assert _wait(lambda: all(p.get_subscription_count() >= 1 for p in pubs.values())), \
-            'recorder never matched the publishers'
-        time.sleep(0.2)
+        assert _wait(lambda: all(p.get_subscription_count() >= 1 for p in pubs.values())
+                     and len(recorder.matched_publishers()) == len(pubs)
+                     and all(n >= 1 for n in recorder.matched_publishers().values())), \
+            ('recorder never matched the publishers', recorder.matched_publishers())
         state['go'] = True
         total = N_STEPS * len(TOPICS)
         assert _wait(lambda: recorder.message_count >= total or spin.error is not None,
@@ -181,8 +182,9 @@ def test_topic_without_type_is_discovered_from_the_graph(ros_context, tmp_path):
     executor.add_node(source)
     spin = SpinThread(executor).start()
     try:
-        assert _wait(lambda: pub.get_subscription_count() >= 1), 'type never discovered'
-        time.sleep(0.2)
+        assert _wait(lambda: pub.get_subscription_count() >= 1
+                     and recorder.matched_publishers().get('/disc/measurement', 0) >= 1), \
+            ('type never discovered', recorder.matched_publishers())
         for k in range(50):
             pub.publish(Measurement(step=k))
         assert _wait(lambda: recorder.counts().get('/disc/measurement') == 50)

@@ -473,6 +473,13 @@ class Recorder(Node):
         return {t: got.get(t, 0) for t in self._types} | \
             {t: 0 for t in self._pending}
 
+    def matched_publishers(self) -> dict[str, int]:
+        """{topic: publishers its subscription has matched} for every subscribed topic: a
+        message is recorded only once the subscription side has matched its writer
+        (matching is asymmetric; a writer that counts this reader is not enough)."""
+        return {t: sub.get_publisher_count()
+                for t, sub in list(self._subscriptions_by_topic.items())}
+
     @property
     def message_count(self) -> int:
         """Messages taken from DDS so far (written or queued)."""
