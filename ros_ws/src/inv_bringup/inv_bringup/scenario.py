@@ -65,6 +65,20 @@ class Scenario:
     noise: dict = field(default_factory=dict)      # sensor noise (SuiteConfig)
 
 
+#: The keys a scenario file may have, and those of one request.
+SCENARIO_KEYS = ('name', 'ts', 'steps', 'gain', 'lead_steps', 'x0', 'plant', 'grid', 'envelope',
+                 'noise', 'requests')
+REQUEST_KEYS = ('at_step', 'p', 'q', 'mode', 'dry_run', 'note', 'plan')
+
+
+def _unknown(keys, allowed, where) -> None:
+    """ValueError naming the keys of ``keys`` not in ``allowed`` (a typo would be ignored)."""
+    bad = [str(k) for k in keys if k not in allowed]
+    if bad:
+        raise ValueError(f'{where}: unknown key{"s" if len(bad) > 1 else ""} '
+                         f'{", ".join(repr(k) for k in bad)} (known: {", ".join(allowed)})')
+
+
 def _num(v, what):
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ValueError(f'{what} must be a number, got {v!r}')
@@ -80,6 +94,7 @@ def load_scenario(path) -> Scenario:
         raise ValueError(f'cannot read scenario {path}: {exc}') from None
     if not isinstance(data, dict):
         raise ValueError(f'scenario {path} must be a mapping')
+    _unknown(data, SCENARIO_KEYS, f'scenario {path}')
     gain = data.get('gain', 'config')
     cfg_gain, cfg_ts = config_gain()
     gain = cfg_gain if gain == 'config' else tuple(float(v) for v in as_gain(gain).ravel())
@@ -87,11 +102,16 @@ def load_scenario(path) -> Scenario:
     steps = int(data.get('steps', 2000))
     if steps < 1:
         raise ValueError(f'steps must be >= 1, got {steps}')
-    params = PlantParams(**data.get('plant', {}))
+    plant = data.get('plant', {}) or {}
+    if not isinstance(plant, dict):
+        raise ValueError(f'scenario {path}: plant must be a mapping, got {plant!r}')
+    _unknown(plant, tuple(PlantParams.__dataclass_fields__), f'scenario {path}: plant')
+    params = PlantParams(**plant)
     reqs = []
     for i, r in enumerate(data.get('requests', []) or []):
         if not isinstance(r, dict) or 'at_step' not in r:
             raise ValueError(f'requests[{i}] must be a mapping with at_step, p, q')
+        _unknown(r, REQUEST_KEYS, f'scenario {path}: requests[{i}]')
         at = int(r['at_step'])
         if not 0 <= at < steps:
             raise ValueError(f'requests[{i}].at_step={at} is outside [0, {steps})')
