@@ -120,6 +120,50 @@ def _stream(cmd: list[str], log_file: Path, on_line, *, busy, env=None, cwd=None
             state['done'] = True
 
 
+class PipPhase:
+    """What ``pip install -r`` is doing, from its output lines (for the progress line).
+
+    pip resolves (``Collecting``, ``Requirement already satisfied``), downloads
+    (``Downloading``), builds wheels (``Building wheel for``), then installs
+    (``Installing collected packages: ...``) and prints nothing more until it is done.
+    """
+
+    def __init__(self, n_req: int) -> None:
+        self.n_req = n_req
+        self.resolved = 0
+        self.downloaded = 0
+        self.last_download = ''
+        self.building = ''
+        self.installing = 0
+
+    def see(self, line: str) -> None:
+        s = line.strip()
+        if s.startswith(('Collecting ', 'Requirement already satisfied')):
+            self.resolved += 1
+        elif s.startswith('Downloading '):
+            self.downloaded += 1
+            self.last_download = s.split()[1].rsplit('/', 1)[-1]
+        elif s.startswith('Building wheel for '):
+            self.building = s.split()[3]
+        elif s.startswith('Installing collected packages:'):
+            self.installing = len([n for n in s.split(':', 1)[1].split(',') if n.strip()])
+
+    def busy(self) -> str:
+        if self.installing:
+            return (f'pip: installing {self.installing} package(s) (all {self.resolved} '
+                    'resolved; pip prints nothing until the install is done)')
+        if self.building:
+            return f'pip: building a wheel for {self.building}'
+        if self.resolved >= self.n_req and self.downloaded:
+            return (f'pip: all {self.resolved} packages resolved, {self.downloaded} '
+                    f'downloaded (last {self.last_download}); installing comes next')
+        if self.resolved >= self.n_req:
+            return (f'pip: all {self.resolved} packages resolved; downloading or preparing '
+                    'the install')
+        return (f'pip: {self.resolved} of about {self.n_req} packages resolved'
+                + (f', {self.downloaded} downloaded' if self.downloaded else ''))
+
+
 def ensure_venv() -> bool:
     """Create/refresh the venv. Returns True if anything was (re)installed."""
     want = _sha256(REQUIREMENTS.read_bytes(), _py_tag().encode(), sys.executable.encode())
@@ -139,16 +183,16 @@ def ensure_venv() -> bool:
     log(f'1/3 pip install of {n_req} pinned packages (requirements.txt; full output: '
         f'{PIP_LOG.relative_to(ROOT)})')
     seen = {'n': 0, 'installed': ''}
+    phase = PipPhase(n_req)
 
     def on_pip(line: str) -> bool:
-        if line.startswith('Collecting ') or line.startswith('Requirement already satisfied'):
-            seen['n'] += 1
+        phase.see(line)
         if line.startswith('Successfully installed'):
             seen['installed'] = line
         return False
     rc = _stream([str(venv_python()), '-m', 'pip', 'install', '--disable-pip-version-check',
                   '--no-input', '--progress-bar', 'off', '-r', str(REQUIREMENTS)], PIP_LOG,
-                 on_pip, busy=lambda: f'pip: {seen["n"]} of about {n_req} packages resolved')
+                 on_pip, busy=phase.busy)
     if rc != 0:
         tail = PIP_LOG.read_text(errors='replace').splitlines()[-25:]
         print('\n'.join(tail), file=sys.stderr)
