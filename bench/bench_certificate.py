@@ -35,7 +35,11 @@ def _median_certify(params, gain=K, n=2000):
     return statistics.median(times)
 
 
-def main() -> int:
+def main(argv=None) -> int:
+    import argparse
+    ap = argparse.ArgumentParser(prog='./run bench certificate',
+                                 description=__doc__.splitlines()[0])
+    ap.parse_args(argv)              # no options: an unknown flag is an error, not ignored
     params = PlantParams()
     dom = paper_domain()
     ok = True

@@ -106,7 +106,7 @@ def core(requests: int, ns=(1, 2, 4, 8, 16)) -> bool:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog='./run bench fleet', description=__doc__.splitlines()[0])
     ap.add_argument('--requests', type=int, default=None,
                     help='dispatches per N (default 30 for the core, 10 in real time)')
     ap.add_argument('--seconds', type=float, default=60.0, help='real-time window per N')

@@ -399,7 +399,7 @@ def run(ns, seconds, requests, ts, lockstep_steps=2000, do_realtime=True,
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog='./run bench fleet --realtime', description=__doc__.splitlines()[0])
     ap.add_argument('--n', type=int, nargs='+', default=[1, 2, 4, 8, 16])
     ap.add_argument('--seconds', type=float, default=10.0, help='measured window per N')
     ap.add_argument('--requests', type=int, default=10, help='dry-run dispatches per N')

@@ -189,7 +189,7 @@ def _per_step(plan):
 # --------------------------------------------------------------------------- main
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog='bench plan', description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog='./run bench plan', description=__doc__.splitlines()[0])
     ap.add_argument('--quick', action='store_true', help='sub-samples and a shorter gain search')
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--front-sample', type=int, default=4,

@@ -64,7 +64,7 @@ def run(pl, precompute: bool):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    ap = argparse.ArgumentParser(prog='./run bench planexec', description=__doc__.split('\n\n')[0])
     ap.add_argument('--repeat', type=int, default=5)
     a = ap.parse_args(argv)
     warm_up(P)

@@ -100,7 +100,7 @@ def _realtime_suite():
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog='./run bench suite', description=__doc__.splitlines()[0])
     ap.add_argument('--steps', type=int, default=20000, help='lockstep steps per run')
     ap.add_argument('--latency-s', type=float, default=10.0, help='seconds at 100 requests/s')
     ap.add_argument('--load-clients', type=int, default=4)

@@ -21,7 +21,17 @@ COMMANDS = {
     'bench auth': [sys.executable, str(ROOT / 'bench' / 'bench_auth.py')],
     'bench plan': [sys.executable, str(ROOT / 'bench' / 'bench_plan.py')],
     'bench fleet': [sys.executable, str(ROOT / 'bench' / 'bench_fleet.py')],
+    'bench fleet --realtime': [sys.executable, str(ROOT / 'bench' / 'bench_fleet_realtime.py')],
+    'bench view': [sys.executable, str(ROOT / 'bench' / 'bench_view.py')],
+    'bench envelope': [sys.executable, str(ROOT / 'bench' / 'bench_envelope.py')],
+    'bench planexec': [sys.executable, str(ROOT / 'bench' / 'bench_planexec.py')],
 }
+#: ./run help block of each command (a variant is described in its command's block)
+BLOCK = {'bench fleet --realtime': 'bench fleet'}
+
+#: every ./run bench script: an unknown flag is an error (exit 2) naming it
+BENCHES = ['certificate', 'suite', 'auth', 'view', 'plan', 'planexec', 'fleet', 'fleet_realtime',
+           'envelope']
 
 
 def _usage_block(text: str, cmd: str) -> str:
@@ -46,8 +56,9 @@ def test_usage_lists_every_option(usage, cmd):
     r = subprocess.run([*COMMANDS[cmd], '--help'], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     options = set(re.findall(r'(?<![\w-])(--[a-z][a-z-]*)', r.stdout)) - {'--help'}
+    options -= set(re.findall(r'--[a-z][a-z-]*', cmd))      # the variant's own flag
     assert options, r.stdout
-    block = _usage_block(usage, cmd)
+    block = _usage_block(usage, BLOCK.get(cmd, cmd))
     missing = sorted(o for o in options if o not in block)
     assert not missing, f'./run help does not list {missing} for {cmd}:\n{block}'
 
@@ -57,3 +68,40 @@ def test_node_and_replay_domain_options_are_listed(usage):
     assert '--domain N' in _usage_block(usage, 'node')
     assert '--namespace NS' in _usage_block(usage, 'node')
     assert '--domain N' in _usage_block(usage, 'replay')
+
+
+@pytest.mark.parametrize('bench', BENCHES)
+def test_unknown_bench_flags_are_errors(bench):
+    r = subprocess.run([sys.executable, str(ROOT / 'bench' / f'bench_{bench}.py'),
+                        '--no-such-flag'], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and '--no-such-flag' in r.stderr, \
+        f'bench {bench} with an unknown flag: exit {r.returncode}, stderr {r.stderr[-300:]!r}'
+
+
+@pytest.mark.parametrize('argv, says', [
+    (['setup', '--help'], 'only set up'),
+    (['exec', '--help'], 'usage: ./run exec CMD'),
+    (['node', '--help'], 'start one node as its own process'),
+    (['node', '-h'], 'start one node as its own process'),
+    (['up', '--help'], 'up --fleet FLEET.yaml'),
+])
+def test_help_of_each_command_prints_its_usage(argv, says):
+    r = subprocess.run([str(ROOT / 'run'), *argv], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and says in r.stdout, \
+        (f'./run {" ".join(argv)}: exit {r.returncode}, expected {says!r} on stdout; '
+         f'stdout {r.stdout[-400:]!r}, stderr {r.stderr[-400:]!r}')
+
+
+def test_a_run_inside_the_project_environment_does_not_rebuild_it():
+    """``./run`` called from ``./run exec`` / ``./run test`` (the venv's bin first on PATH)
+    builds nothing: it used to take the venv's python3 as the set-up interpreter, which
+    changed the venv's stamp, reinstalled it and rebuilt the whole workspace (minutes)."""
+    import os
+    venv_bin = str(ROOT / '.venv' / 'bin')
+    env = dict(os.environ, PATH=os.pathsep.join([venv_bin, os.environ.get('PATH', '')]))
+    env.pop('PYTHON', None)
+    r = subprocess.run([str(ROOT / 'run'), 'exec', 'true'], capture_output=True, text=True,
+                       timeout=600, env=env)
+    assert r.returncode == 0, r.stderr[-1000:]
+    assert 'pip install' not in r.stderr and 'colcon build' not in r.stderr, \
+        f'a nested ./run set the environment up again:\n{r.stderr[-1500:]}'
