@@ -349,7 +349,17 @@ def _applied_commands(rep, m, c, t, mi, params, u_lo, u_hi, rtol) -> None:
             'violations')
 
 
-def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams | None = None,
+def _recorded_hold(cmd):
+    """The hold setpoint the commands before any certificate served (``None``: no such
+    command). The bag does not record the controller's ``hold_ref`` parameter (a fleet's
+    inverters each have their own); its commands of no certificate carry it."""
+    for i, cid in enumerate(cmd.get('cert', ())):
+        if cid == '':
+            return (float(cmd['p_ref'][i]), float(cmd['q_ref'][i]))
+    return None
+
+
+def audit(run, *, rtol: float = 1e-6, hold_ref=None, params: PlantParams | None = None,
           gain=None) -> AuditReport:
     """Audit a decoded run (see the module docstring).
 
@@ -358,15 +368,22 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=(0.0, 0.0), params: PlantParams |
     run : RunData
     rtol : float
         Relative tolerance of the law and U comparisons.
-    hold_ref : (float, float)
+    hold_ref : (float, float), optional
         Setpoint in force before any accepted one and after a simulator restart
-        (the controller's ``hold_ref``; W, var).
+        (the controller's ``hold_ref``; W, var). Default: the setpoint the first recorded
+        command of no certificate serves (said in a note), else (0, 0).
     params, gain : optional
         Plant parameters and K; default: those of the recorded certificates.
     """
     rep = AuditReport()
     params, gain = _recorded_setup(run, params, gain)
     m, c, t = run.meas, run.cmd, run.truth
+    if hold_ref is None:
+        hold_ref = _recorded_hold(c) or (0.0, 0.0)
+        if tuple(hold_ref) != (0.0, 0.0):
+            rep.notes.append(f'hold setpoint [{hold_ref[0]:g}, {hold_ref[1]:g}] (before any '
+                             'certificate) as the first such command serves it: the bag does '
+                             "not record the controller's hold_ref")
     mi = _index(m)
     ti = _index(t)
     ci = _index(c)

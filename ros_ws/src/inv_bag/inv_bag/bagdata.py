@@ -15,7 +15,7 @@ import numpy as np
 from inv_bag.compat import (OldLayoutError, canonical_topic, certificate_view,
                             decision_scheduled, layout_note, setpoint_x_ref)
 
-__all__ = ['RunData', 'load_run']
+__all__ = ['RunData', 'load_run', 'load_runs', 'suite_namespaces']
 
 
 @dataclass
@@ -124,6 +124,21 @@ def _decoded(path, topics=None, undecodable=None):
                 yield channel, message, m
 
 
+def suite_namespaces(topics) -> list:
+    """The namespaces of the inverter suites whose topics are among ``topics`` (sorted).
+
+    A suite is recognised by its measurement or decisions topic (old names mapped first):
+    ``['/inverter']`` for a single-suite bag, one per inverter for a fleet bag.
+    """
+    from inv_ros.topics import DECISIONS, MEASUREMENT
+    out = set()
+    for t in topics:
+        ns, _, name = canonical_topic(t).rpartition('/')
+        if name in (MEASUREMENT, DECISIONS):
+            out.add(ns or '/')
+    return sorted(out)
+
+
 def load_run(path, namespace=None) -> RunData:
     """Decode every suite topic of a recording (new or old layout, see inv_bag.compat).
 
@@ -142,100 +157,147 @@ def load_run(path, namespace=None) -> RunData:
         An old-layout message the compatibility reader cannot translate (names the file).
     """
     try:
-        return _load_run(path, namespace)
+        return _load_runs(path, [namespace])[namespace]
     except OldLayoutError as exc:
         raise OldLayoutError(f'{path}: {exc}') from None
 
 
-def _load_run(path, namespace=None) -> RunData:
-    cols = {'meas': {k: [] for k in ('step', 'run_id', 'p', 'q', 'vg', 'log_ns')},
-            'cmd': {k: [] for k in ('step', 'run_id', 'u_p', 'u_q', 'u_mag', 'p_ref', 'q_ref',
-                                    'cert', 'log_ns')},
-            'truth': {k: [] for k in ('step', 'run_id', 'vg', 'u_mag', 'u_min', 'u_max',
-                                      'violation', 'cert', 'log_ns')}}
-    run = RunData()
-    old_json = False
+def load_runs(path, namespaces) -> dict:
+    """``{namespace: RunData}``: every suite of ``namespaces`` decoded in one pass over the
+    recording (each as :func:`load_run` with that namespace gives it; the file is read and
+    decompressed once, not once per suite).
+
+    Raises
+    ------
+    inv_bag.compat.OldLayoutError
+        As :func:`load_run`.
+    """
+    try:
+        return _load_runs(path, list(namespaces))
+    except OldLayoutError as exc:
+        raise OldLayoutError(f'{path}: {exc}') from None
+
+
+class _Columns:
+    """One suite's run being decoded: its per-topic columns and message lists."""
+
+    def __init__(self) -> None:
+        self.cols = {'meas': {k: [] for k in ('step', 'run_id', 'p', 'q', 'vg', 'log_ns')},
+                     'cmd': {k: [] for k in ('step', 'run_id', 'u_p', 'u_q', 'u_mag', 'p_ref',
+                                             'q_ref', 'cert', 'log_ns')},
+                     'truth': {k: [] for k in ('step', 'run_id', 'vg', 'u_mag', 'u_min',
+                                               'u_max', 'violation', 'cert', 'log_ns')}}
+        self.run = RunData()
+        self.old_json = False
+
+    def finish(self) -> RunData:
+        run = self.run
+        note = layout_note(run.counts, self.old_json)
+        if note is not None:
+            run.notes.append(note)
+        for name, c in self.cols.items():
+            arrs = {}
+            for k, v in c.items():
+                if k == 'cert':
+                    arrs[k] = np.array(v, dtype=object)
+                elif k in ('step', 'run_id', 'log_ns'):
+                    arrs[k] = np.array(v, dtype=np.int64)
+                elif k == 'violation':
+                    arrs[k] = np.array(v, dtype=bool)
+                else:
+                    arrs[k] = np.array(v, dtype=float)
+            setattr(run, name, arrs)
+        return run
+
+
+def _load_runs(path, namespaces) -> dict:
+    """``namespaces``: a list of suite namespaces, or ``[None]`` (every topic, one run)."""
+    runs = {ns: _Columns() for ns in namespaces}
     with_json = ('decisions', 'setpoint', 'setpoint_ack')
     topics = None
-    if namespace is not None:
+    route = {}                                   # topic -> its suite's columns
+    if None not in runs:
         from inv_ros.topics import suite_topics
-        # and the shared /diagnostics, of which only this suite's statuses are kept
-        topics = list(suite_topics(namespace)) + ['/diagnostics']
-    for channel, message, m in _decoded(path, topics, run.undecodable):
-        run.counts[channel.topic] = run.counts.get(channel.topic, 0) + 1
-        # by relative name, whatever the suite's namespace (old names mapped first)
-        t = canonical_topic(channel.topic).rsplit('/', 1)[-1]
-        if t in with_json and not old_json:
-            old_json = hasattr(m.certificate, 'json')
-        if t == 'measurement':
-            c = cols['meas']
-            for k, v in (('step', m.step), ('run_id', m.run_id), ('p', m.p), ('q', m.q),
-                         ('vg', m.vg), ('log_ns', message.log_time)):
-                c[k].append(v)
-        elif t == 'command':
-            c = cols['cmd']
-            for k, v in (('step', m.step), ('run_id', m.run_id), ('u_p', m.u_p),
-                         ('u_q', m.u_q), ('u_mag', m.u_mag), ('p_ref', m.p_ref),
-                         ('q_ref', m.q_ref), ('cert', m.certificate_id),
-                         ('log_ns', message.log_time)):
-                c[k].append(v)
-        elif t == 'truth':
-            c = cols['truth']
-            for k, v in (('step', m.step), ('run_id', m.run_id), ('vg', m.vg),
-                         ('u_mag', m.u_mag), ('u_min', m.u_min), ('u_max', m.u_max),
-                         ('violation', m.violation), ('cert', m.certificate_id),
-                         ('log_ns', message.log_time)):
-                c[k].append(v)
-        elif t == 'decisions':
-            run.decisions.append({
-                'seq': m.request_seq, 'p': m.p_ref_requested, 'q': m.q_ref_requested,
-                'mode': m.mode_requested, 'dry_run': m.dry_run, 'refused': m.refused,
-                'error': m.error, 'admitted': m.admitted,
-                'scheduled': decision_scheduled(m),
-                'certificate': _cert(m.certificate) if not m.refused else None,
-                'cert_id': m.certificate.id, 'start_step': int(m.certificate.start_step),
-                'suggestion': (m.suggested_p, m.suggested_q) if m.has_suggestion else None,
-                'plan_status': str(getattr(m, 'plan_status', '')),
-                'segments': _segments(m),
-                'envelope_broken': [str(x) for x in getattr(m, 'envelope_broken', ())],
-                'log_ns': message.log_time, 'auth': _request_auth(m, message.log_time)})
-        elif channel.topic == '/diagnostics':
+        for ns in namespaces:
+            route.update({t: runs[ns] for t in suite_topics(ns)})
+        # and the shared /diagnostics, of which each suite keeps its own statuses
+        topics = list(route) + ['/diagnostics']
+    undecodable = {}
+    for channel, message, m in _decoded(path, topics, undecodable):
+        if channel.topic == '/diagnostics':
             for ds in m.status:
-                if namespace is not None and ds.hardware_id != namespace:
+                dest = runs.get(None) or runs.get(ds.hardware_id)
+                if dest is None:
                     continue
                 lv = ds.level
-                run.diagnostics.append({
+                dest.run.diagnostics.append({
                     'level': lv[0] if isinstance(lv, (bytes, bytearray)) else int(lv),
                     'name': ds.name, 'message': ds.message,
                     'values': {kv.key: kv.value for kv in ds.values},
                     'log_ns': message.log_time})
-        elif t == 'setpoint_ack':
-            run.acks.append({'id': m.certificate_id, 'accepted': m.accepted,
-                             'step': m.applied_step, 'run_id': m.run_id, 'reason': m.reason,
-                             'p': m.p_ref, 'q': m.q_ref,
-                             'certificate': _cert(m.certificate),
-                             'plan_phase': str(getattr(m, 'plan_phase', ''))})
-        elif t == 'setpoint':
-            p, q = setpoint_x_ref(m)
-            run.setpoints.append({'p': p, 'q': q,
-                                  'start_step': m.start_step, 'run_id': m.run_id,
-                                  'cert_id': m.certificate.id,
-                                  'certificate': _cert(m.certificate),
-                                  'segments': _segments(m),
-                                  'auth': _setpoint_auth(m)})
-    note = layout_note(run.counts, old_json)
-    if note is not None:
-        run.notes.append(note)
-    for name, c in cols.items():
-        arrs = {}
-        for k, v in c.items():
-            if k == 'cert':
-                arrs[k] = np.array(v, dtype=object)
-            elif k in ('step', 'run_id', 'log_ns'):
-                arrs[k] = np.array(v, dtype=np.int64)
-            elif k == 'violation':
-                arrs[k] = np.array(v, dtype=bool)
-            else:
-                arrs[k] = np.array(v, dtype=float)
-        setattr(run, name, arrs)
-    return run
+            for dest in runs.values():     # every suite saw the shared topic
+                dest.run.counts[channel.topic] = dest.run.counts.get(channel.topic, 0) + 1
+            continue
+        dest = runs[None] if None in runs else route[channel.topic]
+        _collect(dest, channel, message, m, with_json)
+    for t, n in undecodable.items():
+        for dest in ((runs[None],) if None in runs else
+                     ((route[t],) if t in route else runs.values())):
+            dest.run.undecodable[t] = dest.run.undecodable.get(t, 0) + n
+    return {ns: c.finish() for ns, c in runs.items()}
+
+
+def _collect(dest: _Columns, channel, message, m, with_json) -> None:
+    """Add one decoded message of a suite topic to its run."""
+    run, cols = dest.run, dest.cols
+    run.counts[channel.topic] = run.counts.get(channel.topic, 0) + 1
+    # by relative name, whatever the suite's namespace (old names mapped first)
+    t = canonical_topic(channel.topic).rsplit('/', 1)[-1]
+    if t in with_json and not dest.old_json:
+        dest.old_json = hasattr(m.certificate, 'json')
+    if t == 'measurement':
+        c = cols['meas']
+        for k, v in (('step', m.step), ('run_id', m.run_id), ('p', m.p), ('q', m.q),
+                     ('vg', m.vg), ('log_ns', message.log_time)):
+            c[k].append(v)
+    elif t == 'command':
+        c = cols['cmd']
+        for k, v in (('step', m.step), ('run_id', m.run_id), ('u_p', m.u_p),
+                     ('u_q', m.u_q), ('u_mag', m.u_mag), ('p_ref', m.p_ref),
+                     ('q_ref', m.q_ref), ('cert', m.certificate_id),
+                     ('log_ns', message.log_time)):
+            c[k].append(v)
+    elif t == 'truth':
+        c = cols['truth']
+        for k, v in (('step', m.step), ('run_id', m.run_id), ('vg', m.vg),
+                     ('u_mag', m.u_mag), ('u_min', m.u_min), ('u_max', m.u_max),
+                     ('violation', m.violation), ('cert', m.certificate_id),
+                     ('log_ns', message.log_time)):
+            c[k].append(v)
+    elif t == 'decisions':
+        run.decisions.append({
+            'seq': m.request_seq, 'p': m.p_ref_requested, 'q': m.q_ref_requested,
+            'mode': m.mode_requested, 'dry_run': m.dry_run, 'refused': m.refused,
+            'error': m.error, 'admitted': m.admitted,
+            'scheduled': decision_scheduled(m),
+            'certificate': _cert(m.certificate) if not m.refused else None,
+            'cert_id': m.certificate.id, 'start_step': int(m.certificate.start_step),
+            'suggestion': (m.suggested_p, m.suggested_q) if m.has_suggestion else None,
+            'plan_status': str(getattr(m, 'plan_status', '')),
+            'segments': _segments(m),
+            'envelope_broken': [str(x) for x in getattr(m, 'envelope_broken', ())],
+            'log_ns': message.log_time, 'auth': _request_auth(m, message.log_time)})
+    elif t == 'setpoint_ack':
+        run.acks.append({'id': m.certificate_id, 'accepted': m.accepted,
+                         'step': m.applied_step, 'run_id': m.run_id, 'reason': m.reason,
+                         'p': m.p_ref, 'q': m.q_ref,
+                         'certificate': _cert(m.certificate),
+                         'plan_phase': str(getattr(m, 'plan_phase', ''))})
+    elif t == 'setpoint':
+        p, q = setpoint_x_ref(m)
+        run.setpoints.append({'p': p, 'q': q,
+                              'start_step': m.start_step, 'run_id': m.run_id,
+                              'cert_id': m.certificate.id,
+                              'certificate': _cert(m.certificate),
+                              'segments': _segments(m),
+                              'auth': _setpoint_auth(m)})

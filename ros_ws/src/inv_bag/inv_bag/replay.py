@@ -11,7 +11,9 @@ Modes (see docs/replay.md):
 * ``--recertify``: every recorded admission decision re-run through the
   certificate (:func:`inv_bag.audit.recertify`); ``--audit``: also the
   violation, control-law and switching checks (:func:`inv_bag.audit.audit`).
-  Exit 1 on any mismatch. Nothing is published in these modes.
+  Exit 1 on any mismatch. Nothing is published in these modes. A fleet bag (one suite
+  per inverter namespace) is checked suite by suite, decoded in one pass;
+  ``--namespace NS`` checks (or republishes) only the suite in NS.
 * ``--recover OUT``: write a valid bag of every readable message of a
   (truncated) bag to OUT (:func:`inv_bag.mcap_bag.recover`).
 
@@ -184,9 +186,23 @@ def _messages(bags, topics):
         yield from b.messages(topics)
 
 
-def _check(path, *, do_audit: bool, tol: float, out, keys=None) -> int:
-    from inv_bag.audit import audit, recertify
-    from inv_bag.bagdata import load_run
+def _suite_selection(counts: dict, namespace):
+    """The suites to check: ``[None]`` (the whole bag as one suite, as recorded by
+    ``./run demo`` or ``./run up``), or the namespaces of a fleet bag's suites (all, or
+    ``namespace`` only). ValueError: ``namespace`` holds no suite in the bag."""
+    from inv_bag.bagdata import suite_namespaces
+    found = suite_namespaces(counts)
+    if namespace is not None:
+        ns = '/' + namespace.strip('/')
+        if ns not in found:
+            raise ValueError(f'no suite in namespace {ns} in this bag (its suites: '
+                             f'{", ".join(found) or "none"})')
+        return [ns]
+    return found if len(found) > 1 else [None]
+
+
+def _check(path, *, do_audit: bool, tol: float, out, keys=None, namespace=None) -> int:
+    from inv_bag.bagdata import load_run, load_runs
     from inv_bag.mcap_bag import bag_files, open_bag
     files = bag_files(path)
     counts: dict = {}
@@ -196,7 +212,30 @@ def _check(path, *, do_audit: bool, tol: float, out, keys=None) -> int:
                 counts[t] = counts.get(t, 0) + n
     where = str(path) if len(files) == 1 else f'{path} ({len(files)} files)'
     print(f'{where}: ' + ', '.join(f'{t} {n}' for t, n in sorted(counts.items())), file=out)
-    run = load_run(path)
+    sel = _suite_selection(counts, namespace)
+    if sel == [None]:
+        return _check_run(load_run(path), where, do_audit=do_audit, tol=tol, out=out,
+                          keys=keys)
+    # a fleet bag: each inverter's suite on its own (run ids and steps are per suite),
+    # decoded in one pass over the file
+    if namespace is None:
+        print(f'{where}: a fleet bag of {len(sel)} suites ({", ".join(sel)}): each checked '
+              'on its own (one with --namespace NS)', file=out)
+    failed = []
+    for i, (ns, run) in enumerate(load_runs(path, sel).items()):
+        print(f'\n== suite {ns} ({i + 1} of {len(sel)}) ==', file=out)
+        if _check_run(run, f'{where} {ns}', do_audit=do_audit, tol=tol, out=out,
+                      keys=keys) != EXIT_OK:
+            failed.append(ns)
+    word = 'audit' if do_audit else 'recertify'
+    print(f'\n{word} of {len(sel)} suites: '
+          + (f'FAILED: {", ".join(failed)}' if failed else 'every suite PASSED'), file=out)
+    return EXIT_MISMATCH if failed else EXIT_OK
+
+
+def _check_run(run, where, *, do_audit: bool, tol: float, out, keys=None) -> int:
+    """Re-certify (and audit) one suite's decoded run; exit status."""
+    from inv_bag.audit import audit, recertify
     for note in run.notes:
         print(f'{where}: {note}', file=out)
     if run.undecodable:                  # malformed messages that were on the wire
@@ -216,6 +255,20 @@ def _check(path, *, do_audit: bool, tol: float, out, keys=None) -> int:
         print(sa.summary(), file=out)
         ok &= sa.ok
     return EXIT_OK if ok else EXIT_MISMATCH
+
+
+def _namespace_topics(path, namespace, topics=None) -> list:
+    """The recorded topics of the suite in ``namespace`` (of ``topics`` if given).
+    ValueError: no suite there."""
+    from inv_bag.mcap_bag import bag_files, open_bag
+    from inv_ros.topics import suite_topics
+    counts: dict = {}
+    for f in bag_files(path):
+        with open_bag(f) as bag:
+            counts.update(bag.counts())
+    (ns,) = _suite_selection(counts, namespace)
+    mine = [t for t in suite_topics(ns) if t in counts]
+    return [t for t in mine if topics is None or t in set(topics)]
 
 
 def _check_envelopes(run, out) -> bool:
@@ -245,6 +298,10 @@ def main(argv=None) -> int:
                        help='speed factor on the recorded timing (default 1)')
     speed.add_argument('--fast', action='store_true', help='publish as fast as possible')
     ap.add_argument('--topics', nargs='+', metavar='TOPIC', help='republish only these topics')
+    ap.add_argument('--namespace', metavar='NS', default=None,
+                    help="only the suite in namespace NS of a fleet bag (e.g. /inv2): check "
+                         "it, or republish only its topics; default: every suite, each "
+                         "checked on its own")
     ap.add_argument('--wait', type=float, default=1.0, metavar='S',
                     help='wait up to S s for a subscriber on every topic before starting')
     ap.add_argument('--recertify', action='store_true',
@@ -293,8 +350,12 @@ def main(argv=None) -> int:
             from inv_bag.signatures import audit_keys
             keys = audit_keys(args.keys, args.admission_pub, args.operator_pub)
         if args.recertify or args.audit:
-            return _check(path, do_audit=args.audit, tol=args.tol, out=sys.stdout, keys=keys)
-        replay(path, rate=None if args.fast else args.rate, topics=args.topics, wait_s=args.wait)
+            return _check(path, do_audit=args.audit, tol=args.tol, out=sys.stdout, keys=keys,
+                          namespace=args.namespace)
+        topics = args.topics
+        if args.namespace is not None:
+            topics = _namespace_topics(path, args.namespace, topics)
+        replay(path, rate=None if args.fast else args.rate, topics=topics, wait_s=args.wait)
         return EXIT_OK
     except TruncatedBagError as exc:
         print(f'error: {exc}', file=sys.stderr)

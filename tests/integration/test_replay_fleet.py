@@ -1,0 +1,127 @@
+"""./run replay on a fleet bag: each inverter's suite checked on its own (its run ids and
+steps coincide with the others'), --namespace NS for one, an altered suite named, and the
+fleet audit as fast per recorded step as one suite's (it walked back over the other
+inverters' commands: 12 minutes for a one-minute ./run up --fleet recording)."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip('rclpy')
+from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
+
+from inv_bag import mcap_bag as mb  # noqa: E402
+from inv_bag.bagdata import load_run, load_runs, suite_namespaces  # noqa: E402
+from inv_bag.replay import main as replay_main  # noqa: E402
+from inv_interfaces.msg import Command  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+SCN = ROOT / 'ros_ws/src/inv_bringup/scenarios/fleet.yaml'
+SUITES = ['/inv1', '/inv2', '/inv3']
+
+
+@pytest.fixture(scope='module')
+def fleet_bag(tmp_path_factory):
+    bag = tmp_path_factory.mktemp('fleet') / 'fleet.mcap'
+    r = subprocess.run([sys.executable, '-m', 'inv_bringup.demo', str(SCN), '--bag', str(bag)],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    return bag
+
+
+def _copy(src, dst, *, only=None, rename=None, alter=None):
+    """Copy a bag message by message: only the topics ``only(topic)`` accepts, renamed by
+    ``rename(topic)``, data changed by ``alter(topic, data)``."""
+    with mb.open_bag(src) as b, mb.BagWriter(dst) as w:
+        ids = {}
+        for t, ty in b.topics().items():
+            if only is None or only(t):
+                ids[t] = w.add_topic(rename(t) if rename else t, ty)
+        for topic, _ty, log_ns, pub_ns, data in b.messages(list(ids)):
+            w.write(ids[topic], alter(topic, data) if alter else data, log_ns, pub_ns)
+    return dst
+
+
+def _replay(capsys, *argv):
+    rc = replay_main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return rc, out.out + out.err
+
+
+def test_each_suite_of_a_fleet_bag_is_audited_on_its_own(fleet_bag, capsys):
+    with mb.open_bag(fleet_bag) as b:
+        assert suite_namespaces(b.counts()) == SUITES
+    rc, out = _replay(capsys, fleet_bag, '--audit')
+    assert rc == 0, out[-4000:]
+    assert 'a fleet bag of 3 suites (/inv1, /inv2, /inv3)' in out, out[:2000]
+    for i, ns in enumerate(SUITES, 1):
+        assert f'== suite {ns} ({i} of 3) ==' in out, out[-4000:]
+    assert out.count('audit: PASSED') == 3 and 'audit of 3 suites: every suite PASSED' in out
+    # inv2 holds [200, 0] before any certificate (fleet3.yaml): from its commands, said so
+    assert 'hold setpoint [200, 0]' in out
+
+
+def test_one_pass_gives_what_one_suite_at_a_time_gives(fleet_bag):
+    runs = load_runs(fleet_bag, SUITES)
+    for ns in SUITES:
+        one = load_run(fleet_bag, ns)
+        assert runs[ns].counts == one.counts, ns
+        assert len(runs[ns].diagnostics) == len(one.diagnostics) > 0, ns
+        for col in ('meas', 'cmd', 'truth'):
+            for k, v in one.__dict__[col].items():
+                assert list(runs[ns].__dict__[col][k]) == list(v), (ns, col, k)
+        assert [d['cert_id'] for d in runs[ns].decisions] == \
+            [d['cert_id'] for d in one.decisions], ns
+
+
+def test_namespace_selects_one_suite(fleet_bag, capsys):
+    rc, out = _replay(capsys, fleet_bag, '--audit', '--namespace', 'inv2')
+    assert rc == 0, out[-3000:]
+    assert '== suite /inv2 (1 of 1) ==' in out and '/inv1 (' not in out, out[-3000:]
+    rc, out = _replay(capsys, fleet_bag, '--audit', '--namespace', '/inv9')
+    assert rc == 2 and 'no suite in namespace /inv9' in out and '/inv1, /inv2, /inv3' in out, out
+
+
+def test_an_altered_suite_is_the_one_named(fleet_bag, tmp_path, capsys):
+    def alter(topic, data):
+        if topic != '/inv3/command':
+            return data
+        m = deserialize_message(data, Command)
+        if m.step == 200:
+            m.u_p *= 1.001
+        return serialize_message(m)
+    bad = _copy(fleet_bag, tmp_path / 'bad.mcap', alter=alter)
+    rc, out = _replay(capsys, bad, '--audit')
+    assert rc == 1, out[-3000:]
+    assert 'audit of 3 suites: FAILED: /inv3' in out, out[-3000:]
+    inv3 = out.split('== suite /inv3')[1]
+    assert re.search(r'run \d+ step 200: command u = ', inv3), inv3[:3000]
+
+
+def test_fleet_audit_costs_per_step_what_a_single_suite_costs(fleet_bag, tmp_path, capsys):
+    """Per recorded truth step, the fleet bag's audit against the audit of one of its suites
+    copied alone into a single-suite bag (/inverter), in the same window: best of two."""
+    single = _copy(fleet_bag, tmp_path / 'single.mcap',
+                   only=lambda t: t.startswith('/inv1/'),
+                   rename=lambda t: t.replace('/inv1/', '/inverter/'))
+    steps = {'fleet': sum(len(r.truth['step']) for r in load_runs(fleet_bag, SUITES).values()),
+             'single': len(load_run(single).truth['step'])}
+    assert steps['fleet'] >= 3 * steps['single'] - 3 > 0, steps
+    best = {'fleet': float('inf'), 'single': float('inf')}
+    for _ in range(2):
+        for name, bag in (('single', single), ('fleet', fleet_bag)):
+            t0 = time.perf_counter()
+            rc, out = _replay(capsys, bag, '--audit')
+            best[name] = min(best[name], time.perf_counter() - t0)
+            assert rc == 0, (name, out[-2000:])
+    per = {k: best[k] / steps[k] for k in best}
+    ratio = per['fleet'] / per['single']
+    assert ratio < 2.0, (f'fleet audit {per["fleet"] * 1e6:.0f} us per step, single '
+                         f'{per["single"] * 1e6:.0f} us per step: ratio {ratio:.2f} >= 2 '
+                         f'({steps} truth steps, best times {best})')
