@@ -29,9 +29,11 @@ __all__ = ['main', 'format_response']
 EXIT_ADMITTED, EXIT_REJECTED, EXIT_ERROR = 0, 1, 2
 
 
-def format_response(p: float, q: float, resp, *, dry_run: bool = False) -> str:
+def format_response(p: float, q: float, resp, *, dry_run: bool = False,
+                    plan: bool = False) -> str:
     """Readable multi-line report of a RequestSetpoint response (the final outcome, with
-    the controller's ack, is :func:`format_outcome`)."""
+    the controller's ack, is :func:`format_outcome`). ``plan``: the request asked for a
+    plan (else a one-step rejection whose steady state is admissible points to ``--plan``)."""
     lines = [f'request: P_ref = {p:g} W, Q_ref = {q:g} var']
     if resp.refused:
         lines.append(f'REFUSED: {resp.error}')
@@ -75,6 +77,10 @@ def format_response(p: float, q: float, resp, *, dry_run: bool = False) -> str:
         lines.append(f'  the steady state of [{p:g}, {q:g}] itself is outside the limits '
                      f'(U in [{steady[0]:.3f}, {steady[1]:.3f}] V over V_G): it is '
                      'inadmissible from every state')
+    if not resp.admitted and not plan and steady is not None and not steady_bad:
+        lines.append(f'  the steady state of [{p:g}, {q:g}] is admissible, only the one-step '
+                     'transient is not: a certified transition plan may reach it (ask again '
+                     'with --plan)')
     if resp.has_suggestion:
         if steady_bad:
             lines.append(f'  SUGGESTION: [{resp.suggested_p:.1f}, {resp.suggested_q:.1f}] '
@@ -224,7 +230,9 @@ def main(argv=None) -> int:
     ap.add_argument('--key', default=None, metavar='FILE',
                     help='operator private key file (default $INV_OPERATOR_KEY, else '
                          'DIR/operator.key)')
-    ap.add_argument('--json', action='store_true', help='print the certificate as JSON too')
+    ap.add_argument('--json', action='store_true',
+                    help='stdout: one JSON object (the request, the certificate, the outcome '
+                         'and exit status); the human-readable lines go to stderr')
     ap.add_argument('--no-plot', action='store_true',
                     help='no text plot of the predicted worst-case U envelope')
     try:
@@ -251,7 +259,18 @@ def main(argv=None) -> int:
         print(f'error: {exc}', file=sys.stderr)
         return EXIT_ERROR
     isolate_env(domain)
-    print(f'ROS domain {domain} ({source}), namespace {ns}', flush=True)
+    out = sys.stderr if args.json else sys.stdout     # --json: stdout is JSON only
+    print(f'ROS domain {domain} ({source}), namespace {ns}', file=out, flush=True)
+    report = {'request': {'p_ref': args.p, 'q_ref': args.q, 'mode': args.mode,
+                          'dry_run': args.dry_run, 'plan': args.plan},
+              'namespace': ns, 'domain': domain}
+
+    def done(line: str, code: int) -> int:
+        print(line, file=out)
+        if args.json:
+            report.update(outcome=line.splitlines()[-1], exit_status=code)
+            print(json.dumps(report, indent=1, allow_nan=True))
+        return code
 
     import threading
 
@@ -310,18 +329,25 @@ def main(argv=None) -> int:
             print(f'error: no answer within {args.timeout:g} s', file=sys.stderr)
             return EXIT_ERROR
         resp = fut.result()
-        print(format_response(args.p, args.q, resp, dry_run=args.dry_run))
+        print(format_response(args.p, args.q, resp, dry_run=args.dry_run, plan=args.plan),
+              file=out)
         if args.plan and not resp.refused:
-            print(format_plan(resp, float(resp.certificate.ts) or 1e-3))
+            print(format_plan(resp, float(resp.certificate.ts) or 1e-3), file=out)
         is_plan = resp.plan_status == 'planned' and len(resp.segments) > 1
         if resp.admitted and not resp.refused and not args.no_plot:
             from inv_view.textplot import certificate_plot   # the view's text plot
-            print(certificate_plot(resp.certificate))
-        if args.json and not resp.refused:
-            from inv_ros.conversions import certificate_from_msg
-            d = certificate_from_msg(resp.certificate).to_dict()
-            d['id'], d['start_step'] = resp.certificate.id, int(resp.certificate.start_step)
-            print(json.dumps(d, indent=1))
+            print(certificate_plot(resp.certificate), file=out)
+        if args.json:
+            report.update(refused=bool(resp.refused), error=resp.error,
+                          admitted=bool(resp.admitted), scheduled=scheduled(resp),
+                          certificate=None)
+            if not resp.refused:
+                from inv_ros.conversions import certificate_from_msg
+                d = certificate_from_msg(resp.certificate).to_dict()
+                d['id'], d['start_step'] = resp.certificate.id, int(resp.certificate.start_step)
+                report['certificate'] = d
+                report.update(plan_status=resp.plan_status, segments=[
+                    [int(g.start_step), float(g.p_ref), float(g.q_ref)] for g in resp.segments])
         ack = None
         if not resp.refused and resp.admitted and scheduled(resp) and not args.dry_run:
             want['plan'] = is_plan
@@ -333,7 +359,7 @@ def main(argv=None) -> int:
                                        if is_plan else 0.0)
             print(f'waiting up to {wait:g} s for the controller\'s '
                   f'{"final " if is_plan else ""}ack '
-                  f'(scheduled for step {resp.certificate.start_step})', flush=True)
+                  f'(scheduled for step {resp.certificate.start_step})', file=out, flush=True)
             deadline = time.monotonic() + wait
             while not got_ack.is_set() and time.monotonic() < deadline:
                 executor.spin_once(timeout_sec=min(0.05, max(0.0, deadline - time.monotonic())))
@@ -342,11 +368,12 @@ def main(argv=None) -> int:
                 final = plan_acks.get((cid, 'completed')) or plan_acks.get((cid, 'stopped'))
                 line, code = format_plan_outcome(resp, plan_acks.get((cid, 'started')), final,
                                                  wait)
-                print(line)
-                return code
+                return done(line, code)
+        if ack is not None:
+            report['ack'] = {'accepted': bool(ack.accepted), 'applied_step': int(ack.applied_step),
+                             'reason': ack.reason}
         line, code = format_outcome(resp, args.dry_run, ack, args.ack_timeout)
-        print(line)
-        return code
+        return done(line, code)
     except Exception as exc:      # exit 2 with the reason, never a traceback
         print(f'error: {exc!r}', file=sys.stderr)
         return EXIT_ERROR

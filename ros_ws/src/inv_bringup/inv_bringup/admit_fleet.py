@@ -65,6 +65,30 @@ def format_fleet_response(p: float, q: float, r, *, dry_run: bool) -> str:
     return '\n'.join(lines)
 
 
+#: How long to look for a dispatcher when no ./run up --fleet state file says one runs, s.
+NO_STATE_WAIT_S = 5.0
+
+
+def _wait_for_dispatcher(client, service: str, domain: int, wait_s: float, no_state: bool,
+                         *, every_s: float = 5.0) -> bool:
+    """Wait up to ``wait_s`` for ``service``, saying on stderr what it waits for and, every
+    ``every_s``, that it still waits. True once the dispatcher is there."""
+    import time
+    why = ' (no ./run up --fleet state file: looking briefly)' if no_state else ''
+    print(f'waiting up to {wait_s:g} s for the fleet dispatcher at {service} on ROS domain '
+          f'{domain}{why}', file=sys.stderr, flush=True)
+    t0 = time.monotonic()
+    while True:
+        left = wait_s - (time.monotonic() - t0)
+        if left <= 0:
+            return False
+        if client.wait_for_service(timeout_sec=min(every_s, left)):
+            return True
+        if wait_s - (time.monotonic() - t0) > 0:
+            print(f'  still no dispatcher after {time.monotonic() - t0:.0f} s', file=sys.stderr,
+                  flush=True)
+
+
 def exit_code(r) -> int:
     if r.refused:
         return EXIT_ERROR
@@ -103,6 +127,11 @@ def main(argv=None) -> int:
         return EXIT_ERROR
     try:
         domain, _ns, source = resolve_join(args.domain, FLEET_NAMESPACE, args.state)
+        from inv_bringup.isolation import read_state, state_path
+        # no --domain, no --state and no state file of ./run up --fleet: most likely no fleet
+        # runs at all; look for a dispatcher briefly instead of for the whole --timeout
+        no_state = args.domain is None and args.state is None and \
+            read_state(state_path(FLEET_NAMESPACE)) is None
     except ValueError as exc:
         print(f'error: {exc}', file=sys.stderr)
         return EXIT_ERROR
@@ -123,10 +152,17 @@ def main(argv=None) -> int:
     service = f'{FLEET_NAMESPACE}/request_fleet'
     try:
         client = node.create_client(RequestFleet, service)
-        if not client.wait_for_service(timeout_sec=args.timeout):
-            print(f'error: no dispatcher at {service} on ROS domain {domain} within '
-                  f'{args.timeout:g} s: is the fleet running (./run up --fleet FLEET.yaml)?',
-                  file=sys.stderr)
+        wait = min(args.timeout, NO_STATE_WAIT_S) if no_state else args.timeout
+        if not _wait_for_dispatcher(client, service, domain, wait, no_state):
+            if no_state:
+                print(f'error: no fleet: no state file of ./run up --fleet at '
+                      f'{state_path(FLEET_NAMESPACE)} and no dispatcher at {service} on ROS '
+                      f'domain {domain} within {wait:g} s: start one with ./run up --fleet '
+                      'FLEET.yaml (or pass --domain N of a running fleet)', file=sys.stderr)
+            else:
+                print(f'error: no dispatcher at {service} on ROS domain {domain} within '
+                      f'{wait:g} s: is the fleet running (./run up --fleet FLEET.yaml)?',
+                      file=sys.stderr)
             return EXIT_ERROR
         req = RequestFleet.Request(p_total=args.p, q_total=args.q, mode='',
                                    dry_run=args.dry_run, plan=args.plan)
