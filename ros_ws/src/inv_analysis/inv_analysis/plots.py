@@ -16,7 +16,7 @@ import numpy as np
 
 __all__ = ['VERDICT_STYLE', 'RegionRequest', 'Zoom', 'plot_region', 'plot_timeseries',
            'region_figure', 'timeseries_figure',
-           'zoom_for', 'text_overlaps', 'SUGGESTION_MARGIN']
+           'zoom_for', 'text_overlaps', 'in_drawn_domain', 'SUGGESTION_MARGIN']
 
 #: Margin (V) the admission node's suggestions keep to both limits (drawn in the zooms).
 SUGGESTION_MARGIN = 0.05
@@ -147,8 +147,36 @@ def _planned_points(params, pts, x0, gain, ts):
     return np.array(got, dtype=float).reshape(-1, 2)
 
 
+#: The domain the region figure computes (``paper_domain``'s defaults): P, Q ranges and the
+#: smallest power factor.
+_DOMAIN_P, _DOMAIN_Q, _DOMAIN_PF = (0.0, 8000.0), (-2500.0, 200.0), 0.95
+
+
+def in_drawn_domain(p: float, q: float) -> bool:
+    """Whether the setpoint (W, var) lies in the domain the region figure draws (the
+    paper's: P in [0, 8000] W, Q in [-2500, 200] var, power factor >= 0.95)."""
+    if not (math.isfinite(p) and math.isfinite(q)):
+        return False
+    s = math.hypot(p, q)
+    return (_DOMAIN_P[0] <= p <= _DOMAIN_P[1] and _DOMAIN_Q[0] <= q <= _DOMAIN_Q[1]
+            and s > 0 and p >= _DOMAIN_PF * s * (1 - 1e-12))
+
+
+def _domain_outline():
+    """Vertices (P, Q) of the drawn domain's boundary, closed."""
+    k = math.tan(math.acos(_DOMAIN_PF))          # |Q| <= k P
+    (p0, p1), (q0, q1) = _DOMAIN_P, _DOMAIN_Q
+    pts = [(0.0, 0.0), (min(q1 / k, p1), min(q1, k * p1)), (p1, q1), (p1, q0),
+           (min(-q0 / k, p1), max(q0, -k * p1)), (0.0, 0.0)]
+    return np.array(pts)
+
+
 def region_figure(params, gain, ts, requests, *, title=''):
-    """The figure of :func:`plot_region` (not saved); (figure, panels)."""
+    """The figure of :func:`plot_region` (not saved); (figure, panels).
+
+    The region is computed on the paper's domain only (outlined); a request outside it is
+    drawn where it is and named in its panel's title as outside the domain (no region is
+    computed there: its verdict is its own certificate's)."""
     from inv_certificate import achievable_mask
     from inv_certificate.domain import paper_domain
     plt = _plt()
@@ -176,6 +204,7 @@ def region_figure(params, gain, ts, requests, *, title=''):
             planned = _planned_points(params, pts[steady & ~ok], x0, gain, ts)
             ax.scatter(planned[:, 0], planned[:, 1], s=7, c='#5fae6e', lw=0)
         ax.plot(*x0, marker='*', ms=13, color='k', ls='none', zorder=5)
+        ax.plot(*_domain_outline().T, color='0.45', lw=0.8, ls='--', zorder=2)
         items = []
         for r in reqs:
             st = VERDICT_STYLE[r.verdict]
@@ -185,8 +214,11 @@ def region_figure(params, gain, ts, requests, *, title=''):
         nums = ', '.join(str(r.number) for r in reqs)
         extra = '' if planned is None else \
             f'; + {len(planned)} with a plan (1/{PLAN_STRIDE} sampled)'
+        outside = [str(r.number) for r in reqs if not in_drawn_domain(r.p, r.q)]
+        beyond = '' if not outside else \
+            f'\n{", ".join("#" + n for n in outside)}: outside the computed domain (dashed)'
         ax.set_title(f'from x0 = [{x0[0]:.0f} W, {x0[1]:.0f} var]: request{"s" if len(reqs) > 1 else ""} '
-                     f'{nums}\n{ok.sum()} of {pts.shape[0]} domain points admitted{extra}',
+                     f'{nums}\n{ok.sum()} of {pts.shape[0]} domain points admitted{extra}{beyond}',
                      fontsize=9)
         ax.grid(alpha=0.3)
         ys = [r.q for r in requests if math.isfinite(r.q)] + [200.0, -2500.0]
@@ -207,12 +239,18 @@ def region_figure(params, gain, ts, requests, *, title=''):
                Patch(color='#5fae6e', label='reached with a certified plan from x0 (plan '
                      f'requests\' panels; every {PLAN_STRIDE}th point)'),
                Line2D([], [], marker='*', color='k', ls='none', ms=12,
-                      label='x0: the state the certificates start from')]
+                      label='x0: the state the certificates start from'),
+               Line2D([], [], color='0.45', lw=0.8, ls='--',
+                      label='domain computed: P 0-8000 W, Q -2500-200 var, PF >= 0.95')]
+
     for v, st in VERDICT_STYLE.items():
         handles.append(Line2D([], [], marker=st['marker'], color=st['color'], mfc=st['mfc'],
                               mew=2, ms=8, ls='none', label=st['label']))
-    fig.legend(handles=handles, loc='lower center', ncol=3, fontsize=8, frameon=False)
+    fig.legend(handles=handles, loc='lower center', ncol=4, fontsize=8, frameon=False)
     head = title or 'Achievable setpoints, each request against the region from its own state'
+    if any(not in_drawn_domain(r.p, r.q) for r in requests if r.x0 is not None):
+        head += ('\na request outside the dashed domain has no region computed around it: '
+                 'its verdict is its own certificate\'s')
     if refused:
         head += '\nrefused (no certificate, not drawn): ' + ', '.join(
             f'#{r.number} [{r.p:g}, {r.q:g}]' for r in refused)
@@ -238,14 +276,22 @@ class Zoom:
     envelope: object
     side: str
     witness: tuple | None = None
+    segments: int = 1         # a plan: its number of segments (the envelope is the plan's)
 
 
 def zoom_for(number, kind, params, x0, x_ref, gain, ts, start_step, side, witness=None,
-             *, steps=None) -> Zoom:
-    """A :class:`Zoom` with the envelope predicted from the certificate's x0, x_ref, K, ts."""
+             *, steps=None, segments=None) -> Zoom:
+    """A :class:`Zoom` with the envelope predicted from the certificate's x0, x_ref, K, ts.
+
+    ``segments``: a plan's ``((start_step, (P_ref, Q_ref)), ...)`` relative to its start
+    (the last at ``x_ref``): the envelope is then the plan's, every segment in turn, which
+    is what its certificate proved (not the one-step transition to ``x_ref``).
+    """
     from inv_certificate.trajectory import voltage_envelope
-    env = voltage_envelope(params, [(0, (x_ref[0], x_ref[1]))], x0, gain, ts=ts, steps=steps)
-    return Zoom(int(number), kind, int(start_step), env, side, witness)
+    segs = [(0, (x_ref[0], x_ref[1]))] if not segments else \
+        [(int(s), (float(v[0]), float(v[1]))) for s, v in segments]
+    env = voltage_envelope(params, segs, x0, gain, ts=ts, steps=steps)
+    return Zoom(int(number), kind, int(start_step), env, side, witness, len(segs))
 
 
 def _dedupe_steps(m):
@@ -383,6 +429,8 @@ def _zoom_panel(ax, z, run, params, ts):
             note = (f'\nU applied {applied.min():.1f}-{applied.max():.1f} V '
                     f'({"below" if applied.max() < y0 else "above"} this view)')
     what = 'switch' if z.kind == 'switch' else 'witness'
+    if z.segments > 1:
+        what = f'plan of {z.segments} segments'
     ax.set_title(f'#{z.number} {what}, {z.side} limit\nworst-case margin {env.margin:+.3f} V'
                  f'{note}', fontsize=8)
     ax.set_xlabel('time from its first command (ms)', fontsize=8)

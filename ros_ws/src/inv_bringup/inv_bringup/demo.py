@@ -183,7 +183,12 @@ def _figures(scn, bag: Path, rows, run):
         args = (params_from_msg(c.params), tuple(c.x0), tuple(c.x_ref), tuple(c.gain), c.ts,
                 c.start_step)
         if v == 'applied':
-            zooms.append(zoom_for(i, 'switch', *args, c.binding_limit))
+            # a plan: its own envelope, segment after segment (what its certificate proved)
+            segs = tuple((int(g.start_step), (float(g.p_ref), float(g.q_ref)))
+                         for g in getattr(resp, 'segments', ())) \
+                if getattr(resp, 'plan_status', '') == 'planned' else ()
+            zooms.append(zoom_for(i, 'switch', *args, c.binding_limit,
+                                  segments=segs if len(segs) > 1 else None))
         elif v == 'rejected' and c.has_witness and c.witness_step >= 0:
             zooms.append(zoom_for(i, 'witness', *args, c.witness_limit,
                                   (c.witness_time, c.witness_u, c.witness_limit),
