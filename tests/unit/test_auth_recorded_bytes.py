@@ -1,0 +1,177 @@
+"""The signed byte layouts do not change: bytes and signatures recorded from fixed keys.
+
+``tests/data/auth_signed_vectors.json`` was generated once, with the code of commit
+65b1b90 (before the signed-message tables), from fixed Ed25519 seeds and fixed fields
+of every signed message (requests, setpoints and plans, reservations, fleet requests),
+and from filled ROS messages through each message converter of that time. Ed25519
+signatures are deterministic, so the same key over the same bytes gives the same
+signature: the code of today must produce every recorded byte string and signature
+exactly, and verify each signature.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from cryptography.hazmat.primitives.asymmetric import ed25519
+
+from inv_auth.keys import key_id
+from inv_auth.request_auth import RequestFields, request_bytes, sign_request
+from inv_auth.setpoint_auth import SetpointFields, setpoint_bytes, sign_setpoint
+from inv_auth.fleet_auth import (FleetRequestFields, ReservationFields, fleet_request_bytes,
+                                 reservation_bytes, sign_fleet_request, sign_reservation)
+
+VECTORS = json.loads((Path(__file__).parents[1] / 'data' / 'auth_signed_vectors.json').read_text())
+KEYS = {n: ed25519.Ed25519PrivateKey.from_private_bytes(bytes.fromhex(s))
+        for n, s in VECTORS['seeds'].items()}
+P = (0.05, 1e-3, 314.159, 108.0, 112.0, 104.0, 116.0)
+G = (0.01, -0.002, 0.003, 0.04)
+
+
+def _dec(v):
+    if isinstance(v, dict):
+        return bytes.fromhex(v['hex']) if 'hex' in v else float(v['float'])
+    if isinstance(v, list):
+        return tuple(_dec(x) for x in v)
+    return v
+
+
+def _fields(case):
+    return {k: _dec(v) for k, v in case['fields'].items()}
+
+
+KINDS = {
+    'request': ('operator', RequestFields, sign_request, request_bytes),
+    'setpoint': ('admission', SetpointFields, sign_setpoint, setpoint_bytes),
+    'reservation': ('dispatcher', ReservationFields, sign_reservation, reservation_bytes),
+    'fleet_request': ('operator', FleetRequestFields, sign_fleet_request, fleet_request_bytes),
+}
+CASES = [(kind, i) for kind in KINDS for i in range(len(VECTORS[kind]))]
+
+
+def test_the_keys_are_the_recorded_ones():
+    assert {n: key_id(k) for n, k in KEYS.items()} == VECTORS['key_ids']
+
+
+@pytest.mark.parametrize('kind,i', CASES)
+def test_signing_recorded_fields_gives_the_recorded_bytes_and_signature(kind, i):
+    case = VECTORS[kind][i]
+    signer, fields_type, sign, to_bytes = KINDS[kind]
+    s = sign(KEYS[signer], fields_type(**_fields(case)))
+    assert s.fields.namespace == case['signed_namespace']
+    assert to_bytes(s.fields, s.key_id).hex() == case['bytes']
+    assert s.signature.hex() == case['signature']
+    KEYS[signer].public_key().verify(bytes.fromhex(case['signature']), bytes.fromhex(case['bytes']))
+
+
+# ------------------------------------------------------------------ from messages
+pytest.importorskip('rclpy')
+from inv_interfaces.msg import PlanSegment, Setpoint  # noqa: E402
+from inv_interfaces.srv import RequestFleet, RequestSetpoint, ReserveSetpoint  # noqa: E402
+
+from inv_admission import auth_glue as adm_glue  # noqa: E402
+from inv_controller import auth_glue as ctl_glue  # noqa: E402
+from inv_auth.fleet_auth import fleet_request_fields_from, reservation_fields_from  # noqa: E402
+import signing as test_signing  # noqa: E402
+
+N1, N2, N3 = bytes(range(16)), bytes(range(100, 164)), b'\xff' * 16
+SEGMENTS = ((0, 1000.0, -100.0), (40, 5000.0, -1500.0), (95, 8000.0, -3000.0))
+
+
+def _setpoint_msg(plan: bool) -> Setpoint:
+    m = Setpoint()
+    m.start_step, m.run_id, m.pairing_token = 77, 5, 'pair-1'
+    c = m.certificate
+    c.id, c.admitted, c.x_ref, c.gain, c.ts = 'cid-9', True, [8000.0, -3000.0], list(G), 1e-4
+    for n, v in zip(('r', 'l', 'omega', 'vg_min', 'vg_max', 'u_min', 'u_max'), P):
+        setattr(c.params, n, v)
+    if plan:
+        m.segments = [PlanSegment(start_step=s, p_ref=p, q_ref=q) for s, p, q in SEGMENTS]
+    m.request_key_id, m.request_nonce = VECTORS['key_ids']['operator'], list(N2)
+    return m
+
+
+def _recorded(converter, plan=None):
+    return next(m for m in VECTORS['messages']
+                if m['converter'].startswith(converter) and m.get('plan') == plan)
+
+
+def _controller_bytes(m) -> bytes:
+    """What the controller verifies: the signed bytes of the fields it reads from ``m``."""
+    return setpoint_bytes(ctl_glue.fields_from_msg(m), m.key_id)
+
+
+@pytest.mark.parametrize('plan', [False, True])
+def test_a_setpoint_signed_by_the_test_helper_reads_back_to_the_recorded_bytes(plan):
+    rec = _recorded('tests/signing.py', plan)
+    m = test_signing.sign_setpoint_msg(_setpoint_msg(plan), KEYS['admission'], '/inverter',
+                                       sequence=1000 + plan, stamp_ns=2000 + plan)
+    assert bytes(m.signature).hex() == rec['signature']
+    assert _controller_bytes(m).hex() == rec['bytes']
+
+
+class _FixedAdmission:
+    """An admission's signing with a fixed sequence and stamp (the recorded ones)."""
+
+    namespace, pairing_token = '/inv7', 'pair-1'
+
+    def __init__(self, plan):
+        self.plan = plan
+
+    def sign_setpoint(self, fields):
+        import dataclasses
+        return sign_setpoint(KEYS['admission'], dataclasses.replace(
+            fields, namespace=self.namespace, pairing_token=self.pairing_token,
+            sequence=3000 + self.plan, stamp_ns=4000 + self.plan))
+
+
+class _Request:
+    key_id, nonce = VECTORS['key_ids']['operator'], list(N2)
+
+
+@pytest.mark.parametrize('plan', [False, True])
+def test_a_setpoint_signed_by_the_admission_carries_the_recorded_envelope_and_bytes(plan):
+    rec = _recorded('inv_admission sign_into', plan)
+    m = _setpoint_msg(plan)
+    adm_glue.sign_into(_FixedAdmission(plan), m, _Request(), params=P)
+    assert bytes(m.signature).hex() == rec['signature']
+    env = dict(rec['envelope'], request_nonce=bytes.fromhex(rec['envelope']['request_nonce']))
+    got = {k: getattr(m, k) for k in env}
+    got['request_nonce'] = bytes(got['request_nonce'])
+    assert got == env
+    assert _controller_bytes(m).hex() == rec['bytes']
+
+
+def _request_msg():
+    return RequestSetpoint.Request(p_ref=3000.0, q_ref=-1000.0, mode='paper', dry_run=False,
+                                   plan=True, target_namespace='/inverter',
+                                   key_id=VECTORS['key_ids']['operator'], nonce=list(N1),
+                                   stamp_ns=99)
+
+
+def _reservation_msg():
+    return ReserveSetpoint.Request(op=2, txn_id='tx', p_ref=1.0, q_ref=2.0, mode='', plan=True,
+                                   switch_time=5.0, deadline=6.0, switch_step=7,
+                                   target_namespace='/inv1',
+                                   key_id=VECTORS['key_ids']['dispatcher'], nonce=list(N3),
+                                   stamp_ns=8)
+
+
+def _fleet_msg():
+    return RequestFleet.Request(p_total=9.0, q_total=-9.0, mode='steady', dry_run=True,
+                                plan=False, target_namespace='/fleet',
+                                key_id=VECTORS['key_ids']['operator'], nonce=list(N2), stamp_ns=11)
+
+
+@pytest.mark.parametrize('converter,message,to_bytes', [
+    ('request message', _request_msg,
+     lambda r: request_bytes(adm_glue.request_fields_from(adm_glue._Req(r)), r.key_id)),
+    ('reservation message', _reservation_msg,
+     lambda r: reservation_bytes(reservation_fields_from(r), r.key_id)),
+    ('fleet request message', _fleet_msg,
+     lambda r: fleet_request_bytes(fleet_request_fields_from(r), r.key_id)),
+])
+def test_a_request_message_reads_to_the_recorded_bytes(converter, message, to_bytes):
+    assert to_bytes(message()).hex() == _recorded(converter)['bytes']
