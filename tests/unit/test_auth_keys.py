@@ -110,6 +110,19 @@ def test_private_key_errors_are_one_line(tmp_path, content, match):
     assert '\n' not in str(ei.value) and str(p) in str(ei.value)
 
 
+@pytest.mark.parametrize('beside', [False, True])
+def test_a_public_key_given_as_the_private_key_says_so_not_chmod(tmp_path, beside):
+    """``--key operator.pub`` (mode 0644, as every .pub) names the mistake, not a chmod."""
+    priv, pub = write_key_pair(tmp_path, 'operator')
+    if not beside:
+        priv.unlink()
+    with pytest.raises(KeyFileError) as ei:
+        load_private_key(pub, what='operator key')
+    msg = str(ei.value)
+    assert 'holds a public key, not a private key' in msg and 'chmod' not in msg, msg
+    assert (f'pass the private key {priv}' in msg) is beside, msg
+
+
 @pytest.mark.parametrize('content, match', [
     (None, 'does not exist'),
     (b'garbage', 'not a PEM public key'),

@@ -232,12 +232,16 @@ def load_private_key(path, *, what: str = 'private key') -> ed25519.Ed25519Priva
     """
     p = Path(path).expanduser()
     data = _read(p, what)
+    if b'PUBLIC KEY' in data and b'PRIVATE KEY' not in data:
+        # before the mode check: a .pub is world-readable by design, chmod is not the fix
+        beside = p.with_suffix('.key')
+        fix = (f'pass the private key {beside}' if p.suffix == '.pub' and beside.is_file()
+               else 'pass the private key file (NAME.key, mode 600), not NAME.pub')
+        raise KeyFileError(f'{what} {p} holds a public key, not a private key: {fix}')
     mode = stat.S_IMODE(os.stat(p).st_mode)
     if mode & 0o077:
         raise KeyFileError(f'{what} {p} is accessible by group or others (mode {mode:04o}); '
                            f'refusing to use it: run chmod 600 {p}')
-    if b'PUBLIC KEY' in data and b'PRIVATE KEY' not in data:
-        raise KeyFileError(f'{what} {p} holds a public key, not a private key')
     try:
         key = serialization.load_pem_private_key(data, password=None)
     except TypeError:
