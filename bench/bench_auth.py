@@ -47,8 +47,9 @@ import numpy as np
 
 from inv_auth.keys import ephemeral_keyset
 from inv_auth.noncestore import NonceStore
-from inv_auth.request_auth import RequestFields, RequestVerifier, sign_request
-from inv_auth.setpoint_auth import SequenceCounter, SetpointFields, SetpointVerifier, sign_setpoint
+from inv_auth.sequence import SequenceCounter
+from inv_auth.signed import RequestFields, SetpointFields, sign
+from inv_auth.verify import NonceVerifier, SetpointVerifier
 from inv_certificate.certificate import certify
 from inv_core import PlantParams
 
@@ -97,8 +98,9 @@ def main(argv=None) -> int:
         store = NonceStore(Path(tmp) / 'nonces')
         store_sync = NonceStore(Path(tmp) / 'nonces-fsync', fsync=True)
         counter = SequenceCounter(Path(tmp) / 'seq')
-        rv = RequestVerifier(ks.trusted(), 10.0, store, namespace='/inverter')
-        rv_sync = RequestVerifier(ks.trusted(), 10.0, store_sync, namespace='/inverter')
+        rv = NonceVerifier(RequestFields, ks.trusted(), 10.0, store, namespace='/inverter')
+        rv_sync = NonceVerifier(RequestFields, ks.trusted(), 10.0, store_sync,
+                                namespace='/inverter')
         sv = SetpointVerifier(ks.admission.public_key(), 1.0, namespace='/inverter',
                               pairing_token='bench')
 
@@ -116,7 +118,7 @@ def main(argv=None) -> int:
         for i in range(n):
             c0 = time.thread_time()
             t0 = time.perf_counter()
-            sr = sign_request(ks.operator, RequestFields(3000.0 + i, -600.0, 'sampled'))
+            sr = sign(ks.operator, RequestFields(3000.0 + i, -600.0, 'sampled'))
             t1 = time.perf_counter()
             r = rv.verify(sr.fields, sr.key_id, sr.signature, time.time_ns())
             t2 = time.perf_counter()
@@ -125,7 +127,7 @@ def main(argv=None) -> int:
                                       start_step=20 + i, p_ref=3000.0 + i, q_ref=-600.0,
                                       gain=(0.08, 0.06, -0.02, 0.16), ts=1e-3, params=params,
                                       request_key_id=sr.key_id, request_nonce=sr.fields.nonce)
-            ss = sign_setpoint(ks.admission, f, counter=counter)
+            ss = sign(ks.admission, f, counter=counter)
             t3 = time.perf_counter()
             s = sv.verify(ss.fields, ss.key_id, ss.signature, time.time_ns())
             t4 = time.perf_counter()
@@ -137,7 +139,7 @@ def main(argv=None) -> int:
             t_sverify.append(t4 - t3)
             t_total.append(t4 - t0)
         for i in range(min(n, 300)):
-            sr = sign_request(ks.operator, RequestFields(1.0 + i, 0.0))
+            sr = sign(ks.operator, RequestFields(1.0 + i, 0.0))
             t = time.perf_counter()
             refused += rv_sync.verify(sr.fields, sr.key_id, sr.signature, time.time_ns()) is not None
             t_verify_sync.append(time.perf_counter() - t)
@@ -228,11 +230,11 @@ def _load_runs(a, domain) -> bool:
     runs = {False: [], True: []}
     # where the time goes: the admission's request callback and its signature check, in
     # CPU time of the executor thread (what a loaded machine does not inflate much)
-    from inv_admission import auth_glue
+    from inv_admission import authorization
     cb_cpu, auth_cpu = {False: [], True: []}, {False: [], True: []}
     kind_cpu = {}             # (signed, kind of answer) -> CPU times of the callback
     mode = [False]
-    check = auth_glue.check_request
+    check = authorization.check_request
 
     def timed_check(auth, request):
         t = time.thread_time()
@@ -255,7 +257,7 @@ def _load_runs(a, domain) -> bool:
                 cb_cpu[mode[0]].append(dt)
                 kind_cpu.setdefault((mode[0], _kind(req, resp)), []).append(dt)
         srv.callback = timed_callback
-        auth_glue.check_request = timed_check
+        authorization.check_request = timed_check
         time.sleep(1.0)
         try:
             # U S S U: each kind runs once early and once late in the same suite
@@ -270,7 +272,7 @@ def _load_runs(a, domain) -> bool:
                 print(f'   {"signed  " if signed else "unsigned"} run: {st.summary()}',
                       flush=True)
         finally:
-            auth_glue.check_request = check
+            authorization.check_request = check
             srv.callback = callback
     ok_all = True
     p99s = {}

@@ -117,7 +117,7 @@ def realtime(n, seconds, requests, ts, directory, commit=True, processes='invert
     bag = Path(directory) / f'fleet{n}.mcap'
     cmds = fleet_commands(fleet, ff, record=str(bag), processes=processes,
                           dispatcher_params=[('max_measurement_age', 5.0)])
-    from inv_auth.fleet_auth import sign_fleet_request_msg
+    from inv_auth.signed import FleetRequestFields, sign_message
     from inv_auth.keys import ephemeral_keyset
     # a throw-away key set: the admissions accept the dispatcher's signed reservations and
     # the commit below is signed by the operator key (docs/security.md 4b)
@@ -181,9 +181,9 @@ def realtime(n, seconds, requests, ts, directory, commit=True, processes='invert
                 core.append(r.compute_time_s)
             time.sleep(max(0.0, gap - (time.perf_counter() - t)))
         if commit:
-            r, _dt = _call(cli, sign_fleet_request_msg(
+            r, _dt = _call(cli, sign_message(
                 RequestFleet.Request(p_total=500.0 * n, q_total=-40.0 * n, dry_run=False),
-                keyset.operator), 60.0)
+                keyset.operator, FleetRequestFields, '/fleet'), 60.0)
             if r is None:
                 commit_note = 'commit: no answer within 60 s'
             elif not r.applied:

@@ -21,8 +21,7 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 
 from inv_auth.keys import generate_key, key_id  # noqa: E402
-from inv_auth.node_auth import sign_request_msg  # noqa: E402
-from inv_auth.request_auth import RequestFields, sign_request  # noqa: E402
+from inv_auth.signed import RequestFields, sign, sign_message  # noqa: E402
 from inv_bringup.up import node_commands, start, stop  # noqa: E402
 from inv_interfaces.msg import Setpoint, SetpointAck  # noqa: E402
 from inv_interfaces.srv import RequestSetpoint  # noqa: E402
@@ -68,19 +67,19 @@ def test_attacks_over_dds_are_refused_and_the_operator_is_applied(tmp_path, test
         # the admission has measurements once an open dry run is certified
         assert wait_until(lambda: call(_req(500.0, 0.0, dry_run=True)).admitted, timeout=30.0)
         op, stranger = test_keys.operator, generate_key()
-        tampered = sign_request_msg(_req(500.0, 0.0), op, '/inverter')
+        tampered = sign_message(_req(500.0, 0.0), op, RequestFields, '/inverter')
         tampered.q_ref = 50.0
-        old = sign_request(op, RequestFields(500.0, 0.0, '', False, False, '/inverter', None,
+        old = sign(op, RequestFields(500.0, 0.0, '', False, False, '/inverter', None,
                                              time.time_ns() - 120 * 10**9))
         expired = _req(500.0, 0.0)
         expired.target_namespace, expired.key_id = old.fields.namespace, old.key_id
         expired.nonce, expired.stamp_ns = bytes(old.fields.nonce), old.fields.stamp_ns
         expired.signature = bytes(old.signature)
         for req, code in [(_req(500.0, 0.0), 'unsigned'),
-                          (sign_request_msg(_req(500.0, 0.0), stranger, '/inverter'),
+                          (sign_message(_req(500.0, 0.0), stranger, RequestFields, '/inverter'),
                            'unknown_key'),
                           (tampered, 'bad_signature'), (expired, 'expired'),
-                          (sign_request_msg(_req(500.0, 0.0), op, '/inverter2'),
+                          (sign_message(_req(500.0, 0.0), op, RequestFields, '/inverter2'),
                            'wrong_namespace')]:
             r = call(req)
             assert r.refused and not r.scheduled and r.auth_code == code, (code, r.error)

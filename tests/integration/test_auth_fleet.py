@@ -22,8 +22,8 @@ from waiting import wait_until
 rclpy = pytest.importorskip('rclpy')
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 
-from inv_auth.fleet_auth import (ReservationFields, sign_fleet_request_msg,  # noqa: E402
-                                 sign_reservation, sign_reservation_msg)
+from inv_auth.signed import (FleetRequestFields, ReservationFields, sign,  # noqa: E402
+                             sign_message)
 from inv_auth.keys import (add_trusted, ephemeral_keyset, generate_key, key_id,  # noqa: E402
                            load_private_key, write_key_pair)
 from inv_interfaces.msg import Decision, Setpoint, SetpointAck  # noqa: E402
@@ -81,8 +81,8 @@ def _same_op(req, **changes):
 
 
 def _signed_at(key, req, namespace, stamp_ns):
-    """``req`` signed with an explicit stamp (sign_reservation_msg stamps now)."""
-    s = sign_reservation(key, ReservationFields(
+    """``req`` signed with an explicit stamp (sign_message stamps now)."""
+    s = sign(key, ReservationFields(
         op=int(req.op), txn_id=req.txn_id, p_ref=req.p_ref, q_ref=req.q_ref, mode=req.mode,
         plan=bool(req.plan), switch_time=req.switch_time, deadline=req.deadline, switch_step=int(req.switch_step),
         namespace=namespace), now_ns=stamp_ns)
@@ -115,9 +115,11 @@ def test_only_dispatcher_signed_reservations_apply(ros_context, keyset, tmp_path
         # ---- PREPARE: unsigned / forged / wrong-namespace ones reserve nothing
         for req, code in [
                 (_op(PREPARE, 'evil-0'), 'unsigned'),
-                (sign_reservation_msg(_op(PREPARE, 'evil-1'), stranger, '/inv1'), 'unknown_key'),
-                (sign_reservation_msg(_op(PREPARE, 'evil-2'), operator, '/inv1'), 'unknown_key'),
-                (sign_reservation_msg(_op(PREPARE, 'evil-3'), disp, '/inv2'),
+                (sign_message(_op(PREPARE, 'evil-1'), stranger, ReservationFields,
+                              '/inv1'), 'unknown_key'),
+                (sign_message(_op(PREPARE, 'evil-2'), operator, ReservationFields,
+                              '/inv1'), 'unknown_key'),
+                (sign_message(_op(PREPARE, 'evil-3'), disp, ReservationFields, '/inv2'),
                  'wrong_namespace')]:
             r = _call(cli, req)
             assert not r.ok and r.auth_code == code, (code, r.reason)
@@ -125,43 +127,44 @@ def test_only_dispatcher_signed_reservations_apply(ros_context, keyset, tmp_path
         assert adm.reservations.held is None
 
         # ---- the genuine PREPARE (dispatcher key) reserves the share
-        prep = sign_reservation_msg(_op(PREPARE, 'txn-a'), disp, '/inv1')
+        prep = sign_message(_op(PREPARE, 'txn-a'), disp, ReservationFields, '/inv1')
         r = _call(cli, prep)
         assert r.ok and r.auth_code == '' and r.state == 'reserved', r.reason
         assert r.certificate.admitted and int(r.switch_step) == SWITCH
         assert adm.reservations.held.signer == key_id(disp)
 
         # ---- every attack on the COMMIT is refused and changes nothing
-        genuine = sign_reservation_msg(_op(COMMIT, 'txn-a'), disp, '/inv1')
+        genuine = sign_message(_op(COMMIT, 'txn-a'), disp, ReservationFields, '/inv1')
         genuine.switch_time, genuine.deadline = prep.switch_time, prep.deadline
-        genuine = sign_reservation_msg(genuine, disp, '/inv1')     # same fields as PREPARE
-        tampered = sign_reservation_msg(_same_op(genuine), disp, '/inv1')
+        genuine = sign_message(genuine, disp, ReservationFields,
+                               '/inv1')     # same fields as PREPARE
+        tampered = sign_message(_same_op(genuine), disp, ReservationFields, '/inv1')
         tampered.p_ref = 700.0                                     # certifiable, not signed
-        flipped = sign_reservation_msg(_same_op(genuine), disp, '/inv1')
+        flipped = sign_message(_same_op(genuine), disp, ReservationFields, '/inv1')
         flipped.plan = True                                        # the plan flag, not signed
-        forged = sign_reservation_msg(_same_op(genuine), stranger, '/inv1')
+        forged = sign_message(_same_op(genuine), stranger, ReservationFields, '/inv1')
         forged.key_id = key_id(disp)                               # claims to be the dispatcher
         now_ns = time.time_ns()
         attacks = [
             (_same_op(genuine), 'unsigned'),
-            (sign_reservation_msg(_same_op(genuine), stranger, '/inv1'), 'unknown_key'),
-            (sign_reservation_msg(_same_op(genuine), operator, '/inv1'), 'unknown_key'),
+            (sign_message(_same_op(genuine), stranger, ReservationFields, '/inv1'), 'unknown_key'),
+            (sign_message(_same_op(genuine), operator, ReservationFields, '/inv1'), 'unknown_key'),
             (forged, 'bad_signature'),
             (tampered, 'bad_signature'),
             (flipped, 'bad_signature'),
             (_signed_at(disp, _same_op(genuine), '/inv1', now_ns - 60 * 10**9), 'expired'),
             (_signed_at(disp, _same_op(genuine), '/inv1', now_ns + 60 * 10**9), 'future'),
-            (sign_reservation_msg(_same_op(genuine), disp, '/inv2'), 'wrong_namespace'),
+            (sign_message(_same_op(genuine), disp, ReservationFields, '/inv2'), 'wrong_namespace'),
             (prep, 'replayed'),                      # the genuine PREPARE again
             # authentic, but by another authorized dispatcher than the one that prepared
-            (sign_reservation_msg(_same_op(genuine), disp2, '/inv1'), ''),
+            (sign_message(_same_op(genuine), disp2, ReservationFields, '/inv1'), ''),
             # authentic, same dispatcher, but not the prepared share
-            (sign_reservation_msg(_same_op(genuine, p_ref=700.0), disp, '/inv1'), ''),
+            (sign_message(_same_op(genuine, p_ref=700.0), disp, ReservationFields, '/inv1'), ''),
             # authentic, same dispatcher and share, but a plan the PREPARE did not ask for
-            (sign_reservation_msg(_same_op(genuine, plan=True), disp, '/inv1'), ''),
+            (sign_message(_same_op(genuine, plan=True), disp, ReservationFields, '/inv1'), ''),
             # an unsigned / foreign ABORT must not release the reservation either
             (_same_op(genuine, op=ABORT), 'unsigned'),
-            (sign_reservation_msg(_same_op(genuine, op=ABORT), disp2, '/inv1'), ''),
+            (sign_message(_same_op(genuine, op=ABORT), disp2, ReservationFields, '/inv1'), ''),
         ]
         for i, (req, code) in enumerate(attacks):
             r = _call(cli, req)
@@ -222,16 +225,18 @@ def test_fleet_request_to_apply_needs_an_operator_signature(ros_context, keyset)
         def req(dry_run=False):
             return RequestFleet.Request(p_total=2400.0, q_total=-150.0, mode='',
                                         dry_run=dry_run)
-        tampered = sign_fleet_request_msg(req(), ks.operator)
+        tampered = sign_message(req(), ks.operator, FleetRequestFields, '/fleet')
         tampered.p_total = 2000.0
-        replay = sign_fleet_request_msg(req(dry_run=True), ks.operator)
+        replay = sign_message(req(dry_run=True), ks.operator, FleetRequestFields, '/fleet')
         assert not _call(fs.client, replay).refused                 # accepted once
         for r_msg, code in [(req(), 'unsigned'),
-                            (sign_fleet_request_msg(req(), stranger), 'unknown_key'),
+                            (sign_message(req(), stranger, FleetRequestFields,
+                                          '/fleet'), 'unknown_key'),
                             # the dispatcher's own key is no operator
-                            (sign_fleet_request_msg(req(), ks.dispatcher), 'unknown_key'),
+                            (sign_message(req(), ks.dispatcher, FleetRequestFields,
+                                          '/fleet'), 'unknown_key'),
                             (tampered, 'bad_signature'),
-                            (sign_fleet_request_msg(req(), ks.operator, '/inv1'),
+                            (sign_message(req(), ks.operator, FleetRequestFields, '/inv1'),
                              'wrong_namespace'),
                             (replay, 'replayed')]:
             r = _call(fs.client, r_msg)
@@ -242,7 +247,8 @@ def test_fleet_request_to_apply_needs_an_operator_signature(ros_context, keyset)
         # an unsigned dry run stays open; the operator-signed request applies
         r = _call(fs.client, req(dry_run=True))
         assert not r.refused and r.achievable, r.error or r.reason
-        r = _call(fs.client, sign_fleet_request_msg(req(), ks.operator), timeout=60.0)
+        r = _call(fs.client, sign_message(req(), ks.operator, FleetRequestFields,
+                                          '/fleet'), timeout=60.0)
         assert not r.refused and r.auth_code == '', r.error
         assert r.applied and 'committed' in r.reason, r.reason
         assert all(len(a.core.schedule.entries) == len(before[n]) + 1

@@ -20,8 +20,7 @@ from waiting import wait_until
 
 rclpy = pytest.importorskip('rclpy')
 
-from inv_auth.fleet_auth import (ReservationFields, sign_reservation,  # noqa: E402
-                                 sign_reservation_msg)
+from inv_auth.signed import ReservationFields, sign, sign_message  # noqa: E402
 from inv_auth.keys import generate_key, key_id  # noqa: E402
 from inv_bringup.fleet_up import fleet_commands, start_fleet, stop_fleet  # noqa: E402
 from inv_fleet import load_fleet  # noqa: E402
@@ -67,12 +66,12 @@ def test_forged_reservations_over_dds_are_refused(tmp_path, ros_context):
                                            switch_step=0)
         stranger = generate_key()
         disp = ks.dispatcher
-        forged = sign_reservation_msg(op(1, 'x'), stranger, '/inv1')
+        forged = sign_message(op(1, 'x'), stranger, ReservationFields, '/inv1')
         forged.key_id = key_id(disp)
-        tampered = sign_reservation_msg(op(1, 'y'), disp, '/inv1')
+        tampered = sign_message(op(1, 'y'), disp, ReservationFields, '/inv1')
         tampered.p_ref = 200.0
         old = op(1, 'z')
-        s = sign_reservation(disp, ReservationFields(
+        s = sign(disp, ReservationFields(
             op=1, txn_id='z', p_ref=old.p_ref, q_ref=old.q_ref, mode='sampled',
             switch_time=old.switch_time, deadline=old.deadline, switch_step=0,
             namespace='/inv1'), now_ns=time.time_ns() - 120 * 10**9)
@@ -80,16 +79,17 @@ def test_forged_reservations_over_dds_are_refused(tmp_path, ros_context):
             bytes(s.fields.nonce)
         old.stamp_ns, old.signature = s.fields.stamp_ns, bytes(s.signature)
         attacks = [(op(1, 'a'), 'unsigned'), (op(2, 'a'), 'unsigned'), (op(3, 'a'), 'unsigned'),
-                   (sign_reservation_msg(op(1, 'b'), stranger, '/inv1'), 'unknown_key'),
-                   (sign_reservation_msg(op(1, 'c'), ks.operator, '/inv1'), 'unknown_key'),
+                   (sign_message(op(1, 'b'), stranger, ReservationFields, '/inv1'), 'unknown_key'),
+                   (sign_message(op(1, 'c'), ks.operator, ReservationFields,
+                                 '/inv1'), 'unknown_key'),
                    (forged, 'bad_signature'), (tampered, 'bad_signature'), (old, 'expired'),
-                   (sign_reservation_msg(op(1, 'd'), disp, '/inv2'), 'wrong_namespace')]
+                   (sign_message(op(1, 'd'), disp, ReservationFields, '/inv2'), 'wrong_namespace')]
         for req, code in attacks:
             r = _call(cli, req)
             assert not r.ok and r.auth_code == code, (code, r.auth_code, r.reason)
         assert _call(cli, ReserveSetpoint.Request(op=4)).state == 'idle'     # nothing held
         # the genuine transaction; its PREPARE replayed is refused
-        prep = sign_reservation_msg(op(1, 'txn-dds'), disp, '/inv1')
+        prep = sign_message(op(1, 'txn-dds'), disp, ReservationFields, '/inv1')
         r = _call(cli, prep)
         assert r.ok and r.state == 'reserved', r.reason
         r = _call(cli, prep)
@@ -98,7 +98,7 @@ def test_forged_reservations_over_dds_are_refused(tmp_path, ros_context):
                                       q_ref=prep.q_ref, mode='sampled',
                                       switch_time=prep.switch_time, deadline=prep.deadline,
                                       switch_step=0)
-        r = _call(cli, sign_reservation_msg(com, disp, '/inv1'))
+        r = _call(cli, sign_message(com, disp, ReservationFields, '/inv1'))
         assert r.ok and r.state == 'committed', r.reason
         cid = r.certificate.id
         assert wait_until(lambda: any(a.certificate_id == cid and a.accepted for a in acks),

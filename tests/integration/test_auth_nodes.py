@@ -21,8 +21,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 
 from inv_auth.keys import generate_key, key_id  # noqa: E402
-from inv_auth.node_auth import sign_request_msg  # noqa: E402
-from inv_auth.request_auth import RequestFields, sign_request  # noqa: E402
+from inv_auth.signed import RequestFields, sign, sign_message  # noqa: E402
 from inv_bringup.suite import Suite, SuiteConfig  # noqa: E402
 from inv_interfaces.msg import Decision, Setpoint, SetpointAck  # noqa: E402
 from inv_interfaces.srv import RequestSetpoint  # noqa: E402
@@ -48,8 +47,8 @@ def _req(p, q, *, dry_run=False):
 
 
 def _signed_at(key, p, q, stamp_ns, namespace='/inverter'):
-    """A request signed with an explicit stamp (sign_request_msg stamps now)."""
-    s = sign_request(key, RequestFields(p, q, '', False, False, namespace, None, stamp_ns))
+    """A request signed with an explicit stamp (sign_message stamps now)."""
+    s = sign(key, RequestFields(p, q, '', False, False, namespace, None, stamp_ns))
     r = _req(p, q)
     r.target_namespace, r.key_id = s.fields.namespace, s.key_id
     r.nonce, r.stamp_ns, r.signature = bytes(s.fields.nonce), s.fields.stamp_ns, bytes(s.signature)
@@ -65,19 +64,19 @@ def test_only_operator_signed_requests_are_applied(ros_context):
         s.run_to(20)
         op = s.keys.operator
         stranger = generate_key()
-        tampered = sign_request_msg(_req(500.0, 0.0), op, '/inverter')
+        tampered = sign_message(_req(500.0, 0.0), op, RequestFields, '/inverter')
         tampered.p_ref = 400.0                                  # admissible, but not signed
-        forged_id = sign_request_msg(_req(500.0, 0.0), stranger, '/inverter')
+        forged_id = sign_message(_req(500.0, 0.0), stranger, RequestFields, '/inverter')
         forged_id.key_id = key_id(op)                           # claims to be the operator
-        replay = sign_request_msg(_req(300.0, 0.0), op, '/inverter')
+        replay = sign_message(_req(300.0, 0.0), op, RequestFields, '/inverter')
         attacks = [
             (_req(500.0, 0.0), 'unsigned'),
-            (sign_request_msg(_req(500.0, 0.0), stranger, '/inverter'), 'unknown_key'),
+            (sign_message(_req(500.0, 0.0), stranger, RequestFields, '/inverter'), 'unknown_key'),
             (forged_id, 'bad_signature'),
             (tampered, 'bad_signature'),
             (_signed_at(op, 500.0, 0.0, time.time_ns() - 60 * 10**9), 'expired'),
             (_signed_at(op, 500.0, 0.0, time.time_ns() + 60 * 10**9), 'future'),
-            (sign_request_msg(_req(500.0, 0.0), op, '/other'), 'wrong_namespace'),
+            (sign_message(_req(500.0, 0.0), op, RequestFields, '/other'), 'wrong_namespace'),
         ]
         published0 = s.admission.published['/inverter/setpoint']
         for req, code in attacks:
@@ -95,8 +94,8 @@ def test_only_operator_signed_requests_are_applied(ros_context):
         assert wait_until(lambda: s.controller.core.active[:2] == (300.0, 0.0))
         # dry runs stay open unsigned; the dispatcher is a trusted principal too
         assert s.request(500.0, 0.0, dry_run=True, sign=False).admitted
-        by_dispatcher = s.request(0, 0, req=sign_request_msg(_req(500.0, 0.0),
-                                                             s.keys.dispatcher, '/inverter'))
+        by_dispatcher = s.request(0, 0, req=sign_message(_req(500.0, 0.0), s.keys.dispatcher,
+                                                         RequestFields, '/inverter'))
         assert by_dispatcher.scheduled, by_dispatcher.error
         s.run_to(by_dispatcher.certificate.start_step + 2)
         assert wait_until(lambda: s.controller.core.active[:2] == (500.0, 0.0))
@@ -123,7 +122,7 @@ def test_nonce_store_refuses_a_replay_across_an_admission_restart(ros_context, t
     from rclpy.executors import SingleThreadedExecutor
 
     from inv_ros.spin import SpinThread
-    req = sign_request_msg(_req(500.0, 0.0), test_keys.operator, '/restarting')
+    req = sign_message(_req(500.0, 0.0), test_keys.operator, RequestFields, '/restarting')
     answers = []
     for _ in range(2):
         node = AdmissionNode(context=ros_context, namespace='/restarting')
@@ -165,7 +164,7 @@ def test_require_signed_dry_run_closes_dry_runs(ros_context, test_keys):
         assert cli.wait_for_service(timeout_sec=10.0)
         out = []
         for req in (_req(500.0, 0.0, dry_run=True),
-                    sign_request_msg(_req(500.0, 0.0, dry_run=True), test_keys.operator,
+                    sign_message(_req(500.0, 0.0, dry_run=True), test_keys.operator, RequestFields,
                                      '/closed')):
             fut = cli.call_async(req)
             assert wait_until(fut.done, timeout=10.0)

@@ -177,9 +177,9 @@ def test_no_measurement_then_stale_then_fresh(ros_context, test_keys):
         cli = node.create_client(RequestSetpoint, '/alone/request_setpoint')
         assert cli.wait_for_service(timeout_sec=10.0)
         done = threading.Event()
-        from inv_auth.node_auth import sign_request_msg
-        fut = cli.call_async(sign_request_msg(RequestSetpoint.Request(p_ref=500.0, q_ref=0.0),
-                                              test_keys.operator, '/alone'))
+        from inv_auth.signed import RequestFields, sign_message
+        fut = cli.call_async(sign_message(RequestSetpoint.Request(p_ref=500.0, q_ref=0.0),
+                                              test_keys.operator, RequestFields, '/alone'))
         fut.add_done_callback(lambda _f: done.set())
         assert done.wait(10.0)
         r = fut.result()

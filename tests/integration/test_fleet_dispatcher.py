@@ -127,9 +127,10 @@ class FleetHarness:
         req = RequestFleet.Request(p_total=float(p), q_total=float(q), mode=mode,
                                    dry_run=dry_run, plan=plan)
         if not dry_run:                  # applied: signed by the test's operator key
-            from inv_auth.fleet_auth import sign_fleet_request_msg
+            from inv_auth.signed import FleetRequestFields, sign_message
             from inv_bringup.suite import _keyset
-            sign_fleet_request_msg(req, _keyset(os.environ['INV_KEYS_DIR'])[0].operator)
+            sign_message(req, _keyset(os.environ['INV_KEYS_DIR'])[0].operator, FleetRequestFields,
+                         '/fleet')
         fut = self.client.call_async(req)
         done = threading.Event()
         fut.add_done_callback(lambda _f: done.set())

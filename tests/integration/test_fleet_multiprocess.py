@@ -87,11 +87,11 @@ def test_fleet_of_four_over_dds_commit_and_the_bag(tmp_path, ros_context, proces
                                    [1600.0, -100.0], atol=1e-6)
         # a commit: applied at every inverter, or (on this loaded machine) compensated; never
         # half-applied once final
-        from inv_auth.fleet_auth import sign_fleet_request_msg
+        from inv_auth.signed import FleetRequestFields, sign_message
         from inv_bringup.suite import _keyset
-        r = _call(node, cli, sign_fleet_request_msg(   # applied: signed by the operator key
+        r = _call(node, cli, sign_message(   # applied: signed by the operator key
             RequestFleet.Request(p_total=1600.0, q_total=-100.0, dry_run=False),
-            _keyset(os.environ['INV_KEYS_DIR'])[0].operator), 60.0)
+            _keyset(os.environ['INV_KEYS_DIR'])[0].operator, FleetRequestFields, '/fleet'), 60.0)
         assert not r.refused, r.error
         assert ('committed' in r.reason) == r.applied
         assert r.applied or 'compensated' in r.reason or 'aborted' in r.reason, r.reason

@@ -22,7 +22,7 @@ from inv_core.defaults import DEFAULT_GAIN  # noqa: E402
 from inv_interfaces.msg import Command, Measurement, Setpoint, SetpointAck  # noqa: E402
 from inv_interfaces.srv import RequestSetpoint  # noqa: E402
 from inv_ros.spin import SpinThread  # noqa: E402
-from inv_auth.node_auth import sign_request_msg  # noqa: E402
+from inv_auth.signed import RequestFields, sign_message  # noqa: E402
 from signing import sign_setpoint_msg  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'unit'))
@@ -163,8 +163,8 @@ def test_two_suites_side_by_side_do_not_see_each_other(ros_context, test_keys):
         assert a.admission.core.latest.vg == pytest.approx(110.0)
         assert b.admission.core.latest.vg == pytest.approx(108.0)
         r = _call(op, RequestSetpoint, '/inv_a/request_setpoint',
-                  sign_request_msg(RequestSetpoint.Request(p_ref=500.0, q_ref=0.0),
-                                   test_keys.operator, '/inv_a'))
+                  sign_message(RequestSetpoint.Request(p_ref=500.0, q_ref=0.0),
+                                   test_keys.operator, RequestFields, '/inv_a'))
         assert r.scheduled, r.error
         a.sim.set_parameters([Parameter('stop_at_step', value=200)])
         b.sim.set_parameters([Parameter('stop_at_step', value=200)])

@@ -8,9 +8,8 @@ import pytest
 from cryptography.hazmat.primitives.asymmetric import ed25519
 
 from inv_auth.audit import UNAUTHORISED, verify_bag_signatures
-from inv_auth.request_auth import (BAD_SIGNATURE, EXPIRED, MALFORMED, REPLAYED, UNKNOWN_KEY,
-                                   UNSIGNED, RequestFields, sign_request)
-from inv_auth.setpoint_auth import SetpointFields, sign_setpoint
+from inv_auth.signed import RequestFields, SetpointFields, read_fields, sign
+from inv_auth.verify import BAD_SIGNATURE, EXPIRED, MALFORMED, REPLAYED, UNKNOWN_KEY, UNSIGNED
 
 NOW = 1_765_000_000_000_000_000
 S = 1_000_000_000
@@ -33,7 +32,7 @@ def _sp_record(ss, applied=True, **extra):
     f = ss.fields
     d = dict(namespace=f.namespace, pairing_token=f.pairing_token,
              certificate_id=f.certificate_id, admitted=f.admitted, run_id=f.run_id,
-             start_step=f.start_step, p_ref=f.segments[0][1], q_ref=f.segments[0][2],
+             start_step=f.start_step, segments=f.segments, plan=f.plan,
              gain=list(f.gain), ts=f.ts, params=list(f.params), request_key_id=f.request_key_id,
              request_nonce=f.request_nonce, sequence=f.sequence, stamp_ns=f.stamp_ns,
              key_id=ss.key_id, signature=ss.signature, applied=applied)
@@ -44,7 +43,7 @@ def _sp_record(ss, applied=True, **extra):
 def _session(keys, n=5):
     reqs, sps = [], []
     for i in range(n):
-        sr = sign_request(keys['op'], RequestFields(1000.0 + i, -100.0, 'sampled'),
+        sr = sign(keys['op'], RequestFields(1000.0 + i, -100.0, 'sampled'),
                           now_ns=NOW + i * S)
         reqs.append(_req_record(sr, applied=True))
         f = SetpointFields.single(namespace='/inverter', pairing_token='t', certificate_id=f'c{i}',
@@ -53,7 +52,7 @@ def _session(keys, n=5):
                                   ts=1e-3, params=PARAMS, request_key_id=sr.key_id,
                                   request_nonce=sr.fields.nonce, sequence=10 + i,
                                   stamp_ns=NOW + i * S + 5000)
-        sps.append(_sp_record(sign_setpoint(keys['adm'], f)))
+        sps.append(_sp_record(sign(keys['adm'], f)))
     return reqs, sps
 
 
@@ -69,7 +68,8 @@ def test_clean_session_passes(keys):
     assert 'PASS' in a.summary()
 
 
-@pytest.mark.parametrize('field, value', [('p_ref', 1000.5), ('q_ref', 0.0), ('run_id', 2),
+@pytest.mark.parametrize('field, value', [('segments', ((0, (1000.5, -100.0)),)),
+                                          ('segments', ((0, (1000.0, 0.0)),)), ('run_id', 2),
                                           ('start_step', 21), ('gain', [0.0, 0.0, 0.0, 0.0]),
                                           ('params', [0.13] + list(PARAMS[1:])),
                                           ('certificate_id', 'forged'), ('sequence', 99)])
@@ -84,10 +84,10 @@ def test_a_tampered_applied_setpoint_fails_the_audit(keys, field, value):
 
 def test_refused_attacks_in_the_bag_are_reported_not_failed(keys):
     reqs, sps = _session(keys)
-    forged = {**sps[1], 'p_ref': 9000.0, 'applied': False}
+    forged = {**sps[1], 'segments': ((0, (9000.0, -100.0)),), 'applied': False}
     replay = {**sps[2], 'applied': False}
     unsigned = {**sps[3], 'signature': b'', 'key_id': '', 'applied': False}
-    other = sign_setpoint(keys['evil'], SetpointFields.from_mapping(sps[4]))
+    other = sign(keys['evil'], read_fields(SetpointFields, sps[4], by='name'))
     by_evil = {**sps[4], 'key_id': other.key_id, 'signature': other.signature, 'applied': False}
     a = _audit(keys, reqs, sps + [forged, replay, unsigned, by_evil])
     assert a.ok
@@ -123,15 +123,17 @@ def test_keys_come_from_the_caller_not_the_bag(keys):
     reqs, sps = _session(keys)
     resigned = []
     for r in sps:
-        ss = sign_setpoint(keys['evil'], SetpointFields.from_mapping({**r, 'p_ref': 7000.0}))
-        resigned.append({**r, 'p_ref': 7000.0, 'key_id': ss.key_id, 'signature': ss.signature})
+        moved = {**r, 'segments': ((0, (7000.0, -100.0)),)}
+        ss = sign(keys['evil'], read_fields(SetpointFields, moved, by='name'))
+        resigned.append({**moved, 'key_id': ss.key_id, 'signature': ss.signature})
     a = _audit(keys, reqs, resigned)
     assert not a.ok and {i.code for i in a.failures} == {UNKNOWN_KEY}
 
 
 def test_malformed_records_are_reported(keys):
     reqs, sps = _session(keys, 1)
-    a = _audit(keys, reqs, [{**sps[0], 'p_ref': float('nan')}, {**sps[0], 'params': [1.0]}])
+    a = _audit(keys, reqs, [{**sps[0], 'segments': ((0, (float('nan'), 0.0)),)},
+                                     {**sps[0], 'params': [1.0]}])
     assert [i.code for i in a.failures] == [MALFORMED, MALFORMED]
 
 

@@ -1,6 +1,6 @@
 """Signed fleet messages: the reservation (two-phase commit) and fleet-request bytes against
 an independent encoder written from docs/security.md §4b, and every refusal of their
-verifiers (the common SignedVerifier core)."""
+verifiers (the one NonceVerifier)."""
 
 from __future__ import annotations
 
@@ -12,13 +12,11 @@ import pytest
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import ed25519
 
-from inv_auth.fleet_auth import (FleetRequestFields, FleetRequestVerifier, ReservationFields,
-                                 ReservationVerifier, fleet_request_bytes, reservation_bytes,
-                                 sign_fleet_request, sign_reservation)
+from inv_auth.signed import (FleetRequestFields, RequestFields, ReservationFields, sign,
+                             signed_bytes)
 from inv_auth.noncestore import NonceStore
-from inv_auth.request_auth import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED,
-                                   UNKNOWN_KEY, UNSIGNED, WRONG_NAMESPACE, RequestFields,
-                                   RequestVerifier, sign_request)
+from inv_auth.verify import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED, UNKNOWN_KEY,
+                             UNSIGNED, WRONG_NAMESPACE, NonceVerifier)
 
 NOW = 1_765_000_000_000_000_000          # ns
 S = 1_000_000_000
@@ -65,13 +63,13 @@ def _res(disp, now=NOW, **kw):
                 switch_time=1765000003.5, deadline=1765000003.0, switch_step=0,
                 namespace='/inv1')
     base.update(kw)
-    return sign_reservation(disp, ReservationFields(**base), now_ns=now)
+    return sign(disp, ReservationFields(**base), now_ns=now)
 
 
 def _rv(disp, **kw):
-    return ReservationVerifier({'d': ('dispatcher', disp.public_key())}, kw.pop('window_s', 10.0),
-                               kw.pop('nonce_store', None), namespace=kw.pop('namespace', '/inv1'),
-                               **kw)
+    return NonceVerifier(ReservationFields, {'d': ('dispatcher', disp.public_key())},
+                         kw.pop('window_s', 10.0), kw.pop('nonce_store', None),
+                         namespace=kw.pop('namespace', '/inv1'), **kw)
 
 
 def test_reservation_bytes_match_the_documented_layout(disp):
@@ -82,7 +80,7 @@ def test_reservation_bytes_match_the_documented_layout(disp):
                               plan=plan, switch_time=1.25, deadline=-3.5,
                               switch_step=2**64 - 1, namespace='/inv1', nonce=nonce,
                               stamp_ns=-7)
-        assert reservation_bytes(f, kid) == _independent_reservation(
+        assert signed_bytes(f, kid) == _independent_reservation(
             kid, '/inv1', 1, 'txn-ä', -0.0, 1e300, '', int(plan), 1.25, -3.5, 2**64 - 1,
             nonce, -7)
     s = _res(disp)
@@ -101,7 +99,7 @@ def test_fleet_request_bytes_match_the_documented_layout(disp):
     f = FleetRequestFields(p_total=1600.0, q_total=-100.0, mode='sampled', plan=True,
                            dry_run=False, namespace='/fleet', nonce=nonce, stamp_ns=NOW)
     kid = _kid(disp)
-    assert fleet_request_bytes(f, kid) == _independent_fleet(
+    assert signed_bytes(f, kid) == _independent_fleet(
         kid, '/fleet', 1600.0, -100.0, 'sampled', 1, 0, nonce, NOW)
 
 
@@ -155,13 +153,13 @@ def test_reservation_refusals(disp, other):
 
 def test_signature_kinds_are_not_interchangeable(disp):
     """A dispatcher-signed request_setpoint is not a reservation and vice versa (tags)."""
-    req = sign_request(disp, RequestFields(p_ref=500.0, q_ref=-20.0, namespace='/inv1'),
+    req = sign(disp, RequestFields(p_ref=500.0, q_ref=-20.0, namespace='/inv1'),
                        now_ns=NOW)
     res = _res(disp)
     rv = _rv(disp)
     spoof = dataclasses.replace(res.fields, nonce=req.fields.nonce, stamp_ns=NOW)
     assert rv.verify(spoof, req.key_id, req.signature, NOW).code == BAD_SIGNATURE
-    qv = RequestVerifier({'d': ('dispatcher', disp.public_key())}, namespace='/inv1')
+    qv = NonceVerifier(RequestFields, {'d': ('dispatcher', disp.public_key())}, namespace='/inv1')
     spoof = dataclasses.replace(req.fields, nonce=res.fields.nonce)
     assert qv.verify(spoof, res.key_id, res.signature, NOW).code == BAD_SIGNATURE
 
@@ -175,31 +173,32 @@ def test_nonce_store_shared_with_requests_survives_restart(tmp_path, disp):
         assert _rv(disp, nonce_store=store).verify(
             s.fields, s.key_id, s.signature, NOW).code == REPLAYED
         # the same store also refuses the nonce under the request verifier
-        req = sign_request(disp, RequestFields(p_ref=1.0, q_ref=0.0, namespace='/inv1',
+        req = sign(disp, RequestFields(p_ref=1.0, q_ref=0.0, namespace='/inv1',
                                                nonce=s.fields.nonce), now_ns=NOW)
-        qv = RequestVerifier({'d': ('dispatcher', disp.public_key())}, 10.0, store,
+        qv = NonceVerifier(RequestFields, {'d': ('dispatcher', disp.public_key())}, 10.0, store,
                              namespace='/inv1')
         assert qv.verify(req.fields, req.key_id, req.signature, NOW).code == REPLAYED
 
 
 def test_fleet_request_verifier(disp, other):
-    v = FleetRequestVerifier({'o': ('operator', disp.public_key())})
+    v = NonceVerifier(FleetRequestFields, {'o': ('operator', disp.public_key())},
+                      namespace='/fleet')
     dry = FleetRequestFields(p_total=1.0, q_total=2.0, dry_run=True, nonce=None, stamp_ns=0)
     assert v.verify(dry, '', b'', NOW) is None                      # open dry run
-    assert FleetRequestVerifier({}, require_signed_dry_run=True).verify(
+    assert NonceVerifier(FleetRequestFields, {}, require_signed_dry_run=True).verify(
         dry, '', b'', NOW).code == UNSIGNED
     apply = dataclasses.replace(dry, dry_run=False)
     assert v.verify(apply, '', b'', NOW).code == UNSIGNED
-    s = sign_fleet_request(disp, FleetRequestFields(p_total=1600.0, q_total=-100.0), now_ns=NOW)
+    s = sign(disp, FleetRequestFields(p_total=1600.0, q_total=-100.0), now_ns=NOW)
     assert v.verify(s.fields, s.key_id, s.signature, NOW) is None
     assert v.verify(s.fields, s.key_id, s.signature, NOW).code == REPLAYED
     t = dataclasses.replace(s.fields, p_total=1e6)
     assert v.verify(t, s.key_id, s.signature, NOW).code == BAD_SIGNATURE
-    o = sign_fleet_request(other, FleetRequestFields(p_total=1.0, q_total=0.0), now_ns=NOW)
+    o = sign(other, FleetRequestFields(p_total=1.0, q_total=0.0), now_ns=NOW)
     assert v.verify(o.fields, o.key_id, o.signature, NOW).code == UNKNOWN_KEY
-    w = sign_fleet_request(disp, FleetRequestFields(p_total=1.0, q_total=0.0,
+    w = sign(disp, FleetRequestFields(p_total=1.0, q_total=0.0,
                                                     namespace='/other'), now_ns=NOW)
     assert v.verify(w.fields, w.key_id, w.signature, NOW).code == WRONG_NAMESPACE
-    e = sign_fleet_request(disp, FleetRequestFields(p_total=1.0, q_total=0.0),
+    e = sign(disp, FleetRequestFields(p_total=1.0, q_total=0.0),
                            now_ns=NOW - 60 * S)
     assert v.verify(e.fields, e.key_id, e.signature, NOW).code == EXPIRED

@@ -11,11 +11,10 @@ from types import SimpleNamespace
 import pytest
 
 from inv_auth.keys import KeyFileError, KeyPaths, ephemeral_keyset, init_keys
-from inv_auth.node_auth import (AdmissionAuth, ControllerAuth, request_fields_from,
-                                sign_operator_request, state_file)
-from inv_auth.request_auth import (BAD_SIGNATURE, REPLAYED, UNKNOWN_KEY, UNSIGNED,
-                                   WRONG_NAMESPACE, RequestFields, sign_request)
-from inv_auth.setpoint_auth import SetpointFields, sign_setpoint
+from inv_auth.keys import load_private_key
+from inv_auth.node_auth import AdmissionAuth, ControllerAuth, state_file
+from inv_auth.signed import RequestFields, SetpointFields, read_fields, sign
+from inv_auth.verify import BAD_SIGNATURE, REPLAYED, UNKNOWN_KEY, UNSIGNED, WRONG_NAMESPACE
 from inv_core import PlantParams
 
 
@@ -23,7 +22,7 @@ def _msg_like(sr):
     """A RequestSetpoint request as rclpy hands it (uint8[] as array.array)."""
     f = sr.fields
     return SimpleNamespace(p_ref=f.p_ref, q_ref=f.q_ref, mode=f.mode, plan=f.plan,
-                           dry_run=f.dry_run, namespace=f.namespace,
+                           dry_run=f.dry_run, target_namespace=f.namespace,
                            nonce=array.array('B', f.nonce), stamp_ns=f.stamp_ns,
                            key_id=sr.key_id, signature=array.array('B', sr.signature))
 
@@ -45,10 +44,10 @@ def test_signed_request_to_applied_setpoint_and_restarts(keyset):
     paths = keyset.paths
     adm = AdmissionAuth(paths, namespace='/inverter', pairing_token='pair-1')
     ctl = ControllerAuth(paths, namespace='/inverter', pairing_token='pair-1')
-    sr = sign_operator_request(paths, RequestFields(3000.0, -600.0, 'sampled',
-                                                    namespace='/inverter'))
+    sr = sign(load_private_key(paths.operator_key, what='operator key'),
+              RequestFields(3000.0, -600.0, 'sampled', namespace='/inverter'))
     req = _msg_like(sr)
-    fields = request_fields_from(req)
+    fields = read_fields(RequestFields, req)
     assert adm.check_request(fields, req.key_id, req.signature) is None
     assert adm.signer(req.key_id) == 'operator'
     ss = adm.sign_setpoint(_setpoint(fields, req.key_id))
@@ -62,7 +61,7 @@ def test_signed_request_to_applied_setpoint_and_restarts(keyset):
     # admission restart: the nonce store and the sequence survive
     adm2 = AdmissionAuth(paths, namespace='/inverter', pairing_token='pair-1')
     assert adm2.check_request(fields, req.key_id, req.signature).code == REPLAYED
-    sr2 = sign_request(keyset.operator, RequestFields(3100.0, -600.0, namespace='/inverter'))
+    sr2 = sign(keyset.operator, RequestFields(3100.0, -600.0, namespace='/inverter'))
     assert adm2.check_request(sr2.fields, sr2.key_id, sr2.signature) is None
     ss2 = adm2.sign_setpoint(_setpoint(sr2.fields, sr2.key_id, 1))
     assert ss2.fields.sequence > ss.fields.sequence
@@ -85,7 +84,7 @@ def test_a_second_suite_refuses_what_the_first_accepted(keyset):
     a1 = AdmissionAuth(paths, namespace='/inv1', pairing_token='p1')
     a2 = AdmissionAuth(paths, namespace='/inv2', pairing_token='p2')
     c2 = ControllerAuth(paths, namespace='/inv2', pairing_token='p2')
-    sr = sign_request(keyset.operator, RequestFields(1.0, 2.0, namespace='/inv1'))
+    sr = sign(keyset.operator, RequestFields(1.0, 2.0, namespace='/inv1'))
     assert a1.check_request(sr.fields, sr.key_id, sr.signature) is None
     assert a2.check_request(sr.fields, sr.key_id, sr.signature).code == WRONG_NAMESPACE
     ss = a1.sign_setpoint(_setpoint(sr.fields, sr.key_id))
@@ -103,12 +102,12 @@ def test_requests_from_an_untrusted_operator_and_setpoints_from_another_admissio
     other = ephemeral_keyset(tmp_path / 'other')
     adm = AdmissionAuth(keyset.paths, namespace='/inverter')
     ctl = ControllerAuth(keyset.paths, namespace='/inverter', pairing_token='')
-    sr = sign_request(other.operator, RequestFields(1.0, 2.0))
+    sr = sign(other.operator, RequestFields(1.0, 2.0))
     assert adm.check_request(sr.fields, sr.key_id, sr.signature).code == UNKNOWN_KEY
     assert adm.check_request(sr.fields, '', b'').code == UNSIGNED
     f = dataclasses.replace(_setpoint(sr.fields, sr.key_id), namespace='/inverter', sequence=1,
                             stamp_ns=time.time_ns())
-    forged = sign_setpoint(other.admission, f)
+    forged = sign(other.admission, f)
     assert ctl.check_setpoint(forged.fields, forged.key_id, forged.signature).code == UNKNOWN_KEY
     # the other admission's signature presented under this admission's key id
     assert ctl.check_setpoint(forged.fields, ctl.verifier.key_id,
@@ -124,7 +123,7 @@ def test_missing_keys_are_one_line_start_up_errors(tmp_path):
     with pytest.raises(KeyFileError, match='admission public key .* does not exist'):
         ControllerAuth(paths, namespace='/inverter', pairing_token='')
     with pytest.raises(KeyFileError, match='operator key .* ./run keys init'):
-        sign_operator_request(paths, RequestFields(1.0, 2.0))
+        load_private_key(paths.operator_key, what='operator key')
     init_keys(tmp_path / 'none')
     (tmp_path / 'none' / 'admission.key').chmod(0o644)
     with pytest.raises(KeyFileError, match='chmod 600'):

@@ -18,10 +18,8 @@ import pytest
 from cryptography.hazmat.primitives.asymmetric import ed25519
 
 from inv_auth.keys import key_id
-from inv_auth.request_auth import RequestFields, request_bytes, sign_request
-from inv_auth.setpoint_auth import SetpointFields, setpoint_bytes, sign_setpoint
-from inv_auth.fleet_auth import (FleetRequestFields, ReservationFields, fleet_request_bytes,
-                                 reservation_bytes, sign_fleet_request, sign_reservation)
+from inv_auth.signed import (FleetRequestFields, RequestFields, ReservationFields,
+                             SetpointFields, read_fields, sign, signed_bytes)
 
 VECTORS = json.loads((Path(__file__).parents[1] / 'data' / 'auth_signed_vectors.json').read_text())
 KEYS = {n: ed25519.Ed25519PrivateKey.from_private_bytes(bytes.fromhex(s))
@@ -39,14 +37,19 @@ def _dec(v):
 
 
 def _fields(case):
-    return {k: _dec(v) for k, v in case['fields'].items()}
+    """The recorded fields; a setpoint's segments were recorded as ``(step, p, q)`` (their
+    order in the bytes) and are given in the fields' shape ``(step, (p, q))``."""
+    d = {k: _dec(v) for k, v in case['fields'].items()}
+    if 'segments' in d:
+        d['segments'] = tuple((s, (p, q)) for s, p, q in d['segments'])
+    return d
 
 
 KINDS = {
-    'request': ('operator', RequestFields, sign_request, request_bytes),
-    'setpoint': ('admission', SetpointFields, sign_setpoint, setpoint_bytes),
-    'reservation': ('dispatcher', ReservationFields, sign_reservation, reservation_bytes),
-    'fleet_request': ('operator', FleetRequestFields, sign_fleet_request, fleet_request_bytes),
+    'request': ('operator', RequestFields),
+    'setpoint': ('admission', SetpointFields),
+    'reservation': ('dispatcher', ReservationFields),
+    'fleet_request': ('operator', FleetRequestFields),
 }
 CASES = [(kind, i) for kind in KINDS for i in range(len(VECTORS[kind]))]
 
@@ -58,10 +61,10 @@ def test_the_keys_are_the_recorded_ones():
 @pytest.mark.parametrize('kind,i', CASES)
 def test_signing_recorded_fields_gives_the_recorded_bytes_and_signature(kind, i):
     case = VECTORS[kind][i]
-    signer, fields_type, sign, to_bytes = KINDS[kind]
+    signer, fields_type = KINDS[kind]
     s = sign(KEYS[signer], fields_type(**_fields(case)))
     assert s.fields.namespace == case['signed_namespace']
-    assert to_bytes(s.fields, s.key_id).hex() == case['bytes']
+    assert signed_bytes(s.fields, s.key_id).hex() == case['bytes']
     assert s.signature.hex() == case['signature']
     KEYS[signer].public_key().verify(bytes.fromhex(case['signature']), bytes.fromhex(case['bytes']))
 
@@ -71,9 +74,7 @@ pytest.importorskip('rclpy')
 from inv_interfaces.msg import PlanSegment, Setpoint  # noqa: E402
 from inv_interfaces.srv import RequestFleet, RequestSetpoint, ReserveSetpoint  # noqa: E402
 
-from inv_admission import auth_glue as adm_glue  # noqa: E402
-from inv_controller import auth_glue as ctl_glue  # noqa: E402
-from inv_auth.fleet_auth import fleet_request_fields_from, reservation_fields_from  # noqa: E402
+from inv_admission import authorization  # noqa: E402
 import signing as test_signing  # noqa: E402
 
 N1, N2, N3 = bytes(range(16)), bytes(range(100, 164)), b'\xff' * 16
@@ -100,7 +101,7 @@ def _recorded(converter, plan=None):
 
 def _controller_bytes(m) -> bytes:
     """What the controller verifies: the signed bytes of the fields it reads from ``m``."""
-    return setpoint_bytes(ctl_glue.fields_from_msg(m), m.key_id)
+    return signed_bytes(read_fields(SetpointFields, m), m.key_id)
 
 
 @pytest.mark.parametrize('plan', [False, True])
@@ -122,7 +123,7 @@ class _FixedAdmission:
 
     def sign_setpoint(self, fields):
         import dataclasses
-        return sign_setpoint(KEYS['admission'], dataclasses.replace(
+        return sign(KEYS['admission'], dataclasses.replace(
             fields, namespace=self.namespace, pairing_token=self.pairing_token,
             sequence=3000 + self.plan, stamp_ns=4000 + self.plan))
 
@@ -135,7 +136,7 @@ class _Request:
 def test_a_setpoint_signed_by_the_admission_carries_the_recorded_envelope_and_bytes(plan):
     rec = _recorded('inv_admission sign_into', plan)
     m = _setpoint_msg(plan)
-    adm_glue.sign_into(_FixedAdmission(plan), m, _Request(), params=P)
+    authorization.sign_into(_FixedAdmission(plan), m, _Request(), params=P)
     assert bytes(m.signature).hex() == rec['signature']
     env = dict(rec['envelope'], request_nonce=bytes.fromhex(rec['envelope']['request_nonce']))
     got = {k: getattr(m, k) for k in env}
@@ -165,13 +166,12 @@ def _fleet_msg():
                                 key_id=VECTORS['key_ids']['operator'], nonce=list(N2), stamp_ns=11)
 
 
-@pytest.mark.parametrize('converter,message,to_bytes', [
-    ('request message', _request_msg,
-     lambda r: request_bytes(adm_glue.request_fields_from(adm_glue._Req(r)), r.key_id)),
-    ('reservation message', _reservation_msg,
-     lambda r: reservation_bytes(reservation_fields_from(r), r.key_id)),
-    ('fleet request message', _fleet_msg,
-     lambda r: fleet_request_bytes(fleet_request_fields_from(r), r.key_id)),
+@pytest.mark.parametrize('converter,message,fields_type', [
+    ('request message', _request_msg, RequestFields),
+    ('reservation message', _reservation_msg, ReservationFields),
+    ('fleet request message', _fleet_msg, FleetRequestFields),
 ])
-def test_a_request_message_reads_to_the_recorded_bytes(converter, message, to_bytes):
-    assert to_bytes(message()).hex() == _recorded(converter)['bytes']
+def test_a_request_message_reads_to_the_recorded_bytes(converter, message, fields_type):
+    r = message()
+    assert signed_bytes(read_fields(fields_type, r), r.key_id).hex() == \
+        _recorded(converter)['bytes']

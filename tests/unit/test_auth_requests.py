@@ -13,9 +13,9 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import ed25519
 
 from inv_auth.noncestore import NonceStore
-from inv_auth.request_auth import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED,
-                                   UNKNOWN_KEY, UNSIGNED, WRONG_NAMESPACE, RequestFields,
-                                   RequestVerifier, request_bytes, sign_request)
+from inv_auth.signed import RequestFields, sign, signed_bytes
+from inv_auth.verify import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED, UNKNOWN_KEY,
+                             UNSIGNED, WRONG_NAMESPACE, NonceVerifier)
 
 NOW = 1_765_000_000_000_000_000          # ns, an arbitrary fixed "now"
 S = 1_000_000_000
@@ -51,13 +51,13 @@ def other():
 
 def _verifier(op, **kw):
     kw.setdefault('namespace', '/inverter')
-    return RequestVerifier({'x': ('operator', op.public_key())}, kw.pop('window_s', 10.0),
-                           kw.pop('nonce_store', None), **kw)
+    return NonceVerifier(RequestFields, {'x': ('operator', op.public_key())},
+                         kw.pop('window_s', 10.0), kw.pop('nonce_store', None), **kw)
 
 
 def _signed(op, **kw):
     f = RequestFields(p_ref=kw.pop('p', 3000.0), q_ref=kw.pop('q', -600.0), **kw)
-    return sign_request(op, f, now_ns=NOW)
+    return sign(op, f, now_ns=NOW)
 
 
 # ------------------------------------------------------------------ the bytes
@@ -72,18 +72,18 @@ def test_bytes_match_the_documented_layout(op, p, q, mode, plan, dry, ns):
     f = RequestFields(p, q, mode, plan, dry, ns, nonce, NOW - 5)
     kid = _independent_key_id(op)
     want = _independent_bytes(kid, ns, p, q, mode, plan, dry, nonce, NOW - 5)
-    assert request_bytes(f, kid) == want
-    sr = sign_request(op, f)
+    assert signed_bytes(f, kid) == want
+    sr = sign(op, f)
     assert sr.key_id == kid
     op.public_key().verify(sr.signature, want)          # raises if it does not verify
 
 
 def test_sign_fills_a_fresh_nonce_and_the_stamp(op):
-    a = sign_request(op, RequestFields(1.0, 2.0), now_ns=NOW)
-    b = sign_request(op, RequestFields(1.0, 2.0), now_ns=NOW)
+    a = sign(op, RequestFields(1.0, 2.0), now_ns=NOW)
+    b = sign(op, RequestFields(1.0, 2.0), now_ns=NOW)
     assert len(a.fields.nonce) >= 16 and a.fields.nonce != b.fields.nonce
     assert a.fields.stamp_ns == NOW
-    assert sign_request(op, RequestFields(1.0, 2.0)).fields.stamp_ns > NOW - 10 ** 18
+    assert sign(op, RequestFields(1.0, 2.0)).fields.stamp_ns > NOW - 10 ** 18
 
 
 @pytest.mark.parametrize('bad', [dict(p_ref=float('nan')), dict(q_ref=float('nan')),
@@ -92,7 +92,7 @@ def test_sign_fills_a_fresh_nonce_and_the_stamp(op):
 def test_unencodable_fields_are_refused_at_signing(op, bad):
     f = dataclasses.replace(RequestFields(1.0, 2.0, nonce=b'n' * 16, stamp_ns=NOW), **bad)
     with pytest.raises(ValueError):
-        sign_request(op, f)
+        sign(op, f)
 
 
 # ------------------------------------------------------------------ verdicts
@@ -128,7 +128,7 @@ def test_every_bit_of_the_signature_matters(op):
 
 def test_forged_by_another_key_under_the_operators_key_id(op, other):
     sr = _signed(op)
-    forged = sign_request(other, sr.fields)
+    forged = sign(other, sr.fields)
     r = _verifier(op).verify(sr.fields, sr.key_id, forged.signature, NOW)
     assert r.code == BAD_SIGNATURE
 
@@ -259,14 +259,14 @@ def test_attack_table_all_refused_signed_accepted(op, other):
         attacks += [
             (sr.fields, sr.key_id, sr.signature),                                   # replay
             (dataclasses.replace(sr.fields, p_ref=sr.fields.p_ref + 1), sr.key_id, sr.signature),
-            (sr.fields, sr.key_id, sign_request(other, sr.fields).signature),       # forged
+            (sr.fields, sr.key_id, sign(other, sr.fields).signature),       # forged
             (sr.fields, '', b''),                                                   # unsigned
         ]
-        u = sign_request(other, dataclasses.replace(sr.fields, nonce=None))
+        u = sign(other, dataclasses.replace(sr.fields, nonce=None))
         attacks.append((u.fields, u.key_id, u.signature))                           # unknown key
-        old = sign_request(op, RequestFields(1.0, 1.0), now_ns=NOW - 60 * S)
+        old = sign(op, RequestFields(1.0, 1.0), now_ns=NOW - 60 * S)
         attacks.append((old.fields, old.key_id, old.signature))                     # expired
-        fut = sign_request(op, RequestFields(1.0, 1.0), now_ns=NOW + 60 * S)
+        fut = sign(op, RequestFields(1.0, 1.0), now_ns=NOW + 60 * S)
         attacks.append((fut.fields, fut.key_id, fut.signature))                     # future
     verdicts = [v.verify(*a, NOW) for a in attacks]
     assert all(r is not None for r in verdicts)
@@ -306,14 +306,14 @@ def _random_fields(rng):
 def test_random_requests_encode_as_documented_and_any_change_is_caught(op):
     import numpy as np
     rng = np.random.default_rng(14)
-    v = RequestVerifier([op.public_key()], 1e9, max_future_s=1e9)    # window wide open
+    v = NonceVerifier(RequestFields, [op.public_key()], 1e9, max_future_s=1e9)    # window wide open
     names = [f.name for f in dataclasses.fields(RequestFields)]
     for _ in range(300):
         f = _random_fields(rng)
-        sr = sign_request(op, f)
+        sr = sign(op, f)
         kid = sr.key_id
         g = sr.fields
-        assert request_bytes(g, kid) == _independent_bytes(
+        assert signed_bytes(g, kid) == _independent_bytes(
             kid, g.namespace, g.p_ref, g.q_ref, g.mode, g.plan, g.dry_run, g.nonce, g.stamp_ns)
         name = names[int(rng.integers(len(names)))]
         old = getattr(g, name)

@@ -12,10 +12,10 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import ed25519
 
 from inv_auth.noncestore import NonceStore
-from inv_auth.request_auth import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED,
-                                   UNKNOWN_KEY, UNSIGNED, WRONG_NAMESPACE, WRONG_PAIRING)
-from inv_auth.setpoint_auth import (SequenceCounter, SetpointFields, SetpointVerifier,
-                                    setpoint_bytes, sign_setpoint)
+from inv_auth.sequence import SequenceCounter
+from inv_auth.signed import SetpointFields, sign, signed_bytes
+from inv_auth.verify import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED, UNKNOWN_KEY,
+                             UNSIGNED, WRONG_NAMESPACE, WRONG_PAIRING, SetpointVerifier)
 from inv_core import PlantParams
 
 NOW = 1_765_000_000_000_000_000
@@ -47,7 +47,7 @@ _seq = iter(range(10, 10 ** 9))
 
 def _signed(key, **kw):
     kw.setdefault('sequence', next(_seq))
-    return sign_setpoint(key, _fields(**kw), now_ns=NOW)
+    return sign(key, _fields(**kw), now_ns=NOW)
 
 
 def _verifier(adm, **kw):
@@ -77,7 +77,8 @@ def _independent_bytes(kid, f) -> bytes:
 ])
 def test_bytes_match_the_documented_layout(adm, plan, segs):
     params = (0.12, 0.004, 314.0, 105.6, 114.4, 104.5, 115.5)
-    f = SetpointFields('/inv2', 'tok', 'cid', True, 4, 99, tuple(segs), GAIN, 1e-3, params,
+    f = SetpointFields('/inv2', 'tok', 'cid', True, 4, 99,
+                       tuple((st, (p, q)) for st, p, q in segs), GAIN, 1e-3, params,
                        plan=plan, request_key_id='rk', request_nonce=b'n' * 16, sequence=77,
                        stamp_ns=NOW)
     raw = adm.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
@@ -86,8 +87,8 @@ def test_bytes_match_the_documented_layout(adm, plan, segs):
                                          admitted=1, run=4, start=99, plan=int(plan), segs=segs,
                                          gain=GAIN, ts=1e-3, params=params, rk='rk',
                                          rn=b'n' * 16))
-    assert setpoint_bytes(f, kid) == want
-    ss = sign_setpoint(adm, f)
+    assert signed_bytes(f, kid) == want
+    ss = sign(adm, f)
     adm.public_key().verify(ss.signature, want)
 
 
@@ -96,9 +97,9 @@ def test_plant_params_are_signed_in_the_documented_order(adm):
                     u_max=121.0)
     f = _fields(params=p, sequence=5, stamp_ns=NOW)
     g = _fields(params=(0.2, 0.005, 300.0, 100.0, 120.0, 99.0, 121.0), sequence=5, stamp_ns=NOW)
-    assert setpoint_bytes(f, 'k') == setpoint_bytes(g, 'k')
+    assert signed_bytes(f, 'k') == signed_bytes(g, 'k')
     assert struct.pack('>I7d', 7, 0.2, 0.005, 300.0, 100.0, 120.0, 99.0, 121.0) \
-        in setpoint_bytes(f, 'k')
+        in signed_bytes(f, 'k')
 
 
 def test_signed_setpoint_is_accepted(adm):
@@ -108,8 +109,8 @@ def test_signed_setpoint_is_accepted(adm):
 
 _CHANGES = [('namespace', '/x'), ('pairing_token', 'tok-2'), ('certificate_id', 'abcd-8'),
             ('admitted', False), ('run_id', 4), ('start_step', 1199), ('plan', True),
-            ('segments', ((0, 3000.0, -600.25),)), ('segments', ((1, 3000.0, -600.0),)),
-            ('segments', ((0, 3000.0, -600.0), (5, 1.0, 1.0))),
+            ('segments', ((0, (3000.0, -600.25)),)), ('segments', ((1, (3000.0, -600.0)),)),
+            ('segments', ((0, (3000.0, -600.0)), (5, (1.0, 1.0)))),
             ('gain', (0.08, 0.06, -0.02, 0.1600001)), ('ts', 1.0001e-3),
             ('params', (0.12, 0.004, 314.0, 105.6, 114.4, 104.5, 115.6)),
             ('request_key_id', 'j' * 32), ('request_nonce', b'q' * 16),
@@ -130,7 +131,7 @@ def test_every_field_changed_after_signing_is_a_bad_signature(adm, name, value):
 def test_forged_unknown_and_unsigned(adm, other):
     ss = _signed(adm)
     v = _verifier(adm)
-    forged = sign_setpoint(other, ss.fields)
+    forged = sign(other, ss.fields)
     assert v.verify(ss.fields, ss.key_id, forged.signature, NOW).code == BAD_SIGNATURE
     assert v.verify(forged.fields, forged.key_id, forged.signature, NOW).code == UNKNOWN_KEY
     assert v.verify(ss.fields, '', b'', NOW).code == UNSIGNED
@@ -155,7 +156,7 @@ def test_republished_setpoint_is_replayed(adm):
 
 def test_sequence_must_strictly_grow(adm):
     v = _verifier(adm)
-    s5, s4, s6 = (sign_setpoint(adm, _fields(sequence=n), now_ns=NOW) for n in (5, 4, 6))
+    s5, s4, s6 = (sign(adm, _fields(sequence=n), now_ns=NOW) for n in (5, 4, 6))
     assert v.verify(s5.fields, s5.key_id, s5.signature, NOW) is None
     assert v.verify(s4.fields, s4.key_id, s4.signature, NOW).code == REPLAYED
     assert v.verify(s6.fields, s6.key_id, s6.signature, NOW) is None
@@ -194,7 +195,7 @@ def test_setpoint_recorded_before_a_controller_restart_is_refused(adm):
     v2 = _verifier(adm, not_before_ns=NOW + 1)               # restarted, no state file
     r = v2.verify(ss.fields, ss.key_id, ss.signature, NOW + 2)
     assert r.code == REPLAYED
-    fresh = sign_setpoint(adm, _fields(sequence=1), now_ns=NOW + 2)   # even a low sequence
+    fresh = sign(adm, _fields(sequence=1), now_ns=NOW + 2)   # even a low sequence
     assert v2.verify(fresh.fields, fresh.key_id, fresh.signature, NOW + 3) is None
 
 
@@ -210,8 +211,9 @@ def test_last_sequence_persists_across_restart_with_a_state_file(adm, tmp_path):
         _verifier(adm, state_path=path)
 
 
-@pytest.mark.parametrize('change', [dict(segments=()), dict(segments=((0, float('nan'), 0.0),)),
-                                    dict(segments=((-1, 1.0, 0.0),)), dict(segments='abc'),
+@pytest.mark.parametrize('change', [dict(segments=()), dict(segments=((0, (float('nan'), 0.0)),)),
+                                    dict(segments=((-1, (1.0, 0.0)),)), dict(segments='abc'),
+                                    dict(segments=((0, 1.0, 0.0),)),
                                     dict(gain=(1.0, 2.0)), dict(params=(1.0,)),
                                     dict(run_id=2 ** 32), dict(start_step=-1), dict(admitted=None),
                                     dict(certificate_id=None), dict(ts='1e-3')])
@@ -221,19 +223,19 @@ def test_malformed_setpoints_are_refusals(adm, change):
     r = _verifier(adm).verify(bad, ss.key_id, ss.signature, NOW)
     assert r is not None and r.code == MALFORMED, r
     with pytest.raises(ValueError):
-        sign_setpoint(adm, bad)
+        sign(adm, bad)
 
 
 def test_attack_table_all_refused_signed_accepted(adm, other):
     v = _verifier(adm)
     verdicts = []
     for i in range(20):
-        ss = sign_setpoint(adm, _fields(sequence=1000 + i, p_ref=float(i)), now_ns=NOW)
+        ss = sign(adm, _fields(sequence=1000 + i, p_ref=float(i)), now_ns=NOW)
         assert v.verify(ss.fields, ss.key_id, ss.signature, NOW) is None
-        tampered = dataclasses.replace(ss.fields, segments=((0, float(i) + 1, -600.0),))
-        forged = sign_setpoint(other, ss.fields)
-        late = sign_setpoint(adm, _fields(sequence=5000 + i), now_ns=NOW - 5 * S)
-        ahead = sign_setpoint(adm, _fields(sequence=6000 + i), now_ns=NOW + 5 * S)
+        tampered = dataclasses.replace(ss.fields, segments=((0, (float(i) + 1, -600.0)),))
+        forged = sign(other, ss.fields)
+        late = sign(adm, _fields(sequence=5000 + i), now_ns=NOW - 5 * S)
+        ahead = sign(adm, _fields(sequence=6000 + i), now_ns=NOW + 5 * S)
         verdicts += [v.verify(ss.fields, ss.key_id, ss.signature, NOW),
                      v.verify(tampered, ss.key_id, ss.signature, NOW),
                      v.verify(ss.fields, ss.key_id, forged.signature, NOW),
@@ -247,11 +249,11 @@ def test_attack_table_all_refused_signed_accepted(adm, other):
 
 def test_sign_setpoint_takes_the_counter(adm):
     c = SequenceCounter(clock=lambda: 7)
-    a = sign_setpoint(adm, _fields(), counter=c, now_ns=NOW)
-    b = sign_setpoint(adm, _fields(), counter=c, now_ns=NOW)
+    a = sign(adm, _fields(), counter=c, now_ns=NOW)
+    b = sign(adm, _fields(), counter=c, now_ns=NOW)
     assert (a.fields.sequence, b.fields.sequence) == (7, 8)
     with pytest.raises(ValueError, match='SequenceCounter'):
-        sign_setpoint(adm, _fields())
+        sign(adm, _fields())
 
 
 # ------------------------------------------------------------------ sequence counter

@@ -33,7 +33,7 @@ from inv_admission.reservation import Reservations
 from inv_certificate.certificate import MODES
 from inv_ros.conversions import certificate_from_msg, certificate_to_msg, params_from_msg
 
-from inv_admission import auth_glue
+from inv_admission import authorization
 
 #: Certificate ids of the controller's gain-change acknowledgements start with this.
 GAIN_CHANGE_PREFIX = 'gain-change-'
@@ -73,7 +73,7 @@ SPECS = PLANT_PARAM_SPECS + (
               read_only=True),
     ParamSpec('noise.vg', 0.0, 'per-step bound of the V_G measurement error', 'V', 0.0, 100.0,
               read_only=True),
-) + auth_glue.AUTH_SPECS
+) + authorization.AUTH_SPECS
 
 
 def plan_to_response(out: Outcome, response) -> None:
@@ -124,7 +124,7 @@ class AdmissionNode(Node):
         self.pairing_token = str(v['pairing_token'])
         # requests to apply must be signed by a trusted key; every setpoint is signed
         # (docs/security.md): a missing key is the node's one-line start-up error
-        self.auth = auth_glue.make_auth(v, namespace=self.get_namespace(),
+        self.auth = authorization.make_auth(v, namespace=self.get_namespace(),
                                         pairing_token=self.pairing_token)
         self.requests = 0
         # Only the newest measurements are kept: a certificate is computed from the latest
@@ -300,7 +300,7 @@ class AdmissionNode(Node):
         op = int(request.op)
         signer = ''
         if op != STATUS:          # PREPARE/COMMIT/ABORT (and unknown ops) must be signed
-            refusal = auth_glue.check_reservation(self.auth, request)
+            refusal = authorization.check_reservation(self.auth, request)
             response.auth_code = refusal.code if refusal is not None else ''
             if refusal is not None:
                 response.ok = False
@@ -342,7 +342,7 @@ class AdmissionNode(Node):
             # signed like every setpoint (the controller applies nothing else), naming the
             # dispatcher-signed COMMIT (key id, nonce) it answers, for the audit
             try:
-                auth_glue.sign_into(self.auth, sp, request,
+                authorization.sign_into(self.auth, sp, request,
                                     params=params_from_msg(sp.certificate.params))
             except (ValueError, TypeError, OSError) as exc:
                 self.get_logger().error(f'could not sign the committed share: {exc}')
@@ -382,7 +382,7 @@ class AdmissionNode(Node):
             d.segments = list(response.segments)
             d.plan_duration_steps = int(response.plan_duration_steps)
         key_id = request.key_id if isinstance(request.key_id, str) else ''
-        auth_glue.record_reservation(d, request, op_name, response.auth_code,
+        authorization.record_reservation(d, request, op_name, response.auth_code,
                                      self.auth.dispatcher(key_id) if key_id else '')
         d.envelope_broken = list(self.core.monitor.status.flagged)
         self._pub_decision.publish(d)
@@ -398,7 +398,7 @@ class AdmissionNode(Node):
 
     def _on_request(self, request, response):
         self.requests += 1
-        refusal = auth_glue.check_request(self.auth, request)
+        refusal = authorization.check_request(self.auth, request)
         response.auth_code = refusal.code if refusal is not None else ''
         if refusal is not None:
             response.refused = True
@@ -448,7 +448,7 @@ class AdmissionNode(Node):
     def _sign(self, sp, request, response) -> bool:
         """Sign ``sp``; on failure the response says refused (nothing is published)."""
         try:
-            auth_glue.sign_into(self.auth, sp, request,
+            authorization.sign_into(self.auth, sp, request,
                                 params=params_from_msg(sp.certificate.params))
             return True
         except (ValueError, TypeError, OSError) as exc:
@@ -485,7 +485,7 @@ class AdmissionNode(Node):
         d.plan_status = response.plan_status
         d.segments = list(response.segments)
         d.plan_duration_steps = response.plan_duration_steps
-        auth_glue.record_request(d, request, response.auth_code,
+        authorization.record_request(d, request, response.auth_code,
                                  self.auth.signer(request.key_id) if request.key_id else '')
         d.envelope_broken = list(self.core.monitor.status.flagged)
         self._pub_decision.publish(d)

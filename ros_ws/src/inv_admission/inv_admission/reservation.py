@@ -36,7 +36,7 @@ core and answers the four operations of ``inv_interfaces/srv/ReserveSetpoint``:
     setpoint that was in force before it.
 
 Who may ask: the node verifies the dispatcher's signature of every PREPARE,
-COMMIT and ABORT first (:mod:`inv_admission.auth_glue`, docs/security.md §4b)
+COMMIT and ABORT first (:mod:`inv_admission.authorization`, docs/security.md §4b)
 and passes the signer's key id here: a reservation is bound to the key that
 prepared it (a COMMIT or ABORT signed by another key is refused and changes
 nothing), and with ``check_match`` a COMMIT must repeat exactly the signed

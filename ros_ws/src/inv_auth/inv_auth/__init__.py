@@ -1,15 +1,17 @@
 """inv_auth: application-layer authorization of the suite (ROS-free).
 
-Owns: the principals' Ed25519 keys (files, permissions, key ids, trust lists,
-the ``keys`` command), the exact signed bytes of setpoint requests, of
-setpoints, of the fleet's reservations and fleet requests, the admission's request verifier (window, nonces that survive a
-restart), the controller's setpoint verifier (admission key, pairing,
-lateness, sequence), and the signature audit of recorded runs.
+Owns: the principals' Ed25519 keys (files, permissions, key ids, trust lists, the
+``keys`` command); every signed message as one table (:mod:`inv_auth.signed`: field
+name, wire kind, message attribute) from which its exact bytes, its signature and its
+reading from and writing into a message come; the verifiers (:mod:`inv_auth.verify`:
+requests, reservations and fleet requests by window and nonces that survive a restart,
+setpoints by admission key, pairing, lateness and sequence); the nodes' authorization
+state (:mod:`inv_auth.node_auth`) and the signature audit of recorded runs.
 
-May import: ``cryptography``, ``inv_core`` and the standard library only (no
-rclpy, no message types, no other suite package): nodes convert their messages
-to the plain field dataclasses here. Why application-layer: the Fast DDS in the
-PyPI wheels is built without DDS Security (see docs/security.md).
+May import: ``cryptography``, ``inv_core`` and the standard library only (no rclpy, no
+message types, no other suite package): messages are read and written by attribute
+name, as the tables say. Why application-layer: the Fast DDS in the PyPI wheels is
+built without DDS Security (see docs/security.md).
 """
 
 from inv_auth.audit import AuditItem, SignatureAudit, verify_bag_signatures
@@ -17,26 +19,24 @@ from inv_auth.keys import (ENV_ADMISSION_KEY, ENV_ADMISSION_PUB, ENV_KEYS_DIR, E
                            ENV_TRUSTED_DIR, KeyFileError, KeyPaths, KeySet, default_keys_dir,
                            ephemeral_keyset, init_keys, key_id, load_private_key, load_public_key,
                            load_trusted_keys)
-from inv_auth.node_auth import AdmissionAuth, ControllerAuth, request_fields_from, sign_operator_request
+from inv_auth.node_auth import AdmissionAuth, ControllerAuth
 from inv_auth.noncestore import NonceStore
-from inv_auth.request_auth import (REFUSAL_CODES, Refusal, RequestFields, RequestVerifier,
-                                   SignedRequest, request_bytes, sign_request)
-from inv_auth.setpoint_auth import (SequenceCounter, SetpointFields, SetpointVerifier,
-                                    SignedSetpoint, setpoint_bytes, sign_setpoint)
-from inv_auth.fleet_auth import (FleetRequestFields, FleetRequestVerifier, ReservationFields,
-                                 ReservationVerifier, fleet_request_bytes, reservation_bytes,
-                                 sign_fleet_request, sign_reservation)
+from inv_auth.sequence import SequenceCounter
+from inv_auth.signed import (FLEET_REQUEST, REQUEST, RESERVATION, SETPOINT, Field,
+                             FleetRequestFields, Layout, RequestFields, ReservationFields,
+                             SetpointFields, Signed, read_fields, sign, sign_message,
+                             signed_bytes, write_signature)
+from inv_auth.verify import REFUSAL_CODES, NonceVerifier, Refusal, SetpointVerifier
 from inv_auth.wire import EncodingError
 
 __all__ = [
     'KeyFileError', 'KeyPaths', 'KeySet', 'default_keys_dir', 'ephemeral_keyset', 'init_keys',
     'key_id', 'load_private_key', 'load_public_key', 'load_trusted_keys',
     'ENV_KEYS_DIR', 'ENV_OPERATOR_KEY', 'ENV_ADMISSION_KEY', 'ENV_ADMISSION_PUB', 'ENV_TRUSTED_DIR',
-    'EncodingError', 'Refusal', 'REFUSAL_CODES', 'NonceStore',
-    'RequestFields', 'SignedRequest', 'request_bytes', 'sign_request', 'RequestVerifier',
-    'SetpointFields', 'SignedSetpoint', 'setpoint_bytes', 'sign_setpoint', 'SequenceCounter',
-    'SetpointVerifier', 'AdmissionAuth', 'ControllerAuth', 'request_fields_from',
-    'sign_operator_request', 'AuditItem', 'SignatureAudit', 'verify_bag_signatures',
-    'ReservationFields', 'reservation_bytes', 'sign_reservation', 'ReservationVerifier',
-    'FleetRequestFields', 'fleet_request_bytes', 'sign_fleet_request', 'FleetRequestVerifier',
+    'EncodingError', 'Refusal', 'REFUSAL_CODES', 'NonceStore', 'SequenceCounter',
+    'Field', 'Layout', 'REQUEST', 'SETPOINT', 'RESERVATION', 'FLEET_REQUEST',
+    'RequestFields', 'SetpointFields', 'ReservationFields', 'FleetRequestFields', 'Signed',
+    'signed_bytes', 'sign', 'read_fields', 'write_signature', 'sign_message',
+    'NonceVerifier', 'SetpointVerifier', 'AdmissionAuth', 'ControllerAuth',
+    'AuditItem', 'SignatureAudit', 'verify_bag_signatures',
 ]

@@ -5,11 +5,11 @@ Input: decoded records as plain mappings (or :class:`SetpointRecord` /
 public key(s) and the requesters' public keys, from files the auditor trusts,
 never from the bag itself.
 
-:func:`verify_bag_signatures` checks
+:func:`verify_bag_signatures` checks, over :func:`inv_auth.signed.signed_bytes` of
+the fields each record holds (by field name, :func:`inv_auth.signed.read_fields`),
 
-1. every setpoint: the signature over :func:`inv_auth.setpoint_auth.setpoint_bytes`
-   verifies with an admission key; sequences of one key strictly increase in
-   recording order (a repeat is a replay);
+1. every setpoint: the signature verifies with an admission key; sequences of one key
+   strictly increase in recording order (a repeat is a replay);
 2. every recorded request that carries a signature: it verifies with a
    requester key; no nonce appears twice; when the record has the time it was
    received (``received_ns``), the stamp lies within the window of it;
@@ -17,8 +17,8 @@ never from the bag itself.
    ``request_nonce``) a signed request that verified.
 
 A request record with ``reservation_op`` (``prepare``/``commit``/``abort``: a fleet
-reservation op the admission recorded, docs/security.md §4b) is checked over
-:func:`inv_auth.fleet_auth.reservation_bytes` instead (its fields ``txn_id``,
+reservation op the admission recorded, docs/security.md §4b) is checked as a
+:class:`~inv_auth.signed.ReservationFields` instead (its fields ``txn_id``,
 ``switch_time``, ``deadline``, ``switch_step``; the requester keys then include the
 dispatchers'): a share applied through the two-phase commit names its COMMIT.
 
@@ -30,15 +30,14 @@ what an attacker sent, and the nodes refused them), and fail nothing.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, fields as dc_fields
+from dataclasses import dataclass
 
 from cryptography.exceptions import InvalidSignature
 
-from inv_auth.request_auth import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED,
-                                   SIGNATURE_LEN, UNKNOWN_KEY, UNSIGNED, RequestFields, _blank,
-                                   request_bytes, trusted_key_map)
-from inv_auth.fleet_auth import ReservationFields, reservation_bytes
-from inv_auth.setpoint_auth import SetpointFields, setpoint_bytes
+from inv_auth.signed import (RequestFields, ReservationFields, SetpointFields, read_fields,
+                             signed_bytes)
+from inv_auth.verify import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED,
+                             SIGNATURE_LEN, UNKNOWN_KEY, UNSIGNED, _blank, trusted_key_map)
 from inv_auth.wire import EncodingError, as_bytes
 
 __all__ = ['UNAUTHORISED', 'AuditItem', 'SignatureAudit', 'verify_bag_signatures']
@@ -101,34 +100,17 @@ def _get(rec, name, default=None):
     return getattr(rec, name, default)
 
 
-def _fields_of(cls, rec):
-    if isinstance(rec, cls):
-        return rec
-    if isinstance(rec, Mapping):
-        d = rec
-    else:
-        d = {f.name: getattr(rec, f.name) for f in dc_fields(cls) if hasattr(rec, f.name)}
-        for extra in ('p_ref', 'q_ref'):
-            if hasattr(rec, extra):
-                d[extra] = getattr(rec, extra)
-    if cls is SetpointFields:
-        return SetpointFields.from_mapping(d)
-    names = {f.name for f in dc_fields(cls)}
-    return cls(**{k: v for k, v in d.items() if k in names})
-
-
 _RESERVATION_OPS = {'prepare': 1, 'commit': 2, 'abort': 3}
+
+
+def _fields_of(cls, rec, **given):
+    return rec if isinstance(rec, cls) and not given else read_fields(cls, rec, by='name', **given)
 
 
 def _reservation_fields(rec, op):
     if op not in _RESERVATION_OPS:
         raise ValueError(f'reservation_op {op!r} is not prepare, commit or abort')
-    return ReservationFields(
-        op=_RESERVATION_OPS[op], txn_id=_get(rec, 'txn_id', ''), p_ref=_get(rec, 'p_ref'),
-        q_ref=_get(rec, 'q_ref'), mode=_get(rec, 'mode', ''), plan=bool(_get(rec, 'plan', False)),
-        switch_time=_get(rec, 'switch_time', 0.0), deadline=_get(rec, 'deadline', 0.0),
-        switch_step=int(_get(rec, 'switch_step', 0)), namespace=_get(rec, 'namespace', ''),
-        nonce=_get(rec, 'nonce'), stamp_ns=_get(rec, 'stamp_ns'))
+    return _fields_of(ReservationFields, rec, op=_RESERVATION_OPS[op])
 
 
 def _check_sig(pub, sig, data):
@@ -149,11 +131,11 @@ def verify_bag_signatures(setpoints, requests=(), *, admission_keys, requester_k
     Parameters
     ----------
     setpoints : iterable of mapping
-        In recording order. Each: the :class:`~inv_auth.setpoint_auth.SetpointFields`
-        names (``p_ref``/``q_ref`` may replace ``segments``), ``key_id``,
+        In recording order. Each: the :class:`~inv_auth.signed.SetpointFields`
+        names (``segments`` as ``((step, (p, q)), ...)``), ``key_id``,
         ``signature`` (bytes) and ``applied`` (bool: the controller accepted it).
     requests : iterable of mapping
-        Each: the :class:`~inv_auth.request_auth.RequestFields` names, ``key_id``,
+        Each: the :class:`~inv_auth.signed.RequestFields` names, ``key_id``,
         ``signature``, optional ``received_ns`` (node clock at receipt, ns) and
         ``applied`` (it led to a setpoint). Empty: requests are not audited and
         setpoints are not tied to requests.
@@ -194,11 +176,10 @@ def verify_bag_signatures(setpoints, requests=(), *, admission_keys, requester_k
             op = _get(rec, 'reservation_op', '')
             if op:
                 f = _reservation_fields(rec, op)
-                why = _check_sig(entry[1], sig, reservation_bytes(f, kid))
             else:
                 f = _fields_of(RequestFields, rec)
-                why = _check_sig(entry[1], sig, request_bytes(f, kid))
-        except (EncodingError, TypeError, ValueError) as exc:
+            why = _check_sig(entry[1], sig, signed_bytes(f, kid))
+        except (EncodingError, TypeError, ValueError, KeyError, AttributeError) as exc:
             items.append(item(MALFORMED, str(exc), entry[0]))
             continue
         if why:
@@ -240,8 +221,8 @@ def verify_bag_signatures(setpoints, requests=(), *, admission_keys, requester_k
             continue
         try:
             f = _fields_of(SetpointFields, rec)
-            why = _check_sig(entry[1], sig, setpoint_bytes(f, kid))
-        except (EncodingError, TypeError, ValueError, KeyError) as exc:
+            why = _check_sig(entry[1], sig, signed_bytes(f, kid))
+        except (EncodingError, TypeError, ValueError, KeyError, AttributeError) as exc:
             items.append(item(MALFORMED, str(exc), entry[0]))
             continue
         if why:

@@ -4,9 +4,7 @@ ROS-free facades so that wiring a node is a few lines (docs/security.md §9):
 
 * :class:`AdmissionAuth`: trusted requesters, the request verifier with its
   nonce store, the admission signing key and its sequence counter;
-* :class:`ControllerAuth`: the setpoint verifier for the one admission key;
-* :func:`request_fields_from`: :class:`~inv_auth.request_auth.RequestFields` from
-  any object with the request's attribute names (a RequestSetpoint request).
+* :class:`ControllerAuth`: the setpoint verifier for the one admission key.
 
 Constructors raise :class:`~inv_auth.keys.KeyFileError` (or ValueError for a
 corrupt state file) with a one-line message: the node's start-up error.
@@ -15,18 +13,17 @@ corrupt state file) with a one-line message: the node's start-up error.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from inv_auth.keys import KeyPaths, load_private_key, load_public_key, load_trusted_keys
 from inv_auth.noncestore import NonceStore
-from inv_auth.request_auth import (Refusal, RequestFields, RequestVerifier, SignedRequest,
-                                   fill_signed_fields, normalise_namespace, sign_request)
-from inv_auth.setpoint_auth import (SequenceCounter, SetpointFields, SetpointVerifier,
-                                    SignedSetpoint, sign_setpoint)
-from inv_auth.wire import as_bytes
+from inv_auth.sequence import SequenceCounter
+from inv_auth.signed import (RequestFields, ReservationFields, SetpointFields, Signed,
+                             normalise_namespace, sign)
+from inv_auth.verify import UNKNOWN_KEY, NonceVerifier, Refusal, SetpointVerifier
 
-__all__ = ['state_dir', 'state_file', 'request_fields_from', 'AdmissionAuth', 'ControllerAuth',
-           'sign_operator_request', 'sign_request_msg']
+__all__ = ['state_dir', 'state_file', 'AdmissionAuth', 'ControllerAuth']
 
 
 def state_dir(keys_dir) -> Path:
@@ -38,23 +35,6 @@ def state_file(keys_dir, namespace: str, suffix: str) -> Path:
     """``DIR/state/<namespace, '/' -> '_'>.<suffix>`` (``root`` for the root namespace)."""
     ns = normalise_namespace(namespace).strip('/').replace('/', '_') or 'root'
     return state_dir(keys_dir) / f'{ns}.{suffix}'
-
-
-def request_fields_from(req) -> RequestFields:
-    """The signed fields of a request-like object (attributes ``p_ref, q_ref, mode, plan,
-    dry_run, namespace, nonce, stamp_ns``; ``plan`` and ``namespace`` may be absent).
-
-    Raises
-    ------
-    EncodingError
-        If the nonce is not a byte array.
-    """
-    nonce = getattr(req, 'nonce', b'')
-    return RequestFields(p_ref=getattr(req, 'p_ref'), q_ref=getattr(req, 'q_ref'),
-                         mode=getattr(req, 'mode', ''), plan=getattr(req, 'plan', False),
-                         dry_run=getattr(req, 'dry_run', False),
-                         namespace=getattr(req, 'namespace', ''),
-                         nonce=as_bytes(nonce, 'nonce'), stamp_ns=getattr(req, 'stamp_ns', 0))
 
 
 class AdmissionAuth:
@@ -69,7 +49,7 @@ class AdmissionAuth:
     pairing_token : str
         Signed into every setpoint.
     window_s, max_future_s, require_signed_dry_run :
-        See :class:`~inv_auth.request_auth.RequestVerifier`.
+        See :class:`~inv_auth.verify.NonceVerifier`.
     nonce_store_path, sequence_path : path or None
         Defaults: :func:`state_file` ``(..., 'nonces')`` and ``(..., 'seq')`` in the key directory.
     fsync : bool
@@ -94,25 +74,23 @@ class AdmissionAuth:
         self.nonces = NonceStore(nonce_store_path or state_file(paths.keys_dir, namespace, 'nonces'),
                                  fsync=fsync)
         self.counter = SequenceCounter(sequence_path or state_file(paths.keys_dir, namespace, 'seq'))
-        self.verifier = RequestVerifier(self.trusted, window_s, self.nonces,
-                                        max_future_s=max_future_s, namespace=self.namespace,
-                                        require_signed_dry_run=require_signed_dry_run)
+        self.verifier = NonceVerifier(RequestFields, self.trusted, window_s, self.nonces,
+                                      max_future_s=max_future_s, namespace=self.namespace,
+                                      require_signed_dry_run=require_signed_dry_run)
         self.dispatchers = {}
         self.reservation_verifier = None
         if reservations:
-            from inv_auth.fleet_auth import ReservationVerifier
             self.dispatchers = load_trusted_keys(paths.dispatchers_dir or
                                                  Path(paths.keys_dir) / 'dispatchers',
                                                  what='authorized-dispatchers')
             # one nonce store for both kinds: a nonce is never accepted twice, whatever it signed
-            self.reservation_verifier = ReservationVerifier(
-                self.dispatchers, window_s, self.nonces, max_future_s=max_future_s,
-                namespace=self.namespace)
+            self.reservation_verifier = NonceVerifier(
+                ReservationFields, self.dispatchers, window_s, self.nonces,
+                max_future_s=max_future_s, namespace=self.namespace)
 
     def check_reservation(self, fields, key_id, signature,
                           now_ns: int | None = None) -> Refusal | None:
         """None if the signed reservation op may proceed, else why not (never raises)."""
-        from inv_auth.request_auth import UNKNOWN_KEY
         if self.reservation_verifier is None:
             return Refusal(UNKNOWN_KEY, 'this admission serves no reservations')
         return self.reservation_verifier.verify(fields, key_id, signature,
@@ -133,15 +111,14 @@ class AdmissionAuth:
         """Name of the principal with ``key_id`` ('' if unknown or unsigned)."""
         return self.verifier.principal(key_id) or ''
 
-    def sign_setpoint(self, fields: SetpointFields) -> SignedSetpoint:
+    def sign_setpoint(self, fields: SetpointFields) -> Signed:
         """Sign with the admission key, the next sequence, now, this namespace and token.
 
         ``fields.namespace`` and ``fields.pairing_token`` are overwritten with the node's.
         """
-        from dataclasses import replace
         f = replace(fields, namespace=self.namespace, pairing_token=self.pairing_token,
                     sequence=None, stamp_ns=None)
-        return sign_setpoint(self.key, f, counter=self.counter)
+        return sign(self.key, f, counter=self.counter)
 
     def close(self) -> None:
         self.nonces.close()
@@ -170,33 +147,3 @@ class ControllerAuth:
         """None if the setpoint may go on to re-verification, else why not (never raises)."""
         return self.verifier.verify(fields, key_id, signature,
                                     time.time_ns() if now_ns is None else now_ns, step=step)
-
-
-def sign_operator_request(paths: KeyPaths, fields: RequestFields) -> SignedRequest:
-    """The operator CLI's signing: load ``paths.operator_key`` and sign ``fields``.
-
-    Raises
-    ------
-    KeyFileError
-        One line naming the key file and how to create one.
-    EncodingError
-        A field cannot be encoded (NaN target).
-    """
-    key = load_private_key(paths.operator_key, what='operator key')
-    return sign_request(key, fields)
-
-
-def sign_request_msg(req, key, namespace: str):
-    """Sign a RequestSetpoint request in place with ``key`` for suite ``namespace``; ``req``.
-
-    What every requester calls (the operator CLI, the in-process suite, the fleet
-    dispatcher with its ``dispatcher.key``): ``req`` is any object with the request's
-    attributes (``p_ref, q_ref, mode, plan, dry_run``; ROS message or not).
-
-    Sets ``target_namespace``, ``key_id``, ``nonce``, ``stamp_ns`` and ``signature``
-    (inv_auth.request_auth.request_bytes over the request's fields).
-    """
-    s = sign_request(key, RequestFields(p_ref=req.p_ref, q_ref=req.q_ref, mode=req.mode,
-                                        plan=bool(req.plan), dry_run=bool(req.dry_run),
-                                        namespace=namespace))
-    return fill_signed_fields(req, s)

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from inv_auth.signed import SETPOINT, SetpointFields, read_fields
 from inv_bag.compat import (OldLayoutError, canonical_topic, certificate_view,
                             decision_scheduled, layout_note, setpoint_x_ref)
 
@@ -79,21 +80,12 @@ def _request_auth(m, log_ns):
 
 
 def _setpoint_auth(m):
-    """A Setpoint's signed fields (inv_auth.setpoint_auth.SetpointFields names), key id and
-    signature (or None for a recording made before setpoints were signed)."""
+    """A Setpoint's signed fields (:class:`inv_auth.signed.SetpointFields` names, read by its
+    table), key id and signature (or None for a recording made before setpoints were signed)."""
     if not hasattr(m, 'signature'):
         return None
-    c = m.certificate
-    segs = tuple((int(s.start_step), float(s.p_ref), float(s.q_ref)) for s in m.segments)
-    return {'namespace': m.target_namespace, 'pairing_token': m.pairing_token,
-            'certificate_id': c.id, 'admitted': bool(c.admitted), 'run_id': int(m.run_id),
-            'start_step': int(m.start_step),
-            'segments': segs or ((0, float(c.x_ref[0]), float(c.x_ref[1])),),
-            'plan': bool(segs), 'gain': tuple(c.gain), 'ts': float(c.ts),
-            'params': tuple(float(getattr(c.params, n)) for n in
-                            ('r', 'l', 'omega', 'vg_min', 'vg_max', 'u_min', 'u_max')),
-            'request_key_id': m.request_key_id, 'request_nonce': bytes(m.request_nonce),
-            'sequence': int(m.sequence), 'stamp_ns': int(m.stamp_ns), 'key_id': m.key_id,
+    f = read_fields(SetpointFields, m)
+    return {**{n: getattr(f, n) for n in SETPOINT.names()}, 'key_id': m.key_id,
             'signature': bytes(m.signature)}
 
 

@@ -299,8 +299,9 @@ def main(argv=None) -> int:
         req = RequestSetpoint.Request(p_ref=args.p, q_ref=args.q, mode=args.mode,
                                       dry_run=args.dry_run, plan=args.plan)
         if key is not None and not math.isnan(args.p) and not math.isnan(args.q):
-            from inv_auth.node_auth import sign_request_msg
-            sign_request_msg(req, key, ns)     # a NaN has no signed encoding: sent unsigned
+            from inv_auth.signed import RequestFields, sign_message
+            sign_message(req, key, RequestFields,
+                         ns)     # a NaN has no signed encoding: sent unsigned
         fut = client.call_async(req)
         executor = SingleThreadedExecutor(context=ctx)
         executor.add_node(node)

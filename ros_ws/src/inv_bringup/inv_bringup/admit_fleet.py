@@ -131,8 +131,8 @@ def main(argv=None) -> int:
         req = RequestFleet.Request(p_total=args.p, q_total=args.q, mode='',
                                    dry_run=args.dry_run, plan=args.plan)
         if key is not None:
-            from inv_auth.fleet_auth import sign_fleet_request_msg
-            sign_fleet_request_msg(req, key)
+            from inv_auth.signed import FleetRequestFields, sign_message
+            sign_message(req, key, FleetRequestFields, '/fleet')
         fut = client.call_async(req)
         ex = SingleThreadedExecutor(context=ctx)
         ex.add_node(node)

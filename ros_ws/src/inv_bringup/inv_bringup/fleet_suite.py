@@ -261,11 +261,12 @@ class FleetSuite:
         if not self.client.wait_for_service(timeout_sec=timeout):
             raise TimeoutError('the dispatcher service is not available')
         done = threading.Event()
-        from inv_auth.fleet_auth import sign_fleet_request_msg
+        from inv_auth.signed import FleetRequestFields, sign_message
         req = RequestFleet.Request(p_total=float(p), q_total=float(q), mode='',
                                    dry_run=bool(dry_run), plan=plan)
         fut = self.client.call_async(req if dry_run else     # applied: signed by the operator
-                                     sign_fleet_request_msg(req, self.keys.operator))
+                                     sign_message(req, self.keys.operator, FleetRequestFields,
+                                                  '/fleet'))
         fut.add_done_callback(lambda _f: done.set())
         if not done.wait(timeout):
             self.client.remove_pending_request(fut)

@@ -169,8 +169,9 @@ class _Client:
                                       dry_run=bool(req.dry_run))
         t_send = time.perf_counter()
         if self.sign_key is not None and not (math.isnan(req.p) or math.isnan(req.q)):
-            from inv_auth.node_auth import sign_request_msg
-            sign_request_msg(msg, self.sign_key, self.namespace)  # NaN: no signed encoding
+            from inv_auth.signed import RequestFields, sign_message
+            sign_message(msg, self.sign_key, RequestFields,
+                         self.namespace)  # NaN: no signed encoding
         call = _Call(req, t_send)
         fut = self.client.call_async(msg)
 

@@ -220,11 +220,11 @@ class Suite:
                        *, plan: bool = False, key=None, namespace: str | None = None):
         """A RequestSetpoint request signed with ``key`` (default: the operator key) for
         this suite (or ``namespace``)."""
-        from inv_auth.node_auth import sign_request_msg
+        from inv_auth.signed import RequestFields, sign_message
         from inv_interfaces.srv import RequestSetpoint
-        return sign_request_msg(RequestSetpoint.Request(
+        return sign_message(RequestSetpoint.Request(
             p_ref=float(p_ref), q_ref=float(q_ref), mode=mode, dry_run=bool(dry_run),
-            plan=bool(plan)), self.keys.operator if key is None else key,
+            plan=bool(plan)), self.keys.operator if key is None else key, RequestFields,
             self.namespace if namespace is None else namespace)
 
     def request(self, p_ref: float, q_ref: float, mode: str = '', dry_run: bool = False,

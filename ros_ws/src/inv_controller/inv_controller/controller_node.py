@@ -27,7 +27,7 @@ from inv_ros.conversions import certificate_to_msg, params_from_msg
 from inv_interfaces.msg import Command, Measurement, Setpoint, SetpointAck
 
 from inv_controller.controller import Ack, Controller, GainAck, SetpointOrder
-from inv_controller import auth_glue
+from inv_controller import setpoint_verification
 
 SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('ts', DEFAULT_TS, 'control period', 's', 1e-6, 1.0, read_only=True),
@@ -71,7 +71,7 @@ SPECS = PLANT_PARAM_SPECS + (
               'certified change at its switch step); false: gain is read-only at run time, '
               'since anyone on the DDS domain can set a parameter (docs/security.md §7)',
               read_only=True),
-) + auth_glue.AUTH_SPECS
+) + setpoint_verification.AUTH_SPECS
 
 #: Orders more than this many steps ahead of the latest measurement are refused.
 MAX_START_AHEAD = 10_000_000
@@ -121,7 +121,7 @@ class ControllerNode(Node):
         self.allow_gain_parameter = bool(values['allow_gain_parameter'])
         # only setpoints signed by the configured admission key (docs/security.md);
         # a missing key is the node's one-line start-up error
-        self.auth = auth_glue.make_auth(values, namespace=self.get_namespace(),
+        self.auth = setpoint_verification.make_auth(values, namespace=self.get_namespace(),
                                         pairing_token=str(values['pairing_token']))
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
@@ -190,11 +190,12 @@ class ControllerNode(Node):
 
     # -- setpoints ------------------------------------------------------------------
     def _on_setpoint(self, msg: Setpoint) -> None:
-        fields, refusal = auth_glue.check_setpoint(self.auth, msg)
+        fields, refusal = setpoint_verification.check_setpoint(self.auth, msg)
         if refusal is not None:
             self._refuse_setpoint(f'not authorized: {refusal}', msg, auth_code=refusal.code)
             return
-        order = auth_glue.order_from_fields(fields)   # the verified values, not the message
+        # the verified values, not the message
+        order = setpoint_verification.order_from_fields(fields)
         last = self.core.last
         if last is not None and order.start_step > last[0] + MAX_START_AHEAD:
             ack = Ack(order, False, order.start_step, f'start_step {order.start_step} is more '

@@ -126,7 +126,8 @@ def _fleet_verifier(v, own_key, namespace):
     from ``trusted_keys_dir`` (none if it does not exist: then only unsigned dry runs pass),
     never the dispatcher's own key; nonces in ``KEYS_DIR/state/fleet.nonces`` when the key
     directory exists (else in memory)."""
-    from inv_auth.fleet_auth import FleetRequestVerifier
+    from inv_auth.signed import FleetRequestFields
+    from inv_auth.verify import NonceVerifier
     from inv_auth.keys import KeyPaths, key_id, load_trusted_keys
     from inv_auth.node_auth import state_file
     from inv_auth.noncestore import NonceStore
@@ -138,8 +139,9 @@ def _fleet_verifier(v, own_key, namespace):
                                      if paths.keys_dir.is_dir() else None)
     if path is not None and not v['nonce_store_file']:
         Path(path).parent.mkdir(mode=0o700, exist_ok=True)     # DIR/state, owner only
-    return FleetRequestVerifier(trusted, float(v['request_window']), NonceStore(path),
-                                max_future_s=float(v['max_clock_skew']), namespace=namespace)
+    return NonceVerifier(FleetRequestFields, trusted, float(v['request_window']),
+                         NonceStore(path), max_future_s=float(v['max_clock_skew']),
+                         namespace=namespace)
 
 
 class DispatcherNode(Node):
@@ -220,18 +222,18 @@ class DispatcherNode(Node):
         suite ``namespace`` (unsigned without a key: every admission refuses it then)."""
         if self.sign_key is None:
             return req
-        from inv_auth.fleet_auth import sign_reservation_msg
-        return sign_reservation_msg(req, self.sign_key, namespace)
+        from inv_auth.signed import ReservationFields, sign_message
+        return sign_message(req, self.sign_key, ReservationFields, namespace)
 
     def _authorize(self, request, response) -> bool:
         """Check the operator's signature of a fleet request (unsigned dry runs are open);
         on a refusal fill the response (refused, auth_code, error) and return False."""
         import time as _time
-        from inv_auth.fleet_auth import fleet_request_fields_from
-        from inv_auth.request_auth import MALFORMED, Refusal
+        from inv_auth.signed import FleetRequestFields, read_fields
+        from inv_auth.verify import MALFORMED, Refusal
         try:
-            fields = fleet_request_fields_from(request)
-        except (TypeError, ValueError, OverflowError) as exc:
+            fields = read_fields(FleetRequestFields, request)
+        except (TypeError, ValueError, OverflowError, AttributeError) as exc:
             refusal = Refusal(MALFORMED, f'fleet request cannot be checked: {exc}')
         else:
             refusal = self.fleet_auth.verify(fields, request.key_id, bytes(request.signature),
@@ -251,8 +253,8 @@ class DispatcherNode(Node):
         (dry runs only: the admission refuses an unsigned request to apply)."""
         if self.sign_key is None:
             return req
-        from inv_auth.node_auth import sign_request_msg
-        return sign_request_msg(req, self.sign_key, namespace)
+        from inv_auth.signed import RequestFields, sign_message
+        return sign_message(req, self.sign_key, RequestFields, namespace)
 
     # ---------------------------------------------------------------- callbacks
     def _warm_up(self) -> None:

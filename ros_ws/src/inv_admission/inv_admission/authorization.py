@@ -1,9 +1,10 @@
-"""Request verification and setpoint signing for the admission node (docs/security.md §9).
+"""The admission node's authorization: who may ask, and its signature on what it publishes.
 
-ROS-light glue between :class:`inv_auth.node_auth.AdmissionAuth` and the node's
-messages: the node's path/policy parameters (:data:`AUTH_SPECS`, all read-only:
-they decide who is trusted), the request check, the Decision's signature
-fields and the setpoint signature.
+Between :class:`inv_auth.node_auth.AdmissionAuth` and the node's messages
+(docs/security.md §9): the node's path/policy parameters (:data:`AUTH_SPECS`, all
+read-only: they decide who is trusted), the check of a signed request or reservation
+(its fields read from the message by the table of :mod:`inv_auth.signed`), the
+Decision's copy of the signature and the verdict, and the Setpoint's signature.
 """
 
 from __future__ import annotations
@@ -14,9 +15,11 @@ import time
 from inv_core import ParamSpec
 
 from inv_auth.keys import KeyPaths
-from inv_auth.node_auth import AdmissionAuth, request_fields_from
-from inv_auth.request_auth import MALFORMED, Refusal
-from inv_auth.setpoint_auth import SequenceCounter, SetpointFields, param_values
+from inv_auth.node_auth import AdmissionAuth
+from inv_auth.sequence import SequenceCounter
+from inv_auth.signed import (RequestFields, ReservationFields, SetpointFields, param_values,
+                             read_fields, write_signature)
+from inv_auth.verify import MALFORMED, Refusal
 from inv_auth.wire import EncodingError
 
 __all__ = ['AUTH_SPECS', 'make_auth', 'check_request', 'record_request', 'sign_into',
@@ -87,8 +90,8 @@ def check_request(auth: AdmissionAuth, request) -> Refusal | None:
             return Refusal(MALFORMED, f'{label} must be a finite number, got nan (a NaN has no '
                            'signed encoding)')
     try:
-        fields = request_fields_from(_Req(request))
-    except (EncodingError, TypeError, ValueError) as exc:
+        fields = read_fields(RequestFields, request)
+    except (EncodingError, TypeError, ValueError, AttributeError) as exc:
         return Refusal(MALFORMED, f'request cannot be checked: {exc}')
     return auth.check_request(fields, request.key_id, bytes(request.signature), time.time_ns())
 
@@ -100,10 +103,9 @@ def check_reservation(auth: AdmissionAuth, request) -> Refusal | None:
     Checked before the op touches the reservation: a refused op changes nothing.
     Never raises.
     """
-    from inv_auth.fleet_auth import reservation_fields_from
     try:
-        fields = reservation_fields_from(request)
-    except (EncodingError, TypeError, ValueError, OverflowError) as exc:
+        fields = read_fields(ReservationFields, request)
+    except (EncodingError, TypeError, ValueError, OverflowError, AttributeError) as exc:
         return Refusal(MALFORMED, f'reservation cannot be checked: {exc}')
     return auth.check_reservation(fields, request.key_id, bytes(request.signature),
                                   time.time_ns())
@@ -125,17 +127,6 @@ def record_reservation(decision, request, op_name: str, auth_code: str, signer: 
     record_request(decision, request, auth_code, signer)
 
 
-class _Req:
-    """A request's fields under the names inv_auth expects (``namespace``)."""
-
-    def __init__(self, req) -> None:
-        self._r = req
-        self.namespace = req.target_namespace
-
-    def __getattr__(self, name):
-        return getattr(self._r, name)
-
-
 def record_request(decision, request, auth_code: str, signer: str) -> None:
     """Copy the request's signature fields and the verdict into a Decision message."""
     decision.target_namespace = request.target_namespace
@@ -150,30 +141,14 @@ def record_request(decision, request, auth_code: str, signer: str) -> None:
 def sign_into(auth: AdmissionAuth, sp, request, *, params) -> None:
     """Sign the Setpoint message ``sp`` (filled but for its signature) in place.
 
-    Signs what the controller will verify and apply: the certificate id, admitted
-    flag, run id, start step, the segments (``sp.segments``; none = one segment
-    ``(0, x_ref)``), gain, ts and plant parameters of ``sp.certificate``, and the
-    request's key id and nonce. Raises EncodingError if a field cannot be encoded
-    (the caller then publishes nothing).
+    Signs what the controller will verify and apply (the Setpoint table of
+    :mod:`inv_auth.signed`: certificate id, admitted flag, run id, start step, the
+    segments, none meaning one segment ``(0, x_ref)``, gain, ts), with the plant
+    parameters ``params`` this admission certified with, and the request's key id and
+    nonce; then writes the envelope and the signature into ``sp``. Raises EncodingError
+    if a field cannot be encoded (the caller then publishes nothing).
     """
-    c = sp.certificate
-    segs = tuple((int(s.start_step), float(s.p_ref), float(s.q_ref)) for s in sp.segments)
-    plan = bool(segs)
-    if not segs:
-        segs = ((0, float(c.x_ref[0]), float(c.x_ref[1])),)
-    f = SetpointFields(namespace=auth.namespace, pairing_token=auth.pairing_token,
-                       certificate_id=str(c.id), admitted=bool(c.admitted),
-                       run_id=int(sp.run_id), start_step=int(sp.start_step), segments=segs,
-                       gain=tuple(float(g) for g in c.gain), ts=float(c.ts),
-                       params=param_values(params), plan=plan,
-                       request_key_id=str(request.key_id),
-                       request_nonce=bytes(request.nonce))
-    s = auth.sign_setpoint(f)
-    sp.target_namespace = s.fields.namespace
-    sp.pairing_token = s.fields.pairing_token
-    sp.sequence = int(s.fields.sequence)
-    sp.stamp_ns = int(s.fields.stamp_ns)
-    sp.key_id = s.key_id
-    sp.signature = bytes(s.signature)
-    sp.request_key_id = s.fields.request_key_id
-    sp.request_nonce = bytes(s.fields.request_nonce)
+    f = read_fields(SetpointFields, sp, params=param_values(params),
+                    request_key_id=str(request.key_id), request_nonce=bytes(request.nonce),
+                    sequence=None, stamp_ns=None)
+    write_signature(sp, auth.sign_setpoint(f))
