@@ -13,7 +13,8 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import ed25519
 
 from inv_auth.noncestore import NonceStore
-from inv_auth.signed import RequestFields, sign, signed_bytes
+from inv_auth.signed import (FleetRequestFields, RequestFields, ReservationFields, sign,
+                             signed_bytes)
 from inv_auth.verify import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED, UNKNOWN_KEY,
                              UNSIGNED, WRONG_NAMESPACE, NonceVerifier)
 
@@ -330,3 +331,15 @@ def test_random_requests_encode_as_documented_and_any_change_is_caught(op):
         assert v.verify(dataclasses.replace(g, **{name: new}), kid, sr.signature,
                         g.stamp_ns).code == BAD_SIGNATURE, name
         assert v.verify(g, kid, sr.signature, g.stamp_ns) is None
+
+
+@pytest.mark.parametrize('fields_type, fields, how', [
+    (RequestFields, RequestFields(1.0, 2.0), './run keys add-operator NAME PUB'),
+    (FleetRequestFields, FleetRequestFields(1.0, 2.0), './run keys add-operator NAME PUB'),
+    (ReservationFields, ReservationFields(1, 'txn', 1.0, 2.0), './run keys add-dispatcher NAME PUB'),
+])
+def test_an_unknown_key_refusal_says_how_to_trust_a_key(fields_type, fields, how):
+    stranger = ed25519.Ed25519PrivateKey.generate()
+    s = sign(stranger, fields, now_ns=NOW)
+    r = NonceVerifier(fields_type, {}).verify(s.fields, s.key_id, s.signature, NOW)
+    assert r.code == UNKNOWN_KEY and how in r.message and 'restart' in r.message, r

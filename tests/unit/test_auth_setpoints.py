@@ -133,7 +133,10 @@ def test_forged_unknown_and_unsigned(adm, other):
     v = _verifier(adm)
     forged = sign(other, ss.fields)
     assert v.verify(ss.fields, ss.key_id, forged.signature, NOW).code == BAD_SIGNATURE
-    assert v.verify(forged.fields, forged.key_id, forged.signature, NOW).code == UNKNOWN_KEY
+    unknown = v.verify(forged.fields, forged.key_id, forged.signature, NOW)
+    assert unknown.code == UNKNOWN_KEY
+    # the refusal says how another admission key would be accepted
+    assert 'admission_public_key_file' in unknown.message and 'restart' in unknown.message
     assert v.verify(ss.fields, '', b'', NOW).code == UNSIGNED
     assert v.verify(ss.fields, ss.key_id, b'', NOW).code == UNSIGNED
     assert v.verify(ss.fields, ss.key_id, ss.signature, NOW) is None
