@@ -175,3 +175,32 @@ def test_a_request_message_reads_to_the_recorded_bytes(converter, message, field
     r = message()
     assert signed_bytes(read_fields(fields_type, r), r.key_id).hex() == \
         _recorded(converter)['bytes']
+
+
+@pytest.mark.parametrize('plan', [False, True])
+def test_the_controller_accepts_a_signed_setpoint_and_orders_its_plan_in_one_shape(plan):
+    """Through the controller's own check: accepted, and the order it re-verifies carries
+    the plan as ``((step, (p, q)), ...)``, the shape of the fields and the certificate."""
+    import time
+    from inv_auth.verify import SetpointVerifier
+    from inv_controller import setpoint_verification
+
+    class _Auth:
+        verifier = SetpointVerifier(KEYS['admission'].public_key(), 5.0, namespace='/inverter',
+                                    pairing_token='pair-1')
+
+        def check_setpoint(self, fields, key_id, signature, now_ns):
+            return self.verifier.verify(fields, key_id, signature, now_ns)
+
+    m = test_signing.sign_setpoint_msg(_setpoint_msg(plan), KEYS['admission'], '/inverter',
+                                       stamp_ns=time.time_ns())
+    fields, refusal = setpoint_verification.check_setpoint(_Auth(), m)
+    assert refusal is None, refusal
+    order = setpoint_verification.order_from_fields(fields)
+    assert (order.p_ref, order.q_ref) == (8000.0, -3000.0)
+    assert order.segments == (tuple((s, (p, q)) for s, p, q in SEGMENTS) if plan else ())
+    # a message the table cannot read (no certificate) is a refusal, not an exception
+    from types import SimpleNamespace
+    broken = SimpleNamespace(**{n: getattr(m, n) for n in m.get_fields_and_field_types()
+                                if n != 'certificate'})
+    assert setpoint_verification.check_setpoint(_Auth(), broken)[1].code == 'malformed'
