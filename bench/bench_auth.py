@@ -49,7 +49,7 @@ from inv_auth.keys import ephemeral_keyset
 from inv_auth.noncestore import NonceStore
 from inv_auth.sequence import SequenceCounter
 from inv_auth.signed import RequestFields, SetpointFields, sign
-from inv_auth.verify import NonceVerifier, SetpointVerifier
+from inv_auth.verifiers import NonceVerifier, SetpointVerifier
 from inv_certificate.certificate import certify
 from inv_core import PlantParams
 

@@ -9,7 +9,7 @@ from cryptography.hazmat.primitives.asymmetric import ed25519
 
 from inv_auth.audit import UNAUTHORISED, verify_bag_signatures
 from inv_auth.signed import RequestFields, SetpointFields, read_fields, sign
-from inv_auth.verify import BAD_SIGNATURE, EXPIRED, MALFORMED, REPLAYED, UNKNOWN_KEY, UNSIGNED
+from inv_auth.verifiers import BAD_SIGNATURE, EXPIRED, MALFORMED, REPLAYED, UNKNOWN_KEY, UNSIGNED
 
 NOW = 1_765_000_000_000_000_000
 S = 1_000_000_000

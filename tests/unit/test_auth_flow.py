@@ -14,7 +14,7 @@ from inv_auth.keys import KeyFileError, KeyPaths, ephemeral_keyset, init_keys
 from inv_auth.keys import load_private_key
 from inv_auth.node_auth import AdmissionAuth, ControllerAuth, state_file
 from inv_auth.signed import RequestFields, SetpointFields, read_fields, sign
-from inv_auth.verify import BAD_SIGNATURE, REPLAYED, UNKNOWN_KEY, UNSIGNED, WRONG_NAMESPACE
+from inv_auth.verifiers import BAD_SIGNATURE, REPLAYED, UNKNOWN_KEY, UNSIGNED, WRONG_NAMESPACE
 from inv_core import PlantParams
 
 

@@ -182,7 +182,7 @@ def test_the_controller_accepts_a_signed_setpoint_and_orders_its_plan_in_one_sha
     """Through the controller's own check: accepted, and the order it re-verifies carries
     the plan as ``((step, (p, q)), ...)``, the shape of the fields and the certificate."""
     import time
-    from inv_auth.verify import SetpointVerifier
+    from inv_auth.verifiers import SetpointVerifier
     from inv_controller import setpoint_verification
 
     class _Auth:

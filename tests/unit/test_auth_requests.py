@@ -15,7 +15,7 @@ from cryptography.hazmat.primitives.asymmetric import ed25519
 from inv_auth.noncestore import NonceStore
 from inv_auth.signed import (FleetRequestFields, RequestFields, ReservationFields, sign,
                              signed_bytes)
-from inv_auth.verify import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED, UNKNOWN_KEY,
+from inv_auth.verifiers import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED, UNKNOWN_KEY,
                              UNSIGNED, WRONG_NAMESPACE, NonceVerifier)
 
 NOW = 1_765_000_000_000_000_000          # ns, an arbitrary fixed "now"

@@ -14,7 +14,7 @@ from cryptography.hazmat.primitives.asymmetric import ed25519
 from inv_auth.noncestore import NonceStore
 from inv_auth.sequence import SequenceCounter
 from inv_auth.signed import SetpointFields, sign, signed_bytes
-from inv_auth.verify import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED, UNKNOWN_KEY,
+from inv_auth.verifiers import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED, UNKNOWN_KEY,
                              UNSIGNED, WRONG_NAMESPACE, WRONG_PAIRING, SetpointVerifier)
 from inv_core import PlantParams
 

@@ -19,7 +19,7 @@ from inv_auth.node_auth import AdmissionAuth
 from inv_auth.sequence import SequenceCounter
 from inv_auth.signed import (RequestFields, ReservationFields, SetpointFields, param_values,
                              read_fields, write_signature)
-from inv_auth.verify import MALFORMED, Refusal
+from inv_auth.verifiers import MALFORMED, Refusal
 from inv_auth.wire import EncodingError
 
 __all__ = ['AUTH_SPECS', 'make_auth', 'check_request', 'record_request', 'sign_into',

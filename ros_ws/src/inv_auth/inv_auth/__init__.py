@@ -3,7 +3,7 @@
 Owns: the principals' Ed25519 keys (files, permissions, key ids, trust lists, the
 ``keys`` command); every signed message as one table (:mod:`inv_auth.signed`: field
 name, wire kind, message attribute) from which its exact bytes, its signature and its
-reading from and writing into a message come; the verifiers (:mod:`inv_auth.verify`:
+reading from and writing into a message come; the verifiers (:mod:`inv_auth.verifiers`:
 requests, reservations and fleet requests by window and nonces that survive a restart,
 setpoints by admission key, pairing, lateness and sequence); the nodes' authorization
 state (:mod:`inv_auth.node_auth`) and the signature audit of recorded runs.
@@ -26,7 +26,7 @@ from inv_auth.signed import (FLEET_REQUEST, REQUEST, RESERVATION, SETPOINT, Fiel
                              FleetRequestFields, Layout, RequestFields, ReservationFields,
                              SetpointFields, Signed, read_fields, sign, sign_message,
                              signed_bytes, write_signature)
-from inv_auth.verify import REFUSAL_CODES, NonceVerifier, Refusal, SetpointVerifier
+from inv_auth.verifiers import REFUSAL_CODES, NonceVerifier, Refusal, SetpointVerifier
 from inv_auth.wire import EncodingError
 
 __all__ = [

@@ -36,7 +36,7 @@ from cryptography.exceptions import InvalidSignature
 
 from inv_auth.signed import (RequestFields, ReservationFields, SetpointFields, read_fields,
                              signed_bytes)
-from inv_auth.verify import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED,
+from inv_auth.verifiers import (BAD_SIGNATURE, EXPIRED, FUTURE, MALFORMED, REPLAYED,
                              SIGNATURE_LEN, UNKNOWN_KEY, UNSIGNED, _blank, trusted_key_map)
 from inv_auth.wire import EncodingError, as_bytes
 

@@ -21,7 +21,7 @@ from inv_auth.noncestore import NonceStore
 from inv_auth.sequence import SequenceCounter
 from inv_auth.signed import (RequestFields, ReservationFields, SetpointFields, Signed,
                              normalise_namespace, sign)
-from inv_auth.verify import UNKNOWN_KEY, NonceVerifier, Refusal, SetpointVerifier
+from inv_auth.verifiers import UNKNOWN_KEY, NonceVerifier, Refusal, SetpointVerifier
 
 __all__ = ['state_dir', 'state_file', 'AdmissionAuth', 'ControllerAuth']
 
@@ -49,7 +49,7 @@ class AdmissionAuth:
     pairing_token : str
         Signed into every setpoint.
     window_s, max_future_s, require_signed_dry_run :
-        See :class:`~inv_auth.verify.NonceVerifier`.
+        See :class:`~inv_auth.verifiers.NonceVerifier`.
     nonce_store_path, sequence_path : path or None
         Defaults: :func:`state_file` ``(..., 'nonces')`` and ``(..., 'seq')`` in the key directory.
     fsync : bool

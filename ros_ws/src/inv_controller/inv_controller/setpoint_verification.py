@@ -18,7 +18,7 @@ from inv_core import ParamSpec, PlantParams
 from inv_auth.keys import KeyPaths
 from inv_auth.node_auth import ControllerAuth
 from inv_auth.signed import PARAM_ORDER, SetpointFields, read_fields
-from inv_auth.verify import MALFORMED, Refusal
+from inv_auth.verifiers import MALFORMED, Refusal
 
 from inv_controller.controller import SetpointOrder
 

@@ -127,7 +127,7 @@ def _fleet_verifier(v, own_key, namespace):
     never the dispatcher's own key; nonces in ``KEYS_DIR/state/fleet.nonces`` when the key
     directory exists (else in memory)."""
     from inv_auth.signed import FleetRequestFields
-    from inv_auth.verify import NonceVerifier
+    from inv_auth.verifiers import NonceVerifier
     from inv_auth.keys import KeyPaths, key_id, load_trusted_keys
     from inv_auth.node_auth import state_file
     from inv_auth.noncestore import NonceStore
@@ -230,7 +230,7 @@ class DispatcherNode(Node):
         on a refusal fill the response (refused, auth_code, error) and return False."""
         import time as _time
         from inv_auth.signed import FleetRequestFields, read_fields
-        from inv_auth.verify import MALFORMED, Refusal
+        from inv_auth.verifiers import MALFORMED, Refusal
         try:
             fields = read_fields(FleetRequestFields, request)
         except (TypeError, ValueError, OverflowError, AttributeError) as exc:
