@@ -170,8 +170,7 @@ SETPOINT = Layout('setpoint', b'INV-SUITE/SETPOINT', 1, (
     Field('params', 'params', 'certificate.params'),
     Field('request_key_id', 'str', 'request_key_id', 'envelope'),
     Field('request_nonce', 'bytes', 'request_nonce', 'envelope'),
-), freshness='sequence',
-   trust='set admission_public_key_file, or KEYS_DIR/admission.pub')
+), freshness='sequence', trust='set admission_public_key_file, or KEYS_DIR/admission.pub')
 
 RESERVATION = Layout('reservation', b'INV-SUITE/RESERVE-SETPOINT', 2, (
     Field('namespace', 'str', 'target_namespace', 'envelope'),
@@ -333,7 +332,7 @@ class FleetRequestFields:
 for _cls in (RequestFields, SetpointFields, ReservationFields, FleetRequestFields):
     # the dataclass and its table name the same fields (a mismatch is a bug here, at import)
     if {f.name for f in dc_fields(_cls)} != set(_cls.layout.names()):
-        raise ImportError(f'{_cls.__name__} and its table {_cls.layout.what!r} disagree')
+        raise TypeError(f'{_cls.__name__} and its table {_cls.layout.what!r} disagree')
 del _cls
 
 
