@@ -241,6 +241,19 @@ def base_env() -> dict[str, str]:
     return env
 
 
+def _drop_installed_modules(names) -> None:
+    """Remove the installed Python modules of the ament_python packages about to be rebuilt.
+
+    colcon installs by copying and never deletes: a module removed or renamed in the source
+    would stay importable from ``install/`` and hide a missing import from the tests.
+    """
+    site = WS / 'install' / 'lib' / f'python{_py_tag()}' / 'site-packages'
+    for name in names:
+        shutil.rmtree(site / name, ignore_errors=True)
+        for egg in site.glob(f'{name}-*.egg-info'):
+            shutil.rmtree(egg, ignore_errors=True)
+
+
 def ensure_workspace(venv_changed: bool) -> None:
     pkgs = _packages()
     if not pkgs:
@@ -263,6 +276,7 @@ def ensure_workspace(venv_changed: bool) -> None:
     keep = {n: h for n, h in have.items() if n in pkgs and n not in todo}
     BUILD_STAMP.parent.mkdir(parents=True, exist_ok=True)
     BUILD_STAMP.write_text(json.dumps(keep, indent=1, sort_keys=True))
+    _drop_installed_modules([n for n in todo if (pkgs[n] / 'setup.py').exists()])
     env = base_env()
     cmd = [str(VENV / 'bin' / 'colcon'), '--log-base', str(WS / 'log'), 'build',
            '--merge-install', '--base-paths', str(WS / 'src'),
