@@ -7,22 +7,15 @@ import pytest
 
 rclpy = pytest.importorskip('rclpy')
 
-from inv_bringup import names  # noqa: E402
 from inv_bringup.suite import Suite, SuiteConfig  # noqa: E402
-from inv_bringup.up import node_has_param  # noqa: E402
 
 K = (0.08, 0.06, -0.02, 0.16)
-
-relative = pytest.mark.skipif(not names._admission_is_relative(),
-                              reason='the admission node does not resolve names in its namespace')
-
 
 def _cfg(seed):
     return SuiteConfig(gain=K, stop_at_step=0, max_measurement_age=3600.0,
                        grid={'kind': 'random_walk', 'sigma': 0.5, 'seed': seed})
 
 
-@relative
 def test_two_namespaced_suites_run_side_by_side(ros_context):
     a = Suite(_cfg(1), context=ros_context, namespace='/inv_a')
     try:
@@ -56,9 +49,6 @@ def test_two_namespaced_suites_run_side_by_side(ros_context):
 
 
 def test_each_suite_pairs_its_controller_and_admission_node(ros_context):
-    if not (node_has_param('controller', 'pairing_token')
-            and node_has_param('admission', 'pairing_token')):
-        pytest.skip('the nodes do not declare pairing_token yet')
     with Suite(_cfg(3), context=ros_context) as s:
         tc = s.controller.get_parameter('pairing_token').value
         ta = s.admission.get_parameter('pairing_token').value

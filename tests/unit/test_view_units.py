@@ -15,6 +15,7 @@ from scipy.linalg import expm
 
 from inv_core import PlantParams
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
+from inv_certificate.trajectory import voltage_envelope
 
 P = PlantParams()
 K = np.reshape(DEFAULT_GAIN, (2, 2))
@@ -48,9 +49,8 @@ def _simulate(params, x0, segments, gain, ts, vg, n):
     ((0.0, 0.0), [(0, (500.0, 0.0)), (7, (2000.0, -300.0)), (19, (4000.0, -900.0))]),
 ])
 def test_envelope_bounds_and_attains_the_simulated_u_over_vg(x0, segments):
-    from inv_view.envelope import predicted_envelope
     n = 60
-    env = predicted_envelope(P, x0, segments, K, DEFAULT_TS, steps=n)
+    env = voltage_envelope(P, segments, x0, K, ts=DEFAULT_TS, steps=n)
     vgs = np.concatenate([[P.vg_min, P.vg_max], np.linspace(P.vg_min, P.vg_max, 121)])
     sims = np.array([_simulate(P, x0, segments, K, DEFAULT_TS, v, n) for v in vgs])
     assert np.all(sims.min(axis=0) >= env.u_lo - 1e-9)
@@ -63,10 +63,9 @@ def test_envelope_bounds_and_attains_the_simulated_u_over_vg(x0, segments):
 
 def test_envelope_agrees_with_the_certificate():
     from inv_certificate import certify
-    from inv_view.envelope import envelope_from_certificate
     for x_ref in ((500.0, 0.0), (2404.5, -357.1), (3300.0, -525.0), (6400.0, -2000.0)):
         c = certify(P, x_ref, (0.0, 0.0), K, ts=DEFAULT_TS, mode='sampled')
-        env = envelope_from_certificate(c)
+        env = voltage_envelope(c.params, [(0, c.x_ref)], c.x0, c.gain, ts=c.ts)
         hi = max(env.u_hi.max(), env.steady_hi)
         lo = min(env.u_lo.min(), env.steady_lo)
         assert hi == pytest.approx(c.u_max_worst, abs=1e-6)
@@ -77,22 +76,19 @@ def test_envelope_agrees_with_the_certificate():
 @pytest.mark.parametrize('bad', [[], [(1, (0, 0))], [(0, (0, 0)), (0, (1, 1))],
                                  [(0, (math.nan, 0))], [(0, (1, 2, 3))]])
 def test_envelope_refuses_bad_segments(bad):
-    from inv_view.envelope import predicted_envelope
     with pytest.raises(ValueError):
-        predicted_envelope(P, (0, 0), bad, K, DEFAULT_TS)
+        voltage_envelope(P, bad, (0, 0), K, ts=DEFAULT_TS)
 
 
 def test_envelope_refuses_an_unstable_gain():
-    from inv_view.envelope import predicted_envelope
     with pytest.raises(ValueError, match='stabilise'):
-        predicted_envelope(P, (0, 0), [(0, (500, 0))], [[-0.08, -0.06], [0.02, -0.16]], 1e-3)
+        voltage_envelope(P, [(0, (500, 0))], (0, 0), [[-0.08, -0.06], [0.02, -0.16]], ts=1e-3)
 
 
 def test_text_plot_marks_crossings_and_limits():
-    from inv_view.envelope import predicted_envelope
     from inv_view.textplot import text_plot
-    ok = text_plot(predicted_envelope(P, (0, 0), [(0, (500, 0))], K, DEFAULT_TS), height=11)
-    bad = text_plot(predicted_envelope(P, (500, 0), [(0, (3300, -525))], K, DEFAULT_TS))
+    ok = text_plot(voltage_envelope(P, [(0, (500, 0))], (0, 0), K, ts=DEFAULT_TS), height=11)
+    bad = text_plot(voltage_envelope(P, [(0, (3300, -525))], (500, 0), K, ts=DEFAULT_TS))
     for txt in (ok, bad):
         assert '115.50 V max' in txt and '104.50 V min' in txt
         assert sum(1 for line in txt.splitlines() if line.rstrip().endswith('|')

@@ -23,8 +23,8 @@ import numpy as np
 
 from inv_core import PlantParams, as_gain, check_gain, closed_loop_matrix
 
-from inv_certificate.certificate import (EPS, MODES, Certificate, CertificateError, achievable_mask,
-                                        certify, steady_state_voltage)
+from inv_certificate.certificate import (EPS, LOOP_MODES, MODES, Certificate, CertificateError,
+                                        achievable_mask, certify, steady_state_voltage)
 from inv_certificate.envelope import GridEnvelope, SensorNoise
 
 from inv_admission.grid_monitor import GridMonitor, validate_monitor
@@ -41,15 +41,10 @@ SUGGESTION_CACHE_SIZE = 256
 
 __all__ = ['SOUND_MODES', 'MAX_STEP_GAP', 'AdmissionConfig', 'validate_config', 'Outcome', 'Admission']
 
-try:   # the one list of modes that prove the loop the nodes run (inv_certificate, wave 2)
-    from inv_certificate import LOOP_MODES as _LOOP_MODES
-except ImportError:          # not on this branch yet: the rule, defined here once
-    _LOOP_MODES = ('sampled',)
-
 #: Modes whose admission is a proof for the loop the nodes run (the sampled ZOH loop);
 #: only these schedule setpoints. ``continuous`` proves the continuous-time loop,
 #: ``steady`` a necessary condition, ``paper`` the paper's SDPs: never scheduled.
-SOUND_MODES = tuple(_LOOP_MODES)
+SOUND_MODES = tuple(LOOP_MODES)
 
 
 @dataclass(frozen=True)

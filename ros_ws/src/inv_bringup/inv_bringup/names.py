@@ -7,29 +7,14 @@ names: :func:`suite_names` and :func:`recorded_topics`.
 
 from __future__ import annotations
 
-import inspect
-
 from inv_ros import topics as T
 
 __all__ = ['admission_namespace', 'suite_names', 'recorded_topics', 'check_namespace']
 
 
-def _admission_is_relative() -> bool:
-    # An admission node whose default namespace is the suite's resolves every name in it;
-    # an older one lives in /admission with absolute /inverter/... topics.
-    from inv_admission.admission_node import AdmissionNode
-    p = inspect.signature(AdmissionNode.__init__).parameters.get('namespace')
-    return p is not None and p.default == T.DEFAULT_NAMESPACE
-
-
 def admission_namespace(namespace: str = T.DEFAULT_NAMESPACE) -> str:
-    """The namespace the admission node of the suite in ``namespace`` runs in."""
-    if _admission_is_relative():
-        return namespace
-    if check_namespace(namespace) != T.DEFAULT_NAMESPACE:
-        raise ValueError(f'namespace {namespace}: this admission node supports only '
-                         f'{T.DEFAULT_NAMESPACE}')
-    return '/admission'
+    """The namespace the admission node of the suite in ``namespace`` runs in: the suite's."""
+    return check_namespace(namespace)
 
 
 def check_namespace(namespace: str) -> str:

@@ -108,7 +108,7 @@ class Suite:
         from inv_interfaces.srv import RequestSetpoint
         from inv_sim.sim_node import SimNode
 
-        from inv_bringup.up import new_pairing_token, node_has_param
+        from inv_bringup.up import new_pairing_token
         self.cfg = cfg
         self.namespace = check_namespace(namespace)
         self.names = suite_names(self.namespace)
@@ -144,7 +144,6 @@ class Suite:
                        for k in ('rate', 'measurement_error') if k in env]
             adm_env = ctl_env + ([Parameter('grid.recovery', value=float(env['recovery']))]
                                  if 'recovery' in env else [])
-            # pairing_token is the nodes' parameter (issue 9): passed where it is declared
             self.controller = ControllerNode(
                 context=context, namespace=self.namespace, parameter_overrides=plant + [
                     Parameter('ts', value=float(cfg.ts)), Parameter('gain', value=gain),
@@ -152,17 +151,13 @@ class Suite:
                     # lockstep: a plan's start never waits for its proof ahead of time
                     Parameter('plan.max_start_delay_steps',
                               value=0 if cfg.mode == 'lockstep' else 1000)]
-                + kdir + (pair if node_has_param('controller', 'pairing_token') else [])
+                + kdir + pair
                 + ctl_env + assumed)
             self.nodes.append(self.controller)
             adm = [Parameter('ts', value=float(cfg.ts)), Parameter('gain', value=gain),
                    Parameter('lead_steps', value=int(cfg.lead_steps)),
-                   Parameter('max_measurement_age', value=float(cfg.max_measurement_age))]
-            if node_has_param('admission', 'pairing_token'):
-                adm += pair
-            adm += kdir
-            if node_has_param('admission', 'controller_node'):
-                adm.append(Parameter('controller_node', value=self.names['controller']))
+                   Parameter('max_measurement_age', value=float(cfg.max_measurement_age)),
+                   *pair, *kdir, Parameter('controller_node', value=self.names['controller'])]
             self.admission = AdmissionNode(context=context,
                                            namespace=admission_namespace(self.namespace),
                                            parameter_overrides=plant + adm + adm_env + assumed)

@@ -40,14 +40,6 @@ def _arr(v) -> str:
     return '[' + ','.join(repr(float(x)) for x in v) + ']'
 
 
-def node_has_param(node: str, name: str) -> bool:
-    """Whether node ``node`` (sim, controller, admission) declares parameter ``name``."""
-    import importlib
-    mod = {'sim': 'inv_sim.sim_node', 'controller': 'inv_controller.controller_node',
-           'admission': 'inv_admission.admission_node'}[node]
-    return any(s.name == name for s in importlib.import_module(mod).SPECS)
-
-
 def new_pairing_token() -> str:
     """A random token that pairs one controller with one admission node (not a secret:
     it prevents accidents between suites, not attacks)."""
@@ -84,20 +76,15 @@ def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=No
     for k, v in grid.items():
         sim += ['-p', f'grid.{k}:={v}']
     token = pairing_token if pairing_token is not None else new_pairing_token()
-    pair = {}
-    for n in ('controller', 'admission'):
-        # the parameter is the nodes' (issue 9); a node without it would refuse it
-        pair[n] = ['-p', f'pairing_token:={token}'] if node_has_param(n, 'pairing_token') else []
-    adm_extra = []
-    if node_has_param('admission', 'controller_node'):
-        adm_extra = ['-p', f'controller_node:={names["controller"]}']
+    pair = ['-p', f'pairing_token:={token}']
+    adm_extra = ['-p', f'controller_node:={names["controller"]}']
     cmds = {
         'sim': sim,
         'controller': [py, _exe('inv_controller', 'controller_node'), '--ros-args', *ns,
-                       *common, '-p', f'gain:={_arr(gain)}', *pair['controller']],
+                       *common, '-p', f'gain:={_arr(gain)}', *pair],
         'admission': [py, _exe('inv_admission', 'admission_node'), '--ros-args',
                       '-r', f'__ns:={admission_namespace(namespace)}', *common,
-                      '-p', f'gain:={_arr(gain)}', *adm_extra, *pair['admission']],
+                      '-p', f'gain:={_arr(gain)}', *adm_extra, *pair],
     }
     rec_topics = dict(topics)
     if view is not None:

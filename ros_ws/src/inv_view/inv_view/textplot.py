@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 
+from inv_certificate.trajectory import voltage_envelope
+
 __all__ = ['text_plot', 'certificate_plot']
 
 
@@ -18,7 +20,7 @@ def text_plot(env, *, width: int = 64, height: int = 11, title: str = '') -> str
 
     Parameters
     ----------
-    env : inv_view.envelope.Envelope
+    env : inv_certificate.trajectory.Envelope
     width, height : int
         Plot columns (time bins) and rows (U bins), >= 8 and >= 5.
     """
@@ -77,7 +79,6 @@ def certificate_plot(cert, *, segments=None, width: int = 64, height: int = 11) 
     Never raises on bad certificate values: the reason replaces the plot.
     """
     from inv_core import PlantParams
-    from inv_view.envelope import predicted_envelope
     params = cert.params
     if not isinstance(params, PlantParams):
         from inv_ros.conversions import params_from_msg
@@ -85,9 +86,9 @@ def certificate_plot(cert, *, segments=None, width: int = 64, height: int = 11) 
     x_ref = (float(cert.x_ref[0]), float(cert.x_ref[1]))
     segs = segments if segments is not None else [(0, x_ref)]
     try:
-        env = predicted_envelope(params, tuple(float(v) for v in cert.x0), segs,
-                                 np.reshape(np.asarray(cert.gain, dtype=float), (2, 2)),
-                                 float(cert.ts))
+        env = voltage_envelope(params, segs, tuple(float(v) for v in cert.x0),
+                               np.reshape(np.asarray(cert.gain, dtype=float), (2, 2)),
+                               ts=float(cert.ts))
     except ValueError as exc:
         return f'(no envelope plot: {exc})'
     what = (f'setpoint [{x_ref[0]:g} W, {x_ref[1]:g} var]' if segments is None
