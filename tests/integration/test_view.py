@@ -104,7 +104,7 @@ def view(ros_context, tmp_path):
     from rclpy.parameter import Parameter
     from inv_bag.recorder_node import Recorder
     from inv_ros.spin import SpinThread
-    from inv_view.names import served_topics
+    from inv_view.view_topics import served_topics
     from inv_view.view_node import ViewNode
 
     node = ViewNode(context=ros_context, parameter_overrides=[
@@ -144,7 +144,7 @@ def test_protocol_client_sees_channels_schemas_live_values_and_no_write_access(v
     from inv_certificate import certify
     from inv_interfaces.msg import Decision, Measurement, SetpointAck, VoltageTruth
     from inv_view.derive import region_grid
-    from inv_view.names import served_topics
+    from inv_view.view_topics import served_topics
 
     node, pub, rec, bag = view
     pubs = _publishers(pub)
@@ -323,7 +323,7 @@ def test_protocol_client_sees_channels_schemas_live_values_and_no_write_access(v
 
 def test_layout_refers_only_to_served_topics_and_matches_its_builder():
     from inv_view.layout import layout_json, layout_topics
-    from inv_view.names import served_topics
+    from inv_view.view_topics import served_topics
     text = LAYOUT.read_text()
     assert text == layout_json([NS]), 'layouts/inverter.json is stale: python -m inv_view.layout'
     used = layout_topics(json.loads(text))
@@ -442,7 +442,7 @@ def test_up_view_and_record_commands():
     decisions topic, and the recorder taking the view's derived topics too."""
     from inv_bringup.suite import TOPICS
     from inv_bringup.up import node_commands
-    from inv_view.names import view_topics
+    from inv_view.view_topics import view_topics
     cmds = node_commands(gain=GAIN, ts=1e-3, view=9123, record='/tmp/x.mcap')
     view = cmds['view']
     assert view[1].endswith('inv_view/view_node') and 'port:=9123' in view

@@ -33,7 +33,7 @@ def test_fleet_commands_with_view_serve_and_record_every_inverter():
     from inv_bringup.fleet_up import fleet_commands, fleet_view_topics
     from inv_bringup.names import suite_names
     from inv_fleet import load_fleet
-    from inv_view.names import view_topics
+    from inv_view.view_topics import view_topics
     fleet = load_fleet(FLEET3)
     cmds = fleet_commands(fleet, FLEET3, record='/tmp/f.mcap', view=9124)
     view = cmds['view']
@@ -62,7 +62,7 @@ def test_one_view_serves_every_inverter_of_the_fleet(ros_context):
     from inv_ros.spin import SpinThread
     from inv_view.derive import region_grid
     from inv_view.layout import layout_json, layout_topics
-    from inv_view.names import served_topics
+    from inv_view.view_topics import served_topics
     from inv_view.view_node import ViewNode
 
     fs = FleetSuite(FLEET3, context=ros_context)

@@ -59,8 +59,7 @@ def test_transient_only_rejection_keeps_the_segment_suggestion():
     assert _steady_ok([target], margin=0.0)[0]
     a.on_measurement(1, 1, -2000.0, 1500.0, 110.0, now_s=0.0)    # a state it fails from
     out = a.request(*target, dry_run=True)
-    if out.admitted:
-        pytest.skip('admitted from the predicted state')
+    assert not out.admitted, f'{target} is admitted from the predicted state: the case tests nothing'
     assert 'itself is inadmissible' not in out.error
     s = np.array(out.suggestion)
     # on the segment from the setpoint in force (the origin) toward the target

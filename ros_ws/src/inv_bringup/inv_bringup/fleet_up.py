@@ -62,7 +62,7 @@ def fleet_topics(fleet) -> dict:
 def fleet_view_topics(fleet) -> dict:
     """Topic -> type of what the fleet view adds to the fleet's recording: every inverter's
     ``view/...`` topics, and ``/diagnostics`` (its layout shows it)."""
-    from inv_view.names import DIAGNOSTICS, view_topics
+    from inv_view.view_topics import DIAGNOSTICS, view_topics
     out = {DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray'}
     for s in fleet.inverters:
         out.update(view_topics(s.namespace))

@@ -88,7 +88,7 @@ def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=No
     }
     rec_topics = dict(topics)
     if view is not None:
-        from inv_view.names import view_topics
+        from inv_view.view_topics import view_topics
         decisions = names[DECISIONS]
         cmds['view'] = [py, _exe('inv_view', 'view_node'), '--ros-args', *common,
                         '-p', f'gain:={_arr(gain)}', '-p', f'port:={int(view)}',

@@ -18,7 +18,7 @@ import sys
 
 from inv_ros import topics
 
-from inv_view import names
+from inv_view import view_topics
 
 __all__ = ['build_layout', 'layout_json', 'layout_topics', 'main']
 
@@ -28,8 +28,8 @@ def _page(ns: str):
 
     def t(rel):
         return topics.qualified(ns, rel)
-    env = t(names.U_ENVELOPE)
-    reg = t(names.REGION)
+    env = t(view_topics.U_ENVELOPE)
+    reg = t(view_topics.REGION)
 
     def s(value, label, color=None, style=None, x=None):
         return fl.PlotSeries(value=value, label=label, color=color, line_style=style,
@@ -79,14 +79,14 @@ def _page(ns: str):
                s(f'{reg}.x_ref[1]', 'setpoint in force', '#2ca02c', x=f'{reg}.x_ref[0]')],
         x_axis_val='currentCustom', x_axis_label='P_ref (W)', y_axis_label='Q_ref (var)',
         show_legend=True, legend_display='left'))
-    table = fl.TablePanel(title='Decisions (newest first)',
-                          config=fl.TableConfig(topic_path=f'{t(names.DECISIONS_TABLE)}.rows'))
+    rows = f'{t(view_topics.DECISIONS_TABLE)}.rows'
+    table = fl.TablePanel(title='Decisions (newest first)', config=fl.TableConfig(topic_path=rows))
     raw = fl.RawMessagesPanel(title='Latest decision and its certificate',
                               config=fl.RawMessagesConfig(topic_path=t(topics.DECISIONS)))
     # the admission node's grid-envelope status (absolute /diagnostics, hardware_id = ns)
     diag = fl.DiagnosticsSummaryPanel(
         title='Grid envelope (admission diagnostics)', config=fl.DiagnosticsSummaryConfig(
-            topic_to_render=names.DIAGNOSTICS, hardware_id_filter=ns, sort_by_level=True))
+            topic_to_render=view_topics.DIAGNOSTICS, hardware_id_filter=ns, sort_by_level=True))
 
     def col(*items):
         return fl.SplitContainer(direction='column',

@@ -6,7 +6,7 @@ every suite topic (``inv_ros.topics``), and to ``/diagnostics`` once it appears 
 graph, and serves each one unchanged (CDR, ``ros2msg`` schema) through a read-only
 Foxglove WebSocket server (``inv_view.server``; ``host``/``port`` parameters, default
 127.0.0.1:8765). Publishes, on ROS and through the server, the derived topics of
-``inv_view.names`` (per namespace served):
+``inv_view.view_topics`` (per namespace served):
 
 ``view/u_envelope`` (VoltageEnvelope)
     one per ``envelope_steps`` truth steps (50 Hz at 1 kHz by default): applied U and
