@@ -90,7 +90,7 @@ def _command_stamp(bag, namespace, cert_id, log_ns):
     (decoded with mcap_ros2, only the second of commands before it)."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
-    from inv_bag.mcap_bag import bag_files
+    from inv_bag.split_bag import bag_files
     for f_path in bag_files(bag):
         with open(f_path, 'rb') as f:
             reader = make_reader(f, decoder_factories=[DecoderFactory()])

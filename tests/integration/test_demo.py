@@ -188,7 +188,7 @@ def test_verification_of_a_doctored_bag_says_failed(demo_run, tmp_path):
     violation recorded under an admitted setpoint FAILS with exit 1."""
     from rclpy.serialization import deserialize_message, serialize_message
 
-    from inv_bag import mcap_bag as mb
+    from inv_bag import integrity, mcap_bag as mb
     from inv_interfaces.msg import VoltageTruth
     _r, bag = demo_run
     done = {'step': None}
@@ -204,7 +204,7 @@ def test_verification_of_a_doctored_bag_says_failed(demo_run, tmp_path):
         return serialize_message(m)
 
     def copy(dst, alter=None):
-        with mb.open_bag(bag) as b, mb.BagWriter(dst) as w:
+        with integrity.open_bag(bag) as b, mb.BagWriter(dst) as w:
             ids = {t: w.add_topic(t, ty) for t, ty in b.topics().items()}
             for topic, _ty, log_ns, pub_ns, data in b.messages():
                 w.write(ids[topic], alter(topic, data) if alter else data, log_ns, pub_ns)

@@ -19,7 +19,7 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from rclpy.serialization import deserialize_message  # noqa: E402
 
-from inv_bag import mcap_bag as mb  # noqa: E402
+from inv_bag import integrity, split_bag  # noqa: E402
 from inv_bag.recorder_node import Recorder  # noqa: E402
 from inv_ros.spin import SpinThread  # noqa: E402
 from inv_interfaces.msg import Command, Measurement, VoltageTruth  # noqa: E402
@@ -48,7 +48,7 @@ def _wait(predicate, timeout=WAIT_S, period=0.01) -> bool:
 
 
 def _steps(path, topic, msg_class):
-    with mb.open_bag(path) as bag:
+    with integrity.open_bag(path) as bag:
         return [deserialize_message(data, msg_class).step
                 for _t, _ty, _lt, _pt, data in bag.messages([topic])]
 
@@ -128,7 +128,7 @@ def test_in_process_burst_is_recorded_completely(ros_context, tmp_path, executor
     files = recorder.files
     if split:     # rosbag2 layout: <output without .mcap>/<name>_<n>.mcap
         assert recorder.path == tmp_path / 'burst' and len(files) >= 2
-        assert files == mb.bag_files(tmp_path / 'burst')
+        assert files == split_bag.bag_files(tmp_path / 'burst')
         assert [f.name for f in files] == [f'burst_{i}.mcap' for i in range(len(files))]
     else:
         assert files == [out]
@@ -136,7 +136,7 @@ def test_in_process_burst_is_recorded_completely(ros_context, tmp_path, executor
     steps = {t: [] for t in TOPICS}
     n_checked = 0
     for f in files:
-        check = mb.check_bag(f)
+        check = integrity.check_bag(f)
         assert check.complete, check.reason
         n_checked += check.message_count
         for topic, (_ty, cls) in TOPICS.items():
@@ -144,7 +144,7 @@ def test_in_process_burst_is_recorded_completely(ros_context, tmp_path, executor
         with AnyReader([f]) as reader:          # an independent reader opens each file
             assert {c.topic for c in reader.connections} == set(TOPICS)
             assert sum(c.msgcount for c in reader.connections) == check.message_count
-        with mb.open_bag(f) as bag:   # log_time (node clock) >= publish_time (source stamp)
+        with integrity.open_bag(f) as bag:   # log_time (node clock) >= publish_time (source stamp)
             for _t, _ty, log, pub, _d in bag.messages(['/inverter/command']):
                 assert 0 < pub <= log
     assert n_checked == total
@@ -191,7 +191,7 @@ def test_topic_without_type_is_discovered_from_the_graph(ros_context, tmp_path):
         recorder.close()
         source.destroy_node()
         recorder.destroy_node()
-    with mb.open_bag(out) as bag:
+    with integrity.open_bag(out) as bag:
         assert bag.topics() == {'/disc/measurement': 'inv_interfaces/msg/Measurement'}
 
 
@@ -257,7 +257,7 @@ def test_process_stopped_by_signal_keeps_every_message(ros_context, tmp_path, si
     assert proc.returncode == 0, stderr[-2000:]
     assert report is not None and report['signal'] == sig.name, stderr[-2000:]
     assert report['files'] == [str(out)] and report['bytes'] == out.stat().st_size
-    check = mb.check_bag(out)
+    check = integrity.check_bag(out)
     assert check.complete, check.reason
     steps = _steps(out, SUB_TOPIC, Measurement)
     assert len(steps) == report['counts'][SUB_TOPIC] == check.message_count
@@ -278,7 +278,7 @@ def test_process_killed_leaves_a_truncated_recoverable_file(ros_context, tmp_pat
 
         def all_on_disk() -> bool:
             try:
-                return mb.recover(out, probe).counts.get(SUB_TOPIC, 0) == N_SUB
+                return integrity.recover(out, probe).counts.get(SUB_TOPIC, 0) == N_SUB
             except (OSError, ValueError):
                 return False
         assert _wait(all_on_disk, period=0.05), 'the recorder never wrote every message'
@@ -290,11 +290,11 @@ def test_process_killed_leaves_a_truncated_recoverable_file(ros_context, tmp_pat
             proc.wait(5)
         if node is not None:
             node.destroy_node()
-    check = mb.check_bag(out)
+    check = integrity.check_bag(out)
     assert not check.complete and 'truncated' in check.reason
-    with pytest.raises(mb.TruncatedBagError, match='--recover'):
-        mb.open_bag(out)
-    report = mb.recover(out, tmp_path / 'recovered.mcap')
+    with pytest.raises(integrity.TruncatedBagError, match='--recover'):
+        integrity.open_bag(out)
+    report = integrity.recover(out, tmp_path / 'recovered.mcap')
     assert report.counts == {SUB_TOPIC: N_SUB}, str(report)
     steps = _steps(tmp_path / 'recovered.mcap', SUB_TOPIC, Measurement)
     assert steps == list(range(N_SUB))

@@ -15,7 +15,7 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 
-from inv_bag import mcap_bag as mb  # noqa: E402
+from inv_bag import integrity, mcap_bag as mb  # noqa: E402
 from inv_bag.bagdata import load_run  # noqa: E402
 from inv_bag.replay import main as replay_main  # noqa: E402
 from inv_bringup.suite import TOPICS, Suite, SuiteConfig  # noqa: E402
@@ -45,7 +45,7 @@ def reference_bag(tmp_path_factory):
         published = s.published()
         assert wait_until(lambda: all(s.recorder.counts().get(t, 0) >= n
                                  for t, n in published.items()))
-    with mb.open_bag(bag) as b:
+    with integrity.open_bag(bag) as b:
         assert b.counts() == published
     return bag, published
 
@@ -53,7 +53,7 @@ def reference_bag(tmp_path_factory):
 def _rewrite(src, dst, alter=None, chunk_size=None):
     """Copy a bag message by message with BagWriter; ``alter(topic, msg_bytes) -> bytes``."""
     kw = {} if chunk_size is None else {'chunk_size': chunk_size}
-    with mb.open_bag(src) as b, mb.BagWriter(dst, **kw) as w:
+    with integrity.open_bag(src) as b, mb.BagWriter(dst, **kw) as w:
         types = b.topics()
         ids = {t: w.add_topic(t, ty) for t, ty in types.items()}
         for topic, _ty, log_ns, pub_ns, data in b.messages():
@@ -196,7 +196,7 @@ def test_truncated_bag_is_named_and_recovered(reference_bag, tmp_path, capsys):
     rec = tmp_path / 'recovered.mcap'
     rc, out = _run(capsys, cut, '--recover', rec)
     assert rc == 0 and 'recovered' in out, out
-    assert mb.check_bag(rec).complete
+    assert integrity.check_bag(rec).complete
     run = load_run(rec)
     total = sum(run.counts.values())
     assert 0 < total < sum(published.values())

@@ -50,7 +50,7 @@ def _same(a, b) -> bool:
 def _mcap_decode(msg):
     """Decode the CDR bytes of ``msg`` with mcap_ros2's dynamic decoder (schema text)."""
     from mcap_ros2._dynamic import generate_dynamic
-    from inv_bag.mcap_bag import schema_text
+    from inv_bag.msg_schemas import schema_text
     name = 'inv_interfaces/msg/Certificate'
     decoders = generate_dynamic(name, schema_text(name))
     return decoders[name](serialize_message(msg))

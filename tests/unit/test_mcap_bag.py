@@ -1,4 +1,4 @@
-"""inv_bag.mcap_bag: the file format, read back by two independent readers.
+"""inv_bag.mcap_bag, msg_schemas, qos, integrity: the file format, read back by two independent readers.
 
 Readers: ``rosbags`` (AnyReader: parses the ros2msg schema text, decodes CDR itself)
 and ``mcap_ros2.decoder`` (DecoderFactory). Plus recovery and check_bag on files cut
@@ -15,12 +15,12 @@ import yaml
 pytest.importorskip('rclpy')
 from rclpy.serialization import serialize_message  # noqa: E402
 
-from inv_bag import mcap_bag as mb  # noqa: E402
+from inv_bag import integrity, mcap_bag as mb, msg_schemas, qos  # noqa: E402
 from inv_interfaces.msg import Command, Decision, Measurement  # noqa: E402
 
 N_MEAS = 400
 T0 = 1_700_000_000_000_000_000
-QOS = [mb.QosProfile('keep_last', 1000, 'reliable', 'volatile')]
+QOS = [qos.QosProfile('keep_last', 1000, 'reliable', 'volatile')]
 TOPICS = {
     '/inverter/measurement': 'inv_interfaces/msg/Measurement',
     '/inverter/command': 'inv_interfaces/msg/Command',
@@ -72,38 +72,38 @@ def bag(tmp_path_factory):
 # --- schema text ----------------------------------------------------------------------
 
 def test_schema_text_is_msg_text_then_each_dependency_once_depth_first():
-    text = mb.schema_text('inv_interfaces/msg/Decision')
+    text = msg_schemas.schema_text('inv_interfaces/msg/Decision')
     sep = '\n' + '=' * 80 + '\nMSG: '
     parts = text.split(sep)
     names = [p.split('\n', 1)[0] for p in parts[1:]]
     # Decision -> Certificate -> PlantParams, PlanSegment (sorted), then std_msgs/Header -> Time
     assert names == ['inv_interfaces/Certificate', 'inv_interfaces/PlantParams',
                      'inv_interfaces/PlanSegment', 'std_msgs/Header', 'builtin_interfaces/Time']
-    share = Path(mb._share_file('inv_interfaces', 'msg/Decision.msg', mb._prefixes(None)))
+    share = Path(msg_schemas._share_file('inv_interfaces', 'msg/Decision.msg', msg_schemas.search_prefixes(None)))
     assert parts[0] == share.read_text()          # nothing stripped
     assert text.count('MSG: std_msgs/Header') == 1
 
 
 def test_schema_text_matches_mcap_ros2_expectations_for_generic_types():
     # any installed type works (no hard-coded list), e.g. std_msgs/String: no dependency
-    assert 'MSG:' not in mb.schema_text('std_msgs/msg/String')
-    with pytest.raises(mb.DefinitionNotFoundError):
-        mb.schema_text('inv_interfaces/msg/NoSuchType')
+    assert 'MSG:' not in msg_schemas.schema_text('std_msgs/msg/String')
+    with pytest.raises(msg_schemas.DefinitionNotFoundError):
+        msg_schemas.schema_text('inv_interfaces/msg/NoSuchType')
 
 
 def test_type_hash_from_type_description_json():
-    h = mb.type_hash('inv_interfaces/msg/Measurement')
+    h = msg_schemas.type_hash('inv_interfaces/msg/Measurement')
     assert h.startswith('RIHS01_') and len(h) == len('RIHS01_') + 64
-    assert mb.type_hash('inv_interfaces/msg/NoSuchType') == ''
+    assert msg_schemas.type_hash('inv_interfaces/msg/NoSuchType') == ''
 
 
 def test_qos_yaml_has_the_rosbag2_shape():
-    text = mb.qos_profiles_yaml(QOS * 2)
+    text = qos.qos_profiles_yaml(QOS * 2)
     items = yaml.safe_load(text)
     assert len(items) == 2 and list(items[0]) == QOS_KEYS
     assert items[0]['deadline'] == {'sec': 9223372036, 'nsec': 854775807}
     assert text.startswith('- history: keep_last\n  depth: 1000\n')
-    assert mb.qos_profiles_yaml([]) == '[]'
+    assert qos.qos_profiles_yaml([]) == '[]'
 
 
 # --- reader 1: mcap + mcap_ros2.decoder -----------------------------------------------
@@ -126,7 +126,7 @@ def test_mcap_ros2_decoder_reads_everything(bag):
             assert schema.name == TOPICS[topic] and schema.encoding == 'ros2msg'
             assert ch.message_encoding == 'cdr'
             assert set(ch.metadata) == {'offered_qos_profiles', 'topic_type_hash'}
-            assert ch.metadata['topic_type_hash'] == mb.type_hash(TOPICS[topic])
+            assert ch.metadata['topic_type_hash'] == msg_schemas.type_hash(TOPICS[topic])
             assert list(yaml.safe_load(ch.metadata['offered_qos_profiles'])[0]) == QOS_KEYS
         assert len(summary.schemas) == len(TOPICS)
         assert all(ci.compression == 'zstd' for ci in summary.chunk_indexes)
@@ -184,7 +184,7 @@ def test_rosbags_anyreader_parses_schema_and_decodes(bag):
 
 def test_open_bag_and_idempotent_close(tmp_path, bag):
     path, expected = bag
-    with mb.open_bag(path) as b:
+    with integrity.open_bag(path) as b:
         assert b.topics() == TOPICS
         assert sum(b.counts().values()) == len(expected)
         assert len(list(b.messages(['/admission/decisions']))) == 2
@@ -223,7 +223,7 @@ def test_threads_writing_at_once_lose_nothing(tmp_path):
     for t in threads:
         t.join(10)
     w.close()
-    with mb.open_bag(path) as b:
+    with integrity.open_bag(path) as b:
         assert b.counts() == {f'/t{i}': 2000 for i in range(4)}
 
 
@@ -248,21 +248,21 @@ def test_check_and_recover_a_cut_file(tmp_path, unfinished, fraction):
     cut = max(4, int(len(data) * fraction))
     src = tmp_path / 'cut.mcap'
     src.write_bytes(data[:cut])
-    check = mb.check_bag(src)
+    check = integrity.check_bag(src)
     assert not check.complete and check.readable_until <= cut
     assert 'truncated' in check.reason and 'recover' in check.reason
-    with pytest.raises(mb.TruncatedBagError, match='truncated') as err:
-        mb.open_bag(src)
+    with pytest.raises(integrity.TruncatedBagError, match='truncated') as err:
+        integrity.open_bag(src)
     assert isinstance(err.value, ValueError)
 
-    report = mb.recover(src, tmp_path / 'fixed.mcap')
+    report = integrity.recover(src, tmp_path / 'fixed.mcap')
     assert not report.source_complete and report.readable_until == check.readable_until
     if report.message_count == 0:     # nothing readable: no output file at all
         assert report.output is None and not (tmp_path / 'fixed.mcap').exists()
         assert not list(tmp_path.glob('fixed.mcap*'))
         assert 'no file was written' in str(report)
         return
-    fixed = mb.check_bag(tmp_path / 'fixed.mcap')
+    fixed = integrity.check_bag(tmp_path / 'fixed.mcap')
     assert fixed.complete and fixed.message_count == report.message_count
     # what was recovered is a prefix, per topic, of what was written, times intact
     from mcap.reader import make_reader
@@ -283,8 +283,8 @@ def test_recover_a_complete_file_copies_everything(tmp_path, unfinished):
     _, complete, expected = unfinished
     src = tmp_path / 'ok.mcap'
     src.write_bytes(complete)
-    assert mb.check_bag(src).complete
-    report = mb.recover(src, tmp_path / 'copy.mcap')
+    assert integrity.check_bag(src).complete
+    report = integrity.recover(src, tmp_path / 'copy.mcap')
     assert report.source_complete and report.message_count == len(expected)
     from rosbags.highlevel import AnyReader
     with AnyReader([tmp_path / 'copy.mcap']) as reader:
@@ -296,8 +296,8 @@ def test_recovered_file_keeps_channel_metadata(tmp_path, unfinished):
     data, _, _ = unfinished
     src = tmp_path / 'cut.mcap'
     src.write_bytes(data)
-    mb.recover(src, tmp_path / 'fixed.mcap')
-    with mb.open_bag(tmp_path / 'fixed.mcap') as b:
+    integrity.recover(src, tmp_path / 'fixed.mcap')
+    with integrity.open_bag(tmp_path / 'fixed.mcap') as b:
         for ch in b.summary.channels.values():
             assert set(ch.metadata) == {'offered_qos_profiles', 'topic_type_hash'}
             assert b.summary.schemas[ch.schema_id].encoding == 'ros2msg'
@@ -307,9 +307,9 @@ def test_not_an_mcap_file_is_refused(tmp_path):
     p = tmp_path / 'junk.mcap'
     p.write_bytes(b'hello world, not a bag')
     with pytest.raises(ValueError, match='not an MCAP'):
-        mb.check_bag(p)
+        integrity.check_bag(p)
     with pytest.raises(FileNotFoundError):
-        mb.open_bag(tmp_path / 'missing.mcap')
+        integrity.open_bag(tmp_path / 'missing.mcap')
 
 
 @pytest.mark.parametrize('compression', ['zstd', 'none'])
@@ -369,12 +369,12 @@ def test_fast_path_adapter_refuses_another_mcap(monkeypatch, tmp_path):
 def test_empty_file_is_called_empty_and_recover_writes_nothing(tmp_path, capsys):
     src = tmp_path / 'zero.mcap'
     src.write_bytes(b'')
-    check = mb.check_bag(src)
+    check = integrity.check_bag(src)
     assert not check.complete and 'empty' in check.reason and 'truncated' not in check.reason
     assert str(src) in check.reason
-    with pytest.raises(mb.EmptyBagError, match='empty'):
-        mb.open_bag(src)
-    report = mb.recover(src, tmp_path / 'out.mcap')
+    with pytest.raises(integrity.EmptyBagError, match='empty'):
+        integrity.open_bag(src)
+    report = integrity.recover(src, tmp_path / 'out.mcap')
     assert report.message_count == 0 and report.output is None
     assert not list(tmp_path.glob('out.mcap*'))
     assert 'empty' in str(report) and str(src) in str(report)
@@ -389,18 +389,18 @@ def test_errors_name_the_path(tmp_path, content):
     src = tmp_path / 'odd.mcap'
     src.write_bytes(content)
     if content.startswith(mb.MAGIC):
-        report = mb.recover(src, tmp_path / 'out.mcap')
+        report = integrity.recover(src, tmp_path / 'out.mcap')
         assert str(src) in str(report) and report.output is None
     else:
         with pytest.raises(ValueError, match=str(src)):
-            mb.check_bag(src)
+            integrity.check_bag(src)
         with pytest.raises(ValueError, match=str(src)):
-            mb.recover(src, tmp_path / 'out.mcap')
+            integrity.recover(src, tmp_path / 'out.mcap')
     with pytest.raises(FileNotFoundError, match='missing.mcap'):
-        mb.recover(tmp_path / 'missing.mcap', tmp_path / 'out.mcap')
+        integrity.recover(tmp_path / 'missing.mcap', tmp_path / 'out.mcap')
 
 
 def test_decoding_stopped_early_gives_a_reason():
     from mcap.exceptions import McapError
-    assert mb._why(McapError()) == 'McapError (no detail given)'
-    assert mb._why(ValueError('bad crc')) == 'ValueError: bad crc'
+    assert integrity._why(McapError()) == 'McapError (no detail given)'
+    assert integrity._why(ValueError('bad crc')) == 'ValueError: bad crc'

@@ -9,7 +9,7 @@ import pytest
 pytest.importorskip('rclpy')
 from rclpy.serialization import serialize_message  # noqa: E402
 
-from inv_bag import mcap_bag as mb  # noqa: E402
+from inv_bag import integrity, split_bag  # noqa: E402
 from inv_interfaces.msg import Command, Measurement  # noqa: E402
 
 T0 = 1_700_000_000_000_000_000
@@ -65,17 +65,17 @@ def _read_rosbags(path):
 ], ids=['size-each', 'size-batches', 'duration', 'duration-in-one-batch'])
 def test_split_files_are_complete_bags_and_lose_nothing(tmp_path, limits, n, dt_ns, batch):
     splits = []
-    w = mb.SplitBagWriter(tmp_path / 'run', chunk_size=4096, **limits,
+    w = split_bag.SplitBagWriter(tmp_path / 'run', chunk_size=4096, **limits,
                           on_split=lambda *a: splits.append(a))
     expected = _write(w, n, dt_ns=dt_ns, batch=batch)
     files = w.files
     assert len(files) >= 2, 'the limits were chosen to split'
     assert [f.name for f in files] == [f'run_{i}.mcap' for i in range(len(files))]
     assert [s[0] for s in splits] == files[:-1] and [s[3] for s in splits] == files[1:]
-    assert mb.bag_files(tmp_path / 'run') == files
+    assert split_bag.bag_files(tmp_path / 'run') == files
     from_mcap, from_rosbags = [], []
     for f in files:
-        check = mb.check_bag(f)
+        check = integrity.check_bag(f)
         assert check.complete, check.reason
         summary, got = _read_mcap(f)
         assert {c.topic for c in summary.channels.values()} == set(TOPICS)
@@ -98,13 +98,13 @@ def test_split_files_are_complete_bags_and_lose_nothing(tmp_path, limits, n, dt_
 
 
 def test_split_refuses_an_existing_recording_and_bad_limits(tmp_path):
-    mb.SplitBagWriter(tmp_path / 'r', max_bag_size=10_000).close()
+    split_bag.SplitBagWriter(tmp_path / 'r', max_bag_size=10_000).close()
     with pytest.raises(ValueError, match='already holds'):
-        mb.SplitBagWriter(tmp_path / 'r', max_bag_size=10_000)
+        split_bag.SplitBagWriter(tmp_path / 'r', max_bag_size=10_000)
     with pytest.raises(ValueError, match='max_bag_size'):
-        mb.SplitBagWriter(tmp_path / 's', max_bag_size=-1)
+        split_bag.SplitBagWriter(tmp_path / 's', max_bag_size=-1)
     with pytest.raises(ValueError, match='max_bag_duration'):
-        mb.SplitBagWriter(tmp_path / 't', max_bag_duration=float('nan'))
+        split_bag.SplitBagWriter(tmp_path / 't', max_bag_duration=float('nan'))
 
 
 def test_bag_files_orders_by_index_and_names_what_is_missing(tmp_path):
@@ -112,10 +112,10 @@ def test_bag_files_orders_by_index_and_names_what_is_missing(tmp_path):
     d.mkdir()
     for i in (10, 2, 0, 1):
         (d / f'rec_{i}.mcap').write_bytes(b'')
-    assert [f.name for f in mb.bag_files(d)] == ['rec_0.mcap', 'rec_1.mcap', 'rec_2.mcap',
+    assert [f.name for f in split_bag.bag_files(d)] == ['rec_0.mcap', 'rec_1.mcap', 'rec_2.mcap',
                                                  'rec_10.mcap']
     with pytest.raises(FileNotFoundError, match='nope'):
-        mb.bag_files([d / 'rec_0.mcap', tmp_path / 'nope.mcap'])
+        split_bag.bag_files([d / 'rec_0.mcap', tmp_path / 'nope.mcap'])
     (tmp_path / 'empty').mkdir()
     with pytest.raises(FileNotFoundError, match='without .mcap'):
-        mb.bag_files(tmp_path / 'empty')
+        split_bag.bag_files(tmp_path / 'empty')

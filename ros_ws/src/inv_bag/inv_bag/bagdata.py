@@ -105,7 +105,7 @@ def _decoded(path, topics=None, undecodable=None):
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
-    from inv_bag.mcap_bag import bag_files
+    from inv_bag.split_bag import bag_files
     factory = DecoderFactory()
     for f_path in bag_files(path):
         with open(f_path, 'rb') as f:
@@ -131,7 +131,7 @@ def load_run(path, namespace=None) -> RunData:
     ----------
     path : path or sequence of paths
         One ``.mcap``, the directory of a split recording, or its files in order
-        (see :func:`inv_bag.mcap_bag.bag_files`).
+        (see :func:`inv_bag.split_bag.bag_files`).
     namespace : str, optional
         Only the suite in this namespace (a fleet bag holds one suite per inverter), and
         of ``/diagnostics`` only its statuses (``hardware_id`` = the namespace).

@@ -1,7 +1,7 @@
 """Recorder node: every message of the given topics, raw, into rosbag2-style ``.mcap`` files.
 
 The node only wires subscriptions to :class:`inv_bag.mcap_bag.BagWriter` (or
-:class:`~inv_bag.mcap_bag.SplitBagWriter` when ``max_bag_size`` / ``max_bag_duration``
+:class:`~inv_bag.split_bag.SplitBagWriter` when ``max_bag_size`` / ``max_bag_duration``
 split the recording): raw subscriptions (CDR bytes, no deserialisation), queued per
 message and written in batches, ``log_time`` = node clock at the callback,
 ``publish_time`` = the DDS source timestamp. It runs on whatever executor its
@@ -72,7 +72,9 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
                                 ParameterType)
 
 from inv_ros.topics import suite_topics
-from inv_bag.mcap_bag import BagWriter, QosProfile, SplitBagWriter
+from inv_bag.mcap_bag import BagWriter
+from inv_bag.qos import QosProfile
+from inv_bag.split_bag import SplitBagWriter
 
 __all__ = ['DEFAULT_TOPICS', 'Recorder', 'RecorderConfig', 'default_output', 'main',
            'parse_topic', 'validate_config']

@@ -13,7 +13,7 @@ Modes (see docs/replay.md):
   violation, control-law and switching checks (:func:`inv_bag.audit.audit`).
   Exit 1 on any mismatch. Nothing is published in these modes.
 * ``--recover OUT``: write a valid bag of every readable message of a
-  (truncated) bag to OUT (:func:`inv_bag.mcap_bag.recover`).
+  (truncated) bag to OUT (:func:`inv_bag.integrity.recover`).
 
 Exit status: 0 success, 1 a check failed, 2 usage or I/O error, 3 truncated bag.
 """
@@ -90,11 +90,12 @@ def replay(path, *, rate: float | None = 1.0, topics=None, wait_s: float = 1.0,
     Raises
     ------
     TruncatedBagError, FileNotFoundError, ValueError
-        From :func:`inv_bag.mcap_bag.open_bag`.
+        From :func:`inv_bag.integrity.open_bag`.
     """
     import rclpy
 
-    from inv_bag.mcap_bag import bag_files, open_bag
+    from inv_bag.integrity import open_bag
+    from inv_bag.split_bag import bag_files
 
     own = context is None
     files = bag_files(path)
@@ -187,7 +188,8 @@ def _messages(bags, topics):
 def _check(path, *, do_audit: bool, tol: float, out, keys=None) -> int:
     from inv_bag.audit import audit, recertify
     from inv_bag.bagdata import load_run
-    from inv_bag.mcap_bag import bag_files, open_bag
+    from inv_bag.integrity import open_bag
+    from inv_bag.split_bag import bag_files
     files = bag_files(path)
     counts: dict = {}
     for f in files:
@@ -266,7 +268,7 @@ def main(argv=None) -> int:
     if not (args.rate > 0):
         ap.error(f'--rate must be > 0, got {args.rate}')
 
-    from inv_bag.mcap_bag import TruncatedBagError, recover
+    from inv_bag.integrity import TruncatedBagError, recover
     path = [Path(b) for b in args.bag]
     if len(path) == 1:
         path = path[0]

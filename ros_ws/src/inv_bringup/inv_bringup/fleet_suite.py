@@ -411,7 +411,7 @@ def _bag_counts(bag, topics) -> dict:
     """Messages per topic in the bag, counted by the mcap reader (no decoding)."""
     from mcap.reader import make_reader
 
-    from inv_bag.mcap_bag import bag_files
+    from inv_bag.split_bag import bag_files
     out = {t: 0 for t in topics}
     if not topics:
         return out

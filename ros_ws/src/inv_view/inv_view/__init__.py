@@ -17,7 +17,7 @@ Owns
     namespaces.
 
 It may import ``inv_core``, ``inv_certificate``, ``inv_ros`` (names, parameters, node
-main), ``inv_bag.mcap_bag`` (the ``ros2msg`` schema text, the same one the bags carry),
+main), ``inv_bag.msg_schemas`` (the ``ros2msg`` schema text, the same one the bags carry),
 numpy, rclpy and ``foxglove``; no node package (``inv_sim``, ``inv_controller``,
 ``inv_admission``) and not ``inv_bringup``. ``derive``, ``envelope``, ``textplot`` and
 ``layout`` import neither rclpy nor ``foxglove``.

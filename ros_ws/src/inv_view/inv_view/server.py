@@ -8,7 +8,7 @@ the admission service or change a parameter (it cannot bypass authorization). Bo
 ``127.0.0.1`` unless told otherwise.
 
 Channels carry ROS 2 messages exactly as the bags do: schema name ``pkg/msg/Type``,
-schema encoding ``ros2msg`` with the text ``inv_bag.mcap_bag.schema_text`` builds (the
+schema encoding ``ros2msg`` with the text ``inv_bag.msg_schemas.schema_text`` builds (the
 one the recorder writes), message encoding ``cdr``: the same layout opens the live view
 and a recorded bag.
 """

@@ -179,7 +179,7 @@ class ViewNode(Node):
                  parameter_overrides=None, cli_args=None) -> None:
         super().__init__('view', namespace=namespace, context=context,
                          parameter_overrides=parameter_overrides, cli_args=cli_args)
-        from inv_bag.mcap_bag import schema_text
+        from inv_bag.msg_schemas import schema_text
         from inv_interfaces.msg import (AchievableRegion, Decision, DecisionTable, SetpointAck,
                                         VoltageEnvelope)
         nss = self.declare_parameter(NAMESPACES.name, NAMESPACES.default).value
