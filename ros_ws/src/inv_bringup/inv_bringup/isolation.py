@@ -21,11 +21,12 @@ import random
 import socket
 from pathlib import Path
 
+# the port scheme of domain_coordinator (tests/conftest.py reserves through it): one source
+from domain_coordinator.impl import PORT_BASE
+
 __all__ = ['PORT_BASE', 'DomainBusy', 'DomainReservation', 'isolate_env', 'state_path',
            'write_state', 'read_state', 'remove_state', 'pid_alive', 'resolve_join']
 
-#: Same port scheme as domain_coordinator (used by tests/conftest.py).
-PORT_BASE = 32768
 #: Largest ROS domain id (FastDDS/Cyclone port arithmetic on Linux).
 MAX_DOMAIN = 232
 
@@ -36,6 +37,12 @@ class DomainBusy(RuntimeError):
 
 class DomainReservation:
     """A ROS domain id held for the lifetime of this object (context manager).
+
+    The reservation is domain_coordinator's (a bound TCP port ``PORT_BASE + id``), so tests and
+    commands see each other's; not its ``domain_id()`` itself, which cannot do what a command
+    needs: reserve one *given* id and say it is busy (a fixed selector retries it 100 times and
+    says "Failed to get a unique ROS domain ID"), or hand the held port to the program a
+    launcher execs (its socket is private: :meth:`keep_across_exec`).
 
     Parameters
     ----------
