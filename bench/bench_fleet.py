@@ -30,8 +30,9 @@ import numpy as np
 
 from inv_core import PlantParams, is_stabilising
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
-from inv_fleet.dispatch import (FleetModel, Unit, _certify_all, dispatch, margin_upper_bound,
-                                split_total)
+from inv_fleet.dispatch import _certify_all, dispatch, split_total
+from inv_fleet.fleet_model import FleetModel, Unit
+from inv_fleet.margin_bound import margin_upper_bound
 
 TARGET_P99 = 0.050
 BUDGET = 0.03

@@ -12,8 +12,9 @@ import pytest
 from inv_certificate import certify
 from inv_core import PlantParams, is_stabilising
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
-from inv_fleet.dispatch import (DispatchError, FleetModel, Unit, dispatch, margin_upper_bound,
-                                split_total)
+from inv_fleet.dispatch import dispatch, split_total
+from inv_fleet.fleet_model import TRANSFER_DIRECTIONS, DispatchError, FleetModel, Unit
+from inv_fleet.margin_bound import margin_upper_bound
 
 TS = DEFAULT_TS
 GAINS = (DEFAULT_GAIN, (0.0, 0.0, 0.0, 0.0), (0.08, 0.06, -0.02, 0.16))
@@ -193,7 +194,6 @@ def test_unstable_gain_is_refused():
 def test_transfer_margins_are_tight_lower_bounds_of_certify(seed):
     """The search's fast evaluation of pairwise transfers (the per-fleet direction
     response) against ``certify`` of every moved share, receiver and givers."""
-    from inv_fleet.dispatch import _DIRS
     rng = np.random.default_rng(200 + seed)
     n = 4
     units = _units(60 + seed, n)
@@ -203,8 +203,8 @@ def test_transfer_margins_are_tight_lower_bounds_of_certify(seed):
     i = int(rng.integers(n))
     rho = float(rng.uniform(20.0, 900.0))
     mi, mg = model.transfer_margins(x, x0s, i, rho)
-    assert mi.shape == (len(_DIRS),) and mg.shape == (n, len(_DIRS))
-    for d, direction in enumerate(_DIRS):
+    assert mi.shape == (len(TRANSFER_DIRECTIONS),) and mg.shape == (n, len(TRANSFER_DIRECTIONS))
+    for d, direction in enumerate(TRANSFER_DIRECTIONS):
         rows = [(i, x[i] + rho * direction, mi[d])]
         rows += [(j, x[j] - rho * direction, mg[j, d]) for j in range(n) if j != i]
         for j, share, lb in rows:

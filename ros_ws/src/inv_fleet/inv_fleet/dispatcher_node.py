@@ -53,7 +53,8 @@ from inv_ros.rosparam import declare
 from inv_ros.spin import SpinThread
 
 from inv_fleet import commit as tpc
-from inv_fleet.dispatch import DispatchError, FleetModel, Unit, dispatch, with_bound
+from inv_fleet.dispatch import dispatch, with_bound
+from inv_fleet.fleet_model import DispatchError, FleetModel, Unit
 from inv_fleet.fleet import FleetError, load_fleet
 
 __all__ = ['DispatcherNode', 'SPECS', 'NAMESPACE', 'SERVICE', 'main']
@@ -271,7 +272,7 @@ class DispatcherNode(Node):
         if not self._values['bound']:
             return
         try:
-            from inv_fleet.dispatch import margin_upper_bound
+            from inv_fleet.margin_bound import margin_upper_bound
             margin_upper_bound(self.model, np.zeros((self.model.n, 2)), np.zeros(2))
         except Exception as exc:      # the bound is optional; never take the node down
             self.get_logger().warning(f'margin bound unavailable: {exc!r}')
