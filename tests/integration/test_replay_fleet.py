@@ -16,7 +16,7 @@ import pytest
 pytest.importorskip('rclpy')
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 
-from inv_bag import mcap_bag as mb  # noqa: E402
+from inv_bag import integrity, mcap_bag as mb  # noqa: E402
 from inv_bag.bagdata import load_run, load_runs, suite_namespaces  # noqa: E402
 from inv_bag.replay import main as replay_main  # noqa: E402
 from inv_interfaces.msg import Command  # noqa: E402
@@ -38,7 +38,7 @@ def fleet_bag(tmp_path_factory):
 def _copy(src, dst, *, only=None, rename=None, alter=None):
     """Copy a bag message by message: only the topics ``only(topic)`` accepts, renamed by
     ``rename(topic)``, data changed by ``alter(topic, data)``."""
-    with mb.open_bag(src) as b, mb.BagWriter(dst) as w:
+    with integrity.open_bag(src) as b, mb.BagWriter(dst) as w:
         ids = {}
         for t, ty in b.topics().items():
             if only is None or only(t):
@@ -55,7 +55,7 @@ def _replay(capsys, *argv):
 
 
 def test_each_suite_of_a_fleet_bag_is_audited_on_its_own(fleet_bag, capsys):
-    with mb.open_bag(fleet_bag) as b:
+    with integrity.open_bag(fleet_bag) as b:
         assert suite_namespaces(b.counts()) == SUITES
     rc, out = _replay(capsys, fleet_bag, '--audit')
     assert rc == 0, out[-4000:]

@@ -15,7 +15,7 @@ Modes (see docs/replay.md):
   per inverter namespace) is checked suite by suite, decoded in one pass;
   ``--namespace NS`` checks (or republishes) only the suite in NS.
 * ``--recover OUT``: write a valid bag of every readable message of a
-  (truncated) bag to OUT (:func:`inv_bag.mcap_bag.recover`).
+  (truncated) bag to OUT (:func:`inv_bag.integrity.recover`).
 
 Exit status: 0 success, 1 a check failed, 2 usage or I/O error, 3 truncated bag.
 """
@@ -92,11 +92,12 @@ def replay(path, *, rate: float | None = 1.0, topics=None, wait_s: float = 1.0,
     Raises
     ------
     TruncatedBagError, FileNotFoundError, ValueError
-        From :func:`inv_bag.mcap_bag.open_bag`.
+        From :func:`inv_bag.integrity.open_bag`.
     """
     import rclpy
 
-    from inv_bag.mcap_bag import bag_files, open_bag
+    from inv_bag.integrity import open_bag
+    from inv_bag.split_bag import bag_files
 
     own = context is None
     files = bag_files(path)
@@ -203,7 +204,8 @@ def _suite_selection(counts: dict, namespace):
 
 def _check(path, *, do_audit: bool, tol: float, out, keys=None, namespace=None) -> int:
     from inv_bag.bagdata import load_run, load_runs
-    from inv_bag.mcap_bag import bag_files, open_bag
+    from inv_bag.integrity import open_bag
+    from inv_bag.split_bag import bag_files
     files = bag_files(path)
     counts: dict = {}
     for f in files:
@@ -260,7 +262,8 @@ def _check_run(run, where, *, do_audit: bool, tol: float, out, keys=None) -> int
 def _namespace_topics(path, namespace, topics=None) -> list:
     """The recorded topics of the suite in ``namespace`` (of ``topics`` if given).
     ValueError: no suite there."""
-    from inv_bag.mcap_bag import bag_files, open_bag
+    from inv_bag.integrity import open_bag
+    from inv_bag.split_bag import bag_files
     from inv_ros.topics import suite_topics
     counts: dict = {}
     for f in bag_files(path):
@@ -323,7 +326,7 @@ def main(argv=None) -> int:
     if not (args.rate > 0):
         ap.error(f'--rate must be > 0, got {args.rate}')
 
-    from inv_bag.mcap_bag import TruncatedBagError, recover
+    from inv_bag.integrity import TruncatedBagError, recover
     path = [Path(b) for b in args.bag]
     if len(path) == 1:
         path = path[0]

@@ -6,7 +6,7 @@ every suite topic (``inv_ros.topics``), and to ``/diagnostics`` once it appears 
 graph, and serves each one unchanged (CDR, ``ros2msg`` schema) through a read-only
 Foxglove WebSocket server (``inv_view.server``; ``host``/``port`` parameters, default
 127.0.0.1:8765). Publishes, on ROS and through the server, the derived topics of
-``inv_view.names`` (per namespace served):
+``inv_view.view_topics`` (per namespace served):
 
 ``view/u_envelope`` (VoltageEnvelope)
     one per ``envelope_steps`` truth steps (50 Hz at 1 kHz by default): applied U and
@@ -179,7 +179,7 @@ class ViewNode(Node):
                  parameter_overrides=None, cli_args=None) -> None:
         super().__init__('view', namespace=namespace, context=context,
                          parameter_overrides=parameter_overrides, cli_args=cli_args)
-        from inv_bag.mcap_bag import schema_text
+        from inv_bag.msg_schemas import schema_text
         from inv_interfaces.msg import (AchievableRegion, Decision, DecisionTable, SetpointAck,
                                         VoltageEnvelope)
         nss = self.declare_parameter(NAMESPACES.name, NAMESPACES.default).value
