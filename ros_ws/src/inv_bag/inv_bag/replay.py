@@ -253,8 +253,34 @@ def _check_run(run, where, *, do_audit: bool, tol: float, out, keys=None) -> int
         from inv_bag.signatures import audit_signatures
         sa = audit_signatures(run, keys[0], keys[1])
         print(sa.summary(), file=out)
+        for line in unverified_requests(run, sa):
+            print(line, file=out)
         ok &= sa.ok
     return EXIT_OK if ok else EXIT_MISMATCH
+
+
+def unverified_requests(run, sa) -> list:
+    """One line per recorded request whose signature does not verify: its sequence number,
+    setpoint, certificate and why (the signature summary only counts them).
+
+    ``sa`` is the :class:`inv_auth.audit.SignatureAudit` of ``run``; its request items are
+    numbered in the order of the run's decisions that carry a request's signed fields.
+    """
+    signed = [d for d in run.decisions if d.get('auth') is not None]
+    out = []
+    for i in sa.items:
+        if i.kind != 'request' or i.verified:
+            continue
+        d = signed[i.index] if 0 <= i.index < len(signed) else None
+        if d is None:
+            out.append(f'  request #{i.index}: {i.code}: {i.reason}')
+            continue
+        op = (d['auth'] or {}).get('reservation_op') or ''
+        what = f'{op} of {d["auth"].get("txn_id")}' if op else 'request'
+        out.append(f'  {what} #{d["seq"]} [{float(d["p"]):g}, {float(d["q"]):g}]'
+                   f'{" (" + d["cert_id"] + ")" if d.get("cert_id") else ""}'
+                   f'{", applied" if i.applied else ""}: {i.code}: {i.reason}')
+    return out
 
 
 def _namespace_topics(path, namespace, topics=None) -> list:
