@@ -92,16 +92,20 @@ def test_help_of_each_command_prints_its_usage(argv, says):
          f'stdout {r.stdout[-400:]!r}, stderr {r.stderr[-400:]!r}')
 
 
-def test_a_run_inside_the_project_environment_does_not_rebuild_it():
+def test_a_run_inside_the_project_environment_keeps_its_set_up_interpreter():
     """``./run`` called from ``./run exec`` / ``./run test`` (the venv's bin first on PATH)
-    builds nothing: it used to take the venv's python3 as the set-up interpreter, which
-    changed the venv's stamp, reinstalled it and rebuilt the whole workspace (minutes)."""
+    sets up with the same interpreter as from a plain shell: it used to take the venv's
+    python3, which changed the venv's stamp, reinstalled it and rebuilt the whole workspace."""
     import os
     venv_bin = str(ROOT / '.venv' / 'bin')
-    env = dict(os.environ, PATH=os.pathsep.join([venv_bin, os.environ.get('PATH', '')]))
-    env.pop('PYTHON', None)
-    r = subprocess.run([str(ROOT / 'run'), 'exec', 'true'], capture_output=True, text=True,
-                       timeout=600, env=env)
-    assert r.returncode == 0, r.stderr[-1000:]
-    assert 'pip install' not in r.stderr and 'colcon build' not in r.stderr, \
-        f'a nested ./run set the environment up again:\n{r.stderr[-1500:]}'
+    plain = os.pathsep.join(p for p in os.environ.get('PATH', '').split(os.pathsep)
+                            if p != venv_bin)
+    got = {}
+    for name, path in (('plain', plain), ('nested', os.pathsep.join([venv_bin, plain]))):
+        env = dict(os.environ, PATH=path)
+        env.pop('PYTHON', None)
+        r = subprocess.run([str(ROOT / 'run'), 'setup', '--print-python'], capture_output=True,
+                           text=True, timeout=60, env=env)
+        assert r.returncode == 0 and r.stdout.strip(), (name, r.stdout, r.stderr[-500:])
+        got[name] = r.stdout.strip()
+    assert got['nested'] == got['plain'] and '.venv' not in got['nested'], got
