@@ -125,3 +125,15 @@ def test_fleet_audit_costs_per_step_what_a_single_suite_costs(fleet_bag, tmp_pat
     assert ratio < 2.0, (f'fleet audit {per["fleet"] * 1e6:.0f} us per step, single '
                          f'{per["single"] * 1e6:.0f} us per step: ratio {ratio:.2f} >= 2 '
                          f'({steps} truth steps, best times {best})')
+
+
+def test_namespace_republishes_only_that_suites_topics(fleet_bag):
+    from inv_bag.replay import _namespace_topics
+    got = _namespace_topics(fleet_bag, 'inv2')
+    assert got and all(t.startswith('/inv2/') for t in got), got
+    assert set(got) == {'/inv2/measurement', '/inv2/command', '/inv2/truth', '/inv2/setpoint',
+                        '/inv2/setpoint_ack', '/inv2/decisions'}, got
+    assert _namespace_topics(fleet_bag, '/inv2', ['/inv2/truth', '/inv1/truth']) == \
+        ['/inv2/truth']
+    with pytest.raises(ValueError, match='no suite in namespace /inv7'):
+        _namespace_topics(fleet_bag, '/inv7')
