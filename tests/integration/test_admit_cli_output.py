@@ -43,6 +43,10 @@ def stand_in_admission(ros_context):
     node = rclpy.create_node('stand_in_admission', context=ros_context)
 
     def on_request(req, _resp):
+        if not (np.isfinite(req.p_ref) and np.isfinite(req.q_ref)):   # as the node refuses
+            r = RequestSetpoint.Response()
+            r.refused, r.error = True, f'P_ref must be a finite number, got {req.p_ref}'
+            return r
         return _certified_response(req.p_ref, req.q_ref)
     node.create_service(RequestSetpoint, suite_names('/inverter')['request_setpoint'],
                         on_request)
@@ -82,6 +86,25 @@ def test_json_is_the_only_thing_on_stdout(stand_in_admission):
     assert got['outcome'] == 'outcome: ADMITTED (dry run): not applied', got['outcome']
     # the human lines are still there, on stderr
     assert 'ADMITTED' in r.stderr and 'ROS domain' in r.stderr, r.stderr[-600:]
+
+
+def test_json_of_a_refused_request_is_strict_json(stand_in_admission):
+    r = _admit('--p', 'nan', '--q', '0', '--dry-run', '--json', '--timeout', '20')
+    try:       # strict: NaN and infinity are not JSON (jq refuses them)
+        got = json.loads(r.stdout, parse_constant=lambda c: (_ for _ in ()).throw(
+            ValueError(f'non-JSON constant {c}')))
+    except ValueError as exc:
+        raise AssertionError(f'stdout is not strict JSON ({exc}): {r.stdout[:600]!r}')
+    assert got['request']['p_ref'] is None and got['exit_status'] == r.returncode == 2, got
+    assert got['refused'] is True and 'finite' in got['error'], got
+
+
+def test_json_of_an_error_is_json_too(tmp_path):
+    r = _admit('--p', '500', '--q', '0', '--json', '--timeout', '1', '--service',
+               '/nobody/request_setpoint')
+    got = json.loads(r.stdout)
+    assert r.returncode == 2 and got['exit_status'] == 2, (r.returncode, got)
+    assert 'no admission service' in got['error'] and 'no admission service' in r.stderr, got
 
 
 def test_a_rejection_a_plan_may_reach_points_to_plan(stand_in_admission):

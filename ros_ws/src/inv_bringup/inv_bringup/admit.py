@@ -178,6 +178,18 @@ def format_plan_outcome(resp, started, final, timeout: float) -> tuple[str, int]
     return '\n'.join(lines), EXIT_REJECTED
 
 
+def _strict_json(v):
+    """``v`` with every non-finite float as ``None`` (JSON has no NaN or infinity: a strict
+    parser such as ``jq`` refuses them)."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _strict_json(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_strict_json(x) for x in v]
+    return v
+
+
 def _operator_key(args):
     """The operator's private key (None for an unsigned dry run without a key).
 
@@ -269,8 +281,16 @@ def main(argv=None) -> int:
         print(line, file=out)
         if args.json:
             report.update(outcome=line.splitlines()[-1], exit_status=code)
-            print(json.dumps(report, indent=1, allow_nan=True))
+            print(json.dumps(_strict_json(report), indent=1, allow_nan=False))
         return code
+
+    def fail(message: str) -> int:
+        """An error (exit 2): the line on stderr; with --json also the report, with it."""
+        print(f'error: {message}', file=sys.stderr)
+        if args.json:
+            report.update(error=message, outcome=f'error: {message}', exit_status=EXIT_ERROR)
+            print(json.dumps(_strict_json(report), indent=1, allow_nan=False))
+        return EXIT_ERROR
 
     import threading
 
@@ -311,10 +331,9 @@ def main(argv=None) -> int:
             depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL))
         client = node.create_client(RequestSetpoint, service)
         if not client.wait_for_service(timeout_sec=args.timeout):
-            print(f'error: no admission service at {service} on ROS domain {domain} within '
-                  f'{args.timeout:g} s: is the suite running (./run up)? Same domain and '
-                  'namespace?', file=sys.stderr)
-            return EXIT_ERROR
+            return fail(f'no admission service at {service} on ROS domain {domain} within '
+                        f'{args.timeout:g} s: is the suite running (./run up)? Same domain and '
+                        'namespace?')
         req = RequestSetpoint.Request(p_ref=args.p, q_ref=args.q, mode=args.mode,
                                       dry_run=args.dry_run, plan=args.plan)
         if key is not None and not math.isnan(args.p) and not math.isnan(args.q):
@@ -326,8 +345,7 @@ def main(argv=None) -> int:
         executor.spin_until_future_complete(fut, timeout_sec=args.timeout)
         if not fut.done():
             client.remove_pending_request(fut)
-            print(f'error: no answer within {args.timeout:g} s', file=sys.stderr)
-            return EXIT_ERROR
+            return fail(f'no answer within {args.timeout:g} s')
         resp = fut.result()
         print(format_response(args.p, args.q, resp, dry_run=args.dry_run, plan=args.plan),
               file=out)
@@ -375,8 +393,7 @@ def main(argv=None) -> int:
         line, code = format_outcome(resp, args.dry_run, ack, args.ack_timeout)
         return done(line, code)
     except Exception as exc:      # exit 2 with the reason, never a traceback
-        print(f'error: {exc!r}', file=sys.stderr)
-        return EXIT_ERROR
+        return fail(repr(exc))
     finally:
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
