@@ -1,0 +1,133 @@
+"""Independent brute force over plants, for the robust certificate's tests and the bench.
+
+Nothing of inv_certificate or inv_core is used: the model matrices are built here from
+(R, L, omega), discretised with ``scipy.linalg.expm`` of the block matrix
+``[[A, B, E], [0, 0, 0]] ts`` (no closed form), the law is written out (nominal feedforward
+``w0 = -B0^-1 A0 x_ref``, the measured d fed forward as ``-B0^-1 E0 d``), the plant is
+advanced with the full ``Phi x + Gamma (B u + E d)`` under a random V_G per step (the
+cancellation of ``E d`` is not assumed), and at every step U is evaluated at a set of
+candidate V_G: both bounds, ``sqrt(clamp(||w||, d_lo, d_hi))`` (the interior minimiser of the
+convex ``U^2(d)``) and an even grid. The steady state is a linear solve with the same
+matrices. A margin below 0 is a violation: this finds counterexamples, it proves nothing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import expm
+
+__all__ = ['plant_grid', 'discretised', 'grid_margins', 'delayed_reference']
+
+
+def plant_grid(r_lo, r_hi, l_lo, l_hi, n_r=9, n_l=9):
+    """Plants ``[R, L]`` on an ``n_r x n_l`` grid of the box, corners included."""
+    rr, ll = np.meshgrid(np.linspace(r_lo, r_hi, n_r), np.linspace(l_lo, l_hi, n_l),
+                         indexing='ij')
+    return np.column_stack([rr.ravel(), ll.ravel()])
+
+
+def _continuous(r, l, omega):
+    a = np.array([[-r / l, -omega], [omega, -r / l]])
+    b = (1.5 / l) * np.eye(2)
+    e = np.array([-1.5 / l, 0.0])
+    return a, b, e
+
+
+def discretised(r, l, omega, ts):
+    """``(Phi, Gamma B, Gamma E)`` of the plant by one expm of a 5x5 block matrix."""
+    a, b, e = _continuous(r, l, omega)
+    blk = np.zeros((5, 5))
+    blk[:2, :2] = a
+    blk[:2, 2:4] = b
+    blk[:2, 4] = e
+    m = expm(blk * ts)
+    return m[:2, :2], m[:2, 2:4], m[:2, 4]
+
+
+def _law_parts(nominal, x_refs, k):
+    """``(c, fd)``: the law is ``u = c - K x + fd d`` with ``c = K x_ref + w0``."""
+    a0, b0, e0 = _continuous(nominal['r'], nominal['l'], nominal['omega'])
+    b0i = np.linalg.inv(b0)
+    w0 = -x_refs @ (b0i @ a0).T
+    return x_refs @ k.T + w0, -(b0i @ e0)
+
+
+def grid_margins(nominal, plants, k, ts, x_refs, x0, *, steps=400, n_vg=9, seed=0):
+    """Worst margin (V) of every setpoint over the plants, steps ``< steps`` and V_G.
+
+    Parameters
+    ----------
+    nominal : dict
+        ``r, l, omega, vg_min, vg_max, u_min, u_max`` of the controller's model.
+    plants : ndarray, shape (P, 2) or (P, 3)
+        True plants ``[R, L(, omega)]``.
+    k : ndarray (2, 2); ts : float (s); x_refs : (N, 2); x0 : (2,) or (N, 2)
+
+    Returns
+    -------
+    margin : ndarray (N,)
+        ``min(u_max - U, U - u_min)`` over everything (V); < 0 is a violation.
+    where : ndarray (N, 3)
+        ``[plant index, step (steps = the steady state), V_G]`` of that margin.
+    """
+    rng = np.random.default_rng(seed)
+    k = np.asarray(k, dtype=float)
+    x_refs = np.atleast_2d(np.asarray(x_refs, dtype=float))
+    n = x_refs.shape[0]
+    x0 = np.broadcast_to(np.asarray(x0, dtype=float), (n, 2))
+    vmin, vmax = nominal['vg_min'], nominal['vg_max']
+    c, fd = _law_parts(nominal, x_refs, k)
+    vgs = np.linspace(vmin, vmax, n_vg)
+    best = np.full(n, np.inf)
+    where = np.zeros((n, 3))
+
+    def judge(x, pi, step):
+        w = c - x @ k.T                                       # the offset (u at d = 0)
+        ds = np.clip(np.hypot(w[:, 0], w[:, 1]), vmin ** 2, vmax ** 2)
+        cand = np.concatenate([np.broadcast_to(vgs, (n, n_vg)), np.sqrt(ds)[:, None]], axis=1)
+        u = w[:, None, :] + fd[None, None, :] * (cand ** 2)[:, :, None]
+        uu = np.hypot(u[..., 0], u[..., 1]) / cand
+        m = np.minimum(nominal['u_max'] - uu, uu - nominal['u_min'])
+        j = np.argmin(m, axis=1)
+        mj = m[np.arange(n), j]
+        better = mj < best
+        best[better] = mj[better]
+        where[better] = np.column_stack([np.full(n, pi), np.full(n, step),
+                                         cand[np.arange(n), j]])[better]
+
+    for pi, plant in enumerate(np.atleast_2d(plants)):
+        r, l = plant[0], plant[1]
+        om = plant[2] if len(plant) > 2 else nominal['omega']
+        phi, gb, ge = discretised(r, l, om, ts)
+        x = x0.copy()
+        for step in range(steps):
+            judge(x, pi, step)
+            vg = rng.uniform(vmin, vmax, n)
+            u = c - x @ k.T + fd[None, :] * (vg ** 2)[:, None]
+            x = x @ phi.T + u @ gb.T + (vg ** 2)[:, None] * ge[None, :]
+        # steady state: x = Phi x + Gamma B (c - K x + fd d) + Gamma E d (d cancels)
+        lhs = np.eye(2) - phi + gb @ k
+        x_inf = np.linalg.solve(lhs, (c @ gb.T).T).T
+        judge(x_inf, pi, steps)
+    return best, where
+
+
+def delayed_reference(r, l, omega, ts, k, x_ref, w0, x0, u_prev, vg_seq):
+    """States and applied commands of the loop with one period of computation delay.
+
+    Over period k the plant gets ``u_{k-1}`` (``u_prev`` over period 0); the command
+    computed at step k is ``u_k = -K (x_k - x_ref) + w0 + [d_k, 0]``. Returns
+    ``xs`` (M+1, 2) and ``applied`` (M, 2).
+    """
+    phi, gb, ge = discretised(r, l, omega, ts)
+    x = np.asarray(x0, dtype=float)
+    u_app = np.asarray(u_prev, dtype=float)
+    xs, applied = [x], []
+    for vg in vg_seq:
+        d = vg * vg
+        u_new = -k @ (x - x_ref) + w0 + np.array([d, 0.0])
+        applied.append(u_app)
+        x = phi @ x + gb @ u_app + ge * d
+        u_app = u_new
+        xs.append(x)
+    return np.array(xs), np.array(applied)
