@@ -108,7 +108,8 @@ def _drop(rl, part):
     zero_enc = dataclasses.replace(rl.enc, rho_phi=0.0 * rl.enc.rho_phi,
                                    rho_gb=0.0 * rl.enc.rho_gb)
     if part == 'all':
-        return dataclasses.replace(rl, enc=zero_enc, a_k=0.0 * rl.a_k, q=rl.q_c, mu=0 * rl.mu,
+        return dataclasses.replace(rl, enc=zero_enc, c_z=0.0 * rl.c_z, c_kz=0.0 * rl.c_kz,
+                                   q=rl.q_c, mu=0 * rl.mu,
                                    cells=np.repeat(rl.cells.mean(axis=2, keepdims=True), 2,
                                                    axis=2))
     raise ValueError(part)

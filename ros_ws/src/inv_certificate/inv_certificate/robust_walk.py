@@ -28,33 +28,46 @@ Cholesky factor of the centre's discrete Lyapunov matrix (``M^T P M - P = -I``),
     q = q_c + mu >= ||M_p||_W.
 
 If ``q < 1`` every plant of the cell is Schur stable and contracts in ``W`` (a contraction
-bound per cell, so uniform over the box once every cell has one). Per setpoint, with the
-float centre steady state ``y`` (a 2x2 solve), its exact residual ``r = M y + G_c c - y``
-(bounded from its float value) and ``e0 = fl(x0 - y)``:
+bound per cell, so uniform over the box once every cell has one).
 
-* steady state: ``delta = x_inf(p) - y`` obeys ``delta = M_p delta + (Phi_p - Phi_c) y +
-  (G_p - G_c)(c - K y) + fl_m y + r``, so ``n_delta = ||delta||_W <= (||R|| (rho_phi ||y||
-  + rho_gb ||c - K y|| + fl_m ||y||) + ||r||_W) / (1 - q)``.
-* step k: ``x_k(p) - (y + P_k e0) = (I - M_p^k) delta + (M_p^k - P_k) e0 + M_p^k f`` with
-  ``P_k`` the float powers of ``M`` (their rounding ``eps_k >= ||M^k - P_k||_W`` propagated
-  from the elementwise product bound), ``f`` the rounding of ``e0``, and
-  ``||M_p^k - M^k||_W <= sum_j q^(k-1-j) mu q_c^j = q^k - q_c^k``. So the offset of every
-  plant at step k is in the disc of centre ``w_k = fl(c - K y) - fl(K P_k) e0`` and radius
-  ``kri [(q^k - q_c^k + eps_k) ||e0||_W + q^k ||f||_W + (1 + q^k) n_delta] + s`` (V^2),
-  ``kri >= ||K R^-1||``.
-* tail after step k: for every ``j >= k``, ``x_j(p) - y = delta + M_p^j (e0 + f - delta)``,
-  so every later offset is in the disc of centre ``fl(c - K y)`` and radius
-  ``kri [q^k (||e0||_W + ||f||_W + n_delta) + n_delta] + s``.
+Steady state, exactly: the fixed point of ``x = Phi_p x + G_p (c - K x)`` satisfies
+``(N_p + K) x_inf(p) = c`` with ``N_p = G_p^-1 (I - Phi_p) = -B_p^-1 A_p = [[R, X], [-X, R]] / 1.5``,
+``X = omega L`` (the sampled and continuous steady states coincide), linear in ``(R, X)``.
+With the cell's centre ``(R_c, X_c)``, ``S = (N_c + K)^-1``, the float ``x_c ~ S c`` and its
+exact residual ``res = c - (N_c + K) x_c``, ``D = N_p - N_c`` (``||D|| <= hypot(rho_R, rho_X) / 1.5``):
+
+    x_inf(p) - x_c = -S D x_c + [(N_p + K)^-1 D S D x_c + (N_p + K)^-1 res]
+
+(an identity), ``||(N_p + K)^-1|| <= 1 / (sigma_min(N_c + K) - ||D||)``. The first term is
+``dR v_R + dX v_X`` (two generators, ``|dR| <= rho_R``, ``|dX| <= rho_X``), the bracket a
+remainder quadratic in the cell's size. So ``||K (x_inf(p) - x_c)|| <= r_inf`` and
+``||x_inf(p) - x_c||_W <= n_dx`` for every plant of the cell.
+
+Transient, per setpoint with ``e0 = fl(x0 - x_c)`` (rounding ``f``) and ``P_k`` the float powers
+of ``M``: ``x_k(p) = x_inf(p) + M_p^k (e0 + f - (x_inf(p) - x_c))``. The deviation
+``T_k = M_p^k e0 - P_k e0`` obeys ``T_{k+1} = M_p T_k + (M_p - M) P_k e0 + (M P_k - P_{k+1}) e0``,
+so ``||T_k||_W <= n_t(k)`` with ``n_t(0) = 0`` and
+
+    n_t(k+1) = q n_t(k) + ||R|| ((rho_phi + fl_m) ||P_k e0|| + rho_gb ||K P_k e0|| + fl_k ||e0||)
+
+(``fl_k`` the rounding of the product ``fl(M P_k)``, elementwise bound ``2 u |M| |P_k|``). Hence:
+
+* step k: every plant's offset ``w_k(p) = c - K x_k(p)`` lies in the disc of centre
+  ``w_k = fl(c - K x_c) - fl(K P_k) e0`` and radius
+  ``kri (n_t(k) + q^k (||f||_W + n_dx)) + r_inf + s`` (V^2), ``kri >= ||K R^-1||``;
+* tail after step k: ``||x_j(p) - x_inf(p)||_W <= ||x_k(p) - x_inf(p)||_W`` for ``j >= k``, so
+  every later offset lies in the disc of centre ``fl(c - K x_c)`` and radius
+  ``kri (||R P_k e0|| + n_t(k) + q^k (||f||_W + n_dx)) + r_inf + s``;
+* steady disc (``k -> infinity``): radius ``r_inf + s``.
 
 Each disc is judged with the one closed form :func:`inv_certificate._voltage.extremes` and
 its additive radius (upper exact, lower sound). A setpoint is admitted iff, in every cell,
 every step before some block end ``k`` has margin ``>= eps`` to both limits and the tail
-disc at ``k`` has too. The steady disc (``k -> infinity``: radius ``kri n_delta + s``)
-failing rejects at once (``why = 2``); a failing step ``why = 1``; the step cap ``why = 3``;
+disc at ``k`` has too. The steady disc failing rejects at once (``why = 2``); a failing step ``why = 1``; the step cap ``why = 3``;
 a cell whose contraction is not proved (``q >= 1``) ``why = 4`` for every setpoint.
 
 Floating point: ``s = 1e-13 (1 + kri ||R||) S`` with ``S`` the sum of the magnitudes entering
-the offsets (``||c||``, ``||w0||``, ``||K||_F (||y|| + ||x_ref|| + ||x0||)``, ``||K P_k||_F
+the offsets (``||c||``, ``||w0||``, ``||K||_F (||x_c|| + ||x_ref|| + ||x0||)``, ``||K P_k||_F
 ||e0||``): above 100 times the rounding bound of those expressions of a few operations each.
 Norms of 2x2 matrices are computed in float and multiplied by ``1 + 1e-10``; the inverse of
 ``R`` is a float inverse (relative error ``<= cond(R) u`` per entry), so a cell whose
@@ -67,8 +80,8 @@ Witness (:func:`find_witness`)
 ------------------------------
 For a rejection, the corners of the box, its centre and each cell's centre plant are
 simulated exactly (``inv_core.discretise`` of that plant, the law with the nominal params);
-the first that crosses a limit at some step (with the V_G of the closed form's extreme)
-names the plant, the step and the V_G. Otherwise the rejection says it could not prove it.
+the one that crosses a limit by the most at some step (with the V_G of the closed form's
+extreme) names the plant, the step and the V_G. Otherwise the rejection says it could not prove it.
 """
 
 from __future__ import annotations
@@ -87,8 +100,8 @@ from inv_certificate.uncertainty import (U_ROUND, PlantUncertainty, cell_enclosu
                                          rotation_scaling)
 
 __all__ = ['RobustLoop', 'RobustWalk', 'RobustWitness', 'robust_loop', 'robust_walk',
-           'offset_discs', 'find_witness', 'witness_plants', 'DEFAULT_CELLS', 'MAX_STEPS', 'WHY_ADMITTED', 'WHY_STEP',
-           'WHY_STEADY', 'WHY_CAP', 'WHY_CONTRACTION']
+           'offset_discs', 'find_witness', 'witness_plants', 'DEFAULT_CELLS', 'MAX_STEPS',
+           'WHY_ADMITTED', 'WHY_STEP', 'WHY_STEADY', 'WHY_CAP', 'WHY_CONTRACTION']
 
 #: Cells per side (R, L, omega) by default.
 DEFAULT_CELLS = (4, 4, 1)
@@ -119,8 +132,10 @@ class RobustLoop:
     Arrays over the C cells: ``cells`` (C, 3, 2) (R, L, omega intervals), ``m`` (C, 2, 2) the
     centre closed loop, ``g`` (C, 2, 2) the centre ``Gamma B``, ``r``/``rinv`` the weight and
     its float inverse, ``n_r``, ``kri``, ``q_c``, ``mu``, ``q``, ``rho_phi``, ``rho_gb``,
-    ``fl_m``; per cell and step (C, H+1): ``kp`` (K P_k, 4 columns) and ``a_k`` (the factor of
-    ``||e0||_W``), ``b_k`` (``q^k``); ``problem`` None or why the contraction is not proved.
+    ``fl_m``; per cell and step: ``kp`` and ``pw`` (4, C, H+1) the entries of ``K P_k`` and
+    ``P_k``, ``b_k`` (C, H+1) ``q^k``; ``c_z``, ``c_kz`` (C,) and ``c_e`` (C, H+1) the
+    coefficients of the deviation recursion; ``problem`` None or why the contraction is not
+    proved.
     """
 
     params: PlantParams
@@ -140,9 +155,12 @@ class RobustLoop:
     q: np.ndarray
     fl_m: np.ndarray
     kp: np.ndarray
+    pw: np.ndarray
     kp_norm: np.ndarray
-    a_k: np.ndarray
     b_k: np.ndarray
+    c_z: np.ndarray
+    c_kz: np.ndarray
+    c_e: np.ndarray
     problem: str | None
 
 
@@ -217,25 +235,27 @@ def _build(params, k, ts, unc, cells, max_steps):
     h = max_steps
     pw = np.empty((h + 1, n, 2, 2))
     pw[0] = np.eye(2)
-    eps_k = np.zeros((h + 1, n))
+    fk = np.zeros((n, h + 1))
     amat = np.abs(m)
-    gain_w = n_r * n_ri
     for j in range(h):
         pw[j + 1] = m @ pw[j]
-        f = 2.0 * U_ROUND * _frob(amat @ np.abs(pw[j])) * (1 + 1e-6)
-        eps_k[j + 1] = (q_c * eps_k[j] + gain_w * f) * _NORM_SLACK
+        fk[:, j] = 2.0 * U_ROUND * _frob(amat @ np.abs(pw[j])) * (1 + 1e-6)
     kp = np.einsum('ij,kcjl->ckil', k, pw)                       # (C, H+1, 2, 2)
     kp_norm = _frob(kp) * (1 + 1e-6)
-    steps = np.arange(h + 1)
+    pw_c = pw.transpose(1, 0, 2, 3)                              # (C, H+1, 2, 2)
+    pw_norm = _frob(pw_c) * (1 + 1e-6)
     with np.errstate(under='ignore'):
-        qk = np.power(q[:, None], steps) * (1 + 1e-12)
-        qck = np.power(q_c[:, None], steps) * (1 - 1e-12)
-    a_k = np.maximum(qk - qck, 0.0) * (1 + 1e-12) + eps_k.T
-    kp = kp.reshape(n, h + 1, 4)
+        qk = np.power(q[:, None], np.arange(h + 1)) * (1 + 1e-12)
+    enc_ = enc
+    # beta_k = c_z ||z_k|| + c_kz ||K z_k|| + c_e ||e0||: the step's new deviation (docstring)
+    c_z = n_r * (enc_.rho_phi + fl_m)
+    c_kz = n_r * enc_.rho_gb
+    c_e = n_r[:, None] * fk + 4 * U_ROUND * (c_z[:, None] * pw_norm + c_kz[:, None] * kp_norm)
     return RobustLoop(params=params, k=k, ts=ts, uncertainty=unc, cells=box, enc=enc, m=m, g=g,
                       r=r, rinv=rinv, n_r=n_r, kri=kri, q_c=q_c, mu=mu, q=q, fl_m=fl_m,
-                      kp=np.ascontiguousarray(kp.transpose(2, 0, 1)), kp_norm=kp_norm,
-                      a_k=a_k, b_k=qk, problem=problem)
+                      kp=np.ascontiguousarray(kp.reshape(n, h + 1, 4).transpose(2, 0, 1)),
+                      pw=np.ascontiguousarray(pw_c.reshape(n, h + 1, 4).transpose(2, 0, 1)),
+                      kp_norm=kp_norm, b_k=qk, c_z=c_z, c_kz=c_kz, c_e=c_e, problem=problem)
 
 
 @dataclass
@@ -285,8 +305,8 @@ def _steady_enclosure(rl, c):
     nc[:, 0, 0] = nc[:, 1, 1] = r_c / 1.5
     nc[:, 0, 1] = x_cc / 1.5
     nc[:, 1, 0] = -x_cc / 1.5
-    fl_n = 4 * U_ROUND * _frob(nc)                  # fl(N_c) against [[R_c, X_c], ..] / 1.5
-    a = nc + k
+    a = nc + k          # the centre is a - K (exact); against [[R_c, X_c], ..] / 1.5 it errs by
+    fl_n = 4 * U_ROUND * (_frob(nc) + _frob(a))     # the rounding of nc and of the sum
     s_inv = np.linalg.inv(a)                                            # (C, 2, 2)
     sigma = np.linalg.svd(a, compute_uv=False)[:, -1] / _NORM_SLACK
     e_res = np.eye(2) - a @ s_inv
@@ -308,8 +328,8 @@ def _steady_enclosure(rl, c):
     margin = sigma - d_norm
     if np.any(margin <= 0.0):
         return None
-    rem = ((d_norm * d_norm * n_s)[:, None] * nxc + n_res
-           + (ds_err * d_norm + n_s * fl_n)[:, None] * nxc) / margin[:, None]
+    rem = (((d_norm * d_norm * n_s)[:, None] * nxc + n_res) / margin[:, None]
+           + (ds_err * d_norm + n_s * fl_n)[:, None] * nxc)
     rem = rem * _NORM_SLACK + 16 * U_ROUND * (np.hypot(v_r[..., 0], v_r[..., 1]) * rho_r[:, None]
                                               + np.hypot(v_x[..., 0], v_x[..., 1])
                                               * rho_x[:, None])
@@ -356,16 +376,43 @@ def _row_constants(rl, x_refs, x0):
     return wi, e0, n_e, n_f, n_dx, r_inf, slack
 
 
-def _step_radius(kri, a_k, b_k, n_e, n_fdx, r_inf, slack):
+def _transient(rl, cc, k0, s, ea, eb, ne_abs, nt0):
+    """Steps ``k0 .. k0 + s`` (s + 1 rows) of the columns ``cc`` (cells) with error ``e0``:
+    ``n_t >= ||M_p^k e0 - P_k e0||_W`` for every plant of the cell, ``rz >= ||R P_k e0||``,
+    ``kz1, kz2 = K P_k e0`` (V^2), and ``n_t`` at step ``k0 + s + 1`` (the recursion of the
+    module docstring, ``nt0`` its value at ``k0``)."""
+    ks = slice(k0, k0 + s + 1)
+    p00, p01, p10, p11 = (rl.pw[j][cc, ks].T for j in range(4))
+    k00, k01, k10, k11 = (rl.kp[j][cc, ks].T for j in range(4))
+    z1 = p00 * ea + p01 * eb
+    z2 = p10 * ea + p11 * eb
+    kz1 = k00 * ea + k01 * eb
+    kz2 = k10 * ea + k11 * eb
+    beta = (rl.c_z[cc] * np.hypot(z1, z2) + rl.c_kz[cc] * np.hypot(kz1, kz2)
+            + rl.c_e[cc, ks].T * ne_abs) * _NORM_SLACK
+    q = rl.q[cc]
+    n_t = np.empty_like(beta)
+    acc = nt0
+    for i in range(s + 1):
+        n_t[i] = acc
+        acc = q * acc + beta[i]
+    n_t *= 1.0 + 1e-9
+    r = rl.r[cc]
+    rz = (np.hypot(r[:, 0, 0] * z1 + r[:, 0, 1] * z2, r[:, 1, 1] * z2) * _NORM_SLACK
+          + 4 * U_ROUND * rl.n_r[cc] * np.hypot(z1, z2))
+    return n_t, rz, kz1, kz2, acc
+
+
+def _step_radius(kri, n_t, b_k, n_fdx, r_inf, slack):
     """Radius (V^2) of the disc holding every plant's offset at step k (module docstring):
-    ``kri ((q^k - q_c^k + eps_k) ||e0||_W + q^k (||f||_W + n_dx)) + r_inf + s``."""
-    return kri * (a_k * n_e + b_k * n_fdx) + (r_inf + slack)
+    ``kri (n_t + q^k (||f||_W + n_dx)) + r_inf + s``."""
+    return kri * (n_t + b_k * n_fdx) + (r_inf + slack)
 
 
-def _tail_radius(kri, b_k, n_tail, r_inf, slack):
+def _tail_radius(kri, rz, n_t, b_k, n_fdx, r_inf, slack):
     """Radius (V^2) of the disc holding every plant's offset at every step ``j >= k``:
-    ``kri q^k (||e0||_W + ||f||_W + n_dx) + r_inf + s``."""
-    return kri * (b_k * n_tail) + (r_inf + slack)
+    ``kri (||R P_k e0|| + n_t + q^k (||f||_W + n_dx)) + r_inf + s``."""
+    return kri * (rz + n_t + b_k * n_fdx) + (r_inf + slack)
 
 
 def offset_discs(rl: RobustLoop, x_refs, x0, steps: int):
@@ -387,16 +434,21 @@ def offset_discs(rl: RobustLoop, x_refs, x0, steps: int):
     n = x_refs.shape[0]
     x0 = np.broadcast_to(np.asarray(x0, dtype=float), (n, 2))
     wi, e0, n_e, n_f, n_dx, r_inf, slack = _row_constants(rl, x_refs, x0)
-    kp = rl.kp[:, :, :steps]                                      # (4, C, S)
-    c1 = wi[..., 0:1] - (kp[0][:, None] * e0[..., 0:1] + kp[1][:, None] * e0[..., 1:2])
-    c2 = wi[..., 1:2] - (kp[2][:, None] * e0[..., 0:1] + kp[3][:, None] * e0[..., 1:2])
-    kri = rl.kri[:, None, None]
-    a_k, b_k = rl.a_k[:, None, :steps], rl.b_k[:, None, :steps]
-    rad = _step_radius(kri, a_k, b_k, n_e[..., None], (n_f + n_dx)[..., None],
-                       r_inf[..., None], slack[..., None])
-    tail = _tail_radius(kri, b_k, (n_e + n_f + n_dx)[..., None], r_inf[..., None],
-                        slack[..., None])
-    return np.stack([c1, c2], axis=-1), rad, tail, wi, r_inf + slack
+    nc = rl.cells.shape[0]
+    cc = np.repeat(np.arange(nc), n)
+    e1, e2 = e0[..., 0].ravel(), e0[..., 1].ravel()
+    n_t, rz, kz1, kz2, _ = _transient(rl, cc, 0, steps - 1, e1, e2,
+                                      np.hypot(e1, e2), np.zeros(cc.size))
+    shape = (steps, nc, n)
+    n_t, rz = n_t.reshape(shape), rz.reshape(shape)
+    kz = np.stack([kz1.reshape(shape), kz2.reshape(shape)], axis=-1)
+    centre = (wi[None] - kz).transpose(1, 2, 0, 3)
+    b_k = rl.b_k[:, :steps].T[:, :, None]
+    nb = (n_f + n_dx)[None]
+    kri = rl.kri[None, :, None]
+    rad = _step_radius(kri, n_t, b_k, nb, r_inf[None], slack[None]).transpose(1, 2, 0)
+    tail = _tail_radius(kri, rz, n_t, b_k, nb, r_inf[None], slack[None]).transpose(1, 2, 0)
+    return centre, rad, tail, wi, r_inf + slack
 
 
 def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS) -> RobustWalk:
@@ -443,28 +495,26 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS) -> RobustWalk:
     out.cell[rejected] = np.argmax(bad, axis=0)[rejected]
     # columns: (cell, row) pairs of the rows still open, decided column by column
     ci, ri = np.nonzero(~np.broadcast_to(rejected, (nc, n)))
-    tail_base = n_e + n_f + n_dx                                       # (C, N)
-    step_base = n_f + n_dx
-    h = rl.a_k.shape[1] - 1
+    step_base = n_f + n_dx                                             # (C, N)
+    h = rl.b_k.shape[1] - 1
     for c0 in range(0, ci.size, _COLS):
         cc, rr = ci[c0:c0 + _COLS], ri[c0:c0 + _COLS]
         keep = ~rejected[rr]
         cc, rr = cc[keep], rr[keep]
         w1, w2 = wi[cc, rr, 0], wi[cc, rr, 1]
         ea, eb = e0[cc, rr, 0], e0[cc, rr, 1]
-        ne, nb, ri_, sl = n_e[cc, rr], step_base[cc, rr], r_inf[cc, rr], slack[cc, rr]
+        nea = np.hypot(ea, eb)
+        nb, ri_, sl = step_base[cc, rr], r_inf[cc, rr], slack[cc, rr]
         kr = rl.kri[cc]
-        tb = tail_base[cc, rr]
+        nt = np.zeros(cc.size)
         offset = 0
         while cc.size and offset < h:
             s = min(_schedule(offset), h - offset)
-            ks = slice(offset, offset + s)
-            k00, k01, k10, k11 = (rl.kp[j][cc, ks].T for j in range(4))     # (S, cols)
-            a_k = rl.a_k[cc, ks].T
-            b_k = rl.b_k[cc, ks].T
-            o1 = w1 - (k00 * ea + k01 * eb)
-            o2 = w2 - (k10 * ea + k11 * eb)
-            rad = _step_radius(kr, a_k, b_k, ne, nb, ri_, sl)
+            n_t, rz, kz1, kz2, _ = _transient(rl, cc, offset, s, ea, eb, nea, nt)
+            b_k = rl.b_k[cc, offset:offset + s + 1].T
+            o1 = w1 - kz1[:s]
+            o2 = w2 - kz2[:s]
+            rad = _step_radius(kr, n_t[:s], b_k[:s], nb, ri_, sl)
             hi, _, lo, _ = extremes(o1, o2, d_min, d_max, rad)
             vh, vl = hi.max(axis=0), lo.min(axis=0)
             np.maximum.at(out.hi, rr, vh)
@@ -482,15 +532,15 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS) -> RobustWalk:
                     ~((u_max - hi >= eps) & (lo - u_min >= eps)), axis=0)
                 out.step[fr_new] = bad_step[fail][new]
             # the tail after this block, for every later step
-            rad_t = _tail_radius(kr, rl.b_k[cc, offset], tb, ri_, sl)
+            rad_t = _tail_radius(kr, rz[s], n_t[s], b_k[s], nb, ri_, sl)
             t_hi, _, t_lo, _ = extremes(w1, w2, d_min, d_max, rad_t)
             closed = (u_max - t_hi >= eps) & (t_lo - u_min >= eps)
             np.maximum.at(out.steps, rr, offset)
-            done = closed | rejected[rr]
-            keep = ~done
+            nt = n_t[s]
+            keep = ~(closed | rejected[rr])
             cc, rr = cc[keep], rr[keep]
-            w1, w2, ea, eb = w1[keep], w2[keep], ea[keep], eb[keep]
-            ne, nb, ri_, sl, kr, tb = ne[keep], nb[keep], ri_[keep], sl[keep], kr[keep], tb[keep]
+            w1, w2, ea, eb, nea = w1[keep], w2[keep], ea[keep], eb[keep], nea[keep]
+            nb, ri_, sl, kr, nt = nb[keep], ri_[keep], sl[keep], kr[keep], nt[keep]
         # columns left at the cap: their rows are not proved
         capped = rr[~rejected[rr]]
         rejected[capped] = True
