@@ -218,8 +218,8 @@ def test_dropping_the_uncertainty_from_one_term_breaks_a_disc(monkeypatch, term)
         real = rw._steady_enclosure
 
         def centre_steady(rl, c):
-            x_c, n_dx, r_inf = real(rl, c)
-            return x_c, 0.0 * n_dx, 0.0 * r_inf
+            x_c, gen_r, gen_x, rem, n_dx = real(rl, c)
+            return x_c, 0.0 * gen_r, 0.0 * gen_x, 0.0 * rem, 0.0 * n_dx
         monkeypatch.setattr(rw, '_steady_enclosure', centre_steady)
     rl = rw._build(P, K0, TS, unc, (2, 2, 1), rw.MAX_STEPS)
     assert not _discs_hold(rl, pts)

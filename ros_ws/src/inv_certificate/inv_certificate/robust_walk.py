@@ -31,17 +31,19 @@ If ``q < 1`` every plant of the cell is Schur stable and contracts in ``W`` (a c
 bound per cell, so uniform over the box once every cell has one).
 
 Steady state, exactly: the fixed point of ``x = Phi_p x + G_p (c - K x)`` satisfies
-``(N_p + K) x_inf(p) = c`` with ``N_p = G_p^-1 (I - Phi_p) = -B_p^-1 A_p = [[R, X], [-X, R]] / 1.5``,
+``(N_p + K) x_inf(p) = c`` with
+``N_p = G_p^-1 (I - Phi_p) = -B_p^-1 A_p = [[R, X], [-X, R]] / 1.5``,
 ``X = omega L`` (the sampled and continuous steady states coincide), linear in ``(R, X)``.
 With the cell's centre ``(R_c, X_c)``, ``S = (N_c + K)^-1``, the float ``x_c ~ S c`` and its
-exact residual ``res = c - (N_c + K) x_c``, ``D = N_p - N_c`` (``||D|| <= hypot(rho_R, rho_X) / 1.5``):
+exact residual ``res = c - (N_c + K) x_c``, ``D = N_p - N_c``
+(``||D|| <= hypot(rho_R, rho_X) / 1.5``):
 
     x_inf(p) - x_c = -S D x_c + [(N_p + K)^-1 D S D x_c + (N_p + K)^-1 res]
 
 (an identity), ``||(N_p + K)^-1|| <= 1 / (sigma_min(N_c + K) - ||D||)``. The first term is
 ``dR v_R + dX v_X`` (two generators, ``|dR| <= rho_R``, ``|dX| <= rho_X``), the bracket a
-remainder quadratic in the cell's size. So ``||K (x_inf(p) - x_c)|| <= r_inf`` and
-``||x_inf(p) - x_c||_W <= n_dx`` for every plant of the cell.
+remainder quadratic in the cell's size: ``x_inf(p) - x_c = t_R gen_R + t_X gen_X + n`` with
+``|t| <= 1``, ``||n|| <= rem``, and ``||x_inf(p) - x_c||_W <= n_dx``, for every plant of the cell.
 
 Transient, per setpoint with ``e0 = fl(x0 - x_c)`` (rounding ``f``) and ``P_k`` the float powers
 of ``M``: ``x_k(p) = x_inf(p) + M_p^k (e0 + f - (x_inf(p) - x_c))``. The deviation
@@ -50,25 +52,34 @@ so ``||T_k||_W <= n_t(k)`` with ``n_t(0) = 0`` and
 
     n_t(k+1) = q n_t(k) + ||R|| ((rho_phi + fl_m) ||P_k e0|| + rho_gb ||K P_k e0|| + fl_k ||e0||)
 
-(``fl_k`` the rounding of the product ``fl(M P_k)``, elementwise bound ``2 u |M| |P_k|``). Hence:
+(``fl_k`` the rounding of the product ``fl(M P_k)``, elementwise bound ``2 u |M| |P_k|``). With
+``D_x = x_inf(p) - x_c``: ``(I - M_p^k) D_x = (I - P_k)(t_R gen_R + t_X gen_X + n)
+- (M_p^k - P_k) D_x`` and ``||M_p^k - P_k||_W <= a_k = q^k - q_c^k + eps_k`` (telescoping:
+``sum_j q^(k-1-j) mu q_c^j = q^k - q_c^k``; ``eps_k`` the powers' rounding). Hence:
 
-* step k: every plant's offset ``w_k(p) = c - K x_k(p)`` lies in the disc of centre
-  ``w_k = fl(c - K x_c) - fl(K P_k) e0`` and radius
-  ``kri (n_t(k) + q^k (||f||_W + n_dx)) + r_inf + s`` (V^2), ``kri >= ||K R^-1||``;
+* step k: every plant's offset ``w_k(p) = c - K x_k(p)`` lies in the parallelogram
+  ``w_k + t_R K (P_k - I) gen_R + t_X K (P_k - I) gen_X`` (centre
+  ``w_k = fl(c - K x_c) - fl(K P_k) e0``) plus the disc of radius
+  ``kri (n_t(k) + q^k ||f||_W + a_k n_dx) + (||K|| + ||K P_k||) rem + s`` (V^2),
+  ``kri >= ||K R^-1||``. At ``k = 0`` the generators vanish: every plant starts at ``x0``.
 * tail after step k: ``||x_j(p) - x_inf(p)||_W <= ||x_k(p) - x_inf(p)||_W`` for ``j >= k``, so
-  every later offset lies in the disc of centre ``fl(c - K x_c)`` and radius
-  ``kri (||R P_k e0|| + n_t(k) + q^k (||f||_W + n_dx)) + r_inf + s``;
-* steady disc (``k -> infinity``): radius ``r_inf + s``.
+  every later offset lies in ``fl(c - K x_c) - t_R K gen_R - t_X K gen_X`` plus the disc
+  ``kri (||R P_k e0|| + n_t(k) + q^k (||f||_W + n_dx)) + ||K|| rem + s``;
+* steady set (``k -> infinity``): the same parallelogram plus the disc ``||K|| rem + s``.
 
-Each disc is judged with the one closed form :func:`inv_certificate._voltage.extremes` and
-its additive radius (upper exact, lower sound). A setpoint is admitted iff, in every cell,
+Each set is judged with the one closed form :func:`inv_certificate._voltage.extremes` and
+its additive radius: the upper bound at the four vertices of the parallelogram (the largest U
+over V_G and the disc is convex in the offset, so this is its maximum over the set), the
+lower bound on the disc enclosing the set (sound). A setpoint is admitted iff, in every cell,
 every step before some block end ``k`` has margin ``>= eps`` to both limits and the tail
-disc at ``k`` has too. The steady disc failing rejects at once (``why = 2``); a failing step ``why = 1``; the step cap ``why = 3``;
-a cell whose contraction is not proved (``q >= 1``) ``why = 4`` for every setpoint.
+set at ``k`` has too. The steady set failing rejects at once (``why = 2``); a failing step
+``why = 1``; the step cap ``why = 3``; a cell whose contraction is not proved (``q >= 1``)
+``why = 4`` for every setpoint.
 
 Floating point: ``s = 1e-13 (1 + kri ||R||) S`` with ``S`` the sum of the magnitudes entering
 the offsets (``||c||``, ``||w0||``, ``||K||_F (||x_c|| + ||x_ref|| + ||x0||)``, ``||K P_k||_F
-||e0||``): above 100 times the rounding bound of those expressions of a few operations each.
+||e0||``; plus ``8 u`` times the generators and the centre, for the vertices): above 100
+times the rounding bound of those expressions of a few operations each.
 Norms of 2x2 matrices are computed in float and multiplied by ``1 + 1e-10``; the inverse of
 ``R`` is a float inverse (relative error ``<= cond(R) u`` per entry), so a cell whose
 ``cond(R)`` exceeds ``1e4`` is refused as not proved. The margin ``eps`` (:data:`EPS`, 1e-9 V)
@@ -133,7 +144,8 @@ class RobustLoop:
     centre closed loop, ``g`` (C, 2, 2) the centre ``Gamma B``, ``r``/``rinv`` the weight and
     its float inverse, ``n_r``, ``kri``, ``q_c``, ``mu``, ``q``, ``rho_phi``, ``rho_gb``,
     ``fl_m``; per cell and step: ``kp`` and ``pw`` (4, C, H+1) the entries of ``K P_k`` and
-    ``P_k``, ``b_k`` (C, H+1) ``q^k``; ``c_z``, ``c_kz`` (C,) and ``c_e`` (C, H+1) the
+    ``P_k``, ``b_k`` (C, H+1) ``q^k``, ``a_k`` (C, H+1) ``>= ||M_p^k - P_k||_W``; ``c_z``,
+    ``c_kz`` (C,) and ``c_e`` (C, H+1) the
     coefficients of the deviation recursion; ``problem`` None or why the contraction is not
     proved.
     """
@@ -157,6 +169,7 @@ class RobustLoop:
     kp: np.ndarray
     pw: np.ndarray
     kp_norm: np.ndarray
+    a_k: np.ndarray
     b_k: np.ndarray
     c_z: np.ndarray
     c_kz: np.ndarray
@@ -236,16 +249,21 @@ def _build(params, k, ts, unc, cells, max_steps):
     pw = np.empty((h + 1, n, 2, 2))
     pw[0] = np.eye(2)
     fk = np.zeros((n, h + 1))
+    eps_k = np.zeros((n, h + 1))
     amat = np.abs(m)
+    gain_w = n_r * n_ri
     for j in range(h):
         pw[j + 1] = m @ pw[j]
         fk[:, j] = 2.0 * U_ROUND * _frob(amat @ np.abs(pw[j])) * (1 + 1e-6)
+        eps_k[:, j + 1] = (q_c * eps_k[:, j] + gain_w * fk[:, j]) * _NORM_SLACK
     kp = np.einsum('ij,kcjl->ckil', k, pw)                       # (C, H+1, 2, 2)
     kp_norm = _frob(kp) * (1 + 1e-6)
     pw_c = pw.transpose(1, 0, 2, 3)                              # (C, H+1, 2, 2)
     pw_norm = _frob(pw_c) * (1 + 1e-6)
     with np.errstate(under='ignore'):
         qk = np.power(q[:, None], np.arange(h + 1)) * (1 + 1e-12)
+        qck = np.power(q_c[:, None], np.arange(h + 1)) * (1 - 1e-12)
+    a_k = np.maximum(qk - qck, 0.0) * (1 + 1e-12) + eps_k     # >= ||M_p^k - P_k||_W
     enc_ = enc
     # beta_k = c_z ||z_k|| + c_kz ||K z_k|| + c_e ||e0||: the step's new deviation (docstring)
     c_z = n_r * (enc_.rho_phi + fl_m)
@@ -255,7 +273,8 @@ def _build(params, k, ts, unc, cells, max_steps):
                       r=r, rinv=rinv, n_r=n_r, kri=kri, q_c=q_c, mu=mu, q=q, fl_m=fl_m,
                       kp=np.ascontiguousarray(kp.reshape(n, h + 1, 4).transpose(2, 0, 1)),
                       pw=np.ascontiguousarray(pw_c.reshape(n, h + 1, 4).transpose(2, 0, 1)),
-                      kp_norm=kp_norm, b_k=qk, c_z=c_z, c_kz=c_kz, c_e=c_e, problem=problem)
+                      kp_norm=kp_norm, a_k=a_k, b_k=qk, c_z=c_z, c_kz=c_kz, c_e=c_e,
+                      problem=problem)
 
 
 @dataclass
@@ -290,8 +309,10 @@ def _steady_enclosure(rl, c):
     """Centre steady state and its enclosure over each cell (module docstring), arrays (C, N).
 
     ``(N_p + K) x_inf(p) = c`` with ``N_p = -B_p^-1 A_p = [[R, X], [-X, R]] / 1.5``,
-    ``X = omega L``. Returns ``x_c`` (C, N, 2), the W-norm bound ``n_dx >= ||x_inf(p) - x_c||_W``
-    and ``r_inf >= ||K (x_inf(p) - x_c)||`` (V^2).
+    ``X = omega L``. Returns ``x_c`` (C, N, 2); the generators ``gen_r = rho_R v_R``,
+    ``gen_x = rho_X v_X`` (C, N, 2, W and var) and the remainder ``rem`` (C, N) with
+    ``x_inf(p) - x_c = t_r gen_r + t_x gen_x + n``, ``|t| <= 1``, ``||n|| <= rem``; and the
+    W-norm bound ``n_dx >= ||x_inf(p) - x_c||_W``.
     """
     k = rl.k
     cells = rl.cells
@@ -333,18 +354,12 @@ def _steady_enclosure(rl, c):
     rem = rem * _NORM_SLACK + 16 * U_ROUND * (np.hypot(v_r[..., 0], v_r[..., 1]) * rho_r[:, None]
                                               + np.hypot(v_x[..., 0], v_x[..., 1])
                                               * rho_x[:, None])
-    kv_r = np.einsum('ij,cnj->cni', k, v_r)
-    kv_x = np.einsum('ij,cnj->cni', k, v_x)
-    kn = float(np.linalg.norm(k, 2)) * _NORM_SLACK
-    r_inf = ((rho_r[:, None] * np.hypot(kv_r[..., 0], kv_r[..., 1])
-              + rho_x[:, None] * np.hypot(kv_x[..., 0], kv_x[..., 1])) * _NORM_SLACK
-             + kn * rem)
     rv_r = np.einsum('cij,cnj->cni', rl.r, v_r)
     rv_x = np.einsum('cij,cnj->cni', rl.r, v_x)
     n_dx = ((rho_r[:, None] * np.hypot(rv_r[..., 0], rv_r[..., 1])
              + rho_x[:, None] * np.hypot(rv_x[..., 0], rv_x[..., 1])) * _NORM_SLACK
             + rl.n_r[:, None] * rem)
-    return x_c, n_dx, r_inf
+    return x_c, rho_r[:, None, None] * v_r, rho_x[:, None, None] * v_x, rem, n_dx
 
 
 def _row_constants(rl, x_refs, x0):
@@ -356,7 +371,7 @@ def _row_constants(rl, x_refs, x0):
     st = _steady_enclosure(rl, c)
     if st is None:
         return None
-    y, n_dx, r_inf = st
+    y, gen_r, gen_x, rem, n_dx = st
     ny = np.hypot(y[..., 0], y[..., 1])
     nc = np.hypot(c[:, 0], c[:, 1])
     wi = c[None, :, :] - np.einsum('ij,cnj->cni', k, y)               # (C, N, 2)
@@ -373,7 +388,34 @@ def _row_constants(rl, x_refs, x0):
              + kf * (ny + np.hypot(x_refs[:, 0], x_refs[:, 1]) + nx0)
              + nwi + np.max(rl.kp_norm, axis=1)[:, None] * np.hypot(e0[..., 0], e0[..., 1]))
     slack = _FL_SLACK * (1.0 + kri * n_r) * s_mag
-    return wi, e0, n_e, n_f, n_dx, r_inf, slack
+    kg_r = np.einsum('ij,cnj->cni', k, gen_r)
+    kg_x = np.einsum('ij,cnj->cni', k, gen_x)
+    kn = float(np.linalg.norm(k, 2)) * _NORM_SLACK
+    ng = (np.hypot(gen_r[..., 0], gen_r[..., 1]) + np.hypot(gen_x[..., 0], gen_x[..., 1]))
+    nkg = (np.hypot(kg_r[..., 0], kg_r[..., 1]) + np.hypot(kg_x[..., 0], kg_x[..., 1]))
+    # rounding of the generators K (I - P_k) gen (and of the vertices): a few operations
+    slack = slack + 8 * U_ROUND * (nkg + np.max(rl.kp_norm, axis=1)[:, None] * ng
+                                   + np.hypot(wi[..., 0], wi[..., 1]))
+    return Row(wi=wi, e0=e0, n_e=n_e, n_f=n_f, n_dx=n_dx, gen_r=gen_r, gen_x=gen_x, kg_r=kg_r,
+               kg_x=kg_x, rem=rem, kn=kn, slack=slack)
+
+
+@dataclass
+class Row:
+    """Per (cell, setpoint) constants of the walk, arrays (C, N) or (C, N, 2)."""
+
+    wi: np.ndarray
+    e0: np.ndarray
+    n_e: np.ndarray
+    n_f: np.ndarray
+    n_dx: np.ndarray
+    gen_r: np.ndarray
+    gen_x: np.ndarray
+    kg_r: np.ndarray
+    kg_x: np.ndarray
+    rem: np.ndarray
+    kn: float
+    slack: np.ndarray
 
 
 def _transient(rl, cc, k0, s, ea, eb, ne_abs, nt0):
@@ -403,52 +445,132 @@ def _transient(rl, cc, k0, s, ea, eb, ne_abs, nt0):
     return n_t, rz, kz1, kz2, acc
 
 
-def _step_radius(kri, n_t, b_k, n_fdx, r_inf, slack):
-    """Radius (V^2) of the disc holding every plant's offset at step k (module docstring):
-    ``kri (n_t + q^k (||f||_W + n_dx)) + r_inf + s``."""
-    return kri * (n_t + b_k * n_fdx) + (r_inf + slack)
+@dataclass
+class _Cols:
+    """The (cell, setpoint) columns of a walk pass: gathered constants, arrays (cols,)."""
+
+    cc: np.ndarray
+    rr: np.ndarray
+    w1: np.ndarray
+    w2: np.ndarray
+    ea: np.ndarray
+    eb: np.ndarray
+    nea: np.ndarray
+    n_f: np.ndarray
+    n_dx: np.ndarray
+    gr1: np.ndarray
+    gr2: np.ndarray
+    gx1: np.ndarray
+    gx2: np.ndarray
+    kgr1: np.ndarray
+    kgr2: np.ndarray
+    kgx1: np.ndarray
+    kgx2: np.ndarray
+    rem: np.ndarray
+    slack: np.ndarray
+    kri: np.ndarray
+    nt: np.ndarray
+
+    @classmethod
+    def gather(cls, rl, row, cc, rr):
+        return cls(cc=cc, rr=rr, w1=row.wi[cc, rr, 0], w2=row.wi[cc, rr, 1],
+                   ea=row.e0[cc, rr, 0], eb=row.e0[cc, rr, 1],
+                   nea=np.hypot(row.e0[cc, rr, 0], row.e0[cc, rr, 1]),
+                   n_f=row.n_f[cc, rr], n_dx=row.n_dx[cc, rr],
+                   gr1=row.gen_r[cc, rr, 0], gr2=row.gen_r[cc, rr, 1],
+                   gx1=row.gen_x[cc, rr, 0], gx2=row.gen_x[cc, rr, 1],
+                   kgr1=row.kg_r[cc, rr, 0], kgr2=row.kg_r[cc, rr, 1],
+                   kgx1=row.kg_x[cc, rr, 0], kgx2=row.kg_x[cc, rr, 1],
+                   rem=row.rem[cc, rr], slack=row.slack[cc, rr], kri=rl.kri[cc],
+                   nt=np.zeros(cc.size))
+
+    def take(self, keep):
+        return _Cols(**{f: getattr(self, f)[keep] for f in self.__dataclass_fields__})
 
 
-def _tail_radius(kri, rz, n_t, b_k, n_fdx, r_inf, slack):
-    """Radius (V^2) of the disc holding every plant's offset at every step ``j >= k``:
-    ``kri (||R P_k e0|| + n_t + q^k (||f||_W + n_dx)) + r_inf + s``."""
-    return kri * (rz + n_t + b_k * n_fdx) + (r_inf + slack)
+def _block_sets(rl, row, col, k0, s):
+    """The sets of steps ``k0 .. k0 + s - 1`` and the tail after them (module docstring).
+
+    Returns ``(o1, o2, ga, gb, rad, t_rad, nt_next)``: centres (s, cols), the two generators
+    ``ga = (ga1, ga2)``, ``gb`` of the steady deviation propagated to each step, the disc
+    radius ``rad`` (s, cols), the tail's disc radius after the block (cols,) (its centre
+    ``w_inf`` and generators ``K gen``), and the recursion's value at ``k0 + s``.
+    """
+    cc = col.cc
+    n_t, rz, kz1, kz2, _ = _transient(rl, cc, k0, s, col.ea, col.eb, col.nea, col.nt)
+    ks = slice(k0, k0 + s)
+    k00, k01, k10, k11 = (rl.kp[j][cc, ks].T for j in range(4))
+    # -K (I - P_k) gen = K P_k gen - K gen
+    ga1 = (k00 * col.gr1 + k01 * col.gr2) - col.kgr1
+    ga2 = (k10 * col.gr1 + k11 * col.gr2) - col.kgr2
+    gb1 = (k00 * col.gx1 + k01 * col.gx2) - col.kgx1
+    gb2 = (k10 * col.gx1 + k11 * col.gx2) - col.kgx2
+    a_k = rl.a_k[cc, ks].T
+    b_k = rl.b_k[cc, k0:k0 + s + 1].T
+    kpn = rl.kp_norm[cc, ks].T
+    rad = (col.kri * (n_t[:s] + b_k[:s] * col.n_f + a_k * col.n_dx)
+           + (row.kn + kpn) * col.rem + col.slack)
+    t_rad = (col.kri * (rz[s] + n_t[s] + b_k[s] * (col.n_f + col.n_dx))
+             + row.kn * col.rem + col.slack)
+    return col.w1 - kz1[:s], col.w2 - kz2[:s], (ga1, ga2), (gb1, gb2), rad, t_rad, n_t[s]
+
+
+def _zono_extremes(w1, w2, ga, gb, rad, d_min, d_max):
+    """Bounds of U (V) over the offsets ``w + t_a ga + t_b gb + n``, ``|t| <= 1``, ``||n|| <= rad``.
+
+    Upper: the largest over V_G and ``n`` is convex in the offset (a supremum of convex
+    functions), so its maximum over the parallelogram is at a vertex: the closed form with
+    the radius at the four vertices (exact). Lower: the closed form's sound lower bound on
+    the disc ``rad + ||ga|| + ||gb||`` around ``w``.
+    """
+    hi = None
+    for sa, sb in ((1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)):
+        v = extremes(w1 + (sa * ga[0] + sb * gb[0]), w2 + (sa * ga[1] + sb * gb[1]),
+                     d_min, d_max, rad)[0]
+        hi = v if hi is None else np.maximum(hi, v)
+    lo = extremes(w1, w2, d_min, d_max,
+                  rad + np.hypot(ga[0], ga[1]) + np.hypot(gb[0], gb[1]))[2]
+    return hi, lo
 
 
 def offset_discs(rl: RobustLoop, x_refs, x0, steps: int):
-    """The discs the walk judges, for tests and reports (arrays, C cells x N setpoints).
+    """Discs enclosing the sets the walk judges, for tests and reports (C cells x N setpoints).
 
     Returns
     -------
     centre : ndarray (C, N, steps, 2)
         Centre offsets ``w_k`` (V^2), k < steps.
     radius : ndarray (C, N, steps)
-        Every plant of the cell has its offset of step k within it (V^2).
+        Every plant of the cell has its offset of step k within it (V^2): the set's disc
+        plus the lengths of its two generators.
     tail : ndarray (C, N, steps)
         Every plant's offset at every step ``j >= k`` is within ``tail[..., k]`` of
-        ``steady_centre``.
+        ``steady_centre`` (the tail's disc plus its generators' lengths).
     steady_centre : ndarray (C, N, 2); steady_radius : ndarray (C, N)
         The steady discs (``k -> infinity``).
     """
     x_refs = np.atleast_2d(np.asarray(x_refs, dtype=float))
     n = x_refs.shape[0]
     x0 = np.broadcast_to(np.asarray(x0, dtype=float), (n, 2))
-    wi, e0, n_e, n_f, n_dx, r_inf, slack = _row_constants(rl, x_refs, x0)
+    row = _row_constants(rl, x_refs, x0)
     nc = rl.cells.shape[0]
     cc = np.repeat(np.arange(nc), n)
-    e1, e2 = e0[..., 0].ravel(), e0[..., 1].ravel()
-    n_t, rz, kz1, kz2, _ = _transient(rl, cc, 0, steps - 1, e1, e2,
-                                      np.hypot(e1, e2), np.zeros(cc.size))
+    rr = np.tile(np.arange(n), nc)
+    col = _Cols.gather(rl, row, cc, rr)
+    o1, o2, ga, gb, rad, _, _ = _block_sets(rl, row, col, 0, steps)
+    disc = rad + np.hypot(*ga) + np.hypot(*gb)
+    tails = np.empty((steps, cc.size))
+    for k in range(steps):                 # the tail after the first k steps: every j >= k
+        tails[k] = _block_sets(rl, row, col, 0, k)[5]
+    kg = np.hypot(col.kgr1, col.kgr2) + np.hypot(col.kgx1, col.kgx2)
+    tails = tails + kg[None]
     shape = (steps, nc, n)
-    n_t, rz = n_t.reshape(shape), rz.reshape(shape)
-    kz = np.stack([kz1.reshape(shape), kz2.reshape(shape)], axis=-1)
-    centre = (wi[None] - kz).transpose(1, 2, 0, 3)
-    b_k = rl.b_k[:, :steps].T[:, :, None]
-    nb = (n_f + n_dx)[None]
-    kri = rl.kri[None, :, None]
-    rad = _step_radius(kri, n_t, b_k, nb, r_inf[None], slack[None]).transpose(1, 2, 0)
-    tail = _tail_radius(kri, rz, n_t, b_k, nb, r_inf[None], slack[None]).transpose(1, 2, 0)
-    return centre, rad, tail, wi, r_inf + slack
+    centre = np.stack([o1.reshape(shape), o2.reshape(shape)], axis=-1).transpose(1, 2, 0, 3)
+    steady_r = (row.kn * row.rem + row.slack
+                + np.hypot(row.kg_r[..., 0], row.kg_r[..., 1])
+                + np.hypot(row.kg_x[..., 0], row.kg_x[..., 1]))
+    return (centre, disc.reshape(shape).transpose(1, 2, 0),
+            tails.reshape(shape).transpose(1, 2, 0), row.wi, steady_r)
 
 
 def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS) -> RobustWalk:
@@ -478,15 +600,16 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS) -> RobustWalk:
     if rl.problem is not None:
         out.why[:] = WHY_CONTRACTION
         return out
-    consts = _row_constants(rl, x_refs, x0)
-    if consts is None:
+    row = _row_constants(rl, x_refs, x0)
+    if row is None:
         out.why[:] = WHY_CONTRACTION
         return out
-    wi, e0, n_e, n_f, n_dx, r_inf, slack = consts
     nc = rl.cells.shape[0]
-    # the steady discs
-    rad_inf = r_inf + slack
-    s_hi, _, s_lo, _ = extremes(wi[..., 0], wi[..., 1], d_min, d_max, rad_inf)
+    # the steady sets (k -> infinity)
+    s_hi, s_lo = _zono_extremes(row.wi[..., 0], row.wi[..., 1],
+                                (row.kg_r[..., 0], row.kg_r[..., 1]),
+                                (row.kg_x[..., 0], row.kg_x[..., 1]),
+                                row.kn * row.rem + row.slack, d_min, d_max)
     out.steady_hi = s_hi.max(axis=0)
     out.steady_lo = s_lo.min(axis=0)
     bad = ~((u_max - s_hi >= eps) & (s_lo - u_min >= eps))            # (C, N)
@@ -495,28 +618,18 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS) -> RobustWalk:
     out.cell[rejected] = np.argmax(bad, axis=0)[rejected]
     # columns: (cell, row) pairs of the rows still open, decided column by column
     ci, ri = np.nonzero(~np.broadcast_to(rejected, (nc, n)))
-    step_base = n_f + n_dx                                             # (C, N)
     h = rl.b_k.shape[1] - 1
     for c0 in range(0, ci.size, _COLS):
         cc, rr = ci[c0:c0 + _COLS], ri[c0:c0 + _COLS]
         keep = ~rejected[rr]
-        cc, rr = cc[keep], rr[keep]
-        w1, w2 = wi[cc, rr, 0], wi[cc, rr, 1]
-        ea, eb = e0[cc, rr, 0], e0[cc, rr, 1]
-        nea = np.hypot(ea, eb)
-        nb, ri_, sl = step_base[cc, rr], r_inf[cc, rr], slack[cc, rr]
-        kr = rl.kri[cc]
-        nt = np.zeros(cc.size)
+        col = _Cols.gather(rl, row, cc[keep], rr[keep])
         offset = 0
-        while cc.size and offset < h:
+        while col.cc.size and offset < h:
             s = min(_schedule(offset), h - offset)
-            n_t, rz, kz1, kz2, _ = _transient(rl, cc, offset, s, ea, eb, nea, nt)
-            b_k = rl.b_k[cc, offset:offset + s + 1].T
-            o1 = w1 - kz1[:s]
-            o2 = w2 - kz2[:s]
-            rad = _step_radius(kr, n_t[:s], b_k[:s], nb, ri_, sl)
-            hi, _, lo, _ = extremes(o1, o2, d_min, d_max, rad)
+            o1, o2, ga, gb, rad, t_rad, nt = _block_sets(rl, row, col, offset, s)
+            hi, lo = _zono_extremes(o1, o2, ga, gb, rad, d_min, d_max)
             vh, vl = hi.max(axis=0), lo.min(axis=0)
+            rr = col.rr
             np.maximum.at(out.hi, rr, vh)
             np.minimum.at(out.lo, rr, vl)
             fail = ~((u_max - vh >= eps) & (vl - u_min >= eps))
@@ -527,20 +640,18 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS) -> RobustWalk:
                 fr_new = fr[new]
                 rejected[fr_new] = True
                 out.why[fr_new] = WHY_STEP
-                out.cell[fr_new] = cc[fail][new]
+                out.cell[fr_new] = col.cc[fail][new]
                 bad_step = offset - s + np.argmax(
                     ~((u_max - hi >= eps) & (lo - u_min >= eps)), axis=0)
                 out.step[fr_new] = bad_step[fail][new]
             # the tail after this block, for every later step
-            rad_t = _tail_radius(kr, rz[s], n_t[s], b_k[s], nb, ri_, sl)
-            t_hi, _, t_lo, _ = extremes(w1, w2, d_min, d_max, rad_t)
+            t_hi, t_lo = _zono_extremes(col.w1, col.w2, (-col.kgr1, -col.kgr2),
+                                        (-col.kgx1, -col.kgx2), t_rad, d_min, d_max)
             closed = (u_max - t_hi >= eps) & (t_lo - u_min >= eps)
             np.maximum.at(out.steps, rr, offset)
-            nt = n_t[s]
-            keep = ~(closed | rejected[rr])
-            cc, rr = cc[keep], rr[keep]
-            w1, w2, ea, eb, nea = w1[keep], w2[keep], ea[keep], eb[keep], nea[keep]
-            nb, ri_, sl, kr, nt = nb[keep], ri_[keep], sl[keep], kr[keep], nt[keep]
+            col.nt = nt
+            col = col.take(~(closed | rejected[rr]))
+        rr = col.rr
         # columns left at the cap: their rows are not proved
         capped = rr[~rejected[rr]]
         rejected[capped] = True
