@@ -129,3 +129,49 @@ def test_delayed_matrices_match_a_plain_delayed_loop():
             np.testing.assert_allclose(xi[:2], xs[j], rtol=1e-10, atol=1e-8)
             np.testing.assert_allclose(xi[2:], applied[j], rtol=1e-12, atol=1e-8)
             xi = f @ xi + h @ c + d * v * v
+
+
+@pytest.mark.parametrize('rel_r, rel_l, rel_w, n', [
+    (0.3, 0.1, None, (1, 1, 1)), (0.3, 0.1, None, (4, 4, 1)), (0.5, 0.3, 0.02, (2, 3, 2)),
+    (0.0, 0.1, None, (1, 5, 1)), (0.0, 0.0, 0.05, (1, 1, 3)),
+])
+def test_linearisation_remainder_holds_for_every_sampled_plant(rel_r, rel_l, rel_w, n):
+    from inv_certificate.uncertainty import cell_linearisation
+    rng = np.random.default_rng(4)
+    u = PlantUncertainty.relative(P, r=rel_r, l=rel_l, omega=rel_w)
+    cells = u.cells(P, *n)
+    lin = cell_linearisation(cells, TS)
+    enc = lin.enc
+    worst = 0.0
+    for c in range(cells.shape[0]):
+        lo, hi = cells[c, :, 0], cells[c, :, 1]
+        corners = np.array([[a, b, w] for a in cells[c, 0] for b in cells[c, 1]
+                            for w in cells[c, 2]])
+        for r, l, om in np.vstack([corners, lo + (hi - lo) * rng.random((30, 3))]):
+            dth = np.array([r / l - enc.a[c], 1.0 / l - enc.m[c], om - enc.omega[c]])
+            assert np.all(np.abs(dth) <= lin.rho[c] * (1 + 1e-12) + 1e-300)
+            phi_ref, gb_ref, _ = discretised(r, l, om, TS)
+            e_phi = abs(_as_complex(phi_ref) - enc.phi[c] - dth @ lin.dphi[c])
+            e_gb = abs(_as_complex(gb_ref) - enc.gamma_b[c] - dth @ lin.dgb[c])
+            assert e_phi <= lin.nu_phi[c] + 1e-15
+            assert e_gb <= lin.nu_gb[c] + 1e-15 * abs(enc.gamma_b[c])
+            worst = max(worst, e_phi / lin.nu_phi[c])
+    if rel_r or rel_l:
+        assert worst > 0.05             # second order, not absurdly loose
+
+
+def test_linearisation_derivatives_match_finite_differences():
+    from inv_certificate.uncertainty import cell_linearisation
+    u = PlantUncertainty.relative(P, r=0.2, l=0.1, omega=0.01)
+    lin = cell_linearisation(u.cells(P, 2, 2, 2), TS)
+    c = 3
+    a, m, w = lin.enc.a[c], lin.enc.m[c], lin.enc.omega[c]
+    for i, step in enumerate((1e-3 * a, 1e-5 * m, 1e-4 * w)):
+        dp = np.zeros(3)
+        dp[i] = step
+        fp = discrete_closed_form((a + dp[0]) / (m + dp[1]), 1 / (m + dp[1]), TS, w + dp[2])
+        fm = discrete_closed_form((a - dp[0]) / (m - dp[1]), 1 / (m - dp[1]), TS, w - dp[2])
+        np.testing.assert_allclose((fp[0] - fm[0]) / (2 * step), lin.dphi[c, i],
+                                   rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose((fp[1] - fm[1]) / (2 * step), lin.dgb[c, i],
+                                   rtol=1e-6, atol=1e-12)

@@ -75,8 +75,9 @@ import numpy as np
 
 from inv_core import PlantParams, as_gain
 
-__all__ = ['PlantUncertainty', 'CellEnclosure', 'rotation_scaling', 'discrete_closed_form',
-           'cell_enclosure', 'delayed_matrices', 'U_ROUND', 'RADIUS_SLACK']
+__all__ = ['PlantUncertainty', 'CellEnclosure', 'CellLinearisation', 'rotation_scaling',
+           'discrete_closed_form', 'cell_enclosure', 'cell_linearisation', 'delayed_matrices',
+           'U_ROUND', 'RADIUS_SLACK']
 
 #: Unit roundoff of IEEE double.
 U_ROUND = 2.0 ** -53
@@ -325,3 +326,74 @@ def delayed_matrices(r: float, l: float, gain, ts: float, omega: float):
     d[:2] = -gb_m[:, 0]
     d[2] = 1.0
     return f, h, d
+
+
+@dataclass(frozen=True)
+class CellLinearisation:
+    """First-order expansion of ``Phi`` and ``Gamma B`` over each cell, with a proved remainder.
+
+    Parameters ``theta = (a, m, omega)`` (``a = R/L`` 1/s, ``m = 1/L`` 1/H, rad/s): for every
+    plant of cell c with ``theta = theta_c + dtheta``, ``|dtheta_i| <= rho[c, i]``,
+
+        |Phi - phi[c] - sum_i dtheta_i dphi[c, i]| <= nu_phi[c]
+        |Gamma B - gamma_b[c] - sum_i dtheta_i dgb[c, i]| <= nu_gb[c]
+
+    (complex moduli). ``enc`` is the zero-order :class:`CellEnclosure` of the same cells (its
+    centres are ``phi``, ``gamma_b``).
+    """
+
+    enc: CellEnclosure
+    rho: np.ndarray
+    dphi: np.ndarray
+    dgb: np.ndarray
+    nu_phi: np.ndarray
+    nu_gb: np.ndarray
+
+
+def cell_linearisation(cells, ts: float) -> CellLinearisation:
+    """First-order Taylor expansion of ``Phi``, ``Gamma B`` per cell with a rigorous remainder.
+
+    Derivatives at the centre (``lambda = -a + j omega``, ``h1 = int_0^ts s e^{lambda s} ds
+    = (ts Phi - h) / lambda``): ``dPhi/da = -ts Phi``, ``dPhi/domega = j ts Phi``, ``dPhi/dm = 0``;
+    ``d(Gamma B)/da = -1.5 m h1``, ``d(Gamma B)/domega = 1.5 j m h1``, ``d(Gamma B)/dm = 1.5 h``.
+    Second derivatives, bounded over the cell: those of ``Phi`` in ``(a, omega)`` have modulus
+    ``ts^2 |Phi| <= ts^2 e^{-a_lo ts}``; of ``Gamma B``: ``1.5 m int s^2 e^{lambda s}`` (modulus
+    ``<= 1.5 m_hi ts^3 / 3``) in ``(a, omega)``, ``1.5 h1`` (``<= 1.5 ts^2 / 2``) mixed with m,
+    0 in ``(m, m)``. Taylor's theorem with the integral remainder along the segment from the
+    centre gives ``nu = 1/2 sum_ij sup|d_ij f| rho_i rho_j``. The float centres' rounding
+    (as in :func:`cell_enclosure`) and a relative ``1e-13`` on each float derivative (times
+    ``rho_i``) are added; the results are multiplied by ``1 + 1e-12``.
+    """
+    cells = np.asarray(cells, dtype=float)
+    enc = cell_enclosure(cells, ts)
+    a_c, m_c, w_c = enc.a, enc.m, enc.omega
+    l_lo, l_hi = cells[:, 1, 0], cells[:, 1, 1]
+    m_lo, m_hi = _down(1.0 / l_hi), _up(1.0 / l_lo)
+    r_lo, r_hi = cells[:, 0, 0], cells[:, 0, 1]
+    a_lo, a_hi = _down(r_lo / l_hi), _up(r_hi / l_lo)
+    w_lo, w_hi = cells[:, 2, 0], cells[:, 2, 1]
+    degenerate_a = (r_lo == r_hi) & (l_lo == l_hi)
+    degenerate_m = l_lo == l_hi
+    da = np.where(degenerate_a, _up(np.abs(a_c) * (2 * U_ROUND)),
+                  _up(np.maximum(a_hi - a_c, a_c - a_lo)))
+    dm = np.where(degenerate_m, _up(np.abs(m_c) * (2 * U_ROUND)),
+                  _up(np.maximum(m_hi - m_c, m_c - m_lo)))
+    dw = np.where(w_lo == w_hi, 0.0, _up(np.maximum(w_hi - w_c, w_c - w_lo)))
+    m_max = m_c + dm
+    phi, h = _phi_h(a_c, w_c, ts)
+    lam = -a_c + 1j * w_c
+    h1 = (ts * phi - h) / lam
+    dphi = np.stack([-ts * phi, np.zeros_like(phi), 1j * ts * phi], axis=-1)
+    dgb = np.stack([-1.5 * m_c * h1, 1.5 * h, 1.5j * m_c * h1], axis=-1)
+    rho = np.stack([da, dm, dw], axis=-1)
+    saw = da + dw
+    a_min = np.maximum(a_c - da, 0.0)
+    nu_phi = (0.5 * ts * ts * np.exp(-a_min * ts) * saw * saw + 16 * U_ROUND
+              + 1e-13 * np.sum(np.abs(dphi) * rho, axis=-1))
+    rho_h_fl = 64 * U_ROUND * ts * (2.0 + np.abs(w_c) * ts)
+    nu_gb = (0.5 * (1.5 * m_max * ts ** 3 / 3.0 * saw * saw + 2.0 * 1.5 * 0.5 * ts * ts * dm * saw)
+             + 1.5 * m_c * rho_h_fl + 8 * U_ROUND * np.abs(enc.gamma_b)
+             + 1e-13 * np.sum(np.abs(dgb) * rho, axis=-1) + 1.5 * rho_h_fl * dm)
+    slack = 1.0 + RADIUS_SLACK
+    return CellLinearisation(enc=enc, rho=rho, dphi=dphi, dgb=dgb, nu_phi=nu_phi * slack,
+                             nu_gb=nu_gb * slack)
