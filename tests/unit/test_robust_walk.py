@@ -105,11 +105,9 @@ def test_a_degenerate_box_decides_as_the_exact_certificate():
 
 def _drop(rl, part):
     """A mutation of the propagation: the cell's uncertainty removed from one term."""
-    zero_enc = dataclasses.replace(rl.enc, rho_phi=0.0 * rl.enc.rho_phi,
-                                   rho_gb=0.0 * rl.enc.rho_gb)
     if part == 'all':
-        return dataclasses.replace(rl, enc=zero_enc, c_z=0.0 * rl.c_z, c_kz=0.0 * rl.c_kz,
-                                   q=rl.q_c, mu=0 * rl.mu,
+        return dataclasses.replace(rl, rho=0.0 * rl.rho, c_s=0.0 * rl.c_s, c_ks=0.0 * rl.c_ks,
+                                   c_y=0.0 * rl.c_y, c_w=0.0 * rl.c_w, q=rl.q_c, mu=0 * rl.mu,
                                    cells=np.repeat(rl.cells.mean(axis=2, keepdims=True), 2,
                                                    axis=2))
     raise ValueError(part)
@@ -202,24 +200,24 @@ def test_every_sampled_plant_stays_in_the_discs_the_walk_judges(rel_r, rel_l, re
     assert _discs_hold(rl, pts)
 
 
-@pytest.mark.parametrize('term', ['matrices', 'steady'])
+@pytest.mark.parametrize('term', ['first_order', 'zero_order'])
 def test_dropping_the_uncertainty_from_one_term_breaks_a_disc(monkeypatch, term):
-    """Mutations of the propagation: each term that carries the uncertainty is needed."""
+    """Mutations of the propagation: each term that carries the uncertainty is needed.
+
+    (Dropping the second-order remainder alone is not detected by sampled plants: the
+    zero-order term ``(M_p - M) L_k`` is of the same order and covers it on these cells; the
+    remainder's own test is test_uncertainty's, where sampled plants reach it.)"""
     unc = PlantUncertainty.relative(P, r=0.3, l=0.1)
     pts = DOMAIN[::301]
-    if term == 'matrices':          # Phi, Gamma B enclosed by their centres only
-        real = rw.cell_enclosure
+    real = rw.cell_linearisation
 
-        def centres_only(cells, ts):
-            e = real(cells, ts)
-            return dataclasses.replace(e, rho_phi=0.0 * e.rho_phi, rho_gb=0.0 * e.rho_gb)
-        monkeypatch.setattr(rw, 'cell_enclosure', centres_only)
-    else:                           # the steady state of the centre for every plant
-        real = rw._steady_enclosure
-
-        def centre_steady(rl, c):
-            x_c, gen_r, gen_x, rem, n_dx = real(rl, c)
-            return x_c, 0.0 * gen_r, 0.0 * gen_x, 0.0 * rem, 0.0 * n_dx
-        monkeypatch.setattr(rw, '_steady_enclosure', centre_steady)
-    rl = rw._build(P, K0, TS, unc, (2, 2, 1), rw.MAX_STEPS)
+    def mutated(cells, ts):
+        lin = real(cells, ts)
+        if term == 'first_order':       # the sensitivities s^i dropped
+            return dataclasses.replace(lin, dphi=0.0 * lin.dphi, dgb=0.0 * lin.dgb)
+        enc = dataclasses.replace(lin.enc, rho_phi=0.0 * lin.enc.rho_phi,
+                                  rho_gb=0.0 * lin.enc.rho_gb)
+        return dataclasses.replace(lin, enc=enc)
+    monkeypatch.setattr(rw, 'cell_linearisation', mutated)
+    rl = rw._build(P, K0, TS, unc, (1, 1, 1), rw.MAX_STEPS)
     assert not _discs_hold(rl, pts)
