@@ -49,7 +49,8 @@ rounding.
 *Remainder.* ``E_k = x_k(p) - y_k - sum_i dtheta_i s^i_k`` obeys
 
     E_{k+1} = M_p E_k + (M_p - M) L_k + (Phi_p - Phi_c - sum dtheta_i Phi_i) y_k
-              + (G_p - G_c - sum dtheta_i G_i)(c - K y_k) + (fl terms) - eps^y_k - sum dtheta_i eps^i_k
+              + (G_p - G_c - sum dtheta_i G_i)(c - K y_k) + (fl terms)
+              - eps^y_k - sum dtheta_i eps^i_k
 
 (``L_k = sum_i dtheta_i s^i_k``; ``eps`` the residuals above), so ``||E_k||_W <= n_e(k)``,
 ``n_e(0) = ||R|| ||rounding of e0||`` and

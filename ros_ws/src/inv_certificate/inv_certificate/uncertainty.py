@@ -361,8 +361,10 @@ def cell_linearisation(cells, ts: float) -> CellLinearisation:
     ``<= 1.5 m_hi ts^3 / 3``) in ``(a, omega)``, ``1.5 h1`` (``<= 1.5 ts^2 / 2``) mixed with m,
     0 in ``(m, m)``. Taylor's theorem with the integral remainder along the segment from the
     centre gives ``nu = 1/2 sum_ij sup|d_ij f| rho_i rho_j``. The float centres' rounding
-    (as in :func:`cell_enclosure`) and a relative ``1e-13`` on each float derivative (times
-    ``rho_i``) are added; the results are multiplied by ``1 + 1e-12``.
+    (as in :func:`cell_enclosure`) and each float derivative's rounding times ``rho_i`` are
+    added (``Phi`` to ``16 u``, ``h`` as in :func:`cell_enclosure`, ``h1`` from them over
+    ``|lambda|``, ``8 u`` relative on each product); the results are multiplied by
+    ``1 + 1e-12``.
     """
     cells = np.asarray(cells, dtype=float)
     enc = cell_enclosure(cells, ts)
@@ -388,12 +390,18 @@ def cell_linearisation(cells, ts: float) -> CellLinearisation:
     rho = np.stack([da, dm, dw], axis=-1)
     saw = da + dw
     a_min = np.maximum(a_c - da, 0.0)
-    nu_phi = (0.5 * ts * ts * np.exp(-a_min * ts) * saw * saw + 16 * U_ROUND
-              + 1e-13 * np.sum(np.abs(dphi) * rho, axis=-1))
+    # rounding of the float derivatives: Phi to 16 u, h to rho_h_fl (cell_enclosure), so
+    # h1 = (ts Phi - h) / lambda to (16 u ts + rho_h_fl) / |lambda| + 8 u |h1|
     rho_h_fl = 64 * U_ROUND * ts * (2.0 + np.abs(w_c) * ts)
+    err_h1 = (16 * U_ROUND * ts + rho_h_fl) / np.abs(lam) + 8 * U_ROUND * np.abs(h1)
+    err_dphi = 16 * U_ROUND * ts + 4 * U_ROUND * np.abs(dphi[:, 0])
+    err_dgb = np.stack([1.5 * m_c * err_h1, 1.5 * rho_h_fl, 1.5 * m_c * err_h1], axis=-1) + (
+        4 * U_ROUND * np.abs(dgb))
+    nu_phi = (0.5 * ts * ts * np.exp(-a_min * ts) * saw * saw + 16 * U_ROUND
+              + err_dphi * (da + dw))
     nu_gb = (0.5 * (1.5 * m_max * ts ** 3 / 3.0 * saw * saw + 2.0 * 1.5 * 0.5 * ts * ts * dm * saw)
              + 1.5 * m_c * rho_h_fl + 8 * U_ROUND * np.abs(enc.gamma_b)
-             + 1e-13 * np.sum(np.abs(dgb) * rho, axis=-1) + 1.5 * rho_h_fl * dm)
+             + np.sum(err_dgb * rho, axis=-1))
     slack = 1.0 + RADIUS_SLACK
     return CellLinearisation(enc=enc, rho=rho, dphi=dphi, dgb=dgb, nu_phi=nu_phi * slack,
                              nu_gb=nu_gb * slack)
