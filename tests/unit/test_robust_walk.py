@@ -221,3 +221,18 @@ def test_dropping_the_uncertainty_from_one_term_breaks_a_disc(monkeypatch, term)
     monkeypatch.setattr(rw, 'cell_linearisation', mutated)
     rl = rw._build(P, K0, TS, unc, (1, 1, 1), rw.MAX_STEPS)
     assert not _discs_hold(rl, pts)
+
+
+def test_robust_decision_says_why_in_words():
+    unc = PlantUncertainty.relative(P, r=0.3, l=0.1)
+    rl = rw.robust_loop(P, K0, TS, unc, cells=(4, 4, 1))
+    ok = rw.robust_decision(rl, [6000.0, -1900.0], [0.0, 0.0])
+    assert ok.admitted and 'every plant' in ok.reason and ok.witness is None
+    assert P.u_min < ok.u_min_bound <= ok.u_max_bound < P.u_max
+    pts = _exact_admitted(K0, 400, 2)
+    plants = plant_grid(*unc.r, *unc.l, 3, 3)
+    margin, _ = grid_margins(NOM, plants, K0, TS, pts, [0.0, 0.0], steps=150, n_vg=2)
+    bad = rw.robust_decision(rl, pts[int(np.argmin(margin))], [0.0, 0.0])
+    assert not bad.admitted and bad.witness is not None and 'the plant R =' in bad.reason
+    far = rw.robust_decision(rl, [8000.0, 200.0], [0.0, 0.0])
+    assert not far.admitted and far.reason.startswith(('rejected', 'not proved'))

@@ -114,7 +114,8 @@ from inv_certificate._walk import EPS
 from inv_certificate.uncertainty import (U_ROUND, PlantUncertainty, cell_linearisation,
                                          rotation_scaling)
 
-__all__ = ['RobustLoop', 'RobustWalk', 'RobustWitness', 'robust_loop', 'robust_walk',
+__all__ = ['RobustLoop', 'RobustWalk', 'RobustWitness', 'RobustDecision', 'robust_loop',
+           'robust_walk', 'robust_decision',
            'offset_discs', 'find_witness', 'witness_plants', 'DEFAULT_CELLS', 'MAX_STEPS',
            'WHY_ADMITTED', 'WHY_STEP', 'WHY_STEADY', 'WHY_CAP', 'WHY_CONTRACTION']
 
@@ -714,3 +715,44 @@ def find_witness(rl: RobustLoop, x_ref, x0, *, plants=None, steps: int = 2000):
                                               step=None if j == steps else j, vg=float(vg),
                                               u=u, limit=limit))
     return None if best is None else best[1]
+
+
+@dataclass(frozen=True)
+class RobustDecision:
+    """One setpoint's robust decision: ``admitted``, ``reason`` (words for an operator), the
+    :class:`RobustWitness` of a rejection when one was found (else None), ``u_max_bound`` /
+    ``u_min_bound`` (V) the bounds of U proved (admitted) or reached before the rejection."""
+
+    admitted: bool
+    reason: str
+    witness: RobustWitness | None
+    u_max_bound: float
+    u_min_bound: float
+
+
+def robust_decision(rl: RobustLoop, x_ref, x0) -> RobustDecision:
+    """:func:`robust_walk` for one setpoint, with a witness search when it is not proved."""
+    x_ref = np.asarray(x_ref, dtype=float)
+    res = robust_walk(rl, x_ref[None], x0)
+    hi = float(max(res.hi[0], res.steady_hi[0]))
+    lo = float(min(res.lo[0], res.steady_lo[0]))
+    unc = rl.uncertainty
+    box = (f'R in [{unc.r[0]:.4g}, {unc.r[1]:.4g}] ohm, L in [{unc.l[0] * 1e3:.4g}, '
+           f'{unc.l[1] * 1e3:.4g}] mH')
+    if res.admitted[0]:
+        return RobustDecision(True, f'admitted for every plant with {box}: U stays in '
+                              f'[{lo:.4f}, {hi:.4f}] V', None, hi, lo)
+    if res.why[0] == WHY_CONTRACTION:
+        return RobustDecision(False, f'not proved: {rl.problem}', None, hi, lo)
+    wit = find_witness(rl, x_ref, x0)
+    if wit is not None:
+        when = 'in steady state' if wit.step is None else f'at step {wit.step}'
+        side = 'above' if wit.limit == 'upper' else 'below'
+        lim = rl.params.u_max if wit.limit == 'upper' else rl.params.u_min
+        return RobustDecision(False, f'rejected: the plant R = {wit.r:.4g} ohm, L = '
+                              f'{wit.l * 1e3:.4g} mH of the box gives U = {wit.u:.4f} V {side} '
+                              f'{lim:g} V {when} with V_G = {wit.vg:.2f} V', wit, hi, lo)
+    what = {WHY_STEP: f'at step {int(res.step[0])}', WHY_STEADY: 'in steady state',
+            WHY_CAP: 'within the step cap'}.get(int(res.why[0]), '')
+    return RobustDecision(False, f'not proved for every plant with {box} ({what}); no plant '
+                          f'tried (corners, centre, cell centres) crosses a limit', None, hi, lo)
