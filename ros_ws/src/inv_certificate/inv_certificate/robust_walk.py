@@ -335,6 +335,13 @@ def _hyp(v):
     return np.hypot(v[..., 0], v[..., 1])
 
 
+def _mv(a, v):
+    """``a @ v`` for (..., 2, 2) matrices and (..., 2) vectors, broadcast, elementwise."""
+    v0, v1 = v[..., 0], v[..., 1]
+    return np.stack([a[..., 0, 0] * v0 + a[..., 0, 1] * v1,
+                     a[..., 1, 0] * v0 + a[..., 1, 1] * v1], axis=-1)
+
+
 @dataclass
 class _Row:
     """Per (cell, setpoint) constants, arrays (C, N[, 2]) or (np, C, N[, 2])."""
@@ -359,22 +366,26 @@ def _rows(rl, x_refs, x0):
     nc_ = _hyp(c)
     eye = np.eye(2)
     ima = eye - rl.m                                                  # (C, 2, 2)
-    y = np.linalg.solve(ima[:, None], np.einsum('cij,nj->cni', rl.g, c)[..., None])[..., 0]
-    r_y = np.einsum('cij,cnj->cni', rl.m, y) + np.einsum('cij,nj->cni', rl.g, c) - y
+    # float solutions by a float inverse: any inaccuracy is in the residuals, which are bounded
+    inv = np.linalg.inv(ima)[:, None]                                 # (C, 1, 2, 2)
+    gc = _mv(rl.g[:, None], c[None])                                  # (C, N, 2)
+    y = _mv(inv, gc)
+    r_y = _mv(rl.m[:, None], y) + gc - y
     ny = _hyp(y)
     mf, gf = _frob(rl.m)[:, None], _frob(rl.g)[:, None]
     n_ry = _hyp(r_y) + _U8 * (mf * ny + gf * nc_ + ny)
-    npar = rl.mi.shape[1]
-    rhs = (np.einsum('cpij,cnj->pcni', rl.mi, y) + np.einsum('cpij,nj->pcni', rl.gi, c))
-    s = np.linalg.solve(ima[None, :, None], rhs[..., None])[..., 0]   # (np, C, N, 2)
-    r_s = np.einsum('cij,pcnj->pcni', rl.m, s) + rhs - s
+    mi = rl.mi.transpose(1, 0, 2, 3)[:, :, None]                      # (np, C, 1, 2, 2)
+    gi = rl.gi.transpose(1, 0, 2, 3)[:, :, None]
+    rhs = _mv(mi, y[None]) + _mv(gi, c[None, None])                   # (np, C, N, 2)
+    s = _mv(inv[None], rhs)
+    r_s = _mv(rl.m[None, :, None], s) + rhs - s
     ns = _hyp(s)
     mif = _frob(rl.mi).T[:, :, None]                                  # (np, C, 1)
     gif = _frob(rl.gi).T[:, :, None]
     n_rs = _hyp(r_s) + _U8 * (mf[None] * ns + mif * ny[None] + gif * nc_[None] + ns)
-    ks = np.einsum('ij,pcnj->pcni', k, s)
+    ks = _mv(k, s)
     nks = _hyp(ks)
-    wi = c[None] - np.einsum('ij,cnj->cni', k, y)                     # (C, N, 2)
+    wi = c[None] - _mv(k, y)                                          # (C, N, 2)
     nwi = _hyp(wi)
     kf = float(np.sqrt(np.sum(k * k)))
     e0 = x0[None] - y
