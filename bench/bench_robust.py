@@ -70,6 +70,18 @@ def main(argv=None):
     print(f'box: R {a.r * 100:g} %, L {a.l * 100:g} % '
           f'(R in [{unc.r[0]:.4g}, {unc.r[1]:.4g}] ohm, L in [{unc.l[0] * 1e3:.4g}, '
           f'{unc.l[1] * 1e3:.4g}] mH)')
+    pts = dom[exact]
+    plants = plant_grid(*unc.r, *unc.l, a.grid, a.grid)
+    t = time.perf_counter()
+    margin, _ = grid_margins(p.as_dict(), plants, k, ts, pts, x0, steps=300, n_vg=2)
+    t_grid = time.perf_counter() - t
+    ub = int(np.sum(margin >= 1e-9))
+    margin_all = np.full(dom.shape[0], np.nan)          # checked on the exactly admitted
+    margin_all[exact] = margin
+    print(f'upper bound (every plant of a {a.grid}x{a.grid} grid, 300 steps + steady): '
+          f'S <= {ub / dom.shape[0]:.4f} ({ub} points; {int(np.sum(margin < 0))} exactly '
+          f'admitted points cross a limit on some grid plant, worst by '
+          f'{-min(0.0, float(margin.min())) * 1e3:.0f} mV) [{t_grid:.0f} s]')
     for n in a.cells:
         t = time.perf_counter()
         rl = rw.robust_loop(p, k, ts, unc, cells=(n, n, 1))
@@ -81,20 +93,11 @@ def main(argv=None):
         why = np.bincount(res.why, minlength=5)
         print(f'  cells {n}x{n}: S robust = {res.admitted.mean():.4f} ({res.admitted.sum()}), '
               f'rejections step/steady/cap/contraction {why[1]}/{why[2]}/{why[3]}/{why[4]}, '
-              f'admitted but not exactly admitted {bad}')
+              f'admitted but not exactly admitted {bad}, admitted but crossing on a grid '
+              f'plant {int(np.sum(res.admitted & (margin_all < 0.0)))}')
         print(f'    mask {t_walk * 1e3:.0f} ms = {t_walk / t_mask:.1f} x the exact mask '
               f'(+ {t_build * 1e3:.0f} ms once per gain and box); one point '
               f'{t_one * 1e3:.2f} ms = {t_one / t_cert:.1f} x certify')
-    pts = dom[exact]
-    plants = plant_grid(*unc.r, *unc.l, a.grid, a.grid)
-    t = time.perf_counter()
-    margin, _ = grid_margins(p.as_dict(), plants, k, ts, pts, x0, steps=300, n_vg=2)
-    t_grid = time.perf_counter() - t
-    ub = int(np.sum(margin >= 1e-9))
-    print(f'upper bound (every plant of a {a.grid}x{a.grid} grid, 300 steps + steady): '
-          f'S <= {ub / dom.shape[0]:.4f} ({ub} points; {int(np.sum(margin < 0))} exactly '
-          f'admitted points cross a limit on some grid plant, worst by '
-          f'{-min(0.0, float(margin.min())) * 1e3:.0f} mV) [{t_grid:.0f} s]')
     print(f'load average at end: {os.getloadavg()}')
 
 

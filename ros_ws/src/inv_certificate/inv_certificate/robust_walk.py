@@ -509,7 +509,7 @@ def _block(rl, col, k0, s):
     rad = kri * ne[:s] + col.slack
     r = rl.r[cc]
     rz = (np.hypot(r[:, 0, 0] * z1[s] + r[:, 0, 1] * z2[s], r[:, 1, 1] * z2[s]) * _NORM_SLACK
-          + _U8 * rl.n_r[cc] * np.hypot(z1[s], z2[s]))
+          + _U8 * rl.n_r[cc] * (np.hypot(z1[s], z2[s]) + pwn[s] * col.nea))
     t_rad = kri * (2.0 * col.n_inf + rz + rl.n_r[cc] * dsum[s] + ne[s]) + col.slack
     return col.w1 - kz1[:s], col.w2 - kz2[:s], gens, rad, t_rad, ne[s]
 
