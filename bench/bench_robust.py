@@ -1,7 +1,7 @@
 """Robust certificate (prototype, issue 22): S on the paper domain from the origin, the upper
 bound from a grid of plants, and the cost against the exact certificate in the same run.
 
-    ./run exec python bench/bench_robust.py [--cells 4 8] [--grid 9] [--r 0.3] [--l 0.1]
+    ./run bench robust [--cells 4 8] [--grid 9] [--r 0.3] [--l 0.1]
 
 S exact: ``achievable_mask`` (mode sampled). S robust: ``robust_walk`` for every plant of the
 box R (1 +- r), L (1 +- l). Upper bound: the fraction of the domain that no plant of an
