@@ -236,3 +236,20 @@ def test_robust_decision_says_why_in_words():
     assert not bad.admitted and bad.witness is not None and 'the plant R =' in bad.reason
     far = rw.robust_decision(rl, [8000.0, 200.0], [0.0, 0.0])
     assert not far.admitted and far.reason.startswith(('rejected', 'not proved'))
+
+
+@pytest.mark.parametrize('rel_r, rel_l, rel_w', [(0.3, 0.1, None), (0.2, 0.05, 0.01)])
+def test_no_robust_admission_violates_from_random_initial_states(rel_r, rel_l, rel_w):
+    rng = np.random.default_rng(21)
+    unc = PlantUncertainty.relative(P, r=rel_r, l=rel_l, omega=rel_w)
+    pts = np.vstack([_exact_admitted(K0, 150, 3), DOMAIN[::131]])
+    x0 = pts + rng.uniform(-1500.0, 1500.0, pts.shape)
+    rl = rw.robust_loop(P, K0, TS, unc, cells=(4, 4, 2 if rel_w else 1))
+    res = rw.robust_walk(rl, pts, x0)
+    w = unc.omega_band(P)
+    plants = np.array([[r, l, o] for r, l in plant_grid(*unc.r, *unc.l, 4, 4)
+                       for o in np.unique(w)])
+    margin, _ = grid_margins(NOM, plants, K0, TS, pts, x0, steps=200, n_vg=2)
+    assert res.admitted.sum() >= 10
+    bad = res.admitted & (margin < 0.0)
+    assert not bad.any(), pts[bad]
