@@ -96,7 +96,7 @@ For a rejection, the corners of the box, its centre and each cell's centre plant
 simulated exactly (``inv_core.discretise`` of that plant, the law with the nominal params);
 the one that crosses a limit by the most at some step (with the V_G of the closed form's
 extreme) names the plant, the step and the V_G. Otherwise the rejection says it could not
-prove it.
+prove it. :func:`robust_decision` puts one setpoint's decision in those words.
 """
 
 from __future__ import annotations
