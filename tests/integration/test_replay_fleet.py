@@ -1,14 +1,14 @@
 """./run replay on a fleet bag: each inverter's suite checked on its own (its run ids and
 steps coincide with the others'), --namespace NS for one, an altered suite named, and the
 fleet audit as fast per recorded step as one suite's (it walked back over the other
-inverters' commands: 12 minutes for a one-minute ./run up --fleet recording)."""
+inverters' commands: 12 minutes for a one-minute ./run up --fleet recording; the cost per
+step is measured by ./run bench audit)."""
 
 from __future__ import annotations
 
 import re
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -104,27 +104,24 @@ def test_an_altered_suite_is_the_one_named(fleet_bag, tmp_path, capsys):
     assert re.search(r'run \d+ step 200: command u = ', inv3), inv3[:3000]
 
 
-def test_fleet_audit_costs_per_step_what_a_single_suite_costs(fleet_bag, tmp_path, capsys):
-    """Per recorded truth step, the fleet bag's audit against the audit of one of its suites
-    copied alone into a single-suite bag (/inverter), in the same window: best of two."""
+def test_a_suite_audits_in_the_fleet_bag_as_it_does_alone(fleet_bag, tmp_path, capsys):
+    """The audit of one suite of the fleet bag is the audit of that suite copied alone into a
+    single-suite bag: same steps, same checks, same verdicts (the speed per step is measured by
+    ``./run bench audit``, not here)."""
     single = _copy(fleet_bag, tmp_path / 'single.mcap',
                    only=lambda t: t.startswith('/inv1/'),
                    rename=lambda t: t.replace('/inv1/', '/inverter/'))
-    steps = {'fleet': sum(len(r.truth['step']) for r in load_runs(fleet_bag, SUITES).values()),
-             'single': len(load_run(single).truth['step'])}
-    assert steps['fleet'] >= 3 * steps['single'] - 3 > 0, steps
-    best = {'fleet': float('inf'), 'single': float('inf')}
-    for _ in range(2):
-        for name, bag in (('single', single), ('fleet', fleet_bag)):
-            t0 = time.perf_counter()
-            rc, out = _replay(capsys, bag, '--audit')
-            best[name] = min(best[name], time.perf_counter() - t0)
-            assert rc == 0, (name, out[-2000:])
-    per = {k: best[k] / steps[k] for k in best}
-    ratio = per['fleet'] / per['single']
-    assert ratio < 2.0, (f'fleet audit {per["fleet"] * 1e6:.0f} us per step, single '
-                         f'{per["single"] * 1e6:.0f} us per step: ratio {ratio:.2f} >= 2 '
-                         f'({steps} truth steps, best times {best})')
+    assert len(load_run(single).truth['step']) == \
+        len(load_runs(fleet_bag, SUITES)['/inv1'].truth['step']) > 0
+    rc_f, out_f = _replay(capsys, fleet_bag, '--audit', '--namespace', 'inv1')
+    rc_s, out_s = _replay(capsys, single, '--audit')
+    assert rc_f == rc_s == 0, (out_f[-2000:], out_s[-2000:])
+
+    def checks(out):
+        return sorted(re.sub(r'/inv1/|/inverter/', '/NS/', line).strip()
+                      for line in out.splitlines()
+                      if re.match(r'\s*(ok|FAIL)\b', line.strip()) or ' checked' in line)
+    assert checks(out_f) == checks(out_s), (out_f[-2000:], out_s[-2000:])
 
 
 def test_namespace_republishes_only_that_suites_topics(fleet_bag):

@@ -25,13 +25,15 @@ COMMANDS = {
     'bench view': [sys.executable, str(ROOT / 'bench' / 'bench_view.py')],
     'bench envelope': [sys.executable, str(ROOT / 'bench' / 'bench_envelope.py')],
     'bench planexec': [sys.executable, str(ROOT / 'bench' / 'bench_planexec.py')],
+    'bench robust': [sys.executable, str(ROOT / 'bench' / 'bench_robust.py')],
+    'bench audit': [sys.executable, str(ROOT / 'bench' / 'bench_audit.py')],
 }
 #: ./run help block of each command (a variant is described in its command's block)
 BLOCK = {'bench fleet --realtime': 'bench fleet'}
 
 #: every ./run bench script: an unknown flag is an error (exit 2) naming it
 BENCHES = ['certificate', 'suite', 'auth', 'view', 'plan', 'planexec', 'fleet', 'fleet_realtime',
-           'envelope']
+           'envelope', 'robust', 'audit']
 
 
 def _usage_block(text: str, cmd: str) -> str:
