@@ -446,7 +446,7 @@ class Admission:
         """None if the request can be certified now, else why not (never raises)."""
         for name, v in (('P_ref', p_ref), ('Q_ref', q_ref), ('now_s', now_s)):
             if not checks.is_finite_real(v):
-                return f'{name} must be a finite real number, got {checks.show(v)}'
+                return f'{name} must be a finite number, got {checks.show(v)}'
         for name, v in (('P_ref', p_ref), ('Q_ref', q_ref)):
             v = float(v)
             if abs(v) > self.cfg.max_abs_power:

@@ -59,15 +59,16 @@ def malformed(order: SetpointOrder) -> str | None:
     with a reason, never raise inside the measurement callback.
     """
     if not (_finite(order.p_ref) and _finite(order.q_ref)):
-        return (f'setpoint is not two finite real numbers: [{checks.show(order.p_ref)}, '
-                f'{checks.show(order.q_ref)}]')
+        return (f'setpoint is not finite (two real numbers needed): '
+                f'[{checks.show(order.p_ref)}, {checks.show(order.q_ref)}]')
     if not isinstance(order.gain, (tuple, list, np.ndarray)):
         return f'certificate gain must be 4 numbers (K 2x2 row-major), got {checks.show(order.gain)}'
     gain = tuple(order.gain)
     if len(gain) != 4:
         return (f'certificate gain has {len(gain)} entries, expected 4 (K 2x2 row-major)')
     if not all(_finite(v) for v in gain):
-        return f'certificate gain is not finite real numbers: {[checks.show(v, 30) for v in gain]}'
+        return (f'certificate gain is not finite (4 real numbers needed): '
+                f'{[checks.show(v, 30) for v in gain]}')
     if not (_finite(order.ts) and order.ts > 0):
         return (f'certificate period ts must be a positive number of seconds, got '
                 f'{checks.show(order.ts)}')

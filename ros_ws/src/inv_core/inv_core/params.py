@@ -60,8 +60,13 @@ class PlantParams:
     def __post_init__(self) -> None:
         from inv_core.checks import real
         for f in fields(self):
-            value = real(f'PlantParams.{f.name}', getattr(self, f.name),
-                         unit=PARAM_UNITS[f.name], lo=PARAM_MIN, hi=PARAM_MAX)
+            unit = PARAM_UNITS[f.name]
+            value = real(f'PlantParams.{f.name}', getattr(self, f.name), unit=unit)
+            if value <= 0.0:
+                raise ValueError(f'PlantParams.{f.name} must be positive ({unit}), got {value!r}')
+            if not PARAM_MIN <= value <= PARAM_MAX:
+                raise ValueError(f'PlantParams.{f.name} = {value!r} {unit} is out of range '
+                                 f'[{PARAM_MIN:g}, {PARAM_MAX:g}]')
             object.__setattr__(self, f.name, value)
         if not self.vg_min < self.vg_max:
             raise ValueError(
