@@ -404,7 +404,8 @@ def proves_running_loop(mode_or_certificate) -> bool:
     """True iff a decision of this mode (or this Certificate's mode) proves the
     loop the nodes run (the ZOH loop): only the modes in :data:`LOOP_MODES`.
 
-    Nothing may be applied on a decision for which this is False.
+    Nothing may be applied on a decision for which this is False. Never raises
+    (anything that is not a loop mode, or has none, is False).
     """
     mode = getattr(mode_or_certificate, 'mode', mode_or_certificate)
     return isinstance(mode, str) and mode in LOOP_MODES

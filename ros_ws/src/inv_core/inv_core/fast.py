@@ -5,6 +5,13 @@ arithmetic. These classes precompute the same matrices as
 :func:`inv_core.control_input` and :func:`inv_core.plant_step` (they are built
 from them, and the tests check they agree to rounding) and evaluate with plain
 floats.
+
+Exceptions: the constructors raise ``ValueError`` (a gain or period that is not finite
+real numbers, :mod:`inv_core.checks`) or ``TypeError`` (``params`` of another type). The
+per-step calls (``ControlLaw.__call__``, ``SampledPlant.step``) are unchecked float
+arithmetic, the hot path: the nodes validate a measurement before the law sees it. They
+raise ``TypeError`` for a non-number and ``OverflowError`` for an integer beyond the
+float range; NaN and inf propagate.
 """
 
 from __future__ import annotations
