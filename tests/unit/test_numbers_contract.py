@@ -250,11 +250,22 @@ def _doc_table():
     return rows
 
 
+#: Exceptions the table lists beyond what the hostile fields can cause: offer's TypeError is
+#: for an argument that is not a SetpointOrder at all (every SetpointOrder, however
+#: malformed, is answered; see test_offer_takes_only_orders).
+DOC_EXTRA = {'Controller.offer': {'TypeError'}}
+
+
+def test_offer_takes_only_orders():
+    with pytest.raises(TypeError, match='SetpointOrder'):
+        _ctl_running().offer(None)
+
+
 def test_the_documentation_table_is_this_contract():
     rows = _doc_table()
     for name, (_, _, allowed, _) in CONTRACT.items():
         assert name in rows, f'docs/architecture.md does not list {name}'
-        want = {e.__name__ for e in allowed} or {'nothing'}
+        want = ({e.__name__ for e in allowed} | DOC_EXTRA.get(name, set())) or {'nothing'}
         assert rows[name] == want, f'{name}: docs say {rows[name]}, the contract {want}'
     for name in FAST_UNCHECKED:
         assert name in rows
