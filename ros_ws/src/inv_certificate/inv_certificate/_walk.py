@@ -270,7 +270,7 @@ def error_bound(ld: LoopData) -> ErrorBound:
     any command within a volt of the limits):
 
     * ``delta_m = 2^8 u (||phi|| + ||gamma B|| ||K||)``: ``expm`` (scipy's Pade,
-      ``||A ts||_1 <= 1``: no squaring; backward error <= u, Higham 2005) and forming
+      ``||A ts||_1 <= 1``: no squaring; backward error <= u, Al-Mohy and Higham 2009) and forming
       ``M = phi - gamma B K``, 2^7 u each, conservative (measured: about u).
     * a stored power ``M^j`` (at most 36 rounded 2x2 products deep) errs by at most
       ``2^8 u kappa^3 g^j`` in the P norm; a block step ``e <- M^c e`` injects at most
