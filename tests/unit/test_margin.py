@@ -94,6 +94,16 @@ def test_the_shipped_gains_bound_exceeds_the_old_margin():
     assert LEGACY_EPS < eb.bound < 1e-2 * EPS
 
 
+@pytest.mark.parametrize('ts', [1e-3, 1e-2])
+def test_the_closed_loop_matrix_within_delta_m(ts):
+    # 10 ms: ||A ts||_1 = 3.4, expm squares twice
+    with localcontext() as ctx:
+        ctx.prec = 60
+        _, _, m_x = _exact_loop(K0, ts)
+        ld = _walk.loop_data(P, K0, 'sampled', ts)
+        assert np.linalg.norm(_f(_sub(_dm(ld.step), m_x)), 2) <= _walk.error_bound(ld).delta_m
+
+
 @pytest.mark.parametrize('k', GAINS[:2], ids=['K0', 'diag0.05'])
 def test_discretisation_and_powers_within_the_constants(k):
     with localcontext() as ctx:

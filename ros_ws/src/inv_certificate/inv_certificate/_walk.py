@@ -269,7 +269,8 @@ def error_bound(ld: LoopData) -> ErrorBound:
     ``g = ||R M R^-1|| < 1``, ``W = vg_max (u_max + 1 + vg_max)`` bounds ``||w||`` of
     any command within a volt of the limits):
 
-    * ``delta_m = 2^8 u (||phi|| + ||gamma B|| ||K||)``: ``expm`` (scipy's Pade,
+    * ``delta_m = 2^8 u (||phi|| + ||gamma B|| ||K||)`` (times ``4^s`` if ``expm`` squares
+      ``s`` times, ``||A ts||_1 > 1``): ``expm`` (scipy's Pade,
       ``||A ts||_1 <= 1``: no squaring; backward error <= u, Al-Mohy and Higham 2009) and forming
       ``M = phi - gamma B K``, 2^7 u each, conservative (measured: about u).
     * a stored power ``M^j`` (at most 36 rounded 2x2 products deep) errs by at most
@@ -295,6 +296,12 @@ def error_bound(ld: LoopData) -> ErrorBound:
     krinv = float(np.linalg.norm(k @ rinv, 2)) * (1.0 + 1e-12)
     delta_m = 2.0 ** 8 * _U * (float(np.linalg.norm(disc.phi, 2))
                                + float(np.linalg.norm(disc.gamma_b, 2)) * nk)
+    # expm squares s times when ||[[A, I], [0, 0]] ts||_1 > 1 (not for Table I at 1 ms):
+    # each squaring may double the relative error; 4^s is the conservative side
+    a_, _, _ = state_matrices(p)
+    norm1 = ld.ts * max(float(np.max(np.sum(np.abs(a_), axis=0))), 1.0)
+    if norm1 > 1.0:
+        delta_m *= 4.0 ** math.ceil(math.log2(norm1))
     w_max = p.vg_max * (p.u_max + 1.0 + p.vg_max)
     eps_cf = (2.0 ** 4 * _U * (p.d_max + 2.0 * w_max + w_max * w_max / p.d_min)
               / (2.0 * (p.u_min - 1.0)))
