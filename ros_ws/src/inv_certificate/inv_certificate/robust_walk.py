@@ -84,7 +84,7 @@ Floating point: every product or sum of the walk's expressions is covered by ``8
 magnitudes that enter it (``s``: the centre's and the generators' evaluation, the vertices;
 the norms used in ``n_e``); 2x2 norms are computed in float and multiplied by ``1 + 1e-10``;
 the inverse of ``R`` is a float inverse, so a cell whose ``cond(R)`` exceeds ``1e4`` is
-refused as not proved. The margin ``eps`` (:data:`EPS`, 1e-9 V) covers the rounding of the
+refused as not proved. The margin ``eps`` (:data:`EPS`) covers the rounding of the
 closed form itself, as in the nominal walk. Assumed: numpy's ``exp``, ``expm1``, ``sin``,
 ``cos`` and the 2x2 solve/eigen/SVD routines are accurate to a few ulp (the Lyapunov matrix
 and the solves need not be: residuals are bounded, not assumed zero). No sampled plant is ever

@@ -131,7 +131,7 @@ def verify_plan(ctl, segments, x, fallback_steps: int = 0, vg: float = math.nan)
     if not cert.admitted:
         return False, cert, cert.reason
     bad = [i for i, h in enumerate(cert.holds) if i >= fallback_steps and not
-           (h.admitted and min(h.margin_lower, h.margin_upper) >= 1e-9)]
+           (h.admitted and min(h.margin_lower, h.margin_upper) >= h.margin)]
     return False, cert, (f'the hold of segment(s) {bad[:5]} is not certified from its '
                          'switch state (the plan could not be stopped safely there)')
 
