@@ -356,7 +356,8 @@ def main(argv=None) -> int:
         for name, k in (gains[:2] if quick and solver == 'SCS' else gains):
             t0 = time.perf_counter()
             st1, st2, agree = {}, {}, 0
-            sols = [solve_p1_p2(params, xr, k, solver=solver) for xr in sub]
+            # one solver's statuses: no second solver after a failure
+            sols = [solve_p1_p2(params, xr, k, solver=solver, fallback=False) for xr in sub]
             el = time.perf_counter() - t0
             steady_sub = achievable_mask(params, sub, origin, k_zero, ts=ts, mode='steady')
             for s_, st in zip(sols, steady_sub):
