@@ -81,6 +81,15 @@ def _same_op(req, **changes):
     return r
 
 
+def _all_recorded(fs):
+    """Before the bag is closed: the recorder has every message the suites published (on a
+    loaded machine it lags; closing at once lost the tail of the run)."""
+    published = fs.quiesce(timeout=60.0)
+    rec = fs.recorder.counts()
+    short = {t: (rec.get(t, 0), n) for t, n in published.items() if rec.get(t, 0) < n}
+    assert not short, f'recorded (got, published) short on {short}'
+
+
 def _signed_at(key, req, namespace, stamp_ns):
     """``req`` signed with an explicit stamp (sign_reservation_msg stamps now)."""
     s = sign_reservation(key, ReservationFields(
@@ -203,6 +212,7 @@ def test_only_dispatcher_signed_reservations_apply(ros_context, keyset, tmp_path
         assert codes[5 + len(attacks)] == ('commit', '', False)
         assert decisions[5 + len(attacks)].scheduled
         assert decisions[4].signer == 'dispatcher'
+        _all_recorded(fs)
     # ---- the fleet bag's signature audit (keys out of band) ties the share to its COMMIT
     from inv_bag.bagdata import load_run
     from inv_bag.signatures import audit_keys, audit_signatures
@@ -305,6 +315,7 @@ def test_fleet_commit_with_plans_is_recorded_audited_and_verified_from_the_bag(
         planned = {s.name for s in r.shares if s.plan_status == 'planned'}
         assert planned
         fs.run_to(HOLD + 30 + max(s.plan_duration_steps for s in r.shares) + 60)
+        _all_recorded(fs)
     adm_keys, req_keys = audit_keys(ks.paths.keys_dir)
     for s in fs.fleet.inverters:
         run = load_run(bag, namespace=s.namespace)
