@@ -12,7 +12,7 @@ import sys
 import time
 
 import pytest
-from waiting import wait_until
+from waiting import wait_until, wait_while_progressing
 
 rclpy = pytest.importorskip('rclpy')
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
@@ -113,8 +113,12 @@ def test_in_process_burst_is_recorded_completely(ros_context, tmp_path, executor
             ('recorder never matched the publishers', recorder.matched_publishers())
         state['go'] = True
         total = N_STEPS * len(TOPICS)
-        assert _wait(lambda: recorder.message_count >= total or spin.error is not None,
-                     timeout=20.0), f'recorded {recorder.counts()} of {N_STEPS} per topic'
+        # the recorder's speed is the machine's (a split every 0.05 s under load is slow):
+        # fail when it stops making progress, not at a fixed time
+        assert wait_while_progressing(
+            lambda: recorder.message_count >= total or spin.error is not None,
+            lambda: recorder.message_count, stall=WAIT_S), \
+            f'recorded {recorder.counts()} of {N_STEPS} per topic (no progress for {WAIT_S:g} s)'
         assert spin.error is None, repr(spin.error)
         elapsed = time.perf_counter() - state['t0']
     finally:

@@ -347,6 +347,7 @@ class FleetSuite:
         Without this, a diagnostics message published between reading the counts and
         closing the recorder is recorded but not counted (or the reverse).
         """
+        self._quiesced = True
         for _sim, _ctl, adm in self.suites.values():
             for t in list(adm.timers):
                 t.cancel()
@@ -362,6 +363,11 @@ class FleetSuite:
         return published
 
     def close(self) -> None:
+        if self.recorder is not None and self.spins and not getattr(self, '_quiesced', False):
+            try:                   # the bag takes everything published before it is closed
+                self.quiesce()
+            except Exception:  # noqa: BLE001  closing after a failure: close anyway
+                pass
         for sp in reversed(self.spins):
             sp.stop(timeout=5.0)
         d = getattr(self, 'dispatcher', None)
