@@ -1,4 +1,4 @@
-"""One decision rule (EPS = 1e-9 V): certify and achievable_mask agree at exact boundaries.
+"""One decision rule (EPS, the decision margin): certify and achievable_mask agree at exact boundaries.
 
 Boundaries are bisected with ``certify`` along random rays (several gains, initial states and
 modes) down to adjacent floats; the bracketing points and their float neighbours must get the
@@ -8,6 +8,8 @@ EPS says "no margin" and has no witness, every witness exceeds its limit by more
 """
 
 from __future__ import annotations
+
+import zlib
 
 import numpy as np
 import pytest
@@ -62,7 +64,7 @@ def test_certify_and_mask_agree_on_bisected_boundaries(name, mode):
     gain = GAINS[name]
     n_rays = 4 if mode == 'continuous' else 12
     for x0 in (np.zeros(2), np.array([1500.0, -300.0])):
-        pts = _boundary_points(gain, x0, mode, n_rays, seed=hash((name, mode)) % 1000)
+        pts = _boundary_points(gain, x0, mode, n_rays, seed=zlib.crc32(f'{name}/{mode}'.encode()) % 1000)
         assert len(pts) >= 6 * n_rays // 2
         mask = achievable_mask(P, pts, x0, gain, mode=mode)
         one = np.array([certify(P, p, x0, gain, mode=mode).admitted for p in pts])

@@ -35,6 +35,7 @@ from inv_core import (PlantParams, SampledPlant, check_gain, control_input, disc
                       inverter_voltage, plant_step)
 from inv_core.defaults import DEFAULT_GAIN
 from inv_fleet import dispatch as dispatch_mod
+from inv_fleet.fleet_model import FleetModel, Unit
 
 P = PlantParams()
 TS = 1e-3
@@ -147,8 +148,8 @@ def test_dispatch_refuses_a_split_with_one_refused_share(monkeypatch):
     """Two inverters; every certificate of inverter #1 is made a refusal (monkeypatched
     ``certify`` in the dispatcher): no split may be accepted, since a split is certified
     only when all of its shares are."""
-    units = [dispatch_mod.Unit(P, tuple(DEFAULT_GAIN), TS) for _ in range(2)]
-    model = dispatch_mod.FleetModel(units)
+    units = [Unit(P, tuple(DEFAULT_GAIN), TS) for _ in range(2)]
+    model = FleetModel(units)
     x0s = np.zeros((2, 2))
     total = (3000.0, -400.0)
     ok = dispatch_mod.dispatch(model, x0s, total, bound=False)
