@@ -11,7 +11,6 @@ signature audit (keys out of band) ties the applied share to its signed COMMIT.
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 import time
 from pathlib import Path

@@ -56,6 +56,9 @@ BAD_PARAMETERS = [
     ('sim', 'grid.vg', INF, 'finite'),
     ('sim', 'grid.vg2', -INF, 'finite'),
     ('sim', 'grid.vg', 1e12, 'implausible'),
+    # below the band the controller commands (a lockstep loop stalled on it: the fuzz test)
+    ('sim', 'grid.vg', 1e-308, 'implausible'),
+    ('sim', 'grid.vg2', 300.0, 'implausible'),
     ('sim', 'grid.vg', -5.0, 'positive'),
     ('sim', 'grid.amplitude', -1.0, '>= 0'),
     ('sim', 'grid.frequency', -3.0, '>= 0'),

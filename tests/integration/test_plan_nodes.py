@@ -20,7 +20,6 @@ from inv_bringup.suite import Suite, SuiteConfig  # noqa: E402
 from inv_core import PlantParams, control_input, discretise, plant_step  # noqa: E402
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS  # noqa: E402
 from inv_interfaces.msg import PlanSegment, Setpoint, SetpointAck, VoltageTruth  # noqa: E402
-from inv_interfaces.srv import RequestSetpoint  # noqa: E402
 from signing import sign_setpoint_msg  # noqa: E402
 
 P = PlantParams()

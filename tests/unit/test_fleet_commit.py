@@ -7,7 +7,6 @@ a behaviour (answer, refuse or stay silent per operation)."""
 
 from __future__ import annotations
 
-import itertools
 import random
 
 import pytest

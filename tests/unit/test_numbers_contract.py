@@ -35,6 +35,7 @@ from inv_core import (ControlLaw, PlantParams, SampledPlant, as_gain, check_gain
                       closed_loop_matrix, control_input, damping_ratio, discretise,
                       feedforward_offset, grid_voltage_vector, inverter_voltage,
                       is_stabilising, physical_voltage, plant_params_from, plant_step,
+                      plausible_grid_band,
                       spectral_radius, state_matrices)
 from inv_core import checks
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
@@ -120,6 +121,8 @@ CONTRACT = {
     'PlantParams': (lambda **a: PlantParams(**a), P.as_dict(), VE, 6),
     'plant_params_from': (lambda **a: plant_params_from(**a),
                           dict(values={f'plant.{k}': v for k, v in P.as_dict().items()}), VE, 20),
+    'plausible_grid_band': (lambda **a: plausible_grid_band(**a),
+                            dict(vg_min=105.6, vg_max=114.4), VE, 20),
     'state_matrices': (lambda **a: state_matrices(**a), dict(params=P), (TypeError,), 20),
     'discretise': (lambda **a: discretise(**a), dict(params=P, ts=DEFAULT_TS),
                    (ValueError, TypeError), 20),

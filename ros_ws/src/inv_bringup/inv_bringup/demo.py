@@ -12,7 +12,6 @@ named limit). Exit status 0 only if the verification passes.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 import time
@@ -201,7 +200,6 @@ def _figures(scn, bag: Path, rows, run):
 
 
 def report(scn, bag: Path, rows, published, recorded, steps_per_s) -> int:
-    import numpy as np
 
     from inv_bag.bagdata import load_run
     from inv_bringup.verify import replay_witness, verify_run

@@ -32,7 +32,7 @@ from dataclasses import MISSING, dataclass, fields
 
 import numpy as np
 
-from inv_core import PlantParams, as_gain, checks, feedforward_offset
+from inv_core import PlantParams, checks, feedforward_offset
 
 from inv_certificate import _walk
 from inv_certificate._voltage import extremes as _extremes

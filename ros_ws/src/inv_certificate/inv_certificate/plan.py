@@ -48,7 +48,6 @@ assume the same grid.
 
 from __future__ import annotations
 
-import math
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, fields, replace

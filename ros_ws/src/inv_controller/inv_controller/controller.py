@@ -580,8 +580,8 @@ class Controller:
         """Why a measurement is not one of the running simulation (None: plausible).
 
         Not finite; abs(P), abs(Q) > MAX_ABS_STATE; V_G outside
-        [vg_min / 2, 2 vg_max] (the law would cancel a d the plant does not
-        have); a new run that does not start at step 0 (a restart starts there);
+        ``params.vg_plausible`` ([vg_min / 2, 2 vg_max]: the law would cancel a d the
+        plant does not have); a new run that does not start at step 0 (a restart starts there);
         a step before the latest one or more than MAX_STEP_GAP after it. Such a
         measurement gets no command and changes nothing.
         """
@@ -597,9 +597,9 @@ class Controller:
         p, q, vg = float(p), float(q), float(vg)
         if abs(p) > MAX_ABS_STATE or abs(q) > MAX_ABS_STATE:
             return f'state [{p:g}, {q:g}] beyond {MAX_ABS_STATE:g} W/var'
-        if not (0.5 * self.params.vg_min <= vg <= 2.0 * self.params.vg_max):
-            return (f'V_G={vg:g} V outside [{0.5 * self.params.vg_min:g}, '
-                    f'{2.0 * self.params.vg_max:g}] V')
+        lo, hi = self.params.vg_plausible
+        if not lo <= vg <= hi:
+            return f'V_G={vg:g} V outside [{lo:g}, {hi:g}] V'
         if self.run_id is None:
             return None
         if run_id != self.run_id:

@@ -12,7 +12,8 @@ from inv_core.control import (as_gain, check_gain, closed_loop_matrix, control_i
 from inv_core.fast import ControlLaw, SampledPlant
 from inv_core.model import (Discretisation, discretise, grid_voltage_vector, inverter_voltage,
                     physical_voltage, plant_step, state_matrices)
-from inv_core.params import PARAM_UNITS, PLANT_PARAM_SPECS, PlantParams, plant_params_from
+from inv_core.params import (PARAM_UNITS, PLANT_PARAM_SPECS, PlantParams, plant_params_from,
+                             plausible_grid_band)
 from inv_core.paramspec import ParamSpec
 
 __all__ = [
@@ -22,4 +23,5 @@ __all__ = [
     'as_gain', 'feedforward_offset', 'control_input', 'closed_loop_matrix',
     'spectral_radius', 'is_stabilising', 'damping_ratio', 'check_gain',
     'ControlLaw', 'SampledPlant', 'ParamSpec', 'PLANT_PARAM_SPECS', 'plant_params_from',
+    'plausible_grid_band',
 ]

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 
-__all__ = ['PlantParams', 'PARAM_UNITS', 'PLANT_PARAM_SPECS', 'plant_params_from']
+from inv_core.checks import real
+
+__all__ = ['PlantParams', 'PARAM_UNITS', 'PLANT_PARAM_SPECS', 'plant_params_from',
+           'plausible_grid_band']
 
 #: Range of every field (in its unit): positive, and far from the float limits so that
 #: squares and ratios (``d = V_G^2``, ``R/L``, ``1.5/L``) stay finite.
@@ -21,6 +23,18 @@ PARAM_UNITS = {
     'u_min': 'V',
     'u_max': 'V',
 }
+
+
+def plausible_grid_band(vg_min: float, vg_max: float) -> tuple[float, float]:
+    """The band ``[vg_min / 2, 2 vg_max]`` (V) in which a measured V_G is a reading of the plant.
+
+    The controller commands no measurement outside it (the law would cancel a ``d`` the
+    plant does not have), so the simulator refuses a grid profile that leaves it: values
+    outside ``[vg_min, vg_max]`` simulate faults, values outside this band would only stall
+    the loop (lockstep, or ``timing: wait``, waits for a command that never comes).
+    ValueError for bounds that are not finite real numbers.
+    """
+    return 0.5 * real('vg_min', vg_min, unit='V'), 2.0 * real('vg_max', vg_max, unit='V')
 
 
 @dataclass(frozen=True)
@@ -58,7 +72,6 @@ class PlantParams:
     u_max: float = 115.5
 
     def __post_init__(self) -> None:
-        from inv_core.checks import real
         for f in fields(self):
             unit = PARAM_UNITS[f.name]
             value = real(f'PlantParams.{f.name}', getattr(self, f.name), unit=unit)
@@ -76,6 +89,11 @@ class PlantParams:
             raise ValueError(
                 f'PlantParams.u_min ({self.u_min} V) must be below '
                 f'u_max ({self.u_max} V)')
+
+    @property
+    def vg_plausible(self) -> tuple[float, float]:
+        """:func:`plausible_grid_band` of this plant's V_G bounds, V."""
+        return plausible_grid_band(self.vg_min, self.vg_max)
 
     @property
     def d_min(self) -> float:

@@ -27,14 +27,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ['PLAUSIBLE_FACTOR', 'PROFILES', 'GridProfileConfig', 'GridProfile', 'validate_profile',
+from inv_core import plausible_grid_band
+
+__all__ = ['PROFILES', 'GridProfileConfig', 'GridProfile', 'validate_profile',
            'MeasurementNoise', 'worst_grid_voltage']
 
 PROFILES = ('constant', 'step', 'ramp', 'sine', 'random_walk', 'bang_bang', 'adversarial',
             'fault')
 
-#: Grid voltages above this multiple of vg_max are refused as implausible.
-PLAUSIBLE_FACTOR = 10.0
 
 
 @dataclass(frozen=True)
@@ -93,17 +93,19 @@ def validate_profile(cfg: GridProfileConfig, vg_min: float, vg_max: float) -> li
         v = getattr(cfg, name)
         if isinstance(v, (int, float)) and math.isfinite(v) and v < 0:
             errs.append(f'grid.{name} must be >= 0 {unit}, got {v!r}')
-    # V_G may leave [vg_min, vg_max] (that is how faults are simulated), but not by
-    # orders of magnitude: such a value is a typo, not a grid.
-    cap = PLAUSIBLE_FACTOR * vg_max
+    # V_G may leave [vg_min, vg_max] (that is how faults are simulated), but not the band in
+    # which the controller commands a measurement (inv_core.plausible_grid_band): outside it
+    # the loop would stall, waiting for a command that never comes.
+    lo, hi = plausible_grid_band(vg_min, vg_max)
     reach = {'vg': cfg.vg, 'vg2': cfg.vg2}
     if cfg.kind == 'sine' and isinstance(cfg.amplitude, (int, float)):
         reach['vg + amplitude'] = cfg.vg + cfg.amplitude
+        reach['vg - amplitude'] = cfg.vg - cfg.amplitude
     for name, v in reach.items():
-        if isinstance(v, (int, float)) and math.isfinite(v) and v > cap:
-            errs.append(f'grid.{name} = {v:g} V is implausible: more than {PLAUSIBLE_FACTOR:g} x '
-                        f'vg_max = {cap:g} V (values outside [{vg_min:g}, {vg_max:g}] V are '
-                        'allowed, to simulate faults)')
+        if isinstance(v, (int, float)) and math.isfinite(v) and v > 0 and not lo <= v <= hi:
+            errs.append(f'grid.{name} = {v:g} V is implausible: outside [{lo:g}, {hi:g}] V, '
+                        'where the controller commands a measurement (values outside '
+                        f'[{vg_min:g}, {vg_max:g}] V are allowed, to simulate faults)')
     for item in cfg.hold:
         try:
             k, v = item
@@ -112,9 +114,10 @@ def validate_profile(cfg: GridProfileConfig, vg_min: float, vg_max: float) -> li
             ok = False
         if not ok:
             errs.append(f'grid.hold entry {item!r} must be (step >= 0, V_G > 0 V)')
-        elif float(v) > cap:
-            errs.append(f'grid.hold entry {item!r}: V_G = {float(v):g} V is implausible (more '
-                        f'than {PLAUSIBLE_FACTOR:g} x vg_max = {cap:g} V)')
+        elif not lo <= float(v) <= hi:
+            errs.append(f'grid.hold entry {item!r}: V_G = {float(v):g} V is implausible '
+                        f'(outside [{lo:g}, {hi:g}] V, where the controller commands a '
+                        'measurement)')
     return errs
 
 

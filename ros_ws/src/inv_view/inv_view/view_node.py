@@ -50,15 +50,15 @@ from inv_ros.cdr import MEASUREMENT, VOLTAGE_TRUTH
 from inv_ros.nodemain import run_node
 from inv_ros.rosparam import declare
 
-from inv_view import derive, names
+from inv_view import derive, view_topics
 
 __all__ = ['ViewNode', 'SPECS', 'NAMESPACES', 'unit_specs', 'parse_namespaces', 'validate',
            'main']
 
 SPECS = PLANT_PARAM_SPECS + (
-    ParamSpec('host', names.DEFAULT_HOST, 'address the Foxglove WebSocket server binds '
+    ParamSpec('host', view_topics.DEFAULT_HOST, 'address the Foxglove WebSocket server binds '
               '(127.0.0.1: this host only)', read_only=True),
-    ParamSpec('port', names.DEFAULT_PORT, 'TCP port of the Foxglove WebSocket server '
+    ParamSpec('port', view_topics.DEFAULT_PORT, 'TCP port of the Foxglove WebSocket server '
               '(0: any free port, logged)', '', 0, 65535, read_only=True),
     ParamSpec('serve', True, 'start the WebSocket server (false: only the derived ROS topics)',
               read_only=True),
@@ -78,7 +78,7 @@ SPECS = PLANT_PARAM_SPECS + (
               read_only=True),
     ParamSpec('decisions_topic', topics.DECISIONS, 'decisions topic of the admission node '
               '(relative: in this namespace)', read_only=True),
-    ParamSpec('diagnostics_topic', names.DIAGNOSTICS, 'grid diagnostics, served once it '
+    ParamSpec('diagnostics_topic', view_topics.DIAGNOSTICS, 'grid diagnostics, served once it '
               'appears in the graph ("" : not served)', read_only=True),
     ParamSpec('plan_rate', 0.5, 'plan maps (planned region) started per second at most, all '
               'namespaces together (0: no planned region)', 'Hz', 0.0, 20.0, read_only=True),
@@ -238,7 +238,7 @@ class ViewNode(Node):
                 self._serve(name, type_name, None if hook is None else
                             (lambda data, hook=hook, u=u: hook(u, data)),
                             every=int(v['forward_every']) if rel in _HIGH_RATE else 1)
-            for rel, type_name in names.VIEW_TOPICS.items():
+            for rel, type_name in view_topics.VIEW_TOPICS.items():
                 full = topics.qualified(u.ns, rel)
                 u.pubs[rel] = (self.create_publisher(_import_type(type_name), full,
                                                      QoSProfile(depth=100)), full)
@@ -346,7 +346,7 @@ class ViewNode(Node):
         m.vg_min, m.vg_max = u.params.vg_min, u.params.vg_max
         m.violations = w.violations
         m.certificate_id = w.certificate_id
-        self._publish(u, names.U_ENVELOPE, m)
+        self._publish(u, view_topics.U_ENVELOPE, m)
 
     def _on_decision(self, u: _Unit, data: bytes) -> None:
         from inv_interfaces.msg import DecisionRow
@@ -374,7 +374,7 @@ class ViewNode(Node):
         t = self._Table()
         t.header.stamp = self._clock.now().to_msg()
         t.rows = list(u.rows)
-        self._publish(u, names.DECISIONS_TABLE, t)
+        self._publish(u, view_topics.DECISIONS_TABLE, t)
 
     # -- region --------------------------------------------------------------------------
     def _publish_regions(self) -> None:
@@ -422,7 +422,7 @@ class ViewNode(Node):
             m.plan_one_step_count = int((pm.one_step & pm.evaluated).sum())
             m.plan_compute_time_s = pm.compute_time_s
             m.plan_age_s = time.monotonic() - arrived
-        self._publish(u, names.REGION, m)
+        self._publish(u, view_topics.REGION, m)
 
     # -- planned region (background) -----------------------------------------------------
     def _plan_loop(self) -> None:
