@@ -254,3 +254,20 @@ if __name__ == '__main__':
     import json
     import sys
     print(json.dumps(_property(int(sys.argv[1]), int(sys.argv[2]))))
+
+
+@pytest.mark.parametrize('gain', [[[0.0, np.inf], [-1e-308, 1e308]],
+                                  [[1e308, 1e-308], [5e-324, -1e-308]],
+                                  [[-0.08, -0.06], [0.02, -0.16]]])
+def test_an_accepted_gain_ack_with_a_gain_that_does_not_certify_is_not_followed(gain):
+    """A gain-change ack (unsigned, from the topic) whose gain is not finite or does not
+    stabilise the loop: the admission keeps its gain and says why; it never raises (the node
+    logged it as an internal error)."""
+    a = Admission(AdmissionConfig(params=PlantParams(), gain=DEFAULT_GAIN, ts=1e-3))
+    before = a.gain.copy()
+    a.on_gain_requested(np.ravel(gain))
+    why = a.on_gain_ack(True, 10, gain)
+    assert why and 'not followed' in why, why
+    np.testing.assert_array_equal(a.gain, before)
+    assert a.gain_pending is None
+    assert a.on_gain_ack(True, 10, DEFAULT_GAIN) is None

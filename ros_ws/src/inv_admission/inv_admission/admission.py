@@ -341,11 +341,19 @@ class Admission:
         else:
             self.gain_pending = g
 
-    def on_gain_ack(self, accepted: bool, step: int, gain) -> None:
-        """The controller's final word on a gain change: in force from ``step``, or refused."""
+    def on_gain_ack(self, accepted: bool, step: int, gain) -> str | None:
+        """The controller's final word on a gain change: in force from ``step``, or refused.
+
+        Never raises: an accepted gain that :meth:`set_gain` refuses (not finite, not
+        stabilising, a bad step) is not followed; the reason is returned (None: taken).
+        """
         self.gain_pending = None
         if accepted:
-            self.set_gain(gain, from_step=step)
+            try:
+                self.set_gain(gain, from_step=step)
+            except ValueError as exc:
+                return f'the acknowledged gain is not followed: {exc}'
+        return None
 
     # -- inputs ---------------------------------------------------------------
     def on_measurement(self, step: int, run_id: int, p: float, q: float, vg: float,

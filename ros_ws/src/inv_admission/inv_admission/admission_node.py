@@ -261,8 +261,11 @@ class AdmissionNode(Node):
             gain = None
             if ack.accepted:
                 gain = certificate_from_msg(ack.certificate).gain
-            self.core.on_gain_ack(bool(ack.accepted), int(ack.applied_step), gain)
-            if ack.accepted:
+            why = self.core.on_gain_ack(bool(ack.accepted), int(ack.applied_step), gain)
+            if why:
+                self.get_logger().warning(f'ignored a gain-change acknowledgement: {why}',
+                                          throttle_duration_sec=5.0)
+            elif ack.accepted:
                 self.get_logger().info(f'following the controller gain K={list(gain)} from '
                                        f'step {ack.applied_step}')
             return
