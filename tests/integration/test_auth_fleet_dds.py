@@ -88,7 +88,17 @@ def test_forged_reservations_over_dds_are_refused(tmp_path, ros_context):
             r = _call(cli, req)
             assert not r.ok and r.auth_code == code, (code, r.auth_code, r.reason)
         assert _call(cli, ReserveSetpoint.Request(op=4)).state == 'idle'     # nothing held
-        # the genuine transaction; its PREPARE replayed is refused
+        # the genuine transaction (once the admission has a measurement to certify from: an
+        # unsigned dry run says so; on a loaded machine the first one may come late); its
+        # PREPARE replayed is refused
+        from inv_interfaces.srv import RequestSetpoint
+        dry = node.create_client(RequestSetpoint, '/inv1/request_setpoint', qos_profile=rel)
+        assert dry.wait_for_service(timeout_sec=60.0), 'no request_setpoint service'
+
+        def measured():
+            d = _call(dry, RequestSetpoint.Request(p_ref=300.0, q_ref=0.0, dry_run=True))
+            return 'no measurement received yet' not in d.error
+        assert wait_until(measured, timeout=120.0, period=0.2), 'the admission got no measurement'
         prep = sign_message(op(1, 'txn-dds'), disp, ReservationFields, '/inv1')
         r = _call(cli, prep)
         assert r.ok and r.state == 'reserved', r.reason

@@ -498,7 +498,9 @@ def test_region_carries_the_planned_region_from_its_own_state(ros_context):
             found[:] = [r for r in (dec(p) for _, p in c.data.get(subs[chan['topic']], []))
                         if len(r.plan_evaluated) and r.plan_step == 7]
             return bool(found)
-        assert wait_until(planned, timeout=30)
+        # the planned region is a few hundred plan searches: on a loaded machine minutes, so
+        # the bound is generous (the wait ends at the event)
+        assert wait_until(planned, timeout=180), 'no planned region from step 7'
     finally:
         c.close()
         spin.stop()
