@@ -36,7 +36,9 @@ from inv_core import PlantParams, checks, feedforward_offset
 
 from inv_certificate import _walk
 from inv_certificate._voltage import extremes as _extremes
+from inv_certificate import envelope as _envelope
 from inv_certificate._walk import EPS, LEGACY_EPS
+from inv_certificate.errors import CertificateError
 
 __all__ = [
     'MODES',
@@ -63,11 +65,6 @@ MODES = ('steady', 'sampled', 'continuous', 'paper')
 LOOP_MODES = ('sampled',)
 
 _BIND_TOL = 1e-12
-
-
-class CertificateError(ValueError):
-    """Input the certificate cannot decide on (bad shape, non-finite, unknown
-    mode or solver, bad ts, a gain that does not stabilise the loop)."""
 
 
 @dataclass(frozen=True)
@@ -504,12 +501,12 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     grid = prep = None
     # an envelope alone: everything it needs is computed once per (envelope, params, ts)
     env_only = (envelope is not None and noise is None and x0_box is None
-                and mode == 'sampled' and envelope.__class__ is _env().GridEnvelope)
+                and mode == 'sampled' and envelope.__class__ is _envelope.GridEnvelope)
     if not env_only and (envelope is not None or noise is not None or x0_box is not None):
         grid = _grid_model(envelope, noise, x0_box, mode)
     ld = _loop(params, k, mode, ts, kkey)
     if env_only:
-        prep = _env().prepared(envelope, params, ts)
+        prep = _envelope.prepared(envelope, params, ts)
     p_ref, q_ref = float(x_ref[0]), float(x_ref[1])
     steady = _walk.steady_one(ld, p_ref, q_ref)
     s_lo, s_vg_lo, s_hi, s_vg_hi = steady
@@ -537,7 +534,7 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
                              steady=steady, eps=eps)
     elif ld.kind == 'sampled' and rad is None:      # a band only: the fast path with it
         if prep is None:
-            prep = _env().prepared(grid[0], params, ts)
+            prep = _envelope.prepared(grid[0], params, ts)
         res = _walk.walk_one(ld, float(x0[0]), float(x0[1]), p_ref, q_ref, extremes=True,
                              steady=steady, d_lo=prep.d_lo, d_hi=prep.d_hi, eps=eps)
     else:
@@ -722,26 +719,14 @@ def _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi
 
 # --------------------------------------------------------------------------- grid model
 
-_ENV = []
-
-
-def _env():
-    """The module inv_certificate.envelope (it imports this one: imported on first use)."""
-    if not _ENV:
-        from inv_certificate import envelope
-        _ENV.append(envelope)
-    return _ENV[0]
-
-
 def _grid_model(envelope, noise, x0_box, mode):
     """Checked (envelope, noise, x0_box, certificate fields); refuses modes that cannot use them.
 
     A box envelope (``rate = inf``), zero noise and a zero box are the plain
     certificate and are accepted by every mode.
     """
-    from inv_certificate.envelope import check_envelope, check_noise
-    envelope = check_envelope(envelope)
-    noise = check_noise(noise)
+    envelope = _envelope.check_envelope(envelope)
+    noise = _envelope.check_noise(noise)
     if x0_box is not None:
         b = _numeric('x0_box', x0_box, 'two half widths (dP W, dQ var)')
         if b.shape != (2,) or not np.all(np.isfinite(b)) or np.any(b < 0) or np.any(b > X_MAX):
@@ -768,10 +753,9 @@ def _grid_model(envelope, noise, x0_box, mode):
 
 def _grid_arrays(grid, ld, params, ts):
     """``(vg_lo, vg_hi, radius)`` for the walk (None where not needed)."""
-    from inv_certificate.envelope import band_arrays, noise_radius
     envelope, noise, x0_box, _ = grid
-    vg_lo, vg_hi = band_arrays(envelope, params, ts)
-    rad = noise_radius(ld, noise, vg_hi, x0_box)
+    vg_lo, vg_hi = _envelope.band_arrays(envelope, params, ts)
+    rad = _envelope.noise_radius(ld, noise, vg_hi, x0_box)
     return vg_lo, vg_hi, rad
 
 

@@ -88,8 +88,8 @@ import numpy as np
 
 from inv_core import checks, discretise
 
-from inv_certificate._walk import block_end
-from inv_certificate.certificate import CertificateError
+from inv_certificate._walk import EPS, block_end
+from inv_certificate.errors import CertificateError
 
 __all__ = ['GridEnvelope', 'SensorNoise', 'BAND_MAX', 'NOISE_STEPS', 'band_arrays',
            'noise_radius', 'check_envelope', 'check_noise', 'assumptions_of', 'state_box',
@@ -258,7 +258,6 @@ def assumptions_of(cert) -> dict:
     with (``margin`` only when it is not today's :data:`inv_certificate.EPS`, e.g. the
     1e-9 V of a recorded older certificate; empty for a box certificate with today's
     margin)."""
-    from inv_certificate.certificate import EPS
     out = {}
     m = getattr(cert, 'margin', None)
     if m is not None and float(m) != EPS:
