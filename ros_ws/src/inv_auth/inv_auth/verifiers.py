@@ -38,7 +38,8 @@ from inv_auth.wire import EncodingError, as_bytes
 
 __all__ = ['SIGNATURE_LEN', 'UNSIGNED', 'UNKNOWN_KEY', 'BAD_SIGNATURE', 'WRONG_NAMESPACE',
            'WRONG_PAIRING', 'EXPIRED', 'FUTURE', 'REPLAYED', 'MALFORMED', 'REFUSAL_CODES',
-           'Refusal', 'trusted_key_map', 'check_signature', 'NonceVerifier', 'SetpointVerifier']
+           'Refusal', 'trusted_key_map', 'check_signature', 'stamp_refusal', 'NonceVerifier',
+           'SetpointVerifier']
 
 SIGNATURE_LEN = 64                     # Ed25519
 
@@ -110,6 +111,18 @@ def check_signature(pub, name: str, key_id: str, signature, data: bytes,
     except InvalidSignature:
         return Refusal(BAD_SIGNATURE, f'signature does not verify with {name}\'s key '
                        f'{key_id} (forged, or the {what} was changed after signing)')
+    return None
+
+
+def stamp_refusal(what: str, age_ns: int, max_age_ns: int, future_ns: int,
+                  limit: str) -> Refusal | None:
+    """EXPIRED when the signature is older than ``max_age_ns`` (``limit`` says which limit, in
+    words), FUTURE when it is stamped more than ``future_ns`` ahead; None when in time."""
+    if age_ns > max_age_ns:
+        return Refusal(EXPIRED, f'{what} was signed {age_ns * 1e-9:.3f} s ago, {limit}')
+    if -age_ns > future_ns:
+        return Refusal(FUTURE, f'{what} is stamped {-age_ns * 1e-9:.3f} s in the future (allowed '
+                       f'clock skew {future_ns * 1e-9:g} s)')
     return None
 
 
@@ -206,13 +219,10 @@ class NonceVerifier:
         if self.namespace is not None and normalise_namespace(fields.namespace) != self.namespace:
             return Refusal(WRONG_NAMESPACE, f'{what} was signed for {fields.namespace!r}, '
                            f'this is {self.namespace!r}')
-        age = now_ns - fields.stamp_ns
-        if age > self.window_ns:
-            return Refusal(EXPIRED, f'{what} was signed {age * 1e-9:.3f} s ago, more than the '
-                           f'{self.window_ns * 1e-9:g} s window')
-        if -age > self.future_ns:
-            return Refusal(FUTURE, f'{what} is stamped {-age * 1e-9:.3f} s in the future (allowed '
-                           f'clock skew {self.future_ns * 1e-9:g} s)')
+        why = stamp_refusal(what, now_ns - fields.stamp_ns, self.window_ns, self.future_ns,
+                            f'more than the {self.window_ns * 1e-9:g} s window')
+        if why is not None:
+            return why
         nonce = as_bytes(fields.nonce, 'nonce')
         if not self.nonces.check_and_add(nonce, fields.stamp_ns,
                                          prune_before_ns=now_ns - self.window_ns):
@@ -330,13 +340,10 @@ class SetpointVerifier:
             return Refusal(REPLAYED, 'setpoint was signed before this controller started '
                            f'({(self.not_before_ns - f.stamp_ns) * 1e-9:.3f} s earlier): a recorded '
                            'setpoint republished?')
-        age = now_ns - f.stamp_ns
-        if age > self.lateness_ns:
-            return Refusal(EXPIRED, f'setpoint was signed {age * 1e-9:.3f} s ago, later than the '
-                           f'maximum lateness {self.lateness_ns * 1e-9:g} s')
-        if -age > self.future_ns:
-            return Refusal(FUTURE, f'setpoint is stamped {-age * 1e-9:.3f} s in the future (allowed '
-                           f'clock skew {self.future_ns * 1e-9:g} s)')
+        why = stamp_refusal('setpoint', now_ns - f.stamp_ns, self.lateness_ns, self.future_ns,
+                            f'later than the maximum lateness {self.lateness_ns * 1e-9:g} s')
+        if why is not None:
+            return why
         if step is not None and self.max_late_steps is not None \
                 and int(step) > f.start_step + self.max_late_steps:
             return Refusal(EXPIRED, f'setpoint for step {f.start_step} arrived at step {int(step)}, '
