@@ -4,7 +4,7 @@ One source of truth for the plant parameters, the model matrices, the exact
 zero-order-hold discretisation and the control law, used by the simulator,
 the controller and the certificate alike, plus the node-parameter specs as plain
 data (``paramspec``) and the shipped gain (``defaults``). It may import numpy, scipy and
-PyYAML only: no rclpy, no message types, no other package of the suite.
+PyYAML and the standard library only: no rclpy, no message types, no other package of the suite.
 """
 
 from inv_core.control import (as_gain, check_gain, closed_loop_matrix, control_input, damping_ratio,
@@ -15,6 +15,7 @@ from inv_core.model import (Discretisation, discretise, grid_voltage_vector, inv
 from inv_core.params import (PARAM_UNITS, PLANT_PARAM_SPECS, PlantParams, plant_params_from,
                              plausible_grid_band)
 from inv_core.paramspec import ParamSpec
+from inv_core.waiting import wait_until, wait_while_progressing
 
 __all__ = [
     'PlantParams', 'PARAM_UNITS',
@@ -23,5 +24,5 @@ __all__ = [
     'as_gain', 'feedforward_offset', 'control_input', 'closed_loop_matrix',
     'spectral_radius', 'is_stabilising', 'damping_ratio', 'check_gain',
     'ControlLaw', 'SampledPlant', 'ParamSpec', 'PLANT_PARAM_SPECS', 'plant_params_from',
-    'plausible_grid_band',
+    'plausible_grid_band', 'wait_until', 'wait_while_progressing',
 ]
