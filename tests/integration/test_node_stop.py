@@ -1,5 +1,5 @@
 """A node process stops within the launchers' grace period whatever holds it: a teardown
-that never ends is cut STOP_GRACE_S after the stop signal, exit status 1, with every
+stage that never ends is cut STOP_GRACE_S after it began, exit status 1, with every
 thread's traceback on stderr naming where it was held (a SIGKILL after the grace period
 would say nothing)."""
 

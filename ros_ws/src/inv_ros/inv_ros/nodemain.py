@@ -10,11 +10,12 @@ while the context is already shutting down (rclpy's SIGINT handler can shut it
 down while a message is being taken) is part of the shutdown, not a failure.
 ``--help`` (before ``--ros-args``) prints the node's parameters and exits 0.
 
-A node stops within ``STOP_GRACE_S`` of its stop signal, inside the launchers' grace
-period (``up.stop``, ``fleet_up.stop_fleet``: 10 s before SIGKILL): from the moment the
-spin loop ends, a watchdog (``faulthandler``, a C thread that needs no GIL, armed through
-the interpreter's own finalization) writes every thread's traceback to stderr and exits
-with status 1 if the process is still there. A SIGKILL says nothing; this names the place
+A node stops soon after its stop signal, inside the launchers' grace period (``up.stop``,
+``fleet_up.stop_fleet``: 10 s before SIGKILL): from the moment the spin loop ends, a
+watchdog (``faulthandler``, a C thread that needs no GIL, armed through the interpreter's
+own finalization) writes every thread's traceback to stderr and exits with status 1 if one
+stage of the teardown (the service thread, the executor, each node, the context) has not
+ended ``STOP_GRACE_S`` after it began. A SIGKILL says nothing; this names the place
 that held the process.
 """
 
@@ -26,7 +27,7 @@ __all__ = ['run_node', 'serve', 'quiet_interrupts', 'default_executor', 'help_te
            'STOP_GRACE_S']
 
 EXIT_OK, EXIT_CONFIG = 0, 2
-#: Seconds from the end of the spin loop to a forced exit (status 1, tracebacks on stderr).
+#: Seconds one teardown stage may take before a forced exit (status 1, tracebacks on stderr).
 STOP_GRACE_S = 5.0
 
 
@@ -155,16 +156,22 @@ def serve(entries, stop=None) -> int:
         if rclpy.ok():
             raise
     finally:
+        # re-armed before each stage of the teardown: a stage that hangs is caught and named
+        # STOP_GRACE_S after it began, a slow but progressing teardown (a CPU-starved
+        # machine: seen at load 7 on 2 cores with a fleet of 17 processes) is not
         _arm_stop_watchdog()
         if spin is not None:
             spin.stop(timeout=2.0)
+        _arm_stop_watchdog()
         if loop is not None:
             loop.shutdown(timeout_sec=1.0)
         for _thread, node in made:
+            _arm_stop_watchdog()
             try:
                 node.destroy_node()
             except Exception:  # noqa: BLE001  tearing down after a shutdown
                 pass
+        _arm_stop_watchdog()
         rclpy.try_shutdown()
     return EXIT_OK
 
