@@ -32,16 +32,22 @@ class ViewServer:
         TCP port; 0 picks a free one (see :attr:`port`).
     name : str
         Server name shown to clients.
+    backlog : int
+        Messages queued per client; a client further behind loses its oldest (the SDK's
+        policy: the server never waits for a client). The SDK's own default is 1024, under
+        a second of the suite's 1 kHz topics.
     """
 
-    def __init__(self, *, host: str = '127.0.0.1', port: int = 8765, name: str = 'inv_view') -> None:
+    def __init__(self, *, host: str = '127.0.0.1', port: int = 8765, name: str = 'inv_view',
+                 backlog: int = 10000) -> None:
         import foxglove
         self._fg = foxglove
         self._context = foxglove.Context()
         try:
             self._server = foxglove.start_server(
                 name=name, host=host, port=int(port), capabilities=[], services=None,
-                server_listener=None, supported_encodings=None, context=self._context)
+                server_listener=None, supported_encodings=None, context=self._context,
+                message_backlog_size=int(backlog))
         except Exception as exc:        # the SDK raises its own error types
             raise RuntimeError(f'cannot serve the live view on {host}:{port}: {exc}') from None
         self._channels = {}

@@ -71,6 +71,10 @@ SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('forward_every', 1, 'serve every n-th message of the 1 kHz topics (measurement, '
               'command, truth) to the WebSocket clients; the recorder and view/u_envelope '
               'see all of them', 'messages', 1, 10000, read_only=True),
+    ParamSpec('client_backlog', 10000, 'messages the server queues per WebSocket client before '
+              'it drops that client\'s oldest (a slow client loses messages, the suite does '
+              'not wait for it): about 3 s of the 1 kHz topics', 'messages', 16, 1000000,
+              read_only=True),
     ParamSpec('region_rate', 2.0, 'rate of view/region', 'Hz', 0.1, 20.0, read_only=True),
     ParamSpec('region_grid', [81, 55], 'grid of the paper domain for view/region: points '
               'in P, in Q', read_only=True),
@@ -221,6 +225,7 @@ class ViewNode(Node):
             from inv_view.server import ViewServer
             try:
                 self.server = ViewServer(host=v['host'], port=v['port'],
+                                         backlog=v['client_backlog'],
                                          name=f'inv_view {", ".join(u.ns for u in self.units)}')
             except RuntimeError as exc:      # e.g. the port is taken: exit 2 with the reason
                 raise ValueError(f'{exc} (choose another with -p port:=N, or ./run up '
