@@ -35,7 +35,7 @@ SITE = next((ROOT / 'ros_ws' / 'install' / 'lib').glob('python3*/site-packages')
 class Mutant:
     name: str
     ros_package: str          # ros_ws/src/<ros_package>
-    module: str               # path inside the Python package, e.g. inv_controller/controller.py
+    module: str               # path inside the Python package, e.g. inv_control/controller.py
     old: str
     new: str
     tests: tuple              # pytest node ids
@@ -46,17 +46,15 @@ SAFETY = 'tests/unit/test_safety_mutants.py'
 WALK = 'tests/unit/test_walk_mutants.py'
 
 MUTANTS = (
-    Mutant('controller-skip-reverify', 'inv_controller', 'inv_controller/controller.py',
-           "        try:\n            cert = certify(self.params, (order.p_ref, order.q_ref), x, "
-           "self.gain,\n",
+    Mutant('controller-skip-reverify', 'inv_control', 'inv_control/controller.py',
+           "        v = reverify(self.model, order, step=step, x=x, vg=vg, run_id=self.run_id,\n",
            "        if (order.p_ref, order.q_ref) == tuple(self.active[:2]):\n"
            "            return Ack(order, True, step, '', None)\n"
-           "        try:\n            cert = certify(self.params, (order.p_ref, order.q_ref), x, "
-           "self.gain,\n",
+           "        v = reverify(self.model, order, step=step, x=x, vg=vg, run_id=self.run_id,\n",
            (f'{SAFETY}::test_offered_reference_in_force_is_reverified_and_refused_with_its_'
             'certificate',),
            'the controller skips re-verification of the reference in force'),
-    Mutant('schedule-gain-skip-certify', 'inv_controller', 'inv_controller/controller.py',
+    Mutant('schedule-gain-skip-certify', 'inv_control', 'inv_control/controller.py',
            "            if not cert.admitted:\n                raise ValueError(f'the setpoint "
            "in force",
            "            if False:\n                raise ValueError(f'the setpoint in force",

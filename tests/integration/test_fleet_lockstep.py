@@ -22,15 +22,15 @@ AT, SWITCH_STEPS = 100, 30
 
 def test_a_committed_plan_starts_at_its_switch_step_when_proofs_ahead_are_slow(
         ros_context, monkeypatch):
-    import inv_controller.planexec as planexec
+    import inv_control.plan_runner as plan_runner
     from inv_bringup.fleet_suite import FleetSuite
     from inv_interfaces.msg import SetpointAck
-    slow = planexec.compute_anchor
+    slow = plan_runner.compute_anchor
 
-    def compute_anchor(ctl, job):         # a loaded machine: each proof ahead takes 0.5 s
+    def compute_anchor(model, tolerance, job):   # a loaded machine: each proof ahead takes 0.5 s
         time.sleep(0.5)
-        return slow(ctl, job)
-    monkeypatch.setattr(planexec, 'compute_anchor', compute_anchor)
+        return slow(model, tolerance, job)
+    monkeypatch.setattr(plan_runner, 'compute_anchor', compute_anchor)
     with FleetSuite(FLEET, context=ros_context, switch_steps=SWITCH_STEPS) as fs:
         acks = {n: [] for n in fs.fleet.names}
         for n in fs.fleet.names:

@@ -17,7 +17,7 @@ from inv_bag.bagdata import RunData
 from inv_core import PlantParams
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 from inv_certificate.plan import plan_certificate, plan_transition
-from inv_controller.controller import Controller, SetpointOrder
+from inv_control import Controller, SetpointOrder
 from inv_sim.grid import GridProfileConfig
 from inv_sim.simulator import Simulator
 

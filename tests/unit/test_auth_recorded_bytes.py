@@ -183,7 +183,7 @@ def test_the_controller_accepts_a_signed_setpoint_and_orders_its_plan_in_one_sha
     the plan as ``((step, (p, q)), ...)``, the shape of the fields and the certificate."""
     import time
     from inv_auth.verifiers import SetpointVerifier
-    from inv_controller import setpoint_verification
+    from inv_control import reverification
 
     class _Auth:
         verifier = SetpointVerifier(KEYS['admission'].public_key(), 5.0, namespace='/inverter',
@@ -194,13 +194,13 @@ def test_the_controller_accepts_a_signed_setpoint_and_orders_its_plan_in_one_sha
 
     m = test_signing.sign_setpoint_msg(_setpoint_msg(plan), KEYS['admission'], '/inverter',
                                        stamp_ns=time.time_ns())
-    fields, refusal = setpoint_verification.check_setpoint(_Auth(), m)
+    fields, refusal = reverification.check_setpoint(_Auth(), m)
     assert refusal is None, refusal
-    order = setpoint_verification.order_from_fields(fields)
+    order = reverification.order_from_fields(fields)
     assert (order.p_ref, order.q_ref) == (8000.0, -3000.0)
     assert order.segments == (tuple((s, (p, q)) for s, p, q in SEGMENTS) if plan else ())
     # a message the table cannot read (no certificate) is a refusal, not an exception
     from types import SimpleNamespace
     broken = SimpleNamespace(**{n: getattr(m, n) for n in m.get_fields_and_field_types()
                                 if n != 'certificate'})
-    assert setpoint_verification.check_setpoint(_Auth(), broken)[1].code == 'malformed'
+    assert reverification.check_setpoint(_Auth(), broken)[1].code == 'malformed'

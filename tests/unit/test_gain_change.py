@@ -16,7 +16,7 @@ from inv_core import (PlantParams, SampledPlant, check_gain, control_input, disc
                       inverter_voltage, plant_step)
 from inv_core.defaults import DEFAULT_GAIN
 from inv_admission.admission import Admission, AdmissionConfig
-from inv_controller.controller import Ack, Controller, GainAck, SetpointOrder
+from inv_control import Ack, Controller, GainAck, SetpointOrder
 
 P = PlantParams()
 TS = 1e-3

@@ -10,7 +10,7 @@ import pytest
 from inv_admission.admission import Admission, AdmissionConfig
 from inv_admission.grid_monitor import ERROR, OK, WARN, GridMonitor
 from inv_certificate import GridEnvelope, SensorNoise, certify
-from inv_controller.controller import Controller
+from inv_control import Controller
 from inv_core import PlantParams, control_input, discretise, plant_step
 
 P = PlantParams()

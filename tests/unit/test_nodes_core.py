@@ -12,7 +12,8 @@ from inv_core import (ControlLaw, PlantParams, SampledPlant, closed_loop_matrix,
                       discretise, physical_voltage, plant_step)
 from inv_admission.admission import Admission, AdmissionConfig
 from inv_certificate.certificate import certify
-from inv_controller.controller import Controller, SetpointOrder, check_gain
+from inv_control import Controller, SetpointOrder
+from inv_core import check_gain
 from inv_sim.grid import GridProfile, GridProfileConfig, validate_profile
 from inv_sim.sim_node import parse_hold
 from inv_sim.simulator import Simulator

@@ -30,7 +30,8 @@ from inv_certificate import (CertificateError, GridEnvelope, SensorNoise, achiev
                              certify, fallback_plan, plan_certificate, plan_transition,
                              proves_running_loop, steady_state_voltage, worst_case_voltage)
 from inv_certificate.plan import predict_states
-from inv_controller.controller import Controller, SetpointOrder
+from inv_control import (Controller, LoopModel, MeasuredState, PlanRunner, Reverifier,
+                         SetpointOrder)
 from inv_core import (ControlLaw, PlantParams, SampledPlant, as_gain, check_gain,
                       closed_loop_matrix, control_input, damping_ratio, discretise,
                       feedforward_offset, grid_voltage_vector, inverter_voltage,
@@ -80,6 +81,13 @@ def _ctl_running():
     ctl = _controller()
     ctl.on_measurement(0, 1, 0.0, 0.0, 110.0)
     return ctl
+
+
+def _reverifier():
+    return Reverifier(LoopModel.build(P, K0, DEFAULT_TS))
+
+
+STATE = MeasuredState(1, 0.0, 0.0, 110.0, 1)
 
 
 NEVER = ()
@@ -174,6 +182,30 @@ CONTRACT = {
                          NEVER, 6),
     'Controller.schedule_gain': (lambda **a: _ctl_running().schedule_gain(**a),
                                  dict(gain=K0), VE, 30),
+    'Controller': (lambda **a: Controller(**a),
+                   dict(params=P, gain=K0, ts=DEFAULT_TS, hold_ref=(0.0, 0.0),
+                        gain_lead_steps=20, pairing_token='', grid_rate=math.inf,
+                        grid_measurement_error=0.0, noise=(0.0, 0.0, 0.0),
+                        switch_tolerance=(0.01, 0.01), anchor_ahead_steps=10,
+                        max_start_delay_steps=1000), (ValueError, TypeError), 6),
+    # inv_control: what a node that writes setpoints to a plant calls
+    'LoopModel.build': (lambda **a: LoopModel.build(**a),
+                        dict(params=P, gain=K0, ts=DEFAULT_TS, grid_rate=math.inf,
+                             grid_measurement_error=0.0, noise=(0.0, 0.0, 0.0), mode='sampled'),
+                        (ValueError, TypeError), 12),
+    'MeasuredState': (lambda **a: MeasuredState(**a),
+                      dict(step=1, p=0.0, q=0.0, vg=110.0, run_id=1), VE, 20),
+    'Reverifier': (lambda **a: Reverifier(**a),
+                   dict(model=LoopModel.build(P, K0, DEFAULT_TS), pairing_token='', auth=None),
+                   (TypeError,), 12),
+    'Reverifier.check': (lambda **a: _reverifier().check(_order(**a), STATE),
+                         dict(p_ref=1000.0, q_ref=-100.0, start_step=1, run_id=1,
+                              certificate_id='c', admitted=True, gain=DEFAULT_GAIN,
+                              ts=DEFAULT_TS, params=P, pairing_token='', segments=()),
+                         NEVER, 6),
+    'PlanRunner': (lambda **a: PlanRunner(**a),
+                   dict(hold_ref=(0.0, 0.0), pairing_token='', switch_tolerance=(0.01, 0.01),
+                        anchor_ahead_steps=10, max_start_delay_steps=1000), VE, 12),
 }
 
 # The hot-path float arithmetic of inv_core.fast is unchecked by design (the nodes
@@ -256,7 +288,7 @@ def _doc_table():
 #: Exceptions the table lists beyond what the hostile fields can cause: offer's TypeError is
 #: for an argument that is not a SetpointOrder at all (every SetpointOrder, however
 #: malformed, is answered; see test_offer_takes_only_orders).
-DOC_EXTRA = {'Controller.offer': {'TypeError'}}
+DOC_EXTRA = {'Controller.offer': {'TypeError'}, 'Reverifier.check': {'TypeError'}}
 
 
 def test_offer_takes_only_orders():

@@ -20,7 +20,7 @@ from inv_certificate import (CertificateError, GridEnvelope, SensorNoise, certif
                              plan_certificate, plan_transition)
 from inv_certificate import plan as _plan
 from inv_certificate.plan import predict_states
-from inv_controller.controller import Controller, SetpointOrder
+from inv_control import Controller, SetpointOrder
 from inv_core import PlantParams, closed_loop_matrix
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 

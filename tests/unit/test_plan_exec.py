@@ -15,7 +15,7 @@ from inv_core import PlantParams, control_input, discretise, plant_step
 from inv_core.defaults import DEFAULT_GAIN
 from inv_admission.admission import Admission, AdmissionConfig
 from inv_certificate.plan import warm_up
-from inv_controller.controller import Controller, SetpointOrder
+from inv_control import Controller, SetpointOrder
 
 P = PlantParams()
 K = np.reshape(DEFAULT_GAIN, (2, 2))

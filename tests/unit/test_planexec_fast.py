@@ -1,4 +1,4 @@
-"""Plan switches proved ahead of time (inv_controller.planexec anchors), in the controller
+"""Plan switches proved ahead of time (inv_control.anchors, run by the PlanRunner), in the controller
 core with a plant stepped by inv_core's discretisation and V_G chosen adversarially at every
 step (independent truth: U = ||u|| / V_G from the command the controller computed).
 
@@ -22,8 +22,7 @@ import pytest
 from inv_core import PlantParams, discretise, plant_step
 from inv_core.defaults import DEFAULT_GAIN
 from inv_certificate.plan import plan_certificate, plan_transition
-from inv_controller.controller import Controller, SetpointOrder
-from inv_controller import planexec
+from inv_control import Controller, SetpointOrder, anchors
 
 P = PlantParams()
 K = np.reshape(DEFAULT_GAIN, (2, 2))
@@ -146,11 +145,11 @@ def test_box_test_refuses_a_state_whose_exact_proof_refuses(plan):
     j = 1
     x_pred = an.switch_pred[j]
     bad = x_pred + [-400.0, 300.0]
-    rest = planexec.rebase(order.segments, j)
+    rest = anchors.rebase(order.segments, j)
     assert not plan_certificate(P, rest, bad, K, TS).verified     # the premise
-    ok, used = planexec.anchor_accepts(an, j, bad)
+    ok, used = anchors.anchor_accepts(an, j, bad)
     assert not ok and used > 1.0
-    assert planexec.anchor_accepts(an, j, x_pred)[0]
+    assert anchors.anchor_accepts(an, j, x_pred)[0]
     # through the loop: that state measured at switch 1 stops the plan (exact path refuses)
     at = _switch_step(plan, j)
     r = Rig(nudge=lambda k, x: x + [-400.0, 300.0] if k == at else x)
@@ -173,11 +172,11 @@ def test_states_the_box_test_accepts_verify_exactly(plan):
         # a start inside the box, carried to switch j by the closed loop (inverse of the test)
         m = np.linalg.inv(an.inv_pow[j])
         x = an.switch_pred[j] + m @ (rng.uniform(-1, 1, 2) * np.array(an.box) * 0.999)
-        ok, _ = planexec.anchor_accepts(an, j, x)
+        ok, _ = anchors.anchor_accepts(an, j, x)
         assert ok
         n += 1
         if n <= 8:
-            rest = planexec.rebase(order.segments, j)
+            rest = anchors.rebase(order.segments, j)
             assert plan_certificate(P, rest, x, K, TS).verified
 
 
@@ -185,12 +184,13 @@ def test_key_mismatch_or_other_order_takes_the_exact_path(plan):
     ctl = Controller(P, K, TS)
     order, an = _anchor(ctl, plan)
     x0 = an.switch_pred[0]
-    assert planexec.find_anchor(ctl, order, 0, START, x0) is an
-    assert planexec.find_anchor(ctl, order, 0, START + 1, x0) is None       # other timing
+    assert ctl.runner.find_anchor(ctl.model, order, 0, START, x0) is an
+    assert ctl.runner.find_anchor(ctl.model, order, 0, START + 1, x0) is None       # other timing
     other = _order(plan, cid='plan-2')
-    assert planexec.find_anchor(ctl, other, 0, START, x0) is None           # other order
-    ctl.noise = type(ctl.noise)(0.5, 0.5, 0.0)                              # other assumptions
-    assert planexec.find_anchor(ctl, order, 0, START, x0) is None
+    assert ctl.runner.find_anchor(ctl.model, other, 0, START, x0) is None           # other order
+    ctl.model = dataclasses.replace(ctl.model, noise=type(ctl.noise)(0.5, 0.5, 0.0))  # other
+    #                                                                       assumptions
+    assert ctl.runner.find_anchor(ctl.model, order, 0, START, x0) is None
 
 
 def test_a_start_whose_proof_is_not_ready_waits_for_a_later_one(plan):
@@ -212,7 +212,7 @@ def test_a_start_whose_proof_is_not_ready_waits_for_a_later_one(plan):
 def test_a_worker_thread_computes_the_proofs_while_the_loop_runs(plan):
     """Real-time-like: the proofs are computed concurrently (the node's AnchorWorker); the
     loop never waits for them. Outcomes only, no durations."""
-    from inv_controller.controller_node import AnchorWorker
+    from inv_control import AnchorWorker
 
     class Log:
         def error(self, *a, **k):
@@ -247,11 +247,11 @@ def test_the_noise_box_around_the_measurement_must_fit_too(plan):
     m = np.linalg.inv(an.inv_pow[j])
     # centre mapped back to 90 % of the box in P: inside without noise
     x = an.switch_pred[j] + m @ np.array([0.9 * an.box[0], 0.0])
-    assert planexec.anchor_accepts(an, j, x, (0.0, 0.0))[0]
+    assert anchors.anchor_accepts(an, j, x, (0.0, 0.0))[0]
     # a noise bound that (mapped back) adds more than the remaining 10 % in P
     n = np.abs(an.inv_pow[j]).sum(axis=1)          # |M^-s| [1, 1]: growth of a unit box
     grow = 0.2 * an.box[0] / n[0]
-    assert not planexec.anchor_accepts(an, j, x, (grow, grow))[0]
+    assert not anchors.anchor_accepts(an, j, x, (grow, grow))[0]
 
 
 def test_a_plan_whose_proof_ahead_is_refused_is_refused_at_its_start_by_the_exact_path(plan):
@@ -278,12 +278,12 @@ def test_no_proof_is_computed_for_a_start_already_taken(plan):
     r = Rig(ctl=ctl, precompute=False)
     r.run(6, offer_at=5, order=_order(plan))
     order = ctl.pending[0]
-    first = list(ctl._jobs)
+    first = list(ctl.runner._jobs)
     assert len(first) == 1 and first[0].index == 0
     assert ctl.compute_anchors() == 1                     # the start proof: computed
     # a second start proof for the same order queued (as a deferral would), then the start
-    ctl.submit_anchor(dataclasses.replace(first[0], step=START + 50))
-    ctl._start_target[id(order)] = START + 50
+    ctl.runner.submit_anchor(dataclasses.replace(first[0], step=START + 50))
+    ctl.runner._start_target[id(order)] = START + 50
     r.run(START - 6 + 1)                                   # the plan starts at START (fast)
     assert r.phases() == [('started', True)] and ctl.plan is not None
     assert ctl.compute_anchors() == 0                      # the stale start job: dropped

@@ -29,7 +29,7 @@ import pytest
 
 from inv_admission.admission import Admission, AdmissionConfig
 from inv_certificate import plan as plan_mod
-from inv_controller.controller import Controller, GainAck, SetpointOrder
+from inv_control import Controller, GainAck, SetpointOrder
 from inv_core import (PlantParams, SampledPlant, check_gain, control_input, discretise,
                       inverter_voltage, plant_step)
 from inv_core.defaults import DEFAULT_GAIN

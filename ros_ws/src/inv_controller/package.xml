@@ -3,11 +3,12 @@
 <package format="3">
   <name>inv_controller</name>
   <version>0.1.0</version>
-  <description>State-feedback controller node.</description>
+  <description>State-feedback controller node (its logic: inv_control).</description>
   <maintainer email="dev@example.com">inv suite developers</maintainer>
   <license>Apache-2.0</license>
   <exec_depend>inv_core</exec_depend>
   <exec_depend>inv_auth</exec_depend>
+  <exec_depend>inv_control</exec_depend>
   <exec_depend>inv_interfaces</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>python3-numpy</exec_depend>

@@ -23,11 +23,10 @@ from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 from inv_ros.guard import guarded
 from inv_ros.nodemain import run_node
 from inv_ros.rosparam import declare
-from inv_ros.conversions import certificate_to_msg, params_from_msg
+from inv_ros.conversions import certificate_to_msg
 from inv_interfaces.msg import Command, Measurement, Setpoint, SetpointAck
-
-from inv_controller.controller import Ack, Controller, GainAck, SetpointOrder
-from inv_controller import setpoint_verification
+from inv_control import AUTH_SPECS, Ack, AnchorWorker, Controller, GainAck
+from inv_control.reverification import check_setpoint, make_auth, order_from_fields
 
 SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('ts', DEFAULT_TS, 'control period', 's', 1e-6, 1.0, read_only=True),
@@ -71,31 +70,14 @@ SPECS = PLANT_PARAM_SPECS + (
               'certified change at its switch step); false: gain is read-only at run time, '
               'since anyone on the DDS domain can set a parameter (docs/security.md §7)',
               read_only=True),
-) + setpoint_verification.AUTH_SPECS
+) + AUTH_SPECS
 
 #: Orders more than this many steps ahead of the latest measurement are refused.
 MAX_START_AHEAD = 10_000_000
 
 
-def order_from_msg(msg: Setpoint) -> SetpointOrder:
-    """The controller's view of a Setpoint message (no validation: see ``malformed``)."""
-    c = msg.certificate
-    try:
-        params = params_from_msg(c.params)
-    except ValueError:
-        params = None
-    x_ref = tuple(c.x_ref)
-    return SetpointOrder(p_ref=float(x_ref[0]), q_ref=float(x_ref[1]),
-                         start_step=int(msg.start_step), run_id=int(msg.run_id),
-                         certificate_id=str(c.id), admitted=bool(c.admitted),
-                         gain=tuple(c.gain), ts=float(c.ts), params=params,
-                         pairing_token=str(msg.pairing_token),
-                         segments=tuple((int(s.start_step), (float(s.p_ref), float(s.q_ref)))
-                                        for s in msg.segments))
-
-
 class ControllerNode(Node):
-    """Thin ROS wrapper around :class:`inv_controller.controller.Controller`."""
+    """Thin ROS wrapper around :class:`inv_control.controller.Controller`."""
 
     def __init__(self, *, context=None, namespace: str = topics.DEFAULT_NAMESPACE,
                  parameter_overrides=None, cli_args=None) -> None:
@@ -121,8 +103,8 @@ class ControllerNode(Node):
         self.allow_gain_parameter = bool(values['allow_gain_parameter'])
         # only setpoints signed by the configured admission key (docs/security.md);
         # a missing key is the node's one-line start-up error
-        self.auth = setpoint_verification.make_auth(values, namespace=self.get_namespace(),
-                                        pairing_token=str(values['pairing_token']))
+        self.auth = make_auth(values, namespace=self.get_namespace(),
+                              pairing_token=str(values['pairing_token']))
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
         self._pub_cmd = self.create_publisher(Command, topics.COMMAND, qos)
@@ -190,12 +172,12 @@ class ControllerNode(Node):
 
     # -- setpoints ------------------------------------------------------------------
     def _on_setpoint(self, msg: Setpoint) -> None:
-        fields, refusal = setpoint_verification.check_setpoint(self.auth, msg)
+        fields, refusal = check_setpoint(self.auth, msg)
         if refusal is not None:
             self._refuse_setpoint(f'not authorized: {refusal}', msg, auth_code=refusal.code)
             return
         # the verified values, not the message
-        order = setpoint_verification.order_from_fields(fields)
+        order = order_from_fields(fields)
         last = self.core.last
         if last is not None and order.start_step > last[0] + MAX_START_AHEAD:
             ack = Ack(order, False, order.start_step, f'start_step {order.start_step} is more '
@@ -294,52 +276,6 @@ class ControllerNode(Node):
         # takes longer than the rest of the step, and the command is due within the period
         for ack in acks:
             self._publish_ack(ack, run_id)
-
-
-class AnchorWorker:
-    """The thread that computes plan proofs ahead of time (``Controller.compute_anchors``).
-
-    It never blocks the measurement callback: jobs are queued by the core and the
-    results handed back under the core's lock. While it computes, the interpreter's
-    switch interval is lowered (to at most 0.2 ms; restored after) so that the callback
-    thread gets the GIL back within a fraction of a control period.
-    """
-
-    SWITCH_INTERVAL_S = 2e-4
-
-    def __init__(self, core, logger) -> None:
-        import sys
-        import threading
-        self._core = core
-        self._log = logger
-        self._event = threading.Event()
-        self._stop = False
-        self._sys = sys
-        self._thread = threading.Thread(target=self._loop, name='plan-precompute', daemon=True)
-        self._thread.start()
-
-    def wake(self) -> None:
-        self._event.set()
-
-    def _loop(self) -> None:
-        while not self._stop:
-            self._event.wait(0.5)
-            self._event.clear()
-            if self._stop:
-                break
-            before = self._sys.getswitchinterval()
-            self._sys.setswitchinterval(min(before, self.SWITCH_INTERVAL_S))
-            try:
-                self._core.compute_anchors()
-            except Exception as exc:  # noqa: BLE001  never take the thread down
-                self._log.error(f'plan precomputation failed: {exc!r}', throttle_duration_sec=1.0)
-            finally:
-                self._sys.setswitchinterval(before)
-
-    def close(self) -> None:
-        self._stop = True
-        self._event.set()
-        self._thread.join(timeout=5.0)
 
 
 def main(args=None) -> int:
