@@ -20,7 +20,7 @@ import numpy as np
 from inv_core import PlantParams, discretise, plant_step
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 from inv_certificate.plan import plan_certificate, plan_transition, warm_up
-from inv_controller.controller import Controller, SetpointOrder
+from inv_control import Controller, SetpointOrder
 
 P = PlantParams()
 K = np.reshape(DEFAULT_GAIN, (2, 2))
