@@ -13,7 +13,9 @@ import math
 
 import numpy as np
 import pytest
+from cryptography.hazmat.primitives.asymmetric import ed25519
 
+from inv_auth.verifiers import SetpointVerifier
 from inv_certificate import SensorNoise, certify, plan_transition
 from inv_control import (Controller, LoopModel, MeasuredState, PlanRunner, Reverifier,
                          SetpointOrder, Verdict)
@@ -193,7 +195,7 @@ def test_a_reverifier_of_bad_parts_is_a_type_error(kw):
 
 def _signed_setpoint(key, ref=GOOD, start=5):
     """A Setpoint message for ``ref`` signed by ``key`` for /inverter, token 'pair'."""
-    import signing
+    import signing                       # here: it and the message need the built interfaces
     from inv_interfaces.msg import Setpoint
     m = Setpoint()
     m.start_step, m.run_id, m.pairing_token = start, 1, 'pair'
@@ -208,7 +210,6 @@ class _Auth:
     """The controller's verifier of one admission key (a ControllerAuth without key files)."""
 
     def __init__(self, public):
-        from inv_auth.verifiers import SetpointVerifier
         self.verifier = SetpointVerifier(public, 5.0, namespace='/inverter',
                                          pairing_token='pair')
 
@@ -218,7 +219,6 @@ class _Auth:
 
 def test_check_message_applies_a_signed_setpoint_and_refuses_a_forged_one_with_its_code():
     pytest.importorskip('inv_interfaces')
-    from cryptography.hazmat.primitives.asymmetric import ed25519
     admission, intruder = (ed25519.Ed25519PrivateKey.generate() for _ in range(2))
     rv = Reverifier(LoopModel.build(P, K, TS), pairing_token='pair',
                     auth=_Auth(admission.public_key()))

@@ -14,6 +14,7 @@ import math
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
 from rcl_interfaces.msg import SetParametersResult
 
 from inv_core import PLANT_PARAM_SPECS, ControlLaw, ParamSpec, plant_params_from
@@ -115,7 +116,6 @@ class ControllerNode(Node):
         self.published = {self._pub_cmd.topic_name: 0, self._pub_ack.topic_name: 0}
         # the first serialisation of an ack (its type support, nested certificate types)
         # costs ~17 ms: pay it now, not in the step that starts the first plan
-        from rclpy.serialization import serialize_message
         serialize_message(SetpointAck())
         self._clock = self.get_clock()
         self.create_subscription(Measurement, topics.MEASUREMENT,
