@@ -13,7 +13,6 @@
   <exec_depend>rclpy</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
-  <exec_depend>inv_certificate</exec_depend>
   <exec_depend>inv_ros</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>
