@@ -50,6 +50,13 @@ def test_isolate_env_sets_domain_and_localhost():
     assert env == {'ROS_DOMAIN_ID': '42', 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
 
 
+def test_isolate_env_keeps_only_the_suites_own_static_peers():
+    env = {'ROS_STATIC_PEERS': 'x', 'INV_STATIC_PEERS': '10.0.0.2;10.0.0.3'}
+    iso.isolate_env(7, env)
+    assert env['ROS_STATIC_PEERS'] == '10.0.0.2;10.0.0.3', env
+    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST', env
+
+
 def test_state_file_round_trip_and_precedence(tmp_path, monkeypatch):
     monkeypatch.setenv('INV_STATE_DIR', str(tmp_path))
     monkeypatch.delenv('ROS_DOMAIN_ID', raising=False)

@@ -102,11 +102,20 @@ class DomainReservation:
 
 
 def isolate_env(domain: int, env: dict | None = None) -> dict:
-    """Set ROS_DOMAIN_ID and localhost-only discovery in ``env`` (default os.environ)."""
+    """Set ROS_DOMAIN_ID and localhost-only discovery in ``env`` (default os.environ).
+
+    ``INV_STATIC_PEERS`` (``"10.0.0.2;10.0.0.3"``), when set, is the one way out: those hosts
+    are discovered by unicast as well (``ROS_STATIC_PEERS``), for a fleet across machines
+    (docs/fleet.md section 7); a ``ROS_STATIC_PEERS`` inherited from the shell is dropped, so
+    no command joins another host's graph unless asked to in the suite's own variable."""
     env = os.environ if env is None else env
     env['ROS_DOMAIN_ID'] = str(int(domain))
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    env.pop('ROS_STATIC_PEERS', None)
+    peers = env.get('INV_STATIC_PEERS', '').strip()
+    if peers:
+        env['ROS_STATIC_PEERS'] = peers
+    else:
+        env.pop('ROS_STATIC_PEERS', None)
     env.pop('ROS_LOCALHOST_ONLY', None)
     return env
 
