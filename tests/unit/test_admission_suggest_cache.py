@@ -1,4 +1,4 @@
-"""The remembered suggestion searches (``Admission.suggestions``) answer exactly what the
+"""The remembered suggestion searches (inv_admission.suggestions, ``Admission.suggestions``) answer exactly what the
 search computes afresh, for the exact inputs only; and a suggestion is itself certified.
 
 References: a fresh ``Admission`` per case running the search (no memo shared), and an
@@ -17,6 +17,7 @@ import pytest
 from inv_core import PlantParams
 from inv_core.defaults import DEFAULT_GAIN
 from inv_admission.admission import Admission, AdmissionConfig
+from inv_admission.suggestions import SuggestionSearch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_gain_change import _worst_excursion  # noqa: E402  independent loop simulation
@@ -60,7 +61,7 @@ def test_a_request_repeated_is_answered_from_the_memo_with_the_same_suggestion()
     assert outs[0].suggestion == _admission().nearest_steady((900.0, 100.0), 20)
 
 
-def test_the_memo_never_answers_for_other_inputs():
+def test_the_memo_never_answers_for_other_inputs(monkeypatch):
     """A changed setpoint in force, state or gain is a different search, computed afresh."""
     a = _admission()
     t = (900.0, 100.0)
@@ -73,33 +74,36 @@ def test_the_memo_never_answers_for_other_inputs():
     s1 = a.nearest_steady(t, a.next_start())
     assert s1 == s0 == _admission().nearest_steady(t, 20)    # the map does not use the ref
     assert a.suggestions.misses == 2
-    # the slow search does: with the polar map unavailable, the other ref's answer
+    # the ring search does: with the polar map unavailable, the other ref's answer
     a2 = _admission()
-    a2.nearest_steady_fast = lambda target: []
+    monkeypatch.setattr(SuggestionSearch, 'nearest_steady_polar', lambda self, target: [])
     a2.request(*ref)
-    assert a2.nearest_steady(t, a2.next_start()) == _admission().nearest_steady_search(t, ref)
+    assert a2.nearest_steady(t, a2.next_start()) == \
+        _admission().search.nearest_steady_rings(t, ref)
     # the segment search: a different predicted state or gain gives its own answer
     target = (3350.0, -650.0)
     b = _admission(x=(-2000.0, 1500.0))
     x0a = b.predict(b.next_start())
     sa = b.suggest(x0a, target, b.next_start(), 'sampled')
-    assert sa == _admission(x=(-2000.0, 1500.0)).suggest_search(x0a, target, (0.0, 0.0),
-                                                                  'sampled')
+    assert sa == _admission(x=(-2000.0, 1500.0)).search.suggest_search(
+        x0a, target, (0.0, 0.0), 'sampled')
     x0b = x0a + np.array([250.0, -250.0])
     sb = b.suggest(x0b, target, b.next_start(), 'sampled')
-    assert sb == _admission().suggest_search(x0b, target, (0.0, 0.0), 'sampled')
+    assert sb == _admission().search.suggest_search(x0b, target, (0.0, 0.0), 'sampled')
     k1 = (0.130865, 0.117515, 0.070894, 1.112775)
     b.set_gain(k1)
     sk = b.suggest(x0a, target, b.next_start(), 'sampled')
-    assert sk == _admission(gain=k1).suggest_search(x0a, target, (0.0, 0.0), 'sampled')
+    assert sk == _admission(gain=k1).search.suggest_search(x0a, target, (0.0, 0.0),
+                                                           'sampled')
     assert b.suggestions.misses == 3 and b.suggestions.hits == 0
     assert len({sa, sb, sk}) >= 2          # the cases are not all the same answer
 
 
-def test_memo_is_bounded():
+def test_memo_is_bounded(monkeypatch):
     a = _admission()
     a.suggestions.size = 4
-    a.nearest_steady_fast = lambda target: []          # the slow search: misses cost
+    # the ring search: misses cost
+    monkeypatch.setattr(SuggestionSearch, 'nearest_steady_polar', lambda self, target: [])
     for i in range(10):
         a.nearest_steady((900.0 + i, 100.0), a.next_start())
     assert len(a.suggestions._d) == 4
@@ -117,7 +121,7 @@ def test_segment_suggestion_is_certified_from_the_predicted_state(seed):
     for _ in range(40):
         x = rng.uniform(-3000.0, 3000.0, 2)
         # a steady-admissible target (the admissible set is a thin crescent)
-        target = _admission().nearest_steady_search(tuple(rng.uniform(-6000, 6000, 2)), (0, 0))
+        target = _admission().search.nearest_steady_rings(tuple(rng.uniform(-6000, 6000, 2)), (0, 0))
         if target is None:
             continue
         a = _admission(x=x)
@@ -149,8 +153,8 @@ def _independent_steady_ok(pts, margin):
     return (U.min(axis=1) >= P.u_min + margin - 1e-6) & (U.max(axis=1) <= P.u_max - margin + 1e-6)
 
 
-def test_fast_nearest_steady_agrees_with_the_slow_search_on_random_targets():
-    """The polar map (bounded work) gives the slow ring bisection's suggestion: as near to
+def test_polar_nearest_steady_agrees_with_the_ring_search_on_random_targets():
+    """The polar map (bounded work) gives the ring bisection's suggestion: as near to
     the target (within 0.05 W; nearer where the rings' 10 W spacing missed), steady-
     admissible with the margin in an independent check; random targets far and near
     (just outside the set, where the rays' spacing matters most) and one inside it."""
@@ -160,33 +164,34 @@ def test_fast_nearest_steady_agrees_with_the_slow_search_on_random_targets():
         [tuple(rng.uniform(-20000.0, 20000.0, 2)) for _ in range(12)]
     near = []
     for t in targets[4:8]:           # 0.2-5 W outside the set, beside a boundary point
-        s = np.array(a.nearest_steady_search(t, (0.0, 0.0)))
+        s = np.array(a.search.nearest_steady_rings(t, (0.0, 0.0)))
         out = (np.array(t) - s) / np.hypot(*(np.array(t) - s))
         near.append(tuple(s + rng.uniform(0.2, 5.0) * out))
     for t in targets + near:
-        cands = a.nearest_steady_fast(t)
-        fast = next(c for c in cands if a._steady_certified(c))
-        slow = a.nearest_steady_search(t, (0.0, 0.0))
-        assert fast is not None and slow is not None
-        d_fast, d_slow = (float(np.hypot(*(np.subtract(s, t)))) for s in (fast, slow))
-        assert d_fast <= d_slow + 0.05, (t, fast, slow)
-        assert d_fast >= d_slow - max(50.0, 0.01 * d_slow), (t, fast, slow)
-        assert _independent_steady_ok([fast, slow], MARGIN).all(), (t, fast, slow)
-        assert a.nearest_steady(t, a.next_start()) == fast
+        cands = a.search.nearest_steady_polar(t)
+        polar = next(c for c in cands if a.search.steady_certified(c))
+        rings = a.search.nearest_steady_rings(t, (0.0, 0.0))
+        assert polar is not None and rings is not None
+        d_polar, d_rings = (float(np.hypot(*(np.subtract(s, t)))) for s in (polar, rings))
+        assert d_polar <= d_rings + 0.05, (t, polar, rings)
+        assert d_polar >= d_rings - max(50.0, 0.01 * d_rings), (t, polar, rings)
+        assert _independent_steady_ok([polar, rings], MARGIN).all(), (t, polar, rings)
+        assert a.nearest_steady(t, a.next_start()) == polar
     inside = near[0]
-    s_in = a.nearest_steady_search(inside, (0.0, 0.0))
+    s_in = a.search.nearest_steady_rings(inside, (0.0, 0.0))
     inside = tuple(np.array(s_in) + 0.5 * (np.array(s_in) - np.array(inside)))   # into the set
     if _independent_steady_ok([inside], MARGIN + 1e-3)[0]:
         assert a.nearest_steady(inside, a.next_start()) == inside
 
 
-def test_an_uncertified_fast_point_is_never_the_suggestion():
-    """The fast point must pass its own certificate: a wrong one (here the target
-    itself) is discarded and the slow search answers."""
+def test_an_uncertified_polar_point_is_never_the_suggestion(monkeypatch):
+    """The polar map's point must pass its own certificate: a wrong one (here the target
+    itself) is discarded and the ring search answers."""
     a = _admission()
     t = (900.0, 100.0)
     assert not _independent_steady_ok([t], 0.0)[0]
-    a.nearest_steady_fast = lambda target: [tuple(target)]
+    monkeypatch.setattr(SuggestionSearch, 'nearest_steady_polar',
+                        lambda self, target: [tuple(target)])
     s = a.nearest_steady(t, a.next_start())
     assert s is not None and s != t and _independent_steady_ok([s], MARGIN)[0]
-    assert s == _admission().nearest_steady_search(t, (0.0, 0.0))
+    assert s == _admission().search.nearest_steady_rings(t, (0.0, 0.0))

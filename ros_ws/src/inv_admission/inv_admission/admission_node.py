@@ -177,7 +177,7 @@ class AdmissionNode(Node):
             try:
                 import dataclasses
 
-                from inv_admission.admission import steady_polar
+                from inv_admission.suggestions import steady_polar
                 from inv_admission.planning import PLAN_MARGIN
                 from inv_certificate.plan import warm_up
                 steady_polar(params, self.core.cfg.suggestion_margin)   # suggestions' map

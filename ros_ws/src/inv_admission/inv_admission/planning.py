@@ -32,10 +32,11 @@ import time
 
 import numpy as np
 
-from inv_certificate.certificate import CertificateError, certify
+from inv_certificate.certificate import LOOP_MODES, CertificateError, certify
+from inv_certificate.plan import plan_certificate, plan_transition, steady_margin
 
-__all__ = ['request_plan', 'share_at', 'ShareProof', 'recheck_plan', 'PLAN_LEAD_FRACTION',
-           'PLAN_RETRIES', 'PLAN_MARGIN']
+__all__ = ['plan_from', 'plan_in_time', 'PlanSearch', 'decide', 'PlanDecision', 'share_at',
+           'ShareProof', 'recheck_plan', 'PLAN_LEAD_FRACTION', 'PLAN_RETRIES', 'PLAN_MARGIN']
 
 #: Planning may take at most this fraction of the lead (wall time) before the start moves.
 PLAN_LEAD_FRACTION = 0.5
@@ -46,113 +47,116 @@ PLAN_MARGIN = 0.02
 PLAN_RETRIES = 4
 
 
-def _plan_from(adm, target, start):
-    """Plan from the state predicted at ``start``: first under limits tightened by
-    :data:`PLAN_MARGIN` (so that a measured state a little off the prediction, e.g. after
-    a late command in real time, still verifies at the controller), proved again under
-    the true limits; else (a target too close to the steady boundary, or no plan) under
-    the true limits."""
-    from inv_certificate.plan import plan_certificate, plan_transition, steady_margin
-    cfg = adm.cfg
-    p = cfg.params
-    x0 = adm.predict(start)
-    ref = adm.ref_at(start - 1)
+def plan_from(params, gain, ts: float, target, x0, ref):
+    """A plan from ``x0`` (the state predicted at the start step; ``ref`` the setpoint in
+    force just before it): first under limits tightened by :data:`PLAN_MARGIN` (so that a
+    measured state a little off the prediction, e.g. after a late command in real time,
+    still verifies at the controller), proved again under the true limits; else (a target
+    too close to the steady boundary, or no plan) under the true limits."""
+    p = params
     if p.u_max - p.u_min > 4 * PLAN_MARGIN and \
             steady_margin(p, np.asarray([target]))[0] > 2 * PLAN_MARGIN:
         tight = dataclasses.replace(p, u_min=p.u_min + PLAN_MARGIN, u_max=p.u_max - PLAN_MARGIN)
-        plan = plan_transition(tight, target, x0, adm.gain, ts=cfg.ts, reference=ref,
-                               suggest=False)
+        plan = plan_transition(tight, target, x0, gain, ts=ts, reference=ref, suggest=False)
         if plan.status in ('direct', 'planned'):
-            cert = plan_certificate(p, plan.segments, x0, adm.gain, cfg.ts,
+            cert = plan_certificate(p, plan.segments, x0, gain, ts,
                                     fallback_steps=plan.certificate.fallback_steps)
             if cert.verified:
                 return dataclasses.replace(
                     plan, certificate=cert, params=p,
                     reason=plan.reason.split('; ')[0] + f' (planned with a {PLAN_MARGIN:g} V '
-                    f'margin to both limits); {cert.reason}'), x0
-    plan = plan_transition(p, target, x0, adm.gain, ts=cfg.ts, reference=ref)
-    return plan, x0
+                    f'margin to both limits); {cert.reason}')
+    return plan_transition(p, target, x0, gain, ts=ts, reference=ref)
 
 
-def request_plan(adm, p_ref, q_ref, mode: str, dry_run: bool, now_s: float):
-    """The answer to a plan request (an :class:`inv_admission.admission.Outcome`).
+@dataclasses.dataclass(frozen=True)
+class PlanSearch:
+    """A plan found in time (:func:`plan_in_time`): ``plan`` from ``x0``, the state
+    predicted at ``start`` (the step its step 0 switches at)."""
 
-    ``adm`` is the :class:`~inv_admission.admission.Admission` (``check_request``
-    already passed). Never raises: a failure of the planner is a refusal with
-    what failed.
+    plan: object
+    x0: np.ndarray
+    start: int
+
+
+def plan_in_time(params, gain, ts: float, target, start: int, *, latest_step: int,
+                 lead_steps: int, predict, ref_at):
+    """A :class:`PlanSearch` ready before its start, or why not (a str); never raises.
+
+    ``predict(step)`` is the state predicted at ``step``, ``ref_at(step)`` the setpoint
+    in force there (the admission's, read only). Planning may take
+    :data:`PLAN_LEAD_FRACTION` of the lead from ``latest_step`` (the latest measurement)
+    to ``start``; when it takes longer the start moves later and the plan is made again
+    from there, up to :data:`PLAN_RETRIES` times.
     """
-    from inv_admission.admission import SOUND_MODES, Outcome
-    if mode not in SOUND_MODES:
-        return adm._refuse(f'plans are proved for the loop that runs (mode '
-                           f'{" or ".join(SOUND_MODES)}), not in mode {mode!r}')
-    cfg = adm.cfg
-    lt = adm.latest
-    target = (float(p_ref), float(q_ref))
-    start = adm.next_start()
-    x0 = adm.predict(start)
-    try:
-        one = certify(cfg.params, target, x0, adm.gain, ts=cfg.ts, mode=mode)
-    except CertificateError as exc:
-        return adm._refuse(f'cannot certify: {exc}')
-    if one.admitted:                   # one step: the ordinary setpoint
-        out = adm.request(p_ref, q_ref, mode, dry_run, now_s, plan=False)
-        return _with(out, plan_status='direct' if out.admitted else '')
     t0 = time.perf_counter()
     try:
-        plan, x0 = _plan_from(adm, target, start)
+        plan = plan_from(params, gain, ts, target, predict(start), ref_at(start - 1))
         for _ in range(PLAN_RETRIES):
             spent = time.perf_counter() - t0          # wall time since the request came
-            if spent <= PLAN_LEAD_FRACTION * (start - lt.step) * cfg.ts:
+            if spent <= PLAN_LEAD_FRACTION * (start - latest_step) * ts:
                 break
             # not ready in time: start later (the lead plus four times the time spent so
             # far, so that half of it covers a new plan as long as all before), plan again
-            start = max(start, lt.step + cfg.lead_steps + 4 * math.ceil(spent / cfg.ts))
-            plan, x0 = _plan_from(adm, target, start)
+            start = max(start, latest_step + lead_steps + 4 * math.ceil(spent / ts))
+            plan = plan_from(params, gain, ts, target, predict(start), ref_at(start - 1))
         else:
             spent = time.perf_counter() - t0
-            if spent > PLAN_LEAD_FRACTION * (start - lt.step) * cfg.ts:
-                return adm._refuse(f'planning took {spent * 1e3:.1f} ms in all, longer than '
-                                   f'the lead allows after {PLAN_RETRIES} later starts; retry')
+            if spent > PLAN_LEAD_FRACTION * (start - latest_step) * ts:
+                return (f'planning took {spent * 1e3:.1f} ms in all, longer than '
+                        f'the lead allows after {PLAN_RETRIES} later starts; retry')
     except CertificateError as exc:
-        return adm._refuse(f'cannot plan: {exc}')
+        return f'cannot plan: {exc}'
     except (KeyboardInterrupt, SystemExit):
         raise
     except BaseException as exc:  # noqa: BLE001  a planner failure is no plan: refuse, with what
-        return adm._refuse(f'cannot plan: {type(exc).__name__}: {exc}')
-    adm.seq += 1
-    cid = f'{adm.id_prefix}-{adm.seq:06d}'
-    common = dict(refused=False, certificate_id=cid, start_step=start, run_id=lt.run_id,
-                  plan=plan, plan_status=plan.status)
+        return f'cannot plan: {type(exc).__name__}: {exc}'
+    return PlanSearch(plan, predict(start), start)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanDecision:
+    """What a plan request decides (:func:`decide`); the admission applies it (the
+    certificate id, the schedule).
+
+    ``segments``: ``((steps after the start, (P, Q)), ...)`` to schedule when admitted
+    (and not a dry run); ``is_plan``: they are a plan's switches (a later request cancels
+    them from its own start on). ``refusal``: not empty, the request is refused with it.
+    """
+
+    admitted: bool = False
+    certificate: object = None
+    segments: tuple = ()
+    is_plan: bool = False
+    error: str = ''
+    suggestion: tuple | None = None
+    refusal: str = ''
+
+
+def decide(found: PlanSearch, one, params, gain, ts: float, target, mode: str) -> PlanDecision:
+    """The decision on ``found`` (:func:`plan_in_time`) for a target whose one step from
+    the first start was not admitted (``one``, its certificate); never raises a
+    :class:`CertificateError` (a refusal then)."""
+    plan, x0 = found.plan, found.x0
     if plan.status == 'direct' and plan.admitted:
         # one step from the (moved) start: the ordinary one-step certificate, one entry
         try:
-            c1 = certify(cfg.params, target, x0, adm.gain, ts=cfg.ts, mode=mode)
+            c1 = certify(params, target, x0, gain, ts=ts, mode=mode)
         except CertificateError as exc:
-            return adm._refuse(f'cannot certify: {exc}')
+            return PlanDecision(refusal=f'cannot certify: {exc}')
         if c1.admitted:
-            scheduled = not dry_run
-            if scheduled:
-                adm.cancel_plans_from(start)
-                adm.schedule.entries.append((start, target, cid))
-            return Outcome(admitted=True, scheduled=scheduled, certificate=c1, **common)
+            return PlanDecision(admitted=True, certificate=c1, segments=((0, tuple(target)),))
     if plan.status in ('direct', 'planned') and plan.admitted:
-        scheduled = not dry_run
-        if scheduled:
-            adm.cancel_plans_from(start)
-            for s, v in plan.segments:
-                adm.schedule.entries.append((start + int(s), (float(v[0]), float(v[1])), cid))
-            adm.plans[cid] = start
         note = f'one step is not admitted ({one.reason}); {plan.reason.split("; ")[0]}'
-        return Outcome(admitted=True, scheduled=scheduled, certificate=plan.certificate,
-                       error=note, **common)
+        segments = tuple((int(s), (float(v[0]), float(v[1]))) for s, v in plan.segments)
+        return PlanDecision(admitted=True, certificate=plan.certificate, segments=segments,
+                            is_plan=True, error=note)
     if plan.status == 'unreachable':
         sug = plan.suggestion
-        return Outcome(admitted=False, scheduled=False, certificate=plan.certificate,
-                       error=plan.reason, suggestion=None if sug is None else tuple(sug.target),
-                       **common)
+        return PlanDecision(certificate=plan.certificate, error=plan.reason,
+                            suggestion=None if sug is None else tuple(sug.target))
     # not_found (or a planned result that did not verify): the one-step certificate
-    return Outcome(admitted=False, scheduled=False, certificate=plan.certificate or one,
-                   error=plan.reason, **common)
+    return PlanDecision(certificate=plan.certificate or one, error=plan.reason)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,7 +187,7 @@ def share_at(adm, p_ref, q_ref, mode: str, start: int, *, plan: bool) -> SharePr
 
     One step first (mode ``mode``); when that is not admitted and ``plan`` is asked,
     the same planner path as a ``request_setpoint`` with ``plan = true``
-    (:func:`_plan_from`: the plan from the state predicted at ``start``, with the
+    (:func:`plan_from`: the plan from the state predicted at ``start``, with the
     reference in force at ``start - 1`` as the route's start). The start does not move
     (the dispatcher chose the switch for every inverter): a plan that is not ready
     before the switch is caught at COMMIT (too late).
@@ -204,13 +208,12 @@ def share_at(adm, p_ref, q_ref, mode: str, start: int, *, plan: bool) -> SharePr
         return ShareProof('direct', certificate=one, x0=xt)
     if not plan:
         return ShareProof('', certificate=one, x0=xt, reason=one.reason)
-    from inv_admission.admission import SOUND_MODES
-    if mode not in SOUND_MODES:
+    if mode not in LOOP_MODES:
         return ShareProof('', certificate=one, x0=xt, reason=(
-            f'plans are proved for the loop that runs (mode {" or ".join(SOUND_MODES)}), '
+            f'plans are proved for the loop that runs (mode {" or ".join(LOOP_MODES)}), '
             f'not in mode {mode!r}'))
     try:
-        pl, _x = _plan_from(adm, target, int(start))
+        pl = plan_from(cfg.params, adm.gain, cfg.ts, target, x0, adm.ref_at(int(start) - 1))
     except CertificateError as exc:
         return ShareProof('', certificate=one, x0=xt, reason=f'cannot plan: {exc}')
     except (KeyboardInterrupt, SystemExit):
@@ -232,7 +235,6 @@ def recheck_plan(adm, plan, x0):
     start) with the admission's plant, gain and ``ts``
     (:func:`inv_certificate.plan.plan_certificate`); (certificate, None) when it verifies,
     else (certificate or None, why not). Never raises."""
-    from inv_certificate.plan import plan_certificate
     cfg = adm.cfg
     try:
         cert = plan_certificate(cfg.params, plan.segments, x0, adm.gain, cfg.ts,
@@ -246,8 +248,3 @@ def recheck_plan(adm, plan, x0):
     if not cert.verified:
         return cert, f'the plan no longer verifies: {cert.reason}'
     return cert, None
-
-
-def _with(out, **changes):
-    from dataclasses import replace
-    return replace(out, **changes)
