@@ -96,7 +96,7 @@ def test_up_in_the_background_of_a_script_stops_on_sigint(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != 'ROS_DOMAIN_ID'}
     env['INV_STATE_DIR'] = str(tmp_path / 'state')
     log = tmp_path / 'up.log'
-    script = (f'{sys.executable} -m inv_bringup.up --grid constant > {log} 2>&1 & '
+    script = (f'{sys.executable} -m inv_bringup.up_cli --grid constant > {log} 2>&1 & '
               f'echo $! > {tmp_path / "up.pid"}; sleep 1000 & echo $! > {tmp_path / "ref.pid"}; '
               'wait')
     sh = subprocess.Popen(['sh', '-c', script], env=env)
@@ -148,10 +148,10 @@ def test_up_in_the_background_of_a_script_stops_on_sigint(tmp_path):
 def test_up_holds_its_domain_and_refuses_a_reserved_one():
     """The domain this test process reserved (conftest) is taken: up must not share it."""
     d = os.environ['ROS_DOMAIN_ID']
-    r = subprocess.run([sys.executable, '-m', 'inv_bringup.up', '--domain', d],
+    r = subprocess.run([sys.executable, '-m', 'inv_bringup.up_cli', '--domain', d],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and f'ROS domain {d} is reserved by another process' in r.stderr
     env = dict(os.environ)          # ROS_DOMAIN_ID set: the same domain, the same refusal
-    r = subprocess.run([sys.executable, '-m', 'inv_bringup.up'], env=env,
+    r = subprocess.run([sys.executable, '-m', 'inv_bringup.up_cli'], env=env,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and f'ROS domain {d} is reserved' in r.stderr

@@ -7,7 +7,7 @@ import os
 import pytest
 
 from inv_auth.keys import ENV_KEYS_DIR, KeyFileError, load_trusted_keys
-from inv_bringup.up import prepare_keys
+from inv_bringup.key_setup import prepare_keys
 
 
 @pytest.fixture(autouse=True)
@@ -54,17 +54,17 @@ def test_fleet_up_creates_or_checks_the_dispatcher_keys(tmp_path, capsys):
     from pathlib import Path
 
     from inv_auth.keys import init_keys
-    from inv_bringup.fleet_up import main as fleet_main
+    from inv_bringup.up_cli import main as up_main
     fleet = Path(__file__).resolve().parents[2] / 'ros_ws/src/inv_bringup/scenarios/fleet3.yaml'
     d = tmp_path / 'k'
-    assert fleet_main(['--fleet', str(fleet), '--keys', str(d), '--no-keys-init']) == 2
+    assert up_main(['--fleet', str(fleet), '--keys', str(d), '--no-keys-init']) == 2
     assert 'keys init' in capsys.readouterr().err and not d.exists()
     init_keys(d)
     shutil.rmtree(d / 'dispatchers')              # a key set from before reservations were signed
-    assert fleet_main(['--fleet', str(fleet), '--keys', str(d)]) == 2
+    assert up_main(['--fleet', str(fleet), '--keys', str(d)]) == 2
     err = capsys.readouterr().err
     assert err.count('\n') == 1 and 'add-dispatcher' in err and 'dispatchers' in err
     init_keys(d, force=True)
     (d / 'dispatcher.key').unlink()
-    assert fleet_main(['--fleet', str(fleet), '--keys', str(d)]) == 2
+    assert up_main(['--fleet', str(fleet), '--keys', str(d)]) == 2
     assert 'dispatcher key' in capsys.readouterr().err

@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 COMMANDS = {
     'demo': [sys.executable, '-m', 'inv_bringup.demo'],
-    'up': [sys.executable, '-m', 'inv_bringup.up'],
+    'up': [sys.executable, '-m', 'inv_bringup.up_cli'],
     'admit': [sys.executable, '-m', 'inv_bringup.admit'],
     'replay': [sys.executable, '-m', 'inv_bag.replay'],
     'reproduce': [sys.executable, '-m', 'inv_analysis.reproduce'],

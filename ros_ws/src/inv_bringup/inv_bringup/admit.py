@@ -22,9 +22,16 @@ import json
 import math
 import os
 import sys
-import time
 
-__all__ = ['main', 'format_response']
+from inv_bringup import admit_fleet
+from inv_bringup.cli_kinds import resolve_kind
+from inv_bringup.isolation import isolate_env, resolve_join
+from inv_bringup.key_setup import operator_key
+from inv_bringup.names import check_namespace, suite_names
+from inv_core.waiting import wait_until
+from inv_ros.topics import DEFAULT_NAMESPACE
+
+__all__ = ['main', 'parser', 'run', 'format_response']
 
 EXIT_ADMITTED, EXIT_REJECTED, EXIT_ERROR = 0, 1, 2
 
@@ -190,67 +197,79 @@ def _strict_json(v):
     return v
 
 
-def _operator_key(args):
-    """The operator's private key (None for an unsigned dry run without a key).
-
-    Raises
-    ------
-    KeyFileError
-        One line: which file is missing and how to create one.
-    """
-    from inv_auth.keys import KeyFileError, KeyPaths, load_private_key
-    paths = KeyPaths.resolve(args.keys, operator_key=args.key)
-    if not paths.operator_key.exists():
-        if args.dry_run:
-            return None                    # dry runs are open unless the node requires a key
-        raise KeyFileError(f'no operator key at {paths.operator_key}: create one with '
-                           './run keys init (or set INV_KEYS_DIR, or pass --keys DIR)')
-    return load_private_key(paths.operator_key, what='operator key')
+#: kind -> {dest: default} of the options only it takes, and of ``--timeout`` (every kind
+#: takes it, with a default of its own); :mod:`inv_bringup.cli_kinds`.
+KINDS = {
+    'suite': {'mode': '', 'ack_timeout': 5.0, 'namespace': DEFAULT_NAMESPACE, 'service': None,
+              'json': False, 'no_plot': False, 'timeout': 5.0},
+    'fleet': {'timeout': 30.0},
+}
+#: how an error message names each kind
+LABEL = {'suite': 'one suite', 'fleet': '--fleet'}
 
 
-def main(argv=None) -> int:
-    if '--fleet' in (sys.argv[1:] if argv is None else argv):   # inv_bringup.admit_fleet
-        from inv_bringup.admit_fleet import main as fleet_main
-        return fleet_main(argv)
-    from inv_bringup.isolation import isolate_env, resolve_join
-    from inv_bringup.names import check_namespace, suite_names
+def parser() -> argparse.ArgumentParser:
+    """``./run admit``: whom to ask is a mutually exclusive group (nothing: the suite of
+    ``./run up``; ``--fleet``: the dispatcher of ``./run up --fleet``,
+    :mod:`inv_bringup.admit_fleet`), then the options every kind takes, then each kind's."""
     ap = argparse.ArgumentParser(prog='./run admit', description=__doc__.splitlines()[0])
-    ap.add_argument('--p', type=float, required=True, help='P_ref, W')
-    ap.add_argument('--q', type=float, required=True, help='Q_ref, var')
-    ap.add_argument('--mode', default='', help='steady | sampled | continuous | paper '
-                    '(default: the node\'s)')
+    whom = ap.add_mutually_exclusive_group()      # whom to ask; default: one suite
+    whom.add_argument('--fleet', action='store_true',
+                      help="ask the fleet's dispatcher (./run up --fleet) for a fleet total: "
+                           'the split and every certificate (docs/fleet.md)')
+    ap.add_argument('--p', type=float, required=True, help='P_ref, W (a fleet: P_total)')
+    ap.add_argument('--q', type=float, required=True, help='Q_ref, var (a fleet: Q_total)')
     ap.add_argument('--dry-run', action='store_true', help='certify only, do not apply')
     ap.add_argument('--plan', action='store_true', help='when one step is not admitted, ask '
-                    'for a certified transition plan (and wait for its final ack)')
-    ap.add_argument('--timeout', type=float, default=5.0, metavar='S',
-                    help='seconds to wait for the admission service and its answer')
-    ap.add_argument('--ack-timeout', type=float, default=5.0, metavar='S',
-                    help='seconds to wait for the controller\'s ack of a scheduled setpoint')
-    ap.add_argument('--namespace', default='/inverter', metavar='NS',
-                    help='namespace of the suite (default /inverter; read from the state '
-                         'file of ./run up)')
+                    'for a certified transition plan (and wait for its final ack; a fleet: '
+                    'each admission plans its own share)')
+    ap.add_argument('--timeout', type=float, default=None, metavar='S',
+                    help='seconds to wait for the admission service and its answer (default '
+                         '5; a fleet: the dispatcher, default 30)')
     ap.add_argument('--domain', type=int, default=None, metavar='N',
                     help='ROS domain id (default: from the state file of ./run up, else '
                          '$ROS_DOMAIN_ID, else 0)')
     ap.add_argument('--state', default=None, metavar='FILE',
-                    help='state file of ./run up (default .setup/up/<namespace>.json)')
-    ap.add_argument('--service', default=None, metavar='NAME',
-                    help='admission service (default: the suite\'s in its namespace)')
+                    help='state file of ./run up (default .setup/up/<namespace>.json; a '
+                         'fleet: .setup/up/fleet.json)')
     ap.add_argument('--keys', default=None, metavar='DIR',
                     help='key directory whose operator.key signs the request (default '
                          '$INV_KEYS_DIR, else ~/.config/inv-suite/keys; see ./run keys)')
     ap.add_argument('--key', default=None, metavar='FILE',
                     help='operator private key file (default $INV_OPERATOR_KEY, else '
                          'DIR/operator.key)')
-    ap.add_argument('--json', action='store_true',
-                    help='stdout: one JSON object (the request, the certificate, the outcome '
-                         'and exit status); the human-readable lines go to stderr')
-    ap.add_argument('--no-plot', action='store_true',
-                    help='no text plot of the predicted worst-case U envelope')
+    one = ap.add_argument_group('one suite (without --fleet)')
+    one.add_argument('--mode', default=None, help='steady | sampled | continuous | paper '
+                     '(default: the node\'s)')
+    one.add_argument('--ack-timeout', type=float, default=None, metavar='S',
+                     help='seconds to wait for the controller\'s ack of a scheduled setpoint '
+                          '(default 5)')
+    one.add_argument('--namespace', default=None, metavar='NS',
+                     help='namespace of the suite (default /inverter; read from the state '
+                          'file of ./run up)')
+    one.add_argument('--service', default=None, metavar='NAME',
+                     help='admission service (default: the suite\'s in its namespace)')
+    one.add_argument('--json', action='store_true', default=None,
+                     help='stdout: one JSON object (the request, the certificate, the outcome '
+                          'and exit status); the human-readable lines go to stderr')
+    one.add_argument('--no-plot', action='store_true', default=None,
+                     help='no text plot of the predicted worst-case U envelope')
+    return ap
+
+
+def main(argv=None) -> int:
+    """``./run admit [--fleet] ...``: the exit status (argument errors: EXIT_ERROR)."""
+    ap = parser()
     try:
         args = ap.parse_args(argv)
+        resolve_kind(ap, args, 'fleet' if args.fleet else 'suite', KINDS, LABEL, ('timeout',))
     except SystemExit as exc:
         return EXIT_ERROR if exc.code else 0
+    return admit_fleet.run(args) if args.kind == 'fleet' else run(args)
+
+
+def run(args) -> int:
+    """Ask the suite (``args``: :func:`parser`'s, resolved for one suite); the exit status."""
     for name in ('timeout', 'ack_timeout'):
         v = getattr(args, name)
         if not (math.isfinite(v) and 0 < v <= 3600):
@@ -266,7 +285,7 @@ def main(argv=None) -> int:
         return EXIT_ERROR
     service = args.service or names['request_setpoint']
     try:
-        key = _operator_key(args)
+        key = operator_key(args.keys, args.key, dry_run=args.dry_run)
     except ValueError as exc:              # KeyFileError: one line naming the file
         print(f'error: {exc}', file=sys.stderr)
         return EXIT_ERROR
@@ -379,9 +398,11 @@ def main(argv=None) -> int:
             print(f'waiting up to {wait:g} s for the controller\'s '
                   f'{"final " if is_plan else ""}ack '
                   f'(scheduled for step {resp.certificate.start_step})', file=out, flush=True)
-            deadline = time.monotonic() + wait
-            while not got_ack.is_set() and time.monotonic() < deadline:
-                executor.spin_once(timeout_sec=min(0.05, max(0.0, deadline - time.monotonic())))
+            def acked() -> bool:
+                executor.spin_once(timeout_sec=0.05)
+                return got_ack.is_set()
+            if not got_ack.is_set():
+                wait_until(acked, timeout=wait, period=0.0)
             ack = acks.get(want['id'])
             if is_plan:
                 final = plan_acks.get((cid, 'completed')) or plan_acks.get((cid, 'stopped'))

@@ -15,12 +15,16 @@ answering, a refused request, bad arguments).
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import sys
+import time
 
-__all__ = ['main', 'format_fleet_response']
+from inv_bringup.isolation import isolate_env, read_state, resolve_join, state_path
+from inv_bringup.key_setup import operator_key
+from inv_bringup.names import FLEET_NAMESPACE
+
+__all__ = ['run', 'format_fleet_response']
 
 EXIT_ADMITTED, EXIT_REJECTED, EXIT_ERROR = 0, 1, 2
 
@@ -97,37 +101,14 @@ def exit_code(r) -> int:
     return EXIT_REJECTED
 
 
-def main(argv=None) -> int:
-    from inv_bringup.fleet_up import FLEET_NAMESPACE
-    from inv_bringup.isolation import isolate_env, resolve_join
-    ap = argparse.ArgumentParser(prog='./run admit --fleet', description=__doc__.splitlines()[0])
-    ap.add_argument('--fleet', action='store_true', required=True)
-    ap.add_argument('--p', type=float, required=True, help='P_total, W')
-    ap.add_argument('--q', type=float, required=True, help='Q_total, var')
-    ap.add_argument('--dry-run', action='store_true', help='certify every share, apply nothing')
-    ap.add_argument('--plan', action='store_true', help='shares may be plans where one step '
-                    'is not certified (each admission plans its own share)')
-    ap.add_argument('--timeout', type=float, default=30.0, metavar='S',
-                    help='seconds to wait for the dispatcher and its answer')
-    ap.add_argument('--domain', type=int, default=None, metavar='N')
-    ap.add_argument('--state', default=None, metavar='FILE',
-                    help='state file of ./run up --fleet (default .setup/up/fleet.json)')
-    ap.add_argument('--keys', default=None, metavar='DIR',
-                    help='key directory whose operator.key signs the fleet request (default '
-                         '$INV_KEYS_DIR, else ~/.config/inv-suite/keys; see ./run keys)')
-    ap.add_argument('--key', default=None, metavar='FILE',
-                    help='operator private key file (default $INV_OPERATOR_KEY, else '
-                         'DIR/operator.key)')
-    try:
-        args = ap.parse_args(argv)
-    except SystemExit as exc:
-        return EXIT_ERROR if exc.code else 0
+def run(args) -> int:
+    """Ask the fleet's dispatcher (``args``: :func:`inv_bringup.admit.parser`'s, resolved
+    for ``--fleet``); the exit status."""
     if not (math.isfinite(args.timeout) and 0 < args.timeout <= 3600):
         print(f'error: --timeout must be in (0, 3600] s, got {args.timeout:g}', file=sys.stderr)
         return EXIT_ERROR
     try:
         domain, _ns, source = resolve_join(args.domain, FLEET_NAMESPACE, args.state)
-        from inv_bringup.isolation import read_state, state_path
         # no --domain, no --state and no state file of ./run up --fleet: most likely no fleet
         # runs at all; look for a dispatcher briefly instead of for the whole --timeout
         no_state = args.domain is None and args.state is None and \
@@ -136,8 +117,7 @@ def main(argv=None) -> int:
         print(f'error: {exc}', file=sys.stderr)
         return EXIT_ERROR
     try:                                  # the operator signs (unsigned: dry runs only)
-        from inv_bringup.admit import _operator_key
-        key = _operator_key(args)
+        key = operator_key(args.keys, args.key, dry_run=args.dry_run)
     except ValueError as exc:             # KeyFileError: one line naming the file
         print(f'error: {exc}', file=sys.stderr)
         return EXIT_ERROR
@@ -188,6 +168,3 @@ def main(argv=None) -> int:
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
 
-
-if __name__ == '__main__':
-    raise SystemExit(main())

@@ -15,21 +15,22 @@ last (bounded).
 from __future__ import annotations
 
 import argparse
-import os
-import signal
 import sys
 import time
 from pathlib import Path
 
-from inv_bringup.up import (Interrupted, _exe, _popen, domain_from_env, node_commands,
-                             run_until_stopped, stop_on_signals, wait_for_graph)
+from inv_bringup.isolation import (DomainBusy, DomainReservation, domain_from_env, isolate_env,
+                                   read_state, state_path)
+from inv_bringup.key_setup import check_dispatcher_keys, prepare_keys
+from inv_bringup.names import FLEET_NAMESPACE, suite_names
+from inv_bringup.supervise import (Interrupted, exe, run_until_stopped, start_processes,
+                                   stop_in_order, stop_on_signals, wait_for_graph,
+                                   wait_for_service)
+from inv_bringup.up import float_array, node_commands
 from inv_ros import topics as T
 
 __all__ = ['FLEET_NAMESPACE', 'fleet_commands', 'fleet_topics', 'start_fleet', 'stop_fleet',
-           'fleet_view_command', 'fleet_view_topics', 'main']
-
-#: The dispatcher's namespace; also the name of the fleet's state file.
-FLEET_NAMESPACE = '/fleet'
+           'fleet_view_command', 'fleet_view_topics', 'run']
 
 
 def _val(v) -> str:
@@ -38,10 +39,6 @@ def _val(v) -> str:
     if isinstance(v, float):
         return repr(v)
     return str(v)
-
-
-def _arr(v) -> str:
-    return '[' + ','.join(repr(float(x)) for x in v) + ']'
 
 
 #: The shared absolute topic every admission publishes its grid-envelope state on (ROS
@@ -72,8 +69,7 @@ def fleet_view_topics(fleet) -> dict:
 def fleet_view_command(fleet, port: int) -> list:
     """argv of the fleet's one view node (``--view``, in ``/fleet``): every inverter's
     namespace, plant, gain and decisions topic from the fleet file (not discovery)."""
-    from inv_bringup.names import suite_names
-    argv = [sys.executable, _exe('inv_view', 'view_node'), '--ros-args',
+    argv = [sys.executable, exe('inv_view', 'view_node'), '--ros-args',
             '-r', f'__ns:={FLEET_NAMESPACE}', '-p', f'ts:={fleet.ts!r}',
             '-p', f'port:={int(port)}',
             '-p', 'namespaces:=' + ','.join(s.namespace for s in fleet.inverters)]
@@ -81,7 +77,7 @@ def fleet_view_command(fleet, port: int) -> list:
         k = f'ns.{s.name}.'
         for key, val in s.params.as_dict().items():
             argv += ['-p', f'{k}plant.{key}:={float(val)!r}']
-        argv += ['-p', f'{k}gain:={_arr(s.gain)}',
+        argv += ['-p', f'{k}gain:={float_array(s.gain)}',
                  '-p', f'{k}decisions_topic:={suite_names(s.namespace)[T.DECISIONS]}']
     return argv
 
@@ -109,9 +105,9 @@ def fleet_commands(fleet, fleet_file, *, record=None, dispatcher_params=(),
         grid = {k: _val(v) for k, v in s.grid.items()}
         one = node_commands(gain=list(s.gain), ts=fleet.ts, mode=mode, grid=grid,
                             namespace=s.namespace, extra={
-                                'sim': plant + ['-p', f'x0:={_arr(s.x0)}'],
-                                'controller': plant + ['-p', f'hold_ref:={_arr(s.hold)}'],
-                                'admission': plant + ['-p', f'hold_ref:={_arr(s.hold)}',
+                                'sim': plant + ['-p', f'x0:={float_array(s.x0)}'],
+                                'controller': plant + ['-p', f'hold_ref:={float_array(s.hold)}'],
+                                'admission': plant + ['-p', f'hold_ref:={float_array(s.hold)}',
                                                       '-p', 'fleet_reservations:=true']})
         # the simulator holds until every reader of its run is matched: controller,
         # admission and the dispatcher on measurement, and the one fleet recorder
@@ -133,7 +129,7 @@ def fleet_commands(fleet, fleet_file, *, record=None, dispatcher_params=(),
             for k, argv in one.items():
                 cmds[f'{s.name}/{k}'] = argv
     py = sys.executable
-    cmds['dispatcher'] = [py, _exe('inv_fleet', 'dispatcher_node'), '--ros-args',
+    cmds['dispatcher'] = [py, exe('inv_fleet', 'dispatcher_node'), '--ros-args',
                           '-p', f'fleet_file:={Path(fleet_file).resolve()}',
                           *[x for k, v in dispatcher_params for x in ('-p', f'{k}:={_val(v)}')]]
     if view is not None:       # --view PORT: one view node for the whole fleet
@@ -142,7 +138,7 @@ def fleet_commands(fleet, fleet_file, *, record=None, dispatcher_params=(),
         rec_topics = {**fleet_topics(fleet), **(fleet_view_topics(fleet) if view is not None
                                                  else {})}
         tl = '[' + ','.join(f'"{t}:{ty}"' for t, ty in rec_topics.items()) + ']'
-        cmds['recorder'] = [py, _exe('inv_bag', 'recorder_node'), '--ros-args',
+        cmds['recorder'] = [py, exe('inv_bag', 'recorder_node'), '--ros-args',
                             '-r', f'__ns:={FLEET_NAMESPACE}',
                             '-p', f'output:={record}', '-p', f'topics:={tl}']
     return cmds
@@ -161,44 +157,7 @@ def _order(key: str) -> int:
 def stop_fleet(procs: dict, timeout: float = 10.0) -> dict:
     """SIGINT every process in :func:`_order` (each group at once, then waited for, up
     to ``timeout`` each before SIGKILL); key -> exit code."""
-    groups: dict = {}
-    for k in procs:
-        groups.setdefault(_order(k), []).append(k)
-    for g in sorted(groups):
-        for k in groups[g]:
-            if procs[k].poll() is None:
-                procs[k].send_signal(signal.SIGINT)
-        for k in groups[g]:
-            try:
-                procs[k].wait(timeout)
-            except Exception:
-                procs[k].kill()
-                procs[k].wait(5)
-    return {k: procs[k].returncode for k in procs}
-
-
-def _wait_dispatcher(timeout, procs, should_stop) -> None:
-    import rclpy
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=int(os.environ.get('ROS_DOMAIN_ID', '0') or 0))
-    node = rclpy.create_node(f'fleet_probe_{os.getpid()}', context=ctx)
-    want = T.qualified(FLEET_NAMESPACE, 'request_fleet')
-    try:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if should_stop is not None and should_stop():
-                raise Interrupted('interrupted while the fleet was starting')
-            for n, p in procs.items():
-                if p.poll() is not None:
-                    raise RuntimeError(f'process {n} ended (exit {p.returncode}) during '
-                                       'start-up')
-            if want in {n for n, _t in node.get_service_names_and_types()}:
-                return
-            time.sleep(0.1)
-        raise TimeoutError(f'the dispatcher service {want} did not appear within {timeout:g} s')
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
+    return stop_in_order(procs, _order, timeout)
 
 
 def start_fleet(fleet, cmds: dict, env=None, *, record_path=None, timeout: float = 60.0,
@@ -206,63 +165,23 @@ def start_fleet(fleet, cmds: dict, env=None, *, record_path=None, timeout: float
     """Start every process (the recorder first, once its bag exists the others) and
     return when every suite is ready and the dispatcher serves; stops everything and
     raises on failure (RuntimeError) or a signal (:class:`Interrupted`)."""
-    procs = {}
-    try:
-        if 'recorder' in cmds:
-            procs['recorder'] = _popen(cmds['recorder'], env)
-            deadline = time.monotonic() + timeout
-            while record_path and not Path(record_path).exists():
-                if procs['recorder'].poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f'the recorder did not start recording {record_path}')
-                time.sleep(0.05)
-            time.sleep(0.5)
-        for k, argv in cmds.items():
-            if k != 'recorder':
-                procs[k] = _popen(argv, env)
+    def ready(procs):
         t0 = time.monotonic()
-        try:
-            for s in fleet.inverters:
-                left = max(1.0, timeout - (time.monotonic() - t0))
-                wait_for_graph(namespace=s.namespace, procs=procs,
-                               recorder='recorder' in procs, timeout=left,
-                               should_stop=should_stop)
-            _wait_dispatcher(max(1.0, timeout - (time.monotonic() - t0)), procs, should_stop)
-        except TimeoutError as exc:
-            raise RuntimeError(str(exc)) from None
-    except BaseException:
-        stop_fleet(procs)
-        raise
-    return procs
+        for s in fleet.inverters:
+            left = max(1.0, timeout - (time.monotonic() - t0))
+            wait_for_graph(namespace=s.namespace, procs=procs, recorder='recorder' in procs,
+                           timeout=left, should_stop=should_stop)
+        wait_for_service(T.qualified(FLEET_NAMESPACE, 'request_fleet'),
+                         timeout=max(1.0, timeout - (time.monotonic() - t0)), procs=procs,
+                         should_stop=should_stop)
+    return start_processes(cmds, env, record_path=record_path, timeout=timeout, ready=ready,
+                           stop_fn=stop_fleet)
 
 
-def main(argv=None) -> int:
-    from inv_bringup.isolation import (DomainBusy, DomainReservation, isolate_env, read_state,
-                                       state_path)
-    from inv_bringup.up import _domain_arg
-    from inv_fleet import FleetError, load_fleet
-    ap = argparse.ArgumentParser(prog='./run up --fleet', description=__doc__.splitlines()[0])
-    ap.add_argument('--fleet', required=True, metavar='FLEET.yaml', help='the fleet file')
-    ap.add_argument('--record', nargs='?', const='', default=None, metavar='BAG',
-                    help='record the whole fleet to this .mcap (default bags/fleet_<time>.mcap)')
-    ap.add_argument('--domain', type=_domain_arg, default=None, metavar='N')
-    ap.add_argument('--state', default=None, metavar='FILE',
-                    help='state file read by ./run admit --fleet (default .setup/up/fleet.json)')
-    ap.add_argument('--timeout', type=float, default=90.0, metavar='S',
-                    help='seconds to wait for every node to be ready')
-    ap.add_argument('--view', nargs='?', type=int, const=8765, default=None, metavar='PORT',
-                    help='also serve the live view of every inverter (Foxglove, '
-                    'ws://127.0.0.1:PORT, read-only; default 8765; docs/view.md)')
-    ap.add_argument('--keys', default=None, metavar='DIR',
-                    help='key directory (as ./run up; created with ./run keys init when it does '
-                         'not exist): the dispatcher signs with DIR/dispatcher.key, the '
-                         'admissions accept reservations from DIR/dispatchers')
-    ap.add_argument('--no-keys-init', action='store_true',
-                    help='stop instead of creating a key set when there is none')
-    ap.add_argument('--processes', choices=PROCESS_LAYOUTS, default='inverter',
-                    help='one process per inverter, its simulator, controller and admission '
-                         'composed (default; about half the CPU of node processes at 1 kHz, '
-                         'docs/fleet.md), or one per node')
-    args = ap.parse_args(argv)
+def run(args) -> int:
+    """``./run up --fleet``: the fleet of ``args.fleet`` until a signal (``args``: parsed by
+    :mod:`inv_bringup.up_cli`); the exit status."""
+    from inv_fleet import FleetError, load_fleet   # the fleet's model: only for a fleet
     try:
         fleet = load_fleet(args.fleet)
     except FleetError as exc:
@@ -274,20 +193,12 @@ def main(argv=None) -> int:
         print(f'error: {exc}', file=sys.stderr)
         return 2
     try:                     # keys as ./run up, plus the dispatcher's (docs/security.md §4b)
-        from inv_bringup.up import prepare_keys
-        from inv_auth.keys import KeyPaths
         keys_line = prepare_keys(args.keys, create=not args.no_keys_init)
-        kp = KeyPaths.resolve(args.keys)
-        for f, what in ((kp.keys_dir / 'dispatcher.key', 'dispatcher key'),
-                        (kp.dispatchers_dir, 'authorized-dispatchers directory')):
-            if not f.exists():
-                raise ValueError(f'no {what} at {f}: ./run keys add-dispatcher dispatcher '
-                                 f'{kp.keys_dir}/dispatcher.pub (or ./run keys init a new set)')
+        dispatcher_key = check_dispatcher_keys(args.keys)
     except ValueError as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2
-    print(keys_line + f'; the dispatcher signs with {kp.keys_dir / "dispatcher.key"}',
-          flush=True)
+    print(keys_line + f'; the dispatcher signs with {dispatcher_key}', flush=True)
     state_file = Path(args.state) if args.state else state_path(FLEET_NAMESPACE)
     try:
         other = read_state(state_file)
@@ -341,6 +252,3 @@ def main(argv=None) -> int:
     finally:
         reservation.release()
 
-
-if __name__ == '__main__':
-    raise SystemExit(main())

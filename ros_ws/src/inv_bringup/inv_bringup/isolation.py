@@ -15,6 +15,7 @@ project, or ``$INV_STATE_DIR/<namespace>.json``); ``./run admit`` and
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import random
@@ -25,7 +26,8 @@ from pathlib import Path
 from domain_coordinator.impl import PORT_BASE
 
 __all__ = ['PORT_BASE', 'DomainBusy', 'DomainReservation', 'isolate_env', 'state_path',
-           'write_state', 'read_state', 'remove_state', 'pid_alive', 'resolve_join']
+           'write_state', 'read_state', 'remove_state', 'pid_alive', 'resolve_join',
+           'domain_arg', 'domain_from_env']
 
 #: Largest ROS domain id (FastDDS/Cyclone port arithmetic on Linux).
 MAX_DOMAIN = 232
@@ -195,3 +197,27 @@ def resolve_join(domain: int | None, namespace: str, state_file: str | None) -> 
         except ValueError:
             raise ValueError(f'ROS_DOMAIN_ID={env!r} is not an integer') from None
     return 0, namespace, f'default (no ./run up state at {path}, ROS_DOMAIN_ID unset)'
+
+
+def domain_arg(text: str) -> int:
+    """argparse type of ``--domain N``: a ROS domain id 0..232 (else ArgumentTypeError)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not an integer') from None
+    if not 0 <= v <= MAX_DOMAIN:
+        raise argparse.ArgumentTypeError(f'{v} is not a ROS domain id (0..{MAX_DOMAIN})')
+    return v
+
+
+def domain_from_env(domain):
+    """``domain`` (from --domain), else ``ROS_DOMAIN_ID``, else None (reserve a free one).
+
+    Raises argparse.ArgumentTypeError (prefixed ``ROS_DOMAIN_ID:``) for a bad variable.
+    """
+    if domain is None and os.environ.get('ROS_DOMAIN_ID', '').strip():
+        try:
+            return domain_arg(os.environ['ROS_DOMAIN_ID'].strip())
+        except argparse.ArgumentTypeError as exc:
+            raise argparse.ArgumentTypeError(f'ROS_DOMAIN_ID: {exc}') from None
+    return domain

@@ -15,8 +15,14 @@ from __future__ import annotations
 import os
 import sys
 
+from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env, resolve_join
+from inv_bringup.names import admission_namespace, check_namespace
+from inv_bringup.supervise import exe as exe_path
+
 __all__ = ['main']
 
+#: The nodes ``./run node NAME`` starts: name -> (package, executable); and the other names
+#: it takes for each (its package, its executable). The one table (``run`` defers to it).
 NODES = {'sim': ('inv_sim', 'sim_node'), 'controller': ('inv_controller', 'controller_node'),
          'admission': ('inv_admission', 'admission_node'), 'recorder': ('inv_bag', 'recorder_node')}
 ALIASES = {'inv_sim': 'sim', 'sim_node': 'sim', 'inv_controller': 'controller',
@@ -51,9 +57,6 @@ def _int(flag: str, v):
 
 
 def _node(argv: list) -> int:
-    from inv_bringup.isolation import isolate_env, resolve_join
-    from inv_bringup.names import admission_namespace, check_namespace
-    from inv_bringup.up import _exe
     if not argv:
         print('usage: ./run node NAME [--domain N] [--namespace NS] [--state FILE] '
               '[--help | --ros-args ...]', file=sys.stderr)
@@ -68,7 +71,7 @@ def _node(argv: list) -> int:
         ns_arg = _take(args, '--namespace')
         state = _take(args, '--state')
         domain, ns, source = resolve_join(domain, check_namespace(ns_arg or '/inverter'), state)
-        exe = _exe(*NODES[name])
+        exe = exe_path(*NODES[name])
     except (ValueError, FileNotFoundError) as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2
@@ -87,7 +90,6 @@ def _node(argv: list) -> int:
 
 
 def _replay(argv: list) -> int:
-    from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
     args = list(argv)
     try:
         domain = _int('--domain', _take(args, '--domain'))

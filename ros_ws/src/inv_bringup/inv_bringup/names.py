@@ -9,7 +9,11 @@ from __future__ import annotations
 
 from inv_ros import topics as T
 
-__all__ = ['admission_namespace', 'suite_names', 'recorded_topics', 'check_namespace']
+__all__ = ['FLEET_NAMESPACE', 'admission_namespace', 'suite_names', 'recorded_topics',
+           'check_namespace']
+
+#: The fleet dispatcher's namespace; also the name of the fleet's state file.
+FLEET_NAMESPACE = '/fleet'
 
 
 def admission_namespace(namespace: str = T.DEFAULT_NAMESPACE) -> str:
