@@ -1,5 +1,6 @@
-"""Wave-2 promises of the nodes, through ROS: a gain change mid-transient (issue 9's
-example), pairing, two suites side by side, and a fuzz of every input of every node."""
+"""The nodes through ROS: a gain change mid-transient (issue 9's example), pairing of a
+controller with its admission, two suites side by side, and a fuzz of every input of every
+node."""
 
 from __future__ import annotations
 

@@ -19,7 +19,7 @@ from inv_bag.bagdata import load_run  # noqa: E402
 from inv_bringup.suite import Suite, SuiteConfig  # noqa: E402
 from inv_interfaces.msg import SetpointAck  # noqa: E402
 
-LONG = (8000.0, -3000.0)           # one step rejected from the origin; a plan (8 segments with the wave-3 planner)
+LONG = (8000.0, -3000.0)           # one step rejected from the origin; a plan (8 segments with the planner)
 
 
 def test_a_plan_in_real_time_completes_or_stops_safely_and_audits_clean(tmp_path):
