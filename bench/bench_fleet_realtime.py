@@ -41,6 +41,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from inv_core.waiting import wait_until
+
 
 def _fleet_file(n, ts, directory) -> Path:
     invs = [{'name': f'inv{i + 1}', 'grid': {'kind': 'random_walk', 'vg': 110.0, 'sigma': 0.05,
@@ -153,10 +155,8 @@ def realtime(n, seconds, requests, ts, directory, commit=True, processes='invert
             Measurement, f'{s.namespace}/measurement',
             lambda d, name=s.name: steps.__setitem__(name, MEASUREMENT.decode(d)[2][0]), 10,
             raw=True) for s in fleet.inverters]
-        deadline = time.monotonic() + 60.0
-        while time.monotonic() < deadline and not (
-                len(steps) == len(fleet) and all(k > 0 for k in steps.values())):
-            time.sleep(0.05)
+        wait_until(lambda: len(steps) == len(fleet) and all(k > 0 for k in steps.values()),
+                   timeout=60.0, period=0.05)
         for sub in subs:
             node.destroy_subscription(sub)
         time.sleep(1.5)          # one more diagnostics period of every simulator
@@ -192,10 +192,8 @@ def realtime(n, seconds, requests, ts, directory, commit=True, processes='invert
                 committed = {s.name: s.certificate.id for s in r.shares}
                 # until every controller applied its share (the switch is commit_lead,
                 # 3.5 s, after the start; a loaded simulator may lag real time), bounded
-                deadline = time.monotonic() + 30.0
-                while not set(committed.values()) <= acked and time.monotonic() < deadline:
-                    time.sleep(0.05)
-                if not set(committed.values()) <= acked:
+                if not wait_until(lambda: set(committed.values()) <= acked, timeout=30.0,
+                                  period=0.05):
                     commit_note = 'committed, but not every controller acknowledged in 30 s'
         rest = seconds - (time.monotonic() - w0)
         if rest > 0:

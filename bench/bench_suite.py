@@ -27,6 +27,8 @@ import threading
 import time
 from pathlib import Path
 
+from inv_core.waiting import wait_until
+
 
 def _lockstep_rate(executor: str, steps: int, record: bool) -> tuple[float, dict, dict]:
     from inv_bringup.suite import Suite, SuiteConfig
@@ -40,11 +42,10 @@ def _lockstep_rate(executor: str, steps: int, record: bool) -> tuple[float, dict
             suite.run_to(steps)
             dt = time.perf_counter() - t0
             published = suite.published()
-            deadline = time.monotonic() + 10.0
-            while suite.recorder is not None and time.monotonic() < deadline:
-                if all(suite.recorder.counts().get(t, 0) >= n for t, n in published.items()):
-                    break
-                time.sleep(0.01)
+            if suite.recorder is not None:
+                wait_until(lambda: all(suite.recorder.counts().get(t, 0) >= n
+                                       for t, n in published.items()), timeout=10.0,
+                           period=0.01)
             recorded = suite.recorder.counts() if suite.recorder is not None else {}
     return steps / dt, published, recorded
 
@@ -76,11 +77,9 @@ def _pingpong_rate(executor: str, n: int) -> float:
     ex.add_node(b)
     spin = SpinThread(ex).start()
     try:
-        deadline = time.monotonic() + 10
-        while pub_a.get_subscription_count() < 1 or pub_b.get_subscription_count() < 1:
-            if time.monotonic() > deadline:
-                raise TimeoutError('ping-pong discovery')
-            time.sleep(0.01)
+        if not wait_until(lambda: pub_a.get_subscription_count() >= 1
+                          and pub_b.get_subscription_count() >= 1, timeout=10, period=0.01):
+            raise TimeoutError('ping-pong discovery')
         t0 = time.perf_counter()
         pub_a.publish(UInt64(data=0))
         if not done.wait(60):

@@ -31,6 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
+from inv_core.waiting import wait_until
+
+
 def _probe(ctx, stop, out):
     import rclpy
     from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -60,15 +63,18 @@ def _probe(ctx, stop, out):
 
 def _client(port, stop, counts):
     from websockets.sync.client import connect
-    deadline = time.monotonic() + 20
-    while True:
+    got = {}
+
+    def listening() -> bool:
         try:
-            cm = connect(f'ws://127.0.0.1:{port}', subprotocols=['foxglove.sdk.v1'])
-            break
-        except OSError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.2)
+            got['cm'] = connect(f'ws://127.0.0.1:{port}', subprotocols=['foxglove.sdk.v1'])
+        except OSError as exc:
+            got['error'] = exc
+            return False
+        return True
+    if not wait_until(listening, timeout=20, period=0.2):
+        raise got['error']
+    cm = got['cm']
     with cm as ws:
         channels = {}
         t_end = time.monotonic() + 3.0
@@ -125,9 +131,7 @@ def _run(view: bool, seconds: float, port: int, extra=()) -> dict:
             client = threading.Thread(target=_client, args=(port, halt, counts), daemon=True)
             client.start()
         # warm-up: until commands flow (and the client subscribed), then measure
-        deadline = time.monotonic() + 60
-        while len(out['cmd']) < 500 and time.monotonic() < deadline:
-            time.sleep(0.1)
+        wait_until(lambda: len(out['cmd']) >= 500, timeout=60, period=0.1)
         if view:
             time.sleep(3.5)          # the client's advertise window before it subscribes
         first = max(out['meas']) if out['meas'] else 0

@@ -7,9 +7,9 @@ import re
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
+from waiting import wait_until
 
 from inv_bringup.up import node_commands, start, stop
 
@@ -33,13 +33,15 @@ def test_separate_processes_admit_reject_refuse(tmp_path):
                                 record=str(bag)), record_path=str(bag))
     try:
         # wait (bounded) until the admission node has measurements
-        deadline = time.monotonic() + 30.0
-        while True:
-            r = _admit('--p', '500', '--q', '0', '--dry-run', '--timeout', '5')
-            if r.returncode != 2 or time.monotonic() > deadline:
-                break
-            assert all(p.poll() is None for p in procs.values()), 'a node process died'
-            time.sleep(0.5)
+        last = {}
+
+        def answered() -> bool:
+            last['r'] = _admit('--p', '500', '--q', '0', '--dry-run', '--timeout', '5')
+            assert last['r'].returncode != 2 or all(p.poll() is None for p in procs.values()), \
+                'a node process died'
+            return last['r'].returncode != 2
+        wait_until(answered, timeout=30.0, period=0.5)
+        r = last['r']
         assert r.returncode == 0, r.stdout + r.stderr
         assert 'ADMITTED' in r.stdout and 'worst-case U' in r.stdout
         assert 'outcome: ADMITTED (dry run): not applied' in r.stdout
@@ -83,10 +85,7 @@ def _sigign(pid: int) -> int:
 
 
 def _wait_for(pred, timeout, what):
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, what
-        time.sleep(0.1)
+    assert wait_until(pred, timeout=timeout, period=0.1), what
 
 
 @pytest.mark.skipif(not os.path.exists('/proc/self/status'), reason='needs /proc')

@@ -385,14 +385,15 @@ def test_up_with_view_serves_every_topic_at_its_rate():
                                 view=port))
     c = None
     try:
-        deadline = time.monotonic() + 30
-        while c is None:
+        def listening() -> bool:
+            nonlocal c
+            assert procs['view'].poll() is None, 'the view process died'
             try:
                 c = Client(port)
             except OSError:
-                assert time.monotonic() < deadline, 'the view never listened'
-                assert procs['view'].poll() is None, 'the view process died'
-                time.sleep(0.3)
+                return False
+            return True
+        assert wait_until(listening, timeout=30, period=0.3), 'the view never listened'
         assert wait_until(lambda: (c.pump(0.1), len(c.channels) >= 9)[1], timeout=20)
         assert not set(c.info.get('capabilities', [])) & FORBIDDEN
         subs = c.subscribe_all()

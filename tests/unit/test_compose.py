@@ -10,6 +10,7 @@ import sys
 import time
 
 import pytest
+from waiting import wait_until
 
 from inv_bringup.compose import compose_argv, parse_args
 
@@ -71,12 +72,11 @@ def _interrupt_after(p, needle: str, settle_s: float = 0.0) -> str:
     """SIGINT ``p`` once ``needle`` appears on its stderr (then ``settle_s`` later); its
     stderr. Bounded; the process is killed if it does not end."""
     try:
-        deadline = time.monotonic() + 60
-        line = ''
-        while time.monotonic() < deadline and needle not in line:
+        def said() -> bool:
             line = p.stderr.readline()
             assert line or p.poll() is None, f'the process ended before {needle!r}'
-        assert needle in line, f'no {needle!r} within 60 s'
+            return needle in line
+        assert wait_until(said, timeout=60, period=0.0), f'no {needle!r} within 60 s'
         time.sleep(settle_s)
         p.send_signal(signal.SIGINT)
         _out, err = p.communicate(timeout=30)

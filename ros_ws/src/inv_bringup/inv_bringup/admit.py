@@ -313,6 +313,7 @@ def run(args) -> int:
 
     import threading
 
+    # ROS (and its message types) only to ask: the format_* above import without it
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile

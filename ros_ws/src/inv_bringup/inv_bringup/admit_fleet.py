@@ -123,6 +123,7 @@ def run(args) -> int:
         return EXIT_ERROR
     isolate_env(domain)
     print(f'ROS domain {domain} ({source})', flush=True)
+    # ROS (and its message types) only to ask: format_fleet_response imports without it
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from inv_interfaces.srv import RequestFleet

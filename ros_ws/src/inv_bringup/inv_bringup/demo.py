@@ -18,6 +18,8 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+from inv_core.waiting import wait_until
+
 __all__ = ['main', 'run_scenario']
 
 
@@ -67,12 +69,9 @@ def run_scenario(scn, bag_path: Path, *, executor: str = 'events', log=print,
         suite.run_to(scn.steps - 1)
         # let the last messages reach the recorder before it closes (bounded)
         published = suite.published()
-        deadline = time.monotonic() + 10.0
-        while suite.recorder is not None and time.monotonic() < deadline:
-            rec = suite.recorder.counts()
-            if all(rec.get(t, 0) >= n for t, n in published.items()):
-                break
-            time.sleep(0.01)
+        if suite.recorder is not None:
+            wait_until(lambda: all(suite.recorder.counts().get(t, 0) >= n
+                                   for t, n in published.items()), timeout=10.0, period=0.01)
         recorded = suite.recorder.counts() if suite.recorder is not None else {}
         steps_per_s = scn.steps / (time.monotonic() - t0)
     return rows, published, recorded, steps_per_s

@@ -38,6 +38,8 @@ from pathlib import Path
 
 import yaml
 
+from inv_core.waiting import wait_until
+
 __all__ = ['FleetSuite', 'FleetScenario', 'load_fleet_scenario', 'run_fleet_scenario', 'main']
 
 
@@ -232,14 +234,15 @@ class FleetSuite:
             raise
 
     def _wait(self, cond, timeout, what) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
+        def met() -> bool:
             if cond():
-                return
+                return True
             for sp in self.spins:
                 if sp.error is not None:
                     raise RuntimeError(f'executor thread failed: {sp.error!r}')
-            time.sleep(0.002)
+            return False
+        if wait_until(met, timeout=timeout, period=0.002):
+            return
         raise TimeoutError(f'{what() if callable(what) else what} within {timeout:g} s')
 
     def held_at(self, step: int) -> bool:
@@ -355,12 +358,8 @@ class FleetSuite:
         time.sleep(0.05)                # a callback already running finishes
         published = self.published()
         if self.recorder is not None:
-            deadline = time.monotonic() + timeout
-            while time.monotonic() < deadline:
-                rec = self.recorder.counts()
-                if all(rec.get(t, 0) >= n for t, n in published.items()):
-                    break
-                time.sleep(0.01)
+            wait_until(lambda: all(self.recorder.counts().get(t, 0) >= n
+                                   for t, n in published.items()), timeout=timeout, period=0.01)
         return published
 
     def close(self) -> None:

@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 
+from inv_bringup.compose import compose_argv
 from inv_bringup.isolation import (DomainBusy, DomainReservation, domain_from_env, isolate_env,
                                    read_state, state_path)
 from inv_bringup.key_setup import check_dispatcher_keys, prepare_keys
@@ -59,7 +60,7 @@ def fleet_topics(fleet) -> dict:
 def fleet_view_topics(fleet) -> dict:
     """Topic -> type of what the fleet view adds to the fleet's recording: every inverter's
     ``view/...`` topics, and ``/diagnostics`` (its layout shows it)."""
-    from inv_view.view_topics import DIAGNOSTICS, view_topics
+    from inv_view.view_topics import DIAGNOSTICS, view_topics   # inv_view: only with --view
     out = {DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray'}
     for s in fleet.inverters:
         out.update(view_topics(s.namespace))
@@ -96,7 +97,6 @@ def fleet_commands(fleet, fleet_file, *, record=None, dispatcher_params=(),
     if processes not in PROCESS_LAYOUTS:
         raise ValueError(f'processes must be one of {", ".join(PROCESS_LAYOUTS)}, '
                          f'got {processes!r}')
-    from inv_bringup.compose import compose_argv
     cmds = {}
     for s in fleet.inverters:
         plant = []
@@ -223,7 +223,7 @@ def run(args) -> int:
         cmds = fleet_commands(fleet, args.fleet, record=record, view=args.view,
                               processes=args.processes)
         if args.view is not None:      # the layout of this fleet: one tab per inverter
-            from inv_view.layout import layout_json
+            from inv_view.layout import layout_json    # inv_view: only with --view
             layout = state_file.with_name(state_file.stem + '_layout.json')
             layout.parent.mkdir(parents=True, exist_ok=True)
             layout.write_text(layout_json([s.namespace for s in fleet.inverters]))

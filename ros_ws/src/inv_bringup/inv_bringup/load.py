@@ -35,6 +35,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from inv_core.waiting import wait_until
+
 __all__ = ['LoadRequest', 'DEFAULT_REQUESTS', 'LoadStats', 'run_load']
 
 
@@ -347,10 +349,8 @@ def run_load(*, clients: int, rate_hz: float, duration_s: float,
             t.join()
         t_last = max((call.t_send for c in cs for call in c.calls), default=t0)
         stats.wall_s = max(t_last - t0, 1e-9)
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and \
-                not all(f.done() for c in cs for f in c.futures):
-            time.sleep(0.01)
+        wait_until(lambda: all(f.done() for c in cs for f in c.futures), timeout=timeout_s,
+                   period=0.01)
         time.sleep(0.02)     # let the last done-callbacks finish
         calls = [call for c in cs for call in c.calls]
     finally:

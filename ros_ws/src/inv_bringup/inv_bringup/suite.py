@@ -11,7 +11,6 @@ restart the simulator.
 from __future__ import annotations
 
 import threading
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,6 +19,7 @@ from rclpy.parameter import Parameter
 
 from inv_core import PlantParams
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
+from inv_core.waiting import wait_until
 
 from inv_ros.spin import SpinThread
 from inv_ros.topics import DEFAULT_NAMESPACE, REQUEST_SETPOINT, TOPIC_TYPES
@@ -199,15 +199,16 @@ class Suite:
         res = self.sim.set_parameters([Parameter('stop_at_step', value=int(step))])[0]
         if not res.successful:
             raise ValueError(res.reason)
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
+        def held() -> bool:
             lt = self.admission.core.latest
             if self.sim.paused and self.sim.sim.step == step + 1 and lt is not None \
                     and lt.step == step and lt.run_id == self.sim.sim.run_id:
-                return
+                return True
             if self.spin.error is not None:
                 raise RuntimeError(f'executor thread failed: {self.spin.error!r}')
-            time.sleep(0.001)
+            return False
+        if wait_until(held, timeout=timeout, period=0.001):
+            return
         raise SuiteTimeout(f'simulator did not reach step {step} within {timeout} s '
                            f'(at step {self.sim.sim.step})')
 

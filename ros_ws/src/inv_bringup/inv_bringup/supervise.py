@@ -210,9 +210,11 @@ def wait_for_graph(*, namespace=DEFAULT_NAMESPACE, nodes=('sim', 'controller', '
         _close(ctx, node)
 
 
-def wait_for_service(service: str, *, timeout: float, procs=None, should_stop=None) -> None:
-    """Until ``service`` (the fleet dispatcher's) is offered in the ROS graph. Raises TimeoutError, RuntimeError if
-    a process of ``procs`` ended, :class:`Interrupted` when ``should_stop()``."""
+def wait_for_service(service: str, *, timeout: float, procs=None,
+                     should_stop=None) -> None:
+    """Until ``service`` (the fleet dispatcher's) is offered in the ROS graph. Raises
+    TimeoutError, RuntimeError if a process of ``procs`` ended, :class:`Interrupted` when
+    ``should_stop()``."""
     ctx, node = _probe('fleet_probe')
     try:
         def offered() -> bool:

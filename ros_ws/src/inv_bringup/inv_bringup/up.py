@@ -85,7 +85,7 @@ def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=No
     }
     rec_topics = dict(topics)
     if view is not None:
-        from inv_view.view_topics import view_topics
+        from inv_view.view_topics import view_topics   # inv_view: only with --view
         decisions = names[DECISIONS]
         cmds['view'] = [py, exe('inv_view', 'view_node'), '--ros-args', *common,
                         '-p', f'gain:={float_array(gain)}', '-p', f'port:={int(view)}',
