@@ -14,19 +14,16 @@ last (bounded).
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
 
 from inv_bringup.compose import compose_argv
-from inv_bringup.isolation import (DomainBusy, DomainReservation, domain_from_env, isolate_env,
-                                   read_state, state_path)
+from inv_bringup.isolation import state_path
 from inv_bringup.key_setup import check_dispatcher_keys, prepare_keys
 from inv_bringup.names import FLEET_NAMESPACE, suite_names
-from inv_bringup.supervise import (Interrupted, exe, run_until_stopped, start_processes,
-                                   stop_in_order, stop_on_signals, wait_for_graph,
-                                   wait_for_service)
+from inv_bringup.supervise import (exe, owner_of, run_until_stopped, serve, start_processes,
+                                   stop_in_order, wait_for_graph, wait_for_service)
 from inv_bringup.up import float_array, node_commands
 from inv_ros import topics as T
 
@@ -164,7 +161,8 @@ def start_fleet(fleet, cmds: dict, env=None, *, record_path=None, timeout: float
                 should_stop=None) -> dict:
     """Start every process (the recorder first, once its bag exists the others) and
     return when every suite is ready and the dispatcher serves; stops everything and
-    raises on failure (RuntimeError) or a signal (:class:`Interrupted`)."""
+    raises on failure (RuntimeError) or a signal
+    (:class:`~inv_bringup.supervise.Interrupted`)."""
     def ready(procs):
         t0 = time.monotonic()
         for s in fleet.inverters:
@@ -180,16 +178,11 @@ def start_fleet(fleet, cmds: dict, env=None, *, record_path=None, timeout: float
 
 def run(args) -> int:
     """``./run up --fleet``: the fleet of ``args.fleet`` until a signal (``args``: parsed by
-    :mod:`inv_bringup.up_cli`); the exit status."""
+    :mod:`inv_bringup.up_cli`, ``args.domain`` resolved); the exit status."""
     from inv_fleet import FleetError, load_fleet   # the fleet's model: only for a fleet
     try:
         fleet = load_fleet(args.fleet)
     except FleetError as exc:
-        print(f'error: {exc}', file=sys.stderr)
-        return 2
-    try:
-        domain = domain_from_env(args.domain)
-    except argparse.ArgumentTypeError as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2
     try:                     # keys as ./run up, plus the dispatcher's (docs/security.md §4b)
@@ -200,23 +193,13 @@ def run(args) -> int:
         return 2
     print(keys_line + f'; the dispatcher signs with {dispatcher_key}', flush=True)
     state_file = Path(args.state) if args.state else state_path(FLEET_NAMESPACE)
-    try:
-        other = read_state(state_file)
-    except ValueError:
-        other = None
+    other = owner_of(state_file)
     if other is not None:
         print(f'error: another fleet (pid {other["pid"]}, ROS domain {other["domain"]}) owns '
               f'{state_file}; stop it or use --state FILE', file=sys.stderr)
         return 2
-    stopping = stop_on_signals()
-    reservation = DomainReservation(domain)
-    try:
-        domain = reservation.acquire()
-    except (DomainBusy, RuntimeError, ValueError) as exc:
-        print(f'error: {exc}', file=sys.stderr)
-        return 2
-    try:
-        isolate_env(domain)
+
+    def start_the_fleet(domain, stopping):
         record = None
         if args.record is not None:
             record = args.record or str(Path('bags') / time.strftime('fleet_%Y%m%dT%H%M%S.mcap'))
@@ -230,16 +213,9 @@ def run(args) -> int:
             print(f'live view: ws://127.0.0.1:{args.view}, layout {layout}', flush=True)
         print(f'ROS domain {domain} (reserved): starting fleet {fleet.name} '
               f'({len(fleet)} inverters, {len(cmds)} processes)', flush=True)
-        try:
-            procs = start_fleet(fleet, cmds, record_path=record, timeout=args.timeout,
-                                should_stop=lambda: stopping['flag'])
-        except Interrupted as exc:
-            print(f'{exc}: every process started is stopped', file=sys.stderr)
-            return 130
-        except RuntimeError as exc:
-            print(f'error: {exc}', file=sys.stderr)
-            return 2
-        return run_until_stopped(
+        procs = start_fleet(fleet, cmds, record_path=record, timeout=args.timeout,
+                            should_stop=lambda: stopping['flag'])
+        return lambda: run_until_stopped(
             procs, stopping, state_file=state_file,
             state={'domain': domain, 'namespace': FLEET_NAMESPACE,
                    'fleet': str(Path(args.fleet).resolve()), 'record': record},
@@ -249,6 +225,5 @@ def run(args) -> int:
                    'stops the fleet)',
             what='process', stopping_line='stopping the fleet (simulators first, recorder '
             'last)', stop_fn=stop_fleet, name='fleet')
-    finally:
-        reservation.release()
 
+    return serve(args.domain, start_the_fleet, stopped_line='every process started is stopped')

@@ -16,14 +16,15 @@ import sys
 import time
 from pathlib import Path
 
-from inv_bringup.isolation import remove_state, write_state
+from inv_bringup.isolation import (DomainBusy, DomainReservation, isolate_env, read_state,
+                                   remove_state, write_state)
 from inv_bringup.names import suite_names
 from inv_core.waiting import wait_until
 from inv_ros.topics import (COMMAND, DECISIONS, DEFAULT_NAMESPACE, MEASUREMENT,
                             REQUEST_SETPOINT, SETPOINT, SETPOINT_ACK, TRUTH, qualified)
 
-__all__ = ['Interrupted', 'exe', 'popen', 'start_processes', 'stop_in_order', 'stop_on_signals',
-           'watch', 'run_until_stopped', 'wait_for_graph', 'wait_for_service']
+__all__ = ['Interrupted', 'exe', 'popen', 'serve', 'owner_of', 'start_processes', 'stop_in_order',
+           'stop_on_signals', 'watch', 'run_until_stopped', 'wait_for_graph', 'wait_for_service']
 
 
 class Interrupted(RuntimeError):
@@ -123,6 +124,47 @@ def watch(procs: dict, stopping: dict, what: str) -> bool:
             return True
         time.sleep(0.2)
     return False
+
+
+def owner_of(state_file) -> dict | None:
+    """The state of the running command that owns ``state_file``, or None (none, or a file
+    that is not a state file: it is overwritten)."""
+    try:
+        return read_state(state_file)
+    except ValueError:
+        return None
+
+
+def serve(domain, start, *, stopped_line: str) -> int:
+    """The life of ``./run up`` and ``./run up --fleet`` once their arguments are checked:
+    SIGINT and SIGTERM set ``stopping['flag']`` (:func:`stop_on_signals`); ``domain`` (None:
+    a free one) is reserved for the whole life and this process's environment isolated to
+    it; ``start(domain, stopping)`` starts the processes and returns their running part
+    (a callable -> exit status, :func:`run_until_stopped`), which is then run.
+
+    Exit status 2 with the reason when the domain is refused or the start failed
+    (RuntimeError), 130 when a signal interrupted the start (``stopped_line`` after the
+    reason), else the running part's."""
+    stopping = stop_on_signals()
+    reservation = DomainReservation(domain)
+    try:
+        domain = reservation.acquire()
+    except (DomainBusy, RuntimeError, ValueError) as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+    try:
+        isolate_env(domain)
+        try:
+            running = start(domain, stopping)
+        except Interrupted as exc:
+            print(f'{exc}: {stopped_line}', file=sys.stderr)
+            return 130
+        except RuntimeError as exc:
+            print(f'error: {exc}', file=sys.stderr)
+            return 2
+        return running()
+    finally:
+        reservation.release()
 
 
 def run_until_stopped(procs: dict, stopping: dict, *, state_file, state: dict, banner: str,

@@ -12,19 +12,17 @@ to a state file that ``./run admit`` and ``./run node`` read
 
 from __future__ import annotations
 
-import argparse
 import secrets
 import sys
 import time
 from pathlib import Path
 
-from inv_bringup.isolation import (DomainBusy, DomainReservation, domain_from_env, isolate_env,
-                                   read_state, state_path)
+from inv_bringup.isolation import state_path
 from inv_bringup.key_setup import prepare_keys
 from inv_bringup.names import admission_namespace, check_namespace, recorded_topics, suite_names
 from inv_bringup.scenario import config_gain
-from inv_bringup.supervise import (Interrupted, exe, run_until_stopped, start_processes,
-                                   stop_in_order, stop_on_signals, wait_for_graph)
+from inv_bringup.supervise import (exe, owner_of, run_until_stopped, serve, start_processes,
+                                   stop_in_order, wait_for_graph)
 from inv_ros.topics import COMMAND, DECISIONS, DEFAULT_NAMESPACE, MEASUREMENT, SETPOINT
 
 __all__ = ['run', 'node_commands', 'start', 'stop', 'new_pairing_token', 'float_array']
@@ -124,17 +122,12 @@ def stop(procs: dict, timeout: float = 10.0) -> dict:
 
 def run(args) -> int:
     """``./run up``: one simulated suite until a signal (``args``: parsed by
-    :mod:`inv_bringup.up_cli`); the exit status."""
+    :mod:`inv_bringup.up_cli`, ``args.domain`` resolved); the exit status."""
     try:
         ns = check_namespace(args.namespace)
         suite_names(ns)
     except ValueError as exc:
         print(f'error: --namespace: {exc}', file=sys.stderr)
-        return 2
-    try:
-        domain = domain_from_env(args.domain)
-    except argparse.ArgumentTypeError as exc:
-        print(f'error: {exc}', file=sys.stderr)
         return 2
     try:
         keys_line = prepare_keys(args.keys, create=not args.no_keys_init)
@@ -143,46 +136,25 @@ def run(args) -> int:
         return 2
     print(keys_line, flush=True)
     state_file = Path(args.state) if args.state else state_path(ns)
-    try:
-        other = read_state(state_file)
-    except ValueError:
-        other = None            # not ours: overwritten below
+    other = owner_of(state_file)
     if other is not None:
         print(f'error: another ./run up (pid {other["pid"]}, ROS domain {other["domain"]}, '
               f'namespace {other["namespace"]}) owns {state_file}; stop it, or start this one '
               'with --namespace NS (or --state FILE)', file=sys.stderr)
         return 2
 
-    # SIGINT and SIGTERM stop the suite, in order (also a background ./run up &)
-    stopping = stop_on_signals()
-
-    reservation = DomainReservation(domain)
-    try:
-        domain = reservation.acquire()
-    except (DomainBusy, RuntimeError, ValueError) as exc:
-        print(f'error: {exc}', file=sys.stderr)
-        return 2
-    try:
-        isolate_env(domain)
+    def start_suite(domain, stopping):
         print(f'ROS domain {domain} (reserved), namespace {ns}: starting the suite', flush=True)
         gain, ts = config_gain()
         record = None
         if args.record is not None:
             record = args.record or str(Path('bags') / time.strftime('up_%Y%m%dT%H%M%S.mcap'))
         cmds = node_commands(gain=gain, ts=ts, grid={'kind': args.grid}, record=record,
-                             timing=args.timing,
-                             namespace=ns, view=args.view)
-        try:
-            procs = start(cmds, record_path=record, timeout=args.timeout, namespace=ns,
-                          should_stop=lambda: stopping['flag'])
-        except Interrupted as exc:
-            print(f'{exc}: every node started is stopped', file=sys.stderr)
-            return 130
-        except RuntimeError as exc:
-            print(f'error: {exc}', file=sys.stderr)
-            return 2
+                             timing=args.timing, namespace=ns, view=args.view)
+        procs = start(cmds, record_path=record, timeout=args.timeout, namespace=ns,
+                      should_stop=lambda: stopping['flag'])
         ns_opt = '' if ns == DEFAULT_NAMESPACE else f' --namespace {ns}'
-        return run_until_stopped(
+        return lambda: run_until_stopped(
             procs, stopping, state_file=state_file,
             state={'domain': domain, 'namespace': ns, 'record': record},
             banner=f'suite up on ROS domain {domain}, namespace {ns} ({", ".join(procs)} '
@@ -191,6 +163,6 @@ def run(args) -> int:
                    '(Ctrl-C here stops the suite)',
             what='node process', stopping_line='stopping the suite (simulator first, recorder '
             'last)', stop_fn=stop, name='suite')
-    finally:
-        reservation.release()
 
+    # SIGINT and SIGTERM stop the suite, in order (also a background ./run up &)
+    return serve(args.domain, start_suite, stopped_line='every node started is stopped')

@@ -11,10 +11,11 @@ runner.
 from __future__ import annotations
 
 import argparse
+import sys
 
 from inv_bringup import fleet_up, up
 from inv_bringup.cli_kinds import resolve_kind
-from inv_bringup.isolation import domain_arg
+from inv_bringup.isolation import domain_arg, domain_from_env
 from inv_ros.topics import DEFAULT_NAMESPACE
 
 __all__ = ['KINDS', 'parser', 'parse', 'main']
@@ -95,6 +96,11 @@ def parse(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> int:
     args = parse(argv)
+    try:
+        args.domain = domain_from_env(args.domain)
+    except argparse.ArgumentTypeError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
     return RUN[args.kind](args)
 
 
