@@ -7,9 +7,9 @@ import re
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
+from waiting import wait_until
 
 from inv_bringup.up import node_commands, start, stop
 
@@ -33,13 +33,15 @@ def test_separate_processes_admit_reject_refuse(tmp_path):
                                 record=str(bag)), record_path=str(bag))
     try:
         # wait (bounded) until the admission node has measurements
-        deadline = time.monotonic() + 30.0
-        while True:
-            r = _admit('--p', '500', '--q', '0', '--dry-run', '--timeout', '5')
-            if r.returncode != 2 or time.monotonic() > deadline:
-                break
-            assert all(p.poll() is None for p in procs.values()), 'a node process died'
-            time.sleep(0.5)
+        last = {}
+
+        def answered() -> bool:
+            last['r'] = _admit('--p', '500', '--q', '0', '--dry-run', '--timeout', '5')
+            assert last['r'].returncode != 2 or all(p.poll() is None for p in procs.values()), \
+                'a node process died'
+            return last['r'].returncode != 2
+        wait_until(answered, timeout=30.0, period=0.5)
+        r = last['r']
         assert r.returncode == 0, r.stdout + r.stderr
         assert 'ADMITTED' in r.stdout and 'worst-case U' in r.stdout
         assert 'outcome: ADMITTED (dry run): not applied' in r.stdout
@@ -83,10 +85,7 @@ def _sigign(pid: int) -> int:
 
 
 def _wait_for(pred, timeout, what):
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, what
-        time.sleep(0.1)
+    assert wait_until(pred, timeout=timeout, period=0.1), what
 
 
 @pytest.mark.skipif(not os.path.exists('/proc/self/status'), reason='needs /proc')
@@ -96,7 +95,7 @@ def test_up_in_the_background_of_a_script_stops_on_sigint(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != 'ROS_DOMAIN_ID'}
     env['INV_STATE_DIR'] = str(tmp_path / 'state')
     log = tmp_path / 'up.log'
-    script = (f'{sys.executable} -m inv_bringup.up --grid constant > {log} 2>&1 & '
+    script = (f'{sys.executable} -m inv_bringup.up_cli --grid constant > {log} 2>&1 & '
               f'echo $! > {tmp_path / "up.pid"}; sleep 1000 & echo $! > {tmp_path / "ref.pid"}; '
               'wait')
     sh = subprocess.Popen(['sh', '-c', script], env=env)
@@ -148,10 +147,10 @@ def test_up_in_the_background_of_a_script_stops_on_sigint(tmp_path):
 def test_up_holds_its_domain_and_refuses_a_reserved_one():
     """The domain this test process reserved (conftest) is taken: up must not share it."""
     d = os.environ['ROS_DOMAIN_ID']
-    r = subprocess.run([sys.executable, '-m', 'inv_bringup.up', '--domain', d],
+    r = subprocess.run([sys.executable, '-m', 'inv_bringup.up_cli', '--domain', d],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and f'ROS domain {d} is reserved by another process' in r.stderr
     env = dict(os.environ)          # ROS_DOMAIN_ID set: the same domain, the same refusal
-    r = subprocess.run([sys.executable, '-m', 'inv_bringup.up'], env=env,
+    r = subprocess.run([sys.executable, '-m', 'inv_bringup.up_cli'], env=env,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and f'ROS domain {d} is reserved' in r.stderr
