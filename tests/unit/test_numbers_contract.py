@@ -308,8 +308,10 @@ def test_the_documentation_table_is_this_contract():
 
 def test_every_public_name_of_the_cores_is_in_the_contract():
     # the public functions and classes (constants and data classes excepted)
+    # (and the waiting helpers: they take a predicate and a timeout, no plant numbers)
     covered = set(CONTRACT) | {'ParamSpec', 'Discretisation', 'Binding', 'Witness',
-                               'Certificate', 'CertificateError', 'Plan', 'PlanCertificate'}
+                               'Certificate', 'CertificateError', 'Plan', 'PlanCertificate',
+                               'wait_until', 'wait_while_progressing'}
     for mod in (inv_core, inv_certificate):
         for n in mod.__all__:
             obj = getattr(mod, n)
