@@ -3,7 +3,7 @@ not verify" and no more)."""
 
 from types import SimpleNamespace as NS
 
-from inv_auth.audit import AuditItem, SignatureAudit
+from inv_auth.signature_audit import AuditItem, SignatureAudit
 from inv_bag.replay import unverified_requests
 
 

@@ -6,7 +6,8 @@ name, wire kind, message attribute) from which its exact bytes, its signature an
 reading from and writing into a message come; the verifiers (:mod:`inv_auth.verifiers`:
 requests, reservations and fleet requests by window and nonces that survive a restart,
 setpoints by admission key, pairing, lateness and sequence); the nodes' authorization
-state (:mod:`inv_auth.node_auth`) and the signature audit of recorded runs.
+state (:mod:`inv_auth.node_auth`) and the signature audit of recorded runs
+(:mod:`inv_auth.signature_audit`).
 
 May import: ``cryptography``, ``inv_core`` and the standard library only (no rclpy, no
 message types, no other suite package): messages are read and written by attribute
@@ -14,7 +15,7 @@ name, as the tables say. Why application-layer: the Fast DDS in the PyPI wheels 
 built without DDS Security (see docs/security.md).
 """
 
-from inv_auth.audit import AuditItem, SignatureAudit, verify_bag_signatures
+from inv_auth.signature_audit import AuditItem, SignatureAudit, verify_bag_signatures
 from inv_auth.keys import (ENV_ADMISSION_KEY, ENV_ADMISSION_PUB, ENV_KEYS_DIR, ENV_OPERATOR_KEY,
                            ENV_TRUSTED_DIR, KeyFileError, KeyPaths, KeySet, default_keys_dir,
                            ephemeral_keyset, init_keys, key_id, load_private_key, load_public_key,

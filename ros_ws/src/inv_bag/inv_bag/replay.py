@@ -265,7 +265,7 @@ def unverified_requests(run, sa) -> list:
     """One line per recorded request whose signature does not verify: its sequence number,
     setpoint, certificate and why (the signature summary only counts them).
 
-    ``sa`` is the :class:`inv_auth.audit.SignatureAudit` of ``run``; its request items are
+    ``sa`` is the :class:`inv_auth.signature_audit.SignatureAudit` of ``run``; its request items are
     numbered in the order of the run's decisions that carry a request's signed fields.
     """
     signed = [d for d in run.decisions if d.get('auth') is not None]

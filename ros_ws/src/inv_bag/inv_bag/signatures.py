@@ -4,7 +4,7 @@ Keys come from files the auditor names (out of band: ``--keys DIR`` or
 ``--admission-pub FILE`` / ``--operator-pub FILE``), never from the bag. The
 records are the bag's ``setpoint``, ``setpoint_ack`` and ``decisions`` messages
 (:func:`inv_bag.bagdata.load_run`); the check is
-:func:`inv_auth.audit.verify_bag_signatures` (docs/security.md §6).
+:func:`inv_auth.signature_audit.verify_bag_signatures` (docs/security.md §6).
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ def signature_records(run) -> tuple:
 
 def audit_signatures(run, admission_keys, requester_keys=(), *, window_s=None):
     """The SignatureAudit of ``run`` (fails when an applied setpoint does not verify)."""
-    from inv_auth.audit import verify_bag_signatures
+    from inv_auth.signature_audit import verify_bag_signatures
     setpoints, requests = signature_records(run)
     return verify_bag_signatures(setpoints, requests, admission_keys=admission_keys,
                                  requester_keys=requester_keys, window_s=window_s)

@@ -7,7 +7,7 @@ import dataclasses
 import pytest
 from cryptography.hazmat.primitives.asymmetric import ed25519
 
-from inv_auth.audit import UNAUTHORISED, verify_bag_signatures
+from inv_auth.signature_audit import UNAUTHORISED, verify_bag_signatures
 from inv_auth.signed import RequestFields, SetpointFields, read_fields, sign
 from inv_auth.verifiers import BAD_SIGNATURE, EXPIRED, MALFORMED, REPLAYED, UNKNOWN_KEY, UNSIGNED
 
