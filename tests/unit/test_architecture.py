@@ -1,6 +1,7 @@
 """The package graph has the shape docs/architecture.md describes (read from the source).
 
-Every import counts, also lazy ones inside functions (``tools/import_graph.py``).
+Every import counts, also lazy ones inside functions (``tools/import_graph.py``, which parses
+the source with ast and imports none of it).
 """
 
 from __future__ import annotations
@@ -84,3 +85,54 @@ def test_each_package_says_what_it_owns_and_may_import(pkg):
     doc = ast.get_docstring(ast.parse(init.read_text(encoding='utf-8'))) or ''
     assert len(doc.split()) >= 15, f'{init}: the module docstring should say what {pkg} owns'
     assert 'import' in doc, f'{init}: the module docstring should say what {pkg} may import'
+
+
+def test_no_import_circle_between_modules():
+    """No two modules of a package import each other, directly or around, counting imports
+    inside functions: a lazy import that hides a circle is still the circle (behaviour that
+    lives outside its owner)."""
+    circles = ig.import_circles()
+    files = ig.modules()
+    if circles:
+        pytest.fail(f'{len(circles)} import circle(s) between modules (every import counts, '
+                    'also inside functions):\n'
+                    + '\n'.join(ig.describe_circle(c, files) for c in circles), pytrace=False)
+
+
+def test_the_circle_check_sees_a_circle_closed_inside_a_function(tmp_path, monkeypatch):
+    """A circle closed only by an import inside a function is found, with its line; a
+    package root's re-export of its own modules is not a circle."""
+    pkg = tmp_path / 'ros_ws' / 'src' / 'inv_x'
+    (pkg / 'inv_x').mkdir(parents=True)
+    (pkg / 'setup.py').write_text('')
+    (pkg / 'inv_x' / '__init__.py').write_text('from inv_x.a import f\n')
+    (pkg / 'inv_x' / 'a.py').write_text('from inv_x import b\n\ndef f():\n    return b.g()\n')
+    (pkg / 'inv_x' / 'b.py').write_text('def g():\n    from .a import f\n    return f\n')
+    (pkg / 'inv_x' / 'c.py').write_text('import inv_x.a\n')
+    monkeypatch.setattr(ig, 'SRC', tmp_path / 'ros_ws' / 'src')
+    circles = ig.import_circles()
+    assert [c[0] for c in circles] == [['inv_x.a', 'inv_x.b']], circles
+    text = ig.describe_circle(circles[0])
+    assert 'inv_x.b imports inv_x.a: ros_ws/src/inv_x/inv_x/b.py line 2 (in a function)' in text, \
+        text
+    assert 'inv_x.a imports inv_x.b: ros_ws/src/inv_x/inv_x/a.py line 1' in text, text
+
+
+def test_no_file_name_in_two_packages():
+    """``audit.py`` in two packages makes a reader ask which one: every file name other than
+    ``__init__.py`` and ``setup.py`` belongs to one package."""
+    clashes = ig.file_name_clashes()
+    if clashes:
+        pytest.fail('file names used by more than one package: ' + '; '.join(
+            f'{name} in {", ".join(pkgs)}' for name, pkgs in clashes.items()), pytrace=False)
+
+
+def test_the_file_name_check_sees_a_clash(tmp_path, monkeypatch):
+    for pkg in ('inv_x', 'inv_y'):
+        d = tmp_path / pkg / pkg
+        d.mkdir(parents=True)
+        (tmp_path / pkg / 'setup.py').write_text('')
+        for f in ('__init__.py', 'audit.py', f'{pkg}_only.py'):
+            (d / f).write_text('')
+    monkeypatch.setattr(ig, 'SRC', tmp_path)
+    assert ig.file_name_clashes() == {'audit.py': ['inv_x', 'inv_y']}
