@@ -5,8 +5,9 @@ ROS-free dispatch (``dispatch``: split a total (P, Q) across the inverters so
 that every share is certified from that inverter's own state, maximising the
 smallest margin; the largest achievable total toward a request), the
 dispatcher's side of the two-phase commit as a ROS-free state machine
-(``commit``) and the dispatcher node (``dispatcher_node``, the only module
-that imports rclpy or message types).
+(``commit``), the dispatcher's exchanges with the admissions over a transport
+(``coordinator``: dry runs, the commit, the recovery after a restart; ROS-free) and the
+dispatcher node (``dispatcher_node``, the only module that imports rclpy or message types).
 
 May import ``inv_core``, ``inv_certificate``, ``inv_ros`` (the node only),
 ``inv_interfaces`` (the node only), numpy, scipy, cvxpy and yaml. It does not

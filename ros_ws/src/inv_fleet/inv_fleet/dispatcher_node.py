@@ -26,7 +26,10 @@ holds the plan and its certificate; COMMIT publishes the plan, signed, which the
 controller executes and re-verifies), and a compensating RESTORE asks with ``plan``
 too (the previous setpoint may not be one step away from a planned share).
 
-The admission calls go out on a private client node with its own executor
+The exchanges with the admissions (dry runs, the commit, the recovery) are
+:class:`inv_fleet.coordinator.CommitCoordinator`'s, ROS-free; this node supplies its
+transport (:class:`_AdmissionTransport`: a call becomes the signed service request, a
+reply an answer). The calls go out on a private client node with its own executor
 thread, so the service callback can wait for them (bounded) whatever executor
 spins this node. Nothing raises out of a callback.
 """
@@ -53,6 +56,7 @@ from inv_ros.rosparam import declare
 from inv_ros.spin import SpinThread
 
 from inv_fleet import commit as tpc
+from inv_fleet.coordinator import DRY_RUN, Answer, CommitCoordinator
 from inv_fleet.dispatch import dispatch, with_bound
 from inv_fleet.fleet_model import DispatchError, FleetModel, Unit
 from inv_fleet.fleet import FleetError, load_fleet
@@ -145,6 +149,105 @@ def _fleet_verifier(v, own_key, namespace):
                          namespace=namespace)
 
 
+def _reported(shares: list, reports: dict) -> list:
+    """``shares`` (Share messages) with what each admission reported of its share."""
+    for sh in shares:
+        rep = reports[sh.name]
+        sh.answered = sh.answered or rep.answered
+        sh.admitted = rep.admitted
+        if rep.error:
+            sh.error = rep.error
+        if rep.certificate is not None:
+            sh.certificate = rep.certificate
+        if rep.plan_status is not None:
+            sh.plan_status = rep.plan_status
+        if rep.plan_duration_steps is not None:
+            sh.plan_duration_steps = rep.plan_duration_steps
+        if rep.segments is not None:
+            sh.segments = list(rep.segments)
+    return shares
+
+
+class _AdmissionTransport:
+    """The :class:`inv_fleet.coordinator.Transport` of the dispatcher node: a Call becomes
+    the inverter's ``reserve_setpoint`` (PREPARE, COMMIT, ABORT, STATUS) or
+    ``request_setpoint`` (RESTORE, DRY_RUN) request, signed with the dispatcher key
+    (STATUS, a read, unsigned), sent on the private client node; the reply becomes an
+    Answer on the client executor's thread."""
+
+    _OPS = {tpc.PREPARE: ReserveSetpoint.Request.PREPARE,
+            tpc.COMMIT: ReserveSetpoint.Request.COMMIT,
+            tpc.ABORT: ReserveSetpoint.Request.ABORT,
+            tpc.STATUS: ReserveSetpoint.Request.STATUS}
+
+    def __init__(self, node: 'DispatcherNode') -> None:
+        self.node = node
+
+    def _client(self, call):
+        if call.op in (tpc.RESTORE, DRY_RUN):
+            return self.node._adm_clients[call.inverter]
+        return self.node._reserve_clients[call.inverter]
+
+    def where(self, call) -> str:
+        ns = self.node.fleet.get(call.inverter).namespace
+        return topics.qualified(ns, topics.REQUEST_SETPOINT if call.op in (tpc.RESTORE, DRY_RUN)
+                                else topics.RESERVE_SETPOINT)
+
+    def ready(self, call) -> bool:
+        return self._client(call).service_is_ready()
+
+    def wait_ready(self, call, timeout: float) -> bool:
+        return self._client(call).wait_for_service(timeout_sec=timeout)
+
+    def request(self, call):
+        """The signed service request of ``call``."""
+        ns = self.node.fleet.get(call.inverter).namespace
+        if call.op in (tpc.RESTORE, DRY_RUN):
+            return self.node.signed(RequestSetpoint.Request(
+                p_ref=call.p, q_ref=call.q, mode=call.mode, dry_run=call.op == DRY_RUN,
+                plan=call.plan), ns)
+        req = ReserveSetpoint.Request(
+            op=self._OPS[call.op], txn_id=call.txn_id, p_ref=call.p, q_ref=call.q,
+            mode=call.mode, plan=call.plan, switch_time=call.switch_time,
+            deadline=call.deadline, switch_step=call.switch_step)
+        return req if call.op == tpc.STATUS else self.node.signed_reservation(req, ns)
+
+    def send(self, call, done):
+        fut = self._client(call).call_async(self.request(call))
+
+        def answered(f):
+            try:
+                ans = _answer(call.op, f.result())
+            except Exception as exc:      # noqa: BLE001  never out of the executor's callback
+                self.node.get_logger().error(f'unreadable {call.op} answer from '
+                                             f'{call.inverter}: {exc!r}')
+                ans = None
+            done(ans)
+        fut.add_done_callback(answered)
+        return fut
+
+    def cancel(self, call, handle) -> None:
+        self._client(call).remove_pending_request(handle)
+
+
+def _answer(op: str, r):
+    """The coordinator's Answer from a service reply (None: no reply)."""
+    if r is None:
+        return None
+    if op in (tpc.RESTORE, DRY_RUN):
+        return Answer(ok=(bool(r.scheduled) and not r.refused) if op == tpc.RESTORE
+                      else not r.refused,
+                      reason=r.error, admitted=bool(r.admitted), certificate=r.certificate,
+                      certificate_reason=r.certificate.reason, plan_status=r.plan_status,
+                      plan_duration_steps=int(r.plan_duration_steps),
+                      segments=tuple(r.segments))
+    return Answer(ok=bool(r.ok), reason=r.reason, certificate=r.certificate,
+                  certificate_reason=r.certificate.reason,
+                  previous=(r.previous_p, r.previous_q), state=r.state, txn_id=r.txn_id,
+                  plan_status=r.plan_status, plan_duration_steps=int(r.plan_duration_steps),
+                  segments=tuple(r.segments))
+
+
 class DispatcherNode(Node):
     """Thin ROS wrapper around :mod:`inv_fleet.dispatch` for the fleet of ``fleet_file``."""
 
@@ -200,7 +303,6 @@ class DispatcherNode(Node):
                 ReserveSetpoint, topics.qualified(s.namespace, topics.RESERVE_SETPOINT),
                 qos_profile=QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
             for s in self.fleet.inverters}
-        self.transactions = []          # finished Transactions, newest last (kept: 20)
         self._client_exec = default_executor(self.context)
         self._client_exec.add_node(self._client_node)
         self._client_spin = SpinThread(self._client_exec, name='dispatcher-clients').start()
@@ -210,13 +312,24 @@ class DispatcherNode(Node):
                                                    reliability=ReliabilityPolicy.RELIABLE))
         self._warm = self.create_timer(0.01, self._warm_up)
         self._stopping = threading.Event()
-        #: recovery after a restart: statuses (name -> dict or None), actions sent, results
-        self.recovery = {'done': self._values['recovery'] == 'off', 'statuses': {},
-                         'unknown': [], 'actions': [], 'results': {}, 'half_applied': []}
+        #: the dry runs, the two-phase commits and the recovery, over the clients above
+        self.coordinator = CommitCoordinator(
+            self.fleet.names, _AdmissionTransport(self), self.get_logger(),
+            stopping=self._stopping.is_set, recovery_mode=self._values['recovery'])
         self._recover_timer = None
         if not self.recovery['done']:
             self._recover_timer = self.create_timer(
                 max(1e-3, float(v['recovery_delay'])), self._on_recover_timer)
+
+    @property
+    def recovery(self) -> dict:
+        """The report of the recovery after a restart (:attr:`CommitCoordinator.recovery`)."""
+        return self.coordinator.recovery
+
+    @property
+    def transactions(self) -> list:
+        """The finished Transactions, newest last (the last 20)."""
+        return self.coordinator.transactions
 
     def signed_reservation(self, req, namespace: str):
         """``req`` (a ReserveSetpoint request) signed with the dispatcher key for the inverter
@@ -289,97 +402,10 @@ class DispatcherNode(Node):
             self.get_logger().error(f'recovery failed: {exc!r}')
 
     def _recover(self) -> None:
-        """Recovery after a restart (docs/fleet.md section 5), under the request lock.
-
-        STATUS to every inverter that has not answered one yet (bounded by
-        ``call_timeout``); once every inverter answered, the actions of
-        :func:`inv_fleet.commit.recovery_actions` for the transactions this process does
-        not know: ABORT of their reservations (``recovery`` abort or restore) and, with
-        ``recovery`` restore, the RESTORE of inverters where one committed but not
-        everywhere (with abort these are only reported: a later admit at one inverter is
-        indistinguishable from a transaction that died half-way). Reported in
-        ``self.recovery`` and the log.
-        """
-        rec = self.recovery
-        if rec['done']:
-            return
-        timeout = float(self.get_parameter('call_timeout').value)
-        deadline = time.monotonic() + timeout
-        pending = []
-        for s in self.fleet.inverters:
-            if rec['statuses'].get(s.name) is not None:
-                continue
-            cli = self._reserve_clients[s.name]
-            if not cli.service_is_ready():
-                continue
-            ev = threading.Event()
-            fut = cli.call_async(ReserveSetpoint.Request(op=ReserveSetpoint.Request.STATUS,
-                                                         txn_id=''))
-            fut.add_done_callback(lambda _f, ev=ev: ev.set())
-            pending.append((s.name, fut, ev))
-        for name, fut, ev in pending:
-            if not ev.wait(max(0.0, deadline - time.monotonic())):
-                self._reserve_clients[name].remove_pending_request(fut)
-                continue
-            r = fut.result()
-            if r is not None:
-                rec['statuses'][name] = {'state': r.state, 'txn_id': r.txn_id,
-                                         'previous': (r.previous_p, r.previous_q)}
-        if any(rec['statuses'].get(n) is None for n in self.fleet.names):
-            return                         # again at the next attempt / request
-        known = {t.txn_id for t in self.transactions}
-        statuses = {n: (st if st['txn_id'] not in known else None)
-                    for n, st in rec['statuses'].items()}
-        acts = tpc.recovery_actions(rec['statuses'])
-        acts = [a for a in acts if a.txn_id not in known]
-        rec['unknown'] = sorted({st['txn_id'] for st in statuses.values()
-                                 if st is not None and st['state'] in ('reserved', 'committed')
-                                 and st['txn_id']})
-        rec['half_applied'] = sorted({a.txn_id for a in acts if a.op == tpc.RESTORE})
-        if self._values['recovery'] != 'restore':
-            acts = [a for a in acts if a.op != tpc.RESTORE]
-        rec['actions'] = acts
-        deadline = time.monotonic() + timeout
-        sent = []
-        for a in acts:
-            if a.op == tpc.RESTORE:
-                cli = self._adm_clients[a.inverter]
-                ns = self.fleet.get(a.inverter).namespace
-                req = self.signed(RequestSetpoint.Request(p_ref=a.p, q_ref=a.q, mode='sampled',
-                                                          dry_run=False), ns)
-            else:
-                cli = self._reserve_clients[a.inverter]
-                req = self.signed_reservation(      # unsigned ABORTs are refused
-                    ReserveSetpoint.Request(op=ReserveSetpoint.Request.ABORT, txn_id=a.txn_id),
-                    self.fleet.get(a.inverter).namespace)
-            ev = threading.Event()
-            fut = cli.call_async(req)
-            fut.add_done_callback(lambda _f, ev=ev: ev.set())
-            sent.append((a, fut, ev))
-        for a, fut, ev in sent:
-            key = f'{a.inverter}:{a.op}:{a.txn_id}'
-            if not ev.wait(max(0.0, deadline - time.monotonic())):
-                rec['results'][key] = 'no answer'
-                continue
-            r = fut.result()
-            if a.op == tpc.RESTORE:
-                ok = bool(r.scheduled) and not r.refused
-                rec['results'][key] = 'ok' if ok else f'refused: {r.error or r.certificate.reason}'
-            else:
-                rec['results'][key] = 'ok' if r.ok else f'refused: {r.reason}'
-        rec['done'] = True
-        log = self.get_logger()
-        if rec['unknown']:
-            log.warning(f'recovery: transactions not known to this dispatcher: '
-                        f'{", ".join(rec["unknown"])}; sent: '
-                        + (', '.join(f'{k} -> {v}' for k, v in rec['results'].items())
-                           or 'nothing')
-                        + (f'; half-applied (restore not enabled, every inverter is on a '
-                           f'certified setpoint): {", ".join(rec["half_applied"])}'
-                           if rec['half_applied'] and self._values['recovery'] != 'restore'
-                           else ''))
-        else:
-            log.info('recovery: no unknown transaction at any inverter')
+        """One round of the recovery after a restart (docs/fleet.md section 5), under the
+        request lock: :meth:`CommitCoordinator.recover`, each wait bounded by
+        ``call_timeout``."""
+        self.coordinator.recover(float(self.get_parameter('call_timeout').value))
 
     def _on_measurement(self, name: str, data: bytes) -> None:
         self._latest[name] = data           # decoded only when a request needs it
@@ -479,10 +505,14 @@ class DispatcherNode(Node):
         want_bound = bool(self._values['bound'])
         self.last_timing = {'search_s': d.compute_time_s}
         if d.shares is not None and request.dry_run:
-            pending = self._send_dry_runs(d, x0s, meta, plan=bool(request.plan))
+            out = self._share_msgs(d, x0s, meta)
+            runs = self.coordinator.send_dry_runs(
+                {sh.name: (sh.p_ref, sh.q_ref) for sh in out}, plan=bool(request.plan),
+                timeout=float(self.get_parameter('call_timeout').value))
             if want_bound:
                 d = self._bounded(d, x0s)
-            shares = self._collect_dry_runs(pending)
+            shares = _reported(out, self.coordinator.collect_dry_runs(runs))
+            self.last_timing['admissions_s'] = time.perf_counter() - runs.t_send
             self._fill(response, d)
             response.shares = shares
             reason = d.reason
@@ -555,162 +585,19 @@ class DispatcherNode(Node):
         return out
 
     def _commit(self, d, x0s, meta, *, plan: bool = False):
-        """Two-phase commit of the split ``d``: (Share list, the finished Transaction).
-
-        ``plan``: every reservation op carries ``plan`` (each admission plans a share that
-        one step does not reach from its own prediction at the switch; the share then
-        reports the admission's plan), and a compensating RESTORE asks with ``plan``.
-        Bounded: the transaction is final by ``prepare + commit + restore timeouts``
-        after its start (the loop also stops a little after that bound).
-        """
-        import queue
-        import uuid
+        """Two-phase commit of the split ``d`` (:meth:`CommitCoordinator.commit`, the
+        timeouts and lead from the parameters): (Share list, the finished Transaction)."""
         out = self._share_msgs(d, x0s, meta)
-        by_name = {sh.name: sh for sh in out}
         g = self.get_parameter
-        shares = {sh.name: (sh.p_ref, sh.q_ref) for sh in out}
-        txn = tpc.Transaction(f'txn-{uuid.uuid4().hex[:12]}', shares, dict(shares),
-                              now=time.time(), lead=float(g('commit_lead').value),
-                              prepare_timeout=float(g('prepare_timeout').value),
-                              commit_timeout=float(g('commit_timeout').value),
-                              restore_timeout=float(g('restore_timeout').value))
         steps = int(g('switch_steps').value)
-        switch_step = (max(m[0] for m in meta) + steps) if steps > 0 else 0
-        replies: queue.Queue = queue.Queue()
-        ops = {tpc.PREPARE: ReserveSetpoint.Request.PREPARE,
-               tpc.COMMIT: ReserveSetpoint.Request.COMMIT,
-               tpc.ABORT: ReserveSetpoint.Request.ABORT}
-
-        def send(actions):
-            for a in actions:
-                ns = next(s.namespace for s in self.fleet.inverters if s.name == a.inverter)
-                if a.op == tpc.RESTORE:
-                    cli = self._adm_clients[a.inverter]
-                    req = self.signed(RequestSetpoint.Request(p_ref=a.p, q_ref=a.q,
-                                                              mode='sampled', dry_run=False,
-                                                              plan=plan), ns)
-                else:
-                    cli = self._reserve_clients[a.inverter]
-                    req = self.signed_reservation(ReserveSetpoint.Request(
-                        op=ops[a.op], txn_id=a.txn_id, p_ref=a.p, q_ref=a.q, mode='sampled',
-                        plan=plan, switch_time=a.switch_time, deadline=a.deadline,
-                        switch_step=switch_step), ns)
-                if not cli.service_is_ready():
-                    continue                   # silent: the phase timeout handles it
-                fut = cli.call_async(req)
-                fut.add_done_callback(lambda f, a=a: replies.put((a, f)))
-
-        send(txn.start())
-        hard_end = txn.end_bound + 0.5
-        while not txn.done and time.time() < hard_end and not self._stopping.is_set():
-            try:
-                a, f = replies.get(timeout=0.005)
-            except queue.Empty:
-                send(txn.on_tick(time.time()))
-                continue
-            r = f.result()
-            if r is None:
-                continue
-            if a.op == tpc.RESTORE:
-                ok = bool(r.scheduled) and not r.refused
-                why = r.error or ('' if ok else f'restore not certified: {r.certificate.reason}')
-            else:
-                ok, why = bool(r.ok), r.reason
-                if a.op == tpc.PREPARE:
-                    sh = by_name[a.inverter]
-                    sh.answered = True
-                    if ok:
-                        sh.certificate = r.certificate
-                        self._plan_of_reply(sh, r, plan)
-                    elif plan and r.plan_status:
-                        sh.plan_status = r.plan_status
-                elif a.op == tpc.COMMIT and ok:
-                    # re-certified at COMMIT; carries the id the controller applies
-                    by_name[a.inverter].certificate = r.certificate
-                    self._plan_of_reply(by_name[a.inverter], r, plan)
-            prev = (r.previous_p, r.previous_q) if a.op == tpc.PREPARE and ok else None
-            send(txn.on_reply(a.inverter, a.op, ok, why, time.time(), previous=prev))
-            send(txn.on_tick(time.time()))
-        if self._stopping.is_set() and not txn.done:
-            self.get_logger().warning(f'{txn.txn_id}: abandoned in phase {txn.phase} (the '
-                                      'node is stopping): reservations expire at their '
-                                      'deadline, the next start recovers the rest')
-        for name, (state, why) in txn.states().items():
-            sh = by_name[name]
-            sh.admitted = state == 'committed' and txn.phase == 'committed'
-            if not sh.admitted:
-                sh.error = f'{state}: {why}' if why else state
-        for t, text in txn.log:
-            self.get_logger().info(f'{txn.txn_id}: {text}')
-        self.transactions = (self.transactions + [txn])[-20:]
-        return out, txn
-
-    @staticmethod
-    def _plan_of_reply(sh, r, plan: bool) -> None:
-        """The admission's own plan of the share (a PREPARE's or COMMIT's reply) into
-        the Share: its status, duration and segments (direct: none)."""
-        if not plan:
-            return
-        sh.plan_status = r.plan_status
-        sh.plan_duration_steps = int(r.plan_duration_steps)
-        sh.segments = list(r.segments)
-
-    def _ask_admissions(self, d, x0s, meta) -> list:
-        """Dry-run every share at its inverter's admission, in parallel, bounded."""
-        return self._collect_dry_runs(self._send_dry_runs(d, x0s, meta))
-
-    def _send_dry_runs(self, d, x0s, meta, plan: bool = False):
-        """Send every share's dry run (asynchronous): the pending state for
-        :meth:`_collect_dry_runs`."""
-        timeout = float(self.get_parameter('call_timeout').value)
-        t_send = time.perf_counter()
-        deadline = time.monotonic() + timeout
-        out, futs = self._share_msgs(d, x0s, meta), []
-        for i, s in enumerate(self.fleet.inverters):
-            sh = out[i]
-            cli = self._adm_clients[s.name]
-            if not cli.service_is_ready() and not cli.wait_for_service(
-                    timeout_sec=max(0.0, deadline - time.monotonic())):
-                sh.error = (f'timeout: {topics.qualified(s.namespace, topics.REQUEST_SETPOINT)} '
-                            f'not available within {timeout:g} s')
-                futs.append(None)
-                continue
-            req = self.signed(RequestSetpoint.Request(p_ref=sh.p_ref, q_ref=sh.q_ref,
-                                                      mode='sampled', dry_run=True, plan=plan),
-                              s.namespace)
-            ev = threading.Event()
-            fut = cli.call_async(req)
-            fut.add_done_callback(lambda _f, ev=ev: ev.set())
-            futs.append((fut, ev))
-        return out, futs, deadline, timeout, t_send
-
-    def _collect_dry_runs(self, pending) -> list:
-        """Wait (bounded by ``call_timeout`` from the send) for the dry runs' answers."""
-        out, futs, deadline, timeout, t_send = pending
-        for i, (sh, f) in enumerate(zip(out, futs)):
-            if f is None:
-                continue
-            fut, ev = f
-            if not ev.wait(max(0.0, deadline - time.monotonic())):
-                self._adm_clients[sh.name].remove_pending_request(fut)
-                sh.error = f'timeout: no answer from {sh.name}\'s admission within {timeout:g} s'
-                continue
-            r = fut.result()
-            sh.answered = True
-            if r.refused:
-                sh.error = f'refused by its admission: {r.error}'
-                continue
-            sh.certificate = r.certificate
-            sh.admitted = bool(r.admitted)
-            if r.plan_status:            # the admission's own plan, from its prediction
-                sh.plan_status = r.plan_status
-                sh.plan_duration_steps = int(r.plan_duration_steps)
-                sh.segments = list(r.segments)
-            if not r.admitted:
-                sh.error = (f'rejected by its admission: {r.certificate.reason}'
-                            + (f' ({r.error})' if r.error else ''))
-        self.last_timing['admissions_s'] = time.perf_counter() - t_send
-        return out
+        txn, reports = self.coordinator.commit(
+            {sh.name: (sh.p_ref, sh.q_ref) for sh in out}, plan=plan,
+            switch_step=(max(m[0] for m in meta) + steps) if steps > 0 else 0,
+            lead=float(g('commit_lead').value),
+            prepare_timeout=float(g('prepare_timeout').value),
+            commit_timeout=float(g('commit_timeout').value),
+            restore_timeout=float(g('restore_timeout').value))
+        return _reported(out, reports), txn
 
     def destroy_node(self):
         self._stopping.set()          # an in-flight commit is abandoned, as by a kill
