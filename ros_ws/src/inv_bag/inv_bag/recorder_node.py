@@ -8,7 +8,8 @@ message and written in batches, ``log_time`` = node clock at the callback,
 owner adds it to (the demo's single-threaded one); the owner calls :meth:`Recorder.close`
 (or ``destroy_node``). As a process (``recorder_node`` / ``python -m
 inv_bag.recorder_node``) it finishes the file on SIGINT/SIGTERM after taking every
-message already delivered to its subscriptions.
+message already delivered to its subscriptions. The parameters below are data in
+:mod:`inv_bag.recorder_config`, parsed and checked there (ROS-free).
 
 Parameters (read-only, set at start)
 ------------------------------------
@@ -51,7 +52,6 @@ source_timestamps : bool
 
 from __future__ import annotations
 
-import datetime as _dt
 import importlib
 import json
 import signal
@@ -60,7 +60,6 @@ import sys
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -71,39 +70,13 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType)
 
-from inv_ros.topics import suite_topics
 from inv_bag.mcap_bag import BagWriter
+from inv_bag.recorder_config import (DEFAULT_TOPICS, PARAMS, Param, bag_path,
+                                     config_from_values, describe, parse_topic, topic_spec)
 from inv_bag.qos import QosProfile
 from inv_bag.split_bag import SplitBagWriter
 
-__all__ = ['DEFAULT_TOPICS', 'Recorder', 'RecorderConfig', 'default_output', 'main',
-           'parse_topic', 'validate_config']
-
-#: The suite's topics in its default namespace (names from inv_ros.topics).
-DEFAULT_TOPICS = tuple(f'{name}:{type_}' for name, type_ in suite_topics().items())
-
-_COMPRESSIONS = ('zstd', 'lz4', 'none')
-_RELIABILITIES = ('reliable', 'best_effort')
-
-
-@dataclass(frozen=True)
-class RecorderConfig:
-    """The recorder's parameters, checked by :func:`validate_config`."""
-
-    output: str
-    topics: tuple[tuple[str, str | None], ...]   # (topic, type or None: from the graph)
-    qos_depth: int = 1000
-    reliability: str = 'reliable'
-    chunk_size: int = 128 * 1024
-    compression: str = 'zstd'
-    flush_period: float = 1.0
-    discovery_period: float = 0.5
-    source_timestamps: bool = True
-    max_bag_size: int = 0            # bytes per file, 0 = no split by size
-    max_bag_duration: float = 0.0    # s per file, 0 = no split by duration
-    batch: int = 256                 # messages queued per write to the file (1 = at once)
-    status_period: float = 60.0      # s between "recording: ..." log lines, 0 = none
-
+__all__ = ['Recorder', 'main']
 
 def _starts_with_header(type_name: str) -> bool:
     """True if the type's first field is a std_msgs/Header (its stamp leads the CDR)."""
@@ -130,70 +103,6 @@ def _header_stamp_ns(data: bytes, default: int) -> int:
     return sec * 1_000_000_000 + nsec
 
 
-def parse_topic(spec: str | tuple[str, str | None]) -> tuple[str, str | None]:
-    """``'/t:pkg/msg/T'`` or ``('/t', 'pkg/msg/T')`` or ``'/t'`` -> (topic, type or None)."""
-    if isinstance(spec, tuple):
-        topic, type_name = spec
-    else:
-        topic, _, type_name = str(spec).partition(':')
-    topic = topic.strip()
-    type_name = (type_name or '').strip() or None
-    if type_name is not None and type_name.count('/') == 1:  # pkg/Type -> pkg/msg/Type
-        pkg, name = type_name.split('/')
-        type_name = f'{pkg}/msg/{name}'
-    return topic, type_name
-
-
-def validate_config(cfg: RecorderConfig) -> list[str]:
-    """Reasons the configuration is refused (empty if valid)."""
-    problems = []
-    if not cfg.topics:
-        problems.append('topics is empty: give at least one "/topic[:pkg/msg/Type]"')
-    seen = set()
-    for topic, type_name in cfg.topics:
-        if not topic.startswith('/') or len(topic) < 2:
-            problems.append(f'topic {topic!r} must be an absolute name such as /inverter/command')
-        if topic in seen:
-            problems.append(f'topic {topic} is listed twice')
-        seen.add(topic)
-        if type_name is not None and type_name.count('/') != 2:
-            problems.append(f'type {type_name!r} of {topic} must be pkg/msg/Type')
-    if cfg.qos_depth < 1:
-        problems.append(f'qos_depth must be >= 1, got {cfg.qos_depth}')
-    if cfg.reliability not in _RELIABILITIES:
-        problems.append(f'reliability must be one of {_RELIABILITIES}, got {cfg.reliability!r}')
-    if not 4096 <= cfg.chunk_size <= 64 * 2**20:
-        problems.append(f'chunk_size must be in [4096, 67108864] bytes, got {cfg.chunk_size}')
-    if cfg.compression not in _COMPRESSIONS:
-        problems.append(f'compression must be one of {_COMPRESSIONS}, got {cfg.compression!r}')
-    if not cfg.flush_period >= 0.0:
-        problems.append(f'flush_period must be >= 0 s, got {cfg.flush_period}')
-    if not cfg.discovery_period > 0.0:
-        problems.append(f'discovery_period must be > 0 s, got {cfg.discovery_period}')
-    if cfg.max_bag_size != 0 and cfg.max_bag_size < cfg.chunk_size:
-        problems.append(f'max_bag_size must be 0 (no limit) or >= chunk_size '
-                        f'({cfg.chunk_size} B), got {cfg.max_bag_size}')
-    if not cfg.max_bag_duration >= 0.0:
-        problems.append(f'max_bag_duration must be >= 0 s (0 = no limit), '
-                        f'got {cfg.max_bag_duration}')
-    if not cfg.status_period >= 0.0:
-        problems.append(f'status_period must be >= 0 s (0 = none), got {cfg.status_period}')
-    if not 1 <= cfg.batch <= 100_000:
-        problems.append(f'batch must be in [1, 100000] messages, got {cfg.batch}')
-    return problems
-
-
-def default_output(directory: str | Path = 'bags') -> Path:
-    """``bags/run_<UTC time>.mcap`` (a free name) under the working directory."""
-    stamp = _dt.datetime.now(_dt.timezone.utc).strftime('%Y%m%dT%H%M%SZ')
-    base = Path(directory) / f'run_{stamp}.mcap'
-    path, i = base, 1
-    while path.exists():
-        path = base.with_name(f'run_{stamp}_{i}.mcap')
-        i += 1
-    return path
-
-
 def _message_class(type_name: str):
     package, namespace, name = type_name.split('/')
     module = importlib.import_module(f'{package}.{namespace}')
@@ -208,6 +117,19 @@ def _duration(d) -> tuple[int, int]:
 def _policy_name(value) -> str:
     name = getattr(value, 'name', None)
     return name.lower() if name else 'unknown'
+
+
+def _descriptor(p: Param) -> ParameterDescriptor:
+    """The read-only ROS descriptor of one recorder parameter."""
+    ranges = {}
+    if p.kind == 'int' and p.low is not None:
+        ranges['integer_range'] = [IntegerRange(from_value=int(p.low), to_value=int(p.high))]
+    elif p.kind == 'float' and p.low is not None:
+        ranges['floating_point_range'] = [FloatingPointRange(from_value=float(p.low),
+                                                             to_value=float(p.high))]
+    elif p.kind == 'strings':
+        ranges['type'] = ParameterType.PARAMETER_STRING_ARRAY
+    return ParameterDescriptor(description=p.description, read_only=True, **ranges)
 
 
 def qos_from_rclpy(q) -> QosProfile:
@@ -241,66 +163,21 @@ class Recorder(Node):
                  batch: int = 256, status_period: float = 60.0,
                  node_name: str = 'recorder') -> None:
         super().__init__(node_name, context=context)
-        topic_specs = [s if isinstance(s, str) else f'{s[0]}:{s[1] or ""}'.rstrip(':')
-                       for s in (DEFAULT_TOPICS if topics is None else topics)]
-
-        def ro(description, **ranges):
-            return ParameterDescriptor(description=description, read_only=True, **ranges)
-
-        p = self.declare_parameter
-        output_p = p('output', str(output), ro(
-            'bag path; empty = bags/run_<UTC time>.mcap under the working directory'))
-        topics_p = p('topics', topic_specs, ro(
-            '"/topic:pkg/msg/Type" or "/topic" (type from the graph)',
-            type=ParameterType.PARAMETER_STRING_ARRAY))
-        depth_p = p('qos_depth', int(qos_depth), ro(
-            'subscription history depth (KEEP_LAST), messages',
-            integer_range=[IntegerRange(from_value=1, to_value=1_000_000)]))
-        rel_p = p('reliability', reliability, ro('reliable | best_effort'))
-        chunk_p = p('chunk_size', int(chunk_size), ro(
-            'uncompressed bytes per MCAP chunk',
-            integer_range=[IntegerRange(from_value=4096, to_value=64 * 2**20)]))
-        comp_p = p('compression', compression, ro('zstd | lz4 | none'))
-        flush_p = p('flush_period', float(flush_period), ro(
-            'forced chunk flush period, s (0 = never); bounds the loss on SIGKILL',
-            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0)]))
-        disc_p = p('discovery_period', float(discovery_period), ro(
-            'graph look-up period for topics given without a type, s',
-            floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0)]))
-        src_p = p('source_timestamps', bool(source_timestamps), ro(
-            'publish_time from the DDS source timestamp (false: = receive time; '
-            'required on rclpy EventsExecutor)'))
-
-        size_p = p('max_bag_size', int(max_bag_size), ro(
-            'split: bytes per file (rosbag2 max_bag_size), 0 = no limit',
-            integer_range=[IntegerRange(from_value=0, to_value=2**62)]))
-        dur_p = p('max_bag_duration', float(max_bag_duration), ro(
-            'split: seconds of recording per file (rosbag2 max_bag_duration), 0 = no limit',
-            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e9)]))
-        batch_p = p('batch', int(batch), ro(
-            'messages queued before one batched write to the file (1 = each at once); the '
-            'queue is also written by every flush, counts() and close()',
-            integer_range=[IntegerRange(from_value=1, to_value=100_000)]))
-        status_p = p('status_period', float(status_period), ro(
-            's between log lines saying where and how much the recorder has written (0 = none)',
-            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=86400.0)]))
-
-        cfg = RecorderConfig(
-            output=output_p.value,
-            topics=tuple(parse_topic(s) for s in topics_p.value),
-            qos_depth=depth_p.value, reliability=rel_p.value, chunk_size=chunk_p.value,
-            compression=comp_p.value, flush_period=flush_p.value,
-            discovery_period=disc_p.value, source_timestamps=src_p.value,
-            max_bag_size=size_p.value, max_bag_duration=dur_p.value,
-            batch=batch_p.value, status_period=status_p.value)
-        problems = validate_config(cfg)
-        if problems:
-            raise ValueError('recorder parameters refused: ' + '; '.join(problems))
+        defaults = dict(output=str(output), qos_depth=int(qos_depth), reliability=reliability,
+                        chunk_size=int(chunk_size), compression=compression,
+                        flush_period=float(flush_period),
+                        discovery_period=float(discovery_period),
+                        source_timestamps=bool(source_timestamps),
+                        max_bag_size=int(max_bag_size),
+                        max_bag_duration=float(max_bag_duration), batch=int(batch),
+                        status_period=float(status_period),
+                        topics=[topic_spec(s) for s in
+                                (DEFAULT_TOPICS if topics is None else topics)])
+        cfg = config_from_values({p.name: self.declare_parameter(
+            p.name, defaults[p.name], _descriptor(p)).value for p in PARAMS})
         self.config = cfg
-        self.path = Path(cfg.output) if cfg.output else default_output()
-        self._split = cfg.max_bag_size > 0 or cfg.max_bag_duration > 0
-        if self._split and self.path.suffix == '.mcap':   # rosbag2: a directory of files
-            self.path = self.path.with_suffix('')
+        self.path = bag_path(cfg)
+        self._split = cfg.split
         self._qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=cfg.qos_depth,
             reliability=(ReliabilityPolicy.RELIABLE if cfg.reliability == 'reliable'
@@ -332,13 +209,7 @@ class Recorder(Node):
         self._now_ns = (lambda: now().nanoseconds) if sim_time else time.time_ns
         for topic, type_name in cfg.topics:
             self.record(topic, type_name)
-        limits = [f'{cfg.max_bag_size / 1e6:g} MB' if cfg.max_bag_size else '',
-                  f'{cfg.max_bag_duration:g} s' if cfg.max_bag_duration else '']
-        split = (f'; split into {self.path}/{self.path.name}_<n>.mcap at '
-                 + ' or '.join(x for x in limits if x) + ' per file') if self._split else ''
-        self.get_logger().info(
-            f'recording {len(cfg.topics)} topics to {self._bag.path} (depth {cfg.qos_depth}, '
-            f'{cfg.compression} chunks of {cfg.chunk_size} B{split})')
+        self.get_logger().info(describe(cfg, self.path, self._bag.path))
 
     def _on_split(self, closed: Path, messages: int, size: int, nxt: Path) -> None:
         self.get_logger().info(f'split: closed {closed} ({messages} messages, '
