@@ -66,7 +66,8 @@ def test_the_monitor_catches_the_fault(runs):
 
 def test_replay_recertify_reproduces_certificates_and_flags(runs):
     (_, bag, run), _ = runs
-    from inv_bag.audit import envelope_flags, recertify
+    from inv_bag.audit import envelope_flags
+    from inv_bag.recertify import recertify
     rep = recertify(run.decisions)
     assert rep.ok and len(rep.items) == 3
     assert envelope_flags(run) == [run.decisions[1]['cert_id']]

@@ -134,7 +134,8 @@ def test_plan_executed_under_an_adversarial_grid_and_forged_plan_refused(ros_con
     finally:
         s.close()
     # recorded, re-certified (the plan as a plan) and audited like single setpoints
-    from inv_bag.audit import audit, recertify
+    from inv_bag.audit import audit
+    from inv_bag.recertify import recertify
     from inv_bag.bagdata import load_run
     run = load_run(bag)
     (d,) = [d for d in run.decisions if d['plan_status'] == 'planned']

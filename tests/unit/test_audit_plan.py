@@ -12,7 +12,8 @@ import math
 import numpy as np
 import pytest
 
-from inv_bag.audit import audit, plan_schedule
+from inv_bag.audit import audit
+from inv_bag.reproof import plan_schedule
 from inv_bag.bagdata import RunData
 from inv_core import PlantParams
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS

@@ -249,7 +249,7 @@ def _decision(cert, seq=1):
 
 
 def test_recertify_uses_the_margin_a_decision_was_made_with():
-    from inv_bag.audit import recertify
+    from inv_bag.recertify import recertify
     from inv_certificate.envelope import assumptions_of
     _, old = _window_point()
     assert assumptions_of(old) == {'margin': LEGACY_EPS}

@@ -1,14 +1,9 @@
-"""Re-certification and audit of a recorded run (ROS-free, over decoded data).
+"""The audit of a recorded run (ROS-free, over decoded data).
 
 Input is a :class:`inv_bag.bagdata.RunData` (decoded with ``mcap_ros2``, see
 :func:`inv_bag.bagdata.load_run`); nothing here trusts the nodes' code paths
 beyond the shared model and law of ``inv_core`` and the certificate.
 
-* :func:`recertify`: every recorded admission decision (``/inverter/decisions``)
-  run through :func:`inv_certificate.certificate.certify` again, with the
-  certificate's own x0, x_ref, gain, period, plant parameters and mode; the
-  decision and the worst-case U range must agree (1e-6 V), and the certificate
-  must be for the setpoint that was requested.
 * :func:`audit`: from the recorded measurements, commands, acknowledgements and
   truth:
 
@@ -35,6 +30,12 @@ beyond the shared model and law of ``inv_core`` and the certificate.
   Steps whose measured V_G lies outside the certified bounds [vg_min, vg_max]
   break the certificate's premise: violations there are reported apart
   (``outside_bounds``) and do not fail the audit.
+
+Each check is one function (``_check_truth``, ``_applied_commands``, ``_check_law``,
+``_check_start_steps``, ``_check_plans``) over the decoded run and the setpoint in force
+per step (``_setpoints_in_force``); the re-proofs of the controller's own rules (plan
+switches, fallback plans, late applications) are :mod:`inv_bag.reproof`, the
+re-certification of the recorded decisions :mod:`inv_bag.recertify`.
 """
 
 from __future__ import annotations
@@ -47,145 +48,10 @@ import numpy as np
 
 from inv_core import PlantParams, control_input
 
-__all__ = ['RecertifyItem', 'RecertifyReport', 'recertify', 'Check', 'AuditReport', 'audit',
-           'envelope_flags', 'plan_schedule']
+from inv_bag.reproof import (fallback_id, late_application, plan_recertify, plan_schedule,
+                             rederive_fallback)
 
-#: Modes whose admission is applied by the suite (see inv_admission.admission.SOUND_MODES).
-_SOUND = ('sampled',)
-
-
-def _same(a, b, tol: float) -> bool:
-    a, b = float(a), float(b)
-    if math.isnan(a) or math.isnan(b):
-        return math.isnan(a) and math.isnan(b)
-    if math.isinf(a) or math.isinf(b):
-        return a == b
-    return abs(a - b) <= tol
-
-
-# --------------------------------------------------------------------------- recertify
-
-@dataclass(frozen=True)
-class RecertifyItem:
-    """One recorded decision and its re-certification."""
-
-    seq: int
-    request: tuple            # (P_ref, Q_ref) requested
-    mode: str
-    cert_id: str
-    recorded_admitted: bool
-    recorded_range: tuple     # (u_min_worst, u_max_worst), V
-    admitted: bool | None     # re-certification (None: it raised)
-    u_range: tuple | None
-    problems: tuple           # sentences; empty = match
-
-    @property
-    def ok(self) -> bool:
-        return not self.problems
-
-
-@dataclass
-class RecertifyReport:
-    items: list = field(default_factory=list)
-    refused: list = field(default_factory=list)     # (seq, request, error): no certificate
-    tol: float = 1e-6
-
-    @property
-    def mismatches(self) -> list:
-        return [i for i in self.items if not i.ok]
-
-    @property
-    def ok(self) -> bool:
-        return not self.mismatches
-
-    def lines(self) -> list[str]:
-        out = [f'recertify: {len(self.items)} certified decisions re-run, '
-               f'{len(self.mismatches)} mismatches (tolerance {self.tol:g} V); '
-               f'{len(self.refused)} refused requests carry no certificate']
-        for i in self.items:
-            rec = f'[{i.recorded_range[0]:.6f}, {i.recorded_range[1]:.6f}]'
-            new = '-' if i.u_range is None else f'[{i.u_range[0]:.6f}, {i.u_range[1]:.6f}]'
-            word = {True: 'admitted', False: 'rejected', None: 'error'}
-            out.append(f'  #{i.seq:<4d} [{i.request[0]:9.2f}, {i.request[1]:9.2f}] {i.mode:10s} '
-                       f'recorded {word[i.recorded_admitted]:8s} {rec}  re-run '
-                       f'{word[i.admitted]:8s} {new}  {"OK" if i.ok else "MISMATCH"}')
-            for p in i.problems:
-                out.append(f'          {p}')
-        for seq, req, err in self.refused:
-            out.append(f'  #{seq:<4d} [{req[0]:9.2f}, {req[1]:9.2f}] refused: {err}')
-        out.append(f'recertify: {"PASSED" if self.ok else "FAILED"}')
-        return out
-
-    def __str__(self) -> str:
-        return '\n'.join(self.lines())
-
-
-def recertify(decisions, *, tol: float = 1e-6) -> RecertifyReport:
-    """Re-run every recorded decision's certificate (see the module docstring).
-
-    Parameters
-    ----------
-    decisions : list of dict
-        ``RunData.decisions`` (each with ``certificate``, an inv_certificate.Certificate).
-    tol : float
-        Tolerance on the worst-case U bounds, V.
-    """
-    from inv_certificate.certificate import CertificateError, certify
-    from inv_certificate.envelope import assumptions_of
-
-    rep = RecertifyReport(tol=tol)
-    for d in decisions:
-        req = (float(d['p']), float(d['q']))
-        c = d.get('certificate')
-        if d.get('refused') or not c:
-            rep.refused.append((int(d['seq']), req, d.get('error', '')))
-            continue
-        problems = []
-        rec_adm = bool(c.admitted)
-        rec_rng = (float(c.u_min_worst), float(c.u_max_worst))
-        if bool(d.get('admitted')) != rec_adm:
-            problems.append(f'the decision says admitted={bool(d.get("admitted"))} but its '
-                            f'certificate says {rec_adm}')
-        x_ref = list(c.x_ref) if len(c.x_ref) == 2 else [math.nan, math.nan]
-        if not all(_same(a, b, 1e-9 * max(1.0, abs(b))) for a, b in zip(x_ref, req)):
-            problems.append(f'the certificate is for setpoint {list(x_ref)}, the request was '
-                            f'{list(req)}')
-        if d.get('scheduled') and not (rec_adm and c.mode in _SOUND and not d.get('dry_run')):
-            problems.append('scheduled although its certificate is no admission proof '
-                            f'(admitted={rec_adm}, mode={c.mode!r}, '
-                            f'dry_run={d.get("dry_run")})')
-        adm, rng = None, None
-        segs = tuple(d.get('segments') or ())
-        try:
-            if d.get('plan_status') == 'planned' and segs:
-                # a plan's certificate is re-checked as a plan: trajectory, tail and holds
-                from inv_certificate.plan import plan_certificate
-                cert = plan_certificate(c.params, segs, c.x0, c.gain, float(c.ts),
-                                        **assumptions_of(c))
-                if tuple(segs[-1][1]) != tuple(x_ref):
-                    problems.append(f'the plan ends at {list(segs[-1][1])}, its certificate is '
-                                    f'for {list(x_ref)}')
-                adm = bool(cert.verified)
-            else:
-                cert = certify(c.params, x_ref, c.x0, c.gain, ts=float(c.ts), mode=c.mode,
-                               **assumptions_of(c))   # the grid envelope / noise it states
-                adm = bool(cert.admitted)
-            rng = (float(cert.u_min_worst), float(cert.u_max_worst))
-        except (CertificateError, ValueError, KeyError, TypeError) as exc:
-            problems.append(f're-certification failed: {exc}')
-        if adm is not None:
-            if adm != rec_adm:
-                problems.append(f'decision differs: recorded {"admitted" if rec_adm else "rejected"}, '
-                                f're-certified {"admitted" if adm else "rejected"}')
-            for name, a, b in (('u_min_worst', rec_rng[0], rng[0]),
-                               ('u_max_worst', rec_rng[1], rng[1])):
-                if not _same(a, b, tol):
-                    problems.append(f'{name} differs: recorded {a:.9f} V, re-certified {b:.9f} V '
-                                    f'(|diff| {abs(a - b):.3g} V > {tol:g} V)')
-        rep.items.append(RecertifyItem(int(d['seq']), req, str(c.mode),
-                                       str(d.get('cert_id', '')), rec_adm, rec_rng, adm, rng,
-                                       tuple(problems)))
-    return rep
+__all__ = ['Check', 'AuditReport', 'audit', 'envelope_flags']
 
 
 # --------------------------------------------------------------------------- audit
@@ -380,9 +246,55 @@ def _recorded_hold(cmd):
     return None
 
 
+@dataclass
+class _Recorded:
+    """What every check of :func:`audit` reads: the run's columns, their (run_id, step)
+    indexes, the plant, gain and hold setpoint, the tolerance."""
+
+    run: object
+    params: object
+    gain: object
+    hold_ref: tuple
+    rtol: float
+
+    def __post_init__(self) -> None:
+        self.m, self.c, self.t = self.run.meas, self.run.cmd, self.run.truth
+        self.mi = _index(self.m)
+        self.ci = _index(self.c)
+
+
+@dataclass
+class _InForce:
+    """The setpoint in force at every step, from the controller's accepted acknowledgements
+    (and its re-derived fallback plans), not from the commands themselves.
+
+    ``entries``: run_id -> sorted [(applied step, P, Q, certificate id, gain)];
+    ``schedules``: (run_id, certificate id) -> [(segment, step it took effect)] of every
+    started plan; ``plan_segs``: certificate id -> its segments; ``seen``: run_id -> the
+    sorted steps the controller computed a command for.
+    """
+
+    rec: _Recorded
+    entries: dict
+    schedules: dict
+    plan_segs: dict
+    seen: dict
+
+    def at(self, run_id: int, step: int):
+        """(P_ref, Q_ref, certificate id, gain) in force at ``step`` of run ``run_id``."""
+        hold = self.rec.hold_ref
+        ref = (float(hold[0]), float(hold[1]), '', self.rec.gain)
+        for s, p, q, cid, g in self.entries.get(run_id, ()):
+            if s <= step:
+                # a controller gain change (its ack id 'gain-change-N') changes K only
+                ref = (ref[0], ref[1], ref[2], g) if cid.startswith('gain-change-') \
+                    else (p, q, cid, g)
+        return ref
+
+
 def audit(run, *, rtol: float = 1e-6, hold_ref=None, params: PlantParams | None = None,
           gain=None) -> AuditReport:
-    """Audit a decoded run (see the module docstring).
+    """Audit a decoded run (see the module docstring): one function per check, in order.
 
     Parameters
     ----------
@@ -398,27 +310,39 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=None, params: PlantParams | None 
     """
     rep = AuditReport()
     params, gain = _recorded_setup(run, params, gain)
-    m, c, t = run.meas, run.cmd, run.truth
     if hold_ref is None:
-        hold_ref = _recorded_hold(c) or (0.0, 0.0)
+        hold_ref = _recorded_hold(run.cmd) or (0.0, 0.0)
         if tuple(hold_ref) != (0.0, 0.0):
             rep.notes.append(f'hold setpoint [{hold_ref[0]:g}, {hold_ref[1]:g}] (before any '
                              'certificate) as the first such command serves it: the bag does '
                              "not record the controller's hold_ref")
-    mi = _index(m)
-    ti = _index(t)
-    ci = _index(c)
+    rec = _Recorded(run, params, gain, hold_ref, rtol)
     if params is None:
         rep.notes.append('no certificate in the bag: plant parameters and gain unknown, the '
                          'law check used the truth topic\'s limits only')
+    in_force = _setpoints_in_force(rep, rec)
+    _check_truth(rep, rec)                                   # 1. the truth topic
+    _applied_commands(rep, rec.m, rec.c, rec.t, rec.mi, params,    # 1b. what really happened
+                      params.u_min if params is not None else None,
+                      params.u_max if params is not None else None, rtol)
+    _timing_policy(rep, run)
+    _check_law(rep, rec, in_force)                           # 2. the control law
+    acks = _check_start_steps(rep, rec, in_force)            # 3. applied at start_step
+    _check_plans(rep, rec, in_force)                         # 4. plans re-proved
+    _note_foreign_setpoints(rep, run, acks)
+    return rep
 
-    # -- setpoint in force, from the controller's accepted acknowledgements
-    in_force: dict = {}     # run_id -> sorted [(applied_step, p, q, cert_id, gain)]
+
+def _setpoints_in_force(rep, rec: _Recorded) -> _InForce:
+    """The setpoint in force per step, from the controller's accepted acknowledgements; the
+    controller's fallback plans re-derived (a note says why one could not be)."""
+    run, gain = rec.run, rec.gain
+    entries: dict = {}      # run_id -> sorted [(applied_step, p, q, cert_id, gain)]
     plan_segs = {sp['cert_id']: tuple(sp.get('segments') or ()) for sp in run.setpoints}
     stopped = {(int(a['run_id']), str(a['id'])): int(a['step']) for a in run.acks
                if a.get('plan_phase') == 'stopped'}
     seen: dict = {}         # run_id -> sorted steps the controller computed a command for
-    for r, k in zip(c.get('run_id', ()), c.get('step', ())):
+    for r, k in zip(rec.c.get('run_id', ()), rec.c.get('step', ())):
         seen.setdefault(int(r), []).append(int(k))
     for v in seen.values():
         v.sort()
@@ -437,44 +361,39 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=None, params: PlantParams | None 
                 schedules[(rid, cid)] = sched
                 for i, k in sched:
                     p, q = segs[i][1]
-                    in_force.setdefault(rid, []).append((k, float(p), float(q), cid, g))
+                    entries.setdefault(rid, []).append((k, float(p), float(q), cid, g))
                 continue
             if a.get('plan_phase') == 'completed':
                 continue                  # the last segment, already in force from the plan
-            if _fallback_id(a):
+            if fallback_id(a):
                 continue                  # the controller's own fallback plan: below
-            in_force.setdefault(rid, []).append(
+            entries.setdefault(rid, []).append(
                 (int(a['step']), float(a['p']), float(a['q']), cid, g))
-    for v in in_force.values():
+    for v in entries.values():
         v.sort(key=lambda e: e[0])
     # the controller's proved fallback (its stop rule, docs/plans.md): not on the setpoint
     # topic, so re-derived here from the recorded state at the step it started and the
     # reference in force then, as the controller derives it (fallback_plan is deterministic)
     for a in run.acks:
-        fid = _fallback_id(a)
+        fid = fallback_id(a)
         if not fid:
             continue
         rid, k = int(a['run_id']), int(a['step'])
-        got = _rederive_fallback(run, a, fid, rid, k, mi, m, params, gain, hold_ref,
-                                 in_force.get(rid, ()), seen.get(rid, ()))
+        got = rederive_fallback(run, a, fid, rid, k, rec.mi, rec.m, rec.params, gain,
+                                 rec.hold_ref, entries.get(rid, ()), seen.get(rid, ()))
         if isinstance(got, str):
             rep.notes.append(got)
             continue
-        g = gain if gain is not None else None
         for step_, p_, q_ in got:
-            in_force.setdefault(rid, []).append((step_, p_, q_, fid, g))
-        in_force[rid].sort(key=lambda e: e[0])
+            entries.setdefault(rid, []).append((step_, p_, q_, fid, gain))
+        entries[rid].sort(key=lambda e: e[0])
+    return _InForce(rec, entries, schedules, plan_segs, seen)
 
-    def setpoint_at(run_id: int, step: int):
-        ref = (float(hold_ref[0]), float(hold_ref[1]), '', gain)
-        for s, p, q, cid, g in in_force.get(run_id, ()):
-            if s <= step:
-                # a controller gain change (its ack id 'gain-change-N') changes K only
-                ref = (ref[0], ref[1], ref[2], g) if cid.startswith('gain-change-') \
-                    else (p, q, cid, g)
-        return ref
 
-    # -- 1. truth: no violation under an admitted setpoint
+def _check_truth(rep, rec: _Recorded) -> None:
+    """1. The simulator's truth topic: no violation under an admitted setpoint (steps with
+    V_G outside the certified bounds counted apart)."""
+    t, params = rec.t, rec.params
     chk = rep.check('truth topic: no violation under admitted setpoints')
     for i in range(len(t.get('step', ()))):
         if t['cert'][i] == '':
@@ -491,13 +410,11 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=None, params: PlantParams | None 
                                 f'outside [{t["u_min"][i]:g}, {t["u_max"][i]:g}] V with V_G = '
                                 f'{vg:.4f} V under {t["cert"][i]}')
 
-    # -- 1b. what really happened: the command each truth step applied, its true U
-    u_lo = params.u_min if params is not None else None
-    u_hi = params.u_max if params is not None else None
-    _applied_commands(rep, m, c, t, mi, params, u_lo, u_hi, rtol)
-    _timing_policy(rep, run)
 
-    # -- 2. the control law, per command
+def _check_law(rep, rec: _Recorded, in_force: _InForce) -> None:
+    """2. Every command: its own U field is |u|/V_G of its measurement, it serves the
+    setpoint in force, and it is the control law from its measurement."""
+    m, c, mi, params, rtol = rec.m, rec.c, rec.mi, rec.params, rec.rtol
     chk_law = rep.check('commands match the control law')
     chk_claim = rep.check("each command's own U field = |u|/V_G of its measurement")
     missing = 0
@@ -515,7 +432,7 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=None, params: PlantParams | None 
         if not math.isclose(u_mag, float(c['u_mag'][i]), rel_tol=rtol):
             chk_claim.failures.append(f'{where}: |u|/V_G = {u_mag:.9f} V, the command says '
                                       f'{float(c["u_mag"][i]):.9f} V')
-        p_ref, q_ref, cid, g = setpoint_at(*key)
+        p_ref, q_ref, cid, g = in_force.at(*key)
         # the law
         if c['cert'][i] != cid or not (math.isclose(c['p_ref'][i], p_ref, rel_tol=1e-12, abs_tol=1e-9)
                                        and math.isclose(c['q_ref'][i], q_ref, rel_tol=1e-12,
@@ -539,7 +456,13 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=None, params: PlantParams | None 
         rep.notes.append(f'{missing} commands have no recorded measurement of their step '
                          '(not checked)')
 
-    # -- 3. applied setpoints took effect at their start_step
+
+def _check_start_steps(rep, rec: _Recorded, in_force: _InForce) -> dict:
+    """3. Every scheduled setpoint took effect at its certificate's start_step, or, applied
+    later, is certified from the recorded measurement of the step it took effect. Returns
+    the first acknowledgement of every id (for :func:`_note_foreign_setpoints`)."""
+    run, m, c, ci, mi = rec.run, rec.m, rec.c, rec.ci, rec.mi
+    params, gain = rec.params, rec.gain
     chk_s = rep.check('applied setpoints took effect at their start_step')
     acks = {}
     for a in run.acks:
@@ -567,8 +490,8 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=None, params: PlantParams | None 
                              f'{a["reason"]}')
             continue
         if a.get('plan_phase') and int(a['step']) != start:
-            why = _plan_recertify(a, plan_segs.get(cid, ()), schedules.get((int(a['run_id']),
-                                                                               cid), ()),
+            why = plan_recertify(a, in_force.plan_segs.get(cid, ()),
+                                  in_force.schedules.get((int(a['run_id']), cid), ()),
                                   mi, m, params, gain, only_start=True)
             if why:
                 chk_s.failures.append(f'{cid}: plan planned for step {start}, started at step '
@@ -583,7 +506,7 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=None, params: PlantParams | None 
             # controller re-verified it from its measured state at the step it applied it;
             # that is inside the proof if an independent re-certification from the recorded
             # measurement of that step admits it too
-            why = _late_application(a, int(a['step']), mi, m, params, gain)
+            why = late_application(a, int(a['step']), mi, m, params, gain)
             if why:
                 chk_s.failures.append(f'{cid}: planned for step {start}, applied at step '
                                       f'{a["step"]}: {why}')
@@ -598,19 +521,31 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=None, params: PlantParams | None 
             if i is not None and (c['cert'][i] == cid) != want:
                 chk_s.failures.append(f'{cid}: the command of step {step} '
                                       f'{"does not carry" if want else "already carries"} it')
-    # -- 4. plans: the remaining plan re-proved from the recorded state at every switch
-    if schedules:
-        chk_p = rep.check('plans re-certified from the recorded state at their start and '
-                          'every switch')
-        for a in run.acks:
-            if not (a['accepted'] and a.get('plan_phase') == 'started'):
-                continue
-            key = (int(a['run_id']), str(a['id']))
-            sched = schedules.get(key, ())
-            chk_p.checked += len(sched)
-            why = _plan_recertify(a, plan_segs.get(key[1], ()), sched, mi, m, params, gain)
-            if why:
-                chk_p.failures.append(f'{key[1]}: {why}')
+    return acks
+
+
+def _check_plans(rep, rec: _Recorded, in_force: _InForce) -> None:
+    """4. Every started plan: the remaining plan re-proved from the recorded measurement
+    at its start and at every switch (only when the run has plans)."""
+    if not in_force.schedules:
+        return
+    chk_p = rep.check('plans re-certified from the recorded state at their start and '
+                      'every switch')
+    for a in rec.run.acks:
+        if not (a['accepted'] and a.get('plan_phase') == 'started'):
+            continue
+        key = (int(a['run_id']), str(a['id']))
+        sched = in_force.schedules.get(key, ())
+        chk_p.checked += len(sched)
+        why = plan_recertify(a, in_force.plan_segs.get(key[1], ()), sched, rec.mi, rec.m,
+                              rec.params, rec.gain)
+        if why:
+            chk_p.failures.append(f'{key[1]}: {why}')
+
+
+def _note_foreign_setpoints(rep, run, acks: dict) -> None:
+    """A note for setpoints on the topic that no recorded decision made (and how many of
+    them the controller accepted after its own re-verification)."""
     known = {d['cert_id'] for d in run.decisions if d.get('certificate')}
     foreign = [sp for sp in run.setpoints if sp['cert_id'] not in known]
     if foreign:
@@ -618,133 +553,6 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=None, params: PlantParams | None 
         rep.notes.append(f'{len(foreign)} setpoints on /inverter/setpoint match no recorded '
                          f'decision; the controller accepted {len(acc)} of them after '
                          're-verifying them itself')
-    return rep
-
-
-def _fallback_id(ack) -> str:
-    """The id of the controller's fallback plan this ack starts ('' if none): a plan stopped
-    (or a restart) whose reason says a fallback plan runs."""
-    reason = str(ack.get('reason', ''))
-    if 'fallback plan of' not in reason:
-        return ''
-    cid = str(ack['id'])
-    if ack.get('plan_phase') == 'stopped':
-        return cid.split('/')[0] + '/fallback'
-    if ack.get('plan_phase') == 'started' and ack.get('accepted') and cid.endswith('/fallback'):
-        return cid
-    return ''
-
-
-def _rederive_fallback(run, ack, fid, rid, k, mi, m, params, gain, hold_ref, entries, seen):
-    """``[(step, P_ref, Q_ref)]`` of the fallback ``fid`` started at step ``k``, or a note why
-    it could not be re-derived."""
-    from inv_certificate.certificate import CertificateError
-    from inv_certificate.plan import fallback_plan
-    cert = ack.get('certificate')
-    ts = float(cert.ts) if cert is not None else None
-    if ts is None:
-        ts = next((float(d['certificate'].ts) for d in run.decisions if d.get('certificate')),
-                  None)
-    i = mi.get((rid, k))
-    if params is None or gain is None or ts is None or i is None:
-        return (f'{fid}: the fallback plan started at step {k} could not be re-derived (no '
-                'plant parameters, gain, period or recorded measurement of that step)')
-    if ack.get('plan_phase') == 'started':          # after a restart: to the hold setpoint
-        ref = (float(hold_ref[0]), float(hold_ref[1]))
-    else:                                            # the reference in force before the stop
-        ref = (float(hold_ref[0]), float(hold_ref[1]))
-        for s_, p_, q_, cid_, _g in entries:
-            if s_ < k and not cid_.startswith('gain-change-'):
-                ref = (p_, q_)
-    x = (float(m['p'][i]), float(m['q'][i]))
-    try:
-        fb = fallback_plan(params, x, gain, ts=ts, hold=ref)
-    except CertificateError as exc:
-        return f'{fid}: the fallback plan started at step {k} could not be re-derived: {exc}'
-    if fb.status not in ('direct', 'planned'):
-        return (f'{fid}: the fallback plan started at step {k} could not be re-derived: '
-                f'{fb.reason}')
-    end = next((int(b['step']) for b in run.acks if str(b['id']) == fid and int(b['run_id'])
-                == rid and b.get('plan_phase') == 'stopped' and int(b['step']) > k), None)
-    sched = plan_schedule(k, fb.segments, seen, end)
-    return [(s_, float(fb.segments[j][1][0]), float(fb.segments[j][1][1])) for j, s_ in sched]
-
-
-def plan_schedule(start: int, segments, steps_seen, end=None) -> list:
-    """The switches of a plan as the controller takes them: ``[(segment, step)]``.
-
-    Segment 0 at ``start``; segment j is due ``s_j - s_{j-1}`` steps after the previous
-    switch and takes effect at the first step >= its due step in ``steps_seen`` (sorted:
-    the steps the controller computed a command for); a switch at or after ``end`` (the
-    step of the plan's stop) never happens.
-    """
-    out = [(0, int(start))]
-    at = int(start)
-    for j in range(1, len(segments)):
-        due = at + int(segments[j][0]) - int(segments[j - 1][0])
-        i = bisect.bisect_left(steps_seen, due)
-        if i >= len(steps_seen):
-            break
-        k = int(steps_seen[i])
-        if end is not None and k >= end:
-            break
-        out.append((j, k))
-        at = k
-    return out
-
-
-def _plan_recertify(ack, segments, sched, mi, m, params, gain, only_start=False) -> str:
-    """'' if the plan of ``ack`` verifies (``plan_certificate``, exact, trajectory, tail and
-    holds) from the recorded measurement at its start and at every switch of ``sched``
-    (the remaining segments re-based there, the controller's rule), else why not."""
-    from inv_certificate.certificate import CertificateError
-    from inv_certificate.envelope import assumptions_of
-    from inv_certificate.plan import plan_certificate
-    cert = ack.get('certificate')
-    if cert is None or params is None or gain is None or not segments:
-        return 'no re-verification certificate (or plan) recorded with the acknowledgement'
-    kw = assumptions_of(cert)
-    kw.pop('x0_box', None)
-    if kw.get('noise') is not None:
-        kw['x0_box'] = (kw['noise'].p, kw['noise'].q)
-    for j, k in (sched[:1] if only_start else sched):
-        i = mi.get((int(ack['run_id']), int(k)))
-        if i is None:
-            return f'no recorded measurement of step {k} (segment {j}) to re-certify from'
-        x = (float(m['p'][i]), float(m['q'][i]))
-        s0 = int(segments[j][0])
-        rest = tuple((int(s) - s0, (float(v[0]), float(v[1]))) for s, v in segments[j:])
-        try:
-            c = plan_certificate(params, rest, x, gain, float(cert.ts), **kw)
-        except CertificateError as exc:
-            return f'segment {j} at step {k}: cannot be re-certified: {exc}'
-        if not c.verified:
-            return (f'segment {j} at step {k}: the remaining plan does not verify from the '
-                    f'recorded state [{x[0]:.3f}, {x[1]:.3f}]: {c.reason}')
-    return ''
-
-
-def _late_application(ack, step, mi, m, params, gain) -> str:
-    """'' if a setpoint applied at ``step`` (later than planned) is certified from the recorded
-    measurement of that step (mode sampled, the recorded certificate's assumptions), else why
-    not."""
-    from inv_certificate.certificate import CertificateError, certify
-    from inv_certificate.envelope import assumptions_of
-    cert = ack.get('certificate')
-    if cert is None or params is None or gain is None:
-        return 'no re-verification certificate recorded with the acknowledgement'
-    if ack.get('plan_phase'):
-        return 'a plan applied late is not re-checked by the audit'
-    i = mi.get((int(ack['run_id']), int(step)))
-    if i is None:
-        return f'no recorded measurement of step {step} to re-certify from'
-    x = (float(m['p'][i]), float(m['q'][i]))
-    try:
-        c = certify(params, tuple(cert.x_ref), x, gain, ts=cert.ts, mode='sampled',
-                    **assumptions_of(cert))
-    except CertificateError as exc:
-        return f'cannot be re-certified from the state of step {step}: {exc}'
-    return '' if c.admitted else f'not certified from the state of step {step}: {c.reason}'
 
 
 # --------------------------------------------------------------------------- grid envelope

@@ -9,7 +9,7 @@ Modes (see docs/replay.md):
   X times faster; ``--fast``: as fast as possible). Prints progress and the
   counts per topic.
 * ``--recertify``: every recorded admission decision re-run through the
-  certificate (:func:`inv_bag.audit.recertify`); ``--audit``: also the
+  certificate (:func:`inv_bag.recertify.recertify`); ``--audit``: also the
   violation, control-law and switching checks (:func:`inv_bag.audit.audit`).
   Exit 1 on any mismatch. Nothing is published in these modes. A fleet bag (one suite
   per inverter namespace) is checked suite by suite, decoded in one pass;
@@ -237,7 +237,8 @@ def _check(path, *, do_audit: bool, tol: float, out, keys=None, namespace=None) 
 
 def _check_run(run, where, *, do_audit: bool, tol: float, out, keys=None) -> int:
     """Re-certify (and audit) one suite's decoded run; exit status."""
-    from inv_bag.audit import audit, recertify
+    from inv_bag.audit import audit
+    from inv_bag.recertify import recertify
     for note in run.notes:
         print(f'{where}: {note}', file=out)
     if run.undecodable:                  # malformed messages that were on the wire

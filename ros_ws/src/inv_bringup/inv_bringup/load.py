@@ -16,7 +16,7 @@ checked:
   do not agree; a dry run that was scheduled; ...);
 * inconsistent: the decision does not follow from the state the service used:
   the certificate is re-run with its own x0, gain, period and parameters
-  (:func:`inv_bag.audit.recertify`) and must give the same decision and
+  (:func:`inv_bag.recertify.recertify`) and must give the same decision and
   worst-case U range (1e-6 V); a valid request refused, or an invalid one
   (non-finite, out of range, unknown mode) not refused, also counts. A valid
   request refused because the measurement is stale (an overloaded suite) is
@@ -216,7 +216,7 @@ def _valid(req: LoadRequest, max_abs_power: float) -> bool:
 
 def _check(call: _Call, *, tol: float, max_abs_power: float) -> tuple[str, str]:
     """('malformed' | 'inconsistent' | '', why) for one answered call."""
-    from inv_bag.audit import recertify
+    from inv_bag.recertify import recertify
     from inv_ros.conversions import certificate_from_msg
     r, req = call.response, call.request
     valid = _valid(req, max_abs_power)

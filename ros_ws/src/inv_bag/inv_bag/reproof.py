@@ -1,0 +1,142 @@
+"""The audit's re-proofs of the controller's own rules (ROS-free, over decoded data).
+
+What the controller decided at run time, re-derived from the recording alone: the steps
+at which a plan's switches took effect (:func:`plan_schedule`), the proof of a plan from
+the recorded state at its start and every switch (:func:`plan_recertify`), the
+controller's proved fallback plan (:func:`fallback_id`, :func:`rederive_fallback`) and a
+setpoint applied later than planned (:func:`late_application`). Used by
+:func:`inv_bag.audit.audit`.
+"""
+
+from __future__ import annotations
+
+import bisect
+
+__all__ = ['fallback_id', 'late_application', 'plan_recertify', 'plan_schedule',
+           'rederive_fallback']
+
+
+def fallback_id(ack) -> str:
+    """The id of the controller's fallback plan this ack starts ('' if none): a plan stopped
+    (or a restart) whose reason says a fallback plan runs."""
+    reason = str(ack.get('reason', ''))
+    if 'fallback plan of' not in reason:
+        return ''
+    cid = str(ack['id'])
+    if ack.get('plan_phase') == 'stopped':
+        return cid.split('/')[0] + '/fallback'
+    if ack.get('plan_phase') == 'started' and ack.get('accepted') and cid.endswith('/fallback'):
+        return cid
+    return ''
+
+
+def rederive_fallback(run, ack, fid, rid, k, mi, m, params, gain, hold_ref, entries, seen):
+    """``[(step, P_ref, Q_ref)]`` of the fallback ``fid`` started at step ``k``, or a note why
+    it could not be re-derived."""
+    from inv_certificate.certificate import CertificateError
+    from inv_certificate.plan import fallback_plan
+    cert = ack.get('certificate')
+    ts = float(cert.ts) if cert is not None else None
+    if ts is None:
+        ts = next((float(d['certificate'].ts) for d in run.decisions if d.get('certificate')),
+                  None)
+    i = mi.get((rid, k))
+    if params is None or gain is None or ts is None or i is None:
+        return (f'{fid}: the fallback plan started at step {k} could not be re-derived (no '
+                'plant parameters, gain, period or recorded measurement of that step)')
+    if ack.get('plan_phase') == 'started':          # after a restart: to the hold setpoint
+        ref = (float(hold_ref[0]), float(hold_ref[1]))
+    else:                                            # the reference in force before the stop
+        ref = (float(hold_ref[0]), float(hold_ref[1]))
+        for s_, p_, q_, cid_, _g in entries:
+            if s_ < k and not cid_.startswith('gain-change-'):
+                ref = (p_, q_)
+    x = (float(m['p'][i]), float(m['q'][i]))
+    try:
+        fb = fallback_plan(params, x, gain, ts=ts, hold=ref)
+    except CertificateError as exc:
+        return f'{fid}: the fallback plan started at step {k} could not be re-derived: {exc}'
+    if fb.status not in ('direct', 'planned'):
+        return (f'{fid}: the fallback plan started at step {k} could not be re-derived: '
+                f'{fb.reason}')
+    end = next((int(b['step']) for b in run.acks if str(b['id']) == fid and int(b['run_id'])
+                == rid and b.get('plan_phase') == 'stopped' and int(b['step']) > k), None)
+    sched = plan_schedule(k, fb.segments, seen, end)
+    return [(s_, float(fb.segments[j][1][0]), float(fb.segments[j][1][1])) for j, s_ in sched]
+
+
+def plan_schedule(start: int, segments, steps_seen, end=None) -> list:
+    """The switches of a plan as the controller takes them: ``[(segment, step)]``.
+
+    Segment 0 at ``start``; segment j is due ``s_j - s_{j-1}`` steps after the previous
+    switch and takes effect at the first step >= its due step in ``steps_seen`` (sorted:
+    the steps the controller computed a command for); a switch at or after ``end`` (the
+    step of the plan's stop) never happens.
+    """
+    out = [(0, int(start))]
+    at = int(start)
+    for j in range(1, len(segments)):
+        due = at + int(segments[j][0]) - int(segments[j - 1][0])
+        i = bisect.bisect_left(steps_seen, due)
+        if i >= len(steps_seen):
+            break
+        k = int(steps_seen[i])
+        if end is not None and k >= end:
+            break
+        out.append((j, k))
+        at = k
+    return out
+
+
+def plan_recertify(ack, segments, sched, mi, m, params, gain, only_start=False) -> str:
+    """'' if the plan of ``ack`` verifies (``plan_certificate``, exact, trajectory, tail and
+    holds) from the recorded measurement at its start and at every switch of ``sched``
+    (the remaining segments re-based there, the controller's rule), else why not."""
+    from inv_certificate.certificate import CertificateError
+    from inv_certificate.envelope import assumptions_of
+    from inv_certificate.plan import plan_certificate
+    cert = ack.get('certificate')
+    if cert is None or params is None or gain is None or not segments:
+        return 'no re-verification certificate (or plan) recorded with the acknowledgement'
+    kw = assumptions_of(cert)
+    kw.pop('x0_box', None)
+    if kw.get('noise') is not None:
+        kw['x0_box'] = (kw['noise'].p, kw['noise'].q)
+    for j, k in (sched[:1] if only_start else sched):
+        i = mi.get((int(ack['run_id']), int(k)))
+        if i is None:
+            return f'no recorded measurement of step {k} (segment {j}) to re-certify from'
+        x = (float(m['p'][i]), float(m['q'][i]))
+        s0 = int(segments[j][0])
+        rest = tuple((int(s) - s0, (float(v[0]), float(v[1]))) for s, v in segments[j:])
+        try:
+            c = plan_certificate(params, rest, x, gain, float(cert.ts), **kw)
+        except CertificateError as exc:
+            return f'segment {j} at step {k}: cannot be re-certified: {exc}'
+        if not c.verified:
+            return (f'segment {j} at step {k}: the remaining plan does not verify from the '
+                    f'recorded state [{x[0]:.3f}, {x[1]:.3f}]: {c.reason}')
+    return ''
+
+
+def late_application(ack, step, mi, m, params, gain) -> str:
+    """'' if a setpoint applied at ``step`` (later than planned) is certified from the recorded
+    measurement of that step (mode sampled, the recorded certificate's assumptions), else why
+    not."""
+    from inv_certificate.certificate import CertificateError, certify
+    from inv_certificate.envelope import assumptions_of
+    cert = ack.get('certificate')
+    if cert is None or params is None or gain is None:
+        return 'no re-verification certificate recorded with the acknowledgement'
+    if ack.get('plan_phase'):
+        return 'a plan applied late is not re-checked by the audit'
+    i = mi.get((int(ack['run_id']), int(step)))
+    if i is None:
+        return f'no recorded measurement of step {step} to re-certify from'
+    x = (float(m['p'][i]), float(m['q'][i]))
+    try:
+        c = certify(params, tuple(cert.x_ref), x, gain, ts=cert.ts, mode='sampled',
+                    **assumptions_of(cert))
+    except CertificateError as exc:
+        return f'cannot be re-certified from the state of step {step}: {exc}'
+    return '' if c.admitted else f'not certified from the state of step {step}: {c.reason}'
