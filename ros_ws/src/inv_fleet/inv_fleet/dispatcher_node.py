@@ -39,24 +39,27 @@ from __future__ import annotations
 import math
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import rclpy
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from inv_auth.signed import (FleetRequestFields, RequestFields, ReservationFields,
+                             read_fields, sign_message)
+from inv_auth.verifiers import MALFORMED, Refusal
 from inv_core import ParamSpec
 from inv_interfaces.msg import Measurement, Share
 from inv_interfaces.srv import RequestFleet, RequestSetpoint, ReserveSetpoint
 from inv_ros import topics
 from inv_ros.cdr import MEASUREMENT
-from inv_ros.nodemain import run_node
+from inv_ros.nodemain import default_executor, run_node
 from inv_ros.rosparam import declare
 from inv_ros.spin import SpinThread
 
 from inv_fleet import commit as tpc
 from inv_fleet.coordinator import DRY_RUN, Answer, CommitCoordinator
+from inv_fleet.credentials import dispatcher_key, fleet_verifier
 from inv_fleet.dispatch import dispatch, with_bound
 from inv_fleet.fleet_model import DispatchError, FleetModel, Unit
 from inv_fleet.fleet import FleetError, load_fleet
@@ -109,44 +112,6 @@ SPECS = (
     ParamSpec('max_clock_skew', 2.0, 'a signed fleet request stamped further in the future is '
               'refused', 's', 0.0, 60.0, read_only=True),
 )
-
-
-def _dispatcher_key(v):
-    """The dispatcher's private key from the path parameters, None if there is no file.
-
-    Raises ValueError (KeyFileError) with one line for a file that exists but is not a
-    usable private key (group/world readable, not Ed25519).
-    """
-    from inv_auth.keys import KeyPaths, load_private_key
-    paths = KeyPaths.resolve(v['keys_dir'] or None)
-    f = Path(v['dispatcher_key_file']).expanduser() if v['dispatcher_key_file'] else \
-        paths.keys_dir / 'dispatcher.key'
-    if not f.exists():
-        return None
-    return load_private_key(f, what='dispatcher key')
-
-
-def _fleet_verifier(v, own_key, namespace):
-    """The check of operator-signed fleet requests (docs/security.md §4b): trusted operators
-    from ``trusted_keys_dir`` (none if it does not exist: then only unsigned dry runs pass),
-    never the dispatcher's own key; nonces in ``KEYS_DIR/state/fleet.nonces`` when the key
-    directory exists (else in memory)."""
-    from inv_auth.signed import FleetRequestFields
-    from inv_auth.verifiers import NonceVerifier
-    from inv_auth.keys import KeyPaths, key_id, load_trusted_keys
-    from inv_auth.node_auth import state_file
-    from inv_auth.noncestore import NonceStore
-    paths = KeyPaths.resolve(v['keys_dir'] or None, trusted_dir=v['trusted_keys_dir'] or None)
-    trusted = load_trusted_keys(paths.trusted_dir) if paths.trusted_dir.is_dir() else {}
-    if own_key is not None:
-        trusted.pop(key_id(own_key), None)
-    path = v['nonce_store_file'] or (state_file(paths.keys_dir, namespace, 'nonces')
-                                     if paths.keys_dir.is_dir() else None)
-    if path is not None and not v['nonce_store_file']:
-        Path(path).parent.mkdir(mode=0o700, exist_ok=True)     # DIR/state, owner only
-    return NonceVerifier(FleetRequestFields, trusted, float(v['request_window']),
-                         NonceStore(path), max_future_s=float(v['max_clock_skew']),
-                         namespace=namespace)
 
 
 def _reported(shares: list, reports: dict) -> list:
@@ -263,8 +228,8 @@ class DispatcherNode(Node):
         except FleetError as exc:
             raise ValueError(f'inv_fleet: {exc}') from None
         self._values = v
-        self.sign_key = _dispatcher_key(v)
-        self.fleet_auth = _fleet_verifier(v, self.sign_key, self.get_namespace())
+        self.sign_key = dispatcher_key(v)
+        self.fleet_auth = fleet_verifier(v, self.sign_key, self.get_namespace())
         self.model = FleetModel([Unit(s.params, s.gain, self.fleet.ts)
                                  for s in self.fleet.inverters])
         self._latest = {s.name: None for s in self.fleet.inverters}
@@ -290,7 +255,6 @@ class DispatcherNode(Node):
         # the admission calls: a private node on its own executor thread (rclpy's
         # EventsExecutor: the SingleThreadedExecutor's Python wait-set loop adds its own
         # milliseconds to every answer, measured on the load clients, bench/_floor.py)
-        from inv_ros.nodemain import default_executor
         self._client_node = rclpy.create_node('dispatcher_clients', namespace=namespace,
                                               context=self.context)
         self._adm_clients = {
@@ -336,22 +300,18 @@ class DispatcherNode(Node):
         suite ``namespace`` (unsigned without a key: every admission refuses it then)."""
         if self.sign_key is None:
             return req
-        from inv_auth.signed import ReservationFields, sign_message
         return sign_message(req, self.sign_key, ReservationFields, namespace)
 
     def _authorize(self, request, response) -> bool:
         """Check the operator's signature of a fleet request (unsigned dry runs are open);
         on a refusal fill the response (refused, auth_code, error) and return False."""
-        import time as _time
-        from inv_auth.signed import FleetRequestFields, read_fields
-        from inv_auth.verifiers import MALFORMED, Refusal
         try:
             fields = read_fields(FleetRequestFields, request)
         except (TypeError, ValueError, OverflowError, AttributeError) as exc:
             refusal = Refusal(MALFORMED, f'fleet request cannot be checked: {exc}')
         else:
             refusal = self.fleet_auth.verify(fields, request.key_id, bytes(request.signature),
-                                             _time.time_ns())
+                                             time.time_ns())
         if refusal is None:
             return True
         response.refused = True
@@ -367,7 +327,6 @@ class DispatcherNode(Node):
         (dry runs only: the admission refuses an unsigned request to apply)."""
         if self.sign_key is None:
             return req
-        from inv_auth.signed import RequestFields, sign_message
         return sign_message(req, self.sign_key, RequestFields, namespace)
 
     # ---------------------------------------------------------------- callbacks
@@ -378,7 +337,7 @@ class DispatcherNode(Node):
 
         def plans():
             try:
-                from inv_certificate.plan import warm_up
+                from inv_certificate.plan import warm_up   # the planner, loaded off the start
                 for params in {s.params for s in self.fleet.inverters}:
                     warm_up(params)
             except Exception as exc:  # noqa: BLE001  the first plan request builds it then
@@ -387,7 +346,7 @@ class DispatcherNode(Node):
         if not self._values['bound']:
             return
         try:
-            from inv_fleet.margin_bound import margin_upper_bound
+            from inv_fleet.margin_bound import margin_upper_bound   # cvxpy: optional
             margin_upper_bound(self.model, np.zeros((self.model.n, 2)), np.zeros(2))
         except Exception as exc:      # the bound is optional; never take the node down
             self.get_logger().warning(f'margin bound unavailable: {exc!r}')
