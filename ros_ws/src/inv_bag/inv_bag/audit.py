@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from inv_certificate.envelope import assumptions_of
 from inv_core import PlantParams, control_input
 
 from inv_bag.reproof import (fallback_id, late_application, plan_recertify, plan_schedule,
@@ -567,7 +568,6 @@ def envelope_flags(run, *, tol: float = 1e-9) -> list:
     satisfy ``|V_G - vg_measured| <= e + rate (s - start_step + j) ts + e + tol`` (the
     second ``e``: the error of that measurement itself). In order of decision.
     """
-    from inv_certificate.envelope import assumptions_of
     meas = run.meas
     steps = np.asarray(meas.get('step', []), dtype=np.int64)
     vgs = np.asarray(meas.get('vg', []), dtype=float)

@@ -13,6 +13,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from inv_certificate.certificate import CertificateError, certify
+from inv_certificate.envelope import assumptions_of
+from inv_certificate.plan import plan_certificate
+
 __all__ = ['RecertifyItem', 'RecertifyReport', 'recertify']
 
 #: Modes whose admission is applied by the suite (see inv_admission.admission.SOUND_MODES).
@@ -93,8 +97,6 @@ def recertify(decisions, *, tol: float = 1e-6) -> RecertifyReport:
     tol : float
         Tolerance on the worst-case U bounds, V.
     """
-    from inv_certificate.certificate import CertificateError, certify
-    from inv_certificate.envelope import assumptions_of
 
     rep = RecertifyReport(tol=tol)
     for d in decisions:
@@ -122,7 +124,6 @@ def recertify(decisions, *, tol: float = 1e-6) -> RecertifyReport:
         try:
             if d.get('plan_status') == 'planned' and segs:
                 # a plan's certificate is re-checked as a plan: trajectory, tail and holds
-                from inv_certificate.plan import plan_certificate
                 cert = plan_certificate(c.params, segs, c.x0, c.gain, float(c.ts),
                                         **assumptions_of(c))
                 if tuple(segs[-1][1]) != tuple(x_ref):

@@ -237,6 +237,7 @@ def _check(path, *, do_audit: bool, tol: float, out, keys=None, namespace=None) 
 
 def _check_run(run, where, *, do_audit: bool, tol: float, out, keys=None) -> int:
     """Re-certify (and audit) one suite's decoded run; exit status."""
+    # the checks load inv_certificate (0.7 s): only when a bag is checked, not to republish
     from inv_bag.audit import audit
     from inv_bag.recertify import recertify
     for note in run.notes:
@@ -303,7 +304,7 @@ def _namespace_topics(path, namespace, topics=None) -> list:
 
 def _check_envelopes(run, out) -> bool:
     """The grid-envelope flags recomputed from the bag equal the recorded ones."""
-    from inv_bag.audit import envelope_flags
+    from inv_bag.audit import envelope_flags   # inv_certificate (0.7 s): only when checked
     if not any(getattr(d.get('certificate'), 'envelope', None) for d in run.decisions):
         return True
     mine = envelope_flags(run)

@@ -12,6 +12,10 @@ from __future__ import annotations
 
 import bisect
 
+from inv_certificate.certificate import CertificateError, certify
+from inv_certificate.envelope import assumptions_of
+from inv_certificate.plan import fallback_plan, plan_certificate
+
 __all__ = ['fallback_id', 'late_application', 'plan_recertify', 'plan_schedule',
            'rederive_fallback']
 
@@ -33,8 +37,6 @@ def fallback_id(ack) -> str:
 def rederive_fallback(run, ack, fid, rid, k, mi, m, params, gain, hold_ref, entries, seen):
     """``[(step, P_ref, Q_ref)]`` of the fallback ``fid`` started at step ``k``, or a note why
     it could not be re-derived."""
-    from inv_certificate.certificate import CertificateError
-    from inv_certificate.plan import fallback_plan
     cert = ack.get('certificate')
     ts = float(cert.ts) if cert is not None else None
     if ts is None:
@@ -92,9 +94,6 @@ def plan_recertify(ack, segments, sched, mi, m, params, gain, only_start=False) 
     """'' if the plan of ``ack`` verifies (``plan_certificate``, exact, trajectory, tail and
     holds) from the recorded measurement at its start and at every switch of ``sched``
     (the remaining segments re-based there, the controller's rule), else why not."""
-    from inv_certificate.certificate import CertificateError
-    from inv_certificate.envelope import assumptions_of
-    from inv_certificate.plan import plan_certificate
     cert = ack.get('certificate')
     if cert is None or params is None or gain is None or not segments:
         return 'no re-verification certificate (or plan) recorded with the acknowledgement'
@@ -123,8 +122,6 @@ def late_application(ack, step, mi, m, params, gain) -> str:
     """'' if a setpoint applied at ``step`` (later than planned) is certified from the recorded
     measurement of that step (mode sampled, the recorded certificate's assumptions), else why
     not."""
-    from inv_certificate.certificate import CertificateError, certify
-    from inv_certificate.envelope import assumptions_of
     cert = ack.get('certificate')
     if cert is None or params is None or gain is None:
         return 'no re-verification certificate recorded with the acknowledgement'
