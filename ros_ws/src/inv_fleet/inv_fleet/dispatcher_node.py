@@ -58,7 +58,7 @@ from inv_ros.rosparam import declare
 from inv_ros.spin import SpinThread
 
 from inv_fleet import commit as tpc
-from inv_fleet.coordinator import DRY_RUN, Answer, CommitCoordinator
+from inv_fleet.coordinator import DRY_RUN, RECOVERY_MODES, Answer, CommitCoordinator
 from inv_fleet.credentials import dispatcher_key, fleet_verifier
 from inv_fleet.dispatch import dispatch, with_bound
 from inv_fleet.fleet_model import DispatchError, FleetModel, Unit
@@ -93,8 +93,7 @@ SPECS = (
     ParamSpec('recovery', 'abort', 'on start (and before the first request): ask every inverter '
               'for STATUS and ABORT the reservations of transactions this dispatcher does not '
               'know (abort); also RESTORE inverters where an unknown transaction committed '
-              'but not everywhere (restore); or nothing (off)', choices=('abort', 'restore',
-                                                                          'off'),
+              'but not everywhere (restore); or nothing (off)', choices=RECOVERY_MODES,
               read_only=True),
     ParamSpec('recovery_delay', 1.0, 'seconds after start of the first recovery attempt', 's',
               0.0, 600.0, read_only=True),
