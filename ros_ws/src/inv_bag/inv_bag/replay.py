@@ -9,7 +9,7 @@ Modes (see docs/replay.md):
   X times faster; ``--fast``: as fast as possible). Prints progress and the
   counts per topic.
 * ``--recertify``: every recorded admission decision re-run through the
-  certificate (:func:`inv_bag.audit.recertify`); ``--audit``: also the
+  certificate (:func:`inv_bag.recertify.recertify`); ``--audit``: also the
   violation, control-law and switching checks (:func:`inv_bag.audit.audit`).
   Exit 1 on any mismatch. Nothing is published in these modes. A fleet bag (one suite
   per inverter namespace) is checked suite by suite, decoded in one pass;
@@ -237,7 +237,9 @@ def _check(path, *, do_audit: bool, tol: float, out, keys=None, namespace=None) 
 
 def _check_run(run, where, *, do_audit: bool, tol: float, out, keys=None) -> int:
     """Re-certify (and audit) one suite's decoded run; exit status."""
-    from inv_bag.audit import audit, recertify
+    # the checks load inv_certificate (0.7 s): only when a bag is checked, not to republish
+    from inv_bag.audit import audit
+    from inv_bag.recertify import recertify
     for note in run.notes:
         print(f'{where}: {note}', file=out)
     if run.undecodable:                  # malformed messages that were on the wire
@@ -265,7 +267,7 @@ def unverified_requests(run, sa) -> list:
     """One line per recorded request whose signature does not verify: its sequence number,
     setpoint, certificate and why (the signature summary only counts them).
 
-    ``sa`` is the :class:`inv_auth.audit.SignatureAudit` of ``run``; its request items are
+    ``sa`` is the :class:`inv_auth.signature_audit.SignatureAudit` of ``run``; its request items are
     numbered in the order of the run's decisions that carry a request's signed fields.
     """
     signed = [d for d in run.decisions if d.get('auth') is not None]
@@ -302,7 +304,7 @@ def _namespace_topics(path, namespace, topics=None) -> list:
 
 def _check_envelopes(run, out) -> bool:
     """The grid-envelope flags recomputed from the bag equal the recorded ones."""
-    from inv_bag.audit import envelope_flags
+    from inv_bag.audit import envelope_flags   # inv_certificate (0.7 s): only when checked
     if not any(getattr(d.get('certificate'), 'envelope', None) for d in run.decisions):
         return True
     mine = envelope_flags(run)

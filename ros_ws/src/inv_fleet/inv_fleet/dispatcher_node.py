@@ -26,7 +26,10 @@ holds the plan and its certificate; COMMIT publishes the plan, signed, which the
 controller executes and re-verifies), and a compensating RESTORE asks with ``plan``
 too (the previous setpoint may not be one step away from a planned share).
 
-The admission calls go out on a private client node with its own executor
+The exchanges with the admissions (dry runs, the commit, the recovery) are
+:class:`inv_fleet.coordinator.CommitCoordinator`'s, ROS-free; this node supplies its
+transport (:class:`_AdmissionTransport`: a call becomes the signed service request, a
+reply an answer). The calls go out on a private client node with its own executor
 thread, so the service callback can wait for them (bounded) whatever executor
 spins this node. Nothing raises out of a callback.
 """
@@ -36,23 +39,27 @@ from __future__ import annotations
 import math
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import rclpy
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from inv_auth.signed import (FleetRequestFields, RequestFields, ReservationFields,
+                             read_fields, sign_message)
+from inv_auth.verifiers import MALFORMED, Refusal
 from inv_core import ParamSpec
 from inv_interfaces.msg import Measurement, Share
 from inv_interfaces.srv import RequestFleet, RequestSetpoint, ReserveSetpoint
 from inv_ros import topics
 from inv_ros.cdr import MEASUREMENT
-from inv_ros.nodemain import run_node
+from inv_ros.nodemain import default_executor, run_node
 from inv_ros.rosparam import declare
 from inv_ros.spin import SpinThread
 
 from inv_fleet import commit as tpc
+from inv_fleet.coordinator import DRY_RUN, RECOVERY_MODES, Answer, CommitCoordinator
+from inv_fleet.credentials import dispatcher_key, fleet_verifier
 from inv_fleet.dispatch import dispatch, with_bound
 from inv_fleet.fleet_model import DispatchError, FleetModel, Unit
 from inv_fleet.fleet import FleetError, load_fleet
@@ -86,8 +93,7 @@ SPECS = (
     ParamSpec('recovery', 'abort', 'on start (and before the first request): ask every inverter '
               'for STATUS and ABORT the reservations of transactions this dispatcher does not '
               'know (abort); also RESTORE inverters where an unknown transaction committed '
-              'but not everywhere (restore); or nothing (off)', choices=('abort', 'restore',
-                                                                          'off'),
+              'but not everywhere (restore); or nothing (off)', choices=RECOVERY_MODES,
               read_only=True),
     ParamSpec('recovery_delay', 1.0, 'seconds after start of the first recovery attempt', 's',
               0.0, 600.0, read_only=True),
@@ -107,42 +113,103 @@ SPECS = (
 )
 
 
-def _dispatcher_key(v):
-    """The dispatcher's private key from the path parameters, None if there is no file.
+def _reported(shares: list, reports: dict) -> list:
+    """``shares`` (Share messages) with what each admission reported of its share."""
+    for sh in shares:
+        rep = reports[sh.name]
+        sh.answered = sh.answered or rep.answered
+        sh.admitted = rep.admitted
+        if rep.error:
+            sh.error = rep.error
+        if rep.certificate is not None:
+            sh.certificate = rep.certificate
+        if rep.plan_status is not None:
+            sh.plan_status = rep.plan_status
+        if rep.plan_duration_steps is not None:
+            sh.plan_duration_steps = rep.plan_duration_steps
+        if rep.segments is not None:
+            sh.segments = list(rep.segments)
+    return shares
 
-    Raises ValueError (KeyFileError) with one line for a file that exists but is not a
-    usable private key (group/world readable, not Ed25519).
-    """
-    from inv_auth.keys import KeyPaths, load_private_key
-    paths = KeyPaths.resolve(v['keys_dir'] or None)
-    f = Path(v['dispatcher_key_file']).expanduser() if v['dispatcher_key_file'] else \
-        paths.keys_dir / 'dispatcher.key'
-    if not f.exists():
+
+class _AdmissionTransport:
+    """The :class:`inv_fleet.coordinator.Transport` of the dispatcher node: a Call becomes
+    the inverter's ``reserve_setpoint`` (PREPARE, COMMIT, ABORT, STATUS) or
+    ``request_setpoint`` (RESTORE, DRY_RUN) request, signed with the dispatcher key
+    (STATUS, a read, unsigned), sent on the private client node; the reply becomes an
+    Answer on the client executor's thread."""
+
+    _OPS = {tpc.PREPARE: ReserveSetpoint.Request.PREPARE,
+            tpc.COMMIT: ReserveSetpoint.Request.COMMIT,
+            tpc.ABORT: ReserveSetpoint.Request.ABORT,
+            tpc.STATUS: ReserveSetpoint.Request.STATUS}
+
+    def __init__(self, node: 'DispatcherNode') -> None:
+        self.node = node
+
+    def _client(self, call):
+        if call.op in (tpc.RESTORE, DRY_RUN):
+            return self.node._adm_clients[call.inverter]
+        return self.node._reserve_clients[call.inverter]
+
+    def where(self, call) -> str:
+        ns = self.node.fleet.get(call.inverter).namespace
+        return topics.qualified(ns, topics.REQUEST_SETPOINT if call.op in (tpc.RESTORE, DRY_RUN)
+                                else topics.RESERVE_SETPOINT)
+
+    def ready(self, call) -> bool:
+        return self._client(call).service_is_ready()
+
+    def wait_ready(self, call, timeout: float) -> bool:
+        return self._client(call).wait_for_service(timeout_sec=timeout)
+
+    def request(self, call):
+        """The signed service request of ``call``."""
+        ns = self.node.fleet.get(call.inverter).namespace
+        if call.op in (tpc.RESTORE, DRY_RUN):
+            return self.node.signed(RequestSetpoint.Request(
+                p_ref=call.p, q_ref=call.q, mode=call.mode, dry_run=call.op == DRY_RUN,
+                plan=call.plan), ns)
+        req = ReserveSetpoint.Request(
+            op=self._OPS[call.op], txn_id=call.txn_id, p_ref=call.p, q_ref=call.q,
+            mode=call.mode, plan=call.plan, switch_time=call.switch_time,
+            deadline=call.deadline, switch_step=call.switch_step)
+        return req if call.op == tpc.STATUS else self.node.signed_reservation(req, ns)
+
+    def send(self, call, done):
+        fut = self._client(call).call_async(self.request(call))
+
+        def answered(f):
+            try:
+                ans = _answer(call.op, f.result())
+            except Exception as exc:      # noqa: BLE001  never out of the executor's callback
+                self.node.get_logger().error(f'unreadable {call.op} answer from '
+                                             f'{call.inverter}: {exc!r}')
+                ans = None
+            done(ans)
+        fut.add_done_callback(answered)
+        return fut
+
+    def cancel(self, call, handle) -> None:
+        self._client(call).remove_pending_request(handle)
+
+
+def _answer(op: str, r):
+    """The coordinator's Answer from a service reply (None: no reply)."""
+    if r is None:
         return None
-    return load_private_key(f, what='dispatcher key')
-
-
-def _fleet_verifier(v, own_key, namespace):
-    """The check of operator-signed fleet requests (docs/security.md §4b): trusted operators
-    from ``trusted_keys_dir`` (none if it does not exist: then only unsigned dry runs pass),
-    never the dispatcher's own key; nonces in ``KEYS_DIR/state/fleet.nonces`` when the key
-    directory exists (else in memory)."""
-    from inv_auth.signed import FleetRequestFields
-    from inv_auth.verifiers import NonceVerifier
-    from inv_auth.keys import KeyPaths, key_id, load_trusted_keys
-    from inv_auth.node_auth import state_file
-    from inv_auth.noncestore import NonceStore
-    paths = KeyPaths.resolve(v['keys_dir'] or None, trusted_dir=v['trusted_keys_dir'] or None)
-    trusted = load_trusted_keys(paths.trusted_dir) if paths.trusted_dir.is_dir() else {}
-    if own_key is not None:
-        trusted.pop(key_id(own_key), None)
-    path = v['nonce_store_file'] or (state_file(paths.keys_dir, namespace, 'nonces')
-                                     if paths.keys_dir.is_dir() else None)
-    if path is not None and not v['nonce_store_file']:
-        Path(path).parent.mkdir(mode=0o700, exist_ok=True)     # DIR/state, owner only
-    return NonceVerifier(FleetRequestFields, trusted, float(v['request_window']),
-                         NonceStore(path), max_future_s=float(v['max_clock_skew']),
-                         namespace=namespace)
+    if op in (tpc.RESTORE, DRY_RUN):
+        return Answer(ok=(bool(r.scheduled) and not r.refused) if op == tpc.RESTORE
+                      else not r.refused,
+                      reason=r.error, admitted=bool(r.admitted), certificate=r.certificate,
+                      certificate_reason=r.certificate.reason, plan_status=r.plan_status,
+                      plan_duration_steps=int(r.plan_duration_steps),
+                      segments=tuple(r.segments))
+    return Answer(ok=bool(r.ok), reason=r.reason, certificate=r.certificate,
+                  certificate_reason=r.certificate.reason,
+                  previous=(r.previous_p, r.previous_q), state=r.state, txn_id=r.txn_id,
+                  plan_status=r.plan_status, plan_duration_steps=int(r.plan_duration_steps),
+                  segments=tuple(r.segments))
 
 
 class DispatcherNode(Node):
@@ -160,8 +227,8 @@ class DispatcherNode(Node):
         except FleetError as exc:
             raise ValueError(f'inv_fleet: {exc}') from None
         self._values = v
-        self.sign_key = _dispatcher_key(v)
-        self.fleet_auth = _fleet_verifier(v, self.sign_key, self.get_namespace())
+        self.sign_key = dispatcher_key(v)
+        self.fleet_auth = fleet_verifier(v, self.sign_key, self.get_namespace())
         self.model = FleetModel([Unit(s.params, s.gain, self.fleet.ts)
                                  for s in self.fleet.inverters])
         self._latest = {s.name: None for s in self.fleet.inverters}
@@ -187,7 +254,6 @@ class DispatcherNode(Node):
         # the admission calls: a private node on its own executor thread (rclpy's
         # EventsExecutor: the SingleThreadedExecutor's Python wait-set loop adds its own
         # milliseconds to every answer, measured on the load clients, bench/_floor.py)
-        from inv_ros.nodemain import default_executor
         self._client_node = rclpy.create_node('dispatcher_clients', namespace=namespace,
                                               context=self.context)
         self._adm_clients = {
@@ -200,7 +266,6 @@ class DispatcherNode(Node):
                 ReserveSetpoint, topics.qualified(s.namespace, topics.RESERVE_SETPOINT),
                 qos_profile=QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
             for s in self.fleet.inverters}
-        self.transactions = []          # finished Transactions, newest last (kept: 20)
         self._client_exec = default_executor(self.context)
         self._client_exec.add_node(self._client_node)
         self._client_spin = SpinThread(self._client_exec, name='dispatcher-clients').start()
@@ -210,35 +275,42 @@ class DispatcherNode(Node):
                                                    reliability=ReliabilityPolicy.RELIABLE))
         self._warm = self.create_timer(0.01, self._warm_up)
         self._stopping = threading.Event()
-        #: recovery after a restart: statuses (name -> dict or None), actions sent, results
-        self.recovery = {'done': self._values['recovery'] == 'off', 'statuses': {},
-                         'unknown': [], 'actions': [], 'results': {}, 'half_applied': []}
+        #: the dry runs, the two-phase commits and the recovery, over the clients above
+        self.coordinator = CommitCoordinator(
+            self.fleet.names, _AdmissionTransport(self), self.get_logger(),
+            stopping=self._stopping.is_set, recovery_mode=self._values['recovery'])
         self._recover_timer = None
         if not self.recovery['done']:
             self._recover_timer = self.create_timer(
                 max(1e-3, float(v['recovery_delay'])), self._on_recover_timer)
+
+    @property
+    def recovery(self) -> dict:
+        """The report of the recovery after a restart (:attr:`CommitCoordinator.recovery`)."""
+        return self.coordinator.recovery
+
+    @property
+    def transactions(self) -> list:
+        """The finished Transactions, newest last (the last 20)."""
+        return self.coordinator.transactions
 
     def signed_reservation(self, req, namespace: str):
         """``req`` (a ReserveSetpoint request) signed with the dispatcher key for the inverter
         suite ``namespace`` (unsigned without a key: every admission refuses it then)."""
         if self.sign_key is None:
             return req
-        from inv_auth.signed import ReservationFields, sign_message
         return sign_message(req, self.sign_key, ReservationFields, namespace)
 
     def _authorize(self, request, response) -> bool:
         """Check the operator's signature of a fleet request (unsigned dry runs are open);
         on a refusal fill the response (refused, auth_code, error) and return False."""
-        import time as _time
-        from inv_auth.signed import FleetRequestFields, read_fields
-        from inv_auth.verifiers import MALFORMED, Refusal
         try:
             fields = read_fields(FleetRequestFields, request)
         except (TypeError, ValueError, OverflowError, AttributeError) as exc:
             refusal = Refusal(MALFORMED, f'fleet request cannot be checked: {exc}')
         else:
             refusal = self.fleet_auth.verify(fields, request.key_id, bytes(request.signature),
-                                             _time.time_ns())
+                                             time.time_ns())
         if refusal is None:
             return True
         response.refused = True
@@ -254,7 +326,6 @@ class DispatcherNode(Node):
         (dry runs only: the admission refuses an unsigned request to apply)."""
         if self.sign_key is None:
             return req
-        from inv_auth.signed import RequestFields, sign_message
         return sign_message(req, self.sign_key, RequestFields, namespace)
 
     # ---------------------------------------------------------------- callbacks
@@ -265,7 +336,7 @@ class DispatcherNode(Node):
 
         def plans():
             try:
-                from inv_certificate.plan import warm_up
+                from inv_certificate.plan import warm_up   # the planner, loaded off the start
                 for params in {s.params for s in self.fleet.inverters}:
                     warm_up(params)
             except Exception as exc:  # noqa: BLE001  the first plan request builds it then
@@ -274,7 +345,7 @@ class DispatcherNode(Node):
         if not self._values['bound']:
             return
         try:
-            from inv_fleet.margin_bound import margin_upper_bound
+            from inv_fleet.margin_bound import margin_upper_bound   # cvxpy: optional
             margin_upper_bound(self.model, np.zeros((self.model.n, 2)), np.zeros(2))
         except Exception as exc:      # the bound is optional; never take the node down
             self.get_logger().warning(f'margin bound unavailable: {exc!r}')
@@ -289,97 +360,10 @@ class DispatcherNode(Node):
             self.get_logger().error(f'recovery failed: {exc!r}')
 
     def _recover(self) -> None:
-        """Recovery after a restart (docs/fleet.md section 5), under the request lock.
-
-        STATUS to every inverter that has not answered one yet (bounded by
-        ``call_timeout``); once every inverter answered, the actions of
-        :func:`inv_fleet.commit.recovery_actions` for the transactions this process does
-        not know: ABORT of their reservations (``recovery`` abort or restore) and, with
-        ``recovery`` restore, the RESTORE of inverters where one committed but not
-        everywhere (with abort these are only reported: a later admit at one inverter is
-        indistinguishable from a transaction that died half-way). Reported in
-        ``self.recovery`` and the log.
-        """
-        rec = self.recovery
-        if rec['done']:
-            return
-        timeout = float(self.get_parameter('call_timeout').value)
-        deadline = time.monotonic() + timeout
-        pending = []
-        for s in self.fleet.inverters:
-            if rec['statuses'].get(s.name) is not None:
-                continue
-            cli = self._reserve_clients[s.name]
-            if not cli.service_is_ready():
-                continue
-            ev = threading.Event()
-            fut = cli.call_async(ReserveSetpoint.Request(op=ReserveSetpoint.Request.STATUS,
-                                                         txn_id=''))
-            fut.add_done_callback(lambda _f, ev=ev: ev.set())
-            pending.append((s.name, fut, ev))
-        for name, fut, ev in pending:
-            if not ev.wait(max(0.0, deadline - time.monotonic())):
-                self._reserve_clients[name].remove_pending_request(fut)
-                continue
-            r = fut.result()
-            if r is not None:
-                rec['statuses'][name] = {'state': r.state, 'txn_id': r.txn_id,
-                                         'previous': (r.previous_p, r.previous_q)}
-        if any(rec['statuses'].get(n) is None for n in self.fleet.names):
-            return                         # again at the next attempt / request
-        known = {t.txn_id for t in self.transactions}
-        statuses = {n: (st if st['txn_id'] not in known else None)
-                    for n, st in rec['statuses'].items()}
-        acts = tpc.recovery_actions(rec['statuses'])
-        acts = [a for a in acts if a.txn_id not in known]
-        rec['unknown'] = sorted({st['txn_id'] for st in statuses.values()
-                                 if st is not None and st['state'] in ('reserved', 'committed')
-                                 and st['txn_id']})
-        rec['half_applied'] = sorted({a.txn_id for a in acts if a.op == tpc.RESTORE})
-        if self._values['recovery'] != 'restore':
-            acts = [a for a in acts if a.op != tpc.RESTORE]
-        rec['actions'] = acts
-        deadline = time.monotonic() + timeout
-        sent = []
-        for a in acts:
-            if a.op == tpc.RESTORE:
-                cli = self._adm_clients[a.inverter]
-                ns = self.fleet.get(a.inverter).namespace
-                req = self.signed(RequestSetpoint.Request(p_ref=a.p, q_ref=a.q, mode='sampled',
-                                                          dry_run=False), ns)
-            else:
-                cli = self._reserve_clients[a.inverter]
-                req = self.signed_reservation(      # unsigned ABORTs are refused
-                    ReserveSetpoint.Request(op=ReserveSetpoint.Request.ABORT, txn_id=a.txn_id),
-                    self.fleet.get(a.inverter).namespace)
-            ev = threading.Event()
-            fut = cli.call_async(req)
-            fut.add_done_callback(lambda _f, ev=ev: ev.set())
-            sent.append((a, fut, ev))
-        for a, fut, ev in sent:
-            key = f'{a.inverter}:{a.op}:{a.txn_id}'
-            if not ev.wait(max(0.0, deadline - time.monotonic())):
-                rec['results'][key] = 'no answer'
-                continue
-            r = fut.result()
-            if a.op == tpc.RESTORE:
-                ok = bool(r.scheduled) and not r.refused
-                rec['results'][key] = 'ok' if ok else f'refused: {r.error or r.certificate.reason}'
-            else:
-                rec['results'][key] = 'ok' if r.ok else f'refused: {r.reason}'
-        rec['done'] = True
-        log = self.get_logger()
-        if rec['unknown']:
-            log.warning(f'recovery: transactions not known to this dispatcher: '
-                        f'{", ".join(rec["unknown"])}; sent: '
-                        + (', '.join(f'{k} -> {v}' for k, v in rec['results'].items())
-                           or 'nothing')
-                        + (f'; half-applied (restore not enabled, every inverter is on a '
-                           f'certified setpoint): {", ".join(rec["half_applied"])}'
-                           if rec['half_applied'] and self._values['recovery'] != 'restore'
-                           else ''))
-        else:
-            log.info('recovery: no unknown transaction at any inverter')
+        """One round of the recovery after a restart (docs/fleet.md section 5), under the
+        request lock: :meth:`CommitCoordinator.recover`, each wait bounded by
+        ``call_timeout``."""
+        self.coordinator.recover(float(self.get_parameter('call_timeout').value))
 
     def _on_measurement(self, name: str, data: bytes) -> None:
         self._latest[name] = data           # decoded only when a request needs it
@@ -479,10 +463,14 @@ class DispatcherNode(Node):
         want_bound = bool(self._values['bound'])
         self.last_timing = {'search_s': d.compute_time_s}
         if d.shares is not None and request.dry_run:
-            pending = self._send_dry_runs(d, x0s, meta, plan=bool(request.plan))
+            out = self._share_msgs(d, x0s, meta)
+            runs = self.coordinator.send_dry_runs(
+                {sh.name: (sh.p_ref, sh.q_ref) for sh in out}, plan=bool(request.plan),
+                timeout=float(self.get_parameter('call_timeout').value))
             if want_bound:
                 d = self._bounded(d, x0s)
-            shares = self._collect_dry_runs(pending)
+            shares = _reported(out, self.coordinator.collect_dry_runs(runs))
+            self.last_timing['admissions_s'] = time.perf_counter() - runs.t_send
             self._fill(response, d)
             response.shares = shares
             reason = d.reason
@@ -555,162 +543,19 @@ class DispatcherNode(Node):
         return out
 
     def _commit(self, d, x0s, meta, *, plan: bool = False):
-        """Two-phase commit of the split ``d``: (Share list, the finished Transaction).
-
-        ``plan``: every reservation op carries ``plan`` (each admission plans a share that
-        one step does not reach from its own prediction at the switch; the share then
-        reports the admission's plan), and a compensating RESTORE asks with ``plan``.
-        Bounded: the transaction is final by ``prepare + commit + restore timeouts``
-        after its start (the loop also stops a little after that bound).
-        """
-        import queue
-        import uuid
+        """Two-phase commit of the split ``d`` (:meth:`CommitCoordinator.commit`, the
+        timeouts and lead from the parameters): (Share list, the finished Transaction)."""
         out = self._share_msgs(d, x0s, meta)
-        by_name = {sh.name: sh for sh in out}
         g = self.get_parameter
-        shares = {sh.name: (sh.p_ref, sh.q_ref) for sh in out}
-        txn = tpc.Transaction(f'txn-{uuid.uuid4().hex[:12]}', shares, dict(shares),
-                              now=time.time(), lead=float(g('commit_lead').value),
-                              prepare_timeout=float(g('prepare_timeout').value),
-                              commit_timeout=float(g('commit_timeout').value),
-                              restore_timeout=float(g('restore_timeout').value))
         steps = int(g('switch_steps').value)
-        switch_step = (max(m[0] for m in meta) + steps) if steps > 0 else 0
-        replies: queue.Queue = queue.Queue()
-        ops = {tpc.PREPARE: ReserveSetpoint.Request.PREPARE,
-               tpc.COMMIT: ReserveSetpoint.Request.COMMIT,
-               tpc.ABORT: ReserveSetpoint.Request.ABORT}
-
-        def send(actions):
-            for a in actions:
-                ns = next(s.namespace for s in self.fleet.inverters if s.name == a.inverter)
-                if a.op == tpc.RESTORE:
-                    cli = self._adm_clients[a.inverter]
-                    req = self.signed(RequestSetpoint.Request(p_ref=a.p, q_ref=a.q,
-                                                              mode='sampled', dry_run=False,
-                                                              plan=plan), ns)
-                else:
-                    cli = self._reserve_clients[a.inverter]
-                    req = self.signed_reservation(ReserveSetpoint.Request(
-                        op=ops[a.op], txn_id=a.txn_id, p_ref=a.p, q_ref=a.q, mode='sampled',
-                        plan=plan, switch_time=a.switch_time, deadline=a.deadline,
-                        switch_step=switch_step), ns)
-                if not cli.service_is_ready():
-                    continue                   # silent: the phase timeout handles it
-                fut = cli.call_async(req)
-                fut.add_done_callback(lambda f, a=a: replies.put((a, f)))
-
-        send(txn.start())
-        hard_end = txn.end_bound + 0.5
-        while not txn.done and time.time() < hard_end and not self._stopping.is_set():
-            try:
-                a, f = replies.get(timeout=0.005)
-            except queue.Empty:
-                send(txn.on_tick(time.time()))
-                continue
-            r = f.result()
-            if r is None:
-                continue
-            if a.op == tpc.RESTORE:
-                ok = bool(r.scheduled) and not r.refused
-                why = r.error or ('' if ok else f'restore not certified: {r.certificate.reason}')
-            else:
-                ok, why = bool(r.ok), r.reason
-                if a.op == tpc.PREPARE:
-                    sh = by_name[a.inverter]
-                    sh.answered = True
-                    if ok:
-                        sh.certificate = r.certificate
-                        self._plan_of_reply(sh, r, plan)
-                    elif plan and r.plan_status:
-                        sh.plan_status = r.plan_status
-                elif a.op == tpc.COMMIT and ok:
-                    # re-certified at COMMIT; carries the id the controller applies
-                    by_name[a.inverter].certificate = r.certificate
-                    self._plan_of_reply(by_name[a.inverter], r, plan)
-            prev = (r.previous_p, r.previous_q) if a.op == tpc.PREPARE and ok else None
-            send(txn.on_reply(a.inverter, a.op, ok, why, time.time(), previous=prev))
-            send(txn.on_tick(time.time()))
-        if self._stopping.is_set() and not txn.done:
-            self.get_logger().warning(f'{txn.txn_id}: abandoned in phase {txn.phase} (the '
-                                      'node is stopping): reservations expire at their '
-                                      'deadline, the next start recovers the rest')
-        for name, (state, why) in txn.states().items():
-            sh = by_name[name]
-            sh.admitted = state == 'committed' and txn.phase == 'committed'
-            if not sh.admitted:
-                sh.error = f'{state}: {why}' if why else state
-        for t, text in txn.log:
-            self.get_logger().info(f'{txn.txn_id}: {text}')
-        self.transactions = (self.transactions + [txn])[-20:]
-        return out, txn
-
-    @staticmethod
-    def _plan_of_reply(sh, r, plan: bool) -> None:
-        """The admission's own plan of the share (a PREPARE's or COMMIT's reply) into
-        the Share: its status, duration and segments (direct: none)."""
-        if not plan:
-            return
-        sh.plan_status = r.plan_status
-        sh.plan_duration_steps = int(r.plan_duration_steps)
-        sh.segments = list(r.segments)
-
-    def _ask_admissions(self, d, x0s, meta) -> list:
-        """Dry-run every share at its inverter's admission, in parallel, bounded."""
-        return self._collect_dry_runs(self._send_dry_runs(d, x0s, meta))
-
-    def _send_dry_runs(self, d, x0s, meta, plan: bool = False):
-        """Send every share's dry run (asynchronous): the pending state for
-        :meth:`_collect_dry_runs`."""
-        timeout = float(self.get_parameter('call_timeout').value)
-        t_send = time.perf_counter()
-        deadline = time.monotonic() + timeout
-        out, futs = self._share_msgs(d, x0s, meta), []
-        for i, s in enumerate(self.fleet.inverters):
-            sh = out[i]
-            cli = self._adm_clients[s.name]
-            if not cli.service_is_ready() and not cli.wait_for_service(
-                    timeout_sec=max(0.0, deadline - time.monotonic())):
-                sh.error = (f'timeout: {topics.qualified(s.namespace, topics.REQUEST_SETPOINT)} '
-                            f'not available within {timeout:g} s')
-                futs.append(None)
-                continue
-            req = self.signed(RequestSetpoint.Request(p_ref=sh.p_ref, q_ref=sh.q_ref,
-                                                      mode='sampled', dry_run=True, plan=plan),
-                              s.namespace)
-            ev = threading.Event()
-            fut = cli.call_async(req)
-            fut.add_done_callback(lambda _f, ev=ev: ev.set())
-            futs.append((fut, ev))
-        return out, futs, deadline, timeout, t_send
-
-    def _collect_dry_runs(self, pending) -> list:
-        """Wait (bounded by ``call_timeout`` from the send) for the dry runs' answers."""
-        out, futs, deadline, timeout, t_send = pending
-        for i, (sh, f) in enumerate(zip(out, futs)):
-            if f is None:
-                continue
-            fut, ev = f
-            if not ev.wait(max(0.0, deadline - time.monotonic())):
-                self._adm_clients[sh.name].remove_pending_request(fut)
-                sh.error = f'timeout: no answer from {sh.name}\'s admission within {timeout:g} s'
-                continue
-            r = fut.result()
-            sh.answered = True
-            if r.refused:
-                sh.error = f'refused by its admission: {r.error}'
-                continue
-            sh.certificate = r.certificate
-            sh.admitted = bool(r.admitted)
-            if r.plan_status:            # the admission's own plan, from its prediction
-                sh.plan_status = r.plan_status
-                sh.plan_duration_steps = int(r.plan_duration_steps)
-                sh.segments = list(r.segments)
-            if not r.admitted:
-                sh.error = (f'rejected by its admission: {r.certificate.reason}'
-                            + (f' ({r.error})' if r.error else ''))
-        self.last_timing['admissions_s'] = time.perf_counter() - t_send
-        return out
+        txn, reports = self.coordinator.commit(
+            {sh.name: (sh.p_ref, sh.q_ref) for sh in out}, plan=plan,
+            switch_step=(max(m[0] for m in meta) + steps) if steps > 0 else 0,
+            lead=float(g('commit_lead').value),
+            prepare_timeout=float(g('prepare_timeout').value),
+            commit_timeout=float(g('commit_timeout').value),
+            restore_timeout=float(g('restore_timeout').value))
+        return _reported(out, reports), txn
 
     def destroy_node(self):
         self._stopping.set()          # an in-flight commit is abandoned, as by a kill
