@@ -54,6 +54,12 @@ def _dispatcher_log(tmp_path) -> str:
     return f.read_text(errors='replace') if f.exists() else ''
 
 
+def _admit_in_background(tb, domain, p, q, keys):
+    return subprocess.Popen(tb.argv(0, admit_argv(domain, p, q, timeout=30.0, extra=keys)),
+                            env=netns.host_env(domain, [tb.address(1), tb.address(2)]),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
 def _switched(tmp_path, answer) -> bool:
     """True once the host clock is past the switch time of the transaction ``answer`` names
     (the dispatcher logs it: 'txn-...: prepare at N inverters, switch at T')."""
@@ -92,16 +98,24 @@ def test_fleet_across_three_namespaces_commits_and_survives_faults(tmp_path):
     ffile = _fleet_file(tmp_path)
     fleet = load_fleet(ffile)
     bag = tmp_path / 'hosts.mcap'
-    # recovery 'abort' (the default): a restarted dispatcher aborts what it does not know
+    # recovery 'abort' (the default): a restarted dispatcher aborts what it does not know;
+    # every commit holds 1 s between PREPARE and COMMIT (fault injection), and the
+    # reservations last 8 s (commit_lead), longer than a dispatcher restart
     cmds = fleet_commands(fleet, ffile, record=str(bag), processes='inverter',
-                          dispatcher_params=[('max_measurement_age', 5.0)])
+                          dispatcher_params=[('max_measurement_age', 5.0),
+                                             ('hold_before_commit', 1.0),
+                                             ('prepare_timeout', 1.5), ('commit_timeout', 6.5),
+                                             ('commit_lead', 8.0)])
     assert place(cmds, 3) == {'inv1': 1, 'inv2': 2, 'dispatcher': 0, 'recorder': 0}
     keys = ['--keys', os.environ['INV_KEYS_DIR']]
     answers = []                        # every commit attempt's answer, in order
+    in_force = {}                       # the total of the last commit reported committed
 
     def commit(p, q, **kw):
         a = admit_on(tb, 0, ros_domain, p, q, extra=keys, **kw)
         answers.append(a)
+        if a.committed:
+            in_force['total'] = (p, q)
         return a
 
     def certified_again(what):
@@ -138,6 +152,21 @@ def test_fleet_across_three_namespaces_commits_and_survives_faults(tmp_path):
             # its switch step misses a committed share: docs/fleet.md section 7)
             assert wait_until(lambda: _switched(tmp_path, a), timeout=60.0, period=0.1)
 
+            # 2b. host 2's link cut between PREPARE and COMMIT (during the hold), restored
+            # after the transaction ended: compensated or aborted, never reported committed
+            n_held = _dispatcher_log(tmp_path).count('holding')
+            client = _admit_in_background(tb, ros_domain, 1250.0, -60.0, keys)
+            assert wait_until(lambda: _dispatcher_log(tmp_path).count('holding') > n_held,
+                              timeout=120.0, period=0.002), 'the dispatcher never held'
+            tb.cut(2)
+            out, err = client.communicate(timeout=120)
+            a = parse_answer(client.returncode, out, err)
+            answers.append(a)
+            tb.restore(2)
+            print('link cut between PREPARE and COMMIT:', a.verdict)
+            assert not a.committed, f'committed with host 2 cut off before COMMIT: {a}'
+            certified_again('link restored after the commit phase')
+
             # 3. host 1's inverter killed and restarted (same command, same host)
             procs['inv1'].kill()
             procs['inv1'].wait(30)
@@ -168,14 +197,10 @@ def test_fleet_across_three_namespaces_commits_and_survives_faults(tmp_path):
             certified_again('loss removed')
 
             # 5. the dispatcher killed while a commit is under way, then restarted
-            log_before = _dispatcher_log(tmp_path).count('prepare at')
-            client = subprocess.Popen(tb.argv(0, admit_argv(ros_domain, 1100.0, -30.0,
-                                                            timeout=20.0, extra=keys)),
-                                      env=netns.host_env(ros_domain, [tb.address(1),
-                                                                      tb.address(2)]),
-                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            assert wait_until(lambda: _dispatcher_log(tmp_path).count('prepare at') > log_before,
-                              timeout=60.0, period=0.002), 'the dispatcher never prepared'
+            n_held = _dispatcher_log(tmp_path).count('holding')
+            client = _admit_in_background(tb, ros_domain, 1100.0, -30.0, keys)
+            assert wait_until(lambda: _dispatcher_log(tmp_path).count('holding') > n_held,
+                              timeout=120.0, period=0.002), 'the dispatcher never held'
             procs['dispatcher'].send_signal(signal.SIGKILL)
             procs['dispatcher'].wait(30)
             out, err = client.communicate(timeout=120)
@@ -191,6 +216,13 @@ def test_fleet_across_three_namespaces_commits_and_survives_faults(tmp_path):
                               timeout=120.0, period=0.2), \
                 f'the restarted dispatcher did not recover: {_dispatcher_log(tmp_path)[-2000:]}'
             certified_again('dispatcher restarted')
+            # whatever the recovery found (the killed transaction's reservations still open:
+            # ABORTed; or already expired), nothing of the killed transaction was applied:
+            # the fleet is on the total of the last commit reported committed
+            a = admit_on(tb, 0, ros_domain, 1000.0, -100.0, dry_run=True)
+            assert a.current is not None and all(
+                abs(c - t) < 5.0 for c, t in zip(a.current, in_force['total'])), \
+                f'after the killed commit the fleet is at {a.current}, not {in_force}'
             a = commit(1500.0, -90.0)
             assert a.committed, f'after the dispatcher restarted: {a}'
             assert wait_until(lambda: _switched(tmp_path, a), timeout=60.0, period=0.1)
@@ -214,4 +246,6 @@ def test_fleet_across_three_namespaces_commits_and_survives_faults(tmp_path):
             stamps = [first[name][cid][3] for name, (cid, _s) in a.shares.items()]
             print(f'{a.verdict[:60]}...: skew of the first commands across hosts '
                   f'{(max(stamps) - min(stamps)) / 1e6:.2f} ms')
-    print('recovery:', [ln for ln in _dispatcher_log(tmp_path).splitlines() if 'recovery' in ln])
+    recovery = [ln for ln in _dispatcher_log(tmp_path).splitlines() if 'recovery' in ln]
+    print('recovery:', recovery)
+    assert recovery, 'the restarted dispatcher logged no recovery'

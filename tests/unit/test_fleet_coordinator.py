@@ -33,6 +33,9 @@ class FakeInverter:
         how = self.behaviour.get(call.op, 'ok')
         if how == 'silent':
             return 'silent'
+        if how == 'late' and call.op == tpc.PREPARE:      # reserves, its answer is lost
+            self.reservation = (call.txn_id, (call.p, call.q))
+            return 'silent'
         cert = f'cert-{self.name}-{call.op}'
         if call.op == DRY_RUN:
             if how == 'refuse':
@@ -222,6 +225,17 @@ def test_a_silent_or_absent_inverter_times_out_and_nothing_commits(fleet, how):
     assert not any(c.op == tpc.COMMIT for c in tr.calls)
 
 
+def test_a_prepare_that_timed_out_is_aborted_too(fleet):
+    # a link that comes back delivers the PREPARE late: it must not hold a reservation
+    co, tr, invs, _log = fleet({'inv1': {tpc.PREPARE: 'late'}})
+    txn, _reports = co.commit(SHARES, plan=False, switch_step=0, **TIMEOUTS)
+    assert txn.phase == 'aborted', txn.log
+    tr.settle()
+    assert tr.ops('inv1') == [tpc.PREPARE, tpc.ABORT], tr.ops('inv1')
+    assert invs['inv1'].reservation is None, 'the late PREPARE still holds a reservation'
+    assert all(invs[n].reservation is None for n in NAMES)
+
+
 def test_a_planned_refusal_at_prepare_reports_the_planners_verdict(fleet):
     co, _tr, _invs, _log = fleet({'inv2': {tpc.PREPARE: 'refuse'}})
     _txn, reports = co.commit(SHARES, plan=True, switch_step=0, **TIMEOUTS)
@@ -330,3 +344,26 @@ def test_recovery_off_does_nothing_and_a_bad_mode_is_refused(fleet):
     assert co.recovery['done'] and tr.calls == []
     with pytest.raises(ValueError, match='recovery must be one of'):
         CommitCoordinator(NAMES, tr, Log(), recovery_mode='sometimes')
+
+
+def test_hold_before_commit_waits_between_the_phases_and_says_so_first(fleet):
+    co, tr, invs, log = fleet()
+    seen_at_hold = {}
+
+    class Spy(Log):
+        def info(self, text):
+            if 'holding' in text:        # the line comes before the wait, not after it
+                tr.settle()
+                seen_at_hold['ops'] = [c.op for c in tr.calls]
+            super().info(text)
+    co.logger = Spy()
+    t0 = co.monotonic()
+    txn, _reports = co.commit(SHARES, plan=False, switch_step=0, hold_before_commit=0.1,
+                              **TIMEOUTS)
+    assert txn.phase == 'committed', txn.log
+    assert seen_at_hold['ops'] == [tpc.PREPARE] * 3, seen_at_hold
+    assert co.monotonic() - t0 >= 0.1
+    assert any('holding 0.1 s before COMMIT' in t for t in co.logger.infos), co.logger.infos
+    for bad in (-0.1, 0.2, float('nan')):       # 0.2 = commit_timeout: nothing left for COMMIT
+        with pytest.raises(ValueError, match='hold_before_commit'):
+            co.commit(SHARES, plan=False, switch_step=0, hold_before_commit=bad, **TIMEOUTS)

@@ -33,6 +33,7 @@ def test_parse_answer_reads_the_verdict_and_every_share():
     a = parse_answer(0, ANSWER, '')
     assert a.committed and a.verdict.startswith('COMMITTED at every inverter')
     assert a.shares == {'inv1': ('9b1f501f-000002', 948), 'inv2': ('94b3fc74-000002', 991)}
+    assert a.current == (0.0, 0.0)
     not_applied = parse_answer(1, ANSWER.replace('COMMITTED at every inverter', 'NOT APPLIED'), '')
     assert not not_applied.committed and not_applied.verdict.startswith('NOT APPLIED')
     assert not parse_answer(0, 'ROS domain 3\n', '').committed   # no verdict: not committed

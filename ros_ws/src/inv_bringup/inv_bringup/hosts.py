@@ -98,6 +98,9 @@ _SHARE = re.compile(r'^\s+(\S+)\s+\S+\s+\S+\s+\S+\s+\S+\s+\S+\s+(committed|certi
                     r'\(([^,]+), step (-?\d+)')
 
 
+_CURRENT = re.compile(r'current total \[(-?[\d.]+), (-?[\d.]+)\]')
+
+
 def admit_argv(domain: int, p: float, q: float, *, dry_run: bool = False,
                timeout: float = 30.0, extra=()) -> list[str]:
     """``./run admit --fleet`` for the fleet on ``domain`` (run it in host 0)."""
@@ -120,6 +123,7 @@ class FleetAnswer:
     shares: dict
     stdout: str
     stderr: str
+    current: tuple | None = None      # the fleet's measured total it decided from (W, var)
 
     @property
     def committed(self) -> bool:
@@ -128,8 +132,11 @@ class FleetAnswer:
 
 def parse_answer(status: int, stdout: str, stderr: str) -> FleetAnswer:
     """The :class:`FleetAnswer` of an ``admit --fleet`` run's output."""
-    verdict, shares = '', {}
+    verdict, shares, current = '', {}, None
     for line in stdout.splitlines():
+        c = _CURRENT.search(line)
+        if c and current is None:
+            current = (float(c.group(1)), float(c.group(2)))
         if line.split(':', 1)[0] in ('COMMITTED at every inverter', 'ACHIEVABLE (dry run',
                                      'NOT ACHIEVABLE', 'NOT APPLIED', 'REFUSED') \
                 or line.startswith(('COMMITTED', 'ACHIEVABLE', 'NOT ', 'REFUSED')):
@@ -137,7 +144,7 @@ def parse_answer(status: int, stdout: str, stderr: str) -> FleetAnswer:
         m = _SHARE.match(line)
         if m:
             shares[m.group(1)] = (m.group(3), int(m.group(4)))
-    return FleetAnswer(status, verdict, shares, stdout, stderr)
+    return FleetAnswer(status, verdict, shares, stdout, stderr, current)
 
 
 def admit_on(tb: Testbed, host: int, domain: int, p: float, q: float, *, dry_run=False,

@@ -70,6 +70,7 @@ class _Inv:
     state: str = 'new'        # preparing reserved refused committing committed
     reason: str = ''          # commit_failed aborting aborted restoring restored
     # restore_refused unknown
+    silent: bool = False      # its PREPARE timed out unanswered (it may still arrive)
 
 
 @dataclass
@@ -198,6 +199,7 @@ class Transaction:
                    'restoring': 'restoring'}.get(self.phase)
         for n, v in self.inv.items():
             if v.state == pending:
+                v.silent = pending == 'preparing'
                 v.state = {'preparing': 'refused', 'committing': 'unknown',
                            'restoring': 'restore_refused'}[pending]
                 v.reason = (f'no answer to '
@@ -249,6 +251,11 @@ class Transaction:
         for n, v in self.inv.items():
             if v.state in ('reserved', 'preparing'):
                 v.state = 'aborting'
+                acts.append(self._act(n, ABORT))
+            elif v.silent:
+                # a PREPARE that timed out may still arrive (a link that comes back delivers
+                # it late) and reserve until its deadline: release it too (ABORT is
+                # idempotent, and it follows the PREPARE on the same ordered channel)
                 acts.append(self._act(n, ABORT))
         self.phase = 'aborted'
         refused = [f'{n} ({v.reason})' for n, v in self.inv.items() if v.state == 'refused']

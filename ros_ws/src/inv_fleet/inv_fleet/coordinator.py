@@ -242,7 +242,8 @@ class CommitCoordinator:
 
     # ------------------------------------------------------------------ commit
     def commit(self, shares: dict, *, plan: bool, switch_step: int, lead: float,
-               prepare_timeout: float, commit_timeout: float, restore_timeout: float):
+               prepare_timeout: float, commit_timeout: float, restore_timeout: float,
+               hold_before_commit: float = 0.0):
         """Two-phase commit of ``shares`` (name -> (P, Q)): (the finished Transaction,
         name -> :class:`ShareReport`).
 
@@ -253,7 +254,16 @@ class CommitCoordinator:
         Bounded: the transaction is final by ``prepare + commit + restore timeouts`` after
         its start (the loop also stops :data:`END_SLACK_S` after that bound). Raises
         ValueError for timeouts the transaction refuses.
+
+        ``hold_before_commit`` (s, fault injection; 0 in operation): once every share is
+        reserved, wait this long (logged as it starts) before the COMMITs go out, so a test
+        can cut a link or kill the dispatcher between the phases. It is taken from the
+        COMMIT phase's time (the reservations' deadline does not move), so it must be
+        shorter than ``commit_timeout`` (ValueError).
         """
+        if not 0.0 <= hold_before_commit < commit_timeout:
+            raise ValueError(f'hold_before_commit must be in [0, commit_timeout = '
+                             f'{commit_timeout:g}) s, got {hold_before_commit!r}')
         reports = {n: ShareReport() for n in shares}
         txn = tpc.Transaction(self.new_txn_id(), shares, dict(shares), now=self.wall(),
                               lead=lead, prepare_timeout=prepare_timeout,
@@ -261,6 +271,12 @@ class CommitCoordinator:
         replies: queue.Queue = queue.Queue()
 
         def send(actions):
+            if hold_before_commit > 0 and any(a.op == tpc.COMMIT for a in actions):
+                self.logger.info(f'{txn.txn_id}: every share reserved; holding '
+                                 f'{hold_before_commit:g} s before COMMIT (fault injection)')
+                end = self.monotonic() + hold_before_commit
+                while self.monotonic() < end and not self.stopping():
+                    time.sleep(min(POLL_S, max(0.0, end - self.monotonic())))
             for a in actions:
                 if a.op == tpc.RESTORE:
                     call = Call(a.inverter, tpc.RESTORE, a.txn_id, a.p, a.q, mode='sampled',

@@ -85,6 +85,8 @@ SPECS = (
     ParamSpec('commit_timeout', 1.5, 'commit: bound on every COMMIT answer', 's', 1e-3, 60.0),
     ParamSpec('restore_timeout', 3.0, 'commit: bound on every compensating RESTORE', 's', 1e-3,
               60.0),
+    ParamSpec('hold_before_commit', 0.0, 'fault injection (tests): wait this long between the '
+              'last PREPARE answer and the COMMITs; taken from commit_timeout', 's', 0.0, 60.0),
     ParamSpec('commit_lead', 3.5, 'commit: switch time = start + this (host clock); must '
               'cover prepare_timeout + commit_timeout', 's', 1e-3, 60.0),
     ParamSpec('switch_steps', 0, 'lockstep barrier: switch at the common step (largest '
@@ -554,7 +556,8 @@ class DispatcherNode(Node):
             lead=float(g('commit_lead').value),
             prepare_timeout=float(g('prepare_timeout').value),
             commit_timeout=float(g('commit_timeout').value),
-            restore_timeout=float(g('restore_timeout').value))
+            restore_timeout=float(g('restore_timeout').value),
+            hold_before_commit=float(g('hold_before_commit').value))
         return _reported(out, reports), txn
 
     def destroy_node(self):
