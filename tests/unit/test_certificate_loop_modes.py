@@ -90,11 +90,11 @@ def test_paper_reason_says_figures_are_steady_state_and_x0_is_ignored():
 def test_lyapunov_error_names_the_real_cause(monkeypatch, kind, broken, words):
     """A stabilising gain whose numerical Lyapunov matrix is unusable: the error says that
     (not "does not stabilise"); an unstable gain says "does not stabilise"."""
-    from inv_certificate import CertificateError, _walk
+    from inv_certificate import CertificateError, _loop
     name = 'solve_discrete_lyapunov' if kind == 'sampled' else 'solve_continuous_lyapunov'
-    real = getattr(_walk, name)
-    monkeypatch.setattr(_walk, name, lambda *a: broken(real(*a)))
-    monkeypatch.setattr(_walk, '_CACHE', type(_walk._CACHE)())
+    real = getattr(_loop, name)
+    monkeypatch.setattr(_loop, name, lambda *a: broken(real(*a)))
+    monkeypatch.setattr(_loop, '_CACHE', type(_loop._CACHE)())
     mode = 'sampled' if kind == 'sampled' else 'continuous'
     with pytest.raises(CertificateError, match=words) as err:
         certify(P, [500.0, 0.0], [0.0, 0.0], SHIPPED, mode=mode)

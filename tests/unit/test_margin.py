@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from inv_certificate import EPS, LEGACY_EPS, CertificateError, certify, plan_certificate
-from inv_certificate import _walk
+from inv_certificate import _walk, _walk_error
 from inv_core import PlantParams, discretise, state_matrices
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 
@@ -68,7 +68,7 @@ def _exact_loop(k, ts=DEFAULT_TS):
 @pytest.mark.parametrize('k', GAINS, ids=['K0', 'diag0.05', 'paper-negated', 'eye'])
 def test_the_bound_is_below_the_margin(k):
     ld = _walk.loop_data(P, k, 'sampled', DEFAULT_TS)
-    eb = _walk.error_bound(ld)
+    eb = _walk_error.error_bound(ld)
     assert 0.0 < eb.bound <= EPS
     assert eb.beta0 > 0.0 and eb.beta1 >= 0.0 and eb.e_star > 0.0
 
@@ -81,7 +81,7 @@ NEAR_MARGINAL = np.array([[1.191577271390824, 0.6681510275884744],
 def test_a_loop_whose_bound_exceeds_the_margin_is_refused():
     ld = _walk.loop_data(P, NEAR_MARGINAL, 'sampled', DEFAULT_TS)
     assert ld.stable and 0.99 < ld.spectral_radius < 1.0
-    assert _walk.error_bound(ld).bound > EPS
+    assert _walk_error.error_bound(ld).bound > EPS
     with pytest.raises(CertificateError, match='numerical error bound'):
         certify(P, (1000.0, -100.0), (0.0, 0.0), NEAR_MARGINAL)
     with pytest.raises(CertificateError, match='numerical error bound'):
@@ -90,7 +90,7 @@ def test_a_loop_whose_bound_exceeds_the_margin_is_refused():
 
 def test_the_shipped_gains_bound_exceeds_the_old_margin():
     # why the margin changed: the old 1e-9 V did not cover the bound for the shipped gain
-    eb = _walk.error_bound(_walk.loop_data(P, K0, 'sampled', DEFAULT_TS))
+    eb = _walk_error.error_bound(_walk.loop_data(P, K0, 'sampled', DEFAULT_TS))
     assert LEGACY_EPS < eb.bound < 1e-2 * EPS
 
 
@@ -101,7 +101,7 @@ def test_the_closed_loop_matrix_within_delta_m(ts):
         ctx.prec = 60
         _, _, m_x = _exact_loop(K0, ts)
         ld = _walk.loop_data(P, K0, 'sampled', ts)
-        assert np.linalg.norm(_f(_sub(_dm(ld.step), m_x)), 2) <= _walk.error_bound(ld).delta_m
+        assert np.linalg.norm(_f(_sub(_dm(ld.step), m_x)), 2) <= _walk_error.error_bound(ld).delta_m
 
 
 @pytest.mark.parametrize('k', GAINS[:2], ids=['K0', 'diag0.05'])
@@ -111,7 +111,7 @@ def test_discretisation_and_powers_within_the_constants(k):
         phi_x, gb_x, m_x = _exact_loop(k)
         disc = discretise(P, DEFAULT_TS)
         ld = _walk.loop_data(P, k, 'sampled', DEFAULT_TS)
-        eb = _walk.error_bound(ld)
+        eb = _walk_error.error_bound(ld)
         assert np.linalg.norm(_f(_sub(_dm(disc.phi), phi_x)), 2) <= 2 ** 7 * U * np.linalg.norm(disc.phi, 2)
         assert np.linalg.norm(_f(_sub(_dm(ld.step), m_x)), 2) <= eb.delta_m
         r, rinv = ld.r, np.linalg.inv(ld.r)
@@ -165,7 +165,7 @@ def test_walk_voltages_within_the_bound_of_the_exact_recomputation(x_ref, x0):
         ctx.prec = 60
         c = certify(P, x_ref, x0, K0)
         ld = _walk.loop_data(P, K0, 'sampled', DEFAULT_TS)
-        eb = _walk.error_bound(ld)
+        eb = _walk_error.error_bound(ld)
         e0p = float(np.linalg.norm(ld.r @ (np.array(x0) - np.array(x_ref))))
         tol = eb.beta0 + eb.beta1 * e0p
         hi, lo = _exact_extremes(K0, x_ref, x0, c.horizon_steps)

@@ -28,17 +28,22 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import MISSING, dataclass, fields
 
 import numpy as np
 
 from inv_core import PlantParams, checks, feedforward_offset
 
-from inv_certificate import _walk
-from inv_certificate._voltage import extremes as _extremes
+from inv_certificate import _walk, _walk_error
 from inv_certificate import envelope as _envelope
+from inv_certificate._grid import _grid_arrays, _grid_model, _grid_words
+from inv_certificate._voltage import extremes as _extremes
 from inv_certificate._walk import EPS, LEGACY_EPS
 from inv_certificate.errors import CertificateError
+from inv_certificate.inputs import (MASK_MAX, X_MAX, _check_margin, _check_params,
+                                    _check_solver, _check_ts, _gain, _guarded, _numeric,
+                                    _vector)
+from inv_certificate.records import (LOOP_MODES, MODES, Binding, Certificate, Witness,
+                                     _make_certificate)
 
 __all__ = [
     'MODES',
@@ -56,284 +61,14 @@ __all__ = [
     'steady_state_voltage',
 ]
 
-#: The certificate modes, in order of strength of the model.
-MODES = ('steady', 'sampled', 'continuous', 'paper')
-#: The modes whose decision proves the loop the nodes run (the ZOH loop with
-#: V_G held per step). ``continuous`` proves the continuous-time loop only,
-#: ``steady`` the steady state only, ``paper`` the paper's SDPs: nothing may
-#: be applied on a decision of those (:func:`proves_running_loop`).
-LOOP_MODES = ('sampled',)
-
 _BIND_TOL = 1e-12
-
-
-@dataclass(frozen=True)
-class Binding:
-    """Where the worst-case voltage comes closest to a limit.
-
-    ``step``/``time`` are None when the extreme is the steady state (reached
-    only as k -> infinity). ``time`` in s, ``vg`` in V, ``limit`` is
-    ``'lower'`` or ``'upper'``.
-    """
-
-    step: int | None
-    time: float | None
-    vg: float
-    limit: str
-
-
-@dataclass(frozen=True)
-class Witness:
-    """A counterexample: at ``step`` (``time`` s), with V_G held at ``vg`` (V),
-    the command gives an inverter voltage ``u`` (V) beyond ``limit``.
-
-    ``step``/``time`` are None for a steady-state witness (modes ``steady``,
-    ``paper``).
-    """
-
-    step: int | None
-    time: float | None
-    vg: float
-    u: float
-    limit: str
-
-
-@dataclass(frozen=True)
-class Certificate:
-    """Decision and evidence for one setpoint.
-
-    Attributes
-    ----------
-    admitted : bool
-    mode : str
-        One of :data:`MODES`.
-    u_min_worst, u_max_worst : float
-        Extremes of U (V) over the whole trajectory (every step, or every t in
-        mode continuous, where they are rigorous bounds) and every V_G in
-        bounds. Modes steady and paper: the steady state.
-    margin_lower, margin_upper : float
-        ``u_min_worst - u_min`` and ``u_max - u_max_worst`` (V).
-    binding : Binding
-        The limit with the smaller margin, and where.
-    witness : Witness or None
-        None when admitted.
-    reason : str
-        One sentence for the operator.
-    horizon_steps : int
-        Steps (grid points in mode continuous) examined explicitly.
-    tail_bound : float
-        Bound (V) on ``|U - U_steady|`` over everything after the horizon.
-    horizon_capped : bool
-        The step cap ended the walk before the extremes were resolved.
-    steady_u_min, steady_u_max : float
-        Steady-state extremes of U (V).
-    grid_step : float or None
-        Step of the walk (s): ts (sampled) or ts/100 (continuous).
-    solver, solver_status, multipliers
-        Mode paper: the solver name, the statuses of (P1, P2) as cvxpy's
-        status strings, and (lambda_1, lambda_2) (None if not solved).
-    envelope : tuple or None
-        The grid envelope assumed, ``(vg_measured V, rate V/s,
-        steps_since_measurement, measurement_error V)``; None: the box
-        (V_G anywhere in bounds at every step).
-    noise : tuple or None
-        The sensor-noise bounds assumed ``(p W, q var, vg V)`` per step;
-        None: exact measurements.
-    x0_box : tuple or None
-        Half widths ``(W, var)`` of the box around ``x0`` the true initial
-        state was assumed in; None: ``x0`` exact.
-    margin : float
-        The decision margin (V) the certificate was decided with: admitted
-        only with margins ``>= margin`` to both limits (:data:`EPS` today;
-        :data:`LEGACY_EPS` for one recorded before the field existed).
-    """
-
-    admitted: bool
-    mode: str
-    u_min_worst: float
-    u_max_worst: float
-    margin_lower: float
-    margin_upper: float
-    binding: Binding
-    witness: Witness | None
-    reason: str
-    horizon_steps: int
-    tail_bound: float
-    gain: tuple
-    ts: float
-    x0: tuple
-    x_ref: tuple
-    compute_time_s: float
-    params: PlantParams
-    steady_u_min: float
-    steady_u_max: float
-    horizon_capped: bool = False
-    grid_step: float | None = None
-    solver: str | None = None
-    solver_status: tuple | None = None
-    multipliers: tuple | None = None
-    envelope: tuple | None = None
-    noise: tuple | None = None
-    x0_box: tuple | None = None
-    margin: float = EPS
-
-    def to_dict(self) -> dict:
-        """Plain JSON-serialisable dict (lists, floats, str, bool, None)."""
-        out = {}
-        for f in fields(self):
-            out[f.name] = _plain(getattr(self, f.name))
-        return out
-
-
-def _plain(v):
-    if isinstance(v, PlantParams):
-        return v.as_dict()
-    if isinstance(v, (Binding, Witness)):
-        return {f.name: _plain(getattr(v, f.name)) for f in fields(v)}
-    if isinstance(v, (tuple, list)):
-        return [_plain(x) for x in v]
-    if isinstance(v, (bool, np.bool_)):
-        return bool(v)
-    if isinstance(v, (int, np.integer)):
-        return int(v)
-    if isinstance(v, (float, np.floating)):
-        return float(v)
-    return v
 
 
 # --------------------------------------------------------------------------- checks
 
-#: Largest |P|, |Q| (W, var) of a setpoint or state the certificate accepts.
-X_MAX = 1e9
-#: Largest |K_ij| (V^2 per W) of a gain the certificate accepts.
-K_MAX = 1e6
-#: Accepted sample periods (s).
-TS_MIN, TS_MAX = 1e-6, 1.0
-#: Accepted decision margins (V): down to the 1e-9 V of certificates recorded before the
-#: margin was (:data:`LEGACY_EPS`), up to a volt.
-MARGIN_MIN, MARGIN_MAX = 1e-12, 1.0
-#: Largest number of setpoints ``achievable_mask`` takes in one call.
-MASK_MAX = 1 << 20
-
-
-def _check_params(params):
-    if not isinstance(params, PlantParams):
-        raise CertificateError(f'params must be an inv_core.PlantParams, got {type(params).__name__}')
-
-
 def _check_mode(mode):
     if not isinstance(mode, str) or mode not in MODES:
         raise CertificateError(f'unknown certificate mode {mode!r}; expected one of {MODES}')
-
-
-def _check_solver(solver, mode):
-    if solver is not None and not isinstance(solver, str):
-        raise CertificateError(f'solver must be a name (str) or None, got {type(solver).__name__}')
-    if solver is not None and mode != 'paper':
-        raise CertificateError(f'solver= only applies to mode "paper", not {mode!r}')
-
-
-def _is_number(v) -> bool:
-    return checks.is_real(v)
-
-
-def _check_ts(ts):
-    return checks.real('sample period ts', ts, error=CertificateError, unit='s', lo=TS_MIN,
-                       hi=TS_MAX)
-
-
-def _check_margin(margin):
-    if margin is None:
-        return EPS
-    return checks.real('margin', margin, error=CertificateError, unit='V', lo=MARGIN_MIN,
-                       hi=MARGIN_MAX)
-
-
-def _numeric(name, v, what):
-    """``v`` as a float array; strings, booleans, complex, None and ragged input refused
-    (:func:`inv_core.checks.real_array`)."""
-    return checks.real_array(name, v, what, error=CertificateError)
-
-
-def _plain_floats(v, n):
-    """``v`` as n Python floats when it is a tuple/list of exactly n finite floats (the hot
-    path: no numpy round trip), else None (then the general checks below decide)."""
-    if type(v) in (tuple, list) and len(v) == n and all(type(x) is float for x in v):
-        if all(math.isfinite(x) for x in v):
-            return v
-    return None
-
-
-def _vector(name, v, unit='W, var'):
-    f = _plain_floats(v, 2)
-    if f is not None and abs(f[0]) <= X_MAX and abs(f[1]) <= X_MAX:
-        return np.array(f)
-    a = _numeric(name, v, f'2 numbers [P, Q] ({unit})')
-    if a.shape != (2,):
-        raise CertificateError(f'{name} must have shape (2,) = [P, Q] ({unit}), got shape {a.shape}')
-    if not (math.isfinite(a[0]) and math.isfinite(a[1])):
-        raise CertificateError(f'{name} must be finite, got {a.tolist()}')
-    if abs(a[0]) > X_MAX or abs(a[1]) > X_MAX:
-        raise CertificateError(f'{name} = {a.tolist()} is out of range: |P|, |Q| must be '
-                               f'<= {X_MAX:g} ({unit})')
-    return a
-
-
-def _gain(gain):
-    flat = None
-    if type(gain) in (tuple, list) and len(gain) == 2:
-        rows = [_plain_floats(r, 2) for r in gain]
-        if rows[0] is not None and rows[1] is not None:
-            flat = (*rows[0], *rows[1])
-    elif type(gain) in (tuple, list):
-        flat = _plain_floats(gain, 4)
-    if flat is not None and max(abs(x) for x in flat) <= K_MAX:
-        return np.array(flat).reshape(2, 2), tuple(flat)
-    k = _numeric('gain K', gain, 'a 2x2 matrix (or 4 numbers row-major, V^2 per W)')
-    if k.shape == (4,):
-        k = k.reshape(2, 2)
-    if k.shape != (2, 2):
-        raise CertificateError(f'gain K must be 2x2 (or 4 numbers row-major), got shape {k.shape}')
-    if not np.all(np.isfinite(k)):
-        raise CertificateError(f'gain K must be finite, got {k.tolist()}')
-    if np.max(np.abs(k)) > K_MAX:
-        raise CertificateError(f'gain K={k.tolist()} is out of range: |K_ij| must be <= {K_MAX:g} '
-                               f'V^2 per W')
-    return k, tuple(k.ravel().tolist())
-
-
-def _guarded(fn):
-    """Last resort: anything but a CertificateError becomes one (never a traceback)."""
-    import functools
-
-    @functools.wraps(fn)
-    def run(*args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except CertificateError:
-            raise
-        except (KeyboardInterrupt, SystemExit, GeneratorExit):
-            raise
-        except BaseException as exc:          # noqa: BLE001 (e.g. a solver panic)
-            raise CertificateError(f'the certificate could not be computed for this input '
-                                   f'({type(exc).__name__}: {exc}); refused') from None
-    return run
-
-
-_CERT_DEFAULTS = {f.name: f.default for f in fields(Certificate) if f.default is not MISSING}
-_CERT_FIELDS = frozenset(f.name for f in fields(Certificate))
-
-
-def _make_certificate(**kw) -> Certificate:
-    """Build a Certificate without the per-field ``object.__setattr__`` of the
-    frozen ``__init__`` (the hot path of a 100 us budget); same object."""
-    if kw.keys() - _CERT_FIELDS:
-        raise TypeError(f'unknown Certificate fields {sorted(kw.keys() - _CERT_FIELDS)}')
-    cert = object.__new__(Certificate)
-    d = cert.__dict__
-    d.update(_CERT_DEFAULTS)
-    d.update(kw)
-    return cert
 
 
 def _loop(params, k, mode, ts, key):
@@ -356,7 +91,7 @@ def _loop(params, k, mode, ts, key):
             f'Lyapunov tail bound cannot be built numerically: {ld.lyapunov_problem}; refused '
             f'(the loop is too close to the stability limit or badly conditioned)')
     if kind == 'sampled':
-        eb = _walk.error_bound(ld)
+        eb = _walk_error.error_bound(ld)
         if not eb.bound <= EPS:
             raise CertificateError(
                 f'gain K={k.tolist()}: the numerical error bound of the walk for this loop is '
@@ -715,62 +450,6 @@ def _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi
                              witness=witness if not admitted else None, reason=reason,
                              horizon_steps=0, tail_bound=0.0,
                              compute_time_s=time.perf_counter() - t_start, **common, **extra)
-
-
-# --------------------------------------------------------------------------- grid model
-
-def _grid_model(envelope, noise, x0_box, mode):
-    """Checked (envelope, noise, x0_box, certificate fields); refuses modes that cannot use them.
-
-    A box envelope (``rate = inf``), zero noise and a zero box are the plain
-    certificate and are accepted by every mode.
-    """
-    envelope = _envelope.check_envelope(envelope)
-    noise = _envelope.check_noise(noise)
-    if x0_box is not None:
-        b = _numeric('x0_box', x0_box, 'two half widths (dP W, dQ var)')
-        if b.shape != (2,) or not np.all(np.isfinite(b)) or np.any(b < 0) or np.any(b > X_MAX):
-            raise CertificateError(f'x0_box must be two finite half widths in [0, {X_MAX:g}] '
-                                   f'(W, var), got {x0_box!r:.80}')
-        x0_box = (float(b[0]), float(b[1]))
-        if x0_box == (0.0, 0.0):
-            x0_box = None
-    if envelope is not None and envelope.is_box:
-        envelope = None
-    if noise is not None and noise.is_zero:
-        noise = None
-    if mode not in LOOP_MODES and (envelope is not None or noise is not None
-                                   or x0_box is not None):
-        what = ', '.join(n for n, v in (('a grid envelope with a finite rate', envelope),
-                                        ('sensor noise', noise), ('a box around x0', x0_box))
-                         if v is not None)
-        raise CertificateError(f'mode {mode!r} cannot use {what}: only the sampled walk '
-                               f'(mode "sampled") bounds the trajectory per step; refused')
-    fields_ = dict(envelope=None if envelope is None else envelope.as_tuple(),
-                   noise=None if noise is None else noise.as_tuple(), x0_box=x0_box)
-    return envelope, noise, x0_box, fields_
-
-
-def _grid_arrays(grid, ld, params, ts):
-    """``(vg_lo, vg_hi, radius)`` for the walk (None where not needed)."""
-    envelope, noise, x0_box, _ = grid
-    vg_lo, vg_hi = _envelope.band_arrays(envelope, params, ts)
-    rad = _envelope.noise_radius(ld, noise, vg_hi, x0_box)
-    return vg_lo, vg_hi, rad
-
-
-def _grid_words(grid, params, ts):
-    envelope, noise, x0_box, _ = grid
-    parts = []
-    if envelope is not None:
-        parts.append(f'within the envelope ({envelope.describe(params, ts)})')
-    else:
-        parts.append(f'in [{params.vg_min:.2f}, {params.vg_max:.2f}] V')
-    if noise is not None:
-        parts.append(f'with {noise.describe()}')
-    if x0_box is not None:
-        parts.append(f'from any state within +-({x0_box[0]:g} W, {x0_box[1]:g} var) of x0')
-    return ' and '.join(parts)
 
 
 def _noisy_rejection(params, ld, x0, x_ref, steady, vg_lo, vg_hi, grid, ts, hi, lo, s_lo,

@@ -18,8 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from inv_certificate import _voltage
-from inv_certificate.certificate import CertificateError, _gain, steady_state_voltage
-from inv_certificate.plan import _split, _step_refs, predict_states
+from inv_certificate.certificate import steady_state_voltage
+from inv_certificate.errors import CertificateError
+from inv_certificate.inputs import _gain
+from inv_certificate.plan_proof import _split, _step_refs, predict_states
 from inv_core import feedforward_offset
 
 __all__ = ['Envelope', 'voltage_envelope']
