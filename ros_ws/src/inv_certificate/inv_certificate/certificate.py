@@ -33,15 +33,15 @@ import numpy as np
 
 from inv_core import PlantParams, checks, feedforward_offset
 
-from inv_certificate import _walk, _walk_error
+from inv_certificate import _walk, _walk_error, delay as _delay, robust
 from inv_certificate import envelope as _envelope
 from inv_certificate._grid import _grid_arrays, _grid_model, _grid_words
 from inv_certificate._voltage import extremes as _extremes
 from inv_certificate._walk import EPS, LEGACY_EPS
 from inv_certificate.errors import CertificateError
-from inv_certificate.inputs import (MASK_MAX, X_MAX, _check_margin, _check_params,
-                                    _check_solver, _check_ts, _gain, _guarded, _numeric,
-                                    _vector)
+from inv_certificate.inputs import (MASK_MAX, X_MAX, _check_margin, _check_model,
+                                    _check_params, _check_solver, _check_ts, _gain, _guarded,
+                                    _numeric, _vector)
 from inv_certificate.records import (LOOP_MODES, MODES, Binding, Certificate, Witness,
                                      _make_certificate)
 
@@ -174,7 +174,7 @@ def _limit_words(limit, u, p):
 @_guarded
 def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
             mode: str = 'sampled', solver: str | None = None, envelope=None, noise=None,
-            x0_box=None, margin=None) -> Certificate:
+            x0_box=None, margin=None, uncertainty=None, delay: int = 0) -> Certificate:
     """Certify the setpoint ``x_ref`` reached from ``x0`` under ``gain``.
 
     Parameters
@@ -208,6 +208,16 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
         (docs/certificate.md). A smaller one is for re-deciding a recorded
         certificate with the margin it was decided with
         (:data:`LEGACY_EPS` for certificates recorded before the margin was).
+    uncertainty : PlantUncertainty, optional
+        The box of constant (R, L[, omega]) the true plant lies in; the law keeps
+        computing with the nominal ``params``. None: the nominal plant exactly (the
+        walk without it, bit-identical). Mode sampled, V_G box, exact measurements
+        (others refuse); the proof is :mod:`inv_certificate.robust_walk`, a rejection
+        names a plant of the box (``Witness.plant``) when one is found.
+    delay : int
+        Periods of computation delay: 0 (the command of step k acts over step k) or 1
+        (it acts over step k + 1). 1 needs a V_G envelope with a finite rate (refused in
+        the box model, where nothing is certifiable); see docs/certificate.md.
 
     Returns
     -------
@@ -233,6 +243,7 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     x0 = _vector('x0', x0)
     k, kkey = _gain(gain)
     _check_solver(solver, mode)
+    unc, delay = _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params)
     grid = prep = None
     # an envelope alone: everything it needs is computed once per (envelope, params, ts)
     env_only = (envelope is not None and noise is None and x0_box is None
@@ -261,6 +272,11 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     if mode in ('steady', 'paper'):
         return _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi,
                                steady_ok, m_lo, m_hi, common, t_start, eps)
+    if unc is not None:
+        return robust.robust_certificate(params, x_ref, x0, k, ts, unc, eps, common, t_start)
+    if delay == 1:
+        return _delay.delayed_certificate(params, x_ref, x0, k, ts, envelope, eps, common,
+                                          t_start)
 
     # sampled / continuous: the one walk
     narrowed = vg_lo is not None or rad is not None
@@ -482,7 +498,8 @@ def _noisy_rejection(params, ld, x0, x_ref, steady, vg_lo, vg_hi, grid, ts, hi, 
 @_guarded
 def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
                     mode: str = 'sampled', solver: str | None = None, envelope=None,
-                    noise=None, x0_box=None, margin=None) -> np.ndarray:
+                    noise=None, x0_box=None, margin=None, uncertainty=None,
+                    delay: int = 0) -> np.ndarray:
     """Decision of :func:`certify` for many setpoints at once.
 
     Parameters
@@ -492,8 +509,9 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
         Setpoints [P, Q] (W, var), ``N <= MASK_MAX``.
     x0 : array_like, shape (2,) or (N, 2)
         Initial state(s).
-    gain, ts, mode, solver, envelope, noise, x0_box, margin
-        As for :func:`certify` (one envelope, noise, box and margin for every point).
+    gain, ts, mode, solver, envelope, noise, x0_box, margin, uncertainty, delay
+        As for :func:`certify` (one envelope, noise, box, margin and plant model for
+        every point).
 
     Returns
     -------
@@ -525,6 +543,7 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
     if (xr.size and np.max(np.abs(xr)) > X_MAX) or np.max(np.abs(xs)) > X_MAX:
         raise CertificateError(f'x_refs and x0 must satisfy |P|, |Q| <= {X_MAX:g} (W, var)')
     _check_solver(solver, mode)
+    unc, delay = _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params)
     grid = None
     if envelope is not None or noise is not None or x0_box is not None:
         grid = _grid_model(envelope, noise, x0_box, mode)
@@ -542,6 +561,10 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
         except ValueError as exc:
             raise CertificateError(str(exc)) from None
     x0s = np.array(np.broadcast_to(xs, xr.shape))
+    if unc is not None:
+        return robust.robust_mask(params, k, ts, unc, xr, x0s, eps)
+    if delay == 1:
+        return _delay.delayed_walk(params, k, ts, envelope, xr, x0s, eps=eps).admitted
     if grid is not None:
         vg_lo, vg_hi, rad = _grid_arrays(grid, ld, params, ts)
         return _walk.walk(ld, x0s, xr[:, None, :], vg_lo=vg_lo, vg_hi=vg_hi,

@@ -11,10 +11,13 @@ import numpy as np
 
 from inv_core import PlantParams, checks
 
-from inv_certificate._walk import EPS
+from inv_certificate._loop import EPS
 from inv_certificate.errors import CertificateError
+from inv_certificate.records import LOOP_MODES
+from inv_certificate.uncertainty import PlantUncertainty
 
-__all__ = ['X_MAX', 'K_MAX', 'TS_MIN', 'TS_MAX', 'MARGIN_MIN', 'MARGIN_MAX', 'MASK_MAX']
+__all__ = ['X_MAX', 'K_MAX', 'TS_MIN', 'TS_MAX', 'MARGIN_MIN', 'MARGIN_MAX', 'MASK_MAX',
+           'DELAYS']
 
 
 #: Largest |P|, |Q| (W, var) of a setpoint or state the certificate accepts.
@@ -28,6 +31,8 @@ TS_MIN, TS_MAX = 1e-6, 1.0
 MARGIN_MIN, MARGIN_MAX = 1e-12, 1.0
 #: Largest number of setpoints ``achievable_mask`` takes in one call.
 MASK_MAX = 1 << 20
+#: Accepted computation delays (periods).
+DELAYS = (0, 1)
 
 
 def _check_params(params):
@@ -126,3 +131,48 @@ def _guarded(fn):
             raise CertificateError(f'the certificate could not be computed for this input '
                                    f'({type(exc).__name__}: {exc}); refused') from None
     return run
+
+
+def _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params):
+    """The plant model proved: ``(uncertainty or None, delay)``, or a refusal.
+
+    ``uncertainty=None`` and ``delay=0`` are the nominal model (the walk without them). A
+    box needs mode sampled, the V_G box and exact measurements; a delay of one period needs
+    a V_G envelope with a finite rate (in the box model V_G may cross its whole range within
+    a period: at rest the delayed command gives ``U = vg_max^2 / vg_min``).
+    """
+    if uncertainty is not None and not isinstance(uncertainty, PlantUncertainty):
+        raise CertificateError(f'uncertainty must be an inv_certificate.PlantUncertainty or None, '
+                               f'got {type(uncertainty).__name__}')
+    if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or delay not in DELAYS:
+        raise CertificateError(f'delay must be one of {DELAYS} (periods of computation delay), '
+                               f'got {delay!r:.40}')
+    delay = int(delay)
+    if uncertainty is None and delay == 0:
+        return None, 0
+    if mode not in LOOP_MODES:
+        raise CertificateError(f'mode {mode!r} cannot prove an uncertain plant or a delay: only the '
+                               f'sampled walk (mode "sampled") models the loop the nodes run; refused')
+    if delay == 1:
+        is_box = envelope is None or getattr(envelope, 'is_box', False)
+        if is_box:
+            at_rest = params.vg_max ** 2 / params.vg_min
+            raise CertificateError(
+                f'delay=1 needs a bound on the rate of V_G: in the box model V_G may cross '
+                f'[{params.vg_min:.2f}, {params.vg_max:.2f}] V within a period, and the delayed '
+                f'command then gives U = vg_max^2 / vg_min = {at_rest:.1f} V at rest (limits '
+                f'[{params.u_min:.2f}, {params.u_max:.2f}] V); give an envelope with a finite '
+                f'rate; refused')
+        if uncertainty is not None or (noise is not None and not getattr(noise, 'is_zero', False)) \
+                or (x0_box is not None and tuple(x0_box) != (0.0, 0.0)):
+            raise CertificateError('delay=1 is proved for the nominal plant with exact measurements '
+                                   'only in this version: uncertainty=, sensor noise or a box '
+                                   'around x0 cannot be combined with it; refused')
+        return None, 1
+    if envelope is not None and not getattr(envelope, 'is_box', False) or (
+            noise is not None and not getattr(noise, 'is_zero', False)) or (
+            x0_box is not None and tuple(x0_box) != (0.0, 0.0)):
+        raise CertificateError('uncertainty= is proved for the V_G box with exact measurements '
+                               'only in this version: an envelope with a finite rate, sensor '
+                               'noise or a box around x0 cannot be combined with it; refused')
+    return uncertainty, delay

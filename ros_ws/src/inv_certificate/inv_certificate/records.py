@@ -47,7 +47,9 @@ class Witness:
     the command gives an inverter voltage ``u`` (V) beyond ``limit``.
 
     ``step``/``time`` are None for a steady-state witness (modes ``steady``,
-    ``paper``).
+    ``paper``). ``plant`` is ``(R ohm, L H, omega rad/s)`` of the true plant the
+    counterexample runs on when it is not the nominal one (a certificate under
+    ``uncertainty=``), else None.
     """
 
     step: int | None
@@ -55,6 +57,7 @@ class Witness:
     vg: float
     u: float
     limit: str
+    plant: tuple | None = None
 
 
 @dataclass(frozen=True)
@@ -105,6 +108,13 @@ class Certificate:
         The decision margin (V) the certificate was decided with: admitted
         only with margins ``>= margin`` to both limits (:data:`EPS` today;
         :data:`LEGACY_EPS` for one recorded before the field existed).
+    uncertainty : tuple or None
+        The plant box proved, :meth:`PlantUncertainty.as_tuple`
+        ``((r_lo, r_hi) ohm, (l_lo, l_hi) H, (omega_lo, omega_hi) rad/s or None)``;
+        None: the nominal plant ``params`` exactly.
+    delay : int
+        Periods of computation delay of the loop proved (0: the command of step k
+        acts over step k).
     """
 
     admitted: bool
@@ -135,20 +145,38 @@ class Certificate:
     noise: tuple | None = None
     x0_box: tuple | None = None
     margin: float = EPS
+    uncertainty: tuple | None = None
+    delay: int = 0
 
     def to_dict(self) -> dict:
-        """Plain JSON-serialisable dict (lists, floats, str, bool, None)."""
+        """Plain JSON-serialisable dict (lists, floats, str, bool, None).
+
+        The model fields (``uncertainty``, ``delay``, a witness's ``plant``) appear only
+        when they are not the nominal model's, so a nominal certificate's dict is the one
+        recorded before they existed.
+        """
         out = {}
         for f in fields(self):
-            out[f.name] = _plain(getattr(self, f.name))
+            v = getattr(self, f.name)
+            if _nominal(f.name, v):
+                continue
+            out[f.name] = _plain(v)
         return out
+
+
+def _nominal(name, v) -> bool:
+    """True for a model field at the nominal model's value (left out of a dict)."""
+    if name == 'delay':
+        return v == 0
+    return name in ('uncertainty', 'plant') and v is None
 
 
 def _plain(v):
     if isinstance(v, PlantParams):
         return v.as_dict()
     if isinstance(v, (Binding, Witness)):
-        return {f.name: _plain(getattr(v, f.name)) for f in fields(v)}
+        return {f.name: _plain(getattr(v, f.name)) for f in fields(v)
+                if not _nominal(f.name, getattr(v, f.name))}
     if isinstance(v, (tuple, list)):
         return [_plain(x) for x in v]
     if isinstance(v, (bool, np.bool_)):

@@ -645,6 +645,9 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS) -> RobustWalk:
             t_gens = [(rc[i] * col.ks1[i], rc[i] * col.ks2[i]) for i in range(rc.shape[0])]
             t_hi, t_lo = _zono_extremes(col.w1, col.w2, t_gens, t_rad, d_min, d_max)
             closed = (u_max - t_hi >= eps) & (t_lo - u_min >= eps)
+            # a closed column's bounds hold for every later step: part of its U range
+            np.maximum.at(out.hi, rr[closed], t_hi[closed])
+            np.minimum.at(out.lo, rr[closed], t_lo[closed])
             np.maximum.at(out.steps, rr, offset)
             col.ne = ne
             col = col.take(~(closed | rejected[rr]))

@@ -60,10 +60,8 @@ period 0 the command in force before (``u_{-1}``) acts. With the augmented state
 (``Gamma E d = -(Gamma B) e1 d``), and the inverter voltage over period k is
 ``U_k = ||u_{k-1}|| / V_G,k``. The state depends on V_G: through ``D d_k``.
 
-Errors: the constructors raise ``ValueError`` with the field named. (``CertificateError`` is
-a ValueError and lives in :mod:`inv_certificate.certificate`, which will import this
-module when ``uncertainty=`` is wired in: importing it from here would close an import
-circle, so this module raises the base class.)
+Errors: the constructors raise ``ValueError`` with the field named (the public entry points
+turn it into a :class:`~inv_certificate.errors.CertificateError`, a ValueError too).
 """
 
 from __future__ import annotations
@@ -144,6 +142,18 @@ class PlantUncertainty:
         om = None if omega is None else (params.omega * (1 - omega), params.omega * (1 + omega))
         return cls(r=(params.r * (1 - r), params.r * (1 + r)),
                    l=(params.l * (1 - l), params.l * (1 + l)), omega=om)
+
+    def as_tuple(self) -> tuple:
+        """``((r_lo, r_hi), (l_lo, l_hi), (omega_lo, omega_hi) or None)``: the certificate's record."""
+        return (self.r, self.l, self.omega)
+
+    def describe(self, params: PlantParams | None = None) -> str:
+        """The box in words: ``R in [.., ..] ohm, L in [.., ..] mH`` (and the omega band)."""
+        out = (f'R in [{self.r[0]:.4g}, {self.r[1]:.4g}] ohm, L in [{self.l[0] * 1e3:.4g}, '
+               f'{self.l[1] * 1e3:.4g}] mH')
+        if self.omega is not None:
+            out += f', omega in [{self.omega[0]:.6g}, {self.omega[1]:.6g}] rad/s'
+        return out
 
     def omega_band(self, params: PlantParams) -> tuple:
         """``(omega_lo, omega_hi)`` (rad/s): the band, or the nominal omega twice."""

@@ -1,0 +1,277 @@
+"""One period of computation delay (``delay=1``): the walk of the delayed loop (ROS-free).
+
+Model
+-----
+The command ``u_k = w_k + [d_k, 0]``, ``w_k = w_inf(x_ref) - K (x_k - x_ref)``, computed from
+the measurement of step k, acts over step k + 1; over step 0 the command in force before acts,
+the one holding the previous reference, taken as ``x0`` itself (``w_{-1} = w_inf(x0)``, the
+loop at rest at ``x0``). V_G is held over each step (``d_k`` over step k) and obeys the grid
+envelope: ``V_k`` in the band of step k and ``|V_k - V_{k-1}| <= rate ts`` (the envelope's
+Lipschitz bound between two samples). With ``B^-1 E = -e1`` the plant sees
+``x_{k+1} = Phi x_k + G (w_{k-1} + [delta_k, 0])``, ``delta_k = d_{k-1} - d_k``, ``G = Gamma B``,
+and the inverter voltage over step k is ``U_k = ||w_{k-1} + [delta_k, 0] + [d_k, 0]|| / V_k``.
+
+With ``e_k = x_k - x_ref`` and ``om_k = w_{k-1} - w_inf(x_ref)`` the augmented state
+``xi = [e, om]`` obeys ``xi_{k+1} = F xi_k + H delta_k``, ``F = [[Phi, G], [-K, 0]]``,
+``H = [G e1; 0]``, ``xi_0 = [x0 - x_ref, w_inf(x0) - w_inf(x_ref)]``. Split
+``xi_k = xi0_k + xid_k``: ``xi0_k = F^k xi_0`` (computed, elementwise per row, so a row's
+numbers do not depend on the batch) and the response to the V_G changes,
+``||om^d_k|| <= rho_k = sum_{i<k} ||C F^{k-1-i} H|| Delta_i`` (``C = [0 I]``), where
+``|delta_k| <= Delta_k = min(rate ts (hi_{k-1} + hi_k), max(hi)^2 - min(lo)^2)`` over the bands
+of steps k - 1 and k. So the offset judged at step k, ``w_{k-1} + [delta_k, 0]``, lies in the
+disc of centre ``w_inf + om0_k`` and radius ``Delta_k + rho_k``, and ``d_k`` in the band of
+step k: the one closed form :func:`inv_certificate._voltage.extremes` with that radius bounds
+U (upper exact for the disc, lower sound). Treating ``delta_k`` apart from ``d_k`` (the disc
+holds any value of the bound) only enlarges the set: sound.
+
+Tail: ``P`` the discrete Lyapunov matrix of ``F`` (``F^T P F - P = -I``, checked positive
+definite and decreasing), ``P = R^T R``. For every ``j >= n``,
+``||om0_j|| <= ||C R^-1|| ||R xi0_n||`` and ``rho_j + Delta_j <= Delta_sup (1 + S)`` with
+``Delta_sup = min(2 vg_max rate ts, d_max - d_min)`` and ``S >= sum_m ||C F^m H||`` (the first
+:data:`_TERMS` terms summed, the rest bounded by ``||C R^-1|| ||R H|| g^m / (1 - g)``,
+``g = ||R F R^-1|| < 1``). The disc of centre ``w_inf`` with the sum of those radii, judged on
+the whole box of V_G, bounds every later step (and the steady state). A row is admitted once
+every walked step has margin ``>= eps`` and the tail disc at the end of a block has too; a step
+below the margin rejects it; the step cap (:data:`MAX_STEPS`) leaves it rejected,
+conservatively. Norms are rounded up by ``1 + 1e-9``; the rounding of the walk itself is of
+the order of the nominal walk's (1e-9 V, docs/certificate.md) and is covered by ``eps``
+(not separately proved for this walk).
+
+Which V_G sequences: every sequence held per step, within the bands of the envelope and the
+box, changing by at most ``rate ts`` between two samples (including the one before step 0).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import solve_discrete_lyapunov
+
+from inv_core import discretise, feedforward_offset
+
+from inv_certificate._voltage import extremes
+from inv_certificate.errors import CertificateError
+from inv_certificate.records import Binding, Witness, _make_certificate
+
+__all__ = ['DelayWalk', 'delayed_walk', 'delayed_certificate', 'MAX_STEPS']
+
+#: Steps the delayed walk may take before it gives up (conservatively).
+MAX_STEPS = 4096
+#: Terms of the impulse response summed exactly for the tail's ``S``.
+_TERMS = 4096
+_UP = 1.0 + 1e-9
+
+
+@dataclass
+class DelayWalk:
+    """Per-row outcome (arrays (N,)): ``admitted``, ``why`` (0 admitted, 1 step, 2 steady,
+    3 cap), ``hi``/``lo`` bounds of U (V) over the walked steps and the tail, ``step`` the
+    first failing step (-1: none), ``steps`` walked, ``s_hi``/``s_lo`` the steady disc's bounds
+    (V), ``witness_vg`` a V_G (V) held constant from before step 0 under which the loop itself
+    crosses a limit at ``step`` (nan: none found)."""
+
+    admitted: np.ndarray
+    why: np.ndarray
+    hi: np.ndarray
+    lo: np.ndarray
+    step: np.ndarray
+    steps: np.ndarray
+    s_hi: np.ndarray
+    s_lo: np.ndarray
+    witness_vg: np.ndarray
+    witness_u: np.ndarray
+
+
+class _Loop:
+    """The delayed loop of (params, K, ts): F, the impulse response norms, the tail."""
+
+    def __init__(self, params, k, ts):
+        disc = discretise(params, ts)
+        g = disc.gamma_b
+        f = np.zeros((4, 4))
+        f[:2, :2] = disc.phi
+        f[:2, 2:] = g
+        f[2:, :2] = -k
+        self.f = f
+        rad = float(np.max(np.abs(np.linalg.eigvals(f))))
+        if not rad < 1.0:
+            raise CertificateError(f'gain K={k.tolist()} does not stabilise the loop with one '
+                                   f'period of delay (ts = {ts:g} s): spectral radius of '
+                                   f'[[phi, gamma B], [-K, 0]] is {rad:.6g} (must be < 1)')
+        p = solve_discrete_lyapunov(f.T, np.eye(4))
+        p = 0.5 * (p + p.T)
+        dec = f.T @ p @ f - p
+        if not (np.all(np.isfinite(p)) and np.all(np.linalg.eigvalsh(p) > 0.0)
+                and np.all(np.linalg.eigvalsh(0.5 * (dec + dec.T)) < 0.0)):
+            raise CertificateError(f'gain K={k.tolist()}: the Lyapunov matrix of the delayed '
+                                   f'loop cannot be built numerically; refused')
+        r = np.linalg.cholesky(p).T
+        rinv = np.linalg.inv(r)
+        self.r = r
+        self.c_rinv = float(np.linalg.norm(rinv[2:, :], 2)) * _UP
+        gq = float(np.linalg.norm(r @ f @ rinv, 2)) * _UP
+        if not gq < 1.0:
+            raise CertificateError(f'gain K={k.tolist()}: the delayed loop does not contract in '
+                                   f'its Lyapunov norm numerically (g = {gq:.6g}); refused')
+        h = np.zeros(4)
+        h[:2] = g[:, 0]
+        resp = np.empty(_TERMS)
+        v = h.copy()
+        for m in range(_TERMS):
+            resp[m] = float(np.hypot(v[2], v[3]))
+            v = f @ v
+        self.resp = resp * _UP                          # ||C F^m H||, m < _TERMS
+        tail = self.c_rinv * float(np.linalg.norm(r @ h)) * gq ** _TERMS / (1.0 - gq)
+        self.s_sum = (float(np.sum(self.resp)) + tail) * _UP
+
+
+def _bands(params, envelope, ts, n):
+    """``(lo, hi)`` (V) of V_G at steps ``-1 .. n-1`` (index 0 is step -1)."""
+    j = envelope.steps_since_measurement
+    steps = np.abs(np.arange(-1, n) + j).astype(float)
+    width = envelope.measurement_error + envelope.rate * steps * ts
+    lo = np.maximum(params.vg_min, envelope.vg_measured - width)
+    hi = np.minimum(params.vg_max, envelope.vg_measured + width)
+    return lo, hi
+
+
+def _changes(lo_b, hi_b, rts):
+    """``Delta_k >= |d_{k-1} - d_k|`` (V^2), k = 0 .. n-1, from the bands of steps -1 .. n-1."""
+    dd = np.minimum(rts * (hi_b[:-1] + hi_b[1:]),
+                    np.maximum(hi_b[:-1], hi_b[1:]) ** 2 - np.minimum(lo_b[:-1], lo_b[1:]) ** 2)
+    return np.maximum(dd, 0.0) * _UP
+
+
+def delayed_walk(params, k, ts, envelope, x_refs, x0s, *, eps) -> DelayWalk:
+    """Decide rows ``(x_refs[i], x0s[i])`` of the delayed loop (module docstring)."""
+    loop = _Loop(params, k, ts)
+    n_rows = x_refs.shape[0]
+    n = MAX_STEPS
+    lo_b, hi_b = _bands(params, envelope, ts, n)
+    rts = envelope.rate * ts
+    dd = _changes(lo_b, hi_b, rts)                        # Delta_k, k = 0 .. n-1
+    rho = np.zeros(n)
+    rho[1:] = np.convolve(loop.resp[:n], dd)[:n - 1] * _UP   # rho_k = sum_{i<k} resp_{k-1-i} dd_i
+    rad_k = (dd + rho) * _UP
+    d_lo, d_hi = lo_b[1:] ** 2, hi_b[1:] ** 2
+    d_sup = float(_changes(np.array([params.vg_min, params.vg_min]),
+                           np.array([params.vg_max, params.vg_max]), rts)[0])
+    r_sup = d_sup * (1.0 + loop.s_sum) * _UP
+    w_inf = feedforward_offset(params, x_refs)
+    w_x0 = feedforward_offset(params, x0s)
+    xi = np.column_stack([x0s - x_refs, w_x0 - w_inf])
+    s_hi, _, s_lo, _ = extremes(w_inf[:, 0], w_inf[:, 1], params.d_min, params.d_max, r_sup)
+    out = DelayWalk(admitted=np.zeros(n_rows, dtype=bool), why=np.full(n_rows, 3, dtype=np.int8),
+                    hi=s_hi.copy(), lo=s_lo.copy(), step=np.full(n_rows, -1),
+                    steps=np.zeros(n_rows, dtype=np.int64), s_hi=s_hi, s_lo=s_lo,
+                    witness_vg=np.full(n_rows, math.nan), witness_u=np.full(n_rows, math.nan))
+    steady_bad = ~((params.u_max - s_hi >= eps) & (s_lo - params.u_min >= eps))
+    out.why[steady_bad] = 2
+    live = ~steady_bad
+    # the narrowest band every step's band contains: V_G held there from step -1 is allowed
+    wj = int(np.argmin(hi_b - lo_b))
+    c_lo, c_hi = lo_b[wj] ** 2, hi_b[wj] ** 2
+    f = loop.f
+    r = loop.r
+    k0 = 0
+    while k0 < n and live.any():
+        blk = 16 if k0 < 80 else 64 if k0 < 512 else 256
+        blk = min(blk, n - k0)
+        rows = np.flatnonzero(live)
+        x = xi[rows]
+        w1 = np.empty((blk, rows.size))
+        w2 = np.empty((blk, rows.size))
+        for s in range(blk):
+            w1[s] = w_inf[rows, 0] + x[:, 2]
+            w2[s] = w_inf[rows, 1] + x[:, 3]
+            # xi <- F xi, elementwise per row (a row's value never depends on the batch)
+            x = np.column_stack([f[i, 0] * x[:, 0] + f[i, 1] * x[:, 1] + f[i, 2] * x[:, 2]
+                                 + f[i, 3] * x[:, 3] for i in range(4)])
+        sl = slice(k0, k0 + blk)
+        hi, _, lo, _ = extremes(w1, w2, d_lo[sl, None], d_hi[sl, None], rad_k[sl, None])
+        out.hi[rows] = np.maximum(out.hi[rows], hi.max(axis=0))
+        out.lo[rows] = np.minimum(out.lo[rows], lo.min(axis=0))
+        ok = (params.u_max - hi >= eps) & (lo - params.u_min >= eps)
+        fail = ~ok.all(axis=0)
+        if fail.any():
+            fr = rows[fail]
+            first = np.argmax(~ok[:, fail], axis=0)
+            out.step[fr] = k0 + first
+            out.why[fr] = 1
+            live[fr] = False
+            # a counterexample: V_G held constant (no change, delta = 0) in the common band
+            c_hi_u, at_hi, c_lo_u, ds = extremes(w1[:, fail], w2[:, fail], c_lo, c_hi)
+            for col, row in enumerate(fr):
+                ex_hi = c_hi_u[:, col] - params.u_max
+                ex_lo = params.u_min - c_lo_u[:, col]
+                s_h, s_l = int(np.argmax(ex_hi)), int(np.argmax(ex_lo))
+                if max(ex_hi[s_h], ex_lo[s_l]) > eps:
+                    if ex_hi[s_h] >= ex_lo[s_l]:
+                        vg = math.sqrt(c_hi if at_hi[s_h, col] else c_lo)
+                        out.step[row], out.witness_u[row] = k0 + s_h, c_hi_u[s_h, col]
+                    else:
+                        vg = math.sqrt(float(ds[s_l, col]))
+                        out.step[row], out.witness_u[row] = k0 + s_l, c_lo_u[s_l, col]
+                    out.witness_vg[row] = vg
+        k0 += blk
+        out.steps[rows] = k0
+        keep = ~fail
+        rows, x = rows[keep], x[keep]
+        xi[rows] = x
+        # the tail after k0 steps: every later offset in the disc around w_inf
+        rx = [r[i, 0] * x[:, 0] + r[i, 1] * x[:, 1] + r[i, 2] * x[:, 2] + r[i, 3] * x[:, 3]
+              for i in range(4)]
+        nrx = np.sqrt(rx[0] * rx[0] + rx[1] * rx[1] + rx[2] * rx[2] + rx[3] * rx[3]) * _UP
+        t_rad = (loop.c_rinv * nrx + r_sup) * _UP
+        t_hi, _, t_lo, _ = extremes(w_inf[rows, 0], w_inf[rows, 1], params.d_min,
+                                    params.d_max, t_rad)
+        closed = (params.u_max - t_hi >= eps) & (t_lo - params.u_min >= eps)
+        cr = rows[closed]
+        out.admitted[cr] = True
+        out.why[cr] = 0
+        out.hi[cr] = np.maximum(out.hi[cr], t_hi[closed])
+        out.lo[cr] = np.minimum(out.lo[cr], t_lo[closed])
+        live[cr] = False
+    return out
+
+
+def delayed_certificate(params, x_ref, x0, k, ts, envelope, eps, common, t_start):
+    """One setpoint's certificate of the delayed loop; inputs already checked."""
+    res = delayed_walk(params, k, ts, envelope, x_ref[None, :], x0[None, :], eps=eps)
+    hi, lo = float(res.hi[0]), float(res.lo[0])
+    admitted, why = bool(res.admitted[0]), int(res.why[0])
+    m_lo, m_hi = lo - params.u_min, params.u_max - hi
+    binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
+    words = (f'with one period of computation delay, for every V_G sequence within the '
+             f'envelope ({envelope.describe(params, ts)})')
+    witness = None
+    if admitted:
+        reason = (f'admitted: {words} the inverter voltage stays within [{lo:.4f}, {hi:.4f}] V '
+                  f'over the whole trajectory (limits [{params.u_min:.2f}, {params.u_max:.2f}] V)')
+    elif not math.isnan(float(res.witness_vg[0])):
+        step, vg, u = int(res.step[0]), float(res.witness_vg[0]), float(res.witness_u[0])
+        limit = 'upper' if u > params.u_max else 'lower'
+        witness = Witness(step, step * ts, vg, u, limit)
+        side = (f'reach {u:.4f} V, above the {params.u_max:.2f} V upper limit' if limit == 'upper'
+                else f'fall to {u:.4f} V, below the {params.u_min:.2f} V lower limit')
+        reason = (f'rejected: with one period of computation delay and V_G held at {vg:.2f} V '
+                  f'from before the first command, the inverter voltage would {side} over '
+                  f'step {step} ({step * ts * 1e3:.1f} ms)')
+    else:
+        what = {1: f'at step {int(res.step[0])}', 2: 'in steady state (the V_G changes the '
+                'envelope allows keep moving the delayed loop)',
+                3: f'within the {MAX_STEPS}-step cap'}.get(why, '')
+        reason = (f'rejected (conservatively): {words} the inverter voltage is only known to stay '
+                  f'within [{lo:.4f}, {hi:.4f}] V ({what}; limits [{params.u_min:.2f}, '
+                  f'{params.u_max:.2f}] V, margin >= {eps:g} V needed); no V_G held constant '
+                  f'crosses a limit, so no witness is claimed')
+    common = dict(common, steady_u_min=float(res.s_lo[0]), steady_u_max=float(res.s_hi[0]),
+                  envelope=envelope.as_tuple(), delay=1)
+    return _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
+                             margin_lower=m_lo, margin_upper=m_hi, binding=binding,
+                             witness=witness, reason=reason, horizon_steps=int(res.steps[0]),
+                             tail_bound=0.0, horizon_capped=why == 3, grid_step=ts,
+                             compute_time_s=time.perf_counter() - t_start, **common)

@@ -1,0 +1,104 @@
+"""The certificate for every plant of a box (ROS-free): ``certify`` / ``achievable_mask`` with
+``uncertainty=`` (mode sampled, the V_G box, no delay).
+
+The proof is :func:`inv_certificate.robust_walk.robust_walk` (cells of the box, sensitivities
+with a proved remainder, zonotopes of offsets judged by the one closed form over V_G, a tail
+by a contraction proved on every cell; its module docstring states the method and what it
+assumes). This module turns its outcome into a :class:`~inv_certificate.records.Certificate`:
+the decision, the proved bounds of U, and for a rejection a witness, a concrete plant of the
+box, a step and a V_G whose exact simulation crosses a limit, when the search finds one
+(:func:`inv_certificate.robust_walk.find_witness`); else the reason says it is not proved.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from inv_certificate import robust_walk as _rw
+from inv_certificate.errors import CertificateError
+from inv_certificate.records import Binding, Witness, _make_certificate
+
+__all__ = ['robust_certificate', 'robust_mask', 'CELLS']
+
+#: Cells per side (R, L, omega) of the box the proof splits; a finer split is tried once
+#: when the contraction is not proved on the coarse one.
+CELLS = (_rw.DEFAULT_CELLS, (8, 8, 2))
+
+
+def _loop(params, k, ts, unc):
+    """The robust loop data of the box; the finer split when the coarse one proves nothing."""
+    rl = None
+    for cells in CELLS:
+        try:
+            rl = _rw.robust_loop(params, k, ts, unc, cells=cells)
+        except ValueError as exc:
+            raise CertificateError(f'{exc}; a certificate for a gain that does not stabilise '
+                                   f'every plant of the box is an error, not a decision') from None
+        if rl.problem is None:
+            break
+    return rl
+
+
+def robust_mask(params, k, ts, unc, x_refs, x0s, eps) -> np.ndarray:
+    """Admitted for every plant of ``unc`` (bool (N,)); inputs already checked."""
+    if x_refs.shape[0] == 0:
+        return np.zeros(0, dtype=bool)
+    rl = _loop(params, k, ts, unc)
+    return _rw.robust_walk(rl, x_refs, x0s, eps=eps).admitted
+
+
+def robust_certificate(params, x_ref, x0, k, ts, unc, eps, common, t_start):
+    """One setpoint's certificate for every plant of ``unc``; inputs already checked."""
+    rl = _loop(params, k, ts, unc)
+    res = _rw.robust_walk(rl, x_ref[None, :], x0[None, :], eps=eps)
+    s_hi, s_lo = float(res.steady_hi[0]), float(res.steady_lo[0])
+    hi = max(float(res.hi[0]), s_hi)
+    lo = min(float(res.lo[0]), s_lo)
+    admitted = bool(res.admitted[0])
+    why = int(res.why[0])
+    box = unc.describe(params)
+    m_lo, m_hi = lo - params.u_min, params.u_max - hi
+    # the robust walk bounds sets, not one plant's trajectory: no binding step or V_G
+    binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
+    witness = None
+    if admitted:
+        reason = (f'admitted for every plant with {box} and every V_G in '
+                  f'[{params.vg_min:.2f}, {params.vg_max:.2f}] V: the inverter voltage stays '
+                  f'within [{lo:.4f}, {hi:.4f}] V over the whole trajectory (limits '
+                  f'[{params.u_min:.2f}, {params.u_max:.2f}] V)')
+    elif why == _rw.WHY_CONTRACTION:
+        reason = (f'rejected (not proved): {rl.problem}; the contraction of every plant with '
+                  f'{box} could not be shown, so nothing is claimed about them')
+    else:
+        wit = _rw.find_witness(rl, x_ref, x0)
+        if wit is not None:
+            t = None if wit.step is None else wit.step * ts
+            witness = Witness(wit.step, t, wit.vg, wit.u, wit.limit,
+                              plant=(wit.r, wit.l, wit.omega))
+            when = ('in steady state' if wit.step is None
+                    else f'at step {wit.step} ({wit.step * ts * 1e3:.1f} ms)')
+            side = (f'above the {params.u_max:.2f} V upper limit' if wit.limit == 'upper'
+                    else f'below the {params.u_min:.2f} V lower limit')
+            reason = (f'rejected: the plant R = {wit.r:.4g} ohm, L = {wit.l * 1e3:.4g} mH of the '
+                      f'box ({box}) gives U = {wit.u:.4f} V, {side}, {when} with V_G held at '
+                      f'{wit.vg:.2f} V')
+        else:
+            what = {_rw.WHY_STEP: f'at step {int(res.step[0])}',
+                    _rw.WHY_STEADY: 'in steady state',
+                    _rw.WHY_CAP: f'within the {_rw.MAX_STEPS}-step cap'}.get(why, '')
+            reason = (f'rejected (not proved): the inverter voltage of every plant with {box} '
+                      f'is only known to stay within [{lo:.4f}, {hi:.4f}] V ({what}; limits '
+                      f'[{params.u_min:.2f}, {params.u_max:.2f}] V, margin >= {eps:g} V needed); '
+                      f'no plant tried (corners, centre, cell centres) crosses a limit, so no '
+                      f'witness is claimed')
+    common = dict(common, steady_u_min=s_lo, steady_u_max=s_hi,
+                  uncertainty=unc.as_tuple(), delay=0)
+    return _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
+                             margin_lower=m_lo, margin_upper=m_hi, binding=binding,
+                             witness=witness, reason=reason, horizon_steps=int(res.steps[0]),
+                             tail_bound=0.0, horizon_capped=why == _rw.WHY_CAP,
+                             grid_step=ts, compute_time_s=time.perf_counter() - t_start,
+                             **common)

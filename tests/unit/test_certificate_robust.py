@@ -1,0 +1,173 @@
+"""``certify`` / ``achievable_mask`` with ``uncertainty=`` and ``delay=`` (the public model API).
+
+References: ``tests/robust_reference.py`` (an independent brute force over plants: expm of each
+grid plant's block matrix, the law written out, U at candidate V_G; it only finds
+counterexamples) and the nominal certificate itself for ``uncertainty=None``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from inv_certificate import (CertificateError, GridEnvelope, PlantUncertainty, SensorNoise,
+                             achievable_mask, certify)
+from inv_certificate import robust_walk as rw
+from inv_certificate.domain import paper_domain
+from inv_core import PlantParams, is_stabilising
+from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from robust_reference import grid_margins, plant_grid  # noqa: E402
+
+P = PlantParams()
+NOM = P.as_dict()
+K0 = np.array(DEFAULT_GAIN).reshape(2, 2)
+TS = DEFAULT_TS
+DOMAIN = paper_domain()
+BOX = PlantUncertainty.relative(P, r=0.3, l=0.1)
+
+
+def _sample(k, n, seed):
+    """``n`` setpoints of the paper domain the exact model admits from the origin."""
+    pts = DOMAIN[achievable_mask(P, DOMAIN, [0.0, 0.0], k, ts=TS)]
+    rng = np.random.default_rng(seed)
+    return pts[rng.choice(pts.shape[0], min(n, pts.shape[0]), replace=False)]
+
+
+def _random_gain(rng):
+    while True:
+        k = K0 + rng.normal(0.0, 0.05, (2, 2))
+        if is_stabilising(P, k, TS):
+            try:
+                rw.robust_loop(P, k, TS, BOX)
+            except ValueError:
+                continue
+            return k
+
+
+def _without_time(d):
+    return {key: v for key, v in d.items() if key != 'compute_time_s'}
+
+
+@pytest.mark.parametrize('x_ref, x0', [((1000.0, -100.0), (0.0, 0.0)),
+                                       ((6000.0, -2000.0), (0.0, 0.0)),
+                                       ((4000.0, -1200.0), (500.0, 100.0))])
+def test_the_nominal_model_is_the_certificate_without_the_arguments(x_ref, x0):
+    plain = certify(P, x_ref, x0, K0)
+    nominal = certify(P, x_ref, x0, K0, uncertainty=None, delay=0)
+    assert _without_time(plain.to_dict()) == _without_time(nominal.to_dict())
+    assert nominal.uncertainty is None and nominal.delay == 0
+    assert 'uncertainty' not in plain.to_dict() and 'delay' not in plain.to_dict(), \
+        'a nominal certificate\'s dict must be the one recorded before the model fields'
+    pts = DOMAIN[::37]
+    np.testing.assert_array_equal(achievable_mask(P, pts, x0, K0),
+                                  achievable_mask(P, pts, x0, K0, uncertainty=None, delay=0))
+
+
+@pytest.mark.parametrize('gain_seed', [None, 3, 11])
+def test_no_robust_admission_violates_for_a_grid_of_plants(gain_seed):
+    """Brute force over a 5 x 5 grid of the box (its corners included) with the worst V_G of
+    every step: no setpoint admitted by the public mask crosses a limit on any grid plant."""
+    k = K0 if gain_seed is None else _random_gain(np.random.default_rng(gain_seed))
+    pts = _sample(k, 300, 1)
+    robust = achievable_mask(P, pts, [0.0, 0.0], k, ts=TS, uncertainty=BOX)
+    assert robust.sum() > 20, f'only {robust.sum()} of {pts.shape[0]} admitted: a vacuous test'
+    plants = plant_grid(*BOX.r, *BOX.l, 5, 5)
+    margin, where = grid_margins(NOM, plants, k, TS, pts[robust], [0.0, 0.0], steps=300, n_vg=3)
+    bad = np.flatnonzero(margin < 0.0)
+    assert bad.size == 0, (f'{bad.size} robust admissions cross a limit, e.g. {pts[robust][bad[0]]}'
+                           f' on plant {plants[int(where[bad[0], 0])]} by {-margin[bad[0]]:.3g} V')
+
+
+def test_certify_and_the_mask_decide_alike():
+    pts = DOMAIN[::97]
+    mask = achievable_mask(P, pts, [0.0, 0.0], K0, uncertainty=BOX)
+    one = np.array([certify(P, x, (0.0, 0.0), K0, uncertainty=BOX).admitted for x in pts])
+    np.testing.assert_array_equal(mask, one)
+    assert mask.any() and not mask.all()
+
+
+def test_a_robust_certificate_records_the_model_and_is_no_stronger_than_the_exact_one():
+    c = certify(P, (1000.0, -100.0), (0.0, 0.0), K0, uncertainty=BOX)
+    assert c.admitted and c.uncertainty == BOX.as_tuple() and c.delay == 0
+    assert c.to_dict()['uncertainty'] == [list(BOX.r), list(BOX.l), None]
+    assert 'every plant' in c.reason and 'mH' in c.reason
+    exact = certify(P, (1000.0, -100.0), (0.0, 0.0), K0)
+    assert c.u_max_worst >= exact.u_max_worst - 1e-9 and c.u_min_worst <= exact.u_min_worst + 1e-9
+    pts = DOMAIN[::13]
+    robust = achievable_mask(P, pts, [0.0, 0.0], K0, uncertainty=BOX)
+    exact_m = achievable_mask(P, pts, [0.0, 0.0], K0)
+    assert not np.any(robust & ~exact_m), 'the nominal plant is in the box: robust => exact'
+
+
+def test_a_rejection_names_a_plant_that_the_reference_reproduces():
+    pts = _sample(K0, 400, 2)
+    plants = plant_grid(*BOX.r, *BOX.l, 3, 3)
+    margin, _ = grid_margins(NOM, plants, K0, TS, pts, [0.0, 0.0], steps=150, n_vg=2)
+    x_ref = pts[int(np.argmin(margin))]
+    assert margin.min() < 0.0
+    c = certify(P, x_ref, (0.0, 0.0), K0, uncertainty=BOX)
+    assert not c.admitted and c.witness is not None and c.witness.plant is not None, c.reason
+    r, l, om = c.witness.plant
+    assert BOX.contains(r, l, om, P)
+    m, where = grid_margins(NOM, np.array([[r, l, om]]), K0, TS, x_ref[None], [0.0, 0.0],
+                            steps=(c.witness.step or 0) + 2, n_vg=2)
+    assert m[0] < 0.0, f'the witness plant {c.witness.plant} does not cross a limit: {c.reason}'
+    assert f'{l * 1e3:.4g} mH' in c.reason and 'rejected' in c.reason
+
+
+def test_dropping_the_uncertainty_from_the_walk_is_caught(monkeypatch):
+    """The brute force above has teeth through the public mask: with the box's zero-order
+    radii and sensitivities removed from every step, some admission crosses a limit."""
+    real = rw.cell_linearisation
+
+    def mutated(cells, ts):
+        lin = real(cells, ts)
+        enc = dataclasses.replace(lin.enc, rho_phi=0.0 * lin.enc.rho_phi,
+                                  rho_gb=0.0 * lin.enc.rho_gb)
+        return dataclasses.replace(lin, enc=enc, dphi=0.0 * lin.dphi, dgb=0.0 * lin.dgb,
+                                   nu_phi=0.0 * lin.nu_phi, nu_gb=0.0 * lin.nu_gb)
+    monkeypatch.setattr(rw, 'cell_linearisation', mutated)
+    monkeypatch.setattr(rw, '_CACHE', type(rw._CACHE)())
+    pts = _sample(K0, 400, 2)
+    robust = achievable_mask(P, pts, [0.0, 0.0], K0, uncertainty=BOX)
+    plants = plant_grid(*BOX.r, *BOX.l, 3, 3)
+    margin, _ = grid_margins(NOM, plants, K0, TS, pts[robust], [0.0, 0.0], steps=150, n_vg=2)
+    assert (margin < 0.0).any(), 'the mutant walk admitted nothing a grid plant breaks'
+
+
+@pytest.mark.parametrize('kw, match', [
+    (dict(uncertainty=(0.1, 0.2)), 'PlantUncertainty'),
+    (dict(uncertainty=BOX, mode='steady'), 'only the sampled walk'),
+    (dict(uncertainty=BOX, mode='continuous'), 'only the sampled walk'),
+    (dict(delay=2), 'delay must be one of'),
+    (dict(delay=True), 'delay must be one of'),
+    (dict(delay=1), r'123\.9 V at rest'),
+    (dict(delay=1, envelope=GridEnvelope(vg_measured=110.0, rate=float('inf'))), r'123\.9 V'),
+    (dict(delay=1, uncertainty=BOX,
+          envelope=GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20)),
+     'cannot be combined'),
+    (dict(delay=1, noise=SensorNoise(p=1.0, q=1.0, vg=0.01),
+          envelope=GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20)),
+     'cannot be combined'),
+    (dict(uncertainty=BOX, envelope=GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20)),
+     'cannot be combined'),
+    (dict(uncertainty=BOX, noise=SensorNoise(p=1.0, q=1.0, vg=0.01)), 'cannot be combined'),
+])
+def test_models_it_cannot_prove_are_refused_with_the_reason(kw, match):
+    with pytest.raises(CertificateError, match=match):
+        certify(P, (1000.0, -100.0), (0.0, 0.0), K0, **kw)
+    with pytest.raises(CertificateError, match=match):
+        achievable_mask(P, DOMAIN[:5], (0.0, 0.0), K0, **kw)
+
+
+def test_a_gain_that_destabilises_a_plant_of_the_box_is_an_error():
+    with pytest.raises(CertificateError, match='does not stabilise'):
+        certify(P, (1000.0, -100.0), (0.0, 0.0), -4.0 * K0, uncertainty=BOX)
+    with pytest.raises(CertificateError, match='does not stabilise'):
+        achievable_mask(P, DOMAIN[:5], (0.0, 0.0), -4.0 * K0, uncertainty=BOX)
