@@ -171,3 +171,32 @@ def test_a_gain_that_destabilises_a_plant_of_the_box_is_an_error():
         certify(P, (1000.0, -100.0), (0.0, 0.0), -4.0 * K0, uncertainty=BOX)
     with pytest.raises(CertificateError, match='does not stabilise'):
         achievable_mask(P, DOMAIN[:5], (0.0, 0.0), -4.0 * K0, uncertainty=BOX)
+
+
+def test_plans_under_a_plant_model():
+    """A one-segment plan under the box is its own hold and decides as certify; a plan of more
+    segments is refused under a non-nominal model; plan_transition tries the one-step plan."""
+    from inv_certificate import plan_certificate, plan_transition
+    x_ref = (1000.0, -100.0)
+    pc = plan_certificate(P, ((0, x_ref),), (0.0, 0.0), K0, TS, uncertainty=BOX)
+    c = certify(P, x_ref, (0.0, 0.0), K0, uncertainty=BOX)
+    assert pc.verified and pc.admitted == c.admitted and pc.uncertainty == BOX.as_tuple()
+    assert pc.holds and pc.holds[0].uncertainty == BOX.as_tuple()
+    with pytest.raises(CertificateError, match='not proved under'):
+        plan_certificate(P, ((0, x_ref), (5, (2000.0, -200.0))), (0.0, 0.0), K0, TS,
+                         uncertainty=BOX)
+    plan = plan_transition(P, x_ref, (0.0, 0.0), K0, ts=TS, uncertainty=BOX)
+    assert plan.status == 'direct' and plan.admitted, plan.reason
+    bad = (6000.0, -2000.0)
+    plan = plan_transition(P, bad, (0.0, 0.0), K0, ts=TS, uncertainty=BOX)
+    assert plan.status == 'not_found' and not plan.admitted and 'R = ' in plan.reason
+    env = GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20)
+    plan = plan_transition(P, x_ref, (0.0, 0.0), K0, ts=TS, envelope=env, delay=1)
+    assert plan.status == 'direct' and plan.certificate.delay == 1, plan.reason
+    with pytest.raises(CertificateError, match='reference in force must be x0'):
+        plan_transition(P, x_ref, (0.0, 0.0), K0, ts=TS, envelope=env, delay=1,
+                        reference=(500.0, 0.0))
+    nominal = plan_transition(P, (5000.0, -1500.0), (0.0, 0.0), K0, ts=TS)
+    same = plan_transition(P, (5000.0, -1500.0), (0.0, 0.0), K0, ts=TS, uncertainty=None,
+                           delay=0)
+    assert nominal.segments == same.segments and nominal.status == same.status

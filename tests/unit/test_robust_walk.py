@@ -16,6 +16,7 @@ import pytest
 
 from inv_certificate import achievable_mask
 from inv_certificate import robust_walk as rw
+from inv_certificate import robust_witness as rwit
 from inv_certificate.domain import paper_domain
 from inv_certificate.uncertainty import PlantUncertainty
 from inv_core import PlantParams, is_stabilising
@@ -135,7 +136,7 @@ def test_a_rejection_names_a_plant_of_the_box_that_crosses():
     rl = rw.robust_loop(P, K0, TS, unc, cells=(4, 4, 1))
     res = rw.robust_walk(rl, x_ref[None], [0.0, 0.0])
     assert not res.admitted[0]
-    wit = rw.find_witness(rl, x_ref, [0.0, 0.0])
+    wit = rwit.find_witness(rl, x_ref, [0.0, 0.0])
     assert wit is not None and unc.contains(wit.r, wit.l, wit.omega, P)
     # the independent reference reproduces it with that plant at that step and V_G
     m, where = grid_margins(NOM, np.array([[wit.r, wit.l, wit.omega]]), K0, TS, x_ref[None],
@@ -226,15 +227,15 @@ def test_dropping_the_uncertainty_from_one_term_breaks_a_disc(monkeypatch, term)
 def test_robust_decision_says_why_in_words():
     unc = PlantUncertainty.relative(P, r=0.3, l=0.1)
     rl = rw.robust_loop(P, K0, TS, unc, cells=(4, 4, 1))
-    ok = rw.robust_decision(rl, [6000.0, -1900.0], [0.0, 0.0])
+    ok = rwit.robust_decision(rl, [6000.0, -1900.0], [0.0, 0.0])
     assert ok.admitted and 'every plant' in ok.reason and ok.witness is None
     assert P.u_min < ok.u_min_bound <= ok.u_max_bound < P.u_max
     pts = _exact_admitted(K0, 400, 2)
     plants = plant_grid(*unc.r, *unc.l, 3, 3)
     margin, _ = grid_margins(NOM, plants, K0, TS, pts, [0.0, 0.0], steps=150, n_vg=2)
-    bad = rw.robust_decision(rl, pts[int(np.argmin(margin))], [0.0, 0.0])
+    bad = rwit.robust_decision(rl, pts[int(np.argmin(margin))], [0.0, 0.0])
     assert not bad.admitted and bad.witness is not None and 'the plant R =' in bad.reason
-    far = rw.robust_decision(rl, [8000.0, 200.0], [0.0, 0.0])
+    far = rwit.robust_decision(rl, [8000.0, 200.0], [0.0, 0.0])
     assert not far.admitted and far.reason.startswith(('rejected', 'not proved'))
 
 

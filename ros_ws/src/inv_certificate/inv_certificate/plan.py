@@ -46,7 +46,8 @@ from inv_certificate._grid import _grid_arrays, _grid_model
 from inv_certificate.certificate import _loop, certify
 from inv_certificate.envelope import SensorNoise, shifted
 from inv_certificate.errors import CertificateError
-from inv_certificate.inputs import _check_params, _check_ts, _gain, _guarded, _vector
+from inv_certificate.inputs import (_check_model, _check_params, _check_ts, _gain, _guarded,
+                                    _vector)
 from inv_certificate.records import Witness
 from inv_certificate.plan_proof import (ADMIT_MARGIN, MAX_SEGMENTS, PLAN_STATUSES, Plan,
                                         PlanCertificate, _split, _step_refs, hold_certificates,
@@ -444,7 +445,8 @@ def _nearest_admissible(params, target, margin):
 @_guarded
 def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
                     reference=None, max_steps: int = MAX_PLAN_STEPS,
-                    suggest: bool = True, envelope=None, noise=None, x0_box=None) -> Plan:
+                    suggest: bool = True, envelope=None, noise=None, x0_box=None,
+                    uncertainty=None, delay: int = 0) -> Plan:
     """Plan a certified transition to ``target`` from state ``x0``.
 
     Parameters
@@ -478,6 +480,13 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
         assumptions by :func:`plan_certificate` (should that proof refuse it:
         ``not_found``, with the reason). A target whose steady state has less
         margin than the noise costs there is ``not_found`` at once.
+    uncertainty, delay
+        The plant model, as for :func:`inv_certificate.certify` (default: the nominal
+        plant, no delay: the search above, bit-identical). Under a non-nominal model
+        this version tries the one-step plan only (``'direct'`` when
+        :func:`plan_certificate` proves it under the model, else ``'not_found'`` with
+        its reason); with ``delay=1`` the reference in force must be ``x0`` (the
+        command in force before step 0 is the one holding it).
 
     Returns
     -------
@@ -501,6 +510,9 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
     r0 = x0.copy() if reference is None else _vector('reference', reference)
     k, key = _gain(gain)
     gkw = dict(envelope=envelope, noise=noise, x0_box=x0_box)
+    unc, delay = _check_model(uncertainty, delay, 'sampled', envelope, noise, x0_box, params)
+    if unc is not None or delay:
+        return _model_transition(params, tgt, x0, r0, k, ts, envelope, unc, delay, t0)
     grid = None
     if envelope is not None or noise is not None or x0_box is not None:
         grid = _grid_model(envelope, noise, x0_box, 'sampled')    # refuse bad input now
@@ -584,3 +596,23 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
         f'{len(segments)} segments, last switch at step {dur} ({dur * ts * 1e3:.1f} ms)'
         + (f', starting with {fb} zero-offset fallback step(s)' if fb else ''))
     return done(status, cert.segments, f'{status}: {what}; {cert.reason}', cert, duration=dur)
+
+
+def _model_transition(params, tgt, x0, r0, k, ts, envelope, unc, delay, t0) -> Plan:
+    """:func:`plan_transition` under a non-nominal plant model: the one-step plan."""
+    if delay and not np.array_equal(r0, x0):
+        raise CertificateError('delay=1: the reference in force must be x0 (the command in '
+                               'force before step 0 is the one holding it) in this version; '
+                               'refused')
+    ref = (float(tgt[0]), float(tgt[1]))
+    cert = plan_certificate(params, ((0, ref),), x0, k, ts, envelope=envelope,
+                            uncertainty=unc, delay=delay)
+    kt = tuple(map(tuple, k.tolist()))
+    common = dict(target=ref, x0=(float(x0[0]), float(x0[1])), gain=kt, ts=ts, params=params,
+                  compute_time_s=time.perf_counter() - t0, certificate=cert)
+    if cert.verified:
+        return Plan(status='direct', segments=cert.segments, duration_steps=0,
+                    reason=f'direct: one step; {cert.reason}', **common)
+    return Plan(status='not_found', segments=(), duration_steps=0,
+                reason=(f'no plan: under this plant model only the one-step plan is searched '
+                        f'in this version; one step: {cert.reason}'), **common)

@@ -40,8 +40,8 @@ from inv_certificate._grid import _grid_arrays, _grid_model
 from inv_certificate.certificate import _loop, certify, steady_state_voltage
 from inv_certificate.envelope import shifted, state_box
 from inv_certificate.errors import CertificateError
-from inv_certificate.inputs import (X_MAX, _check_margin, _check_params, _check_ts, _gain,
-                                    _guarded, _vector)
+from inv_certificate.inputs import (X_MAX, _check_margin, _check_model, _check_params,
+                                    _check_ts, _gain, _guarded, _vector)
 from inv_certificate.records import EPS, Binding, Certificate, Witness, _plain
 
 __all__ = ['PLAN_STATUSES', 'ADMIT_MARGIN', 'Plan', 'PlanCertificate',
@@ -311,7 +311,8 @@ def _schedule_walk(ld, x0, starts, refs, grid=None, eps=EPS):
 @_guarded
 def plan_certificate(params: PlantParams, segments, x0, gain, ts: float = 1e-3, *,
                      holds: bool = True, fallback_steps: int = 0, envelope=None, noise=None,
-                     x0_box=None, margin=None) -> PlanCertificate:
+                     x0_box=None, margin=None, uncertainty=None,
+                     delay: int = 0) -> PlanCertificate:
     """The exact sampled-mode proof of a given plan.
 
     Parameters
@@ -341,6 +342,11 @@ def plan_certificate(params: PlantParams, segments, x0, gain, ts: float = 1e-3, 
     margin : float, optional
         The decision margin (V), as for :func:`inv_certificate.certify`
         (default :data:`ADMIT_MARGIN`); the holds use the same.
+    uncertainty, delay
+        The plant model, as for :func:`inv_certificate.certify` (default: the nominal
+        plant, no delay: the proof above, bit-identical). A non-nominal model proves a
+        one-segment plan (the reference held from step 0, which is its own hold); a plan
+        of more segments is refused under it in this version.
 
     Returns
     -------
@@ -367,6 +373,10 @@ def plan_certificate(params: PlantParams, segments, x0, gain, ts: float = 1e-3, 
     starts, refs = _split(segments)
     fb = checks.integer('fallback_steps', fallback_steps, error=CertificateError, lo=0,
                         hi=len(starts) - 1)
+    unc, delay = _check_model(uncertainty, delay, 'sampled', envelope, noise, x0_box, params)
+    if unc is not None or delay:
+        return _model_plan(params, refs, starts, x0, k, ts, holds, eps, envelope, unc, delay,
+                           t_start)
     grid = None
     if envelope is not None or noise is not None or x0_box is not None:
         grid = _grid_model(envelope, noise, x0_box, 'sampled')
@@ -387,6 +397,23 @@ def plan_certificate(params: PlantParams, segments, x0, gain, ts: float = 1e-3, 
     return replace(cert, segments=segs, switch_states=sw, holds=hold_certs,
                    holds_admitted=bool(hold_certs) and all(_hold_ok(h) for h in hold_certs),
                    fallback_steps=fb, compute_time_s=time.perf_counter() - t_start)
+
+
+def _model_plan(params, refs, starts, x0, k, ts, holds, eps, envelope, unc, delay, t_start):
+    """A one-segment plan under a non-nominal plant model: its certificate is the hold."""
+    if len(starts) != 1:
+        raise CertificateError(f'a plan of {len(starts)} segments is not proved under '
+                               f'uncertainty= or delay= in this version (one segment only: the '
+                               f'reference held from step 0); refused')
+    c = certify(params, refs[0], x0, k, ts=ts, margin=eps, envelope=envelope,
+                uncertainty=unc, delay=delay)
+    base = {f.name: getattr(c, f.name) for f in fields(Certificate)}
+    ref = (float(refs[0][0]), float(refs[0][1]))
+    hold = (c,) if holds else ()
+    return PlanCertificate(**dict(base, compute_time_s=time.perf_counter() - t_start),
+                           segments=((0, ref),), switch_states=((float(x0[0]), float(x0[1])),),
+                           holds=hold, holds_admitted=bool(hold) and _hold_ok(c),
+                           fallback_steps=0)
 
 
 def _hold_assumptions(grid, params, ts, k, step) -> dict:

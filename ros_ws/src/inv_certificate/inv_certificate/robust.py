@@ -7,7 +7,7 @@ by a contraction proved on every cell; its module docstring states the method an
 assumes). This module turns its outcome into a :class:`~inv_certificate.records.Certificate`:
 the decision, the proved bounds of U, and for a rejection a witness, a concrete plant of the
 box, a step and a V_G whose exact simulation crosses a limit, when the search finds one
-(:func:`inv_certificate.robust_walk.find_witness`); else the reason says it is not proved.
+(:func:`inv_certificate.robust_witness.find_witness`); else the reason says it is not proved.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from inv_certificate import robust_walk as _rw
+from inv_certificate.robust_witness import find_witness
 from inv_certificate.errors import CertificateError
 from inv_certificate.records import Binding, Witness, _make_certificate
 
@@ -73,7 +74,7 @@ def robust_certificate(params, x_ref, x0, k, ts, unc, eps, common, t_start):
         reason = (f'rejected (not proved): {rl.problem}; the contraction of every plant with '
                   f'{box} could not be shown, so nothing is claimed about them')
     else:
-        wit = _rw.find_witness(rl, x_ref, x0)
+        wit = find_witness(rl, x_ref, x0)
         if wit is not None:
             t = None if wit.step is None else wit.step * ts
             witness = Witness(wit.step, t, wit.vg, wit.u, wit.limit,

@@ -1,4 +1,8 @@
-"""A robust walk (prototype): mode ``sampled`` without delay, for every plant of a box.
+"""The robust walk: mode ``sampled`` without delay, for every plant of a box (ROS-free).
+
+(Over 600 lines on purpose: the cells' data, the per-block propagation and the decision are
+one proof whose bounds refer to each other, and this docstring is that proof; the witness
+search is :mod:`inv_certificate.robust_witness`, the certificate :mod:`inv_certificate.robust`.)
 
 Question: the controller computes its law with the nominal ``params``,
 ``u_k = -K (x_k - x_ref) + w0(x_ref) + [d_k, 0]``, ``w0 = -B0^-1 A0 x_ref``; the true plant is
@@ -90,13 +94,14 @@ closed form itself, as in the nominal walk. Assumed: numpy's ``exp``, ``expm1``,
 and the solves need not be: residuals are bounded, not assumed zero). No sampled plant is ever
 called a proof: witnesses (below) only reject.
 
-Witness (:func:`find_witness`)
-------------------------------
+Witness (:func:`inv_certificate.robust_witness.find_witness`)
+--------------------------------------------------------------
 For a rejection, the corners of the box, its centre and each cell's centre plant are
 simulated exactly (``inv_core.discretise`` of that plant, the law with the nominal params);
 the one that crosses a limit by the most at some step (with the V_G of the closed form's
 extreme) names the plant, the step and the V_G. Otherwise the rejection says it could not
-prove it. :func:`robust_decision` puts one setpoint's decision in those words.
+prove it. :func:`inv_certificate.robust_witness.robust_decision` puts one setpoint's
+decision in those words.
 """
 
 from __future__ import annotations
@@ -107,16 +112,15 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import solve_discrete_lyapunov
 
-from inv_core import PlantParams, as_gain, discretise, feedforward_offset
+from inv_core import PlantParams, as_gain, feedforward_offset
 
 from inv_certificate._voltage import extremes
 from inv_certificate._walk import EPS
 from inv_certificate.uncertainty import (U_ROUND, PlantUncertainty, cell_linearisation,
                                          rotation_scaling)
 
-__all__ = ['RobustLoop', 'RobustWalk', 'RobustWitness', 'RobustDecision', 'robust_loop',
-           'robust_walk', 'robust_decision',
-           'offset_discs', 'find_witness', 'witness_plants', 'DEFAULT_CELLS', 'MAX_STEPS',
+__all__ = ['RobustLoop', 'RobustWalk', 'robust_loop', 'robust_walk',
+           'offset_discs', 'DEFAULT_CELLS', 'MAX_STEPS',
            'WHY_ADMITTED', 'WHY_STEP', 'WHY_STEADY', 'WHY_CAP', 'WHY_CONTRACTION']
 
 #: Cells per side (R, L, omega) by default.
@@ -659,114 +663,3 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS) -> RobustWalk:
     out.admitted = ~rejected
     out.why[out.admitted] = WHY_ADMITTED
     return out
-
-
-@dataclass(frozen=True)
-class RobustWitness:
-    """A concrete plant of the box whose loop crosses a limit.
-
-    ``r`` (ohm), ``l`` (H), ``omega`` (rad/s) the plant; at ``step`` with V_G held at ``vg``
-    (V) the command gives ``u`` (V) beyond ``limit`` (``'lower'``/``'upper'``);
-    ``step`` None: the plant's steady state.
-    """
-
-    r: float
-    l: float
-    omega: float
-    step: int | None
-    vg: float
-    u: float
-    limit: str
-
-
-def witness_plants(rl: RobustLoop) -> np.ndarray:
-    """Candidate plants ``[R, L, omega]``: the box's corners, its centre, each cell's centre."""
-    unc, p = rl.uncertainty, rl.params
-    w = unc.omega_band(p)
-    centre = [[0.5 * sum(unc.r), 0.5 * sum(unc.l), 0.5 * sum(w)]]
-    cells = rl.cells.mean(axis=2)
-    return np.concatenate([unc.corners(p), np.array(centre), cells])
-
-
-def find_witness(rl: RobustLoop, x_ref, x0, *, plants=None, steps: int = 2000):
-    """The first candidate plant that crosses a limit from ``x0`` toward ``x_ref``, or None.
-
-    Exact simulation of each plant (``inv_core.discretise`` of ``PlantParams`` with its R, L,
-    omega; the law with the nominal params), every step ``< steps`` and the steady state,
-    the worst V_G of each step from the closed form. A plant with the most negative margin
-    is returned.
-    """
-    p, k = rl.params, rl.k
-    x_ref = np.asarray(x_ref, dtype=float)
-    x = np.asarray(x0, dtype=float)
-    if plants is None:
-        plants = witness_plants(rl)
-    w0 = feedforward_offset(p, x_ref)
-    best = None
-    for r_, l_, om in plants:
-        pp = PlantParams(r=float(r_), l=float(l_), omega=float(om), vg_min=p.vg_min,
-                         vg_max=p.vg_max, u_min=p.u_min, u_max=p.u_max)
-        disc = discretise(pp, rl.ts)
-        mcl = disc.phi - disc.gamma_b @ k
-        c = w0 + k @ x_ref
-        xs = np.empty((steps, 2))
-        xk = x.copy()
-        for j in range(steps):
-            xs[j] = xk
-            xk = mcl @ xk + disc.gamma_b @ c
-        x_inf = np.linalg.solve(np.eye(2) - mcl, disc.gamma_b @ c)
-        xs = np.vstack([xs, x_inf])
-        w = c - xs @ k.T
-        hi, at_hi, lo, ds = extremes(w[:, 0], w[:, 1], p.d_min, p.d_max)
-        m_hi, m_lo = p.u_max - hi, lo - p.u_min
-        j_hi, j_lo = int(np.argmin(m_hi)), int(np.argmin(m_lo))
-        for j, margin, limit in ((j_hi, m_hi[j_hi], 'upper'), (j_lo, m_lo[j_lo], 'lower')):
-            if margin < 0.0 and (best is None or margin < best[0]):
-                vg = (p.vg_max if at_hi[j] else p.vg_min) if limit == 'upper' else float(
-                    np.sqrt(ds[j]))
-                u = float(hi[j] if limit == 'upper' else lo[j])
-                best = (margin, RobustWitness(r=float(r_), l=float(l_), omega=float(om),
-                                              step=None if j == steps else j, vg=float(vg),
-                                              u=u, limit=limit))
-    return None if best is None else best[1]
-
-
-@dataclass(frozen=True)
-class RobustDecision:
-    """One setpoint's robust decision: ``admitted``, ``reason`` (words for an operator), the
-    :class:`RobustWitness` of a rejection when one was found (else None), ``u_max_bound`` /
-    ``u_min_bound`` (V) the bounds of U proved (admitted) or reached before the rejection."""
-
-    admitted: bool
-    reason: str
-    witness: RobustWitness | None
-    u_max_bound: float
-    u_min_bound: float
-
-
-def robust_decision(rl: RobustLoop, x_ref, x0) -> RobustDecision:
-    """:func:`robust_walk` for one setpoint, with a witness search when it is not proved."""
-    x_ref = np.asarray(x_ref, dtype=float)
-    res = robust_walk(rl, x_ref[None], x0)
-    hi = float(max(res.hi[0], res.steady_hi[0]))
-    lo = float(min(res.lo[0], res.steady_lo[0]))
-    unc = rl.uncertainty
-    box = (f'R in [{unc.r[0]:.4g}, {unc.r[1]:.4g}] ohm, L in [{unc.l[0] * 1e3:.4g}, '
-           f'{unc.l[1] * 1e3:.4g}] mH')
-    if res.admitted[0]:
-        return RobustDecision(True, f'admitted for every plant with {box}: U stays in '
-                              f'[{lo:.4f}, {hi:.4f}] V', None, hi, lo)
-    if res.why[0] == WHY_CONTRACTION:
-        return RobustDecision(False, f'not proved: {rl.problem}', None, hi, lo)
-    wit = find_witness(rl, x_ref, x0)
-    if wit is not None:
-        when = 'in steady state' if wit.step is None else f'at step {wit.step}'
-        side = 'above' if wit.limit == 'upper' else 'below'
-        lim = rl.params.u_max if wit.limit == 'upper' else rl.params.u_min
-        return RobustDecision(False, f'rejected: the plant R = {wit.r:.4g} ohm, L = '
-                              f'{wit.l * 1e3:.4g} mH of the box gives U = {wit.u:.4f} V {side} '
-                              f'{lim:g} V {when} with V_G = {wit.vg:.2f} V', wit, hi, lo)
-    what = {WHY_STEP: f'at step {int(res.step[0])}', WHY_STEADY: 'in steady state',
-            WHY_CAP: 'within the step cap'}.get(int(res.why[0]), '')
-    return RobustDecision(False, f'not proved for every plant with {box} ({what}); no plant '
-                          f'tried (corners, centre, cell centres) crosses a limit', None, hi, lo)
