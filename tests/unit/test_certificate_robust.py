@@ -22,7 +22,7 @@ from inv_core import PlantParams, is_stabilising
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from robust_reference import grid_margins, plant_grid  # noqa: E402
+from robust_reference import discretised, grid_margins, plant_grid  # noqa: E402
 
 P = PlantParams()
 NOM = P.as_dict()
@@ -155,8 +155,6 @@ def test_dropping_the_uncertainty_from_the_walk_is_caught(monkeypatch):
     (dict(delay=1, noise=SensorNoise(p=1.0, q=1.0, vg=0.01),
           envelope=GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20)),
      'cannot be combined'),
-    (dict(uncertainty=BOX, envelope=GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20)),
-     'cannot be combined'),
     (dict(uncertainty=BOX, noise=SensorNoise(p=1.0, q=1.0, vg=0.01)), 'cannot be combined'),
 ])
 def test_models_it_cannot_prove_are_refused_with_the_reason(kw, match):
@@ -200,3 +198,43 @@ def test_plans_under_a_plant_model():
     same = plan_transition(P, (5000.0, -1500.0), (0.0, 0.0), K0, ts=TS, uncertainty=None,
                            delay=0)
     assert nominal.segments == same.segments and nominal.status == same.status
+
+
+def _band_margin(k, x_ref, plants, env, steps=300):
+    """Worst margin (V) over the plants and steps, V_G at candidates of each step's band
+    (its ends, the interior minimiser of U and a grid), independently of the package."""
+    j = env.steps_since_measurement
+    width = env.rate * TS * (np.arange(steps) + j) + env.measurement_error
+    lo = np.maximum(P.vg_min, env.vg_measured - width)
+    hi = np.minimum(P.vg_max, env.vg_measured + width)
+    a0 = np.array([[-P.r / P.l, -P.omega], [P.omega, -P.r / P.l]])
+    w0 = -np.linalg.solve((1.5 / P.l) * np.eye(2), a0 @ x_ref)
+    best = np.inf
+    for r, l in plants:
+        phi, gb, _ = discretised(r, l, P.omega, TS)
+        x = np.zeros(2)
+        for s in range(steps):
+            w = w0 - k @ (x - x_ref)
+            vs = np.concatenate([np.linspace(lo[s], hi[s], 7),
+                                 [np.sqrt(np.clip(np.hypot(*w), lo[s] ** 2, hi[s] ** 2))]])
+            u = np.hypot(w[0] + vs * vs, w[1]) / vs
+            best = min(best, float(np.min(P.u_max - u)), float(np.min(u - P.u_min)))
+            x = phi @ x + gb @ w
+    return best
+
+
+def test_a_robust_admission_under_an_envelope_keeps_the_limits_on_grid_plants():
+    env = GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20)
+    pts = DOMAIN[achievable_mask(P, DOMAIN, (0.0, 0.0), K0, envelope=env)]
+    with_env = achievable_mask(P, pts, (0.0, 0.0), K0, uncertainty=BOX, envelope=env)
+    box_only = achievable_mask(P, pts, (0.0, 0.0), K0, uncertainty=BOX)
+    assert not np.any(box_only & ~with_env), 'a narrower V_G model cannot admit less'
+    gained = pts[with_env & ~box_only]
+    assert gained.shape[0] > 10, f'the envelope gains only {gained.shape[0]} setpoints'
+    plants = plant_grid(*BOX.r, *BOX.l, 3, 3)
+    rng = np.random.default_rng(4)
+    for x in gained[rng.choice(gained.shape[0], min(25, gained.shape[0]), replace=False)]:
+        m = _band_margin(K0, x, plants, env)
+        assert m >= 0.0, f'{x} admitted under the box and the envelope crosses by {-m:.3g} V'
+    c = certify(P, gained[0], (0.0, 0.0), K0, uncertainty=BOX, envelope=env)
+    assert c.admitted and c.envelope == env.as_tuple() and 'envelope' in c.reason

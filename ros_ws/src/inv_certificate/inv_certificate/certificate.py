@@ -211,9 +211,10 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     uncertainty : PlantUncertainty, optional
         The box of constant (R, L[, omega]) the true plant lies in; the law keeps
         computing with the nominal ``params``. None: the nominal plant exactly (the
-        walk without it, bit-identical). Mode sampled, V_G box, exact measurements
-        (others refuse); the proof is :mod:`inv_certificate.robust_walk`, a rejection
-        names a plant of the box (``Witness.plant``) when one is found.
+        walk without it, bit-identical). Mode sampled, exact measurements (noise or
+        a box around x0 refused); the proof is :mod:`inv_certificate.robust_walk`, a rejection
+        names a plant of the box (``Witness.plant``) when one is found. With an
+        envelope each step is judged on its band (the state does not depend on V_G).
     delay : int
         Periods of computation delay: 0 (the command of step k acts over step k) or 1
         (it acts over step k + 1). 1 needs a V_G envelope with a finite rate (refused in
@@ -273,7 +274,8 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
         return _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi,
                                steady_ok, m_lo, m_hi, common, t_start, eps)
     if unc is not None:
-        return robust.robust_certificate(params, x_ref, x0, k, ts, unc, eps, common, t_start)
+        return robust.robust_certificate(params, x_ref, x0, k, ts, unc, eps, common, t_start,
+                                         envelope)
     if delay == 1:
         return _delay.delayed_certificate(params, x_ref, x0, k, ts, envelope, eps, common,
                                           t_start)
@@ -562,7 +564,7 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
             raise CertificateError(str(exc)) from None
     x0s = np.array(np.broadcast_to(xs, xr.shape))
     if unc is not None:
-        return robust.robust_mask(params, k, ts, unc, xr, x0s, eps)
+        return robust.robust_mask(params, k, ts, unc, xr, x0s, eps, envelope)
     if delay == 1:
         return _delay.delayed_walk(params, k, ts, envelope, xr, x0s, eps=eps).admitted
     if grid is not None:

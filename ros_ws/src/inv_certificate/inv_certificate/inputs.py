@@ -169,10 +169,9 @@ def _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params):
                                    'only in this version: uncertainty=, sensor noise or a box '
                                    'around x0 cannot be combined with it; refused')
         return None, 1
-    if envelope is not None and not getattr(envelope, 'is_box', False) or (
-            noise is not None and not getattr(noise, 'is_zero', False)) or (
+    if (noise is not None and not getattr(noise, 'is_zero', False)) or (
             x0_box is not None and tuple(x0_box) != (0.0, 0.0)):
-        raise CertificateError('uncertainty= is proved for the V_G box with exact measurements '
-                               'only in this version: an envelope with a finite rate, sensor '
-                               'noise or a box around x0 cannot be combined with it; refused')
+        raise CertificateError('uncertainty= is proved with exact measurements only in this '
+                               'version: sensor noise or a box around x0 cannot be combined '
+                               'with it; refused')
     return uncertainty, delay

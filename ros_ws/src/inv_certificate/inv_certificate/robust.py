@@ -1,5 +1,5 @@
 """The certificate for every plant of a box (ROS-free): ``certify`` / ``achievable_mask`` with
-``uncertainty=`` (mode sampled, the V_G box, no delay).
+``uncertainty=`` (mode sampled, the V_G box or a grid envelope, no delay).
 
 The proof is :func:`inv_certificate.robust_walk.robust_walk` (cells of the box, sensitivities
 with a proved remainder, zonotopes of offsets judged by the one closed form over V_G, a tail
@@ -18,8 +18,9 @@ import time
 import numpy as np
 
 from inv_certificate import robust_walk as _rw
-from inv_certificate.robust_witness import find_witness
+from inv_certificate.envelope import band_sq
 from inv_certificate.errors import CertificateError
+from inv_certificate.robust_witness import find_witness
 from inv_certificate.records import Binding, Witness, _make_certificate
 
 __all__ = ['robust_certificate', 'robust_mask', 'CELLS']
@@ -43,38 +44,42 @@ def _loop(params, k, ts, unc):
     return rl
 
 
-def robust_mask(params, k, ts, unc, x_refs, x0s, eps) -> np.ndarray:
+def robust_mask(params, k, ts, unc, x_refs, x0s, eps, envelope=None) -> np.ndarray:
     """Admitted for every plant of ``unc`` (bool (N,)); inputs already checked."""
     if x_refs.shape[0] == 0:
         return np.zeros(0, dtype=bool)
     rl = _loop(params, k, ts, unc)
-    return _rw.robust_walk(rl, x_refs, x0s, eps=eps).admitted
+    d_lo, d_hi = band_sq(envelope, params, ts)
+    return _rw.robust_walk(rl, x_refs, x0s, eps=eps, d_lo=d_lo, d_hi=d_hi).admitted
 
 
-def robust_certificate(params, x_ref, x0, k, ts, unc, eps, common, t_start):
+def robust_certificate(params, x_ref, x0, k, ts, unc, eps, common, t_start, envelope=None):
     """One setpoint's certificate for every plant of ``unc``; inputs already checked."""
     rl = _loop(params, k, ts, unc)
-    res = _rw.robust_walk(rl, x_ref[None, :], x0[None, :], eps=eps)
+    d_lo, d_hi = band_sq(envelope, params, ts)
+    res = _rw.robust_walk(rl, x_ref[None, :], x0[None, :], eps=eps, d_lo=d_lo, d_hi=d_hi)
     s_hi, s_lo = float(res.steady_hi[0]), float(res.steady_lo[0])
     hi = max(float(res.hi[0]), s_hi)
     lo = min(float(res.lo[0]), s_lo)
     admitted = bool(res.admitted[0])
     why = int(res.why[0])
     box = unc.describe(params)
+    vg_words = (f'in [{params.vg_min:.2f}, {params.vg_max:.2f}] V' if d_lo is None else
+                f'within the envelope ({envelope.describe(params, ts)})')
     m_lo, m_hi = lo - params.u_min, params.u_max - hi
     # the robust walk bounds sets, not one plant's trajectory: no binding step or V_G
     binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
     witness = None
     if admitted:
-        reason = (f'admitted for every plant with {box} and every V_G in '
-                  f'[{params.vg_min:.2f}, {params.vg_max:.2f}] V: the inverter voltage stays '
+        reason = (f'admitted for every plant with {box} and every V_G {vg_words}: the '
+                  f'inverter voltage stays '
                   f'within [{lo:.4f}, {hi:.4f}] V over the whole trajectory (limits '
                   f'[{params.u_min:.2f}, {params.u_max:.2f}] V)')
     elif why == _rw.WHY_CONTRACTION:
         reason = (f'rejected (not proved): {rl.problem}; the contraction of every plant with '
                   f'{box} could not be shown, so nothing is claimed about them')
     else:
-        wit = find_witness(rl, x_ref, x0)
+        wit = find_witness(rl, x_ref, x0, d_lo=d_lo, d_hi=d_hi)
         if wit is not None:
             t = None if wit.step is None else wit.step * ts
             witness = Witness(wit.step, t, wit.vg, wit.u, wit.limit,

@@ -577,7 +577,18 @@ def offset_discs(rl: RobustLoop, x_refs, x0, steps: int):
             tails.reshape(shape).transpose(1, 2, 0), row.wi, steady_r)
 
 
-def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS) -> RobustWalk:
+def _band(d, box, offset, s):
+    """Squared V_G bounds (V^2) of steps ``offset .. offset + s - 1``, shape (s, 1): the band
+    ``d`` where it is given, the box value ``box`` after it (or everywhere for None)."""
+    out = np.full((s, 1), box)
+    if d is not None and offset < d.shape[0]:
+        m = min(s, d.shape[0] - offset)
+        out[:m, 0] = d[offset:offset + m]
+    return out
+
+
+def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
+                d_hi=None) -> RobustWalk:
     """Decide many setpoints at once for every plant of the box (module docstring).
 
     Parameters
@@ -590,6 +601,10 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS) -> RobustWalk:
         Initial state(s) (W, var).
     eps : float
         Decision margin (V).
+    d_lo, d_hi : ndarray (M,), optional
+        A grid envelope's band (V^2, :func:`inv_certificate.envelope.band_sq`): V_G^2 at step
+        ``k < M`` in ``[d_lo[k], d_hi[k]]``, the box after it; the tail and the steady state
+        are judged on the box. Sound without delay: the state does not depend on V_G.
     """
     x_refs = np.atleast_2d(np.asarray(x_refs, dtype=float))
     n = x_refs.shape[0]
@@ -627,7 +642,8 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS) -> RobustWalk:
         while col.cc.size and offset < h:
             s = min(_schedule(offset), h - offset)
             o1, o2, gens, rad, t_rad, ne = _block(rl, col, offset, s)
-            hi, lo = _zono_extremes(o1, o2, gens, rad, d_min, d_max)
+            hi, lo = _zono_extremes(o1, o2, gens, rad, _band(d_lo, d_min, offset, s),
+                                    _band(d_hi, d_max, offset, s))
             vh, vl = hi.max(axis=0), lo.min(axis=0)
             rr = col.rr
             np.maximum.at(out.hi, rr, vh)

@@ -41,6 +41,16 @@ class RobustWitness:
     limit: str
 
 
+def _per_step(d, box, steps):
+    """(steps + 1,) squared V_G bounds: the band where given, the box after it and for the
+    steady state (the last row)."""
+    out = np.full(steps + 1, box)
+    if d is not None:
+        m = min(steps, d.shape[0])
+        out[:m] = d[:m]
+    return out
+
+
 def witness_plants(rl: RobustLoop) -> np.ndarray:
     """Candidate plants ``[R, L, omega]``: the box's corners, its centre, each cell's centre."""
     unc, p = rl.uncertainty, rl.params
@@ -50,13 +60,17 @@ def witness_plants(rl: RobustLoop) -> np.ndarray:
     return np.concatenate([unc.corners(p), np.array(centre), cells])
 
 
-def find_witness(rl: RobustLoop, x_ref, x0, *, plants=None, steps: int = 2000):
+def find_witness(rl: RobustLoop, x_ref, x0, *, plants=None, steps: int = 2000, d_lo=None,
+                 d_hi=None):
     """The first candidate plant that crosses a limit from ``x0`` toward ``x_ref``, or None.
 
     Exact simulation of each plant (``inv_core.discretise`` of ``PlantParams`` with its R, L,
     omega; the law with the nominal params), every step ``< steps`` and the steady state,
     the worst V_G of each step from the closed form. A plant with the most negative margin
-    is returned.
+    is returned. ``d_lo``, ``d_hi``: a grid envelope's band (V^2) per step as for
+    :func:`inv_certificate.robust_walk.robust_walk` (the V_G of a witness then lies in its
+    step's band; the state does not depend on V_G, so any sequence in the envelope through
+    that value at that step reproduces it).
     """
     p, k = rl.params, rl.k
     x_ref = np.asarray(x_ref, dtype=float)
@@ -79,13 +93,19 @@ def find_witness(rl: RobustLoop, x_ref, x0, *, plants=None, steps: int = 2000):
         x_inf = np.linalg.solve(np.eye(2) - mcl, disc.gamma_b @ c)
         xs = np.vstack([xs, x_inf])
         w = c - xs @ k.T
-        hi, at_hi, lo, ds = extremes(w[:, 0], w[:, 1], p.d_min, p.d_max)
+        dlo = _per_step(d_lo, p.d_min, steps)
+        dhi = _per_step(d_hi, p.d_max, steps)
+        hi, at_hi, lo, ds = extremes(w[:, 0], w[:, 1], dlo, dhi)
         m_hi, m_lo = p.u_max - hi, lo - p.u_min
         j_hi, j_lo = int(np.argmin(m_hi)), int(np.argmin(m_lo))
         for j, margin, limit in ((j_hi, m_hi[j_hi], 'upper'), (j_lo, m_lo[j_lo], 'lower')):
             if margin < 0.0 and (best is None or margin < best[0]):
-                vg = (p.vg_max if at_hi[j] else p.vg_min) if limit == 'upper' else float(
-                    np.sqrt(ds[j]))
+                if limit == 'lower':
+                    vg = float(np.sqrt(ds[j]))
+                elif d_lo is None:
+                    vg = p.vg_max if at_hi[j] else p.vg_min
+                else:
+                    vg = float(np.sqrt(dhi[j] if at_hi[j] else dlo[j]))
                 u = float(hi[j] if limit == 'upper' else lo[j])
                 best = (margin, RobustWitness(r=float(r_), l=float(l_), omega=float(om),
                                               step=None if j == steps else j, vg=float(vg),
