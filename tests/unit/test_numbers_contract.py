@@ -26,7 +26,8 @@ import pytest
 import inv_certificate
 import inv_core
 from inv_admission.admission import Admission, AdmissionConfig
-from inv_certificate import (CertificateError, GridEnvelope, SensorNoise, achievable_mask,
+from inv_certificate import (CertificateError, GridEnvelope, PlantUncertainty, SensorNoise,
+                             achievable_mask,
                              certify, fallback_plan, plan_certificate, plan_transition,
                              proves_running_loop, steady_state_voltage, worst_case_voltage)
 from inv_certificate.plan import predict_states
@@ -88,11 +89,12 @@ CONTRACT = {
     # inv_certificate
     'certify': (lambda **a: certify(**a),
                 dict(params=P, x_ref=G, x0=(0.0, 0.0), gain=K0, ts=DEFAULT_TS, mode='sampled',
-                     envelope=None, noise=None, x0_box=None, margin=None), CE, 12),
+                     envelope=None, noise=None, x0_box=None, margin=None, uncertainty=None,
+                     delay=0), CE, 12),
     'achievable_mask': (lambda **a: achievable_mask(**a),
                         dict(params=P, x_refs=[G, (2000.0, 0.0)], x0=(0.0, 0.0), gain=K0,
                              ts=DEFAULT_TS, mode='sampled', envelope=None, noise=None,
-                             x0_box=None, margin=None), CE, 12),
+                             x0_box=None, margin=None, uncertainty=None, delay=0), CE, 12),
     'plan_certificate': (lambda **a: plan_certificate(**a),
                          dict(params=P, segments=((0, G), (3, (2000.0, -300.0))), x0=(0.0, 0.0),
                               gain=K0, ts=DEFAULT_TS, fallback_steps=0, envelope=None,
@@ -111,6 +113,8 @@ CONTRACT = {
                      dict(vg_measured=110.0, rate=1.0, steps_since_measurement=0,
                           measurement_error=0.0), CE, 20),
     'SensorNoise': (lambda **a: SensorNoise(**a), dict(p=1.0, q=1.0, vg=0.01), CE, 20),
+    'PlantUncertainty': (lambda **a: PlantUncertainty(**a),
+                         dict(r=(0.1, 0.15), l=(3.6e-3, 4.4e-3), omega=None), VE, 20),
     'worst_case_voltage': (lambda **a: worst_case_voltage(**a),
                            dict(params=P, w=[[12000.0, -500.0]]), CE, 20),
     'steady_state_voltage': (lambda **a: steady_state_voltage(**a),

@@ -144,10 +144,8 @@ def _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params):
     if uncertainty is not None and not isinstance(uncertainty, PlantUncertainty):
         raise CertificateError(f'uncertainty must be an inv_certificate.PlantUncertainty or None, '
                                f'got {type(uncertainty).__name__}')
-    if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or delay not in DELAYS:
-        raise CertificateError(f'delay must be one of {DELAYS} (periods of computation delay), '
-                               f'got {delay!r:.40}')
-    delay = int(delay)
+    delay = checks.integer('delay (periods of computation delay)', delay, error=CertificateError,
+                           lo=min(DELAYS), hi=max(DELAYS))
     if uncertainty is None and delay == 0:
         return None, 0
     if mode not in LOOP_MODES:

@@ -91,7 +91,11 @@ def _interval(name, value, unit):
     for v in value:
         if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
             raise ValueError(f'PlantUncertainty.{name} must hold numbers ({unit}), got {v!r:.80}')
-        v = float(v)
+        try:
+            v = float(v)
+        except OverflowError:
+            raise ValueError(f'PlantUncertainty.{name} must hold finite numbers ({unit}), got '
+                             f'an integer beyond the float range') from None
         if not math.isfinite(v) or v <= 0.0:
             raise ValueError(f'PlantUncertainty.{name} must be finite and positive ({unit}), '
                              f'got {v!r}')
