@@ -274,8 +274,8 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
         return _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi,
                                steady_ok, m_lo, m_hi, common, t_start, eps)
     if unc is not None:
-        return robust.robust_certificate(params, x_ref, x0, k, ts, unc, eps, common, t_start,
-                                         envelope)
+        return robust.robust_certificate(params, ld, x_ref, x0, k, ts, unc, eps, common,
+                                         t_start, envelope)
     if delay == 1:
         return _delay.delayed_certificate(params, x_ref, x0, k, ts, envelope, eps, common,
                                           t_start)
@@ -564,7 +564,7 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
             raise CertificateError(str(exc)) from None
     x0s = np.array(np.broadcast_to(xs, xr.shape))
     if unc is not None:
-        return robust.robust_mask(params, k, ts, unc, xr, x0s, eps, envelope)
+        return robust.robust_mask(params, ld, k, ts, unc, xr, x0s, eps, envelope)
     if delay == 1:
         return _delay.delayed_walk(params, k, ts, envelope, xr, x0s, eps=eps).admitted
     if grid is not None:

@@ -17,25 +17,32 @@ import time
 
 import numpy as np
 
+from inv_certificate import _walk
 from inv_certificate import robust_walk as _rw
-from inv_certificate.envelope import band_sq
+from inv_certificate.envelope import band_arrays, band_sq
 from inv_certificate.errors import CertificateError
 from inv_certificate.robust_witness import find_witness
 from inv_certificate.records import Binding, Witness, _make_certificate
 
-__all__ = ['robust_certificate', 'robust_mask', 'CELLS']
+__all__ = ['robust_certificate', 'robust_mask', 'CELLS', 'REFINE']
 
 #: Cells per side (R, L, omega) of the box the proof splits; a finer split is tried once
 #: when the contraction is not proved on the coarse one.
 CELLS = (_rw.DEFAULT_CELLS, (8, 8, 2))
+#: Finer splits tried, in order, for the setpoints the coarse split does not prove (and
+#: the nominal walk admits, when the box holds the nominal plant: nothing else can be
+#: proved), with the step cap of their walks. Each level is a proof on its own (smaller
+#: cells usually give smaller sets); a row is admitted by the first level that proves it,
+#: the same in ``certify`` and the mask (each walk decides a row alone).
+REFINE = (((8, 8, 1), 1024), ((16, 16, 1), 1024))
 
 
-def _loop(params, k, ts, unc):
+def _loop(params, k, ts, unc, cells=None, max_steps=_rw.MAX_STEPS):
     """The robust loop data of the box; the finer split when the coarse one proves nothing."""
     rl = None
-    for cells in CELLS:
+    for c in (CELLS if cells is None else (cells,)):
         try:
-            rl = _rw.robust_loop(params, k, ts, unc, cells=cells)
+            rl = _rw.robust_loop(params, k, ts, unc, cells=c, max_steps=max_steps)
         except ValueError as exc:
             raise CertificateError(f'{exc}; a certificate for a gain that does not stabilise '
                                    f'every plant of the box is an error, not a decision') from None
@@ -44,20 +51,45 @@ def _loop(params, k, ts, unc):
     return rl
 
 
-def robust_mask(params, k, ts, unc, x_refs, x0s, eps, envelope=None) -> np.ndarray:
+def _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope):
+    """``(admitted, results)``: the coarse robust walk, then :data:`REFINE` on the rows it
+    leaves; ``results`` the list of ``(rows, RobustWalk, RobustLoop)`` walked, in order."""
+    d_lo, d_hi = band_sq(envelope, params, ts)
+    rl = _loop(params, k, ts, unc)
+    res = _rw.robust_walk(rl, x_refs, x0s, eps=eps, d_lo=d_lo, d_hi=d_hi)
+    admitted = res.admitted.copy()
+    out = [(np.arange(x_refs.shape[0]), res, rl)]
+    if unc.contains(params.r, params.l, params.omega, params):
+        vg_lo, vg_hi = band_arrays(envelope, params, ts)
+        hope = _walk.walk(ld, x0s, x_refs[:, None, :], vg_lo=vg_lo, vg_hi=vg_hi,
+                          eps=eps).admitted
+    else:
+        hope = res.why != _rw.WHY_CONTRACTION
+    for cells, steps in REFINE:
+        rows = np.flatnonzero(~admitted & hope)
+        if rows.size == 0:
+            break
+        rl = _loop(params, k, ts, unc, cells, steps)
+        if rl.problem is not None:
+            continue
+        res = _rw.robust_walk(rl, x_refs[rows], x0s[rows], eps=eps, d_lo=d_lo, d_hi=d_hi)
+        admitted[rows] = res.admitted
+        out.append((rows, res, rl))
+    return admitted, out
+
+
+def robust_mask(params, ld, k, ts, unc, x_refs, x0s, eps, envelope=None) -> np.ndarray:
     """Admitted for every plant of ``unc`` (bool (N,)); inputs already checked."""
     if x_refs.shape[0] == 0:
         return np.zeros(0, dtype=bool)
-    rl = _loop(params, k, ts, unc)
-    d_lo, d_hi = band_sq(envelope, params, ts)
-    return _rw.robust_walk(rl, x_refs, x0s, eps=eps, d_lo=d_lo, d_hi=d_hi).admitted
+    return _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope)[0]
 
 
-def robust_certificate(params, x_ref, x0, k, ts, unc, eps, common, t_start, envelope=None):
+def robust_certificate(params, ld, x_ref, x0, k, ts, unc, eps, common, t_start, envelope=None):
     """One setpoint's certificate for every plant of ``unc``; inputs already checked."""
-    rl = _loop(params, k, ts, unc)
     d_lo, d_hi = band_sq(envelope, params, ts)
-    res = _rw.robust_walk(rl, x_ref[None, :], x0[None, :], eps=eps, d_lo=d_lo, d_hi=d_hi)
+    _, walked = _walks(params, ld, k, ts, unc, x_ref[None, :], x0[None, :], eps, envelope)
+    _, res, rl = walked[-1]           # the finest split walked for this row
     s_hi, s_lo = float(res.steady_hi[0]), float(res.steady_lo[0])
     hi = max(float(res.hi[0]), s_hi)
     lo = min(float(res.lo[0]), s_lo)
@@ -79,7 +111,8 @@ def robust_certificate(params, x_ref, x0, k, ts, unc, eps, common, t_start, enve
         reason = (f'rejected (not proved): {rl.problem}; the contraction of every plant with '
                   f'{box} could not be shown, so nothing is claimed about them')
     else:
-        wit = find_witness(rl, x_ref, x0, d_lo=d_lo, d_hi=d_hi)
+        # candidates: the corners, the centre and the coarse split's cell centres
+        wit = find_witness(walked[0][2], x_ref, x0, d_lo=d_lo, d_hi=d_hi)
         if wit is not None:
             t = None if wit.step is None else wit.step * ts
             witness = Witness(wit.step, t, wit.vg, wit.u, wit.limit,
@@ -94,7 +127,7 @@ def robust_certificate(params, x_ref, x0, k, ts, unc, eps, common, t_start, enve
         else:
             what = {_rw.WHY_STEP: f'at step {int(res.step[0])}',
                     _rw.WHY_STEADY: 'in steady state',
-                    _rw.WHY_CAP: f'within the {_rw.MAX_STEPS}-step cap'}.get(why, '')
+                    _rw.WHY_CAP: f'within the {rl.b_k.shape[1] - 1}-step cap'}.get(why, '')
             reason = (f'rejected (not proved): the inverter voltage of every plant with {box} '
                       f'is only known to stay within [{lo:.4f}, {hi:.4f}] V ({what}; limits '
                       f'[{params.u_min:.2f}, {params.u_max:.2f}] V, margin >= {eps:g} V needed); '

@@ -133,7 +133,7 @@ _U8 = 8 * U_ROUND
 _COND_MAX = 1e4
 _COLS = 1 << 14          # columns per array pass
 _CACHE: OrderedDict = OrderedDict()
-_CACHE_SIZE = 8
+_CACHE_SIZE = 6
 
 
 def _norm2(m):
