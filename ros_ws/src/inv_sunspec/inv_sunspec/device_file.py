@@ -1,0 +1,105 @@
+"""The device file: what SunSpec does not say about an inverter's current loop.
+
+SunSpec has no model for the inner loop, so a YAML file states it (docs/device.md)::
+
+    loop: paper                # the law the device runs (paper eq. 10); the only one supported
+    plant: {r: 0.12, l: 0.004, omega: 314.0, vg_min: 105.6, vg_max: 114.4,
+            u_min: 104.5, u_max: 115.5}     # nominal plant, SI units, V_G as an amplitude
+    uncertainty: {r: 0.0, l: 0.0}           # relative half-widths of the R, L box (0: exact)
+    gain: [[0.0288, 0.0937], [0.0978, 0.3207]]  # K of u = -K (x - x_ref) + feedforward
+    ts: 0.001                  # control period, s
+    delay: 0                   # computation delay, periods (0: command of k acts over k; 1: k+1)
+
+A certificate holds only for the loop the file describes. :func:`load_device_file` refuses
+anything else with :class:`DeviceFileError` (one line naming the key); never any other error.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from inv_core import PlantParams, as_gain
+from inv_core.checks import real
+from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
+
+__all__ = ['DeviceFile', 'DeviceFileError', 'load_device_file', 'device_file_from', 'LOOPS',
+           'DEVICE_FILE_KEYS']
+
+#: The loops a device file can describe.
+LOOPS = ('paper',)
+DEVICE_FILE_KEYS = ('loop', 'plant', 'uncertainty', 'gain', 'ts', 'delay')
+
+
+class DeviceFileError(ValueError):
+    """A device file that cannot be used (one line naming the key)."""
+
+
+@dataclass(frozen=True)
+class DeviceFile:
+    """The inner loop of a device: nominal plant, its uncertainty, gain, period, delay."""
+
+    plant: PlantParams = field(default_factory=PlantParams)
+    r_rel: float = 0.0
+    l_rel: float = 0.0
+    gain: tuple = DEFAULT_GAIN
+    ts: float = DEFAULT_TS
+    delay: int = 0
+    loop: str = 'paper'
+
+    def as_dict(self) -> dict:
+        k = self.gain
+        return {'loop': self.loop, 'plant': self.plant.as_dict(),
+                'uncertainty': {'r': self.r_rel, 'l': self.l_rel},
+                'gain': [[k[0], k[1]], [k[2], k[3]]], 'ts': self.ts, 'delay': self.delay}
+
+
+def device_file_from(data) -> DeviceFile:
+    """A DeviceFile from a parsed mapping (DeviceFileError if anything is off)."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise DeviceFileError(f'a device file is a mapping, got {type(data).__name__}')
+    unknown = sorted(set(data) - set(DEVICE_FILE_KEYS))
+    if unknown:
+        raise DeviceFileError(f'unknown device-file keys {unknown} (known: {list(DEVICE_FILE_KEYS)})')
+    loop = data.get('loop', 'paper')
+    if loop not in LOOPS:
+        raise DeviceFileError(f'loop: {loop!r} is not one of {LOOPS} (the certificate holds only '
+                              'for the loop the file describes)')
+    try:
+        plant_d = data.get('plant') or {}
+        if not isinstance(plant_d, dict):
+            raise DeviceFileError('plant: a mapping of r, l, omega, vg_min, vg_max, u_min, u_max')
+        plant = PlantParams(**plant_d)
+        unc = data.get('uncertainty') or {}
+        if not isinstance(unc, dict) or set(unc) - {'r', 'l'}:
+            raise DeviceFileError('uncertainty: a mapping with keys r and l (relative half-widths)')
+        r_rel = real('uncertainty.r', unc.get('r', 0.0), lo=0.0, hi=0.5)
+        l_rel = real('uncertainty.l', unc.get('l', 0.0), lo=0.0, hi=0.5)
+        gain = tuple(float(v) for v in as_gain(data.get('gain', DEFAULT_GAIN)).ravel())
+        ts = real('ts', data.get('ts', DEFAULT_TS), unit='s', lo=1e-6, hi=1.0)
+    except TypeError as exc:
+        raise DeviceFileError(f'plant: {exc}') from None
+    except DeviceFileError:
+        raise
+    except ValueError as exc:
+        raise DeviceFileError(str(exc)) from None
+    delay = data.get('delay', 0)
+    if isinstance(delay, bool) or delay not in (0, 1):
+        raise DeviceFileError(f'delay: 0 or 1 control periods, got {delay!r}')
+    return DeviceFile(plant=plant, r_rel=r_rel, l_rel=l_rel, gain=gain, ts=ts, delay=int(delay),
+                      loop=loop)
+
+
+def load_device_file(path) -> DeviceFile:
+    try:
+        data = yaml.safe_load(Path(path).read_text(encoding='utf-8'))
+    except (OSError, yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise DeviceFileError(f'cannot read device file {path}: {exc}') from None
+    try:
+        return device_file_from(data)
+    except DeviceFileError as exc:
+        raise DeviceFileError(f'{path}: {exc}') from None
