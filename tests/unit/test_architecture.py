@@ -33,9 +33,16 @@ ALLOWED = {
     'inv_view': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_bag'},
     'inv_sunspec': {'inv_core'},
     'inv_device': {'inv_core', 'inv_sunspec'},
+    # inv_controller: only inv_driver/controller_verification_adapter.py, until inv_control lands
+    'inv_driver': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth', 'inv_sunspec',
+                   'inv_controller'},
 }
+#: Temporary exceptions to "no node package imports another": (importer, imported, module).
+NODE_IMPORT_EXCEPTIONS = {('inv_driver', 'inv_controller',
+                           'inv_driver/controller_verification_adapter.py')}
 #: Packages with a node of their own: none of them imports another.
-NODE_PACKAGES = {'inv_sim', 'inv_controller', 'inv_admission', 'inv_fleet', 'inv_view'}
+NODE_PACKAGES = {'inv_sim', 'inv_controller', 'inv_admission', 'inv_fleet', 'inv_view',
+                 'inv_driver'}
 #: Packages that must not touch ROS at all (pure Python + numpy/scipy/cvxpy/cryptography).
 ROS_FREE = {'inv_core', 'inv_certificate', 'inv_auth', 'inv_analysis', 'inv_sunspec',
             'inv_device'}
@@ -58,9 +65,19 @@ def test_imports_only_what_it_may(pkg):
 
 
 def test_no_node_package_imports_another():
+    allowed = {(a, b) for a, b, _ in NODE_IMPORT_EXCEPTIONS}
     for pkg in NODE_PACKAGES:
         suite, _ = GRAPH[pkg]
-        assert not set(suite) & NODE_PACKAGES, f'{pkg} imports {sorted(set(suite) & NODE_PACKAGES)}'
+        bad = {b for b in set(suite) & NODE_PACKAGES if (pkg, b) not in allowed}
+        assert not bad, f'{pkg} imports {sorted(bad)}'
+
+
+def test_the_node_import_exceptions_are_one_module_each():
+    for pkg, imported, module in NODE_IMPORT_EXCEPTIONS:
+        root = ig.packages()[pkg].parent
+        users = sorted(str(f.relative_to(root)) for f in root.rglob('*.py')
+                       if imported in ig.imports_of(f))
+        assert users == [module], f'{imported} is imported by {users}, only {module} may'
 
 
 def test_nothing_imports_bringup():

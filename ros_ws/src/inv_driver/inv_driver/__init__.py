@@ -1,0 +1,10 @@
+"""inv_driver: the SunSpec driver node, the suite's link to a real (or simulated) inverter.
+
+Owns the Modbus link with reconnection, polling and the write-then-read-back of one setpoint
+(``link``, ROS-free), the node that publishes ``measurement`` and ``/diagnostics`` and writes
+certified, signed setpoints to model 704 (``driver_node``), and, until the ROS-free
+``inv_control`` lands, the adapter to the controller's own re-verification
+(``controller_verification_adapter``, the one module importing ``inv_controller``). It may
+import ``inv_core``, ``inv_certificate``, ``inv_ros``, ``inv_auth``, ``inv_sunspec``, the
+interfaces and rclpy.
+"""

@@ -1,0 +1,246 @@
+"""The SunSpec driver node against the simulated device (in process; Modbus TCP on a free
+localhost port, the test's own ROS domain and context).
+
+A signed, certified setpoint reaches 704 in one write and the device's P, Q follow it with no
+violation in the device's truth; pysunspec2 reads what the driver wrote. Faults: a device that
+disconnects (refusals with the reason, ERROR on /diagnostics, reconnection with backoff, no
+write of a proof from before the reconnection), Modbus exceptions, a device that ignores
+writes (read-back mismatch), a slow device, a read-only driver, an unsigned setpoint.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+from signing import sign_setpoint_msg
+from waiting import wait_until
+
+rclpy = pytest.importorskip('rclpy')
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from inv_certificate.certificate import certify  # noqa: E402
+from inv_core import PlantParams  # noqa: E402
+from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS  # noqa: E402
+from inv_device.config import DeviceConfig  # noqa: E402
+from inv_device.server import DeviceServer  # noqa: E402
+from inv_interfaces.msg import Measurement, Setpoint, SetpointAck  # noqa: E402
+from inv_ros.conversions import certificate_to_msg  # noqa: E402
+from inv_sunspec.client import SunSpecClient  # noqa: E402
+from inv_sunspec.der import read_setpoint  # noqa: E402
+
+RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+ACK_QOS = QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+class Rig:
+    def __init__(self, ctx, test_keys, *, read_only=False, window=0.2, cfg=None):
+        from inv_driver.driver_node import DriverNode
+        self.keys = test_keys
+        self.dev = DeviceServer(cfg or DeviceConfig(), port=0).start()
+        self.driver = DriverNode(context=ctx, parameter_overrides=[
+            rclpy.parameter.Parameter('device.port', value=self.dev.port),
+            rclpy.parameter.Parameter('poll_hz', value=50.0),
+            rclpy.parameter.Parameter('read_only', value=read_only),
+            rclpy.parameter.Parameter('window', value=window),
+            rclpy.parameter.Parameter('backoff_min', value=0.05),
+            rclpy.parameter.Parameter('backoff_max', value=0.4)])
+        self.node = rclpy.create_node('driver_test', context=ctx)
+        self.meas, self.acks, self.diags = [], [], []
+        self.node.create_subscription(Measurement, '/inverter/measurement', self.meas.append,
+                                      RELIABLE)
+        self.node.create_subscription(SetpointAck, '/inverter/setpoint_ack', self.acks.append,
+                                      ACK_QOS)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diags.append, 10)
+        self.pub = self.node.create_publisher(Setpoint, '/inverter/setpoint', RELIABLE)
+        self.ex = SingleThreadedExecutor(context=ctx)
+        self.ex.add_node(self.driver)
+        self.ex.add_node(self.node)
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._spin, daemon=True)
+        self._t.start()
+        assert wait_until(lambda: len(self.meas) >= 3, timeout=30), 'no measurement published'
+        assert wait_until(lambda: self.pub.get_subscription_count() >= 1, timeout=30)
+
+    def _spin(self):
+        while not self._stop.is_set():
+            self.ex.spin_once(timeout_sec=0.05)
+
+    def close(self):
+        self._stop.set()
+        self._t.join(5.0)
+        self.ex.shutdown()
+        self.driver.destroy_node()
+        self.node.destroy_node()
+        self.dev.stop()
+
+    def send(self, p, q, cid, *, signed=True, run_id=None, admitted=None):
+        m = self.meas[-1]
+        cert = certify(PlantParams(), (p, q), (m.p, m.q), DEFAULT_GAIN, ts=DEFAULT_TS,
+                       mode='sampled')
+        msg = Setpoint()
+        msg.start_step = int(m.step) + 1
+        msg.run_id = int(m.run_id if run_id is None else run_id)
+        certificate_to_msg(cert, msg.certificate, cert_id=cid, start_step=msg.start_step)
+        if admitted is not None:
+            msg.certificate.admitted = admitted
+        if signed:
+            sign_setpoint_msg(msg, self.keys.admission)
+        self.pub.publish(msg)
+        return cert
+
+    def ack(self, cid):
+        assert wait_until(lambda: any(a.certificate_id == cid for a in self.acks), timeout=30), \
+            f'no ack for {cid}'
+        return next(a for a in self.acks if a.certificate_id == cid)
+
+    def diag(self, level):
+        return wait_until(lambda: any(s.level == level for d in self.diags for s in d.status),
+                          timeout=30)
+
+    def registers(self):
+        c = SunSpecClient('127.0.0.1', self.dev.port)
+        c.connect()
+        try:
+            c.scan()
+            return read_setpoint(c.read_model(704))
+        finally:
+            c.close()
+
+
+@pytest.fixture
+def rig_factory(ros_context, test_keys):
+    made = []
+
+    def make(**kw):
+        r = Rig(ros_context, test_keys, **kw)
+        made.append(r)
+        return r
+    yield make
+    for r in made:
+        r.close()
+
+
+def test_a_certified_setpoint_reaches_the_device(rig_factory):
+    r = rig_factory()
+    m = r.meas[-1]
+    assert m.header.frame_id == 'sunspec' and m.vg == pytest.approx(110.0, abs=0.02)
+    cert = r.send(400.0, -100.0, 'ok')
+    assert cert.admitted, cert.reason
+    a = r.ack('ok')
+    assert a.accepted, a.reason
+    assert a.reason.startswith('applied at device step')
+    assert (a.p_ref, a.q_ref) == (400.0, -100.0)
+    assert r.registers() == (400.0, -100.0), 'an independent client reads another setpoint'
+    assert wait_until(lambda: abs(r.meas[-1].p - 400.0) < 0.2 and abs(r.meas[-1].q + 100.0) < 0.2,
+                      timeout=30), f'measured P, Q {r.meas[-1].p}, {r.meas[-1].q}'
+    assert r.dev.loop.violation_count == 0
+    assert r.dev.loop.applied[-1][1:] == (400.0, -100.0)
+    # an inadmissible one leaves the registers untouched
+    r.send(5000.0, 0.0, 'big')
+    a = r.ack('big')
+    assert not a.accepted
+    assert r.registers() == (400.0, -100.0)
+    assert len(r.dev.loop.applied) == 1
+    assert r.diag(DiagnosticStatus.OK)
+
+
+def test_unsigned_and_uncertified_setpoints_are_never_written(rig_factory):
+    r = rig_factory()
+    r.send(500.0, 0.0, 'unsigned', signed=False)
+    a = r.ack('unsigned')
+    assert not a.accepted and a.reason.startswith('not authorized'), a.reason
+    r.send(500.0, 0.0, 'claims-no', admitted=False)
+    a = r.ack('claims-no')
+    assert not a.accepted and 'does not admit' in a.reason, a.reason
+    assert r.dev.loop.applied == [] and r.registers() == (None, None)
+
+
+def test_read_only_never_writes(rig_factory):
+    r = rig_factory(read_only=True)
+    r.send(500.0, 0.0, 'ro')
+    a = r.ack('ro')
+    assert not a.accepted and 'read-only' in a.reason
+    assert r.dev.loop.applied == [] and r.registers() == (None, None)
+
+
+def test_disconnect_backoff_and_no_write_of_an_old_proof(rig_factory):
+    r = rig_factory()
+    old_run = r.meas[-1].run_id
+    r.dev.stop_server()
+    assert r.diag(DiagnosticStatus.ERROR), 'no ERROR on /diagnostics while disconnected'
+    err = [s for d in r.diags for s in d.status if s.level == DiagnosticStatus.ERROR][-1]
+    assert err.message.startswith('disconnected')
+    r.send(500.0, 0.0, 'while-down')
+    a = r.ack('while-down')
+    assert not a.accepted and 'disconnected' in a.reason, a.reason
+    attempts = r.driver.link.attempts
+    assert wait_until(lambda: r.driver.link.attempts >= attempts + 2, timeout=30)
+    assert r.driver.link.backoff > r.driver.link.backoff_min, 'no backoff between attempts'
+    r.dev.start_server()
+    assert wait_until(lambda: r.meas[-1].run_id != old_run, timeout=30), 'no new session'
+    r.send(500.0, 0.0, 'old-proof', run_id=old_run)
+    a = r.ack('old-proof')
+    assert not a.accepted and 'run' in a.reason, a.reason
+    assert r.dev.loop.applied == []
+    assert wait_until(lambda: len(r.meas) >= 2 and r.meas[-2].run_id == r.meas[-1].run_id)
+    r.send(500.0, 0.0, 'fresh')
+    assert r.ack('fresh').accepted, r.ack('fresh').reason
+
+
+def test_modbus_exception_on_write_is_a_write_failure(rig_factory):
+    r = rig_factory()
+    r.dev.faults.write_exception = 4
+    r.send(500.0, 0.0, 'exc')
+    a = r.ack('exc')
+    assert not a.accepted and a.reason.startswith('write failed') and 'exception 4' in a.reason
+    assert r.dev.loop.applied == []
+
+
+def test_a_device_ignoring_writes_is_a_read_back_refusal(rig_factory):
+    r = rig_factory()
+    r.dev.faults.ignore_writes = True
+    r.send(500.0, 0.0, 'ignored')
+    a = r.ack('ignored')
+    assert not a.accepted and 'read-back mismatch' in a.reason, a.reason
+    assert r.dev.loop.applied == []
+
+
+def test_a_point_not_implemented_is_a_clear_refusal(rig_factory):
+    r = rig_factory()
+    with r.dev.lock:
+        r.dev.bank.set_point(704, 'WSet_SF', None)
+    assert wait_until(lambda: r.driver.link.m704 is not None
+                      and r.driver.link.m704.raw('WSet_SF') is None, timeout=30)
+    r.send(500.0, 0.0, 'no-sf')
+    a = r.ack('no-sf')
+    assert not a.accepted and 'cannot be written' in a.reason and 'not implemented' in a.reason, \
+        a.reason
+    assert r.dev.loop.applied == []
+
+
+def test_a_value_out_of_the_register_range_is_refused_before_writing():
+    from inv_driver.link import REFUSED, DeviceLink
+    dev = DeviceServer(DeviceConfig(), port=0).start()
+    link = DeviceLink('127.0.0.1', dev.port)
+    try:
+        assert link.ensure(), link.last_error
+        res = link.write_setpoint(3e7, 0.0)       # int32 WSet with WSet_SF -2: 2.1e7 W at most
+        assert res.outcome == REFUSED and 'does not fit' in res.reason, res
+        assert dev.requests > 0 and dev.loop.applied == []
+    finally:
+        link.close()
+        dev.stop()
+
+
+def test_a_slow_device_is_refused_not_applied_late(rig_factory):
+    r = rig_factory(window=0.05)
+    r.dev.faults.slow_s = 0.03          # each request; a poll is 2-3 requests
+    assert wait_until(lambda: r.driver.last_poll is not None and r.driver.last_poll.latency > 0.05,
+                      timeout=30)
+    r.send(500.0, 0.0, 'slow')
+    a = r.ack('slow')
+    assert not a.accepted and 'too slow' in a.reason, a.reason
+    assert r.dev.loop.applied == []
