@@ -326,6 +326,9 @@ def main(argv=None) -> int:
     if '--fleet' in (sys.argv[1:] if argv is None else argv):   # a fleet: inv_bringup.fleet_up
         from inv_bringup.fleet_up import main as fleet_main
         return fleet_main(argv)
+    if '--device' in (sys.argv[1:] if argv is None else argv):  # a device: inv_bringup.device_up
+        from inv_bringup.device_up import main as device_main
+        return device_main(argv)
     from inv_bringup.isolation import (DomainBusy, DomainReservation, isolate_env, read_state,
                                        state_path)
     from inv_bringup.scenario import config_gain

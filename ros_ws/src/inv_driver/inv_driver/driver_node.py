@@ -3,8 +3,9 @@
 One I/O thread owns the Modbus link (:class:`inv_driver.link.DeviceLink`): it connects
 (backoff after a failure), scans, polls 701 at ``poll_hz`` and publishes ``measurement``
 (P, Q, V_G amplitude; stamped with the poll time, Modbus models carry none; ``step`` the
-device's step counter from vendor model 64900 when it has one, else the poll count;
-``run_id`` the link session, new at every reconnection; ``theta`` 0, ``v_alpha`` = V_G: the
+device's step counter from vendor model 64900 when it has one, else the poll count, counted
+from the session's first poll; ``run_id`` the link session, new at every reconnection (a new
+run to the admission node, starting at step 0); ``theta`` 0, ``v_alpha`` = V_G: the
 angle is not on Modbus). ``/diagnostics`` (1 Hz and at every change of the link, from the I/O thread): the
 connection (ERROR while down, with the reason), poll latency, write latency.
 
@@ -101,6 +102,7 @@ class DriverNode(Node):
         self.poll_errors = 0
         self.latencies = collections.deque(maxlen=500)
         self.written = None
+        self.step0 = None
         self.acks = {'applied': 0, 'refused': 0, 'write failed': 0}
         self._queue: collections.deque = collections.deque()
         self._stop = threading.Event()
@@ -191,6 +193,7 @@ class DriverNode(Node):
                                                   noise=tuple(lsb))
         self.prev_poll = self.last_poll = None
         self.written = None
+        self.step0 = None
         self.get_logger().info(f'connected to {self.host}:{self.port} (session {self.run_id}); '
                                f'measurement quantisation {lsb}')
         self._publish_diagnostics()
@@ -202,7 +205,9 @@ class DriverNode(Node):
         msg.header.stamp.sec = sec
         msg.header.stamp.nanosec = int((poll.time - sec) * 1e9)
         msg.header.frame_id = 'sunspec'
-        msg.step = int(poll.step if poll.step is not None else self.polls)
+        if self.step0 is None:
+            self.step0 = poll.step if poll.step is not None else self.polls
+        msg.step = max(0, int((poll.step if poll.step is not None else self.polls) - self.step0))
         msg.run_id = self.run_id
         msg.ts = float(self.device.ts)
         msg.p, msg.q, msg.vg = float(r.p), float(r.q), float(r.vg)
@@ -268,7 +273,8 @@ class DriverNode(Node):
         res = self.link.write_setpoint(order.p_ref, order.q_ref)
         if res.outcome == APPLIED:
             self.written = (res.p_written, res.q_written)
-            self._ack(order, msg_run_id, True, f'applied at device step {res.device_step}'
+            self._ack(order, msg_run_id, True, f'applied at device step {res.device_step} '
+                      f'(session step {res.device_step - (self.step0 or 0)})'
                       if res.device_step is not None else 'applied', cert,
                       (res.p_written, res.q_written), res.device_step)
         else:
@@ -285,7 +291,7 @@ class DriverNode(Node):
         msg.accepted = bool(accepted)
         step = device_step if device_step is not None else \
             (self.last_poll.step if self.last_poll is not None and self.last_poll.step else 0)
-        msg.applied_step = max(0, int(step))
+        msg.applied_step = max(0, int(step) - int(self.step0 or 0))     # the session's steps
         msg.run_id = int(run_id) & 0xFFFFFFFF
         p, q = written if written is not None and all(map(math.isfinite, written)) else \
             (order.p_ref, order.q_ref)

@@ -1,0 +1,227 @@
+"""./run up --device HOST:PORT: the suite against a SunSpec device (docs/device.md).
+
+The SunSpec driver (inv_driver) takes the place of the simulator and the controller: the
+device runs the loop; admission (and with ``--record`` the recorder) run as with ``./run up``,
+configured from the device file (plant, gain, ts) and with the registers' measurement
+quantisation as the measurement noise. ``--read-only`` starts the driver read-only: it reads
+and the admission node certifies, nothing is written (the safe way to meet a real inverter).
+Same domain reservation, key set, state file and stop order as ``./run up``
+(:mod:`inv_bringup.up`), so ``./run admit`` works unchanged.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from inv_bringup.names import suite_names
+from inv_bringup.up import (Interrupted, _domain_arg, _exe, _popen, domain_from_env,
+                            new_pairing_token, node_commands, prepare_keys, run_until_stopped,
+                            stop, stop_on_signals)
+from inv_ros.topics import DEFAULT_NAMESPACE, MEASUREMENT, REQUEST_SETPOINT, SETPOINT, qualified
+
+__all__ = ['main', 'device_commands', 'parse_device']
+
+#: Measurement error bounds (W, var, V) when none are given: half a register step of the
+#: simulated device's default scale factors (W_SF, Var_SF -1; V_SF -2, as an amplitude).
+QUANTISATION = (0.05, 0.05, 0.005 * 2 ** 0.5)
+
+
+def parse_device(text: str) -> tuple[str, int]:
+    host, sep, port = str(text).rpartition(':')
+    if not sep or not host:
+        raise argparse.ArgumentTypeError(f'--device {text!r}: HOST:PORT expected')
+    try:
+        p = int(port)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'--device {text!r}: port {port!r} is not a number') \
+            from None
+    if not 1 <= p <= 65535:
+        raise argparse.ArgumentTypeError(f'--device {text!r}: port {p} is not a TCP port')
+    return host, p
+
+
+def device_commands(*, host: str, port: int, device_file=None, read_only=False, record=None,
+                    namespace=DEFAULT_NAMESPACE, noise=QUANTISATION) -> dict:
+    """name -> argv: driver, admission (and recorder), all in ``namespace``."""
+    from inv_sunspec.device_file import DeviceFile, load_device_file
+    dev = load_device_file(device_file) if device_file else DeviceFile()
+    token = new_pairing_token()
+    base = node_commands(gain=dev.gain, ts=dev.ts, record=record, namespace=namespace,
+                         pairing_token=token)
+    plant = [a for k, v in dev.plant.as_dict().items() for a in ('-p', f'plant.{k}:={v!r}')]
+    nz = ['-p', f'noise.p:={noise[0]!r}', '-p', f'noise.q:={noise[1]!r}',
+          '-p', f'noise.vg:={noise[2]!r}']
+    cmds = {'driver': [sys.executable, _exe('inv_driver', 'driver_node'), '--ros-args',
+                       '-r', f'__ns:={namespace}', '-p', f'device.host:={host}',
+                       '-p', f'device.port:={int(port)}', '-p', f'read_only:={bool(read_only)}',
+                       '-p', f'pairing_token:={token}',
+                       *(['-p', f'device_file:={os.path.abspath(device_file)}']
+                         if device_file else [])],
+            'admission': base['admission'] + plant + nz + ['-p', 'max_measurement_age:=1.0']}
+    if 'recorder' in base:
+        cmds['recorder'] = base['recorder']
+    return cmds
+
+
+def measurement_quantisation(host: str, port: int, unit_id: int = 1) -> tuple:
+    """Half a register step of the device's W, Var and LNV (as an amplitude): the
+    measurement error bounds the admission node certifies with. SunSpecError (one line) if
+    the device cannot be read."""
+    from inv_sunspec.client import SunSpecClient
+    c = SunSpecClient(host, port, unit_id, timeout=2.0)
+    c.connect()
+    try:
+        c.scan()
+        m = c.read_model(701)
+        w, var, v = (0.5 * 10.0 ** (m.sf(n) or 0) for n in ('W', 'Var', 'LNV'))
+    finally:
+        c.close()
+    return w, var, v * 2 ** 0.5
+
+
+def _wait_ready(namespace, procs, timeout, should_stop) -> None:
+    """Until the driver, admission and their topics are in the graph (RuntimeError if not)."""
+    import rclpy
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=int(os.environ.get('ROS_DOMAIN_ID', '0') or 0))
+    node = rclpy.create_node(f'up_device_probe_{os.getpid()}', context=ctx)
+    sn = suite_names(namespace)
+    try:
+        deadline = time.monotonic() + timeout
+        missing = ['the graph']
+        while time.monotonic() < deadline:
+            if should_stop():
+                raise Interrupted('interrupted while the suite was starting')
+            for n, p in procs.items():
+                if p.poll() is not None:
+                    raise RuntimeError(f'node process {n} ended (exit {p.returncode}) during '
+                                       'start-up')
+            present = {qualified(ns, nm) for nm, ns in node.get_node_names_and_namespaces()}
+            missing = [f'node {sn["admission"]}'] if sn['admission'] not in present else []
+            if qualified(namespace, 'driver') not in present:
+                missing.append(f'node {qualified(namespace, "driver")}')
+            if sn[REQUEST_SETPOINT] not in {n for n, _ in node.get_service_names_and_types()}:
+                missing.append(f'service {sn[REQUEST_SETPOINT]}')
+            if node.count_publishers(sn[MEASUREMENT]) < 1:
+                missing.append(f'measurements on {sn[MEASUREMENT]} (is the device reachable?)')
+            if node.count_subscribers(sn[SETPOINT]) < 1:
+                missing.append(f'topic {sn[SETPOINT]}')
+            if not missing:
+                return
+            time.sleep(0.1)
+        raise RuntimeError(f'the suite was not ready within {timeout:g} s: missing '
+                           + ', '.join(missing))
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
+def main(argv=None) -> int:
+    from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env, read_state, \
+        state_path
+    from inv_bringup.names import check_namespace
+    from inv_sunspec.device_file import DeviceFileError, load_device_file
+    from inv_sunspec.models import SunSpecError
+    ap = argparse.ArgumentParser(prog='./run up --device', description=__doc__.splitlines()[0])
+    ap.add_argument('--device', required=True, type=parse_device, metavar='HOST:PORT',
+                    help='the SunSpec device (Modbus TCP), e.g. 127.0.0.1:1502 of ./run device')
+    ap.add_argument('--read-only', action='store_true',
+                    help='read and certify only: the driver never writes the device')
+    ap.add_argument('--device-file', default=None, metavar='FILE',
+                    help='the device file: R, L, uncertainty, gain, ts, delay of its loop '
+                    '(default: the suite defaults, which ./run device runs; docs/device.md)')
+    ap.add_argument('--record', nargs='?', const='', default=None, metavar='BAG',
+                    help='also record to this .mcap (default bags/up_<time>.mcap)')
+    ap.add_argument('--domain', type=_domain_arg, default=None, metavar='N')
+    ap.add_argument('--namespace', default=DEFAULT_NAMESPACE, metavar='NS')
+    ap.add_argument('--state', default=None, metavar='FILE')
+    ap.add_argument('--timeout', type=float, default=30.0, metavar='S')
+    ap.add_argument('--keys', default=None, metavar='DIR')
+    ap.add_argument('--no-keys-init', action='store_true')
+    args = ap.parse_args(argv)
+    try:
+        ns = check_namespace(args.namespace)
+        suite_names(ns)
+        if args.device_file:
+            load_device_file(args.device_file)
+        domain = domain_from_env(args.domain)
+        keys_line = prepare_keys(args.keys, create=not args.no_keys_init)
+    except (ValueError, DeviceFileError, argparse.ArgumentTypeError) as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+    print(keys_line, flush=True)
+    state_file = Path(args.state) if args.state else state_path(ns)
+    try:
+        other = read_state(state_file)
+    except ValueError:
+        other = None
+    if other is not None:
+        print(f'error: another ./run up (pid {other["pid"]}) owns {state_file}; stop it, or use '
+              '--namespace NS (or --state FILE)', file=sys.stderr)
+        return 2
+    stopping = stop_on_signals()
+    reservation = DomainReservation(domain)
+    try:
+        domain = reservation.acquire()
+    except (DomainBusy, RuntimeError, ValueError) as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+    try:
+        isolate_env(domain)
+        host, port = args.device
+        try:
+            noise = measurement_quantisation(host, port)
+        except SunSpecError as exc:
+            print(f'error: the device {host}:{port}: {exc}', file=sys.stderr)
+            return 2
+        print(f'device {host}:{port} answers SunSpec; measurement quantisation (W, var, V) '
+              f'{noise[0]:g}, {noise[1]:g}, {noise[2]:.4g}', flush=True)
+        record = None
+        if args.record is not None:
+            record = args.record or str(Path('bags') / time.strftime('up_%Y%m%dT%H%M%S.mcap'))
+        cmds = device_commands(host=host, port=port, device_file=args.device_file,
+                               read_only=args.read_only, record=record, namespace=ns,
+                               noise=noise)
+        print(f'ROS domain {domain} (reserved), namespace {ns}: starting the suite against '
+              f'{host}:{port}{" (read-only)" if args.read_only else ""}', flush=True)
+        procs = {}
+        try:
+            if 'recorder' in cmds:
+                procs['recorder'] = _popen(cmds['recorder'], None)
+                deadline = time.monotonic() + args.timeout
+                while not Path(record).exists():
+                    if procs['recorder'].poll() is not None or time.monotonic() > deadline:
+                        raise RuntimeError(f'the recorder did not start recording {record}')
+                    time.sleep(0.05)
+            for name in ('driver', 'admission'):
+                procs[name] = _popen(cmds[name], None)
+            _wait_ready(ns, procs, args.timeout, lambda: stopping['flag'])
+        except Interrupted as exc:
+            stop(procs)
+            print(f'{exc}: every node started is stopped', file=sys.stderr)
+            return 130
+        except RuntimeError as exc:
+            stop(procs)
+            print(f'error: {exc}', file=sys.stderr)
+            return 2
+        ns_opt = '' if ns == DEFAULT_NAMESPACE else f' --namespace {ns}'
+        return run_until_stopped(
+            procs, stopping, state_file=state_file,
+            state={'domain': domain, 'namespace': ns, 'record': record,
+                   'device': f'{host}:{port}', 'read_only': args.read_only},
+            banner=f'suite up against the device {host}:{port} on ROS domain {domain}, '
+                   f'namespace {ns} ({", ".join(procs)} ready); state in {state_file}\n'
+                   f'  in another terminal: ./run admit --p 400 --q -100{ns_opt}   '
+                   '(Ctrl-C here stops the suite)',
+            what='node process', stopping_line='stopping the suite (driver first, recorder '
+            'last)', stop_fn=stop, name='suite')
+    finally:
+        reservation.release()
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
