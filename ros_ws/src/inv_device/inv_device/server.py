@@ -52,6 +52,8 @@ class DeviceServer:
         self.lateness = array('d')
         self.late_steps = 0
         self.requests = 0
+        #: wall time (time.time) at which the clock ran the step of each reference change
+        self.applied_wall: list = []
         self._stop = threading.Event()
         self._clock: threading.Thread | None = None
         self._aio: asyncio.AbstractEventLoop | None = None
@@ -76,12 +78,15 @@ class DeviceServer:
             if due <= k:
                 continue
             with self.lock:
+                n_applied = len(self.loop.applied)
                 while k < due:
                     if t0 + (k + 1) * ts < now - ts:
                         self.late_steps += 1
                     s = self.loop.step()
                     k += 1
                 self.bank.refresh(s, self.loop.violation_count)
+                if len(self.loop.applied) != n_applied:
+                    self.applied_wall.append(time.time())
 
     # --- Modbus -----------------------------------------------------------------------------
     async def _action(self, fc, start, address, count, registers, values):
