@@ -140,3 +140,25 @@ def test_delay_and_true_plant_from_the_configuration():
     assert loop.p == pytest.approx(xi[0], abs=1e-6) and loop.q == pytest.approx(xi[1], abs=1e-6)
     assert abs(loop.p - 800.0) > 1.0, 'the off-nominal plant should settle off the target'
     assert discretise(cfg.plant, cfg.device.ts).ts == cfg.device.ts
+
+
+@pytest.mark.parametrize('data,what', [
+    ({'nope': 1}, 'unknown keys'), ({'device': {'delay': 3}}, 'delay'),
+    ({'x0': [1.0]}, 'x0'), ({'scale': {'W_SF': 20}}, 'W_SF'), ({'scale': {'X': 1}}, 'unknown'),
+    ({'faults': {'bogus': 1}}, 'bogus'), ({'true_plant': {'r': -1.0}}, 'r'),
+    ({'vg': 10.0, 'vg_sine': {'amplitude': 20.0}}, 'positive'), ({'unit_id': 300}, 'unit_id')])
+def test_bad_configurations_are_one_line_refusals(data, what):
+    from inv_device.config import DeviceConfigError
+    with pytest.raises(DeviceConfigError, match=what):
+        config_from(data)
+
+
+def test_run_device_with_a_bad_config_exits_2_with_one_line(tmp_path):
+    import subprocess
+    import sys
+    f = tmp_path / 'dev.yaml'
+    f.write_text('device: {delay: 5}\n')
+    r = subprocess.run([sys.executable, '-m', 'inv_device.server', '--config', str(f), '--port',
+                        '0'], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stderr.startswith('error: ') and \
+        len(r.stderr.strip().splitlines()) == 1, r.stderr

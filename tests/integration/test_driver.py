@@ -244,3 +244,17 @@ def test_a_slow_device_is_refused_not_applied_late(rig_factory):
     a = r.ack('slow')
     assert not a.accepted and 'too slow' in a.reason, a.reason
     assert r.dev.loop.applied == []
+
+
+def test_modbus_exception_on_read_is_an_error_and_a_refusal(rig_factory):
+    r = rig_factory()
+    r.dev.faults.read_exception = 6          # server device busy, to every read
+    assert r.diag(DiagnosticStatus.ERROR), 'no ERROR on /diagnostics'
+    err = [s for d in r.diags for s in d.status if s.level == DiagnosticStatus.ERROR][-1]
+    assert 'exception 6' in err.message or 'SunS' in err.message, err.message
+    r.send(500.0, 0.0, 'busy')
+    a = r.ack('busy')
+    assert not a.accepted and ('disconnected' in a.reason or 'poll failed' in a.reason), a.reason
+    assert r.dev.loop.applied == []
+    r.dev.faults.read_exception = 0
+    assert wait_until(lambda: r.driver.link.connected, timeout=30), 'no reconnection'
