@@ -3,8 +3,8 @@
 The simulated device runs in this process (its truth is checked here); ``up --device`` starts
 the driver and the admission node as processes on a domain of their own; ``admit`` asks.
 An admissible request changes 704 and the device's P, Q reach it with no violation in the
-device's truth; an inadmissible one leaves the registers untouched; ``--read-only`` never
-writes.
+device's truth; an inadmissible one leaves the registers untouched; the bag audits clean;
+``--read-only`` never writes.
 """
 
 from __future__ import annotations
@@ -71,11 +71,12 @@ def device():
 
 
 def test_up_device_admit_applies_and_refuses(tmp_path, device):
-    up = Up(tmp_path, device.port)
+    bag = tmp_path / 'device.mcap'
+    up = Up(tmp_path, device.port, '--record', str(bag))
     try:
         st = json.loads(up.state.read_text())
-        assert st['device'] == f'127.0.0.1:{device.port}' and set(st['pids']) == {'driver',
-                                                                               'admission'}
+        assert st['device'] == f'127.0.0.1:{device.port}' and set(st['pids']) == {
+            'driver', 'admission', 'recorder'}
         assert st['domain'] != int(os.environ['ROS_DOMAIN_ID'])
         r = up.admit(400, -100)
         assert r.returncode == 0, r.stdout + r.stderr
@@ -93,7 +94,14 @@ def test_up_device_admit_applies_and_refuses(tmp_path, device):
         assert len(device.loop.applied) == 1
     finally:
         out = up.close()
-    assert "suite stopped: {'driver': 0, 'admission': 0}" in out, out
+    assert "suite stopped: {'recorder': 0, 'driver': 0, 'admission': 0}" in out, out
+    # the bag audits clean: the applied setpoint re-certified from the recorded poll it was
+    # re-verified from, every signature verified
+    r = subprocess.run([sys.executable, '-m', 'inv_bringup.launch', 'replay', str(bag), '--audit',
+                        '--keys', os.environ['INV_KEYS_DIR']], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0 and 'audit: PASSED' in r.stdout, r.stdout + r.stderr
+    assert 'applied setpoints took effect at their start_step: 1 checked, 0 failures OK' in r.stdout
 
 
 def test_up_device_read_only_never_writes(tmp_path, device):

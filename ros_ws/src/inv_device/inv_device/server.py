@@ -28,6 +28,7 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 from inv_device.config import DeviceConfig, DeviceConfigError, load_config
 from inv_device.loop import DeviceLoop
 from inv_device.registers import RegisterBank
+from inv_sunspec.models import VENDOR_MODEL_ID
 
 __all__ = ['DeviceServer', 'main', 'DEFAULT_PORT']
 
@@ -107,7 +108,9 @@ class DeviceServer:
                 else:
                     self.loop.set_reference(*ref)
                     self.bank.write_seq += 1
-                    self.bank.applied_step = self.loop.k
+                    self.bank.applied_step = self.loop.k      # the next step the clock runs
+                    self.bank.set_point(VENDOR_MODEL_ID, 'ApplStep', self.loop.k)
+                    self.bank.set_point(VENDOR_MODEL_ID, 'WrSeq', self.bank.write_seq % 65536)
             return None     # pymodbus copies the values into its datastore; reads use the bank
         if fc in _READ_FC:
             if f.read_exception:

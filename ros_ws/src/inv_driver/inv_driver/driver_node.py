@@ -18,8 +18,9 @@ or the latest poll is older than ``window`` s. Otherwise it quantises the setpoi
 registers will hold it, re-verifies **that** value from the latest polled state (the
 controller's own re-verification, :mod:`inv_driver.controller_verification_adapter`, with the
 registers' quantisation as the measurement noise), writes 704 in one FC16 request, reads it
-back and acks (``setpoint_ack``): applied (``applied_step`` the device's step), refused (why)
-or write failed. Nothing reaches the device that was not signed and re-verified.
+back and acks (``setpoint_ack``): applied (``applied_step`` the session step of the poll the
+re-verification started from, a recorded measurement; the device's own apply step, from its
+vendor model when it has one, in the reason), refused (why) or write failed. Nothing reaches the device that was not signed and re-verified.
 """
 
 from __future__ import annotations
@@ -198,6 +199,11 @@ class DriverNode(Node):
                                f'measurement quantisation {lsb}')
         self._publish_diagnostics()
 
+    def _rel(self, device_step) -> int:
+        """A device step (None: the poll count) as a step of this session's measurements."""
+        k = device_step if device_step is not None else self.polls
+        return max(0, int(k) - int(self.step0 if self.step0 is not None else k))
+
     def _publish_measurement(self, poll) -> None:
         r = poll.reading
         msg = Measurement()
@@ -207,7 +213,7 @@ class DriverNode(Node):
         msg.header.frame_id = 'sunspec'
         if self.step0 is None:
             self.step0 = poll.step if poll.step is not None else self.polls
-        msg.step = max(0, int((poll.step if poll.step is not None else self.polls) - self.step0))
+        msg.step = self._rel(poll.step)
         msg.run_id = self.run_id
         msg.ts = float(self.device.ts)
         msg.p, msg.q, msg.vg = float(r.p), float(r.q), float(r.vg)
@@ -264,19 +270,32 @@ class DriverNode(Node):
             self._ack(order, msg_run_id, False, f'cannot be written: {exc}')
             return
         r = poll.reading
-        ok, reason, cert = self.reverifier.verify(order, run_id=self.run_id, step=poll.step or 0,
+        ok, reason, cert = self.reverifier.verify(order, run_id=self.run_id, step=self._rel(poll.step),
                                                   x=(r.p, r.q), vg=r.vg, x_ref=(pw, qw))
         if not ok:
             self._ack(order, msg_run_id, False, f'refused by re-verification of the written '
                       f'value [{pw:g}, {qw:g}]: {reason}', cert, (pw, qw))
             return
+        age = time.time() - poll.time
+        if age > self.window:
+            self._ack(order, msg_run_id, False, f'the device is too slow: {age:.3f} s from the poll '
+                      f'to the write (window {self.window:g} s): refused, not applied late', cert,
+                      (pw, qw))
+            return
         res = self.link.write_setpoint(order.p_ref, order.q_ref)
+        window = time.time() - poll.time
         if res.outcome == APPLIED:
             self.written = (res.p_written, res.q_written)
-            self._ack(order, msg_run_id, True, f'applied at device step {res.device_step} '
-                      f'(session step {res.device_step - (self.step0 or 0)})'
-                      if res.device_step is not None else 'applied', cert,
-                      (res.p_written, res.q_written), res.device_step)
+            # applied_step: the polled step the re-verification started from (a recorded
+            # measurement: the audit re-certifies from it); the device's own first step of the
+            # new reference (vendor model ApplStep) lies within the window after it
+            where = (f'applied at device step {res.device_step} (session step '
+                     f'{res.device_step - (self.step0 or 0)}), re-verified from the poll of '
+                     f'session step {self._rel(poll.step)}') if res.device_step is not None \
+                else f'applied, re-verified from the poll of session step {self._rel(poll.step)}'
+            where += f'; {window * 1e3:.1f} ms from the poll to the read-back'
+            self._ack(order, msg_run_id, True, where, cert, (res.p_written, res.q_written),
+                      poll.step)
         else:
             self._ack(order, msg_run_id, False, f'{res.outcome}: {res.reason}', cert,
                       (res.p_written, res.q_written), outcome=res.outcome)
@@ -290,8 +309,8 @@ class DriverNode(Node):
         msg.certificate_id = str(order.certificate_id)
         msg.accepted = bool(accepted)
         step = device_step if device_step is not None else \
-            (self.last_poll.step if self.last_poll is not None and self.last_poll.step else 0)
-        msg.applied_step = max(0, int(step) - int(self.step0 or 0))     # the session's steps
+            (self.last_poll.step if self.last_poll is not None else None)
+        msg.applied_step = self._rel(step)                  # the session's steps
         msg.run_id = int(run_id) & 0xFFFFFFFF
         p, q = written if written is not None and all(map(math.isfinite, written)) else \
             (order.p_ref, order.q_ref)
