@@ -40,9 +40,30 @@ def _pct(xs, q):
     return xs[min(len(xs) - 1, int(q * len(xs)))]
 
 
+def _report_dds(bag) -> None:
+    """The simulator's own counts (its last /diagnostics) of ./run up run beside it."""
+    try:
+        from inv_bag.bagdata import load_run
+        rows = [d for d in load_run(str(bag), '/dds').diagnostics
+                if d['name'] == '/dds/sim: real time']
+    except Exception as exc:  # noqa: BLE001 - a report line, not the bench's result
+        print(f'  DDS loop (./run up beside it): no report ({exc})')
+        return
+    if not rows:
+        print('  DDS loop (./run up beside it): no simulator diagnostics in its bag')
+        return
+    v = rows[-1]['values']
+    print(f'  DDS loop (./run up beside it, same run, timing {v.get("timing")}): {v.get("steps")} '
+          f'steps, {v.get("waited")} waited for their command, {v.get("late")} late, '
+          f'{v.get("missed_periods")} periods missed, max lag {v.get("max_lag_s")} s in its last '
+          'second')
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='./run bench device')
     ap.add_argument('--n', type=int, default=20, help='admit requests (default 20)')
+    ap.add_argument('--no-dds', action='store_true', help='do not run ./run up (simulator and '
+                    'controller over DDS) beside it for the comparison of late steps')
     a = ap.parse_args(argv)
     dev = DeviceServer(DeviceConfig(), port=0).start()
     tmp = Path(tempfile.mkdtemp(prefix='bench-device-'))
@@ -53,6 +74,13 @@ def main(argv=None) -> int:
     up = subprocess.Popen([sys.executable, '-m', 'inv_bringup.up', '--device',
                            f'127.0.0.1:{dev.port}'], env=env, stdout=log,
                           stderr=subprocess.STDOUT, start_new_session=True)
+    dds = None
+    dds_bag = tmp / 'dds.mcap'
+    if not a.no_dds:      # today's loop over DDS, in the same run, in its own namespace
+        dds = subprocess.Popen([sys.executable, '-m', 'inv_bringup.up', '--grid', 'constant',
+                                '--namespace', '/dds', '--record', str(dds_bag)], env=env,
+                               stdout=open(tmp / 'dds.log', 'w'), stderr=subprocess.STDOUT,
+                               start_new_session=True)
     total, suite = [], []
     try:
         if not wait_until(lambda: state.exists() or up.poll() is not None, 120) or up.poll():
@@ -87,6 +115,12 @@ def main(argv=None) -> int:
             wait_until(lambda: abs(dev.loop.p - p) < 0.1 and abs(dev.loop.q - q) < 0.1, 10)
         cpu = (_cpu_s(driver_pid) - cpu0) / (time.monotonic() - wall0)
     finally:
+        if dds is not None and dds.poll() is None:
+            os.kill(dds.pid, signal.SIGINT)
+            try:
+                dds.wait(60)
+            except subprocess.TimeoutExpired:
+                dds.kill()
         if up.poll() is None:
             os.kill(up.pid, signal.SIGINT)
             try:
@@ -111,6 +145,10 @@ def main(argv=None) -> int:
               'is simulated per step: a late wake-up delays no physics, only when a write lands)')
     print(f'  violations in the device truth: {dev.loop.violation_count} of {len(dev.loop.truth)} '
           'steps')
+    print('  device: 0 steps with a late command (the law runs in the step it commands, in '
+          'one process: by construction)')
+    if dds is not None:
+        _report_dds(dds_bag)
     return 0 if len(total) == a.n and dev.loop.violation_count == 0 else 1
 
 

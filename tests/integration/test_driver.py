@@ -168,7 +168,7 @@ def test_read_only_never_writes(rig_factory):
 
 def test_disconnect_backoff_and_no_write_of_an_old_proof(rig_factory):
     r = rig_factory()
-    old_run = r.meas[-1].run_id
+    earlier_run = r.meas[-1].run_id
     r.dev.stop_server()
     assert r.diag(DiagnosticStatus.ERROR), 'no ERROR on /diagnostics while disconnected'
     err = [s for d in r.diags for s in d.status if s.level == DiagnosticStatus.ERROR][-1]
@@ -180,9 +180,9 @@ def test_disconnect_backoff_and_no_write_of_an_old_proof(rig_factory):
     assert wait_until(lambda: r.driver.link.attempts >= attempts + 2, timeout=30)
     assert r.driver.link.backoff > r.driver.link.backoff_min, 'no backoff between attempts'
     r.dev.start_server()
-    assert wait_until(lambda: r.meas[-1].run_id != old_run, timeout=30), 'no new session'
-    r.send(500.0, 0.0, 'old-proof', run_id=old_run)
-    a = r.ack('old-proof')
+    assert wait_until(lambda: r.meas[-1].run_id != earlier_run, timeout=30), 'no new session'
+    r.send(500.0, 0.0, 'stale-proof', run_id=earlier_run)
+    a = r.ack('stale-proof')
     assert not a.accepted and 'run' in a.reason, a.reason
     assert r.dev.loop.applied == []
     assert wait_until(lambda: len(r.meas) >= 2 and r.meas[-2].run_id == r.meas[-1].run_id)
