@@ -162,3 +162,24 @@ def test_run_device_with_a_bad_config_exits_2_with_one_line(tmp_path):
                         '0'], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stderr.startswith('error: ') and \
         len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_loop_truth_matches_the_vectorised_model_step_by_step():
+    """Delay 0: U_k and the state from inv_core's vectorised law and plant, step by step."""
+    import numpy as np
+    from inv_core import control_input, discretise, inverter_voltage, plant_step
+    from inv_device.loop import DeviceLoop
+    cfg = config_from({'vg': 108.0, 'vg_sine': {'amplitude': 2.0, 'frequency': 50.0}})
+    loop = DeviceLoop(cfg)
+    loop.set_reference(300.0, 50.0)
+    for _ in range(200):
+        loop.step()
+    disc = discretise(cfg.plant, cfg.device.ts)
+    x = np.array(cfg.x0)
+    for k in range(200):
+        vg = loop.vg_at(k)
+        u = control_input(cfg.device.plant, x, (300.0, 50.0), vg * vg, cfg.device.gain)
+        assert loop.truth.u[k] == pytest.approx(float(inverter_voltage(u, vg)), abs=1e-9), k
+        assert loop.truth.vg[k] == vg and loop.truth.p[k] == pytest.approx(x[0], abs=1e-9)
+        x = plant_step(disc, x, u, vg * vg)
+    assert (loop.p, loop.q) == (pytest.approx(x[0], abs=1e-9), pytest.approx(x[1], abs=1e-9))

@@ -345,7 +345,7 @@ class DriverNode(Node):
     def _publish_diagnostics(self) -> None:
         ds = DiagnosticStatus()
         ds.name = f'{self.get_namespace().rstrip("/")}/driver: device'
-        ds.hardware_id = f'{self.host}:{self.port}'
+        ds.hardware_id = self.get_namespace()          # the suite's, as the simulator's
         lat = sorted(self.latencies)
         p50 = lat[len(lat) // 2] if lat else 0.0
         if not self.link.connected:
@@ -357,7 +357,8 @@ class DriverNode(Node):
         else:
             ds.level = DiagnosticStatus.OK
             ds.message = 'connected' + (' (read-only)' if self.read_only else '')
-        values = (('connected', self.link.connected), ('session', self.run_id),
+        values = (('device', f'{self.host}:{self.port}'), ('connected', self.link.connected),
+                  ('session', self.run_id),
                   ('attempts', self.link.attempts), ('backoff_s', f'{self.link.backoff:g}'),
                   ('polls', self.polls), ('poll_errors', self.poll_errors),
                   ('poll_latency_p50_ms', f'{p50 * 1e3:.3f}'),
