@@ -36,7 +36,7 @@ ACK_QOS = QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 class Rig:
-    def __init__(self, ctx, test_keys, *, read_only=False, window=0.2, cfg=None):
+    def __init__(self, ctx, test_keys, *, read_only=False, window=0.2, cfg=None, device_file=''):
         from inv_driver.driver_node import DriverNode
         self.keys = test_keys
         self.dev = DeviceServer(cfg or DeviceConfig(), port=0).start()
@@ -46,7 +46,8 @@ class Rig:
             rclpy.parameter.Parameter('read_only', value=read_only),
             rclpy.parameter.Parameter('window', value=window),
             rclpy.parameter.Parameter('backoff_min', value=0.05),
-            rclpy.parameter.Parameter('backoff_max', value=0.4)])
+            rclpy.parameter.Parameter('backoff_max', value=0.4),
+            rclpy.parameter.Parameter('device_file', value=str(device_file))])
         self.node = rclpy.create_node('driver_test', context=ctx)
         self.meas, self.acks, self.diags = [], [], []
         self.node.create_subscription(Measurement, '/inverter/measurement', self.meas.append,
@@ -258,3 +259,15 @@ def test_modbus_exception_on_read_is_an_error_and_a_refusal(rig_factory):
     assert r.dev.loop.applied == []
     r.dev.faults.read_exception = 0
     assert wait_until(lambda: r.driver.link.connected, timeout=30), 'no reconnection'
+
+
+@pytest.mark.parametrize('text,what', [('delay: 1\n', 'delay 1'),
+                                       ('uncertainty: {r: 0.1, l: 0.0}\n', 'uncertainty 0.1')])
+def test_a_loop_the_re_verification_does_not_cover_is_refused(rig_factory, tmp_path, text, what):
+    f = tmp_path / 'device.yaml'
+    f.write_text(text)
+    r = rig_factory(device_file=f)
+    r.send(400.0, -100.0, 'uncovered')
+    a = r.ack('uncovered')
+    assert not a.accepted and what in a.reason, a.reason
+    assert r.dev.loop.applied == []
