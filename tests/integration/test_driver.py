@@ -271,3 +271,16 @@ def test_a_loop_the_re_verification_does_not_cover_is_refused(rig_factory, tmp_p
     a = r.ack('uncovered')
     assert not a.accepted and what in a.reason, a.reason
     assert r.dev.loop.applied == []
+
+
+def test_a_measurement_point_not_implemented_is_an_error_and_a_refusal(rig_factory):
+    r = rig_factory()
+    with r.dev.lock:
+        r.dev.bank.set_point(701, 'W_SF', None)
+    assert wait_until(lambda: any(s.level == DiagnosticStatus.ERROR and 'W_SF' in s.message
+                                  for d in r.diags for s in d.status), timeout=30), \
+        'no ERROR naming W_SF on /diagnostics'
+    r.send(400.0, -100.0, 'no-w')
+    a = r.ack('no-w')
+    assert not a.accepted and 'W_SF' in a.reason, a.reason
+    assert r.dev.loop.applied == []

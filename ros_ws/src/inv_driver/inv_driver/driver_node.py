@@ -101,6 +101,7 @@ class DriverNode(Node):
         self.prev_poll = None
         self.polls = 0
         self.poll_errors = 0
+        self.poll_error = ''
         self.latencies = collections.deque(maxlen=500)
         self.written = None
         self.step0 = None
@@ -159,18 +160,21 @@ class DriverNode(Node):
             self._drain_refusing(f'device {self.host}:{self.port} disconnected: '
                                  f'{self.link.last_error}')
             return
-        if not was:
-            self._on_connected()
+        if not was and not self._on_connected():
+            self._drain_refusing(f'device {self.host}:{self.port}: {self.link.last_error}')
+            return
         try:
             poll = self.link.poll()
         except SunSpecError as exc:
             self.poll_errors += 1
+            self.poll_error = str(exc)
             self.get_logger().error(f'poll failed: {exc}', throttle_duration_sec=1.0)
             if not self.link.connected:
                 self._publish_diagnostics()
             self._drain_refusing(f'device poll failed: {exc}')
             return
         self.polls += 1
+        self.poll_error = ''
         self.latencies.append(poll.latency)
         self.prev_poll, self.last_poll = self.last_poll, poll
         self._publish_measurement(poll)
@@ -179,14 +183,22 @@ class DriverNode(Node):
                                       f'{list(self.written)}: another master?',
                                       throttle_duration_sec=1.0)
         while self._queue:
-            self._handle(*self._queue.popleft())
+            order, run_id = self._queue.popleft()
+            try:
+                self._handle(order, run_id)
+            except Exception as exc:  # noqa: BLE001 - last resort: every setpoint gets its ack
+                self.get_logger().error(f'setpoint handling failed: {exc!r}')
+                self._ack(order, run_id, False, f'refused: internal error in the driver: {exc!r}')
 
-    def _on_connected(self) -> None:
-        m = self.link.client.read_model(701)
-        lsb = []
-        for name in ('W', 'Var', 'LNV'):
-            sf = m.sf(name)
-            lsb.append(0.5 * 10.0 ** (sf or 0))
+    def _on_connected(self) -> bool:
+        """Set up a session; False (link dropped, backoff) if the device cannot be used."""
+        try:
+            m = self.link.client.read_model(701)
+            lsb = [0.5 * 10.0 ** (m.sf(name) or 0) for name in ('W', 'Var', 'LNV')]
+        except SunSpecError as exc:
+            self.link.lost(f'cannot set up the session: {exc}')
+            self._publish_diagnostics()
+            return False
         lsb[2] *= math.sqrt(2.0)            # RMS register -> amplitude
         d = self.device
         self.reverifier = verification.Reverifier(d.plant, d.gain, d.ts,
@@ -198,6 +210,7 @@ class DriverNode(Node):
         self.get_logger().info(f'connected to {self.host}:{self.port} (session {self.run_id}); '
                                f'measurement quantisation {lsb}')
         self._publish_diagnostics()
+        return True
 
     def _rel(self, device_step) -> int:
         """A device step (None: the poll count) as a step of this session's measurements."""
@@ -351,6 +364,9 @@ class DriverNode(Node):
         if not self.link.connected:
             ds.level = DiagnosticStatus.ERROR
             ds.message = f'disconnected: {self.link.last_error or "not connected yet"}'
+        elif self.poll_error:
+            ds.level = DiagnosticStatus.ERROR
+            ds.message = f'poll failed: {self.poll_error}'
         elif lat and lat[-1] > self.window:
             ds.level = DiagnosticStatus.WARN
             ds.message = f'slow device: poll latency up to {lat[-1]:.3f} s (window {self.window:g} s)'

@@ -71,7 +71,8 @@ class DeviceLink:
         self.last_write_latency = 0.0
 
     # --- connection -------------------------------------------------------------------------
-    def _lost(self, why: str) -> None:
+    def lost(self, why: str) -> None:
+        """Drop the link (closed, backoff before the next attempt) with the reason."""
         self.client.close()
         self.connected = False
         self.last_error = why
@@ -94,7 +95,7 @@ class DeviceLink:
             self.has_vendor = VENDOR_MODEL_ID in lay.addresses
             self.m704 = self.client.read_model(704)
         except SunSpecError as exc:
-            self._lost(str(exc))
+            self.lost(str(exc))
             return False
         self.connected = True
         self.session += 1
@@ -119,7 +120,7 @@ class DeviceLink:
             if self.has_vendor:
                 step = int(self.client.read_model(VENDOR_MODEL_ID).raw('Step'))
         except (LinkError, DeviceException) as exc:
-            self._lost(str(exc))
+            self.lost(str(exc))
             raise
         latency = time.perf_counter() - t0
         reading = read_measurement(m701)
@@ -144,7 +145,7 @@ class DeviceLink:
                 return WriteResult(REFUSED, '; '.join(why))
             raw, pw, qw = setpoint_raw(m704, p, q)
         except (LinkError, DeviceException) as exc:
-            self._lost(str(exc))
+            self.lost(str(exc))
             return WriteResult(WRITE_FAILED, f'reading 704 before the write: {exc}')
         except SunSpecError as exc:
             return WriteResult(REFUSED, str(exc))
@@ -156,7 +157,7 @@ class DeviceLink:
             return WriteResult(WRITE_FAILED, str(exc), pw, qw, self.last_write_latency)
         except LinkError as exc:
             self.last_write_latency = time.perf_counter() - t0
-            self._lost(str(exc))
+            self.lost(str(exc))
             return WriteResult(WRITE_FAILED, str(exc), pw, qw, self.last_write_latency)
         except SunSpecError as exc:
             return WriteResult(REFUSED, str(exc))
@@ -169,7 +170,7 @@ class DeviceLink:
             if self.has_vendor:
                 step = int(self.client.read_model(VENDOR_MODEL_ID).raw('ApplStep'))
         except (LinkError, DeviceException) as exc:
-            self._lost(str(exc))
+            self.lost(str(exc))
             return WriteResult(WRITE_FAILED, f'read-back after the write: {exc}', pw, qw,
                                self.last_write_latency)
         except SunSpecError as exc:
