@@ -18,10 +18,12 @@ import sys
 __all__ = ['main']
 
 NODES = {'sim': ('inv_sim', 'sim_node'), 'controller': ('inv_controller', 'controller_node'),
-         'admission': ('inv_admission', 'admission_node'), 'recorder': ('inv_bag', 'recorder_node')}
+         'admission': ('inv_admission', 'admission_node'), 'recorder': ('inv_bag', 'recorder_node'),
+         'driver': ('inv_driver', 'driver_node')}
 ALIASES = {'inv_sim': 'sim', 'sim_node': 'sim', 'inv_controller': 'controller',
            'controller_node': 'controller', 'inv_admission': 'admission',
-           'admission_node': 'admission', 'recorder_node': 'recorder'}
+           'admission_node': 'admission', 'recorder_node': 'recorder', 'inv_driver': 'driver',
+           'driver_node': 'driver'}
 
 
 def _take(args: list, flag: str):
