@@ -284,3 +284,15 @@ def test_a_measurement_point_not_implemented_is_an_error_and_a_refusal(rig_facto
     a = r.ack('no-w')
     assert not a.accepted and 'W_SF' in a.reason, a.reason
     assert r.dev.loop.applied == []
+
+
+def test_the_quantised_value_is_certified_and_written(rig_factory):
+    r = rig_factory()
+    r.send(400.004, -99.996, 'fine')         # WSet_SF = VarSet_SF = -2: 400.00, -100.00
+    a = r.ack('fine')
+    assert a.accepted, a.reason
+    assert (a.p_ref, a.q_ref) == (400.0, -100.0)
+    assert tuple(a.certificate.x_ref) == (400.0, -100.0), 'the re-verification certified ' \
+        f'{tuple(a.certificate.x_ref)}, not the written value'
+    assert r.registers() == (400.0, -100.0)
+    assert r.dev.loop.applied[-1][1:] == (400.0, -100.0)
