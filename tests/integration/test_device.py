@@ -68,6 +68,7 @@ def test_pysunspec2_scans_and_reads_every_point(device):
 
 
 def test_a_write_is_in_force_from_the_next_period_and_truth_has_every_step(device, client):
+    assert wait_until(lambda: device.loop.k > 0, timeout=10), 'the device clock does not run'
     m704 = client.read_model(704)
     raw, p_w, q_w = setpoint_raw(m704, 1000.004, 300.0)
     assert (p_w, q_w) == (1000.0, 300.0)

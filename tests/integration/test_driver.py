@@ -77,7 +77,7 @@ class Rig:
         self.node.destroy_node()
         self.dev.stop()
 
-    def send(self, p, q, cid, *, signed=True, run_id=None, admitted=None):
+    def send(self, p, q, cid, *, signed=True, run_id=None, admitted=None, segments=()):
         m = self.meas[-1]
         cert = certify(PlantParams(), (p, q), (m.p, m.q), DEFAULT_GAIN, ts=DEFAULT_TS,
                        mode='sampled')
@@ -87,6 +87,8 @@ class Rig:
         certificate_to_msg(cert, msg.certificate, cert_id=cid, start_step=msg.start_step)
         if admitted is not None:
             msg.certificate.admitted = admitted
+        from inv_interfaces.msg import PlanSegment
+        msg.segments = [PlanSegment(start_step=k, p_ref=sp, q_ref=sq) for k, sp, sq in segments]
         if signed:
             sign_setpoint_msg(msg, self.keys.admission)
         self.pub.publish(msg)
@@ -296,3 +298,11 @@ def test_the_quantised_value_is_certified_and_written(rig_factory):
         f'{tuple(a.certificate.x_ref)}, not the written value'
     assert r.registers() == (400.0, -100.0)
     assert r.dev.loop.applied[-1][1:] == (400.0, -100.0)
+
+
+def test_a_plan_is_refused_on_a_device(rig_factory):
+    r = rig_factory()
+    r.send(400.0, -100.0, 'plan', segments=((0, 200.0, -50.0), (30, 400.0, -100.0)))
+    a = r.ack('plan')
+    assert not a.accepted and 'plans need an exact switch step' in a.reason, a.reason
+    assert r.dev.loop.applied == []
