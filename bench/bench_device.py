@@ -24,7 +24,7 @@ from pathlib import Path
 
 from inv_core import wait_until
 from inv_device.config import DeviceConfig
-from inv_device.server import DeviceServer
+from inv_device.device_server import DeviceServer
 
 POLL_HZ = 50.0
 TARGETS = ((400.0, -100.0), (300.0, 50.0))

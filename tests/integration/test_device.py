@@ -13,7 +13,7 @@ import sunspec2.modbus.client as ss_client
 
 from inv_core import wait_until
 from inv_device.config import DeviceConfig, config_from
-from inv_device.server import DeviceServer
+from inv_device.device_server import DeviceServer
 from inv_sunspec.client import DeviceException, SunSpecClient
 from inv_sunspec.der import read_measurement, read_setpoint, setpoint_raw
 from inv_sunspec.models import VENDOR_MODEL_DIR, VENDOR_MODEL_ID, model_map
@@ -159,7 +159,7 @@ def test_run_device_with_a_bad_config_exits_2_with_one_line(tmp_path):
     import sys
     f = tmp_path / 'dev.yaml'
     f.write_text('device: {delay: 5}\n')
-    r = subprocess.run([sys.executable, '-m', 'inv_device.server', '--config', str(f), '--port',
+    r = subprocess.run([sys.executable, '-m', 'inv_device.device_server', '--config', str(f), '--port',
                         '0'], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stderr.startswith('error: ') and \
         len(r.stderr.strip().splitlines()) == 1, r.stderr

@@ -19,7 +19,7 @@ import pytest
 from waiting import wait_until
 
 from inv_device.config import DeviceConfig
-from inv_device.server import DeviceServer
+from inv_device.device_server import DeviceServer
 from inv_sunspec.client import SunSpecClient
 from inv_sunspec.der import read_measurement, read_setpoint
 

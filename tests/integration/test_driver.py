@@ -25,7 +25,7 @@ from inv_certificate.certificate import certify  # noqa: E402
 from inv_core import PlantParams  # noqa: E402
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS  # noqa: E402
 from inv_device.config import DeviceConfig  # noqa: E402
-from inv_device.server import DeviceServer  # noqa: E402
+from inv_device.device_server import DeviceServer  # noqa: E402
 from inv_interfaces.msg import Measurement, Setpoint, SetpointAck  # noqa: E402
 from inv_ros.conversions import certificate_to_msg  # noqa: E402
 from inv_sunspec.client import SunSpecClient  # noqa: E402
