@@ -2,10 +2,14 @@
 
 A model's points, their offsets from the model's start (the ID register is offset 0, L is 1),
 sizes, types, scale-factor points, access and symbols are read from the JSON definition that
-ships inside pysunspec2 (``sunspec2/models/json/model_<id>.json``, loaded with
-:func:`sunspec2.device.get_model_def`); the suite's own vendor model (:data:`VENDOR_MODEL_ID`,
-the simulated device's step counter) is defined in the same JSON format beside this module
-(``model_64900.json``).
+ships inside pysunspec2 (``sunspec2/models/json/model_<id>.json``, read from pysunspec2's own
+directory: its ``get_model_def`` would look in the working directory first); the suite's own
+vendor model (:data:`VENDOR_MODEL_ID`, the simulated device's step counter) is defined in the
+same JSON format beside this module (``model_64900.json``; pysunspec2's client reads it with
+``sunspec2.device.set_model_defs_path([models_dir, VENDOR_MODEL_DIR])``).
+
+Exceptions: :class:`SunSpecError` (one line) for a model without a definition, a definition the
+suite cannot lay out (repeating groups, unknown types), or a layout that is not SunSpec's.
 
 A device layout (:func:`device_layout`) is the SunSpec map as the specification lays it out:
 the marker "SunS" at the base register (40000, 0 or 50000), then each model as its ID, its
