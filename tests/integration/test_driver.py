@@ -136,7 +136,19 @@ def test_a_certified_setpoint_reaches_the_device(rig_factory):
     assert a.accepted, a.reason
     assert a.reason.startswith('applied at device step')
     assert (a.p_ref, a.q_ref) == (400.0, -100.0)
-    assert r.registers() == (400.0, -100.0), 'an independent client reads another setpoint'
+    assert r.registers() == (400.0, -100.0), 'our client reads another setpoint'
+    import sunspec2.modbus.client as ss_client      # an independent SunSpec client
+    d = ss_client.SunSpecModbusClientDeviceTCP(slave_id=1, ipaddr='127.0.0.1', ipport=r.dev.port,
+                                               timeout=5)
+    try:
+        d.scan()
+        m = d.models[704][0]
+        m.read()
+        got = (m.WSetEna.value, m.WSetMod.value, m.WSet.cvalue, m.VarSetEna.value,
+               m.VarSetMod.value, m.VarSet.cvalue)
+    finally:
+        d.close()
+    assert got == (1, 1, 400.0, 1, 4, -100.0), f'pysunspec2 reads {got}'
     assert wait_until(lambda: abs(r.meas[-1].p - 400.0) < 0.2 and abs(r.meas[-1].q + 100.0) < 0.2,
                       timeout=30), f'measured P, Q {r.meas[-1].p}, {r.meas[-1].q}'
     assert r.dev.loop.violation_count == 0
