@@ -23,7 +23,7 @@ from inv_bringup.up import (Interrupted, _domain_arg, _exe, _popen, domain_from_
                             stop, stop_on_signals)
 from inv_ros.topics import DEFAULT_NAMESPACE, MEASUREMENT, REQUEST_SETPOINT, SETPOINT, qualified
 
-__all__ = ['main', 'device_commands', 'parse_device']
+__all__ = ['main', 'run', 'parser', 'device_commands', 'parse_device', 'measurement_quantisation']
 
 #: Measurement error bounds (W, var, V) when none are given: half a register step of the
 #: simulated device's default scale factors (W_SF, Var_SF -1; V_SF -2, as an amplitude).
@@ -120,12 +120,8 @@ def _wait_ready(namespace, procs, timeout, should_stop) -> None:
         rclpy.try_shutdown(context=ctx)
 
 
-def main(argv=None) -> int:
-    from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env, read_state, \
-        state_path
-    from inv_bringup.names import check_namespace
-    from inv_sunspec.device_file import DeviceFileError, load_device_file
-    from inv_sunspec.models import SunSpecError
+def parser() -> argparse.ArgumentParser:
+    """The options of ``./run up --device`` (``run`` takes what it parses)."""
     ap = argparse.ArgumentParser(prog='./run up --device', description=__doc__.splitlines()[0])
     ap.add_argument('--device', required=True, type=parse_device, metavar='HOST:PORT',
                     help='the SunSpec device (Modbus TCP), e.g. 127.0.0.1:1502 of ./run device')
@@ -142,7 +138,22 @@ def main(argv=None) -> int:
     ap.add_argument('--timeout', type=float, default=30.0, metavar='S')
     ap.add_argument('--keys', default=None, metavar='DIR')
     ap.add_argument('--no-keys-init', action='store_true')
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    return run(parser().parse_args(argv))
+
+
+def run(args) -> int:
+    """The runner of parsed arguments (``device`` a (host, port) pair, ``read_only``,
+    ``device_file``, ``record``, ``domain``, ``namespace``, ``state``, ``timeout``, ``keys``,
+    ``no_keys_init``): exit status."""
+    from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env, read_state, \
+        state_path
+    from inv_bringup.names import check_namespace
+    from inv_sunspec.device_file import DeviceFileError, load_device_file
+    from inv_sunspec.models import SunSpecError
     try:
         ns = check_namespace(args.namespace)
         suite_names(ns)
