@@ -33,11 +33,17 @@ ALLOWED = {
     'inv_admission': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth'},
     'inv_fleet': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth'},
     'inv_view': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_bag'},
+    'inv_sunspec': {'inv_core'},
+    'inv_device': {'inv_core', 'inv_sunspec'},
+    'inv_driver': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth', 'inv_sunspec',
+                   'inv_control'},
 }
 #: Packages with a node of their own: none of them imports another.
-NODE_PACKAGES = {'inv_sim', 'inv_controller', 'inv_admission', 'inv_fleet', 'inv_view'}
+NODE_PACKAGES = {'inv_sim', 'inv_controller', 'inv_admission', 'inv_fleet', 'inv_view',
+                 'inv_driver'}
 #: Packages that must not touch ROS at all (pure Python + numpy/scipy/cvxpy/cryptography).
-ROS_FREE = {'inv_core', 'inv_certificate', 'inv_auth', 'inv_control', 'inv_analysis'}
+ROS_FREE = {'inv_core', 'inv_certificate', 'inv_auth', 'inv_control', 'inv_analysis',
+            'inv_sunspec', 'inv_device'}
 
 GRAPH = ig.graph()
 
@@ -59,7 +65,8 @@ def test_imports_only_what_it_may(pkg):
 def test_no_node_package_imports_another():
     for pkg in NODE_PACKAGES:
         suite, _ = GRAPH[pkg]
-        assert not set(suite) & NODE_PACKAGES, f'{pkg} imports {sorted(set(suite) & NODE_PACKAGES)}'
+        bad = set(suite) & NODE_PACKAGES
+        assert not bad, f'{pkg} imports {sorted(bad)}'
 
 
 def test_nothing_imports_bringup():

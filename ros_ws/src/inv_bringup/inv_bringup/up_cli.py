@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from inv_bringup import fleet_up, up
+from inv_bringup import device_up, fleet_up, up
 from inv_bringup.cli_kinds import resolve_kind
 from inv_bringup.isolation import domain_arg, domain_from_env
 from inv_ros.topics import DEFAULT_NAMESPACE
@@ -26,13 +26,15 @@ KINDS = {
     'suite': {'grid': 'random_walk', 'timing': 'wait', 'namespace': DEFAULT_NAMESPACE,
               'timeout': 30.0},
     'fleet': {'processes': 'inverter', 'timeout': 90.0},
+    'device': {'read_only': False, 'device_file': None, 'namespace': DEFAULT_NAMESPACE,
+               'timeout': 30.0},
 }
 #: options every kind takes whose default is the kind's
 SHARED = ('timeout',)
 #: how an error message names each kind
-LABEL = {'suite': 'one suite', 'fleet': '--fleet'}
+LABEL = {'suite': 'one suite', 'fleet': '--fleet', 'device': '--device'}
 #: kind -> its runner (parsed arguments -> exit status)
-RUN = {'suite': up.run, 'fleet': fleet_up.run}
+RUN = {'suite': up.run, 'fleet': fleet_up.run, 'device': device_up.run}
 
 
 def parser() -> argparse.ArgumentParser:
@@ -40,11 +42,17 @@ def parser() -> argparse.ArgumentParser:
         prog='./run up', description=__doc__.splitlines()[0],
         epilog='one suite: ./run up [--record [BAG]] [--view [PORT]] ...; a fleet '
                '(docs/fleet.md): ./run up --fleet FLEET.yaml [--record [BAG]] '
-               '[--processes inverter|node] ...')
+               '[--processes inverter|node] ...; a device (docs/device.md): ./run up '
+               '--device HOST:PORT [--read-only] [--device-file FILE] [--record [BAG]]')
     what = ap.add_mutually_exclusive_group()      # what runs; default: one simulated suite
     what.add_argument('--fleet', default=None, metavar='FLEET.yaml',
                       help='a fleet: every inverter of the fleet file its own suite, the '
                            'dispatcher and one recorder (docs/fleet.md)')
+    what.add_argument('--device', default=None, type=device_up.parse_device,
+                      metavar='HOST:PORT',
+                      help='a SunSpec inverter over Modbus TCP (e.g. 127.0.0.1:1502 of ./run '
+                           'device): its driver instead of simulator and controller, admission '
+                           'and recorder as before (docs/device.md)')
     ap.add_argument('--record', nargs='?', const='', default=None, metavar='BAG',
                     help='also record to this .mcap (default bags/up_<time>.mcap; a fleet: '
                          'the whole fleet, default bags/fleet_<time>.mcap)')
@@ -82,6 +90,12 @@ def parser() -> argparse.ArgumentParser:
                        help='one process per inverter, its simulator, controller and admission '
                             'composed (default; about half the CPU of node processes at 1 kHz, '
                             'docs/fleet.md), or one per node')
+    device = ap.add_argument_group('a device (--device)')
+    device.add_argument('--read-only', action='store_const', const=True, default=None,
+                        help='read and certify only: the driver never writes the device')
+    device.add_argument('--device-file', default=None, metavar='FILE',
+                        help='the device file: R, L, uncertainty, gain, ts, delay of its loop '
+                             '(default: the suite defaults, which ./run device runs)')
     return ap
 
 
@@ -90,8 +104,9 @@ def parse(argv=None) -> argparse.Namespace:
     option of another kind is an argparse error (exit 2, naming it)."""
     ap = parser()
     args = ap.parse_args(argv)
-    return resolve_kind(ap, args, 'fleet' if args.fleet is not None else 'suite', KINDS,
-                        LABEL, SHARED)
+    kind = 'fleet' if args.fleet is not None else 'device' if args.device is not None \
+        else 'suite'
+    return resolve_kind(ap, args, kind, KINDS, LABEL, SHARED)
 
 
 def main(argv=None) -> int:
