@@ -126,8 +126,8 @@ def run(args) -> int:
     (host, port) pair, ``read_only``, ``device_file``, ``record``, ``domain``, ``namespace``,
     ``state``, ``timeout``, ``keys``, ``no_keys_init``): exit status."""
     if getattr(args, 'view', None) is not None:
-        print('error: --view is not served with --device yet (the view reads the simulator\'s '
-              'topics); start ./run node view ... beside it', file=sys.stderr)
+        print('error: --view is not served with --device (the view is built on the '
+              'simulator\'s topics: truth, command)', file=sys.stderr)
         return 2
     from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env, read_state, \
         state_path
