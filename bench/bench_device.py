@@ -71,13 +71,13 @@ def main(argv=None) -> int:
     env['INV_STATE_DIR'] = str(tmp / 'state')
     state = tmp / 'state' / 'inverter.json'
     log = open(tmp / 'up.log', 'w')
-    up = subprocess.Popen([sys.executable, '-m', 'inv_bringup.up', '--device',
+    up = subprocess.Popen([sys.executable, '-m', 'inv_bringup.up_cli', '--device',
                            f'127.0.0.1:{dev.port}'], env=env, stdout=log,
                           stderr=subprocess.STDOUT, start_new_session=True)
     dds = None
     dds_bag = tmp / 'dds.mcap'
     if not a.no_dds:      # today's loop over DDS, in the same run, in its own namespace
-        dds = subprocess.Popen([sys.executable, '-m', 'inv_bringup.up', '--grid', 'constant',
+        dds = subprocess.Popen([sys.executable, '-m', 'inv_bringup.up_cli', '--grid', 'constant',
                                 '--namespace', '/dds', '--record', str(dds_bag)], env=env,
                                stdout=open(tmp / 'dds.log', 'w'), stderr=subprocess.STDOUT,
                                start_new_session=True)

@@ -41,7 +41,7 @@ class Up:
         self.log = tmp_path / 'up.log'
         self.state = tmp_path / 'state' / 'inverter.json'
         self.proc = subprocess.Popen(
-            [sys.executable, '-m', 'inv_bringup.up', '--device', f'127.0.0.1:{port}', *extra],
+            [sys.executable, '-m', 'inv_bringup.up_cli', '--device', f'127.0.0.1:{port}', *extra],
             env=self.env, stdout=open(self.log, 'w'), stderr=subprocess.STDOUT,
             start_new_session=True)
         ok = wait_until(lambda: self.state.exists() or self.proc.poll() is not None, 90)
@@ -123,6 +123,6 @@ def test_up_device_unreachable_is_a_one_line_error(tmp_path):
     s.close()                      # nothing listens there now
     env = {k: v for k, v in os.environ.items() if k != 'ROS_DOMAIN_ID'}
     env['INV_STATE_DIR'] = str(tmp_path / 'state')
-    r = subprocess.run([sys.executable, '-m', 'inv_bringup.up', '--device', f'127.0.0.1:{port}'],
+    r = subprocess.run([sys.executable, '-m', 'inv_bringup.up_cli', '--device', f'127.0.0.1:{port}'],
                        env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and f'error: the device 127.0.0.1:{port}' in r.stderr, r.stderr
