@@ -35,7 +35,7 @@ def _make_sim(ros_context, monkeypatch, **params):
         rclpy.parameter.Parameter(k, value=v) for k, v in dict(mode='realtime', **params).items()])
     truths, diags = [], []
     orig = node._publish_truth
-    node._publish_truth = lambda truth, cid: (truths.append((truth.step, cid)), orig(truth, cid))
+    node._publish_truth = lambda truth: (truths.append((truth.step, truth.tag)), orig(truth))
     pub = node._pub_diag.publish
     node._pub_diag.publish = lambda arr: (diags.append(arr.status[0]), pub(arr))
     return node, clock, truths, diags
@@ -189,3 +189,43 @@ def test_sim_diagnostics_are_recorded_and_load_run_keeps_each_namespaces_own(tmp
     assert v['timing'] == 'wait' and float(v['lag_s']) >= 0.0, v     # the policy is in the bag
     # another namespace's statuses are not this suite's
     assert not [d for d in load_run(bag, '/other').diagnostics]
+
+
+def test_a_delayed_simulator_applies_each_command_a_step_later_and_says_so(ros_context,
+                                                                          monkeypatch):
+    """control.delay 1 under timing wait: step k is still taken when the command for step k
+    arrives, but what acts over it (its truth, its certificate id) is the command of k - 1;
+    over step 0 the command at rest. The delay and the true plant are on /diagnostics."""
+    node, clock, truths, diags = _make_sim(ros_context, monkeypatch, **{
+        'control.delay': 1, 'plant.l': 0.0036, 'plant.r': 0.084})
+    try:
+        rid = node.sim.run_id
+        node._tick()
+        status = [d for d in diags if d.name.endswith('/sim: real time')][-1]
+        assert {kv.key: kv.value for kv in status.values}['delay'] == '1'
+        magnitudes = []
+        for k in range(4):
+            u = (12100.0 + 500.0 * k, 40.0 * k)
+            magnitudes.append(u)
+            node._on_command(COMMAND.encode(0, b'inverter', (k, rid, u[0], u[1], 0.0, 0.0,
+                                                             110.0, 0.0, 0.0), f'cert-{k}'))
+            clock.t += TS_NS
+            node._tick()
+        assert node.sim.step == 4 and node.timing['late'] == 0
+        assert truths == [(0, None), (1, 'cert-0'), (2, 'cert-1'), (3, 'cert-2')], truths
+        assert node.sim.pending[:2] == magnitudes[3]          # acts over step 4
+        node._publish_plant()
+        plant = diags[-1]
+        assert plant.name == '/simrt/sim: plant', plant.name
+        v = {kv.key: kv.value for kv in plant.values}
+        assert (v['delay'], v['mode'], float(v['l_h']), float(v['r_ohm'])) == (
+            '1', 'realtime', 0.0036, 0.084), v
+    finally:
+        node.destroy_node()
+
+
+def test_a_delay_other_than_0_or_1_is_a_parameter_error(ros_context):
+    from inv_sim.sim_node import SimNode
+    with pytest.raises(Exception, match='control.delay'):
+        SimNode(context=ros_context, namespace='/simbad', parameter_overrides=[
+            rclpy.parameter.Parameter('control.delay', value=2)])

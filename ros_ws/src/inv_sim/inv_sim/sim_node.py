@@ -33,6 +33,20 @@ last command (or the start of the run) without one, the simulator publishes an E
 ``/diagnostics`` at once (and logs it once), and every diagnostics message says so until
 a command comes.
 
+The plant simulated is the node's ``plant.*`` parameters: its true plant, which may differ
+from the nominal plant the controller and the admission node compute with. ``control.delay``
+(0 or 1, read-only) is the computation delay it applies: with 1 the command received for step
+k acts over step k + 1 and the one in force before acts over step 0
+(:class:`inv_sim.simulator.Simulator`); the lockstep and ``timing`` rules above are unchanged
+(a step is still taken when the command for that step arrives, or, ``hold``, late with the
+latest one), only what acts over the step is the command taken at the step before. The truth
+of a step is the voltage of the command in force over it, with that command's certificate id.
+
+At the start of the run (and of every restart) and once a second, in both modes, the node
+publishes on ``/diagnostics`` the status ``<namespace>/sim: plant`` (OK) with values
+``mode``, ``delay``, ``ts_s`` and the true plant (``r_ohm``, ``l_h``, ``omega_rad_s``), so a
+recorded bag says which loop was run.
+
 Once a second (realtime), and at the start of the run, the node publishes on
 ``/diagnostics`` (``<namespace>/sim: real time``, hardware_id the namespace; a recorder
 that records ``/diagnostics`` keeps it in the bag) its timing policy (``timing``), the
@@ -63,7 +77,7 @@ from inv_interfaces.msg import Command, Measurement, VoltageTruth  # types of th
 
 from inv_sim.grid import PROFILES, GridProfileConfig, MeasurementNoise, validate_profile
 from inv_sim.schedule import LATE, NOT_DUE, TIMINGS, WAIT, RealtimeSchedule
-from inv_sim.simulator import Simulator
+from inv_sim.simulator import DELAYS, Simulator
 
 MODES = ('lockstep', 'realtime')
 _FRAME = b'inverter'
@@ -98,6 +112,10 @@ SPECS = PLANT_PARAM_SPECS + (
     ParamSpec('command_timeout', 2.0, 'realtime: this long without a command (since the last '
               'one or the start of the run), ERROR on /diagnostics; with timing "wait" no step '
               'is taken meanwhile', 's', 1e-3, 3600.0, read_only=True),
+    ParamSpec('control.delay', 0, 'periods of computation delay of the simulated inverter: '
+              '1 = the command received for step k acts over step k+1 (a DSP updating its PWM '
+              'one period after sampling), over step 0 the one holding x0 at rest', 'periods',
+              0, 1, read_only=True),
     ParamSpec('allow_restart', False, 'serve ~/restart (a plant disturbance: anyone on the DDS '
               'domain can call a service, so it is off unless a test or demo turns it on; '
               'docs/security.md §7)', read_only=True),
@@ -184,6 +202,8 @@ def validate(values: dict) -> list[str]:
         errs.append(f'ts must be a positive number of seconds, got {ts!r}')
     if values['mode'] not in MODES:
         errs.append(f'mode {values["mode"]!r} is unknown (one of: {", ".join(MODES)})')
+    if values['control.delay'] not in DELAYS:
+        errs.append(f'control.delay must be 0 or 1 (periods), got {values["control.delay"]!r}')
     if values['timing'] not in TIMINGS:
         errs.append(f'timing {values["timing"]!r} is unknown (one of: {", ".join(TIMINGS)})')
     try:
@@ -214,7 +234,8 @@ class SimNode(Node):
                                  self._values['noise.vg'], self._values['noise.seed'],
                                  self._values['noise.adversarial'])
         self.sim = Simulator(params, self._values['ts'], self._values['x0'],
-                             grid_config(self._values), run_id=run_id, noise=noise)
+                             grid_config(self._values), run_id=run_id, noise=noise,
+                             delay=int(self._values['control.delay']))
         self._lockstep = self._values['mode'] == 'lockstep'
         self._stop_at = int(self._values['stop_at_step'])
         self._resend = float(self._values['resend_period'])
@@ -253,20 +274,22 @@ class SimNode(Node):
         self.add_on_set_parameters_callback(guarded(
             self, 'parameter change', self._on_set_parameters,
             lambda reason, _changes: SetParametersResult(successful=False, reason=reason)))
+        self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics',
+                                               QoSProfile(depth=100))
+        self.create_timer(1.0, guarded(self, 'plant diagnostics', self._publish_plant))
+        self._publish_plant()
         if self._lockstep:
             self._timer = self.create_timer(self._resend / 2.0,
                                             guarded(self, 'timer', self._watchdog))
             self._advance()
         else:
             self._timer = self.create_timer(self.sim.ts, guarded(self, 'timer', self._tick))
-            self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics',
-                                                   QoSProfile(depth=100))
             self.create_timer(1.0, guarded(self, 'diagnostics', self._publish_diagnostics))
             self._publish_measurement()
         timing = '' if self._lockstep else f' timing={self.timing_policy}'
         self.get_logger().info(
             f'simulating {self._values["mode"]}{timing} ts={self.sim.ts * 1e3:g} ms '
-            f'run_id={self.sim.run_id} grid={self.sim.grid.cfg.kind}')
+            f'delay={self.sim.delay} run_id={self.sim.run_id} grid={self.sim.grid.cfg.kind}')
 
     # -- parameters ---------------------------------------------------------
     def _on_set_parameters(self, changes):
@@ -297,8 +320,9 @@ class SimNode(Node):
             (m.step, m.run_id, self.sim.ts, m.p, m.q, m.vg, m.v_alpha, m.v_beta, m.theta)))
         self.published[self._k_meas] += 1
 
-    def _publish_truth(self, truth, certificate_id: str) -> None:
+    def _publish_truth(self, truth) -> None:
         pr = self.sim.params
+        certificate_id = truth.tag or ''
         self._pub_truth.publish(VOLTAGE_TRUTH.encode(
             self._clock.now().nanoseconds, _FRAME,
             (truth.step, truth.run_id, truth.vg, truth.u_mag, pr.u_min, pr.u_max,
@@ -350,7 +374,7 @@ class SimNode(Node):
                 self.stale_commands += 1
                 return
             self._awaiting = False
-            self._publish_truth(self.sim.apply(u_p, u_q), certificate_id)
+            self._publish_truth(self.sim.apply(u_p, u_q, certificate_id))
             self._advance()
         else:
             self._latest_u = (u_p, u_q, certificate_id, step)
@@ -398,7 +422,8 @@ class SimNode(Node):
             ds.level = DiagnosticStatus.OK
             ds.message = 'every step with its own command' if tm['late'] == 0 else \
                 'no late command in the last second'
-        values = (('timing', self.timing_policy), ('run_id', self.sim.run_id),
+        values = (('timing', self.timing_policy), ('delay', self.sim.delay),
+                  ('run_id', self.sim.run_id),
                   ('step', self.sim.step),
                   ('steps', self.sim.step - self._run_k0), ('on_time', tm['on_time']),
                   ('waited', tm['waited']), ('late', tm['late']),
@@ -407,6 +432,24 @@ class SimNode(Node):
                   ('max_lag_s', f'{lag * 1e-9:.6f}'), ('period_s', f'{self.sim.ts:g}'),
                   ('command_timeout_s', f'{self._command_timeout_ns * 1e-9:g}'),
                   ('silent_s', f'{silent * 1e-9:.3f}'))
+        ds.values = [KeyValue(key=k, value=str(v)) for k, v in values]
+        arr = DiagnosticArray()
+        arr.header.stamp = self._clock.now().to_msg()
+        arr.status = [ds]
+        self._pub_diag.publish(arr)
+
+    def _publish_plant(self) -> None:
+        """The simulated loop (mode, delay, true plant) on /diagnostics (module docstring)."""
+        pr = self.sim.params
+        ds = DiagnosticStatus()
+        ds.name = f'{self.get_namespace().rstrip("/")}/sim: plant'
+        ds.hardware_id = self.get_namespace()
+        ds.level = DiagnosticStatus.OK
+        ds.message = (f'simulated plant R={pr.r:g} ohm L={pr.l:g} H omega={pr.omega:g} rad/s, '
+                      f'computation delay {self.sim.delay} period(s)')
+        values = (('mode', self._values['mode']), ('delay', self.sim.delay),
+                  ('ts_s', f'{self.sim.ts:g}'), ('run_id', self.sim.run_id),
+                  ('r_ohm', repr(pr.r)), ('l_h', repr(pr.l)), ('omega_rad_s', repr(pr.omega)))
         ds.values = [KeyValue(key=k, value=str(v)) for k, v in values]
         arr = DiagnosticArray()
         arr.header.stamp = self._clock.now().to_msg()
@@ -470,7 +513,7 @@ class SimNode(Node):
             self.get_logger().warning(
                 f'step {self.sim.step}: no command within a period of its measurement; the '
                 f'command of step {step} is held (timing hold)', throttle_duration_sec=5.0)
-        self._publish_truth(self.sim.apply(u_p, u_q), cid)
+        self._publish_truth(self.sim.apply(u_p, u_q, cid))
         self._publish_measurement()
         self._measured_ns = time.monotonic_ns()
         self.schedule.stepped(now)
@@ -497,6 +540,7 @@ class SimNode(Node):
             self._silent = False
             self._run_k0 = 0
         self.get_logger().warning(f'simulator restarted: run_id={new_id}, state x0={self.sim.x0}')
+        self._publish_plant()
         if self._lockstep:
             self._advance()
         else:
