@@ -26,6 +26,7 @@ ALLOWED = {
     'inv_ros': {'inv_core', 'inv_certificate', 'inv_auth'},
     'inv_bag': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth'},
     'inv_analysis': {'inv_core', 'inv_certificate', 'inv_bag'},
+    'inv_identify': {'inv_core', 'inv_certificate', 'inv_bag'},
     'inv_sim': {'inv_core', 'inv_ros', 'inv_auth'},
     'inv_controller': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth'},
     'inv_admission': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth'},
@@ -35,7 +36,7 @@ ALLOWED = {
 #: Packages with a node of their own: none of them imports another.
 NODE_PACKAGES = {'inv_sim', 'inv_controller', 'inv_admission', 'inv_fleet', 'inv_view'}
 #: Packages that must not touch ROS at all (pure Python + numpy/scipy/cvxpy/cryptography).
-ROS_FREE = {'inv_core', 'inv_certificate', 'inv_auth', 'inv_analysis'}
+ROS_FREE = {'inv_core', 'inv_certificate', 'inv_auth', 'inv_analysis', 'inv_identify'}
 
 GRAPH = ig.graph()
 

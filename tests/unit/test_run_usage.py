@@ -17,6 +17,7 @@ COMMANDS = {
     'admit': [sys.executable, '-m', 'inv_bringup.admit'],
     'replay': [sys.executable, '-m', 'inv_bag.replay'],
     'reproduce': [sys.executable, '-m', 'inv_analysis.reproduce'],
+    'identify': [sys.executable, '-m', 'inv_identify.cli'],
     'bench suite': [sys.executable, str(ROOT / 'bench' / 'bench_suite.py')],
     'bench auth': [sys.executable, str(ROOT / 'bench' / 'bench_auth.py')],
     'bench plan': [sys.executable, str(ROOT / 'bench' / 'bench_plan.py')],

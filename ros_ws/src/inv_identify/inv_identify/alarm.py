@@ -1,0 +1,225 @@
+"""The plant alarm (ROS-free): is the running plant still the one the proofs assumed?
+
+Two checks over a running window of measurements and commands, for a node to publish on
+``/diagnostics`` and to refuse new requests on:
+
+* **Identified box against the declared box.** Every ``every`` new samples the last
+  ``window`` are identified (:func:`inv_identify.estimate.identify_recording`, the loop's
+  delay). The identified interval of R or L *disjoint* from the declared one means that,
+  at the identification's confidence, the true plant is not in the box the certificates
+  were proved for: level ERROR, refuse. An estimate outside the box whose interval still
+  meets it (a plant near a corner, or little data) is a WARN: the data does not contradict
+  the box at that confidence. A window without excitation identifies nothing: OK, said so.
+* **Measured trajectory against the certified set.** :class:`StateTube`: the states the
+  certificate in force proved the plant can be in at each step (a disc per step and one for
+  every later step). A measured state farther from it than the sensor error bound means the
+  plant is not doing what was proved: ERROR, refuse.
+
+A node feeds :meth:`PlantAlarm.observe` from its measurement and command callbacks, sets
+the tube when a certificate takes effect, and publishes :meth:`PlantAlarm.status`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from inv_core import PlantParams
+
+from inv_identify.estimate import DEFAULT_CONFIDENCE, Identification, IdentificationError
+from inv_identify.estimate import identify_recording
+
+__all__ = ['StateTube', 'AlarmStatus', 'PlantAlarm', 'OK', 'WARN', 'ERROR']
+
+#: diagnostic_msgs/DiagnosticStatus levels.
+OK, WARN, ERROR = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class StateTube:
+    """Discs the certified state lies in: ``|x_k - centers[k - start_step]| <= radii[...]``
+    for ``start_step <= k < start_step + len(centers)``, and ``|x_k - tail_center| <=
+    tail_radius`` after (W, var; radii in the Euclidean norm)."""
+
+    start_step: int
+    centers: np.ndarray
+    radii: np.ndarray
+    tail_center: np.ndarray
+    tail_radius: float
+
+    @classmethod
+    def from_states(cls, start_step: int, states, radius, tail_radius=None) -> 'StateTube':
+        """A tube of ``radius`` (scalar or per step) around predicted ``states`` (M, 2); the
+        tail is the last state with ``tail_radius`` (default the last radius)."""
+        states = np.asarray(states, dtype=float).reshape(-1, 2)
+        radii = np.broadcast_to(np.asarray(radius, dtype=float), (states.shape[0],)).copy()
+        tail = float(radii[-1] if tail_radius is None else tail_radius)
+        return cls(int(start_step), states, radii, states[-1].copy(), tail)
+
+    def excess(self, step: int, p: float, q: float) -> float:
+        """Distance (W, var) by which the state ``(p, q)`` of ``step`` lies outside the tube
+        (<= 0 inside); NaN before the tube starts."""
+        i = int(step) - self.start_step
+        if i < 0:
+            return math.nan
+        if i < self.centers.shape[0]:
+            c, r = self.centers[i], self.radii[i]
+        else:
+            c, r = self.tail_center, self.tail_radius
+        return float(math.hypot(p - c[0], q - c[1]) - r)
+
+
+@dataclass(frozen=True)
+class AlarmStatus:
+    """``level`` (OK, WARN, ERROR), ``message`` (one line), ``refuse`` (refuse new requests),
+    ``values`` (key -> str, for a DiagnosticStatus), ``identification`` (the last, or None)."""
+
+    level: int
+    message: str
+    refuse: bool
+    values: dict = field(default_factory=dict)
+    identification: Identification | None = None
+
+
+def _interval_relation(ident, declared):
+    """('inside' | 'estimate outside' | 'outside', text) of the identified box against
+    ``declared``: 'outside' when an identified interval is disjoint from the declared one,
+    'estimate outside' when the intervals meet but an estimate lies outside the box."""
+    rel, parts = 'inside', []
+    for name, est, got, box, unit, scale in (
+            ('R', ident.r, ident.r_interval, declared.r, 'ohm', 1.0),
+            ('L', ident.l, ident.l_interval, declared.l, 'mH', 1e3)):
+        if got[1] < box[0] or got[0] > box[1]:
+            rel = 'outside'
+        elif not box[0] <= est <= box[1] and rel != 'outside':
+            rel = 'estimate outside'
+        parts.append(f'{name} [{got[0] * scale:.4g}, {got[1] * scale:.4g}] {unit} vs declared '
+                     f'[{box[0] * scale:.4g}, {box[1] * scale:.4g}]')
+    return rel, '; '.join(parts)
+
+
+class PlantAlarm:
+    """Running identification and trajectory watch of one inverter (module docstring).
+
+    Parameters
+    ----------
+    nominal : PlantParams
+        The controller's plant (omega of the model, the search's start).
+    ts : float
+        Sample period (s).
+    declared : PlantUncertainty or None
+        The box the certificates assume (None: the exact nominal plant, a box of one point).
+    delay : {0, 1}
+        The loop's computation delay.
+    window, every : int
+        Samples identified, and new samples between identifications.
+    confidence : float
+        Of the identified box.
+    noise : (float, float)
+        Bounds of the sensor error on P (W) and Q (var): the trajectory check's tolerance.
+    """
+
+    def __init__(self, nominal: PlantParams, ts: float, declared=None, *, delay: int = 0,
+                 window: int = 2000, every: int = 500, confidence: float = DEFAULT_CONFIDENCE,
+                 noise=(0.0, 0.0)) -> None:
+        from inv_certificate.uncertainty import PlantUncertainty
+        if declared is None:
+            declared = PlantUncertainty(r=(nominal.r, nominal.r), l=(nominal.l, nominal.l))
+        if isinstance(window, bool) or not isinstance(window, int) or window < 40:
+            raise ValueError(f'window must be an integer >= 40 samples, got {window!r}')
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f'every must be a positive integer, got {every!r}')
+        self.nominal, self.ts, self.declared = nominal, float(ts), declared
+        self.delay, self.window, self.every = int(delay), window, every
+        self.confidence = float(confidence)
+        self.tolerance = float(math.hypot(*noise))
+        self._meas = deque(maxlen=window + 2)
+        self._cmd = deque(maxlen=window + 2)
+        self._new = 0
+        self._ident: Identification | None = None
+        self._ident_note = 'no identification yet'
+        self._tube: StateTube | None = None
+        self._worst_excess = -math.inf
+        self._left_at = None
+
+    def set_tube(self, tube: StateTube | None) -> None:
+        """The certified set of the certificate now in force (None: none)."""
+        self._tube = tube
+        self._worst_excess = -math.inf
+        self._left_at = None
+
+    def observe_command(self, *, step: int, run_id: int, u_p: float, u_q: float) -> None:
+        """The command computed from the measurement of ``step``."""
+        self._cmd.append((step, run_id, u_p, u_q))
+
+    def observe(self, *, step: int, run_id: int, p: float, q: float, vg: float,
+                u_p: float | None = None, u_q: float | None = None) -> None:
+        """A measurement of ``step`` and, when known, the command computed from it (or give
+        the command to :meth:`observe_command` when it arrives)."""
+        self._meas.append((step, run_id, p, q, vg))
+        if u_p is not None and u_q is not None:
+            self._cmd.append((step, run_id, u_p, u_q))
+        self._new += 1
+        if self._tube is not None:
+            ex = self._tube.excess(step, p, q) - self.tolerance
+            if ex > self._worst_excess:
+                self._worst_excess = ex
+            if ex > 0.0 and self._left_at is None:
+                self._left_at = (int(step), float(ex))
+        if self._new >= self.every and len(self._meas) >= min(self.window, 40):
+            self._identify()
+
+    def _identify(self) -> None:
+        self._new = 0
+        m = np.array(self._meas, dtype=float).reshape(-1, 5)
+        c = np.array(self._cmd, dtype=float).reshape(-1, 4)
+        meas = {'step': m[:, 0].astype(np.int64), 'run_id': m[:, 1].astype(np.int64),
+                'p': m[:, 2], 'q': m[:, 3], 'vg': m[:, 4]}
+        cmd = {'step': c[:, 0].astype(np.int64), 'run_id': c[:, 1].astype(np.int64),
+               'u_p': c[:, 2], 'u_q': c[:, 3]}
+        try:
+            self._ident, _ = identify_recording(meas, cmd, self.ts, self.nominal.omega,
+                                                delay=self.delay, confidence=self.confidence,
+                                                nominal=self.nominal)
+            self._ident_note = ''
+        except IdentificationError as exc:
+            self._ident = None
+            self._ident_note = f'nothing identified in the last {len(m)} samples: {exc}'
+
+    def status(self) -> AlarmStatus:
+        """The alarm now: the worst of the two checks."""
+        values = {'declared_r': f'{self.declared.r[0]:.6g}..{self.declared.r[1]:.6g} ohm',
+                  'declared_l': f'{self.declared.l[0]:.6g}..{self.declared.l[1]:.6g} H'}
+        level, msgs, refuse = OK, [], False
+        ident = self._ident
+        if ident is not None:
+            rel, text = _interval_relation(ident, self.declared)
+            values.update({'identified_r': f'{ident.r_interval[0]:.6g}..{ident.r_interval[1]:.6g} ohm',
+                           'identified_l': f'{ident.l_interval[0]:.6g}..{ident.l_interval[1]:.6g} H',
+                           'confidence': f'{ident.confidence:g}',
+                           'residual': f'{ident.residual_rms[0]:.4g} W, {ident.residual_rms[1]:.4g} var'})
+            if rel == 'outside':
+                level, refuse = ERROR, True
+                msgs.append(f'identified plant outside the declared box at '
+                            f'{ident.confidence * 100:g} % confidence ({text}): the '
+                            f'certificates do not cover it; new requests refused')
+            elif rel == 'estimate outside':
+                level = WARN
+                msgs.append(f'identified estimate outside the declared box, its interval '
+                            f'still meets it ({text})')
+            else:
+                msgs.append(f'identified plant consistent with the declared box ({text})')
+        else:
+            msgs.append(self._ident_note)
+        if self._tube is not None and self._left_at is not None:
+            step, ex = self._left_at
+            level, refuse = ERROR, True
+            msgs.append(f'measured state left the certified set at step {step} by {ex:.4g} '
+                        f'(W, var beyond the sensor error): new requests refused')
+        if self._tube is not None:
+            values['trajectory_excess'] = f'{self._worst_excess:.4g}'
+        return AlarmStatus(level=level, message='; '.join(msgs), refuse=refuse, values=values,
+                           identification=ident)

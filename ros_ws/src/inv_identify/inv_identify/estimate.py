@@ -1,0 +1,300 @@
+"""R and L of the running plant from its measured currents and commands (ROS-free).
+
+Method (``docs/identify.md``)
+-----------------------------
+1. **Instrumental-variable least squares of the discretised dynamics.** Over samples
+   ``z_{k+1} = phi z_k + g w_k + e_k`` (:mod:`inv_identify.samples`; complex ``phi``, ``g``:
+   four real unknowns ``beta``). Plain least squares is biased here: the measured ``z_k`` carries
+   the sensor error that is also in ``e_k``, and the controller's offset ``w_k = c - K z_k``
+   is computed from that same measurement (closed loop). The instruments are the state and
+   offset one step earlier (``z_{k-1}``, ``w_{k-1}``): correlated with the regressors,
+   independent of ``e_k = n_{k+1} - phi n_k + g delta_d_k`` when the sensor errors are
+   independent from step to step. ``beta = (Z'X)^-1 Z'y``; its covariance is the sandwich
+   ``(Z'X)^-1 S (X'Z)^-1`` with ``S`` the Newey-West estimate (Bartlett weights, two lags) of
+   the covariance of ``sum Z_k e_k`` (``e_k`` is a moving average of order one).
+2. **Minimum distance to the physical model.** ``beta(R, L)`` in closed form
+   (:func:`inv_core.discretise` of ``PlantParams(r=R, l=L, omega=omega)``): minimise
+   ``(beta_hat - beta(R, L))' V^-1 (beta_hat - beta(R, L))`` over ``(ln R, ln L)`` by
+   Gauss-Newton. The covariance of ``(ln R, ln L)`` is ``(J' V^-1 J)^-1``; the minimum is a
+   chi-square with 2 degrees of freedom when the structure (plant, delay) is right: it is
+   reported as the structure check.
+3. **Intervals.** ``exp(ln R_hat +- z se)`` with ``z = Phi^-1(1 - (1 - C) / 4)``: each side
+   at ``1 - (1 - C)/2``, so the box R x L holds the true plant with probability at least C
+   (Bonferroni), asymptotically (many samples; normal estimate).
+
+The residual is the one-step prediction error of the fitted plant (RMS, W and var): about
+``sqrt(1 + |phi|^2)`` times the sensor error's standard deviation when the model is right.
+
+Excitation: the data must move the state other than by the controller's answer to noise:
+steps of the setpoint (a transient), or with a delay also V_G changes. A run that holds one
+setpoint excites the plant only through the controller's answer to sensor noise: the
+instruments are weak and the normal approximation fails, so a standard error of ln R or ln L
+above :data:`MAX_SE_LOG` is refused (:class:`IdentificationError`) rather than reported.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from inv_core import PlantParams, discretise
+from inv_core.checks import real
+
+from inv_identify.samples import Samples, regression_samples
+
+__all__ = ['IdentificationError', 'Identification', 'identify', 'identify_recording',
+           'interval_z', 'DEFAULT_CONFIDENCE', 'MIN_SAMPLES', 'MAX_SE_LOG']
+
+#: Confidence of the box when none is given.
+DEFAULT_CONFIDENCE = 0.95
+#: Fewest samples an identification is attempted on.
+MIN_SAMPLES = 20
+#: Largest condition number of ``Z'X`` (scaled) accepted: beyond, the data does not excite.
+MAX_CONDITION = 1e10
+#: Largest standard error of ln R or ln L reported: beyond, the normal approximation the
+#: confidence rests on is not to be trusted (weak instruments) and the data is refused.
+MAX_SE_LOG = 0.25
+#: Newey-West lags (the equation error is a moving average of order one).
+HAC_LAGS = 2
+
+
+class IdentificationError(ValueError):
+    """The data cannot identify the plant (too few samples, no excitation, bad input)."""
+
+
+@dataclass(frozen=True)
+class Identification:
+    """An identified plant.
+
+    ``r``, ``l``: estimates (ohm, H); ``r_interval``, ``l_interval``: ``(lo, hi)`` whose box
+    holds the true plant with probability ``confidence`` (asymptotic, module docstring);
+    ``se_log``: standard errors of ``ln R``, ``ln L``; ``residual_rms``: one-step prediction
+    error (W, var); ``chi2``/``chi2_p``: the structure check (2 degrees of freedom);
+    ``n``: samples; ``delay``: periods of computation delay assumed; ``ts`` (s), ``omega``
+    (rad/s) of the model.
+    """
+
+    r: float
+    l: float
+    r_interval: tuple
+    l_interval: tuple
+    confidence: float
+    se_log: tuple
+    residual_rms: tuple
+    chi2: float
+    chi2_p: float
+    n: int
+    delay: int
+    ts: float
+    omega: float
+
+    def contains(self, r: float, l: float) -> bool:
+        """True if ``(r, l)`` lies in the identified box."""
+        return (self.r_interval[0] <= r <= self.r_interval[1]
+                and self.l_interval[0] <= l <= self.l_interval[1])
+
+    def summary(self) -> list:
+        """Lines for an operator (units, confidence, residual, structure check)."""
+        c = self.confidence * 100
+        return [
+            f'R = {self.r:.5g} ohm, {c:g} % interval [{self.r_interval[0]:.5g}, '
+            f'{self.r_interval[1]:.5g}] ohm (se of ln R {self.se_log[0]:.3g})',
+            f'L = {self.l * 1e3:.5g} mH, {c:g} % interval [{self.l_interval[0] * 1e3:.5g}, '
+            f'{self.l_interval[1] * 1e3:.5g}] mH (se of ln L {self.se_log[1]:.3g})',
+            f'the box R x L holds the true plant with {c:g} % confidence (Bonferroni, '
+            f'asymptotic; docs/identify.md)',
+            f'residual (one-step prediction error, RMS): {self.residual_rms[0]:.4g} W, '
+            f'{self.residual_rms[1]:.4g} var over {self.n} samples',
+            f'structure check (chi-square, 2 dof): {self.chi2:.3g}, p = {self.chi2_p:.3g} '
+            f'(delay {self.delay}, ts {self.ts * 1e3:g} ms, omega {self.omega:g} rad/s)',
+        ]
+
+
+def interval_z(confidence: float) -> float:
+    """The normal quantile of each side's interval for a joint box at ``confidence``."""
+    return float(stats.norm.ppf(1.0 - (1.0 - confidence) / 4.0))
+
+
+def _real_rows(z, w):
+    """Real design rows of ``phi z + g w`` for ``beta = [Re phi, Im phi, Re g, Im g]``:
+    shape (N, 2, 4) (rows: the real and imaginary parts)."""
+    zr, zi, wr, wi = z.real, z.imag, w.real, w.imag
+    re = np.stack([zr, -zi, wr, -wi], axis=-1)
+    im = np.stack([zi, zr, wi, wr], axis=-1)
+    return np.stack([re, im], axis=1)
+
+
+def _beta_of(r, l, omega, ts):
+    disc = discretise(PlantParams(r=r, l=l, omega=omega), ts)
+    return np.array([disc.phi[0, 0], disc.phi[1, 0], disc.gamma_b[0, 0], disc.gamma_b[1, 0]])
+
+
+def _iv(samples: Samples):
+    """``(beta, V, residuals (N, 2))`` of the instrumental-variable regression."""
+    x = _real_rows(samples.z0, samples.w)                     # (N, 2, 4)
+    zz = _real_rows(samples.zi, samples.wi)
+    y = np.stack([samples.z1.real, samples.z1.imag], axis=1)  # (N, 2)
+    # scale the columns (states ~1e3 W, offsets ~1e4 V^2) for a meaningful condition number
+    sx = np.sqrt(np.mean(x ** 2, axis=(0, 1))) + 1e-300
+    sz = np.sqrt(np.mean(zz ** 2, axis=(0, 1))) + 1e-300
+    xs, zs = x / sx, zz / sz
+    a = np.einsum('nri,nrj->ij', zs, xs)
+    cond = np.linalg.cond(a)
+    if not np.isfinite(cond) or cond > MAX_CONDITION:
+        raise IdentificationError(
+            f'the data does not excite the plant (condition number {cond:.3g} of the '
+            f'instrumented regression): record a step of the setpoint (docs/identify.md)')
+    b = np.linalg.solve(a, np.einsum('nri,nr->i', zs, y))
+    beta = b / sx
+    e = y - np.einsum('nri,i->nr', x, beta)
+    g = np.einsum('nri,nr->ni', zs, e)                        # per-step scores (N, 4)
+    s = g.T @ g
+    for lag in range(1, HAC_LAGS + 1):
+        wgt = 1.0 - lag / (HAC_LAGS + 1.0)
+        gam = g[lag:].T @ g[:-lag]
+        s += wgt * (gam + gam.T)
+    ai = np.linalg.inv(a)
+    v = ai @ s @ ai.T
+    v = v / np.outer(sx, sx)
+    return beta, 0.5 * (v + v.T), e
+
+
+def _start(beta, omega, ts, nominal):
+    """A starting plant from ``beta`` (direct inversion), else the nominal one."""
+    phi = complex(beta[0], beta[1])
+    g = complex(beta[2], beta[3])
+    mod = abs(phi)
+    if 0.0 < mod < 1.0 and g != 0:
+        a = -math.log(mod) / ts
+        l_c = 1.5 * (1.0 - phi) / (g * complex(a, -omega))
+        if l_c.real > 0 and math.isfinite(l_c.real) and a > 0:
+            return a * l_c.real, l_c.real
+    return nominal.r, nominal.l
+
+
+def identify(samples: Samples, ts: float, omega: float, *,
+             confidence: float = DEFAULT_CONFIDENCE,
+             nominal: PlantParams | None = None) -> Identification:
+    """Identify ``(R, L)`` with a box at ``confidence`` (module docstring).
+
+    Parameters
+    ----------
+    samples : Samples
+        From :func:`inv_identify.samples.regression_samples` (its delay is the model's).
+    ts : float
+        Sample period (s).
+    omega : float
+        Grid angular frequency of the model (rad/s), taken as known.
+    confidence : float
+        In (0, 1): the box's joint confidence.
+    nominal : PlantParams, optional
+        Where the search starts if the direct inversion fails (default Table I).
+
+    Raises
+    ------
+    IdentificationError
+        Too few samples, no excitation, a search that does not converge, a bad argument.
+    """
+    try:
+        ts = real('ts', ts, unit='s', lo=0.0, lo_open=True)
+        omega = real('omega', omega, unit='rad/s', lo=0.0, lo_open=True)
+        confidence = real('confidence', confidence, lo=0.0, lo_open=True, hi=1.0)
+        if confidence >= 1.0:
+            raise ValueError(f'confidence must be below 1, got {confidence!r}')
+    except ValueError as exc:
+        raise IdentificationError(str(exc)) from None
+    if not isinstance(samples, Samples):
+        raise IdentificationError(f'samples must be inv_identify.samples.Samples, got '
+                                  f'{type(samples).__name__}')
+    if len(samples) < MIN_SAMPLES:
+        raise IdentificationError(f'{len(samples)} samples: at least {MIN_SAMPLES} consecutive '
+                                  f'measured steps with their commands are needed')
+    nominal = nominal if nominal is not None else PlantParams()
+    beta, v, _ = _iv(samples)
+    try:
+        w_inv = np.linalg.inv(v)
+    except np.linalg.LinAlgError:
+        raise IdentificationError('the estimate has a singular covariance (no noise, or no '
+                                  'excitation): nothing to state a confidence from') from None
+    r, l = _start(beta, omega, ts, nominal)
+    p = np.log([r, l])
+    h = 1e-6
+    for _ in range(60):
+        try:
+            f0 = _beta_of(math.exp(p[0]), math.exp(p[1]), omega, ts)
+            jac = np.column_stack([
+                (_beta_of(math.exp(p[0] + h), math.exp(p[1]), omega, ts) - f0) / h,
+                (_beta_of(math.exp(p[0]), math.exp(p[1] + h), omega, ts) - f0) / h])
+        except ValueError:
+            raise IdentificationError(f'the search left the physical range (R = '
+                                      f'{math.exp(p[0]):.3g} ohm, L = {math.exp(p[1]):.3g} H): '
+                                      f'the data does not fit the plant model') from None
+        info = jac.T @ w_inv @ jac
+        step = np.linalg.solve(info, jac.T @ w_inv @ (beta - f0))
+        step = np.clip(step, -1.0, 1.0)
+        p = p + step
+        if np.max(np.abs(step)) < 1e-10:
+            break
+    else:
+        raise IdentificationError('the fit did not converge in 60 Gauss-Newton steps')
+    r, l = float(math.exp(p[0])), float(math.exp(p[1]))
+    f0 = _beta_of(r, l, omega, ts)
+    resid = beta - f0
+    chi2 = float(resid @ w_inv @ resid)
+    cov = np.linalg.inv(info)
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    if not np.all(se <= MAX_SE_LOG):
+        raise IdentificationError(
+            f'the data does not excite the plant enough (standard error of ln R {se[0]:.3g}, '
+            f'of ln L {se[1]:.3g}; at most {MAX_SE_LOG:g} is reported): record steps of the '
+            f'setpoint (docs/identify.md)')
+    zq = interval_z(confidence)
+    pred = complex(f0[0], f0[1]) * samples.z0 + complex(f0[2], f0[3]) * samples.w
+    err = samples.z1 - pred
+    rms = (float(np.sqrt(np.mean(err.real ** 2))), float(np.sqrt(np.mean(err.imag ** 2))))
+    return Identification(
+        r=r, l=l, r_interval=(r * math.exp(-zq * se[0]), r * math.exp(zq * se[0])),
+        l_interval=(l * math.exp(-zq * se[1]), l * math.exp(zq * se[1])),
+        confidence=confidence, se_log=(float(se[0]), float(se[1])), residual_rms=rms,
+        chi2=chi2, chi2_p=float(stats.chi2.sf(chi2, 2)), n=len(samples),
+        delay=samples.delay, ts=ts, omega=omega)
+
+
+def identify_recording(meas: dict, cmd: dict, ts: float, omega: float, *,
+                       delay: int | None = None, confidence: float = DEFAULT_CONFIDENCE,
+                       nominal: PlantParams | None = None):
+    """:func:`identify` on recorded columns, with the delay given or chosen by the data.
+
+    ``delay=None``: both 0 and 1 are fitted and the one with the smaller residual is
+    returned (a wrong delay leaves the command's step in the residual: several times the
+    sensor error, and a structure check far in the tail).
+
+    Returns
+    -------
+    best : Identification
+    tried : dict
+        ``{delay: Identification or the IdentificationError's message}``.
+
+    Raises
+    ------
+    IdentificationError
+        No delay identifies the plant (the message says why), or bad columns.
+    """
+    delays = (0, 1) if delay is None else (delay,)
+    tried = {}
+    for dl in delays:
+        try:
+            samples = regression_samples(meas, cmd, dl)
+            tried[dl] = identify(samples, ts, omega, confidence=confidence, nominal=nominal)
+        except IdentificationError as exc:
+            tried[dl] = str(exc)
+        except ValueError as exc:
+            raise IdentificationError(str(exc)) from None
+    fits = {dl: r for dl, r in tried.items() if isinstance(r, Identification)}
+    if not fits:
+        raise IdentificationError('; '.join(f'delay {dl}: {m}' for dl, m in tried.items()))
+    best = min(fits.values(), key=lambda r: math.hypot(*r.residual_rms))
+    return best, tried
