@@ -155,7 +155,8 @@ def test_two_suites_side_by_side_do_not_see_each_other(ros_context, test_keys):
         for m in (a, b):
             assert wait_until(lambda m=m: m.sim.paused and m.admission.core.latest is not None
                               and m.admission.core.latest.step == 50)
-        assert set(a.sim.published) == {'/inv_a/measurement', '/inv_a/truth'}
+        assert set(a.sim.published) == {'/inv_a/measurement', '/inv_a/truth',
+                                        '/diagnostics'}   # its plant status
         assert set(a.controller.published) == {'/inv_a/command', '/inv_a/setpoint_ack'}
         assert set(a.admission.published) == {'/inv_a/decisions', '/inv_a/setpoint',
                                               '/diagnostics'}   # shared by ROS convention

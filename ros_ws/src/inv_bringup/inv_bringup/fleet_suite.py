@@ -342,15 +342,16 @@ class FleetSuite:
 
     def quiesce(self, timeout: float = 10.0) -> dict:
         """Stop everything that still publishes by itself (the admissions' 1 Hz diagnostics
-        timers; the simulators are held by the lockstep barrier), then wait (bounded) until
+        timers, the simulators' 1 Hz plant status; the simulators are otherwise held by the
+        lockstep barrier), then wait (bounded) until
         the recorder has every message published: the published counts, final.
 
         Without this, a diagnostics message published between reading the counts and
         closing the recorder is recorded but not counted (or the reverse).
         """
         self._quiesced = True
-        for _sim, _ctl, adm in self.suites.values():
-            for t in list(adm.timers):
+        for sim, _ctl, adm in self.suites.values():
+            for t in list(adm.timers) + [sim.plant_timer]:
                 t.cancel()
         time.sleep(0.05)                # a callback already running finishes
         published = self.published()

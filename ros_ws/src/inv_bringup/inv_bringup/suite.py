@@ -249,13 +249,16 @@ class Suite:
         return fut.result()
 
     def published(self) -> dict:
-        """Messages published per (fully qualified) topic by the suite's nodes."""
+        """Messages published per (fully qualified) topic by the suite's nodes (summed over
+        the nodes on a shared topic: the simulator and the admission node both publish on
+        ``/diagnostics``)."""
         out = {}
         for n in (self.sim, self.controller, self.admission):
             for topic, count in n.published.items():
                 # a node counts under its topic's name; the key is the name in this suite
                 rel = topic.rstrip('/').rsplit('/', 1)[-1]
-                out[self.names[rel] if rel in TOPIC_TYPES else topic] = count
+                key = self.names[rel] if rel in TOPIC_TYPES else topic
+                out[key] = out.get(key, 0) + count
         return out
 
     def restart_sim(self, *, hold_at: int | None = 0, timeout: float = 10.0) -> int:

@@ -276,7 +276,10 @@ class SimNode(Node):
             lambda reason, _changes: SetParametersResult(successful=False, reason=reason)))
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                QoSProfile(depth=100))
-        self.create_timer(1.0, guarded(self, 'plant diagnostics', self._publish_plant))
+        self.published[self._pub_diag.topic_name] = 0
+        #: the 1 Hz plant status (a runner that counts what was published stops it first)
+        self.plant_timer = self.create_timer(1.0, guarded(self, 'plant diagnostics',
+                                                          self._publish_plant))
         self._publish_plant()
         if self._lockstep:
             self._timer = self.create_timer(self._resend / 2.0,
@@ -437,6 +440,7 @@ class SimNode(Node):
         arr.header.stamp = self._clock.now().to_msg()
         arr.status = [ds]
         self._pub_diag.publish(arr)
+        self.published[self._pub_diag.topic_name] += 1
 
     def _publish_plant(self) -> None:
         """The simulated loop (mode, delay, true plant) on /diagnostics (module docstring)."""
@@ -455,6 +459,7 @@ class SimNode(Node):
         arr.header.stamp = self._clock.now().to_msg()
         arr.status = [ds]
         self._pub_diag.publish(arr)
+        self.published[self._pub_diag.topic_name] += 1
 
     def _check_silence(self, now_ns: int) -> None:
         """ERROR on /diagnostics at once when command_timeout passed without a command."""
