@@ -1,58 +1,28 @@
 """Identification of R and L (inv_identify) on simulator runs whose true plant is not nominal.
 
-The runs: the ROS-free simulator (``inv_sim.simulator.Simulator``) with its true plant and
-bounded uniform sensor noise, the control law computed with the nominal plant, a new
-setpoint every 300 steps (the excitation docs/identify.md asks for).
+The runs (tests/identify_runs.py): the ROS-free simulator with its true plant and bounded
+uniform sensor noise, the control law computed with the nominal plant, a new setpoint every
+300 steps (the excitation docs/identify.md asks for).
 """
 
 from __future__ import annotations
 
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from inv_core import ControlLaw, PlantParams
-from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
+from inv_core import PlantParams
+from inv_core.defaults import DEFAULT_TS
 from inv_identify import paramfile
 from inv_identify.alarm import ERROR, OK, PlantAlarm, StateTube
 from inv_identify.estimate import IdentificationError, identify, identify_recording
 from inv_identify.samples import regression_samples
-from inv_sim.grid import GridProfileConfig, MeasurementNoise
-from inv_sim.simulator import Simulator
 
-NOMINAL = PlantParams()
-
-
-def simulate(true: PlantParams, steps: int, *, delay=0, noise=(2.0, 2.0, 0.05), seed=0,
-             period=300, hold=None):
-    """Measurement and command columns of a closed-loop run (as inv_bag.bagdata loads them),
-    and the true states."""
-    law = ControlLaw(NOMINAL, DEFAULT_GAIN)
-    prof = GridProfileConfig(kind='random_walk', vg=110.0, sigma=0.2, seed=seed)
-    sim = Simulator(true, DEFAULT_TS, (0.0, 0.0), prof,
-                    noise=MeasurementNoise(*noise, seed=seed), delay=delay)
-    rng = np.random.default_rng(seed)
-    meas = {k: [] for k in ('step', 'run_id', 'p', 'q', 'vg')}
-    cmd = {k: [] for k in ('step', 'run_id', 'u_p', 'u_q')}
-    states = []
-    ref = (0.0, 0.0)
-    for k in range(steps):
-        if hold is not None:
-            ref = hold
-        elif k % period == 0:
-            ref = (rng.uniform(0.0, 2000.0), rng.uniform(-500.0, 500.0))
-        states.append((sim.p, sim.q))
-        m = sim.measurement()
-        for key, v in (('step', m.step), ('run_id', m.run_id), ('p', m.p), ('q', m.q),
-                       ('vg', m.vg)):
-            meas[key].append(v)
-        u = law(m.p, m.q, ref[0], ref[1], m.vg * m.vg)
-        for key, v in (('step', m.step), ('run_id', m.run_id), ('u_p', u[0]), ('u_q', u[1])):
-            cmd[key].append(v)
-        sim.apply(*u)
-    return ({k: np.array(v) for k, v in meas.items()}, {k: np.array(v) for k, v in cmd.items()},
-            np.array(states))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from identify_runs import NOMINAL, simulate  # noqa: E402
 
 
 def _width(interval):
@@ -110,6 +80,14 @@ def test_residual_is_the_sensor_noise_when_the_model_is_right():
         f'a wrong delay should leave the command in the residual: {wrong.residual_rms}')
 
 
+def test_noise_free_data_recovers_the_plant_to_float_accuracy():
+    true = PlantParams(r=NOMINAL.r * 1.25, l=NOMINAL.l * 0.93)
+    meas, cmd, _ = simulate(true, 1500, noise=(0.0, 0.0, 0.0))
+    best, _ = identify_recording(meas, cmd, DEFAULT_TS, NOMINAL.omega)
+    assert best.contains(true.r, true.l), (best.r_interval, best.l_interval, true)
+    assert best.r == pytest.approx(true.r, rel=1e-8) and best.l == pytest.approx(true.l, rel=1e-8)
+
+
 def test_a_run_holding_one_setpoint_is_refused_as_not_exciting():
     meas, cmd, _ = simulate(NOMINAL, 2000, hold=(0.0, 0.0))
     with pytest.raises(IdentificationError, match='excite'):
@@ -162,7 +140,8 @@ def test_parameter_file_round_trip(tmp_path):
         assert unc.l == pytest.approx(best.l_interval, rel=1e-12), (node, unc.l)
         assert unc.contains(true.r, true.l, NOMINAL.omega, NOMINAL)
         assert delay == 1
-    (tmp_path / 'bad.yaml').write_text('/**/admission:\n  ros__parameters:\n    plant.uncertainty.r_lo: 1\n')
+    (tmp_path / 'bad.yaml').write_text(
+        '/**/admission:\n  ros__parameters:\n    plant.uncertainty.r_lo: 1\n')
     with pytest.raises(paramfile.ParamFileError, match='r_hi'):
         paramfile.read(tmp_path / 'bad.yaml')
 

@@ -27,6 +27,7 @@ COMMANDS = {
     'bench envelope': [sys.executable, str(ROOT / 'bench' / 'bench_envelope.py')],
     'bench planexec': [sys.executable, str(ROOT / 'bench' / 'bench_planexec.py')],
     'bench robust': [sys.executable, str(ROOT / 'bench' / 'bench_robust.py')],
+    'bench identify': [sys.executable, str(ROOT / 'bench' / 'bench_identify.py')],
     'bench audit': [sys.executable, str(ROOT / 'bench' / 'bench_audit.py')],
 }
 #: ./run help block of each command (a variant is described in its command's block)
@@ -34,7 +35,7 @@ BLOCK = {'bench fleet --realtime': 'bench fleet'}
 
 #: every ./run bench script: an unknown flag is an error (exit 2) naming it
 BENCHES = ['certificate', 'suite', 'auth', 'view', 'plan', 'planexec', 'fleet', 'fleet_realtime',
-           'envelope', 'robust', 'audit']
+           'envelope', 'robust', 'identify', 'audit']
 
 
 def _usage_block(text: str, cmd: str) -> str:

@@ -197,10 +197,11 @@ class PlantAlarm:
         ident = self._ident
         if ident is not None:
             rel, text = _interval_relation(ident, self.declared)
-            values.update({'identified_r': f'{ident.r_interval[0]:.6g}..{ident.r_interval[1]:.6g} ohm',
-                           'identified_l': f'{ident.l_interval[0]:.6g}..{ident.l_interval[1]:.6g} H',
+            ri, li, res = ident.r_interval, ident.l_interval, ident.residual_rms
+            values.update({'identified_r': f'{ri[0]:.6g}..{ri[1]:.6g} ohm',
+                           'identified_l': f'{li[0]:.6g}..{li[1]:.6g} H',
                            'confidence': f'{ident.confidence:g}',
-                           'residual': f'{ident.residual_rms[0]:.4g} W, {ident.residual_rms[1]:.4g} var'})
+                           'residual': f'{res[0]:.4g} W, {res[1]:.4g} var'})
             if rel == 'outside':
                 level, refuse = ERROR, True
                 msgs.append(f'identified plant outside the declared box at '

@@ -57,6 +57,10 @@ MAX_CONDITION = 1e10
 #: Largest standard error of ln R or ln L reported: beyond, the normal approximation the
 #: confidence rests on is not to be trusted (weak instruments) and the data is refused.
 MAX_SE_LOG = 0.25
+#: Smallest standard error of ln R and ln L used for the intervals: the float accuracy of the
+#: fit (convergence and rounding of the model's matrices); noise-free data (a simulator
+#: without sensor noise) would otherwise give a box that rounding alone can miss.
+MIN_SE_LOG = 1e-9
 #: Newey-West lags (the equation error is a moving average of order one).
 HAC_LAGS = 2
 
@@ -251,6 +255,7 @@ def identify(samples: Samples, ts: float, omega: float, *,
             f'the data does not excite the plant enough (standard error of ln R {se[0]:.3g}, '
             f'of ln L {se[1]:.3g}; at most {MAX_SE_LOG:g} is reported): record steps of the '
             f'setpoint (docs/identify.md)')
+    se = np.maximum(se, MIN_SE_LOG)
     zq = interval_z(confidence)
     pred = complex(f0[0], f0[1]) * samples.z0 + complex(f0[2], f0[3]) * samples.w
     err = samples.z1 - pred

@@ -5,7 +5,8 @@ command in force ``u`` (the one computed at step k, or with one period of comput
 the one of step k - 1) and the grid's ``d_k = V_G,k^2``; since ``B^-1 E = [-1, 0]`` for every
 L, ``x_{k+1} = Phi x_k + Gamma B w_k`` with the offset ``w_k = u - [d_k, 0]``, i.e.
 
-    z_{k+1} = phi z_k + g w_k,      phi = e^{(-R/L + j omega) ts},  g = (1.5/L) (1 - phi) / (R/L - j omega).
+    z_{k+1} = phi z_k + g w_k,
+    phi = e^{(-R/L + j omega) ts},  g = (1.5/L) (1 - phi) / (R/L - j omega).
 
 A sample is ``(z_k, w_k, z_{k+1})`` with, as instruments, the same quantities one step earlier
 (``z_{k-1}``, ``w_{k-1}``): all from one run (``run_id``), at consecutive steps. Repeated
