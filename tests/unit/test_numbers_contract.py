@@ -39,6 +39,9 @@ from inv_core import (ControlLaw, PlantParams, SampledPlant, as_gain, check_gain
                       spectral_radius, state_matrices)
 from inv_core import checks
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
+from inv_identify.alarm import PlantAlarm
+from inv_identify.estimate import IdentificationError, identify, identify_recording
+from inv_identify.samples import regression_samples
 
 ROOT = Path(__file__).resolve().parents[2]
 P = PlantParams()
@@ -82,6 +85,25 @@ def _ctl_running():
     return ctl
 
 
+def _recording(n=120):
+    """Measurement and command columns of a short closed loop with a setpoint step."""
+    law, plant = ControlLaw(P, K0), SampledPlant(P, DEFAULT_TS)
+    rng = np.random.default_rng(0)
+    x, meas, cmd = (0.0, 0.0), [], []
+    for k in range(n):
+        ref = (500.0, 50.0) if k < n // 2 else (1500.0, -200.0)
+        p, q = x[0] + rng.uniform(-1, 1), x[1] + rng.uniform(-1, 1)
+        u = law(p, q, ref[0], ref[1], 110.0 ** 2)
+        meas.append((k, 1, p, q, 110.0))
+        cmd.append((k, 1, u[0], u[1]))
+        x = plant.step(x[0], x[1], u[0], u[1], 110.0 ** 2)
+    m, c = np.array(meas), np.array(cmd)
+    return ({'step': m[:, 0], 'run_id': m[:, 1], 'p': m[:, 2], 'q': m[:, 3], 'vg': m[:, 4]},
+            {'step': c[:, 0], 'run_id': c[:, 1], 'u_p': c[:, 2], 'u_q': c[:, 3]})
+
+
+MEAS, CMD = _recording()
+IE = (IdentificationError,)
 NEVER = ()
 # name: (call(**args), good args, exceptions it documents, hostile draws per argument)
 CONTRACT = {
@@ -174,6 +196,18 @@ CONTRACT = {
                          NEVER, 6),
     'Controller.schedule_gain': (lambda **a: _ctl_running().schedule_gain(**a),
                                  dict(gain=K0), VE, 30),
+    # the identification (inv_identify)
+    'regression_samples': (lambda **a: regression_samples(**a),
+                           dict(meas=MEAS, cmd=CMD, delay=0), VE, 30),
+    'identify': (lambda **a: identify(**a),
+                 dict(samples=regression_samples(MEAS, CMD, 0), ts=DEFAULT_TS, omega=P.omega,
+                      confidence=0.95, nominal=P), IE, 15),
+    'identify_recording': (lambda **a: identify_recording(**a),
+                           dict(meas=MEAS, cmd=CMD, ts=DEFAULT_TS, omega=P.omega, delay=None,
+                                confidence=0.95, nominal=P), IE, 12),
+    'PlantAlarm': (lambda **a: PlantAlarm(**a),
+                   dict(nominal=P, ts=DEFAULT_TS, declared=None, delay=0, window=100,
+                        every=50, confidence=0.95, noise=(1.0, 1.0)), VE, 20),
 }
 
 # The hot-path float arithmetic of inv_core.fast is unchecked by design (the nodes

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from inv_core import PlantParams
+from inv_core.checks import MAX_STEPS, pairs, real
 
 from inv_identify.estimate import DEFAULT_CONFIDENCE, Identification, IdentificationError
 from inv_identify.estimate import identify_recording
@@ -104,6 +105,10 @@ def _interval_relation(ident, declared):
 class PlantAlarm:
     """Running identification and trajectory watch of one inverter (module docstring).
 
+    Raises ``ValueError`` (the constructor) for any bad argument, naming it; ``observe``,
+    ``observe_command`` and ``status`` raise nothing for numbers (a non-finite sample is
+    left out of the identification).
+
     Parameters
     ----------
     nominal : PlantParams
@@ -126,18 +131,33 @@ class PlantAlarm:
                  window: int = 2000, every: int = 500, confidence: float = DEFAULT_CONFIDENCE,
                  noise=(0.0, 0.0)) -> None:
         from inv_certificate.uncertainty import PlantUncertainty
+        if not isinstance(nominal, PlantParams):
+            raise ValueError(f'nominal must be a PlantParams, got {type(nominal).__name__}')
         if declared is None:
             declared = PlantUncertainty(r=(nominal.r, nominal.r), l=(nominal.l, nominal.l))
-        if isinstance(window, bool) or not isinstance(window, int) or window < 40:
-            raise ValueError(f'window must be an integer >= 40 samples, got {window!r}')
-        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-            raise ValueError(f'every must be a positive integer, got {every!r}')
-        self.nominal, self.ts, self.declared = nominal, float(ts), declared
-        self.delay, self.window, self.every = int(delay), window, every
-        self.confidence = float(confidence)
+        if not isinstance(declared, PlantUncertainty):
+            raise ValueError(f'declared must be a PlantUncertainty or None, got '
+                             f'{type(declared).__name__}')
+        ts = real('ts', ts, unit='s', lo=0.0, lo_open=True)
+        confidence = real('confidence', confidence, lo=0.0, lo_open=True, hi=1.0)
+        if confidence >= 1.0:
+            raise ValueError(f'confidence must be below 1, got {confidence!r}')
+        noise = pairs('noise', noise)
+        if noise.shape != (2,) or not np.all(np.isfinite(noise)) or np.any(noise < 0):
+            raise ValueError(f'noise must be two finite bounds >= 0 (W, var), got {noise!r}')
+        if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or int(
+                delay) not in (0, 1):
+            raise ValueError(f'delay must be 0 or 1 (periods), got {delay!r}')
+        for name, v, lo in (('window', window, 40), ('every', every, 1)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not (
+                    lo <= v <= MAX_STEPS):
+                raise ValueError(f'{name} must be an integer in [{lo}, {MAX_STEPS}], got {v!r}')
+        self.nominal, self.ts, self.declared = nominal, ts, declared
+        self.delay, self.window, self.every = int(delay), int(window), int(every)
+        self.confidence = confidence
         self.tolerance = float(math.hypot(*noise))
-        self._meas = deque(maxlen=window + 2)
-        self._cmd = deque(maxlen=window + 2)
+        self._meas = deque(maxlen=self.window + 2)
+        self._cmd = deque(maxlen=self.window + 2)
         self._new = 0
         self._ident: Identification | None = None
         self._ident_note = 'no identification yet'

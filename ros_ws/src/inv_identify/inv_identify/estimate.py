@@ -216,7 +216,17 @@ def identify(samples: Samples, ts: float, omega: float, *,
     if len(samples) < MIN_SAMPLES:
         raise IdentificationError(f'{len(samples)} samples: at least {MIN_SAMPLES} consecutive '
                                   f'measured steps with their commands are needed')
+    if nominal is not None and not isinstance(nominal, PlantParams):
+        raise IdentificationError(f'nominal must be a PlantParams, got {type(nominal).__name__}')
     nominal = nominal if nominal is not None else PlantParams()
+    try:
+        return _fit(samples, ts, omega, confidence, nominal)
+    except (np.linalg.LinAlgError, OverflowError, FloatingPointError, ZeroDivisionError) as exc:
+        raise IdentificationError(f'the fit failed numerically ({type(exc).__name__}: {exc}): '
+                                  f'the data does not identify the plant') from None
+
+
+def _fit(samples, ts, omega, confidence, nominal):
     beta, v, _ = _iv(samples)
     try:
         w_inv = np.linalg.inv(v)

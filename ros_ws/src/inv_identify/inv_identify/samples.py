@@ -85,7 +85,8 @@ def regression_samples(meas: dict, cmd: dict, delay: int) -> Samples:
     ValueError
         A missing column, columns of unequal lengths or not of numbers, a bad delay.
     """
-    if isinstance(delay, bool) or delay not in DELAYS:
+    if (isinstance(delay, bool) or not isinstance(delay, (int, np.integer))
+            or int(delay) not in DELAYS):
         raise ValueError(f'delay must be 0 or 1 (periods), got {delay!r}')
     cols = {}
     for name, src, keys in (('measurement', meas, ('step', 'run_id', 'p', 'q', 'vg')),
@@ -109,6 +110,7 @@ def regression_samples(meas: dict, cmd: dict, delay: int) -> Samples:
     # for each measurement key k: k + 1 and k - 1 measured, the command in force over k and k-1
     k_next, ok_next = _lookup(mu, mu + 1)
     k_prev, ok_prev = _lookup(mu, mu - 1)
+    delay = int(delay)
     c_now, ok_c = _lookup(cu, mu - delay)
     c_prev, ok_cp = _lookup(cu, mu - delay - 1)
     # keys of one run differ in their low 40 bits only: k +- 1 stays in the run unless the
