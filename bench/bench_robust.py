@@ -66,7 +66,25 @@ def robust_keywords() -> set:
     return have & {'uncertainty', 'delay'}
 
 
-def delayed_margins(nominal, plant, k, ts, x_refs, x0, envelope, *, steps=400):
+def envelope_sequences(envelope, ts, steps, vg_min, vg_max):
+    """``(sequences (S, steps), band_lo, band_hi)``: the V_G sequences of
+    :func:`delayed_margins` and the envelope's band per step (V)."""
+    vm, rate, since = envelope
+    dv = rate * ts
+    kk = np.arange(steps)
+    band_lo = np.maximum(vm - dv * (since + kk), vg_min)
+    band_hi = np.minimum(vm + dv * (since + kk), vg_max)
+    v0_lo, v0_hi = band_lo[0], band_hi[0]
+    seqs = [np.full(steps, vm), np.full(steps, v0_lo), np.full(steps, v0_hi)]
+    for start in (vm, v0_lo, v0_hi):
+        seqs.append(np.minimum(start + dv * kk, band_hi))
+        seqs.append(np.maximum(start - dv * kk, band_lo))
+    seqs.append(vm + dv * (kk % 2))
+    return np.array(seqs), band_lo, band_hi
+
+
+def delayed_margins(nominal, plant, k, ts, x_refs, x0, envelope, *, steps=400, turns=True,
+                    steady=True):
     """Worst margin (V) per setpoint of the loop with the whole command delayed one period.
 
     Independent of inv_certificate (matrices from ``robust_reference.discretised``, the law
@@ -77,10 +95,11 @@ def delayed_margins(nominal, plant, k, ts, x_refs, x0, envelope, *, steps=400):
     zigzag of the full step) and at every step U is judged at every V_G the sequence could
     have taken instead (the previous value +- rate ts, within the band and the bounds: the
     state and the command in force do not depend on it). The steady state is judged over
-    the whole box. A search for counterexamples: it proves nothing.
+    the whole box (``steady=False``: not). A search for counterexamples: it proves nothing.
+    ``turns=False``: U is judged at the sequence's own V_G only (as
+    ``robust_reference.delayed_reference`` gives it).
     """
-    vm, rate, since = envelope
-    dv = rate * ts
+    dv = envelope[1] * ts
     lo_b, hi_b = nominal['vg_min'], nominal['vg_max']
     r0, l0, om = nominal['r'], nominal['l'], nominal['omega']
     a0 = np.array([[-r0 / l0, -om], [om, -r0 / l0]])
@@ -88,15 +107,7 @@ def delayed_margins(nominal, plant, k, ts, x_refs, x0, envelope, *, steps=400):
     c = x_refs @ k.T + w0                                   # u = c - K x + [d, 0]
     phi, gb, ge = discretised(plant[0], plant[1], om, ts)
     n = x_refs.shape[0]
-    kk = np.arange(steps)
-    band_lo = np.maximum(vm - dv * (since + kk), lo_b)
-    band_hi = np.minimum(vm + dv * (since + kk), hi_b)
-    v0_lo, v0_hi = band_lo[0], band_hi[0]
-    seqs = [np.full(steps, vm), np.full(steps, v0_lo), np.full(steps, v0_hi)]
-    for start in (vm, v0_lo, v0_hi):
-        seqs.append(np.minimum(start + dv * kk, band_hi))
-        seqs.append(np.maximum(start - dv * kk, band_lo))
-    seqs.append(vm + dv * (kk % 2))
+    seqs, band_lo, band_hi = envelope_sequences(envelope, ts, steps, lo_b, hi_b)
     best = np.full(n, np.inf)
 
     def judge(u_app, vg_cands):
@@ -111,7 +122,7 @@ def delayed_margins(nominal, plant, k, ts, x_refs, x0, envelope, *, steps=400):
         for i in range(steps):
             v = seq[i]
             cands = {v}
-            if i:
+            if i and turns:
                 cands |= {min(max(seq[i - 1] + s * dv, band_lo[i]), band_hi[i])
                           for s in (-1.0, 0.0, 1.0)}
             judge(u_app, sorted(cands))
@@ -120,6 +131,8 @@ def delayed_margins(nominal, plant, k, ts, x_refs, x0, envelope, *, steps=400):
             u_new[:, 0] += d
             x = x @ phi.T + u_app @ gb.T + d * ge[None, :]
             u_app = u_new
+    if not steady:
+        return best
     # steady state (the delay does not move it): x = Phi x + Gamma B (c - K x) (d cancels)
     x_inf = np.linalg.solve(np.eye(2) - phi + gb @ k, (c @ gb.T).T).T
     w_inf = c - x_inf @ k.T
