@@ -172,14 +172,15 @@ def _feed(alarm, meas, cmd):
                       u_p=float(cmd['u_p'][i]), u_q=float(cmd['u_q'][i]))
 
 
-@pytest.mark.parametrize('fr, fl, level', [(0.8, 0.95, OK), (1.0, 0.8, ERROR),
-                                            (1.6, 1.0, ERROR)])
-def test_alarm_on_the_identified_box(fr, fl, level):
+@pytest.mark.parametrize('fr, fl, delay, level', [(0.8, 0.95, 0, OK), (1.0, 0.8, 0, ERROR),
+                                                   (1.6, 1.0, 0, ERROR), (1.2, 1.05, 1, OK),
+                                                   (1.0, 1.15, 1, ERROR)])
+def test_alarm_on_the_identified_box(fr, fl, delay, level):
     from inv_certificate.uncertainty import PlantUncertainty
     declared = PlantUncertainty.relative(NOMINAL, r=0.3, l=0.1)
     true = PlantParams(r=NOMINAL.r * fr, l=NOMINAL.l * fl)
-    meas, cmd, _ = simulate(true, 3000)
-    alarm = PlantAlarm(NOMINAL, DEFAULT_TS, declared, window=2000, every=500)
+    meas, cmd, _ = simulate(true, 3000, delay=delay)
+    alarm = PlantAlarm(NOMINAL, DEFAULT_TS, declared, delay=delay, window=2000, every=500)
     _feed(alarm, meas, cmd)
     st = alarm.status()
     assert st.identification is not None, st.message
