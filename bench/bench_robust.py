@@ -191,7 +191,7 @@ def violation_table(p, dom, x0, k, ts, exact, have, cells):
         print(f'    [{time.perf_counter() - t:.0f} s]', file=sys.stderr)
 
 
-def s_table(p, dom, x0, k, ts, exact, t_mask, have, cells, grid):
+def s_table(p, dom, x0, k, ts, exact, t_mask, have, cells, grid, sample=None, t_cert=None):
     """S for the exact model, the boxes of S_BOXES and delay 1, beside the upper bound (for
     delay 1: the fraction of the whole domain on which :func:`delayed_margins` finds no
     crossing; a delay-0 certificate is no plant of that loop, so not only its admitted)."""
@@ -199,15 +199,26 @@ def s_table(p, dom, x0, k, ts, exact, t_mask, have, cells, grid):
     n = dom.shape[0]
     print(f'\nS table (paper domain, {n} points, from the origin; bound: admitted for every '
           f'plant of a {grid}x{grid} grid over the box, 400 steps + steady, worst V_G per step)')
-    print('| model | S robust | upper bound | robust / bound | robust mask cost |')
-    print('|---|---|---|---|---|')
-    print(f'| exact | {exact.mean():.4f} | {exact.mean():.4f} | 1.000 | {t_mask * 1e3:.0f} ms |')
+    print('| model | S robust | upper bound | robust / bound | robust mask cost | '
+          'robust certify, one point |')
+    print('|---|---|---|---|---|---|')
+    one = f'{t_cert * 1e6:.0f} us' if t_cert else '-'
+    print(f'| exact | {exact.mean():.4f} | {exact.mean():.4f} | 1.000 | {t_mask * 1e3:.0f} ms | '
+          f'{one} |')
+
+    def per_point(**kw):
+        if sample is None or not t_cert:
+            return '-'
+        _, t = _best(lambda: [certify(p, x, x0, k, ts=ts, **kw) for x in sample], n=2)
+        t /= sample.shape[0]
+        return f'{t * 1e3:.2f} ms = {t / t_cert:.1f} x'
     for box in S_BOXES[1:]:
         unc = PlantUncertainty.relative(p, r=box[0], l=box[1])
         plants = plant_grid(*unc.r, *unc.l, grid, grid)
         margin, _ = grid_margins(nd, plants, k, ts, dom[exact], x0, steps=400, n_vg=2)
         ub = int(np.sum(margin >= 0.0))
         t = time.perf_counter()
+        cost_one = '-'
         if 'uncertainty' in have:
             rob = achievable_mask(p, dom, x0, k, ts=ts, uncertainty=unc)
             how = ''
@@ -216,15 +227,18 @@ def s_table(p, dom, x0, k, ts, exact, t_mask, have, cells, grid):
                                  dom, x0).admitted
             how = f' (prototype, {cells}x{cells} cells)'
         t_rob = time.perf_counter() - t
+        if 'uncertainty' in have:
+            cost_one = per_point(uncertainty=unc)
         ratio = rob.sum() / ub if ub else float('nan')
         print(f'| R +-{box[0] * 100:g} %, L +-{box[1] * 100:g} %{how} | {rob.mean():.4f} | '
-              f'{ub / n:.4f} | {ratio:.3f} | {t_rob * 1e3:.0f} ms = {t_rob / t_mask:.1f} x |')
+              f'{ub / n:.4f} | {ratio:.3f} | {t_rob * 1e3:.0f} ms = {t_rob / t_mask:.1f} x | '
+              f'{cost_one} |')
     env = GridEnvelope(*DELAY_ENVELOPE)
     t = time.perf_counter()
     exact_env = achievable_mask(p, dom, x0, k, ts=ts, envelope=env)
     t_env = time.perf_counter() - t
     print(f'| exact, envelope {DELAY_ENVELOPE} (delay 0) | {exact_env.mean():.4f} | '
-          f'{exact_env.mean():.4f} | 1.000 | {t_env * 1e3:.0f} ms |')
+          f'{exact_env.mean():.4f} | 1.000 | {t_env * 1e3:.0f} ms | - |')
     margin = delayed_margins(nd, (p.r, p.l), k, ts, dom, x0, DELAY_ENVELOPE)
     ub = int(np.sum(margin >= 0.0))
     if 'delay' in have:
@@ -233,10 +247,11 @@ def s_table(p, dom, x0, k, ts, exact, t_mask, have, cells, grid):
         t_rob = time.perf_counter() - t
         print(f'| delay 1, envelope {DELAY_ENVELOPE} | {rob.mean():.4f} | {ub / n:.4f} | '
               f'{rob.sum() / ub if ub else float("nan"):.3f} | {t_rob * 1e3:.0f} ms = '
-              f'{t_rob / t_env:.1f} x the delay-0 envelope mask |')
+              f'{t_rob / t_env:.1f} x the delay-0 envelope mask | '
+              f'{per_point(envelope=env, delay=1)} (vs the box model without delay) |')
     else:
         print(f'| delay 1, envelope {DELAY_ENVELOPE} | not available (no delay= keyword yet) | '
-              f'{ub / n:.4f} | - | - |')
+              f'{ub / n:.4f} | - | - | - |')
 
 
 def _best(fn, n=3):
@@ -276,7 +291,7 @@ def main(argv=None):
     have = robust_keywords()
     print(f'robust keywords of certify / achievable_mask: {sorted(have) or "none yet"}')
     violation_table(p, dom, x0, k, ts, exact, have, max(a.cells))
-    s_table(p, dom, x0, k, ts, exact, t_mask, have, max(a.cells), a.grid)
+    s_table(p, dom, x0, k, ts, exact, t_mask, have, max(a.cells), a.grid, sample, t_cert)
     if a.tables_only:
         print(f'load average at end: {os.getloadavg()}')
         return
