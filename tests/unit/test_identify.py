@@ -41,7 +41,10 @@ def test_interval_contains_the_truth_and_shrinks_with_more_data(fr, fl, delay):
     for n in (1000, 8000):
         sub_m = {k: v[:n] for k, v in meas.items()}
         sub_c = {k: v[:n] for k, v in cmd.items()}
-        best, tried = identify_recording(sub_m, sub_c, DEFAULT_TS, NOMINAL.omega)
+        # at 99.9 %: a deterministic table of ten boxes (the 95 % statement is the coverage
+        # test's); a miss here is a bias, not the 5 % the confidence allows
+        best, tried = identify_recording(sub_m, sub_c, DEFAULT_TS, NOMINAL.omega,
+                                         confidence=0.999)
         assert best.delay == delay, (
             f'{n} steps: chose delay {best.delay}, the simulator ran {delay}: residuals '
             f'{ {d: getattr(r, "residual_rms", r) for d, r in tried.items()} }')
@@ -78,6 +81,22 @@ def test_residual_is_the_sensor_noise_when_the_model_is_right():
     wrong = tried[1]
     assert math.hypot(*wrong.residual_rms) > 3 * math.hypot(*best.residual_rms), (
         f'a wrong delay should leave the command in the residual: {wrong.residual_rms}')
+
+
+def test_a_grid_off_its_nominal_frequency_is_fitted():
+    """0.2 Hz off 50 Hz: held at the nominal omega the fit misses L (the structure check
+    says so); fitted, the box holds R, L and omega."""
+    true = PlantParams(r=NOMINAL.r * 0.7, l=NOMINAL.l * 0.9, omega=NOMINAL.omega + 1.26)
+    meas, cmd, _ = simulate(true, 4000)
+    fitted, _ = identify_recording(meas, cmd, DEFAULT_TS, NOMINAL.omega, delay=0)
+    assert fitted.contains(true.r, true.l), (fitted.r_interval, fitted.l_interval)
+    lo, hi = fitted.omega_interval
+    assert lo <= true.omega <= hi, f'omega {true.omega} outside [{lo}, {hi}]'
+    held, _ = identify_recording(meas, cmd, DEFAULT_TS, NOMINAL.omega, delay=0, fit_omega=False)
+    assert held.omega_interval is None and held.omega == NOMINAL.omega
+    assert not held.contains(true.r, true.l) and held.chi2_p < 1e-3, (
+        f'held at the nominal omega the box should miss L and fail the structure check: '
+        f'L {held.l_interval}, chi2 {held.chi2:.3g}, p {held.chi2_p:.3g}')
 
 
 def test_noise_free_data_recovers_the_plant_to_float_accuracy():

@@ -40,7 +40,7 @@ def _positive(text):
 def format_result(res, bag: str) -> list:
     """Lines of the report of a :class:`inv_identify.from_bag.BagIdentification`."""
     b, nom = res.best, res.nominal
-    out = [f'identify {bag}: ts {res.ts * 1e3:g} ms, omega {nom.omega:g} rad/s '
+    out = [f'identify {bag}: ts {res.ts * 1e3:g} ms, nominal omega {nom.omega:g} rad/s '
            f'(from {res.source})']
     out += ['  ' + line for line in b.summary()]
     out.append(f'  against the nominal plant R = {nom.r:g} ohm, L = {nom.l * 1e3:g} mH: '
@@ -74,12 +74,14 @@ def main(argv=None) -> int:
                     help='the suite of a fleet bag to identify (default: every topic)')
     ap.add_argument('--ts', type=_positive, default=None,
                     help='sample period, s (default: from the recorded certificates)')
+    ap.add_argument('--fixed-omega', action='store_true',
+                    help='hold omega at the nominal value instead of fitting it with R and L')
     a = ap.parse_args(argv)
     from inv_identify import paramfile
     from inv_identify.from_bag import identify_bag
     try:
         res = identify_bag(a.bag, namespace=a.namespace, delay=a.delay,
-                           confidence=a.confidence, ts=a.ts)
+                           confidence=a.confidence, ts=a.ts, fit_omega=not a.fixed_omega)
     except IdentificationError as exc:
         print(f'identify {a.bag}: not identified: {exc}', file=sys.stderr)
         return EXIT_NOT_IDENTIFIED

@@ -12,14 +12,15 @@ Method (``docs/identify.md``)
    independent from step to step. ``beta = (Z'X)^-1 Z'y``; its covariance is the sandwich
    ``(Z'X)^-1 S (X'Z)^-1`` with ``S`` the Newey-West estimate (Bartlett weights, two lags) of
    the covariance of ``sum Z_k e_k`` (``e_k`` is a moving average of order one).
-2. **Minimum distance to the physical model.** ``beta(R, L)`` in closed form
+2. **Minimum distance to the physical model.** ``beta(R, L, omega)`` in closed form
    (:func:`inv_core.discretise` of ``PlantParams(r=R, l=L, omega=omega)``): minimise
-   ``(beta_hat - beta(R, L))' V^-1 (beta_hat - beta(R, L))`` over ``(ln R, ln L)`` by
-   Gauss-Newton. The covariance of ``(ln R, ln L)`` is ``(J' V^-1 J)^-1``; the minimum is a
-   chi-square with 2 degrees of freedom when the structure (plant, delay) is right: it is
-   reported as the structure check.
-3. **Intervals.** ``exp(ln R_hat +- z se)`` with ``z = Phi^-1(1 - (1 - C) / 4)``: each side
-   at ``1 - (1 - C)/2``, so the box R x L holds the true plant with probability at least C
+   ``(beta_hat - beta)' V^-1 (beta_hat - beta)`` over ``(ln R, ln L, omega)`` (omega held at
+   the given value with ``fit_omega=False``) by Gauss-Newton. The covariance is
+   ``(J' V^-1 J)^-1``; the minimum is a chi-square with ``4 - parameters`` degrees of freedom
+   when the structure (plant, delay) is right: it is reported as the structure check.
+3. **Intervals.** ``exp(ln R_hat +- z se)`` (and ``omega_hat +- z se``) with
+   ``z = Phi^-1(1 - (1 - C) / (2 n))`` for ``n`` fitted parameters: each interval at
+   ``1 - (1 - C)/n``, so their box holds the true plant with probability at least C
    (Bonferroni), asymptotically (many samples; normal estimate).
 
 The residual is the one-step prediction error of the fitted plant (RMS, W and var): about
@@ -77,8 +78,9 @@ class Identification:
     holds the true plant with probability ``confidence`` (asymptotic, module docstring);
     ``se_log``: standard errors of ``ln R``, ``ln L``; ``residual_rms``: one-step prediction
     error (W, var); ``chi2``/``chi2_p``: the structure check (2 degrees of freedom);
-    ``n``: samples; ``delay``: periods of computation delay assumed; ``ts`` (s), ``omega``
-    (rad/s) of the model.
+    ``n``: samples; ``delay``: periods of computation delay assumed; ``ts`` (s); ``omega``
+    (rad/s): the fitted grid frequency with its interval ``omega_interval`` (the three
+    intervals a joint box at ``confidence``), or the given one (``omega_interval`` None).
     """
 
     r: float
@@ -94,6 +96,7 @@ class Identification:
     delay: int
     ts: float
     omega: float
+    omega_interval: tuple | None = None
 
     def contains(self, r: float, l: float) -> bool:
         """True if ``(r, l)`` lies in the identified box."""
@@ -108,18 +111,28 @@ class Identification:
             f'{self.r_interval[1]:.5g}] ohm (se of ln R {self.se_log[0]:.3g})',
             f'L = {self.l * 1e3:.5g} mH, {c:g} % interval [{self.l_interval[0] * 1e3:.5g}, '
             f'{self.l_interval[1] * 1e3:.5g}] mH (se of ln L {self.se_log[1]:.3g})',
-            f'the box R x L holds the true plant with {c:g} % confidence (Bonferroni, '
-            f'asymptotic; docs/identify.md)',
+            f'the box {"R x L x omega" if self.omega_interval is not None else "R x L"} holds '
+            f'the true plant with {c:g} % confidence (Bonferroni, asymptotic; '
+            f'docs/identify.md)',
             f'residual (one-step prediction error, RMS): {self.residual_rms[0]:.4g} W, '
             f'{self.residual_rms[1]:.4g} var over {self.n} samples',
-            f'structure check (chi-square, 2 dof): {self.chi2:.3g}, p = {self.chi2_p:.3g} '
-            f'(delay {self.delay}, ts {self.ts * 1e3:g} ms, omega {self.omega:g} rad/s)',
+            f'structure check (chi-square, {4 - self.n_params} dof): {self.chi2:.3g}, '
+            f'p = {self.chi2_p:.3g} (delay {self.delay}, ts {self.ts * 1e3:g} ms)',
+            (f'omega = {self.omega:.6g} rad/s, interval [{self.omega_interval[0]:.6g}, '
+             f'{self.omega_interval[1]:.6g}] (fitted)' if self.omega_interval is not None
+             else f'omega = {self.omega:g} rad/s (given, not fitted)'),
         ]
 
+    @property
+    def n_params(self) -> int:
+        """Parameters fitted: R and L, and omega when it was."""
+        return 2 if self.omega_interval is None else 3
 
-def interval_z(confidence: float) -> float:
-    """The normal quantile of each side's interval for a joint box at ``confidence``."""
-    return float(stats.norm.ppf(1.0 - (1.0 - confidence) / 4.0))
+
+def interval_z(confidence: float, n_params: int = 2) -> float:
+    """The normal quantile of each of ``n_params`` intervals for a joint box at ``confidence``
+    (Bonferroni: each two-sided interval at ``1 - (1 - confidence) / n_params``)."""
+    return float(stats.norm.ppf(1.0 - (1.0 - confidence) / (2.0 * n_params)))
 
 
 def _real_rows(z, w):
@@ -181,7 +194,7 @@ def _start(beta, omega, ts, nominal):
 
 def identify(samples: Samples, ts: float, omega: float, *,
              confidence: float = DEFAULT_CONFIDENCE,
-             nominal: PlantParams | None = None) -> Identification:
+             nominal: PlantParams | None = None, fit_omega: bool = True) -> Identification:
     """Identify ``(R, L)`` with a box at ``confidence`` (module docstring).
 
     Parameters
@@ -191,11 +204,15 @@ def identify(samples: Samples, ts: float, omega: float, *,
     ts : float
         Sample period (s).
     omega : float
-        Grid angular frequency of the model (rad/s), taken as known.
+        Grid angular frequency (rad/s): where its fit starts, or with ``fit_omega=False``
+        the model's, taken as known.
     confidence : float
         In (0, 1): the box's joint confidence.
     nominal : PlantParams, optional
         Where the search starts if the direct inversion fails (default Table I).
+    fit_omega : bool
+        Fit omega with R and L (default): a grid 0.2 Hz off the nominal 50 Hz biases L by
+        0.4 % when omega is held at the nominal value.
 
     Raises
     ------
@@ -216,17 +233,19 @@ def identify(samples: Samples, ts: float, omega: float, *,
     if len(samples) < MIN_SAMPLES:
         raise IdentificationError(f'{len(samples)} samples: at least {MIN_SAMPLES} consecutive '
                                   f'measured steps with their commands are needed')
+    if not isinstance(fit_omega, bool):
+        raise IdentificationError(f'fit_omega must be True or False, got {fit_omega!r}')
     if nominal is not None and not isinstance(nominal, PlantParams):
         raise IdentificationError(f'nominal must be a PlantParams, got {type(nominal).__name__}')
     nominal = nominal if nominal is not None else PlantParams()
     try:
-        return _fit(samples, ts, omega, confidence, nominal)
+        return _fit(samples, ts, omega, confidence, nominal, bool(fit_omega))
     except (np.linalg.LinAlgError, OverflowError, FloatingPointError, ZeroDivisionError) as exc:
         raise IdentificationError(f'the fit failed numerically ({type(exc).__name__}: {exc}): '
                                   f'the data does not identify the plant') from None
 
 
-def _fit(samples, ts, omega, confidence, nominal):
+def _fit(samples, ts, omega, confidence, nominal, fit_omega):
     beta, v, _ = _iv(samples)
     try:
         w_inv = np.linalg.inv(v)
@@ -234,53 +253,65 @@ def _fit(samples, ts, omega, confidence, nominal):
         raise IdentificationError('the estimate has a singular covariance (no noise, or no '
                                   'excitation): nothing to state a confidence from') from None
     r, l = _start(beta, omega, ts, nominal)
-    p = np.log([r, l])
-    h = 1e-6
+    # parameters: ln R, ln L (and omega itself, rad/s, when it is fitted)
+    p = np.array([math.log(r), math.log(l)] + ([omega] if fit_omega else []))
+    steps_fd = np.array([1e-6, 1e-6] + ([1e-6 * omega] if fit_omega else []))
+
+    def model(q):
+        return _beta_of(math.exp(q[0]), math.exp(q[1]), q[2] if fit_omega else omega, ts)
+
     for _ in range(60):
         try:
-            f0 = _beta_of(math.exp(p[0]), math.exp(p[1]), omega, ts)
-            jac = np.column_stack([
-                (_beta_of(math.exp(p[0] + h), math.exp(p[1]), omega, ts) - f0) / h,
-                (_beta_of(math.exp(p[0]), math.exp(p[1] + h), omega, ts) - f0) / h])
+            f0 = model(p)
+            jac = np.column_stack([(model(p + np.eye(p.size)[i] * steps_fd[i]) - f0) / steps_fd[i]
+                                   for i in range(p.size)])
         except ValueError:
             raise IdentificationError(f'the search left the physical range (R = '
                                       f'{math.exp(p[0]):.3g} ohm, L = {math.exp(p[1]):.3g} H): '
                                       f'the data does not fit the plant model') from None
         info = jac.T @ w_inv @ jac
         step = np.linalg.solve(info, jac.T @ w_inv @ (beta - f0))
-        step = np.clip(step, -1.0, 1.0)
+        limit = np.array([1.0, 1.0] + ([0.1 * omega] if fit_omega else []))
+        step = np.clip(step, -limit, limit)
         p = p + step
-        if np.max(np.abs(step)) < 1e-10:
+        if np.all(np.abs(step) < 1e-10 * np.array([1.0, 1.0] + ([omega] if fit_omega else []))):
             break
     else:
         raise IdentificationError('the fit did not converge in 60 Gauss-Newton steps')
     r, l = float(math.exp(p[0])), float(math.exp(p[1]))
-    f0 = _beta_of(r, l, omega, ts)
+    om = float(p[2]) if fit_omega else omega
+    f0 = model(p)
     resid = beta - f0
     chi2 = float(resid @ w_inv @ resid)
     cov = np.linalg.inv(info)
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    if not np.all(se <= MAX_SE_LOG):
+    if not np.all(se[:2] <= MAX_SE_LOG):
         raise IdentificationError(
             f'the data does not excite the plant enough (standard error of ln R {se[0]:.3g}, '
             f'of ln L {se[1]:.3g}; at most {MAX_SE_LOG:g} is reported): record steps of the '
             f'setpoint (docs/identify.md)')
-    se = np.maximum(se, MIN_SE_LOG)
-    zq = interval_z(confidence)
+    se[:2] = np.maximum(se[:2], MIN_SE_LOG)
+    zq = interval_z(confidence, p.size)
+    if fit_omega:
+        se_w = max(float(se[2]), MIN_SE_LOG * om)
+        omega_interval = (om - zq * se_w, om + zq * se_w)
+    else:
+        omega_interval = None
     pred = complex(f0[0], f0[1]) * samples.z0 + complex(f0[2], f0[3]) * samples.w
     err = samples.z1 - pred
     rms = (float(np.sqrt(np.mean(err.real ** 2))), float(np.sqrt(np.mean(err.imag ** 2))))
+    dof = 4 - p.size
     return Identification(
         r=r, l=l, r_interval=(r * math.exp(-zq * se[0]), r * math.exp(zq * se[0])),
         l_interval=(l * math.exp(-zq * se[1]), l * math.exp(zq * se[1])),
         confidence=confidence, se_log=(float(se[0]), float(se[1])), residual_rms=rms,
-        chi2=chi2, chi2_p=float(stats.chi2.sf(chi2, 2)), n=len(samples),
-        delay=samples.delay, ts=ts, omega=omega)
+        chi2=chi2, chi2_p=float(stats.chi2.sf(chi2, dof)), n=len(samples),
+        delay=samples.delay, ts=ts, omega=om, omega_interval=omega_interval)
 
 
 def identify_recording(meas: dict, cmd: dict, ts: float, omega: float, *,
                        delay: int | None = None, confidence: float = DEFAULT_CONFIDENCE,
-                       nominal: PlantParams | None = None):
+                       nominal: PlantParams | None = None, fit_omega: bool = True):
     """:func:`identify` on recorded columns, with the delay given or chosen by the data.
 
     ``delay=None``: both 0 and 1 are fitted and the one with the smaller residual is
@@ -303,7 +334,8 @@ def identify_recording(meas: dict, cmd: dict, ts: float, omega: float, *,
     for dl in delays:
         try:
             samples = regression_samples(meas, cmd, dl)
-            tried[dl] = identify(samples, ts, omega, confidence=confidence, nominal=nominal)
+            tried[dl] = identify(samples, ts, omega, confidence=confidence, nominal=nominal,
+                                 fit_omega=fit_omega)
         except IdentificationError as exc:
             tried[dl] = str(exc)
         except ValueError as exc:

@@ -43,11 +43,13 @@ def recorded_model(run) -> tuple:
 
 
 def identify_bag(path, *, namespace=None, delay=None, confidence=DEFAULT_CONFIDENCE,
-                 ts=None, nominal: PlantParams | None = None) -> BagIdentification:
+                 ts=None, nominal: PlantParams | None = None,
+                 fit_omega: bool = True) -> BagIdentification:
     """Load ``path`` (:func:`inv_bag.bagdata.load_run`) and identify its plant.
 
     ``ts`` / ``nominal`` given override the recorded model; ``delay`` None: chosen by the
-    data (:func:`inv_identify.estimate.identify_recording`).
+    data; ``fit_omega``: omega fitted with R and L, else held at the nominal
+    (:func:`inv_identify.estimate.identify_recording`).
 
     Raises
     ------
@@ -71,5 +73,6 @@ def identify_bag(path, *, namespace=None, delay=None, confidence=DEFAULT_CONFIDE
     if rec is None and (ts is None or nominal is None):
         source = 'the defaults (no certificate in the bag)'
     best, tried = identify_recording(run.meas, run.cmd, period, model.omega, delay=delay,
-                                     confidence=confidence, nominal=model)
+                                     confidence=confidence, nominal=model,
+                                     fit_omega=fit_omega)
     return BagIdentification(best=best, tried=tried, nominal=model, ts=period, source=source)

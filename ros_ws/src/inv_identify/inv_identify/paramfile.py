@@ -4,7 +4,8 @@ The file holds, for the admission node and the controller (the nodes that certif
 re-verify), ``plant.uncertainty.r_lo``, ``r_hi`` (ohm), ``l_lo``, ``l_hi`` (H): the fields of
 :class:`inv_certificate.uncertainty.PlantUncertainty` ``(r=(r_lo, r_hi), l=(l_lo, l_hi))``,
 and ``control.delay`` (periods) the data chose; comments say where, how and with which
-confidence they were identified. Start a node with it:
+confidence they were identified (and the fitted omega, which is not written as a parameter:
+the grid frequency is the grid's, the nodes take the nominal). Start a node with it:
 ``./run node admission --ros-args --params-file FILE``.
 """
 
