@@ -27,6 +27,7 @@ ALLOWED = {
     'inv_ros': {'inv_core', 'inv_certificate', 'inv_auth'},
     'inv_bag': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth'},
     'inv_analysis': {'inv_core', 'inv_certificate', 'inv_bag'},
+    'inv_identify': {'inv_core', 'inv_certificate', 'inv_bag'},
     'inv_sim': {'inv_core', 'inv_ros', 'inv_auth'},
     'inv_control': {'inv_core', 'inv_certificate', 'inv_auth'},
     'inv_controller': {'inv_core', 'inv_control', 'inv_ros', 'inv_auth'},
@@ -43,7 +44,7 @@ NODE_PACKAGES = {'inv_sim', 'inv_controller', 'inv_admission', 'inv_fleet', 'inv
                  'inv_driver'}
 #: Packages that must not touch ROS at all (pure Python + numpy/scipy/cvxpy/cryptography).
 ROS_FREE = {'inv_core', 'inv_certificate', 'inv_auth', 'inv_control', 'inv_analysis',
-            'inv_sunspec', 'inv_device'}
+            'inv_sunspec', 'inv_device', 'inv_identify'}
 
 GRAPH = ig.graph()
 
