@@ -77,11 +77,6 @@ def certify_under_identified(true):
     from inv_certificate.domain import paper_domain
     from inv_certificate.uncertainty import PlantUncertainty
     from inv_core.defaults import DEFAULT_GAIN
-    import inspect
-    if 'uncertainty' not in inspect.signature(achievable_mask).parameters:
-        print('certify under the identified box: not available (achievable_mask has no '
-              'uncertainty= keyword yet)')
-        return
     meas, cmd, _ = simulate(true, 2000)
     b, _ = identify_recording(meas, cmd, DEFAULT_TS, NOMINAL.omega, delay=0, confidence=0.99)
     unc = PlantUncertainty(r=b.r_interval, l=b.l_interval)

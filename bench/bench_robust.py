@@ -57,15 +57,6 @@ S_BOXES = [None, (0.30, 0.05), (0.30, 0.10), (0.30, 0.20)]
 DELAY_ENVELOPE = (110.0, 100.0, 20)
 
 
-def robust_keywords() -> set:
-    """The robust keywords ``achievable_mask`` and ``certify`` take (``uncertainty``,
-    ``delay``): both may be absent while the certificate package is being extended."""
-    import inspect
-    have = set(inspect.signature(achievable_mask).parameters)
-    have &= set(inspect.signature(certify).parameters)
-    return have & {'uncertainty', 'delay'}
-
-
 def envelope_sequences(envelope, ts, steps, vg_min, vg_max):
     """``(sequences (S, steps), band_lo, band_hi)``: the V_G sequences of
     :func:`delayed_margins` and the envelope's band per step (V)."""
@@ -143,7 +134,7 @@ def delayed_margins(nominal, plant, k, ts, x_refs, x0, envelope, *, steps=400, t
     return best
 
 
-def violation_table(p, dom, x0, k, ts, exact, have, cells):
+def violation_table(p, dom, x0, k, ts, exact):
     """The issue's table: exactly admitted setpoints that cross a limit on the true plant or
     loop, and what the matching robust certificate admits and whether those cross."""
     nd = p.as_dict()
@@ -161,37 +152,24 @@ def violation_table(p, dom, x0, k, ts, exact, have, cells):
             base = exact
             margin, _ = grid_margins(nd, plant, k, ts, dom[base], x0, steps=400, n_vg=9)
             unc = PlantUncertainty.relative(p, r=box[0], l=box[1])
-            if 'uncertainty' in have:
-                rob = achievable_mask(p, dom, x0, k, ts=ts, uncertainty=unc)
-                how = 'certify(uncertainty=)'
-            else:
-                rob = rw.robust_walk(rw.robust_loop(p, k, ts, unc, cells=(cells, cells, 1)),
-                                     dom, x0).admitted
-                how = f'prototype robust_walk, {cells}x{cells} cells'
+            rob = achievable_mask(p, dom, x0, k, ts=ts, uncertainty=unc)
+            how = 'certify(uncertainty=)'
             rmargin, _ = grid_margins(nd, plant, k, ts, dom[rob], x0, steps=400, n_vg=9)
         else:
             base = achievable_mask(p, dom, x0, k, ts=ts, envelope=env)
             margin = delayed_margins(nd, (p.r, p.l), k, ts, dom[base], x0, DELAY_ENVELOPE)
-            if 'delay' in have:
-                rob = achievable_mask(p, dom, x0, k, ts=ts, envelope=env, delay=1)
-                rmargin = delayed_margins(nd, (p.r, p.l), k, ts, dom[rob], x0, DELAY_ENVELOPE)
-                how = 'certify(delay=1, envelope)'
-            else:
-                rob, rmargin, how = None, None, None
+            rob = achievable_mask(p, dom, x0, k, ts=ts, envelope=env, delay=1)
+            rmargin = delayed_margins(nd, (p.r, p.l), k, ts, dom[rob], x0, DELAY_ENVELOPE)
+            how = 'certify(delay=1, envelope)'
         bad = int(np.sum(margin < 0.0))
         worst = max(0.0, -float(margin.min())) * 1e3 if margin.size else 0.0
-        if rob is None:
-            robust = ('not available: inv_certificate.achievable_mask has no delay= keyword '
-                      'yet (the certificate with delay is being added)')
-            print(f'| {name} | {bad} / {int(base.sum())} | {worst:.0f} mV | {robust} | - |')
-        else:
-            rbad = int(np.sum(rmargin < 0.0))
-            print(f'| {name} | {bad} / {int(base.sum())} | {worst:.0f} mV | {int(rob.sum())} '
-                  f'({how}) | {rbad} / {int(rob.sum())} |')
+        rbad = int(np.sum(rmargin < 0.0))
+        print(f'| {name} | {bad} / {int(base.sum())} | {worst:.0f} mV | {int(rob.sum())} '
+              f'({how}) | {rbad} / {int(rob.sum())} |')
         print(f'    [{time.perf_counter() - t:.0f} s]', file=sys.stderr)
 
 
-def s_table(p, dom, x0, k, ts, exact, t_mask, have, cells, grid, sample=None, t_cert=None):
+def s_table(p, dom, x0, k, ts, exact, t_mask, grid, sample=None, t_cert=None):
     """S for the exact model, the boxes of S_BOXES and delay 1, beside the upper bound (for
     delay 1: the fraction of the whole domain on which :func:`delayed_margins` finds no
     crossing; a delay-0 certificate is no plant of that loop, so not only its admitted)."""
@@ -218,19 +196,11 @@ def s_table(p, dom, x0, k, ts, exact, t_mask, have, cells, grid, sample=None, t_
         margin, _ = grid_margins(nd, plants, k, ts, dom[exact], x0, steps=400, n_vg=2)
         ub = int(np.sum(margin >= 0.0))
         t = time.perf_counter()
-        cost_one = '-'
-        if 'uncertainty' in have:
-            rob = achievable_mask(p, dom, x0, k, ts=ts, uncertainty=unc)
-            how = ''
-        else:
-            rob = rw.robust_walk(rw.robust_loop(p, k, ts, unc, cells=(cells, cells, 1)),
-                                 dom, x0).admitted
-            how = f' (prototype, {cells}x{cells} cells)'
+        rob = achievable_mask(p, dom, x0, k, ts=ts, uncertainty=unc)
         t_rob = time.perf_counter() - t
-        if 'uncertainty' in have:
-            cost_one = per_point(uncertainty=unc)
+        cost_one = per_point(uncertainty=unc)
         ratio = rob.sum() / ub if ub else float('nan')
-        print(f'| R +-{box[0] * 100:g} %, L +-{box[1] * 100:g} %{how} | {rob.mean():.4f} | '
+        print(f'| R +-{box[0] * 100:g} %, L +-{box[1] * 100:g} % | {rob.mean():.4f} | '
               f'{ub / n:.4f} | {ratio:.3f} | {t_rob * 1e3:.0f} ms = {t_rob / t_mask:.1f} x | '
               f'{cost_one} |')
     env = GridEnvelope(*DELAY_ENVELOPE)
@@ -241,17 +211,13 @@ def s_table(p, dom, x0, k, ts, exact, t_mask, have, cells, grid, sample=None, t_
           f'{exact_env.mean():.4f} | 1.000 | {t_env * 1e3:.0f} ms | - |')
     margin = delayed_margins(nd, (p.r, p.l), k, ts, dom, x0, DELAY_ENVELOPE)
     ub = int(np.sum(margin >= 0.0))
-    if 'delay' in have:
-        t = time.perf_counter()
-        rob = achievable_mask(p, dom, x0, k, ts=ts, envelope=env, delay=1)
-        t_rob = time.perf_counter() - t
-        print(f'| delay 1, envelope {DELAY_ENVELOPE} | {rob.mean():.4f} | {ub / n:.4f} | '
-              f'{rob.sum() / ub if ub else float("nan"):.3f} | {t_rob * 1e3:.0f} ms = '
-              f'{t_rob / t_env:.1f} x the delay-0 envelope mask | '
-              f'{per_point(envelope=env, delay=1)} (vs the box model without delay) |')
-    else:
-        print(f'| delay 1, envelope {DELAY_ENVELOPE} | not available (no delay= keyword yet) | '
-              f'{ub / n:.4f} | - | - | - |')
+    t = time.perf_counter()
+    rob = achievable_mask(p, dom, x0, k, ts=ts, envelope=env, delay=1)
+    t_rob = time.perf_counter() - t
+    print(f'| delay 1, envelope {DELAY_ENVELOPE} | {rob.mean():.4f} | {ub / n:.4f} | '
+          f'{rob.sum() / ub if ub else float("nan"):.3f} | {t_rob * 1e3:.0f} ms = '
+          f'{t_rob / t_env:.1f} x the delay-0 envelope mask | '
+          f'{per_point(envelope=env, delay=1)} (vs the box model without delay) |')
 
 
 def _best(fn, n=3):
@@ -288,10 +254,8 @@ def main(argv=None):
     _, t_cert = _best(lambda: [certify(p, x, x0, k, ts=ts) for x in sample])
     t_cert /= a.points
     print(f'certify one point: {t_cert * 1e6:.0f} us (mean of {a.points})')
-    have = robust_keywords()
-    print(f'robust keywords of certify / achievable_mask: {sorted(have) or "none yet"}')
-    violation_table(p, dom, x0, k, ts, exact, have, max(a.cells))
-    s_table(p, dom, x0, k, ts, exact, t_mask, have, max(a.cells), a.grid, sample, t_cert)
+    violation_table(p, dom, x0, k, ts, exact)
+    s_table(p, dom, x0, k, ts, exact, t_mask, a.grid, sample, t_cert)
     if a.tables_only:
         print(f'load average at end: {os.getloadavg()}')
         return

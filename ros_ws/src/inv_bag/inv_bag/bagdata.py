@@ -15,6 +15,9 @@ import numpy as np
 from inv_auth.signed import SETPOINT, SetpointFields, read_fields
 from inv_bag.compat import (OldLayoutError, canonical_topic, certificate_view,
                             decision_scheduled, layout_note, setpoint_x_ref)
+from inv_bag.split_bag import bag_files
+from inv_ros.conversions import certificate_from_msg
+from inv_ros.topics import DECISIONS, MEASUREMENT, suite_topics
 
 __all__ = ['RunData', 'load_run', 'load_runs', 'suite_namespaces']
 
@@ -45,7 +48,6 @@ def _cert(c):
     Old-layout messages are read through :func:`inv_bag.compat.certificate_view`; one
     that cannot be translated raises :class:`inv_bag.compat.OldLayoutError`.
     """
-    from inv_ros.conversions import certificate_from_msg
     if not c.mode:
         return None
     view = certificate_view(c)
@@ -97,7 +99,6 @@ def _decoded(path, topics=None, undecodable=None):
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
-    from inv_bag.split_bag import bag_files
     factory = DecoderFactory()
     for f_path in bag_files(path):
         with open(f_path, 'rb') as f:
@@ -122,7 +123,6 @@ def suite_namespaces(topics) -> list:
     A suite is recognised by its measurement or decisions topic (old names mapped first):
     ``['/inverter']`` for a single-suite bag, one per inverter for a fleet bag.
     """
-    from inv_ros.topics import DECISIONS, MEASUREMENT
     out = set()
     for t in topics:
         ns, _, name = canonical_topic(t).rpartition('/')
@@ -209,7 +209,6 @@ def _load_runs(path, namespaces) -> dict:
     topics = None
     route = {}                                   # topic -> its suite's columns
     if None not in runs:
-        from inv_ros.topics import suite_topics
         for ns in namespaces:
             route.update({t: runs[ns] for t in suite_topics(ns)})
         # and the shared /diagnostics, of which each suite keeps its own statuses

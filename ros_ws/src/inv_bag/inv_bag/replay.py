@@ -31,6 +31,11 @@ from pathlib import Path
 
 import yaml
 
+from inv_bag.bagdata import load_run, load_runs, suite_namespaces
+from inv_bag.integrity import TruncatedBagError, open_bag, recover
+from inv_bag.split_bag import bag_files
+from inv_ros.topics import suite_topics
+
 __all__ = ['main', 'qos_from_metadata', 'replay']
 
 EXIT_OK, EXIT_MISMATCH, EXIT_ERROR, EXIT_TRUNCATED = 0, 1, 2, 3
@@ -94,10 +99,7 @@ def replay(path, *, rate: float | None = 1.0, topics=None, wait_s: float = 1.0,
     TruncatedBagError, FileNotFoundError, ValueError
         From :func:`inv_bag.integrity.open_bag`.
     """
-    import rclpy
-
-    from inv_bag.integrity import open_bag
-    from inv_bag.split_bag import bag_files
+    import rclpy      # on demand: the check modes (--recertify, --audit) need no ROS
 
     own = context is None
     files = bag_files(path)
@@ -109,7 +111,6 @@ def replay(path, *, rate: float | None = 1.0, topics=None, wait_s: float = 1.0,
         for b in bags:
             b.close()
         raise
-    bag = bags[0]
     try:
         if own:
             context = rclpy.Context()
@@ -191,7 +192,6 @@ def _suite_selection(counts: dict, namespace):
     """The suites to check: ``[None]`` (the whole bag as one suite, as recorded by
     ``./run demo`` or ``./run up``), or the namespaces of a fleet bag's suites (all, or
     ``namespace`` only). ValueError: ``namespace`` holds no suite in the bag."""
-    from inv_bag.bagdata import suite_namespaces
     found = suite_namespaces(counts)
     if namespace is not None:
         ns = '/' + namespace.strip('/')
@@ -203,9 +203,6 @@ def _suite_selection(counts: dict, namespace):
 
 
 def _check(path, *, do_audit: bool, tol: float, out, keys=None, namespace=None) -> int:
-    from inv_bag.bagdata import load_run, load_runs
-    from inv_bag.integrity import open_bag
-    from inv_bag.split_bag import bag_files
     files = bag_files(path)
     counts: dict = {}
     for f in files:
@@ -238,6 +235,7 @@ def _check(path, *, do_audit: bool, tol: float, out, keys=None, namespace=None) 
 def _check_run(run, where, *, do_audit: bool, tol: float, out, keys=None) -> int:
     """Re-certify (and audit) one suite's decoded run; exit status."""
     # the checks load inv_certificate (0.7 s): only when a bag is checked, not to republish
+    # on demand: the certificate (numpy, scipy, cvxpy: about 0.4 s) only when a run is checked
     from inv_bag.audit import audit
     from inv_bag.recertify import recertify
     for note in run.notes:
@@ -254,7 +252,7 @@ def _check_run(run, where, *, do_audit: bool, tol: float, out, keys=None) -> int
         print(au, file=out)
         ok &= au.ok
     if keys is not None:                 # signatures, with keys given out of band
-        from inv_bag.signatures import audit_signatures
+        from inv_bag.signatures import audit_signatures   # on demand: cryptography, with --keys
         sa = audit_signatures(run, keys[0], keys[1])
         print(sa.summary(), file=out)
         for line in unverified_requests(run, sa):
@@ -290,9 +288,6 @@ def unverified_requests(run, sa) -> list:
 def _namespace_topics(path, namespace, topics=None) -> list:
     """The recorded topics of the suite in ``namespace`` (of ``topics`` if given).
     ValueError: no suite there."""
-    from inv_bag.integrity import open_bag
-    from inv_bag.split_bag import bag_files
-    from inv_ros.topics import suite_topics
     counts: dict = {}
     for f in bag_files(path):
         with open_bag(f) as bag:
@@ -354,7 +349,6 @@ def main(argv=None) -> int:
     if not (args.rate > 0):
         ap.error(f'--rate must be > 0, got {args.rate}')
 
-    from inv_bag.integrity import TruncatedBagError, recover
     path = [Path(b) for b in args.bag]
     if len(path) == 1:
         path = path[0]
@@ -378,7 +372,7 @@ def main(argv=None) -> int:
                 print('error: --keys/--admission-pub/--operator-pub go with --audit',
                       file=sys.stderr)
                 return EXIT_ERROR
-            from inv_bag.signatures import audit_keys
+            from inv_bag.signatures import audit_keys   # on demand: cryptography, with --keys
             keys = audit_keys(args.keys, args.admission_pub, args.operator_pub)
         if args.recertify or args.audit:
             return _check(path, do_audit=args.audit, tol=args.tol, out=sys.stdout, keys=keys,

@@ -9,6 +9,11 @@ records are the bag's ``setpoint``, ``setpoint_ack`` and ``decisions`` messages
 
 from __future__ import annotations
 
+from pathlib import Path
+
+from inv_auth.keys import key_id, load_public_key, load_trusted_keys
+from inv_auth.signature_audit import verify_bag_signatures
+
 __all__ = ['audit_keys', 'signature_records', 'audit_signatures']
 
 
@@ -18,9 +23,6 @@ def audit_keys(keys_dir=None, admission_pub=(), requester_pubs=()) -> tuple:
     ``keys_dir``: ``DIR/admission.pub`` and every ``DIR/trusted/*.pub``; the other
     arguments add files. Raises KeyFileError (one line) for an unreadable key.
     """
-    from pathlib import Path
-
-    from inv_auth.keys import load_public_key, load_trusted_keys
     adm, req = [], {}
     if keys_dir:
         d = Path(keys_dir).expanduser()
@@ -32,7 +34,6 @@ def audit_keys(keys_dir=None, admission_pub=(), requester_pubs=()) -> tuple:
                 req.setdefault(kid, (name, pub))
     for f in admission_pub or ():
         adm.append(load_public_key(f, what='admission public key'))
-    from inv_auth.keys import key_id
     for f in requester_pubs or ():
         pub = load_public_key(f, what='requester public key')
         req[key_id(pub)] = (Path(f).stem, pub)
@@ -72,7 +73,6 @@ def signature_records(run) -> tuple:
 
 def audit_signatures(run, admission_keys, requester_keys=(), *, window_s=None):
     """The SignatureAudit of ``run`` (fails when an applied setpoint does not verify)."""
-    from inv_auth.signature_audit import verify_bag_signatures
     setpoints, requests = signature_records(run)
     return verify_bag_signatures(setpoints, requests, admission_keys=admission_keys,
                                  requester_keys=requester_keys, window_s=window_s)

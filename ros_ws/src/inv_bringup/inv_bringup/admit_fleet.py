@@ -77,7 +77,6 @@ def _wait_for_dispatcher(client, service: str, domain: int, wait_s: float, no_st
                          *, every_s: float = 5.0) -> bool:
     """Wait up to ``wait_s`` for ``service``, saying on stderr what it waits for and, every
     ``every_s``, that it still waits. True once the dispatcher is there."""
-    import time
     why = ' (no ./run up --fleet state file: looking briefly)' if no_state else ''
     print(f'waiting up to {wait_s:g} s for the fleet dispatcher at {service} on ROS domain '
           f'{domain}{why}', file=sys.stderr, flush=True)
