@@ -14,7 +14,7 @@ import warnings
 
 import numpy as np
 
-__all__ = ['PINNED', 'version', 'make_network', 'run_pf', 'case_arrays', 'run_opf']
+__all__ = ['PINNED', 'version', 'make_network', 'run_pf', 'case_arrays', 'run_opf', 'poly_cost']
 
 PINNED = '3.5.6'
 
@@ -38,13 +38,13 @@ def make_network(name: str):
 
 
 def run_pf(net) -> None:
-    """Newton-Raphson power flow (flat start, balanced positive sequence); raises
+    """Newton-Raphson power flow (pandapower's automatic start, balanced positive sequence); raises
     ``RuntimeError`` if it does not converge."""
     pp = _pp()
     with warnings.catch_warnings():
         warnings.simplefilter('ignore')
         try:
-            pp.runpp(net, numba=False, init='flat', calculate_voltage_angles=True)
+            pp.runpp(net, numba=False, init='auto', calculate_voltage_angles=True, max_iteration=30)
         except pp.LoadflowNotConverged as exc:
             raise RuntimeError(f'pandapower runpp did not converge: {exc}') from None
 
@@ -92,3 +92,8 @@ def run_opf(net) -> bool:
         except pp.OPFNotConverged:
             return False
     return True
+
+
+def poly_cost(net, index: int, element: str, cp1_per_mw: float) -> None:
+    """A linear OPF cost (per MW) on one element."""
+    _pp().create_poly_cost(net, index, element, cp1_eur_per_mw=cp1_per_mw)

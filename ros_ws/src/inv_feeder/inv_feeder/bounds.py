@@ -45,6 +45,7 @@ from inv_feeder.feeder import FeederError
 from inv_feeder.network import FeederNetwork
 
 __all__ = ['BoundError', 'Enclosure', 'enclosure', 'box_generators', 'inverter_bounds',
+           'branch_current_bounds',
            'InverterBounds', 'FLOAT_PAD']
 
 #: pu added to every bound for floating-point error.
@@ -62,6 +63,7 @@ class Enclosure:
 
     vm_lo, vm_hi : (n,) ; vm_center : (n,) at the box centre ; eps : (n,) radius of ``E``
     remainder : (n,) the bound ``R`` ; contraction : the Lipschitz constant ``q`` (< 1)
+    v_center : (n,) complex ``V*`` ; linear : (T, n) complex ``c_t`` (0 at the slack)
     """
 
     vm_lo: np.ndarray
@@ -70,6 +72,8 @@ class Enclosure:
     eps: np.ndarray
     remainder: np.ndarray
     contraction: float
+    v_center: np.ndarray = None
+    linear: np.ndarray = None
 
 
 def box_generators(fn: FeederNetwork, pq_box=None, factor_box=None):
@@ -162,7 +166,32 @@ def enclosure(fn: FeederNetwork, s_center, gens) -> Enclosure:
     epsn[o] = eps
     rn = np.zeros(fn.n)
     rn[o] = r
-    return Enclosure(lo, hi, flow.vm[0], epsn, rn, q)
+    cn = np.zeros((c.shape[0], fn.n), complex)
+    cn[:, o] = c
+    return Enclosure(lo, hi, flow.vm[0], epsn, rn, q, flow.V[0], cn)
+
+
+def _magnitude_hi(centre, lin):
+    """Upper bound of ``|centre + sum_t tau_t lin_t|`` over ``tau`` in ``[-1, 1]^T``
+    (componentwise; ``lin`` (T, k)): ``sqrt((|c| + X)^2 + Y^2)`` along ``u = c / |c|``."""
+    a = np.abs(centre)
+    u = np.where(a > 0.0, centre / np.where(a > 0.0, a, 1.0), 1.0)
+    proj = lin * np.conj(u)
+    x = np.sum(np.abs(proj.real), axis=0)
+    y = np.sum(np.abs(proj.imag), axis=0)
+    return np.sqrt((a + x) ** 2 + y ** 2)
+
+
+def branch_current_bounds(fn: FeederNetwork, enc: Enclosure):
+    """Upper bounds (kA) of every branch current at its from and to end over the box of
+    ``enc``: ``I = Yf V`` with ``V = V* + l + r``, so ``|I| <= |Yf V* + Yf l| + |Yf| R``."""
+    out = []
+    for yb, base in ((fn.Yf, fn.i_base_f), (fn.Yt, fn.i_base_t)):
+        centre = yb @ enc.v_center
+        lin = enc.linear @ yb.T
+        hi = _magnitude_hi(centre, lin) + np.abs(yb) @ (enc.remainder + FLOAT_PAD)
+        out.append(hi * base)
+    return out[0], out[1]
 
 
 @dataclass(frozen=True)
