@@ -31,11 +31,12 @@ ALLOWED = {
     'inv_admission': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth'},
     'inv_fleet': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth'},
     'inv_view': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_bag'},
+    'inv_feeder': set(),
 }
 #: Packages with a node of their own: none of them imports another.
 NODE_PACKAGES = {'inv_sim', 'inv_controller', 'inv_admission', 'inv_fleet', 'inv_view'}
 #: Packages that must not touch ROS at all (pure Python + numpy/scipy/cvxpy/cryptography).
-ROS_FREE = {'inv_core', 'inv_certificate', 'inv_auth', 'inv_analysis'}
+ROS_FREE = {'inv_core', 'inv_certificate', 'inv_auth', 'inv_analysis', 'inv_feeder'}
 
 GRAPH = ig.graph()
 
