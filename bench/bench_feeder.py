@@ -9,7 +9,7 @@ Run: ``./run bench feeder [--n 6 12 24] [--grid 41]`` (``./run exec python bench
    Table I plants, shipped gain, from rest): the feeder bounds (once, at start-up), and the
    feeder-aware dispatch (:func:`inv_feeder.check.feeder_dispatch` around
    :func:`inv_fleet.dispatch.dispatch` under the feeder bounds) of an achievable total
-   (10 % of the fleet's P capacity) and of the full capacity (bisection).
+   (2 % of the fleet's P capacity) and of the full capacity (bisection).
 3. Admitted fraction per inverter (``achievable_mask``, mode sampled, from rest, over the
    paper's domain) with its feeder bounds against the box 105.6-114.4 V.
 4. The largest deliverable P total of the six-inverter feeder at the lightest load
@@ -71,8 +71,8 @@ def _certified(model, n, names):
     x0s = np.zeros((n, 2))
 
     def split(total):
-        d = dispatch(model, x0s, total, bound=False, bisect_steps=0, names=names)
-        return (d.shares if d.achievable else None), d.reason
+        d = dispatch(model, x0s, total, bound=False, names=names)
+        return d.shares, d.total, d.reason
     return split
 
 
@@ -101,7 +101,7 @@ def solves(fn):
 
 def dispatch_time(ns):
     print('\n2. dispatch time against N (CIGRE LV, from rest; wall s, loaded machine)')
-    print('| N | bounds | feeder dispatch of 10 % capacity | achievable | full capacity '
+    print('| N | bounds | feeder dispatch of 2 % capacity | achievable | full capacity '
           '(bisection) | reached | binding at the request |\n|---|---|---|---|---|---|---|')
     for n in ns:
         fn = _feeder(n)
@@ -110,10 +110,9 @@ def dispatch_time(ns):
         tb = time.perf_counter() - t0
         cert = _certified(_model(fn, b), n, list(fn.feeder.names))
         cap = float(fn.p_box[:, 1].sum())
-        d1 = feeder_dispatch(fn, cert, (0.1 * cap, 0.0), (0.0, 0.0))
+        d1 = feeder_dispatch(fn, cert, (0.02 * cap, 0.0), (0.0, 0.0))
         d2 = feeder_dispatch(fn, cert, (cap, 0.0), (0.0, 0.0), bisect_steps=8)
-        why = d2.reason.split('at the request: ')[-1]
-        why = ('certificate: ' + why.split('binding: ')[-1]) if 'binding: ' in why else why
+        why = d2.reason.split('binding: ')[-1]
         why = why[:80] + ('...' if len(why) > 80 else '')
         print(f'| {n} | {tb * 1e3:.1f} ms | {d1.compute_time_s:.3f} s | {d1.achievable} | '
               f'{d2.compute_time_s:.3f} s | {d2.total[0]:.0f} W ({100 * d2.alpha:.0f} %) | '

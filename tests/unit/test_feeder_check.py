@@ -67,9 +67,11 @@ def test_check_refuses_bad_shares(cigre):
 def _equal(n, cap=None):
     """A stand-in certified split: equal shares, refused above ``cap`` W per inverter."""
     def split(total):
+        total = np.asarray(total, float)
         if cap is not None and total[0] / n > cap:
-            return None, f'inv1 (upper limit) at {total[0] / n:.0f} W'
-        return np.tile(np.asarray(total, float) / n, (n, 1)), 'ok'
+            reached = total * (cap * n / total[0])
+            return np.tile(reached / n, (n, 1)), reached, f'inv1 (upper limit) at {total[0] / n:.0f} W'
+        return np.tile(total / n, (n, 1)), total, 'ok'
     return split
 
 
@@ -85,6 +87,7 @@ def test_feeder_dispatch_stops_at_the_network_and_names_it():
 def test_feeder_dispatch_names_the_certificate_when_it_binds(cigre):
     d = feeder_dispatch(cigre, _equal(6, cap=5000.0), (48000.0, 0.0), (0.0, 0.0))
     assert not d.achievable and 'certificate: inv1' in d.reason, d.reason
+    assert abs(d.total[0] - 30000.0) < 1e-6 and d.check.ok, (d.total, d.reason)
     ok = feeder_dispatch(cigre, _equal(6), (24000.0, 0.0), (0.0, 0.0))
     assert ok.achievable and ok.alpha == 1.0, ok.reason
 

@@ -27,13 +27,14 @@ COMMANDS = {
     'bench planexec': [sys.executable, str(ROOT / 'bench' / 'bench_planexec.py')],
     'bench robust': [sys.executable, str(ROOT / 'bench' / 'bench_robust.py')],
     'bench audit': [sys.executable, str(ROOT / 'bench' / 'bench_audit.py')],
+    'bench feeder': [sys.executable, str(ROOT / 'bench' / 'bench_feeder.py')],
 }
 #: ./run help block of each command (a variant is described in its command's block)
 BLOCK = {'bench fleet --realtime': 'bench fleet'}
 
 #: every ./run bench script: an unknown flag is an error (exit 2) naming it
 BENCHES = ['certificate', 'suite', 'auth', 'view', 'plan', 'planexec', 'fleet', 'fleet_realtime',
-           'envelope', 'robust', 'audit']
+           'envelope', 'robust', 'audit', 'feeder']
 
 
 def _usage_block(text: str, cmd: str) -> str:

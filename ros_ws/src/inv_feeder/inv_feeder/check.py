@@ -130,52 +130,70 @@ def feeder_dispatch(fn: FeederNetwork, certified, total, current, *, bisect_step
     Parameters
     ----------
     certified : callable
-        ``certified(total) -> (shares (N, 2) or None, reason)``: the fleet's certified split
-        of a total (every share certified under the feeder's V_G bounds).
+        ``certified(total) -> (shares (N, 2) or None, reached (2,), reason)``: the fleet's
+        certified split of ``total`` or, when that is not certified, of the largest
+        certified total ``reached`` on the segment from ``current`` toward it (every share
+        certified under the feeder's V_G bounds). ``inv_fleet.dispatch.dispatch`` is one.
     total, current : array_like (2,)
         Requested total and the fleet's current total, W and var.
+    bisect_steps : int
+        Bisection steps on the segment from ``current`` to the certified total when the
+        network refuses it.
+    factor_box : (lo, hi), optional
+        Load factors the network check covers (default: the profile's range).
     """
     t0 = time.perf_counter()
     total = np.asarray(total, dtype=float)
     current = np.asarray(current, dtype=float)
-    trials = 0
+    trials = 1
+    shares, reached, why = certified(total)
+    if shares is None:
+        return FeederDispatch(False, tuple(map(float, current)), 0.0, None, None,
+                              f'not achievable: no certified split even at the current total '
+                              f'(certificate: {why})', time.perf_counter() - t0, trials)
+    reached = np.asarray(reached, dtype=float)
+    span = total - current
+    norm = float(span @ span)
+    alpha_c = float((reached - current) @ span / norm) if norm > 0.0 else 1.0
+    chk = check_dispatch(fn, shares, factor_box)
+    if chk.ok:
+        ok = alpha_c >= 1.0
+        text = (f'achievable: every share certified; {chk.reason}' if ok else
+                f'not achievable: the largest certified total toward the request is '
+                f'[{reached[0]:.1f} W, {reached[1]:.1f} var] ({100 * alpha_c:.1f} %), the '
+                f'network allows it ({chk.reason}); binding: certificate: {why}')
+        return FeederDispatch(ok, tuple(map(float, reached)), min(alpha_c, 1.0), shares, chk,
+                              text, time.perf_counter() - t0, trials)
+    binding = chk.reason
 
-    def attempt(tot):
+    def passes(tot):
         nonlocal trials
         trials += 1
-        shares, why = certified(tot)
-        if shares is None:
-            return None, None, f'certificate: {why}'
-        chk = check_dispatch(fn, shares, factor_box)
-        if not chk.ok:
-            return None, chk, chk.reason
-        return np.asarray(shares, float), chk, chk.reason
+        s, r, _ = certified(tot)
+        if s is None or not np.allclose(r, tot, rtol=0.0, atol=1e-6):
+            return None
+        c = check_dispatch(fn, s, factor_box)
+        return (s, c) if c.ok else None
 
-    shares, chk, why = attempt(total)
-    if shares is not None:
-        return FeederDispatch(True, tuple(map(float, total)), 1.0, shares, chk,
-                              f'achievable: every share certified; {why}',
-                              time.perf_counter() - t0, trials)
-    lo, best = 0.0, None
-    s0, c0, w0 = attempt(current)
-    if s0 is None:
-        return FeederDispatch(False, tuple(map(float, current)), 0.0, None, c0,
-                              f'not achievable even at the current total: {w0}',
-                              time.perf_counter() - t0, trials)
-    best = (s0, c0)
-    hi = 1.0
-    for _ in range(int(bisect_steps)):
+    best = passes(current)
+    lo, hi = 0.0, 1.0
+    for _ in range(int(bisect_steps) if best is not None else 0):
         mid = 0.5 * (lo + hi)
-        s, c, _ = attempt(current + mid * (total - current))
-        if s is not None:
-            lo, best = mid, (s, c)
+        got = passes(current + mid * (reached - current))
+        if got is not None:
+            lo, best = mid, got
         else:
             hi = mid
-    tot = current + lo * (total - current)
-    return FeederDispatch(False, tuple(map(float, tot)), lo, best[0], best[1],
+    if best is None:
+        return FeederDispatch(False, tuple(map(float, current)), 0.0, None, chk,
+                              f'not achievable even at the current total: {binding}',
+                              time.perf_counter() - t0, trials)
+    tot = current + lo * (reached - current)
+    alpha = lo * alpha_c
+    return FeederDispatch(False, tuple(map(float, tot)), alpha, best[0], best[1],
                           f'not achievable: the largest total toward the request passing '
                           f'certificate and network is [{tot[0]:.1f} W, {tot[1]:.1f} var] '
-                          f'({100 * lo:.1f} %); at the request: {why}',
+                          f'({100 * alpha:.1f} %); binding: {binding}',
                           time.perf_counter() - t0, trials)
 
 
