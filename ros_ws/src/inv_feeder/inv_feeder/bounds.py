@@ -86,10 +86,17 @@ def box_generators(fn: FeederNetwork, pq_box=None, factor_box=None):
     n_inv = fn.inv_bus.size
     if pq_box is None:
         pq_box = np.stack([fn.p_box, fn.q_box], axis=1)
-    pq_box = np.asarray(pq_box, dtype=float).reshape(n_inv, 2, 2)
     if factor_box is None:
         factor_box = fn.feeder.loads.factor
-    fb = np.broadcast_to(np.asarray(factor_box, dtype=float), (fn.load_bus.size, 2))
+    try:
+        pq_box = np.asarray(pq_box, dtype=float).reshape(n_inv, 2, 2)
+        fb = np.broadcast_to(np.asarray(factor_box, dtype=float), (fn.load_bus.size, 2))
+    except (TypeError, ValueError):
+        raise FeederError(f'pq_box must be ({n_inv}, 2, 2) and factor_box (lo, hi) or '
+                          f'(loads, 2) real numbers') from None
+    if not (np.all(np.isfinite(pq_box)) and np.all(np.isfinite(fb))) or np.any(
+            pq_box[:, :, 0] > pq_box[:, :, 1]) or np.any(fb[:, 0] > fb[:, 1]):
+        raise FeederError('every box must be finite [low, high] with low <= high')
     centre_pq = pq_box.mean(axis=2)
     half_pq = 0.5 * (pq_box[:, :, 1] - pq_box[:, :, 0])
     s_c = fn.injections(centre_pq, fb.mean(axis=1))

@@ -70,7 +70,10 @@ def check_dispatch(fn: FeederNetwork, shares, factor_box=None) -> NetworkCheck:
     Raises FeederError for a shares array of the wrong shape or non-finite values, or a
     box the enclosure cannot close (:class:`inv_feeder.bounds.BoundError`).
     """
-    sh = np.asarray(shares, dtype=float)
+    try:
+        sh = np.asarray(shares, dtype=float)
+    except (TypeError, ValueError):
+        raise FeederError(f'shares must be {fn.inv_bus.size} finite [P, Q] pairs') from None
     if sh.shape != (fn.inv_bus.size, 2) or not np.all(np.isfinite(sh)):
         raise FeederError(f'shares must be {fn.inv_bus.size} finite [P, Q] pairs, got shape '
                           f'{sh.shape}')
@@ -143,8 +146,13 @@ def feeder_dispatch(fn: FeederNetwork, certified, total, current, *, bisect_step
         Load factors the network check covers (default: the profile's range).
     """
     t0 = time.perf_counter()
-    total = np.asarray(total, dtype=float)
-    current = np.asarray(current, dtype=float)
+    try:
+        total = np.asarray(total, dtype=float).reshape(2)
+        current = np.asarray(current, dtype=float).reshape(2)
+    except (TypeError, ValueError):
+        raise FeederError('total and current must be [P, Q] pairs of real numbers') from None
+    if not (np.all(np.isfinite(total)) and np.all(np.isfinite(current))):
+        raise FeederError('total and current must be finite')
     trials = 1
     shares, reached, why = certified(total)
     if shares is None:
@@ -205,8 +213,13 @@ def opf_max_total(fn: FeederNetwork, factors) -> dict:
     Returns ``{'converged': bool, 'total_p': W, 'p': (N,) W, 'q': (N,) var}``.
     """
     import pandas as pd
+    try:
+        f = np.broadcast_to(np.asarray(factors, dtype=float), (len(fn.net.load),))
+    except (TypeError, ValueError):
+        raise FeederError('load factors must be a number or one per load') from None
+    if not np.all(np.isfinite(f)) or np.any(f < 0.0):
+        raise FeederError('load factors must be finite and >= 0')
     net = copy.deepcopy(fn.net)
-    f = np.broadcast_to(np.asarray(factors, dtype=float), (len(net.load),))
     net.load['scaling'] = net.load['scaling'].to_numpy(float) * f
     lim = fn.feeder.limits
     net.bus['min_vm_pu'] = lim.vm_pu[0]

@@ -126,8 +126,24 @@ class FeederNetwork:
     def injections(self, pq, factors) -> np.ndarray:
         """Bus injections ``s`` (B, n) complex pu from inverter powers ``pq`` (B, N, 2) or
         (N, 2) in W, var (each inverter's, before ``units``) and load factors (B, loads)
-        or (loads,) or a scalar."""
-        pq = np.asarray(pq, dtype=float)
+        or (loads,) or a scalar. FeederError for other shapes or non-finite values."""
+        n = self.inv_bus.size
+        try:
+            pq = np.asarray(pq, dtype=float)
+            fa = np.asarray(factors, dtype=float)
+        except (TypeError, ValueError):
+            raise FeederError(f'inverter powers must be real numbers of shape (N={n}, 2) or '
+                              f'(B, {n}, 2), load factors real numbers') from None
+        if pq.ndim not in (2, 3) or pq.shape[-2:] != (n, 2):
+            raise FeederError(f'inverter powers must have shape ({n}, 2) or (B, {n}, 2), got '
+                              f'{pq.shape}')
+        if not (np.all(np.isfinite(pq)) and np.all(np.isfinite(fa))):
+            raise FeederError('inverter powers and load factors must be finite')
+        try:
+            np.broadcast_to(fa, (pq.shape[0] if pq.ndim == 3 else 1, self.load_bus.size))
+        except ValueError:
+            raise FeederError(f'load factors must broadcast to (B, loads={self.load_bus.size}), '
+                              f'got shape {fa.shape}') from None
         batch = pq.ndim == 3
         pq = pq.reshape((-1,) + pq.shape[-2:])
         f = np.broadcast_to(np.asarray(factors, dtype=float),
@@ -142,8 +158,15 @@ class FeederNetwork:
     # -- power flow ----------------------------------------------------------------------
     def solve(self, s) -> Flow:
         """Power flow at injections ``s`` ((n,) or (B, n) complex pu); FeederError if the
-        fixed point does not converge (no operating point near nominal: collapse)."""
-        s = np.atleast_2d(np.asarray(s, dtype=complex))
+        fixed point does not converge (no operating point near nominal: collapse), or for
+        a shape other than (n,) / (B, n) or non-finite values."""
+        try:
+            s = np.atleast_2d(np.asarray(s, dtype=complex))
+        except (TypeError, ValueError):
+            raise FeederError('injections must be complex numbers of shape (n,) or (B, n)') from None
+        if s.ndim != 2 or s.shape[1] != self.n or not np.all(np.isfinite(s)):
+            raise FeederError(f'injections must be finite, of shape ({self.n},) or (B, {self.n}), '
+                              f'got {s.shape}')
         sl = s[:, self.others]
         v = np.tile(self.w, (s.shape[0], 1))
         zt = self.Z.T
@@ -253,10 +276,15 @@ def pandapower_flow(fn: FeederNetwork, pq, factors) -> dict:
     :meth:`FeederNetwork.solve`): inverters as static generators, loads scaled.
 
     Returns ``{'vm_pu': {bus name: pu}, 'inverter_vg': (N,) V, 'line_loading': (lines,) %,
-    'trafo_loading': (trafos,) %}``. FeederError if it does not converge.
+    'trafo_loading': (trafos,) %}``. FeederError if it does not converge, or for the
+    inputs :meth:`FeederNetwork.injections` refuses (one operating point: ``pq`` (N, 2)).
     """
-    net = copy.deepcopy(fn.net)
+    fn.injections(pq, factors)
     pq = np.asarray(pq, dtype=float)
+    if pq.ndim != 2:
+        raise FeederError(f'pandapower_flow recomputes one operating point: pq (N, 2), got '
+                          f'{pq.shape}')
+    net = copy.deepcopy(fn.net)
     f = np.broadcast_to(np.asarray(factors, dtype=float), (len(net.load),))
     net.load['scaling'] = net.load['scaling'].to_numpy(float) * f
     import pandas as pd
