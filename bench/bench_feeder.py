@@ -11,7 +11,8 @@ Run: ``./run bench feeder [--n 6 12 24] [--grid 41]`` (``./run exec python bench
    :func:`inv_fleet.dispatch.dispatch` under the feeder bounds) of an achievable total
    (2 % of the fleet's P capacity) and of the full capacity (bisection).
 3. Admitted fraction per inverter (``achievable_mask``, mode sampled, from rest, over the
-   paper's domain) with its feeder bounds against the box 105.6-114.4 V.
+   paper's domain) with its feeder bounds against the box 105.6-114.4 V, on CIGRE LV and
+   on Kerber's rural cable network 1.
 4. The largest deliverable P total of the six-inverter feeder at the lightest load
    (Q total 0): pandapower's OPF (no transient limit, Q free), the feeder-aware dispatch
    (feeder bounds + network check), the box-bounded certificates of today (no network).
@@ -41,6 +42,7 @@ from inv_fleet.fleet_model import FleetModel, Unit
 
 ROOT = Path(__file__).resolve().parents[1]
 CIGRE = ROOT / 'ros_ws/src/inv_feeder/feeders/cigre_lv.yaml'
+KERBER = ROOT / 'ros_ws/src/inv_feeder/feeders/kerber_landnetz_kabel_1.yaml'
 BOX = PlantParams()
 
 
@@ -120,8 +122,8 @@ def dispatch_time(ns):
 
 
 def admitted(fn, grid_n):
-    print('\n3. admitted fraction per inverter (mode sampled, from rest, paper domain '
-          f'{grid_n} x {grid_n})')
+    print(f'\n3. admitted fraction per inverter, {fn.feeder.name} (mode sampled, from rest, '
+          f'paper domain {grid_n} x {grid_n})')
     dom = paper_domain(p_range=(0.0, 8000.0, grid_n), q_range=(-2500.0, 200.0, grid_n))
     b = inverter_bounds(fn)
     box = achievable_mask(BOX, dom, (0.0, 0.0), DEFAULT_GAIN, ts=DEFAULT_TS).mean()
@@ -170,6 +172,7 @@ def main(argv=None):
     solves(fn)
     dispatch_time(args.n)
     admitted(fn, args.grid)
+    admitted(build(parse_feeder(yaml.safe_load(KERBER.read_text()))), args.grid)
     deliverable(fn)
     return 0
 
