@@ -72,3 +72,17 @@ def test_bounds_reach_the_fleet_file(fn):
     for spec, lo, hi in zip(fleet.inverters, b.vg_min, b.vg_max):
         assert spec.params.vg_min == lo and spec.params.vg_max == hi, spec
         assert lo <= spec.grid['vg'] <= hi, (spec.grid, lo, hi)
+
+
+def test_fleet_file_command_writes_a_fleet_the_fleet_reads(tmp_path, capsys):
+    from inv_feeder.fleet_file import main
+    from inv_fleet.fleet import load_fleet
+    out = tmp_path / 'fleet.yaml'
+    assert main([str(FEEDER), '--out', str(out), '--ts', '0.001']) == 0
+    fleet = load_fleet(out)
+    assert len(fleet) == 6 and all(s.params.vg_min > 105.6 for s in fleet.inverters), fleet
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('feeder: {network: nope}\n')
+    assert main([str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith('error: ') and err.count('\n') == 1 and 'feeder.network' in err, err

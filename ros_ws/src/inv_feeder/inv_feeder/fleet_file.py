@@ -32,3 +32,49 @@ def fleet_document(fn: FeederNetwork, bounds: InverterBounds, *, ts: float | Non
     if ts is not None:
         top['ts'] = float(ts)
     return {'fleet': top}
+
+
+def main(argv=None) -> int:
+    """``python -m inv_feeder.fleet_file FEEDER.yaml [--out FLEET.yaml] [--ts S]``: the fleet
+    file of a feeder, every inverter's plant with its feeder V_G bounds (exit 2 and one line
+    on a bad feeder)."""
+    import argparse
+    import sys
+
+    import yaml
+
+    from inv_feeder.bounds import inverter_bounds
+    from inv_feeder.feeder import FeederError, load_feeder
+    from inv_feeder.network import build
+
+    ap = argparse.ArgumentParser(prog='python -m inv_feeder.fleet_file',
+                                 description='write the fleet file of a feeder (V_G bounds '
+                                             'from its power flow)')
+    ap.add_argument('feeder', help='feeder YAML (docs/feeder.md)')
+    ap.add_argument('--out', help='fleet YAML to write (default: stdout)')
+    ap.add_argument('--ts', type=float, default=None, help='control period, s')
+    args = ap.parse_args(argv)
+    try:
+        fn = build(load_feeder(args.feeder))
+        doc = fleet_document(fn, inverter_bounds(fn), ts=args.ts)
+    except FeederError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+    text = (f'# fleet of feeder {fn.feeder.name} ({args.feeder}): plant.vg_min / vg_max are '
+            f'its V_G bounds over the\n# capability boxes and the load range '
+            f'(inv_feeder.bounds); grid: the loaded base case\n'
+            + yaml.safe_dump(doc, sort_keys=False))
+    if args.out:
+        try:
+            with open(args.out, 'w') as f:
+                f.write(text)
+        except OSError as exc:
+            print(f'error: {args.out}: cannot write: {exc.strerror or exc}', file=sys.stderr)
+            return 2
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
