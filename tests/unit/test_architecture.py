@@ -32,9 +32,10 @@ ALLOWED = {
     'inv_fleet': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth'},
     'inv_view': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_bag'},
     'inv_feeder': set(),
+    'inv_grid': {'inv_core', 'inv_ros', 'inv_feeder'},
 }
 #: Packages with a node of their own: none of them imports another.
-NODE_PACKAGES = {'inv_sim', 'inv_controller', 'inv_admission', 'inv_fleet', 'inv_view'}
+NODE_PACKAGES = {'inv_sim', 'inv_controller', 'inv_admission', 'inv_fleet', 'inv_view', 'inv_grid'}
 #: Packages that must not touch ROS at all (pure Python + numpy/scipy/cvxpy/cryptography).
 ROS_FREE = {'inv_core', 'inv_certificate', 'inv_auth', 'inv_analysis', 'inv_feeder'}
 

@@ -1,0 +1,148 @@
+"""Grid node: the feeder's power flow in the loop (logic: :mod:`inv_feeder.feeder_grid`).
+
+Parameters: ``feeder`` (the feeder YAML, docs/feeder.md), ``period_steps`` (M: a solve every
+M control steps; 100 = the default grid period 0.1 s at ts = 1 ms), ``rate`` (the declared
+``grid.rate``, V/s: V_G moves by at most ``rate x ts`` per step between solves).
+
+Lockstep. The node counts steps: for step ``k`` it waits for the measurement of step ``k``
+of every inverter of the feeder (``/<name>/measurement``), then calls
+``FeederGrid.step(k, P_Q)`` (a solve when ``k % M == 0``) and publishes, per inverter,
+``/<name>/grid_vg`` (``inv_interfaces/Measurement``: ``step`` k, ``ts``, ``p``, ``q`` the
+inverter's P, Q the grid used, ``vg`` its V_G for step k + 1; the other fields 0), and at
+each solve the bus voltages ``bus_vm`` (``std_msgs/Float64MultiArray``, case bus
+order) . Once a second ``/diagnostics`` (``<namespace>/grid: power flow``): solves, mean
+and largest solve time, the extreme bus voltages of the last solve.
+
+Not yet wired: the simulators do not take ``grid_vg`` (their V_G is their own profile);
+docs/feeder.md, "Not done yet".
+"""
+
+from __future__ import annotations
+
+import math
+
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from std_msgs.msg import Float64MultiArray
+
+from inv_core import ParamSpec
+from inv_core.defaults import DEFAULT_TS
+from inv_feeder.bounds import inverter_bounds
+from inv_feeder.feeder import FeederError, load_feeder
+from inv_feeder.feeder_grid import FeederGrid
+from inv_feeder.network import build
+from inv_interfaces.msg import Measurement
+from inv_ros import topics
+from inv_ros.guard import guarded
+from inv_ros.nodemain import run_node
+from inv_ros.rosparam import declare
+
+__all__ = ['GridNode', 'SPECS', 'GRID_VG', 'BUS_VM', 'main']
+
+#: Relative names of what the node publishes.
+GRID_VG = 'grid_vg'
+BUS_VM = 'bus_vm'
+
+SPECS = (
+    ParamSpec('feeder', '', 'feeder description (YAML, docs/feeder.md)', read_only=True),
+    ParamSpec('period_steps', 100, 'control steps between power-flow solves', 'steps', 1,
+              2 ** 31 - 1, read_only=True),
+    ParamSpec('ts', DEFAULT_TS, 'control period', 's', 1e-6, 1.0, read_only=True),
+    ParamSpec('rate', math.inf, 'largest |dV_G/dt| published between solves (.inf: none)',
+              'V/s', read_only=True),
+)
+
+
+class GridNode(Node):
+    """Thin ROS wrapper around :class:`inv_feeder.feeder_grid.FeederGrid` (lockstep)."""
+
+    def __init__(self, *, context=None, namespace: str = '/feeder', parameter_overrides=None,
+                 cli_args=None) -> None:
+        super().__init__('grid', namespace=namespace, context=context,
+                         parameter_overrides=parameter_overrides, cli_args=cli_args)
+        v = declare(self, SPECS)
+        if not v['feeder']:
+            raise ValueError('inv_grid: parameter feeder (the feeder YAML) is required')
+        if not (v['rate'] > 0.0):
+            raise ValueError(f'inv_grid: rate must be > 0 V/s (.inf: none), got {v["rate"]!r}')
+        try:
+            fn = build(load_feeder(v['feeder']))
+            self.bounds = inverter_bounds(fn)
+            self.grid = FeederGrid(fn, int(v['period_steps']), float(v['ts']), float(v['rate']))
+        except FeederError as exc:
+            raise ValueError(f'inv_grid: {exc}') from None
+        self.fn = fn
+        self.names = fn.feeder.names
+        self.ts = float(v['ts'])
+        self.next_step = 0
+        self._latest = {n: {} for n in self.names}     # name -> {step: (p, q)}
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                         history=HistoryPolicy.KEEP_LAST)
+        self._pubs = {}
+        for n in self.names:
+            ns = '/' + n
+            self.create_subscription(
+                Measurement, topics.qualified(ns, topics.MEASUREMENT),
+                guarded(self, f'measurement of {n}', lambda m, n=n: self._on_measurement(n, m)),
+                qos)
+            self._pubs[n] = self.create_publisher(Measurement, topics.qualified(ns, GRID_VG),
+                                                  qos)
+        self._pub_bus = self.create_publisher(Float64MultiArray, BUS_VM, qos)
+        self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics',
+                                               QoSProfile(depth=100))
+        self.create_timer(1.0, guarded(self, 'diagnostics', self._publish_diagnostics))
+        self.get_logger().info(
+            f'feeder {fn.feeder.name} ({fn.feeder.network}): {len(self.names)} inverters, a '
+            f'solve every {v["period_steps"]} steps, rate {v["rate"]:g} V/s; V_G bounds '
+            + ', '.join(f'{n} {lo:.2f}-{hi:.2f} V' for n, lo, hi in
+                        zip(self.names, self.bounds.vg_min, self.bounds.vg_max)))
+
+    def _on_measurement(self, name: str, msg) -> None:
+        k = int(msg.step)
+        if k < self.next_step or not (math.isfinite(msg.p) and math.isfinite(msg.q)):
+            return
+        self._latest[name][k] = (float(msg.p), float(msg.q))
+        while all(self.next_step in self._latest[n] for n in self.names):
+            self._advance(self.next_step)
+
+    def _advance(self, k: int) -> None:
+        pq = [self._latest[n].pop(k) for n in self.names]
+        for n in self.names:                           # drop anything older
+            for old in [s for s in self._latest[n] if s < k]:
+                del self._latest[n][old]
+        solves = self.grid.solves
+        vg = self.grid.step(k, pq)
+        stamp = self.get_clock().now().to_msg()
+        for n, (p, q), x in zip(self.names, pq, vg):
+            m = Measurement()
+            m.header.stamp = stamp
+            m.step = k
+            m.ts = self.ts
+            m.p, m.q, m.vg = p, q, float(x)
+            self._pubs[n].publish(m)
+        if self.grid.solves != solves:
+            self._pub_bus.publish(Float64MultiArray(data=[float(x) for x in self.grid.bus_vm]))
+        self.next_step = k + 1
+
+    def _publish_diagnostics(self) -> None:
+        d = self.grid.diagnostics()
+        st = DiagnosticStatus()
+        st.level = DiagnosticStatus.OK
+        st.name = f'{self.get_namespace().rstrip("/")}/grid: power flow'
+        st.hardware_id = self.fn.feeder.name
+        st.message = (f'{d["solves"]} solves, mean {1e3 * d["solve_mean_s"]:.3f} ms, '
+                      f'max {1e3 * d["solve_max_s"]:.3f} ms')
+        st.values = [KeyValue(key=k, value=f'{val:g}') for k, val in d.items()]
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [st]
+        self._pub_diag.publish(arr)
+
+
+def main(args=None) -> int:
+    return run_node(GridNode, args, specs=SPECS, name='grid')
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
