@@ -146,11 +146,11 @@ def enclosure(fn: FeederNetwork, s_center, gens) -> Enclosure:
     for _ in range(_MAX_ITER):
         if np.any(eps >= a):
             break
-        new = lin + rem(eps)
-        if np.all(new <= eps):
+        grown = lin + rem(eps)
+        if np.all(grown <= eps):
             ok = True
             break
-        eps = np.maximum(new, eps) * (1.0 + 1e-9) + 1e-15
+        eps = np.maximum(grown, eps) * (1.0 + 1e-9) + 1e-15
     if not ok:
         raise BoundError(f'feeder {fn.feeder.name}: the injection box is too wide for the '
                          f'enclosure (the fixed-point radius does not close): split it')

@@ -109,8 +109,8 @@ class GridNode(Node):
     def _advance(self, k: int) -> None:
         pq = [self._latest[n].pop(k) for n in self.names]
         for n in self.names:                           # drop anything older
-            for old in [s for s in self._latest[n] if s < k]:
-                del self._latest[n][old]
+            for stale in [s for s in self._latest[n] if s < k]:
+                del self._latest[n][stale]
         solves = self.grid.solves
         vg = self.grid.step(k, pq)
         stamp = self.get_clock().now().to_msg()
