@@ -47,7 +47,7 @@ GRID_KEYS = {
     'amplitude': float, 'frequency': float, 'sigma': float, 'seed': int, 'period': int,
     'hold': str,
 }
-_GRID_KINDS = ('constant', 'step', 'ramp', 'sine', 'random_walk', 'bang_bang')
+_GRID_KINDS = ('constant', 'step', 'ramp', 'sine', 'random_walk', 'bang_bang', 'feeder')
 
 #: Largest fleet a file may describe.
 MAX_INVERTERS = 256

@@ -13,8 +13,8 @@ each solve the bus voltages ``bus_vm`` (``std_msgs/Float64MultiArray``, case bus
 order) . Once a second ``/diagnostics`` (``<namespace>/grid: power flow``): solves, mean
 and largest solve time, the extreme bus voltages of the last solve.
 
-Not yet wired: the simulators do not take ``grid_vg`` (their V_G is their own profile);
-docs/feeder.md, "Not done yet".
+A simulator with ``grid.kind: feeder`` takes ``grid_vg`` of step k as its V_G of step
+k + 1 and, in lockstep, waits for it as for its command.
 """
 
 from __future__ import annotations
@@ -40,8 +40,8 @@ from inv_ros.rosparam import declare
 
 __all__ = ['GridNode', 'SPECS', 'GRID_VG', 'BUS_VM', 'main']
 
-#: Relative names of what the node publishes.
-GRID_VG = 'grid_vg'
+#: Relative names of what the node publishes (grid_vg: in each inverter's namespace).
+GRID_VG = topics.GRID_VG
 BUS_VM = 'bus_vm'
 
 SPECS = (

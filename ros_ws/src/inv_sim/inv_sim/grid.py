@@ -33,7 +33,7 @@ __all__ = ['PROFILES', 'GridProfileConfig', 'GridProfile', 'validate_profile',
            'MeasurementNoise', 'worst_grid_voltage']
 
 PROFILES = ('constant', 'step', 'ramp', 'sine', 'random_walk', 'bang_bang', 'adversarial',
-            'fault')
+            'fault', 'feeder')
 
 
 
@@ -42,7 +42,8 @@ class GridProfileConfig:
     """Profile parameters (volts, steps, hertz).
 
     kind : one of :data:`PROFILES`
-    vg : constant value; the value before the step; ramp start; sine mean; walk start
+    vg : constant value; the value before the step; ramp start; sine mean; walk start;
+        feeder: the value until the grid node's first (``feed``)
     vg2 : the value after the step; ramp end (V)
     at_step : step of the step change; ramp start step
     end_step : ramp end step
@@ -141,6 +142,15 @@ class GridProfile:
         self._last = None             # (step, V_G) last value returned by the base profile
         self._offset = None           # offset (V^2) of the last command applied
         self.limits = None            # (u_min, u_max) for the adversarial profile
+        self._fed = {}                # feeder: step -> V_G given by the grid node
+
+    def feed(self, k: int, vg: float) -> None:
+        """Feeder profile: the grid node's V_G (V) for step ``k`` (and after, until the next)."""
+        self._fed[int(k)] = float(vg)
+
+    def fed(self, k: int) -> bool:
+        """Feeder profile: whether the grid node's V_G for step ``k`` arrived."""
+        return int(k) in self._fed
 
     def observe_offset(self, w1: float, w2: float) -> None:
         """The offset ``u - [V_G^2, 0]`` (V^2) of the command just applied (adversarial)."""
@@ -215,6 +225,14 @@ class GridProfile:
             return c.vg + c.amplitude * math.sin(2.0 * math.pi * c.frequency * k * self.ts)
         if c.kind == 'random_walk':
             return self._random_walk(k)
+        if c.kind == 'feeder':
+            known = [s for s in self._fed if s <= k]
+            if not known:
+                return c.vg
+            last = max(known)
+            for s in [s for s in self._fed if s < last]:
+                del self._fed[s]
+            return self._fed[last]
         # bang_bang
         return self.vg_max if (k // c.period) % 2 == 0 else self.vg_min
 

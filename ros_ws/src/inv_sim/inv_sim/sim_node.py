@@ -248,6 +248,13 @@ class SimNode(Node):
         self._clock = self.get_clock()
         self.create_subscription(Command, topics.COMMAND,
                                  guarded(self, 'command', self._on_command), qos, raw=True)
+        # grid.kind feeder: V_G of step k+1 is the grid node's grid_vg of step k; in lockstep
+        # the step waits for it as for its command (docs/feeder.md)
+        self._feeder = self.sim.grid.cfg.kind == 'feeder'
+        self._pending = None          # feeder, lockstep: (u_p, u_q, certificate id, step)
+        if self._feeder:
+            self.create_subscription(Measurement, topics.GRID_VG,
+                                     guarded(self, 'grid_vg', self._on_grid_vg), qos)
         self.create_service(Trigger, '~/restart', guarded(self, 'restart', self._on_restart,
                                                           self._refuse_restart))
         self.add_on_set_parameters_callback(guarded(
@@ -349,6 +356,9 @@ class SimNode(Node):
             if not self._awaiting or step != self.sim.step:
                 self.stale_commands += 1
                 return
+            if self._feeder and not self.sim.grid.fed(step + 1):
+                self._pending = (u_p, u_q, certificate_id, step)
+                return
             self._awaiting = False
             self._publish_truth(self.sim.apply(u_p, u_q), certificate_id)
             self._advance()
@@ -358,6 +368,20 @@ class SimNode(Node):
             self._silent = False
             if self.schedule.running and step == self.sim.step:
                 self._service(from_command=True)
+
+    def _on_grid_vg(self, msg) -> None:
+        if not math.isfinite(msg.vg) or msg.vg <= 0.0:
+            self.get_logger().warning(f'ignored grid_vg {msg.vg!r} for step {msg.step}',
+                                      throttle_duration_sec=1.0)
+            return
+        self.sim.grid.feed(int(msg.step) + 1, float(msg.vg))
+        pend = self._pending
+        if pend is not None and self._awaiting and pend[3] == self.sim.step \
+                and self.sim.grid.fed(pend[3] + 1):
+            self._pending = None
+            self._awaiting = False
+            self._publish_truth(self.sim.apply(pend[0], pend[1]), pend[2])
+            self._advance()
 
     @property
     def timing(self) -> dict:
