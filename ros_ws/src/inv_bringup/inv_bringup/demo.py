@@ -109,6 +109,10 @@ def main(argv=None) -> int:
     if args_ and not args_[0].startswith('-') and is_fleet_scenario(args_[0]):
         from inv_bringup.fleet_suite import main as fleet_main    # a fleet scenario
         return fleet_main(args_)
+    from inv_bringup.feeder_demo import is_feeder_scenario
+    if args_ and not args_[0].startswith('-') and is_feeder_scenario(args_[0]):
+        from inv_bringup.feeder_demo import main as feeder_main   # a fleet on a feeder
+        return feeder_main(args_)
     from inv_bringup.scenario import default_scenario_path, load_scenario
     ap = argparse.ArgumentParser(prog='./run demo', description=__doc__.splitlines()[0])
     ap.add_argument('scenario', nargs='?', help='scenario YAML (default: the shipped default)')

@@ -91,7 +91,9 @@ class GridNode(Node):
         self._pub_bus = self.create_publisher(Float64MultiArray, BUS_VM, qos)
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                QoSProfile(depth=100))
-        self.create_timer(1.0, guarded(self, 'diagnostics', self._publish_diagnostics))
+        self.diagnostics_published = 0
+        self.diagnostics_timer = self.create_timer(
+            1.0, guarded(self, 'diagnostics', self._publish_diagnostics))
         self.get_logger().info(
             f'feeder {fn.feeder.name} ({fn.feeder.network}): {len(self.names)} inverters, a '
             f'solve every {v["period_steps"]} steps, rate {v["rate"]:g} V/s; V_G bounds '
@@ -138,6 +140,7 @@ class GridNode(Node):
         arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [st]
         self._pub_diag.publish(arr)
+        self.diagnostics_published += 1
 
 
 def main(args=None) -> int:
