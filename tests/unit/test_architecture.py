@@ -29,7 +29,7 @@ ALLOWED = {
     'inv_sim': {'inv_core', 'inv_ros', 'inv_auth'},
     'inv_controller': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth'},
     'inv_admission': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth'},
-    'inv_fleet': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth'},
+    'inv_fleet': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth', 'inv_feeder'},
     'inv_view': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_bag'},
     'inv_feeder': set(),
     'inv_grid': {'inv_core', 'inv_ros', 'inv_feeder'},

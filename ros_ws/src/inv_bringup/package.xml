@@ -18,6 +18,8 @@
   <exec_depend>inv_ros</exec_depend>
   <exec_depend>inv_bag</exec_depend>
   <exec_depend>inv_analysis</exec_depend>
+  <exec_depend>inv_feeder</exec_depend>
+  <exec_depend>inv_grid</exec_depend>
   <exec_depend>domain_coordinator</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>

@@ -9,6 +9,7 @@
   <exec_depend>inv_core</exec_depend>
   <exec_depend>inv_auth</exec_depend>
   <exec_depend>inv_certificate</exec_depend>
+  <exec_depend>inv_feeder</exec_depend>
   <exec_depend>inv_interfaces</exec_depend>
   <exec_depend>inv_ros</exec_depend>
   <exec_depend>rclpy</exec_depend>

@@ -113,8 +113,8 @@ def run(feeder_file, period_steps, scn, bag: Path, fleet_file: Path, *, log=prin
         ex.add_node(grid)
         spin = SpinThread(ex, name='feeder-grid').start()
         rows = []
-        with FleetSuite(fleet_file, record=bag, switch_steps=scn.switch_steps,
-                        context=ctx) as fs:
+        with FleetSuite(fleet_file, record=bag, switch_steps=scn.switch_steps, context=ctx,
+                        dispatcher_params=[Parameter('feeder', value=str(feeder_file))]) as fs:
             t0 = time.perf_counter()
             for rq in scn.requests:
                 fs.run_to(rq.at_step)

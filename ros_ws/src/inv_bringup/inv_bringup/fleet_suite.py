@@ -133,11 +133,14 @@ class FleetSuite:
         The controllers' window for a setpoint's signature (s; default theirs, 1 s). In
         lockstep the time from signing to arrival is the machine's, not the loop's: a test
         that holds a signed setpoint while it does other work sets the window it needs.
+    dispatcher_params : sequence of rclpy Parameter
+        Extra parameters of the dispatcher (the feeder demo's ``feeder``).
     """
 
     def __init__(self, fleet_file, *, record=None, switch_steps: int = 30,
                  executor: str = 'events', context=None, timeout: float = 60.0,
-                 auth=None, setpoint_max_lateness: float | None = None) -> None:
+                 auth=None, setpoint_max_lateness: float | None = None,
+                 dispatcher_params=()) -> None:
         import rclpy
         from rclpy.parameter import Parameter
 
@@ -211,7 +214,8 @@ class FleetSuite:
             self.dispatcher = DispatcherNode(context=context, parameter_overrides=[
                 Parameter('fleet_file', value=str(fleet_file)),
                 Parameter('max_measurement_age', value=3600.0),
-                Parameter('switch_steps', value=int(switch_steps))] + kdir)
+                Parameter('switch_steps', value=int(switch_steps))] + kdir
+                + list(dispatcher_params))
             ex = make_executor(executor, context)
             for n in self.nodes:
                 ex.add_node(n)

@@ -54,6 +54,7 @@ from inv_ros.spin import SpinThread
 
 from inv_fleet import commit as tpc
 from inv_fleet.dispatch import dispatch, with_bound
+from inv_feeder.feeder import FeederError
 from inv_fleet.fleet_model import DispatchError, FleetModel, Unit
 from inv_fleet.fleet import FleetError, load_fleet
 
@@ -67,6 +68,9 @@ MAX_TOTAL = 1e8
 
 SPECS = (
     ParamSpec('fleet_file', '', 'fleet description (YAML, docs/fleet.md)', read_only=True),
+    ParamSpec('feeder', '', 'feeder description (YAML, docs/feeder.md): every split must also '
+              'keep the feeder\'s buses, lines and transformers within limits ("" = none)',
+              read_only=True),
     ParamSpec('call_timeout', 2.0, "bound on each inverter admission's answer", 's', 1e-3,
               600.0),
     ParamSpec('max_measurement_age', 0.5, 'refuse when an inverter\'s latest measurement is '
@@ -164,6 +168,17 @@ class DispatcherNode(Node):
         self.fleet_auth = _fleet_verifier(v, self.sign_key, self.get_namespace())
         self.model = FleetModel([Unit(s.params, s.gain, self.fleet.ts)
                                  for s in self.fleet.inverters])
+        self.feeder = None
+        if v['feeder']:
+            from inv_feeder.feeder import load_feeder
+            from inv_feeder.network import build
+            try:
+                self.feeder = build(load_feeder(v['feeder']))
+            except FeederError as exc:
+                raise ValueError(f'inv_fleet: {exc}') from None
+            if self.feeder.feeder.names != self.fleet.names:
+                raise ValueError(f'inv_fleet: the feeder\'s inverters {list(self.feeder.feeder.names)} '
+                                 f'are not the fleet\'s {list(self.fleet.names)}')
         self._latest = {s.name: None for s in self.fleet.inverters}
         self.requests = 0
         #: wall times (s) of the last request's parts: search_s (split search + certify),
@@ -473,7 +488,11 @@ class DispatcherNode(Node):
             # answers are on the way (dry run), or after the search (commit, unachievable)
             d = dispatch(self.model, x0s, [p, q], bound=False, names=self.fleet.names,
                          budget_s=budget if budget > 0 else None, plan=bool(request.plan))
-        except DispatchError as exc:
+            if self.feeder is not None:
+                from inv_fleet.network_cut import network_cut
+                d = network_cut(self.feeder, self.model, x0s, d, names=self.fleet.names,
+                                budget_s=budget if budget > 0 else None)
+        except (DispatchError, FeederError) as exc:
             response.refused, response.error = True, str(exc)
             return
         want_bound = bool(self._values['bound'])
