@@ -19,7 +19,8 @@ the fleet's (:func:`inv_bringup.fleet_suite.report`: 0 violations under admitted
 every message recorded) and the feeder's, from the bag: at every solve step ``k`` (at most
 ``MAX_CHECKS`` of them, evenly spaced) pandapower's own power flow at the recorded P, Q of
 step ``k`` and the profile's load factors gives each inverter's V_G of step ``k + 1`` within
-``TOL_V`` of the recorded one, and every bus within the feeder's band.
+``TOL_V`` of the recorded one, the recorded V_G is held between solves, and every bus is
+within the feeder's band.
 """
 
 from __future__ import annotations
@@ -177,8 +178,16 @@ def verify_feeder(fn, fleet, bag, steps: int, period_steps: int, *, out=sys.stdo
         ok &= good
         p(f'  {k:>5} {err:>29.2e} {f"{vm.min():.4f}..{vm.max():.4f}":>19}  '
           f'{"yes" if good else "NO"}')
+    # between solves the grid node holds V_G (rate inf): every recorded step is explained
+    moved = [(n, k) for n in names for k in range(1, steps + 1)
+             if k in rec[n] and k - 1 in rec[n] and (k - 1) % period_steps != 0
+             and rec[n][k][2] != rec[n][k - 1][2]]
+    if moved:
+        ok = False
+        p(f'  V_G changed between solves at {len(moved)} steps, first {moved[0]}')
     p(f'feeder verification: {"PASSED" if ok else "FAILED"} (recorded V_G = pandapower within '
-      f'{TOL_V:g} V at {len(pick)} solves, every bus in {lo:g}-{hi:g} pu)')
+      f'{TOL_V:g} V at {len(pick)} solves and held between solves, every bus in '
+      f'{lo:g}-{hi:g} pu)')
     return ok
 
 
