@@ -32,19 +32,22 @@ ALLOWED = {
     'inv_control': {'inv_core', 'inv_certificate', 'inv_auth'},
     'inv_controller': {'inv_core', 'inv_control', 'inv_ros', 'inv_auth'},
     'inv_admission': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth'},
-    'inv_fleet': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth'},
+    'inv_fleet': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth', 'inv_feeder'},
     'inv_view': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_bag'},
     'inv_sunspec': {'inv_core'},
     'inv_device': {'inv_core', 'inv_sunspec'},
     'inv_driver': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth', 'inv_sunspec',
                    'inv_control'},
+    'inv_feeder': set(),
+    'inv_grid': {'inv_core', 'inv_ros', 'inv_feeder'},
 }
 #: Packages with a node of their own: none of them imports another.
 NODE_PACKAGES = {'inv_sim', 'inv_controller', 'inv_admission', 'inv_fleet', 'inv_view',
-                 'inv_driver'}
+                 'inv_driver', 'inv_grid'}
 #: Packages that must not touch ROS at all (pure Python + numpy/scipy/cvxpy/cryptography).
 ROS_FREE = {'inv_core', 'inv_certificate', 'inv_auth', 'inv_control', 'inv_analysis',
-            'inv_sunspec', 'inv_device', 'inv_identify'}
+            'inv_sunspec', 'inv_device', 'inv_identify',
+            'inv_feeder'}
 
 GRAPH = ig.graph()
 

@@ -25,11 +25,11 @@ __all__ = ['main']
 #: it takes for each (its package, its executable). The one table (``run`` defers to it).
 NODES = {'sim': ('inv_sim', 'sim_node'), 'controller': ('inv_controller', 'controller_node'),
          'admission': ('inv_admission', 'admission_node'), 'recorder': ('inv_bag', 'recorder_node'),
-         'driver': ('inv_driver', 'driver_node')}
+         'driver': ('inv_driver', 'driver_node'), 'grid': ('inv_grid', 'grid_node')}
 ALIASES = {'inv_sim': 'sim', 'sim_node': 'sim', 'inv_controller': 'controller',
            'controller_node': 'controller', 'inv_admission': 'admission',
            'admission_node': 'admission', 'recorder_node': 'recorder', 'inv_driver': 'driver',
-           'driver_node': 'driver'}
+           'driver_node': 'driver', 'inv_grid': 'grid', 'grid_node': 'grid'}
 
 
 def _take(args: list, flag: str):
