@@ -33,6 +33,7 @@ import numpy as np
 from scipy.optimize import differential_evolution
 
 from inv_core import PlantParams, as_gain, closed_loop_matrix, discretise
+from inv_certificate.certificate import CertificateError, achievable_mask
 
 __all__ = [
     'LoopPerformance',
@@ -207,7 +208,6 @@ def make_score(params: PlantParams, x_refs, x0=(0.0, 0.0), *, ts: float = 1e-3,
     (vectorised over the setpoints). A gain that does not stabilise the loop
     scores 0 (the certificate refuses it: no setpoint is achievable).
     """
-    from inv_certificate.certificate import CertificateError, achievable_mask
 
     x_refs = np.atleast_2d(np.asarray(x_refs, dtype=float))
     x0 = np.asarray(x0, dtype=float)

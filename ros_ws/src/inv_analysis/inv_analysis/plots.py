@@ -14,6 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from inv_certificate import achievable_mask
+from inv_certificate.domain import paper_domain
+from inv_certificate.plan import plan_transition
+from inv_certificate.trajectory import voltage_envelope
+
 __all__ = ['VERDICT_STYLE', 'RegionRequest', 'Zoom', 'plot_region', 'plot_timeseries',
            'region_figure', 'timeseries_figure',
            'zoom_for', 'text_overlaps', 'in_drawn_domain', 'SUGGESTION_MARGIN']
@@ -141,7 +146,6 @@ PLAN_STRIDE = 6
 def _planned_points(params, pts, x0, gain, ts):
     """The points of ``pts`` (every :data:`PLAN_STRIDE`-th) that ``plan_transition``
     reaches from ``x0`` at rest with a verified plan, shape (n, 2)."""
-    from inv_certificate.plan import plan_transition
     got = [p for p in pts[::PLAN_STRIDE]
            if plan_transition(params, p, x0, gain, ts=ts, suggest=False).admitted]
     return np.array(got, dtype=float).reshape(-1, 2)
@@ -177,8 +181,6 @@ def region_figure(params, gain, ts, requests, *, title=''):
     The region is computed on the paper's domain only (outlined); a request outside it is
     drawn where it is and named in its panel's title as outside the domain (no region is
     computed there: its verdict is its own certificate's)."""
-    from inv_certificate import achievable_mask
-    from inv_certificate.domain import paper_domain
     plt = _plt()
     pts = paper_domain()
     groups = {}
@@ -287,7 +289,6 @@ def zoom_for(number, kind, params, x0, x_ref, gain, ts, start_step, side, witnes
     (the last at ``x_ref``): the envelope is then the plan's, every segment in turn, which
     is what its certificate proved (not the one-step transition to ``x_ref``).
     """
-    from inv_certificate.trajectory import voltage_envelope
     segs = [(0, (x_ref[0], x_ref[1]))] if not segments else \
         [(int(s), (float(v[0]), float(v[1]))) for s, v in segments]
     env = voltage_envelope(params, segs, x0, gain, ts=ts, steps=steps)

@@ -25,6 +25,16 @@ from pathlib import Path
 
 import numpy as np
 
+from inv_analysis.gain_search import (loop_performance, make_score, monte_carlo, pareto_front,
+                                      pareto_sweep)
+from inv_analysis.mpc_baseline import mpc_region, ring_bounds, simulate_mpc, steady_ring_mask
+from inv_certificate.certificate import CertificateError, achievable_mask, certify
+from inv_certificate.domain import paper_domain
+from inv_certificate.paper_sdp import solve_p1_p2
+from inv_core import (PlantParams, closed_loop_matrix, control_input, discretise, inverter_voltage,
+                      plant_step)
+from inv_core.defaults import CONFIG_FILE, load_controller_config
+
 __all__ = ['main', 'load_default_gain', 'simulate_law', 'PAPER_GAIN']
 
 #: The optimum the paper prints (unstable under u = -K e; see DESIGN section 3).
@@ -37,7 +47,6 @@ def _log(msg: str) -> None:
 
 def load_default_gain():
     """The shipped controller gain (2x2), period and file (``inv_core.defaults``)."""
-    from inv_core.defaults import CONFIG_FILE, load_controller_config
     gain, ts = load_controller_config(CONFIG_FILE)
     return np.reshape(gain, (2, 2)), ts, CONFIG_FILE
 
@@ -54,7 +63,6 @@ def simulate_law(params, gain, x_ref, x0, vg, *, ts=1e-3):
     -------
     t : (T,) s;  x : (T + 1, 2) W/var;  u : (T, 2) V^2;  U : (T,) V
     """
-    from inv_core import control_input, discretise, inverter_voltage, plant_step
     disc = discretise(params, ts)
     vg = np.asarray(vg, dtype=float)
     x = np.empty((len(vg) + 1, 2))
@@ -93,7 +101,6 @@ def _region_ax(ax, dom, mask, title, marks=True):
 
 
 def _fig_input_constraint(out, params, plt):
-    from inv_analysis.mpc_baseline import ring_bounds
     r_in, r_out = ring_bounds(params)
     fig, axes = plt.subplots(1, 2, figsize=(9, 4.2))
     th = np.linspace(-0.6, 0.6, 400)
@@ -129,12 +136,6 @@ def main(argv=None) -> int:
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
 
-    from inv_core import PlantParams
-    from inv_certificate.certificate import CertificateError, achievable_mask, certify
-    from inv_certificate.domain import paper_domain
-    from inv_analysis.gain_search import (loop_performance, make_score, monte_carlo,
-                                           pareto_front, pareto_sweep)
-    from inv_analysis.mpc_baseline import mpc_region, simulate_mpc, steady_ring_mask
 
     t_start = time.perf_counter()
     out = Path(args.out)
@@ -154,7 +155,6 @@ def main(argv=None) -> int:
     _log(f'reproduce: {"quick" if quick else "full"} run, {len(dom)} setpoints, out={out}')
 
     # --- sign of the reported gain --------------------------------------------------
-    from inv_core import closed_loop_matrix
     res['eig_A_minus_BK_paper_as_printed'] = [str(np.round(z, 2)) for z in
                                               np.linalg.eigvals(closed_loop_matrix(params, PAPER_GAIN))]
     res['eig_A_minus_BK_paper_negated'] = [str(np.round(z, 2)) for z in
@@ -342,7 +342,6 @@ def main(argv=None) -> int:
         'U_min': float(Ur.min()), 'U_max': float(Ur.max())}
 
     # --- paper mode (P1/P2) and the solver statuses ---------------------------------------
-    from inv_certificate.paper_sdp import solve_p1_p2
     import cvxpy as cp
     rng = np.random.default_rng(seed)
     paper = {}

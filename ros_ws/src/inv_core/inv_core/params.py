@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 from inv_core.checks import real
+from inv_core.paramspec import ParamSpec
 
 __all__ = ['PlantParams', 'PARAM_UNITS', 'PLANT_PARAM_SPECS', 'plant_params_from',
            'plausible_grid_band']
@@ -111,7 +112,6 @@ class PlantParams:
 
 
 def _plant_specs():
-    from inv_core.paramspec import ParamSpec
     d = PlantParams()
     text = {
         'r': 'filter resistance R', 'l': 'filter inductance L',

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import sys
 
+from inv_ros.spin import SpinThread
+
 __all__ = ['run_node', 'serve', 'quiet_interrupts', 'default_executor', 'help_text',
            'STOP_GRACE_S']
 
@@ -120,7 +122,6 @@ def serve(entries, stop=None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
-    from inv_ros.spin import SpinThread
     stop = stop if stop is not None else {}
     made: list = []                      # (thread, node) in creation order
     loop = spin = None

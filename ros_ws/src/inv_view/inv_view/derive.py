@@ -18,6 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from inv_certificate import achievable_mask
+from inv_certificate.domain import paper_domain
+from inv_certificate.plan import plan_transition
+
 __all__ = ['VERDICTS', 'verdict', 'WindowExtremes', 'Window', 'region_grid', 'Region',
            'achievable_region', 'column_outline', 'PlanMap', 'plan_map', 'subgrid_mask']
 
@@ -114,7 +118,6 @@ class WindowExtremes:
 
 def region_grid(n_p: int = 81, n_q: int = 55):
     """The paper domain (``inv_certificate.domain``) on an ``n_p`` x ``n_q`` grid; (N, 2)."""
-    from inv_certificate.domain import paper_domain
     if int(n_p) < 2 or int(n_q) < 2:
         raise ValueError(f'region grid needs >= 2 points per axis, got {n_p} x {n_q}')
     return paper_domain(p_range=(0.0, 8000.0, int(n_p)), q_range=(-2500.0, 200.0, int(n_q)))
@@ -133,7 +136,6 @@ class Region:
 
 def achievable_region(params, points, x0, gain, ts: float) -> Region:
     """Masks of :func:`inv_certificate.achievable_mask` (modes sampled and steady) from x0."""
-    from inv_certificate import achievable_mask
     t0 = time.perf_counter()
     one = achievable_mask(params, points, x0, gain, ts=ts, mode='sampled')
     st = achievable_mask(params, points, x0, gain, ts=ts, mode='steady')
@@ -228,8 +230,6 @@ def plan_map(params, points, x0, gain, ts: float, *, reference=None, evaluate=No
     PlanMap or None
         None only when ``should_stop`` stopped it.
     """
-    from inv_certificate import achievable_mask
-    from inv_certificate.plan import plan_transition
     t0 = time.thread_time()
     pts = np.asarray(points, dtype=float)
     if pts.ndim != 2 or pts.shape[1] != 2:

@@ -7,6 +7,8 @@ import math
 import numpy as np
 
 from inv_certificate.trajectory import voltage_envelope
+from inv_core import PlantParams
+from inv_ros.conversions import params_from_msg
 
 __all__ = ['text_plot', 'certificate_plot']
 
@@ -78,10 +80,8 @@ def certificate_plot(cert, *, segments=None, width: int = 64, height: int = 11) 
     ``[(start_step, [P, Q]), ...]`` (default: the one setpoint ``x_ref`` from step 0).
     Never raises on bad certificate values: the reason replaces the plot.
     """
-    from inv_core import PlantParams
     params = cert.params
     if not isinstance(params, PlantParams):
-        from inv_ros.conversions import params_from_msg
         params = params_from_msg(params)
     x_ref = (float(cert.x_ref[0]), float(cert.x_ref[1]))
     segs = segments if segments is not None else [(0, x_ref)]

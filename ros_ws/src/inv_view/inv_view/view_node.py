@@ -51,6 +51,9 @@ from inv_ros.nodemain import run_node
 from inv_ros.rosparam import declare
 
 from inv_view import derive, view_topics
+from inv_bag.msg_schemas import schema_text
+from inv_interfaces.msg import (AchievableRegion, Decision, DecisionRow, DecisionTable,
+                                SetpointAck, VoltageEnvelope)
 
 __all__ = ['ViewNode', 'SPECS', 'NAMESPACES', 'unit_specs', 'parse_namespaces', 'validate',
            'main']
@@ -183,9 +186,6 @@ class ViewNode(Node):
                  parameter_overrides=None, cli_args=None) -> None:
         super().__init__('view', namespace=namespace, context=context,
                          parameter_overrides=parameter_overrides, cli_args=cli_args)
-        from inv_bag.msg_schemas import schema_text
-        from inv_interfaces.msg import (AchievableRegion, Decision, DecisionTable, SetpointAck,
-                                        VoltageEnvelope)
         nss = self.declare_parameter(NAMESPACES.name, NAMESPACES.default).value
         try:
             fleet = parse_namespaces(nss)
@@ -222,7 +222,7 @@ class ViewNode(Node):
 
         self.server = None
         if v['serve']:
-            from inv_view.server import ViewServer
+            from inv_view.server import ViewServer   # on demand: the Foxglove SDK, only to serve
             try:
                 self.server = ViewServer(host=v['host'], port=v['port'],
                                          backlog=v['client_backlog'],
@@ -354,7 +354,6 @@ class ViewNode(Node):
         self._publish(u, view_topics.U_ENVELOPE, m)
 
     def _on_decision(self, u: _Unit, data: bytes) -> None:
-        from inv_interfaces.msg import DecisionRow
         d = deserialize_message(data, self._Decision)
         c = d.certificate
         # Decision.applied is renamed `scheduled` on main ("One encoding"); read either
