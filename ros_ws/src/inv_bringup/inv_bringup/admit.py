@@ -30,6 +30,7 @@ from inv_bringup.key_setup import operator_key
 from inv_bringup.names import check_namespace, suite_names
 from inv_core.waiting import wait_until
 from inv_ros.topics import DEFAULT_NAMESPACE
+from inv_auth.signed import RequestFields, sign_message
 
 __all__ = ['main', 'parser', 'run', 'format_response']
 
@@ -317,6 +318,7 @@ def run(args) -> int:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile
+    # on demand: the interfaces (rclpy type support) after the arguments are checked
     from inv_interfaces.msg import SetpointAck
     from inv_interfaces.srv import RequestSetpoint
     ctx = rclpy.Context()
@@ -357,7 +359,6 @@ def run(args) -> int:
         req = RequestSetpoint.Request(p_ref=args.p, q_ref=args.q, mode=args.mode,
                                       dry_run=args.dry_run, plan=args.plan)
         if key is not None and not math.isnan(args.p) and not math.isnan(args.q):
-            from inv_auth.signed import RequestFields, sign_message
             sign_message(req, key, RequestFields,
                          ns)     # a NaN has no signed encoding: sent unsigned
         fut = client.call_async(req)
@@ -381,6 +382,7 @@ def run(args) -> int:
                           admitted=bool(resp.admitted), scheduled=scheduled(resp),
                           certificate=None)
             if not resp.refused:
+                # on demand: the certificate package, only to draw the text plot
                 from inv_ros.conversions import certificate_from_msg
                 d = certificate_from_msg(resp.certificate).to_dict()
                 d['id'], d['start_step'] = resp.certificate.id, int(resp.certificate.start_step)

@@ -23,6 +23,7 @@ import time
 from inv_bringup.isolation import isolate_env, read_state, resolve_join, state_path
 from inv_bringup.key_setup import operator_key
 from inv_bringup.names import FLEET_NAMESPACE
+from inv_auth.signed import FleetRequestFields, sign_message
 
 __all__ = ['run', 'format_fleet_response']
 
@@ -147,7 +148,6 @@ def run(args) -> int:
         req = RequestFleet.Request(p_total=args.p, q_total=args.q, mode='',
                                    dry_run=args.dry_run, plan=args.plan)
         if key is not None:
-            from inv_auth.signed import FleetRequestFields, sign_message
             sign_message(req, key, FleetRequestFields, '/fleet')
         fut = client.call_async(req)
         ex = SingleThreadedExecutor(context=ctx)

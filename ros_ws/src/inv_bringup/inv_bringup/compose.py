@@ -34,6 +34,8 @@ from __future__ import annotations
 import importlib
 import sys
 
+from inv_ros.nodemain import EXIT_CONFIG, EXIT_OK, quiet_interrupts, serve
+
 __all__ = ['KINDS', 'LOOP_KINDS', 'SWITCH_INTERVAL_S', 'parse_args', 'compose_argv', 'main']
 
 #: Node kind -> (module, class) of the node the kind starts.
@@ -94,7 +96,6 @@ def compose_argv(name: str, node_argvs: dict) -> list:
 
 
 def main(argv=None) -> int:
-    from inv_ros.nodemain import EXIT_CONFIG, EXIT_OK
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] in (['--help'], ['-h']):
         print(__doc__)
@@ -106,7 +107,6 @@ def main(argv=None) -> int:
         return EXIT_CONFIG
     import rclpy
 
-    from inv_ros.nodemain import quiet_interrupts, serve
 
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     stop = quiet_interrupts()

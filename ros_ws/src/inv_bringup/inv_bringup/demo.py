@@ -19,6 +19,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from inv_core.waiting import wait_until
+from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
+from inv_bringup.scenario import default_scenario_path, load_scenario
 
 __all__ = ['main', 'run_scenario']
 
@@ -40,6 +42,7 @@ def _decision(resp, dry_run: bool = False) -> str:
 def run_scenario(scn, bag_path: Path, *, executor: str = 'events', log=print,
                  namespace: str = '/inverter'):
     """Run ``scn`` with recording to ``bag_path``; returns (rows, published, recorded)."""
+    # on demand: rclpy and the nodes (about 1 s), only for a run
     from inv_bringup.suite import Suite, SuiteConfig
     cfg = SuiteConfig(params=scn.params, gain=scn.gain, ts=scn.ts, mode='lockstep', x0=scn.x0,
                       grid=scn.grid, lead_steps=scn.lead_steps, stop_at_step=0,
@@ -103,16 +106,17 @@ def print_table(rows, out=sys.stdout) -> None:
 
 
 def main(argv=None) -> int:
+    # on demand: the fleet nodes load with it; a single suite needs none
     from inv_bringup.fleet_suite import is_fleet_scenario
     args_ = sys.argv[1:] if argv is None else list(argv)
     if args_ and not args_[0].startswith('-') and is_fleet_scenario(args_[0]):
         from inv_bringup.fleet_suite import main as fleet_main    # a fleet scenario
         return fleet_main(args_)
+    # on demand: pandapower (several seconds), only for a feeder
     from inv_bringup.feeder_demo import is_feeder_scenario
     if args_ and not args_[0].startswith('-') and is_feeder_scenario(args_[0]):
         from inv_bringup.feeder_demo import main as feeder_main   # a fleet on a feeder
         return feeder_main(args_)
-    from inv_bringup.scenario import default_scenario_path, load_scenario
     ap = argparse.ArgumentParser(prog='./run demo', description=__doc__.splitlines()[0])
     ap.add_argument('scenario', nargs='?', help='scenario YAML (default: the shipped default)')
     ap.add_argument('--bag', help='output .mcap (default: bags/demo_<UTC time>.mcap)')
@@ -125,7 +129,6 @@ def main(argv=None) -> int:
                     help='namespace of the suite (default /inverter)')
     args = ap.parse_args(argv)
 
-    from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
     try:
         scn = load_scenario(args.scenario or default_scenario_path())
         reservation = DomainReservation(args.domain)
@@ -141,6 +144,7 @@ def main(argv=None) -> int:
 
 
 def _run(args, scn, domain: int) -> int:
+    # on demand: as above: rclpy and the nodes
     from inv_bringup.suite import SuiteTimeout
     stamp = datetime.now(timezone.utc).strftime('%Y%m%dT%H%M%SZ')
     bag = Path(args.bag or Path('bags') / f'demo_{stamp}_{os.getpid()}.mcap')
@@ -166,6 +170,7 @@ def _figures(scn, bag: Path, rows, run):
     """The two PNGs beside the bag; (region path, time-series path, region panels)."""
     import numpy as np
 
+    # on demand: matplotlib, only when figures are drawn
     from inv_analysis.plots import RegionRequest, plot_region, plot_timeseries, zoom_for
     from inv_ros.conversions import params_from_msg
     from inv_view.derive import verdict
@@ -204,6 +209,7 @@ def _figures(scn, bag: Path, rows, run):
 
 def report(scn, bag: Path, rows, published, recorded, steps_per_s) -> int:
 
+    # on demand: the bag decoders, only to verify a recorded run
     from inv_bag.bagdata import load_run
     from inv_bringup.verify import replay_witness, verify_run
     from inv_ros.conversions import certificate_from_msg

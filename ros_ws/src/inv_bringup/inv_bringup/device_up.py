@@ -17,12 +17,16 @@ import sys
 import time
 from pathlib import Path
 
-from inv_bringup.names import suite_names
-from inv_bringup.isolation import domain_from_env
 from inv_bringup.key_setup import prepare_keys
 from inv_bringup.supervise import Interrupted, exe, popen, run_until_stopped, stop_on_signals
 from inv_bringup.up import new_pairing_token, node_commands, stop
 from inv_ros.topics import DEFAULT_NAMESPACE, MEASUREMENT, REQUEST_SETPOINT, SETPOINT, qualified
+from inv_bringup.isolation import (DomainBusy, DomainReservation, domain_from_env, isolate_env,
+                                   read_state, state_path)
+from inv_bringup.names import check_namespace, suite_names
+from inv_sunspec.client import SunSpecClient
+from inv_sunspec.device_file import DeviceFile, DeviceFileError, load_device_file
+from inv_sunspec.models import SunSpecError
 
 __all__ = ['run', 'device_commands', 'parse_device', 'measurement_quantisation']
 
@@ -48,7 +52,6 @@ def parse_device(text: str) -> tuple[str, int]:
 def device_commands(*, host: str, port: int, device_file=None, read_only=False, record=None,
                     namespace=DEFAULT_NAMESPACE, noise=QUANTISATION) -> dict:
     """name -> argv: driver, admission (and recorder), all in ``namespace``."""
-    from inv_sunspec.device_file import DeviceFile, load_device_file
     dev = load_device_file(device_file) if device_file else DeviceFile()
     token = new_pairing_token()
     base = node_commands(gain=dev.gain, ts=dev.ts, record=record, namespace=namespace,
@@ -72,7 +75,6 @@ def measurement_quantisation(host: str, port: int, unit_id: int = 1) -> tuple:
     """Half a register step of the device's W, Var and LNV (as an amplitude): the
     measurement error bounds the admission node certifies with. SunSpecError (one line) if
     the device cannot be read."""
-    from inv_sunspec.client import SunSpecClient
     c = SunSpecClient(host, port, unit_id, timeout=2.0)
     c.connect()
     try:
@@ -129,11 +131,6 @@ def run(args) -> int:
         print('error: --view is not served with --device (the view is built on the '
               'simulator\'s topics: truth, command)', file=sys.stderr)
         return 2
-    from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env, read_state, \
-        state_path
-    from inv_bringup.names import check_namespace
-    from inv_sunspec.device_file import DeviceFileError, load_device_file
-    from inv_sunspec.models import SunSpecError
     try:
         ns = check_namespace(args.namespace)
         suite_names(ns)

@@ -26,7 +26,6 @@ within the feeder's band.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 import time
@@ -35,6 +34,10 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+
+from inv_bag.bagdata import load_run
+from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
+from inv_ros.spin import SpinThread
 
 __all__ = ['is_feeder_scenario', 'load_feeder_scenario', 'verify_feeder', 'main']
 
@@ -54,6 +57,7 @@ def is_feeder_scenario(path) -> bool:
 def load_feeder_scenario(path):
     """(scenario dict with resolved ``feeder`` path, FleetScenario-shaped requests); one-line
     ValueError naming the key."""
+    # on demand: the fleet nodes (rclpy), only for a run
     from inv_bringup.fleet_suite import load_fleet_scenario
     path = Path(path)
     try:
@@ -85,6 +89,7 @@ def load_feeder_scenario(path):
 
 
 def _fleet_file(fn, out: Path) -> Path:
+    # on demand: pandapower (about 3 s to import), only for a feeder run
     from inv_feeder.bounds import inverter_bounds
     from inv_feeder.fleet_file import fleet_document
     doc = fleet_document(fn, inverter_bounds(fn))
@@ -100,9 +105,10 @@ def run(feeder_file, period_steps, scn, bag: Path, fleet_file: Path, *, log=prin
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
 
+    # on demand: the fleet nodes (rclpy), only for a run
     from inv_bringup.fleet_suite import FleetSuite, _outcome
+    # on demand: pandapower (about 3 s to import), only for a feeder run
     from inv_grid.grid_node import GridNode
-    from inv_ros.spin import SpinThread
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     grid = spin = None
@@ -145,7 +151,7 @@ def run(feeder_file, period_steps, scn, bag: Path, fleet_file: Path, *, log=prin
 
 def verify_feeder(fn, fleet, bag, steps: int, period_steps: int, *, out=sys.stdout) -> bool:
     """The feeder's verification (module docstring); True when it holds."""
-    from inv_bag.bagdata import load_run
+    # on demand: pandapower (about 3 s to import), only for a feeder run
     from inv_feeder.network import load_factors, pandapower_flow
     p = lambda *a: print(*a, file=out)          # noqa: E731
     names = fn.feeder.names
@@ -198,8 +204,9 @@ def main(argv=None) -> int:
     ap.add_argument('--bag', help='output .mcap (default bags/feeder_demo_<UTC time>.mcap)')
     ap.add_argument('--domain', type=int, default=None, metavar='N')
     args = ap.parse_args(argv)
+    # on demand: the fleet nodes (rclpy), only for a run
     from inv_bringup.fleet_suite import report
-    from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
+    # on demand: pandapower (about 3 s to import), only for a feeder run
     from inv_feeder.feeder import FeederError, load_feeder
     from inv_feeder.network import build
     try:

@@ -39,6 +39,23 @@ from pathlib import Path
 import yaml
 
 from inv_core.waiting import wait_until
+from inv_admission.admission_node import AdmissionNode
+from inv_auth.signed import FleetRequestFields, sign_message
+from inv_bag.bagdata import load_run
+from inv_bag.recorder_node import Recorder
+from inv_bag.split_bag import bag_files
+from inv_bringup.fleet_up import fleet_topics
+from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
+from inv_bringup.suite import _keyset, make_executor
+from inv_bringup.up import new_pairing_token
+from inv_bringup.verify import count_lines, violation_summary
+from inv_controller.controller_node import ControllerNode
+from inv_fleet import FleetError, load_fleet
+from inv_fleet.dispatcher_node import DispatcherNode
+from inv_interfaces.srv import RequestFleet
+from inv_ros.cdr import MEASUREMENT
+from inv_ros.spin import SpinThread
+from inv_sim.sim_node import SimNode
 
 __all__ = ['FleetSuite', 'FleetScenario', 'load_fleet_scenario', 'run_fleet_scenario', 'main']
 
@@ -146,23 +163,11 @@ class FleetSuite:
         import rclpy
         from rclpy.parameter import Parameter
 
-        from inv_bringup.suite import _keyset
         # as Suite: the nodes' key set (default: a throw-away one, removed at close); the
         # dispatcher signs with its dispatcher key, every admission trusts it
         self.keys, self._keys_tmp = _keyset(auth)
         kdir = [Parameter('keys_dir', value=str(self.keys.paths.keys_dir))]
 
-        from inv_admission.admission_node import AdmissionNode
-        from inv_controller.controller_node import ControllerNode
-        from inv_fleet import load_fleet
-        from inv_fleet.dispatcher_node import DispatcherNode
-        from inv_interfaces.srv import RequestFleet
-        from inv_ros.spin import SpinThread
-        from inv_sim.sim_node import SimNode
-
-        from inv_bringup.fleet_up import fleet_topics
-        from inv_bringup.suite import make_executor
-        from inv_bringup.up import new_pairing_token
         self.fleet = load_fleet(fleet_file)
         self._own_context = context is None
         if context is None:
@@ -173,7 +178,6 @@ class FleetSuite:
         self.recorder = None
         try:
             if record:
-                from inv_bag.recorder_node import Recorder
                 Path(record).parent.mkdir(parents=True, exist_ok=True)
                 self.recorder = Recorder(context=context, output=str(record),
                                          topics=list(fleet_topics(self.fleet).items()),
@@ -251,7 +255,6 @@ class FleetSuite:
 
     def held_at(self, step: int) -> bool:
         """Every simulator paused at ``step``; its admission and the dispatcher saw it."""
-        from inv_ros.cdr import MEASUREMENT
         for name, (sim, _c, adm) in self.suites.items():
             lt = adm.core.latest
             if not (sim.paused and sim.sim.step == step + 1 and lt is not None
@@ -293,11 +296,9 @@ class FleetSuite:
         A committed request returns once every committed share has reached its controller
         (:meth:`landed`): the lockstep barrier released afterwards cannot pass a switch
         step before the setpoint for it arrived."""
-        from inv_interfaces.srv import RequestFleet
         if not self.client.wait_for_service(timeout_sec=timeout):
             raise TimeoutError('the dispatcher service is not available')
         done = threading.Event()
-        from inv_auth.signed import FleetRequestFields, sign_message
         req = RequestFleet.Request(p_total=float(p), q_total=float(q), mode='',
                                    dry_run=bool(dry_run), plan=plan)
         fut = self.client.call_async(req if dry_run else     # applied: signed by the operator
@@ -337,7 +338,6 @@ class FleetSuite:
         """Messages published per fully qualified topic by every inverter's nodes, on every
         topic the fleet recorder records (``fleet_topics``: each suite's own topics and the
         shared absolute ``/diagnostics``, summed over the admissions)."""
-        from inv_bringup.fleet_up import fleet_topics
         recorded = fleet_topics(self.fleet)
         out = {t: 0 for t in recorded}
         for sim, ctl, adm in self.suites.values():
@@ -456,7 +456,6 @@ def _bag_counts(bag, topics) -> dict:
     """Messages per topic in the bag, counted by the mcap reader (no decoding)."""
     from mcap.reader import make_reader
 
-    from inv_bag.split_bag import bag_files
     out = {t: 0 for t in topics}
     if not topics:
         return out
@@ -469,8 +468,6 @@ def _bag_counts(bag, topics) -> dict:
 
 def report(scn, fleet, bag, rows, published, recorded, rate, *, out=sys.stdout) -> int:
     """Print the fleet and per-inverter tables and verify from the bag; exit code."""
-    from inv_bag.bagdata import load_run
-    from inv_bringup.verify import count_lines, violation_summary
     p = lambda *a: print(*a, file=out)          # noqa: E731
     p('\nfleet requests:')
     p(f'  {"step":>5} {"request [W, var]":>20} {"outcome":<26} {"shares total":>18} '
@@ -517,10 +514,8 @@ def main(argv=None) -> int:
     ap.add_argument('--executor', default='events', choices=('events', 'single'))
     ap.add_argument('--domain', type=int, default=None, metavar='N')
     args = ap.parse_args(argv)
-    from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
     try:
         scn = load_fleet_scenario(args.scenario)
-        from inv_fleet import FleetError, load_fleet
         try:
             load_fleet(scn.fleet_file)
         except FleetError as exc:

@@ -36,6 +36,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from inv_core.waiting import wait_until
+from inv_auth.signed import RequestFields, sign_message
+from inv_bag.recertify import recertify
+from inv_bringup.names import suite_names
+from inv_certificate.certificate import MODES
+from inv_interfaces.srv import RequestSetpoint
+from inv_ros.conversions import certificate_from_msg
+from inv_ros.nodemain import default_executor
 
 __all__ = ['LoadRequest', 'DEFAULT_REQUESTS', 'LoadStats', 'run_load']
 
@@ -136,8 +143,6 @@ class _Client:
     def __init__(self, index: int, service: str, context, sign_key=None,
                  namespace: str = '/inverter') -> None:
         import rclpy
-        from inv_interfaces.srv import RequestSetpoint
-        from inv_ros.nodemain import default_executor
         self.own = context is None
         self.sign_key, self.namespace = sign_key, namespace
         if context is None:
@@ -166,12 +171,10 @@ class _Client:
             self.executor.spin_once(timeout_sec=0.02)
 
     def send(self, req: LoadRequest) -> None:
-        from inv_interfaces.srv import RequestSetpoint
         msg = RequestSetpoint.Request(p_ref=float(req.p), q_ref=float(req.q), mode=req.mode,
                                       dry_run=bool(req.dry_run))
         t_send = time.perf_counter()
         if self.sign_key is not None and not (math.isnan(req.p) or math.isnan(req.q)):
-            from inv_auth.signed import RequestFields, sign_message
             sign_message(msg, self.sign_key, RequestFields,
                          self.namespace)  # NaN: no signed encoding
         call = _Call(req, t_send)
@@ -187,7 +190,6 @@ class _Client:
     def warm_up(self, timeout_s: float) -> bool:
         """Send one request (refused at once: P is NaN) and wait for its answer, bounded;
         True if it came. Not recorded."""
-        from inv_interfaces.srv import RequestSetpoint
         done = threading.Event()
         fut = self.client.call_async(RequestSetpoint.Request(p_ref=math.nan, q_ref=0.0,
                                                              dry_run=True))
@@ -211,15 +213,12 @@ class _Client:
 
 
 def _valid(req: LoadRequest, max_abs_power: float) -> bool:
-    from inv_certificate.certificate import MODES
     return (math.isfinite(req.p) and math.isfinite(req.q) and abs(req.p) <= max_abs_power
             and abs(req.q) <= max_abs_power and (req.mode == '' or req.mode in MODES))
 
 
 def _check(call: _Call, *, tol: float, max_abs_power: float) -> tuple[str, str]:
     """('malformed' | 'inconsistent' | '', why) for one answered call."""
-    from inv_bag.recertify import recertify
-    from inv_ros.conversions import certificate_from_msg
     r, req = call.response, call.request
     valid = _valid(req, max_abs_power)
     if r.refused:
@@ -305,7 +304,6 @@ def run_load(*, clients: int, rate_hz: float, duration_s: float,
     if not (duration_s > 0 and math.isfinite(duration_s)):
         raise ValueError(f'duration_s must be > 0, got {duration_s!r}')
     if service is None:
-        from inv_bringup.names import suite_names
         service = suite_names()['request_setpoint']
     requests = tuple(requests)
     if not requests:

@@ -25,6 +25,14 @@ from inv_ros.spin import SpinThread
 from inv_ros.topics import DEFAULT_NAMESPACE, REQUEST_SETPOINT, TOPIC_TYPES
 
 from inv_bringup.names import admission_namespace, check_namespace, recorded_topics, suite_names
+from inv_admission.admission_node import AdmissionNode
+from inv_auth.keys import KeyPaths, KeySet, ephemeral_keyset, load_private_key
+from inv_auth.signed import RequestFields, sign_message
+from inv_bag.recorder_node import Recorder
+from inv_bringup.up import new_pairing_token
+from inv_controller.controller_node import ControllerNode
+from inv_interfaces.srv import RequestSetpoint
+from inv_sim.sim_node import SimNode
 
 __all__ = ['SuiteConfig', 'Suite', 'make_executor', 'SuiteTimeout']
 
@@ -103,12 +111,7 @@ class Suite:
 
     def __init__(self, cfg: SuiteConfig, *, context=None, namespace: str = DEFAULT_NAMESPACE,
                  pairing_token: str | None = None, auth=None) -> None:
-        from inv_admission.admission_node import AdmissionNode
-        from inv_controller.controller_node import ControllerNode
-        from inv_interfaces.srv import RequestSetpoint
-        from inv_sim.sim_node import SimNode
 
-        from inv_bringup.up import new_pairing_token
         self.cfg = cfg
         self.namespace = check_namespace(namespace)
         self.names = suite_names(self.namespace)
@@ -128,7 +131,6 @@ class Suite:
         try:
             self.recorder = None
             if cfg.record:
-                from inv_bag.recorder_node import Recorder
                 Path(cfg.record).parent.mkdir(parents=True, exist_ok=True)
                 # rclpy jazzy's EventsExecutor cannot deliver message info: take
                 # publish_time from the header stamps instead (see recorder_node).
@@ -216,8 +218,6 @@ class Suite:
                        *, plan: bool = False, key=None, namespace: str | None = None):
         """A RequestSetpoint request signed with ``key`` (default: the operator key) for
         this suite (or ``namespace``)."""
-        from inv_auth.signed import RequestFields, sign_message
-        from inv_interfaces.srv import RequestSetpoint
         return sign_message(RequestSetpoint.Request(
             p_ref=float(p_ref), q_ref=float(q_ref), mode=mode, dry_run=bool(dry_run),
             plan=bool(plan)), self.keys.operator if key is None else key, RequestFields,
@@ -230,7 +230,6 @@ class Suite:
         The request is signed with the suite's operator key unless ``sign`` is false;
         ``req``: send this RequestSetpoint request as it is instead.
         """
-        from inv_interfaces.srv import RequestSetpoint
         if not self.client.wait_for_service(timeout_sec=timeout):
             raise SuiteTimeout('admission service not available')
         if req is None and sign:
@@ -317,7 +316,6 @@ class Suite:
 
 def _keyset(auth):
     """``(KeySet, temporary directory or None)`` for :class:`Suite`'s ``auth`` option."""
-    from inv_auth.keys import KeySet, ephemeral_keyset, KeyPaths, load_private_key
     if isinstance(auth, KeySet):
         return auth, None
     if auth is None:

@@ -21,6 +21,9 @@ from typing import Callable
 import numpy as np
 
 from inv_core import ControlLaw, PlantParams
+from inv_bag.bagdata import load_run
+from inv_sim.grid import GridProfileConfig
+from inv_sim.simulator import Simulator
 
 __all__ = ['ViolationSummary', 'violation_summary', 'WitnessReplay', 'replay_witness',
            'count_lines', 'verify_run']
@@ -59,8 +62,6 @@ class WitnessReplay:
 
 def replay_witness(cert: dict) -> WitnessReplay | None:
     """Replay ``cert['witness']`` (a certificate dict, see Certificate.to_dict)."""
-    from inv_sim.grid import GridProfileConfig
-    from inv_sim.simulator import Simulator
 
     w = cert.get('witness')
     if not w or w.get('step') is None or w['step'] < 0:
@@ -226,7 +227,6 @@ def verify_plans(run, *, log: Callable[[str], None] = print, after: int = 50) ->
 def verify_bag(path, *, log: Callable[[str], None] = print) -> bool:
     """:func:`verify_run` on a recorded bag: its truth and its rejections' certificates
     (from the decisions topic). True when it PASSED."""
-    from inv_bag.bagdata import load_run
     run = load_run(path)
     rejections = []
     for d in run.decisions:

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from inv_feeder.bounds import InverterBounds
-from inv_feeder.network import FeederNetwork
+from inv_feeder.bounds import InverterBounds, inverter_bounds
+from inv_feeder.feeder import FeederError, load_feeder
+from inv_feeder.network import FeederNetwork, build
 
 __all__ = ['fleet_document']
 
@@ -43,9 +44,6 @@ def main(argv=None) -> int:
 
     import yaml
 
-    from inv_feeder.bounds import inverter_bounds
-    from inv_feeder.feeder import FeederError, load_feeder
-    from inv_feeder.network import build
 
     ap = argparse.ArgumentParser(prog='python -m inv_feeder.fleet_file',
                                  description='write the fleet file of a feeder (V_G bounds '

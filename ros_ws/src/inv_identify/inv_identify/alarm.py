@@ -130,6 +130,7 @@ class PlantAlarm:
     def __init__(self, nominal: PlantParams, ts: float, declared=None, *, delay: int = 0,
                  window: int = 2000, every: int = 500, confidence: float = DEFAULT_CONFIDENCE,
                  noise=(0.0, 0.0)) -> None:
+        # on demand: the certificate package (scipy, cvxpy), only to compare with a declared box
         from inv_certificate.uncertainty import PlantUncertainty
         if not isinstance(nominal, PlantParams):
             raise ValueError(f'nominal must be a PlantParams, got {type(nominal).__name__}')

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from inv_identify.estimate import DEFAULT_CONFIDENCE, Identification, IdentificationError
+from inv_identify import paramfile
 
 __all__ = ['main', 'format_result']
 
@@ -77,7 +78,7 @@ def main(argv=None) -> int:
     ap.add_argument('--fixed-omega', action='store_true',
                     help='hold omega at the nominal value instead of fitting it with R and L')
     a = ap.parse_args(argv)
-    from inv_identify import paramfile
+    # on demand: the bag readers, after the arguments are checked
     from inv_identify.from_bag import identify_bag
     try:
         res = identify_bag(a.bag, namespace=a.namespace, delay=a.delay,

@@ -58,6 +58,7 @@ def identify_bag(path, *, namespace=None, delay=None, confidence=DEFAULT_CONFIDE
     FileNotFoundError, ValueError
         From the reader (a truncated bag: ``inv_bag.integrity.TruncatedBagError``).
     """
+    # on demand: inv_bag (mcap decoders), only for a bag; the core fits arrays
     from inv_bag.bagdata import load_run
     run = load_run(path, namespace)
     if run.meas['step'].shape[0] == 0 or run.cmd['step'].shape[0] == 0:
