@@ -124,6 +124,32 @@ def _check_sig(pub, sig, data):
     return None
 
 
+def _signed_record(kind: str, idx: int, rec, keys: dict, not_among: str, fields_of):
+    """The signature check one recorded request or setpoint starts with: ``(refusal or None,
+    its signed fields, item(code, reason, signer) -> AuditItem, signer name)``. A refusal:
+    unsigned, a key not in ``keys`` (``not_among`` says which keys), fields that do not
+    read (``fields_of(rec)``) or a signature that does not verify."""
+    applied = bool(_get(rec, 'applied', False))
+    kid, sig = _get(rec, 'key_id', ''), _get(rec, 'signature', b'')
+
+    def item(code='', reason='', signer=''):
+        return AuditItem(kind, idx, applied, not code, code, reason,
+                         kid if isinstance(kid, str) else '', signer)
+    if _blank(sig) or _blank(kid) or not isinstance(kid, str):
+        return item(UNSIGNED, f'{kind} is not signed'), None, item, ''
+    entry = keys.get(kid)
+    if entry is None:
+        return item(UNKNOWN_KEY, f'key {kid[:64]!r} {not_among}'), None, item, ''
+    try:
+        f = fields_of(rec)
+        why = _check_sig(entry[1], sig, signed_bytes(f, kid))
+    except (EncodingError, TypeError, ValueError, KeyError, AttributeError) as exc:
+        return item(MALFORMED, str(exc), entry[0]), None, item, entry[0]
+    if why:
+        return item(BAD_SIGNATURE, why, entry[0]), None, item, entry[0]
+    return None, f, item, entry[0]
+
+
 def verify_bag_signatures(setpoints, requests=(), *, admission_keys, requester_keys=(),
                           window_s: float | None = None) -> SignatureAudit:
     """Verify the signatures of recorded setpoints (and requests) with out-of-band keys.
@@ -159,84 +185,51 @@ def verify_bag_signatures(setpoints, requests=(), *, admission_keys, requester_k
     seen_nonces = set()
     requests = list(requests)
     for idx, rec in enumerate(requests):
-        applied = bool(_get(rec, 'applied', False))
-        kid, sig = _get(rec, 'key_id', ''), _get(rec, 'signature', b'')
-
-        def item(code='', reason='', signer=''):
-            return AuditItem('request', idx, applied, not code, code, reason,
-                             kid if isinstance(kid, str) else '', signer)
-        if _blank(sig) or _blank(kid) or not isinstance(kid, str):
-            items.append(item(UNSIGNED, 'request is not signed'))
+        op = _get(rec, 'reservation_op', '')
+        refusal, f, item, signer = _signed_record(
+            'request', idx, rec, req_keys, 'is not among the requester keys',
+            lambda r, op=op: _reservation_fields(r, op) if op else _fields_of(RequestFields, r))
+        if refusal is not None:
+            items.append(refusal)
             continue
-        entry = req_keys.get(kid)
-        if entry is None:
-            items.append(item(UNKNOWN_KEY, f'key {kid[:64]!r} is not among the requester keys'))
-            continue
-        try:
-            op = _get(rec, 'reservation_op', '')
-            if op:
-                f = _reservation_fields(rec, op)
-            else:
-                f = _fields_of(RequestFields, rec)
-            why = _check_sig(entry[1], sig, signed_bytes(f, kid))
-        except (EncodingError, TypeError, ValueError, KeyError, AttributeError) as exc:
-            items.append(item(MALFORMED, str(exc), entry[0]))
-            continue
-        if why:
-            items.append(item(BAD_SIGNATURE, why, entry[0]))
-            continue
+        kid = _get(rec, 'key_id', '')
         nonce = as_bytes(f.nonce, 'nonce')
         if nonce in seen_nonces:
             items.append(item(REPLAYED, f'nonce {nonce.hex()} appears again (a replayed request)',
-                              entry[0]))
+                              signer))
             continue
         seen_nonces.add(nonce)
         received = _get(rec, 'received_ns')
         if window_s is not None and received is not None:
             age = int(received) - f.stamp_ns
             if age > window_s * 1e9:
-                items.append(item(EXPIRED, f'received {age * 1e-9:.3f} s after signing', entry[0]))
+                items.append(item(EXPIRED, f'received {age * 1e-9:.3f} s after signing', signer))
                 continue
             if -age > window_s * 1e9:
                 items.append(item(FUTURE, f'received {-age * 1e-9:.3f} s before its stamp',
-                                  entry[0]))
+                                  signer))
                 continue
         verified_requests.add((kid, nonce))
-        items.append(item(signer=entry[0]))
+        items.append(item(signer=signer))
 
     last_seq: dict[str, int] = {}
     for idx, rec in enumerate(setpoints):
-        applied = bool(_get(rec, 'applied', False))
-        kid, sig = _get(rec, 'key_id', ''), _get(rec, 'signature', b'')
-
-        def item(code='', reason='', signer=''):
-            return AuditItem('setpoint', idx, applied, not code, code, reason,
-                             kid if isinstance(kid, str) else '', signer)
-        if _blank(sig) or _blank(kid) or not isinstance(kid, str):
-            items.append(item(UNSIGNED, 'setpoint is not signed'))
+        refusal, f, item, signer = _signed_record(
+            'setpoint', idx, rec, adm, 'is not an admission key',
+            lambda r: _fields_of(SetpointFields, r))
+        if refusal is not None:
+            items.append(refusal)
             continue
-        entry = adm.get(kid)
-        if entry is None:
-            items.append(item(UNKNOWN_KEY, f'key {kid[:64]!r} is not an admission key'))
-            continue
-        try:
-            f = _fields_of(SetpointFields, rec)
-            why = _check_sig(entry[1], sig, signed_bytes(f, kid))
-        except (EncodingError, TypeError, ValueError, KeyError, AttributeError) as exc:
-            items.append(item(MALFORMED, str(exc), entry[0]))
-            continue
-        if why:
-            items.append(item(BAD_SIGNATURE, why, entry[0]))
-            continue
+        kid = _get(rec, 'key_id', '')
         if f.sequence <= last_seq.get(kid, -1):
             items.append(item(REPLAYED, f'sequence {f.sequence} is not newer than '
-                              f'{last_seq[kid]} (a replayed setpoint)', entry[0]))
+                              f'{last_seq[kid]} (a replayed setpoint)', signer))
             continue
         last_seq[kid] = f.sequence
         if requests and (f.request_key_id, as_bytes(f.request_nonce)) not in verified_requests:
             items.append(item(UNAUTHORISED, 'no verified signed request with key '
                               f'{f.request_key_id!r} and nonce {as_bytes(f.request_nonce).hex()} '
-                              'was recorded', entry[0]))
+                              'was recorded', signer))
             continue
-        items.append(item(signer=entry[0]))
+        items.append(item(signer=signer))
     return SignatureAudit(tuple(items))
