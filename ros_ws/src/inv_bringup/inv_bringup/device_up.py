@@ -18,11 +18,11 @@ import time
 from pathlib import Path
 
 from inv_bringup.key_setup import prepare_keys
-from inv_bringup.supervise import Interrupted, exe, popen, run_until_stopped, stop_on_signals
+from inv_bringup.supervise import (Interrupted, exe, run_until_stopped, serve,
+                                   start_processes)
 from inv_bringup.up import new_pairing_token, node_commands, stop
 from inv_ros.topics import DEFAULT_NAMESPACE, MEASUREMENT, REQUEST_SETPOINT, SETPOINT, qualified
-from inv_bringup.isolation import (DomainBusy, DomainReservation, domain_from_env, isolate_env,
-                                   read_state, state_path)
+from inv_bringup.isolation import domain_from_env, read_state, state_path
 from inv_bringup.names import check_namespace, suite_names
 from inv_sunspec.client import SunSpecClient
 from inv_sunspec.device_file import DeviceFile, DeviceFileError, load_device_file
@@ -151,21 +151,13 @@ def run(args) -> int:
         print(f'error: another ./run up (pid {other["pid"]}) owns {state_file}; stop it, or use '
               '--namespace NS (or --state FILE)', file=sys.stderr)
         return 2
-    stopping = stop_on_signals()
-    reservation = DomainReservation(domain)
-    try:
-        domain = reservation.acquire()
-    except (DomainBusy, RuntimeError, ValueError) as exc:
-        print(f'error: {exc}', file=sys.stderr)
-        return 2
-    try:
-        isolate_env(domain)
-        host, port = args.device
+    host, port = args.device
+
+    def start_against_device(domain, stopping):
         try:
             noise = measurement_quantisation(host, port)
         except SunSpecError as exc:
-            print(f'error: the device {host}:{port}: {exc}', file=sys.stderr)
-            return 2
+            raise RuntimeError(f'the device {host}:{port}: {exc}') from None
         print(f'device {host}:{port} answers SunSpec; measurement quantisation (W, var, V) '
               f'{noise[0]:g}, {noise[1]:g}, {noise[2]:.4g}', flush=True)
         record = None
@@ -176,28 +168,11 @@ def run(args) -> int:
                                noise=noise)
         print(f'ROS domain {domain} (reserved), namespace {ns}: starting the suite against '
               f'{host}:{port}{" (read-only)" if args.read_only else ""}', flush=True)
-        procs = {}
-        try:
-            if 'recorder' in cmds:
-                procs['recorder'] = popen(cmds['recorder'], None)
-                deadline = time.monotonic() + args.timeout
-                while not Path(record).exists():
-                    if procs['recorder'].poll() is not None or time.monotonic() > deadline:
-                        raise RuntimeError(f'the recorder did not start recording {record}')
-                    time.sleep(0.05)
-            for name in ('driver', 'admission'):
-                procs[name] = popen(cmds[name], None)
-            _wait_ready(ns, procs, args.timeout, lambda: stopping['flag'])
-        except Interrupted as exc:
-            stop(procs)
-            print(f'{exc}: every node started is stopped', file=sys.stderr)
-            return 130
-        except RuntimeError as exc:
-            stop(procs)
-            print(f'error: {exc}', file=sys.stderr)
-            return 2
+        procs = start_processes(
+            cmds, record_path=record, timeout=args.timeout, stop_fn=stop,
+            ready=lambda procs: _wait_ready(ns, procs, args.timeout, lambda: stopping['flag']))
         ns_opt = '' if ns == DEFAULT_NAMESPACE else f' --namespace {ns}'
-        return run_until_stopped(
+        return lambda: run_until_stopped(
             procs, stopping, state_file=state_file,
             state={'domain': domain, 'namespace': ns, 'record': record,
                    'device': f'{host}:{port}', 'read_only': args.read_only},
@@ -207,6 +182,7 @@ def run(args) -> int:
                    '(Ctrl-C here stops the suite)',
             what='node process', stopping_line='stopping the suite (driver first, recorder '
             'last)', stop_fn=stop, name='suite')
-    finally:
-        reservation.release()
+
+    # SIGINT and SIGTERM stop the suite, in order (also a background ./run up --device &)
+    return serve(domain, start_against_device, stopped_line='every node started is stopped')
 
