@@ -29,3 +29,18 @@ def test_the_shipped_scenarios_and_a_plain_one_load(tmp_path):
     shipped = default_scenario_path()
     for name in ('default.yaml', 'grid_fault.yaml'):
         assert load_scenario(shipped.with_name(name)).requests
+
+
+def test_scenario_kind_reads_the_top_level_key(tmp_path):
+    from inv_bringup.scenario import scenario_kind
+    for key in ('fleet_demo', 'feeder_demo'):
+        f = tmp_path / f'{key}.yaml'
+        f.write_text(f'{key}:\n  steps: 10\n')
+        assert scenario_kind(f) == key
+    one = tmp_path / 'one.yaml'
+    one.write_text('requests: []\n')
+    assert scenario_kind(one) == 'suite'
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('a: [\n')
+    assert scenario_kind(bad) == 'suite'        # its loader says what is wrong
+    assert scenario_kind(tmp_path / 'missing.yaml') == 'suite'

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from inv_core.waiting import wait_until
 from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
-from inv_bringup.scenario import default_scenario_path, load_scenario
+from inv_bringup.scenario import default_scenario_path, load_scenario, scenario_kind
 
 __all__ = ['main', 'run_scenario']
 
@@ -106,16 +106,13 @@ def print_table(rows, out=sys.stdout) -> None:
 
 
 def main(argv=None) -> int:
-    # on demand: the fleet nodes load with it; a single suite needs none
-    from inv_bringup.fleet_suite import is_fleet_scenario
     args_ = sys.argv[1:] if argv is None else list(argv)
-    if args_ and not args_[0].startswith('-') and is_fleet_scenario(args_[0]):
-        from inv_bringup.fleet_suite import main as fleet_main    # a fleet scenario
+    kind = scenario_kind(args_[0]) if args_ and not args_[0].startswith('-') else 'suite'
+    if kind == 'fleet_demo':
+        from inv_bringup.fleet_suite import main as fleet_main    # on demand: the fleet's nodes
         return fleet_main(args_)
-    # on demand: pandapower (several seconds), only for a feeder
-    from inv_bringup.feeder_demo import is_feeder_scenario
-    if args_ and not args_[0].startswith('-') and is_feeder_scenario(args_[0]):
-        from inv_bringup.feeder_demo import main as feeder_main   # a fleet on a feeder
+    if kind == 'feeder_demo':
+        from inv_bringup.feeder_demo import main as feeder_main   # on demand: pandapower
         return feeder_main(args_)
     ap = argparse.ArgumentParser(prog='./run demo', description=__doc__.splitlines()[0])
     ap.add_argument('scenario', nargs='?', help='scenario YAML (default: the shipped default)')

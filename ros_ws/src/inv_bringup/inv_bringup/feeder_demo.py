@@ -39,19 +39,10 @@ from inv_bag.bagdata import load_run
 from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
 from inv_ros.spin import SpinThread
 
-__all__ = ['is_feeder_scenario', 'load_feeder_scenario', 'verify_feeder', 'main']
+__all__ = ['load_feeder_scenario', 'verify_feeder', 'main']
 
 TOL_V = 1e-3
 MAX_CHECKS = 12
-
-
-def is_feeder_scenario(path) -> bool:
-    """Whether ``path`` is a feeder scenario (top-level key ``feeder_demo``)."""
-    try:
-        data = yaml.safe_load(Path(path).read_text())
-    except (OSError, yaml.YAMLError):
-        return False
-    return isinstance(data, dict) and 'feeder_demo' in data
 
 
 def load_feeder_scenario(path):

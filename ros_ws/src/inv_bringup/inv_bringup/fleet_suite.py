@@ -80,15 +80,6 @@ class FleetScenario:
     source: str = ''
 
 
-def is_fleet_scenario(path) -> bool:
-    """Whether ``path`` is a fleet scenario (top-level key ``fleet_demo``)."""
-    try:
-        data = yaml.safe_load(Path(path).read_text())
-    except (OSError, yaml.YAMLError):
-        return False
-    return isinstance(data, dict) and 'fleet_demo' in data
-
-
 def load_fleet_scenario(path) -> FleetScenario:
     """Validate a fleet scenario; ValueError with one line naming the file and key."""
     path = Path(path)

@@ -12,7 +12,26 @@ from inv_core import PlantParams, as_gain
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 
 __all__ = ['Request', 'Scenario', 'load_scenario', 'default_scenario_path', 'config_gain',
-           'share_file']
+           'scenario_kind', 'share_file']
+
+#: The top-level key that makes a scenario file a fleet's or a feeder's (else one suite's).
+SCENARIO_KINDS = ('fleet_demo', 'feeder_demo')
+
+
+def scenario_kind(path) -> str:
+    """``'fleet_demo'``, ``'feeder_demo'`` or ``'suite'``: which demo a scenario file is for,
+    from its top-level key (a file that does not read is ``'suite'``: its loader then says
+    what is wrong with it)."""
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError):
+        return 'suite'
+    if isinstance(data, dict):
+        for k in SCENARIO_KINDS:
+            if k in data:
+                return k
+    return 'suite'
+
 
 _PKG_SRC = Path(__file__).resolve().parents[1]
 
