@@ -38,7 +38,7 @@ ALLOWED = {
     'inv_device': {'inv_core', 'inv_sunspec'},
     'inv_driver': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth', 'inv_sunspec',
                    'inv_control'},
-    'inv_feeder': set(),
+    'inv_feeder': {'inv_core'},
     'inv_grid': {'inv_core', 'inv_ros', 'inv_feeder'},
 }
 #: Packages with a node of their own: none of them imports another.

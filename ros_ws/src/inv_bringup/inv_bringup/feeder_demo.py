@@ -37,6 +37,7 @@ import yaml
 
 from inv_bag.bagdata import load_run
 from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
+from inv_core.yamlfile import read_yaml
 from inv_ros.spin import SpinThread
 
 __all__ = ['load_feeder_scenario', 'verify_feeder', 'main']
@@ -51,10 +52,7 @@ def load_feeder_scenario(path):
     # on demand: the fleet nodes (rclpy), only for a run
     from inv_bringup.fleet_suite import load_fleet_scenario
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise ValueError(f'{path}: cannot read: {exc}') from None
+    data = read_yaml(path, ValueError)
     d = data.get('feeder_demo') if isinstance(data, dict) else None
     where = f'{path}: feeder_demo'
     if not isinstance(d, dict):

@@ -36,7 +36,6 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
-import yaml
 
 from inv_core.waiting import wait_until
 from inv_admission.admission_node import AdmissionNode
@@ -56,6 +55,7 @@ from inv_interfaces.srv import RequestFleet
 from inv_ros.cdr import MEASUREMENT
 from inv_ros.spin import SpinThread
 from inv_sim.sim_node import SimNode
+from inv_core.yamlfile import read_yaml
 
 __all__ = ['FleetSuite', 'FleetScenario', 'load_fleet_scenario', 'run_fleet_scenario', 'main']
 
@@ -84,10 +84,7 @@ def load_fleet_scenario(path) -> FleetScenario:
     """Validate a fleet scenario; ValueError with one line naming the file and key."""
     path = Path(path)
     where = f'{path}: fleet_demo'
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise ValueError(f'{path}: cannot read: {exc}') from None
+    data = read_yaml(path, ValueError)
     d = data.get('fleet_demo') if isinstance(data, dict) else None
     if not isinstance(d, dict):
         raise ValueError(f'{where}: missing (a mapping)')

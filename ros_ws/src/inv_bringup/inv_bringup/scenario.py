@@ -10,6 +10,7 @@ import yaml
 
 from inv_core import PlantParams, as_gain
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
+from inv_core.yamlfile import read_yaml
 
 __all__ = ['Request', 'Scenario', 'load_scenario', 'default_scenario_path', 'config_gain',
            'scenario_kind', 'share_file']
@@ -107,10 +108,7 @@ def _num(v, what):
 def load_scenario(path) -> Scenario:
     """Read and check a scenario file; ValueError naming the bad entry."""
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise ValueError(f'cannot read scenario {path}: {exc}') from None
+    data = read_yaml(path, ValueError, f'scenario {path}')
     if not isinstance(data, dict):
         raise ValueError(f'scenario {path} must be a mapping')
     _unknown(data, SCENARIO_KEYS, f'scenario {path}')

@@ -20,13 +20,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 
-import yaml
 
 from inv_core import PlantParams
 from inv_core.checks import real
 from inv_sunspec.device_file import DeviceFile, DeviceFileError, device_file_from
+from inv_core.yamlfile import read_yaml
 
 __all__ = ['DeviceConfig', 'DeviceConfigError', 'Faults', 'load_config', 'config_from',
            'SCALE_DEFAULTS']
@@ -134,10 +133,7 @@ def config_from(data) -> DeviceConfig:
 
 
 def load_config(path) -> DeviceConfig:
-    try:
-        data = yaml.safe_load(Path(path).read_text(encoding='utf-8'))
-    except (OSError, yaml.YAMLError, UnicodeDecodeError) as exc:
-        raise DeviceConfigError(f'cannot read device configuration {path}: {exc}') from None
+    data = read_yaml(path, DeviceConfigError, f'device configuration {path}')
     try:
         return config_from(data)
     except DeviceConfigError as exc:

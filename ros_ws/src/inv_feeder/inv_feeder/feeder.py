@@ -36,9 +36,8 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, field
-from pathlib import Path
 
-import yaml
+from inv_core.yamlfile import read_yaml
 
 __all__ = ['FeederError', 'FeederInverter', 'LoadProfile', 'Limits', 'Feeder', 'NETWORKS',
            'parse_feeder', 'load_feeder', 'PLACEHOLDER_MAX_I_KA']
@@ -239,16 +238,4 @@ def parse_feeder(data, source: str = 'feeder') -> Feeder:
 
 def load_feeder(path) -> Feeder:
     """Read and validate a feeder YAML file; FeederError (one line) if unreadable or invalid."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise FeederError(f'{path}: cannot read: {exc.strerror or exc}') from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, 'problem_mark', None)
-        at = f' at line {mark.line + 1}' if mark is not None else ''
-        raise FeederError(f'{path}: not valid YAML{at}: '
-                          f'{getattr(exc, "problem", None) or exc}') from None
-    return parse_feeder(data, str(path))
+    return parse_feeder(read_yaml(path, FeederError), str(path))

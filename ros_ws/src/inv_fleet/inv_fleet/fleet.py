@@ -28,12 +28,11 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, field
-from pathlib import Path
 
-import yaml
 
 from inv_core import PlantParams, check_gain
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
+from inv_core.yamlfile import read_yaml
 
 __all__ = ['FleetError', 'InverterSpec', 'Fleet', 'parse_fleet', 'load_fleet', 'RESERVED_NAMES',
            'GRID_KEYS', 'MAX_INVERTERS']
@@ -257,16 +256,4 @@ def parse_fleet(data, source: str = 'fleet') -> Fleet:
 
 def load_fleet(path) -> Fleet:
     """Read and validate a fleet YAML file; FleetError (one line) if unreadable or invalid."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise FleetError(f'{path}: cannot read: {exc.strerror or exc}') from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, 'problem_mark', None)
-        at = f' at line {mark.line + 1}' if mark is not None else ''
-        raise FleetError(f'{path}: not valid YAML{at}: '
-                         f'{getattr(exc, "problem", None) or exc}') from None
-    return parse_fleet(data, str(path))
+    return parse_fleet(read_yaml(path, FleetError), str(path))

@@ -19,6 +19,7 @@ import yaml
 from inv_certificate.uncertainty import PlantUncertainty
 
 from inv_identify.estimate import Identification
+from inv_core.yamlfile import read_yaml
 
 __all__ = ['PARAM_NAMES', 'DELAY_PARAM', 'NODES', 'uncertainty_params', 'render', 'write', 'read',
            'ParamFileError']
@@ -90,10 +91,7 @@ def read(path, node: str = 'admission') -> tuple:
         Unreadable file, no section for the node, a missing or invalid bound.
     """
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding='utf-8'))
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-        raise ParamFileError(f'{path}: cannot read the parameter file: {exc}') from None
+    data = read_yaml(path, ParamFileError, f'{path} (parameter file)')
     if not isinstance(data, dict):
         raise ParamFileError(f'{path}: not a ROS 2 parameter file (a mapping of nodes)')
     section = None

@@ -17,13 +17,12 @@ anything else with :class:`DeviceFileError` (one line naming the key); never any
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
-import yaml
 
 from inv_core import PlantParams, as_gain
 from inv_core.checks import real
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
+from inv_core.yamlfile import read_yaml
 
 __all__ = ['DeviceFile', 'DeviceFileError', 'load_device_file', 'device_file_from', 'LOOPS',
            'DEVICE_FILE_KEYS']
@@ -95,10 +94,7 @@ def device_file_from(data) -> DeviceFile:
 
 
 def load_device_file(path) -> DeviceFile:
-    try:
-        data = yaml.safe_load(Path(path).read_text(encoding='utf-8'))
-    except (OSError, yaml.YAMLError, UnicodeDecodeError) as exc:
-        raise DeviceFileError(f'cannot read device file {path}: {exc}') from None
+    data = read_yaml(path, DeviceFileError, f'device file {path}')
     try:
         return device_file_from(data)
     except DeviceFileError as exc:
