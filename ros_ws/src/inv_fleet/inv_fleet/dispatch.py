@@ -153,6 +153,20 @@ def _local(model, x0s, total, x, mx, max_iter, min_step, stop_at=None, stop_abov
     return best_x, best_m, it
 
 
+def _states_and_total(model, x0s, total):
+    """``(x0s (N, 2), total (2,))`` as float arrays; DispatchError for a bad shape or a value
+    that is not a finite number."""
+    x0s = np.asarray(x0s, dtype=float)
+    total = np.asarray(total, dtype=float)
+    n = model.n
+    if x0s.shape != (n, 2) or total.shape != (2,):
+        raise DispatchError(f'states must have shape ({n}, 2) and the total (2,), got '
+                            f'{x0s.shape} and {total.shape}')
+    if not (np.all(np.isfinite(x0s)) and np.all(np.isfinite(total))):
+        raise DispatchError('the total and every state must be finite numbers')
+    return x0s, total
+
+
 def split_total(model: FleetModel, x0s, total, *, max_iter: int = 60, n_random: int = 150,
                 starts: int = 2, min_step: float = 0.5, seed: int = 0,
                 budget_s: float | None = None, stop_above: float | None = None) -> Split:
@@ -184,14 +198,8 @@ def split_total(model: FleetModel, x0s, total, *, max_iter: int = 60, n_random: 
         Feasibility search: stop as soon as the smallest margin bound exceeds this
         (V); the split is then certified but not the best found (bisection trials).
     """
-    x0s = np.asarray(x0s, dtype=float)
-    total = np.asarray(total, dtype=float)
+    x0s, total = _states_and_total(model, x0s, total)
     n = model.n
-    if x0s.shape != (n, 2) or total.shape != (2,):
-        raise DispatchError(f'states must have shape ({n}, 2) and the total (2,), got '
-                            f'{x0s.shape} and {total.shape}')
-    if not (np.all(np.isfinite(x0s)) and np.all(np.isfinite(total))):
-        raise DispatchError('states and total must be finite')
     ev0 = model.evaluations
     rng = np.random.default_rng(seed)
     cands = _initial(model, x0s, total, rng, n_random)            # (C, N, 2)
@@ -450,14 +458,8 @@ def _dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: in
         Bad shapes or non-finite input.
     """
     t0 = time.perf_counter()
-    x0s = np.asarray(x0s, dtype=float)
-    total = np.asarray(total, dtype=float)
+    x0s, total = _states_and_total(model, x0s, total)
     n = model.n
-    if x0s.shape != (n, 2) or total.shape != (2,):
-        raise DispatchError(f'states must have shape ({n}, 2) and the total (2,), got '
-                            f'{x0s.shape} and {total.shape}')
-    if not (np.all(np.isfinite(x0s)) and np.all(np.isfinite(total))):
-        raise DispatchError('the total and every state must be finite numbers')
     names = list(names) if names is not None else [f'#{i}' for i in range(n)]
     current = x0s.sum(axis=0)
     ev0 = model.evaluations
