@@ -205,12 +205,20 @@ class SuggestionSearch:
                                               iterations=iterations)
         return self.cache.get(key, compute)
 
+    def tightened(self):
+        """The plant with its limits tightened by ``margin`` on both sides (what every
+        suggestion is certified under); None when no band is left."""
+        m, p = self.margin, self.params
+        if p.u_max - p.u_min <= 2 * m:
+            return None
+        return dataclasses.replace(p, u_min=p.u_min + m, u_max=p.u_max - m)
+
     def steady_certified(self, point) -> bool:
         """The suggestion's own certificate: steady-admissible with ``margin``
         by :func:`achievable_mask` (mode steady), the rule every decision uses."""
-        m = self.margin
-        p = self.params
-        tight = dataclasses.replace(p, u_min=p.u_min + m, u_max=p.u_max - m)
+        tight = self.tightened()
+        if tight is None:
+            return False
         try:
             return bool(achievable_mask(tight, np.asarray([point], dtype=float), (0.0, 0.0),
                                         self.gain, ts=self.ts, mode='steady')[0])
@@ -307,11 +315,9 @@ class SuggestionSearch:
         exactly for r between its nearest and furthest distance: bisection on r over
         rings of points ``spacing`` (W, var) apart (vectorised steady map).
         """
-        m = self.margin
-        p = self.params
-        if p.u_max - p.u_min <= 2 * m:
+        tight = self.tightened()
+        if tight is None:
             return None
-        tight = dataclasses.replace(p, u_min=p.u_min + m, u_max=p.u_max - m)
         t = np.asarray(target, dtype=float)
         ref = np.asarray(ref, dtype=float)
 
@@ -360,11 +366,9 @@ class SuggestionSearch:
         ``margin`` volts on both sides, so the suggestion is not a
         point on the boundary that the next grid-voltage bound change would break.
         """
-        m = self.margin
-        p = self.params
-        if p.u_max - p.u_min <= 2 * m:
+        tight = self.tightened()
+        if tight is None:
             return None
-        tight = dataclasses.replace(p, u_min=p.u_min + m, u_max=p.u_max - m)
         r0 = np.array(r0, dtype=float)
         r1 = np.array(target, dtype=float)
         n = self.points
