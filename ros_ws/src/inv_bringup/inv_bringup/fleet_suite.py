@@ -45,7 +45,7 @@ from inv_bag.recorder_node import Recorder
 from inv_bag.split_bag import bag_files
 from inv_bringup.fleet_up import fleet_topics
 from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
-from inv_bringup.suite import _keyset, make_executor
+from inv_bringup.suite import _keyset, make_executor, release
 from inv_bringup.up import new_pairing_token
 from inv_bringup.verify import count_lines, violation_summary
 from inv_controller.controller_node import ControllerNode
@@ -366,21 +366,9 @@ class FleetSuite:
         d = getattr(self, 'dispatcher', None)
         if d is not None:
             d.destroy_node()
-        for n in self.nodes:
-            try:
-                if n is self.recorder:
-                    n.close()
-                n.destroy_node()
-            except Exception:
-                pass
-        self.nodes = []
-        if self._own_context:
-            import rclpy
-            rclpy.try_shutdown(context=self.context)
-        if getattr(self, '_keys_tmp', None) is not None:
-            import shutil
-            shutil.rmtree(self._keys_tmp, ignore_errors=True)
-            self._keys_tmp = None
+        release(self.nodes, self.recorder, self.context if self._own_context else None,
+                getattr(self, '_keys_tmp', None))
+        self.nodes, self._keys_tmp = [], None
 
     def __enter__(self):
         return self

@@ -34,7 +34,7 @@ from inv_controller.controller_node import ControllerNode
 from inv_interfaces.srv import RequestSetpoint
 from inv_sim.sim_node import SimNode
 
-__all__ = ['SuiteConfig', 'Suite', 'make_executor', 'SuiteTimeout']
+__all__ = ['SuiteConfig', 'Suite', 'make_executor', 'SuiteTimeout', 'release']
 
 #: Every topic the suite in the default namespace publishes, with its type (what the
 #: recorder records); :attr:`Suite.topics` for a suite's own namespace.
@@ -287,20 +287,9 @@ class Suite:
 
     # -- teardown ---------------------------------------------------------------
     def _destroy(self) -> None:
-        for n in reversed(self.nodes):
-            try:
-                if n is getattr(self, 'recorder', None):
-                    n.close()
-                n.destroy_node()
-            except Exception:
-                pass
-        self.nodes = []
-        if self._own_context:
-            rclpy.try_shutdown(context=self.context)
-        if getattr(self, '_keys_tmp', None) is not None:
-            import shutil
-            shutil.rmtree(self._keys_tmp, ignore_errors=True)
-            self._keys_tmp = None
+        release(reversed(self.nodes), getattr(self, 'recorder', None),
+                self.context if self._own_context else None, getattr(self, '_keys_tmp', None))
+        self.nodes, self._keys_tmp = [], None
 
     def close(self) -> None:
         if hasattr(self, 'spin'):
@@ -312,6 +301,26 @@ class Suite:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+
+def release(nodes, recorder, context, keys_tmp) -> None:
+    """The end of an in-process suite (one inverter's or a fleet's): destroy ``nodes`` in the
+    order given (``recorder`` closed first, so its bag ends valid), shut ``context`` down
+    (None: not the suite's own) and remove the throw-away key set ``keys_tmp`` (None: the
+    caller's). Never raises: it runs after failures too."""
+    import shutil
+    for n in nodes:
+        try:
+            if n is recorder:
+                n.close()
+            n.destroy_node()
+        except Exception:  # noqa: BLE001  teardown after a failure: release the rest anyway
+            pass
+    if context is not None:
+        rclpy.try_shutdown(context=context)
+    if keys_tmp is not None:
+        shutil.rmtree(keys_tmp, ignore_errors=True)
 
 
 def _keyset(auth):
