@@ -147,12 +147,15 @@ _GRID_KEYS = ('kind', 'vg', 'vg2', 'at_step', 'end_step', 'amplitude', 'frequenc
               'seed', 'period', 'rate')
 
 
+def _entries(text) -> list:
+    """The non-empty comma-separated entries of a list parameter, stripped."""
+    return [t for t in (t.strip() for t in str(text).split(',')) if t]
+
+
 def parse_hold(text: str) -> tuple:
     """``"120:114.4, 130:105.6"`` -> ((120, 114.4), (130, 105.6)); ValueError if malformed."""
     out = []
-    for item in (t.strip() for t in str(text).split(',')):
-        if not item:
-            continue
+    for item in _entries(text):
         k, sep, v = item.partition(':')
         if not sep:
             raise ValueError(f'grid.hold entry {item!r} is not "step:V_G"')
@@ -166,9 +169,7 @@ def parse_hold(text: str) -> tuple:
 def parse_wait_for(text: str) -> tuple:
     """``"/a:2, /b:1"`` -> (('/a', 2), ('/b', 1)); ValueError if malformed."""
     out = []
-    for item in (t.strip() for t in str(text).split(',')):
-        if not item:
-            continue
+    for item in _entries(text):
         topic, sep, n = item.rpartition(':')
         try:
             count = int(n)
