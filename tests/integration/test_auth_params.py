@@ -42,7 +42,7 @@ READ_ONLY = {
         'request_window', 'max_clock_skew', 'require_signed_dry_run', 'dispatchers_dir',
         'use_sim_time'),
     'dispatcher': ('fleet_file', 'feeder', 'keys_dir', 'dispatcher_key_file', 'trusted_keys_dir',
-                   'nonce_store_file', 'request_window', 'max_clock_skew'),
+                   'nonce_store_file', 'request_window', 'max_clock_skew', 'hold_before_commit'),
 }
 #: node -> parameters settable at run time (docs/security.md §7 says why each is safe)
 SETTABLE = {

@@ -90,7 +90,8 @@ SPECS = (
     ParamSpec('restore_timeout', 3.0, 'commit: bound on every compensating RESTORE', 's', 1e-3,
               60.0),
     ParamSpec('hold_before_commit', 0.0, 'fault injection (tests): wait this long between the '
-              'last PREPARE answer and the COMMITs; taken from commit_timeout', 's', 0.0, 60.0),
+              'last PREPARE answer and the COMMITs; taken from commit_timeout', 's', 0.0, 60.0,
+              read_only=True),
     ParamSpec('commit_lead', 3.5, 'commit: switch time = start + this (host clock); must '
               'cover prepare_timeout + commit_timeout', 's', 1e-3, 60.0),
     ParamSpec('switch_steps', 0, 'lockstep barrier: switch at the common step (largest '
