@@ -79,13 +79,63 @@ def test_every_dataclass_field_has_a_typed_field():
     flat = {'binding': ('binding_step', 'binding_time', 'binding_vg', 'binding_limit'),
             'witness': ('has_witness', 'witness_step', 'witness_time', 'witness_vg',
                         'witness_u', 'witness_limit')}
-    # the plant model proved (issue 22 item 4: the message fields come with the nodes' model
-    # parameters); a nominal certificate (the only kind the nodes send today) has None / 0
-    not_yet = {'uncertainty', 'delay'}
     for f in fields(Certificate):
-        if f.name in not_yet and f.name not in names:
-            continue
         assert set(flat.get(f.name, (f.name,))) <= names, f.name
+    assert {'uncertainty', 'delay', 'witness_plant'} <= names
+
+
+from inv_certificate import GridEnvelope, PlantUncertainty  # noqa: E402
+
+ROBUST = [
+    # (x_ref, uncertainty, delay): admitted and rejected (with a plant witness) under a box,
+    # with and without an omega band, and a delayed loop under an envelope
+    ((500.0, 0.0), PlantUncertainty.relative(P, r=0.3, l=0.1), 0),
+    ((1150.0, -75.0), PlantUncertainty.relative(P, l=0.1), 0),
+    ((500.0, 0.0), PlantUncertainty.relative(P, l=0.05, omega=0.01), 0),
+    ((500.0, 0.0), None, 1),
+]
+
+
+@pytest.mark.parametrize('decode', ['rclpy', 'mcap_ros2'])
+@pytest.mark.parametrize('case', ROBUST, ids=lambda c: f'{c[0]}-{c[2]}-{c[1] is not None}')
+def test_the_model_proved_round_trips(case, decode):
+    x_ref, unc, delay = case
+    env = GridEnvelope(110.0, 100.0, 20, 0.0) if delay else None
+    cert = certify(P, x_ref, (0.0, 0.0), np.array(K), ts=1e-3, uncertainty=unc, delay=delay,
+                   envelope=env)
+    assert cert.uncertainty == (unc.as_tuple() if unc else None) and cert.delay == delay
+    msg = certificate_to_msg(cert, CertificateMsg(), cert_id='m-1')
+    back = certificate_from_msg(msg if decode == 'rclpy' else _mcap_decode(msg))
+    assert _same(back.to_dict(), cert.to_dict()), (back.to_dict(), cert.to_dict())
+    assert back.uncertainty == cert.uncertainty and back.delay == cert.delay
+    if cert.witness is not None:
+        assert back.witness.plant == cert.witness.plant
+
+
+def test_a_nominal_message_and_one_without_the_model_fields_are_the_nominal_model():
+    from types import SimpleNamespace
+    cert = certify(P, (500.0, 0.0), (0.0, 0.0), np.array(K), ts=1e-3)
+    msg = certificate_to_msg(cert, CertificateMsg(), cert_id='n')
+    assert all(math.isnan(v) for v in msg.uncertainty) and msg.delay == 0
+    back = certificate_from_msg(msg)
+    assert back.uncertainty is None and back.delay == 0
+    old = SimpleNamespace(**{n: getattr(msg, n) for n in msg.get_fields_and_field_types()
+                             if n not in ('uncertainty', 'delay', 'witness_plant')})
+    back = certificate_from_msg(old)
+    assert back.uncertainty is None and back.delay == 0
+
+
+@pytest.mark.parametrize('field,value', [('uncertainty', [0.1, 0.05, 1e-3, 1e-3, math.nan,
+                                                          math.nan]),
+                                         ('uncertainty', [0.1, 0.2, -1e-3, 1e-3, math.nan,
+                                                          math.nan]),
+                                         ('delay', 2)])
+def test_a_bad_model_field_is_a_value_error(field, value):
+    cert = certify(P, (500.0, 0.0), (0.0, 0.0), np.array(K), ts=1e-3)
+    msg = certificate_to_msg(cert, CertificateMsg(), cert_id='x')
+    setattr(msg, field, value)
+    with pytest.raises(ValueError):
+        certificate_from_msg(msg)
 
 
 def test_a_bad_field_is_a_value_error():

@@ -9,6 +9,15 @@ law, the error to the setpoint in force obeys ``e_{j+1} = (phi - gamma B K) e_j`
 whatever V_G does, so x at ``start_step`` follows from x_k and the setpoints
 scheduled in between, with no uncertainty. The controller re-verifies from
 its measured state at the switch, so a late delivery is caught, not trusted.
+
+Under a plant box or a computation delay (``AdmissionConfig.uncertainty`` / ``delay``,
+the ``plant.uncertainty.*`` and ``control.delay`` parameters) every sound certificate is
+the robust one (``inv_certificate``: for every plant of the box, the delayed loop). The
+prediction of the state at the switch is then the nominal plant's, a point of the set the
+true state can be in (the certificate package does not take a box around x0 under a plant
+box in this version): what applies is the controller's re-proof from its measured state
+at the switch, under the same model, which refuses a setpoint the true state does not
+support.
 """
 
 from __future__ import annotations
@@ -19,10 +28,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from inv_core import PlantParams, as_gain, check_gain, checks, closed_loop_matrix
+from inv_core import DELAYS, PlantParams, as_gain, check_gain, checks, closed_loop_matrix
 
 from inv_certificate.certificate import LOOP_MODES, MODES, Certificate, CertificateError, certify
 from inv_certificate.envelope import GridEnvelope, SensorNoise, state_box
+from inv_certificate.uncertainty import PlantUncertainty
 
 from inv_admission import planning
 from inv_admission.grid_monitor import GridMonitor, validate_monitor
@@ -58,6 +68,9 @@ class AdmissionConfig:
     grid_measurement_error : error bound of one V_G measurement (V).
     grid_recovery_s : time (s) within the envelope before admissions resume after a break.
     noise : per-step sensor-noise bounds (P W, Q var, V_G V); zeros: exact measurements.
+    uncertainty : box of the true plant ``((r_lo, r_hi), (l_lo, l_hi), omega band or None)``
+        (ohm, H, rad/s; :meth:`PlantUncertainty.as_tuple`); None: the nominal ``params``.
+    delay : periods of computation delay of the loop (0 or 1; 1 needs a finite grid_rate).
     """
 
     params: PlantParams
@@ -74,6 +87,8 @@ class AdmissionConfig:
     grid_measurement_error: float = 0.0
     grid_recovery_s: float = 0.5
     noise: tuple = (0.0, 0.0, 0.0)
+    uncertainty: tuple | None = None
+    delay: int = 0
 
 
 def _finite(v) -> bool:
@@ -113,9 +128,24 @@ def validate_config(cfg: AdmissionConfig) -> list[str]:
         errs.append(f'suggestion_margin must be a number of volts >= 0, got {cfg.suggestion_margin!r}')
     errs += validate_monitor(cfg.grid_rate, cfg.grid_measurement_error, cfg.grid_recovery_s)
     try:
-        SensorNoise(*tuple(cfg.noise))
+        noise = SensorNoise(*tuple(cfg.noise))
     except (CertificateError, TypeError) as exc:
         errs.append(f'noise bounds [P W, Q var, V_G V]: {exc}')
+        noise = None
+    if cfg.uncertainty is not None:
+        try:
+            PlantUncertainty(*tuple(cfg.uncertainty))
+        except (TypeError, ValueError) as exc:
+            errs.append(f'plant.uncertainty: {exc}')
+    if isinstance(cfg.delay, bool) or cfg.delay not in DELAYS:
+        errs.append(f'control.delay must be one of {list(DELAYS)} periods, got {cfg.delay!r:.40}')
+    elif cfg.delay and not (_finite(cfg.grid_rate) and cfg.grid_rate < math.inf):
+        errs.append('control.delay = 1 needs a finite grid.rate: with the whole command '
+                    'delayed the plant sees the V_G change between two samples, unbounded in '
+                    'the box model (nothing is certifiable)')
+    if (cfg.uncertainty is not None or cfg.delay) and noise is not None and not noise.is_zero:
+        errs.append('a plant box or a computation delay with sensor noise is not certified in '
+                    'this version: set noise.* to 0, or the model back to the nominal plant')
     return errs
 
 
@@ -181,6 +211,11 @@ class Admission:
                                    cfg.grid_measurement_error + self.noise.vg,
                                    cfg.grid_recovery_s)
         self.suggestions = SuggestionCache()      # the searches' memo (inv_admission.suggestions)
+        self.model_kw = {}                        # the robust model (certify's keywords)
+        if cfg.uncertainty is not None:
+            self.model_kw['uncertainty'] = PlantUncertainty(*tuple(cfg.uncertainty))
+        if cfg.delay:
+            self.model_kw['delay'] = int(cfg.delay)
 
     def set_gain(self, gain, from_step: int = 0) -> None:
         """Use ``gain`` for the commands from step ``from_step`` on. Requests are refused
@@ -360,7 +395,9 @@ class Admission:
         error ``grid_measurement_error + noise.vg`` (the measurement is itself noisy).
         With noise, the predicted state at the switch is a set: a box around the
         prediction bounding the measurement error propagated by the loop and every noisy
-        command in between (interval arithmetic, :meth:`prediction_box`).
+        command in between (interval arithmetic, :meth:`prediction_box`). Under a plant box
+        or a delay, ``uncertainty``/``delay`` too (:attr:`model_kw`): every sound
+        certificate of this node proves the model declared.
         """
         lt = self.latest
         out = {}
@@ -370,6 +407,7 @@ class Admission:
         if not self.noise.is_zero:
             out['noise'] = self.noise
             out['x0_box'] = self.prediction_box(int(start - lt.step))
+        out.update(self.model_kw)
         return out
 
     def prediction_box(self, j: int) -> tuple:
@@ -459,6 +497,14 @@ class Admission:
         cfg, lt = self.cfg, self.latest
         target = (float(p_ref), float(q_ref))
         start = self.next_start()
+        if self.model_kw:                  # under a plant box or a delay: one step only
+            out = self.request(p_ref, q_ref, mode, dry_run, now_s, plan=False)
+            if out.admitted or out.refused:
+                return dataclasses.replace(out, plan_status='direct' if out.admitted else '')
+            return dataclasses.replace(out, plan_status='not_found', error=(
+                'no plan: multi-segment plans are not proved under a plant box or a '
+                'computation delay in this version (the one step is not admitted: '
+                f'{out.certificate.reason})'))
         try:
             one = certify(cfg.params, target, self.predict(start), self.gain, ts=cfg.ts,
                           mode=mode)

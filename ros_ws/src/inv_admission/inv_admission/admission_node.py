@@ -18,7 +18,8 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rcl_interfaces.msg import ParameterEvent, ParameterType, SetParametersResult
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
-from inv_core import PLANT_PARAM_SPECS, ParamSpec, plant_params_from
+from inv_core import (MODEL_PARAM_SPECS, PLANT_PARAM_SPECS, ParamSpec, loop_model_from,
+                      plant_params_from)
 from inv_ros import topics
 from inv_ros.cdr import MEASUREMENT
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
@@ -38,7 +39,7 @@ from inv_admission import authorization
 #: Certificate ids of the controller's gain-change acknowledgements start with this.
 GAIN_CHANGE_PREFIX = 'gain-change-'
 
-SPECS = PLANT_PARAM_SPECS + (
+SPECS = PLANT_PARAM_SPECS + MODEL_PARAM_SPECS + (
     ParamSpec('ts', DEFAULT_TS, 'control period of the controller', 's', 1e-6, 1.0, read_only=True),
     ParamSpec('gain', list(DEFAULT_GAIN), 'feedback gain K of the controller, row-major',
               'V^2/W', read_only=True),
@@ -112,14 +113,16 @@ class AdmissionNode(Node):
         super().__init__('admission', namespace=namespace, context=context,
                          parameter_overrides=parameter_overrides, cli_args=cli_args)
         v = declare(self, SPECS)
-        cfg = AdmissionConfig(params=plant_params_from(v), gain=tuple(v['gain']), ts=v['ts'],
+        params = plant_params_from(v)
+        box, delay = loop_model_from(v, params)
+        cfg = AdmissionConfig(params=params, gain=tuple(v['gain']), ts=v['ts'],
                               lead_steps=v['lead_steps'], max_age_s=v['max_measurement_age'],
                               default_mode=v['default_mode'], max_abs_power=v['max_abs_power'],
                               hold_ref=tuple(v['hold_ref']), grid_rate=float(v['grid.rate']),
                               grid_measurement_error=float(v['grid.measurement_error']),
                               grid_recovery_s=float(v['grid.recovery']),
                               noise=(float(v['noise.p']), float(v['noise.q']),
-                                     float(v['noise.vg'])))
+                                     float(v['noise.vg'])), uncertainty=box, delay=delay)
         self.core = Admission(cfg, id_prefix=uuid.uuid4().hex[:8])
         self.pairing_token = str(v['pairing_token'])
         # requests to apply must be signed by a trusted key; every setpoint is signed

@@ -55,7 +55,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inv_certificate.certificate import Certificate, CertificateError, certify
+from inv_certificate.certificate import LOOP_MODES, Certificate, CertificateError, certify
 
 from inv_admission.admission import MAX_STEP_GAP, SOUND_MODES, Admission
 from inv_admission.planning import recheck_plan, share_at
@@ -247,7 +247,9 @@ class Reservations:
         """(certificate, None) or (None, why it failed)."""
         c = self.core
         try:
-            return certify(c.cfg.params, share, x0, c.gain, ts=c.cfg.ts, mode=mode), None
+            model = c.model_kw if mode in LOOP_MODES else {}    # the robust model, if any
+            return certify(c.cfg.params, share, x0, c.gain, ts=c.cfg.ts, mode=mode,
+                           **model), None
         except CertificateError as exc:
             return None, f'cannot certify: {exc}'
         except (KeyboardInterrupt, SystemExit):

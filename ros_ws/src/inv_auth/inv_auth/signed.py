@@ -24,7 +24,18 @@ this stays ROS-free. Wire kinds beyond :class:`~inv_auth.wire.Encoder`'s primiti
 ``segments``  ``u32`` n, then n x (``u64`` step relative to ``start_step``, ``f64`` P W,
               ``f64`` Q var); in the fields ``((step, (p_ref, q_ref)), ...)``, the shape
               of a plan everywhere in the suite
+``box``       ``f64[]`` of 4 or 6: the plant box a certificate proves ``[r_lo, r_hi,
+              l_lo, l_hi]`` then ``omega_lo, omega_hi`` if it has an omega band; in the
+              fields ``((r_lo, r_hi), (l_lo, l_hi), omega band or None)``, the tuple of
+              ``Certificate.uncertainty``
 ============  ======================================================================
+
+A setpoint's layout depends on the model its certificate proves: the nominal plant with
+no delay is signed with :data:`SETPOINT` (version 1, the bytes recorded before the model
+fields: a version-1 signature means the nominal model), any other model with
+:data:`SETPOINT_MODEL` (version 2: the same rows, then the box and the delay). The version
+is in the bytes, so a signature over one is never valid for the other: a setpoint whose
+model was changed in transit (box added, dropped or altered) does not verify.
 
 The tables (``REQUEST``, ``SETPOINT``, ``RESERVATION``, ``FLEET_REQUEST``) are the
 byte layouts: changing a row changes the bytes, which ``tests/unit/
@@ -46,7 +57,7 @@ from inv_auth.wire import Encoder, EncodingError, as_bytes
 
 __all__ = ['Field', 'Layout', 'NONCE_MIN', 'NONCE_MAX', 'PARAM_ORDER', 'SIGNED_OPS',
            'RequestFields', 'SetpointFields', 'ReservationFields', 'FleetRequestFields',
-           'REQUEST', 'SETPOINT', 'RESERVATION', 'FLEET_REQUEST', 'Signed',
+           'REQUEST', 'SETPOINT', 'SETPOINT_MODEL', 'RESERVATION', 'FLEET_REQUEST', 'Signed',
            'normalise_namespace', 'param_values', 'signed_bytes', 'sign', 'read_fields',
            'write_signature', 'sign_message']
 
@@ -142,6 +153,36 @@ def _setpoint_is_plan(msg) -> bool:
     return len(msg.segments) > 0
 
 
+def _box_of(v):
+    """``((r_lo, r_hi), (l_lo, l_hi), omega band or None)`` from 6 numbers (all NaN or
+    absent: None, the nominal plant) or from that tuple itself."""
+    if v is None:
+        return None
+    v = tuple(v)
+    if len(v) == 3:
+        r, l, om = v
+        return ((float(r[0]), float(r[1])), (float(l[0]), float(l[1])),
+                None if om is None else (float(om[0]), float(om[1])))
+    if not v:
+        return None
+    if len(v) != 6:
+        raise EncodingError(f'uncertainty must have 6 entries [r_lo, r_hi, l_lo, l_hi, '
+                            f'omega_lo, omega_hi], got {len(v)}')
+    f = [float(x) for x in v]
+    if all(x != x for x in f):
+        return None
+    om = None if f[4] != f[4] and f[5] != f[5] else (f[4], f[5])
+    return ((f[0], f[1]), (f[2], f[3]), om)
+
+
+def _setpoint_box(msg):
+    return _box_of(getattr(msg.certificate, 'uncertainty', None))
+
+
+def _setpoint_delay(msg) -> int:
+    return int(getattr(msg.certificate, 'delay', 0))
+
+
 # ------------------------------------------------------------------------- the tables
 REQUEST = Layout('request', b'INV-SUITE/REQUEST-SETPOINT', 1, (
     Field('namespace', 'str', 'target_namespace', 'envelope'),
@@ -171,6 +212,13 @@ SETPOINT = Layout('setpoint', b'INV-SUITE/SETPOINT', 1, (
     Field('request_key_id', 'str', 'request_key_id', 'envelope'),
     Field('request_nonce', 'bytes', 'request_nonce', 'envelope'),
 ), freshness='sequence', trust='set admission_public_key_file, or KEYS_DIR/admission.pub')
+
+#: A setpoint whose certificate proves another model than the nominal plant without delay:
+#: :data:`SETPOINT`'s rows, then the plant box and the delay (module docstring).
+SETPOINT_MODEL = Layout('setpoint', b'INV-SUITE/SETPOINT', 2, SETPOINT.fields + (
+    Field('uncertainty', 'box', _setpoint_box),
+    Field('delay', 'u8', _setpoint_delay),
+), freshness='sequence', trust=SETPOINT.trust)
 
 RESERVATION = Layout('reservation', b'INV-SUITE/RESERVE-SETPOINT', 2, (
     Field('namespace', 'str', 'target_namespace', 'envelope'),
@@ -258,6 +306,15 @@ class SetpointFields:
         Per-key sequence (u64); :func:`sign` takes the next one when None.
     stamp_ns : int or None
         Signing time, ns since the Unix epoch; filled when None.
+    uncertainty : tuple or None
+        The plant box the certificate proves, ``((r_lo, r_hi), (l_lo, l_hi), omega band or
+        None)`` (ohm, H, rad/s); None: the nominal ``params`` exactly.
+    delay : int
+        Periods of computation delay of the loop proved (u8; 0: none).
+
+    ``layout`` is :data:`SETPOINT` for the nominal model (None, 0) and
+    :data:`SETPOINT_MODEL` otherwise; :data:`SETPOINT` at class level (the rows they share
+    and the reading of a message, which reads the model fields too).
     """
 
     layout: ClassVar[Layout] = SETPOINT
@@ -276,6 +333,14 @@ class SetpointFields:
     request_nonce: bytes = b''
     sequence: int | None = None
     stamp_ns: int | None = None
+    uncertainty: tuple | None = None
+    delay: int = 0
+
+    @property
+    def signed_layout(self) -> Layout:
+        """The table these fields are signed with: :data:`SETPOINT` for the nominal model,
+        :data:`SETPOINT_MODEL` otherwise."""
+        return SETPOINT if self.uncertainty is None and not self.delay else SETPOINT_MODEL
 
     @classmethod
     def single(cls, *, p_ref: float, q_ref: float, **kw) -> 'SetpointFields':
@@ -329,9 +394,19 @@ class FleetRequestFields:
     stamp_ns: int | None = None
 
 
+def _layout_of(fields) -> Layout:
+    """The table ``fields`` are signed and read with (a setpoint's depends on its model)."""
+    return getattr(fields, 'signed_layout', None) or fields.layout
+
+
+def _read_layout(fields_type) -> Layout:
+    """Every row a ``fields_type`` is read with (a setpoint: the model rows too)."""
+    return SETPOINT_MODEL if fields_type is SetpointFields else fields_type.layout
+
+
 for _cls in (RequestFields, SetpointFields, ReservationFields, FleetRequestFields):
     # the dataclass and its table name the same fields (a mismatch is a bug here, at import)
-    if {f.name for f in dc_fields(_cls)} != set(_cls.layout.names()):
+    if {f.name for f in dc_fields(_cls)} != set(_read_layout(_cls).names()):
         raise TypeError(f'{_cls.__name__} and its table {_cls.layout.what!r} disagree')
 del _cls
 
@@ -384,6 +459,13 @@ def _encode(e: Encoder, f: Field, value) -> None:
         e.f64s(f.name, gain)
     elif kind == 'params':
         e.f64s(f.name, list(param_values(value)))
+    elif kind == 'box':
+        box = _box_of(value)
+        if box is None:
+            raise EncodingError(f'{f.name}: a version-{SETPOINT_MODEL.version} setpoint '
+                                'needs a plant box (the nominal model signs version 1)')
+        (r_lo, r_hi), (l_lo, l_hi), om = box
+        e.f64s(f.name, [r_lo, r_hi, l_lo, l_hi] + ([] if om is None else list(om)))
     else:
         getattr(e, kind)(f.name, value)
 
@@ -396,7 +478,7 @@ def signed_bytes(fields, key_id: str) -> bytes:
     EncodingError
         If a field cannot be encoded, or what the signer draws is missing (not signed yet).
     """
-    layout = fields.layout
+    layout = _layout_of(fields)
     fresh = [f.name for f in layout.fields if f.role == 'fresh']
     if any(getattr(fields, n) is None for n in fresh):
         raise EncodingError(f'{layout.what} has no {" or no ".join(fresh)} (sign it first)')
@@ -443,7 +525,8 @@ def sign(key: ed25519.Ed25519PrivateKey, fields, *, counter=None,
         try:
             fill.update(params=param_values(fields.params),
                         segments=tuple((s, tuple(v)) for s, v in fields.segments),
-                        gain=tuple(fields.gain), request_nonce=as_bytes(fields.request_nonce))
+                        gain=tuple(fields.gain), request_nonce=as_bytes(fields.request_nonce),
+                        uncertainty=_box_of(fields.uncertainty), delay=int(fields.delay))
         except (TypeError, KeyError, ValueError) as exc:
             raise EncodingError(f'{layout.what} fields cannot be encoded: {exc}') from None
     f = replace(fields, **fill)
@@ -462,7 +545,8 @@ _READ = {'bool': bool, 'u8': int, 'u32': int, 'u64': int, 'i64': int, 'f64': flo
          'bytes': lambda v: as_bytes(v, 'bytes'), 'str': lambda v: v,
          'gain': lambda v: tuple(float(g) for g in v),
          'params': lambda v: tuple(float(x) for x in param_values(v)),
-         'segments': lambda v: tuple((s, tuple(pq)) for s, pq in v)}
+         'segments': lambda v: tuple((s, tuple(pq)) for s, pq in v),
+         'box': _box_of}
 
 
 def _read(f: Field, value):
@@ -501,7 +585,7 @@ def read_fields(fields_type, source, *, by: str = 'attr', **given):
     defaults = {f.name: f.default for f in dc_fields(fields_type)
                 if f.default is not MISSING}
     kw = {}
-    for f in fields_type.layout.fields:
+    for f in _read_layout(fields_type).fields:
         if f.name in given:
             kw[f.name] = given[f.name]
             continue
@@ -521,7 +605,7 @@ def write_signature(msg, signed: Signed):
     signer sets (namespace, nonce and stamp, or pairing token, sequence, stamp and the
     request it answers), ``key_id`` and ``signature``."""
     f = signed.fields
-    for fld in f.layout.fields:
+    for fld in _layout_of(f).fields:
         if fld.role == 'signed':
             continue
         value = getattr(f, fld.name)
@@ -545,7 +629,7 @@ def sign_message(msg, key, fields_type, namespace: str, *, counter=None, **given
 
     Raises EncodingError if a field cannot be encoded (``msg`` is then unchanged).
     """
-    for f in fields_type.layout.fields:
+    for f in _read_layout(fields_type).fields:
         if f.role == 'fresh':
             given.setdefault(f.name, None)
     fields = read_fields(fields_type, msg, namespace=namespace, **given)

@@ -117,7 +117,7 @@ def compute_anchor(model: LoopModel, switch_tolerance, job: AnchorJob):
     for box in anchor_boxes(model, switch_tolerance):   # the configured box; a tight plan:
         try:                                            # a minimal one
             cert = plan_certificate(model.params, segs, job.x_pred, model.gain, model.ts,
-                                    x0_box=box, **kw)
+                                    x0_box=box, **kw, **model.model_kw())
         except CertificateError as exc:
             return None, f'the plan cannot be verified over the box: {exc}'
         if cert.verified:

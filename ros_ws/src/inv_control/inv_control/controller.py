@@ -74,6 +74,12 @@ class Controller:
         step, the start waits (the reference in force is held, as before the start) for
         a proof from a later predicted start, at most this many steps; then the exact
         re-verification runs on the measurement path. 0: never wait.
+    uncertainty : PlantUncertainty, its tuple, or None
+        The box of the true plant (``plant.uncertainty.*``); None: the nominal ``params``.
+        Every re-verification proves the loop for every plant of it, and a setpoint whose
+        certificate proves another model is refused (:func:`reverification.certificate_mismatch`).
+    delay : int
+        Periods of computation delay (``control.delay``; 1 needs a finite ``grid_rate``).
 
     Raises
     ------
@@ -91,7 +97,8 @@ class Controller:
                  gain_lead_steps: int = 20, pairing_token: str = '',
                  grid_rate: float = math.inf, grid_measurement_error: float = 0.0,
                  noise=(0.0, 0.0, 0.0), switch_tolerance=(0.01, 0.01),
-                 anchor_ahead_steps: int = 10, max_start_delay_steps: int = 1000) -> None:
+                 anchor_ahead_steps: int = 10, max_start_delay_steps: int = 1000,
+                 uncertainty=None, delay: int = 0) -> None:
         sensors = sensor_noise(noise, grid_rate, grid_measurement_error)
         self.runner = PlanRunner(hold_ref, pairing_token=str(pairing_token),
                                  switch_tolerance=switch_tolerance,
@@ -99,7 +106,7 @@ class Controller:
                                  max_start_delay_steps=max_start_delay_steps)
         self.model = LoopModel.build(params, gain, ts, grid_rate=grid_rate,
                                      grid_measurement_error=grid_measurement_error,
-                                     noise=sensors)
+                                     noise=sensors, uncertainty=uncertainty, delay=delay)
         if isinstance(gain_lead_steps, bool) or not isinstance(gain_lead_steps, int) \
                 or gain_lead_steps < 1:
             raise ValueError(f'gain_lead_steps must be an integer >= 1, got {gain_lead_steps!r}')
@@ -185,7 +192,7 @@ class Controller:
             x_sw = self.model.predict(x, self.active[:2], switch - k)
             try:
                 cert = certify(self.params, self.active[:2], x_sw, as_gain(gain), ts=self.ts,
-                               mode='sampled')
+                               mode='sampled', **self.model.model_kw())
             except CertificateError as exc:
                 raise ValueError(f'the gain change cannot be certified: {exc}') from None
             if not cert.admitted:
@@ -202,7 +209,7 @@ class Controller:
         self.pending_gain = None
         try:
             cert = certify(self.params, self.active[:2], x, as_gain(ch.gain), ts=self.ts,
-                           mode='sampled', **self.assumptions(vg))
+                           mode='sampled', **self.assumptions(vg), **self.model.model_kw())
         except CertificateError as exc:
             return GainAck(ch, False, step, f'kept the old gain: re-verification failed: {exc}',
                            None)

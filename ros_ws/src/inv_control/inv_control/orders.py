@@ -43,6 +43,8 @@ class SetpointOrder:
     pairing_token: str = ''   # the admission node's token (must equal the controller's)
     segments: tuple = ()      # a certified plan ((start_step, (p, q)), ...), relative to
                               # start_step; () = the single reference (see plan_runner)
+    uncertainty: tuple | None = None   # the plant box its certificate proves (None: nominal)
+    delay: int = 0            # the computation delay (periods) its certificate proves
 
 
 @dataclass(frozen=True)

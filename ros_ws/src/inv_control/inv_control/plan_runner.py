@@ -225,7 +225,8 @@ class PlanRunner:
         """
         ref = (float(self.active[0]), float(self.active[1]))
         try:
-            hold = certify(model.params, ref, x, model.gain, ts=model.ts, mode=model.mode)
+            hold = certify(model.params, ref, x, model.gain, ts=model.ts, mode=model.mode,
+                           **model.model_kw())
         except CertificateError as exc:
             hold = None
             hold_why = str(exc)
@@ -234,6 +235,10 @@ class PlanRunner:
         if hold is not None and hold.admitted:
             return (f'{why}; holding the reference in force [{ref[0]:g}, {ref[1]:g}] '
                     f'(certified from the measured state at step {step})'), hold, None
+        if not model.is_nominal:
+            return (f'{why}; the reference in force is not certified from the measured state '
+                    f'({hold_why}) and no fallback is proved under the model in force '
+                    f'({model.model_words()}): keeping it'), hold, None
         try:
             fb = fallback_plan(model.params, x, model.gain, ts=model.ts, hold=ref)
         except CertificateError as exc:

@@ -14,9 +14,13 @@ its core; a SunSpec device driver node). Two stages:
    under the declared envelope/noise assumptions, must admit (a plan: the whole plan
    re-proved, :func:`verify_plan`, unless a proof computed ahead of time covers the
    measured state). What the Setpoint signs of its certificate is the admitted flag, K,
-   ts and the plant (:class:`inv_auth.signed.SetpointFields`): those are compared; the
-   margin and the grid envelope are the re-verification's own (the model's assumptions),
-   not the certificate's.
+   ts, the plant and the model it proves (the plant box and the computation delay;
+   :class:`inv_auth.signed.SetpointFields`): those are compared with the model in force,
+   and a certificate of another model (a nominal one on a loop declared uncertain or
+   delayed, another box, another delay) is refused: nothing is applied on the strength of
+   a model that is not the loop that runs. The re-verification itself is under the model
+   in force (its box and delay); the margin and the grid envelope are the
+   re-verification's own (the model's assumptions), not the certificate's.
 
 :class:`Reverifier` is the small API for a node that applies a setpoint as soon as it is
 checked (a device driver): ``Reverifier(model, pairing_token=...).check(order, state)``
@@ -34,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inv_core import ParamSpec, PlantParams, checks
+from inv_core import ParamSpec, PlantParams, checks, describe_model
 from inv_certificate import CertificateError, certify, plan_certificate
 from inv_auth.keys import KeyPaths
 from inv_auth.node_auth import ControllerAuth
@@ -179,7 +183,8 @@ def order_from_fields(f: SetpointFields) -> SetpointOrder:
                          run_id=int(f.run_id), certificate_id=str(f.certificate_id),
                          admitted=bool(f.admitted), gain=tuple(f.gain), ts=float(f.ts),
                          params=params, pairing_token=str(f.pairing_token),
-                         segments=f.segments if f.plan else ())
+                         segments=f.segments if f.plan else (),
+                         uncertainty=f.uncertainty, delay=int(f.delay))
 
 
 def token_words(t: str) -> str:
@@ -216,7 +221,7 @@ def verify_plan(model: LoopModel, segments, x, fallback_steps: int = 0,
         kw = model.assumptions(vg) if math.isfinite(vg) else \
             {k: v for k, v in model.assumptions(110.0).items() if k != 'envelope'}
         cert = plan_certificate(model.params, segments, x, model.gain, model.ts,
-                                fallback_steps=fallback_steps, **kw)
+                                fallback_steps=fallback_steps, **kw, **model.model_kw())
     except CertificateError as exc:
         return False, None, f'the plan cannot be verified: {exc}'
     if cert.verified:
@@ -233,7 +238,8 @@ def certificate_mismatch(model: LoopModel, order: SetpointOrder, *, step: int,
                          run_id: int | None) -> str | None:
     """None if ``order``'s certificate claims admission for the loop in force, else why not:
     no certificate id, not admitted, another simulator run than ``run_id``, or a gain,
-    period or plant other than ``model``'s (what the Setpoint signs of its certificate)."""
+    period, plant, plant box or delay other than ``model``'s (what the Setpoint signs of
+    its certificate)."""
     if not order.certificate_id:
         return 'setpoint has no certificate id (only the admission node may set it)'
     if not order.admitted:
@@ -248,6 +254,10 @@ def certificate_mismatch(model: LoopModel, order: SetpointOrder, *, step: int,
         return f'certificate period {order.ts} s differs from the controller\'s {model.ts} s'
     if order.params != model.params:
         return 'certificate was computed for other plant parameters'
+    got = (getattr(order, 'uncertainty', None), int(getattr(order, 'delay', 0)))
+    if got != (model.uncertainty, model.delay):
+        return (f'certificate proves another plant model ({describe_model(*got)}) than the '
+                f'loop in force ({model.model_words()}): not applied on it')
     return None
 
 
@@ -282,7 +292,8 @@ def reverify(model: LoopModel, order: SetpointOrder, *, step: int, x, vg: float 
         return Verdict(True, head + late, order, cert, 'started', path='exact')
     try:
         cert = certify(model.params, (order.p_ref, order.q_ref), x, model.gain,
-                       ts=model.ts, mode=model.mode, **model.assumptions(vg))
+                       ts=model.ts, mode=model.mode, **model.assumptions(vg),
+                       **model.model_kw())
     except CertificateError as exc:
         return Verdict(False, f're-verification failed: {exc}', order)
     if not cert.admitted:

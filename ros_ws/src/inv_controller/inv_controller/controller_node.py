@@ -17,7 +17,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.serialization import serialize_message
 from rcl_interfaces.msg import SetParametersResult
 
-from inv_core import PLANT_PARAM_SPECS, ControlLaw, ParamSpec, plant_params_from
+from inv_core import (MODEL_PARAM_SPECS, PLANT_PARAM_SPECS, ControlLaw, ParamSpec,
+                      loop_model_from, plant_params_from)
 from inv_ros import topics
 from inv_ros.cdr import COMMAND, MEASUREMENT
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
@@ -29,7 +30,7 @@ from inv_interfaces.msg import Command, Measurement, Setpoint, SetpointAck
 from inv_control import AUTH_SPECS, Ack, AnchorWorker, Controller, GainAck
 from inv_control.reverification import check_setpoint, make_auth, order_from_fields
 
-SPECS = PLANT_PARAM_SPECS + (
+SPECS = PLANT_PARAM_SPECS + MODEL_PARAM_SPECS + (
     ParamSpec('ts', DEFAULT_TS, 'control period', 's', 1e-6, 1.0, read_only=True),
     ParamSpec('gain', list(DEFAULT_GAIN), 'feedback gain K, row-major 2x2 '
               '(u = -K (x - x_ref) + feedforward); must stabilise the sampled loop; a change '
@@ -86,6 +87,7 @@ class ControllerNode(Node):
                          parameter_overrides=parameter_overrides, cli_args=cli_args)
         values = declare(self, SPECS)
         params = plant_params_from(values)
+        box, delay = loop_model_from(values, params)
         self.core = Controller(params, values['gain'], values['ts'], values['hold_ref'],
                                gain_lead_steps=values['gain_lead_steps'],
                                pairing_token=values['pairing_token'],
@@ -95,7 +97,8 @@ class ControllerNode(Node):
                                       float(values['noise.vg'])),
                                switch_tolerance=tuple(values['plan.switch_tolerance']),
                                anchor_ahead_steps=int(values['plan.anchor_ahead_steps']),
-                               max_start_delay_steps=int(values['plan.max_start_delay_steps']))
+                               max_start_delay_steps=int(values['plan.max_start_delay_steps']),
+                               uncertainty=box, delay=delay)
         self._worker = None
         if bool(values['plan.precompute']):
             self._worker = AnchorWorker(self.core, self.get_logger())

@@ -327,7 +327,8 @@ class Dispatch:
 def _certify_all(model, shares, x0s):
     certs = []
     for u, s, x0 in zip(model.units, shares, x0s):
-        certs.append(certify(u.params, s, x0, u.gain, ts=u.ts, mode='sampled'))
+        certs.append(certify(u.params, s, x0, u.gain, ts=u.ts, mode='sampled',
+                             **u.model_kw()))
     return tuple(certs)
 
 
@@ -385,7 +386,8 @@ def _with_plans(model, x0s, total, d, *, names, binding_tol, seed, plan_budget_s
             status.append('')
             continue
         try:
-            pl = plan_transition(u.params, share, x0, u.gain, ts=u.ts, suggest=False)
+            pl = plan_transition(u.params, share, x0, u.gain, ts=u.ts, suggest=False,
+                                 **u.model_kw())
         except CertificateError as exc:
             failed.append(f'{names[i]}: cannot plan: {exc}')
             plans.append(None)

@@ -48,7 +48,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from inv_auth.signed import (FleetRequestFields, RequestFields, ReservationFields,
                              read_fields, sign_message)
 from inv_auth.verifiers import MALFORMED, Refusal
-from inv_core import ParamSpec
+from inv_core import MODEL_PARAM_SPECS, ParamSpec, describe_model, loop_model_from
 from inv_interfaces.msg import Measurement, Share
 from inv_interfaces.srv import RequestFleet, RequestSetpoint, ReserveSetpoint
 from inv_ros import topics
@@ -72,7 +72,7 @@ SERVICE = 'request_fleet'
 #: |P_total|, |Q_total| above this are refused (W, var).
 MAX_TOTAL = 1e8
 
-SPECS = (
+SPECS = MODEL_PARAM_SPECS + (
     ParamSpec('fleet_file', '', 'fleet description (YAML, docs/fleet.md)', read_only=True),
     ParamSpec('call_timeout', 2.0, "bound on each inverter admission's answer", 's', 1e-3,
               600.0),
@@ -214,6 +214,35 @@ def _answer(op: str, r):
                   segments=tuple(r.segments))
 
 
+def fleet_unit_model(values: dict, spec) -> tuple:
+    """``(box or None, delay)`` of one inverter of the fleet from the dispatcher's
+    ``plant.uncertainty.*`` and ``control.delay`` (one box for the fleet; a bound left at
+    0 is that inverter's nominal value).
+
+    Raises ValueError naming the inverter: an invalid bound, an inverter whose nominal plant
+    lies outside the box (the box is meant for another plant), ``control.delay = 1`` (a
+    delayed loop is certified only under a grid envelope, which the dispatcher does not
+    declare: its split could not be proved).
+    """
+    try:
+        box, delay = loop_model_from(values, spec.params)
+    except ValueError as exc:
+        raise ValueError(f'inv_fleet: inverter {spec.name!r}: {exc}') from None
+    if delay:
+        raise ValueError('inv_fleet: control.delay = 1 is not supported by the dispatcher: a '
+                         'delayed loop is certified only under a grid envelope (grid.rate), '
+                         'which the dispatcher does not declare')
+    if box is not None:
+        p = spec.params
+        (r_lo, r_hi), (l_lo, l_hi), om = box
+        om = om or (p.omega, p.omega)
+        if not (r_lo <= p.r <= r_hi and l_lo <= p.l <= l_hi and om[0] <= p.omega <= om[1]):
+            raise ValueError(f'inv_fleet: inverter {spec.name!r}: its nominal plant (R = '
+                             f'{p.r:g} ohm, L = {p.l:g} H, omega = {p.omega:g} rad/s) is '
+                             f'outside the declared box ({describe_model(box, 0)})')
+    return box, delay
+
+
 class DispatcherNode(Node):
     """Thin ROS wrapper around :mod:`inv_fleet.dispatch` for the fleet of ``fleet_file``."""
 
@@ -231,7 +260,7 @@ class DispatcherNode(Node):
         self._values = v
         self.sign_key = dispatcher_key(v)
         self.fleet_auth = fleet_verifier(v, self.sign_key, self.get_namespace())
-        self.model = FleetModel([Unit(s.params, s.gain, self.fleet.ts)
+        self.model = FleetModel([Unit(s.params, s.gain, self.fleet.ts, *fleet_unit_model(v, s))
                                  for s in self.fleet.inverters])
         self._latest = {s.name: None for s in self.fleet.inverters}
         self.requests = 0

@@ -16,6 +16,7 @@ import numpy as np
 from scipy.linalg import solve_discrete_lyapunov
 
 from inv_core import PlantParams, as_gain, closed_loop_matrix, feedforward_offset
+from inv_certificate import PlantUncertainty
 from inv_certificate._voltage import extremes as _extremes
 from inv_certificate._voltage import extremes_sq as _extremes_sq
 
@@ -38,11 +39,27 @@ class DispatchError(ValueError):
 
 @dataclass(frozen=True)
 class Unit:
-    """What the dispatch needs of one inverter: plant, gain (4-tuple row-major), ts (s)."""
+    """What the dispatch needs of one inverter: plant, gain (4-tuple row-major), ts (s),
+    and the model its certificates prove: ``uncertainty`` the box of the true plant
+    (``((r_lo, r_hi), (l_lo, l_hi), omega band or None)``; None: ``params`` exactly) and
+    ``delay`` (periods, 0 here: the dispatcher declares no grid envelope, which a delay
+    needs). The split search walks the nominal loop (a search); every share is then
+    certified under this model (``inv_fleet.dispatch``)."""
 
     params: PlantParams
     gain: tuple
     ts: float
+    uncertainty: tuple | None = None
+    delay: int = 0
+
+    def model_kw(self) -> dict:
+        """``uncertainty``/``delay`` keyword arguments of a certificate of this inverter."""
+        out = {}
+        if self.uncertainty is not None:
+            out['uncertainty'] = PlantUncertainty(*self.uncertainty)
+        if self.delay:
+            out['delay'] = int(self.delay)
+        return out
 
 
 class FleetModel:

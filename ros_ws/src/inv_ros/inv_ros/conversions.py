@@ -13,7 +13,10 @@ the setpoint the certificate was sent with, not to the
 Encoding of the dataclass's optional values: ``Binding.step``/``Witness.step``
 None <-> -1, ``time``/``grid_step`` None <-> NaN, ``witness`` None <->
 ``has_witness = False``, ``solver`` None <-> ``''``, ``solver_status`` /
-``multipliers`` None <-> empty arrays.
+``multipliers`` None <-> empty arrays; the model proved: ``uncertainty`` None <-> six NaN
+(``((r_lo, r_hi), (l_lo, l_hi), omega band)``, omega None <-> its two entries NaN),
+``delay`` as is, ``Witness.plant`` None <-> ``witness_plant`` three NaN. A message recorded
+before these fields (no attribute) is the nominal model.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import math
 from inv_core import PlantParams
 
 __all__ = ['certificate_to_msg', 'certificate_from_msg', 'certificate_ref',
-           'params_to_msg', 'params_from_msg']
+           'params_to_msg', 'params_from_msg', 'uncertainty_from_msg', 'delay_from_msg']
 
 _NAN = float('nan')
 
@@ -113,6 +116,16 @@ def certificate_to_msg(cert, msg, *, cert_id: str, start_step: int = 0):
     msg.noise = [float(v) for v in (getattr(cert, 'noise', None) or (0.0, 0.0, 0.0))]
     msg.x0_box = [float(v) for v in (getattr(cert, 'x0_box', None) or (0.0, 0.0))]
     msg.margin = float(cert.margin)
+    unc = getattr(cert, 'uncertainty', None)
+    if unc:
+        (r_lo, r_hi), (l_lo, l_hi), om = unc
+        msg.uncertainty = [float(r_lo), float(r_hi), float(l_lo), float(l_hi)] + \
+            ([float(om[0]), float(om[1])] if om is not None else [_NAN, _NAN])
+    else:
+        msg.uncertainty = [_NAN] * 6
+    msg.delay = int(getattr(cert, 'delay', 0) or 0)
+    plant = getattr(w, 'plant', None) if w is not None else None
+    msg.witness_plant = [float(v) for v in plant] if plant else [_NAN] * 3
     return msg
 
 
@@ -139,7 +152,7 @@ def certificate_from_msg(msg):
     if msg.has_witness:
         witness = Witness(step=_opt_step(msg.witness_step), time=_opt_f(msg.witness_time),
                           vg=float(msg.witness_vg), u=float(msg.witness_u),
-                          limit=str(msg.witness_limit))
+                          limit=str(msg.witness_limit), plant=_witness_plant(msg))
     status = tuple(str(s) for s in msg.solver_status)
     mult = tuple(_opt_f(v) for v in msg.multipliers)
     return Certificate(
@@ -154,7 +167,44 @@ def certificate_from_msg(msg):
         steady_u_min=float(msg.steady_u_min), steady_u_max=float(msg.steady_u_max),
         horizon_capped=bool(msg.horizon_capped), grid_step=_opt_f(msg.grid_step),
         solver=str(msg.solver) or None, solver_status=status or None,
-        multipliers=mult or None, margin=_margin(msg), **_assumptions(msg))
+        multipliers=mult or None, margin=_margin(msg), uncertainty=uncertainty_from_msg(msg),
+        delay=delay_from_msg(msg), **_assumptions(msg))
+
+
+def uncertainty_from_msg(msg) -> tuple | None:
+    """``((r_lo, r_hi), (l_lo, l_hi), omega band or None)`` of a Certificate message, None
+    for the nominal plant (all NaN, or no field: recorded before it).
+
+    Raises ValueError for a box that is neither all NaN nor finite, positive and ordered
+    (:class:`inv_certificate.PlantUncertainty` checks it).
+    """
+    v = [float(x) for x in getattr(msg, 'uncertainty', ())]
+    if not v or all(math.isnan(x) for x in v):
+        return None
+    if len(v) != 6:
+        raise ValueError(f'certificate uncertainty has {len(v)} entries, expected 6 '
+                         '[r_lo, r_hi, l_lo, l_hi, omega_lo, omega_hi]')
+    from inv_certificate import PlantUncertainty
+    om = None if math.isnan(v[4]) and math.isnan(v[5]) else (v[4], v[5])
+    return PlantUncertainty(r=(v[0], v[1]), l=(v[2], v[3]), omega=om).as_tuple()
+
+
+def delay_from_msg(msg) -> int:
+    """The computation delay (periods) of a Certificate message (absent: 0); ValueError
+    unless 0 or 1 (the delays a certificate proves)."""
+    d = int(getattr(msg, 'delay', 0))
+    if d not in (0, 1):
+        raise ValueError(f'certificate delay must be 0 or 1 periods, got {d}')
+    return d
+
+
+def _witness_plant(msg) -> tuple | None:
+    v = [float(x) for x in getattr(msg, 'witness_plant', ())]
+    if not v or all(math.isnan(x) for x in v):
+        return None
+    if len(v) != 3 or not all(math.isfinite(x) for x in v):
+        raise ValueError(f'certificate witness_plant {v} must be 3 finite numbers or all NaN')
+    return tuple(v)
 
 
 def _margin(msg) -> float:
