@@ -154,8 +154,8 @@ def _setpoint_is_plan(msg) -> bool:
 
 
 def _box_of(v):
-    """``((r_lo, r_hi), (l_lo, l_hi), omega band or None)`` from 6 numbers (all NaN or
-    absent: None, the nominal plant) or from that tuple itself."""
+    """``((r_lo, r_hi), (l_lo, l_hi), omega band or None)`` from 6 numbers (all NaN, all
+    zero (a message never filled) or absent: None, the nominal plant) or from that tuple."""
     if v is None:
         return None
     v = tuple(v)
@@ -169,7 +169,7 @@ def _box_of(v):
         raise EncodingError(f'uncertainty must have 6 entries [r_lo, r_hi, l_lo, l_hi, '
                             f'omega_lo, omega_hi], got {len(v)}')
     f = [float(x) for x in v]
-    if all(x != x for x in f):
+    if all(x != x for x in f) or not any(f):        # all NaN, or a message's zeros
         return None
     om = None if f[4] != f[4] and f[5] != f[5] else (f[4], f[5])
     return ((f[0], f[1]), (f[2], f[3]), om)

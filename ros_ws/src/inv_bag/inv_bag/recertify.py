@@ -3,9 +3,11 @@
 :func:`recertify`: every recorded admission decision (``/inverter/decisions``) run
 through :func:`inv_certificate.certificate.certify` again (a plan's through
 ``plan_certificate``), with the certificate's own x0, x_ref, gain, period, plant
-parameters and mode; the decision and the worst-case U range must agree (1e-6 V), and
-the certificate must be for the setpoint that was requested. The audit of the whole run
-is :mod:`inv_bag.audit`.
+parameters and mode, under the assumptions and the model it states
+(:func:`proved_under`: grid envelope, noise, x0 box, decision margin, and the plant box
+and computation delay it proved, recorded in the Certificate message); the decision and
+the worst-case U range must agree (1e-6 V), and the certificate must be for the setpoint
+that was requested. The audit of the whole run is :mod:`inv_bag.audit`.
 """
 
 from __future__ import annotations
@@ -16,11 +18,27 @@ from dataclasses import dataclass, field
 from inv_certificate.certificate import CertificateError, certify
 from inv_certificate.envelope import assumptions_of
 from inv_certificate.plan import plan_certificate
+from inv_certificate.uncertainty import PlantUncertainty
 
-__all__ = ['RecertifyItem', 'RecertifyReport', 'recertify']
+__all__ = ['RecertifyItem', 'RecertifyReport', 'recertify', 'proved_under']
 
 #: Modes whose admission is applied by the suite (see inv_admission.admission.SOUND_MODES).
 _SOUND = ('sampled',)
+
+
+def proved_under(cert) -> dict:
+    """The keyword arguments that re-prove ``cert`` as it was decided: its assumptions
+    (:func:`inv_certificate.envelope.assumptions_of`) and the model it proved, ``uncertainty``
+    (a :class:`PlantUncertainty` of its recorded box) and ``delay``, when not the nominal
+    plant without delay (a certificate recorded before these fields is nominal)."""
+    out = assumptions_of(cert)
+    box = getattr(cert, 'uncertainty', None)
+    if box:
+        out['uncertainty'] = PlantUncertainty(*box)
+    delay = int(getattr(cert, 'delay', 0) or 0)
+    if delay:
+        out['delay'] = delay
+    return out
 
 
 def _same(a, b, tol: float) -> bool:
@@ -125,14 +143,14 @@ def recertify(decisions, *, tol: float = 1e-6) -> RecertifyReport:
             if d.get('plan_status') == 'planned' and segs:
                 # a plan's certificate is re-checked as a plan: trajectory, tail and holds
                 cert = plan_certificate(c.params, segs, c.x0, c.gain, float(c.ts),
-                                        **assumptions_of(c))
+                                        **proved_under(c))
                 if tuple(segs[-1][1]) != tuple(x_ref):
                     problems.append(f'the plan ends at {list(segs[-1][1])}, its certificate is '
                                     f'for {list(x_ref)}')
                 adm = bool(cert.verified)
             else:
                 cert = certify(c.params, x_ref, c.x0, c.gain, ts=float(c.ts), mode=c.mode,
-                               **assumptions_of(c))   # the grid envelope / noise it states
+                               **proved_under(c))   # its assumptions and its plant model
                 adm = bool(cert.admitted)
             rng = (float(cert.u_min_worst), float(cert.u_max_worst))
         except (CertificateError, ValueError, KeyError, TypeError) as exc:

@@ -13,8 +13,9 @@ from __future__ import annotations
 import bisect
 
 from inv_certificate.certificate import CertificateError, certify
-from inv_certificate.envelope import assumptions_of
 from inv_certificate.plan import fallback_plan, plan_certificate
+
+from inv_bag.recertify import proved_under
 
 __all__ = ['fallback_id', 'late_application', 'plan_recertify', 'plan_schedule',
            'rederive_fallback']
@@ -97,7 +98,7 @@ def plan_recertify(ack, segments, sched, mi, m, params, gain, only_start=False) 
     cert = ack.get('certificate')
     if cert is None or params is None or gain is None or not segments:
         return 'no re-verification certificate (or plan) recorded with the acknowledgement'
-    kw = assumptions_of(cert)
+    kw = proved_under(cert)              # its assumptions and the plant model it proved
     kw.pop('x0_box', None)
     if kw.get('noise') is not None:
         kw['x0_box'] = (kw['noise'].p, kw['noise'].q)
@@ -120,8 +121,8 @@ def plan_recertify(ack, segments, sched, mi, m, params, gain, only_start=False) 
 
 def late_application(ack, step, mi, m, params, gain) -> str:
     """'' if a setpoint applied at ``step`` (later than planned) is certified from the recorded
-    measurement of that step (mode sampled, the recorded certificate's assumptions), else why
-    not."""
+    measurement of that step (mode sampled, the recorded certificate's assumptions and plant
+    model), else why not."""
     cert = ack.get('certificate')
     if cert is None or params is None or gain is None:
         return 'no re-verification certificate recorded with the acknowledgement'
@@ -133,7 +134,7 @@ def late_application(ack, step, mi, m, params, gain) -> str:
     x = (float(m['p'][i]), float(m['q'][i]))
     try:
         c = certify(params, tuple(cert.x_ref), x, gain, ts=cert.ts, mode='sampled',
-                    **assumptions_of(cert))
+                    **proved_under(cert))
     except CertificateError as exc:
         return f'cannot be re-certified from the state of step {step}: {exc}'
     return '' if c.admitted else f'not certified from the state of step {step}: {c.reason}'

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
 
-from inv_core import PlantParams, as_gain
+from inv_core import PlantParams, as_gain, loop_model_from
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 
 __all__ = ['Request', 'Scenario', 'load_scenario', 'default_scenario_path', 'config_gain',
@@ -63,11 +64,17 @@ class Scenario:
     source: str = ''
     envelope: dict = field(default_factory=dict)   # declared grid envelope (SuiteConfig)
     noise: dict = field(default_factory=dict)      # sensor noise (SuiteConfig)
+    # the simulated (true) plant when it differs from the nominal ``params`` (SuiteConfig)
+    true_params: PlantParams | None = None
+    # the model the admission node and the controller prove: plant.uncertainty.* values
+    uncertainty: dict = field(default_factory=dict)
 
 
 #: The keys a scenario file may have, and those of one request.
-SCENARIO_KEYS = ('name', 'ts', 'steps', 'gain', 'lead_steps', 'x0', 'plant', 'grid', 'envelope',
-                 'noise', 'requests')
+SCENARIO_KEYS = ('name', 'ts', 'steps', 'gain', 'lead_steps', 'x0', 'plant', 'true_plant',
+                 'uncertainty', 'grid', 'envelope', 'noise', 'requests')
+#: The keys of a scenario's ``uncertainty`` (the plant.uncertainty.* parameters, ohm, H, rad/s).
+UNCERTAINTY_KEYS = ('r_lo', 'r_hi', 'l_lo', 'l_hi', 'omega_lo', 'omega_hi')
 REQUEST_KEYS = ('at_step', 'p', 'q', 'mode', 'dry_run', 'note', 'plan')
 
 
@@ -107,6 +114,7 @@ def load_scenario(path) -> Scenario:
         raise ValueError(f'scenario {path}: plant must be a mapping, got {plant!r}')
     _unknown(plant, tuple(PlantParams.__dataclass_fields__), f'scenario {path}: plant')
     params = PlantParams(**plant)
+    true_params, unc = _plant_model(data, params, path)
     reqs = []
     for i, r in enumerate(data.get('requests', []) or []):
         if not isinstance(r, dict) or 'at_step' not in r:
@@ -134,7 +142,35 @@ def load_scenario(path) -> Scenario:
                     grid=dict(data.get('grid', {}) or {}), requests=tuple(reqs), params=params,
                     source=str(path), envelope=_mapping(data, 'envelope',
                                                         ('rate', 'measurement_error', 'recovery')),
-                    noise=_mapping(data, 'noise', ('p', 'q', 'vg', 'seed', 'adversarial')))
+                    noise=_mapping(data, 'noise', ('p', 'q', 'vg', 'seed', 'adversarial')),
+                    true_params=true_params, uncertainty=unc)
+
+
+def _plant_model(data, params, path) -> tuple:
+    """``(true PlantParams or None, plant.uncertainty.* values)`` of a scenario.
+
+    ``true_plant``: the fields of the simulated plant that differ from ``plant`` (the
+    nominal plant the controller's law and the certificates use; a sensor's limits and
+    V_G bounds are the nominal ones, only R, L, omega may differ). ``uncertainty``: the
+    box the admission node and the controller prove (``inv_core.model_box``: 0 or absent
+    is the nominal value).
+    """
+    tp = data.get('true_plant', {}) or {}
+    if not isinstance(tp, dict):
+        raise ValueError(f'scenario {path}: true_plant must be a mapping, got {tp!r}')
+    _unknown(tp, ('r', 'l', 'omega'), f'scenario {path}: true_plant')
+    true_params = dataclasses.replace(params, **{k: _num(v, f'true_plant.{k}')
+                                                 for k, v in tp.items()}) if tp else None
+    unc = data.get('uncertainty', {}) or {}
+    if not isinstance(unc, dict):
+        raise ValueError(f'scenario {path}: uncertainty must be a mapping, got {unc!r}')
+    _unknown(unc, UNCERTAINTY_KEYS, f'scenario {path}: uncertainty')
+    values = {f'plant.uncertainty.{k}': _num(v, f'uncertainty.{k}') for k, v in unc.items()}
+    try:
+        loop_model_from(values, params)
+    except ValueError as exc:
+        raise ValueError(f'scenario {path}: uncertainty: {exc}') from None
+    return true_params, values
 
 
 def _mapping(data, key, allowed) -> dict:

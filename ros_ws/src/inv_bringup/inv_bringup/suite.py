@@ -53,6 +53,12 @@ class SuiteConfig:
     # sensor noise {p W, q var, vg V, seed, adversarial}: the simulator adds it, the
     # admission node and the controller assume its bounds
     noise: dict = field(default_factory=dict)
+    # the simulated (true) plant when it differs from ``params`` (the nominal plant of the
+    # law and the certificates); None: ``params``
+    true_params: PlantParams | None = None
+    # the model the admission node and the controller prove: {'plant.uncertainty.l_lo':
+    # H, ..., 'control.delay': periods} (inv_core.MODEL_PARAM_SPECS); empty: nominal
+    model: dict = field(default_factory=dict)
     lead_steps: int = 20
     max_measurement_age: float = 0.5
     stop_at_step: int = -1
@@ -61,8 +67,16 @@ class SuiteConfig:
     allow_gain_parameter: bool = False           # controller gain settable at run time
     allow_restart: bool = True                   # simulator ~/restart served (tests, demo)
 
-    def plant_overrides(self) -> list:
-        return [Parameter(f'plant.{k}', value=float(v)) for k, v in self.params.as_dict().items()]
+    def plant_overrides(self, true: bool = False) -> list:
+        """``plant.*`` parameters: the nominal plant, or (``true``) the simulated one."""
+        p = self.true_params if true and self.true_params is not None else self.params
+        return [Parameter(f'plant.{k}', value=float(v)) for k, v in p.as_dict().items()]
+
+    def model_overrides(self) -> list:
+        """``plant.uncertainty.*`` / ``control.delay`` of the admission node and the
+        controller (float bounds, integer delay)."""
+        return [Parameter(k, value=int(v) if k == 'control.delay' else float(v))
+                for k, v in (self.model or {}).items()]
 
 
 def make_executor(kind: str, context):
@@ -152,7 +166,7 @@ class Suite:
                     Parameter('plan.max_start_delay_steps',
                               value=0 if cfg.mode == 'lockstep' else 1000)]
                 + kdir + pair
-                + ctl_env + assumed)
+                + ctl_env + assumed + cfg.model_overrides())
             self.nodes.append(self.controller)
             adm = [Parameter('ts', value=float(cfg.ts)), Parameter('gain', value=gain),
                    Parameter('lead_steps', value=int(cfg.lead_steps)),
@@ -160,7 +174,8 @@ class Suite:
                    *pair, *kdir, Parameter('controller_node', value=self.names['controller'])]
             self.admission = AdmissionNode(context=context,
                                            namespace=admission_namespace(self.namespace),
-                                           parameter_overrides=plant + adm + adm_env + assumed)
+                                           parameter_overrides=plant + adm + adm_env + assumed
+                                           + cfg.model_overrides())
             self.nodes.append(self.admission)
             self.operator = rclpy.create_node('operator', namespace=self.namespace,
                                               context=context)
@@ -175,7 +190,7 @@ class Suite:
                                                     int(v) if k == 'seed' else float(v)))
                      for k, v in nz.items()]
             self.sim = SimNode(context=context, namespace=self.namespace,
-                               parameter_overrides=plant + grid + [
+                               parameter_overrides=cfg.plant_overrides(true=True) + grid + [
                 Parameter('ts', value=float(cfg.ts)), Parameter('mode', value=cfg.mode),
                 Parameter('x0', value=[float(v) for v in cfg.x0]),
                 Parameter('stop_at_step', value=int(cfg.stop_at_step)),

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import math
@@ -58,7 +59,9 @@ class WitnessReplay:
 
 
 def replay_witness(cert: dict) -> WitnessReplay | None:
-    """Replay ``cert['witness']`` (a certificate dict, see Certificate.to_dict)."""
+    """Replay ``cert['witness']`` (a certificate dict, see Certificate.to_dict): the law with
+    the certificate's nominal plant, the simulated plant the witness's own (``plant``:
+    R, L, omega of a robust certificate's witness; else the nominal one)."""
     from inv_sim.grid import GridProfileConfig
     from inv_sim.simulator import Simulator
 
@@ -67,9 +70,13 @@ def replay_witness(cert: dict) -> WitnessReplay | None:
         return None
     params = PlantParams(**cert['params'])
     k = np.asarray(cert['gain'], dtype=float).reshape(2, 2)
-    law = ControlLaw(params, k)
+    law = ControlLaw(params, k)             # the law computes with the nominal plant
     step, vg = int(w['step']), float(w['vg'])
-    sim = Simulator(params, float(cert['ts']), cert['x0'],
+    true = params                           # a robust certificate's witness: its own plant
+    if w.get('plant'):
+        r, l, om = (float(v) for v in w['plant'])
+        true = dataclasses.replace(params, r=r, l=l, omega=om)
+    sim = Simulator(true, float(cert['ts']), cert['x0'],
                     GridProfileConfig(kind='constant', vg=vg, hold=((step, vg),)))
     p_ref, q_ref = (float(v) for v in cert['x_ref'])
     truth = None

@@ -42,8 +42,8 @@ float64[2] x0_box           # half widths [W, var] of the box around x0 the true
 float64 margin              # decision margin it was decided with, V: admitted only with margins
                             # >= margin; 0 or absent (recorded before the field): 1e-9 V
 float64[6] uncertainty      # plant box proved [r_lo, r_hi ohm, l_lo, l_hi H, omega_lo,
-                            # omega_hi rad/s]; all NaN (or absent: recorded before the
+                            # omega_hi rad/s]; all NaN or all 0 (absent: recorded before the
                             # field): the nominal plant params exactly; omega NaN: nominal
 uint8 delay                 # periods of computation delay of the loop proved (0: none)
 float64[3] witness_plant    # [R ohm, L H, omega rad/s] of the true plant the witness runs on;
-                            # all NaN: the nominal plant
+                            # all NaN or all 0: the nominal plant

@@ -173,13 +173,14 @@ def certificate_from_msg(msg):
 
 def uncertainty_from_msg(msg) -> tuple | None:
     """``((r_lo, r_hi), (l_lo, l_hi), omega band or None)`` of a Certificate message, None
-    for the nominal plant (all NaN, or no field: recorded before it).
+    for the nominal plant (all NaN, all zero (a message never filled), or no field:
+    recorded before it).
 
     Raises ValueError for a box that is neither all NaN nor finite, positive and ordered
     (:class:`inv_certificate.PlantUncertainty` checks it).
     """
     v = [float(x) for x in getattr(msg, 'uncertainty', ())]
-    if not v or all(math.isnan(x) for x in v):
+    if not v or all(math.isnan(x) for x in v) or not any(v):
         return None
     if len(v) != 6:
         raise ValueError(f'certificate uncertainty has {len(v)} entries, expected 6 '
@@ -200,7 +201,7 @@ def delay_from_msg(msg) -> int:
 
 def _witness_plant(msg) -> tuple | None:
     v = [float(x) for x in getattr(msg, 'witness_plant', ())]
-    if not v or all(math.isnan(x) for x in v):
+    if not v or all(math.isnan(x) for x in v) or not any(v):
         return None
     if len(v) != 3 or not all(math.isfinite(x) for x in v):
         raise ValueError(f'certificate witness_plant {v} must be 3 finite numbers or all NaN')
