@@ -24,8 +24,9 @@ this stays ROS-free. Wire kinds beyond :class:`~inv_auth.wire.Encoder`'s primiti
 ``segments``  ``u32`` n, then n x (``u64`` step relative to ``start_step``, ``f64`` P W,
               ``f64`` Q var); in the fields ``((step, (p_ref, q_ref)), ...)``, the shape
               of a plan everywhere in the suite
-``box``       ``f64[]`` of 4 or 6: the plant box a certificate proves ``[r_lo, r_hi,
-              l_lo, l_hi]`` then ``omega_lo, omega_hi`` if it has an omega band; in the
+``box``       ``f64[]`` of 0, 4 or 6: the plant box a certificate proves ``[r_lo, r_hi,
+              l_lo, l_hi]`` then ``omega_lo, omega_hi`` if it has an omega band (none:
+              the nominal plant, a delayed loop's); in the
               fields ``((r_lo, r_hi), (l_lo, l_hi), omega band or None)``, the tuple of
               ``Certificate.uncertainty``
 ============  ======================================================================
@@ -461,11 +462,11 @@ def _encode(e: Encoder, f: Field, value) -> None:
         e.f64s(f.name, list(param_values(value)))
     elif kind == 'box':
         box = _box_of(value)
-        if box is None:
-            raise EncodingError(f'{f.name}: a version-{SETPOINT_MODEL.version} setpoint '
-                                'needs a plant box (the nominal model signs version 1)')
-        (r_lo, r_hi), (l_lo, l_hi), om = box
-        e.f64s(f.name, [r_lo, r_hi, l_lo, l_hi] + ([] if om is None else list(om)))
+        if box is None:                   # the nominal plant (with a delay): no entries
+            e.f64s(f.name, [])
+        else:
+            (r_lo, r_hi), (l_lo, l_hi), om = box
+            e.f64s(f.name, [r_lo, r_hi, l_lo, l_hi] + ([] if om is None else list(om)))
     else:
         getattr(e, kind)(f.name, value)
 
