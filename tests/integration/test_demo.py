@@ -223,3 +223,32 @@ def test_verification_of_a_doctored_bag_says_failed(demo_run, tmp_path):
     assert f'violations: 1 FAIL (first at step {done["step"]})' in r.stdout
     bad = verify(tmp_path / 'missing.mcap')
     assert bad.returncode == 2 and 'missing.mcap' in bad.stderr
+
+
+def test_the_robust_scenario_refuses_what_only_the_exact_model_admits_and_holds_the_rest(
+        tmp_path):
+    """scenarios/robust.yaml (issue 22): L known to +-10 %, the simulated plant at the box's
+    corner L = 3.6 mH. The request the exact model admits is rejected with a witness on that
+    plant (replayed by the simulator), the robust admission is applied and held with 0
+    violations on it, and the bag re-certifies and audits under the recorded model."""
+    from pathlib import Path
+    from inv_bag.bagdata import load_run
+    scn = Path(__file__).parents[2] / 'ros_ws/src/inv_bringup/scenarios/robust.yaml'
+    bag = tmp_path / 'robust.mcap'
+    r = subprocess.run([sys.executable, '-m', 'inv_bringup.demo', str(scn), '--bag', str(bag)],
+                       capture_output=True, text=True, timeout=400)
+    out = r.stdout
+    assert r.returncode == 0 and 'verification: PASSED' in out, out[-3000:] + r.stderr[-3000:]
+    rows = [ln for ln in out.splitlines() if re.match(r'\s*[12]\s+\d+ \[', ln)]
+    assert 'REJECTED' in rows[0] and 'L = 3.6 mH of the box' in rows[0], rows
+    assert 'ADMITTED (scheduled)' in rows[1] and 'for every plant with' in rows[1], rows
+    assert re.search(r'witness of \[1900\.0, -250\.0\]: step 3, .* upper limit crossed: OK', out)
+    assert re.search(r'steps under admitted setpoints: [1-9]\d*, violations: 0 OK', out), out
+    assert 'applied by the controller at step' in out
+    run = load_run(bag)
+    certs = [d['certificate'] for d in run.decisions]
+    assert all(c.uncertainty == ((0.12, 0.12), (0.0036, 0.0044), None) for c in certs), certs
+    a = subprocess.run([sys.executable, '-m', 'inv_bag.replay', str(bag), '--audit'],
+                       capture_output=True, text=True, timeout=300)
+    assert a.returncode == 0 and 'recertify: PASSED' in a.stdout and 'audit: PASSED' in a.stdout, \
+        a.stdout[-3000:] + a.stderr[-2000:]
