@@ -158,7 +158,16 @@ def test_bad_start_up_configuration_is_refused_with_the_reason(ros_context):
             (SimNode, [Parameter('x0', value=[1.0, 2.0, 3.0])], 'x0'),
             (ControllerNode, [Parameter('gain', value=UNSTABLE)], 'does not stabilise'),
             (ControllerNode, [Parameter('gain', value=[1.0, 2.0, 3.0])], 'shape'),
-            (AdmissionNode, [Parameter('gain', value=UNSTABLE)], 'does not stabilise')]:
+            (AdmissionNode, [Parameter('gain', value=UNSTABLE)], 'does not stabilise'),
+            # the plant model proved (plant.uncertainty.*, control.delay), both nodes
+            *[(cls_, ov, nd) for cls_ in (ControllerNode, AdmissionNode) for ov, nd in [
+                ([Parameter('plant.uncertainty.l_lo', value=0.005)],
+                 'plant.uncertainty.l_lo = 0.005 H exceeds plant.uncertainty.l_hi'),
+                ([Parameter('plant.uncertainty.r_hi', value=-1.0)], 'plant.uncertainty.r_hi'),
+                ([Parameter('control.delay', value=2)], 'control.delay'),
+                ([Parameter('control.delay', value=1)], 'needs a finite grid.rate'),
+                ([Parameter('plant.uncertainty.l_hi', value=0.0044),
+                  Parameter('noise.p', value=1.0)], 'with sensor noise')]]]:
         with pytest.raises(ValueError, match=needle):
             cls(context=ros_context, parameter_overrides=overrides)
 
