@@ -16,7 +16,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from inv_core import DELAYS, PlantParams, as_gain, check_gain, closed_loop_matrix, describe_model
+from inv_core import DELAYS, PlantParams, as_gain, check_gain, closed_loop_matrix
+from inv_core.model_params import describe_model
 from inv_certificate import (LOOP_MODES, CertificateError, GridEnvelope, PlantUncertainty,
                              SensorNoise)
 

@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inv_core import PlantParams, checks
+from inv_core import DELAYS, PlantParams, checks
+from inv_certificate import PlantUncertainty
 
 __all__ = ['MAX_PLAN_SEGMENTS', 'MAX_PLAN_SPAN', 'SetpointOrder', 'Ack', 'GainChange',
            'GainAck', 'malformed', 'malformed_segments']
@@ -116,14 +117,24 @@ def malformed(order: SetpointOrder) -> str | None:
     if isinstance(order.start_step, bool) or not isinstance(order.start_step, int) \
             or order.start_step < 0:
         return f'start_step must be an integer >= 0, got {checks.show(order.start_step)}'
-    if isinstance(order.run_id, bool) or not isinstance(order.run_id, int):
-        return f'run_id must be an integer, got {checks.show(order.run_id)}'
+    if isinstance(order.run_id, bool) or not isinstance(order.run_id, int) \
+            or not -(1 << 63) <= order.run_id < (1 << 64):
+        return f'run_id must be a 64-bit integer, got {checks.show(order.run_id)}'
     if not isinstance(order.certificate_id, str) or not isinstance(order.pairing_token, str):
         return 'certificate_id and pairing_token must be strings'
     if order.params is not None and not isinstance(order.params, PlantParams):
         return f'params must be a PlantParams or None, got {checks.show(order.params)}'
     if not isinstance(order.segments, tuple):
         return f'segments must be a tuple, got {checks.show(order.segments)}'
+    if order.uncertainty is not None:
+        try:
+            if PlantUncertainty(*order.uncertainty).as_tuple() != order.uncertainty:
+                raise ValueError('not in the form ((r_lo, r_hi), (l_lo, l_hi), omega band)')
+        except (TypeError, ValueError) as exc:
+            return f'certificate plant box is malformed: {checks.show(order.uncertainty)} ({exc})'
+    if isinstance(order.delay, bool) or not isinstance(order.delay, int) \
+            or order.delay not in DELAYS:
+        return f'certificate delay must be one of {list(DELAYS)}, got {checks.show(order.delay)}'
     return malformed_segments(order)
 
 

@@ -38,7 +38,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inv_core import ParamSpec, PlantParams, checks, describe_model
+from inv_core import ParamSpec, PlantParams, checks
+from inv_core.model_params import describe_model
 from inv_certificate import CertificateError, certify, plan_certificate
 from inv_auth.keys import KeyPaths
 from inv_auth.node_auth import ControllerAuth
@@ -254,7 +255,7 @@ def certificate_mismatch(model: LoopModel, order: SetpointOrder, *, step: int,
         return f'certificate period {order.ts} s differs from the controller\'s {model.ts} s'
     if order.params != model.params:
         return 'certificate was computed for other plant parameters'
-    got = (getattr(order, 'uncertainty', None), int(getattr(order, 'delay', 0)))
+    got = (order.uncertainty, order.delay)         # well formed (orders.malformed)
     if got != (model.uncertainty, model.delay):
         return (f'certificate proves another plant model ({describe_model(*got)}) than the '
                 f'loop in force ({model.model_words()}): not applied on it')

@@ -15,8 +15,7 @@ from inv_core.model import (Discretisation, discretise, grid_voltage_vector, inv
 from inv_core.params import (PARAM_UNITS, PLANT_PARAM_SPECS, PlantParams, plant_params_from,
                              plausible_grid_band)
 from inv_core.paramspec import ParamSpec
-from inv_core.model_params import (DELAYS, MODEL_PARAM_SPECS, describe_model, loop_model_from,
-                                   model_box)
+from inv_core.model_params import DELAYS, MODEL_PARAM_SPECS, loop_model_from, model_box
 from inv_core.waiting import wait_until, wait_while_progressing
 
 __all__ = [
@@ -27,5 +26,5 @@ __all__ = [
     'spectral_radius', 'is_stabilising', 'damping_ratio', 'check_gain',
     'ControlLaw', 'SampledPlant', 'ParamSpec', 'PLANT_PARAM_SPECS', 'plant_params_from',
     'plausible_grid_band', 'wait_until', 'wait_while_progressing',
-    'MODEL_PARAM_SPECS', 'DELAYS', 'loop_model_from', 'model_box', 'describe_model',
+    'MODEL_PARAM_SPECS', 'DELAYS', 'loop_model_from', 'model_box',
 ]

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 
+from inv_core import checks
 from inv_core.params import PlantParams
 from inv_core.paramspec import ParamSpec
 
@@ -59,18 +60,20 @@ def model_box(params: PlantParams, r=(0.0, 0.0), l=(0.0, 0.0), omega=(0.0, 0.0))
     """
     if not isinstance(params, PlantParams):
         raise ValueError(f'plant parameters must be a PlantParams, got {type(params).__name__}')
-    given = {'r': tuple(r), 'l': tuple(l), 'omega': tuple(omega)}
+    given = {'r': r, 'l': l, 'omega': omega}
     out = {}
     for n, _sym, unit in _BOUNDS:
         pair = given[n]
-        if len(pair) != 2:
-            raise ValueError(f'plant.uncertainty.{n}_lo/_hi: two bounds, got {pair!r:.80}')
+        if isinstance(pair, (str, bytes)) or not isinstance(pair, (tuple, list)) \
+                or len(pair) != 2:
+            raise ValueError(f'plant.uncertainty.{n}_lo/_hi: two bounds, got '
+                             f'{checks.show(pair, 80)}')
         vals = []
         for side, v in zip(('lo', 'hi'), pair):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or \
-                    not math.isfinite(float(v)) or float(v) < 0.0:
+            if not checks.is_finite_real(v) or float(v) < 0.0:
                 raise ValueError(f'plant.uncertainty.{n}_{side} must be a finite number '
-                                 f'>= 0 ({unit}; 0: the nominal value), got {v!r:.80}')
+                                 f'>= 0 ({unit}; 0: the nominal value), got '
+                                 f'{checks.show(v, 80)}')
             vals.append(float(v))
         out[n] = vals
     if not any(v for vals in out.values() for v in vals):
@@ -110,7 +113,7 @@ def loop_model_from(values: dict, params: PlantParams) -> tuple:
     delay = values.get('control.delay', 0)
     if isinstance(delay, bool) or not isinstance(delay, int) or delay not in DELAYS:
         raise ValueError(f'control.delay must be one of {list(DELAYS)} periods, got '
-                         f'{delay!r:.40}')
+                         f'{checks.show(delay, 40)}')
     return box, int(delay)
 
 

@@ -48,7 +48,8 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from inv_auth.signed import (FleetRequestFields, RequestFields, ReservationFields,
                              read_fields, sign_message)
 from inv_auth.verifiers import MALFORMED, Refusal
-from inv_core import MODEL_PARAM_SPECS, ParamSpec, describe_model, loop_model_from
+from inv_core import MODEL_PARAM_SPECS, ParamSpec, loop_model_from
+from inv_core.model_params import describe_model
 from inv_interfaces.msg import Measurement, Share
 from inv_interfaces.srv import RequestFleet, RequestSetpoint, ReserveSetpoint
 from inv_ros import topics
