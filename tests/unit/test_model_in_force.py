@@ -233,3 +233,29 @@ def test_a_scenario_names_the_true_plant_and_the_box(tmp_path):
     bad.write_text('true_plant: {u_max: 120}\n')
     with pytest.raises(ValueError, match='true_plant: unknown key'):
         load_scenario(bad)
+
+
+def test_a_recorded_setpoint_of_a_robust_certificate_verifies_in_the_bag_audit():
+    """The setpoint message -> the recorder's record -> the signature audit: the model
+    fields are in the record and the version-2 signature verifies; changed, it does not."""
+    pytest.importorskip('rclpy')
+    from inv_auth.signature_audit import verify_bag_signatures
+    from inv_auth.signed import SetpointFields, read_fields, write_signature
+    from inv_bag.bagdata import _setpoint_auth
+    from inv_interfaces.msg import Setpoint
+    from inv_ros.conversions import certificate_to_msg
+    key = ed25519.Ed25519PrivateKey.generate()
+    c = certify(P, ROBUST_OK, (0.0, 0.0), K, ts=TS, uncertainty=PlantUncertainty(*L10))
+    m = Setpoint(start_step=5, run_id=1, pairing_token='pair')
+    certificate_to_msg(c, m.certificate, cert_id='c-1', start_step=5)
+    f = read_fields(SetpointFields, m, namespace='/inverter', sequence=3,
+                    stamp_ns=time.time_ns())
+    assert f.uncertainty == L10 and f.signed_layout is SETPOINT_MODEL
+    write_signature(m, sign(key, f))
+    rec = dict(_setpoint_auth(m), applied=True)
+    assert rec['uncertainty'] == L10 and rec['delay'] == 0
+    assert verify_bag_signatures([rec], admission_keys=key.public_key()).ok
+    m.certificate.uncertainty = [0.12, 0.12, 0.0036, 0.0048, math.nan, math.nan]
+    bad = dict(_setpoint_auth(m), applied=True)
+    audit = verify_bag_signatures([bad], admission_keys=key.public_key())
+    assert not audit.ok and audit.items[0].code == 'bad_signature', audit.summary()
