@@ -259,3 +259,16 @@ def test_a_recorded_setpoint_of_a_robust_certificate_verifies_in_the_bag_audit()
     bad = dict(_setpoint_auth(m), applied=True)
     audit = verify_bag_signatures([bad], admission_keys=key.public_key())
     assert not audit.ok and audit.items[0].code == 'bad_signature', audit.summary()
+
+
+def test_a_fleet_reservation_proves_its_share_under_the_declared_model():
+    from inv_admission.admission import Admission, AdmissionConfig
+    from inv_admission.planning import share_at
+    adm = Admission(AdmissionConfig(params=P, gain=tuple(np.ravel(K)), ts=TS, uncertainty=L10,
+                                    max_age_s=3600.0))
+    adm.on_measurement(0, 1, 0.0, 0.0, 110.0, 0.0)
+    ok = share_at(adm, *ROBUST_OK, 'sampled', 20, plan=False)
+    assert ok.status == 'direct' and ok.certificate.uncertainty == L10, ok
+    no = share_at(adm, *EXACT_ONLY, 'sampled', 20, plan=True)
+    assert no.status == 'not_found' and no.certificate.uncertainty == L10, no
+    assert 'not proved under a plant box' in no.reason

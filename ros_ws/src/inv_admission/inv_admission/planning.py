@@ -185,7 +185,8 @@ def share_at(adm, p_ref, q_ref, mode: str, start: int, *, plan: bool) -> SharePr
     """Prove ``[p_ref, q_ref]`` from the state predicted at the given ``start`` step (a
     fleet reservation's switch step; :mod:`inv_admission.reservation`); never raises.
 
-    One step first (mode ``mode``); when that is not admitted and ``plan`` is asked,
+    One step first (mode ``mode``; under the admission's plant box or delay, the robust
+    certificate, and no plan); when that is not admitted and ``plan`` is asked,
     the same planner path as a ``request_setpoint`` with ``plan = true``
     (:func:`plan_from`: the plan from the state predicted at ``start``, with the
     reference in force at ``start - 1`` as the route's start). The start does not move
@@ -196,8 +197,9 @@ def share_at(adm, p_ref, q_ref, mode: str, start: int, *, plan: bool) -> SharePr
     target = (float(p_ref), float(q_ref))
     x0 = adm.predict(start)
     xt = (float(x0[0]), float(x0[1]))
+    model = getattr(adm, 'model_kw', {}) if mode in LOOP_MODES else {}   # a box, a delay
     try:
-        one = certify(cfg.params, target, x0, adm.gain, ts=cfg.ts, mode=mode)
+        one = certify(cfg.params, target, x0, adm.gain, ts=cfg.ts, mode=mode, **model)
     except CertificateError as exc:
         return ShareProof('', x0=xt, reason=f'cannot certify: {exc}')
     except (KeyboardInterrupt, SystemExit):
@@ -212,6 +214,10 @@ def share_at(adm, p_ref, q_ref, mode: str, start: int, *, plan: bool) -> SharePr
         return ShareProof('', certificate=one, x0=xt, reason=(
             f'plans are proved for the loop that runs (mode {" or ".join(LOOP_MODES)}), '
             f'not in mode {mode!r}'))
+    if model:
+        return ShareProof('not_found', certificate=one, x0=xt, reason=(
+            f'one step is not admitted ({one.reason}); no plan: multi-segment plans are '
+            'not proved under a plant box or a computation delay in this version'))
     try:
         pl = plan_from(cfg.params, adm.gain, cfg.ts, target, x0, adm.ref_at(int(start) - 1))
     except CertificateError as exc:
