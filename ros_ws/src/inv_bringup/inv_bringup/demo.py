@@ -146,6 +146,13 @@ def _run(args, scn, domain: int) -> int:
     print(f'scenario {scn.name!r} ({scn.source}): {scn.steps} steps at {scn.ts * 1e3:g} ms, '
           f'K=[[{k[0]:g}, {k[1]:g}], [{k[2]:g}, {k[3]:g}]], grid {scn.grid.get("kind", "constant")}, '
           f'{len(scn.requests)} requests')
+    if scn.uncertainty or scn.true_params is not None:
+        from inv_core import loop_model_from
+        from inv_core.model_params import describe_model
+        tp = scn.true_params or scn.params
+        print(f'plant model proved by the admission node and the controller: '
+              f'{describe_model(*loop_model_from(scn.uncertainty, scn.params))}; simulated '
+              f'(true) plant: R {tp.r:g} ohm, L {tp.l * 1e3:g} mH, omega {tp.omega:g} rad/s')
     print(f'ROS domain {domain} (reserved for this demo), namespace {args.namespace}, '
           'discovery localhost only')
     try:
