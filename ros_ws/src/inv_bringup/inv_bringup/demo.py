@@ -47,6 +47,7 @@ def run_scenario(scn, bag_path: Path, *, executor: str = 'events', log=print,
     cfg = SuiteConfig(params=scn.params, gain=scn.gain, ts=scn.ts, mode='lockstep', x0=scn.x0,
                       grid=scn.grid, lead_steps=scn.lead_steps, stop_at_step=0,
                       envelope=scn.envelope, noise=scn.noise,
+                      true_params=scn.true_params, model=scn.uncertainty,
                       record=str(bag_path), executor=executor,
                       max_measurement_age=3600.0)   # lockstep holds: age is not wall time here
     rows = []
@@ -150,6 +151,13 @@ def _run(args, scn, domain: int) -> int:
     print(f'scenario {scn.name!r} ({scn.source}): {scn.steps} steps at {scn.ts * 1e3:g} ms, '
           f'K=[[{k[0]:g}, {k[1]:g}], [{k[2]:g}, {k[3]:g}]], grid {scn.grid.get("kind", "constant")}, '
           f'{len(scn.requests)} requests')
+    if scn.uncertainty or scn.true_params is not None:
+        from inv_core import loop_model_from
+        from inv_core.model_params import describe_model
+        tp = scn.true_params or scn.params
+        print(f'plant model proved by the admission node and the controller: '
+              f'{describe_model(*loop_model_from(scn.uncertainty, scn.params))}; simulated '
+              f'(true) plant: R {tp.r:g} ohm, L {tp.l * 1e3:g} mH, omega {tp.omega:g} rad/s')
     print(f'ROS domain {domain} (reserved for this demo), namespace {args.namespace}, '
           'discovery localhost only')
     try:
