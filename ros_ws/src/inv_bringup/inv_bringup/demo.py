@@ -47,7 +47,9 @@ def run_scenario(scn, bag_path: Path, *, executor: str = 'events', log=print,
     cfg = SuiteConfig(params=scn.params, gain=scn.gain, ts=scn.ts, mode='lockstep', x0=scn.x0,
                       grid=scn.grid, lead_steps=scn.lead_steps, stop_at_step=0,
                       envelope=scn.envelope, noise=scn.noise,
-                      true_params=scn.true_params, model=scn.uncertainty,
+                      true_params=scn.true_params,
+                      model={**scn.uncertainty, **({'control.delay': scn.delay} if scn.delay
+                                                   else {})},
                       record=str(bag_path), executor=executor,
                       max_measurement_age=3600.0)   # lockstep holds: age is not wall time here
     rows = []

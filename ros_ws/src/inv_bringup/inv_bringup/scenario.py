@@ -9,7 +9,7 @@ from pathlib import Path
 
 import yaml
 
-from inv_core import PlantParams, as_gain, loop_model_from
+from inv_core import DELAYS, PlantParams, as_gain, loop_model_from
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 from inv_core.yamlfile import read_yaml
 
@@ -88,11 +88,13 @@ class Scenario:
     true_params: PlantParams | None = None
     # the model the admission node and the controller prove: plant.uncertainty.* values
     uncertainty: dict = field(default_factory=dict)
+    # periods of computation delay: of the simulated inverter and of the model proved
+    delay: int = 0
 
 
 #: The keys a scenario file may have, and those of one request.
 SCENARIO_KEYS = ('name', 'ts', 'steps', 'gain', 'lead_steps', 'x0', 'plant', 'true_plant',
-                 'uncertainty', 'grid', 'envelope', 'noise', 'requests')
+                 'uncertainty', 'delay', 'grid', 'envelope', 'noise', 'requests')
 #: The keys of a scenario's ``uncertainty`` (the plant.uncertainty.* parameters, ohm, H, rad/s).
 UNCERTAINTY_KEYS = ('r_lo', 'r_hi', 'l_lo', 'l_hi', 'omega_lo', 'omega_hi')
 REQUEST_KEYS = ('at_step', 'p', 'q', 'mode', 'dry_run', 'note', 'plan')
@@ -160,7 +162,16 @@ def load_scenario(path) -> Scenario:
                     source=str(path), envelope=_mapping(data, 'envelope',
                                                         ('rate', 'measurement_error', 'recovery')),
                     noise=_mapping(data, 'noise', ('p', 'q', 'vg', 'seed', 'adversarial')),
-                    true_params=true_params, uncertainty=unc)
+                    true_params=true_params, uncertainty=unc, delay=_delay(data))
+
+
+def _delay(data) -> int:
+    """The scenario's ``delay`` (0 or 1 periods; default 0); ValueError otherwise."""
+    d = data.get('delay', 0)
+    if isinstance(d, bool) or d not in DELAYS:
+        raise ValueError(f'delay must be one of {DELAYS} (periods of computation delay), '
+                         f'got {d!r}')
+    return int(d)
 
 
 def _plant_model(data, params, path) -> tuple:

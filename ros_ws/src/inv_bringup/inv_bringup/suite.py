@@ -196,7 +196,9 @@ class Suite:
                 Parameter('ts', value=float(cfg.ts)), Parameter('mode', value=cfg.mode),
                 Parameter('x0', value=[float(v) for v in cfg.x0]),
                 Parameter('stop_at_step', value=int(cfg.stop_at_step)),
-                Parameter('allow_restart', value=bool(cfg.allow_restart))])
+                Parameter('allow_restart', value=bool(cfg.allow_restart)),
+                # the simulated inverter runs the delay the certificates prove (one model)
+                Parameter('control.delay', value=int((cfg.model or {}).get('control.delay', 0)))])
             self.nodes.append(self.sim)
             self.executor = make_executor(cfg.executor, context)
             for n in self.nodes:

@@ -24,14 +24,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inv_core import PlantParams, SampledPlant
+from inv_core import DELAYS, PlantParams, SampledPlant   # DELAYS: the one list (model_params)
 
 from inv_sim.grid import GridProfile, GridProfileConfig, MeasurementNoise
 
 __all__ = ['MeasurementData', 'TruthData', 'Simulator', 'DELAYS']
 
 #: Periods of computation delay the simulator can apply.
-DELAYS = (0, 1)
 
 
 @dataclass(frozen=True)
