@@ -33,7 +33,12 @@ import numpy as np
 
 from inv_core import PlantParams, checks, feedforward_offset
 
-from inv_certificate import _walk, _walk_error, delay as _delay, robust
+from inv_certificate import _walk, delay as _delay, robust
+from inv_certificate._request import BIND_TOL as _BIND_TOL
+from inv_certificate._request import certify_nominal as _certify_nominal
+from inv_certificate._request import checked_loop as _loop
+from inv_certificate._wording import (_limit_words, _no_margin, _reject_reason, _steady_witness,
+                                      _where, _witness)
 from inv_certificate import envelope as _envelope
 from inv_certificate._grid import _grid_arrays, _grid_model, _grid_words
 from inv_certificate._voltage import extremes as _extremes
@@ -61,43 +66,11 @@ __all__ = [
     'steady_state_voltage',
 ]
 
-_BIND_TOL = 1e-12
-
-
 # --------------------------------------------------------------------------- checks
 
 def _check_mode(mode):
     if not isinstance(mode, str) or mode not in MODES:
         raise CertificateError(f'unknown certificate mode {mode!r}; expected one of {MODES}')
-
-
-def _loop(params, k, mode, ts, key):
-    """Cached loop data; raises CertificateError if the loop is unstable."""
-    kind = 'continuous' if mode in ('continuous', 'paper') else 'sampled'
-    ld = _walk.loop_data(params, key, kind, ts)
-    if ld.unstable:
-        if kind == 'sampled':
-            raise CertificateError(
-                f'gain K={k.tolist()} does not stabilise the sampled loop (ts = {ts:g} s): '
-                f'spectral radius of phi - gamma B K is {ld.spectral_radius:.6g} (must be < 1)')
-        raise CertificateError(
-            f'gain K={k.tolist()} does not stabilise the loop: the largest real part of the '
-            f'eigenvalues of A - B K is {ld.max_real:+.6g} 1/s (must be < 0)')
-    if not ld.stable:
-        loop = 'sampled' if kind == 'sampled' else 'continuous'
-        raise CertificateError(
-            f'gain K={k.tolist()} stabilises the {loop} loop (spectral radius '
-            f'{ld.spectral_radius:.6g}, largest real part {ld.max_real:+.6g} 1/s), but the '
-            f'Lyapunov tail bound cannot be built numerically: {ld.lyapunov_problem}; refused '
-            f'(the loop is too close to the stability limit or badly conditioned)')
-    if kind == 'sampled':
-        eb = _walk_error.error_bound(ld)
-        if not eb.bound <= EPS:
-            raise CertificateError(
-                f'gain K={k.tolist()}: the numerical error bound of the walk for this loop is '
-                f'{eb.bound:.3g} V, more than the decision margin {EPS:g} V '
-                f'(docs/certificate.md, "Numerical error of the walk"); refused')
-    return ld
 
 
 # --------------------------------------------------------------------------- public helpers
@@ -146,27 +119,6 @@ def proves_running_loop(mode_or_certificate) -> bool:
 def _steady_ok(params, s_lo, s_hi, eps=EPS):
     """The one decision rule on steady-state margins (elementwise)."""
     return (params.u_max - s_hi >= eps) & (s_lo - params.u_min >= eps)
-
-
-# --------------------------------------------------------------------------- wording
-
-def _ms(t):
-    ms = t * 1e3
-    return f'{ms:.1f} ms' if ms >= 1.0 or ms == 0.0 else f'{ms:.3g} ms'
-
-
-def _where(step, t, kind):
-    if step is None:
-        return 'in steady state'
-    if kind == 'continuous':
-        return f'at t = {_ms(t)} (grid point {step})'
-    return f'at step {step} ({_ms(t)})'
-
-
-def _limit_words(limit, u, p):
-    if limit == 'upper':
-        return f'reach {u:.4f} V, above the {p.u_max:.2f} V upper limit'
-    return f'fall to {u:.4f} V, below the {p.u_min:.2f} V lower limit'
 
 
 # --------------------------------------------------------------------------- certify
@@ -236,6 +188,12 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
         not stabilise the loop), and never any other exception.
     """
     t_start = time.perf_counter()
+    if (mode == 'sampled' and envelope is None and noise is None and x0_box is None
+            and margin is None and uncertainty is None and solver is None
+            and delay.__class__ is int and delay == 0 and mode.__class__ is str):
+        cert = _certify_nominal(params, x_ref, x0, gain, ts, t_start)
+        if cert is not None:
+            return cert
     _check_params(params)
     _check_mode(mode)
     ts = _check_ts(ts)
@@ -357,63 +315,6 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
                              horizon_capped=capped, grid_step=h,
                              compute_time_s=time.perf_counter() - t_start, **common)
 
-
-def _witness(params, res, h, s_lo, s_vg_lo, s_hi, s_vg_hi, eps=EPS):
-    """A counterexample only where U exceeds a limit by more than the margin, else None."""
-    ex_hi = float(res.phi[0]) - params.u_max
-    ex_lo = params.u_min - float(res.plo[0])
-    if max(ex_hi, ex_lo) > eps:
-        if ex_hi >= ex_lo:
-            k = int(res.phi_step[0])
-            return Witness(k, k * h, float(res.phi_vg[0]), float(res.phi[0]), 'upper')
-        k = int(res.plo_step[0])
-        return Witness(k, k * h, float(res.plo_vg[0]), float(res.plo[0]), 'lower')
-    return _steady_witness(params, s_lo, s_vg_lo, s_hi, s_vg_hi, eps)
-
-
-def _steady_witness(params, s_lo, s_vg_lo, s_hi, s_vg_hi, eps=EPS):
-    ex_hi, ex_lo = s_hi - params.u_max, params.u_min - s_lo
-    if max(ex_hi, ex_lo) <= eps:
-        return None
-    if ex_hi >= ex_lo:
-        return Witness(None, None, s_vg_hi, s_hi, 'upper')
-    return Witness(None, None, s_vg_lo, s_lo, 'lower')
-
-
-def _no_margin(params, u, limit, where, eps=EPS):
-    lim = params.u_max if limit == 'upper' else params.u_min
-    return (f'rejected: no margin: {where} the inverter voltage reaches {u:.10g} V, within '
-            f'{eps:g} V of the {limit} limit {lim:.2f} V (admission needs a margin >= {eps:g} V); '
-            f'no witness is claimed')
-
-
-def _reject_reason(params, kind, why, witness, res, s_lo, s_vg_lo, s_hi, s_vg_hi, hi, lo,
-                   tail, steps, h, eps=EPS):
-    if witness is not None:
-        held = 'held at' if kind == 'sampled' else 'at'
-        return (f'rejected: {_where(witness.step, witness.time, kind)} with V_G {held} '
-                f'{witness.vg:.2f} V the inverter voltage would '
-                f'{_limit_words(witness.limit, witness.u, params)}')
-    if why == _walk.WHY_STEADY:
-        upper = params.u_max - s_hi <= s_lo - params.u_min
-        u, vg = (s_hi, s_vg_hi) if upper else (s_lo, s_vg_lo)
-        return _no_margin(params, u, 'upper' if upper else 'lower',
-                          f'in steady state with V_G at {vg:.2f} V', eps)
-    if why == _walk.WHY_STEP:
-        p_hi, p_lo = float(res.phi[0]), float(res.plo[0])
-        upper = params.u_max - p_hi <= p_lo - params.u_min
-        margin = params.u_max - p_hi if upper else p_lo - params.u_min
-        if kind == 'continuous' and margin >= eps:
-            return (f'rejected (conservatively): no grid point comes within {eps:g} V of a '
-                    f'limit, but the inter-sample bound cannot exclude U reaching '
-                    f'[{lo:.4f}, {hi:.4f}] V between grid points (limits '
-                    f'[{params.u_min:.2f}, {params.u_max:.2f}] V)')
-        k = int(res.phi_step[0] if upper else res.plo_step[0])
-        return _no_margin(params, p_hi if upper else p_lo, 'upper' if upper else 'lower',
-                          _where(k, k * h, kind), eps)
-    return (f'rejected (conservatively): the error decays too slowly to be certified '
-            f'within {steps} steps; the tail bound is still {tail:.3g} V, '
-            f'more than the margin left; no witness is claimed')
 
 
 def _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi, steady_ok,
