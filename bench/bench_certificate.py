@@ -3,7 +3,11 @@
 Run: ``python bench/bench_certificate.py`` inside the project environment
 (``./run bench certificate``). Prints each figure against its target (``ok``, or
 ``MISSED`` with the figure and the target); the baseline of the map is a per-setpoint
-loop of ``certify`` in the same run.
+loop of ``certify`` in the same run. The request-path figures (issue 25: one ``certify``
+from the origin over random points of the paper domain, ``achievable_mask`` on a 101 x 97
+grid) are CPU time (``time.process_time``, best of several repeats) printed beside the same
+figure of the certificate as it was at commit be58b58 (``bench/frozen_be58b58``, a frozen
+copy for this bench only), measured in the same run, and as a ratio to it.
 
 Exit status, as the other benches: 0 when it ran (targets met or MISSED: a speed figure
 depends on the machine and its load), 1 on an error of the code measured (the map and the
@@ -17,6 +21,7 @@ import statistics
 import sys
 import time
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 
@@ -24,6 +29,9 @@ from inv_certificate.certificate import achievable_mask, certify
 from inv_certificate.domain import paper_domain
 from inv_core import PlantParams
 from inv_core.defaults import DEFAULT_GAIN
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from frozen_be58b58 import certify_frozen as _frozen  # noqa: E402
 
 #: The shipped gain (inv_core/controller.yaml): the speed targets are stated for it.
 K = np.array(DEFAULT_GAIN, dtype=float)
@@ -37,6 +45,54 @@ MAP_RATIO_TARGET = 100.0
 PAPER_TARGET_S = 4e-3
 #: Setpoints of the paper domain (seeded sample) timed in mode paper.
 PAPER_POINTS = 200
+#: Request path (issue 25): one certify from the origin (s), the 101 x 97 mask (s).
+REQUEST_TARGET_S = 20e-6
+MASK_TARGET_S = 1e-3
+#: Random points of the paper domain the request-path figure is taken over.
+REQUEST_POINTS = 391
+GRID_SHAPE = (101, 97)
+
+
+def _cpu_best(fn, repeats=7):
+    """Best CPU time (s) of ``fn()`` over ``repeats`` runs."""
+    best = float('inf')
+    for _ in range(repeats):
+        t = time.process_time()
+        fn()
+        best = min(best, time.process_time() - t)
+    return best
+
+
+def request_path(params, dom, gain=None):
+    """``(now_s, frozen_s, n_differ, n)``: CPU time of one certify from the origin over
+    :data:`REQUEST_POINTS` seeded random points of the paper domain, today's code and the
+    frozen be58b58 copy, and how many decisions differ between them."""
+    gain = K if gain is None else gain
+    rng = np.random.default_rng(25)
+    pts = [dom[i].copy() for i in rng.choice(len(dom), REQUEST_POINTS, replace=False)]
+    origin = np.zeros(2)
+    now = [certify(params, x, origin, gain).admitted for x in pts]          # warm
+    old = [_frozen.certify(params, x, origin, gain).admitted for x in pts]
+    t_now = _cpu_best(lambda: [certify(params, x, origin, gain) for x in pts])
+    t_old = _cpu_best(lambda: [_frozen.certify(params, x, origin, gain) for x in pts])
+    n = len(pts)
+    return t_now / n, t_old / n, sum(a != b for a, b in zip(now, old)), n
+
+
+def grid_mask(params, dom, gain=None):
+    """``(now_s, frozen_s, n_differ, n)``: CPU time of ``achievable_mask`` from the origin on
+    a :data:`GRID_SHAPE` grid over the paper domain's bounding box, today's and frozen."""
+    gain = K if gain is None else gain
+    lo, hi = dom.min(axis=0), dom.max(axis=0)
+    pp, qq = np.meshgrid(np.linspace(lo[0], hi[0], GRID_SHAPE[0]),
+                         np.linspace(lo[1], hi[1], GRID_SHAPE[1]), indexing='ij')
+    grid = np.column_stack([pp.ravel(), qq.ravel()])
+    origin = np.zeros(2)
+    now = achievable_mask(params, grid, origin, gain)
+    old = _frozen.achievable_mask(params, grid, origin, gain)
+    t_now = _cpu_best(lambda: achievable_mask(params, grid, origin, gain))
+    t_old = _cpu_best(lambda: _frozen.achievable_mask(params, grid, origin, gain))
+    return t_now, t_old, int(np.count_nonzero(now != old)), grid.shape[0]
 
 
 def _median_certify(params, gain=K, n=2000):
@@ -78,6 +134,20 @@ def main(argv=None, *, out=None) -> int:
         if not met:
             missed.append(words[len('MISSED ('):-1])
         return words
+
+    t_req, t_req_old, n_diff, n = request_path(params, dom)
+    say(f'request path: one certify (sampled, shipped K, from the origin, {n} random points of '
+        f'the paper domain): {t_req * 1e6:.1f} us CPU; be58b58 code in this run '
+        f'{t_req_old * 1e6:.1f} us; ratio {t_req / t_req_old:.2f} (target <= '
+        f'{REQUEST_TARGET_S * 1e6:g} us) '
+        + judge('request certify', t_req, REQUEST_TARGET_S, 'us', at_most=True, scale=1e6)
+        + f'; decisions differing from be58b58: {n_diff} of {n}')
+    t_grid, t_grid_old, g_diff, g_n = grid_mask(params, dom)
+    say(f'achievable_mask, {GRID_SHAPE[0]} x {GRID_SHAPE[1]} grid ({g_n} points, from the '
+        f'origin): {t_grid * 1e3:.2f} ms CPU; be58b58 code in this run {t_grid_old * 1e3:.2f} ms; '
+        f'ratio {t_grid / t_grid_old:.2f} (target <= {MASK_TARGET_S * 1e3:g} ms) '
+        + judge('mask 101x97', t_grid, MASK_TARGET_S, 'ms', at_most=True, scale=1e3)
+        + f'; decisions differing from be58b58: {g_diff} of {g_n}')
 
     t_one = _median_certify(params)
     say(f'certify (sampled, K={K.tolist()}, from the origin): median {t_one * 1e6:.1f} us '

@@ -29,6 +29,8 @@ def bench(monkeypatch):
     monkeypatch.setattr(mod, 'paper_domain', lambda: small)
     monkeypatch.setattr(mod, '_median_certify', lambda params, gain=None, n=0: 2.5e-4)
     monkeypatch.setattr(mod, 'PAPER_POINTS', 12)
+    monkeypatch.setattr(mod, 'request_path', lambda params, dom, gain=None: (1e-5, 5e-5, 0, 391))
+    monkeypatch.setattr(mod, 'grid_mask', lambda params, dom, gain=None: (5e-4, 4e-3, 3, 9797))
     return mod
 
 
@@ -42,6 +44,9 @@ def test_missed_targets_are_printed_and_the_exit_status_is_zero(bench, monkeypat
     assert 'MISSED (map speed-up: ' in text and 'target >= 1e+12 x)' in text, text
     assert '2 target(s) MISSED: certify median: 250 us, target <= 100 us; map speed-up' in text
     assert 'answered by: CLARABEL' in text
+    assert ('10.0 us CPU; be58b58 code in this run 50.0 us; ratio 0.20 (target <= 20 us) ok'
+            in text), text
+    assert 'differing from be58b58: 3 of 9797' in text, text
     err = capfd.readouterr().err
     assert 'panicked' not in err and 'backtrace' not in err, err
 
@@ -54,6 +59,21 @@ def test_all_targets_met_says_so(bench, monkeypatch):
     assert bench.main([], out=out) == 0
     text = out.getvalue()
     assert 'MISSED' not in text and text.rstrip().endswith('all targets met'), text
+
+
+def test_the_request_path_figures_run_against_the_frozen_copy():
+    spec = importlib.util.spec_from_file_location('bench_certificate_real',
+                                                  ROOT / 'bench' / 'bench_certificate.py')
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    dom = mod.paper_domain()
+    mod.REQUEST_POINTS = 20
+    mod.GRID_SHAPE = (11, 9)
+    now, old, n_diff, n = mod.request_path(mod.PlantParams(), dom)
+    assert n == 20 and now > 0.0 and old > 0.0, (now, old, n)
+    assert n_diff <= 2, f'{n_diff} of {n} decisions differ from the be58b58 code'
+    now, old, g_diff, g_n = mod.grid_mask(mod.PlantParams(), dom)
+    assert g_n == 99 and now > 0.0 and old > 0.0, (now, old, g_n)
 
 
 def test_a_wrong_decision_is_an_error(bench, monkeypatch):
