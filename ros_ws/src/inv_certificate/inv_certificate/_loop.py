@@ -1,7 +1,7 @@
 """The data of one closed loop the walk follows (ROS-free): matrices, Lyapunov tail, powers.
 
 :func:`loop_data` builds a :class:`LoopData` once per (params, gain, kind, ts) (cached, LRU
-of 32); :mod:`inv_certificate._walk` walks trajectories with it. The constants of the walk's
+of :data:`CACHE_SIZE`); :mod:`inv_certificate._walk` walks trajectories with it. The constants of the walk's
 decision rule and block schedule (:data:`EPS`, :func:`chunk_schedule`, ...) live here so that
 the walk and its numerical error bound (:mod:`inv_certificate._walk_error`) read one copy.
 """
@@ -36,7 +36,11 @@ CONTINUOUS_SUBSTEPS = 100
 WHY_ADMITTED, WHY_STEP, WHY_STEADY, WHY_CAP = 0, 1, 2, 3
 _MAX_CHUNK = 4096
 _CHUNK_ELEMS = 1 << 13      # per array pass: 64 KB temporaries stay in cache (and off mmap)
-_CACHE_SIZE = 32
+#: Loops kept (LRU): at least one per inverter of a fleet of 100 (a dispatch certifies every
+#: inverter's share; with fewer the fleet thrashes the cache and every certify rebuilds its
+#: loop, measured in ``./run bench fleet --core-only``); about 0.27 MB each (stored powers).
+CACHE_SIZE = 128
+_CACHE_SIZE = CACHE_SIZE
 
 
 #: Steps below this are walked in blocks of :data:`BLOCK` (decisions settle there).
@@ -147,7 +151,7 @@ _CACHE: OrderedDict = OrderedDict()
 
 
 def loop_data(params: PlantParams, gain, kind: str, ts: float) -> LoopData:
-    """Cached :class:`LoopData` for (params, gain, kind, ts), LRU of 32.
+    """Cached :class:`LoopData` for (params, gain, kind, ts), LRU of :data:`CACHE_SIZE`.
 
     ``gain`` is a (2, 2) array or its flat row-major float tuple (V^2/W).
     """

@@ -19,11 +19,12 @@ import numpy as np
 from inv_core import PlantParams
 
 from inv_certificate import _walk, _walk_error, _walk_nominal
+from inv_certificate._loop import CACHE_SIZE
 from inv_certificate._walk import EPS
 from inv_certificate._wording import _reject_reason, _where, _witness
 from inv_certificate.errors import CertificateError
 from inv_certificate.inputs import K_MAX, TS_MAX, TS_MIN, X_MAX
-from inv_certificate.records import Binding, _make_certificate
+from inv_certificate.records import _CERT_DEFAULTS, Binding, Certificate
 
 __all__ = ['certify_nominal', 'checked_loop', 'BIND_TOL']
 
@@ -140,7 +141,7 @@ def certify_nominal(params, x_ref, x0, gain, ts, t_start):
     if ld is None:
         k = np.array(flat).reshape(2, 2)
         ld = checked_loop(params, k, 'sampled', ts, flat)          # raises on an unusable gain
-        if len(_CHECKED) >= 32:
+        if len(_CHECKED) >= CACHE_SIZE:
             _CHECKED.clear()
         _CHECKED[key] = ld
     eps = EPS
@@ -155,21 +156,18 @@ def certify_nominal(params, x_ref, x0, gain, ts, t_start):
     h = ld.h
     u_max_worst = max(hi, s_hi)
     u_min_worst = min(lo, s_lo)
-    if hi >= s_hi - BIND_TOL:
-        b_hi = Binding(hi_k, hi_k * h, hi_vg, 'upper')
-    else:
-        b_hi = Binding(None, None, s_vg_hi, 'upper')
-    if lo <= s_lo + BIND_TOL:
-        b_lo = Binding(lo_k, lo_k * h, lo_vg, 'lower')
-    else:
-        b_lo = Binding(None, None, s_vg_lo, 'lower')
     m_lo, m_hi = u_min_worst - params.u_min, params.u_max - u_max_worst
-    binding = b_lo if m_lo < m_hi else b_hi
+    if m_lo < m_hi:                  # the binding limit, and where (the general path's rule)
+        binding = (_binding(lo_k, lo_k * h, lo_vg, 'lower') if lo <= s_lo + BIND_TOL
+                   else _binding(None, None, s_vg_lo, 'lower'))
+    else:
+        binding = (_binding(hi_k, hi_k * h, hi_vg, 'upper') if hi >= s_hi - BIND_TOL
+                   else _binding(None, None, s_vg_hi, 'upper'))
     witness = None
     if admitted:
         where = _where(binding.step, binding.time, 'sampled')
-        side = 'lower' if binding is b_lo else 'upper'
-        m = m_lo if binding is b_lo else m_hi
+        side = binding.limit
+        m = m_lo if side == 'lower' else m_hi
         reason = (f'admitted: for every V_G in [{params.vg_min:.2f}, {params.vg_max:.2f}] V the '
                   f'inverter voltage stays within [{u_min_worst:.2f}, {u_max_worst:.2f}] V over '
                   f'the whole trajectory (limits [{params.u_min:.2f}, {params.u_max:.2f}] V); '
@@ -186,11 +184,20 @@ def certify_nominal(params, x_ref, x0, gain, ts, t_start):
         if witness is None and abs(min(m_lo, m_hi)) <= eps and 'no margin' not in reason:
             reason = (f'rejected: no margin (the worst case is within {eps:g} V of a limit, '
                       f'no witness is claimed): ' + reason)
-    return _make_certificate(admitted=admitted, u_min_worst=u_min_worst, u_max_worst=u_max_worst,
-                             margin_lower=m_lo, margin_upper=m_hi, binding=binding,
-                             witness=witness, reason=reason, horizon_steps=steps, tail_bound=tail,
-                             horizon_capped=capped, grid_step=h,
-                             compute_time_s=time.perf_counter() - t_start, mode='sampled',
-                             gain=(flat[:2], flat[2:]), ts=ts, x0=xs, x_ref=xr, params=params,
-                             steady_u_min=s_lo, steady_u_max=s_hi, margin=eps)
+    cert = object.__new__(Certificate)
+    d = cert.__dict__
+    d.update(_CERT_DEFAULTS)
+    d.update(admitted=admitted, u_min_worst=u_min_worst, u_max_worst=u_max_worst,
+             margin_lower=m_lo, margin_upper=m_hi, binding=binding, witness=witness,
+             reason=reason, horizon_steps=steps, tail_bound=tail, horizon_capped=capped,
+             grid_step=h, compute_time_s=time.perf_counter() - t_start, mode='sampled',
+             gain=(flat[:2], flat[2:]), ts=ts, x0=xs, x_ref=xr, params=params,
+             steady_u_min=s_lo, steady_u_max=s_hi, margin=eps)
+    return cert
 
+
+def _binding(step, t, vg, limit):
+    """A Binding without the frozen ``__init__``'s per-field ``object.__setattr__``; same object."""
+    b = object.__new__(Binding)
+    b.__dict__.update(step=step, time=t, vg=vg, limit=limit)
+    return b

@@ -1,6 +1,6 @@
 """The one trajectory walk behind every certificate that follows a trajectory.
 
-Use :func:`loop_data` once per (params, gain, kind, ts) (cached, LRU of 32),
+Use :func:`loop_data` once per (params, gain, kind, ts) (cached, LRU of ``_loop.CACHE_SIZE``),
 then :func:`walk` for any number of trajectories at once. ``certify``,
 ``achievable_mask`` (modes ``sampled`` and ``continuous``) and every later
 feature (transition plans, grid envelopes, sensor noise) call :func:`walk`;
