@@ -472,4 +472,11 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
         vg_lo, vg_hi, rad = _grid_arrays(grid, ld, params, ts)
         return _walk.walk(ld, x0s, xr[:, None, :], vg_lo=vg_lo, vg_hi=vg_hi,
                           radius=rad, eps=eps).admitted
-    return _walk.walk(ld, x0s, xr[:, None, :], eps=eps).admitted
+    # the walk rejects a row whose steady state has no margin without walking it (the same
+    # rule on the same numbers: steady_ok above), so only the others are walked; a row's
+    # numbers do not depend on the rows walked with it (docs/certificate.md)
+    out = np.zeros(xr.shape[0], dtype=bool)
+    idx = np.flatnonzero(steady_ok)
+    if idx.size:
+        out[idx] = _walk.walk(ld, x0s[idx], xr[idx, None, :], eps=eps).admitted
+    return out
