@@ -4,7 +4,7 @@ the nominal plant, the default margin, on plainly typed input (floats, float64 a
 :func:`certify_nominal` gives the Certificate the general path of
 :func:`inv_certificate.certificate.certify` gives, field by field (the reason word for word;
 ``tests/unit/test_certify_fast.py`` compares it with a frozen copy of that path), with less
-around the walk: no conversion of plain input, the checked loop cached, the walk of
+around the walk: no conversion of plain input, the loop check once per cached loop, the walk of
 :mod:`inv_certificate._walk_nominal`. Anything else returns None and the general path checks
 and decides. :func:`checked_loop` is the loop check both paths use.
 """
@@ -19,7 +19,6 @@ import numpy as np
 from inv_core import PlantParams
 
 from inv_certificate import _walk, _walk_error, _walk_nominal
-from inv_certificate._loop import CACHE_SIZE
 from inv_certificate._walk import EPS
 from inv_certificate._wording import _reject_reason, _where, _witness
 from inv_certificate.errors import CertificateError
@@ -62,8 +61,6 @@ def checked_loop(params, k, mode, ts, key):
 
 _F64 = np.dtype(float)
 _FLOAT = float
-#: The loops the request path has checked (:func:`_loop` passed), per (params, gain, ts).
-_CHECKED: dict = {}
 
 
 def _pair(v):
@@ -136,14 +133,10 @@ def certify_nominal(params, x_ref, x0, gain, ts, t_start):
     flat = _gain_floats(gain)
     if xr is None or xs is None or flat is None:
         return None
-    key = (params, flat, ts)
-    ld = _CHECKED.get(key)
-    if ld is None:
-        k = np.array(flat).reshape(2, 2)
-        ld = checked_loop(params, k, 'sampled', ts, flat)          # raises on an unusable gain
-        if len(_CHECKED) >= CACHE_SIZE:
-            _CHECKED.clear()
-        _CHECKED[key] = ld
+    ld = _walk.loop_data(params, flat, 'sampled', ts)        # the one loop cache
+    if not ld.__dict__.get('_request_checked'):
+        checked_loop(params, np.array(flat).reshape(2, 2), 'sampled', ts, flat)   # or raises
+        ld._request_checked = True
     eps = EPS
     p_ref, q_ref = xr
     s_lo, s_vg_lo, s_hi, s_vg_hi, wi1, wi2 = _walk_nominal.steady_floats(ld, p_ref, q_ref)
