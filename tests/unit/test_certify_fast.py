@@ -98,3 +98,18 @@ def test_mask_is_the_reference_decision(seed):
     assert bad.size == 0, (f'seed {seed}: the mask differs from the reference at '
                            f'{bad.size} setpoints, e.g. {xr[bad[0]].tolist()}')
     assert 0 < got.sum() < got.size, f'seed {seed}: {got.sum()} of {got.size} admitted'
+
+
+def test_walks_past_the_fine_blocks_are_the_reference():
+    """The blocks after step 80 (one array pass each) as well as the fine ones."""
+    rng = np.random.default_rng(25)
+    pts = _DOM[rng.choice(_DOM.shape[0], 400, replace=False)]
+    long = 0
+    for x in pts:
+        got = certify(P, x, np.zeros(2), SHIPPED)
+        if got.horizon_steps <= 80:
+            continue
+        long += 1
+        g, r = _fields(got), _fields(certify_reference(P, x, np.zeros(2), SHIPPED))
+        assert g == r, f'setpoint {x.tolist()}: ' + str({f: (g[f], r[f]) for f in r if g[f] != r[f]})
+    assert long > 0, 'no setpoint of the sample walked past step 80'

@@ -9,12 +9,15 @@ certificate with a frozen copy of the walk as it was); they only spend less time
 
 * the steady state in Python floats (``+ - * /`` and ``sqrt`` are correctly rounded in numpy
   and in Python alike; ``min``/``max`` of finite numbers are exact);
-* the blocks of one pass as one (2, blocks, steps) array for both offset components, and the
-  lower end of the closed form folded into the upper one where every ``d* = clamp(||w||,
-  d_lo, d_hi)`` is ``d_lo`` (then ``U^2(d*) = U^2(d_lo)``, the same operations), and
-  ``max(a, b) + 2 w1`` taken as ``max(a + 2 w1, b + 2 w1)`` (rounding is monotone: the same
-  number); which end the largest U is at (``b >= a``) is recomputed for the one element that
-  needs it, from the same operands;
+* the blocks of 16 steps (up to step 80) in Python floats, block by block (a decision
+  takes 32-80 steps; the walk evaluates the five blocks in one array pass), the same
+  elementwise operations per step; ``max(a, b) + 2 w1`` taken as ``max(a + 2 w1, b + 2 w1)``
+  (rounding is monotone: the same number), the first largest and smallest kept as
+  ``argmax``/``argmin`` keep them;
+* the longer blocks as one (2, blocks, steps) array for both offset components, the lower
+  end of the closed form folded into the upper one where every ``d* = clamp(||w||, d_lo,
+  d_hi)`` is ``d_lo`` (then ``U^2(d*) = U^2(d_lo)``, the same operations); which end the
+  largest U is at (``b >= a``) is recomputed for the one element that needs it;
 * the tail bound's arguments in Python floats, one ``np.hypot`` per pass (numpy's hypot, as the
   walk: Python's ``math.hypot`` may round differently).
 
@@ -112,52 +115,72 @@ def walk_box(ld: LoopData, e1: float, e2: float, wi1: float, wi2: float, s_lo: f
             es2.append(e2)
             ta.append(r00 * e1 + r01 * e2)
             tb.append(r10 * e1 + r11 * e2)
-        ka, kb, dd = _consts(ld, c)
-        ee = np.array((es1[:nb], es2[:nb], ta, tb))             # (4, nb)
-        tails = np.hypot(ee[2], ee[3]).tolist()
-        w = ee[0, :, None] * ka                                # (2, nb, c): w1, w2
-        w += ee[1, :, None] * kb
-        np.subtract(wi, w, out=w)
-        w1 = w[0]
-        nw2 = w1 * w1
-        w2 = w[1]
-        nw2 += w2 * w2
-        tw1 = w1 + w1
-        ab = nw2 / dd
-        ab += dd                                               # a = nw2/d_lo + d_lo, b
-        # every d* = clamp(||w||, d_lo, d_hi) is d_lo (sqrt is monotone)
-        low_end = math.sqrt(nw2.item(int(nw2.argmax()))) <= d_min
-        if low_end:
-            ab += tw1
-            lo2 = ab[0]                                        # U^2(d_lo) = U^2(d*)
-            ds = None
+        if offset < FINE_STEPS:        # blocks of 16 steps: in Python floats, block by block
+            tails = np.hypot(ta, tb).tolist()
+            ks = _klists(ld, c)
+            blocks = None
         else:
-            ds = np.sqrt(nw2)
-            np.maximum(ds, d_min, out=ds)
-            np.minimum(ds, d_max, out=ds)
-            lo2 = nw2 / ds
-            lo2 += ds
-            lo2 += tw1
-            ab += tw1
-        hi2 = np.maximum(ab[0], ab[1])
-        jhs = hi2.argmax(axis=1).tolist()
-        jls = lo2.argmin(axis=1).tolist()
-        vhs = [hi2.item(b * c + j) for b, j in enumerate(jhs)]
-        vls = [lo2.item(b * c + j) for b, j in enumerate(jls)]
-        if min(vhs) <= 0.0 or min(vls) <= 0.0:
-            return None                                        # the clamp at 0 would decide
+            ka, kb, dd = _consts(ld, c)
+            ee = np.array((es1[:nb], es2[:nb], ta, tb))             # (4, nb)
+            tails = np.hypot(ee[2], ee[3]).tolist()
+            w = ee[0, :, None] * ka                                # (2, nb, c): w1, w2
+            w += ee[1, :, None] * kb
+            np.subtract(wi, w, out=w)
+            sq = w * w
+            nw2 = sq[0]
+            nw2 += sq[1]                                           # w1 * w1 + w2 * w2
+            w1 = w[0]
+            tw1 = w1 + w1
+            ab = nw2 / dd
+            ab += dd                                               # a = nw2/d_lo + d_lo, b
+            # every d* = clamp(||w||, d_lo, d_hi) is d_lo (sqrt is monotone)
+            low_end = math.sqrt(nw2.item(int(nw2.argmax()))) <= d_min
+            if low_end:
+                ab += tw1
+                lo2 = ab[0]                                        # U^2(d_lo) = U^2(d*)
+                ds = None
+            else:
+                ds = np.sqrt(nw2)
+                np.maximum(ds, d_min, out=ds)
+                np.minimum(ds, d_max, out=ds)
+                lo2 = nw2 / ds
+                lo2 += ds
+                lo2 += tw1
+                ab += tw1
+            hi2 = np.maximum(ab[0], ab[1])
+            jhs = hi2.argmax(axis=1).tolist()
+            jls = lo2.argmin(axis=1).tolist()
+            vhs = [hi2.item(b * c + j) for b, j in enumerate(jhs)]
+            vls = [lo2.item(b * c + j) for b, j in enumerate(jls)]
+            if min(vhs) <= 0.0 or min(vls) <= 0.0:
+                return None                                        # the clamp at 0 would decide
+            blocks = True
         for b in range(nb):
-            vh = math.sqrt(vhs[b])
-            vl = math.sqrt(vls[b])
-            if vh > hi:
-                jh = jhs[b]
-                hi, hi_k = vh, offset + jh
-                hi_vg = sqrt_dmax if _at_hi(ab, b, jh, es1[b], es2[b], wi1, wi2, kp00, kp01,
-                                            kp10, kp11, d_min, d_max) else sqrt_dmin
-            if vl < lo:
-                jl = jls[b]
-                lo, lo_k = vl, offset + jl
-                lo_vg = sqrt_dmin if ds is None else math.sqrt(float(ds[b, jl]))
+            if blocks is None:
+                got = _block(es1[b], es2[b], wi1, wi2, ks, d_min, d_max)
+                if got is None:
+                    return None                                # the clamp at 0 would decide
+                vh2, jh, top_hi, vl2, jl, ds_l = got
+                vh = math.sqrt(vh2)
+                vl = math.sqrt(vl2)
+                if vh > hi:
+                    hi, hi_k = vh, offset + jh
+                    hi_vg = sqrt_dmax if top_hi else sqrt_dmin
+                if vl < lo:
+                    lo, lo_k = vl, offset + jl
+                    lo_vg = math.sqrt(ds_l)
+            else:
+                vh = math.sqrt(vhs[b])
+                vl = math.sqrt(vls[b])
+                if vh > hi:
+                    jh = jhs[b]
+                    hi, hi_k = vh, offset + jh
+                    hi_vg = sqrt_dmax if _at_hi(ab, b, jh, es1[b], es2[b], wi1, wi2, kp00, kp01,
+                                                kp10, kp11, d_min, d_max) else sqrt_dmin
+                if vl < lo:
+                    jl = jls[b]
+                    lo, lo_k = vl, offset + jl
+                    lo_vg = sqrt_dmin if ds is None else math.sqrt(float(ds[b, jl]))
             offset += c
             tail = g_tail * tails[b]
             bad = False
@@ -171,6 +194,53 @@ def walk_box(ld: LoopData, e1: float, e2: float, wi1: float, wi2: float, s_lo: f
                 return (admitted, why, hi, hi_k, hi_vg, lo, lo_k, lo_vg, tail, offset, capped)
         e1, e2 = es1[nb], es2[nb]
     return (admitted, why, hi, hi_k, hi_vg, lo, lo_k, lo_vg, tail, offset, capped)
+
+
+def _klists(ld, c):
+    """The gain's stored powers ``kp[:c]`` as Python floats, per (loop, block length)."""
+    cache = ld.__dict__.setdefault('_box_klists', {})
+    got = cache.get(c)
+    if got is None:
+        got = cache[c] = tuple(a[:c].tolist() for a in ld.kp)
+    return got
+
+
+def _block(e1, e2, wi1, wi2, ks, d_lo, d_hi):
+    """One block in Python floats, step by step: the walk's elementwise operations on the same
+    operands (its per-element closed form, :func:`inv_certificate._voltage.extremes_sq`).
+
+    Returns ``(hi2, j_hi, at_hi, lo2, j_lo, d_star)``: the largest U^2 of the block and its
+    first step, whether it is at ``d_hi`` (the walk's ``b >= a``), the smallest U^2, its first
+    step and its ``d*``; None where a U^2 <= 0 (the walk's clamp at 0 would decide).
+    """
+    k00, k01, k10, k11 = ks
+    bh = bl = None
+    jh = jl = 0
+    ah = bhv = 0.0
+    dsl = d_lo
+    for j in range(len(k00)):
+        w1 = wi1 - (e1 * k00[j] + e2 * k01[j])
+        w2 = wi2 - (e1 * k10[j] + e2 * k11[j])
+        nw2 = w1 * w1 + w2 * w2
+        tw1 = w1 + w1
+        a = nw2 / d_lo + d_lo
+        b = nw2 / d_hi + d_hi
+        x = a + tw1
+        y = b + tw1
+        h = x if x >= y else y                  # max(a, b) + 2 w1: rounding is monotone
+        if bh is None or h > bh:
+            bh, jh, ah, bhv = h, j, a, b
+        s = math.sqrt(nw2)
+        if s <= d_lo:
+            lw, ds = x, d_lo                    # d* = d_lo: U^2(d*) = U^2(d_lo)
+        else:
+            ds = s if s <= d_hi else d_hi
+            lw = nw2 / ds + ds + tw1
+        if bl is None or lw < bl:
+            bl, jl, dsl = lw, j, ds
+    if bh <= 0.0 or bl <= 0.0:
+        return None
+    return bh, jh, bhv >= ah, bl, jl, dsl
 
 
 def _at_hi(ab, b, j, e1, e2, wi1, wi2, k00, k01, k10, k11, d_lo, d_hi):
