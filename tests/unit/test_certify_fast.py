@@ -111,5 +111,6 @@ def test_walks_past_the_fine_blocks_are_the_reference():
             continue
         long += 1
         g, r = _fields(got), _fields(certify_reference(P, x, np.zeros(2), SHIPPED))
-        assert g == r, f'setpoint {x.tolist()}: ' + str({f: (g[f], r[f]) for f in r if g[f] != r[f]})
+        diff = {f: (g[f], r[f]) for f in r if g[f] != r[f]}
+        assert not diff, f'setpoint {x.tolist()}: {diff}'
     assert long > 0, 'no setpoint of the sample walked past step 80'
