@@ -3,7 +3,8 @@
 :func:`loop_data` builds a :class:`LoopData` once per (params, gain, kind, ts) (cached,
 LRU of :data:`CACHE_SIZE`); :mod:`inv_certificate._walk` walks trajectories with it. The
 constants of the walk's decision rule and block schedule (:data:`EPS`, :func:`chunk_schedule`,
-...) live here so that the walk and its numerical error bound (:mod:`inv_certificate._walk_error`) read one copy.
+...) live here so that the walk and its numerical error bound
+(:mod:`inv_certificate._walk_error`) read one copy.
 """
 
 from __future__ import annotations
