@@ -76,7 +76,8 @@ def test_certify_is_the_reference_field_by_field(seed):
     seen = set()
     for i in range(xr.shape[0]):
         kind = ('array', 'list', 'tuple')[i % 3]
-        got = certify(P, _as(kind, xr[i]), _as(kind, x0[i]), _as(kind, k))
+        kw = {} if i % 2 else {'margin': 1e-6}           # the default margin, given
+        got = certify(P, _as(kind, xr[i]), _as(kind, x0[i]), _as(kind, k), **kw)
         ref = certify_reference(P, xr[i], x0[i], k)
         g, r = _fields(got), _fields(ref)
         diff = {f: (g[f], r[f]) for f in r if g.get(f) != r[f]}

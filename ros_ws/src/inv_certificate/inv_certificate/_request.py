@@ -1,5 +1,6 @@
 """``certify`` on the request path (ROS-free): mode sampled, the V_G box, exact measurements,
-the nominal plant, the default margin, on plainly typed input (floats, float64 arrays).
+the nominal plant, the default margin (None, or :data:`EPS` given as a float: the plans' hold
+proofs give it), on plainly typed input (floats, float64 arrays).
 
 :func:`certify_nominal` gives the Certificate the general path of
 :func:`inv_certificate.certificate.certify` gives, field by field (the reason word for word;

@@ -189,7 +189,8 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     """
     t_start = time.perf_counter()
     if (mode == 'sampled' and envelope is None and noise is None and x0_box is None
-            and margin is None and uncertainty is None and solver is None
+            and (margin is None or (margin.__class__ is float and margin == EPS))
+            and uncertainty is None and solver is None
             and delay.__class__ is int and delay == 0 and mode.__class__ is str):
         cert = _certify_nominal(params, x_ref, x0, gain, ts, t_start)
         if cert is not None:
