@@ -191,6 +191,42 @@ def file_name_clashes() -> dict:
     return {n: sorted(p) for n, p in sorted(where.items()) if len(p) > 1}
 
 
+def unexplained_lazy_imports() -> list:
+    """``(file, line, import)`` of every import of a suite module inside a function that does
+    not say why in a comment (on its line, or on the comment lines right above it and the
+    imports it stands with): a suite import belongs at the top of its file unless loading it
+    on demand breaks a real dependency (an optional or a heavy one), and then it says so."""
+    pkgs = set(packages())
+    out = []
+    for name, path in modules().items():
+        lines = path.read_text(encoding='utf-8').splitlines()
+        tree = ast.parse('\n'.join(lines), filename=str(path))
+        for fn in ast.walk(tree):
+            if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            for node in ast.walk(fn):
+                if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    mod = node.module
+                elif isinstance(node, ast.Import):
+                    mod = node.names[0].name
+                else:
+                    continue
+                if mod.split('.')[0] not in pkgs:
+                    continue
+                if any('#' in ln for ln in lines[node.lineno - 1:node.end_lineno]):
+                    continue
+                j, said = node.lineno - 2, False
+                while j >= 0 and lines[j].strip().startswith(('#', 'from ', 'import ', ')')):
+                    if lines[j].strip().startswith('#'):
+                        said = True
+                        break
+                    j -= 1
+                if not said:
+                    out.append((str(path.relative_to(SRC)), node.lineno,
+                                lines[node.lineno - 1].strip()))
+    return sorted(set(out))
+
+
 def main() -> int:
     for name, (suite, ros) in graph().items():
         print(f'{name:16} -> {", ".join(suite) or "-":60} ROS: {", ".join(ros) or "none"}')

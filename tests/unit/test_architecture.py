@@ -148,3 +148,25 @@ def test_the_file_name_check_sees_a_clash(tmp_path, monkeypatch):
             (d / f).write_text('')
     monkeypatch.setattr(ig, 'SRC', tmp_path)
     assert ig.file_name_clashes() == {'audit.py': ['inv_x', 'inv_y']}
+
+
+def test_every_lazy_suite_import_says_why():
+    """A suite import inside a function only where it breaks a real dependency (an optional
+    or a heavy one loaded on demand), with the reason in a comment (docs/architecture.md)."""
+    bad = ig.unexplained_lazy_imports()
+    assert not bad, ('suite imports inside functions without a reason (move them to the top, '
+                     'or say in a comment why they load on demand):\n'
+                     + '\n'.join(f'  {f}:{n}: {text}' for f, n, text in bad))
+
+
+def test_the_lazy_import_check_sees_one_without_a_reason(tmp_path, monkeypatch):
+    pkg = tmp_path / 'inv_demo'
+    (pkg / 'inv_demo').mkdir(parents=True)
+    (pkg / 'setup.py').write_text('')
+    (pkg / 'inv_demo' / '__init__.py').write_text('')
+    (pkg / 'inv_demo' / 'a.py').write_text(
+        'def f():\n    from inv_demo import b\n    return b\n\n\n'
+        'def g():\n    # on demand: heavy\n    from inv_demo import b\n    return b\n')
+    (pkg / 'inv_demo' / 'b.py').write_text('')
+    monkeypatch.setattr(ig, 'SRC', tmp_path)
+    assert ig.unexplained_lazy_imports() == [('inv_demo/inv_demo/a.py', 2, 'from inv_demo import b')]

@@ -30,11 +30,14 @@ from inv_interfaces.msg import Decision, Measurement, Setpoint, SetpointAck
 from inv_interfaces.srv import RequestSetpoint, ReserveSetpoint
 
 from inv_admission.admission import Admission, AdmissionConfig, Outcome
-from inv_admission.reservation import Reservations
 from inv_certificate.certificate import MODES
 from inv_ros.conversions import certificate_from_msg, certificate_to_msg, params_from_msg
 
 from inv_admission import authorization
+from inv_admission.planning import PLAN_MARGIN
+from inv_admission.reservation import OPS, Reservations, STATUS
+from inv_admission.suggestions import steady_polar
+from inv_certificate.plan import warm_up
 
 #: Certificate ids of the controller's gain-change acknowledgements start with this.
 GAIN_CHANGE_PREFIX = 'gain-change-'
@@ -180,9 +183,6 @@ class AdmissionNode(Node):
             try:
                 import dataclasses
 
-                from inv_admission.suggestions import steady_polar
-                from inv_admission.planning import PLAN_MARGIN
-                from inv_certificate.plan import warm_up
                 steady_polar(params, self.core.cfg.suggestion_margin)   # suggestions' map
                 warm_up(params)
                 warm_up(dataclasses.replace(params, u_min=params.u_min + PLAN_MARGIN,
@@ -319,7 +319,6 @@ class AdmissionNode(Node):
         return response
 
     def _on_reserve(self, request, response):
-        from inv_admission.reservation import OPS, STATUS
         op = int(request.op)
         signer = ''
         if op != STATUS:          # PREPARE/COMMIT/ABORT (and unknown ops) must be signed

@@ -21,6 +21,8 @@ from pathlib import Path
 from inv_core.waiting import wait_until
 from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
 from inv_bringup.scenario import default_scenario_path, load_scenario, scenario_kind
+from inv_core import loop_model_from
+from inv_core.model_params import describe_model
 
 __all__ = ['main', 'run_scenario']
 
@@ -154,8 +156,6 @@ def _run(args, scn, domain: int) -> int:
           f'K=[[{k[0]:g}, {k[1]:g}], [{k[2]:g}, {k[3]:g}]], grid {scn.grid.get("kind", "constant")}, '
           f'{len(scn.requests)} requests')
     if scn.uncertainty or scn.true_params is not None:
-        from inv_core import loop_model_from
-        from inv_core.model_params import describe_model
         tp = scn.true_params or scn.params
         print(f'plant model proved by the admission node and the controller: '
               f'{describe_model(*loop_model_from(scn.uncertainty, scn.params))}; simulated '

@@ -342,6 +342,7 @@ def _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi
                                 f'in steady state with V_G at '
                                 f'{(s_vg_hi if upper else s_vg_lo):.2f} V', eps)
     else:
+        # on demand: cvxpy and its solvers (about 1 s), mode paper only
         from inv_certificate import paper_sdp
         try:
             sol = paper_sdp.solve_p1_p2(params, x_ref, k, solver=solver)
@@ -459,6 +460,7 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
     if mode == 'steady' or xr.shape[0] == 0:
         return steady_ok
     if mode == 'paper':
+        # on demand: cvxpy and its solvers (about 1 s), mode paper only
         from inv_certificate import paper_sdp
         try:
             return paper_sdp.admitted_many(params, xr, k, solver=solver) & steady_ok

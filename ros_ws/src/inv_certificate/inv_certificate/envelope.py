@@ -86,10 +86,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inv_core import checks, discretise
 
 from inv_certificate._walk import EPS, block_end
 from inv_certificate.errors import CertificateError
+from inv_core import checks, closed_loop_matrix, discretise
 
 __all__ = ['GridEnvelope', 'SensorNoise', 'BAND_MAX', 'NOISE_STEPS', 'band_arrays',
            'noise_radius', 'check_envelope', 'check_noise', 'assumptions_of', 'state_box',
@@ -514,7 +514,6 @@ def state_box(params, ts, gain, noise, j: int, x0_box=None):
     commands in between: ``|M^j| b_0 + sum_{i<j} |M^(j-1-i) Gamma B| b_z``, ``b_z = |K| [p, q]
     + [2 vg_max n_vg + n_vg^2, 0]`` (elementwise absolute values: sound interval
     arithmetic on ``e_{i+1} = M e_i + Gamma B z_i``)."""
-    from inv_core import closed_loop_matrix
     k = np.asarray(gain, dtype=float).reshape(2, 2)
     gb = discretise(params, ts).gamma_b
     m = closed_loop_matrix(params, k, ts)

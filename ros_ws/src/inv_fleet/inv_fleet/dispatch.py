@@ -54,6 +54,7 @@ import numpy as np
 from inv_certificate import CertificateError, certify
 from inv_fleet.fleet_model import MARGIN_EPS, TRANSFER_DIRECTIONS, DispatchError, FleetModel
 from inv_fleet.margin_bound import margin_upper_bound
+from inv_certificate.plan import plan_transition
 
 __all__ = ['Split', 'Dispatch', 'split_total', 'split_steady', 'dispatch', 'with_bound']
 
@@ -372,7 +373,6 @@ def dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: int
 
 def _with_plans(model, x0s, total, d, *, names, binding_tol, seed, plan_budget_s):
     """The plan answer of :func:`dispatch` (``d``: the one-step answer, the fallback)."""
-    from inv_certificate.plan import plan_transition
     t0 = time.perf_counter()
     sp = split_steady(model, x0s, total, seed=seed)
     if sp.min_margin <= MARGIN_EPS:

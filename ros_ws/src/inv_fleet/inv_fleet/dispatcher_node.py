@@ -270,6 +270,7 @@ class DispatcherNode(Node):
                                  for s in self.fleet.inverters])
         self.feeder = None
         if v['feeder']:
+            # on demand: pandapower (about 3 s), only when a feeder is configured
             from inv_feeder.feeder import load_feeder
             from inv_feeder.network import build
             try:
@@ -506,6 +507,7 @@ class DispatcherNode(Node):
             d = dispatch(self.model, x0s, [p, q], bound=False, names=self.fleet.names,
                          budget_s=budget if budget > 0 else None, plan=bool(request.plan))
             if self.feeder is not None:
+                # on demand: pandapower through inv_feeder, only with a feeder
                 from inv_fleet.network_cut import network_cut
                 d = network_cut(self.feeder, self.model, x0s, d, names=self.fleet.names,
                                 budget_s=budget if budget > 0 else None)

@@ -24,6 +24,8 @@ from __future__ import annotations
 import math
 
 from inv_core import PlantParams
+from inv_certificate import PlantUncertainty
+from inv_certificate.certificate import Binding, Certificate, LEGACY_EPS, Witness
 
 __all__ = ['certificate_to_msg', 'certificate_from_msg', 'certificate_ref',
            'params_to_msg', 'params_from_msg', 'uncertainty_from_msg', 'delay_from_msg']
@@ -141,7 +143,6 @@ def certificate_from_msg(msg):
     ValueError
         If a field does not hold a value of its type (e.g. invalid plant parameters).
     """
-    from inv_certificate.certificate import Binding, Certificate, Witness
 
     g = [float(v) for v in msg.gain]
     if len(g) != 4:
@@ -185,7 +186,6 @@ def uncertainty_from_msg(msg) -> tuple | None:
     if len(v) != 6:
         raise ValueError(f'certificate uncertainty has {len(v)} entries, expected 6 '
                          '[r_lo, r_hi, l_lo, l_hi, omega_lo, omega_hi]')
-    from inv_certificate import PlantUncertainty
     om = None if math.isnan(v[4]) and math.isnan(v[5]) else (v[4], v[5])
     return PlantUncertainty(r=(v[0], v[1]), l=(v[2], v[3]), omega=om).as_tuple()
 
@@ -211,7 +211,6 @@ def _witness_plant(msg) -> tuple | None:
 def _margin(msg) -> float:
     """The decision margin (V); absent or 0 (a message recorded before the field):
     :data:`inv_certificate.LEGACY_EPS`, the 1e-9 V those certificates were decided with."""
-    from inv_certificate.certificate import LEGACY_EPS
     m = float(getattr(msg, 'margin', 0.0))
     if m == 0.0:
         return LEGACY_EPS
