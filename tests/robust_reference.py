@@ -131,3 +131,45 @@ def delayed_reference(r, l, omega, ts, k, x_ref, w0, x0, u_prev, vg_seq):
         u_app = u_new
         xs.append(x)
     return np.array(xs), np.array(applied)
+
+
+def schedule_states(nominal, plant, k, ts, refs, starts, x0, steps):
+    """States (steps + 1, 2) and offsets (steps, 2) of a plan on one true plant ``[R, L(, omega)]``.
+
+    ``refs[j]`` is in force for the commands of steps ``starts[j] <= k < starts[j+1]``; the
+    law is written out with the nominal model (as :func:`grid_margins`) and the plant is
+    advanced with the full ``Phi x + Gamma (B u + E d)`` under a random V_G per step (the
+    offsets ``u - [d, 0]`` do not depend on it).
+    """
+    rng = np.random.default_rng(1)
+    k = np.asarray(k, dtype=float)
+    refs = np.atleast_2d(np.asarray(refs, dtype=float))
+    c, fd = _law_parts(nominal, refs, k)
+    r, l = plant[0], plant[1]
+    om = plant[2] if len(plant) > 2 else nominal['omega']
+    phi, gb, ge = discretised(r, l, om, ts)
+    x = np.asarray(x0, dtype=float).copy()
+    xs, ws = [x.copy()], []
+    for step in range(steps):
+        j = int(np.searchsorted(starts, step, side='right')) - 1
+        w = c[j] - k @ x
+        ws.append(w)
+        vg = rng.uniform(nominal['vg_min'], nominal['vg_max'])
+        u = w + fd * vg * vg
+        x = phi @ x + gb @ u + ge * vg * vg
+        xs.append(x.copy())
+    return np.array(xs), np.array(ws)
+
+
+def offset_margin(nominal, ws, n_vg=9, d_lo=None, d_hi=None):
+    """Worst margin (V) of offsets ``ws`` (M, 2) over candidate V_G of each step (both ends of
+    the step's band, the interior minimiser of U, an even grid); ``d_lo``, ``d_hi`` (M,) the
+    squared band per step (default: the box)."""
+    m = ws.shape[0]
+    lo = np.full(m, nominal['vg_min']) if d_lo is None else np.sqrt(d_lo[:m])
+    hi = np.full(m, nominal['vg_max']) if d_hi is None else np.sqrt(d_hi[:m])
+    grid = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, n_vg)[None]
+    ds = np.clip(np.hypot(ws[:, 0], ws[:, 1]), lo * lo, hi * hi)
+    cand = np.concatenate([grid, np.sqrt(ds)[:, None]], axis=1)
+    u = np.hypot(ws[:, None, 0] + cand ** 2, np.broadcast_to(ws[:, None, 1], cand.shape)) / cand
+    return float(np.min(np.minimum(nominal['u_max'] - u, u - nominal['u_min'])))

@@ -145,8 +145,25 @@ def _changes(lo_b, hi_b, rts):
     return np.maximum(dd, 0.0) * _UP
 
 
-def delayed_walk(params, k, ts, envelope, x_refs, x0s, *, eps) -> DelayWalk:
-    """Decide rows ``(x_refs[i], x0s[i])`` of the delayed loop (module docstring)."""
+def delayed_walk(params, k, ts, envelope, x_refs, x0s, *, eps, starts=None) -> DelayWalk:
+    """Decide rows ``(x_refs[i], x0s[i])`` of the delayed loop (module docstring).
+
+    ``starts`` (J,) with ``x_refs`` (N, J, 2): a plan's schedule (``x_refs[:, j]`` in force
+    for the commands computed at steps ``starts[j] <= k < starts[j+1]``, each acting one step
+    later); ``starts[0] = 0``. At a switch the state and the command in force are continuous,
+    so the augmented state is re-expressed around the reference in force:
+    ``e`` jumps by ``v_j - v_{j+1}`` and ``om`` by ``w_inf(v_j) - w_inf(v_{j+1})``; the response
+    to the V_G changes does not depend on the reference (the loop is linear), so its bound
+    ``rho_k`` and the tail's ``Delta_sup (1 + S)`` are unchanged. The tail is judged only
+    after the last switch. None: one reference per row (the walk without it).
+    """
+    sched = None
+    if starts is not None:
+        sched = np.asarray(x_refs, dtype=float)
+        starts = [int(v) for v in starts]
+        x_refs = sched[:, 0]
+        if len(starts) == 1:
+            sched = None
     loop = _Loop(params, k, ts)
     n_rows = x_refs.shape[0]
     n = MAX_STEPS
@@ -162,8 +179,16 @@ def delayed_walk(params, k, ts, envelope, x_refs, x0s, *, eps) -> DelayWalk:
     r_sup = d_sup * (1.0 + loop.s_sum) * _UP
     w_inf = feedforward_offset(params, x_refs)
     w_x0 = feedforward_offset(params, x0s)
+    last = 0
+    if sched is not None:
+        last = starts[-1]
+        w_sched = [feedforward_offset(params, sched[:, j]) for j in range(len(starts))]
+        jumps = {st: j for j, st in enumerate(starts) if j > 0}
+        w_inf = w_inf.copy()
+        x_refs = x_refs.copy()
     xi = np.column_stack([x0s - x_refs, w_x0 - w_inf])
-    s_hi, _, s_lo, _ = extremes(w_inf[:, 0], w_inf[:, 1], params.d_min, params.d_max, r_sup)
+    w_last = w_inf if sched is None else w_sched[-1]
+    s_hi, _, s_lo, _ = extremes(w_last[:, 0], w_last[:, 1], params.d_min, params.d_max, r_sup)
     out = DelayWalk(admitted=np.zeros(n_rows, dtype=bool), why=np.full(n_rows, 3, dtype=np.int8),
                     hi=s_hi.copy(), lo=s_lo.copy(), step=np.full(n_rows, -1),
                     steps=np.zeros(n_rows, dtype=np.int64), s_hi=s_hi, s_lo=s_lo,
@@ -185,6 +210,14 @@ def delayed_walk(params, k, ts, envelope, x_refs, x0s, *, eps) -> DelayWalk:
         w1 = np.empty((blk, rows.size))
         w2 = np.empty((blk, rows.size))
         for s in range(blk):
+            j = None if sched is None else jumps.get(k0 + s)
+            if j is not None:
+                # a switch: the same x and command, re-expressed around the reference v_j
+                dv = sched[rows, j - 1] - sched[rows, j]
+                dw = w_sched[j - 1][rows] - w_sched[j][rows]
+                x = x + np.column_stack([dv, dw])
+                w_inf[rows] = w_sched[j][rows]
+                x_refs[rows] = sched[rows, j]
             w1[s] = w_inf[rows, 0] + x[:, 2]
             w2[s] = w_inf[rows, 1] + x[:, 3]
             # xi <- F xi, elementwise per row (a row's value never depends on the batch)
@@ -229,6 +262,8 @@ def delayed_walk(params, k, ts, envelope, x_refs, x0s, *, eps) -> DelayWalk:
         t_hi, _, t_lo, _ = extremes(w_inf[rows, 0], w_inf[rows, 1], params.d_min,
                                     params.d_max, t_rad)
         closed = (params.u_max - t_hi >= eps) & (t_lo - params.u_min >= eps)
+        if k0 <= last:                 # a switch still ahead: the tail does not decide
+            closed[:] = False
         cr = rows[closed]
         out.admitted[cr] = True
         out.why[cr] = 0

@@ -72,6 +72,10 @@ _SUGGEST_MARGIN = 0.05        # V, like the admission node's suggestions
 # certified set: it searches with this much more margin (V) so that the exact walk's
 # rounding (a different summation order) cannot put the chosen plan below ADMIT_MARGIN.
 _PLAN_SLACK = 1e-7
+#: Margins (V) the nominal search runs with under a non-nominal plant model, in order (the
+#: plan found is then proved under the model; a wider margin leaves room for the plants
+#: of the box, or the delay, at the cost of longer plans).
+_MODEL_SLACKS = (0.05, 0.15, 0.3, 0.6)
 
 # fractions of the remaining route tried at each step (0 = stay is implicit)
 _ALPHAS = np.unique(np.concatenate([np.arange(1, 9) / 8.0, 1.0 - 0.5 ** np.arange(1, 45, 2),
@@ -483,10 +487,11 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
     uncertainty, delay
         The plant model, as for :func:`inv_certificate.certify` (default: the nominal
         plant, no delay: the search above, bit-identical). Under a non-nominal model
-        this version tries the one-step plan only (``'direct'`` when
-        :func:`plan_certificate` proves it under the model, else ``'not_found'`` with
-        its reason); with ``delay=1`` the reference in force must be ``x0`` (the
-        command in force before step 0 is the one holding it).
+        the one-step plan first (``'direct'`` when :func:`plan_certificate` proves it
+        under the model), else the plan the nominal search finds, proved under the
+        model (``'planned'`` when that proof verifies, holds included), else
+        ``'not_found'`` with both reasons; with ``delay=1`` the reference in force must
+        be ``x0`` (the command in force before step 0 is the one holding it).
 
     Returns
     -------
@@ -512,7 +517,8 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
     gkw = dict(envelope=envelope, noise=noise, x0_box=x0_box)
     unc, delay = _check_model(uncertainty, delay, 'sampled', envelope, noise, x0_box, params)
     if unc is not None or delay:
-        return _model_transition(params, tgt, x0, r0, k, ts, envelope, unc, delay, t0)
+        return _model_transition(params, tgt, x0, r0, k, ts, envelope, unc, delay, t0,
+                                 max_steps, reference)
     grid = None
     if envelope is not None or noise is not None or x0_box is not None:
         grid = _grid_model(envelope, noise, x0_box, 'sampled')    # refuse bad input now
@@ -598,21 +604,52 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
     return done(status, cert.segments, f'{status}: {what}; {cert.reason}', cert, duration=dur)
 
 
-def _model_transition(params, tgt, x0, r0, k, ts, envelope, unc, delay, t0) -> Plan:
-    """:func:`plan_transition` under a non-nominal plant model: the one-step plan."""
+def _model_transition(params, tgt, x0, r0, k, ts, envelope, unc, delay, t0, max_steps,
+                      reference) -> Plan:
+    """:func:`plan_transition` under a non-nominal plant model: the one-step plan, else the
+    plan searched under the nominal model (same envelope) and proved under this one by
+    :func:`plan_certificate` (the proof decides; the search only proposes)."""
     if delay and not np.array_equal(r0, x0):
         raise CertificateError('delay=1: the reference in force must be x0 (the command in '
                                'force before step 0 is the one holding it) in this version; '
                                'refused')
     ref = (float(tgt[0]), float(tgt[1]))
-    cert = plan_certificate(params, ((0, ref),), x0, k, ts, envelope=envelope,
-                            uncertainty=unc, delay=delay)
     kt = tuple(map(tuple, k.tolist()))
-    common = dict(target=ref, x0=(float(x0[0]), float(x0[1])), gain=kt, ts=ts, params=params,
-                  compute_time_s=time.perf_counter() - t0, certificate=cert)
+    model = dict(envelope=envelope, uncertainty=unc, delay=delay)
+    cert = plan_certificate(params, ((0, ref),), x0, k, ts, **model)
+
+    def out(status, segments, duration, reason, c):
+        return Plan(status=status, segments=segments, duration_steps=duration, reason=reason,
+                    target=ref, x0=(float(x0[0]), float(x0[1])), gain=kt, ts=ts,
+                    params=params, compute_time_s=time.perf_counter() - t0, certificate=c)
+
     if cert.verified:
-        return Plan(status='direct', segments=cert.segments, duration_steps=0,
-                    reason=f'direct: one step; {cert.reason}', **common)
-    return Plan(status='not_found', segments=(), duration_steps=0,
-                reason=(f'no plan: under this plant model only the one-step plan is searched '
-                        f'in this version; one step: {cert.reason}'), **common)
+        return out('direct', cert.segments, 0, f'direct: one step; {cert.reason}', cert)
+    one = cert
+    why = 'no plan of the search under a margin verified'
+    grid = None
+    if envelope is not None:
+        grid = _grid_model(envelope, None, None, 'sampled')
+        if grid[0] is None:
+            grid = None
+    _, key = _gain(k)
+    t_margin = float(steady_margin(params, tgt[None, :])[0])
+    path = _route(params, r0, tgt)
+    for slack in _MODEL_SLACKS:
+        if path is None or t_margin < ADMIT_MARGIN + slack:
+            break
+        ctx = _Ctx(params, k, key, ts, slack, grid)
+        got = _govern(ctx, x0, r0, path, min(max_steps, _FAN_STEPS))
+        if got is None:
+            got = _govern(ctx, x0, r0, path, max_steps, fan=False)
+        if got is None or len(got[0]) < 2:
+            continue
+        cert = plan_certificate(params, got[0], x0, k, ts, **model)
+        if cert.verified:
+            dur = int(cert.segments[-1][0])
+            return out('planned', cert.segments, dur,
+                       f'planned: {len(cert.segments)} segments, last switch at step {dur} '
+                       f'({dur * ts * 1e3:.1f} ms), searched under the nominal model with a '
+                       f'{slack:g} V margin and proved under this one; {cert.reason}', cert)
+        why = f'the plan searched with a {slack:g} V margin is not proved: {cert.reason}'
+    return out('not_found', (), 0, f'no plan: {why}; one step: {one.reason}', one)

@@ -344,9 +344,10 @@ def plan_certificate(params: PlantParams, segments, x0, gain, ts: float = 1e-3, 
         (default :data:`ADMIT_MARGIN`); the holds use the same.
     uncertainty, delay
         The plant model, as for :func:`inv_certificate.certify` (default: the nominal
-        plant, no delay: the proof above, bit-identical). A non-nominal model proves a
-        one-segment plan (the reference held from step 0, which is its own hold); a plan
-        of more segments is refused under it in this version.
+        plant, no delay: the proof above, bit-identical). Under a non-nominal model the
+        walk of that model over the schedule (:mod:`inv_certificate.robust_plan`: the box's
+        switch sets, or the delayed loop re-expressed at each switch); each hold is proved
+        under the same model (the box: from its switch set, recorded as ``x0_box``).
 
     Returns
     -------
@@ -375,8 +376,8 @@ def plan_certificate(params: PlantParams, segments, x0, gain, ts: float = 1e-3, 
                         hi=len(starts) - 1)
     unc, delay = _check_model(uncertainty, delay, 'sampled', envelope, noise, x0_box, params)
     if unc is not None or delay:
-        return _model_plan(params, refs, starts, x0, k, ts, holds, eps, envelope, unc, delay,
-                           t_start)
+        return _model_plan(params, ld, refs, starts, x0, k, ts, holds, eps, envelope, unc,
+                           delay, fb, t_start)
     grid = None
     if envelope is not None or noise is not None or x0_box is not None:
         grid = _grid_model(envelope, noise, x0_box, 'sampled')
@@ -399,21 +400,38 @@ def plan_certificate(params: PlantParams, segments, x0, gain, ts: float = 1e-3, 
                    fallback_steps=fb, compute_time_s=time.perf_counter() - t_start)
 
 
-def _model_plan(params, refs, starts, x0, k, ts, holds, eps, envelope, unc, delay, t_start):
-    """A one-segment plan under a non-nominal plant model: its certificate is the hold."""
-    if len(starts) != 1:
-        raise CertificateError(f'a plan of {len(starts)} segments is not proved under '
-                               f'uncertainty= or delay= in this version (one segment only: the '
-                               f'reference held from step 0); refused')
-    c = certify(params, refs[0], x0, k, ts=ts, margin=eps, envelope=envelope,
-                uncertainty=unc, delay=delay)
-    base = {f.name: getattr(c, f.name) for f in fields(Certificate)}
-    ref = (float(refs[0][0]), float(refs[0][1]))
-    hold = (c,) if holds else ()
+def _model_plan(params, ld, refs, starts, x0, k, ts, holds, eps, envelope, unc, delay, fb,
+                t_start):
+    """A plan under a non-nominal plant model (:mod:`inv_certificate.robust_plan`); a
+    one-segment plan is ``certify`` under the model (its own hold)."""
+    if len(starts) == 1:
+        c = certify(params, refs[0], x0, k, ts=ts, margin=eps, envelope=envelope,
+                    uncertainty=unc, delay=delay)
+        base = {f.name: getattr(c, f.name) for f in fields(Certificate)}
+        ref = (float(refs[0][0]), float(refs[0][1]))
+        hold = (c,) if holds else ()
+        return PlanCertificate(**dict(base, compute_time_s=time.perf_counter() - t_start),
+                               segments=((0, ref),),
+                               switch_states=((float(x0[0]), float(x0[1])),),
+                               holds=hold, holds_admitted=bool(hold) and _hold_ok(c),
+                               fallback_steps=0)
+    from inv_certificate import robust_plan
+    kl = k.tolist()
+    common = dict(mode='sampled', gain=(tuple(kl[0]), tuple(kl[1])), ts=ts, params=params,
+                  margin=eps)
+    if unc is not None:
+        cert, sw, hold_certs = robust_plan.robust_plan(params, ld, refs, starts, x0, k, ts, unc,
+                                                       eps, envelope, holds, common, t_start)
+    else:
+        cert, sw, hold_certs = robust_plan.delayed_plan(params, refs, starts, x0, k, ts,
+                                                        envelope, eps, holds, common, t_start)
+    base = {f.name: getattr(cert, f.name) for f in fields(Certificate)}
+    segs = tuple((int(s), (float(v[0]), float(v[1]))) for s, v in zip(starts, refs))
     return PlanCertificate(**dict(base, compute_time_s=time.perf_counter() - t_start),
-                           segments=((0, ref),), switch_states=((float(x0[0]), float(x0[1])),),
-                           holds=hold, holds_admitted=bool(hold) and _hold_ok(c),
-                           fallback_steps=0)
+                           segments=segs, switch_states=sw, holds=hold_certs,
+                           holds_admitted=bool(hold_certs) and all(_hold_ok(h)
+                                                                   for h in hold_certs),
+                           fallback_steps=fb)
 
 
 def _hold_assumptions(grid, params, ts, k, step) -> dict:

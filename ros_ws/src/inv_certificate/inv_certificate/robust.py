@@ -51,15 +51,20 @@ def _loop(params, k, ts, unc, cells=None, max_steps=_rw.MAX_STEPS):
     return rl
 
 
-def _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope):
+def _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope, x0_rad=None, horizon=None):
     """``(admitted, results)``: the coarse robust walk, then :data:`REFINE` on the rows it
-    leaves; ``results`` the list of ``(rows, RobustWalk, RobustLoop)`` walked, in order."""
+    leaves; ``results`` the list of ``(rows, RobustWalk, RobustLoop)`` walked, in order.
+    ``x0_rad`` (N,) and ``horizon``: as for :func:`inv_certificate.robust_walk.robust_walk`
+    (a plan's segment from its switch set)."""
     d_lo, d_hi = band_sq(envelope, params, ts)
     rl = _loop(params, k, ts, unc)
-    res = _rw.robust_walk(rl, x_refs, x0s, eps=eps, d_lo=d_lo, d_hi=d_hi)
+    res = _rw.robust_walk(rl, x_refs, x0s, eps=eps, d_lo=d_lo, d_hi=d_hi, x0_rad=x0_rad,
+                          horizon=horizon)
     admitted = res.admitted.copy()
     out = [(np.arange(x_refs.shape[0]), res, rl)]
-    if unc.contains(params.r, params.l, params.omega, params):
+    if x0_rad is not None or horizon is not None:
+        hope = res.why != _rw.WHY_CONTRACTION       # a plan's segment: try every level
+    elif unc.contains(params.r, params.l, params.omega, params):
         vg_lo, vg_hi = band_arrays(envelope, params, ts)
         hope = _walk.walk(ld, x0s, x_refs[:, None, :], vg_lo=vg_lo, vg_hi=vg_hi,
                           eps=eps).admitted
@@ -69,10 +74,14 @@ def _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope):
         rows = np.flatnonzero(~admitted & hope)
         if rows.size == 0:
             break
+        if horizon is not None and horizon > steps:
+            continue
         rl = _loop(params, k, ts, unc, cells, steps)
         if rl.problem is not None:
             continue
-        res = _rw.robust_walk(rl, x_refs[rows], x0s[rows], eps=eps, d_lo=d_lo, d_hi=d_hi)
+        res = _rw.robust_walk(rl, x_refs[rows], x0s[rows], eps=eps, d_lo=d_lo, d_hi=d_hi,
+                              x0_rad=None if x0_rad is None else x0_rad[rows],
+                              horizon=horizon)
         admitted[rows] = res.admitted
         out.append((rows, res, rl))
     return admitted, out
@@ -85,10 +94,16 @@ def robust_mask(params, ld, k, ts, unc, x_refs, x0s, eps, envelope=None) -> np.n
     return _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope)[0]
 
 
-def robust_certificate(params, ld, x_ref, x0, k, ts, unc, eps, common, t_start, envelope=None):
-    """One setpoint's certificate for every plant of ``unc``; inputs already checked."""
+def robust_certificate(params, ld, x_ref, x0, k, ts, unc, eps, common, t_start, envelope=None,
+                       x0_rad=None):
+    """One setpoint's certificate for every plant of ``unc``; inputs already checked.
+
+    ``x0_rad`` (W, var): from every state of the disc of that radius around ``x0`` (a
+    plan's hold from its switch set; the caller records the box it stands for)."""
     d_lo, d_hi = band_sq(envelope, params, ts)
-    _, walked = _walks(params, ld, k, ts, unc, x_ref[None, :], x0[None, :], eps, envelope)
+    rad = None if x0_rad is None else np.array([float(x0_rad)])
+    _, walked = _walks(params, ld, k, ts, unc, x_ref[None, :], x0[None, :], eps, envelope,
+                       rad)
     _, res, rl = walked[-1]           # the finest split walked for this row
     s_hi, s_lo = float(res.steady_hi[0]), float(res.steady_lo[0])
     hi = max(float(res.hi[0]), s_hi)
@@ -111,7 +126,8 @@ def robust_certificate(params, ld, x_ref, x0, k, ts, unc, eps, common, t_start, 
         reason = (f'rejected (not proved): {rl.problem}; the contraction of every plant with '
                   f'{box} could not be shown, so nothing is claimed about them')
     else:
-        # candidates: the corners, the centre and the coarse split's cell centres
+        # candidates: the corners, the centre and the coarse split's cell centres (from x0
+        # itself: a point of the set, so a crossing there is a crossing of the set)
         wit = find_witness(walked[0][2], x_ref, x0, d_lo=d_lo, d_hi=d_hi)
         if wit is not None:
             t = None if wit.step is None else wit.step * ts
@@ -133,6 +149,8 @@ def robust_certificate(params, ld, x_ref, x0, k, ts, unc, eps, common, t_start, 
                       f'[{params.u_min:.2f}, {params.u_max:.2f}] V, margin >= {eps:g} V needed); '
                       f'no plant tried (corners, centre, cell centres) crosses a limit, so no '
                       f'witness is claimed')
+    if x0_rad is not None:
+        reason += f' (from every initial state within {float(x0_rad):.4g} W, var of x0)'
     common = dict(common, steady_u_min=s_lo, steady_u_max=s_hi,
                   uncertainty=unc.as_tuple(), delay=0)
     return _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,

@@ -360,9 +360,10 @@ class _Row:
     const: np.ndarray
     n_s: np.ndarray
     slack: np.ndarray
+    x0w: np.ndarray | None = None
 
 
-def _rows(rl, x_refs, x0):
+def _rows(rl, x_refs, x0, x0_rad=None):
     """The per (cell, setpoint) constants of the module docstring."""
     k = rl.k
     w0 = feedforward_offset(rl.params, x_refs)                        # (N, 2)
@@ -392,9 +393,10 @@ def _rows(rl, x_refs, x0):
     wi = c[None] - _mv(k, y)                                          # (C, N, 2)
     nwi = _hyp(wi)
     kf = float(np.sqrt(np.sum(k * k)))
-    e0 = x0[None] - y
+    x0c = x0 if x0.ndim == 3 else x0[None]                            # per cell or shared
+    e0 = x0c - y
     ne0 = _hyp(e0)
-    nx0 = _hyp(x0)[None]
+    nx0 = _hyp(x0c)
     n_r = rl.n_r[:, None]
     rho = rl.rho.T[:, :, None]                                        # (np, C, 1)
     n_e0 = n_r * U_ROUND * (nx0 + ny) * 2.0                           # ||R|| |rounding of e0|
@@ -411,8 +413,14 @@ def _rows(rl, x_refs, x0):
     gen_mag = np.sum(rho * (nks + kpm[None] * ns + kqm * ne0[None]), axis=0)
     slack = _U8 * 4 * (nc_ + _hyp(w0)[None] + kf * (ny + _hyp(x_refs)[None] + nx0) + nwi
                        + kpm * ne0 + gen_mag)
+    # a set of initial states (the disc of radius x0_rad around x0): every plant's deviation
+    # from the trajectory out of x0 is M_p^k (x0' - x0), of W norm <= q^k ||R|| x0_rad
+    if x0_rad is not None:
+        x0_rad = np.asarray(x0_rad, dtype=float)
+        x0_rad = x0_rad if x0_rad.ndim == 2 else x0_rad[None]
+    x0w = None if x0_rad is None else n_r * x0_rad * _NORM_SLACK
     return _Row(y=y, wi=wi, s=s, ks=ks, e0=e0, n_e0=n_e0, n_inf=n_inf, const=const, n_s=ns,
-                slack=slack)
+                slack=slack, x0w=x0w)
 
 
 @dataclass
@@ -437,6 +445,7 @@ class _Cols:
     const: np.ndarray
     slack: np.ndarray
     ne: np.ndarray
+    x0w: np.ndarray | None = None
 
     @classmethod
     def gather(cls, row, cc, rr):
@@ -446,13 +455,14 @@ class _Cols:
                    nea=_hyp(e0), s1=row.s[:, cc, rr, 0], s2=row.s[:, cc, rr, 1],
                    ks1=row.ks[:, cc, rr, 0], ks2=row.ks[:, cc, rr, 1], ns=row.n_s[:, cc, rr],
                    n_inf=row.n_inf[cc, rr], const=row.const[cc, rr], slack=row.slack[cc, rr],
-                   ne=row.n_e0[cc, rr].copy())
+                   ne=row.n_e0[cc, rr].copy(),
+                   x0w=None if row.x0w is None else row.x0w[cc, rr])
 
     def take(self, keep):
         out = {}
         for f in self.__dataclass_fields__:
             v = getattr(self, f)
-            out[f] = v[:, keep] if v.ndim == 2 else v[keep]
+            out[f] = None if v is None else v[:, keep] if v.ndim == 2 else v[keep]
         return _Cols(**out)
 
 
@@ -515,6 +525,10 @@ def _block(rl, col, k0, s):
     rz = (np.hypot(r[:, 0, 0] * z1[s] + r[:, 0, 1] * z2[s], r[:, 1, 1] * z2[s]) * _NORM_SLACK
           + _U8 * rl.n_r[cc] * (np.hypot(z1[s], z2[s]) + pwn[s] * col.nea))
     t_rad = kri * (2.0 * col.n_inf + rz + rl.n_r[cc] * dsum[s] + ne[s]) + col.slack
+    if col.x0w is not None:            # the set of initial states, contracted by q^k
+        qk = rl.b_k[cc, ks].T * col.x0w
+        rad = rad + kri * qk[:s] * _NORM_SLACK
+        t_rad = t_rad + kri * qk[s] * _NORM_SLACK
     return col.w1 - kz1[:s], col.w2 - kz2[:s], gens, rad, t_rad, ne[s]
 
 
@@ -588,7 +602,7 @@ def _band(d, box, offset, s):
 
 
 def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
-                d_hi=None) -> RobustWalk:
+                d_hi=None, x0_rad=None, horizon=None) -> RobustWalk:
     """Decide many setpoints at once for every plant of the box (module docstring).
 
     Parameters
@@ -597,18 +611,32 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
         From :func:`robust_loop`.
     x_refs : ndarray, shape (N, 2)
         Setpoints [P, Q] (W, var).
-    x0 : ndarray, shape (2,) or (N, 2)
-        Initial state(s) (W, var).
+    x0 : ndarray, shape (2,), (N, 2) or (C, N, 2)
+        Initial state(s) (W, var); (C, N, 2): one per cell (a plan's switch sets: every
+        plant of cell c starts in its own set).
     eps : float
         Decision margin (V).
     d_lo, d_hi : ndarray (M,), optional
         A grid envelope's band (V^2, :func:`inv_certificate.envelope.band_sq`): V_G^2 at step
         ``k < M`` in ``[d_lo[k], d_hi[k]]``, the box after it; the tail and the steady state
         are judged on the box. Sound without delay: the state does not depend on V_G.
+    x0_rad : ndarray (N,) or (C, N), optional
+        The initial state is any point of the disc of radius ``x0_rad`` (W, var) around
+        ``x0`` (a plan's switch set, :mod:`inv_certificate.robust_plan`): every plant's
+        trajectory out of it differs from the one out of ``x0`` by ``M_p^k (x0' - x0)``,
+        of W norm ``<= q^k ||R|| x0_rad``; each step's disc and the tail's grow by ``kri``
+        times that (Minkowski sum: sound). None: ``x0`` exactly (the walk without it).
+    horizon : int, optional
+        Decide the steps ``< horizon`` only (a plan's segment before its next switch): a
+        row whose steps before ``horizon`` all keep the margin is admitted for them (the
+        steady set is not required; a tail that closes earlier admits it too). Must not
+        exceed the loop's cap. None: every step (the walk without it).
     """
     x_refs = np.atleast_2d(np.asarray(x_refs, dtype=float))
     n = x_refs.shape[0]
-    x0 = np.broadcast_to(np.asarray(x0, dtype=float), (n, 2))
+    x0 = np.asarray(x0, dtype=float)
+    if x0.ndim < 3:
+        x0 = np.broadcast_to(x0, (n, 2))
     p = rl.params
     d_min, d_max = p.d_min, p.d_max
     u_min, u_max = p.u_min, p.u_max
@@ -619,7 +647,7 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
     if rl.problem is not None:
         out.why[:] = WHY_CONTRACTION
         return out
-    row = _rows(rl, x_refs, x0)
+    row = _rows(rl, x_refs, x0, x0_rad)
     nc = rl.cells.shape[0]
     rho = rl.rho.T[:, :, None]
     steady_gens = [(rho[i] * row.ks[i, ..., 0], rho[i] * row.ks[i, ..., 1])
@@ -629,11 +657,17 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
     out.steady_hi = s_hi.max(axis=0)
     out.steady_lo = s_lo.min(axis=0)
     bad = ~((u_max - s_hi >= eps) & (s_lo - u_min >= eps))            # (C, N)
+    if horizon is not None:            # a finite segment: the steady set does not decide
+        bad[:] = False
     rejected = bad.any(axis=0)
     out.why[rejected] = WHY_STEADY
     out.cell[rejected] = np.argmax(bad, axis=0)[rejected]
     ci, ri = np.nonzero(~np.broadcast_to(rejected, (nc, n)))
     h = rl.b_k.shape[1] - 1
+    if horizon is not None:
+        if not 0 < horizon <= h:
+            raise ValueError(f'horizon {horizon!r} must be in [1, {h}] (the loop\'s cap)')
+        h = int(horizon)
     for c0 in range(0, ci.size, _COLS):
         cc, rr = ci[c0:c0 + _COLS], ri[c0:c0 + _COLS]
         keep = ~rejected[rr]
@@ -672,10 +706,11 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
             col.ne = ne
             col = col.take(~(closed | rejected[rr]))
         rr = col.rr
-        # columns left at the cap: their rows are not proved
-        capped = rr[~rejected[rr]]
-        rejected[capped] = True
-        out.why[capped] = WHY_CAP
+        if horizon is None:
+            # columns left at the cap: their rows are not proved
+            capped = rr[~rejected[rr]]
+            rejected[capped] = True
+            out.why[capped] = WHY_CAP
     out.admitted = ~rejected
     out.why[out.admitted] = WHY_ADMITTED
     return out

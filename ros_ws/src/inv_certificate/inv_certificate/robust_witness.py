@@ -19,8 +19,8 @@ from inv_certificate._voltage import extremes
 from inv_certificate.robust_walk import (WHY_CAP, WHY_CONTRACTION, WHY_STEADY, WHY_STEP,
                                          RobustLoop, robust_walk)
 
-__all__ = ['RobustWitness', 'RobustDecision', 'find_witness', 'witness_plants',
-           'robust_decision']
+__all__ = ['RobustWitness', 'RobustDecision', 'find_witness', 'find_plan_witness',
+           'witness_plants', 'robust_decision']
 
 
 @dataclass(frozen=True)
@@ -104,6 +104,49 @@ def find_witness(rl: RobustLoop, x_ref, x0, *, plants=None, steps: int = 2000, d
                     vg = float(np.sqrt(ds[j]))
                 elif d_lo is None:
                     vg = p.vg_max if at_hi[j] else p.vg_min
+                else:
+                    vg = float(np.sqrt(dhi[j] if at_hi[j] else dlo[j]))
+                u = float(hi[j] if limit == 'upper' else lo[j])
+                best = (margin, RobustWitness(r=float(r_), l=float(l_), omega=float(om),
+                                              step=None if j == steps else j, vg=float(vg),
+                                              u=u, limit=limit))
+    return None if best is None else best[1]
+
+
+def find_plan_witness(rl: RobustLoop, refs, starts, x0, *, plants=None, steps: int = 2000,
+                      d_lo=None, d_hi=None):
+    """:func:`find_witness` for a plan: ``refs[j]`` in force for the commands of steps
+    ``starts[j] <= k < starts[j+1]`` (plan steps; the steady state is the last reference's)."""
+    p, k = rl.params, rl.k
+    refs = np.asarray(refs, dtype=float)
+    starts = [int(s) for s in starts]
+    steps = max(steps, starts[-1] + 1)
+    if plants is None:
+        plants = witness_plants(rl)
+    seg = np.searchsorted(np.asarray(starts), np.arange(steps), side='right') - 1
+    c_all = feedforward_offset(p, refs) + refs @ k.T                 # (J, 2)
+    best = None
+    for r_, l_, om in plants:
+        pp = PlantParams(r=float(r_), l=float(l_), omega=float(om), vg_min=p.vg_min,
+                         vg_max=p.vg_max, u_min=p.u_min, u_max=p.u_max)
+        disc = discretise(pp, rl.ts)
+        mcl = disc.phi - disc.gamma_b @ k
+        xs = np.empty((steps, 2))
+        xk = np.asarray(x0, dtype=float).copy()
+        for j in range(steps):
+            xs[j] = xk
+            xk = mcl @ xk + disc.gamma_b @ c_all[seg[j]]
+        x_inf = np.linalg.solve(np.eye(2) - mcl, disc.gamma_b @ c_all[-1])
+        w = np.vstack([c_all[seg] - xs @ k.T, c_all[-1] - x_inf @ k.T])
+        dlo = _per_step(d_lo, p.d_min, steps)
+        dhi = _per_step(d_hi, p.d_max, steps)
+        hi, at_hi, lo, ds = extremes(w[:, 0], w[:, 1], dlo, dhi)
+        m_hi, m_lo = p.u_max - hi, lo - p.u_min
+        j_hi, j_lo = int(np.argmin(m_hi)), int(np.argmin(m_lo))
+        for j, margin, limit in ((j_hi, m_hi[j_hi], 'upper'), (j_lo, m_lo[j_lo], 'lower')):
+            if margin < 0.0 and (best is None or margin < best[0]):
+                if limit == 'lower':
+                    vg = float(np.sqrt(ds[j]))
                 else:
                     vg = float(np.sqrt(dhi[j] if at_hi[j] else dlo[j]))
                 u = float(hi[j] if limit == 'upper' else lo[j])

@@ -1,0 +1,345 @@
+"""Plans of several segments under a non-nominal plant model (ROS-free): ``uncertainty=``
+(every plant of a box) or ``delay=1`` (one period of computation delay).
+
+The one walk of each model, extended to a schedule of references; nothing is sampled.
+
+Uncertain plant (:func:`robust_plan`)
+-------------------------------------
+Segment ``j`` holds ``v_j`` over the commands of steps ``s_j <= k < s_{j+1}``. At its switch
+every plant of the box is somewhere in a *switch set*, the disc ``D_j`` of centre ``c_j`` and
+radius ``r_j`` (``D_0 = {x0}``). Segment j is proved by the robust walk of
+:mod:`inv_certificate.robust_walk` from every state of ``D_j`` (its ``x0_rad``: each plant's
+trajectory out of ``x0'`` differs from the one out of ``c_j`` by ``M_p^k (x0' - c_j)``, which
+contracts with the cell's proved ``q``): the steps before ``s_{j+1}`` (``horizon``), or every
+step and the tail for the last segment. ``D_{j+1}`` encloses the state at step
+``s_{j+1} - s_j`` of every plant of every cell from every state of ``D_j``
+(:func:`switch_set`): per cell ``x_k(p) = y_k + sum_i dtheta_i s^i_k + E_k + M_p^k (x0' - c_j)``
+with ``|dtheta_i| <= rho_i``, ``||E_k||_W <= n_e(k)`` (the walk's own remainder recursion)
+and ``||M_p^k (x0' - c_j)||_W <= q^k ||R|| r_j``, so ``||x_k(p) - y_k|| <= sum_i rho_i ||s^i_k||
++ ||R^-1|| (n_e(k) + q^k ||R|| r_j)``; the union over the cells is enclosed by one disc around
+the mean of the cells' ``y_k`` (rounding: a relative ``1e-9`` of every magnitude that enters,
+far above the few roundings of these sums). The plan is admitted iff every segment is.
+Forgetting which plant is where at a switch (the set is for every plant, and the next segment
+is proved for every plant from every point of it) only enlarges the sets: sound, and
+conservative by the spread of the switch set.
+
+Holds: segment j's reference held forever from its switch set, recorded as the box of half
+widths ``(r_j, r_j)`` around ``c_j`` (``Certificate.x0_box``) and proved from the disc of radius
+``sqrt(2) r_j`` that contains it (the first hold is ``certify`` from ``x0``). A hold that is
+admitted also proves its segment's steps (they are steps of the hold); otherwise the segment
+is walked to its horizon.
+
+One period of delay (:func:`delayed_plan`)
+------------------------------------------
+:func:`inv_certificate.delay.delayed_walk` with ``starts``: the augmented state
+``[x - v, u_{k-1} - w_inf(v)]`` re-expressed at each switch (x and the command in force are
+continuous), the same bound of the V_G changes' response (it does not depend on the
+reference), the tail after the last switch. Hold j is the same walk of the schedule cut
+after segment j (its reference held forever from the plan's own trajectory, every V_G
+sequence of the envelope): recorded with ``x0`` the switch state with V_G held constant.
+
+Rejections name a witness when an exact simulation of the plan finds one
+(:func:`inv_certificate.robust_witness.find_plan_witness` for the box; the delayed walk's
+held V_G), else say that it is not proved.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from inv_certificate import delay as _delay
+from inv_certificate import robust as _robust
+from inv_certificate import robust_walk as _rw
+from inv_certificate.envelope import band_sq, shifted
+from inv_certificate.records import Binding, Witness, _make_certificate
+from inv_certificate.robust_witness import find_plan_witness
+
+__all__ = ['switch_sets', 'robust_plan', 'delayed_plan']
+
+_REL = 1e-9
+_SQRT2_UP = math.sqrt(2.0) * (1.0 + 1e-12)
+
+
+def switch_sets(rl, x_ref, x0, x0_rad, step: int):
+    """``(centres (C, 2), radii (C,))``: per cell of ``rl`` a disc (W, var) holding the state
+    at ``step`` of every plant of that cell, ``x_ref`` held from every state of the cell's
+    disc ``(x0[c], x0_rad[c])`` (module docstring). ``1 <= step <= rl``'s cap."""
+    x_ref = np.asarray(x_ref, dtype=float)[None]
+    x0 = np.asarray(x0, dtype=float)[:, None, :]
+    rad = None if x0_rad is None else np.asarray(x0_rad, dtype=float)[:, None]
+    row = _rw._rows(rl, x_ref, x0, rad)
+    nc = rl.cells.shape[0]
+    col = _rw._Cols.gather(row, np.arange(nc), np.zeros(nc, dtype=np.int64))
+    ne = _rw._block(rl, col, 0, step)[5]                              # n_e(step), (C,)
+    pk = [rl.pw[j][:, step] for j in range(4)]                        # P_step entries (C,)
+    e0 = row.e0[:, 0]
+    z1 = pk[0] * e0[:, 0] + pk[1] * e0[:, 1]
+    z2 = pk[2] * e0[:, 0] + pk[3] * e0[:, 1]
+    y = row.y[:, 0]
+    yk = np.column_stack([y[:, 0] + z1, y[:, 1] + z2])
+    ne0 = np.hypot(e0[:, 0], e0[:, 1])
+    pwn = rl.pw_norm[:, step]
+    mag = np.hypot(y[:, 0], y[:, 1]) + pwn * ne0 + np.hypot(yk[:, 0], yk[:, 1])
+    dev = np.zeros(nc)
+    for i in range(rl.rho.shape[1]):
+        s = row.s[i, :, 0]
+        qk = [rl.qw[i, j][:, step] for j in range(4)]
+        d1 = s[:, 0] - (pk[0] * s[:, 0] + pk[1] * s[:, 1]) + (qk[0] * e0[:, 0] + qk[1] * e0[:, 1])
+        d2 = s[:, 1] - (pk[2] * s[:, 0] + pk[3] * s[:, 1]) + (qk[2] * e0[:, 0] + qk[3] * e0[:, 1])
+        dev = dev + rl.rho[:, i] * np.hypot(d1, d2)
+        mag = mag + rl.rho[:, i] * (np.hypot(s[:, 0], s[:, 1]) * (1.0 + pwn)
+                                    + rl.q_norm[i, :, step] * ne0)
+    n_ri = _rw._norm2(np.linalg.inv(rl.r)) * (1.0 + 1e-6)
+    rem = ne * (1.0 + 1e-9)
+    if row.x0w is not None:
+        rem = rem + rl.b_k[:, step] * row.x0w[:, 0]
+    radius = (dev + n_ri * rem + _REL * mag) * (1.0 + _REL)
+    return yk, radius
+
+
+def _words(eps, params):
+    return f'limits [{params.u_min:.2f}, {params.u_max:.2f}] V, margin >= {eps:g} V'
+
+
+def _prove(rl, params, refs, starts, x0, ts, eps, envelope, holds):
+    """One split's proof of the plan: ``dict`` with ``ok``, ``failed`` (words or None),
+    ``hi``/``lo`` (V), ``s_hi``/``s_lo``, ``steps``, ``holds`` [(RobustWalk or None,
+    centres, radii)], ``centres``/``radii`` per switch."""
+    n_seg = len(starts)
+    nc = rl.cells.shape[0]
+    cap = rl.b_k.shape[1] - 1
+    xc, rc = np.tile(np.asarray(x0, dtype=float), (nc, 1)), None
+    out = dict(ok=True, failed=None, hi=-math.inf, lo=math.inf, s_hi=math.nan, s_lo=math.nan,
+               steps=0, holds=[], centres=[xc], radii=[np.zeros(nc)])
+    if rl.problem is not None:
+        out.update(ok=False, failed=rl.problem)
+        return out
+    for j in range(n_seg):
+        last = j == n_seg - 1
+        length = None if last else int(starts[j + 1] - starts[j])
+        d_lo, d_hi = band_sq(shifted(envelope, int(starts[j])), params, ts)
+        ref = np.asarray(refs[j], dtype=float)[None]
+        kw = dict(eps=eps, d_lo=d_lo, d_hi=d_hi, x0_rad=None if rc is None else rc[:, None])
+        proved = False
+        if holds or last:
+            hold = _rw.robust_walk(rl, ref, xc[:, None, :], **kw)
+            out['holds'].append((hold, xc, rc))
+            proved = bool(hold.admitted[0])
+            if proved or last:
+                out['hi'] = max(out['hi'], float(hold.hi[0]), float(hold.steady_hi[0]))
+                out['lo'] = min(out['lo'], float(hold.lo[0]), float(hold.steady_lo[0]))
+                out['steps'] = max(out['steps'], int(starts[j]) + int(hold.steps[0]))
+            if last:
+                out['s_hi'], out['s_lo'] = float(hold.steady_hi[0]), float(hold.steady_lo[0])
+        if not proved and not last and length <= cap:
+            seg = _rw.robust_walk(rl, ref, xc[:, None, :], horizon=length, **kw)
+            proved = bool(seg.admitted[0])
+            out['hi'], out['lo'] = max(out['hi'], float(seg.hi[0])), min(out['lo'],
+                                                                          float(seg.lo[0]))
+        if not proved:
+            why = (f'segment {j} lasts {length} steps, beyond the {cap}-step cap of the robust '
+                   f'walk' if not last and length > cap else
+                   f'segment {j} (reference {tuple(map(float, refs[j]))} from plan step '
+                   f'{int(starts[j])})')
+            out.update(ok=False, failed=out['failed'] or why)
+            if not holds or (not last and length > cap):
+                break
+        if not last:
+            xc, rc = switch_sets(rl, refs[j], xc, rc, length)
+            out['centres'].append(xc)
+            out['radii'].append(rc)
+    return out
+
+
+def _hold_record(params, rl, walk, ref, centres, radii, step, envelope, eps, common, x0):
+    """A hold of a plan under the box as a Certificate (its reference held forever from the
+    plan's switch sets, every plant of the box)."""
+    hi = max(float(walk.hi[0]), float(walk.steady_hi[0]))
+    lo = min(float(walk.lo[0]), float(walk.steady_lo[0]))
+    admitted = bool(walk.admitted[0])
+    m_lo, m_hi = lo - params.u_min, params.u_max - hi
+    box = rl.uncertainty.describe(params)
+    r = 0.0 if radii is None else float(np.max(radii))
+    where = (f'held from plan step {step} of the plan from x0 = ({x0[0]:.1f}, {x0[1]:.1f}) '
+             f'(every plant from its own switch set, radius <= {r:.4g} W, var)')
+    reason = (f'hold {"admitted" if admitted else "not proved"} for every plant with {box}: '
+              f'{where}; U within [{lo:.4f}, {hi:.4f}] V ({_words(eps, params)})')
+    c = centres.mean(axis=0)
+    base = dict(common, x0=(float(c[0]), float(c[1])), x_ref=(float(ref[0]), float(ref[1])),
+                steady_u_min=float(walk.steady_lo[0]), steady_u_max=float(walk.steady_hi[0]),
+                uncertainty=rl.uncertainty.as_tuple(), delay=0)
+    env = shifted(envelope, step)
+    if env is not None and not env.is_box:
+        base['envelope'] = env.as_tuple()
+    return _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
+                             margin_lower=m_lo, margin_upper=m_hi,
+                             binding=Binding(None, None, math.nan,
+                                             'lower' if m_lo < m_hi else 'upper'),
+                             witness=None, reason=reason, horizon_steps=int(walk.steps[0]),
+                             tail_bound=0.0, horizon_capped=int(walk.why[0]) == _rw.WHY_CAP,
+                             grid_step=ts_of(common), compute_time_s=0.0, **base)
+
+
+def ts_of(common):
+    return common['ts']
+
+
+def robust_plan(params, ld, refs, starts, x0, k, ts, unc, eps, envelope, holds, common,
+                t_start):
+    """``(base Certificate, switch_states, hold certificates)`` of a plan for every plant of
+    ``unc`` (module docstring); inputs already checked. The coarse split first, then the
+    finer ones of :data:`inv_certificate.robust.REFINE`, each a whole proof on its own."""
+    refs = np.asarray(refs, dtype=float)
+    starts = [int(s) for s in starts]
+    x0 = np.asarray(x0, dtype=float)
+    rl0 = _robust._loop(params, k, ts, unc)
+    got = _prove(rl0, params, refs, starts, x0, ts, eps, envelope, holds)
+    rl = rl0
+    for cells, cap in _robust.REFINE:
+        if got['ok'] and (not holds or all(h[0].admitted[0] for h in got['holds'])):
+            break
+        if starts[-1] > cap:
+            continue
+        rl_f = _robust._loop(params, k, ts, unc, cells, cap)
+        if rl_f.problem is not None:
+            continue
+        fine = _prove(rl_f, params, refs, starts, x0, ts, eps, envelope, holds)
+        better = (fine['ok'] and not got['ok']) or (
+            fine['ok'] == got['ok'] and sum(bool(h[0].admitted[0]) for h in fine['holds'])
+            > sum(bool(h[0].admitted[0]) for h in got['holds']))
+        if better:
+            got, rl = fine, rl_f
+    admitted = got['ok']
+    hi, lo = got['hi'], got['lo']
+    s_lo, s_hi = got['s_lo'], got['s_hi']
+    if not np.isfinite(s_lo):
+        s_lo, s_hi = lo, hi
+    box = unc.describe(params)
+    m_lo, m_hi = lo - params.u_min, params.u_max - hi
+    binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
+    witness = None
+    r_max = max(float(np.max(r)) for r in got['radii'])
+    if admitted:
+        reason = (f'plan proved for every plant with {box}: {len(starts)} segment(s), last '
+                  f'switch at step {starts[-1]}; the inverter voltage stays within '
+                  f'[{lo:.4f}, {hi:.4f}] V ({_words(eps, params)}); switch sets of radius up '
+                  f'to {r_max:.4g} W, var over {rl.cells.shape[0]} cells')
+    else:
+        d_lo, d_hi = band_sq(envelope, params, ts)
+        wit = find_plan_witness(rl0, refs, starts, x0, d_lo=d_lo, d_hi=d_hi)
+        if wit is not None:
+            t = None if wit.step is None else wit.step * ts
+            witness = Witness(wit.step, t, wit.vg, wit.u, wit.limit,
+                              plant=(wit.r, wit.l, wit.omega))
+            when = ('in steady state' if wit.step is None
+                    else f'at plan step {wit.step} ({wit.step * ts * 1e3:.1f} ms)')
+            reason = (f'plan rejected: the plant R = {wit.r:.4g} ohm, L = {wit.l * 1e3:.4g} mH '
+                      f'of the box ({box}) gives U = {wit.u:.4f} V ({wit.limit} limit) {when} '
+                      f'with V_G held at {wit.vg:.2f} V')
+        else:
+            reason = (f'plan rejected (not proved): {got["failed"]} is not proved for every '
+                      f'plant with {box} ({_words(eps, params)}); no plant tried (corners, '
+                      f'centre, cell centres) crosses a limit, so no witness is claimed')
+    base = dict(common, x0=(float(x0[0]), float(x0[1])),
+                x_ref=(float(refs[-1][0]), float(refs[-1][1])), steady_u_min=s_lo,
+                steady_u_max=s_hi, uncertainty=unc.as_tuple(), delay=0)
+    if envelope is not None and not envelope.is_box:
+        base['envelope'] = envelope.as_tuple()
+    cert = _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
+                             margin_lower=m_lo, margin_upper=m_hi, binding=binding,
+                             witness=witness, reason=reason, horizon_steps=got['steps'],
+                             tail_bound=0.0, horizon_capped=False, grid_step=ts,
+                             compute_time_s=time.perf_counter() - t_start, **base)
+    hold_certs = tuple(_hold_record(params, rl, w, refs[j], c, r, starts[j], envelope, eps,
+                                    common, x0)
+                       for j, (w, c, r) in enumerate(got['holds'])) if holds else ()
+    sw = tuple((float(c[:, 0].mean()), float(c[:, 1].mean())) for c in got['centres'])
+    return cert, sw, hold_certs
+
+
+def delayed_plan(params, refs, starts, x0, k, ts, envelope, eps, holds, common, t_start):
+    """``(base Certificate, switch_states, hold certificates)`` of a plan with one period of
+    delay (module docstring); inputs already checked."""
+    refs = np.asarray(refs, dtype=float)
+    starts = [int(s) for s in starts]
+    x0 = np.asarray(x0, dtype=float)
+    res = _delay.delayed_walk(params, k, ts, envelope, refs[None], x0[None], eps=eps,
+                              starts=starts)
+    admitted = bool(res.admitted[0])
+    # switch states with V_G held constant at the measurement (the predicted ones)
+    sw = _delayed_states(params, k, ts, refs, starts, x0, envelope.vg_measured)
+    hold_certs = []
+    if holds:
+        for j in range(len(starts)):
+            cut = starts[:j + 1]
+            rj = _delay.delayed_walk(params, k, ts, envelope, refs[None, :j + 1], x0[None],
+                                     eps=eps, starts=cut)
+            hold_certs.append(_delayed_record(
+                params, rj, refs[j], sw[j], ts, shifted(envelope, starts[j]), eps,
+                common, f'held from plan step {starts[j]} of the plan from x0 = '
+                f'({x0[0]:.1f}, {x0[1]:.1f}) (its own trajectory, the command in force '
+                f'before step 0 the one holding x0)'))
+    words = (f'{len(starts)} segment(s), last switch at step {starts[-1]}, from x0 = '
+             f'({x0[0]:.1f}, {x0[1]:.1f})')
+    cert = _delayed_record(params, res, refs[-1], x0, ts, envelope, eps, common, words,
+                           plan=True)
+    return cert, tuple((float(s[0]), float(s[1])) for s in sw), tuple(hold_certs)
+
+
+def _delayed_states(params, k, ts, refs, starts, x0, vg):
+    """The plan's state at each switch with V_G held at ``vg`` (W, var), delayed loop."""
+    from inv_core import discretise, feedforward_offset
+    disc = discretise(params, ts)
+    d = vg * vg
+    x = x0.copy()
+    u_prev = feedforward_offset(params, x0[None])[0] + np.array([d, 0.0])
+    out, j = [], 0
+    for step in range(starts[-1] + 1):
+        while j + 1 < len(starts) and starts[j + 1] <= step:
+            j += 1
+        if step in starts:
+            out.append(x.copy())
+        if step == starts[-1]:
+            break
+        w = feedforward_offset(params, refs[j][None])[0]
+        u_new = w - k @ (x - refs[j]) + np.array([d, 0.0])
+        x = disc.phi @ x + disc.gamma_b @ (u_prev - np.array([d, 0.0]))
+        u_prev = u_new
+    return out
+
+
+def _delayed_record(params, res, x_ref, x0, ts, envelope, eps, common, words, plan=False):
+    hi, lo = float(res.hi[0]), float(res.lo[0])
+    admitted, why = bool(res.admitted[0]), int(res.why[0])
+    m_lo, m_hi = lo - params.u_min, params.u_max - hi
+    binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
+    model = (f'with one period of computation delay, for every V_G sequence within the '
+             f'envelope ({envelope.describe(params, ts)})')
+    what = 'plan' if plan else 'hold'
+    witness = None
+    if admitted:
+        reason = (f'{what} proved {model}: {words}; the inverter voltage stays within '
+                  f'[{lo:.4f}, {hi:.4f}] V ({_words(eps, params)})')
+    elif not math.isnan(float(res.witness_vg[0])):
+        step, vg, u = int(res.step[0]), float(res.witness_vg[0]), float(res.witness_u[0])
+        limit = 'upper' if u > params.u_max else 'lower'
+        witness = Witness(step, step * ts, vg, u, limit)
+        reason = (f'{what} rejected {model}: {words}; with V_G held at {vg:.2f} V from before '
+                  f'the first command U = {u:.4f} V ({limit} limit) over step {step}')
+    else:
+        where = {1: f'at step {int(res.step[0])}', 2: 'in steady state',
+                 3: f'within the {_delay.MAX_STEPS}-step cap'}.get(why, '')
+        reason = (f'{what} rejected (conservatively) {model}: {words}; U is only known to stay '
+                  f'within [{lo:.4f}, {hi:.4f}] V ({where}; {_words(eps, params)}); no V_G held '
+                  f'constant crosses a limit, so no witness is claimed')
+    base = dict(common, x0=(float(x0[0]), float(x0[1])),
+                x_ref=(float(x_ref[0]), float(x_ref[1])), steady_u_min=float(res.s_lo[0]),
+                steady_u_max=float(res.s_hi[0]), envelope=envelope.as_tuple(), delay=1)
+    return _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
+                             margin_lower=m_lo, margin_upper=m_hi, binding=binding,
+                             witness=witness, reason=reason, horizon_steps=int(res.steps[0]),
+                             tail_bound=0.0, horizon_capped=why == 3, grid_step=ts,
+                             compute_time_s=0.0, **base)
