@@ -44,6 +44,7 @@ class Mutant:
 
 SAFETY = 'tests/unit/test_safety_mutants.py'
 WALK = 'tests/unit/test_walk_mutants.py'
+RPLAN = 'tests/unit/test_robust_plan.py'
 
 MUTANTS = (
     Mutant('controller-skip-reverify', 'inv_control', 'inv_control/controller.py',
@@ -123,6 +124,33 @@ MUTANTS = (
            "    if False:\n        status = 'not_found'",
            (f'{SAFETY}::test_fallback_plan_whose_proof_fails_is_not_found',),
            'fallback_plan ignores its own failed proof'),
+    # plans under a non-nominal plant model (issue 22): tests/unit/test_robust_plan.py
+    Mutant('robust-walk-drops-x0-set', 'inv_certificate', 'inv_certificate/robust_walk.py',
+           "        rad = rad + kri * qk[:s] * _NORM_SLACK\n        t_rad = t_rad + kri * qk[s] * "
+           "_NORM_SLACK\n",
+           "        pass\n",
+           (f'{RPLAN}::test_the_walk_from_a_disc_is_no_stronger_than_from_a_point_of_it',),
+           'robust walk: the disc of initial states left out of the offsets and the tail'),
+    Mutant('switch-set-drops-sensitivity', 'inv_certificate', 'inv_certificate/robust_plan.py',
+           "        dev = dev + rl.rho[:, i] * np.hypot(d1, d2)\n",
+           "        dev = dev + 0.0 * np.hypot(d1, d2)\n",
+           (f'{RPLAN}::test_every_plant_of_a_cell_ends_in_its_switch_set',),
+           "switch sets: the parameters' first-order spread dropped"),
+    Mutant('switch-set-drops-remainder', 'inv_certificate', 'inv_certificate/robust_plan.py',
+           "    radius = (dev + n_ri * rem + _REL * mag) * (1.0 + _REL)\n",
+           "    radius = (dev + _REL * mag) * (1.0 + _REL)\n",
+           (f'{RPLAN}::test_every_plant_of_a_cell_ends_in_its_switch_set',),
+           'switch sets: the remainder and the initial set dropped'),
+    Mutant('switch-set-drops-x0-set', 'inv_certificate', 'inv_certificate/robust_plan.py',
+           "        rem = rem + rl.b_k[:, step] * row.x0w[:, 0]\n",
+           "        rem = rem\n",
+           (f'{RPLAN}::test_every_plant_of_a_cell_ends_in_its_switch_set',),
+           'switch sets: the previous switch set not propagated'),
+    Mutant('delay-plan-no-reexpression', 'inv_certificate', 'inv_certificate/delay.py',
+           "                x = x + np.column_stack([dv, dw])\n",
+           "                x = x\n",
+           (f'{RPLAN}::test_no_delayed_plan_admission_violates_under_adversarial_sequences',),
+           'delayed plan: the state not re-expressed at a switch'),
 )
 
 

@@ -174,16 +174,17 @@ def test_a_gain_that_destabilises_a_plant_of_the_box_is_an_error():
 
 def test_plans_under_a_plant_model():
     """A one-segment plan under the box is its own hold and decides as certify; a plan of more
-    segments is refused under a non-nominal model; plan_transition tries the one-step plan."""
+    segments is proved under the model (tests/unit/test_robust_plan.py); plan_transition tries
+    the one-step plan first."""
     from inv_certificate import plan_certificate, plan_transition
     x_ref = (1000.0, -100.0)
     pc = plan_certificate(P, ((0, x_ref),), (0.0, 0.0), K0, TS, uncertainty=BOX)
     c = certify(P, x_ref, (0.0, 0.0), K0, uncertainty=BOX)
     assert pc.verified and pc.admitted == c.admitted and pc.uncertainty == BOX.as_tuple()
     assert pc.holds and pc.holds[0].uncertainty == BOX.as_tuple()
-    with pytest.raises(CertificateError, match='not proved under'):
-        plan_certificate(P, ((0, x_ref), (5, (2000.0, -200.0))), (0.0, 0.0), K0, TS,
-                         uncertainty=BOX)
+    two = plan_certificate(P, ((0, x_ref), (5, (2000.0, -200.0))), (0.0, 0.0), K0, TS,
+                           uncertainty=BOX)
+    assert len(two.segments) == 2 and two.uncertainty == BOX.as_tuple() and len(two.holds) == 2
     plan = plan_transition(P, x_ref, (0.0, 0.0), K0, ts=TS, uncertainty=BOX)
     assert plan.status == 'direct' and plan.admitted, plan.reason
     bad = (6000.0, -2000.0)

@@ -51,25 +51,39 @@ def _loop(params, k, ts, unc, cells=None, max_steps=_rw.MAX_STEPS):
     return rl
 
 
-def _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope, x0_rad=None, horizon=None):
+def _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope, x0_rad=None, horizon=None,
+           skip_hopeless=False):
     """``(admitted, results)``: the coarse robust walk, then :data:`REFINE` on the rows it
     leaves; ``results`` the list of ``(rows, RobustWalk, RobustLoop)`` walked, in order.
     ``x0_rad`` (N,) and ``horizon``: as for :func:`inv_certificate.robust_walk.robust_walk`
-    (a plan's segment from its switch set)."""
+    (a plan's segment from its switch set).
+
+    When the box holds the nominal plant, a row the nominal walk rejects is rejected
+    (nothing that crosses, or lacks the margin, on the nominal plant can be proved for every
+    plant; this also settles the 2e-9 V rounding window between the two walks the same way
+    in ``certify`` and the mask); ``skip_hopeless`` (the mask) does not walk those rows at all.
+    """
     d_lo, d_hi = band_sq(envelope, params, ts)
     rl = _loop(params, k, ts, unc)
-    res = _rw.robust_walk(rl, x_refs, x0s, eps=eps, d_lo=d_lo, d_hi=d_hi, x0_rad=x0_rad,
-                          horizon=horizon)
-    admitted = res.admitted.copy()
-    out = [(np.arange(x_refs.shape[0]), res, rl)]
-    if x0_rad is not None or horizon is not None:
-        hope = res.why != _rw.WHY_CONTRACTION       # a plan's segment: try every level
-    elif unc.contains(params.r, params.l, params.omega, params):
+    n = x_refs.shape[0]
+    nominal_in = unc.contains(params.r, params.l, params.omega, params)
+    plan_seg = x0_rad is not None or horizon is not None
+    hope = None
+    if nominal_in and not plan_seg:
         vg_lo, vg_hi = band_arrays(envelope, params, ts)
         hope = _walk.walk(ld, x0s, x_refs[:, None, :], vg_lo=vg_lo, vg_hi=vg_hi,
                           eps=eps).admitted
+    rows0 = np.flatnonzero(hope) if (skip_hopeless and hope is not None) else np.arange(n)
+    res = _rw.robust_walk(rl, x_refs[rows0], x0s[rows0], eps=eps, d_lo=d_lo, d_hi=d_hi,
+                          x0_rad=x0_rad, horizon=horizon)
+    admitted = np.zeros(n, dtype=bool)
+    admitted[rows0] = res.admitted
+    out = [(rows0, res, rl)]
+    if hope is not None:
+        admitted &= hope
     else:
-        hope = res.why != _rw.WHY_CONTRACTION
+        hope = np.zeros(n, dtype=bool)
+        hope[rows0] = res.why != _rw.WHY_CONTRACTION
     for cells, steps in REFINE:
         rows = np.flatnonzero(~admitted & hope)
         if rows.size == 0:
@@ -91,7 +105,7 @@ def robust_mask(params, ld, k, ts, unc, x_refs, x0s, eps, envelope=None) -> np.n
     """Admitted for every plant of ``unc`` (bool (N,)); inputs already checked."""
     if x_refs.shape[0] == 0:
         return np.zeros(0, dtype=bool)
-    return _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope)[0]
+    return _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope, skip_hopeless=True)[0]
 
 
 def robust_certificate(params, ld, x_ref, x0, k, ts, unc, eps, common, t_start, envelope=None,
@@ -102,13 +116,13 @@ def robust_certificate(params, ld, x_ref, x0, k, ts, unc, eps, common, t_start, 
     plan's hold from its switch set; the caller records the box it stands for)."""
     d_lo, d_hi = band_sq(envelope, params, ts)
     rad = None if x0_rad is None else np.array([float(x0_rad)])
-    _, walked = _walks(params, ld, k, ts, unc, x_ref[None, :], x0[None, :], eps, envelope,
-                       rad)
+    adm, walked = _walks(params, ld, k, ts, unc, x_ref[None, :], x0[None, :], eps, envelope,
+                         rad)
     _, res, rl = walked[-1]           # the finest split walked for this row
     s_hi, s_lo = float(res.steady_hi[0]), float(res.steady_lo[0])
     hi = max(float(res.hi[0]), s_hi)
     lo = min(float(res.lo[0]), s_lo)
-    admitted = bool(res.admitted[0])
+    admitted = bool(adm[0])           # the walks' decision (the nominal walk's included)
     why = int(res.why[0])
     box = unc.describe(params)
     vg_words = (f'in [{params.vg_min:.2f}, {params.vg_max:.2f}] V' if d_lo is None else
