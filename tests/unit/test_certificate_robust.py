@@ -188,8 +188,11 @@ def test_plans_under_a_plant_model():
     plan = plan_transition(P, x_ref, (0.0, 0.0), K0, ts=TS, uncertainty=BOX)
     assert plan.status == 'direct' and plan.admitted, plan.reason
     bad = (6000.0, -2000.0)
+    one = certify(P, bad, (0.0, 0.0), K0, uncertainty=BOX)
+    assert not one.admitted and 'R = ' in one.reason, one.reason
     plan = plan_transition(P, bad, (0.0, 0.0), K0, ts=TS, uncertainty=BOX)
-    assert plan.status == 'not_found' and not plan.admitted and 'R = ' in plan.reason
+    assert plan.status == 'planned' and plan.certificate.verified, plan.reason
+    assert plan.certificate.uncertainty == BOX.as_tuple() and len(plan.segments) > 1
     env = GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20)
     plan = plan_transition(P, x_ref, (0.0, 0.0), K0, ts=TS, envelope=env, delay=1)
     assert plan.status == 'direct' and plan.certificate.delay == 1, plan.reason
