@@ -301,3 +301,24 @@ def test_delayed_holds_and_one_segment_decide_as_certify():
     res = dl.delayed_walk(P, K0, TS, ENV, np.array([[[2000.0, -300.0]]]), np.zeros((1, 2)),
                           eps=1e-6, starts=[0])
     assert res.hi[0] == c.u_max_worst and res.lo[0] == c.u_min_worst
+
+
+def test_the_fallback_is_proved_under_the_model_or_refused():
+    """The nominal fallback's schedule proved under the box (every plant from its switch
+    sets) and under the delay; whatever verifies keeps the limits on the grid plants."""
+    from inv_certificate import fallback_plan
+    x0 = (6000.0, -2500.0)
+    nominal = fallback_plan(P, x0, K0, ts=TS)
+    same = fallback_plan(P, x0, K0, ts=TS, uncertainty=None, delay=0)
+    assert nominal.segments == same.segments and nominal.status == same.status
+    fb = fallback_plan(P, x0, K0, ts=TS, uncertainty=BOX)
+    assert fb.certificate.uncertainty == BOX.as_tuple()
+    assert fb.certificate.fallback_steps == nominal.certificate.fallback_steps
+    if fb.status != 'not_found':
+        assert fb.certificate.verified
+        assert _plan_margin(K0, fb.segments, plant_grid(*BOX.r, *BOX.l, 5, 5), x0=x0) >= 0.0
+    else:
+        assert not fb.certificate.verified and fb.segments == ()
+    fd = fallback_plan(P, x0, K0, ts=TS, envelope=ENV, delay=1)
+    assert fd.certificate.delay == 1
+    assert fd.status == 'not_found' or fd.certificate.verified

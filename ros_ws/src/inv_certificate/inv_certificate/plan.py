@@ -366,7 +366,8 @@ def _phi(params, ts):
 
 
 @_guarded
-def fallback_plan(params: PlantParams, x0, gain, *, ts: float = 1e-3, hold=None) -> Plan:
+def fallback_plan(params: PlantParams, x0, gain, *, ts: float = 1e-3, hold=None,
+                  envelope=None, uncertainty=None, delay: int = 0) -> Plan:
     """The proved fallback from a state where nothing else verifies.
 
     Zero-offset references ``v_k = (F + K)^-1 K x_k`` (U = V_G exactly at each
@@ -382,6 +383,14 @@ def fallback_plan(params: PlantParams, x0, gain, *, ts: float = 1e-3, hold=None)
         band is not inside the voltage limits with margin, or F + K is
         singular) or the hold never certifies.
 
+    envelope, uncertainty, delay
+        The model the fallback is proved under (default: the nominal plant, the V_G box:
+        the fallback above, bit-identical). The references are the nominal fallback's
+        (zero offset for the nominal plant's predicted states: only there is U = V_G
+        exact), and :func:`plan_certificate` proves that schedule under the model (every
+        plant of the box from its switch sets, or the delayed loop); ``'not_found'`` when
+        that proof does not verify.
+
     Raises
     ------
     CertificateError
@@ -392,6 +401,7 @@ def fallback_plan(params: PlantParams, x0, gain, *, ts: float = 1e-3, hold=None)
     ts = _check_ts(ts)
     x0 = _vector('x0', x0)
     k, key = _gain(gain)
+    unc, delay = _check_model(uncertainty, delay, 'sampled', envelope, None, None, params)
     ctx = _Ctx(params, k, key, ts)
     refs = [np.zeros(2)] if hold is None else [_vector('hold', hold), np.zeros(2)]
     got = _fallback_prefix(ctx, x0, refs)
@@ -406,7 +416,9 @@ def fallback_plan(params: PlantParams, x0, gain, *, ts: float = 1e-3, hold=None)
                     compute_time_s=time.perf_counter() - t0, certificate=None, **common)
     segs, n, _, ref = got
     segs = segs + [(n, (float(ref[0]), float(ref[1])))]
-    cert = plan_certificate(params, segs, x0, k, ts, fallback_steps=n)
+    model = {} if unc is None and not delay and envelope is None else dict(
+        envelope=envelope, uncertainty=unc, delay=delay)
+    cert = plan_certificate(params, segs, x0, k, ts, fallback_steps=n, **model)
     status = 'direct' if n == 0 else 'planned'
     if not cert.verified:
         status = 'not_found'
