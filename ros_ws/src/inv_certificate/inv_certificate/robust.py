@@ -31,9 +31,10 @@ __all__ = ['robust_certificate', 'robust_mask', 'CELLS', 'REFINE']
 CELLS = (_rw.DEFAULT_CELLS, (8, 8, 2))
 #: Finer splits tried, in order, for the setpoints the coarse split does not prove (and
 #: the nominal walk admits, when the box holds the nominal plant: nothing else can be
-#: proved), with the step cap of their walks. Each level is a proof on its own (smaller
-#: cells usually give smaller sets); a row is admitted by the first level that proves it,
-#: the same in ``certify`` and the mask (each walk decides a row alone).
+#: proved), with the step cap of their walks. Adaptive: per setpoint only the cells of a
+#: finer split that lie (exactly, as floats) in a cell the coarser split did not prove are
+#: walked; a setpoint is admitted once every plant of the box is in a proved cell of some
+#: level, the same in ``certify`` and the mask (each walk decides a row alone).
 REFINE = (((8, 8, 1), 1024), ((16, 16, 1), 1024))
 
 
@@ -74,8 +75,11 @@ def _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope, x0_rad=None, hori
         hope = _walk.walk(ld, x0s, x_refs[:, None, :], vg_lo=vg_lo, vg_hi=vg_hi,
                           eps=eps).admitted
     rows0 = np.flatnonzero(hope) if (skip_hopeless and hope is not None) else np.arange(n)
+    adaptive = rl.problem is None
     res = _rw.robust_walk(rl, x_refs[rows0], x0s[rows0], eps=eps, d_lo=d_lo, d_hi=d_hi,
-                          x0_rad=x0_rad, horizon=horizon)
+                          x0_rad=x0_rad, horizon=horizon,
+                          cell_mask=(np.ones((rl.cells.shape[0], rows0.size), dtype=bool)
+                                     if adaptive else None))
     admitted = np.zeros(n, dtype=bool)
     admitted[rows0] = res.admitted
     out = [(rows0, res, rl)]
@@ -84,21 +88,67 @@ def _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope, x0_rad=None, hori
     else:
         hope = np.zeros(n, dtype=bool)
         hope[rows0] = res.why != _rw.WHY_CONTRACTION
+    if not adaptive:                  # the coarse split is not proved: whole finer splits
+        for cells, steps in REFINE:
+            rows = np.flatnonzero(~admitted & hope)
+            if rows.size == 0 or (horizon is not None and horizon > steps):
+                continue
+            rl = _loop(params, k, ts, unc, cells, steps)
+            if rl.problem is not None:
+                continue
+            res = _rw.robust_walk(rl, x_refs[rows], x0s[rows], eps=eps, d_lo=d_lo, d_hi=d_hi,
+                                  x0_rad=None if x0_rad is None else x0_rad[rows],
+                                  horizon=horizon)
+            admitted[rows] = res.admitted
+            out.append((rows, res, rl))
+        return admitted, out, None
+    # adaptive refinement: per row, only the sub-cells of the cells not proved yet are
+    # walked; a row is admitted once every cell of the finest split walked is covered by a
+    # proved cell (itself or the cell of a coarser split it lies in, exactly)
+    ok, cov = res.cell_ok, [res.cell_hi, res.cell_lo, res.cell_steady_hi, res.cell_steady_lo]
+    prev = rl.cells
     for cells, steps in REFINE:
-        rows = np.flatnonzero(~admitted & hope)
-        if rows.size == 0:
+        todo = np.flatnonzero(~admitted[rows0] & hope[rows0])
+        if todo.size == 0:
             break
         if horizon is not None and horizon > steps:
             continue
         rl = _loop(params, k, ts, unc, cells, steps)
         if rl.problem is not None:
             continue
-        res = _rw.robust_walk(rl, x_refs[rows], x0s[rows], eps=eps, d_lo=d_lo, d_hi=d_hi,
+        par = _parents(rl.cells, prev)
+        if par is None:
+            break
+        rows = rows0[todo]
+        need = ~ok[par][:, todo]
+        sub = _rw.robust_walk(rl, x_refs[rows], x0s[rows], eps=eps, d_lo=d_lo, d_hi=d_hi,
                               x0_rad=None if x0_rad is None else x0_rad[rows],
-                              horizon=horizon)
-        admitted[rows] = res.admitted
-        out.append((rows, res, rl))
-    return admitted, out
+                              horizon=horizon, cell_mask=need)
+        ok = ok[par]
+        ok[:, todo] |= sub.cell_ok
+        got = [sub.cell_hi, sub.cell_lo, sub.cell_steady_hi, sub.cell_steady_lo]
+        cov = [c[par] for c in cov]
+        for c, g in zip(cov, got):
+            c[:, todo] = np.where(need, g, c[:, todo])
+        prev = rl.cells
+        admitted[rows] = sub.admitted
+        out.append((rows, sub, rl))
+    bounds = np.full((4, n), np.nan)
+    bounds[0, rows0] = cov[0].max(axis=0)
+    bounds[1, rows0] = cov[1].min(axis=0)
+    bounds[2, rows0] = cov[2].max(axis=0)
+    bounds[3, rows0] = cov[3].min(axis=0)
+    return admitted, out, bounds
+
+
+def _parents(fine, coarse):
+    """Index of the cell of ``coarse`` (C0, 3, 2) each cell of ``fine`` (C1, 3, 2) lies in
+    (bounds compared exactly, as floats), or None when one lies in none."""
+    inside = np.all((coarse[None, :, :, 0] <= fine[:, None, :, 0])
+                    & (fine[:, None, :, 1] <= coarse[None, :, :, 1]), axis=2)   # (C1, C0)
+    if not np.all(inside.any(axis=1)):
+        return None
+    return np.argmax(inside, axis=1)
 
 
 def robust_mask(params, ld, k, ts, unc, x_refs, x0s, eps, envelope=None) -> np.ndarray:
@@ -116,12 +166,17 @@ def robust_certificate(params, ld, x_ref, x0, k, ts, unc, eps, common, t_start, 
     plan's hold from its switch set; the caller records the box it stands for)."""
     d_lo, d_hi = band_sq(envelope, params, ts)
     rad = None if x0_rad is None else np.array([float(x0_rad)])
-    adm, walked = _walks(params, ld, k, ts, unc, x_ref[None, :], x0[None, :], eps, envelope,
-                         rad)
+    adm, walked, bounds = _walks(params, ld, k, ts, unc, x_ref[None, :], x0[None, :], eps,
+                                 envelope, rad)
     _, res, rl = walked[-1]           # the finest split walked for this row
-    s_hi, s_lo = float(res.steady_hi[0]), float(res.steady_lo[0])
-    hi = max(float(res.hi[0]), s_hi)
-    lo = min(float(res.lo[0]), s_lo)
+    if adm[0] and bounds is not None:     # the cells that proved it, over the levels
+        s_hi, s_lo = float(bounds[2, 0]), float(bounds[3, 0])
+        hi = max(float(bounds[0, 0]), s_hi)
+        lo = min(float(bounds[1, 0]), s_lo)
+    else:
+        s_hi, s_lo = float(res.steady_hi[0]), float(res.steady_lo[0])
+        hi = max(float(res.hi[0]), s_hi)
+        lo = min(float(res.lo[0]), s_lo)
     admitted = bool(adm[0])           # the walks' decision (the nominal walk's included)
     why = int(res.why[0])
     box = unc.describe(params)

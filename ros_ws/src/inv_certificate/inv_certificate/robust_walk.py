@@ -327,6 +327,11 @@ class RobustWalk:
     steps: np.ndarray
     steady_hi: np.ndarray
     steady_lo: np.ndarray
+    cell_ok: np.ndarray | None = None
+    cell_hi: np.ndarray | None = None
+    cell_lo: np.ndarray | None = None
+    cell_steady_hi: np.ndarray | None = None
+    cell_steady_lo: np.ndarray | None = None
 
 
 def _schedule(offset):
@@ -602,7 +607,7 @@ def _band(d, box, offset, s):
 
 
 def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
-                d_hi=None, x0_rad=None, horizon=None) -> RobustWalk:
+                d_hi=None, x0_rad=None, horizon=None, cell_mask=None) -> RobustWalk:
     """Decide many setpoints at once for every plant of the box (module docstring).
 
     Parameters
@@ -631,6 +636,13 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
         row whose steps before ``horizon`` all keep the margin is admitted for them (the
         steady set is not required; a tail that closes earlier admits it too). Must not
         exceed the loop's cap. None: every step (the walk without it).
+    cell_mask : ndarray (C, N) of bool, optional
+        Per-cell mode (the adaptive refinement of :func:`inv_certificate.robust._walks`): walk
+        only the (cell, row) pairs selected, each to its own end (a failing cell does not stop
+        the other cells of its row), and return ``cell_ok`` (the pair is proved: every step
+        and the tail, or every step before ``horizon``), ``cell_hi``/``cell_lo`` and
+        ``cell_steady_hi``/``cell_steady_lo`` (C, N) per pair; a row is admitted iff every
+        selected pair is proved. None: every cell, a row stopped at its first failure.
     """
     x_refs = np.atleast_2d(np.asarray(x_refs, dtype=float))
     n = x_refs.shape[0]
@@ -659,10 +671,22 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
     bad = ~((u_max - s_hi >= eps) & (s_lo - u_min >= eps))            # (C, N)
     if horizon is not None:            # a finite segment: the steady set does not decide
         bad[:] = False
+    per_cell = cell_mask is not None
+    if per_cell:
+        cell_mask = np.asarray(cell_mask, dtype=bool)
+        bad &= cell_mask
+        out.cell_ok = np.zeros((nc, n), dtype=bool)
+        out.cell_hi = np.full((nc, n), -np.inf)
+        out.cell_lo = np.full((nc, n), np.inf)
+        out.cell_steady_hi, out.cell_steady_lo = s_hi, s_lo
+        cell_fail = bad.copy()
     rejected = bad.any(axis=0)
     out.why[rejected] = WHY_STEADY
     out.cell[rejected] = np.argmax(bad, axis=0)[rejected]
-    ci, ri = np.nonzero(~np.broadcast_to(rejected, (nc, n)))
+    if per_cell:
+        ci, ri = np.nonzero(cell_mask & ~bad)
+    else:
+        ci, ri = np.nonzero(~np.broadcast_to(rejected, (nc, n)))
     h = rl.b_k.shape[1] - 1
     if horizon is not None:
         if not 0 < horizon <= h:
@@ -670,7 +694,7 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
         h = int(horizon)
     for c0 in range(0, ci.size, _COLS):
         cc, rr = ci[c0:c0 + _COLS], ri[c0:c0 + _COLS]
-        keep = ~rejected[rr]
+        keep = np.ones(cc.size, dtype=bool) if per_cell else ~rejected[rr]
         col = _Cols.gather(row, cc[keep], rr[keep])
         offset = 0
         while col.cc.size and offset < h:
@@ -683,6 +707,10 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
             np.maximum.at(out.hi, rr, vh)
             np.minimum.at(out.lo, rr, vl)
             fail = ~((u_max - vh >= eps) & (vl - u_min >= eps))
+            if per_cell:
+                np.maximum.at(out.cell_hi, (col.cc, rr), vh)
+                np.minimum.at(out.cell_lo, (col.cc, rr), vl)
+                cell_fail[col.cc[fail], rr[fail]] = True
             offset += s
             if np.any(fail):
                 fr = rr[fail]
@@ -704,13 +732,31 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
             np.minimum.at(out.lo, rr[closed], t_lo[closed])
             np.maximum.at(out.steps, rr, offset)
             col.ne = ne
+            if per_cell:
+                ok = closed & ~fail
+                out.cell_ok[col.cc[ok], rr[ok]] = True
+                np.maximum.at(out.cell_hi, (col.cc[ok], rr[ok]), t_hi[ok])
+                np.minimum.at(out.cell_lo, (col.cc[ok], rr[ok]), t_lo[ok])
+                col = col.take(~(closed | fail))
+                continue
             col = col.take(~(closed | rejected[rr]))
         rr = col.rr
+        if per_cell:
+            if horizon is not None:         # reached the horizon without a failure
+                out.cell_ok[col.cc, rr] = True
+            else:
+                cell_fail[col.cc, rr] = True
+                capped = rr[~rejected[rr]]
+                rejected[capped] = True
+                out.why[capped] = WHY_CAP
+            continue
         if horizon is None:
             # columns left at the cap: their rows are not proved
             capped = rr[~rejected[rr]]
             rejected[capped] = True
             out.why[capped] = WHY_CAP
+    if per_cell:
+        rejected = (cell_mask & ~out.cell_ok).any(axis=0)
     out.admitted = ~rejected
     out.why[out.admitted] = WHY_ADMITTED
     return out
