@@ -72,26 +72,34 @@ def _plan_margin(k, segs, plants, x0=(0.0, 0.0), steps=400, d_lo=None, d_hi=None
                              d_lo=d_lo, d_hi=d_hi) for pl in plants)
 
 
-@pytest.mark.parametrize('gain_seed', [None, 5])
-def test_no_robust_plan_admission_violates_on_a_grid_of_plants(gain_seed):
-    """Plans of 2-4 segments proved under the box keep every limit on every plant of a 5 x 5
-    grid of it (corners included), worst V_G at every step; and the bounds the proof states
-    hold every U the reference reaches."""
+@pytest.mark.parametrize('gain_seed, envelope', [(None, None), (5, None), (None, ENV)])
+def test_no_robust_plan_admission_violates_on_a_grid_of_plants(gain_seed, envelope):
+    """Plans of 2-4 segments proved under the box (and under a V_G envelope) keep every limit
+    on every plant of a 5 x 5 grid of it (corners included), worst V_G of every step (in its
+    band); and the bounds the proof states hold every U the reference reaches."""
     k = K0 if gain_seed is None else _random_gain(gain_seed)
     plants = plant_grid(*BOX.r, *BOX.l, 5, 5)
+    bands = {}
+    if envelope is not None:
+        from inv_certificate.envelope import band_sq
+        lo, hi = band_sq(envelope, P, TS)
+        bands = dict(d_lo=np.concatenate([lo, np.full(400, P.d_min)]),
+                     d_hi=np.concatenate([hi, np.full(400, P.d_max)]))
     admitted = 0
     for segs in _ramps(k, 40, 3):
-        pc = plan_certificate(P, segs, (0.0, 0.0), k, TS, uncertainty=BOX, holds=False)
+        pc = plan_certificate(P, segs, (0.0, 0.0), k, TS, uncertainty=BOX, holds=False,
+                              envelope=envelope)
         assert pc.uncertainty == BOX.as_tuple() and len(pc.segments) == len(segs)
         if not pc.admitted:
             continue
         admitted += 1
-        m = _plan_margin(k, segs, plants)
+        m = _plan_margin(k, segs, plants, **bands)
         assert m >= 0.0, f'robustly admitted plan {segs} crosses a limit by {-m:.3g} V'
         refs = np.array([v for _, v in segs])
         for pl in plants[::6]:
             ws = schedule_states(NOM, pl, k, TS, refs, [s for s, _ in segs], (0.0, 0.0), 300)[1]
-            lo = offset_margin(dict(NOM, u_min=pc.u_min_worst, u_max=pc.u_max_worst), ws)
+            lo = offset_margin(dict(NOM, u_min=pc.u_min_worst, u_max=pc.u_max_worst), ws,
+                               **bands)
             assert lo >= -1e-9, f'plan {segs}: U leaves the proved [{pc.u_min_worst}, ' \
                                 f'{pc.u_max_worst}] V by {-lo:.3g} V on plant {pl}'
     assert admitted >= 5, f'only {admitted} of 40 plans admitted: a vacuous test'
