@@ -1,5 +1,9 @@
 """Certified transition plans: a reference governor whose plans carry an exact proof (ROS-free).
 
+(Over 600 lines on purpose: the governor, its fallback and the search under a non-nominal
+plant model share the search's private state, ``_Ctx``, ``_govern``, ``_route``; a module of
+their own would import this one back through :mod:`inv_certificate.plan_proof`.)
+
 The plan's semantics, its proof (:func:`plan_certificate`) and its data (:class:`Plan`,
 :class:`PlanCertificate`) are :mod:`inv_certificate.plan_proof`; the route through the
 steady-admissible set is :mod:`inv_certificate.plan_route`. This module is the search:

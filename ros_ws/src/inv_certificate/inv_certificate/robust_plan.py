@@ -50,6 +50,8 @@ import time
 
 import numpy as np
 
+from inv_core import discretise, feedforward_offset
+
 from inv_certificate import delay as _delay
 from inv_certificate import robust as _robust
 from inv_certificate import robust_walk as _rw
@@ -180,11 +182,7 @@ def _hold_record(params, rl, walk, ref, centres, radii, step, envelope, eps, com
                                              'lower' if m_lo < m_hi else 'upper'),
                              witness=None, reason=reason, horizon_steps=int(walk.steps[0]),
                              tail_bound=0.0, horizon_capped=int(walk.why[0]) == _rw.WHY_CAP,
-                             grid_step=ts_of(common), compute_time_s=0.0, **base)
-
-
-def ts_of(common):
-    return common['ts']
+                             grid_step=common['ts'], compute_time_s=0.0, **base)
 
 
 def robust_plan(params, ld, refs, starts, x0, k, ts, unc, eps, envelope, holds, common,
@@ -291,7 +289,6 @@ def delayed_plan(params, refs, starts, x0, k, ts, envelope, eps, holds, common, 
 
 def _delayed_states(params, k, ts, refs, starts, x0, vg):
     """The plan's state at each switch with V_G held at ``vg`` (W, var), delayed loop."""
-    from inv_core import discretise, feedforward_offset
     disc = discretise(params, ts)
     d = vg * vg
     x = x0.copy()
