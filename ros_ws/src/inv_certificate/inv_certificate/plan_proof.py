@@ -35,7 +35,6 @@ import numpy as np
 
 from inv_core import PlantParams, checks, feedforward_offset
 
-from inv_certificate import _walk
 from inv_certificate._grid import _grid_arrays, _grid_model
 from inv_certificate.certificate import _loop, certify, steady_state_voltage
 from inv_certificate.envelope import shifted, state_box
@@ -43,6 +42,7 @@ from inv_certificate.errors import CertificateError
 from inv_certificate.inputs import (X_MAX, _check_margin, _check_model, _check_params,
                                     _check_ts, _gain, _guarded, _vector)
 from inv_certificate.records import EPS, Binding, Certificate, Witness, _plain
+from inv_certificate import _walk, robust_plan
 
 __all__ = ['PLAN_STATUSES', 'ADMIT_MARGIN', 'Plan', 'PlanCertificate',
            'plan_certificate', 'hold_certificates', 'predict_states',
@@ -415,7 +415,6 @@ def _model_plan(params, ld, refs, starts, x0, k, ts, holds, eps, envelope, unc, 
                                switch_states=((float(x0[0]), float(x0[1])),),
                                holds=hold, holds_admitted=bool(hold) and _hold_ok(c),
                                fallback_steps=0)
-    from inv_certificate import robust_plan
     kl = k.tolist()
     common = dict(mode='sampled', gain=(tuple(kl[0]), tuple(kl[1])), ts=ts, params=params,
                   margin=eps)
