@@ -1,4 +1,4 @@
-"""The request path of ``certify`` (issue 25) decides exactly as before the speed work.
+"""``certify`` and ``achievable_mask`` decide exactly as before the speed work (issue 25).
 
 Reference: ``tests/certify_reference.py``, a frozen copy of the nominal certificate (the box,
 exact measurements, the default margin) as it was. On random gains, setpoints (the paper

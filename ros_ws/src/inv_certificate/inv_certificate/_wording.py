@@ -1,5 +1,5 @@
 """The words of a certificate's decision (ROS-free): where, which limit, the witness and the
-reason of a rejection, shared by ``certify``'s general path and its request path.
+reason of a rejection.
 """
 
 from __future__ import annotations

@@ -34,9 +34,8 @@ import numpy as np
 from inv_core import PlantParams, checks, feedforward_offset
 
 from inv_certificate import _walk, delay as _delay, robust
-from inv_certificate._request import BIND_TOL as _BIND_TOL
-from inv_certificate._request import certify_nominal as _certify_nominal
-from inv_certificate._request import checked_loop as _loop
+from inv_certificate._loop_check import BIND_TOL as _BIND_TOL
+from inv_certificate._loop_check import checked_loop as _loop
 from inv_certificate._wording import (_limit_words, _no_margin, _reject_reason, _steady_witness,
                                       _where, _witness)
 from inv_certificate import envelope as _envelope
@@ -188,13 +187,6 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
         not stabilise the loop), and never any other exception.
     """
     t_start = time.perf_counter()
-    if (mode == 'sampled' and envelope is None and noise is None and x0_box is None
-            and (margin is None or (margin.__class__ is float and margin == EPS))
-            and uncertainty is None and solver is None
-            and delay.__class__ is int and delay == 0 and mode.__class__ is str):
-        cert = _certify_nominal(params, x_ref, x0, gain, ts, t_start)
-        if cert is not None:
-            return cert
     _check_params(params)
     _check_mode(mode)
     ts = _check_ts(ts)
