@@ -25,7 +25,7 @@ from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 from inv_ros.guard import guarded
 from inv_ros.nodemain import run_node
 from inv_ros.rosparam import declare
-from inv_ros.conversions import certificate_to_msg
+from inv_ros.conversions import certificate_to_msg, refusal_fields
 from inv_interfaces.msg import Command, Measurement, Setpoint, SetpointAck
 from inv_control import AUTH_SPECS, Ack, AnchorWorker, Controller, GainAck
 from inv_control.reverification import check_setpoint, make_auth, order_from_fields
@@ -195,15 +195,7 @@ class ControllerNode(Node):
         """A refusal ack with the reason (after an internal error, or not authorized)."""
         out = SetpointAck()
         out.header.stamp = self.get_clock().now().to_msg()
-        try:
-            out.certificate_id = str(msg.certificate.id)
-            out.run_id = int(msg.run_id)
-            out.p_ref, out.q_ref = (float(v) for v in tuple(msg.certificate.x_ref)[:2])
-        except Exception:  # noqa: BLE001
-            pass
-        out.accepted = False
-        out.reason = reason
-        out.auth_code = auth_code
+        refusal_fields(out, msg, reason, auth_code)
         if auth_code:
             self.get_logger().warning(f'refused setpoint ({out.certificate_id!r}): {reason}',
                                       throttle_duration_sec=1.0)

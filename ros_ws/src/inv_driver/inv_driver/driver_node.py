@@ -37,7 +37,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from inv_core import ParamSpec
 from inv_interfaces.msg import Measurement, Setpoint, SetpointAck
 from inv_ros import topics
-from inv_ros.conversions import certificate_to_msg
+from inv_ros.conversions import certificate_to_msg, refusal_fields
 from inv_ros.guard import guarded
 from inv_ros.nodemain import run_node
 from inv_ros.rosparam import declare
@@ -342,15 +342,7 @@ class DriverNode(Node):
     def _refuse_msg(self, reason: str, msg, auth_code: str = '') -> None:
         out = SetpointAck()
         out.header.stamp = self.get_clock().now().to_msg()
-        try:
-            out.certificate_id = str(msg.certificate.id)
-            out.run_id = int(msg.run_id)
-            out.p_ref, out.q_ref = (float(v) for v in tuple(msg.certificate.x_ref)[:2])
-        except Exception:  # noqa: BLE001
-            pass
-        out.accepted = False
-        out.reason = reason
-        out.auth_code = auth_code
+        refusal_fields(out, msg, reason, auth_code)
         self.acks['refused'] += 1
         self._pub_ack.publish(out)
 

@@ -27,7 +27,7 @@ from inv_core import PlantParams
 from inv_certificate import PlantUncertainty
 from inv_certificate.certificate import Binding, Certificate, LEGACY_EPS, Witness
 
-__all__ = ['certificate_to_msg', 'certificate_from_msg', 'certificate_ref',
+__all__ = ['refusal_fields', 'certificate_to_msg', 'certificate_from_msg', 'certificate_ref',
            'params_to_msg', 'params_from_msg', 'uncertainty_from_msg', 'delay_from_msg']
 
 _NAN = float('nan')
@@ -243,3 +243,19 @@ def _assumptions(msg) -> dict:
 def certificate_ref(msg) -> tuple:
     """``(id, start_step)`` of a Certificate message (the message-level fields)."""
     return str(msg.id), int(msg.start_step)
+
+
+def refusal_fields(ack, msg, reason: str, auth_code: str = ''):
+    """Fill the SetpointAck ``ack`` as the refusal of the Setpoint message ``msg``: its
+    certificate id, run and reference where they read (a malformed message may have none),
+    ``accepted`` false, the reason and the authorization code. Never raises; returns ``ack``."""
+    try:
+        ack.certificate_id = str(msg.certificate.id)
+        ack.run_id = int(msg.run_id)
+        ack.p_ref, ack.q_ref = (float(v) for v in tuple(msg.certificate.x_ref)[:2])
+    except Exception:  # noqa: BLE001  a malformed message: the ack says why, not what
+        pass
+    ack.accepted = False
+    ack.reason = reason
+    ack.auth_code = auth_code
+    return ack
