@@ -72,45 +72,8 @@ def find_witness(rl: RobustLoop, x_ref, x0, *, plants=None, steps: int = 2000, d
     step's band; the state does not depend on V_G, so any sequence in the envelope through
     that value at that step reproduces it).
     """
-    p, k = rl.params, rl.k
-    x_ref = np.asarray(x_ref, dtype=float)
-    x = np.asarray(x0, dtype=float)
-    if plants is None:
-        plants = witness_plants(rl)
-    w0 = feedforward_offset(p, x_ref)
-    best = None
-    for r_, l_, om in plants:
-        pp = PlantParams(r=float(r_), l=float(l_), omega=float(om), vg_min=p.vg_min,
-                         vg_max=p.vg_max, u_min=p.u_min, u_max=p.u_max)
-        disc = discretise(pp, rl.ts)
-        mcl = disc.phi - disc.gamma_b @ k
-        c = w0 + k @ x_ref
-        xs = np.empty((steps, 2))
-        xk = x.copy()
-        for j in range(steps):
-            xs[j] = xk
-            xk = mcl @ xk + disc.gamma_b @ c
-        x_inf = np.linalg.solve(np.eye(2) - mcl, disc.gamma_b @ c)
-        xs = np.vstack([xs, x_inf])
-        w = c - xs @ k.T
-        dlo = _per_step(d_lo, p.d_min, steps)
-        dhi = _per_step(d_hi, p.d_max, steps)
-        hi, at_hi, lo, ds = extremes(w[:, 0], w[:, 1], dlo, dhi)
-        m_hi, m_lo = p.u_max - hi, lo - p.u_min
-        j_hi, j_lo = int(np.argmin(m_hi)), int(np.argmin(m_lo))
-        for j, margin, limit in ((j_hi, m_hi[j_hi], 'upper'), (j_lo, m_lo[j_lo], 'lower')):
-            if margin < 0.0 and (best is None or margin < best[0]):
-                if limit == 'lower':
-                    vg = float(np.sqrt(ds[j]))
-                elif d_lo is None:
-                    vg = p.vg_max if at_hi[j] else p.vg_min
-                else:
-                    vg = float(np.sqrt(dhi[j] if at_hi[j] else dlo[j]))
-                u = float(hi[j] if limit == 'upper' else lo[j])
-                best = (margin, RobustWitness(r=float(r_), l=float(l_), omega=float(om),
-                                              step=None if j == steps else j, vg=float(vg),
-                                              u=u, limit=limit))
-    return None if best is None else best[1]
+    return find_plan_witness(rl, [x_ref], [0], x0, plants=plants, steps=steps, d_lo=d_lo,
+                             d_hi=d_hi)
 
 
 def find_plan_witness(rl: RobustLoop, refs, starts, x0, *, plants=None, steps: int = 2000,
