@@ -31,7 +31,7 @@ ALLOWED = {
     'inv_sim': {'inv_core', 'inv_ros', 'inv_auth'},
     'inv_control': {'inv_core', 'inv_certificate', 'inv_auth'},
     'inv_controller': {'inv_core', 'inv_control', 'inv_ros', 'inv_auth'},
-    'inv_admission': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth'},
+    'inv_admission': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth', 'inv_identify'},
     'inv_fleet': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_auth', 'inv_feeder'},
     'inv_view': {'inv_core', 'inv_certificate', 'inv_ros', 'inv_bag'},
     'inv_sunspec': {'inv_core'},

@@ -215,6 +215,26 @@ def test_alarm_without_excitation_says_so_and_does_not_refuse():
     assert st.level == OK and not st.refuse and 'nothing identified' in st.message, st.message
 
 
+def test_a_plant_found_outside_stays_refused_through_a_quiet_window():
+    # resting at a setpoint after the alarm shows nothing new: the plant found outside the
+    # box is not taken back in (seen in the admission node: the refusals stopped the
+    # excitation, the next window was quiet and the alarm went back to OK)
+    from inv_certificate.uncertainty import PlantUncertainty
+    declared = PlantUncertainty.relative(NOMINAL, r=0.3, l=0.1)
+    true = PlantParams(r=NOMINAL.r, l=NOMINAL.l * 0.75)
+    meas, cmd, _ = simulate(true, 3000)
+    alarm = PlantAlarm(NOMINAL, DEFAULT_TS, declared, window=2000, every=500)
+    _feed(alarm, meas, cmd)
+    assert alarm.status().refuse, alarm.status().message
+    quiet, qcmd, _ = simulate(true, 2600, hold=(0.0, 0.0))
+    quiet['step'] = quiet['step'] + 5000
+    qcmd['step'] = qcmd['step'] + 5000
+    _feed(alarm, quiet, qcmd)
+    st = alarm.status()
+    assert st.level == ERROR and st.refuse, st.message
+    assert 'nothing identified' in st.message, st.message
+
+
 def test_alarm_on_the_trajectory():
     true = PlantParams(r=NOMINAL.r * 0.9, l=NOMINAL.l * 0.95)
     meas, cmd, states = simulate(true, 600, noise=(2.0, 2.0, 0.0), hold=(800.0, 100.0))

@@ -8,6 +8,7 @@
   <license>Apache-2.0</license>
   <exec_depend>inv_core</exec_depend>
   <exec_depend>inv_auth</exec_depend>
+  <exec_depend>inv_identify</exec_depend>
   <exec_depend>inv_interfaces</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>python3-numpy</exec_depend>

@@ -21,12 +21,12 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from inv_core import (MODEL_PARAM_SPECS, PLANT_PARAM_SPECS, ParamSpec, loop_model_from,
                       plant_params_from)
 from inv_ros import topics
-from inv_ros.cdr import MEASUREMENT
+from inv_ros.cdr import COMMAND, MEASUREMENT
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 from inv_ros.guard import guarded
 from inv_ros.nodemain import run_node
 from inv_ros.rosparam import declare
-from inv_interfaces.msg import Decision, Measurement, Setpoint, SetpointAck
+from inv_interfaces.msg import Command, Decision, Measurement, Setpoint, SetpointAck
 from inv_interfaces.srv import RequestSetpoint, ReserveSetpoint
 
 from inv_admission.admission import Admission, AdmissionConfig, Outcome
@@ -38,6 +38,8 @@ from inv_admission.planning import PLAN_MARGIN
 from inv_admission.reservation import OPS, Reservations, STATUS
 from inv_admission.suggestions import steady_polar
 from inv_certificate.plan import warm_up
+from inv_certificate import PlantUncertainty
+from inv_identify.alarm import PlantAlarm
 
 #: Certificate ids of the controller's gain-change acknowledgements start with this.
 GAIN_CHANGE_PREFIX = 'gain-change-'
@@ -77,6 +79,13 @@ SPECS = PLANT_PARAM_SPECS + MODEL_PARAM_SPECS + (
               read_only=True),
     ParamSpec('noise.vg', 0.0, 'per-step bound of the V_G measurement error', 'V', 0.0, 100.0,
               read_only=True),
+    ParamSpec('plant.alarm', True, 'with a declared plant box (plant.uncertainty.*): identify '
+              'R and L from the running loop (inv_identify.alarm) and refuse new requests, ERROR '
+              'on /diagnostics, once the identified plant leaves the box', read_only=True),
+    ParamSpec('plant.alarm_window', 2000, 'steps identified by the plant alarm', 'steps', 40,
+              1_000_000, read_only=True),
+    ParamSpec('plant.alarm_confidence', 0.99, 'confidence of the identified box the alarm '
+              'compares with the declared one', '', 0.5, 0.999999, read_only=True),
 ) + authorization.AUTH_SPECS
 
 
@@ -127,6 +136,14 @@ class AdmissionNode(Node):
                               noise=(float(v['noise.p']), float(v['noise.q']),
                                      float(v['noise.vg'])), uncertainty=box, delay=delay)
         self.core = Admission(cfg, id_prefix=uuid.uuid4().hex[:8])
+        # the plant alarm: is the running plant still in the box the certificates prove?
+        self.alarm = None
+        if box is not None and v['plant.alarm']:
+            window = int(v['plant.alarm_window'])
+            self.alarm = PlantAlarm(params, float(v['ts']), PlantUncertainty(
+                r=box[0], l=box[1], omega=box[2]), delay=delay, window=window,
+                every=max(1, window // 4), confidence=float(v['plant.alarm_confidence']),
+                noise=(float(v['noise.p']), float(v['noise.q'])))
         self.pairing_token = str(v['pairing_token'])
         # requests to apply must be signed by a trusted key; every setpoint is signed
         # (docs/security.md): a missing key is the node's one-line start-up error
@@ -146,6 +163,9 @@ class AdmissionNode(Node):
         self.create_subscription(SetpointAck, topics.SETPOINT_ACK,
                                  guarded(self, 'setpoint ack', self._on_ack),
                                  QoSProfile(depth=100))
+        if self.alarm is not None:           # the commands the loop applied: the alarm's input
+            self.create_subscription(Command, topics.COMMAND,
+                                     guarded(self, 'command', self._on_command), qos, raw=True)
         self._pub_setpoint = self.create_publisher(Setpoint, topics.SETPOINT,
                                                    QoSProfile(depth=100))
         self._pub_decision = self.create_publisher(Decision, topics.DECISIONS,
@@ -229,9 +249,34 @@ class AdmissionNode(Node):
         step, run_id, _ts, p, q, vg = v[:6]
         # age is judged from the measurement's own stamp (the simulator's node clock)
         self.core.on_measurement(step, run_id, p, q, vg, stamp_ns * 1e-9)
+        if self.alarm is not None:
+            before = self.alarm.status().level
+            self.alarm.observe(step=int(step), run_id=int(run_id), p=p, q=q, vg=vg)
+            if self.alarm.status().level != before:
+                self._publish_diagnostics()
         st = self.core.monitor.status
         if (st.level, len(st.flagged)) != self._diag_sent:
             self._publish_diagnostics()
+
+    def _on_command(self, data: bytes) -> None:
+        try:
+            _stamp, _frame, v, _cid = COMMAND.decode(data)
+        except ValueError as exc:
+            self.get_logger().error(f'ignored a command: {exc}', throttle_duration_sec=1.0)
+            return
+        step, run_id, u_p, u_q = v[:4]
+        self.alarm.observe_command(step=int(step), run_id=int(run_id), u_p=u_p, u_q=u_q)
+
+    def _alarm_status(self) -> DiagnosticStatus:
+        """The plant alarm as a DiagnosticStatus (``<node>: plant model``)."""
+        st = self.alarm.status()
+        ds = DiagnosticStatus()
+        ds.level = (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR)[st.level]
+        ds.name = f'{self.get_fully_qualified_name()}: plant model'
+        ds.hardware_id = self.get_namespace()
+        ds.message = st.message
+        ds.values = [KeyValue(key=k, value=str(val)) for k, val in st.values.items()]
+        return ds
 
     def _publish_diagnostics(self) -> None:
         """The grid-envelope assumption on /diagnostics (OK / WARN / ERROR, observed rate)."""
@@ -254,7 +299,7 @@ class AdmissionNode(Node):
                   ('certificates_in_transient', str(st.tracked)),
                   ('envelope_broken', ','.join(st.flagged)))
         ds.values = [KeyValue(key=k, value=val) for k, val in values]
-        arr.status = [ds]
+        arr.status = [ds] + ([self._alarm_status()] if self.alarm is not None else [])
         self._pub_diag.publish(arr)
         self.published[self._pub_diag.topic_name] += 1
         self._diag_sent = (st.level, len(st.flagged))
@@ -425,6 +470,16 @@ class AdmissionNode(Node):
         if refusal is not None:
             response.refused = True
             response.error = f'not authorized: {refusal}'
+            response.admitted = False
+            response.scheduled = False
+            self.get_logger().warning(f'refused a request: {response.error}',
+                                      throttle_duration_sec=1.0)
+            self._publish_decision(request, response)
+            return response
+        alarm = self.alarm.status() if self.alarm is not None else None
+        if alarm is not None and alarm.refuse and not request.dry_run:
+            response.refused = True
+            response.error = f'plant alarm: {alarm.message}'
             response.admitted = False
             response.scheduled = False
             self.get_logger().warning(f'refused a request: {response.error}',

@@ -9,7 +9,8 @@ Two checks over a running window of measurements and commands, for a node to pub
   at the identification's confidence, the true plant is not in the box the certificates
   were proved for: level ERROR, refuse. An estimate outside the box whose interval still
   meets it (a plant near a corner, or little data) is a WARN: the data does not contradict
-  the box at that confidence. A window without excitation identifies nothing: OK, said so.
+  the box at that confidence. A window without excitation identifies nothing: the last
+  identification stands (before any: OK, said so).
 * **Measured trajectory against the certified set.** :class:`StateTube`: the states the
   certificate in force proved the plant can be in at each step (a disc per step and one for
   every later step). A measured state farther from it than the sensor error bound means the
@@ -207,7 +208,8 @@ class PlantAlarm:
                                                 nominal=self.nominal)
             self._ident_note = ''
         except IdentificationError as exc:
-            self._ident = None
+            # a quiet window shows nothing new: the last identification stands (a plant found
+            # outside the box does not come back in by resting at a setpoint)
             self._ident_note = f'nothing identified in the last {len(m)} samples: {exc}'
 
     def status(self) -> AlarmStatus:
@@ -234,6 +236,8 @@ class PlantAlarm:
                             f'still meets it ({text})')
             else:
                 msgs.append(f'identified plant consistent with the declared box ({text})')
+            if self._ident_note:
+                msgs.append(f'(since: {self._ident_note})')
         else:
             msgs.append(self._ident_note)
         if self._tube is not None and self._left_at is not None:
