@@ -3,8 +3,9 @@
 Host 0 runs the dispatcher and the recorder (and the operator's ``./run admit --fleet``),
 hosts 1 and 2 one inverter each (its nodes composed in one process, as ``./run up --fleet``
 does), every process in its host's network namespace with UDPv4 only and unicast discovery
-to the other hosts (:mod:`inv_bringup.netns`, :mod:`inv_bringup.hosts`). On the one running
-fleet, in order: a commit; host 2's link cut (a commit cannot complete: refused or
+to the other hosts (:mod:`inv_bringup.netns`, :mod:`inv_bringup.hosts`). In ``./run test``: a
+commit, host 2's link cut between PREPARE and COMMIT, and a commit after it. With every fault
+(``./run bench hosts``, about two minutes), on the one running fleet, in order: a commit; host 2's link cut (a commit cannot complete: refused or
 compensated, never reported committed) and restored (the next commit applies); host 1's
 inverter killed and restarted (the next commit applies once it is back); loss on host 2's
 link (a token bucket that drops what exceeds its rate: this kernel has no netem); the
@@ -93,19 +94,22 @@ def _read_bag(bag, names):
     return truth, first
 
 
-def test_fleet_across_three_namespaces_commits_and_survives_faults(tmp_path):
+@pytest.mark.parametrize('every_fault', [
+    False,        # in ./run test: a commit, a link cut between PREPARE and COMMIT, a commit
+    pytest.param(True, marks=pytest.mark.bench)])   # ./run bench hosts: every fault
+def test_fleet_across_three_namespaces_commits_and_survives_faults(tmp_path, every_fault):
     ros_domain = int(os.environ['ROS_DOMAIN_ID'])
     ffile = _fleet_file(tmp_path)
     fleet = load_fleet(ffile)
     bag = tmp_path / 'hosts.mcap'
     # recovery 'abort' (the default): a restarted dispatcher aborts what it does not know;
-    # every commit holds 1 s between PREPARE and COMMIT (fault injection), and the
-    # reservations last 8 s (commit_lead), longer than a dispatcher restart
+    # every commit holds 1 s between PREPARE and COMMIT (fault injection, taken from the
+    # 2.5 s commit timeout), the switch 4 s after the start (commit_lead)
     cmds = fleet_commands(fleet, ffile, record=str(bag), processes='inverter',
                           dispatcher_params=[('max_measurement_age', 5.0),
                                              ('hold_before_commit', 1.0),
-                                             ('prepare_timeout', 1.5), ('commit_timeout', 6.5),
-                                             ('commit_lead', 8.0)])
+                                             ('prepare_timeout', 1.5), ('commit_timeout', 2.5),
+                                             ('commit_lead', 4.0)])
     assert place(cmds, 3) == {'inv1': 1, 'inv2': 2, 'dispatcher': 0, 'recorder': 0}
     keys = ['--keys', os.environ['INV_KEYS_DIR']]
     answers = []                        # every commit attempt's answer, in order
@@ -140,17 +144,18 @@ def test_fleet_across_three_namespaces_commits_and_survives_faults(tmp_path):
             assert a.committed and set(a.shares) == {'inv1', 'inv2'}, a
             assert wait_until(lambda: _switched(tmp_path, a), timeout=60.0, period=0.1)
 
-            # 2. host 2's link cut: nothing committed; restored: the next commit applies
-            tb.cut(2)
-            a = commit(1200.0, -50.0, timeout=20.0)
-            assert not a.committed, f'committed with host 2 cut off: {a}'
-            tb.restore(2)
-            certified_again('link restored')
-            a = commit(1400.0, -80.0)
-            assert a.committed, f'after the link came back: {a}'
-            # past its switch before the next fault (an inverter killed between COMMIT and
-            # its switch step misses a committed share: docs/fleet.md section 7)
-            assert wait_until(lambda: _switched(tmp_path, a), timeout=60.0, period=0.1)
+            if every_fault:
+                # 2. host 2's link cut: nothing committed; restored: the next commit applies
+                tb.cut(2)
+                a = commit(1200.0, -50.0, timeout=20.0)
+                assert not a.committed, f'committed with host 2 cut off: {a}'
+                tb.restore(2)
+                certified_again('link restored')
+                a = commit(1400.0, -80.0)
+                assert a.committed, f'after the link came back: {a}'
+                # past its switch before the next fault (an inverter killed between COMMIT and
+                # its switch step misses a committed share: docs/fleet.md section 7)
+                assert wait_until(lambda: _switched(tmp_path, a), timeout=60.0, period=0.1)
 
             # 2b. host 2's link cut between PREPARE and COMMIT (during the hold), restored
             # after the transaction ended: compensated or aborted, never reported committed
@@ -167,65 +172,70 @@ def test_fleet_across_three_namespaces_commits_and_survives_faults(tmp_path):
             assert not a.committed, f'committed with host 2 cut off before COMMIT: {a}'
             certified_again('link restored after the commit phase')
 
-            # 3. host 1's inverter killed and restarted (same command, same host)
-            procs['inv1'].kill()
-            procs['inv1'].wait(30)
-            a = commit(1000.0, -60.0, timeout=20.0)
-            assert not a.committed, f'committed with inv1 dead: {a}'
-            procs['inv1'] = tb.popen(1, cmds['inv1'], env=netns.host_env(
-                ros_domain, [tb.address(0), tb.address(2)]),
-                stdout=open(tmp_path / 'inv1_restarted.log', 'wb'), stderr=subprocess.STDOUT,
-                start_new_session=True)
-            certified_again('inv1 restarted')
-            a = commit(900.0, -40.0)
-            assert a.committed, f'after inv1 came back: {a}'
-            assert wait_until(lambda: _switched(tmp_path, a), timeout=60.0, period=0.1)
-
-            # 4. loss on host 2's link: a token bucket far below DDS's rate drops the excess
-            subprocess.run(['tc', 'qdisc', 'add', 'dev', tb.veth(2), 'root', 'tbf', 'rate',
-                            '64kbit', 'burst', '4kb', 'limit', '8kb'], check=True)
-            try:
-                a = commit(1300.0, -70.0, timeout=20.0)
-                stats = subprocess.run(['tc', '-s', 'qdisc', 'show', 'dev', tb.veth(2)],
-                                       capture_output=True, text=True).stdout
-                print('under loss:', a.verdict, '|', ' '.join(stats.split()))
-                assert 'dropped 0,' not in stats, f'the token bucket dropped nothing: {stats}'
-            finally:
-                subprocess.run(['tc', 'qdisc', 'del', 'dev', tb.veth(2), 'root'], check=False)
-            if a.committed:
+            if not every_fault:      # the fleet works after the fault
+                a = commit(1400.0, -80.0)
+                assert a.committed, f'after the link came back: {a}'
                 assert wait_until(lambda: _switched(tmp_path, a), timeout=60.0, period=0.1)
-            certified_again('loss removed')
+            if every_fault:
+                # 3. host 1's inverter killed and restarted (same command, same host)
+                procs['inv1'].kill()
+                procs['inv1'].wait(30)
+                a = commit(1000.0, -60.0, timeout=20.0)
+                assert not a.committed, f'committed with inv1 dead: {a}'
+                procs['inv1'] = tb.popen(1, cmds['inv1'], env=netns.host_env(
+                    ros_domain, [tb.address(0), tb.address(2)]),
+                    stdout=open(tmp_path / 'inv1_restarted.log', 'wb'), stderr=subprocess.STDOUT,
+                    start_new_session=True)
+                certified_again('inv1 restarted')
+                a = commit(900.0, -40.0)
+                assert a.committed, f'after inv1 came back: {a}'
+                assert wait_until(lambda: _switched(tmp_path, a), timeout=60.0, period=0.1)
 
-            # 5. the dispatcher killed while a commit is under way, then restarted
-            n_held = _dispatcher_log(tmp_path).count('holding')
-            client = _admit_in_background(tb, ros_domain, 1100.0, -30.0, keys)
-            assert wait_until(lambda: _dispatcher_log(tmp_path).count('holding') > n_held,
-                              timeout=120.0, period=0.002), 'the dispatcher never held'
-            procs['dispatcher'].send_signal(signal.SIGKILL)
-            procs['dispatcher'].wait(30)
-            out, err = client.communicate(timeout=120)
-            killed = parse_answer(client.returncode, out, err)
-            answers.append(killed)
-            assert not killed.committed, f'reported committed by a killed dispatcher: {killed}'
-            (tmp_path / 'dispatcher.log').rename(tmp_path / 'dispatcher_killed.log')
-            procs['dispatcher'] = tb.popen(0, cmds['dispatcher'], env=netns.host_env(
-                ros_domain, [tb.address(1), tb.address(2)]),
-                stdout=open(tmp_path / 'dispatcher.log', 'wb'), stderr=subprocess.STDOUT,
-                start_new_session=True)
-            assert wait_until(lambda: 'recovery:' in _dispatcher_log(tmp_path),
-                              timeout=120.0, period=0.2), \
-                f'the restarted dispatcher did not recover: {_dispatcher_log(tmp_path)[-2000:]}'
-            certified_again('dispatcher restarted')
-            # whatever the recovery found (the killed transaction's reservations still open:
-            # ABORTed; or already expired), nothing of the killed transaction was applied:
-            # the fleet is on the total of the last commit reported committed
-            a = admit_on(tb, 0, ros_domain, 1000.0, -100.0, dry_run=True)
-            assert a.current is not None and all(
-                abs(c - t) < 5.0 for c, t in zip(a.current, in_force['total'])), \
-                f'after the killed commit the fleet is at {a.current}, not {in_force}'
-            a = commit(1500.0, -90.0)
-            assert a.committed, f'after the dispatcher restarted: {a}'
-            assert wait_until(lambda: _switched(tmp_path, a), timeout=60.0, period=0.1)
+                # 4. loss on host 2's link: a token bucket far below DDS's rate drops the excess
+                subprocess.run(['tc', 'qdisc', 'add', 'dev', tb.veth(2), 'root', 'tbf', 'rate',
+                                '64kbit', 'burst', '4kb', 'limit', '8kb'], check=True)
+                try:
+                    a = commit(1300.0, -70.0, timeout=20.0)
+                    stats = subprocess.run(['tc', '-s', 'qdisc', 'show', 'dev', tb.veth(2)],
+                                           capture_output=True, text=True).stdout
+                    print('under loss:', a.verdict, '|', ' '.join(stats.split()))
+                    assert 'dropped 0,' not in stats, f'the token bucket dropped nothing: {stats}'
+                finally:
+                    subprocess.run(['tc', 'qdisc', 'del', 'dev', tb.veth(2), 'root'], check=False)
+                if a.committed:
+                    assert wait_until(lambda: _switched(tmp_path, a), timeout=60.0, period=0.1)
+                certified_again('loss removed')
+
+                # 5. the dispatcher killed while a commit is under way, then restarted
+                n_held = _dispatcher_log(tmp_path).count('holding')
+                client = _admit_in_background(tb, ros_domain, 1100.0, -30.0, keys)
+                assert wait_until(lambda: _dispatcher_log(tmp_path).count('holding') > n_held,
+                                  timeout=120.0, period=0.002), 'the dispatcher never held'
+                procs['dispatcher'].send_signal(signal.SIGKILL)
+                procs['dispatcher'].wait(30)
+                out, err = client.communicate(timeout=120)
+                killed = parse_answer(client.returncode, out, err)
+                answers.append(killed)
+                assert not killed.committed, f'reported committed by a killed dispatcher: {killed}'
+                (tmp_path / 'dispatcher.log').rename(tmp_path / 'dispatcher_killed.log')
+                procs['dispatcher'] = tb.popen(0, cmds['dispatcher'], env=netns.host_env(
+                    ros_domain, [tb.address(1), tb.address(2)]),
+                    stdout=open(tmp_path / 'dispatcher.log', 'wb'), stderr=subprocess.STDOUT,
+                    start_new_session=True)
+                assert wait_until(lambda: 'recovery:' in _dispatcher_log(tmp_path),
+                                  timeout=120.0, period=0.2), \
+                    f'the restarted dispatcher did not recover: {_dispatcher_log(tmp_path)[-2000:]}'
+                certified_again('dispatcher restarted')
+                # whatever the recovery found (the killed transaction's reservations still open:
+                # ABORTed; or already expired), nothing of the killed transaction was applied:
+                # the fleet is on the total of the last commit reported committed
+                a = admit_on(tb, 0, ros_domain, 1000.0, -100.0, dry_run=True)
+                assert a.current is not None and all(
+                    abs(c - t) < 5.0 for c, t in zip(a.current, in_force['total'])), \
+                    f'after the killed commit the fleet is at {a.current}, not {in_force}'
+                a = commit(1500.0, -90.0)
+                assert a.committed, f'after the dispatcher restarted: {a}'
+                assert wait_until(lambda: _switched(tmp_path, a), timeout=60.0, period=0.1)
             assert all(p.poll() is None for p in procs.values()), \
                 {k: p.poll() for k, p in procs.items()}
         finally:

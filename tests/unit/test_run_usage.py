@@ -36,7 +36,7 @@ BLOCK = {'bench fleet --realtime': 'bench fleet'}
 
 #: every ./run bench script: an unknown flag is an error (exit 2) naming it
 BENCHES = ['certificate', 'suite', 'auth', 'view', 'plan', 'planexec', 'fleet', 'fleet_realtime',
-           'envelope', 'robust', 'identify', 'audit', 'feeder', 'device']
+           'envelope', 'robust', 'identify', 'audit', 'feeder', 'device', 'hosts']
 
 
 def _usage_block(text: str, cmd: str) -> str:
