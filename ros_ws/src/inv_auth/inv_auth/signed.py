@@ -1,5 +1,8 @@
 """Every signed message of the suite as a table, and the one layer that reads, encodes and signs it.
 
+(Over 600 lines on purpose: one table per signed message and the one generic field reader,
+byte layout, signer and verifier they all use: the signed-message layer in one place.)
+
 A signed message is a frozen dataclass of its signed fields with a :class:`Layout`:
 its domain tag, layout version and one :class:`Field` row per signed field (field
 name, wire kind, message attribute), in byte order. From that table alone come

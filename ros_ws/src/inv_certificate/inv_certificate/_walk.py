@@ -1,5 +1,8 @@
 """The one trajectory walk behind every certificate that follows a trajectory.
 
+(Over 600 lines on purpose: the one walk of the sampled and continuous loops, its schedules
+and its per-block judgement belong together; split, the walk would stand in two places.)
+
 Use :func:`loop_data` once per (params, gain, kind, ts) (cached, LRU of ``_loop.CACHE_SIZE``),
 then :func:`walk` for any number of trajectories at once. ``certify``,
 ``achievable_mask`` (modes ``sampled`` and ``continuous``) and every later

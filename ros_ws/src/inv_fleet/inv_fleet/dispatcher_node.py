@@ -1,5 +1,9 @@
 """Dispatcher node: the ``request_fleet`` service of a fleet of inverters.
 
+(Over 600 lines on purpose: the node's ROS surface, its parameters, the service it serves,
+the clients and transport of the coordinator and the messages of a split; the
+orchestration itself is the ROS-free inv_fleet.coordinator.)
+
 Namespace ``/fleet``, node ``dispatcher``; service ``request_fleet``
 (inv_interfaces/srv/RequestFleet). The fleet file (parameter ``fleet_file``),
 not DDS discovery, says who is in the fleet: for every inverter ``<name>`` it
