@@ -18,8 +18,9 @@ import time
 from pathlib import Path
 
 from inv_bringup.key_setup import prepare_keys
-from inv_bringup.supervise import (Interrupted, exe, run_until_stopped, serve,
-                                   start_processes)
+from inv_bringup.supervise import (check_running, close_probe, exe, probe, run_until_stopped,
+                                   serve, start_processes)
+from inv_core.waiting import wait_until
 from inv_bringup.up import new_pairing_token, node_commands, stop
 from inv_ros.topics import DEFAULT_NAMESPACE, MEASUREMENT, REQUEST_SETPOINT, SETPOINT, qualified
 from inv_bringup.isolation import domain_from_env, read_state, state_path
@@ -87,40 +88,31 @@ def measurement_quantisation(host: str, port: int, unit_id: int = 1) -> tuple:
 
 
 def _wait_ready(namespace, procs, timeout, should_stop) -> None:
-    """Until the driver, admission and their topics are in the graph (RuntimeError if not)."""
-    import rclpy
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=int(os.environ.get('ROS_DOMAIN_ID', '0') or 0))
-    node = rclpy.create_node(f'up_device_probe_{os.getpid()}', context=ctx)
+    """Until the driver, admission and their topics are in the graph (RuntimeError if not;
+    :class:`Interrupted` on a signal): the probe, checks and wait of ``supervise``."""
+    ctx, node = probe('up_device_probe')
     sn = suite_names(namespace)
+    missing = ['the graph']
+
+    def ready() -> bool:
+        check_running(procs, should_stop, 'suite', 'node process')
+        present = {qualified(ns, nm) for nm, ns in node.get_node_names_and_namespaces()}
+        missing[:] = [f'node {n}' for n in (sn['admission'], qualified(namespace, 'driver'))
+                      if n not in present]
+        if sn[REQUEST_SETPOINT] not in {n for n, _ in node.get_service_names_and_types()}:
+            missing.append(f'service {sn[REQUEST_SETPOINT]}')
+        if node.count_publishers(sn[MEASUREMENT]) < 1:
+            missing.append(f'measurements on {sn[MEASUREMENT]} (is the device reachable?)')
+        if node.count_subscribers(sn[SETPOINT]) < 1:
+            missing.append(f'topic {sn[SETPOINT]}')
+        return not missing
+
     try:
-        deadline = time.monotonic() + timeout
-        missing = ['the graph']
-        while time.monotonic() < deadline:
-            if should_stop():
-                raise Interrupted('interrupted while the suite was starting')
-            for n, p in procs.items():
-                if p.poll() is not None:
-                    raise RuntimeError(f'node process {n} ended (exit {p.returncode}) during '
-                                       'start-up')
-            present = {qualified(ns, nm) for nm, ns in node.get_node_names_and_namespaces()}
-            missing = [f'node {sn["admission"]}'] if sn['admission'] not in present else []
-            if qualified(namespace, 'driver') not in present:
-                missing.append(f'node {qualified(namespace, "driver")}')
-            if sn[REQUEST_SETPOINT] not in {n for n, _ in node.get_service_names_and_types()}:
-                missing.append(f'service {sn[REQUEST_SETPOINT]}')
-            if node.count_publishers(sn[MEASUREMENT]) < 1:
-                missing.append(f'measurements on {sn[MEASUREMENT]} (is the device reachable?)')
-            if node.count_subscribers(sn[SETPOINT]) < 1:
-                missing.append(f'topic {sn[SETPOINT]}')
-            if not missing:
-                return
-            time.sleep(0.1)
-        raise RuntimeError(f'the suite was not ready within {timeout:g} s: missing '
-                           + ', '.join(missing))
+        if not wait_until(ready, timeout=timeout, period=0.1):
+            raise RuntimeError(f'the suite was not ready within {timeout:g} s: missing '
+                               + ', '.join(missing))
     finally:
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
+        close_probe(ctx, node)
 
 
 def run(args) -> int:

@@ -23,7 +23,7 @@ from inv_core.waiting import wait_until
 from inv_ros.topics import (COMMAND, DECISIONS, DEFAULT_NAMESPACE, MEASUREMENT,
                             REQUEST_SETPOINT, SETPOINT, SETPOINT_ACK, TRUTH, qualified)
 
-__all__ = ['Interrupted', 'exe', 'popen', 'serve', 'owner_of', 'start_processes', 'stop_in_order',
+__all__ = ['check_running', 'probe', 'close_probe', 'Interrupted', 'exe', 'popen', 'serve', 'owner_of', 'start_processes', 'stop_in_order',
            'stop_on_signals', 'watch', 'run_until_stopped', 'wait_for_graph', 'wait_for_service']
 
 
@@ -187,7 +187,7 @@ def run_until_stopped(procs: dict, stopping: dict, *, state_file, state: dict, b
     return 1 if failed or not all(c in (0, -2, 130) for c in codes.values()) else 0
 
 
-def _check_running(procs, should_stop, starting: str, process: str) -> None:
+def check_running(procs, should_stop, starting: str, process: str) -> None:
     """Raise :class:`Interrupted` on a signal (while ``starting`` was starting),
     RuntimeError when a process of ``procs`` ended (called ``process`` in it)."""
     if should_stop is not None and should_stop():
@@ -197,7 +197,7 @@ def _check_running(procs, should_stop, starting: str, process: str) -> None:
             raise RuntimeError(f'{process} {n} ended (exit {p.returncode}) during start-up')
 
 
-def _probe(name: str):
+def probe(name: str):
     """(context, node) of a throw-away probe node on this process's ROS domain."""
     import rclpy
     ctx = rclpy.Context()
@@ -205,7 +205,7 @@ def _probe(name: str):
     return ctx, rclpy.create_node(f'{name}_{os.getpid()}', context=ctx)
 
 
-def _close(ctx, node) -> None:
+def close_probe(ctx, node) -> None:
     import rclpy
     node.destroy_node()
     rclpy.try_shutdown(context=ctx)
@@ -218,7 +218,7 @@ def wait_for_graph(*, namespace=DEFAULT_NAMESPACE, nodes=('sim', 'controller', '
     subscribers (and, with ``recorder``, the recorder's: nothing the operator does
     afterwards goes unrecorded). Raises TimeoutError naming what is missing, RuntimeError
     if a process of ``procs`` ended, :class:`Interrupted` when ``should_stop()``."""
-    ctx, node = _probe('up_probe')
+    ctx, node = probe('up_probe')
     sn = suite_names(namespace)
     q = sn.__getitem__
     # topic -> (publishers, subscribers) needed (without the recorder's)
@@ -229,7 +229,7 @@ def wait_for_graph(*, namespace=DEFAULT_NAMESPACE, nodes=('sim', 'controller', '
     missing = ['the graph']
 
     def ready() -> bool:
-        _check_running(procs, should_stop, 'suite', 'node process')
+        check_running(procs, should_stop, 'suite', 'node process')
         present = {qualified(ns, nm) for nm, ns in node.get_node_names_and_namespaces()}
         missing[:] = [f'node {sn[n]}' for n in nodes
                       if n in ('sim', 'controller', 'admission') and sn[n] not in present]
@@ -249,7 +249,7 @@ def wait_for_graph(*, namespace=DEFAULT_NAMESPACE, nodes=('sim', 'controller', '
         if recorder:
             time.sleep(3.0)  # matching is asymmetric: let every writer match the readers
     finally:
-        _close(ctx, node)
+        close_probe(ctx, node)
 
 
 def wait_for_service(service: str, *, timeout: float, procs=None,
@@ -257,13 +257,13 @@ def wait_for_service(service: str, *, timeout: float, procs=None,
     """Until ``service`` (the fleet dispatcher's) is offered in the ROS graph. Raises
     TimeoutError, RuntimeError if a process of ``procs`` ended, :class:`Interrupted` when
     ``should_stop()``."""
-    ctx, node = _probe('fleet_probe')
+    ctx, node = probe('fleet_probe')
     try:
         def offered() -> bool:
-            _check_running(procs, should_stop, 'fleet', 'process')
+            check_running(procs, should_stop, 'fleet', 'process')
             return service in {n for n, _t in node.get_service_names_and_types()}
         if not wait_until(offered, timeout=timeout, period=0.1):
             raise TimeoutError(f'the dispatcher service {service} did not appear within '
                                f'{timeout:g} s')
     finally:
-        _close(ctx, node)
+        close_probe(ctx, node)
