@@ -115,3 +115,21 @@ def test_walks_past_the_fine_blocks_are_the_reference():
         diff = {f: (g[f], r[f]) for f in r if g[f] != r[f]}
         assert not diff, f'setpoint {x.tolist()}: {diff}'
     assert long > 0, 'no setpoint of the sample walked past step 80'
+
+
+@pytest.mark.parametrize('bad', [np.nan, np.inf, -np.inf, 2e6])
+def test_array_fast_path_refuses_what_the_general_checks_refuse(bad):
+    """The float64-array shortcut of the input checks lets no NaN, inf or out-of-range number
+    through: a gain (2x2 or 4) and a setpoint/state array with one bad entry are refused
+    with the reason, as lists are."""
+    from inv_certificate import CertificateError
+    for shape in ((2, 2), (4,)):
+        k = SHIPPED.copy().reshape(shape)
+        k.flat[3] = bad
+        with pytest.raises(CertificateError, match='gain K'):
+            certify(P, [500.0, 0.0], [0.0, 0.0], k)
+    for arg in ('x_ref', 'x0'):
+        v = np.array([500.0, bad * 1e3])
+        args = {'x_ref': [500.0, 0.0], 'x0': [0.0, 0.0], arg: v}
+        with pytest.raises(CertificateError, match=arg):
+            certify(P, args['x_ref'], args['x0'], SHIPPED)

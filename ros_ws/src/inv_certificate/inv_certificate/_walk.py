@@ -476,10 +476,10 @@ def _continuous_chunk(ld, res, rows, ri, w1, w2, ea_, eb_, offset, c, h, extreme
 def steady_one(ld: LoopData, p_ref: float, q_ref: float):
     """Box extremes of one reference's steady state: ``(s_lo, vg_lo, s_hi, vg_hi)`` floats (V)."""
     f00, f01, f10, f11 = ld.ff_floats
-    hi, at_hi, lo, ds = _extremes(np.array([p_ref * f00 + q_ref * f10]),
-                                  np.array([p_ref * f01 + q_ref * f11]), ld.d_min, ld.d_max)
-    return (float(lo[0]), math.sqrt(ds[0]), float(hi[0]),
-            ld.vg_max if at_hi[0] else ld.vg_min)
+    # the one formula on scalars (the same IEEE operations as on arrays: the same bits)
+    hi, at_hi, lo, ds = _extremes(p_ref * f00 + q_ref * f10, p_ref * f01 + q_ref * f11,
+                                  ld.d_min, ld.d_max)
+    return (float(lo), math.sqrt(ds), float(hi), ld.vg_max if at_hi else ld.vg_min)
 
 
 def walk_one(ld: LoopData, x0_p: float, x0_q: float, p_ref: float, q_ref: float, *,

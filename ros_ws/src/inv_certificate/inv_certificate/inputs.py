@@ -16,6 +16,8 @@ from inv_certificate.errors import CertificateError
 from inv_certificate.records import LOOP_MODES
 from inv_certificate.uncertainty import PlantUncertainty
 
+_F64 = np.dtype(np.float64)
+
 __all__ = ['X_MAX', 'K_MAX', 'TS_MIN', 'TS_MAX', 'MARGIN_MIN', 'MARGIN_MAX', 'MASK_MAX',
            'DELAYS']
 
@@ -78,9 +80,19 @@ def _plain_floats(v, n):
     return None
 
 
+def _plain_array(v, shape):
+    """``v`` as Python floats when it is a float64 ndarray of ``shape`` (the other hot path:
+    callers that hold arrays), else None (then the general checks decide)."""
+    if v.__class__ is np.ndarray and v.dtype is _F64 and v.shape == shape:
+        return v.ravel().tolist()
+    return None
+
+
 def _vector(name, v, unit='W, var'):
     f = _plain_floats(v, 2)
-    if f is not None and abs(f[0]) <= X_MAX and abs(f[1]) <= X_MAX:
+    if f is None:
+        f = _plain_array(v, (2,))
+    if f is not None and abs(f[0]) <= X_MAX and abs(f[1]) <= X_MAX:    # NaN, inf fail
         return np.array(f)
     a = _numeric(name, v, f'2 numbers [P, Q] ({unit})')
     if a.shape != (2,):
@@ -101,6 +113,10 @@ def _gain(gain):
             flat = (*rows[0], *rows[1])
     elif type(gain) in (tuple, list):
         flat = _plain_floats(gain, 4)
+    else:
+        flat = _plain_array(gain, (2, 2)) or _plain_array(gain, (4,))
+        if flat is not None and not all(x - x == 0.0 for x in flat):   # NaN or inf
+            flat = None
     if flat is not None and max(abs(x) for x in flat) <= K_MAX:
         return np.array(flat).reshape(2, 2), tuple(flat)
     k = _numeric('gain K', gain, 'a 2x2 matrix (or 4 numbers row-major, V^2 per W)')
