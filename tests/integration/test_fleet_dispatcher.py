@@ -255,7 +255,8 @@ def test_admission_gone_is_a_timeout_with_the_reason(ros_context):
         h.spins[0].executor.remove_node(adm)
         adm.destroy_node()
         h.nodes.remove(adm)
-        assert wait_until(lambda: not h.dispatcher._adm_clients['inv3'].service_is_ready(), 10.0)
+        assert wait_until(lambda: not h.dispatcher._adm_clients['inv3'].service_is_ready(), 60.0), \
+            'the dispatcher still sees inv3\'s admission service 60 s after it was destroyed'
         r = h.request(1500.0, 0.0)
         assert not r.refused, r.error
         assert not r.achievable

@@ -26,6 +26,9 @@ from inv_core.model_params import describe_model
 
 __all__ = ['main', 'run_scenario']
 
+#: How long the lockstep demo waits for one admission answer (s).
+REQUEST_TIMEOUT_S = 120.0
+
 
 def _fmt_range(c) -> str:
     return f'[{c.u_min_worst:7.2f}, {c.u_max_worst:7.2f}] V'
@@ -69,7 +72,10 @@ def run_scenario(scn, bag_path: Path, *, executor: str = 'events', log=print,
                     log(f'  request {i + 1}: no suggestion to follow, skipped')
                     continue
                 p, q = last.suggested_p, last.suggested_q
-            resp = suite.request(p, q, r.mode, r.dry_run, plan=getattr(r, 'plan', False))
+            # lockstep: the simulation waits for the answer, so a slow proof (a robust one on
+            # a loaded machine takes seconds) only delays the run; a generous bound
+            resp = suite.request(p, q, r.mode, r.dry_run, plan=getattr(r, 'plan', False),
+                                 timeout=REQUEST_TIMEOUT_S)
             last = resp
             rows.append((r, float(p), float(q), resp))
             log(f'  step {r.at_step:5d}: [{p:8.1f}, {q:8.1f}] {r.mode or "sampled":10s} '
