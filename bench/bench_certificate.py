@@ -79,6 +79,41 @@ def request_path(params, dom, gain=None):
     return t_now / n, t_old / n, sum(a != b for a, b in zip(now, old)), n
 
 
+def request_breakdown(params, dom, gain=None):
+    """Where one request-path ``certify`` spends its CPU time (s per call, over the same
+    :data:`REQUEST_POINTS` points as :func:`request_path`): the input checks (``_gain`` and
+    two ``_vector``), the steady state (``steady_one``), the walk (``walk_one``), the whole
+    call, and what one numpy elementwise operation on a block of the walk's shape (5 x 16)
+    costs here: the floor of a walk made of such operations."""
+    from inv_certificate import _walk, inputs
+    from inv_certificate.certificate import _loop
+    gain = K if gain is None else gain
+    rng = np.random.default_rng(25)
+    pts = [dom[i].copy() for i in rng.choice(len(dom), REQUEST_POINTS, replace=False)]
+    origin = np.zeros(2)
+    k, key = inputs._gain(gain)
+    ld = _loop(params, k, 'sampled', 1e-3, key)
+    steady = [_walk.steady_one(ld, float(x[0]), float(x[1])) for x in pts]
+    n = len(pts)
+
+    def checks():
+        for x in pts:
+            inputs._gain(gain)
+            inputs._vector('x_ref', x)
+            inputs._vector('x0', origin)
+
+    t_checks = _cpu_best(checks) / n
+    t_steady = _cpu_best(lambda: [_walk.steady_one(ld, float(x[0]), float(x[1]))
+                                  for x in pts]) / n
+    t_walk = _cpu_best(lambda: [_walk.walk_one(ld, 0.0, 0.0, float(x[0]), float(x[1]),
+                                               extremes=True, steady=s)
+                                for x, s in zip(pts, steady)]) / n
+    t_all = _cpu_best(lambda: [certify(params, x, origin, gain) for x in pts]) / n
+    a, b = np.ones((5, 16)), np.full((5, 16), 2.0)
+    t_op = _cpu_best(lambda: [a * b for _ in range(2000)]) / 2000
+    return t_checks, t_steady, t_walk, t_all, t_op
+
+
 def grid_mask(params, dom, gain=None):
     """``(now_s, frozen_s, n_differ, n)``: CPU time of ``achievable_mask`` from the origin on
     a :data:`GRID_SHAPE` grid over the paper domain's bounding box, today's and frozen."""
@@ -142,6 +177,12 @@ def main(argv=None, *, out=None) -> int:
         f'{REQUEST_TARGET_S * 1e6:g} us) '
         + judge('request certify', t_req, REQUEST_TARGET_S, 'us', at_most=True, scale=1e6)
         + f'; decisions differing from be58b58: {n_diff} of {n}')
+    t_chk, t_st, t_wk, t_all, t_op = request_breakdown(params, dom)
+    say(f'  where it goes (us per call): input checks {t_chk * 1e6:.1f}, steady state '
+        f'{t_st * 1e6:.1f}, the walk {t_wk * 1e6:.1f}, the rest (model checks, loop cache, '
+        f'the certificate and its words) {(t_all - t_chk - t_st - t_wk) * 1e6:.1f}, of '
+        f'{t_all * 1e6:.1f}; one numpy operation on a 5 x 16 block costs {t_op * 1e6:.2f} us '
+        f'here, so the walk is about {t_wk / t_op:.0f} such operations')
     t_grid, t_grid_old, g_diff, g_n = grid_mask(params, dom)
     say(f'achievable_mask, {GRID_SHAPE[0]} x {GRID_SHAPE[1]} grid ({g_n} points, from the '
         f'origin): {t_grid * 1e3:.2f} ms CPU; be58b58 code in this run {t_grid_old * 1e3:.2f} ms; '

@@ -30,6 +30,8 @@ def bench(monkeypatch):
     monkeypatch.setattr(mod, '_median_certify', lambda params, gain=None, n=0: 2.5e-4)
     monkeypatch.setattr(mod, 'PAPER_POINTS', 12)
     monkeypatch.setattr(mod, 'request_path', lambda params, dom, gain=None: (1e-5, 5e-5, 0, 391))
+    monkeypatch.setattr(mod, 'request_breakdown',
+                        lambda params, dom, gain=None: (1e-5, 5e-6, 5e-5, 1e-4, 1e-6))
     monkeypatch.setattr(mod, 'grid_mask', lambda params, dom, gain=None: (5e-4, 4e-3, 3, 9797))
     return mod
 
