@@ -185,7 +185,8 @@ def split_total(model: FleetModel, x0s, total, *, max_iter: int = 60, n_random: 
     n_random : int
         Random initial splits besides the equal and the state-anchored one.
     starts : int
-        Local searches, from the best initial splits.
+        Local searches, from the best initial splits (a start equal to an earlier one is
+        not searched again: the search is deterministic).
     min_step : float
         Stop when the transfer step is below this (W / var).
     seed : int
@@ -218,9 +219,13 @@ def split_total(model: FleetModel, x0s, total, *, max_iter: int = 60, n_random: 
         m[k] = model.margins(np.arange(n), cands[k], x0s)
     stop_at = None if budget_s is None else time.perf_counter() + float(budget_s)
     best_x, best_m, iters = None, None, 0
-    for k in order:
+    for j, k in enumerate(order):
         if stop_above is not None and best_m is not None and best_m.min() > stop_above:
             break
+        if any(np.array_equal(cands[k], cands[q]) for q in order[:j]):
+            # the same start (from rest the equal and the state-anchored split are one):
+            # the search is deterministic, its result is one already found
+            continue
         x, mx, it = _local(model, x0s, total, cands[k].copy(), m[k].copy(), max_iter,
                            min_step, stop_at, stop_above)
         iters += it

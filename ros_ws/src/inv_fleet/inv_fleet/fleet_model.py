@@ -18,7 +18,7 @@ from scipy.linalg import solve_discrete_lyapunov
 from inv_core import PlantParams, as_gain, closed_loop_matrix, feedforward_offset
 from inv_certificate import PlantUncertainty
 from inv_certificate._voltage import extremes as _extremes
-from inv_certificate._voltage import extremes_sq as _extremes_sq
+from inv_certificate._voltage import row_extremes_sq as _row_extremes_sq
 
 __all__ = ['MARGIN_EPS', 'TRANSFER_DIRECTIONS', 'DispatchError', 'Unit', 'FleetModel']
 
@@ -141,6 +141,14 @@ class FleetModel:
         self.rmt = np.stack([rs[i] @ np.linalg.matrix_power(mats[i], self.ht + 1)
                              for i in range(n)])                          # R M^(HT+1)
         self.dir_tail_t = np.einsum('nij,dj->ndi', self.rmt, dirs)
+        # the transfers' data with the steps first (step, inverter, ...): every reduction
+        # over the steps is then over the first axis, elementwise across rows (a reduction
+        # over a middle axis costs about 4 times more); K M^k by its column j (what
+        # multiplies e_j), (H+1, N, 2); the directions' responses by component
+        self.km_steps = tuple(np.ascontiguousarray(km[..., j].transpose(1, 0, 2))
+                              for j in range(2))
+        self.dir_w1 = np.ascontiguousarray(self.dir_w[..., 0].transpose(1, 0, 2))  # (H+1, N, D)
+        self.dir_w2 = np.ascontiguousarray(self.dir_w[..., 1].transpose(1, 0, 2))
         self.evaluations = 0
 
     def margins(self, idx, x_ref, x0, refine: bool = True,
@@ -208,9 +216,15 @@ class FleetModel:
         Reduced in the squared domain, one square root per row (sqrt is monotone, so
         this is exactly the minimum of the per-step margins in volts).
         """
-        hi2, _, lo2, _ = _extremes_sq(w[..., 0], w[..., 1], dmin, dmax)
-        return np.minimum(np.sqrt(lo2.min(axis=axis)) - umin,
-                          umax - np.sqrt(hi2.max(axis=axis)))
+        return FleetModel._traj2(w[..., 0], w[..., 1], dmin, dmax, umin, umax, axis)
+
+    @staticmethod
+    def _traj2(w1, w2, dmin, dmax, umin, umax, axis=0):
+        """:meth:`_traj` of the offsets' components ``w1``, ``w2`` (the one closed form,
+        :func:`inv_certificate._voltage.row_extremes_sq`: its reduction over ``axis`` is
+        exactly that of the elementwise extremes)."""
+        hi2, lo2 = _row_extremes_sq(w1, w2, dmin, dmax, axis=axis)
+        return np.minimum(np.sqrt(lo2) - umin, umax - np.sqrt(hi2))
 
     @staticmethod
     def _tail(re, g):
@@ -271,22 +285,29 @@ class FleetModel:
         sw = w_inf[rows][:, None, :] - rs * self.dir_ff[rows]              # (R, D, 2)
         s_hi, _, s_lo, _ = _extremes(sw[..., 0], sw[..., 1], d_lo, d_hi)
         steady = np.minimum(s_lo - u_lo, u_hi - s_hi)                    # (R, D)
-        # stage 1: steps 0.._STAGE_T
+        # stage 1: steps 0.._STAGE_T, laid out (step, row, direction); the receiver's row
+        # is the last (x_i + delta: base - (-rho) dir)
         h1 = self.ht
-        base = w_inf[:, None, :] - np.einsum('nhij,nj->nhi', self.km[:, :h1 + 1], e)
-        w = base[rows][:, :, None, :] - rs[:, :, :, None] * self.dir_w[rows, :h1 + 1]
-        traj = self._traj(w, d_lo[:, None], d_hi[:, None], u_lo, u_hi)  # (R, D)
+        k0, k1 = self.km_steps
+        base = w_inf[None] - (k0[:h1 + 1] * e[:, None, 0] + k1[:h1 + 1] * e[:, None, 1])
+        w1 = np.empty((h1 + 1, n + 1, nd))
+        w2 = np.empty((h1 + 1, n + 1, nd))
+        for w, c, dw in ((w1, 0, self.dir_w1), (w2, 1, self.dir_w2)):
+            np.subtract(base[:, :, c, None], rho * dw[:h1 + 1], out=w[:, :n])
+            np.subtract(base[:, i, c, None], -rho * dw[:h1 + 1, i], out=w[:, n])
+        traj = self._traj2(w1, w2, d_lo, d_hi, u_lo, u_hi)               # (R, D)
         re = np.einsum('nij,nj->ni', self.rmt, e)[rows][:, None, :] + rs * self.dir_tail_t[rows]
         out = np.minimum(traj, steady - self._tail(re, g))
         redo = np.flatnonzero(np.any(out < np.minimum(traj, steady) - _STAGE_TOL, axis=1))
         if redo.size and self.horizon > h1:
             r = rows[redo]
             e_r = e[r]
-            base2 = (w_inf[r][:, None, :]
-                     - np.einsum('nhij,nj->nhi', self.km[r, h1 + 1:], e_r))
-            w2 = base2[:, :, None, :] - rs[redo][:, :, :, None] * self.dir_w[r, h1 + 1:]
-            traj2 = self._traj(w2, d_lo[redo][:, None], d_hi[redo][:, None], u_lo[redo],
-                               u_hi[redo])
+            base2 = w_inf[r][None] - (k0[h1 + 1:, r] * e_r[:, None, 0]
+                                      + k1[h1 + 1:, r] * e_r[:, None, 1])
+            s_r = rs[redo][None, :, :, 0]                                 # (1, r, 1)
+            w21 = base2[:, :, 0, None] - s_r * self.dir_w1[h1 + 1:, r]
+            w22 = base2[:, :, 1, None] - s_r * self.dir_w2[h1 + 1:, r]
+            traj2 = self._traj2(w21, w22, d_lo[redo], d_hi[redo], u_lo[redo], u_hi[redo])
             re2 = (np.einsum('nij,nj->ni', self.rmh[r], e_r)[:, None, :]
                    + rs[redo] * self.dir_tail[r])
             out[redo] = np.minimum(np.minimum(traj[redo], traj2),
