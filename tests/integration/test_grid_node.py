@@ -16,12 +16,11 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from std_msgs.msg import Float64MultiArray  # noqa: E402
 from inv_feeder.feeder import load_feeder  # noqa: E402
 from inv_feeder.feeder_grid import FeederGrid  # noqa: E402
 from inv_feeder.network import build  # noqa: E402
 from inv_grid.grid_node import GridNode  # noqa: E402
-from inv_interfaces.msg import Measurement  # noqa: E402
+from inv_interfaces.msg import BusVoltages, Measurement  # noqa: E402
 from inv_ros.spin import SpinThread  # noqa: E402
 
 FEEDER = Path(__file__).resolve().parents[2] / 'ros_ws/src/inv_feeder/feeders/cigre_lv.yaml'
@@ -49,7 +48,7 @@ def test_grid_node_publishes_the_power_flow_vg(ros_context):
     for n in names:
         peer.create_subscription(Measurement, f'/{n}/grid_vg', got[n].append, RELIABLE)
     buses, diags = [], []
-    peer.create_subscription(Float64MultiArray, '/feeder/bus_vm', buses.append, RELIABLE)
+    peer.create_subscription(BusVoltages, '/feeder/bus_voltages', buses.append, RELIABLE)
     peer.create_subscription(DiagnosticArray, '/diagnostics', diags.append, RELIABLE)
     ex = SingleThreadedExecutor(context=ros_context)
     ex.add_node(node)
@@ -74,13 +73,26 @@ def test_grid_node_publishes_the_power_flow_vg(ros_context):
         peer.destroy_node()
         node.destroy_node()
     ref = FeederGrid(build(load_feeder(FEEDER)), M, 1e-3, RATE)
-    want = np.array([ref.step(k, _pq(k, len(names))) for k in range(STEPS)])
+    want, reports = [], []
+    for k in range(STEPS):
+        want.append(ref.step(k, _pq(k, len(names))))
+        if k % M == 0:
+            reports.append(ref.bus_report())
+    want = np.array(want)
     have = np.array([[m.vg for m in got[n]] for n in names]).T
     assert [m.step for m in got[names[0]]] == list(range(STEPS))
     assert np.array_equal(have, want), np.abs(have - want).max()
     # inv1's step at 12 moves inv2's V_G after the solve at 20, by at most rate x ts a step
     assert have[25, 1] > have[15, 1] and np.abs(np.diff(have, axis=0)).max() <= RATE * 1e-3 + 1e-12
-    assert len(buses) == STEPS // M and len(buses[0].data) == node.fn.n
+    # every bus at every solve, named, as the ROS-free grid computes it
+    assert [b.step for b in buses] == [r.step for r in reports] == list(range(0, STEPS, M))
+    for b, r in zip(buses, reports):
+        assert len(b.buses) == node.fn.n and [x.name for x in b.buses] == list(r.names)
+        assert np.array_equal([x.vm_pu for x in b.buses], r.vm_pu), b.step
+        assert (b.lowest_bus, b.lowest_pu, b.highest_bus, b.highest_pu) == (*r.lowest,
+                                                                            *r.highest)
+        assert b.band_min_pu <= b.lowest_pu <= b.highest_pu <= b.band_max_pu, b
+    assert [b.solve for b in buses] == [1, 2, 3]
     st = diags[-1].status[0]
     assert st.name == '/feeder/grid: power flow' and {kv.key for kv in st.values} >= {
         'solves', 'solve_mean_s', 'solve_max_s'}, st

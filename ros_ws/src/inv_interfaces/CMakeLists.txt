@@ -21,6 +21,8 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/DecisionRow.msg"
   "msg/DecisionTable.msg"
   "msg/Share.msg"
+  "msg/BusVoltage.msg"
+  "msg/BusVoltages.msg"
   "srv/RequestSetpoint.srv"
   "srv/RequestFleet.srv"
   "srv/ReserveSetpoint.srv"

@@ -64,13 +64,16 @@ def fleet_view_topics(fleet) -> dict:
     return out
 
 
-def fleet_view_command(fleet, port: int) -> list:
+def fleet_view_command(fleet, port: int, feeder_topic: str | None = None) -> list:
     """argv of the fleet's one view node (``--view``, in ``/fleet``): every inverter's
-    namespace, plant, gain and decisions topic from the fleet file (not discovery)."""
+    namespace, plant, gain and decisions topic from the fleet file (not discovery); with
+    ``feeder_topic`` (a fleet on a feeder) the grid node's bus voltages too."""
     argv = [sys.executable, exe('inv_view', 'view_node'), '--ros-args',
             '-r', f'__ns:={FLEET_NAMESPACE}', '-p', f'ts:={fleet.ts!r}',
             '-p', f'port:={int(port)}',
             '-p', 'namespaces:=' + ','.join(s.namespace for s in fleet.inverters)]
+    if feeder_topic:
+        argv += ['-p', f'feeder_topic:={feeder_topic}']
     for s in fleet.inverters:
         k = f'ns.{s.name}.'
         for key, val in s.params.as_dict().items():

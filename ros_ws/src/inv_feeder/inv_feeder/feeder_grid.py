@@ -14,13 +14,35 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from inv_feeder.feeder import FeederError
 from inv_feeder.network import FeederNetwork, load_factors
 
-__all__ = ['FeederGrid']
+__all__ = ['FeederGrid', 'BusReport']
+
+
+@dataclass(frozen=True)
+class BusReport:
+    """Every bus voltage of one solve (what the grid node publishes on ``bus_voltages``).
+
+    names : bus names, the solver's bus order; vm_pu : (n,) |V| in pu; v : (n,) line-to-line
+    |V| in V; slack : index of the external grid's bus; band : the feeder's (lo, hi) pu;
+    lowest, highest : (name, pu) over the buses but the slack; step, solve : the control
+    step of the solve (0 for a solve outside :meth:`FeederGrid.step`) and the solve count.
+    """
+
+    names: tuple
+    vm_pu: np.ndarray
+    v: np.ndarray
+    slack: int
+    band: tuple
+    lowest: tuple
+    highest: tuple
+    step: int
+    solve: int
 
 
 class FeederGrid:
@@ -54,6 +76,7 @@ class FeederGrid:
         self.vg = None
         self.target = None
         self.bus_vm = None
+        self.solve_step = None
         self.solves = 0
         self.solve_times = []
 
@@ -73,13 +96,29 @@ class FeederGrid:
         k = int(k)
         if self.vg is None:
             self.target = self.solve(pq, k // self.period_steps)
+            self.solve_step = k
             self.vg = self.target.copy()
             return self.vg.copy()
         if k % self.period_steps == 0:
             self.target = self.solve(pq, k // self.period_steps)
+            self.solve_step = k
         d = np.clip(self.target - self.vg, -self.max_step, self.max_step)
         self.vg = self.vg + d
         return self.vg.copy()
+
+    def bus_report(self) -> BusReport:
+        """The bus voltages of the last solve. FeederError before the first."""
+        if self.bus_vm is None:
+            raise FeederError('no power flow solved yet')
+        fn = self.fn
+        vm = np.asarray(self.bus_vm, dtype=float)
+        others = fn.others
+        lo, hi = others[int(np.argmin(vm[others]))], others[int(np.argmax(vm[others]))]
+        names = tuple(fn.bus_name[k] for k in range(fn.n))
+        return BusReport(names, vm.copy(), vm * fn.bus_vn_kv * 1e3, int(fn.ref),
+                         tuple(fn.feeder.limits.vm_pu), (names[lo], float(vm[lo])),
+                         (names[hi], float(vm[hi])), 0 if self.solve_step is None else int(self.solve_step),
+                         self.solves)
 
     def diagnostics(self) -> dict:
         """Solve cost: count, mean and max time (s), the last solve's extreme bus voltages."""

@@ -74,6 +74,7 @@ class FeederNetwork:
         self.Yf, self.Yt = case['Yf'], case['Yt']
         self.f_bus, self.t_bus = case['f_bus'], case['t_bus']
         base_kv = case['base_kv']
+        self.bus_vn_kv = np.asarray(base_kv, dtype=float)            # (n,) nominal, kV (L-L)
         self.i_base_f = self.base_mva / (_SQRT3 * base_kv[self.f_bus])     # kA per pu
         self.i_base_t = self.base_mva / (_SQRT3 * base_kv[self.t_bus])
         lo, hi = case['line_rows']

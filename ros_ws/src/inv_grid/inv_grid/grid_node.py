@@ -9,9 +9,10 @@ of every inverter of the feeder (``/<name>/measurement``), then calls
 ``FeederGrid.step(k, P_Q)`` (a solve when ``k % M == 0``) and publishes, per inverter,
 ``/<name>/grid_vg`` (``inv_interfaces/Measurement``: ``step`` k, ``ts``, ``p``, ``q`` the
 inverter's P, Q the grid used, ``vg`` its V_G for step k + 1; the other fields 0), and at
-each solve the bus voltages ``bus_vm`` (``std_msgs/Float64MultiArray``, case bus
-order) . Once a second ``/diagnostics`` (``<namespace>/grid: power flow``): solves, mean
-and largest solve time, the extreme bus voltages of the last solve.
+each solve every bus voltage on ``bus_voltages`` (``inv_interfaces/BusVoltages``: bus
+names, pu and V, the band and the extremes; :meth:`FeederGrid.bus_report`). Once a second
+``/diagnostics`` (``<namespace>/grid: power flow``): solves, mean and largest solve time,
+the extreme bus voltages of the last solve.
 
 A simulator with ``grid.kind: feeder`` takes ``grid_vg`` of step k as its V_G of step
 k + 1 and, in lockstep, waits for it as for its command.
@@ -24,7 +25,6 @@ import math
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from std_msgs.msg import Float64MultiArray
 
 from inv_core import ParamSpec
 from inv_core.defaults import DEFAULT_TS
@@ -32,17 +32,17 @@ from inv_feeder.bounds import inverter_bounds
 from inv_feeder.feeder import FeederError, load_feeder
 from inv_feeder.feeder_grid import FeederGrid
 from inv_feeder.network import build
-from inv_interfaces.msg import Measurement
+from inv_interfaces.msg import BusVoltage, BusVoltages, Measurement
 from inv_ros import topics
 from inv_ros.guard import guarded
 from inv_ros.nodemain import run_node
 from inv_ros.rosparam import declare
 
-__all__ = ['GridNode', 'SPECS', 'GRID_VG', 'BUS_VM', 'main']
+__all__ = ['GridNode', 'SPECS', 'GRID_VG', 'BUS_VOLTAGES', 'bus_voltages_msg', 'main']
 
 #: Relative names of what the node publishes (grid_vg: in each inverter's namespace).
 GRID_VG = topics.GRID_VG
-BUS_VM = 'bus_vm'
+BUS_VOLTAGES = topics.BUS_VOLTAGES
 
 SPECS = (
     ParamSpec('feeder', '', 'feeder description (YAML, docs/feeder.md)', read_only=True),
@@ -57,8 +57,8 @@ SPECS = (
 class GridNode(Node):
     """Thin ROS wrapper around :class:`inv_feeder.feeder_grid.FeederGrid` (lockstep)."""
 
-    def __init__(self, *, context=None, namespace: str = '/feeder', parameter_overrides=None,
-                 cli_args=None) -> None:
+    def __init__(self, *, context=None, namespace: str = topics.FEEDER_NAMESPACE,
+                 parameter_overrides=None, cli_args=None) -> None:
         super().__init__('grid', namespace=namespace, context=context,
                          parameter_overrides=parameter_overrides, cli_args=cli_args)
         v = declare(self, SPECS)
@@ -88,7 +88,8 @@ class GridNode(Node):
                 qos)
             self._pubs[n] = self.create_publisher(Measurement, topics.qualified(ns, GRID_VG),
                                                   qos)
-        self._pub_bus = self.create_publisher(Float64MultiArray, BUS_VM, qos)
+        self._pub_bus = self.create_publisher(BusVoltages, BUS_VOLTAGES, qos)
+        self.bus_voltages_published = 0
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                QoSProfile(depth=100))
         self.diagnostics_published = 0
@@ -124,7 +125,10 @@ class GridNode(Node):
             m.p, m.q, m.vg = p, q, float(x)
             self._pubs[n].publish(m)
         if self.grid.solves != solves:
-            self._pub_bus.publish(Float64MultiArray(data=[float(x) for x in self.grid.bus_vm]))
+            msg = bus_voltages_msg(self.grid.bus_report(), self.fn.feeder.name)
+            msg.header.stamp = stamp
+            self._pub_bus.publish(msg)
+            self.bus_voltages_published += 1
         self.next_step = k + 1
 
     def _publish_diagnostics(self) -> None:
@@ -141,6 +145,19 @@ class GridNode(Node):
         arr.status = [st]
         self._pub_diag.publish(arr)
         self.diagnostics_published += 1
+
+
+def bus_voltages_msg(rep, feeder: str) -> BusVoltages:
+    """``BusVoltages`` of a :class:`inv_feeder.feeder_grid.BusReport` (header unset)."""
+    m = BusVoltages()
+    m.feeder = str(feeder)
+    m.step, m.solve = int(rep.step), int(rep.solve)
+    m.band_min_pu, m.band_max_pu = (float(x) for x in rep.band)
+    m.lowest_bus, m.lowest_pu = rep.lowest[0], float(rep.lowest[1])
+    m.highest_bus, m.highest_pu = rep.highest[0], float(rep.highest[1])
+    m.buses = [BusVoltage(name=n, vm_pu=float(vm), v=float(v), slack=(k == rep.slack))
+               for k, (n, vm, v) in enumerate(zip(rep.names, rep.vm_pu, rep.v))]
+    return m
 
 
 def main(args=None) -> int:

@@ -10,7 +10,9 @@ one namespace (recorder, replay, tests).
 from __future__ import annotations
 
 __all__ = ['DEFAULT_NAMESPACE', 'MEASUREMENT', 'COMMAND', 'TRUTH', 'SETPOINT', 'SETPOINT_ACK',
-           'DECISIONS', 'REQUEST_SETPOINT', 'RESERVE_SETPOINT', 'GRID_VG', 'TOPIC_TYPES', 'qualified', 'suite_topics']
+           'DECISIONS', 'REQUEST_SETPOINT', 'RESERVE_SETPOINT', 'GRID_VG', 'FEEDER_NAMESPACE',
+           'BUS_VOLTAGES', 'BUS_VOLTAGES_TYPE', 'TOPIC_TYPES', 'qualified', 'suite_topics',
+           'feeder_topics']
 
 #: Namespace of the single-inverter suite.
 DEFAULT_NAMESPACE = '/inverter'
@@ -24,6 +26,11 @@ DECISIONS = 'decisions'           # admission: every request and its certificate
 REQUEST_SETPOINT = 'request_setpoint'   # admission's service           (RequestSetpoint)
 RESERVE_SETPOINT = 'reserve_setpoint'   # admission: fleet two-phase commit (ReserveSetpoint)
 GRID_VG = 'grid_vg'               # grid node -> simulator (grid.kind feeder)  (Measurement)
+
+#: The grid node's namespace (one per feeder) and its bus voltages at every solve.
+FEEDER_NAMESPACE = '/feeder'
+BUS_VOLTAGES = 'bus_voltages'     # grid node: every bus's |V| at each solve (BusVoltages)
+BUS_VOLTAGES_TYPE = 'inv_interfaces/msg/BusVoltages'
 
 #: Relative topic name -> message type, in recording order.
 TOPIC_TYPES = {
@@ -45,3 +52,9 @@ def qualified(namespace: str, name: str) -> str:
 def suite_topics(namespace: str = DEFAULT_NAMESPACE) -> dict:
     """Fully qualified topic name -> message type of one suite in ``namespace``."""
     return {qualified(namespace, n): t for n, t in TOPIC_TYPES.items()}
+
+
+def feeder_topics(namespace: str = FEEDER_NAMESPACE) -> dict:
+    """Fully qualified topic name -> message type of a feeder's grid node in ``namespace``
+    (what a view serves and a recorder records besides the fleet's suites)."""
+    return {qualified(namespace, BUS_VOLTAGES): BUS_VOLTAGES_TYPE}

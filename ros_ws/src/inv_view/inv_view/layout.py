@@ -3,7 +3,10 @@
 Built with the SDK's layout classes (``foxglove.layouts``, plain data, no server). Every
 panel refers to a topic that the view serves live *and* the recorder records (the suite's
 topics, ``/diagnostics`` and the view's derived ones), so the same layout opens a running suite and a bag.
-One namespace: one page; several (a fleet): one tab per namespace.
+One namespace: one page; several (a fleet): one tab per namespace; a fleet on a feeder
+(``feeder_topic``, the grid node's ``BusVoltages``) also a ``feeder`` tab: every bus's
+voltage at the last solve against its index, the lowest and highest bus with the band over
+time, and the table of buses.
 
 ``python -m inv_view.layout [NS ...] > file.json`` writes it; the shipped file is
 ``build_layout(['/inverter'])`` (a test checks they agree).
@@ -99,21 +102,52 @@ def _page(ns: str):
     ])
 
 
-def build_layout(namespaces=(topics.DEFAULT_NAMESPACE,)):
-    """The layout (``foxglove.layouts.Layout``) for ``namespaces`` (one page or one tab each)."""
+def _feeder_page(topic: str):
+    import foxglove.layouts as fl
+
+    def s(value, label, color=None, style=None):
+        return fl.PlotSeries(value=value, label=label, color=color, line_style=style,
+                             enabled=True, timestamp_method='receiveTime')
+    by_bus = fl.PlotPanel(title='Bus voltages at the last solve (pu), by bus (table order)',
+                          config=fl.PlotConfig(
+        paths=[s(f'{topic}.buses[:].vm_pu', '|V| (pu)', '#1f77b4')],
+        x_axis_val='index', x_axis_label='bus (index in the table)', y_axis_label='|V| (pu)',
+        show_legend=True, legend_display='left'))
+    extremes = fl.PlotPanel(title='Lowest and highest bus (pu) and the band', config=fl.PlotConfig(
+        paths=[s(f'{topic}.highest_pu', 'highest bus', '#d62728'),
+               s(f'{topic}.lowest_pu', 'lowest bus', '#1f77b4'),
+               s(f'{topic}.band_max_pu', 'band max', '#7f7f7f', 'dashed'),
+               s(f'{topic}.band_min_pu', 'band min', '#7f7f7f', 'dashed')],
+        y_axis_label='|V| (pu)', x_axis_label='time (s)', show_legend=True,
+        legend_display='left', x_axis_val='timestamp'))
+    table = fl.TablePanel(title='Every bus at the last solve (name, pu, V line-to-line, slack)',
+                          config=fl.TableConfig(topic_path=f'{topic}.buses'))
+    return fl.SplitContainer(direction='row', items=[
+        fl.SplitItem(proportion=3, content=fl.SplitContainer(direction='column', items=[
+            fl.SplitItem(proportion=1, content=by_bus),
+            fl.SplitItem(proportion=1, content=extremes)])),
+        fl.SplitItem(proportion=2, content=table)])
+
+
+def build_layout(namespaces=(topics.DEFAULT_NAMESPACE,), feeder_topic: str | None = None):
+    """The layout (``foxglove.layouts.Layout``) for ``namespaces`` (one page or one tab each;
+    with ``feeder_topic`` a ``feeder`` tab too)."""
     import foxglove.layouts as fl
     namespaces = list(namespaces)
     if not namespaces:
         raise ValueError('build_layout needs at least one namespace')
-    if len(namespaces) == 1:
+    if len(namespaces) == 1 and not feeder_topic:
         return fl.Layout(content=_page(namespaces[0]))
-    return fl.Layout(content=fl.TabContainer(
-        tabs=[fl.TabItem(title=ns, content=_page(ns)) for ns in namespaces]))
+    tabs = [fl.TabItem(title=ns, content=_page(ns)) for ns in namespaces]
+    if feeder_topic:
+        tabs.append(fl.TabItem(title='feeder', content=_feeder_page(feeder_topic)))
+    return fl.Layout(content=fl.TabContainer(tabs=tabs))
 
 
-def layout_json(namespaces=(topics.DEFAULT_NAMESPACE,)) -> str:
+def layout_json(namespaces=(topics.DEFAULT_NAMESPACE,), feeder_topic: str | None = None) -> str:
     """The layout as indented JSON text (what ``layouts/inverter.json`` holds)."""
-    return json.dumps(json.loads(build_layout(namespaces).to_json()), indent=1) + '\n'
+    return json.dumps(json.loads(build_layout(namespaces, feeder_topic).to_json()),
+                      indent=1) + '\n'
 
 
 _PATH_KEYS = ('value', 'xValuePath', 'topicPath', 'timestampPath', 'topicToRender',
@@ -142,8 +176,11 @@ def layout_topics(layout: dict) -> set:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='python -m inv_view.layout', description=__doc__.splitlines()[0])
     ap.add_argument('namespaces', nargs='*', default=[topics.DEFAULT_NAMESPACE])
+    ap.add_argument('--feeder', nargs='?', const=view_topics.FEEDER_BUS_VOLTAGES, default=None,
+                    metavar='TOPIC', help='add the feeder tab (bus voltages; default topic '
+                    f'{view_topics.FEEDER_BUS_VOLTAGES})')
     args = ap.parse_args(argv)
-    sys.stdout.write(layout_json(args.namespaces))
+    sys.stdout.write(layout_json(args.namespaces, args.feeder))
     return 0
 
 

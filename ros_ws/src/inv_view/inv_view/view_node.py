@@ -21,6 +21,9 @@ Foxglove WebSocket server (``inv_view.server``; ``host``/``port`` parameters, de
 ``view/decisions_table`` (DecisionTable)
     on every decision: the latest ``table_rows`` decisions, newest first.
 
+With ``feeder_topic`` (a fleet on a feeder, e.g. ``/feeder/bus_voltages``) it also serves the
+grid node's bus voltages (``BusVoltages``, every bus at each power-flow solve) unchanged.
+
 A fleet (``namespaces`` = ``"/inv1,/inv2,..."``, from the fleet file, not discovery): one
 node and one server for every namespace, each with its own plant, gain and decisions topic
 (``ns.<name>.plant.*``, ``ns.<name>.gain``, ``ns.<name>.decisions_topic``), every channel
@@ -87,6 +90,9 @@ SPECS = PLANT_PARAM_SPECS + (
               '(relative: in this namespace)', read_only=True),
     ParamSpec('diagnostics_topic', view_topics.DIAGNOSTICS, 'grid diagnostics, served once it '
               'appears in the graph ("" : not served)', read_only=True),
+    ParamSpec('feeder_topic', '', 'bus voltages of a feeder\'s grid node (BusVoltages, e.g. '
+              f'{view_topics.FEEDER_BUS_VOLTAGES}), served from the start ("" : no feeder)',
+              read_only=True),
     ParamSpec('plan_rate', 0.5, 'plan maps (planned region) started per second at most, all '
               'namespaces together (0: no planned region)', 'Hz', 0.0, 20.0, read_only=True),
     ParamSpec('plan_duty', 0.1, 'largest average fraction of one core the plan worker '
@@ -248,6 +254,8 @@ class ViewNode(Node):
                 u.pubs[rel] = (self.create_publisher(_import_type(type_name), full,
                                                      QoSProfile(depth=100)), full)
                 self._advertise(full, type_name)
+        if v['feeder_topic']:               # a feeder under the fleet: its bus voltages
+            self._serve(v['feeder_topic'], topics.BUS_VOLTAGES_TYPE, None)
         self._diag = v['diagnostics_topic']
         if self._diag:
             self.create_timer(1.0, self._look_for_diagnostics)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from inv_ros import topics
 
 __all__ = ['DEFAULT_PORT', 'DEFAULT_HOST', 'U_ENVELOPE', 'REGION', 'DECISIONS_TABLE',
-           'VIEW_TOPICS', 'DIAGNOSTICS', 'view_topics', 'served_topics']
+           'VIEW_TOPICS', 'DIAGNOSTICS', 'FEEDER_BUS_VOLTAGES', 'view_topics', 'served_topics']
 
 #: The Foxglove WebSocket port (Foxglove's own default) and the address bound by default.
 DEFAULT_PORT = 8765
@@ -24,6 +24,9 @@ VIEW_TOPICS = {
 
 #: The grid diagnostics (absolute, as ROS tools expect it), served when it exists.
 DIAGNOSTICS = '/diagnostics'
+
+#: A feeder's bus voltages (the grid node in its namespace), served with ``feeder_topic``.
+FEEDER_BUS_VOLTAGES = topics.qualified(topics.FEEDER_NAMESPACE, topics.BUS_VOLTAGES)
 
 
 def view_topics(namespace: str = topics.DEFAULT_NAMESPACE) -> dict:
