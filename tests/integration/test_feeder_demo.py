@@ -1,7 +1,8 @@
 """./run demo scenarios/feeder_cigre_lv.yaml: six inverters on CIGRE LV in lockstep with the
 grid node; the run verifies (fleet: 0 violations, every message recorded; feeder: the
-recorded V_G equal to pandapower's own power flow at the recorded P, Q, every bus in its
-band), and a bad scenario is one error line."""
+recorded V_G and bus voltages equal to pandapower's own power flow at the recorded P, Q,
+every bus in its band), the bag holds every solve's bus voltages and decodes them with its
+own schema, and a bad scenario is one error line."""
 
 from __future__ import annotations
 
@@ -25,7 +26,19 @@ def test_feeder_demo_verifies_against_pandapower(tmp_path):
     out = r.stdout
     assert r.returncode == 0, out[-3000:] + r.stderr[-2000:]
     assert 'verification: PASSED' in out and 'feeder verification: PASSED' in out, out[-3000:]
+    # no callback failed on the way (a guard logs it and the node stays up)
+    assert 'the node stays up' not in r.stderr, [ln for ln in r.stderr.splitlines()
+                                                 if 'the node stays up' in ln][:3]
     assert 'COMMITTED' in out and 'NOT ACHIEVABLE' in out, out[-3000:]
+    from inv_bag.bagdata import topic_messages
+    buses = topic_messages(tmp_path / 'feeder.mcap', '/feeder/bus_voltages')
+    steps, period = (yaml.safe_load(SCENARIO.read_text())['feeder_demo'][k]
+                     for k in ('steps', 'period_steps'))
+    got = [int(m.step) for m in buses]
+    assert got[:steps // period] == list(range(0, steps, period)) and set(got) <= set(
+        range(0, steps + 1, period)), got
+    assert all(len(m.buses) == 41 and sum(b.slack for b in m.buses) == 1 for m in buses)
+    assert '/feeder/bus_voltages' in out and 'bus voltages within' in out, out[-3000:]
     fleet = yaml.safe_load((tmp_path / 'feeder.fleet.yaml').read_text())['fleet']
     assert len(fleet['inverters']) == 6
     assert all(i['grid']['kind'] == 'feeder' and 105.6 < i['plant']['vg_min'] for i in

@@ -87,3 +87,63 @@ def test_stop_order_simulators_first_recorder_last():
     assert [_order(k) for k in log] == sorted(_order(k) for k in log)
     assert log[:2] == ['inv2/sim', 'inv1/sim'] or log[:2] == ['inv1/sim', 'inv2/sim']
     assert log[-2:] == ['dispatcher', 'recorder']
+
+
+FEEDER = ROOT / 'ros_ws/src/inv_feeder/feeders/cigre_lv.yaml'
+
+
+def test_a_feeder_file_is_a_fleet_with_its_bounds_its_grid_node_and_its_network(tmp_path):
+    """./run up --fleet FEEDER.yaml: the fleet file written from the feeder (every plant with
+    its inverter's feeder V_G bounds, grid kind feeder), the grid node beside the fleet (its
+    readers counted before the simulators start), the dispatcher's network check, the bus
+    voltages recorded and served."""
+    from inv_bringup.fleet_up import feeder_fleet_file, fleet_view_command, is_feeder_file
+    from inv_feeder.bounds import inverter_bounds
+    from inv_feeder.feeder import load_feeder
+    from inv_feeder.network import build
+    assert is_feeder_file(FEEDER) and not is_feeder_file(FLEET3)
+    assert not is_feeder_file(tmp_path / 'missing.yaml')
+    fleet_file = feeder_fleet_file(FEEDER, tmp_path / 'fleet.yaml')
+    fleet = load_fleet(fleet_file)
+    bounds = inverter_bounds(build(load_feeder(FEEDER)))
+    assert list(fleet.names) == list(bounds.names)
+    cmds = fleet_commands(fleet, fleet_file, record=str(tmp_path / 'f.mcap'), view=9125,
+                          processes='node', feeder=FEEDER, grid_period=50)
+    for s, lo, hi in zip(fleet.inverters, bounds.vg_min, bounds.vg_max):
+        for k in ('sim', 'controller', 'admission'):      # every node's plant: the bounds
+            argv = cmds[f'{s.name}/{k}']
+            assert (float(_param(argv, 'plant.vg_min')), float(_param(argv, 'plant.vg_max'))) \
+                == (lo, hi), (s.name, k)
+        sim = cmds[f'{s.name}/sim']
+        assert _param(sim, 'grid.kind') == 'feeder'
+        # controller, admission, dispatcher, the grid node and the recorder read measurement
+        assert f'{s.namespace}/measurement:5' in _param(sim, 'wait_for')
+    grid = cmds['grid']
+    assert grid[1].endswith('inv_grid/grid_node') and '__ns:=/feeder' in grid
+    assert _param(grid, 'feeder') == str(FEEDER.resolve())
+    assert int(_param(grid, 'period_steps')) == 50 and float(_param(grid, 'ts')) == fleet.ts
+    assert _param(cmds['dispatcher'], 'feeder') == str(FEEDER.resolve())
+    assert _param(cmds['dispatcher'], 'fleet_file') == str(fleet_file.resolve())
+    assert '"/feeder/bus_voltages:inv_interfaces/msg/BusVoltages"' in _param(
+        cmds['recorder'], 'topics')
+    assert _param(cmds['view'], 'feeder_topic') == '/feeder/bus_voltages'
+    # without a feeder: none of it
+    plain = fleet_commands(fleet, fleet_file, record=str(tmp_path / 'f.mcap'), view=9125)
+    assert 'grid' not in plain and not any(a.startswith('feeder') for a in plain['dispatcher'])
+    assert 'bus_voltages' not in _param(plain['recorder'], 'topics')
+    assert not any(a.startswith('feeder_topic') for a in fleet_view_command(fleet, 9125))
+    assert _order('grid') < _order('dispatcher')      # stopped after the simulators
+
+
+def test_a_bad_feeder_is_one_error_line(tmp_path):
+    import yaml
+    from inv_bringup.fleet_up import feeder_fleet_file, is_feeder_file
+    from inv_feeder.feeder import FeederError
+    d = yaml.safe_load(FEEDER.read_text())
+    d['feeder']['inverters'][0]['bus'] = 'Bus nowhere'
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text(yaml.safe_dump(d))
+    assert is_feeder_file(bad)
+    with pytest.raises(FeederError, match='Bus nowhere') as exc:
+        feeder_fleet_file(bad, tmp_path / 'fleet.yaml')
+    assert '\n' not in str(exc.value)

@@ -19,7 +19,7 @@ from inv_bag.split_bag import bag_files
 from inv_ros.conversions import certificate_from_msg
 from inv_ros.topics import DECISIONS, MEASUREMENT, suite_topics
 
-__all__ = ['RunData', 'load_run', 'load_runs', 'suite_namespaces']
+__all__ = ['RunData', 'load_run', 'load_runs', 'suite_namespaces', 'topic_messages']
 
 
 @dataclass
@@ -115,6 +115,13 @@ def _decoded(path, topics=None, undecodable=None):
                         undecodable[channel.topic] = undecodable.get(channel.topic, 0) + 1
                     continue
                 yield channel, message, m
+
+
+def topic_messages(path, topic: str) -> list:
+    """Every message of ``topic`` in a recording, decoded with the bag's own schema (the
+    message definition stored in the bag, not the installed one), in recorded order;
+    a message its schema does not decode is left out."""
+    return [m for _channel, _message, m in _decoded(path, [topic])]
 
 
 def suite_namespaces(topics) -> list:

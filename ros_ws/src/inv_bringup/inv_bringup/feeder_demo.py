@@ -16,11 +16,13 @@ every inverter's plant carries its feeder V_G bounds, its simulator ``grid.kind:
 The grid node (:class:`inv_grid.grid_node.GridNode`) runs beside the fleet's suites and
 dispatcher (:class:`inv_bringup.fleet_suite.FleetSuite`) in one context. The verification is
 the fleet's (:func:`inv_bringup.fleet_suite.report`: 0 violations under admitted setpoints,
-every message recorded) and the feeder's, from the bag: at every solve step ``k`` (at most
-``MAX_CHECKS`` of them, evenly spaced) pandapower's own power flow at the recorded P, Q of
-step ``k`` and the profile's load factors gives each inverter's V_G of step ``k + 1`` within
-``TOL_V`` of the recorded one, the recorded V_G is held between solves, and every bus is
-within the feeder's band.
+every message recorded, the grid node's bus voltages included) and the feeder's, from the
+bag: at every solve step ``k`` (at most ``MAX_CHECKS`` of them, evenly spaced) pandapower's
+own power flow at the recorded P, Q of step ``k`` and the profile's load factors gives each
+inverter's V_G of step ``k + 1`` within ``TOL_V`` of the recorded one and every bus voltage
+the grid node published at that solve (``/feeder/bus_voltages``, decoded with the bag's own
+schema) within ``TOL_PU``, the recorded V_G is held between solves, and every bus is within
+the feeder's band.
 """
 
 from __future__ import annotations
@@ -35,14 +37,17 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from inv_bag.bagdata import load_run
+from inv_bag.bagdata import load_run, topic_messages
 from inv_bringup.isolation import DomainBusy, DomainReservation, isolate_env
+from inv_core.waiting import wait_until
 from inv_core.yamlfile import read_yaml
 from inv_ros.spin import SpinThread
+from inv_ros.topics import feeder_topics
 
 __all__ = ['load_feeder_scenario', 'verify_feeder', 'main']
 
 TOL_V = 1e-3
+TOL_PU = 1e-5
 MAX_CHECKS = 12
 
 
@@ -81,9 +86,7 @@ def _fleet_file(fn, out: Path) -> Path:
     # on demand: pandapower (about 3 s to import), only for a feeder run
     from inv_feeder.bounds import inverter_bounds
     from inv_feeder.fleet_file import fleet_document
-    doc = fleet_document(fn, inverter_bounds(fn))
-    for inv in doc['fleet']['inverters']:
-        inv['grid']['kind'] = 'feeder'
+    doc = fleet_document(fn, inverter_bounds(fn), on_feeder=True)
     out.write_text(yaml.safe_dump(doc, sort_keys=False))
     return out
 
@@ -110,7 +113,8 @@ def run(feeder_file, period_steps, scn, bag: Path, fleet_file: Path, *, log=prin
         spin = SpinThread(ex, name='feeder-grid').start()
         rows = []
         with FleetSuite(fleet_file, record=bag, switch_steps=scn.switch_steps, context=ctx,
-                        dispatcher_params=[Parameter('feeder', value=str(feeder_file))]) as fs:
+                        dispatcher_params=[Parameter('feeder', value=str(feeder_file))],
+                        extra_topics=feeder_topics()) as fs:
             t0 = time.perf_counter()
             for rq in scn.requests:
                 fs.run_to(rq.at_step)
@@ -124,6 +128,11 @@ def run(feeder_file, period_steps, scn, bag: Path, fleet_file: Path, *, log=prin
             published = fs.quiesce()
             published['/diagnostics'] = (published.get('/diagnostics', 0)
                                          + grid.diagnostics_published)
+            (bus_topic,) = feeder_topics()
+            published[bus_topic] = grid.bus_voltages_published
+            if fs.recorder is not None:      # the bag has every bus-voltage message too
+                wait_until(lambda: fs.recorder.counts().get(bus_topic, 0)
+                           >= grid.bus_voltages_published, timeout=10.0, period=0.01)
             rate = len(fs.fleet) * scn.steps / dt if dt > 0 else float('nan')
             fleet = fs.fleet
         recorded = fs.recorder.counts() if hasattr(fs.recorder, 'counts') else None
@@ -149,16 +158,22 @@ def verify_feeder(fn, fleet, bag, steps: int, period_steps: int, *, out=sys.stdo
         m = load_run(bag, s.namespace).meas
         rec[s.name] = {int(k): (pp, qq, v) for k, pp, qq, v in zip(m['step'], m['p'], m['q'],
                                                                    m['vg'])}
+    (bus_topic,) = feeder_topics()
+    buses = {int(m.step): m for m in topic_messages(bag, bus_topic)}
     solves = list(range(0, steps, period_steps))
     pick = sorted(set(solves[int(i)] for i in np.linspace(0, len(solves) - 1,
                                                           min(MAX_CHECKS, len(solves)))))
     factors = load_factors(fn.feeder, len(solves), fn.load_bus.size)
     lo, hi = fn.feeder.limits.vm_pu
     p('\nfeeder (pandapower recomputed at the recorded P, Q, independently of the grid node):')
-    p(f'  {"step":>5} {"max |V_G rec - pandapower| V":>29} {"bus vm min..max pu":>19}  within')
-    ok = True
+    p(f'  {"step":>5} {"max |V_G rec - pandapower| V":>29} {"buses rec - pandapower pu":>26} '
+      f'{"bus vm min..max pu":>19}  within')
+    # a solve at every period_steps-th step (the last one too, if the grid node reached it)
+    ok = set(solves) <= set(buses) and all(k % period_steps == 0 for k in buses)
+    if not ok:
+        p(f'  bus voltages in the bag at steps {sorted(buses)}, solves at {solves}')
     for k in pick:
-        if not all(k in rec[n] and k + 1 in rec[n] for n in names):
+        if not all(k in rec[n] and k + 1 in rec[n] for n in names) or k not in buses:
             p(f'  {k:>5} not in the bag')
             ok = False
             continue
@@ -166,12 +181,13 @@ def verify_feeder(fn, fleet, bag, steps: int, period_steps: int, *, out=sys.stdo
         ref = pandapower_flow(fn, pq, factors[k // period_steps])
         got = np.array([rec[n][k + 1][2] for n in names])
         err = float(np.max(np.abs(got - ref['inverter_vg'])))
+        bus_err = float(max(abs(b.vm_pu - ref['vm_pu'][b.name]) for b in buses[k].buses))
         vm = np.array([v for b, v in ref['vm_pu'].items()
                        if fn.bus_of[int(fn.net.bus.index[fn.net.bus.name == b][0])] != fn.ref])
         inside = bool(vm.min() >= lo and vm.max() <= hi)
-        good = err <= TOL_V and inside
+        good = err <= TOL_V and bus_err <= TOL_PU and inside
         ok &= good
-        p(f'  {k:>5} {err:>29.2e} {f"{vm.min():.4f}..{vm.max():.4f}":>19}  '
+        p(f'  {k:>5} {err:>29.2e} {bus_err:>26.2e} {f"{vm.min():.4f}..{vm.max():.4f}":>19}  '
           f'{"yes" if good else "NO"}')
     # between solves the grid node holds V_G (rate inf): every recorded step is explained
     moved = [(n, k) for n in names for k in range(1, steps + 1)
@@ -181,8 +197,8 @@ def verify_feeder(fn, fleet, bag, steps: int, period_steps: int, *, out=sys.stdo
         ok = False
         p(f'  V_G changed between solves at {len(moved)} steps, first {moved[0]}')
     p(f'feeder verification: {"PASSED" if ok else "FAILED"} (recorded V_G = pandapower within '
-      f'{TOL_V:g} V at {len(pick)} solves and held between solves, every bus in '
-      f'{lo:g}-{hi:g} pu)')
+      f'{TOL_V:g} V and recorded bus voltages within {TOL_PU:g} pu at {len(pick)} solves, V_G '
+      f'held between solves, every bus in {lo:g}-{hi:g} pu)')
     return ok
 
 

@@ -142,12 +142,15 @@ class FleetSuite:
         that holds a signed setpoint while it does other work sets the window it needs.
     dispatcher_params : sequence of rclpy Parameter
         Extra parameters of the dispatcher (the feeder demo's ``feeder``).
+    extra_topics : dict
+        Topic -> type the recorder records besides the fleet's (the feeder demo's bus
+        voltages, ``inv_ros.topics.feeder_topics``).
     """
 
     def __init__(self, fleet_file, *, record=None, switch_steps: int = 30,
                  executor: str = 'events', context=None, timeout: float = 60.0,
                  auth=None, setpoint_max_lateness: float | None = None,
-                 dispatcher_params=()) -> None:
+                 dispatcher_params=(), extra_topics=None) -> None:
         import rclpy
         from rclpy.parameter import Parameter
 
@@ -168,7 +171,8 @@ class FleetSuite:
             if record:
                 Path(record).parent.mkdir(parents=True, exist_ok=True)
                 self.recorder = Recorder(context=context, output=str(record),
-                                         topics=list(fleet_topics(self.fleet).items()),
+                                         topics=list({**fleet_topics(self.fleet),
+                                                      **(extra_topics or {})}.items()),
                                          source_timestamps=executor != 'events')
                 self.nodes.append(self.recorder)
             for s in self.fleet.inverters:

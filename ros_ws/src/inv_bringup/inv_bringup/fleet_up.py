@@ -1,5 +1,14 @@
 """./run up --fleet FLEET.yaml: a fleet of suites as separate processes over DDS.
 
+``FLEET.yaml`` may be a feeder description instead (top-level ``feeder:``, docs/feeder.md):
+the fleet file is then written from it (:func:`feeder_fleet_file`: every plant with its
+inverter's feeder V_G bounds, so the admission, the controller and the dispatcher certify
+under them; every simulator's grid ``kind: feeder``), the grid node runs beside the fleet
+(``/feeder/grid``: the power flow every :data:`GRID_PERIOD_STEPS` steps from the measured
+P, Q, each inverter's V_G on ``/<name>/grid_vg``, the bus voltages on
+``/feeder/bus_voltages``), the dispatcher checks every split against the network (its
+``feeder`` parameter), the recorder records the bus voltages and the view shows them.
+
 Every inverter ``<name>`` of the fleet file gets its own simulator (real time),
 controller and admission node in ``/<name>`` (its plant, gain, hold setpoint,
 initial state and grid profile from the file), each its own process; plus the
@@ -25,10 +34,46 @@ from inv_bringup.names import FLEET_NAMESPACE, suite_names
 from inv_bringup.supervise import (exe, owner_of, run_until_stopped, serve, start_processes,
                                    stop_in_order, wait_for_graph, wait_for_service)
 from inv_bringup.up import float_array, node_commands
+from inv_core.yamlfile import read_yaml
 from inv_ros import topics as T
 
-__all__ = ['FLEET_NAMESPACE', 'fleet_commands', 'fleet_topics', 'start_fleet', 'stop_fleet',
-           'fleet_view_command', 'fleet_view_topics', 'run']
+__all__ = ['FLEET_NAMESPACE', 'GRID_PERIOD_STEPS', 'fleet_commands', 'fleet_topics',
+           'start_fleet', 'stop_fleet', 'fleet_view_command', 'fleet_view_topics',
+           'is_feeder_file', 'feeder_fleet_file', 'run']
+
+#: Control steps between the grid node's power-flow solves on a feeder (0.1 s at 1 ms).
+GRID_PERIOD_STEPS = 100
+
+
+def is_feeder_file(path) -> bool:
+    """Whether ``path`` is a feeder description (a mapping with ``feeder:`` at the top)
+    rather than a fleet file (an unreadable file is not: the fleet reader says why)."""
+    try:
+        data = read_yaml(path, ValueError)
+    except ValueError:
+        return False
+    return isinstance(data, dict) and 'feeder' in data and 'fleet' not in data
+
+
+def feeder_fleet_file(feeder_file, out) -> Path:
+    """Write the fleet file of a feeder to ``out``: every inverter's plant with its feeder
+    V_G bounds (``plant.vg_min`` / ``vg_max``), its grid ``kind: feeder``; ``out``.
+
+    Raises ``inv_feeder.feeder.FeederError`` (one line) for a bad feeder."""
+    # on demand: pandapower (about 3 s to import), only for a fleet on a feeder
+    import yaml
+    from inv_feeder.bounds import inverter_bounds
+    from inv_feeder.feeder import load_feeder
+    from inv_feeder.fleet_file import fleet_document
+    from inv_feeder.network import build
+    fn = build(load_feeder(feeder_file))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(f'# written by ./run up --fleet {feeder_file}: the fleet of feeder '
+                   f'{fn.feeder.name}, V_G bounds from its power flow\n'
+                   + yaml.safe_dump(fleet_document(fn, inverter_bounds(fn), on_feeder=True),
+                                    sort_keys=False))
+    return out
 
 
 def _val(v) -> str:
@@ -89,11 +134,14 @@ PROCESS_LAYOUTS = ('inverter', 'node')
 
 
 def fleet_commands(fleet, fleet_file, *, record=None, dispatcher_params=(),
-                   mode='realtime', view=None, processes='node') -> dict:
+                   mode='realtime', view=None, processes='node', feeder=None,
+                   grid_period: int = GRID_PERIOD_STEPS) -> dict:
     """Process key -> argv: per inverter ``<name>`` (``processes='inverter'``: its
     simulator, controller and admission composed in one process) or ``<name>/sim``,
     ``<name>/controller``, ``<name>/admission`` (``'node'``), then ``dispatcher``, and
-    with ``record`` the one ``recorder``."""
+    with ``record`` the one ``recorder``. With ``feeder`` (the feeder file of the fleet,
+    :func:`feeder_fleet_file`) also ``grid``, the grid node (a solve every ``grid_period``
+    steps), and the dispatcher's ``feeder``."""
     if processes not in PROCESS_LAYOUTS:
         raise ValueError(f'processes must be one of {", ".join(PROCESS_LAYOUTS)}, '
                          f'got {processes!r}')
@@ -112,7 +160,8 @@ def fleet_commands(fleet, fleet_file, *, record=None, dispatcher_params=(),
         # the simulator holds until every reader of its run is matched: controller,
         # admission and the dispatcher on measurement, and the one fleet recorder
         rec = 1 if record else 0
-        wait = {T.qualified(s.namespace, T.MEASUREMENT): 3 + rec,
+        grid_reader = 1 if feeder else 0          # the grid node reads every measurement
+        wait = {T.qualified(s.namespace, T.MEASUREMENT): 3 + rec + grid_reader,
                 T.qualified(s.namespace, T.COMMAND): 1 + rec}
         if record:
             for qn in T.suite_topics(s.namespace):
@@ -129,14 +178,24 @@ def fleet_commands(fleet, fleet_file, *, record=None, dispatcher_params=(),
             for k, argv in one.items():
                 cmds[f'{s.name}/{k}'] = argv
     py = sys.executable
+    dispatcher_params = list(dispatcher_params)
+    if feeder:
+        feeder = Path(feeder).resolve()
+        cmds['grid'] = [py, exe('inv_grid', 'grid_node'), '--ros-args',
+                        '-r', f'__ns:={T.FEEDER_NAMESPACE}', '-p', f'feeder:={feeder}',
+                        '-p', f'ts:={fleet.ts!r}', '-p', f'period_steps:={int(grid_period)}']
+        dispatcher_params.append(('feeder', str(feeder)))
     cmds['dispatcher'] = [py, exe('inv_fleet', 'dispatcher_node'), '--ros-args',
                           '-p', f'fleet_file:={Path(fleet_file).resolve()}',
                           *[x for k, v in dispatcher_params for x in ('-p', f'{k}:={_val(v)}')]]
     if view is not None:       # --view PORT: one view node for the whole fleet
-        cmds['view'] = fleet_view_command(fleet, view)
+        cmds['view'] = fleet_view_command(
+            fleet, view, feeder_topic=T.qualified(T.FEEDER_NAMESPACE, T.BUS_VOLTAGES)
+            if feeder else None)
     if record:
         rec_topics = {**fleet_topics(fleet), **(fleet_view_topics(fleet) if view is not None
-                                                 else {})}
+                                                 else {}),
+                      **(T.feeder_topics() if feeder else {})}
         tl = '[' + ','.join(f'"{t}:{ty}"' for t, ty in rec_topics.items()) + ']'
         cmds['recorder'] = [py, exe('inv_bag', 'recorder_node'), '--ros-args',
                             '-r', f'__ns:={FLEET_NAMESPACE}',
@@ -183,8 +242,23 @@ def run(args) -> int:
     """``./run up --fleet``: the fleet of ``args.fleet`` until a signal (``args``: parsed by
     :mod:`inv_bringup.up_cli`, ``args.domain`` resolved); the exit status."""
     from inv_fleet import FleetError, load_fleet   # the fleet's model: only for a fleet
+    state_file = Path(args.state) if args.state else state_path(FLEET_NAMESPACE)
+    fleet_file, feeder = args.fleet, None
+    if is_feeder_file(args.fleet):      # a fleet on a feeder: its fleet file, the grid node
+        # on demand: pandapower, only for a fleet on a feeder
+        from inv_feeder.feeder import FeederError
+        feeder = Path(args.fleet).resolve()
+        fleet_file = state_file.with_name(state_file.stem + '_feeder.fleet.yaml')
+        try:
+            feeder_fleet_file(feeder, fleet_file)
+        except FeederError as exc:
+            print(f'error: {exc}', file=sys.stderr)
+            return 2
+        print(f'feeder {args.fleet}: fleet file {fleet_file} (every plant with its feeder '
+              f'V_G bounds; V_G from the grid node, a solve every {GRID_PERIOD_STEPS} steps)',
+              flush=True)
     try:
-        fleet = load_fleet(args.fleet)
+        fleet = load_fleet(fleet_file)
     except FleetError as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2
@@ -195,7 +269,6 @@ def run(args) -> int:
         print(f'error: {exc}', file=sys.stderr)
         return 2
     print(keys_line + f'; the dispatcher signs with {dispatcher_key}', flush=True)
-    state_file = Path(args.state) if args.state else state_path(FLEET_NAMESPACE)
     other = owner_of(state_file)
     if other is not None:
         print(f'error: another fleet (pid {other["pid"]}, ROS domain {other["domain"]}) owns '
@@ -206,13 +279,15 @@ def run(args) -> int:
         record = None
         if args.record is not None:
             record = args.record or str(Path('bags') / time.strftime('fleet_%Y%m%dT%H%M%S.mcap'))
-        cmds = fleet_commands(fleet, args.fleet, record=record, view=args.view,
-                              processes=args.processes)
+        cmds = fleet_commands(fleet, fleet_file, record=record, view=args.view,
+                              processes=args.processes, feeder=feeder)
         if args.view is not None:      # the layout of this fleet: one tab per inverter
             from inv_view.layout import layout_json    # inv_view: only with --view
             layout = state_file.with_name(state_file.stem + '_layout.json')
             layout.parent.mkdir(parents=True, exist_ok=True)
-            layout.write_text(layout_json([s.namespace for s in fleet.inverters]))
+            layout.write_text(layout_json(
+                [s.namespace for s in fleet.inverters],
+                T.qualified(T.FEEDER_NAMESPACE, T.BUS_VOLTAGES) if feeder else None))
             print(f'live view: ws://127.0.0.1:{args.view}, layout {layout}', flush=True)
         print(f'ROS domain {domain} (reserved): starting fleet {fleet.name} '
               f'({len(fleet)} inverters, {len(cmds)} processes)', flush=True)
@@ -221,8 +296,10 @@ def run(args) -> int:
         return lambda: run_until_stopped(
             procs, stopping, state_file=state_file,
             state={'domain': domain, 'namespace': FLEET_NAMESPACE,
-                   'fleet': str(Path(args.fleet).resolve()), 'record': record},
-            banner=f'fleet up on ROS domain {domain}: {", ".join(fleet.names)} and the '
+                   'fleet': str(Path(fleet_file).resolve()), 'record': record,
+                   'feeder': str(feeder) if feeder else None},
+            banner=f'fleet up on ROS domain {domain}: {", ".join(fleet.names)}'
+                   f'{", the grid node" if feeder else ""} and the '
                    f'dispatcher{f", recording to {record}" if record else ""}\n  in another '
                    'terminal: ./run admit --fleet --p 1500 --q 0 --dry-run   (Ctrl-C here '
                    'stops the fleet)',

@@ -18,17 +18,20 @@ __all__ = ['fleet_document']
 
 
 def fleet_document(fn: FeederNetwork, bounds: InverterBounds, *, ts: float | None = None,
-                   plant: dict | None = None) -> dict:
+                   plant: dict | None = None, on_feeder: bool = False) -> dict:
     """``{'fleet': {...}}``: one inverter per feeder inverter, ``plant`` (common extra plant
     fields, e.g. r, l) with ``vg_min`` / ``vg_max`` from ``bounds``, and a constant grid at
-    the V_G of the loaded base case (no injection, loads at the profile's start)."""
+    the V_G of the loaded base case (no injection, loads at the profile's start); with
+    ``on_feeder`` the grid is ``kind: feeder`` (V_G from the grid node, that value until its
+    first)."""
     base = fn.inverter_vg(fn.solve(fn.injections(np.zeros((fn.inv_bus.size, 2)),
                                                  fn.feeder.loads.start)))[0]
     invs = []
     for name, lo, hi, vg in zip(bounds.names, bounds.vg_min, bounds.vg_max, base):
         invs.append({'name': name,
                      'plant': {**(plant or {}), 'vg_min': float(lo), 'vg_max': float(hi)},
-                     'grid': {'kind': 'constant', 'vg': float(vg)}})
+                     'grid': {'kind': 'feeder' if on_feeder else 'constant',
+                              'vg': float(vg)}})
     top = {'name': fn.feeder.name, 'inverters': invs}
     if ts is not None:
         top['ts'] = float(ts)

@@ -408,7 +408,7 @@ class SimNode(Node):
                 and self.sim.grid.fed(pend[3] + 1):
             self._pending = None
             self._awaiting = False
-            self._publish_truth(self.sim.apply(pend[0], pend[1]), pend[2])
+            self._publish_truth(self.sim.apply(pend[0], pend[1], pend[2]))
             self._advance()
 
     @property
