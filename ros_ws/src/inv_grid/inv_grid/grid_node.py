@@ -4,8 +4,10 @@ Parameters: ``feeder`` (the feeder YAML, docs/feeder.md), ``period_steps`` (M: a
 M control steps; 100 = the default grid period 0.1 s at ts = 1 ms), ``rate`` (the declared
 ``grid.rate``, V/s: V_G moves by at most ``rate x ts`` per step between solves).
 
-Lockstep. The node counts steps: for step ``k`` it waits for the measurement of step ``k``
-of every inverter of the feeder (``/<name>/measurement``), then calls
+The node counts steps: from the first step every inverter reported (0 in lockstep), for
+step ``k`` it waits for the measurement of step ``k`` of every inverter of the feeder
+(``/<name>/measurement``; a step some inverter's measurement was lost for, seen by a later
+one arriving, is skipped and counted), then calls
 ``FeederGrid.step(k, P_Q)`` (a solve when ``k % M == 0``) and publishes, per inverter,
 ``/<name>/grid_vg`` (``inv_interfaces/Measurement``: ``step`` k, ``ts``, ``p``, ``q`` the
 inverter's P, Q the grid used, ``vg`` its V_G for step k + 1; the other fields 0), and at
@@ -76,6 +78,8 @@ class GridNode(Node):
         self.names = fn.feeder.names
         self.ts = float(v['ts'])
         self.next_step = 0
+        self.started = False
+        self.skipped_steps = 0            # steps some inverter's measurement never came for
         self._latest = {n: {} for n in self.names}     # name -> {step: (p, q)}
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
@@ -105,9 +109,28 @@ class GridNode(Node):
         k = int(msg.step)
         if k < self.next_step or not (math.isfinite(msg.p) and math.isfinite(msg.q)):
             return
-        self._latest[name][k] = (float(msg.p), float(msg.q))
-        while all(self.next_step in self._latest[n] for n in self.names):
-            self._advance(self.next_step)
+        latest = self._latest
+        latest[name][k] = (float(msg.p), float(msg.q))
+        if not self.started:
+            # the first step every inverter reported (0 in lockstep, where the simulators
+            # wait for the grid; in real time they may have stepped before it subscribed)
+            if not all(latest[n] for n in self.names):
+                return
+            self.started = True
+            self.next_step = max(min(latest[n]) for n in self.names)
+        while True:
+            k = self.next_step
+            if all(k in latest[n] for n in self.names):
+                self._advance(k)
+            elif any(k not in latest[n] and latest[n] and max(latest[n]) > k
+                     for n in self.names):
+                # an inverter's step k was lost (it reported a later one): skip the step
+                self.skipped_steps += 1
+                for n in self.names:
+                    latest[n].pop(k, None)
+                self.next_step = k + 1
+            else:
+                return
 
     def _advance(self, k: int) -> None:
         pq = [self._latest[n].pop(k) for n in self.names]
@@ -139,6 +162,7 @@ class GridNode(Node):
         st.hardware_id = self.fn.feeder.name
         st.message = (f'{d["solves"]} solves, mean {1e3 * d["solve_mean_s"]:.3f} ms, '
                       f'max {1e3 * d["solve_max_s"]:.3f} ms')
+        d['skipped_steps'] = self.skipped_steps
         st.values = [KeyValue(key=k, value=f'{val:g}') for k, val in d.items()]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
