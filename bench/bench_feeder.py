@@ -1,6 +1,6 @@
 """Benchmark of the feeder (issue 24, item 6), ROS-free.
 
-Run: ``./run bench feeder [--n 6 12 24] [--grid 41]`` (``./run exec python bench/bench_feeder.py``).
+Run: ``./run bench feeder [--n 6 12 24] [--grid 41] [--repeat 3]`` (``./run exec python bench/bench_feeder.py``).
 
 1. Power flows per second on CIGRE LV: this package's Z-bus fixed point
    (:meth:`inv_feeder.network.FeederNetwork.solve`, one scenario and a batch of 1000) and
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import os
 import time
 from pathlib import Path
 
@@ -101,8 +102,23 @@ def solves(fn):
     print(f'| pandapower runpp (Newton-Raphson) | {pp_t * 1e3:.1f} ms | {1 / pp_t:.1f} |')
 
 
-def dispatch_time(ns):
-    print('\n2. dispatch time against N (CIGRE LV, from rest; wall s, loaded machine)')
+def _load() -> str:
+    return 'load average ' + ', '.join(f'{x:.2f}' for x in os.getloadavg())
+
+
+def _timed(repeat, fn):
+    """(the last answer, median and range of its compute_time_s over ``repeat`` runs);
+    every run must decide the same."""
+    runs = [fn() for _ in range(max(1, repeat))]
+    assert all(r.total == runs[0].total and r.reason == runs[0].reason for r in runs), \
+        'a repeated dispatch decided differently'
+    t = sorted(r.compute_time_s for r in runs)
+    return runs[-1], t[len(t) // 2], (t[0], t[-1])
+
+
+def dispatch_time(ns, repeat=3):
+    print(f'\n2. dispatch time against N (CIGRE LV, from rest; wall s, median of {repeat} runs '
+          f'[min-max]; {_load()})')
     print('| N | bounds | feeder dispatch of 2 % capacity | achievable | full capacity '
           '(bisection) | reached | binding at the request |\n|---|---|---|---|---|---|---|')
     for n in ns:
@@ -112,13 +128,16 @@ def dispatch_time(ns):
         tb = time.perf_counter() - t0
         cert = _certified(_model(fn, b), n, list(fn.feeder.names))
         cap = float(fn.p_box[:, 1].sum())
-        d1 = feeder_dispatch(fn, cert, (0.02 * cap, 0.0), (0.0, 0.0))
-        d2 = feeder_dispatch(fn, cert, (cap, 0.0), (0.0, 0.0), bisect_steps=8)
+        d1, t1, r1 = _timed(repeat, lambda: feeder_dispatch(fn, cert, (0.02 * cap, 0.0),
+                                                            (0.0, 0.0)))
+        d2, t2, r2 = _timed(repeat, lambda: feeder_dispatch(fn, cert, (cap, 0.0), (0.0, 0.0),
+                                                            bisect_steps=8))
         why = d2.reason.split('binding: ')[-1]
         why = why[:80] + ('...' if len(why) > 80 else '')
-        print(f'| {n} | {tb * 1e3:.1f} ms | {d1.compute_time_s:.3f} s | {d1.achievable} | '
-              f'{d2.compute_time_s:.3f} s | {d2.total[0]:.0f} W ({100 * d2.alpha:.0f} %) | '
-              f'{why} |')
+        print(f'| {n} | {tb * 1e3:.1f} ms | {t1:.3f} s [{r1[0]:.3f}-{r1[1]:.3f}] | '
+              f'{d1.achievable} | {t2:.3f} s [{r2[0]:.3f}-{r2[1]:.3f}] | {d2.total[0]:.0f} W '
+              f'({100 * d2.alpha:.0f} %) | {why} |')
+    print(f'({_load()} after the table)')
 
 
 def admitted(fn, grid_n):
@@ -167,10 +186,12 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--n', type=int, nargs='+', default=[6, 12, 24])
     ap.add_argument('--grid', type=int, default=41, help='points per axis of the domain')
+    ap.add_argument('--repeat', type=int, default=3, help='runs of each timed dispatch')
     args = ap.parse_args(argv)
+    print(time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime()), _load())
     fn = _feeder(6)
     solves(fn)
-    dispatch_time(args.n)
+    dispatch_time(args.n, args.repeat)
     admitted(fn, args.grid)
     admitted(build(parse_feeder(yaml.safe_load(KERBER.read_text()))), args.grid)
     deliverable(fn)
