@@ -148,17 +148,17 @@ def test_margins_are_bit_identical():
         assert np.array_equal(a, b), f'margins differ ({kw}): {np.max(np.abs(a - b))} V'
 
 
-REQUESTS = [               # (states: 'rest' or a seed, total W, var)
-    ('rest', (2000.0, 0.0)),          # achievable
-    ('rest', (48000.0, 0.0)),         # full capacity: the bisection
-    ('rest', (9000.0, -1500.0)),
-    (5, (20000.0, -4000.0)),          # from states away from rest
+REQUESTS = [               # (inverters, states: 'rest' or a seed, total W, var)
+    (8, 'rest', (2000.0, 0.0)),          # achievable
+    (8, 'rest', (64000.0, 0.0)),         # full capacity: the bisection
+    (8, 'rest', (9000.0, -1500.0)),
+    (8, 5, (20000.0, -4000.0)),          # from states away from rest
+    (24, 'rest', (192000.0, 0.0)),       # the bench's case: 24 inverters, full capacity
 ]
 
 
-@pytest.mark.parametrize('states, total', REQUESTS)
-def test_dispatch_decides_as_the_plain_search(states, total, monkeypatch):
-    n = 8
+@pytest.mark.parametrize('n, states, total', REQUESTS)
+def test_dispatch_decides_as_the_plain_search(n, states, total, monkeypatch):
     units = _units(n)
     x0s = (np.zeros((n, 2)) if states == 'rest' else np.column_stack(
         [np.random.default_rng(states).uniform(0, 4000, n),
@@ -176,5 +176,7 @@ def test_dispatch_decides_as_the_plain_search(states, total, monkeypatch):
     assert a.min_margin == b.min_margin or (np.isnan(a.min_margin) and np.isnan(b.min_margin))
     # the skipped starts are work not done twice (from rest), never work added
     assert a.iterations <= b.iterations, (a.iterations, b.iterations)
+    if total[0] >= 8000.0 * n:
+        assert not b.achievable and 0.0 < b.alpha < 1.0, 'the full capacity took no bisection'
     if states == 'rest' and not b.achievable:
         assert a.iterations < b.iterations, 'a repeated start from rest was not skipped'
