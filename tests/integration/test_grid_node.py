@@ -94,8 +94,49 @@ def test_grid_node_publishes_the_power_flow_vg(ros_context):
         assert b.band_min_pu <= b.lowest_pu <= b.highest_pu <= b.band_max_pu, b
     assert [b.solve for b in buses] == [1, 2, 3]
     st = diags[-1].status[0]
-    assert st.name == '/feeder/grid: power flow' and {kv.key for kv in st.values} >= {
-        'solves', 'solve_mean_s', 'solve_max_s'}, st
+    vals = {kv.key: kv.value for kv in st.values}
+    assert st.name == '/feeder/grid: power flow' and set(vals) >= {
+        'solves', 'solve_mean_s', 'solve_max_s', 'skipped_steps', 'lag_steps'}, st
+    assert vals['skipped_steps'] == '0' and vals['lag_steps'] == '0', vals
+
+
+def test_grid_node_starts_late_and_skips_a_lost_step(ros_context):
+    """Real time: the simulators may step before the grid node subscribes (it starts at the
+    first step every inverter reported) and a measurement may be lost (the step is skipped
+    and counted, not waited for)."""
+    node = GridNode(context=ros_context, parameter_overrides=[
+        Parameter('feeder', value=str(FEEDER)), Parameter('period_steps', value=M)])
+    names = node.names
+    peer = rclpy.create_node('fake_fleet', context=ros_context)
+    pubs = {n: peer.create_publisher(Measurement, f'/{n}/measurement', RELIABLE) for n in names}
+    got = []
+    peer.create_subscription(Measurement, f'/{names[1]}/grid_vg', got.append, RELIABLE)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(node)
+    ex.add_node(peer)
+    spin = SpinThread(ex)
+    spin.start()
+    first = {n: 3 + i for i, n in enumerate(names)}      # inv1 from step 3, ..., inv6 from 8
+    try:
+        assert wait_until(lambda: all(p.get_subscription_count() >= 1 for p in pubs.values())
+                          and len(peer.get_publishers_info_by_topic(
+                              f'/{names[1]}/grid_vg')) >= 1), 'the grid node did not connect'
+        for k in range(20):
+            for n, (p, q) in zip(names, _pq(k, len(names))):
+                if k < first[n] or (n == names[0] and k == 12):      # inv1's step 12 lost
+                    continue
+                m = Measurement()
+                m.step, m.ts, m.p, m.q, m.vg = k, 1e-3, float(p), float(q), 110.0
+                pubs[n].publish(m)
+        assert wait_until(lambda: len(got) == 11), f'{[m.step for m in got]}'
+    finally:
+        spin.stop()
+        ex.shutdown()
+        peer.destroy_node()
+        node.destroy_node()
+    start = max(first.values())
+    assert [m.step for m in got] == [k for k in range(start, 20) if k != 12]
+    assert node.skipped_steps == 1 and node.grid.solves == 2       # the first, then step 10
 
 
 EXE = Path(__file__).resolve().parents[2] / 'ros_ws/install/lib/inv_grid/grid_node'

@@ -14,7 +14,8 @@ inverter's P, Q the grid used, ``vg`` its V_G for step k + 1; the other fields 0
 each solve every bus voltage on ``bus_voltages`` (``inv_interfaces/BusVoltages``: bus
 names, pu and V, the band and the extremes; :meth:`FeederGrid.bus_report`). Once a second
 ``/diagnostics`` (``<namespace>/grid: power flow``): solves, mean and largest solve time,
-the extreme bus voltages of the last solve.
+the extreme bus voltages of the last solve, the steps skipped and the lag (steps between
+the newest measurement and the next step to publish).
 
 A simulator with ``grid.kind: feeder`` takes ``grid_vg`` of step k as its V_G of step
 k + 1 and, in lockstep, waits for it as for its command.
@@ -36,6 +37,7 @@ from inv_feeder.feeder_grid import FeederGrid
 from inv_feeder.network import build
 from inv_interfaces.msg import BusVoltage, BusVoltages, Measurement
 from inv_ros import topics
+from inv_ros.cdr import MEASUREMENT
 from inv_ros.guard import guarded
 from inv_ros.nodemain import run_node
 from inv_ros.rosparam import declare
@@ -80,16 +82,19 @@ class GridNode(Node):
         self.next_step = 0
         self.started = False
         self.skipped_steps = 0            # steps some inverter's measurement never came for
+        self.newest_step = -1             # the newest step any inverter reported
         self._latest = {n: {} for n in self.names}     # name -> {step: (p, q)}
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
         self._pubs = {}
+        # per-step traffic as CDR bytes (inv_ros.cdr): rclpy's own (de)serialisation of
+        # 2 N messages a step would cost more than the power flow
         for n in self.names:
             ns = '/' + n
             self.create_subscription(
                 Measurement, topics.qualified(ns, topics.MEASUREMENT),
-                guarded(self, f'measurement of {n}', lambda m, n=n: self._on_measurement(n, m)),
-                qos)
+                guarded(self, f'measurement of {n}', lambda d, n=n: self._on_measurement(n, d)),
+                qos, raw=True)
             self._pubs[n] = self.create_publisher(Measurement, topics.qualified(ns, GRID_VG),
                                                   qos)
         self._pub_bus = self.create_publisher(BusVoltages, BUS_VOLTAGES, qos)
@@ -105,12 +110,15 @@ class GridNode(Node):
             + ', '.join(f'{n} {lo:.2f}-{hi:.2f} V' for n, lo, hi in
                         zip(self.names, self.bounds.vg_min, self.bounds.vg_max)))
 
-    def _on_measurement(self, name: str, msg) -> None:
-        k = int(msg.step)
-        if k < self.next_step or not (math.isfinite(msg.p) and math.isfinite(msg.q)):
+    def _on_measurement(self, name: str, data: bytes) -> None:
+        _stamp, _frame, v, _ = MEASUREMENT.decode(data)
+        k, p, q = int(v[0]), float(v[3]), float(v[4])
+        if k < self.next_step or not (math.isfinite(p) and math.isfinite(q)):
             return
         latest = self._latest
-        latest[name][k] = (float(msg.p), float(msg.q))
+        latest[name][k] = (p, q)
+        if k > self.newest_step:
+            self.newest_step = k
         if not self.started:
             # the first step every inverter reported (0 in lockstep, where the simulators
             # wait for the grid; in real time they may have stepped before it subscribed)
@@ -139,17 +147,14 @@ class GridNode(Node):
                 del self._latest[n][stale]
         solves = self.grid.solves
         vg = self.grid.step(k, pq)
-        stamp = self.get_clock().now().to_msg()
+        now = self.get_clock().now()
+        stamp_ns = now.nanoseconds
         for n, (p, q), x in zip(self.names, pq, vg):
-            m = Measurement()
-            m.header.stamp = stamp
-            m.step = k
-            m.ts = self.ts
-            m.p, m.q, m.vg = p, q, float(x)
-            self._pubs[n].publish(m)
+            self._pubs[n].publish(MEASUREMENT.encode(
+                stamp_ns, b'', (k, 0, self.ts, p, q, float(x), 0.0, 0.0, 0.0)))
         if self.grid.solves != solves:
             msg = bus_voltages_msg(self.grid.bus_report(), self.fn.feeder.name)
-            msg.header.stamp = stamp
+            msg.header.stamp = now.to_msg()
             self._pub_bus.publish(msg)
             self.bus_voltages_published += 1
         self.next_step = k + 1
@@ -163,6 +168,9 @@ class GridNode(Node):
         st.message = (f'{d["solves"]} solves, mean {1e3 * d["solve_mean_s"]:.3f} ms, '
                       f'max {1e3 * d["solve_max_s"]:.3f} ms')
         d['skipped_steps'] = self.skipped_steps
+        # steps between the newest any inverter reported and the next one to publish (in
+        # lockstep at most 1; in real time how far V_G lags the injections)
+        d['lag_steps'] = max(self.newest_step - self.next_step + 1, 0)
         st.values = [KeyValue(key=k, value=f'{val:g}') for k, val in d.items()]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
