@@ -47,7 +47,8 @@ def parser() -> argparse.ArgumentParser:
     what = ap.add_mutually_exclusive_group()      # what runs; default: one simulated suite
     what.add_argument('--fleet', default=None, metavar='FLEET.yaml',
                       help='a fleet: every inverter of the fleet file its own suite, the '
-                           'dispatcher and one recorder (docs/fleet.md)')
+                           'dispatcher and one recorder (docs/fleet.md); a feeder file: its '
+                           'fleet, the grid node in the loop (docs/feeder.md)')
     what.add_argument('--device', default=None, type=device_up.parse_device,
                       metavar='HOST:PORT',
                       help='a SunSpec inverter over Modbus TCP (e.g. 127.0.0.1:1502 of ./run '
