@@ -16,12 +16,11 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from std_msgs.msg import Float64MultiArray  # noqa: E402
 from inv_feeder.feeder import load_feeder  # noqa: E402
 from inv_feeder.feeder_grid import FeederGrid  # noqa: E402
 from inv_feeder.network import build  # noqa: E402
 from inv_grid.grid_node import GridNode  # noqa: E402
-from inv_interfaces.msg import Measurement  # noqa: E402
+from inv_interfaces.msg import BusVoltages, Measurement  # noqa: E402
 from inv_ros.spin import SpinThread  # noqa: E402
 
 FEEDER = Path(__file__).resolve().parents[2] / 'ros_ws/src/inv_feeder/feeders/cigre_lv.yaml'
@@ -49,7 +48,7 @@ def test_grid_node_publishes_the_power_flow_vg(ros_context):
     for n in names:
         peer.create_subscription(Measurement, f'/{n}/grid_vg', got[n].append, RELIABLE)
     buses, diags = [], []
-    peer.create_subscription(Float64MultiArray, '/feeder/bus_vm', buses.append, RELIABLE)
+    peer.create_subscription(BusVoltages, '/feeder/bus_voltages', buses.append, RELIABLE)
     peer.create_subscription(DiagnosticArray, '/diagnostics', diags.append, RELIABLE)
     ex = SingleThreadedExecutor(context=ros_context)
     ex.add_node(node)
@@ -74,16 +73,70 @@ def test_grid_node_publishes_the_power_flow_vg(ros_context):
         peer.destroy_node()
         node.destroy_node()
     ref = FeederGrid(build(load_feeder(FEEDER)), M, 1e-3, RATE)
-    want = np.array([ref.step(k, _pq(k, len(names))) for k in range(STEPS)])
+    want, reports = [], []
+    for k in range(STEPS):
+        want.append(ref.step(k, _pq(k, len(names))))
+        if k % M == 0:
+            reports.append(ref.bus_report())
+    want = np.array(want)
     have = np.array([[m.vg for m in got[n]] for n in names]).T
     assert [m.step for m in got[names[0]]] == list(range(STEPS))
     assert np.array_equal(have, want), np.abs(have - want).max()
     # inv1's step at 12 moves inv2's V_G after the solve at 20, by at most rate x ts a step
     assert have[25, 1] > have[15, 1] and np.abs(np.diff(have, axis=0)).max() <= RATE * 1e-3 + 1e-12
-    assert len(buses) == STEPS // M and len(buses[0].data) == node.fn.n
+    # every bus at every solve, named, as the ROS-free grid computes it
+    assert [b.step for b in buses] == [r.step for r in reports] == list(range(0, STEPS, M))
+    for b, r in zip(buses, reports):
+        assert len(b.buses) == node.fn.n and [x.name for x in b.buses] == list(r.names)
+        assert np.array_equal([x.vm_pu for x in b.buses], r.vm_pu), b.step
+        assert (b.lowest_bus, b.lowest_pu, b.highest_bus, b.highest_pu) == (*r.lowest,
+                                                                            *r.highest)
+        assert b.band_min_pu <= b.lowest_pu <= b.highest_pu <= b.band_max_pu, b
+    assert [b.solve for b in buses] == [1, 2, 3]
     st = diags[-1].status[0]
-    assert st.name == '/feeder/grid: power flow' and {kv.key for kv in st.values} >= {
-        'solves', 'solve_mean_s', 'solve_max_s'}, st
+    vals = {kv.key: kv.value for kv in st.values}
+    assert st.name == '/feeder/grid: power flow' and set(vals) >= {
+        'solves', 'solve_mean_s', 'solve_max_s', 'skipped_steps', 'lag_steps'}, st
+    assert vals['skipped_steps'] == '0' and vals['lag_steps'] == '0', vals
+
+
+def test_grid_node_starts_late_and_skips_a_lost_step(ros_context):
+    """Real time: the simulators may step before the grid node subscribes (it starts at the
+    first step every inverter reported) and a measurement may be lost (the step is skipped
+    and counted, not waited for)."""
+    node = GridNode(context=ros_context, parameter_overrides=[
+        Parameter('feeder', value=str(FEEDER)), Parameter('period_steps', value=M)])
+    names = node.names
+    peer = rclpy.create_node('fake_fleet', context=ros_context)
+    pubs = {n: peer.create_publisher(Measurement, f'/{n}/measurement', RELIABLE) for n in names}
+    got = []
+    peer.create_subscription(Measurement, f'/{names[1]}/grid_vg', got.append, RELIABLE)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(node)
+    ex.add_node(peer)
+    spin = SpinThread(ex)
+    spin.start()
+    first = {n: 3 + i for i, n in enumerate(names)}      # inv1 from step 3, ..., inv6 from 8
+    try:
+        assert wait_until(lambda: all(p.get_subscription_count() >= 1 for p in pubs.values())
+                          and len(peer.get_publishers_info_by_topic(
+                              f'/{names[1]}/grid_vg')) >= 1), 'the grid node did not connect'
+        for k in range(20):
+            for n, (p, q) in zip(names, _pq(k, len(names))):
+                if k < first[n] or (n == names[0] and k == 12):      # inv1's step 12 lost
+                    continue
+                m = Measurement()
+                m.step, m.ts, m.p, m.q, m.vg = k, 1e-3, float(p), float(q), 110.0
+                pubs[n].publish(m)
+        assert wait_until(lambda: len(got) == 11), f'{[m.step for m in got]}'
+    finally:
+        spin.stop()
+        ex.shutdown()
+        peer.destroy_node()
+        node.destroy_node()
+    start = max(first.values())
+    assert [m.step for m in got] == [k for k in range(start, 20) if k != 12]
+    assert node.skipped_steps == 1 and node.grid.solves == 2       # the first, then step 10
 
 
 EXE = Path(__file__).resolve().parents[2] / 'ros_ws/install/lib/inv_grid/grid_node'
