@@ -115,6 +115,12 @@ class Certificate:
     delay : int
         Periods of computation delay of the loop proved (0: the command of step k
         acts over step k).
+    window : tuple or None
+        A device's write window (:mod:`inv_certificate.window`): ``(steps, x, reference,
+        quantisation)``, admitted for a switch at any of the ``steps + 1`` control periods
+        after the measured state ``x`` (W, var; known within ``quantisation``) under
+        ``reference``; ``x0 +- x0_box`` is the box of those states. None: the switch step is
+        known exactly (the state at it is ``x0``).
     """
 
     admitted: bool
@@ -147,6 +153,7 @@ class Certificate:
     margin: float = EPS
     uncertainty: tuple | None = None
     delay: int = 0
+    window: tuple | None = None
 
     def to_dict(self) -> dict:
         """Plain JSON-serialisable dict (lists, floats, str, bool, None).
@@ -168,7 +175,7 @@ def _nominal(name, v) -> bool:
     """True for a model field at the nominal model's value (left out of a dict)."""
     if name == 'delay':
         return v == 0
-    return name in ('uncertainty', 'plant') and v is None
+    return name in ('uncertainty', 'plant', 'window') and v is None
 
 
 def _plain(v):
