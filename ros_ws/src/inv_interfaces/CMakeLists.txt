@@ -21,6 +21,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/DecisionRow.msg"
   "msg/DecisionTable.msg"
   "msg/Share.msg"
+  "msg/WriteWindow.msg"
   "srv/RequestSetpoint.srv"
   "srv/RequestFleet.srv"
   "srv/ReserveSetpoint.srv"

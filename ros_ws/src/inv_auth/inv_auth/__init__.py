@@ -24,6 +24,7 @@ from inv_auth.node_auth import AdmissionAuth, ControllerAuth
 from inv_auth.noncestore import NonceStore
 from inv_auth.sequence import SequenceCounter
 from inv_auth.signed import (FLEET_REQUEST, REQUEST, RESERVATION, SETPOINT, SETPOINT_MODEL,
+                             SETPOINT_WINDOW,
                              Field,
                              FleetRequestFields, Layout, RequestFields, ReservationFields,
                              SetpointFields, Signed, read_fields, sign, sign_message,
@@ -36,7 +37,7 @@ __all__ = [
     'key_id', 'load_private_key', 'load_public_key', 'load_trusted_keys',
     'ENV_KEYS_DIR', 'ENV_OPERATOR_KEY', 'ENV_ADMISSION_KEY', 'ENV_ADMISSION_PUB', 'ENV_TRUSTED_DIR',
     'EncodingError', 'Refusal', 'REFUSAL_CODES', 'NonceStore', 'SequenceCounter',
-    'Field', 'Layout', 'REQUEST', 'SETPOINT', 'SETPOINT_MODEL', 'RESERVATION', 'FLEET_REQUEST',
+    'Field', 'Layout', 'REQUEST', 'SETPOINT', 'SETPOINT_MODEL', 'SETPOINT_WINDOW', 'RESERVATION', 'FLEET_REQUEST',
     'RequestFields', 'SetpointFields', 'ReservationFields', 'FleetRequestFields', 'Signed',
     'signed_bytes', 'sign', 'read_fields', 'write_signature', 'sign_message',
     'NonceVerifier', 'SetpointVerifier', 'AdmissionAuth', 'ControllerAuth',

@@ -39,7 +39,12 @@ no delay is signed with :data:`SETPOINT` (version 1, the bytes recorded before t
 fields: a version-1 signature means the nominal model), any other model with
 :data:`SETPOINT_MODEL` (version 2: the same rows, then the box and the delay). The version
 is in the bytes, so a signature over one is never valid for the other: a setpoint whose
-model was changed in transit (box added, dropped or altered) does not verify.
+model was changed in transit (box added, dropped or altered) does not verify. A setpoint
+certified over a device's write window (``Certificate.has_window``: the switch at any of
+``window_steps + 1`` control periods, :mod:`inv_certificate.window`) is signed with
+:data:`SETPOINT_WINDOW` (version 3: :data:`SETPOINT_MODEL`'s rows, then ``window_steps``):
+the driver refuses a certificate whose window is shorter than the one it measures, so the
+window is signed; a window added, dropped or shortened in transit does not verify.
 
 The tables (``REQUEST``, ``SETPOINT``, ``RESERVATION``, ``FLEET_REQUEST``) are the
 byte layouts: changing a row changes the bytes, which ``tests/unit/
@@ -61,7 +66,7 @@ from inv_auth.wire import Encoder, EncodingError, as_bytes
 
 __all__ = ['Field', 'Layout', 'NONCE_MIN', 'NONCE_MAX', 'PARAM_ORDER', 'SIGNED_OPS',
            'RequestFields', 'SetpointFields', 'ReservationFields', 'FleetRequestFields',
-           'REQUEST', 'SETPOINT', 'SETPOINT_MODEL', 'RESERVATION', 'FLEET_REQUEST', 'Signed',
+           'REQUEST', 'SETPOINT', 'SETPOINT_MODEL', 'SETPOINT_WINDOW', 'RESERVATION', 'FLEET_REQUEST', 'Signed',
            'normalise_namespace', 'param_values', 'signed_bytes', 'sign', 'read_fields',
            'write_signature', 'sign_message']
 
@@ -187,6 +192,13 @@ def _setpoint_delay(msg) -> int:
     return int(getattr(msg.certificate, 'delay', 0))
 
 
+def _setpoint_window(msg) -> int | None:
+    """The write window (periods) a Setpoint's certificate covers; None: none (the exact
+    switch step; absent: recorded before the field)."""
+    c = msg.certificate
+    return int(c.window_steps) if bool(getattr(c, 'has_window', False)) else None
+
+
 # ------------------------------------------------------------------------- the tables
 REQUEST = Layout('request', b'INV-SUITE/REQUEST-SETPOINT', 1, (
     Field('namespace', 'str', 'target_namespace', 'envelope'),
@@ -222,6 +234,12 @@ SETPOINT = Layout('setpoint', b'INV-SUITE/SETPOINT', 1, (
 SETPOINT_MODEL = Layout('setpoint', b'INV-SUITE/SETPOINT', 2, SETPOINT.fields + (
     Field('uncertainty', 'box', _setpoint_box),
     Field('delay', 'u8', _setpoint_delay),
+), freshness='sequence', trust=SETPOINT.trust)
+
+#: A setpoint certified over a device's write window: :data:`SETPOINT_MODEL`'s rows, then
+#: the window (periods; module docstring).
+SETPOINT_WINDOW = Layout('setpoint', b'INV-SUITE/SETPOINT', 3, SETPOINT_MODEL.fields + (
+    Field('window', 'u32', _setpoint_window),
 ), freshness='sequence', trust=SETPOINT.trust)
 
 RESERVATION = Layout('reservation', b'INV-SUITE/RESERVE-SETPOINT', 2, (
@@ -315,9 +333,13 @@ class SetpointFields:
         None)`` (ohm, H, rad/s); None: the nominal ``params`` exactly.
     delay : int
         Periods of computation delay of the loop proved (u8; 0: none).
+    window : int or None
+        The device write window the certificate covers, control periods (u32); None: the
+        exact switch step.
 
-    ``layout`` is :data:`SETPOINT` for the nominal model (None, 0) and
-    :data:`SETPOINT_MODEL` otherwise; :data:`SETPOINT` at class level (the rows they share
+    ``layout`` is :data:`SETPOINT` for the nominal model (None, 0) without a window,
+    :data:`SETPOINT_MODEL` for another model without a window, :data:`SETPOINT_WINDOW`
+    with one; :data:`SETPOINT` at class level (the rows they share
     and the reading of a message, which reads the model fields too).
     """
 
@@ -339,11 +361,14 @@ class SetpointFields:
     stamp_ns: int | None = None
     uncertainty: tuple | None = None
     delay: int = 0
+    window: int | None = None
 
     @property
     def signed_layout(self) -> Layout:
-        """The table these fields are signed with: :data:`SETPOINT` for the nominal model,
-        :data:`SETPOINT_MODEL` otherwise."""
+        """The table these fields are signed with: :data:`SETPOINT_WINDOW` with a window,
+        else :data:`SETPOINT` for the nominal model, :data:`SETPOINT_MODEL` otherwise."""
+        if self.window is not None:
+            return SETPOINT_WINDOW
         return SETPOINT if self.uncertainty is None and not self.delay else SETPOINT_MODEL
 
     @classmethod
@@ -405,7 +430,7 @@ def _layout_of(fields) -> Layout:
 
 def _read_layout(fields_type) -> Layout:
     """Every row a ``fields_type`` is read with (a setpoint: the model rows too)."""
-    return SETPOINT_MODEL if fields_type is SetpointFields else fields_type.layout
+    return SETPOINT_WINDOW if fields_type is SetpointFields else fields_type.layout
 
 
 for _cls in (RequestFields, SetpointFields, ReservationFields, FleetRequestFields):
@@ -530,7 +555,8 @@ def sign(key: ed25519.Ed25519PrivateKey, fields, *, counter=None,
             fill.update(params=param_values(fields.params),
                         segments=tuple((s, tuple(v)) for s, v in fields.segments),
                         gain=tuple(fields.gain), request_nonce=as_bytes(fields.request_nonce),
-                        uncertainty=_box_of(fields.uncertainty), delay=int(fields.delay))
+                        uncertainty=_box_of(fields.uncertainty), delay=int(fields.delay),
+                        window=None if fields.window is None else int(fields.window))
         except (TypeError, KeyError, ValueError) as exc:
             raise EncodingError(f'{layout.what} fields cannot be encoded: {exc}') from None
     f = replace(fields, **fill)

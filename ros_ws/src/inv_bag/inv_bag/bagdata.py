@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from inv_auth.signed import SETPOINT_MODEL, SetpointFields, read_fields
+from inv_auth.signed import SETPOINT_WINDOW, SetpointFields, read_fields
 from inv_bag.compat import (OldLayoutError, canonical_topic, certificate_view,
                             decision_scheduled, layout_note, setpoint_x_ref)
 from inv_bag.split_bag import bag_files
@@ -87,7 +87,7 @@ def _setpoint_auth(m):
     if not hasattr(m, 'signature'):
         return None
     f = read_fields(SetpointFields, m)
-    return {**{n: getattr(f, n) for n in SETPOINT_MODEL.names()}, 'key_id': m.key_id,
+    return {**{n: getattr(f, n) for n in SETPOINT_WINDOW.names()}, 'key_id': m.key_id,
             'signature': bytes(m.signature)}
 
 

@@ -47,3 +47,11 @@ float64[6] uncertainty      # plant box proved [r_lo, r_hi ohm, l_lo, l_hi H, om
 uint8 delay                 # periods of computation delay of the loop proved (0: none)
 float64[3] witness_plant    # [R ohm, L H, omega rad/s] of the true plant the witness runs on;
                             # all NaN or all 0: the nominal plant
+bool has_window             # a device's write window (inv_certificate.window): admitted for a switch
+                            # at any of the window_steps + 1 control periods after the measured state
+                            # window_x; x0 +- x0_box is the box of those states. false (absent:
+                            # recorded before the field): the switch step is known exactly
+uint32 window_steps         # W, control periods
+float64[2] window_x         # the measured state the window starts from [P W, Q var]
+float64[2] window_reference # the reference in force until the switch [P W, Q var]
+float64[2] window_quantisation  # half widths [W, var] of the measurement error of window_x

@@ -16,7 +16,9 @@ None <-> -1, ``time``/``grid_step`` None <-> NaN, ``witness`` None <->
 ``multipliers`` None <-> empty arrays; the model proved: ``uncertainty`` None <-> six NaN
 (``((r_lo, r_hi), (l_lo, l_hi), omega band)``, omega None <-> its two entries NaN),
 ``delay`` as is, ``Witness.plant`` None <-> ``witness_plant`` three NaN. A message recorded
-before these fields (no attribute) is the nominal model.
+before these fields (no attribute) is the nominal model. A device's write window
+(``Certificate.window``, ``(steps, x, reference, quantisation)``) None <-> ``has_window``
+False (absent: recorded before it, the exact switch step).
 """
 
 from __future__ import annotations
@@ -28,7 +30,8 @@ from inv_certificate import PlantUncertainty
 from inv_certificate.certificate import Binding, Certificate, LEGACY_EPS, Witness
 
 __all__ = ['refusal_fields', 'certificate_to_msg', 'certificate_from_msg', 'certificate_ref',
-           'params_to_msg', 'params_from_msg', 'uncertainty_from_msg', 'delay_from_msg']
+           'params_to_msg', 'params_from_msg', 'uncertainty_from_msg', 'delay_from_msg',
+           'window_from_msg']
 
 _NAN = float('nan')
 
@@ -128,6 +131,13 @@ def certificate_to_msg(cert, msg, *, cert_id: str, start_step: int = 0):
     msg.delay = int(getattr(cert, 'delay', 0) or 0)
     plant = getattr(w, 'plant', None) if w is not None else None
     msg.witness_plant = [float(v) for v in plant] if plant else [_NAN] * 3
+    win = getattr(cert, 'window', None)
+    msg.has_window = win is not None
+    steps, wx, wref, wq = win if win is not None else (0, (_NAN, _NAN), (_NAN, _NAN), (0.0, 0.0))
+    msg.window_steps = int(steps)
+    msg.window_x = [float(v) for v in wx]
+    msg.window_reference = [float(v) for v in wref]
+    msg.window_quantisation = [float(v) for v in wq]
     return msg
 
 
@@ -169,7 +179,24 @@ def certificate_from_msg(msg):
         horizon_capped=bool(msg.horizon_capped), grid_step=_opt_f(msg.grid_step),
         solver=str(msg.solver) or None, solver_status=status or None,
         multipliers=mult or None, margin=_margin(msg), uncertainty=uncertainty_from_msg(msg),
-        delay=delay_from_msg(msg), **_assumptions(msg))
+        delay=delay_from_msg(msg), window=window_from_msg(msg), **_assumptions(msg))
+
+
+def window_from_msg(msg) -> tuple | None:
+    """``(steps, x, reference, quantisation)`` of a Certificate message's write window, None
+    without one (``has_window`` false or absent: recorded before the field).
+
+    Raises ValueError for a window whose state or reference is not finite.
+    """
+    if not bool(getattr(msg, 'has_window', False)):
+        return None
+    pairs = []
+    for name in ('window_x', 'window_reference', 'window_quantisation'):
+        v = tuple(float(x) for x in getattr(msg, name))
+        if len(v) != 2 or not all(math.isfinite(x) for x in v):
+            raise ValueError(f'certificate {name} {list(v)} must be 2 finite numbers')
+        pairs.append(v)
+    return (int(msg.window_steps), *pairs)
 
 
 def uncertainty_from_msg(msg) -> tuple | None:

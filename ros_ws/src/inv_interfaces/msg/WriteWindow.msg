@@ -1,0 +1,15 @@
+# A SunSpec driver's measured write window (docs/device.md): a write to the device is in force
+# from a control period within window_steps periods after the device step of the poll it was
+# re-verified from. Published by the driver (TRANSIENT_LOCAL) at every change and at 1 Hz.
+std_msgs/Header header
+uint32 run_id               # the driver's session (the measurements' run_id)
+uint64 step                 # session step of the poll it was published after
+float64 ts                  # the device's control period, s
+uint32 window_steps         # W: the bound certificates must cover (window_min or the measured)
+uint32 window_min           # the driver's configured least window, periods
+uint32 measured_last        # span of the latest write: its poll's device step -> the read-back's
+uint32 measured_max         # largest span over the recent writes (window_history of them)
+uint32 writes               # writes measured in this session
+bool reference_known        # false: 704 holds no setpoint (disabled), the reference is the device's own
+float64[2] reference        # the setpoint 704 holds at the latest poll [P W, Q var] (NaN: not known)
+float64[2] quantisation     # half register steps of W and Var: the measurement error of P, Q
