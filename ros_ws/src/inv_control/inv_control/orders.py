@@ -46,6 +46,8 @@ class SetpointOrder:
                               # start_step; () = the single reference (see plan_runner)
     uncertainty: tuple | None = None   # the plant box its certificate proves (None: nominal)
     delay: int = 0            # the computation delay (periods) its certificate proves
+    window: int | None = None  # the device write window (periods) its certificate covers
+                               # (None: the exact switch step; inv_certificate.window)
 
 
 @dataclass(frozen=True)
@@ -135,6 +137,9 @@ def malformed(order: SetpointOrder) -> str | None:
     if isinstance(order.delay, bool) or not isinstance(order.delay, int) \
             or order.delay not in DELAYS:
         return f'certificate delay must be one of {list(DELAYS)}, got {checks.show(order.delay)}'
+    w = order.window
+    if w is not None and (isinstance(w, bool) or not isinstance(w, int) or not 0 <= w < 1 << 32):
+        return f'certificate write window must be None or periods in [0, 2^32), got {checks.show(w)}'
     return malformed_segments(order)
 
 

@@ -41,6 +41,7 @@ import numpy as np
 from inv_core import ParamSpec, PlantParams, checks
 from inv_core.model_params import describe_model
 from inv_certificate import CertificateError, certify, plan_certificate
+from inv_certificate.window import certify_window
 from inv_auth.keys import KeyPaths
 from inv_auth.node_auth import ControllerAuth
 from inv_auth.signed import PARAM_ORDER, SetpointFields, read_fields
@@ -52,7 +53,7 @@ from inv_control.orders import SetpointOrder, malformed
 
 __all__ = ['AUTH_SPECS', 'Verdict', 'MeasuredState', 'Reverifier', 'make_auth', 'check_setpoint',
            'order_from_fields', 'admissible', 'certificate_mismatch', 'reverify', 'verify_plan',
-           'token_words']
+           'reverify_window', 'token_words']
 
 AUTH_SPECS = (
     ParamSpec('keys_dir', '', 'key directory (a path, never key material; "" = $INV_KEYS_DIR, '
@@ -185,7 +186,8 @@ def order_from_fields(f: SetpointFields) -> SetpointOrder:
                          admitted=bool(f.admitted), gain=tuple(f.gain), ts=float(f.ts),
                          params=params, pairing_token=str(f.pairing_token),
                          segments=f.segments if f.plan else (),
-                         uncertainty=f.uncertainty, delay=int(f.delay))
+                         uncertainty=f.uncertainty, delay=int(f.delay),
+                         window=None if f.window is None else int(f.window))
 
 
 def token_words(t: str) -> str:
@@ -301,6 +303,49 @@ def reverify(model: LoopModel, order: SetpointOrder, *, step: int, x, vg: float 
         return Verdict(False, 'does not hold from the controller\'s state at step '
                        f'{step}: {cert.reason}', order, cert)
     return Verdict(True, late.strip(), order, cert)
+
+
+def reverify_window(model: LoopModel, order: SetpointOrder, *, step: int, x, reference,
+                    window: int, quantisation=(0.0, 0.0), vg: float = math.nan,
+                    run_id: int | None) -> Verdict:
+    """The re-verification of a single setpoint written to a device that applies it at
+    some control period within ``window`` periods after the measured state ``x`` (P W, Q
+    var, known within ``quantisation``), holding ``reference`` until then.
+
+    Refused unless :func:`certificate_mismatch` finds nothing, the order is a single
+    setpoint (a plan needs exact switch steps), its certificate covers a write window
+    (``order.window``, signed) of at least ``window`` periods (the device's, measured), and
+    :func:`inv_certificate.window.certify_window` admits ``order``'s setpoint over the
+    certificate's window (``order.window`` periods, at least the measured) under the model
+    in force (its assumptions from ``vg``; a model the
+    window box does not prove, a delay or a plant box, is refused with that reason).
+    Never raises for a well-formed order.
+    """
+    why = certificate_mismatch(model, order, step=step, run_id=run_id)
+    if why:
+        return Verdict(False, why, order)
+    if order.segments:
+        return Verdict(False, 'plans need an exact switch step; a device applies a write '
+                       'within a window, not at a step', order)
+    if order.window is None:
+        return Verdict(False, 'its certificate assumes the exact switch step; a device '
+                       f'applies a write within a window of {window} control periods', order)
+    if order.window < window:
+        return Verdict(False, f'its certificate covers a write window of {order.window} '
+                       f'control periods, the device\'s is {window} (measured): not applied '
+                       'on a shorter window', order)
+    kw = {k: v for k, v in model.assumptions(vg).items() if k == 'envelope'}
+    try:
+        cert = certify_window(model.params, (order.p_ref, order.q_ref), x, reference,
+                              model.gain, ts=model.ts, steps=order.window,
+                              quantisation=quantisation,
+                              mode=model.mode, **kw, **model.model_kw())
+    except CertificateError as exc:
+        return Verdict(False, f're-verification failed: {exc}', order)
+    if not cert.admitted:
+        return Verdict(False, f'does not hold over the write window from the state at step '
+                       f'{step}: {cert.reason}', order, cert)
+    return Verdict(True, '', order, cert)
 
 
 class Reverifier:
