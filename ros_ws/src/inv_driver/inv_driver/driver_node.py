@@ -11,16 +11,26 @@ connection (ERROR while down, with the reason), poll latency, write latency.
 
 Setpoints (``setpoint``): the signature is checked as the controller checks it; the order is
 queued to the I/O thread which refuses, with the reason, when the link is down, the node is
-read-only, the order is a plan (a device applies a write within a window, not at an exact
-step), the device file describes a loop this re-verification does not cover (delay or R, L
-uncertainty), the device is not at rest (two polls differ by more than ``rest_tolerance``),
-or the latest poll is older than ``window`` s. Otherwise it quantises the setpoint as the
-registers will hold it, re-verifies **that** value from the latest polled state (the
-controller's own re-verification, ``inv_control``'s through :mod:`inv_driver.setpoint_check`, with the
-registers' quantisation as the measurement noise), writes 704 in one FC16 request, reads it
-back and acks (``setpoint_ack``): applied (``applied_step`` the session step of the poll the
-re-verification started from, a recorded measurement; the device's own apply step, from its
-vendor model when it has one, in the reason), refused (why) or write failed. Nothing reaches the device that was not signed and re-verified.
+read-only, the order is a plan (a plan needs exact switch steps), the device file describes a
+loop the window certificate does not prove (delay or R, L uncertainty), or the latest poll is
+older than ``window`` s. Otherwise it quantises the setpoint as the registers will hold it and
+re-verifies **that** value over the **write window** (:mod:`inv_driver.write_window`: the
+device applies a write at a control period within W of the poll's step; W the largest of
+``window_min`` and the recent writes' measured spans): from the box of every state the device
+can be in at a switch in the window, under the reference 704 holds, the polled state known
+within the registers' quantisation (the controller's own re-verification,
+``inv_control.reverify_window`` through :mod:`inv_driver.setpoint_check`); a certificate
+whose signed window is shorter than W is refused. When 704 holds no setpoint (disabled: the
+reference in force is the device's own, not known) the device must be at rest instead (two
+polls within ``rest_tolerance``), the polled state taken as the reference and the box widened
+by the tolerance. It writes 704 in one FC16 request, reads it back with the device step and
+acks (``setpoint_ack``): applied (``applied_step`` the session step of the poll the
+re-verification started from, a recorded measurement; the measured span and the device's own
+apply step, from its vendor model when it has one, in the reason; a span beyond the proved
+window is said so and counted, WARN on ``/diagnostics``), refused (why) or write failed.
+Nothing reaches the device that was not signed and re-verified. The measured window and the
+reference the device holds are published on ``write_window`` (TRANSIENT_LOCAL, at every
+change and 1 Hz) for the admission node, and on ``/diagnostics``.
 """
 
 from __future__ import annotations
@@ -35,7 +45,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from inv_core import ParamSpec
-from inv_interfaces.msg import Measurement, Setpoint, SetpointAck
+from inv_interfaces.msg import Measurement, Setpoint, SetpointAck, WriteWindow
 from inv_ros import topics
 from inv_ros.conversions import certificate_to_msg, refusal_fields
 from inv_ros.guard import guarded
@@ -46,6 +56,7 @@ from inv_sunspec.models import SunSpecError
 
 from inv_driver import setpoint_check as verification
 from inv_driver.link import APPLIED, DeviceLink
+from inv_driver.write_window import WindowMeter, wall_span
 
 SPECS = (
     ParamSpec('device.host', '127.0.0.1', 'address of the SunSpec device (Modbus TCP)',
@@ -66,9 +77,16 @@ SPECS = (
     ParamSpec('window', 0.2, 'a setpoint is written only if the latest poll is younger than '
               'this and its latency below it (a slow device: refused, not applied late)', 's',
               1e-3, 60.0, read_only=True),
-    ParamSpec('rest_tolerance', [2.0, 2.0], 'the device is at rest when two consecutive polls '
-              'differ by at most this (W, var): the state over the write window is then the '
-              'polled one', 'W, var', read_only=True),
+    ParamSpec('window_min', 50, 'least write window certificates must cover: a write is in '
+              'force within this many control periods after the poll it was re-verified from '
+              '(the measured spans of recent writes raise it)', 'periods', 0, 100000,
+              read_only=True),
+    ParamSpec('window_history', 32, 'recent writes whose largest span is the measured window',
+              '', 1, 100000, read_only=True),
+    ParamSpec('rest_tolerance', [2.0, 2.0], 'when 704 holds no setpoint (the reference in force '
+              'is the device\'s own): the device is at rest when two consecutive polls differ '
+              'by at most this (W, var), and the box around the polled state widens by it',
+              'W, var', read_only=True),
     ParamSpec('pairing_token', '', 'apply only setpoints carrying this token', read_only=True),
 ) + verification.AUTH_SPECS
 
@@ -89,6 +107,9 @@ class DriverNode(Node):
         self.period = 1.0 / float(v['poll_hz'])
         self.window = float(v['window'])
         self.rest_tol = tuple(float(x) for x in v['rest_tolerance'])
+        self.meter = WindowMeter(int(v['window_min']), int(v['window_history']))
+        self.quantisation = (0.0, 0.0)
+        self._window_sent = None
         self.pairing_token = str(v['pairing_token'])
         self.auth = verification.make_auth(v, namespace=self.get_namespace(),
                                            pairing_token=self.pairing_token)
@@ -114,6 +135,8 @@ class DriverNode(Node):
         self._pub_ack = self.create_publisher(SetpointAck, topics.SETPOINT_ACK, QoSProfile(
             depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._pub_window = self.create_publisher(WriteWindow, topics.WRITE_WINDOW, QoSProfile(
+            depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self.create_subscription(Setpoint, topics.SETPOINT,
                                  guarded(self, 'setpoint', self._on_setpoint,
                                          self._refuse_msg), QoSProfile(depth=100))
@@ -143,6 +166,7 @@ class DriverNode(Node):
                 if time.monotonic() >= next_diag:
                     next_diag = time.monotonic() + 1.0
                     self._publish_diagnostics()
+                    self._publish_window(force=True)
             except Exception as exc:  # noqa: BLE001 - last resort: the thread keeps polling
                 self.get_logger().error(f'driver I/O: {exc!r}', throttle_duration_sec=1.0)
             next_t += self.period
@@ -178,17 +202,22 @@ class DriverNode(Node):
         self.latencies.append(poll.latency)
         self.prev_poll, self.last_poll = self.last_poll, poll
         self._publish_measurement(poll)
+        self._publish_window()
         if self.written is not None and poll.setpoint != self.written:
             self.get_logger().warning(f'704 holds {list(poll.setpoint)}, the driver wrote '
                                       f'{list(self.written)}: another master?',
                                       throttle_duration_sec=1.0)
         while self._queue:
+            # one write per poll: after a write the polled state and reference are not the
+            # device's any more, the next order waits for the next poll
             order, run_id = self._queue.popleft()
             try:
-                self._handle(order, run_id)
+                if self._handle(order, run_id):
+                    break
             except Exception as exc:  # noqa: BLE001 - last resort: every setpoint gets its ack
                 self.get_logger().error(f'setpoint handling failed: {exc!r}')
                 self._ack(order, run_id, False, f'refused: internal error in the driver: {exc!r}')
+                break
 
     def _on_connected(self) -> bool:
         """Set up a session; False (link dropped, backoff) if the device cannot be used."""
@@ -201,9 +230,14 @@ class DriverNode(Node):
             return False
         lsb[2] *= math.sqrt(2.0)            # RMS register -> amplitude
         d = self.device
+        box = None if not (d.r_rel or d.l_rel) else (
+            (d.plant.r * (1 - d.r_rel), d.plant.r * (1 + d.r_rel)),
+            (d.plant.l * (1 - d.l_rel), d.plant.l * (1 + d.l_rel)), None)
+        self.quantisation = (lsb[0], lsb[1])
         self.reverifier = verification.Reverifier(d.plant, d.gain, d.ts,
                                                   pairing_token=self.pairing_token,
-                                                  noise=tuple(lsb))
+                                                  quantisation=self.quantisation,
+                                                  uncertainty=box, delay=d.delay)
         self.prev_poll = self.last_poll = None
         self.written = None
         self.step0 = None
@@ -248,15 +282,15 @@ class DriverNode(Node):
             self._ack(order, run_id, False, why)
 
     def _precheck(self, order) -> str | None:
-        d = self.device
         if self.read_only:
             return 'the driver is read-only (./run up --read-only): nothing is written'
         if order.segments:
             return ('plans need an exact switch step; a device applies a write within a window '
                     'the driver measures, not at a step')
-        if d.delay or d.r_rel or d.l_rel:
+        d = self.device
+        if self.reverifier is not None and self.reverifier.refusal:
             return (f'the device file states delay {d.delay}, R, L uncertainty {d.r_rel:g}, '
-                    f'{d.l_rel:g}: this re-verification covers the nominal loop without delay only')
+                    f'{d.l_rel:g}: not proved over a write window: {self.reverifier.refusal}')
         poll, prev = self.last_poll, self.prev_poll
         if poll is None or prev is None or prev.session != poll.session:
             return 'no two polls of the device yet in this session'
@@ -264,54 +298,89 @@ class DriverNode(Node):
         if age > self.window or poll.latency > self.window:
             return (f'the device is too slow: the latest poll is {age:.3f} s old, took '
                     f'{poll.latency:.3f} s (window {self.window:g} s): refused, not applied late')
-        dp, dq = abs(poll.reading.p - prev.reading.p), abs(poll.reading.q - prev.reading.q)
-        if dp > self.rest_tol[0] or dq > self.rest_tol[1]:
-            return (f'the device is not at rest (P, Q moved {dp:.3g} W, {dq:.3g} var between two '
-                    f'polls; tolerance {list(self.rest_tol)}): the state at the unknown apply '
-                    'step is not the polled one')
         return None
 
-    def _handle(self, order, msg_run_id: int) -> None:
+    def _reference(self, poll, prev):
+        """``(reference, quantisation, None)`` the window box starts from, or ``(None, None,
+        why)``: the setpoint 704 holds; when it holds none (disabled, the device's own
+        reference) the device must be at rest and the polled state is taken as the
+        reference, the box widened by ``rest_tolerance``."""
+        ref = poll.setpoint
+        if ref[0] is not None and ref[1] is not None:
+            return (float(ref[0]), float(ref[1])), self.quantisation, None
+        dp, dq = abs(poll.reading.p - prev.reading.p), abs(poll.reading.q - prev.reading.q)
+        if dp > self.rest_tol[0] or dq > self.rest_tol[1]:
+            return None, None, (
+                f'704 holds no setpoint (the reference in force is the device\'s own, not '
+                f'known) and the device is not at rest (P, Q moved {dp:.3g} W, {dq:.3g} var '
+                f'between two polls; tolerance {list(self.rest_tol)})')
+        r = poll.reading
+        q = (self.quantisation[0] + self.rest_tol[0], self.quantisation[1] + self.rest_tol[1])
+        return (float(r.p), float(r.q)), q, None
+
+    def _handle(self, order, msg_run_id: int) -> bool:
+        """Refuse, or re-verify, write and ack ``order``; True if a write was attempted."""
         why = self._precheck(order)
         if why is not None:
             self._ack(order, msg_run_id, False, why)
-            return
-        poll = self.last_poll
+            return False
+        poll, prev = self.last_poll, self.prev_poll
         try:
             pw, qw = self.link.quantised(order.p_ref, order.q_ref)
         except SunSpecError as exc:
             self._ack(order, msg_run_id, False, f'cannot be written: {exc}')
-            return
+            return False
+        reference, quant, why = self._reference(poll, prev)
+        if why is not None:
+            self._ack(order, msg_run_id, False, why, written=(pw, qw))
+            return False
+        ts = float(self.device.ts)
+        window = self.meter.bound
         r = poll.reading
-        ok, reason, cert = self.reverifier.verify(order, run_id=self.run_id, step=self._rel(poll.step),
-                                                  x=(r.p, r.q), vg=r.vg, x_ref=(pw, qw))
+        ok, reason, cert = self.reverifier.verify(
+            order, run_id=self.run_id, step=self._rel(poll.step), x=(r.p, r.q), vg=r.vg,
+            reference=reference, window=window, x_ref=(pw, qw), quantisation=quant)
         if not ok:
             self._ack(order, msg_run_id, False, f'refused by re-verification of the written '
-                      f'value [{pw:g}, {qw:g}]: {reason}', cert, (pw, qw))
-            return
-        age = time.time() - poll.time
-        if age > self.window:
-            self._ack(order, msg_run_id, False, f'the device is too slow: {age:.3f} s from the poll '
-                      f'to the write (window {self.window:g} s): refused, not applied late', cert,
-                      (pw, qw))
-            return
+                      f'value [{pw:g}, {qw:g}] over the write window of {window} periods: '
+                      f'{reason}', cert, (pw, qw))
+            return False
+        proved = int(order.window)     # what was re-proved: >= window (reverify_window)
+        elapsed = time.monotonic() - poll.mono + self.link.last_write_latency
+        if wall_span(elapsed, ts) > proved + 1 or time.time() - poll.time > self.window:
+            self._ack(order, msg_run_id, False, f'the device is too slow: {elapsed * 1e3:.1f} ms '
+                      f'from the poll to the expected end of the write, beyond the proved '
+                      f'window of {proved} periods of {ts * 1e3:g} ms: refused, not applied '
+                      'late', cert, (pw, qw))
+            return False
         res = self.link.write_setpoint(order.p_ref, order.q_ref)
-        window = time.time() - poll.time
-        if res.outcome == APPLIED:
-            self.written = (res.p_written, res.q_written)
-            # applied_step: the polled step the re-verification started from (a recorded
-            # measurement: the audit re-certifies from it); the device's own first step of the
-            # new reference (vendor model ApplStep) lies within the window after it
-            where = (f'applied at device step {res.device_step} (session step '
-                     f'{res.device_step - (self.step0 or 0)}), re-verified from the poll of '
-                     f'session step {self._rel(poll.step)}') if res.device_step is not None \
-                else f'applied, re-verified from the poll of session step {self._rel(poll.step)}'
-            where += f'; {window * 1e3:.1f} ms from the poll to the read-back'
-            self._ack(order, msg_run_id, True, where, cert, (res.p_written, res.q_written),
-                      poll.step)
-        else:
+        wall = time.monotonic() - poll.mono
+        if res.outcome != APPLIED:
             self._ack(order, msg_run_id, False, f'{res.outcome}: {res.reason}', cert,
                       (res.p_written, res.q_written), outcome=res.outcome)
+            return True
+        self.written = (res.p_written, res.q_written)
+        span = res.readback_step - poll.step if res.readback_step is not None and \
+            poll.step is not None else wall_span(wall, ts)
+        inside = self.meter.observe(span, proved)
+        self._publish_window(force=True)
+        # applied_step: the polled step the re-verification started from (a recorded
+        # measurement: the audit re-certifies from it); the device's own first step of the
+        # new reference (vendor model ApplStep) lies within the window after it
+        where = (f'applied at device step {res.device_step} (session step '
+                 f'{res.device_step - (self.step0 or 0)}), re-verified from the poll of '
+                 f'session step {self._rel(poll.step)}') if res.device_step is not None \
+            else f'applied, re-verified from the poll of session step {self._rel(poll.step)}'
+        where += (f'; write window: in force within {span} periods of the poll (measured, '
+                  f'poll to read-back), proved over {proved}; {wall * 1e3:.1f} ms from the '
+                  'poll to the read-back')
+        if not inside:
+            where = (f'applied OUTSIDE the proved window: the write may have taken effect '
+                     f'{span} periods after the poll, the proof covers {proved}; ' + where)
+            self.get_logger().error(where)
+        self._ack(order, msg_run_id, True, where, cert, (res.p_written, res.q_written),
+                  poll.step)
+        return True
 
     def _ack(self, order, run_id: int, accepted: bool, reason: str, cert=None, written=None,
              device_step=None, outcome=None) -> None:
@@ -359,6 +428,10 @@ class DriverNode(Node):
         elif self.poll_error:
             ds.level = DiagnosticStatus.ERROR
             ds.message = f'poll failed: {self.poll_error}'
+        elif self.meter.breaches:
+            ds.level = DiagnosticStatus.WARN
+            ds.message = (f'{self.meter.breaches} write(s) took effect beyond the window they '
+                          f'were proved over (measured window now {self.meter.bound} periods)')
         elif lat and lat[-1] > self.window:
             ds.level = DiagnosticStatus.WARN
             ds.message = f'slow device: poll latency up to {lat[-1]:.3f} s (window {self.window:g} s)'
@@ -374,12 +447,47 @@ class DriverNode(Node):
                   ('write_latency_ms', f'{self.link.last_write_latency * 1e3:.3f}'),
                   ('applied', self.acks['applied']), ('refused', self.acks['refused']),
                   ('write_failed', self.acks['write failed']), ('read_only', self.read_only),
+                  ('write_window_periods', self.meter.bound),
+                  ('write_window_min', self.meter.minimum),
+                  ('write_span_last', self.meter.last), ('write_span_max', self.meter.largest),
+                  ('writes_measured', self.meter.writes),
+                  ('window_breaches', self.meter.breaches),
                   ('last_error', self.link.last_error))
         ds.values = [KeyValue(key=k, value=str(val)) for k, val in values]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [ds]
         self._pub_diag.publish(arr)
+
+
+    def _publish_window(self, force: bool = False) -> None:
+        """``write_window``: the window certificates must cover and the reference 704 holds
+        (at every change; ``force``: also unchanged, the 1 Hz refresh)."""
+        poll = self.last_poll
+        if poll is None or not self.link.connected:
+            return
+        ref = poll.setpoint
+        known = ref[0] is not None and ref[1] is not None
+        state = (self.run_id, self.meter.bound, self.meter.writes, known,
+                 tuple(ref) if known else None, self.quantisation)
+        if not force and state == self._window_sent:
+            return
+        self._window_sent = state
+        msg = WriteWindow()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.header.frame_id = 'sunspec'
+        msg.run_id = self.run_id
+        msg.step = self._rel(poll.step)
+        msg.ts = float(self.device.ts)
+        msg.window_steps = int(self.meter.bound)
+        msg.window_min = int(self.meter.minimum)
+        msg.measured_last = int(self.meter.last)
+        msg.measured_max = int(self.meter.largest)
+        msg.writes = int(self.meter.writes)
+        msg.reference_known = bool(known)
+        msg.reference = [float(ref[0]), float(ref[1])] if known else [math.nan, math.nan]
+        msg.quantisation = [float(v) for v in self.quantisation]
+        self._pub_window.publish(msg)
 
 
 def main(args=None) -> int:

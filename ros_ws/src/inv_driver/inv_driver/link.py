@@ -1,8 +1,12 @@
 """The driver's link to one SunSpec device (ROS-free, synchronous, one I/O thread).
 
 :class:`DeviceLink` connects (with exponential backoff after a failure), scans, polls 701
-(and 704, to see another master writing, and the vendor model 64900 when the device has it),
-and writes one setpoint as one FC16 request followed by a read-back. Each successful
+(and 704, to see another master writing, and the vendor model 64900 when the device has it:
+read **first**, so that its ``Step`` is at or before the step of the 701 state), and writes
+one setpoint as one FC16 request followed by a read-back (704, then 64900: the read-back's
+``Step`` is at or after the control period the write took effect in, a write being in force
+from the next control period). From the poll's step to the read-back's: the write window
+the driver measures (:class:`WriteResult.readback_step`, docs/device.md). Each successful
 (re)connection starts a new **session** (:attr:`DeviceLink.session`): the driver publishes it
 as the measurement's ``run_id``, so a certificate computed before a reconnect names another
 run and is refused (no write after a reconnect without a fresh proof).
@@ -35,7 +39,9 @@ REQUIRED_MODELS = (1, 701, 704)
 @dataclass(frozen=True)
 class Poll:
     """One poll: the reading, the poll's wall time (s, ``time.time``), its latency (s), the
-    device step (vendor model; None without it) and the 704 setpoint the device holds."""
+    device step (vendor model, read before 701: at or before the step of the reading; None
+    without it), the 704 setpoint the device holds, the session and the poll's start on
+    ``time.monotonic`` (s)."""
 
     reading: Reading
     time: float
@@ -43,6 +49,7 @@ class Poll:
     step: int | None
     setpoint: tuple
     session: int
+    mono: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -52,7 +59,8 @@ class WriteResult:
     p_written: float = math.nan
     q_written: float = math.nan
     latency: float = 0.0
-    device_step: int | None = None
+    device_step: int | None = None       # ApplStep: the device's own first step of the write
+    readback_step: int | None = None     # Step at the read-back: at or after that step
 
 
 class DeviceLink:
@@ -113,18 +121,19 @@ class DeviceLink:
         (a link error or a Modbus exception drops the connection: backoff, new session)."""
         t = time.time()
         t0 = time.perf_counter()
+        mono = time.monotonic()
         try:
-            m701 = self.client.read_model(701)
-            self.m704 = self.client.read_model(704)
             step = None
             if self.has_vendor:
                 step = int(self.client.read_model(VENDOR_MODEL_ID).raw('Step'))
+            m701 = self.client.read_model(701)
+            self.m704 = self.client.read_model(704)
         except (LinkError, DeviceException) as exc:
             self.lost(str(exc))
             raise
         latency = time.perf_counter() - t0
         reading = read_measurement(m701)
-        return Poll(reading, t, latency, step, read_setpoint(self.m704), self.session)
+        return Poll(reading, t, latency, step, read_setpoint(self.m704), self.session, mono)
 
     # --- writing ----------------------------------------------------------------------------
     def quantised(self, p: float, q: float) -> tuple[float, float]:
@@ -166,9 +175,10 @@ class DeviceLink:
             back = self.client.read_model(704)
             self.m704 = back
             got = read_setpoint(back)
-            step = None
+            step = back_step = None
             if self.has_vendor:
-                step = int(self.client.read_model(VENDOR_MODEL_ID).raw('ApplStep'))
+                vendor = self.client.read_model(VENDOR_MODEL_ID)
+                step, back_step = int(vendor.raw('ApplStep')), int(vendor.raw('Step'))
         except (LinkError, DeviceException) as exc:
             self.lost(str(exc))
             return WriteResult(WRITE_FAILED, f'read-back after the write: {exc}', pw, qw,
@@ -179,4 +189,4 @@ class DeviceLink:
             return WriteResult(REFUSED, f'read-back mismatch: wrote [{pw:g}, {qw:g}], the device '
                                f'holds {list(got)} (it ignores writes, or another master wrote)',
                                pw, qw, self.last_write_latency)
-        return WriteResult(APPLIED, '', pw, qw, self.last_write_latency, step)
+        return WriteResult(APPLIED, '', pw, qw, self.last_write_latency, step, back_step)

@@ -1,11 +1,14 @@
 """The driver's last check before the device: the suite's one re-verification (inv_control).
 
 The signature stage (:func:`check_setpoint`, :data:`AUTH_SPECS`, :func:`make_auth`,
-:func:`order_from_fields`) and the re-certification from the measured state
-(:func:`inv_control.reverification.reverify` under a :class:`~inv_control.loop_model.LoopModel`)
-are the controller's own, not a copy. What this module adds is the device's side: the
-reference that is re-verified is the *quantised* one the device will run (``x_ref``), and
-the measurement error includes the registers' quantisation (``noise``).
+:func:`order_from_fields`) and the re-certification from the measured state are the
+controller's own (:mod:`inv_control.reverification`), not a copy. What this module adds is
+the device's side: the switch step is not known exactly but lies in the measured write
+window, so the setpoint is re-proved over that window
+(:func:`inv_control.reverification.reverify_window`: from the box of every state the device
+can be in at a switch in the window, :mod:`inv_certificate.window`), the reference re-verified
+is the *quantised* one the device will run (``x_ref``), and the measured state is known
+within the registers' quantisation (``quantisation``: half a register step of W and Var).
 """
 
 from __future__ import annotations
@@ -13,35 +16,56 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from inv_control import LoopModel, malformed, reverify
-from inv_control.reverification import AUTH_SPECS, check_setpoint, make_auth, order_from_fields
+from inv_certificate import PlantUncertainty
+from inv_certificate.window import model_refusal
+from inv_control import LoopModel, malformed
+from inv_control.reverification import (AUTH_SPECS, check_setpoint, make_auth, order_from_fields,
+                                        reverify_window)
 
 __all__ = ['AUTH_SPECS', 'make_auth', 'check_setpoint', 'order_from_fields', 'Reverifier']
 
 
 class Reverifier:
-    """Re-verifies an order from a measured state, as the controller does at a switch.
+    """Re-verifies an order over a device's write window, from a polled state.
 
-    ``noise`` (P W, Q var, V_G V): bounds of the measurement error (the registers'
-    quantisation at least). Raises ValueError (or TypeError) for a model
-    :meth:`LoopModel.build` refuses.
+    ``quantisation`` (P W, Q var): half widths of the measurement error of the polled state
+    (the registers' quantisation at least). ``uncertainty``, ``delay``: the device file's
+    plant model; a model the window certificate does not prove makes :attr:`refusal` the
+    reason every order is refused with (None: none).
     """
 
-    def __init__(self, params, gain, ts: float, *, pairing_token: str, noise=(0.0, 0.0, 0.0),
+    def __init__(self, params, gain, ts: float, *, pairing_token: str,
+                 quantisation=(0.0, 0.0), uncertainty=None, delay: int = 0,
                  grid_rate: float = math.inf, grid_measurement_error: float = 0.0) -> None:
-        self.model = LoopModel.build(params, gain, ts, grid_rate=grid_rate,
-                                     grid_measurement_error=grid_measurement_error,
-                                     noise=tuple(noise))
+        unc = None if uncertainty is None else PlantUncertainty(*uncertainty)
+        self.refusal = model_refusal(params, gain, ts=ts, uncertainty=unc, delay=delay)
+        try:
+            self.model = LoopModel.build(params, gain, ts, grid_rate=grid_rate,
+                                         grid_measurement_error=grid_measurement_error,
+                                         uncertainty=uncertainty, delay=delay)
+        except ValueError as exc:
+            self.refusal = self.refusal or str(exc)
+            self.model = LoopModel.build(params, gain, ts, grid_rate=grid_rate,
+                                         grid_measurement_error=grid_measurement_error)
+        self.quantisation = (float(quantisation[0]), float(quantisation[1]))
         self.pairing_token = pairing_token
 
-    def verify(self, order, *, run_id: int, step: int, x, vg: float, x_ref=None):
-        """``(admitted, reason, certificate)``; ``x_ref`` replaces the order's reference (the
-        quantised value the device will run)."""
+    def verify(self, order, *, run_id: int, step: int, x, vg: float, reference, window: int,
+               x_ref=None, quantisation=None):
+        """``(admitted, reason, certificate)`` of ``order`` written now: a switch within
+        ``window`` periods after the polled state ``x`` (at session step ``step``), the
+        device holding ``reference`` until then. ``x_ref`` replaces the order's reference
+        (the quantised value the device will run); ``quantisation`` replaces the
+        registers' (a wider box)."""
         why = malformed(order)
         if why is not None:
             return False, why, None
+        if self.refusal:
+            return False, self.refusal, None
         if x_ref is not None:
             order = dataclasses.replace(order, p_ref=float(x_ref[0]), q_ref=float(x_ref[1]))
-        v = reverify(self.model, order, step=int(step), x=(float(x[0]), float(x[1])),
-                     vg=float(vg), run_id=int(run_id))
+        v = reverify_window(self.model, order, step=int(step), x=(float(x[0]), float(x[1])),
+                            reference=(float(reference[0]), float(reference[1])),
+                            window=int(window), vg=float(vg), run_id=int(run_id),
+                            quantisation=quantisation or self.quantisation)
         return bool(v.ok), v.reason, v.certificate
