@@ -18,6 +18,10 @@ true state can be in (the certificate package does not take a box around x0 unde
 box in this version): what applies is the controller's re-proof from its measured state
 at the switch, under the same model, which refuses a setpoint the true state does not
 support.
+
+Against a SunSpec device (``AdmissionConfig.write_window``) a single setpoint is certified
+over the driver's measured write window (:meth:`Admission.on_write_window`;
+:func:`inv_certificate.window.certify_window`); plans are not made (docs/device.md).
 """
 
 from __future__ import annotations
@@ -33,8 +37,10 @@ from inv_core import DELAYS, PlantParams, as_gain, check_gain, checks, closed_lo
 from inv_certificate.certificate import LOOP_MODES, MODES, Certificate, CertificateError, certify
 from inv_certificate.envelope import GridEnvelope, SensorNoise, state_box
 from inv_certificate.uncertainty import PlantUncertainty
+from inv_certificate.window import certify_window
 
 from inv_admission import planning
+from inv_admission.device_window import DeviceWindow
 from inv_admission.grid_monitor import GridMonitor, validate_monitor
 from inv_admission.suggestions import SuggestionCache, SuggestionSearch
 
@@ -44,7 +50,8 @@ MAX_STEP_GAP = 100_000
 #: measurement reader keeps only the newest ``MEASUREMENT_DEPTH`` samples (admission_node).
 NEW_RUN_STEPS = 1000
 
-__all__ = ['SOUND_MODES', 'MAX_STEP_GAP', 'AdmissionConfig', 'validate_config', 'Outcome', 'Admission']
+__all__ = ['SOUND_MODES', 'MAX_STEP_GAP', 'AdmissionConfig', 'DeviceWindow', 'validate_config',
+           'Outcome', 'Admission']
 
 #: Modes whose admission is a proof for the loop the nodes run (the sampled ZOH loop);
 #: only these schedule setpoints. ``continuous`` proves the continuous-time loop,
@@ -71,6 +78,8 @@ class AdmissionConfig:
     uncertainty : box of the true plant ``((r_lo, r_hi), (l_lo, l_hi), omega band or None)``
         (ohm, H, rad/s; :meth:`PlantUncertainty.as_tuple`); None: the nominal ``params``.
     delay : periods of computation delay of the loop (0 or 1; 1 needs a finite grid_rate).
+    write_window : certify over a device's write window (:meth:`Admission.on_write_window`)
+        instead of from the state at an exact switch step.
     """
 
     params: PlantParams
@@ -89,6 +98,7 @@ class AdmissionConfig:
     noise: tuple = (0.0, 0.0, 0.0)
     uncertainty: tuple | None = None
     delay: int = 0
+    write_window: bool = False
 
 
 def _finite(v) -> bool:
@@ -216,6 +226,16 @@ class Admission:
             self.model_kw['uncertainty'] = PlantUncertainty(*tuple(cfg.uncertainty))
         if cfg.delay:
             self.model_kw['delay'] = int(cfg.delay)
+        self.device_window: DeviceWindow | None = None
+
+    def on_write_window(self, run_id: int, steps: int, reference, quantisation) -> str | None:
+        """The driver's measured write window (:class:`DeviceWindow`); None if taken, else
+        why it is ignored (never raises)."""
+        try:
+            self.device_window = DeviceWindow.of(run_id, steps, reference, quantisation)
+        except ValueError as exc:
+            return f'write window ignored: {exc}'
+        return None
 
     def set_gain(self, gain, from_step: int = 0) -> None:
         """Use ``gain`` for the commands from step ``from_step`` on. Requests are refused
@@ -410,6 +430,13 @@ class Admission:
         out.update(self.model_kw)
         return out
 
+    def window_assumptions(self) -> dict:
+        """:meth:`assumptions` of a write window: the envelope from the latest measurement and
+        the model; no per-step noise (the quantisation is the window box's)."""
+        out = {k: v for k, v in self.assumptions(self.latest.step).items()
+               if k not in ('noise', 'x0_box')}
+        return out
+
     def prediction_box(self, j: int) -> tuple:
         """Half widths (W, var) of the true state at ``j`` steps after a noisy measurement
         around the noise-free prediction: ``|M^j| [p, q] + sum_{i<j} |M^(j-1-i) Gamma B| b_z``
@@ -443,11 +470,29 @@ class Admission:
                 return self._refuse(f'cannot plan: {exc}')
         lt = self.latest
         start = self.next_start()
-        x0 = self.predict(start)
-        grid = self.assumptions(start) if mode in SOUND_MODES else {}
+        windowed = self.cfg.write_window and mode in SOUND_MODES
+        if windowed:
+            dw = self.device_window
+            if dw is None or dw.run_id != lt.run_id:
+                return self._refuse('no write window of the device\'s driver for this session '
+                                    'yet (topic write_window): retry')
+            x0 = np.array(lt.x, dtype=float)
+            grid = self.window_assumptions()
+        else:
+            x0 = self.predict(start)
+            grid = self.assumptions(start) if mode in SOUND_MODES else {}
         try:
-            cert = certify(self.cfg.params, (p_ref, q_ref), x0, self.gain, ts=self.cfg.ts,
-                           mode=mode, **grid)
+            if windowed:
+                ref = dw.reference if dw.reference is not None else lt.x
+                cert = certify_window(self.cfg.params, (p_ref, q_ref), x0, ref, self.gain,
+                                      ts=self.cfg.ts, steps=dw.steps,
+                                      quantisation=dw.quantisation, mode=mode, **grid)
+                # suggestions from the same box of states (certify's x0 +- x0_box)
+                x0 = np.array(cert.x0, dtype=float)
+                grid = {**grid, 'x0_box': cert.x0_box} if cert.x0_box else grid
+            else:
+                cert = certify(self.cfg.params, (p_ref, q_ref), x0, self.gain, ts=self.cfg.ts,
+                               mode=mode, **grid)
         except CertificateError as exc:
             return self._refuse(f'cannot certify: {exc}')
         except (KeyboardInterrupt, SystemExit):
@@ -497,6 +542,13 @@ class Admission:
         cfg, lt = self.cfg, self.latest
         target = (float(p_ref), float(q_ref))
         start = self.next_start()
+        if cfg.write_window:               # a device: a write lands within a window
+            out = self.request(p_ref, q_ref, mode, dry_run, now_s, plan=False)
+            if out.admitted or out.refused:
+                return dataclasses.replace(out, plan_status='direct' if out.admitted else '')
+            return dataclasses.replace(out, plan_status='not_found', error=(
+                'no plan: a plan needs exact switch steps, a device applies a write within a '
+                f'window (the one step is not admitted: {out.certificate.reason})'))
         if self.model_kw:                  # under a plant box or a delay: one step only
             out = self.request(p_ref, q_ref, mode, dry_run, now_s, plan=False)
             if out.admitted or out.refused:

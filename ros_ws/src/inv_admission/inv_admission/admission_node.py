@@ -5,7 +5,9 @@ Every name is relative, in the suite's namespace (default ``/inverter``; see
 service ``request_setpoint`` (inv_interfaces/RequestSetpoint), publishes
 ``decisions`` (Decision, every request) and ``setpoint`` (scheduled setpoints
 with their certificate and the ``pairing_token``); subscribes ``measurement``
-and ``setpoint_ack`` (the controller's final word on setpoints and gain changes).
+and ``setpoint_ack`` (the controller's final word on setpoints and gain changes); with
+``write_window`` (against a SunSpec device) also the driver's ``write_window``: single
+setpoints are certified over the device's measured write window (docs/device.md).
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import math
 import uuid
 
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rcl_interfaces.msg import ParameterEvent, ParameterType, SetParametersResult
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
@@ -26,7 +28,7 @@ from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 from inv_ros.guard import guarded
 from inv_ros.nodemain import run_node
 from inv_ros.rosparam import declare
-from inv_interfaces.msg import Command, Decision, Measurement, Setpoint, SetpointAck
+from inv_interfaces.msg import Command, Decision, Measurement, Setpoint, SetpointAck, WriteWindow
 from inv_interfaces.srv import RequestSetpoint, ReserveSetpoint
 
 from inv_admission.admission import Admission, AdmissionConfig, Outcome
@@ -79,6 +81,10 @@ SPECS = PLANT_PARAM_SPECS + MODEL_PARAM_SPECS + (
               read_only=True),
     ParamSpec('noise.vg', 0.0, 'per-step bound of the V_G measurement error', 'V', 0.0, 100.0,
               read_only=True),
+    ParamSpec('write_window', False, 'against a SunSpec device (./run up --device sets it): '
+              'certify single setpoints over the write window the driver measures (topic '
+              'write_window: a switch at any control period of it, from the box of states), not '
+              'from the state at an exact switch step', read_only=True),
     ParamSpec('plant.alarm', True, 'with a declared plant box (plant.uncertainty.*): identify '
               'R and L from the running loop (inv_identify.alarm) and refuse new requests, ERROR '
               'on /diagnostics, once the identified plant leaves the box', read_only=True),
@@ -134,7 +140,8 @@ class AdmissionNode(Node):
                               grid_measurement_error=float(v['grid.measurement_error']),
                               grid_recovery_s=float(v['grid.recovery']),
                               noise=(float(v['noise.p']), float(v['noise.q']),
-                                     float(v['noise.vg'])), uncertainty=box, delay=delay)
+                                     float(v['noise.vg'])), uncertainty=box, delay=delay,
+                              write_window=bool(v['write_window']))
         self.core = Admission(cfg, id_prefix=uuid.uuid4().hex[:8])
         # the plant alarm: is the running plant still in the box the certificates prove?
         self.alarm = None
@@ -163,6 +170,11 @@ class AdmissionNode(Node):
         self.create_subscription(SetpointAck, topics.SETPOINT_ACK,
                                  guarded(self, 'setpoint ack', self._on_ack),
                                  QoSProfile(depth=100))
+        if cfg.write_window:                 # the device driver's measured write window
+            self.create_subscription(WriteWindow, topics.WRITE_WINDOW,
+                                     guarded(self, 'write window', self._on_write_window),
+                                     QoSProfile(depth=1,
+                                                durability=DurabilityPolicy.TRANSIENT_LOCAL))
         if self.alarm is not None:           # the commands the loop applied: the alarm's input
             self.create_subscription(Command, topics.COMMAND,
                                      guarded(self, 'command', self._on_command), qos, raw=True)
@@ -257,6 +269,13 @@ class AdmissionNode(Node):
         st = self.core.monitor.status
         if (st.level, len(st.flagged)) != self._diag_sent:
             self._publish_diagnostics()
+
+    def _on_write_window(self, msg: WriteWindow) -> None:
+        ref = tuple(msg.reference) if msg.reference_known else None
+        why = self.core.on_write_window(int(msg.run_id), int(msg.window_steps), ref,
+                                        tuple(msg.quantisation))
+        if why:
+            self.get_logger().error(why, throttle_duration_sec=1.0)
 
     def _on_command(self, data: bytes) -> None:
         try:

@@ -3,8 +3,10 @@
 The SunSpec driver (inv_driver) takes the place of the simulator and the controller: the
 device runs the loop; admission (and with ``--record`` the recorder) run as with ``./run up``,
 configured from the device file (plant, gain, ts) and with the registers' measurement
-quantisation as the measurement noise. ``--read-only`` starts the driver read-only: it reads
-and the admission node certifies, nothing is written (the safe way to meet a real inverter).
+quantisation as the measurement noise; the admission node certifies over the write window the
+driver measures (``write_window``; the quantisation is then the window box's).
+``--read-only`` starts the driver read-only: it reads and the admission node certifies,
+nothing is written (the safe way to meet a real inverter).
 Same domain reservation, key set, state file and stop order as ``./run up``
 (:mod:`inv_bringup.up`), so ``./run admit`` works unchanged.
 """
@@ -66,7 +68,8 @@ def device_commands(*, host: str, port: int, device_file=None, read_only=False, 
                        '-p', f'pairing_token:={token}',
                        *(['-p', f'device_file:={os.path.abspath(device_file)}']
                          if device_file else [])],
-            'admission': base['admission'] + plant + nz + ['-p', 'max_measurement_age:=1.0']}
+            'admission': base['admission'] + plant + nz + ['-p', 'max_measurement_age:=1.0',
+                                                            '-p', 'write_window:=true']}
     if 'recorder' in base:
         cmds['recorder'] = base['recorder']
     return cmds
