@@ -4,7 +4,8 @@ What the controller decided at run time, re-derived from the recording alone: th
 at which a plan's switches took effect (:func:`plan_schedule`), the proof of a plan from
 the recorded state at its start and every switch (:func:`plan_recertify`), the
 controller's proved fallback plan (:func:`fallback_id`, :func:`rederive_fallback`) and a
-setpoint applied later than planned (:func:`late_application`). Used by
+setpoint applied later than planned (:func:`late_application`; a device's write: re-proved
+over its write window from the recorded poll, :mod:`inv_certificate.window`). Used by
 :func:`inv_bag.audit.audit`.
 """
 
@@ -13,7 +14,9 @@ from __future__ import annotations
 import bisect
 
 from inv_certificate.certificate import CertificateError, certify
+from inv_certificate.envelope import GridEnvelope
 from inv_certificate.plan import fallback_plan, plan_certificate
+from inv_certificate.window import certify_window
 
 from inv_bag.recertify import proved_under
 
@@ -133,8 +136,20 @@ def late_application(ack, step, mi, m, params, gain) -> str:
         return f'no recorded measurement of step {step} to re-certify from'
     x = (float(m['p'][i]), float(m['q'][i]))
     try:
-        c = certify(params, tuple(cert.x_ref), x, gain, ts=cert.ts, mode='sampled',
-                    **proved_under(cert))
+        win = getattr(cert, 'window', None)
+        if win is None:
+            c = certify(params, tuple(cert.x_ref), x, gain, ts=cert.ts, mode='sampled',
+                        **proved_under(cert))
+        else:                  # a device's write: the window from the recorded poll
+            steps, _x, ref, quant = win
+            kw = {k: v for k, v in proved_under(cert).items() if k not in ('x0_box', 'noise')}
+            env = kw.get('envelope')
+            if env is not None:        # recorded widened by the window: as measured
+                kw['envelope'] = GridEnvelope(env.vg_measured, env.rate,
+                                              env.steps_since_measurement - int(steps),
+                                              env.measurement_error)
+            c = certify_window(params, tuple(cert.x_ref), x, ref, gain, ts=cert.ts,
+                               steps=int(steps), quantisation=quant, mode='sampled', **kw)
     except CertificateError as exc:
         return f'cannot be re-certified from the state of step {step}: {exc}'
     return '' if c.admitted else f'not certified from the state of step {step}: {c.reason}'
