@@ -5,7 +5,10 @@ A signed, certified setpoint reaches 704 in one write and the device's P, Q foll
 violation in the device's truth; pysunspec2 reads what the driver wrote. Faults: a device that
 disconnects (refusals with the reason, ERROR on /diagnostics, reconnection with backoff, no
 write of a proof from before the reconnection), Modbus exceptions, a device that ignores
-writes (read-back mismatch), a slow device, a read-only driver, an unsigned setpoint.
+writes (read-back mismatch), a slow device, a read-only driver, an unsigned setpoint. The
+write window: certificates over the window the driver publishes (``write_window``), a
+certificate without a window or with a shorter one refused, the device's own apply step
+within the measured span, and a setpoint applied while the device is still moving.
 """
 
 from __future__ import annotations
@@ -26,7 +29,8 @@ from inv_core import PlantParams  # noqa: E402
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS  # noqa: E402
 from inv_device.config import DeviceConfig  # noqa: E402
 from inv_device.device_server import DeviceServer  # noqa: E402
-from inv_interfaces.msg import Measurement, Setpoint, SetpointAck  # noqa: E402
+from inv_certificate.window import certify_window  # noqa: E402
+from inv_interfaces.msg import Measurement, Setpoint, SetpointAck, WriteWindow  # noqa: E402
 from inv_ros.conversions import certificate_to_msg  # noqa: E402
 from inv_sunspec.client import SunSpecClient  # noqa: E402
 from inv_sunspec.der import read_setpoint  # noqa: E402
@@ -55,6 +59,10 @@ class Rig:
         self.node.create_subscription(SetpointAck, '/inverter/setpoint_ack', self.acks.append,
                                       ACK_QOS)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diags.append, 10)
+        self.windows = []
+        self.node.create_subscription(WriteWindow, '/inverter/write_window', self.windows.append,
+                                      QoSProfile(depth=1,
+                                                 durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self.pub = self.node.create_publisher(Setpoint, '/inverter/setpoint', RELIABLE)
         self.ex = SingleThreadedExecutor(context=ctx)
         self.ex.add_node(self.driver)
@@ -63,6 +71,7 @@ class Rig:
         self._t = threading.Thread(target=self._spin, daemon=True)
         self._t.start()
         assert wait_until(lambda: len(self.meas) >= 3, timeout=30), 'no measurement published'
+        assert wait_until(lambda: self.windows, timeout=30), 'no write window published'
         assert wait_until(lambda: self.pub.get_subscription_count() >= 1, timeout=30)
 
     def _spin(self):
@@ -77,10 +86,20 @@ class Rig:
         self.node.destroy_node()
         self.dev.stop()
 
-    def send(self, p, q, cid, *, signed=True, run_id=None, admitted=None, segments=()):
-        m = self.meas[-1]
-        cert = certify(PlantParams(), (p, q), (m.p, m.q), DEFAULT_GAIN, ts=DEFAULT_TS,
-                       mode='sampled')
+    def send(self, p, q, cid, *, signed=True, run_id=None, admitted=None, segments=(),
+             window='published', gain=DEFAULT_GAIN):
+        """Certify [p, q] as the admission node does against a device (over twice the window
+        the driver publishes, from the latest measurement under the reference it publishes;
+        ``window`` None: the exact switch step, a number: that window), sign and publish."""
+        m, w = self.meas[-1], self.windows[-1]
+        if window is None:
+            cert = certify(PlantParams(), (p, q), (m.p, m.q), gain, ts=DEFAULT_TS,
+                           mode='sampled')
+        else:
+            ref = tuple(w.reference) if w.reference_known else (m.p, m.q)
+            steps = 2 * w.window_steps if window == 'published' else int(window)
+            cert = certify_window(PlantParams(), (p, q), (m.p, m.q), ref, gain,
+                                  ts=DEFAULT_TS, steps=steps, quantisation=tuple(w.quantisation))
         msg = Setpoint()
         msg.start_step = int(m.step) + 1
         msg.run_id = int(m.run_id if run_id is None else run_id)
@@ -318,3 +337,68 @@ def test_a_plan_is_refused_on_a_device(rig_factory):
     a = r.ack('plan')
     assert not a.accepted and 'plans need an exact switch step' in a.reason, a.reason
     assert r.dev.loop.applied == []
+
+
+def test_the_write_window_is_measured_and_the_device_applies_within_it(rig_factory):
+    r = rig_factory()
+    w0 = r.windows[-1]
+    assert w0.window_steps == w0.window_min == 50 and w0.writes == 0, w0
+    assert tuple(w0.quantisation) == pytest.approx((0.05, 0.05)), 'W_SF = Var_SF = -1'
+    assert not w0.reference_known, 'a fresh device holds no setpoint (704 disabled)'
+    r.send(400.0, -100.0, 'win')
+    a = r.ack('win')
+    assert a.accepted, a.reason
+    c = a.certificate
+    assert c.has_window and c.window_steps >= 50, 'the re-verification has no write window'
+    assert 'write window' in a.reason, a.reason
+    assert wait_until(lambda: r.windows[-1].writes == 1 and r.windows[-1].reference_known,
+                      timeout=30), 'the window after the write was not published'
+    w1 = r.windows[-1]
+    assert tuple(w1.reference) == (400.0, -100.0)
+    span = w1.measured_last
+    assert w1.window_steps == max(50, span)
+    # the device's own first step of the write (its truth) lies in the measured window
+    k_apply = r.dev.loop.applied[-1][0] - r.driver.step0
+    assert 0 <= k_apply - a.applied_step <= span, (
+        f'the device applied at session step {k_apply}, the poll was step {a.applied_step}, '
+        f'the measured span {span}')
+
+
+def test_certificates_without_a_window_or_with_a_shorter_one_are_refused(rig_factory):
+    r = rig_factory()
+    r.send(400.0, -100.0, 'exact', window=None)
+    a = r.ack('exact')
+    assert not a.accepted and 'exact switch step' in a.reason, a.reason
+    r.send(400.0, -100.0, 'short', window=r.windows[-1].window_steps - 1)
+    a = r.ack('short')
+    assert not a.accepted and 'shorter window' in a.reason, a.reason
+    assert r.dev.loop.applied == []
+
+
+def test_a_setpoint_is_applied_while_the_device_is_moving(rig_factory, tmp_path):
+    """Two setpoints back to back: the second is re-verified from a poll of the device still
+    moving toward the first (the driver writes one setpoint per poll), over the window box
+    of states under the first; the device's truth has no violation."""
+    slow = tuple(0.1 * k for k in DEFAULT_GAIN)        # a slower loop: moves for ~0.15 s
+    f = tmp_path / 'device.yaml'
+    f.write_text(f'gain: [[{slow[0]!r}, {slow[1]!r}], [{slow[2]!r}, {slow[3]!r}]]\n')
+    from inv_sunspec.device_file import load_device_file
+    r = rig_factory(cfg=DeviceConfig(device=load_device_file(f)), device_file=f)
+    for attempt in range(3):
+        base = len(r.dev.loop.applied)
+        a_ref, b_ref = ((400.0, -100.0), (1200.0, -300.0)) if attempt % 2 == 0 else \
+            ((1200.0, -300.0), (400.0, -100.0))
+        r.send(*a_ref, f'first-{attempt}', gain=slow)
+        r.send(*b_ref, f'second-{attempt}', gain=slow)
+        a, b = r.ack(f'first-{attempt}'), r.ack(f'second-{attempt}')
+        assert a.accepted, a.reason
+        assert b.accepted, b.reason
+        assert len(r.dev.loop.applied) == base + 2
+        k_b = r.dev.loop.applied[-1][0]
+        t = r.dev.loop.truth
+        moved = max(abs(t.p[k_b] - a_ref[0]), abs(t.q[k_b] - a_ref[1]))
+        if moved > 2.0:
+            break
+    assert moved > 2.0, (f'the second setpoint found the device at rest in 3 attempts '
+                         f'({moved:.3g} W / var from the first reference)')
+    assert r.dev.loop.violation_count == 0, 'a violation in the device\'s truth'

@@ -31,6 +31,7 @@ from inv_certificate import (CertificateError, GridEnvelope, PlantUncertainty, S
                              certify, fallback_plan, plan_certificate, plan_transition,
                              proves_running_loop, steady_state_voltage, worst_case_voltage)
 from inv_certificate.plan import predict_states
+from inv_certificate.window import certify_window, window_box
 from inv_control import (Controller, LoopModel, MeasuredState, PlanRunner, Reverifier,
                          SetpointOrder)
 from inv_core import (ControlLaw, PlantParams, SampledPlant, as_gain, check_gain,
@@ -136,6 +137,14 @@ CONTRACT = {
     'predict_states': (lambda **a: predict_states(**a),
                        dict(params=P, segments=((0, G),), x0=(0.0, 0.0), gain=K0,
                             ts=DEFAULT_TS, steps=5), CE, 12),
+    'window_box': (lambda **a: window_box(**a),
+                   dict(params=P, x=(100.0, 0.0), reference=G, gain=K0, ts=DEFAULT_TS,
+                        steps=5, quantisation=(0.05, 0.05)), CE, 12),
+    'certify_window': (lambda **a: certify_window(**a),
+                       dict(params=P, x_ref=G, x=(100.0, 0.0), reference=G, gain=K0,
+                            ts=DEFAULT_TS, steps=5, quantisation=(0.05, 0.05), mode='sampled',
+                            envelope=None, noise=None, margin=None, uncertainty=None,
+                            delay=0), CE, 8),
     'fallback_plan': (lambda **a: fallback_plan(**a),
                       dict(params=P, x0=(3000.0, -2000.0), gain=K0, ts=DEFAULT_TS, hold=None),
                       CE, 4),

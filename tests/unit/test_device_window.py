@@ -1,0 +1,176 @@
+"""A device's write window through the suite, ROS-free parts (docs/device.md).
+
+* the signed setpoint covers the window: version 3 bytes with it (versions 1 and 2 without
+  it unchanged), and a window dropped, added or shortened after signing does not verify;
+* the driver's re-verification (:func:`inv_control.reverification.reverify_window`, through
+  :mod:`inv_driver.setpoint_check`) refuses a certificate without a window or with one shorter
+  than the measured, re-proves over the certificate's window from the polled state, refuses
+  plans and a device file's delay with the window certificate's reason;
+* the driver's window meter; the admission core in ``write_window`` mode certifies from the
+  box over the driver's window, waits for one, makes no plans.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import pytest
+from cryptography.hazmat.primitives.asymmetric import ed25519
+
+from inv_auth.signed import (SETPOINT, SETPOINT_MODEL, SETPOINT_WINDOW, SetpointFields, sign,
+                             signed_bytes)
+from inv_auth.verifiers import SetpointVerifier
+from inv_certificate.window import certify_window
+from inv_control import SetpointOrder
+from inv_core import PlantParams
+from inv_core.defaults import DEFAULT_GAIN
+
+P = PlantParams()
+K = tuple(DEFAULT_GAIN)
+TS = 1e-3
+Q = (0.05, 0.05)
+STAMP = time.time_ns()
+
+
+def _fields(**kw):
+    return SetpointFields.single(p_ref=400.0, q_ref=-100.0, namespace='/inverter',
+                                 pairing_token='pair', certificate_id='c-1', admitted=True,
+                                 run_id=1, start_step=5, gain=K, ts=TS, params=P, sequence=7,
+                                 stamp_ns=STAMP, **kw)
+
+
+def test_a_window_signs_version_3_and_leaves_versions_1_and_2_unchanged():
+    key = ed25519.Ed25519PrivateKey.from_private_bytes(bytes(range(32)))
+    plain, model, win = (sign(key, _fields(**kw)) for kw in ({}, {'delay': 1}, {'window': 50}))
+    assert plain.fields.signed_layout is SETPOINT and model.fields.signed_layout is SETPOINT_MODEL
+    assert win.fields.signed_layout is SETPOINT_WINDOW and SETPOINT_WINDOW.version == 3
+    assert SETPOINT_WINDOW.fields[:len(SETPOINT_MODEL.fields)] == SETPOINT_MODEL.fields
+    b = signed_bytes(win.fields, win.key_id)
+    assert b != signed_bytes(plain.fields, plain.key_id)
+    assert signed_bytes(dataclasses.replace(win.fields, window=None), win.key_id) == \
+        signed_bytes(plain.fields, plain.key_id), 'without a window the bytes are version 1'
+
+
+@pytest.mark.parametrize('signed_kw,changed_kw', [
+    (dict(window=50), dict(window=None)),        # window dropped: the exact switch claimed
+    (dict(), dict(window=50)),                   # window added
+    (dict(window=50), dict(window=49)),          # window shortened
+])
+def test_a_setpoint_whose_window_changed_after_signing_does_not_verify(signed_kw, changed_kw):
+    key = ed25519.Ed25519PrivateKey.generate()
+    s = sign(key, _fields(**signed_kw))
+    ver = SetpointVerifier(key.public_key(), 5.0, namespace='/inverter', pairing_token='pair')
+    assert ver.verify(s.fields, s.key_id, s.signature, time.time_ns(), consume=False) is None
+    forged = dataclasses.replace(s.fields, **changed_kw)
+    why = ver.verify(forged, s.key_id, s.signature, time.time_ns(), consume=False)
+    assert why is not None and why.code == 'bad_signature', why
+
+
+def _order(p_ref=400.0, q_ref=-100.0, **kw):
+    base = dict(p_ref=p_ref, q_ref=q_ref, start_step=0, run_id=1, certificate_id='c-1',
+                admitted=True, gain=K, ts=TS, params=P, pairing_token='pair', window=50)
+    base.update(kw)
+    return SetpointOrder(**base)
+
+
+def _verifier(**kw):
+    from inv_driver.setpoint_check import Reverifier
+    return Reverifier(P, K, TS, pairing_token='pair', quantisation=Q, **kw)
+
+
+def test_the_driver_re_proves_over_the_certificate_s_window_from_the_polled_state():
+    rv = _verifier()
+    x, ref = (380.0, -95.0), (400.0, -100.0)          # moving toward the reference in force
+    ok, reason, cert = rv.verify(_order(800.0, -200.0), run_id=1, step=10, x=x, vg=110.0,
+                                 reference=ref, window=40)
+    assert ok, reason
+    assert cert.window == (50, x, ref, Q), 'the proof is over the certificate\'s 50 periods'
+    want = certify_window(P, (800.0, -200.0), x, ref, K, ts=TS, steps=50, quantisation=Q)
+    assert (cert.x0, cert.x0_box, cert.margin_lower) == (want.x0, want.x0_box, want.margin_lower)
+
+
+@pytest.mark.parametrize('order_kw,window,words', [
+    (dict(window=None), 20, 'assumes the exact switch step'),
+    (dict(window=19), 20, 'window of 19 control periods, the device\'s is 20'),
+    (dict(segments=((0, (200.0, -50.0)), (30, (400.0, -100.0)))), 20, 'exact switch step'),
+    (dict(admitted=False), 20, 'does not admit'),
+    (dict(run_id=2), 20, 'run 2'),
+])
+def test_the_driver_refuses_what_its_window_proof_does_not_cover(order_kw, window, words):
+    ok, reason, _ = _verifier().verify(_order(**order_kw), run_id=1, step=0, x=(0.0, 0.0),
+                                       vg=110.0, reference=(0.0, 0.0), window=window)
+    assert not ok and words in reason, reason
+
+
+def test_a_setpoint_the_window_box_does_not_admit_is_refused_with_the_reason():
+    # admitted from the exact state at a known switch, not from every state of the window
+    # (the device 5 periods into a step from the origin toward the reference in force)
+    from inv_certificate.domain import paper_domain
+    from inv_certificate.plan_proof import predict_states
+    ref = (2000.0, -300.0)
+    x = tuple(map(float, predict_states(P, ((0, ref),), (0.0, 0.0), K, ts=TS, steps=5)[-1]))
+    target = next(tuple(t) for t in paper_domain()[::13]
+                  if certify_window(P, t, x, ref, K, ts=TS, steps=0).admitted
+                  and not certify_window(P, t, x, ref, K, ts=TS, steps=50,
+                                         quantisation=Q).admitted)
+    ok, reason, cert = _verifier().verify(_order(*target), run_id=1, step=0, x=x, vg=110.0,
+                                          reference=ref, window=50)
+    assert not ok and 'over the write window' in reason and cert is not None, reason
+
+
+def test_a_device_file_delay_is_refused_with_the_reason_of_certify():
+    rv = _verifier(delay=1)
+    ok, reason, _ = rv.verify(_order(delay=1), run_id=1, step=0, x=(0.0, 0.0), vg=110.0,
+                              reference=(0.0, 0.0), window=50)
+    assert not ok and 'write window needs a box of states around x0' in reason, reason
+    assert 'delay=1' in reason, reason
+
+
+def test_the_window_meter_is_the_largest_recent_span_and_counts_breaches():
+    from inv_driver.write_window import WindowMeter, wall_span
+    m = WindowMeter(20, history=3)
+    assert (m.bound, m.writes, m.breaches) == (20, 0, 0)
+    assert m.observe(12, proved=40) and m.bound == 20
+    assert not m.observe(45, proved=40) and (m.bound, m.breaches, m.last) == (45, 1, 45)
+    m.observe(3, 60), m.observe(4, 60), m.observe(5, 60)
+    assert m.bound == 20 and m.largest == 5, 'the bound is over the recent spans only'
+    assert wall_span(0.0, 1e-3) == 1 and wall_span(0.0101, 1e-3) == 12
+    with pytest.raises(ValueError, match='least write window'):
+        WindowMeter(-1)
+
+
+def _admission(**kw):
+    from inv_admission.admission import Admission, AdmissionConfig
+    cfg = AdmissionConfig(params=P, gain=K, ts=TS, max_age_s=3600.0, write_window=True, **kw)
+    adm = Admission(cfg)
+    adm.on_measurement(100, 7, 380.0, -95.0, 110.0, 0.0)
+    return adm
+
+
+def test_the_admission_core_certifies_over_the_driver_s_window():
+    adm = _admission()
+    out = adm.request(800.0, -200.0, now_s=0.0)
+    assert out.refused and 'no write window' in out.error, out
+    assert adm.on_write_window(6, 50, (400.0, -100.0), Q) is None
+    assert adm.request(800.0, -200.0, now_s=0.0).refused, 'a window of another session is used'
+    assert adm.on_write_window(7, 50, (400.0, -100.0), Q) is None
+    out = adm.request(800.0, -200.0, now_s=0.0)
+    assert out.admitted and out.scheduled, out
+    c = out.certificate
+    assert c.window == (50, (380.0, -95.0), (400.0, -100.0), Q)
+    want = certify_window(P, (800.0, -200.0), (380.0, -95.0), (400.0, -100.0), K, ts=TS,
+                          steps=50, quantisation=Q)
+    assert (c.x0, c.x0_box, c.margin_lower, c.margin_upper) == \
+        (want.x0, want.x0_box, want.margin_lower, want.margin_upper)
+    plan = adm.request(7000.0, -2000.0, now_s=0.0, plan=True)
+    assert plan.plan is None and plan.plan_status in ('not_found', '') and not plan.admitted, plan
+    assert adm.on_write_window(7, -1, None, Q).startswith('write window ignored')
+
+
+def test_the_admission_core_refuses_a_delay_over_a_window_with_the_reason():
+    adm = _admission(delay=1, grid_rate=100.0)
+    adm.on_write_window(7, 50, (400.0, -100.0), Q)
+    out = adm.request(800.0, -200.0, now_s=0.0)
+    assert out.refused and 'write window needs a box of states around x0' in out.error, out
