@@ -379,15 +379,15 @@ def test_a_setpoint_is_applied_while_the_device_is_moving(rig_factory, tmp_path)
     """Two setpoints back to back: the second is re-verified from a poll of the device still
     moving toward the first (the driver writes one setpoint per poll), over the window box
     of states under the first; the device's truth has no violation."""
-    slow = tuple(0.1 * k for k in DEFAULT_GAIN)        # a slower loop: moves for ~0.15 s
+    slow = tuple(0.3 * k for k in DEFAULT_GAIN)        # a slower loop: moves for ~0.1 s
     f = tmp_path / 'device.yaml'
     f.write_text(f'gain: [[{slow[0]!r}, {slow[1]!r}], [{slow[2]!r}, {slow[3]!r}]]\n')
     from inv_sunspec.device_file import load_device_file
     r = rig_factory(cfg=DeviceConfig(device=load_device_file(f)), device_file=f)
+    pairs = (((400.0, -100.0), (600.0, -150.0)), ((300.0, -75.0), (500.0, -125.0)))
     for attempt in range(3):
         base = len(r.dev.loop.applied)
-        a_ref, b_ref = ((400.0, -100.0), (1200.0, -300.0)) if attempt % 2 == 0 else \
-            ((1200.0, -300.0), (400.0, -100.0))
+        a_ref, b_ref = pairs[attempt % 2]
         r.send(*a_ref, f'first-{attempt}', gain=slow)
         r.send(*b_ref, f'second-{attempt}', gain=slow)
         a, b = r.ack(f'first-{attempt}'), r.ack(f'second-{attempt}')

@@ -341,9 +341,10 @@ class DriverNode(Node):
             order, run_id=self.run_id, step=self._rel(poll.step), x=(r.p, r.q), vg=r.vg,
             reference=reference, window=window, x_ref=(pw, qw), quantisation=quant)
         if not ok:
+            over = 'none' if order.window is None else f'{order.window} periods'
             self._ack(order, msg_run_id, False, f'refused by re-verification of the written '
-                      f'value [{pw:g}, {qw:g}] over the write window of {window} periods: '
-                      f'{reason}', cert, (pw, qw))
+                      f'value [{pw:g}, {qw:g}] over the write window (the certificate\'s: '
+                      f'{over}; measured: {window} periods): {reason}', cert, (pw, qw))
             return False
         proved = int(order.window)     # what was re-proved: >= window (reverify_window)
         elapsed = time.monotonic() - poll.mono + self.link.last_write_latency
