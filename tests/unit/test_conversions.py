@@ -78,7 +78,9 @@ def test_every_dataclass_field_has_a_typed_field():
     assert 'json' not in names
     flat = {'binding': ('binding_step', 'binding_time', 'binding_vg', 'binding_limit'),
             'witness': ('has_witness', 'witness_step', 'witness_time', 'witness_vg',
-                        'witness_u', 'witness_limit')}
+                        'witness_u', 'witness_limit'),
+            'window': ('has_window', 'window_steps', 'window_x', 'window_reference',
+                       'window_quantisation')}
     for f in fields(Certificate):
         assert set(flat.get(f.name, (f.name,))) <= names, f.name
     assert {'uncertainty', 'delay', 'witness_plant'} <= names
@@ -110,6 +112,27 @@ def test_the_model_proved_round_trips(case, decode):
     assert back.uncertainty == cert.uncertainty and back.delay == cert.delay
     if cert.witness is not None:
         assert back.witness.plant == cert.witness.plant
+
+
+@pytest.mark.parametrize('decode', ['rclpy', 'mcap_ros2'])
+def test_a_write_window_round_trips_and_its_absence_is_the_exact_switch(decode):
+    from types import SimpleNamespace
+    from inv_certificate.window import certify_window
+    from inv_ros.conversions import window_from_msg
+    cert = certify_window(P, (800.0, -200.0), (380.0, -95.0), (400.0, -100.0), np.array(K),
+                          ts=1e-3, steps=50, quantisation=(0.05, 0.05))
+    msg = certificate_to_msg(cert, CertificateMsg(), cert_id='w-1')
+    assert msg.has_window and msg.window_steps == 50
+    back = certificate_from_msg(msg if decode == 'rclpy' else _mcap_decode(msg))
+    assert back.window == cert.window == (50, (380.0, -95.0), (400.0, -100.0), (0.05, 0.05))
+    assert back.x0_box == cert.x0_box and _same(back.to_dict(), cert.to_dict())
+    plain = certificate_to_msg(certify(P, (500.0, 0.0), (0.0, 0.0), np.array(K), ts=1e-3),
+                               CertificateMsg(), cert_id='n')
+    assert not plain.has_window and certificate_from_msg(plain).window is None
+    assert window_from_msg(SimpleNamespace()) is None, 'recorded before the field: no window'
+    msg.window_x = [math.nan, 0.0]
+    with pytest.raises(ValueError, match='window_x'):
+        certificate_from_msg(msg)
 
 
 def test_a_nominal_message_and_one_without_the_model_fields_are_the_nominal_model():
