@@ -12,6 +12,12 @@ periods after a step between two references; 20 periods is one 50 Hz poll after 
 each with the shipped gain and period. The box does not depend on the setpoint, so each
 (state, W) is one ``achievable_mask`` over the domain from the box (``x0_box``; the same
 decision as ``certify``, checked here against ``certify_window`` on a sample).
+
+``--live N``: the window itself, measured as the driver measures it, on the simulated device
+in this process over Modbus TCP (the driver's link, ROS aside): N writes, each a poll, the
+window certificate of the quantised value from it, one FC16 write and the read-back; the
+span from the poll's device step to the read-back's, and the device's own apply step after
+the poll (its truth), p50 / p99 / max in control periods.
 """
 
 from __future__ import annotations
@@ -44,10 +50,59 @@ def _states(params):
     return out
 
 
+def _pct(xs, q):
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, int(q * len(xs)))]
+
+
+def _live(n: int, steps: int) -> None:
+    """The write window measured on the simulated device (module docstring)."""
+    from inv_device.config import DeviceConfig
+    from inv_device.device_server import DeviceServer
+    from inv_driver.link import APPLIED, DeviceLink
+    params = PlantParams()
+    dev = DeviceServer(DeviceConfig(), port=0).start()
+    link = DeviceLink('127.0.0.1', dev.port)
+    spans, actual, admitted = [], [], 0
+    targets = ((400.0, -100.0), (800.0, -200.0))
+    try:
+        if not link.ensure():
+            raise SystemExit(f'error: the simulated device: {link.last_error}')
+        for i in range(n):
+            time.sleep(0.02)                                  # the next 50 Hz poll
+            poll = link.poll()
+            ref = poll.setpoint if None not in poll.setpoint else \
+                (poll.reading.p, poll.reading.q)
+            pw, qw = link.quantised(*targets[i % 2])
+            c = certify_window(params, (pw, qw), (poll.reading.p, poll.reading.q), ref,
+                               DEFAULT_GAIN, ts=DEFAULT_TS, steps=steps, quantisation=QUANT)
+            admitted += c.admitted
+            res = link.write_setpoint(pw, qw)
+            if res.outcome != APPLIED:
+                raise SystemExit(f'error: write {i}: {res.outcome}: {res.reason}')
+            spans.append(res.readback_step - poll.step)
+            actual.append(res.device_step - poll.step)
+    finally:
+        link.close()
+        dev.stop()
+    print(f'\nlive: {n} writes to the simulated device (poll, window certificate over {steps} '
+          f'periods, FC16 write, read-back; {admitted} admitted), control periods of '
+          f'{DEFAULT_TS * 1e3:g} ms:')
+    for name, xs in (('poll step -> read-back step (the measured span)', spans),
+                     ('poll step -> the device\'s own apply step (its truth)', actual)):
+        print(f'  {name}: p50 {_pct(xs, .5)}, p99 {_pct(xs, .99)}, max {max(xs)}')
+    inside = sum(a <= s for a, s in zip(actual, spans))
+    print(f'  apply step within the measured span: {inside} of {n}')
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--check', type=int, default=40,
                     help='setpoints per row checked against certify_window (default 40)')
+    ap.add_argument('--live', type=int, default=0, metavar='N',
+                    help='also measure the window: N writes to the simulated device')
+    ap.add_argument('--live-window', type=int, default=50, metavar='W',
+                    help='the window the live writes are certified over (default 50)')
     args = ap.parse_args(argv)
     params = PlantParams()
     dom = paper_domain()
@@ -84,6 +139,8 @@ def main(argv=None) -> int:
     rel = mean / mean[0]
     print('| **mean** | ' + ' | '.join(f'**{100 * f:.2f} %**' for f in mean) + ' |')
     print('| **of the exact** | ' + ' | '.join(f'{100 * r:.1f} %' for r in rel) + ' |')
+    if args.live:
+        _live(args.live, args.live_window)
     return 0
 
 
