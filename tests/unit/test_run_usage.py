@@ -30,13 +30,14 @@ COMMANDS = {
     'bench identify': [sys.executable, str(ROOT / 'bench' / 'bench_identify.py')],
     'bench audit': [sys.executable, str(ROOT / 'bench' / 'bench_audit.py')],
     'bench feeder': [sys.executable, str(ROOT / 'bench' / 'bench_feeder.py')],
+    'bench window': [sys.executable, str(ROOT / 'bench' / 'bench_window.py')],
 }
 #: ./run help block of each command (a variant is described in its command's block)
 BLOCK = {'bench fleet --realtime': 'bench fleet'}
 
 #: every ./run bench script: an unknown flag is an error (exit 2) naming it
 BENCHES = ['certificate', 'suite', 'auth', 'view', 'plan', 'planexec', 'fleet', 'fleet_realtime',
-           'envelope', 'robust', 'identify', 'audit', 'feeder', 'device', 'hosts']
+           'envelope', 'robust', 'identify', 'audit', 'feeder', 'device', 'window', 'hosts']
 
 
 def _usage_block(text: str, cmd: str) -> str:
