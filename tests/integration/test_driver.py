@@ -402,3 +402,23 @@ def test_a_setpoint_is_applied_while_the_device_is_moving(rig_factory, tmp_path)
     assert moved > 2.0, (f'the second setpoint found the device at rest in 3 attempts '
                          f'({moved:.3g} W / var from the first reference)')
     assert r.dev.loop.violation_count == 0, 'a violation in the device\'s truth'
+
+
+def test_a_write_beyond_its_proved_window_is_said_counted_and_raises_the_window(rig_factory):
+    """A device that applies a write 100 ms after it is sent (polls answered at once): the
+    driver writes within the window of 50 periods of 1 ms it proved, the write lands about
+    100 periods after the poll: the ack says so, /diagnostics warns, the window grows to the
+    measured span, and a certificate over the old window is then refused."""
+    r = rig_factory()
+    r.dev.faults.slow_write_s = 0.1
+    r.send(400.0, -100.0, 'late-window', window=50)
+    a = r.ack('late-window')
+    assert a.accepted and 'applied OUTSIDE the proved window' in a.reason, a.reason
+    assert r.driver.meter.breaches == 1
+    assert wait_until(lambda: any(s.level == DiagnosticStatus.WARN and 'beyond the window'
+                                  in s.message for d in r.diags for s in d.status), timeout=30)
+    assert wait_until(lambda: r.windows[-1].window_steps > 90, timeout=30), \
+        'the window did not grow to the measured span'
+    r.send(300.0, -75.0, 'old-window', window=50)
+    a = r.ack('old-window')
+    assert not a.accepted and 'shorter window' in a.reason, a.reason

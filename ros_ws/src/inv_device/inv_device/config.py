@@ -11,7 +11,8 @@ YAML, every key optional (docs/device.md)::
     capacity: {w_max: 3000.0, var_max: 3000.0}  # 702 ratings; 704 writes beyond are refused
     scale: {W_SF: -1, Var_SF: -1, V_SF: -2, Hz_SF: -3, WSet_SF: -2, VarSet_SF: -2}
     unit_id: 1
-    faults: {ignore_writes: false, write_exception: 0, read_exception: 0, slow_s: 0.0}
+    faults: {ignore_writes: false, write_exception: 0, read_exception: 0, slow_s: 0.0,
+             slow_write_s: 0.0}
 
 :class:`DeviceConfigError` (one line naming the key) for anything else; never another error.
 """
@@ -46,13 +47,15 @@ class Faults:
 
     ignore_writes: answer writes but keep the registers (read-back shows the old setpoint);
     write_exception / read_exception: answer every write / read with this Modbus exception
-    code (0: off); slow_s: delay every answer by this much (s).
+    code (0: off); slow_s: delay every answer by this much (s); slow_write_s: take a write
+    this much later (s; it lands, and is answered, that late: a device applying late).
     """
 
     ignore_writes: bool = False
     write_exception: int = 0
     read_exception: int = 0
     slow_s: float = 0.0
+    slow_write_s: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -95,6 +95,8 @@ class DeviceServer:
         f = self.faults
         if f.slow_s > 0:
             await asyncio.sleep(f.slow_s)
+        if f.slow_write_s > 0 and fc in _WRITE_FC and values is not None:
+            await asyncio.sleep(f.slow_write_s)
         if fc in _WRITE_FC and values is not None:
             if f.write_exception:
                 return ExcCodes(f.write_exception)
