@@ -41,7 +41,8 @@ Re-verifying a setpoint (what a node that writes to a device calls)
 
 The same functions are the controller's: :func:`check_setpoint` on receipt (the node),
 :func:`admissible` when the order is offered and :func:`reverify` at its start step
-(:class:`Controller`), so the two cannot drift apart.
+(:class:`Controller`), so the two cannot drift apart. A node writing to a device that applies
+a write within a window (a SunSpec driver) re-proves over it: :func:`reverify_window`.
 """
 
 from inv_control.anchor_worker import AnchorWorker
@@ -51,9 +52,10 @@ from inv_control.orders import Ack, GainAck, GainChange, SetpointOrder, malforme
 from inv_control.plan_runner import PlanRunner, RunningPlan
 from inv_control.reverification import (AUTH_SPECS, MeasuredState, Reverifier, Verdict,
                                         admissible, check_setpoint, make_auth,
-                                        order_from_fields, reverify, verify_plan)
+                                        order_from_fields, reverify, reverify_window,
+                                        verify_plan)
 
 __all__ = ['AUTH_SPECS', 'Ack', 'AnchorWorker', 'Controller', 'GainAck', 'GainChange',
            'LoopModel', 'MeasuredState', 'PlanRunner', 'Reverifier', 'RunningPlan',
            'SetpointOrder', 'Verdict', 'admissible', 'check_setpoint', 'make_auth', 'malformed',
-           'order_from_fields', 'reverify', 'verify_plan']
+           'order_from_fields', 'reverify', 'reverify_window', 'verify_plan']
