@@ -401,6 +401,12 @@ def test_a_setpoint_is_applied_while_the_device_is_moving(rig_factory, tmp_path)
             break
     assert moved > 2.0, (f'the second setpoint found the device at rest in 3 attempts '
                          f'({moved:.3g} W / var from the first reference)')
+    # the device's true state at the switch lies in the box the driver proved from
+    c = b.certificate
+    x_k = (t.p[k_b], t.q[k_b])
+    assert c.has_window and all(abs(x_k[i] - c.x0[i]) <= c.x0_box[i] for i in (0, 1)), (
+        f'the device switched at {x_k}, outside the proved box {list(c.x0)} +- '
+        f'{list(c.x0_box)}')
     assert r.dev.loop.violation_count == 0, 'a violation in the device\'s truth'
 
 
