@@ -2,8 +2,8 @@
 
 A device applies a write at some control period j in 0..W after the measured state. The
 reference: the sampled loop discretised here with scipy's expm (not inv_core's), the true
-initial state at every corner (and the centre) of the quantisation box around the measured
-one, every switch step j of the window (the old reference held until then), the new
+initial state at every corner, the centre and random interior points of the quantisation box
+around the measured one, every switch step j of the window (the old reference held until then), the new
 reference after it until settled, U at every step over V_G in the box by the closed form and
 a dense V_G grid. An admitted window certificate must show no excursion for any of them; a
 window shortened by one step (a mutant of the module) must be caught by the same check.
@@ -86,8 +86,12 @@ def _excursion(x0s, x_ref, max_steps=5000):
 
 
 def _brute_window(x, ref_old, x_ref, steps, q):
-    """The largest excursion over every switch step 0..steps and every box corner."""
-    xs = _true_states(x, ref_old, steps, _corners(q))
+    """The largest excursion over every switch step 0..steps from every box corner, its
+    centre and random interior states (the lower limit's worst case may be inside: U is
+    convex in the state, its minimum over a box need not be at a corner)."""
+    rng = np.random.default_rng(11)
+    deltas = np.vstack([_corners(q), rng.uniform(-1.0, 1.0, (12, 2)) * np.asarray(q)])
+    xs = _true_states(x, ref_old, steps, deltas)
     return _excursion(xs.reshape(-1, 2), x_ref)
 
 
