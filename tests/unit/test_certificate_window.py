@@ -2,10 +2,10 @@
 
 A device applies a write at some control period j in 0..W after the measured state. The
 reference: the sampled loop discretised here with scipy's expm (not inv_core's), the true
-initial state at every corner, the centre and random interior points of the quantisation box
-around the measured one, every switch step j of the window (the old reference held until then), the new
-reference after it until settled, U at every step over V_G in the box by the closed form and
-a dense V_G grid. An admitted window certificate must show no excursion for any of them; a
+initial state at every corner, the centre and random interior points of the quantisation
+box around the measured one, every switch step j of the window (the old reference held
+until then), the new reference after it until settled, U at every step over V_G in the box
+by the closed form and a dense V_G grid. An admitted window certificate must show no excursion for any of them; a
 window shortened by one step (a mutant of the module) must be caught by the same check.
 """
 
