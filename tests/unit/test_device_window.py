@@ -35,10 +35,11 @@ STAMP = time.time_ns()
 
 
 def _fields(**kw):
+    kw.setdefault('stamp_ns', STAMP)
     return SetpointFields.single(p_ref=400.0, q_ref=-100.0, namespace='/inverter',
                                  pairing_token='pair', certificate_id='c-1', admitted=True,
                                  run_id=1, start_step=5, gain=K, ts=TS, params=P, sequence=7,
-                                 stamp_ns=STAMP, **kw)
+                                 **kw)
 
 
 def test_a_window_signs_version_3_and_leaves_versions_1_and_2_unchanged():
@@ -60,7 +61,7 @@ def test_a_window_signs_version_3_and_leaves_versions_1_and_2_unchanged():
 ])
 def test_a_setpoint_whose_window_changed_after_signing_does_not_verify(signed_kw, changed_kw):
     key = ed25519.Ed25519PrivateKey.generate()
-    s = sign(key, _fields(**signed_kw))
+    s = sign(key, _fields(stamp_ns=time.time_ns(), **signed_kw))     # fresh: not expired
     ver = SetpointVerifier(key.public_key(), 5.0, namespace='/inverter', pairing_token='pair')
     assert ver.verify(s.fields, s.key_id, s.signature, time.time_ns(), consume=False) is None
     forged = dataclasses.replace(s.fields, **changed_kw)
