@@ -428,3 +428,23 @@ def test_a_write_beyond_its_proved_window_is_said_counted_and_raises_the_window(
     r.send(300.0, -75.0, 'old-window', window=50)
     a = r.ack('old-window')
     assert not a.accepted and 'shorter window' in a.reason, a.reason
+
+
+def test_a_device_whose_writes_take_effect_later_has_a_wider_window(rig_factory, tmp_path):
+    """A device file's write_delay (a write in force that many periods after the next control
+    period; the simulated device plays it): the measured span includes it, and the device's
+    own apply step (its truth) lies within it."""
+    f = tmp_path / 'device.yaml'
+    f.write_text('write_delay: 25\n')
+    from inv_sunspec.device_file import load_device_file
+    r = rig_factory(cfg=DeviceConfig(device=load_device_file(f)), device_file=f)
+    r.send(400.0, -100.0, 'delayed-write')
+    a = r.ack('delayed-write')
+    assert a.accepted, a.reason
+    assert wait_until(lambda: r.windows[-1].writes == 1, timeout=30)
+    span = r.windows[-1].measured_last
+    assert wait_until(lambda: r.dev.loop.applied, timeout=30), 'the device never applied it'
+    k_apply = r.dev.loop.applied[-1][0] - r.driver.step0
+    assert 25 <= k_apply - a.applied_step <= span, (
+        f'the device applied {k_apply - a.applied_step} periods after the poll, the measured '
+        f'span is {span} (with the write delay of 25)')

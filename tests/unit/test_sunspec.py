@@ -152,11 +152,12 @@ def test_autonomy_refusals():
 
 def test_device_file():
     d = device_file_from({'plant': {'r': 0.1}, 'uncertainty': {'r': 0.1, 'l': 0.05},
-                          'delay': 1, 'ts': 1e-3})
-    assert (d.plant.r, d.r_rel, d.l_rel, d.delay) == (0.1, 0.1, 0.05, 1)
+                          'delay': 1, 'ts': 1e-3, 'write_delay': 3})
+    assert (d.plant.r, d.r_rel, d.l_rel, d.delay, d.write_delay) == (0.1, 0.1, 0.05, 1, 3)
     assert device_file_from(d.as_dict()) == d
     for bad, what in (({'delay': 2}, 'delay'), ({'loop': 'pi'}, 'loop'), ({'x': 1}, 'unknown'),
                       ({'plant': {'r': -1}}, 'PlantParams.r'), ({'plant': {'q': 1}}, 'plant'),
-                      ({'uncertainty': {'r': 0.9}}, 'uncertainty.r'), ({'gain': [1, 2]}, 'gain')):
+                      ({'uncertainty': {'r': 0.9}}, 'uncertainty.r'), ({'gain': [1, 2]}, 'gain'),
+                      ({'write_delay': -1}, 'write_delay'), ({'write_delay': 1.5}, 'write_delay')):
         with pytest.raises(DeviceFileError, match=what):
             device_file_from(bad)

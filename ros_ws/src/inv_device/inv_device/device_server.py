@@ -108,10 +108,10 @@ class DeviceServer:
                 if f.ignore_writes:
                     self.bank.regs[:] = keep
                 else:
-                    self.loop.set_reference(*ref)
-                    self.bank.write_seq += 1
-                    self.bank.applied_step = self.loop.k      # the next step the clock runs
-                    self.bank.set_point(VENDOR_MODEL_ID, 'ApplStep', self.loop.k)
+                    due = self.loop.set_reference(*ref)    # the next step the clock runs
+                    self.bank.write_seq += 1                # (+ the file's write_delay)
+                    self.bank.applied_step = due
+                    self.bank.set_point(VENDOR_MODEL_ID, 'ApplStep', due)
                     self.bank.set_point(VENDOR_MODEL_ID, 'WrSeq', self.bank.write_seq % 65536)
             return None     # pymodbus copies the values into its datastore; reads use the bank
         if fc in _READ_FC:

@@ -9,7 +9,8 @@ command over step 0 is the law's steady-state command at x0). The truth of the s
 plant advances with :class:`inv_core.SampledPlant`.
 
 A setpoint handed to :meth:`DeviceLoop.set_reference` between two steps is in force from the
-next step on, both components at once (one 704 write is one reference).
+next step on (``write_delay`` steps later with the device file's ``write_delay``), both
+components at once (one 704 write is one reference).
 """
 
 from __future__ import annotations
@@ -81,6 +82,7 @@ class DeviceLoop:
         #: (step, p_ref, q_ref) of every reference change, the step it was first in force.
         self.applied: list = []
         self._pending = None
+        self.write_delay = int(dev.write_delay)
         vg0 = self.vg_at(0)
         self._u_prev = self.law(self.p, self.q, self.p, self.q, vg0 * vg0)
 
@@ -90,18 +92,22 @@ class DeviceLoop:
             return c.vg
         return c.vg + c.vg_amplitude * math.sin(2.0 * math.pi * c.vg_frequency * k * self.ts)
 
-    def set_reference(self, p_ref: float, q_ref: float) -> None:
-        """In force from the next step on (thread-safe: one tuple assignment)."""
-        self._pending = (float(p_ref), float(q_ref))
+    def set_reference(self, p_ref: float, q_ref: float) -> int:
+        """In force from the next step on, ``write_delay`` steps later with one (thread-safe:
+        one tuple assignment); the step it is first in force."""
+        due = self.k + self.write_delay
+        self._pending = (float(p_ref), float(q_ref), due)
+        return due
 
     def state(self) -> StepState:
         return StepState(self.k, self.p, self.q, self.vg_at(self.k), self.p_ref, self.q_ref)
 
     def step(self) -> StepState:
         """Run control period k and advance to k + 1; the state of k + 1."""
-        pend, self._pending = self._pending, None
-        if pend is not None:
-            self.p_ref, self.q_ref = pend
+        pend = self._pending
+        if pend is not None and self.k >= pend[2]:
+            self._pending = None
+            self.p_ref, self.q_ref = pend[0], pend[1]
             self.applied.append((self.k, pend[0], pend[1]))
         vg = self.vg_at(self.k)
         d = vg * vg

@@ -348,11 +348,12 @@ class DriverNode(Node):
             return False
         proved = int(order.window)     # what was re-proved: >= window (reverify_window)
         elapsed = time.monotonic() - poll.mono + self.link.last_write_latency
-        if wall_span(elapsed, ts) > proved + 1 or time.time() - poll.time > self.window:
+        late = self.device.write_delay          # the device file: periods after the next one
+        if wall_span(elapsed, ts) + late > proved + 1 or time.time() - poll.time > self.window:
             self._ack(order, msg_run_id, False, f'the device is too slow: {elapsed * 1e3:.1f} ms '
-                      f'from the poll to the expected end of the write, beyond the proved '
-                      f'window of {proved} periods of {ts * 1e3:g} ms: refused, not applied '
-                      'late', cert, (pw, qw))
+                      f'from the poll to the expected end of the write (and a write delay of '
+                      f'{late} periods), beyond the proved window of {proved} periods of '
+                      f'{ts * 1e3:g} ms: refused, not applied late', cert, (pw, qw))
             return False
         res = self.link.write_setpoint(order.p_ref, order.q_ref)
         wall = time.monotonic() - poll.mono
@@ -361,8 +362,8 @@ class DriverNode(Node):
                       (res.p_written, res.q_written), outcome=res.outcome)
             return True
         self.written = (res.p_written, res.q_written)
-        span = res.readback_step - poll.step if res.readback_step is not None and \
-            poll.step is not None else wall_span(wall, ts)
+        span = (res.readback_step - poll.step if res.readback_step is not None and
+                poll.step is not None else wall_span(wall, ts)) + late
         inside = self.meter.observe(span, proved)
         self._publish_window(force=True)
         # applied_step: the polled step the re-verification started from (a recorded

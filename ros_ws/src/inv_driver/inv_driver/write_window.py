@@ -3,12 +3,14 @@
 A write is re-verified from a poll whose device step (vendor model 64900 ``Step``, read before
 701) is ``k_poll``; after the write the driver reads 704 back, then ``Step`` again:
 ``k_back``. The write was accepted before the read-back and is in force from the next control
-period, so it took effect at a period ``k`` with ``k_poll <= k <= k_back`` (the state there
-is one of the ``k_back - k_poll + 1`` states after the polled one). :class:`WindowMeter` keeps
-the spans ``k_back - k_poll`` of the recent writes; its :attr:`~WindowMeter.bound`, the window
-certificates must cover, is the largest of them and the configured least window. A device
-without a step counter has its span estimated from the wall time of the poll and the
-read-back (rounded up, plus one period): a measurement, not a proof (docs/device.md).
+period (plus the device file's ``write_delay`` periods), so it took effect at a period ``k``
+with ``k_poll <= k <= k_back + write_delay`` (the state there is one of the
+``k_back + write_delay - k_poll + 1`` states after the polled one). :class:`WindowMeter` keeps
+the spans ``k_back + write_delay - k_poll`` of the recent writes; its
+:attr:`~WindowMeter.bound`, the window certificates must cover, is the largest of them and
+the configured least window. A device without a step counter has its span estimated from
+the wall time of the poll and the read-back (rounded up, plus one period, plus the write
+delay): a measurement, not a proof (docs/device.md).
 """
 
 from __future__ import annotations

@@ -9,6 +9,8 @@ SunSpec has no model for the inner loop, so a YAML file states it (docs/device.m
     gain: [[0.0288, 0.0937], [0.0978, 0.3207]]  # K of u = -K (x - x_ref) + feedforward
     ts: 0.001                  # control period, s
     delay: 0                   # computation delay, periods (0: command of k acts over k; 1: k+1)
+    write_delay: 0             # a 704 write takes effect this many periods after the next
+                               # control period (0: from the next one, as the simulated device)
 
 A certificate holds only for the loop the file describes. :func:`load_device_file` refuses
 anything else with :class:`DeviceFileError` (one line naming the key); never any other error.
@@ -29,7 +31,7 @@ __all__ = ['DeviceFile', 'DeviceFileError', 'load_device_file', 'device_file_fro
 
 #: The loops a device file can describe.
 LOOPS = ('paper',)
-DEVICE_FILE_KEYS = ('loop', 'plant', 'uncertainty', 'gain', 'ts', 'delay')
+DEVICE_FILE_KEYS = ('loop', 'plant', 'uncertainty', 'gain', 'ts', 'delay', 'write_delay')
 
 
 class DeviceFileError(ValueError):
@@ -38,7 +40,8 @@ class DeviceFileError(ValueError):
 
 @dataclass(frozen=True)
 class DeviceFile:
-    """The inner loop of a device: nominal plant, its uncertainty, gain, period, delay."""
+    """The inner loop of a device: nominal plant, its uncertainty, gain, period, delay, and
+    when a 704 write takes effect (``write_delay`` periods after the next control period)."""
 
     plant: PlantParams = field(default_factory=PlantParams)
     r_rel: float = 0.0
@@ -47,12 +50,14 @@ class DeviceFile:
     ts: float = DEFAULT_TS
     delay: int = 0
     loop: str = 'paper'
+    write_delay: int = 0
 
     def as_dict(self) -> dict:
         k = self.gain
         return {'loop': self.loop, 'plant': self.plant.as_dict(),
                 'uncertainty': {'r': self.r_rel, 'l': self.l_rel},
-                'gain': [[k[0], k[1]], [k[2], k[3]]], 'ts': self.ts, 'delay': self.delay}
+                'gain': [[k[0], k[1]], [k[2], k[3]]], 'ts': self.ts, 'delay': self.delay,
+                'write_delay': self.write_delay}
 
 
 def device_file_from(data) -> DeviceFile:
@@ -89,8 +94,12 @@ def device_file_from(data) -> DeviceFile:
     delay = data.get('delay', 0)
     if isinstance(delay, bool) or delay not in (0, 1):
         raise DeviceFileError(f'delay: 0 or 1 control periods, got {delay!r}')
+    wd = data.get('write_delay', 0)
+    if isinstance(wd, bool) or not isinstance(wd, int) or not 0 <= wd <= 100_000:
+        raise DeviceFileError(f'write_delay: an integer number of control periods in [0, '
+                              f'100000], got {wd!r}')
     return DeviceFile(plant=plant, r_rel=r_rel, l_rel=l_rel, gain=gain, ts=ts, delay=int(delay),
-                      loop=loop)
+                      loop=loop, write_delay=wd)
 
 
 def load_device_file(path) -> DeviceFile:
