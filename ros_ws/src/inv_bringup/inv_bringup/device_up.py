@@ -24,7 +24,8 @@ from inv_bringup.supervise import (check_running, close_probe, exe, probe, run_u
                                    serve, start_processes)
 from inv_core.waiting import wait_until
 from inv_bringup.up import new_pairing_token, node_commands, stop
-from inv_ros.topics import DEFAULT_NAMESPACE, MEASUREMENT, REQUEST_SETPOINT, SETPOINT, qualified
+from inv_ros.topics import (DEFAULT_NAMESPACE, MEASUREMENT, REQUEST_SETPOINT, SETPOINT,
+                            WRITE_WINDOW, qualified)
 from inv_bringup.isolation import domain_from_env, read_state, state_path
 from inv_bringup.names import check_namespace, suite_names
 from inv_sunspec.client import SunSpecClient
@@ -91,14 +92,28 @@ def measurement_quantisation(host: str, port: int, unit_id: int = 1) -> tuple:
 
 
 def _wait_ready(namespace, procs, timeout, should_stop) -> None:
-    """Until the driver, admission and their topics are in the graph (RuntimeError if not;
-    :class:`Interrupted` on a signal): the probe, checks and wait of ``supervise``."""
+    """Until the driver, admission and their topics are in the graph and the driver has
+    published its write window (the admission node certifies over it; TRANSIENT_LOCAL, so
+    the admission node has it too) (RuntimeError if not; :class:`Interrupted` on a signal):
+    the probe, checks and wait of ``supervise``."""
+    # on demand: rclpy and the interfaces (rclpy type support) once the suite is starting,
+    # after the arguments are checked (as the probe itself)
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile
+    from inv_interfaces.msg import WriteWindow
     ctx, node = probe('up_device_probe')
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
     sn = suite_names(namespace)
+    window_topic = qualified(namespace, WRITE_WINDOW)
+    windows = []
+    node.create_subscription(WriteWindow, window_topic, windows.append,
+                             QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
     missing = ['the graph']
 
     def ready() -> bool:
         check_running(procs, should_stop, 'suite', 'node process')
+        ex.spin_once(timeout_sec=0.0)
         present = {qualified(ns, nm) for nm, ns in node.get_node_names_and_namespaces()}
         missing[:] = [f'node {n}' for n in (sn['admission'], qualified(namespace, 'driver'))
                       if n not in present]
@@ -108,6 +123,11 @@ def _wait_ready(namespace, procs, timeout, should_stop) -> None:
             missing.append(f'measurements on {sn[MEASUREMENT]} (is the device reachable?)')
         if node.count_subscribers(sn[SETPOINT]) < 1:
             missing.append(f'topic {sn[SETPOINT]}')
+        if node.count_subscribers(window_topic) < 2:        # the admission node's and ours
+            missing.append(f'the admission node on {window_topic}')
+        if not windows:
+            missing.append(f'the driver\'s write window on {window_topic} (is the device '
+                           'reachable?)')
         return not missing
 
     try:
@@ -115,6 +135,7 @@ def _wait_ready(namespace, procs, timeout, should_stop) -> None:
             raise RuntimeError(f'the suite was not ready within {timeout:g} s: missing '
                                + ', '.join(missing))
     finally:
+        ex.shutdown()
         close_probe(ctx, node)
 
 
