@@ -23,6 +23,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Share.msg"
   "msg/BusVoltage.msg"
   "msg/BusVoltages.msg"
+  "msg/WriteWindow.msg"
   "srv/RequestSetpoint.srv"
   "srv/RequestFleet.srv"
   "srv/ReserveSetpoint.srv"

@@ -10,9 +10,9 @@ one namespace (recorder, replay, tests).
 from __future__ import annotations
 
 __all__ = ['DEFAULT_NAMESPACE', 'MEASUREMENT', 'COMMAND', 'TRUTH', 'SETPOINT', 'SETPOINT_ACK',
-           'DECISIONS', 'REQUEST_SETPOINT', 'RESERVE_SETPOINT', 'GRID_VG', 'FEEDER_NAMESPACE',
-           'BUS_VOLTAGES', 'BUS_VOLTAGES_TYPE', 'TOPIC_TYPES', 'qualified', 'suite_topics',
-           'feeder_topics']
+           'DECISIONS', 'REQUEST_SETPOINT', 'RESERVE_SETPOINT', 'GRID_VG', 'WRITE_WINDOW',
+           'FEEDER_NAMESPACE', 'BUS_VOLTAGES', 'BUS_VOLTAGES_TYPE', 'TOPIC_TYPES', 'qualified',
+           'suite_topics', 'feeder_topics']
 
 #: Namespace of the single-inverter suite.
 DEFAULT_NAMESPACE = '/inverter'
@@ -26,6 +26,8 @@ DECISIONS = 'decisions'           # admission: every request and its certificate
 REQUEST_SETPOINT = 'request_setpoint'   # admission's service           (RequestSetpoint)
 RESERVE_SETPOINT = 'reserve_setpoint'   # admission: fleet two-phase commit (ReserveSetpoint)
 GRID_VG = 'grid_vg'               # grid node -> simulator (grid.kind feeder)  (Measurement)
+WRITE_WINDOW = 'write_window'     # SunSpec driver -> admission: the measured write window
+                                  # and the reference the device holds (WriteWindow)
 
 #: The grid node's namespace (one per feeder) and its bus voltages at every solve.
 FEEDER_NAMESPACE = '/feeder'
