@@ -67,6 +67,26 @@ def test_pysunspec2_scans_and_reads_every_point(device):
         ss_device.set_model_defs_path(saved)
 
 
+def test_only_the_configured_unit_answers():
+    """A Modbus request to another unit id gets exception 11 (gateway target failed to
+    respond) and reads nothing; the configured unit (here 7) is answered."""
+    dev = DeviceServer(config_from({'unit_id': 7}), port=0).start()
+    try:
+        ours = SunSpecClient('127.0.0.1', dev.port, unit_id=7)
+        ours.connect()
+        assert ours.read(40000, 2) == [21365, 28243], 'the configured unit reads "SunS"'
+        assert 704 in ours.scan().addresses, 'the configured unit should scan to model 704'
+        ours.close()
+        other = SunSpecClient('127.0.0.1', dev.port, unit_id=1)
+        other.connect()
+        with pytest.raises(DeviceException) as exc:
+            other.read(40000, 2)
+        assert exc.value.code == 11, f'another unit should get exception 11, got {exc.value}'
+        other.close()
+    finally:
+        dev.stop()
+
+
 def test_a_write_is_in_force_from_the_next_period_and_truth_has_every_step(device, client):
     assert wait_until(lambda: device.loop.k > 0, timeout=10), 'the device clock does not run'
     m704 = client.read_model(704)

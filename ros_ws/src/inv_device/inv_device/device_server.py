@@ -126,7 +126,9 @@ class DeviceServer:
         return ExcCodes.ILLEGAL_FUNCTION
 
     def _sim_device(self) -> SimDevice:
-        return SimDevice(id=0, simdata=[SimData(self.bank.base, values=list(self.bank.regs),
+        # the configured unit id only: another unit gets exception 11 (gateway target failed
+        # to respond), as a gateway in front of one device answers (0: every unit id)
+        return SimDevice(id=self.cfg.unit_id, simdata=[SimData(self.bank.base, values=list(self.bank.regs),
                                                 datatype=DataType.REGISTERS)],
                          action=self._action)
 
