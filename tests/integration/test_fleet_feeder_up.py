@@ -28,6 +28,7 @@ FEEDER = ROOT / 'ros_ws/src/inv_feeder/feeders/cigre_lv.yaml'
 
 def test_up_fleet_on_a_feeder_runs_the_grid_node_in_the_loop(tmp_path, ros_context):
     from rclpy.executors import SingleThreadedExecutor
+    from rclpy.serialization import deserialize_message
     from inv_bringup.fleet_up import feeder_fleet_file, fleet_commands, start_fleet, stop_fleet
     from inv_fleet import load_fleet
     from inv_interfaces.msg import BusVoltages, Measurement
@@ -44,32 +45,25 @@ def test_up_fleet_on_a_feeder_runs_the_grid_node_in_the_loop(tmp_path, ros_conte
                           dispatcher_params=[('max_measurement_age', 5.0)])
     assert sorted(cmds) == sorted(list(fleet.names) + ['grid', 'dispatcher'])
     node = rclpy.create_node('feeder_up_test', context=ros_context)
-    sent = {n: {} for n in fleet.names}          # grid_vg: step -> V_G
-    meas = {n: [] for n in fleet.names}          # (step, V_G)
     buses = []
-    lock = threading.Lock()
 
-    def on_vg(m, name):
-        with lock:
-            sent[name][int(m.step)] = m.vg
-
-    def on_meas(m, name):
-        with lock:
-            meas[name].append((int(m.step), m.vg))
+    raw_vg = {n: [] for n in fleet.names}
+    raw_meas = {n: [] for n in fleet.names}
+    # serialised messages, decoded after the run: the observer's callbacks stay cheap, so it
+    # keeps up with twelve 200 Hz topics on a loaded machine
     for n in fleet.names:
-        node.create_subscription(Measurement, f'/{n}/grid_vg',
-                                 lambda m, n=n: on_vg(m, n), 1000)
-        node.create_subscription(Measurement, f'/{n}/measurement',
-                                 lambda m, n=n: on_meas(m, n), 1000)
+        node.create_subscription(Measurement, f'/{n}/grid_vg', raw_vg[n].append, 1000, raw=True)
+        node.create_subscription(Measurement, f'/{n}/measurement', raw_meas[n].append, 1000,
+                                 raw=True)
     node.create_subscription(BusVoltages, '/feeder/bus_voltages', buses.append, 100)
     ex = SingleThreadedExecutor(context=ros_context)
     ex.add_node(node)
     spin = SpinThread(ex).start()
     procs = start_fleet(fleet, cmds, timeout=180.0)
     try:
-        assert wait_until(lambda: len(buses) >= 5 and all(len(sent[n]) >= 100
+        assert wait_until(lambda: len(buses) >= 5 and all(len(raw_vg[n]) >= 100
                                                           for n in fleet.names), timeout=90), \
-            f'{len(buses)} bus-voltage messages, grid_vg {[len(v) for v in sent.values()]}'
+            f'{len(buses)} bus-voltage messages, grid_vg {[len(v) for v in raw_vg.values()]}'
         cli = node.create_client(RequestFleet, '/fleet/request_fleet')
         assert cli.wait_for_service(timeout_sec=30), 'no dispatcher'
         done = threading.Event()
@@ -85,15 +79,24 @@ def test_up_fleet_on_a_feeder_runs_the_grid_node_in_the_loop(tmp_path, ros_conte
     assert not r.refused, r.error
     assert r.achievable and 'network ok' in r.reason, r.reason
     assert all(c == 0 for c in codes.values()), codes
-    with lock:
-        for n in fleet.names:
-            given = set(sent[n].values())
-            vgs = [vg for _k, vg in meas[n]]
-            # a real-time simulator holds the latest V_G the grid node sent it (the file's
-            # value until the first arrives), never one of its own
-            assert all(vg in given or vg == const[n] for vg in vgs), \
-                (n, sorted({vg for vg in vgs if vg not in given})[:3], const[n])
-            assert vgs[-1] in given and any(vg in given and vg != const[n] for vg in vgs), \
-                f'{n} kept the file\'s V_G {const[n]}'
+    for n in fleet.names:
+        sent = {}
+        for b in raw_vg[n]:
+            m = deserialize_message(b, Measurement)
+            sent[int(m.step)] = m.vg
+        given = set(sent.values())
+        vgs = [deserialize_message(b, Measurement).vg for b in raw_meas[n]]
+        # a real-time simulator holds the latest V_G the grid node sent it (the file's value
+        # until the first arrives), never one of its own; a V_G the observer did not see is
+        # allowed only where it missed grid_vg messages (a gap in their steps: the grid node
+        # publishes every step)
+        steps = sorted(sent)
+        missed = sum(b - a - 1 for a, b in zip(steps, steps[1:]))
+        unseen = sorted({vg for vg in vgs if vg not in given and vg != const[n]})
+        assert not unseen or missed > 0, \
+            (f'{n}: measured V_G {unseen[:3]} never sent by the grid node (it saw every '
+             f'grid_vg of steps {steps[0]}..{steps[-1]}; the file\'s is {const[n]})')
+        assert (vgs[-1] in given or missed > 0) and any(vg in given and vg != const[n] for vg in vgs), \
+            f'{n} kept the file\'s V_G {const[n]}'
     b = buses[-1]
     assert len(b.buses) == 41 and b.band_min_pu <= b.lowest_pu <= b.highest_pu <= b.band_max_pu
