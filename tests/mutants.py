@@ -45,6 +45,7 @@ class Mutant:
 SAFETY = 'tests/unit/test_safety_mutants.py'
 WALK = 'tests/unit/test_walk_mutants.py'
 RPLAN = 'tests/unit/test_robust_plan.py'
+DELAY = 'tests/unit/test_certificate_delay.py'
 
 MUTANTS = (
     Mutant('controller-skip-reverify', 'inv_control', 'inv_control/controller.py',
@@ -151,6 +152,24 @@ MUTANTS = (
            "                x = x\n",
            (f'{RPLAN}::test_no_delayed_plan_admission_violates_under_adversarial_sequences',),
            'delayed plan: the state not re-expressed at a switch'),
+    # the delayed walk with sensor noise and a box around x0: tests/unit/test_certificate_delay.py
+    Mutant('delay-drops-noise-and-box', 'inv_certificate', 'inv_certificate/delay.py',
+           "    extra = noise is not None or x0_box is not None\n",
+           "    extra = False\n",
+           (f'{DELAY}::test_the_walk_without_the_noise_term_admits_what_the_noise_breaks',
+            f'{DELAY}::test_the_walk_without_the_box_term_admits_what_the_box_breaks'),
+           'delayed walk: the noise and the box around x0 left out of every radius'),
+    Mutant('delay-noise-drops-vg', 'inv_certificate', 'inv_certificate/delay.py',
+           "        dm = (2.0 * noise.vg) * hi_b + noise.vg * noise.vg\n",
+           "        dm = 0.0 * hi_b\n",
+           (f'{DELAY}::test_the_box_and_noise_radii_bound_their_responses',
+            f'{DELAY}::test_the_walk_without_the_noise_term_admits_what_the_noise_breaks'),
+           "delayed walk: the V_G measurement error's feedforward term dropped"),
+    Mutant('delay-box-drops-tail', 'inv_certificate', 'inv_certificate/delay.py',
+           "        box_tail[:] = c_rinv * (",
+           "        box_tail[:] = 0.0 * c_rinv * (",
+           (f'{DELAY}::test_the_box_and_noise_radii_bound_their_responses',),
+           "delayed walk: the box around x0 left out of the tail"),
 )
 
 

@@ -16,7 +16,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import expm
 
-__all__ = ['plant_grid', 'discretised', 'grid_margins', 'delayed_reference']
+__all__ = ['plant_grid', 'discretised', 'grid_margins', 'delayed_reference', 'delayed_margins',
+           'envelope_sequences', 'noise_sequences']
 
 
 def plant_grid(r_lo, r_hi, l_lo, l_hi, n_r=9, n_l=9):
@@ -173,3 +174,104 @@ def offset_margin(nominal, ws, n_vg=9, d_lo=None, d_hi=None):
     cand = np.concatenate([grid, np.sqrt(ds)[:, None]], axis=1)
     u = np.hypot(ws[:, None, 0] + cand ** 2, np.broadcast_to(ws[:, None, 1], cand.shape)) / cand
     return float(np.min(np.minimum(nominal['u_max'] - u, u - nominal['u_min'])))
+
+
+def envelope_sequences(nominal, env, ts, n, steps, seed):
+    """(n, steps + 1) adversarial V_G sequences (V) within a grid envelope, index 0 the sample
+    before step 0: V_k in the band of step k (``vg_measured +- (error + rate (j + k) ts)``,
+    clipped to the bounds) and ``|V_k - V_{k-1}| <= rate ts``; ramps down and up at the full
+    rate, bang-bang of random period, random steps; the first four start at the band's
+    bottom, top, the measurement and the bottom. ``env``: ``(vg_measured, rate, j, error)``."""
+    vg_m, rate, j, err = env
+    rng = np.random.default_rng(seed)
+    width = err + rate * ts * np.abs(np.arange(-1, steps) + j)
+    lo = np.maximum(nominal['vg_min'], vg_m - width)
+    hi = np.minimum(nominal['vg_max'], vg_m + width)
+    rts = rate * ts
+    out = np.empty((n, steps + 1))
+    for s in range(n):
+        v = rng.uniform(lo[0], hi[0]) if s > 3 else (lo[0], hi[0], vg_m, lo[0])[s]
+        period = int(rng.integers(1, 8))
+        out[s, 0] = v
+        for i in range(1, steps + 1):
+            kind = s % 4
+            step = (-rts, rts, rts if (i // period) % 2 else -rts,
+                    rng.uniform(-rts, rts))[kind]
+            out[s, i] = v = min(max(v + step, lo[i], v - rts), hi[i], v + rts)
+    return out
+
+
+def noise_sequences(bounds, n, steps, seed):
+    """(n, steps + 1, 3) measurement errors ``[n_P, n_Q, n_VG]`` within ``bounds = (p, q, vg)``,
+    index 0 the measurement of the command in force before step 0: the first eight constant
+    at the corners of the box, then bang-bang of random period between opposite corners, then
+    random corners per step."""
+    b = np.asarray(bounds, dtype=float)
+    rng = np.random.default_rng(seed)
+    corners = np.array([[sp, sq, sv] for sp in (-1, 1) for sq in (-1, 1) for sv in (-1, 1)])
+    out = np.empty((n, steps + 1, 3))
+    for s in range(n):
+        if s < 8:
+            out[s] = corners[s] * b
+        elif s % 2 == 0:
+            c = corners[rng.integers(8)]
+            period = int(rng.integers(1, 6))
+            sign = np.where((np.arange(steps + 1) // period) % 2 == 0, 1.0, -1.0)
+            out[s] = sign[:, None] * c[None] * b
+        else:
+            out[s] = corners[rng.integers(8, size=steps + 1)] * b
+    return out
+
+
+def delayed_margins(nominal, plant, k, ts, x_refs, x0s, holds, vg_seqs, noise_seqs=None):
+    """Worst margin (V) per setpoint of the loop with one period of computation delay.
+
+    The law is written out with the nominal model and the *measured* values:
+    ``u_k = K x_ref + w0(x_ref) - K (x_k + n_k) + fd (V_k + m_k)^2`` (``fd = -B0^-1 E0``),
+    computed at step k and applied over step k + 1; over step 0 the command in force is the
+    one holding the state ``holds[i]`` at rest, measured with the errors of index 0
+    (``w0(h) - K n_{-1} + fd (V_{-1} + m_{-1})^2``). The true plant ``[R, L(, omega)]`` is
+    advanced with the full ``Phi x + Gamma (B u + E d)`` (its own expm), from the true state
+    ``x0s[i]``, the true ``d_k = V_k^2`` over step k; U over step k is ``||u_{k-1}|| / V_k``.
+
+    Parameters: ``x_refs``, ``x0s``, ``holds`` (N, 2); ``vg_seqs`` (S, M + 1), index 0 the
+    sample before step 0; ``noise_seqs`` (S, M + 1, 3) or None (exact measurements), paired
+    with the V_G sequences. Returns (N,): the least ``min(u_max - U, U - u_min)`` over the
+    sequences and the M steps (< 0: a violation).
+    """
+    k = np.asarray(k, dtype=float)
+    x_refs = np.atleast_2d(np.asarray(x_refs, dtype=float))
+    n = x_refs.shape[0]
+    x0s = np.broadcast_to(np.asarray(x0s, dtype=float), (n, 2))
+    holds = np.broadcast_to(np.asarray(holds, dtype=float), (n, 2))
+    vg = np.asarray(vg_seqs, dtype=float)
+    s_n, m1 = vg.shape
+    nz = np.zeros((s_n, m1, 3)) if noise_seqs is None else np.asarray(noise_seqs, dtype=float)
+    c, fd = _law_parts(nominal, x_refs, k)
+    c_h, _ = _law_parts(nominal, holds, k)
+    r, l = plant[0], plant[1]
+    om = plant[2] if len(plant) > 2 else nominal['omega']
+    phi, gb, ge = discretised(r, l, om, ts)
+    # rows: (setpoint, sequence) pairs
+    c = np.repeat(c, s_n, axis=0)
+    c_h = np.repeat(c_h, s_n, axis=0)
+    x = np.repeat(x0s, s_n, axis=0).copy()
+    h = np.repeat(holds, s_n, axis=0)
+    vg = np.tile(vg, (n, 1))
+    nz = np.tile(nz, (n, 1, 1))
+
+    def command(ci, state, i):
+        meas = state + nz[:, i, :2]
+        vm = vg[:, i] + nz[:, i, 2]
+        return ci - meas @ k.T + fd[None, :] * (vm * vm)[:, None]
+
+    u_app = command(c_h, h, 0)
+    best = np.full(x.shape[0], np.inf)
+    for i in range(1, m1):
+        u_new = command(c, x, i)
+        u = np.hypot(u_app[:, 0], u_app[:, 1]) / vg[:, i]
+        best = np.minimum(best, np.minimum(nominal['u_max'] - u, u - nominal['u_min']))
+        d = vg[:, i] * vg[:, i]
+        x = x @ phi.T + u_app @ gb.T + d[:, None] * ge[None, :]
+        u_app = u_new
+    return best.reshape(n, s_n).min(axis=1)

@@ -5,7 +5,10 @@ Reference: the delayed loop simulated here with ``tests/robust_reference.py``'s 
 (expm of the block matrix, the full ``Phi x + Gamma (B u + E d)``, the whole command applied one
 period late, the command in force before step 0 the one holding ``x0``), under adversarial V_G
 sequences that keep the envelope (band per step, ``|V_k - V_{k-1}| <= rate ts``): ramps at the
-full rate, bang-bang at the full rate, random. It finds counterexamples only.
+full rate, bang-bang at the full rate, random. It finds counterexamples only. With sensor noise and a box around x0:
+``robust_reference.delayed_margins`` (the law on the measured values, noise sequences at the
+corners of the bounds, constant, bang-bang and random, the true initial state and the state the
+command in force holds at the corners of the box).
 """
 
 from __future__ import annotations
@@ -16,16 +19,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from inv_certificate import CertificateError, GridEnvelope, achievable_mask, certify
+from inv_certificate import (CertificateError, GridEnvelope, SensorNoise, achievable_mask,
+                             certify)
 from inv_certificate import delay as dl
 from inv_certificate.domain import paper_domain
 from inv_core import PlantParams
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from robust_reference import discretised  # noqa: E402
+from robust_reference import (delayed_margins, discretised, envelope_sequences,  # noqa: E402
+                              noise_sequences)
 
 P = PlantParams()
+NOM = P.as_dict()
 K0 = np.array(DEFAULT_GAIN).reshape(2, 2)
 TS = DEFAULT_TS
 ENV = GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20)
@@ -147,3 +153,175 @@ def test_an_unbounded_rate_is_refused_with_the_reason():
     for env in (None, GridEnvelope(vg_measured=110.0)):
         with pytest.raises(CertificateError, match=r'123\.9 V at rest'):
             certify(P, (1000.0, 0.0), (0.0, 0.0), K0, envelope=env, delay=1)
+
+
+# ------------------------------------------------------------------ sensor noise, a box around x0
+
+NOISE = SensorNoise(p=2.0, q=2.0, vg=0.05)
+X0 = np.array([500.0, -100.0])
+BOX = (20.0, 20.0)
+REF_SEQS = envelope_sequences(NOM, ENV.as_tuple(), TS, 16, STEPS, 0)
+
+
+def _delayed_gain(seed):
+    """The shipped gain (None) or a random one that stabilises the delayed loop."""
+    if seed is None:
+        return K0
+    rng = np.random.default_rng(seed)
+    while True:
+        k = K0 + rng.normal(0.0, 0.05, (2, 2))
+        try:
+            dl._Loop(P, k, TS)
+            certify(P, (0.0, 0.0), (0.0, 0.0), k)
+        except CertificateError:
+            continue
+        return k
+
+
+def _corner_margins(k, pts, x0, box, noise, n_seq=16):
+    """Worst brute-force margin (V) of each setpoint over the box corners of the true initial
+    state and of the state the command in force holds, the V_G sequences and noise sequences
+    (tests/robust_reference.py, nominal plant)."""
+    b = np.asarray(box if box is not None else (0.0, 0.0))
+    corners = [b * s for s in ((1, 1), (1, -1), (-1, 1), (-1, -1))]
+    nseq = None if noise is None else noise_sequences(noise.as_tuple(), n_seq, STEPS, 1)
+    worst = np.full(len(pts), np.inf)
+    for a in corners:
+        for h in corners:
+            worst = np.minimum(worst, delayed_margins(NOM, (P.r, P.l), k, TS, pts, x0 + a,
+                                                      x0 + h, REF_SEQS[:n_seq], nseq))
+    return worst
+
+
+def test_zero_noise_and_a_zero_box_are_the_delayed_walk_without_them():
+    pts = DOMAIN[::7]
+    base = achievable_mask(P, pts, X0, K0, envelope=ENV, delay=1)
+    for kw in (dict(noise=SensorNoise()), dict(x0_box=(0.0, 0.0)),
+               dict(noise=SensorNoise(), x0_box=(0.0, 0.0))):
+        np.testing.assert_array_equal(achievable_mask(P, pts, X0, K0, envelope=ENV, delay=1,
+                                                      **kw), base, err_msg=str(kw))
+    for x in ((1000.0, -100.0), (4000.0, -1200.0), (9000.0, 3000.0)):
+        a = certify(P, x, X0, K0, envelope=ENV, delay=1).to_dict()
+        b = certify(P, x, X0, K0, envelope=ENV, delay=1, noise=SensorNoise(),
+                    x0_box=(0.0, 0.0)).to_dict()
+        a.pop('compute_time_s')
+        b.pop('compute_time_s')
+        assert a == b, f'{x}: zero noise / box changed the certificate'
+
+
+@pytest.mark.parametrize('gain_seed', [None, 3, 8])
+def test_no_delayed_admission_with_noise_and_a_box_violates(gain_seed):
+    k = _delayed_gain(gain_seed)
+    mask = achievable_mask(P, DOMAIN, X0, k, envelope=ENV, delay=1, noise=NOISE, x0_box=BOX)
+    pts = DOMAIN[mask]
+    assert pts.shape[0] > 200, f'only {pts.shape[0]} admitted: a vacuous test'
+    rng = np.random.default_rng(2)
+    pts = pts[rng.choice(pts.shape[0], 30, replace=False)]
+    worst = _corner_margins(k, pts, X0, BOX, NOISE)
+    assert worst.min() >= 0.0, (f'admitted {pts[np.argmin(worst)]} crosses a limit by '
+                                f'{-worst.min():.3g} V under noise and the box')
+    # and the certificate decides as the mask, recording what it assumed
+    c = certify(P, pts[0], X0, k, envelope=ENV, delay=1, noise=NOISE, x0_box=BOX)
+    assert c.admitted and c.delay == 1, c.reason
+    assert c.noise == NOISE.as_tuple() and c.x0_box == BOX
+    assert 'sensor noise' in c.reason and '+-(20 W, 20 var)' in c.reason
+
+
+def test_the_walk_without_the_noise_term_admits_what_the_noise_breaks(monkeypatch):
+    """The brute force has teeth, and dropping the noise's radius (a mutant) is caught."""
+    noise = SensorNoise(p=0.0, q=0.0, vg=0.2)
+    real = achievable_mask(P, DOMAIN, X0, K0, envelope=ENV, delay=1, noise=noise)
+    n = dl.MAX_STEPS
+    monkeypatch.setattr(dl, '_noise_and_box',
+                        lambda *a: (np.zeros(n), 0.0, np.zeros(n + 1)))
+    mutant = achievable_mask(P, DOMAIN, X0, K0, envelope=ENV, delay=1, noise=noise)
+    extra = DOMAIN[mutant & ~real]
+    assert extra.shape[0] > 0, 'the mutant admits nothing more: the noise term is not used'
+    worst = _corner_margins(K0, extra, X0, None, noise)
+    assert (worst < 0.0).any(), 'the mutant admitted nothing the noisy brute force breaks'
+
+
+def test_the_walk_without_the_box_term_admits_what_the_box_breaks(monkeypatch):
+    box = (0.0, 600.0)
+    real = achievable_mask(P, DOMAIN, X0, K0, envelope=ENV, delay=1, x0_box=box)
+    n = dl.MAX_STEPS
+    monkeypatch.setattr(dl, '_noise_and_box',
+                        lambda *a: (np.zeros(n), 0.0, np.zeros(n + 1)))
+    mutant = achievable_mask(P, DOMAIN, X0, K0, envelope=ENV, delay=1, x0_box=box)
+    extra = DOMAIN[mutant & ~real]
+    assert extra.shape[0] > 0
+    worst = _corner_margins(K0, extra[::10], X0, box, None)
+    assert (worst < 0.0).any(), 'the mutant admitted nothing the box corners break'
+
+
+def test_a_noisy_rejection_witness_is_reproduced_without_noise():
+    """A witness claimed under noise and a box is a point of the model (no noise, x0 itself,
+    V_G held), reproduced by the reference."""
+    wide = GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20,
+                        measurement_error=5.0)
+    res = dl.delayed_walk(P, K0, TS, wide, DOMAIN, np.zeros_like(DOMAIN), eps=1e-6,
+                          noise=NOISE, x0_box=BOX)
+    found = np.flatnonzero(~np.isnan(res.witness_vg))
+    assert found.size > 0
+    x_ref = DOMAIN[found[0]]
+    c = certify(P, x_ref, (0.0, 0.0), K0, envelope=wide, delay=1, noise=NOISE, x0_box=BOX)
+    assert not c.admitted and c.witness is not None, c.reason
+    assert 'exact measurements, from x0 itself' in c.reason
+    seq = np.full((1, STEPS + 1), c.witness.vg)
+    assert _worst_margin(x_ref, np.zeros(2), seq) < 0.0, c.reason
+
+
+def test_a_delayed_plan_with_noise_is_refused_with_the_reason():
+    from inv_certificate import plan_certificate
+    with pytest.raises(CertificateError, match='a plan with delay=1 .* exact measurements'):
+        plan_certificate(P, ((0, (1000.0, -100.0)), (5, (2000.0, -200.0))), (0.0, 0.0), K0,
+                         envelope=ENV, delay=1, noise=NOISE)
+
+
+def _reference_f(k):
+    """The delayed loop's F = [[Phi, Gamma B], [-K, 0]] from the reference's own expm."""
+    phi, gb, _ = discretised(P.r, P.l, P.omega, TS)
+    f = np.zeros((4, 4))
+    f[:2, :2], f[:2, 2:], f[2:, :2] = phi, gb, -k
+    return f
+
+
+def test_the_box_and_noise_radii_bound_their_responses():
+    """Per step and in the tail (every later step), the radii bound the response of the
+    command in force to the box (true x0 and the held state at every pair of corners) and to
+    noise sequences at the corners of the bounds (the reference's F, summed here)."""
+    box = (300.0, 200.0)
+    loop = dl._Loop(P, K0, TS)
+    _, hi_b = dl._bands(P, ENV, TS, dl.MAX_STEPS)
+    per, _, tail = dl._noise_and_box(loop, P, K0, None, box, hi_b, dl.MAX_STEPS)
+    f = _reference_f(K0)
+    a = np.array([[-P.r / P.l, -P.omega], [P.omega, -P.r / P.l]])
+    w = -np.linalg.solve((1.5 / P.l) * np.eye(2), a)                # w_inf(x) = w x
+    corners = [np.array(box) * s for s in ((1, 1), (1, -1), (-1, 1), (-1, -1))]
+    m_steps = 400
+    resp = np.zeros(m_steps)
+    for c1 in corners:
+        for c2 in corners:
+            v = np.concatenate([c1, w @ c2])
+            for m in range(m_steps):
+                resp[m] = max(resp[m], float(np.hypot(v[2], v[3])))
+                v = f @ v
+    assert np.all(per[:m_steps] >= resp), 'a step of the box response is outside its radius'
+    later = np.maximum.accumulate(resp[::-1])[::-1]               # max over every m >= j
+    assert np.all(tail[:m_steps - 100] >= later[:m_steps - 100]), 'the box tail is too small'
+    assert resp[0] > 100.0, 'a vacuous box'
+    # noise: every sequence of corner errors stays in the per-step disc and under sup
+    per_n, sup, _ = dl._noise_and_box(loop, P, K0, NOISE, None, hi_b, dl.MAX_STEPS)
+    n_steps = STEPS
+    seqs = noise_sequences(NOISE.as_tuple(), 16, n_steps, 4)
+    vg = REF_SEQS[:16]
+    for s in range(seqs.shape[0]):
+        xi = np.zeros(4)
+        for i in range(n_steps):
+            n_p, n_q, n_v = seqs[s, i]
+            z = -K0 @ np.array([n_p, n_q]) + np.array([(vg[s, i] + n_v) ** 2 - vg[s, i] ** 2, 0])
+            xi = xi + np.concatenate([np.zeros(2), z])             # z_{i-1} enters om_i
+            r = float(np.hypot(xi[2], xi[3]))
+            assert r <= per_n[i] and r <= sup, f'noise response {r:.4g} V^2 at step {i} outside'
+            xi = f @ xi
+    assert per_n[0] > 1.0

@@ -153,9 +153,6 @@ def test_dropping_the_uncertainty_from_the_walk_is_caught(monkeypatch):
     (dict(delay=1, uncertainty=BOX,
           envelope=GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20)),
      'cannot be combined'),
-    (dict(delay=1, noise=SensorNoise(p=1.0, q=1.0, vg=0.01),
-          envelope=GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20)),
-     'cannot be combined'),
     (dict(uncertainty=BOX, noise=SensorNoise(p=1.0, q=1.0, vg=0.01)), 'cannot be combined'),
 ])
 def test_models_it_cannot_prove_are_refused_with_the_reason(kw, match):

@@ -169,7 +169,8 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     delay : int
         Periods of computation delay: 0 (the command of step k acts over step k) or 1
         (it acts over step k + 1). 1 needs a V_G envelope with a finite rate (refused in
-        the box model, where nothing is certifiable); see docs/certificate.md.
+        the box model, where nothing is certifiable); it takes sensor noise and a box around
+        x0 (:func:`inv_certificate.delay.delayed_walk`); see docs/certificate.md.
 
     Returns
     -------
@@ -195,7 +196,8 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     x0 = _vector('x0', x0)
     k, kkey = _gain(gain)
     _check_solver(solver, mode)
-    unc, delay = _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params)
+    unc, delay = _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params,
+                              combine=True)
     grid = prep = None
     # an envelope alone: everything it needs is computed once per (envelope, params, ts)
     env_only = (envelope is not None and noise is None and x0_box is None
@@ -229,7 +231,7 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
                                          t_start, envelope)
     if delay == 1:
         return _delay.delayed_certificate(params, x_ref, x0, k, ts, envelope, eps, common,
-                                          t_start)
+                                          t_start, *(grid[1:3] if grid else (None, None)))
 
     # sampled / continuous: the one walk
     narrowed = vg_lo is not None or rad is not None
@@ -440,7 +442,8 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
     if (xr.size and np.max(np.abs(xr)) > X_MAX) or np.max(np.abs(xs)) > X_MAX:
         raise CertificateError(f'x_refs and x0 must satisfy |P|, |Q| <= {X_MAX:g} (W, var)')
     _check_solver(solver, mode)
-    unc, delay = _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params)
+    unc, delay = _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params,
+                              combine=True)
     grid = None
     if envelope is not None or noise is not None or x0_box is not None:
         grid = _grid_model(envelope, noise, x0_box, mode)
@@ -462,7 +465,9 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
     if unc is not None:
         return robust.robust_mask(params, ld, k, ts, unc, xr, x0s, eps, envelope)
     if delay == 1:
-        return _delay.delayed_walk(params, k, ts, envelope, xr, x0s, eps=eps).admitted
+        return _delay.delayed_walk(params, k, ts, envelope, xr, x0s, eps=eps,
+                                   **(dict(noise=grid[1], x0_box=grid[2]) if grid else {})
+                                   ).admitted
     if grid is not None:
         vg_lo, vg_hi, rad = _grid_arrays(grid, ld, params, ts)
         return _walk.walk(ld, x0s, xr[:, None, :], vg_lo=vg_lo, vg_hi=vg_hi,

@@ -39,6 +39,37 @@ the order of the nominal walk's (1e-9 V, docs/certificate.md) and is covered by 
 
 Which V_G sequences: every sequence held per step, within the bands of the envelope and the
 box, changing by at most ``rate ts`` between two samples (including the one before step 0).
+
+Noise and a box around x0
+-------------------------
+Sensor noise (:class:`~inv_certificate.envelope.SensorNoise`): the command computed at step k
+uses the measured ``x_k + n_k`` and ``V_k + m_k``, so it is the exact command plus
+``z_k = -K n_k + [delta^m_k, 0]``, ``|delta^m_k| = |(V_k + m_k)^2 - V_k^2| <= 2 hi_k vg + vg^2``
+(``hi_k`` the top of step k's band). ``z_k`` enters the command in force over step k + 1, so
+``xi_{k+1} = F xi_k + H delta_k + N z_k``, ``N = [0; I]``; the command in force before step 0
+was measured too (``z_{-1}``). The command judged at step k moves by
+``sum_{m=0..k} C F^m N z_{k-1-m}``, of norm ``<= sum_m (max_c ||C F^m N K c|| + ||C F^m N e1||
+|delta^m_{k-1-m}|)`` (``c`` the corners of ``[-p, p] x [-q, q]``: the norm is convex in the
+noise, so its maximum over the box is at a corner): summed exactly for the first
+:data:`_TERMS` terms, the rest bounded through the Lyapunov norm
+(``||C F^m v|| <= ||C R^-1|| g^m ||R v||``), and the sum over every ``m`` bounds every later
+step (the tail and the steady disc).
+
+A box around x0 (``x0_box`` = half widths ``(p0, q0)``): the true initial state is
+``x0 + a`` and the command in force before step 0 the one holding ``x0 + b``
+(``w_{-1} = w_inf(x0 + b)``), for any ``a``, ``b`` in the box, not necessarily equal (the loop
+at rest at a state of the box, or holding a reference there while the state is elsewhere in
+it). ``xi_0`` moves by ``T1 a + T2 b``, ``T1 = [I; 0]``, ``T2 = [0; W]`` (``w_inf(x) = W x``),
+and the command judged at step k by ``C F^k (T1 a + T2 b)``, bounded by the corner maxima of
+``C F^k T1`` and ``C F^k T2`` (triangle inequality); every step ``>= j`` by
+``||C R^-1|| (max_c ||R F^j T1 c|| + max_c ||R F^j T2 c||)`` (the Lyapunov norm does not
+increase), which the tail after a block ending at j adds.
+
+Both are added to the disc's radius (upper bound exact for the disc, lower sound: a disc
+ignores the direction of the deviation, so it is conservative where the deviation is mostly
+across the command); neither depends on the reference, so plans' re-expression is unchanged.
+Zero noise and a zero box are None: the walk without them, bit-identical. A witness is still
+V_G held constant with exact measurements from ``x0`` itself: a point of the model.
 """
 
 from __future__ import annotations
@@ -113,6 +144,7 @@ class _Loop:
         self.r = r
         self.c_rinv = float(np.linalg.norm(rinv[2:, :], 2)) * _UP
         gq = float(np.linalg.norm(r @ f @ rinv, 2)) * _UP
+        self.gq = gq
         if not gq < 1.0:
             raise CertificateError(f'gain K={k.tolist()}: the delayed loop does not contract in '
                                    f'its Lyapunov norm numerically (g = {gq:.6g}); refused')
@@ -126,6 +158,67 @@ class _Loop:
         self.resp = resp * _UP                          # ||C F^m H||, m < _TERMS
         tail = self.c_rinv * float(np.linalg.norm(r @ h)) * gq ** _TERMS / (1.0 - gq)
         self.s_sum = (float(np.sum(self.resp)) + tail) * _UP
+
+
+def _corner_max(mats, p, q):
+    """``max_{c in {(p, q), (p, -q)}} ||mats @ c||`` for stacked (L, m, 2) matrices (the
+    maximum of a convex function of ``c`` over the box ``|c_P| <= p``, ``|c_Q| <= q`` is at a
+    corner, and ``-c`` gives the same norm)."""
+    a = np.sqrt(np.sum((mats[..., 0] * p + mats[..., 1] * q) ** 2, axis=-1))
+    b = np.sqrt(np.sum((mats[..., 0] * p - mats[..., 1] * q) ** 2, axis=-1))
+    return np.maximum(a, b)
+
+
+def _noise_and_box(loop, params, k, noise, x0_box, hi_b, n):
+    """The offset radius (V^2) the sensor noise and the box around x0 add (module docstring,
+    "Noise and a box around x0"): ``(per_step (n,), sup, box_tail (n + 1,))``; ``sup`` bounds
+    the noise's share at every step (the tail and the steady disc), ``box_tail[j]`` the box's
+    share at every step ``>= j``. Zeros where the argument is None."""
+    f, r, c_rinv = loop.f, loop.r, loop.c_rinv
+    per_step = np.zeros(n)
+    sup = 0.0
+    box_tail = np.zeros(n + 1)
+    nmat = np.zeros((4, 2))
+    nmat[2:, :] = np.eye(2)                  # z enters the command in force (om) directly
+    if noise is not None:
+        resp = np.empty((_TERMS, 2, 2))      # C F^m N, m < _TERMS
+        v = nmat.copy()
+        for m in range(_TERMS):
+            resp[m] = v[2:]
+            v = f @ v
+        gx = _corner_max(resp @ k, noise.p, noise.q) * _UP             # ||C F^m N K n||
+        gv = np.hypot(resp[:, 0, 0], resp[:, 1, 0]) * _UP              # ||C F^m N e1||
+        g_tail = c_rinv * loop.gq ** _TERMS / (1.0 - loop.gq)
+        tx = g_tail * float(_corner_max((r @ nmat @ k)[None], noise.p, noise.q)[0])
+        tv = g_tail * float(np.linalg.norm(r @ nmat[:, 0]))
+        # |delta^m_i| <= 2 vg_hi_i n_VG + n_VG^2 (measured (V + m)^2 against V^2), steps -1..
+        dm = (2.0 * noise.vg) * hi_b + noise.vg * noise.vg
+        dm_sup = (2.0 * noise.vg) * params.vg_max + noise.vg * noise.vg
+        m = min(n, _TERMS)
+        # the command in force over step k holds z_{-1} .. z_{k-1}: sum_{m<=k} C F^m N z_{k-1-m}
+        per_step[:m] = np.cumsum(gx[:m]) + np.convolve(gv[:m], dm[:m])[:m]
+        sup = ((float(np.sum(gx)) + tx) + dm_sup * (float(np.sum(gv)) + tv)) * _UP
+        per_step = np.minimum(per_step, sup)                           # both are bounds
+        per_step[m:] = sup
+        per_step *= _UP
+    if x0_box is not None:
+        # x0' - x0 = a, the command in force w_inf(x0'') with x0'' - x0 = b, a and b in the box:
+        # xi_0 moves by T1 a + T2 b, T1 = [I; 0], T2 = [0; W] (w_inf(x) = W x)
+        t = np.zeros((4, 4))
+        t[:2, :2] = np.eye(2)
+        t[2:, 2:] = feedforward_offset(params, np.eye(2)).T
+        p0, q0 = x0_box
+        pw = np.empty((n + 1, 4, 4))                 # F^j T, j <= n
+        pw[0] = t
+        for j in range(n):
+            pw[j + 1] = f @ pw[j]
+        rv = r @ pw
+        box_tail[:] = c_rinv * (_corner_max(rv[..., :2], p0, q0)
+                                + _corner_max(rv[..., 2:], p0, q0))
+        bx = (_corner_max(pw[:n, 2:, :2], p0, q0) + _corner_max(pw[:n, 2:, 2:], p0, q0))
+        per_step = per_step + np.minimum(bx, box_tail[:n]) * _UP
+        box_tail *= _UP
+    return per_step, sup, box_tail
 
 
 def _bands(params, envelope, ts, n):
@@ -145,7 +238,8 @@ def _changes(lo_b, hi_b, rts):
     return np.maximum(dd, 0.0) * _UP
 
 
-def delayed_walk(params, k, ts, envelope, x_refs, x0s, *, eps, starts=None) -> DelayWalk:
+def delayed_walk(params, k, ts, envelope, x_refs, x0s, *, eps, starts=None, noise=None,
+                 x0_box=None) -> DelayWalk:
     """Decide rows ``(x_refs[i], x0s[i])`` of the delayed loop (module docstring).
 
     ``starts`` (J,) with ``x_refs`` (N, J, 2): a plan's schedule (``x_refs[:, j]`` in force
@@ -156,6 +250,12 @@ def delayed_walk(params, k, ts, envelope, x_refs, x0s, *, eps, starts=None) -> D
     to the V_G changes does not depend on the reference (the loop is linear), so its bound
     ``rho_k`` and the tail's ``Delta_sup (1 + S)`` are unchanged. The tail is judged only
     after the last switch. None: one reference per row (the walk without it).
+
+    ``noise`` (a :class:`~inv_certificate.envelope.SensorNoise`) and ``x0_box`` (half widths
+    W, var): the offsets the measurement errors put into each command and the box the true
+    initial state (and the state the command in force holds) lies in, each a disc added to
+    every step's and the tail's radius (module docstring); None: the walk without them
+    (bit-identical). Their responses do not depend on the reference either.
     """
     sched = None
     if starts is not None:
@@ -172,11 +272,18 @@ def delayed_walk(params, k, ts, envelope, x_refs, x0s, *, eps, starts=None) -> D
     dd = _changes(lo_b, hi_b, rts)                        # Delta_k, k = 0 .. n-1
     rho = np.zeros(n)
     rho[1:] = np.convolve(loop.resp[:n], dd)[:n - 1] * _UP   # rho_k = sum_{i<k} resp_{k-1-i} dd_i
-    rad_k = (dd + rho) * _UP
+    extra = noise is not None or x0_box is not None
+    if extra:
+        rz, rz_sup, box_tail = _noise_and_box(loop, params, k, noise, x0_box, hi_b, n)
+        rad_k = (dd + rho + rz) * _UP
+    else:
+        rad_k = (dd + rho) * _UP
     d_lo, d_hi = lo_b[1:] ** 2, hi_b[1:] ** 2
     d_sup = float(_changes(np.array([params.vg_min, params.vg_min]),
                            np.array([params.vg_max, params.vg_max]), rts)[0])
     r_sup = d_sup * (1.0 + loop.s_sum) * _UP
+    if extra:
+        r_sup = (r_sup + rz_sup) * _UP
     w_inf = feedforward_offset(params, x_refs)
     w_x0 = feedforward_offset(params, x0s)
     last = 0
@@ -259,6 +366,8 @@ def delayed_walk(params, k, ts, envelope, x_refs, x0s, *, eps, starts=None) -> D
               for i in range(4)]
         nrx = np.sqrt(rx[0] * rx[0] + rx[1] * rx[1] + rx[2] * rx[2] + rx[3] * rx[3]) * _UP
         t_rad = (loop.c_rinv * nrx + r_sup) * _UP
+        if extra:
+            t_rad = (t_rad + box_tail[k0]) * _UP
         t_hi, _, t_lo, _ = extremes(w_inf[rows, 0], w_inf[rows, 1], params.d_min,
                                     params.d_max, t_rad)
         closed = (params.u_max - t_hi >= eps) & (t_lo - params.u_min >= eps)
@@ -273,15 +382,24 @@ def delayed_walk(params, k, ts, envelope, x_refs, x0s, *, eps, starts=None) -> D
     return out
 
 
-def delayed_certificate(params, x_ref, x0, k, ts, envelope, eps, common, t_start):
-    """One setpoint's certificate of the delayed loop; inputs already checked."""
-    res = delayed_walk(params, k, ts, envelope, x_ref[None, :], x0[None, :], eps=eps)
+def delayed_certificate(params, x_ref, x0, k, ts, envelope, eps, common, t_start, noise=None,
+                        x0_box=None):
+    """One setpoint's certificate of the delayed loop; inputs already checked (``noise``,
+    ``x0_box``: None or non-zero, as :func:`delayed_walk` takes them)."""
+    res = delayed_walk(params, k, ts, envelope, x_ref[None, :], x0[None, :], eps=eps,
+                       noise=noise, x0_box=x0_box)
     hi, lo = float(res.hi[0]), float(res.lo[0])
     admitted, why = bool(res.admitted[0]), int(res.why[0])
     m_lo, m_hi = lo - params.u_min, params.u_max - hi
     binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
     words = (f'with one period of computation delay, for every V_G sequence within the '
              f'envelope ({envelope.describe(params, ts)})')
+    if noise is not None:
+        words += f' and {noise.describe()}'
+    if x0_box is not None:
+        words += (f' and from any state within +-({x0_box[0]:g} W, {x0_box[1]:g} var) of x0 '
+                  f'(the command in force holding one of them)')
+    exact = '' if noise is None and x0_box is None else ' (exact measurements, from x0 itself)'
     witness = None
     if admitted:
         reason = (f'admitted: {words} the inverter voltage stays within [{lo:.4f}, {hi:.4f}] V '
@@ -293,8 +411,8 @@ def delayed_certificate(params, x_ref, x0, k, ts, envelope, eps, common, t_start
         side = (f'reach {u:.4f} V, above the {params.u_max:.2f} V upper limit' if limit == 'upper'
                 else f'fall to {u:.4f} V, below the {params.u_min:.2f} V lower limit')
         reason = (f'rejected: with one period of computation delay and V_G held at {vg:.2f} V '
-                  f'from before the first command, the inverter voltage would {side} over '
-                  f'step {step} ({step * ts * 1e3:.1f} ms)')
+                  f'from before the first command{exact}, the inverter voltage would {side} '
+                  f'over step {step} ({step * ts * 1e3:.1f} ms)')
     else:
         what = {1: f'at step {int(res.step[0])}', 2: 'in steady state (the V_G changes the '
                 'envelope allows keep moving the delayed loop)',

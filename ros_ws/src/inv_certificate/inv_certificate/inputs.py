@@ -133,13 +133,15 @@ def _guarded(fn):
     return run
 
 
-def _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params):
+def _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params, *,
+                 combine: bool = False):
     """The plant model proved: ``(uncertainty or None, delay)``, or a refusal.
 
     ``uncertainty=None`` and ``delay=0`` are the nominal model (the walk without them). A
-    box needs mode sampled, the V_G box and exact measurements; a delay of one period needs
-    a V_G envelope with a finite rate (in the box model V_G may cross its whole range within
-    a period: at rest the delayed command gives ``U = vg_max^2 / vg_min``).
+    box needs mode sampled; a delay of one period needs a V_G envelope with a finite rate (in
+    the box model V_G may cross its whole range within a period: at rest the delayed command
+    gives ``U = vg_max^2 / vg_min``). ``combine``: the caller (``certify`` and the mask)
+    proves the delay with sensor noise and a box around x0; plans do not (False: refused).
     """
     if uncertainty is not None and not isinstance(uncertainty, PlantUncertainty):
         raise CertificateError(f'uncertainty must be an inv_certificate.PlantUncertainty or None, '
@@ -151,6 +153,8 @@ def _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params):
     if mode not in LOOP_MODES:
         raise CertificateError(f'mode {mode!r} cannot prove an uncertain plant or a delay: only the '
                                f'sampled walk (mode "sampled") models the loop the nodes run; refused')
+    noisy = noise is not None and not getattr(noise, 'is_zero', False)
+    boxed = x0_box is not None and tuple(x0_box) != (0.0, 0.0)
     if delay == 1:
         is_box = envelope is None or getattr(envelope, 'is_box', False)
         if is_box:
@@ -161,14 +165,16 @@ def _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params):
                 f'command then gives U = vg_max^2 / vg_min = {at_rest:.1f} V at rest (limits '
                 f'[{params.u_min:.2f}, {params.u_max:.2f}] V); give an envelope with a finite '
                 f'rate; refused')
-        if uncertainty is not None or (noise is not None and not getattr(noise, 'is_zero', False)) \
-                or (x0_box is not None and tuple(x0_box) != (0.0, 0.0)):
-            raise CertificateError('delay=1 is proved for the nominal plant with exact measurements '
-                                   'only in this version: uncertainty=, sensor noise or a box '
-                                   'around x0 cannot be combined with it; refused')
+        if uncertainty is not None:
+            raise CertificateError('delay=1 is proved for the nominal plant only in this '
+                                   'version: uncertainty= cannot be combined with it; refused')
+        if (noisy or boxed) and not combine:
+            raise CertificateError('a plan with delay=1 is proved with exact measurements from '
+                                   'x0 only in this version: sensor noise or a box around x0 '
+                                   'cannot be combined with it (certify and achievable_mask '
+                                   'take them); refused')
         return None, 1
-    if (noise is not None and not getattr(noise, 'is_zero', False)) or (
-            x0_box is not None and tuple(x0_box) != (0.0, 0.0)):
+    if noisy or boxed:
         raise CertificateError('uncertainty= is proved with exact measurements only in this '
                                'version: sensor noise or a box around x0 cannot be combined '
                                'with it; refused')
