@@ -46,6 +46,7 @@ SAFETY = 'tests/unit/test_safety_mutants.py'
 WALK = 'tests/unit/test_walk_mutants.py'
 RPLAN = 'tests/unit/test_robust_plan.py'
 DELAY = 'tests/unit/test_certificate_delay.py'
+ROBUST = 'tests/unit/test_certificate_robust.py'
 
 MUTANTS = (
     Mutant('controller-skip-reverify', 'inv_control', 'inv_control/controller.py',
@@ -170,6 +171,18 @@ MUTANTS = (
            "        box_tail[:] = 0.0 * c_rinv * (",
            (f'{DELAY}::test_the_box_and_noise_radii_bound_their_responses',),
            "delayed walk: the box around x0 left out of the tail"),
+    # the robust walk with sensor noise and a box around x0: tests/unit/test_certificate_robust.py
+    Mutant('robust-walk-drops-noise', 'inv_certificate', 'inv_certificate/robust_walk.py',
+           "                rad, t_rad, nz = _noise_block(rl, col, offset, s, rad, t_rad, z, "
+           "z_after)\n",
+           "                nz = col.nz\n",
+           (f'{ROBUST}::test_dropping_the_noise_from_the_robust_walk_is_caught',),
+           'robust walk: the sensor noise left out of every step and the tail'),
+    Mutant('robust-mask-drops-x0-box', 'inv_certificate', 'inv_certificate/robust.py',
+           "    rad = _box_radius(x0_box)\n",
+           "    rad = None if x0_box is None else 0.0\n",
+           (f'{ROBUST}::test_dropping_the_box_around_x0_from_the_robust_walk_is_caught',),
+           'robust mask: the box around x0 taken as x0 itself'),
 )
 
 

@@ -53,7 +53,8 @@ def _law_parts(nominal, x_refs, k):
     return x_refs @ k.T + w0, -(b0i @ e0)
 
 
-def grid_margins(nominal, plants, k, ts, x_refs, x0, *, steps=400, n_vg=9, seed=0):
+def grid_margins(nominal, plants, k, ts, x_refs, x0, *, steps=400, n_vg=9, seed=0,
+                 noise_seq=None):
     """Worst margin (V) of every setpoint over the plants, steps ``< steps`` and V_G.
 
     Parameters
@@ -63,6 +64,10 @@ def grid_margins(nominal, plants, k, ts, x_refs, x0, *, steps=400, n_vg=9, seed=
     plants : ndarray, shape (P, 2) or (P, 3)
         True plants ``[R, L(, omega)]``.
     k : ndarray (2, 2); ts : float (s); x_refs : (N, 2); x0 : (2,) or (N, 2)
+    noise_seq : ndarray (steps, 3), optional
+        Measurement errors ``[n_P, n_Q, n_VG]`` of each step: the law computes with
+        ``x_k + n`` and ``V_G + n_VG`` (judged at every candidate V_G with that error); None:
+        exact measurements. The steady state is judged without noise.
 
     Returns
     -------
@@ -82,11 +87,14 @@ def grid_margins(nominal, plants, k, ts, x_refs, x0, *, steps=400, n_vg=9, seed=
     best = np.full(n, np.inf)
     where = np.zeros((n, 3))
 
+    nz = np.zeros((steps, 3)) if noise_seq is None else np.asarray(noise_seq, dtype=float)
+
     def judge(x, pi, step):
-        w = c - x @ k.T                                       # the offset (u at d = 0)
+        nk = nz[step] if step < steps else np.zeros(3)
+        w = c - (x + nk[:2]) @ k.T                            # the offset (u at d = 0)
         ds = np.clip(np.hypot(w[:, 0], w[:, 1]), vmin ** 2, vmax ** 2)
         cand = np.concatenate([np.broadcast_to(vgs, (n, n_vg)), np.sqrt(ds)[:, None]], axis=1)
-        u = w[:, None, :] + fd[None, None, :] * (cand ** 2)[:, :, None]
+        u = w[:, None, :] + fd[None, None, :] * ((cand + nk[2]) ** 2)[:, :, None]
         uu = np.hypot(u[..., 0], u[..., 1]) / cand
         m = np.minimum(nominal['u_max'] - uu, uu - nominal['u_min'])
         j = np.argmin(m, axis=1)
@@ -104,7 +112,7 @@ def grid_margins(nominal, plants, k, ts, x_refs, x0, *, steps=400, n_vg=9, seed=
         for step in range(steps):
             judge(x, pi, step)
             vg = rng.uniform(vmin, vmax, n)
-            u = c - x @ k.T + fd[None, :] * (vg ** 2)[:, None]
+            u = c - (x + nz[step, :2]) @ k.T + fd[None, :] * ((vg + nz[step, 2]) ** 2)[:, None]
             x = x @ phi.T + u @ gb.T + (vg ** 2)[:, None] * ge[None, :]
         # steady state: x = Phi x + Gamma B (c - K x + fd d) + Gamma E d (d cancels)
         lhs = np.eye(2) - phi + gb @ k

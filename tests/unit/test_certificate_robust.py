@@ -16,13 +16,15 @@ import pytest
 
 from inv_certificate import (CertificateError, GridEnvelope, PlantUncertainty, SensorNoise,
                              achievable_mask, certify)
+from inv_certificate import robust as rb
 from inv_certificate import robust_walk as rw
 from inv_certificate.domain import paper_domain
 from inv_core import PlantParams, is_stabilising
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from robust_reference import discretised, grid_margins, plant_grid  # noqa: E402
+from robust_reference import (discretised, grid_margins, noise_sequences,  # noqa: E402
+                              plant_grid)
 
 P = PlantParams()
 NOM = P.as_dict()
@@ -153,7 +155,6 @@ def test_dropping_the_uncertainty_from_the_walk_is_caught(monkeypatch):
     (dict(delay=1, uncertainty=BOX,
           envelope=GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20)),
      'cannot be combined'),
-    (dict(uncertainty=BOX, noise=SensorNoise(p=1.0, q=1.0, vg=0.01)), 'cannot be combined'),
 ])
 def test_models_it_cannot_prove_are_refused_with_the_reason(kw, match):
     with pytest.raises(CertificateError, match=match):
@@ -240,3 +241,85 @@ def test_a_robust_admission_under_an_envelope_keeps_the_limits_on_grid_plants():
         assert m >= 0.0, f'{x} admitted under the box and the envelope crosses by {-m:.3g} V'
     c = certify(P, gained[0], (0.0, 0.0), K0, uncertainty=BOX, envelope=env)
     assert c.admitted and c.envelope == env.as_tuple() and 'envelope' in c.reason
+
+
+# ------------------------------------------------------------------ sensor noise, a box around x0
+
+NOISE = SensorNoise(p=2.0, q=2.0, vg=0.05)
+X0_BOX = (20.0, 20.0)
+
+
+def _noisy_margins(k, pts, plants, box, noise, steps=200, n_seq=4):
+    """Worst brute-force margin (V) per setpoint over the plants, the corners of the box of
+    initial states around the origin and noise sequences at the corners of the bounds."""
+    b = np.asarray(box if box is not None else (0.0, 0.0))
+    seqs = (np.zeros((1, steps, 3)) if noise is None
+            else noise_sequences(noise.as_tuple(), n_seq, steps, 3)[:, :steps])
+    worst = np.full(len(pts), np.inf)
+    for sgn in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+        for seq in seqs:
+            m, _ = grid_margins(NOM, plants, k, TS, pts, b * sgn, steps=steps, n_vg=3,
+                                noise_seq=seq)
+            worst = np.minimum(worst, m)
+    return worst
+
+
+def test_zero_noise_and_a_zero_box_are_the_robust_walk_without_them():
+    pts = DOMAIN[::29]
+    base = achievable_mask(P, pts, [0.0, 0.0], K0, uncertainty=BOX)
+    got = achievable_mask(P, pts, [0.0, 0.0], K0, uncertainty=BOX, noise=SensorNoise(),
+                          x0_box=(0.0, 0.0))
+    np.testing.assert_array_equal(got, base)
+    for x in ((1000.0, -100.0), (6000.0, -2000.0)):
+        a = certify(P, x, (0.0, 0.0), K0, uncertainty=BOX)
+        b = certify(P, x, (0.0, 0.0), K0, uncertainty=BOX, noise=SensorNoise(), x0_box=(0.0, 0.0))
+        assert _without_time(a.to_dict()) == _without_time(b.to_dict()), x
+
+
+@pytest.mark.parametrize('gain_seed', [None, 3])
+def test_no_robust_admission_with_noise_and_a_box_violates(gain_seed):
+    k = K0 if gain_seed is None else _random_gain(np.random.default_rng(gain_seed))
+    pts = _sample(k, 300, 5)
+    mask = achievable_mask(P, pts, [0.0, 0.0], k, uncertainty=BOX, noise=NOISE, x0_box=X0_BOX)
+    assert mask.sum() > 20, f'only {mask.sum()} admitted: a vacuous test'
+    adm = pts[mask][:40]
+    worst = _noisy_margins(k, adm, plant_grid(*BOX.r, *BOX.l, 3, 3), X0_BOX, NOISE)
+    assert worst.min() >= 0.0, (f'admitted {adm[np.argmin(worst)]} crosses a limit by '
+                                f'{-worst.min():.3g} V on a plant of the box under noise')
+    plain = achievable_mask(P, pts, [0.0, 0.0], k, uncertainty=BOX)
+    assert not np.any(mask & ~plain), 'noise and a box can only take admissions away'
+    c = certify(P, adm[0], (0.0, 0.0), k, uncertainty=BOX, noise=NOISE, x0_box=X0_BOX)
+    assert c.admitted and c.noise == NOISE.as_tuple() and c.x0_box == X0_BOX, c.reason
+    assert 'sensor noise' in c.reason and '+-(20 W, 20 var)' in c.reason
+
+
+def test_dropping_the_noise_from_the_robust_walk_is_caught(monkeypatch):
+    noise = SensorNoise(p=0.0, q=0.0, vg=0.2)
+    pts = _sample(K0, 300, 6)
+    real = achievable_mask(P, pts, [0.0, 0.0], K0, uncertainty=BOX, noise=noise)
+    monkeypatch.setattr(rw, '_noise_block',
+                        lambda rl, col, o, s, rad, t_rad, z, za: (rad, t_rad, col.nz))
+    mutant = achievable_mask(P, pts, [0.0, 0.0], K0, uncertainty=BOX, noise=noise)
+    extra = pts[mutant & ~real]
+    assert extra.shape[0] > 0, 'the mutant admits nothing more: the noise term is not used'
+    worst = _noisy_margins(K0, extra[:30], plant_grid(*BOX.r, *BOX.l, 2, 2), None, noise)
+    assert (worst < 0.0).any(), 'the mutant admitted nothing the noisy brute force breaks'
+
+
+def test_dropping_the_box_around_x0_from_the_robust_walk_is_caught(monkeypatch):
+    box = (0.0, 600.0)
+    pts = _sample(K0, 300, 7)
+    real = achievable_mask(P, pts, [0.0, 0.0], K0, uncertainty=BOX, x0_box=box)
+    monkeypatch.setattr(rb, '_box_radius', lambda b: 0.0)
+    mutant = achievable_mask(P, pts, [0.0, 0.0], K0, uncertainty=BOX, x0_box=box)
+    extra = pts[mutant & ~real]
+    assert extra.shape[0] > 0
+    worst = _noisy_margins(K0, extra[:20], plant_grid(*BOX.r, *BOX.l, 2, 2), box, None)
+    assert (worst < 0.0).any(), 'the mutant admitted nothing the box corners break'
+
+
+def test_a_robust_plan_with_noise_is_refused_with_the_reason():
+    from inv_certificate import plan_certificate
+    with pytest.raises(CertificateError, match='a plan with uncertainty= .* exact measurements'):
+        plan_certificate(P, ((0, (1000.0, -100.0)), (5, (2000.0, -200.0))), (0.0, 0.0), K0,
+                         uncertainty=BOX, noise=NOISE)

@@ -162,8 +162,8 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     uncertainty : PlantUncertainty, optional
         The box of constant (R, L[, omega]) the true plant lies in; the law keeps
         computing with the nominal ``params``. None: the nominal plant exactly (the
-        walk without it, bit-identical). Mode sampled, exact measurements (noise or
-        a box around x0 refused); the proof is :mod:`inv_certificate.robust_walk`, a rejection
+        walk without it, bit-identical). Mode sampled, with sensor noise and a box
+        around x0 too; the proof is :mod:`inv_certificate.robust_walk`, a rejection
         names a plant of the box (``Witness.plant``) when one is found. With an
         envelope each step is judged on its band (the state does not depend on V_G).
     delay : int
@@ -228,7 +228,8 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
                                steady_ok, m_lo, m_hi, common, t_start, eps)
     if unc is not None:
         return robust.robust_certificate(params, ld, x_ref, x0, k, ts, unc, eps, common,
-                                         t_start, envelope)
+                                         t_start, envelope,
+                                         *((None,) + grid[1:3] if grid else ()))
     if delay == 1:
         return _delay.delayed_certificate(params, x_ref, x0, k, ts, envelope, eps, common,
                                           t_start, *(grid[1:3] if grid else (None, None)))
@@ -463,7 +464,8 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
             raise CertificateError(str(exc)) from None
     x0s = np.array(np.broadcast_to(xs, xr.shape))
     if unc is not None:
-        return robust.robust_mask(params, ld, k, ts, unc, xr, x0s, eps, envelope)
+        return robust.robust_mask(params, ld, k, ts, unc, xr, x0s, eps, envelope,
+                                  *(grid[1:3] if grid else ()))
     if delay == 1:
         return _delay.delayed_walk(params, k, ts, envelope, xr, x0s, eps=eps,
                                    **(dict(noise=grid[1], x0_box=grid[2]) if grid else {})

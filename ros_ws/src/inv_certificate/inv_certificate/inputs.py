@@ -141,7 +141,8 @@ def _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params, *,
     box needs mode sampled; a delay of one period needs a V_G envelope with a finite rate (in
     the box model V_G may cross its whole range within a period: at rest the delayed command
     gives ``U = vg_max^2 / vg_min``). ``combine``: the caller (``certify`` and the mask)
-    proves the delay with sensor noise and a box around x0; plans do not (False: refused).
+    proves the box and the delay with sensor noise and a box around x0; plans do not
+    (False: refused).
     """
     if uncertainty is not None and not isinstance(uncertainty, PlantUncertainty):
         raise CertificateError(f'uncertainty must be an inv_certificate.PlantUncertainty or None, '
@@ -174,8 +175,9 @@ def _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params, *,
                                    'cannot be combined with it (certify and achievable_mask '
                                    'take them); refused')
         return None, 1
-    if noisy or boxed:
-        raise CertificateError('uncertainty= is proved with exact measurements only in this '
-                               'version: sensor noise or a box around x0 cannot be combined '
-                               'with it; refused')
+    if (noisy or boxed) and not combine:
+        raise CertificateError('a plan with uncertainty= is proved with exact measurements '
+                               'from x0 only in this version: sensor noise or a box around x0 '
+                               'cannot be combined with it (certify and achievable_mask take '
+                               'them); refused')
     return uncertainty, delay

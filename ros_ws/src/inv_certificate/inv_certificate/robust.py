@@ -52,12 +52,35 @@ def _loop(params, k, ts, unc, cells=None, max_steps=_rw.MAX_STEPS):
     return rl
 
 
+def noise_bounds(params, ts, k, envelope, noise):
+    """``||z_k|| <= out[k]`` (V^2): the error sensor noise puts into the command of step k,
+    ``z_k = -K n_k + [(V_k + m_k)^2 - V_k^2, 0]``, bounded by ``max_c ||K c||`` over the corners
+    of ``[-p, p] x [-q, q]`` (convex in the noise) plus ``2 hi_k vg + vg^2`` (``hi_k`` the top
+    of step k's band, ``vg_max`` after it); the last entry bounds every later step. None for
+    no noise."""
+    if noise is None:
+        return None
+    _, vg_hi = band_arrays(envelope, params, ts)
+    hi = np.append(np.full(0, 0.0) if vg_hi is None else np.minimum(vg_hi, params.vg_max),
+                   params.vg_max)
+    kc = max(float(np.hypot(*(k @ np.array([noise.p, noise.q])))),
+             float(np.hypot(*(k @ np.array([noise.p, -noise.q])))))
+    return (kc + (2.0 * noise.vg) * hi + noise.vg * noise.vg) * (1.0 + 1e-12)
+
+
+def _box_radius(x0_box):
+    """The disc (W, var) holding the box of half widths ``x0_box`` around x0, or None."""
+    return None if x0_box is None else math.hypot(*x0_box) * (1.0 + 1e-12)
+
+
 def _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope, x0_rad=None, horizon=None,
-           skip_hopeless=False):
+           skip_hopeless=False, noise_rad=None, from_box=False):
     """``(admitted, results)``: the coarse robust walk, then :data:`REFINE` on the rows it
     leaves; ``results`` the list of ``(rows, RobustWalk, RobustLoop)`` walked, in order.
     ``x0_rad`` (N,) and ``horizon``: as for :func:`inv_certificate.robust_walk.robust_walk`
-    (a plan's segment from its switch set).
+    (a plan's segment from its switch set). ``noise_rad``: as for the robust walk;
+    ``from_box``: ``x0_rad`` is the disc of a box around the measured x0 (not a plan's switch
+    set), so the nominal walk from x0 (a point of the model) still rejects what it rejects.
 
     When the box holds the nominal plant, a row the nominal walk rejects is rejected
     (nothing that crosses, or lacks the margin, on the nominal plant can be proved for every
@@ -68,7 +91,7 @@ def _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope, x0_rad=None, hori
     rl = _loop(params, k, ts, unc)
     n = x_refs.shape[0]
     nominal_in = unc.contains(params.r, params.l, params.omega, params)
-    plan_seg = x0_rad is not None or horizon is not None
+    plan_seg = (x0_rad is not None and not from_box) or horizon is not None
     hope = None
     if nominal_in and not plan_seg:
         vg_lo, vg_hi = band_arrays(envelope, params, ts)
@@ -77,7 +100,7 @@ def _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope, x0_rad=None, hori
     rows0 = np.flatnonzero(hope) if (skip_hopeless and hope is not None) else np.arange(n)
     adaptive = rl.problem is None
     res = _rw.robust_walk(rl, x_refs[rows0], x0s[rows0], eps=eps, d_lo=d_lo, d_hi=d_hi,
-                          x0_rad=x0_rad, horizon=horizon,
+                          x0_rad=x0_rad, horizon=horizon, noise_rad=noise_rad,
                           cell_mask=(np.ones((rl.cells.shape[0], rows0.size), dtype=bool)
                                      if adaptive else None))
     admitted = np.zeros(n, dtype=bool)
@@ -98,7 +121,7 @@ def _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope, x0_rad=None, hori
                 continue
             res = _rw.robust_walk(rl, x_refs[rows], x0s[rows], eps=eps, d_lo=d_lo, d_hi=d_hi,
                                   x0_rad=None if x0_rad is None else x0_rad[rows],
-                                  horizon=horizon)
+                                  horizon=horizon, noise_rad=noise_rad)
             admitted[rows] = res.admitted
             out.append((rows, res, rl))
         return admitted, out, None
@@ -123,7 +146,7 @@ def _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope, x0_rad=None, hori
         need = ~ok[par][:, todo]
         sub = _rw.robust_walk(rl, x_refs[rows], x0s[rows], eps=eps, d_lo=d_lo, d_hi=d_hi,
                               x0_rad=None if x0_rad is None else x0_rad[rows],
-                              horizon=horizon, cell_mask=need)
+                              horizon=horizon, cell_mask=need, noise_rad=noise_rad)
         ok = ok[par]
         ok[:, todo] |= sub.cell_ok
         got = [sub.cell_hi, sub.cell_lo, sub.cell_steady_hi, sub.cell_steady_lo]
@@ -151,23 +174,35 @@ def _parents(fine, coarse):
     return np.argmax(inside, axis=1)
 
 
-def robust_mask(params, ld, k, ts, unc, x_refs, x0s, eps, envelope=None) -> np.ndarray:
-    """Admitted for every plant of ``unc`` (bool (N,)); inputs already checked."""
+def robust_mask(params, ld, k, ts, unc, x_refs, x0s, eps, envelope=None, noise=None,
+                x0_box=None) -> np.ndarray:
+    """Admitted for every plant of ``unc`` (bool (N,)); inputs already checked (``noise``,
+    ``x0_box``: None or non-zero)."""
     if x_refs.shape[0] == 0:
         return np.zeros(0, dtype=bool)
-    return _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope, skip_hopeless=True)[0]
+    rad = _box_radius(x0_box)
+    return _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope, skip_hopeless=True,
+                  x0_rad=None if rad is None else np.full(x_refs.shape[0], rad),
+                  noise_rad=noise_bounds(params, ts, k, envelope, noise),
+                  from_box=rad is not None)[0]
 
 
 def robust_certificate(params, ld, x_ref, x0, k, ts, unc, eps, common, t_start, envelope=None,
-                       x0_rad=None):
+                       x0_rad=None, noise=None, x0_box=None):
     """One setpoint's certificate for every plant of ``unc``; inputs already checked.
 
     ``x0_rad`` (W, var): from every state of the disc of that radius around ``x0`` (a
-    plan's hold from its switch set; the caller records the box it stands for)."""
+    plan's hold from its switch set; the caller records the box it stands for). ``noise``,
+    ``x0_box`` (None or non-zero): sensor noise, a box around the measured x0 (its disc)."""
     d_lo, d_hi = band_sq(envelope, params, ts)
+    from_box = x0_box is not None
+    if from_box:
+        x0_rad = _box_radius(x0_box)
     rad = None if x0_rad is None else np.array([float(x0_rad)])
     adm, walked, bounds = _walks(params, ld, k, ts, unc, x_ref[None, :], x0[None, :], eps,
-                                 envelope, rad)
+                                 envelope, rad,
+                                 noise_rad=noise_bounds(params, ts, k, envelope, noise),
+                                 from_box=from_box)
     _, res, rl = walked[-1]           # the finest split walked for this row
     if adm[0] and bounds is not None:     # the cells that proved it, over the levels
         s_hi, s_lo = float(bounds[2, 0]), float(bounds[3, 0])
@@ -182,6 +217,11 @@ def robust_certificate(params, ld, x_ref, x0, k, ts, unc, eps, common, t_start, 
     box = unc.describe(params)
     vg_words = (f'in [{params.vg_min:.2f}, {params.vg_max:.2f}] V' if d_lo is None else
                 f'within the envelope ({envelope.describe(params, ts)})')
+    if noise is not None:
+        vg_words += f' with {noise.describe()}'
+    if from_box:
+        vg_words += (f', from any state within +-({x0_box[0]:g} W, {x0_box[1]:g} var) of x0 '
+                     f'(the disc of radius {x0_rad:.4g} around it)')
     m_lo, m_hi = lo - params.u_min, params.u_max - hi
     # the robust walk bounds sets, not one plant's trajectory: no binding step or V_G
     binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
@@ -209,6 +249,8 @@ def robust_certificate(params, ld, x_ref, x0, k, ts, unc, eps, common, t_start, 
             reason = (f'rejected: the plant R = {wit.r:.4g} ohm, L = {wit.l * 1e3:.4g} mH of the '
                       f'box ({box}) gives U = {wit.u:.4f} V, {side}, {when} with V_G held at '
                       f'{wit.vg:.2f} V')
+            if noise is not None or from_box:
+                reason += ' (exact measurements, from x0 itself)'
         else:
             what = {_rw.WHY_STEP: f'at step {int(res.step[0])}',
                     _rw.WHY_STEADY: 'in steady state',
@@ -218,7 +260,7 @@ def robust_certificate(params, ld, x_ref, x0, k, ts, unc, eps, common, t_start, 
                       f'[{params.u_min:.2f}, {params.u_max:.2f}] V, margin >= {eps:g} V needed); '
                       f'no plant tried (corners, centre, cell centres) crosses a limit, so no '
                       f'witness is claimed')
-    if x0_rad is not None:
+    if x0_rad is not None and not from_box:
         reason += f' (from every initial state within {float(x0_rad):.4g} W, var of x0)'
     common = dict(common, steady_u_min=s_lo, steady_u_max=s_hi,
                   uncertainty=unc.as_tuple(), delay=0)

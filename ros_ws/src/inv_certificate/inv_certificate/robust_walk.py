@@ -94,6 +94,27 @@ closed form itself, as in the nominal walk. Assumed: numpy's ``exp``, ``expm1``,
 and the solves need not be: residuals are bounded, not assumed zero). No sampled plant is ever
 called a proof: witnesses (below) only reject.
 
+Sensor noise and a box around x0
+--------------------------------
+The controller measures ``x_k + n_k`` and ``V_k + m_k`` (:class:`~inv_certificate.envelope.
+SensorNoise` bounds), so its command is the exact one plus ``z_k = -K n_k + [delta^m_k, 0]``
+(``delta^m_k = (V_k + m_k)^2 - V_k^2``), and ``||z_k|| <= noise_rad[k]``
+(:func:`inv_certificate.robust.noise_bounds`). Since ``B^-1 E = -e1`` on every plant, plant p
+sees ``x_{k+1} = M_p x_k + G_p (c + z_k)``: by linearity ``x_k(p) = x^0_k(p) + e^z_k`` with
+``x^0`` the noise-free trajectory the walk encloses and ``e^z_0 = 0``,
+``e^z_{k+1} = M_p e^z_k + G_p z_k``. With the cell's proved ``||M_p||_W <= q`` and
+``||R G_p|| <= gz = ||R|| (|G_c| + rho_gb)`` (``G_p`` is a rotation-scaling matrix within
+``rho_gb`` of the centre's), ``||e^z_k||_W <= nz_k``, ``nz_{k+1} = q nz_k + gz noise_rad[k]``;
+the offset applied, ``c - K x^0_k(p) - K e^z_k + z_k``, moves by at most
+``kri nz_k + noise_rad[k]``: added to step k's disc. The tail after step k adds
+``kri max(nz_k, gz zs_k / (1 - q)) + zs_k`` (``zs_k`` the largest bound at or after k: for
+``j >= k``, ``||e^z_j||_W <= q^(j-k) nz_k + (1 - q^(j-k)) gz zs_k / (1 - q)``, a convex
+combination of the two), the steady set ``kri gz zs / (1 - q) + zs``. A box around x0 (half widths ``(p0, q0)``) is the walk's disc
+of initial states (``x0_rad = hypot(p0, q0)``, the disc holding the box): every plant's
+deviation from the trajectory out of x0 is ``M_p^k (x0' - x0)``, of W norm
+``<= q^k ||R|| x0_rad``. Both only add to the sets' discs: sound, as conservative as a disc
+(it ignores the direction of the deviation).
+
 Witness (:func:`inv_certificate.robust_witness.find_witness`)
 --------------------------------------------------------------
 For a rejection, the corners of the box, its centre and each cell's centre plant are
@@ -451,6 +472,7 @@ class _Cols:
     slack: np.ndarray
     ne: np.ndarray
     x0w: np.ndarray | None = None
+    nz: np.ndarray | None = None
 
     @classmethod
     def gather(cls, row, cc, rr):
@@ -606,8 +628,35 @@ def _band(d, box, offset, s):
     return out
 
 
+def _noise_gain(rl):
+    """``gz >= ||R G_p||`` per cell (C,): ``G_p`` is a rotation-scaling matrix within
+    ``rho_gb`` of the centre's, so its spectral norm is at most ``|G_c| + rho_gb``."""
+    enc = rl.lin.enc
+    return rl.n_r * (np.abs(enc.gamma_b) + enc.rho_gb) * _NORM_SLACK
+
+
+def _noise_block(rl, col, offset, s, rad, t_rad, z, z_after):
+    """The sensor noise's share of one block (module docstring, "Sensor noise"): every
+    plant's deviation ``e^z`` from its noise-free trajectory, ``||e^z_{k+1}||_W <= q ||e^z_k||_W
+    + gz ||z_k||``, moves the offset by ``kri ||e^z_k||_W + ||z_k||``; the tail after the block
+    by ``kri max(||e^z||_W, gz z_after / (1 - q)) + z_after``. Returns ``(rad, t_rad, nz)``."""
+    cc = col.cc
+    q, kri, gz = rl.q[cc], rl.kri[cc], _noise_gain(rl)[cc]
+    zk = z[offset:offset + s + 1]
+    nz = np.empty((s + 1, cc.size))
+    acc = col.nz
+    for i in range(s + 1):
+        nz[i] = acc
+        acc = (q * acc + gz * zk[i]) * (1.0 + 1e-9)
+    za = z_after[offset + s]
+    rad = rad + (kri * nz[:s] + zk[:s, None]) * _NORM_SLACK
+    t_rad = t_rad + (kri * np.maximum(nz[s], gz * za / (1.0 - q)) + za) * _NORM_SLACK
+    return rad, t_rad, nz[s]
+
+
 def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
-                d_hi=None, x0_rad=None, horizon=None, cell_mask=None) -> RobustWalk:
+                d_hi=None, x0_rad=None, horizon=None, cell_mask=None,
+                noise_rad=None) -> RobustWalk:
     """Decide many setpoints at once for every plant of the box (module docstring).
 
     Parameters
@@ -643,6 +692,12 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
         and the tail, or every step before ``horizon``), ``cell_hi``/``cell_lo`` and
         ``cell_steady_hi``/``cell_steady_lo`` (C, N) per pair; a row is admitted iff every
         selected pair is proved. None: every cell, a row stopped at its first failure.
+    noise_rad : ndarray (M,), optional
+        Sensor noise: ``||z_k|| <= noise_rad[k]`` (V^2) for the error the measurements put
+        into the command of step k (``z_k = -K n_k + [delta^m_k, 0]``), the last entry for
+        every later step (:func:`inv_certificate.robust.noise_bounds`); each step's disc,
+        the tail's and the steady set's grow by what it moves every plant's offset (module
+        docstring, "Sensor noise"). None: exact measurements (the walk without it).
     """
     x_refs = np.atleast_2d(np.asarray(x_refs, dtype=float))
     n = x_refs.shape[0]
@@ -664,8 +719,18 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
     rho = rl.rho.T[:, :, None]
     steady_gens = [(rho[i] * row.ks[i, ..., 0], rho[i] * row.ks[i, ..., 1])
                    for i in range(rho.shape[0])]
+    steady_rad = rl.kri[:, None] * row.n_inf + row.slack
+    if noise_rad is not None:
+        z = np.asarray(noise_rad, dtype=float)
+        z_last = float(z[-1])
+        h_all = rl.b_k.shape[1] + 1
+        z = np.concatenate([z[:h_all], np.full(max(0, h_all - z.size), z_last)])
+        z_after = np.maximum.accumulate(z[::-1])[::-1]          # sup over every later step
+        gz = _noise_gain(rl)
+        steady_rad = steady_rad + ((rl.kri * gz * z_last / (1.0 - rl.q))[:, None]
+                                   + z_last) * _NORM_SLACK
     s_hi, s_lo = _zono_extremes(row.wi[..., 0], row.wi[..., 1], steady_gens,
-                                rl.kri[:, None] * row.n_inf + row.slack, d_min, d_max)
+                                steady_rad, d_min, d_max)
     out.steady_hi = s_hi.max(axis=0)
     out.steady_lo = s_lo.min(axis=0)
     bad = ~((u_max - s_hi >= eps) & (s_lo - u_min >= eps))            # (C, N)
@@ -696,10 +761,14 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
         cc, rr = ci[c0:c0 + _COLS], ri[c0:c0 + _COLS]
         keep = np.ones(cc.size, dtype=bool) if per_cell else ~rejected[rr]
         col = _Cols.gather(row, cc[keep], rr[keep])
+        if noise_rad is not None:
+            col.nz = np.zeros(col.cc.size)
         offset = 0
         while col.cc.size and offset < h:
             s = min(_schedule(offset), h - offset)
             o1, o2, gens, rad, t_rad, ne = _block(rl, col, offset, s)
+            if noise_rad is not None:
+                rad, t_rad, nz = _noise_block(rl, col, offset, s, rad, t_rad, z, z_after)
             hi, lo = _zono_extremes(o1, o2, gens, rad, _band(d_lo, d_min, offset, s),
                                     _band(d_hi, d_max, offset, s))
             vh, vl = hi.max(axis=0), lo.min(axis=0)
@@ -732,6 +801,8 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
             np.minimum.at(out.lo, rr[closed], t_lo[closed])
             np.maximum.at(out.steps, rr, offset)
             col.ne = ne
+            if noise_rad is not None:
+                col.nz = nz
             if per_cell:
                 ok = closed & ~fail
                 out.cell_ok[col.cc[ok], rr[ok]] = True
