@@ -21,6 +21,7 @@ from inv_certificate import _walk
 from inv_certificate import robust_walk as _rw
 from inv_certificate.envelope import band_arrays, band_sq
 from inv_certificate.errors import CertificateError
+from inv_certificate.robust_noise import noise_bounds
 from inv_certificate.robust_witness import find_witness
 from inv_certificate.records import Binding, Witness, _make_certificate
 
@@ -50,22 +51,6 @@ def _loop(params, k, ts, unc, cells=None, max_steps=_rw.MAX_STEPS):
         if rl.problem is None:
             break
     return rl
-
-
-def noise_bounds(params, ts, k, envelope, noise):
-    """``||z_k|| <= out[k]`` (V^2): the error sensor noise puts into the command of step k,
-    ``z_k = -K n_k + [(V_k + m_k)^2 - V_k^2, 0]``, bounded by ``max_c ||K c||`` over the corners
-    of ``[-p, p] x [-q, q]`` (convex in the noise) plus ``2 hi_k vg + vg^2`` (``hi_k`` the top
-    of step k's band, ``vg_max`` after it); the last entry bounds every later step. None for
-    no noise."""
-    if noise is None:
-        return None
-    _, vg_hi = band_arrays(envelope, params, ts)
-    hi = np.append(np.full(0, 0.0) if vg_hi is None else np.minimum(vg_hi, params.vg_max),
-                   params.vg_max)
-    kc = max(float(np.hypot(*(k @ np.array([noise.p, noise.q])))),
-             float(np.hypot(*(k @ np.array([noise.p, -noise.q])))))
-    return (kc + (2.0 * noise.vg) * hi + noise.vg * noise.vg) * (1.0 + 1e-12)
 
 
 def _box_radius(x0_box):

@@ -94,26 +94,8 @@ closed form itself, as in the nominal walk. Assumed: numpy's ``exp``, ``expm1``,
 and the solves need not be: residuals are bounded, not assumed zero). No sampled plant is ever
 called a proof: witnesses (below) only reject.
 
-Sensor noise and a box around x0
---------------------------------
-The controller measures ``x_k + n_k`` and ``V_k + m_k`` (:class:`~inv_certificate.envelope.
-SensorNoise` bounds), so its command is the exact one plus ``z_k = -K n_k + [delta^m_k, 0]``
-(``delta^m_k = (V_k + m_k)^2 - V_k^2``), and ``||z_k|| <= noise_rad[k]``
-(:func:`inv_certificate.robust.noise_bounds`). Since ``B^-1 E = -e1`` on every plant, plant p
-sees ``x_{k+1} = M_p x_k + G_p (c + z_k)``: by linearity ``x_k(p) = x^0_k(p) + e^z_k`` with
-``x^0`` the noise-free trajectory the walk encloses and ``e^z_0 = 0``,
-``e^z_{k+1} = M_p e^z_k + G_p z_k``. With the cell's proved ``||M_p||_W <= q`` and
-``||R G_p|| <= gz = ||R|| (|G_c| + rho_gb)`` (``G_p`` is a rotation-scaling matrix within
-``rho_gb`` of the centre's), ``||e^z_k||_W <= nz_k``, ``nz_{k+1} = q nz_k + gz noise_rad[k]``;
-the offset applied, ``c - K x^0_k(p) - K e^z_k + z_k``, moves by at most
-``kri nz_k + noise_rad[k]``: added to step k's disc. The tail after step k adds
-``kri max(nz_k, gz zs_k / (1 - q)) + zs_k`` (``zs_k`` the largest bound at or after k: for
-``j >= k``, ``||e^z_j||_W <= q^(j-k) nz_k + (1 - q^(j-k)) gz zs_k / (1 - q)``, a convex
-combination of the two), the steady set ``kri gz zs / (1 - q) + zs``. A box around x0 (half widths ``(p0, q0)``) is the walk's disc
-of initial states (``x0_rad = hypot(p0, q0)``, the disc holding the box): every plant's
-deviation from the trajectory out of x0 is ``M_p^k (x0' - x0)``, of W norm
-``<= q^k ||R|| x0_rad``. Both only add to the sets' discs: sound, as conservative as a disc
-(it ignores the direction of the deviation).
+Sensor noise and a box around x0: :mod:`inv_certificate.robust_noise` (discs added to the
+sets; ``noise_rad=``, ``x0_rad=``).
 
 Witness (:func:`inv_certificate.robust_witness.find_witness`)
 --------------------------------------------------------------
@@ -137,6 +119,8 @@ from inv_core import PlantParams, as_gain, feedforward_offset
 
 from inv_certificate._voltage import extremes
 from inv_certificate._walk import EPS
+from inv_certificate.robust_noise import noise_block as _noise_block
+from inv_certificate.robust_noise import noise_gain as _noise_gain
 from inv_certificate.uncertainty import (U_ROUND, PlantUncertainty, cell_linearisation,
                                          rotation_scaling)
 
@@ -628,32 +612,6 @@ def _band(d, box, offset, s):
     return out
 
 
-def _noise_gain(rl):
-    """``gz >= ||R G_p||`` per cell (C,): ``G_p`` is a rotation-scaling matrix within
-    ``rho_gb`` of the centre's, so its spectral norm is at most ``|G_c| + rho_gb``."""
-    enc = rl.lin.enc
-    return rl.n_r * (np.abs(enc.gamma_b) + enc.rho_gb) * _NORM_SLACK
-
-
-def _noise_block(rl, col, offset, s, rad, t_rad, z, z_after):
-    """The sensor noise's share of one block (module docstring, "Sensor noise"): every
-    plant's deviation ``e^z`` from its noise-free trajectory, ``||e^z_{k+1}||_W <= q ||e^z_k||_W
-    + gz ||z_k||``, moves the offset by ``kri ||e^z_k||_W + ||z_k||``; the tail after the block
-    by ``kri max(||e^z||_W, gz z_after / (1 - q)) + z_after``. Returns ``(rad, t_rad, nz)``."""
-    cc = col.cc
-    q, kri, gz = rl.q[cc], rl.kri[cc], _noise_gain(rl)[cc]
-    zk = z[offset:offset + s + 1]
-    nz = np.empty((s + 1, cc.size))
-    acc = col.nz
-    for i in range(s + 1):
-        nz[i] = acc
-        acc = (q * acc + gz * zk[i]) * (1.0 + 1e-9)
-    za = z_after[offset + s]
-    rad = rad + (kri * nz[:s] + zk[:s, None]) * _NORM_SLACK
-    t_rad = t_rad + (kri * np.maximum(nz[s], gz * za / (1.0 - q)) + za) * _NORM_SLACK
-    return rad, t_rad, nz[s]
-
-
 def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
                 d_hi=None, x0_rad=None, horizon=None, cell_mask=None,
                 noise_rad=None) -> RobustWalk:
@@ -695,9 +653,10 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
     noise_rad : ndarray (M,), optional
         Sensor noise: ``||z_k|| <= noise_rad[k]`` (V^2) for the error the measurements put
         into the command of step k (``z_k = -K n_k + [delta^m_k, 0]``), the last entry for
-        every later step (:func:`inv_certificate.robust.noise_bounds`); each step's disc,
+        every later step (:func:`inv_certificate.robust_noise.noise_bounds`); each step's disc,
         the tail's and the steady set's grow by what it moves every plant's offset (module
-        docstring, "Sensor noise"). None: exact measurements (the walk without it).
+        docstring of :mod:`inv_certificate.robust_noise`). None: exact measurements (the walk
+        without it).
     """
     x_refs = np.atleast_2d(np.asarray(x_refs, dtype=float))
     n = x_refs.shape[0]
