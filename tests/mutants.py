@@ -47,6 +47,9 @@ WALK = 'tests/unit/test_walk_mutants.py'
 RPLAN = 'tests/unit/test_robust_plan.py'
 DELAY = 'tests/unit/test_certificate_delay.py'
 ROBUST = 'tests/unit/test_certificate_robust.py'
+RDELAY = 'tests/unit/test_robust_delay.py'
+RDELAY_DEV = (f'{RDELAY}::test_every_plant_of_a_cell_deviates_from_its_centre_transient_'
+              'within_the_bound')
 
 MUTANTS = (
     Mutant('controller-skip-reverify', 'inv_control', 'inv_control/controller.py',
@@ -183,6 +186,24 @@ MUTANTS = (
            "    rad = None if x0_box is None else 0.0\n",
            (f'{ROBUST}::test_dropping_the_box_around_x0_from_the_robust_walk_is_caught',),
            'robust mask: the box around x0 taken as x0 itself'),
+    # the box and the delay together: tests/unit/test_robust_delay.py
+    Mutant('robust-delay-drops-deviation', 'inv_certificate', 'inv_certificate/robust_delay.py',
+           "            nk = (q4[c_] * nk + dl.n_r4x[c_] * (dl.rho_phi[c_] * nx "
+           "+ dl.rho_gb[c_] * nw)\n",
+           "            nk = (q4[c_] * nk + 0.0 * (dl.rho_phi[c_] * nx + dl.rho_gb[c_] * nw)\n",
+           (RDELAY_DEV,),
+           "box and delay: the plants' deviation from the cell's centre transient dropped"),
+    Mutant('robust-delay-drops-spread', 'inv_certificate', 'inv_certificate/robust_delay.py',
+           "    ne = (dl.n_r4x[cc] * sb_x[cc, rr] + dl.n_r4w[cc] * sb_w[cc, rr]\n",
+           "    ne = (0.0 * sb_x[cc, rr]\n",
+           (RDELAY_DEV,),
+           "box and delay: the steady state's spread left out of the initial deviation"),
+    Mutant('robust-delay-drops-vg-deviation', 'inv_certificate',
+           'inv_certificate/robust_delay.py',
+           "    d_step = (dd[None, :] + rw + dl.c_r4i[:, None] * nd[:, :MAX_STEPS]) * _SLACK",
+           "    d_step = (dd[None, :] + rw) * _SLACK",
+           (f'{RDELAY}::test_the_v_g_changes_move_every_plant_of_a_cell_within_the_bound',),
+           "box and delay: the plants' deviation of the V_G changes' response dropped"),
 )
 
 

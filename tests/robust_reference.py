@@ -17,7 +17,7 @@ import numpy as np
 from scipy.linalg import expm
 
 __all__ = ['plant_grid', 'discretised', 'grid_margins', 'delayed_reference', 'delayed_margins',
-           'envelope_sequences', 'noise_sequences']
+           'envelope_sequences', 'noise_sequences', 'delayed_offsets', 'steady_offset']
 
 
 def plant_grid(r_lo, r_hi, l_lo, l_hi, n_r=9, n_l=9):
@@ -283,3 +283,39 @@ def delayed_margins(nominal, plant, k, ts, x_refs, x0s, holds, vg_seqs, noise_se
         x = x @ phi.T + u_app @ gb.T + d[:, None] * ge[None, :]
         u_app = u_new
     return best.reshape(n, s_n).min(axis=1)
+
+
+def delayed_offsets(nominal, plant, k, ts, x_ref, x0, hold, vg_seq):
+    """The offsets judged over each step of the delayed loop on one true plant (exact
+    measurements): ``u_{k-1} - [d_k, 0]`` (V^2, (M, 2)), U over step k being its distance to
+    ``-[d_k, 0]`` over ``V_k``; the law and the plant as :func:`delayed_margins`."""
+    k = np.asarray(k, dtype=float)
+    c, fd = _law_parts(nominal, np.atleast_2d(np.asarray(x_ref, dtype=float)), k)
+    c_h, _ = _law_parts(nominal, np.atleast_2d(np.asarray(hold, dtype=float)), k)
+    r, l = plant[0], plant[1]
+    om = plant[2] if len(plant) > 2 else nominal['omega']
+    phi, gb, ge = discretised(r, l, om, ts)
+    x = np.asarray(x0, dtype=float).copy()
+    vg = np.asarray(vg_seq, dtype=float)
+    u_app = c_h[0] - k @ np.asarray(hold, dtype=float) + fd * vg[0] ** 2
+    out = []
+    for i in range(1, vg.size):
+        d = vg[i] * vg[i]
+        u_new = c[0] - k @ x + fd * d
+        out.append(u_app - np.array([d, 0.0]))
+        x = phi @ x + gb @ u_app + ge * d
+        u_app = u_new
+    return np.array(out)
+
+
+def steady_offset(nominal, plant, k, ts, x_ref):
+    """``c - K x_inf`` (V^2) of one true plant under the nominal law: its equilibrium (with or
+    without delay: at rest the command in force is the one computed), by a linear solve with
+    the plant's own matrices."""
+    k = np.asarray(k, dtype=float)
+    c, _ = _law_parts(nominal, np.atleast_2d(np.asarray(x_ref, dtype=float)), k)
+    r, l = plant[0], plant[1]
+    om = plant[2] if len(plant) > 2 else nominal['omega']
+    phi, gb, _ = discretised(r, l, om, ts)
+    x_inf = np.linalg.solve(np.eye(2) - phi + gb @ k, gb @ c[0])
+    return c[0] - k @ x_inf

@@ -33,7 +33,7 @@ import numpy as np
 
 from inv_core import PlantParams, checks, feedforward_offset
 
-from inv_certificate import _walk, delay as _delay, robust
+from inv_certificate import _walk, delay as _delay, robust, robust_delay
 from inv_certificate._loop_check import BIND_TOL as _BIND_TOL
 from inv_certificate._loop_check import checked_loop as _loop
 from inv_certificate._wording import (_limit_words, _no_margin, _reject_reason, _steady_witness,
@@ -226,6 +226,9 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     if mode in ('steady', 'paper'):
         return _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi,
                                steady_ok, m_lo, m_hi, common, t_start, eps)
+    if unc is not None and delay == 1:
+        return robust_delay.robust_delayed_certificate(params, x_ref, x0, k, ts, unc, envelope,
+                                                       eps, common, t_start)
     if unc is not None:
         return robust.robust_certificate(params, ld, x_ref, x0, k, ts, unc, eps, common,
                                          t_start, envelope,
@@ -463,6 +466,8 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
         except ValueError as exc:
             raise CertificateError(str(exc)) from None
     x0s = np.array(np.broadcast_to(xs, xr.shape))
+    if unc is not None and delay == 1:
+        return robust_delay.robust_delayed_mask(params, k, ts, unc, envelope, xr, x0s, eps)
     if unc is not None:
         return robust.robust_mask(params, ld, k, ts, unc, xr, x0s, eps, envelope,
                                   *(grid[1:3] if grid else ()))

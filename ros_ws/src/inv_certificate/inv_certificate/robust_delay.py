@@ -1,0 +1,425 @@
+"""One period of computation delay for every plant of a box (``uncertainty=`` with ``delay=1``,
+ROS-free): the delayed walk of :mod:`inv_certificate.delay` run over the cells of the robust
+walk (:mod:`inv_certificate.robust_walk`), whose steady sets it reuses.
+
+Model
+-----
+The law computes with the nominal ``params``; the command computed from the measurement of
+step k, ``u_k = c - K x_k + [d_k, 0]`` (``c = w0(x_ref) + K x_ref``), acts over step k + 1, the
+command in force over step 0 is the one holding ``x0`` (``w_inf(x0)``, as in
+:mod:`inv_certificate.delay`); the true plant is any constant ``p = (R, L[, omega])`` of the
+box; V_G obeys the envelope (band per step, ``|V_k - V_{k-1}| <= rate ts``). With
+``om_k = u_{k-1} - [d_{k-1}, 0]`` the augmented state ``X = [x, om]`` of plant p obeys
+
+    X_{k+1} = F_p X_k + N c + H_p delta_k,   F_p = [[Phi_p, G_p], [-K, 0]],  N = [0; I],
+    H_p = [G_p e1; 0],  delta_k = d_{k-1} - d_k,
+
+and U over step k is ``||om_k + [delta_k, 0] + [d_k, 0]|| / V_k``. Its equilibrium is the
+undelayed loop's, ``X_inf(p) = [x_inf(p), c - K x_inf(p)]``: so ``om_inf(p)`` lies in the robust
+walk's steady zonotope of the cell (centre ``wi = c - K y``, generators ``rho_i K s^i``, disc
+``kri n_inf + slack``; :func:`inv_certificate.robust_walk._rows`, proved there).
+
+Method, per cell of the robust split and setpoint
+-------------------------------------------------
+``F_c`` the float centre matrix (``Phi_c``, ``G_c`` of the cell's enclosure, whose radii
+``rho_phi``, ``rho_gb`` cover every plant of the cell and the centres' rounding), ``R4`` the
+Cholesky factor of its discrete Lyapunov matrix, ``||v||_4 = ||R4 v||``. Since
+``F_p - F_c = E1 [Phi_p - Phi_c, G_p - G_c]`` (``E1 = [I; 0]``),
+``||F_p - F_c||_4 <= mu4 = ||R4 E1|| (rho_phi ||R4^-1[:2]|| + rho_gb ||R4^-1[2:]||)`` and
+``q4 = ||R4 F_c R4^-1|| + mu4 >= ||F_p||_4`` for every plant of the cell; ``q4 < 1`` is required
+(else the cell is not proved). The deviation from the plant's own equilibrium,
+``xi_k(p) = X_k(p) - X_inf(p)``, is written ``v_k + pi_k`` with the float sequence
+``v_0 = [x0 - y, w_inf(x0) - wi]``, ``v_{k+1} = fl(F_c v_k)``; then
+``pi_0 = [y - x_inf(p), wi - om_inf(p)]`` and
+``pi_{k+1} = F_p pi_k + (F_p - F_c) v_k + H_p delta_k - r_k`` (``r_k`` the rounding of the
+product, ``|r_k| <= 8 u |F_c| |v_k|``), so ``||pi_k||_4 <= n_k`` with
+``n_0 = ||R4[:, :2]|| (sum rho_i ||s^i|| + ||R^-1|| n_inf) + ||R4[:, 2:]|| (sum rho_i ||K s^i||
++ kri n_inf + slack)`` (plus the rounding of ``v_0``) and
+
+    n_{k+1} = q4 n_k + ||R4 E1|| (rho_phi ||v^x_k|| + rho_gb ||v^w_k|| + (|G_c| + rho_gb) Delta_k)
+              + 8 u ||R4|| || |F_c| ||_F ||v_k||.
+
+The offset judged at step k, ``om_inf(p) + v^w_k + C pi_k + [delta_k, 0]`` (``C = [0 I]``), lies
+in the steady zonotope shifted by ``v^w_k`` with its disc grown by
+``||C R4^-1|| n_k + Delta_k`` (``Delta_k`` the bound of :mod:`inv_certificate.delay` on
+``|delta_k|``): judged with the one closed form on step k's band
+(:func:`inv_certificate.robust_walk._zono_extremes`: upper exact for the set, lower sound).
+
+Tail after a block ending at k: for ``j >= k``, ``||xi_j(p)||_4 <= q4^(j-k) A + (1 - q4^(j-k))
+b / (1 - q4) <= max(A, b / (1 - q4))`` with ``A = ||R4 v_k|| + n_k`` and
+``b = ||R4 E1|| (|G_c| + rho_gb) Delta_sup`` (``Delta_sup`` as in :mod:`inv_certificate.delay`),
+so every later offset lies in the steady zonotope with the disc grown by
+``||C R4^-1|| max(A, b / (1 - q4)) + Delta_sup``, judged on the whole box of V_G; the steady set
+with ``||C R4^-1|| b / (1 - q4) + Delta_sup``. A setpoint is admitted iff in every cell every
+walked step keeps the margin and the tail closes; the 4 x 4 split first, then the 8 x 8 split
+(each a proof on its own) for the setpoints the first does not prove. When the box holds the
+nominal plant, a setpoint the nominal delayed walk rejects is rejected (nothing can be proved
+for every plant that is not proved for that one; certify and the mask apply the same rule).
+
+Conservative: a disc for the transient's deviation (it ignores its direction), one W-norm
+recursion for the V_G changes instead of the nominal walk's exact impulse response, the
+steady spread counted in the transient's initial deviation too. The rounding of the closed
+form is covered by the margin, as in the other walks.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from scipy.linalg import solve_discrete_lyapunov
+
+from inv_core import feedforward_offset
+
+from inv_certificate import delay as _delay
+from inv_certificate import robust_walk as _rw
+from inv_certificate.records import Binding, Witness, _make_certificate
+from inv_certificate.uncertainty import U_ROUND, rotation_scaling
+
+__all__ = ['RobustDelayLoop', 'robust_delay_loop', 'robust_delayed_walk', 'robust_delayed_mask',
+           'robust_delayed_certificate', 'SPLITS', 'MAX_STEPS']
+
+#: The splits tried, in order (cells per side of R, L, omega).
+SPLITS = ((8, 8, 1), (16, 16, 1))
+#: Steps a cell's walk may take before it gives up (conservatively).
+MAX_STEPS = 1024
+_SLACK = 1.0 + 1e-10
+_COND_MAX = 1e8
+_INV_SLACK = 1.0 + 1e-6
+_U8 = 8 * U_ROUND
+_CACHE: dict = {}
+
+
+def _weight(f, rad, rho_phi, rho_gb):
+    """An upper-triangular ``R4`` of a Lyapunov matrix of ``F / s`` (so that
+    ``||R4 F R4^-1|| < s``), ``s`` among a few values between the spectral radius and 1, the one
+    giving the least ``||C R4^-1|| ||R4 E1|| / (1 - q4)`` (what the recursions cost; any
+    invertible weight is sound: the choice only tightens)."""
+    best, best_q = np.zeros((4, 4)), np.inf
+    for s in (1.0, min(1.0, rad + 0.02), min(1.0, rad + 0.01), min(1.0, rad + 0.005)):
+        p = solve_discrete_lyapunov((f / s).T, np.eye(4))
+        p = 0.5 * (p + p.T)
+        try:
+            r = np.linalg.cholesky(p).T
+        except np.linalg.LinAlgError:
+            continue
+        ri = np.linalg.inv(r)
+        if not np.all(np.isfinite(ri)) or np.linalg.cond(r) > _COND_MAX:
+            continue
+        nrm = lambda m: float(np.linalg.norm(m, 2))    # noqa: E731
+        q = nrm(r @ f @ ri) + nrm(r[:, :2]) * (rho_phi * nrm(ri[:2]) + rho_gb * nrm(ri[2:]))
+        if q >= 1.0:
+            continue
+        q = nrm(ri[2:]) * nrm(r[:, :2]) / (1.0 - q)       # what the recursions cost
+        if q < best_q:
+            best, best_q = r, q
+    return best
+
+
+class RobustDelayLoop:
+    """Per cell of one split: the robust loop (steady sets), ``F_c`` (C, 4, 4), the weight
+    ``R4``, ``q4``, the norms of the method (module docstring) and ``problem`` (None or why
+    a cell is not proved)."""
+
+    def __init__(self, params, k, ts, unc, cells):
+        self.rl = rl = _rw.robust_loop(params, k, ts, unc, cells=cells, max_steps=MAX_STEPS)
+        enc = rl.lin.enc
+        n = rl.cells.shape[0]
+        f = np.zeros((n, 4, 4))
+        f[:, :2, :2] = rotation_scaling(enc.phi)
+        f[:, :2, 2:] = rl.g
+        f[:, 2:, :2] = -k
+        self.f = f
+        self.problem = rl.problem
+        r4 = np.empty((n, 4, 4))
+        for i in range(n):
+            rad = float(np.max(np.abs(np.linalg.eigvals(f[i]))))
+            if not rad < 1.0:
+                r4[i] = np.eye(4)
+                self.problem = self.problem or (f'the delayed loop of the centre plant of cell '
+                                                f'{i} is not stable (spectral radius {rad:.6f})')
+                continue
+            r4[i] = _weight(f[i], rad, enc.rho_phi[i], enc.rho_gb[i])
+            if r4[i, 0, 0] == 0.0:
+                r4[i] = np.eye(4)
+                self.problem = self.problem or f'no Lyapunov weight for cell {i}'
+        r4i = np.linalg.inv(r4)
+        # r4i is a float inverse: its error is about cond(R4) u relative, covered by the
+        # inflation below while cond(R4) <= _COND_MAX (else the cell is not proved)
+        cond = np.linalg.cond(r4)
+        if self.problem is None and np.any(cond > _COND_MAX):
+            self.problem = (f'the weight of cell {int(np.argmax(cond))} is ill-conditioned '
+                            f'(cond {float(np.max(cond)):.3g} > {_COND_MAX:g})')
+        nrm = lambda m: np.linalg.norm(m, ord=2, axis=(-2, -1)) * _INV_SLACK   # noqa: E731
+        self.r4 = r4
+        self.n_r4 = nrm(r4)
+        self.n_r4x = nrm(r4[:, :, :2])                     # ||R4 E1||
+        self.n_r4w = nrm(r4[:, :, 2:])                     # ||R4 [0; I]||
+        self.c_r4i = nrm(r4i[:, 2:, :])                    # ||C R4^-1||
+        mu4 = self.n_r4x * (enc.rho_phi * nrm(r4i[:, :2, :]) + enc.rho_gb * nrm(r4i[:, 2:, :]))
+        f_fro = np.sqrt(np.sum(f * f, axis=(-2, -1)))
+        self.q4 = (nrm(r4 @ f @ r4i) + mu4 + 16 * U_ROUND * self.n_r4 * f_fro * nrm(r4i)) * _SLACK
+        if self.problem is None and np.any(self.q4 >= 1.0):
+            i = int(np.argmax(self.q4))
+            self.problem = (f'the delayed loop of every plant of cell {i} is not proved to '
+                            f'contract: q = {self.q4[i]:.6f} >= 1')
+        self.rho_phi, self.rho_gb = enc.rho_phi, enc.rho_gb
+        self.f_abs = np.sqrt(np.sum(f * f, axis=(-2, -1))) * _SLACK
+        # the centre's impulse response to the V_G change: ||C F_c^m H_c||, ||E1^T F_c^m H_c||
+        h = np.zeros((n, 4))
+        h[:, :2] = rl.g[:, :, 0]
+        resp_w = np.empty((n, MAX_STEPS))
+        resp_x = np.empty((n, MAX_STEPS))
+        for m in range(MAX_STEPS):
+            resp_x[:, m] = np.hypot(h[:, 0], h[:, 1])
+            resp_w[:, m] = np.hypot(h[:, 2], h[:, 3])
+            h = np.einsum('cij,cj->ci', f, h)
+        gc = nrm(r4 @ f @ r4i)
+        tail = self.c_r4i * gc ** MAX_STEPS / (1.0 - np.minimum(gc, 1.0 - 1e-12))
+        tail_h = np.linalg.norm(np.einsum('cij,cj->ci', r4[:, :, :2], rl.g[:, :, 0]), axis=1)
+        self.resp_w = resp_w * (1.0 + 1e-9)
+        self.resp_x = resp_x * (1.0 + 1e-9)
+        # sum over every m (the rest through the Lyapunov norm: ||F_c^m v||_4 <= gc^m ||v||_4)
+        self.s_w = (np.sum(resp_w, axis=1) + tail * tail_h) * (1.0 + 1e-9)
+        self.s_x = (np.sum(resp_x, axis=1) + tail * tail_h * nrm(r4i[:, :2, :])
+                    / self.c_r4i) * (1.0 + 1e-9)
+
+
+def robust_delay_loop(params, k, ts, unc, cells):
+    """:class:`RobustDelayLoop`, cached (the last few)."""
+    key = (params, tuple(np.asarray(k, dtype=float).ravel().tolist()), float(ts), unc, cells)
+    got = _CACHE.get(key)
+    if got is None:
+        if len(_CACHE) >= 4:
+            _CACHE.clear()
+        got = _CACHE[key] = RobustDelayLoop(params, np.asarray(k, dtype=float), ts, unc, cells)
+    return got
+
+
+def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=None):
+    """Decide rows for every plant of the box with one period of delay (module docstring).
+
+    ``trace`` (a dict, for tests and reports): filled with the columns' cells ``'cc'``, the
+    centre transient's offset part ``'vw'`` (steps, cols, 2), its deviation bound ``'n'``
+    (steps, cols) while every column is walked, ``'wi'`` (cols, 2), per cell the radius the
+    V_G changes add at each step ``'d_step'`` (C, steps; ``Delta_k`` and the response) and
+    ``'dd'`` the ``Delta_k`` (steps,).
+
+    Returns ``(admitted, hi, lo, steps)`` arrays (N,): the decision, bounds of U (V) over the
+    cells and steps walked (and the tail of the admitted), the largest block end walked.
+    """
+    rl = dl.rl
+    n = x_refs.shape[0]
+    admitted = np.zeros(n, dtype=bool)
+    hi_out = np.full(n, -np.inf)
+    lo_out = np.full(n, np.inf)
+    steps_out = np.zeros(n, dtype=np.int64)
+    if dl.problem is not None or n == 0:
+        return admitted, hi_out, lo_out, steps_out
+    u_min, u_max = params.u_min, params.u_max
+    d_min, d_max = params.d_min, params.d_max
+    lo_b, hi_b = _delay._bands(params, envelope, ts, MAX_STEPS)
+    dd = _delay._changes(lo_b, hi_b, envelope.rate * ts)              # Delta_k
+    d_sup = float(_delay._changes(np.array([params.vg_min, params.vg_min]),
+                                  np.array([params.vg_max, params.vg_max]),
+                                  envelope.rate * ts)[0])
+    row = _rw._rows(rl, x_refs, x0s)
+    nc = rl.cells.shape[0]
+    # the steady zonotope per (cell, row) and the spread of x_inf(p), om_inf(p) around y, wi
+    rho = rl.rho.T[:, :, None]                                        # (np, C, 1)
+    gens = [(rho[i] * row.ks[i, ..., 0], rho[i] * row.ks[i, ..., 1]) for i in range(rho.shape[0])]
+    n_ri = np.linalg.norm(np.linalg.inv(rl.r), ord=2, axis=(-2, -1))[:, None] * _SLACK
+    sb_x = np.sum(rho * _rw._hyp(row.s), axis=0) + n_ri * row.n_inf
+    s_disc = rl.kri[:, None] * row.n_inf + row.slack
+    sb_w = np.sum(rho * _rw._hyp(row.ks), axis=0) + s_disc
+    # the V_G changes' response per cell: the centre's exactly in norm (rw_k, rx_k), the
+    # deviation of every plant of the cell from it by a recursion (nd_k), all row-independent
+    nk_c = dl.f.shape[0]
+    rw = np.zeros((nk_c, MAX_STEPS))
+    rx = np.zeros((nk_c, MAX_STEPS))
+    for c in range(nk_c):
+        rw[c, 1:] = np.convolve(dl.resp_w[c], dd)[:MAX_STEPS - 1]
+        rx[c, 1:] = np.convolve(dl.resp_x[c], dd)[:MAX_STEPS - 1]
+    rw *= 1.0 + 1e-9
+    rx *= 1.0 + 1e-9
+    nd = np.zeros((nk_c, MAX_STEPS + 1))
+    for k in range(MAX_STEPS):
+        nd[:, k + 1] = (dl.q4 * nd[:, k] + dl.n_r4x * (dl.rho_phi * rx[:, k] + dl.rho_gb * rw[:, k]
+                                                       + dl.rho_gb * dd[k])) * (_SLACK + 1e-9)
+    nd_sup = (dl.n_r4x * (dl.rho_phi * d_sup * dl.s_x + dl.rho_gb * d_sup * (dl.s_w + 1.0))
+              / (1.0 - dl.q4)) * _SLACK
+    # per step: the change itself, the centre's response, the deviation's
+    d_step = (dd[None, :] + rw + dl.c_r4i[:, None] * nd[:, :MAX_STEPS]) * _SLACK    # (C, M)
+    d_tail = d_sup * (1.0 + dl.s_w)                                   # (C,): every later step
+    steady_extra = ((d_tail + dl.c_r4i * nd_sup) * _SLACK)[:, None]
+    s_hi, s_lo = _rw._zono_extremes(row.wi[..., 0], row.wi[..., 1], gens, s_disc + steady_extra,
+                                    d_min, d_max)
+    hi_out[:] = s_hi.max(axis=0)
+    lo_out[:] = s_lo.min(axis=0)
+    live = ((u_max - s_hi >= eps) & (s_lo - u_min >= eps)).all(axis=0)
+    # columns: (cell, row) pairs of the rows still live
+    cc, rr = np.nonzero(np.broadcast_to(live, (nc, n)))
+    w_x0 = feedforward_offset(params, x0s)
+    y = row.y[cc, rr]
+    wi = row.wi[cc, rr]
+    v = np.column_stack([x0s[rr] - y, w_x0[rr] - wi])                 # v_0, (cols, 4)
+    mag0 = (np.hypot(*x0s[rr].T) + np.hypot(*y.T) + np.hypot(*w_x0[rr].T) + np.hypot(*wi.T))
+    ne = (dl.n_r4x[cc] * sb_x[cc, rr] + dl.n_r4w[cc] * sb_w[cc, rr]
+          + dl.n_r4[cc] * 2.0 * U_ROUND * mag0) * _SLACK
+    g = [(g1[cc, rr], g2[cc, rr]) for g1, g2 in gens]
+    disc0 = s_disc[cc, rr]
+    f = [[dl.f[cc, i, j] for j in range(4)] for i in range(4)]
+    q4, c4 = dl.q4[cc], dl.c_r4i[cc]
+    ok = np.ones(cc.size, dtype=bool)            # the column has not failed
+    closed = np.zeros(cc.size, dtype=bool)
+    col_hi = np.full(cc.size, -np.inf)
+    col_lo = np.full(cc.size, np.inf)
+    act = np.arange(cc.size)
+    if trace is not None:
+        trace.update(cc=cc, wi=wi, d_step=d_step, dd=dd)
+    k0 = 0
+    while act.size and k0 < MAX_STEPS:
+        blk = min(16 if k0 < 80 else 64 if k0 < 512 else 256, MAX_STEPS - k0)
+        c_ = cc[act]
+        va = v[act]
+        nk = ne[act]
+        o1 = np.empty((blk, act.size))
+        o2 = np.empty((blk, act.size))
+        rad = np.empty((blk, act.size))
+        fa = [[m[act] for m in fr] for fr in f]
+        n_seq = np.empty((blk, act.size))
+        for s in range(blk):
+            k = k0 + s
+            n_seq[s] = nk
+            o1[s] = wi[act, 0] + va[:, 2]
+            o2[s] = wi[act, 1] + va[:, 3]
+            rad[s] = ((disc0[act] + c4[c_] * nk + d_step[c_, k]) * _SLACK
+                      + _U8 * (np.abs(wi[act, 0]) + np.abs(wi[act, 1]) + np.abs(va[:, 2])
+                               + np.abs(va[:, 3])))
+            nx = np.hypot(va[:, 0], va[:, 1])
+            nw = np.hypot(va[:, 2], va[:, 3])
+            nv = np.sqrt(nx * nx + nw * nw)
+            nk = (q4[c_] * nk + dl.n_r4x[c_] * (dl.rho_phi[c_] * nx + dl.rho_gb[c_] * nw)
+                  + _U8 * dl.n_r4[c_] * dl.f_abs[c_] * nv) * (_SLACK + 1e-9)
+            va = np.column_stack([fa[i][0] * va[:, 0] + fa[i][1] * va[:, 1] + fa[i][2] * va[:, 2]
+                                  + fa[i][3] * va[:, 3] for i in range(4)])
+        if trace is not None and act.size == cc.size:
+            trace.setdefault('vw', []).append(np.stack([o1 - wi[act, 0], o2 - wi[act, 1]], -1))
+            trace.setdefault('n', []).append(n_seq)
+        band = slice(k0 + 1, k0 + blk + 1)
+        ga = [(g1[act], g2[act]) for g1, g2 in g]
+        hi, lo = _rw._zono_extremes(o1, o2, ga, rad, (lo_b[band] ** 2)[:, None],
+                                    (hi_b[band] ** 2)[:, None])
+        vh, vl = hi.max(axis=0), lo.min(axis=0)
+        col_hi[act] = np.maximum(col_hi[act], vh)
+        col_lo[act] = np.minimum(col_lo[act], vl)
+        fail = ~((u_max - vh >= eps) & (vl - u_min >= eps))
+        k0 += blk
+        steps_out[rr[act]] = np.maximum(steps_out[rr[act]], k0)
+        v[act] = va
+        ne[act] = nk
+        ok[act[fail]] = False
+        # the tail after k0 steps
+        r4 = dl.r4[c_]
+        rv = np.einsum('cij,cj->ci', r4, va)
+        a_ = (np.sqrt(np.sum(rv * rv, axis=1)) * _SLACK + nk)
+        t_rad = (disc0[act] + c4[c_] * (a_ + np.maximum(nd[c_, k0], nd_sup[c_]))
+                 + d_tail[c_]) * _SLACK
+        t_hi, t_lo = _rw._zono_extremes(wi[act, 0], wi[act, 1], ga, t_rad, d_min, d_max)
+        shut = ~fail & (u_max - t_hi >= eps) & (t_lo - u_min >= eps)
+        closed[act[shut]] = True
+        col_hi[act[shut]] = np.maximum(col_hi[act[shut]], t_hi[shut])
+        col_lo[act[shut]] = np.minimum(col_lo[act[shut]], t_lo[shut])
+        # a row with a failed column is decided: drop all its columns
+        bad_rows = np.zeros(n, dtype=bool)
+        bad_rows[rr[~ok]] = True
+        act = act[~(shut | fail) & ~bad_rows[rr[act]]]
+    good = np.zeros(n, dtype=bool)
+    good[live] = True
+    col_ok = ok & closed
+    np.logical_and.at(good, rr, col_ok)
+    np.maximum.at(hi_out, rr, col_hi)
+    np.minimum.at(lo_out, rr, col_lo)
+    return good, hi_out, lo_out, steps_out
+
+
+def _decide(params, k, ts, unc, envelope, x_refs, x0s, eps):
+    """``(admitted, hi, lo, steps, nominal)``: the splits in turn on the rows left, after the
+    nominal delayed walk's filter (``nominal`` its :class:`~inv_certificate.delay.DelayWalk`,
+    or None when the box does not hold the nominal plant)."""
+    n = x_refs.shape[0]
+    admitted = np.zeros(n, dtype=bool)
+    hi = np.full(n, -np.inf)
+    lo = np.full(n, np.inf)
+    steps = np.zeros(n, dtype=np.int64)
+    nominal = None
+    todo = np.ones(n, dtype=bool)
+    if unc.contains(params.r, params.l, params.omega, params):
+        nominal = _delay.delayed_walk(params, k, ts, envelope, x_refs, x0s, eps=eps)
+        todo = nominal.admitted.copy()
+    problem = None
+    for cells in SPLITS:
+        rows = np.flatnonzero(todo & ~admitted)
+        if rows.size == 0:
+            break
+        try:
+            dl = robust_delay_loop(params, k, ts, unc, cells)
+        except ValueError as exc:
+            problem = str(exc)
+            break
+        if dl.problem is not None:
+            problem = dl.problem
+            continue
+        adm, h, l_, st = robust_delayed_walk(dl, params, ts, envelope, x_refs[rows], x0s[rows],
+                                             eps=eps)
+        admitted[rows] = adm
+        hi[rows], lo[rows], steps[rows] = h, l_, st
+        problem = None
+    return admitted, hi, lo, steps, nominal, problem
+
+
+def robust_delayed_mask(params, k, ts, unc, envelope, x_refs, x0s, eps):
+    """Admitted for every plant of ``unc`` with one period of delay (bool (N,))."""
+    return _decide(params, k, ts, unc, envelope, x_refs, x0s, eps)[0]
+
+
+def robust_delayed_certificate(params, x_ref, x0, k, ts, unc, envelope, eps, common, t_start):
+    """One setpoint's certificate for every plant of ``unc`` with one period of delay."""
+    adm, hi, lo, steps, nominal, problem = _decide(params, k, ts, unc, envelope, x_ref[None, :],
+                                                   x0[None, :], eps)
+    admitted = bool(adm[0])
+    hi, lo = float(hi[0]), float(lo[0])
+    m_lo, m_hi = lo - params.u_min, params.u_max - hi
+    binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
+    words = (f'for every plant with {unc.describe(params)}, with one period of computation '
+             f'delay and every V_G sequence within the envelope ({envelope.describe(params, ts)})')
+    witness = None
+    if admitted:
+        reason = (f'admitted {words}: the inverter voltage stays within [{lo:.4f}, {hi:.4f}] V '
+                  f'over the whole trajectory (limits [{params.u_min:.2f}, {params.u_max:.2f}] V)')
+    elif nominal is not None and not math.isnan(float(nominal.witness_vg[0])):
+        step, vg, u = (int(nominal.step[0]), float(nominal.witness_vg[0]),
+                       float(nominal.witness_u[0]))
+        limit = 'upper' if u > params.u_max else 'lower'
+        witness = Witness(step, step * ts, vg, u, limit,
+                          plant=(params.r, params.l, params.omega))
+        side = (f'reach {u:.4f} V, above the {params.u_max:.2f} V upper limit' if limit == 'upper'
+                else f'fall to {u:.4f} V, below the {params.u_min:.2f} V lower limit')
+        reason = (f'rejected: on the nominal plant of the box (R = {params.r:.4g} ohm, L = '
+                  f'{params.l * 1e3:.4g} mH), with one period of computation delay and V_G held '
+                  f'at {vg:.2f} V from before the first command, the inverter voltage would '
+                  f'{side} over step {step} ({step * ts * 1e3:.1f} ms)')
+    elif problem is not None:
+        reason = f'rejected (not proved): {problem}; nothing is claimed {words}'
+    else:
+        reason = (f'rejected (not proved): {words} the inverter voltage is only known to stay '
+                  f'within [{lo:.4f}, {hi:.4f}] V (limits [{params.u_min:.2f}, '
+                  f'{params.u_max:.2f}] V, margin >= {eps:g} V needed); no witness is claimed')
+    common = dict(common, steady_u_min=lo, steady_u_max=hi, envelope=envelope.as_tuple(),
+                  uncertainty=unc.as_tuple(), delay=1)
+    return _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
+                             margin_lower=m_lo, margin_upper=m_hi, binding=binding,
+                             witness=witness, reason=reason, horizon_steps=int(steps[0]),
+                             tail_bound=0.0, horizon_capped=False, grid_step=ts,
+                             compute_time_s=time.perf_counter() - t_start, **common)

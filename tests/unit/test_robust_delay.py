@@ -1,0 +1,201 @@
+"""``certify`` / ``achievable_mask`` with ``uncertainty=`` and ``delay=1`` together: one period
+of computation delay for every plant of a box (:mod:`inv_certificate.robust_delay`), against
+the independent brute force of ``tests/robust_reference.py`` (each plant's own expm, the law
+on the nominal model applied one period late, adversarial V_G sequences within the envelope)
+over a grid of plants of the box, corners included. The brute force only finds
+counterexamples; the containment test checks the walk's sets against exact plants of a cell.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from inv_certificate import (CertificateError, GridEnvelope, PlantUncertainty, achievable_mask,
+                             certify, plan_certificate)
+from inv_certificate import robust_delay as rd
+from inv_certificate import robust_walk as rw
+from inv_certificate.domain import paper_domain
+from inv_core import PlantParams
+from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from robust_reference import (delayed_margins, delayed_offsets,  # noqa: E402
+                              envelope_sequences, plant_grid, steady_offset)
+
+P = PlantParams()
+NOM = P.as_dict()
+K0 = np.array(DEFAULT_GAIN).reshape(2, 2)
+TS = DEFAULT_TS
+ENV = GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20)
+DOMAIN = paper_domain()
+L5 = PlantUncertainty.relative(P, r=0.0, l=0.05)
+RL = PlantUncertainty.relative(P, r=0.3, l=0.1)
+SEQS = envelope_sequences(NOM, ENV.as_tuple(), TS, 16, 300, 0)
+
+
+def _gain(seed):
+    if seed is None:
+        return K0
+    rng = np.random.default_rng(seed)
+    while True:
+        k = K0 + rng.normal(0.0, 0.03, (2, 2))
+        try:
+            certify(P, (0.0, 0.0), (0.0, 0.0), k, envelope=ENV, delay=1, uncertainty=L5)
+        except CertificateError:
+            continue
+        return k
+
+
+@pytest.mark.parametrize('box, gain_seed', [(L5, None), (RL, None), (L5, 5)])
+def test_no_admission_violates_on_a_grid_of_plants(box, gain_seed):
+    k = _gain(gain_seed)
+    mask = achievable_mask(P, DOMAIN, (0.0, 0.0), k, envelope=ENV, delay=1, uncertainty=box)
+    assert mask.sum() > 30, f'only {mask.sum()} admitted: a vacuous test'
+    nominal = achievable_mask(P, DOMAIN, (0.0, 0.0), k, envelope=ENV, delay=1)
+    assert not np.any(mask & ~nominal), 'the nominal plant is in the box: robust => nominal'
+    rng = np.random.default_rng(1)
+    pts = DOMAIN[mask][rng.choice(int(mask.sum()), 30, replace=False)]
+    worst = np.full(len(pts), np.inf)
+    for plant in plant_grid(*box.r, *box.l, 3, 3):
+        worst = np.minimum(worst, delayed_margins(NOM, plant, k, TS, pts, np.zeros(2),
+                                                  np.zeros(2), SEQS))
+    assert worst.min() >= 0.0, (f'admitted {pts[np.argmin(worst)]} crosses a limit by '
+                                f'{-worst.min():.3g} V on a plant of the box')
+
+
+def test_every_plant_of_a_cell_has_its_offsets_in_the_walked_sets(monkeypatch):
+    """Exact plants of each cell (its corners and centre) under envelope sequences: every
+    step's judged offset lies in the set the walk judged for that cell (centre, generators,
+    disc). A walk that drops a deviation term (a mutant) fails here."""
+    x_ref = np.array([3000.0, -600.0])
+    dl = rd.robust_delay_loop(P, K0, TS, RL, rd.SPLITS[0])
+    seen = []
+    real = rw._zono_extremes
+
+    def spy(w1, w2, gens, rad, d_min, d_max):
+        if np.ndim(w1) == 2:
+            seen.append((w1.copy(), w2.copy(), [(np.array(a), np.array(b)) for a, b in gens],
+                         np.array(rad)))
+        return real(w1, w2, gens, rad, d_min, d_max)
+    monkeypatch.setattr(rw, '_zono_extremes', spy)
+    rd.robust_delayed_walk(dl, P, TS, ENV, x_ref[None], np.zeros((1, 2)), eps=1e-6)
+    nc = dl.f.shape[0]
+    seen = [b for b in seen if b[0].shape[1] == nc]          # the blocks with every cell
+    assert seen, 'the walk judged no step'
+    w1 = np.concatenate([s[0] for s in seen])
+    w2 = np.concatenate([s[1] for s in seen])
+    rad = np.concatenate([s[3] for s in seen])
+    glen = sum(np.hypot(g1, g2) for g1, g2 in seen[0][2])             # (cells,)
+    steps = w1.shape[0]
+    slack_hit = 0.0
+    for c in range(0, dl.f.shape[0], 7):
+        cell = dl.rl.cells[c]
+        plants = [(r, l) for r in cell[0] for l in cell[1]] + [tuple(cell[:2].mean(axis=1))]
+        for plant in plants:
+            for seq in SEQS[:4]:
+                off = delayed_offsets(NOM, plant, K0, TS, x_ref, np.zeros(2), np.zeros(2),
+                                      seq[:steps + 1])
+                dist = np.hypot(off[:, 0] - w1[:, c], off[:, 1] - w2[:, c])
+                over = dist - (rad[:, c] + glen[c])
+                assert np.all(over <= 1e-6), (f'cell {c} plant {plant}: offset outside the set '
+                                              f'by {over.max():.4g} V^2 at step '
+                                              f'{int(np.argmax(over))}')
+                slack_hit = max(slack_hit, float(np.max(dist / (rad[:, c] + glen[c]))))
+    assert slack_hit > 0.05, 'the sets are vastly larger than the plants\' spread: no teeth'
+
+
+@pytest.mark.parametrize('x_ref, x0', [((3000.0, -600.0), (0.0, 0.0)),
+                                       ((0.0, 0.0), (3000.0, -600.0))])
+def test_every_plant_of_a_cell_deviates_from_its_centre_transient_within_the_bound(x_ref, x0):
+    """V_G held (no change between samples): the transient of every exact plant of a cell
+    (its corners and centre), ``om_k(p) - om_inf(p)``, is within ``||C R4^-1|| n_k`` of the
+    cell's centre transient ``v^w_k`` (the walk's own trace): the deviation recursion, its
+    forcing by ``F_p - F_c`` (alone at x_ref = 0, where every plant's steady state is 0) and
+    its initial spread all bound real plants."""
+    x_ref, x0 = np.array(x_ref), np.array(x0)
+    dl = rd.robust_delay_loop(P, K0, TS, RL, rd.SPLITS[0])
+    tr = {}
+    rd.robust_delayed_walk(dl, P, TS, ENV, x_ref[None], x0[None], eps=1e-6, trace=tr)
+    vw = np.concatenate(tr['vw'])
+    n = np.concatenate(tr['n'])
+    steps = vw.shape[0]
+    assert steps >= 16 and np.array_equal(tr['cc'], np.arange(dl.f.shape[0]))
+    worst = 0.0
+    for c in range(0, dl.f.shape[0], 5):
+        cell = dl.rl.cells[c]
+        for plant in [(r, l) for r in cell[0] for l in cell[1]] + [tuple(cell[:2].mean(axis=1))]:
+            off = delayed_offsets(NOM, plant, K0, TS, x_ref, x0, x0, np.full(steps + 1, 110.0))
+            dev = off - steady_offset(NOM, plant, K0, TS, x_ref) - vw[:, c]
+            ratio = np.hypot(dev[:, 0], dev[:, 1]) / (dl.c_r4i[c] * n[:, c])
+            assert np.all(ratio <= 1.0), (f'cell {c} plant {plant}: deviation {ratio.max():.3g}'
+                                          f' x its bound at step {int(np.argmax(ratio))}')
+            worst = max(worst, float(ratio.max()))
+    assert worst > 0.02, f'the bound is {1 / worst:.0f}x the deviation: no teeth'
+
+
+def test_the_v_g_changes_move_every_plant_of_a_cell_within_the_bound():
+    """The response of the command in force to the V_G changes, on exact plants of a cell
+    (the same plant with the sequence minus with V_G held at its first sample), is within
+    the radius the walk adds for them (less ``Delta_k``, the change of the step itself): the
+    centre's response and every plant's deviation from it."""
+    x_ref = np.array([3000.0, -600.0])
+    dl = rd.robust_delay_loop(P, K0, TS, RL, rd.SPLITS[0])
+    tr = {}
+    rd.robust_delayed_walk(dl, P, TS, ENV, x_ref[None], np.zeros((1, 2)), eps=1e-6, trace=tr)
+    steps = 200
+    worst = 0.0
+    for c in range(0, dl.f.shape[0], 9):
+        bound = tr['d_step'][c, :steps] - tr['dd'][:steps]
+        cell = dl.rl.cells[c]
+        for plant in [(r, l) for r in cell[0] for l in cell[1]]:
+            for seq in SEQS[:4]:
+                seq = seq[:steps + 1]
+                got = delayed_offsets(NOM, plant, K0, TS, x_ref, np.zeros(2), np.zeros(2), seq)
+                held = delayed_offsets(NOM, plant, K0, TS, x_ref, np.zeros(2), np.zeros(2),
+                                       np.full(steps + 1, seq[0]))
+                d = seq * seq
+                dev = got - held + np.column_stack([d[1:] - d[:-1], np.zeros(steps)])
+                ratio = np.hypot(dev[:, 0], dev[:, 1])[1:] / bound[1:]
+                assert np.all(ratio <= 1.0), (f'cell {c} plant {plant}: response '
+                                              f'{ratio.max():.3g} x its bound')
+                worst = max(worst, float(ratio.max()))
+    assert worst > 0.05, f'the bound is {1 / worst:.0f}x the response: no teeth'
+
+
+def test_certify_and_the_mask_decide_alike_and_record_the_model():
+    pts = DOMAIN[::53]
+    mask = achievable_mask(P, pts, (0.0, 0.0), K0, envelope=ENV, delay=1, uncertainty=L5)
+    certs = [certify(P, x, (0.0, 0.0), K0, envelope=ENV, delay=1, uncertainty=L5) for x in pts]
+    np.testing.assert_array_equal(mask, [c.admitted for c in certs])
+    assert mask.any() and not mask.all()
+    c = certs[int(np.argmax(mask))]
+    assert c.delay == 1 and c.uncertainty == L5.as_tuple() and c.envelope == ENV.as_tuple()
+    assert 'every plant' in c.reason and 'delay' in c.reason
+
+
+def test_a_rejection_on_the_nominal_plant_names_it_and_is_reproduced():
+    wide = GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20,
+                        measurement_error=5.0)
+    for x in DOMAIN[::11]:
+        c = certify(P, x, (0.0, 0.0), K0, envelope=wide, delay=1, uncertainty=L5)
+        if c.witness is not None:
+            break
+    else:
+        pytest.fail('no rejection with a witness on the domain')
+    assert c.witness.plant == (P.r, P.l, P.omega) and 'nominal plant' in c.reason
+    seq = np.full((1, 301), c.witness.vg)
+    m = delayed_margins(NOM, (P.r, P.l), K0, TS, x[None], np.zeros(2), np.zeros(2), seq)
+    assert m[0] < 0.0, c.reason
+
+
+def test_a_plan_under_both_and_noise_with_both_are_refused():
+    with pytest.raises(CertificateError, match='a plan with delay=1 .* uncertainty='):
+        plan_certificate(P, ((0, (1000.0, -100.0)), (5, (2000.0, -200.0))), (0.0, 0.0), K0,
+                         envelope=ENV, delay=1, uncertainty=L5)
+    with pytest.raises(CertificateError, match='cannot be combined with both'):
+        certify(P, (1000.0, -100.0), (0.0, 0.0), K0, envelope=ENV, delay=1, uncertainty=L5,
+                x0_box=(1.0, 1.0))
