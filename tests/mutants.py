@@ -46,6 +46,7 @@ SAFETY = 'tests/unit/test_safety_mutants.py'
 WALK = 'tests/unit/test_walk_mutants.py'
 RPLAN = 'tests/unit/test_robust_plan.py'
 DELAY = 'tests/unit/test_certificate_delay.py'
+DELAY_TEETH = f'{DELAY}::test_the_walk_without_the_noise_and_box_terms_admits_what_they_break'
 ROBUST = 'tests/unit/test_certificate_robust.py'
 RDELAY = 'tests/unit/test_robust_delay.py'
 RDELAY_DEV = (f'{RDELAY}::test_every_plant_of_a_cell_deviates_from_its_centre_transient_'
@@ -160,14 +161,13 @@ MUTANTS = (
     Mutant('delay-drops-noise-and-box', 'inv_certificate', 'inv_certificate/delay.py',
            "    extra = noise is not None or x0_box is not None\n",
            "    extra = False\n",
-           (f'{DELAY}::test_the_walk_without_the_noise_term_admits_what_the_noise_breaks',
-            f'{DELAY}::test_the_walk_without_the_box_term_admits_what_the_box_breaks'),
+           (DELAY_TEETH,),
            'delayed walk: the noise and the box around x0 left out of every radius'),
     Mutant('delay-noise-drops-vg', 'inv_certificate', 'inv_certificate/delay.py',
            "        dm = (2.0 * noise.vg) * hi_b + noise.vg * noise.vg\n",
            "        dm = 0.0 * hi_b\n",
            (f'{DELAY}::test_the_box_and_noise_radii_bound_their_responses',
-            f'{DELAY}::test_the_walk_without_the_noise_term_admits_what_the_noise_breaks'),
+            DELAY_TEETH),
            "delayed walk: the V_G measurement error's feedforward term dropped"),
     Mutant('delay-box-drops-tail', 'inv_certificate', 'inv_certificate/delay.py',
            "        box_tail[:] = c_rinv * (",

@@ -39,28 +39,7 @@ DOMAIN = paper_domain()
 STEPS = 300
 
 
-def _sequences(env, n, seed):
-    """(n, STEPS + 1) V_G sequences (V), index 0 the sample before step 0, in the envelope."""
-    rng = np.random.default_rng(seed)
-    j = env.steps_since_measurement
-    width = env.measurement_error + env.rate * TS * np.abs(np.arange(-1, STEPS) + j)
-    lo = np.maximum(P.vg_min, env.vg_measured - width)
-    hi = np.minimum(P.vg_max, env.vg_measured + width)
-    rts = env.rate * TS
-    out = np.empty((n, STEPS + 1))
-    for s in range(n):
-        v = rng.uniform(lo[0], hi[0]) if s > 3 else (lo[0], hi[0], env.vg_measured, lo[0])[s]
-        period = int(rng.integers(1, 8))
-        out[s, 0] = v
-        for i in range(1, STEPS + 1):
-            kind = s % 4
-            step = (-rts, rts, rts if (i // period) % 2 else -rts,
-                    rng.uniform(-rts, rts))[kind]
-            out[s, i] = v = min(max(v + step, lo[i], v - rts), hi[i], v + rts)
-    return out
-
-
-SEQS = _sequences(ENV, 24, 0)
+SEQS = envelope_sequences(NOM, ENV.as_tuple(), TS, 24, STEPS, 0)
 
 
 def _worst_margin(x_ref, x0, seqs=SEQS):
@@ -227,31 +206,22 @@ def test_no_delayed_admission_with_noise_and_a_box_violates(gain_seed):
     assert 'sensor noise' in c.reason and '+-(20 W, 20 var)' in c.reason
 
 
-def test_the_walk_without_the_noise_term_admits_what_the_noise_breaks(monkeypatch):
-    """The brute force has teeth, and dropping the noise's radius (a mutant) is caught."""
-    noise = SensorNoise(p=0.0, q=0.0, vg=0.2)
-    real = achievable_mask(P, DOMAIN, X0, K0, envelope=ENV, delay=1, noise=noise)
+@pytest.mark.parametrize('noise, box', [(SensorNoise(p=0.0, q=0.0, vg=0.2), None),
+                                        (None, (0.0, 600.0))])
+def test_the_walk_without_the_noise_and_box_terms_admits_what_they_break(monkeypatch, noise,
+                                                                          box):
+    """The brute force has teeth, and dropping the noise's or the box's radius (a mutant) is
+    caught: the mutant admits setpoints the brute force with noise (or from the box's
+    corners) drives across a limit."""
+    real = achievable_mask(P, DOMAIN, X0, K0, envelope=ENV, delay=1, noise=noise, x0_box=box)
     n = dl.MAX_STEPS
     monkeypatch.setattr(dl, '_noise_and_box',
                         lambda *a: (np.zeros(n), 0.0, np.zeros(n + 1)))
-    mutant = achievable_mask(P, DOMAIN, X0, K0, envelope=ENV, delay=1, noise=noise)
+    mutant = achievable_mask(P, DOMAIN, X0, K0, envelope=ENV, delay=1, noise=noise, x0_box=box)
     extra = DOMAIN[mutant & ~real]
-    assert extra.shape[0] > 0, 'the mutant admits nothing more: the noise term is not used'
-    worst = _corner_margins(K0, extra, X0, None, noise)
-    assert (worst < 0.0).any(), 'the mutant admitted nothing the noisy brute force breaks'
-
-
-def test_the_walk_without_the_box_term_admits_what_the_box_breaks(monkeypatch):
-    box = (0.0, 600.0)
-    real = achievable_mask(P, DOMAIN, X0, K0, envelope=ENV, delay=1, x0_box=box)
-    n = dl.MAX_STEPS
-    monkeypatch.setattr(dl, '_noise_and_box',
-                        lambda *a: (np.zeros(n), 0.0, np.zeros(n + 1)))
-    mutant = achievable_mask(P, DOMAIN, X0, K0, envelope=ENV, delay=1, x0_box=box)
-    extra = DOMAIN[mutant & ~real]
-    assert extra.shape[0] > 0
-    worst = _corner_margins(K0, extra[::10], X0, box, None)
-    assert (worst < 0.0).any(), 'the mutant admitted nothing the box corners break'
+    assert extra.shape[0] > 0, 'the mutant admits nothing more: the term is not used'
+    worst = _corner_margins(K0, extra if box is None else extra[::10], X0, box, noise)
+    assert (worst < 0.0).any(), 'the mutant admitted nothing the brute force breaks'
 
 
 def test_a_noisy_rejection_witness_is_reproduced_without_noise():
