@@ -70,8 +70,8 @@ def test_a_bad_model_parameter_is_refused_naming_it(values, words):
 
 @pytest.mark.parametrize('kw,words', [
     (dict(delay=1), 'control.delay = 1 needs a finite grid.rate'),
-    (dict(uncertainty=L10, noise=(1.0, 1.0, 0.0)), 'with sensor noise is not certified'),
-    (dict(delay=1, grid_rate=100.0, noise=(1.0, 0.0, 0.0)), 'with sensor noise'),
+    (dict(uncertainty=L10, delay=1, grid_rate=100.0, noise=(1.0, 1.0, 0.0)),
+     'a computation delay and sensor noise is not certified'),
     (dict(uncertainty=((0.1, 0.05), (P.l, P.l), None)), 'plant.uncertainty'),
     (dict(delay=3, grid_rate=100.0), 'control.delay must be one of'),
 ])
@@ -128,6 +128,23 @@ def test_a_delayed_loop_is_re_proved_with_its_delay_under_the_envelope():
     assert v.certificate.delay == 1 and v.certificate.envelope is not None
 
 
+@pytest.mark.parametrize('model, order_model', [
+    (dict(delay=1, grid_rate=100.0), dict(delay=1)),
+    (dict(uncertainty=L10), dict(uncertainty=L10)),
+    (dict(uncertainty=L10, delay=1, grid_rate=100.0), dict(uncertainty=L10, delay=1)),
+])
+def test_a_model_with_sensor_noise_is_re_proved_with_it(model, order_model):
+    """A box or a delay with sensor noise: the re-verification proves it with the noise and
+    the state box around the measurement (the box and the delay together without noise)."""
+    noise = (1.0, 1.0, 0.0) if len(order_model) == 1 else (0.0, 0.0, 0.0)
+    v = _rv(noise=noise, **model).check(_order((500.0, 0.0), **order_model), STATE)
+    assert v.ok, v.reason
+    c = v.certificate
+    assert c.delay == order_model.get('delay', 0) and c.uncertainty == order_model.get('uncertainty')
+    if len(order_model) == 1:
+        assert c.noise == noise and c.x0_box == (1.0, 1.0), c
+
+
 # ------------------------------------------------------------------ the signed bytes
 def _fields(**kw):
     return SetpointFields.single(p_ref=1400.0, q_ref=-200.0, namespace='/inverter',
@@ -179,8 +196,15 @@ def test_the_admission_core_certifies_under_the_declared_model():
     assert ok.admitted and ok.scheduled and ok.certificate.uncertainty == L10, ok
     errs = validate_config(dataclasses.replace(cfg, delay=1))
     assert any('control.delay = 1 needs a finite grid.rate' in e for e in errs), errs
-    errs = validate_config(dataclasses.replace(cfg, noise=(1.0, 0.0, 0.0)))
-    assert any('with sensor noise is not certified' in e for e in errs), errs
+    errs = validate_config(dataclasses.replace(cfg, delay=1, grid_rate=100.0,
+                                               noise=(1.0, 0.0, 0.0)))
+    assert any('delay and sensor noise is not certified' in e for e in errs), errs
+    assert not validate_config(dataclasses.replace(cfg, noise=(1.0, 0.0, 0.0)))
+    # the box with sensor noise: the reverification proves it (noise and the state box)
+    noisy = Admission(dataclasses.replace(cfg, noise=(1.0, 1.0, 0.0)))
+    noisy.on_measurement(0, 1, 0.0, 0.0, 110.0, 0.0)
+    got = noisy.request(*ROBUST_OK, now_s=0.0)
+    assert got.certificate.uncertainty == L10 and got.certificate.noise == (1.0, 1.0, 0.0), got
 
 
 def test_the_dispatcher_proves_each_share_under_the_fleet_s_box():
