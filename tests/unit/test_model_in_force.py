@@ -140,7 +140,8 @@ def test_a_model_with_sensor_noise_is_re_proved_with_it(model, order_model):
     v = _rv(noise=noise, **model).check(_order((500.0, 0.0), **order_model), STATE)
     assert v.ok, v.reason
     c = v.certificate
-    assert c.delay == order_model.get('delay', 0) and c.uncertainty == order_model.get('uncertainty')
+    assert c.delay == order_model.get('delay', 0)
+    assert c.uncertainty == order_model.get('uncertainty')
     if len(order_model) == 1:
         assert c.noise == noise and c.x0_box == (1.0, 1.0), c
 
