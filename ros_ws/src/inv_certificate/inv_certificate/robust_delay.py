@@ -59,7 +59,9 @@ for every plant that is not proved for that one; certify and the mask apply the 
 Conservative: a disc for the transient's deviation (it ignores its direction), one W-norm
 recursion for the V_G changes instead of the nominal walk's exact impulse response, the
 steady spread counted in the transient's initial deviation too. The rounding of the closed
-form is covered by the margin, as in the other walks.
+form is covered by the margin, as in the other walks; the centre's impulse response norms
+``||C F_c^m H_c||`` are float powers inflated by ``1 + 1e-9`` (not separately proved, as in
+:mod:`inv_certificate.delay`).
 """
 
 from __future__ import annotations
