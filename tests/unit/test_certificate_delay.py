@@ -202,7 +202,7 @@ def test_no_delayed_admission_with_noise_and_a_box_violates(gain_seed):
     # and the certificate decides as the mask, recording what it assumed
     c = certify(P, pts[0], X0, k, envelope=ENV, delay=1, noise=NOISE, x0_box=BOX)
     assert c.admitted and c.delay == 1, c.reason
-    assert c.noise == NOISE.as_tuple() and c.x0_box == BOX
+    assert c.noise == NOISE.as_tuple() and c.x0_box == BOX, (c.noise, c.x0_box)
     assert 'sensor noise' in c.reason and '+-(20 W, 20 var)' in c.reason
 
 
@@ -232,7 +232,7 @@ def test_a_noisy_rejection_witness_is_reproduced_without_noise():
     res = dl.delayed_walk(P, K0, TS, wide, DOMAIN, np.zeros_like(DOMAIN), eps=1e-6,
                           noise=NOISE, x0_box=BOX)
     found = np.flatnonzero(~np.isnan(res.witness_vg))
-    assert found.size > 0
+    assert found.size > 0, 'no held-V_G witness on the whole domain under noise and the box'
     x_ref = DOMAIN[found[0]]
     c = certify(P, x_ref, (0.0, 0.0), K0, envelope=wide, delay=1, noise=NOISE, x0_box=BOX)
     assert not c.admitted and c.witness is not None, c.reason
@@ -294,4 +294,4 @@ def test_the_box_and_noise_radii_bound_their_responses():
             r = float(np.hypot(xi[2], xi[3]))
             assert r <= per_n[i] and r <= sup, f'noise response {r:.4g} V^2 at step {i} outside'
             xi = f @ xi
-    assert per_n[0] > 1.0
+    assert per_n[0] > 1.0, f'a vacuous noise radius {per_n[0]:.3g} V^2 at step 0'

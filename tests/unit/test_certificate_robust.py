@@ -313,7 +313,7 @@ def test_dropping_the_box_around_x0_from_the_robust_walk_is_caught(monkeypatch):
     monkeypatch.setattr(rb, '_box_radius', lambda b: 0.0)
     mutant = achievable_mask(P, pts, [0.0, 0.0], K0, uncertainty=BOX, x0_box=box)
     extra = pts[mutant & ~real]
-    assert extra.shape[0] > 0
+    assert extra.shape[0] > 0, 'the mutant admits nothing more: the box term is not used'
     worst = _noisy_margins(K0, extra[:20], plant_grid(*BOX.r, *BOX.l, 2, 2), box, None)
     assert (worst < 0.0).any(), 'the mutant admitted nothing the box corners break'
 

@@ -123,7 +123,8 @@ def test_every_plant_of_a_cell_deviates_from_its_centre_transient_within_the_bou
     vw = np.concatenate(tr['vw'])
     n = np.concatenate(tr['n'])
     steps = vw.shape[0]
-    assert steps >= 16 and np.array_equal(tr['cc'], np.arange(dl.f.shape[0]))
+    assert steps >= 16 and np.array_equal(tr['cc'], np.arange(dl.f.shape[0])), \
+        f'{steps} steps traced over cells {tr["cc"]}: not every cell walked a block'
     worst = 0.0
     for c in range(0, dl.f.shape[0], 5):
         cell = dl.rl.cells[c]
@@ -171,7 +172,7 @@ def test_certify_and_the_mask_decide_alike_and_record_the_model():
     mask = achievable_mask(P, pts, (0.0, 0.0), K0, envelope=ENV, delay=1, uncertainty=L5)
     certs = [certify(P, x, (0.0, 0.0), K0, envelope=ENV, delay=1, uncertainty=L5) for x in pts]
     np.testing.assert_array_equal(mask, [c.admitted for c in certs])
-    assert mask.any() and not mask.all()
+    assert mask.any() and not mask.all(), f'{mask.sum()} of {mask.size} admitted: no contrast'
     c = certs[int(np.argmax(mask))]
     assert c.delay == 1 and c.uncertainty == L5.as_tuple() and c.envelope == ENV.as_tuple()
     assert 'every plant' in c.reason and 'delay' in c.reason
