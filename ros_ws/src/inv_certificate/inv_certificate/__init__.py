@@ -5,7 +5,7 @@ Owns the closed-form worst case of the inverter voltage over the grid voltage
 (``_walk``: schedules, grid envelopes, additive offset terms), the grid envelope and
 sensor-noise models (``envelope``), the uncertain plant (``uncertainty``: the box of R, L
 and omega; ``robust_walk``: its proof, ``robust_noise`` its sensor noise and box around x0;
-``robust``: its certificate), the certificate modes and their decision rule (``certificate``),
+``robust``: its certificate; ``robust_delay``: the box with one period of delay), the certificate modes and their decision rule (``certificate``),
 the paper's S-lemma SDPs P1/P2 (``paper_sdp``, mode ``paper``) and the paper's
 setpoint domain (``domain``). It may import ``inv_core``, numpy, scipy and
 cvxpy only: never rclpy, message types or another package of the suite. The
