@@ -67,75 +67,60 @@ def test_no_admission_violates_on_a_grid_of_plants(box, gain_seed):
                                 f'{-worst.min():.3g} V on a plant of the box')
 
 
-def test_every_plant_of_a_cell_has_its_offsets_in_the_walked_sets(monkeypatch):
-    """Exact plants of each cell (its corners and centre) under envelope sequences: every
-    step's judged offset lies in the set the walk judged for that cell (centre, generators,
-    disc). A walk that drops a deviation term (a mutant) fails here."""
-    x_ref = np.array([3000.0, -600.0])
-    dl = rd.robust_delay_loop(P, K0, TS, RL, rd.SPLITS[0])
+def _spied_sets(monkeypatch, dl, x_ref, x0):
+    """The sets the walk judged while every cell was walked: centres (steps, C, 2), the
+    generators (a list of (steps, C, 2)), the discs (steps, C), and the trace."""
     seen = []
     real = rw._zono_extremes
 
     def spy(w1, w2, gens, rad, d_min, d_max):
-        if np.ndim(w1) == 2:
-            seen.append((w1.copy(), w2.copy(), [(np.array(a), np.array(b)) for a, b in gens],
+        if np.ndim(w1) == 2 and np.shape(w1)[1] == dl.f.shape[0] and np.shape(w1)[0] > 1:
+            seen.append((np.stack([w1, w2], -1),
+                         [np.stack(np.broadcast_arrays(a, b), -1) for a, b in gens],
                          np.array(rad)))
         return real(w1, w2, gens, rad, d_min, d_max)
     monkeypatch.setattr(rw, '_zono_extremes', spy)
-    rd.robust_delayed_walk(dl, P, TS, ENV, x_ref[None], np.zeros((1, 2)), eps=1e-6)
-    nc = dl.f.shape[0]
-    seen = [b for b in seen if b[0].shape[1] == nc]          # the blocks with every cell
-    assert seen, 'the walk judged no step'
-    w1 = np.concatenate([s[0] for s in seen])
-    w2 = np.concatenate([s[1] for s in seen])
-    rad = np.concatenate([s[3] for s in seen])
-    glen = sum(np.hypot(g1, g2) for g1, g2 in seen[0][2])             # (cells,)
-    steps = w1.shape[0]
-    slack_hit = 0.0
-    for c in range(0, dl.f.shape[0], 7):
-        cell = dl.rl.cells[c]
-        plants = [(r, l) for r in cell[0] for l in cell[1]] + [tuple(cell[:2].mean(axis=1))]
-        for plant in plants:
-            for seq in SEQS[:4]:
-                off = delayed_offsets(NOM, plant, K0, TS, x_ref, np.zeros(2), np.zeros(2),
-                                      seq[:steps + 1])
-                dist = np.hypot(off[:, 0] - w1[:, c], off[:, 1] - w2[:, c])
-                over = dist - (rad[:, c] + glen[c])
-                assert np.all(over <= 1e-6), (f'cell {c} plant {plant}: offset outside the set '
-                                              f'by {over.max():.4g} V^2 at step '
-                                              f'{int(np.argmax(over))}')
-                slack_hit = max(slack_hit, float(np.max(dist / (rad[:, c] + glen[c]))))
-    assert slack_hit > 0.05, 'the sets are vastly larger than the plants\' spread: no teeth'
+    tr = {}
+    rd.robust_delayed_walk(dl, P, TS, ENV, x_ref[None], x0[None], eps=1e-6, trace=tr)
+    monkeypatch.setattr(rw, '_zono_extremes', real)
+    assert seen, 'the walk judged no step with every cell'
+    centre = np.concatenate([b[0] for b in seen])
+    gens = [np.concatenate([b[1][i] for b in seen]) for i in range(len(seen[0][1]))]
+    return centre, gens, np.concatenate([b[2] for b in seen]), tr
 
 
 @pytest.mark.parametrize('x_ref, x0', [((3000.0, -600.0), (0.0, 0.0)),
                                        ((0.0, 0.0), (3000.0, -600.0))])
-def test_every_plant_of_a_cell_deviates_from_its_centre_transient_within_the_bound(x_ref, x0):
-    """V_G held (no change between samples): the transient of every exact plant of a cell
-    (its corners and centre), ``om_k(p) - om_inf(p)``, is within ``||C R4^-1|| n_k`` of the
-    cell's centre transient ``v^w_k`` (the walk's own trace): the deviation recursion, its
-    forcing by ``F_p - F_c`` (alone at x_ref = 0, where every plant's steady state is 0) and
-    its initial spread all bound real plants."""
+def test_every_plant_of_a_cell_deviates_from_its_centre_transient_within_the_bound(
+        monkeypatch, x_ref, x0):
+    """V_G held (no change between samples): every exact plant of a cell (its corners and
+    centre) has its offset at each step within the disc around the first-order point of the
+    walk's set for that plant (``t_i = dtheta_i / rho_i``, ``theta = (R/L, 1/L)``), less the
+    V_G changes' share: the centre transient, its sensitivities, the remainder recursion
+    (forcing by ``F_p - F_c`` alone at x_ref = 0, where every plant's steady state is 0) and
+    the initial spread all bound real plants."""
     x_ref, x0 = np.array(x_ref), np.array(x0)
-    dl = rd.robust_delay_loop(P, K0, TS, RL, rd.SPLITS[0])
-    tr = {}
-    rd.robust_delayed_walk(dl, P, TS, ENV, x_ref[None], x0[None], eps=1e-6, trace=tr)
-    vw = np.concatenate(tr['vw'])
-    n = np.concatenate(tr['n'])
-    steps = vw.shape[0]
-    assert steps >= 16 and np.array_equal(tr['cc'], np.arange(dl.f.shape[0])), \
-        f'{steps} steps traced over cells {tr["cc"]}: not every cell walked a block'
+    dl = rd.robust_delay_loop(P, K0, TS, RL, (8, 8, 1))
+    centre, gens, rad, tr = _spied_sets(monkeypatch, dl, x_ref, x0)
+    steps = centre.shape[0]
+    assert steps >= 16, f'only {steps} steps walked with every cell'
+    enc = dl.rl.lin.enc
     worst = 0.0
     for c in range(0, dl.f.shape[0], 5):
         cell = dl.rl.cells[c]
+        own = rad[:, c] - tr['d_step'][c, :steps] * (1.0 + 1e-10)
         for plant in [(r, l) for r in cell[0] for l in cell[1]] + [tuple(cell[:2].mean(axis=1))]:
+            r, l = plant
+            t = [(r / l - enc.a[c]) / dl.rl.rho[c, 0], (1.0 / l - enc.m[c]) / dl.rl.rho[c, 1]]
+            assert all(abs(v) <= 1.0 + 1e-9 for v in t), f'plant {plant} outside cell {c}'
+            point = centre[:, c] + sum(ti * g[:, c] for ti, g in zip(t, gens))
             off = delayed_offsets(NOM, plant, K0, TS, x_ref, x0, x0, np.full(steps + 1, 110.0))
-            dev = off - steady_offset(NOM, plant, K0, TS, x_ref) - vw[:, c]
-            ratio = np.hypot(dev[:, 0], dev[:, 1]) / (dl.c_r4i[c] * n[:, c])
-            assert np.all(ratio <= 1.0), (f'cell {c} plant {plant}: deviation {ratio.max():.3g}'
-                                          f' x its bound at step {int(np.argmax(ratio))}')
-            worst = max(worst, float(ratio.max()))
-    assert worst > 0.02, f'the bound is {1 / worst:.0f}x the deviation: no teeth'
+            dist = np.hypot(*(off - point).T)
+            assert np.all(dist <= own + 1e-6), (f'cell {c} plant {plant}: offset '
+                                                 f'{(dist - own).max():.4g} V^2 outside its set '
+                                                 f'at step {int(np.argmax(dist - own))}')
+            worst = max(worst, float(np.max(dist / own)))
+    assert worst > 0.02, f'the disc is {1 / worst:.0f}x the remainder: no teeth'
 
 
 def test_the_v_g_changes_move_every_plant_of_a_cell_within_the_bound():
@@ -144,7 +129,7 @@ def test_the_v_g_changes_move_every_plant_of_a_cell_within_the_bound():
     the radius the walk adds for them (less ``Delta_k``, the change of the step itself): the
     centre's response and every plant's deviation from it."""
     x_ref = np.array([3000.0, -600.0])
-    dl = rd.robust_delay_loop(P, K0, TS, RL, rd.SPLITS[0])
+    dl = rd.robust_delay_loop(P, K0, TS, RL, (8, 8, 1))
     tr = {}
     rd.robust_delayed_walk(dl, P, TS, ENV, x_ref[None], np.zeros((1, 2)), eps=1e-6, trace=tr)
     steps = 200

@@ -28,37 +28,57 @@ Cholesky factor of its discrete Lyapunov matrix, ``||v||_4 = ||R4 v||``. Since
 ``||F_p - F_c||_4 <= mu4 = ||R4 E1|| (rho_phi ||R4^-1[:2]|| + rho_gb ||R4^-1[2:]||)`` and
 ``q4 = ||R4 F_c R4^-1|| + mu4 >= ||F_p||_4`` for every plant of the cell; ``q4 < 1`` is required
 (else the cell is not proved). The deviation from the plant's own equilibrium,
-``xi_k(p) = X_k(p) - X_inf(p)``, is written ``v_k + pi_k`` with the float sequence
-``v_0 = [x0 - y, w_inf(x0) - wi]``, ``v_{k+1} = fl(F_c v_k)``; then
-``pi_0 = [y - x_inf(p), wi - om_inf(p)]`` and
-``pi_{k+1} = F_p pi_k + (F_p - F_c) v_k + H_p delta_k - r_k`` (``r_k`` the rounding of the
-product, ``|r_k| <= 8 u |F_c| |v_k|``), so ``||pi_k||_4 <= n_k`` with
-``n_0 = ||R4[:, :2]|| (sum rho_i ||s^i|| + ||R^-1|| n_inf) + ||R4[:, 2:]|| (sum rho_i ||K s^i||
-+ kri n_inf + slack)`` (plus the rounding of ``v_0``) and
+``xi_k(p) = X_k(p) - X_inf(p)``, is expanded to first order in the parameters
+``theta = (R/L, 1/L[, omega])``, ``|dtheta_i| <= rho_i`` on the cell (as the robust walk
+does in two dimensions): ``xi_k(p) = v_k + sum_i dtheta_i S^i_k + E_k`` with the float
+sequences
 
-    n_{k+1} = q4 n_k + ||R4 E1|| (rho_phi ||v^x_k|| + rho_gb ||v^w_k|| + (|G_c| + rho_gb) Delta_k)
-              + 8 u ||R4|| || |F_c| ||_F ||v_k||.
+    v_0 = [x0 - y, w_inf(x0) - wi],        v_{k+1} = fl(F_c v_k),
+    S^i_0 = [-s^i, K s^i],                 S^i_{k+1} = fl(F_c S^i_k + F_i v_k),
 
-The offset judged at step k, ``om_inf(p) + v^w_k + C pi_k + [delta_k, 0]`` (``C = [0 I]``), lies
-in the steady zonotope shifted by ``v^w_k`` with its disc grown by
-``||C R4^-1|| n_k + Delta_k`` (``Delta_k`` the bound of :mod:`inv_certificate.delay` on
-``|delta_k|``): judged with the one closed form on step k's band
-(:func:`inv_certificate.robust_walk._zono_extremes`: upper exact for the set, lower sound).
+``F_i = E1 [Phi_i, G_i]`` the float derivatives of the cell's linearisation (``x_inf(p) = y +
+sum dtheta_i s^i + E_inf`` from the robust walk's rows, so ``S^i_0`` is the first-order spread
+of the initial deviation and ``E_0 = [-E_inf, K E_inf]``). The remainder obeys
+``E_{k+1} = F_p E_k + (F_p - F_c) L_k + (F_p - F_c - sum dtheta_i F_i) v_k - r_k``
+(``L_k = sum dtheta_i S^i_k``, ``r_k`` the products' rounding), so ``||E_k||_4 <= n_k``,
+``n_0 = ||R4 E1|| ||R^-1|| n_inf + ||R4 [0; I]|| ||K R^-1|| n_inf`` (plus the rounding of the
+initial vectors) and
 
-Tail after a block ending at k: for ``j >= k``, ``||xi_j(p)||_4 <= q4^(j-k) A + (1 - q4^(j-k))
-b / (1 - q4) <= max(A, b / (1 - q4))`` with ``A = ||R4 v_k|| + n_k`` and
-``b = ||R4 E1|| (|G_c| + rho_gb) Delta_sup`` (``Delta_sup`` as in :mod:`inv_certificate.delay`),
-so every later offset lies in the steady zonotope with the disc grown by
-``||C R4^-1|| max(A, b / (1 - q4)) + Delta_sup``, judged on the whole box of V_G; the steady set
-with ``||C R4^-1|| b / (1 - q4) + Delta_sup``. A setpoint is admitted iff in every cell every
-walked step keeps the margin and the tail closes; the 4 x 4 split first, then the 8 x 8 split
-(each a proof on its own) for the setpoints the first does not prove. When the box holds the
+    n_{k+1} = q4 n_k + ||R4 E1|| (rho_phi sum rho_i ||S^{i,x}_k|| + rho_gb sum rho_i ||S^{i,w}_k||
+              + nu_phi ||v^x_k|| + nu_gb ||v^w_k||) + 8 u ||R4|| (||F_c|| ||v_k||
+              + sum rho_i (||F_c|| ||S^i_k|| + ||F_i|| ||v_k||))
+
+(``nu`` the linearisation's proved second-order remainders; Frobenius norms for the
+rounding). The offset judged at step k is
+``om_inf(p) + C xi_k(p) + C xi^d_k + [delta_k, 0]`` (``C = [0 I]``, ``xi^d`` the response to
+the V_G changes, below), with ``om_inf(p) = wi - sum dtheta_i K s^i - K E_inf``: it lies in the
+zonotope of centre ``wi + v^w_k``, generators ``rho_i (C S^i_k - K s^i)`` (zero at step 0:
+every plant starts from the same state and command) and the disc
+``kri n_inf + slack + ||C R4^-1|| n_k`` plus the V_G changes' radius, judged with the one closed
+form on step k's band (:func:`inv_certificate.robust_walk._zono_extremes`: upper exact for the
+set, lower sound).
+
+The V_G changes: ``xi^d_{k+1} = F_p xi^d_k + H_p delta_k`` is the centre's response ``xi^dc``
+(``||C xi^dc_k|| <= sum_{i<k} ||C F_c^(k-1-i) H_c|| Delta_i``, as in the nominal delayed walk,
+per cell) plus ``pi^d``, ``pi^d_{k+1} = F_p pi^d_k + (F_p - F_c) xi^dc_k + (H_p - H_c) delta_k``,
+``||pi^d_k||_4 <= nd_k`` by the same kind of recursion; with ``Delta_k`` itself the radius the
+V_G changes add at step k (row-independent, per cell).
+
+Tail after a block ending at k: for ``j >= k`` the transient's ``||F_p^(j-k) xi_k||_4 <=
+A = ||R4 v_k|| + sum rho_i ||R4 S^i_k|| + n_k`` (``q4 < 1``), the V_G changes' share at most
+``Delta_sup (1 + sum_m ||C F_c^m H_c||)`` (the sum's terms past the stored ones through the
+Lyapunov norm) plus ``||C R4^-1|| max(nd_k, nd_sup)`` (``nd_sup`` the recursion's fixed point
+for the largest forcing; a convex combination of the two bounds every later value), so every
+later offset lies in the steady zonotope (centre ``wi``, generators ``rho_i K s^i``) with the
+disc grown by ``||C R4^-1|| A`` and those, judged on the whole box of V_G; the steady set
+without ``A``. A setpoint is admitted iff in every cell every
+walked step keeps the margin and the tail closes; the 4 x 4 split first, then 8 x 8 and
+16 x 16 (each a proof on its own) for the setpoints the coarser ones do not prove. When the box holds the
 nominal plant, a setpoint the nominal delayed walk rejects is rejected (nothing can be proved
 for every plant that is not proved for that one; certify and the mask apply the same rule).
 
-Conservative: a disc for the transient's deviation (it ignores its direction), one W-norm
-recursion for the V_G changes instead of the nominal walk's exact impulse response, the
-steady spread counted in the transient's initial deviation too. The rounding of the closed
+Conservative: the V_G changes' response by the triangle inequality over its terms (as the
+nominal delayed walk), a disc for the remainders, and the tail's transient by its W4 norm. The rounding of the closed
 form is covered by the margin, as in the other walks; the centre's impulse response norms
 ``||C F_c^m H_c||`` are float powers inflated by ``1 + 1e-9`` (not separately proved, as in
 :mod:`inv_certificate.delay`).
@@ -83,7 +103,7 @@ __all__ = ['RobustDelayLoop', 'robust_delay_loop', 'robust_delayed_walk', 'robus
            'robust_delayed_certificate', 'SPLITS', 'MAX_STEPS']
 
 #: The splits tried, in order (cells per side of R, L, omega).
-SPLITS = ((8, 8, 1), (16, 16, 1))
+SPLITS = ((4, 4, 1), (8, 8, 1), (16, 16, 1))
 #: Steps a cell's walk may take before it gives up (conservatively).
 MAX_STEPS = 1024
 _SLACK = 1.0 + 1e-10
@@ -168,6 +188,13 @@ class RobustDelayLoop:
                             f'contract: q = {self.q4[i]:.6f} >= 1')
         self.rho_phi, self.rho_gb = enc.rho_phi, enc.rho_gb
         self.f_abs = np.sqrt(np.sum(f * f, axis=(-2, -1))) * _SLACK
+        # first order in the parameters: F_i = E1 [Phi_i, G_i], the remainder nu (proved)
+        npar = rl.mi.shape[1]
+        self.phii = rotation_scaling(rl.lin.dphi[:, :npar])             # (C, np, 2, 2)
+        self.gi = rl.gi                                                 # (C, np, 2, 2)
+        self.fi_abs = np.sqrt(np.sum(self.phii ** 2, axis=(-2, -1))
+                              + np.sum(self.gi ** 2, axis=(-2, -1))) * _SLACK   # (C, np)
+        self.nu_phi, self.nu_gb = rl.lin.nu_phi, rl.lin.nu_gb
         # the centre's impulse response to the V_G change: ||C F_c^m H_c||, ||E1^T F_c^m H_c||
         h = np.zeros((n, 4))
         h[:, :2] = rl.g[:, :, 0]
@@ -267,8 +294,16 @@ def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=Non
     wi = row.wi[cc, rr]
     v = np.column_stack([x0s[rr] - y, w_x0[rr] - wi])                 # v_0, (cols, 4)
     mag0 = (np.hypot(*x0s[rr].T) + np.hypot(*y.T) + np.hypot(*w_x0[rr].T) + np.hypot(*wi.T))
-    ne = (dl.n_r4x[cc] * sb_x[cc, rr] + dl.n_r4w[cc] * sb_w[cc, rr]
-          + dl.n_r4[cc] * 2.0 * U_ROUND * mag0) * _SLACK
+    # first order: S^i_0 = [-s^i, K s^i] (x_inf(p) = y + sum dtheta_i s^i + E_inf), so every
+    # plant's transient is v_k + sum dtheta_i S^i_k + E_k with ||E_0||_4 from E_inf alone
+    npar = rho.shape[0]
+    sv = np.concatenate([-row.s[:, cc, rr], row.ks[:, cc, rr]], axis=-1)      # (np, cols, 4)
+    ks_c = row.ks[:, cc, rr]                                                  # (np, cols, 2)
+    rho_c = rl.rho[cc].T                                                      # (np, cols)
+    mag_s = np.sum(rho_c * (_rw._hyp(row.s[:, cc, rr]) + _rw._hyp(ks_c)), axis=0)
+    ne = (dl.n_r4x[cc] * n_ri[cc, 0] * row.n_inf[cc, rr]
+          + dl.n_r4w[cc] * rl.kri[cc] * row.n_inf[cc, rr]
+          + dl.n_r4[cc] * 2.0 * U_ROUND * (mag0 + mag_s)) * _SLACK
     g = [(g1[cc, rr], g2[cc, rr]) for g1, g2 in gens]
     disc0 = s_disc[cc, rr]
     f = [[dl.f[cc, i, j] for j in range(4)] for i in range(4)]
@@ -286,6 +321,11 @@ def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=Non
         c_ = cc[act]
         va = v[act]
         nk = ne[act]
+        sa = sv[:, act]
+        rc = rho_c[:, act]
+        gk = [(np.empty((blk, act.size)), np.empty((blk, act.size))) for _ in range(npar)]
+        phii = [[[dl.phii[c_, i, a, b] for b in range(2)] for a in range(2)] for i in range(npar)]
+        gii = [[[dl.gi[c_, i, a, b] for b in range(2)] for a in range(2)] for i in range(npar)]
         o1 = np.empty((blk, act.size))
         o2 = np.empty((blk, act.size))
         rad = np.empty((blk, act.size))
@@ -296,14 +336,40 @@ def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=Non
             n_seq[s] = nk
             o1[s] = wi[act, 0] + va[:, 2]
             o2[s] = wi[act, 1] + va[:, 3]
+            gmag = 0.0
+            for i in range(npar):
+                gk[i][0][s] = rc[i] * (sa[i, :, 2] - ks_c[i, act, 0])
+                gk[i][1][s] = rc[i] * (sa[i, :, 3] - ks_c[i, act, 1])
+                gmag = gmag + rc[i] * (np.abs(sa[i, :, 2]) + np.abs(sa[i, :, 3])
+                                       + np.abs(ks_c[i, act, 0]) + np.abs(ks_c[i, act, 1]))
             rad[s] = ((disc0[act] + c4[c_] * nk + d_step[c_, k]) * _SLACK
                       + _U8 * (np.abs(wi[act, 0]) + np.abs(wi[act, 1]) + np.abs(va[:, 2])
-                               + np.abs(va[:, 3])))
+                               + np.abs(va[:, 3]) + gmag))
             nx = np.hypot(va[:, 0], va[:, 1])
             nw = np.hypot(va[:, 2], va[:, 3])
             nv = np.sqrt(nx * nx + nw * nw)
-            nk = (q4[c_] * nk + dl.n_r4x[c_] * (dl.rho_phi[c_] * nx + dl.rho_gb[c_] * nw)
-                  + _U8 * dl.n_r4[c_] * dl.f_abs[c_] * nv) * (_SLACK + 1e-9)
+            lx = lw = fl_s = 0.0
+            for i in range(npar):
+                sx = np.hypot(sa[i, :, 0], sa[i, :, 1])
+                sw_ = np.hypot(sa[i, :, 2], sa[i, :, 3])
+                lx = lx + rc[i] * sx
+                lw = lw + rc[i] * sw_
+                fl_s = fl_s + rc[i] * (dl.f_abs[c_] * np.sqrt(sx * sx + sw_ * sw_)
+                                       + dl.fi_abs[c_, i] * nv)
+            nk = (q4[c_] * nk + dl.n_r4x[c_] * (dl.rho_phi[c_] * lx + dl.rho_gb[c_] * lw
+                                                 + dl.nu_phi[c_] * nx + dl.nu_gb[c_] * nw)
+                  + _U8 * dl.n_r4[c_] * (dl.f_abs[c_] * nv + fl_s)) * (_SLACK + 1e-9)
+            # S^i <- F_c S^i + E1 (Phi_i v^x + G_i v^w), then v <- F_c v (elementwise)
+            new_s = np.empty_like(sa)
+            for i in range(npar):
+                si = sa[i]
+                for a in range(4):
+                    new_s[i, :, a] = (fa[a][0] * si[:, 0] + fa[a][1] * si[:, 1]
+                                      + fa[a][2] * si[:, 2] + fa[a][3] * si[:, 3])
+                for a in range(2):
+                    new_s[i, :, a] += (phii[i][a][0] * va[:, 0] + phii[i][a][1] * va[:, 1]
+                                       + gii[i][a][0] * va[:, 2] + gii[i][a][1] * va[:, 3])
+            sa = new_s
             va = np.column_stack([fa[i][0] * va[:, 0] + fa[i][1] * va[:, 1] + fa[i][2] * va[:, 2]
                                   + fa[i][3] * va[:, 3] for i in range(4)])
         if trace is not None and act.size == cc.size:
@@ -311,7 +377,7 @@ def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=Non
             trace.setdefault('n', []).append(n_seq)
         band = slice(k0 + 1, k0 + blk + 1)
         ga = [(g1[act], g2[act]) for g1, g2 in g]
-        hi, lo = _rw._zono_extremes(o1, o2, ga, rad, (lo_b[band] ** 2)[:, None],
+        hi, lo = _rw._zono_extremes(o1, o2, gk, rad, (lo_b[band] ** 2)[:, None],
                                     (hi_b[band] ** 2)[:, None])
         vh, vl = hi.max(axis=0), lo.min(axis=0)
         col_hi[act] = np.maximum(col_hi[act], vh)
@@ -321,11 +387,15 @@ def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=Non
         steps_out[rr[act]] = np.maximum(steps_out[rr[act]], k0)
         v[act] = va
         ne[act] = nk
+        sv[:, act] = sa
         ok[act[fail]] = False
         # the tail after k0 steps
         r4 = dl.r4[c_]
         rv = np.einsum('cij,cj->ci', r4, va)
-        a_ = (np.sqrt(np.sum(rv * rv, axis=1)) * _SLACK + nk)
+        a_ = np.sqrt(np.sum(rv * rv, axis=1)) * _SLACK + nk
+        for i in range(npar):
+            rs = np.einsum('cij,cj->ci', r4, sa[i])
+            a_ = a_ + rc[i] * np.sqrt(np.sum(rs * rs, axis=1)) * _SLACK
         t_rad = (disc0[act] + c4[c_] * (a_ + np.maximum(nd[c_, k0], nd_sup[c_]))
                  + d_tail[c_]) * _SLACK
         t_hi, t_lo = _rw._zono_extremes(wi[act, 0], wi[act, 1], ga, t_rad, d_min, d_max)
