@@ -22,20 +22,12 @@ import pytest
 from inv_certificate import (CertificateError, GridEnvelope, SensorNoise, achievable_mask,
                              certify)
 from inv_certificate import delay as dl
-from inv_certificate.domain import paper_domain
-from inv_core import PlantParams
-from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from delay_cases import DOMAIN, ENV, K0, NOM, P, TS, random_gain  # noqa: E402
 from robust_reference import (delayed_margins, discretised, envelope_sequences,  # noqa: E402
                               noise_sequences)
 
-P = PlantParams()
-NOM = P.as_dict()
-K0 = np.array(DEFAULT_GAIN).reshape(2, 2)
-TS = DEFAULT_TS
-ENV = GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20)
-DOMAIN = paper_domain()
 STEPS = 300
 
 
@@ -144,17 +136,10 @@ REF_SEQS = envelope_sequences(NOM, ENV.as_tuple(), TS, 16, STEPS, 0)
 
 def _delayed_gain(seed):
     """The shipped gain (None) or a random one that stabilises the delayed loop."""
-    if seed is None:
-        return K0
-    rng = np.random.default_rng(seed)
-    while True:
-        k = K0 + rng.normal(0.0, 0.05, (2, 2))
-        try:
-            dl._Loop(P, k, TS)
-            certify(P, (0.0, 0.0), (0.0, 0.0), k)
-        except CertificateError:
-            continue
-        return k
+    def accepts(k):
+        dl._Loop(P, k, TS)
+        certify(P, (0.0, 0.0), (0.0, 0.0), k)
+    return random_gain(seed, accepts, 0.05)
 
 
 def _corner_margins(k, pts, x0, box, noise, n_seq=16):

@@ -18,36 +18,20 @@ from inv_certificate import (CertificateError, GridEnvelope, PlantUncertainty, a
                              certify, plan_certificate)
 from inv_certificate import robust_delay as rd
 from inv_certificate import robust_walk as rw
-from inv_certificate.domain import paper_domain
-from inv_core import PlantParams
-from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from delay_cases import DOMAIN, ENV, K0, NOM, P, TS, random_gain  # noqa: E402
 from robust_reference import (delayed_margins, delayed_offsets,  # noqa: E402
                               envelope_sequences, plant_grid, steady_offset)
 
-P = PlantParams()
-NOM = P.as_dict()
-K0 = np.array(DEFAULT_GAIN).reshape(2, 2)
-TS = DEFAULT_TS
-ENV = GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20)
-DOMAIN = paper_domain()
 L5 = PlantUncertainty.relative(P, r=0.0, l=0.05)
 RL = PlantUncertainty.relative(P, r=0.3, l=0.1)
 SEQS = envelope_sequences(NOM, ENV.as_tuple(), TS, 16, 300, 0)
 
 
 def _gain(seed):
-    if seed is None:
-        return K0
-    rng = np.random.default_rng(seed)
-    while True:
-        k = K0 + rng.normal(0.0, 0.03, (2, 2))
-        try:
-            certify(P, (0.0, 0.0), (0.0, 0.0), k, envelope=ENV, delay=1, uncertainty=L5)
-        except CertificateError:
-            continue
-        return k
+    return random_gain(seed, lambda k: certify(P, (0.0, 0.0), (0.0, 0.0), k, envelope=ENV,
+                                               delay=1, uncertainty=L5), 0.03)
 
 
 @pytest.mark.parametrize('box, gain_seed', [(L5, None), (RL, None), (L5, 5)])
