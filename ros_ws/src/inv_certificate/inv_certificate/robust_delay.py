@@ -430,6 +430,9 @@ def _decide(params, k, ts, unc, envelope, x_refs, x0s, eps):
     if unc.contains(params.r, params.l, params.omega, params):
         nominal = _delay.delayed_walk(params, k, ts, envelope, x_refs, x0s, eps=eps)
         todo = nominal.admitted.copy()
+        # a row rejected there: its bounds are the nominal plant's (a plant of the box)
+        hi[~todo], lo[~todo] = nominal.hi[~todo], nominal.lo[~todo]
+        steps[~todo] = nominal.steps[~todo]
     problem = None
     for cells in SPLITS:
         rows = np.flatnonzero(todo & ~admitted)
@@ -482,6 +485,12 @@ def robust_delayed_certificate(params, x_ref, x0, k, ts, unc, envelope, eps, com
                   f'{params.l * 1e3:.4g} mH), with one period of computation delay and V_G held '
                   f'at {vg:.2f} V from before the first command, the inverter voltage would '
                   f'{side} over step {step} ({step * ts * 1e3:.1f} ms)')
+    elif nominal is not None and not bool(nominal.admitted[0]):
+        reason = (f'rejected (not proved): on the nominal plant of the box (R = {params.r:.4g} '
+                  f'ohm, L = {params.l * 1e3:.4g} mH) alone, with one period of computation '
+                  f'delay, the inverter voltage is only known to stay within [{lo:.4f}, '
+                  f'{hi:.4f}] V (limits [{params.u_min:.2f}, {params.u_max:.2f}] V, margin >= '
+                  f'{eps:g} V needed), so nothing is proved {words}; no witness is claimed')
     elif problem is not None:
         reason = f'rejected (not proved): {problem}; nothing is claimed {words}'
     else:
