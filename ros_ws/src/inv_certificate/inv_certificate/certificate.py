@@ -170,7 +170,8 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
         Periods of computation delay: 0 (the command of step k acts over step k) or 1
         (it acts over step k + 1). 1 needs a V_G envelope with a finite rate (refused in
         the box model, where nothing is certifiable); it takes sensor noise and a box around
-        x0 (:func:`inv_certificate.delay.delayed_walk`); see docs/certificate.md.
+        x0 (:func:`inv_certificate.delay.delayed_walk`), or ``uncertainty=`` without them
+        (:mod:`inv_certificate.robust_delay`); see docs/certificate.md.
 
     Returns
     -------
