@@ -45,6 +45,12 @@ class Mutant:
 SAFETY = 'tests/unit/test_safety_mutants.py'
 WALK = 'tests/unit/test_walk_mutants.py'
 RPLAN = 'tests/unit/test_robust_plan.py'
+DELAY = 'tests/unit/test_certificate_delay.py'
+DELAY_TEETH = f'{DELAY}::test_the_walk_without_the_noise_and_box_terms_admits_what_they_break'
+ROBUST = 'tests/unit/test_certificate_robust.py'
+RDELAY = 'tests/unit/test_robust_delay.py'
+RDELAY_DEV = (f'{RDELAY}::test_every_plant_of_a_cell_deviates_from_its_centre_transient_'
+              'within_the_bound')
 
 MUTANTS = (
     Mutant('controller-skip-reverify', 'inv_control', 'inv_control/controller.py',
@@ -151,6 +157,54 @@ MUTANTS = (
            "                x = x\n",
            (f'{RPLAN}::test_no_delayed_plan_admission_violates_under_adversarial_sequences',),
            'delayed plan: the state not re-expressed at a switch'),
+    # the delayed walk with sensor noise and a box around x0: tests/unit/test_certificate_delay.py
+    Mutant('delay-drops-noise-and-box', 'inv_certificate', 'inv_certificate/delay.py',
+           "    extra = noise is not None or x0_box is not None\n",
+           "    extra = False\n",
+           (DELAY_TEETH,),
+           'delayed walk: the noise and the box around x0 left out of every radius'),
+    Mutant('delay-noise-drops-vg', 'inv_certificate', 'inv_certificate/delay.py',
+           "        dm = (2.0 * noise.vg) * hi_b + noise.vg * noise.vg\n",
+           "        dm = 0.0 * hi_b\n",
+           (f'{DELAY}::test_the_box_and_noise_radii_bound_their_responses',
+            DELAY_TEETH),
+           "delayed walk: the V_G measurement error's feedforward term dropped"),
+    Mutant('delay-box-drops-tail', 'inv_certificate', 'inv_certificate/delay.py',
+           "        box_tail[:] = c_rinv * (",
+           "        box_tail[:] = 0.0 * c_rinv * (",
+           (f'{DELAY}::test_the_box_and_noise_radii_bound_their_responses',),
+           "delayed walk: the box around x0 left out of the tail"),
+    # the robust walk with sensor noise and a box around x0: tests/unit/test_certificate_robust.py
+    Mutant('robust-walk-drops-noise', 'inv_certificate', 'inv_certificate/robust_walk.py',
+           "                rad, t_rad, nz = _noise_block(rl, col, offset, s, rad, t_rad, z, "
+           "z_after)\n",
+           "                nz = col.nz\n",
+           (f'{ROBUST}::test_dropping_the_noise_from_the_robust_walk_is_caught',),
+           'robust walk: the sensor noise left out of every step and the tail'),
+    Mutant('robust-mask-drops-x0-box', 'inv_certificate', 'inv_certificate/robust.py',
+           "    rad = _box_radius(x0_box)\n",
+           "    rad = None if x0_box is None else 0.0\n",
+           (f'{ROBUST}::test_dropping_the_box_around_x0_from_the_robust_walk_is_caught',),
+           'robust mask: the box around x0 taken as x0 itself'),
+    # the box and the delay together: tests/unit/test_robust_delay.py
+    Mutant('robust-delay-drops-deviation', 'inv_certificate', 'inv_certificate/robust_delay.py',
+           "            nk = (q4[c_] * nk + dl.n_r4x[c_] * (dl.rho_phi[c_] * lx "
+           "+ dl.rho_gb[c_] * lw\n",
+           "            nk = (q4[c_] * nk + dl.n_r4x[c_] * (0.0 * lx\n",
+           (RDELAY_DEV,),
+           "box and delay: the first-order spread's forcing of the remainder dropped"),
+    Mutant('robust-delay-drops-sensitivity-start', 'inv_certificate',
+           'inv_certificate/robust_delay.py',
+           "    sv = np.concatenate([-row.s[:, cc, rr], row.ks[:, cc, rr]], axis=-1)",
+           "    sv = 0.0 * np.concatenate([-row.s[:, cc, rr], row.ks[:, cc, rr]], axis=-1)",
+           (RDELAY_DEV,),
+           "box and delay: the sensitivities started at 0 (the equilibria's spread dropped)"),
+    Mutant('robust-delay-drops-vg-deviation', 'inv_certificate',
+           'inv_certificate/robust_delay.py',
+           "    d_step = (dd[None, :] + rw + dl.c_r4i[:, None] * nd[:, :MAX_STEPS]) * _SLACK",
+           "    d_step = (dd[None, :] + rw) * _SLACK",
+           (f'{RDELAY}::test_the_v_g_changes_move_every_plant_of_a_cell_within_the_bound',),
+           "box and delay: the plants' deviation of the V_G changes' response dropped"),
 )
 
 

@@ -33,7 +33,7 @@ import numpy as np
 
 from inv_core import PlantParams, checks, feedforward_offset
 
-from inv_certificate import _walk, delay as _delay, robust
+from inv_certificate import _walk, delay as _delay, robust, robust_delay
 from inv_certificate._loop_check import BIND_TOL as _BIND_TOL
 from inv_certificate._loop_check import checked_loop as _loop
 from inv_certificate._wording import (_limit_words, _no_margin, _reject_reason, _steady_witness,
@@ -162,14 +162,16 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     uncertainty : PlantUncertainty, optional
         The box of constant (R, L[, omega]) the true plant lies in; the law keeps
         computing with the nominal ``params``. None: the nominal plant exactly (the
-        walk without it, bit-identical). Mode sampled, exact measurements (noise or
-        a box around x0 refused); the proof is :mod:`inv_certificate.robust_walk`, a rejection
+        walk without it, bit-identical). Mode sampled, with sensor noise and a box
+        around x0 too; the proof is :mod:`inv_certificate.robust_walk`, a rejection
         names a plant of the box (``Witness.plant``) when one is found. With an
         envelope each step is judged on its band (the state does not depend on V_G).
     delay : int
         Periods of computation delay: 0 (the command of step k acts over step k) or 1
         (it acts over step k + 1). 1 needs a V_G envelope with a finite rate (refused in
-        the box model, where nothing is certifiable); see docs/certificate.md.
+        the box model, where nothing is certifiable); it takes sensor noise and a box around
+        x0 (:func:`inv_certificate.delay.delayed_walk`), or ``uncertainty=`` without them
+        (:mod:`inv_certificate.robust_delay`); see docs/certificate.md.
 
     Returns
     -------
@@ -195,7 +197,8 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     x0 = _vector('x0', x0)
     k, kkey = _gain(gain)
     _check_solver(solver, mode)
-    unc, delay = _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params)
+    unc, delay = _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params,
+                              combine=True)
     grid = prep = None
     # an envelope alone: everything it needs is computed once per (envelope, params, ts)
     env_only = (envelope is not None and noise is None and x0_box is None
@@ -224,12 +227,16 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     if mode in ('steady', 'paper'):
         return _certify_steady(params, mode, x_ref, k, solver, s_lo, s_vg_lo, s_hi, s_vg_hi,
                                steady_ok, m_lo, m_hi, common, t_start, eps)
+    if unc is not None and delay == 1:
+        return robust_delay.robust_delayed_certificate(params, x_ref, x0, k, ts, unc, envelope,
+                                                       eps, common, t_start)
     if unc is not None:
         return robust.robust_certificate(params, ld, x_ref, x0, k, ts, unc, eps, common,
-                                         t_start, envelope)
+                                         t_start, envelope,
+                                         *((None,) + grid[1:3] if grid else ()))
     if delay == 1:
         return _delay.delayed_certificate(params, x_ref, x0, k, ts, envelope, eps, common,
-                                          t_start)
+                                          t_start, *(grid[1:3] if grid else (None, None)))
 
     # sampled / continuous: the one walk
     narrowed = vg_lo is not None or rad is not None
@@ -440,7 +447,8 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
     if (xr.size and np.max(np.abs(xr)) > X_MAX) or np.max(np.abs(xs)) > X_MAX:
         raise CertificateError(f'x_refs and x0 must satisfy |P|, |Q| <= {X_MAX:g} (W, var)')
     _check_solver(solver, mode)
-    unc, delay = _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params)
+    unc, delay = _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params,
+                              combine=True)
     grid = None
     if envelope is not None or noise is not None or x0_box is not None:
         grid = _grid_model(envelope, noise, x0_box, mode)
@@ -459,10 +467,15 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
         except ValueError as exc:
             raise CertificateError(str(exc)) from None
     x0s = np.array(np.broadcast_to(xs, xr.shape))
+    if unc is not None and delay == 1:
+        return robust_delay.robust_delayed_mask(params, k, ts, unc, envelope, xr, x0s, eps)
     if unc is not None:
-        return robust.robust_mask(params, ld, k, ts, unc, xr, x0s, eps, envelope)
+        return robust.robust_mask(params, ld, k, ts, unc, xr, x0s, eps, envelope,
+                                  *(grid[1:3] if grid else ()))
     if delay == 1:
-        return _delay.delayed_walk(params, k, ts, envelope, xr, x0s, eps=eps).admitted
+        return _delay.delayed_walk(params, k, ts, envelope, xr, x0s, eps=eps,
+                                   **(dict(noise=grid[1], x0_box=grid[2]) if grid else {})
+                                   ).admitted
     if grid is not None:
         vg_lo, vg_hi, rad = _grid_arrays(grid, ld, params, ts)
         return _walk.walk(ld, x0s, xr[:, None, :], vg_lo=vg_lo, vg_hi=vg_hi,

@@ -94,6 +94,9 @@ closed form itself, as in the nominal walk. Assumed: numpy's ``exp``, ``expm1``,
 and the solves need not be: residuals are bounded, not assumed zero). No sampled plant is ever
 called a proof: witnesses (below) only reject.
 
+Sensor noise and a box around x0: :mod:`inv_certificate.robust_noise` (discs added to the
+sets; ``noise_rad=``, ``x0_rad=``).
+
 Witness (:func:`inv_certificate.robust_witness.find_witness`)
 --------------------------------------------------------------
 For a rejection, the corners of the box, its centre and each cell's centre plant are
@@ -116,6 +119,8 @@ from inv_core import PlantParams, as_gain, feedforward_offset
 
 from inv_certificate._voltage import extremes
 from inv_certificate._walk import EPS
+from inv_certificate.robust_noise import noise_block as _noise_block
+from inv_certificate.robust_noise import noise_gain as _noise_gain
 from inv_certificate.uncertainty import (U_ROUND, PlantUncertainty, cell_linearisation,
                                          rotation_scaling)
 
@@ -451,6 +456,7 @@ class _Cols:
     slack: np.ndarray
     ne: np.ndarray
     x0w: np.ndarray | None = None
+    nz: np.ndarray | None = None
 
     @classmethod
     def gather(cls, row, cc, rr):
@@ -607,7 +613,8 @@ def _band(d, box, offset, s):
 
 
 def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
-                d_hi=None, x0_rad=None, horizon=None, cell_mask=None) -> RobustWalk:
+                d_hi=None, x0_rad=None, horizon=None, cell_mask=None,
+                noise_rad=None) -> RobustWalk:
     """Decide many setpoints at once for every plant of the box (module docstring).
 
     Parameters
@@ -643,6 +650,13 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
         and the tail, or every step before ``horizon``), ``cell_hi``/``cell_lo`` and
         ``cell_steady_hi``/``cell_steady_lo`` (C, N) per pair; a row is admitted iff every
         selected pair is proved. None: every cell, a row stopped at its first failure.
+    noise_rad : ndarray (M,), optional
+        Sensor noise: ``||z_k|| <= noise_rad[k]`` (V^2) for the error the measurements put
+        into the command of step k (``z_k = -K n_k + [delta^m_k, 0]``), the last entry for
+        every later step (:func:`inv_certificate.robust_noise.noise_bounds`); each step's disc,
+        the tail's and the steady set's grow by what it moves every plant's offset (module
+        docstring of :mod:`inv_certificate.robust_noise`). None: exact measurements (the walk
+        without it).
     """
     x_refs = np.atleast_2d(np.asarray(x_refs, dtype=float))
     n = x_refs.shape[0]
@@ -664,8 +678,18 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
     rho = rl.rho.T[:, :, None]
     steady_gens = [(rho[i] * row.ks[i, ..., 0], rho[i] * row.ks[i, ..., 1])
                    for i in range(rho.shape[0])]
+    steady_rad = rl.kri[:, None] * row.n_inf + row.slack
+    if noise_rad is not None:
+        z = np.asarray(noise_rad, dtype=float)
+        z_last = float(z[-1])
+        h_all = rl.b_k.shape[1] + 1
+        z = np.concatenate([z[:h_all], np.full(max(0, h_all - z.size), z_last)])
+        z_after = np.maximum.accumulate(z[::-1])[::-1]          # sup over every later step
+        gz = _noise_gain(rl)
+        steady_rad = steady_rad + ((rl.kri * gz * z_last / (1.0 - rl.q))[:, None]
+                                   + z_last) * _NORM_SLACK
     s_hi, s_lo = _zono_extremes(row.wi[..., 0], row.wi[..., 1], steady_gens,
-                                rl.kri[:, None] * row.n_inf + row.slack, d_min, d_max)
+                                steady_rad, d_min, d_max)
     out.steady_hi = s_hi.max(axis=0)
     out.steady_lo = s_lo.min(axis=0)
     bad = ~((u_max - s_hi >= eps) & (s_lo - u_min >= eps))            # (C, N)
@@ -696,10 +720,14 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
         cc, rr = ci[c0:c0 + _COLS], ri[c0:c0 + _COLS]
         keep = np.ones(cc.size, dtype=bool) if per_cell else ~rejected[rr]
         col = _Cols.gather(row, cc[keep], rr[keep])
+        if noise_rad is not None:
+            col.nz = np.zeros(col.cc.size)
         offset = 0
         while col.cc.size and offset < h:
             s = min(_schedule(offset), h - offset)
             o1, o2, gens, rad, t_rad, ne = _block(rl, col, offset, s)
+            if noise_rad is not None:
+                rad, t_rad, nz = _noise_block(rl, col, offset, s, rad, t_rad, z, z_after)
             hi, lo = _zono_extremes(o1, o2, gens, rad, _band(d_lo, d_min, offset, s),
                                     _band(d_hi, d_max, offset, s))
             vh, vl = hi.max(axis=0), lo.min(axis=0)
@@ -732,6 +760,8 @@ def robust_walk(rl: RobustLoop, x_refs, x0, *, eps: float = EPS, d_lo=None,
             np.minimum.at(out.lo, rr[closed], t_lo[closed])
             np.maximum.at(out.steps, rr, offset)
             col.ne = ne
+            if noise_rad is not None:
+                col.nz = nz
             if per_cell:
                 ok = closed & ~fail
                 out.cell_ok[col.cc[ok], rr[ok]] = True
