@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from inv_certificate import certificate as certificate_mod
+from inv_certificate import PlantUncertainty, certificate as certificate_mod
 from inv_certificate import window as window_mod
 from inv_certificate.certificate import CertificateError, certify
 from inv_certificate.domain import paper_domain
@@ -213,9 +213,13 @@ def test_envelope_is_taken_at_the_end_of_the_window(monkeypatch):
 
 @pytest.mark.parametrize('kw, words', [
     ({'delay': 1}, 'a box of states around x0: delay=1'),
-    ({'delay': 1, 'envelope': GridEnvelope(110.0, 10.0)}, 'box around x0'),
+    # certify proves a delay with a box around x0 under a rate envelope; the window's box is
+    # the undelayed loop's states, so the window refuses it with its own reason
+    ({'delay': 1, 'envelope': GridEnvelope(110.0, 10.0)}, 'under a computation delay is not'),
+    ({'uncertainty': PlantUncertainty.relative(P, r=0.3, l=0.1)},
+     'under a plant box (uncertainty=) is not'),
 ])
-def test_delay_is_refused_with_the_reason_of_certify(kw, words):
+def test_delay_and_a_plant_box_are_refused_with_the_reason(kw, words):
     with pytest.raises(CertificateError, match='write window') as exc:
         certify_window(P, (1000.0, 0.0), (0.0, 0.0), (0.0, 0.0), K, ts=TS, steps=2, **kw)
     assert words in str(exc.value), f'the refusal does not give certify\'s reason: {exc.value}'
