@@ -174,4 +174,4 @@ def test_the_admission_core_refuses_a_delay_over_a_window_with_the_reason():
     adm = _admission(delay=1, grid_rate=100.0)
     adm.on_write_window(7, 50, (400.0, -100.0), Q)
     out = adm.request(800.0, -200.0, now_s=0.0)
-    assert out.refused and 'write window needs a box of states around x0' in out.error, out
+    assert out.refused and 'write window under a computation delay is not proved' in out.error, out

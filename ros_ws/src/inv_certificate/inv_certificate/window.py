@@ -180,7 +180,7 @@ def model_refusal(params: PlantParams, gain, *, ts: float = 1e-3, uncertainty=No
     what = ', '.join(n for n, on in (('a computation delay', bool(delay)),
                                       ('a plant box (uncertainty=)', uncertainty is not None))
                      if on)
-    return (f'a write window under {what} is not proved in this version: the window box is '
+    return (f'a write window under {what} is not proved: the window box is '
             'the nominal undelayed loop\'s states, which do not enclose that loop\'s; refused')
 
 
