@@ -195,14 +195,14 @@ def _sampled_block(res, rows, ri, w1, w2, dl, dh, offset, npts, extremes, rr):
 def _better(res, rows, vh, vl, offset):
     """Running max/min of the maps' walk (no step index or V_G: ``hi_step`` is the block)."""
     better = vh > res.hi[rows]
-    if np.any(better):
+    if better.any():
         idx = rows[better]
         res.hi[idx] = vh[better]
         res.hi_step[idx] = offset
     if vl is None:
         return
     better = vl < res.lo[rows]
-    if np.any(better):
+    if better.any():
         idx = rows[better]
         res.lo[idx] = vl[better]
         res.lo_step[idx] = offset
@@ -298,22 +298,28 @@ def walk(ld: LoopData, x0, refs, starts=(0,), *, vg_lo=None, vg_hi=None, radius=
     wl1 = last[:, 0] * f00 + last[:, 1] * f10
     wl2 = last[:, 0] * f01 + last[:, 1] * f11
     s_hi, _, s_lo, _ = _extremes(wl1, wl2, d_min, d_max)
-    r_inf = np.zeros(n) if rad is None else np.broadcast_to(rad[:, -1], (n,)).copy()
     r_pad = None if rad is None else rad[:, -1]
-    noise_tail = r_inf / vg_min
-    sh_eff, sl_eff = s_hi + noise_tail, s_lo - noise_tail
-    nan = np.full(n, np.nan)
+    if rad is None:           # no noise term: s +- 0.0 is s (the same bits)
+        noise_tail = np.zeros(n)
+        sh_eff, sl_eff = s_hi, s_lo
+    else:
+        noise_tail = np.broadcast_to(rad[:, -1], (n,)) / vg_min
+        sh_eff, sl_eff = s_hi + noise_tail, s_lo - noise_tail
+    hi0, lo0 = np.full(n, -np.inf), np.full(n, np.inf)
+    hk0, lk0 = np.full(n, -1), np.full(n, -1)
+    hv0, lv0 = np.full(n, np.nan), np.full(n, np.nan)
+    if cont:        # sampled: the grid-point values are the same arrays (set at the end)
+        grid_pts = dict(phi=hi0.copy(), phi_step=hk0.copy(), phi_vg=hv0.copy(), plo=lo0.copy(),
+                        plo_step=lk0.copy(), plo_vg=lv0.copy())
+    else:
+        grid_pts = dict(phi=hi0, phi_step=hk0, phi_vg=hv0, plo=lo0, plo_step=lk0, plo_vg=lv0)
     res = Walk(admitted=np.zeros(n, dtype=bool), why=np.full(n, WHY_CAP, dtype=np.int8),
-               hi=np.full(n, -np.inf), hi_step=np.full(n, -1), hi_vg=nan.copy(),
-               lo=np.full(n, np.inf), lo_step=np.full(n, -1), lo_vg=nan.copy(),
-               phi=np.full(n, -np.inf), phi_step=np.full(n, -1), phi_vg=nan.copy(),
-               plo=np.full(n, np.inf), plo_step=np.full(n, -1), plo_vg=nan.copy(),
+               hi=hi0, hi_step=hk0, hi_vg=hv0, lo=lo0, lo_step=lk0, lo_vg=lv0, **grid_pts,
                s_lo=s_lo, s_hi=s_hi, noise_tail=noise_tail, tail=np.zeros(n),
                steps=np.zeros(n, dtype=np.int64), capped=np.zeros(n, dtype=bool))
-    decided = np.zeros(n, dtype=bool)
     steady_bad = ~((u_max - sh_eff >= eps) & (sl_eff - u_min >= eps))
     res.why[steady_bad] = WHY_STEADY
-    decided |= steady_bad
+    decided = steady_bad.copy()
     e = x0 - refs[:, 0]
     e1, e2 = e[:, 0].copy(), e[:, 1].copy()
     t_sw = starts[-1]
@@ -329,6 +335,9 @@ def walk(ld: LoopData, x0, refs, starts=(0,), *, vg_lo=None, vg_hi=None, radius=
     h = ld.h
     offset = 0
     seg = 0
+    # the offsets w_inf(v) of segment j's references, per row (elementwise: the same bits
+    # as computed per block); the last segment's are wl1, wl2
+    w_seg = {len(starts) - 1: (wl1, wl2)}
     while active.size and offset < max_steps:
         while seg + 1 < len(starts) and starts[seg + 1] <= offset:
             seg += 1
@@ -338,8 +347,13 @@ def walk(ld: LoopData, x0, refs, starts=(0,), *, vg_lo=None, vg_hi=None, radius=
             c = min(c, nxt - offset)
         npts = c + 1 if cont else c
         batch = max(1, _CHUNK_ELEMS // npts)
-        new_e1 = np.empty(active.size)
-        new_e2 = np.empty(active.size)
+        if seg not in w_seg:
+            vs = refs[:, seg]
+            w_seg[seg] = (vs[:, 0] * f00 + vs[:, 1] * f10, vs[:, 0] * f01 + vs[:, 1] * f11)
+        ws1, ws2 = w_seg[seg]
+        p00, p01, p10, p11 = (a[c] for a in ld.pw)
+        if not cont:
+            k00, k01, k10, k11 = (a[:npts, None] for a in ld.kp)
         spans = [(0, active.size, True)]
         if maps and offset >= t_sw:
             # rows whose lower side is settled for good (the tail bound keeps every later
@@ -350,16 +364,19 @@ def walk(ld: LoopData, x0, refs, starts=(0,), *, vg_lo=None, vg_hi=None, radius=
             if 0 < n_need < active.size:
                 active = np.concatenate([active[~settled], active[settled]])
             spans = [(0, n_need, True), (n_need, active.size, False)]
+        # one array pass over every active row (the common case): its errors are the block's
+        one_batch = active.size <= batch and sum(b1 > s0 for s0, b1, _ in spans) == 1
+        if not one_batch:
+            new_e1 = np.empty(active.size)
+            new_e2 = np.empty(active.size)
         for b0, rows, with_lo in ((b0, active[b0:min(b0 + batch, b1)], with_lo)
                                   for s0, b1, with_lo in spans
                                   for b0 in range(s0, b1, batch)):
             ea, eb = e1[rows], e2[rows]
-            v = refs[rows, seg]
-            wi1 = v[:, 0] * f00 + v[:, 1] * f10
-            wi2 = v[:, 0] * f01 + v[:, 1] * f11
+            wi1, wi2 = ws1[rows], ws2[rows]
             m = rows.size
-            ri = np.arange(m)
             if cont:
+                ri = np.arange(m)
                 k00, k01, k10, k11 = (a[:npts] for a in ld.kp)
                 ea_, eb_ = ea[:, None], eb[:, None]
                 w1 = wi1[:, None] - (ea_ * k00 + eb_ * k01)
@@ -369,7 +386,6 @@ def walk(ld: LoopData, x0, refs, starts=(0,), *, vg_lo=None, vg_hi=None, radius=
             else:
                 # sampled: (steps, rows) layout, so the reductions over a block's steps run
                 # along contiguous rows (the same elementwise operations, the same bits)
-                k00, k01, k10, k11 = (a[:npts, None] for a in ld.kp)
                 w1 = _offsets(wi1, ea, eb, k00, k01)
                 w2 = _offsets(wi2, ea, eb, k10, k11)
                 if d_lo is None or offset >= d_lo.shape[1]:     # the box (after the band)
@@ -382,19 +398,22 @@ def walk(ld: LoopData, x0, refs, starts=(0,), *, vg_lo=None, vg_hi=None, radius=
                     _better(res, rows, np.sqrt(vh), None if vl is None else np.sqrt(vl),
                             offset)
                 else:
-                    _sampled_block(res, rows, ri, w1, w2, dl, dh, offset, npts, extremes,
+                    _sampled_block(res, rows, np.arange(m), w1, w2, dl, dh, offset, npts, extremes,
                                    None if rad is None else
                                    _slice(rad, rows, offset, npts,
                                           r_pad if rad.shape[0] == 1 else r_pad[rows]).T)
-            p00, p01, p10, p11 = (a[c] for a in ld.pw)
             ne1 = p00 * ea + p01 * eb
             ne2 = p10 * ea + p11 * eb
             if nxt is not None and offset + c == nxt:
+                v = refs[rows, seg]
                 vn = refs[rows, seg + 1]
                 ne1 = ne1 + (v[:, 0] - vn[:, 0])
                 ne2 = ne2 + (v[:, 1] - vn[:, 1])
-            new_e1[b0:b0 + m] = ne1
-            new_e2[b0:b0 + m] = ne2
+            if one_batch:
+                new_e1, new_e2 = ne1, ne2
+            else:
+                new_e1[b0:b0 + m] = ne1
+                new_e2[b0:b0 + m] = ne2
         offset += c
         e1[active] = new_e1
         e2[active] = new_e2
