@@ -188,6 +188,16 @@ class _Ctx:
             return self._ok(x0, cands, None)
         return self._ok(x0, cands, self.hold_model(step))
 
+    def finish_and_holds(self, xs, target, x, cands):
+        """Box model only: ``(_finish_ok(self, xs, target, .), holds_ok(x, cands))`` in one
+        batched walk (a row's decision does not depend on the rows walked with it)."""
+        n, lf, _ = xs.shape
+        cands = np.asarray(cands, dtype=float)
+        x0 = np.vstack([xs.reshape(-1, 2), np.broadcast_to(x, cands.shape)])
+        refs = np.vstack([np.broadcast_to(target, (n * lf, 2)), cands])
+        ok = _walk.walk(self.ld, x0, refs[:, None, :], (0,), eps=self.eps).admitted
+        return ok[:n * lf].reshape(n, lf), ok[n * lf:]
+
     def holds_ok_many(self, xs, ref, step0=0):
         """Bool (N,): one reference held forever from each of the states (N, 2), row j at
         plan step ``step0 + j``. Under a grid model only a subset of rows is tried (every
@@ -253,7 +263,9 @@ def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
     lf = _FINISH if fan else 0
     m_fin_t = np.array([np.linalg.matrix_power(m, j).T for j in range(1, lf + 1)]) if lf else None
     fin_at = None                              # a finish step known from an earlier step
-    for k in range(max_steps + 1):
+    ahead = None                               # (x, cands, ok) walked one step ahead
+
+    def candidates(x, with_cur):
         s_c = sigma + (total - sigma) * _ALPHAS
         route = np.column_stack([np.interp(s_c, cum, path[:, 0]),
                                  np.interp(s_c, cum, path[:, 1])])
@@ -263,9 +275,18 @@ def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
                                        * (route - x)[None]).reshape(-1, 2)])
         else:
             cands = route
-        if k == 0 or fin_at is not None:       # staying on the reference in force
+        if with_cur:                           # staying on the reference in force
             cands = np.vstack([cands, cur[None, :]])
-        ok = ctx.holds_ok(x, cands, k0 + k)
+        return s_c, cands
+
+    for k in range(max_steps + 1):
+        s_c, cands = candidates(x, k == 0 or fin_at is not None)
+        if (ahead is not None and np.array_equal(ahead[0], x)
+                and np.array_equal(ahead[1], cands)):
+            ok = ahead[2]                      # walked with the last step's finish rows
+        else:
+            ok = ctx.holds_ok(x, cands, k0 + k)
+        ahead = None
         hit = np.flatnonzero(ok)
         if hit.size and lf and not ok[0]:
             lf_k = lf if fin_at is None else min(lf, fin_at - k - 1)
@@ -279,7 +300,16 @@ def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
                 sub = np.arange(len(hit))
             if lf_k >= 1:
                 xs = ch[sub, None, :] + ((x - ch[sub]) @ m_fin_t[:lf_k]).swapaxes(0, 1)
-                fin = _finish_ok(ctx, xs, target, k0 + k)          # (n_sub, lf_k)
+                if fin_at is not None and ctx.grid is None and k < max_steps:
+                    # the reference in force is likely kept: walk the next step's
+                    # candidates (from its state under it) with these finish rows (used
+                    # only if the next step's state and candidates are exactly these)
+                    xk = cur + m @ (x - cur)
+                    ck = candidates(xk, True)[1]
+                    fin, okk = ctx.finish_and_holds(xs, target, xk, ck)
+                    ahead = (xk, ck, okk)
+                else:
+                    fin = _finish_ok(ctx, xs, target, k0 + k)      # (n_sub, lf_k)
                 anyf = fin.any(axis=1)
             else:
                 anyf = np.zeros(len(sub), dtype=bool)
