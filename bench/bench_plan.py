@@ -22,6 +22,7 @@ environment). Prints, each against its target:
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -231,6 +232,12 @@ def main(argv=None) -> int:
     print(f'  CPU per plan, targets that need a plan: p99 {cpu_p99:.2f} ms (target <= 20) '
           f'{"PASS" if cpu_p99 <= 20 else "FAIL"}')
     ok_all &= bool(cpu_p99 <= 20)
+    # the request path: 120 of the targets that need a plan, evenly spaced in domain order
+    req = cpu[np.flatnonzero(need)[np.linspace(0, need.sum() - 1, 120).round().astype(int)]] * 1e3
+    met = np.median(req) <= 2.0 and np.percentile(req, 99) <= 10.0
+    print(f'  request path, 120 targets that need a plan: CPU median {np.median(req):.2f} ms '
+          f'(goal <= 2), p99 {np.percentile(req, 99):.2f} ms (goal <= 10) '
+          f'{"met" if met else "missed"}; load average {os.getloadavg()[0]:.1f}')
     ctp = ct[need]
     print(f'  compute, targets that need a plan ({need.sum()}): median {np.median(ctp) * 1e3:.2f} '
           f'ms, p99 {np.percentile(ctp, 99) * 1e3:.2f} ms, max {ctp.max() * 1e3:.2f} ms')
