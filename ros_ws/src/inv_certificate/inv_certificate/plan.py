@@ -259,9 +259,8 @@ def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
     m = ctx.m
     na = len(_ALPHAS)
     stays = 0
-    m_look = np.linalg.matrix_power(m, _LOOK)
+    m_look, m_fin_t = _powers(m)
     lf = _FINISH if fan else 0
-    m_fin_t = np.array([np.linalg.matrix_power(m, j).T for j in range(1, lf + 1)]) if lf else None
     fin_at = None                              # a finish step known from an earlier step
     ahead = None                               # (x, cands, ok) walked one step ahead
 
@@ -353,6 +352,23 @@ def _govern(ctx, x0, r0, path, max_steps, k0=0, fan=True):
             return None                        # nothing certified from x0 (not even r0)
         x = cur + m @ (x - cur)
     return None
+
+
+_POWERS: dict = {}
+
+
+def _powers(m):
+    """``(M^3, [M^1.T .. M^12.T])`` of the loop matrix (by its bytes: the same values as
+    computing them again; a few loops at a time, so the cache stays small)."""
+    key = m.tobytes()
+    got = _POWERS.get(key)
+    if got is None:
+        got = (np.linalg.matrix_power(m, _LOOK),
+               np.array([np.linalg.matrix_power(m, j).T for j in range(1, _FINISH + 1)]))
+        if len(_POWERS) >= 64:
+            _POWERS.clear()
+        _POWERS[key] = got
+    return got
 
 
 def _finish_ok(ctx, xs, target, step):
