@@ -63,3 +63,21 @@ def test_plans_are_the_same_with_the_fused_walk_and_with_separate_walks(monkeypa
         assert a.status == 'planned', f'target {t} needs a plan, got {a.status}: {a.reason}'
         cert = plan_certificate(P, a.segments, np.zeros(2), K_SHIP, TS)
         assert cert.verified, f'target {t}: the returned plan does not verify: {cert.reason}'
+
+
+def test_cached_powers_are_those_of_each_loop_and_change_no_plan(monkeypatch):
+    k0, key0 = _gain(K_SHIP)
+    k1, key1 = _gain(np.asarray(K_SHIP, dtype=float) * 0.5)
+    m0 = plan_mod._Ctx(P, k0, key0, TS).m
+    m1 = plan_mod._Ctx(P, k1, key1, TS).m
+    m2 = plan_mod._Ctx(P, k0, key0, 2 * TS).m
+    for m in (m0, m1, m2, m0):
+        look, fin_t = plan_mod._powers(m)
+        assert np.array_equal(look, np.linalg.matrix_power(m, plan_mod._LOOK)), 'M^3 of another loop'
+        assert all(np.array_equal(fin_t[j - 1], np.linalg.matrix_power(m, j).T)
+                   for j in range(1, plan_mod._FINISH + 1)), 'M^j of another loop'
+    t = _needs_plan(K_SHIP, 1, 11)[0]
+    warm = plan_transition(P, t, np.zeros(2), K_SHIP, ts=TS, suggest=False)
+    monkeypatch.setattr(plan_mod, '_POWERS', {})
+    cold = plan_transition(P, t, np.zeros(2), K_SHIP, ts=TS, suggest=False)
+    assert warm.segments == cold.segments, f'{warm.segments} cached, {cold.segments} not'
