@@ -1,5 +1,9 @@
 """Admission core (ROS-free): answer setpoint requests with certificates.
 
+(Over 600 lines on purpose: one request's path, single setpoint, plan, fleet reservation or
+write window, reads and writes the same schedule of setpoints in force; split, each part
+would hold a copy of it.)
+
 When does a new setpoint take effect? The admission node plans it for
 ``start_step = k + lead_steps``, where k is the step of the latest
 measurement, and the controller applies it to the measurement of that step
@@ -14,10 +18,10 @@ Under a plant box or a computation delay (``AdmissionConfig.uncertainty`` / ``de
 the ``plant.uncertainty.*`` and ``control.delay`` parameters) every sound certificate is
 the robust one (``inv_certificate``: for every plant of the box, the delayed loop). The
 prediction of the state at the switch is then the nominal plant's, a point of the set the
-true state can be in (the certificate package does not take a box around x0 under a plant
-box in this version): what applies is the controller's re-proof from its measured state
-at the switch, under the same model, which refuses a setpoint the true state does not
-support.
+true state can be in (the certificate package takes a box around x0 under a plant box,
+but this core does not build the set of states at the switch): what applies is the
+controller's re-proof from its measured state at the switch, under the same model, which
+refuses a setpoint the true state does not support.
 
 Against a SunSpec device (``AdmissionConfig.write_window``) a single setpoint is certified
 over the driver's measured write window (:meth:`Admission.on_write_window`;
