@@ -27,8 +27,8 @@ uncertainty: {{l_lo: 0.0036, l_hi: 0.0044}}
 grid: {{kind: constant, vg: 110.0}}
 requests:
   - {{at_step: 200, p: 1400.0, q: -200.0}}
-  - {{at_step: 1200, p: 600.0, q: -100.0}}
-  - {{at_step: 2900, p: 1000.0, q: -150.0}}
+  - {{at_step: 1200, p: 1000.0, q: -150.0}}
+  - {{at_step: 2900, p: 700.0, q: -100.0}}
 """
 
 
@@ -52,3 +52,6 @@ def test_a_plant_outside_the_box_stops_new_admissions(tmp_path, true_l, refused)
         assert re.search(r'L \[[\d.]+, [\d.]+\] mH vs declared \[3\.6, 4\.4\]', rows[2]), rows
     else:
         assert all('ADMITTED' in row and 'plant alarm' not in row for row in rows), rows
+        # away from rest the admission certifies from the set of states every plant of the
+        # box can be in at the switch, not from the nominal prediction alone
+        assert 'from any state within' in rows[1], rows[1]

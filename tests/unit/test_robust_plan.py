@@ -330,3 +330,26 @@ def test_the_fallback_is_proved_under_the_model_or_refused():
     fd = fallback_plan(P, x0, K0, ts=TS, envelope=ENV, delay=1)
     assert fd.certificate.delay == 1
     assert fd.status == 'not_found' or fd.certificate.verified
+
+
+@pytest.mark.parametrize('steps', [1, 7, 20])
+def test_the_state_set_holds_every_plant_of_the_box(steps):
+    """``state_set``: the box of the state ``steps`` periods after an exact state, under a
+    schedule with a switch at step 7, holds the state of every plant of a 9 x 9 grid of the
+    box (corners included), simulated independently (``schedule_states``); it is not
+    needlessly wide (a grid plant is within 30 % of its half widths of an edge)."""
+    x = np.array([300.0, -50.0])
+    segs = ((0, (300.0, -50.0)), (7, (1400.0, -200.0)))
+    centre, half = rp.state_set(P, K0, TS, BOX, x, segs, steps)
+    refs = np.array([r for _s, r in segs])
+    lo, hi = np.asarray(centre) - half, np.asarray(centre) + half
+    edge = np.inf
+    for r, l in plant_grid(*BOX.r, *BOX.l):
+        xs, _ws = schedule_states(NOM, (r, l), K0, TS, refs, [0, 7], x, steps)
+        s = xs[steps]
+        assert np.all(lo <= s) and np.all(s <= hi), \
+            f'plant R={r:.4g} L={l:.4g}: state {s} at step {steps} outside [{lo}, {hi}]'
+        edge = min(edge, float(np.min(np.minimum(s - lo, hi - s) / np.maximum(half, 1e-9))))
+    assert edge < 0.3, f'no grid plant near the box edge ({edge:.2f} of the half widths in)'
+    c0, h0 = rp.state_set(P, K0, TS, BOX, x, segs, 0)
+    assert np.array_equal(c0, x) and not np.any(h0), 'zero steps is the state itself'

@@ -17,11 +17,12 @@ its measured state at the switch, so a late delivery is caught, not trusted.
 Under a plant box or a computation delay (``AdmissionConfig.uncertainty`` / ``delay``,
 the ``plant.uncertainty.*`` and ``control.delay`` parameters) every sound certificate is
 the robust one (``inv_certificate``: for every plant of the box, the delayed loop). The
-prediction of the state at the switch is then the nominal plant's, a point of the set the
-true state can be in (the certificate package takes a box around x0 under a plant box,
-but this core does not build the set of states at the switch): what applies is the
-controller's re-proof from its measured state at the switch, under the same model, which
-refuses a setpoint the true state does not support.
+nominal prediction of the state at the switch is then one point of the set the true state
+can be in: a single setpoint under a plant box (without a delay or noise) is certified
+from the box of the states every plant of it can be in at the switch
+(:meth:`Admission.start_state`); plans, fleet shares and the delayed loop start from the
+nominal point, and what applies there is the controller's re-proof from its measured state at
+the switch, under the same model, which refuses a setpoint the true state does not support.
 
 Against a SunSpec device (``AdmissionConfig.write_window``) a single setpoint is certified
 over the driver's measured write window (:meth:`Admission.on_write_window`;
@@ -40,6 +41,7 @@ from inv_core import DELAYS, PlantParams, as_gain, check_gain, checks, closed_lo
 
 from inv_certificate.certificate import LOOP_MODES, MODES, Certificate, CertificateError, certify
 from inv_certificate.envelope import GridEnvelope, SensorNoise, state_box
+from inv_certificate.robust_plan import state_set
 from inv_certificate.uncertainty import PlantUncertainty
 from inv_certificate.window import certify_window
 
@@ -374,6 +376,30 @@ class Admission:
             k = nxt
         return x
 
+    def start_state(self, start: int) -> tuple:
+        """``(x0, x0_box)`` a certificate switching at ``start`` starts from: the nominal
+        prediction (:meth:`predict`) and None; under a plant box (without a delay or noise)
+        the box of the states every plant of it can be in at ``start`` from the latest
+        measurement under the schedule (:func:`inv_certificate.robust_plan.state_set`: its
+        centre and half widths), so the admission's proof holds for the true state too.
+        Raises CertificateError when the set cannot be built (a lead beyond the robust
+        walk's cap, a box whose contraction is not proved)."""
+        x = self.predict(start)
+        unc = self.model_kw.get('uncertainty')
+        if unc is None or self.model_kw.get('delay') or not self.noise.is_zero:
+            return x, None
+        lt = self.latest
+        k = lt.step
+        segs = sorted([(0, self.ref_at(k))] + [(s - k, r) for s, r, _ in self.schedule.entries
+                                               if k < s < start])
+        try:
+            centre, half = state_set(self.cfg.params, self.gain, self.cfg.ts, unc, lt.x, segs,
+                                     int(start - k))
+        except ValueError as exc:
+            raise CertificateError(f'the states at the switch under the plant box: {exc}') \
+                from None
+        return centre, (float(half[0]), float(half[1]))
+
     # -- requests -----------------------------------------------------------------
     def _refuse(self, why: str) -> Outcome:
         return Outcome(refused=True, error=why)
@@ -487,6 +513,10 @@ class Admission:
             x0 = self.predict(start)
             grid = self.assumptions(start) if mode in SOUND_MODES else {}
         try:
+            if not windowed and mode in SOUND_MODES:
+                x0, box = self.start_state(start)
+                if box is not None:
+                    grid = {**grid, 'x0_box': box}
             if windowed:
                 ref = dw.reference if dw.reference is not None else lt.x
                 cert = certify_window(self.cfg.params, (p_ref, q_ref), x0, ref, self.gain,

@@ -59,7 +59,7 @@ from inv_certificate.envelope import band_sq, shifted
 from inv_certificate.records import Binding, Witness, _make_certificate
 from inv_certificate.robust_witness import find_plan_witness
 
-__all__ = ['switch_sets', 'robust_plan', 'delayed_plan']
+__all__ = ['switch_sets', 'state_set', 'robust_plan', 'delayed_plan']
 
 _REL = 1e-9
 _SQRT2_UP = math.sqrt(2.0) * (1.0 + 1e-12)
@@ -100,6 +100,42 @@ def switch_sets(rl, x_ref, x0, x0_rad, step: int):
         rem = rem + rl.b_k[:, step] * row.x0w[:, 0]
     radius = (dev + n_ri * rem + _REL * mag) * (1.0 + _REL)
     return yk, radius
+
+
+def state_set(params, gain, ts: float, uncertainty, x, segments, steps: int):
+    """``(centre (2,), half_widths (2,))``: a box (W, var) holding the state ``steps`` periods
+    after the exact state ``x`` for every plant of ``uncertainty``, the law computed with the
+    nominal ``params`` (no delay, exact measurements), under the references ``segments``
+    (``(start, (P, Q))``, starts relative to ``x``'s step, the first at or before 0).
+
+    The union over the cells of :func:`switch_sets`, chained segment by segment (each
+    segment starts from the previous one's per-cell discs), then boxed: sound because every
+    plant lies in a cell and each disc holds that cell's states. ``steps = 0`` is ``x``
+    itself. Raises ``ValueError`` for a segment longer than the robust walk's cap."""
+    x = np.asarray(x, dtype=float)
+    steps = int(steps)
+    if steps <= 0:
+        return x.copy(), np.zeros(2)
+    rl = _rw.robust_loop(params, gain, ts, uncertainty)
+    if rl.problem is not None:
+        raise ValueError(rl.problem)
+    cap = rl.pw.shape[-1] - 1
+    nc = rl.cells.shape[0]
+    centres, radii = np.repeat(x[None, :], nc, axis=0), np.zeros(nc)
+    cuts = sorted({int(s) for s, _ in segments if 0 < int(s) < steps}) + [steps]
+    k = 0
+    for nxt in cuts:
+        ref = next(r for s, r in reversed(list(segments)) if int(s) <= k)
+        if nxt - k > cap:
+            raise ValueError(f'a segment of {nxt - k} steps is beyond the robust walk\'s cap '
+                             f'({cap})')
+        centres, radii = switch_sets(rl, ref, centres, radii, nxt - k)
+        k = nxt
+    lo = np.min(centres - radii[:, None], axis=0)
+    hi = np.max(centres + radii[:, None], axis=0)
+    centre = 0.5 * (lo + hi)
+    half = np.maximum(hi - centre, centre - lo) * (1.0 + _REL)
+    return centre, half
 
 
 def _words(eps, params):
