@@ -35,6 +35,13 @@ from inv_fleet.fleet_model import FleetModel, Unit
 from inv_fleet.margin_bound import margin_upper_bound
 
 TARGET_P99 = 0.050
+#: Issue 25's core targets: p99 <= 50 ms up to N = 16, <= 250 ms above (N = 100).
+TARGET_P99_LARGE = 0.250
+
+
+def target_p99(n: int) -> float:
+    """The dispatch core's p99 target (s) for a fleet of ``n``."""
+    return TARGET_P99 if n <= 16 else TARGET_P99_LARGE
 BUDGET = 0.03
 
 
@@ -57,7 +64,8 @@ def core(requests: int, ns=(1, 2, 4, 8, 16)) -> bool:
           f'with the node\'s {BUDGET * 1e3:.0f} ms budget (p50 / p99, achievable totals)')
     print(f'{"N":>3} {"search CPU":>13} {"certify CPU":>12} {"bound CPU":>12} '
           f'{"wall p50/p99":>14} {"margin V":>9} {"gap V":>7} {"unach. wall p50":>15} '
-          f'{"cases":>6}  target p99 <= {TARGET_P99 * 1e3:.0f} ms')
+          f'{"cases":>6}  target p99 <= {TARGET_P99 * 1e3:.0f} ms (N <= 16), '
+          f'{TARGET_P99_LARGE * 1e3:.0f} ms (N > 16)')
     ok = True
     for n in ns:
         rng = np.random.default_rng(n)
@@ -94,13 +102,13 @@ def core(requests: int, ns=(1, 2, 4, 8, 16)) -> bool:
             dispatch(model, x0s, [30000.0 * n, 0.0], budget_s=BUDGET)
             un.append(time.perf_counter() - t)
         p99 = _pct(wall, 99)
-        ok &= bool(wall) and p99 <= TARGET_P99
+        ok &= bool(wall) and p99 <= target_p99(n)
         f = lambda xs: f'{np.median(xs) * 1e3:5.1f}/{max(xs) * 1e3:<6.1f}'   # noqa: E731
         print(f'{n:>3} {f(c_search):>13} {f(c_cert):>12} {f(c_bound):>12} '
               f'{_pct(wall, 50) * 1e3:6.1f}/{p99 * 1e3:<7.1f} '
               f'{np.median(margins) if margins else float("nan"):9.3f} '
               f'{np.median(gaps) if gaps else float("nan"):7.3f} {_pct(un, 50) * 1e3:15.1f} '
-              f'{len(wall):>3}/{len(cases)}  {"ok" if wall and p99 <= TARGET_P99 else "MISSED"}')
+              f'{len(wall):>3}/{len(cases)}  {"ok" if wall and p99 <= target_p99(n) else "MISSED"}')
     print('dispatch core p99 target (search + certify, with the node\'s budget):',
           'met' if ok else 'NOT met', '(the bound is computed while the admissions answer)')
     return ok
