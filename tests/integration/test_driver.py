@@ -29,6 +29,7 @@ from inv_core import PlantParams  # noqa: E402
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS  # noqa: E402
 from inv_device.config import DeviceConfig  # noqa: E402
 from inv_device.device_server import DeviceServer  # noqa: E402
+from inv_certificate import PlantUncertainty  # noqa: E402
 from inv_certificate.window import certify_window  # noqa: E402
 from inv_interfaces.msg import Measurement, Setpoint, SetpointAck, WriteWindow  # noqa: E402
 from inv_ros.conversions import certificate_to_msg  # noqa: E402
@@ -87,7 +88,7 @@ class Rig:
         self.dev.stop()
 
     def send(self, p, q, cid, *, signed=True, run_id=None, admitted=None, segments=(),
-             window='published', gain=DEFAULT_GAIN):
+             window='published', gain=DEFAULT_GAIN, uncertainty=None):
         """Certify [p, q] as the admission node does against a device (over twice the window
         the driver publishes, from the latest measurement under the reference it publishes;
         ``window`` None: the exact switch step, a number: that window), sign and publish."""
@@ -99,7 +100,8 @@ class Rig:
             ref = tuple(w.reference) if w.reference_known else (m.p, m.q)
             steps = 2 * w.window_steps if window == 'published' else int(window)
             cert = certify_window(PlantParams(), (p, q), (m.p, m.q), ref, gain,
-                                  ts=DEFAULT_TS, steps=steps, quantisation=tuple(w.quantisation))
+                                  ts=DEFAULT_TS, steps=steps, quantisation=tuple(w.quantisation),
+                                  uncertainty=uncertainty)
         msg = Setpoint()
         msg.start_step = int(m.step) + 1
         msg.run_id = int(m.run_id if run_id is None else run_id)
@@ -294,16 +296,35 @@ def test_modbus_exception_on_read_is_an_error_and_a_refusal(rig_factory):
     assert wait_until(lambda: r.driver.link.connected, timeout=30), 'no reconnection'
 
 
-@pytest.mark.parametrize('text,what', [('delay: 1\n', 'delay 1'),
-                                       ('uncertainty: {r: 0.1, l: 0.0}\n', 'uncertainty 0.1')])
-def test_a_loop_the_re_verification_does_not_cover_is_refused(rig_factory, tmp_path, text, what):
+def test_a_loop_the_re_verification_does_not_cover_is_refused(rig_factory, tmp_path):
     f = tmp_path / 'device.yaml'
-    f.write_text(text)
+    f.write_text('delay: 1\n')
     r = rig_factory(device_file=f)
     r.send(400.0, -100.0, 'uncovered')
     a = r.ack('uncovered')
-    assert not a.accepted and what in a.reason, a.reason
+    assert not a.accepted and 'delay 1' in a.reason, a.reason
     assert r.dev.loop.applied == []
+
+
+def test_a_device_with_a_plant_box_takes_only_a_certificate_of_that_box(rig_factory,
+                                                                       tmp_path):
+    """A device file with an R, L box: a certificate of the nominal plant is refused (another
+    model), the robust one over the window (every plant of the box) is applied."""
+    from inv_sunspec.device_file import load_device_file
+    f = tmp_path / 'device.yaml'
+    f.write_text('uncertainty: {r: 0.3, l: 0.1}\n')
+    box = PlantUncertainty(*load_device_file(f).box())
+    r = rig_factory(device_file=f)
+    r.send(400.0, -100.0, 'nominal')
+    a = r.ack('nominal')
+    assert not a.accepted and 'another plant model' in a.reason, a.reason
+    assert r.dev.loop.applied == []
+    cert = r.send(400.0, -100.0, 'robust', uncertainty=box)
+    assert cert.admitted and cert.uncertainty is not None, cert.reason
+    a = r.ack('robust')
+    assert a.accepted, a.reason
+    assert wait_until(lambda: r.dev.loop.applied, timeout=10), 'the device never took it'
+    assert r.registers() == (400.0, -100.0)
 
 
 def test_a_measurement_point_not_implemented_is_an_error_and_a_refusal(rig_factory):

@@ -216,8 +216,9 @@ def test_envelope_is_taken_at_the_end_of_the_window(monkeypatch):
     # certify proves a delay with a box around x0 under a rate envelope; the window's box is
     # the undelayed loop's states, so the window refuses it with its own reason
     ({'delay': 1, 'envelope': GridEnvelope(110.0, 10.0)}, 'under a computation delay is not'),
-    ({'uncertainty': PlantUncertainty.relative(P, r=0.3, l=0.1)},
-     'under a plant box (uncertainty=) is not'),
+    ({'delay': 1, 'envelope': GridEnvelope(110.0, 10.0),
+      'uncertainty': PlantUncertainty.relative(P, r=0.3, l=0.1)},
+     'a box of states around x0: delay=1 with uncertainty='),
 ])
 def test_delay_and_a_plant_box_are_refused_with_the_reason(kw, words):
     with pytest.raises(CertificateError, match='write window') as exc:
@@ -240,3 +241,59 @@ def test_noise_in_the_device_loop_is_refused():
     with pytest.raises(CertificateError, match='sensor noise'):
         certify_window(P, (1000.0, 0.0), (0.0, 0.0), (0.0, 0.0), K, ts=TS, steps=2,
                        noise=SensorNoise(1.0, 1.0, 0.0))
+
+
+def _plant_window_case(x, ref_old, x_ref, w, q, box):
+    """(the box, the certificate, the worst margin over plants, switches and start states):
+    every plant of a 5 x 5 grid of ``box`` (corners included), every switch step 0..w, every
+    corner and the centre of the quantisation box, simulated independently
+    (``tests/robust_reference.py``: the plant's own matrices, the law on the nominal model),
+    the trajectory after the switch and its plant's equilibrium checked over V_G."""
+    import os
+    import sys
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from robust_reference import offset_margin, plant_grid, schedule_states, steady_offset
+    nom = P.as_dict()
+    wb = window_box(P, x, ref_old, K, ts=TS, steps=w, quantisation=q, uncertainty=box)
+    cert = certify_window(P, x_ref, x, ref_old, K, ts=TS, steps=w, quantisation=q,
+                          uncertainty=box)
+    worst = np.inf
+    refs = np.array([ref_old, x_ref])
+    for plant in plant_grid(*box.r, *box.l, n_r=5, n_l=5):
+        for d in _corners(q):
+            for j in range(w + 1):
+                xs, ws = schedule_states(nom, plant, K, TS, refs, [0, j], np.add(x, d), j + 600)
+                assert np.all(np.asarray(wb.lo) <= xs[j]) and np.all(xs[j] <= wb.hi), \
+                    (f'plant {plant}: the state {xs[j]} at switch step {j} is outside the '
+                     f'window box [{wb.lo}, {wb.hi}]')
+                worst = min(worst, offset_margin(nom, ws[j:]),
+                            offset_margin(nom, steady_offset(nom, plant, K, TS, x_ref)[None]))
+    return wb, cert, worst
+
+
+@pytest.mark.parametrize('x, ref_old, x_ref, w, q', [
+    ((380.0, -95.0), (400.0, -100.0), (800.0, -200.0), 5, (0.05, 0.05)),
+    ((1200.0, -150.0), (1400.0, -200.0), (1000.0, -150.0), 3, (5.0, 5.0)),
+    ((0.0, 0.0), (0.0, 0.0), (700.0, -100.0), 0, (0.0, 0.0)),
+])
+def test_a_window_under_a_plant_box_holds_every_plant_and_every_switch(x, ref_old, x_ref, w,
+                                                                        q):
+    """Under a plant box the window's box holds the state of every grid plant at every
+    switch step from every corner of the quantisation box, and an admission keeps every one
+    of those plants within the limits after the switch (and at its equilibrium)."""
+    box = PlantUncertainty.relative(P, r=0.3, l=0.1)
+    wb, cert, worst = _plant_window_case(x, ref_old, x_ref, w, q, box)
+    assert cert.admitted, f'the case should be admitted under the box: {cert.reason}'
+    assert cert.uncertainty is not None and cert.window[0] == w, cert
+    assert worst >= -1e-9, f'an admitted window crosses a limit on a grid plant by {-worst} V'
+
+
+def test_a_plant_box_window_is_wider_than_the_nominal_one():
+    """The plant box's window box contains the nominal one (its centre plant is a plant of
+    the box) and is wider away from rest (each plant drifts to its own equilibrium)."""
+    box = PlantUncertainty.relative(P, r=0.3, l=0.1)
+    args = dict(ts=TS, steps=20, quantisation=(0.05, 0.05))
+    nb = window_box(P, (1200.0, -150.0), (1400.0, -200.0), K, **args)
+    ub = window_box(P, (1200.0, -150.0), (1400.0, -200.0), K, uncertainty=box, **args)
+    assert all(u <= n for u, n in zip(ub.lo, nb.lo)) and all(u >= n for u, n in zip(ub.hi, nb.hi))
+    assert (ub.hi[0] - ub.lo[0]) > 1.5 * (nb.hi[0] - nb.lo[0]), (ub, nb)

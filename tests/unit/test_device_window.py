@@ -175,3 +175,23 @@ def test_the_admission_core_refuses_a_delay_over_a_window_with_the_reason():
     adm.on_write_window(7, 50, (400.0, -100.0), Q)
     out = adm.request(800.0, -200.0, now_s=0.0)
     assert out.refused and 'write window under a computation delay is not proved' in out.error, out
+
+
+def test_the_admission_core_certifies_a_plant_box_over_the_window():
+    """With a plant box (a device file's uncertainty) the admission certifies over the window
+    from the box of the states of every plant of it: the robust certificate, the same as
+    certify_window's, and wider than the nominal window's."""
+    from inv_certificate import PlantUncertainty
+    box = PlantUncertainty.relative(P, r=0.3, l=0.1)
+    adm = _admission(uncertainty=(box.r, box.l, None))
+    assert adm.on_write_window(7, 50, (400.0, -100.0), Q) is None
+    out = adm.request(800.0, -200.0, now_s=0.0)
+    assert out.admitted and out.scheduled, out
+    c = out.certificate
+    assert c.uncertainty is not None, 'the certificate should say which box it proved'
+    want = certify_window(P, (800.0, -200.0), (380.0, -95.0), (400.0, -100.0), K, ts=TS,
+                          steps=50, quantisation=Q, uncertainty=box)
+    assert (c.x0, c.x0_box, c.margin_lower) == (want.x0, want.x0_box, want.margin_lower)
+    nominal = certify_window(P, (800.0, -200.0), (380.0, -95.0), (400.0, -100.0), K, ts=TS,
+                             steps=50, quantisation=Q)
+    assert c.x0_box[0] > nominal.x0_box[0], (c.x0_box, nominal.x0_box)

@@ -353,3 +353,18 @@ def test_the_state_set_holds_every_plant_of_the_box(steps):
     assert edge < 0.3, f'no grid plant near the box edge ({edge:.2f} of the half widths in)'
     c0, h0 = rp.state_set(P, K0, TS, BOX, x, segs, 0)
     assert np.array_equal(c0, x) and not np.any(h0), 'zero steps is the state itself'
+
+
+def test_switch_sets_over_every_step_are_the_per_step_switch_sets():
+    """``switch_sets_over`` (every step in one pass) gives, bit for bit, ``switch_sets`` at
+    each step, with and without a disc of initial states."""
+    rl = rb._loop(P, K0, TS, BOX)
+    nc = rl.cells.shape[0]
+    rng = np.random.default_rng(3)
+    x0 = np.tile([500.0, -200.0], (nc, 1)) + rng.normal(0.0, 50.0, (nc, 2))
+    for r0 in (np.full(nc, 40.0), None):
+        cs, rs = rp.switch_sets_over(rl, [3000.0, -600.0], x0, r0, 60)
+        for j in (1, 2, 17, 60):
+            c, r = rp.switch_sets(rl, [3000.0, -600.0], x0, r0, j)
+            assert np.array_equal(c, cs[:, j - 1]) and np.array_equal(r, rs[:, j - 1]), \
+                f'step {j} (disc {r0 is not None}): the one-pass sets differ from switch_sets'

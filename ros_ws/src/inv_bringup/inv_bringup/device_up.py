@@ -61,6 +61,11 @@ def device_commands(*, host: str, port: int, device_file=None, read_only=False, 
     base = node_commands(gain=dev.gain, ts=dev.ts, record=record, namespace=namespace,
                          pairing_token=token)
     plant = [a for k, v in dev.plant.as_dict().items() for a in ('-p', f'plant.{k}:={v!r}')]
+    box = dev.box()             # the driver proves the same box (DeviceFile.box)
+    if box is not None:
+        plant += [a for n, (lo, hi) in zip('rl', box[:2])
+                  for a in ('-p', f'plant.uncertainty.{n}_lo:={lo!r}',
+                            '-p', f'plant.uncertainty.{n}_hi:={hi!r}')]
     nz = ['-p', f'noise.p:={noise[0]!r}', '-p', f'noise.q:={noise[1]!r}',
           '-p', f'noise.vg:={noise[2]!r}']
     cmds = {'driver': [sys.executable, exe('inv_driver', 'driver_node'), '--ros-args',

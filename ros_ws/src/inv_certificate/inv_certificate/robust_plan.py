@@ -59,7 +59,7 @@ from inv_certificate.envelope import band_sq, shifted
 from inv_certificate.records import Binding, Witness, _make_certificate
 from inv_certificate.robust_witness import find_plan_witness
 
-__all__ = ['switch_sets', 'state_set', 'robust_plan', 'delayed_plan']
+__all__ = ['switch_sets', 'switch_sets_over', 'state_set', 'robust_plan', 'delayed_plan']
 
 _REL = 1e-9
 _SQRT2_UP = math.sqrt(2.0) * (1.0 + 1e-12)
@@ -98,6 +98,47 @@ def switch_sets(rl, x_ref, x0, x0_rad, step: int):
     rem = ne * (1.0 + 1e-9)
     if row.x0w is not None:
         rem = rem + rl.b_k[:, step] * row.x0w[:, 0]
+    radius = (dev + n_ri * rem + _REL * mag) * (1.0 + _REL)
+    return yk, radius
+
+
+def switch_sets_over(rl, x_ref, x0, x0_rad, steps: int):
+    """:func:`switch_sets` at every step ``1..steps`` in one pass: ``(centres (C, steps, 2),
+    radii (C, steps))``, column ``j - 1`` the same numbers as ``switch_sets(..., j)`` (the
+    same elementwise operations, a step axis added; tested equal)."""
+    x_ref = np.asarray(x_ref, dtype=float)[None]
+    x0 = np.asarray(x0, dtype=float)[:, None, :]
+    rad = None if x0_rad is None else np.asarray(x0_rad, dtype=float)[:, None]
+    row = _rw._rows(rl, x_ref, x0, rad)
+    nc = rl.cells.shape[0]
+    col = _rw._Cols.gather(row, np.arange(nc), np.zeros(nc, dtype=np.int64))
+    js = np.arange(1, int(steps) + 1)
+    ne = _rw._block(rl, col, 0, int(steps), ne_all=True)[5][js].T       # (C, W)
+    pk = [rl.pw[j][:, js] for j in range(4)]                            # (C, W)
+    e0 = row.e0[:, 0]
+    ea, eb = e0[:, 0, None], e0[:, 1, None]
+    z1 = pk[0] * ea + pk[1] * eb
+    z2 = pk[2] * ea + pk[3] * eb
+    y = row.y[:, 0]
+    yk = np.stack([y[:, 0, None] + z1, y[:, 1, None] + z2], axis=-1)    # (C, W, 2)
+    ne0 = np.hypot(e0[:, 0], e0[:, 1])[:, None]
+    pwn = rl.pw_norm[:, js]
+    mag = np.hypot(y[:, 0], y[:, 1])[:, None] + pwn * ne0 + np.hypot(yk[..., 0], yk[..., 1])
+    dev = np.zeros_like(pwn)
+    for i in range(rl.rho.shape[1]):
+        si = row.s[i, :, 0]
+        s1, s2 = si[:, 0, None], si[:, 1, None]
+        qk = [rl.qw[i, j][:, js] for j in range(4)]
+        d1 = s1 - (pk[0] * s1 + pk[1] * s2) + (qk[0] * ea + qk[1] * eb)
+        d2 = s2 - (pk[2] * s1 + pk[3] * s2) + (qk[2] * ea + qk[3] * eb)
+        rho = rl.rho[:, i, None]
+        dev = dev + rho * np.hypot(d1, d2)
+        mag = mag + rho * (np.hypot(si[:, 0], si[:, 1])[:, None] * (1.0 + pwn)
+                           + rl.q_norm[i][:, js] * ne0)
+    n_ri = _rw._norm2(np.linalg.inv(rl.r))[:, None] * (1.0 + 1e-6)
+    rem = ne * (1.0 + 1e-9)
+    if row.x0w is not None:
+        rem = rem + rl.b_k[:, js] * row.x0w[:, 0, None]
     radius = (dev + n_ri * rem + _REL * mag) * (1.0 + _REL)
     return yk, radius
 

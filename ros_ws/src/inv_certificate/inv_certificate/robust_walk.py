@@ -477,12 +477,13 @@ class _Cols:
         return _Cols(**out)
 
 
-def _block(rl, col, k0, s):
+def _block(rl, col, k0, s, ne_all=False):
     """Steps ``k0 .. k0 + s - 1`` of the columns and the tail after them (module docstring).
 
     Returns ``(o1, o2, gens, rad, t_rad, ne_next)``: the zonotope centres (s, cols), its
     generators (a list of (g1, g2) pairs, (s, cols) each), the disc radius (s, cols), the
-    tail's disc radius after the block (cols,) and ``n_e`` at step ``k0 + s``.
+    tail's disc radius after the block (cols,) and ``n_e`` at step ``k0 + s`` (``ne_all``:
+    ``n_e`` at every step ``k0 .. k0 + s``, (s + 1, cols), the same numbers).
     """
     cc = col.cc
     ks = slice(k0, k0 + s + 1)
@@ -540,7 +541,7 @@ def _block(rl, col, k0, s):
         qk = rl.b_k[cc, ks].T * col.x0w
         rad = rad + kri * qk[:s] * _NORM_SLACK
         t_rad = t_rad + kri * qk[s] * _NORM_SLACK
-    return col.w1 - kz1[:s], col.w2 - kz2[:s], gens, rad, t_rad, ne[s]
+    return col.w1 - kz1[:s], col.w2 - kz2[:s], gens, rad, t_rad, ne if ne_all else ne[s]
 
 
 def _zono_extremes(w1, w2, gens, rad, d_min, d_max):

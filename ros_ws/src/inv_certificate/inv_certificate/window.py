@@ -23,11 +23,14 @@ What is assumed, and refused otherwise:
 
 * the device's own loop is the one its device file describes, with exact measurements
   inside the device (per-step sensor noise with a window is refused);
-* the nominal plant without computation delay: under a delay the state at the switch does
-  not determine the loop (the command in flight matters), and under a plant box the states
-  over the window are a set of their own; both are refused with ``certify``'s reason when it
-  refuses them with a box around x0, and with this module's own otherwise (the box here is
-  the nominal, undelayed prediction, which would not enclose those loops);
+* no computation delay: under a delay the state at the switch does not determine the loop
+  (the command in flight matters, and SunSpec does not expose it): refused, with
+  ``certify``'s reason when it refuses a delay with a box around x0, else this module's;
+* the nominal plant, or a plant box (``uncertainty=``): then the box holds the states of
+  every plant of it, the union over the robust walk's cells of their switch sets
+  (:func:`inv_certificate.robust_plan.switch_sets`, each a disc holding that cell's states
+  from a disc around ``x``) at every step of the window, and the certificate is the robust
+  one from that box (``certify(..., uncertainty=, x0_box=)``);
 * a grid envelope (finite rate) is widened by the window: its band is taken ``W`` steps
   later than measured (:func:`inv_certificate.envelope.shifted`), which holds for every
   switch in the window.
@@ -43,11 +46,13 @@ import numpy as np
 from inv_core import PlantParams, checks
 
 from inv_certificate import envelope as _envelope
+from inv_certificate import robust_plan, robust_walk
 from inv_certificate.certificate import certify
 from inv_certificate.errors import CertificateError
 from inv_certificate.inputs import X_MAX, _check_params, _check_ts, _guarded, _vector
 from inv_certificate.plan_proof import predict_states
 from inv_certificate.records import Certificate
+from inv_certificate.uncertainty import PlantUncertainty
 
 __all__ = ['WindowBox', 'window_box', 'certify_window', 'model_refusal', 'MAX_WINDOW',
            'BOX_SLACK']
@@ -109,7 +114,7 @@ def _pair(name, v, *, lo=-X_MAX):
 
 @_guarded
 def window_box(params: PlantParams, x, reference, gain, *, ts: float = 1e-3, steps: int,
-               quantisation=(0.0, 0.0)) -> WindowBox:
+               quantisation=(0.0, 0.0), uncertainty=None) -> WindowBox:
     """The box of every state the device can be in at a switch ``0..steps`` periods after
     the measured state ``x`` (module docstring).
 
@@ -129,6 +134,12 @@ def window_box(params: PlantParams, x, reference, gain, *, ts: float = 1e-3, ste
         ``W``, periods, in ``[0, MAX_WINDOW]`` (an integral float is accepted).
     quantisation : (float, float)
         Half widths (W, var) of the measurement error of ``x``, finite, ``>= 0``.
+    uncertainty : PlantUncertainty, optional
+        The box of the device's true plant (the law computes with the nominal ``params``):
+        the box then holds the states of every plant of it, the union over the robust
+        walk's cells of their switch sets (:func:`inv_certificate.robust_plan.switch_sets`,
+        a disc per cell holding that cell's states) at every step 1..W from the disc around
+        ``x`` that holds the quantisation box, and ``x +- q`` itself (step 0).
 
     Raises
     ------
@@ -143,6 +154,8 @@ def window_box(params: PlantParams, x, reference, gain, *, ts: float = 1e-3, ste
     xm = _pair('x', x)
     ref = _pair('reference', reference)
     qz = _pair('quantisation', quantisation, lo=0.0)
+    if uncertainty is not None:
+        return _plant_box_window(params, xm, ref, gain, ts, w, qz, uncertainty)
     seg = ((0, ref),)
     xs = predict_states(params, seg, xm, gain, ts=ts, steps=w)          # (W+1, 2)
     zero = ((0, (0.0, 0.0)),)
@@ -162,14 +175,45 @@ def window_box(params: PlantParams, x, reference, gain, *, ts: float = 1e-3, ste
     return WindowBox(w, xm, ref, qz, (float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1])))
 
 
+def _plant_box_window(params, xm, ref, gain, ts, w, qz, unc) -> WindowBox:
+    """:func:`window_box` under a plant box (its docstring): every step's per-cell discs."""
+    if not isinstance(unc, PlantUncertainty):
+        raise CertificateError(f'uncertainty must be an inv_certificate.PlantUncertainty or '
+                               f'None, got {type(unc).__name__}')
+    try:
+        rl = robust_walk.robust_loop(params, gain, ts, unc)
+    except ValueError as exc:
+        raise CertificateError(f'the write window under the plant box: {exc}') from None
+    if rl.problem is not None:
+        raise CertificateError(f'the write window under the plant box: {rl.problem}')
+    cap = rl.pw.shape[-1] - 1
+    if w > cap:
+        raise CertificateError(f'a write window of {w} periods is beyond the robust walk\'s '
+                               f'{cap} steps under a plant box; refused')
+    nc = rl.cells.shape[0]
+    x0 = np.repeat(np.asarray(xm, dtype=float)[None, :], nc, axis=0)
+    r0 = np.full(nc, math.hypot(*qz) * (1.0 + BOX_SLACK))       # the disc holding the q box
+    lo = np.asarray(xm) - np.asarray(qz)
+    hi = np.asarray(xm) + np.asarray(qz)
+    if w > 0:           # every step 1..W at once (the same numbers as switch_sets per step)
+        c, r = robust_plan.switch_sets_over(rl, ref, x0, r0, w)          # (C, W, 2), (C, W)
+        lo = np.minimum(lo, np.min(c - r[..., None], axis=(0, 1)))
+        hi = np.maximum(hi, np.max(c + r[..., None], axis=(0, 1)))
+    pad = BOX_SLACK * (np.abs(hi) + np.abs(lo) + 1.0)
+    lo, hi = lo - pad, hi + pad
+    if qz == (0.0, 0.0) and w == 0:          # the exact switch step: the measured state
+        lo = hi = np.asarray(xm)
+    return WindowBox(w, xm, ref, qz, (float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1])))
+
+
 def model_refusal(params: PlantParams, gain, *, ts: float = 1e-3, uncertainty=None,
                   delay: int = 0, envelope=None) -> str | None:
     """None if a write window can be certified for this plant model, else why not: under a
     computation delay or a plant box, ``certify``'s own reason when it refuses them with a
     box around x0, else this module's (its box is the nominal, undelayed loop's states).
     Never raises."""
-    if uncertainty is None and not delay:
-        return None
+    if not delay:
+        return None          # the nominal plant, or a plant box (the box's switch sets)
     try:
         certify(params, (0.0, 0.0), (0.0, 0.0), gain, ts=ts, envelope=envelope,
                 uncertainty=uncertainty, delay=delay, x0_box=(1.0, 1.0))
@@ -177,11 +221,11 @@ def model_refusal(params: PlantParams, gain, *, ts: float = 1e-3, uncertainty=No
         return f'a write window needs a box of states around x0: {exc}'
     except Exception as exc:  # noqa: BLE001 - documented: never raises
         return f'a write window cannot be certified for this model ({exc})'
-    what = ', '.join(n for n, on in (('a computation delay', bool(delay)),
-                                      ('a plant box (uncertainty=)', uncertainty is not None))
-                     if on)
-    return (f'a write window under {what} is not proved: the window box is '
-            'the nominal undelayed loop\'s states, which do not enclose that loop\'s; refused')
+    what = ('a computation delay' if uncertainty is None
+            else 'a computation delay and a plant box')
+    return (f'a write window under {what} is not proved: the window box holds the undelayed '
+            'loop\'s states (under a delay the command in flight, which SunSpec does not '
+            'expose, matters too); refused')
 
 
 @_guarded
@@ -203,7 +247,9 @@ def certify_window(params: PlantParams, x_ref, x, reference, gain, *, ts: float 
     noise : SensorNoise or None
         Per-step sensor noise of the device's own loop: refused unless None or zero.
     uncertainty, delay
-        The plant model: refused unless nominal and 0 (module docstring).
+        The plant model: the nominal plant or a plant box (its states over the window from
+        the robust walk's switch sets, the certificate the robust one); a delay is refused
+        (module docstring).
 
     Returns
     -------
@@ -226,10 +272,11 @@ def certify_window(params: PlantParams, x_ref, x, reference, gain, *, ts: float 
                         envelope=envelope)
     if why:
         raise CertificateError(why)
-    box = window_box(params, x, reference, gain, ts=ts, steps=steps, quantisation=quantisation)
+    box = window_box(params, x, reference, gain, ts=ts, steps=steps, quantisation=quantisation,
+                     uncertainty=uncertainty)
     env = _envelope.shifted(envelope, box.steps) if envelope is not None else None
     cert = certify(params, x_ref, box.center, gain, ts=ts, mode=mode, envelope=env,
-                   x0_box=box.half_widths, margin=margin)
+                   x0_box=box.half_widths, margin=margin, uncertainty=uncertainty)
     words = (f' (write window: a switch at any of the {box.steps + 1} control periods after '
              f'the measured state [{box.x[0]:g}, {box.x[1]:g}] under the reference '
              f'[{box.reference[0]:g}, {box.reference[1]:g}] in force, measured within '

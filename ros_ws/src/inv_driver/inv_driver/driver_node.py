@@ -230,9 +230,7 @@ class DriverNode(Node):
             return False
         lsb[2] *= math.sqrt(2.0)            # RMS register -> amplitude
         d = self.device
-        box = None if not (d.r_rel or d.l_rel) else (
-            (d.plant.r * (1 - d.r_rel), d.plant.r * (1 + d.r_rel)),
-            (d.plant.l * (1 - d.l_rel), d.plant.l * (1 + d.l_rel)), None)
+        box = d.box()
         self.quantisation = (lsb[0], lsb[1])
         self.reverifier = verification.Reverifier(d.plant, d.gain, d.ts,
                                                   pairing_token=self.pairing_token,

@@ -52,6 +52,16 @@ class DeviceFile:
     loop: str = 'paper'
     write_delay: int = 0
 
+    def box(self):
+        """The plant box ``((r_lo, r_hi), (l_lo, l_hi), None)`` (ohm, H) the relative
+        half-widths state, or None for the exact nominal plant: the one every node of a
+        device's suite (driver, admission) proves."""
+        if not (self.r_rel or self.l_rel):
+            return None
+        r, l = self.plant.r, self.plant.l
+        return ((r * (1 - self.r_rel), r * (1 + self.r_rel)),
+                (l * (1 - self.l_rel), l * (1 + self.l_rel)), None)
+
     def as_dict(self) -> dict:
         k = self.gain
         return {'loop': self.loop, 'plant': self.plant.as_dict(),
