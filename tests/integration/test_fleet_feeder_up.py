@@ -22,6 +22,10 @@ from waiting import wait_until
 
 rclpy = pytest.importorskip('rclpy')
 
+# alone: several suites at 1 kHz (or 200 Hz) over DDS take both cores; ./run test runs it after
+# the parallel part, by itself, so that it neither starves nor is starved by another test
+pytestmark = pytest.mark.alone
+
 ROOT = Path(__file__).resolve().parents[2]
 FEEDER = ROOT / 'ros_ws/src/inv_feeder/feeders/cigre_lv.yaml'
 

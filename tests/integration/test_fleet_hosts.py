@@ -29,7 +29,10 @@ import yaml
 from inv_bringup import netns
 
 WHY = netns.available()
-pytestmark = pytest.mark.skipif(WHY is not None, reason=f'no network namespaces: {WHY}')
+# alone: it makes and cuts links and a bridge in the root namespace, which the other tests'
+# DDS participants on this host see: ./run test runs it after the parallel part, by itself
+pytestmark = [pytest.mark.skipif(WHY is not None, reason=f'no network namespaces: {WHY}'),
+              pytest.mark.alone]
 
 from inv_bringup.fleet_up import fleet_commands  # noqa: E402
 from inv_bringup.hosts import (admit_argv, admit_on, parse_answer, place,  # noqa: E402

@@ -23,6 +23,10 @@ from inv_bringup.fleet_up import fleet_commands, fleet_topics, start_fleet, stop
 from inv_certificate import certify  # noqa: E402
 from inv_fleet import load_fleet  # noqa: E402
 
+# alone: several suites at 1 kHz (or 200 Hz) over DDS take both cores; ./run test runs it after
+# the parallel part, by itself, so that it neither starves nor is starved by another test
+pytestmark = pytest.mark.alone
+
 ROOT = Path(__file__).resolve().parents[2]
 FLEET4 = ROOT / 'ros_ws/src/inv_bringup/scenarios/fleet4.yaml'
 
