@@ -356,8 +356,10 @@ def test_the_state_set_holds_every_plant_of_the_box(steps):
 
 
 def test_switch_sets_over_every_step_are_the_per_step_switch_sets():
-    """``switch_sets_over`` (every step in one pass) gives, bit for bit, ``switch_sets`` at
-    each step, with and without a disc of initial states."""
+    """A column of ``switch_sets_over`` (every step in one pass) does not depend on the steps
+    after it: the 60-step pass gives, bit for bit, the discs of a pass to that step
+    (``switch_sets``), with and without a disc of initial states (their soundness is
+    ``test_every_plant_of_a_cell_ends_in_its_switch_set``)."""
     rl = rb._loop(P, K0, TS, BOX)
     nc = rl.cells.shape[0]
     rng = np.random.default_rng(3)

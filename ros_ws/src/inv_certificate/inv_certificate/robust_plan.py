@@ -69,43 +69,14 @@ def switch_sets(rl, x_ref, x0, x0_rad, step: int):
     """``(centres (C, 2), radii (C,))``: per cell of ``rl`` a disc (W, var) holding the state
     at ``step`` of every plant of that cell, ``x_ref`` held from every state of the cell's
     disc ``(x0[c], x0_rad[c])`` (module docstring). ``1 <= step <= rl``'s cap."""
-    x_ref = np.asarray(x_ref, dtype=float)[None]
-    x0 = np.asarray(x0, dtype=float)[:, None, :]
-    rad = None if x0_rad is None else np.asarray(x0_rad, dtype=float)[:, None]
-    row = _rw._rows(rl, x_ref, x0, rad)
-    nc = rl.cells.shape[0]
-    col = _rw._Cols.gather(row, np.arange(nc), np.zeros(nc, dtype=np.int64))
-    ne = _rw._block(rl, col, 0, step)[5]                              # n_e(step), (C,)
-    pk = [rl.pw[j][:, step] for j in range(4)]                        # P_step entries (C,)
-    e0 = row.e0[:, 0]
-    z1 = pk[0] * e0[:, 0] + pk[1] * e0[:, 1]
-    z2 = pk[2] * e0[:, 0] + pk[3] * e0[:, 1]
-    y = row.y[:, 0]
-    yk = np.column_stack([y[:, 0] + z1, y[:, 1] + z2])
-    ne0 = np.hypot(e0[:, 0], e0[:, 1])
-    pwn = rl.pw_norm[:, step]
-    mag = np.hypot(y[:, 0], y[:, 1]) + pwn * ne0 + np.hypot(yk[:, 0], yk[:, 1])
-    dev = np.zeros(nc)
-    for i in range(rl.rho.shape[1]):
-        s = row.s[i, :, 0]
-        qk = [rl.qw[i, j][:, step] for j in range(4)]
-        d1 = s[:, 0] - (pk[0] * s[:, 0] + pk[1] * s[:, 1]) + (qk[0] * e0[:, 0] + qk[1] * e0[:, 1])
-        d2 = s[:, 1] - (pk[2] * s[:, 0] + pk[3] * s[:, 1]) + (qk[2] * e0[:, 0] + qk[3] * e0[:, 1])
-        dev = dev + rl.rho[:, i] * np.hypot(d1, d2)
-        mag = mag + rl.rho[:, i] * (np.hypot(s[:, 0], s[:, 1]) * (1.0 + pwn)
-                                    + rl.q_norm[i, :, step] * ne0)
-    n_ri = _rw._norm2(np.linalg.inv(rl.r)) * (1.0 + 1e-6)
-    rem = ne * (1.0 + 1e-9)
-    if row.x0w is not None:
-        rem = rem + rl.b_k[:, step] * row.x0w[:, 0]
-    radius = (dev + n_ri * rem + _REL * mag) * (1.0 + _REL)
-    return yk, radius
+    centres, radii = switch_sets_over(rl, x_ref, x0, x0_rad, step)
+    return centres[:, -1], radii[:, -1]
 
 
 def switch_sets_over(rl, x_ref, x0, x0_rad, steps: int):
-    """:func:`switch_sets` at every step ``1..steps`` in one pass: ``(centres (C, steps, 2),
-    radii (C, steps))``, column ``j - 1`` the same numbers as ``switch_sets(..., j)`` (the
-    same elementwise operations, a step axis added; tested equal)."""
+    """The discs of :func:`switch_sets` at every step ``1..steps`` in one pass: ``(centres
+    (C, steps, 2), radii (C, steps))``, column ``j - 1`` the discs of step ``j`` (elementwise
+    operations along a step axis: a column's numbers do not depend on the other steps)."""
     x_ref = np.asarray(x_ref, dtype=float)[None]
     x0 = np.asarray(x0, dtype=float)[:, None, :]
     rad = None if x0_rad is None else np.asarray(x0_rad, dtype=float)[:, None]
