@@ -1,0 +1,44 @@
+"""``./run up --device``'s processes (``inv_bringup.device_up.device_commands``): the admission
+node proves the device file's plant box, exactly the one the driver proves
+(``DeviceFile.box``), or the nominal plant when the file states none."""
+
+from __future__ import annotations
+
+import ast
+
+import pytest
+
+from inv_bringup.device_up import device_commands
+from inv_core import loop_model_from
+from inv_sunspec.device_file import load_device_file
+
+
+def _params(argv):
+    """``{name: value}`` of the ``-p name:=value`` pairs of a node's argv."""
+    out = {}
+    for flag, arg in zip(argv, argv[1:]):
+        if flag == '-p':
+            name, value = arg.split(':=', 1)
+            try:
+                out[name] = ast.literal_eval(value)
+            except (ValueError, SyntaxError):
+                out[name] = value
+    return out
+
+
+@pytest.mark.parametrize('text', ['uncertainty: {r: 0.3, l: 0.1}\n', 'ts: 0.001\n'])
+def test_the_admission_node_proves_the_driver_s_plant_box(tmp_path, text):
+    f = tmp_path / 'device.yaml'
+    f.write_text(text)
+    dev = load_device_file(f)
+    cmds = device_commands(host='127.0.0.1', port=1502, device_file=str(f))
+    values = _params(cmds['admission'])
+    assert values.get('write_window') == 'true', 'the admission node must certify over windows'
+    box, delay = loop_model_from(values, dev.plant)
+    want = dev.box()
+    if want is None:
+        assert box is None, f'a device file without a box gave the admission node {box}'
+    else:
+        assert box is not None and tuple(box[:2]) == tuple(want[:2]), \
+            f'the admission node proves {box}, the driver {want}'
+    assert delay == 0
