@@ -390,8 +390,9 @@ class Admission:
             return x, None
         lt = self.latest
         k = lt.step
+        # by start only, stable: of two entries at one step the later one is in force
         segs = sorted([(0, self.ref_at(k))] + [(s - k, r) for s, r, _ in self.schedule.entries
-                                               if k < s < start])
+                                               if k < s < start], key=lambda e: e[0])
         try:
             centre, half = state_set(self.cfg.params, self.gain, self.cfg.ts, unc, lt.x, segs,
                                      int(start - k))
