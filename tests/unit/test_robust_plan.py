@@ -370,3 +370,13 @@ def test_switch_sets_over_every_step_are_the_per_step_switch_sets():
             c, r = rp.switch_sets(rl, [3000.0, -600.0], x0, r0, j)
             assert np.array_equal(c, cs[:, j - 1]) and np.array_equal(r, rs[:, j - 1]), \
                 f'step {j} (disc {r0 is not None}): the one-pass sets differ from switch_sets'
+
+
+@pytest.mark.parametrize('steps, words', [(2.7, 'not truncated'), (float('inf'), 'finite'),
+                                          (float('nan'), 'finite'), (10 ** 400, 'must be in'),
+                                          (-1, 'must be in'), (True, 'integer')])
+def test_the_state_set_refuses_a_step_count_that_is_not_a_whole_number(steps, words):
+    with pytest.raises(ValueError, match=words):
+        rp.state_set(P, K0, TS, BOX, (0.0, 0.0), ((0, (0.0, 0.0)),), steps)
+    with pytest.raises(ValueError, match='segment start'):
+        rp.state_set(P, K0, TS, BOX, (0.0, 0.0), ((0, (0.0, 0.0)), (2.7, (1.0, 0.0))), 5)

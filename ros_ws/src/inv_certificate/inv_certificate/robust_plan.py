@@ -50,7 +50,7 @@ import time
 
 import numpy as np
 
-from inv_core import discretise, feedforward_offset
+from inv_core import checks, discretise, feedforward_offset
 
 from inv_certificate import delay as _delay
 from inv_certificate import robust as _robust
@@ -123,9 +123,12 @@ def state_set(params, gain, ts: float, uncertainty, x, segments, steps: int):
     The union over the cells of :func:`switch_sets`, chained segment by segment (each
     segment starts from the previous one's per-cell discs), then boxed: sound because every
     plant lies in a cell and each disc holds that cell's states. ``steps = 0`` is ``x``
-    itself. Raises ``ValueError`` for a segment longer than the robust walk's cap."""
+    itself. Raises ``ValueError`` for a ``steps`` or a segment start that is not an integer
+    (never truncated) in ``[0, MAX_STEPS]``, and for a segment longer than the robust walk's
+    cap."""
     x = np.asarray(x, dtype=float)
-    steps = int(steps)
+    steps = checks.integer('steps', steps)
+    segments = [(checks.integer('segment start', s), r) for s, r in segments]
     if steps <= 0:
         return x.copy(), np.zeros(2)
     rl = _rw.robust_loop(params, gain, ts, uncertainty)
@@ -134,10 +137,10 @@ def state_set(params, gain, ts: float, uncertainty, x, segments, steps: int):
     cap = rl.pw.shape[-1] - 1
     nc = rl.cells.shape[0]
     centres, radii = np.repeat(x[None, :], nc, axis=0), np.zeros(nc)
-    cuts = sorted({int(s) for s, _ in segments if 0 < int(s) < steps}) + [steps]
+    cuts = sorted({s for s, _ in segments if 0 < s < steps}) + [steps]
     k = 0
     for nxt in cuts:
-        ref = next(r for s, r in reversed(list(segments)) if int(s) <= k)
+        ref = next(r for s, r in reversed(segments) if s <= k)
         if nxt - k > cap:
             raise ValueError(f'a segment of {nxt - k} steps is beyond the robust walk\'s cap '
                              f'({cap})')
