@@ -84,10 +84,11 @@ from scipy.linalg import solve_discrete_lyapunov
 from inv_core import discretise, feedforward_offset
 
 from inv_certificate._voltage import extremes
+from inv_certificate._wording import _limit_words
 from inv_certificate.errors import CertificateError
 from inv_certificate.records import Binding, Witness, _make_certificate
 
-__all__ = ['DelayWalk', 'delayed_walk', 'delayed_certificate', 'MAX_STEPS']
+__all__ = ['DelayWalk', 'delayed_walk', 'delayed_certificate', 'delayed_witness', 'MAX_STEPS']
 
 #: Steps the delayed walk may take before it gives up (conservatively).
 MAX_STEPS = 4096
@@ -382,6 +383,15 @@ def delayed_walk(params, k, ts, envelope, x_refs, x0s, *, eps, starts=None, nois
     return out
 
 
+def delayed_witness(res, params, ts, plant=None):
+    """The witness of row 0 of a :class:`DelayWalk`: V_G held from before the first command
+    crosses a limit at ``res.step`` (``plant``: the true plant it was found on), or None."""
+    if math.isnan(float(res.witness_vg[0])):
+        return None
+    step, vg, u = int(res.step[0]), float(res.witness_vg[0]), float(res.witness_u[0])
+    return Witness(step, step * ts, vg, u, 'upper' if u > params.u_max else 'lower', plant=plant)
+
+
 def delayed_certificate(params, x_ref, x0, k, ts, envelope, eps, common, t_start, noise=None,
                         x0_box=None):
     """One setpoint's certificate of the delayed loop; inputs already checked (``noise``,
@@ -400,19 +410,16 @@ def delayed_certificate(params, x_ref, x0, k, ts, envelope, eps, common, t_start
         words += (f' and from any state within +-({x0_box[0]:g} W, {x0_box[1]:g} var) of x0 '
                   f'(the command in force holding one of them)')
     exact = '' if noise is None and x0_box is None else ' (exact measurements, from x0 itself)'
-    witness = None
+    witness = None if admitted else delayed_witness(res, params, ts)
     if admitted:
         reason = (f'admitted: {words} the inverter voltage stays within [{lo:.4f}, {hi:.4f}] V '
                   f'over the whole trajectory (limits [{params.u_min:.2f}, {params.u_max:.2f}] V)')
-    elif not math.isnan(float(res.witness_vg[0])):
-        step, vg, u = int(res.step[0]), float(res.witness_vg[0]), float(res.witness_u[0])
-        limit = 'upper' if u > params.u_max else 'lower'
-        witness = Witness(step, step * ts, vg, u, limit)
-        side = (f'reach {u:.4f} V, above the {params.u_max:.2f} V upper limit' if limit == 'upper'
-                else f'fall to {u:.4f} V, below the {params.u_min:.2f} V lower limit')
-        reason = (f'rejected: with one period of computation delay and V_G held at {vg:.2f} V '
-                  f'from before the first command{exact}, the inverter voltage would {side} '
-                  f'over step {step} ({step * ts * 1e3:.1f} ms)')
+    elif witness is not None:
+        step = witness.step
+        reason = (f'rejected: with one period of computation delay and V_G held at '
+                  f'{witness.vg:.2f} V from before the first command{exact}, the inverter voltage '
+                  f'would {_limit_words(witness.limit, witness.u, params)} over step {step} '
+                  f'({step * ts * 1e3:.1f} ms)')
     else:
         what = {1: f'at step {int(res.step[0])}', 2: 'in steady state (the V_G changes the '
                 'envelope allows keep moving the delayed loop)',

@@ -96,7 +96,8 @@ from inv_core import feedforward_offset
 
 from inv_certificate import delay as _delay
 from inv_certificate import robust_walk as _rw
-from inv_certificate.records import Binding, Witness, _make_certificate
+from inv_certificate._wording import _limit_words
+from inv_certificate.records import Binding, _make_certificate
 from inv_certificate.uncertainty import U_ROUND, rotation_scaling
 
 __all__ = ['RobustDelayLoop', 'robust_delay_loop', 'robust_delayed_walk', 'robust_delayed_mask',
@@ -259,9 +260,7 @@ def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=Non
     rho = rl.rho.T[:, :, None]                                        # (np, C, 1)
     gens = [(rho[i] * row.ks[i, ..., 0], rho[i] * row.ks[i, ..., 1]) for i in range(rho.shape[0])]
     n_ri = np.linalg.norm(np.linalg.inv(rl.r), ord=2, axis=(-2, -1))[:, None] * _SLACK
-    sb_x = np.sum(rho * _rw._hyp(row.s), axis=0) + n_ri * row.n_inf
     s_disc = rl.kri[:, None] * row.n_inf + row.slack
-    sb_w = np.sum(rho * _rw._hyp(row.ks), axis=0) + s_disc
     # the V_G changes' response per cell: the centre's exactly in norm (rw_k, rx_k), the
     # deviation of every plant of the cell from it by a recursion (nd_k), all row-independent
     nk_c = dl.f.shape[0]
@@ -470,21 +469,19 @@ def robust_delayed_certificate(params, x_ref, x0, k, ts, unc, envelope, eps, com
     words = (f'for every plant with {unc.describe(params)}, with one period of computation '
              f'delay and every V_G sequence within the envelope ({envelope.describe(params, ts)})')
     witness = None
+    nominal_witness = None if admitted or nominal is None else _delay.delayed_witness(
+        nominal, params, ts, plant=(params.r, params.l, params.omega))
     if admitted:
         reason = (f'admitted {words}: the inverter voltage stays within [{lo:.4f}, {hi:.4f}] V '
                   f'over the whole trajectory (limits [{params.u_min:.2f}, {params.u_max:.2f}] V)')
-    elif nominal is not None and not math.isnan(float(nominal.witness_vg[0])):
-        step, vg, u = (int(nominal.step[0]), float(nominal.witness_vg[0]),
-                       float(nominal.witness_u[0]))
-        limit = 'upper' if u > params.u_max else 'lower'
-        witness = Witness(step, step * ts, vg, u, limit,
-                          plant=(params.r, params.l, params.omega))
-        side = (f'reach {u:.4f} V, above the {params.u_max:.2f} V upper limit' if limit == 'upper'
-                else f'fall to {u:.4f} V, below the {params.u_min:.2f} V lower limit')
+    elif nominal_witness is not None:
+        witness = nominal_witness
+        step = witness.step
         reason = (f'rejected: on the nominal plant of the box (R = {params.r:.4g} ohm, L = '
                   f'{params.l * 1e3:.4g} mH), with one period of computation delay and V_G held '
-                  f'at {vg:.2f} V from before the first command, the inverter voltage would '
-                  f'{side} over step {step} ({step * ts * 1e3:.1f} ms)')
+                  f'at {witness.vg:.2f} V from before the first command, the inverter voltage '
+                  f'would {_limit_words(witness.limit, witness.u, params)} over step {step} '
+                  f'({step * ts * 1e3:.1f} ms)')
     elif nominal is not None and not bool(nominal.admitted[0]):
         reason = (f'rejected (not proved): on the nominal plant of the box (R = {params.r:.4g} '
                   f'ohm, L = {params.l * 1e3:.4g} mH) alone, with one period of computation '

@@ -317,7 +317,6 @@ def delayed_plan(params, refs, starts, x0, k, ts, envelope, eps, holds, common, 
     x0 = np.asarray(x0, dtype=float)
     res = _delay.delayed_walk(params, k, ts, envelope, refs[None], x0[None], eps=eps,
                               starts=starts)
-    admitted = bool(res.admitted[0])
     # switch states with V_G held constant at the measurement (the predicted ones)
     sw = _delayed_states(params, k, ts, refs, starts, x0, envelope.vg_measured)
     hold_certs = []
@@ -367,16 +366,14 @@ def _delayed_record(params, res, x_ref, x0, ts, envelope, eps, common, words, pl
     model = (f'with one period of computation delay, for every V_G sequence within the '
              f'envelope ({envelope.describe(params, ts)})')
     what = 'plan' if plan else 'hold'
-    witness = None
+    witness = None if admitted else _delay.delayed_witness(res, params, ts)
     if admitted:
         reason = (f'{what} proved {model}: {words}; the inverter voltage stays within '
                   f'[{lo:.4f}, {hi:.4f}] V ({_words(eps, params)})')
-    elif not math.isnan(float(res.witness_vg[0])):
-        step, vg, u = int(res.step[0]), float(res.witness_vg[0]), float(res.witness_u[0])
-        limit = 'upper' if u > params.u_max else 'lower'
-        witness = Witness(step, step * ts, vg, u, limit)
-        reason = (f'{what} rejected {model}: {words}; with V_G held at {vg:.2f} V from before '
-                  f'the first command U = {u:.4f} V ({limit} limit) over step {step}')
+    elif witness is not None:
+        reason = (f'{what} rejected {model}: {words}; with V_G held at {witness.vg:.2f} V from '
+                  f'before the first command U = {witness.u:.4f} V ({witness.limit} limit) over '
+                  f'step {witness.step}')
     else:
         where = {1: f'at step {int(res.step[0])}', 2: 'in steady state',
                  3: f'within the {_delay.MAX_STEPS}-step cap'}.get(why, '')
