@@ -244,12 +244,8 @@ def split_steady(model: FleetModel, x0s, total, *, max_iter: int = 60, n_random:
     fleet whose shares are reached by plans (each share held forever must be admissible;
     the transient is the plan's business). Same search as :func:`split_total` with the
     steady margins as the objective (``x0s`` only anchors the initial candidates)."""
-    x0s = np.asarray(x0s, dtype=float)
-    total = np.asarray(total, dtype=float)
+    x0s, total = _states_and_total(model, x0s, total)
     n = model.n
-    if x0s.shape != (n, 2) or total.shape != (2,):
-        raise DispatchError(f'states must have shape ({n}, 2) and the total (2,), got '
-                            f'{x0s.shape} and {total.shape}')
     ev0 = model.evaluations
     cands = _initial(model, x0s, total, np.random.default_rng(seed), n_random)
     c = cands.shape[0]

@@ -460,6 +460,10 @@ class SimNode(Node):
                   ('max_lag_s', f'{lag * 1e-9:.6f}'), ('period_s', f'{self.sim.ts:g}'),
                   ('command_timeout_s', f'{self._command_timeout_ns * 1e-9:g}'),
                   ('silent_s', f'{silent * 1e-9:.3f}'))
+        self._publish_status(ds, values)
+
+    def _publish_status(self, ds, values) -> None:
+        """One DiagnosticStatus with its key/values on /diagnostics, counted."""
         ds.values = [KeyValue(key=k, value=str(v)) for k, v in values]
         arr = DiagnosticArray()
         arr.header.stamp = self._clock.now().to_msg()
@@ -479,12 +483,7 @@ class SimNode(Node):
         values = (('mode', self._values['mode']), ('delay', self.sim.delay),
                   ('ts_s', f'{self.sim.ts:g}'), ('run_id', self.sim.run_id),
                   ('r_ohm', repr(pr.r)), ('l_h', repr(pr.l)), ('omega_rad_s', repr(pr.omega)))
-        ds.values = [KeyValue(key=k, value=str(v)) for k, v in values]
-        arr = DiagnosticArray()
-        arr.header.stamp = self._clock.now().to_msg()
-        arr.status = [ds]
-        self._pub_diag.publish(arr)
-        self.published[self._pub_diag.topic_name] += 1
+        self._publish_status(ds, values)
 
     def _check_silence(self, now_ns: int) -> None:
         """ERROR on /diagnostics at once when command_timeout passed without a command."""
