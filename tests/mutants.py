@@ -49,6 +49,8 @@ DELAY = 'tests/unit/test_certificate_delay.py'
 DELAY_TEETH = f'{DELAY}::test_the_walk_without_the_noise_and_box_terms_admits_what_they_break'
 ROBUST = 'tests/unit/test_certificate_robust.py'
 RDELAY = 'tests/unit/test_robust_delay.py'
+TUBE = 'tests/unit/test_robust_tube.py'
+TUBE_NODE = 'tests/integration/test_plant_tube.py'
 RDELAY_DEV = (f'{RDELAY}::test_every_plant_of_a_cell_deviates_from_its_centre_transient_'
               'within_the_bound')
 
@@ -205,6 +207,27 @@ MUTANTS = (
            "    d_step = (dd[None, :] + rw) * _SLACK",
            (f'{RDELAY}::test_the_v_g_changes_move_every_plant_of_a_cell_within_the_bound',),
            "box and delay: the plants' deviation of the V_G changes' response dropped"),
+    # the alarm's trajectory check: tests/unit/test_robust_tube.py, test_plant_tube.py
+    Mutant('tube-drops-first-order-spread', 'inv_certificate', 'inv_certificate/robust_tube.py',
+           "    radius = (gen + n_ri * (n_inf + dist)",
+           "    radius = (0.0 * gen + n_ri * (n_inf + dist)",
+           (f'{TUBE}::test_every_plant_of_the_box_stays_in_the_tube',),
+           "tube: the plants' spread of the steady state left out of the tail"),
+    Mutant('tube-drops-tail-transient', 'inv_certificate', 'inv_certificate/robust_tube.py',
+           "    dist = rz * (1.0 + 1e-10) + ",
+           "    dist = 0.0 * rz + ",
+           (f'{TUBE}::test_every_plant_of_the_box_stays_in_the_tube',),
+           'tube: the transient left at the start of the tail dropped'),
+    Mutant('alarm-ignores-the-trajectory', 'inv_identify', 'inv_identify/alarm.py',
+           "            if ex > 0.0 and self._left_at is None:",
+           "            if False:",
+           (TUBE_NODE, 'tests/unit/test_identify.py::test_alarm_on_the_trajectory'),
+           'plant alarm: a measured state outside the certified set not reported'),
+    Mutant('admission-builds-no-tube', 'inv_admission', 'inv_admission/admission_node.py',
+           "            self._tube_due = int(ack.applied_step)",
+           "            self._tube_due = None",
+           (TUBE_NODE,),
+           'admission node: no certified set watched after a setpoint is applied'),
 )
 
 

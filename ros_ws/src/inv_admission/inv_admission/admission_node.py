@@ -43,6 +43,8 @@ from inv_certificate.plan import warm_up
 from inv_certificate import PlantUncertainty
 from inv_identify.alarm import PlantAlarm
 
+from inv_admission.tube import certified_tube
+
 #: Certificate ids of the controller's gain-change acknowledgements start with this.
 GAIN_CHANGE_PREFIX = 'gain-change-'
 
@@ -145,6 +147,7 @@ class AdmissionNode(Node):
         self.core = Admission(cfg, id_prefix=uuid.uuid4().hex[:8])
         # the plant alarm: is the running plant still in the box the certificates prove?
         self.alarm = None
+        self._tube_due = None       # build the alarm's tube at the first measurement >= this
         if box is not None and v['plant.alarm']:
             window = int(v['plant.alarm_window'])
             self.alarm = PlantAlarm(params, float(v['ts']), PlantUncertainty(
@@ -263,6 +266,10 @@ class AdmissionNode(Node):
         self.core.on_measurement(step, run_id, p, q, vg, stamp_ns * 1e-9)
         if self.alarm is not None:
             before = self.alarm.status().level
+            lt = self.core.latest
+            if self._tube_due is not None and lt is not None and lt.step >= self._tube_due:
+                self._tube_due = None         # the reference acknowledged is in force now
+                self.alarm.set_tube(*certified_tube(self.core))
             self.alarm.observe(step=int(step), run_id=int(run_id), p=p, q=q, vg=vg)
             if self.alarm.status().level != before:
                 self._publish_diagnostics()
@@ -324,6 +331,8 @@ class AdmissionNode(Node):
         self._diag_sent = (st.level, len(st.flagged))
 
     def _on_ack(self, ack: SetpointAck) -> None:
+        if self.alarm is not None:       # what is in force changed there: a tube from it
+            self._tube_due = int(ack.applied_step)
         if ack.certificate_id.startswith(GAIN_CHANGE_PREFIX):
             gain = None
             if ack.accepted:

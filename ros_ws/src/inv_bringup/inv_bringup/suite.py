@@ -67,6 +67,8 @@ class SuiteConfig:
     # the model the admission node and the controller prove: {'plant.uncertainty.l_lo':
     # H, ..., 'control.delay': periods} (inv_core.MODEL_PARAM_SPECS); empty: nominal
     model: dict = field(default_factory=dict)
+    # further parameters of the admission node only ({'plant.alarm_window': 20000, ...})
+    admission: dict = field(default_factory=dict)
     lead_steps: int = 20
     max_measurement_age: float = 0.5
     stop_at_step: int = -1
@@ -177,7 +179,9 @@ class Suite:
             self.admission = AdmissionNode(context=context,
                                            namespace=admission_namespace(self.namespace),
                                            parameter_overrides=plant + adm + adm_env + assumed
-                                           + cfg.model_overrides())
+                                           + cfg.model_overrides()
+                                           + [Parameter(k, value=v) for k, v in
+                                              (cfg.admission or {}).items()])
             self.nodes.append(self.admission)
             self.operator = rclpy.create_node('operator', namespace=self.namespace,
                                               context=context)

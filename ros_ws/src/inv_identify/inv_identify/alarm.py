@@ -42,36 +42,63 @@ OK, WARN, ERROR = 0, 1, 2
 
 @dataclass(frozen=True)
 class StateTube:
-    """Discs the certified state lies in: ``|x_k - centers[k - start_step]| <= radii[...]``
-    for ``start_step <= k < start_step + len(centers)``, and ``|x_k - tail_center| <=
-    tail_radius`` after (W, var; radii in the Euclidean norm)."""
+    """Discs the certified state lies in, one or more per step (a robust certificate: one
+    per cell of its plant box, the state in at least one): ``|x_k - centers[k - start_step,
+    c]| <= radii[k - start_step, c]`` for some ``c``, for ``start_step <= k < start_step +
+    len(centers)``, and ``|x_k - tail_center[c]| <= tail_radius[c]`` for some ``c`` after
+    (W, var; radii in the Euclidean norm). ``end_step``: the tube says nothing from that step
+    on (another certificate takes over there); ``run_id``: the run it is of (None: any)."""
 
     start_step: int
     centers: np.ndarray
     radii: np.ndarray
     tail_center: np.ndarray
-    tail_radius: float
+    tail_radius: np.ndarray
+    end_step: int | None = None
+    run_id: int | None = None
+
+    def __post_init__(self):
+        c = np.asarray(self.centers, dtype=float)
+        c = c.reshape(c.shape[0], -1, 2)                            # (M, C, 2)
+        r = np.asarray(self.radii, dtype=float).reshape(c.shape[0], -1)
+        tc = np.asarray(self.tail_center, dtype=float).reshape(-1, 2)
+        tr = np.asarray(self.tail_radius, dtype=float).reshape(-1)
+        if r.shape != c.shape[:2] or tc.shape[0] != tr.shape[0] or tc.shape[0] < 1:
+            raise ValueError(f'a tube needs one radius per disc: centers {c.shape}, radii '
+                             f'{r.shape}, tail centres {tc.shape}, tail radii {tr.shape}')
+        for name, v in (('centers', c), ('radii', r), ('tail_center', tc),
+                        ('tail_radius', tr)):
+            if not np.all(np.isfinite(v)):
+                raise ValueError(f'the tube\'s {name} must be finite')
+        object.__setattr__(self, 'centers', c)
+        object.__setattr__(self, 'radii', r)
+        object.__setattr__(self, 'tail_center', tc)
+        object.__setattr__(self, 'tail_radius', tr)
 
     @classmethod
-    def from_states(cls, start_step: int, states, radius, tail_radius=None) -> 'StateTube':
+    def from_states(cls, start_step: int, states, radius, tail_radius=None, *,
+                    end_step: int | None = None, run_id: int | None = None) -> 'StateTube':
         """A tube of ``radius`` (scalar or per step) around predicted ``states`` (M, 2); the
         tail is the last state with ``tail_radius`` (default the last radius)."""
         states = np.asarray(states, dtype=float).reshape(-1, 2)
         radii = np.broadcast_to(np.asarray(radius, dtype=float), (states.shape[0],)).copy()
         tail = float(radii[-1] if tail_radius is None else tail_radius)
-        return cls(int(start_step), states, radii, states[-1].copy(), tail)
+        return cls(int(start_step), states, radii, states[-1].copy(), np.array([tail]),
+                   end_step=end_step, run_id=run_id)
 
-    def excess(self, step: int, p: float, q: float) -> float:
+    def excess(self, step: int, p: float, q: float, run_id: int | None = None) -> float:
         """Distance (W, var) by which the state ``(p, q)`` of ``step`` lies outside the tube
-        (<= 0 inside); NaN before the tube starts."""
+        (<= 0 inside); NaN before the tube starts, from its ``end_step`` on and for another
+        run."""
         i = int(step) - self.start_step
-        if i < 0:
+        if i < 0 or (self.end_step is not None and step >= self.end_step) or (
+                self.run_id is not None and run_id is not None and run_id != self.run_id):
             return math.nan
         if i < self.centers.shape[0]:
             c, r = self.centers[i], self.radii[i]
         else:
             c, r = self.tail_center, self.tail_radius
-        return float(math.hypot(p - c[0], q - c[1]) - r)
+        return float(np.min(np.hypot(p - c[:, 0], q - c[:, 1]) - r))
 
 
 @dataclass(frozen=True)
@@ -164,14 +191,17 @@ class PlantAlarm:
         self._ident: Identification | None = None
         self._ident_note = 'no identification yet'
         self._tube: StateTube | None = None
+        self._tube_note = ''
         self._worst_excess = -math.inf
         self._left_at = None
 
-    def set_tube(self, tube: StateTube | None) -> None:
-        """The certified set of the certificate now in force (None: none)."""
+    def set_tube(self, tube: StateTube | None, note: str = '') -> None:
+        """The certified set of the certificate now in force (None: none; ``note`` says why,
+        on the status). A state that left an earlier tube is not forgotten: as for the
+        identified box, a plant found outside what was proved does not come back in."""
         self._tube = tube
+        self._tube_note = note
         self._worst_excess = -math.inf
-        self._left_at = None
 
     def observe_command(self, *, step: int, run_id: int, u_p: float, u_q: float) -> None:
         """The command computed from the measurement of ``step``."""
@@ -186,7 +216,7 @@ class PlantAlarm:
             self._cmd.append((step, run_id, u_p, u_q))
         self._new += 1
         if self._tube is not None:
-            ex = self._tube.excess(step, p, q) - self.tolerance
+            ex = self._tube.excess(step, p, q, run_id) - self.tolerance
             if ex > self._worst_excess:
                 self._worst_excess = ex
             if ex > 0.0 and self._left_at is None:
@@ -240,12 +270,17 @@ class PlantAlarm:
                 msgs.append(f'(since: {self._ident_note})')
         else:
             msgs.append(self._ident_note)
-        if self._tube is not None and self._left_at is not None:
+        if self._left_at is not None:
             step, ex = self._left_at
             level, refuse = ERROR, True
             msgs.append(f'measured state left the certified set at step {step} by {ex:.4g} '
                         f'(W, var beyond the sensor error): new requests refused')
         if self._tube is not None:
             values['trajectory_excess'] = f'{self._worst_excess:.4g}'
+            values['trajectory_check'] = (f'from step {self._tube.start_step}'
+                                          + (f' to {self._tube.end_step}'
+                                             if self._tube.end_step is not None else ''))
+        else:
+            values['trajectory_check'] = self._tube_note or 'no certified set in force'
         return AlarmStatus(level=level, message='; '.join(msgs), refuse=refuse, values=values,
                            identification=ident)
