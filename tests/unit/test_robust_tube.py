@@ -96,8 +96,11 @@ def test_bad_input_is_refused():
         robust_tube(P, K0, TS, BOX, (0.0, 0.0), (100.0, 0.0), 0)
     with pytest.raises(ValueError, match='steps'):
         robust_tube(P, K0, TS, BOX, (0.0, 0.0), (100.0, 0.0), 10 ** 6)
-    with pytest.raises(ValueError, match='finite'):
-        robust_tube(P, K0, TS, BOX, (np.nan, 0.0), (100.0, 0.0), 10)
+    for bad in ((np.nan, 0.0), (1.0, 2.0, 3.0), 'ab', None, (10 ** 400, 0)):
+        with pytest.raises(ValueError, match='two finite numbers'):
+            robust_tube(P, K0, TS, BOX, bad, (100.0, 0.0), 10)
+    with pytest.raises(ValueError, match='two finite numbers'):
+        robust_tube(P, K0, TS, BOX, (0.0, 0.0), (np.inf, 0.0), 10)
 
 
 # --- the alarm's tube ---------------------------------------------------------------------

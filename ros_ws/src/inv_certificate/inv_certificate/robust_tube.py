@@ -63,12 +63,16 @@ def robust_tube(params, gain, ts: float, uncertainty, x, x_ref, steps: int) -> R
     walk's step cap), a non-finite state or reference, and for a box whose contraction is
     not proved (its reason).
     """
-    x = np.asarray(x, dtype=float).reshape(-1)
-    v = np.asarray(x_ref, dtype=float).reshape(-1)
-    if x.shape != (2,) or v.shape != (2,) or not (np.all(np.isfinite(x))
-                                                   and np.all(np.isfinite(v))):
+    try:
+        xa = np.asarray(x, dtype=float).reshape(-1)
+        v = np.asarray(x_ref, dtype=float).reshape(-1)
+    except (TypeError, ValueError, OverflowError):
+        xa = v = np.empty(0)
+    if xa.shape != (2,) or v.shape != (2,) or not (np.all(np.isfinite(xa))
+                                                    and np.all(np.isfinite(v))):
         raise ValueError(f'x and x_ref must be two finite numbers each (W, var), got '
-                         f'{checks.show(x)} and {checks.show(v)}')
+                         f'{checks.show(x)} and {checks.show(x_ref)}')
+    x = xa
     rl = _rw.robust_loop(params, gain, ts, uncertainty)
     if rl.problem is not None:
         raise ValueError(rl.problem)
