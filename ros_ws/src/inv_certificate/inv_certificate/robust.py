@@ -25,7 +25,7 @@ from inv_certificate.robust_noise import noise_bounds
 from inv_certificate.robust_witness import find_witness
 from inv_certificate.records import Binding, Witness, _make_certificate
 
-__all__ = ['robust_certificate', 'robust_mask', 'CELLS', 'REFINE']
+__all__ = ['robust_certificate', 'robust_mask', 'CELLS', 'REFINE', 'FINEST']
 
 #: Cells per side (R, L, omega) of the box the proof splits; a finer split is tried once
 #: when the contraction is not proved on the coarse one.
@@ -37,6 +37,11 @@ CELLS = (_rw.DEFAULT_CELLS, (8, 8, 2))
 #: walked; a setpoint is admitted once every plant of the box is in a proved cell of some
 #: level, the same in ``certify`` and the mask (each walk decides a row alone).
 REFINE = (((8, 8, 1), 1024), ((16, 16, 1), 1024))
+#: One more level for a single setpoint (``certify``, the mask; not a plan's segment): 32 x
+#: 32 cells with a short step cap (128: the rows it proves settle within it; the cap keeps
+#: its tables near 70 MB instead of 450 MB). At R +-30 %, L +-20 % it lifts S from 0.942 to
+#: 0.976 of the grid bound (docs/certificate.md).
+FINEST = ((32, 32, 1), 128)
 
 
 def _loop(params, k, ts, unc, cells=None, max_steps=_rw.MAX_STEPS):
@@ -60,8 +65,8 @@ def _box_radius(x0_box):
 
 def _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope, x0_rad=None, horizon=None,
            skip_hopeless=False, noise_rad=None, from_box=False):
-    """``(admitted, results)``: the coarse robust walk, then :data:`REFINE` on the rows it
-    leaves; ``results`` the list of ``(rows, RobustWalk, RobustLoop)`` walked, in order.
+    """``(admitted, results)``: the coarse robust walk, then :data:`REFINE` (and, for single
+    setpoints, :data:`FINEST`) on the rows it leaves; ``results`` the list of ``(rows, RobustWalk, RobustLoop)`` walked, in order.
     ``x0_rad`` (N,) and ``horizon``: as for :func:`inv_certificate.robust_walk.robust_walk`
     (a plan's segment from its switch set). ``noise_rad``: as for the robust walk;
     ``from_box``: ``x0_rad`` is the disc of a box around the measured x0 (not a plan's switch
@@ -96,8 +101,9 @@ def _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope, x0_rad=None, hori
     else:
         hope = np.zeros(n, dtype=bool)
         hope[rows0] = res.why != _rw.WHY_CONTRACTION
+    levels = REFINE if plan_seg else REFINE + (FINEST,)
     if not adaptive:                  # the coarse split is not proved: whole finer splits
-        for cells, steps in REFINE:
+        for cells, steps in levels:
             rows = np.flatnonzero(~admitted & hope)
             if rows.size == 0 or (horizon is not None and horizon > steps):
                 continue
@@ -115,7 +121,7 @@ def _walks(params, ld, k, ts, unc, x_refs, x0s, eps, envelope, x0_rad=None, hori
     # proved cell (itself or the cell of a coarser split it lies in, exactly)
     ok, cov = res.cell_ok, [res.cell_hi, res.cell_lo, res.cell_steady_hi, res.cell_steady_lo]
     prev = rl.cells
-    for cells, steps in REFINE:
+    for cells, steps in levels:
         todo = np.flatnonzero(~admitted[rows0] & hope[rows0])
         if todo.size == 0:
             break
