@@ -280,3 +280,27 @@ def test_the_box_and_noise_radii_bound_their_responses():
             assert r <= per_n[i] and r <= sup, f'noise response {r:.4g} V^2 at step {i} outside'
             xi = f @ xi
     assert per_n[0] > 1.0, f'a vacuous noise radius {per_n[0]:.3g} V^2 at step 0'
+
+
+def _disc_extremes(w1, w2, d_lo, d_hi, half_p, half_q, rad):
+    """The V_G changes' response as one disc around the box (its half widths summed)."""
+    from inv_certificate._voltage import extremes
+    r = rad + half_p + half_q
+    return extremes(w1, w2, d_lo, d_hi, r)[0], extremes(w1, w2, d_lo, d_hi, r)[2]
+
+
+def test_what_the_per_component_bound_admits_beyond_a_disc_keeps_the_limits(monkeypatch):
+    """The V_G changes move the command mostly along Q: bounded per component (a box, judged
+    at its corners), the walk admits more than with one disc; every such setpoint keeps the
+    limits under the adversarial sequences."""
+    box = achievable_mask(P, DOMAIN, (0.0, 0.0), K0, envelope=ENV, delay=1)
+    monkeypatch.setattr(dl, '_box_extremes', _disc_extremes)
+    disc = achievable_mask(P, DOMAIN, (0.0, 0.0), K0, envelope=ENV, delay=1)
+    monkeypatch.undo()
+    assert not np.any(disc & ~box), 'the box lost an admission of the disc that holds it'
+    extra = DOMAIN[box & ~disc]
+    assert extra.shape[0] >= 50, f'only {extra.shape[0]} more admitted: the test shows nothing'
+    for x in extra:
+        m = _worst_margin(x, np.zeros(2))
+        assert m >= 0.0, f'{x} admitted with the per-component bound crosses by {-m:.3g} V'
+

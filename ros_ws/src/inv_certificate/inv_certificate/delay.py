@@ -14,23 +14,31 @@ and the inverter voltage over step k is ``U_k = ||w_{k-1} + [delta_k, 0] + [d_k,
 With ``e_k = x_k - x_ref`` and ``om_k = w_{k-1} - w_inf(x_ref)`` the augmented state
 ``xi = [e, om]`` obeys ``xi_{k+1} = F xi_k + H delta_k``, ``F = [[Phi, G], [-K, 0]]``,
 ``H = [G e1; 0]``, ``xi_0 = [x0 - x_ref, w_inf(x0) - w_inf(x_ref)]``. Split
-``xi_k = xi0_k + xid_k``: ``xi0_k = F^k xi_0`` (computed, elementwise per row, so a row's
-numbers do not depend on the batch) and the response to the V_G changes,
-``||om^d_k|| <= rho_k = sum_{i<k} ||C F^{k-1-i} H|| Delta_i`` (``C = [0 I]``), where
-``|delta_k| <= Delta_k = min(rate ts (hi_{k-1} + hi_k), max(hi)^2 - min(lo)^2)`` over the bands
-of steps k - 1 and k. So the offset judged at step k, ``w_{k-1} + [delta_k, 0]``, lies in the
-disc of centre ``w_inf + om0_k`` and radius ``Delta_k + rho_k``, and ``d_k`` in the band of
-step k: the one closed form :func:`inv_certificate._voltage.extremes` with that radius bounds
-U (upper exact for the disc, lower sound). Treating ``delta_k`` apart from ``d_k`` (the disc
-holds any value of the bound) only enlarges the set: sound.
+``xi_k = xi0_k + xid_k``: ``xi0_k = F^k xi_0`` (computed, elementwise per row, so a row's numbers do not depend on the
+batch) and the response to the V_G changes, ``om^d_k = sum_{i<k} C F^{k-1-i} H delta_i``
+(``C = [0 I]``), bounded per component: ``|om^d_k,P| <= rho_P,k = sum_{i<k} |(C F^{k-1-i}
+H)_P| Delta_i`` and the same for Q, where ``|delta_k| <= Delta_k = min(rate ts (hi_{k-1} +
+hi_k), max(hi)^2 - min(lo)^2)`` over the bands of steps k - 1 and k. So the offset judged at
+step k, ``w_{k-1} + [delta_k, 0]``, lies in the box of centre ``w_inf + om0_k`` and half widths
+``(Delta_k + rho_P,k, rho_Q,k)``, and ``d_k`` in the band of step k. For each ``d`` U is
+convex in the offset, so its largest value over the box is at a corner: the one closed form
+:func:`inv_certificate._voltage.extremes` at the four corners bounds U from above (exact for
+the box); the lower bound is the closed form's on the disc that holds the box. (The response
+lies mostly along Q: for the shipped gain the sums of the components are 0.25 and 0.87 of
+the 0.91 of the norms, while U moves mostly with the P component of the offset; one disc of
+radius ``Delta_k + sum ||C F^m H|| Delta`` holds the box and was the bound before: the box
+admits 1,334 setpoints of the paper domain from the origin instead of 1,222.) Treating
+``delta_k`` apart from ``d_k`` (the box holds any value of the bound) only enlarges the set:
+sound.
 
 Tail: ``P`` the discrete Lyapunov matrix of ``F`` (``F^T P F - P = -I``, checked positive
 definite and decreasing), ``P = R^T R``. For every ``j >= n``,
-``||om0_j|| <= ||C R^-1|| ||R xi0_n||`` and ``rho_j + Delta_j <= Delta_sup (1 + S)`` with
-``Delta_sup = min(2 vg_max rate ts, d_max - d_min)`` and ``S >= sum_m ||C F^m H||`` (the first
-:data:`_TERMS` terms summed, the rest bounded by ``||C R^-1|| ||R H|| g^m / (1 - g)``,
-``g = ||R F R^-1|| < 1``). The disc of centre ``w_inf`` with the sum of those radii, judged on
-the whole box of V_G, bounds every later step (and the steady state). A row is admitted once
+``||om0_j|| <= ||C R^-1|| ||R xi0_n||`` and ``rho_P,j + Delta_j <= Delta_sup (1 + S_P)``,
+``rho_Q,j <= Delta_sup S_Q`` with ``Delta_sup = min(2 vg_max rate ts, d_max - d_min)`` and
+``S_P >= sum_m |(C F^m H)_P|`` (the first :data:`_TERMS` terms summed, the rest bounded by
+``||C R^-1|| ||R H|| g^m / (1 - g)``, ``g = ||R F R^-1|| < 1``, which bounds each component
+too), the same for Q. The box of those half widths around ``w_inf``, plus the disc of the
+first term, judged on the whole box of V_G, bounds every later step (and the steady state). A row is admitted once
 every walked step has margin ``>= eps`` and the tail disc at the end of a block has too; a step
 below the margin rejects it; the step cap (:data:`MAX_STEPS`) leaves it rejected,
 conservatively. Norms are rounded up by ``1 + 1e-9``; the rounding of the walk itself is of
@@ -152,13 +160,18 @@ class _Loop:
         h = np.zeros(4)
         h[:2] = g[:, 0]
         resp = np.empty(_TERMS)
+        comp = np.empty((_TERMS, 2))
         v = h.copy()
         for m in range(_TERMS):
             resp[m] = float(np.hypot(v[2], v[3]))
+            comp[m] = np.abs(v[2:])
             v = f @ v
         self.resp = resp * _UP                          # ||C F^m H||, m < _TERMS
+        self.resp_pq = comp * _UP                       # |(C F^m H)_P|, |(C F^m H)_Q|
         tail = self.c_rinv * float(np.linalg.norm(r @ h)) * gq ** _TERMS / (1.0 - gq)
         self.s_sum = (float(np.sum(self.resp)) + tail) * _UP
+        # per component (a component is at most the norm, so the same tail bounds each)
+        self.s_pq = (np.sum(self.resp_pq, axis=0) + tail) * _UP
 
 
 def _corner_max(mats, p, q):
@@ -222,6 +235,21 @@ def _noise_and_box(loop, params, k, noise, x0_box, hi_b, n):
     return per_step, sup, box_tail
 
 
+def _box_extremes(w1, w2, d_lo, d_hi, half_p, half_q, rad):
+    """``(hi, lo)``: bounds of U (V) over the offsets ``w + [t_P, t_Q] + z``, ``|t_P| <=
+    half_p``, ``|t_Q| <= half_q``, ``||z|| <= rad``, and ``d`` in ``[d_lo, d_hi]`` (arrays
+    broadcast). Upper: for each ``d``, U is convex in the offset, so its maximum over the box
+    (plus the disc) is at a corner: the closed form with ``rad`` at the four corners. Lower:
+    the closed form's sound lower bound on the disc ``rad + ||(half_p, half_q)||`` that holds
+    the set."""
+    hi = None
+    for sp, sq in ((1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)):
+        h = extremes(w1 + sp * half_p, w2 + sq * half_q, d_lo, d_hi, rad)[0]
+        hi = h if hi is None else np.maximum(hi, h)
+    lo = extremes(w1, w2, d_lo, d_hi, (rad + np.hypot(half_p, half_q)) * _UP)[2]
+    return hi, lo
+
+
 def _bands(params, envelope, ts, n):
     """``(lo, hi)`` (V) of V_G at steps ``-1 .. n-1`` (index 0 is step -1)."""
     j = envelope.steps_since_measurement
@@ -271,20 +299,25 @@ def delayed_walk(params, k, ts, envelope, x_refs, x0s, *, eps, starts=None, nois
     lo_b, hi_b = _bands(params, envelope, ts, n)
     rts = envelope.rate * ts
     dd = _changes(lo_b, hi_b, rts)                        # Delta_k, k = 0 .. n-1
-    rho = np.zeros(n)
-    rho[1:] = np.convolve(loop.resp[:n], dd)[:n - 1] * _UP   # rho_k = sum_{i<k} resp_{k-1-i} dd_i
+    # the V_G changes' response per component: |om^d_k,P| <= rho_P,k, |om^d_k,Q| <= rho_Q,k
+    rho_p = np.zeros(n)
+    rho_q = np.zeros(n)
+    rho_p[1:] = np.convolve(loop.resp_pq[:n, 0], dd)[:n - 1] * _UP
+    rho_q[1:] = np.convolve(loop.resp_pq[:n, 1], dd)[:n - 1] * _UP
+    half_p = (dd + rho_p) * _UP                 # delta_k is along P: the box's half widths
+    half_q = rho_q
     extra = noise is not None or x0_box is not None
     if extra:
         rz, rz_sup, box_tail = _noise_and_box(loop, params, k, noise, x0_box, hi_b, n)
-        rad_k = (dd + rho + rz) * _UP
+        rz = rz * _UP
     else:
-        rad_k = (dd + rho) * _UP
+        rz = np.zeros(n)
     d_lo, d_hi = lo_b[1:] ** 2, hi_b[1:] ** 2
     d_sup = float(_changes(np.array([params.vg_min, params.vg_min]),
                            np.array([params.vg_max, params.vg_max]), rts)[0])
-    r_sup = d_sup * (1.0 + loop.s_sum) * _UP
-    if extra:
-        r_sup = (r_sup + rz_sup) * _UP
+    sup_p = d_sup * (1.0 + loop.s_pq[0]) * _UP
+    sup_q = d_sup * loop.s_pq[1] * _UP
+    rz_s = rz_sup * _UP if extra else 0.0
     w_inf = feedforward_offset(params, x_refs)
     w_x0 = feedforward_offset(params, x0s)
     last = 0
@@ -296,7 +329,8 @@ def delayed_walk(params, k, ts, envelope, x_refs, x0s, *, eps, starts=None, nois
         x_refs = x_refs.copy()
     xi = np.column_stack([x0s - x_refs, w_x0 - w_inf])
     w_last = w_inf if sched is None else w_sched[-1]
-    s_hi, _, s_lo, _ = extremes(w_last[:, 0], w_last[:, 1], params.d_min, params.d_max, r_sup)
+    s_hi, s_lo = _box_extremes(w_last[:, 0], w_last[:, 1], params.d_min, params.d_max, sup_p,
+                               sup_q, rz_s)
     out = DelayWalk(admitted=np.zeros(n_rows, dtype=bool), why=np.full(n_rows, 3, dtype=np.int8),
                     hi=s_hi.copy(), lo=s_lo.copy(), step=np.full(n_rows, -1),
                     steps=np.zeros(n_rows, dtype=np.int64), s_hi=s_hi, s_lo=s_lo,
@@ -332,7 +366,8 @@ def delayed_walk(params, k, ts, envelope, x_refs, x0s, *, eps, starts=None, nois
             x = np.column_stack([f[i, 0] * x[:, 0] + f[i, 1] * x[:, 1] + f[i, 2] * x[:, 2]
                                  + f[i, 3] * x[:, 3] for i in range(4)])
         sl = slice(k0, k0 + blk)
-        hi, _, lo, _ = extremes(w1, w2, d_lo[sl, None], d_hi[sl, None], rad_k[sl, None])
+        hi, lo = _box_extremes(w1, w2, d_lo[sl, None], d_hi[sl, None], half_p[sl, None],
+                               half_q[sl, None], rz[sl, None])
         out.hi[rows] = np.maximum(out.hi[rows], hi.max(axis=0))
         out.lo[rows] = np.minimum(out.lo[rows], lo.min(axis=0))
         ok = (params.u_max - hi >= eps) & (lo - params.u_min >= eps)
@@ -366,11 +401,11 @@ def delayed_walk(params, k, ts, envelope, x_refs, x0s, *, eps, starts=None, nois
         rx = [r[i, 0] * x[:, 0] + r[i, 1] * x[:, 1] + r[i, 2] * x[:, 2] + r[i, 3] * x[:, 3]
               for i in range(4)]
         nrx = np.sqrt(rx[0] * rx[0] + rx[1] * rx[1] + rx[2] * rx[2] + rx[3] * rx[3]) * _UP
-        t_rad = (loop.c_rinv * nrx + r_sup) * _UP
+        t_rad = (loop.c_rinv * nrx + rz_s) * _UP
         if extra:
             t_rad = (t_rad + box_tail[k0]) * _UP
-        t_hi, _, t_lo, _ = extremes(w_inf[rows, 0], w_inf[rows, 1], params.d_min,
-                                    params.d_max, t_rad)
+        t_hi, t_lo = _box_extremes(w_inf[rows, 0], w_inf[rows, 1], params.d_min,
+                                   params.d_max, sup_p, sup_q, t_rad)
         closed = (params.u_max - t_hi >= eps) & (t_lo - params.u_min >= eps)
         if k0 <= last:                 # a switch still ahead: the tail does not decide
             closed[:] = False
