@@ -205,6 +205,20 @@ MUTANTS = (
            "    d_step = (dd[None, :] + rw) * _SLACK",
            (f'{RDELAY}::test_the_v_g_changes_move_every_plant_of_a_cell_within_the_bound',),
            "box and delay: the plants' deviation of the V_G changes' response dropped"),
+    Mutant('delayed-window-drops-command', 'inv_certificate', 'inv_certificate/window.py',
+           "    both_lo = np.minimum(z[:, :2] - err[:, :2], z[:, 2:] - err[:, 2:])\n"
+           "    both_hi = np.maximum(z[:, :2] + err[:, :2], z[:, 2:] + err[:, 2:])\n",
+           "    both_lo = z[:, :2] - err[:, :2]\n"
+           "    both_hi = z[:, :2] + err[:, :2]\n",
+           ('tests/unit/test_window_delay.py::test_the_box_holds_every_state_and_held_state_at_'
+            'every_switch',),
+           "delayed write window: the held states of the command in force dropped from the box"),
+    Mutant('delayed-window-drops-vg-changes', 'inv_certificate', 'inv_certificate/window.py',
+           "            err[1:, c] += np.convolve(resp[:w, c], dd)[:w] * (1.0 + 1e-9)\n",
+           "            pass\n",
+           ('tests/unit/test_window_delay.py::test_the_box_holds_every_state_and_held_state_at_'
+            'every_switch',),
+           "delayed write window: the response to the V_G changes within the window dropped"),
 )
 
 

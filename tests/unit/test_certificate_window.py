@@ -213,9 +213,9 @@ def test_envelope_is_taken_at_the_end_of_the_window(monkeypatch):
 
 @pytest.mark.parametrize('kw, words', [
     ({'delay': 1}, 'a box of states around x0: delay=1'),
-    # certify proves a delay with a box around x0 under a rate envelope; the window's box is
-    # the undelayed loop's states, so the window refuses it with its own reason
-    ({'delay': 1, 'envelope': GridEnvelope(110.0, 10.0)}, 'under a computation delay is not'),
+    # a delay under a rate envelope is proved with the command in force
+    # (tests/unit/test_window_delay.py), refused without it
+    ({'delay': 1, 'envelope': GridEnvelope(110.0, 10.0)}, 'the command in flight does too'),
     ({'delay': 1, 'envelope': GridEnvelope(110.0, 10.0),
       'uncertainty': PlantUncertainty.relative(P, r=0.3, l=0.1)},
      'a box of states around x0: delay=1 with uncertainty='),
@@ -224,7 +224,8 @@ def test_delay_and_a_plant_box_are_refused_with_the_reason(kw, words):
     with pytest.raises(CertificateError, match='write window') as exc:
         certify_window(P, (1000.0, 0.0), (0.0, 0.0), (0.0, 0.0), K, ts=TS, steps=2, **kw)
     assert words in str(exc.value), f'the refusal does not give certify\'s reason: {exc.value}'
-    assert model_refusal(P, K, ts=TS, **kw) == str(exc.value)
+    provable = model_refusal(P, K, ts=TS, **kw)
+    assert provable == (None if 'command' in words else str(exc.value)), provable
 
 
 @pytest.mark.parametrize('kw', [
