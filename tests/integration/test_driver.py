@@ -30,7 +30,8 @@ from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS  # noqa: E402
 from inv_device.config import DeviceConfig  # noqa: E402
 from inv_device.device_server import DeviceServer  # noqa: E402
 from inv_certificate import PlantUncertainty  # noqa: E402
-from inv_certificate.window import certify_window  # noqa: E402
+from inv_certificate.envelope import GridEnvelope  # noqa: E402
+from inv_certificate.window import CommandInForce, certify_window  # noqa: E402
 from inv_interfaces.msg import Measurement, Setpoint, SetpointAck, WriteWindow  # noqa: E402
 from inv_ros.conversions import certificate_to_msg  # noqa: E402
 from inv_sunspec.client import SunSpecClient  # noqa: E402
@@ -88,12 +89,27 @@ class Rig:
         self.dev.stop()
 
     def send(self, p, q, cid, *, signed=True, run_id=None, admitted=None, segments=(),
-             window='published', gain=DEFAULT_GAIN, uncertainty=None):
+             window='published', gain=DEFAULT_GAIN, uncertainty=None, delay=None):
         """Certify [p, q] as the admission node does against a device (over twice the window
         the driver publishes, from the latest measurement under the reference it publishes;
-        ``window`` None: the exact switch step, a number: that window), sign and publish."""
+        ``window`` None: the exact switch step, a number: that window; ``delay`` a
+        GridEnvelope rate and error: one period of delay from the command in force the window
+        carries, with the measurement of its step), sign and publish."""
         m, w = self.meas[-1], self.windows[-1]
-        if window is None:
+        if delay is not None:
+            assert wait_until(lambda: self.windows[-1].command_known and any(
+                x.step == self.windows[-1].step for x in self.meas[-50:]), timeout=30), \
+                'no write window with the command in force and its measurement'
+            w = self.windows[-1]
+            m = next(x for x in reversed(self.meas) if x.step == w.step)
+            ref = tuple(w.reference) if w.reference_known else None
+            cert = certify_window(
+                PlantParams(), (p, q), (m.p, m.q), ref, gain, ts=DEFAULT_TS,
+                steps=2 * w.window_steps, quantisation=tuple(w.quantisation), delay=1,
+                command=CommandInForce(tuple(w.command_x), tuple(w.command_reference),
+                                       tuple(w.quantisation)),
+                envelope=GridEnvelope(m.vg, delay[0], 0, delay[1]))
+        elif window is None:
             cert = certify(PlantParams(), (p, q), (m.p, m.q), gain, ts=DEFAULT_TS,
                            mode='sampled')
         else:
@@ -296,14 +312,61 @@ def test_modbus_exception_on_read_is_an_error_and_a_refusal(rig_factory):
     assert wait_until(lambda: r.driver.link.connected, timeout=30), 'no reconnection'
 
 
-def test_a_loop_the_re_verification_does_not_cover_is_refused(rig_factory, tmp_path):
+@pytest.mark.parametrize('text,words', [
+    ('delay: 1\n', 'needs a bound on the rate of V_G'),
+    ('delay: 1\ngrid: {rate: 100.0}\n', 'SunSpec does not expose it'),
+])
+def test_a_loop_the_re_verification_does_not_cover_is_refused(rig_factory, tmp_path, text,
+                                                               words):
+    """A delay without a grid envelope, or without a snapshot of the command in force (a real
+    device: SunSpec has none), is refused with the reason."""
     f = tmp_path / 'device.yaml'
-    f.write_text('delay: 1\n')
+    f.write_text(text)
     r = rig_factory(device_file=f)
     r.send(400.0, -100.0, 'uncovered')
     a = r.ack('uncovered')
-    assert not a.accepted and 'delay 1' in a.reason, a.reason
+    assert not a.accepted and 'delay 1' in a.reason and words in a.reason, a.reason
     assert r.dev.loop.applied == []
+
+
+DELAY_FILE = 'delay: 1\nsnapshot: model_64900\ngrid: {rate: 20.0, measurement_error: 0.01}\n'
+
+
+def test_a_device_with_a_delay_takes_the_delayed_window_certificate(rig_factory, tmp_path):
+    """A device with one period of computation delay, its V_G moving (a 0.5 V sine at 5 Hz,
+    16 V/s, within the file's 20 V/s): a certificate proved without the delay is refused
+    (another plant model); the delayed window certificate from the snapshot (the state and
+    the command in force of one step) is applied, read back, P, Q reach the target, twice
+    (the second from the reference 704 holds), with no violation in the device's truth."""
+    from inv_sunspec.device_file import load_device_file
+    f = tmp_path / 'device.yaml'
+    f.write_text(DELAY_FILE)
+    cfg = DeviceConfig(device=load_device_file(f), vg_amplitude=0.5, vg_frequency=5.0)
+    r = rig_factory(cfg=cfg, device_file=f)
+    w = r.windows[-1]
+    assert tuple(w.quantisation) == pytest.approx((0.005, 0.005)), 'the snapshot\'s Sn_SF -2'
+    assert wait_until(lambda: r.windows[-1].command_known, timeout=30), \
+        'the write window does not carry the command in force'
+    r.send(400.0, -100.0, 'undelayed')
+    a = r.ack('undelayed')
+    assert not a.accepted and 'another plant model' in a.reason, a.reason
+    assert r.dev.loop.applied == []
+    for i, target in enumerate(((400.0, -100.0), (700.0, -150.0))):
+        cert = r.send(*target, f'delayed-{i}', delay=(20.0, 0.01 + 0.5 * 1e-4 * 2 ** 0.5))
+        assert cert.admitted and cert.delay == 1, cert.reason
+        a = r.ack(f'delayed-{i}')
+        assert a.accepted, a.reason
+        assert a.certificate.delay == 1 and a.certificate.has_window, \
+            'the re-verification is not the delayed window certificate'
+        assert 'one period of delay' in a.certificate.reason, a.certificate.reason
+        assert r.registers() == target, 'the device holds another setpoint'
+        assert wait_until(lambda: abs(r.meas[-1].p - target[0]) < 1.0
+                          and abs(r.meas[-1].q - target[1]) < 1.0, timeout=30), \
+            f'measured P, Q {r.meas[-1].p}, {r.meas[-1].q}'
+    assert len(r.dev.loop.applied) == 2
+    t = r.dev.loop.truth
+    assert max(t.vg) - min(t.vg) > 0.5, 'V_G did not move'
+    assert r.dev.loop.violation_count == 0, 'a violation in the device\'s truth'
 
 
 def test_a_device_with_a_plant_box_takes_only_a_certificate_of_that_box(rig_factory,

@@ -307,7 +307,7 @@ def reverify(model: LoopModel, order: SetpointOrder, *, step: int, x, vg: float 
 
 def reverify_window(model: LoopModel, order: SetpointOrder, *, step: int, x, reference,
                     window: int, quantisation=(0.0, 0.0), vg: float = math.nan,
-                    run_id: int | None) -> Verdict:
+                    run_id: int | None, command=None) -> Verdict:
     """The re-verification of a single setpoint written to a device that applies it at
     some control period within ``window`` periods after the measured state ``x`` (P W, Q
     var, known within ``quantisation``), holding ``reference`` until then.
@@ -318,8 +318,10 @@ def reverify_window(model: LoopModel, order: SetpointOrder, *, step: int, x, ref
     :func:`inv_certificate.window.certify_window` admits ``order``'s setpoint over the
     certificate's window (``order.window`` periods, at least the measured) under the model
     in force (its assumptions from ``vg``; a model the
-    window box does not prove, a delay or a plant box, is refused with that reason).
-    Never raises for a well-formed order.
+    window box does not prove is refused with that reason). Under a delay ``command``
+    (:class:`inv_certificate.window.CommandInForce`) is the command in force at the measured
+    state, read with it (without it a delay is refused), and ``reference`` may be None (the
+    command's own). Never raises for a well-formed order.
     """
     why = certificate_mismatch(model, order, step=step, run_id=run_id)
     if why:
@@ -338,7 +340,7 @@ def reverify_window(model: LoopModel, order: SetpointOrder, *, step: int, x, ref
     try:
         cert = certify_window(model.params, (order.p_ref, order.q_ref), x, reference,
                               model.gain, ts=model.ts, steps=order.window,
-                              quantisation=quantisation,
+                              quantisation=quantisation, command=command,
                               mode=model.mode, **kw, **model.model_kw())
     except CertificateError as exc:
         return Verdict(False, f're-verification failed: {exc}', order)

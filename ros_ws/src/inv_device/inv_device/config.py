@@ -9,7 +9,8 @@ YAML, every key optional (docs/device.md)::
     vg: 110.0                  # grid voltage amplitude V_G (V), constant ...
     vg_sine: {amplitude: 0.0, frequency: 5.0}   # ... plus a sine (V, Hz)
     capacity: {w_max: 3000.0, var_max: 3000.0}  # 702 ratings; 704 writes beyond are refused
-    scale: {W_SF: -1, Var_SF: -1, V_SF: -2, Hz_SF: -3, WSet_SF: -2, VarSet_SF: -2}
+    scale: {W_SF: -1, Var_SF: -1, V_SF: -2, Hz_SF: -3, WSet_SF: -2, VarSet_SF: -2,
+            Sn_SF: -2, SnV_SF: -4}    # Sn*: the vendor model's snapshot (state, command)
     unit_id: 1
     faults: {ignore_writes: false, write_exception: 0, read_exception: 0, slow_s: 0.0,
              slow_write_s: 0.0}
@@ -32,7 +33,7 @@ __all__ = ['DeviceConfig', 'DeviceConfigError', 'Faults', 'load_config', 'config
            'SCALE_DEFAULTS']
 
 SCALE_DEFAULTS = {'W_SF': -1, 'Var_SF': -1, 'VA_SF': -1, 'PF_SF': -3, 'A_SF': -2, 'V_SF': -2,
-                  'Hz_SF': -3, 'WSet_SF': -2, 'VarSet_SF': -2}
+                  'Hz_SF': -3, 'WSet_SF': -2, 'VarSet_SF': -2, 'Sn_SF': -2, 'SnV_SF': -4}
 _KEYS = ('device', 'true_plant', 'x0', 'setpoint0', 'vg', 'vg_sine', 'capacity', 'scale',
          'unit_id', 'faults')
 

@@ -8,6 +8,12 @@ command over step 0 is the law's steady-state command at x0). The truth of the s
 ``U_k = |u acting| / V_G(k)``, recorded with V_G(k) for every step (:class:`Truth`), and the
 plant advances with :class:`inv_core.SampledPlant`.
 
+The state of a step also says where the command in force over it came from
+(:attr:`StepState.cmd_p` ... ``cmd_q_ref``): with ``delay = 1`` the measured state and the
+reference of the step before, from which the law computed it (before step 0: x0 itself, the
+command at rest there); the vendor model exposes them with the state in one read (the
+snapshot a delayed window certificate starts from, docs/device.md).
+
 A setpoint handed to :meth:`DeviceLoop.set_reference` between two steps is in force from the
 next step on (``write_delay`` steps later with the device file's ``write_delay``), both
 components at once (one 704 write is one reference).
@@ -36,6 +42,10 @@ class StepState:
     vg: float
     p_ref: float
     q_ref: float
+    cmd_p: float = 0.0
+    cmd_q: float = 0.0
+    cmd_p_ref: float = 0.0
+    cmd_q_ref: float = 0.0
 
 
 class Truth:
@@ -85,6 +95,9 @@ class DeviceLoop:
         self.write_delay = int(dev.write_delay)
         vg0 = self.vg_at(0)
         self._u_prev = self.law(self.p, self.q, self.p, self.q, vg0 * vg0)
+        #: (P, Q, P_ref, Q_ref) the latest command was computed from (delay 1: the one in
+        #: force over the next step); before step 0 the command at rest at x0
+        self._cmd_from = (self.p, self.q, self.p, self.q)
 
     def vg_at(self, k: int) -> float:
         c = self.cfg
@@ -100,7 +113,9 @@ class DeviceLoop:
         return due
 
     def state(self) -> StepState:
-        return StepState(self.k, self.p, self.q, self.vg_at(self.k), self.p_ref, self.q_ref)
+        c = self._cmd_from
+        return StepState(self.k, self.p, self.q, self.vg_at(self.k), self.p_ref, self.q_ref,
+                         c[0], c[1], c[2], c[3])
 
     def step(self) -> StepState:
         """Run control period k and advance to k + 1; the state of k + 1."""
@@ -112,6 +127,7 @@ class DeviceLoop:
         vg = self.vg_at(self.k)
         d = vg * vg
         u = self.law(self.p, self.q, self.p_ref, self.q_ref, d)
+        self._cmd_from = (self.p, self.q, self.p_ref, self.q_ref)
         if self.delay:
             acting, self._u_prev = self._u_prev, u
         else:

@@ -5,7 +5,10 @@ Layout (base 40000): "SunS", model 1 (common), 701 (DER AC measurement), 702 (DE
 model. Points the device does not have hold SunSpec's "not implemented" value.
 
 Reads: 701 and 64900 are encoded from the loop's latest step when read; the rest is the
-register image. Writes (function codes 6 and 16) are accepted only inside model 704 and only
+register image. 64900's snapshot points (``SnW``, ``SnVar``, ``SnV``: the state and V_G of
+step ``Step``; ``CmdW``, ``CmdVar``, ``CmdWRef``, ``CmdVarRef``: the measured state and the
+reference the command in force over that step was computed from) are written with ``Step``
+under the step lock, so one read of the model is one consistent snapshot. Writes (function codes 6 and 16) are accepted only inside model 704 and only
 for the setpoint points (``WSetEna``, ``WSetMod``, ``WSet``, ``VarSetEna``, ``VarSetMod``,
 ``VarSet``): any other register in the written span must keep its value (a span rewriting what
 it read is fine), so reversion timers and ramps stay disabled / not implemented. A setpoint is
@@ -109,6 +112,8 @@ class RegisterBank:
                                                sc['VarSet_SF']))
         self.set_point(VENDOR_MODEL_ID, 'TsUs', int(round(c.device.ts * 1e6)))
         self.set_point(VENDOR_MODEL_ID, 'Delay', c.device.delay)
+        self.set_point(VENDOR_MODEL_ID, 'Sn_SF', sc['Sn_SF'])
+        self.set_point(VENDOR_MODEL_ID, 'SnV_SF', sc['SnV_SF'])
 
     def _clip(self, model, name: str, value: float) -> int:
         """The raw value of a measurement, saturated to what the point can hold."""
@@ -119,6 +124,8 @@ class RegisterBank:
             lo, hi = 0, 65534
         elif p.type == 'uint32':
             lo, hi = 0, 2 ** 32 - 2
+        elif p.type == 'int32':
+            lo, hi = -(2 ** 31 - 1), 2 ** 31 - 1
         raw = value / 10.0 ** sf
         return int(min(max(round(raw), lo), hi)) if math.isfinite(raw) else lo
 
@@ -133,6 +140,11 @@ class RegisterBank:
                         ('Hz', self.cfg.device.plant.omega / (2 * math.pi))):
             self.set_point(701, name, self._clip(m, name, v))
         self.set_point(VENDOR_MODEL_ID, 'Step', s.step)
+        vm = self.layout.model(VENDOR_MODEL_ID)
+        for name, v in (('SnW', s.p), ('SnVar', s.q), ('SnV', v_rms), ('CmdW', s.cmd_p),
+                        ('CmdVar', s.cmd_q), ('CmdWRef', s.cmd_p_ref),
+                        ('CmdVarRef', s.cmd_q_ref)):
+            self.set_point(VENDOR_MODEL_ID, name, self._clip(vm, name, v))
         self.set_point(VENDOR_MODEL_ID, 'WrSeq', self.write_seq % 65536)
         self.set_point(VENDOR_MODEL_ID, 'ApplStep', self.applied_step)
         self.set_point(VENDOR_MODEL_ID, 'Viol', min(violations, 2 ** 32 - 2))

@@ -12,8 +12,13 @@ connection (ERROR while down, with the reason), poll latency, write latency.
 Setpoints (``setpoint``): the signature is checked as the controller checks it; the order is
 queued to the I/O thread which refuses, with the reason, when the link is down, the node is
 read-only, the order is a plan (a plan needs exact switch steps), the device file describes a
-loop the window certificate does not prove (delay or R, L uncertainty), or the latest poll is
-older than ``window`` s. Otherwise it quantises the setpoint as the registers will hold it and
+loop the window certificate does not prove (a delay without a snapshot of the command in force
+or without a finite-rate grid envelope, a delay with R, L uncertainty), or the latest poll is
+older than ``window`` s. Under a computation delay (device file ``delay: 1``, ``snapshot:
+model_64900``, ``grid: {rate: ...}``) each poll is the device's snapshot (vendor model 64900:
+state, V_G and the command in force of one step, one read): the measurement published is its
+state, the window certificate starts from it and the command in force, and ``write_window``
+carries the command (published at every poll). Otherwise it quantises the setpoint as the registers will hold it and
 re-verifies **that** value over the **write window** (:mod:`inv_driver.write_window`: the
 device applies a write at a control period within W of the poll's step; W the largest of
 ``window_min`` and the recent writes' measured spans): from the box of every state the device
@@ -52,7 +57,7 @@ from inv_ros.guard import guarded
 from inv_ros.nodemain import run_node
 from inv_ros.rosparam import declare
 from inv_sunspec.device_file import DeviceFile, DeviceFileError, load_device_file
-from inv_sunspec.models import SunSpecError
+from inv_sunspec.models import VENDOR_MODEL_ID, SunSpecError
 
 from inv_driver import setpoint_check as verification
 from inv_driver.link import APPLIED, DeviceLink
@@ -115,7 +120,8 @@ class DriverNode(Node):
                                            pairing_token=self.pairing_token)
         self.link = DeviceLink(self.host, self.port, int(v['device.unit_id']),
                                timeout=float(v['timeout']), backoff_min=float(v['backoff_min']),
-                               backoff_max=float(v['backoff_max']))
+                               backoff_max=float(v['backoff_max']),
+                               snapshot=self.device.snapshot is not None)
         self.run_base = int(time.time()) % (1 << 30) * 2
         self.reverifier = None
         self.last_poll = None
@@ -224,6 +230,12 @@ class DriverNode(Node):
         try:
             m = self.link.client.read_model(701)
             lsb = [0.5 * 10.0 ** (m.sf(name) or 0) for name in ('W', 'Var', 'LNV')]
+            if self.link.snapshot:          # the snapshot's registers are the measurement
+                if not self.link.has_vendor:
+                    raise SunSpecError('the device file declares snapshot: model_64900, the '
+                                       'device has no model 64900')
+                mv = self.link.client.read_model(VENDOR_MODEL_ID)
+                lsb = [0.5 * 10.0 ** mv.sf(name) for name in ('SnW', 'SnVar', 'SnV')]
         except SunSpecError as exc:
             self.link.lost(f'cannot set up the session: {exc}')
             self._publish_diagnostics()
@@ -232,10 +244,11 @@ class DriverNode(Node):
         d = self.device
         box = d.box()
         self.quantisation = (lsb[0], lsb[1])
-        self.reverifier = verification.Reverifier(d.plant, d.gain, d.ts,
-                                                  pairing_token=self.pairing_token,
-                                                  quantisation=self.quantisation,
-                                                  uncertainty=box, delay=d.delay)
+        self.reverifier = verification.Reverifier(
+            d.plant, d.gain, d.ts, pairing_token=self.pairing_token,
+            quantisation=self.quantisation, uncertainty=box, delay=d.delay,
+            grid_rate=d.grid_rate, grid_measurement_error=d.grid_error + lsb[2],
+            snapshot=d.snapshot is not None)
         self.prev_poll = self.last_poll = None
         self.written = None
         self.step0 = None
@@ -306,6 +319,10 @@ class DriverNode(Node):
         ref = poll.setpoint
         if ref[0] is not None and ref[1] is not None:
             return (float(ref[0]), float(ref[1])), self.quantisation, None
+        if self._delayed(poll):
+            # the snapshot says the reference the command in force was computed with: the
+            # device's own, in force (no write of the suite's is) until the switch
+            return None, self.quantisation, None
         dp, dq = abs(poll.reading.p - prev.reading.p), abs(poll.reading.q - prev.reading.q)
         if dp > self.rest_tol[0] or dq > self.rest_tol[1]:
             return None, None, (
@@ -315,6 +332,10 @@ class DriverNode(Node):
         r = poll.reading
         q = (self.quantisation[0] + self.rest_tol[0], self.quantisation[1] + self.rest_tol[1])
         return (float(r.p), float(r.q)), q, None
+
+    def _delayed(self, poll) -> bool:
+        """True when the window starts from the poll's snapshot under a delay."""
+        return bool(self.device.delay) and poll is not None and poll.snapshot is not None
 
     def _handle(self, order, msg_run_id: int) -> bool:
         """Refuse, or re-verify, write and ack ``order``; True if a write was attempted."""
@@ -335,9 +356,11 @@ class DriverNode(Node):
         ts = float(self.device.ts)
         window = self.meter.bound
         r = poll.reading
+        snap = poll.snapshot if self._delayed(poll) else None
         ok, reason, cert = self.reverifier.verify(
             order, run_id=self.run_id, step=self._rel(poll.step), x=(r.p, r.q), vg=r.vg,
-            reference=reference, window=window, x_ref=(pw, qw), quantisation=quant)
+            reference=reference, window=window, x_ref=(pw, qw), quantisation=quant,
+            command=None if snap is None else (snap.command_x, snap.command_reference))
         if not ok:
             over = 'none' if order.window is None else f'{order.window} periods'
             self._ack(order, msg_run_id, False, f'refused by re-verification of the written '
@@ -468,8 +491,10 @@ class DriverNode(Node):
             return
         ref = poll.setpoint
         known = ref[0] is not None and ref[1] is not None
+        snap = poll.snapshot if self._delayed(poll) else None
         state = (self.run_id, self.meter.bound, self.meter.writes, known,
-                 tuple(ref) if known else None, self.quantisation)
+                 tuple(ref) if known else None, self.quantisation,
+                 None if snap is None else poll.step)       # a delay: every poll
         if not force and state == self._window_sent:
             return
         self._window_sent = state
@@ -487,6 +512,11 @@ class DriverNode(Node):
         msg.reference_known = bool(known)
         msg.reference = [float(ref[0]), float(ref[1])] if known else [math.nan, math.nan]
         msg.quantisation = [float(v) for v in self.quantisation]
+        msg.command_known = snap is not None
+        nan2 = [math.nan, math.nan]
+        msg.command_x = nan2 if snap is None else [float(v) for v in snap.command_x]
+        msg.command_reference = nan2 if snap is None else \
+            [float(v) for v in snap.command_reference]
         self._pub_window.publish(msg)
 
 

@@ -6,7 +6,11 @@ read **first**, so that its ``Step`` is at or before the step of the 701 state),
 one setpoint as one FC16 request followed by a read-back (704, then 64900: the read-back's
 ``Step`` is at or after the control period the write took effect in, a write being in force
 from the next control period). From the poll's step to the read-back's: the write window
-the driver measures (:class:`WriteResult.readback_step`, docs/device.md). Each successful
+the driver measures (:class:`WriteResult.readback_step`, docs/device.md). With
+``snapshot=True`` (a device file's ``snapshot: model_64900``) the same read of the vendor
+model is the poll's snapshot (:func:`inv_sunspec.der.read_snapshot`: the state, V_G and the
+command in force of its ``Step``, one consistent read), and the poll's P, Q and V_G are the
+snapshot's; a device without it fails every poll, naming what is missing. Each successful
 (re)connection starts a new **session** (:attr:`DeviceLink.session`): the driver publishes it
 as the measurement's ``run_id``, so a certificate computed before a reconnect names another
 run and is refused (no write after a reconnect without a fresh proof).
@@ -26,7 +30,8 @@ from dataclasses import dataclass
 
 from inv_sunspec.client import DeviceException, LinkError, SunSpecClient
 from inv_sunspec.codec import ModelValues
-from inv_sunspec.der import Reading, autonomy_refusals, read_measurement, read_setpoint, setpoint_raw
+from inv_sunspec.der import (Reading, Snapshot, autonomy_refusals, read_measurement,
+                             read_setpoint, read_snapshot, setpoint_raw)
 from inv_sunspec.models import VENDOR_MODEL_ID, SunSpecError
 
 __all__ = ['DeviceLink', 'Poll', 'WriteResult', 'APPLIED', 'REFUSED', 'WRITE_FAILED',
@@ -41,7 +46,8 @@ class Poll:
     """One poll: the reading, the poll's wall time (s, ``time.time``), its latency (s), the
     device step (vendor model, read before 701: at or before the step of the reading; None
     without it), the 704 setpoint the device holds, the session and the poll's start on
-    ``time.monotonic`` (s)."""
+    ``time.monotonic`` (s); the snapshot (None: not asked for), whose state and V_G are then
+    the reading's P, Q and V_G."""
 
     reading: Reading
     time: float
@@ -50,6 +56,7 @@ class Poll:
     setpoint: tuple
     session: int
     mono: float = 0.0
+    snapshot: Snapshot | None = None
 
 
 @dataclass(frozen=True)
@@ -65,7 +72,9 @@ class WriteResult:
 
 class DeviceLink:
     def __init__(self, host: str, port: int, unit_id: int = 1, *, timeout: float = 0.5,
-                 backoff_min: float = 0.1, backoff_max: float = 5.0) -> None:
+                 backoff_min: float = 0.1, backoff_max: float = 5.0,
+                 snapshot: bool = False) -> None:
+        self.snapshot = bool(snapshot)
         self.client = SunSpecClient(host, port, unit_id, timeout=timeout)
         self.backoff_min, self.backoff_max = float(backoff_min), float(backoff_max)
         self.backoff = self.backoff_min
@@ -122,10 +131,14 @@ class DeviceLink:
         t = time.time()
         t0 = time.perf_counter()
         mono = time.monotonic()
+        if self.snapshot and not self.has_vendor:
+            raise SunSpecError(f'the device file declares snapshot: model_{VENDOR_MODEL_ID}, '
+                               f'the device has no model {VENDOR_MODEL_ID}')
         try:
-            step = None
+            step = vendor = None
             if self.has_vendor:
-                step = int(self.client.read_model(VENDOR_MODEL_ID).raw('Step'))
+                vendor = self.client.read_model(VENDOR_MODEL_ID)
+                step = int(vendor.raw('Step'))
             m701 = self.client.read_model(701)
             self.m704 = self.client.read_model(704)
         except (LinkError, DeviceException) as exc:
@@ -133,7 +146,13 @@ class DeviceLink:
             raise
         latency = time.perf_counter() - t0
         reading = read_measurement(m701)
-        return Poll(reading, t, latency, step, read_setpoint(self.m704), self.session, mono)
+        snap = None
+        if self.snapshot:
+            snap = read_snapshot(vendor)
+            reading = Reading(p=snap.x[0], q=snap.x[1], vg=snap.vg,
+                              v_rms=snap.vg / math.sqrt(2.0), hz=reading.hz)
+        return Poll(reading, t, latency, step, read_setpoint(self.m704), self.session, mono,
+                    snap)
 
     # --- writing ----------------------------------------------------------------------------
     def quantised(self, p: float, q: float) -> tuple[float, float]:

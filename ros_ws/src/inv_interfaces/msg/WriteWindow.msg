@@ -13,3 +13,9 @@ uint32 writes               # writes measured in this session
 bool reference_known        # false: 704 holds no setpoint (disabled), the reference is the device's own
 float64[2] reference        # the setpoint 704 holds at the latest poll [P W, Q var] (NaN: not known)
 float64[2] quantisation     # half register steps of W and Var: the measurement error of P, Q
+bool command_known          # under a computation delay (device file delay 1, snapshot): the command
+                            # in force at the poll's step was computed from command_x under
+                            # command_reference (the device's snapshot of that step, one read; the
+                            # measurement of that step is its state); false: NaN, no delay
+float64[2] command_x        # the measured state the command in force was computed from [P W, Q var]
+float64[2] command_reference  # the reference it was computed with [P W, Q var]

@@ -12,6 +12,11 @@ Conventions (docs/device.md):
   active-power reference; ``VarSetEna = 1`` with ``VarSetMod = VARS`` makes
   ``VarSet * 10^VarSet_SF`` the reactive one. The values are integers: the setpoint the
   device runs is the **quantised** value (:func:`setpoint_raw` returns it: certify that one).
+* **Snapshot** (vendor model 64900, the simulated device: :func:`read_snapshot`). One read
+  of the model is one control step: ``Step``, the state ``SnW``, ``SnVar`` and ``SnV``
+  (LNV, RMS) of that step, and where the command in force over it came from: the measured
+  ``CmdW``, ``CmdVar`` and the reference ``CmdWRef``, ``CmdVarRef`` the law computed it with
+  (one period before under a computation delay). What a delayed write window starts from.
 * **Autonomy.** Reversion timers (``*Rvrt*``) and ramps (``WRmp``, ``VarRmp``) would move
   the setpoint behind the certificate's back: :func:`autonomy_refusals` names every one that
   is enabled.
@@ -28,7 +33,7 @@ from dataclasses import dataclass
 from inv_sunspec.codec import ModelValues, quantise, scaled
 from inv_sunspec.models import SunSpecError
 
-__all__ = ['Reading', 'read_measurement', 'rms_to_amplitude', 'amplitude_to_rms',
+__all__ = ['Reading', 'read_measurement', 'Snapshot', 'read_snapshot', 'SNAPSHOT_POINTS', 'rms_to_amplitude', 'amplitude_to_rms',
            'setpoint_raw', 'read_setpoint', 'autonomy_refusals', 'SETPOINT_POINTS',
            'WATTS', 'VARS', 'ENABLED', 'DISABLED']
 
@@ -75,6 +80,45 @@ def read_measurement(m701: ModelValues) -> Reading:
     if not v_rms > 0.0:
         raise SunSpecError(f'model 701 voltage {v_rms:g} V is not positive')
     return Reading(p=p, q=q, vg=rms_to_amplitude(v_rms), v_rms=v_rms, hz=m701.value('Hz'))
+
+
+#: The points of one snapshot in vendor model 64900 (scale factors ``Sn_SF``, ``SnV_SF``).
+SNAPSHOT_POINTS = ('Step', 'SnW', 'SnVar', 'SnV', 'CmdW', 'CmdVar', 'CmdWRef', 'CmdVarRef')
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """One control step of a device's loop, read at once: the step, the state [P W, Q var],
+    V_G (amplitude, V), the measured state and the reference the command in force over the
+    step was computed from, and the half register steps of the powers (W, var: the
+    quantisation of the five power pairs) and of V_G (V, amplitude)."""
+
+    step: int
+    x: tuple
+    vg: float
+    command_x: tuple
+    command_reference: tuple
+    quantisation: tuple
+    vg_quantisation: float
+
+
+def read_snapshot(m64900: ModelValues) -> Snapshot:
+    """The snapshot of vendor model 64900 (SunSpecError naming a point that is absent or not
+    implemented, or a voltage that is not positive)."""
+    if m64900.model.model_id != 64900:
+        raise SunSpecError(f'a snapshot is read from vendor model 64900, not model '
+                           f'{m64900.model.model_id}')
+    vals = {name: m64900.required(name) for name in SNAPSHOT_POINTS}
+    sf, sfv = m64900.sf('SnW'), m64900.sf('SnV')
+    v_rms = vals['SnV']
+    if not v_rms > 0.0:
+        raise SunSpecError(f'model 64900 SnV = {v_rms:g} V is not positive')
+    half = 0.5 * 10.0 ** sf
+    return Snapshot(step=int(m64900.raw('Step')), x=(vals['SnW'], vals['SnVar']),
+                    vg=rms_to_amplitude(v_rms), command_x=(vals['CmdW'], vals['CmdVar']),
+                    command_reference=(vals['CmdWRef'], vals['CmdVarRef']),
+                    quantisation=(half, half),
+                    vg_quantisation=rms_to_amplitude(0.5 * 10.0 ** sfv))
 
 
 def setpoint_raw(m704: ModelValues, p: float, q: float) -> tuple[dict, float, float]:

@@ -11,6 +11,12 @@ SunSpec has no model for the inner loop, so a YAML file states it (docs/device.m
     delay: 0                   # computation delay, periods (0: command of k acts over k; 1: k+1)
     write_delay: 0             # a 704 write takes effect this many periods after the next
                                # control period (0: from the next one, as the simulated device)
+    grid: {rate: 100.0, measurement_error: 0.0}   # V_G envelope: |dV_G/dt| <= rate (V/s),
+                               # the device's V_G reading within measurement_error (V); needed
+                               # with delay 1 (default: none, V_G anywhere in its bounds)
+    snapshot: model_64900      # the device exposes its state and the command in force in one
+                               # read (vendor model 64900, the simulated device); needed with
+                               # delay 1 (default: none)
 
 A certificate holds only for the loop the file describes. :func:`load_device_file` refuses
 anything else with :class:`DeviceFileError` (one line naming the key); never any other error.
@@ -18,6 +24,7 @@ anything else with :class:`DeviceFileError` (one line naming the key); never any
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 
@@ -27,11 +34,14 @@ from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 from inv_core.yamlfile import read_yaml
 
 __all__ = ['DeviceFile', 'DeviceFileError', 'load_device_file', 'device_file_from', 'LOOPS',
-           'DEVICE_FILE_KEYS']
+           'DEVICE_FILE_KEYS', 'SNAPSHOTS']
 
 #: The loops a device file can describe.
 LOOPS = ('paper',)
-DEVICE_FILE_KEYS = ('loop', 'plant', 'uncertainty', 'gain', 'ts', 'delay', 'write_delay')
+DEVICE_FILE_KEYS = ('loop', 'plant', 'uncertainty', 'gain', 'ts', 'delay', 'write_delay',
+                    'grid', 'snapshot')
+#: Where a device exposes a snapshot of its loop (state and the command in force, one read).
+SNAPSHOTS = ('model_64900',)
 
 
 class DeviceFileError(ValueError):
@@ -41,7 +51,10 @@ class DeviceFileError(ValueError):
 @dataclass(frozen=True)
 class DeviceFile:
     """The inner loop of a device: nominal plant, its uncertainty, gain, period, delay, and
-    when a 704 write takes effect (``write_delay`` periods after the next control period)."""
+    when a 704 write takes effect (``write_delay`` periods after the next control period);
+    the V_G envelope at its terminals (``grid_rate`` V/s, inf: none; ``grid_error`` V) and
+    where it exposes a snapshot of its loop (``snapshot``: one of :data:`SNAPSHOTS`, or
+    None)."""
 
     plant: PlantParams = field(default_factory=PlantParams)
     r_rel: float = 0.0
@@ -51,6 +64,9 @@ class DeviceFile:
     delay: int = 0
     loop: str = 'paper'
     write_delay: int = 0
+    grid_rate: float = math.inf
+    grid_error: float = 0.0
+    snapshot: str | None = None
 
     def box(self):
         """The plant box ``((r_lo, r_hi), (l_lo, l_hi), None)`` (ohm, H) the relative
@@ -67,7 +83,10 @@ class DeviceFile:
         return {'loop': self.loop, 'plant': self.plant.as_dict(),
                 'uncertainty': {'r': self.r_rel, 'l': self.l_rel},
                 'gain': [[k[0], k[1]], [k[2], k[3]]], 'ts': self.ts, 'delay': self.delay,
-                'write_delay': self.write_delay}
+                'write_delay': self.write_delay,
+                **({'grid': {'rate': self.grid_rate, 'measurement_error': self.grid_error}}
+                   if math.isfinite(self.grid_rate) else {}),
+                **({'snapshot': self.snapshot} if self.snapshot else {})}
 
 
 def device_file_from(data) -> DeviceFile:
@@ -108,8 +127,26 @@ def device_file_from(data) -> DeviceFile:
     if isinstance(wd, bool) or not isinstance(wd, int) or not 0 <= wd <= 100_000:
         raise DeviceFileError(f'write_delay: an integer number of control periods in [0, '
                               f'100000], got {wd!r}')
+    grid = data.get('grid')
+    rate, err = math.inf, 0.0
+    if grid is not None:
+        if not isinstance(grid, dict) or set(grid) - {'rate', 'measurement_error'} \
+                or 'rate' not in grid:
+            raise DeviceFileError('grid: a mapping with rate (V/s) and optionally '
+                                  'measurement_error (V)')
+        try:
+            rate = real('grid.rate', grid['rate'], unit='V/s', lo=0.0, hi=1e6)
+            err = real('grid.measurement_error', grid.get('measurement_error', 0.0), unit='V',
+                       lo=0.0, hi=1e3)
+        except (TypeError, ValueError) as exc:
+            raise DeviceFileError(str(exc)) from None
+    snap = data.get('snapshot')
+    if snap is not None and snap not in SNAPSHOTS:
+        raise DeviceFileError(f'snapshot: {snap!r} is not one of {SNAPSHOTS} (where the device '
+                              'exposes its state and the command in force in one read)')
     return DeviceFile(plant=plant, r_rel=r_rel, l_rel=l_rel, gain=gain, ts=ts, delay=int(delay),
-                      loop=loop, write_delay=wd)
+                      loop=loop, write_delay=wd, grid_rate=float(rate), grid_error=float(err),
+                      snapshot=snap)
 
 
 def load_device_file(path) -> DeviceFile:
