@@ -171,10 +171,25 @@ def test_the_admission_core_certifies_over_the_driver_s_window():
 
 
 def test_the_admission_core_refuses_a_delay_over_a_window_with_the_reason():
+    """Without the command in force (the window's ``command``, not passed to the certificate
+    by the admission core yet) a delay over a window is refused with the reason."""
     adm = _admission(delay=1, grid_rate=100.0)
     adm.on_write_window(7, 50, (400.0, -100.0), Q)
     out = adm.request(800.0, -200.0, now_s=0.0)
-    assert out.refused and 'write window under a computation delay is not proved' in out.error, out
+    assert out.refused and 'the command in flight does too' in out.error, out
+
+
+def test_a_window_under_a_delay_carries_the_command_in_force_checked():
+    from inv_admission.device_window import DeviceWindow
+    dw = DeviceWindow.of(7, 50, None, Q, command=((390.0, -97.0), (400.0, -100.0)), step=12)
+    assert dw.step == 12 and dw.command.x == (390.0, -97.0)
+    assert dw.command.reference == (400.0, -100.0) and dw.command.quantisation == Q
+    assert DeviceWindow.of(7, 50, None, Q).command is None
+    for bad in (((1.0,), (2.0, 3.0)), ((1.0, float('nan')), (2.0, 3.0)), 'x', 5):
+        with pytest.raises(ValueError):
+            DeviceWindow.of(7, 50, None, Q, command=bad, step=12)
+    with pytest.raises(ValueError, match='command step'):
+        DeviceWindow.of(7, 50, None, Q, command=((1.0, 2.0), (3.0, 4.0)), step=-1)
 
 
 def test_the_admission_core_certifies_a_plant_box_over_the_window():

@@ -158,6 +158,50 @@ def test_device_file():
     for bad, what in (({'delay': 2}, 'delay'), ({'loop': 'pi'}, 'loop'), ({'x': 1}, 'unknown'),
                       ({'plant': {'r': -1}}, 'PlantParams.r'), ({'plant': {'q': 1}}, 'plant'),
                       ({'uncertainty': {'r': 0.9}}, 'uncertainty.r'), ({'gain': [1, 2]}, 'gain'),
-                      ({'write_delay': -1}, 'write_delay'), ({'write_delay': 1.5}, 'write_delay')):
+                      ({'write_delay': -1}, 'write_delay'), ({'write_delay': 1.5}, 'write_delay'),
+                      ({'grid': {'rate': -1.0}}, 'grid.rate'), ({'grid': 100.0}, 'grid'),
+                      ({'grid': {'measurement_error': 0.1}}, 'grid'),
+                      ({'grid': {'rate': 1.0, 'x': 1}}, 'grid'), ({'snapshot': 'x'}, 'snapshot')):
         with pytest.raises(DeviceFileError, match=what):
             device_file_from(bad)
+
+
+def test_device_file_of_a_delayed_device():
+    import math
+    d = device_file_from({'delay': 1, 'grid': {'rate': 20.0, 'measurement_error': 0.01},
+                          'snapshot': 'model_64900'})
+    assert (d.delay, d.grid_rate, d.grid_error, d.snapshot) == (1, 20.0, 0.01, 'model_64900')
+    assert device_file_from(d.as_dict()) == d
+    plain = device_file_from({})
+    assert math.isinf(plain.grid_rate) and plain.snapshot is None
+    assert 'grid' not in plain.as_dict() and 'snapshot' not in plain.as_dict()
+
+
+def test_the_snapshot_points_decode_with_their_scale_factors():
+    """Vendor model 64900's snapshot (state, V_G, where the command in force came from),
+    encoded as the simulated device encodes it, decodes to its values within half a register
+    step; a point not implemented is a refusal naming it."""
+    from inv_device.config import config_from
+    from inv_device.loop import DeviceLoop
+    from inv_device.registers import RegisterBank
+    from inv_sunspec.der import read_snapshot
+    from inv_sunspec.models import VENDOR_MODEL_ID, SunSpecError
+    cfg = config_from({'device': {'delay': 1}, 'x0': [100.0, -20.0], 'vg': 108.0})
+    loop, bank = DeviceLoop(cfg), RegisterBank(cfg)
+    loop.set_reference(400.0, -100.0)
+    for _ in range(5):
+        s = loop.step()
+    bank.refresh(s, 0)
+    snap = read_snapshot(bank.model_values(VENDOR_MODEL_ID))
+    assert snap.step == 5 and snap.quantisation == pytest.approx((0.005, 0.005))
+    assert snap.x == pytest.approx((s.p, s.q), abs=0.005)
+    assert snap.vg == pytest.approx(108.0, abs=snap.vg_quantisation)
+    assert snap.command_x == pytest.approx((s.cmd_p, s.cmd_q), abs=0.005)
+    assert snap.command_reference == (400.0, -100.0)
+    # the command in force over step 5 came from step 4's state under the reference then
+    assert loop.truth.p[4] == pytest.approx(s.cmd_p) and loop.truth.q[4] == pytest.approx(s.cmd_q)
+    bank.set_point(VENDOR_MODEL_ID, 'CmdW', None)
+    with pytest.raises(SunSpecError, match='CmdW'):
+        read_snapshot(bank.model_values(VENDOR_MODEL_ID))
+    with pytest.raises(SunSpecError, match='64900'):
+        read_snapshot(bank.model_values(701))
