@@ -90,6 +90,7 @@ from inv_certificate.records import Certificate
 from inv_certificate.uncertainty import PlantUncertainty
 
 __all__ = ['WindowBox', 'CommandInForce', 'window_box', 'certify_window', 'model_refusal',
+           'window_envelope',
            'MAX_WINDOW', 'MAX_DELAYED_WINDOW', 'BOX_SLACK']
 
 #: Longest window (control periods) a certificate is grown over.
@@ -366,6 +367,19 @@ def _plant_box_window(params, xm, ref, gain, ts, w, qz, unc) -> WindowBox:
     return WindowBox(w, xm, ref, qz, (float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1])))
 
 
+def window_envelope(envelope, steps: int, delay: int = 0):
+    """The envelope a window's certificate is proved under: ``envelope`` (its step 0 at the
+    measurement) taken ``steps`` later, ``2`` for a one-step window under a delay from a
+    measurement at the window's start (the sample before a switch at k may be k - 1, one step
+    from the measurement; module docstring). None stays None."""
+    if envelope is None:
+        return None
+    shift = int(steps)
+    if delay and shift == 1 and envelope.steps_since_measurement == 0:
+        shift = 2
+    return _envelope.shifted(envelope, shift)
+
+
 def model_refusal(params: PlantParams, gain, *, ts: float = 1e-3, uncertainty=None,
                   delay: int = 0, envelope=None) -> str | None:
     """None if a write window can be certified for this plant model, else why not: a
@@ -435,10 +449,7 @@ def certify_window(params: PlantParams, x_ref, x, reference, gain, *, ts: float 
         raise CertificateError(why)
     box = window_box(params, x, reference, gain, ts=ts, steps=steps, quantisation=quantisation,
                      uncertainty=uncertainty, delay=delay, command=command, envelope=envelope)
-    shift = box.steps
-    if delay and box.steps == 1 and envelope.steps_since_measurement == 0:
-        shift = 2           # the sample before a switch at k + 1 is k, before one at k is k - 1
-    env = _envelope.shifted(envelope, shift) if envelope is not None else None
+    env = window_envelope(envelope, box.steps, delay)
     kw = {'delay': 1} if delay else {}
     cert = certify(params, x_ref, box.center, gain, ts=ts, mode=mode, envelope=env,
                    x0_box=box.half_widths, margin=margin, uncertainty=uncertainty, **kw)
