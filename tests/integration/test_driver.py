@@ -532,3 +532,51 @@ def test_a_device_whose_writes_take_effect_later_has_a_wider_window(rig_factory,
     assert 25 <= k_apply - a.applied_step <= span, (
         f'the device applied {k_apply - a.applied_step} periods after the poll, the measured '
         f'span is {span} (with the write delay of 25)')
+
+
+def test_a_delay_device_moving_switches_inside_the_box_it_was_proved_from(rig_factory,
+                                                                         tmp_path):
+    """Under a delay, two setpoints back to back on a slower loop: the second is re-verified
+    from a snapshot of the device still moving toward the first; the device's true state and
+    the state its command in force holds at the switch (its truth) lie in the proved box, and
+    its truth has no violation."""
+    import numpy as np
+    from inv_core import feedforward_offset
+    from inv_sunspec.device_file import load_device_file
+    slow = tuple(0.3 * k for k in DEFAULT_GAIN)
+    f = tmp_path / 'device.yaml'
+    f.write_text(DELAY_FILE + f'gain: [[{slow[0]!r}, {slow[1]!r}], [{slow[2]!r}, {slow[3]!r}]]\n')
+    dev = load_device_file(f)
+    r = rig_factory(cfg=DeviceConfig(device=dev), device_file=f)
+    env = (20.0, 0.01 + 0.5 * 1e-4 * 2 ** 0.5)
+    # small steps: the box holds the state and the state the command in force holds (a
+    # period behind), so its size is of the order of the step still under way
+    pairs = (((100.0, -25.0), (200.0, -50.0)), ((150.0, -40.0), (250.0, -60.0)))
+    for attempt in range(3):
+        base = len(r.dev.loop.applied)
+        a_ref, b_ref = pairs[attempt % 2]
+        r.send(*a_ref, f'first-{attempt}', gain=slow, delay=env)
+        r.send(*b_ref, f'second-{attempt}', gain=slow, delay=env)
+        a, b = r.ack(f'first-{attempt}'), r.ack(f'second-{attempt}')
+        assert a.accepted, a.reason
+        assert b.accepted, b.reason
+        assert len(r.dev.loop.applied) == base + 2
+        k_b = r.dev.loop.applied[-1][0]
+        t = r.dev.loop.truth
+        moved = max(abs(t.p[k_b] - a_ref[0]), abs(t.q[k_b] - a_ref[1]))
+        if moved > 2.0:
+            break
+    assert moved > 2.0, (f'the second setpoint found the device at rest in 3 attempts '
+                         f'({moved:.3g} W / var from the first reference)')
+    c = b.certificate
+    assert c.has_window and c.delay == 1
+    wff = feedforward_offset(dev.plant, np.eye(2)).T
+    ref = np.array([t.p_ref[k_b - 1], t.q_ref[k_b - 1]])
+    w_held = wff @ ref - np.asarray(slow).reshape(2, 2) @ (
+        np.array([t.p[k_b - 1], t.q[k_b - 1]]) - ref)
+    held = np.linalg.solve(wff, w_held)
+    for what, pt in (('state', (t.p[k_b], t.q[k_b])), ('held state', tuple(held))):
+        assert all(abs(pt[i] - c.x0[i]) <= c.x0_box[i] for i in (0, 1)), (
+            f'the device switched with its {what} at {pt}, outside the proved box '
+            f'{list(c.x0)} +- {list(c.x0_box)}')
+    assert r.dev.loop.violation_count == 0, 'a violation in the device\'s truth'

@@ -443,10 +443,14 @@ def certify_window(params: PlantParams, x_ref, x, reference, gain, *, ts: float 
         raise CertificateError('a write window with per-step sensor noise in the device\'s '
                                'loop is not proved in this version (the device file '
                                'describes a loop with exact measurements inside); refused')
-    why = model_refusal(params, gain, ts=ts, uncertainty=uncertainty, delay=delay,
-                        envelope=envelope)
-    if why:
-        raise CertificateError(why)
+    if delay and (uncertainty is not None or not isinstance(envelope, _envelope.GridEnvelope)
+                  or envelope.is_box):
+        # certify's reason (a probe certificate: only where it refuses; otherwise the
+        # certificate below says what certify says)
+        raise CertificateError(model_refusal(params, gain, ts=ts, uncertainty=uncertainty,
+                                             delay=delay, envelope=envelope)
+                               or 'a write window under this delay model is not proved; '
+                               'refused')
     box = window_box(params, x, reference, gain, ts=ts, steps=steps, quantisation=quantisation,
                      uncertainty=uncertainty, delay=delay, command=command, envelope=envelope)
     env = window_envelope(envelope, box.steps, delay)
