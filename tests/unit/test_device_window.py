@@ -129,6 +129,36 @@ def test_a_device_file_delay_is_refused_with_the_reason_of_certify():
     assert 'delay=1' in reason, reason
 
 
+def test_the_driver_re_proves_a_delay_from_the_snapshot_s_command_in_force():
+    """Under a delay with a snapshot and an envelope: the delayed window certificate from the
+    command in force (the same as certify_window's); without the snapshot refused with the
+    reason; a certificate of the undelayed loop refused (another plant model)."""
+    from inv_certificate.envelope import GridEnvelope
+    from inv_certificate.window import CommandInForce
+    q = (0.005, 0.005)
+    rv = _verifier(delay=1, grid_rate=20.0, grid_measurement_error=0.01, snapshot=True)
+    assert rv.refusal is None, rv.refusal
+    x, cmd = (380.0, -95.0), ((375.0, -93.0), (400.0, -100.0))
+    ok, reason, cert = rv.verify(_order(800.0, -200.0, delay=1), run_id=1, step=10, x=x,
+                                 vg=110.0, reference=(400.0, -100.0), window=40,
+                                 quantisation=q, command=cmd)
+    assert ok, reason
+    assert cert.delay == 1 and cert.window == (50, x, (400.0, -100.0), q)
+    want = certify_window(P, (800.0, -200.0), x, (400.0, -100.0), K, ts=TS, steps=50,
+                          quantisation=q, delay=1, command=CommandInForce(*cmd, q),
+                          envelope=GridEnvelope(110.0, 20.0, 0, 0.01))
+    assert (cert.x0, cert.x0_box, cert.margin_lower) == (want.x0, want.x0_box, want.margin_lower)
+    ok, reason, _ = rv.verify(_order(800.0, -200.0, delay=1), run_id=1, step=10, x=x,
+                              vg=110.0, reference=None, window=40, quantisation=q)
+    assert not ok and 'the command in flight does too' in reason, reason
+    ok, reason, _ = rv.verify(_order(800.0, -200.0), run_id=1, step=10, x=x, vg=110.0,
+                              reference=(400.0, -100.0), window=40, quantisation=q,
+                              command=cmd)
+    assert not ok and 'another plant model' in reason, reason
+    blind = _verifier(delay=1, grid_rate=20.0)
+    assert 'SunSpec does not expose it' in blind.refusal, blind.refusal
+
+
 def test_the_window_meter_is_the_largest_recent_span_and_counts_breaches():
     from inv_driver.write_window import WindowMeter, wall_span
     m = WindowMeter(20, history=3)
