@@ -105,7 +105,8 @@ class Rig:
             ref = tuple(w.reference) if w.reference_known else None
             cert = certify_window(
                 PlantParams(), (p, q), (m.p, m.q), ref, gain, ts=DEFAULT_TS,
-                steps=2 * w.window_steps, quantisation=tuple(w.quantisation), delay=1,
+                steps=2 * w.window_steps if window == 'published' else int(window),
+                quantisation=tuple(w.quantisation), delay=1,
                 command=CommandInForce(tuple(w.command_x), tuple(w.command_reference),
                                        tuple(w.quantisation)),
                 envelope=GridEnvelope(m.vg, delay[0], 0, delay[1]))
@@ -580,3 +581,30 @@ def test_a_delay_device_moving_switches_inside_the_box_it_was_proved_from(rig_fa
             f'the device switched with its {what} at {pt}, outside the proved box '
             f'{list(c.x0)} +- {list(c.x0_box)}')
     assert r.dev.loop.violation_count == 0, 'a violation in the device\'s truth'
+
+
+def test_a_delay_device_with_a_write_not_in_force_yet_is_refused(rig_factory, tmp_path):
+    """Under a delay, a write that takes effect 150 periods later (the file's write_delay):
+    a second setpoint re-verified while the first is not in force yet (704 holds it, the
+    snapshot's command was computed under the reference before) is refused, not proved
+    under the wrong reference."""
+    from inv_sunspec.device_file import load_device_file
+    f = tmp_path / 'device.yaml'
+    f.write_text(DELAY_FILE + 'write_delay: 150\n')
+    r = rig_factory(cfg=DeviceConfig(device=load_device_file(f)), device_file=f)
+    env = (20.0, 0.01 + 0.5 * 1e-4 * 2 ** 0.5)
+    pairs = (((100.0, -25.0), (150.0, -40.0)), ((50.0, -10.0), (120.0, -30.0)))
+    for attempt in range(3):        # the second poll comes within 150 periods of the first
+        a_ref, b_ref = pairs[attempt % 2]
+        r.send(*a_ref, f'first-{attempt}', delay=env, window=300)
+        r.send(*b_ref, f'second-{attempt}', delay=env, window=300)
+        a, b = r.ack(f'first-{attempt}'), r.ack(f'second-{attempt}')
+        assert a.accepted, a.reason
+        if not b.accepted:
+            break
+        # a loaded machine: the second poll came after the first took effect (then proved
+        # under the reference in force); the next attempt after this one has landed
+        assert wait_until(lambda: len(r.dev.loop.applied) >= 2 * (attempt + 1), timeout=30)
+    assert not b.accepted and 'a write not in force yet' in b.reason, b.reason
+    assert r.registers() == a_ref, 'the refused setpoint reached the device'
+    assert r.dev.loop.violation_count == 0

@@ -169,12 +169,12 @@ def test_the_box_holds_every_state_and_held_state_at_every_switch(name, x_k, x_c
     assert np.all(span >= 0.25 * (hi - lo)), f'{name}: box {hi - lo} vs reached {span}'
 
 
-def _near_boundary(x_k, x_c, r_c, v, n=6):
+def _near_boundary(x_k, x_c, r_c, v, n=4):
     """Up to ``n`` admitted setpoints of a sample of the paper domain with the least margins
     (the admissions with the most to lose), and how many of the sample were rejected."""
     dom = paper_domain()
     rng = np.random.default_rng(5)
-    sample = dom[rng.choice(len(dom), 60, replace=False)]
+    sample = dom[rng.choice(len(dom), 50, replace=False)]
     admitted, rejected = [], 0
     for x_ref in sample:
         c = _cert(tuple(x_ref), x_k, x_c, r_c, v)

@@ -8,7 +8,9 @@ Reads: 701 and 64900 are encoded from the loop's latest step when read; the rest
 register image. 64900's snapshot points (``SnW``, ``SnVar``, ``SnV``: the state and V_G of
 step ``Step``; ``CmdW``, ``CmdVar``, ``CmdWRef``, ``CmdVarRef``: the measured state and the
 reference the command in force over that step was computed from) are written with ``Step``
-under the step lock, so one read of the model is one consistent snapshot. Writes (function codes 6 and 16) are accepted only inside model 704 and only
+under the step lock, so one read of the model is one consistent snapshot.
+
+Writes (function codes 6 and 16) are accepted only inside model 704 and only
 for the setpoint points (``WSetEna``, ``WSetMod``, ``WSet``, ``VarSetEna``, ``VarSetMod``,
 ``VarSet``): any other register in the written span must keep its value (a span rewriting what
 it read is fine), so reversion timers and ramps stay disabled / not implemented. A setpoint is

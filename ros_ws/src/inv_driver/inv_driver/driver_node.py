@@ -14,11 +14,7 @@ queued to the I/O thread which refuses, with the reason, when the link is down, 
 read-only, the order is a plan (a plan needs exact switch steps), the device file describes a
 loop the window certificate does not prove (a delay without a snapshot of the command in force
 or without a finite-rate grid envelope, a delay with R, L uncertainty), or the latest poll is
-older than ``window`` s. Under a computation delay (device file ``delay: 1``, ``snapshot:
-model_64900``, ``grid: {rate: ...}``) each poll is the device's snapshot (vendor model 64900:
-state, V_G and the command in force of one step, one read): the measurement published is its
-state, the window certificate starts from it and the command in force, and ``write_window``
-carries the command (published at every poll). Otherwise it quantises the setpoint as the registers will hold it and
+older than ``window`` s. Otherwise it quantises the setpoint as the registers will hold it and
 re-verifies **that** value over the **write window** (:mod:`inv_driver.write_window`: the
 device applies a write at a control period within W of the poll's step; W the largest of
 ``window_min`` and the recent writes' measured spans): from the box of every state the device
@@ -36,6 +32,12 @@ window is said so and counted, WARN on ``/diagnostics``), refused (why) or write
 Nothing reaches the device that was not signed and re-verified. The measured window and the
 reference the device holds are published on ``write_window`` (TRANSIENT_LOCAL, at every
 change and 1 Hz) for the admission node, and on ``/diagnostics``.
+
+Under a computation delay (device file ``delay: 1``, ``snapshot: model_64900``, ``grid:
+{rate: ...}``) each poll is the device's snapshot (vendor model 64900: state, V_G and the
+command in force of one step, one read): the measurement published is its state, the window
+certificate starts from it and the command in force (the reference the command used when 704
+holds none: no rest needed), and ``write_window`` carries the command (at every poll).
 """
 
 from __future__ import annotations
@@ -318,6 +320,13 @@ class DriverNode(Node):
         reference, the box widened by ``rest_tolerance``."""
         ref = poll.setpoint
         if ref[0] is not None and ref[1] is not None:
+            if self._delayed(poll):
+                got = poll.snapshot.command_reference
+                if any(abs(a - b) > 2.0 * q for a, b, q in zip(got, ref, self.quantisation)):
+                    return None, None, (
+                        f'704 holds [{ref[0]:g}, {ref[1]:g}], the command in force was computed '
+                        f'under [{got[0]:g}, {got[1]:g}] (a write not in force yet): the '
+                        'reference until the switch is not known: retry')
             return (float(ref[0]), float(ref[1])), self.quantisation, None
         if self._delayed(poll):
             # the snapshot says the reference the command in force was computed with: the

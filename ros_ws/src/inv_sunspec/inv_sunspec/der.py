@@ -33,7 +33,8 @@ from dataclasses import dataclass
 from inv_sunspec.codec import ModelValues, quantise, scaled
 from inv_sunspec.models import SunSpecError
 
-__all__ = ['Reading', 'read_measurement', 'Snapshot', 'read_snapshot', 'SNAPSHOT_POINTS', 'rms_to_amplitude', 'amplitude_to_rms',
+__all__ = ['Reading', 'read_measurement', 'Snapshot', 'read_snapshot', 'SNAPSHOT_POINTS',
+           'rms_to_amplitude', 'amplitude_to_rms',
            'setpoint_raw', 'read_setpoint', 'autonomy_refusals', 'SETPOINT_POINTS',
            'WATTS', 'VARS', 'ENABLED', 'DISABLED']
 
