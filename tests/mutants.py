@@ -228,6 +228,21 @@ MUTANTS = (
            "            self._tube_due = None",
            (TUBE_NODE,),
            'admission node: no certified set watched after a setpoint is applied'),
+    # a device with one period of delay: tests/unit/test_window_delay.py
+    Mutant('delayed-window-drops-command', 'inv_certificate', 'inv_certificate/window.py',
+           "    both_lo = np.minimum(z[:, :2] - err[:, :2], z[:, 2:] - err[:, 2:])\n"
+           "    both_hi = np.maximum(z[:, :2] + err[:, :2], z[:, 2:] + err[:, 2:])\n",
+           "    both_lo = z[:, :2] - err[:, :2]\n"
+           "    both_hi = z[:, :2] + err[:, :2]\n",
+           ('tests/unit/test_window_delay.py::test_the_box_holds_every_state_and_held_state_at_'
+            'every_switch',),
+           "delayed write window: the held states of the command in force dropped from the box"),
+    Mutant('delayed-window-drops-vg-changes', 'inv_certificate', 'inv_certificate/window.py',
+           "            err[1:, c] += np.convolve(resp[:w, c], dd)[:w] * (1.0 + 1e-9)\n",
+           "            pass\n",
+           ('tests/unit/test_window_delay.py::test_the_box_holds_every_state_and_held_state_at_'
+            'every_switch',),
+           "delayed write window: the response to the V_G changes within the window dropped"),
 )
 
 

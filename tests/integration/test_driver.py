@@ -30,7 +30,8 @@ from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS  # noqa: E402
 from inv_device.config import DeviceConfig  # noqa: E402
 from inv_device.device_server import DeviceServer  # noqa: E402
 from inv_certificate import PlantUncertainty  # noqa: E402
-from inv_certificate.window import certify_window  # noqa: E402
+from inv_certificate.envelope import GridEnvelope  # noqa: E402
+from inv_certificate.window import CommandInForce, certify_window  # noqa: E402
 from inv_interfaces.msg import Measurement, Setpoint, SetpointAck, WriteWindow  # noqa: E402
 from inv_ros.conversions import certificate_to_msg  # noqa: E402
 from inv_sunspec.client import SunSpecClient  # noqa: E402
@@ -88,12 +89,28 @@ class Rig:
         self.dev.stop()
 
     def send(self, p, q, cid, *, signed=True, run_id=None, admitted=None, segments=(),
-             window='published', gain=DEFAULT_GAIN, uncertainty=None):
+             window='published', gain=DEFAULT_GAIN, uncertainty=None, delay=None):
         """Certify [p, q] as the admission node does against a device (over twice the window
         the driver publishes, from the latest measurement under the reference it publishes;
-        ``window`` None: the exact switch step, a number: that window), sign and publish."""
+        ``window`` None: the exact switch step, a number: that window; ``delay`` a
+        GridEnvelope rate and error: one period of delay from the command in force the window
+        carries, with the measurement of its step), sign and publish."""
         m, w = self.meas[-1], self.windows[-1]
-        if window is None:
+        if delay is not None:
+            assert wait_until(lambda: self.windows[-1].command_known and any(
+                x.step == self.windows[-1].step for x in self.meas[-50:]), timeout=30), \
+                'no write window with the command in force and its measurement'
+            w = self.windows[-1]
+            m = next(x for x in reversed(self.meas) if x.step == w.step)
+            ref = tuple(w.reference) if w.reference_known else None
+            cert = certify_window(
+                PlantParams(), (p, q), (m.p, m.q), ref, gain, ts=DEFAULT_TS,
+                steps=2 * w.window_steps if window == 'published' else int(window),
+                quantisation=tuple(w.quantisation), delay=1,
+                command=CommandInForce(tuple(w.command_x), tuple(w.command_reference),
+                                       tuple(w.quantisation)),
+                envelope=GridEnvelope(m.vg, delay[0], 0, delay[1]))
+        elif window is None:
             cert = certify(PlantParams(), (p, q), (m.p, m.q), gain, ts=DEFAULT_TS,
                            mode='sampled')
         else:
@@ -296,14 +313,61 @@ def test_modbus_exception_on_read_is_an_error_and_a_refusal(rig_factory):
     assert wait_until(lambda: r.driver.link.connected, timeout=30), 'no reconnection'
 
 
-def test_a_loop_the_re_verification_does_not_cover_is_refused(rig_factory, tmp_path):
+@pytest.mark.parametrize('text,words', [
+    ('delay: 1\n', 'needs a bound on the rate of V_G'),
+    ('delay: 1\ngrid: {rate: 100.0}\n', 'SunSpec does not expose it'),
+])
+def test_a_loop_the_re_verification_does_not_cover_is_refused(rig_factory, tmp_path, text,
+                                                               words):
+    """A delay without a grid envelope, or without a snapshot of the command in force (a real
+    device: SunSpec has none), is refused with the reason."""
     f = tmp_path / 'device.yaml'
-    f.write_text('delay: 1\n')
+    f.write_text(text)
     r = rig_factory(device_file=f)
     r.send(400.0, -100.0, 'uncovered')
     a = r.ack('uncovered')
-    assert not a.accepted and 'delay 1' in a.reason, a.reason
+    assert not a.accepted and 'delay 1' in a.reason and words in a.reason, a.reason
     assert r.dev.loop.applied == []
+
+
+DELAY_FILE = 'delay: 1\nsnapshot: model_64900\ngrid: {rate: 20.0, measurement_error: 0.01}\n'
+
+
+def test_a_device_with_a_delay_takes_the_delayed_window_certificate(rig_factory, tmp_path):
+    """A device with one period of computation delay, its V_G moving (a 0.5 V sine at 5 Hz,
+    16 V/s, within the file's 20 V/s): a certificate proved without the delay is refused
+    (another plant model); the delayed window certificate from the snapshot (the state and
+    the command in force of one step) is applied, read back, P, Q reach the target, twice
+    (the second from the reference 704 holds), with no violation in the device's truth."""
+    from inv_sunspec.device_file import load_device_file
+    f = tmp_path / 'device.yaml'
+    f.write_text(DELAY_FILE)
+    cfg = DeviceConfig(device=load_device_file(f), vg_amplitude=0.5, vg_frequency=5.0)
+    r = rig_factory(cfg=cfg, device_file=f)
+    w = r.windows[-1]
+    assert tuple(w.quantisation) == pytest.approx((0.005, 0.005)), 'the snapshot\'s Sn_SF -2'
+    assert wait_until(lambda: r.windows[-1].command_known, timeout=30), \
+        'the write window does not carry the command in force'
+    r.send(400.0, -100.0, 'undelayed')
+    a = r.ack('undelayed')
+    assert not a.accepted and 'another plant model' in a.reason, a.reason
+    assert r.dev.loop.applied == []
+    for i, target in enumerate(((400.0, -100.0), (700.0, -150.0))):
+        cert = r.send(*target, f'delayed-{i}', delay=(20.0, 0.01 + 0.5 * 1e-4 * 2 ** 0.5))
+        assert cert.admitted and cert.delay == 1, cert.reason
+        a = r.ack(f'delayed-{i}')
+        assert a.accepted, a.reason
+        assert a.certificate.delay == 1 and a.certificate.has_window, \
+            'the re-verification is not the delayed window certificate'
+        assert 'one period of delay' in a.certificate.reason, a.certificate.reason
+        assert r.registers() == target, 'the device holds another setpoint'
+        assert wait_until(lambda: abs(r.meas[-1].p - target[0]) < 1.0
+                          and abs(r.meas[-1].q - target[1]) < 1.0, timeout=30), \
+            f'measured P, Q {r.meas[-1].p}, {r.meas[-1].q}'
+    assert len(r.dev.loop.applied) == 2
+    t = r.dev.loop.truth
+    assert max(t.vg) - min(t.vg) > 0.5, 'V_G did not move'
+    assert r.dev.loop.violation_count == 0, 'a violation in the device\'s truth'
 
 
 def test_a_device_with_a_plant_box_takes_only_a_certificate_of_that_box(rig_factory,
@@ -469,3 +533,78 @@ def test_a_device_whose_writes_take_effect_later_has_a_wider_window(rig_factory,
     assert 25 <= k_apply - a.applied_step <= span, (
         f'the device applied {k_apply - a.applied_step} periods after the poll, the measured '
         f'span is {span} (with the write delay of 25)')
+
+
+def test_a_delay_device_moving_switches_inside_the_box_it_was_proved_from(rig_factory,
+                                                                         tmp_path):
+    """Under a delay, two setpoints back to back on a slower loop: the second is re-verified
+    from a snapshot of the device still moving toward the first; the device's true state and
+    the state its command in force holds at the switch (its truth) lie in the proved box, and
+    its truth has no violation."""
+    import numpy as np
+    from inv_core import feedforward_offset
+    from inv_sunspec.device_file import load_device_file
+    slow = tuple(0.3 * k for k in DEFAULT_GAIN)
+    f = tmp_path / 'device.yaml'
+    f.write_text(DELAY_FILE + f'gain: [[{slow[0]!r}, {slow[1]!r}], [{slow[2]!r}, {slow[3]!r}]]\n')
+    dev = load_device_file(f)
+    r = rig_factory(cfg=DeviceConfig(device=dev), device_file=f)
+    env = (20.0, 0.01 + 0.5 * 1e-4 * 2 ** 0.5)
+    # small steps: the box holds the state and the state the command in force holds (a
+    # period behind), so its size is of the order of the step still under way
+    pairs = (((100.0, -25.0), (200.0, -50.0)), ((150.0, -40.0), (250.0, -60.0)))
+    for attempt in range(3):
+        base = len(r.dev.loop.applied)
+        a_ref, b_ref = pairs[attempt % 2]
+        r.send(*a_ref, f'first-{attempt}', gain=slow, delay=env)
+        r.send(*b_ref, f'second-{attempt}', gain=slow, delay=env)
+        a, b = r.ack(f'first-{attempt}'), r.ack(f'second-{attempt}')
+        assert a.accepted, a.reason
+        assert b.accepted, b.reason
+        assert len(r.dev.loop.applied) == base + 2
+        k_b = r.dev.loop.applied[-1][0]
+        t = r.dev.loop.truth
+        moved = max(abs(t.p[k_b] - a_ref[0]), abs(t.q[k_b] - a_ref[1]))
+        if moved > 2.0:
+            break
+    assert moved > 2.0, (f'the second setpoint found the device at rest in 3 attempts '
+                         f'({moved:.3g} W / var from the first reference)')
+    c = b.certificate
+    assert c.has_window and c.delay == 1
+    wff = feedforward_offset(dev.plant, np.eye(2)).T
+    ref = np.array([t.p_ref[k_b - 1], t.q_ref[k_b - 1]])
+    w_held = wff @ ref - np.asarray(slow).reshape(2, 2) @ (
+        np.array([t.p[k_b - 1], t.q[k_b - 1]]) - ref)
+    held = np.linalg.solve(wff, w_held)
+    for what, pt in (('state', (t.p[k_b], t.q[k_b])), ('held state', tuple(held))):
+        assert all(abs(pt[i] - c.x0[i]) <= c.x0_box[i] for i in (0, 1)), (
+            f'the device switched with its {what} at {pt}, outside the proved box '
+            f'{list(c.x0)} +- {list(c.x0_box)}')
+    assert r.dev.loop.violation_count == 0, 'a violation in the device\'s truth'
+
+
+def test_a_delay_device_with_a_write_not_in_force_yet_is_refused(rig_factory, tmp_path):
+    """Under a delay, a write that takes effect 150 periods later (the file's write_delay):
+    a second setpoint re-verified while the first is not in force yet (704 holds it, the
+    snapshot's command was computed under the reference before) is refused, not proved
+    under the wrong reference."""
+    from inv_sunspec.device_file import load_device_file
+    f = tmp_path / 'device.yaml'
+    f.write_text(DELAY_FILE + 'write_delay: 150\n')
+    r = rig_factory(cfg=DeviceConfig(device=load_device_file(f)), device_file=f)
+    env = (20.0, 0.01 + 0.5 * 1e-4 * 2 ** 0.5)
+    pairs = (((100.0, -25.0), (150.0, -40.0)), ((50.0, -10.0), (120.0, -30.0)))
+    for attempt in range(3):        # the second poll comes within 150 periods of the first
+        a_ref, b_ref = pairs[attempt % 2]
+        r.send(*a_ref, f'first-{attempt}', delay=env, window=300)
+        r.send(*b_ref, f'second-{attempt}', delay=env, window=300)
+        a, b = r.ack(f'first-{attempt}'), r.ack(f'second-{attempt}')
+        assert a.accepted, a.reason
+        if not b.accepted:
+            break
+        # a loaded machine: the second poll came after the first took effect (then proved
+        # under the reference in force); the next attempt after this one has landed
+        assert wait_until(lambda: len(r.dev.loop.applied) >= 2 * (attempt + 1), timeout=30)
+    assert not b.accepted and 'a write not in force yet' in b.reason, b.reason
+    assert r.registers() == a_ref, 'the refused setpoint reached the device'
+    assert r.dev.loop.violation_count == 0

@@ -129,6 +129,36 @@ def test_a_device_file_delay_is_refused_with_the_reason_of_certify():
     assert 'delay=1' in reason, reason
 
 
+def test_the_driver_re_proves_a_delay_from_the_snapshot_s_command_in_force():
+    """Under a delay with a snapshot and an envelope: the delayed window certificate from the
+    command in force (the same as certify_window's); without the snapshot refused with the
+    reason; a certificate of the undelayed loop refused (another plant model)."""
+    from inv_certificate.envelope import GridEnvelope
+    from inv_certificate.window import CommandInForce
+    q = (0.005, 0.005)
+    rv = _verifier(delay=1, grid_rate=20.0, grid_measurement_error=0.01, snapshot=True)
+    assert rv.refusal is None, rv.refusal
+    x, cmd = (380.0, -95.0), ((375.0, -93.0), (400.0, -100.0))
+    ok, reason, cert = rv.verify(_order(800.0, -200.0, delay=1), run_id=1, step=10, x=x,
+                                 vg=110.0, reference=(400.0, -100.0), window=40,
+                                 quantisation=q, command=cmd)
+    assert ok, reason
+    assert cert.delay == 1 and cert.window == (50, x, (400.0, -100.0), q)
+    want = certify_window(P, (800.0, -200.0), x, (400.0, -100.0), K, ts=TS, steps=50,
+                          quantisation=q, delay=1, command=CommandInForce(*cmd, q),
+                          envelope=GridEnvelope(110.0, 20.0, 0, 0.01))
+    assert (cert.x0, cert.x0_box, cert.margin_lower) == (want.x0, want.x0_box, want.margin_lower)
+    ok, reason, _ = rv.verify(_order(800.0, -200.0, delay=1), run_id=1, step=10, x=x,
+                              vg=110.0, reference=None, window=40, quantisation=q)
+    assert not ok and 'the command in flight does too' in reason, reason
+    ok, reason, _ = rv.verify(_order(800.0, -200.0), run_id=1, step=10, x=x, vg=110.0,
+                              reference=(400.0, -100.0), window=40, quantisation=q,
+                              command=cmd)
+    assert not ok and 'another plant model' in reason, reason
+    blind = _verifier(delay=1, grid_rate=20.0)
+    assert 'SunSpec does not expose it' in blind.refusal, blind.refusal
+
+
 def test_the_window_meter_is_the_largest_recent_span_and_counts_breaches():
     from inv_driver.write_window import WindowMeter, wall_span
     m = WindowMeter(20, history=3)
@@ -171,10 +201,25 @@ def test_the_admission_core_certifies_over_the_driver_s_window():
 
 
 def test_the_admission_core_refuses_a_delay_over_a_window_with_the_reason():
+    """Without the command in force (the window's ``command``, not passed to the certificate
+    by the admission core yet) a delay over a window is refused with the reason."""
     adm = _admission(delay=1, grid_rate=100.0)
     adm.on_write_window(7, 50, (400.0, -100.0), Q)
     out = adm.request(800.0, -200.0, now_s=0.0)
-    assert out.refused and 'write window under a computation delay is not proved' in out.error, out
+    assert out.refused and 'the command in flight does too' in out.error, out
+
+
+def test_a_window_under_a_delay_carries_the_command_in_force_checked():
+    from inv_admission.device_window import DeviceWindow
+    dw = DeviceWindow.of(7, 50, None, Q, command=((390.0, -97.0), (400.0, -100.0)), step=12)
+    assert dw.step == 12 and dw.command.x == (390.0, -97.0)
+    assert dw.command.reference == (400.0, -100.0) and dw.command.quantisation == Q
+    assert DeviceWindow.of(7, 50, None, Q).command is None
+    for bad in (((1.0,), (2.0, 3.0)), ((1.0, float('nan')), (2.0, 3.0)), 'x', 5):
+        with pytest.raises(ValueError):
+            DeviceWindow.of(7, 50, None, Q, command=bad, step=12)
+    with pytest.raises(ValueError, match='command step'):
+        DeviceWindow.of(7, 50, None, Q, command=((1.0, 2.0), (3.0, 4.0)), step=-1)
 
 
 def test_the_admission_core_certifies_a_plant_box_over_the_window():
