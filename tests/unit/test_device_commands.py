@@ -42,3 +42,19 @@ def test_the_admission_node_proves_the_driver_s_plant_box(tmp_path, text):
         assert box is not None and tuple(box[:2]) == tuple(want[:2]), \
             f'the admission node proves {box}, the driver {want}'
     assert delay == 0
+
+
+def test_the_admission_node_proves_the_driver_s_delay_and_envelope(tmp_path):
+    f = tmp_path / 'device.yaml'
+    f.write_text('delay: 1\nsnapshot: model_64900\ngrid: {rate: 100.0, measurement_error: 0.1}\n')
+    dev = load_device_file(f)
+    values = _params(device_commands(host='127.0.0.1', port=1502,
+                                     device_file=str(f))['admission'])
+    assert values.get('control.delay') == dev.delay == 1, values
+    assert values.get('grid.rate') == dev.grid_rate == 100.0, values
+    assert values.get('grid.measurement_error', 0.0) >= dev.grid_error, values
+    plain = tmp_path / 'plain.yaml'
+    plain.write_text('ts: 0.001\n')
+    values = _params(device_commands(host='127.0.0.1', port=1502,
+                                     device_file=str(plain))['admission'])
+    assert 'control.delay' not in values and 'grid.rate' not in values, values

@@ -201,12 +201,33 @@ def test_the_admission_core_certifies_over_the_driver_s_window():
 
 
 def test_the_admission_core_refuses_a_delay_over_a_window_with_the_reason():
-    """Without the command in force (the window's ``command``, not passed to the certificate
-    by the admission core yet) a delay over a window is refused with the reason."""
+    """Without the command in force (a driver that publishes no snapshot's command) a delay
+    over a window is refused with the reason."""
     adm = _admission(delay=1, grid_rate=100.0)
     adm.on_write_window(7, 50, (400.0, -100.0), Q)
     out = adm.request(800.0, -200.0, now_s=0.0)
     assert out.refused and 'the command in flight does too' in out.error, out
+
+
+def test_the_admission_core_certifies_a_delay_over_the_window_from_the_command_in_force():
+    """With the window's command in force (of the latest measurement's poll) the admission
+    certifies the delayed window, the same certificate as certify_window's; a command of
+    another poll is refused."""
+    adm = _admission(delay=1, grid_rate=100.0)
+    cmd = ((378.0, -94.0), (400.0, -100.0))
+    assert adm.on_write_window(7, 5, (400.0, -100.0), Q, cmd, 99) is None
+    out = adm.request(800.0, -200.0, now_s=0.0)
+    assert out.refused and 'another poll' in out.error, out
+    assert adm.on_write_window(7, 5, (400.0, -100.0), Q, cmd, 100) is None
+    out = adm.request(450.0, -110.0, now_s=0.0)
+    assert not out.refused, out.error
+    c = out.certificate
+    assert c.admitted and c.delay == 1 and c.window is not None, c.reason
+    want = certify_window(P, (450.0, -110.0), (380.0, -95.0), (400.0, -100.0), K, ts=TS,
+                          steps=5, quantisation=Q, command=adm.device_window.command,
+                          **adm.window_assumptions())
+    assert (c.admitted, c.x0, c.x0_box, c.margin_lower, c.margin_upper) == \
+        (want.admitted, want.x0, want.x0_box, want.margin_lower, want.margin_upper)
 
 
 def test_a_window_under_a_delay_carries_the_command_in_force_checked():

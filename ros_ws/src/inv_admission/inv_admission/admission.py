@@ -235,11 +235,14 @@ class Admission:
             self.model_kw['delay'] = int(cfg.delay)
         self.device_window: DeviceWindow | None = None
 
-    def on_write_window(self, run_id: int, steps: int, reference, quantisation) -> str | None:
-        """The driver's measured write window (:class:`DeviceWindow`); None if taken, else
-        why it is ignored (never raises)."""
+    def on_write_window(self, run_id: int, steps: int, reference, quantisation,
+                        command=None, step=None) -> str | None:
+        """The driver's measured write window (:class:`DeviceWindow`; under a delay the
+        command in force of session step ``step``); None if taken, else why it is ignored
+        (never raises)."""
         try:
-            self.device_window = DeviceWindow.of(run_id, steps, reference, quantisation)
+            self.device_window = DeviceWindow.of(run_id, steps, reference, quantisation,
+                                                 command, step)
         except ValueError as exc:
             return f'write window ignored: {exc}'
         return None
@@ -508,6 +511,9 @@ class Admission:
             if dw is None or dw.run_id != lt.run_id:
                 return self._refuse('no write window of the device\'s driver for this session '
                                     'yet (topic write_window): retry')
+            if dw.command is not None and dw.step != lt.step:
+                return self._refuse('the write window\'s command in force is of another poll '
+                                    'than the latest measurement: retry')
             x0 = np.array(lt.x, dtype=float)
             grid = self.window_assumptions()
         else:
@@ -519,10 +525,12 @@ class Admission:
                 if box is not None:
                     grid = {**grid, 'x0_box': box}
             if windowed:
-                ref = dw.reference if dw.reference is not None else lt.x
+                ref = dw.reference if dw.reference is not None else \
+                    (None if dw.command is not None else lt.x)
                 cert = certify_window(self.cfg.params, (p_ref, q_ref), x0, ref, self.gain,
                                       ts=self.cfg.ts, steps=dw.steps,
-                                      quantisation=dw.quantisation, mode=mode, **grid)
+                                      quantisation=dw.quantisation, mode=mode,
+                                      command=dw.command, **grid)
                 # suggestions from the same box of states (certify's x0 +- x0_box)
                 x0 = np.array(cert.x0, dtype=float)
                 grid = {**grid, 'x0_box': cert.x0_box} if cert.x0_box else grid

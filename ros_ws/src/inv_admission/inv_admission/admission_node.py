@@ -281,8 +281,10 @@ class AdmissionNode(Node):
 
     def _on_write_window(self, msg: WriteWindow) -> None:
         ref = tuple(msg.reference) if msg.reference_known else None
+        cmd = (tuple(msg.command_x), tuple(msg.command_reference)) if msg.command_known \
+            else None
         why = self.core.on_write_window(int(msg.run_id), int(msg.window_steps), ref,
-                                        tuple(msg.quantisation))
+                                        tuple(msg.quantisation), cmd, int(msg.step))
         if why:
             self.get_logger().error(why, throttle_duration_sec=1.0)
 

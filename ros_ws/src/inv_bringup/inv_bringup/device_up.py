@@ -66,6 +66,11 @@ def device_commands(*, host: str, port: int, device_file=None, read_only=False, 
         plant += [a for n, (lo, hi) in zip('rl', box[:2])
                   for a in ('-p', f'plant.uncertainty.{n}_lo:={lo!r}',
                             '-p', f'plant.uncertainty.{n}_hi:={hi!r}')]
+    if dev.delay:               # the driver proves the same delay and envelope
+        plant += ['-p', f'control.delay:={int(dev.delay)}']
+    if dev.grid_rate != float('inf'):
+        plant += ['-p', f'grid.rate:={dev.grid_rate!r}',
+                  '-p', f'grid.measurement_error:={dev.grid_error + noise[2]!r}']
     nz = ['-p', f'noise.p:={noise[0]!r}', '-p', f'noise.q:={noise[1]!r}',
           '-p', f'noise.vg:={noise[2]!r}']
     cmds = {'driver': [sys.executable, exe('inv_driver', 'driver_node'), '--ros-args',
