@@ -311,3 +311,42 @@ def test_a_share_committed_during_a_plan_cancels_its_later_switches():
     # the first plan's switches from ``mid`` on are gone; the new share holds from there
     assert [e for e in c.schedule.entries if e[2] == com.certificate_id and e[0] >= mid] == []
     assert c.ref_at(mid) == (0.0, 0.0) and c.ref_at(switch + segs[-1][0] + 5) == (0.0, 0.0)
+
+
+def _model_core(**kw):
+    c = Admission(AdmissionConfig(params=P, gain=tuple(DEFAULT_GAIN), ts=TS, max_age_s=3600.0,
+                                  **kw))
+    c.on_measurement(100, 7, 1500.0, -200.0, 110.0, T0)
+    return c
+
+
+@pytest.mark.parametrize('kw', [
+    dict(noise=(2.0, 2.0, 0.05)),
+    dict(grid_rate=100.0, grid_measurement_error=0.1),
+    dict(grid_rate=100.0, delay=1),
+    dict(uncertainty=((0.7 * P.r, 1.3 * P.r), (0.9 * P.l, 1.1 * P.l), None)),
+])
+def test_a_share_is_proved_under_everything_a_request_is(kw):
+    """PREPARE and COMMIT prove a share exactly as ``request_setpoint`` proves a setpoint
+    switching at that step: the same envelope, sensor noise, state set and plant model (a
+    share proved without the declared noise would be a proof of another loop)."""
+    share = (900.0, -150.0)
+    c = _model_core(**kw)
+    res = Reservations(c)
+    r = res.handle(PREPARE, 't1', *share, 'sampled', 0.0, T0 + 10.0, 140, T0)
+    x0, box = c.start_state(140)
+    want = c.assumptions(140)
+    if box is not None:
+        want = {**want, 'x0_box': box}
+    ref = certify(P, share, x0, K, ts=TS, mode='sampled', **want)
+    assert r.certificate is not None, r.reason
+    got = r.certificate
+    assert (got.admitted, got.noise, got.envelope, got.x0_box, got.uncertainty, got.delay) == \
+        (ref.admitted, ref.noise, ref.envelope, ref.x0_box, ref.uncertainty, ref.delay), \
+        (got.reason, ref.reason)
+    assert got.margin_lower == ref.margin_lower and got.margin_upper == ref.margin_upper
+    assert ref.admitted and r.ok, (r.reason, ref.reason)      # a share the model admits
+    if ref.admitted:
+        r = res.handle(COMMIT, 't1', *share, 'sampled', 0.0, T0 + 10.0, 140, T0)
+        assert r.ok and r.certificate.noise == ref.noise and r.certificate.delay == ref.delay, \
+            r.reason

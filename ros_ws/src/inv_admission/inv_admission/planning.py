@@ -181,6 +181,24 @@ class ShareProof:
         return self.status in ('direct', 'planned')
 
 
+def certify_share(adm, target, start: int, mode: str):
+    """The certificate of ``target`` switching at ``start`` under everything ``adm`` (an
+    :class:`~inv_admission.admission.Admission`) proves a request under, as its
+    ``request`` does: in a loop mode from its state at the switch (the set every plant of
+    a box can be in, :meth:`~inv_admission.admission.Admission.start_state`) with its
+    envelope, sensor noise, prediction box and plant model
+    (:meth:`~inv_admission.admission.Admission.assumptions`); otherwise from the predicted
+    state alone. Raises CertificateError as ``certify`` does."""
+    cfg = adm.cfg
+    if mode not in LOOP_MODES:
+        return certify(cfg.params, target, adm.predict(start), adm.gain, ts=cfg.ts, mode=mode)
+    x0, box = adm.start_state(start)
+    model = adm.assumptions(start)
+    if box is not None:
+        model = {**model, 'x0_box': box}
+    return certify(cfg.params, target, x0, adm.gain, ts=cfg.ts, mode=mode, **model)
+
+
 def share_at(adm, p_ref, q_ref, mode: str, start: int, *, plan: bool) -> ShareProof:
     """Prove ``[p_ref, q_ref]`` from the state predicted at the given ``start`` step (a
     fleet reservation's switch step; :mod:`inv_admission.reservation`); never raises.
@@ -199,7 +217,7 @@ def share_at(adm, p_ref, q_ref, mode: str, start: int, *, plan: bool) -> SharePr
     xt = (float(x0[0]), float(x0[1]))
     model = getattr(adm, 'model_kw', {}) if mode in LOOP_MODES else {}   # a box, a delay
     try:
-        one = certify(cfg.params, target, x0, adm.gain, ts=cfg.ts, mode=mode, **model)
+        one = certify_share(adm, target, start, mode)
     except CertificateError as exc:
         return ShareProof('', x0=xt, reason=f'cannot certify: {exc}')
     except (KeyboardInterrupt, SystemExit):

@@ -55,10 +55,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inv_certificate.certificate import LOOP_MODES, Certificate, CertificateError, certify
+from inv_certificate.certificate import Certificate, CertificateError
 
 from inv_admission.admission import MAX_STEP_GAP, SOUND_MODES, Admission
-from inv_admission.planning import recheck_plan, share_at
+from inv_admission.planning import certify_share, recheck_plan, share_at
 
 __all__ = ['PREPARE', 'COMMIT', 'ABORT', 'STATUS', 'OPS', 'Reply', 'Reservations',
            'STATE_TOLERANCE', 'MAX_HOLD_S', 'MIN_LEAD_STEPS', 'LAG_VALID_S']
@@ -243,13 +243,12 @@ class Reservations:
                   if cid not in c.plans or s == c.plans[cid]]
         return max(firsts) if firsts else -1
 
-    def _certify(self, share, x0, mode) -> tuple:
-        """(certificate, None) or (None, why it failed)."""
-        c = self.core
+    def _certify(self, share, start, mode) -> tuple:
+        """(certificate, None) or (None, why it failed): the share switching at ``start``
+        proved as a request is (:func:`inv_admission.planning.certify_share`: envelope,
+        noise, the state set and the plant model)."""
         try:
-            model = c.model_kw if mode in LOOP_MODES else {}    # the robust model, if any
-            return certify(c.cfg.params, share, x0, c.gain, ts=c.cfg.ts, mode=mode,
-                           **model), None
+            return certify_share(self.core, share, start, mode), None
         except CertificateError as exc:
             return None, f'cannot certify: {exc}'
         except (KeyboardInterrupt, SystemExit):
@@ -419,7 +418,7 @@ class Reservations:
             if why:
                 return fail(why)
         else:
-            cert, why = self._certify(h.share, x0, h.mode)
+            cert, why = self._certify(h.share, h.switch_step, h.mode)
             if why:
                 return fail(why)
             if not cert.admitted:
@@ -436,6 +435,9 @@ class Reservations:
             c.plans[h.certificate_id] = h.switch_step
         else:
             c.schedule.entries.append((h.switch_step, h.share, h.certificate_id))
+        # the grid monitor watches the envelope this share was proved under, as a request's
+        c.monitor.track(h.certificate_id, c.assumptions(h.switch_step).get('envelope'),
+                        h.switch_step)
         return self._reply(True, schedule=True)
 
     def abort(self, txn_id) -> Reply:
