@@ -228,6 +228,12 @@ MUTANTS = (
            "            self._tube_due = None",
            (TUBE_NODE,),
            'admission node: no certified set watched after a setpoint is applied'),
+    # the dispatcher under a computation delay: tests/unit/test_fleet_dispatch_delay.py
+    Mutant('dispatcher-drops-delay', 'inv_fleet', 'inv_fleet/fleet_model.py',
+           "        if self.delay:\n            out['delay'] = int(self.delay)\n",
+           "        if False:\n            out['delay'] = int(self.delay)\n",
+           ('tests/unit/test_fleet_dispatch_delay.py',),
+           "dispatcher: every share certified without the loop's delay"),
 )
 
 

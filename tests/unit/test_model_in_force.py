@@ -210,12 +210,15 @@ def test_the_admission_core_certifies_under_the_declared_model():
 
 def test_the_dispatcher_proves_each_share_under_the_fleet_s_box():
     from types import SimpleNamespace
-    from inv_fleet.dispatcher_node import fleet_unit_model
-    spec = SimpleNamespace(name='inv1', params=P)
+    from inv_fleet.dispatcher_node import fleet_unit, fleet_unit_model
+    spec = SimpleNamespace(name='inv1', params=P, gain=tuple(np.ravel(K)))
     v = {'plant.uncertainty.l_lo': P.l * 0.9, 'plant.uncertainty.l_hi': P.l * 1.1}
     assert fleet_unit_model(v, spec) == (L10, 0)
-    with pytest.raises(ValueError, match='not supported by the dispatcher'):
-        fleet_unit_model({'control.delay': 1}, spec)
+    # a delay needs the envelope's finite rate (the certificate's reason, U at rest)
+    with pytest.raises(ValueError, match=r"inverter 'inv1'.*needs a finite grid.rate.*123.9 V"):
+        fleet_unit({'control.delay': 1}, spec, TS)
+    u = fleet_unit({'control.delay': 1, 'grid.rate': 100.0}, spec, TS)
+    assert (u.delay, u.grid_rate) == (1, 100.0), u
     with pytest.raises(ValueError, match="inverter 'inv1': its nominal plant"):
         fleet_unit_model({'plant.uncertainty.l_lo': 0.005, 'plant.uncertainty.l_hi': 0.006},
                          spec)

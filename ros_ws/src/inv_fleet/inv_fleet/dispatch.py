@@ -334,12 +334,60 @@ class Dispatch:
         return self.bound - self.min_margin
 
 
-def _certify_all(model, shares, x0s):
+def _grid_of(model, vg, steps):
+    """``(vg (N,) or None, steps (N,))``: each inverter's latest measured V_G (V) and the
+    steps from that measurement to the switch step (the envelopes' data); DispatchError
+    for a bad shape or value, or a unit with an envelope and no V_G."""
+    n = model.n
+    if vg is None:
+        if any(u.has_envelope for u in model.units):
+            raise DispatchError('a grid envelope (grid.rate finite) needs every inverter\'s '
+                                'measured V_G (vg=)')
+        return None, np.zeros(n, dtype=np.int64)
+    vg = np.asarray(vg, dtype=float)
+    st = np.zeros(n, dtype=np.int64) if steps is None else np.asarray(steps)
+    if vg.shape != (n,) or st.shape != (n,):
+        raise DispatchError(f'vg and steps must have shape ({n},), got {vg.shape} and '
+                            f'{st.shape}')
+    if not (np.all(np.isfinite(vg)) and np.all(vg > 0)):
+        raise DispatchError('every measured V_G must be a finite voltage > 0 V')
+    if st.dtype.kind not in 'iu' or np.any(st < 0):
+        raise DispatchError('steps to the switch must be integers >= 0')
+    return vg, st.astype(np.int64)
+
+
+def unit_model_kw(model, grid, i) -> dict:
+    """The certificate keywords of inverter ``i`` (its :meth:`Unit.model_kw` with its
+    measured V_G and steps to the switch from ``grid``, :func:`_grid_of`)."""
+    vg, st = grid
+    return model.units[i].model_kw(None if vg is None else float(vg[i]), int(st[i]))
+
+
+def _certify_all(model, shares, x0s, grid, names):
+    """``certify`` of every share from its inverter's state under its model (mode
+    sampled); a share the certificate cannot decide (CertificateError) is a DispatchError
+    naming the inverter."""
     certs = []
-    for u, s, x0 in zip(model.units, shares, x0s):
-        certs.append(certify(u.params, s, x0, u.gain, ts=u.ts, mode='sampled',
-                             **u.model_kw()))
+    for i, (u, s, x0) in enumerate(zip(model.units, shares, x0s)):
+        try:
+            certs.append(certify(u.params, s, x0, u.gain, ts=u.ts, mode='sampled',
+                                 **unit_model_kw(model, grid, i)))
+        except CertificateError as exc:
+            raise DispatchError(f'inverter {names[i]}: cannot certify its share: {exc}') \
+                from None
     return tuple(certs)
+
+
+def model_words(model, names) -> str:
+    """``'; certified under: <model>'`` (per inverter when they differ) for a fleet whose
+    certificates prove more than the nominal plant in the box model; '' otherwise."""
+    units = model.units
+    if all(u.uncertainty is None and not u.delay and not u.has_envelope for u in units):
+        return ''
+    words = [u.describe() for u in units]
+    if len(set(words)) == 1:
+        return f'; certified under: {words[0]}'
+    return '; certified under: ' + '; '.join(f'{n}: {w}' for n, w in zip(names, words))
 
 
 def _cert_margin(c) -> float:
@@ -349,8 +397,14 @@ def _cert_margin(c) -> float:
 def dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: int = 60,
              bisect_steps: int = 10, binding_tol: float = 0.05, seed: int = 0,
              names=None, budget_s: float | None = None, plan: bool = False,
-             plan_budget_s: float | None = None) -> Dispatch:
+             plan_budget_s: float | None = None, vg=None, steps=None) -> Dispatch:
     """Certified split of ``total`` (or the largest achievable total toward it).
+
+    ``vg`` (N,): every inverter's latest measured V_G (V) and ``steps`` (N,): the steps
+    from that measurement to the switch step: the grid envelope of every certificate of
+    an inverter with a finite ``Unit.grid_rate`` (required then; ignored by units without).
+    Every certificate (and plan) is decided under its unit's model (``Unit.model_kw``:
+    box, delay, envelope); the split search only proposes (nominal walk, box model).
 
     With ``plan``: when no one-step split of ``total`` is found, the split that maximises
     the smallest steady-state margin (:func:`split_steady`), every share certified in one
@@ -359,9 +413,10 @@ def dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: int
     (the largest one-step total on the segment) with the reason. See :func:`_dispatch`
     for the other parameters.
     """
+    grid = _grid_of(model, vg, steps)
     d = _dispatch(model, x0s, total, bound=bound, max_iter=max_iter,
                   bisect_steps=bisect_steps, binding_tol=binding_tol, seed=seed, names=names,
-                  budget_s=budget_s)
+                  budget_s=budget_s, grid=grid)
     if not plan or d.achievable:
         if plan and d.shares is not None:
             d = replace(d, plan_status=tuple('direct' for _ in range(model.n)))
@@ -369,10 +424,10 @@ def dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: int
     return _with_plans(model, np.asarray(x0s, dtype=float), np.asarray(total, dtype=float), d,
                        names=list(names) if names is not None else
                        [f'#{i}' for i in range(model.n)], binding_tol=binding_tol,
-                       seed=seed, plan_budget_s=plan_budget_s)
+                       seed=seed, plan_budget_s=plan_budget_s, grid=grid)
 
 
-def _with_plans(model, x0s, total, d, *, names, binding_tol, seed, plan_budget_s):
+def _with_plans(model, x0s, total, d, *, names, binding_tol, seed, plan_budget_s, grid):
     """The plan answer of :func:`dispatch` (``d``: the one-step answer, the fallback)."""
     t0 = time.perf_counter()
     sp = split_steady(model, x0s, total, seed=seed)
@@ -381,7 +436,7 @@ def _with_plans(model, x0s, total, d, *, names, binding_tol, seed, plan_budget_s
                        f'admissible held forever (smallest steady margin '
                        f'{sp.min_margin:.3f} V)', compute_time_s=d.compute_time_s
                        + time.perf_counter() - t0)
-    certs = _certify_all(model, sp.shares, x0s)
+    certs = _certify_all(model, sp.shares, x0s, grid, names)
     plans, status, margins, failed = [], [], [], []
     for i, (u, share, x0, c) in enumerate(zip(model.units, sp.shares, x0s, certs)):
         if c.admitted:
@@ -395,8 +450,10 @@ def _with_plans(model, x0s, total, d, *, names, binding_tol, seed, plan_budget_s
             status.append('')
             continue
         try:
+            # from the measured state at rest (reference in force = x0, plan_transition's
+            # default; what delay=1 requires: the command before step 0 holds x0)
             pl = plan_transition(u.params, share, x0, u.gain, ts=u.ts, suggest=False,
-                                 **u.model_kw())
+                                 **unit_model_kw(model, grid, i))
         except CertificateError as exc:
             failed.append(f'{names[i]}: cannot plan: {exc}')
             plans.append(None)
@@ -421,7 +478,7 @@ def _with_plans(model, x0s, total, d, *, names, binding_tol, seed, plan_budget_s
     reason = (f'achievable with plans: no one-step split was found; every share is certified '
               f'in one step or by a plan from its inverter\'s state (planned: '
               f'{", ".join(planned) or "none"}); smallest margin {mmin:.3f} V at '
-              f'{", ".join(names[i] for i in binding)}')
+              f'{", ".join(names[i] for i in binding)}' + model_words(model, names))
     tot = (float(sp.shares[:, 0].sum()), float(sp.shares[:, 1].sum()))
     return Dispatch(True, tot, d.requested, d.current, 1.0, sp.shares, certs, mmin, None,
                     'not computed: the bound is for one-step shares', binding, reason,
@@ -431,7 +488,7 @@ def _with_plans(model, x0s, total, d, *, names, binding_tol, seed, plan_budget_s
 
 def _dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: int = 60,
               bisect_steps: int = 10, binding_tol: float = 0.05, seed: int = 0,
-              names=None, budget_s: float | None = None) -> Dispatch:
+              names=None, budget_s: float | None = None, grid=None) -> Dispatch:
     """The one-step answer of :func:`dispatch` (certified split or the largest toward it).
 
     Parameters
@@ -464,18 +521,25 @@ def _dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: in
     x0s, total = _states_and_total(model, x0s, total)
     n = model.n
     names = list(names) if names is not None else [f'#{i}' for i in range(n)]
+    if grid is None:
+        grid = _grid_of(model, None, None)
     current = x0s.sum(axis=0)
     ev0 = model.evaluations
     iters = 0
 
+    # a feasibility trial stops at the first split the search's (nominal) bound puts above
+    # _FEASIBLE; under a box or a delay the certificate costs margin the nominal walk does
+    # not see, so the trials search the max-min split there
+    early = all(u.uncertainty is None and not u.delay for u in model.units)
+
     def attempt(tot, feasibility=False):
         nonlocal iters
         sp = split_total(model, x0s, tot, max_iter=max_iter, seed=seed, budget_s=budget_s,
-                         stop_above=(_FEASIBLE if feasibility else None))
+                         stop_above=(_FEASIBLE if feasibility and early else None))
         iters += sp.iterations
         if sp.min_margin <= MARGIN_EPS:
             return sp, None
-        certs = _certify_all(model, sp.shares, x0s)
+        certs = _certify_all(model, sp.shares, x0s, grid, names)
         if all(c.admitted for c in certs):
             return sp, certs
         return sp, None
@@ -528,6 +592,7 @@ def _dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: in
                   f'current total [{cur[0]:.1f}, {cur[1]:.1f}] toward the request '
                   f'[{req[0]:.1f}, {req[1]:.1f}] is [{tot[0]:.1f} W, {tot[1]:.1f} var] '
                   f'({100 * alpha:.1f} %); binding: {", ".join(sides)}')
+    reason += model_words(model, names)
     d = Dispatch(alpha == 1.0, tot, req, cur, alpha, sp.shares, certs, mmin, None,
                  'not computed', binding, reason, time.perf_counter() - t0, iters,
                  model.evaluations - ev0)
@@ -544,6 +609,11 @@ def with_bound(model: FleetModel, x0s, d: Dispatch) -> Dispatch:
     """
     if any(p is not None for p in d.plans):
         return d                   # the bound is of one-step shares; not of planned ones
+    if any(u.has_envelope for u in model.units):
+        # the bound is of the box model: under an envelope a certificate may have more
+        # margin than it, so it bounds nothing there (and proves no refusal)
+        return replace(d, bound=None, request_bound=None, bound_status='not computed: the '
+                       'bound is of the box model, the certificates use a grid envelope')
     t0 = time.perf_counter()
     bnd, status, req_bound = None, 'not computed', None
     reason = d.reason

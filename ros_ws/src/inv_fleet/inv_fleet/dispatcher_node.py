@@ -79,6 +79,12 @@ SERVICE = 'request_fleet'
 MAX_TOTAL = 1e8
 
 SPECS = MODEL_PARAM_SPECS + (
+    ParamSpec('grid.rate', math.inf, 'declared bound on |dV_G/dt| (as the admission node\'s): '
+              'every share is certified with V_G within a band around its inverter\'s measured '
+              'V_G that widens at this rate up to the switch step (.inf: the whole box; '
+              'control.delay = 1 needs it finite)', 'V/s', read_only=True),
+    ParamSpec('grid.measurement_error', 0.0, 'error bound of one V_G measurement (as the '
+              'admission node\'s)', 'V', 0.0, 100.0, read_only=True),
     ParamSpec('fleet_file', '', 'fleet description (YAML, docs/fleet.md)', read_only=True),
     ParamSpec('feeder', '', 'feeder description (YAML, docs/feeder.md): every split must also '
               'keep the feeder\'s buses, lines and transformers within limits ("" = none)',
@@ -224,24 +230,38 @@ def _answer(op: str, r):
                   segments=tuple(r.segments))
 
 
+def fleet_unit(values: dict, spec, ts: float) -> Unit:
+    """The :class:`inv_fleet.fleet_model.Unit` of one inverter of the fleet: its plant and
+    gain from the fleet file, the model from the dispatcher's ``plant.uncertainty.*``,
+    ``control.delay``, ``grid.rate`` and ``grid.measurement_error`` (one model for the
+    fleet; a bound left at 0 is that inverter's nominal value).
+
+    Raises ValueError naming the inverter: an invalid bound, an inverter whose nominal plant
+    lies outside the box (the box is meant for another plant), ``control.delay = 1`` with
+    ``grid.rate = inf`` (the certificate's reason: in the box model the delayed command
+    gives ``U = vg_max^2 / vg_min`` at rest, nothing is certifiable).
+    """
+    box, delay = fleet_unit_model(values, spec)
+    try:
+        return Unit(spec.params, spec.gain, ts, box, delay,
+                    float(values.get('grid.rate', math.inf)),
+                    float(values.get('grid.measurement_error', 0.0)))
+    except DispatchError as exc:
+        raise ValueError(f'inv_fleet: inverter {spec.name!r}: {exc}') from None
+
+
 def fleet_unit_model(values: dict, spec) -> tuple:
     """``(box or None, delay)`` of one inverter of the fleet from the dispatcher's
     ``plant.uncertainty.*`` and ``control.delay`` (one box for the fleet; a bound left at
     0 is that inverter's nominal value).
 
     Raises ValueError naming the inverter: an invalid bound, an inverter whose nominal plant
-    lies outside the box (the box is meant for another plant), ``control.delay = 1`` (a
-    delayed loop is certified only under a grid envelope, which the dispatcher does not
-    declare: its split could not be proved).
+    lies outside the box (the box is meant for another plant).
     """
     try:
         box, delay = loop_model_from(values, spec.params)
     except ValueError as exc:
         raise ValueError(f'inv_fleet: inverter {spec.name!r}: {exc}') from None
-    if delay:
-        raise ValueError('inv_fleet: control.delay = 1 is not supported by the dispatcher: a '
-                         'delayed loop is certified only under a grid envelope (grid.rate), '
-                         'which the dispatcher does not declare')
     if box is not None:
         p = spec.params
         (r_lo, r_hi), (l_lo, l_hi), om = box
@@ -270,7 +290,7 @@ class DispatcherNode(Node):
         self._values = v
         self.sign_key = dispatcher_key(v)
         self.fleet_auth = fleet_verifier(v, self.sign_key, self.get_namespace())
-        self.model = FleetModel([Unit(s.params, s.gain, self.fleet.ts, *fleet_unit_model(v, s))
+        self.model = FleetModel([fleet_unit(v, s, self.fleet.ts)
                                  for s in self.fleet.inverters])
         self.feeder = None
         if v['feeder']:
@@ -440,11 +460,15 @@ class DispatcherNode(Node):
         return self.get_clock().now().nanoseconds
 
     def _states(self):
-        """(x0s (N, 2), [(step, run_id)], problems) from the latest measurements."""
+        """(x0s (N, 2), [(step, run_id)], problems, grid) from the latest measurements;
+        ``grid``: ``(vg (N,), stamps_ns (N,))``, every inverter's measured V_G (V) and its
+        measurement's stamp (the envelopes' centre and start)."""
         self._poll_measurements()
         max_age = float(self.get_parameter('max_measurement_age').value)
         now = self._now_ns()
         x0s = np.zeros((len(self.fleet), 2))
+        vgs = np.full(len(self.fleet), math.nan)
+        stamps = np.zeros(len(self.fleet), dtype=np.int64)
         meta, problems = [], []
         for i, s in enumerate(self.fleet.inverters):
             data = self._latest[s.name]
@@ -459,16 +483,36 @@ class DispatcherNode(Node):
                 problems.append(f'{s.name}: unreadable measurement ({exc})')
                 meta.append((0, 0))
                 continue
-            step, run_id, _ts, p, q = vals[:5]
+            step, run_id, _ts, p, q, vg = vals[:6]
             age = (now - stamp_ns) * 1e-9
             if not (math.isfinite(p) and math.isfinite(q)):
                 problems.append(f'{s.name}: measurement with non-finite state')
+            elif self.model.units[i].has_envelope and not (
+                    s.params.vg_min <= vg <= s.params.vg_max):
+                problems.append(f'{s.name}: measured V_G = {vg!r:.12} V is outside its bounds '
+                                f'[{s.params.vg_min:g}, {s.params.vg_max:g}] V: no certificate '
+                                'under the grid envelope can hold')
             elif age > max_age:
                 problems.append(f'{s.name}: latest measurement is {age:.3f} s old '
                                 f'(max_measurement_age {max_age:g} s)')
             x0s[i] = (p, q)
+            vgs[i], stamps[i] = vg, stamp_ns
             meta.append((int(step), int(run_id)))
-        return x0s, meta, problems
+        return x0s, meta, problems, (vgs, stamps)
+
+    def _switch_steps(self, meta, stamps) -> np.ndarray:
+        """Per inverter, the steps from its latest measurement to the switch step a commit
+        asks for (its certificates' ``steps_since_measurement``, as the admission builds
+        its own): with ``switch_steps`` the common step ``max(step) + switch_steps``; else
+        the switch time ``now + commit_lead`` mapped as the admission maps it (the first
+        step whose stamp, one per ts after the measurement's, is at or after it)."""
+        g = self.get_parameter
+        lead = int(g('switch_steps').value)
+        steps = np.array([m[0] for m in meta], dtype=np.int64)
+        if lead > 0:
+            return int(steps.max()) + lead - steps
+        ahead = ((time.time_ns() - stamps) * 1e-9 + float(g('commit_lead').value)) / self.fleet.ts
+        return np.maximum(0, np.ceil(ahead - 1e-9)).astype(np.int64)
 
     def _on_request(self, request, response):
         self.requests += 1
@@ -499,22 +543,26 @@ class DispatcherNode(Node):
             response.refused, response.error = True, (f'mode {request.mode!r}: a fleet split '
                                                       f'is certified in mode sampled only')
             return
-        x0s, meta, problems = self._states()
+        x0s, meta, problems, (vgs, stamps) = self._states()
         if problems:
             response.refused = True
             response.error = 'cannot split: ' + '; '.join(problems)
             return
         try:
             budget = float(self.get_parameter('search_budget').value)
+            # every certificate under the model: the envelope from each inverter's measured
+            # V_G to the switch step a commit asks for (a dry run too: the same proposal)
+            grid = dict(vg=vgs, steps=self._switch_steps(meta, stamps))
             # the bound (cvxpy) is computed off the search's path: while the admissions'
             # answers are on the way (dry run), or after the search (commit, unachievable)
             d = dispatch(self.model, x0s, [p, q], bound=False, names=self.fleet.names,
-                         budget_s=budget if budget > 0 else None, plan=bool(request.plan))
+                         budget_s=budget if budget > 0 else None, plan=bool(request.plan),
+                         **grid)
             if self.feeder is not None:
                 # on demand: pandapower through inv_feeder, only with a feeder
                 from inv_fleet.network_cut import network_cut
                 d = network_cut(self.feeder, self.model, x0s, d, names=self.fleet.names,
-                                budget_s=budget if budget > 0 else None)
+                                budget_s=budget if budget > 0 else None, **grid)
         except (DispatchError, FeederError) as exc:
             response.refused, response.error = True, str(exc)
             return

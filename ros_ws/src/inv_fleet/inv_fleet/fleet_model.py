@@ -16,7 +16,9 @@ import numpy as np
 from scipy.linalg import solve_discrete_lyapunov
 
 from inv_core import PlantParams, as_gain, closed_loop_matrix, feedforward_offset
-from inv_certificate import PlantUncertainty
+from inv_core.model_params import describe_model
+from inv_certificate import CertificateError, PlantUncertainty
+from inv_certificate.envelope import GridEnvelope
 from inv_certificate._voltage import extremes as _extremes
 from inv_certificate._voltage import row_extremes_sq as _row_extremes_sq
 
@@ -41,25 +43,92 @@ class DispatchError(ValueError):
 class Unit:
     """What the dispatch needs of one inverter: plant, gain (4-tuple row-major), ts (s),
     and the model its certificates prove: ``uncertainty`` the box of the true plant
-    (``((r_lo, r_hi), (l_lo, l_hi), omega band or None)``; None: ``params`` exactly) and
-    ``delay`` (periods, 0 here: the dispatcher declares no grid envelope, which a delay
-    needs). The split search walks the nominal loop (a search); every share is then
-    certified under this model (``inv_fleet.dispatch``)."""
+    (``((r_lo, r_hi), (l_lo, l_hi), omega band or None)``; None: ``params`` exactly),
+    ``delay`` (periods, 0 or 1) and the declared grid envelope, ``grid_rate`` (bound on
+    ``|dV_G/dt|``, V/s; ``inf``: the box) and ``grid_measurement_error`` (V), the
+    admission node's ``grid.rate`` / ``grid.measurement_error``. The split search walks
+    the nominal loop in the box model (a search: it only proposes); every share is then
+    certified under this model (``inv_fleet.dispatch``), the envelope centred on the
+    inverter's measured V_G (:meth:`envelope`).
+
+    Raises
+    ------
+    DispatchError
+        A delay not 0 or 1, a rate that is not > 0 V/s or a measurement error that is not
+        a finite number >= 0 V, or ``delay = 1`` with ``grid_rate = inf`` (the reason the
+        certificate gives: in the box model V_G may cross its range within a period and
+        the delayed command gives ``U = vg_max^2 / vg_min`` at rest).
+    """
 
     params: PlantParams
     gain: tuple
     ts: float
     uncertainty: tuple | None = None
     delay: int = 0
+    grid_rate: float = math.inf
+    grid_measurement_error: float = 0.0
 
-    def model_kw(self) -> dict:
-        """``uncertainty``/``delay`` keyword arguments of a certificate of this inverter."""
+    def __post_init__(self):
+        if isinstance(self.delay, bool) or self.delay not in (0, 1):
+            raise DispatchError(f'delay must be 0 or 1 (periods), got {self.delay!r:.40}')
+        r, e = self.grid_rate, self.grid_measurement_error
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or math.isnan(r) or r <= 0:
+            raise DispatchError(f'grid.rate must be > 0 V/s (inf: no bound), got {r!r:.40}')
+        if isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) \
+                or e < 0:
+            raise DispatchError(f'grid.measurement_error must be a finite voltage >= 0 V, '
+                                f'got {e!r:.40}')
+        if self.delay and math.isinf(r):
+            p = self.params
+            at_rest = p.vg_max ** 2 / p.vg_min if isinstance(p, PlantParams) else math.nan
+            raise DispatchError(
+                f'control.delay = 1 needs a finite grid.rate: in the box model V_G may cross '
+                f'its whole range within a period, and the delayed command then gives U = '
+                f'vg_max^2 / vg_min = {at_rest:.1f} V at rest: nothing is certifiable')
+
+    @property
+    def has_envelope(self) -> bool:
+        """A finite rate is declared: certificates are decided under a grid envelope."""
+        return not math.isinf(self.grid_rate)
+
+    def envelope(self, vg_measured: float, steps: int) -> GridEnvelope | None:
+        """The envelope of a certificate of this inverter: centred on ``vg_measured`` (V,
+        its latest measured V_G), ``steps`` (>= 0) from that measurement to the switch step
+        (the first command), error ``grid_measurement_error``; None without a finite rate
+        (the box), as the admission node builds its own.
+
+        Raises DispatchError for a bad V_G or step count (the envelope's reason)."""
+        if not self.has_envelope:
+            return None
+        try:
+            return GridEnvelope(vg_measured, float(self.grid_rate), steps,
+                                float(self.grid_measurement_error))
+        except CertificateError as exc:
+            raise DispatchError(f'grid envelope: {exc}') from None
+
+    def model_kw(self, vg_measured: float | None = None, steps: int = 0) -> dict:
+        """``uncertainty``/``delay``/``envelope`` keyword arguments of a certificate of this
+        inverter (the envelope of :meth:`envelope`; a finite rate needs ``vg_measured``:
+        DispatchError without it)."""
         out = {}
+        if self.has_envelope:
+            if vg_measured is None:
+                raise DispatchError('a grid envelope (grid.rate finite) needs each inverter\'s '
+                                    'measured V_G')
+            out['envelope'] = self.envelope(vg_measured, steps)
         if self.uncertainty is not None:
             out['uncertainty'] = PlantUncertainty(*self.uncertainty)
         if self.delay:
             out['delay'] = int(self.delay)
         return out
+
+    def describe(self) -> str:
+        """The model proved, in words (``describe_model`` and the envelope's rate)."""
+        words = describe_model(self.uncertainty, self.delay)
+        if self.has_envelope:
+            words += (f', grid envelope {self.grid_rate:g} V/s from the measured V_G '
+                      f'(error {self.grid_measurement_error:g} V)')
+        return words
 
 
 class FleetModel:
