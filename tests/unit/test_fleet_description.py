@@ -98,7 +98,38 @@ BAD = [
     (_with(('fleet', 'inverters', 1, 'grid'), {'period': 0}), '>= 1 step'),
     (_with(('fleet', 'inverters', 1, 'grid'), {'hold': 3}), 'string'),
     (_with(('fleet', 'inverters', 1), 'inv2'), 'mapping'),
+    (_with(('fleet', 'model'), {'control.delay': 1}), 'needs a finite envelope.rate'),
+    (_with(('fleet', 'model'), {'control.delay': 2}), 'control.delay must be one of'),
+    (_with(('fleet', 'model'), {'control.delay': True}), 'control.delay must be 0 or 1'),
+    (_with(('fleet', 'model'), {'delay': 1}), "unknown key 'delay'"),
+    (_with(('fleet', 'model'), {'plant.uncertainty.l_lo': 0.005,
+                                'plant.uncertainty.l_hi': 0.004}), 'inverter inv1'),
+    (_with(('fleet', 'model'), [1]), 'mapping'),
+    (_with(('fleet', 'envelope'), {'rate': 0.0}), 'rate must be > 0'),
+    (_with(('fleet', 'envelope'), {'rate': float('nan')}), 'rate must be > 0'),
+    (_with(('fleet', 'envelope'), {'measurement_error': -1.0}), '>= 0'),
+    (_with(('fleet', 'envelope'), {'slope': 1.0}), "unknown key 'slope'"),
 ]
+
+
+def test_the_fleet_s_model_and_envelope_reach_every_node_kind():
+    from inv_fleet.fleet import node_model_params
+    doc = _with(('fleet', 'model'), {'control.delay': 1, 'plant.uncertainty.l_lo': 0.0036,
+                                     'plant.uncertainty.l_hi': 0.0044})
+    doc['fleet']['envelope'] = {'rate': 100, 'measurement_error': 0.1, 'recovery': 0.25}
+    f = parse_fleet(doc, 'f.yaml')
+    assert f.delay == 1 and f.envelope['rate'] == 100.0
+    box = {'plant.uncertainty.l_lo': 0.0036, 'plant.uncertainty.l_hi': 0.0044}
+    grid = {'grid.rate': 100.0, 'grid.measurement_error': 0.1}
+    assert node_model_params(f, 'sim') == {'control.delay': 1, 'grid.rate': 100.0}
+    assert node_model_params(f, 'controller') == {'control.delay': 1, **box, **grid}
+    assert node_model_params(f, 'admission') == {'control.delay': 1, **box, **grid,
+                                                 'grid.recovery': 0.25}
+    assert node_model_params(f, 'dispatcher') == {'control.delay': 1, **box, **grid}
+    assert isinstance(node_model_params(f, 'dispatcher')['control.delay'], int)
+    plain = parse_fleet(BASE, 'f.yaml')
+    assert plain.delay == 0 and all(node_model_params(plain, n) == {} for n in
+                                    ('sim', 'controller', 'admission', 'dispatcher'))
 
 
 @pytest.mark.parametrize('doc, words', BAD)

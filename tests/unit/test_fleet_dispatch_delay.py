@@ -141,3 +141,18 @@ def test_plans_under_delay_are_proved_under_the_delay_from_rest():
         assert 'with plans' in d.reason, d.reason
     for c in d.certificates:
         assert c.delay == 1, c.reason
+
+
+def test_the_dispatcher_takes_the_fleet_files_model_and_refuses_a_contradiction():
+    pytest.importorskip('rclpy')
+    from inv_fleet import parse_fleet
+    from inv_fleet.dispatcher_node import SPECS, fleet_model_values
+    fleet = parse_fleet({'fleet': {'inverters': [{'name': 'a'}], 'model': {'control.delay': 1},
+                                   'envelope': {'rate': RATE}}}, 'f.yaml')
+    defaults = {sp.name: sp.default for sp in SPECS}
+    got = fleet_model_values(defaults, fleet)
+    assert (got['control.delay'], got['grid.rate']) == (1, RATE), got
+    same = fleet_model_values({**defaults, 'control.delay': 1}, fleet)
+    assert same['grid.rate'] == RATE, same
+    with pytest.raises(ValueError, match=r'grid.rate = 50.0 contradicts the fleet file'):
+        fleet_model_values({**defaults, 'grid.rate': 50.0}, fleet)

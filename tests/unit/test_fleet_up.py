@@ -147,3 +147,26 @@ def test_a_bad_feeder_is_one_error_line(tmp_path):
     with pytest.raises(FeederError, match='Bus nowhere') as exc:
         feeder_fleet_file(bad, tmp_path / 'fleet.yaml')
     assert '\n' not in str(exc.value)
+
+
+def test_the_fleet_files_delay_and_envelope_reach_every_process(tmp_path):
+    import yaml
+    doc = yaml.safe_load(FLEET3.read_text())
+    doc['fleet']['model'] = {'control.delay': 1}
+    doc['fleet']['envelope'] = {'rate': 100.0, 'measurement_error': 0.1}
+    f = tmp_path / 'fleet_delay.yaml'
+    f.write_text(yaml.safe_dump(doc))
+    cmds = fleet_commands(load_fleet(f), f)
+    for name in ('inv1', 'inv2', 'inv3'):
+        assert _param(cmds[f'{name}/sim'], 'control.delay') == '1'
+        assert _param(cmds[f'{name}/sim'], 'grid.rate') == '100.0'
+        for node in ('controller', 'admission'):
+            argv = cmds[f'{name}/{node}']
+            assert _param(argv, 'control.delay') == '1', (name, node)
+            assert _param(argv, 'grid.rate') == '100.0', (name, node)
+            assert _param(argv, 'grid.measurement_error') == '0.1', (name, node)
+    assert _param(cmds['dispatcher'], 'control.delay') == '1'
+    assert _param(cmds['dispatcher'], 'grid.rate') == '100.0'
+    plain = fleet_commands(load_fleet(FLEET3), FLEET3)
+    assert not any(a.startswith(('control.delay:=', 'grid.rate:=')) for argv in plain.values()
+                   for a in argv)

@@ -50,6 +50,7 @@ from inv_bringup.up import new_pairing_token
 from inv_bringup.verify import count_lines, violation_summary
 from inv_controller.controller_node import ControllerNode
 from inv_fleet import FleetError, load_fleet
+from inv_fleet.fleet import node_model_params
 from inv_fleet.dispatcher_node import DispatcherNode
 from inv_interfaces.srv import RequestFleet
 from inv_ros.cdr import MEASUREMENT
@@ -160,6 +161,9 @@ class FleetSuite:
         kdir = [Parameter('keys_dir', value=str(self.keys.paths.keys_dir))]
 
         self.fleet = load_fleet(fleet_file)
+        # the fleet file's loop model and grid envelope, as each node's parameters
+        model = {n: [Parameter(k, value=v) for k, v in node_model_params(self.fleet, n).items()]
+                 for n in ('sim', 'controller', 'admission', 'dispatcher')}
         self._own_context = context is None
         if context is None:
             context = rclpy.Context()
@@ -191,19 +195,20 @@ class FleetSuite:
                                                value=float(setpoint_max_lateness)))
                 ctl = ControllerNode(context=context, namespace=ns,
                                      parameter_overrides=common + hold + token + kdir
-                                     + ctl_extra)
+                                     + ctl_extra + model['controller'])
                 adm = AdmissionNode(context=context, namespace=ns, parameter_overrides=(
                     common + hold + token + kdir + [
                         Parameter('max_measurement_age', value=3600.0),
                         Parameter('fleet_reservations', value=True),
-                        Parameter('controller_node', value=f'{ns}/controller')]))
+                        Parameter('controller_node', value=f'{ns}/controller')]
+                    + model['admission']))
                 grid = [Parameter(f'grid.{k}', value=v) for k, v in s.grid.items()]
                 sim = SimNode(context=context, namespace=ns, parameter_overrides=plant + grid + [
                     Parameter('ts', value=float(self.fleet.ts)),
                     Parameter('mode', value='lockstep'),
                     Parameter('allow_restart', value=True),     # tests restart simulators
                     Parameter('x0', value=[float(v) for v in s.x0]),
-                    Parameter('stop_at_step', value=0)])
+                    Parameter('stop_at_step', value=0)] + model['sim'])
                 self.nodes += [ctl, adm, sim]
                 self.suites[s.name] = (sim, ctl, adm)
             self.operator = rclpy.create_node('fleet_operator', namespace='/fleet',
@@ -213,7 +218,7 @@ class FleetSuite:
                 Parameter('fleet_file', value=str(fleet_file)),
                 Parameter('max_measurement_age', value=3600.0),
                 Parameter('switch_steps', value=int(switch_steps))] + kdir
-                + list(dispatcher_params))
+                + model['dispatcher'] + list(dispatcher_params))
             ex = make_executor(executor, context)
             for n in self.nodes:
                 ex.add_node(n)

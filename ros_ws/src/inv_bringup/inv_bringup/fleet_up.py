@@ -145,6 +145,10 @@ def fleet_commands(fleet, fleet_file, *, record=None, dispatcher_params=(),
     if processes not in PROCESS_LAYOUTS:
         raise ValueError(f'processes must be one of {", ".join(PROCESS_LAYOUTS)}, '
                          f'got {processes!r}')
+    from inv_fleet.fleet import node_model_params   # the fleet's model: only for a fleet
+    model = {n: [x for k, v in node_model_params(fleet, n).items()
+                 for x in ('-p', f'{k}:={_val(v)}')]
+             for n in ('sim', 'controller', 'admission', 'dispatcher')}
     cmds = {}
     for s in fleet.inverters:
         plant = []
@@ -153,10 +157,12 @@ def fleet_commands(fleet, fleet_file, *, record=None, dispatcher_params=(),
         grid = {k: _val(v) for k, v in s.grid.items()}
         one = node_commands(gain=list(s.gain), ts=fleet.ts, mode=mode, grid=grid,
                             namespace=s.namespace, extra={
-                                'sim': plant + ['-p', f'x0:={float_array(s.x0)}'],
-                                'controller': plant + ['-p', f'hold_ref:={float_array(s.hold)}'],
+                                'sim': plant + ['-p', f'x0:={float_array(s.x0)}'] + model['sim'],
+                                'controller': plant + ['-p', f'hold_ref:={float_array(s.hold)}']
+                                + model['controller'],
                                 'admission': plant + ['-p', f'hold_ref:={float_array(s.hold)}',
-                                                      '-p', 'fleet_reservations:=true']})
+                                                      '-p', 'fleet_reservations:=true']
+                                + model['admission']})
         # the simulator holds until every reader of its run is matched: controller,
         # admission and the dispatcher on measurement, and the one fleet recorder
         rec = 1 if record else 0
@@ -186,7 +192,7 @@ def fleet_commands(fleet, fleet_file, *, record=None, dispatcher_params=(),
                         '-p', f'ts:={fleet.ts!r}', '-p', f'period_steps:={int(grid_period)}']
         dispatcher_params.append(('feeder', str(feeder)))
     cmds['dispatcher'] = [py, exe('inv_fleet', 'dispatcher_node'), '--ros-args',
-                          '-p', f'fleet_file:={Path(fleet_file).resolve()}',
+                          '-p', f'fleet_file:={Path(fleet_file).resolve()}', *model['dispatcher'],
                           *[x for k, v in dispatcher_params for x in ('-p', f'{k}:={_val(v)}')]]
     if view is not None:       # --view PORT: one view node for the whole fleet
         cmds['view'] = fleet_view_command(

@@ -18,7 +18,11 @@ Lyapunov tail ``||K e_j|| <= ||K R^-1|| ||R M^(H+1) e_0||`` for ``j > H``
 
 The worst case is :func:`inv_certificate._voltage.extremes` (the one closed
 form), broadcast over inverters. Every share reported is re-certified
-by :func:`inv_certificate.certify`; the reported margins are those certificates'.
+by :func:`inv_certificate.certify` under its inverter's model (``Unit.model_kw``: the plant
+box, the computation delay and the grid envelope from the inverter's measured V_G); the
+reported margins are those certificates'. The search itself walks the nominal loop in the
+box model: it only proposes, the certificate decides (under a delay or a box it costs margin
+the search does not see: a proposal it refuses moves the bisection, it is never answered).
 
 Search (non-convex: ``U_lo`` is not concave). (1) A batch of full splits
 (equal, each inverter moving by the same amount from its state, and zero-sum
@@ -52,7 +56,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from inv_certificate import CertificateError, certify
-from inv_fleet.fleet_model import MARGIN_EPS, TRANSFER_DIRECTIONS, DispatchError, FleetModel
+from inv_fleet.fleet_model import (MARGIN_EPS, TRANSFER_DIRECTIONS, DispatchError, FleetModel,
+                                   grid_of, model_words, unit_model_kw)
 from inv_fleet.margin_bound import margin_upper_bound
 from inv_certificate.plan import plan_transition
 
@@ -334,35 +339,6 @@ class Dispatch:
         return self.bound - self.min_margin
 
 
-def _grid_of(model, vg, steps):
-    """``(vg (N,) or None, steps (N,))``: each inverter's latest measured V_G (V) and the
-    steps from that measurement to the switch step (the envelopes' data); DispatchError
-    for a bad shape or value, or a unit with an envelope and no V_G."""
-    n = model.n
-    if vg is None:
-        if any(u.has_envelope for u in model.units):
-            raise DispatchError('a grid envelope (grid.rate finite) needs every inverter\'s '
-                                'measured V_G (vg=)')
-        return None, np.zeros(n, dtype=np.int64)
-    vg = np.asarray(vg, dtype=float)
-    st = np.zeros(n, dtype=np.int64) if steps is None else np.asarray(steps)
-    if vg.shape != (n,) or st.shape != (n,):
-        raise DispatchError(f'vg and steps must have shape ({n},), got {vg.shape} and '
-                            f'{st.shape}')
-    if not (np.all(np.isfinite(vg)) and np.all(vg > 0)):
-        raise DispatchError('every measured V_G must be a finite voltage > 0 V')
-    if st.dtype.kind not in 'iu' or np.any(st < 0):
-        raise DispatchError('steps to the switch must be integers >= 0')
-    return vg, st.astype(np.int64)
-
-
-def unit_model_kw(model, grid, i) -> dict:
-    """The certificate keywords of inverter ``i`` (its :meth:`Unit.model_kw` with its
-    measured V_G and steps to the switch from ``grid``, :func:`_grid_of`)."""
-    vg, st = grid
-    return model.units[i].model_kw(None if vg is None else float(vg[i]), int(st[i]))
-
-
 def _certify_all(model, shares, x0s, grid, names):
     """``certify`` of every share from its inverter's state under its model (mode
     sampled); a share the certificate cannot decide (CertificateError) is a DispatchError
@@ -376,18 +352,6 @@ def _certify_all(model, shares, x0s, grid, names):
             raise DispatchError(f'inverter {names[i]}: cannot certify its share: {exc}') \
                 from None
     return tuple(certs)
-
-
-def model_words(model, names) -> str:
-    """``'; certified under: <model>'`` (per inverter when they differ) for a fleet whose
-    certificates prove more than the nominal plant in the box model; '' otherwise."""
-    units = model.units
-    if all(u.uncertainty is None and not u.delay and not u.has_envelope for u in units):
-        return ''
-    words = [u.describe() for u in units]
-    if len(set(words)) == 1:
-        return f'; certified under: {words[0]}'
-    return '; certified under: ' + '; '.join(f'{n}: {w}' for n, w in zip(names, words))
 
 
 def _cert_margin(c) -> float:
@@ -413,7 +377,7 @@ def dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: int
     (the largest one-step total on the segment) with the reason. See :func:`_dispatch`
     for the other parameters.
     """
-    grid = _grid_of(model, vg, steps)
+    grid = grid_of(model, vg, steps)
     d = _dispatch(model, x0s, total, bound=bound, max_iter=max_iter,
                   bisect_steps=bisect_steps, binding_tol=binding_tol, seed=seed, names=names,
                   budget_s=budget_s, grid=grid)
@@ -522,7 +486,7 @@ def _dispatch(model: FleetModel, x0s, total, *, bound: bool = True, max_iter: in
     n = model.n
     names = list(names) if names is not None else [f'#{i}' for i in range(n)]
     if grid is None:
-        grid = _grid_of(model, None, None)
+        grid = grid_of(model, None, None)
     current = x0s.sum(axis=0)
     ev0 = model.evaluations
     iters = 0

@@ -68,7 +68,7 @@ from inv_fleet.credentials import dispatcher_key, fleet_verifier
 from inv_fleet.dispatch import dispatch, with_bound
 from inv_feeder.feeder import FeederError
 from inv_fleet.fleet_model import DispatchError, FleetModel, Unit
-from inv_fleet.fleet import FleetError, load_fleet
+from inv_fleet.fleet import FleetError, load_fleet, node_model_params
 
 __all__ = ['DispatcherNode', 'SPECS', 'NAMESPACE', 'SERVICE', 'main']
 
@@ -230,6 +230,26 @@ def _answer(op: str, r):
                   segments=tuple(r.segments))
 
 
+def fleet_model_values(values: dict, fleet) -> dict:
+    """``values`` (the declared parameters) with the fleet file's ``model`` / ``envelope``
+    (:func:`inv_fleet.fleet.node_model_params`) where a parameter is left at its default:
+    the dispatcher proves the model its inverters prove.
+
+    Raises ValueError when a parameter set to another value than its default contradicts
+    the fleet file (the split would be proved under another model than the inverters')."""
+    defaults = {sp.name: sp.default for sp in SPECS}
+    out = dict(values)
+    for k, want in node_model_params(fleet, 'dispatcher').items():
+        got = values.get(k, defaults.get(k))
+        if got == want:
+            continue
+        if got != defaults.get(k):
+            raise ValueError(f'inv_fleet: parameter {k} = {got!r} contradicts the fleet file\'s '
+                             f'{want!r} (its model / envelope): one model for the fleet')
+        out[k] = want
+    return out
+
+
 def fleet_unit(values: dict, spec, ts: float) -> Unit:
     """The :class:`inv_fleet.fleet_model.Unit` of one inverter of the fleet: its plant and
     gain from the fleet file, the model from the dispatcher's ``plant.uncertainty.*``,
@@ -287,6 +307,7 @@ class DispatcherNode(Node):
             self.fleet = load_fleet(v['fleet_file'])
         except FleetError as exc:
             raise ValueError(f'inv_fleet: {exc}') from None
+        v = fleet_model_values(v, self.fleet)
         self._values = v
         self.sign_key = dispatcher_key(v)
         self.fleet_auth = fleet_verifier(v, self.sign_key, self.get_namespace())

@@ -12,6 +12,16 @@ A fleet file is YAML::
           hold: [0.0, 0.0]      # setpoint before any admitted one [P, Q], W, var
           x0: [0.0, 0.0]        # simulator initial state [P, Q], W, var
           grid: {kind: random_walk, vg: 110.0, sigma: 0.05, seed: 1}
+      model: {control.delay: 1}                  # optional: the loop model of every node
+      envelope: {rate: 100.0, measurement_error: 0.0, recovery: 0.5}   # optional
+
+``model`` (optional, for the whole fleet) holds the parameters of the loop model every
+inverter's nodes and the dispatcher prove (``inv_core.MODEL_PARAM_SPECS``:
+``plant.uncertainty.*`` bounds, 0 meaning that inverter's nominal value, and
+``control.delay``; the simulators run that delay); ``envelope`` the declared grid envelope
+(``rate`` V/s, ``measurement_error`` V, ``recovery`` s: the admission nodes', controllers'
+and dispatcher's ``grid.*``; the simulators' profiles honour the rate). ``control.delay:
+1`` needs a finite ``envelope.rate``, as every node refuses it otherwise.
 
 Every ``plant`` field defaults to paper Table I (:class:`inv_core.PlantParams`);
 ``grid`` holds the simulator's ``grid.*`` parameters (names and types as in
@@ -30,12 +40,12 @@ import re
 from dataclasses import dataclass, field
 
 
-from inv_core import PlantParams, check_gain
+from inv_core import MODEL_PARAM_SPECS, PlantParams, check_gain, loop_model_from
 from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 from inv_core.yamlfile import read_yaml
 
 __all__ = ['FleetError', 'InverterSpec', 'Fleet', 'parse_fleet', 'load_fleet', 'RESERVED_NAMES',
-           'GRID_KEYS', 'MAX_INVERTERS']
+           'GRID_KEYS', 'MAX_INVERTERS', 'MODEL_KEYS', 'ENVELOPE_KEYS', 'node_model_params']
 
 #: Names an inverter may not take (the dispatcher's namespace, the single suite's).
 RESERVED_NAMES = ('fleet', 'admission', 'inverter', 'rosout', 'parameter_events')
@@ -52,7 +62,11 @@ _GRID_KINDS = ('constant', 'step', 'ramp', 'sine', 'random_walk', 'bang_bang', '
 MAX_INVERTERS = 256
 
 _NAME = re.compile(r'^[A-Za-z][A-Za-z0-9_]{0,62}$')
-_TOP_KEYS = ('name', 'ts', 'inverters')
+_TOP_KEYS = ('name', 'ts', 'inverters', 'model', 'envelope')
+#: The keys of a fleet's ``model`` (the loop-model parameters every node declares).
+MODEL_KEYS = tuple(s.name for s in MODEL_PARAM_SPECS)
+#: The keys of a fleet's ``envelope`` (the nodes' ``grid.<key>``).
+ENVELOPE_KEYS = ('rate', 'measurement_error', 'recovery')
 _INV_KEYS = ('name', 'plant', 'gain', 'hold', 'x0', 'grid')
 _PLANT_KEYS = tuple(PlantParams().as_dict())
 #: |P|, |Q| above this are typos, not setpoints (W, var).
@@ -102,6 +116,15 @@ class Fleet:
     inverters: tuple
     ts: float = DEFAULT_TS
     name: str = 'fleet'
+    #: the loop model every node proves ({parameter name: value}; empty: nominal, no delay)
+    model: dict = field(default_factory=dict)
+    #: the declared grid envelope ({rate V/s, measurement_error V, recovery s}; empty: box)
+    envelope: dict = field(default_factory=dict)
+
+    @property
+    def delay(self) -> int:
+        """Periods of computation delay of every inverter's loop (``model``)."""
+        return int(self.model.get('control.delay', 0))
 
     def __len__(self) -> int:
         return len(self.inverters)
@@ -212,6 +235,54 @@ def _inverter(where, d, ts) -> InverterSpec:
     return InverterSpec(name=name, params=params, gain=flat, hold=hold, x0=x0, grid=grid)
 
 
+def _model(where, m, envelope, specs) -> dict:
+    """The fleet's ``model`` mapping, checked against every inverter's nominal plant."""
+    if m is None:
+        return {}
+    if not isinstance(m, dict):
+        raise FleetError(f'{where} must be a mapping of {", ".join(MODEL_KEYS)}, got {m!r}')
+    _unknown(where, m, MODEL_KEYS)
+    out = {}
+    for k, v in m.items():
+        if k == 'control.delay':
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise FleetError(f'{where}.control.delay must be 0 or 1 (periods), got {v!r}')
+            out[k] = v
+        else:
+            out[k] = _number(f'{where}.{k}', v)
+    for s in specs:
+        try:
+            loop_model_from(out, s.params)
+        except ValueError as exc:
+            raise FleetError(f'{where} (inverter {s.name}): {exc}') from None
+    if out.get('control.delay', 0) and not math.isfinite(envelope.get('rate', math.inf)):
+        raise FleetError(f'{where}.control.delay = 1 needs a finite envelope.rate: with the whole '
+                         'command delayed the plant sees the V_G change between two samples, '
+                         'unbounded in the box model (nothing is certifiable)')
+    return out
+
+
+def _envelope(where, e) -> dict:
+    """The fleet's ``envelope`` mapping (rate > 0 V/s, may be .inf; the others finite >= 0)."""
+    if e is None:
+        return {}
+    if not isinstance(e, dict):
+        raise FleetError(f'{where} must be a mapping of {", ".join(ENVELOPE_KEYS)}, got {e!r}')
+    _unknown(where, e, ENVELOPE_KEYS)
+    out = {}
+    for k, v in e.items():
+        if k == 'rate':
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) or v <= 0:
+                raise FleetError(f'{where}.rate must be > 0 V/s (.inf: no bound), got {v!r}')
+            out[k] = float(v)
+        else:
+            v = _number(f'{where}.{k}', v, 'V' if k == 'measurement_error' else 's')
+            if v < 0:
+                raise FleetError(f'{where}.{k} must be >= 0, got {v!r}')
+            out[k] = v
+    return out
+
+
 def parse_fleet(data, source: str = 'fleet') -> Fleet:
     """A :class:`Fleet` from parsed YAML (``{'fleet': {...}}``); FleetError if invalid.
 
@@ -251,9 +322,36 @@ def parse_fleet(data, source: str = 'fleet') -> Fleet:
                              f'(also inverters[{seen[s.name]}])')
         seen[s.name] = i
         specs.append(s)
-    return Fleet(inverters=tuple(specs), ts=ts, name=name)
+    envelope = _envelope(f'{source}: fleet.envelope', top.get('envelope'))
+    model = _model(f'{source}: fleet.model', top.get('model'), envelope, specs)
+    return Fleet(inverters=tuple(specs), ts=ts, name=name, model=model, envelope=envelope)
 
 
 def load_fleet(path) -> Fleet:
     """Read and validate a fleet YAML file; FleetError (one line) if unreadable or invalid."""
     return parse_fleet(read_yaml(path, FleetError), str(path))
+
+
+def node_model_params(fleet: Fleet, node: str) -> dict:
+    """Parameter name -> value of the fleet's ``model`` and ``envelope`` for one node kind
+    of every inverter (``'sim'``, ``'controller'``, ``'admission'``) or the
+    ``'dispatcher'``: the loop model to all but the simulator, which runs the delay only
+    and honours the envelope's rate (unless its grid sets one); the envelope's rate and
+    measurement error to the controllers, admissions and dispatcher, its recovery to the
+    admissions. Float bounds, an integer delay; an infinite rate is left out (the
+    parameters' default)."""
+    env = fleet.envelope
+    out = {}
+    if node == 'sim':
+        if fleet.delay:
+            out['control.delay'] = fleet.delay
+        if math.isfinite(env.get('rate', math.inf)):
+            out['grid.rate'] = env['rate']
+        return out
+    for k, v in fleet.model.items():
+        out[k] = int(v) if k == 'control.delay' else float(v)
+    keys = ('rate', 'measurement_error') + (('recovery',) if node == 'admission' else ())
+    for k in keys:
+        if k in env and math.isfinite(env[k]):
+            out[f'grid.{k}'] = float(env[k])
+    return out

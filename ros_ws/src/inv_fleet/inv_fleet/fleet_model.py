@@ -22,7 +22,8 @@ from inv_certificate.envelope import GridEnvelope
 from inv_certificate._voltage import extremes as _extremes
 from inv_certificate._voltage import row_extremes_sq as _row_extremes_sq
 
-__all__ = ['MARGIN_EPS', 'TRANSFER_DIRECTIONS', 'DispatchError', 'Unit', 'FleetModel']
+__all__ = ['MARGIN_EPS', 'TRANSFER_DIRECTIONS', 'DispatchError', 'Unit', 'FleetModel', 'grid_of',
+           'unit_model_kw', 'model_words']
 
 #: A share counts as certified by the search only with a margin above this (V).
 MARGIN_EPS = 1e-6
@@ -382,3 +383,44 @@ class FleetModel:
             out[redo] = np.minimum(np.minimum(traj[redo], traj2),
                                    steady[redo] - self._tail(re2, g[redo]))
         return out[-1], out[:-1]
+
+
+def grid_of(model, vg, steps):
+    """``(vg (N,) or None, steps (N,))``: each inverter's latest measured V_G (V) and the
+    steps from that measurement to the switch step (the envelopes' data); DispatchError
+    for a bad shape or value, or a unit with an envelope and no V_G."""
+    n = model.n
+    if vg is None:
+        if any(u.has_envelope for u in model.units):
+            raise DispatchError('a grid envelope (grid.rate finite) needs every inverter\'s '
+                                'measured V_G (vg=)')
+        return None, np.zeros(n, dtype=np.int64)
+    vg = np.asarray(vg, dtype=float)
+    st = np.zeros(n, dtype=np.int64) if steps is None else np.asarray(steps)
+    if vg.shape != (n,) or st.shape != (n,):
+        raise DispatchError(f'vg and steps must have shape ({n},), got {vg.shape} and '
+                            f'{st.shape}')
+    if not (np.all(np.isfinite(vg)) and np.all(vg > 0)):
+        raise DispatchError('every measured V_G must be a finite voltage > 0 V')
+    if st.dtype.kind not in 'iu' or np.any(st < 0):
+        raise DispatchError('steps to the switch must be integers >= 0')
+    return vg, st.astype(np.int64)
+
+
+def unit_model_kw(model, grid, i) -> dict:
+    """The certificate keywords of inverter ``i`` (its :meth:`Unit.model_kw` with its
+    measured V_G and steps to the switch from ``grid``, :func:`grid_of`)."""
+    vg, st = grid
+    return model.units[i].model_kw(None if vg is None else float(vg[i]), int(st[i]))
+
+
+def model_words(model, names) -> str:
+    """``'; certified under: <model>'`` (per inverter when they differ) for a fleet whose
+    certificates prove more than the nominal plant in the box model; '' otherwise."""
+    units = model.units
+    if all(u.uncertainty is None and not u.delay and not u.has_envelope for u in units):
+        return ''
+    words = [u.describe() for u in units]
+    if len(set(words)) == 1:
+        return f'; certified under: {words[0]}'
+    return '; certified under: ' + '; '.join(f'{n}: {w}' for n, w in zip(names, words))
