@@ -117,3 +117,14 @@ def test_a_delayed_fleet_commits_a_total_with_no_violation_in_any_truth(ros_cont
             assert sim.sim.violation_count == 0, \
                 f'{name}: {sim.sim.violation_count} steps of the truth outside the limits'
 
+
+
+def test_the_dispatcher_refuses_a_delay_without_a_finite_rate_at_start(ros_context, tmp_path):
+    from rclpy.parameter import Parameter
+    from inv_fleet.dispatcher_node import DispatcherNode
+    f = tmp_path / 'fleet_box.yaml'
+    f.write_text('fleet:\n  inverters:\n    - name: box1\n')
+    with pytest.raises(ValueError, match=r"inverter 'box1'.*needs a finite grid.rate.*"
+                                         r"vg_max\^2 / vg_min = 123.9 V at rest"):
+        DispatcherNode(context=ros_context, parameter_overrides=[
+            Parameter('fleet_file', value=str(f)), Parameter('control.delay', value=1)])

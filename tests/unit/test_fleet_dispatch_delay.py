@@ -156,3 +156,18 @@ def test_the_dispatcher_takes_the_fleet_files_model_and_refuses_a_contradiction(
     assert same['grid.rate'] == RATE, same
     with pytest.raises(ValueError, match=r'grid.rate = 50.0 contradicts the fleet file'):
         fleet_model_values({**defaults, 'grid.rate': 50.0}, fleet)
+
+
+@pytest.mark.parametrize('steps, stamps, switch_steps, lead, now, want', [
+    # lockstep: the common step max(step) + switch_steps, minus each inverter's step
+    ([100, 98, 100], [0, 0, 0], 30, 3.5, 0, [30, 32, 30]),
+    # host-clock switch: ceil((now + lead - stamp) / ts), as the admission maps the time
+    ([100, 98], [10_000_000_000, 9_998_000_000], 0, 0.5, 10_000_000_000, [500, 502]),
+    ([7], [10_000_000_000], 0, 0.0105, 10_000_000_000, [11]),
+    ([7], [10_000_000_000], 0, 0.010, 10_000_000_000, [10]),
+])
+def test_steps_to_the_switch_are_the_admissions(steps, stamps, switch_steps, lead, now, want):
+    from inv_fleet.fleet_model import steps_to_switch
+    got = steps_to_switch(steps, stamps, ts=1e-3, switch_steps=switch_steps, lead_s=lead,
+                          now_ns=now)
+    assert got.tolist() == want, got

@@ -67,7 +67,7 @@ from inv_fleet.coordinator import DRY_RUN, RECOVERY_MODES, Answer, CommitCoordin
 from inv_fleet.credentials import dispatcher_key, fleet_verifier
 from inv_fleet.dispatch import dispatch, with_bound
 from inv_feeder.feeder import FeederError
-from inv_fleet.fleet_model import DispatchError, FleetModel, Unit
+from inv_fleet.fleet_model import DispatchError, FleetModel, Unit, steps_to_switch
 from inv_fleet.fleet import FleetError, load_fleet, node_model_params
 
 __all__ = ['DispatcherNode', 'SPECS', 'NAMESPACE', 'SERVICE', 'main']
@@ -523,17 +523,11 @@ class DispatcherNode(Node):
 
     def _switch_steps(self, meta, stamps) -> np.ndarray:
         """Per inverter, the steps from its latest measurement to the switch step a commit
-        asks for (its certificates' ``steps_since_measurement``, as the admission builds
-        its own): with ``switch_steps`` the common step ``max(step) + switch_steps``; else
-        the switch time ``now + commit_lead`` mapped as the admission maps it (the first
-        step whose stamp, one per ts after the measurement's, is at or after it)."""
+        asks for (:func:`inv_fleet.fleet_model.steps_to_switch`, now on the host clock)."""
         g = self.get_parameter
-        lead = int(g('switch_steps').value)
-        steps = np.array([m[0] for m in meta], dtype=np.int64)
-        if lead > 0:
-            return int(steps.max()) + lead - steps
-        ahead = ((time.time_ns() - stamps) * 1e-9 + float(g('commit_lead').value)) / self.fleet.ts
-        return np.maximum(0, np.ceil(ahead - 1e-9)).astype(np.int64)
+        return steps_to_switch([m[0] for m in meta], stamps, ts=self.fleet.ts,
+                               switch_steps=int(g('switch_steps').value),
+                               lead_s=float(g('commit_lead').value), now_ns=time.time_ns())
 
     def _on_request(self, request, response):
         self.requests += 1

@@ -23,7 +23,7 @@ from inv_certificate._voltage import extremes as _extremes
 from inv_certificate._voltage import row_extremes_sq as _row_extremes_sq
 
 __all__ = ['MARGIN_EPS', 'TRANSFER_DIRECTIONS', 'DispatchError', 'Unit', 'FleetModel', 'grid_of',
-           'unit_model_kw', 'model_words']
+           'unit_model_kw', 'model_words', 'steps_to_switch']
 
 #: A share counts as certified by the search only with a margin above this (V).
 MARGIN_EPS = 1e-6
@@ -424,3 +424,21 @@ def model_words(model, names) -> str:
     if len(set(words)) == 1:
         return f'; certified under: {words[0]}'
     return '; certified under: ' + '; '.join(f'{n}: {w}' for n, w in zip(names, words))
+
+
+def steps_to_switch(steps, stamps_ns, *, ts: float, switch_steps: int, lead_s: float,
+                    now_ns: int) -> np.ndarray:
+    """Per inverter, the steps from its latest measurement (step ``steps[i]``, stamped
+    ``stamps_ns[i]``) to the switch step of a commit: each certificate's
+    ``steps_since_measurement``, as the admission builds its own.
+
+    With ``switch_steps > 0`` (the lockstep barrier) the common step ``max(steps) +
+    switch_steps``; else the switch time ``now + lead_s`` mapped as the admission maps it
+    (``inv_admission.reservation``: the first step whose stamp, one per ``ts`` after the
+    measurement's, is at or after it): ``ceil((now + lead - stamp) / ts)``, at least 0.
+    """
+    steps = np.asarray(steps, dtype=np.int64)
+    if switch_steps > 0:
+        return int(steps.max()) + int(switch_steps) - steps
+    ahead = ((int(now_ns) - np.asarray(stamps_ns, dtype=np.int64)) * 1e-9 + float(lead_s)) / ts
+    return np.maximum(0, np.ceil(ahead - 1e-9)).astype(np.int64)
