@@ -234,6 +234,12 @@ MUTANTS = (
            "        if False:\n            out['delay'] = int(self.delay)\n",
            ('tests/unit/test_fleet_dispatch_delay.py',),
            "dispatcher: every share certified without the loop's delay"),
+    Mutant('dispatcher-envelope-at-the-measurement', 'inv_fleet', 'inv_fleet/fleet_model.py',
+           "    return model.units[i].model_kw(None if vg is None else float(vg[i]), int(st[i]))",
+           "    return model.units[i].model_kw(None if vg is None else float(vg[i]), 0)",
+           ('tests/unit/test_fleet_dispatch_delay.py',),
+           'dispatcher: the envelope not widened over the steps from the measurement to the '
+           'switch'),
 )
 
 

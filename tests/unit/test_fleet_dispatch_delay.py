@@ -94,6 +94,27 @@ def test_every_share_of_a_two_inverter_answer_is_admitted_under_the_delay():
         assert certify(P, s, x0, K, ts=TS, envelope=_env(110.0, 20), delay=1).admitted, (i, s)
 
 
+def test_the_envelope_widens_over_the_steps_to_the_switch():
+    # a setpoint the delayed certificate admits with the switch right at the measurement
+    # and refuses 60 steps later (the band has widened by 6 V): asked with 60 steps to the
+    # switch, it is not answered (searched over a grid, first found)
+    x0 = np.zeros(2)
+    target = None
+    for p, q in itertools.product(np.linspace(0.0, 3000.0, 16), np.linspace(-600.0, 300.0, 10)):
+        if certify(P, (p, q), x0, K, ts=TS, envelope=_env(110.0, 0), delay=1).admitted and \
+                not certify(P, (p, q), x0, K, ts=TS, envelope=_env(110.0, 60), delay=1).admitted:
+            target = np.array([p, q])
+            break
+    assert target is not None, 'no setpoint on the grid is admitted at 0 steps, refused at 60'
+    model = FleetModel([_unit()])
+    near = dispatch(model, x0[None], target, bound=False, vg=[110.0], steps=[0])
+    assert near.achievable, near.reason
+    far = dispatch(model, x0[None], target, bound=False, vg=[110.0], steps=[60])
+    assert not far.achievable and far.alpha < 1.0, \
+        f'{target} is refused 60 steps after the measurement but was answered: {far.reason}'
+    assert far.certificates[0].envelope[2] == 60, far.certificates[0].envelope
+
+
 def test_a_delay_without_a_finite_rate_is_refused_with_the_certificates_reason():
     with pytest.raises(DispatchError, match=r'needs a finite grid.rate.*vg_max\^2 / vg_min = '
                                             r'123.9 V at rest'):
@@ -129,18 +150,24 @@ def test_the_box_model_bound_is_not_claimed_under_an_envelope():
 
 
 def test_plans_under_delay_are_proved_under_the_delay_from_rest():
-    # a total no one-step split reaches: each share is planned under delay=1 from the
-    # inverter's state at rest (what delay=1 requires), or the answer says why not
-    model = FleetModel([_unit(), _unit(), _unit()])
-    d = dispatch(model, np.zeros((3, 2)), [4500.0, -300.0], bound=False, plan=True,
-                 vg=[110.0] * 3, steps=[20] * 3)
+    # a total no one-step split reaches: without delay (the same envelope) the steady split
+    # is certified share by share; with delay every share is planned under delay=1 from the
+    # inverter's state at rest (what delay=1 requires) and the planner's reason is the
+    # delayed certificate's: not answered
+    x0s, total = np.zeros((3, 2)), [4500.0, -300.0]
+    grid = dict(vg=[110.0] * 3, steps=[20] * 3)
+    plain = dispatch(FleetModel([_unit(delay=0)] * 3), x0s, total, bound=False, plan=True,
+                     **grid)
+    assert plain.achievable, plain.reason
+    d = dispatch(FleetModel([_unit()] * 3), x0s, total, bound=False, plan=True, **grid)
+    assert not d.achievable and d.alpha < 1.0, d.reason
+    planned = d.reason[d.reason.index('with plans'):]
+    assert 'without a plan' in planned and 'with one period of computation delay' in planned, \
+        planned
     for pl in d.plans:
-        if pl is not None:
-            assert pl.certificate.delay == 1, pl.reason
-    if not d.achievable:
-        assert 'with plans' in d.reason, d.reason
-    for c in d.certificates:
-        assert c.delay == 1, c.reason
+        assert pl is None or pl.certificate.delay == 1, pl.reason
+    for c in d.certificates:            # the one-step fallback
+        assert c.admitted and c.delay == 1, c.reason
 
 
 def test_the_dispatcher_takes_the_fleet_files_model_and_refuses_a_contradiction():
