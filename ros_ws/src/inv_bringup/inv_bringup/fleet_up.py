@@ -295,8 +295,11 @@ def run(args) -> int:
                 [s.namespace for s in fleet.inverters],
                 T.qualified(T.FEEDER_NAMESPACE, T.BUS_VOLTAGES) if feeder else None))
             print(f'live view: ws://127.0.0.1:{args.view}, layout {layout}', flush=True)
+        model = (f'; every node proves {fleet.model or "the nominal plant"} under the '
+                 f'envelope {fleet.envelope or "of the box"}' if fleet.model or fleet.envelope
+                 else '')
         print(f'ROS domain {domain} (reserved): starting fleet {fleet.name} '
-              f'({len(fleet)} inverters, {len(cmds)} processes)', flush=True)
+              f'({len(fleet)} inverters, {len(cmds)} processes){model}', flush=True)
         procs = start_fleet(fleet, cmds, record_path=record, timeout=args.timeout,
                             should_stop=lambda: stopping['flag'])
         return lambda: run_until_stopped(
