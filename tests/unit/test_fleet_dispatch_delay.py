@@ -140,6 +140,15 @@ def test_an_envelope_without_good_measurements_is_a_dispatch_error(vg, steps, wh
         dispatch(model, np.zeros((2, 2)), [1000.0, 0.0], bound=False, vg=vg, steps=steps)
 
 
+def test_without_an_envelope_the_measured_v_g_is_not_used():
+    # the box model: the same answer with or without (even meaningless) V_G values
+    model = FleetModel([_unit(delay=0, rate=float('inf'))] * 2)
+    a = dispatch(model, np.zeros((2, 2)), [1500.0, 0.0], bound=False)
+    b = dispatch(model, np.zeros((2, 2)), [1500.0, 0.0], bound=False, vg=[float('nan'), 0.0])
+    assert a.achievable and np.array_equal(a.shares, b.shares), (a.reason, b.reason)
+    assert all(c.envelope is None for c in b.certificates), b.certificates
+
+
 def test_the_box_model_bound_is_not_claimed_under_an_envelope():
     model = FleetModel([_unit(), _unit()])
     d = dispatch(model, np.zeros((2, 2)), [1500.0, 0.0], bound=False, vg=[110.0, 110.0],

@@ -387,14 +387,15 @@ class FleetModel:
 
 def grid_of(model, vg, steps):
     """``(vg (N,) or None, steps (N,))``: each inverter's latest measured V_G (V) and the
-    steps from that measurement to the switch step (the envelopes' data); DispatchError
-    for a bad shape or value, or a unit with an envelope and no V_G."""
+    steps from that measurement to the switch step (the envelopes' data; ignored, None,
+    when no unit declares an envelope); DispatchError for a bad shape or value, or a unit
+    with an envelope and no V_G."""
     n = model.n
+    if not any(u.has_envelope for u in model.units):
+        return None, np.zeros(n, dtype=np.int64)       # the box: no V_G is used
     if vg is None:
-        if any(u.has_envelope for u in model.units):
-            raise DispatchError('a grid envelope (grid.rate finite) needs every inverter\'s '
-                                'measured V_G (vg=)')
-        return None, np.zeros(n, dtype=np.int64)
+        raise DispatchError('a grid envelope (grid.rate finite) needs every inverter\'s '
+                            'measured V_G (vg=)')
     vg = np.asarray(vg, dtype=float)
     st = np.zeros(n, dtype=np.int64) if steps is None else np.asarray(steps)
     if vg.shape != (n,) or st.shape != (n,):
