@@ -243,6 +243,18 @@ MUTANTS = (
            ('tests/unit/test_window_delay.py::test_the_box_holds_every_state_and_held_state_at_'
             'every_switch',),
            "delayed write window: the response to the V_G changes within the window dropped"),
+    # the dispatcher under a computation delay: tests/unit/test_fleet_dispatch_delay.py
+    Mutant('dispatcher-drops-delay', 'inv_fleet', 'inv_fleet/fleet_model.py',
+           "        if self.delay:\n            out['delay'] = int(self.delay)\n",
+           "        if False:\n            out['delay'] = int(self.delay)\n",
+           ('tests/unit/test_fleet_dispatch_delay.py',),
+           "dispatcher: every share certified without the loop's delay"),
+    Mutant('dispatcher-envelope-at-the-measurement', 'inv_fleet', 'inv_fleet/fleet_model.py',
+           "    return model.units[i].model_kw(None if vg is None else float(vg[i]), int(st[i]))",
+           "    return model.units[i].model_kw(None if vg is None else float(vg[i]), 0)",
+           ('tests/unit/test_fleet_dispatch_delay.py',),
+           'dispatcher: the envelope not widened over the steps from the measurement to the '
+           'switch'),
 )
 
 

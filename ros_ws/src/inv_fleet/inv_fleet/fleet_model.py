@@ -16,11 +16,14 @@ import numpy as np
 from scipy.linalg import solve_discrete_lyapunov
 
 from inv_core import PlantParams, as_gain, closed_loop_matrix, feedforward_offset
-from inv_certificate import PlantUncertainty
+from inv_core.model_params import describe_model
+from inv_certificate import CertificateError, PlantUncertainty
+from inv_certificate.envelope import GridEnvelope
 from inv_certificate._voltage import extremes as _extremes
 from inv_certificate._voltage import row_extremes_sq as _row_extremes_sq
 
-__all__ = ['MARGIN_EPS', 'TRANSFER_DIRECTIONS', 'DispatchError', 'Unit', 'FleetModel']
+__all__ = ['MARGIN_EPS', 'TRANSFER_DIRECTIONS', 'DispatchError', 'Unit', 'FleetModel', 'grid_of',
+           'unit_model_kw', 'model_words', 'steps_to_switch']
 
 #: A share counts as certified by the search only with a margin above this (V).
 MARGIN_EPS = 1e-6
@@ -41,25 +44,92 @@ class DispatchError(ValueError):
 class Unit:
     """What the dispatch needs of one inverter: plant, gain (4-tuple row-major), ts (s),
     and the model its certificates prove: ``uncertainty`` the box of the true plant
-    (``((r_lo, r_hi), (l_lo, l_hi), omega band or None)``; None: ``params`` exactly) and
-    ``delay`` (periods, 0 here: the dispatcher declares no grid envelope, which a delay
-    needs). The split search walks the nominal loop (a search); every share is then
-    certified under this model (``inv_fleet.dispatch``)."""
+    (``((r_lo, r_hi), (l_lo, l_hi), omega band or None)``; None: ``params`` exactly),
+    ``delay`` (periods, 0 or 1) and the declared grid envelope, ``grid_rate`` (bound on
+    ``|dV_G/dt|``, V/s; ``inf``: the box) and ``grid_measurement_error`` (V), the
+    admission node's ``grid.rate`` / ``grid.measurement_error``. The split search walks
+    the nominal loop in the box model (a search: it only proposes); every share is then
+    certified under this model (``inv_fleet.dispatch``), the envelope centred on the
+    inverter's measured V_G (:meth:`envelope`).
+
+    Raises
+    ------
+    DispatchError
+        A delay not 0 or 1, a rate that is not > 0 V/s or a measurement error that is not
+        a finite number >= 0 V, or ``delay = 1`` with ``grid_rate = inf`` (the reason the
+        certificate gives: in the box model V_G may cross its range within a period and
+        the delayed command gives ``U = vg_max^2 / vg_min`` at rest).
+    """
 
     params: PlantParams
     gain: tuple
     ts: float
     uncertainty: tuple | None = None
     delay: int = 0
+    grid_rate: float = math.inf
+    grid_measurement_error: float = 0.0
 
-    def model_kw(self) -> dict:
-        """``uncertainty``/``delay`` keyword arguments of a certificate of this inverter."""
+    def __post_init__(self):
+        if isinstance(self.delay, bool) or self.delay not in (0, 1):
+            raise DispatchError(f'delay must be 0 or 1 (periods), got {self.delay!r:.40}')
+        r, e = self.grid_rate, self.grid_measurement_error
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or math.isnan(r) or r <= 0:
+            raise DispatchError(f'grid.rate must be > 0 V/s (inf: no bound), got {r!r:.40}')
+        if isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) \
+                or e < 0:
+            raise DispatchError(f'grid.measurement_error must be a finite voltage >= 0 V, '
+                                f'got {e!r:.40}')
+        if self.delay and math.isinf(r):
+            p = self.params
+            at_rest = p.vg_max ** 2 / p.vg_min if isinstance(p, PlantParams) else math.nan
+            raise DispatchError(
+                f'control.delay = 1 needs a finite grid.rate: in the box model V_G may cross '
+                f'its whole range within a period, and the delayed command then gives U = '
+                f'vg_max^2 / vg_min = {at_rest:.1f} V at rest: nothing is certifiable')
+
+    @property
+    def has_envelope(self) -> bool:
+        """A finite rate is declared: certificates are decided under a grid envelope."""
+        return not math.isinf(self.grid_rate)
+
+    def envelope(self, vg_measured: float, steps: int) -> GridEnvelope | None:
+        """The envelope of a certificate of this inverter: centred on ``vg_measured`` (V,
+        its latest measured V_G), ``steps`` (>= 0) from that measurement to the switch step
+        (the first command), error ``grid_measurement_error``; None without a finite rate
+        (the box), as the admission node builds its own.
+
+        Raises DispatchError for a bad V_G or step count (the envelope's reason)."""
+        if not self.has_envelope:
+            return None
+        try:
+            return GridEnvelope(vg_measured, float(self.grid_rate), steps,
+                                float(self.grid_measurement_error))
+        except CertificateError as exc:
+            raise DispatchError(f'grid envelope: {exc}') from None
+
+    def model_kw(self, vg_measured: float | None = None, steps: int = 0) -> dict:
+        """``uncertainty``/``delay``/``envelope`` keyword arguments of a certificate of this
+        inverter (the envelope of :meth:`envelope`; a finite rate needs ``vg_measured``:
+        DispatchError without it)."""
         out = {}
+        if self.has_envelope:
+            if vg_measured is None:
+                raise DispatchError('a grid envelope (grid.rate finite) needs each inverter\'s '
+                                    'measured V_G')
+            out['envelope'] = self.envelope(vg_measured, steps)
         if self.uncertainty is not None:
             out['uncertainty'] = PlantUncertainty(*self.uncertainty)
         if self.delay:
             out['delay'] = int(self.delay)
         return out
+
+    def describe(self) -> str:
+        """The model proved, in words (``describe_model`` and the envelope's rate)."""
+        words = describe_model(self.uncertainty, self.delay)
+        if self.has_envelope:
+            words += (f', grid envelope {self.grid_rate:g} V/s from the measured V_G '
+                      f'(error {self.grid_measurement_error:g} V)')
+        return words
 
 
 class FleetModel:
@@ -313,3 +383,63 @@ class FleetModel:
             out[redo] = np.minimum(np.minimum(traj[redo], traj2),
                                    steady[redo] - self._tail(re2, g[redo]))
         return out[-1], out[:-1]
+
+
+def grid_of(model, vg, steps):
+    """``(vg (N,) or None, steps (N,))``: each inverter's latest measured V_G (V) and the
+    steps from that measurement to the switch step (the envelopes' data; ignored, None,
+    when no unit declares an envelope); DispatchError for a bad shape or value, or a unit
+    with an envelope and no V_G."""
+    n = model.n
+    if not any(u.has_envelope for u in model.units):
+        return None, np.zeros(n, dtype=np.int64)       # the box: no V_G is used
+    if vg is None:
+        raise DispatchError('a grid envelope (grid.rate finite) needs every inverter\'s '
+                            'measured V_G (vg=)')
+    vg = np.asarray(vg, dtype=float)
+    st = np.zeros(n, dtype=np.int64) if steps is None else np.asarray(steps)
+    if vg.shape != (n,) or st.shape != (n,):
+        raise DispatchError(f'vg and steps must have shape ({n},), got {vg.shape} and '
+                            f'{st.shape}')
+    if not (np.all(np.isfinite(vg)) and np.all(vg > 0)):
+        raise DispatchError('every measured V_G must be a finite voltage > 0 V')
+    if st.dtype.kind not in 'iu' or np.any(st < 0):
+        raise DispatchError('steps to the switch must be integers >= 0')
+    return vg, st.astype(np.int64)
+
+
+def unit_model_kw(model, grid, i) -> dict:
+    """The certificate keywords of inverter ``i`` (its :meth:`Unit.model_kw` with its
+    measured V_G and steps to the switch from ``grid``, :func:`grid_of`)."""
+    vg, st = grid
+    return model.units[i].model_kw(None if vg is None else float(vg[i]), int(st[i]))
+
+
+def model_words(model, names) -> str:
+    """``'; certified under: <model>'`` (per inverter when they differ) for a fleet whose
+    certificates prove more than the nominal plant in the box model; '' otherwise."""
+    units = model.units
+    if all(u.uncertainty is None and not u.delay and not u.has_envelope for u in units):
+        return ''
+    words = [u.describe() for u in units]
+    if len(set(words)) == 1:
+        return f'; certified under: {words[0]}'
+    return '; certified under: ' + '; '.join(f'{n}: {w}' for n, w in zip(names, words))
+
+
+def steps_to_switch(steps, stamps_ns, *, ts: float, switch_steps: int, lead_s: float,
+                    now_ns: int) -> np.ndarray:
+    """Per inverter, the steps from its latest measurement (step ``steps[i]``, stamped
+    ``stamps_ns[i]``) to the switch step of a commit: each certificate's
+    ``steps_since_measurement``, as the admission builds its own.
+
+    With ``switch_steps > 0`` (the lockstep barrier) the common step ``max(steps) +
+    switch_steps``; else the switch time ``now + lead_s`` mapped as the admission maps it
+    (``inv_admission.reservation``: the first step whose stamp, one per ``ts`` after the
+    measurement's, is at or after it): ``ceil((now + lead - stamp) / ts)``, at least 0.
+    """
+    steps = np.asarray(steps, dtype=np.int64)
+    if switch_steps > 0:
+        return int(steps.max()) + int(switch_steps) - steps
+    ahead = ((int(now_ns) - np.asarray(stamps_ns, dtype=np.int64)) * 1e-9 + float(lead_s)) / ts
+    return np.maximum(0, np.ceil(ahead - 1e-9)).astype(np.int64)
