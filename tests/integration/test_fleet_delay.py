@@ -79,11 +79,6 @@ def test_a_delayed_fleets_dry_run_is_confirmed_by_every_admission_under_the_dela
                 f'{name}: {sim.sim.violation_count} steps of the truth outside the limits'
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    'inv_admission: a reservation (PREPARE in planning.share_at, COMMIT in '
-    'Reservations._certify) certifies with the model only, without the envelope of '
-    'Admission.assumptions(switch step): with control.delay = 1 every PREPARE is refused in '
-    'the box model (U = 123.9 V at rest); see docs/fleet.md "The model proved"'))
 def test_a_delayed_fleet_commits_a_total_with_no_violation_in_any_truth(ros_context,
                                                                         delayed_fleet):
     from inv_bringup.fleet_suite import FleetSuite

@@ -101,7 +101,10 @@ def test_the_envelope_widens_over_the_steps_to_the_switch():
     x0 = np.zeros(2)
     target = None
     for p, q in itertools.product(np.linspace(0.0, 3000.0, 16), np.linspace(-600.0, 300.0, 10)):
-        if certify(P, (p, q), x0, K, ts=TS, envelope=_env(110.0, 0), delay=1).admitted and \
+        near = certify(P, (p, q), x0, K, ts=TS, envelope=_env(110.0, 0), delay=1)
+        # with a margin the search's bisection resolves (a share at the margin's edge is
+        # answered a little short of it)
+        if near.admitted and min(near.margin_lower, near.margin_upper) >= 0.05 and \
                 not certify(P, (p, q), x0, K, ts=TS, envelope=_env(110.0, 60), delay=1).admitted:
             target = np.array([p, q])
             break
