@@ -255,6 +255,19 @@ MUTANTS = (
            ('tests/unit/test_fleet_dispatch_delay.py',),
            'dispatcher: the envelope not widened over the steps from the measurement to the '
            'switch'),
+    # the delayed walk's V_G changes' response, per component: test_certificate_delay.py
+    Mutant('delay-drops-q-response', 'inv_certificate', 'inv_certificate/delay.py',
+           "                               half_q[sl, None], rz[sl, None])",
+           "                               0.0 * half_q[sl, None], rz[sl, None])",
+           (f'{DELAY}::test_the_box_the_walk_judges_holds_the_v_g_changes_response',),
+           "delayed walk: the Q component of the V_G changes' response dropped"),
+    Mutant('delay-drops-p-response', 'inv_certificate', 'inv_certificate/delay.py',
+           "    half_p = (dd + rho_p) * _UP",
+           "    half_p = dd * _UP",
+           (f'{DELAY}::test_the_box_the_walk_judges_holds_the_v_g_changes_response',
+            f'{DELAY}::test_no_delayed_admission_violates_under_adversarial_sequences'),
+           "delayed walk: the P component of the V_G changes' response dropped"),
+
 )
 
 

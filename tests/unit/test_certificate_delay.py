@@ -304,3 +304,63 @@ def test_what_the_per_component_bound_admits_beyond_a_disc_keeps_the_limits(monk
         m = _worst_margin(x, np.zeros(2))
         assert m >= 0.0, f'{x} admitted with the per-component bound crosses by {-m:.3g} V'
 
+
+
+def test_the_box_the_walk_judges_holds_the_v_g_changes_response(monkeypatch):
+    """The half widths the walk judges each step with (P and Q) hold the response of the
+    offset to V_G sequences of the envelope chosen to push each component to its extreme at
+    that step, and those sequences reach 90 % of them (the delayed loop simulated here, with
+    and without the changes). The Q half width matters little to U near the limits (the
+    brute force does not break a walk without it), so it is checked here, as a set."""
+    seen = []
+    real = dl._box_extremes
+
+    def spy(w1, w2, d_lo, d_hi, hp, hq, rad):
+        if np.ndim(hp) == 2 and not seen:                 # the first block's steps
+            seen.append((np.array(hp[:, 0]), np.array(hq[:, 0])))
+        return real(w1, w2, d_lo, d_hi, hp, hq, rad)
+
+    monkeypatch.setattr(dl, '_box_extremes', spy)
+    x_ref = np.array([2000.0, -300.0])
+    dl.delayed_walk(P, K0, TS, ENV, x_ref[None], np.zeros((1, 2)), eps=1e-6)
+    half_p, half_q = seen[0]
+    phi, gb, ge = discretised(P.r, P.l, P.omega, TS)
+    a = np.array([[-P.r / P.l, -P.omega], [P.omega, -P.r / P.l]])
+    w0 = -np.linalg.solve((1.5 / P.l) * np.eye(2), a @ x_ref)
+    f = np.zeros((4, 4))
+    f[:2, :2], f[:2, 2:], f[2:, :2] = phi, gb, -K0
+    h = np.concatenate([gb[:, 0], np.zeros(2)])
+    rts = ENV.rate * TS
+
+    def offsets(vs):
+        """Offsets judged at each step (applied command minus [d_k, 0]), from the origin."""
+        x, u_app = np.zeros(2), w0 + np.array([vs[0] ** 2, 0.0])
+        out = []
+        for v in vs[1:]:
+            d = v * v
+            out.append(u_app - np.array([d, 0.0]))
+            u_new = w0 - K0 @ (x - x_ref) + np.array([d, 0.0])
+            x = phi @ x + gb @ u_app + ge * d
+            u_app = u_new
+        return np.array(out)
+
+    base = offsets(np.full(17, ENV.vg_measured))
+    for k in range(1, half_p.shape[0]):
+        resp = [np.linalg.matrix_power(f, m) @ h for m in range(k)]
+        for comp, half in ((0, half_p), (1, half_q)):
+            for sgn in (1.0, -1.0):
+                # delta_i = d_{i-1} - d_i signed along the response of step k's component
+                s = [sgn * np.sign(resp[k - 1 - i][2 + comp]) for i in range(k)]
+                s.append(sgn if comp == 0 else 0.0)            # delta_k moves P only
+                vs = [ENV.vg_measured]
+                for i in range(k + 1):
+                    vs.append(vs[-1] - rts * (s[i] if s[i] else 1.0))
+                vs += [vs[-1]] * (16 - k)
+                moved = offsets(np.array(vs))[k] - base[k]
+                assert abs(moved[comp]) <= half[k] * (1 + 1e-9) + 1e-9, \
+                    (f'step {k}: the V_G changes move the offset\'s {"PQ"[comp]} component by '
+                     f'{abs(moved[comp]):.6g} V^2, beyond the walk\'s {half[k]:.6g}')
+                # and they reach it (the bound is of this response, not loose)
+                assert abs(moved[comp]) >= 0.9 * half[k], \
+                    (f'step {k}: the {"PQ"[comp]} half width {half[k]:.6g} V^2 is far above '
+                     f'the response reached, {abs(moved[comp]):.6g}')
