@@ -268,6 +268,13 @@ MUTANTS = (
             f'{DELAY}::test_no_delayed_admission_violates_under_adversarial_sequences'),
            "delayed walk: the P component of the V_G changes' response dropped"),
 
+    # a fleet reservation proved under the admission's whole model
+    Mutant('reservation-without-the-noise', 'inv_admission', 'inv_admission/planning.py',
+           "    model = adm.assumptions(start)\n",
+           "    model = dict(adm.model_kw)\n",
+           ('tests/unit/test_admission_reservation.py::test_a_share_is_proved_under_everything_'
+            'a_request_is',),
+           'fleet reservation: a share proved with the plant model only (no envelope, noise)'),
 )
 
 
