@@ -45,6 +45,7 @@ class Mutant:
 SAFETY = 'tests/unit/test_safety_mutants.py'
 WALK = 'tests/unit/test_walk_mutants.py'
 RPLAN = 'tests/unit/test_robust_plan.py'
+RPLAN_MODELS = 'tests/unit/test_robust_plan_models.py'
 DELAY = 'tests/unit/test_certificate_delay.py'
 DELAY_TEETH = f'{DELAY}::test_the_walk_without_the_noise_and_box_terms_admits_what_they_break'
 ROBUST = 'tests/unit/test_certificate_robust.py'
@@ -205,6 +206,23 @@ MUTANTS = (
            "    d_step = (dd[None, :] + rw) * _SLACK",
            (f'{RDELAY}::test_the_v_g_changes_move_every_plant_of_a_cell_within_the_bound',),
            "box and delay: the plants' deviation of the V_G changes' response dropped"),
+    # plans under the box from a set of initial states, with sensor noise:
+    # tests/unit/test_robust_plan_models.py
+    Mutant('robust-plan-drops-x0-box', 'inv_certificate', 'inv_certificate/robust_plan.py',
+           "    rc = None if r0 is None else np.full(nc, r0)\n",
+           "    rc = None\n",
+           (f'{RPLAN_MODELS}::test_a_box_around_x0_that_holds_a_crossing_start_is_rejected',),
+           'plan under the box: the box around x0 left out of the first switch set'),
+    Mutant('robust-plan-drops-noise', 'inv_certificate', 'inv_certificate/robust_plan.py',
+           "                  noise_rad=z_j)\n",
+           "                  noise_rad=None)\n",
+           (f'{RPLAN_MODELS}::test_noise_that_breaks_a_plan_is_rejected',),
+           "plan under the box: sensor noise left out of the segments' walks"),
+    Mutant('switch-set-drops-noise', 'inv_certificate', 'inv_certificate/robust_plan.py',
+           "        rem = rem + noise_states(rl, noise_rad, int(steps))[:, js]\n",
+           "        rem = rem\n",
+           (f'{RPLAN_MODELS}::test_every_noisy_plant_ends_in_its_switch_set',),
+           "switch sets: the noise's share of the state dropped"),
 )
 
 

@@ -17,7 +17,8 @@ import numpy as np
 from scipy.linalg import expm
 
 __all__ = ['plant_grid', 'discretised', 'grid_margins', 'delayed_reference', 'delayed_margins',
-           'envelope_sequences', 'noise_sequences', 'delayed_offsets', 'steady_offset']
+           'envelope_sequences', 'noise_sequences', 'delayed_offsets', 'steady_offset',
+           'plan_margins', 'box_corners']
 
 
 def plant_grid(r_lo, r_hi, l_lo, l_hi, n_r=9, n_l=9):
@@ -319,3 +320,58 @@ def steady_offset(nominal, plant, k, ts, x_ref):
     phi, gb, _ = discretised(r, l, om, ts)
     x_inf = np.linalg.solve(np.eye(2) - phi + gb @ k, gb @ c[0])
     return c[0] - k @ x_inf
+
+
+def box_corners(x0, half, centre=True):
+    """The corners of the box of half widths ``half`` around ``x0`` (and ``x0`` itself)."""
+    x0 = np.asarray(x0, dtype=float)
+    out = [x0 + np.array([sp * half[0], sq * half[1]]) for sp in (-1, 1) for sq in (-1, 1)]
+    return np.array(([x0] if centre else []) + out)
+
+
+def plan_margins(nominal, plant, k, ts, refs, starts, x0s, steps, *, noise_seqs=None,
+                 d_lo=None, d_hi=None, n_vg=9, seed=0):
+    """Worst margin (V) of a plan on one true plant from each initial state, with sensor noise.
+
+    ``refs[j]`` is in force for the commands of steps ``starts[j] <= k < starts[j+1]``; the law
+    is written out with the nominal model and the *measured* values, ``u = c_j - K (x + n) +
+    fd (V + m)^2`` (``c_j = K v_j + w0(v_j)``, ``fd = -B0^-1 E0``); the plant ``[R, L(, omega)]``
+    is advanced with its own expm, ``Phi x + Gamma (B u + E V^2)``, under a seeded random V_G
+    per step in the step's band (``d_lo``, ``d_hi``: squared band per step, the box after).
+    At every step U is judged at candidate V_G (both ends of the band, an even grid, the
+    interior minimiser of the noise-free offset), each with that step's measurement error.
+
+    Rows: ``x0s`` (S, 2) true initial states paired with ``noise_seqs`` (S, steps, 3) errors
+    ``[n_P, n_Q, n_VG]`` (None: exact). Returns the least margin over rows and steps.
+    """
+    rng = np.random.default_rng(seed)
+    k = np.asarray(k, dtype=float)
+    refs = np.atleast_2d(np.asarray(refs, dtype=float))
+    x = np.array(np.atleast_2d(x0s), dtype=float)
+    s_n = x.shape[0]
+    nz = np.zeros((s_n, steps, 3)) if noise_seqs is None else np.asarray(noise_seqs, float)
+    c, fd = _law_parts(nominal, refs, k)
+    r, l = plant[0], plant[1]
+    om = plant[2] if len(plant) > 2 else nominal['omega']
+    phi, gb, ge = discretised(r, l, om, ts)
+    vmin, vmax = nominal['vg_min'], nominal['vg_max']
+    best = np.inf
+    for step in range(steps):
+        j = int(np.searchsorted(starts, step, side='right')) - 1
+        lo = vmin if d_lo is None or step >= len(d_lo) else max(vmin, float(np.sqrt(d_lo[step])))
+        hi = vmax if d_hi is None or step >= len(d_hi) else min(vmax, float(np.sqrt(d_hi[step])))
+        meas = x + nz[:, step, :2]
+        w = c[j] - meas @ k.T                                        # (S, 2)
+        ds = np.clip(np.hypot(w[:, 0], w[:, 1]), lo * lo, hi * hi)
+        cand = np.concatenate([np.broadcast_to(np.linspace(lo, hi, n_vg), (s_n, n_vg)),
+                               np.sqrt(ds)[:, None]], axis=1)        # (S, C)
+        vm = cand + nz[:, step, 2:3]
+        u = w[:, None, :] + fd[None, None, :] * (vm * vm)[:, :, None]
+        uu = np.hypot(u[..., 0], u[..., 1]) / cand
+        best = min(best, float(np.min(np.minimum(nominal['u_max'] - uu,
+                                                 uu - nominal['u_min']))))
+        vg = rng.uniform(lo, hi, s_n)
+        vm = vg + nz[:, step, 2]
+        u = w + fd[None, :] * (vm * vm)[:, None]
+        x = x @ phi.T + u @ gb.T + (vg * vg)[:, None] * ge[None, :]
+    return best

@@ -318,8 +318,13 @@ def test_dropping_the_box_around_x0_from_the_robust_walk_is_caught(monkeypatch):
     assert (worst < 0.0).any(), 'the mutant admitted nothing the box corners break'
 
 
-def test_a_robust_plan_with_noise_is_refused_with_the_reason():
+def test_a_robust_plan_with_noise_is_proved_under_it():
+    """A plan under the box with sensor noise is proved with it and says so (the brute force
+    of tests/unit/test_robust_plan_models.py checks it); without noise it is at least as
+    strong: the noise only adds to the sets."""
     from inv_certificate import plan_certificate
-    with pytest.raises(CertificateError, match='a plan with uncertainty= .* exact measurements'):
-        plan_certificate(P, ((0, (1000.0, -100.0)), (5, (2000.0, -200.0))), (0.0, 0.0), K0,
-                         uncertainty=BOX, noise=NOISE)
+    segs = ((0, (1000.0, -100.0)), (5, (2000.0, -200.0)))
+    noisy = plan_certificate(P, segs, (0.0, 0.0), K0, uncertainty=BOX, noise=NOISE)
+    exact = plan_certificate(P, segs, (0.0, 0.0), K0, uncertainty=BOX)
+    assert noisy.noise == NOISE.as_tuple() and 'sensor noise' in noisy.reason, noisy.reason
+    assert exact.admitted or not noisy.admitted

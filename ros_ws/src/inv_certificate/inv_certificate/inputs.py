@@ -196,9 +196,4 @@ def _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params, *,
                                    'cannot be combined with it (certify and achievable_mask '
                                    'take them); refused')
         return uncertainty, 1
-    if (noisy or boxed) and not combine:
-        raise CertificateError('a plan with uncertainty= is proved with exact measurements '
-                               'from x0 only in this version: sensor noise or a box around x0 '
-                               'cannot be combined with it (certify and achievable_mask take '
-                               'them); refused')
     return uncertainty, delay

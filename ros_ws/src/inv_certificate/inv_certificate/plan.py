@@ -580,7 +580,7 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
     unc, delay = _check_model(uncertainty, delay, 'sampled', envelope, noise, x0_box, params)
     if unc is not None or delay:
         return _model_transition(params, tgt, x0, r0, k, ts, envelope, unc, delay, t0,
-                                 max_steps, reference)
+                                 max_steps, reference, noise, x0_box)
     grid = None
     if envelope is not None or noise is not None or x0_box is not None:
         grid = _grid_model(envelope, noise, x0_box, 'sampled')    # refuse bad input now
@@ -667,17 +667,18 @@ def plan_transition(params: PlantParams, target, x0, gain, *, ts: float = 1e-3,
 
 
 def _model_transition(params, tgt, x0, r0, k, ts, envelope, unc, delay, t0, max_steps,
-                      reference) -> Plan:
+                      reference, noise=None, x0_box=None) -> Plan:
     """:func:`plan_transition` under a non-nominal plant model: the one-step plan, else the
-    plan searched under the nominal model (same envelope) and proved under this one by
-    :func:`plan_certificate` (the proof decides; the search only proposes)."""
+    plan searched under the nominal model (same envelope, noise and box around x0) and
+    proved under this one by :func:`plan_certificate` (the proof decides; the search only
+    proposes)."""
     if delay and not np.array_equal(r0, x0):
         raise CertificateError('delay=1: the reference in force must be x0 (the command in '
                                'force before step 0 is the one holding it) in this version; '
                                'refused')
     ref = (float(tgt[0]), float(tgt[1]))
     kt = tuple(map(tuple, k.tolist()))
-    model = dict(envelope=envelope, uncertainty=unc, delay=delay)
+    model = dict(envelope=envelope, noise=noise, x0_box=x0_box, uncertainty=unc, delay=delay)
     cert = plan_certificate(params, ((0, ref),), x0, k, ts, **model)
 
     def out(status, segments, duration, reason, c):
@@ -690,9 +691,9 @@ def _model_transition(params, tgt, x0, r0, k, ts, envelope, unc, delay, t0, max_
     one = cert
     why = 'no plan of the search under a margin verified'
     grid = None
-    if envelope is not None:
-        grid = _grid_model(envelope, None, None, 'sampled')
-        if grid[0] is None:
+    if envelope is not None or noise is not None or x0_box is not None:
+        grid = _grid_model(envelope, noise, x0_box, 'sampled')
+        if grid[0] is None and grid[1] is None and grid[2] is None:
             grid = None
     _, key = _gain(k)
     t_margin = float(steady_margin(params, tgt[None, :])[0])

@@ -376,8 +376,9 @@ def plan_certificate(params: PlantParams, segments, x0, gain, ts: float = 1e-3, 
                         hi=len(starts) - 1)
     unc, delay = _check_model(uncertainty, delay, 'sampled', envelope, noise, x0_box, params)
     if unc is not None or delay:
+        g = _grid_model(envelope, noise, x0_box, 'sampled')
         return _model_plan(params, ld, refs, starts, x0, k, ts, holds, eps, envelope, unc,
-                           delay, fb, t_start)
+                           delay, fb, t_start, g[1], g[2])
     grid = None
     if envelope is not None or noise is not None or x0_box is not None:
         grid = _grid_model(envelope, noise, x0_box, 'sampled')
@@ -401,12 +402,13 @@ def plan_certificate(params: PlantParams, segments, x0, gain, ts: float = 1e-3, 
 
 
 def _model_plan(params, ld, refs, starts, x0, k, ts, holds, eps, envelope, unc, delay, fb,
-                t_start):
+                t_start, noise=None, x0_box=None):
     """A plan under a non-nominal plant model (:mod:`inv_certificate.robust_plan`); a
-    one-segment plan is ``certify`` under the model (its own hold)."""
+    one-segment plan is ``certify`` under the model (its own hold). ``noise``, ``x0_box``:
+    checked, None or non-zero."""
     if len(starts) == 1:
         c = certify(params, refs[0], x0, k, ts=ts, margin=eps, envelope=envelope,
-                    uncertainty=unc, delay=delay)
+                    noise=noise, x0_box=x0_box, uncertainty=unc, delay=delay)
         base = {f.name: getattr(c, f.name) for f in fields(Certificate)}
         ref = (float(refs[0][0]), float(refs[0][1]))
         hold = (c,) if holds else ()
@@ -420,7 +422,8 @@ def _model_plan(params, ld, refs, starts, x0, k, ts, holds, eps, envelope, unc, 
                   margin=eps)
     if unc is not None:
         cert, sw, hold_certs = robust_plan.robust_plan(params, ld, refs, starts, x0, k, ts, unc,
-                                                       eps, envelope, holds, common, t_start)
+                                                       eps, envelope, holds, common, t_start,
+                                                       noise, x0_box)
     else:
         cert, sw, hold_certs = robust_plan.delayed_plan(params, refs, starts, x0, k, ts,
                                                         envelope, eps, holds, common, t_start)

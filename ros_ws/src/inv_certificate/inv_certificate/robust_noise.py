@@ -29,7 +29,7 @@ import numpy as np
 
 from inv_certificate.envelope import band_arrays
 
-__all__ = ['noise_bounds', 'noise_gain', 'noise_block']
+__all__ = ['noise_bounds', 'noise_gain', 'noise_block', 'noise_states']
 
 _NORM_SLACK = 1.0 + 1e-10
 
@@ -74,3 +74,19 @@ def noise_block(rl, col, offset, s, rad, t_rad, z, z_after):
     rad = rad + (kri * nz[:s] + zk[:s, None]) * _NORM_SLACK
     t_rad = t_rad + (kri * np.maximum(nz[s], gz * za / (1.0 - q)) + za) * _NORM_SLACK
     return rad, t_rad, nz[s]
+
+
+def noise_states(rl, noise_rad, steps: int):
+    """``nz`` (C, steps + 1): ``||e^z_k||_W <= nz[:, k]`` per cell, the sensor noise's share of
+    every plant's state ``k`` steps after a start with no noise deviation (``e^z_0 = 0``,
+    ``e^z_{k+1} = M_p e^z_k + G_p z_k``, ``||z_k|| <= noise_rad[k]``, the last entry for every
+    later step): the recursion of :func:`noise_block`, ``nz_{k+1} = q nz_k + gz ||z_k||``. A
+    plan's switch set grows by ``||R^-1|| nz`` (:mod:`inv_certificate.robust_plan`)."""
+    z = np.asarray(noise_rad, dtype=float)
+    q, gz = rl.q, noise_gain(rl)
+    nz = np.zeros((q.size, int(steps) + 1))
+    acc = np.zeros(q.size)
+    for i in range(int(steps)):
+        acc = (q * acc + gz * z[min(i, z.size - 1)]) * (1.0 + 1e-9)
+        nz[:, i + 1] = acc
+    return nz

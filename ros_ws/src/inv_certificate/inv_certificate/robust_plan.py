@@ -57,6 +57,7 @@ from inv_certificate import robust as _robust
 from inv_certificate import robust_walk as _rw
 from inv_certificate.envelope import band_sq, shifted
 from inv_certificate.records import Binding, Witness, _make_certificate
+from inv_certificate.robust_noise import noise_bounds, noise_states
 from inv_certificate.robust_witness import find_plan_witness
 
 __all__ = ['switch_sets', 'switch_sets_over', 'state_set', 'robust_plan', 'delayed_plan']
@@ -65,15 +66,16 @@ _REL = 1e-9
 _SQRT2_UP = math.sqrt(2.0) * (1.0 + 1e-12)
 
 
-def switch_sets(rl, x_ref, x0, x0_rad, step: int):
+def switch_sets(rl, x_ref, x0, x0_rad, step: int, noise_rad=None):
     """``(centres (C, 2), radii (C,))``: per cell of ``rl`` a disc (W, var) holding the state
     at ``step`` of every plant of that cell, ``x_ref`` held from every state of the cell's
-    disc ``(x0[c], x0_rad[c])`` (module docstring). ``1 <= step <= rl``'s cap."""
-    centres, radii = switch_sets_over(rl, x_ref, x0, x0_rad, step)
+    disc ``(x0[c], x0_rad[c])`` (module docstring). ``1 <= step <= rl``'s cap. ``noise_rad``:
+    sensor noise (as for the robust walk), the discs grow by its share of the state."""
+    centres, radii = switch_sets_over(rl, x_ref, x0, x0_rad, step, noise_rad)
     return centres[:, -1], radii[:, -1]
 
 
-def switch_sets_over(rl, x_ref, x0, x0_rad, steps: int):
+def switch_sets_over(rl, x_ref, x0, x0_rad, steps: int, noise_rad=None):
     """The discs of :func:`switch_sets` at every step ``1..steps`` in one pass: ``(centres
     (C, steps, 2), radii (C, steps))``, column ``j - 1`` the discs of step ``j`` (elementwise
     operations along a step axis: a column's numbers do not depend on the other steps)."""
@@ -110,6 +112,8 @@ def switch_sets_over(rl, x_ref, x0, x0_rad, steps: int):
     rem = ne * (1.0 + 1e-9)
     if row.x0w is not None:
         rem = rem + rl.b_k[:, js] * row.x0w[:, 0, None]
+    if noise_rad is not None:          # the noise's share of every plant's state (W norm)
+        rem = rem + noise_states(rl, noise_rad, int(steps))[:, js]
     radius = (dev + n_ri * rem + _REL * mag) * (1.0 + _REL)
     return yk, radius
 
@@ -157,25 +161,37 @@ def _words(eps, params):
     return f'limits [{params.u_min:.2f}, {params.u_max:.2f}] V, margin >= {eps:g} V'
 
 
-def _prove(rl, params, refs, starts, x0, ts, eps, envelope, holds):
+def _x0_disc(x0_box):
+    """The disc (W, var) holding the box of half widths ``x0_box`` around x0, or None."""
+    return None if x0_box is None else math.hypot(*x0_box) * (1.0 + 1e-12)
+
+
+def _prove(rl, params, refs, starts, x0, ts, eps, envelope, holds, noise=None, x0_box=None):
     """One split's proof of the plan: ``dict`` with ``ok``, ``failed`` (words or None),
     ``hi``/``lo`` (V), ``s_hi``/``s_lo``, ``steps``, ``holds`` [(RobustWalk or None,
-    centres, radii)], ``centres``/``radii`` per switch."""
+    centres, radii)], ``centres``/``radii`` per switch. ``noise``, ``x0_box``: sensor noise
+    and a box around x0 (None: exact); the first switch set is the disc of the box, and each
+    segment's walk and switch set carry the noise of its own steps."""
     n_seg = len(starts)
     nc = rl.cells.shape[0]
     cap = rl.b_k.shape[1] - 1
-    xc, rc = np.tile(np.asarray(x0, dtype=float), (nc, 1)), None
+    r0 = _x0_disc(x0_box)
+    xc = np.tile(np.asarray(x0, dtype=float), (nc, 1))
+    rc = None if r0 is None else np.full(nc, r0)
     out = dict(ok=True, failed=None, hi=-math.inf, lo=math.inf, s_hi=math.nan, s_lo=math.nan,
-               steps=0, holds=[], centres=[xc], radii=[np.zeros(nc)])
+               steps=0, holds=[], centres=[xc], radii=[np.zeros(nc) if rc is None else rc])
     if rl.problem is not None:
         out.update(ok=False, failed=rl.problem)
         return out
     for j in range(n_seg):
         last = j == n_seg - 1
         length = None if last else int(starts[j + 1] - starts[j])
-        d_lo, d_hi = band_sq(shifted(envelope, int(starts[j])), params, ts)
+        env_j = shifted(envelope, int(starts[j]))
+        d_lo, d_hi = band_sq(env_j, params, ts)
+        z_j = noise_bounds(params, ts, rl.k, env_j, noise)
         ref = np.asarray(refs[j], dtype=float)[None]
-        kw = dict(eps=eps, d_lo=d_lo, d_hi=d_hi, x0_rad=None if rc is None else rc[:, None])
+        kw = dict(eps=eps, d_lo=d_lo, d_hi=d_hi, x0_rad=None if rc is None else rc[:, None],
+                  noise_rad=z_j)
         proved = False
         if holds or last:
             hold = _rw.robust_walk(rl, ref, xc[:, None, :], **kw)
@@ -201,13 +217,14 @@ def _prove(rl, params, refs, starts, x0, ts, eps, envelope, holds):
             if not holds or (not last and length > cap):
                 break
         if not last:
-            xc, rc = switch_sets(rl, refs[j], xc, rc, length)
+            xc, rc = switch_sets(rl, refs[j], xc, rc, length, z_j)
             out['centres'].append(xc)
             out['radii'].append(rc)
     return out
 
 
-def _hold_record(params, rl, walk, ref, centres, radii, step, envelope, eps, common, x0):
+def _hold_record(params, rl, walk, ref, centres, radii, step, envelope, eps, common, x0,
+                 noise=None):
     """A hold of a plan under the box as a Certificate (its reference held forever from the
     plan's switch sets, every plant of the box)."""
     hi = max(float(walk.hi[0]), float(walk.steady_hi[0]))
@@ -227,6 +244,8 @@ def _hold_record(params, rl, walk, ref, centres, radii, step, envelope, eps, com
     env = shifted(envelope, step)
     if env is not None and not env.is_box:
         base['envelope'] = env.as_tuple()
+    if noise is not None:
+        base['noise'] = noise.as_tuple()
     return _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
                              margin_lower=m_lo, margin_upper=m_hi,
                              binding=Binding(None, None, math.nan,
@@ -237,15 +256,17 @@ def _hold_record(params, rl, walk, ref, centres, radii, step, envelope, eps, com
 
 
 def robust_plan(params, ld, refs, starts, x0, k, ts, unc, eps, envelope, holds, common,
-                t_start):
+                t_start, noise=None, x0_box=None):
     """``(base Certificate, switch_states, hold certificates)`` of a plan for every plant of
-    ``unc`` (module docstring); inputs already checked. The coarse split first, then the
-    finer ones of :data:`inv_certificate.robust.REFINE`, each a whole proof on its own."""
+    ``unc`` (module docstring); inputs already checked (``noise``, ``x0_box``: None or
+    non-zero). The coarse split first, then the finer ones of
+    :data:`inv_certificate.robust.REFINE`, each a whole proof on its own."""
     refs = np.asarray(refs, dtype=float)
     starts = [int(s) for s in starts]
     x0 = np.asarray(x0, dtype=float)
     rl0 = _robust._loop(params, k, ts, unc)
-    got = _prove(rl0, params, refs, starts, x0, ts, eps, envelope, holds)
+    grid = dict(noise=noise, x0_box=x0_box)
+    got = _prove(rl0, params, refs, starts, x0, ts, eps, envelope, holds, **grid)
     rl = rl0
     for cells, cap in _robust.REFINE:
         if got['ok'] and (not holds or all(h[0].admitted[0] for h in got['holds'])):
@@ -255,7 +276,7 @@ def robust_plan(params, ld, refs, starts, x0, k, ts, unc, eps, envelope, holds, 
         rl_f = _robust._loop(params, k, ts, unc, cells, cap)
         if rl_f.problem is not None:
             continue
-        fine = _prove(rl_f, params, refs, starts, x0, ts, eps, envelope, holds)
+        fine = _prove(rl_f, params, refs, starts, x0, ts, eps, envelope, holds, **grid)
         better = (fine['ok'] and not got['ok']) or (
             fine['ok'] == got['ok'] and sum(bool(h[0].admitted[0]) for h in fine['holds'])
             > sum(bool(h[0].admitted[0]) for h in got['holds']))
@@ -267,6 +288,10 @@ def robust_plan(params, ld, refs, starts, x0, k, ts, unc, eps, envelope, holds, 
     if not np.isfinite(s_lo):
         s_lo, s_hi = lo, hi
     box = unc.describe(params)
+    if noise is not None:
+        box += f', {noise.describe()}'
+    if x0_box is not None:
+        box += f', from any state within +-({x0_box[0]:g} W, {x0_box[1]:g} var) of x0'
     m_lo, m_hi = lo - params.u_min, params.u_max - hi
     binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
     witness = None
@@ -288,6 +313,8 @@ def robust_plan(params, ld, refs, starts, x0, k, ts, unc, eps, envelope, holds, 
             reason = (f'plan rejected: the plant R = {wit.r:.4g} ohm, L = {wit.l * 1e3:.4g} mH '
                       f'of the box ({box}) gives U = {wit.u:.4f} V ({wit.limit} limit) {when} '
                       f'with V_G held at {wit.vg:.2f} V')
+            if noise is not None or x0_box is not None:
+                reason += ' (exact measurements, from x0 itself)'
         else:
             reason = (f'plan rejected (not proved): {got["failed"]} is not proved for every '
                       f'plant with {box} ({_words(eps, params)}); no plant tried (corners, '
@@ -297,13 +324,17 @@ def robust_plan(params, ld, refs, starts, x0, k, ts, unc, eps, envelope, holds, 
                 steady_u_max=s_hi, uncertainty=unc.as_tuple(), delay=0)
     if envelope is not None and not envelope.is_box:
         base['envelope'] = envelope.as_tuple()
+    if noise is not None:
+        base['noise'] = noise.as_tuple()
+    if x0_box is not None:
+        base['x0_box'] = (float(x0_box[0]), float(x0_box[1]))
     cert = _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
                              margin_lower=m_lo, margin_upper=m_hi, binding=binding,
                              witness=witness, reason=reason, horizon_steps=got['steps'],
                              tail_bound=0.0, horizon_capped=False, grid_step=ts,
                              compute_time_s=time.perf_counter() - t_start, **base)
     hold_certs = tuple(_hold_record(params, rl, w, refs[j], c, r, starts[j], envelope, eps,
-                                    common, x0)
+                                    common, x0, noise)
                        for j, (w, c, r) in enumerate(got['holds'])) if holds else ()
     sw = tuple((float(c[:, 0].mean()), float(c[:, 1].mean())) for c in got['centres'])
     return cert, sw, hold_certs

@@ -1,0 +1,238 @@
+"""Plans under a plant box from a set of initial states, with sensor noise
+(``plan_certificate`` / ``plan_transition`` with ``uncertainty=`` and ``x0_box=`` / ``noise=``).
+
+The reference is ``tests/robust_reference.py`` (``plan_margins``: each plant's matrices by
+expm of its block matrix, the law written out with the nominal model on the *measured*
+values, U at candidate V_G of every step), independent of the package: it only finds
+counterexamples.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from inv_certificate import (GridEnvelope, PlantUncertainty, SensorNoise, achievable_mask,
+                             certify, plan_certificate, plan_transition)
+from inv_certificate import robust as rb
+from inv_certificate import robust_plan as rp
+from inv_certificate import robust_walk as rw
+from inv_certificate.domain import paper_domain
+from inv_certificate.envelope import band_sq
+from inv_certificate.robust_noise import noise_bounds
+from inv_core import PlantParams, is_stabilising
+from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from robust_reference import (box_corners, discretised, noise_sequences,  # noqa: E402
+                              plan_margins, plant_grid)
+
+P = PlantParams()
+NOM = P.as_dict()
+K0 = np.array(DEFAULT_GAIN).reshape(2, 2)
+TS = DEFAULT_TS
+BOX = PlantUncertainty.relative(P, r=0.3, l=0.1)
+ENV = GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20)
+NOISE = SensorNoise(p=2.0, q=2.0, vg=0.05)
+X0_BOX = (20.0, 20.0)
+DOMAIN = paper_domain()
+SEGS = ((0, (1000.0, -100.0)), (5, (2000.0, -300.0)), (12, (3000.0, -600.0)))
+
+
+def _random_gain(seed):
+    rng = np.random.default_rng(seed)
+    while True:
+        k = K0 + rng.normal(0.0, 0.05, (2, 2))
+        if is_stabilising(P, k, TS):
+            try:
+                rw.robust_loop(P, k, TS, BOX)
+            except ValueError:
+                continue
+            return k
+
+
+def _ramps(k, n, seed):
+    """``n`` plans of 2-4 segments ramping from the origin toward steady-admissible targets."""
+    rng = np.random.default_rng(seed)
+    steady = DOMAIN[achievable_mask(P, DOMAIN, (0.0, 0.0), k, mode='steady')]
+    out = []
+    for _ in range(n):
+        tgt = steady[rng.integers(steady.shape[0])]
+        j = int(rng.integers(2, 5))
+        fr = np.sort(rng.uniform(0.2, 1.0, j - 1))
+        refs = [tgt * f for f in fr] + [tgt]
+        starts = [0] + sorted(rng.choice(np.arange(2, 25), j - 1, replace=False).tolist())
+        out.append(tuple((int(s), (float(v[0]), float(v[1]))) for s, v in zip(starts, refs)))
+    return out
+
+
+def _worst(k, segs, plants, x0=(0.0, 0.0), box=None, noise=None, steps=300, n_noise=6,
+           nominal=NOM, bands=None):
+    """The reference's least margin over the plants, the box's corners (and x0) as true
+    initial states, and noise sequences at the corners of the bounds (each start with each)."""
+    refs = np.array([v for _, v in segs])
+    starts = [s for s, _ in segs]
+    x0s = box_corners(x0, box) if box is not None else np.atleast_2d(np.asarray(x0, float))
+    seqs = None
+    if noise is not None:
+        ns = noise_sequences((noise.p, noise.q, noise.vg), n_noise, steps, 1)[:, 1:]
+        seqs = np.repeat(ns, x0s.shape[0], axis=0)
+        x0s = np.tile(x0s, (n_noise, 1))
+    return min(plan_margins(nominal, pl, k, TS, refs, starts, x0s, steps, noise_seqs=seqs,
+                            **(bands or {})) for pl in plants)
+
+
+MODELS = [dict(x0_box=X0_BOX), dict(noise=NOISE), dict(noise=NOISE, x0_box=X0_BOX)]
+
+
+@pytest.mark.parametrize('gain_seed', [None, 5])
+@pytest.mark.parametrize('model', MODELS, ids=['box', 'noise', 'noise+box'])
+def test_no_plan_proved_from_a_set_violates_on_a_grid_of_plants(gain_seed, model):
+    """Plans of 2-4 segments proved under the box from a box around x0 and/or with sensor
+    noise keep every limit on every plant of a 3 x 3 grid (corners included), from every
+    corner of the box around x0, under noise sequences at the corners of the bounds, worst
+    V_G per step; every U reached lies in the bounds the proof states."""
+    k = K0 if gain_seed is None else _random_gain(gain_seed)
+    plants = plant_grid(*BOX.r, *BOX.l, 3, 3)
+    admitted = 0
+    for segs in _ramps(k, 30, 3):
+        pc = plan_certificate(P, segs, (0.0, 0.0), k, TS, uncertainty=BOX, holds=False,
+                              **model)
+        assert pc.uncertainty == BOX.as_tuple()
+        assert pc.x0_box == model.get('x0_box')
+        assert pc.noise == (None if 'noise' not in model else NOISE.as_tuple())
+        if not pc.admitted:
+            continue
+        admitted += 1
+        m = _worst(k, segs, plants, box=model.get('x0_box'), noise=model.get('noise'))
+        assert m >= 0.0, f'plan {segs} proved under {model} crosses a limit by {-m:.3g} V'
+        inside = _worst(k, segs, plants[::4], box=model.get('x0_box'), noise=model.get('noise'),
+                        nominal=dict(NOM, u_min=pc.u_min_worst, u_max=pc.u_max_worst))
+        assert inside >= -1e-9, (f'plan {segs}: U leaves the proved [{pc.u_min_worst}, '
+                                 f'{pc.u_max_worst}] V by {-inside:.3g} V')
+    assert admitted >= 5, f'only {admitted} of 30 plans admitted: a vacuous test'
+
+
+def test_under_an_envelope_the_proof_from_a_set_holds_too():
+    plants = plant_grid(*BOX.r, *BOX.l, 3, 3)
+    lo, hi = band_sq(ENV, P, TS)
+    bands = dict(d_lo=lo, d_hi=hi)
+    admitted = 0
+    for segs in _ramps(K0, 12, 8):
+        pc = plan_certificate(P, segs, (0.0, 0.0), K0, TS, uncertainty=BOX, holds=False,
+                              envelope=ENV, noise=NOISE, x0_box=X0_BOX)
+        if pc.admitted:
+            admitted += 1
+            m = _worst(K0, segs, plants, box=X0_BOX, noise=NOISE, bands=bands)
+            assert m >= 0.0, f'plan {segs} crosses a limit by {-m:.3g} V'
+    assert admitted >= 3, f'only {admitted} of 12 plans admitted under the envelope'
+
+
+def test_a_box_around_x0_that_holds_a_crossing_start_is_rejected():
+    """The plan is proved from x0; widened until the reference finds a corner of the box
+    from which some grid plant crosses a limit, the box is rejected (a walk that ignored
+    the box around x0 would admit it: the test has teeth)."""
+    plants = plant_grid(*BOX.r, *BOX.l, 3, 3)
+    assert plan_certificate(P, SEGS, (0.0, 0.0), K0, TS, uncertainty=BOX, holds=False).admitted
+    for a in (50.0, 100.0, 200.0, 400.0, 800.0, 1600.0):
+        if _worst(K0, SEGS, plants, box=(a, a)) < 0.0:
+            break
+    else:
+        pytest.fail('no box around x0 holds a crossing start: pick another plan')
+    pc = plan_certificate(P, SEGS, (0.0, 0.0), K0, TS, uncertainty=BOX, holds=False,
+                          x0_box=(a, a))
+    assert not pc.admitted, f'a corner of +-{a:g} crosses, yet the plan was admitted'
+
+
+def test_noise_that_breaks_a_plan_is_rejected():
+    """As above with sensor noise: the noise bound at which the reference finds a crossing
+    is rejected, the plan without it admitted."""
+    plants = plant_grid(*BOX.r, *BOX.l, 3, 3)
+    assert plan_certificate(P, SEGS, (0.0, 0.0), K0, TS, uncertainty=BOX, holds=False).admitted
+    for n in (0.005, 0.01, 0.02, 0.05, 0.1, 0.2):
+        noise = SensorNoise(p=100.0 * n, q=100.0 * n, vg=n)
+        if _worst(K0, SEGS, plants, noise=noise, n_noise=12) < 0.0:
+            break
+    else:
+        pytest.fail('no noise bound breaks the plan: pick another plan')
+    pc = plan_certificate(P, SEGS, (0.0, 0.0), K0, TS, uncertainty=BOX, holds=False,
+                          noise=noise)
+    assert not pc.admitted, f'noise {noise} breaks the plan, yet it was admitted'
+
+
+def _noisy_states(plant, k, x_ref, x0, seq, steps):
+    """State after ``steps`` on ``plant`` with measurement errors ``seq`` (steps, 3), the law
+    written out (nominal feedforward), V_G held at 110 V (the error dynamics of the state
+    under V_G noise depend on it only through 2 V m + m^2, bounded at vg_max by the proof)."""
+    phi, gb, ge = discretised(plant[0], plant[1], P.omega, TS)
+    a0 = np.array([[-P.r / P.l, -P.omega], [P.omega, -P.r / P.l]])
+    b0 = (1.5 / P.l) * np.eye(2)
+    w0 = -np.linalg.solve(b0, a0 @ x_ref)
+    fd = np.array([1.0, 0.0])
+    x = np.asarray(x0, dtype=float).copy()
+    vg = 110.0
+    for i in range(steps):
+        meas = x + seq[i, :2]
+        u = k @ x_ref + w0 - k @ meas + fd * (vg + seq[i, 2]) ** 2
+        x = phi @ x + gb @ u + ge * vg * vg
+    return x
+
+
+def _noisy_containment(noise, tiny=True):
+    """Worst ratio distance / radius of noisy sampled plants' switch states to their cell's
+    set (a narrow box, so that the noise's share dominates the set)."""
+    unc = PlantUncertainty.relative(P, r=0.01, l=0.005) if tiny else BOX
+    rl = rb._loop(P, K0, TS, unc)
+    x_ref = np.array([3000.0, -600.0])
+    nc = rl.cells.shape[0]
+    x0 = np.tile([500.0, -200.0], (nc, 1))
+    zr = noise_bounds(P, TS, K0, None, noise)
+    seqs = noise_sequences((noise.p, noise.q, noise.vg), 10, 30, 4)[:, 1:]
+    worst = 0.0
+    for step in (1, 4, 12, 30):
+        centres, radii = rp.switch_sets(rl, x_ref, x0, None, step, zr)
+        for c in (0, nc - 1):
+            cell = rl.cells[c]
+            for r, l in ((cell[0][0], cell[1][1]), (cell[0][1], cell[1][0])):
+                for seq in seqs:
+                    xs = _noisy_states((r, l), K0, x_ref, x0[c], seq, step)
+                    worst = max(worst, float(np.hypot(*(xs - centres[c]))) / radii[c])
+    return worst
+
+
+def test_every_noisy_plant_ends_in_its_switch_set():
+    """Plants of a cell (two corners) under noise sequences at the corners of the bounds are
+    within the cell's switch set with the noise's share; the set is not needlessly wide."""
+    worst = _noisy_containment(SensorNoise(p=20.0, q=20.0, vg=0.0))
+    assert worst <= 1.0, f'a noisy plant left its switch set: distance / radius = {worst:.4f}'
+    assert worst > 0.05, f'switch sets {1 / worst:.0f}x too wide: the test has no teeth'
+
+
+def test_the_search_plans_from_a_set_and_the_one_step_decides_as_certify():
+    """``plan_transition`` under the box from a box around x0 with noise: a direct answer is
+    certify's decision; a planned one is proved from the set and keeps the limits."""
+    kw = dict(uncertainty=BOX, x0_box=X0_BOX, noise=NOISE)
+    c = certify(P, (1000.0, -100.0), (0.0, 0.0), K0, **kw)
+    d = plan_transition(P, (1000.0, -100.0), (0.0, 0.0), K0, ts=TS, **kw)
+    assert c.admitted and d.status == 'direct' and d.certificate.x0_box == X0_BOX, d.reason
+    x = (2450.0, -375.0)
+    assert not certify(P, x, (0.0, 0.0), K0, **kw).admitted
+    plan = plan_transition(P, x, (0.0, 0.0), K0, ts=TS, **kw)
+    assert plan.status == 'planned' and plan.certificate.verified, plan.reason
+    cert = plan.certificate
+    assert cert.x0_box == X0_BOX and cert.noise == NOISE.as_tuple()
+    assert all(h.noise == NOISE.as_tuple() for h in cert.holds)
+    m = _worst(K0, plan.segments, plant_grid(*BOX.r, *BOX.l, 3, 3), box=X0_BOX, noise=NOISE)
+    assert m >= 0.0, f'the plan found crosses a limit by {-m:.3g} V'
+
+
+def test_zero_noise_and_a_zero_box_are_the_plan_without_them():
+    a = plan_certificate(P, SEGS, (0.0, 0.0), K0, TS, uncertainty=BOX)
+    b = plan_certificate(P, SEGS, (0.0, 0.0), K0, TS, uncertainty=BOX, x0_box=(0.0, 0.0),
+                         noise=SensorNoise())
+    assert (a.admitted, a.u_min_worst, a.u_max_worst, a.switch_states) == \
+        (b.admitted, b.u_min_worst, b.u_max_worst, b.switch_states)
+    assert b.x0_box is None and b.noise is None
