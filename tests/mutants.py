@@ -223,6 +223,12 @@ MUTANTS = (
            "        rem = rem\n",
            (f'{RPLAN_MODELS}::test_every_noisy_plant_ends_in_its_switch_set',),
            "switch sets: the noise's share of the state dropped"),
+    Mutant('anchor-later-switch-under-model', 'inv_control', 'inv_control/plan_runner.py',
+           "            if i and not nominal:\n                continue\n",
+           "            pass\n",
+           ('tests/unit/test_admission_model_plan.py::test_under_the_box_a_proof_ahead_of_time_'
+            'covers_its_own_switch_only',),
+           "proofs ahead of time: a later switch taken under a plant box (nominal inverse map)"),
 )
 
 

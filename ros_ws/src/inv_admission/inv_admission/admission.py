@@ -18,11 +18,13 @@ Under a plant box or a computation delay (``AdmissionConfig.uncertainty`` / ``de
 the ``plant.uncertainty.*`` and ``control.delay`` parameters) every sound certificate is
 the robust one (``inv_certificate``: for every plant of the box, the delayed loop). The
 nominal prediction of the state at the switch is then one point of the set the true state
-can be in: a single setpoint under a plant box (without a delay or noise) is certified
-from the box of the states every plant of it can be in at the switch
-(:meth:`Admission.start_state`); plans, fleet shares and the delayed loop start from the
-nominal point, and what applies there is the controller's re-proof from its measured state at
-the switch, under the same model, which refuses a setpoint the true state does not support.
+can be in: a single setpoint or a plan under a plant box (without a delay or noise) is
+certified from the box of the states every plant of it can be in at the switch
+(:meth:`Admission.start_state`, :meth:`Admission.model_at`; a plan is searched and proved
+under the model, :func:`inv_admission.planning.plan_in_time`); fleet shares and the delayed
+loop start from the nominal point, and what applies there is the controller's re-proof from
+its measured state at the switch, under the same model, which refuses a setpoint the true
+state does not support.
 
 Against a SunSpec device (``AdmissionConfig.write_window``) a single setpoint is certified
 over the driver's measured write window (:meth:`Admission.on_write_window`;
@@ -33,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -234,6 +237,9 @@ class Admission:
         if cfg.delay:
             self.model_kw['delay'] = int(cfg.delay)
         self.device_window: DeviceWindow | None = None
+        # wall time (s) of one plan under the model: where a plan request's first start is
+        self.model_plan_s = planning.MODEL_PLAN_PRIOR_S if 'uncertainty' in self.model_kw \
+            else 0.0
 
     def on_write_window(self, run_id: int, steps: int, reference, quantisation) -> str | None:
         """The driver's measured write window (:class:`DeviceWindow`); None if taken, else
@@ -439,6 +445,18 @@ class Admission:
             return 'refused: ' + blocked
         return None
 
+    def model_at(self, start: int) -> tuple:
+        """``(x0, keywords)`` of a sound certificate switching at ``start``: the state (the
+        centre of the set under a plant box, :meth:`start_state`) and ``envelope``, ``noise``,
+        ``x0_box``, ``uncertainty``, ``delay`` (:meth:`assumptions`, the set's box); what a
+        single setpoint is certified with, and a plan under the model searched and proved
+        with (:func:`inv_admission.planning.plan_in_time`)."""
+        x0, box = self.start_state(start)
+        grid = self.assumptions(start)
+        if box is not None:
+            grid['x0_box'] = box
+        return x0, grid
+
     def assumptions(self, start: int) -> dict:
         """``envelope``, ``noise`` and ``x0_box`` for a certificate switching at ``start``,
         built from the latest measurement (the one the prediction starts from).
@@ -585,25 +603,24 @@ class Admission:
             return dataclasses.replace(out, plan_status='not_found', error=(
                 'no plan: a plan needs exact switch steps, a device applies a write within a '
                 f'window (the one step is not admitted: {out.certificate.reason})'))
-        if self.model_kw:                  # under a plant box or a delay: one step only
-            out = self.request(p_ref, q_ref, mode, dry_run, now_s, plan=False)
-            if out.admitted or out.refused:
-                return dataclasses.replace(out, plan_status='direct' if out.admitted else '')
-            return dataclasses.replace(out, plan_status='not_found', error=(
-                'no plan: multi-segment plans are not proved under a plant box or a '
-                'computation delay in this version (the one step is not admitted: '
-                f'{out.certificate.reason})'))
+        # under a plant box or a delay: the one step and the plan from the set the state at
+        # the start can be in, under the model (self.model_at), as a single setpoint's
+        x_one, one_kw = self.model_at(start) if self.model_kw else (self.predict(start), {})
         try:
-            one = certify(cfg.params, target, self.predict(start), self.gain, ts=cfg.ts,
-                          mode=mode)
+            one = certify(cfg.params, target, x_one, self.gain, ts=cfg.ts, mode=mode, **one_kw)
         except CertificateError as exc:
             return self._refuse(f'cannot certify: {exc}')
         if one.admitted:                   # one step: the ordinary setpoint
             out = self.request(p_ref, q_ref, mode, dry_run, now_s, plan=False)
             return dataclasses.replace(out, plan_status='direct' if out.admitted else '')
+        t0 = time.perf_counter()
         found = planning.plan_in_time(cfg.params, self.gain, cfg.ts, target, start,
                                       latest_step=lt.step, lead_steps=cfg.lead_steps,
-                                      predict=self.predict, ref_at=self.ref_at)
+                                      predict=self.predict, ref_at=self.ref_at,
+                                      model_at=self.model_at if self.model_kw else None,
+                                      expected_s=self.model_plan_s if self.model_kw else 0.0)
+        if self.model_kw and not isinstance(found, str):   # one attempt's time, measured
+            self.model_plan_s = (time.perf_counter() - t0) / max(1, found.attempts)
         if isinstance(found, str):
             return self._refuse(found)
         self.seq += 1
@@ -617,6 +634,8 @@ class Admission:
             self.schedule.entries.extend((found.start + s, v, cid) for s, v in d.segments)
             if d.is_plan:
                 self.plans[cid] = found.start
+            if 'envelope' in found.model:
+                self.monitor.track(cid, found.model['envelope'], found.start)
         return Outcome(refused=False, admitted=d.admitted, scheduled=scheduled,
                        certificate=d.certificate, certificate_id=cid, start_step=found.start,
                        run_id=lt.run_id, suggestion=d.suggestion, plan=found.plan,

@@ -35,8 +35,9 @@ import numpy as np
 from inv_certificate.certificate import LOOP_MODES, CertificateError, certify
 from inv_certificate.plan import plan_certificate, plan_transition, steady_margin
 
-__all__ = ['plan_from', 'plan_in_time', 'PlanSearch', 'decide', 'PlanDecision', 'share_at',
-           'ShareProof', 'recheck_plan', 'PLAN_LEAD_FRACTION', 'PLAN_RETRIES', 'PLAN_MARGIN']
+__all__ = ['plan_from', 'model_plan_from', 'plan_in_time', 'PlanSearch', 'decide', 'PlanDecision', 'share_at',
+           'ShareProof', 'recheck_plan', 'PLAN_LEAD_FRACTION', 'PLAN_RETRIES', 'PLAN_MARGIN',
+           'MODEL_PLAN_PRIOR_S']
 
 #: Planning may take at most this fraction of the lead (wall time) before the start moves.
 PLAN_LEAD_FRACTION = 0.5
@@ -45,6 +46,9 @@ PLAN_LEAD_FRACTION = 0.5
 PLAN_MARGIN = 0.02
 #: Times the start moves later (and the plan is made again) before the request is refused.
 PLAN_RETRIES = 4
+#: The time (s) a plan under a plant box is taken to need before one was measured (the
+#: first request's start is set from it; measured: 0.5-1.9 s per plan, docs/plans.md).
+MODEL_PLAN_PRIOR_S = 1.0
 
 
 def plan_from(params, gain, ts: float, target, x0, ref):
@@ -69,29 +73,63 @@ def plan_from(params, gain, ts: float, target, x0, ref):
     return plan_transition(p, target, x0, gain, ts=ts, reference=ref)
 
 
+def model_plan_from(params, gain, ts: float, target, x0, ref, model: dict):
+    """A plan under a non-nominal plant model (a plant box, a delay): ``plan_transition``
+    with the certificate keywords ``model`` (``uncertainty``, ``delay``, ``envelope``,
+    ``noise``, ``x0_box``: the set the state at the start can be in), from ``x0`` with ``ref``
+    in force (with a delay the command in force is taken as the one holding ``x0``, as a
+    single setpoint's certificate takes it: no reference is passed). The search proposes
+    plans under a margin (:data:`inv_certificate.plan._MODEL_SLACKS`), the model's proof
+    decides; no tightening of the limits (the proof covers the set, not a point)."""
+    return plan_transition(params, target, x0, gain, ts=ts,
+                           reference=None if model.get('delay') else ref, suggest=False,
+                           **model)
+
+
 @dataclasses.dataclass(frozen=True)
 class PlanSearch:
     """A plan found in time (:func:`plan_in_time`): ``plan`` from ``x0``, the state
-    predicted at ``start`` (the step its step 0 switches at)."""
+    predicted at ``start`` (the step its step 0 switches at); ``model``: the certificate
+    keywords it was proved under (empty: the nominal proof from the exact ``x0``);
+    ``attempts``: plans made (the start moved ``attempts - 1`` times)."""
 
     plan: object
     x0: np.ndarray
     start: int
+    model: dict = dataclasses.field(default_factory=dict)
+    attempts: int = 1
 
 
 def plan_in_time(params, gain, ts: float, target, start: int, *, latest_step: int,
-                 lead_steps: int, predict, ref_at):
+                 lead_steps: int, predict, ref_at, model_at=None, expected_s: float = 0.0):
     """A :class:`PlanSearch` ready before its start, or why not (a str); never raises.
 
     ``predict(step)`` is the state predicted at ``step``, ``ref_at(step)`` the setpoint
     in force there (the admission's, read only). Planning may take
     :data:`PLAN_LEAD_FRACTION` of the lead from ``latest_step`` (the latest measurement)
     to ``start``; when it takes longer the start moves later and the plan is made again
-    from there, up to :data:`PLAN_RETRIES` times.
+    from there, up to :data:`PLAN_RETRIES` times. ``model_at(step)``: under a plant box or a
+    delay, ``(x0, model)``, the state and the certificate keywords of a certificate
+    switching at ``step`` (the admission's :meth:`~inv_admission.admission.Admission.
+    start_state` and assumptions); the plan is then :func:`model_plan_from` (a plan under
+    a box takes about 0.5-1.5 s). ``expected_s``: the time (s) a plan is expected to take
+    (the admission's latest under the model): the first start is then at least the lead plus
+    four times that after the latest measurement, as a late first attempt would move it.
     """
     t0 = time.perf_counter()
+    if expected_s > 0.0:
+        start = max(start, latest_step + lead_steps + 4 * math.ceil(expected_s / ts))
+
+    def make(at):
+        if model_at is None:
+            x = predict(at)
+            return plan_from(params, gain, ts, target, x, ref_at(at - 1)), x, {}
+        x, model = model_at(at)
+        return model_plan_from(params, gain, ts, target, x, ref_at(at - 1), model), x, model
+
     try:
-        plan = plan_from(params, gain, ts, target, predict(start), ref_at(start - 1))
+        plan, x0, model = make(start)
+        attempts = 1
         for _ in range(PLAN_RETRIES):
             spent = time.perf_counter() - t0          # wall time since the request came
             if spent <= PLAN_LEAD_FRACTION * (start - latest_step) * ts:
@@ -99,7 +137,8 @@ def plan_in_time(params, gain, ts: float, target, start: int, *, latest_step: in
             # not ready in time: start later (the lead plus four times the time spent so
             # far, so that half of it covers a new plan as long as all before), plan again
             start = max(start, latest_step + lead_steps + 4 * math.ceil(spent / ts))
-            plan = plan_from(params, gain, ts, target, predict(start), ref_at(start - 1))
+            plan, x0, model = make(start)
+            attempts += 1
         else:
             spent = time.perf_counter() - t0
             if spent > PLAN_LEAD_FRACTION * (start - latest_step) * ts:
@@ -111,7 +150,7 @@ def plan_in_time(params, gain, ts: float, target, start: int, *, latest_step: in
         raise
     except BaseException as exc:  # noqa: BLE001  a planner failure is no plan: refuse, with what
         return f'cannot plan: {type(exc).__name__}: {exc}'
-    return PlanSearch(plan, predict(start), start)
+    return PlanSearch(plan, np.asarray(x0, dtype=float), start, model, attempts)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,8 +179,9 @@ def decide(found: PlanSearch, one, params, gain, ts: float, target, mode: str) -
     plan, x0 = found.plan, found.x0
     if plan.status == 'direct' and plan.admitted:
         # one step from the (moved) start: the ordinary one-step certificate, one entry
+        # (under the model the plan was proved under, from the same set)
         try:
-            c1 = certify(params, target, x0, gain, ts=ts, mode=mode)
+            c1 = certify(params, target, x0, gain, ts=ts, mode=mode, **found.model)
         except CertificateError as exc:
             return PlanDecision(refusal=f'cannot certify: {exc}')
         if c1.admitted:

@@ -125,11 +125,11 @@ def state_set(params, gain, ts: float, uncertainty, x, segments, steps: int):
     (``(start, (P, Q))``, starts relative to ``x``'s step, the first at or before 0).
 
     The union over the cells of :func:`switch_sets`, chained segment by segment (each
-    segment starts from the previous one's per-cell discs), then boxed: sound because every
-    plant lies in a cell and each disc holds that cell's states. ``steps = 0`` is ``x``
-    itself. Raises ``ValueError`` for a ``steps`` or a segment start that is not an integer
-    (never truncated) in ``[0, MAX_STEPS]``, and for a segment longer than the robust walk's
-    cap."""
+    segment starts from the previous one's per-cell discs; a segment longer than the robust
+    walk's cap in pieces of at most the cap, the same reference chained), then boxed: sound
+    because every plant lies in a cell and each disc holds that cell's states. ``steps = 0``
+    is ``x`` itself. Raises ``ValueError`` for a ``steps`` or a segment start that is not an
+    integer (never truncated) in ``[0, MAX_STEPS]``."""
     x = np.asarray(x, dtype=float)
     steps = checks.integer('steps', steps)
     segments = [(checks.integer('segment start', s), r) for s, r in segments]
@@ -145,11 +145,10 @@ def state_set(params, gain, ts: float, uncertainty, x, segments, steps: int):
     k = 0
     for nxt in cuts:
         ref = next(r for s, r in reversed(segments) if s <= k)
-        if nxt - k > cap:
-            raise ValueError(f'a segment of {nxt - k} steps is beyond the robust walk\'s cap '
-                             f'({cap})')
-        centres, radii = switch_sets(rl, ref, centres, radii, nxt - k)
-        k = nxt
+        while k < nxt:                 # pieces of at most the cap (the powers stored)
+            piece = min(nxt - k, cap)
+            centres, radii = switch_sets(rl, ref, centres, radii, piece)
+            k += piece
     lo = np.min(centres - radii[:, None], axis=0)
     hi = np.max(centres + radii[:, None], axis=0)
     centre = 0.5 * (lo + hi)

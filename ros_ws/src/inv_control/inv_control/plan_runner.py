@@ -352,16 +352,23 @@ class PlanRunner:
         Conditions: same order (identity), ``seg`` within the anchored segments, the switch
         at exactly the anchored absolute step, the same model (gain, period, plant,
         assumptions), and the box test of :func:`~inv_control.anchors.anchor_accepts`.
+        Under a plant box or a delay (``not model.is_nominal``) only the anchor's own switch
+        (``i = 0``: the measured state inside the box its proof starts from): its later
+        switches map the state back through the nominal closed loop, which is not the true
+        plant's.
         """
         found = self.anchors.get(id(order))
         if not found:
             return None
         key = model.key()
+        nominal = model.is_nominal
         for an in found:
             if an.order is not order or an.key != key:
                 continue
             i = seg - an.index
             if not 0 <= i < len(an.starts) or an.step + an.starts[i] != step:
+                continue
+            if i and not nominal:
                 continue
             ok, used = anchor_accepts(an, i, x, (model.noise.p, model.noise.q))
             if ok:
