@@ -229,6 +229,11 @@ MUTANTS = (
            ('tests/unit/test_admission_model_plan.py::test_under_the_box_a_proof_ahead_of_time_'
             'covers_its_own_switch_only',),
            "proofs ahead of time: a later switch taken under a plant box (nominal inverse map)"),
+    Mutant('delay-plan-drops-noise-and-box', 'inv_certificate', 'inv_certificate/robust_plan.py',
+           "    grid = dict(noise=noise, x0_box=x0_box)\n    res = _delay.delayed_walk(",
+           "    grid = dict(noise=None, x0_box=None)\n    res = _delay.delayed_walk(",
+           (f'{RPLAN_MODELS}::test_noise_or_a_box_that_breaks_a_delayed_plan_is_rejected',),
+           'delayed plan: the sensor noise and the box around x0 left out of its walks'),
 )
 
 

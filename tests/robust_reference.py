@@ -18,7 +18,7 @@ from scipy.linalg import expm
 
 __all__ = ['plant_grid', 'discretised', 'grid_margins', 'delayed_reference', 'delayed_margins',
            'envelope_sequences', 'noise_sequences', 'delayed_offsets', 'steady_offset',
-           'plan_margins', 'box_corners']
+           'plan_margins', 'box_corners', 'delayed_plan_margins']
 
 
 def plant_grid(r_lo, r_hi, l_lo, l_hi, n_r=9, n_l=9):
@@ -374,4 +374,51 @@ def plan_margins(nominal, plant, k, ts, refs, starts, x0s, steps, *, noise_seqs=
         vm = vg + nz[:, step, 2]
         u = w + fd[None, :] * (vm * vm)[:, None]
         x = x @ phi.T + u @ gb.T + (vg * vg)[:, None] * ge[None, :]
+    return best
+
+
+def delayed_plan_margins(nominal, plant, k, ts, refs, starts, x0s, holds, vg_seqs,
+                         noise_seqs=None):
+    """Worst margin (V) of a plan in the loop with one period of computation delay.
+
+    As :func:`delayed_margins` (the law on the measured values, computed at step k with the
+    reference in force at k, ``refs[j]`` for ``starts[j] <= k < starts[j+1]``, applied over
+    step k + 1; over step 0 the command holding ``holds[i]`` at rest, measured with the errors
+    of index 0; the true plant ``[R, L(, omega)]`` from ``x0s[i]``), for one plan. Rows:
+    every pair ``(x0s[i], holds[i])`` with every V_G sequence (S, M + 1) and its noise
+    sequence (S, M + 1, 3) or None. Returns the least margin over rows and the M steps."""
+    k = np.asarray(k, dtype=float)
+    refs = np.atleast_2d(np.asarray(refs, dtype=float))
+    c_all, fd = _law_parts(nominal, refs, k)
+    x0s = np.atleast_2d(np.asarray(x0s, dtype=float))
+    holds = np.atleast_2d(np.asarray(holds, dtype=float))
+    vg = np.asarray(vg_seqs, dtype=float)
+    s_n, m1 = vg.shape
+    nz = np.zeros((s_n, m1, 3)) if noise_seqs is None else np.asarray(noise_seqs, dtype=float)
+    n = x0s.shape[0]
+    c_h, _ = _law_parts(nominal, holds, k)
+    r, l = plant[0], plant[1]
+    om = plant[2] if len(plant) > 2 else nominal['omega']
+    phi, gb, ge = discretised(r, l, om, ts)
+    c_h = np.repeat(c_h, s_n, axis=0)
+    x = np.repeat(x0s, s_n, axis=0).copy()
+    h = np.repeat(holds, s_n, axis=0)
+    vg = np.tile(vg, (n, 1))
+    nz = np.tile(nz, (n, 1, 1))
+
+    def command(ci, state, i):
+        meas = state + nz[:, i, :2]
+        vm = vg[:, i] + nz[:, i, 2]
+        return ci - meas @ k.T + fd[None, :] * (vm * vm)[:, None]
+
+    u_app = command(c_h, h, 0)
+    best = np.inf
+    for i in range(1, m1):
+        j = int(np.searchsorted(starts, i - 1, side='right')) - 1
+        u_new = command(c_all[j][None, :], x, i)
+        u = np.hypot(u_app[:, 0], u_app[:, 1]) / vg[:, i]
+        best = min(best, float(np.min(np.minimum(nominal['u_max'] - u, u - nominal['u_min']))))
+        d = vg[:, i] * vg[:, i]
+        x = x @ phi.T + u_app @ gb.T + d[:, None] * ge[None, :]
+        u_app = u_new
     return best

@@ -226,11 +226,15 @@ def test_a_noisy_rejection_witness_is_reproduced_without_noise():
     assert _worst_margin(x_ref, np.zeros(2), seq) < 0.0, c.reason
 
 
-def test_a_delayed_plan_with_noise_is_refused_with_the_reason():
+def test_a_delayed_plan_with_noise_is_proved_with_it():
+    """A delayed plan with sensor noise carries the walk's noise disc (the brute force of
+    tests/unit/test_robust_plan_models.py checks it) and records the noise."""
     from inv_certificate import plan_certificate
-    with pytest.raises(CertificateError, match='a plan with delay=1 .* exact measurements'):
-        plan_certificate(P, ((0, (1000.0, -100.0)), (5, (2000.0, -200.0))), (0.0, 0.0), K0,
-                         envelope=ENV, delay=1, noise=NOISE)
+    segs = ((0, (1000.0, -100.0)), (5, (2000.0, -200.0)))
+    noisy = plan_certificate(P, segs, (0.0, 0.0), K0, envelope=ENV, delay=1, noise=NOISE)
+    exact = plan_certificate(P, segs, (0.0, 0.0), K0, envelope=ENV, delay=1)
+    assert noisy.delay == 1 and noisy.noise == NOISE.as_tuple(), noisy.reason
+    assert noisy.u_max_worst > exact.u_max_worst and noisy.u_min_worst < exact.u_min_worst
 
 
 def _reference_f(k):

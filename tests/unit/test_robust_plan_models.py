@@ -236,3 +236,95 @@ def test_zero_noise_and_a_zero_box_are_the_plan_without_them():
     assert (a.admitted, a.u_min_worst, a.u_max_worst, a.switch_states) == \
         (b.admitted, b.u_min_worst, b.u_max_worst, b.switch_states)
     assert b.x0_box is None and b.noise is None
+
+
+# --------------------------------------------------------------------------- delay
+from robust_reference import delayed_plan_margins, envelope_sequences  # noqa: E402
+
+SEQS = envelope_sequences(NOM, (ENV.vg_measured, ENV.rate, ENV.steps_since_measurement,
+                                ENV.measurement_error), TS, 16, 250, 0)
+
+
+def _delayed_worst(k, segs, plant=(P.r, P.l), box=None, noise=None, nominal=NOM):
+    """The delayed reference's least margin: the true initial state and the state the command
+    in force before step 0 holds at pairs of the box's corners (and x0), 16 V_G sequences of
+    the envelope, each with a noise sequence at the corners of the bounds."""
+    refs = np.array([v for _, v in segs])
+    starts = [s for s, _ in segs]
+    pts = box_corners((0.0, 0.0), box) if box is not None else np.zeros((1, 2))
+    pairs = [(a, b) for a in range(len(pts)) for b in range(len(pts)) if a == b or a * b == 0
+             or (a + b) % 3 == 0]
+    x0s = pts[[a for a, _ in pairs]]
+    holds = pts[[b for _, b in pairs]]
+    ns = None
+    if noise is not None:
+        ns = noise_sequences((noise.p, noise.q, noise.vg), SEQS.shape[0], SEQS.shape[1] - 1, 2)
+    return delayed_plan_margins(nominal, plant, k, TS, refs, starts, x0s, holds, SEQS, ns)
+
+
+@pytest.mark.parametrize('gain_seed', [None, 5])
+@pytest.mark.parametrize('model', MODELS, ids=['box', 'noise', 'noise+box'])
+def test_no_delayed_plan_proved_from_a_set_violates(gain_seed, model):
+    """Delayed plans of 2-4 segments proved with a box around x0 and/or sensor noise keep
+    the limits from the box's corners (true state and held state), under 16 V_G sequences of
+    the envelope with noise sequences at the corners of the bounds; U stays in the proved
+    bounds."""
+    k = K0 if gain_seed is None else _random_gain(gain_seed)
+    admitted = 0
+    for segs in _ramps(k, 30, 5):
+        pc = plan_certificate(P, segs, (0.0, 0.0), k, TS, envelope=ENV, delay=1, holds=False,
+                              **model)
+        assert pc.delay == 1 and pc.x0_box == model.get('x0_box')
+        assert pc.noise == (None if 'noise' not in model else NOISE.as_tuple())
+        if not pc.admitted:
+            continue
+        admitted += 1
+        m = _delayed_worst(k, segs, box=model.get('x0_box'), noise=model.get('noise'))
+        assert m >= 0.0, f'delayed plan {segs} proved under {model} crosses by {-m:.3g} V'
+        inside = _delayed_worst(k, segs, box=model.get('x0_box'), noise=model.get('noise'),
+                                nominal=dict(NOM, u_min=pc.u_min_worst, u_max=pc.u_max_worst))
+        assert inside >= -1e-9, f'{segs}: U leaves the proved bounds by {-inside:.3g} V'
+    assert admitted >= 5, f'only {admitted} of 30 delayed plans admitted: a vacuous test'
+
+
+def test_noise_or_a_box_that_breaks_a_delayed_plan_is_rejected():
+    """The delayed plan proved with exact measurements from x0; the noise bound (and the
+    box) at which the delayed reference finds a crossing is rejected (a walk that ignored
+    them would admit it)."""
+    segs = SEGS
+    assert plan_certificate(P, segs, (0.0, 0.0), K0, TS, envelope=ENV, delay=1,
+                            holds=False).admitted
+    for n in (0.05, 0.1, 0.2, 0.4, 0.8, 1.6):
+        noise = SensorNoise(p=100.0 * n, q=100.0 * n, vg=n)
+        if _delayed_worst(K0, segs, noise=noise) < 0.0:
+            break
+    else:
+        pytest.fail('no noise bound breaks the delayed plan: pick another plan')
+    pc = plan_certificate(P, segs, (0.0, 0.0), K0, TS, envelope=ENV, delay=1, holds=False,
+                          noise=noise)
+    assert not pc.admitted, f'noise {noise} breaks the delayed plan, yet it was admitted'
+    for a in (100.0, 200.0, 400.0, 800.0, 1600.0, 3200.0):
+        if _delayed_worst(K0, segs, box=(a, a)) < 0.0:
+            break
+    else:
+        pytest.fail('no box breaks the delayed plan: pick another plan')
+    pc = plan_certificate(P, segs, (0.0, 0.0), K0, TS, envelope=ENV, delay=1, holds=False,
+                          x0_box=(a, a))
+    assert not pc.admitted, f'a box of +-{a:g} breaks the delayed plan, yet it was admitted'
+
+
+def test_a_delayed_plan_from_a_set_is_searched_and_its_holds_carry_the_noise():
+    kw = dict(envelope=ENV, delay=1, noise=NOISE, x0_box=X0_BOX)
+    pc = plan_certificate(P, SEGS, (0.0, 0.0), K0, TS, **kw)
+    assert len(pc.holds) == 3 and all(h.noise == NOISE.as_tuple() and h.delay == 1
+                                      for h in pc.holds)
+    one = plan_certificate(P, ((0, (2000.0, -300.0)),), (0.0, 0.0), K0, TS, **kw)
+    c = certify(P, (2000.0, -300.0), (0.0, 0.0), K0, **kw)
+    assert one.admitted == c.admitted and one.u_max_worst == c.u_max_worst
+    for tgt in ((3000.0, -600.0), (4000.0, -1000.0), (2450.0, -375.0)):
+        plan = plan_transition(P, tgt, (0.0, 0.0), K0, ts=TS, **kw)
+        assert plan.certificate.delay == 1 and plan.certificate.noise == NOISE.as_tuple()
+        if plan.status in ('planned', 'direct'):
+            assert plan.certificate.verified
+            m = _delayed_worst(K0, plan.segments, box=X0_BOX, noise=NOISE)
+            assert m >= 0.0, f'the delayed plan found crosses a limit by {-m:.3g} V'

@@ -190,10 +190,5 @@ def _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params, *,
             raise CertificateError('delay=1 with uncertainty= is proved with exact measurements '
                                    'from x0 only in this version: sensor noise or a box around '
                                    'x0 cannot be combined with both; refused')
-        if (noisy or boxed) and not combine:
-            raise CertificateError('a plan with delay=1 is proved with exact measurements from '
-                                   'x0 only in this version: sensor noise or a box around x0 '
-                                   'cannot be combined with it (certify and achievable_mask '
-                                   'take them); refused')
         return uncertainty, 1
     return uncertainty, delay

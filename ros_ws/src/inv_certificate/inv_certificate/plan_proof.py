@@ -426,7 +426,8 @@ def _model_plan(params, ld, refs, starts, x0, k, ts, holds, eps, envelope, unc, 
                                                        noise, x0_box)
     else:
         cert, sw, hold_certs = robust_plan.delayed_plan(params, refs, starts, x0, k, ts,
-                                                        envelope, eps, holds, common, t_start)
+                                                        envelope, eps, holds, common, t_start,
+                                                        noise, x0_box)
     base = {f.name: getattr(cert, f.name) for f in fields(Certificate)}
     segs = tuple((int(s), (float(v[0]), float(v[1]))) for s, v in zip(starts, refs))
     return PlanCertificate(**dict(base, compute_time_s=time.perf_counter() - t_start),

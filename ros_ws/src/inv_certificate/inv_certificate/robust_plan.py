@@ -339,14 +339,18 @@ def robust_plan(params, ld, refs, starts, x0, k, ts, unc, eps, envelope, holds, 
     return cert, sw, hold_certs
 
 
-def delayed_plan(params, refs, starts, x0, k, ts, envelope, eps, holds, common, t_start):
+def delayed_plan(params, refs, starts, x0, k, ts, envelope, eps, holds, common, t_start,
+                 noise=None, x0_box=None):
     """``(base Certificate, switch_states, hold certificates)`` of a plan with one period of
-    delay (module docstring); inputs already checked."""
+    delay (module docstring); inputs already checked (``noise``, ``x0_box``: None or non-zero:
+    the delayed walk's discs, which do not depend on the reference, so a schedule keeps
+    them as they are)."""
     refs = np.asarray(refs, dtype=float)
     starts = [int(s) for s in starts]
     x0 = np.asarray(x0, dtype=float)
+    grid = dict(noise=noise, x0_box=x0_box)
     res = _delay.delayed_walk(params, k, ts, envelope, refs[None], x0[None], eps=eps,
-                              starts=starts)
+                              starts=starts, **grid)
     # switch states with V_G held constant at the measurement (the predicted ones)
     sw = _delayed_states(params, k, ts, refs, starts, x0, envelope.vg_measured)
     hold_certs = []
@@ -354,16 +358,17 @@ def delayed_plan(params, refs, starts, x0, k, ts, envelope, eps, holds, common, 
         for j in range(len(starts)):
             cut = starts[:j + 1]
             rj = _delay.delayed_walk(params, k, ts, envelope, refs[None, :j + 1], x0[None],
-                                     eps=eps, starts=cut)
+                                     eps=eps, starts=cut, **grid)
             hold_certs.append(_delayed_record(
                 params, rj, refs[j], sw[j], ts, shifted(envelope, starts[j]), eps,
                 common, f'held from plan step {starts[j]} of the plan from x0 = '
                 f'({x0[0]:.1f}, {x0[1]:.1f}) (its own trajectory, the command in force '
-                f'before step 0 the one holding x0)'))
+                f'before step 0 the one holding x0){_grid_words(noise, x0_box)}',
+                noise=noise))
     words = (f'{len(starts)} segment(s), last switch at step {starts[-1]}, from x0 = '
-             f'({x0[0]:.1f}, {x0[1]:.1f})')
+             f'({x0[0]:.1f}, {x0[1]:.1f}){_grid_words(noise, x0_box)}')
     cert = _delayed_record(params, res, refs[-1], x0, ts, envelope, eps, common, words,
-                           plan=True)
+                           plan=True, noise=noise, x0_box=x0_box)
     return cert, tuple((float(s[0]), float(s[1])) for s in sw), tuple(hold_certs)
 
 
@@ -388,7 +393,19 @@ def _delayed_states(params, k, ts, refs, starts, x0, vg):
     return out
 
 
-def _delayed_record(params, res, x_ref, x0, ts, envelope, eps, common, words, plan=False):
+def _grid_words(noise, x0_box):
+    """The sensor noise and the box around x0 of a delayed plan, in words ('' for neither)."""
+    out = ''
+    if noise is not None:
+        out += f', {noise.describe()}'
+    if x0_box is not None:
+        out += (f', from any state within +-({x0_box[0]:g} W, {x0_box[1]:g} var) of x0 (the '
+                f'command in force holding one of them)')
+    return out
+
+
+def _delayed_record(params, res, x_ref, x0, ts, envelope, eps, common, words, plan=False,
+                    noise=None, x0_box=None):
     hi, lo = float(res.hi[0]), float(res.lo[0])
     admitted, why = bool(res.admitted[0]), int(res.why[0])
     m_lo, m_hi = lo - params.u_min, params.u_max - hi
@@ -401,9 +418,11 @@ def _delayed_record(params, res, x_ref, x0, ts, envelope, eps, common, words, pl
         reason = (f'{what} proved {model}: {words}; the inverter voltage stays within '
                   f'[{lo:.4f}, {hi:.4f}] V ({_words(eps, params)})')
     elif witness is not None:
+        exact = '' if noise is None and x0_box is None else \
+            ' (exact measurements, from x0 itself)'
         reason = (f'{what} rejected {model}: {words}; with V_G held at {witness.vg:.2f} V from '
-                  f'before the first command U = {witness.u:.4f} V ({witness.limit} limit) over '
-                  f'step {witness.step}')
+                  f'before the first command{exact} U = {witness.u:.4f} V ({witness.limit} '
+                  f'limit) over step {witness.step}')
     else:
         where = {1: f'at step {int(res.step[0])}', 2: 'in steady state',
                  3: f'within the {_delay.MAX_STEPS}-step cap'}.get(why, '')
@@ -413,6 +432,10 @@ def _delayed_record(params, res, x_ref, x0, ts, envelope, eps, common, words, pl
     base = dict(common, x0=(float(x0[0]), float(x0[1])),
                 x_ref=(float(x_ref[0]), float(x_ref[1])), steady_u_min=float(res.s_lo[0]),
                 steady_u_max=float(res.s_hi[0]), envelope=envelope.as_tuple(), delay=1)
+    if noise is not None:
+        base['noise'] = noise.as_tuple()
+    if x0_box is not None:
+        base['x0_box'] = (float(x0_box[0]), float(x0_box[1]))
     return _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
                              margin_lower=m_lo, margin_upper=m_hi, binding=binding,
                              witness=witness, reason=reason, horizon_steps=int(res.steps[0]),
