@@ -234,6 +234,20 @@ MUTANTS = (
            "    grid = dict(noise=None, x0_box=None)\n    res = _delay.delayed_walk(",
            (f'{RPLAN_MODELS}::test_noise_or_a_box_that_breaks_a_delayed_plan_is_rejected',),
            'delayed plan: the sensor noise and the box around x0 left out of its walks'),
+    Mutant('robust-delay-plan-no-reexpression', 'inv_certificate',
+           'inv_certificate/robust_delay.py',
+           "                va = va + np.column_stack([y_o - y_n, wi_o - wi_n])\n",
+           "                va = va\n",
+           (f'{RPLAN_MODELS}::test_under_both_every_plant_of_a_cell_stays_in_its_set_across_'
+            'the_switches',),
+           "plan under the box and the delay: the centre's deviation not re-expressed at a switch"),
+    Mutant('robust-delay-plan-drops-spread-jump', 'inv_certificate',
+           'inv_certificate/robust_delay.py',
+           "                    sa[i] = sa[i] + np.column_stack([s_o - s_n, k_n - k_o])\n",
+           "                    sa[i] = sa[i]\n",
+           (f'{RPLAN_MODELS}::test_under_both_every_plant_of_a_cell_stays_in_its_set_across_'
+            'the_switches',),
+           'plan under the box and the delay: the equilibria\'s first-order spread not jumped'),
 )
 
 

@@ -18,7 +18,7 @@ from scipy.linalg import expm
 
 __all__ = ['plant_grid', 'discretised', 'grid_margins', 'delayed_reference', 'delayed_margins',
            'envelope_sequences', 'noise_sequences', 'delayed_offsets', 'steady_offset',
-           'plan_margins', 'box_corners', 'delayed_plan_margins']
+           'plan_margins', 'box_corners', 'delayed_plan_margins', 'delayed_plan_offsets']
 
 
 def plant_grid(r_lo, r_hi, l_lo, l_hi, n_r=9, n_l=9):
@@ -422,3 +422,28 @@ def delayed_plan_margins(nominal, plant, k, ts, refs, starts, x0s, holds, vg_seq
         x = x @ phi.T + u_app @ gb.T + d[:, None] * ge[None, :]
         u_app = u_new
     return best
+
+
+def delayed_plan_offsets(nominal, plant, k, ts, refs, starts, x0, hold, vg_seq):
+    """The offsets judged over each step of a plan in the delayed loop on one true plant
+    (exact measurements): ``u_{k-1} - [d_k, 0]`` (V^2, (M, 2)); the command computed at step
+    k with the reference in force at k (``refs[j]`` for ``starts[j] <= k < starts[j+1]``), over
+    step 0 the one holding ``hold``; the law and the plant as :func:`delayed_margins`."""
+    k = np.asarray(k, dtype=float)
+    c_all, fd = _law_parts(nominal, np.atleast_2d(np.asarray(refs, dtype=float)), k)
+    c_h, _ = _law_parts(nominal, np.atleast_2d(np.asarray(hold, dtype=float)), k)
+    r, l = plant[0], plant[1]
+    om = plant[2] if len(plant) > 2 else nominal['omega']
+    phi, gb, ge = discretised(r, l, om, ts)
+    x = np.asarray(x0, dtype=float).copy()
+    vg = np.asarray(vg_seq, dtype=float)
+    u_app = c_h[0] - k @ np.asarray(hold, dtype=float) + fd * vg[0] ** 2
+    out = []
+    for i in range(1, vg.size):
+        j = int(np.searchsorted(starts, i - 1, side='right')) - 1
+        d = vg[i] * vg[i]
+        u_new = c_all[j] - k @ x + fd * d
+        out.append(u_app - np.array([d, 0.0]))
+        x = phi @ x + gb @ u_app + ge * d
+        u_app = u_new
+    return np.array(out)

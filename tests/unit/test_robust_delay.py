@@ -162,10 +162,10 @@ def test_a_rejection_on_the_nominal_plant_names_it_and_is_reproduced():
     assert m[0] < 0.0, c.reason
 
 
-def test_a_plan_under_both_and_noise_with_both_are_refused():
-    with pytest.raises(CertificateError, match='a plan with delay=1 .* uncertainty='):
-        plan_certificate(P, ((0, (1000.0, -100.0)), (5, (2000.0, -200.0))), (0.0, 0.0), K0,
-                         envelope=ENV, delay=1, uncertainty=L5)
+def test_a_plan_under_both_is_proved_and_noise_with_both_is_refused():
+    pc = plan_certificate(P, ((0, (1000.0, -100.0)), (5, (2000.0, -200.0))), (0.0, 0.0), K0,
+                          envelope=ENV, delay=1, uncertainty=L5)
+    assert pc.delay == 1 and pc.uncertainty == L5.as_tuple() and pc.verified, pc.reason
     with pytest.raises(CertificateError, match='cannot be combined with both'):
         certify(P, (1000.0, -100.0), (0.0, 0.0), K0, envelope=ENV, delay=1, uncertainty=L5,
                 x0_box=(1.0, 1.0))

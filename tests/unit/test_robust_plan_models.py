@@ -328,3 +328,116 @@ def test_a_delayed_plan_from_a_set_is_searched_and_its_holds_carry_the_noise():
             assert plan.certificate.verified
             m = _delayed_worst(K0, plan.segments, box=X0_BOX, noise=NOISE)
             assert m >= 0.0, f'the delayed plan found crosses a limit by {-m:.3g} V'
+
+
+# --------------------------------------------------------------------------- box and delay
+L5 = PlantUncertainty.relative(P, r=0.0, l=0.05)
+
+
+@pytest.mark.parametrize('gain_seed, unc', [(None, L5), (5, L5), (None, BOX)],
+                         ids=['shipped-L5', 'random-L5', 'shipped-box'])
+def test_no_plan_proved_under_the_box_and_the_delay_violates(gain_seed, unc):
+    """Plans of 2-4 segments proved for every plant of the box with one period of delay keep
+    the limits on a 3 x 3 grid of plants (corners included) under 16 V_G sequences of the
+    envelope (the delayed reference, the true plant's own expm); U stays in the proved
+    bounds on them."""
+    k = K0 if gain_seed is None else _random_gain(gain_seed)
+    plants = plant_grid(*unc.r, *unc.l, 3, 3)
+    admitted = 0
+    for segs in _ramps(k, 16, 5):
+        pc = plan_certificate(P, segs, (0.0, 0.0), k, TS, envelope=ENV, delay=1, holds=False,
+                              uncertainty=unc)
+        assert pc.delay == 1 and pc.uncertainty == unc.as_tuple()
+        if not pc.admitted:
+            continue
+        admitted += 1
+        for pl in plants:
+            m = _delayed_worst(k, segs, plant=pl)
+            assert m >= 0.0, f'plan {segs} proved crosses by {-m:.3g} V on the plant {pl}'
+            inside = _delayed_worst(k, segs, plant=pl,
+                                    nominal=dict(NOM, u_min=pc.u_min_worst, u_max=pc.u_max_worst))
+            assert inside >= -1e-9, f'{segs}: U leaves the proved bounds on {pl}'
+    assert admitted >= 4, f'only {admitted} of 16 plans admitted under both: a vacuous test'
+
+
+def test_under_both_a_switch_re_expresses_every_plant_s_deviation():
+    """The same reference in two segments is the reference held: proved alike (the switch's
+    re-expression around the plants' equilibria only adds to the disc), and a plan whose
+    switch the walk forgot to re-express would be judged around the wrong equilibrium: the
+    plan to a far reference after a near one is bounded by what the plants reach."""
+    segs = ((0, (2000.0, -300.0)), (7, (2000.0, -300.0)))
+    dup = plan_certificate(P, segs, (0.0, 0.0), K0, TS, envelope=ENV, delay=1,
+                           uncertainty=L5, holds=False)
+    one = certify(P, (2000.0, -300.0), (0.0, 0.0), K0, envelope=ENV, delay=1, uncertainty=L5)
+    assert dup.admitted == one.admitted
+    assert dup.u_max_worst >= one.u_max_worst - 1e-9 and dup.u_min_worst <= one.u_min_worst + 1e-9
+    far = ((0, (500.0, -50.0)), (4, (3500.0, -800.0)))
+    pc = plan_certificate(P, far, (0.0, 0.0), K0, TS, envelope=ENV, delay=1, uncertainty=L5,
+                          holds=False)
+    worst = min(_delayed_worst(K0, far, plant=pl, nominal=dict(NOM, u_min=pc.u_min_worst,
+                                                                u_max=pc.u_max_worst))
+                for pl in plant_grid(*L5.r, *L5.l, 3, 3))
+    assert worst >= -1e-9, f'U leaves the proved bounds by {-worst:.3g} V'
+
+
+def test_a_plan_under_both_is_searched_with_holds_under_both():
+    kw = dict(envelope=ENV, delay=1, uncertainty=L5)
+    pc = plan_certificate(P, SEGS, (0.0, 0.0), K0, TS, **kw)
+    assert pc.verified and len(pc.holds) == 3, pc.reason
+    assert all(h.delay == 1 and h.uncertainty == L5.as_tuple() for h in pc.holds)
+    h0 = certify(P, SEGS[0][1], (0.0, 0.0), K0, **kw)
+    assert pc.holds[0].admitted == h0.admitted and pc.holds[0].u_max_worst == h0.u_max_worst
+    for tgt in ((4000.0, -1000.0), (2450.0, -375.0), (5000.0, -1200.0)):
+        plan = plan_transition(P, tgt, (0.0, 0.0), K0, ts=TS, **kw)
+        assert plan.certificate.delay == 1 and plan.certificate.uncertainty == L5.as_tuple()
+        if plan.status == 'planned':
+            assert plan.certificate.verified
+            for pl in plant_grid(*L5.r, *L5.l, 3, 3):
+                assert _delayed_worst(K0, plan.segments, plant=pl) >= 0.0
+
+
+def test_under_both_every_plant_of_a_cell_stays_in_its_set_across_the_switches(monkeypatch):
+    """V_G held: every exact plant of a cell (corners and centre) has its offset at each step
+    of a plan within the disc around the first-order point of the walk's set for that plant,
+    less the V_G changes' share, before and after each switch (the re-expression of the centre
+    transient, of its sensitivities and of the remainder around the new equilibria)."""
+    from inv_certificate import robust_delay as rd
+    from robust_reference import delayed_plan_offsets
+    dl = rd.robust_delay_loop(P, K0, TS, L5, (8, 8, 1))
+    refs = np.array([[500.0, -50.0], [2500.0, -500.0], [1500.0, -200.0]])
+    starts = [0, 6, 19]
+    seen = []
+    real = rw._zono_extremes
+
+    def spy(w1, w2, gens, rad, d_min, d_max):
+        if np.ndim(w1) == 2 and np.shape(w1)[1] == dl.f.shape[0] and np.shape(w1)[0] > 1:
+            seen.append((np.stack([w1, w2], -1),
+                         [np.stack(np.broadcast_arrays(a, b), -1) for a, b in gens],
+                         np.array(rad)))
+        return real(w1, w2, gens, rad, d_min, d_max)
+    monkeypatch.setattr(rw, '_zono_extremes', spy)
+    tr = {}
+    rd.robust_delayed_walk(dl, P, TS, ENV, refs[None], np.zeros((1, 2)), eps=1e-6, trace=tr,
+                           starts=starts)
+    monkeypatch.setattr(rw, '_zono_extremes', real)
+    centre = np.concatenate([b[0] for b in seen])
+    gens = [np.concatenate([b[1][i] for b in seen]) for i in range(len(seen[0][1]))]
+    rad = np.concatenate([b[2] for b in seen])
+    steps = centre.shape[0]
+    assert steps > starts[-1] + 4, f'only {steps} steps walked with every cell'
+    enc = dl.rl.lin.enc
+    worst = 0.0
+    for c in range(0, dl.f.shape[0], 7):
+        cell = dl.rl.cells[c]
+        own = rad[:, c] - tr['d_step'][c, :steps] * (1.0 + 1e-10)
+        for r, l in [(r, l) for r in cell[0] for l in cell[1]] + [tuple(cell[:2].mean(axis=1))]:
+            t = [(r / l - enc.a[c]) / dl.rl.rho[c, 0], (1.0 / l - enc.m[c]) / dl.rl.rho[c, 1]]
+            point = centre[:, c] + sum(ti * g[:, c] for ti, g in zip(t, gens))
+            off = delayed_plan_offsets(NOM, (r, l), K0, TS, refs, starts, np.zeros(2),
+                                       np.zeros(2), np.full(steps + 1, 110.0))
+            dist = np.hypot(*(off - point).T)
+            assert np.all(dist <= own + 1e-6), (f'cell {c} plant {(r, l)}: offset '
+                                                 f'{(dist - own).max():.4g} V^2 outside its set '
+                                                 f'at step {int(np.argmax(dist - own))}')
+            worst = max(worst, float(np.max(dist / own)))
+    assert worst > 0.02, f'the disc is {1 / worst:.0f}x the remainder: no teeth'

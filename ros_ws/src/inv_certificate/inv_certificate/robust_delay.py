@@ -101,7 +101,7 @@ from inv_certificate.records import Binding, _make_certificate
 from inv_certificate.uncertainty import U_ROUND, rotation_scaling
 
 __all__ = ['RobustDelayLoop', 'robust_delay_loop', 'robust_delayed_walk', 'robust_delayed_mask',
-           'robust_delayed_certificate', 'SPLITS', 'MAX_STEPS']
+           'robust_delayed_certificate', 'robust_delayed_plan_walk', 'SPLITS', 'MAX_STEPS']
 
 #: The splits tried, in order (cells per side of R, L, omega).
 SPLITS = ((4, 4, 1), (8, 8, 1), (16, 16, 1))
@@ -227,8 +227,14 @@ def robust_delay_loop(params, k, ts, unc, cells):
     return got
 
 
-def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=None):
+def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=None,
+                        starts=None):
     """Decide rows for every plant of the box with one period of delay (module docstring).
+
+    ``starts`` (J,) with ``x_refs`` (N, J, 2): a plan's schedule (``x_refs[:, j]`` in force for
+    the commands computed at steps ``starts[j] <= k < starts[j+1]``, each acting one step
+    later; ``starts[0] = 0``; module docstring, "Plans"); the steady sets and the tail are the
+    last reference's, the tail judged only after the last switch. None: one reference per row.
 
     ``trace`` (a dict, for tests and reports): filled with the columns' cells ``'cc'``, the
     centre transient's offset part ``'vw'`` (steps, cols, 2), its deviation bound ``'n'``
@@ -240,6 +246,13 @@ def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=Non
     cells and steps walked (and the tail of the admitted), the largest block end walked.
     """
     rl = dl.rl
+    sched = None
+    if starts is not None and len(starts) > 1:
+        sched = np.asarray(x_refs, dtype=float)
+        starts = [int(v) for v in starts]
+        x_refs = sched[:, 0]
+    elif starts is not None:
+        x_refs = np.asarray(x_refs, dtype=float)[:, 0]
     n = x_refs.shape[0]
     admitted = np.zeros(n, dtype=bool)
     hi_out = np.full(n, -np.inf)
@@ -256,11 +269,19 @@ def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=Non
                                   envelope.rate * ts)[0])
     row = _rw._rows(rl, x_refs, x0s)
     nc = rl.cells.shape[0]
+    # a schedule: the rows of every reference (the first is ``row``), the steady set the last's
+    rows_j = [row] if sched is None else [row] + [_rw._rows(rl, sched[:, j], x0s)
+                                                  for j in range(1, len(starts))]
+    last_row = rows_j[-1]
+    last = 0 if sched is None else starts[-1]
+    jumps = {} if sched is None else {st: j for j, st in enumerate(starts) if j > 0}
     # the steady zonotope per (cell, row) and the spread of x_inf(p), om_inf(p) around y, wi
     rho = rl.rho.T[:, :, None]                                        # (np, C, 1)
-    gens = [(rho[i] * row.ks[i, ..., 0], rho[i] * row.ks[i, ..., 1]) for i in range(rho.shape[0])]
+    gens = [(rho[i] * last_row.ks[i, ..., 0], rho[i] * last_row.ks[i, ..., 1])
+            for i in range(rho.shape[0])]
     n_ri = np.linalg.norm(np.linalg.inv(rl.r), ord=2, axis=(-2, -1))[:, None] * _SLACK
-    s_disc = rl.kri[:, None] * row.n_inf + row.slack
+    s_disc = rl.kri[:, None] * last_row.n_inf + last_row.slack
+    discs = [rl.kri[:, None] * r_.n_inf + r_.slack for r_ in rows_j]
     # the V_G changes' response per cell: the centre's exactly in norm (rw_k, rx_k), the
     # deviation of every plant of the cell from it by a recursion (nd_k), all row-independent
     nk_c = dl.f.shape[0]
@@ -281,8 +302,8 @@ def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=Non
     d_step = (dd[None, :] + rw + dl.c_r4i[:, None] * nd[:, :MAX_STEPS]) * _SLACK    # (C, M)
     d_tail = d_sup * (1.0 + dl.s_w)                                   # (C,): every later step
     steady_extra = ((d_tail + dl.c_r4i * nd_sup) * _SLACK)[:, None]
-    s_hi, s_lo = _rw._zono_extremes(row.wi[..., 0], row.wi[..., 1], gens, s_disc + steady_extra,
-                                    d_min, d_max)
+    s_hi, s_lo = _rw._zono_extremes(last_row.wi[..., 0], last_row.wi[..., 1], gens,
+                                    s_disc + steady_extra, d_min, d_max)
     hi_out[:] = s_hi.max(axis=0)
     lo_out[:] = s_lo.min(axis=0)
     live = ((u_max - s_hi >= eps) & (s_lo - u_min >= eps)).all(axis=0)
@@ -297,14 +318,15 @@ def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=Non
     # plant's transient is v_k + sum dtheta_i S^i_k + E_k with ||E_0||_4 from E_inf alone
     npar = rho.shape[0]
     sv = np.concatenate([-row.s[:, cc, rr], row.ks[:, cc, rr]], axis=-1)      # (np, cols, 4)
-    ks_c = row.ks[:, cc, rr]                                                  # (np, cols, 2)
+    ks_c = row.ks[:, cc, rr].copy()                                           # (np, cols, 2)
     rho_c = rl.rho[cc].T                                                      # (np, cols)
     mag_s = np.sum(rho_c * (_rw._hyp(row.s[:, cc, rr]) + _rw._hyp(ks_c)), axis=0)
     ne = (dl.n_r4x[cc] * n_ri[cc, 0] * row.n_inf[cc, rr]
           + dl.n_r4w[cc] * rl.kri[cc] * row.n_inf[cc, rr]
           + dl.n_r4[cc] * 2.0 * U_ROUND * (mag0 + mag_s)) * _SLACK
-    g = [(g1[cc, rr], g2[cc, rr]) for g1, g2 in gens]
-    disc0 = s_disc[cc, rr]
+    g = [(g1[cc, rr], g2[cc, rr]) for g1, g2 in gens]               # the last reference's
+    disc0 = discs[0][cc, rr].copy()
+    wi = wi.copy()
     f = [[dl.f[cc, i, j] for j in range(4)] for i in range(4)]
     q4, c4 = dl.q4[cc], dl.c_r4i[cc]
     ok = np.ones(cc.size, dtype=bool)            # the column has not failed
@@ -332,6 +354,28 @@ def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=Non
         n_seq = np.empty((blk, act.size))
         for s in range(blk):
             k = k0 + s
+            j = jumps.get(k)
+            if j is not None:
+                # a switch: X and the command in force are continuous; the deviation is
+                # re-expressed around the plants' new equilibria (module docstring, "Plans")
+                ro, rn = rows_j[j - 1], rows_j[j]
+                cr = rr[act]
+                y_o, y_n, wi_n = ro.y[c_, cr], rn.y[c_, cr], rn.wi[c_, cr]
+                wi_o = wi[act]
+                va = va + np.column_stack([y_o - y_n, wi_o - wi_n])
+                mag = (_rw._hyp(y_o) + _rw._hyp(y_n) + _rw._hyp(wi_o) + _rw._hyp(wi_n))
+                for i in range(npar):
+                    s_o, s_n = ro.s[i, c_, cr], rn.s[i, c_, cr]
+                    k_o, k_n = ro.ks[i, c_, cr], rn.ks[i, c_, cr]
+                    sa[i] = sa[i] + np.column_stack([s_o - s_n, k_n - k_o])
+                    ks_c[i, act] = k_n
+                    mag = mag + rc[i] * (_rw._hyp(s_o) + _rw._hyp(s_n) + _rw._hyp(k_o)
+                                         + _rw._hyp(k_n))
+                ni = ro.n_inf[c_, cr] + rn.n_inf[c_, cr]
+                nk = nk + (dl.n_r4x[c_] * n_ri[c_, 0] * ni + dl.n_r4w[c_] * rl.kri[c_] * ni
+                           + dl.n_r4[c_] * _U8 * mag) * _SLACK
+                wi[act] = wi_n
+                disc0[act] = discs[j][c_, cr]
             n_seq[s] = nk
             o1[s] = wi[act, 0] + va[:, 2]
             o2[s] = wi[act, 1] + va[:, 3]
@@ -398,7 +442,7 @@ def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=Non
         t_rad = (disc0[act] + c4[c_] * (a_ + np.maximum(nd[c_, k0], nd_sup[c_]))
                  + d_tail[c_]) * _SLACK
         t_hi, t_lo = _rw._zono_extremes(wi[act, 0], wi[act, 1], ga, t_rad, d_min, d_max)
-        shut = ~fail & (u_max - t_hi >= eps) & (t_lo - u_min >= eps)
+        shut = ~fail & (u_max - t_hi >= eps) & (t_lo - u_min >= eps) & (k0 > last)
         closed[act[shut]] = True
         col_hi[act[shut]] = np.maximum(col_hi[act[shut]], t_hi[shut])
         col_lo[act[shut]] = np.minimum(col_lo[act[shut]], t_lo[shut])
@@ -415,10 +459,11 @@ def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=Non
     return good, hi_out, lo_out, steps_out
 
 
-def _decide(params, k, ts, unc, envelope, x_refs, x0s, eps):
+def _decide(params, k, ts, unc, envelope, x_refs, x0s, eps, starts=None):
     """``(admitted, hi, lo, steps, nominal)``: the splits in turn on the rows left, after the
     nominal delayed walk's filter (``nominal`` its :class:`~inv_certificate.delay.DelayWalk`,
-    or None when the box does not hold the nominal plant)."""
+    or None when the box does not hold the nominal plant). ``starts``: a plan's schedule
+    (``x_refs`` (N, J, 2)), as :func:`robust_delayed_walk` takes it."""
     n = x_refs.shape[0]
     admitted = np.zeros(n, dtype=bool)
     hi = np.full(n, -np.inf)
@@ -427,7 +472,8 @@ def _decide(params, k, ts, unc, envelope, x_refs, x0s, eps):
     nominal = None
     todo = np.ones(n, dtype=bool)
     if unc.contains(params.r, params.l, params.omega, params):
-        nominal = _delay.delayed_walk(params, k, ts, envelope, x_refs, x0s, eps=eps)
+        nominal = _delay.delayed_walk(params, k, ts, envelope, x_refs, x0s, eps=eps,
+                                      starts=starts)
         todo = nominal.admitted.copy()
         # a row rejected there: its bounds are the nominal plant's (a plant of the box)
         hi[~todo], lo[~todo] = nominal.hi[~todo], nominal.lo[~todo]
@@ -446,7 +492,7 @@ def _decide(params, k, ts, unc, envelope, x_refs, x0s, eps):
             problem = dl.problem
             continue
         adm, h, l_, st = robust_delayed_walk(dl, params, ts, envelope, x_refs[rows], x0s[rows],
-                                             eps=eps)
+                                             eps=eps, starts=starts)
         admitted[rows] = adm
         hi[rows], lo[rows], steps[rows] = h, l_, st
         problem = None
@@ -501,3 +547,12 @@ def robust_delayed_certificate(params, x_ref, x0, k, ts, unc, envelope, eps, com
                              witness=witness, reason=reason, horizon_steps=int(steps[0]),
                              tail_bound=0.0, horizon_capped=False, grid_step=ts,
                              compute_time_s=time.perf_counter() - t_start, **common)
+
+
+def robust_delayed_plan_walk(params, k, ts, unc, envelope, refs, starts, x0, eps):
+    """A plan's walk for every plant of ``unc`` with one period of delay: ``(admitted, hi, lo,
+    steps, nominal, problem)`` of the one row (``refs`` (J, 2), ``starts`` (J,), from ``x0``;
+    as :func:`_decide`, whose nominal filter is the nominal delayed plan's walk)."""
+    refs = np.asarray(refs, dtype=float)
+    return _decide(params, k, ts, unc, envelope, refs[None], np.asarray(x0, float)[None], eps,
+                   starts=[int(v) for v in starts])

@@ -54,13 +54,15 @@ from inv_core import checks, discretise, feedforward_offset
 
 from inv_certificate import delay as _delay
 from inv_certificate import robust as _robust
+from inv_certificate import robust_delay as _robust_delay
 from inv_certificate import robust_walk as _rw
 from inv_certificate.envelope import band_sq, shifted
 from inv_certificate.records import Binding, Witness, _make_certificate
 from inv_certificate.robust_noise import noise_bounds, noise_states
 from inv_certificate.robust_witness import find_plan_witness
 
-__all__ = ['switch_sets', 'switch_sets_over', 'state_set', 'robust_plan', 'delayed_plan']
+__all__ = ['switch_sets', 'switch_sets_over', 'state_set', 'robust_plan', 'delayed_plan',
+           'robust_delayed_plan']
 
 _REL = 1e-9
 _SQRT2_UP = math.sqrt(2.0) * (1.0 + 1e-12)
@@ -440,4 +442,70 @@ def _delayed_record(params, res, x_ref, x0, ts, envelope, eps, common, words, pl
                              margin_lower=m_lo, margin_upper=m_hi, binding=binding,
                              witness=witness, reason=reason, horizon_steps=int(res.steps[0]),
                              tail_bound=0.0, horizon_capped=why == 3, grid_step=ts,
+                             compute_time_s=0.0, **base)
+
+
+def robust_delayed_plan(params, refs, starts, x0, k, ts, unc, envelope, eps, holds, common,
+                        t_start):
+    """``(base Certificate, switch_states, hold certificates)`` of a plan for every plant of
+    ``unc`` with one period of delay (:func:`inv_certificate.robust_delay.
+    robust_delayed_plan_walk`: the deviation from every plant's equilibrium re-expressed at
+    each switch); inputs already checked. Hold j: the schedule cut after segment j, the same
+    walk. A rejection names the nominal plant's held-V_G witness when the nominal delayed
+    plan crosses (the box holds it), else says it is not proved."""
+    refs = np.asarray(refs, dtype=float)
+    starts = [int(s) for s in starts]
+    x0 = np.asarray(x0, dtype=float)
+    sw = _delayed_states(params, k, ts, refs, starts, x0, envelope.vg_measured)
+
+    def walk(j):
+        if j == 0:
+            return _robust_delay._decide(params, k, ts, unc, envelope, refs[:1], x0[None], eps)
+        return _robust_delay.robust_delayed_plan_walk(params, k, ts, unc, envelope,
+                                                      refs[:j + 1], starts[:j + 1], x0, eps)
+
+    box = unc.describe(params)
+    hold_certs = []
+    if holds:
+        for j in range(len(starts)):
+            hold_certs.append(_robust_delayed_record(
+                params, walk(j), refs[j], sw[j], ts, shifted(envelope, starts[j]), eps, common,
+                unc, f'held from plan step {starts[j]} of the plan from x0 = ({x0[0]:.1f}, '
+                f'{x0[1]:.1f}) (its own trajectory, every plant with {box})', 'hold'))
+    words = (f'{len(starts)} segment(s), last switch at step {starts[-1]}, from x0 = '
+             f'({x0[0]:.1f}, {x0[1]:.1f})')
+    cert = _robust_delayed_record(params, walk(len(starts) - 1), refs[-1], x0, ts, envelope,
+                                  eps, common, unc, words, 'plan')
+    return cert, tuple((float(s[0]), float(s[1])) for s in sw), tuple(hold_certs)
+
+
+def _robust_delayed_record(params, got, x_ref, x0, ts, envelope, eps, common, unc, words, what):
+    adm, hi, lo, steps, nominal, problem = got
+    admitted = bool(adm[0])
+    hi, lo = float(hi[0]), float(lo[0])
+    m_lo, m_hi = lo - params.u_min, params.u_max - hi
+    binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
+    model = (f'for every plant with {unc.describe(params)}, with one period of computation '
+             f'delay and every V_G sequence within the envelope ({envelope.describe(params, ts)})')
+    witness = None if admitted or nominal is None else _delay.delayed_witness(
+        nominal, params, ts, plant=(params.r, params.l, params.omega))
+    if admitted:
+        reason = (f'{what} proved {model}: {words}; the inverter voltage stays within '
+                  f'[{lo:.4f}, {hi:.4f}] V ({_words(eps, params)})')
+    elif witness is not None:
+        reason = (f'{what} rejected {model}: {words}; on the nominal plant of the box with V_G '
+                  f'held at {witness.vg:.2f} V from before the first command U = '
+                  f'{witness.u:.4f} V ({witness.limit} limit) over step {witness.step}')
+    else:
+        why = f'{problem}; ' if problem else ''
+        reason = (f'{what} rejected (not proved) {model}: {words}; {why}U is only known to stay '
+                  f'within [{lo:.4f}, {hi:.4f}] V ({_words(eps, params)}); no witness is '
+                  f'claimed')
+    base = dict(common, x0=(float(x0[0]), float(x0[1])),
+                x_ref=(float(x_ref[0]), float(x_ref[1])), steady_u_min=lo, steady_u_max=hi,
+                envelope=envelope.as_tuple(), uncertainty=unc.as_tuple(), delay=1)
+    return _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
+                             margin_lower=m_lo, margin_upper=m_hi, binding=binding,
+                             witness=witness, reason=reason, horizon_steps=int(steps[0]),
+                             tail_bound=0.0, horizon_capped=False, grid_step=ts,
                              compute_time_s=0.0, **base)
