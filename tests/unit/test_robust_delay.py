@@ -163,8 +163,9 @@ def test_a_rejection_on_the_nominal_plant_names_it_and_is_reproduced():
 
 
 def test_a_plan_under_both_is_proved_and_noise_with_both_is_refused():
-    pc = plan_certificate(P, ((0, (1000.0, -100.0)), (5, (2000.0, -200.0))), (0.0, 0.0), K0,
-                          envelope=ENV, delay=1, uncertainty=L5)
+    pc = plan_certificate(P, ((0, (1000.0, -100.0)), (5, (2000.0, -300.0)),
+                              (12, (3000.0, -600.0))), (0.0, 0.0), K0, envelope=ENV, delay=1,
+                          uncertainty=L5)
     assert pc.delay == 1 and pc.uncertainty == L5.as_tuple() and pc.verified, pc.reason
     with pytest.raises(CertificateError, match='cannot be combined with both'):
         certify(P, (1000.0, -100.0), (0.0, 0.0), K0, envelope=ENV, delay=1, uncertainty=L5,
