@@ -248,6 +248,13 @@ MUTANTS = (
            (f'{RPLAN_MODELS}::test_under_both_every_plant_of_a_cell_stays_in_its_set_across_'
             'the_switches',),
            'plan under the box and the delay: the equilibria\'s first-order spread not jumped'),
+    Mutant('robust-delay-drops-noise-and-box', 'inv_certificate',
+           'inv_certificate/robust_delay.py',
+           "    zx_step, zx_tail, zx_sup = _noise_and_box(dl, params, ts, envelope, noise, x0_box)\n",
+           "    zx_step, zx_tail, zx_sup = None, None, None\n",
+           (f'{RPLAN_MODELS}::test_the_walk_under_both_without_the_noise_and_box_discs_admits_'
+            'what_they_break',),
+           'box and delay: the sensor noise and the box around x0 left out of every plant\'s set'),
 )
 
 

@@ -441,3 +441,75 @@ def test_under_both_every_plant_of_a_cell_stays_in_its_set_across_the_switches(m
                                                  f'at step {int(np.argmax(dist - own))}')
             worst = max(worst, float(np.max(dist / own)))
     assert worst > 0.02, f'the disc is {1 / worst:.0f}x the remainder: no teeth'
+
+
+# --------------------------------------------------------------------------- certify: all
+from robust_reference import delayed_margins  # noqa: E402
+
+
+def _all_worst(k, x_refs, unc, box=None, noise=None, plants=None):
+    """The delayed reference's least margin per setpoint over a grid of plants, pairs of the
+    box's corners (true state, held state) and 16 V_G sequences with noise at the corners."""
+    plants = plant_grid(*unc.r, *unc.l, 3, 3) if plants is None else plants
+    pts = box_corners((0.0, 0.0), box) if box is not None else np.zeros((1, 2))
+    pairs = [(a, b) for a in range(len(pts)) for b in range(len(pts)) if a * b == 0 or a == b]
+    ns = None
+    if noise is not None:
+        ns = noise_sequences((noise.p, noise.q, noise.vg), SEQS.shape[0], SEQS.shape[1] - 1, 2)
+    best = np.full(len(x_refs), np.inf)
+    for pl in plants:
+        for a, b in pairs:
+            best = np.minimum(best, delayed_margins(NOM, pl, k, TS, x_refs, pts[a], pts[b],
+                                                    SEQS, ns))
+    return best
+
+
+@pytest.mark.parametrize('gain_seed', [None, 5])
+@pytest.mark.parametrize('model', MODELS, ids=['box', 'noise', 'noise+box'])
+def test_certify_under_the_box_the_delay_and_noise_or_a_box_around_x0(gain_seed, model):
+    """certify and achievable_mask with a plant box, one period of delay and sensor noise
+    and/or a box around x0: the same decision, and no admission crosses a limit on a 3 x 3
+    grid of plants from the corners of the box under noisy V_G sequences of the envelope."""
+    k = K0 if gain_seed is None else _random_gain(gain_seed)
+    kw = dict(envelope=ENV, delay=1, uncertainty=L5, **model)
+    rng = np.random.default_rng(9)
+    pts = DOMAIN[rng.choice(DOMAIN.shape[0], 400, replace=False)]
+    mask = achievable_mask(P, pts, (0.0, 0.0), k, **kw)
+    adm = pts[mask]
+    assert adm.shape[0] >= 5, f'only {adm.shape[0]} of 400 admitted: a vacuous test'
+    for x in adm[:6]:
+        c = certify(P, x, (0.0, 0.0), k, **kw)
+        assert c.admitted and c.uncertainty == L5.as_tuple() and c.delay == 1, c.reason
+    for x in pts[~mask][:6]:
+        assert not certify(P, x, (0.0, 0.0), k, **kw).admitted
+    worst = _all_worst(k, adm[:30], L5, model.get('x0_box'), model.get('noise'))
+    assert np.all(worst >= 0.0), f'{int(np.sum(worst < 0))} admissions cross a limit'
+    less = achievable_mask(P, pts, (0.0, 0.0), k, envelope=ENV, delay=1, uncertainty=L5)
+    assert not np.any(mask & ~less), 'noise or a box admitted what exact measurements did not'
+
+
+def test_the_walk_under_both_without_the_noise_and_box_discs_admits_what_they_break(
+        monkeypatch):
+    from inv_certificate import robust_delay as rd
+    noise, box = SensorNoise(p=20.0, q=20.0, vg=0.3), (300.0, 300.0)
+    kw = dict(envelope=ENV, delay=1, uncertainty=L5, noise=noise, x0_box=box)
+    rng = np.random.default_rng(2)
+    pts = DOMAIN[rng.choice(DOMAIN.shape[0], 600, replace=False)]
+    real = achievable_mask(P, pts, (0.0, 0.0), K0, **kw)
+    real_nd = rd._noise_and_box
+    monkeypatch.setattr(rd, '_noise_and_box', lambda *a: (None, None, None))
+    monkeypatch.setattr(rd._delay, 'delayed_walk', _nominal_without(rd._delay.delayed_walk))
+    mutant = achievable_mask(P, pts, (0.0, 0.0), K0, **kw)
+    monkeypatch.setattr(rd, '_noise_and_box', real_nd)
+    extra = pts[mutant & ~real]
+    assert extra.shape[0] > 0, 'the mutant admits nothing more: the discs are not used'
+    worst = _all_worst(K0, extra[:20], L5, box, noise, plants=plant_grid(*L5.r, *L5.l, 2, 2))
+    assert (worst < 0.0).any(), 'the mutant admitted nothing the brute force breaks'
+
+
+def _nominal_without(walk):
+    """The nominal delayed walk (the filter) without the noise and the box."""
+    def run(*a, **kw):
+        kw = dict(kw, noise=None, x0_box=None)
+        return walk(*a, **kw)
+    return run

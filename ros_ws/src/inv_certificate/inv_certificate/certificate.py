@@ -229,7 +229,8 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
                                steady_ok, m_lo, m_hi, common, t_start, eps)
     if unc is not None and delay == 1:
         return robust_delay.robust_delayed_certificate(params, x_ref, x0, k, ts, unc, envelope,
-                                                       eps, common, t_start)
+                                                       eps, common, t_start,
+                                                       *(grid[1:3] if grid else ()))
     if unc is not None:
         return robust.robust_certificate(params, ld, x_ref, x0, k, ts, unc, eps, common,
                                          t_start, envelope,
@@ -468,7 +469,8 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
             raise CertificateError(str(exc)) from None
     x0s = np.array(np.broadcast_to(xs, xr.shape))
     if unc is not None and delay == 1:
-        return robust_delay.robust_delayed_mask(params, k, ts, unc, envelope, xr, x0s, eps)
+        return robust_delay.robust_delayed_mask(params, k, ts, unc, envelope, xr, x0s, eps,
+                                                *(grid[1:3] if grid else ()))
     if unc is not None:
         return robust.robust_mask(params, ld, k, ts, unc, xr, x0s, eps, envelope,
                                   *(grid[1:3] if grid else ()))

@@ -182,9 +182,5 @@ def _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params, *,
                 f'command then gives U = vg_max^2 / vg_min = {at_rest:.1f} V at rest (limits '
                 f'[{params.u_min:.2f}, {params.u_max:.2f}] V); give an envelope with a finite '
                 f'rate; refused')
-        if uncertainty is not None and (noisy or boxed):
-            raise CertificateError('delay=1 with uncertainty= is proved with exact measurements '
-                                   'from x0 only in this version: sensor noise or a box around '
-                                   'x0 cannot be combined with both; refused')
         return uncertainty, 1
     return uncertainty, delay

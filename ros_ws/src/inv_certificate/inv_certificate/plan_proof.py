@@ -423,7 +423,7 @@ def _model_plan(params, ld, refs, starts, x0, k, ts, holds, eps, envelope, unc, 
     if unc is not None and delay:
         cert, sw, hold_certs = robust_plan.robust_delayed_plan(params, refs, starts, x0, k, ts,
                                                                unc, envelope, eps, holds,
-                                                               common, t_start)
+                                                               common, t_start, noise, x0_box)
     elif unc is not None:
         cert, sw, hold_certs = robust_plan.robust_plan(params, ld, refs, starts, x0, k, ts, unc,
                                                        eps, envelope, holds, common, t_start,

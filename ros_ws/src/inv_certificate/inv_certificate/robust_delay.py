@@ -2,6 +2,10 @@
 ROS-free): the delayed walk of :mod:`inv_certificate.delay` run over the cells of the robust
 walk (:mod:`inv_certificate.robust_walk`), whose steady sets it reuses.
 
+(Over 600 lines on purpose: the cells' data, the per-step propagation with its switches and
+the discs of the V_G changes, the noise and the box around x0 are one proof whose bounds refer
+to each other, and this docstring is that proof.)
+
 Model
 -----
 The law computes with the nominal ``params``; the command computed from the measurement of
@@ -77,6 +81,37 @@ walked step keeps the margin and the tail closes; the 4 x 4 split first, then 8 
 nominal plant, a setpoint the nominal delayed walk rejects is rejected (nothing can be proved
 for every plant that is not proved for that one; certify and the mask apply the same rule).
 
+Plans
+-----
+A schedule (``starts``): at a switch from ``v`` to ``v'`` the state and the command in force
+are continuous, so every plant's deviation from its own equilibrium jumps by
+``X_inf(p; v) - X_inf(p; v')``; with ``x_inf(p; v) = y + sum dtheta_i s^i + E_inf`` (the robust
+walk's rows of each reference) the centre transient gains ``[y - y', wi - wi']``, each
+sensitivity ``[s^i - s'^i, K (s'^i - s^i)]``, and the remainder bound
+``||R4 E1|| ||R^-1|| (n_inf + n_inf') + ||R4 [0; I]|| ||K R^-1|| (n_inf + n_inf')`` (plus the
+rounding of the sums); from then on the set is judged around the new equilibria (same
+absolute offsets: the centre, the generators and the disc only change coordinates, the disc
+grows by the remainders). The V_G changes' response does not depend on the reference (linear
+loop). The steady set and the tail are the last reference's, the tail judged only after the
+last switch.
+
+Noise and a box around x0
+-------------------------
+Sensor noise puts ``z_k`` (``||z_k|| <= zr_k``, :func:`inv_certificate.robust_noise.noise_bounds`)
+into the command computed at step k, which is in force over step k + 1: every plant's
+augmented state moves by ``xi^z``, ``xi^z_0 = N z_{-1}`` (the command in force before step 0 was
+measured too, within step 1's band), ``xi^z_{k+1} = F_p xi^z_k + N z_k``, so
+``||xi^z_k||_4 <= nz_k``, ``nz_{k+1} = q4 nz_k + ||R4 N|| zr_k``, and the offset judged at step k by
+``||C R4^-1|| nz_k``; every later step by ``||C R4^-1|| max(nz_k, ||R4 N|| zs / (1 - q4))`` (a convex
+combination of the two), the steady set by the latter. A box around x0 (the true state
+``x0 + a``, the command in force the one holding ``x0 + b``, any ``a``, ``b`` of the box, as in
+:mod:`inv_certificate.delay`): ``xi_0`` moves by ``T1 a + T2 b``, every plant's deviation by
+``F_p^k (T1 a + T2 b)``, of W4 norm ``<= q4^k (max_c ||R4 T1 c|| + max_c ||R4 T2 c||)`` (corner
+maxima), the offset by ``||C R4^-1||`` times that at step k and every later step. Both are
+discs added to the sets (sound, conservative as a disc); when the box holds the nominal plant
+the nominal delayed walk with the same noise and box filters first. A witness is V_G held with
+exact measurements from x0 itself on the nominal plant: a point of the model.
+
 Conservative: the V_G changes' response by the triangle inequality over its terms (as the
 nominal delayed walk), a disc for the remainders, and the tail's transient by its W4 norm. The rounding of the closed
 form is covered by the margin, as in the other walks; the centre's impulse response norms
@@ -98,6 +133,7 @@ from inv_certificate import delay as _delay
 from inv_certificate import robust_walk as _rw
 from inv_certificate._wording import _limit_words
 from inv_certificate.records import Binding, _make_certificate
+from inv_certificate.robust_noise import noise_bounds
 from inv_certificate.uncertainty import U_ROUND, rotation_scaling
 
 __all__ = ['RobustDelayLoop', 'robust_delay_loop', 'robust_delayed_walk', 'robust_delayed_mask',
@@ -214,6 +250,38 @@ class RobustDelayLoop:
         self.s_w = (np.sum(resp_w, axis=1) + tail * tail_h) * (1.0 + 1e-9)
         self.s_x = (np.sum(resp_x, axis=1) + tail * tail_h * nrm(r4i[:, :2, :])
                     / self.c_r4i) * (1.0 + 1e-9)
+        self._f, self._tail, self._nrm, self._r4i = f, tail, nrm, r4i
+        self._noise = None
+
+    @property
+    def noise_resp(self):
+        """``(||C F_c^m N||, ||E1^T F_c^m N||)`` (C, MAX_STEPS) per cell, ``N = [0; I]`` (the
+        centre's response to an error of the command in force), built on first use."""
+        if self._noise is None:
+            f, n = self._f, self._f.shape[0]
+            v = np.zeros((n, 4, 2))
+            v[:, 2:, :] = np.eye(2)
+            nw = np.empty((n, MAX_STEPS))
+            nx = np.empty((n, MAX_STEPS))
+            for m in range(MAX_STEPS):
+                nw[:, m] = np.linalg.norm(v[:, 2:, :], ord=2, axis=(-2, -1))
+                nx[:, m] = np.linalg.norm(v[:, :2, :], ord=2, axis=(-2, -1))
+                v = f @ v
+            nw *= _INV_SLACK
+            nx *= _INV_SLACK
+            # the sums over every m (the rest through the Lyapunov norm, as for the V_G changes)
+            rest = self._tail * self.n_r4w
+            sums = np.stack([np.sum(nw, axis=1) + rest,
+                             np.sum(nx, axis=1) + rest * self._nrm(self._r4i[:, :2, :])
+                             / self.c_r4i]) * (1.0 + 1e-9)
+            self._noise = (nw, nx, sums)
+        return self._noise[:2]
+
+    @property
+    def noise_sum(self):
+        """``(sum_m ||C F_c^m N||, sum_m ||E1^T F_c^m N||)`` (2, C) over every m."""
+        self.noise_resp
+        return self._noise[2]
 
 
 def robust_delay_loop(params, k, ts, unc, cells):
@@ -228,13 +296,17 @@ def robust_delay_loop(params, k, ts, unc, cells):
 
 
 def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=None,
-                        starts=None):
+                        starts=None, noise=None, x0_box=None):
     """Decide rows for every plant of the box with one period of delay (module docstring).
 
     ``starts`` (J,) with ``x_refs`` (N, J, 2): a plan's schedule (``x_refs[:, j]`` in force for
     the commands computed at steps ``starts[j] <= k < starts[j+1]``, each acting one step
     later; ``starts[0] = 0``; module docstring, "Plans"); the steady sets and the tail are the
     last reference's, the tail judged only after the last switch. None: one reference per row.
+
+    ``noise`` (a :class:`~inv_certificate.envelope.SensorNoise`) and ``x0_box`` (half widths,
+    W and var), None or non-zero: discs added to every step's set, the tail's and the steady
+    set (module docstring, "Noise and a box around x0"); None: the walk without them.
 
     ``trace`` (a dict, for tests and reports): filled with the columns' cells ``'cc'``, the
     centre transient's offset part ``'vw'`` (steps, cols, 2), its deviation bound ``'n'``
@@ -302,6 +374,11 @@ def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=Non
     d_step = (dd[None, :] + rw + dl.c_r4i[:, None] * nd[:, :MAX_STEPS]) * _SLACK    # (C, M)
     d_tail = d_sup * (1.0 + dl.s_w)                                   # (C,): every later step
     steady_extra = ((d_tail + dl.c_r4i * nd_sup) * _SLACK)[:, None]
+    # sensor noise and a box around x0: their share of every plant's deviation, per cell
+    zx_step, zx_tail, zx_sup = _noise_and_box(dl, params, ts, envelope, noise, x0_box)
+    if zx_step is not None:
+        d_step = (d_step + zx_step) * _SLACK
+        steady_extra = ((steady_extra[:, 0] + zx_sup) * _SLACK)[:, None]
     s_hi, s_lo = _rw._zono_extremes(last_row.wi[..., 0], last_row.wi[..., 1], gens,
                                     s_disc + steady_extra, d_min, d_max)
     hi_out[:] = s_hi.max(axis=0)
@@ -441,6 +518,8 @@ def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=Non
             a_ = a_ + rc[i] * np.sqrt(np.sum(rs * rs, axis=1)) * _SLACK
         t_rad = (disc0[act] + c4[c_] * (a_ + np.maximum(nd[c_, k0], nd_sup[c_]))
                  + d_tail[c_]) * _SLACK
+        if zx_tail is not None:
+            t_rad = (t_rad + zx_tail[c_, k0]) * _SLACK
         t_hi, t_lo = _rw._zono_extremes(wi[act, 0], wi[act, 1], ga, t_rad, d_min, d_max)
         shut = ~fail & (u_max - t_hi >= eps) & (t_lo - u_min >= eps) & (k0 > last)
         closed[act[shut]] = True
@@ -459,7 +538,55 @@ def robust_delayed_walk(dl, params, ts, envelope, x_refs, x0s, *, eps, trace=Non
     return good, hi_out, lo_out, steps_out
 
 
-def _decide(params, k, ts, unc, envelope, x_refs, x0s, eps, starts=None):
+def _noise_and_box(dl, params, ts, envelope, noise, x0_box):
+    """``(per_step (C, M), tail (C, M + 1), sup (C,))`` (V^2): what sensor noise and a box
+    around x0 add to the offset of every plant of each cell (module docstring, "Noise and a
+    box around x0"), or ``(None, None, None)`` for neither. ``per_step[:, k]`` at step k,
+    ``tail[:, k]`` at every step ``>= k``, ``sup`` at every step (the steady set)."""
+    if noise is None and x0_box is None:
+        return None, None, None
+    q4, c4, r4n = dl.q4, dl.c_r4i, dl.n_r4w          # ||R4 N||, N = [0; I]
+    nc = q4.size
+    per = np.zeros((nc, MAX_STEPS + 1))
+    sup = np.zeros(nc)
+    tail = np.zeros((nc, MAX_STEPS + 1))
+    if noise is not None:
+        z = noise_bounds(params, ts, dl.rl.k, envelope, noise)      # ||z_k||, last: every later
+        zk = np.append(z[:MAX_STEPS], np.full(max(0, MAX_STEPS - z.size), z[-1]))
+        z_sup = float(np.max(z))
+        # z_{-1} (the command in force before step 0 was measured too: its band, width
+        # |j - 1| rate ts, is within step 1's), z_0, z_1, ...
+        z_ext = np.concatenate([[max(zk[0], zk[1])], zk])
+        # the centre's response: xi^zc_k = sum_m F_c^m N z_{k-1-m}, its parts' norms bounded
+        # term by term (spectral norms of C F_c^m N and E1^T F_c^m N)
+        nw, nx = dl.noise_resp
+        rzw = np.stack([np.convolve(nw[c], z_ext)[:MAX_STEPS + 1] for c in range(nc)])
+        rzx = np.stack([np.convolve(nx[c], z_ext)[:MAX_STEPS + 1] for c in range(nc)])
+        rzw *= 1.0 + 1e-9
+        rzx *= 1.0 + 1e-9
+        # every plant's deviation from it: pi_{k+1} = F_p pi_k + (F_p - F_c) xi^zc_k, pi_0 = 0
+        pz = np.zeros((nc, MAX_STEPS + 1))
+        for i in range(MAX_STEPS):
+            pz[:, i + 1] = (q4 * pz[:, i] + dl.n_r4x * (dl.rho_phi * rzx[:, i]
+                                                        + dl.rho_gb * rzw[:, i])) * (_SLACK + 1e-9)
+        sw_sup, sx_sup = z_sup * dl.noise_sum
+        p_sup = dl.n_r4x * (dl.rho_phi * sx_sup + dl.rho_gb * sw_sup) / (1.0 - q4) * _SLACK
+        per = per + rzw + c4[:, None] * pz
+        sup = sup + sw_sup + c4 * p_sup
+        tail = tail + sw_sup[:, None] + c4[:, None] * np.maximum(pz, p_sup[:, None])
+    if x0_box is not None:
+        t2 = dl.r4[:, :, 2:] @ feedforward_offset(params, np.eye(2)).T      # R4 [0; W]
+        b0 = (_delay._corner_max(dl.r4[:, :, :2], *x0_box)
+              + _delay._corner_max(t2, *x0_box)) * _SLACK                  # (C,)
+        with np.errstate(under='ignore'):
+            qk = np.power(q4[:, None], np.arange(MAX_STEPS + 1)) * (1.0 + 1e-12)
+        per = per + c4[:, None] * qk * b0[:, None]
+        tail = tail + c4[:, None] * qk * b0[:, None]
+    return per[:, :MAX_STEPS] * _SLACK, tail * _SLACK, sup * _SLACK
+
+
+def _decide(params, k, ts, unc, envelope, x_refs, x0s, eps, starts=None, noise=None,
+            x0_box=None):
     """``(admitted, hi, lo, steps, nominal)``: the splits in turn on the rows left, after the
     nominal delayed walk's filter (``nominal`` its :class:`~inv_certificate.delay.DelayWalk`,
     or None when the box does not hold the nominal plant). ``starts``: a plan's schedule
@@ -473,7 +600,7 @@ def _decide(params, k, ts, unc, envelope, x_refs, x0s, eps, starts=None):
     todo = np.ones(n, dtype=bool)
     if unc.contains(params.r, params.l, params.omega, params):
         nominal = _delay.delayed_walk(params, k, ts, envelope, x_refs, x0s, eps=eps,
-                                      starts=starts)
+                                      starts=starts, noise=noise, x0_box=x0_box)
         todo = nominal.admitted.copy()
         # a row rejected there: its bounds are the nominal plant's (a plant of the box)
         hi[~todo], lo[~todo] = nominal.hi[~todo], nominal.lo[~todo]
@@ -492,28 +619,41 @@ def _decide(params, k, ts, unc, envelope, x_refs, x0s, eps, starts=None):
             problem = dl.problem
             continue
         adm, h, l_, st = robust_delayed_walk(dl, params, ts, envelope, x_refs[rows], x0s[rows],
-                                             eps=eps, starts=starts)
+                                             eps=eps, starts=starts, noise=noise,
+                                             x0_box=x0_box)
         admitted[rows] = adm
         hi[rows], lo[rows], steps[rows] = h, l_, st
         problem = None
     return admitted, hi, lo, steps, nominal, problem
 
 
-def robust_delayed_mask(params, k, ts, unc, envelope, x_refs, x0s, eps):
-    """Admitted for every plant of ``unc`` with one period of delay (bool (N,))."""
-    return _decide(params, k, ts, unc, envelope, x_refs, x0s, eps)[0]
+def robust_delayed_mask(params, k, ts, unc, envelope, x_refs, x0s, eps, noise=None,
+                        x0_box=None):
+    """Admitted for every plant of ``unc`` with one period of delay (bool (N,)); ``noise``,
+    ``x0_box``: None or non-zero."""
+    return _decide(params, k, ts, unc, envelope, x_refs, x0s, eps, noise=noise,
+                   x0_box=x0_box)[0]
 
 
-def robust_delayed_certificate(params, x_ref, x0, k, ts, unc, envelope, eps, common, t_start):
-    """One setpoint's certificate for every plant of ``unc`` with one period of delay."""
+def robust_delayed_certificate(params, x_ref, x0, k, ts, unc, envelope, eps, common, t_start,
+                               noise=None, x0_box=None):
+    """One setpoint's certificate for every plant of ``unc`` with one period of delay;
+    ``noise``, ``x0_box``: None or non-zero."""
     adm, hi, lo, steps, nominal, problem = _decide(params, k, ts, unc, envelope, x_ref[None, :],
-                                                   x0[None, :], eps)
+                                                   x0[None, :], eps, noise=noise,
+                                                   x0_box=x0_box)
     admitted = bool(adm[0])
     hi, lo = float(hi[0]), float(lo[0])
     m_lo, m_hi = lo - params.u_min, params.u_max - hi
     binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
     words = (f'for every plant with {unc.describe(params)}, with one period of computation '
              f'delay and every V_G sequence within the envelope ({envelope.describe(params, ts)})')
+    if noise is not None:
+        words += f', {noise.describe()}'
+    if x0_box is not None:
+        words += (f', from any state within +-({x0_box[0]:g} W, {x0_box[1]:g} var) of x0 (the '
+                  f'command in force holding one of them)')
+    exact = '' if noise is None and x0_box is None else ' (exact measurements, from x0 itself)'
     witness = None
     nominal_witness = None if admitted or nominal is None else _delay.delayed_witness(
         nominal, params, ts, plant=(params.r, params.l, params.omega))
@@ -525,7 +665,8 @@ def robust_delayed_certificate(params, x_ref, x0, k, ts, unc, envelope, eps, com
         step = witness.step
         reason = (f'rejected: on the nominal plant of the box (R = {params.r:.4g} ohm, L = '
                   f'{params.l * 1e3:.4g} mH), with one period of computation delay and V_G held '
-                  f'at {witness.vg:.2f} V from before the first command, the inverter voltage '
+                  f'at {witness.vg:.2f} V from before the first command{exact}, the inverter '
+                  f'voltage '
                   f'would {_limit_words(witness.limit, witness.u, params)} over step {step} '
                   f'({step * ts * 1e3:.1f} ms)')
     elif nominal is not None and not bool(nominal.admitted[0]):

@@ -446,7 +446,7 @@ def _delayed_record(params, res, x_ref, x0, ts, envelope, eps, common, words, pl
 
 
 def robust_delayed_plan(params, refs, starts, x0, k, ts, unc, envelope, eps, holds, common,
-                        t_start):
+                        t_start, noise=None, x0_box=None):
     """``(base Certificate, switch_states, hold certificates)`` of a plan for every plant of
     ``unc`` with one period of delay (:func:`inv_certificate.robust_delay.
     robust_delayed_plan_walk`: the deviation from every plant's equilibrium re-expressed at
@@ -458,11 +458,15 @@ def robust_delayed_plan(params, refs, starts, x0, k, ts, unc, envelope, eps, hol
     x0 = np.asarray(x0, dtype=float)
     sw = _delayed_states(params, k, ts, refs, starts, x0, envelope.vg_measured)
 
+    grid = dict(noise=noise, x0_box=x0_box)
+
     def walk(j):
         if j == 0:
-            return _robust_delay._decide(params, k, ts, unc, envelope, refs[:1], x0[None], eps)
+            return _robust_delay._decide(params, k, ts, unc, envelope, refs[:1], x0[None], eps,
+                                         **grid)
         return _robust_delay.robust_delayed_plan_walk(params, k, ts, unc, envelope,
-                                                      refs[:j + 1], starts[:j + 1], x0, eps)
+                                                      refs[:j + 1], starts[:j + 1], x0, eps,
+                                                      **grid)
 
     box = unc.describe(params)
     hold_certs = []
@@ -471,15 +475,17 @@ def robust_delayed_plan(params, refs, starts, x0, k, ts, unc, envelope, eps, hol
             hold_certs.append(_robust_delayed_record(
                 params, walk(j), refs[j], sw[j], ts, shifted(envelope, starts[j]), eps, common,
                 unc, f'held from plan step {starts[j]} of the plan from x0 = ({x0[0]:.1f}, '
-                f'{x0[1]:.1f}) (its own trajectory, every plant with {box})', 'hold'))
+                f'{x0[1]:.1f}) (its own trajectory, every plant with {box})'
+                f'{_grid_words(noise, x0_box)}', 'hold', noise))
     words = (f'{len(starts)} segment(s), last switch at step {starts[-1]}, from x0 = '
-             f'({x0[0]:.1f}, {x0[1]:.1f})')
+             f'({x0[0]:.1f}, {x0[1]:.1f}){_grid_words(noise, x0_box)}')
     cert = _robust_delayed_record(params, walk(len(starts) - 1), refs[-1], x0, ts, envelope,
-                                  eps, common, unc, words, 'plan')
+                                  eps, common, unc, words, 'plan', noise, x0_box)
     return cert, tuple((float(s[0]), float(s[1])) for s in sw), tuple(hold_certs)
 
 
-def _robust_delayed_record(params, got, x_ref, x0, ts, envelope, eps, common, unc, words, what):
+def _robust_delayed_record(params, got, x_ref, x0, ts, envelope, eps, common, unc, words, what,
+                           noise=None, x0_box=None):
     adm, hi, lo, steps, nominal, problem = got
     admitted = bool(adm[0])
     hi, lo = float(hi[0]), float(lo[0])
@@ -493,8 +499,10 @@ def _robust_delayed_record(params, got, x_ref, x0, ts, envelope, eps, common, un
         reason = (f'{what} proved {model}: {words}; the inverter voltage stays within '
                   f'[{lo:.4f}, {hi:.4f}] V ({_words(eps, params)})')
     elif witness is not None:
+        exact = '' if noise is None and x0_box is None else \
+            ' (exact measurements, from x0 itself)'
         reason = (f'{what} rejected {model}: {words}; on the nominal plant of the box with V_G '
-                  f'held at {witness.vg:.2f} V from before the first command U = '
+                  f'held at {witness.vg:.2f} V from before the first command{exact} U = '
                   f'{witness.u:.4f} V ({witness.limit} limit) over step {witness.step}')
     else:
         why = f'{problem}; ' if problem else ''
@@ -504,6 +512,10 @@ def _robust_delayed_record(params, got, x_ref, x0, ts, envelope, eps, common, un
     base = dict(common, x0=(float(x0[0]), float(x0[1])),
                 x_ref=(float(x_ref[0]), float(x_ref[1])), steady_u_min=lo, steady_u_max=hi,
                 envelope=envelope.as_tuple(), uncertainty=unc.as_tuple(), delay=1)
+    if noise is not None:
+        base['noise'] = noise.as_tuple()
+    if x0_box is not None:
+        base['x0_box'] = (float(x0_box[0]), float(x0_box[1]))
     return _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
                              margin_lower=m_lo, margin_upper=m_hi, binding=binding,
                              witness=witness, reason=reason, horizon_steps=int(steps[0]),
