@@ -490,26 +490,24 @@ def test_certify_under_the_box_the_delay_and_noise_or_a_box_around_x0(gain_seed,
 
 def test_the_walk_under_both_without_the_noise_and_box_discs_admits_what_they_break(
         monkeypatch):
+    """A box that does not hold the nominal plant (no nominal filter): without its noise and
+    box discs the walk admits setpoints that the brute force breaks; with them, none."""
     from inv_certificate import robust_delay as rd
+    off = PlantUncertainty(r=(P.r, P.r), l=(P.l * 1.01, P.l * 1.06))
     noise, box = SensorNoise(p=20.0, q=20.0, vg=0.3), (300.0, 300.0)
-    kw = dict(envelope=ENV, delay=1, uncertainty=L5, noise=noise, x0_box=box)
+    kw = dict(envelope=ENV, delay=1, uncertainty=off, noise=noise, x0_box=box)
     rng = np.random.default_rng(2)
     pts = DOMAIN[rng.choice(DOMAIN.shape[0], 600, replace=False)]
     real = achievable_mask(P, pts, (0.0, 0.0), K0, **kw)
     real_nd = rd._noise_and_box
     monkeypatch.setattr(rd, '_noise_and_box', lambda *a: (None, None, None))
-    monkeypatch.setattr(rd._delay, 'delayed_walk', _nominal_without(rd._delay.delayed_walk))
     mutant = achievable_mask(P, pts, (0.0, 0.0), K0, **kw)
     monkeypatch.setattr(rd, '_noise_and_box', real_nd)
     extra = pts[mutant & ~real]
     assert extra.shape[0] > 0, 'the mutant admits nothing more: the discs are not used'
-    worst = _all_worst(K0, extra[:20], L5, box, noise, plants=plant_grid(*L5.r, *L5.l, 2, 2))
+    worst = _all_worst(K0, extra[:20], off, box, noise, plants=plant_grid(*off.r, *off.l, 1, 2))
     assert (worst < 0.0).any(), 'the mutant admitted nothing the brute force breaks'
-
-
-def _nominal_without(walk):
-    """The nominal delayed walk (the filter) without the noise and the box."""
-    def run(*a, **kw):
-        kw = dict(kw, noise=None, x0_box=None)
-        return walk(*a, **kw)
-    return run
+    if real.any():                    # and what the walk with them admits holds
+        ok = _all_worst(K0, pts[real][:20], off, box, noise,
+                        plants=plant_grid(*off.r, *off.l, 1, 3))
+        assert np.all(ok >= 0.0), f'{int(np.sum(ok < 0))} admissions off the nominal cross'
