@@ -152,9 +152,6 @@ def test_dropping_the_uncertainty_from_the_walk_is_caught(monkeypatch):
     (dict(delay=0.5), r'delay .* must be an integer'),
     (dict(delay=1), r'123\.9 V at rest'),
     (dict(delay=1, envelope=GridEnvelope(vg_measured=110.0, rate=float('inf'))), r'123\.9 V'),
-    (dict(delay=1, uncertainty=BOX, noise=SensorNoise(p=1.0, q=1.0, vg=0.01),
-          envelope=GridEnvelope(vg_measured=110.0, rate=100.0, steps_since_measurement=20)),
-     'cannot be combined with both'),
 ])
 def test_models_it_cannot_prove_are_refused_with_the_reason(kw, match):
     with pytest.raises(CertificateError, match=match):

@@ -162,11 +162,16 @@ def test_a_rejection_on_the_nominal_plant_names_it_and_is_reproduced():
     assert m[0] < 0.0, c.reason
 
 
-def test_a_plan_under_both_is_proved_and_noise_with_both_is_refused():
+def test_a_plan_under_both_and_a_box_around_x0_with_both_are_proved():
+    """The refusals are lifted (tests/unit/test_robust_plan_models.py checks them against the
+    delayed brute force): a plan under both verifies, a box around x0 records itself and
+    costs margin."""
     pc = plan_certificate(P, ((0, (1000.0, -100.0)), (5, (2000.0, -300.0)),
                               (12, (3000.0, -600.0))), (0.0, 0.0), K0, envelope=ENV, delay=1,
                           uncertainty=L5)
     assert pc.delay == 1 and pc.uncertainty == L5.as_tuple() and pc.verified, pc.reason
-    with pytest.raises(CertificateError, match='cannot be combined with both'):
-        certify(P, (1000.0, -100.0), (0.0, 0.0), K0, envelope=ENV, delay=1, uncertainty=L5,
-                x0_box=(1.0, 1.0))
+    kw = dict(envelope=ENV, delay=1, uncertainty=L5)
+    boxed = certify(P, (1000.0, -100.0), (0.0, 0.0), K0, x0_box=(1.0, 1.0), **kw)
+    exact = certify(P, (1000.0, -100.0), (0.0, 0.0), K0, **kw)
+    assert boxed.x0_box == (1.0, 1.0) and boxed.admitted == exact.admitted, boxed.reason
+    assert boxed.u_max_worst >= exact.u_max_worst

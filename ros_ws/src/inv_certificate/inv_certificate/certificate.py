@@ -170,8 +170,8 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
         Periods of computation delay: 0 (the command of step k acts over step k) or 1
         (it acts over step k + 1). 1 needs a V_G envelope with a finite rate (refused in
         the box model, where nothing is certifiable); it takes sensor noise and a box around
-        x0 (:func:`inv_certificate.delay.delayed_walk`), or ``uncertainty=`` without them
-        (:mod:`inv_certificate.robust_delay`); see docs/certificate.md.
+        x0 (:func:`inv_certificate.delay.delayed_walk`), and ``uncertainty=`` with or without
+        them (:mod:`inv_certificate.robust_delay`); see docs/certificate.md.
 
     Returns
     -------
@@ -197,8 +197,7 @@ def certify(params: PlantParams, x_ref, x0, gain, *, ts: float = 1e-3,
     x0 = _vector('x0', x0)
     k, kkey = _gain(gain)
     _check_solver(solver, mode)
-    unc, delay = _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params,
-                              combine=True)
+    unc, delay = _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params)
     grid = prep = None
     # an envelope alone: everything it needs is computed once per (envelope, params, ts)
     env_only = (envelope is not None and noise is None and x0_box is None
@@ -448,8 +447,7 @@ def achievable_mask(params: PlantParams, x_refs, x0, gain, *, ts: float = 1e-3,
     if (xr.size and np.max(np.abs(xr)) > X_MAX) or np.max(np.abs(xs)) > X_MAX:
         raise CertificateError(f'x_refs and x0 must satisfy |P|, |Q| <= {X_MAX:g} (W, var)')
     _check_solver(solver, mode)
-    unc, delay = _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params,
-                              combine=True)
+    unc, delay = _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params)
     grid = None
     if envelope is not None or noise is not None or x0_box is not None:
         grid = _grid_model(envelope, noise, x0_box, mode)

@@ -149,16 +149,15 @@ def _guarded(fn):
     return run
 
 
-def _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params, *,
-                 combine: bool = False):
+def _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params):
     """The plant model proved: ``(uncertainty or None, delay)``, or a refusal.
 
     ``uncertainty=None`` and ``delay=0`` are the nominal model (the walk without them). A
     box needs mode sampled; a delay of one period needs a V_G envelope with a finite rate (in
     the box model V_G may cross its whole range within a period: at rest the delayed command
-    gives ``U = vg_max^2 / vg_min``). ``combine``: the caller (``certify`` and the mask)
-    proves the box and the delay with sensor noise and a box around x0; plans do not
-    (False: refused).
+    gives ``U = vg_max^2 / vg_min``). Every combination with sensor noise and a box around x0
+    is proved, by ``certify``, the mask and the plans alike (``noise`` and ``x0_box`` are
+    checked by the grid model, :func:`inv_certificate._grid._grid_model`).
     """
     if uncertainty is not None and not isinstance(uncertainty, PlantUncertainty):
         raise CertificateError(f'uncertainty must be an inv_certificate.PlantUncertainty or None, '
@@ -170,8 +169,6 @@ def _check_model(uncertainty, delay, mode, envelope, noise, x0_box, params, *,
     if mode not in LOOP_MODES:
         raise CertificateError(f'mode {mode!r} cannot prove an uncertain plant or a delay: only the '
                                f'sampled walk (mode "sampled") models the loop the nodes run; refused')
-    noisy = noise is not None and not getattr(noise, 'is_zero', False)
-    boxed = x0_box is not None and tuple(x0_box) != (0.0, 0.0)
     if delay == 1:
         is_box = envelope is None or getattr(envelope, 'is_box', False)
         if is_box:
