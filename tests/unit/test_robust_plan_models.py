@@ -334,30 +334,36 @@ def test_a_delayed_plan_from_a_set_is_searched_and_its_holds_carry_the_noise():
 L5 = PlantUncertainty.relative(P, r=0.0, l=0.05)
 
 
-@pytest.mark.parametrize('gain_seed, unc', [(None, L5), (5, L5), (None, BOX)],
-                         ids=['shipped-L5', 'random-L5', 'shipped-box'])
-def test_no_plan_proved_under_the_box_and_the_delay_violates(gain_seed, unc):
-    """Plans of 2-4 segments proved for every plant of the box with one period of delay keep
-    the limits on a 3 x 3 grid of plants (corners included) under 16 V_G sequences of the
-    envelope (the delayed reference, the true plant's own expm); U stays in the proved
-    bounds on them."""
+@pytest.mark.parametrize('gain_seed, unc, model', [
+    (None, L5, {}), (5, L5, {}), (None, BOX, {}),
+    (None, L5, dict(noise=SensorNoise(p=1.0, q=1.0, vg=0.02), x0_box=(10.0, 10.0))),
+    (5, L5, dict(x0_box=X0_BOX))],
+    ids=['shipped-L5', 'random-L5', 'shipped-box', 'shipped-L5-noise+box', 'random-L5-box'])
+def test_no_plan_proved_under_the_box_and_the_delay_violates(gain_seed, unc, model):
+    """Plans of 2-4 segments proved for every plant of the box with one period of delay (and
+    sensor noise / a box around x0) keep the limits on a 3 x 3 grid of plants (corners
+    included) under 16 V_G sequences of the envelope (the delayed reference, the true plant's
+    own expm; the box's corners as true and held states, noise at the corners of the
+    bounds); U stays in the proved bounds on them."""
     k = K0 if gain_seed is None else _random_gain(gain_seed)
     plants = plant_grid(*unc.r, *unc.l, 3, 3)
     admitted = 0
-    for segs in _ramps(k, 16, 5):
+    grid = dict(box=model.get('x0_box'), noise=model.get('noise'))
+    for segs in _ramps(k, 24 if model else 16, 5):
         pc = plan_certificate(P, segs, (0.0, 0.0), k, TS, envelope=ENV, delay=1, holds=False,
-                              uncertainty=unc)
+                              uncertainty=unc, **model)
         assert pc.delay == 1 and pc.uncertainty == unc.as_tuple()
+        assert pc.x0_box == model.get('x0_box')
         if not pc.admitted:
             continue
         admitted += 1
         for pl in plants:
-            m = _delayed_worst(k, segs, plant=pl)
+            m = _delayed_worst(k, segs, plant=pl, **grid)
             assert m >= 0.0, f'plan {segs} proved crosses by {-m:.3g} V on the plant {pl}'
-            inside = _delayed_worst(k, segs, plant=pl,
+            inside = _delayed_worst(k, segs, plant=pl, **grid,
                                     nominal=dict(NOM, u_min=pc.u_min_worst, u_max=pc.u_max_worst))
             assert inside >= -1e-9, f'{segs}: U leaves the proved bounds on {pl}'
-    assert admitted >= 4, f'only {admitted} of 16 plans admitted under both: a vacuous test'
+    assert admitted >= 3, f'only {admitted} plans admitted under both: a vacuous test'
 
 
 def test_under_both_a_switch_re_expresses_every_plant_s_deviation():

@@ -690,10 +690,12 @@ def robust_delayed_certificate(params, x_ref, x0, k, ts, unc, envelope, eps, com
                              compute_time_s=time.perf_counter() - t_start, **common)
 
 
-def robust_delayed_plan_walk(params, k, ts, unc, envelope, refs, starts, x0, eps):
+def robust_delayed_plan_walk(params, k, ts, unc, envelope, refs, starts, x0, eps, noise=None,
+                             x0_box=None):
     """A plan's walk for every plant of ``unc`` with one period of delay: ``(admitted, hi, lo,
     steps, nominal, problem)`` of the one row (``refs`` (J, 2), ``starts`` (J,), from ``x0``;
-    as :func:`_decide`, whose nominal filter is the nominal delayed plan's walk)."""
+    as :func:`_decide`, whose nominal filter is the nominal delayed plan's walk); ``noise``,
+    ``x0_box``: None or non-zero."""
     refs = np.asarray(refs, dtype=float)
     return _decide(params, k, ts, unc, envelope, refs[None], np.asarray(x0, float)[None], eps,
-                   starts=[int(v) for v in starts])
+                   starts=[int(v) for v in starts], noise=noise, x0_box=x0_box)
