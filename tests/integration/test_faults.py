@@ -165,10 +165,7 @@ def test_bad_start_up_configuration_is_refused_with_the_reason(ros_context):
                  'plant.uncertainty.l_lo = 0.005 H exceeds plant.uncertainty.l_hi'),
                 ([Parameter('plant.uncertainty.r_hi', value=-1.0)], 'plant.uncertainty.r_hi'),
                 ([Parameter('control.delay', value=2)], 'control.delay'),
-                ([Parameter('control.delay', value=1)], 'needs a finite grid.rate'),
-                ([Parameter('plant.uncertainty.l_hi', value=0.0044),
-                  Parameter('control.delay', value=1), Parameter('grid.rate', value=100.0),
-                  Parameter('noise.p', value=1.0)], 'delay and sensor noise')]]]:
+                ([Parameter('control.delay', value=1)], 'needs a finite grid.rate')]]]:
         with pytest.raises(ValueError, match=needle):
             cls(context=ros_context, parameter_overrides=overrides)
 

@@ -70,8 +70,6 @@ def test_a_bad_model_parameter_is_refused_naming_it(values, words):
 
 @pytest.mark.parametrize('kw,words', [
     (dict(delay=1), 'control.delay = 1 needs a finite grid.rate'),
-    (dict(uncertainty=L10, delay=1, grid_rate=100.0, noise=(1.0, 1.0, 0.0)),
-     'a computation delay and sensor noise is not certified'),
     (dict(uncertainty=((0.1, 0.05), (P.l, P.l), None)), 'plant.uncertainty'),
     (dict(delay=3, grid_rate=100.0), 'control.delay must be one of'),
 ])
@@ -134,16 +132,15 @@ def test_a_delayed_loop_is_re_proved_with_its_delay_under_the_envelope():
     (dict(uncertainty=L10, delay=1, grid_rate=100.0), dict(uncertainty=L10, delay=1)),
 ])
 def test_a_model_with_sensor_noise_is_re_proved_with_it(model, order_model):
-    """A box or a delay with sensor noise: the re-verification proves it with the noise and
-    the state box around the measurement (the box and the delay together without noise)."""
-    noise = (1.0, 1.0, 0.0) if len(order_model) == 1 else (0.0, 0.0, 0.0)
+    """A box, a delay or both with sensor noise: the re-verification proves it with the noise
+    and the state box around the measurement."""
+    noise = (1.0, 1.0, 0.0)
     v = _rv(noise=noise, **model).check(_order((500.0, 0.0), **order_model), STATE)
     assert v.ok, v.reason
     c = v.certificate
     assert c.delay == order_model.get('delay', 0)
     assert c.uncertainty == order_model.get('uncertainty')
-    if len(order_model) == 1:
-        assert c.noise == noise and c.x0_box == (1.0, 1.0), c
+    assert c.noise == noise and c.x0_box == (1.0, 1.0), c
 
 
 # ------------------------------------------------------------------ the signed bytes
@@ -197,9 +194,9 @@ def test_the_admission_core_certifies_under_the_declared_model():
     assert ok.admitted and ok.scheduled and ok.certificate.uncertainty == L10, ok
     errs = validate_config(dataclasses.replace(cfg, delay=1))
     assert any('control.delay = 1 needs a finite grid.rate' in e for e in errs), errs
-    errs = validate_config(dataclasses.replace(cfg, delay=1, grid_rate=100.0,
-                                               noise=(1.0, 0.0, 0.0)))
-    assert any('delay and sensor noise is not certified' in e for e in errs), errs
+    # the box, the delay and sensor noise together are certified (docs/certificate.md)
+    assert not validate_config(dataclasses.replace(cfg, delay=1, grid_rate=100.0,
+                                                   noise=(1.0, 0.0, 0.0)))
     assert not validate_config(dataclasses.replace(cfg, noise=(1.0, 0.0, 0.0)))
     # the box with sensor noise: the reverification proves it (noise and the state box)
     noisy = Admission(dataclasses.replace(cfg, noise=(1.0, 1.0, 0.0)))

@@ -162,10 +162,6 @@ def validate_config(cfg: AdmissionConfig) -> list[str]:
         errs.append('control.delay = 1 needs a finite grid.rate: with the whole command '
                     'delayed the plant sees the V_G change between two samples, unbounded in '
                     'the box model (nothing is certifiable)')
-    if (cfg.uncertainty is not None and cfg.delay and noise is not None
-            and not noise.is_zero):
-        errs.append('a plant box together with a computation delay and sensor noise is not '
-                    'certified in this version: set noise.* to 0, or drop the box or the delay')
     return errs
 
 

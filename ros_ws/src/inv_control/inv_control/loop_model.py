@@ -91,9 +91,9 @@ class LoopModel:
             (:func:`inv_core.check_gain`), a bad grid envelope or noise bound
             (:func:`sensor_noise`), a mode that does not prove the running loop, a plant box
             that is not one (:class:`PlantUncertainty`'s reason) or a delay not in
-            :data:`inv_core.DELAYS`, and the combinations no certificate proves:
+            :data:`inv_core.DELAYS`, and the combination no certificate proves:
             ``delay = 1`` without a finite ``grid_rate`` (V_G could cross its whole range
-            within a period), a box and a delay together with sensor noise.
+            within a period).
         TypeError
             If ``params`` is not a :class:`~inv_core.PlantParams`.
         """
@@ -116,10 +116,6 @@ class LoopModel:
                              'command delayed the plant sees the V_G change between two '
                              'samples, unbounded in the box model (at rest U = vg_max^2 / '
                              f'vg_min = {params.vg_max ** 2 / params.vg_min:.1f} V)')
-        if box is not None and delay and not n.is_zero:
-            raise ValueError('a plant box together with a computation delay and sensor noise '
-                             'is not certified in this version (inv_certificate refuses it): '
-                             'set noise.* to 0, or drop the box or the delay')
         return cls(params, as_gain(gain), float(ts), float(grid_rate),
                    float(grid_measurement_error), n, mode, box, delay)
 
