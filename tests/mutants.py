@@ -255,6 +255,13 @@ MUTANTS = (
            (f'{RPLAN_MODELS}::test_the_walk_under_both_without_the_noise_and_box_discs_admits_'
             'what_they_break',),
            'box and delay: the sensor noise and the box around x0 left out of every plant\'s set'),
+    Mutant('robust-delay-box-drops-held-state', 'inv_certificate',
+           'inv_certificate/robust_delay.py',
+           "            cw[:, m] = (_delay._corner_max(t[:, 2:, :2], *x0_box)\n"
+           "                        + _delay._corner_max(t[:, 2:, 2:], *x0_box))\n",
+           "            cw[:, m] = (_delay._corner_max(t[:, 2:, :2], *x0_box))\n",
+           (f'{RPLAN_MODELS}::test_under_both_a_box_around_x0_moves_every_plant_within_its_share',),
+           'box and delay: the state the command in force holds left out of the box\'s share'),
 )
 
 

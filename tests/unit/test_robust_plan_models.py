@@ -517,3 +517,31 @@ def test_the_walk_under_both_without_the_noise_and_box_discs_admits_what_they_br
         ok = _all_worst(K0, pts[real][:20], off, box, noise,
                         plants=plant_grid(*off.r, *off.l, 1, 3))
         assert np.all(ok >= 0.0), f'{int(np.sum(ok < 0))} admissions off the nominal cross'
+
+
+def test_under_both_a_box_around_x0_moves_every_plant_within_its_share():
+    """The true initial state ``x0 + a`` and the command in force holding ``x0 + b`` (corners
+    of the box): on exact plants of a cell (corners and centre) the offsets move from those of
+    ``a = b = 0`` by at most the share the walk adds for the box at each step."""
+    from inv_certificate import robust_delay as rd
+    from robust_reference import delayed_offsets
+    dl = rd.robust_delay_loop(P, K0, TS, L5, (8, 8, 1))
+    box = (50.0, 50.0)
+    per, _tail, _sup = rd._noise_and_box(dl, P, TS, ENV, None, box)
+    steps = 150
+    x_ref = np.array([3000.0, -600.0])
+    vg = np.full(steps + 1, 110.0)
+    corners = box_corners((0.0, 0.0), box, centre=False)
+    worst = 0.0
+    for c in range(0, dl.f.shape[0], 9):
+        cell = dl.rl.cells[c]
+        for plant in [(r, l) for r in cell[0] for l in cell[1]] + [tuple(cell[:2].mean(axis=1))]:
+            base = delayed_offsets(NOM, plant, K0, TS, x_ref, np.zeros(2), np.zeros(2), vg)
+            for a in corners:
+                for b in corners:
+                    off = delayed_offsets(NOM, plant, K0, TS, x_ref, a, b, vg)
+                    ratio = np.hypot(*(off - base).T) / per[c, :steps]
+                    assert np.all(ratio <= 1.0), (f'cell {c} plant {plant}: the box moves the '
+                                                  f'offset {ratio.max():.3g} x its share')
+                    worst = max(worst, float(ratio.max()))
+    assert worst > 0.2, f'the share is {1 / worst:.0f}x the motion: no teeth'

@@ -575,13 +575,45 @@ def _noise_and_box(dl, params, ts, envelope, noise, x0_box):
         sup = sup + sw_sup + c4 * p_sup
         tail = tail + sw_sup[:, None] + c4[:, None] * np.maximum(pz, p_sup[:, None])
     if x0_box is not None:
-        t2 = dl.r4[:, :, 2:] @ feedforward_offset(params, np.eye(2)).T      # R4 [0; W]
+        w_mat = feedforward_offset(params, np.eye(2)).T                    # w_inf(x) = W x
+        t2 = dl.r4[:, :, 2:] @ w_mat                                        # R4 [0; W]
         b0 = (_delay._corner_max(dl.r4[:, :, :2], *x0_box)
               + _delay._corner_max(t2, *x0_box)) * _SLACK                  # (C,)
         with np.errstate(under='ignore'):
             qk = np.power(q4[:, None], np.arange(MAX_STEPS + 1)) * (1.0 + 1e-12)
-        per = per + c4[:, None] * qk * b0[:, None]
-        tail = tail + c4[:, None] * qk * b0[:, None]
+        lyap = c4[:, None] * qk * b0[:, None]        # every plant, through the W4 norm
+        # tighter: the centre's response F_c^k (T1 a + T2 b) by corner maxima, plus every
+        # plant's deviation from it, pi_{k+1} = F_p pi_k + (F_p - F_c) xi^bc_k, pi_0 = 0
+        t = np.zeros((nc, 4, 4))
+        t[:, :2, :2] = np.eye(2)
+        t[:, 2:, 2:] = w_mat
+        cw = np.empty((nc, MAX_STEPS + 1))
+        cx = np.empty((nc, MAX_STEPS + 1))
+        for m in range(MAX_STEPS + 1):
+            cw[:, m] = (_delay._corner_max(t[:, 2:, :2], *x0_box)
+                        + _delay._corner_max(t[:, 2:, 2:], *x0_box))
+            cx[:, m] = (_delay._corner_max(t[:, :2, :2], *x0_box)
+                        + _delay._corner_max(t[:, :2, 2:], *x0_box))
+            t = dl.f @ t
+        cw *= _INV_SLACK
+        cx *= _INV_SLACK
+        # beyond the stored steps: ||C F_c^m v|| <= ||C R4^-1|| gc^m ||R4 v|| (gc < 1)
+        gc = np.minimum(np.linalg.norm(dl.r4 @ dl.f @ np.linalg.inv(dl.r4), ord=2,
+                                       axis=(-2, -1)) * _INV_SLACK, 1.0 - 1e-12)
+        far_w = c4 * gc ** (MAX_STEPS + 1) / (1.0 - gc) * b0
+        far_x = far_w / c4 * dl._nrm(dl._r4i[:, :2, :])
+        sup_w = np.maximum(np.maximum.accumulate(cw[:, ::-1], axis=1)[:, ::-1], far_w[:, None])
+        sup_x = np.maximum(np.maximum.accumulate(cx[:, ::-1], axis=1)[:, ::-1], far_x[:, None])
+        pb = np.zeros((nc, MAX_STEPS + 1))
+        for i in range(MAX_STEPS):
+            pb[:, i + 1] = (q4 * pb[:, i] + dl.n_r4x * (dl.rho_phi * cx[:, i]
+                                                        + dl.rho_gb * cw[:, i])) * (_SLACK + 1e-9)
+        fix = (dl.n_r4x[:, None] * (dl.rho_phi[:, None] * sup_x + dl.rho_gb[:, None] * sup_w)
+               / (1.0 - q4[:, None])) * _SLACK
+        step_b = cw + c4[:, None] * pb
+        tail_b = sup_w + c4[:, None] * np.maximum(pb, fix)
+        per = per + np.minimum(step_b, lyap)         # both bound every plant's share
+        tail = tail + np.minimum(tail_b, lyap)
     return per[:, :MAX_STEPS] * _SLACK, tail * _SLACK, sup * _SLACK
 
 
