@@ -45,6 +45,7 @@ class Mutant:
 SAFETY = 'tests/unit/test_safety_mutants.py'
 WALK = 'tests/unit/test_walk_mutants.py'
 RPLAN = 'tests/unit/test_robust_plan.py'
+RPLAN_MODELS = 'tests/unit/test_robust_plan_models.py'
 DELAY = 'tests/unit/test_certificate_delay.py'
 DELAY_TEETH = f'{DELAY}::test_the_walk_without_the_noise_and_box_terms_admits_what_they_break'
 ROBUST = 'tests/unit/test_certificate_robust.py'
@@ -275,6 +276,62 @@ MUTANTS = (
            ('tests/unit/test_admission_reservation.py::test_a_share_is_proved_under_everything_'
             'a_request_is',),
            'fleet reservation: a share proved with the plant model only (no envelope, noise)'),
+    # plans under the box from a set of initial states, with sensor noise:
+    # tests/unit/test_robust_plan_models.py
+    Mutant('robust-plan-drops-x0-box', 'inv_certificate', 'inv_certificate/robust_plan.py',
+           "    rc = None if r0 is None else np.full(nc, r0)\n",
+           "    rc = None\n",
+           (f'{RPLAN_MODELS}::test_a_box_around_x0_that_holds_a_crossing_start_is_rejected',),
+           'plan under the box: the box around x0 left out of the first switch set'),
+    Mutant('robust-plan-drops-noise', 'inv_certificate', 'inv_certificate/robust_plan.py',
+           "                  noise_rad=z_j)\n",
+           "                  noise_rad=None)\n",
+           (f'{RPLAN_MODELS}::test_noise_that_breaks_a_plan_is_rejected',),
+           "plan under the box: sensor noise left out of the segments' walks"),
+    Mutant('switch-set-drops-noise', 'inv_certificate', 'inv_certificate/robust_plan.py',
+           "        rem = rem + noise_states(rl, noise_rad, int(steps))[:, js]\n",
+           "        rem = rem\n",
+           (f'{RPLAN_MODELS}::test_every_noisy_plant_ends_in_its_switch_set',),
+           "switch sets: the noise's share of the state dropped"),
+    Mutant('anchor-later-switch-under-model', 'inv_control', 'inv_control/plan_runner.py',
+           "            if i and not nominal:\n                continue\n",
+           "            pass\n",
+           ('tests/unit/test_admission_model_plan.py::test_under_the_box_a_proof_ahead_of_time_'
+            'covers_its_own_switch_only',),
+           "proofs ahead of time: a later switch taken under a plant box (nominal inverse map)"),
+    Mutant('delay-plan-drops-noise-and-box', 'inv_certificate', 'inv_certificate/robust_plan.py',
+           "    grid = dict(noise=noise, x0_box=x0_box)\n    res = _delay.delayed_walk(",
+           "    grid = dict(noise=None, x0_box=None)\n    res = _delay.delayed_walk(",
+           (f'{RPLAN_MODELS}::test_noise_or_a_box_that_breaks_a_delayed_plan_is_rejected',),
+           'delayed plan: the sensor noise and the box around x0 left out of its walks'),
+    Mutant('robust-delay-plan-no-reexpression', 'inv_certificate',
+           'inv_certificate/robust_delay.py',
+           "                va = va + np.column_stack([y_o - y_n, wi_o - wi_n])\n",
+           "                va = va\n",
+           (f'{RPLAN_MODELS}::test_under_both_every_plant_of_a_cell_stays_in_its_set_across_'
+            'the_switches',),
+           "plan under the box and the delay: the centre's deviation not re-expressed at a switch"),
+    Mutant('robust-delay-plan-drops-spread-jump', 'inv_certificate',
+           'inv_certificate/robust_delay.py',
+           "                    sa[i] = sa[i] + np.column_stack([s_o - s_n, k_n - k_o])\n",
+           "                    sa[i] = sa[i]\n",
+           (f'{RPLAN_MODELS}::test_under_both_every_plant_of_a_cell_stays_in_its_set_across_'
+            'the_switches',),
+           'plan under the box and the delay: the equilibria\'s first-order spread not jumped'),
+    Mutant('robust-delay-drops-noise-and-box', 'inv_certificate',
+           'inv_certificate/robust_delay.py',
+           "    zx_step, zx_tail, zx_sup = _noise_and_box(dl, params, ts, envelope, noise, x0_box)\n",
+           "    zx_step, zx_tail, zx_sup = None, None, None\n",
+           (f'{RPLAN_MODELS}::test_the_walk_under_both_without_the_noise_and_box_discs_admits_'
+            'what_they_break',),
+           'box and delay: the sensor noise and the box around x0 left out of every plant\'s set'),
+    Mutant('robust-delay-box-drops-held-state', 'inv_certificate',
+           'inv_certificate/robust_delay.py',
+           "            cw[:, m] = (_delay._corner_max(t[:, 2:, :2], *x0_box)\n"
+           "                        + _delay._corner_max(t[:, 2:, 2:], *x0_box))\n",
+           "            cw[:, m] = (_delay._corner_max(t[:, 2:, :2], *x0_box))\n",
+           (f'{RPLAN_MODELS}::test_under_both_a_box_around_x0_moves_every_plant_within_its_share',),
+           'box and delay: the state the command in force holds left out of the box\'s share'),
 )
 
 

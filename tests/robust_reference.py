@@ -17,7 +17,8 @@ import numpy as np
 from scipy.linalg import expm
 
 __all__ = ['plant_grid', 'discretised', 'grid_margins', 'delayed_reference', 'delayed_margins',
-           'envelope_sequences', 'noise_sequences', 'delayed_offsets', 'steady_offset']
+           'envelope_sequences', 'noise_sequences', 'delayed_offsets', 'steady_offset',
+           'plan_margins', 'box_corners', 'delayed_plan_margins', 'delayed_plan_offsets']
 
 
 def plant_grid(r_lo, r_hi, l_lo, l_hi, n_r=9, n_l=9):
@@ -319,3 +320,130 @@ def steady_offset(nominal, plant, k, ts, x_ref):
     phi, gb, _ = discretised(r, l, om, ts)
     x_inf = np.linalg.solve(np.eye(2) - phi + gb @ k, gb @ c[0])
     return c[0] - k @ x_inf
+
+
+def box_corners(x0, half, centre=True):
+    """The corners of the box of half widths ``half`` around ``x0`` (and ``x0`` itself)."""
+    x0 = np.asarray(x0, dtype=float)
+    out = [x0 + np.array([sp * half[0], sq * half[1]]) for sp in (-1, 1) for sq in (-1, 1)]
+    return np.array(([x0] if centre else []) + out)
+
+
+def plan_margins(nominal, plant, k, ts, refs, starts, x0s, steps, *, noise_seqs=None,
+                 d_lo=None, d_hi=None, n_vg=9, seed=0):
+    """Worst margin (V) of a plan on one true plant from each initial state, with sensor noise.
+
+    ``refs[j]`` is in force for the commands of steps ``starts[j] <= k < starts[j+1]``; the law
+    is written out with the nominal model and the *measured* values, ``u = c_j - K (x + n) +
+    fd (V + m)^2`` (``c_j = K v_j + w0(v_j)``, ``fd = -B0^-1 E0``); the plant ``[R, L(, omega)]``
+    is advanced with its own expm, ``Phi x + Gamma (B u + E V^2)``, under a seeded random V_G
+    per step in the step's band (``d_lo``, ``d_hi``: squared band per step, the box after).
+    At every step U is judged at candidate V_G (both ends of the band, an even grid, the
+    interior minimiser of the noise-free offset), each with that step's measurement error.
+
+    Rows: ``x0s`` (S, 2) true initial states paired with ``noise_seqs`` (S, steps, 3) errors
+    ``[n_P, n_Q, n_VG]`` (None: exact). Returns the least margin over rows and steps.
+    """
+    rng = np.random.default_rng(seed)
+    k = np.asarray(k, dtype=float)
+    refs = np.atleast_2d(np.asarray(refs, dtype=float))
+    x = np.array(np.atleast_2d(x0s), dtype=float)
+    s_n = x.shape[0]
+    nz = np.zeros((s_n, steps, 3)) if noise_seqs is None else np.asarray(noise_seqs, float)
+    c, fd = _law_parts(nominal, refs, k)
+    r, l = plant[0], plant[1]
+    om = plant[2] if len(plant) > 2 else nominal['omega']
+    phi, gb, ge = discretised(r, l, om, ts)
+    vmin, vmax = nominal['vg_min'], nominal['vg_max']
+    best = np.inf
+    for step in range(steps):
+        j = int(np.searchsorted(starts, step, side='right')) - 1
+        lo = vmin if d_lo is None or step >= len(d_lo) else max(vmin, float(np.sqrt(d_lo[step])))
+        hi = vmax if d_hi is None or step >= len(d_hi) else min(vmax, float(np.sqrt(d_hi[step])))
+        meas = x + nz[:, step, :2]
+        w = c[j] - meas @ k.T                                        # (S, 2)
+        ds = np.clip(np.hypot(w[:, 0], w[:, 1]), lo * lo, hi * hi)
+        cand = np.concatenate([np.broadcast_to(np.linspace(lo, hi, n_vg), (s_n, n_vg)),
+                               np.sqrt(ds)[:, None]], axis=1)        # (S, C)
+        vm = cand + nz[:, step, 2:3]
+        u = w[:, None, :] + fd[None, None, :] * (vm * vm)[:, :, None]
+        uu = np.hypot(u[..., 0], u[..., 1]) / cand
+        best = min(best, float(np.min(np.minimum(nominal['u_max'] - uu,
+                                                 uu - nominal['u_min']))))
+        vg = rng.uniform(lo, hi, s_n)
+        vm = vg + nz[:, step, 2]
+        u = w + fd[None, :] * (vm * vm)[:, None]
+        x = x @ phi.T + u @ gb.T + (vg * vg)[:, None] * ge[None, :]
+    return best
+
+
+def delayed_plan_margins(nominal, plant, k, ts, refs, starts, x0s, holds, vg_seqs,
+                         noise_seqs=None):
+    """Worst margin (V) of a plan in the loop with one period of computation delay.
+
+    As :func:`delayed_margins` (the law on the measured values, computed at step k with the
+    reference in force at k, ``refs[j]`` for ``starts[j] <= k < starts[j+1]``, applied over
+    step k + 1; over step 0 the command holding ``holds[i]`` at rest, measured with the errors
+    of index 0; the true plant ``[R, L(, omega)]`` from ``x0s[i]``), for one plan. Rows:
+    every pair ``(x0s[i], holds[i])`` with every V_G sequence (S, M + 1) and its noise
+    sequence (S, M + 1, 3) or None. Returns the least margin over rows and the M steps."""
+    k = np.asarray(k, dtype=float)
+    refs = np.atleast_2d(np.asarray(refs, dtype=float))
+    c_all, fd = _law_parts(nominal, refs, k)
+    x0s = np.atleast_2d(np.asarray(x0s, dtype=float))
+    holds = np.atleast_2d(np.asarray(holds, dtype=float))
+    vg = np.asarray(vg_seqs, dtype=float)
+    s_n, m1 = vg.shape
+    nz = np.zeros((s_n, m1, 3)) if noise_seqs is None else np.asarray(noise_seqs, dtype=float)
+    n = x0s.shape[0]
+    c_h, _ = _law_parts(nominal, holds, k)
+    r, l = plant[0], plant[1]
+    om = plant[2] if len(plant) > 2 else nominal['omega']
+    phi, gb, ge = discretised(r, l, om, ts)
+    c_h = np.repeat(c_h, s_n, axis=0)
+    x = np.repeat(x0s, s_n, axis=0).copy()
+    h = np.repeat(holds, s_n, axis=0)
+    vg = np.tile(vg, (n, 1))
+    nz = np.tile(nz, (n, 1, 1))
+
+    def command(ci, state, i):
+        meas = state + nz[:, i, :2]
+        vm = vg[:, i] + nz[:, i, 2]
+        return ci - meas @ k.T + fd[None, :] * (vm * vm)[:, None]
+
+    u_app = command(c_h, h, 0)
+    best = np.inf
+    for i in range(1, m1):
+        j = int(np.searchsorted(starts, i - 1, side='right')) - 1
+        u_new = command(c_all[j][None, :], x, i)
+        u = np.hypot(u_app[:, 0], u_app[:, 1]) / vg[:, i]
+        best = min(best, float(np.min(np.minimum(nominal['u_max'] - u, u - nominal['u_min']))))
+        d = vg[:, i] * vg[:, i]
+        x = x @ phi.T + u_app @ gb.T + d[:, None] * ge[None, :]
+        u_app = u_new
+    return best
+
+
+def delayed_plan_offsets(nominal, plant, k, ts, refs, starts, x0, hold, vg_seq):
+    """The offsets judged over each step of a plan in the delayed loop on one true plant
+    (exact measurements): ``u_{k-1} - [d_k, 0]`` (V^2, (M, 2)); the command computed at step
+    k with the reference in force at k (``refs[j]`` for ``starts[j] <= k < starts[j+1]``), over
+    step 0 the one holding ``hold``; the law and the plant as :func:`delayed_margins`."""
+    k = np.asarray(k, dtype=float)
+    c_all, fd = _law_parts(nominal, np.atleast_2d(np.asarray(refs, dtype=float)), k)
+    c_h, _ = _law_parts(nominal, np.atleast_2d(np.asarray(hold, dtype=float)), k)
+    r, l = plant[0], plant[1]
+    om = plant[2] if len(plant) > 2 else nominal['omega']
+    phi, gb, ge = discretised(r, l, om, ts)
+    x = np.asarray(x0, dtype=float).copy()
+    vg = np.asarray(vg_seq, dtype=float)
+    u_app = c_h[0] - k @ np.asarray(hold, dtype=float) + fd * vg[0] ** 2
+    out = []
+    for i in range(1, vg.size):
+        j = int(np.searchsorted(starts, i - 1, side='right')) - 1
+        d = vg[i] * vg[i]
+        u_new = c_all[j] - k @ x + fd * d
+        out.append(u_app - np.array([d, 0.0]))
+        x = phi @ x + gb @ u_app + ge * d
+        u_app = u_new
+    return np.array(out)

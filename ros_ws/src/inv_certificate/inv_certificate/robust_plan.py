@@ -54,26 +54,30 @@ from inv_core import checks, discretise, feedforward_offset
 
 from inv_certificate import delay as _delay
 from inv_certificate import robust as _robust
+from inv_certificate import robust_delay as _robust_delay
 from inv_certificate import robust_walk as _rw
 from inv_certificate.envelope import band_sq, shifted
 from inv_certificate.records import Binding, Witness, _make_certificate
+from inv_certificate.robust_noise import noise_bounds, noise_states
 from inv_certificate.robust_witness import find_plan_witness
 
-__all__ = ['switch_sets', 'switch_sets_over', 'state_set', 'robust_plan', 'delayed_plan']
+__all__ = ['switch_sets', 'switch_sets_over', 'state_set', 'robust_plan', 'delayed_plan',
+           'robust_delayed_plan']
 
 _REL = 1e-9
 _SQRT2_UP = math.sqrt(2.0) * (1.0 + 1e-12)
 
 
-def switch_sets(rl, x_ref, x0, x0_rad, step: int):
+def switch_sets(rl, x_ref, x0, x0_rad, step: int, noise_rad=None):
     """``(centres (C, 2), radii (C,))``: per cell of ``rl`` a disc (W, var) holding the state
     at ``step`` of every plant of that cell, ``x_ref`` held from every state of the cell's
-    disc ``(x0[c], x0_rad[c])`` (module docstring). ``1 <= step <= rl``'s cap."""
-    centres, radii = switch_sets_over(rl, x_ref, x0, x0_rad, step)
+    disc ``(x0[c], x0_rad[c])`` (module docstring). ``1 <= step <= rl``'s cap. ``noise_rad``:
+    sensor noise (as for the robust walk), the discs grow by its share of the state."""
+    centres, radii = switch_sets_over(rl, x_ref, x0, x0_rad, step, noise_rad)
     return centres[:, -1], radii[:, -1]
 
 
-def switch_sets_over(rl, x_ref, x0, x0_rad, steps: int):
+def switch_sets_over(rl, x_ref, x0, x0_rad, steps: int, noise_rad=None):
     """The discs of :func:`switch_sets` at every step ``1..steps`` in one pass: ``(centres
     (C, steps, 2), radii (C, steps))``, column ``j - 1`` the discs of step ``j`` (elementwise
     operations along a step axis: a column's numbers do not depend on the other steps)."""
@@ -110,6 +114,8 @@ def switch_sets_over(rl, x_ref, x0, x0_rad, steps: int):
     rem = ne * (1.0 + 1e-9)
     if row.x0w is not None:
         rem = rem + rl.b_k[:, js] * row.x0w[:, 0, None]
+    if noise_rad is not None:          # the noise's share of every plant's state (W norm)
+        rem = rem + noise_states(rl, noise_rad, int(steps))[:, js]
     radius = (dev + n_ri * rem + _REL * mag) * (1.0 + _REL)
     return yk, radius
 
@@ -121,11 +127,11 @@ def state_set(params, gain, ts: float, uncertainty, x, segments, steps: int):
     (``(start, (P, Q))``, starts relative to ``x``'s step, the first at or before 0).
 
     The union over the cells of :func:`switch_sets`, chained segment by segment (each
-    segment starts from the previous one's per-cell discs), then boxed: sound because every
-    plant lies in a cell and each disc holds that cell's states. ``steps = 0`` is ``x``
-    itself. Raises ``ValueError`` for a ``steps`` or a segment start that is not an integer
-    (never truncated) in ``[0, MAX_STEPS]``, and for a segment longer than the robust walk's
-    cap."""
+    segment starts from the previous one's per-cell discs; a segment longer than the robust
+    walk's cap in pieces of at most the cap, the same reference chained), then boxed: sound
+    because every plant lies in a cell and each disc holds that cell's states. ``steps = 0``
+    is ``x`` itself. Raises ``ValueError`` for a ``steps`` or a segment start that is not an
+    integer (never truncated) in ``[0, MAX_STEPS]``."""
     x = np.asarray(x, dtype=float)
     steps = checks.integer('steps', steps)
     segments = [(checks.integer('segment start', s), r) for s, r in segments]
@@ -141,11 +147,10 @@ def state_set(params, gain, ts: float, uncertainty, x, segments, steps: int):
     k = 0
     for nxt in cuts:
         ref = next(r for s, r in reversed(segments) if s <= k)
-        if nxt - k > cap:
-            raise ValueError(f'a segment of {nxt - k} steps is beyond the robust walk\'s cap '
-                             f'({cap})')
-        centres, radii = switch_sets(rl, ref, centres, radii, nxt - k)
-        k = nxt
+        while k < nxt:                 # pieces of at most the cap (the powers stored)
+            piece = min(nxt - k, cap)
+            centres, radii = switch_sets(rl, ref, centres, radii, piece)
+            k += piece
     lo = np.min(centres - radii[:, None], axis=0)
     hi = np.max(centres + radii[:, None], axis=0)
     centre = 0.5 * (lo + hi)
@@ -157,25 +162,37 @@ def _words(eps, params):
     return f'limits [{params.u_min:.2f}, {params.u_max:.2f}] V, margin >= {eps:g} V'
 
 
-def _prove(rl, params, refs, starts, x0, ts, eps, envelope, holds):
+def _x0_disc(x0_box):
+    """The disc (W, var) holding the box of half widths ``x0_box`` around x0, or None."""
+    return None if x0_box is None else math.hypot(*x0_box) * (1.0 + 1e-12)
+
+
+def _prove(rl, params, refs, starts, x0, ts, eps, envelope, holds, noise=None, x0_box=None):
     """One split's proof of the plan: ``dict`` with ``ok``, ``failed`` (words or None),
     ``hi``/``lo`` (V), ``s_hi``/``s_lo``, ``steps``, ``holds`` [(RobustWalk or None,
-    centres, radii)], ``centres``/``radii`` per switch."""
+    centres, radii)], ``centres``/``radii`` per switch. ``noise``, ``x0_box``: sensor noise
+    and a box around x0 (None: exact); the first switch set is the disc of the box, and each
+    segment's walk and switch set carry the noise of its own steps."""
     n_seg = len(starts)
     nc = rl.cells.shape[0]
     cap = rl.b_k.shape[1] - 1
-    xc, rc = np.tile(np.asarray(x0, dtype=float), (nc, 1)), None
+    r0 = _x0_disc(x0_box)
+    xc = np.tile(np.asarray(x0, dtype=float), (nc, 1))
+    rc = None if r0 is None else np.full(nc, r0)
     out = dict(ok=True, failed=None, hi=-math.inf, lo=math.inf, s_hi=math.nan, s_lo=math.nan,
-               steps=0, holds=[], centres=[xc], radii=[np.zeros(nc)])
+               steps=0, holds=[], centres=[xc], radii=[np.zeros(nc) if rc is None else rc])
     if rl.problem is not None:
         out.update(ok=False, failed=rl.problem)
         return out
     for j in range(n_seg):
         last = j == n_seg - 1
         length = None if last else int(starts[j + 1] - starts[j])
-        d_lo, d_hi = band_sq(shifted(envelope, int(starts[j])), params, ts)
+        env_j = shifted(envelope, int(starts[j]))
+        d_lo, d_hi = band_sq(env_j, params, ts)
+        z_j = noise_bounds(params, ts, rl.k, env_j, noise)
         ref = np.asarray(refs[j], dtype=float)[None]
-        kw = dict(eps=eps, d_lo=d_lo, d_hi=d_hi, x0_rad=None if rc is None else rc[:, None])
+        kw = dict(eps=eps, d_lo=d_lo, d_hi=d_hi, x0_rad=None if rc is None else rc[:, None],
+                  noise_rad=z_j)
         proved = False
         if holds or last:
             hold = _rw.robust_walk(rl, ref, xc[:, None, :], **kw)
@@ -201,13 +218,14 @@ def _prove(rl, params, refs, starts, x0, ts, eps, envelope, holds):
             if not holds or (not last and length > cap):
                 break
         if not last:
-            xc, rc = switch_sets(rl, refs[j], xc, rc, length)
+            xc, rc = switch_sets(rl, refs[j], xc, rc, length, z_j)
             out['centres'].append(xc)
             out['radii'].append(rc)
     return out
 
 
-def _hold_record(params, rl, walk, ref, centres, radii, step, envelope, eps, common, x0):
+def _hold_record(params, rl, walk, ref, centres, radii, step, envelope, eps, common, x0,
+                 noise=None):
     """A hold of a plan under the box as a Certificate (its reference held forever from the
     plan's switch sets, every plant of the box)."""
     hi = max(float(walk.hi[0]), float(walk.steady_hi[0]))
@@ -227,6 +245,8 @@ def _hold_record(params, rl, walk, ref, centres, radii, step, envelope, eps, com
     env = shifted(envelope, step)
     if env is not None and not env.is_box:
         base['envelope'] = env.as_tuple()
+    if noise is not None:
+        base['noise'] = noise.as_tuple()
     return _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
                              margin_lower=m_lo, margin_upper=m_hi,
                              binding=Binding(None, None, math.nan,
@@ -237,15 +257,17 @@ def _hold_record(params, rl, walk, ref, centres, radii, step, envelope, eps, com
 
 
 def robust_plan(params, ld, refs, starts, x0, k, ts, unc, eps, envelope, holds, common,
-                t_start):
+                t_start, noise=None, x0_box=None):
     """``(base Certificate, switch_states, hold certificates)`` of a plan for every plant of
-    ``unc`` (module docstring); inputs already checked. The coarse split first, then the
-    finer ones of :data:`inv_certificate.robust.REFINE`, each a whole proof on its own."""
+    ``unc`` (module docstring); inputs already checked (``noise``, ``x0_box``: None or
+    non-zero). The coarse split first, then the finer ones of
+    :data:`inv_certificate.robust.REFINE`, each a whole proof on its own."""
     refs = np.asarray(refs, dtype=float)
     starts = [int(s) for s in starts]
     x0 = np.asarray(x0, dtype=float)
     rl0 = _robust._loop(params, k, ts, unc)
-    got = _prove(rl0, params, refs, starts, x0, ts, eps, envelope, holds)
+    grid = dict(noise=noise, x0_box=x0_box)
+    got = _prove(rl0, params, refs, starts, x0, ts, eps, envelope, holds, **grid)
     rl = rl0
     for cells, cap in _robust.REFINE:
         if got['ok'] and (not holds or all(h[0].admitted[0] for h in got['holds'])):
@@ -255,7 +277,7 @@ def robust_plan(params, ld, refs, starts, x0, k, ts, unc, eps, envelope, holds, 
         rl_f = _robust._loop(params, k, ts, unc, cells, cap)
         if rl_f.problem is not None:
             continue
-        fine = _prove(rl_f, params, refs, starts, x0, ts, eps, envelope, holds)
+        fine = _prove(rl_f, params, refs, starts, x0, ts, eps, envelope, holds, **grid)
         better = (fine['ok'] and not got['ok']) or (
             fine['ok'] == got['ok'] and sum(bool(h[0].admitted[0]) for h in fine['holds'])
             > sum(bool(h[0].admitted[0]) for h in got['holds']))
@@ -267,6 +289,10 @@ def robust_plan(params, ld, refs, starts, x0, k, ts, unc, eps, envelope, holds, 
     if not np.isfinite(s_lo):
         s_lo, s_hi = lo, hi
     box = unc.describe(params)
+    if noise is not None:
+        box += f', {noise.describe()}'
+    if x0_box is not None:
+        box += f', from any state within +-({x0_box[0]:g} W, {x0_box[1]:g} var) of x0'
     m_lo, m_hi = lo - params.u_min, params.u_max - hi
     binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
     witness = None
@@ -288,6 +314,8 @@ def robust_plan(params, ld, refs, starts, x0, k, ts, unc, eps, envelope, holds, 
             reason = (f'plan rejected: the plant R = {wit.r:.4g} ohm, L = {wit.l * 1e3:.4g} mH '
                       f'of the box ({box}) gives U = {wit.u:.4f} V ({wit.limit} limit) {when} '
                       f'with V_G held at {wit.vg:.2f} V')
+            if noise is not None or x0_box is not None:
+                reason += ' (exact measurements, from x0 itself)'
         else:
             reason = (f'plan rejected (not proved): {got["failed"]} is not proved for every '
                       f'plant with {box} ({_words(eps, params)}); no plant tried (corners, '
@@ -297,26 +325,34 @@ def robust_plan(params, ld, refs, starts, x0, k, ts, unc, eps, envelope, holds, 
                 steady_u_max=s_hi, uncertainty=unc.as_tuple(), delay=0)
     if envelope is not None and not envelope.is_box:
         base['envelope'] = envelope.as_tuple()
+    if noise is not None:
+        base['noise'] = noise.as_tuple()
+    if x0_box is not None:
+        base['x0_box'] = (float(x0_box[0]), float(x0_box[1]))
     cert = _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
                              margin_lower=m_lo, margin_upper=m_hi, binding=binding,
                              witness=witness, reason=reason, horizon_steps=got['steps'],
                              tail_bound=0.0, horizon_capped=False, grid_step=ts,
                              compute_time_s=time.perf_counter() - t_start, **base)
     hold_certs = tuple(_hold_record(params, rl, w, refs[j], c, r, starts[j], envelope, eps,
-                                    common, x0)
+                                    common, x0, noise)
                        for j, (w, c, r) in enumerate(got['holds'])) if holds else ()
     sw = tuple((float(c[:, 0].mean()), float(c[:, 1].mean())) for c in got['centres'])
     return cert, sw, hold_certs
 
 
-def delayed_plan(params, refs, starts, x0, k, ts, envelope, eps, holds, common, t_start):
+def delayed_plan(params, refs, starts, x0, k, ts, envelope, eps, holds, common, t_start,
+                 noise=None, x0_box=None):
     """``(base Certificate, switch_states, hold certificates)`` of a plan with one period of
-    delay (module docstring); inputs already checked."""
+    delay (module docstring); inputs already checked (``noise``, ``x0_box``: None or non-zero:
+    the delayed walk's discs, which do not depend on the reference, so a schedule keeps
+    them as they are)."""
     refs = np.asarray(refs, dtype=float)
     starts = [int(s) for s in starts]
     x0 = np.asarray(x0, dtype=float)
+    grid = dict(noise=noise, x0_box=x0_box)
     res = _delay.delayed_walk(params, k, ts, envelope, refs[None], x0[None], eps=eps,
-                              starts=starts)
+                              starts=starts, **grid)
     # switch states with V_G held constant at the measurement (the predicted ones)
     sw = _delayed_states(params, k, ts, refs, starts, x0, envelope.vg_measured)
     hold_certs = []
@@ -324,16 +360,17 @@ def delayed_plan(params, refs, starts, x0, k, ts, envelope, eps, holds, common, 
         for j in range(len(starts)):
             cut = starts[:j + 1]
             rj = _delay.delayed_walk(params, k, ts, envelope, refs[None, :j + 1], x0[None],
-                                     eps=eps, starts=cut)
+                                     eps=eps, starts=cut, **grid)
             hold_certs.append(_delayed_record(
                 params, rj, refs[j], sw[j], ts, shifted(envelope, starts[j]), eps,
                 common, f'held from plan step {starts[j]} of the plan from x0 = '
                 f'({x0[0]:.1f}, {x0[1]:.1f}) (its own trajectory, the command in force '
-                f'before step 0 the one holding x0)'))
+                f'before step 0 the one holding x0){_grid_words(noise, x0_box)}',
+                noise=noise))
     words = (f'{len(starts)} segment(s), last switch at step {starts[-1]}, from x0 = '
-             f'({x0[0]:.1f}, {x0[1]:.1f})')
+             f'({x0[0]:.1f}, {x0[1]:.1f}){_grid_words(noise, x0_box)}')
     cert = _delayed_record(params, res, refs[-1], x0, ts, envelope, eps, common, words,
-                           plan=True)
+                           plan=True, noise=noise, x0_box=x0_box)
     return cert, tuple((float(s[0]), float(s[1])) for s in sw), tuple(hold_certs)
 
 
@@ -358,7 +395,19 @@ def _delayed_states(params, k, ts, refs, starts, x0, vg):
     return out
 
 
-def _delayed_record(params, res, x_ref, x0, ts, envelope, eps, common, words, plan=False):
+def _grid_words(noise, x0_box):
+    """The sensor noise and the box around x0 of a delayed plan, in words ('' for neither)."""
+    out = ''
+    if noise is not None:
+        out += f', {noise.describe()}'
+    if x0_box is not None:
+        out += (f', from any state within +-({x0_box[0]:g} W, {x0_box[1]:g} var) of x0 (the '
+                f'command in force holding one of them)')
+    return out
+
+
+def _delayed_record(params, res, x_ref, x0, ts, envelope, eps, common, words, plan=False,
+                    noise=None, x0_box=None):
     hi, lo = float(res.hi[0]), float(res.lo[0])
     admitted, why = bool(res.admitted[0]), int(res.why[0])
     m_lo, m_hi = lo - params.u_min, params.u_max - hi
@@ -371,9 +420,11 @@ def _delayed_record(params, res, x_ref, x0, ts, envelope, eps, common, words, pl
         reason = (f'{what} proved {model}: {words}; the inverter voltage stays within '
                   f'[{lo:.4f}, {hi:.4f}] V ({_words(eps, params)})')
     elif witness is not None:
+        exact = '' if noise is None and x0_box is None else \
+            ' (exact measurements, from x0 itself)'
         reason = (f'{what} rejected {model}: {words}; with V_G held at {witness.vg:.2f} V from '
-                  f'before the first command U = {witness.u:.4f} V ({witness.limit} limit) over '
-                  f'step {witness.step}')
+                  f'before the first command{exact} U = {witness.u:.4f} V ({witness.limit} '
+                  f'limit) over step {witness.step}')
     else:
         where = {1: f'at step {int(res.step[0])}', 2: 'in steady state',
                  3: f'within the {_delay.MAX_STEPS}-step cap'}.get(why, '')
@@ -383,8 +434,90 @@ def _delayed_record(params, res, x_ref, x0, ts, envelope, eps, common, words, pl
     base = dict(common, x0=(float(x0[0]), float(x0[1])),
                 x_ref=(float(x_ref[0]), float(x_ref[1])), steady_u_min=float(res.s_lo[0]),
                 steady_u_max=float(res.s_hi[0]), envelope=envelope.as_tuple(), delay=1)
+    if noise is not None:
+        base['noise'] = noise.as_tuple()
+    if x0_box is not None:
+        base['x0_box'] = (float(x0_box[0]), float(x0_box[1]))
     return _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
                              margin_lower=m_lo, margin_upper=m_hi, binding=binding,
                              witness=witness, reason=reason, horizon_steps=int(res.steps[0]),
                              tail_bound=0.0, horizon_capped=why == 3, grid_step=ts,
+                             compute_time_s=0.0, **base)
+
+
+def robust_delayed_plan(params, refs, starts, x0, k, ts, unc, envelope, eps, holds, common,
+                        t_start, noise=None, x0_box=None):
+    """``(base Certificate, switch_states, hold certificates)`` of a plan for every plant of
+    ``unc`` with one period of delay (:func:`inv_certificate.robust_delay.
+    robust_delayed_plan_walk`: the deviation from every plant's equilibrium re-expressed at
+    each switch); inputs already checked. Hold j: the schedule cut after segment j, the same
+    walk. A rejection names the nominal plant's held-V_G witness when the nominal delayed
+    plan crosses (the box holds it), else says it is not proved."""
+    refs = np.asarray(refs, dtype=float)
+    starts = [int(s) for s in starts]
+    x0 = np.asarray(x0, dtype=float)
+    sw = _delayed_states(params, k, ts, refs, starts, x0, envelope.vg_measured)
+
+    grid = dict(noise=noise, x0_box=x0_box)
+
+    def walk(j):
+        if j == 0:
+            return _robust_delay._decide(params, k, ts, unc, envelope, refs[:1], x0[None], eps,
+                                         **grid)
+        return _robust_delay.robust_delayed_plan_walk(params, k, ts, unc, envelope,
+                                                      refs[:j + 1], starts[:j + 1], x0, eps,
+                                                      **grid)
+
+    box = unc.describe(params)
+    hold_certs = []
+    if holds:
+        for j in range(len(starts)):
+            hold_certs.append(_robust_delayed_record(
+                params, walk(j), refs[j], sw[j], ts, shifted(envelope, starts[j]), eps, common,
+                unc, f'held from plan step {starts[j]} of the plan from x0 = ({x0[0]:.1f}, '
+                f'{x0[1]:.1f}) (its own trajectory, every plant with {box})'
+                f'{_grid_words(noise, x0_box)}', 'hold', noise))
+    words = (f'{len(starts)} segment(s), last switch at step {starts[-1]}, from x0 = '
+             f'({x0[0]:.1f}, {x0[1]:.1f}){_grid_words(noise, x0_box)}')
+    cert = _robust_delayed_record(params, walk(len(starts) - 1), refs[-1], x0, ts, envelope,
+                                  eps, common, unc, words, 'plan', noise, x0_box)
+    return cert, tuple((float(s[0]), float(s[1])) for s in sw), tuple(hold_certs)
+
+
+def _robust_delayed_record(params, got, x_ref, x0, ts, envelope, eps, common, unc, words, what,
+                           noise=None, x0_box=None):
+    adm, hi, lo, steps, nominal, problem = got
+    admitted = bool(adm[0])
+    hi, lo = float(hi[0]), float(lo[0])
+    m_lo, m_hi = lo - params.u_min, params.u_max - hi
+    binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
+    model = (f'for every plant with {unc.describe(params)}, with one period of computation '
+             f'delay and every V_G sequence within the envelope ({envelope.describe(params, ts)})')
+    witness = None if admitted or nominal is None else _delay.delayed_witness(
+        nominal, params, ts, plant=(params.r, params.l, params.omega))
+    if admitted:
+        reason = (f'{what} proved {model}: {words}; the inverter voltage stays within '
+                  f'[{lo:.4f}, {hi:.4f}] V ({_words(eps, params)})')
+    elif witness is not None:
+        exact = '' if noise is None and x0_box is None else \
+            ' (exact measurements, from x0 itself)'
+        reason = (f'{what} rejected {model}: {words}; on the nominal plant of the box with V_G '
+                  f'held at {witness.vg:.2f} V from before the first command{exact} U = '
+                  f'{witness.u:.4f} V ({witness.limit} limit) over step {witness.step}')
+    else:
+        why = f'{problem}; ' if problem else ''
+        reason = (f'{what} rejected (not proved) {model}: {words}; {why}U is only known to stay '
+                  f'within [{lo:.4f}, {hi:.4f}] V ({_words(eps, params)}); no witness is '
+                  f'claimed')
+    base = dict(common, x0=(float(x0[0]), float(x0[1])),
+                x_ref=(float(x_ref[0]), float(x_ref[1])), steady_u_min=lo, steady_u_max=hi,
+                envelope=envelope.as_tuple(), uncertainty=unc.as_tuple(), delay=1)
+    if noise is not None:
+        base['noise'] = noise.as_tuple()
+    if x0_box is not None:
+        base['x0_box'] = (float(x0_box[0]), float(x0_box[1]))
+    return _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
+                             margin_lower=m_lo, margin_upper=m_hi, binding=binding,
+                             witness=witness, reason=reason, horizon_steps=int(steps[0]),
+                             tail_bound=0.0, horizon_capped=False, grid_step=ts,
                              compute_time_s=0.0, **base)
