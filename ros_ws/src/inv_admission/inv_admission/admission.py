@@ -147,10 +147,9 @@ def validate_config(cfg: AdmissionConfig) -> list[str]:
         errs.append(f'suggestion_margin must be a number of volts >= 0, got {cfg.suggestion_margin!r}')
     errs += validate_monitor(cfg.grid_rate, cfg.grid_measurement_error, cfg.grid_recovery_s)
     try:
-        noise = SensorNoise(*tuple(cfg.noise))
+        SensorNoise(*tuple(cfg.noise))
     except (CertificateError, TypeError) as exc:
         errs.append(f'noise bounds [P W, Q var, V_G V]: {exc}')
-        noise = None
     if cfg.uncertainty is not None:
         try:
             PlantUncertainty(*tuple(cfg.uncertainty))

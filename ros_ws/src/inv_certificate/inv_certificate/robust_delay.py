@@ -545,7 +545,7 @@ def _noise_and_box(dl, params, ts, envelope, noise, x0_box):
     ``tail[:, k]`` at every step ``>= k``, ``sup`` at every step (the steady set)."""
     if noise is None and x0_box is None:
         return None, None, None
-    q4, c4, r4n = dl.q4, dl.c_r4i, dl.n_r4w          # ||R4 N||, N = [0; I]
+    q4, c4 = dl.q4, dl.c_r4i
     nc = q4.size
     per = np.zeros((nc, MAX_STEPS + 1))
     sup = np.zeros(nc)
