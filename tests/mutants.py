@@ -271,8 +271,8 @@ MUTANTS = (
 
     # a fleet reservation proved under the admission's whole model
     Mutant('reservation-without-the-noise', 'inv_admission', 'inv_admission/planning.py',
-           "    model = adm.assumptions(start)\n",
-           "    model = dict(adm.model_kw)\n",
+           "    x0, model = adm.model_at(start)\n",
+           "    x0, model = adm.start_state(start)[0], dict(adm.model_kw)\n",
            ('tests/unit/test_admission_reservation.py::test_a_share_is_proved_under_everything_'
             'a_request_is',),
            'fleet reservation: a share proved with the plant model only (no envelope, noise)'),

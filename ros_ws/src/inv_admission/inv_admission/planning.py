@@ -225,17 +225,13 @@ def certify_share(adm, target, start: int, mode: str):
     """The certificate of ``target`` switching at ``start`` under everything ``adm`` (an
     :class:`~inv_admission.admission.Admission`) proves a request under, as its
     ``request`` does: in a loop mode from its state at the switch (the set every plant of
-    a box can be in, :meth:`~inv_admission.admission.Admission.start_state`) with its
-    envelope, sensor noise, prediction box and plant model
-    (:meth:`~inv_admission.admission.Admission.assumptions`); otherwise from the predicted
+    a box can be in) with its envelope, sensor noise, prediction box and plant model
+    (:meth:`~inv_admission.admission.Admission.model_at`); otherwise from the predicted
     state alone. Raises CertificateError as ``certify`` does."""
     cfg = adm.cfg
     if mode not in LOOP_MODES:
         return certify(cfg.params, target, adm.predict(start), adm.gain, ts=cfg.ts, mode=mode)
-    x0, box = adm.start_state(start)
-    model = adm.assumptions(start)
-    if box is not None:
-        model = {**model, 'x0_box': box}
+    x0, model = adm.model_at(start)
     return certify(cfg.params, target, x0, adm.gain, ts=cfg.ts, mode=mode, **model)
 
 
@@ -274,8 +270,9 @@ def share_at(adm, p_ref, q_ref, mode: str, start: int, *, plan: bool) -> SharePr
             f'not in mode {mode!r}'))
     if model:
         return ShareProof('not_found', certificate=one, x0=xt, reason=(
-            f'one step is not admitted ({one.reason}); no plan: multi-segment plans are '
-            'not proved under a plant box or a computation delay in this version'))
+            f'one step is not admitted ({one.reason}); no plan: a fleet share is planned '
+            'under the nominal plant only (under a plant box or a delay the admission node '
+            'plans a request_setpoint, not a fleet share)'))
     try:
         pl = plan_from(cfg.params, adm.gain, cfg.ts, target, x0, adm.ref_at(int(start) - 1))
     except CertificateError as exc:
