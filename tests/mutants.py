@@ -262,6 +262,12 @@ MUTANTS = (
            "            cw[:, m] = (_delay._corner_max(t[:, 2:, :2], *x0_box))\n",
            (f'{RPLAN_MODELS}::test_under_both_a_box_around_x0_moves_every_plant_within_its_share',),
            'box and delay: the state the command in force holds left out of the box\'s share'),
+    Mutant('controller-delay-ignores-command-in-force', 'inv_control', 'inv_control/controller.py',
+           "        self._held = self.model.held_state(self._in_force) if self.model.delay else None\n",
+           "        self._held = None\n",
+           ('tests/unit/test_admission_model_plan.py::test_a_plan_under_a_delay_is_run_by_the_'
+            'controller_on_the_delayed_plant',),
+           'controller, delay: the re-proof at a switch assumes the loop at rest at the state'),
 )
 
 

@@ -179,3 +179,93 @@ def test_under_the_box_a_proof_ahead_of_time_covers_its_own_switch_only():
         later = ctl.runner.find_anchor(ctl.model, order, 1, start + an.starts[1],
                                        an.switch_pred[1])
         assert (later is an) == nominal, f'box {box}: a later switch of the anchor taken'
+
+
+class DelayLoop:
+    """Admission + controller under one period of delay + the delayed plant: the command
+    computed from the measurement of step k acts over step k + 1 (over step 0 the command
+    holding the initial state); V_G ramps within the envelope's rate (0.1 V per period). The
+    declared measurement error of V_G (3 V) widens the band enough that targets need plans."""
+
+    def __init__(self):
+        kw = dict(params=P, gain=tuple(np.ravel(K)), ts=TS, delay=1, grid_rate=100.0,
+                  grid_measurement_error=3.0)
+        self.adm = Admission(AdmissionConfig(**kw, max_age_s=3600.0), id_prefix='d')
+        self.ctl = Controller(P, K, TS, delay=1, grid_rate=100.0, grid_measurement_error=3.0)
+        self.disc = discretise(P, TS)
+        self.x = np.zeros(2)
+        self.vg = 110.0
+        self.u_prev = np.array([self.vg ** 2, 0.0])          # holding the origin
+        self.k, self.run = 0, 1
+        self.acks, self.violations, self.u_max = [], 0, -np.inf
+        self.step()
+
+    def step(self, n: int = 1):
+        for _ in range(n):
+            p, q = (float(v) for v in self.x)
+            self.adm.on_measurement(self.k, self.run, p, q, self.vg, 0.0)
+            up, uq, acks = self.ctl.on_measurement(self.k, self.run, p, q, self.vg)
+            self.acks += acks
+            big_u = float(np.hypot(*self.u_prev)) / self.vg        # over step k: u_{k-1}
+            self.u_max = max(self.u_max, big_u)
+            self.violations += int(not (P.u_min <= big_u <= P.u_max))
+            self.x = plant_step(self.disc, self.x, self.u_prev, self.vg ** 2)
+            self.u_prev = np.array([up, uq])
+            self.vg = min(P.vg_max, self.vg + 0.1) if (self.k // 40) % 2 else \
+                max(P.vg_min, self.vg - 0.1)
+            self.k += 1
+
+
+def test_a_plan_under_a_delay_is_run_by_the_controller_on_the_delayed_plant():
+    """The admission plans under the delay; the controller re-proves the plan at its start and
+    at every switch from its measured state and the state its command in force holds
+    (LoopModel.held_state), and runs it on the delayed plant (or stops it at a switch) with 0
+    violations."""
+    for tgt in ((1600.0, -200.0), (3450.0, -700.0), (2200.0, -350.0), (4950.0, -1525.0)):
+        lp = DelayLoop()
+        out = lp.adm.request(*tgt, now_s=0.0, plan=True)
+        if out.plan_status == 'planned':
+            break
+    assert out.plan_status == 'planned' and out.scheduled, out.error
+    c = out.certificate
+    assert c.delay == 1 and c.verified and c.envelope is not None, c.reason
+    segs = tuple(out.plan.segments)
+    order = SetpointOrder(c.x_ref[0], c.x_ref[1], out.start_step, out.run_id,
+                          out.certificate_id, c.admitted, tuple(np.ravel(c.gain)), c.ts,
+                          c.params, segments=segs, uncertainty=c.uncertainty, delay=c.delay)
+    assert lp.ctl.offer(order) is None
+    lp.step(out.start_step + segs[-1][0] + 300 - lp.k)
+    acks = [a for a in lp.acks if getattr(a, 'order', None) is order]
+    phases = [(a.phase, a.accepted) for a in acks]
+    # the start is re-proved from the measured state with the command in force holding it;
+    # at a switch the state that command holds enters the re-proof as a box around the
+    # measured state (true and held state anywhere in it: sound, conservative), so the plan
+    # may be stopped there, keeping its reference: either way no limit is crossed
+    assert phases[0] == ('started', True), [a.reason for a in acks]
+    assert phases[1:] in ([('completed', True)], [('stopped', False)]), [a.reason for a in acks]
+    if phases[1] == ('stopped', False):
+        assert 'does not verify from the measured state' in acks[1].reason, acks[1].reason
+    sw = acks[1].certificate                 # the switch's re-proof: from the held state too
+    assert sw is not None and sw.delay == 1 and sw.x0_box is not None, acks[1].reason
+    assert lp.violations == 0, lp.u_max
+
+
+def test_under_a_delay_the_re_proof_starts_from_the_state_the_command_in_force_holds():
+    """With a delay the re-verification's box around the measured state covers the state the
+    command in force holds; without a delay the held state changes nothing."""
+    from inv_control import LoopModel
+    from inv_control.reverification import verify_plan
+    m = LoopModel.build(P, K, TS, delay=1, grid_rate=100.0)
+    x, held = (1000.0, -100.0), (1200.0, -130.0)
+    kw = m.assumptions(110.0, x, held)
+    assert kw['x0_box'][0] >= 200.0 and kw['x0_box'][1] >= 30.0, kw
+    assert 'x0_box' not in m.assumptions(110.0, x, x)
+    w = m.held_state(np.array([[0.0], [0.0]]).ravel())
+    assert w == (0.0, 0.0)
+    nominal = LoopModel.build(P, K, TS, grid_rate=100.0)
+    assert nominal.assumptions(110.0, x, held) == nominal.assumptions(110.0)
+    segs = ((0, (2000.0, -300.0)), (5, (3000.0, -600.0)))
+    ok0, c0, _ = verify_plan(m, segs, x, 0, 110.0, x)
+    ok1, c1, _ = verify_plan(m, segs, x, 0, 110.0, held)
+    assert c1.x0_box is not None and c0.x0_box is None
+    assert c1.u_max_worst >= c0.u_max_worst

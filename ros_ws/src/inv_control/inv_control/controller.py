@@ -122,6 +122,8 @@ class Controller:
         self._gain_seq = 0
         self._restarted = False                 # a restart: certify the hold at the next step
         self._fast_start = False                # the plan started was proved ahead of time
+        self._in_force = None                   # offset (V^2) of the latest command computed
+        self._held = None                       # delay: the state the command in force holds
 
     # -- the model in force and the runner's state, read-only ----------------------------
     params = property(lambda self: self.model.params, doc='PlantParams in force.')
@@ -258,7 +260,7 @@ class Controller:
     def _verify(self, order: SetpointOrder, step: int, x, vg: float = math.nan) -> Ack:
         """The re-verification of ``order`` due at ``step`` from the measured ``x``, ``vg``."""
         v = reverify(self.model, order, step=step, x=x, vg=vg, run_id=self.run_id,
-                     ahead=self._start_proof)
+                     ahead=self._start_proof, held=self._held)
         return Ack(order, v.ok, step, v.reason, v.certificate, v.phase, 0)
 
     def _start_proof(self, order: SetpointOrder, step: int, x):
@@ -311,6 +313,7 @@ class Controller:
         self.pending = []
         acks += self.runner.restart(step, why)
         self._restarted = True
+        self._in_force = None                   # the new run's first command holds its state
         if self.pending_gain is not None and self.pending_gain.run_id is not None:
             acks.append(GainAck(self.pending_gain, False, step, f'kept the old gain: {why}',
                                 None))
@@ -346,6 +349,9 @@ class Controller:
             self.run_id = run_id
         self.last = (int(step), (float(p), float(q)))
         self.last_vg = float(vg)
+        # with one period of delay the command computed at the previous measurement is the
+        # one in force now: the state it holds is part of what a re-proof starts from
+        self._held = self.model.held_state(self._in_force) if self.model.delay else None
         runner = self.runner
         had_plan = runner.plan is not None or bool(runner.anchors)
         if self.pending_gain is not None and step >= self.pending_gain.switch_step:
@@ -385,9 +391,11 @@ class Controller:
                     runner.begin(self.model, order, step, x, vg, proved_ahead=self._fast_start)
             acks.append(ack)
         if runner.plan is not None:
-            acks += runner.guard(runner.advance, step, self.model, x, vg, self.run_id)
+            acks += runner.guard(runner.advance, step, self.model, x, vg, self.run_id,
+                                 self._held)
         if had_plan and runner.plan is None:
             runner.prune(self.pending)
         u_p, u_q = self.law(p, q, self.active[0], self.active[1], vg * vg)
+        self._in_force = (u_p - vg * vg, u_q)
         return u_p, u_q, acks
 

@@ -16,7 +16,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from inv_core import DELAYS, PlantParams, as_gain, check_gain, closed_loop_matrix
+from inv_core import (DELAYS, PlantParams, as_gain, check_gain, closed_loop_matrix,
+                      feedforward_offset)
 from inv_core.model_params import describe_model
 from inv_certificate import (LOOP_MODES, CertificateError, GridEnvelope, PlantUncertainty,
                              SensorNoise)
@@ -152,9 +153,15 @@ class LoopModel:
             out['delay'] = self.delay
         return out
 
-    def assumptions(self, vg: float) -> dict:
+    def assumptions(self, vg: float, x=None, held=None) -> dict:
         """``envelope``/``noise``/``x0_box`` of a re-verification from a loop's own
-        measurement at the switch (V_G ``vg``, V)."""
+        measurement at the switch (V_G ``vg``, V).
+
+        ``x``, ``held``: with one period of delay, the measured state and the state the
+        command in force holds (``w_inf(held)`` is its offset; :meth:`held_state`): the
+        delayed certificate takes the command in force as the one holding a state of its
+        ``x0_box`` around ``x``, so the box covers ``held - x`` too (and the noise bounds).
+        None: the command in force taken as the one holding ``x`` (the loop at rest there)."""
         out = {}
         if not math.isinf(self.grid_rate):
             out['envelope'] = GridEnvelope(float(vg), self.grid_rate, 0,
@@ -162,7 +169,23 @@ class LoopModel:
         if not self.noise.is_zero:
             out['noise'] = self.noise
             out['x0_box'] = (self.noise.p, self.noise.q)
+        if self.delay and held is not None and x is not None:
+            d = np.abs(np.asarray(held, dtype=float) - np.asarray(x, dtype=float))
+            if np.all(np.isfinite(d)) and np.any(d > 0.0):
+                p0, q0 = out.get('x0_box', (0.0, 0.0))
+                out['x0_box'] = (float(p0 + d[0]) * (1.0 + 1e-9),
+                                 float(q0 + d[1]) * (1.0 + 1e-9))
         return out
+
+    def held_state(self, offset) -> tuple | None:
+        """The state whose holding command has the offset ``offset`` (V^2: a command less
+        ``[d, 0]``, ``d`` the V_G^2 it fed forward): ``w_inf(h) = -B^-1 A h`` is linear and
+        invertible, so every command in force holds one state (W, var); None for no offset."""
+        if offset is None:
+            return None
+        w = feedforward_offset(self.params, np.eye(2)).T
+        h = np.linalg.solve(w, np.asarray(offset, dtype=float))
+        return (float(h[0]), float(h[1]))
 
     def predict(self, x, ref, steps: int) -> np.ndarray:
         """The state ``steps`` commands after ``x`` under the reference ``ref`` held (exact

@@ -295,10 +295,11 @@ class PlanRunner:
         return [Ack(run.order, False, step, reason, cert, 'stopped', run.index)]
 
     # -- switches -----------------------------------------------------------------------
-    def advance(self, step: int, model: LoopModel, x, vg: float, run_id) -> list:
+    def advance(self, step: int, model: LoopModel, x, vg: float, run_id, held=None) -> list:
         """The switch due at ``step`` (if any): re-verify and switch, or stop.
 
-        Fast path first (:meth:`find_anchor`, O(1)); else the exact re-verification.
+        Fast path first (:meth:`find_anchor`, O(1)); else the exact re-verification (with a
+        delay from ``x`` and ``held``, the state the command in force holds).
         Returns the ack due (the plan completed or stopped), or none (no switch, or an
         intermediate switch).
         """
@@ -314,7 +315,7 @@ class PlanRunner:
             ok, cert, why = True, fast.cert, fast.cert.reason
             self.stats['fast'] += 1
         else:
-            ok, cert, why = verify_plan(model, rest, x, fb, vg)
+            ok, cert, why = verify_plan(model, rest, x, fb, vg, held)
             self.stats['exact'] += 1
         if not ok:
             where = f'plan segment {seg} at step {step}'
@@ -358,9 +359,9 @@ class PlanRunner:
         plant's.
         """
         found = self.anchors.get(id(order))
-        if not found:
-            return None
-        key = model.key()
+        if not found or model.delay:
+            return None                # with a delay the command in force is part of the
+        key = model.key()              # state: the exact path proves from it
         nominal = model.is_nominal
         for an in found:
             if an.order is not order or an.key != key:
@@ -439,6 +440,7 @@ class PlanRunner:
         step it takes effect (the acks say so), like any late application.
         """
         if self.on_job is None or self.max_start_delay_steps == 0 or self.plan is not None \
+                or model.delay \
                 or step - order.start_step >= self.max_start_delay_steps or others_due \
                 or order.params != model.params or not order.admitted \
                 or id(order) in self._anchor_failed:

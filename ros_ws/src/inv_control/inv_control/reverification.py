@@ -213,16 +213,17 @@ def admissible(order: SetpointOrder, *, pairing_token: str, run_id: int | None) 
 
 
 def verify_plan(model: LoopModel, segments, x, fallback_steps: int = 0,
-                vg: float = math.nan) -> tuple:
+                vg: float = math.nan, held=None) -> tuple:
     """``(verified, PlanCertificate or None, reason)`` of ``segments`` from state ``x``.
 
     The exact path: ``plan_certificate`` from the measured state, under the model's
     declared assumptions (:meth:`LoopModel.assumptions`, built from the loop's own V_G
-    measurement ``vg``, V; nan: none known, the box).
+    measurement ``vg``, V; nan: none known, the box; ``held``: with a delay, the state the
+    command in force holds, :meth:`LoopModel.held_state`).
     """
     try:
-        kw = model.assumptions(vg) if math.isfinite(vg) else \
-            {k: v for k, v in model.assumptions(110.0).items() if k != 'envelope'}
+        kw = model.assumptions(vg, x, held) if math.isfinite(vg) else \
+            {k: v for k, v in model.assumptions(110.0, x, held).items() if k != 'envelope'}
         cert = plan_certificate(model.params, segments, x, model.gain, model.ts,
                                 fallback_steps=fallback_steps, **kw, **model.model_kw())
     except CertificateError as exc:
@@ -265,7 +266,7 @@ def certificate_mismatch(model: LoopModel, order: SetpointOrder, *, step: int,
 
 
 def reverify(model: LoopModel, order: SetpointOrder, *, step: int, x, vg: float = math.nan,
-             run_id: int | None, ahead=None) -> Verdict:
+             run_id: int | None, ahead=None, held=None) -> Verdict:
     """The re-verification of a well-formed ``order`` applied at ``step`` from the measured
     state ``x`` (P W, Q var) and V_G ``vg`` (V; nan: not known, the box), under ``model``.
 
@@ -274,7 +275,9 @@ def reverify(model: LoopModel, order: SetpointOrder, *, step: int, x, vg: float 
     re-proved whole (:func:`verify_plan`) unless ``ahead(order, step, x)`` (asked only
     then; None: no proofs ahead of time) returns a proof computed ahead of time that
     covers ``x`` at ``step`` (:meth:`inv_control.plan_runner.PlanRunner.find_anchor`).
-    Never raises for a well-formed order (:func:`~inv_control.orders.malformed`).
+    ``held``: with one period of delay, the state the command in force holds
+    (:meth:`LoopModel.held_state`; None: the loop at rest at ``x``). Never raises for a
+    well-formed order (:func:`~inv_control.orders.malformed`).
     """
     why = certificate_mismatch(model, order, step=step, run_id=run_id)
     if why:
@@ -288,14 +291,14 @@ def reverify(model: LoopModel, order: SetpointOrder, *, step: int, x, vg: float 
         if proved is not None:
             return Verdict(True, f'{head}; {fast_words(proved)}', order, proved.cert,
                            'started', path='fast')
-        ok, cert, why = verify_plan(model, order.segments, x, 0, vg)
+        ok, cert, why = verify_plan(model, order.segments, x, 0, vg, held)
         if not ok:
             return Verdict(False, 'plan refused: it does not verify from the controller\'s '
                            f'state at step {step}: {why}', order, cert, 'started', path='exact')
         return Verdict(True, head + late, order, cert, 'started', path='exact')
     try:
         cert = certify(model.params, (order.p_ref, order.q_ref), x, model.gain,
-                       ts=model.ts, mode=model.mode, **model.assumptions(vg),
+                       ts=model.ts, mode=model.mode, **model.assumptions(vg, x, held),
                        **model.model_kw())
     except CertificateError as exc:
         return Verdict(False, f're-verification failed: {exc}', order)
