@@ -291,6 +291,10 @@ def test_a_fleet_reservation_proves_its_share_under_the_declared_model():
     adm.on_measurement(0, 1, 0.0, 0.0, 110.0, 0.0)
     ok = share_at(adm, *ROBUST_OK, 'sampled', 20, plan=False)
     assert ok.status == 'direct' and ok.certificate.uncertainty == L10, ok
-    no = share_at(adm, *EXACT_ONLY, 'sampled', 20, plan=True)
-    assert no.status == 'not_found' and no.certificate.uncertainty == L10, no
-    assert 'not proved under a plant box' in no.reason
+    planned = share_at(adm, *EXACT_ONLY, 'sampled', 20, plan=True)
+    assert planned.certificate.uncertainty == L10, planned
+    assert planned.status == 'planned', planned.reason      # proved under the box
+    from inv_admission.planning import recheck_plan
+    assert planned.certificate.verified and len(planned.plan.segments) > 1
+    cert, why = recheck_plan(adm, planned.plan, adm.predict(20))     # COMMIT: re-proved alike
+    assert why is None and cert.uncertainty == L10, why

@@ -226,10 +226,12 @@ def share_at(adm, p_ref, q_ref, mode: str, start: int, *, plan: bool) -> SharePr
     fleet reservation's switch step; :mod:`inv_admission.reservation`); never raises.
 
     One step first (mode ``mode``; under the admission's plant box or delay, the robust
-    certificate, and no plan); when that is not admitted and ``plan`` is asked,
-    the same planner path as a ``request_setpoint`` with ``plan = true``
-    (:func:`plan_from`: the plan from the state predicted at ``start``, with the
-    reference in force at ``start - 1`` as the route's start). The start does not move
+    certificate); when that is not admitted and ``plan`` is asked, the same planner path
+    as a ``request_setpoint`` with ``plan = true`` (:func:`plan_from`: the plan from the
+    state predicted at ``start``, with the reference in force at ``start - 1`` as the
+    route's start; under a model :func:`model_plan_from` from that state, under the model
+    alone: the dispatcher declares no grid envelope, and the share's one step is from the
+    nominal prediction too). The start does not move
     (the dispatcher chose the switch for every inverter): a plan that is not ready
     before the switch is caught at COMMIT (too late).
     """
@@ -254,12 +256,10 @@ def share_at(adm, p_ref, q_ref, mode: str, start: int, *, plan: bool) -> SharePr
         return ShareProof('', certificate=one, x0=xt, reason=(
             f'plans are proved for the loop that runs (mode {" or ".join(LOOP_MODES)}), '
             f'not in mode {mode!r}'))
-    if model:
-        return ShareProof('not_found', certificate=one, x0=xt, reason=(
-            f'one step is not admitted ({one.reason}); no plan: multi-segment plans are '
-            'not proved under a plant box or a computation delay in this version'))
     try:
-        pl = plan_from(cfg.params, adm.gain, cfg.ts, target, x0, adm.ref_at(int(start) - 1))
+        ref = adm.ref_at(int(start) - 1)
+        pl = model_plan_from(cfg.params, adm.gain, cfg.ts, target, x0, ref, model) if model \
+            else plan_from(cfg.params, adm.gain, cfg.ts, target, x0, ref)
     except CertificateError as exc:
         return ShareProof('', certificate=one, x0=xt, reason=f'cannot plan: {exc}')
     except (KeyboardInterrupt, SystemExit):
@@ -278,13 +278,17 @@ def share_at(adm, p_ref, q_ref, mode: str, start: int, *, plan: bool) -> SharePr
 
 def recheck_plan(adm, plan, x0):
     """The exact proof of ``plan``'s segments from ``x0`` (the state predicted now at its
-    start) with the admission's plant, gain and ``ts``
+    start) with the admission's plant, gain and ``ts`` (and its plant model when the plan was
+    proved under one)
     (:func:`inv_certificate.plan.plan_certificate`); (certificate, None) when it verifies,
     else (certificate or None, why not). Never raises."""
     cfg = adm.cfg
+    model = getattr(adm, 'model_kw', {}) if getattr(plan.certificate, 'uncertainty', None) \
+        is not None or getattr(plan.certificate, 'delay', 0) else {}
     try:
         cert = plan_certificate(cfg.params, plan.segments, x0, adm.gain, cfg.ts,
-                                fallback_steps=getattr(plan.certificate, 'fallback_steps', 0))
+                                fallback_steps=getattr(plan.certificate, 'fallback_steps', 0),
+                                **model)
     except CertificateError as exc:
         return None, f'cannot re-verify the plan: {exc}'
     except (KeyboardInterrupt, SystemExit):
