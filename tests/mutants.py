@@ -338,6 +338,12 @@ MUTANTS = (
            ('tests/unit/test_admission_model_plan.py::test_a_plan_under_a_delay_is_run_by_the_'
             'controller_on_the_delayed_plant',),
            'controller, delay: the re-proof at a switch assumes the loop at rest at the state'),
+    Mutant('plan-request-without-the-noise', 'inv_admission', 'inv_admission/admission.py',
+           "        modelled = bool(self.model_kw) or not self.noise.is_zero\n",
+           "        modelled = bool(self.model_kw)\n",
+           ('tests/unit/test_admission_model_plan.py::test_a_plan_request_under_sensor_noise_is_'
+            'proved_with_the_noise',),
+           'admission: a plan request proved without the declared sensor noise'),
 )
 
 

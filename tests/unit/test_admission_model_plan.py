@@ -269,3 +269,21 @@ def test_under_a_delay_the_re_proof_starts_from_the_state_the_command_in_force_h
     ok1, c1, _ = verify_plan(m, segs, x, 0, 110.0, held)
     assert c1.x0_box is not None and c0.x0_box is None
     assert c1.u_max_worst >= c0.u_max_worst
+
+
+def test_a_plan_request_under_sensor_noise_is_proved_with_the_noise():
+    """With declared sensor noise (nominal plant, no delay) a plan request is searched and
+    proved from the state set under the noise, as a single setpoint is: the scheduled plan's
+    certificate says the noise and the box around the start."""
+    noise = (2.0, 2.0, 0.05)
+    adm = Admission(AdmissionConfig(params=P, gain=tuple(np.ravel(K)), ts=TS, noise=noise,
+                                    max_age_s=3600.0), id_prefix='n')
+    adm.on_measurement(0, 1, 0.0, 0.0, 110.0, 0.0)
+    target = (6500.0, -2000.0)                      # not admitted in one step from the origin
+    out = adm.request(*target, now_s=0.0, plan=True)
+    assert out.plan_status == 'planned' and out.scheduled, (out.plan_status, out.error)
+    c = out.certificate
+    assert c.noise == noise and c.x0_box is not None, (c.noise, c.x0_box, c.reason)
+    want = plan_certificate(P, out.plan.segments, c.x0, K, TS, noise=adm.noise,
+                            x0_box=c.x0_box, holds=False)
+    assert want.admitted, want.reason

@@ -608,7 +608,9 @@ class Admission:
                 f'window (the one step is not admitted: {out.certificate.reason})'))
         # under a plant box or a delay: the one step and the plan from the set the state at
         # the start can be in, under the model (self.model_at), as a single setpoint's
-        x_one, one_kw = self.model_at(start) if self.model_kw else (self.predict(start), {})
+        # under sensor noise too: a plan is proved under every assumption a setpoint is
+        modelled = bool(self.model_kw) or not self.noise.is_zero
+        x_one, one_kw = self.model_at(start) if modelled else (self.predict(start), {})
         try:
             one = certify(cfg.params, target, x_one, self.gain, ts=cfg.ts, mode=mode, **one_kw)
         except CertificateError as exc:
@@ -620,7 +622,7 @@ class Admission:
         found = planning.plan_in_time(cfg.params, self.gain, cfg.ts, target, start,
                                       latest_step=lt.step, lead_steps=cfg.lead_steps,
                                       predict=self.predict, ref_at=self.ref_at,
-                                      model_at=self.model_at if self.model_kw else None,
+                                      model_at=self.model_at if modelled else None,
                                       expected_s=self.model_plan_s if self.model_kw else 0.0)
         if self.model_kw and not isinstance(found, str):   # one attempt's time, measured
             self.model_plan_s = (time.perf_counter() - t0) / max(1, found.attempts)

@@ -243,9 +243,9 @@ def share_at(adm, p_ref, q_ref, mode: str, start: int, *, plan: bool) -> SharePr
     certificate); when that is not admitted and ``plan`` is asked, the same planner path
     as a ``request_setpoint`` with ``plan = true`` (:func:`plan_from`: the plan from the
     state predicted at ``start``, with the reference in force at ``start - 1`` as the
-    route's start; under a model :func:`model_plan_from` from that state, under the model
-    alone: the dispatcher declares no grid envelope, and the share's one step is from the
-    nominal prediction too). The start does not move
+    route's start; under a plant box, a delay or sensor noise :func:`model_plan_from` from
+    the set the state can be in at ``start`` under every assumption, as the one step,
+    :meth:`~inv_admission.admission.Admission.model_at`). The start does not move
     (the dispatcher chose the switch for every inverter): a plan that is not ready
     before the switch is caught at COMMIT (too late).
     """
@@ -272,8 +272,11 @@ def share_at(adm, p_ref, q_ref, mode: str, start: int, *, plan: bool) -> SharePr
             f'not in mode {mode!r}'))
     try:
         ref = adm.ref_at(int(start) - 1)
-        pl = model_plan_from(cfg.params, adm.gain, cfg.ts, target, x0, ref, model) if model \
-            else plan_from(cfg.params, adm.gain, cfg.ts, target, x0, ref)
+        if model or not adm.noise.is_zero:   # from the set the state can be in, every assumption
+            xm, kw = adm.model_at(start)
+            pl = model_plan_from(cfg.params, adm.gain, cfg.ts, target, xm, ref, kw)
+        else:
+            pl = plan_from(cfg.params, adm.gain, cfg.ts, target, x0, ref)
     except CertificateError as exc:
         return ShareProof('', certificate=one, x0=xt, reason=f'cannot plan: {exc}')
     except (KeyboardInterrupt, SystemExit):
@@ -290,15 +293,19 @@ def share_at(adm, p_ref, q_ref, mode: str, start: int, *, plan: bool) -> SharePr
                       reason=f'one step is not admitted ({one.reason}); no plan: {pl.reason}')
 
 
-def recheck_plan(adm, plan, x0):
+def recheck_plan(adm, plan, x0, start=None):
     """The exact proof of ``plan``'s segments from ``x0`` (the state predicted now at its
-    start) with the admission's plant, gain and ``ts`` (and its plant model when the plan was
-    proved under one)
-    (:func:`inv_certificate.plan.plan_certificate`); (certificate, None) when it verifies,
-    else (certificate or None, why not). Never raises."""
+    start) with the admission's plant, gain and ``ts``; a plan proved under a plant box, a
+    delay or sensor noise is proved again as it was found, from the set the state at
+    ``start`` can be in under every assumption (:meth:`~inv_admission.admission.Admission.
+    model_at`) (:func:`inv_certificate.plan.plan_certificate`); (certificate, None) when it
+    verifies, else (certificate or None, why not). Never raises."""
     cfg = adm.cfg
-    model = getattr(adm, 'model_kw', {}) if getattr(plan.certificate, 'uncertainty', None) \
-        is not None or getattr(plan.certificate, 'delay', 0) else {}
+    pc = plan.certificate
+    model = {}
+    if start is not None and (getattr(pc, 'uncertainty', None) is not None
+                              or getattr(pc, 'delay', 0) or getattr(pc, 'noise', None)):
+        x0, model = adm.model_at(start)
     try:
         cert = plan_certificate(cfg.params, plan.segments, x0, adm.gain, cfg.ts,
                                 fallback_steps=getattr(plan.certificate, 'fallback_steps', 0),

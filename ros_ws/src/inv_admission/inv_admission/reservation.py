@@ -414,7 +414,7 @@ class Reservations:
                         f'[{x0[0]:.3f}, {x0[1]:.3f}], certified from [{h.x_pred[0]:.3f}, '
                         f'{h.x_pred[1]:.3f}] (W, var)')
         if h.plan is not None:
-            cert, why = recheck_plan(c, h.plan, x0)
+            cert, why = recheck_plan(c, h.plan, x0, h.switch_step)
             if why:
                 return fail(why)
         else:
