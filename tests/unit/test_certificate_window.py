@@ -218,7 +218,7 @@ def test_envelope_is_taken_at_the_end_of_the_window(monkeypatch):
     ({'delay': 1, 'envelope': GridEnvelope(110.0, 10.0)}, 'the command in flight does too'),
     ({'delay': 1, 'envelope': GridEnvelope(110.0, 10.0),
       'uncertainty': PlantUncertainty.relative(P, r=0.3, l=0.1)},
-     'a box of states around x0: delay=1 with uncertainty='),
+     'under a computation delay with a plant box is not proved'),
 ])
 def test_delay_and_a_plant_box_are_refused_with_the_reason(kw, words):
     with pytest.raises(CertificateError, match='write window') as exc:

@@ -299,5 +299,5 @@ def test_a_fleet_reservation_proves_its_share_under_the_declared_model():
     assert planned.status == 'planned', planned.reason      # proved under the box
     from inv_admission.planning import recheck_plan
     assert planned.certificate.verified and len(planned.plan.segments) > 1
-    cert, why = recheck_plan(adm, planned.plan, adm.predict(20))     # COMMIT: re-proved alike
+    cert, why = recheck_plan(adm, planned.plan, adm.predict(20), 20)  # COMMIT: re-proved alike
     assert why is None and cert.uncertainty == L10, why

@@ -205,7 +205,7 @@ def test_a_delay_without_the_command_in_force_is_refused():
 @pytest.mark.parametrize('kw,words', [
     ({}, 'needs a bound on the rate of V_G'),
     ({'envelope': GridEnvelope(VG, RATE), 'uncertainty': PlantUncertainty.relative(P, r=0.3)},
-     'delay=1 with uncertainty='),
+     'under a computation delay with a plant box is not proved'),
 ])
 def test_a_delay_without_an_envelope_or_with_a_plant_box_is_refused(kw, words):
     cmd = CommandInForce((0.0, 0.0), (0.0, 0.0))

@@ -293,7 +293,7 @@ def share_at(adm, p_ref, q_ref, mode: str, start: int, *, plan: bool) -> SharePr
                       reason=f'one step is not admitted ({one.reason}); no plan: {pl.reason}')
 
 
-def recheck_plan(adm, plan, x0, start=None):
+def recheck_plan(adm, plan, x0, start: int):
     """The exact proof of ``plan``'s segments from ``x0`` (the state predicted now at its
     start) with the admission's plant, gain and ``ts``; a plan proved under a plant box, a
     delay or sensor noise is proved again as it was found, from the set the state at
@@ -303,10 +303,10 @@ def recheck_plan(adm, plan, x0, start=None):
     cfg = adm.cfg
     pc = plan.certificate
     model = {}
-    if start is not None and (getattr(pc, 'uncertainty', None) is not None
-                              or getattr(pc, 'delay', 0) or getattr(pc, 'noise', None)):
-        x0, model = adm.model_at(start)
     try:
+        if (getattr(pc, 'uncertainty', None) is not None or getattr(pc, 'delay', 0)
+                or getattr(pc, 'noise', None)):
+            x0, model = adm.model_at(start)
         cert = plan_certificate(cfg.params, plan.segments, x0, adm.gain, cfg.ts,
                                 fallback_steps=getattr(plan.certificate, 'fallback_steps', 0),
                                 **model)

@@ -229,8 +229,7 @@ def window_box(params: PlantParams, x, reference, gain, *, ts: float = 1e-3, ste
                            error=CertificateError, lo=0, hi=1)
     if delay:
         if uncertainty is not None:
-            raise CertificateError('a write window under a computation delay and a plant box '
-                                   'is not proved in this version; refused')
+            raise CertificateError(DELAY_AND_BOX)
         ref = None if reference is None else _pair('reference', reference)
         return _delayed_window(params, xm, ref, gain, ts, w, qz, command, envelope)
     ref = _pair('reference', reference)
@@ -380,14 +379,24 @@ def window_envelope(envelope, steps: int, delay: int = 0):
     return _envelope.shifted(envelope, shift)
 
 
+#: Why a write window under a delay and a plant box is refused (certify proves a delay with a
+#: plant box from a box around x0, but the window's box is of the nominal delayed loop).
+DELAY_AND_BOX = ('a write window under a computation delay with a plant box is not proved: '
+                 'the window\'s box holds the states and held states of the nominal delayed '
+                 'loop only, not those of every plant of the box; refused')
+
+
 def model_refusal(params: PlantParams, gain, *, ts: float = 1e-3, uncertainty=None,
                   delay: int = 0, envelope=None) -> str | None:
     """None if a write window can be certified for this plant model, else why not: a
     computation delay needs what ``certify`` needs for a delay with a box around x0 (a
-    finite-rate envelope; not with a plant box: ``certify``'s own reason) and, at each
-    window, the command in force (:class:`CommandInForce`, not judged here). Never raises."""
+    finite-rate envelope: ``certify``'s own reason), no plant box (:data:`DELAY_AND_BOX`)
+    and, at each window, the command in force (:class:`CommandInForce`, not judged here).
+    Never raises."""
     if not delay:
         return None          # the nominal plant, or a plant box (the box's switch sets)
+    if uncertainty is not None:
+        return DELAY_AND_BOX
     try:
         certify(params, (0.0, 0.0), (0.0, 0.0), gain, ts=ts, envelope=envelope,
                 uncertainty=uncertainty, delay=delay, x0_box=(1.0, 1.0))
