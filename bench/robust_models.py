@@ -4,8 +4,8 @@ The paper domain from the origin, the shipped gain: the admitted count, S (the f
 domain) and the CPU time of one ``achievable_mask`` (after a warm-up call that builds the cells)
 for the exact model, the envelope (110 V, 100 V/s, 20 steps), the delay under it with sensor
 noise (2 W, 2 var, 0.05 V) and a box around x0 (20 W, 20 var), the box R +- 30 %, L +- 10 %
-with the same noise and box, and the plant box with the delay. Prints a markdown table and the
-load average before and after.
+with the same noise and box, and the plant box with the delay (with the noise, the box or
+both). Prints a markdown table and the load average before and after.
 """
 
 from __future__ import annotations
@@ -44,7 +44,20 @@ def main() -> None:
          dict(uncertainty=PlantUncertainty.relative(p, l=0.05), envelope=env, delay=1)),
         ('L +- 10 %, delay 1, envelope',
          dict(uncertainty=PlantUncertainty.relative(p, l=0.1), envelope=env, delay=1)),
+        ('L +- 10 %, delay 1, envelope, noise',
+         dict(uncertainty=PlantUncertainty.relative(p, l=0.1), envelope=env, delay=1, noise=nz)),
+        ('L +- 10 %, delay 1, envelope, box',
+         dict(uncertainty=PlantUncertainty.relative(p, l=0.1), envelope=env, delay=1, x0_box=bx)),
+        ('L +- 10 %, delay 1, envelope, noise and box',
+         dict(uncertainty=PlantUncertainty.relative(p, l=0.1), envelope=env, delay=1, noise=nz,
+              x0_box=bx)),
         ('R +- 30 %, L +- 10 %, delay 1, envelope', dict(uncertainty=rl, envelope=env, delay=1)),
+        ('R +- 30 %, L +- 10 %, delay 1, envelope, noise',
+         dict(uncertainty=rl, envelope=env, delay=1, noise=nz)),
+        ('R +- 30 %, L +- 10 %, delay 1, envelope, box',
+         dict(uncertainty=rl, envelope=env, delay=1, x0_box=bx)),
+        ('R +- 30 %, L +- 10 %, delay 1, envelope, noise and box',
+         dict(uncertainty=rl, envelope=env, delay=1, noise=nz, x0_box=bx)),
     ]
     print(f'load average {os.getloadavg()[0]:.2f}')
     print('| model | admitted | S | mask (CPU) |\n|---|---|---|---|')
