@@ -21,7 +21,9 @@ beyond the shared model and law of ``inv_core`` and the certificate.
      step (1e-6 relative);
   3. every applied setpoint took effect at its certificate's ``start_step``, or, applied
      later, is certified from the recorded measurement of the step it took effect (a
-     plan: ``plan_certificate`` of the whole plan from there), the controller's rule;
+     plan: ``plan_certificate`` of the whole plan from there), the controller's rule; a
+     device's write under a delay: always, from its poll's recorded write_window
+     (:func:`inv_bag.reproof.delayed_write`; without it a failure);
   4. every started plan: the remaining plan re-proved (``plan_certificate``, exact,
      holds included) from the recorded measurement at its start and at every switch,
      the switches placed by the controller's rule (:func:`plan_schedule`: a switch due
@@ -50,7 +52,7 @@ from inv_certificate.envelope import assumptions_of
 from inv_core import PlantParams, control_input
 
 from inv_bag.reproof import (fallback_id, late_application, plan_recertify, plan_schedule,
-                             rederive_fallback)
+                             poll_windows, rederive_fallback)
 
 __all__ = ['Check', 'AuditReport', 'audit', 'envelope_flags']
 
@@ -262,6 +264,8 @@ class _Recorded:
         self.m, self.c, self.t = self.run.meas, self.run.cmd, self.run.truth
         self.mi = _index(self.m)
         self.ci = _index(self.c)
+        # a SunSpec driver's write_window messages per poll (a device's bag; none otherwise)
+        self.polls = poll_windows(getattr(self.run, 'windows', ()))
 
 
 @dataclass
@@ -502,12 +506,23 @@ def _check_start_steps(rep, rec: _Recorded, in_force: _InForce) -> dict:
                                  f'{a["step"]}; re-certified here from the recorded '
                                  'measurement of that step: verified')
             continue
+        cert = a.get('certificate')
+        if getattr(cert, 'window', None) is not None and getattr(cert, 'delay', 0):
+            # a device's write under a delay: re-proved from its poll and the command in force
+            why = late_application(a, int(a['step']), mi, m, params, gain, rec.polls)
+            (chk_s.failures if why else rep.notes).append(
+                f'{cid}: a device write under a delay, re-verified from the poll of step '
+                f'{a["step"]}: ' + (why or f're-proved here over its window of '
+                                    f'{int(cert.window[0])} periods from the recorded poll and '
+                                    'its command in force (write_window): admitted, the same '
+                                    'worst-case U'))
+            continue
         if int(a['step']) != start:
             # applied late (the setpoint reached the controller after its start step): the
             # controller re-verified it from its measured state at the step it applied it;
             # that is inside the proof if an independent re-certification from the recorded
             # measurement of that step admits it too
-            why = late_application(a, int(a['step']), mi, m, params, gain)
+            why = late_application(a, int(a['step']), mi, m, params, gain, rec.polls)
             if why:
                 chk_s.failures.append(f'{cid}: planned for step {start}, applied at step '
                                       f'{a["step"]}: {why}')

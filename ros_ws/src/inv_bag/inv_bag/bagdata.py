@@ -17,7 +17,7 @@ from inv_bag.compat import (OldLayoutError, canonical_topic, certificate_view,
                             decision_scheduled, layout_note, setpoint_x_ref)
 from inv_bag.split_bag import bag_files
 from inv_ros.conversions import certificate_from_msg
-from inv_ros.topics import DECISIONS, MEASUREMENT, suite_topics
+from inv_ros.topics import DECISIONS, MEASUREMENT, WRITE_WINDOW, qualified, suite_topics
 
 __all__ = ['RunData', 'load_run', 'load_runs', 'suite_namespaces', 'topic_messages']
 
@@ -36,6 +36,11 @@ class RunData:
     setpoints: list = field(default_factory=list)
     # /diagnostics: dicts with 'level' (0 OK, 1 WARN, 2 ERROR), 'name', 'message', 'values'
     diagnostics: list = field(default_factory=list)
+    # a SunSpec driver's write_window (docs/device.md): dicts with 'run_id', 'step' (of the
+    # poll it was published after), 'window_steps', 'reference' (None: not known),
+    # 'quantisation', 'command' (None, or (x, reference): the command in force under a
+    # delay), 'log_ns'; in recorded order
+    windows: list = field(default_factory=list)
     # messages their schema does not decode (malformed on the wire), per topic: skipped
     undecodable: dict = field(default_factory=dict)
     counts: dict = field(default_factory=dict)     # topic (as recorded) -> messages
@@ -89,6 +94,19 @@ def _setpoint_auth(m):
     f = read_fields(SetpointFields, m)
     return {**{n: getattr(f, n) for n in SETPOINT_WINDOW.names()}, 'key_id': m.key_id,
             'signature': bytes(m.signature)}
+
+
+def _window(m, log_ns) -> dict:
+    """A decoded WriteWindow message as :attr:`RunData.windows` holds it."""
+    known = bool(m.reference_known)
+    cmd = None
+    if bool(getattr(m, 'command_known', False)):
+        cmd = (tuple(float(v) for v in m.command_x),
+               tuple(float(v) for v in m.command_reference))
+    return {'run_id': int(m.run_id), 'step': int(m.step), 'window_steps': int(m.window_steps),
+            'reference': tuple(float(v) for v in m.reference) if known else None,
+            'quantisation': tuple(float(v) for v in m.quantisation), 'command': cmd,
+            'log_ns': int(log_ns)}
 
 
 def _decoded(path, topics=None, undecodable=None):
@@ -218,6 +236,7 @@ def _load_runs(path, namespaces) -> dict:
     if None not in runs:
         for ns in namespaces:
             route.update({t: runs[ns] for t in suite_topics(ns)})
+            route[qualified(ns, WRITE_WINDOW)] = runs[ns]      # a device's driver
         # and the shared /diagnostics, of which each suite keeps its own statuses
         topics = list(route) + ['/diagnostics']
     undecodable = {}
@@ -291,6 +310,8 @@ def _collect(dest: _Columns, channel, message, m, with_json) -> None:
                          'p': m.p_ref, 'q': m.q_ref,
                          'certificate': _cert(m.certificate),
                          'plan_phase': str(getattr(m, 'plan_phase', ''))})
+    elif t == WRITE_WINDOW:
+        run.windows.append(_window(m, message.log_time))
     elif t == 'setpoint':
         p, q = setpoint_x_ref(m)
         run.setpoints.append({'p': p, 'q': q,

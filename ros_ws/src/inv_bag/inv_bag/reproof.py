@@ -5,7 +5,8 @@ at which a plan's switches took effect (:func:`plan_schedule`), the proof of a p
 the recorded state at its start and every switch (:func:`plan_recertify`), the
 controller's proved fallback plan (:func:`fallback_id`, :func:`rederive_fallback`) and a
 setpoint applied later than planned (:func:`late_application`; a device's write: re-proved
-over its write window from the recorded poll, :mod:`inv_certificate.window`). Used by
+over its write window from the recorded poll, :mod:`inv_certificate.window`, under a
+computation delay from the command in force of that poll, :func:`delayed_write`). Used by
 :func:`inv_bag.audit.audit`.
 """
 
@@ -16,12 +17,18 @@ import bisect
 from inv_certificate.certificate import CertificateError, certify
 from inv_certificate.envelope import GridEnvelope
 from inv_certificate.plan import fallback_plan, plan_certificate
-from inv_certificate.window import certify_window
+from inv_certificate.window import CommandInForce, certify_window, window_envelope
 
 from inv_bag.recertify import proved_under
 
-__all__ = ['fallback_id', 'late_application', 'plan_recertify', 'plan_schedule',
-           'rederive_fallback']
+__all__ = ['delayed_write', 'fallback_id', 'late_application', 'plan_recertify',
+           'plan_schedule', 'poll_windows', 'rederive_fallback']
+
+#: Tolerance (V) on the worst-case U bounds of a delayed write re-proved (as recertify's).
+BOUND_TOL = 1e-6
+#: Relative tolerance on the box of states (centre, half widths) a delayed write is proved
+#: from: the same inputs give the same box (a message round trip is exact).
+BOX_TOL = 1e-9
 
 
 def fallback_id(ack) -> str:
@@ -122,10 +129,20 @@ def plan_recertify(ack, segments, sched, mi, m, params, gain, only_start=False) 
     return ''
 
 
-def late_application(ack, step, mi, m, params, gain) -> str:
+def poll_windows(windows) -> dict:
+    """``(run_id, step) -> [write_window message, ...]`` of each poll (recorded order):
+    :attr:`inv_bag.bagdata.RunData.windows` indexed for :func:`delayed_write`."""
+    out: dict = {}
+    for w in windows or ():
+        out.setdefault((int(w['run_id']), int(w['step'])), []).append(w)
+    return out
+
+
+def late_application(ack, step, mi, m, params, gain, polls=None) -> str:
     """'' if a setpoint applied at ``step`` (later than planned) is certified from the recorded
     measurement of that step (mode sampled, the recorded certificate's assumptions and plant
-    model), else why not."""
+    model), else why not. A device's write under a delay: :func:`delayed_write` (``polls``:
+    :func:`poll_windows` of the recorded write_window messages)."""
     cert = ack.get('certificate')
     if cert is None or params is None or gain is None:
         return 'no re-verification certificate recorded with the acknowledgement'
@@ -135,8 +152,11 @@ def late_application(ack, step, mi, m, params, gain) -> str:
     if i is None:
         return f'no recorded measurement of step {step} to re-certify from'
     x = (float(m['p'][i]), float(m['q'][i]))
+    win = getattr(cert, 'window', None)
+    if win is not None and int(getattr(cert, 'delay', 0) or 0):
+        return delayed_write(cert, int(ack['run_id']), int(step), x, float(m['vg'][i]),
+                             params, gain, polls or {})
     try:
-        win = getattr(cert, 'window', None)
         if win is None:
             c = certify(params, tuple(cert.x_ref), x, gain, ts=cert.ts, mode='sampled',
                         **proved_under(cert))
@@ -153,3 +173,74 @@ def late_application(ack, step, mi, m, params, gain) -> str:
     except CertificateError as exc:
         return f'cannot be re-certified from the state of step {step}: {exc}'
     return '' if c.admitted else f'not certified from the state of step {step}: {c.reason}'
+
+
+def delayed_write(cert, run_id: int, step: int, x, vg: float, params, gain, polls) -> str:
+    """'' if a device's write under one period of delay re-proves from the recording, else
+    why not (a sentence).
+
+    The write's certificate ``cert`` (the driver's re-verification, its window ``W``) is
+    proved again as the driver and the admission node prove it
+    (:func:`inv_certificate.window.certify_window` with ``delay=1``): from the recorded
+    measurement ``x`` of the poll of session ``step`` and, from the recorded write_window
+    message of that poll (``polls``: :func:`poll_windows`), the command in force (its state,
+    its reference, both within the message's quantisation), the reference 704 held (None:
+    the command's own) and the quantisation; the grid envelope measured at that poll (V_G
+    ``vg``, the rate and the error the certificate states: the bag does not record the
+    device file). It must admit from the recorded box of states (:data:`BOX_TOL`) with the
+    recorded worst-case U bounds (:data:`BOUND_TOL`),
+    over a window no shorter than the one the driver measured at that poll. A write without
+    the write_window message of its poll, or one without the command in force, is not
+    re-proved: said so (the state alone does not determine the delayed loop).
+    """
+    msgs = polls.get((int(run_id), int(step)), ())
+    if not msgs:
+        return (f'no recorded write_window message of the poll of step {step} (run {run_id}): '
+                'under a delay the write is proved from the command in force of that poll, '
+                'which the bag does not hold (record write_window); not re-proved')
+    held = [w for w in msgs if w.get('command') is not None]
+    if not held:
+        return (f'the recorded write_window message of the poll of step {step} carries no '
+                'command in force: the write under a delay cannot be re-proved from the '
+                'state alone')
+    w = held[0]
+    steps, _x, _ref, _quant = cert.window
+    measured = min(int(v['window_steps']) for v in msgs)
+    if int(steps) < measured:
+        return (f'proved over a window of {int(steps)} periods, the driver measured '
+                f'{measured} at the poll of step {step}')
+    kw = {k: v for k, v in proved_under(cert).items()
+          if k not in ('x0_box', 'noise', 'envelope', 'delay')}
+    env = proved_under(cert).get('envelope')
+    if env is None:
+        return 'its certificate states no grid envelope, which a delay needs'
+    q = tuple(float(v) for v in w['quantisation'])
+    command = CommandInForce(tuple(w['command'][0]), tuple(w['command'][1]), q)
+    measured_env = GridEnvelope(float(vg), env.rate, 0, env.measurement_error)
+    try:
+        c = certify_window(params, tuple(cert.x_ref), x, w['reference'], gain, ts=cert.ts,
+                           steps=int(steps), quantisation=q, mode='sampled',
+                           envelope=measured_env, delay=1, command=command, **kw)
+    except CertificateError as exc:
+        return (f'cannot be re-proved from the poll of step {step} and its command in force: '
+                f'{exc}')
+    if not c.admitted:
+        return (f'not certified from the poll of step {step} and its command in force: '
+                f'{c.reason}')
+    for name, a, b in (('box centre', cert.x0, c.x0), ('box half widths', cert.x0_box,
+                                                       c.x0_box)):
+        a, b = tuple(map(float, a or (0.0, 0.0))), tuple(map(float, b or (0.0, 0.0)))
+        if any(not abs(u - v) <= BOX_TOL * (1.0 + abs(v)) for u, v in zip(a, b)):
+            return (f're-proved from the poll of step {step} and its command in force, the '
+                    f'box of states has {name} [{b[0]:.6f}, {b[1]:.6f}], the write\'s '
+                    f'certificate [{a[0]:.6f}, {a[1]:.6f}]: not the proof of that poll')
+    for name in ('u_min_worst', 'u_max_worst'):
+        a, b = float(getattr(cert, name)), float(getattr(c, name))
+        if not abs(a - b) <= BOUND_TOL:
+            return (f're-proved from the poll of step {step} and its command in force, {name} '
+                    f'{b:.9f} V, the write\'s certificate says {a:.9f} V (|diff| '
+                    f'{abs(a - b):.3g} V > {BOUND_TOL:g} V): not the proof of that poll')
+    if window_envelope(measured_env, int(steps), 1) != env:
+        return (f'its certificate\'s grid envelope {tuple(cert.envelope)} is not the one measured '
+                f'at the poll of step {step} (V_G {vg:.6f} V) taken over its window')
+    return ''

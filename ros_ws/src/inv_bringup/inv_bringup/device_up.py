@@ -58,8 +58,12 @@ def device_commands(*, host: str, port: int, device_file=None, read_only=False, 
     """name -> argv: driver, admission (and recorder), all in ``namespace``."""
     dev = load_device_file(device_file) if device_file else DeviceFile()
     token = new_pairing_token()
+    # the recorder also takes the driver's write_window: under a delay the audit re-proves
+    # each write from the command in force of its poll (inv_bag.reproof.device_write)
     base = node_commands(gain=dev.gain, ts=dev.ts, record=record, namespace=namespace,
-                         pairing_token=token)
+                         pairing_token=token,
+                         record_extra={qualified(namespace, WRITE_WINDOW):
+                                       'inv_interfaces/msg/WriteWindow'})
     plant = [a for k, v in dev.plant.as_dict().items() for a in ('-p', f'plant.{k}:={v!r}')]
     box = dev.box()             # the driver proves the same box (DeviceFile.box)
     if box is not None:

@@ -41,7 +41,7 @@ def new_pairing_token() -> str:
 
 def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=None,
                   namespace=DEFAULT_NAMESPACE, pairing_token=None, view=None,
-                  timing='wait') -> dict:
+                  timing='wait', record_extra=None) -> dict:
     """name -> argv of each node process, all in ``namespace``.
 
     ``timing``: the simulator's timing policy (``wait``: each step waits for its own
@@ -49,7 +49,8 @@ def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=No
 
     ``pairing_token`` (default: a new random one) goes to the controller and the
     admission node, so that the controller applies only this admission node's setpoints.
-    ``view``: Foxglove port of the live view (inv_view).
+    ``view``: Foxglove port of the live view (inv_view). ``record_extra``: topic -> type
+    recorded besides the suite's (a device's driver: its ``write_window``).
     """
     py = sys.executable
     namespace = check_namespace(namespace)
@@ -81,7 +82,7 @@ def node_commands(*, gain, ts, mode='realtime', grid=None, record=None, extra=No
                       '-r', f'__ns:={admission_namespace(namespace)}', *common,
                       '-p', f'gain:={float_array(gain)}', *adm_extra, *pair],
     }
-    rec_topics = dict(topics)
+    rec_topics = {**topics, **(record_extra or {})}
     if view is not None:
         from inv_view.view_topics import view_topics   # inv_view: only with --view
         decisions = names[DECISIONS]
