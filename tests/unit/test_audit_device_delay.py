@@ -144,3 +144,26 @@ def test_an_undelayed_device_write_needs_no_write_window_message():
     rep = audit(run)
     assert rep.ok, str(rep)
     assert 'applied late at step 1200' in str(rep), str(rep)
+
+
+def _vg_run(before, after):
+    """The run with V_G ``before`` at the polls before POLL and ``after`` at those after."""
+    run = _run()
+    s = run.meas['step']
+    run.meas = {**run.meas, 'vg': np.where(s < POLL, before, np.where(s > POLL, after, VG))}
+    return run
+
+
+@pytest.mark.parametrize('before, after, flagged', [
+    (110.013, 110.013, False),        # V_G held at the poll's
+    (110.3, 110.013, False),          # moved before the poll: not the certificate's premise
+    (110.013, VG + 0.45, True),       # 20 steps after the poll: 0.45 V > 0.4 V + 2 e
+])
+def test_a_device_certificate_s_envelope_is_checked_from_the_poll_it_was_proved_from(
+        before, after, flagged):
+    """``envelope_flags``: a write window's envelope (``j = W``) anchored at the recorded poll of
+    the window's state (not ``W`` steps before the decision's start step)."""
+    from inv_bag.audit import envelope_flags
+    got = envelope_flags(_vg_run(before, after))
+    assert got == (['c-1'] if flagged else []), \
+        f'V_G {before} V before the poll, {after} V after it: flags {got}'

@@ -512,16 +512,13 @@ def _check_start_steps(rep, rec: _Recorded, in_force: _InForce) -> dict:
             why = late_application(a, int(a['step']), mi, m, params, gain, rec.polls)
             (chk_s.failures if why else rep.notes).append(
                 f'{cid}: a device write under a delay, re-verified from the poll of step '
-                f'{a["step"]}: ' + (why or f're-proved here over its window of '
-                                    f'{int(cert.window[0])} periods from the recorded poll and '
-                                    'its command in force (write_window): admitted, the same '
-                                    'worst-case U'))
+                f'{a["step"]}: ' + (why or f're-proved here over its window of {cert.window[0]} '
+                                    'periods from the recorded poll and its command in force '
+                                    '(write_window): admitted, the same worst-case U'))
             continue
         if int(a['step']) != start:
-            # applied late (the setpoint reached the controller after its start step): the
-            # controller re-verified it from its measured state at the step it applied it;
-            # that is inside the proof if an independent re-certification from the recorded
-            # measurement of that step admits it too
+            # applied late: the controller re-verified it from its measured state then; inside
+            # the proof if a re-certification from the recorded measurement admits it too
             why = late_application(a, int(a['step']), mi, m, params, gain, rec.polls)
             if why:
                 chk_s.failures.append(f'{cid}: planned for step {start}, applied at step '
@@ -581,11 +578,15 @@ def envelope_flags(run, *, tol: float = 1e-9) -> list:
     states an envelope ``(vg_measured, rate, j, e)`` and switches at ``start_step``, every
     recorded measurement of step ``s`` in ``[start_step - j, start_step + box_step)`` must
     satisfy ``|V_G - vg_measured| <= e + rate (s - start_step + j) ts + e + tol`` (the
-    second ``e``: the error of that measurement itself). In order of decision.
+    second ``e``: the error of that measurement itself). A device's certificate (a write
+    window, ``j = W``) is anchored at its poll instead: the latest recorded measurement of
+    its window's state and V_G before the decision. In order of decision.
     """
     meas = run.meas
     steps = np.asarray(meas.get('step', []), dtype=np.int64)
     vgs = np.asarray(meas.get('vg', []), dtype=float)
+    pq = np.stack([np.asarray(meas.get(k, []), dtype=float) for k in 'pq'], axis=-1)
+    logs = np.asarray(meas.get('log_ns', []), dtype=np.int64)
     flagged = []
     for d in run.decisions:
         c = d.get('certificate')
@@ -593,6 +594,10 @@ def envelope_flags(run, *, tol: float = 1e-9) -> list:
             continue
         env = assumptions_of(c)['envelope']
         start = int(d['start_step'])
+        if getattr(c, 'window', None) is not None:      # a device: at its poll
+            at = np.flatnonzero((pq == np.asarray(c.window[1])).all(axis=1) & (
+                vgs == env.vg_measured) & (logs <= int(d.get('log_ns', 2**62))))
+            start = int(steps[at[-1]]) + env.steps_since_measurement if len(at) else start
         measured = start - env.steps_since_measurement
         box = start + env.box_step(c.params, float(c.ts))
         sel = (steps >= measured) & (steps < box)
