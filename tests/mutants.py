@@ -255,6 +255,18 @@ MUTANTS = (
            ('tests/unit/test_fleet_dispatch_delay.py',),
            'dispatcher: the envelope not widened over the steps from the measurement to the '
            'switch'),
+    # the audit of a delayed device's write: tests/unit/test_audit_device_delay.py
+    Mutant('audit-delayed-write-ignores-command', 'inv_bag', 'inv_bag/reproof.py',
+           "    command = CommandInForce(tuple(w['command'][0]), tuple(w['command'][1]), q)\n",
+           "    command = CommandInForce(tuple(x), tuple(w['command'][1]), q)\n",
+           ('tests/unit/test_audit_device_delay.py',),
+           "audit: a delayed write re-proved as if its command in force were computed from the "
+           "polled state"),
+    Mutant('audit-delayed-write-without-window', 'inv_bag', 'inv_bag/reproof.py',
+           "    if not msgs:\n        return (",
+           "    if not msgs:\n        return '' and (",
+           ('tests/unit/test_audit_device_delay.py',),
+           "audit: a delayed write without the write_window message of its poll passed"),
 )
 
 
