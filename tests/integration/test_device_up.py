@@ -181,7 +181,12 @@ def test_up_a_delayed_device_applies_and_its_bag_audits_clean(tmp_path):
     try:
         up = Up(tmp_path, dev.port, '--device-file', str(dfile), '--record', str(bag))
         try:
-            r = up.admit(400, -100)
+            # the admission node refuses, saying "retry", a request that falls between a poll's
+            # measurement and its write_window (the command in force of another poll): ask again
+            for _attempt in range(5):
+                r = up.admit(400, -100)
+                if not (r.returncode == 1 and 'retry' in r.stdout):
+                    break
             assert r.returncode == 0 and 'APPLIED' in r.stdout, r.stdout + r.stderr
             assert _registers(dev.port)[0] == (400.0, -100.0), 'the device holds another setpoint'
             assert wait_until(lambda: abs(_registers(dev.port)[1].p - 400.0) < 1.0
