@@ -185,7 +185,7 @@ def test_up_a_delayed_device_applies_and_its_bag_audits_clean(tmp_path):
             # measurement and its write_window (the command in force of another poll): ask again
             for _attempt in range(5):
                 r = up.admit(400, -100)
-                if not (r.returncode == 1 and 'retry' in r.stdout):
+                if r.returncode == 0 or 'retry' not in r.stdout:
                     break
             assert r.returncode == 0 and 'APPLIED' in r.stdout, r.stdout + r.stderr
             assert _registers(dev.port)[0] == (400.0, -100.0), 'the device holds another setpoint'
