@@ -181,11 +181,15 @@ def test_up_a_delayed_device_applies_and_its_bag_audits_clean(tmp_path):
     try:
         up = Up(tmp_path, dev.port, '--device-file', str(dfile), '--record', str(bag))
         try:
-            # the admission node refuses, saying "retry", a request that falls between a poll's
-            # measurement and its write_window (the command in force of another poll): ask again
+            # transient refusals, asked again (at most 5 requests): the admission node's
+            # "retry" (a request between a poll's measurement and its write_window: the
+            # command in force of another poll) and the driver's "too slow" (its delayed
+            # re-verification took longer than the window on a loaded machine: refused, not
+            # applied late, as it should)
             for _attempt in range(5):
                 r = up.admit(400, -100)
-                if r.returncode == 0 or 'retry' not in r.stdout:
+                if r.returncode == 0 or not ('retry' in r.stdout
+                                             or 'refused, not applied late' in r.stdout):
                     break
             assert r.returncode == 0 and 'APPLIED' in r.stdout, r.stdout + r.stderr
             assert _registers(dev.port)[0] == (400.0, -100.0), 'the device holds another setpoint'
