@@ -54,8 +54,9 @@ def parse_device(text: str) -> tuple[str, int]:
 
 
 def device_commands(*, host: str, port: int, device_file=None, read_only=False, record=None,
-                    namespace=DEFAULT_NAMESPACE, noise=QUANTISATION) -> dict:
-    """name -> argv: driver, admission (and recorder), all in ``namespace``."""
+                    namespace=DEFAULT_NAMESPACE, noise=QUANTISATION, window_min=None) -> dict:
+    """name -> argv: driver, admission (and recorder), all in ``namespace``
+    (``window_min``: the driver's least write window, periods; None: its default)."""
     dev = load_device_file(device_file) if device_file else DeviceFile()
     token = new_pairing_token()
     # the recorder also takes the driver's write_window: under a delay the audit re-proves
@@ -82,7 +83,9 @@ def device_commands(*, host: str, port: int, device_file=None, read_only=False, 
                        '-p', f'device.port:={int(port)}', '-p', f'read_only:={bool(read_only)}',
                        '-p', f'pairing_token:={token}',
                        *(['-p', f'device_file:={os.path.abspath(device_file)}']
-                         if device_file else [])],
+                         if device_file else []),
+                       *(['-p', f'window_min:={int(window_min)}']
+                         if window_min is not None else [])],
             'admission': base['admission'] + plant + nz + ['-p', 'max_measurement_age:=1.0',
                                                             '-p', 'write_window:=true']}
     if 'recorder' in base:
@@ -195,7 +198,7 @@ def run(args) -> int:
             record = args.record or str(Path('bags') / time.strftime('up_%Y%m%dT%H%M%S.mcap'))
         cmds = device_commands(host=host, port=port, device_file=args.device_file,
                                read_only=args.read_only, record=record, namespace=ns,
-                               noise=noise)
+                               noise=noise, window_min=getattr(args, 'window_min', None))
         print(f'ROS domain {domain} (reserved), namespace {ns}: starting the suite against '
               f'{host}:{port}{" (read-only)" if args.read_only else ""}', flush=True)
         procs = start_processes(

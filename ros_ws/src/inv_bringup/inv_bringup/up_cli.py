@@ -26,8 +26,8 @@ KINDS = {
     'suite': {'grid': 'random_walk', 'timing': 'wait', 'namespace': DEFAULT_NAMESPACE,
               'timeout': 30.0},
     'fleet': {'processes': 'inverter', 'timeout': 90.0},
-    'device': {'read_only': False, 'device_file': None, 'namespace': DEFAULT_NAMESPACE,
-               'timeout': 30.0},
+    'device': {'read_only': False, 'device_file': None, 'window_min': None,
+               'namespace': DEFAULT_NAMESPACE, 'timeout': 30.0},
 }
 #: options every kind takes whose default is the kind's
 SHARED = ('timeout',)
@@ -97,7 +97,20 @@ def parser() -> argparse.ArgumentParser:
     device.add_argument('--device-file', default=None, metavar='FILE',
                         help='the device file: R, L, uncertainty, gain, ts, delay of its loop '
                              '(default: the suite defaults, which ./run device runs)')
+    device.add_argument('--window-min', type=_periods, default=None, metavar='PERIODS',
+                        help="the driver's least write window, control periods (default 50; "
+                             'under a delay its re-verification takes tens of ms: docs/device.md)')
     return ap
+
+
+def _periods(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a whole number of periods') from None
+    if not 0 <= n <= 100000:
+        raise argparse.ArgumentTypeError(f'{n} periods: 0 ... 100000')
+    return n
 
 
 def parse(argv=None) -> argparse.Namespace:
