@@ -58,3 +58,23 @@ def test_the_admission_node_proves_the_driver_s_delay_and_envelope(tmp_path):
     values = _params(device_commands(host='127.0.0.1', port=1502,
                                      device_file=str(plain))['admission'])
     assert 'control.delay' not in values and 'grid.rate' not in values, values
+
+
+@pytest.mark.parametrize('window_min', [None, 200])
+def test_the_driver_s_least_window_and_the_recorded_write_window(tmp_path, window_min):
+    """``--window-min`` reaches the driver (None: its default); the recorder records the
+    driver's write_window (the audit re-proves a delayed write from it)."""
+    cmds = device_commands(host='127.0.0.1', port=1502, window_min=window_min,
+                           record=str(tmp_path / 'b.mcap'))
+    assert _params(cmds['driver']).get('window_min') == window_min, cmds['driver']
+    topics = _params(cmds['recorder'])['topics']
+    assert '/inverter/write_window:inv_interfaces/msg/WriteWindow' in topics, topics
+
+
+def test_window_min_is_an_option_of_a_device_only():
+    from inv_bringup.up_cli import parse
+    assert parse(['--device', '127.0.0.1:1502', '--window-min', '200']).window_min == 200
+    with pytest.raises(SystemExit):
+        parse(['--window-min', '200'])
+    with pytest.raises(SystemExit):
+        parse(['--device', '127.0.0.1:1502', '--window-min', 'x'])
