@@ -38,6 +38,7 @@ TARGET = (700.0, -150.0)
 VG = 110.013
 ENV = GridEnvelope(VG, 20.0, 0, 0.01 + 0.5e-4 * 2 ** 0.5)   # the driver's, at the poll
 CHECK = 'applied setpoints took effect at their start_step'
+DECISIONS = "a delayed device's decisions re-proved from their poll's write_window"
 
 
 def _roundtrip(cert):
@@ -90,6 +91,23 @@ def test_a_delayed_device_write_audits_clean_from_its_poll_and_command_in_force(
     assert rep.checks[CHECK].checked == 1, text
     assert 're-proved here over its window of 50 periods from the recorded poll and its ' \
            'command in force' in text, text
+    assert rep.checks[DECISIONS].checked == 1 and rep.checks[DECISIONS].ok, text
+
+
+@pytest.mark.parametrize('what, says', [
+    ('not recorded', "no recorded measurement of its window's state and V_G"),
+    ('no message', 'no recorded write_window message of the poll of step 1200'),
+])
+def test_a_delayed_decision_without_its_poll_or_its_message_is_a_failure(what, says):
+    """The admission's decision re-proved from its poll (the recorded measurement of its
+    window's state and V_G) and that poll's write_window message."""
+    run = _run()
+    if what == 'not recorded':       # proved from a state the bag does not hold
+        run.decisions[0] = {**run.decisions[0], 'certificate': _driver_cert(x=(400.5, -100.0))}
+    else:
+        run.windows = [w for w in run.windows if w['step'] != POLL]
+    fails = audit(run).checks[DECISIONS].failures
+    assert len(fails) == 1 and fails[0].startswith('c-1: ') and says in fails[0], fails
 
 
 def _altered(what):

@@ -23,7 +23,8 @@ beyond the shared model and law of ``inv_core`` and the certificate.
      later, is certified from the recorded measurement of the step it took effect (a
      plan: ``plan_certificate`` of the whole plan from there), the controller's rule; a
      device's write under a delay: always, from its poll's recorded write_window
-     (:func:`inv_bag.reproof.delayed_write`; without it a failure);
+     (:func:`inv_bag.reproof.delayed_write`; without it a failure); 5. so is each of its
+     scheduled decisions, from its poll (:func:`inv_bag.reproof.delayed_decisions`);
   4. every started plan: the remaining plan re-proved (``plan_certificate``, exact,
      holds included) from the recorded measurement at its start and at every switch,
      the switches placed by the controller's rule (:func:`plan_schedule`: a switch due
@@ -51,8 +52,8 @@ import numpy as np
 from inv_certificate.envelope import assumptions_of
 from inv_core import PlantParams, control_input
 
-from inv_bag.reproof import (fallback_id, late_application, plan_recertify, plan_schedule,
-                             poll_windows, rederive_fallback)
+from inv_bag.reproof import (delayed_decisions, fallback_id, late_application, plan_recertify,
+                             plan_schedule, poll_of, poll_windows, rederive_fallback)
 
 __all__ = ['Check', 'AuditReport', 'audit', 'envelope_flags']
 
@@ -334,6 +335,10 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=None, params: PlantParams | None 
     _check_law(rep, rec, in_force)                           # 2. the control law
     acks = _check_start_steps(rep, rec, in_force)            # 3. applied at start_step
     _check_plans(rep, rec, in_force)                         # 4. plans re-proved
+    n, fails = delayed_decisions(run.decisions, rec.m, params, gain, rec.polls)
+    if n:                                                    # 5. a delayed device's proofs
+        chk = rep.check("a delayed device's decisions re-proved from their poll's write_window")
+        chk.checked, chk.failures = n, fails
     _note_foreign_setpoints(rep, run, acks)
     return rep
 
@@ -585,8 +590,6 @@ def envelope_flags(run, *, tol: float = 1e-9) -> list:
     meas = run.meas
     steps = np.asarray(meas.get('step', []), dtype=np.int64)
     vgs = np.asarray(meas.get('vg', []), dtype=float)
-    pq = np.stack([np.asarray(meas.get(k, []), dtype=float) for k in 'pq'], axis=-1)
-    logs = np.asarray(meas.get('log_ns', []), dtype=np.int64)
     flagged = []
     for d in run.decisions:
         c = d.get('certificate')
@@ -594,10 +597,8 @@ def envelope_flags(run, *, tol: float = 1e-9) -> list:
             continue
         env = assumptions_of(c)['envelope']
         start = int(d['start_step'])
-        if getattr(c, 'window', None) is not None:      # a device: at its poll
-            at = np.flatnonzero((pq == np.asarray(c.window[1])).all(axis=1) & (
-                vgs == env.vg_measured) & (logs <= int(d.get('log_ns', 2**62))))
-            start = int(steps[at[-1]]) + env.steps_since_measurement if len(at) else start
+        at = poll_of(meas, c, d.get('log_ns'))           # a device: at its poll
+        start = start if at is None else int(steps[at]) + env.steps_since_measurement
         measured = start - env.steps_since_measurement
         box = start + env.box_step(c.params, float(c.ts))
         sel = (steps >= measured) & (steps < box)

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import bisect
 
+import numpy as np
+
 from inv_certificate.certificate import CertificateError, certify
 from inv_certificate.envelope import GridEnvelope
 from inv_certificate.plan import fallback_plan, plan_certificate
@@ -21,8 +23,8 @@ from inv_certificate.window import CommandInForce, certify_window, window_envelo
 
 from inv_bag.recertify import proved_under
 
-__all__ = ['delayed_write', 'fallback_id', 'late_application', 'plan_recertify',
-           'plan_schedule', 'poll_windows', 'rederive_fallback']
+__all__ = ['delayed_decisions', 'delayed_write', 'fallback_id', 'late_application', 'plan_recertify',
+           'plan_schedule', 'poll_of', 'poll_windows', 'rederive_fallback']
 
 #: Tolerance (V) on the worst-case U bounds of a delayed write re-proved (as recertify's).
 BOUND_TOL = 1e-6
@@ -138,6 +140,25 @@ def poll_windows(windows) -> dict:
     return out
 
 
+def poll_of(m, cert, before_ns=None):
+    """Row index of the recorded measurement a device's certificate (a write window) was
+    proved from: the latest, recorded at or before ``before_ns``, whose P, Q are the window's
+    state and whose V_G is the envelope's measured one (exact: the same float64 values);
+    None if there is none (or ``cert`` has no window)."""
+    win = getattr(cert, 'window', None)
+    if win is None:
+        return None
+    env = getattr(cert, 'envelope', None)
+    sel = (np.asarray(m.get('p', []), dtype=float) == float(win[1][0])) \
+        & (np.asarray(m.get('q', []), dtype=float) == float(win[1][1]))
+    if env:
+        sel &= np.asarray(m.get('vg', []), dtype=float) == float(env[0])
+    if before_ns is not None:
+        sel &= np.asarray(m.get('log_ns', []), dtype=np.int64) <= int(before_ns)
+    at = np.flatnonzero(sel)
+    return int(at[-1]) if len(at) else None
+
+
 def late_application(ack, step, mi, m, params, gain, polls=None) -> str:
     """'' if a setpoint applied at ``step`` (later than planned) is certified from the recorded
     measurement of that step (mode sampled, the recorded certificate's assumptions and plant
@@ -244,3 +265,26 @@ def delayed_write(cert, run_id: int, step: int, x, vg: float, params, gain, poll
         return (f'its certificate\'s grid envelope {tuple(cert.envelope)} is not the one measured '
                 f'at the poll of step {step} (V_G {vg:.6f} V) taken over its window')
     return ''
+
+
+def delayed_decisions(decisions, m, params, gain, polls) -> tuple:
+    """``(checked, failures)``: every scheduled decision of a delayed device (a delayed
+    certificate with a write window) re-proved as the admission node proved it
+    (:func:`delayed_write`) from its poll (:func:`poll_of`, recorded before the decision) and
+    that poll's write_window message; a failure names the certificate and why."""
+    checked, failures = 0, []
+    for d in decisions:
+        c = d.get('certificate')
+        if not (d.get('scheduled') and getattr(c, 'window', None) is not None
+                and getattr(c, 'delay', 0)):
+            continue
+        checked += 1
+        i = poll_of(m, c, d.get('log_ns'))
+        why = ("no recorded measurement of its window's state and V_G (the poll it was proved "
+               'from)') if i is None else \
+            delayed_write(c, int(m['run_id'][i]), int(m['step'][i]),
+                          (float(m['p'][i]), float(m['q'][i])), float(m['vg'][i]), params,
+                          gain, polls)
+        if why:
+            failures.append(f'{d.get("cert_id", "")}: {why}')
+    return checked, failures
