@@ -220,6 +220,9 @@ def test_up_a_delayed_device_applies_and_its_bag_audits_clean(tmp_path):
                        timeout=120)
     assert r.returncode == 0 and 'audit: PASSED' in r.stdout, r.stdout + r.stderr
     assert 'grid envelope: recorded flags none, recomputed from the bag none' in r.stdout, r.stdout
+    assert "a delayed device's decisions re-proved from their poll's write_window: " \
+        f'{sum(bool(d["scheduled"]) for d in load_run(bag).decisions)} checked, 0 failures OK' \
+        in r.stdout, r.stdout
     assert 'a device write under a delay' in r.stdout and 're-proved here over its window of 200 ' \
         'periods from the recorded poll and its command in force (write_window): admitted' \
         in r.stdout, r.stdout
