@@ -344,6 +344,18 @@ MUTANTS = (
            ('tests/unit/test_admission_model_plan.py::test_a_plan_request_under_sensor_noise_is_'
             'proved_with_the_noise',),
            'admission: a plan request proved without the declared sensor noise'),
+    # the audit of a delayed device's write: tests/unit/test_audit_device_delay.py
+    Mutant('audit-delayed-write-ignores-command', 'inv_bag', 'inv_bag/reproof.py',
+           "    command = CommandInForce(tuple(w['command'][0]), tuple(w['command'][1]), q)\n",
+           "    command = CommandInForce(tuple(x), tuple(w['command'][1]), q)\n",
+           ('tests/unit/test_audit_device_delay.py',),
+           "audit: a delayed write re-proved as if its command in force were computed from the "
+           "polled state"),
+    Mutant('audit-delayed-write-without-window', 'inv_bag', 'inv_bag/reproof.py',
+           "    if not msgs:\n        return (",
+           "    if not msgs:\n        return '' and (",
+           ('tests/unit/test_audit_device_delay.py',),
+           "audit: a delayed write without the write_window message of its poll passed"),
 )
 
 

@@ -21,7 +21,10 @@ beyond the shared model and law of ``inv_core`` and the certificate.
      step (1e-6 relative);
   3. every applied setpoint took effect at its certificate's ``start_step``, or, applied
      later, is certified from the recorded measurement of the step it took effect (a
-     plan: ``plan_certificate`` of the whole plan from there), the controller's rule;
+     plan: ``plan_certificate`` of the whole plan from there), the controller's rule; a
+     device's write under a delay: always, from its poll's recorded write_window
+     (:func:`inv_bag.reproof.delayed_write`; without it a failure); 5. so is each of its
+     scheduled decisions, from its poll (:func:`inv_bag.reproof.delayed_decisions`);
   4. every started plan: the remaining plan re-proved (``plan_certificate``, exact,
      holds included) from the recorded measurement at its start and at every switch,
      the switches placed by the controller's rule (:func:`plan_schedule`: a switch due
@@ -49,8 +52,8 @@ import numpy as np
 from inv_certificate.envelope import assumptions_of
 from inv_core import PlantParams, control_input
 
-from inv_bag.reproof import (fallback_id, late_application, plan_recertify, plan_schedule,
-                             rederive_fallback)
+from inv_bag.reproof import (delayed_decisions, fallback_id, late_application, plan_recertify,
+                             plan_schedule, poll_of, poll_windows, rederive_fallback)
 
 __all__ = ['Check', 'AuditReport', 'audit', 'envelope_flags']
 
@@ -262,6 +265,8 @@ class _Recorded:
         self.m, self.c, self.t = self.run.meas, self.run.cmd, self.run.truth
         self.mi = _index(self.m)
         self.ci = _index(self.c)
+        # a SunSpec driver's write_window messages per poll (a device's bag; none otherwise)
+        self.polls = poll_windows(getattr(self.run, 'windows', ()))
 
 
 @dataclass
@@ -330,6 +335,10 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=None, params: PlantParams | None 
     _check_law(rep, rec, in_force)                           # 2. the control law
     acks = _check_start_steps(rep, rec, in_force)            # 3. applied at start_step
     _check_plans(rep, rec, in_force)                         # 4. plans re-proved
+    n, fails = delayed_decisions(run.decisions, rec.m, params, gain, rec.polls)
+    if n:                                                    # 5. a delayed device's proofs
+        chk = rep.check("a delayed device's decisions re-proved from their poll's write_window")
+        chk.checked, chk.failures = n, fails
     _note_foreign_setpoints(rep, run, acks)
     return rep
 
@@ -502,12 +511,20 @@ def _check_start_steps(rep, rec: _Recorded, in_force: _InForce) -> dict:
                                  f'{a["step"]}; re-certified here from the recorded '
                                  'measurement of that step: verified')
             continue
+        cert = a.get('certificate')
+        if getattr(cert, 'window', None) is not None and getattr(cert, 'delay', 0):
+            # a device's write under a delay: re-proved from its poll and the command in force
+            why = late_application(a, int(a['step']), mi, m, params, gain, rec.polls)
+            (chk_s.failures if why else rep.notes).append(
+                f'{cid}: a device write under a delay, re-verified from the poll of step '
+                f'{a["step"]}: ' + (why or f're-proved here over its window of {cert.window[0]} '
+                                    'periods from the recorded poll and its command in force '
+                                    '(write_window): admitted, the same worst-case U'))
+            continue
         if int(a['step']) != start:
-            # applied late (the setpoint reached the controller after its start step): the
-            # controller re-verified it from its measured state at the step it applied it;
-            # that is inside the proof if an independent re-certification from the recorded
-            # measurement of that step admits it too
-            why = late_application(a, int(a['step']), mi, m, params, gain)
+            # applied late: the controller re-verified it from its measured state then; inside
+            # the proof if a re-certification from the recorded measurement admits it too
+            why = late_application(a, int(a['step']), mi, m, params, gain, rec.polls)
             if why:
                 chk_s.failures.append(f'{cid}: planned for step {start}, applied at step '
                                       f'{a["step"]}: {why}')
@@ -566,7 +583,9 @@ def envelope_flags(run, *, tol: float = 1e-9) -> list:
     states an envelope ``(vg_measured, rate, j, e)`` and switches at ``start_step``, every
     recorded measurement of step ``s`` in ``[start_step - j, start_step + box_step)`` must
     satisfy ``|V_G - vg_measured| <= e + rate (s - start_step + j) ts + e + tol`` (the
-    second ``e``: the error of that measurement itself). In order of decision.
+    second ``e``: the error of that measurement itself). A device's certificate (a write
+    window, ``j = W``) is anchored at its poll instead: the latest recorded measurement of
+    its window's state and V_G before the decision. In order of decision.
     """
     meas = run.meas
     steps = np.asarray(meas.get('step', []), dtype=np.int64)
@@ -578,6 +597,8 @@ def envelope_flags(run, *, tol: float = 1e-9) -> list:
             continue
         env = assumptions_of(c)['envelope']
         start = int(d['start_step'])
+        at = poll_of(meas, c, d.get('log_ns'))           # a device: at its poll
+        start = start if at is None else int(steps[at]) + env.steps_since_measurement
         measured = start - env.steps_since_measurement
         box = start + env.box_step(c.params, float(c.ts))
         sel = (steps >= measured) & (steps < box)
