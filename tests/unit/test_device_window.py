@@ -261,3 +261,21 @@ def test_the_admission_core_certifies_a_plant_box_over_the_window():
     nominal = certify_window(P, (800.0, -200.0), (380.0, -95.0), (400.0, -100.0), K, ts=TS,
                              steps=50, quantisation=Q)
     assert c.x0_box[0] > nominal.x0_box[0], (c.x0_box, nominal.x0_box)
+
+
+def test_the_grid_monitor_watches_a_window_certificate_from_its_poll():
+    """A certificate over a write window assumes V_G within the envelope from the poll it was
+    measured at: a ramp at 90 % of the declared rate from that poll is no break of it (the
+    grid monitor anchored at the start step flagged it)."""
+    adm = _admission(grid_rate=100.0)
+    assert adm.on_write_window(7, 50, (400.0, -100.0), Q) is None
+    out = adm.request(800.0, -200.0, now_s=0.0)
+    assert out.admitted and out.scheduled, out
+    for j in range(1, 60):
+        adm.on_measurement(100 + j, 7, 380.0, -95.0, 110.0 + 0.09 * j, 0.0)
+    st = adm.monitor.status
+    assert st.level == 0 and not st.flagged, (st.level, st.flagged, st.message)
+    # and a ramp beyond the rate is one
+    for j in range(60, 70):
+        adm.on_measurement(100 + j, 7, 380.0, -95.0, 110.0 + 0.09 * 59 + 0.5 * (j - 59), 0.0)
+    assert adm.monitor.status.level == 2, 'a V_G faster than the declared rate was not flagged'

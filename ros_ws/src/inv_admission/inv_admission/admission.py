@@ -566,7 +566,9 @@ class Admission:
             self.cancel_plans_from(start)
             self.schedule.entries.append((start, (float(p_ref), float(q_ref)), cid))
             if 'envelope' in grid:
-                self.monitor.track(cid, grid['envelope'], start)
+                # the envelope as proved: over a write window it is measured at the latest
+                # poll (steps_since_measurement from there), not at the start step
+                self.monitor.track(cid, grid['envelope'], lt.step if windowed else start)
         suggestion = None
         note = '' if sound or not cert.admitted else \
             (f'mode {mode!r} is not a proof for the loop that runs (the sampled '
