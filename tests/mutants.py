@@ -356,6 +356,11 @@ MUTANTS = (
            "    if not msgs:\n        return '' and (",
            ('tests/unit/test_audit_device_delay.py',),
            "audit: a delayed write without the write_window message of its poll passed"),
+    Mutant('audit-ignores-the-delay', 'inv_bag', 'inv_bag/audit.py',
+           "    return 1 if vals == {'1'} else 0\n",
+           "    return 0\n",
+           ('tests/integration/test_delay_audit.py',),
+           "audit: a delayed run's commands read as late (the simulator's delay ignored)"),
 )
 
 

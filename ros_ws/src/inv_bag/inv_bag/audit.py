@@ -1,5 +1,9 @@
 """The audit of a recorded run (ROS-free, over decoded data).
 
+(Over 600 lines on purpose: its checks read one recorded run through the same indexes and
+each other's results, in the order the report lists them; the re-proofs are
+:mod:`inv_bag.reproof`.)
+
 Input is a :class:`inv_bag.bagdata.RunData` (decoded with ``mcap_ros2``, see
 :func:`inv_bag.bagdata.load_run`); nothing here trusts the nodes' code paths
 beyond the shared model and law of ``inv_core`` and the certificate.
@@ -142,7 +146,17 @@ def _recorded_setup(run, params, gain):
     return params, gain
 
 
-def _applied_commands(rep, m, c, t, mi, params, u_lo, u_hi, rtol) -> None:
+def _sim_delay(run) -> int:
+    """The simulator's computation delay (periods) from its recorded ``/diagnostics`` (the
+    ``delay`` of its ``real time`` and ``plant`` statuses); 0 when none says 1 (or they
+    disagree: then a delayed command counts as late, the stricter reading)."""
+    vals = {str(d['values'].get('delay')) for d in getattr(run, 'diagnostics', ())
+            if d['name'].endswith(('/sim: real time', '/sim: plant'))
+            and d['values'].get('delay') is not None}
+    return 1 if vals == {'1'} else 0
+
+
+def _applied_commands(rep, m, c, t, mi, params, u_lo, u_hi, rtol, lag: int = 0) -> None:
     """Per truth step: which recorded command the simulator applied, and its true U.
 
     In lockstep the simulator applies the command of the step's own measurement; in
@@ -152,7 +166,10 @@ def _applied_commands(rep, m, c, t, mi, params, u_lo, u_hi, rtol) -> None:
     ``|u_j| / V_G(k)`` (V_G(k) from the recorded measurement of step k) reproduces the
     truth's U within ``rtol`` and whose certificate id matches. j = k: on time, inside
     the proof. j < k: late by k - j steps, a loop no certificate mode models, counted
-    apart as outside the proof. Either way the true U must lie within the limits under an
+    apart as outside the proof. ``lag`` (the simulator's computation delay, 0 or 1): the
+    command of step k - lag is the one on time (with a delay the command of step k acts
+    over step k + 1, the loop ``delay=1`` proves; over the first step the command that held
+    the state before, which is not a recorded command). Either way the true U must lie within the limits under an
     admitted setpoint (failures name the step, the limit, the command and the
     certificate); a truth step that no recorded command reproduces is a failure.
     """
@@ -175,7 +192,11 @@ def _applied_commands(rep, m, c, t, mi, params, u_lo, u_hi, rtol) -> None:
         u_true = float(t['u_mag'][i])
         cert = t['cert'][i]
         steps, rows = by_run.get(run_id, ([], []))
-        pos = bisect.bisect_right(steps, step) - 1
+        if step < lag:                   # the command in force before the run's first
+            chk.checked += 1
+            on_time += 1
+            continue
+        pos = bisect.bisect_right(steps, step - lag) - 1
         found = None
         while pos >= 0:
             ci = rows[pos]
@@ -193,7 +214,7 @@ def _applied_commands(rep, m, c, t, mi, params, u_lo, u_hi, rtol) -> None:
                 'this step gives that U: the command it applied is not in the recording')
             continue
         j, u = found
-        late = step - j
+        late = step - lag - j
         if late:
             late_steps += 1
             late_max = max(late_max, late)
@@ -330,7 +351,8 @@ def audit(run, *, rtol: float = 1e-6, hold_ref=None, params: PlantParams | None 
     _check_truth(rep, rec)                                   # 1. the truth topic
     _applied_commands(rep, rec.m, rec.c, rec.t, rec.mi, params,    # 1b. what really happened
                       params.u_min if params is not None else None,
-                      params.u_max if params is not None else None, rtol)
+                      params.u_max if params is not None else None, rtol,
+                      _sim_delay(run))
     _timing_policy(rep, run)
     _check_law(rep, rec, in_force)                           # 2. the control law
     acks = _check_start_steps(rep, rec, in_force)            # 3. applied at start_step
