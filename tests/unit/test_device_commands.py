@@ -78,3 +78,18 @@ def test_window_min_is_an_option_of_a_device_only():
         parse(['--window-min', '200'])
     with pytest.raises(SystemExit):
         parse(['--device', '127.0.0.1:1502', '--window-min', 'x'])
+
+
+def test_a_delayed_device_gets_a_write_window_its_re_proof_fits(tmp_path):
+    from inv_bringup.device_up import DELAYED_WINDOW_MIN
+    f = tmp_path / 'device.yaml'
+    f.write_text('delay: 1\nsnapshot: model_64900\ngrid: {rate: 100.0, measurement_error: 0.1}\n')
+    drv = _params(device_commands(host='127.0.0.1', port=1502, device_file=str(f))['driver'])
+    assert drv.get('window_min') == DELAYED_WINDOW_MIN, drv
+    given = _params(device_commands(host='127.0.0.1', port=1502, device_file=str(f),
+                                    window_min=80)['driver'])
+    assert given.get('window_min') == 80, given
+    plain = tmp_path / 'plain.yaml'
+    plain.write_text('ts: 0.001\n')
+    assert 'window_min' not in _params(device_commands(host='127.0.0.1', port=1502,
+                                                       device_file=str(plain))['driver'])

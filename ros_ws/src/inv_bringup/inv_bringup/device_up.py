@@ -53,10 +53,17 @@ def parse_device(text: str) -> tuple[str, int]:
     return host, p
 
 
+#: The driver's least write window (periods) for a device with a computation delay when none
+#: is given: its re-verification over the delayed window takes 35-80 ms (docs/device.md), so
+#: the driver's default of 50 periods at 1 kHz would refuse most writes as too slow.
+DELAYED_WINDOW_MIN = 200
+
+
 def device_commands(*, host: str, port: int, device_file=None, read_only=False, record=None,
                     namespace=DEFAULT_NAMESPACE, noise=QUANTISATION, window_min=None) -> dict:
     """name -> argv: driver, admission (and recorder), all in ``namespace``
-    (``window_min``: the driver's least write window, periods; None: its default)."""
+    (``window_min``: the driver's least write window, periods; None: its default, or
+    :data:`DELAYED_WINDOW_MIN` for a device file with a delay)."""
     dev = load_device_file(device_file) if device_file else DeviceFile()
     token = new_pairing_token()
     # the recorder also takes the driver's write_window: under a delay the audit re-proves
@@ -78,6 +85,8 @@ def device_commands(*, host: str, port: int, device_file=None, read_only=False, 
                   '-p', f'grid.measurement_error:={dev.grid_error + noise[2]!r}']
     nz = ['-p', f'noise.p:={noise[0]!r}', '-p', f'noise.q:={noise[1]!r}',
           '-p', f'noise.vg:={noise[2]!r}']
+    if window_min is None and dev.delay:
+        window_min = DELAYED_WINDOW_MIN
     cmds = {'driver': [sys.executable, exe('inv_driver', 'driver_node'), '--ros-args',
                        '-r', f'__ns:={namespace}', '-p', f'device.host:={host}',
                        '-p', f'device.port:={int(port)}', '-p', f'read_only:={bool(read_only)}',

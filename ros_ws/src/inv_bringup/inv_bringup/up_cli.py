@@ -98,8 +98,9 @@ def parser() -> argparse.ArgumentParser:
                         help='the device file: R, L, uncertainty, gain, ts, delay of its loop '
                              '(default: the suite defaults, which ./run device runs)')
     device.add_argument('--window-min', type=_periods, default=None, metavar='PERIODS',
-                        help="the driver's least write window, control periods (default 50; "
-                             'under a delay its re-verification takes tens of ms: docs/device.md)')
+                        help="the driver's least write window, control periods (default 50, "
+                             '200 for a device file with a delay: its re-verification takes '
+                             'tens of ms, docs/device.md)')
     return ap
 
 
