@@ -14,8 +14,8 @@ and the inverter voltage over step k is ``U_k = ||w_{k-1} + [delta_k, 0] + [d_k,
 With ``e_k = x_k - x_ref`` and ``om_k = w_{k-1} - w_inf(x_ref)`` the augmented state
 ``xi = [e, om]`` obeys ``xi_{k+1} = F xi_k + H delta_k``, ``F = [[Phi, G], [-K, 0]]``,
 ``H = [G e1; 0]``, ``xi_0 = [x0 - x_ref, w_inf(x0) - w_inf(x_ref)]``. Split
-``xi_k = xi0_k + xid_k``: ``xi0_k = F^k xi_0`` (computed, elementwise per row, so a row's numbers do not depend on the
-batch) and the response to the V_G changes, ``om^d_k = sum_{i<k} C F^{k-1-i} H delta_i``
+``xi_k = xi0_k + xid_k``: ``xi0_k = F^k xi_0`` (computed, elementwise per row, so a row's
+numbers do not depend on the batch) and the response to the V_G changes, ``om^d_k = sum_{i<k} C F^{k-1-i} H delta_i``
 (``C = [0 I]``), bounded per component: ``|om^d_k,P| <= rho_P,k = sum_{i<k} |(C F^{k-1-i}
 H)_P| Delta_i`` and the same for Q, where ``|delta_k| <= Delta_k = min(rate ts (hi_{k-1} +
 hi_k), max(hi)^2 - min(lo)^2)`` over the bands of steps k - 1 and k. So the offset judged at
@@ -38,9 +38,9 @@ definite and decreasing), ``P = R^T R``. For every ``j >= n``,
 ``S_P >= sum_m |(C F^m H)_P|`` (the first :data:`_TERMS` terms summed, the rest bounded by
 ``||C R^-1|| ||R H|| g^m / (1 - g)``, ``g = ||R F R^-1|| < 1``, which bounds each component
 too), the same for Q. The box of those half widths around ``w_inf``, plus the disc of the
-first term, judged on the whole box of V_G, bounds every later step (and the steady state). A row is admitted once
-every walked step has margin ``>= eps`` and the tail disc at the end of a block has too; a step
-below the margin rejects it; the step cap (:data:`MAX_STEPS`) leaves it rejected,
+first term, judged on the whole box of V_G, bounds every later step (and the steady state).
+A row is admitted once every walked step has margin ``>= eps`` and the tail set at the end
+of a block has too; a step below the margin rejects it; the step cap (:data:`MAX_STEPS`) leaves it rejected,
 conservatively. Norms are rounded up by ``1 + 1e-9``; the rounding of the walk itself is of
 the order of the nominal walk's (1e-9 V, docs/certificate.md) and is covered by ``eps``
 (not separately proved for this walk).
