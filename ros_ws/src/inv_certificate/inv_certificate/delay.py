@@ -17,8 +17,9 @@ With ``e_k = x_k - x_ref`` and ``om_k = w_{k-1} - w_inf(x_ref)`` the augmented s
 ``xi_k = xi0_k + xid_k``: ``xi0_k = F^k xi_0`` (computed, elementwise per row, so a row's
 numbers do not depend on the batch) and the response to the V_G changes,
 ``om^d_k = sum_{i<k} C F^{k-1-i} H delta_i`` (``C = [0 I]``), bounded per component:
-``|om^d_k,P| <= rho_P,k = sum_{i<k} |(C F^{k-1-i} H)_P| Delta_i`` and the same for Q, where ``|delta_k| <= Delta_k = min(rate ts (hi_{k-1} +
-hi_k), max(hi)^2 - min(lo)^2)`` over the bands of steps k - 1 and k. So the offset judged at
+``|om^d_k,P| <= rho_P,k = sum_{i<k} |(C F^{k-1-i} H)_P| Delta_i`` and the same for Q,
+where ``|delta_k| <= Delta_k = min(rate ts (hi_{k-1} + hi_k), max(hi)^2 - min(lo)^2)``
+over the bands of steps k - 1 and k. So the offset judged at
 step k, ``w_{k-1} + [delta_k, 0]``, lies in the box of centre ``w_inf + om0_k`` and half widths
 ``(Delta_k + rho_P,k, rho_Q,k)``, and ``d_k`` in the band of step k. For each ``d`` U is
 convex in the offset, so its largest value over the box is at a corner: the one closed form
@@ -42,8 +43,8 @@ first term, judged on the whole box of V_G, bounds every later step (and the ste
 A row is admitted once every walked step has margin ``>= eps`` and the tail set at the end
 of a block has too; a step below the margin rejects it; the step cap (:data:`MAX_STEPS`)
 leaves it rejected, conservatively. Norms are rounded up by ``1 + 1e-9``; the rounding of
-the walk itself is of the order of the nominal walk's (1e-9 V, docs/certificate.md) and is covered by ``eps``
-(not separately proved for this walk).
+the walk itself is of the order of the nominal walk's (1e-9 V, docs/certificate.md) and is
+covered by ``eps`` (not separately proved for this walk).
 
 Which V_G sequences: every sequence held per step, within the bands of the envelope and the
 box, changing by at most ``rate ts`` between two samples (including the one before step 0).
