@@ -84,6 +84,14 @@ def _sigign(pid: int) -> int:
     raise AssertionError('no SigIgn line')
 
 
+def _comm(pid: int) -> str:
+    try:
+        with open(f'/proc/{pid}/comm') as f:
+            return f.read().strip()
+    except OSError:
+        return ''
+
+
 def _wait_for(pred, timeout, what):
     assert wait_until(pred, timeout=timeout, period=0.1), what
 
@@ -103,8 +111,11 @@ def test_up_in_the_background_of_a_script_stops_on_sigint(tmp_path):
         _wait_for(lambda: (tmp_path / 'ref.pid').exists() and
                   (tmp_path / 'ref.pid').read_text().strip(), 10, 'shell did not start')
         ref = int((tmp_path / 'ref.pid').read_text())
-        # the premise: a background job of this shell has SIGINT ignored
-        assert _sigign(ref) & (1 << (signal.SIGINT - 1))
+        # the premise: a background job of this shell has SIGINT ignored (the shell ignores it
+        # in the child between fork and exec: read it once the child runs sleep)
+        _wait_for(lambda: _comm(ref) == 'sleep', 10, 'the background sleep did not start')
+        assert _sigign(ref) & (1 << (signal.SIGINT - 1)), \
+            f'SigIgn of the background job is {_sigign(ref):#x}: SIGINT is not ignored'
         os.kill(ref, signal.SIGTERM)
         up_pid = int((tmp_path / 'up.pid').read_text())
         state = tmp_path / 'state' / 'inverter.json'
