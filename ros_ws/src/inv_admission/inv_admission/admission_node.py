@@ -90,8 +90,8 @@ SPECS = PLANT_PARAM_SPECS + MODEL_PARAM_SPECS + (
     ParamSpec('plant.alarm', True, 'with a declared plant box (plant.uncertainty.*): identify '
               'R and L from the running loop (inv_identify.alarm) and watch every measurement '
               'against the certified set (inv_admission.tube); refuse new requests, ERROR on '
-              '/diagnostics, once the identified plant leaves the box or the measured state '
-              'the set', read_only=True),
+              '/diagnostics, once the identified plant leaves the box or a measured state '
+              'leaves the set', read_only=True),
     ParamSpec('plant.alarm_window', 2000, 'steps identified by the plant alarm', 'steps', 40,
               1_000_000, read_only=True),
     ParamSpec('plant.alarm_confidence', 0.99, 'confidence of the identified box the alarm '
