@@ -406,12 +406,35 @@ def _grid_words(noise, x0_box):
     return out
 
 
+def _held_reason(what, model, words, witness, noise, x0_box, on=''):
+    """The rejection of a delayed plan or hold with its witness: V_G held from before the
+    first command (``on``: where, e.g. the nominal plant of a box)."""
+    exact = '' if noise is None and x0_box is None else ' (exact measurements, from x0 itself)'
+    return (f'{what} rejected {model}: {words}; {on}with V_G held at {witness.vg:.2f} V from '
+            f'before the first command{exact} U = {witness.u:.4f} V ({witness.limit} '
+            f'limit) over step {witness.step}')
+
+
+def _delayed_cert(params, lo, hi, admitted, witness, reason, steps, capped, ts, base, noise,
+                  x0_box):
+    """The record of a delayed plan or hold (``base``: its fields but the grid's)."""
+    m_lo, m_hi = lo - params.u_min, params.u_max - hi
+    binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
+    if noise is not None:
+        base['noise'] = noise.as_tuple()
+    if x0_box is not None:
+        base['x0_box'] = (float(x0_box[0]), float(x0_box[1]))
+    return _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
+                             margin_lower=m_lo, margin_upper=m_hi, binding=binding,
+                             witness=witness, reason=reason, horizon_steps=int(steps),
+                             tail_bound=0.0, horizon_capped=capped, grid_step=ts,
+                             compute_time_s=0.0, **base)
+
+
 def _delayed_record(params, res, x_ref, x0, ts, envelope, eps, common, words, plan=False,
                     noise=None, x0_box=None):
     hi, lo = float(res.hi[0]), float(res.lo[0])
     admitted, why = bool(res.admitted[0]), int(res.why[0])
-    m_lo, m_hi = lo - params.u_min, params.u_max - hi
-    binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
     model = (f'with one period of computation delay, for every V_G sequence within the '
              f'envelope ({envelope.describe(params, ts)})')
     what = 'plan' if plan else 'hold'
@@ -420,11 +443,7 @@ def _delayed_record(params, res, x_ref, x0, ts, envelope, eps, common, words, pl
         reason = (f'{what} proved {model}: {words}; the inverter voltage stays within '
                   f'[{lo:.4f}, {hi:.4f}] V ({_words(eps, params)})')
     elif witness is not None:
-        exact = '' if noise is None and x0_box is None else \
-            ' (exact measurements, from x0 itself)'
-        reason = (f'{what} rejected {model}: {words}; with V_G held at {witness.vg:.2f} V from '
-                  f'before the first command{exact} U = {witness.u:.4f} V ({witness.limit} '
-                  f'limit) over step {witness.step}')
+        reason = _held_reason(what, model, words, witness, noise, x0_box)
     else:
         where = {1: f'at step {int(res.step[0])}', 2: 'in steady state',
                  3: f'within the {_delay.MAX_STEPS}-step cap'}.get(why, '')
@@ -434,15 +453,8 @@ def _delayed_record(params, res, x_ref, x0, ts, envelope, eps, common, words, pl
     base = dict(common, x0=(float(x0[0]), float(x0[1])),
                 x_ref=(float(x_ref[0]), float(x_ref[1])), steady_u_min=float(res.s_lo[0]),
                 steady_u_max=float(res.s_hi[0]), envelope=envelope.as_tuple(), delay=1)
-    if noise is not None:
-        base['noise'] = noise.as_tuple()
-    if x0_box is not None:
-        base['x0_box'] = (float(x0_box[0]), float(x0_box[1]))
-    return _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
-                             margin_lower=m_lo, margin_upper=m_hi, binding=binding,
-                             witness=witness, reason=reason, horizon_steps=int(res.steps[0]),
-                             tail_bound=0.0, horizon_capped=why == 3, grid_step=ts,
-                             compute_time_s=0.0, **base)
+    return _delayed_cert(params, lo, hi, admitted, witness, reason, res.steps[0], why == 3, ts,
+                         base, noise, x0_box)
 
 
 def robust_delayed_plan(params, refs, starts, x0, k, ts, unc, envelope, eps, holds, common,
@@ -489,8 +501,6 @@ def _robust_delayed_record(params, got, x_ref, x0, ts, envelope, eps, common, un
     adm, hi, lo, steps, nominal, problem = got
     admitted = bool(adm[0])
     hi, lo = float(hi[0]), float(lo[0])
-    m_lo, m_hi = lo - params.u_min, params.u_max - hi
-    binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
     model = (f'for every plant with {unc.describe(params)}, with one period of computation '
              f'delay and every V_G sequence within the envelope ({envelope.describe(params, ts)})')
     witness = None if admitted or nominal is None else _delay.delayed_witness(
@@ -499,11 +509,8 @@ def _robust_delayed_record(params, got, x_ref, x0, ts, envelope, eps, common, un
         reason = (f'{what} proved {model}: {words}; the inverter voltage stays within '
                   f'[{lo:.4f}, {hi:.4f}] V ({_words(eps, params)})')
     elif witness is not None:
-        exact = '' if noise is None and x0_box is None else \
-            ' (exact measurements, from x0 itself)'
-        reason = (f'{what} rejected {model}: {words}; on the nominal plant of the box with V_G '
-                  f'held at {witness.vg:.2f} V from before the first command{exact} U = '
-                  f'{witness.u:.4f} V ({witness.limit} limit) over step {witness.step}')
+        reason = _held_reason(what, model, words, witness, noise, x0_box,
+                              on='on the nominal plant of the box ')
     else:
         why = f'{problem}; ' if problem else ''
         reason = (f'{what} rejected (not proved) {model}: {words}; {why}U is only known to stay '
@@ -512,12 +519,5 @@ def _robust_delayed_record(params, got, x_ref, x0, ts, envelope, eps, common, un
     base = dict(common, x0=(float(x0[0]), float(x0[1])),
                 x_ref=(float(x_ref[0]), float(x_ref[1])), steady_u_min=lo, steady_u_max=hi,
                 envelope=envelope.as_tuple(), uncertainty=unc.as_tuple(), delay=1)
-    if noise is not None:
-        base['noise'] = noise.as_tuple()
-    if x0_box is not None:
-        base['x0_box'] = (float(x0_box[0]), float(x0_box[1]))
-    return _make_certificate(admitted=admitted, u_min_worst=lo, u_max_worst=hi,
-                             margin_lower=m_lo, margin_upper=m_hi, binding=binding,
-                             witness=witness, reason=reason, horizon_steps=int(steps[0]),
-                             tail_bound=0.0, horizon_capped=False, grid_step=ts,
-                             compute_time_s=0.0, **base)
+    return _delayed_cert(params, lo, hi, admitted, witness, reason, steps[0], False, ts, base,
+                         noise, x0_box)
