@@ -17,7 +17,7 @@ import pytest
 
 from inv_admission.admission import Admission, AdmissionConfig
 from inv_admission.tube import certified_tube
-from inv_certificate import PlantUncertainty
+from inv_certificate import CertificateError, PlantUncertainty
 from inv_certificate import robust_walk as rw
 from inv_certificate.robust_tube import robust_tube
 from inv_core import PlantParams, is_stabilising
@@ -25,6 +25,7 @@ from inv_core.defaults import DEFAULT_GAIN, DEFAULT_TS
 from inv_identify.alarm import ERROR, OK, PlantAlarm, StateTube
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from delay_cases import random_gain  # noqa: E402
 from robust_reference import plant_grid, schedule_states  # noqa: E402
 
 P = PlantParams()
@@ -34,16 +35,20 @@ TS = DEFAULT_TS
 BOX = PlantUncertainty.relative(P, r=0.3, l=0.1)
 
 
+def _accepts(k):
+    """The robust walk proves a contraction for this gain over BOX (else CertificateError)."""
+    if not is_stabilising(P, k, TS):
+        raise CertificateError('not stabilising')
+    try:
+        problem = rw.robust_loop(P, k, TS, BOX).problem
+    except ValueError as exc:
+        raise CertificateError(str(exc)) from None
+    if problem is not None:
+        raise CertificateError(problem)
+
+
 def _random_gain(seed):
-    rng = np.random.default_rng(seed)
-    while True:
-        k = K0 + rng.normal(0.0, 0.05, (2, 2))
-        if is_stabilising(P, k, TS):
-            try:
-                if rw.robust_loop(P, k, TS, BOX).problem is None:
-                    return k
-            except ValueError:
-                continue
+    return random_gain(seed, _accepts, 0.05)
 
 
 def _excess(tube, states, steps):
