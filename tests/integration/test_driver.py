@@ -535,6 +535,9 @@ def test_a_device_whose_writes_take_effect_later_has_a_wider_window(rig_factory,
         f'span is {span} (with the write delay of 25)')
 
 
+# alone: two setpoints a poll apart on a 1 kHz device, each re-proved over the delayed window
+# within that window's 100 ms: on two busy cores the re-proof overruns it (refused as too slow)
+@pytest.mark.alone
 def test_a_delay_device_moving_switches_inside_the_box_it_was_proved_from(rig_factory,
                                                                          tmp_path):
     """Under a delay, two setpoints back to back on a slower loop: the second is re-verified
@@ -553,22 +556,30 @@ def test_a_delay_device_moving_switches_inside_the_box_it_was_proved_from(rig_fa
     # small steps: the box holds the state and the state the command in force holds (a
     # period behind), so its size is of the order of the step still under way
     pairs = (((100.0, -25.0), (200.0, -50.0)), ((150.0, -40.0), (250.0, -60.0)))
-    for attempt in range(3):
+    moved = 0.0
+    for attempt in range(10):
         base = len(r.dev.loop.applied)
         a_ref, b_ref = pairs[attempt % 2]
         r.send(*a_ref, f'first-{attempt}', gain=slow, delay=env)
         r.send(*b_ref, f'second-{attempt}', gain=slow, delay=env)
         a, b = r.ack(f'first-{attempt}'), r.ack(f'second-{attempt}')
-        assert a.accepted, a.reason
-        assert b.accepted, b.reason
+        # two documented refusals that depend on timing only, then try again: the second
+        # re-verified at a poll before the first write was in force (704 holds it, the
+        # snapshot's command is of the reference before), or a re-proof slower than the
+        # window on a loaded machine ("refused, not applied late")
+        transient = ('a write not in force yet', 'too slow')
+        if not (a.accepted and b.accepted):
+            for ack in (a, b):
+                assert ack.accepted or any(w in ack.reason for w in transient), ack.reason
+            continue
         assert len(r.dev.loop.applied) == base + 2
         k_b = r.dev.loop.applied[-1][0]
         t = r.dev.loop.truth
         moved = max(abs(t.p[k_b] - a_ref[0]), abs(t.q[k_b] - a_ref[1]))
         if moved > 2.0:
             break
-    assert moved > 2.0, (f'the second setpoint found the device at rest in 3 attempts '
-                         f'({moved:.3g} W / var from the first reference)')
+    assert moved > 2.0, (f'the second setpoint found the device at rest (or was refused) in '
+                         f'10 attempts ({moved:.3g} W / var from the first reference)')
     c = b.certificate
     assert c.has_window and c.delay == 1
     wff = feedforward_offset(dev.plant, np.eye(2)).T
