@@ -250,13 +250,11 @@ def test_admission_gone_is_a_timeout_with_the_reason(ros_context):
         Parameter('call_timeout', value=1.0)])
     try:
         assert wait_until(h.held, timeout=60.0)
-        # inv3's admission disappears (its measurement is still there)
+        # inv3's admission stops answering (a hung process: its node alive and in the graph,
+        # not spun; its measurement is still there). Destroying the node instead waits on the
+        # DDS graph forgetting its service, seen here to take over 60 s now and then.
         adm = h.suites['inv3'][2]
         h.spins[0].executor.remove_node(adm)
-        adm.destroy_node()
-        h.nodes.remove(adm)
-        assert wait_until(lambda: not h.dispatcher._adm_clients['inv3'].service_is_ready(), 60.0), \
-            'the dispatcher still sees inv3\'s admission service 60 s after it was destroyed'
         r = h.request(1500.0, 0.0)
         assert not r.refused, r.error
         assert not r.achievable
