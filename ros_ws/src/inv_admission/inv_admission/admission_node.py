@@ -8,6 +8,10 @@ with their certificate and the ``pairing_token``); subscribes ``measurement``
 and ``setpoint_ack`` (the controller's final word on setpoints and gain changes); with
 ``write_window`` (against a SunSpec device) also the driver's ``write_window``: single
 setpoints are certified over the device's measured write window (docs/device.md).
+
+(Just over 600 lines: the node wires one core, :class:`inv_admission.admission.Admission`,
+to its service, the fleet's reservations, the plant alarm and their diagnostics; each piece
+is a few callbacks that share the node's publishers.)
 """
 
 from __future__ import annotations
