@@ -124,6 +124,12 @@ def test_a_state_tube_of_several_discs_per_step():
         StateTube(0, c, np.array([[1.0]]), c[0], np.array([1.0, 2.0]))
     with pytest.raises(ValueError, match='finite'):
         StateTube(0, c, np.array([[1.0, np.inf]]), c[0], np.array([1.0, 2.0]))
+    for bad in (10 ** 400, np.inf, np.nan, 2.7, -1, True, '3', None):
+        with pytest.raises(ValueError, match='start_step'):
+            StateTube(bad, c, np.array([[1.0, 1.0]]), c[0], np.array([1.0, 2.0]))
+        if bad is not None:
+            with pytest.raises(ValueError, match='end_step'):
+                StateTube(0, c, np.array([[1.0, 1.0]]), c[0], np.array([1.0, 2.0]), end_step=bad)
 
 
 def test_leaving_the_set_is_not_forgotten_with_the_next_tube():

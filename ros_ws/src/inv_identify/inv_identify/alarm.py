@@ -29,12 +29,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from inv_core import PlantParams
-from inv_core.checks import MAX_STEPS, pairs, real
+from inv_core.checks import MAX_STEPS, integer, pairs, real
 
 from inv_identify.estimate import DEFAULT_CONFIDENCE, Identification, IdentificationError
 from inv_identify.estimate import identify_recording
 
 __all__ = ['StateTube', 'AlarmStatus', 'PlantAlarm', 'OK', 'WARN', 'ERROR']
+
+#: Largest step (and run id) a tube takes: the steps and run ids of the suite's messages.
+_STEP_MAX = (1 << 64) - 1
 
 #: diagnostic_msgs/DiagnosticStatus levels.
 OK, WARN, ERROR = 0, 1, 2
@@ -58,6 +61,12 @@ class StateTube:
     run_id: int | None = None
 
     def __post_init__(self):
+        object.__setattr__(self, 'start_step', integer('start_step', self.start_step,
+                                                        hi=_STEP_MAX))
+        for name in ('end_step', 'run_id'):
+            v = getattr(self, name)
+            if v is not None:
+                object.__setattr__(self, name, integer(name, v, hi=_STEP_MAX))
         c = np.asarray(self.centers, dtype=float)
         c = c.reshape(c.shape[0], -1, 2)                            # (M, C, 2)
         r = np.asarray(self.radii, dtype=float).reshape(c.shape[0], -1)
@@ -83,7 +92,7 @@ class StateTube:
         states = np.asarray(states, dtype=float).reshape(-1, 2)
         radii = np.broadcast_to(np.asarray(radius, dtype=float), (states.shape[0],)).copy()
         tail = float(radii[-1] if tail_radius is None else tail_radius)
-        return cls(int(start_step), states, radii, states[-1].copy(), np.array([tail]),
+        return cls(start_step, states, radii, states[-1].copy(), np.array([tail]),
                    end_step=end_step, run_id=run_id)
 
     def excess(self, step: int, p: float, q: float, run_id: int | None = None) -> float:
