@@ -24,6 +24,18 @@ def _where(step, t, kind):
     return f'at step {step} ({_ms(t)})'
 
 
+def _delayed_model_words(noise, x0_box, sep):
+    """The sensor noise and the box around x0 of a delayed certificate in words, each after
+    ``sep`` ('' for neither; the box's held command as the delayed walk takes it)."""
+    out = ''
+    if noise is not None:
+        out += f'{sep}{noise.describe()}'
+    if x0_box is not None:
+        out += (f'{sep}from any state within +-({x0_box[0]:g} W, {x0_box[1]:g} var) of x0 (the '
+                f'command in force holding one of them)')
+    return out
+
+
 def _limit_words(limit, u, p):
     if limit == 'upper':
         return f'reach {u:.4f} V, above the {p.u_max:.2f} V upper limit'

@@ -93,7 +93,7 @@ from scipy.linalg import solve_discrete_lyapunov
 from inv_core import discretise, feedforward_offset
 
 from inv_certificate._voltage import extremes
-from inv_certificate._wording import _limit_words
+from inv_certificate._wording import _delayed_model_words, _limit_words
 from inv_certificate.errors import CertificateError
 from inv_certificate.records import Binding, Witness, _make_certificate
 
@@ -440,11 +440,7 @@ def delayed_certificate(params, x_ref, x0, k, ts, envelope, eps, common, t_start
     binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
     words = (f'with one period of computation delay, for every V_G sequence within the '
              f'envelope ({envelope.describe(params, ts)})')
-    if noise is not None:
-        words += f' and {noise.describe()}'
-    if x0_box is not None:
-        words += (f' and from any state within +-({x0_box[0]:g} W, {x0_box[1]:g} var) of x0 '
-                  f'(the command in force holding one of them)')
+    words += _delayed_model_words(noise, x0_box, ' and ')
     exact = '' if noise is None and x0_box is None else ' (exact measurements, from x0 itself)'
     witness = None if admitted else delayed_witness(res, params, ts)
     if admitted:

@@ -131,7 +131,7 @@ from inv_core import feedforward_offset
 
 from inv_certificate import delay as _delay
 from inv_certificate import robust_walk as _rw
-from inv_certificate._wording import _limit_words
+from inv_certificate._wording import _delayed_model_words, _limit_words
 from inv_certificate.records import Binding, _make_certificate
 from inv_certificate.robust_noise import noise_bounds
 from inv_certificate.uncertainty import U_ROUND, rotation_scaling
@@ -680,11 +680,7 @@ def robust_delayed_certificate(params, x_ref, x0, k, ts, unc, envelope, eps, com
     binding = Binding(None, None, math.nan, 'lower' if m_lo < m_hi else 'upper')
     words = (f'for every plant with {unc.describe(params)}, with one period of computation '
              f'delay and every V_G sequence within the envelope ({envelope.describe(params, ts)})')
-    if noise is not None:
-        words += f', {noise.describe()}'
-    if x0_box is not None:
-        words += (f', from any state within +-({x0_box[0]:g} W, {x0_box[1]:g} var) of x0 (the '
-                  f'command in force holding one of them)')
+    words += _delayed_model_words(noise, x0_box, ', ')
     exact = '' if noise is None and x0_box is None else ' (exact measurements, from x0 itself)'
     witness = None
     nominal_witness = None if admitted or nominal is None else _delay.delayed_witness(

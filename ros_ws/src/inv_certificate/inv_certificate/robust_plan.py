@@ -57,6 +57,7 @@ from inv_certificate import robust as _robust
 from inv_certificate import robust_delay as _robust_delay
 from inv_certificate import robust_walk as _rw
 from inv_certificate.envelope import band_sq, shifted
+from inv_certificate._wording import _delayed_model_words
 from inv_certificate.records import Binding, Witness, _make_certificate
 from inv_certificate.robust_noise import noise_bounds, noise_states
 from inv_certificate.robust_witness import find_plan_witness
@@ -397,13 +398,7 @@ def _delayed_states(params, k, ts, refs, starts, x0, vg):
 
 def _grid_words(noise, x0_box):
     """The sensor noise and the box around x0 of a delayed plan, in words ('' for neither)."""
-    out = ''
-    if noise is not None:
-        out += f', {noise.describe()}'
-    if x0_box is not None:
-        out += (f', from any state within +-({x0_box[0]:g} W, {x0_box[1]:g} var) of x0 (the '
-                f'command in force holding one of them)')
-    return out
+    return _delayed_model_words(noise, x0_box, ', ')
 
 
 def _held_reason(what, model, words, witness, noise, x0_box, on=''):
