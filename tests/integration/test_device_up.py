@@ -111,6 +111,10 @@ def test_up_device_read_only_never_writes(tmp_path, device):
     up = Up(tmp_path, device.port, '--read-only')
     try:
         r = up.admit(400, -100)
+        for _ in range(5):        # up is ready before the admission's first measurement
+            if 'no measurement received yet' not in r.stdout:
+                break
+            r = up.admit(400, -100)
         assert r.returncode == 1, r.stdout + r.stderr
         assert 'read-only' in r.stdout, r.stdout
         assert _registers(device.port)[0] == (None, None) and device.loop.applied == []
